@@ -1,0 +1,6 @@
+//! What each subcommand does, callable from the binary and from tests. This is
+//! the edge of the library: errors are `anyhow`, with the file and value named.
+
+mod synth;
+
+pub use synth::{synth, template, AnalyticCds, SynthSummary, TemplateSummary};

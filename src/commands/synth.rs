@@ -1,0 +1,170 @@
+//! `tgv-twin synth` and `tgv-twin template`: a synthetic cloud or the ideal mesh.
+
+use std::fmt;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use serde::Serialize;
+
+use crate::geometry::{self, CloudFormat, SynthOptions, TgvParams, TgvProfile};
+
+/// Critical dimensions and integrals of the template itself, in µm, µm², µm³.
+#[derive(Debug, Clone, Serialize)]
+pub struct AnalyticCds {
+    pub d_top: f64,
+    pub d_waist: f64,
+    pub d_bottom: f64,
+    pub height: f64,
+    pub z_waist: f64,
+    pub waist_ratio: f64,
+    pub lateral_area: f64,
+    pub volume: f64,
+}
+
+impl AnalyticCds {
+    pub fn of(profile: &TgvProfile) -> Self {
+        let p = profile.params();
+        Self {
+            d_top: 2.0 * profile.radius_at(p.height),
+            d_waist: 2.0 * profile.radius_at(p.z_waist()),
+            d_bottom: 2.0 * profile.radius_at(0.0),
+            height: p.height,
+            z_waist: p.z_waist(),
+            waist_ratio: p.waist_ratio,
+            lateral_area: profile.lateral_area(),
+            volume: profile.volume(),
+        }
+    }
+}
+
+impl fmt::Display for AnalyticCds {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(f, "  top diameter     {:>12.3} µm", self.d_top)?;
+        writeln!(
+            f,
+            "  waist diameter   {:>12.3} µm at z = {:.3} µm (ratio {:.3})",
+            self.d_waist, self.z_waist, self.waist_ratio
+        )?;
+        writeln!(f, "  bottom diameter  {:>12.3} µm", self.d_bottom)?;
+        writeln!(f, "  total height     {:>12.3} µm", self.height)?;
+        writeln!(f, "  lateral area     {:>12.1} µm²", self.lateral_area)?;
+        write!(f, "  volume           {:>12.1} µm³", self.volume)
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct SynthSummary {
+    pub out: String,
+    pub points: usize,
+    pub ring_points: usize,
+    pub random_points: usize,
+    pub outliers: usize,
+    pub layers: usize,
+    pub z_min: f64,
+    pub z_max: f64,
+    pub params: TgvParams,
+    pub options: SynthOptions,
+    pub analytic: AnalyticCds,
+}
+
+impl fmt::Display for SynthSummary {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(f, "wrote {}", self.out)?;
+        writeln!(
+            f,
+            "  points           {:>12} ({} on {} layers, {} random by area, {} outliers)",
+            self.points, self.ring_points, self.layers, self.random_points, self.outliers
+        )?;
+        writeln!(
+            f,
+            "  z range          {:>12.3} .. {:.3} µm",
+            self.z_min, self.z_max
+        )?;
+        writeln!(f, "analytic template:")?;
+        write!(f, "{}", self.analytic)
+    }
+}
+
+/// Samples the dual-track cloud and writes it atomically to `out`.
+pub fn synth(
+    params: TgvParams,
+    options: SynthOptions,
+    out: &Path,
+    format: Option<CloudFormat>,
+) -> Result<SynthSummary> {
+    let profile = TgvProfile::new(params).context("invalid TGV geometry")?;
+    let format = match format {
+        Some(f) => f,
+        None => CloudFormat::from_path(out)?,
+    };
+    let cloud = geometry::synthesize(&profile, &options).context("invalid sampling options")?;
+    geometry::write_cloud(out, &cloud.points, format)?;
+    let (z_min, z_max) = cloud
+        .points
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
+            (lo.min(p[2]), hi.max(p[2]))
+        });
+    Ok(SynthSummary {
+        out: out.display().to_string(),
+        points: cloud.points.len(),
+        ring_points: cloud.ring_points,
+        random_points: cloud.random_points,
+        outliers: cloud.outliers,
+        layers: cloud.layer_heights.len(),
+        z_min,
+        z_max,
+        params,
+        options,
+        analytic: AnalyticCds::of(&profile),
+    })
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TemplateSummary {
+    pub out: String,
+    pub vertices: usize,
+    pub faces: usize,
+    pub mesh_volume: f64,
+    pub analytic: AnalyticCds,
+}
+
+impl fmt::Display for TemplateSummary {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(
+            f,
+            "wrote {} ({} vertices, {} faces, mesh volume {:.1} µm³)",
+            self.out, self.vertices, self.faces, self.mesh_volume
+        )?;
+        writeln!(f, "analytic template:")?;
+        write!(f, "{}", self.analytic)
+    }
+}
+
+/// Writes the ideal NURBS surface, closed with caps, as a reference mesh.
+pub fn template(
+    params: TgvParams,
+    around: usize,
+    segments_per_half: usize,
+    out: &Path,
+) -> Result<TemplateSummary> {
+    anyhow::ensure!(
+        around >= 3,
+        "--around {around}: need at least 3 vertices per ring"
+    );
+    anyhow::ensure!(
+        segments_per_half >= 1,
+        "--segments-per-half must be at least 1"
+    );
+    let profile = TgvProfile::new(params).context("invalid TGV geometry")?;
+    let mesh = geometry::template_mesh(&profile, around, segments_per_half);
+    mesh.write(out)
+        .with_context(|| format!("writing {}", out.display()))?;
+    Ok(TemplateSummary {
+        out: out.display().to_string(),
+        vertices: mesh.vertices.len(),
+        faces: mesh.faces.len(),
+        mesh_volume: mesh.volume(),
+        analytic: AnalyticCds::of(&profile),
+    })
+}

@@ -1,0 +1,639 @@
+//! Point-cloud files: XYZ text, CSV (header optional) and PLY (ascii, binary
+//! little- and big-endian). Coordinates are µm. Every error names the file, the
+//! line or byte offset, and the problem.
+
+use std::io::{self, Write};
+use std::path::{Path, PathBuf};
+
+use crate::io_util::write_atomically;
+
+/// Coordinates beyond this (10 m in µm) are taken as a unit or parse mistake.
+pub const MAX_ABS_COORDINATE: f64 = 1e7;
+
+#[derive(Debug, thiserror::Error)]
+pub enum CloudIoError {
+    #[error("{}: {source}", path.display())]
+    Io { path: PathBuf, source: io::Error },
+    #[error("{}: line {line}: {message}", path.display())]
+    Line {
+        path: PathBuf,
+        line: usize,
+        message: String,
+    },
+    #[error("{}: byte {offset}: {message}", path.display())]
+    Byte {
+        path: PathBuf,
+        offset: usize,
+        message: String,
+    },
+    #[error("{}: {message}", path.display())]
+    File { path: PathBuf, message: String },
+}
+
+/// The file formats, chosen from the extension when reading or writing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CloudFormat {
+    /// `x y z` per line, whitespace-separated; extra columns are ignored.
+    Xyz,
+    /// Comma-separated; a header, if present, names the `x`, `y`, `z` columns.
+    Csv,
+    PlyAscii,
+    PlyBinary,
+}
+
+impl CloudFormat {
+    /// The format for a path's extension (`.xyz`, `.txt`, `.pts`, `.csv`, `.ply`).
+    /// PLY is binary when written; when read, the header decides.
+    pub fn from_path(path: &Path) -> Result<Self, CloudIoError> {
+        let ext = path
+            .extension()
+            .and_then(|e| e.to_str())
+            .map(str::to_ascii_lowercase);
+        match ext.as_deref() {
+            Some("xyz" | "txt" | "pts") => Ok(Self::Xyz),
+            Some("csv") => Ok(Self::Csv),
+            Some("ply") => Ok(Self::PlyBinary),
+            _ => Err(CloudIoError::File {
+                path: path.to_owned(),
+                message: "unknown point-cloud extension: expected .ply, .xyz, .txt, .pts or .csv"
+                    .into(),
+            }),
+        }
+    }
+}
+
+/// Reads a point cloud; the format comes from the extension (and the PLY header).
+pub fn read_cloud(path: &Path) -> Result<Vec<[f64; 3]>, CloudIoError> {
+    let format = CloudFormat::from_path(path)?;
+    let bytes = std::fs::read(path).map_err(|source| CloudIoError::Io {
+        path: path.to_owned(),
+        source,
+    })?;
+    let reader = Reader { path };
+    let points = match format {
+        CloudFormat::Xyz => reader.text(&bytes, Delimiter::Whitespace)?,
+        CloudFormat::Csv => reader.text(&bytes, Delimiter::Comma)?,
+        CloudFormat::PlyAscii | CloudFormat::PlyBinary => reader.ply(&bytes)?,
+    };
+    if points.is_empty() {
+        return Err(reader.file("the file holds no points"));
+    }
+    Ok(points)
+}
+
+/// Writes a point cloud atomically in `format`.
+pub fn write_cloud(
+    path: &Path,
+    points: &[[f64; 3]],
+    format: CloudFormat,
+) -> Result<(), CloudIoError> {
+    write_atomically(path, |out| match format {
+        CloudFormat::Xyz => points
+            .iter()
+            .try_for_each(|[x, y, z]| writeln!(out, "{x} {y} {z}")),
+        CloudFormat::Csv => {
+            writeln!(out, "x,y,z")?;
+            points
+                .iter()
+                .try_for_each(|[x, y, z]| writeln!(out, "{x},{y},{z}"))
+        }
+        CloudFormat::PlyAscii | CloudFormat::PlyBinary => {
+            let encoding = if format == CloudFormat::PlyAscii {
+                "ascii"
+            } else {
+                "binary_little_endian"
+            };
+            write!(
+                out,
+                "ply\nformat {encoding} 1.0\ncomment tgv-twin point cloud, units: micrometres\n\
+                 element vertex {}\nproperty double x\nproperty double y\nproperty double z\nend_header\n",
+                points.len()
+            )?;
+            if format == CloudFormat::PlyAscii {
+                points
+                    .iter()
+                    .try_for_each(|[x, y, z]| writeln!(out, "{x} {y} {z}"))
+            } else {
+                let mut buf = Vec::with_capacity(points.len() * 24);
+                for p in points {
+                    for c in p {
+                        buf.extend_from_slice(&c.to_le_bytes());
+                    }
+                }
+                out.write_all(&buf)
+            }
+        }
+    })
+    .map_err(|source| CloudIoError::Io {
+        path: path.to_owned(),
+        source,
+    })
+}
+
+#[derive(Clone, Copy, PartialEq)]
+enum Delimiter {
+    Whitespace,
+    Comma,
+}
+
+/// Parsing state shared by the formats: the path, for error messages.
+struct Reader<'a> {
+    path: &'a Path,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Scalar {
+    I8,
+    U8,
+    I16,
+    U16,
+    I32,
+    U32,
+    F32,
+    F64,
+}
+
+impl Scalar {
+    fn parse(name: &str) -> Option<Self> {
+        Some(match name {
+            "char" | "int8" => Self::I8,
+            "uchar" | "uint8" => Self::U8,
+            "short" | "int16" => Self::I16,
+            "ushort" | "uint16" => Self::U16,
+            "int" | "int32" => Self::I32,
+            "uint" | "uint32" => Self::U32,
+            "float" | "float32" => Self::F32,
+            "double" | "float64" => Self::F64,
+            _ => return None,
+        })
+    }
+
+    fn size(self) -> usize {
+        match self {
+            Self::I8 | Self::U8 => 1,
+            Self::I16 | Self::U16 => 2,
+            Self::I32 | Self::U32 | Self::F32 => 4,
+            Self::F64 => 8,
+        }
+    }
+
+    /// Decodes one value; `bytes` holds exactly `size()` bytes.
+    fn decode(self, bytes: &[u8], big_endian: bool) -> f64 {
+        macro_rules! num {
+            ($t:ty) => {{
+                let arr = bytes.try_into().expect("slice of the scalar's size");
+                (if big_endian {
+                    <$t>::from_be_bytes(arr)
+                } else {
+                    <$t>::from_le_bytes(arr)
+                }) as f64
+            }};
+        }
+        match self {
+            Self::I8 => bytes[0] as i8 as f64,
+            Self::U8 => bytes[0] as f64,
+            Self::I16 => num!(i16),
+            Self::U16 => num!(u16),
+            Self::I32 => num!(i32),
+            Self::U32 => num!(u32),
+            Self::F32 => num!(f32),
+            Self::F64 => num!(f64),
+        }
+    }
+}
+
+#[derive(Debug)]
+enum Property {
+    Scalar(Scalar, String),
+    List { count: Scalar, item: Scalar },
+}
+
+#[derive(Debug)]
+struct Element {
+    name: String,
+    count: usize,
+    properties: Vec<Property>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum PlyEncoding {
+    Ascii,
+    Binary { big_endian: bool },
+}
+
+impl Reader<'_> {
+    fn line(&self, line: usize, message: impl Into<String>) -> CloudIoError {
+        CloudIoError::Line {
+            path: self.path.to_owned(),
+            line,
+            message: message.into(),
+        }
+    }
+
+    fn byte(&self, offset: usize, message: impl Into<String>) -> CloudIoError {
+        CloudIoError::Byte {
+            path: self.path.to_owned(),
+            offset,
+            message: message.into(),
+        }
+    }
+
+    fn file(&self, message: impl Into<String>) -> CloudIoError {
+        CloudIoError::File {
+            path: self.path.to_owned(),
+            message: message.into(),
+        }
+    }
+
+    /// Rejects NaN, infinities and absurd magnitudes; `locate` builds the error.
+    fn check_point(
+        p: [f64; 3],
+        locate: impl FnOnce(String) -> CloudIoError,
+    ) -> Result<[f64; 3], CloudIoError> {
+        for (axis, v) in ["x", "y", "z"].iter().zip(p) {
+            if !v.is_finite() {
+                return Err(locate(format!("{axis} is {v}: coordinates must be finite")));
+            }
+            if v.abs() > MAX_ABS_COORDINATE {
+                return Err(locate(format!(
+                    "{axis} = {v:e} is beyond ±{MAX_ABS_COORDINATE:e} µm: is the file in µm?"
+                )));
+            }
+        }
+        Ok(p)
+    }
+
+    fn utf8<'b>(&self, bytes: &'b [u8]) -> Result<&'b str, CloudIoError> {
+        std::str::from_utf8(bytes)
+            .map_err(|e| self.byte(e.valid_up_to(), "not UTF-8 text: is this a binary file?"))
+    }
+
+    fn text(&self, bytes: &[u8], delimiter: Delimiter) -> Result<Vec<[f64; 3]>, CloudIoError> {
+        let text = self.utf8(bytes)?;
+        let mut points = Vec::with_capacity(bytes.len() / 30);
+        let mut columns: Option<(usize, [usize; 3], usize)> = None; // (count, xyz indices, first line)
+        let mut fields: Vec<&str> = Vec::with_capacity(8);
+        for (i, raw) in text.lines().enumerate() {
+            let number = i + 1;
+            let line = raw.trim();
+            if line.is_empty() || line.starts_with('#') || line.starts_with("//") {
+                continue;
+            }
+            fields.clear();
+            match delimiter {
+                Delimiter::Whitespace => fields.extend(line.split_ascii_whitespace()),
+                Delimiter::Comma => fields.extend(line.split(',').map(str::trim)),
+            }
+            let (count, xyz, first) = match columns {
+                Some(c) => c,
+                None => {
+                    let is_header = fields.iter().any(|f| f.parse::<f64>().is_err());
+                    if is_header && delimiter == Delimiter::Comma {
+                        columns = Some((fields.len(), self.csv_header(&fields, number)?, number));
+                        continue;
+                    }
+                    if fields.len() < 3 {
+                        return Err(self.line(
+                            number,
+                            format!("{} columns, expected at least 3 (x y z)", fields.len()),
+                        ));
+                    }
+                    let c = (fields.len(), [0, 1, 2], number);
+                    columns = Some(c);
+                    c
+                }
+            };
+            if fields.len() != count {
+                return Err(self.line(
+                    number,
+                    format!(
+                        "{} columns, expected {count} as on line {first}",
+                        fields.len()
+                    ),
+                ));
+            }
+            let mut p = [0.0; 3];
+            for (axis, &col) in xyz.iter().enumerate() {
+                let field = fields[col];
+                p[axis] = field.parse().map_err(|_| {
+                    self.line(
+                        number,
+                        format!("column {}: '{field}' is not a number", col + 1),
+                    )
+                })?;
+            }
+            points.push(Self::check_point(p, |m| self.line(number, m))?);
+        }
+        Ok(points)
+    }
+
+    fn csv_header(&self, fields: &[&str], line: usize) -> Result<[usize; 3], CloudIoError> {
+        let find = |axis: &str| {
+            fields
+                .iter()
+                .position(|f| f.trim_matches('"').eq_ignore_ascii_case(axis))
+                .ok_or_else(|| {
+                    self.line(
+                        line,
+                        format!(
+                            "header has no '{axis}' column (found: {})",
+                            fields.join(", ")
+                        ),
+                    )
+                })
+        };
+        Ok([find("x")?, find("y")?, find("z")?])
+    }
+
+    /// Parses the header; returns the encoding, the elements and where the data starts.
+    fn ply_header(&self, bytes: &[u8]) -> Result<(PlyEncoding, Vec<Element>, usize), CloudIoError> {
+        let mut offset = 0;
+        let mut number = 0;
+        let mut encoding = None;
+        let mut elements: Vec<Element> = Vec::new();
+        loop {
+            number += 1;
+            let end = bytes[offset..]
+                .iter()
+                .position(|&b| b == b'\n')
+                .ok_or_else(|| self.line(number, "the PLY header has no end_header line"))?;
+            let raw = &bytes[offset..offset + end];
+            offset += end + 1;
+            let line = std::str::from_utf8(raw)
+                .map_err(|_| self.line(number, "the PLY header is not text"))?
+                .trim();
+            let words: Vec<&str> = line.split_ascii_whitespace().collect();
+            match words.as_slice() {
+                ["ply"] if number == 1 => {}
+                _ if number == 1 => {
+                    return Err(self.line(1, "not a PLY file: the first line must be 'ply'"))
+                }
+                ["format", kind, _version] => {
+                    encoding = Some(match *kind {
+                        "ascii" => PlyEncoding::Ascii,
+                        "binary_little_endian" => PlyEncoding::Binary { big_endian: false },
+                        "binary_big_endian" => PlyEncoding::Binary { big_endian: true },
+                        other => {
+                            return Err(self.line(number, format!("unknown PLY format '{other}'")))
+                        }
+                    })
+                }
+                ["comment", ..] | ["obj_info", ..] | [] => {}
+                ["element", name, count] => elements.push(Element {
+                    name: name.to_string(),
+                    count: count.parse().map_err(|_| {
+                        self.line(
+                            number,
+                            format!("element count '{count}' is not a whole number"),
+                        )
+                    })?,
+                    properties: Vec::new(),
+                }),
+                ["property", "list", count, item, _name] => {
+                    let (count, item) = (self.scalar(count, number)?, self.scalar(item, number)?);
+                    self.current(&mut elements, number)?
+                        .properties
+                        .push(Property::List { count, item });
+                }
+                ["property", ty, name] => {
+                    let ty = self.scalar(ty, number)?;
+                    self.current(&mut elements, number)?
+                        .properties
+                        .push(Property::Scalar(ty, name.to_string()));
+                }
+                ["end_header"] => break,
+                _ => return Err(self.line(number, format!("unexpected PLY header line '{line}'"))),
+            }
+        }
+        let encoding = encoding.ok_or_else(|| self.file("the PLY header has no format line"))?;
+        Ok((encoding, elements, offset))
+    }
+
+    fn scalar(&self, name: &str, line: usize) -> Result<Scalar, CloudIoError> {
+        Scalar::parse(name)
+            .ok_or_else(|| self.line(line, format!("unknown PLY property type '{name}'")))
+    }
+
+    fn current<'e>(
+        &self,
+        elements: &'e mut [Element],
+        line: usize,
+    ) -> Result<&'e mut Element, CloudIoError> {
+        elements
+            .last_mut()
+            .ok_or_else(|| self.line(line, "a property before any element"))
+    }
+
+    fn ply(&self, bytes: &[u8]) -> Result<Vec<[f64; 3]>, CloudIoError> {
+        let (encoding, elements, data_start) = self.ply_header(bytes)?;
+        let vertex_index = elements
+            .iter()
+            .position(|e| e.name == "vertex")
+            .ok_or_else(|| self.file("the PLY header declares no vertex element"))?;
+        let vertex = &elements[vertex_index];
+        let mut xyz = [usize::MAX; 3];
+        for (i, prop) in vertex.properties.iter().enumerate() {
+            if let Property::Scalar(_, name) = prop {
+                if let Some(axis) = ["x", "y", "z"].iter().position(|a| a == name) {
+                    xyz[axis] = i;
+                }
+            }
+        }
+        if let Some(axis) = xyz.iter().position(|&i| i == usize::MAX) {
+            return Err(self.file(format!(
+                "the vertex element has no '{}' property",
+                ["x", "y", "z"][axis]
+            )));
+        }
+        // Only a vertex element last in the file lets us tell a lying count
+        // from data that simply goes on with faces.
+        let vertex_is_last = vertex_index + 1 == elements.len();
+        match encoding {
+            PlyEncoding::Ascii => self.ply_ascii(
+                bytes,
+                data_start,
+                &elements,
+                vertex_index,
+                xyz,
+                vertex_is_last,
+            ),
+            PlyEncoding::Binary { big_endian } => self.ply_binary(
+                bytes,
+                data_start,
+                &elements,
+                vertex_index,
+                xyz,
+                big_endian,
+                vertex_is_last,
+            ),
+        }
+    }
+
+    fn ply_ascii(
+        &self,
+        bytes: &[u8],
+        data_start: usize,
+        elements: &[Element],
+        vertex_index: usize,
+        xyz: [usize; 3],
+        vertex_is_last: bool,
+    ) -> Result<Vec<[f64; 3]>, CloudIoError> {
+        let header_lines = bytes[..data_start].iter().filter(|&&b| b == b'\n').count();
+        let text = self.utf8(&bytes[data_start..])?;
+        let mut lines = text
+            .lines()
+            .enumerate()
+            .map(|(i, l)| (header_lines + i + 1, l.trim()))
+            .filter(|(_, l)| !l.is_empty());
+        let mut points = Vec::new();
+        for (index, element) in elements.iter().enumerate().take(vertex_index + 1) {
+            for row in 0..element.count {
+                let (number, line) = lines.next().ok_or_else(|| {
+                    self.file(format!(
+                        "the file ends at {} {row} of the {} the header declares",
+                        element.name, element.count
+                    ))
+                })?;
+                if index != vertex_index {
+                    continue;
+                }
+                let fields: Vec<&str> = line.split_ascii_whitespace().collect();
+                if fields.len() != element.properties.len() {
+                    return Err(self.line(
+                        number,
+                        format!(
+                            "{} values, expected {} vertex properties",
+                            fields.len(),
+                            element.properties.len()
+                        ),
+                    ));
+                }
+                let mut p = [0.0; 3];
+                for (axis, &col) in xyz.iter().enumerate() {
+                    p[axis] = fields[col].parse().map_err(|_| {
+                        self.line(number, format!("'{}' is not a number", fields[col]))
+                    })?;
+                }
+                points.push(Self::check_point(p, |m| self.line(number, m))?);
+            }
+        }
+        if vertex_is_last {
+            if let Some((number, _)) = lines.next() {
+                return Err(self.line(
+                    number,
+                    format!(
+                        "data continues after the {} vertices the header declares",
+                        elements[vertex_index].count
+                    ),
+                ));
+            }
+        }
+        Ok(points)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn ply_binary(
+        &self,
+        bytes: &[u8],
+        data_start: usize,
+        elements: &[Element],
+        vertex_index: usize,
+        xyz: [usize; 3],
+        big_endian: bool,
+        vertex_is_last: bool,
+    ) -> Result<Vec<[f64; 3]>, CloudIoError> {
+        let mut offset = data_start;
+        let truncated = |offset: usize, what: String| {
+            self.byte(
+                offset,
+                format!(
+                    "the file ends inside {what}: truncated, or the header's count is too large"
+                ),
+            )
+        };
+        // Elements before the vertices are skipped row by row (lists vary in size).
+        for element in &elements[..vertex_index] {
+            for row in 0..element.count {
+                for prop in &element.properties {
+                    let step = match prop {
+                        Property::Scalar(s, _) => s.size(),
+                        Property::List { count, item } => {
+                            let head =
+                                bytes.get(offset..offset + count.size()).ok_or_else(|| {
+                                    truncated(offset, format!("{} {row}", element.name))
+                                })?;
+                            count.size() + count.decode(head, big_endian) as usize * item.size()
+                        }
+                    };
+                    offset += step;
+                }
+                if offset > bytes.len() {
+                    return Err(truncated(bytes.len(), format!("{} {row}", element.name)));
+                }
+            }
+        }
+        let vertex = &elements[vertex_index];
+        let mut columns = Vec::with_capacity(3);
+        let mut stride = 0;
+        for (i, prop) in vertex.properties.iter().enumerate() {
+            match prop {
+                Property::Scalar(s, _) => {
+                    if let Some(axis) = xyz.iter().position(|&c| c == i) {
+                        columns.push((axis, stride, *s));
+                    }
+                    stride += s.size();
+                }
+                Property::List { .. } => {
+                    return Err(self.file("list properties on vertices are not supported"))
+                }
+            }
+        }
+        let needed = vertex.count.checked_mul(stride).unwrap_or(usize::MAX);
+        if bytes.len() - offset < needed {
+            let complete = (bytes.len() - offset) / stride.max(1);
+            return Err(truncated(
+                bytes.len(),
+                format!(
+                    "vertex {complete} of the {} the header declares",
+                    vertex.count
+                ),
+            ));
+        }
+        let data = &bytes[offset..offset + needed];
+        let mut points = Vec::with_capacity(vertex.count);
+        for (row, chunk) in data.chunks_exact(stride.max(1)).enumerate() {
+            let mut p = [0.0; 3];
+            for &(axis, at, scalar) in &columns {
+                p[axis] = scalar.decode(&chunk[at..at + scalar.size()], big_endian);
+            }
+            let row_offset = offset + row * stride;
+            points.push(Self::check_point(p, |m| {
+                self.byte(row_offset, format!("vertex {row}: {m}"))
+            })?);
+        }
+        let end = offset + needed;
+        if vertex_is_last && end < bytes.len() {
+            return Err(self.byte(
+                end,
+                format!(
+                    "{} bytes follow the {} vertices the header declares",
+                    bytes.len() - end,
+                    vertex.count
+                ),
+            ));
+        }
+        Ok(points)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn scalars_decode_both_endiannesses() {
+        assert_eq!(Scalar::I16.decode(&(-3i16).to_be_bytes(), true), -3.0);
+        assert_eq!(Scalar::F32.decode(&1.5f32.to_le_bytes(), false), 1.5);
+        assert_eq!(Scalar::U8.decode(&[200], false), 200.0);
+    }
+}

@@ -1,0 +1,11 @@
+//! tgv-twin: metrology of through-glass vias (TGVs) from point clouds, and a
+//! Blender Cycles digital twin of the substrate aligned to micrographs by PPO.
+//!
+//! Data flows one way: [`geometry`] (template, synthetic clouds, cloud files)
+//! → reconstruction → [`mesh`] files → twin (Blender) → RL → reports.
+//! All lengths are micrometres.
+
+pub mod commands;
+pub mod geometry;
+mod io_util;
+pub mod mesh;

@@ -1,0 +1,242 @@
+//! The `tgv-twin` command line: parses arguments and calls `tgv_twin::commands`.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use tgv_twin::commands;
+use tgv_twin::geometry::{CloudFormat, SynthOptions, TgvParams};
+
+/// Metrology of through-glass vias from point clouds, and a Blender digital twin.
+///
+/// All lengths are micrometres (µm). Logs go to stderr; set RUST_LOG (for
+/// example RUST_LOG=debug) to change their level.
+#[derive(Parser)]
+#[command(name = "tgv-twin", version, propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Sample a synthetic point cloud from the TGV template, as the paper does.
+    ///
+    /// Dual track: 45 equidistant slices from z = 0 (the top slice is lost to
+    /// inclusive-start / exclusive-end slicing), the top ring at z = H superposed
+    /// back, then random points uniform by area. Caps are not sampled.
+    /// Example: tgv-twin synth --seed 7 --noise 0.5 --out cloud.ply
+    #[command(allow_negative_numbers = true)]
+    Synth {
+        #[command(flatten)]
+        geometry: GeometryArgs,
+        #[command(flatten)]
+        sampling: SamplingArgs,
+        /// Output file; the extension picks the format (.ply, .xyz, .csv).
+        #[arg(long)]
+        out: PathBuf,
+        /// Override the format the extension implies.
+        #[arg(long, value_enum)]
+        format: Option<FormatArg>,
+        /// Print the summary as JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Write the ideal NURBS surface, closed with caps, as a reference mesh.
+    ///
+    /// Example: tgv-twin template --out template.obj
+    #[command(allow_negative_numbers = true)]
+    Template {
+        #[command(flatten)]
+        geometry: GeometryArgs,
+        /// Vertices around each ring.
+        #[arg(long, default_value_t = 128)]
+        around: usize,
+        /// Ring intervals on each of the two parabolas (the waist is always a ring).
+        #[arg(long, default_value_t = 115)]
+        segments_per_half: usize,
+        /// Output mesh (.obj keeps quads; .ply and .stl are triangulated).
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Run the whole workflow on the embedded default (today: synthesize the
+    /// paper's 339,892-point cloud and summarise it).
+    ///
+    /// Example: tgv-twin run --out runs/default
+    Run {
+        /// Folder for everything the run writes.
+        #[arg(long, default_value = "runs/default")]
+        out: PathBuf,
+    },
+}
+
+/// The seven template parameters; defaults are the paper's.
+#[derive(Args)]
+struct GeometryArgs {
+    /// Top diameter, µm.
+    #[arg(long, default_value_t = TgvParams::default().d_top)]
+    d_top: f64,
+    /// Waist diameter, µm.
+    #[arg(long, default_value_t = TgvParams::default().d_waist)]
+    d_waist: f64,
+    /// Bottom diameter, µm.
+    #[arg(long, default_value_t = TgvParams::default().d_bottom)]
+    d_bottom: f64,
+    /// Total height H, µm.
+    #[arg(long, default_value_t = TgvParams::default().height)]
+    height: f64,
+    /// Waist height as a fraction of H, in (0, 1).
+    #[arg(long, default_value_t = TgvParams::default().waist_ratio)]
+    waist_ratio: f64,
+    /// Lower width: radius of the lower parabola's middle control point, µm.
+    #[arg(long, default_value_t = TgvParams::default().w_lower)]
+    w_lower: f64,
+    /// Upper width: radius of the upper parabola's middle control point, µm.
+    #[arg(long, default_value_t = TgvParams::default().w_upper)]
+    w_upper: f64,
+}
+
+impl From<GeometryArgs> for TgvParams {
+    fn from(g: GeometryArgs) -> Self {
+        Self {
+            d_top: g.d_top,
+            d_waist: g.d_waist,
+            d_bottom: g.d_bottom,
+            height: g.height,
+            waist_ratio: g.waist_ratio,
+            w_lower: g.w_lower,
+            w_upper: g.w_upper,
+        }
+    }
+}
+
+/// Sampling and scanner-defect options; defaults give the paper's cloud.
+#[derive(Args)]
+struct SamplingArgs {
+    /// Points per slice ring and on the top ring, uniform in angle.
+    #[arg(long, default_value_t = SynthOptions::default().points_per_layer)]
+    points_per_layer: usize,
+    /// Layers after the top-ring repair.
+    #[arg(long, default_value_t = SynthOptions::default().layers)]
+    layers: usize,
+    /// Random points, uniform by area on the lateral surface.
+    #[arg(long, default_value_t = SynthOptions::default().random_points)]
+    random_points: usize,
+    /// Seed of the random track, the noise and the outliers.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Gaussian noise σ added to every surface point, µm.
+    #[arg(long, default_value_t = 0.0)]
+    noise: f64,
+    /// Outliers added, as a fraction of the surface points.
+    #[arg(long, default_value_t = 0.0)]
+    outliers: f64,
+    /// Tilt of the via's axis from +z, degrees.
+    #[arg(long, default_value_t = 0.0)]
+    tilt: f64,
+    /// Direction of the tilt in the xy plane, degrees from +x.
+    #[arg(long, default_value_t = 0.0)]
+    tilt_azimuth: f64,
+    /// Offset of the via's bottom centre, µm, as x,y,z.
+    #[arg(long, value_delimiter = ',', num_args = 3, default_values_t = [0.0, 0.0, 0.0])]
+    offset: Vec<f64>,
+}
+
+impl From<SamplingArgs> for SynthOptions {
+    fn from(s: SamplingArgs) -> Self {
+        Self {
+            points_per_layer: s.points_per_layer,
+            layers: s.layers,
+            random_points: s.random_points,
+            seed: s.seed,
+            noise_sigma: s.noise,
+            outlier_fraction: s.outliers,
+            tilt_deg: s.tilt,
+            tilt_azimuth_deg: s.tilt_azimuth,
+            offset: [s.offset[0], s.offset[1], s.offset[2]],
+        }
+    }
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum FormatArg {
+    Ply,
+    PlyAscii,
+    Xyz,
+    Csv,
+}
+
+impl From<FormatArg> for CloudFormat {
+    fn from(f: FormatArg) -> Self {
+        match f {
+            FormatArg::Ply => Self::PlyBinary,
+            FormatArg::PlyAscii => Self::PlyAscii,
+            FormatArg::Xyz => Self::Xyz,
+            FormatArg::Csv => Self::Csv,
+        }
+    }
+}
+
+fn print(summary: &(impl std::fmt::Display + serde::Serialize), json: bool) -> anyhow::Result<()> {
+    if json {
+        println!("{}", serde_json::to_string_pretty(summary)?);
+    } else {
+        println!("{summary}");
+    }
+    Ok(())
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Synth {
+            geometry,
+            sampling,
+            out,
+            format,
+            json,
+        } => print(
+            &commands::synth(
+                geometry.into(),
+                sampling.into(),
+                &out,
+                format.map(Into::into),
+            )?,
+            json,
+        ),
+        Command::Template {
+            geometry,
+            around,
+            segments_per_half,
+            out,
+            json,
+        } => print(
+            &commands::template(geometry.into(), around, segments_per_half, &out)?,
+            json,
+        ),
+        Command::Run { out } => {
+            let cloud = out.join("cloud.ply");
+            print(
+                &commands::synth(TgvParams::default(), SynthOptions::default(), &cloud, None)?,
+                false,
+            )
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
