@@ -61,6 +61,17 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Measure the figures of BENCHMARKS.md and print them with the machine.
+    ///
+    /// Build with --release first (scripts/bench does). Example: tgv-twin bench --repeats 5
+    Bench {
+        /// Runs per figure; the median is reported.
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+        /// Scratch folder for the files it writes and reads.
+        #[arg(long, default_value = "target/bench")]
+        dir: PathBuf,
+    },
     /// Run the whole workflow on the embedded default (today: synthesize the
     /// paper's 339,892-point cloud and summarise it).
     ///
@@ -215,6 +226,22 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             &commands::template(geometry.into(), around, segments_per_half, &out)?,
             json,
         ),
+        Command::Bench { repeats, dir } => {
+            anyhow::ensure!(repeats >= 1, "--repeats must be at least 1");
+            println!("machine: {}", commands::machine_description());
+            for f in commands::bench_geometry(&dir, repeats)? {
+                let verdict = if f.median_s <= f.target_s {
+                    "ok"
+                } else {
+                    "OVER TARGET"
+                };
+                println!(
+                    "{:<50} {:>9.4} s   target ≤ {} s   {verdict}",
+                    f.name, f.median_s, f.target_s
+                );
+            }
+            Ok(())
+        }
         Command::Run { out } => {
             let cloud = out.join("cloud.ply");
             print(
