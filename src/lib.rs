@@ -9,3 +9,4 @@ pub mod commands;
 pub mod geometry;
 mod io_util;
 pub mod mesh;
+pub mod reconstruct;

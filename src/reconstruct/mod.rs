@@ -1,0 +1,251 @@
+//! Reconstruction of a via from a point cloud: robust axis, Z-axis boundary
+//! lock, Model 2 (the paper's Z-locked 64 × 45 template fitted by KNN), Model 1
+//! (Poisson), the parametric NURBS fit, the cylinder and double-cone baselines,
+//! and their critical dimensions. Everything is in µm, in the via's frame.
+
+mod axis;
+mod linalg;
+pub mod model1;
+pub mod model2;
+mod profile_fit;
+
+use std::time::Instant;
+
+use kiddo::ImmutableKdTree;
+use serde::Serialize;
+
+pub use axis::{Cylindrical, ViaFrame};
+pub use model1::{Model1, Model1Options};
+pub use model2::{Model2, Model2Options};
+pub use profile_fit::{template_radius, ZLock};
+
+use crate::geometry::TgvParams;
+use linalg::V3;
+
+/// Fewer points than this cannot fill Model 2's 2,944 vertices' neighbourhoods.
+pub const MIN_POINTS: usize = 1_000;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ReconstructError {
+    #[error("too few points: {0} (at least {MIN_POINTS} are needed)")]
+    TooFewPoints(usize),
+    #[error("point {index} is not finite: {point:?}")]
+    NotFinite { index: usize, point: V3 },
+    #[error("degenerate cloud: {0}")]
+    Degenerate(String),
+    #[error("no via shape: {0}")]
+    NoVia(String),
+}
+
+/// Critical dimensions of one model, µm and µm³. A cylinder has one diameter,
+/// reported as top, waist and bottom alike.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct CriticalDimensions {
+    pub d_top: f64,
+    pub d_waist: f64,
+    pub d_bottom: f64,
+    pub height: f64,
+    /// Waist height above the bottom end, and as a fraction of the height.
+    pub z_waist: f64,
+    pub waist_ratio: f64,
+    pub volume: f64,
+}
+
+#[derive(Debug, Clone, Default, Serialize, serde::Deserialize)]
+pub struct ReconstructOptions {
+    pub model2: Model2Options,
+    pub model1: Model1Options,
+    /// Skip Model 1 (Poisson), the slowest step.
+    pub skip_model1: bool,
+}
+
+/// Seconds spent in each step.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Timings {
+    pub axis_and_inliers: f64,
+    pub z_lock_and_profile: f64,
+    pub kd_tree: f64,
+    pub model2: f64,
+    pub parametric_and_baselines: f64,
+    pub model1: f64,
+    pub total: f64,
+}
+
+/// Everything reconstruction found; meshes are in the via frame.
+pub struct Reconstruction {
+    pub frame: ViaFrame,
+    pub axis_iterations: usize,
+    pub lock: ZLock,
+    pub noise_sigma: f64,
+    pub points: usize,
+    pub inliers: usize,
+    pub model2: Model2,
+    pub model2_cds: CriticalDimensions,
+    /// Waist diameter of the narrowest Model 2 ring, for comparison with the
+    /// waist from the dense cloud.
+    pub model2_narrowest_ring_diameter: f64,
+    pub parametric: TgvParams,
+    pub parametric_cds: CriticalDimensions,
+    /// RMS of the inliers' radial residuals to the parametric fit, µm.
+    pub parametric_rms: f64,
+    pub cylinder_cds: CriticalDimensions,
+    pub cylinder_rms: f64,
+    pub double_cone_cds: CriticalDimensions,
+    pub model1: Option<(Model1, CriticalDimensions)>,
+    pub timings: Timings,
+}
+
+fn cds_of_params(p: &TgvParams, volume: f64) -> CriticalDimensions {
+    CriticalDimensions {
+        d_top: p.d_top,
+        d_waist: p.d_waist,
+        d_bottom: p.d_bottom,
+        height: p.height,
+        z_waist: p.z_waist(),
+        waist_ratio: p.waist_ratio,
+        volume,
+    }
+}
+
+/// Reconstructs a via from `points` (world frame, µm).
+pub fn reconstruct(
+    points: &[V3],
+    opts: &ReconstructOptions,
+) -> Result<Reconstruction, ReconstructError> {
+    let start = Instant::now();
+    let mut timings = Timings::default();
+    let mut lap = {
+        let mut last = Instant::now();
+        move || {
+            let now = Instant::now();
+            let dt = (now - last).as_secs_f64();
+            last = now;
+            dt
+        }
+    };
+    if points.len() < MIN_POINTS {
+        return Err(ReconstructError::TooFewPoints(points.len()));
+    }
+    if let Some(index) = points.iter().position(|p| !p.iter().all(|c| c.is_finite())) {
+        return Err(ReconstructError::NotFinite {
+            index,
+            point: points[index],
+        });
+    }
+
+    let fit = axis::fit_axis(points)?;
+    let frame = fit.frame;
+    let cylindrical: Vec<Cylindrical> = points.iter().map(|p| frame.cylindrical(*p)).collect();
+    let (mask, noise_sigma) = profile_fit::select_inliers(&cylindrical)?;
+    let inliers: Vec<Cylindrical> = cylindrical
+        .iter()
+        .zip(&mask)
+        .filter(|(_, m)| **m)
+        .map(|(c, _)| *c)
+        .collect();
+    timings.axis_and_inliers = lap();
+
+    let mut heights: Vec<f64> = inliers.iter().map(|c| c.h).collect();
+    let lock = profile_fit::z_lock(&mut heights, noise_sigma)?;
+    let bins = profile_fit::profile_bins(&inliers, &lock, 0.5);
+    let (z_waist, r_waist) = profile_fit::waist_from_cloud(&bins, &lock);
+    timings.z_lock_and_profile = lap();
+
+    let local: Vec<V3> = points
+        .iter()
+        .zip(&mask)
+        .filter(|(_, m)| **m)
+        .map(|(p, _)| frame.to_local(*p))
+        .collect();
+    let tree: ImmutableKdTree<f64, 3> = ImmutableKdTree::new_from_slice(&local)
+        .map_err(|e| ReconstructError::Degenerate(format!("k-d tree: {e:?}")))?;
+    timings.kd_tree = lap();
+
+    let model2 = model2::fit(&local, &tree, &bins, &lock, noise_sigma, &opts.model2);
+    let rings = model2.radii.len();
+    let model2_cds = CriticalDimensions {
+        d_top: model2.ring_diameter(rings - 1),
+        d_waist: 2.0 * r_waist,
+        d_bottom: model2.ring_diameter(0),
+        height: lock.height,
+        z_waist,
+        waist_ratio: z_waist / lock.height,
+        volume: model2.volume(),
+    };
+    let model2_narrowest_ring_diameter = (0..rings)
+        .map(|k| model2.ring_diameter(k))
+        .fold(f64::INFINITY, f64::min);
+    timings.model2 = lap();
+
+    let parametric = profile_fit::fit_template(&bins, &lock, z_waist)
+        .ok_or_else(|| ReconstructError::NoVia("the template fit is singular".into()))?;
+    let residual_rms = |radius: &dyn Fn(f64) -> f64| {
+        let sum: f64 = inliers
+            .iter()
+            .filter(|c| c.h >= lock.z_min && c.h <= lock.z_max)
+            .map(|c| (c.rho - radius(c.h - lock.z_min)).powi(2))
+            .sum();
+        (sum / inliers.len() as f64).sqrt()
+    };
+    let parametric_rms = residual_rms(&|z| template_radius(&parametric, z));
+    let parametric_volume = crate::geometry::TgvProfile::new(parametric)
+        .map_err(|e| ReconstructError::NoVia(format!("fitted template is invalid: {e}")))?
+        .volume();
+    let parametric_cds = cds_of_params(&parametric, parametric_volume);
+
+    let r_cyl = inliers.iter().map(|c| c.rho).sum::<f64>() / inliers.len() as f64;
+    let cylinder_rms = residual_rms(&|_| r_cyl);
+    let cylinder_cds = CriticalDimensions {
+        d_top: 2.0 * r_cyl,
+        d_waist: 2.0 * r_cyl,
+        d_bottom: 2.0 * r_cyl,
+        height: lock.height,
+        z_waist: 0.5 * lock.height,
+        waist_ratio: 0.5,
+        volume: std::f64::consts::PI * r_cyl * r_cyl * lock.height,
+    };
+    let (rb, rw, zw, rt) = profile_fit::fit_double_cone(&bins, &lock)
+        .ok_or_else(|| ReconstructError::NoVia("the double-cone fit is singular".into()))?;
+    let frustum =
+        |r1: f64, r2: f64, h: f64| std::f64::consts::PI * h / 3.0 * (r1 * r1 + r1 * r2 + r2 * r2);
+    let double_cone_cds = CriticalDimensions {
+        d_top: 2.0 * rt,
+        d_waist: 2.0 * rw,
+        d_bottom: 2.0 * rb,
+        height: lock.height,
+        z_waist: zw,
+        waist_ratio: zw / lock.height,
+        volume: frustum(rb, rw, zw) + frustum(rw, rt, lock.height - zw),
+    };
+    timings.parametric_and_baselines = lap();
+
+    let model1 = if opts.skip_model1 {
+        None
+    } else {
+        let m1 = model1::fit(&local, &tree, &lock, &opts.model1)?;
+        let cds = m1.critical_dimensions(&lock);
+        Some((m1, cds))
+    };
+    timings.model1 = lap();
+    timings.total = start.elapsed().as_secs_f64();
+
+    Ok(Reconstruction {
+        frame,
+        axis_iterations: fit.iterations,
+        lock,
+        noise_sigma,
+        points: points.len(),
+        inliers: inliers.len(),
+        model2,
+        model2_cds,
+        model2_narrowest_ring_diameter,
+        parametric,
+        parametric_cds,
+        parametric_rms,
+        cylinder_cds,
+        cylinder_rms,
+        double_cone_cds,
+        model1,
+        timings,
+    })
+}

@@ -1,0 +1,186 @@
+//! Model 2, the paper's main model: a cylindrical template of 64 vertices
+//! around × 45 vertical segments, Z-locked to the via's ends, each vertex moved
+//! radially onto the cloud by a robust fit over its k nearest neighbours.
+//!
+//! Vertices keep their (θ, z) and move only along their radius, so they cannot
+//! collapse onto the same points; each radius is a local linear fit ρ = a + b(h − z)
+//! of the trimmed neighbours, which neither copies one point's noise nor, at the
+//! Z-locked ends where neighbours are one-sided, picks up the flank's slope.
+
+use std::f64::consts::TAU;
+use std::num::NonZero;
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use serde::{Deserialize, Serialize};
+
+use super::linalg::{self, V3};
+use super::profile_fit::{self, ProfileBin, ZLock};
+use crate::mesh::Mesh;
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Model2Options {
+    /// Vertices around each ring (the paper: 64).
+    pub around: usize,
+    /// Vertical segments between the locked ends (the paper: 45, so 46 rings).
+    pub segments: usize,
+    /// Nearest cloud points per vertex.
+    pub neighbours: usize,
+    /// Laplacian smoothing passes over the vertex radii (0: none).
+    pub smooth_iterations: usize,
+}
+
+impl Default for Model2Options {
+    fn default() -> Self {
+        Self {
+            around: 64,
+            segments: 45,
+            neighbours: 48,
+            smooth_iterations: 0,
+        }
+    }
+}
+
+pub struct Model2 {
+    /// In the via frame: the rings sit exactly at the Z-lock's z_min .. z_max.
+    pub mesh: Mesh,
+    /// radii[k][j]: ring k (bottom to top), vertex j (counter-clockwise from +x).
+    pub radii: Vec<Vec<f64>>,
+    pub ring_z: Vec<f64>,
+}
+
+impl Model2 {
+    /// Mean diameter of ring k.
+    pub fn ring_diameter(&self, k: usize) -> f64 {
+        2.0 * self.radii[k].iter().sum::<f64>() / self.radii[k].len() as f64
+    }
+
+    /// Volume of the smooth surface through the vertices, µm³: the triangulated
+    /// mesh's divergence-theorem volume scaled by 2π / (n sin(2π/n)), the ratio
+    /// of a circle's area to that of its inscribed n-gon (0.16 % for n = 64).
+    pub fn volume(&self) -> f64 {
+        let n = self.radii[0].len() as f64;
+        self.mesh.volume() * TAU / (n * (TAU / n).sin())
+    }
+}
+
+/// The radius at height `z` by linear interpolation of the profile bins (z in the frame).
+fn guess_radius(bins: &[ProfileBin], lock: &ZLock, z: f64) -> f64 {
+    let z = z - lock.z_min;
+    let i = bins.partition_point(|b| b.z < z);
+    match i {
+        0 => bins[0].rho,
+        i if i == bins.len() => bins[bins.len() - 1].rho,
+        i => {
+            let (a, b) = (bins[i - 1], bins[i]);
+            a.rho + (b.rho - a.rho) * (z - a.z) / (b.z - a.z).max(1e-12)
+        }
+    }
+}
+
+/// Robust radius at height `z` from neighbours given as (h, ρ): each moved to
+/// height z along the profile's local `slope`, then a trimmed mean. The slope
+/// comes from the dense profile, not from the few neighbours, whose heights
+/// carry the noise (a local regression would flatten it, and bias the Z-locked
+/// end rings, whose neighbours all lie on one side).
+fn vertex_radius(neighbours: &[(f64, f64)], z: f64, slope: f64, scratch: &mut Vec<f64>) -> f64 {
+    scratch.clear();
+    scratch.extend(neighbours.iter().map(|&(h, rho)| rho - slope * (h - z)));
+    let med = linalg::median(scratch);
+    let limit = (3.5 * linalg::mad_sigma(scratch, med)).max(1e-9);
+    let (sum, count) = scratch
+        .iter()
+        .filter(|r| (*r - med).abs() <= limit)
+        .fold((0.0, 0usize), |(s, c), r| (s + r, c + 1));
+    if count == 0 {
+        med
+    } else {
+        sum / count as f64
+    }
+}
+
+/// Fits Model 2 to the inliers `local` (via frame) through their k-d `tree`.
+pub fn fit(
+    local: &[V3],
+    tree: &ImmutableKdTree<f64, 3>,
+    bins: &[ProfileBin],
+    lock: &ZLock,
+    sigma: f64,
+    opts: &Model2Options,
+) -> Model2 {
+    let ring_z: Vec<f64> = (0..=opts.segments)
+        .map(|k| {
+            // The ends are the Z-lock's values exactly, not a sum that rounds.
+            if k == opts.segments {
+                lock.z_max
+            } else {
+                lock.z_min + lock.height * k as f64 / opts.segments as f64
+            }
+        })
+        .collect();
+    let angles: Vec<f64> = (0..opts.around)
+        .map(|j| TAU * j as f64 / opts.around as f64)
+        .collect();
+    let queries: Vec<V3> = ring_z
+        .iter()
+        .flat_map(|&z| {
+            let r = guess_radius(bins, lock, z);
+            angles.iter().map(move |t| [r * t.cos(), r * t.sin(), z])
+        })
+        .collect();
+    let k = NonZero::new(opts.neighbours.max(1)).expect("at least one");
+    let found = tree
+        .query_batch(&queries)
+        .nearest_n::<SquaredEuclidean<f64>>(k)
+        .execute();
+    let slopes: Vec<f64> = ring_z
+        .iter()
+        .map(|&z| profile_fit::profile_slope(bins, lock, sigma, z - lock.z_min))
+        .collect();
+    let mut radii = vec![vec![0.0; opts.around]; ring_z.len()];
+    let (mut neighbours, mut scratch) = (
+        Vec::with_capacity(opts.neighbours),
+        Vec::with_capacity(opts.neighbours),
+    );
+    for (q, hits) in found.iter().enumerate() {
+        let ring = q / opts.around;
+        neighbours.clear();
+        neighbours.extend(hits.iter().map(|hit| {
+            let p = local[hit.item as usize];
+            (p[2], p[0].hypot(p[1]))
+        }));
+        radii[ring][q % opts.around] =
+            vertex_radius(&neighbours, ring_z[ring], slopes[ring], &mut scratch);
+    }
+    for _ in 0..opts.smooth_iterations {
+        let old = radii.clone();
+        let rings = old.len();
+        for k in 0..rings {
+            for j in 0..opts.around {
+                let around = 0.5
+                    * (old[k][(j + 1) % opts.around] + old[k][(j + opts.around - 1) % opts.around]);
+                // Along z the ends have one neighbour; the lock keeps their height.
+                let along = match k {
+                    0 => old[1][j],
+                    k if k == rings - 1 => old[k - 1][j],
+                    k => 0.5 * (old[k - 1][j] + old[k + 1][j]),
+                };
+                radii[k][j] = 0.5 * old[k][j] + 0.25 * (around + along);
+            }
+        }
+    }
+    let rings: Vec<Vec<V3>> = radii
+        .iter()
+        .zip(&ring_z)
+        .map(|(ring, &z)| {
+            ring.iter()
+                .zip(&angles)
+                .map(|(r, t)| [r * t.cos(), r * t.sin(), z])
+                .collect()
+        })
+        .collect();
+    Model2 {
+        mesh: Mesh::capped_tube(&rings),
+        radii,
+        ring_z,
+    }
+}

@@ -1,0 +1,436 @@
+//! The radial profile r(z) of a cloud in the via's frame: inlier selection, the
+//! Z-axis boundary lock, the waist from the dense cloud, and the profile models
+//! fitted to it (the NURBS template, the cylinder and the double cone).
+
+use serde::Serialize;
+
+use super::axis::Cylindrical;
+use super::linalg::{self, golden_section};
+use super::ReconstructError;
+use crate::geometry::TgvParams;
+
+/// Residuals within max(4 σ, this) of the robust profile are inliers, µm.
+const INLIER_FLOOR: f64 = 0.05;
+
+/// The Z-axis boundary lock: the via's ends along its axis, in the via frame.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct ZLock {
+    pub z_min: f64,
+    pub z_max: f64,
+    pub z_center: f64,
+    pub height: f64,
+}
+
+impl ZLock {
+    fn new(z_min: f64, z_max: f64) -> Self {
+        Self {
+            z_min,
+            z_max,
+            z_center: 0.5 * (z_max + z_min),
+            height: z_max - z_min,
+        }
+    }
+}
+
+/// One height bin of the profile: mean height, mean radius, point count.
+#[derive(Debug, Clone, Copy)]
+pub struct ProfileBin {
+    pub z: f64,
+    pub rho: f64,
+    pub count: usize,
+}
+
+/// Linear interpolation through `(h, value)` nodes sorted by h, extended
+/// linearly beyond the end nodes (the flanks keep their slope to the ends).
+fn interpolate(nodes: &[(f64, f64)], h: f64) -> f64 {
+    let i = nodes.partition_point(|n| n.0 < h).clamp(1, nodes.len() - 1);
+    let ((h0, v0), (h1, v1)) = (nodes[i - 1], nodes[i]);
+    if h1 == h0 {
+        v0
+    } else {
+        v0 + (v1 - v0) * (h - h0) / (h1 - h0)
+    }
+}
+
+/// Inlier mask and the noise σ, from residuals to a median profile in 2 µm bins.
+pub fn select_inliers(points: &[Cylindrical]) -> Result<(Vec<bool>, f64), ReconstructError> {
+    let mut hs: Vec<f64> = points.iter().map(|p| p.h).collect();
+    let n = hs.len();
+    let lo = *hs.select_nth_unstable_by(n / 200, f64::total_cmp).1;
+    let hi = *hs.select_nth_unstable_by(n - 1 - n / 200, f64::total_cmp).1;
+    let bins = (((hi - lo) / 2.0).ceil() as usize).clamp(4, 10_000);
+    let width = (hi - lo) / bins as f64;
+    let mut buckets: Vec<(Vec<f64>, Vec<f64>)> = vec![(Vec::new(), Vec::new()); bins];
+    for p in points {
+        let k = ((p.h - lo) / width).floor();
+        if k >= 0.0 && (k as usize) < bins {
+            buckets[k as usize].0.push(p.h);
+            buckets[k as usize].1.push(p.rho);
+        }
+    }
+    let nodes: Vec<(f64, f64)> = buckets
+        .iter_mut()
+        .filter(|(h, _)| h.len() >= 10)
+        .map(|(h, r)| (linalg::median(h), linalg::median(r)))
+        .collect();
+    if nodes.len() < 4 {
+        return Err(ReconstructError::NoVia(
+            "too few points along the axis to trace a profile".into(),
+        ));
+    }
+    let residuals: Vec<f64> = points
+        .iter()
+        .map(|p| p.rho - interpolate(&nodes, p.h))
+        .collect();
+    let within: Vec<f64> = points
+        .iter()
+        .zip(&residuals)
+        .filter(|(p, _)| p.h >= lo && p.h <= hi)
+        .map(|(_, r)| *r)
+        .collect();
+    let sigma = linalg::mad_sigma(&within, 0.0);
+    let limit = (4.0 * sigma).max(INLIER_FLOOR);
+    let mask: Vec<bool> = residuals.iter().map(|r| r.abs() <= limit).collect();
+    let inliers = mask.iter().filter(|&&m| m).count();
+    let mean_radius = nodes.iter().map(|n| n.1).sum::<f64>() / nodes.len() as f64;
+    if (inliers as f64) < 0.5 * n as f64 || sigma > 0.25 * mean_radius {
+        return Err(ReconstructError::NoVia(format!(
+            "only {:.0} % of the points lie near a surface of revolution (noise σ ≈ {sigma:.3} µm for a radius of {mean_radius:.3} µm)",
+            100.0 * inliers as f64 / n as f64
+        )));
+    }
+    Ok((mask, sigma))
+}
+
+/// The Z-lock from the inliers' heights, robust to stray points beyond the ends.
+///
+/// The dense run of heights (1 µm bins holding ≥ 5 % of the median bin count,
+/// gaps up to 15 µm bridged, so layered scans count as dense) trims strays. At
+/// each end the surface, blurred by noise σ, leaks λσ/√(2π) points past the true
+/// end (λ: points per µm there), so the end is the height with that many points
+/// beyond it; with σ = 0 that is the extreme point itself.
+pub fn z_lock(heights: &mut [f64], sigma: f64) -> Result<ZLock, ReconstructError> {
+    heights.sort_unstable_by(f64::total_cmp);
+    // Far strays would only make the histogram huge: keep 50 % beyond the
+    // central 99 % of heights, which no via end lies past.
+    let n = heights.len();
+    let (q_lo, q_hi) = (heights[n / 200], heights[n - 1 - n / 200]);
+    let spread = q_hi - q_lo;
+    let heights = &heights[heights.partition_point(|&h| h < q_lo - 0.5 * spread)
+        ..heights.partition_point(|&h| h <= q_hi + 0.5 * spread)];
+    let (first, last) = (heights[0], heights[heights.len() - 1]);
+    let bins = ((last - first).ceil() as usize).max(1);
+    let mut counts = vec![0usize; bins];
+    for &h in heights.iter() {
+        counts[((h - first) as usize).min(bins - 1)] += 1;
+    }
+    let mut occupied: Vec<usize> = counts.iter().copied().filter(|&c| c > 0).collect();
+    let occupied_len = occupied.len();
+    let typical = *occupied.select_nth_unstable(occupied_len / 2).1;
+    let dense: Vec<usize> = (0..bins)
+        .filter(|&k| counts[k] as f64 >= 0.05 * typical as f64)
+        .collect();
+    // The run of dense bins without a gap over 15 µm that holds the most points.
+    let (mut best, mut start, mut total, mut best_total) =
+        ((dense[0], dense[0]), dense[0], 0usize, 0usize);
+    for (i, &k) in dense.iter().enumerate() {
+        if i > 0 && k - dense[i - 1] > 15 {
+            start = k;
+            total = 0;
+        }
+        total += counts[k];
+        if total > best_total {
+            best_total = total;
+            best = (start, k);
+        }
+    }
+    let margin = 4.0 * sigma;
+    let run_lo = first + best.0 as f64 - margin;
+    let run_hi = first + best.1 as f64 + 1.0 + margin;
+    let a = heights.partition_point(|&h| h < run_lo);
+    let b = heights.partition_point(|&h| h <= run_hi);
+    let run = &heights[a..b];
+    if run.len() < 10 || run[run.len() - 1] - run[0] <= 0.0 {
+        return Err(ReconstructError::NoVia(
+            "the points do not extend along the axis".into(),
+        ));
+    }
+    let density = |from: f64, to: f64| {
+        let (lo, hi) = (from.min(to), from.max(to));
+        let count = run.partition_point(|&h| h <= hi) - run.partition_point(|&h| h < lo);
+        count as f64 / (hi - lo)
+    };
+    let leak = |lambda: f64| {
+        ((lambda * sigma / (2.0 * std::f64::consts::PI).sqrt()).round() as usize).min(run.len() / 4)
+    };
+    let window = (0.05 * (run[run.len() - 1] - run[0])).clamp(1.0, 20.0);
+    let inner_lo = run[0] + 2.0 * margin + 0.5;
+    let inner_hi = run[run.len() - 1] - 2.0 * margin - 0.5;
+    let k_lo = leak(density(inner_lo, inner_lo + window));
+    let k_hi = leak(density(inner_hi - window, inner_hi));
+    Ok(ZLock::new(run[k_lo], run[run.len() - 1 - k_hi]))
+}
+
+/// The binned profile's local line at `z` (from the bottom end), as (radius,
+/// slope dr/dz): a fit to the bins within ±5 µm, widened until it holds 4,
+/// leaving out bins within `guard` of the ends, and extrapolated to z if z lies
+/// in the guard.
+pub fn profile_line(bins: &[ProfileBin], lock: &ZLock, guard: f64, z: f64) -> (f64, f64) {
+    let (lo, hi) = (guard, lock.height - guard);
+    let mut half = 5.0;
+    loop {
+        let (a, b) = ((z - half).clamp(lo, hi), (z + half).clamp(lo, hi));
+        let window = bins.iter().filter(|bin| bin.z >= a && bin.z <= b);
+        if window.clone().count() >= 4 || half > lock.height {
+            return linalg::least_squares(
+                window.map(|bin| ([1.0, bin.z - z], bin.rho, bin.count as f64)),
+            )
+            .map_or((f64::NAN, 0.0), |c| (c[0], c[1]));
+        }
+        half *= 2.0;
+    }
+}
+
+/// Slope dr/dz of the binned profile at `z`, away from the 2σ + 0.5 µm at
+/// each end where noise along the axis bends the binned profile.
+pub fn profile_slope(bins: &[ProfileBin], lock: &ZLock, sigma: f64, z: f64) -> f64 {
+    profile_line(bins, lock, 2.0 * sigma + 0.5, z).1
+}
+
+/// Mean height and radius in bins of `width` µm between the locked ends.
+pub fn profile_bins(points: &[Cylindrical], lock: &ZLock, width: f64) -> Vec<ProfileBin> {
+    let bins = ((lock.height / width).ceil() as usize).max(1);
+    let mut acc = vec![(0.0, 0.0, 0usize); bins];
+    for p in points {
+        let z = p.h - lock.z_min;
+        if (0.0..=lock.height).contains(&z) {
+            let k = ((z / width) as usize).min(bins - 1);
+            acc[k].0 += z;
+            acc[k].1 += p.rho;
+            acc[k].2 += 1;
+        }
+    }
+    acc.into_iter()
+        .filter(|a| a.2 > 0)
+        .map(|(z, r, c)| ProfileBin {
+            z: z / c as f64,
+            rho: r / c as f64,
+            count: c,
+        })
+        .collect()
+}
+
+/// Minimises `sse` over [lo, hi]: a coarse scan, then golden section around
+/// the best sample (the SSE of these fits need not be unimodal globally).
+fn scan_then_golden(sse: impl Fn(f64) -> f64, lo: f64, hi: f64) -> f64 {
+    let steps = 48;
+    let step = (hi - lo) / steps as f64;
+    let best = (0..=steps)
+        .map(|i| lo + i as f64 * step)
+        .min_by(|a, b| sse(*a).total_cmp(&sse(*b)))
+        .unwrap_or(lo);
+    golden_section(
+        &sse,
+        (best - step).max(lo),
+        (best + step).min(hi),
+        1e-9 * (hi - lo).max(1.0),
+    )
+}
+
+/// Waist (z, r) from the dense cloud: the minimum of a piecewise-quadratic fit
+/// r = a + b₁m + c₁m² + b₂p + c₂p², m = min(z−z₀, 0), p = max(z−z₀, 0), over
+/// ±15 % of H around the narrowest bin. The hinge lets the two flanks meet at an
+/// angle, as the template's parabolas do; a smooth waist fits with b₁ = b₂.
+pub fn waist_from_cloud(bins: &[ProfileBin], lock: &ZLock) -> (f64, f64) {
+    let narrowest = bins
+        .iter()
+        .min_by(|a, b| a.rho.total_cmp(&b.rho))
+        .expect("bins not empty");
+    let half = 0.15 * lock.height;
+    let (lo, hi) = (
+        (narrowest.z - half).max(0.0),
+        (narrowest.z + half).min(lock.height),
+    );
+    let window: Vec<ProfileBin> = bins
+        .iter()
+        .copied()
+        .filter(|b| b.z >= lo && b.z <= hi)
+        .collect();
+    let fit = |z0: f64| {
+        let rows = window.iter().map(|b| {
+            let (m, p) = ((b.z - z0).min(0.0), (b.z - z0).max(0.0));
+            ([1.0, m, m * m, p, p * p], b.rho, b.count as f64)
+        });
+        linalg::least_squares(rows)
+    };
+    let sse = |z0: f64| match fit(z0) {
+        Some(c) => window
+            .iter()
+            .map(|b| {
+                let (m, p) = ((b.z - z0).min(0.0), (b.z - z0).max(0.0));
+                b.count as f64
+                    * (b.rho - (c[0] + c[1] * m + c[2] * m * m + c[3] * p + c[4] * p * p)).powi(2)
+            })
+            .sum(),
+        None => f64::INFINITY,
+    };
+    let z0 = scan_then_golden(sse, lo + 0.1 * (hi - lo), hi - 0.1 * (hi - lo));
+    let radius = fit(z0).map_or(narrowest.rho, |c| c[0]);
+    (z0, radius)
+}
+
+/// r(z) of the template with unit weights, z in [0, H]: explicit, since z is
+/// linear in the NURBS parameter on each segment.
+pub fn template_radius(p: &TgvParams, z: f64) -> f64 {
+    let zw = p.z_waist();
+    let (t, r0, r1, r2) = if z <= zw {
+        (z / zw, p.d_bottom / 2.0, p.w_lower, p.d_waist / 2.0)
+    } else {
+        (
+            (z - zw) / (p.height - zw),
+            p.d_waist / 2.0,
+            p.w_upper,
+            p.d_top / 2.0,
+        )
+    };
+    (1.0 - t).powi(2) * r0 + 2.0 * t * (1.0 - t) * r1 + t * t * r2
+}
+
+/// Fits the seven template parameters: H from the Z-lock, then for each waist
+/// height the five radii are linear least squares (variable projection), and
+/// the waist height minimises the residual.
+pub fn fit_template(bins: &[ProfileBin], lock: &ZLock, waist_guess: f64) -> Option<TgvParams> {
+    let h = lock.height;
+    let basis = |zw: f64, z: f64| -> [f64; 5] {
+        if z <= zw {
+            let t = z / zw;
+            [(1.0 - t).powi(2), 2.0 * t * (1.0 - t), t * t, 0.0, 0.0]
+        } else {
+            let t = (z - zw) / (h - zw);
+            [0.0, 0.0, (1.0 - t).powi(2), 2.0 * t * (1.0 - t), t * t]
+        }
+    };
+    let fit = |zw: f64| {
+        linalg::least_squares(bins.iter().map(|b| (basis(zw, b.z), b.rho, b.count as f64)))
+    };
+    let sse = |zw: f64| match fit(zw) {
+        Some(c) => bins
+            .iter()
+            .map(|b| {
+                let phi = basis(zw, b.z);
+                let r: f64 = (0..5).map(|i| phi[i] * c[i]).sum();
+                b.count as f64 * (b.rho - r).powi(2)
+            })
+            .sum(),
+        None => f64::INFINITY,
+    };
+    let (lo, hi) = (
+        (waist_guess - 0.1 * h).max(0.02 * h),
+        (waist_guess + 0.1 * h).min(0.98 * h),
+    );
+    let zw = scan_then_golden(sse, lo, hi);
+    let [r0, wl, rw, wu, rt] = fit(zw)?;
+    Some(TgvParams {
+        d_top: 2.0 * rt,
+        d_waist: 2.0 * rw,
+        d_bottom: 2.0 * r0,
+        height: h,
+        waist_ratio: zw / h,
+        w_lower: wl,
+        w_upper: wu,
+    })
+}
+
+/// The double-cone model: two straight flanks meeting at the waist. Returns
+/// (bottom radius, waist radius, waist z, top radius).
+pub fn fit_double_cone(bins: &[ProfileBin], lock: &ZLock) -> Option<(f64, f64, f64, f64)> {
+    let h = lock.height;
+    let fit = |z0: f64| {
+        linalg::least_squares(bins.iter().map(|b| {
+            (
+                [1.0, (b.z - z0).min(0.0), (b.z - z0).max(0.0)],
+                b.rho,
+                b.count as f64,
+            )
+        }))
+    };
+    let sse = |z0: f64| match fit(z0) {
+        Some(c) => bins
+            .iter()
+            .map(|b| {
+                b.count as f64
+                    * (b.rho - c[0] - c[1] * (b.z - z0).min(0.0) - c[2] * (b.z - z0).max(0.0))
+                        .powi(2)
+            })
+            .sum(),
+        None => f64::INFINITY,
+    };
+    let z0 = scan_then_golden(sse, 0.05 * h, 0.95 * h);
+    let [a, b1, b2] = fit(z0)?;
+    Some((a - b1 * z0, a, z0, a + b2 * (h - z0)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn z_lock_is_exact_without_noise_and_ignores_far_strays() {
+        let mut hs: Vec<f64> = (0..=46_000).map(|i| i as f64 * 0.01).collect();
+        hs.extend([-40.0, 500.0, 530.0]);
+        let lock = z_lock(&mut hs, 0.0).unwrap();
+        assert_eq!((lock.z_min, lock.z_max), (0.0, 460.0));
+    }
+
+    #[test]
+    fn z_lock_with_noise_lands_near_the_true_ends() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let noise = Normal::new(0.0, 0.5).unwrap();
+        let mut hs: Vec<f64> = (0..300_000)
+            .map(|i| i as f64 * 460.0 / 299_999.0 + noise.sample(&mut rng))
+            .collect();
+        let lock = z_lock(&mut hs, 0.5).unwrap();
+        assert!(
+            lock.z_min.abs() < 0.05 && (lock.z_max - 460.0).abs() < 0.05,
+            "{lock:?}"
+        );
+    }
+
+    #[test]
+    fn template_fit_recovers_exact_parameters_from_exact_bins() {
+        let truth = TgvParams {
+            waist_ratio: 0.42,
+            d_top: 40.0,
+            ..Default::default()
+        };
+        let bins: Vec<ProfileBin> = (0..920)
+            .map(|i| {
+                let z = (i as f64 + 0.5) * 0.5;
+                ProfileBin {
+                    z,
+                    rho: template_radius(&truth, z),
+                    count: 100,
+                }
+            })
+            .collect();
+        let lock = ZLock::new(0.0, 460.0);
+        let fit = fit_template(&bins, &lock, 200.0).unwrap();
+        for (a, b) in [
+            (fit.d_top, truth.d_top),
+            (fit.d_waist, truth.d_waist),
+            (fit.d_bottom, truth.d_bottom),
+            (fit.w_lower, truth.w_lower),
+            (fit.w_upper, truth.w_upper),
+        ] {
+            assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+        }
+        assert!((fit.waist_ratio - 0.42).abs() < 1e-8);
+        let (zw, rw) = waist_from_cloud(&bins, &lock);
+        assert!(
+            (zw - 0.42 * 460.0).abs() < 1e-4 && (rw - truth.d_waist / 2.0).abs() < 1e-6,
+            "{zw} {rw}"
+        );
+    }
+}
