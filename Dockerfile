@@ -9,7 +9,7 @@ COPY . .
 RUN TGV_BLENDER=none PYTHON=python3 scripts/setup && cargo build --locked --release
 
 FROM debian:bookworm-slim
-RUN apt-get update && apt-get install -y --no-install-recommends blender ca-certificates \
+RUN apt-get update && apt-get install -y --no-install-recommends blender fonts-dejavu-core ca-certificates \
     && rm -rf /var/lib/apt/lists/*
 # The binary's rpath points at /opt/tgv-twin/.libtorch/lib: keep that path.
 COPY --from=build /opt/tgv-twin/.libtorch/lib /opt/tgv-twin/.libtorch/lib

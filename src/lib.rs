@@ -10,3 +10,4 @@ pub mod geometry;
 mod io_util;
 pub mod mesh;
 pub mod reconstruct;
+pub mod report;

@@ -6,6 +6,7 @@ use std::process::ExitCode;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use tgv_twin::commands;
 use tgv_twin::geometry::{CloudFormat, SynthOptions, TgvParams};
+use tgv_twin::reconstruct::{Model1Options, Model2Options, ReconstructOptions};
 
 /// Metrology of through-glass vias from point clouds, and a Blender digital twin.
 ///
@@ -39,6 +40,35 @@ enum Command {
         #[arg(long, value_enum)]
         format: Option<FormatArg>,
         /// Print the summary as JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Reconstruct a via from a point cloud: meshes, critical dimensions, figure.
+    ///
+    /// Fits the axis robustly (tilt, offset, noise and outliers allowed), locks
+    /// the ends (Z-lock), then builds Model 2 (64 × 45 template fitted by KNN),
+    /// Model 1 (Poisson, trimmed and capped), the parametric NURBS fit and the
+    /// cylinder and double-cone baselines. Writes model2.obj/.ply/.stl,
+    /// model1.ply, profile.png and report.json into --out, in the via's frame.
+    /// Example: tgv-twin reconstruct cloud.ply --out recon/
+    Reconstruct {
+        /// Point cloud (.ply, .xyz, .txt, .pts, .csv), µm.
+        input: PathBuf,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// Skip Model 1 (Poisson), the slowest step.
+        #[arg(long)]
+        skip_model1: bool,
+        /// Model 1 grid cell, µm.
+        #[arg(long, default_value_t = 0.9)]
+        cell: f64,
+        /// Nearest points per Model 2 vertex.
+        #[arg(long, default_value_t = 48)]
+        neighbours: usize,
+        /// Laplacian smoothing passes over Model 2's vertex radii.
+        #[arg(long, default_value_t = 0)]
+        smooth: usize,
         #[arg(long)]
         json: bool,
     },
@@ -201,53 +231,39 @@ fn print(summary: &(impl std::fmt::Display + serde::Serialize), json: bool) -> a
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Synth {
-            geometry,
-            sampling,
-            out,
-            format,
-            json,
-        } => print(
-            &commands::synth(
-                geometry.into(),
-                sampling.into(),
-                &out,
-                format.map(Into::into),
-            )?,
-            json,
-        ),
-        Command::Template {
-            geometry,
-            around,
-            segments_per_half,
-            out,
-            json,
-        } => print(
-            &commands::template(geometry.into(), around, segments_per_half, &out)?,
-            json,
-        ),
+        Command::Synth { geometry, sampling, out, format, json } => {
+            print(&commands::synth(geometry.into(), sampling.into(), &out, format.map(Into::into))?, json)
+        }
+        Command::Template { geometry, around, segments_per_half, out, json } => {
+            print(&commands::template(geometry.into(), around, segments_per_half, &out)?, json)
+        }
+        Command::Reconstruct { input, out, skip_model1, cell, neighbours, smooth, json } => {
+            let opts = ReconstructOptions {
+                model2: Model2Options { neighbours, smooth_iterations: smooth, ..Default::default() },
+                model1: Model1Options { cell, ..Default::default() },
+                skip_model1,
+            };
+            print(&commands::reconstruct_file(&input, &out, &opts)?, json)
+        }
         Command::Bench { repeats, dir } => {
             anyhow::ensure!(repeats >= 1, "--repeats must be at least 1");
             println!("machine: {}", commands::machine_description());
-            for f in commands::bench_geometry(&dir, repeats)? {
-                let verdict = if f.median_s <= f.target_s {
-                    "ok"
-                } else {
-                    "OVER TARGET"
-                };
-                println!(
-                    "{:<50} {:>9.4} s   target ≤ {} s   {verdict}",
-                    f.name, f.median_s, f.target_s
-                );
+            let mut figures = commands::bench_geometry(&dir, repeats)?;
+            figures.extend(commands::bench_reconstruction(&dir, repeats)?);
+            for f in figures {
+                let verdict = if f.median_s <= f.target_s { "ok" } else { "OVER TARGET" };
+                println!("{:<55} {:>9.4} s   target ≤ {} s   {verdict}", f.name, f.median_s, f.target_s);
             }
+            println!(
+                "{:<55} {:>9.3} GiB target ≤ 2 GiB (peak of the whole bench process)",
+                "peak memory",
+                commands::peak_memory_gib()
+            );
             Ok(())
         }
         Command::Run { out } => {
             let cloud = out.join("cloud.ply");
-            print(
-                &commands::synth(TgvParams::default(), SynthOptions::default(), &cloud, None)?,
-                false,
-            )
+            print(&commands::synth(TgvParams::default(), SynthOptions::default(), &cloud, None)?, false)
         }
     }
 }

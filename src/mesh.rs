@@ -26,12 +26,7 @@ impl Mesh {
         let mut faces = Vec::with_capacity((rings.len() - 1) * around + 2 * around);
         for k in 0..rings.len() - 1 {
             for j in 0..around {
-                faces.push(vec![
-                    index(k, j),
-                    index(k, j + 1),
-                    index(k + 1, j + 1),
-                    index(k + 1, j),
-                ]);
+                faces.push(vec![index(k, j), index(k, j + 1), index(k + 1, j + 1), index(k + 1, j)]);
             }
         }
         let centre = |ring: &[[f64; 3]]| {
@@ -59,9 +54,7 @@ impl Mesh {
 
     /// Fan triangulation of every face.
     pub fn triangles(&self) -> impl Iterator<Item = [u32; 3]> + '_ {
-        self.faces
-            .iter()
-            .flat_map(|f| (1..f.len() - 1).map(move |i| [f[0], f[i], f[i + 1]]))
+        self.faces.iter().flat_map(|f| (1..f.len() - 1).map(move |i| [f[0], f[i], f[i + 1]]))
     }
 
     /// The enclosed volume in µm³ by the divergence theorem. Coordinates are
@@ -91,20 +84,14 @@ impl Mesh {
 
     /// Writes the mesh in the format of the path's extension: `.obj`, `.ply`, `.stl`.
     pub fn write(&self, path: &Path) -> io::Result<()> {
-        let ext = path
-            .extension()
-            .and_then(|e| e.to_str())
-            .map(str::to_ascii_lowercase);
+        let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
         match ext.as_deref() {
             Some("obj") => write_atomically(path, |out| self.write_obj(out)),
             Some("ply") => write_atomically(path, |out| self.write_ply(out)),
             Some("stl") => write_atomically(path, |out| self.write_stl(out)),
             _ => Err(io::Error::new(
                 io::ErrorKind::InvalidInput,
-                format!(
-                    "{}: unknown mesh extension: expected .obj, .ply or .stl",
-                    path.display()
-                ),
+                format!("{}: unknown mesh extension: expected .obj, .ply or .stl", path.display()),
             )),
         }
     }
@@ -157,18 +144,9 @@ impl Mesh {
         out.write_all(&(triangles.len() as u32).to_le_bytes())?;
         for t in &triangles {
             let [a, b, c] = t.map(|i| self.vertices[i as usize]);
-            let (u, v) = (
-                [b[0] - a[0], b[1] - a[1], b[2] - a[2]],
-                [c[0] - a[0], c[1] - a[1], c[2] - a[2]],
-            );
-            let n = [
-                u[1] * v[2] - u[2] * v[1],
-                u[2] * v[0] - u[0] * v[2],
-                u[0] * v[1] - u[1] * v[0],
-            ];
-            let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
-                .sqrt()
-                .max(f64::MIN_POSITIVE);
+            let (u, v) = ([b[0] - a[0], b[1] - a[1], b[2] - a[2]], [c[0] - a[0], c[1] - a[1], c[2] - a[2]]);
+            let n = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
+            let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt().max(f64::MIN_POSITIVE);
             for x in n.iter().map(|x| x / len).chain(a).chain(b).chain(c) {
                 out.write_all(&(x as f32).to_le_bytes())?;
             }

@@ -4,10 +4,7 @@ use std::path::Path;
 use std::process::{Command, Output};
 
 fn tgv(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_tgv-twin"))
-        .args(args)
-        .output()
-        .unwrap()
+    Command::new(env!("CARGO_BIN_EXE_tgv-twin")).args(args).output().unwrap()
 }
 
 fn stdout(o: &Output) -> String {
@@ -18,14 +15,7 @@ fn stdout(o: &Output) -> String {
 fn synth_writes_the_papers_cloud_and_summarises_it() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("cloud.ply");
-    let o = tgv(&[
-        "synth",
-        "--seed",
-        "3",
-        "--out",
-        out.to_str().unwrap(),
-        "--json",
-    ]);
+    let o = tgv(&["synth", "--seed", "3", "--out", out.to_str().unwrap(), "--json"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let summary: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(summary["points"], 339_892);
@@ -79,19 +69,10 @@ fn template_writes_a_closed_reference_mesh() {
     let s: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(s["vertices"], 256 * 401 + 2);
     // The inscribed polygon loses area ∝ 1/n²: 256 around is within 0.02 %.
-    let (mesh, exact) = (
-        s["mesh_volume"].as_f64().unwrap(),
-        s["analytic"]["volume"].as_f64().unwrap(),
-    );
-    assert!(
-        mesh < exact && (exact - mesh) / exact < 2e-4,
-        "{mesh} vs {exact}"
-    );
+    let (mesh, exact) = (s["mesh_volume"].as_f64().unwrap(), s["analytic"]["volume"].as_f64().unwrap());
+    assert!(mesh < exact && (exact - mesh) / exact < 2e-4, "{mesh} vs {exact}");
     let text = std::fs::read_to_string(&out).unwrap();
-    assert_eq!(
-        text.lines().filter(|l| l.starts_with("v ")).count(),
-        256 * 401 + 2
-    );
+    assert_eq!(text.lines().filter(|l| l.starts_with("v ")).count(), 256 * 401 + 2);
 }
 
 #[test]
@@ -109,14 +90,73 @@ fn bad_values_fail_cleanly_and_write_nothing() {
         let o = tgv(&args);
         assert_eq!(o.status.code(), Some(1), "{args:?}");
         let err = String::from_utf8_lossy(&o.stderr);
-        assert!(
-            err.starts_with("error:") && !err.contains("panicked"),
-            "{err}"
-        );
+        assert!(err.starts_with("error:") && !err.contains("panicked"), "{err}");
         assert!(!out.exists());
     }
     let o = tgv(&["synth", "--out", "cloud.las"]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("unknown point-cloud extension"));
     assert!(!Path::new("cloud.las").exists());
     assert!(stdout(&tgv(&["synth", "--help"])).contains("inclusive-start"));
+}
+
+#[test]
+fn reconstruct_writes_meshes_in_the_papers_counts_report_and_figure() {
+    let dir = tempfile::tempdir().unwrap();
+    let cloud = dir.path().join("cloud.ply");
+    assert!(tgv(&["synth", "--out", cloud.to_str().unwrap()]).status.success());
+    let out = dir.path().join("recon");
+    let o = tgv(&["reconstruct", cloud.to_str().unwrap(), "--out", out.to_str().unwrap(), "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let obj = std::fs::read_to_string(out.join("model2.obj")).unwrap();
+    let vertices = obj.lines().filter(|l| l.starts_with("v ")).count();
+    let faces: Vec<usize> =
+        obj.lines().filter(|l| l.starts_with("f ")).map(|l| l.split_whitespace().count() - 1).collect();
+    assert_eq!(vertices, 2946);
+    assert_eq!(faces.len(), 3008);
+    assert_eq!(faces.iter().filter(|&&n| n == 4).count(), 45 * 64);
+    assert_eq!(faces.iter().filter(|&&n| n == 3).count(), 2 * 64);
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let v = report["models"]["model2"]["cds"]["volume"].as_f64().unwrap();
+    assert!((v - 440_563.0).abs() / 440_563.0 < 5e-4, "{v}");
+    assert!(report["models"]["model1"]["cds"]["volume"].as_f64().is_some());
+    let png = image::open(out.join("profile.png")).unwrap();
+    assert_eq!((png.width(), png.height()), (1000, 700));
+    for name in ["model2.ply", "model2.stl", "model1.ply"] {
+        assert!(std::fs::metadata(out.join(name)).unwrap().len() > 1000, "{name}");
+    }
+}
+
+#[test]
+fn reconstruct_refuses_bad_clouds_and_writes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases: [(&str, String, &str); 4] = [
+        ("few.xyz", "1 2 3\n4 5 6\n".into(), "too few points"),
+        ("plane.xyz", (0..2000).map(|i| format!("{} {} 5\n", i % 50, i / 50)).collect(), "plane"),
+        ("nan.xyz", "1 2 3\nnan 1 1\n".into(), "line 2"),
+        (
+            "blob.xyz",
+            (0..5000)
+                .map(|i| {
+                    format!(
+                        "{} {} {}\n",
+                        (i * 7919 % 97) as f64 * 0.4,
+                        (i * 104_729 % 89) as f64 * 0.45,
+                        (i * 1_299_709 % 401) as f64
+                    )
+                })
+                .collect(),
+            "no via shape",
+        ),
+    ];
+    for (name, text, words) in cases {
+        let path = dir.path().join(name);
+        std::fs::write(&path, text).unwrap();
+        let out = dir.path().join(format!("out-{name}"));
+        let o = tgv(&["reconstruct", path.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{name}: {err}");
+        assert!(err.contains(name) && err.contains(words) && !err.contains("panicked"), "{name}: {err}");
+        assert!(!out.exists(), "{name}: wrote output");
+    }
 }

@@ -9,11 +9,7 @@ fn sample() -> Vec<[f64; 3]> {
     (0..500)
         .map(|i| {
             let t = i as f64 * 0.1;
-            [
-                22.285 * t.cos(),
-                -1e-7 * t,
-                460.0 * (i as f64 / 499.0) + 1.0 / 3.0,
-            ]
+            [22.285 * t.cos(), -1e-7 * t, 460.0 * (i as f64 / 499.0) + 1.0 / 3.0]
         })
         .collect()
 }
@@ -58,30 +54,18 @@ element face 1\nproperty list uchar int vertex_indices\nend_header\n"
         bytes.extend(i.to_be_bytes());
     }
     let path = write(dir.path(), "scan.ply", &bytes);
-    assert_eq!(
-        read_cloud(&path).unwrap(),
-        vec![[1.5, 2.0, 3.0], [-4.0, 5.25, 6.0]]
-    );
+    assert_eq!(read_cloud(&path).unwrap(), vec![[1.5, 2.0, 3.0], [-4.0, 5.25, 6.0]]);
 }
 
 #[test]
 fn csv_header_may_name_columns_in_any_order_or_be_absent() {
     let dir = tempfile::tempdir().unwrap();
     let with = write(dir.path(), "a.csv", b"id,Z,x,y\n0,3,1,2\n1,6,4,5\n");
-    assert_eq!(
-        read_cloud(&with).unwrap(),
-        vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]
-    );
+    assert_eq!(read_cloud(&with).unwrap(), vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]);
     let without = write(dir.path(), "b.csv", b"1,2,3\n4,5,6\n");
-    assert_eq!(
-        read_cloud(&without).unwrap(),
-        vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]
-    );
+    assert_eq!(read_cloud(&without).unwrap(), vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]);
     let xyz = write(dir.path(), "c.xyz", b"# comment\n1 2 3 0.5\n\n4\t5 6 0.7\n");
-    assert_eq!(
-        read_cloud(&xyz).unwrap(),
-        vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]
-    );
+    assert_eq!(read_cloud(&xyz).unwrap(), vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]);
 }
 
 /// Each malformed file, and words its error must contain.
@@ -121,12 +105,37 @@ fn malformed_cases() -> Vec<(&'static str, Vec<u8>, &'static [&'static str])> {
         ("noend.ply", b"ply\nformat ascii 1.0\nelement vertex 1\n".to_vec(), &["no end_header"]),
         ("notply.ply", b"solid x\n".to_vec(), &["line 1", "not a PLY file"]),
         ("noformat.ply", b"ply\nelement vertex 0\nend_header\n".to_vec(), &["no format line"]),
-        ("noz.ply", b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nend_header\n1 2\n".to_vec(), &["no 'z' property"]),
-        ("badtype.ply", b"ply\nformat ascii 1.0\nelement vertex 1\nproperty quad x\nend_header\n".to_vec(), &["line 4", "unknown PLY property type 'quad'"]),
-        ("asciishort.ply", [header("ascii", 3), b"1 2 3\n".to_vec()].concat(), &["ends at vertex 1 of the 3"]),
-        ("asciilong.ply", [header("ascii", 1), b"1 2 3\n4 5 6\n".to_vec()].concat(), &["line 9", "continues after the 1 vertices"]),
-        ("asciicols.ply", [header("ascii", 1), b"1 2\n".to_vec()].concat(), &["line 8", "2 values, expected 3"]),
-        ("badcount.ply", b"ply\nformat ascii 1.0\nelement vertex -3\nend_header\n".to_vec(), &["line 3", "not a whole number"]),
+        (
+            "noz.ply",
+            b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nend_header\n1 2\n"
+                .to_vec(),
+            &["no 'z' property"],
+        ),
+        (
+            "badtype.ply",
+            b"ply\nformat ascii 1.0\nelement vertex 1\nproperty quad x\nend_header\n".to_vec(),
+            &["line 4", "unknown PLY property type 'quad'"],
+        ),
+        (
+            "asciishort.ply",
+            [header("ascii", 3), b"1 2 3\n".to_vec()].concat(),
+            &["ends at vertex 1 of the 3"],
+        ),
+        (
+            "asciilong.ply",
+            [header("ascii", 1), b"1 2 3\n4 5 6\n".to_vec()].concat(),
+            &["line 9", "continues after the 1 vertices"],
+        ),
+        (
+            "asciicols.ply",
+            [header("ascii", 1), b"1 2\n".to_vec()].concat(),
+            &["line 8", "2 values, expected 3"],
+        ),
+        (
+            "badcount.ply",
+            b"ply\nformat ascii 1.0\nelement vertex -3\nend_header\n".to_vec(),
+            &["line 3", "not a whole number"],
+        ),
         ("cloud.las", b"1 2 3\n".to_vec(), &["unknown point-cloud extension"]),
     ]
 }
@@ -137,10 +146,7 @@ fn malformed_files_give_errors_naming_file_and_place() {
     for (name, bytes, words) in malformed_cases() {
         let path = write(dir.path(), name, &bytes);
         let err = read_cloud(&path).expect_err(name).to_string();
-        assert!(
-            err.contains(name),
-            "{name}: error does not name the file: {err}"
-        );
+        assert!(err.contains(name), "{name}: error does not name the file: {err}");
         for w in words {
             assert!(err.contains(w), "{name}: expected '{w}' in: {err}");
         }
@@ -149,8 +155,6 @@ fn malformed_files_give_errors_naming_file_and_place() {
 
 #[test]
 fn a_missing_file_is_an_io_error_naming_it() {
-    let err = read_cloud(Path::new("/nonexistent/cloud.ply"))
-        .unwrap_err()
-        .to_string();
+    let err = read_cloud(Path::new("/nonexistent/cloud.ply")).unwrap_err().to_string();
     assert!(err.contains("/nonexistent/cloud.ply"), "{err}");
 }

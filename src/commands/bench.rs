@@ -43,10 +43,7 @@ pub fn machine_description() -> String {
     let mem_gib = std::fs::read_to_string("/proc/meminfo")
         .ok()
         .and_then(|s| {
-            s.lines()
-                .next()
-                .and_then(|l| l.split_whitespace().nth(1))
-                .and_then(|k| k.parse::<f64>().ok())
+            s.lines().next().and_then(|l| l.split_whitespace().nth(1)).and_then(|k| k.parse::<f64>().ok())
         })
         .map_or(0.0, |kib| kib / 1024.0 / 1024.0);
     format!("{cpu}, {cores} cores, {mem_gib:.0} GiB")
@@ -64,33 +61,65 @@ pub fn bench_geometry(dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
         Ok(())
     })?;
     let points = read_cloud(&ply)?;
-    anyhow::ensure!(
-        points.len() == 339_892,
-        "bench cloud has {} points",
-        points.len()
-    );
+    anyhow::ensure!(points.len() == 339_892, "bench cloud has {} points", points.len());
     write_cloud(&xyz, &points, CloudFormat::Xyz)?;
-    let read_ply = median_of(repeats, || {
-        read_cloud(&ply).map(drop).context("reading PLY")
-    })?;
-    let read_xyz = median_of(repeats, || {
-        read_cloud(&xyz).map(drop).context("reading XYZ")
-    })?;
+    let read_ply = median_of(repeats, || read_cloud(&ply).map(drop).context("reading PLY"))?;
+    let read_xyz = median_of(repeats, || read_cloud(&xyz).map(drop).context("reading XYZ"))?;
     Ok(vec![
         Figure {
             name: "synthesize + write binary PLY (339,892 points)",
             median_s: synth_write,
             target_s: 0.3,
         },
+        Figure { name: "read binary PLY", median_s: read_ply, target_s: 0.1 },
+        Figure { name: "read XYZ text", median_s: read_xyz, target_s: 0.3 },
+    ])
+}
+
+/// Peak resident memory of this process so far, GiB (Linux `VmHWM`).
+pub fn peak_memory_gib() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
+        .map_or(f64::NAN, |kib| kib / 1024.0 / 1024.0)
+}
+
+/// Reconstruction of the default cloud: Model 2 with its CDs (file reading
+/// excluded), Model 1 alone, and the whole `reconstruct` command in-process.
+pub fn bench_reconstruction(dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
+    use crate::reconstruct::{reconstruct, ReconstructOptions};
+    let ply = dir.join("bench.ply");
+    if !ply.exists() {
+        let cloud = synthesize(&TgvProfile::new(TgvParams::default())?, &SynthOptions::default())?;
+        write_cloud(&ply, &cloud.points, CloudFormat::PlyBinary)?;
+    }
+    let points = read_cloud(&ply)?;
+    let model2_only = ReconstructOptions { skip_model1: true, ..Default::default() };
+    let model2 = median_of(repeats, || reconstruct(&points, &model2_only).map(drop).context("Model 2"))?;
+    let mut model1_times = Vec::new();
+    for _ in 0..repeats {
+        let r = reconstruct(&points, &ReconstructOptions::default())?;
+        model1_times.push(r.timings.model1);
+    }
+    model1_times.sort_by(f64::total_cmp);
+    let whole = median_of(repeats, || {
+        super::reconstruct_file(&ply, &dir.join("recon"), &ReconstructOptions::default()).map(drop)
+    })?;
+    Ok(vec![
+        Figure { name: "Model 2 + CDs (axis, Z-lock, k-d tree, KNN fit)", median_s: model2, target_s: 0.1 },
         Figure {
-            name: "read binary PLY",
-            median_s: read_ply,
-            target_s: 0.1,
+            name: "Model 1 (normals, Poisson, trim, caps; 0.9 µm cells)",
+            median_s: model1_times[repeats / 2],
+            target_s: 3.0,
         },
         Figure {
-            name: "read XYZ text",
-            median_s: read_xyz,
-            target_s: 0.3,
+            name: "whole reconstruct command (read, all models, write)",
+            median_s: whole,
+            target_s: 4.0,
         },
     ])
 }

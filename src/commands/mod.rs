@@ -2,8 +2,10 @@
 //! the edge of the library: errors are `anyhow`, with the file and value named.
 
 mod bench;
+mod reconstruct;
 mod synth;
 
-pub use bench::{bench_geometry, machine_description, Figure};
+pub use bench::{bench_geometry, bench_reconstruction, machine_description, peak_memory_gib, Figure};
+pub use reconstruct::{reconstruct_file, ReconstructReport};
 
 pub use synth::{synth, template, AnalyticCds, SynthSummary, TemplateSummary};

@@ -75,11 +75,7 @@ impl fmt::Display for SynthSummary {
             "  points           {:>12} ({} on {} layers, {} random by area, {} outliers)",
             self.points, self.ring_points, self.layers, self.random_points, self.outliers
         )?;
-        writeln!(
-            f,
-            "  z range          {:>12.3} .. {:.3} µm",
-            self.z_min, self.z_max
-        )?;
+        writeln!(f, "  z range          {:>12.3} .. {:.3} µm", self.z_min, self.z_max)?;
         writeln!(f, "analytic template:")?;
         write!(f, "{}", self.analytic)
     }
@@ -102,9 +98,7 @@ pub fn synth(
     let (z_min, z_max) = cloud
         .points
         .iter()
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
-            (lo.min(p[2]), hi.max(p[2]))
-        });
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p[2]), hi.max(p[2])));
     Ok(SynthSummary {
         out: out.display().to_string(),
         points: cloud.points.len(),
@@ -148,18 +142,11 @@ pub fn template(
     segments_per_half: usize,
     out: &Path,
 ) -> Result<TemplateSummary> {
-    anyhow::ensure!(
-        around >= 3,
-        "--around {around}: need at least 3 vertices per ring"
-    );
-    anyhow::ensure!(
-        segments_per_half >= 1,
-        "--segments-per-half must be at least 1"
-    );
+    anyhow::ensure!(around >= 3, "--around {around}: need at least 3 vertices per ring");
+    anyhow::ensure!(segments_per_half >= 1, "--segments-per-half must be at least 1");
     let profile = TgvProfile::new(params).context("invalid TGV geometry")?;
     let mesh = geometry::template_mesh(&profile, around, segments_per_half);
-    mesh.write(out)
-        .with_context(|| format!("writing {}", out.display()))?;
+    mesh.write(out).with_context(|| format!("writing {}", out.display()))?;
     Ok(TemplateSummary {
         out: out.display().to_string(),
         vertices: mesh.vertices.len(),

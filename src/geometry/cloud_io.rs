@@ -15,17 +15,9 @@ pub enum CloudIoError {
     #[error("{}: {source}", path.display())]
     Io { path: PathBuf, source: io::Error },
     #[error("{}: line {line}: {message}", path.display())]
-    Line {
-        path: PathBuf,
-        line: usize,
-        message: String,
-    },
+    Line { path: PathBuf, line: usize, message: String },
     #[error("{}: byte {offset}: {message}", path.display())]
-    Byte {
-        path: PathBuf,
-        offset: usize,
-        message: String,
-    },
+    Byte { path: PathBuf, offset: usize, message: String },
     #[error("{}: {message}", path.display())]
     File { path: PathBuf, message: String },
 }
@@ -45,18 +37,14 @@ impl CloudFormat {
     /// The format for a path's extension (`.xyz`, `.txt`, `.pts`, `.csv`, `.ply`).
     /// PLY is binary when written; when read, the header decides.
     pub fn from_path(path: &Path) -> Result<Self, CloudIoError> {
-        let ext = path
-            .extension()
-            .and_then(|e| e.to_str())
-            .map(str::to_ascii_lowercase);
+        let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
         match ext.as_deref() {
             Some("xyz" | "txt" | "pts") => Ok(Self::Xyz),
             Some("csv") => Ok(Self::Csv),
             Some("ply") => Ok(Self::PlyBinary),
             _ => Err(CloudIoError::File {
                 path: path.to_owned(),
-                message: "unknown point-cloud extension: expected .ply, .xyz, .txt, .pts or .csv"
-                    .into(),
+                message: "unknown point-cloud extension: expected .ply, .xyz, .txt, .pts or .csv".into(),
             }),
         }
     }
@@ -65,10 +53,7 @@ impl CloudFormat {
 /// Reads a point cloud; the format comes from the extension (and the PLY header).
 pub fn read_cloud(path: &Path) -> Result<Vec<[f64; 3]>, CloudIoError> {
     let format = CloudFormat::from_path(path)?;
-    let bytes = std::fs::read(path).map_err(|source| CloudIoError::Io {
-        path: path.to_owned(),
-        source,
-    })?;
+    let bytes = std::fs::read(path).map_err(|source| CloudIoError::Io { path: path.to_owned(), source })?;
     let reader = Reader { path };
     let points = match format {
         CloudFormat::Xyz => reader.text(&bytes, Delimiter::Whitespace)?,
@@ -82,27 +67,15 @@ pub fn read_cloud(path: &Path) -> Result<Vec<[f64; 3]>, CloudIoError> {
 }
 
 /// Writes a point cloud atomically in `format`.
-pub fn write_cloud(
-    path: &Path,
-    points: &[[f64; 3]],
-    format: CloudFormat,
-) -> Result<(), CloudIoError> {
+pub fn write_cloud(path: &Path, points: &[[f64; 3]], format: CloudFormat) -> Result<(), CloudIoError> {
     write_atomically(path, |out| match format {
-        CloudFormat::Xyz => points
-            .iter()
-            .try_for_each(|[x, y, z]| writeln!(out, "{x} {y} {z}")),
+        CloudFormat::Xyz => points.iter().try_for_each(|[x, y, z]| writeln!(out, "{x} {y} {z}")),
         CloudFormat::Csv => {
             writeln!(out, "x,y,z")?;
-            points
-                .iter()
-                .try_for_each(|[x, y, z]| writeln!(out, "{x},{y},{z}"))
+            points.iter().try_for_each(|[x, y, z]| writeln!(out, "{x},{y},{z}"))
         }
         CloudFormat::PlyAscii | CloudFormat::PlyBinary => {
-            let encoding = if format == CloudFormat::PlyAscii {
-                "ascii"
-            } else {
-                "binary_little_endian"
-            };
+            let encoding = if format == CloudFormat::PlyAscii { "ascii" } else { "binary_little_endian" };
             write!(
                 out,
                 "ply\nformat {encoding} 1.0\ncomment tgv-twin point cloud, units: micrometres\n\
@@ -110,9 +83,7 @@ pub fn write_cloud(
                 points.len()
             )?;
             if format == CloudFormat::PlyAscii {
-                points
-                    .iter()
-                    .try_for_each(|[x, y, z]| writeln!(out, "{x} {y} {z}"))
+                points.iter().try_for_each(|[x, y, z]| writeln!(out, "{x} {y} {z}"))
             } else {
                 let mut buf = Vec::with_capacity(points.len() * 24);
                 for p in points {
@@ -124,10 +95,7 @@ pub fn write_cloud(
             }
         }
     })
-    .map_err(|source| CloudIoError::Io {
-        path: path.to_owned(),
-        source,
-    })
+    .map_err(|source| CloudIoError::Io { path: path.to_owned(), source })
 }
 
 #[derive(Clone, Copy, PartialEq)]
@@ -182,11 +150,7 @@ impl Scalar {
         macro_rules! num {
             ($t:ty) => {{
                 let arr = bytes.try_into().expect("slice of the scalar's size");
-                (if big_endian {
-                    <$t>::from_be_bytes(arr)
-                } else {
-                    <$t>::from_le_bytes(arr)
-                }) as f64
+                (if big_endian { <$t>::from_be_bytes(arr) } else { <$t>::from_le_bytes(arr) }) as f64
             }};
         }
         match self {
@@ -223,26 +187,15 @@ enum PlyEncoding {
 
 impl Reader<'_> {
     fn line(&self, line: usize, message: impl Into<String>) -> CloudIoError {
-        CloudIoError::Line {
-            path: self.path.to_owned(),
-            line,
-            message: message.into(),
-        }
+        CloudIoError::Line { path: self.path.to_owned(), line, message: message.into() }
     }
 
     fn byte(&self, offset: usize, message: impl Into<String>) -> CloudIoError {
-        CloudIoError::Byte {
-            path: self.path.to_owned(),
-            offset,
-            message: message.into(),
-        }
+        CloudIoError::Byte { path: self.path.to_owned(), offset, message: message.into() }
     }
 
     fn file(&self, message: impl Into<String>) -> CloudIoError {
-        CloudIoError::File {
-            path: self.path.to_owned(),
-            message: message.into(),
-        }
+        CloudIoError::File { path: self.path.to_owned(), message: message.into() }
     }
 
     /// Rejects NaN, infinities and absurd magnitudes; `locate` builds the error.
@@ -293,10 +246,8 @@ impl Reader<'_> {
                         continue;
                     }
                     if fields.len() < 3 {
-                        return Err(self.line(
-                            number,
-                            format!("{} columns, expected at least 3 (x y z)", fields.len()),
-                        ));
+                        return Err(self
+                            .line(number, format!("{} columns, expected at least 3 (x y z)", fields.len())));
                     }
                     let c = (fields.len(), [0, 1, 2], number);
                     columns = Some(c);
@@ -304,22 +255,14 @@ impl Reader<'_> {
                 }
             };
             if fields.len() != count {
-                return Err(self.line(
-                    number,
-                    format!(
-                        "{} columns, expected {count} as on line {first}",
-                        fields.len()
-                    ),
-                ));
+                return Err(self
+                    .line(number, format!("{} columns, expected {count} as on line {first}", fields.len())));
             }
             let mut p = [0.0; 3];
             for (axis, &col) in xyz.iter().enumerate() {
                 let field = fields[col];
                 p[axis] = field.parse().map_err(|_| {
-                    self.line(
-                        number,
-                        format!("column {}: '{field}' is not a number", col + 1),
-                    )
+                    self.line(number, format!("column {}: '{field}' is not a number", col + 1))
                 })?;
             }
             points.push(Self::check_point(p, |m| self.line(number, m))?);
@@ -329,18 +272,9 @@ impl Reader<'_> {
 
     fn csv_header(&self, fields: &[&str], line: usize) -> Result<[usize; 3], CloudIoError> {
         let find = |axis: &str| {
-            fields
-                .iter()
-                .position(|f| f.trim_matches('"').eq_ignore_ascii_case(axis))
-                .ok_or_else(|| {
-                    self.line(
-                        line,
-                        format!(
-                            "header has no '{axis}' column (found: {})",
-                            fields.join(", ")
-                        ),
-                    )
-                })
+            fields.iter().position(|f| f.trim_matches('"').eq_ignore_ascii_case(axis)).ok_or_else(|| {
+                self.line(line, format!("header has no '{axis}' column (found: {})", fields.join(", ")))
+            })
         };
         Ok([find("x")?, find("y")?, find("z")?])
     }
@@ -359,41 +293,31 @@ impl Reader<'_> {
                 .ok_or_else(|| self.line(number, "the PLY header has no end_header line"))?;
             let raw = &bytes[offset..offset + end];
             offset += end + 1;
-            let line = std::str::from_utf8(raw)
-                .map_err(|_| self.line(number, "the PLY header is not text"))?
-                .trim();
+            let line =
+                std::str::from_utf8(raw).map_err(|_| self.line(number, "the PLY header is not text"))?.trim();
             let words: Vec<&str> = line.split_ascii_whitespace().collect();
             match words.as_slice() {
                 ["ply"] if number == 1 => {}
-                _ if number == 1 => {
-                    return Err(self.line(1, "not a PLY file: the first line must be 'ply'"))
-                }
+                _ if number == 1 => return Err(self.line(1, "not a PLY file: the first line must be 'ply'")),
                 ["format", kind, _version] => {
                     encoding = Some(match *kind {
                         "ascii" => PlyEncoding::Ascii,
                         "binary_little_endian" => PlyEncoding::Binary { big_endian: false },
                         "binary_big_endian" => PlyEncoding::Binary { big_endian: true },
-                        other => {
-                            return Err(self.line(number, format!("unknown PLY format '{other}'")))
-                        }
+                        other => return Err(self.line(number, format!("unknown PLY format '{other}'"))),
                     })
                 }
                 ["comment", ..] | ["obj_info", ..] | [] => {}
                 ["element", name, count] => elements.push(Element {
                     name: name.to_string(),
                     count: count.parse().map_err(|_| {
-                        self.line(
-                            number,
-                            format!("element count '{count}' is not a whole number"),
-                        )
+                        self.line(number, format!("element count '{count}' is not a whole number"))
                     })?,
                     properties: Vec::new(),
                 }),
                 ["property", "list", count, item, _name] => {
                     let (count, item) = (self.scalar(count, number)?, self.scalar(item, number)?);
-                    self.current(&mut elements, number)?
-                        .properties
-                        .push(Property::List { count, item });
+                    self.current(&mut elements, number)?.properties.push(Property::List { count, item });
                 }
                 ["property", ty, name] => {
                     let ty = self.scalar(ty, number)?;
@@ -410,18 +334,11 @@ impl Reader<'_> {
     }
 
     fn scalar(&self, name: &str, line: usize) -> Result<Scalar, CloudIoError> {
-        Scalar::parse(name)
-            .ok_or_else(|| self.line(line, format!("unknown PLY property type '{name}'")))
+        Scalar::parse(name).ok_or_else(|| self.line(line, format!("unknown PLY property type '{name}'")))
     }
 
-    fn current<'e>(
-        &self,
-        elements: &'e mut [Element],
-        line: usize,
-    ) -> Result<&'e mut Element, CloudIoError> {
-        elements
-            .last_mut()
-            .ok_or_else(|| self.line(line, "a property before any element"))
+    fn current<'e>(&self, elements: &'e mut [Element], line: usize) -> Result<&'e mut Element, CloudIoError> {
+        elements.last_mut().ok_or_else(|| self.line(line, "a property before any element"))
     }
 
     fn ply(&self, bytes: &[u8]) -> Result<Vec<[f64; 3]>, CloudIoError> {
@@ -440,32 +357,18 @@ impl Reader<'_> {
             }
         }
         if let Some(axis) = xyz.iter().position(|&i| i == usize::MAX) {
-            return Err(self.file(format!(
-                "the vertex element has no '{}' property",
-                ["x", "y", "z"][axis]
-            )));
+            return Err(self.file(format!("the vertex element has no '{}' property", ["x", "y", "z"][axis])));
         }
         // Only a vertex element last in the file lets us tell a lying count
         // from data that simply goes on with faces.
         let vertex_is_last = vertex_index + 1 == elements.len();
         match encoding {
-            PlyEncoding::Ascii => self.ply_ascii(
-                bytes,
-                data_start,
-                &elements,
-                vertex_index,
-                xyz,
-                vertex_is_last,
-            ),
-            PlyEncoding::Binary { big_endian } => self.ply_binary(
-                bytes,
-                data_start,
-                &elements,
-                vertex_index,
-                xyz,
-                big_endian,
-                vertex_is_last,
-            ),
+            PlyEncoding::Ascii => {
+                self.ply_ascii(bytes, data_start, &elements, vertex_index, xyz, vertex_is_last)
+            }
+            PlyEncoding::Binary { big_endian } => {
+                self.ply_binary(bytes, data_start, &elements, vertex_index, xyz, big_endian, vertex_is_last)
+            }
         }
     }
 
@@ -510,9 +413,9 @@ impl Reader<'_> {
                 }
                 let mut p = [0.0; 3];
                 for (axis, &col) in xyz.iter().enumerate() {
-                    p[axis] = fields[col].parse().map_err(|_| {
-                        self.line(number, format!("'{}' is not a number", fields[col]))
-                    })?;
+                    p[axis] = fields[col]
+                        .parse()
+                        .map_err(|_| self.line(number, format!("'{}' is not a number", fields[col])))?;
                 }
                 points.push(Self::check_point(p, |m| self.line(number, m))?);
             }
@@ -546,9 +449,7 @@ impl Reader<'_> {
         let truncated = |offset: usize, what: String| {
             self.byte(
                 offset,
-                format!(
-                    "the file ends inside {what}: truncated, or the header's count is too large"
-                ),
+                format!("the file ends inside {what}: truncated, or the header's count is too large"),
             )
         };
         // Elements before the vertices are skipped row by row (lists vary in size).
@@ -558,10 +459,9 @@ impl Reader<'_> {
                     let step = match prop {
                         Property::Scalar(s, _) => s.size(),
                         Property::List { count, item } => {
-                            let head =
-                                bytes.get(offset..offset + count.size()).ok_or_else(|| {
-                                    truncated(offset, format!("{} {row}", element.name))
-                                })?;
+                            let head = bytes
+                                .get(offset..offset + count.size())
+                                .ok_or_else(|| truncated(offset, format!("{} {row}", element.name)))?;
                             count.size() + count.decode(head, big_endian) as usize * item.size()
                         }
                     };
@@ -593,10 +493,7 @@ impl Reader<'_> {
             let complete = (bytes.len() - offset) / stride.max(1);
             return Err(truncated(
                 bytes.len(),
-                format!(
-                    "vertex {complete} of the {} the header declares",
-                    vertex.count
-                ),
+                format!("vertex {complete} of the {} the header declares", vertex.count),
             ));
         }
         let data = &bytes[offset..offset + needed];
@@ -607,9 +504,7 @@ impl Reader<'_> {
                 p[axis] = scalar.decode(&chunk[at..at + scalar.size()], big_endian);
             }
             let row_offset = offset + row * stride;
-            points.push(Self::check_point(p, |m| {
-                self.byte(row_offset, format!("vertex {row}: {m}"))
-            })?);
+            points.push(Self::check_point(p, |m| self.byte(row_offset, format!("vertex {row}: {m}")))?);
         }
         let end = offset + needed;
         if vertex_is_last && end < bytes.len() {

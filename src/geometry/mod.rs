@@ -18,11 +18,7 @@ use crate::mesh::Mesh;
 #[derive(Debug, thiserror::Error)]
 pub enum GeometryError {
     #[error("{name} = {value}: expected {expected}")]
-    InvalidParameter {
-        name: &'static str,
-        value: f64,
-        expected: &'static str,
-    },
+    InvalidParameter { name: &'static str, value: f64, expected: &'static str },
     #[error("invalid NURBS curve: {0}")]
     InvalidCurve(String),
 }

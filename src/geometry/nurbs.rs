@@ -29,11 +29,7 @@ impl NurbsCurve {
             ));
         }
         if weights.len() != control.len() {
-            return invalid(format!(
-                "{} weights for {} control points",
-                weights.len(),
-                control.len()
-            ));
+            return invalid(format!("{} weights for {} control points", weights.len(), control.len()));
         }
         if knots.len() != control.len() + degree + 1 {
             return invalid(format!(
@@ -51,12 +47,7 @@ impl NurbsCurve {
         if control.iter().flatten().any(|c| !c.is_finite()) {
             return invalid("control points must be finite".into());
         }
-        Ok(Self {
-            degree,
-            control,
-            weights,
-            knots,
-        })
+        Ok(Self { degree, control, weights, knots })
     }
 
     pub fn degree(&self) -> usize {
@@ -77,10 +68,7 @@ impl NurbsCurve {
 
     /// The parameter interval `[u_p, u_{n+1}]` on which the curve is defined.
     pub fn domain(&self) -> (f64, f64) {
-        (
-            self.knots[self.degree],
-            self.knots[self.knots.len() - 1 - self.degree],
-        )
+        (self.knots[self.degree], self.knots[self.knots.len() - 1 - self.degree])
     }
 
     /// Index `k` of the knot span with `knots[k] <= u < knots[k + 1]`; the last
@@ -90,10 +78,7 @@ impl NurbsCurve {
         let u = u.clamp(lo, hi);
         let last = self.control.len() - 1;
         if u >= hi {
-            return (self.degree..=last)
-                .rev()
-                .find(|&k| self.knots[k] < self.knots[k + 1])
-                .unwrap_or(last);
+            return (self.degree..=last).rev().find(|&k| self.knots[k] < self.knots[k + 1]).unwrap_or(last);
         }
         // Binary search: the knot vector is sorted.
         let (mut low, mut high) = (self.degree, last + 1);
@@ -134,11 +119,7 @@ impl NurbsCurve {
             for j in (r..=p).rev() {
                 let i = j + k - p;
                 let denom = self.knots[i + p - r + 1] - self.knots[i];
-                let alpha = if denom > 0.0 {
-                    (u - self.knots[i]) / denom
-                } else {
-                    0.0
-                };
+                let alpha = if denom > 0.0 { (u - self.knots[i]) / denom } else { 0.0 };
                 for c in 0..3 {
                     d[j][c] = (1.0 - alpha) * d[j - 1][c] + alpha * d[j][c];
                 }
@@ -146,10 +127,8 @@ impl NurbsCurve {
         }
         let [x, y, w] = d[p];
         let point = [x / w, y / w];
-        let tangent = [
-            (derivative[0] - point[0] * derivative[2]) / w,
-            (derivative[1] - point[1] * derivative[2]) / w,
-        ];
+        let tangent =
+            [(derivative[0] - point[0] * derivative[2]) / w, (derivative[1] - point[1] * derivative[2]) / w];
         (point, tangent)
     }
 
@@ -174,13 +153,7 @@ mod tests {
     fn rejects_inconsistent_knots_and_weights() {
         let cp = vec![[0.0, 0.0], [1.0, 1.0], [2.0, 0.0]];
         assert!(NurbsCurve::new(2, cp.clone(), vec![1.0; 3], vec![0.0, 0.0, 1.0, 1.0]).is_err());
-        assert!(NurbsCurve::new(
-            2,
-            cp.clone(),
-            vec![1.0, -1.0, 1.0],
-            vec![0., 0., 0., 1., 1., 1.]
-        )
-        .is_err());
+        assert!(NurbsCurve::new(2, cp.clone(), vec![1.0, -1.0, 1.0], vec![0., 0., 0., 1., 1., 1.]).is_err());
         assert!(NurbsCurve::new(2, cp, vec![1.0; 3], vec![0., 0., 1., 0., 1., 1.]).is_err());
     }
 
@@ -188,24 +161,15 @@ mod tests {
     fn de_boor_matches_rational_bernstein_on_a_two_segment_curve() {
         let cp = [[3.0, 0.0], [1.5, 1.0], [1.0, 2.0], [1.2, 3.0], [2.5, 4.0]];
         let w = [1.0, 0.7, 1.3, 2.0, 0.9];
-        let curve = NurbsCurve::new(
-            2,
-            cp.to_vec(),
-            w.to_vec(),
-            vec![0., 0., 0., 1., 1., 2., 2., 2.],
-        )
-        .unwrap();
+        let curve =
+            NurbsCurve::new(2, cp.to_vec(), w.to_vec(), vec![0., 0., 0., 1., 1., 2., 2., 2.]).unwrap();
         for i in 0..=20 {
             let u = 2.0 * i as f64 / 20.0;
             let (seg, t) = if u <= 1.0 { (0, u) } else { (1, u - 1.0) };
             let s = 2 * seg;
-            let expect =
-                bernstein_quadratic([cp[s], cp[s + 1], cp[s + 2]], [w[s], w[s + 1], w[s + 2]], t);
+            let expect = bernstein_quadratic([cp[s], cp[s + 1], cp[s + 2]], [w[s], w[s + 1], w[s + 2]], t);
             let got = curve.eval(u);
-            assert!(
-                (got[0] - expect[0]).abs() < 1e-12 && (got[1] - expect[1]).abs() < 1e-12,
-                "u={u}"
-            );
+            assert!((got[0] - expect[0]).abs() < 1e-12 && (got[1] - expect[1]).abs() < 1e-12, "u={u}");
         }
     }
 
@@ -223,10 +187,7 @@ mod tests {
             let (a, b) = (curve.eval(u - h), curve.eval(u + h));
             let (_, d) = curve.eval_with_derivative(u);
             for c in 0..2 {
-                assert!(
-                    (d[c] - (b[c] - a[c]) / (2.0 * h)).abs() < 1e-6,
-                    "u={u} c={c}"
-                );
+                assert!((d[c] - (b[c] - a[c]) / (2.0 * h)).abs() < 1e-6, "u={u} c={c}");
             }
         }
     }

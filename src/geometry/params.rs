@@ -81,24 +81,11 @@ mod tests {
     #[test]
     fn validation_names_the_bad_parameter() {
         assert!(TgvParams::default().validate().is_ok());
-        let bad = TgvParams {
-            d_waist: -1.0,
-            ..Default::default()
-        };
+        let bad = TgvParams { d_waist: -1.0, ..Default::default() };
         assert!(bad.validate().unwrap_err().to_string().contains("d_waist"));
-        let bad = TgvParams {
-            height: f64::NAN,
-            ..Default::default()
-        };
+        let bad = TgvParams { height: f64::NAN, ..Default::default() };
         assert!(bad.validate().unwrap_err().to_string().contains("height"));
-        let bad = TgvParams {
-            waist_ratio: 1.0,
-            ..Default::default()
-        };
-        assert!(bad
-            .validate()
-            .unwrap_err()
-            .to_string()
-            .contains("waist_ratio"));
+        let bad = TgvParams { waist_ratio: 1.0, ..Default::default() };
+        assert!(bad.validate().unwrap_err().to_string().contains("waist_ratio"));
     }
 }

@@ -35,12 +35,7 @@ pub(crate) fn integrate(f: impl Fn(f64) -> f64, a: f64, b: f64, panels: usize) -
     (0..panels)
         .map(|i| {
             let mid = a + (i as f64 + 0.5) * h;
-            GAUSS_8
-                .iter()
-                .map(|(x, w)| w * f(mid + 0.5 * h * x))
-                .sum::<f64>()
-                * 0.5
-                * h
+            GAUSS_8.iter().map(|(x, w)| w * f(mid + 0.5 * h * x)).sum::<f64>() * 0.5 * h
         })
         .sum()
 }
@@ -98,11 +93,7 @@ impl TgvProfile {
     /// unit weights z is linear in u and one step is exact.
     pub fn param_at_z(&self, z: f64) -> f64 {
         let z = z.clamp(0.0, self.params.height);
-        let (mut lo, mut hi) = if z <= self.params.z_waist() {
-            (0.0, 1.0)
-        } else {
-            (1.0, 2.0)
-        };
+        let (mut lo, mut hi) = if z <= self.params.z_waist() { (0.0, 1.0) } else { (1.0, 2.0) };
         let mut u = 0.5 * (lo + hi);
         for _ in 0..100 {
             let ([_, zu], [_, dz]) = self.curve.eval_with_derivative(u);
@@ -116,11 +107,7 @@ impl TgvProfile {
                 lo = u;
             }
             let newton = u - f / dz;
-            u = if dz > 0.0 && newton >= lo && newton <= hi {
-                newton
-            } else {
-                0.5 * (lo + hi)
-            };
+            u = if dz > 0.0 && newton >= lo && newton <= hi { newton } else { 0.5 * (lo + hi) };
         }
         u
     }
@@ -146,8 +133,7 @@ impl TgvProfile {
     pub fn lateral_area(&self) -> f64 {
         // The density has a square root: panels make the rule converge to
         // round-off rather than rely on polynomial exactness.
-        integrate(|u| self.area_density(u), 0.0, 1.0, 64)
-            + integrate(|u| self.area_density(u), 1.0, 2.0, 64)
+        integrate(|u| self.area_density(u), 0.0, 1.0, 64) + integrate(|u| self.area_density(u), 1.0, 2.0, 64)
     }
 
     /// Volume enclosed by the surface and the two caps, in µm³: ∫ π r² dz.
@@ -167,10 +153,7 @@ mod tests {
 
     #[test]
     fn radii_at_bottom_waist_and_top_are_the_given_ones() {
-        let p = TgvParams {
-            waist_ratio: 0.37,
-            ..Default::default()
-        };
+        let p = TgvParams { waist_ratio: 0.37, ..Default::default() };
         let prof = TgvProfile::new(p).unwrap();
         assert!((prof.radius_at(0.0) - p.d_bottom / 2.0).abs() < 1e-12);
         assert!((prof.radius_at(p.z_waist()) - p.d_waist / 2.0).abs() < 1e-12);
@@ -188,12 +171,7 @@ mod tests {
             let (t, r0, r1, r2) = if z <= zw {
                 (z / zw, p.d_bottom / 2.0, p.w_lower, p.d_waist / 2.0)
             } else {
-                (
-                    (z - zw) / (p.height - zw),
-                    p.d_waist / 2.0,
-                    p.w_upper,
-                    p.d_top / 2.0,
-                )
+                ((z - zw) / (p.height - zw), p.d_waist / 2.0, p.w_upper, p.d_top / 2.0)
             };
             let r = (1.0 - t).powi(2) * r0 + 2.0 * t * (1.0 - t) * r1 + t * t * r2;
             assert!((prof.radius_at(z) - r).abs() < 1e-10, "z={z}");
@@ -202,8 +180,7 @@ mod tests {
 
     #[test]
     fn rational_profile_inverts_z() {
-        let prof =
-            TgvProfile::with_weights(TgvParams::default(), [1.0, 2.0, 1.0, 0.5, 1.0]).unwrap();
+        let prof = TgvProfile::with_weights(TgvParams::default(), [1.0, 2.0, 1.0, 0.5, 1.0]).unwrap();
         for &z in &[3.0, 100.0, 229.9, 230.0, 231.0, 400.0, 459.0] {
             let u = prof.param_at_z(z);
             assert!((prof.point(u)[1] - z).abs() < 1e-9, "z={z}");
@@ -221,11 +198,7 @@ mod tests {
     fn volume_and_area_match_simple_numeric_integration_in_z() {
         // Independent check: composite Simpson in z on r(z), with dr/dz by
         // central differences, 20,000 intervals per segment.
-        let p = TgvParams {
-            waist_ratio: 0.6,
-            d_top: 40.0,
-            ..Default::default()
-        };
+        let p = TgvParams { waist_ratio: 0.6, d_top: 40.0, ..Default::default() };
         let prof = TgvProfile::new(p).unwrap();
         let simpson = |f: &dyn Fn(f64) -> f64, a: f64, b: f64| {
             let n = 20_000;
@@ -252,16 +225,11 @@ mod tests {
             2.0 * PI * prof.radius_at(z) * (1.0 + drdz * drdz).sqrt()
         };
         // Keep the finite differences off the waist's kink.
-        let inner = |f: &dyn Fn(f64) -> f64| {
-            simpson(f, 1e-5, zw - 1e-5) + simpson(f, zw + 1e-5, p.height - 1e-5)
-        };
+        let inner =
+            |f: &dyn Fn(f64) -> f64| simpson(f, 1e-5, zw - 1e-5) + simpson(f, zw + 1e-5, p.height - 1e-5);
         let v_num = simpson(&volume, 0.0, zw) + simpson(&volume, zw, p.height);
         assert!((prof.volume() - v_num).abs() / v_num < 1e-9);
         let a_num = inner(&area);
-        assert!(
-            (prof.lateral_area() - a_num).abs() / a_num < 1e-6,
-            "{} vs {a_num}",
-            prof.lateral_area()
-        );
+        assert!((prof.lateral_area() - a_num).abs() / a_num < 1e-6, "{} vs {a_num}", prof.lateral_area());
     }
 }

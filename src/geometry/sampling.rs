@@ -57,36 +57,18 @@ impl Default for SynthOptions {
 
 impl SynthOptions {
     pub fn validate(&self) -> Result<(), GeometryError> {
-        let bad = |name, value: f64, expected| {
-            Err(GeometryError::InvalidParameter {
-                name,
-                value,
-                expected,
-            })
-        };
+        let bad = |name, value: f64, expected| Err(GeometryError::InvalidParameter { name, value, expected });
         if self.layers < 2 {
-            return bad(
-                "layers",
-                self.layers as f64,
-                "at least 2 (a slice and the top ring)",
-            );
+            return bad("layers", self.layers as f64, "at least 2 (a slice and the top ring)");
         }
         if self.points_per_layer < 3 {
-            return bad(
-                "points_per_layer",
-                self.points_per_layer as f64,
-                "at least 3",
-            );
+            return bad("points_per_layer", self.points_per_layer as f64, "at least 3");
         }
         if !(self.noise_sigma.is_finite() && self.noise_sigma >= 0.0) {
             return bad("noise_sigma", self.noise_sigma, "a finite length ≥ 0 in µm");
         }
         if !(0.0..=1.0).contains(&self.outlier_fraction) {
-            return bad(
-                "outlier_fraction",
-                self.outlier_fraction,
-                "a fraction in [0, 1]",
-            );
+            return bad("outlier_fraction", self.outlier_fraction, "a fraction in [0, 1]");
         }
         if !(self.tilt_deg.is_finite() && self.tilt_deg.abs() < 90.0) {
             return bad("tilt_deg", self.tilt_deg, "an angle in (-90°, 90°)");
@@ -148,11 +130,7 @@ impl AreaTable {
     /// density is taken as linear, so the cumulative area is quadratic in u.
     fn quantile(&self, profile: &TgvProfile, q: f64) -> f64 {
         let target = q * self.cumulative[self.cumulative.len() - 1];
-        let i = self
-            .cumulative
-            .partition_point(|&c| c <= target)
-            .clamp(1, self.u.len() - 1)
-            - 1;
+        let i = self.cumulative.partition_point(|&c| c <= target).clamp(1, self.u.len() - 1) - 1;
         let (u0, u1) = (self.u[i], self.u[i + 1]);
         let (a0, a1) = (self.cumulative[i], self.cumulative[i + 1]);
         let (d0, d1) = (profile.area_density(u0), profile.area_density(u1));
@@ -190,10 +168,7 @@ fn tilt_rotation(tilt_deg: f64, azimuth_deg: f64) -> [[f64; 3]; 3] {
 }
 
 /// Samples the dual-track cloud of `profile`, deterministic for a given seed.
-pub fn synthesize(
-    profile: &TgvProfile,
-    opts: &SynthOptions,
-) -> Result<SyntheticCloud, GeometryError> {
+pub fn synthesize(profile: &TgvProfile, opts: &SynthOptions) -> Result<SyntheticCloud, GeometryError> {
     opts.validate()?;
     let params = profile.params();
     let h = params.height;
@@ -292,9 +267,7 @@ mod tests {
         let table = AreaTable::new(&prof);
         assert!(table.quantile(&prof, 0.0).abs() < 1e-12);
         assert!((table.quantile(&prof, 1.0) - 2.0).abs() < 1e-12);
-        let qs: Vec<f64> = (0..=100)
-            .map(|i| table.quantile(&prof, i as f64 / 100.0))
-            .collect();
+        let qs: Vec<f64> = (0..=100).map(|i| table.quantile(&prof, i as f64 / 100.0)).collect();
         assert!(qs.windows(2).all(|w| w[0] <= w[1]));
     }
 }

@@ -21,37 +21,23 @@ pub struct ViaFrame {
     pub y_dir: V3,
 }
 
-/// A point in the via's frame: height along the axis, radius, angle.
+/// A point in the via's frame: height along the axis and distance from it.
 #[derive(Debug, Clone, Copy)]
 pub struct Cylindrical {
     pub h: f64,
     pub rho: f64,
-    pub theta: f64,
 }
 
 impl ViaFrame {
     fn new(point_on_axis: V3, axis: V3) -> Self {
-        let axis = if axis[2] < 0.0 {
-            scale(axis, -1.0)
-        } else {
-            axis
-        };
+        let axis = if axis[2] < 0.0 { scale(axis, -1.0) } else { axis };
         let axis = normalize(axis);
         // Slide the reference point along the axis to world z = 0.
         let origin = sub(point_on_axis, scale(axis, point_on_axis[2] / axis[2]));
-        let reference = if axis[0].abs() < 0.9 {
-            [1.0, 0.0, 0.0]
-        } else {
-            [0.0, 1.0, 0.0]
-        };
+        let reference = if axis[0].abs() < 0.9 { [1.0, 0.0, 0.0] } else { [0.0, 1.0, 0.0] };
         let x_dir = normalize(sub(reference, scale(axis, dot(reference, axis))));
         let y_dir = cross(axis, x_dir);
-        Self {
-            origin,
-            axis,
-            x_dir,
-            y_dir,
-        }
+        Self { origin, axis, x_dir, y_dir }
     }
 
     /// World point → via frame (x, y, z).
@@ -62,22 +48,12 @@ impl ViaFrame {
 
     /// Via-frame point → world.
     pub fn to_world(&self, q: V3) -> V3 {
-        add(
-            self.origin,
-            add(
-                scale(self.x_dir, q[0]),
-                add(scale(self.y_dir, q[1]), scale(self.axis, q[2])),
-            ),
-        )
+        add(self.origin, add(scale(self.x_dir, q[0]), add(scale(self.y_dir, q[1]), scale(self.axis, q[2]))))
     }
 
     pub fn cylindrical(&self, p: V3) -> Cylindrical {
         let [x, y, h] = self.to_local(p);
-        Cylindrical {
-            h,
-            rho: x.hypot(y),
-            theta: y.atan2(x),
-        }
+        Cylindrical { h, rho: x.hypot(y) }
     }
 
     /// Angle between the axis and world +z, degrees.
@@ -95,9 +71,7 @@ impl ViaFrame {
 fn fit_circle(points: &[[f64; 2]]) -> Option<([f64; 2], f64)> {
     // x² + y² + D x + E y + F = 0, linear in (D, E, F). Centred first for conditioning.
     let n = points.len() as f64;
-    let (mx, my) = points
-        .iter()
-        .fold((0.0, 0.0), |(a, b), p| (a + p[0] / n, b + p[1] / n));
+    let (mx, my) = points.iter().fold((0.0, 0.0), |(a, b), p| (a + p[0] / n, b + p[1] / n));
     let rows = points.iter().map(|p| {
         let (x, y) = (p[0] - mx, p[1] - my);
         ([x, y, 1.0], -(x * x + y * y), 1.0)
@@ -114,10 +88,7 @@ fn fit_circle_robust(points: &mut Vec<[f64; 2]>) -> Option<([f64; 2], f64)> {
     let mut fit = fit_circle(points)?;
     for _ in 0..3 {
         let (c, r) = fit;
-        let residuals: Vec<f64> = points
-            .iter()
-            .map(|p| (p[0] - c[0]).hypot(p[1] - c[1]) - r)
-            .collect();
+        let residuals: Vec<f64> = points.iter().map(|p| (p[0] - c[0]).hypot(p[1] - c[1]) - r).collect();
         let sigma = linalg::mad_sigma(&residuals, 0.0);
         let limit = (3.5 * sigma).max(1e-3 * r);
         let before = points.len();
@@ -147,9 +118,7 @@ pub struct AxisFit {
 /// The principal direction and centroid; rejects clouds that cannot be a via.
 fn principal_axis(points: &[V3]) -> Result<(V3, V3), ReconstructError> {
     let n = points.len() as f64;
-    let c = points
-        .iter()
-        .fold([0.0; 3], |acc, p| add(acc, scale(*p, 1.0 / n)));
+    let c = points.iter().fold([0.0; 3], |acc, p| add(acc, scale(*p, 1.0 / n)));
     let mut cov = [[0.0; 3]; 3];
     for p in points {
         let d = sub(*p, c);
@@ -168,8 +137,12 @@ fn principal_axis(points: &[V3]) -> Result<(V3, V3), ReconstructError> {
     Ok((c, vectors[2]))
 }
 
-/// Fits the axis. `slabs` cuts across the current axis per iteration.
-pub fn fit_axis(points: &[V3]) -> Result<AxisFit, ReconstructError> {
+/// Fits the axis through 40 slabs across the current axis per iteration.
+pub fn fit_axis(all: &[V3]) -> Result<AxisFit, ReconstructError> {
+    // 40,000 points fix the axis to hundredths of a micrometre; more only cost time.
+    let stride = (all.len() / 40_000).max(1);
+    let sample: Vec<V3> = all.iter().step_by(stride).copied().collect();
+    let points = &sample[..];
     let (centroid, direction) = principal_axis(points)?;
     let mut frame = ViaFrame::new(centroid, direction);
     for iteration in 1..=8 {
@@ -212,18 +185,14 @@ pub fn fit_axis(points: &[V3]) -> Result<AxisFit, ReconstructError> {
             let ay = linalg::least_squares(cs.iter().map(|(h, c)| ([1.0, *h], c[1], 1.0)))?;
             Some([ax, ay])
         };
-        let mut line = fit_line(&centres)
-            .ok_or_else(|| ReconstructError::NoVia("axis line fit failed".into()))?;
+        let mut line =
+            fit_line(&centres).ok_or_else(|| ReconstructError::NoVia("axis line fit failed".into()))?;
         let off = |line: &[[f64; 2]; 2], (h, c): &(f64, [f64; 2])| {
             (c[0] - line[0][0] - line[0][1] * h).hypot(c[1] - line[1][0] - line[1][1] * h)
         };
         let dists: Vec<f64> = centres.iter().map(|c| off(&line, c)).collect();
         let limit = (3.5 * linalg::mad_sigma(&dists, 0.0)).max(1e-9);
-        let kept: Vec<(f64, [f64; 2])> = centres
-            .iter()
-            .copied()
-            .filter(|c| off(&line, c) <= limit)
-            .collect();
+        let kept: Vec<(f64, [f64; 2])> = centres.iter().copied().filter(|c| off(&line, c) <= limit).collect();
         if kept.len() >= 3 {
             line = fit_line(&kept).unwrap_or(line);
         }
@@ -233,17 +202,11 @@ pub fn fit_axis(points: &[V3]) -> Result<AxisFit, ReconstructError> {
         let dir = sub(frame.to_world(dir_local), frame.to_world([0.0; 3]));
         let change = line[0][1].hypot(line[1][1]) + line[0][0].hypot(line[1][0]);
         frame = ViaFrame::new(p0, dir);
-        if change < 1e-10 {
-            return Ok(AxisFit {
-                frame,
-                iterations: iteration,
-            });
+        if change < 1e-7 {
+            return Ok(AxisFit { frame, iterations: iteration });
         }
     }
-    Ok(AxisFit {
-        frame,
-        iterations: 8,
-    })
+    Ok(AxisFit { frame, iterations: 8 })
 }
 
 #[cfg(test)]

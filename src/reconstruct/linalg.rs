@@ -20,11 +20,7 @@ pub fn dot(a: V3, b: V3) -> f64 {
 }
 
 pub fn cross(a: V3, b: V3) -> V3 {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 }
 
 pub fn norm(a: V3) -> f64 {
@@ -106,9 +102,7 @@ pub fn solve<const N: usize>(mut a: [[f64; N]; N], mut b: [f64; N]) -> Option<[f
 
 /// Weighted linear least squares: rows of the design `phi` with targets `y`
 /// and weights `w`, through the normal equations (N is small here).
-pub fn least_squares<const N: usize>(
-    rows: impl Iterator<Item = ([f64; N], f64, f64)>,
-) -> Option<[f64; N]> {
+pub fn least_squares<const N: usize>(rows: impl Iterator<Item = ([f64; N], f64, f64)>) -> Option<[f64; N]> {
     let mut ata = [[0.0; N]; N];
     let mut atb = [0.0; N];
     for (phi, y, w) in rows {
@@ -171,11 +165,7 @@ mod tests {
         // R diag(1, 4, 9) Rᵀ for a rotation about (1, 1, 1).
         let axis = normalize([1.0, 1.0, 1.0]);
         let (s, c) = 0.7f64.sin_cos();
-        let k = [
-            [0.0, -axis[2], axis[1]],
-            [axis[2], 0.0, -axis[0]],
-            [-axis[1], axis[0], 0.0],
-        ];
+        let k = [[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]];
         let mut r = [[0.0; 3]; 3];
         for i in 0..3 {
             for j in 0..3 {
@@ -205,9 +195,7 @@ mod tests {
             ([1.0, x, x * x], 2.0 - 0.5 * x + 0.25 * x * x, 1.0)
         });
         let c = least_squares(rows).unwrap();
-        assert!(
-            (c[0] - 2.0).abs() < 1e-10 && (c[1] + 0.5).abs() < 1e-10 && (c[2] - 0.25).abs() < 1e-10
-        );
+        assert!((c[0] - 2.0).abs() < 1e-10 && (c[1] + 0.5).abs() < 1e-10 && (c[2] - 0.25).abs() < 1e-10);
     }
 
     #[test]

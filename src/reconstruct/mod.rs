@@ -11,7 +11,6 @@ mod profile_fit;
 
 use std::time::Instant;
 
-use kiddo::ImmutableKdTree;
 use serde::Serialize;
 
 pub use axis::{Cylindrical, ViaFrame};
@@ -64,7 +63,7 @@ pub struct ReconstructOptions {
 pub struct Timings {
     pub axis_and_inliers: f64,
     pub z_lock_and_profile: f64,
-    pub kd_tree: f64,
+    /// Model 2 with its k-d tree and CDs.
     pub model2: f64,
     pub parametric_and_baselines: f64,
     pub model1: f64,
@@ -92,6 +91,8 @@ pub struct Reconstruction {
     pub cylinder_rms: f64,
     pub double_cone_cds: CriticalDimensions,
     pub model1: Option<(Model1, CriticalDimensions)>,
+    /// The binned data profile: (z above z_min, mean radius), 0.5 µm bins.
+    pub profile: Vec<(f64, f64)>,
     pub timings: Timings,
 }
 
@@ -108,10 +109,7 @@ fn cds_of_params(p: &TgvParams, volume: f64) -> CriticalDimensions {
 }
 
 /// Reconstructs a via from `points` (world frame, µm).
-pub fn reconstruct(
-    points: &[V3],
-    opts: &ReconstructOptions,
-) -> Result<Reconstruction, ReconstructError> {
+pub fn reconstruct(points: &[V3], opts: &ReconstructOptions) -> Result<Reconstruction, ReconstructError> {
     let start = Instant::now();
     let mut timings = Timings::default();
     let mut lap = {
@@ -127,22 +125,15 @@ pub fn reconstruct(
         return Err(ReconstructError::TooFewPoints(points.len()));
     }
     if let Some(index) = points.iter().position(|p| !p.iter().all(|c| c.is_finite())) {
-        return Err(ReconstructError::NotFinite {
-            index,
-            point: points[index],
-        });
+        return Err(ReconstructError::NotFinite { index, point: points[index] });
     }
 
     let fit = axis::fit_axis(points)?;
     let frame = fit.frame;
     let cylindrical: Vec<Cylindrical> = points.iter().map(|p| frame.cylindrical(*p)).collect();
     let (mask, noise_sigma) = profile_fit::select_inliers(&cylindrical)?;
-    let inliers: Vec<Cylindrical> = cylindrical
-        .iter()
-        .zip(&mask)
-        .filter(|(_, m)| **m)
-        .map(|(c, _)| *c)
-        .collect();
+    let inliers: Vec<Cylindrical> =
+        cylindrical.iter().zip(&mask).filter(|(_, m)| **m).map(|(c, _)| *c).collect();
     timings.axis_and_inliers = lap();
 
     let mut heights: Vec<f64> = inliers.iter().map(|c| c.h).collect();
@@ -151,17 +142,9 @@ pub fn reconstruct(
     let (z_waist, r_waist) = profile_fit::waist_from_cloud(&bins, &lock);
     timings.z_lock_and_profile = lap();
 
-    let local: Vec<V3> = points
-        .iter()
-        .zip(&mask)
-        .filter(|(_, m)| **m)
-        .map(|(p, _)| frame.to_local(*p))
-        .collect();
-    let tree: ImmutableKdTree<f64, 3> = ImmutableKdTree::new_from_slice(&local)
-        .map_err(|e| ReconstructError::Degenerate(format!("k-d tree: {e:?}")))?;
-    timings.kd_tree = lap();
-
-    let model2 = model2::fit(&local, &tree, &bins, &lock, noise_sigma, &opts.model2);
+    let local: Vec<V3> =
+        points.iter().zip(&mask).filter(|(_, m)| **m).map(|(p, _)| frame.to_local(*p)).collect();
+    let model2 = model2::fit(&local, &bins, &lock, noise_sigma, &opts.model2)?;
     let rings = model2.radii.len();
     let model2_cds = CriticalDimensions {
         d_top: model2.ring_diameter(rings - 1),
@@ -172,9 +155,8 @@ pub fn reconstruct(
         waist_ratio: z_waist / lock.height,
         volume: model2.volume(),
     };
-    let model2_narrowest_ring_diameter = (0..rings)
-        .map(|k| model2.ring_diameter(k))
-        .fold(f64::INFINITY, f64::min);
+    let model2_narrowest_ring_diameter =
+        (0..rings).map(|k| model2.ring_diameter(k)).fold(f64::INFINITY, f64::min);
     timings.model2 = lap();
 
     let parametric = profile_fit::fit_template(&bins, &lock, z_waist)
@@ -206,8 +188,7 @@ pub fn reconstruct(
     };
     let (rb, rw, zw, rt) = profile_fit::fit_double_cone(&bins, &lock)
         .ok_or_else(|| ReconstructError::NoVia("the double-cone fit is singular".into()))?;
-    let frustum =
-        |r1: f64, r2: f64, h: f64| std::f64::consts::PI * h / 3.0 * (r1 * r1 + r1 * r2 + r2 * r2);
+    let frustum = |r1: f64, r2: f64, h: f64| std::f64::consts::PI * h / 3.0 * (r1 * r1 + r1 * r2 + r2 * r2);
     let double_cone_cds = CriticalDimensions {
         d_top: 2.0 * rt,
         d_waist: 2.0 * rw,
@@ -222,7 +203,7 @@ pub fn reconstruct(
     let model1 = if opts.skip_model1 {
         None
     } else {
-        let m1 = model1::fit(&local, &tree, &lock, &opts.model1)?;
+        let m1 = model1::fit(&local, &lock, &opts.model1)?;
         let cds = m1.critical_dimensions(&lock);
         Some((m1, cds))
     };
@@ -246,6 +227,7 @@ pub fn reconstruct(
         cylinder_rms,
         double_cone_cds,
         model1,
+        profile: bins.iter().map(|b| (b.z, b.rho)).collect(),
         timings,
     })
 }

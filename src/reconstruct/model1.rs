@@ -36,10 +36,7 @@ pub struct Model1Options {
 
 impl Default for Model1Options {
     fn default() -> Self {
-        Self {
-            cell: 0.9,
-            normal_neighbours: 12,
-        }
+        Self { cell: 0.9, normal_neighbours: 12 }
     }
 }
 
@@ -108,15 +105,14 @@ impl Grid {
 }
 
 /// Unit normals by PCA of each point's neighbours, pointing away from the axis.
-fn pca_normals(local: &[V3], tree: &ImmutableKdTree<f64, 3>, k: usize) -> Vec<V3> {
+fn pca_normals(local: &[V3], k: usize) -> Result<Vec<V3>, ReconstructError> {
     let k = NonZero::new(k.max(3)).expect("k ≥ 3");
+    let tree: ImmutableKdTree<f64, 3> = ImmutableKdTree::new_from_slice(local)
+        .map_err(|e| ReconstructError::Degenerate(format!("k-d tree: {e:?}")))?;
     let mut normals = Vec::with_capacity(local.len());
     // Chunks bound the memory of the batch results.
     for chunk in local.chunks(65_536) {
-        let found = tree
-            .query_batch(chunk)
-            .nearest_n::<SquaredEuclidean<f64>>(k)
-            .execute();
+        let found = tree.query_batch(chunk).nearest_n::<SquaredEuclidean<f64>>(k).execute();
         for (p, hits) in chunk.iter().zip(&found) {
             let n = hits.len() as f64;
             let mut c = [0.0; 3];
@@ -143,7 +139,7 @@ fn pca_normals(local: &[V3], tree: &ImmutableKdTree<f64, 3>, k: usize) -> Vec<V3
             normals.push(normal);
         }
     }
-    normals
+    Ok(normals)
 }
 
 /// In-place DST-I along one axis of the grid's interior block `dims`.
@@ -203,10 +199,7 @@ fn solve_poisson(grid: &Grid, rhs: &[f64]) -> Vec<f64> {
     // Eigenvalues of the 7-point Laplacian for sine mode q on n interior nodes.
     let h2 = grid.cell * grid.cell;
     let eig = |q: usize, n: usize| {
-        -4.0 / h2
-            * (std::f64::consts::PI * (q + 1) as f64 / (2.0 * (n + 1) as f64))
-                .sin()
-                .powi(2)
+        -4.0 / h2 * (std::f64::consts::PI * (q + 1) as f64 / (2.0 * (n + 1) as f64)).sin().powi(2)
     };
     let (ex, ey, ez): (Vec<f64>, Vec<f64>, Vec<f64>) = (
         (0..dims[0]).map(|q| eig(q, dims[0])).collect(),
@@ -240,22 +233,15 @@ fn solve_poisson(grid: &Grid, rhs: &[f64]) -> Vec<f64> {
 /// 0–7 diagonal, so neighbouring cubes split shared faces alike): the closed
 /// surface f = 0 around f > 0, triangles facing out.
 fn marching_tetrahedra(grid: &Grid, f: &[f64]) -> Mesh {
-    const TETS: [[usize; 4]; 6] = [
-        [0, 1, 3, 7],
-        [0, 1, 5, 7],
-        [0, 2, 3, 7],
-        [0, 2, 6, 7],
-        [0, 4, 5, 7],
-        [0, 4, 6, 7],
-    ];
+    const TETS: [[usize; 4]; 6] =
+        [[0, 1, 3, 7], [0, 1, 5, 7], [0, 2, 3, 7], [0, 2, 6, 7], [0, 4, 5, 7], [0, 4, 6, 7]];
     let mut mesh = Mesh::default();
     let mut edge_vertex: HashMap<(usize, usize), u32> = HashMap::new();
     let [nx, ny, nz] = grid.n;
     for i in 0..nx - 1 {
         for j in 0..ny - 1 {
             for k in 0..nz - 1 {
-                let corner =
-                    |c: usize| grid.index(i + (c & 1), j + ((c >> 1) & 1), k + ((c >> 2) & 1));
+                let corner = |c: usize| grid.index(i + (c & 1), j + ((c >> 1) & 1), k + ((c >> 2) & 1));
                 let ids: [usize; 8] = std::array::from_fn(corner);
                 let inside = ids.iter().filter(|&&g| f[g] > 0.0).count();
                 if inside == 0 || inside == 8 {
@@ -263,8 +249,7 @@ fn marching_tetrahedra(grid: &Grid, f: &[f64]) -> Mesh {
                 }
                 for tet in TETS {
                     let g = tet.map(|c| ids[c]);
-                    let (ins, outs): (Vec<usize>, Vec<usize>) =
-                        g.iter().partition(|&&n| f[n] > 0.0);
+                    let (ins, outs): (Vec<usize>, Vec<usize>) = g.iter().partition(|&&n| f[n] > 0.0);
                     if ins.is_empty() || outs.is_empty() {
                         continue;
                     }
@@ -278,8 +263,7 @@ fn marching_tetrahedra(grid: &Grid, f: &[f64]) -> Mesh {
                         *edge_vertex.entry(key).or_insert_with(|| {
                             let t = f[a] / (f[a] - f[b]);
                             let (pa, pb) = (pos(a), pos(b));
-                            mesh.vertices
-                                .push(linalg::add(pa, linalg::scale(linalg::sub(pb, pa), t)));
+                            mesh.vertices.push(linalg::add(pa, linalg::scale(linalg::sub(pb, pa), t)));
                             (mesh.vertices.len() - 1) as u32
                         })
                     };
@@ -317,12 +301,7 @@ fn marching_tetrahedra(grid: &Grid, f: &[f64]) -> Mesh {
 }
 
 /// Fits Model 1 to the inliers `local` (via frame).
-pub fn fit(
-    local: &[V3],
-    tree: &ImmutableKdTree<f64, 3>,
-    lock: &ZLock,
-    opts: &Model1Options,
-) -> Result<Model1, ReconstructError> {
+pub fn fit(local: &[V3], lock: &ZLock, opts: &Model1Options) -> Result<Model1, ReconstructError> {
     if !(opts.cell.is_finite() && opts.cell > 0.0) {
         return Err(ReconstructError::Degenerate(format!(
             "Model 1 cell size {} must be positive",
@@ -330,7 +309,7 @@ pub fn fit(
         )));
     }
     let mut points = local.to_vec();
-    let mut normals = pca_normals(local, tree, opts.normal_neighbours);
+    let mut normals = pca_normals(local, opts.normal_neighbours)?;
     // An open tube's indicator closes up beyond its ends and drags the surface
     // inwards near them. Mirroring the last MIRROR µm across each end plane
     // (normals mirrored too) makes the field symmetric there, as a Neumann
@@ -363,11 +342,8 @@ pub fn fit(
         )));
     }
     let half = 0.5 * (n_xy - 1) as f64 * opts.cell;
-    let grid = Grid {
-        origin: [-half, -half, lock.z_min - MIRROR - pad],
-        cell: opts.cell,
-        n: [n_xy, n_xy, n_z],
-    };
+    let grid =
+        Grid { origin: [-half, -half, lock.z_min - MIRROR - pad], cell: opts.cell, n: [n_xy, n_xy, n_z] };
 
     let mut field = vec![[0.0f64; 3]; grid.len()];
     for (p, n) in points.iter().zip(&normals) {
@@ -396,11 +372,7 @@ pub fn fit(
     let chi = solve_poisson(&grid, &divergence);
     drop(divergence);
 
-    let samples: Vec<f64> = local
-        .iter()
-        .step_by(7)
-        .filter_map(|p| grid.sample(&chi, *p))
-        .collect();
+    let samples: Vec<f64> = local.iter().step_by(7).filter_map(|p| grid.sample(&chi, *p)).collect();
     let iso = samples.iter().sum::<f64>() / samples.len() as f64;
     // Normals point out of the hole, so χ grows outwards; inside is χ < iso.
     // Scale χ - iso to µm by its mean gradient at the samples, so that the
@@ -420,13 +392,9 @@ pub fn fit(
         })
         .collect::<Vec<f64>>();
     let g = gradient.iter().sum::<f64>() / gradient.len().max(1) as f64;
-    let centre_inside = grid
-        .sample(&chi, [0.0, 0.0, lock.z_center])
-        .map_or(false, |c| c < iso);
+    let centre_inside = grid.sample(&chi, [0.0, 0.0, lock.z_center]).map_or(false, |c| c < iso);
     if !(g > 0.0) || !centre_inside {
-        return Err(ReconstructError::NoVia(
-            "the Poisson indicator has no inside along the axis".into(),
-        ));
+        return Err(ReconstructError::NoVia("the Poisson indicator has no inside along the axis".into()));
     }
     let mut f = vec![0.0; grid.len()];
     for i in 0..grid.n[0] {
@@ -434,18 +402,12 @@ pub fn fit(
             for k in 0..grid.n[2] {
                 let idx = grid.index(i, j, k);
                 let z = grid.node(i, j, k)[2];
-                f[idx] = ((iso - chi[idx]) / g)
-                    .min(z - lock.z_min)
-                    .min(lock.z_max - z);
+                f[idx] = ((iso - chi[idx]) / g).min(z - lock.z_min).min(lock.z_max - z);
             }
         }
     }
     let mesh = marching_tetrahedra(&grid, &f);
-    Ok(Model1 {
-        mesh,
-        grid: grid.n,
-        cell: opts.cell,
-    })
+    Ok(Model1 { mesh, grid: grid.n, cell: opts.cell })
 }
 
 impl Model1 {

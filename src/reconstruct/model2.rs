@@ -15,6 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use super::linalg::{self, V3};
 use super::profile_fit::{self, ProfileBin, ZLock};
+use super::ReconstructError;
 use crate::mesh::Mesh;
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -31,12 +32,7 @@ pub struct Model2Options {
 
 impl Default for Model2Options {
     fn default() -> Self {
-        Self {
-            around: 64,
-            segments: 45,
-            neighbours: 48,
-            smooth_iterations: 0,
-        }
+        Self { around: 64, segments: 45, neighbours: 48, smooth_iterations: 0 }
     }
 }
 
@@ -87,10 +83,8 @@ fn vertex_radius(neighbours: &[(f64, f64)], z: f64, slope: f64, scratch: &mut Ve
     scratch.extend(neighbours.iter().map(|&(h, rho)| rho - slope * (h - z)));
     let med = linalg::median(scratch);
     let limit = (3.5 * linalg::mad_sigma(scratch, med)).max(1e-9);
-    let (sum, count) = scratch
-        .iter()
-        .filter(|r| (*r - med).abs() <= limit)
-        .fold((0.0, 0usize), |(s, c), r| (s + r, c + 1));
+    let (sum, count) =
+        scratch.iter().filter(|r| (*r - med).abs() <= limit).fold((0.0, 0usize), |(s, c), r| (s + r, c + 1));
     if count == 0 {
         med
     } else {
@@ -98,15 +92,53 @@ fn vertex_radius(neighbours: &[(f64, f64)], z: f64, slope: f64, scratch: &mut Ve
     }
 }
 
-/// Fits Model 2 to the inliers `local` (via frame) through their k-d `tree`.
+/// A k-d tree over the points that can be some vertex's neighbours: those
+/// within 1.5 times the expected neighbourhood radius of a ring's height (all
+/// points when rings are closer than that). Returns the tree and, for each of
+/// its items, the index into `local`. Coordinates are f32 for speed: the tree
+/// only selects neighbours, whose radii are then taken from `local` in f64.
+fn neighbour_tree(
+    local: &[V3],
+    ring_z: &[f64],
+    lock: &ZLock,
+    bins: &[ProfileBin],
+    k: usize,
+) -> Result<(ImmutableKdTree<f32, 3>, Vec<u32>), ReconstructError> {
+    let mean_radius = bins.iter().map(|b| b.rho).sum::<f64>() / bins.len() as f64;
+    let areal_density = local.len() as f64 / (TAU * mean_radius * lock.height);
+    let reach = 1.5 * (k as f64 / (std::f64::consts::PI * areal_density)).sqrt();
+    let spacing = ring_z[1] - ring_z[0];
+    let (selected, index): (Vec<[f32; 3]>, Vec<u32>) = local
+        .iter()
+        .enumerate()
+        .filter(|(_, p)| {
+            let nearest = ((p[2] - lock.z_min) / spacing).round() * spacing + lock.z_min;
+            2.0 * reach >= spacing || (p[2] - nearest).abs() <= reach
+        })
+        .map(|(i, p)| ([p[0] as f32, p[1] as f32, p[2] as f32], i as u32))
+        .unzip();
+    if selected.len() < k {
+        return Err(ReconstructError::TooFewPoints(selected.len()));
+    }
+    let tree = ImmutableKdTree::new_from_slice(&selected)
+        .map_err(|e| ReconstructError::Degenerate(format!("k-d tree: {e:?}")))?;
+    Ok((tree, index))
+}
+
+/// Fits Model 2 to the inliers `local` (via frame).
 pub fn fit(
     local: &[V3],
-    tree: &ImmutableKdTree<f64, 3>,
     bins: &[ProfileBin],
     lock: &ZLock,
     sigma: f64,
     opts: &Model2Options,
-) -> Model2 {
+) -> Result<Model2, ReconstructError> {
+    if opts.around < 3 || opts.segments < 1 || opts.neighbours < 1 {
+        return Err(ReconstructError::Degenerate(format!(
+            "Model 2 needs ≥ 3 vertices around, ≥ 1 segment and ≥ 1 neighbour (got {}, {}, {})",
+            opts.around, opts.segments, opts.neighbours
+        )));
+    }
     let ring_z: Vec<f64> = (0..=opts.segments)
         .map(|k| {
             // The ends are the Z-lock's values exactly, not a sum that rounds.
@@ -117,47 +149,38 @@ pub fn fit(
             }
         })
         .collect();
-    let angles: Vec<f64> = (0..opts.around)
-        .map(|j| TAU * j as f64 / opts.around as f64)
-        .collect();
-    let queries: Vec<V3> = ring_z
+    let angles: Vec<f64> = (0..opts.around).map(|j| TAU * j as f64 / opts.around as f64).collect();
+    let (tree, index) = neighbour_tree(local, &ring_z, lock, bins, opts.neighbours)?;
+    let queries: Vec<[f32; 3]> = ring_z
         .iter()
         .flat_map(|&z| {
             let r = guess_radius(bins, lock, z);
-            angles.iter().map(move |t| [r * t.cos(), r * t.sin(), z])
+            angles.iter().map(move |t| [(r * t.cos()) as f32, (r * t.sin()) as f32, z as f32])
         })
         .collect();
-    let k = NonZero::new(opts.neighbours.max(1)).expect("at least one");
-    let found = tree
-        .query_batch(&queries)
-        .nearest_n::<SquaredEuclidean<f64>>(k)
-        .execute();
-    let slopes: Vec<f64> = ring_z
-        .iter()
-        .map(|&z| profile_fit::profile_slope(bins, lock, sigma, z - lock.z_min))
-        .collect();
+    let k = NonZero::new(opts.neighbours).expect("checked ≥ 1");
+    let found = tree.query_batch(&queries).nearest_n::<SquaredEuclidean<f32>>(k).execute();
+    let slopes: Vec<f64> =
+        ring_z.iter().map(|&z| profile_fit::profile_slope(bins, lock, sigma, z - lock.z_min)).collect();
     let mut radii = vec![vec![0.0; opts.around]; ring_z.len()];
-    let (mut neighbours, mut scratch) = (
-        Vec::with_capacity(opts.neighbours),
-        Vec::with_capacity(opts.neighbours),
-    );
+    let (mut neighbours, mut scratch) =
+        (Vec::with_capacity(opts.neighbours), Vec::with_capacity(opts.neighbours));
     for (q, hits) in found.iter().enumerate() {
         let ring = q / opts.around;
         neighbours.clear();
         neighbours.extend(hits.iter().map(|hit| {
-            let p = local[hit.item as usize];
+            let p = local[index[hit.item as usize] as usize];
             (p[2], p[0].hypot(p[1]))
         }));
-        radii[ring][q % opts.around] =
-            vertex_radius(&neighbours, ring_z[ring], slopes[ring], &mut scratch);
+        radii[ring][q % opts.around] = vertex_radius(&neighbours, ring_z[ring], slopes[ring], &mut scratch);
     }
     for _ in 0..opts.smooth_iterations {
         let old = radii.clone();
         let rings = old.len();
         for k in 0..rings {
             for j in 0..opts.around {
-                let around = 0.5
-                    * (old[k][(j + 1) % opts.around] + old[k][(j + opts.around - 1) % opts.around]);
+                let around =
+                    0.5 * (old[k][(j + 1) % opts.around] + old[k][(j + opts.around - 1) % opts.around]);
                 // Along z the ends have one neighbour; the lock keeps their height.
                 let along = match k {
                     0 => old[1][j],
@@ -171,16 +194,7 @@ pub fn fit(
     let rings: Vec<Vec<V3>> = radii
         .iter()
         .zip(&ring_z)
-        .map(|(ring, &z)| {
-            ring.iter()
-                .zip(&angles)
-                .map(|(r, t)| [r * t.cos(), r * t.sin(), z])
-                .collect()
-        })
+        .map(|(ring, &z)| ring.iter().zip(&angles).map(|(r, t)| [r * t.cos(), r * t.sin(), z]).collect())
         .collect();
-    Model2 {
-        mesh: Mesh::capped_tube(&rings),
-        radii,
-        ring_z,
-    }
+    Ok(Model2 { mesh: Mesh::capped_tube(&rings), radii, ring_z })
 }

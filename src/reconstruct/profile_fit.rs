@@ -23,12 +23,7 @@ pub struct ZLock {
 
 impl ZLock {
     fn new(z_min: f64, z_max: f64) -> Self {
-        Self {
-            z_min,
-            z_max,
-            z_center: 0.5 * (z_max + z_min),
-            height: z_max - z_min,
-        }
+        Self { z_min, z_max, z_center: 0.5 * (z_max + z_min), height: z_max - z_min }
     }
 }
 
@@ -54,14 +49,17 @@ fn interpolate(nodes: &[(f64, f64)], h: f64) -> f64 {
 
 /// Inlier mask and the noise σ, from residuals to a median profile in 2 µm bins.
 pub fn select_inliers(points: &[Cylindrical]) -> Result<(Vec<bool>, f64), ReconstructError> {
-    let mut hs: Vec<f64> = points.iter().map(|p| p.h).collect();
+    // The profile and the noise scale are robust statistics: every 4th point
+    // estimates them as well as all of them would (the mask covers all points).
+    let sample: Vec<Cylindrical> = points.iter().step_by(4).copied().collect();
+    let mut hs: Vec<f64> = sample.iter().map(|p| p.h).collect();
     let n = hs.len();
     let lo = *hs.select_nth_unstable_by(n / 200, f64::total_cmp).1;
     let hi = *hs.select_nth_unstable_by(n - 1 - n / 200, f64::total_cmp).1;
     let bins = (((hi - lo) / 2.0).ceil() as usize).clamp(4, 10_000);
     let width = (hi - lo) / bins as f64;
     let mut buckets: Vec<(Vec<f64>, Vec<f64>)> = vec![(Vec::new(), Vec::new()); bins];
-    for p in points {
+    for p in &sample {
         let k = ((p.h - lo) / width).floor();
         if k >= 0.0 && (k as usize) < bins {
             buckets[k as usize].0.push(p.h);
@@ -74,23 +72,14 @@ pub fn select_inliers(points: &[Cylindrical]) -> Result<(Vec<bool>, f64), Recons
         .map(|(h, r)| (linalg::median(h), linalg::median(r)))
         .collect();
     if nodes.len() < 4 {
-        return Err(ReconstructError::NoVia(
-            "too few points along the axis to trace a profile".into(),
-        ));
+        return Err(ReconstructError::NoVia("too few points along the axis to trace a profile".into()));
     }
-    let residuals: Vec<f64> = points
-        .iter()
-        .map(|p| p.rho - interpolate(&nodes, p.h))
-        .collect();
-    let within: Vec<f64> = points
-        .iter()
-        .zip(&residuals)
-        .filter(|(p, _)| p.h >= lo && p.h <= hi)
-        .map(|(_, r)| *r)
-        .collect();
+    let within: Vec<f64> =
+        sample.iter().filter(|p| p.h >= lo && p.h <= hi).map(|p| p.rho - interpolate(&nodes, p.h)).collect();
     let sigma = linalg::mad_sigma(&within, 0.0);
     let limit = (4.0 * sigma).max(INLIER_FLOOR);
-    let mask: Vec<bool> = residuals.iter().map(|r| r.abs() <= limit).collect();
+    let mask: Vec<bool> = points.iter().map(|p| (p.rho - interpolate(&nodes, p.h)).abs() <= limit).collect();
+    let n = points.len();
     let inliers = mask.iter().filter(|&&m| m).count();
     let mean_radius = nodes.iter().map(|n| n.1).sum::<f64>() / nodes.len() as f64;
     if (inliers as f64) < 0.5 * n as f64 || sigma > 0.25 * mean_radius {
@@ -127,12 +116,9 @@ pub fn z_lock(heights: &mut [f64], sigma: f64) -> Result<ZLock, ReconstructError
     let mut occupied: Vec<usize> = counts.iter().copied().filter(|&c| c > 0).collect();
     let occupied_len = occupied.len();
     let typical = *occupied.select_nth_unstable(occupied_len / 2).1;
-    let dense: Vec<usize> = (0..bins)
-        .filter(|&k| counts[k] as f64 >= 0.05 * typical as f64)
-        .collect();
+    let dense: Vec<usize> = (0..bins).filter(|&k| counts[k] as f64 >= 0.05 * typical as f64).collect();
     // The run of dense bins without a gap over 15 µm that holds the most points.
-    let (mut best, mut start, mut total, mut best_total) =
-        ((dense[0], dense[0]), dense[0], 0usize, 0usize);
+    let (mut best, mut start, mut total, mut best_total) = ((dense[0], dense[0]), dense[0], 0usize, 0usize);
     for (i, &k) in dense.iter().enumerate() {
         if i > 0 && k - dense[i - 1] > 15 {
             start = k;
@@ -151,9 +137,7 @@ pub fn z_lock(heights: &mut [f64], sigma: f64) -> Result<ZLock, ReconstructError
     let b = heights.partition_point(|&h| h <= run_hi);
     let run = &heights[a..b];
     if run.len() < 10 || run[run.len() - 1] - run[0] <= 0.0 {
-        return Err(ReconstructError::NoVia(
-            "the points do not extend along the axis".into(),
-        ));
+        return Err(ReconstructError::NoVia("the points do not extend along the axis".into()));
     }
     let density = |from: f64, to: f64| {
         let (lo, hi) = (from.min(to), from.max(to));
@@ -182,10 +166,8 @@ pub fn profile_line(bins: &[ProfileBin], lock: &ZLock, guard: f64, z: f64) -> (f
         let (a, b) = ((z - half).clamp(lo, hi), (z + half).clamp(lo, hi));
         let window = bins.iter().filter(|bin| bin.z >= a && bin.z <= b);
         if window.clone().count() >= 4 || half > lock.height {
-            return linalg::least_squares(
-                window.map(|bin| ([1.0, bin.z - z], bin.rho, bin.count as f64)),
-            )
-            .map_or((f64::NAN, 0.0), |c| (c[0], c[1]));
+            return linalg::least_squares(window.map(|bin| ([1.0, bin.z - z], bin.rho, bin.count as f64)))
+                .map_or((f64::NAN, 0.0), |c| (c[0], c[1]));
         }
         half *= 2.0;
     }
@@ -212,11 +194,7 @@ pub fn profile_bins(points: &[Cylindrical], lock: &ZLock, width: f64) -> Vec<Pro
     }
     acc.into_iter()
         .filter(|a| a.2 > 0)
-        .map(|(z, r, c)| ProfileBin {
-            z: z / c as f64,
-            rho: r / c as f64,
-            count: c,
-        })
+        .map(|(z, r, c)| ProfileBin { z: z / c as f64, rho: r / c as f64, count: c })
         .collect()
 }
 
@@ -225,16 +203,9 @@ pub fn profile_bins(points: &[Cylindrical], lock: &ZLock, width: f64) -> Vec<Pro
 fn scan_then_golden(sse: impl Fn(f64) -> f64, lo: f64, hi: f64) -> f64 {
     let steps = 48;
     let step = (hi - lo) / steps as f64;
-    let best = (0..=steps)
-        .map(|i| lo + i as f64 * step)
-        .min_by(|a, b| sse(*a).total_cmp(&sse(*b)))
-        .unwrap_or(lo);
-    golden_section(
-        &sse,
-        (best - step).max(lo),
-        (best + step).min(hi),
-        1e-9 * (hi - lo).max(1.0),
-    )
+    let best =
+        (0..=steps).map(|i| lo + i as f64 * step).min_by(|a, b| sse(*a).total_cmp(&sse(*b))).unwrap_or(lo);
+    golden_section(&sse, (best - step).max(lo), (best + step).min(hi), 1e-9 * (hi - lo).max(1.0))
 }
 
 /// Waist (z, r) from the dense cloud: the minimum of a piecewise-quadratic fit
@@ -242,20 +213,10 @@ fn scan_then_golden(sse: impl Fn(f64) -> f64, lo: f64, hi: f64) -> f64 {
 /// ±15 % of H around the narrowest bin. The hinge lets the two flanks meet at an
 /// angle, as the template's parabolas do; a smooth waist fits with b₁ = b₂.
 pub fn waist_from_cloud(bins: &[ProfileBin], lock: &ZLock) -> (f64, f64) {
-    let narrowest = bins
-        .iter()
-        .min_by(|a, b| a.rho.total_cmp(&b.rho))
-        .expect("bins not empty");
+    let narrowest = bins.iter().min_by(|a, b| a.rho.total_cmp(&b.rho)).expect("bins not empty");
     let half = 0.15 * lock.height;
-    let (lo, hi) = (
-        (narrowest.z - half).max(0.0),
-        (narrowest.z + half).min(lock.height),
-    );
-    let window: Vec<ProfileBin> = bins
-        .iter()
-        .copied()
-        .filter(|b| b.z >= lo && b.z <= hi)
-        .collect();
+    let (lo, hi) = ((narrowest.z - half).max(0.0), (narrowest.z + half).min(lock.height));
+    let window: Vec<ProfileBin> = bins.iter().copied().filter(|b| b.z >= lo && b.z <= hi).collect();
     let fit = |z0: f64| {
         let rows = window.iter().map(|b| {
             let (m, p) = ((b.z - z0).min(0.0), (b.z - z0).max(0.0));
@@ -268,8 +229,7 @@ pub fn waist_from_cloud(bins: &[ProfileBin], lock: &ZLock) -> (f64, f64) {
             .iter()
             .map(|b| {
                 let (m, p) = ((b.z - z0).min(0.0), (b.z - z0).max(0.0));
-                b.count as f64
-                    * (b.rho - (c[0] + c[1] * m + c[2] * m * m + c[3] * p + c[4] * p * p)).powi(2)
+                b.count as f64 * (b.rho - (c[0] + c[1] * m + c[2] * m * m + c[3] * p + c[4] * p * p)).powi(2)
             })
             .sum(),
         None => f64::INFINITY,
@@ -286,12 +246,7 @@ pub fn template_radius(p: &TgvParams, z: f64) -> f64 {
     let (t, r0, r1, r2) = if z <= zw {
         (z / zw, p.d_bottom / 2.0, p.w_lower, p.d_waist / 2.0)
     } else {
-        (
-            (z - zw) / (p.height - zw),
-            p.d_waist / 2.0,
-            p.w_upper,
-            p.d_top / 2.0,
-        )
+        ((z - zw) / (p.height - zw), p.d_waist / 2.0, p.w_upper, p.d_top / 2.0)
     };
     (1.0 - t).powi(2) * r0 + 2.0 * t * (1.0 - t) * r1 + t * t * r2
 }
@@ -310,9 +265,7 @@ pub fn fit_template(bins: &[ProfileBin], lock: &ZLock, waist_guess: f64) -> Opti
             [0.0, 0.0, (1.0 - t).powi(2), 2.0 * t * (1.0 - t), t * t]
         }
     };
-    let fit = |zw: f64| {
-        linalg::least_squares(bins.iter().map(|b| (basis(zw, b.z), b.rho, b.count as f64)))
-    };
+    let fit = |zw: f64| linalg::least_squares(bins.iter().map(|b| (basis(zw, b.z), b.rho, b.count as f64)));
     let sse = |zw: f64| match fit(zw) {
         Some(c) => bins
             .iter()
@@ -324,10 +277,7 @@ pub fn fit_template(bins: &[ProfileBin], lock: &ZLock, waist_guess: f64) -> Opti
             .sum(),
         None => f64::INFINITY,
     };
-    let (lo, hi) = (
-        (waist_guess - 0.1 * h).max(0.02 * h),
-        (waist_guess + 0.1 * h).min(0.98 * h),
-    );
+    let (lo, hi) = ((waist_guess - 0.1 * h).max(0.02 * h), (waist_guess + 0.1 * h).min(0.98 * h));
     let zw = scan_then_golden(sse, lo, hi);
     let [r0, wl, rw, wu, rt] = fit(zw)?;
     Some(TgvParams {
@@ -346,21 +296,16 @@ pub fn fit_template(bins: &[ProfileBin], lock: &ZLock, waist_guess: f64) -> Opti
 pub fn fit_double_cone(bins: &[ProfileBin], lock: &ZLock) -> Option<(f64, f64, f64, f64)> {
     let h = lock.height;
     let fit = |z0: f64| {
-        linalg::least_squares(bins.iter().map(|b| {
-            (
-                [1.0, (b.z - z0).min(0.0), (b.z - z0).max(0.0)],
-                b.rho,
-                b.count as f64,
-            )
-        }))
+        linalg::least_squares(
+            bins.iter().map(|b| ([1.0, (b.z - z0).min(0.0), (b.z - z0).max(0.0)], b.rho, b.count as f64)),
+        )
     };
     let sse = |z0: f64| match fit(z0) {
         Some(c) => bins
             .iter()
             .map(|b| {
                 b.count as f64
-                    * (b.rho - c[0] - c[1] * (b.z - z0).min(0.0) - c[2] * (b.z - z0).max(0.0))
-                        .powi(2)
+                    * (b.rho - c[0] - c[1] * (b.z - z0).min(0.0) - c[2] * (b.z - z0).max(0.0)).powi(2)
             })
             .sum(),
         None => f64::INFINITY,
@@ -388,31 +333,19 @@ mod tests {
         use rand_distr::{Distribution, Normal};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         let noise = Normal::new(0.0, 0.5).unwrap();
-        let mut hs: Vec<f64> = (0..300_000)
-            .map(|i| i as f64 * 460.0 / 299_999.0 + noise.sample(&mut rng))
-            .collect();
+        let mut hs: Vec<f64> =
+            (0..300_000).map(|i| i as f64 * 460.0 / 299_999.0 + noise.sample(&mut rng)).collect();
         let lock = z_lock(&mut hs, 0.5).unwrap();
-        assert!(
-            lock.z_min.abs() < 0.05 && (lock.z_max - 460.0).abs() < 0.05,
-            "{lock:?}"
-        );
+        assert!(lock.z_min.abs() < 0.05 && (lock.z_max - 460.0).abs() < 0.05, "{lock:?}");
     }
 
     #[test]
     fn template_fit_recovers_exact_parameters_from_exact_bins() {
-        let truth = TgvParams {
-            waist_ratio: 0.42,
-            d_top: 40.0,
-            ..Default::default()
-        };
+        let truth = TgvParams { waist_ratio: 0.42, d_top: 40.0, ..Default::default() };
         let bins: Vec<ProfileBin> = (0..920)
             .map(|i| {
                 let z = (i as f64 + 0.5) * 0.5;
-                ProfileBin {
-                    z,
-                    rho: template_radius(&truth, z),
-                    count: 100,
-                }
+                ProfileBin { z, rho: template_radius(&truth, z), count: 100 }
             })
             .collect();
         let lock = ZLock::new(0.0, 460.0);
@@ -428,9 +361,6 @@ mod tests {
         }
         assert!((fit.waist_ratio - 0.42).abs() < 1e-8);
         let (zw, rw) = waist_from_cloud(&bins, &lock);
-        assert!(
-            (zw - 0.42 * 460.0).abs() < 1e-4 && (rw - truth.d_waist / 2.0).abs() < 1e-6,
-            "{zw} {rw}"
-        );
+        assert!((zw - 0.42 * 460.0).abs() < 1e-4 && (rw - truth.d_waist / 2.0).abs() < 1e-6, "{zw} {rw}");
     }
 }

@@ -1,0 +1,157 @@
+//! PNG line charts with a title, labelled axes and a legend (plotters, bitmap
+//! backend). Text needs a TrueType font: DejaVu Sans from the system
+//! (`fonts-dejavu-core`, which scripts/setup installs) or `TGV_FONT=path.ttf`.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use plotters::prelude::*;
+use plotters::style::FontStyle;
+
+use crate::io_util::write_atomically;
+
+#[derive(Debug, thiserror::Error)]
+pub enum FigureError {
+    #[error(
+        "no TrueType font for figures: install fonts-dejavu-core (scripts/setup does) or set TGV_FONT=/path/to/font.ttf ({0})"
+    )]
+    NoFont(String),
+    #[error("{}: drawing the figure: {message}", path.display())]
+    Draw { path: PathBuf, message: String },
+    #[error("{}: {source}", path.display())]
+    Io { path: PathBuf, source: std::io::Error },
+}
+
+const FONT_CANDIDATES: [&str; 3] = [
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+];
+
+/// Registers the font once per process; later calls return the first result.
+fn ensure_font() -> Result<(), FigureError> {
+    static FONT: OnceLock<Result<(), String>> = OnceLock::new();
+    FONT.get_or_init(|| {
+        let candidates: Vec<String> = std::env::var("TGV_FONT")
+            .into_iter()
+            .chain(FONT_CANDIDATES.iter().map(|s| s.to_string()))
+            .collect();
+        let path = candidates.iter().find(|p| Path::new(p).is_file()).ok_or_else(|| candidates.join(", "))?;
+        let bytes = std::fs::read(path).map_err(|e| format!("{path}: {e}"))?;
+        // plotters keeps fonts for the life of the process.
+        let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+        plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
+            .map_err(|_| format!("{path}: not a usable TrueType font"))
+    })
+    .clone()
+    .map_err(FigureError::NoFont)
+}
+
+/// How a series is drawn.
+#[derive(Debug, Clone, Copy)]
+pub enum Mark {
+    Line,
+    Dots,
+    LineAndDots,
+}
+
+#[derive(Debug, Clone)]
+pub struct Series {
+    pub name: String,
+    pub points: Vec<(f64, f64)>,
+    pub mark: Mark,
+}
+
+#[derive(Debug, Clone)]
+pub struct LineChart {
+    pub title: String,
+    pub x_label: String,
+    pub y_label: String,
+    pub series: Vec<Series>,
+}
+
+const COLOURS: [RGBColor; 6] = [
+    RGBColor(120, 120, 120),
+    RGBColor(214, 39, 40),
+    RGBColor(31, 119, 180),
+    RGBColor(44, 160, 44),
+    RGBColor(255, 127, 14),
+    RGBColor(148, 103, 189),
+];
+
+impl LineChart {
+    /// Draws the chart to a PNG of `size` pixels, atomically.
+    pub fn write_png(&self, path: &Path, size: (u32, u32)) -> Result<(), FigureError> {
+        ensure_font()?;
+        let draw_err =
+            |e: &dyn std::fmt::Display| FigureError::Draw { path: path.to_owned(), message: e.to_string() };
+        let (mut x0, mut x1, mut y0, mut y1) =
+            (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+        for (x, y) in
+            self.series.iter().flat_map(|s| s.points.iter()).filter(|(x, y)| x.is_finite() && y.is_finite())
+        {
+            (x0, x1, y0, y1) = (x0.min(*x), x1.max(*x), y0.min(*y), y1.max(*y));
+        }
+        if !(x0 < x1) {
+            (x0, x1) = (x0 - 1.0, x0 + 1.0);
+        }
+        if !(y0 < y1) {
+            (y0, y1) = (y0 - 1.0, y0 + 1.0);
+        }
+        let pad = 0.05 * (y1 - y0);
+        let mut buffer = vec![0u8; (size.0 * size.1 * 3) as usize];
+        {
+            let root = BitMapBackend::with_buffer(&mut buffer, size).into_drawing_area();
+            root.fill(&WHITE).map_err(|e| draw_err(&e))?;
+            let mut chart = ChartBuilder::on(&root)
+                .caption(&self.title, ("sans-serif", 22))
+                .margin(12)
+                .x_label_area_size(48)
+                .y_label_area_size(64)
+                .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))
+                .map_err(|e| draw_err(&e))?;
+            chart
+                .configure_mesh()
+                .x_desc(&self.x_label)
+                .y_desc(&self.y_label)
+                .label_style(("sans-serif", 14))
+                .axis_desc_style(("sans-serif", 16))
+                .draw()
+                .map_err(|e| draw_err(&e))?;
+            for (i, s) in self.series.iter().enumerate() {
+                let colour = COLOURS[i % COLOURS.len()];
+                let pts = s.points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite());
+                let anchor = match s.mark {
+                    Mark::Line | Mark::LineAndDots => chart
+                        .draw_series(LineSeries::new(pts.clone(), colour.stroke_width(2)))
+                        .map_err(|e| draw_err(&e))?,
+                    Mark::Dots => chart
+                        .draw_series(pts.clone().map(|p| Circle::new(p, 2, colour.filled())))
+                        .map_err(|e| draw_err(&e))?,
+                };
+                anchor.label(&s.name).legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 18, y)], colour.stroke_width(3))
+                });
+                if let Mark::LineAndDots = s.mark {
+                    chart
+                        .draw_series(pts.map(|p| Circle::new(p, 3, colour.filled())))
+                        .map_err(|e| draw_err(&e))?;
+                }
+            }
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::UpperMiddle)
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 14))
+                .draw()
+                .map_err(|e| draw_err(&e))?;
+            root.present().map_err(|e| draw_err(&e))?;
+        }
+        let image = image::RgbImage::from_raw(size.0, size.1, buffer).expect("buffer has the image's size");
+        write_atomically(path, |out| {
+            image.write_to(out, image::ImageFormat::Png).map_err(std::io::Error::other)
+        })
+        .map_err(|source| FigureError::Io { path: path.to_owned(), source })
+    }
+}

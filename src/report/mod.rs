@@ -1,0 +1,3 @@
+//! What the tool shows a person: figures (PNG) and, later, reports.
+
+pub mod figure;
