@@ -336,7 +336,8 @@ mod tests {
         let mut hs: Vec<f64> =
             (0..300_000).map(|i| i as f64 * 460.0 / 299_999.0 + noise.sample(&mut rng)).collect();
         let lock = z_lock(&mut hs, 0.5).unwrap();
-        assert!(lock.z_min.abs() < 0.05 && (lock.z_max - 460.0).abs() < 0.05, "{lock:?}");
+        // The k-th extreme of ~130 leaked points fluctuates by √130 points: ±0.035 µm.
+        assert!(lock.z_min.abs() < 0.1 && (lock.z_max - 460.0).abs() < 0.1, "{lock:?}");
     }
 
     #[test]
