@@ -11,3 +11,4 @@ mod io_util;
 pub mod mesh;
 pub mod reconstruct;
 pub mod report;
+pub mod twin;

@@ -72,6 +72,55 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Render the digital twin once with real Blender Cycles (headless worker).
+    ///
+    /// --params is a JSON file of physical values by name ({"sun_energy": 4.2},
+    /// others keep the scene's defaults) or an action {"action": [10 values in
+    /// [-1, 1]]}. Example: tgv-twin render --scene scenes/tgv_array_8x6.json
+    /// --mesh recon/model2.obj --params p.json --out img.png
+    Render {
+        /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
+        #[arg(long)]
+        blender: Option<PathBuf>,
+        #[arg(long, default_value = "scenes/tgv_array_8x6.json")]
+        scene: PathBuf,
+        /// Via mesh (OBJ, µm, via frame), e.g. Model 2 from `reconstruct`.
+        #[arg(long)]
+        mesh: PathBuf,
+        #[arg(long)]
+        params: Option<PathBuf>,
+        /// Output PNG (8-bit sRGB RGB).
+        #[arg(long)]
+        out: PathBuf,
+        /// Cycles seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Override the scene's sample count.
+        #[arg(long)]
+        samples: Option<u32>,
+        /// Seconds allowed for start-up (scene build) and for the render, each.
+        #[arg(long, default_value_t = 600)]
+        timeout: u64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The 768-bin RGB histogram of an image; with --target, the KL and reward.
+    ///
+    /// Images may be PNG, JPEG or TIFF of any size and bit depth; they are
+    /// read as 8-bit sRGB RGB. Example: tgv-twin histogram img.png --target
+    /// micrograph.png --plot hist.png
+    Histogram {
+        image: PathBuf,
+        /// Target micrograph Q: prints KL(Q ‖ P) and the reward −KL.
+        #[arg(long)]
+        target: Option<PathBuf>,
+        /// Write a PNG plot of the three channels (and the target's).
+        #[arg(long)]
+        plot: Option<PathBuf>,
+        /// Print JSON, with all 768 bins.
+        #[arg(long)]
+        json: bool,
+    },
     /// Write the ideal NURBS surface, closed with caps, as a reference mesh.
     ///
     /// Example: tgv-twin template --out template.obj
@@ -229,6 +278,10 @@ fn print(summary: &(impl std::fmt::Display + serde::Serialize), json: bool) -> a
     Ok(())
 }
 
+fn block_on<F: std::future::Future>(future: F) -> F::Output {
+    tokio::runtime::Builder::new_multi_thread().enable_all().build().expect("tokio runtime").block_on(future)
+}
+
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Synth { geometry, sampling, out, format, json } => {
@@ -244,6 +297,23 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 skip_model1,
             };
             print(&commands::reconstruct_file(&input, &out, &opts)?, json)
+        }
+        Command::Render { blender, scene, mesh, params, out, seed, samples, timeout, json } => {
+            let blender = tgv_twin::twin::resolve_blender(blender.as_deref());
+            let request = commands::RenderRequest {
+                blender: &blender,
+                scene: &scene,
+                mesh: &mesh,
+                params: params.as_deref(),
+                out: &out,
+                seed,
+                samples,
+                timeout: std::time::Duration::from_secs(timeout),
+            };
+            print(&block_on(commands::render(request))?, json)
+        }
+        Command::Histogram { image, target, plot, json } => {
+            print(&commands::histogram(&image, target.as_deref(), plot.as_deref())?, json)
         }
         Command::Bench { repeats, dir } => {
             anyhow::ensure!(repeats >= 1, "--repeats must be at least 1");

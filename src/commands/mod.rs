@@ -4,8 +4,10 @@
 mod bench;
 mod reconstruct;
 mod synth;
+mod twin;
 
 pub use bench::{bench_geometry, bench_reconstruction, machine_description, peak_memory_gib, Figure};
 pub use reconstruct::{reconstruct_file, ReconstructReport};
 
 pub use synth::{synth, template, AnalyticCds, SynthSummary, TemplateSummary};
+pub use twin::{histogram, read_params, render, HistogramSummary, RenderRequest, RenderSummary};

@@ -1,0 +1,199 @@
+//! `tgv-twin render` and `tgv-twin histogram`.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use serde::Serialize;
+
+use crate::report::figure::{LineChart, Mark, Series};
+use crate::twin::{self, Histogram, Physical, SceneSpec, Worker, WorkerCommand};
+
+/// Reads a parameter file: physical values `{"name": value, …}` (a subset;
+/// the rest keep the scene's defaults) or an action `{"action": [a₁, …]}` in [-1, 1].
+pub fn read_params(path: &Path, scene: &SceneSpec) -> Result<Physical> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let value: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{}: not valid JSON", path.display()))?;
+    let Some(object) = value.as_object() else {
+        bail!("{}: expected a JSON object of parameter values or {{\"action\": [...]}}", path.display());
+    };
+    let physical = if let Some(action) = object.get("action") {
+        let action: Vec<f64> = serde_json::from_value(action.clone())
+            .with_context(|| format!("{}: 'action' must be an array of numbers", path.display()))?;
+        scene.physical_from_action(&action).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?
+    } else {
+        let mut p = Physical::new();
+        for (name, v) in object {
+            let Some(x) = v.as_f64() else {
+                bail!("{}: parameter '{name}' must be a number, got {v}", path.display())
+            };
+            p.insert(name.clone(), x);
+        }
+        p
+    };
+    scene.check_physical(&physical).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let mut full = scene.defaults();
+    full.extend(physical);
+    Ok(full)
+}
+
+#[derive(Debug, Serialize)]
+pub struct RenderSummary {
+    pub out: PathBuf,
+    pub blender: String,
+    pub render_s: f64,
+    pub wall_s: f64,
+    pub params: Physical,
+}
+
+impl fmt::Display for RenderSummary {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(
+            f,
+            "wrote {} (Blender {}, render {:.2} s, {:.2} s with start-up)",
+            self.out.display(),
+            self.blender,
+            self.render_s,
+            self.wall_s
+        )?;
+        for (k, v) in &self.params {
+            writeln!(f, "  {k:<20} {v:.4}")?;
+        }
+        Ok(())
+    }
+}
+
+pub struct RenderRequest<'a> {
+    pub blender: &'a Path,
+    pub scene: &'a Path,
+    pub mesh: &'a Path,
+    pub params: Option<&'a Path>,
+    pub out: &'a Path,
+    pub seed: u64,
+    pub samples: Option<u32>,
+    pub timeout: Duration,
+}
+
+/// Starts one worker, renders once, shuts it down. Ctrl-C stops Blender too.
+pub async fn render(req: RenderRequest<'_>) -> Result<RenderSummary> {
+    let started = Instant::now();
+    let scene = SceneSpec::load(req.scene)?;
+    let params = match req.params {
+        Some(p) => read_params(p, &scene)?,
+        None => scene.defaults(),
+    };
+    if !req.mesh.is_file() {
+        bail!("{}: no such mesh file", req.mesh.display());
+    }
+    let name = req.out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    if !name.ends_with(".png") || name.starts_with('.') {
+        bail!("{}: the output must be a .png file", req.out.display());
+    }
+    let dir = req.out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new(".")).to_path_buf();
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let dir = dir.canonicalize().with_context(|| format!("resolving {}", dir.display()))?;
+    // Blender writes a temporary name; the rename makes the output appear whole.
+    let partial = format!("{}.rendering.png", name.trim_end_matches(".png"));
+    let command = WorkerCommand::blender(req.blender, &twin::worker_script(), &dir, req.scene, req.mesh);
+    let job = async {
+        let mut worker = Worker::spawn(&command, req.timeout).await?;
+        let rendered = worker.render(params.clone(), &partial, req.seed, req.samples, req.timeout).await?;
+        let blender = worker.hello.blender.clone();
+        worker.shutdown().await;
+        anyhow::Ok((rendered, blender))
+    };
+    let (rendered, blender) = tokio::select! {
+        r = job => r?,
+        _ = tokio::signal::ctrl_c() => bail!("interrupted: Blender stopped, nothing written"),
+    };
+    std::fs::rename(&rendered.path, req.out)
+        .with_context(|| format!("moving the render to {}", req.out.display()))?;
+    Ok(RenderSummary {
+        out: req.out.to_owned(),
+        blender,
+        render_s: rendered.render_s,
+        wall_s: started.elapsed().as_secs_f64(),
+        params: rendered.applied,
+    })
+}
+
+#[derive(Debug, Serialize)]
+pub struct HistogramSummary {
+    pub image: PathBuf,
+    pub width: u32,
+    pub height: u32,
+    pub channel_means: [f64; 3],
+    /// KL(target ‖ image) and the reward −KL, when a target is given.
+    pub kl_from_target: Option<f64>,
+    pub reward: Option<f64>,
+    pub bins: Vec<f64>,
+}
+
+impl fmt::Display for HistogramSummary {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(
+            f,
+            "{}: {} × {} pixels, 768 bins (R, G, B × 256)",
+            self.image.display(),
+            self.width,
+            self.height
+        )?;
+        let [r, g, b] = self.channel_means;
+        write!(f, "  mean R {r:.2}  G {g:.2}  B {b:.2} (8-bit)")?;
+        if let (Some(kl), Some(reward)) = (self.kl_from_target, self.reward) {
+            write!(f, "\n  KL(target ‖ image) {kl:.6}   reward {reward:.6}")?;
+        }
+        Ok(())
+    }
+}
+
+/// The 768-bin histogram of `image`, optionally the KL from a target, and a plot.
+pub fn histogram(image: &Path, target: Option<&Path>, plot: Option<&Path>) -> Result<HistogramSummary> {
+    let rgb = twin::load_rgb(image)?;
+    let h = Histogram::of_rgb(&rgb);
+    let target_h = target.map(Histogram::of_file).transpose()?;
+    let kl = target_h.as_ref().map(|q| q.kl_from(&h));
+    if let Some(plot) = plot {
+        let mut series: Vec<Series> = ["red", "green", "blue"]
+            .iter()
+            .enumerate()
+            .map(|(c, name)| Series {
+                name: format!(
+                    "{name} ({})",
+                    image.file_name().map_or("image".into(), |n| n.to_string_lossy())
+                ),
+                points: (0..256).map(|i| (i as f64, h.0[256 * c + i])).collect(),
+                mark: Mark::Line,
+            })
+            .collect();
+        if let Some(q) = &target_h {
+            series.extend(["red", "green", "blue"].iter().enumerate().map(|(c, name)| Series {
+                name: format!("{name} (target)"),
+                points: (0..256).map(|i| (i as f64, q.0[256 * c + i])).collect(),
+                mark: Mark::Dots,
+            }));
+        }
+        let title = match kl {
+            Some(kl) => format!("RGB histogram, KL(target ‖ image) = {kl:.4}"),
+            None => "RGB histogram".into(),
+        };
+        LineChart {
+            title,
+            x_label: "8-bit value".into(),
+            y_label: "fraction of the 3·pixels values".into(),
+            series,
+        }
+        .write_png(plot, (1000, 600))?;
+    }
+    Ok(HistogramSummary {
+        image: image.to_owned(),
+        width: rgb.width(),
+        height: rgb.height(),
+        channel_means: h.channel_means(),
+        kl_from_target: kl,
+        reward: kl.map(|k| -k),
+        bins: h.0,
+    })
+}

@@ -1,0 +1,294 @@
+//! Scene files (`scenes/*.json`): the substrate, array, camera, render settings
+//! and the action schema, checked on load; and the map from actions in
+//! [-1, 1]^n to the physical values the schema declares.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+/// Parameter targets the Blender scene builder knows how to set.
+pub const KNOWN_TARGETS: [&str; 11] = [
+    "world.strength",
+    "sun.energy",
+    "sun.angle_deg",
+    "sun.azimuth_deg",
+    "glass.ior",
+    "glass.roughness",
+    "glass.transmission",
+    "glass.specular",
+    "stage.base_gray",
+    "stage.roughness",
+    "stage.specular",
+];
+
+pub const SCENE_FORMAT: &str = "tgv-twin-scene/1";
+
+#[derive(Debug, thiserror::Error)]
+#[error("{}: {message}", path.display())]
+pub struct SceneError {
+    pub path: PathBuf,
+    pub message: String,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ArraySpec {
+    pub columns: u32,
+    pub rows: u32,
+    /// Centre-to-centre spacing of the vias, µm.
+    pub pitch_x: f64,
+    pub pitch_y: f64,
+    /// Glass beyond the outer vias' centres, µm.
+    pub margin: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SubstrateSpec {
+    /// Glass thickness, µm; the via mesh is stretched to it.
+    pub thickness: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageSpec {
+    /// Distance from the substrate's bottom face to the stage, µm.
+    pub gap: f64,
+    /// Stage size as a multiple of the substrate's larger side.
+    pub size_factor: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraSpec {
+    /// Orthographic camera height above the substrate's top face, µm (paper: 16,500).
+    pub height_above_substrate: f64,
+    /// Field of view as a multiple of the substrate's extent.
+    pub frame_margin: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RenderSpec {
+    pub resolution_x: u32,
+    pub resolution_y: u32,
+    pub samples: u32,
+    pub seed: u64,
+    pub max_bounces: u32,
+    pub transmission_bounces: u32,
+    #[serde(default = "default_clamp")]
+    pub clamp_indirect: f64,
+    /// Used only where the Blender build has OpenImageDenoise.
+    pub denoise: bool,
+}
+
+fn default_clamp() -> f64 {
+    5.0
+}
+
+/// One action dimension: component a ∈ [-1, 1] sets `target` to
+/// min + (a + 1)/2 · (max − min).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ParamSpec {
+    pub name: String,
+    pub target: String,
+    pub min: f64,
+    pub max: f64,
+    pub default: f64,
+    #[serde(default)]
+    pub unit: String,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SceneSpec {
+    pub format: String,
+    pub name: String,
+    #[serde(default)]
+    pub description: String,
+    pub array: ArraySpec,
+    pub substrate: SubstrateSpec,
+    pub stage: StageSpec,
+    pub camera: CameraSpec,
+    pub render: RenderSpec,
+    pub parameters: Vec<ParamSpec>,
+}
+
+/// Physical parameter values by name.
+pub type Physical = BTreeMap<String, f64>;
+
+impl SceneSpec {
+    /// Reads and checks a scene file.
+    pub fn load(path: &Path) -> Result<Self, SceneError> {
+        let err = |message: String| SceneError { path: path.to_owned(), message };
+        let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
+        let spec: SceneSpec = serde_json::from_str(&text).map_err(|e| err(e.to_string()))?;
+        spec.validate().map_err(err)?;
+        Ok(spec)
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        if self.format != SCENE_FORMAT {
+            return Err(format!("format is '{}', expected '{SCENE_FORMAT}'", self.format));
+        }
+        let positive = [
+            ("array.pitch_x", self.array.pitch_x),
+            ("array.pitch_y", self.array.pitch_y),
+            ("substrate.thickness", self.substrate.thickness),
+            ("stage.size_factor", self.stage.size_factor),
+            ("camera.height_above_substrate", self.camera.height_above_substrate),
+            ("camera.frame_margin", self.camera.frame_margin),
+        ];
+        for (name, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("{name} = {v}: expected a positive number"));
+            }
+        }
+        if !(self.array.margin.is_finite()
+            && self.array.margin >= 0.0
+            && self.stage.gap.is_finite()
+            && self.stage.gap >= 0.0)
+        {
+            return Err("array.margin and stage.gap must be finite and ≥ 0".into());
+        }
+        if self.array.columns == 0 || self.array.rows == 0 {
+            return Err("the array needs at least one column and one row".into());
+        }
+        let r = &self.render;
+        if r.resolution_x == 0 || r.resolution_y == 0 || r.samples == 0 {
+            return Err("render resolution and samples must be positive".into());
+        }
+        if self.parameters.is_empty() {
+            return Err("the action schema (parameters) is empty".into());
+        }
+        for (i, p) in self.parameters.iter().enumerate() {
+            if !KNOWN_TARGETS.contains(&p.target.as_str()) {
+                return Err(format!(
+                    "parameter '{}': unknown target '{}' (known: {})",
+                    p.name,
+                    p.target,
+                    KNOWN_TARGETS.join(", ")
+                ));
+            }
+            if !(p.min.is_finite() && p.max.is_finite() && p.min < p.max) {
+                return Err(format!("parameter '{}': min {} must be below max {}", p.name, p.min, p.max));
+            }
+            if !(p.min..=p.max).contains(&p.default) {
+                return Err(format!(
+                    "parameter '{}': default {} is outside [{}, {}]",
+                    p.name, p.default, p.min, p.max
+                ));
+            }
+            if self.parameters[..i].iter().any(|q| q.name == p.name) {
+                return Err(format!("parameter '{}' is declared twice", p.name));
+            }
+        }
+        Ok(())
+    }
+
+    /// Dimension of the action space.
+    pub fn action_dim(&self) -> usize {
+        self.parameters.len()
+    }
+
+    pub fn defaults(&self) -> Physical {
+        self.parameters.iter().map(|p| (p.name.clone(), p.default)).collect()
+    }
+
+    /// Maps an action to physical values; components are clipped to [-1, 1]
+    /// first (a Gaussian policy's samples fall outside), NaN is an error.
+    pub fn physical_from_action(&self, action: &[f64]) -> Result<Physical, String> {
+        if action.len() != self.parameters.len() {
+            return Err(format!(
+                "action has {} components, the scene's schema {}",
+                action.len(),
+                self.parameters.len()
+            ));
+        }
+        self.parameters
+            .iter()
+            .zip(action)
+            .map(|(p, &a)| {
+                if a.is_nan() {
+                    return Err(format!("action component for '{}' is NaN", p.name));
+                }
+                let a = a.clamp(-1.0, 1.0);
+                Ok((p.name.clone(), p.min + 0.5 * (a + 1.0) * (p.max - p.min)))
+            })
+            .collect()
+    }
+
+    /// The action in [-1, 1]^n that maps to `physical` (the inverse map).
+    pub fn action_from_physical(&self, physical: &Physical) -> Result<Vec<f64>, String> {
+        self.check_physical(physical)?;
+        Ok(self
+            .parameters
+            .iter()
+            .map(|p| {
+                let v = physical.get(&p.name).copied().unwrap_or(p.default);
+                2.0 * (v - p.min) / (p.max - p.min) - 1.0
+            })
+            .collect())
+    }
+
+    /// Checks names and ranges of physical values (a subset may be given).
+    pub fn check_physical(&self, physical: &Physical) -> Result<(), String> {
+        for (name, &v) in physical {
+            let p = self.parameters.iter().find(|p| &p.name == name).ok_or_else(|| {
+                let names: Vec<&str> = self.parameters.iter().map(|p| p.name.as_str()).collect();
+                format!("unknown parameter '{name}' (the scene has {})", names.join(", "))
+            })?;
+            if !(v.is_finite() && (p.min..=p.max).contains(&v)) {
+                return Err(format!("parameter '{name}' = {v} is outside [{}, {}]", p.min, p.max));
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec() -> SceneSpec {
+        SceneSpec::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/tgv_array_8x6.json")).unwrap()
+    }
+
+    #[test]
+    fn default_scene_has_the_ten_paper_parameters() {
+        let s = spec();
+        assert_eq!(s.action_dim(), 10);
+        assert_eq!((s.array.columns, s.array.rows), (8, 6));
+        assert_eq!(s.camera.height_above_substrate, 16_500.0);
+    }
+
+    #[test]
+    fn action_map_is_linear_clipped_and_invertible() {
+        let s = spec();
+        let mut a = vec![0.25; 10];
+        a[0] = -3.0;
+        a[1] = 7.0;
+        let phys = s.physical_from_action(&a).unwrap();
+        assert_eq!(phys["world_strength"], s.parameters[0].min);
+        assert_eq!(phys["sun_energy"], s.parameters[1].max);
+        let p = &s.parameters[3];
+        assert!((phys[&p.name] - (p.min + 0.625 * (p.max - p.min))).abs() < 1e-12);
+        let back = s.action_from_physical(&phys).unwrap();
+        assert!((back[3] - 0.25).abs() < 1e-12 && back[0] == -1.0 && back[1] == 1.0);
+        assert!(s.physical_from_action(&[0.0; 9]).is_err());
+        assert!(s.physical_from_action(&[f64::NAN; 10]).is_err());
+    }
+
+    #[test]
+    fn physical_values_are_checked_by_name_and_range() {
+        let s = spec();
+        let mut p = Physical::new();
+        p.insert("glass_ior".into(), 3.0);
+        assert!(s.check_physical(&p).unwrap_err().contains("outside"));
+        p.clear();
+        p.insert("glass_iorr".into(), 1.5);
+        assert!(s.check_physical(&p).unwrap_err().contains("unknown parameter"));
+    }
+}

@@ -1,0 +1,321 @@
+//! A Blender worker process driven over stdin/stdout with JSON lines (the
+//! protocol of `blender_scripts/worker.py`): spawn from an argument vector (no
+//! shell), version handshake, requests with ids and timeouts, a dead or hung
+//! worker reported with its last stderr lines. Dropping a worker kills it.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
+use tokio::process::{Child, ChildStdin, Command};
+use tokio::sync::mpsc;
+
+pub const PROTOCOL_VERSION: u32 = 1;
+/// Prefix of every reply line; other lines on the channel are skipped.
+pub const MARKER: &str = "@tgv-twin@ ";
+const STDERR_LINES: usize = 40;
+
+#[derive(Debug, thiserror::Error)]
+pub enum WorkerError {
+    #[error("could not start worker {program}: {source}")]
+    Spawn { program: String, source: std::io::Error },
+    #[error("worker {pid} died ({status}); its last stderr lines:\n{stderr}")]
+    Died { pid: u32, status: String, stderr: String },
+    #[error("worker {pid} did not answer '{cmd}' within {seconds:.1} s and was killed; its last stderr lines:\n{stderr}")]
+    Hung { pid: u32, cmd: String, seconds: f64, stderr: String },
+    #[error("worker speaks protocol {got}, this tgv-twin speaks {PROTOCOL_VERSION}")]
+    Version { got: u32 },
+    #[error("worker reply is not understood: {0}")]
+    Protocol(String),
+    #[error("worker refused '{cmd}': {message}")]
+    Refused { cmd: String, message: String },
+}
+
+impl WorkerError {
+    /// Whether the process is gone, so that a pool should start a new one.
+    pub fn is_fatal(&self) -> bool {
+        matches!(self, Self::Died { .. } | Self::Hung { .. } | Self::Spawn { .. } | Self::Protocol(_))
+    }
+}
+
+/// A request; serialised as `{"id": N, "cmd": "...", ...}`.
+#[derive(Debug, Clone, Serialize)]
+#[serde(tag = "cmd", rename_all = "snake_case")]
+pub enum Request {
+    Hello,
+    LoadScene {
+        scene: PathBuf,
+        mesh: PathBuf,
+    },
+    Render {
+        params: BTreeMap<String, f64>,
+        file: String,
+        seed: u64,
+        #[serde(skip_serializing_if = "Option::is_none")]
+        samples: Option<u32>,
+    },
+    Chatter {
+        lines: u32,
+    },
+    Shutdown,
+}
+
+impl Request {
+    fn name(&self) -> &'static str {
+        match self {
+            Self::Hello => "hello",
+            Self::LoadScene { .. } => "load_scene",
+            Self::Render { .. } => "render",
+            Self::Chatter { .. } => "chatter",
+            Self::Shutdown => "shutdown",
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize)]
+pub struct Features {
+    pub denoiser: bool,
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize)]
+pub struct Hello {
+    pub protocol: u32,
+    pub blender: String,
+    pub features: Features,
+    pub scene_loaded: bool,
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize)]
+pub struct Rendered {
+    pub path: PathBuf,
+    /// Seconds of the render itself, measured inside Blender.
+    pub render_s: f64,
+    pub applied: BTreeMap<String, f64>,
+}
+
+/// How to start a worker: an argument vector, never a shell line. Anything
+/// that speaks the protocol on stdin/stdout works, `ssh host blender …` too.
+#[derive(Debug, Clone)]
+pub struct WorkerCommand {
+    pub argv: Vec<String>,
+}
+
+impl WorkerCommand {
+    /// `blender` may be a Blender executable or a Python with the `bpy` module
+    /// (a file name starting with "python").
+    pub fn blender(blender: &Path, worker_py: &Path, out_dir: &Path, scene: &Path, mesh: &Path) -> Self {
+        let exe = blender.display().to_string();
+        let script = worker_py.display().to_string();
+        let is_python = blender.file_name().is_some_and(|n| n.to_string_lossy().starts_with("python"));
+        let mut argv = if is_python {
+            vec![exe, script]
+        } else {
+            vec![
+                exe,
+                "-b".into(),
+                "--factory-startup".into(),
+                "--python-exit-code".into(),
+                "1".into(),
+                "-P".into(),
+                script,
+            ]
+        };
+        argv.extend(["--", "--out-dir"].map(String::from));
+        argv.push(out_dir.display().to_string());
+        argv.push("--scene".into());
+        argv.push(scene.display().to_string());
+        argv.push("--mesh".into());
+        argv.push(mesh.display().to_string());
+        Self { argv }
+    }
+}
+
+pub struct Worker {
+    child: Child,
+    pid: u32,
+    stdin: ChildStdin,
+    replies: mpsc::UnboundedReceiver<serde_json::Value>,
+    stderr: Arc<Mutex<VecDeque<String>>>,
+    next_id: u64,
+    pub hello: Hello,
+}
+
+impl Worker {
+    /// Starts the worker and waits (up to `startup`) for its handshake, which
+    /// comes once the scene given on its command line is built.
+    pub async fn spawn(command: &WorkerCommand, startup: Duration) -> Result<Self, WorkerError> {
+        let program = command.argv.first().cloned().unwrap_or_default();
+        let mut child = Command::new(&program)
+            .args(&command.argv[1..])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .kill_on_drop(true)
+            .spawn()
+            .map_err(|source| WorkerError::Spawn { program: program.clone(), source })?;
+        let pid = child.id().unwrap_or(0);
+        let stdin = child.stdin.take().expect("piped stdin");
+        let stdout = child.stdout.take().expect("piped stdout");
+        let stderr_pipe = child.stderr.take().expect("piped stderr");
+        let (tx, replies) = mpsc::unbounded_channel();
+        tokio::spawn(async move {
+            let mut lines = BufReader::new(stdout).lines();
+            while let Ok(Some(line)) = lines.next_line().await {
+                match line.strip_prefix(MARKER).map(serde_json::from_str::<serde_json::Value>) {
+                    Some(Ok(v)) => {
+                        if tx.send(v).is_err() {
+                            break;
+                        }
+                    }
+                    Some(Err(e)) => tracing::warn!(pid, "unparsable reply skipped: {e}: {line}"),
+                    None => tracing::debug!(pid, "stray line on the protocol channel skipped: {line}"),
+                }
+            }
+        });
+        let stderr = Arc::new(Mutex::new(VecDeque::with_capacity(STDERR_LINES)));
+        let tail = stderr.clone();
+        tokio::spawn(async move {
+            let mut lines = BufReader::new(stderr_pipe).lines();
+            while let Ok(Some(line)) = lines.next_line().await {
+                tracing::trace!(pid, "blender: {line}");
+                let mut t = tail.lock().expect("stderr tail");
+                if t.len() == STDERR_LINES {
+                    t.pop_front();
+                }
+                t.push_back(line);
+            }
+        });
+        let placeholder = Hello {
+            protocol: 0,
+            blender: String::new(),
+            features: Features { denoiser: false },
+            scene_loaded: false,
+        };
+        let mut worker = Self { child, pid, stdin, replies, stderr, next_id: 1, hello: placeholder };
+        let hello: Hello = worker.call(Request::Hello, startup).await?;
+        if hello.protocol != PROTOCOL_VERSION {
+            return Err(WorkerError::Version { got: hello.protocol });
+        }
+        tracing::info!(pid, blender = %hello.blender, denoiser = hello.features.denoiser, "worker ready");
+        worker.hello = hello;
+        Ok(worker)
+    }
+
+    pub fn pid(&self) -> u32 {
+        self.pid
+    }
+
+    fn stderr_tail(&self) -> String {
+        self.stderr.lock().expect("stderr tail").iter().cloned().collect::<Vec<_>>().join("\n")
+    }
+
+    async fn died(&mut self) -> WorkerError {
+        // Give the stderr reader a moment to drain the last lines.
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        let status = match tokio::time::timeout(Duration::from_secs(2), self.child.wait()).await {
+            Ok(Ok(s)) => s.to_string(),
+            _ => "no exit status".into(),
+        };
+        WorkerError::Died { pid: self.pid, status, stderr: self.stderr_tail() }
+    }
+
+    /// Sends a request and waits for the reply with the same id.
+    pub async fn request(
+        &mut self,
+        request: Request,
+        timeout: Duration,
+    ) -> Result<serde_json::Value, WorkerError> {
+        let id = self.next_id;
+        self.next_id += 1;
+        let cmd = request.name().to_string();
+        let mut line = serde_json::to_value(&request).map_err(|e| WorkerError::Protocol(e.to_string()))?;
+        line["id"] = id.into();
+        self.exchange(&line.to_string(), Some(id), cmd, timeout).await
+    }
+
+    /// Sends one raw line (anything, valid JSON or not) and returns the next
+    /// reply that has no id: how a worker answers a line it could not parse.
+    /// For protocol tests and fuzzing.
+    pub async fn request_raw(
+        &mut self,
+        line: &str,
+        timeout: Duration,
+    ) -> Result<serde_json::Value, WorkerError> {
+        self.exchange(line, None, "raw line".into(), timeout).await
+    }
+
+    async fn exchange(
+        &mut self,
+        line: &str,
+        id: Option<u64>,
+        cmd: String,
+        timeout: Duration,
+    ) -> Result<serde_json::Value, WorkerError> {
+        let text = format!("{}\n", line.replace('\n', " "));
+        if self.stdin.write_all(text.as_bytes()).await.is_err() || self.stdin.flush().await.is_err() {
+            return Err(self.died().await);
+        }
+        let deadline = tokio::time::Instant::now() + timeout;
+        loop {
+            match tokio::time::timeout_at(deadline, self.replies.recv()).await {
+                Err(_) => {
+                    let _ = self.child.start_kill();
+                    return Err(WorkerError::Hung {
+                        pid: self.pid,
+                        cmd,
+                        seconds: timeout.as_secs_f64(),
+                        stderr: self.stderr_tail(),
+                    });
+                }
+                Ok(None) => return Err(self.died().await),
+                Ok(Some(reply)) => {
+                    if reply.get("id").and_then(|v| v.as_u64()) != id {
+                        // A late reply to a request that timed out earlier, or an
+                        // error about a line we did not send: not ours.
+                        tracing::debug!(pid = self.pid, "reply for another request skipped: {reply}");
+                        continue;
+                    }
+                    if reply.get("ok").and_then(|v| v.as_bool()) == Some(true) {
+                        return Ok(reply);
+                    }
+                    let message =
+                        reply.get("error").and_then(|v| v.as_str()).unwrap_or("no message").to_string();
+                    return Err(WorkerError::Refused { cmd, message });
+                }
+            }
+        }
+    }
+
+    async fn call<T: for<'de> Deserialize<'de>>(
+        &mut self,
+        request: Request,
+        timeout: Duration,
+    ) -> Result<T, WorkerError> {
+        let reply = self.request(request, timeout).await?;
+        serde_json::from_value(reply.clone()).map_err(|e| WorkerError::Protocol(format!("{e}: {reply}")))
+    }
+
+    /// Applies physical parameters and renders to `file` inside the worker's out dir.
+    pub async fn render(
+        &mut self,
+        params: BTreeMap<String, f64>,
+        file: &str,
+        seed: u64,
+        samples: Option<u32>,
+        timeout: Duration,
+    ) -> Result<Rendered, WorkerError> {
+        self.call(Request::Render { params, file: file.to_string(), seed, samples }, timeout).await
+    }
+
+    /// Asks the worker to exit, and kills it if it does not within 5 s.
+    pub async fn shutdown(mut self) {
+        let _ = self.request(Request::Shutdown, Duration::from_secs(5)).await;
+        if tokio::time::timeout(Duration::from_secs(5), self.child.wait()).await.is_err() {
+            let _ = self.child.kill().await;
+        }
+    }
+}

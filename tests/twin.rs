@@ -1,0 +1,236 @@
+//! The digital twin against real Blender: the worker protocol, Cycles smoke
+//! renders, the pool's recovery from a killed worker, and both runtimes
+//! (Debian's Blender 3.4 and PyPI's bpy 4.5 in .venv-bpy, both installed by
+//! scripts/setup; set TGV_SKIP_BPY=1 to run without the bpy venv).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use tgv_twin::geometry::{template_mesh, TgvParams, TgvProfile};
+use tgv_twin::twin::{
+    self, Histogram, PoolOptions, RenderJob, SceneSpec, Worker, WorkerCommand, WorkerError, WorkerPool,
+};
+
+const T: Duration = Duration::from_secs(300);
+
+/// A light via mesh (32 around) so that the boolean build takes a second.
+fn small_mesh(dir: &Path) -> PathBuf {
+    let path = dir.join("via.obj");
+    template_mesh(&TgvProfile::new(TgvParams::default()).unwrap(), 32, 4).write(&path).unwrap();
+    path
+}
+
+/// The default scene at a CI size.
+fn ci_scene(dir: &Path, width: u32, height: u32) -> PathBuf {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/tgv_array_8x6.json");
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(src).unwrap()).unwrap();
+    v["render"]["resolution_x"] = width.into();
+    v["render"]["resolution_y"] = height.into();
+    v["render"]["samples"] = 4.into();
+    let path = dir.join("scene.json");
+    std::fs::write(&path, v.to_string()).unwrap();
+    SceneSpec::load(&path).unwrap();
+    path
+}
+
+fn runtimes() -> Vec<PathBuf> {
+    let mut r = vec![twin::resolve_blender(None)];
+    let bpy = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv-bpy/bin/python");
+    if bpy.is_file() {
+        r.push(bpy);
+    } else if std::env::var("TGV_SKIP_BPY").is_err() {
+        panic!(
+            "{} is missing: run scripts/setup with TGV_WITH_BPY=1 (scripts/test does), or set TGV_SKIP_BPY=1",
+            bpy.display()
+        );
+    }
+    r
+}
+
+fn command(blender: &Path, dir: &Path, scene: &Path, mesh: &Path) -> WorkerCommand {
+    WorkerCommand::blender(blender, &twin::worker_script(), dir, scene, mesh)
+}
+
+fn params(pairs: &[(&str, f64)]) -> BTreeMap<String, f64> {
+    pairs.iter().map(|(k, v)| (k.to_string(), *v)).collect()
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn protocol_against_the_real_worker_on_both_runtimes() {
+    for blender in runtimes() {
+        let dir = tempfile::tempdir().unwrap();
+        let (scene, mesh) = (ci_scene(dir.path(), 64, 48), small_mesh(dir.path()));
+        let mut w = Worker::spawn(&command(&blender, dir.path(), &scene, &mesh), T).await.unwrap();
+        assert_eq!(w.hello.protocol, 1);
+        assert!(w.hello.scene_loaded);
+        let version = w.hello.blender.clone();
+        println!("{}: Blender {version}, denoiser {}", blender.display(), w.hello.features.denoiser);
+
+        let r = w.render(params(&[("sun_energy", 4.0)]), "a.png", 1, None, T).await.unwrap();
+        assert_eq!(r.applied["sun_energy"], 4.0);
+        assert!(r.render_s > 0.0);
+        let img = twin::load_rgb(&r.path).unwrap();
+        assert_eq!((img.width(), img.height()), (64, 48));
+
+        let bad = w.request_raw("{not json", T).await.unwrap_err();
+        assert!(
+            matches!(&bad, WorkerError::Refused { message, .. } if message.contains("JSONDecodeError")),
+            "{bad}"
+        );
+        let unknown = w.request_raw(r#"{"cmd": "explode"}"#, T).await.unwrap_err();
+        assert!(unknown.to_string().contains("unknown command 'explode'"), "{unknown}");
+        let range = w.render(params(&[("glass_ior", 9.0)]), "b.png", 1, None, T).await.unwrap_err();
+        assert!(range.to_string().contains("outside [1.4, 1.6]"), "{range}");
+        let name = w.render(params(&[]), "../escape.png", 1, None, T).await.unwrap_err();
+        assert!(name.to_string().contains("plain file name"), "{name}");
+        assert!(!dir.path().parent().unwrap().join("escape.png").exists());
+
+        // Chatter on fd 1 inside Blender goes to stderr, not the protocol.
+        w.request(tgv_twin::twin::worker::Request::Chatter { lines: 100 }, T).await.unwrap();
+        let again = w.render(params(&[]), "c.png", 2, None, T).await.unwrap();
+        assert!(again.path.is_file(), "{version}: worker stopped serving");
+        w.shutdown().await;
+    }
+}
+
+/// Holes: dark connected components (4-neighbour) of a 3 × 3 box-blurred
+/// image, at least `min_area` pixels, not touching the border (the stage shows
+/// beyond the substrate there).
+fn dark_blobs(img: &image::RgbImage, min_area: usize) -> usize {
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let raw: Vec<f64> = img.pixels().map(|p| (p[0] as f64 + p[1] as f64 + p[2] as f64) / 3.0).collect();
+    let gray: Vec<f64> = (0..w * h)
+        .map(|i| {
+            let (x, y) = ((i % w) as isize, (i / w) as isize);
+            let mut sum = (0.0, 0);
+            for dy in -1..=1 {
+                for dx in -1..=1 {
+                    let (u, v) = (x + dx, y + dy);
+                    if u >= 0 && v >= 0 && (u as usize) < w && (v as usize) < h {
+                        sum = (sum.0 + raw[v as usize * w + u as usize], sum.1 + 1);
+                    }
+                }
+            }
+            sum.0 / sum.1 as f64
+        })
+        .collect();
+    let mut sorted = gray.clone();
+    sorted.sort_by(f64::total_cmp);
+    let threshold = 0.6 * sorted[sorted.len() / 2];
+    let mut seen = vec![false; w * h];
+    let mut blobs = 0;
+    for start in 0..w * h {
+        if seen[start] || gray[start] >= threshold {
+            continue;
+        }
+        let (mut stack, mut area, mut border) = (vec![start], 0, false);
+        seen[start] = true;
+        while let Some(i) = stack.pop() {
+            area += 1;
+            let (x, y) = (i % w, i / w);
+            border |= x == 0 || y == 0 || x + 1 == w || y + 1 == h;
+            let mut push = |j: usize| {
+                if !seen[j] && gray[j] < threshold {
+                    seen[j] = true;
+                    stack.push(j);
+                }
+            };
+            if x > 0 {
+                push(i - 1)
+            }
+            if x + 1 < w {
+                push(i + 1)
+            }
+            if y > 0 {
+                push(i - w)
+            }
+            if y + 1 < h {
+                push(i + w)
+            }
+        }
+        if area >= min_area && !border {
+            blobs += 1;
+        }
+    }
+    blobs
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn cycles_smoke_render_shows_48_holes_and_responds_to_the_sun() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = ci_scene(dir.path(), 256, 192);
+    let mesh = small_mesh(dir.path());
+    let mut w =
+        Worker::spawn(&command(&twin::resolve_blender(None), dir.path(), &scene, &mesh), T).await.unwrap();
+    let dim = w.render(params(&[("sun_energy", 1.0)]), "dim.png", 3, None, T).await.unwrap();
+    let bright = w.render(params(&[("sun_energy", 9.0)]), "bright.png", 3, None, T).await.unwrap();
+    w.shutdown().await;
+    let img = twin::load_rgb(&bright.path).unwrap();
+    assert_eq!((img.width(), img.height()), (256, 192));
+    let first = img.get_pixel(0, 0);
+    assert!(img.pixels().any(|p| p != first), "uniform image");
+    let (hd, hb) = (Histogram::of_file(&dim.path).unwrap(), Histogram::of_file(&bright.path).unwrap());
+    assert!(hb.kl_from(&hd) > 0.05, "KL between sun 1 and sun 9 is only {}", hb.kl_from(&hd));
+    assert!(hb.channel_means()[0] > hd.channel_means()[0] + 5.0);
+    assert_eq!(dark_blobs(&img, 4), 48, "holes found in {}", bright.path.display());
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_killed_worker_gives_a_clear_error_and_the_pool_restarts_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let (scene, mesh) = (ci_scene(dir.path(), 128, 96), small_mesh(dir.path()));
+    let cmd = command(&twin::resolve_blender(None), dir.path(), &scene, &mesh);
+
+    let mut w = Worker::spawn(&cmd, T).await.unwrap();
+    let pid = w.pid();
+    let killer = tokio::spawn(async move {
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        std::process::Command::new("kill").args(["-9", &pid.to_string()]).status().unwrap();
+    });
+    let err = w.render(params(&[]), "k.png", 1, Some(64), T).await.unwrap_err();
+    killer.await.unwrap();
+    assert!(matches!(err, WorkerError::Died { .. }), "{err}");
+    assert!(err.to_string().contains("died") && err.to_string().contains("stderr"), "{err}");
+
+    let pool =
+        WorkerPool::start(cmd, PoolOptions { workers: 1, retries: 0, ..Default::default() }).await.unwrap();
+    let victim = pool.pids().await[0];
+    let killer = tokio::spawn(async move {
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        std::process::Command::new("kill").args(["-9", &victim.to_string()]).status().unwrap();
+    });
+    let job = |file: &str, samples| RenderJob { params: params(&[]), file: file.into(), seed: 1, samples };
+    let first = pool.render_batch(vec![job("p1.png", Some(64))]).await;
+    killer.await.unwrap();
+    assert!(matches!(first[0], Err(WorkerError::Died { .. })));
+    let second = pool.render_batch(vec![job("p2.png", None), job("p3.png", None)]).await;
+    assert!(second.iter().all(|r| r.is_ok()), "{second:?}");
+    assert_eq!(pool.restarts(), 1);
+    assert_ne!(pool.pids().await[0], victim);
+    pool.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_pool_of_two_renders_a_batch_in_order() {
+    let dir = tempfile::tempdir().unwrap();
+    let (scene, mesh) = (ci_scene(dir.path(), 64, 48), small_mesh(dir.path()));
+    let cmd = command(&twin::resolve_blender(None), dir.path(), &scene, &mesh);
+    let pool = WorkerPool::start(cmd, PoolOptions { workers: 2, ..Default::default() }).await.unwrap();
+    let jobs: Vec<RenderJob> = (0..4)
+        .map(|i| RenderJob {
+            params: params(&[("sun_energy", 1.0 + i as f64)]),
+            file: format!("j{i}.png"),
+            seed: 1,
+            samples: None,
+        })
+        .collect();
+    let out = pool.render_batch(jobs).await;
+    for (i, r) in out.iter().enumerate() {
+        let r = r.as_ref().unwrap();
+        assert_eq!(r.applied["sun_energy"], 1.0 + i as f64);
+        assert!(r.path.ends_with(format!("j{i}.png")));
+    }
+    assert_eq!(pool.pids().await.len(), 2);
+    pool.shutdown().await;
+}
