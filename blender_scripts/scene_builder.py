@@ -232,7 +232,13 @@ class Scene:
         bpy.ops.render.render(write_still=True)
 
 
-def load(scene_path, mesh_path):
+def load(scene_path, mesh_path, threads=None):
+    """Builds the scene; `threads` fixes Cycles' CPU threads (workers sharing
+    a machine split its cores instead of all claiming every core)."""
     with open(scene_path, encoding="utf-8") as f:
         spec = json.load(f)
-    return Scene(spec, mesh_path)
+    scene = Scene(spec, mesh_path)
+    if threads:
+        scene.scene.render.threads_mode = "FIXED"
+        scene.scene.render.threads = int(threads)
+    return scene

@@ -3,7 +3,7 @@ JSON reply per line on the protocol channel. Python stdlib and bpy only.
 
 Run as    blender -b --factory-startup --python-exit-code 1 -P worker.py -- ARGS
 or        python worker.py -- ARGS          (a Python with the bpy module)
-ARGS:     --out-dir DIR  [--scene SCENE.json --mesh VIA.obj]
+ARGS:     --out-dir DIR  [--scene SCENE.json --mesh VIA.obj] [--threads N]
 
 Blender's C code writes its own chatter ("Fra:1 Mem:...", "Saved: ...") to file
 descriptor 1, so at start the real stdout is duplicated to a private handle and
@@ -46,7 +46,7 @@ def reply(message):
 
 def parse_args(argv):
     args = argv[argv.index("--") + 1:] if "--" in argv else []
-    options = {"out_dir": None, "scene": None, "mesh": None}
+    options = {"out_dir": None, "scene": None, "mesh": None, "threads": None}
     i = 0
     while i < len(args):
         key = args[i].lstrip("-").replace("-", "_")
@@ -64,6 +64,7 @@ class Worker:
         import bpy  # noqa: F401  (fails early and clearly outside Blender)
 
         self.out_dir = os.path.realpath(options["out_dir"])
+        self.threads = int(options["threads"]) if options["threads"] else None
         self.scene = None
         if options["scene"]:
             self.load_scene({"scene": options["scene"], "mesh": options["mesh"]})
@@ -86,7 +87,7 @@ class Worker:
             if not isinstance(request.get(key), str):
                 raise ValueError("load_scene needs %r as a path" % key)
         started = time.perf_counter()
-        self.scene = scene_builder.load(request["scene"], request["mesh"])
+        self.scene = scene_builder.load(request["scene"], request["mesh"], self.threads)
         return {"build_s": time.perf_counter() - started, "holes": len(self.scene.hole_centres)}
 
     def render(self, request):

@@ -150,6 +150,12 @@ enum Command {
         /// Scratch folder for the files it writes and reads.
         #[arg(long, default_value = "target/bench")]
         dir: PathBuf,
+        /// Blender for the digital-twin figures (default: TGV_BLENDER, else `blender`).
+        #[arg(long)]
+        blender: Option<PathBuf>,
+        /// Leave out the figures that need Blender.
+        #[arg(long)]
+        skip_twin: bool,
     },
     /// Run the whole workflow on the embedded default (today: synthesize the
     /// paper's 339,892-point cloud and summarise it).
@@ -315,21 +321,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Histogram { image, target, plot, json } => {
             print(&commands::histogram(&image, target.as_deref(), plot.as_deref())?, json)
         }
-        Command::Bench { repeats, dir } => {
-            anyhow::ensure!(repeats >= 1, "--repeats must be at least 1");
-            println!("machine: {}", commands::machine_description());
-            let mut figures = commands::bench_geometry(&dir, repeats)?;
-            figures.extend(commands::bench_reconstruction(&dir, repeats)?);
-            for f in figures {
-                let verdict = if f.median_s <= f.target_s { "ok" } else { "OVER TARGET" };
-                println!("{:<55} {:>9.4} s   target ≤ {} s   {verdict}", f.name, f.median_s, f.target_s);
-            }
-            println!(
-                "{:<55} {:>9.3} GiB target ≤ 2 GiB (peak of the whole bench process)",
-                "peak memory",
-                commands::peak_memory_gib()
-            );
-            Ok(())
+        Command::Bench { repeats, dir, blender, skip_twin } => {
+            let blender = (!skip_twin).then(|| tgv_twin::twin::resolve_blender(blender.as_deref()));
+            block_on(commands::bench(&dir, repeats, blender.as_deref()))
         }
         Command::Run { out } => {
             let cloud = out.join("cloud.ply");

@@ -10,11 +10,38 @@ use crate::geometry::{
     read_cloud, synthesize, write_cloud, CloudFormat, SynthOptions, TgvParams, TgvProfile,
 };
 
-/// One line per figure: name, median seconds over `repeats`, and the target.
+/// One line of the bench: a measured value, its unit, and its target.
 pub struct Figure {
     pub name: &'static str,
-    pub median_s: f64,
-    pub target_s: f64,
+    pub value: f64,
+    pub unit: &'static str,
+    pub target: Target,
+}
+
+#[derive(Clone, Copy)]
+pub enum Target {
+    AtMost(f64),
+    AtLeast(f64),
+    None,
+}
+
+impl Figure {
+    /// A time in seconds with an upper bound.
+    fn seconds(name: &'static str, value: f64, at_most: f64) -> Self {
+        Self { name, value, unit: "s", target: Target::AtMost(at_most) }
+    }
+}
+
+impl std::fmt::Display for Figure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let (target, ok) = match self.target {
+            Target::AtMost(t) => (format!("target ≤ {t}"), self.value <= t),
+            Target::AtLeast(t) => (format!("target ≥ {t}"), self.value >= t),
+            Target::None => (String::new(), true),
+        };
+        let verdict = if ok { "" } else { "OVER TARGET" };
+        write!(f, "{:<58} {:>10.4} {:<5} {target:<14} {verdict}", self.name, self.value, self.unit)
+    }
 }
 
 fn median_of(repeats: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
@@ -66,13 +93,9 @@ pub fn bench_geometry(dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
     let read_ply = median_of(repeats, || read_cloud(&ply).map(drop).context("reading PLY"))?;
     let read_xyz = median_of(repeats, || read_cloud(&xyz).map(drop).context("reading XYZ"))?;
     Ok(vec![
-        Figure {
-            name: "synthesize + write binary PLY (339,892 points)",
-            median_s: synth_write,
-            target_s: 0.3,
-        },
-        Figure { name: "read binary PLY", median_s: read_ply, target_s: 0.1 },
-        Figure { name: "read XYZ text", median_s: read_xyz, target_s: 0.3 },
+        Figure::seconds("synthesize + write binary PLY (339,892 points)", synth_write, 0.3),
+        Figure::seconds("read binary PLY", read_ply, 0.1),
+        Figure::seconds("read XYZ text", read_xyz, 0.3),
     ])
 }
 
@@ -110,16 +133,142 @@ pub fn bench_reconstruction(dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
         super::reconstruct_file(&ply, &dir.join("recon"), &ReconstructOptions::default()).map(drop)
     })?;
     Ok(vec![
-        Figure { name: "Model 2 + CDs (axis, Z-lock, k-d tree, KNN fit)", median_s: model2, target_s: 0.1 },
+        Figure::seconds("Model 2 + CDs (axis, Z-lock, k-d tree, KNN fit)", model2, 0.1),
+        Figure::seconds(
+            "Model 1 (normals, Poisson, trim, caps; 0.9 µm cells)",
+            model1_times[repeats / 2],
+            3.0,
+        ),
+        Figure::seconds("whole reconstruct command (read, all models, write)", whole, 4.0),
+    ])
+}
+
+/// The digital-twin figures: the client's overhead per render at the default
+/// scene size, a persistent worker against one Blender start per render at
+/// the CI size, and renders per second for pools of 1 and 2 workers.
+pub async fn bench_twin(blender: &Path, dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
+    use crate::twin::{self, PoolOptions, RenderJob, SceneSpec, Worker, WorkerCommand, WorkerPool};
+    let dir = dir.join("twin");
+    std::fs::create_dir_all(&dir)?;
+    let dir = dir.canonicalize()?;
+    let mesh = dir.join("via.obj");
+    crate::geometry::template_mesh(&TgvProfile::new(TgvParams::default())?, 64, 8).write(&mesh)?;
+    let scene_default = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/tgv_array_8x6.json");
+    let mut ci: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&scene_default)?)?;
+    ci["render"]["resolution_x"] = 128.into();
+    ci["render"]["resolution_y"] = 96.into();
+    ci["render"]["samples"] = 4.into();
+    let scene_ci = dir.join("scene_ci.json");
+    std::fs::write(&scene_ci, ci.to_string())?;
+    SceneSpec::load(&scene_ci)?;
+    let t = std::time::Duration::from_secs(600);
+    let cmd = |scene: &Path| WorkerCommand::blender(blender, &twin::worker_script(), &dir, scene, &mesh);
+    let params = SceneSpec::load(&scene_default)?.defaults();
+
+    let mut worker = Worker::spawn(&cmd(&scene_default), t).await?;
+    let (mut wall, mut inside) = (0.0, 0.0);
+    for i in 0..repeats {
+        let start = Instant::now();
+        let r = worker.render(params.clone(), &format!("o{i}.png"), i as u64, None, t).await?;
+        wall += start.elapsed().as_secs_f64();
+        inside += r.render_s;
+    }
+    worker.shutdown().await;
+    let overhead = 100.0 * (wall - inside) / inside;
+
+    let renders = repeats.max(4);
+    let mut worker = Worker::spawn(&cmd(&scene_ci), t).await?;
+    let start = Instant::now();
+    for i in 0..renders {
+        worker.render(params.clone(), &format!("p{i}.png"), i as u64, None, t).await?;
+    }
+    let persistent = renders as f64 / start.elapsed().as_secs_f64();
+    worker.shutdown().await;
+    let start = Instant::now();
+    for i in 0..renders {
+        let mut w = Worker::spawn(&cmd(&scene_ci), t).await?;
+        w.render(params.clone(), &format!("s{i}.png"), i as u64, None, t).await?;
+        w.shutdown().await;
+    }
+    let spawned = renders as f64 / start.elapsed().as_secs_f64();
+
+    let mut pool_rate = Vec::new();
+    for workers in [1, 2] {
+        let pool = WorkerPool::start(cmd(&scene_ci), PoolOptions { workers, ..Default::default() }).await?;
+        let jobs: Vec<RenderJob> = (0..4 * renders)
+            .map(|i| RenderJob {
+                params: params.clone(),
+                file: format!("q{workers}_{i}.png"),
+                seed: i as u64,
+                samples: None,
+            })
+            .collect();
+        let n = jobs.len();
+        let start = Instant::now();
+        for r in pool.render_batch(jobs).await {
+            r?;
+        }
+        pool_rate.push(n as f64 / start.elapsed().as_secs_f64());
+        pool.shutdown().await;
+    }
+    Ok(vec![
         Figure {
-            name: "Model 1 (normals, Poisson, trim, caps; 0.9 µm cells)",
-            median_s: model1_times[repeats / 2],
-            target_s: 3.0,
+            name: "client overhead per render over Blender's own time",
+            value: overhead,
+            unit: "%",
+            target: Target::AtMost(2.0),
         },
         Figure {
-            name: "whole reconstruct command (read, all models, write)",
-            median_s: whole,
-            target_s: 4.0,
+            name: "persistent worker, renders/s (CI size 128 × 96, 4 spp)",
+            value: persistent,
+            unit: "1/s",
+            target: Target::None,
+        },
+        Figure {
+            name: "one Blender start per render, renders/s (CI size)",
+            value: spawned,
+            unit: "1/s",
+            target: Target::None,
+        },
+        Figure {
+            name: "persistent / spawn-per-render",
+            value: persistent / spawned,
+            unit: "×",
+            target: Target::AtLeast(5.0),
+        },
+        Figure {
+            name: "pool of 1 worker, renders/s (CI size)",
+            value: pool_rate[0],
+            unit: "1/s",
+            target: Target::None,
+        },
+        Figure {
+            name: "pool of 2 workers, renders/s (CI size)",
+            value: pool_rate[1],
+            unit: "1/s",
+            target: Target::None,
         },
     ])
+}
+
+/// Every figure, printed with the machine; `blender` None skips the twin's.
+pub async fn bench(dir: &Path, repeats: usize, blender: Option<&Path>) -> Result<()> {
+    anyhow::ensure!(repeats >= 1, "--repeats must be at least 1");
+    println!("machine: {}", machine_description());
+    let mut figures = bench_geometry(dir, repeats)?;
+    figures.extend(bench_reconstruction(dir, repeats)?);
+    for f in &figures {
+        println!("{f}");
+    }
+    println!(
+        "{:<58} {:>10.3} GiB   target ≤ 2 (peak of the bench process)",
+        "peak memory",
+        peak_memory_gib()
+    );
+    if let Some(blender) = blender {
+        for f in bench_twin(blender, dir, repeats).await? {
+            println!("{f}");
+        }
+    }
+    Ok(())
 }

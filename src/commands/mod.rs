@@ -6,7 +6,7 @@ mod reconstruct;
 mod synth;
 mod twin;
 
-pub use bench::{bench_geometry, bench_reconstruction, machine_description, peak_memory_gib, Figure};
+pub use bench::{bench, machine_description, Figure, Target};
 pub use reconstruct::{reconstruct_file, ReconstructReport};
 
 pub use synth::{synth, template, AnalyticCds, SynthSummary, TemplateSummary};

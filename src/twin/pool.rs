@@ -48,9 +48,12 @@ pub struct WorkerPool {
 }
 
 impl WorkerPool {
-    /// Starts all workers (in parallel: each builds the scene).
+    /// Starts all workers (in parallel: each builds the scene). With several
+    /// workers each gets an equal share of the machine's cores for Cycles.
     pub async fn start(command: WorkerCommand, options: PoolOptions) -> Result<Self, WorkerError> {
         let n = options.workers.max(1);
+        let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
+        let command = if n > 1 { command.with_threads((cores / n).max(1)) } else { command };
         let started = join_all((0..n).map(|_| {
             let command = command.clone();
             async move { Worker::spawn(&command, options.startup_timeout).await }

@@ -132,6 +132,12 @@ impl WorkerCommand {
         argv.push(mesh.display().to_string());
         Self { argv }
     }
+
+    /// Fixes the worker's Cycles threads (appended as `--threads N`).
+    pub fn with_threads(mut self, threads: usize) -> Self {
+        self.argv.extend(["--threads".to_string(), threads.to_string()]);
+        self
+    }
 }
 
 pub struct Worker {
