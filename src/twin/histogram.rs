@@ -76,7 +76,7 @@ mod tests {
         assert!(h.kl_from(&h).abs() < 1e-6);
         let other = Histogram::of_rgb(&image::RgbImage::from_pixel(8, 4, image::Rgb([0, 0, 0])));
         assert!(h.kl_from(&other) > 1.0);
-        assert_eq!(h.channel_means()[2], 7.0);
+        assert!((h.channel_means()[2] - 7.0).abs() < 1e-12);
     }
 
     #[test]
