@@ -11,4 +11,5 @@ mod io_util;
 pub mod mesh;
 pub mod reconstruct;
 pub mod report;
+pub mod rl;
 pub mod twin;

@@ -1,0 +1,185 @@
+//! The digital twin as a vectorised Gymnasium-style environment: the action
+//! is the scene schema's [-1, 1]^n, Blender renders it (one pool batch per
+//! step for all sub-environments), the observation is the render's 768-bin
+//! histogram and the reward −KL(Q‖P) against the target micrograph.
+
+use std::path::{Path, PathBuf};
+
+use super::env::{BoxSpace, Info, VecEnv, VecStep};
+use super::RlError;
+use crate::twin::histogram::BINS;
+use crate::twin::{Histogram, Physical, PoolOptions, RenderJob, SceneSpec, WorkerCommand, WorkerPool};
+
+#[derive(Debug, Clone)]
+pub struct TwinEnvOptions {
+    /// Sub-environments stepped together (one render each per step).
+    pub n_envs: usize,
+    /// Steps per episode; episodes are truncated there.
+    pub episode_length: usize,
+    /// Override of the scene's samples per pixel.
+    pub samples: Option<u32>,
+    /// Cycles seed of every render: the same parameters give the same image,
+    /// so the reward carries no render noise from one step to the next.
+    pub render_seed: u64,
+}
+
+impl Default for TwinEnvOptions {
+    fn default() -> Self {
+        Self { n_envs: 1, episode_length: 16, samples: None, render_seed: 0 }
+    }
+}
+
+/// The lowest KL seen, its parameters and a copy of its render.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Best {
+    pub kl: f64,
+    pub physical: Physical,
+    pub image: PathBuf,
+    pub at_render: u64,
+}
+
+pub struct TgvTwinEnv {
+    runtime: tokio::runtime::Runtime,
+    pool: WorkerPool,
+    scene: SceneSpec,
+    target: Histogram,
+    opts: TwinEnvOptions,
+    render_dir: PathBuf,
+    t: Vec<usize>,
+    initial_obs: Option<Vec<f32>>,
+    pub best: Option<Best>,
+    /// Renders made so far (resets included).
+    pub renders: u64,
+}
+
+impl TgvTwinEnv {
+    /// Starts the pool (one worker per sub-environment unless `pool` says
+    /// otherwise); renders go into `render_dir`, which must be the workers' out dir.
+    pub fn new(
+        command: WorkerCommand,
+        render_dir: &Path,
+        scene: SceneSpec,
+        target: Histogram,
+        pool: PoolOptions,
+        opts: TwinEnvOptions,
+    ) -> Result<Self, RlError> {
+        let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+        let pool = runtime.block_on(WorkerPool::start(command, pool))?;
+        let t = vec![0; opts.n_envs];
+        Ok(Self {
+            runtime,
+            pool,
+            scene,
+            target,
+            opts,
+            render_dir: render_dir.to_owned(),
+            t,
+            initial_obs: None,
+            best: None,
+            renders: 0,
+        })
+    }
+
+    pub fn scene(&self) -> &SceneSpec {
+        &self.scene
+    }
+
+    pub fn pool(&self) -> &WorkerPool {
+        &self.pool
+    }
+
+    pub fn block_on<F: std::future::Future>(&self, f: F) -> F::Output {
+        self.runtime.block_on(f)
+    }
+
+    /// Renders each set of physical values; returns (observation, KL, image).
+    pub fn render(&mut self, physical: &[Physical]) -> Result<Vec<(Vec<f32>, f64, PathBuf)>, RlError> {
+        let jobs: Vec<RenderJob> = physical
+            .iter()
+            .enumerate()
+            .map(|(i, p)| RenderJob {
+                params: p.clone(),
+                file: format!("env{i}.png"),
+                seed: self.opts.render_seed,
+                samples: self.opts.samples,
+            })
+            .collect();
+        let results = self.runtime.block_on(self.pool.render_batch(jobs));
+        let mut out = Vec::with_capacity(results.len());
+        for (p, r) in physical.iter().zip(results) {
+            let r = r?;
+            self.renders += 1;
+            let h = Histogram::of_file(&r.path)?;
+            let kl = self.target.kl_from(&h);
+            if self.best.as_ref().is_none_or(|b| kl < b.kl) {
+                let image = self.render_dir.join("best.png");
+                std::fs::copy(&r.path, &image)?;
+                self.best = Some(Best { kl, physical: p.clone(), image, at_render: self.renders });
+            }
+            out.push((h.0.iter().map(|&x| x as f32).collect(), kl, r.path));
+        }
+        Ok(out)
+    }
+
+    /// Shuts the workers down cleanly.
+    pub fn close(self) {
+        let Self { runtime, pool, .. } = self;
+        runtime.block_on(pool.shutdown());
+    }
+}
+
+impl VecEnv for TgvTwinEnv {
+    fn num_envs(&self) -> usize {
+        self.opts.n_envs
+    }
+
+    fn observation_space(&self) -> BoxSpace {
+        BoxSpace::uniform(BINS, 0.0, 1.0)
+    }
+
+    fn action_space(&self) -> BoxSpace {
+        BoxSpace::uniform(self.scene.action_dim(), -1.0, 1.0)
+    }
+
+    /// Every episode starts from the render at the scene's default parameters.
+    fn reset(&mut self, _seed: Option<u64>) -> Result<Vec<Vec<f32>>, RlError> {
+        self.t.iter_mut().for_each(|t| *t = 0);
+        if self.initial_obs.is_none() {
+            let defaults = self.scene.defaults();
+            self.initial_obs = Some(self.render(&[defaults])?.remove(0).0);
+        }
+        Ok(vec![self.initial_obs.clone().expect("rendered above"); self.opts.n_envs])
+    }
+
+    fn step(&mut self, actions: &[Vec<f32>]) -> Result<Vec<VecStep>, RlError> {
+        let physical: Vec<Physical> = actions
+            .iter()
+            .map(|a| {
+                self.scene
+                    .physical_from_action(&a.iter().map(|&x| x as f64).collect::<Vec<_>>())
+                    .map_err(RlError::Env)
+            })
+            .collect::<Result<_, _>>()?;
+        let rendered = self.render(&physical)?;
+        let initial = self.initial_obs.clone();
+        Ok(rendered
+            .into_iter()
+            .zip(physical)
+            .enumerate()
+            .map(|(i, ((obs, kl, _), p))| {
+                self.t[i] += 1;
+                let mut info: Info = p.into_iter().collect();
+                info.insert("kl".into(), kl);
+                let truncated = self.t[i] >= self.opts.episode_length;
+                if truncated {
+                    self.t[i] = 0;
+                }
+                let (obs, final_obs) = match (truncated, &initial) {
+                    (true, Some(first)) => (first.clone(), Some(obs)),
+                    _ => (obs, None),
+                };
+                VecStep { obs, reward: -kl, terminated: false, truncated, final_obs, info }
+            })
+            .collect())
+    }
+}
