@@ -7,6 +7,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use tgv_twin::commands;
 use tgv_twin::geometry::{CloudFormat, SynthOptions, TgvParams};
 use tgv_twin::reconstruct::{Model1Options, Model2Options, ReconstructOptions};
+use tgv_twin::rl::PpoConfig;
 
 /// Metrology of through-glass vias from point clouds, and a Blender digital twin.
 ///
@@ -121,6 +122,63 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Align the digital twin to a micrograph with PPO (real Blender renders).
+    ///
+    /// New run: tgv-twin train --blender /usr/bin/blender --scene S --mesh M
+    /// --target micrograph.png --steps N --workers K --out runs/NAME
+    /// (or --target-params p.json: the target is rendered from those first).
+    /// Resume / transfer: tgv-twin train --resume runs/NAME --lr 1e-4 --steps 10000
+    /// [--scene calibrated.json]. Writes checkpoints, metrics.jsonl, reward.png,
+    /// best_params.json and best.png into the run folder.
+    #[command(allow_negative_numbers = true)]
+    Train {
+        #[arg(long)]
+        blender: Option<PathBuf>,
+        #[arg(long)]
+        scene: Option<PathBuf>,
+        #[arg(long)]
+        mesh: Option<PathBuf>,
+        /// Target micrograph (PNG, JPEG, TIFF).
+        #[arg(long, conflicts_with = "target_params")]
+        target: Option<PathBuf>,
+        /// Physical parameters (JSON) to render the target from.
+        #[arg(long)]
+        target_params: Option<PathBuf>,
+        /// Run folder (default when resuming: the checkpoint's run).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// A run folder, its ckpt/ folder or one checkpoint to continue from.
+        #[arg(long)]
+        resume: Option<PathBuf>,
+        /// Environment steps (renders) to train for.
+        #[arg(long, default_value_t = 10_000)]
+        steps: u64,
+        /// Blender workers = parallel environments.
+        #[arg(long)]
+        workers: Option<usize>,
+        /// Adam's learning rate (a resumed run keeps its own unless given).
+        #[arg(long = "lr", alias = "learning-rate")]
+        lr: Option<f64>,
+        #[command(flatten)]
+        ppo: PpoArgs,
+        /// Steps per episode (truncated there).
+        #[arg(long)]
+        episode_length: Option<usize>,
+        /// Samples per pixel for the training renders (default: the scene's).
+        #[arg(long)]
+        samples: Option<u32>,
+        /// Checkpoint every N PPO updates (also at the end and on Ctrl-C).
+        #[arg(long, default_value_t = 1)]
+        checkpoint_every: usize,
+        /// Label of this stage in logs and figures (default "stage 1", "stage 2", …).
+        #[arg(long)]
+        stage: Option<String>,
+        /// Seconds a worker may take to start or to render before it is restarted.
+        #[arg(long, default_value_t = 600)]
+        render_timeout: u64,
+        #[arg(long)]
+        json: bool,
+    },
     /// Write the ideal NURBS surface, closed with caps, as a reference mesh.
     ///
     /// Example: tgv-twin template --out template.obj
@@ -166,6 +224,66 @@ enum Command {
         #[arg(long, default_value = "runs/default")]
         out: PathBuf,
     },
+}
+
+/// PPO hyperparameters, with Stable-Baselines3's names and defaults.
+#[derive(Args)]
+struct PpoArgs {
+    #[arg(long, default_value_t = PpoConfig::default().n_steps)]
+    n_steps: usize,
+    #[arg(long, default_value_t = PpoConfig::default().batch_size)]
+    batch_size: usize,
+    #[arg(long, default_value_t = PpoConfig::default().n_epochs)]
+    n_epochs: usize,
+    #[arg(long, default_value_t = PpoConfig::default().gamma)]
+    gamma: f64,
+    #[arg(long, default_value_t = PpoConfig::default().gae_lambda)]
+    gae_lambda: f64,
+    #[arg(long, default_value_t = PpoConfig::default().clip_range)]
+    clip_range: f64,
+    #[arg(long)]
+    clip_range_vf: Option<f64>,
+    #[arg(long, default_value_t = PpoConfig::default().ent_coef)]
+    ent_coef: f64,
+    #[arg(long, default_value_t = PpoConfig::default().vf_coef)]
+    vf_coef: f64,
+    #[arg(long, default_value_t = PpoConfig::default().max_grad_norm)]
+    max_grad_norm: f64,
+    #[arg(long)]
+    target_kl: Option<f64>,
+    /// `constant` or `linear`.
+    #[arg(long, default_value = "constant")]
+    lr_schedule: String,
+    #[arg(long)]
+    normalize_observations: bool,
+    #[arg(long, default_value_t = PpoConfig::default().log_std_init)]
+    log_std_init: f64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+impl PpoArgs {
+    fn config(self, lr: Option<f64>) -> PpoConfig {
+        PpoConfig {
+            learning_rate: lr.unwrap_or(PpoConfig::default().learning_rate),
+            lr_schedule: self.lr_schedule,
+            n_steps: self.n_steps,
+            batch_size: self.batch_size,
+            n_epochs: self.n_epochs,
+            gamma: self.gamma,
+            gae_lambda: self.gae_lambda,
+            clip_range: self.clip_range,
+            clip_range_vf: self.clip_range_vf,
+            ent_coef: self.ent_coef,
+            vf_coef: self.vf_coef,
+            max_grad_norm: self.max_grad_norm,
+            target_kl: self.target_kl,
+            normalize_observations: self.normalize_observations,
+            log_std_init: self.log_std_init,
+            seed: self.seed,
+            ..PpoConfig::default()
+        }
+    }
 }
 
 /// The seven template parameters; defaults are the paper's.
@@ -320,6 +438,45 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Histogram { image, target, plot, json } => {
             print(&commands::histogram(&image, target.as_deref(), plot.as_deref())?, json)
+        }
+        Command::Train {
+            blender,
+            scene,
+            mesh,
+            target,
+            target_params,
+            out,
+            resume,
+            steps,
+            workers,
+            lr,
+            ppo,
+            episode_length,
+            samples,
+            checkpoint_every,
+            stage,
+            render_timeout,
+            json,
+        } => {
+            let opts = commands::TrainOptions {
+                blender,
+                scene,
+                mesh,
+                target,
+                target_params,
+                out,
+                resume,
+                steps,
+                workers,
+                learning_rate: lr,
+                ppo: ppo.config(lr),
+                episode_length,
+                samples,
+                checkpoint_every,
+                stage,
+                render_timeout: std::time::Duration::from_secs(render_timeout),
+            };
+            print(&commands::train(&opts)?, json)
         }
         Command::Bench { repeats, dir, blender, skip_twin } => {
             let blender = (!skip_twin).then(|| tgv_twin::twin::resolve_blender(blender.as_deref()));

@@ -4,10 +4,12 @@
 mod bench;
 mod reconstruct;
 mod synth;
+mod train;
 mod twin;
 
 pub use bench::{bench, machine_description, Figure, Target};
 pub use reconstruct::{reconstruct_file, ReconstructReport};
 
 pub use synth::{synth, template, AnalyticCds, SynthSummary, TemplateSummary};
+pub use train::{train, TrainOptions, TrainSummary};
 pub use twin::{histogram, read_params, render, HistogramSummary, RenderRequest, RenderSummary};

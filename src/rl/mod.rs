@@ -4,6 +4,7 @@
 pub mod classic;
 pub mod env;
 pub mod ppo;
+pub mod run;
 pub mod twin_env;
 
 pub use env::{check_env, BoxSpace, Env, Info, Step, SyncVecEnv, VecEnv, VecStep};

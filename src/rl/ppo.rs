@@ -331,6 +331,10 @@ impl Ppo {
         Self { config, vs, policy, adam, obs_norm, obs_dim, act_dim, total_steps: 0, updates: 0 }
     }
 
+    pub fn act_dim(&self) -> usize {
+        self.act_dim
+    }
+
     pub fn learning_rate(&self) -> f64 {
         self.adam.lr
     }

@@ -48,6 +48,8 @@ pub struct TgvTwinEnv {
     t: Vec<usize>,
     initial_obs: Option<Vec<f32>>,
     pub best: Option<Best>,
+    /// KL of the render at the scene's default parameters (the first reset).
+    pub initial_kl: Option<f64>,
     /// Renders made so far (resets included).
     pub renders: u64,
 }
@@ -76,6 +78,7 @@ impl TgvTwinEnv {
             t,
             initial_obs: None,
             best: None,
+            initial_kl: None,
             renders: 0,
         })
     }
@@ -146,7 +149,9 @@ impl VecEnv for TgvTwinEnv {
         self.t.iter_mut().for_each(|t| *t = 0);
         if self.initial_obs.is_none() {
             let defaults = self.scene.defaults();
-            self.initial_obs = Some(self.render(&[defaults])?.remove(0).0);
+            let (obs, kl, _) = self.render(&[defaults])?.remove(0);
+            self.initial_obs = Some(obs);
+            self.initial_kl = Some(kl);
         }
         Ok(vec![self.initial_obs.clone().expect("rendered above"); self.opts.n_envs])
     }

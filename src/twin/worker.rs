@@ -161,6 +161,9 @@ impl Worker {
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .kill_on_drop(true)
+            // Its own process group: a Ctrl-C at the terminal reaches tgv-twin,
+            // which then shuts the workers down, instead of killing them mid-render.
+            .process_group(0)
             .spawn()
             .map_err(|source| WorkerError::Spawn { program: program.clone(), source })?;
         let pid = child.id().unwrap_or(0);

@@ -1,0 +1,199 @@
+//! A training run's folder: what was trained (`run.json`), crash-safe
+//! checkpoints, per-update metrics (`metrics.jsonl`), the reward curve
+//! (`reward.png`) and the best parameters found.
+//!
+//! ```text
+//! runs/NAME/run.json            scene, mesh, target, Blender, their SHA-256, stages
+//! runs/NAME/ckpt/latest         name of the newest complete checkpoint
+//! runs/NAME/ckpt/step-00001024/ weights.safetensors, agent.json, checkpoint.json
+//! runs/NAME/metrics.jsonl       one JSON object per PPO update
+//! runs/NAME/reward.png          mean episode reward against steps, per stage
+//! runs/NAME/best.json           the run's lowest KL, its stage and step, its parameters
+//! runs/NAME/best_params.json    those parameters alone (a `render --params` file); best.png
+//! runs/NAME/renders/            the workers' output folder
+//! ```
+//! A checkpoint is written into a temporary folder, synced, renamed into
+//! place, and only then named in `latest` (itself replaced atomically), so a
+//! crash at any moment leaves the previous checkpoint loadable.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use super::ppo::{Ppo, UpdateStats};
+use super::RlError;
+use crate::io_util::write_atomically;
+use crate::report::figure::{LineChart, Mark, Series};
+
+/// Checkpoints kept besides the newest.
+const KEEP_OLD: usize = 2;
+
+pub fn sha256_file(path: &Path) -> Result<String, RlError> {
+    let bytes = std::fs::read(path)?;
+    Ok(format!("{:x}", Sha256::digest(&bytes)))
+}
+
+/// What a run trains on; the stages list grows with each resume.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RunInfo {
+    pub scene: PathBuf,
+    pub scene_sha256: String,
+    pub mesh: PathBuf,
+    pub target: PathBuf,
+    pub target_sha256: String,
+    pub blender: PathBuf,
+    pub workers: usize,
+    pub episode_length: usize,
+    pub samples: Option<u32>,
+    pub stages: Vec<StageInfo>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StageInfo {
+    pub name: String,
+    pub scene: PathBuf,
+    pub scene_sha256: String,
+    pub learning_rate: f64,
+    pub start_step: u64,
+    pub steps: u64,
+}
+
+/// One line of `metrics.jsonl`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct MetricsLine {
+    pub stage: String,
+    #[serde(flatten)]
+    pub stats: UpdateStats,
+    pub mean_kl: f64,
+    pub best_kl: f64,
+    pub best_params: std::collections::BTreeMap<String, f64>,
+    pub wall_seconds: f64,
+}
+
+pub struct RunDir {
+    pub dir: PathBuf,
+}
+
+impl RunDir {
+    pub fn new(dir: &Path) -> Result<Self, RlError> {
+        std::fs::create_dir_all(dir.join("ckpt"))?;
+        std::fs::create_dir_all(dir.join("renders"))?;
+        Ok(Self { dir: dir.to_owned() })
+    }
+
+    pub fn renders(&self) -> PathBuf {
+        self.dir.join("renders")
+    }
+
+    pub fn write_info(&self, info: &RunInfo) -> Result<(), RlError> {
+        let json = serde_json::to_string_pretty(info).map_err(|e| RlError::Env(e.to_string()))?;
+        write_atomically(&self.dir.join("run.json"), |w| w.write_all(json.as_bytes()))?;
+        Ok(())
+    }
+
+    pub fn read_info(&self) -> Result<RunInfo, RlError> {
+        let path = self.dir.join("run.json");
+        let text = std::fs::read_to_string(&path)
+            .map_err(|e| RlError::Checkpoint { path: path.clone(), message: e.to_string() })?;
+        serde_json::from_str(&text).map_err(|e| RlError::Checkpoint { path, message: e.to_string() })
+    }
+
+    /// Saves the agent as the newest checkpoint and prunes old ones.
+    pub fn save_checkpoint(&self, agent: &Ppo, info: &RunInfo) -> Result<PathBuf, RlError> {
+        let ckpt = self.dir.join("ckpt");
+        let name = format!("step-{:010}", agent.total_steps);
+        let tmp = ckpt.join(format!(".tmp-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&tmp);
+        std::fs::create_dir_all(&tmp)?;
+        agent.save(&tmp)?;
+        let json = serde_json::to_string_pretty(info).map_err(|e| RlError::Env(e.to_string()))?;
+        std::fs::write(tmp.join("checkpoint.json"), json)?;
+        for f in std::fs::read_dir(&tmp)? {
+            std::fs::File::open(f?.path())?.sync_all()?;
+        }
+        let final_dir = ckpt.join(&name);
+        let _ = std::fs::remove_dir_all(&final_dir);
+        std::fs::rename(&tmp, &final_dir)?;
+        write_atomically(&ckpt.join("latest"), |w| writeln!(w, "{name}"))?;
+        let mut all: Vec<PathBuf> = std::fs::read_dir(&ckpt)?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.is_dir() && p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("step-")))
+            .collect();
+        all.sort();
+        for old in all.iter().rev().skip(KEEP_OLD + 1) {
+            let _ = std::fs::remove_dir_all(old);
+        }
+        Ok(final_dir)
+    }
+
+    /// Appends one metrics line and redraws the reward curve.
+    pub fn record(&self, line: &MetricsLine) -> Result<(), RlError> {
+        let path = self.dir.join("metrics.jsonl");
+        let mut f = std::fs::OpenOptions::new().create(true).append(true).open(&path)?;
+        writeln!(f, "{}", serde_json::to_string(line).map_err(|e| RlError::Env(e.to_string()))?)?;
+        Ok(())
+    }
+
+    pub fn read_metrics(&self) -> Result<Vec<MetricsLine>, RlError> {
+        let path = self.dir.join("metrics.jsonl");
+        let text = match std::fs::read_to_string(&path) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+            Err(e) => return Err(e.into()),
+        };
+        // A crash can cut the last line short: it is skipped.
+        Ok(text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect())
+    }
+
+    /// The reward curve (the paper's Fig. 4), one series per stage.
+    pub fn draw_reward_curve(&self) -> Result<(), RlError> {
+        let metrics = self.read_metrics()?;
+        let mut stages: Vec<String> = Vec::new();
+        for m in &metrics {
+            if !stages.contains(&m.stage) {
+                stages.push(m.stage.clone());
+            }
+        }
+        let series = stages
+            .iter()
+            .map(|stage| Series {
+                name: format!("{stage}: mean episode reward (−Σ KL)"),
+                points: metrics
+                    .iter()
+                    .filter(|m| &m.stage == stage && m.stats.mean_episode_reward.is_finite())
+                    .map(|m| (m.stats.total_steps as f64, m.stats.mean_episode_reward))
+                    .collect(),
+                mark: Mark::LineAndDots,
+            })
+            .collect();
+        let chart = LineChart {
+            title: "PPO optical alignment: mean episode reward".into(),
+            x_label: "environment steps (renders)".into(),
+            y_label: "mean episode reward".into(),
+            series,
+        };
+        chart.write_png(&self.dir.join("reward.png"), (1000, 600)).map_err(|e| RlError::Env(e.to_string()))
+    }
+}
+
+/// The checkpoint folder that `path` names: a run folder (its latest), a
+/// `ckpt` folder (its latest), or a checkpoint folder itself.
+pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf, RlError> {
+    let bad = |message: &str| RlError::Checkpoint { path: path.to_owned(), message: message.into() };
+    for latest in [path.join("ckpt/latest"), path.join("latest")] {
+        if latest.is_file() {
+            let name = std::fs::read_to_string(&latest)?.trim().to_string();
+            let dir = latest.parent().expect("has a parent").join(&name);
+            if !dir.join("agent.json").is_file() {
+                return Err(bad(&format!("'latest' names {name}, which is not a complete checkpoint")));
+            }
+            return Ok(dir);
+        }
+    }
+    if path.join("agent.json").is_file() {
+        return Ok(path.to_owned());
+    }
+    Err(bad("no checkpoint here: expected a run folder, its ckpt/ folder, or a step-… folder"))
+}

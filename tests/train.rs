@@ -1,0 +1,146 @@
+//! A short real training run: real Blender, tiny renders, a target rendered
+//! from known parameters. The mean KL falls; checkpoints resume; the env
+//! checker passes on TgvTwinEnv.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use tgv_twin::geometry::{template_mesh, TgvParams, TgvProfile};
+use tgv_twin::rl::{check_env, TgvTwinEnv, TwinEnvOptions};
+use tgv_twin::twin::{self, Histogram, PoolOptions, SceneSpec, WorkerCommand};
+
+fn tiny_setup(dir: &Path) -> (PathBuf, PathBuf) {
+    let mesh = dir.join("via.obj");
+    template_mesh(&TgvProfile::new(TgvParams::default()).unwrap(), 32, 4).write(&mesh).unwrap();
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/tgv_array_8x6.json");
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(src).unwrap()).unwrap();
+    v["render"]["resolution_x"] = 48.into();
+    v["render"]["resolution_y"] = 36.into();
+    v["render"]["samples"] = 2.into();
+    let scene = dir.join("tiny.json");
+    std::fs::write(&scene, v.to_string()).unwrap();
+    (scene, mesh)
+}
+
+fn tgv(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_tgv-twin")).args(args).output().unwrap()
+}
+
+fn metrics(run: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+#[test]
+fn a_short_real_training_run_lowers_the_kl_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let (scene, mesh) = tiny_setup(dir.path());
+    let params = dir.path().join("target_params.json");
+    std::fs::write(&params, r#"{"sun_energy": 7.5, "stage_base_gray": 0.6, "world_strength": 1.2}"#).unwrap();
+    let run = dir.path().join("run");
+    let p = |x: &Path| x.to_str().unwrap().to_string();
+    let (scene_s, mesh_s, params_s, run_s) = (p(&scene), p(&mesh), p(&params), p(&run));
+    let o = tgv(&[
+        "train",
+        "--scene",
+        &scene_s,
+        "--mesh",
+        &mesh_s,
+        "--target-params",
+        &params_s,
+        "--steps",
+        "512",
+        "--n-steps",
+        "32",
+        "--batch-size",
+        "32",
+        "--lr",
+        "3e-3",
+        "--log-std-init",
+        "-1.0",
+        "--episode-length",
+        "8",
+        "--seed",
+        "1",
+        "--out",
+        &run_s,
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let summary: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(summary["total_steps"], 512);
+    assert!(summary["best_kl"].as_f64().unwrap() < summary["initial_kl"].as_f64().unwrap());
+    let m = metrics(&run);
+    assert_eq!(m.len(), 16);
+    let mean = |xs: &[serde_json::Value]| {
+        xs.iter().map(|x| x["mean_kl"].as_f64().unwrap()).sum::<f64>() / xs.len() as f64
+    };
+    let (early, late) = (mean(&m[..4]), mean(&m[12..]));
+    println!("mean KL early {early:.3}, late {late:.3}");
+    assert!(late < early, "mean KL did not fall: {early} → {late}");
+    for f in
+        ["run.json", "target.png", "best.png", "best.json", "best_params.json", "reward.png", "ckpt/latest"]
+    {
+        assert!(run.join(f).exists(), "{f} missing");
+    }
+    let reward = image::open(run.join("reward.png")).unwrap();
+    assert_eq!(reward.width(), 1000);
+
+    // Resume with a smaller rate: the step counter continues, a stage is added.
+    let o = tgv(&["train", "--resume", &run_s, "--lr", "1e-4", "--steps", "64", "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let summary: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(summary["total_steps"], 576);
+    assert_eq!(summary["stage"], "stage 2");
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap();
+    assert_eq!(info["stages"].as_array().unwrap().len(), 2);
+    assert_eq!(info["stages"][1]["learning_rate"], 1e-4);
+    assert_eq!(info["stages"][1]["start_step"], 512);
+    let m = metrics(&run);
+    assert_eq!(m.last().unwrap()["stage"], "stage 2");
+    assert_eq!(m.last().unwrap()["learning_rate"], 1e-4);
+}
+
+#[test]
+fn env_checker_passes_on_the_twin_env() {
+    let dir = tempfile::tempdir().unwrap();
+    let (scene, mesh) = tiny_setup(dir.path());
+    let renders = dir.path().join("renders");
+    std::fs::create_dir_all(&renders).unwrap();
+    let renders = renders.canonicalize().unwrap();
+    let cmd =
+        WorkerCommand::blender(&twin::resolve_blender(None), &twin::worker_script(), &renders, &scene, &mesh);
+    // Any image will do as a target for the checker.
+    let target = Histogram::of_rgb(&image::RgbImage::from_pixel(4, 4, image::Rgb([90, 90, 90])));
+    let spec = SceneSpec::load(&scene).unwrap();
+    let opts = TwinEnvOptions { n_envs: 2, episode_length: 3, ..Default::default() };
+    let mut env =
+        TgvTwinEnv::new(cmd, &renders, spec, target, PoolOptions { workers: 2, ..Default::default() }, opts)
+            .unwrap();
+    check_env(&mut env, 4, 0).unwrap();
+    env.close();
+}
+
+#[test]
+fn a_checkpoint_from_another_scene_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let (scene, mesh) = tiny_setup(dir.path());
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&scene).unwrap()).unwrap();
+    v["parameters"].as_array_mut().unwrap().truncate(4);
+    let other = dir.path().join("four.json");
+    std::fs::write(&other, v.to_string()).unwrap();
+    // A checkpoint of a 10-parameter agent, made without Blender.
+    let ckpt = dir.path().join("run/ckpt/step-0000000000");
+    std::fs::create_dir_all(&ckpt).unwrap();
+    tgv_twin::rl::Ppo::new(768, 10, Default::default()).save(&ckpt).unwrap();
+    let info = serde_json::json!({"scene": other, "scene_sha256": "", "mesh": mesh, "target": scene, "target_sha256": "", "blender": "blender", "workers": 1, "episode_length": 4, "samples": null, "stages": []});
+    std::fs::write(ckpt.join("checkpoint.json"), info.to_string()).unwrap();
+    let o = tgv(&["train", "--resume", ckpt.to_str().unwrap(), "--steps", "8"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("another scene") && err.contains("four.json"), "{err}");
+}
