@@ -56,6 +56,99 @@ def read_obj(path):
     return vertices, faces
 
 
+def emission_material(name, strength):
+    mat = bpy.data.materials.get(name)
+    if mat is not None:
+        return mat
+    mat = bpy.data.materials.new(name)
+    mat.use_nodes = True
+    nodes = mat.node_tree.nodes
+    nodes.clear()
+    emission = nodes.new("ShaderNodeEmission")
+    emission.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+    emission.inputs["Strength"].default_value = strength
+    output = nodes.new("ShaderNodeOutputMaterial")
+    mat.node_tree.links.new(emission.outputs["Emission"], output.inputs["Surface"])
+    return mat
+
+
+def tube_rings(vertices, faces, path):
+    """The rings of a capped tube as tgv-twin writes it (Model 2, the
+    template): rings of equal size bottom to top, then two cap centres."""
+    quads = sum(1 for f in faces if len(f) == 4)
+    around = sum(1 for f in faces if len(f) == 3) // 2
+    count = quads // around + 1 if around else 0
+    if around < 3 or len(vertices) != count * around + 2 or quads != (count - 1) * around:
+        raise ValueError("%s: not a capped tube (rings of equal size plus two cap centres), as tgv-twin's meshes are" % path)
+    return [vertices[k * around:(k + 1) * around] for k in range(count)]
+
+
+def substrate_mesh(rings, z_min, height, thickness, centres, pitch, extent):
+    """The glass plate with a via through it at each centre, built directly
+    (no boolean): per via its wall, and top and bottom faces fanning from its
+    end rings out to its cell, the rectangle halfway to its neighbours."""
+    import bmesh
+
+    bm = bmesh.new()
+    hx, hy = extent[0] / 2.0, extent[1] / 2.0
+    scale = thickness / height
+    for cx, cy in centres:
+        cell = (max(cx - pitch[0] / 2.0, -hx), min(cx + pitch[0] / 2.0, hx),
+                max(cy - pitch[1] / 2.0, -hy), min(cy + pitch[1] / 2.0, hy))
+        loops = [[bm.verts.new((cx + x, cy + y, (z - z_min) * scale)) for x, y, z in ring] for ring in rings]
+        # The ends sit exactly on the plate's faces.
+        for v in loops[0]:
+            v.co.z = 0.0
+        for v in loops[-1]:
+            v.co.z = thickness
+        n = len(loops[0])
+        for a, b in zip(loops, loops[1:]):
+            for j in range(n):
+                bm.faces.new((a[j], a[(j + 1) % n], b[(j + 1) % n], b[j]))
+        for loop, z in ((loops[0], 0.0), (loops[-1], thickness)):
+            angles = [math.atan2(v.co.y - cy, v.co.x - cx) for v in loop]
+            outer = [bm.verts.new(cell_point(cx, cy, t, cell) + (z,)) for t in angles]
+            for j in range(n):
+                k = (j + 1) % n
+                corners = [bm.verts.new(c + (z,)) for c in cell_corners_between(cx, cy, angles[j], angles[k], cell)]
+                bm.faces.new([loop[j], outer[j]] + corners + [outer[k], loop[k]])
+    # Cells share their edges' points; weld them, then close the plate's sides.
+    # Float32 coordinates of ~1000 µm resolve 1e-4 µm: weld within 1e-3 µm.
+    bmesh.ops.remove_doubles(bm, verts=bm.verts, dist=1e-3)
+    bm.verts.ensure_lookup_table()
+    bottom = {(round(v.co.x, 2), round(v.co.y, 2)): v for v in bm.verts if v.co.z == 0.0}
+    for e in [e for e in bm.edges if e.is_boundary and all(v.co.z == thickness for v in e.verts)]:
+        a, b = e.verts
+        a0, b0 = bottom[(round(a.co.x, 2), round(a.co.y, 2))], bottom[(round(b.co.x, 2), round(b.co.y, 2))]
+        bm.faces.new((a, b, b0, a0))
+    bmesh.ops.recalc_face_normals(bm, faces=bm.faces)
+    mesh = bpy.data.meshes.new("substrate")
+    bm.to_mesh(mesh)
+    bm.free()
+    return mesh
+
+
+def cell_point(cx, cy, angle, cell):
+    """Where the ray from (cx, cy) at `angle` leaves the rectangle `cell`."""
+    x0, x1, y0, y1 = cell
+    c, s = math.cos(angle), math.sin(angle)
+    t = min((x1 - cx) / c if c > 1e-12 else (x0 - cx) / c if c < -1e-12 else math.inf,
+            (y1 - cy) / s if s > 1e-12 else (y0 - cy) / s if s < -1e-12 else math.inf)
+    return (cx + t * c, cy + t * s)
+
+
+def cell_corners_between(cx, cy, a, b, cell):
+    """The cell's corners strictly between angles a and b (counter-clockwise)."""
+    x0, x1, y0, y1 = cell
+    span = (b - a) % (2 * math.pi)
+    found = []
+    for corner in ((x1, y1), (x0, y1), (x0, y0), (x1, y0)):
+        d = (math.atan2(corner[1] - cy, corner[0] - cx) - a) % (2 * math.pi)
+        if 1e-9 < d < span - 1e-9:
+            found.append((d, corner))
+    return [c for _, c in sorted(found)]
+
+
 def principled_material(name):
     mat = bpy.data.materials.new(name)
     mat.use_nodes = True
@@ -81,49 +174,14 @@ class Scene:
         cols, rows = int(arr["columns"]), int(arr["rows"])
         px, py, margin = float(arr["pitch_x"]), float(arr["pitch_y"]), float(arr["margin"])
 
-        # Cutters reach 1 µm past both faces: coplanar faces break booleans.
-        stretch = (thickness + 2.0) / height
-        cutter_mesh = bpy.data.meshes.new("via")
-        cutter_mesh.from_pydata(
-            [(x, y, (z - z_min) * stretch - 1.0) for x, y, z in vertices], [], faces
-        )
-        cutter_mesh.update()
-        holes = bpy.data.collections.new("holes")
-        scene.collection.children.link(holes)
-        self.hole_centres = []
-        for j in range(rows):
-            for i in range(cols):
-                obj = bpy.data.objects.new("via_%d_%d" % (j, i), cutter_mesh)
-                obj.location = ((i - (cols - 1) / 2.0) * px, (j - (rows - 1) / 2.0) * py, 0.0)
-                holes.objects.link(obj)
-                self.hole_centres.append(tuple(obj.location[:2]))
+        centres = [((i - (cols - 1) / 2.0) * px, (j - (rows - 1) / 2.0) * py) for j in range(rows) for i in range(cols)]
+        self.hole_centres = centres
         width, depth = cols * px + 2 * margin - px, rows * py + 2 * margin - py
         self.extent = (width, depth)
-
-        substrate_mesh = bpy.data.meshes.new("substrate")
-        hx, hy = width / 2.0, depth / 2.0
-        substrate_mesh.from_pydata(
-            [(-hx, -hy, 0), (hx, -hy, 0), (hx, hy, 0), (-hx, hy, 0),
-             (-hx, -hy, thickness), (hx, -hy, thickness), (hx, hy, thickness), (-hx, hy, thickness)],
-            [],
-            [(0, 3, 2, 1), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7)],
-        )
-        substrate = bpy.data.objects.new("substrate", substrate_mesh)
+        rings = tube_rings(vertices, faces, mesh_path)
+        substrate = bpy.data.objects.new("substrate", substrate_mesh(rings, z_min, height, thickness, centres, (px, py), (width, depth)))
+        self.substrate = substrate
         scene.collection.objects.link(substrate)
-        cut = substrate.modifiers.new("holes", "BOOLEAN")
-        cut.operation = "DIFFERENCE"
-        cut.operand_type = "COLLECTION"
-        cut.collection = holes
-        # FAST (BMesh) handles this closed, non-coplanar case in a fraction of EXACT's time.
-        cut.solver = "FAST"
-        # Bake the boolean once: renders then never re-evaluate the geometry.
-        depsgraph = bpy.context.evaluated_depsgraph_get()
-        baked = bpy.data.meshes.new_from_object(substrate.evaluated_get(depsgraph))
-        substrate.modifiers.remove(cut)
-        substrate.data = baked
-        for obj in list(holes.objects):
-            bpy.data.objects.remove(obj)
-        bpy.data.collections.remove(holes)
 
         self.glass, self.glass_bsdf = principled_material("glass")
         substrate.data.materials.append(self.glass)
@@ -134,6 +192,7 @@ class Scene:
         stage_mesh = bpy.data.meshes.new("stage")
         stage_mesh.from_pydata([(-s, -s, -gap), (s, -s, -gap), (s, s, -gap), (-s, s, -gap)], [], [(0, 1, 2, 3)])
         stage = bpy.data.objects.new("stage", stage_mesh)
+        self.stage_object = stage
         scene.collection.objects.link(stage)
         self.stage, self.stage_bsdf = principled_material("stage")
         stage.data.materials.append(self.stage)
@@ -226,10 +285,27 @@ class Scene:
 
     def render(self, path, seed, samples=None):
         self.scene.cycles.seed = int(seed)
-        if samples is not None:
-            self.scene.cycles.samples = int(samples)
+        self.scene.cycles.samples = int(samples) if samples is not None else int(self.spec["render"]["samples"])
         self.scene.render.filepath = path
         bpy.ops.render.render(write_still=True)
+
+    def render_mask(self, path):
+        """A hole mask: white where the stage is seen through a via, black
+        elsewhere. The glass becomes an opaque black emitter and the stage a
+        white one, with the world dark; everything is restored afterwards."""
+        black, white = emission_material("mask_black", 0.0), emission_material("mask_white", 1.0)
+        saved = (self.substrate.data.materials[0], self.stage_object.data.materials[0],
+                 self.background.inputs["Strength"].default_value, self.scene.cycles.use_denoising)
+        self.substrate.data.materials[0] = black
+        self.stage_object.data.materials[0] = white
+        self.background.inputs["Strength"].default_value = 0.0
+        self.scene.cycles.use_denoising = False
+        try:
+            self.render(path, 0, 1)
+        finally:
+            self.substrate.data.materials[0], self.stage_object.data.materials[0] = saved[0], saved[1]
+            self.background.inputs["Strength"].default_value = saved[2]
+            self.scene.cycles.use_denoising = saved[3]
 
 
 def load(scene_path, mesh_path, threads=None):

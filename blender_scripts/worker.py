@@ -13,7 +13,8 @@ any stray line that still reaches the channel.
 Requests (every one may carry an "id", echoed in the reply):
   {"cmd": "hello"}
   {"cmd": "load_scene", "scene": PATH, "mesh": PATH}
-  {"cmd": "render", "params": {NAME: VALUE}, "file": NAME.png, "seed": N, "samples": N?}
+  {"cmd": "render", "params": {NAME: VALUE}, "file": NAME.png, "seed": N, "samples": N?,
+   "mask": NAME.png?}                  also renders the hole mask to that file
   {"cmd": "chatter", "lines": N}      writes N junk lines to fd 1 (tests the channel)
   {"cmd": "shutdown"}
 Replies: {"id": ..., "ok": true, ...} or {"id": ..., "ok": false, "error": MESSAGE}.
@@ -94,8 +95,6 @@ class Worker:
         if self.scene is None:
             raise ValueError("no scene loaded: send load_scene first")
         name = request.get("file")
-        if not isinstance(name, str) or not name.endswith(".png") or os.path.basename(name) != name or name.startswith("."):
-            raise ValueError("'file' must be a plain file name ending in .png, got %r" % (name,))
         params = request.get("params", {})
         if not isinstance(params, dict):
             raise ValueError("'params' must be an object of name: value")
@@ -103,11 +102,19 @@ class Worker:
         samples = request.get("samples")
         if not isinstance(seed, int) or (samples is not None and (not isinstance(samples, int) or samples < 1)):
             raise ValueError("'seed' must be an integer and 'samples' a positive integer")
+        mask = request.get("mask")
+        for file in [name] + ([mask] if mask is not None else []):
+            if not isinstance(file, str) or not file.endswith(".png") or os.path.basename(file) != file or file.startswith("."):
+                raise ValueError("file names must be plain names ending in .png, got %r" % (file,))
         applied = self.scene.apply(params)
         path = os.path.join(self.out_dir, name)
         started = time.perf_counter()
         self.scene.render(path, seed, samples)
-        return {"path": path, "render_s": time.perf_counter() - started, "applied": applied}
+        reply = {"path": path, "render_s": time.perf_counter() - started, "applied": applied}
+        if mask is not None:
+            reply["mask"] = os.path.join(self.out_dir, mask)
+            self.scene.render_mask(reply["mask"])
+        return reply
 
     def chatter(self, request):
         lines = int(request.get("lines", 100))

@@ -67,7 +67,7 @@ async fn protocol_against_the_real_worker_on_both_runtimes() {
         let version = w.hello.blender.clone();
         println!("{}: Blender {version}, denoiser {}", blender.display(), w.hello.features.denoiser);
 
-        let r = w.render(params(&[("sun_energy", 4.0)]), "a.png", 1, None, T).await.unwrap();
+        let r = w.render(&RenderJob::new(params(&[("sun_energy", 4.0)]), "a.png", 1), T).await.unwrap();
         assert_eq!(r.applied["sun_energy"], 4.0);
         assert!(r.render_s > 0.0);
         let img = twin::load_rgb(&r.path).unwrap();
@@ -80,23 +80,23 @@ async fn protocol_against_the_real_worker_on_both_runtimes() {
         );
         let unknown = w.request_raw(r#"{"cmd": "explode"}"#, T).await.unwrap_err();
         assert!(unknown.to_string().contains("unknown command 'explode'"), "{unknown}");
-        let range = w.render(params(&[("glass_ior", 9.0)]), "b.png", 1, None, T).await.unwrap_err();
+        let range =
+            w.render(&RenderJob::new(params(&[("glass_ior", 9.0)]), "b.png", 1), T).await.unwrap_err();
         assert!(range.to_string().contains("outside [1.4, 1.6]"), "{range}");
-        let name = w.render(params(&[]), "../escape.png", 1, None, T).await.unwrap_err();
-        assert!(name.to_string().contains("plain file name"), "{name}");
+        let name = w.render(&RenderJob::new(params(&[]), "../escape.png", 1), T).await.unwrap_err();
+        assert!(name.to_string().contains("plain names"), "{name}");
         assert!(!dir.path().parent().unwrap().join("escape.png").exists());
 
         // Chatter on fd 1 inside Blender goes to stderr, not the protocol.
         w.request(tgv_twin::twin::worker::Request::Chatter { lines: 100 }, T).await.unwrap();
-        let again = w.render(params(&[]), "c.png", 2, None, T).await.unwrap();
+        let again = w.render(&RenderJob::new(params(&[]), "c.png", 2), T).await.unwrap();
         assert!(again.path.is_file(), "{version}: worker stopped serving");
         w.shutdown().await;
     }
 }
 
-/// Holes: dark connected components (4-neighbour) of a 3 × 3 box-blurred
-/// image, at least `min_area` pixels, not touching the border (the stage shows
-/// beyond the substrate there).
+/// Holes: dark pixels of a 3 × 3 box-blurred image (below 0.6 × the median),
+/// counted as connected blobs of at least `min_area` pixels.
 fn dark_blobs(img: &image::RgbImage, min_area: usize) -> usize {
     let (w, h) = (img.width() as usize, img.height() as usize);
     let raw: Vec<f64> = img.pixels().map(|p| (p[0] as f64 + p[1] as f64 + p[2] as f64) / 3.0).collect();
@@ -118,10 +118,17 @@ fn dark_blobs(img: &image::RgbImage, min_area: usize) -> usize {
     let mut sorted = gray.clone();
     sorted.sort_by(f64::total_cmp);
     let threshold = 0.6 * sorted[sorted.len() / 2];
-    let mut seen = vec![false; w * h];
-    let mut blobs = 0;
-    for start in 0..w * h {
-        if seen[start] || gray[start] >= threshold {
+    blobs(&gray.iter().map(|g| *g < threshold).collect::<Vec<_>>(), w, min_area)
+}
+
+/// Connected blobs (4-neighbour) of set pixels, at least `min_area` large and
+/// not touching the border (the stage shows beyond the substrate there).
+fn blobs(set: &[bool], w: usize, min_area: usize) -> usize {
+    let h = set.len() / w;
+    let mut seen = vec![false; set.len()];
+    let mut count = 0;
+    for start in 0..set.len() {
+        if seen[start] || !set[start] {
             continue;
         }
         let (mut stack, mut area, mut border) = (vec![start], 0, false);
@@ -130,30 +137,24 @@ fn dark_blobs(img: &image::RgbImage, min_area: usize) -> usize {
             area += 1;
             let (x, y) = (i % w, i / w);
             border |= x == 0 || y == 0 || x + 1 == w || y + 1 == h;
-            let mut push = |j: usize| {
-                if !seen[j] && gray[j] < threshold {
+            let neighbours = [
+                (x > 0).then(|| i - 1),
+                (x + 1 < w).then(|| i + 1),
+                (y > 0).then(|| i - w),
+                (y + 1 < h).then(|| i + w),
+            ];
+            for j in neighbours.into_iter().flatten() {
+                if !seen[j] && set[j] {
                     seen[j] = true;
                     stack.push(j);
                 }
-            };
-            if x > 0 {
-                push(i - 1)
-            }
-            if x + 1 < w {
-                push(i + 1)
-            }
-            if y > 0 {
-                push(i - w)
-            }
-            if y + 1 < h {
-                push(i + w)
             }
         }
         if area >= min_area && !border {
-            blobs += 1;
+            count += 1;
         }
     }
-    blobs
+    count
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -163,8 +164,12 @@ async fn cycles_smoke_render_shows_48_holes_and_responds_to_the_sun() {
     let mesh = small_mesh(dir.path());
     let mut w =
         Worker::spawn(&command(&twin::resolve_blender(None), dir.path(), &scene, &mesh), T).await.unwrap();
-    let dim = w.render(params(&[("sun_energy", 1.0)]), "dim.png", 3, None, T).await.unwrap();
-    let bright = w.render(params(&[("sun_energy", 9.0)]), "bright.png", 3, None, T).await.unwrap();
+    let dim = w.render(&RenderJob::new(params(&[("sun_energy", 1.0)]), "dim.png", 3), T).await.unwrap();
+    let bright_job = RenderJob {
+        mask: Some("mask.png".into()),
+        ..RenderJob::new(params(&[("sun_energy", 9.0)]), "bright.png", 3)
+    };
+    let bright = w.render(&bright_job, T).await.unwrap();
     w.shutdown().await;
     let img = twin::load_rgb(&bright.path).unwrap();
     assert_eq!((img.width(), img.height()), (256, 192));
@@ -174,6 +179,11 @@ async fn cycles_smoke_render_shows_48_holes_and_responds_to_the_sun() {
     assert!(hb.kl_from(&hd) > 0.05, "KL between sun 1 and sun 9 is only {}", hb.kl_from(&hd));
     assert!(hb.channel_means()[0] > hd.channel_means()[0] + 5.0);
     assert_eq!(dark_blobs(&img, 4), 48, "holes found in {}", bright.path.display());
+    // The mask is white exactly where the stage shows through a via: 48 blobs.
+    let mask = twin::load_rgb(bright.mask.as_ref().unwrap()).unwrap();
+    assert_eq!((mask.width(), mask.height()), (256, 192));
+    let white: Vec<bool> = mask.pixels().map(|p| p[0] > 127).collect();
+    assert_eq!(blobs(&white, 256, 1), 48, "holes in the mask {}", bright.mask.as_ref().unwrap().display());
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -188,7 +198,10 @@ async fn a_killed_worker_gives_a_clear_error_and_the_pool_restarts_it() {
         tokio::time::sleep(Duration::from_millis(300)).await;
         std::process::Command::new("kill").args(["-9", &pid.to_string()]).status().unwrap();
     });
-    let err = w.render(params(&[]), "k.png", 1, Some(64), T).await.unwrap_err();
+    let err = w
+        .render(&RenderJob { samples: Some(64), ..RenderJob::new(params(&[]), "k.png", 1) }, T)
+        .await
+        .unwrap_err();
     killer.await.unwrap();
     assert!(matches!(err, WorkerError::Died { .. }), "{err}");
     assert!(err.to_string().contains("died") && err.to_string().contains("stderr"), "{err}");
@@ -200,7 +213,7 @@ async fn a_killed_worker_gives_a_clear_error_and_the_pool_restarts_it() {
         tokio::time::sleep(Duration::from_millis(300)).await;
         std::process::Command::new("kill").args(["-9", &victim.to_string()]).status().unwrap();
     });
-    let job = |file: &str, samples| RenderJob { params: params(&[]), file: file.into(), seed: 1, samples };
+    let job = |file: &str, samples| RenderJob { samples, ..RenderJob::new(params(&[]), file, 1) };
     let first = pool.render_batch(vec![job("p1.png", Some(64))]).await;
     killer.await.unwrap();
     assert!(matches!(first[0], Err(WorkerError::Died { .. })));
@@ -218,12 +231,7 @@ async fn a_pool_of_two_renders_a_batch_in_order() {
     let cmd = command(&twin::resolve_blender(None), dir.path(), &scene, &mesh);
     let pool = WorkerPool::start(cmd, PoolOptions { workers: 2, ..Default::default() }).await.unwrap();
     let jobs: Vec<RenderJob> = (0..4)
-        .map(|i| RenderJob {
-            params: params(&[("sun_energy", 1.0 + i as f64)]),
-            file: format!("j{i}.png"),
-            seed: 1,
-            samples: None,
-        })
+        .map(|i| RenderJob::new(params(&[("sun_energy", 1.0 + i as f64)]), format!("j{i}.png"), 1))
         .collect();
     let out = pool.render_batch(jobs).await;
     for (i, r) in out.iter().enumerate() {

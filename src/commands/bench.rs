@@ -169,7 +169,7 @@ pub async fn bench_twin(blender: &Path, dir: &Path, repeats: usize) -> Result<Ve
     let (mut wall, mut inside) = (0.0, 0.0);
     for i in 0..repeats {
         let start = Instant::now();
-        let r = worker.render(params.clone(), &format!("o{i}.png"), i as u64, None, t).await?;
+        let r = worker.render(&RenderJob::new(params.clone(), format!("o{i}.png"), i as u64), t).await?;
         wall += start.elapsed().as_secs_f64();
         inside += r.render_s;
     }
@@ -180,14 +180,14 @@ pub async fn bench_twin(blender: &Path, dir: &Path, repeats: usize) -> Result<Ve
     let mut worker = Worker::spawn(&cmd(&scene_ci), t).await?;
     let start = Instant::now();
     for i in 0..renders {
-        worker.render(params.clone(), &format!("p{i}.png"), i as u64, None, t).await?;
+        worker.render(&RenderJob::new(params.clone(), format!("p{i}.png"), i as u64), t).await?;
     }
     let persistent = renders as f64 / start.elapsed().as_secs_f64();
     worker.shutdown().await;
     let start = Instant::now();
     for i in 0..renders {
         let mut w = Worker::spawn(&cmd(&scene_ci), t).await?;
-        w.render(params.clone(), &format!("s{i}.png"), i as u64, None, t).await?;
+        w.render(&RenderJob::new(params.clone(), format!("s{i}.png"), i as u64), t).await?;
         w.shutdown().await;
     }
     let spawned = renders as f64 / start.elapsed().as_secs_f64();
@@ -196,12 +196,7 @@ pub async fn bench_twin(blender: &Path, dir: &Path, repeats: usize) -> Result<Ve
     for workers in [1, 2] {
         let pool = WorkerPool::start(cmd(&scene_ci), PoolOptions { workers, ..Default::default() }).await?;
         let jobs: Vec<RenderJob> = (0..4 * renders)
-            .map(|i| RenderJob {
-                params: params.clone(),
-                file: format!("q{workers}_{i}.png"),
-                seed: i as u64,
-                samples: None,
-            })
+            .map(|i| RenderJob::new(params.clone(), format!("q{workers}_{i}.png"), i as u64))
             .collect();
         let n = jobs.len();
         let start = Instant::now();
@@ -251,6 +246,67 @@ pub async fn bench_twin(blender: &Path, dir: &Path, repeats: usize) -> Result<Ve
     ])
 }
 
+/// Training: PPO's share of the wall time at the default scene size, and
+/// training steps per second at the CI size for 1 and 2 workers.
+pub fn bench_training(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
+    use crate::rl::PpoConfig;
+    let dir = dir.join("train");
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir)?;
+    let mesh = dir.join("via.obj");
+    crate::geometry::template_mesh(&TgvProfile::new(TgvParams::default())?, 64, 8).write(&mesh)?;
+    let scene_default = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/tgv_array_8x6.json");
+    let mut ci: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&scene_default)?)?;
+    ci["render"]["resolution_x"] = 128.into();
+    ci["render"]["resolution_y"] = 96.into();
+    ci["render"]["samples"] = 4.into();
+    let scene_ci = dir.join("scene_ci.json");
+    std::fs::write(&scene_ci, ci.to_string())?;
+    let target_params = dir.join("target.json");
+    std::fs::write(&target_params, r#"{"sun_energy": 6.0, "stage_base_gray": 0.5}"#)?;
+    let run = |scene: &Path, workers: usize, steps: u64, name: &str| {
+        super::train(&super::TrainOptions {
+            blender: Some(blender.to_owned()),
+            scene: Some(scene.to_owned()),
+            mesh: Some(mesh.clone()),
+            target_params: Some(target_params.clone()),
+            out: Some(dir.join(name)),
+            steps,
+            workers: Some(workers),
+            // SB3's defaults but n_steps: PPO's share is the same for any n_steps
+            // (both the update and the rollout grow with it).
+            ppo: PpoConfig { n_steps: 32, ..PpoConfig::default() },
+            checkpoint_every: 1,
+            render_timeout: std::time::Duration::from_secs(600),
+            ..Default::default()
+        })
+    };
+    let default = run(&scene_default, 1, 64, "default")?;
+    let one = run(&scene_ci, 1, 128, "ci1")?;
+    let two = run(&scene_ci, 2, 128, "ci2")?;
+    let rate = |s: &super::TrainSummary| s.steps_this_stage as f64 / s.wall_seconds;
+    Ok(vec![
+        Figure {
+            name: "PPO updates' share of training wall time (default size)",
+            value: 100.0 * default.ppo_update_seconds / default.wall_seconds,
+            unit: "%",
+            target: Target::AtMost(3.0),
+        },
+        Figure {
+            name: "training steps/s, 1 worker (CI size, with start-up)",
+            value: rate(&one),
+            unit: "1/s",
+            target: Target::None,
+        },
+        Figure {
+            name: "training steps/s, 2 workers (CI size, with start-up)",
+            value: rate(&two),
+            unit: "1/s",
+            target: Target::None,
+        },
+    ])
+}
+
 /// Every figure, printed with the machine; `blender` None skips the twin's.
 pub async fn bench(dir: &Path, repeats: usize, blender: Option<&Path>) -> Result<()> {
     anyhow::ensure!(repeats >= 1, "--repeats must be at least 1");
@@ -267,6 +323,11 @@ pub async fn bench(dir: &Path, repeats: usize, blender: Option<&Path>) -> Result
     );
     if let Some(blender) = blender {
         for f in bench_twin(blender, dir, repeats).await? {
+            println!("{f}");
+        }
+        let (blender, dir) = (blender.to_owned(), dir.to_owned());
+        // Training owns its own runtime: run it off this async context.
+        for f in tokio::task::spawn_blocking(move || bench_training(&blender, &dir)).await?? {
             println!("{f}");
         }
     }

@@ -13,7 +13,7 @@ use serde::Serialize;
 use super::twin::read_params;
 use crate::rl::run::{resolve_checkpoint, sha256_file, MetricsLine, RunDir, RunInfo, StageInfo};
 use crate::rl::{Ppo, PpoConfig, TgvTwinEnv, TwinEnvOptions};
-use crate::twin::{self, Histogram, PoolOptions, SceneSpec, Worker, WorkerCommand};
+use crate::twin::{self, Histogram, PoolOptions, RenderJob, SceneSpec, Worker, WorkerCommand};
 
 /// Everything `train` takes; `None` means "from the checkpoint" when
 /// resuming and the default otherwise.
@@ -104,7 +104,7 @@ async fn render_target(
 ) -> Result<PathBuf> {
     let physical = read_params(params, scene)?;
     let mut worker = Worker::spawn(command, timeout).await?;
-    let r = worker.render(physical, "target.png", 12_345, None, timeout).await?;
+    let r = worker.render(&RenderJob::new(physical, "target.png", 12_345), timeout).await?;
     worker.shutdown().await;
     let target = run.dir.join("target.png");
     std::fs::rename(&r.path, &target)?;

@@ -8,7 +8,7 @@ use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
 use crate::report::figure::{LineChart, Mark, Series};
-use crate::twin::{self, Histogram, Physical, SceneSpec, Worker, WorkerCommand};
+use crate::twin::{self, Histogram, Physical, RenderJob, SceneSpec, Worker, WorkerCommand};
 
 /// Reads a parameter file: physical values `{"name": value, …}` (a subset;
 /// the rest keep the scene's defaults) or an action `{"action": [a₁, …]}` in [-1, 1].
@@ -99,7 +99,8 @@ pub async fn render(req: RenderRequest<'_>) -> Result<RenderSummary> {
     let command = WorkerCommand::blender(req.blender, &twin::worker_script(), &dir, req.scene, req.mesh);
     let job = async {
         let mut worker = Worker::spawn(&command, req.timeout).await?;
-        let rendered = worker.render(params.clone(), &partial, req.seed, req.samples, req.timeout).await?;
+        let job = RenderJob { samples: req.samples, ..RenderJob::new(params.clone(), &partial, req.seed) };
+        let rendered = worker.render(&job, req.timeout).await?;
         let blender = worker.hello.blender.clone();
         worker.shutdown().await;
         anyhow::Ok((rendered, blender))

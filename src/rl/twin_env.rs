@@ -101,10 +101,8 @@ impl TgvTwinEnv {
             .iter()
             .enumerate()
             .map(|(i, p)| RenderJob {
-                params: p.clone(),
-                file: format!("env{i}.png"),
-                seed: self.opts.render_seed,
                 samples: self.opts.samples,
+                ..RenderJob::new(p.clone(), format!("env{i}.png"), self.opts.render_seed)
             })
             .collect();
         let results = self.runtime.block_on(self.pool.render_batch(jobs));

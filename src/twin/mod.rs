@@ -10,9 +10,9 @@ pub mod worker;
 use std::path::{Path, PathBuf};
 
 pub use histogram::{load_rgb, Histogram, ImageError};
-pub use pool::{PoolOptions, RenderJob, WorkerPool};
+pub use pool::{PoolOptions, WorkerPool};
 pub use scene::{Physical, SceneError, SceneSpec};
-pub use worker::{Rendered, Worker, WorkerCommand, WorkerError};
+pub use worker::{RenderJob, Rendered, Worker, WorkerCommand, WorkerError};
 
 /// `blender_scripts/worker.py`, found next to the binary's source tree, under
 /// an installed share folder, or where `TGV_BLENDER_SCRIPTS` points.

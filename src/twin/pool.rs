@@ -2,23 +2,14 @@
 //! dies or hangs is replaced by a fresh one, and its job in flight is retried
 //! (`retries` times), so a crash loses at most that one render.
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::VecDeque;
 use std::sync::Arc;
 use std::time::Duration;
 
 use futures::future::join_all;
 use tokio::sync::Mutex;
 
-use super::worker::{Rendered, Worker, WorkerCommand, WorkerError};
-
-#[derive(Debug, Clone)]
-pub struct RenderJob {
-    pub params: BTreeMap<String, f64>,
-    /// Plain file name inside the workers' out dir.
-    pub file: String,
-    pub seed: u64,
-    pub samples: Option<u32>,
-}
+use super::worker::{RenderJob, Rendered, Worker, WorkerCommand, WorkerError};
 
 #[derive(Debug, Clone, Copy)]
 pub struct PoolOptions {
@@ -126,10 +117,7 @@ impl WorkerPool {
                 }
             }
             let worker = guard.as_mut().expect("started above");
-            match worker
-                .render(job.params.clone(), &job.file, job.seed, job.samples, self.options.render_timeout)
-                .await
-            {
+            match worker.render(job, self.options.render_timeout).await {
                 Ok(r) => return Ok(r),
                 Err(e) if e.is_fatal() => {
                     tracing::warn!("{e}");

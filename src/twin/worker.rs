@@ -57,6 +57,9 @@ pub enum Request {
         seed: u64,
         #[serde(skip_serializing_if = "Option::is_none")]
         samples: Option<u32>,
+        /// Also render the hole mask to this file name.
+        #[serde(skip_serializing_if = "Option::is_none")]
+        mask: Option<String>,
     },
     Chatter {
         lines: u32,
@@ -95,6 +98,26 @@ pub struct Rendered {
     /// Seconds of the render itself, measured inside Blender.
     pub render_s: f64,
     pub applied: BTreeMap<String, f64>,
+    /// The hole mask, when the job asked for one.
+    #[serde(default)]
+    pub mask: Option<PathBuf>,
+}
+
+/// One render: physical parameters, output file names (plain names inside
+/// the worker's out dir), Cycles seed, optional sample count and mask.
+#[derive(Debug, Clone)]
+pub struct RenderJob {
+    pub params: BTreeMap<String, f64>,
+    pub file: String,
+    pub seed: u64,
+    pub samples: Option<u32>,
+    pub mask: Option<String>,
+}
+
+impl RenderJob {
+    pub fn new(params: BTreeMap<String, f64>, file: impl Into<String>, seed: u64) -> Self {
+        Self { params, file: file.into(), seed, samples: None, mask: None }
+    }
 }
 
 /// How to start a worker: an argument vector, never a shell line. Anything
@@ -308,16 +331,16 @@ impl Worker {
         serde_json::from_value(reply.clone()).map_err(|e| WorkerError::Protocol(format!("{e}: {reply}")))
     }
 
-    /// Applies physical parameters and renders to `file` inside the worker's out dir.
-    pub async fn render(
-        &mut self,
-        params: BTreeMap<String, f64>,
-        file: &str,
-        seed: u64,
-        samples: Option<u32>,
-        timeout: Duration,
-    ) -> Result<Rendered, WorkerError> {
-        self.call(Request::Render { params, file: file.to_string(), seed, samples }, timeout).await
+    /// Applies the job's parameters and renders it.
+    pub async fn render(&mut self, job: &RenderJob, timeout: Duration) -> Result<Rendered, WorkerError> {
+        let request = Request::Render {
+            params: job.params.clone(),
+            file: job.file.clone(),
+            seed: job.seed,
+            samples: job.samples,
+            mask: job.mask.clone(),
+        };
+        self.call(request, timeout).await
     }
 
     /// Asks the worker to exit, and kills it if it does not within 5 s.
