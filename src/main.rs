@@ -215,14 +215,92 @@ enum Command {
         #[arg(long)]
         skip_twin: bool,
     },
-    /// Run the whole workflow on the embedded default (today: synthesize the
-    /// paper's 339,892-point cloud and summarise it).
+    /// Compare runs against the target: KL bar chart (Fig. 5), histogram
+    /// overlays, an image strip, JSON; optionally random search at a budget.
     ///
+    /// Example: tgv-twin compare --target micrograph.png --runs runs/stage1 runs/stage2 --out cmp/
+    Compare {
+        #[arg(long)]
+        target: PathBuf,
+        #[arg(long, num_args = 1.., required = true)]
+        runs: Vec<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+        /// Renders for a random-search baseline in the last run's scene (0: none).
+        #[arg(long, default_value_t = 0)]
+        random_budget: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        blender: Option<PathBuf>,
+        #[arg(long, default_value_t = 1)]
+        workers: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Render a synthetic dataset around a run's best parameters, with hole masks.
+    ///
+    /// Image i's parameters are the best ones plus Gaussian jitter (σ = jitter ×
+    /// each range), seeded by --seed and i; existing images are kept, so an
+    /// interrupted run resumes. Example: tgv-twin generate --run runs/stage2
+    /// --count 100 --jitter 0.05 --out dataset/
+    Generate {
+        #[arg(long)]
+        run: PathBuf,
+        #[arg(long)]
+        count: usize,
+        #[arg(long, default_value_t = 0.05)]
+        jitter: f64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 1)]
+        workers: usize,
+        /// Samples per pixel (default: the scene's).
+        #[arg(long)]
+        samples: Option<u32>,
+        #[arg(long)]
+        blender: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Run the paper's whole workflow on the embedded default, and write report.md.
+    ///
+    /// Synthesize → reconstruct → twin from Model 2 → target (rendered from the
+    /// calibrated scene at hidden parameters, or --target) → stage 1 → stage 2
+    /// (calibrated pitch, transferred weights, lr 1e-4) → compare (with random
+    /// search) → dataset. Defaults fit 2 cores in minutes; the paper's sizes:
+    /// --steps-stage2 10000 --resolution 0x0 --samples 0 (the scene's own).
     /// Example: tgv-twin run --out runs/default
     Run {
-        /// Folder for everything the run writes.
         #[arg(long, default_value = "runs/default")]
         out: PathBuf,
+        #[arg(long)]
+        blender: Option<PathBuf>,
+        /// Your own target micrograph.
+        #[arg(long)]
+        target: Option<PathBuf>,
+        #[arg(long, default_value_t = 1024)]
+        steps_stage1: u64,
+        #[arg(long, default_value_t = 512)]
+        steps_stage2: u64,
+        #[arg(long, default_value_t = 1)]
+        workers: usize,
+        /// Training render size WxH (0x0: the scene's own).
+        #[arg(long, default_value = "128x96")]
+        resolution: String,
+        /// Samples per pixel (0: the scene's own).
+        #[arg(long, default_value_t = 4)]
+        samples: u32,
+        #[arg(long, default_value_t = 128)]
+        n_steps: usize,
+        /// Images in the generated dataset.
+        #[arg(long, default_value_t = 8)]
+        dataset: usize,
+        /// Renders for the random-search baseline (default: the PPO budget).
+        #[arg(long)]
+        random_budget: Option<usize>,
     },
 }
 
@@ -482,9 +560,57 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let blender = (!skip_twin).then(|| tgv_twin::twin::resolve_blender(blender.as_deref()));
             block_on(commands::bench(&dir, repeats, blender.as_deref()))
         }
-        Command::Run { out } => {
-            let cloud = out.join("cloud.ply");
-            print(&commands::synth(TgvParams::default(), SynthOptions::default(), &cloud, None)?, false)
+        Command::Compare { target, runs, out, random_budget, seed, blender, workers, json } => {
+            let opts = commands::CompareOptions { target, runs, out, random_budget, seed, blender, workers };
+            print(&commands::compare(&opts)?, json)
+        }
+        Command::Generate { run, count, jitter, seed, out, workers, samples, blender, json } => {
+            let opts = commands::GenerateOptions {
+                run,
+                count,
+                jitter,
+                seed,
+                out,
+                workers,
+                samples,
+                blender,
+                timeout: std::time::Duration::from_secs(600),
+            };
+            print(&commands::generate(&opts)?, json)
+        }
+        Command::Run {
+            out,
+            blender,
+            target,
+            steps_stage1,
+            steps_stage2,
+            workers,
+            resolution,
+            samples,
+            n_steps,
+            dataset,
+            random_budget,
+        } => {
+            let (w, h) = resolution
+                .split_once('x')
+                .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
+                .ok_or_else(|| {
+                    anyhow::anyhow!("--resolution {resolution}: expected WIDTHxHEIGHT, e.g. 128x96")
+                })?;
+            let opts = commands::PipelineOptions {
+                out,
+                blender,
+                target,
+                steps_stage1,
+                steps_stage2,
+                workers,
+                resolution: (w, h),
+                samples,
+                n_steps,
+                dataset,
+                random_budget,
+            };
+            print(&commands::run_pipeline(&opts)?, false)
         }
     }
 }

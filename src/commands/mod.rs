@@ -2,12 +2,18 @@
 //! the edge of the library: errors are `anyhow`, with the file and value named.
 
 mod bench;
+mod compare;
+mod generate;
+mod pipeline;
 mod reconstruct;
 mod synth;
 mod train;
 mod twin;
 
 pub use bench::{bench, machine_description, Figure, Target};
+pub use compare::{compare, CompareOptions, Comparison};
+pub use generate::{generate, GenerateOptions, GenerateSummary};
+pub use pipeline::{run_pipeline, PipelineOptions, PipelineSummary};
 pub use reconstruct::{reconstruct_file, ReconstructReport};
 
 pub use synth::{synth, template, AnalyticCds, SynthSummary, TemplateSummary};

@@ -148,10 +148,80 @@ impl LineChart {
                 .map_err(|e| draw_err(&e))?;
             root.present().map_err(|e| draw_err(&e))?;
         }
-        let image = image::RgbImage::from_raw(size.0, size.1, buffer).expect("buffer has the image's size");
-        write_atomically(path, |out| {
-            image.write_to(out, image::ImageFormat::Png).map_err(std::io::Error::other)
-        })
-        .map_err(|source| FigureError::Io { path: path.to_owned(), source })
+        save_png(path, size, buffer)
     }
+}
+
+/// A bar chart of named values (the paper's Fig. 5: KL per stage).
+#[derive(Debug, Clone)]
+pub struct BarChart {
+    pub title: String,
+    pub y_label: String,
+    pub bars: Vec<(String, f64)>,
+}
+
+impl BarChart {
+    pub fn write_png(&self, path: &Path, size: (u32, u32)) -> Result<(), FigureError> {
+        ensure_font()?;
+        let draw_err =
+            |e: &dyn std::fmt::Display| FigureError::Draw { path: path.to_owned(), message: e.to_string() };
+        let top =
+            self.bars.iter().map(|b| b.1).filter(|v| v.is_finite()).fold(0.0, f64::max).max(1e-12) * 1.15;
+        let n = self.bars.len().max(1);
+        let mut buffer = vec![0u8; (size.0 * size.1 * 3) as usize];
+        {
+            let root = BitMapBackend::with_buffer(&mut buffer, size).into_drawing_area();
+            root.fill(&WHITE).map_err(|e| draw_err(&e))?;
+            let mut chart = ChartBuilder::on(&root)
+                .caption(&self.title, ("sans-serif", 22))
+                .margin(12)
+                .x_label_area_size(40)
+                .y_label_area_size(70)
+                .build_cartesian_2d(0.0..n as f64, 0.0..top)
+                .map_err(|e| draw_err(&e))?;
+            let names: Vec<String> = self.bars.iter().map(|b| b.0.clone()).collect();
+            let label = move |x: &f64| {
+                let i = x.floor() as usize;
+                if (x - x.floor() - 0.5).abs() < 1e-6 && i < names.len() {
+                    names[i].clone()
+                } else {
+                    String::new()
+                }
+            };
+            chart
+                .configure_mesh()
+                .disable_x_mesh()
+                .x_labels(2 * n + 1)
+                .x_label_formatter(&label)
+                .y_desc(&self.y_label)
+                .label_style(("sans-serif", 14))
+                .axis_desc_style(("sans-serif", 16))
+                .draw()
+                .map_err(|e| draw_err(&e))?;
+            chart
+                .draw_series(self.bars.iter().enumerate().map(|(i, (_, v))| {
+                    let colour = COLOURS[(i + 1) % COLOURS.len()];
+                    Rectangle::new([(i as f64 + 0.2, 0.0), (i as f64 + 0.8, v.max(0.0))], colour.filled())
+                }))
+                .map_err(|e| draw_err(&e))?;
+            chart
+                .draw_series(self.bars.iter().enumerate().map(|(i, (_, v))| {
+                    Text::new(
+                        format!("{v:.4}"),
+                        (i as f64 + 0.3, v.max(0.0) + 0.02 * top),
+                        ("sans-serif", 14),
+                    )
+                }))
+                .map_err(|e| draw_err(&e))?;
+            root.present().map_err(|e| draw_err(&e))?;
+        }
+        save_png(path, size, buffer)
+    }
+}
+
+/// Encodes an RGB buffer of `size` as PNG and writes it atomically.
+fn save_png(path: &Path, size: (u32, u32), buffer: Vec<u8>) -> Result<(), FigureError> {
+    let image = image::RgbImage::from_raw(size.0, size.1, buffer).expect("buffer has the image's size");
+    write_atomically(path, |out| image.write_to(out, image::ImageFormat::Png).map_err(std::io::Error::other))
+        .map_err(|source| FigureError::Io { path: path.to_owned(), source })
 }

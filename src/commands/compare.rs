@@ -1,0 +1,220 @@
+//! `tgv-twin compare`: how close each run's best render came to the target
+//! (the paper's Fig. 5), per-channel histogram overlays, an image strip, and
+//! a random-search baseline at a given render budget.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use crate::io_util::write_atomically;
+use crate::report::figure::{BarChart, LineChart, Mark, Series};
+use crate::rl::run::RunDir;
+use crate::twin::{self, Histogram, Physical, PoolOptions, RenderJob, SceneSpec, WorkerCommand, WorkerPool};
+
+#[derive(Debug, Clone)]
+pub struct CompareOptions {
+    pub target: PathBuf,
+    pub runs: Vec<PathBuf>,
+    pub out: PathBuf,
+    /// Renders for the random-search baseline (0: none), in the last run's scene.
+    pub random_budget: usize,
+    pub seed: u64,
+    pub blender: Option<PathBuf>,
+    pub workers: usize,
+}
+
+#[derive(Debug, Serialize)]
+pub struct RunResult {
+    pub run: PathBuf,
+    pub stage: String,
+    pub kl: f64,
+    pub params: Physical,
+    pub image: PathBuf,
+}
+
+#[derive(Debug, Serialize)]
+pub struct Baseline {
+    pub method: String,
+    pub renders: usize,
+    pub best_kl: f64,
+    pub best_params: Physical,
+}
+
+#[derive(Debug, Serialize)]
+pub struct Comparison {
+    pub target: PathBuf,
+    pub runs: Vec<RunResult>,
+    pub baselines: Vec<Baseline>,
+    pub files: Vec<PathBuf>,
+}
+
+impl fmt::Display for Comparison {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(f, "KL(target ‖ best render) against {}:", self.target.display())?;
+        for r in &self.runs {
+            writeln!(f, "  {:<30} {:<10} {:.5}", r.run.display(), r.stage, r.kl)?;
+        }
+        for b in &self.baselines {
+            writeln!(f, "  {:<30} {:<10} {:.5}  ({} renders)", b.method, "", b.best_kl, b.renders)?;
+        }
+        write!(
+            f,
+            "wrote {}",
+            self.files.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
+        )
+    }
+}
+
+/// Uniformly random actions in the scene's box, the best KL of `budget` renders.
+pub fn random_search(
+    command: WorkerCommand,
+    scene: &SceneSpec,
+    target: &Histogram,
+    budget: usize,
+    seed: u64,
+    workers: usize,
+) -> Result<Baseline> {
+    let runtime = tokio::runtime::Runtime::new()?;
+    let pool = runtime.block_on(WorkerPool::start(
+        command,
+        PoolOptions { workers, render_timeout: Duration::from_secs(600), ..Default::default() },
+    ))?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (mut best_kl, mut best_params) = (f64::INFINITY, Physical::new());
+    let mut done = 0;
+    while done < budget {
+        let jobs: Vec<RenderJob> = (0..(workers * 4).min(budget - done))
+            .map(|i| {
+                let action: Vec<f64> =
+                    (0..scene.action_dim()).map(|_| rng.random_range(-1.0..=1.0)).collect();
+                let params = scene.physical_from_action(&action).expect("action of the scene's size");
+                RenderJob::new(params, format!("random{i}.png"), 0)
+            })
+            .collect();
+        let n = jobs.len();
+        let params: Vec<Physical> = jobs.iter().map(|j| j.params.clone()).collect();
+        for (p, r) in params.into_iter().zip(runtime.block_on(pool.render_batch(jobs))) {
+            let kl = target.kl_from(&Histogram::of_file(&r?.path)?);
+            if kl < best_kl {
+                (best_kl, best_params) = (kl, p);
+            }
+        }
+        done += n;
+    }
+    runtime.block_on(pool.shutdown());
+    Ok(Baseline { method: "random search".into(), renders: budget, best_kl, best_params })
+}
+
+fn strip(images: &[PathBuf], out: &Path) -> Result<()> {
+    let loaded: Vec<image::RgbImage> = images.iter().map(|p| twin::load_rgb(p)).collect::<Result<_, _>>()?;
+    let height = loaded.iter().map(|i| i.height()).min().unwrap_or(1);
+    let scaled: Vec<image::RgbImage> = loaded
+        .iter()
+        .map(|i| {
+            let w = (i.width() as f64 * height as f64 / i.height() as f64).round().max(1.0) as u32;
+            image::imageops::resize(i, w, height, image::imageops::FilterType::Triangle)
+        })
+        .collect();
+    let gap = 4;
+    let width = scaled.iter().map(|i| i.width() + gap).sum::<u32>() - gap;
+    let mut canvas = image::RgbImage::from_pixel(width, height, image::Rgb([255, 255, 255]));
+    let mut x = 0;
+    for i in &scaled {
+        image::imageops::overlay(&mut canvas, i, x as i64, 0);
+        x += i.width() + gap;
+    }
+    write_atomically(out, |w| canvas.write_to(w, image::ImageFormat::Png).map_err(std::io::Error::other))?;
+    Ok(())
+}
+
+pub fn compare(opts: &CompareOptions) -> Result<Comparison> {
+    let target = Histogram::of_file(&opts.target)?;
+    std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
+    let mut runs = Vec::new();
+    for run in &opts.runs {
+        let best_path = run.join("best.json");
+        let best: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(&best_path)
+                .with_context(|| format!("{}: no best.json: train it first", run.display()))?,
+        )
+        .with_context(|| format!("{}", best_path.display()))?;
+        let image = run.join("best.png");
+        let kl = target.kl_from(&Histogram::of_file(&image)?);
+        runs.push(RunResult {
+            run: run.clone(),
+            stage: best["stage"].as_str().unwrap_or("").to_string(),
+            kl,
+            params: serde_json::from_value(best["params"].clone()).unwrap_or_default(),
+            image,
+        });
+    }
+    let mut baselines = Vec::new();
+    if opts.random_budget > 0 {
+        let last = opts.runs.last().context("give at least one run")?;
+        let info = RunDir { dir: last.clone() }.read_info()?;
+        let scene = SceneSpec::load(&info.scene)?;
+        let scratch = opts.out.join("renders");
+        std::fs::create_dir_all(&scratch)?;
+        let blender = opts.blender.clone().unwrap_or(info.blender.clone());
+        let command = WorkerCommand::blender(
+            &blender,
+            &twin::worker_script(),
+            &scratch.canonicalize()?,
+            &info.scene,
+            &info.mesh,
+        );
+        baselines.push(random_search(command, &scene, &target, opts.random_budget, opts.seed, opts.workers)?);
+    }
+
+    let mut files = Vec::new();
+    let label = |r: &RunResult| {
+        r.run.file_name().map_or_else(|| r.run.display().to_string(), |n| n.to_string_lossy().into_owned())
+    };
+    let mut bars: Vec<(String, f64)> = runs.iter().map(|r| (label(r), r.kl)).collect();
+    bars.extend(baselines.iter().map(|b| (b.method.clone(), b.best_kl)));
+    let kl_png = opts.out.join("kl.png");
+    BarChart {
+        title: "KL divergence between the target micrograph and the best render".into(),
+        y_label: "KL(target ‖ render)".into(),
+        bars,
+    }
+    .write_png(&kl_png, (900, 600))?;
+    files.push(kl_png);
+    for r in &runs {
+        let h = Histogram::of_file(&r.image)?;
+        let channels = ["red", "green", "blue"];
+        let mut series: Vec<Series> = Vec::new();
+        for (c, name) in channels.iter().enumerate() {
+            let pts = |hist: &Histogram| (0..256).map(|i| (i as f64, hist.0[256 * c + i])).collect();
+            series.push(Series { name: format!("{name}: target"), points: pts(&target), mark: Mark::Dots });
+            series.push(Series { name: format!("{name}: {}", label(r)), points: pts(&h), mark: Mark::Line });
+        }
+        let path = opts.out.join(format!("histograms_{}.png", label(r)));
+        LineChart {
+            title: format!("Per-channel histograms, target against {} (KL {:.4})", label(r), r.kl),
+            x_label: "8-bit value".into(),
+            y_label: "fraction of the 3·pixels values".into(),
+            series,
+        }
+        .write_png(&path, (1000, 600))?;
+        files.push(path);
+    }
+    let strip_png = opts.out.join("strip.png");
+    let mut images = vec![opts.target.clone()];
+    images.extend(runs.iter().map(|r| r.image.clone()));
+    strip(&images, &strip_png)?;
+    files.push(strip_png);
+    let json = opts.out.join("compare.json");
+    files.push(json.clone());
+    let comparison = Comparison { target: opts.target.clone(), runs, baselines, files };
+    write_atomically(&json, |w| {
+        serde_json::to_writer_pretty(&mut *w, &comparison)?;
+        std::io::Write::write_all(w, b"\n")
+    })?;
+    Ok(comparison)
+}
