@@ -43,6 +43,8 @@ pub struct TrainOptions {
 #[derive(Debug, Serialize, serde::Deserialize)]
 pub struct BestRecord {
     pub kl: f64,
+    /// KL at the scene's default parameters, where every episode starts.
+    pub initial_kl: f64,
     pub stage: String,
     pub total_steps: u64,
     pub params: crate::twin::Physical,
@@ -288,6 +290,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     if previous.as_ref().is_none_or(|p| best.kl < p.kl) {
         let record = BestRecord {
             kl: best.kl,
+            initial_kl,
             stage: stage.clone(),
             total_steps: agent.total_steps,
             params: best.physical.clone(),

@@ -1,0 +1,98 @@
+//! The paper's workflow end to end with real Blender at tiny sizes:
+//! synth → reconstruct → stage 1 → stage 2 → compare → generate, a few steps each.
+
+use std::path::Path;
+use std::process::Command;
+
+fn tgv(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_tgv-twin")).args(args).output().unwrap()
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())))
+        .unwrap()
+}
+
+#[test]
+fn the_whole_workflow_at_tiny_sizes() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let o = tgv(&[
+        "run",
+        "--out",
+        out.to_str().unwrap(),
+        "--steps-stage1",
+        "128",
+        "--steps-stage2",
+        "64",
+        "--resolution",
+        "48x36",
+        "--samples",
+        "2",
+        "--n-steps",
+        "32",
+        "--dataset",
+        "3",
+        "--random-budget",
+        "16",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for f in [
+        "cloud.ply",
+        "recon/model2.obj",
+        "recon/model1.ply",
+        "recon/report.json",
+        "recon/profile.png",
+        "target.png",
+        "stage1/reward.png",
+        "stage1/best.png",
+        "stage2/reward.png",
+        "stage2/best.json",
+        "compare/kl.png",
+        "compare/strip.png",
+        "compare/histograms_stage1.png",
+        "compare/histograms_stage2.png",
+        "compare/compare.json",
+        "dataset/manifest.json",
+        "dataset/params.jsonl",
+        "report.md",
+    ] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    // Stage 2 continued stage 1's step counter and ended no worse than where it started.
+    let best = json(&out.join("stage2/best.json"));
+    assert!(best["kl"].as_f64().unwrap() <= best["initial_kl"].as_f64().unwrap(), "{best}");
+    let stages = json(&out.join("stage2/run.json"))["stages"].clone();
+    assert_eq!(stages.as_array().unwrap().len(), 2);
+    assert_eq!(stages[1]["start_step"], 128);
+    assert_eq!(stages[1]["learning_rate"], 1e-4);
+    let cmp = json(&out.join("compare/compare.json"));
+    assert_eq!(cmp["runs"].as_array().unwrap().len(), 2);
+    assert_eq!(cmp["baselines"][0]["renders"], 16);
+
+    // Masks have their images' sizes; the dataset resumes.
+    let dataset = out.join("dataset");
+    for i in 0..3 {
+        let img = image::open(dataset.join(format!("images/{i:06}.png"))).unwrap();
+        let mask = image::open(dataset.join(format!("masks/{i:06}.png"))).unwrap();
+        assert_eq!((img.width(), img.height()), (mask.width(), mask.height()));
+        assert_eq!((img.width(), img.height()), (48, 36));
+    }
+    let o = tgv(&[
+        "generate",
+        "--run",
+        out.join("stage2").to_str().unwrap(),
+        "--count",
+        "4",
+        "--out",
+        dataset.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let g: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!((g["kept"].as_u64(), g["rendered"].as_u64()), (Some(3), Some(1)));
+    let lines = std::fs::read_to_string(dataset.join("params.jsonl")).unwrap();
+    assert_eq!(lines.lines().count(), 4);
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(report.contains("tgv-twin train --resume") && report.contains("![KL per stage](compare/kl.png)"));
+}
