@@ -1,7 +1,7 @@
 //! `tgv-twin bench`: measures the figures BENCHMARKS.md records, and prints
 //! them with a description of the machine, so that anyone can rerun them.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
@@ -143,24 +143,24 @@ pub fn bench_reconstruction(dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
     ])
 }
 
+/// A scratch folder with a 64-around via mesh, the default scene, and the
+/// default scene at the CI size (128 × 96, 4 samples).
+fn fixture(dir: &Path) -> Result<(PathBuf, PathBuf, PathBuf, PathBuf)> {
+    std::fs::create_dir_all(dir.join("scenes"))?;
+    let dir = dir.canonicalize()?;
+    let mesh = dir.join("via.obj");
+    crate::geometry::template_mesh(&TgvProfile::new(TgvParams::default())?, 64, 8).write(&mesh)?;
+    let scene_default = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/tgv_array_8x6.json");
+    let scene_ci = super::scene_at_size(&scene_default, &dir.join("scenes"), (128, 96), 4)?;
+    Ok((dir, mesh, scene_default, scene_ci))
+}
+
 /// The digital-twin figures: the client's overhead per render at the default
 /// scene size, a persistent worker against one Blender start per render at
 /// the CI size, and renders per second for pools of 1 and 2 workers.
 pub async fn bench_twin(blender: &Path, dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
     use crate::twin::{self, PoolOptions, RenderJob, SceneSpec, Worker, WorkerCommand, WorkerPool};
-    let dir = dir.join("twin");
-    std::fs::create_dir_all(&dir)?;
-    let dir = dir.canonicalize()?;
-    let mesh = dir.join("via.obj");
-    crate::geometry::template_mesh(&TgvProfile::new(TgvParams::default())?, 64, 8).write(&mesh)?;
-    let scene_default = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/tgv_array_8x6.json");
-    let mut ci: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&scene_default)?)?;
-    ci["render"]["resolution_x"] = 128.into();
-    ci["render"]["resolution_y"] = 96.into();
-    ci["render"]["samples"] = 4.into();
-    let scene_ci = dir.join("scene_ci.json");
-    std::fs::write(&scene_ci, ci.to_string())?;
-    SceneSpec::load(&scene_ci)?;
+    let (dir, mesh, scene_default, scene_ci) = fixture(&dir.join("twin"))?;
     let t = std::time::Duration::from_secs(600);
     let cmd = |scene: &Path| WorkerCommand::blender(blender, &twin::worker_script(), &dir, scene, &mesh);
     let params = SceneSpec::load(&scene_default)?.defaults();
@@ -250,18 +250,8 @@ pub async fn bench_twin(blender: &Path, dir: &Path, repeats: usize) -> Result<Ve
 /// training steps per second at the CI size for 1 and 2 workers.
 pub fn bench_training(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     use crate::rl::PpoConfig;
-    let dir = dir.join("train");
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir)?;
-    let mesh = dir.join("via.obj");
-    crate::geometry::template_mesh(&TgvProfile::new(TgvParams::default())?, 64, 8).write(&mesh)?;
-    let scene_default = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/tgv_array_8x6.json");
-    let mut ci: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&scene_default)?)?;
-    ci["render"]["resolution_x"] = 128.into();
-    ci["render"]["resolution_y"] = 96.into();
-    ci["render"]["samples"] = 4.into();
-    let scene_ci = dir.join("scene_ci.json");
-    std::fs::write(&scene_ci, ci.to_string())?;
+    let _ = std::fs::remove_dir_all(dir.join("train"));
+    let (dir, mesh, scene_default, scene_ci) = fixture(&dir.join("train"))?;
     let target_params = dir.join("target.json");
     std::fs::write(&target_params, r#"{"sun_energy": 6.0, "stage_base_gray": 0.5}"#)?;
     let run = |scene: &Path, workers: usize, steps: u64, name: &str| {

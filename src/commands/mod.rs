@@ -13,7 +13,7 @@ mod twin;
 pub use bench::{bench, machine_description, Figure, Target};
 pub use compare::{compare, CompareOptions, Comparison};
 pub use generate::{generate, GenerateOptions, GenerateSummary};
-pub use pipeline::{run_pipeline, PipelineOptions, PipelineSummary};
+pub use pipeline::{run_pipeline, scene_at_size, PipelineOptions, PipelineSummary};
 pub use reconstruct::{reconstruct_file, ReconstructReport};
 
 pub use synth::{synth, template, AnalyticCds, SynthSummary, TemplateSummary};

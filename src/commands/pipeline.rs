@@ -60,7 +60,9 @@ impl std::fmt::Display for PipelineSummary {
     }
 }
 
-fn scene_at_size(src: &Path, out: &Path, resolution: (u32, u32), samples: u32) -> Result<PathBuf> {
+/// A copy of scene `src` in folder `out` at another render size and sample
+/// count (0 keeps the scene's own).
+pub fn scene_at_size(src: &Path, out: &Path, resolution: (u32, u32), samples: u32) -> Result<PathBuf> {
     let mut v: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(src).with_context(|| format!("reading {}", src.display()))?,
     )?;
