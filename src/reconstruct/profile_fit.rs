@@ -99,18 +99,19 @@ pub fn select_inliers(points: &[Cylindrical]) -> Result<(Vec<bool>, f64), Recons
 /// end (λ: points per µm there), so the end is the height with that many points
 /// beyond it; with σ = 0 that is the extreme point itself.
 pub fn z_lock(heights: &mut [f64], sigma: f64) -> Result<ZLock, ReconstructError> {
-    heights.sort_unstable_by(f64::total_cmp);
     // Far strays would only make the histogram huge: keep 50 % beyond the
     // central 99 % of heights, which no via end lies past.
     let n = heights.len();
-    let (q_lo, q_hi) = (heights[n / 200], heights[n - 1 - n / 200]);
+    let q_lo = *heights.select_nth_unstable_by(n / 200, f64::total_cmp).1;
+    let q_hi = *heights.select_nth_unstable_by(n - 1 - n / 200, f64::total_cmp).1;
     let spread = q_hi - q_lo;
-    let heights = &heights[heights.partition_point(|&h| h < q_lo - 0.5 * spread)
-        ..heights.partition_point(|&h| h <= q_hi + 0.5 * spread)];
-    let (first, last) = (heights[0], heights[heights.len() - 1]);
+    let (lo_limit, hi_limit) = (q_lo - 0.5 * spread, q_hi + 0.5 * spread);
+    let kept = || heights.iter().copied().filter(move |h| (lo_limit..=hi_limit).contains(h));
+    let first = kept().fold(f64::INFINITY, f64::min);
+    let last = kept().fold(f64::NEG_INFINITY, f64::max);
     let bins = ((last - first).ceil() as usize).max(1);
     let mut counts = vec![0usize; bins];
-    for &h in heights.iter() {
+    for h in kept() {
         counts[((h - first) as usize).min(bins - 1)] += 1;
     }
     let mut occupied: Vec<usize> = counts.iter().copied().filter(|&c| c > 0).collect();
@@ -133,26 +134,32 @@ pub fn z_lock(heights: &mut [f64], sigma: f64) -> Result<ZLock, ReconstructError
     let margin = 4.0 * sigma;
     let run_lo = first + best.0 as f64 - margin;
     let run_hi = first + best.1 as f64 + 1.0 + margin;
-    let a = heights.partition_point(|&h| h < run_lo);
-    let b = heights.partition_point(|&h| h <= run_hi);
-    let run = &heights[a..b];
-    if run.len() < 10 || run[run.len() - 1] - run[0] <= 0.0 {
+    // Only the ends are needed in order: sort the points within reach of them.
+    let reach = 4.0 * margin + 23.0;
+    let end = |from: f64, to: f64| {
+        let mut v: Vec<f64> = heights.iter().copied().filter(|h| *h >= from && *h <= to).collect();
+        v.sort_unstable_by(f64::total_cmp);
+        v
+    };
+    let low = end(run_lo, (run_lo + reach).min(run_hi));
+    let high = end((run_hi - reach).max(run_lo), run_hi);
+    if low.len() < 10 || high.len() < 10 || high[high.len() - 1] - low[0] <= 0.0 {
         return Err(ReconstructError::NoVia("the points do not extend along the axis".into()));
     }
-    let density = |from: f64, to: f64| {
+    let density = |sorted: &[f64], from: f64, to: f64| {
         let (lo, hi) = (from.min(to), from.max(to));
-        let count = run.partition_point(|&h| h <= hi) - run.partition_point(|&h| h < lo);
+        let count = sorted.partition_point(|&h| h <= hi) - sorted.partition_point(|&h| h < lo);
         count as f64 / (hi - lo)
     };
-    let leak = |lambda: f64| {
-        ((lambda * sigma / (2.0 * std::f64::consts::PI).sqrt()).round() as usize).min(run.len() / 4)
+    let leak = |lambda: f64, len: usize| {
+        ((lambda * sigma / (2.0 * std::f64::consts::PI).sqrt()).round() as usize).min(len / 4)
     };
-    let window = (0.05 * (run[run.len() - 1] - run[0])).clamp(1.0, 20.0);
-    let inner_lo = run[0] + 2.0 * margin + 0.5;
-    let inner_hi = run[run.len() - 1] - 2.0 * margin - 0.5;
-    let k_lo = leak(density(inner_lo, inner_lo + window));
-    let k_hi = leak(density(inner_hi - window, inner_hi));
-    Ok(ZLock::new(run[k_lo], run[run.len() - 1 - k_hi]))
+    let window = (0.05 * (high[high.len() - 1] - low[0])).clamp(1.0, 20.0);
+    let inner_lo = low[0] + 2.0 * margin + 0.5;
+    let inner_hi = high[high.len() - 1] - 2.0 * margin - 0.5;
+    let k_lo = leak(density(&low, inner_lo, inner_lo + window), low.len());
+    let k_hi = leak(density(&high, inner_hi - window, inner_hi), high.len());
+    Ok(ZLock::new(low[k_lo], high[high.len() - 1 - k_hi]))
 }
 
 /// The binned profile's local line at `z` (from the bottom end), as (radius,
