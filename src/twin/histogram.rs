@@ -51,6 +51,9 @@ impl Histogram {
 /// Loads any supported image as 8-bit RGB; refuses empty images.
 pub fn load_rgb(path: &Path) -> Result<image::RgbImage, ImageError> {
     let err = |message: String| ImageError { path: path.to_owned(), message };
+    if std::fs::metadata(path).map_err(|e| err(e.to_string()))?.len() == 0 {
+        return Err(err("the file is empty".into()));
+    }
     let reader = image::ImageReader::open(path).map_err(|e| err(e.to_string()))?;
     let reader = reader.with_guessed_format().map_err(|e| err(e.to_string()))?;
     if reader.format().is_none() {
