@@ -7,48 +7,45 @@ use anyhow::{Context, Result};
 use serde::Serialize;
 
 use crate::geometry::{self, CloudFormat, SynthOptions, TgvParams, TgvProfile};
+use crate::reconstruct::CriticalDimensions;
 
 /// Critical dimensions and integrals of the template itself, in µm, µm², µm³.
 #[derive(Debug, Clone, Serialize)]
 pub struct AnalyticCds {
-    pub d_top: f64,
-    pub d_waist: f64,
-    pub d_bottom: f64,
-    pub height: f64,
-    pub z_waist: f64,
-    pub waist_ratio: f64,
+    #[serde(flatten)]
+    pub cds: CriticalDimensions,
     pub lateral_area: f64,
-    pub volume: f64,
 }
 
 impl AnalyticCds {
     pub fn of(profile: &TgvProfile) -> Self {
         let p = profile.params();
-        Self {
+        let cds = CriticalDimensions {
             d_top: 2.0 * profile.radius_at(p.height),
             d_waist: 2.0 * profile.radius_at(p.z_waist()),
             d_bottom: 2.0 * profile.radius_at(0.0),
             height: p.height,
             z_waist: p.z_waist(),
             waist_ratio: p.waist_ratio,
-            lateral_area: profile.lateral_area(),
             volume: profile.volume(),
-        }
+        };
+        Self { cds, lateral_area: profile.lateral_area() }
     }
 }
 
 impl fmt::Display for AnalyticCds {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        writeln!(f, "  top diameter     {:>12.3} µm", self.d_top)?;
+        let c = &self.cds;
+        writeln!(f, "  top diameter     {:>12.3} µm", c.d_top)?;
         writeln!(
             f,
             "  waist diameter   {:>12.3} µm at z = {:.3} µm (ratio {:.3})",
-            self.d_waist, self.z_waist, self.waist_ratio
+            c.d_waist, c.z_waist, c.waist_ratio
         )?;
-        writeln!(f, "  bottom diameter  {:>12.3} µm", self.d_bottom)?;
-        writeln!(f, "  total height     {:>12.3} µm", self.height)?;
+        writeln!(f, "  bottom diameter  {:>12.3} µm", c.d_bottom)?;
+        writeln!(f, "  total height     {:>12.3} µm", c.height)?;
         writeln!(f, "  lateral area     {:>12.1} µm²", self.lateral_area)?;
-        write!(f, "  volume           {:>12.1} µm³", self.volume)
+        write!(f, "  volume           {:>12.1} µm³", c.volume)
     }
 }
 

@@ -82,9 +82,6 @@ const COLOURS: [RGBColor; 6] = [
 impl LineChart {
     /// Draws the chart to a PNG of `size` pixels, atomically.
     pub fn write_png(&self, path: &Path, size: (u32, u32)) -> Result<(), FigureError> {
-        ensure_font()?;
-        let draw_err =
-            |e: &dyn std::fmt::Display| FigureError::Draw { path: path.to_owned(), message: e.to_string() };
         let (mut x0, mut x1, mut y0, mut y1) =
             (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
         for (x, y) in
@@ -99,43 +96,36 @@ impl LineChart {
             (y0, y1) = (y0 - 1.0, y0 + 1.0);
         }
         let pad = 0.05 * (y1 - y0);
-        let mut buffer = vec![0u8; (size.0 * size.1 * 3) as usize];
-        {
-            let root = BitMapBackend::with_buffer(&mut buffer, size).into_drawing_area();
-            root.fill(&WHITE).map_err(|e| draw_err(&e))?;
-            let mut chart = ChartBuilder::on(&root)
+        render_png(path, size, |root| {
+            let mut chart = ChartBuilder::on(root)
                 .caption(&self.title, ("sans-serif", 22))
                 .margin(12)
                 .x_label_area_size(48)
                 .y_label_area_size(64)
-                .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))
-                .map_err(|e| draw_err(&e))?;
+                .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))?;
             chart
                 .configure_mesh()
                 .x_desc(&self.x_label)
                 .y_desc(&self.y_label)
                 .label_style(("sans-serif", 14))
                 .axis_desc_style(("sans-serif", 16))
-                .draw()
-                .map_err(|e| draw_err(&e))?;
+                .draw()?;
             for (i, s) in self.series.iter().enumerate() {
                 let colour = COLOURS[i % COLOURS.len()];
                 let pts = s.points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite());
                 let anchor = match s.mark {
-                    Mark::Line | Mark::LineAndDots => chart
-                        .draw_series(LineSeries::new(pts.clone(), colour.stroke_width(2)))
-                        .map_err(|e| draw_err(&e))?,
-                    Mark::Dots => chart
-                        .draw_series(pts.clone().map(|p| Circle::new(p, 2, colour.filled())))
-                        .map_err(|e| draw_err(&e))?,
+                    Mark::Line | Mark::LineAndDots => {
+                        chart.draw_series(LineSeries::new(pts.clone(), colour.stroke_width(2)))?
+                    }
+                    Mark::Dots => {
+                        chart.draw_series(pts.clone().map(|p| Circle::new(p, 2, colour.filled())))?
+                    }
                 };
                 anchor.label(&s.name).legend(move |(x, y)| {
                     PathElement::new(vec![(x, y), (x + 18, y)], colour.stroke_width(3))
                 });
                 if let Mark::LineAndDots = s.mark {
-                    chart
-                        .draw_series(pts.map(|p| Circle::new(p, 3, colour.filled())))
-                        .map_err(|e| draw_err(&e))?;
+                    chart.draw_series(pts.map(|p| Circle::new(p, 3, colour.filled())))?;
                 }
             }
             chart
@@ -144,11 +134,9 @@ impl LineChart {
                 .background_style(WHITE.mix(0.85))
                 .border_style(BLACK)
                 .label_font(("sans-serif", 14))
-                .draw()
-                .map_err(|e| draw_err(&e))?;
-            root.present().map_err(|e| draw_err(&e))?;
-        }
-        save_png(path, size, buffer)
+                .draw()?;
+            Ok(())
+        })
     }
 }
 
@@ -162,24 +150,18 @@ pub struct BarChart {
 
 impl BarChart {
     pub fn write_png(&self, path: &Path, size: (u32, u32)) -> Result<(), FigureError> {
-        ensure_font()?;
-        let draw_err =
-            |e: &dyn std::fmt::Display| FigureError::Draw { path: path.to_owned(), message: e.to_string() };
         let top =
             self.bars.iter().map(|b| b.1).filter(|v| v.is_finite()).fold(0.0, f64::max).max(1e-12) * 1.15;
         let n = self.bars.len().max(1);
-        let mut buffer = vec![0u8; (size.0 * size.1 * 3) as usize];
-        {
-            let root = BitMapBackend::with_buffer(&mut buffer, size).into_drawing_area();
-            root.fill(&WHITE).map_err(|e| draw_err(&e))?;
-            let mut chart = ChartBuilder::on(&root)
+        render_png(path, size, |root| {
+            let mut chart = ChartBuilder::on(root)
                 .caption(&self.title, ("sans-serif", 22))
                 .margin(12)
                 .x_label_area_size(40)
                 .y_label_area_size(70)
-                .build_cartesian_2d(0.0..n as f64, 0.0..top)
-                .map_err(|e| draw_err(&e))?;
+                .build_cartesian_2d(0.0..n as f64, 0.0..top)?;
             let names: Vec<String> = self.bars.iter().map(|b| b.0.clone()).collect();
+            // Names sit under the bars' centres, the half-integers.
             let label = move |x: &f64| {
                 let i = x.floor() as usize;
                 if (x - x.floor() - 0.5).abs() < 1e-6 && i < names.len() {
@@ -196,27 +178,40 @@ impl BarChart {
                 .y_desc(&self.y_label)
                 .label_style(("sans-serif", 14))
                 .axis_desc_style(("sans-serif", 16))
-                .draw()
-                .map_err(|e| draw_err(&e))?;
-            chart
-                .draw_series(self.bars.iter().enumerate().map(|(i, (_, v))| {
-                    let colour = COLOURS[(i + 1) % COLOURS.len()];
-                    Rectangle::new([(i as f64 + 0.2, 0.0), (i as f64 + 0.8, v.max(0.0))], colour.filled())
-                }))
-                .map_err(|e| draw_err(&e))?;
-            chart
-                .draw_series(self.bars.iter().enumerate().map(|(i, (_, v))| {
-                    Text::new(
-                        format!("{v:.4}"),
-                        (i as f64 + 0.3, v.max(0.0) + 0.02 * top),
-                        ("sans-serif", 14),
-                    )
-                }))
-                .map_err(|e| draw_err(&e))?;
-            root.present().map_err(|e| draw_err(&e))?;
-        }
-        save_png(path, size, buffer)
+                .draw()?;
+            chart.draw_series(self.bars.iter().enumerate().map(|(i, (_, v))| {
+                let colour = COLOURS[(i + 1) % COLOURS.len()];
+                Rectangle::new([(i as f64 + 0.2, 0.0), (i as f64 + 0.8, v.max(0.0))], colour.filled())
+            }))?;
+            chart.draw_series(self.bars.iter().enumerate().map(|(i, (_, v))| {
+                Text::new(format!("{v:.4}"), (i as f64 + 0.3, v.max(0.0) + 0.02 * top), ("sans-serif", 14))
+            }))?;
+            Ok(())
+        })
     }
+}
+
+type DrawResult = Result<(), Box<dyn std::error::Error>>;
+
+/// Draws on a white bitmap of `size` and saves it as PNG, atomically.
+fn render_png(
+    path: &Path,
+    size: (u32, u32),
+    draw: impl FnOnce(&DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>) -> DrawResult,
+) -> Result<(), FigureError> {
+    ensure_font()?;
+    let mut buffer = vec![0u8; (size.0 * size.1 * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buffer, size).into_drawing_area();
+        let drawn: DrawResult = (|| {
+            root.fill(&WHITE)?;
+            draw(&root)?;
+            root.present()?;
+            Ok(())
+        })();
+        drawn.map_err(|e| FigureError::Draw { path: path.to_owned(), message: e.to_string() })?;
+    }
+    save_png(path, size, buffer)
 }
 
 /// Encodes an RGB buffer of `size` as PNG and writes it atomically.
