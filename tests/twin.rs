@@ -206,6 +206,19 @@ async fn a_killed_worker_gives_a_clear_error_and_the_pool_restarts_it() {
     assert!(matches!(err, WorkerError::Died { .. }), "{err}");
     assert!(err.to_string().contains("died") && err.to_string().contains("stderr"), "{err}");
 
+    // A worker that stops answering (here: a render far longer than its
+    // timeout) is reported as hung, with its stderr, and killed.
+    let mut w = Worker::spawn(&cmd, T).await.unwrap();
+    let pid = w.pid();
+    let slow = RenderJob { samples: Some(100_000), ..RenderJob::new(params(&[]), "slow.png", 1) };
+    let err = w.render(&slow, Duration::from_secs(2)).await.unwrap_err();
+    assert!(matches!(err, WorkerError::Hung { .. }), "{err}");
+    assert!(err.to_string().contains("did not answer 'render' within 2.0 s"), "{err}");
+    drop(w);
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+    assert!(stat.is_empty() || stat.contains(") Z "), "hung worker {pid} still running: {stat}");
+
     let pool =
         WorkerPool::start(cmd, PoolOptions { workers: 1, retries: 0, ..Default::default() }).await.unwrap();
     let victim = pool.pids().await[0];
