@@ -136,7 +136,7 @@ fn reconstruct_refuses_bad_clouds_and_writes_nothing() {
         ("nan.xyz", "1 2 3\nnan 1 1\n".into(), "line 2"),
         (
             "blob.xyz",
-            (0..5000)
+            (0..5000u64)
                 .map(|i| {
                     format!(
                         "{} {} {}\n",
