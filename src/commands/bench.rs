@@ -122,7 +122,15 @@ pub fn bench_reconstruction(dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
     }
     let points = read_cloud(&ply)?;
     let model2_only = ReconstructOptions { skip_model1: true, ..Default::default() };
-    let model2 = median_of(repeats, || reconstruct(&points, &model2_only).map(drop).context("Model 2"))?;
+    // Model 2 and its CDs: the axis, inliers, Z-lock, profile and waist, and Model 2 itself
+    // (the parametric fit and the baselines, which also run, are not counted).
+    let mut model2_times = Vec::new();
+    for _ in 0..repeats {
+        let t = reconstruct(&points, &model2_only).context("Model 2")?.timings;
+        model2_times.push(t.axis_and_inliers + t.z_lock_and_profile + t.model2);
+    }
+    model2_times.sort_by(f64::total_cmp);
+    let model2 = model2_times[repeats / 2];
     let mut model1_times = Vec::new();
     for _ in 0..repeats {
         let r = reconstruct(&points, &ReconstructOptions::default())?;

@@ -130,7 +130,9 @@ pub fn reconstruct(points: &[V3], opts: &ReconstructOptions) -> Result<Reconstru
 
     let fit = axis::fit_axis(points)?;
     let frame = fit.frame;
-    let cylindrical: Vec<Cylindrical> = points.iter().map(|p| frame.cylindrical(*p)).collect();
+    let all_local: Vec<V3> = points.iter().map(|p| frame.to_local(*p)).collect();
+    let cylindrical: Vec<Cylindrical> =
+        all_local.iter().map(|q| Cylindrical { h: q[2], rho: q[0].hypot(q[1]) }).collect();
     let (mask, noise_sigma) = profile_fit::select_inliers(&cylindrical)?;
     let inliers: Vec<Cylindrical> =
         cylindrical.iter().zip(&mask).filter(|(_, m)| **m).map(|(c, _)| *c).collect();
@@ -142,8 +144,8 @@ pub fn reconstruct(points: &[V3], opts: &ReconstructOptions) -> Result<Reconstru
     let (z_waist, r_waist) = profile_fit::waist_from_cloud(&bins, &lock);
     timings.z_lock_and_profile = lap();
 
-    let local: Vec<V3> =
-        points.iter().zip(&mask).filter(|(_, m)| **m).map(|(p, _)| frame.to_local(*p)).collect();
+    let local: Vec<V3> = all_local.iter().zip(&mask).filter(|(_, m)| **m).map(|(q, _)| *q).collect();
+    drop(all_local);
     let model2 = model2::fit(&local, &bins, &lock, noise_sigma, &opts.model2)?;
     let rings = model2.radii.len();
     let model2_cds = CriticalDimensions {

@@ -92,37 +92,33 @@ fn vertex_radius(neighbours: &[(f64, f64)], z: f64, slope: f64, scratch: &mut Ve
     }
 }
 
-/// A k-d tree over the points that can be some vertex's neighbours: those
-/// within 1.5 times the expected neighbourhood radius of a ring's height (all
-/// points when rings are closer than that). Returns the tree and, for each of
-/// its items, the index into `local`. Coordinates are f32 for speed: the tree
-/// only selects neighbours, whose radii are then taken from `local` in f64.
-fn neighbour_tree(
-    local: &[V3],
-    ring_z: &[f64],
-    lock: &ZLock,
-    bins: &[ProfileBin],
-    k: usize,
-) -> Result<(ImmutableKdTree<f32, 3>, Vec<u32>), ReconstructError> {
+/// The points that can be some vertex's neighbours, per ring: those within
+/// 1.5 expected neighbourhood radii of the ring's height. When such bands
+/// would overlap (rings closer than that), one band holds every point.
+fn ring_bands(local: &[V3], ring_z: &[f64], lock: &ZLock, bins: &[ProfileBin], k: usize) -> Vec<Vec<u32>> {
     let mean_radius = bins.iter().map(|b| b.rho).sum::<f64>() / bins.len() as f64;
     let areal_density = local.len() as f64 / (TAU * mean_radius * lock.height);
     let reach = 1.5 * (k as f64 / (std::f64::consts::PI * areal_density)).sqrt();
     let spacing = ring_z[1] - ring_z[0];
-    let (selected, index): (Vec<[f32; 3]>, Vec<u32>) = local
-        .iter()
-        .enumerate()
-        .filter(|(_, p)| {
-            let nearest = ((p[2] - lock.z_min) / spacing).round() * spacing + lock.z_min;
-            2.0 * reach >= spacing || (p[2] - nearest).abs() <= reach
-        })
-        .map(|(i, p)| ([p[0] as f32, p[1] as f32, p[2] as f32], i as u32))
-        .unzip();
-    if selected.len() < k {
-        return Err(ReconstructError::TooFewPoints(selected.len()));
+    if 2.0 * reach >= spacing {
+        return vec![(0..local.len() as u32).collect()];
     }
-    let tree = ImmutableKdTree::new_from_slice(&selected)
-        .map_err(|e| ReconstructError::Degenerate(format!("k-d tree: {e:?}")))?;
-    Ok((tree, index))
+    let mut bands = vec![Vec::new(); ring_z.len()];
+    for (i, p) in local.iter().enumerate() {
+        let ring = ((p[2] - lock.z_min) / spacing).round();
+        if ring >= 0.0 && (ring as usize) < ring_z.len() && (p[2] - ring_z[ring as usize]).abs() <= reach {
+            bands[ring as usize].push(i as u32);
+        }
+    }
+    bands
+}
+
+/// A k-d tree over `band` (f32: the tree only selects neighbours, whose radii
+/// are then taken from `local` in f64).
+fn band_tree(local: &[V3], band: &[u32]) -> Result<ImmutableKdTree<f32, 3>, ReconstructError> {
+    let points: Vec<[f32; 3]> = band.iter().map(|&i| local[i as usize].map(|c| c as f32)).collect();
+    ImmutableKdTree::new_from_slice(&points)
+        .map_err(|e| ReconstructError::Degenerate(format!("k-d tree: {e:?}")))
 }
 
 /// Fits Model 2 to the inliers `local` (via frame).
@@ -150,30 +146,63 @@ pub fn fit(
         })
         .collect();
     let angles: Vec<f64> = (0..opts.around).map(|j| TAU * j as f64 / opts.around as f64).collect();
-    let (tree, index) = neighbour_tree(local, &ring_z, lock, bins, opts.neighbours)?;
-    let queries: Vec<[f32; 3]> = ring_z
-        .iter()
-        .flat_map(|&z| {
-            let r = guess_radius(bins, lock, z);
-            angles.iter().map(move |t| [(r * t.cos()) as f32, (r * t.sin()) as f32, z as f32])
-        })
-        .collect();
-    let k = NonZero::new(opts.neighbours).expect("checked ≥ 1");
-    let found = tree.query_batch(&queries).nearest_n::<SquaredEuclidean<f32>>(k).execute();
     let slopes: Vec<f64> =
         ring_z.iter().map(|&z| profile_fit::profile_slope(bins, lock, sigma, z - lock.z_min)).collect();
-    let mut radii = vec![vec![0.0; opts.around]; ring_z.len()];
-    let (mut neighbours, mut scratch) =
-        (Vec::with_capacity(opts.neighbours), Vec::with_capacity(opts.neighbours));
-    for (q, hits) in found.iter().enumerate() {
-        let ring = q / opts.around;
-        neighbours.clear();
-        neighbours.extend(hits.iter().map(|hit| {
-            let p = local[index[hit.item as usize] as usize];
-            (p[2], p[0].hypot(p[1]))
-        }));
-        radii[ring][q % opts.around] = vertex_radius(&neighbours, ring_z[ring], slopes[ring], &mut scratch);
+    let k = NonZero::new(opts.neighbours).expect("checked ≥ 1");
+    // Ring `ring`'s vertex radii from the tree over `band`.
+    let fit_ring = |ring: usize, tree: &ImmutableKdTree<f32, 3>, band: &[u32]| -> Vec<f64> {
+        let z = ring_z[ring];
+        let r = guess_radius(bins, lock, z);
+        let (mut neighbours, mut scratch) = (Vec::with_capacity(k.get()), Vec::with_capacity(k.get()));
+        angles
+            .iter()
+            .map(|t| {
+                let query = [(r * t.cos()) as f32, (r * t.sin()) as f32, z as f32];
+                neighbours.clear();
+                neighbours.extend(
+                    tree.query(&query).nearest_n::<SquaredEuclidean<f32>>(k).execute().iter().map(|hit| {
+                        let p = local[band[hit.item as usize] as usize];
+                        (p[2], p[0].hypot(p[1]))
+                    }),
+                );
+                vertex_radius(&neighbours, z, slopes[ring], &mut scratch)
+            })
+            .collect()
+    };
+    let bands = ring_bands(local, &ring_z, lock, bins, opts.neighbours);
+    if let Some(small) = bands.iter().find(|b| b.len() < opts.neighbours) {
+        return Err(ReconstructError::TooFewPoints(small.len()));
     }
+    let mut radii: Vec<Vec<f64>> = if bands.len() == ring_z.len() {
+        // Small trees, one per ring, built and queried on all cores.
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(ring_z.len());
+        let chunk = ring_z.len().div_ceil(threads);
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = (0..ring_z.len())
+                .collect::<Vec<_>>()
+                .chunks(chunk)
+                .map(|rings| {
+                    let (rings, bands, fit_ring) = (rings.to_vec(), &bands, &fit_ring);
+                    scope.spawn(move || -> Result<Vec<Vec<f64>>, ReconstructError> {
+                        rings
+                            .iter()
+                            .map(|&ring| Ok(fit_ring(ring, &band_tree(local, &bands[ring])?, &bands[ring])))
+                            .collect()
+                    })
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().expect("ring worker panicked"))
+                .collect::<Result<Vec<_>, _>>()
+        })?
+        .into_iter()
+        .flatten()
+        .collect()
+    } else {
+        let tree = band_tree(local, &bands[0])?;
+        (0..ring_z.len()).map(|ring| fit_ring(ring, &tree, &bands[0])).collect()
+    };
     for _ in 0..opts.smooth_iterations {
         let old = radii.clone();
         let rings = old.len();
