@@ -255,3 +255,57 @@ async fn a_pool_of_two_renders_a_batch_in_order() {
     assert_eq!(pool.pids().await.len(), 2);
     pool.shutdown().await;
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn fuzzed_and_truncated_lines_never_kill_the_worker_or_break_sync() {
+    use rand::{Rng, SeedableRng};
+    let dir = tempfile::tempdir().unwrap();
+    let (scene, mesh) = (ci_scene(dir.path(), 32, 24), small_mesh(dir.path()));
+    let mut w =
+        Worker::spawn(&command(&twin::resolve_blender(None), dir.path(), &scene, &mesh), T).await.unwrap();
+    let valid = [
+        r#"{"id": 900, "cmd": "render", "file": "f.png", "seed": 1, "params": {"sun_energy": 2.0}}"#,
+        r#"{"id": 901, "cmd": "hello"}"#,
+        r#"{"id": 902, "cmd": "load_scene", "scene": 5}"#,
+    ];
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(99);
+    let alphabet: Vec<char> = "{}[]\":,0123456789abcdefnulltrue \\".chars().collect();
+    for round in 0..60 {
+        let line: String = match round % 3 {
+            // Random bytes from JSON's alphabet.
+            0 => {
+                (0..rng.random_range(1..80)).map(|_| alphabet[rng.random_range(0..alphabet.len())]).collect()
+            }
+            // A valid request cut short.
+            1 => {
+                let v = valid[rng.random_range(0..valid.len())];
+                v[..rng.random_range(1..v.len())].to_string()
+            }
+            // A valid object of the wrong shape.
+            _ => [
+                "[]",
+                "3",
+                "\"render\"",
+                "{\"cmd\": null}",
+                "{\"cmd\": \"render\", \"file\": 7}",
+                "{\"cmd\": \"render\", \"params\": [1]}",
+            ][rng.random_range(0..6)]
+            .to_string(),
+        };
+        if line.trim().is_empty() {
+            continue;
+        }
+        match w.request_raw(&line, Duration::from_secs(30)).await {
+            Err(WorkerError::Refused { .. }) => {}
+            // A truncation can still be valid JSON with its id (e.g. cut after "}" of params): any reply is fine.
+            Ok(_) => {}
+            Err(e) => panic!("line {line:?}: {e}"),
+        }
+        // Still in sync: the next real request gets its own reply.
+        let hello = w.request(tgv_twin::twin::worker::Request::Hello, Duration::from_secs(30)).await.unwrap();
+        assert_eq!(hello["protocol"], 1, "after {line:?}");
+    }
+    let r = w.render(&RenderJob::new(params(&[]), "end.png", 1), T).await.unwrap();
+    assert!(r.path.is_file());
+    w.shutdown().await;
+}
