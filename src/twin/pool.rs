@@ -50,10 +50,20 @@ impl WorkerPool {
             async move { Worker::spawn(&command, options.startup_timeout).await }
         }))
         .await;
-        let mut slots = Vec::with_capacity(n);
-        for w in started {
-            slots.push(Arc::new(Mutex::new(Some(w?))));
+        // A worker lost while starting is started again at its first job; only
+        // a pool in which no worker starts (a wrong command, say) is an error.
+        if started.iter().all(Result::is_err) {
+            return Err(started.into_iter().find_map(Result::err).expect("n ≥ 1"));
         }
+        let slots = started
+            .into_iter()
+            .map(|w| {
+                if let Err(e) = &w {
+                    tracing::warn!("{e}");
+                }
+                Arc::new(Mutex::new(w.ok()))
+            })
+            .collect();
         Ok(Self { command, options, slots, restarts: Default::default() })
     }
 
@@ -107,17 +117,19 @@ impl WorkerPool {
         let mut guard = slot.lock().await;
         let mut attempt = 0;
         loop {
-            if guard.is_none() {
-                match Worker::spawn(&self.command, self.options.startup_timeout).await {
+            // A worker that dies while starting counts as a failed attempt too.
+            let result = match guard.as_mut() {
+                Some(worker) => worker.render(job, self.options.render_timeout).await,
+                None => match Worker::spawn(&self.command, self.options.startup_timeout).await {
                     Ok(w) => {
                         self.restarts.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                         *guard = Some(w);
+                        continue;
                     }
-                    Err(e) => return Err(e),
-                }
-            }
-            let worker = guard.as_mut().expect("started above");
-            match worker.render(job, self.options.render_timeout).await {
+                    Err(e) => Err(e),
+                },
+            };
+            match result {
                 Ok(r) => return Ok(r),
                 Err(e) if e.is_fatal() => {
                     tracing::warn!("{e}");

@@ -1,0 +1,96 @@
+//! Fault injection during training: Blender workers are SIGKILLed 20 times at
+//! random moments and one is made to hang (SIGSTOP) twice; training finishes,
+//! every fault is detected and the worker restarted, no Blender is left
+//! behind, and the final checkpoint loads.
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use rand::{Rng, SeedableRng};
+
+/// Pids of this process's Blender workers (children running worker.py for `tag`).
+fn workers(tag: &str) -> Vec<i32> {
+    let me = std::process::id().to_string();
+    let mut pids = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else { continue };
+        let cmdline = std::fs::read(entry.path().join("cmdline")).unwrap_or_default();
+        let cmdline = String::from_utf8_lossy(&cmdline).replace('\0', " ");
+        let stat = std::fs::read_to_string(entry.path().join("stat")).unwrap_or_default();
+        let fields: Vec<&str> = stat.rsplit(')').next().unwrap_or("").split_whitespace().collect();
+        let (state, ppid) = (fields.first().copied().unwrap_or(""), fields.get(1).copied().unwrap_or(""));
+        if cmdline.contains("worker.py") && cmdline.contains(tag) && ppid == me && state != "Z" {
+            pids.push(pid);
+        }
+    }
+    pids
+}
+
+fn signal(pid: i32, sig: &str) {
+    let _ = std::process::Command::new("kill").args([sig, &pid.to_string()]).status();
+}
+
+#[test]
+fn training_survives_20_kills_and_2_hangs() {
+    let dir = tempfile::tempdir().unwrap();
+    let mesh = dir.path().join("via.obj");
+    let profile = tgv_twin::geometry::TgvProfile::new(Default::default()).unwrap();
+    tgv_twin::geometry::template_mesh(&profile, 32, 4).write(&mesh).unwrap();
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/tgv_array_8x6.json");
+    let scene = tgv_twin::commands::scene_at_size(&src, dir.path(), (64, 48), 12).unwrap();
+    let params = dir.path().join("p.json");
+    std::fs::write(&params, r#"{"sun_energy": 6.0}"#).unwrap();
+    let run = dir.path().join("run");
+    let tag = run.display().to_string();
+    let opts = tgv_twin::commands::TrainOptions {
+        scene: Some(scene),
+        mesh: Some(mesh),
+        target_params: Some(params),
+        out: Some(run.clone()),
+        steps: 1000,
+        workers: Some(2),
+        ppo: tgv_twin::rl::PpoConfig { n_steps: 50, batch_size: 50, n_epochs: 2, ..Default::default() },
+        checkpoint_every: 2,
+        render_timeout: Duration::from_secs(4),
+        ..Default::default()
+    };
+    let trainer = std::thread::spawn(move || tgv_twin::commands::train(&opts));
+
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let (mut kills, mut hangs) = (0, 0);
+    let deadline = Instant::now() + Duration::from_secs(600);
+    let mut first_seen: std::collections::HashMap<i32, Instant> = Default::default();
+    while (kills < 20 || hangs < 2) && !trainer.is_finished() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(rng.random_range(200..800)));
+        // Victims are workers that have been up a while: rendering, not starting.
+        let now = Instant::now();
+        let live: Vec<i32> = workers(&tag)
+            .into_iter()
+            .filter(|pid| {
+                now.duration_since(*first_seen.entry(*pid).or_insert(now)) > Duration::from_millis(2500)
+            })
+            .collect();
+        if live.len() < 2 {
+            continue; // a restart is under way
+        }
+        let victim = live[rng.random_range(0..live.len())];
+        if kills < 20 && (hangs >= 2 || kills % 10 != 9) {
+            signal(victim, "-KILL");
+            kills += 1;
+        } else {
+            // Stops answering; the client's timeout must notice, kill and replace it.
+            signal(victim, "-STOP");
+            hangs += 1;
+            std::thread::sleep(Duration::from_secs(6));
+        }
+    }
+    let summary = trainer.join().unwrap().expect("training finished despite the faults");
+    assert_eq!((kills, hangs), (20, 2), "training ended before all faults were injected");
+    assert_eq!(summary.total_steps, 1000);
+    assert!(summary.worker_restarts >= 22, "{} restarts for 22 faults", summary.worker_restarts);
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(workers(&tag).is_empty(), "workers left behind: {:?}", workers(&tag));
+    let ckpt = tgv_twin::rl::run::resolve_checkpoint(&run).unwrap();
+    let agent = tgv_twin::rl::Ppo::load(&ckpt).unwrap();
+    assert_eq!(agent.total_steps, 1000);
+}
