@@ -194,9 +194,12 @@ pub async fn bench_twin(blender: &Path, dir: &Path, repeats: usize) -> Result<Ve
     worker.shutdown().await;
     let start = Instant::now();
     for i in 0..renders {
-        let mut w = Worker::spawn(&cmd(&scene_ci), t).await?;
-        w.render(&RenderJob::new(params.clone(), format!("s{i}.png"), i as u64), t).await?;
-        w.shutdown().await;
+        Worker::render_once(
+            &cmd(&scene_ci),
+            &RenderJob::new(params.clone(), format!("s{i}.png"), i as u64),
+            t,
+        )
+        .await?;
     }
     let spawned = renders as f64 / start.elapsed().as_secs_f64();
 

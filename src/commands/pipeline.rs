@@ -138,16 +138,12 @@ pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
             let dir = out.canonicalize()?;
             let runtime = tokio::runtime::Runtime::new()?;
             let t = Duration::from_secs(600);
-            let rendered = runtime.block_on(async {
-                let mut w = Worker::spawn(
-                    &WorkerCommand::blender(&blender, &twin::worker_script(), &dir, &scene2, &mesh),
-                    t,
-                )
-                .await?;
-                let r = w.render(&RenderJob::new(physical, "target.png", 777), t).await?;
-                w.shutdown().await;
-                anyhow::Ok(r)
-            })?;
+            let command = WorkerCommand::blender(&blender, &twin::worker_script(), &dir, &scene2, &mesh);
+            let (rendered, _) = runtime.block_on(Worker::render_once(
+                &command,
+                &RenderJob::new(physical, "target.png", 777),
+                t,
+            ))?;
             let _ = write!(report, "![target](target.png)\n\n");
             rendered.path
         }

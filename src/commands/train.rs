@@ -105,9 +105,8 @@ async fn render_target(
     timeout: Duration,
 ) -> Result<PathBuf> {
     let physical = read_params(params, scene)?;
-    let mut worker = Worker::spawn(command, timeout).await?;
-    let r = worker.render(&RenderJob::new(physical, "target.png", 12_345), timeout).await?;
-    worker.shutdown().await;
+    let (r, _) =
+        Worker::render_once(command, &RenderJob::new(physical, "target.png", 12_345), timeout).await?;
     let target = run.dir.join("target.png");
     std::fs::rename(&r.path, &target)?;
     Ok(target)

@@ -97,23 +97,16 @@ pub async fn render(req: RenderRequest<'_>) -> Result<RenderSummary> {
     // Blender writes a temporary name; the rename makes the output appear whole.
     let partial = format!("{}.rendering.png", name.trim_end_matches(".png"));
     let command = WorkerCommand::blender(req.blender, &twin::worker_script(), &dir, req.scene, req.mesh);
-    let job = async {
-        let mut worker = Worker::spawn(&command, req.timeout).await?;
-        let job = RenderJob { samples: req.samples, ..RenderJob::new(params.clone(), &partial, req.seed) };
-        let rendered = worker.render(&job, req.timeout).await?;
-        let blender = worker.hello.blender.clone();
-        worker.shutdown().await;
-        anyhow::Ok((rendered, blender))
-    };
-    let (rendered, blender) = tokio::select! {
-        r = job => r?,
+    let job = RenderJob { samples: req.samples, ..RenderJob::new(params.clone(), &partial, req.seed) };
+    let (rendered, hello) = tokio::select! {
+        r = Worker::render_once(&command, &job, req.timeout) => r?,
         _ = tokio::signal::ctrl_c() => bail!("interrupted: Blender stopped, nothing written"),
     };
     std::fs::rename(&rendered.path, req.out)
         .with_context(|| format!("moving the render to {}", req.out.display()))?;
     Ok(RenderSummary {
         out: req.out.to_owned(),
-        blender,
+        blender: hello.blender,
         render_s: rendered.render_s,
         wall_s: started.elapsed().as_secs_f64(),
         params: rendered.applied,

@@ -343,6 +343,20 @@ impl Worker {
         self.call(request, timeout).await
     }
 
+    /// Starts a worker, renders one job, shuts it down: one Blender start per
+    /// render. Returns the render and the worker's handshake.
+    pub async fn render_once(
+        command: &WorkerCommand,
+        job: &RenderJob,
+        timeout: Duration,
+    ) -> Result<(Rendered, Hello), WorkerError> {
+        let mut worker = Self::spawn(command, timeout).await?;
+        let rendered = worker.render(job, timeout).await?;
+        let hello = worker.hello.clone();
+        worker.shutdown().await;
+        Ok((rendered, hello))
+    }
+
     /// Asks the worker to exit, and kills it if it does not within 5 s.
     pub async fn shutdown(mut self) {
         let _ = self.request(Request::Shutdown, Duration::from_secs(5)).await;
