@@ -12,4 +12,5 @@ pub mod mesh;
 pub mod reconstruct;
 pub mod report;
 pub mod rl;
+pub mod search;
 pub mod twin;

@@ -216,7 +216,8 @@ enum Command {
         skip_twin: bool,
     },
     /// Compare runs against the target: KL bar chart (Fig. 5), histogram
-    /// overlays, an image strip, JSON; optionally random search at a budget.
+    /// overlays, an image strip, JSON; optionally random search and CMA-ES at a
+    /// render budget, with a best-KL-so-far figure against PPO's.
     ///
     /// Example: tgv-twin compare --target micrograph.png --runs runs/stage1 runs/stage2 --out cmp/
     Compare {
@@ -226,9 +227,10 @@ enum Command {
         runs: Vec<PathBuf>,
         #[arg(long)]
         out: PathBuf,
-        /// Renders for a random-search baseline in the last run's scene (0: none).
-        #[arg(long, default_value_t = 0)]
-        random_budget: usize,
+        /// Renders for each baseline, random search and CMA-ES, in the last
+        /// run's scene (0: none).
+        #[arg(long, alias = "random-budget", default_value_t = 0)]
+        baseline_budget: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         #[arg(long)]
@@ -298,9 +300,9 @@ enum Command {
         /// Images in the generated dataset.
         #[arg(long, default_value_t = 8)]
         dataset: usize,
-        /// Renders for the random-search baseline (default: the PPO budget).
-        #[arg(long)]
-        random_budget: Option<usize>,
+        /// Renders for each baseline, random search and CMA-ES (default: the PPO budget).
+        #[arg(long, alias = "random-budget")]
+        baseline_budget: Option<usize>,
     },
 }
 
@@ -560,8 +562,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let blender = (!skip_twin).then(|| tgv_twin::twin::resolve_blender(blender.as_deref()));
             block_on(commands::bench(&dir, repeats, blender.as_deref()))
         }
-        Command::Compare { target, runs, out, random_budget, seed, blender, workers, json } => {
-            let opts = commands::CompareOptions { target, runs, out, random_budget, seed, blender, workers };
+        Command::Compare { target, runs, out, baseline_budget, seed, blender, workers, json } => {
+            let opts =
+                commands::CompareOptions { target, runs, out, baseline_budget, seed, blender, workers };
             print(&commands::compare(&opts)?, json)
         }
         Command::Generate { run, count, jitter, seed, out, workers, samples, blender, json } => {
@@ -589,7 +592,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             samples,
             n_steps,
             dataset,
-            random_budget,
+            baseline_budget,
         } => {
             let (w, h) = resolution
                 .split_once('x')
@@ -608,7 +611,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 samples,
                 n_steps,
                 dataset,
-                random_budget,
+                baseline_budget,
             };
             print(&commands::run_pipeline(&opts)?, false)
         }

@@ -33,7 +33,7 @@ fn the_whole_workflow_at_tiny_sizes() {
         "32",
         "--dataset",
         "3",
-        "--random-budget",
+        "--baseline-budget",
         "16",
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -50,6 +50,7 @@ fn the_whole_workflow_at_tiny_sizes() {
         "stage2/best.json",
         "compare/kl.png",
         "compare/strip.png",
+        "compare/convergence.png",
         "compare/histograms_stage1.png",
         "compare/histograms_stage2.png",
         "compare/compare.json",
@@ -68,7 +69,14 @@ fn the_whole_workflow_at_tiny_sizes() {
     assert_eq!(stages[1]["learning_rate"], 1e-4);
     let cmp = json(&out.join("compare/compare.json"));
     assert_eq!(cmp["runs"].as_array().unwrap().len(), 2);
-    assert_eq!(cmp["baselines"][0]["renders"], 16);
+    let methods: Vec<&str> =
+        cmp["baselines"].as_array().unwrap().iter().map(|b| b["method"].as_str().unwrap()).collect();
+    assert_eq!(methods, ["random search", "CMA-ES"]);
+    for b in cmp["baselines"].as_array().unwrap() {
+        assert_eq!(b["renders"], 16);
+        assert!(b["best_kl"].as_f64().unwrap().is_finite(), "{b}");
+        assert_eq!(b["best_so_far"].as_array().unwrap().last().unwrap()[0], 16);
+    }
 
     // Masks have their images' sizes; the dataset resumes.
     let dataset = out.join("dataset");

@@ -1,28 +1,27 @@
 //! `tgv-twin compare`: how close each run's best render came to the target
 //! (the paper's Fig. 5), per-channel histogram overlays, an image strip, and
-//! a random-search baseline at a given render budget.
+//! black-box baselines (random search, CMA-ES) at a given render budget with
+//! their best-so-far curves against the runs'.
 
 use std::fmt;
 use std::path::{Path, PathBuf};
-use std::time::Duration;
 
 use anyhow::{Context, Result};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::io_util::write_atomically;
 use crate::report::figure::{BarChart, LineChart, Mark, Series};
-use crate::rl::run::RunDir;
-use crate::twin::{self, Histogram, Physical, PoolOptions, RenderJob, SceneSpec, WorkerCommand, WorkerPool};
+use crate::rl::run::{sha256_file, RunDir};
+use crate::search::{run_search, CmaEs, Optimizer, RandomSearch, SearchResult};
+use crate::twin::{self, Histogram, Physical, SceneSpec, WorkerCommand};
 
 #[derive(Debug, Clone)]
 pub struct CompareOptions {
     pub target: PathBuf,
     pub runs: Vec<PathBuf>,
     pub out: PathBuf,
-    /// Renders for the random-search baseline (0: none), in the last run's scene.
-    pub random_budget: usize,
+    /// Renders for each baseline (0: none), in the last run's scene.
+    pub baseline_budget: usize,
     pub seed: u64,
     pub blender: Option<PathBuf>,
     pub workers: usize,
@@ -38,18 +37,10 @@ pub struct RunResult {
 }
 
 #[derive(Debug, Serialize)]
-pub struct Baseline {
-    pub method: String,
-    pub renders: usize,
-    pub best_kl: f64,
-    pub best_params: Physical,
-}
-
-#[derive(Debug, Serialize)]
 pub struct Comparison {
     pub target: PathBuf,
     pub runs: Vec<RunResult>,
-    pub baselines: Vec<Baseline>,
+    pub baselines: Vec<SearchResult>,
     pub files: Vec<PathBuf>,
 }
 
@@ -68,46 +59,6 @@ impl fmt::Display for Comparison {
             self.files.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
         )
     }
-}
-
-/// Uniformly random actions in the scene's box, the best KL of `budget` renders.
-pub fn random_search(
-    command: WorkerCommand,
-    scene: &SceneSpec,
-    target: &Histogram,
-    budget: usize,
-    seed: u64,
-    workers: usize,
-) -> Result<Baseline> {
-    let runtime = tokio::runtime::Runtime::new()?;
-    let pool = runtime.block_on(WorkerPool::start(
-        command,
-        PoolOptions { workers, render_timeout: Duration::from_secs(600), ..Default::default() },
-    ))?;
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let (mut best_kl, mut best_params) = (f64::INFINITY, Physical::new());
-    let mut done = 0;
-    while done < budget {
-        let jobs: Vec<RenderJob> = (0..(workers * 4).min(budget - done))
-            .map(|i| {
-                let action: Vec<f64> =
-                    (0..scene.action_dim()).map(|_| rng.random_range(-1.0..=1.0)).collect();
-                let params = scene.physical_from_action(&action).expect("action of the scene's size");
-                RenderJob::new(params, format!("random{i}.png"), 0)
-            })
-            .collect();
-        let n = jobs.len();
-        let params: Vec<Physical> = jobs.iter().map(|j| j.params.clone()).collect();
-        for (p, r) in params.into_iter().zip(runtime.block_on(pool.render_batch(jobs))) {
-            let kl = target.kl_from(&Histogram::of_file(&r?.path)?);
-            if kl < best_kl {
-                (best_kl, best_params) = (kl, p);
-            }
-        }
-        done += n;
-    }
-    runtime.block_on(pool.shutdown());
-    Ok(Baseline { method: "random search".into(), renders: budget, best_kl, best_params })
 }
 
 fn strip(images: &[PathBuf], out: &Path) -> Result<()> {
@@ -132,6 +83,52 @@ fn strip(images: &[PathBuf], out: &Path) -> Result<()> {
     Ok(())
 }
 
+/// CMA-ES's initial step size in action units (the box is [-1, 1]).
+const CMA_SIGMA: f64 = 0.4;
+
+/// Best KL so far against renders: each training stage (from the runs'
+/// metrics, where they were trained against this target) and each baseline.
+/// Returns false, drawing nothing, when there is no curve.
+fn convergence(opts: &CompareOptions, baselines: &[SearchResult], out: &Path) -> Result<bool> {
+    let target_sha = sha256_file(&opts.target)?;
+    let mut series: Vec<Series> = Vec::new();
+    for run in &opts.runs {
+        let dir = RunDir { dir: run.clone() };
+        if dir.read_info().is_ok_and(|i| i.target_sha256 == target_sha) {
+            for line in dir.read_metrics()? {
+                let name = format!("PPO {}", line.stage);
+                let i = match series.iter().position(|s| s.name == name) {
+                    Some(i) => i,
+                    None => {
+                        series.push(Series { name, points: Vec::new(), mark: Mark::LineAndDots });
+                        series.len() - 1
+                    }
+                };
+                let point = (line.stats.total_steps as f64, line.best_kl);
+                if !series[i].points.contains(&point) && line.best_kl.is_finite() {
+                    series[i].points.push(point);
+                }
+            }
+        }
+    }
+    for b in baselines {
+        let points = b.best_so_far.iter().map(|&(n, kl)| (n as f64, kl)).collect();
+        series.push(Series { name: b.method.clone(), points, mark: Mark::Line });
+    }
+    series.retain(|s| !s.points.is_empty());
+    if series.is_empty() {
+        return Ok(false);
+    }
+    LineChart {
+        title: "Best KL so far against the render budget".into(),
+        x_label: "renders (environment steps; stage 2 continues stage 1's count)".into(),
+        y_label: "best KL(target ‖ render) so far".into(),
+        series,
+    }
+    .write_png(out, (1000, 600))?;
+    Ok(true)
+}
+
 pub fn compare(opts: &CompareOptions) -> Result<Comparison> {
     let target = Histogram::of_file(&opts.target)?;
     std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
@@ -154,7 +151,7 @@ pub fn compare(opts: &CompareOptions) -> Result<Comparison> {
         });
     }
     let mut baselines = Vec::new();
-    if opts.random_budget > 0 {
+    if opts.baseline_budget > 0 {
         let last = opts.runs.last().context("give at least one run")?;
         let info = RunDir { dir: last.clone() }.read_info()?;
         let scene = SceneSpec::load(&info.scene)?;
@@ -168,7 +165,23 @@ pub fn compare(opts: &CompareOptions) -> Result<Comparison> {
             &info.scene,
             &info.mesh,
         );
-        baselines.push(random_search(command, &scene, &target, opts.random_budget, opts.seed, opts.workers)?);
+        // Both start where PPO does: CMA-ES from the scene's defaults, and
+        // random search's batches are as large as CMA-ES's population.
+        let start = scene.action_from_physical(&scene.defaults()).map_err(anyhow::Error::msg)?;
+        let cma = CmaEs::new(&start, CMA_SIGMA, opts.seed);
+        let optimizers: [Box<dyn Optimizer>; 2] =
+            [Box::new(RandomSearch::new(scene.action_dim(), cma.population(), opts.seed)), Box::new(cma)];
+        for mut optimizer in optimizers {
+            eprintln!("{} over {} renders", optimizer.name(), opts.baseline_budget);
+            baselines.push(run_search(
+                optimizer.as_mut(),
+                command.clone(),
+                &scene,
+                &target,
+                opts.baseline_budget,
+                opts.workers,
+            )?);
+        }
     }
 
     let mut files = Vec::new();
@@ -203,6 +216,10 @@ pub fn compare(opts: &CompareOptions) -> Result<Comparison> {
         }
         .write_png(&path, (1000, 600))?;
         files.push(path);
+    }
+    let convergence_png = opts.out.join("convergence.png");
+    if convergence(opts, &baselines, &convergence_png)? {
+        files.push(convergence_png);
     }
     let strip_png = opts.out.join("strip.png");
     let mut images = vec![opts.target.clone()];

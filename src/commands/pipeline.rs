@@ -33,8 +33,8 @@ pub struct PipelineOptions {
     pub samples: u32,
     pub n_steps: usize,
     pub dataset: usize,
-    /// Renders for the random-search baseline (default: the PPO budget).
-    pub random_budget: Option<usize>,
+    /// Renders for each baseline (default: the PPO budget).
+    pub baseline_budget: Option<usize>,
 }
 
 #[derive(Debug, Serialize)]
@@ -43,7 +43,8 @@ pub struct PipelineSummary {
     pub report: PathBuf,
     pub kl_stage1: f64,
     pub kl_stage2: f64,
-    pub kl_random: Option<f64>,
+    /// (method, best KL) of each baseline at the same render budget.
+    pub kl_baselines: Vec<(String, f64)>,
     pub seconds: f64,
 }
 
@@ -54,7 +55,7 @@ impl std::fmt::Display for PipelineSummary {
             "best KL: stage 1 {:.5}, stage 2 {:.5}{}",
             self.kl_stage1,
             self.kl_stage2,
-            self.kl_random.map_or(String::new(), |k| format!(", random search {k:.5}"))
+            self.kl_baselines.iter().map(|(m, k)| format!(", {m} {k:.5}")).collect::<String>()
         )?;
         write!(f, "report: {} ({:.0} s)", self.report.display(), self.seconds)
     }
@@ -151,6 +152,12 @@ pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
 
     // 5–6. Two stages: the ideal pitch, then the calibrated pitch with transfer.
     let (stage1, stage2) = (out.join("stage1"), out.join("stage2"));
+    // A run of the workflow trains afresh: the stages of an earlier one go.
+    for stage in [&stage1, &stage2] {
+        if stage.exists() {
+            std::fs::remove_dir_all(stage).with_context(|| format!("removing {}", stage.display()))?;
+        }
+    }
     let ppo =
         PpoConfig { n_steps: opts.n_steps, learning_rate: 1e-3, log_std_init: -0.5, ..PpoConfig::default() };
     step(
@@ -201,13 +208,13 @@ pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
     })?;
     let _ = write!(report, "```text\n{s2}\n```\n\n![both stages](stage2/reward.png)\n\n");
 
-    // 7. Compare, with random search at the same render budget.
-    let budget = opts.random_budget.unwrap_or((opts.steps_stage1 + opts.steps_stage2) as usize);
+    // 7. Compare, with the baselines at the same render budget.
+    let budget = opts.baseline_budget.unwrap_or((opts.steps_stage1 + opts.steps_stage2) as usize);
     let cmp_dir = out.join("compare");
     step(
-        "7. Compare the stages (and random search at the same render budget)",
+        "7. Compare the stages (and random search and CMA-ES at the same render budget)",
         &format!(
-            "tgv-twin compare --target {} --runs {} {} --random-budget {budget} --out {}",
+            "tgv-twin compare --target {} --runs {} {} --baseline-budget {budget} --out {}",
             target.display(),
             stage1.display(),
             stage2.display(),
@@ -219,14 +226,14 @@ pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
         target: target.clone(),
         runs: vec![stage1.clone(), stage2.clone()],
         out: cmp_dir,
-        random_budget: budget,
+        baseline_budget: budget,
         seed: 0,
         blender: Some(blender.clone()),
         workers: opts.workers,
     })?;
     let _ = write!(
         report,
-        "```text\n{cmp}\n```\n\n![KL per stage](compare/kl.png)\n\ntarget | stage 1 | stage 2:\n\n![strip](compare/strip.png)\n\n![stage 1 histograms](compare/histograms_stage1.png)\n\n![stage 2 histograms](compare/histograms_stage2.png)\n\n"
+        "```text\n{cmp}\n```\n\n![KL per stage](compare/kl.png)\n\n![best KL against renders](compare/convergence.png)\n\ntarget | stage 1 | stage 2:\n\n![strip](compare/strip.png)\n\n![stage 1 histograms](compare/histograms_stage1.png)\n\n![stage 2 histograms](compare/histograms_stage2.png)\n\n"
     );
 
     // 8. A small synthetic dataset around the aligned parameters.
@@ -264,7 +271,7 @@ pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
         report: report_path,
         kl_stage1: cmp.runs[0].kl,
         kl_stage2: cmp.runs[1].kl,
-        kl_random: cmp.baselines.first().map(|b| b.best_kl),
+        kl_baselines: cmp.baselines.iter().map(|b| (b.method.clone(), b.best_kl)).collect(),
         seconds: started.elapsed().as_secs_f64(),
     })
 }

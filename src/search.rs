@@ -1,0 +1,365 @@
+//! Black-box baselines for the optical alignment, to show what PPO buys at
+//! the same render budget: uniform random search and CMA-ES (Hansen's
+//! (μ/μ_w, λ) strategy with rank-one and rank-μ updates). Both search the
+//! scene's action box [-1, 1]^n through ask/tell; [`run_search`] renders each
+//! asked batch on the Blender worker pool and scores it by KL to the target.
+
+use std::time::Duration;
+
+use ndarray::{Array1, Array2};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use serde::Serialize;
+
+use crate::twin::{Histogram, Physical, PoolOptions, RenderJob, SceneSpec, WorkerCommand, WorkerPool};
+
+/// An optimizer that proposes batches of points and learns from their costs.
+pub trait Optimizer {
+    fn name(&self) -> &'static str;
+    /// The next batch of candidate actions (unclipped).
+    fn ask(&mut self) -> Vec<Vec<f64>>;
+    /// The costs of the batch `ask` returned, in its order.
+    fn tell(&mut self, costs: &[f64]);
+}
+
+/// Actions uniform in [-1, 1]^n, `batch` at a time.
+pub struct RandomSearch {
+    dim: usize,
+    batch: usize,
+    rng: ChaCha8Rng,
+}
+
+impl RandomSearch {
+    pub fn new(dim: usize, batch: usize, seed: u64) -> Self {
+        Self { dim, batch, rng: ChaCha8Rng::seed_from_u64(seed) }
+    }
+}
+
+impl Optimizer for RandomSearch {
+    fn name(&self) -> &'static str {
+        "random search"
+    }
+
+    fn ask(&mut self) -> Vec<Vec<f64>> {
+        (0..self.batch).map(|_| (0..self.dim).map(|_| self.rng.random_range(-1.0..=1.0)).collect()).collect()
+    }
+
+    fn tell(&mut self, _costs: &[f64]) {}
+}
+
+/// CMA-ES with the default strategy parameters of Hansen's tutorial
+/// (arXiv:1604.00772, table 1). Points outside the box are scored at their
+/// projection onto it plus a quadratic penalty on the distance, so the
+/// distribution is pushed back inside instead of piling up on a face.
+pub struct CmaEs {
+    n: usize,
+    lambda: usize,
+    weights: Array1<f64>,
+    mu_eff: f64,
+    c_sigma: f64,
+    d_sigma: f64,
+    c_c: f64,
+    c_1: f64,
+    c_mu: f64,
+    chi_n: f64,
+    mean: Array1<f64>,
+    sigma: f64,
+    cov: Array2<f64>,
+    /// Eigenvectors (columns) and square roots of the eigenvalues of `cov`.
+    basis: Array2<f64>,
+    scales: Array1<f64>,
+    p_sigma: Array1<f64>,
+    p_c: Array1<f64>,
+    generation: usize,
+    /// The steps y = (x − mean)/σ of the batch in flight.
+    steps: Vec<Array1<f64>>,
+    rng: ChaCha8Rng,
+}
+
+/// Penalty per squared unit of distance outside the box (KL is O(1)).
+const BOX_PENALTY: f64 = 10.0;
+
+impl CmaEs {
+    pub fn new(start: &[f64], sigma: f64, seed: u64) -> Self {
+        let n = start.len();
+        let nf = n as f64;
+        let lambda = 4 + (3.0 * nf.ln()).floor() as usize;
+        let mu = lambda / 2;
+        let raw: Vec<f64> = (1..=mu).map(|i| ((lambda as f64 + 1.0) / 2.0).ln() - (i as f64).ln()).collect();
+        let total: f64 = raw.iter().sum();
+        let weights = Array1::from(raw.iter().map(|w| w / total).collect::<Vec<_>>());
+        let mu_eff = 1.0 / weights.iter().map(|w| w * w).sum::<f64>();
+        let c_sigma = (mu_eff + 2.0) / (nf + mu_eff + 5.0);
+        let c_1 = 2.0 / ((nf + 1.3).powi(2) + mu_eff);
+        Self {
+            n,
+            lambda,
+            mu_eff,
+            c_sigma,
+            d_sigma: 1.0 + 2.0 * (((mu_eff - 1.0) / (nf + 1.0)).sqrt() - 1.0).max(0.0) + c_sigma,
+            c_c: (4.0 + mu_eff / nf) / (nf + 4.0 + 2.0 * mu_eff / nf),
+            c_1,
+            c_mu: (1.0 - c_1).min(2.0 * (mu_eff - 2.0 + 1.0 / mu_eff) / ((nf + 2.0).powi(2) + mu_eff)),
+            chi_n: nf.sqrt() * (1.0 - 1.0 / (4.0 * nf) + 1.0 / (21.0 * nf * nf)),
+            weights,
+            mean: Array1::from(start.to_vec()),
+            sigma,
+            cov: Array2::eye(n),
+            basis: Array2::eye(n),
+            scales: Array1::ones(n),
+            p_sigma: Array1::zeros(n),
+            p_c: Array1::zeros(n),
+            generation: 0,
+            steps: Vec::new(),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+
+    /// λ, the points per generation.
+    pub fn population(&self) -> usize {
+        self.lambda
+    }
+
+    pub fn sigma(&self) -> f64 {
+        self.sigma
+    }
+
+    /// The cost of a point: `f` at its projection onto the box, plus the penalty.
+    pub fn boxed_cost(x: &[f64], f: impl FnOnce(&[f64]) -> f64) -> f64 {
+        let clipped: Vec<f64> = x.iter().map(|v| v.clamp(-1.0, 1.0)).collect();
+        let outside: f64 = x.iter().zip(&clipped).map(|(a, b)| (a - b) * (a - b)).sum();
+        f(&clipped) + BOX_PENALTY * outside
+    }
+}
+
+impl Optimizer for CmaEs {
+    fn name(&self) -> &'static str {
+        "CMA-ES"
+    }
+
+    fn ask(&mut self) -> Vec<Vec<f64>> {
+        self.steps = (0..self.lambda)
+            .map(|_| {
+                let z: Array1<f64> = (0..self.n).map(|_| self.rng.sample::<f64, _>(StandardNormal)).collect();
+                self.basis.dot(&(&self.scales * &z))
+            })
+            .collect();
+        self.steps.iter().map(|y| (&self.mean + &(y * self.sigma)).to_vec()).collect()
+    }
+
+    fn tell(&mut self, costs: &[f64]) {
+        assert_eq!(costs.len(), self.steps.len(), "tell() takes the costs of the last ask()");
+        let mut order: Vec<usize> = (0..costs.len()).collect();
+        order.sort_by(|&a, &b| costs[a].total_cmp(&costs[b]));
+        let elite: Vec<&Array1<f64>> =
+            order.iter().take(self.weights.len()).map(|&i| &self.steps[i]).collect();
+        let mut y_w = Array1::zeros(self.n);
+        for (w, y) in self.weights.iter().zip(&elite) {
+            y_w.scaled_add(*w, *y);
+        }
+        self.mean.scaled_add(self.sigma, &y_w);
+
+        // C^{-1/2} y_w = B D^{-1} Bᵀ y_w.
+        let whitened = self.basis.dot(&(self.basis.t().dot(&y_w) / &self.scales));
+        let cs = self.c_sigma;
+        self.p_sigma = &self.p_sigma * (1.0 - cs) + &whitened * (cs * (2.0 - cs) * self.mu_eff).sqrt();
+        self.generation += 1;
+        let ps_norm = self.p_sigma.dot(&self.p_sigma).sqrt();
+        let h_sigma = ps_norm / (1.0 - (1.0 - cs).powi(2 * self.generation as i32)).sqrt()
+            < (1.4 + 2.0 / (self.n as f64 + 1.0)) * self.chi_n;
+        let h = if h_sigma { 1.0 } else { 0.0 };
+        let cc = self.c_c;
+        self.p_c = &self.p_c * (1.0 - cc) + &y_w * (h * (cc * (2.0 - cc) * self.mu_eff).sqrt());
+
+        let outer = |v: &Array1<f64>| {
+            let col = v.view().insert_axis(ndarray::Axis(1));
+            col.dot(&col.t())
+        };
+        let mut rank_mu = Array2::zeros((self.n, self.n));
+        for (w, y) in self.weights.iter().zip(&elite) {
+            rank_mu.scaled_add(*w, &outer(y));
+        }
+        let decay = 1.0 - self.c_1 - self.c_mu + (1.0 - h) * self.c_1 * cc * (2.0 - cc);
+        self.cov = &self.cov * decay + outer(&self.p_c) * self.c_1 + rank_mu * self.c_mu;
+        self.sigma *= ((cs / self.d_sigma) * (ps_norm / self.chi_n - 1.0)).exp();
+
+        let (values, vectors) = symmetric_eigen(&self.cov);
+        self.scales = values.mapv(|v| v.max(1e-20).sqrt());
+        self.basis = vectors;
+    }
+}
+
+/// Eigenvalues and eigenvectors (columns) of a symmetric matrix, by cyclic
+/// Jacobi rotations: exact enough and fast for the handful of dimensions here.
+pub fn symmetric_eigen(m: &Array2<f64>) -> (Array1<f64>, Array2<f64>) {
+    let n = m.nrows();
+    let mut a = m.clone();
+    let mut v = Array2::eye(n);
+    for _sweep in 0..100 {
+        let off: f64 = (0..n)
+            .flat_map(|i| (0..n).filter(move |&j| j != i).map(move |j| (i, j)))
+            .map(|(i, j)| a[[i, j]].powi(2))
+            .sum();
+        if off < 1e-30 {
+            break;
+        }
+        for p in 0..n {
+            for q in p + 1..n {
+                if a[[p, q]].abs() < 1e-300 {
+                    continue;
+                }
+                let theta = (a[[q, q]] - a[[p, p]]) / (2.0 * a[[p, q]]);
+                let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
+                let t = if theta == 0.0 { 1.0 } else { t };
+                let c = 1.0 / (t * t + 1.0).sqrt();
+                let s = t * c;
+                for k in 0..n {
+                    let (akp, akq) = (a[[k, p]], a[[k, q]]);
+                    a[[k, p]] = c * akp - s * akq;
+                    a[[k, q]] = s * akp + c * akq;
+                }
+                for k in 0..n {
+                    let (apk, aqk) = (a[[p, k]], a[[q, k]]);
+                    a[[p, k]] = c * apk - s * aqk;
+                    a[[q, k]] = s * apk + c * aqk;
+                }
+                for k in 0..n {
+                    let (vkp, vkq) = (v[[k, p]], v[[k, q]]);
+                    v[[k, p]] = c * vkp - s * vkq;
+                    v[[k, q]] = s * vkp + c * vkq;
+                }
+            }
+        }
+    }
+    (a.diag().to_owned(), v)
+}
+
+/// What a search found, and the best KL so far after each batch.
+#[derive(Debug, Clone, Serialize)]
+pub struct SearchResult {
+    pub method: String,
+    pub renders: usize,
+    pub best_kl: f64,
+    pub best_params: Physical,
+    /// (renders so far, best KL so far), one point per batch.
+    pub best_so_far: Vec<(usize, f64)>,
+}
+
+/// Runs `optimizer` for `budget` renders of the scene behind `command`,
+/// scoring each render by KL(target ‖ render).
+pub fn run_search(
+    optimizer: &mut dyn Optimizer,
+    command: WorkerCommand,
+    scene: &SceneSpec,
+    target: &Histogram,
+    budget: usize,
+    workers: usize,
+) -> anyhow::Result<SearchResult> {
+    let runtime = tokio::runtime::Runtime::new()?;
+    let pool = runtime.block_on(WorkerPool::start(
+        command,
+        PoolOptions { workers, render_timeout: Duration::from_secs(600), ..Default::default() },
+    ))?;
+    let bar = indicatif::ProgressBar::new(budget as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} renders {msg}")
+            .expect("template")
+            .progress_chars("=> "),
+    );
+    let mut result = SearchResult {
+        method: optimizer.name().into(),
+        renders: 0,
+        best_kl: f64::INFINITY,
+        best_params: Physical::new(),
+        best_so_far: Vec::new(),
+    };
+    let outcome = (|| -> anyhow::Result<()> {
+        while result.renders < budget {
+            let mut batch = optimizer.ask();
+            // The last batch is cut to the budget; an optimizer that needs the
+            // whole batch told gets the cut points at infinite cost.
+            let asked = batch.len();
+            batch.truncate(budget - result.renders);
+            let params: Vec<Physical> = batch
+                .iter()
+                .map(|a| scene.physical_from_action(a).map_err(anyhow::Error::msg))
+                .collect::<anyhow::Result<_>>()?;
+            let jobs = params
+                .iter()
+                .enumerate()
+                .map(|(i, p)| RenderJob::new(p.clone(), format!("search{i}.png"), 0))
+                .collect();
+            let mut costs = Vec::with_capacity(asked);
+            for ((a, p), r) in batch.iter().zip(params).zip(runtime.block_on(pool.render_batch(jobs))) {
+                let kl = target.kl_from(&Histogram::of_file(&r?.path)?);
+                if kl < result.best_kl {
+                    (result.best_kl, result.best_params) = (kl, p);
+                }
+                costs.push(CmaEs::boxed_cost(a, |_| kl));
+            }
+            result.renders += batch.len();
+            costs.resize(asked, f64::INFINITY);
+            optimizer.tell(&costs);
+            result.best_so_far.push((result.renders, result.best_kl));
+            bar.set_position(result.renders as u64);
+            bar.set_message(format!("{}: best KL {:.4}", optimizer.name(), result.best_kl));
+        }
+        Ok(())
+    })();
+    bar.finish_and_clear();
+    runtime.block_on(pool.shutdown());
+    outcome?;
+    tracing::info!(method = %result.method, renders = result.renders, best_kl = result.best_kl, "search done");
+    Ok(result)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sphere(x: &[f64], centre: &[f64]) -> f64 {
+        x.iter().zip(centre).map(|(a, c)| (a - c).powi(2)).sum()
+    }
+
+    fn minimise(opt: &mut dyn Optimizer, centre: &[f64], evaluations: usize) -> f64 {
+        let mut best = f64::INFINITY;
+        let mut done = 0;
+        while done < evaluations {
+            let xs = opt.ask();
+            let costs: Vec<f64> = xs.iter().map(|x| CmaEs::boxed_cost(x, |c| sphere(c, centre))).collect();
+            best = costs.iter().copied().fold(best, f64::min);
+            done += xs.len();
+            opt.tell(&costs);
+        }
+        best
+    }
+
+    #[test]
+    fn jacobi_diagonalises() {
+        let m = ndarray::array![[4.0, 1.0, 0.5], [1.0, 3.0, 0.2], [0.5, 0.2, 1.0]];
+        let (values, vectors) = symmetric_eigen(&m);
+        let rebuilt = vectors.dot(&Array2::from_diag(&values)).dot(&vectors.t());
+        assert!((&rebuilt - &m).iter().all(|d| d.abs() < 1e-12), "{rebuilt}");
+        assert!((values.sum() - 8.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn cma_es_beats_random_search_on_a_shifted_sphere() {
+        let centre = [0.3, -0.5, 0.7, 0.1, -0.2, 0.4, -0.8, 0.6, 0.0, -0.3];
+        let cma = minimise(&mut CmaEs::new(&[0.0; 10], 0.5, 1), &centre, 1000);
+        let random = minimise(&mut RandomSearch::new(10, 10, 1), &centre, 1000);
+        assert!(cma < 1e-4, "CMA-ES reached {cma}");
+        assert!(random > 100.0 * cma, "random {random} vs CMA-ES {cma}");
+    }
+
+    #[test]
+    fn cma_es_finds_an_optimum_on_the_box_face() {
+        // The minimum of the unclipped sphere lies outside; the boxed cost's is on the face.
+        let centre = [1.5, 0.2, -0.4];
+        let mut opt = CmaEs::new(&[0.0; 3], 0.5, 2);
+        let best = minimise(&mut opt, &centre, 600);
+        assert!((best - 0.25).abs() < 1e-3, "best {best}: the face optimum costs 0.25");
+        assert!(opt.sigma() < 0.1, "sigma {} did not shrink", opt.sigma());
+    }
+}
