@@ -1,7 +1,7 @@
 //! Fault injection during training: Blender workers are SIGKILLed 20 times at
 //! random moments and one is made to hang (SIGSTOP) twice; training finishes,
-//! every fault is detected and the worker restarted, no Blender is left
-//! behind, and the final checkpoint loads.
+//! every fault is detected and the worker restarted, at most the render in
+//! flight is repeated, no Blender is left behind, and the final checkpoint loads.
 
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -88,6 +88,14 @@ fn training_survives_20_kills_and_2_hangs() {
     assert_eq!((kills, hangs), (20, 2), "training ended before all faults were injected");
     assert_eq!(summary.total_steps, 1000);
     assert!(summary.worker_restarts >= 22, "{} restarts for 22 faults", summary.worker_restarts);
+    // Every step rendered once (plus the first reset), and a fault repeated
+    // at most the one render its worker had in flight.
+    assert_eq!(summary.renders, 1001);
+    assert!(
+        (1..=22).contains(&summary.renders_repeated),
+        "{} renders repeated for 22 faults",
+        summary.renders_repeated
+    );
     std::thread::sleep(Duration::from_millis(500));
     assert!(workers(&tag).is_empty(), "workers left behind: {:?}", workers(&tag));
     let ckpt = tgv_twin::rl::run::resolve_checkpoint(&run).unwrap();

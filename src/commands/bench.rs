@@ -257,6 +257,68 @@ pub async fn bench_twin(blender: &Path, dir: &Path, repeats: usize) -> Result<Ve
     ])
 }
 
+/// Faults: what a killed or hung worker costs. A pool of one worker at the CI
+/// size renders a job normally, then after SIGKILL, then after SIGSTOP (with
+/// a 2 s render timeout); the figures are the extra seconds each fault adds
+/// and the renders it repeats, medians over `repeats`.
+pub async fn bench_faults(blender: &Path, dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
+    use crate::twin::{self, PoolOptions, RenderJob, SceneSpec, WorkerCommand, WorkerPool};
+    let (dir, mesh, _, scene_ci) = fixture(&dir.join("faults"))?;
+    let command = WorkerCommand::blender(blender, &twin::worker_script(), &dir, &scene_ci, &mesh);
+    let timeout = std::time::Duration::from_secs(2);
+    let pool =
+        WorkerPool::start(command, PoolOptions { workers: 1, render_timeout: timeout, ..Default::default() })
+            .await?;
+    let params = SceneSpec::load(&scene_ci)?.defaults();
+    let mut n = 0;
+    let mut render = async || -> Result<f64> {
+        n += 1;
+        let start = Instant::now();
+        for r in pool.render_batch(vec![RenderJob::new(params.clone(), format!("f{n}.png"), 0)]).await {
+            r?;
+        }
+        Ok(start.elapsed().as_secs_f64())
+    };
+    let signal = |pid: u32, sig: &str| {
+        std::process::Command::new("kill").args([sig, &pid.to_string()]).status().context("running kill")
+    };
+    let (mut normal, mut killed, mut hung) = (Vec::new(), Vec::new(), Vec::new());
+    for _ in 0..repeats {
+        normal.push(render().await?);
+        signal(pool.pids().await[0], "-KILL")?;
+        killed.push(render().await?);
+        signal(pool.pids().await[0], "-STOP")?;
+        hung.push(render().await?);
+    }
+    let repeated = pool.repeats() as f64 / (2 * repeats) as f64;
+    pool.shutdown().await;
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let base = median(&mut normal);
+    Ok(vec![
+        Figure {
+            name: "SIGKILLed worker: extra seconds (detect, restart, rebuild)",
+            value: median(&mut killed) - base,
+            unit: "s",
+            target: Target::None,
+        },
+        Figure {
+            name: "hung worker, 2 s timeout: extra seconds (wait, kill, restart)",
+            value: median(&mut hung) - base,
+            unit: "s",
+            target: Target::None,
+        },
+        Figure {
+            name: "renders repeated per fault (the one in flight)",
+            value: repeated,
+            unit: "",
+            target: Target::AtMost(1.0),
+        },
+    ])
+}
+
 /// Training: PPO's share of the wall time at the default scene size, and
 /// training steps per second at the CI size for 1 and 2 workers.
 pub fn bench_training(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
@@ -324,6 +386,9 @@ pub async fn bench(dir: &Path, repeats: usize, blender: Option<&Path>) -> Result
     );
     if let Some(blender) = blender {
         for f in bench_twin(blender, dir, repeats).await? {
+            println!("{f}");
+        }
+        for f in bench_faults(blender, dir, repeats).await? {
             println!("{f}");
         }
         let (blender, dir) = (blender.to_owned(), dir.to_owned());

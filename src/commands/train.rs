@@ -2,6 +2,7 @@
 //! checkpoint (transfer learning), with metrics, figures and checkpoints.
 
 use std::fmt;
+use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -12,6 +13,8 @@ use serde::Serialize;
 
 use super::twin::read_params;
 use crate::rl::run::{resolve_checkpoint, sha256_file, MetricsLine, RunDir, RunInfo, StageInfo};
+use crate::rl::twin_env::Best;
+use crate::rl::RlError;
 use crate::rl::{Ppo, PpoConfig, TgvTwinEnv, TwinEnvOptions};
 use crate::twin::{self, Histogram, PoolOptions, RenderJob, SceneSpec, Worker, WorkerCommand};
 
@@ -62,6 +65,10 @@ pub struct TrainSummary {
     pub checkpoint: PathBuf,
     pub interrupted: bool,
     pub worker_restarts: usize,
+    /// Renders made (the first reset's included) and renders sent again
+    /// because their worker died or hung.
+    pub renders: u64,
+    pub renders_repeated: usize,
     pub wall_seconds: f64,
     pub ppo_update_seconds: f64,
 }
@@ -84,8 +91,8 @@ impl fmt::Display for TrainSummary {
         )?;
         writeln!(
             f,
-            "  wall {:.1} s, of which PPO updates {:.1} s; {} worker restarts",
-            self.wall_seconds, self.ppo_update_seconds, self.worker_restarts
+            "  wall {:.1} s, of which PPO updates {:.1} s; {} renders, {} worker restarts, {} renders repeated",
+            self.wall_seconds, self.ppo_update_seconds, self.renders, self.worker_restarts, self.renders_repeated
         )?;
         writeln!(f, "  checkpoint {}", self.checkpoint.display())?;
         write!(f, "  best parameters in {}", self.run.join("best_params.json").display())
@@ -110,6 +117,36 @@ async fn render_target(
     let target = run.dir.join("target.png");
     std::fs::rename(&r.path, &target)?;
     Ok(target)
+}
+
+/// Writes `best.json`, `best_params.json` and `best.png` when `best` beats the
+/// run's recorded best (over all its stages), each file atomically.
+fn record_best(run: &RunDir, best: &Best, stage: &str, total_steps: u64) -> Result<(), RlError> {
+    let previous: Option<BestRecord> =
+        std::fs::read_to_string(run.dir.join("best.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
+    if previous.as_ref().is_some_and(|p| p.kl <= best.kl) {
+        return Ok(());
+    }
+    // The image first: a best.json always describes the best.png beside it.
+    let tmp = run.dir.join(".best.png.part");
+    std::fs::copy(&best.image, &tmp)?;
+    std::fs::rename(&tmp, run.dir.join("best.png"))?;
+    let record = BestRecord {
+        kl: best.kl,
+        initial_kl: best.initial_kl,
+        stage: stage.to_string(),
+        total_steps,
+        params: best.physical.clone(),
+    };
+    let to_env = |e: serde_json::Error| RlError::Env(e.to_string());
+    let files = [
+        ("best_params.json", serde_json::to_string_pretty(&best.physical).map_err(to_env)?),
+        ("best.json", serde_json::to_string_pretty(&record).map_err(to_env)?),
+    ];
+    for (name, text) in files {
+        crate::io_util::write_atomically(&run.dir.join(name), |w| writeln!(w, "{text}"))?;
+    }
+    Ok(())
 }
 
 pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
@@ -140,7 +177,9 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
                 }
             }
             tracing::info!(checkpoint = %ckpt.display(), steps = agent.total_steps, "resuming");
-            (agent, info, RunDir::new(&run_dir)?)
+            let run = RunDir::new(&run_dir)?;
+            run.truncate_metrics(agent.total_steps)?;
+            (agent, info, run)
         }
         None => {
             let scene = required(&opts.scene, "--scene")?.clone();
@@ -149,7 +188,8 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             if opts.target.is_none() == opts.target_params.is_none() {
                 bail!("give exactly one of --target IMAGE and --target-params PARAMS.json");
             }
-            let agent = Ppo::new(twin::histogram::BINS, spec.action_dim(), opts.ppo.clone());
+            let mut agent = Ppo::new(twin::histogram::BINS, spec.action_dim(), opts.ppo.clone());
+            agent.start_policy_at(&spec.action_from_physical(&spec.defaults()).map_err(anyhow::Error::msg)?);
             let info = RunInfo {
                 scene_sha256: sha256_file(&scene)?,
                 scene,
@@ -162,7 +202,13 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
                 samples: opts.samples,
                 stages: Vec::new(),
             };
-            (agent, info, RunDir::new(out)?)
+            if resolve_checkpoint(out).is_ok() {
+                bail!("{}: already holds a trained run: --resume it, or give another --out", out.display());
+            }
+            let run = RunDir::new(out)?;
+            // A start that crashed before its first checkpoint left nothing to keep.
+            run.truncate_metrics(0)?;
+            (agent, info, run)
         }
     };
     let stage = opts.stage.clone().unwrap_or_else(|| format!("stage {}", info.stages.len() + 1));
@@ -240,30 +286,26 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     );
     let mut update_seconds = 0.0;
     let every = opts.checkpoint_every.max(1);
-    let (mut best_kl, mut best_params) = (f64::INFINITY, twin::Physical::new());
-    let result = agent.learn(&mut env, opts.steps, &mut |agent, stats, infos| {
+    let best = env.best();
+    let current_best = || best.lock().expect("best: poisoned").clone();
+    let result = agent.learn(&mut env, opts.steps, &mut |agent, stats, _infos| {
         update_seconds += stats.update_seconds;
-        for (info, _) in infos.iter().flatten() {
-            if let Some(&kl) = info.get("kl") {
-                if kl < best_kl {
-                    best_kl = kl;
-                    best_params =
-                        info.iter().filter(|(k, _)| *k != "kl").map(|(k, v)| (k.clone(), *v)).collect();
-                }
-            }
-        }
+        let best = current_best();
         let line = MetricsLine {
             stage: stage.clone(),
             stats: stats.clone(),
             mean_kl: stats.info_means.get("kl").copied().unwrap_or(f64::NAN),
-            best_kl,
-            best_params: best_params.clone(),
+            best_kl: best.as_ref().map_or(f64::NAN, |b| b.kl),
+            best_params: best.as_ref().map(|b| b.physical.clone()).unwrap_or_default(),
             wall_seconds: started.elapsed().as_secs_f64(),
         };
         run.record(&line)?;
         run.draw_reward_curve()?;
         if agent.updates % every == 0 {
             run.save_checkpoint(agent, &info)?;
+            if let Some(b) = &best {
+                record_best(&run, b, &stage, agent.total_steps)?;
+            }
         }
         bar.set_position(agent.total_steps - start_steps);
         bar.set_message(format!("mean KL {:.4}  best {:.4}", line.mean_kl, line.best_kl));
@@ -279,46 +321,27 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     bar.finish_and_clear();
     // Whatever happened, the agent as it stands is saved.
     let checkpoint = run.save_checkpoint(&agent, &info)?;
-    result?;
-    let best = env.best.clone().context("no render was made")?;
-    let initial_kl = env.initial_kl.unwrap_or(f64::NAN);
-    let restarts = env.pool().restarts();
-    // The run's best over all its stages: replaced only by a lower KL.
-    let previous: Option<BestRecord> =
-        std::fs::read_to_string(run.dir.join("best.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
-    if previous.as_ref().is_none_or(|p| best.kl < p.kl) {
-        let record = BestRecord {
-            kl: best.kl,
-            initial_kl,
-            stage: stage.clone(),
-            total_steps: agent.total_steps,
-            params: best.physical.clone(),
-        };
-        for (name, value) in [
-            ("best.json", serde_json::to_value(&record)?),
-            ("best_params.json", serde_json::to_value(&best.physical)?),
-        ] {
-            crate::io_util::write_atomically(&run.dir.join(name), |w| {
-                serde_json::to_writer_pretty(&mut *w, &value)?;
-                std::io::Write::write_all(w, b"\n")
-            })?;
-        }
-        let tmp = run.dir.join(".best.png.part");
-        std::fs::copy(&best.image, &tmp)?;
-        std::fs::rename(&tmp, run.dir.join("best.png"))?;
+    let best = current_best();
+    if let Some(b) = &best {
+        record_best(&run, b, &stage, agent.total_steps)?;
     }
+    result?;
+    let best = best.context("no render was made")?;
+    let (restarts, repeated, renders) = (env.pool().restarts(), env.pool().repeats(), env.renders);
     env.close();
     Ok(TrainSummary {
         run: run.dir.clone(),
         stage,
         total_steps: agent.total_steps,
         steps_this_stage: agent.total_steps - start_steps,
-        initial_kl,
+        initial_kl: best.initial_kl,
         best_kl: best.kl,
         best_params: best.physical,
         checkpoint,
         interrupted: interrupted.load(Ordering::SeqCst),
         worker_restarts: restarts,
+        renders,
+        renders_repeated: repeated,
         wall_seconds: started.elapsed().as_secs_f64(),
         ppo_update_seconds: update_seconds,
     })

@@ -89,6 +89,10 @@ impl LineChart {
         {
             (x0, x1, y0, y1) = (x0.min(*x), x1.max(*x), y0.min(*y), y1.max(*y));
         }
+        // No finite point yet (a first update that ended no episode): an empty frame.
+        if !x0.is_finite() {
+            (x0, x1, y0, y1) = (0.0, 1.0, 0.0, 1.0);
+        }
         if !(x0 < x1) {
             (x0, x1) = (x0 - 1.0, x0 + 1.0);
         }
@@ -219,4 +223,26 @@ fn save_png(path: &Path, size: (u32, u32), buffer: Vec<u8>) -> Result<(), Figure
     let image = image::RgbImage::from_raw(size.0, size.1, buffer).expect("buffer has the image's size");
     write_atomically(path, |out| image.write_to(out, image::ImageFormat::Png).map_err(std::io::Error::other))
         .map_err(|source| FigureError::Io { path: path.to_owned(), source })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn charts_without_finite_points_draw_an_empty_frame() {
+        let dir = tempfile::tempdir().unwrap();
+        for points in [vec![], vec![(8.0, f64::NAN)], vec![(8.0, -3.0)]] {
+            let path = dir.path().join("c.png");
+            LineChart {
+                title: "t".into(),
+                x_label: "x".into(),
+                y_label: "y".into(),
+                series: vec![Series { name: "s".into(), points, mark: Mark::LineAndDots }],
+            }
+            .write_png(&path, (200, 150))
+            .unwrap();
+            assert_eq!(image::open(&path).unwrap().width(), 200);
+        }
+    }
 }

@@ -339,6 +339,18 @@ impl Ppo {
         self.adam.lr
     }
 
+    /// Centres a new policy's action mean on `action` (the mean head's bias;
+    /// its weights start near zero): the twin's search starts at the scene's
+    /// default parameters, not at the middle of every range.
+    pub fn start_policy_at(&mut self, action: &[f64]) {
+        assert_eq!(action.len(), self.act_dim, "one value per action component");
+        let bias = Tensor::from_slice(&action.iter().map(|&a| a as f32).collect::<Vec<_>>());
+        tch::no_grad(|| {
+            let mut b = self.policy.mean.bs.as_ref().expect("the mean head has a bias").shallow_clone();
+            b.copy_(&bias);
+        });
+    }
+
     /// Sets Adam's learning rate (transfer learning anneals it to 1e-4).
     pub fn set_learning_rate(&mut self, lr: f64) {
         self.adam.lr = lr;
@@ -728,5 +740,18 @@ mod tests {
         assert!((lp.double_value(&[0]) - expect).abs() < 1e-5);
         let expect_ent = 2.0 * (0.5 + 0.5 * (2.0 * std::f64::consts::PI).ln() + s.ln());
         assert!((ent.double_value(&[0]) - expect_ent).abs() < 1e-5);
+    }
+
+    #[test]
+    fn a_policy_started_at_an_action_predicts_it() {
+        let mut agent = Ppo::new(4, 3, PpoConfig::default());
+        agent.start_policy_at(&[-0.5, 0.25, 0.8]);
+        for obs in [[0.0f32; 4], [0.1, 0.2, 0.3, 0.4]] {
+            let a = agent.predict(&[obs.to_vec()]).remove(0);
+            for (got, want) in a.iter().zip([-0.5, 0.25, 0.8]) {
+                // The head's weights start at gain 0.01: the bias dominates.
+                assert!((got - want).abs() < 0.02, "{a:?}");
+            }
+        }
     }
 }

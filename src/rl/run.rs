@@ -14,7 +14,9 @@
 //! ```
 //! A checkpoint is written into a temporary folder, synced, renamed into
 //! place, and only then named in `latest` (itself replaced atomically), so a
-//! crash at any moment leaves the previous checkpoint loadable.
+//! crash at any moment leaves the previous checkpoint loadable. A resumed run
+//! drops the metrics lines past its checkpoint (they are trained again) and
+//! the temporaries a crash left behind.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -77,9 +79,21 @@ pub struct RunDir {
 }
 
 impl RunDir {
+    /// Opens (or creates) a run folder for training, removing the temporary
+    /// files and folders of a crashed trainer: one trainer per folder.
     pub fn new(dir: &Path) -> Result<Self, RlError> {
         std::fs::create_dir_all(dir.join("ckpt"))?;
         std::fs::create_dir_all(dir.join("renders"))?;
+        for folder in [dir.to_owned(), dir.join("ckpt")] {
+            for entry in std::fs::read_dir(&folder)?.flatten() {
+                let name = entry.file_name().to_string_lossy().into_owned();
+                if name.starts_with(".tmp-") {
+                    std::fs::remove_dir_all(entry.path())?;
+                } else if name.starts_with('.') && name.ends_with(".part") {
+                    std::fs::remove_file(entry.path())?;
+                }
+            }
+        }
         Ok(Self { dir: dir.to_owned() })
     }
 
@@ -128,11 +142,34 @@ impl RunDir {
         Ok(final_dir)
     }
 
-    /// Appends one metrics line and redraws the reward curve.
+    /// Appends one metrics line.
     pub fn record(&self, line: &MetricsLine) -> Result<(), RlError> {
+        use std::io::{Read, Seek, SeekFrom};
         let path = self.dir.join("metrics.jsonl");
-        let mut f = std::fs::OpenOptions::new().create(true).append(true).open(&path)?;
-        writeln!(f, "{}", serde_json::to_string(line).map_err(|e| RlError::Env(e.to_string()))?)?;
+        let mut f = std::fs::OpenOptions::new().create(true).read(true).append(true).open(&path)?;
+        // A crash mid-line left no newline: end that line, or this one would join it.
+        let mut last = [b'\n'];
+        if f.metadata()?.len() > 0 {
+            f.seek(SeekFrom::End(-1))?;
+            f.read_exact(&mut last)?;
+        }
+        let json = serde_json::to_string(line).map_err(|e| RlError::Env(e.to_string()))?;
+        let lead = if last[0] == b'\n' { "" } else { "\n" };
+        f.write_all(format!("{lead}{json}\n").as_bytes())?;
+        Ok(())
+    }
+
+    /// Keeps the metrics up to `total_steps`: a resumed run trains the
+    /// updates after its checkpoint again, and records them again.
+    pub fn truncate_metrics(&self, total_steps: u64) -> Result<(), RlError> {
+        let kept: Vec<MetricsLine> =
+            self.read_metrics()?.into_iter().filter(|m| m.stats.total_steps <= total_steps).collect();
+        let mut text = String::new();
+        for m in &kept {
+            text += &serde_json::to_string(m).map_err(|e| RlError::Env(e.to_string()))?;
+            text.push('\n');
+        }
+        write_atomically(&self.dir.join("metrics.jsonl"), |w| w.write_all(text.as_bytes()))?;
         Ok(())
     }
 

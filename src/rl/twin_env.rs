@@ -4,6 +4,7 @@
 //! histogram and the reward −KL(Q‖P) against the target micrograph.
 
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 
 use super::env::{BoxSpace, Info, VecEnv, VecStep};
 use super::RlError;
@@ -36,7 +37,12 @@ pub struct Best {
     pub physical: Physical,
     pub image: PathBuf,
     pub at_render: u64,
+    /// KL of the first render, at the scene's default parameters.
+    pub initial_kl: f64,
 }
+
+/// The environment's best so far, readable while PPO holds the environment.
+pub type SharedBest = Arc<Mutex<Option<Best>>>;
 
 pub struct TgvTwinEnv {
     runtime: tokio::runtime::Runtime,
@@ -47,9 +53,7 @@ pub struct TgvTwinEnv {
     render_dir: PathBuf,
     t: Vec<usize>,
     initial_obs: Option<Vec<f32>>,
-    pub best: Option<Best>,
-    /// KL of the render at the scene's default parameters (the first reset).
-    pub initial_kl: Option<f64>,
+    best: SharedBest,
     /// Renders made so far (resets included).
     pub renders: u64,
 }
@@ -77,14 +81,18 @@ impl TgvTwinEnv {
             render_dir: render_dir.to_owned(),
             t,
             initial_obs: None,
-            best: None,
-            initial_kl: None,
+            best: SharedBest::default(),
             renders: 0,
         })
     }
 
     pub fn scene(&self) -> &SceneSpec {
         &self.scene
+    }
+
+    /// The lowest-KL render so far; it stays current while training runs.
+    pub fn best(&self) -> SharedBest {
+        self.best.clone()
     }
 
     pub fn pool(&self) -> &WorkerPool {
@@ -112,10 +120,12 @@ impl TgvTwinEnv {
             self.renders += 1;
             let h = Histogram::of_file(&r.path)?;
             let kl = self.target.kl_from(&h);
-            if self.best.as_ref().is_none_or(|b| kl < b.kl) {
+            let mut best = self.best.lock().expect("best: poisoned");
+            if best.as_ref().is_none_or(|b| kl < b.kl) {
                 let image = self.render_dir.join("best.png");
                 std::fs::copy(&r.path, &image)?;
-                self.best = Some(Best { kl, physical: p.clone(), image, at_render: self.renders });
+                let initial_kl = best.as_ref().map_or(kl, |b| b.initial_kl);
+                *best = Some(Best { kl, physical: p.clone(), image, at_render: self.renders, initial_kl });
             }
             out.push((h.0.iter().map(|&x| x as f32).collect(), kl, r.path));
         }
@@ -147,9 +157,8 @@ impl VecEnv for TgvTwinEnv {
         self.t.iter_mut().for_each(|t| *t = 0);
         if self.initial_obs.is_none() {
             let defaults = self.scene.defaults();
-            let (obs, kl, _) = self.render(&[defaults])?.remove(0);
+            let (obs, _, _) = self.render(&[defaults])?.remove(0);
             self.initial_obs = Some(obs);
-            self.initial_kl = Some(kl);
         }
         Ok(vec![self.initial_obs.clone().expect("rendered above"); self.opts.n_envs])
     }

@@ -36,6 +36,7 @@ pub struct WorkerPool {
     options: PoolOptions,
     slots: Vec<Arc<Mutex<Option<Worker>>>>,
     restarts: Arc<std::sync::atomic::AtomicUsize>,
+    repeats: Arc<std::sync::atomic::AtomicUsize>,
 }
 
 impl WorkerPool {
@@ -64,7 +65,7 @@ impl WorkerPool {
                 Arc::new(Mutex::new(w.ok()))
             })
             .collect();
-        Ok(Self { command, options, slots, restarts: Default::default() })
+        Ok(Self { command, options, slots, restarts: Default::default(), repeats: Default::default() })
     }
 
     pub fn size(&self) -> usize {
@@ -74,6 +75,12 @@ impl WorkerPool {
     /// Workers started to replace dead or hung ones so far.
     pub fn restarts(&self) -> usize {
         self.restarts.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Jobs sent again after their worker died or hung: each fault repeats at
+    /// most the one job its worker had in flight.
+    pub fn repeats(&self) -> usize {
+        self.repeats.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// Pids of the live workers (for tests and fault injection).
@@ -138,6 +145,7 @@ impl WorkerPool {
                         return Err(e);
                     }
                     attempt += 1;
+                    self.repeats.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                     tracing::warn!(file = %job.file, attempt, "restarting the worker and retrying the render");
                 }
                 Err(e) => return Err(e),

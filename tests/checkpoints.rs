@@ -1,0 +1,153 @@
+//! Crash-safe checkpoints: the trainer (`tgv-twin train`, real Blender, tiny
+//! renders) is SIGKILLed 50 times, every other time at a random moment and
+//! otherwise while it writes its second checkpoint. After each kill the latest complete
+//! checkpoint loads and never goes back; `--resume` continues from it; the
+//! metrics stay one clean line per update; no Blender is left behind.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use rand::{Rng, SeedableRng};
+use tgv_twin::rl::run::resolve_checkpoint;
+use tgv_twin::rl::Ppo;
+
+const KILLS: usize = 50;
+
+fn setup(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    let mesh = dir.join("via.obj");
+    let profile = tgv_twin::geometry::TgvProfile::new(Default::default()).unwrap();
+    tgv_twin::geometry::template_mesh(&profile, 32, 4).write(&mesh).unwrap();
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/tgv_array_8x6.json");
+    let scene = tgv_twin::commands::scene_at_size(&src, dir, (32, 24), 1).unwrap();
+    let params = dir.join("p.json");
+    std::fs::write(&params, r#"{"sun_energy": 6.0}"#).unwrap();
+    (scene, mesh, params)
+}
+
+/// Steps of the checkpoint that `latest` names, loaded as `--resume` loads it.
+fn latest_steps(run: &Path) -> Option<u64> {
+    let ckpt = resolve_checkpoint(run).ok()?;
+    Some(Ppo::load(&ckpt).unwrap_or_else(|e| panic!("{}: does not load: {e}", ckpt.display())).total_steps)
+}
+
+/// The temporaries that process `pid` is writing in the run's ckpt/ folder.
+fn writing(run: &Path, pid: u32) -> bool {
+    let tag = format!("{pid}");
+    std::fs::read_dir(run.join("ckpt")).into_iter().flatten().flatten().any(|e| {
+        let name = e.file_name().to_string_lossy().into_owned();
+        name.starts_with('.') && name.split(['-', '.']).any(|part| part == tag)
+    })
+}
+
+fn signal(pid: u32, sig: &str) {
+    let _ = Command::new("kill").args([sig, &pid.to_string()]).status();
+}
+
+/// Live (non-zombie) Blender workers rendering into `run`.
+fn workers_of(run: &Path) -> usize {
+    let tag = run.display().to_string();
+    std::fs::read_dir("/proc")
+        .unwrap()
+        .flatten()
+        .filter(|e| {
+            let cmdline = std::fs::read(e.path().join("cmdline")).unwrap_or_default();
+            let cmdline = String::from_utf8_lossy(&cmdline).replace('\0', " ");
+            let stat = std::fs::read_to_string(e.path().join("stat")).unwrap_or_default();
+            let state = stat.rsplit(')').next().unwrap_or("").split_whitespace().next().unwrap_or("");
+            cmdline.contains("worker.py") && cmdline.contains(&tag) && state != "Z"
+        })
+        .count()
+}
+
+#[test]
+fn fifty_trainer_kills_never_lose_the_latest_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let (scene, mesh, params) = setup(dir.path());
+    let run = dir.path().join("run");
+    let log = std::fs::File::create(dir.path().join("trainer.log")).unwrap();
+    let train = |extra: &[&str]| {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_tgv-twin"));
+        cmd.arg("train").args(extra);
+        cmd.args(["--n-steps", "8", "--batch-size", "8", "--n-epochs", "2", "--render-timeout", "120"]);
+        cmd.stdout(Stdio::null()).stderr(log.try_clone().unwrap());
+        cmd
+    };
+    let new_run = || {
+        let mut c = train(&["--steps", "1000000"]);
+        c.arg("--scene").arg(&scene).arg("--mesh").arg(&mesh).arg("--target-params").arg(&params);
+        c.arg("--out").arg(&run);
+        c
+    };
+    let resume = |steps: &str| {
+        let mut c = train(&["--steps", steps]);
+        c.arg("--resume").arg(&run);
+        c
+    };
+
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let (mut last, mut mid_write, mut resumed_progress) = (None::<u64>, 0, 0);
+    for kill in 0..KILLS {
+        let mut child = if last.is_none() { new_run() } else { resume("1000000") }.spawn().unwrap();
+        let pid = child.id();
+        if kill % 2 == 0 {
+            std::thread::sleep(Duration::from_millis(rng.random_range(0..4000)));
+        } else {
+            // After one checkpoint of its own, during the next one.
+            let deadline = Instant::now() + Duration::from_secs(120);
+            while latest_steps(&run) <= last && Instant::now() < deadline {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            while !writing(&run, pid) && Instant::now() < deadline {
+                std::thread::sleep(Duration::from_micros(200));
+            }
+        }
+        // Frozen first, so that what it was doing can be seen, then killed.
+        signal(pid, "-STOP");
+        mid_write += usize::from(writing(&run, pid));
+        signal(pid, "-KILL");
+        child.wait().unwrap();
+
+        let now = latest_steps(&run);
+        assert!(now >= last, "kill {kill}: the latest checkpoint went back from {last:?} to {now:?}");
+        if last.is_some() && now > last {
+            resumed_progress += 1;
+        }
+        last = now;
+    }
+    eprintln!(
+        "{KILLS} kills, {mid_write} during a checkpoint write, {resumed_progress} resumed runs made progress"
+    );
+    assert!(mid_write >= KILLS / 4, "only {mid_write} kills landed during a checkpoint write");
+    assert!(resumed_progress >= KILLS / 4, "only {resumed_progress} resumed runs got further");
+
+    // --resume continues from the latest checkpoint, to the step.
+    let before = last.expect("some checkpoint was written");
+    let o = resume("16").arg("--json").stdout(Stdio::piped()).output().unwrap();
+    assert!(o.status.success(), "the final resume failed");
+    let summary: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(summary["total_steps"], before + 16, "{summary}");
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap();
+    assert_eq!(info["stages"].as_array().unwrap().last().unwrap()["start_step"], before);
+
+    // One whole line per update, in step order: lines trained again after a
+    // resume replaced, a line cut by a kill ended.
+    let text = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let steps: Vec<u64> = text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .map(|m| m["total_steps"].as_u64().unwrap())
+        .collect();
+    assert_eq!(text.lines().count(), steps.len(), "a cut line survived the resume");
+    assert!(steps.windows(2).all(|w| w[0] < w[1]), "metrics steps not increasing: {steps:?}");
+    assert_eq!(steps.last(), Some(&(before + 16)));
+    assert!(run.join("best.json").is_file() && run.join("best.png").is_file());
+
+    // The killed trainers' workers saw their stdin close and left.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while workers_of(&run) > 0 && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    assert_eq!(workers_of(&run), 0, "Blender workers outlived their trainer");
+}
