@@ -214,6 +214,9 @@ enum Command {
         /// Leave out the figures that need Blender.
         #[arg(long)]
         skip_twin: bool,
+        /// Sections to run (default: all but alignment, which takes 15–30 minutes).
+        #[arg(long, value_enum, value_delimiter = ',')]
+        only: Vec<commands::BenchSection>,
     },
     /// Compare runs against the target: KL bar chart (Fig. 5), histogram
     /// overlays, an image strip, JSON; optionally random search and CMA-ES at a
@@ -295,7 +298,9 @@ enum Command {
         /// Samples per pixel (0: the scene's own).
         #[arg(long, default_value_t = 4)]
         samples: u32,
-        #[arg(long, default_value_t = 128)]
+        /// PPO's rollout length per worker (the rest of the twin's PPO settings:
+        /// --batch-size 32 --gamma 0 --lr 3e-3 --log-std-init -0.5).
+        #[arg(long, default_value_t = commands::twin_ppo().n_steps)]
         n_steps: usize,
         /// Images in the generated dataset.
         #[arg(long, default_value_t = 8)]
@@ -558,9 +563,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             print(&commands::train(&opts)?, json)
         }
-        Command::Bench { repeats, dir, blender, skip_twin } => {
+        Command::Bench { repeats, dir, blender, skip_twin, only } => {
             let blender = (!skip_twin).then(|| tgv_twin::twin::resolve_blender(blender.as_deref()));
-            block_on(commands::bench(&dir, repeats, blender.as_deref()))
+            let sections = if only.is_empty() { commands::BenchSection::DEFAULT.to_vec() } else { only };
+            block_on(commands::bench(&dir, repeats, blender.as_deref(), &sections))
         }
         Command::Compare { target, runs, out, baseline_budget, seed, blender, workers, json } => {
             let opts =

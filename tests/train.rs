@@ -59,6 +59,8 @@ fn a_short_real_training_run_lowers_the_kl_and_resumes() {
         "32",
         "--lr",
         "3e-3",
+        "--gamma",
+        "0",
         "--log-std-init",
         "-1.0",
         "--episode-length",

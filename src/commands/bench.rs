@@ -148,6 +148,12 @@ pub fn bench_reconstruction(dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
             3.0,
         ),
         Figure::seconds("whole reconstruct command (read, all models, write)", whole, 4.0),
+        Figure {
+            name: "peak memory (of the bench process so far)",
+            value: peak_memory_gib(),
+            unit: "GiB",
+            target: Target::AtMost(2.0),
+        },
     ])
 }
 
@@ -370,32 +376,107 @@ pub fn bench_training(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     ])
 }
 
-/// Every figure, printed with the machine; `blender` None skips the twin's.
-pub async fn bench(dir: &Path, repeats: usize, blender: Option<&Path>) -> Result<()> {
+/// Alignment quality on a target rendered in the same scene at parameters
+/// the agent has not seen (`scenes/demo_target_params.json`), at the CI size:
+/// PPO with the twin's settings ([`super::twin_ppo`]) against random search and
+/// CMA-ES, `budget` renders each.
+pub fn bench_alignment(blender: &Path, dir: &Path, budget: u64) -> Result<Vec<Figure>> {
+    let _ = std::fs::remove_dir_all(dir.join("alignment"));
+    let (dir, mesh, _, scene_ci) = fixture(&dir.join("alignment"))?;
+    let run = dir.join("ppo");
+    let ppo = super::train(&super::TrainOptions {
+        blender: Some(blender.to_owned()),
+        scene: Some(scene_ci),
+        mesh: Some(mesh),
+        target_params: Some(Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/demo_target_params.json")),
+        out: Some(run.clone()),
+        steps: budget,
+        ppo: super::twin_ppo(),
+        checkpoint_every: 1,
+        render_timeout: std::time::Duration::from_secs(600),
+        ..Default::default()
+    })?;
+    let cmp = super::compare(&super::CompareOptions {
+        target: run.join("target.png"),
+        runs: vec![run],
+        out: dir.join("compare"),
+        baseline_budget: budget as usize,
+        seed: 0,
+        blender: Some(blender.to_owned()),
+        workers: 1,
+    })?;
+    let best =
+        |method: &str| cmp.baselines.iter().find(|b| b.method == method).map_or(f64::NAN, |b| b.best_kl);
+    let (random, cma) = (best("random search"), best("CMA-ES"));
+    let share = |kl: f64| 100.0 * kl / ppo.initial_kl;
+    let percent = |name, value, target| Figure { name, value, unit: "%", target };
+    Ok(vec![
+        Figure {
+            name: "KL at the initial (default) parameters",
+            value: ppo.initial_kl,
+            unit: "",
+            target: Target::None,
+        },
+        percent("PPO: best KL / initial KL", share(ppo.best_kl), Target::AtMost(5.0)),
+        percent("random search: best KL / initial KL", share(random), Target::None),
+        percent("CMA-ES: best KL / initial KL", share(cma), Target::None),
+        Figure {
+            name: "PPO best KL / random search best KL",
+            value: ppo.best_kl / random,
+            unit: "×",
+            target: Target::AtMost(1.0),
+        },
+    ])
+}
+
+/// The parts of the bench, in the order they run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Section {
+    Geometry,
+    Reconstruction,
+    Twin,
+    Faults,
+    Training,
+    /// Not in the default set: ~3 × 2,000 renders (15–30 minutes on 2 cores).
+    Alignment,
+}
+
+impl Section {
+    pub const DEFAULT: [Section; 5] =
+        [Section::Geometry, Section::Reconstruction, Section::Twin, Section::Faults, Section::Training];
+
+    fn needs_blender(self) -> bool {
+        !matches!(self, Section::Geometry | Section::Reconstruction)
+    }
+}
+
+/// The figures of `sections`, printed with the machine as they come.
+pub async fn bench(dir: &Path, repeats: usize, blender: Option<&Path>, sections: &[Section]) -> Result<()> {
     anyhow::ensure!(repeats >= 1, "--repeats must be at least 1");
     println!("machine: {}", machine_description());
-    let mut figures = bench_geometry(dir, repeats)?;
-    figures.extend(bench_reconstruction(dir, repeats)?);
-    for f in &figures {
-        println!("{f}");
-    }
-    println!(
-        "{:<58} {:>10.3} GiB   target ≤ 2 (peak of the bench process)",
-        "peak memory",
-        peak_memory_gib()
-    );
-    if let Some(blender) = blender {
-        for f in bench_twin(blender, dir, repeats).await? {
-            println!("{f}");
+    for &section in sections {
+        if section.needs_blender() && blender.is_none() {
+            continue;
         }
-        for f in bench_faults(blender, dir, repeats).await? {
-            println!("{f}");
-        }
-        let (blender, dir) = (blender.to_owned(), dir.to_owned());
-        // Training owns its own runtime: run it off this async context.
-        for f in tokio::task::spawn_blocking(move || bench_training(&blender, &dir)).await?? {
+        let b = blender.unwrap_or(Path::new("blender")).to_owned();
+        let d = dir.to_owned();
+        let figures = match section {
+            Section::Geometry => bench_geometry(dir, repeats)?,
+            Section::Reconstruction => bench_reconstruction(dir, repeats)?,
+            Section::Twin => bench_twin(&b, dir, repeats).await?,
+            Section::Faults => bench_faults(&b, dir, repeats).await?,
+            // Training owns its own runtime: run it off this async context.
+            Section::Training => tokio::task::spawn_blocking(move || bench_training(&b, &d)).await??,
+            Section::Alignment => {
+                tokio::task::spawn_blocking(move || bench_alignment(&b, &d, ALIGNMENT_BUDGET)).await??
+            }
+        };
+        for f in figures {
             println!("{f}");
         }
     }
     Ok(())
 }
+
+/// Renders per method in the alignment section (the 2,000).
+const ALIGNMENT_BUDGET: u64 = 2000;

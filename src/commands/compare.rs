@@ -86,6 +86,11 @@ fn strip(images: &[PathBuf], out: &Path) -> Result<()> {
 /// CMA-ES's initial step size in action units (the box is [-1, 1]).
 const CMA_SIGMA: f64 = 0.4;
 
+/// A run's name in figures: its folder's name.
+fn run_label(run: &Path) -> String {
+    run.file_name().map_or_else(|| run.display().to_string(), |n| n.to_string_lossy().into_owned())
+}
+
 /// Best KL so far against renders: each training stage (from the runs'
 /// metrics, where they were trained against this target) and each baseline.
 /// Returns false, drawing nothing, when there is no curve.
@@ -94,20 +99,29 @@ fn convergence(opts: &CompareOptions, baselines: &[SearchResult], out: &Path) ->
     let mut series: Vec<Series> = Vec::new();
     for run in &opts.runs {
         let dir = RunDir { dir: run.clone() };
-        if dir.read_info().is_ok_and(|i| i.target_sha256 == target_sha) {
-            for line in dir.read_metrics()? {
-                let name = format!("PPO {}", line.stage);
-                let i = match series.iter().position(|s| s.name == name) {
-                    Some(i) => i,
-                    None => {
-                        series.push(Series { name, points: Vec::new(), mark: Mark::LineAndDots });
-                        series.len() - 1
-                    }
-                };
-                let point = (line.stats.total_steps as f64, line.best_kl);
-                if !series[i].points.contains(&point) && line.best_kl.is_finite() {
-                    series[i].points.push(point);
-                }
+        if !dir.read_info().is_ok_and(|i| i.target_sha256 == target_sha) {
+            continue;
+        }
+        let mut stages: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+        for line in dir.read_metrics()? {
+            if !line.best_kl.is_finite() {
+                continue;
+            }
+            let point = (line.stats.total_steps as f64, line.best_kl);
+            match stages.iter_mut().find(|(name, _)| *name == line.stage) {
+                Some((_, points)) => points.push(point),
+                None => stages.push((line.stage.clone(), vec![point])),
+            }
+        }
+        let label = run_label(run);
+        for (stage, points) in stages {
+            // A stage-2 run folder starts as a copy of stage 1's: draw that history once.
+            if !series.iter().any(|s| s.points == points) {
+                series.push(Series {
+                    name: format!("PPO {stage} ({label})"),
+                    points,
+                    mark: Mark::LineAndDots,
+                });
             }
         }
     }
@@ -185,9 +199,7 @@ pub fn compare(opts: &CompareOptions) -> Result<Comparison> {
     }
 
     let mut files = Vec::new();
-    let label = |r: &RunResult| {
-        r.run.file_name().map_or_else(|| r.run.display().to_string(), |n| n.to_string_lossy().into_owned())
-    };
+    let label = |r: &RunResult| run_label(&r.run);
     let mut bars: Vec<(String, f64)> = runs.iter().map(|r| (label(r), r.kl)).collect();
     bars.extend(baselines.iter().map(|b| (b.method.clone(), b.best_kl)));
     let kl_png = opts.out.join("kl.png");

@@ -158,11 +158,18 @@ pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
             std::fs::remove_dir_all(stage).with_context(|| format!("removing {}", stage.display()))?;
         }
     }
-    let ppo =
-        PpoConfig { n_steps: opts.n_steps, learning_rate: 1e-3, log_std_init: -0.5, ..PpoConfig::default() };
+    let ppo = PpoConfig { n_steps: opts.n_steps, ..super::twin_ppo() };
     step(
         "5. Stage 1: PPO on the idealised scene (default pitch)",
-        &format!("tgv-twin train --scene {} --mesh {} --target {} --steps {} --n-steps {} --lr 1e-3 --log-std-init -0.5 --out {}", scene1.display(), mesh.display(), target.display(), opts.steps_stage1, opts.n_steps, stage1.display()),
+        &format!(
+            "tgv-twin train --scene {} --mesh {} --target {} --steps {} {} --out {}",
+            scene1.display(),
+            mesh.display(),
+            target.display(),
+            opts.steps_stage1,
+            ppo_flags(&ppo),
+            stage1.display()
+        ),
         &mut report,
     );
     let base = TrainOptions {
@@ -274,6 +281,25 @@ pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
         kl_baselines: cmp.baselines.iter().map(|b| (b.method.clone(), b.best_kl)).collect(),
         seconds: started.elapsed().as_secs_f64(),
     })
+}
+
+/// The `train` flags that give `ppo` where it departs from SB3's defaults.
+fn ppo_flags(ppo: &PpoConfig) -> String {
+    let sb3 = PpoConfig::default();
+    let mut flags = Vec::new();
+    for (flag, value, default) in [
+        ("--n-steps", ppo.n_steps as f64, sb3.n_steps as f64),
+        ("--batch-size", ppo.batch_size as f64, sb3.batch_size as f64),
+        ("--n-epochs", ppo.n_epochs as f64, sb3.n_epochs as f64),
+        ("--gamma", ppo.gamma, sb3.gamma),
+        ("--lr", ppo.learning_rate, sb3.learning_rate),
+        ("--log-std-init", ppo.log_std_init, sb3.log_std_init),
+    ] {
+        if value != default {
+            flags.push(format!("{flag} {value}"));
+        }
+    }
+    flags.join(" ")
 }
 
 /// Copies a run folder (stage 2 starts as a copy of stage 1, so both stay).

@@ -42,6 +42,22 @@ pub struct TrainOptions {
     pub render_timeout: Duration,
 }
 
+/// PPO settings for aligning the twin, used by `run` and the bench (`train`
+/// keeps Stable-Baselines3's defaults). A step's reward depends on its action
+/// alone (actions are absolute parameters), so nothing is gained by crediting
+/// later rewards to it: γ = 0 removes the other steps' noise from the
+/// advantages. Short rollouts give many small trust-region steps per render.
+pub fn twin_ppo() -> PpoConfig {
+    PpoConfig {
+        n_steps: 32,
+        batch_size: 32,
+        gamma: 0.0,
+        learning_rate: 3e-3,
+        log_std_init: -0.5,
+        ..PpoConfig::default()
+    }
+}
+
 /// `best.json`: the lowest KL of the run so far, where, and its parameters.
 #[derive(Debug, Serialize, serde::Deserialize)]
 pub struct BestRecord {

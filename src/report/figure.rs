@@ -107,8 +107,17 @@ impl LineChart {
                 .x_label_area_size(48)
                 .y_label_area_size(64)
                 .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))?;
+            // Steps, renders and 8-bit values are whole numbers: no ".0" on their ticks.
+            let whole = |x: &f64| {
+                if x1 - x0 >= 20.0 {
+                    format!("{x:.0}")
+                } else {
+                    format!("{x:.3}").trim_end_matches('0').trim_end_matches('.').to_string()
+                }
+            };
             chart
                 .configure_mesh()
+                .x_label_formatter(&whole)
                 .x_desc(&self.x_label)
                 .y_desc(&self.y_label)
                 .label_style(("sans-serif", 14))
