@@ -286,7 +286,7 @@ enum Command {
         /// Your own target micrograph.
         #[arg(long)]
         target: Option<PathBuf>,
-        #[arg(long, default_value_t = 1024)]
+        #[arg(long, default_value_t = 768)]
         steps_stage1: u64,
         #[arg(long, default_value_t = 512)]
         steps_stage2: u64,
@@ -299,7 +299,7 @@ enum Command {
         #[arg(long, default_value_t = 4)]
         samples: u32,
         /// PPO's rollout length per worker (the rest of the twin's PPO settings:
-        /// --batch-size 32 --gamma 0 --lr 3e-3 --log-std-init -0.5).
+        /// --batch-size 32 --gamma 0 --lr 3e-3 --log-std-init -1).
         #[arg(long, default_value_t = commands::twin_ppo().n_steps)]
         n_steps: usize,
         /// Images in the generated dataset.

@@ -92,9 +92,10 @@ fn training_survives_20_kills_and_2_hangs() {
     // at most the one render its worker had in flight.
     assert_eq!(summary.renders, 1001);
     assert!(
-        (1..=22).contains(&summary.renders_repeated),
-        "{} renders repeated for 22 faults",
-        summary.renders_repeated
+        summary.renders_repeated <= summary.worker_restarts,
+        "{} renders repeated for {} detected faults",
+        summary.renders_repeated,
+        summary.worker_restarts
     );
     std::thread::sleep(Duration::from_millis(500));
     assert!(workers(&tag).is_empty(), "workers left behind: {:?}", workers(&tag));

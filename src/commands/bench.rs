@@ -305,13 +305,13 @@ pub async fn bench_faults(blender: &Path, dir: &Path, repeats: usize) -> Result<
     let base = median(&mut normal);
     Ok(vec![
         Figure {
-            name: "SIGKILLed worker: extra seconds (detect, restart, rebuild)",
+            name: "SIGKILLed worker: extra s (detect, restart, rebuild)",
             value: median(&mut killed) - base,
             unit: "s",
             target: Target::None,
         },
         Figure {
-            name: "hung worker, 2 s timeout: extra seconds (wait, kill, restart)",
+            name: "hung worker (2 s timeout): extra s (wait, kill, restart)",
             value: median(&mut hung) - base,
             unit: "s",
             target: Target::None,

@@ -53,7 +53,7 @@ pub fn twin_ppo() -> PpoConfig {
         batch_size: 32,
         gamma: 0.0,
         learning_rate: 3e-3,
-        log_std_init: -0.5,
+        log_std_init: -1.0,
         ..PpoConfig::default()
     }
 }
