@@ -160,3 +160,19 @@ fn reconstruct_refuses_bad_clouds_and_writes_nothing() {
         assert!(!out.exists(), "{name}: wrote output");
     }
 }
+
+#[test]
+fn bench_runs_only_the_sections_asked_for() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = tgv(&["bench", "--only", "geometry", "--repeats", "1", "--dir", dir.path().to_str().unwrap()]);
+    let out = stdout(&o);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(out.starts_with("machine: ") && out.contains("cores"), "{out}");
+    // The three geometry figures, each with a value and a target, and nothing else.
+    let figures: Vec<&str> = out.lines().skip(1).collect();
+    assert_eq!(figures.len(), 3, "{out}");
+    assert!(figures.iter().all(|l| l.contains(" s ") && l.contains("target ≤")), "{out}");
+    let o = tgv(&["bench", "--only", "nonsense"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("alignment"));
+}
