@@ -202,7 +202,12 @@ class Scene:
         cam_data.type = "ORTHO"
         render_spec = spec["render"]
         aspect = float(render_spec["resolution_x"]) / float(render_spec["resolution_y"])
-        cam_data.ortho_scale = float(cam_spec["frame_margin"]) * max(width, depth * aspect)
+        # A fixed field of view is a microscope's; without one the view frames the substrate.
+        if cam_spec.get("field_of_view") is not None:
+            cam_data.sensor_fit = "HORIZONTAL"
+            cam_data.ortho_scale = float(cam_spec["field_of_view"])
+        else:
+            cam_data.ortho_scale = float(cam_spec["frame_margin"]) * max(width, depth * aspect)
         height_above = float(cam_spec["height_above_substrate"])
         cam_data.clip_start = 1.0
         cam_data.clip_end = height_above + thickness + gap + 1000.0

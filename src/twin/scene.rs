@@ -64,8 +64,13 @@ pub struct StageSpec {
 pub struct CameraSpec {
     /// Orthographic camera height above the substrate's top face, µm (paper: 16,500).
     pub height_above_substrate: f64,
-    /// Field of view as a multiple of the substrate's extent.
+    /// Field of view as a multiple of the substrate's extent (when no
+    /// `field_of_view` is given).
     pub frame_margin: f64,
+    /// Width of the view, µm: a microscope's fixed field, which does not grow
+    /// with the array (a recalibrated pitch then changes what is in view).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub field_of_view: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -141,6 +146,11 @@ impl SceneSpec {
             ("camera.height_above_substrate", self.camera.height_above_substrate),
             ("camera.frame_margin", self.camera.frame_margin),
         ];
+        if let Some(fov) = self.camera.field_of_view {
+            if !(fov.is_finite() && fov > 0.0) {
+                return Err(format!("camera.field_of_view = {fov}: expected a positive number of µm"));
+            }
+        }
         for (name, v) in positive {
             if !(v.is_finite() && v > 0.0) {
                 return Err(format!("{name} = {v}: expected a positive number"));
