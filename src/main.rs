@@ -290,6 +290,9 @@ enum Command {
         steps_stage1: u64,
         #[arg(long, default_value_t = 512)]
         steps_stage2: u64,
+        /// Adam's learning rate in stage 2 (the paper anneals it to 1e-4).
+        #[arg(long, default_value_t = 1e-4)]
+        lr_stage2: f64,
         #[arg(long, default_value_t = 1)]
         workers: usize,
         /// Training render size WxH (0x0: the scene's own).
@@ -593,6 +596,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             target,
             steps_stage1,
             steps_stage2,
+            lr_stage2,
             workers,
             resolution,
             samples,
@@ -612,6 +616,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 target,
                 steps_stage1,
                 steps_stage2,
+                lr_stage2,
                 workers,
                 resolution: (w, h),
                 samples,

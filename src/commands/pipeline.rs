@@ -27,6 +27,8 @@ pub struct PipelineOptions {
     pub target: Option<PathBuf>,
     pub steps_stage1: u64,
     pub steps_stage2: u64,
+    /// Adam's rate for stage 2 (the paper anneals it to 1e-4).
+    pub lr_stage2: f64,
     pub workers: usize,
     /// Training render size and samples (the scene files' own for 0).
     pub resolution: (u32, u32),
@@ -190,11 +192,12 @@ pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
     })?;
     let _ = write!(report, "```text\n{s1}\n```\n\n![stage 1 reward](stage1/reward.png)\n\n");
     step(
-        "6. Stage 2: recalibrated pitch, stage-1 weights and Adam state, learning rate 1e-4",
+        "6. Stage 2: recalibrated pitch, stage-1 weights and Adam state, annealed learning rate",
         &format!(
-            "tgv-twin train --resume {} --scene {} --lr 1e-4 --steps {} --out {}",
+            "tgv-twin train --resume {} --scene {} --lr {} --steps {} --out {}",
             stage1.display(),
             scene2.display(),
+            opts.lr_stage2,
             opts.steps_stage2,
             stage2.display()
         ),
@@ -209,7 +212,7 @@ pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
         resume: Some(stage2.clone()),
         scene: Some(scene2.clone()),
         target: Some(target.clone()),
-        learning_rate: Some(1e-4),
+        learning_rate: Some(opts.lr_stage2),
         steps: opts.steps_stage2,
         ..base
     })?;
