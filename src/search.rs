@@ -80,6 +80,14 @@ pub struct CmaEs {
 /// Penalty per squared unit of distance outside the box (KL is O(1)).
 const BOX_PENALTY: f64 = 10.0;
 
+/// The cost of a point: `f` at its projection onto the box [-1, 1]^n (where
+/// it is rendered), plus the penalty on its distance outside.
+pub fn boxed_cost(x: &[f64], f: impl FnOnce(&[f64]) -> f64) -> f64 {
+    let clipped: Vec<f64> = x.iter().map(|v| v.clamp(-1.0, 1.0)).collect();
+    let outside: f64 = x.iter().zip(&clipped).map(|(a, b)| (a - b) * (a - b)).sum();
+    f(&clipped) + BOX_PENALTY * outside
+}
+
 impl CmaEs {
     pub fn new(start: &[f64], sigma: f64, seed: u64) -> Self {
         let n = start.len();
@@ -123,13 +131,6 @@ impl CmaEs {
 
     pub fn sigma(&self) -> f64 {
         self.sigma
-    }
-
-    /// The cost of a point: `f` at its projection onto the box, plus the penalty.
-    pub fn boxed_cost(x: &[f64], f: impl FnOnce(&[f64]) -> f64) -> f64 {
-        let clipped: Vec<f64> = x.iter().map(|v| v.clamp(-1.0, 1.0)).collect();
-        let outside: f64 = x.iter().zip(&clipped).map(|(a, b)| (a - b) * (a - b)).sum();
-        f(&clipped) + BOX_PENALTY * outside
     }
 }
 
@@ -296,7 +297,7 @@ pub fn run_search(
                 if kl < result.best_kl {
                     (result.best_kl, result.best_params) = (kl, p);
                 }
-                costs.push(CmaEs::boxed_cost(a, |_| kl));
+                costs.push(boxed_cost(a, |_| kl));
             }
             result.renders += batch.len();
             costs.resize(asked, f64::INFINITY);
@@ -327,7 +328,7 @@ mod tests {
         let mut done = 0;
         while done < evaluations {
             let xs = opt.ask();
-            let costs: Vec<f64> = xs.iter().map(|x| CmaEs::boxed_cost(x, |c| sphere(c, centre))).collect();
+            let costs: Vec<f64> = xs.iter().map(|x| boxed_cost(x, |c| sphere(c, centre))).collect();
             best = costs.iter().copied().fold(best, f64::min);
             done += xs.len();
             opt.tell(&costs);

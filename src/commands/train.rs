@@ -137,10 +137,15 @@ async fn render_target(
 
 /// Writes `best.json`, `best_params.json` and `best.png` when `best` beats the
 /// run's recorded best (over all its stages), each file atomically.
-fn record_best(run: &RunDir, best: &Best, stage: &str, total_steps: u64) -> Result<(), RlError> {
-    let previous: Option<BestRecord> =
-        std::fs::read_to_string(run.dir.join("best.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
-    if previous.as_ref().is_some_and(|p| p.kl <= best.kl) {
+/// `recorded` is the KL in `best.json` (None: no file yet), kept current.
+fn record_best(
+    run: &RunDir,
+    best: &Best,
+    stage: &str,
+    total_steps: u64,
+    recorded: &mut Option<f64>,
+) -> Result<(), RlError> {
+    if recorded.is_some_and(|kl| kl <= best.kl) {
         return Ok(());
     }
     // The image first: a best.json always describes the best.png beside it.
@@ -162,6 +167,7 @@ fn record_best(run: &RunDir, best: &Best, stage: &str, total_steps: u64) -> Resu
     for (name, text) in files {
         crate::io_util::write_atomically(&run.dir.join(name), |w| writeln!(w, "{text}"))?;
     }
+    *recorded = Some(best.kl);
     Ok(())
 }
 
@@ -304,6 +310,11 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let every = opts.checkpoint_every.max(1);
     let best = env.best();
     let current_best = || best.lock().expect("best: poisoned").clone();
+    // The run's best over all its stages: replaced only by a lower KL.
+    let mut recorded: Option<f64> = std::fs::read_to_string(run.dir.join("best.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<BestRecord>(&t).ok())
+        .map(|r| r.kl);
     let result = agent.learn(&mut env, opts.steps, &mut |agent, stats, _infos| {
         update_seconds += stats.update_seconds;
         let best = current_best();
@@ -320,7 +331,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         if agent.updates % every == 0 {
             run.save_checkpoint(agent, &info)?;
             if let Some(b) = &best {
-                record_best(&run, b, &stage, agent.total_steps)?;
+                record_best(&run, b, &stage, agent.total_steps, &mut recorded)?;
             }
         }
         bar.set_position(agent.total_steps - start_steps);
@@ -339,7 +350,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let checkpoint = run.save_checkpoint(&agent, &info)?;
     let best = current_best();
     if let Some(b) = &best {
-        record_best(&run, b, &stage, agent.total_steps)?;
+        record_best(&run, b, &stage, agent.total_steps, &mut recorded)?;
     }
     result?;
     let best = best.context("no render was made")?;
