@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use rand::seq::SliceRandom;
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tch::{nn, nn::Module, Device, Kind, Tensor};
@@ -321,11 +321,20 @@ pub struct Ppo {
 /// Called after each update; returning false stops learning (Ctrl-C, say).
 pub type Callback<'a> = dyn FnMut(&Ppo, &UpdateStats, &[Vec<(Info, f64)>]) -> Result<bool, RlError> + 'a;
 
+/// The streams of [`Ppo::update_rng`].
+const MINIBATCH_STREAM: u64 = 0;
+const NOISE_STREAM: u64 = 1;
+
 impl Ppo {
     pub fn new(obs_dim: usize, act_dim: usize, config: PpoConfig) -> Self {
+        // libtorch's generator is global: agents built on several threads at
+        // once (tests do) would take each other's numbers without the lock.
+        static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+        let guard = INIT.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
         tch::manual_seed(config.seed as i64);
         let vs = nn::VarStore::new(Device::Cpu);
         let policy = Policy::new(&vs.root(), obs_dim as i64, act_dim as i64, &config);
+        drop(guard);
         let adam = Adam::new(&vs.trainable_variables(), config.learning_rate);
         let obs_norm = config.normalize_observations.then(|| RunningNorm::new(obs_dim));
         Self { config, vs, policy, adam, obs_norm, obs_dim, act_dim, total_steps: 0, updates: 0 }
@@ -349,6 +358,16 @@ impl Ppo {
             let mut b = self.policy.mean.bs.as_ref().expect("the mean head has a bias").shallow_clone();
             b.copy_(&bias);
         });
+    }
+
+    /// The generator of this update's `stream`: it depends only on (seed,
+    /// update number), so a resumed agent draws what an uninterrupted one would.
+    fn update_rng(&self, stream: u64) -> ChaCha8Rng {
+        let mut rng = ChaCha8Rng::seed_from_u64(
+            self.config.seed.wrapping_mul(0x9E37_79B9).wrapping_add(self.updates as u64),
+        );
+        rng.set_stream(stream);
+        rng
     }
 
     /// Sets Adam's learning rate (transfer learning anneals it to 1e-4).
@@ -382,8 +401,9 @@ impl Ppo {
         infos: &mut Vec<Vec<(Info, f64)>>,
     ) -> Result<Rollout, RlError> {
         let (n_envs, steps) = (env.num_envs(), self.config.n_steps);
-        // The action noise, likewise, follows (seed, update number).
-        tch::manual_seed(self.config.seed.wrapping_add(self.updates as u64) as i64);
+        // The action noise, likewise, follows (seed, update number), from the
+        // agent's own generator.
+        let mut noise = self.update_rng(NOISE_STREAM);
         let space = env.action_space();
         let mut r = Rollout {
             obs: Vec::with_capacity(steps * n_envs * self.obs_dim),
@@ -400,9 +420,13 @@ impl Ppo {
                 norm.update(obs);
             }
             let obs_t = self.normalized(obs);
+            let z: Vec<f32> = (0..n_envs * self.act_dim)
+                .map(|_| noise.sample::<f32, _>(rand_distr::StandardNormal))
+                .collect();
+            let z = Tensor::from_slice(&z).view([n_envs as i64, self.act_dim as i64]);
             let (actions, log_prob, value) = tch::no_grad(|| {
                 let (mean, value) = self.policy.forward(&obs_t);
-                let actions = &mean + self.policy.log_std.exp() * mean.randn_like();
+                let actions = &mean + self.policy.log_std.exp() * z;
                 let (log_prob, _) = self.policy.log_prob_entropy(&mean, &actions);
                 (actions, log_prob, value)
             });
@@ -467,9 +491,7 @@ impl Ppo {
         let mut indices: Vec<i64> = (0..n as i64).collect();
         // Minibatch order depends only on (seed, update number): a resumed
         // agent shuffles exactly as the uninterrupted one would have.
-        let mut rng = ChaCha8Rng::seed_from_u64(
-            self.config.seed.wrapping_mul(0x9E37_79B9).wrapping_add(self.updates as u64),
-        );
+        let mut rng = self.update_rng(MINIBATCH_STREAM);
         let (mut pg_sum, mut v_sum, mut ent_sum, mut kl_sum, mut clip_sum, mut batches) =
             (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
         'epochs: for _ in 0..self.config.n_epochs {
