@@ -51,8 +51,13 @@ fn median_of(repeats: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
         f()?;
         times.push(start.elapsed().as_secs_f64());
     }
-    times.sort_by(f64::total_cmp);
-    Ok(times[repeats / 2])
+    Ok(median(times))
+}
+
+/// The median of a non-empty sample (the upper one of an even count).
+fn median(mut values: Vec<f64>) -> f64 {
+    values.sort_by(f64::total_cmp);
+    values[values.len() / 2]
 }
 
 /// CPU model, cores and memory, from /proc (Linux).
@@ -129,24 +134,18 @@ pub fn bench_reconstruction(dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
         let t = reconstruct(&points, &model2_only).context("Model 2")?.timings;
         model2_times.push(t.axis_and_inliers + t.z_lock_and_profile + t.model2);
     }
-    model2_times.sort_by(f64::total_cmp);
-    let model2 = model2_times[repeats / 2];
+    let model2 = median(model2_times);
     let mut model1_times = Vec::new();
     for _ in 0..repeats {
         let r = reconstruct(&points, &ReconstructOptions::default())?;
         model1_times.push(r.timings.model1);
     }
-    model1_times.sort_by(f64::total_cmp);
     let whole = median_of(repeats, || {
         super::reconstruct_file(&ply, &dir.join("recon"), &ReconstructOptions::default()).map(drop)
     })?;
     Ok(vec![
         Figure::seconds("Model 2 + CDs (axis, Z-lock, k-d tree, KNN fit)", model2, 0.1),
-        Figure::seconds(
-            "Model 1 (normals, Poisson, trim, caps; 0.9 µm cells)",
-            model1_times[repeats / 2],
-            3.0,
-        ),
+        Figure::seconds("Model 1 (normals, Poisson, trim, caps; 0.9 µm cells)", median(model1_times), 3.0),
         Figure::seconds("whole reconstruct command (read, all models, write)", whole, 4.0),
         Figure {
             name: "peak memory (of the bench process so far)",
@@ -298,21 +297,17 @@ pub async fn bench_faults(blender: &Path, dir: &Path, repeats: usize) -> Result<
     }
     let repeated = pool.repeats() as f64 / (2 * repeats) as f64;
     pool.shutdown().await;
-    let median = |v: &mut Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
-    let base = median(&mut normal);
+    let base = median(normal);
     Ok(vec![
         Figure {
             name: "SIGKILLed worker: extra s (detect, restart, rebuild)",
-            value: median(&mut killed) - base,
+            value: median(killed) - base,
             unit: "s",
             target: Target::None,
         },
         Figure {
             name: "hung worker (2 s timeout): extra s (wait, kill, restart)",
-            value: median(&mut hung) - base,
+            value: median(hung) - base,
             unit: "s",
             target: Target::None,
         },
