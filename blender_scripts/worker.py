@@ -110,7 +110,8 @@ class Worker:
         path = os.path.join(self.out_dir, name)
         started = time.perf_counter()
         self.scene.render(path, seed, samples)
-        reply = {"path": path, "render_s": time.perf_counter() - started, "applied": applied}
+        reply = {"path": path, "render_s": time.perf_counter() - started, "applied": applied,
+                 "sensor_noise": float(self.scene.spec["render"].get("sensor_noise", 0.0))}
         if mask is not None:
             reply["mask"] = os.path.join(self.out_dir, mask)
             self.scene.render_mask(reply["mask"])

@@ -237,6 +237,53 @@ async fn a_killed_worker_gives_a_clear_error_and_the_pool_restarts_it() {
     pool.shutdown().await;
 }
 
+/// Cycles renders this colourless scene gray (R = G = B); the camera's noise,
+/// added by tgv-twin after Blender wrote the file, is per channel and seeded.
+#[tokio::test(flavor = "multi_thread")]
+async fn the_camera_noise_is_added_to_renders_seeded_by_the_job() {
+    let dir = tempfile::tempdir().unwrap();
+    let mesh = small_mesh(dir.path());
+    let scene = ci_scene(dir.path(), 64, 48);
+    assert_eq!(SceneSpec::load(&scene).unwrap().render.sensor_noise, 4.0, "the shipped scene's noise");
+    let quiet = dir.path().join("quiet.json");
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&scene).unwrap()).unwrap();
+    v["render"]["sensor_noise"] = 0.0.into();
+    std::fs::write(&quiet, v.to_string()).unwrap();
+    let blender = twin::resolve_blender(None);
+    let render = |scene: PathBuf, jobs: Vec<(u64, &'static str)>| {
+        let (blender, dir, mesh) = (blender.clone(), dir.path().to_owned(), mesh.clone());
+        async move {
+            let mut w = Worker::spawn(&command(&blender, &dir, &scene, &mesh), T).await.unwrap();
+            let mut images = Vec::new();
+            for (seed, file) in jobs {
+                let r = w.render(&RenderJob::new(params(&[]), file, seed), T).await.unwrap();
+                images.push((r.sensor_noise, twin::load_rgb(&r.path).unwrap()));
+            }
+            w.shutdown().await;
+            images
+        }
+    };
+    let clean = render(quiet, vec![(1, "clean.png")]).await.remove(0);
+    let noisy = render(scene, vec![(1, "n1.png"), (1, "n1_again.png"), (2, "n2.png")]).await;
+    assert_eq!(clean.0, 0.0);
+    assert!(clean.1.pixels().all(|p| p[0] == p[1] && p[1] == p[2]), "the clean render is gray");
+    assert!(noisy.iter().all(|(sigma, _)| *sigma == 4.0));
+    assert_eq!(noisy[0].1, noisy[1].1, "same seed, same noise");
+    assert_ne!(noisy[0].1, noisy[2].1, "another seed, other noise");
+    // The noise on pixels away from the clip: mean 0, standard deviation 4.
+    let diffs: Vec<f64> = clean
+        .1
+        .iter()
+        .zip(noisy[0].1.iter())
+        .filter(|(c, _)| (20..=235).contains(*c))
+        .map(|(&c, &n)| n as f64 - c as f64)
+        .collect();
+    assert!(diffs.len() > 5000, "{} unclipped values", diffs.len());
+    let mean = diffs.iter().sum::<f64>() / diffs.len() as f64;
+    let sd = (diffs.iter().map(|d| (d - mean).powi(2)).sum::<f64>() / diffs.len() as f64).sqrt();
+    assert!(mean.abs() < 0.3 && (sd - 4.0).abs() < 0.4, "noise mean {mean}, sd {sd}");
+}
+
 #[tokio::test(flavor = "multi_thread")]
 async fn a_pool_of_two_renders_a_batch_in_order() {
     let dir = tempfile::tempdir().unwrap();

@@ -1,10 +1,12 @@
 //! The digital twin: scene files and the action schema, the Blender worker
-//! protocol and client, a pool of workers, and image histograms. Blender runs
-//! as separate processes; this side owns everything but the rendering.
+//! protocol and client, a pool of workers, the camera's noise, and image
+//! histograms. Blender runs as separate processes; this side owns everything
+//! but the rendering.
 
 pub mod histogram;
 pub mod pool;
 pub mod scene;
+pub mod sensor;
 pub mod worker;
 
 use std::path::{Path, PathBuf};

@@ -86,6 +86,10 @@ pub struct RenderSpec {
     pub clamp_indirect: f64,
     /// Used only where the Blender build has OpenImageDenoise.
     pub denoise: bool,
+    /// The camera's read noise: standard deviation in 8-bit levels added to
+    /// every render (see `twin::sensor`); 0 or absent: none.
+    #[serde(default)]
+    pub sensor_noise: f64,
 }
 
 fn default_clamp() -> f64 {
@@ -169,6 +173,12 @@ impl SceneSpec {
         let r = &self.render;
         if r.resolution_x == 0 || r.resolution_y == 0 || r.samples == 0 {
             return Err("render resolution and samples must be positive".into());
+        }
+        if !(r.sensor_noise.is_finite() && (0.0..=64.0).contains(&r.sensor_noise)) {
+            return Err(format!(
+                "render.sensor_noise = {}: expected 8-bit levels in [0, 64]",
+                r.sensor_noise
+            ));
         }
         if self.parameters.is_empty() {
             return Err("the action schema (parameters) is empty".into());

@@ -33,6 +33,8 @@ pub enum WorkerError {
     Protocol(String),
     #[error("worker refused '{cmd}': {message}")]
     Refused { cmd: String, message: String },
+    #[error("the render could not be exposed: {0}")]
+    Image(#[from] super::ImageError),
 }
 
 impl WorkerError {
@@ -101,6 +103,10 @@ pub struct Rendered {
     /// The hole mask, when the job asked for one.
     #[serde(default)]
     pub mask: Option<PathBuf>,
+    /// The scene's camera read noise (8-bit levels), which this side adds to
+    /// the image (seeded by the job's seed) before handing it on.
+    #[serde(default)]
+    pub sensor_noise: f64,
 }
 
 /// One render: physical parameters, output file names (plain names inside
@@ -331,7 +337,7 @@ impl Worker {
         serde_json::from_value(reply.clone()).map_err(|e| WorkerError::Protocol(format!("{e}: {reply}")))
     }
 
-    /// Applies the job's parameters and renders it.
+    /// Applies the job's parameters, renders it, and adds the camera's noise.
     pub async fn render(&mut self, job: &RenderJob, timeout: Duration) -> Result<Rendered, WorkerError> {
         let request = Request::Render {
             params: job.params.clone(),
@@ -340,7 +346,11 @@ impl Worker {
             samples: job.samples,
             mask: job.mask.clone(),
         };
-        self.call(request, timeout).await
+        let rendered: Rendered = self.call(request, timeout).await?;
+        if rendered.sensor_noise > 0.0 {
+            super::sensor::expose_file(&rendered.path, rendered.sensor_noise, job.seed)?;
+        }
+        Ok(rendered)
     }
 
     /// Starts a worker, renders one job, shuts it down: one Blender start per
