@@ -176,3 +176,27 @@ fn bench_runs_only_the_sections_asked_for() {
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("alignment"));
 }
+
+/// Real Blender, 46 renders: the camera's noise is what turns the KL's needle
+/// around the target into a basin an optimiser can descend.
+#[test]
+fn bench_landscape_shows_the_camera_noise_widens_the_basin() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = tgv(&["bench", "--only", "landscape", "--dir", dir.path().to_str().unwrap()]);
+    let out = stdout(&o);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let value = |name: &str| -> f64 {
+        let line = out.lines().find(|l| l.starts_with(name)).unwrap_or_else(|| panic!("{name}: {out}"));
+        line[name.len()..].split_whitespace().next().unwrap().parse().unwrap()
+    };
+    let miss = "worst 2.5 % one-parameter miss / initial";
+    let (needle, basin) =
+        (value(&format!("no camera noise: {miss}")), value(&format!("camera noise: {miss}")));
+    assert!(needle > 3.0 * basin, "{out}");
+    for noise in ["no camera noise", "camera noise"] {
+        // The floor is a few percent of the KL at the defaults, below any miss.
+        let floor = value(&format!("{noise}: floor / initial KL"));
+        assert!(floor > 0.0 && floor < 5.0, "{out}");
+        assert!(value(&format!("{noise}: KL at the defaults")) > 0.5, "{out}");
+    }
+}

@@ -424,6 +424,72 @@ pub fn bench_alignment(blender: &Path, dir: &Path, budget: u64) -> Result<Vec<Fi
     ])
 }
 
+/// The KL landscape around the alignment target, without and with the
+/// camera's noise (`render.sensor_noise`), at the CI size: the floor (the
+/// target's parameters rendered with another seed) and the worst KL with one
+/// parameter off by 2.5 % of its range (±0.05 of its action component), both
+/// as shares of the KL at the scene's defaults.
+pub async fn bench_landscape(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
+    use crate::twin::{self, Histogram, PoolOptions, RenderJob, SceneSpec, WorkerCommand, WorkerPool};
+    let (dir, mesh, _, scene_ci) = fixture(&dir.join("landscape"))?;
+    let mut quiet: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&scene_ci)?)?;
+    quiet["render"]["sensor_noise"] = 0.0.into();
+    let scene_quiet = dir.join("scenes/quiet.json");
+    std::fs::write(&scene_quiet, quiet.to_string())?;
+    let target_params = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/demo_target_params.json");
+    let mut figures = Vec::new();
+    for (scene_path, noisy) in [(scene_quiet, false), (scene_ci, true)] {
+        let scene = SceneSpec::load(&scene_path)?;
+        let target = scene
+            .action_from_physical(&super::read_params(&target_params, &scene)?)
+            .map_err(anyhow::Error::msg)?;
+        let mut points = vec![(target.clone(), 12_345), (target.clone(), 0)];
+        points.push((scene.action_from_physical(&scene.defaults()).map_err(anyhow::Error::msg)?, 0));
+        for i in 0..target.len() {
+            for step in [-0.05, 0.05] {
+                let mut off = target.clone();
+                off[i] = (off[i] + step).clamp(-1.0, 1.0);
+                points.push((off, 0));
+            }
+        }
+        let command = WorkerCommand::blender(blender, &twin::worker_script(), &dir, &scene_path, &mesh);
+        let pool = WorkerPool::start(command, PoolOptions { workers: 2, ..Default::default() }).await?;
+        let jobs = points
+            .iter()
+            .enumerate()
+            .map(|(i, (action, seed))| {
+                let physical = scene.physical_from_action(action).map_err(anyhow::Error::msg)?;
+                Ok(RenderJob::new(physical, format!("l{i}.png"), *seed))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let mut histograms = Vec::with_capacity(jobs.len());
+        for r in pool.render_batch(jobs).await {
+            histograms.push(Histogram::of_file(&r?.path)?);
+        }
+        pool.shutdown().await;
+        let kl: Vec<f64> = histograms[1..].iter().map(|h| histograms[0].kl_from(h)).collect();
+        let (floor, initial) = (kl[0], kl[1]);
+        let worst = kl[2..].iter().copied().fold(0.0, f64::max);
+        let share =
+            |name, kl: f64| Figure { name, value: 100.0 * kl / initial, unit: "%", target: Target::None };
+        let initial = Figure { value: initial, unit: "", target: Target::None, name: "" };
+        figures.extend(if noisy {
+            [
+                Figure { name: "camera noise: KL at the defaults", ..initial },
+                share("camera noise: floor / initial KL", floor),
+                share("camera noise: worst 2.5 % one-parameter miss / initial", worst),
+            ]
+        } else {
+            [
+                Figure { name: "no camera noise: KL at the defaults", ..initial },
+                share("no camera noise: floor / initial KL", floor),
+                share("no camera noise: worst 2.5 % one-parameter miss / initial", worst),
+            ]
+        });
+    }
+    Ok(figures)
+}
+
 /// The parts of the bench, in the order they run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Section {
@@ -432,13 +498,20 @@ pub enum Section {
     Twin,
     Faults,
     Training,
+    Landscape,
     /// Not in the default set: ~3 × 2,000 renders (15–30 minutes on 2 cores).
     Alignment,
 }
 
 impl Section {
-    pub const DEFAULT: [Section; 5] =
-        [Section::Geometry, Section::Reconstruction, Section::Twin, Section::Faults, Section::Training];
+    pub const DEFAULT: [Section; 6] = [
+        Section::Geometry,
+        Section::Reconstruction,
+        Section::Twin,
+        Section::Faults,
+        Section::Training,
+        Section::Landscape,
+    ];
 
     fn needs_blender(self) -> bool {
         !matches!(self, Section::Geometry | Section::Reconstruction)
@@ -462,6 +535,7 @@ pub async fn bench(dir: &Path, repeats: usize, blender: Option<&Path>, sections:
             Section::Faults => bench_faults(&b, dir, repeats).await?,
             // Training owns its own runtime: run it off this async context.
             Section::Training => tokio::task::spawn_blocking(move || bench_training(&b, &d)).await??,
+            Section::Landscape => bench_landscape(&b, dir).await?,
             Section::Alignment => {
                 tokio::task::spawn_blocking(move || bench_alignment(&b, &d, ALIGNMENT_BUDGET)).await??
             }
