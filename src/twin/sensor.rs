@@ -2,9 +2,9 @@
 //! of the twin. A path-traced render lights a flat, directly lit surface with
 //! the same value at every pixel, so its histogram is a few one-bin spikes; a
 //! real micrograph's peaks are as wide as its sensor noise. Without the noise a
-//! 2 % change of the light moves a spike into bins the target leaves empty and
-//! the KL jumps from the floor to half its initial value (BENCHMARKS.md), a
-//! needle no optimiser finds.
+//! 2.5 % change of one light moves a spike into bins the target leaves empty
+//! and the KL jumps from its floor to 35–72 % of its value at the defaults
+//! (`tgv-twin bench --only landscape`), a needle no optimiser finds.
 
 use std::path::Path;
 
