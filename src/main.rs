@@ -278,40 +278,7 @@ enum Command {
     /// search) → dataset. Defaults fit 2 cores in minutes; the paper's sizes:
     /// --steps-stage2 10000 --resolution 0x0 --samples 0 (the scene's own).
     /// Example: tgv-twin run --out runs/default
-    Run {
-        #[arg(long, default_value = "runs/default")]
-        out: PathBuf,
-        #[arg(long)]
-        blender: Option<PathBuf>,
-        /// Your own target micrograph.
-        #[arg(long)]
-        target: Option<PathBuf>,
-        #[arg(long, default_value_t = 768)]
-        steps_stage1: u64,
-        #[arg(long, default_value_t = 512)]
-        steps_stage2: u64,
-        /// Adam's learning rate in stage 2 (the paper anneals it to 1e-4).
-        #[arg(long, default_value_t = 1e-4)]
-        lr_stage2: f64,
-        #[arg(long, default_value_t = 1)]
-        workers: usize,
-        /// Training render size WxH (0x0: the scene's own).
-        #[arg(long, default_value = "128x96")]
-        resolution: String,
-        /// Samples per pixel (0: the scene's own).
-        #[arg(long, default_value_t = 4)]
-        samples: u32,
-        /// PPO's rollout length per worker (the rest of the twin's PPO settings:
-        /// --batch-size 32 --gamma 0 --lr 3e-3 --log-std-init -1).
-        #[arg(long, default_value_t = commands::twin_ppo().n_steps)]
-        n_steps: usize,
-        /// Images in the generated dataset.
-        #[arg(long, default_value_t = 8)]
-        dataset: usize,
-        /// Renders for each baseline, random search and CMA-ES (default: the PPO budget).
-        #[arg(long, alias = "random-budget")]
-        baseline_budget: Option<usize>,
-    },
+    Run(commands::PipelineOptions),
 }
 
 /// PPO hyperparameters, with Stable-Baselines3's names and defaults.
@@ -590,42 +557,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             print(&commands::generate(&opts)?, json)
         }
-        Command::Run {
-            out,
-            blender,
-            target,
-            steps_stage1,
-            steps_stage2,
-            lr_stage2,
-            workers,
-            resolution,
-            samples,
-            n_steps,
-            dataset,
-            baseline_budget,
-        } => {
-            let (w, h) = resolution
-                .split_once('x')
-                .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
-                .ok_or_else(|| {
-                    anyhow::anyhow!("--resolution {resolution}: expected WIDTHxHEIGHT, e.g. 128x96")
-                })?;
-            let opts = commands::PipelineOptions {
-                out,
-                blender,
-                target,
-                steps_stage1,
-                steps_stage2,
-                lr_stage2,
-                workers,
-                resolution: (w, h),
-                samples,
-                n_steps,
-                dataset,
-                baseline_budget,
-            };
-            print(&commands::run_pipeline(&opts)?, false)
-        }
+        Command::Run(opts) => print(&commands::run_pipeline(&opts)?, false),
     }
 }
 

@@ -97,6 +97,11 @@ fn bad_values_fail_cleanly_and_write_nothing() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("unknown point-cloud extension"));
     assert!(!Path::new("cloud.las").exists());
     assert!(stdout(&tgv(&["synth", "--help"])).contains("inclusive-start"));
+    let run_out = dir.path().join("run");
+    let o = tgv(&["run", "--resolution", "128", "--out", run_out.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("128: expected WIDTHxHEIGHT"));
+    assert!(!run_out.exists());
 }
 
 #[test]

@@ -18,25 +18,51 @@ use crate::reconstruct::ReconstructOptions;
 use crate::rl::PpoConfig;
 use crate::twin::{self, RenderJob, Worker, WorkerCommand};
 
-#[derive(Debug, Clone)]
+/// `tgv-twin run`'s options, parsed by clap as they are.
+#[derive(Debug, Clone, clap::Args)]
 pub struct PipelineOptions {
+    #[arg(long, default_value = "runs/default")]
     pub out: PathBuf,
+    #[arg(long)]
     pub blender: Option<PathBuf>,
-    /// A real micrograph; without it the target is rendered from the
-    /// calibrated scene at `scenes/demo_target_params.json`.
+    /// Your own target micrograph; without it the target is rendered from
+    /// the calibrated scene at scenes/demo_target_params.json.
+    #[arg(long)]
     pub target: Option<PathBuf>,
+    #[arg(long, default_value_t = 768)]
     pub steps_stage1: u64,
+    #[arg(long, default_value_t = 512)]
     pub steps_stage2: u64,
-    /// Adam's rate for stage 2 (the paper anneals it to 1e-4).
+    /// Adam's learning rate in stage 2 (the paper anneals it to 1e-4).
+    #[arg(long, default_value_t = 1e-4)]
     pub lr_stage2: f64,
+    #[arg(long, default_value_t = 1)]
     pub workers: usize,
-    /// Training render size and samples (the scene files' own for 0).
+    /// Training render size WxH (0x0: the scene's own).
+    #[arg(long, default_value = "128x96", value_parser = parse_resolution)]
     pub resolution: (u32, u32),
+    /// Samples per pixel (0: the scene's own).
+    #[arg(long, default_value_t = 4)]
     pub samples: u32,
+    /// PPO's rollout length per worker (the rest of the twin's PPO settings:
+    /// --batch-size 32 --gamma 0 --lr 3e-3 --log-std-init -1).
+    #[arg(long, default_value_t = super::twin_ppo().n_steps)]
     pub n_steps: usize,
+    /// Images in the generated dataset.
+    #[arg(long, default_value_t = 8)]
     pub dataset: usize,
-    /// Renders for each baseline (default: the PPO budget).
+    /// Renders for each baseline, random search and CMA-ES (default: the PPO budget).
+    #[arg(long, alias = "random-budget")]
     pub baseline_budget: Option<usize>,
+    /// Seed of PPO, of the baselines and of the dataset's jitter: another seed, another run.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+fn parse_resolution(text: &str) -> Result<(u32, u32), String> {
+    text.split_once('x')
+        .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
+        .ok_or_else(|| format!("{text}: expected WIDTHxHEIGHT, e.g. 128x96"))
 }
 
 #[derive(Debug, Serialize)]
@@ -160,7 +186,7 @@ pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
             std::fs::remove_dir_all(stage).with_context(|| format!("removing {}", stage.display()))?;
         }
     }
-    let ppo = PpoConfig { n_steps: opts.n_steps, ..super::twin_ppo() };
+    let ppo = PpoConfig { n_steps: opts.n_steps, seed: opts.seed, ..super::twin_ppo() };
     step(
         "5. Stage 1: PPO on the idealised scene (default pitch)",
         &format!(
@@ -224,10 +250,11 @@ pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
     step(
         "7. Compare the stages (and random search and CMA-ES at the same render budget)",
         &format!(
-            "tgv-twin compare --target {} --runs {} {} --baseline-budget {budget} --out {}",
+            "tgv-twin compare --target {} --runs {} {} --baseline-budget {budget} --seed {} --out {}",
             target.display(),
             stage1.display(),
             stage2.display(),
+            opts.seed,
             cmp_dir.display()
         ),
         &mut report,
@@ -237,7 +264,7 @@ pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
         runs: vec![stage1.clone(), stage2.clone()],
         out: cmp_dir,
         baseline_budget: budget,
-        seed: 0,
+        seed: opts.seed,
         blender: Some(blender.clone()),
         workers: opts.workers,
     })?;
@@ -251,9 +278,10 @@ pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
     step(
         "8. Generate a synthetic dataset with hole masks",
         &format!(
-            "tgv-twin generate --run {} --count {} --jitter 0.05 --out {}",
+            "tgv-twin generate --run {} --count {} --jitter 0.05 --seed {} --out {}",
             stage2.display(),
             opts.dataset,
+            opts.seed,
             dataset.display()
         ),
         &mut report,
@@ -262,7 +290,7 @@ pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
         run: stage2.clone(),
         count: opts.dataset,
         jitter: 0.05,
-        seed: 0,
+        seed: opts.seed,
         out: dataset,
         workers: opts.workers,
         samples: None,
@@ -297,6 +325,7 @@ fn ppo_flags(ppo: &PpoConfig) -> String {
         ("--gamma", ppo.gamma, sb3.gamma),
         ("--lr", ppo.learning_rate, sb3.learning_rate),
         ("--log-std-init", ppo.log_std_init, sb3.log_std_init),
+        ("--seed", ppo.seed as f64, sb3.seed as f64),
     ] {
         if value != default {
             flags.push(format!("{flag} {value}"));
