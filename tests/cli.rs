@@ -205,3 +205,18 @@ fn bench_landscape_shows_the_camera_noise_widens_the_basin() {
         assert!(value(&format!("{noise}: KL at the defaults")) > 0.5, "{out}");
     }
 }
+
+#[test]
+fn histogram_reads_an_images_noise() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("micrograph.png");
+    let mut image = image::RgbImage::from_fn(200, 150, |x, _| image::Rgb([(60 + x / 4) as u8; 3]));
+    tgv_twin::twin::sensor::add_read_noise(&mut image, 5.0, 11);
+    image.save(&path).unwrap();
+    let o = tgv(&["histogram", path.to_str().unwrap(), "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let noise = v["noise_estimate"].as_f64().unwrap();
+    assert!((noise - 5.0).abs() < 0.4, "{noise}");
+    assert!(stdout(&tgv(&["histogram", path.to_str().unwrap()])).contains("noise "));
+}

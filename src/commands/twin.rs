@@ -119,6 +119,8 @@ pub struct HistogramSummary {
     pub width: u32,
     pub height: u32,
     pub channel_means: [f64; 3],
+    /// The image's noise, standard deviation in 8-bit levels (`twin::sensor::estimate_noise`).
+    pub noise_estimate: f64,
     /// KL(target ‖ image) and the reward −KL, when a target is given.
     pub kl_from_target: Option<f64>,
     pub reward: Option<f64>,
@@ -136,6 +138,7 @@ impl fmt::Display for HistogramSummary {
         )?;
         let [r, g, b] = self.channel_means;
         write!(f, "  mean R {r:.2}  G {g:.2}  B {b:.2} (8-bit)")?;
+        write!(f, "\n  noise {:.2} levels (standard deviation, 8-bit)", self.noise_estimate)?;
         if let (Some(kl), Some(reward)) = (self.kl_from_target, self.reward) {
             write!(f, "\n  KL(target ‖ image) {kl:.6}   reward {reward:.6}")?;
         }
@@ -186,6 +189,7 @@ pub fn histogram(image: &Path, target: Option<&Path>, plot: Option<&Path>) -> Re
         width: rgb.width(),
         height: rgb.height(),
         channel_means: h.channel_means(),
+        noise_estimate: twin::sensor::estimate_noise(&rgb),
         kl_from_target: kl,
         reward: kl.map(|k| -k),
         bins: h.0,
