@@ -1,10 +1,10 @@
 //! The microscope camera's read noise, added to every render on the Rust side
-//! of the twin. A path-traced render lights a flat, directly lit surface with
-//! the same value at every pixel, so its histogram has one-bin spikes; a
-//! real micrograph's peaks are as wide as its sensor noise. Without the noise a
+//! of the twin. At a few samples per pixel many pixels of a path-traced render
+//! get exactly the same value, so its histogram has one-bin spikes; a real
+//! micrograph's peaks are as wide as its camera's noise. Without the noise a
 //! 2.5 % change of one light moves a spike into bins the target leaves empty
-//! and the KL jumps from its floor to 35–72 % of its value at the defaults
-//! (`tgv-twin bench --only landscape`), a needle no optimiser finds.
+//! and, at 4 samples, the KL jumps from its floor to 35–72 % of its value at
+//! the defaults (`tgv-twin bench --only landscape`), a needle no optimiser finds.
 
 use std::path::Path;
 
