@@ -424,6 +424,20 @@ pub fn bench_alignment(blender: &Path, dir: &Path, budget: u64) -> Result<Vec<Fi
     ])
 }
 
+/// The landscape's figure names, without and with the camera's noise.
+const LANDSCAPE_FIGURES: [[&str; 3]; 2] = [
+    [
+        "no camera noise: KL at the defaults",
+        "no camera noise: floor / initial KL",
+        "no camera noise: worst 2.5 % one-parameter miss / initial",
+    ],
+    [
+        "camera noise: KL at the defaults",
+        "camera noise: floor / initial KL",
+        "camera noise: worst 2.5 % one-parameter miss / initial",
+    ],
+];
+
 /// The KL landscape around the alignment target, without and with the
 /// camera's noise (`render.sensor_noise`), at the CI size: the floor (the
 /// target's parameters rendered with another seed) and the worst KL with one
@@ -470,22 +484,12 @@ pub async fn bench_landscape(blender: &Path, dir: &Path) -> Result<Vec<Figure>> 
         let kl: Vec<f64> = histograms[1..].iter().map(|h| histograms[0].kl_from(h)).collect();
         let (floor, initial) = (kl[0], kl[1]);
         let worst = kl[2..].iter().copied().fold(0.0, f64::max);
+        let [defaults, floor_share, worst_share] = LANDSCAPE_FIGURES[noisy as usize];
         let share =
             |name, kl: f64| Figure { name, value: 100.0 * kl / initial, unit: "%", target: Target::None };
-        let initial = Figure { value: initial, unit: "", target: Target::None, name: "" };
-        figures.extend(if noisy {
-            [
-                Figure { name: "camera noise: KL at the defaults", ..initial },
-                share("camera noise: floor / initial KL", floor),
-                share("camera noise: worst 2.5 % one-parameter miss / initial", worst),
-            ]
-        } else {
-            [
-                Figure { name: "no camera noise: KL at the defaults", ..initial },
-                share("no camera noise: floor / initial KL", floor),
-                share("no camera noise: worst 2.5 % one-parameter miss / initial", worst),
-            ]
-        });
+        figures.push(Figure { name: defaults, value: initial, unit: "", target: Target::None });
+        figures.push(share(floor_share, floor));
+        figures.push(share(worst_share, worst));
     }
     Ok(figures)
 }
