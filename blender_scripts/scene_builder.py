@@ -1,6 +1,9 @@
 """Builds the TGV substrate scene in Blender from a scene file and a via mesh,
 and applies the action parameters. Python stdlib and bpy only.
 
+One function per part of the scene (substrate, stage, camera, lights, Cycles
+settings) and one table of parameter setters (SETTERS). The scene file arrives
+with every key given: defaults live in tgv-twin's Rust scene spec only.
 Every difference between Blender versions is handled in this file, in
 PRINCIPLED_ALIASES and denoiser_available(); nothing else looks at versions.
 Lengths are micrometres: one Blender unit is one micrometre.
@@ -156,100 +159,162 @@ def principled_material(name):
     return mat, node
 
 
+def build_substrate(scene, spec, mesh_path):
+    """The glass plate with the via array; returns (object, hole centres, extent)."""
+    vertices, faces = read_obj(mesh_path)
+    z_min = min(v[2] for v in vertices)
+    height = max(v[2] for v in vertices) - z_min
+    arr = spec["array"]
+    cols, rows = int(arr["columns"]), int(arr["rows"])
+    px, py, margin = float(arr["pitch_x"]), float(arr["pitch_y"]), float(arr["margin"])
+    centres = [((i - (cols - 1) / 2.0) * px, (j - (rows - 1) / 2.0) * py) for j in range(rows) for i in range(cols)]
+    extent = (cols * px + 2 * margin - px, rows * py + 2 * margin - py)
+    rings = tube_rings(vertices, faces, mesh_path)
+    thickness = float(spec["substrate"]["thickness"])
+    mesh = substrate_mesh(rings, z_min, height, thickness, centres, (px, py), extent)
+    substrate = bpy.data.objects.new("substrate", mesh)
+    scene.collection.objects.link(substrate)
+    return substrate, centres, extent
+
+
+def build_stage(scene, spec, extent):
+    """The stage under the substrate: a square facing up, `gap` below it."""
+    s = float(spec["stage"]["size_factor"]) * max(extent) / 2.0
+    gap = float(spec["stage"]["gap"])
+    mesh = bpy.data.meshes.new("stage")
+    mesh.from_pydata([(-s, -s, -gap), (s, -s, -gap), (s, s, -gap), (-s, s, -gap)], [], [(0, 1, 2, 3)])
+    stage = bpy.data.objects.new("stage", mesh)
+    scene.collection.objects.link(stage)
+    return stage
+
+
+def build_camera(scene, spec, extent):
+    """The orthographic camera looking straight down at the substrate."""
+    cam, render = spec["camera"], spec["render"]
+    data = bpy.data.cameras.new("camera")
+    data.type = "ORTHO"
+    aspect = float(render["resolution_x"]) / float(render["resolution_y"])
+    # A fixed field of view is a microscope's; without one the view frames the substrate.
+    if cam.get("field_of_view") is not None:
+        data.sensor_fit = "HORIZONTAL"
+        data.ortho_scale = float(cam["field_of_view"])
+    else:
+        data.ortho_scale = float(cam["frame_margin"]) * max(extent[0], extent[1] * aspect)
+    thickness, height_above = float(spec["substrate"]["thickness"]), float(cam["height_above_substrate"])
+    data.clip_start = 1.0
+    data.clip_end = height_above + thickness + float(spec["stage"]["gap"]) + 1000.0
+    camera = bpy.data.objects.new("camera", data)
+    camera.location = (0.0, 0.0, thickness + height_above)
+    scene.collection.objects.link(camera)
+    scene.camera = camera
+
+
+def build_lights(scene):
+    """A sun (1° wide) and a white world; returns (sun, world background node)."""
+    sun_data = bpy.data.lights.new("sun", "SUN")
+    sun_data.angle = math.radians(1.0)
+    sun = bpy.data.objects.new("sun", sun_data)
+    scene.collection.objects.link(sun)
+    world = bpy.data.worlds.new("world")
+    world.use_nodes = True
+    scene.world = world
+    background = world.node_tree.nodes.get("Background")
+    background.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+    return sun, background
+
+
+def configure_cycles(scene, render):
+    """Cycles on the CPU, the scene's sampling and bounces, 8-bit sRGB PNG."""
+    scene.render.engine = "CYCLES"
+    scene.cycles.device = "CPU"
+    scene.render.resolution_x = int(render["resolution_x"])
+    scene.render.resolution_y = int(render["resolution_y"])
+    scene.render.resolution_percentage = 100
+    scene.cycles.samples = int(render["samples"])
+    scene.cycles.max_bounces = int(render["max_bounces"])
+    scene.cycles.transmission_bounces = int(render["transmission_bounces"])
+    scene.cycles.use_denoising = bool(render["denoise"]) and denoiser_available()
+    # Caustics through the glass are fireflies at low sample counts and add
+    # nothing a histogram could match; clamping tames what is left.
+    scene.cycles.caustics_reflective = False
+    scene.cycles.caustics_refractive = False
+    scene.cycles.sample_clamp_indirect = float(render["clamp_indirect"])
+    scene.render.use_persistent_data = True
+    scene.render.image_settings.file_format = "PNG"
+    scene.render.image_settings.color_mode = "RGB"
+    scene.render.image_settings.color_depth = "8"
+    # The same tone mapping on every version (Filmic in 3.x, AgX in 4.x by default).
+    scene.view_settings.view_transform = "Standard"
+    scene.view_settings.look = "None"
+
+
+def set_bsdf(which, name):
+    """A setter of Principled BSDF input `name` on the glass or the stage."""
+    def setter(scene, v):
+        bsdf = scene.glass_bsdf if which == "glass" else scene.stage_bsdf
+        principled_input(bsdf, name).default_value = v
+    return setter
+
+
+def set_gray(which):
+    def setter(scene, v):
+        bsdf = scene.glass_bsdf if which == "glass" else scene.stage_bsdf
+        principled_input(bsdf, "Base Color").default_value = (v, v, v, 1.0)
+    return setter
+
+
+def set_sun_rotation(axis):
+    def setter(scene, v):
+        scene.sun.rotation_euler[axis] = math.radians(v)
+    return setter
+
+
+def set_world_strength(scene, v):
+    scene.background.inputs["Strength"].default_value = v
+
+
+def set_sun_energy(scene, v):
+    scene.sun.data.energy = v
+
+
+# Every parameter target a scene file may name, and what it sets: the one
+# list of them (the worker reports it in `hello`; tgv-twin checks scenes against it).
+SETTERS = {
+    "world.strength": set_world_strength,
+    "sun.energy": set_sun_energy,
+    "sun.angle_deg": set_sun_rotation(0),
+    "sun.azimuth_deg": set_sun_rotation(2),
+    "glass.ior": set_bsdf("glass", "IOR"),
+    "glass.roughness": set_bsdf("glass", "Roughness"),
+    "glass.transmission": set_bsdf("glass", "Transmission"),
+    "glass.specular": set_bsdf("glass", "Specular"),
+    "glass.base_gray": set_gray("glass"),
+    "stage.base_gray": set_gray("stage"),
+    "stage.roughness": set_bsdf("stage", "Roughness"),
+    "stage.specular": set_bsdf("stage", "Specular"),
+}
+
+
 class Scene:
     """The built scene and the handles that parameters act on."""
 
     def __init__(self, spec, mesh_path):
         self.spec = spec
         self.parameters = {p["name"]: p for p in spec["parameters"]}
+        unknown = [p for p in spec["parameters"] if p["target"] not in SETTERS]
+        if unknown:
+            raise ValueError("parameter %r: unknown target %r (known: %s)" % (unknown[0]["name"], unknown[0]["target"], ", ".join(sorted(SETTERS))))
         bpy.ops.wm.read_factory_settings(use_empty=True)
-        scene = bpy.context.scene
-        self.scene = scene
-        vertices, faces = read_obj(mesh_path)
-        z_min = min(v[2] for v in vertices)
-        z_max = max(v[2] for v in vertices)
-        height = z_max - z_min
-        thickness = float(spec["substrate"]["thickness"])
-        arr = spec["array"]
-        cols, rows = int(arr["columns"]), int(arr["rows"])
-        px, py, margin = float(arr["pitch_x"]), float(arr["pitch_y"]), float(arr["margin"])
-
-        centres = [((i - (cols - 1) / 2.0) * px, (j - (rows - 1) / 2.0) * py) for j in range(rows) for i in range(cols)]
-        self.hole_centres = centres
-        width, depth = cols * px + 2 * margin - px, rows * py + 2 * margin - py
-        self.extent = (width, depth)
-        rings = tube_rings(vertices, faces, mesh_path)
-        substrate = bpy.data.objects.new("substrate", substrate_mesh(rings, z_min, height, thickness, centres, (px, py), (width, depth)))
-        self.substrate = substrate
-        scene.collection.objects.link(substrate)
-
+        self.scene = bpy.context.scene
+        self.substrate, self.hole_centres, self.extent = build_substrate(self.scene, spec, mesh_path)
         self.glass, self.glass_bsdf = principled_material("glass")
-        substrate.data.materials.append(self.glass)
-
-        stage_spec = spec["stage"]
-        s = float(stage_spec["size_factor"]) * max(width, depth) / 2.0
-        gap = float(stage_spec["gap"])
-        stage_mesh = bpy.data.meshes.new("stage")
-        stage_mesh.from_pydata([(-s, -s, -gap), (s, -s, -gap), (s, s, -gap), (-s, s, -gap)], [], [(0, 1, 2, 3)])
-        stage = bpy.data.objects.new("stage", stage_mesh)
-        self.stage_object = stage
-        scene.collection.objects.link(stage)
+        self.substrate.data.materials.append(self.glass)
+        self.stage_object = build_stage(self.scene, spec, self.extent)
         self.stage, self.stage_bsdf = principled_material("stage")
-        stage.data.materials.append(self.stage)
-
-        cam_spec = spec["camera"]
-        cam_data = bpy.data.cameras.new("camera")
-        cam_data.type = "ORTHO"
-        render_spec = spec["render"]
-        aspect = float(render_spec["resolution_x"]) / float(render_spec["resolution_y"])
-        # A fixed field of view is a microscope's; without one the view frames the substrate.
-        if cam_spec.get("field_of_view") is not None:
-            cam_data.sensor_fit = "HORIZONTAL"
-            cam_data.ortho_scale = float(cam_spec["field_of_view"])
-        else:
-            cam_data.ortho_scale = float(cam_spec["frame_margin"]) * max(width, depth * aspect)
-        height_above = float(cam_spec["height_above_substrate"])
-        cam_data.clip_start = 1.0
-        cam_data.clip_end = height_above + thickness + gap + 1000.0
-        camera = bpy.data.objects.new("camera", cam_data)
-        camera.location = (0.0, 0.0, thickness + height_above)
-        scene.collection.objects.link(camera)
-        scene.camera = camera
-
-        sun_data = bpy.data.lights.new("sun", "SUN")
-        sun_data.angle = math.radians(1.0)
-        self.sun = bpy.data.objects.new("sun", sun_data)
-        scene.collection.objects.link(self.sun)
-
-        world = bpy.data.worlds.new("world")
-        world.use_nodes = True
-        scene.world = world
-        self.background = world.node_tree.nodes.get("Background")
-        self.background.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
-
-        scene.render.engine = "CYCLES"
-        scene.cycles.device = "CPU"
-        scene.render.resolution_x = int(render_spec["resolution_x"])
-        scene.render.resolution_y = int(render_spec["resolution_y"])
-        scene.render.resolution_percentage = 100
-        scene.cycles.samples = int(render_spec["samples"])
-        scene.cycles.max_bounces = int(render_spec["max_bounces"])
-        scene.cycles.transmission_bounces = int(render_spec["transmission_bounces"])
-        scene.cycles.use_denoising = bool(render_spec.get("denoise", False)) and denoiser_available()
-        # Caustics through the glass are fireflies at low sample counts and add
-        # nothing a histogram could match; clamping tames what is left.
-        scene.cycles.caustics_reflective = False
-        scene.cycles.caustics_refractive = False
-        scene.cycles.sample_clamp_indirect = float(render_spec.get("clamp_indirect", 5.0))
-        scene.render.use_persistent_data = True
-        scene.render.image_settings.file_format = "PNG"
-        scene.render.image_settings.color_mode = "RGB"
-        scene.render.image_settings.color_depth = "8"
-        # The same tone mapping on every version (Filmic in 3.x, AgX in 4.x by default).
-        scene.view_settings.view_transform = "Standard"
-        scene.view_settings.look = "None"
-        self.seed = int(render_spec.get("seed", 0))
-
+        self.stage_object.data.materials.append(self.stage)
+        build_camera(self.scene, spec, self.extent)
+        self.sun, self.background = build_lights(self.scene)
+        configure_cycles(self.scene, spec["render"])
         self.apply({p["name"]: p["default"] for p in spec["parameters"]})
 
     def apply(self, values):
@@ -264,29 +329,9 @@ class Scene:
                 raise ValueError("parameter %r must be a finite number, got %r" % (name, value))
             if not p["min"] <= value <= p["max"]:
                 raise ValueError("parameter %r = %r is outside [%r, %r]" % (name, value, p["min"], p["max"]))
-            self._set(p["target"], float(value))
+            SETTERS[p["target"]](self, float(value))
             applied[name] = float(value)
         return applied
-
-    def _set(self, target, v):
-        if target == "world.strength":
-            self.background.inputs["Strength"].default_value = v
-        elif target == "sun.energy":
-            self.sun.data.energy = v
-        elif target == "sun.angle_deg":
-            self.sun.rotation_euler[0] = math.radians(v)
-        elif target == "sun.azimuth_deg":
-            self.sun.rotation_euler[2] = math.radians(v)
-        elif target.startswith("glass.") or target.startswith("stage."):
-            material, prop = target.split(".", 1)
-            bsdf = self.glass_bsdf if material == "glass" else self.stage_bsdf
-            if prop == "base_gray":
-                principled_input(bsdf, "Base Color").default_value = (v, v, v, 1.0)
-            else:
-                name = {"ior": "IOR", "roughness": "Roughness", "transmission": "Transmission", "specular": "Specular"}[prop]
-                principled_input(bsdf, name).default_value = v
-        else:
-            raise ValueError("unknown parameter target %r" % target)
 
     def render(self, path, seed, samples=None):
         self.scene.cycles.seed = int(seed)

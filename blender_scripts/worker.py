@@ -3,7 +3,7 @@ JSON reply per line on the protocol channel. Python stdlib and bpy only.
 
 Run as    blender -b --factory-startup --python-exit-code 1 -P worker.py -- ARGS
 or        python worker.py -- ARGS          (a Python with the bpy module)
-ARGS:     --out-dir DIR  [--scene SCENE.json --mesh VIA.obj] [--threads N]
+ARGS:     --out-dir DIR [--threads N]
 
 Blender's C code writes its own chatter ("Fra:1 Mem:...", "Saved: ...") to file
 descriptor 1, so at start the real stdout is duplicated to a private handle and
@@ -11,8 +11,8 @@ fd 1 is pointed at stderr. Replies carry the prefix MARKER, so a reader can skip
 any stray line that still reaches the channel.
 
 Requests (every one may carry an "id", echoed in the reply):
-  {"cmd": "hello"}
-  {"cmd": "load_scene", "scene": PATH, "mesh": PATH}
+  {"cmd": "hello"}                    protocol, Blender version, features, the setter targets
+  {"cmd": "load_scene", "scene": PATH, "mesh": PATH}   the scene file with every key given
   {"cmd": "render", "params": {NAME: VALUE}, "file": NAME.png, "seed": N, "samples": N?,
    "mask": NAME.png?}                  also renders the hole mask to that file
   {"cmd": "chatter", "lines": N}      writes N junk lines to fd 1 (tests the channel)
@@ -47,7 +47,7 @@ def reply(message):
 
 def parse_args(argv):
     args = argv[argv.index("--") + 1:] if "--" in argv else []
-    options = {"out_dir": None, "scene": None, "mesh": None, "threads": None}
+    options = {"out_dir": None, "threads": None}
     i = 0
     while i < len(args):
         key = args[i].lstrip("-").replace("-", "_")
@@ -67,8 +67,6 @@ class Worker:
         self.out_dir = os.path.realpath(options["out_dir"])
         self.threads = int(options["threads"]) if options["threads"] else None
         self.scene = None
-        if options["scene"]:
-            self.load_scene({"scene": options["scene"], "mesh": options["mesh"]})
 
     def hello(self, _request):
         import bpy
@@ -79,6 +77,7 @@ class Worker:
             "blender": bpy.app.version_string,
             "features": {"denoiser": scene_builder.denoiser_available()},
             "scene_loaded": self.scene is not None,
+            "targets": sorted(scene_builder.SETTERS),
         }
 
     def load_scene(self, request):
@@ -110,8 +109,7 @@ class Worker:
         path = os.path.join(self.out_dir, name)
         started = time.perf_counter()
         self.scene.render(path, seed, samples)
-        reply = {"path": path, "render_s": time.perf_counter() - started, "applied": applied,
-                 "sensor_noise": float(self.scene.spec["render"].get("sensor_noise", 0.0))}
+        reply = {"path": path, "render_s": time.perf_counter() - started, "applied": applied}
         if mask is not None:
             reply["mask"] = os.path.join(self.out_dir, mask)
             self.scene.render_mask(reply["mask"])

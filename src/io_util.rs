@@ -35,6 +35,48 @@ pub fn write_atomically(
     result
 }
 
+/// A folder held by one process: `DIR/.lock`, locked with `flock` for as
+/// long as this value lives (the kernel releases it when the process dies,
+/// so a crash leaves no stale lock), holding the holder's pid for the message.
+#[derive(Debug)]
+pub struct FolderLock {
+    _file: File,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum LockError {
+    #[error("{}: in use by process {pid} (one trainer or generator per folder)", dir.display())]
+    Held { dir: PathBuf, pid: String },
+    #[error("{}: cannot lock: {source}", dir.display())]
+    Io { dir: PathBuf, source: io::Error },
+}
+
+impl FolderLock {
+    pub fn acquire(dir: &Path) -> Result<Self, LockError> {
+        let io = |source| LockError::Io { dir: dir.to_owned(), source };
+        std::fs::create_dir_all(dir).map_err(io)?;
+        let path = dir.join(".lock");
+        let mut file = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .read(true)
+            .write(true)
+            .open(&path)
+            .map_err(io)?;
+        match file.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                let pid = std::fs::read_to_string(&path).unwrap_or_default().trim().to_string();
+                return Err(LockError::Held { dir: dir.to_owned(), pid });
+            }
+            Err(std::fs::TryLockError::Error(e)) => return Err(io(e)),
+        }
+        file.set_len(0).map_err(io)?;
+        write!(file, "{}", std::process::id()).map_err(io)?;
+        Ok(Self { _file: file })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -51,5 +93,15 @@ mod tests {
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
         write_atomically(&path, |w| w.write_all(b"whole")).unwrap();
         assert_eq!(std::fs::read(&path).unwrap(), b"whole");
+    }
+
+    #[test]
+    fn a_held_folder_is_refused_with_the_holders_pid_and_freed_on_drop() {
+        let dir = tempfile::tempdir().unwrap();
+        let lock = FolderLock::acquire(dir.path()).unwrap();
+        let err = FolderLock::acquire(dir.path()).unwrap_err().to_string();
+        assert!(err.contains(&format!("in use by process {}", std::process::id())), "{err}");
+        drop(lock);
+        FolderLock::acquire(dir.path()).unwrap();
     }
 }

@@ -7,10 +7,15 @@
 
 pub mod commands;
 pub mod geometry;
+pub mod interrupt;
 mod io_util;
+pub mod math;
 pub mod mesh;
+pub mod output;
+pub mod progress;
 pub mod reconstruct;
 pub mod report;
 pub mod rl;
+mod runtime;
 pub mod search;
 pub mod twin;

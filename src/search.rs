@@ -4,15 +4,15 @@
 //! scene's action box [-1, 1]^n through ask/tell; [`run_search`] renders each
 //! asked batch on the Blender worker pool and scores it by KL to the target.
 
-use std::time::Duration;
-
 use ndarray::{Array1, Array2};
+
+use crate::math::symmetric_eigen;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use serde::Serialize;
 
-use crate::twin::{Histogram, Physical, PoolOptions, RenderJob, SceneSpec, WorkerCommand, WorkerPool};
+use crate::twin::{Histogram, ParamError, Physical, RenderJob, Renderer, TwinError};
 
 /// An optimizer that proposes batches of points and learns from their costs.
 pub trait Optimizer {
@@ -191,51 +191,6 @@ impl Optimizer for CmaEs {
     }
 }
 
-/// Eigenvalues and eigenvectors (columns) of a symmetric matrix, by cyclic
-/// Jacobi rotations: exact enough and fast for the handful of dimensions here.
-pub fn symmetric_eigen(m: &Array2<f64>) -> (Array1<f64>, Array2<f64>) {
-    let n = m.nrows();
-    let mut a = m.clone();
-    let mut v = Array2::eye(n);
-    for _sweep in 0..100 {
-        let off: f64 = (0..n)
-            .flat_map(|i| (0..n).filter(move |&j| j != i).map(move |j| (i, j)))
-            .map(|(i, j)| a[[i, j]].powi(2))
-            .sum();
-        if off < 1e-30 {
-            break;
-        }
-        for p in 0..n {
-            for q in p + 1..n {
-                if a[[p, q]].abs() < 1e-300 {
-                    continue;
-                }
-                let theta = (a[[q, q]] - a[[p, p]]) / (2.0 * a[[p, q]]);
-                let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
-                let t = if theta == 0.0 { 1.0 } else { t };
-                let c = 1.0 / (t * t + 1.0).sqrt();
-                let s = t * c;
-                for k in 0..n {
-                    let (akp, akq) = (a[[k, p]], a[[k, q]]);
-                    a[[k, p]] = c * akp - s * akq;
-                    a[[k, q]] = s * akp + c * akq;
-                }
-                for k in 0..n {
-                    let (apk, aqk) = (a[[p, k]], a[[q, k]]);
-                    a[[p, k]] = c * apk - s * aqk;
-                    a[[q, k]] = s * apk + c * aqk;
-                }
-                for k in 0..n {
-                    let (vkp, vkq) = (v[[k, p]], v[[k, q]]);
-                    v[[k, p]] = c * vkp - s * vkq;
-                    v[[k, q]] = s * vkp + c * vkq;
-                }
-            }
-        }
-    }
-    (a.diag().to_owned(), v)
-}
-
 /// What a search found, and the best KL so far after each batch.
 #[derive(Debug, Clone, Serialize)]
 pub struct SearchResult {
@@ -247,27 +202,16 @@ pub struct SearchResult {
     pub best_so_far: Vec<(usize, f64)>,
 }
 
-/// Runs `optimizer` for `budget` renders of the scene behind `command`,
-/// scoring each render by KL(target ‖ render).
+/// Runs `optimizer` for `budget` renders on `renderer`, scoring each render
+/// by KL(target ‖ render).
 pub fn run_search(
     optimizer: &mut dyn Optimizer,
-    command: WorkerCommand,
-    scene: &SceneSpec,
+    renderer: &Renderer,
     target: &Histogram,
     budget: usize,
-    workers: usize,
-) -> anyhow::Result<SearchResult> {
-    let runtime = tokio::runtime::Runtime::new()?;
-    let pool = runtime.block_on(WorkerPool::start(
-        command,
-        PoolOptions { workers, render_timeout: Duration::from_secs(600), ..Default::default() },
-    ))?;
-    let bar = indicatif::ProgressBar::new(budget as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} renders {msg}")
-            .expect("template")
-            .progress_chars("=> "),
-    );
+) -> Result<SearchResult, TwinError> {
+    let scene = renderer.scene();
+    let bar = crate::progress::bar(budget as u64, "renders");
     let mut result = SearchResult {
         method: optimizer.name().into(),
         renders: 0,
@@ -275,42 +219,35 @@ pub fn run_search(
         best_params: Physical::new(),
         best_so_far: Vec::new(),
     };
-    let outcome = (|| -> anyhow::Result<()> {
-        while result.renders < budget {
-            let mut batch = optimizer.ask();
-            // The last batch is cut to the budget; an optimizer that needs the
-            // whole batch told gets the cut points at infinite cost.
-            let asked = batch.len();
-            batch.truncate(budget - result.renders);
-            let params: Vec<Physical> = batch
-                .iter()
-                .map(|a| scene.physical_from_action(a).map_err(anyhow::Error::msg))
-                .collect::<anyhow::Result<_>>()?;
-            let jobs = params
-                .iter()
-                .enumerate()
-                .map(|(i, p)| RenderJob::new(p.clone(), format!("search{i}.png"), 0))
-                .collect();
-            let mut costs = Vec::with_capacity(asked);
-            for ((a, p), r) in batch.iter().zip(params).zip(runtime.block_on(pool.render_batch(jobs))) {
-                let kl = target.kl_from(&Histogram::of_file(&r?.path)?);
-                if kl < result.best_kl {
-                    (result.best_kl, result.best_params) = (kl, p);
-                }
-                costs.push(boxed_cost(a, |_| kl));
+    while result.renders < budget {
+        let mut batch = optimizer.ask();
+        // The last batch is cut to the budget; an optimizer that needs the
+        // whole batch told gets the cut points at infinite cost.
+        let asked = batch.len();
+        batch.truncate(budget - result.renders);
+        let params: Vec<Physical> =
+            batch.iter().map(|a| scene.physical_from_action(a)).collect::<Result<_, ParamError>>()?;
+        let jobs = params
+            .iter()
+            .enumerate()
+            .map(|(i, p)| RenderJob::new(p.clone(), format!("search{i}.png"), 0))
+            .collect();
+        let mut costs = Vec::with_capacity(asked);
+        for ((a, p), o) in batch.iter().zip(params).zip(renderer.observe(jobs)?) {
+            let kl = target.kl_from(&o.histogram);
+            if kl < result.best_kl {
+                (result.best_kl, result.best_params) = (kl, p);
             }
-            result.renders += batch.len();
-            costs.resize(asked, f64::INFINITY);
-            optimizer.tell(&costs);
-            result.best_so_far.push((result.renders, result.best_kl));
-            bar.set_position(result.renders as u64);
-            bar.set_message(format!("{}: best KL {:.4}", optimizer.name(), result.best_kl));
+            costs.push(boxed_cost(a, |_| kl));
         }
-        Ok(())
-    })();
+        result.renders += batch.len();
+        costs.resize(asked, f64::INFINITY);
+        optimizer.tell(&costs);
+        result.best_so_far.push((result.renders, result.best_kl));
+        bar.set_position(result.renders as u64);
+        bar.set_message(format!("{}: best KL {:.4}", optimizer.name(), result.best_kl));
+    }
     bar.finish_and_clear();
-    runtime.block_on(pool.shutdown());
-    outcome?;
     tracing::info!(method = %result.method, renders = result.renders, best_kl = result.best_kl, "search done");
     Ok(result)
 }
@@ -334,15 +271,6 @@ mod tests {
             opt.tell(&costs);
         }
         best
-    }
-
-    #[test]
-    fn jacobi_diagonalises() {
-        let m = ndarray::array![[4.0, 1.0, 0.5], [1.0, 3.0, 0.2], [0.5, 0.2, 1.0]];
-        let (values, vectors) = symmetric_eigen(&m);
-        let rebuilt = vectors.dot(&Array2::from_diag(&values)).dot(&vectors.t());
-        assert!((&rebuilt - &m).iter().all(|d| d.abs() < 1e-12), "{rebuilt}");
-        assert!((values.sum() - 8.0).abs() < 1e-12);
     }
 
     #[test]

@@ -2,15 +2,14 @@
 //! reads gets a clear error naming the file, exit code 1, no panic and no
 //! output written. Images of other bit depths and colour types are converted.
 
+mod common;
+
+use common::tgv;
+
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 fn corpus(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/bad_inputs").join(name)
-}
-
-fn tgv(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_tgv-twin")).args(args).output().unwrap()
 }
 
 /// Runs `args`, expects failure with `file` and `words` in the message and `out` not created.

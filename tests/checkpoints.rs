@@ -4,6 +4,8 @@
 //! checkpoint loads and never goes back; `--resume` continues from it; the
 //! metrics stay one clean line per update; no Blender is left behind.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -15,11 +17,7 @@ use tgv_twin::rl::Ppo;
 const KILLS: usize = 50;
 
 fn setup(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
-    let mesh = dir.join("via.obj");
-    let profile = tgv_twin::geometry::TgvProfile::new(Default::default()).unwrap();
-    tgv_twin::geometry::template_mesh(&profile, 32, 4).write(&mesh).unwrap();
-    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/tgv_array_8x6.json");
-    let scene = tgv_twin::commands::scene_at_size(&src, dir, (32, 24), 1).unwrap();
+    let (mesh, scene) = (common::small_mesh(dir), common::ci_scene(dir, 32, 24, 1));
     let params = dir.join("p.json");
     std::fs::write(&params, r#"{"sun_energy": 6.0}"#).unwrap();
     (scene, mesh, params)
@@ -62,13 +60,14 @@ fn workers_of(run: &Path) -> usize {
 
 #[test]
 fn fifty_trainer_kills_never_lose_the_latest_checkpoint() {
+    let Some(blender) = common::blender() else { return };
     let dir = tempfile::tempdir().unwrap();
     let (scene, mesh, params) = setup(dir.path());
     let run = dir.path().join("run");
     let log = std::fs::File::create(dir.path().join("trainer.log")).unwrap();
     let train = |extra: &[&str]| {
         let mut cmd = Command::new(env!("CARGO_BIN_EXE_tgv-twin"));
-        cmd.arg("train").args(extra);
+        cmd.arg("train").args(extra).arg("--blender").arg(&blender);
         cmd.args(["--n-steps", "8", "--batch-size", "8", "--n-epochs", "2", "--render-timeout", "120"]);
         cmd.stdout(Stdio::null()).stderr(log.try_clone().unwrap());
         cmd

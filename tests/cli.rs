@@ -1,15 +1,10 @@
 //! The `tgv-twin` binary as a user runs it: summaries, files, exit codes.
 
+mod common;
+
+use common::{stdout, tgv};
+
 use std::path::Path;
-use std::process::{Command, Output};
-
-fn tgv(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_tgv-twin")).args(args).output().unwrap()
-}
-
-fn stdout(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
 
 #[test]
 fn synth_writes_the_papers_cloud_and_summarises_it() {
@@ -186,8 +181,10 @@ fn bench_runs_only_the_sections_asked_for() {
 /// around the target into a basin an optimiser can descend.
 #[test]
 fn bench_landscape_shows_the_camera_noise_widens_the_basin() {
+    let Some(blender) = common::blender() else { return };
     let dir = tempfile::tempdir().unwrap();
-    let o = tgv(&["bench", "--only", "landscape", "--dir", dir.path().to_str().unwrap()]);
+    let dir_s = dir.path().to_str().unwrap();
+    let o = tgv(&["bench", "--only", "landscape", "--dir", dir_s, "--blender", blender.to_str().unwrap()]);
     let out = stdout(&o);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let value = |name: &str| -> f64 {

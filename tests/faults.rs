@@ -3,7 +3,8 @@
 //! every fault is detected and the worker restarted, at most the render in
 //! flight is repeated, no Blender is left behind, and the final checkpoint loads.
 
-use std::path::Path;
+mod common;
+
 use std::time::{Duration, Instant};
 
 use rand::{Rng, SeedableRng};
@@ -32,12 +33,10 @@ fn signal(pid: i32, sig: &str) {
 
 #[test]
 fn training_survives_20_kills_and_2_hangs() {
+    let Some(blender) = common::blender() else { return };
     let dir = tempfile::tempdir().unwrap();
-    let mesh = dir.path().join("via.obj");
-    let profile = tgv_twin::geometry::TgvProfile::new(Default::default()).unwrap();
-    tgv_twin::geometry::template_mesh(&profile, 32, 4).write(&mesh).unwrap();
-    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/tgv_array_8x6.json");
-    let scene = tgv_twin::commands::scene_at_size(&src, dir.path(), (64, 48), 12).unwrap();
+    let mesh = common::small_mesh(dir.path());
+    let scene = common::ci_scene(dir.path(), 64, 48, 12);
     let params = dir.path().join("p.json");
     std::fs::write(&params, r#"{"sun_energy": 6.0}"#).unwrap();
     let run = dir.path().join("run");
@@ -51,7 +50,8 @@ fn training_survives_20_kills_and_2_hangs() {
         workers: Some(2),
         ppo: tgv_twin::rl::PpoConfig { n_steps: 50, batch_size: 50, n_epochs: 2, ..Default::default() },
         checkpoint_every: 2,
-        render_timeout: Duration::from_secs(4),
+        blender: Some(blender),
+        timeouts: tgv_twin::twin::Timeouts::both(Duration::from_secs(4)),
         ..Default::default()
     };
     let trainer = std::thread::spawn(move || tgv_twin::commands::train(&opts));

@@ -1,12 +1,11 @@
 //! The paper's workflow end to end with real Blender at tiny sizes:
 //! synth → reconstruct → stage 1 → stage 2 → compare → generate, a few steps each.
 
-use std::path::Path;
-use std::process::Command;
+mod common;
 
-fn tgv(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_tgv-twin")).args(args).output().unwrap()
-}
+use common::tgv;
+
+use std::path::Path;
 
 fn json(path: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())))
@@ -15,10 +14,13 @@ fn json(path: &Path) -> serde_json::Value {
 
 #[test]
 fn the_whole_workflow_at_tiny_sizes() {
+    let Some(blender) = common::blender() else { return };
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("run");
     let o = tgv(&[
         "run",
+        "--blender",
+        blender.to_str().unwrap(),
         "--out",
         out.to_str().unwrap(),
         "--steps-stage1",

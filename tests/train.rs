@@ -2,28 +2,18 @@
 //! from known parameters. The mean KL falls; checkpoints resume; the env
 //! checker passes on TgvTwinEnv.
 
+mod common;
+
+use common::tgv;
+
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
-use tgv_twin::geometry::{template_mesh, TgvParams, TgvProfile};
 use tgv_twin::rl::{check_env, TgvTwinEnv, TwinEnvOptions};
-use tgv_twin::twin::{self, Histogram, PoolOptions, SceneSpec, WorkerCommand};
+use tgv_twin::twin::{Histogram, Renderer, RendererOptions};
 
+/// The shipped scene at 48 × 36, 2 samples, and a light via.
 fn tiny_setup(dir: &Path) -> (PathBuf, PathBuf) {
-    let mesh = dir.join("via.obj");
-    template_mesh(&TgvProfile::new(TgvParams::default()).unwrap(), 32, 4).write(&mesh).unwrap();
-    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/tgv_array_8x6.json");
-    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(src).unwrap()).unwrap();
-    v["render"]["resolution_x"] = 48.into();
-    v["render"]["resolution_y"] = 36.into();
-    v["render"]["samples"] = 2.into();
-    let scene = dir.join("tiny.json");
-    std::fs::write(&scene, v.to_string()).unwrap();
-    (scene, mesh)
-}
-
-fn tgv(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_tgv-twin")).args(args).output().unwrap()
+    (common::ci_scene(dir, 48, 36, 2), common::small_mesh(dir))
 }
 
 fn metrics(run: &Path) -> Vec<serde_json::Value> {
@@ -36,6 +26,7 @@ fn metrics(run: &Path) -> Vec<serde_json::Value> {
 
 #[test]
 fn a_short_real_training_run_lowers_the_kl_and_resumes() {
+    let Some(blender) = common::blender() else { return };
     let dir = tempfile::tempdir().unwrap();
     let (scene, mesh) = tiny_setup(dir.path());
     let params = dir.path().join("target_params.json");
@@ -45,6 +36,8 @@ fn a_short_real_training_run_lowers_the_kl_and_resumes() {
     let (scene_s, mesh_s, params_s, run_s) = (p(&scene), p(&mesh), p(&params), p(&run));
     let o = tgv(&[
         "train",
+        "--blender",
+        blender.to_str().unwrap(),
         "--scene",
         &scene_s,
         "--mesh",
@@ -109,20 +102,17 @@ fn a_short_real_training_run_lowers_the_kl_and_resumes() {
 
 #[test]
 fn env_checker_passes_on_the_twin_env() {
+    let Some(blender) = common::blender() else { return };
     let dir = tempfile::tempdir().unwrap();
     let (scene, mesh) = tiny_setup(dir.path());
-    let renders = dir.path().join("renders");
-    std::fs::create_dir_all(&renders).unwrap();
-    let renders = renders.canonicalize().unwrap();
-    let cmd =
-        WorkerCommand::blender(&twin::resolve_blender(None), &twin::worker_script(), &renders, &scene, &mesh);
+    let renderer = Renderer::start(
+        &RendererOptions::new(&blender, &scene, &mesh, &dir.path().join("renders")).workers(2),
+    )
+    .unwrap();
     // Any image will do as a target for the checker.
     let target = Histogram::of_rgb(&image::RgbImage::from_pixel(4, 4, image::Rgb([90, 90, 90])));
-    let spec = SceneSpec::load(&scene).unwrap();
     let opts = TwinEnvOptions { n_envs: 2, episode_length: 3, ..Default::default() };
-    let mut env =
-        TgvTwinEnv::new(cmd, &renders, spec, target, PoolOptions { workers: 2, ..Default::default() }, opts)
-            .unwrap();
+    let mut env = TgvTwinEnv::new(renderer, target, opts);
     check_env(&mut env, 4, 0).unwrap();
     env.close();
 }

@@ -1,51 +1,30 @@
 //! The digital twin against real Blender: the worker protocol, Cycles smoke
 //! renders, the pool's recovery from a killed worker, and both runtimes
 //! (Debian's Blender 3.4 and PyPI's bpy 4.5 in .venv-bpy, both installed by
-//! scripts/setup; set TGV_SKIP_BPY=1 to run without the bpy venv).
+//! scripts/setup; set TGV_SKIP_BPY=1 to run without the bpy venv). Without a
+//! runnable Blender each test says so and returns, unless TGV_REQUIRE_BLENDER=1.
+
+mod common;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use tgv_twin::geometry::{template_mesh, TgvParams, TgvProfile};
+use common::small_mesh;
 use tgv_twin::twin::{
-    self, Histogram, PoolOptions, RenderJob, SceneSpec, Worker, WorkerCommand, WorkerError, WorkerPool,
+    self, Histogram, PoolOptions, RenderJob, Renderer, RendererOptions, SceneSpec, Worker, WorkerCommand,
+    WorkerError, WorkerPool,
 };
 
 const T: Duration = Duration::from_secs(300);
 
-/// A light via mesh (32 around) so that the boolean build takes a second.
-fn small_mesh(dir: &Path) -> PathBuf {
-    let path = dir.join("via.obj");
-    template_mesh(&TgvProfile::new(TgvParams::default()).unwrap(), 32, 4).write(&path).unwrap();
-    path
-}
-
-/// The default scene at a CI size.
 fn ci_scene(dir: &Path, width: u32, height: u32) -> PathBuf {
-    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/tgv_array_8x6.json");
-    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(src).unwrap()).unwrap();
-    v["render"]["resolution_x"] = width.into();
-    v["render"]["resolution_y"] = height.into();
-    v["render"]["samples"] = 4.into();
-    let path = dir.join("scene.json");
-    std::fs::write(&path, v.to_string()).unwrap();
-    SceneSpec::load(&path).unwrap();
-    path
+    common::ci_scene(dir, width, height, 4)
 }
 
+/// Debian's Blender and, where installed, PyPI's bpy.
 fn runtimes() -> Vec<PathBuf> {
-    let mut r = vec![twin::resolve_blender(None)];
-    let bpy = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv-bpy/bin/python");
-    if bpy.is_file() {
-        r.push(bpy);
-    } else if std::env::var("TGV_SKIP_BPY").is_err() {
-        panic!(
-            "{} is missing: run scripts/setup with TGV_WITH_BPY=1 (scripts/test does), or set TGV_SKIP_BPY=1",
-            bpy.display()
-        );
-    }
-    r
+    common::blender().into_iter().chain(common::bpy()).collect()
 }
 
 fn command(blender: &Path, dir: &Path, scene: &Path, mesh: &Path) -> WorkerCommand {
@@ -159,11 +138,11 @@ fn blobs(set: &[bool], w: usize, min_area: usize) -> usize {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn cycles_smoke_render_shows_48_holes_and_responds_to_the_sun() {
+    let Some(blender) = common::blender() else { return };
     let dir = tempfile::tempdir().unwrap();
     let scene = ci_scene(dir.path(), 256, 192);
     let mesh = small_mesh(dir.path());
-    let mut w =
-        Worker::spawn(&command(&twin::resolve_blender(None), dir.path(), &scene, &mesh), T).await.unwrap();
+    let mut w = Worker::spawn(&command(&blender, dir.path(), &scene, &mesh), T).await.unwrap();
     let dim = w.render(&RenderJob::new(params(&[("sun_energy", 1.0)]), "dim.png", 3), T).await.unwrap();
     let bright_job = RenderJob {
         mask: Some("mask.png".into()),
@@ -188,9 +167,10 @@ async fn cycles_smoke_render_shows_48_holes_and_responds_to_the_sun() {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn a_killed_worker_gives_a_clear_error_and_the_pool_restarts_it() {
+    let Some(blender) = common::blender() else { return };
     let dir = tempfile::tempdir().unwrap();
     let (scene, mesh) = (ci_scene(dir.path(), 128, 96), small_mesh(dir.path()));
-    let cmd = command(&twin::resolve_blender(None), dir.path(), &scene, &mesh);
+    let cmd = command(&blender, dir.path(), &scene, &mesh);
 
     let mut w = Worker::spawn(&cmd, T).await.unwrap();
     let pid = w.pid();
@@ -238,9 +218,10 @@ async fn a_killed_worker_gives_a_clear_error_and_the_pool_restarts_it() {
 }
 
 /// Cycles renders this colourless scene gray (R = G = B); the camera's noise,
-/// added by tgv-twin after Blender wrote the file, is per channel and seeded.
-#[tokio::test(flavor = "multi_thread")]
-async fn the_camera_noise_is_added_to_renders_seeded_by_the_job() {
+/// added by the renderer after Blender wrote the file, is per channel and seeded.
+#[test]
+fn the_camera_noise_is_added_to_renders_seeded_by_the_job() {
+    let Some(blender) = common::blender() else { return };
     let dir = tempfile::tempdir().unwrap();
     let mesh = small_mesh(dir.path());
     let scene = ci_scene(dir.path(), 64, 48);
@@ -249,32 +230,21 @@ async fn the_camera_noise_is_added_to_renders_seeded_by_the_job() {
     let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&scene).unwrap()).unwrap();
     v["render"]["sensor_noise"] = 0.0.into();
     std::fs::write(&quiet, v.to_string()).unwrap();
-    let blender = twin::resolve_blender(None);
-    let render = |scene: PathBuf, jobs: Vec<(u64, &'static str)>| {
-        let (blender, dir, mesh) = (blender.clone(), dir.path().to_owned(), mesh.clone());
-        async move {
-            let mut w = Worker::spawn(&command(&blender, &dir, &scene, &mesh), T).await.unwrap();
-            let mut images = Vec::new();
-            for (seed, file) in jobs {
-                let r = w.render(&RenderJob::new(params(&[]), file, seed), T).await.unwrap();
-                images.push((r.sensor_noise, twin::load_rgb(&r.path).unwrap()));
-            }
-            w.shutdown().await;
-            images
-        }
+    let render = |scene: &Path, jobs: &[(u64, &str)]| {
+        let renderer = Renderer::start(&RendererOptions::new(&blender, scene, &mesh, dir.path())).unwrap();
+        let jobs = jobs.iter().map(|&(seed, file)| RenderJob::new(params(&[]), file, seed)).collect();
+        let rendered = renderer.render(jobs).unwrap();
+        rendered.iter().map(|r| twin::load_rgb(&r.path).unwrap()).collect::<Vec<_>>()
     };
-    let clean = render(quiet, vec![(1, "clean.png")]).await.remove(0);
-    let noisy = render(scene, vec![(1, "n1.png"), (1, "n1_again.png"), (2, "n2.png")]).await;
-    assert_eq!(clean.0, 0.0);
-    assert!(clean.1.pixels().all(|p| p[0] == p[1] && p[1] == p[2]), "the clean render is gray");
-    assert!(noisy.iter().all(|(sigma, _)| *sigma == 4.0));
-    assert_eq!(noisy[0].1, noisy[1].1, "same seed, same noise");
-    assert_ne!(noisy[0].1, noisy[2].1, "another seed, other noise");
+    let clean = render(&quiet, &[(1, "clean.png")]).remove(0);
+    let noisy = render(&scene, &[(1, "n1.png"), (1, "n1_again.png"), (2, "n2.png")]);
+    assert!(clean.pixels().all(|p| p[0] == p[1] && p[1] == p[2]), "the clean render is gray");
+    assert_eq!(noisy[0], noisy[1], "same seed, same noise");
+    assert_ne!(noisy[0], noisy[2], "another seed, other noise");
     // The noise on pixels away from the clip: mean 0, standard deviation 4.
     let diffs: Vec<f64> = clean
-        .1
         .iter()
-        .zip(noisy[0].1.iter())
+        .zip(noisy[0].iter())
         .filter(|(c, _)| (20..=235).contains(*c))
         .map(|(&c, &n)| n as f64 - c as f64)
         .collect();
@@ -286,9 +256,10 @@ async fn the_camera_noise_is_added_to_renders_seeded_by_the_job() {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn a_pool_of_two_renders_a_batch_in_order() {
+    let Some(blender) = common::blender() else { return };
     let dir = tempfile::tempdir().unwrap();
     let (scene, mesh) = (ci_scene(dir.path(), 64, 48), small_mesh(dir.path()));
-    let cmd = command(&twin::resolve_blender(None), dir.path(), &scene, &mesh);
+    let cmd = command(&blender, dir.path(), &scene, &mesh);
     let pool = WorkerPool::start(cmd, PoolOptions { workers: 2, ..Default::default() }).await.unwrap();
     let jobs: Vec<RenderJob> = (0..4)
         .map(|i| RenderJob::new(params(&[("sun_energy", 1.0 + i as f64)]), format!("j{i}.png"), 1))
@@ -305,11 +276,11 @@ async fn a_pool_of_two_renders_a_batch_in_order() {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn fuzzed_and_truncated_lines_never_kill_the_worker_or_break_sync() {
+    let Some(blender) = common::blender() else { return };
     use rand::{Rng, SeedableRng};
     let dir = tempfile::tempdir().unwrap();
     let (scene, mesh) = (ci_scene(dir.path(), 32, 24), small_mesh(dir.path()));
-    let mut w =
-        Worker::spawn(&command(&twin::resolve_blender(None), dir.path(), &scene, &mesh), T).await.unwrap();
+    let mut w = Worker::spawn(&command(&blender, dir.path(), &scene, &mesh), T).await.unwrap();
     let valid = [
         r#"{"id": 900, "cmd": "render", "file": "f.png", "seed": 1, "params": {"sun_energy": 2.0}}"#,
         r#"{"id": 901, "cmd": "hello"}"#,

@@ -11,6 +11,7 @@ use crate::geometry::{
 };
 
 /// One line of the bench: a measured value, its unit, and its target.
+#[derive(serde::Serialize)]
 pub struct Figure {
     pub name: &'static str,
     pub value: f64,
@@ -18,7 +19,7 @@ pub struct Figure {
     pub target: Target,
 }
 
-#[derive(Clone, Copy)]
+#[derive(Clone, Copy, serde::Serialize)]
 pub enum Target {
     AtMost(f64),
     AtLeast(f64),
@@ -54,10 +55,9 @@ fn median_of(repeats: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
     Ok(median(times))
 }
 
-/// The median of a non-empty sample (the upper one of an even count).
+/// The median of a sample (the upper one of an even count).
 fn median(mut values: Vec<f64>) -> f64 {
-    values.sort_by(f64::total_cmp);
-    values[values.len() / 2]
+    crate::math::median(&mut values)
 }
 
 /// CPU model, cores and memory, from /proc (Linux).
@@ -163,7 +163,7 @@ fn fixture(dir: &Path) -> Result<(PathBuf, PathBuf, PathBuf, PathBuf)> {
     let dir = dir.canonicalize()?;
     let mesh = dir.join("via.obj");
     crate::geometry::template_mesh(&TgvProfile::new(TgvParams::default())?, 64, 8).write(&mesh)?;
-    let scene_default = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/tgv_array_8x6.json");
+    let scene_default = crate::twin::default_scene();
     let scene_ci = super::scene_at_size(&scene_default, &dir.join("scenes"), (128, 96), 4)?;
     Ok((dir, mesh, scene_default, scene_ci))
 }
@@ -171,56 +171,46 @@ fn fixture(dir: &Path) -> Result<(PathBuf, PathBuf, PathBuf, PathBuf)> {
 /// The digital-twin figures: the client's overhead per render at the default
 /// scene size, a persistent worker against one Blender start per render at
 /// the CI size, and renders per second for pools of 1 and 2 workers.
-pub async fn bench_twin(blender: &Path, dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
-    use crate::twin::{self, PoolOptions, RenderJob, SceneSpec, Worker, WorkerCommand, WorkerPool};
+pub fn bench_twin(blender: &Path, dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
+    use crate::twin::{RenderJob, Renderer, RendererOptions, SceneSpec};
     let (dir, mesh, scene_default, scene_ci) = fixture(&dir.join("twin"))?;
-    let t = std::time::Duration::from_secs(600);
-    let cmd = |scene: &Path| WorkerCommand::blender(blender, &twin::worker_script(), &dir, scene, &mesh);
+    let opts = |scene: &Path| RendererOptions::new(blender, scene, &mesh, &dir);
     let params = SceneSpec::load(&scene_default)?.defaults();
+    let job = |name: String, seed: usize| RenderJob::new(params.clone(), name, seed as u64);
 
-    let mut worker = Worker::spawn(&cmd(&scene_default), t).await?;
+    let renderer = Renderer::start(&opts(&scene_default))?;
     let (mut wall, mut inside) = (0.0, 0.0);
     for i in 0..repeats {
         let start = Instant::now();
-        let r = worker.render(&RenderJob::new(params.clone(), format!("o{i}.png"), i as u64), t).await?;
+        let r = renderer.render(vec![job(format!("o{i}.png"), i)])?.remove(0);
         wall += start.elapsed().as_secs_f64();
         inside += r.render_s;
     }
-    worker.shutdown().await;
+    drop(renderer);
     let overhead = 100.0 * (wall - inside) / inside;
 
     let renders = repeats.max(4);
-    let mut worker = Worker::spawn(&cmd(&scene_ci), t).await?;
+    let renderer = Renderer::start(&opts(&scene_ci))?;
     let start = Instant::now();
     for i in 0..renders {
-        worker.render(&RenderJob::new(params.clone(), format!("p{i}.png"), i as u64), t).await?;
+        renderer.render(vec![job(format!("p{i}.png"), i)])?;
     }
     let persistent = renders as f64 / start.elapsed().as_secs_f64();
-    worker.shutdown().await;
+    drop(renderer);
     let start = Instant::now();
     for i in 0..renders {
-        Worker::render_once(
-            &cmd(&scene_ci),
-            &RenderJob::new(params.clone(), format!("s{i}.png"), i as u64),
-            t,
-        )
-        .await?;
+        Renderer::render_once(&opts(&scene_ci), job(format!("s{i}.png"), i))?;
     }
     let spawned = renders as f64 / start.elapsed().as_secs_f64();
 
     let mut pool_rate = Vec::new();
     for workers in [1, 2] {
-        let pool = WorkerPool::start(cmd(&scene_ci), PoolOptions { workers, ..Default::default() }).await?;
-        let jobs: Vec<RenderJob> = (0..4 * renders)
-            .map(|i| RenderJob::new(params.clone(), format!("q{workers}_{i}.png"), i as u64))
-            .collect();
+        let renderer = Renderer::start(&opts(&scene_ci).workers(workers))?;
+        let jobs: Vec<RenderJob> = (0..4 * renders).map(|i| job(format!("q{workers}_{i}.png"), i)).collect();
         let n = jobs.len();
         let start = Instant::now();
-        for r in pool.render_batch(jobs).await {
-            r?;
-        }
+        renderer.render(jobs)?;
         pool_rate.push(n as f64 / start.elapsed().as_secs_f64());
-        pool.shutdown().await;
     }
     Ok(vec![
         Figure {
@@ -266,22 +256,18 @@ pub async fn bench_twin(blender: &Path, dir: &Path, repeats: usize) -> Result<Ve
 /// size renders a job normally, then after SIGKILL, then after SIGSTOP (with
 /// a 2 s render timeout); the figures are the extra seconds each fault adds
 /// and the renders it repeats, medians over `repeats`.
-pub async fn bench_faults(blender: &Path, dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
-    use crate::twin::{self, PoolOptions, RenderJob, SceneSpec, WorkerCommand, WorkerPool};
+pub fn bench_faults(blender: &Path, dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
+    use crate::twin::{RenderJob, Renderer, RendererOptions, SceneSpec, Timeouts};
     let (dir, mesh, _, scene_ci) = fixture(&dir.join("faults"))?;
-    let command = WorkerCommand::blender(blender, &twin::worker_script(), &dir, &scene_ci, &mesh);
-    let timeout = std::time::Duration::from_secs(2);
-    let pool =
-        WorkerPool::start(command, PoolOptions { workers: 1, render_timeout: timeout, ..Default::default() })
-            .await?;
+    let timeouts = Timeouts { render: std::time::Duration::from_secs(2), ..Timeouts::default() };
+    let renderer =
+        Renderer::start(&RendererOptions::new(blender, &scene_ci, &mesh, &dir).timeouts(timeouts))?;
     let params = SceneSpec::load(&scene_ci)?.defaults();
     let mut n = 0;
-    let mut render = async || -> Result<f64> {
+    let mut render = || -> Result<f64> {
         n += 1;
         let start = Instant::now();
-        for r in pool.render_batch(vec![RenderJob::new(params.clone(), format!("f{n}.png"), 0)]).await {
-            r?;
-        }
+        renderer.render(vec![RenderJob::new(params.clone(), format!("f{n}.png"), 0)])?;
         Ok(start.elapsed().as_secs_f64())
     };
     let signal = |pid: u32, sig: &str| {
@@ -289,14 +275,14 @@ pub async fn bench_faults(blender: &Path, dir: &Path, repeats: usize) -> Result<
     };
     let (mut normal, mut killed, mut hung) = (Vec::new(), Vec::new(), Vec::new());
     for _ in 0..repeats {
-        normal.push(render().await?);
-        signal(pool.pids().await[0], "-KILL")?;
-        killed.push(render().await?);
-        signal(pool.pids().await[0], "-STOP")?;
-        hung.push(render().await?);
+        normal.push(render()?);
+        signal(renderer.pids()[0], "-KILL")?;
+        killed.push(render()?);
+        signal(renderer.pids()[0], "-STOP")?;
+        hung.push(render()?);
     }
-    let repeated = pool.repeats() as f64 / (2 * repeats) as f64;
-    pool.shutdown().await;
+    let repeated = renderer.repeats() as f64 / (2 * repeats) as f64;
+    drop(renderer);
     let base = median(normal);
     Ok(vec![
         Figure {
@@ -341,7 +327,6 @@ pub fn bench_training(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
             // (both the update and the rollout grow with it).
             ppo: PpoConfig { n_steps: 32, ..PpoConfig::default() },
             checkpoint_every: 1,
-            render_timeout: std::time::Duration::from_secs(600),
             ..Default::default()
         })
     };
@@ -383,12 +368,11 @@ pub fn bench_alignment(blender: &Path, dir: &Path, budget: u64) -> Result<Vec<Fi
         blender: Some(blender.to_owned()),
         scene: Some(scene_ci),
         mesh: Some(mesh),
-        target_params: Some(Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/demo_target_params.json")),
+        target_params: Some(crate::twin::shipped("scenes/demo_target_params.json")),
         out: Some(run.clone()),
         steps: budget,
         ppo: super::twin_ppo(),
         checkpoint_every: 1,
-        render_timeout: std::time::Duration::from_secs(600),
         ..Default::default()
     })?;
     let cmp = super::compare(&super::CompareOptions {
@@ -443,22 +427,20 @@ const LANDSCAPE_FIGURES: [[&str; 3]; 2] = [
 /// target's parameters rendered with another seed) and the worst KL with one
 /// parameter off by 2.5 % of its range (±0.05 of its action component), both
 /// as shares of the KL at the scene's defaults.
-pub async fn bench_landscape(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
-    use crate::twin::{self, Histogram, PoolOptions, RenderJob, SceneSpec, WorkerCommand, WorkerPool};
+pub fn bench_landscape(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
+    use crate::twin::{RenderJob, Renderer, RendererOptions, SceneSpec};
     let (dir, mesh, _, scene_ci) = fixture(&dir.join("landscape"))?;
     let mut quiet: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&scene_ci)?)?;
     quiet["render"]["sensor_noise"] = 0.0.into();
     let scene_quiet = dir.join("scenes/quiet.json");
     std::fs::write(&scene_quiet, quiet.to_string())?;
-    let target_params = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/demo_target_params.json");
+    let target_params = crate::twin::shipped("scenes/demo_target_params.json");
     let mut figures = Vec::new();
     for (scene_path, noisy) in [(scene_quiet, false), (scene_ci, true)] {
         let scene = SceneSpec::load(&scene_path)?;
-        let target = scene
-            .action_from_physical(&super::read_params(&target_params, &scene)?)
-            .map_err(anyhow::Error::msg)?;
+        let target = scene.action_from_physical(&super::read_params(&target_params, &scene)?)?;
         let mut points = vec![(target.clone(), 12_345), (target.clone(), 0)];
-        points.push((scene.action_from_physical(&scene.defaults()).map_err(anyhow::Error::msg)?, 0));
+        points.push((scene.action_from_physical(&scene.defaults())?, 0));
         for i in 0..target.len() {
             for step in [-0.05, 0.05] {
                 let mut off = target.clone();
@@ -466,21 +448,15 @@ pub async fn bench_landscape(blender: &Path, dir: &Path) -> Result<Vec<Figure>> 
                 points.push((off, 0));
             }
         }
-        let command = WorkerCommand::blender(blender, &twin::worker_script(), &dir, &scene_path, &mesh);
-        let pool = WorkerPool::start(command, PoolOptions { workers: 2, ..Default::default() }).await?;
+        let renderer = Renderer::start(&RendererOptions::new(blender, &scene_path, &mesh, &dir).workers(2))?;
         let jobs = points
             .iter()
             .enumerate()
             .map(|(i, (action, seed))| {
-                let physical = scene.physical_from_action(action).map_err(anyhow::Error::msg)?;
-                Ok(RenderJob::new(physical, format!("l{i}.png"), *seed))
+                Ok(RenderJob::new(scene.physical_from_action(action)?, format!("l{i}.png"), *seed))
             })
             .collect::<Result<Vec<_>>>()?;
-        let mut histograms = Vec::with_capacity(jobs.len());
-        for r in pool.render_batch(jobs).await {
-            histograms.push(Histogram::of_file(&r?.path)?);
-        }
-        pool.shutdown().await;
+        let histograms: Vec<_> = renderer.observe(jobs)?.into_iter().map(|o| o.histogram).collect();
         let kl: Vec<f64> = histograms[1..].iter().map(|h| histograms[0].kl_from(h)).collect();
         let (floor, initial) = (kl[0], kl[1]);
         let worst = kl[2..].iter().copied().fold(0.0, f64::max);
@@ -495,7 +471,7 @@ pub async fn bench_landscape(blender: &Path, dir: &Path) -> Result<Vec<Figure>> 
 }
 
 /// The parts of the bench, in the order they run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Section {
     Geometry,
     Reconstruction,
@@ -517,35 +493,78 @@ impl Section {
         Section::Landscape,
     ];
 
+    pub const ALL: [Section; 7] = [
+        Section::Geometry,
+        Section::Reconstruction,
+        Section::Twin,
+        Section::Faults,
+        Section::Training,
+        Section::Landscape,
+        Section::Alignment,
+    ];
+
+    /// The name `--only` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            Section::Geometry => "geometry",
+            Section::Reconstruction => "reconstruction",
+            Section::Twin => "twin",
+            Section::Faults => "faults",
+            Section::Training => "training",
+            Section::Landscape => "landscape",
+            Section::Alignment => "alignment",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|s| s.name() == name)
+    }
+
     fn needs_blender(self) -> bool {
         !matches!(self, Section::Geometry | Section::Reconstruction)
     }
 }
 
-/// The figures of `sections`, printed with the machine as they come.
-pub async fn bench(dir: &Path, repeats: usize, blender: Option<&Path>, sections: &[Section]) -> Result<()> {
-    anyhow::ensure!(repeats >= 1, "--repeats must be at least 1");
-    println!("machine: {}", machine_description());
-    for &section in sections {
-        if section.needs_blender() && blender.is_none() {
+/// What `bench` measures, where, and with which Blender (None: skip the twin).
+#[derive(Debug, Clone)]
+pub struct BenchOptions {
+    pub dir: PathBuf,
+    /// Runs per figure; the median is reported.
+    pub repeats: usize,
+    pub blender: Option<PathBuf>,
+    pub sections: Vec<Section>,
+}
+
+/// The figures of the chosen sections, printed with the machine as they
+/// come (as text, or as one JSON object per line).
+pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
+    anyhow::ensure!(opts.repeats >= 1, "--repeats must be at least 1");
+    let (dir, repeats) = (opts.dir.as_path(), opts.repeats);
+    let machine = machine_description();
+    if json {
+        crate::output::line(serde_json::json!({ "machine": machine }))?;
+    } else {
+        crate::output::line(format!("machine: {machine}"))?;
+    }
+    for &section in &opts.sections {
+        let Some(b) = opts.blender.as_deref().or((!section.needs_blender()).then_some(Path::new(""))) else {
             continue;
-        }
-        let b = blender.unwrap_or(Path::new("blender")).to_owned();
-        let d = dir.to_owned();
+        };
         let figures = match section {
             Section::Geometry => bench_geometry(dir, repeats)?,
             Section::Reconstruction => bench_reconstruction(dir, repeats)?,
-            Section::Twin => bench_twin(&b, dir, repeats).await?,
-            Section::Faults => bench_faults(&b, dir, repeats).await?,
-            // Training owns its own runtime: run it off this async context.
-            Section::Training => tokio::task::spawn_blocking(move || bench_training(&b, &d)).await??,
-            Section::Landscape => bench_landscape(&b, dir).await?,
-            Section::Alignment => {
-                tokio::task::spawn_blocking(move || bench_alignment(&b, &d, ALIGNMENT_BUDGET)).await??
-            }
+            Section::Twin => bench_twin(b, dir, repeats)?,
+            Section::Faults => bench_faults(b, dir, repeats)?,
+            Section::Training => bench_training(b, dir)?,
+            Section::Landscape => bench_landscape(b, dir)?,
+            Section::Alignment => bench_alignment(b, dir, ALIGNMENT_BUDGET)?,
         };
         for f in figures {
-            println!("{f}");
+            if json {
+                crate::output::line(serde_json::to_string(&f)?)?;
+            } else {
+                crate::output::line(&f)?;
+            }
         }
     }
     Ok(())

@@ -13,7 +13,7 @@ use crate::io_util::write_atomically;
 use crate::report::figure::{BarChart, LineChart, Mark, Series};
 use crate::rl::run::{sha256_file, RunDir};
 use crate::search::{run_search, CmaEs, Optimizer, RandomSearch, SearchResult};
-use crate::twin::{self, Histogram, Physical, SceneSpec, WorkerCommand};
+use crate::twin::{self, Histogram, Physical, Renderer, RendererOptions};
 
 #[derive(Debug, Clone)]
 pub struct CompareOptions {
@@ -98,7 +98,7 @@ fn convergence(opts: &CompareOptions, baselines: &[SearchResult], out: &Path) ->
     let target_sha = sha256_file(&opts.target)?;
     let mut series: Vec<Series> = Vec::new();
     for run in &opts.runs {
-        let dir = RunDir { dir: run.clone() };
+        let dir = RunDir::at(run);
         if !dir.read_info().is_ok_and(|i| i.target_sha256 == target_sha) {
             continue;
         }
@@ -143,6 +143,30 @@ fn convergence(opts: &CompareOptions, baselines: &[SearchResult], out: &Path) ->
     Ok(true)
 }
 
+/// Random search and CMA-ES, `baseline_budget` renders each, in the last run's scene.
+fn run_baselines(opts: &CompareOptions, target: &Histogram) -> Result<Vec<SearchResult>> {
+    let last = opts.runs.last().context("give at least one run")?;
+    let info = RunDir::at(last).read_info()?;
+    let blender = opts.blender.clone().unwrap_or(info.blender.clone());
+    let renderer = Renderer::start(
+        &RendererOptions::new(&blender, &info.scene, &info.mesh, &opts.out.join("renders"))
+            .workers(opts.workers),
+    )?;
+    let scene = renderer.scene();
+    // Both start where PPO does: CMA-ES from the scene's defaults, and
+    // random search's batches are as large as CMA-ES's population.
+    let start = scene.action_from_physical(&scene.defaults())?;
+    let cma = CmaEs::new(&start, CMA_SIGMA, opts.seed);
+    let optimizers: [Box<dyn Optimizer>; 2] =
+        [Box::new(RandomSearch::new(scene.action_dim(), cma.population(), opts.seed)), Box::new(cma)];
+    let mut baselines = Vec::new();
+    for mut optimizer in optimizers {
+        tracing::info!("{} over {} renders", optimizer.name(), opts.baseline_budget);
+        baselines.push(run_search(optimizer.as_mut(), &renderer, target, opts.baseline_budget)?);
+    }
+    Ok(baselines)
+}
+
 pub fn compare(opts: &CompareOptions) -> Result<Comparison> {
     let target = Histogram::of_file(&opts.target)?;
     std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
@@ -164,39 +188,7 @@ pub fn compare(opts: &CompareOptions) -> Result<Comparison> {
             image,
         });
     }
-    let mut baselines = Vec::new();
-    if opts.baseline_budget > 0 {
-        let last = opts.runs.last().context("give at least one run")?;
-        let info = RunDir { dir: last.clone() }.read_info()?;
-        let scene = SceneSpec::load(&info.scene)?;
-        let scratch = opts.out.join("renders");
-        std::fs::create_dir_all(&scratch)?;
-        let blender = opts.blender.clone().unwrap_or(info.blender.clone());
-        let command = WorkerCommand::blender(
-            &blender,
-            &twin::worker_script(),
-            &scratch.canonicalize()?,
-            &info.scene,
-            &info.mesh,
-        );
-        // Both start where PPO does: CMA-ES from the scene's defaults, and
-        // random search's batches are as large as CMA-ES's population.
-        let start = scene.action_from_physical(&scene.defaults()).map_err(anyhow::Error::msg)?;
-        let cma = CmaEs::new(&start, CMA_SIGMA, opts.seed);
-        let optimizers: [Box<dyn Optimizer>; 2] =
-            [Box::new(RandomSearch::new(scene.action_dim(), cma.population(), opts.seed)), Box::new(cma)];
-        for mut optimizer in optimizers {
-            eprintln!("{} over {} renders", optimizer.name(), opts.baseline_budget);
-            baselines.push(run_search(
-                optimizer.as_mut(),
-                command.clone(),
-                &scene,
-                &target,
-                opts.baseline_budget,
-                opts.workers,
-            )?);
-        }
-    }
+    let baselines = if opts.baseline_budget > 0 { run_baselines(opts, &target)? } else { Vec::new() };
 
     let mut files = Vec::new();
     let label = |r: &RunResult| run_label(&r.run);

@@ -6,7 +6,6 @@ use std::collections::BTreeMap;
 use std::fmt;
 use std::io::Write;
 use std::path::PathBuf;
-use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
 use rand::SeedableRng;
@@ -14,9 +13,9 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 
-use crate::io_util::write_atomically;
+use crate::io_util::{write_atomically, FolderLock};
 use crate::rl::run::RunDir;
-use crate::twin::{self, Physical, PoolOptions, RenderJob, SceneSpec, WorkerCommand, WorkerPool};
+use crate::twin::{Physical, RenderJob, Renderer, RendererOptions, SceneSpec, Timeouts};
 
 #[derive(Debug, Clone)]
 pub struct GenerateOptions {
@@ -29,7 +28,7 @@ pub struct GenerateOptions {
     pub workers: usize,
     pub samples: Option<u32>,
     pub blender: Option<PathBuf>,
-    pub timeout: Duration,
+    pub timeouts: Timeouts,
 }
 
 /// One line of `params.jsonl`.
@@ -97,19 +96,60 @@ fn jittered(scene: &SceneSpec, base: &Physical, jitter: f64, seed: u64, index: u
         .collect()
 }
 
+/// Renders images `todo` in batches, each moved into place and logged in
+/// `params.jsonl` as soon as it exists: an interrupted run loses at most a batch.
+fn render_images(
+    opts: &GenerateOptions,
+    scene: &SceneSpec,
+    base: &Physical,
+    todo: &[usize],
+    renderer: &Renderer,
+    done: &mut BTreeMap<usize, Sample>,
+) -> Result<()> {
+    let bar = crate::progress::bar(todo.len() as u64, "images");
+    let mut log =
+        std::fs::OpenOptions::new().create(true).append(true).open(opts.out.join("params.jsonl"))?;
+    for batch in todo.chunks(opts.workers.max(1) * 4) {
+        let samples: Vec<Sample> = batch
+            .iter()
+            .map(|&i| Sample {
+                index: i,
+                image: format!("images/{i:06}.png"),
+                mask: format!("masks/{i:06}.png"),
+                seed: opts.seed.wrapping_add(i as u64),
+                params: jittered(scene, base, opts.jitter, opts.seed, i),
+            })
+            .collect();
+        let jobs = samples
+            .iter()
+            .map(|s| RenderJob {
+                samples: opts.samples,
+                mask: Some(format!("{:06}_mask.png", s.index)),
+                ..RenderJob::new(s.params.clone(), format!("{:06}.png", s.index), s.seed)
+            })
+            .collect();
+        for (s, r) in samples.into_iter().zip(renderer.render(jobs)?) {
+            std::fs::rename(&r.path, opts.out.join(&s.image))?;
+            std::fs::rename(r.mask.as_ref().context("the worker rendered no mask")?, opts.out.join(&s.mask))?;
+            writeln!(log, "{}", serde_json::to_string(&s)?)?;
+            done.insert(s.index, s);
+            bar.inc(1);
+        }
+    }
+    bar.finish_and_clear();
+    Ok(())
+}
+
 pub fn generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
     if !(opts.jitter.is_finite() && opts.jitter >= 0.0) {
         bail!("--jitter {} must be a finite fraction ≥ 0", opts.jitter);
     }
-    let run = RunDir { dir: opts.run.clone() };
+    let run = RunDir::at(&opts.run);
     let info = run.read_info()?;
-    let best: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(opts.run.join("best.json"))
-            .with_context(|| format!("{}: no best.json: train first", opts.run.display()))?,
-    )
-    .with_context(|| format!("{}: best.json", opts.run.display()))?;
-    let base: Physical = serde_json::from_value(best["params"].clone()).context("best.json: params")?;
+    let base = run.read_best()?.params;
     let scene = SceneSpec::load(&info.scene)?;
+    // One generator per dataset folder: two would interleave params.jsonl.
+    let _lock = FolderLock::acquire(&opts.out)?;
     for dir in ["images", "masks", "partial"] {
         std::fs::create_dir_all(opts.out.join(dir))
             .with_context(|| format!("creating {}", opts.out.join(dir).display()))?;
@@ -128,53 +168,12 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
 
     if !todo.is_empty() {
         let blender = opts.blender.clone().unwrap_or_else(|| info.blender.clone());
-        let command =
-            WorkerCommand::blender(&blender, &twin::worker_script(), &partial, &info.scene, &info.mesh);
-        let runtime = tokio::runtime::Runtime::new()?;
-        let pool = runtime.block_on(WorkerPool::start(
-            command,
-            PoolOptions { workers: opts.workers, render_timeout: opts.timeout, ..Default::default() },
-        ))?;
-        let bar = indicatif::ProgressBar::new(todo.len() as u64);
-        bar.set_style(
-            indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} images")
-                .expect("template")
-                .progress_chars("=> "),
-        );
-        let mut log = std::fs::OpenOptions::new().create(true).append(true).open(&params_path)?;
-        for batch in todo.chunks(opts.workers.max(1) * 4) {
-            let samples: Vec<Sample> = batch
-                .iter()
-                .map(|&i| Sample {
-                    index: i,
-                    image: format!("images/{i:06}.png"),
-                    mask: format!("masks/{i:06}.png"),
-                    seed: opts.seed.wrapping_add(i as u64),
-                    params: jittered(&scene, &base, opts.jitter, opts.seed, i),
-                })
-                .collect();
-            let jobs = samples
-                .iter()
-                .map(|s| RenderJob {
-                    samples: opts.samples,
-                    mask: Some(format!("{:06}_mask.png", s.index)),
-                    ..RenderJob::new(s.params.clone(), format!("{:06}.png", s.index), s.seed)
-                })
-                .collect();
-            for (s, r) in samples.into_iter().zip(runtime.block_on(pool.render_batch(jobs))) {
-                let r = r?;
-                std::fs::rename(&r.path, opts.out.join(&s.image))?;
-                std::fs::rename(
-                    r.mask.as_ref().context("the worker rendered no mask")?,
-                    opts.out.join(&s.mask),
-                )?;
-                writeln!(log, "{}", serde_json::to_string(&s)?)?;
-                done.insert(s.index, s);
-                bar.inc(1);
-            }
-        }
-        bar.finish_and_clear();
-        runtime.block_on(pool.shutdown());
+        let renderer = Renderer::start(
+            &RendererOptions::new(&blender, &info.scene, &info.mesh, &partial)
+                .workers(opts.workers)
+                .timeouts(opts.timeouts),
+        )?;
+        render_images(opts, &scene, &base, &todo, &renderer, &mut done)?;
     }
     // Rewrite the parameter log in index order, without stale lines.
     write_atomically(&params_path, |w| {

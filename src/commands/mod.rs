@@ -10,12 +10,14 @@ mod synth;
 mod train;
 mod twin;
 
-pub use bench::{bench, machine_description, Figure, Section as BenchSection, Target};
+pub use bench::{bench, machine_description, BenchOptions, Figure, Section as BenchSection, Target};
 pub use compare::{compare, CompareOptions, Comparison};
 pub use generate::{generate, GenerateOptions, GenerateSummary};
 pub use pipeline::{run_pipeline, scene_at_size, PipelineOptions, PipelineSummary};
-pub use reconstruct::{reconstruct_file, ReconstructReport};
+pub use reconstruct::{reconstruct, reconstruct_file, ReconstructReport, ReconstructRequest};
 
-pub use synth::{synth, template, AnalyticCds, SynthSummary, TemplateSummary};
+pub use synth::{synth, template, AnalyticCds, SynthRequest, SynthSummary, TemplateRequest, TemplateSummary};
 pub use train::{train, twin_ppo, TrainOptions, TrainSummary};
-pub use twin::{histogram, read_params, render, HistogramSummary, RenderRequest, RenderSummary};
+pub use twin::{
+    histogram, read_params, render, HistogramRequest, HistogramSummary, RenderRequest, RenderSummary,
+};

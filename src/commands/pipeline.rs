@@ -5,64 +5,44 @@
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use anyhow::{Context, Result};
 use serde::Serialize;
 
-use super::compare::{compare, CompareOptions};
+use super::compare::{compare, CompareOptions, Comparison};
 use super::generate::{generate, GenerateOptions};
-use super::train::{train, TrainOptions};
+use super::train::{train, TrainOptions, TrainSummary};
 use crate::geometry::{SynthOptions, TgvParams};
 use crate::reconstruct::ReconstructOptions;
 use crate::rl::PpoConfig;
-use crate::twin::{self, RenderJob, Worker, WorkerCommand};
+use crate::twin::{self, RenderJob, Renderer, RendererOptions, Timeouts};
 
-/// `tgv-twin run`'s options, parsed by clap as they are.
-#[derive(Debug, Clone, clap::Args)]
+/// `tgv-twin run`'s options.
+#[derive(Debug, Clone)]
 pub struct PipelineOptions {
-    #[arg(long, default_value = "runs/default")]
     pub out: PathBuf,
-    #[arg(long)]
     pub blender: Option<PathBuf>,
     /// Your own target micrograph; without it the target is rendered from
     /// the calibrated scene at scenes/demo_target_params.json.
-    #[arg(long)]
     pub target: Option<PathBuf>,
-    #[arg(long, default_value_t = 768)]
     pub steps_stage1: u64,
-    #[arg(long, default_value_t = 512)]
     pub steps_stage2: u64,
     /// Adam's learning rate in stage 2 (the paper anneals it to 1e-4).
-    #[arg(long, default_value_t = 1e-4)]
     pub lr_stage2: f64,
-    #[arg(long, default_value_t = 1)]
     pub workers: usize,
-    /// Training render size WxH (0x0: the scene's own).
-    #[arg(long, default_value = "128x96", value_parser = parse_resolution)]
+    /// Training render size (0×0: the scene's own).
     pub resolution: (u32, u32),
     /// Samples per pixel (0: the scene's own).
-    #[arg(long, default_value_t = 4)]
     pub samples: u32,
-    /// PPO's rollout length per worker (the rest of the twin's PPO settings:
-    /// --batch-size 32 --gamma 0 --lr 3e-3 --log-std-init -1).
-    #[arg(long, default_value_t = super::twin_ppo().n_steps)]
+    /// PPO's rollout length per worker.
     pub n_steps: usize,
     /// Images in the generated dataset.
-    #[arg(long, default_value_t = 8)]
     pub dataset: usize,
-    /// Renders for each baseline, random search and CMA-ES (default: the PPO budget).
-    #[arg(long, alias = "random-budget")]
+    /// Renders for each baseline (None: the PPO budget).
     pub baseline_budget: Option<usize>,
-    /// Seed of PPO, of the baselines and of the dataset's jitter: another seed, another run.
-    #[arg(long, default_value_t = 0)]
+    /// Seed of PPO, of the baselines and of the dataset's jitter.
     pub seed: u64,
-}
-
-fn parse_resolution(text: &str) -> Result<(u32, u32), String> {
-    text.split_once('x')
-        .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
-        .ok_or_else(|| format!("{text}: expected WIDTHxHEIGHT, e.g. 128x96"))
 }
 
 #[derive(Debug, Serialize)]
@@ -108,202 +88,66 @@ pub fn scene_at_size(src: &Path, out: &Path, resolution: (u32, u32), samples: u3
     Ok(path)
 }
 
+/// `report.md` as it grows: a section per step, with its command.
+struct Report(String);
+
+impl Report {
+    fn step(&mut self, title: &str, command: &str) {
+        tracing::info!("== {title}");
+        let _ = write!(self.0, "## {title}\n\n```sh\n{command}\n```\n\n");
+    }
+
+    fn text(&mut self, text: impl std::fmt::Display) {
+        let _ = write!(self.0, "```text\n{text}\n```\n\n");
+    }
+
+    fn add(&mut self, markdown: &str) {
+        self.0.push_str(markdown);
+        self.0.push_str("\n\n");
+    }
+}
+
+/// Where one run of the workflow keeps its parts.
+struct Layout {
+    blender: PathBuf,
+    mesh: PathBuf,
+    scene1: PathBuf,
+    scene2: PathBuf,
+    stage1: PathBuf,
+    stage2: PathBuf,
+}
+
 pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
     let started = Instant::now();
     let out = &opts.out;
     std::fs::create_dir_all(out.join("scenes"))?;
-    let scenes = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes");
-    let blender = twin::resolve_blender(opts.blender.as_deref());
-    let mut report = String::from("# tgv-twin run: the paper's workflow on the embedded default\n\n");
-    let step = |title: &str, command: &str, report: &mut String| {
-        tracing::info!("{title}");
-        eprintln!("== {title}");
-        let _ = write!(report, "## {title}\n\n```sh\n{command}\n```\n\n");
+    let mut report = Report(String::from("# tgv-twin run: the paper's workflow on the embedded default\n\n"));
+    let mesh = geometry_steps(out, &mut report)?;
+    let at_size = |name: &str| {
+        scene_at_size(
+            &twin::shipped(&format!("scenes/{name}")),
+            &out.join("scenes"),
+            opts.resolution,
+            opts.samples,
+        )
     };
-
-    // 1–2. Geometry and reconstruction.
-    let cloud = out.join("cloud.ply");
-    step(
-        "1. Synthesize the paper's TGV cloud",
-        &format!("tgv-twin synth --out {}", cloud.display()),
-        &mut report,
-    );
-    let synth = super::synth(TgvParams::default(), SynthOptions::default(), &cloud, None)?;
-    let _ = write!(report, "```text\n{synth}\n```\n\n");
-    let recon_dir = out.join("recon");
-    step(
-        "2. Reconstruct it: Model 1, Model 2, critical dimensions",
-        &format!("tgv-twin reconstruct {} --out {}", cloud.display(), recon_dir.display()),
-        &mut report,
-    );
-    let recon = super::reconstruct_file(&cloud, &recon_dir, &ReconstructOptions::default())?;
-    let _ = write!(report, "```text\n{recon}\n```\n\n![profile](recon/profile.png)\n\n");
-
-    // 3–4. The twin and the target.
-    let mesh = recon_dir.join("model2.obj");
-    let scene1 = scene_at_size(
-        &scenes.join("tgv_array_8x6.json"),
-        &out.join("scenes"),
-        opts.resolution,
-        opts.samples,
-    )?;
-    let scene2 = scene_at_size(
-        &scenes.join("tgv_array_8x6_calibrated.json"),
-        &out.join("scenes"),
-        opts.resolution,
-        opts.samples,
-    )?;
+    let layout = Layout {
+        blender: twin::resolve_blender(opts.blender.as_deref()),
+        mesh,
+        scene1: at_size("tgv_array_8x6.json")?,
+        scene2: at_size("tgv_array_8x6_calibrated.json")?,
+        stage1: out.join("stage1"),
+        stage2: out.join("stage2"),
+    };
     let target = match &opts.target {
         Some(t) => t.clone(),
-        None => {
-            let params = scenes.join("demo_target_params.json");
-            step(
-                "3–4. Build the twin from Model 2; render the target in the calibrated scene at hidden parameters",
-                &format!("tgv-twin render --scene {} --mesh {} --params {} --out {}/target.png", scene2.display(), mesh.display(), params.display(), out.display()),
-                &mut report,
-            );
-            let spec = crate::twin::SceneSpec::load(&scene2)?;
-            let physical = super::read_params(&params, &spec)?;
-            let dir = out.canonicalize()?;
-            let runtime = tokio::runtime::Runtime::new()?;
-            let t = Duration::from_secs(600);
-            let command = WorkerCommand::blender(&blender, &twin::worker_script(), &dir, &scene2, &mesh);
-            let (rendered, _) = runtime.block_on(Worker::render_once(
-                &command,
-                &RenderJob::new(physical, "target.png", 777),
-                t,
-            ))?;
-            let _ = write!(report, "![target](target.png)\n\n");
-            rendered.path
-        }
+        None => render_target(opts, &layout, &mut report)?,
     };
-
-    // 5–6. Two stages: the ideal pitch, then the calibrated pitch with transfer.
-    let (stage1, stage2) = (out.join("stage1"), out.join("stage2"));
-    // A run of the workflow trains afresh: the stages of an earlier one go.
-    for stage in [&stage1, &stage2] {
-        if stage.exists() {
-            std::fs::remove_dir_all(stage).with_context(|| format!("removing {}", stage.display()))?;
-        }
-    }
-    let ppo = PpoConfig { n_steps: opts.n_steps, seed: opts.seed, ..super::twin_ppo() };
-    step(
-        "5. Stage 1: PPO on the idealised scene (default pitch)",
-        &format!(
-            "tgv-twin train --scene {} --mesh {} --target {} --steps {} {} --out {}",
-            scene1.display(),
-            mesh.display(),
-            target.display(),
-            opts.steps_stage1,
-            ppo_flags(&ppo),
-            stage1.display()
-        ),
-        &mut report,
-    );
-    let base = TrainOptions {
-        blender: Some(blender.clone()),
-        workers: Some(opts.workers),
-        checkpoint_every: 1,
-        render_timeout: Duration::from_secs(600),
-        ..Default::default()
-    };
-    let s1 = train(&TrainOptions {
-        scene: Some(scene1.clone()),
-        mesh: Some(mesh.clone()),
-        target: Some(target.clone()),
-        out: Some(stage1.clone()),
-        steps: opts.steps_stage1,
-        ppo: ppo.clone(),
-        ..base.clone()
-    })?;
-    let _ = write!(report, "```text\n{s1}\n```\n\n![stage 1 reward](stage1/reward.png)\n\n");
-    step(
-        "6. Stage 2: recalibrated pitch, stage-1 weights and Adam state, annealed learning rate",
-        &format!(
-            "tgv-twin train --resume {} --scene {} --lr {} --steps {} --out {}",
-            stage1.display(),
-            scene2.display(),
-            opts.lr_stage2,
-            opts.steps_stage2,
-            stage2.display()
-        ),
-        &mut report,
-    );
-    copy_dir(&stage1, &stage2)?;
-    // Stage 2 records its own best, not stage 1's inherited one.
-    for f in ["best.json", "best_params.json", "best.png"] {
-        let _ = std::fs::remove_file(stage2.join(f));
-    }
-    let s2 = train(&TrainOptions {
-        resume: Some(stage2.clone()),
-        scene: Some(scene2.clone()),
-        target: Some(target.clone()),
-        learning_rate: Some(opts.lr_stage2),
-        steps: opts.steps_stage2,
-        ..base
-    })?;
-    let _ = write!(report, "```text\n{s2}\n```\n\n![both stages](stage2/reward.png)\n\n");
-
-    // 7. Compare, with the baselines at the same render budget.
-    let budget = opts.baseline_budget.unwrap_or((opts.steps_stage1 + opts.steps_stage2) as usize);
-    let cmp_dir = out.join("compare");
-    step(
-        "7. Compare the stages (and random search and CMA-ES at the same render budget)",
-        &format!(
-            "tgv-twin compare --target {} --runs {} {} --baseline-budget {budget} --seed {} --out {}",
-            target.display(),
-            stage1.display(),
-            stage2.display(),
-            opts.seed,
-            cmp_dir.display()
-        ),
-        &mut report,
-    );
-    let cmp = compare(&CompareOptions {
-        target: target.clone(),
-        runs: vec![stage1.clone(), stage2.clone()],
-        out: cmp_dir,
-        baseline_budget: budget,
-        seed: opts.seed,
-        blender: Some(blender.clone()),
-        workers: opts.workers,
-    })?;
-    let _ = write!(
-        report,
-        "```text\n{cmp}\n```\n\n![KL per stage](compare/kl.png)\n\n![best KL against renders](compare/convergence.png)\n\ntarget | stage 1 | stage 2:\n\n![strip](compare/strip.png)\n\n![stage 1 histograms](compare/histograms_stage1.png)\n\n![stage 2 histograms](compare/histograms_stage2.png)\n\n"
-    );
-
-    // 8. A small synthetic dataset around the aligned parameters.
-    let dataset = out.join("dataset");
-    step(
-        "8. Generate a synthetic dataset with hole masks",
-        &format!(
-            "tgv-twin generate --run {} --count {} --jitter 0.05 --seed {} --out {}",
-            stage2.display(),
-            opts.dataset,
-            opts.seed,
-            dataset.display()
-        ),
-        &mut report,
-    );
-    let g = generate(&GenerateOptions {
-        run: stage2.clone(),
-        count: opts.dataset,
-        jitter: 0.05,
-        seed: opts.seed,
-        out: dataset,
-        workers: opts.workers,
-        samples: None,
-        blender: Some(blender),
-        timeout: Duration::from_secs(600),
-    })?;
-    let _ = write!(
-        report,
-        "```text\n{g}\n```\n\n![sample](dataset/images/000000.png) ![its mask](dataset/masks/000000.png)\n\n"
-    );
-
+    train_stages(opts, &layout, &target, &mut report)?;
+    let cmp = compare_step(opts, &layout, &target, &mut report)?;
+    dataset_step(opts, &layout, &mut report)?;
     let report_path = out.join("report.md");
-    crate::io_util::write_atomically(&report_path, |w| std::io::Write::write_all(w, report.as_bytes()))?;
+    crate::io_util::write_atomically(&report_path, |w| std::io::Write::write_all(w, report.0.as_bytes()))?;
     Ok(PipelineSummary {
         out: out.clone(),
         report: report_path,
@@ -312,6 +156,186 @@ pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
         kl_baselines: cmp.baselines.iter().map(|b| (b.method.clone(), b.best_kl)).collect(),
         seconds: started.elapsed().as_secs_f64(),
     })
+}
+
+/// Steps 1–2: the paper's cloud, reconstructed; returns Model 2's mesh.
+fn geometry_steps(out: &Path, report: &mut Report) -> Result<PathBuf> {
+    let cloud = out.join("cloud.ply");
+    report.step("1. Synthesize the paper's TGV cloud", &format!("tgv-twin synth --out {}", cloud.display()));
+    let request = super::SynthRequest {
+        params: TgvParams::default(),
+        sampling: SynthOptions::default(),
+        out: cloud.clone(),
+        format: None,
+    };
+    report.text(super::synth(&request)?);
+    let recon_dir = out.join("recon");
+    report.step(
+        "2. Reconstruct it: Model 1, Model 2, critical dimensions",
+        &format!("tgv-twin reconstruct {} --out {}", cloud.display(), recon_dir.display()),
+    );
+    report.text(super::reconstruct_file(&cloud, &recon_dir, &ReconstructOptions::default())?);
+    report.add("![profile](recon/profile.png)");
+    Ok(recon_dir.join("model2.obj"))
+}
+
+/// Steps 3–4: the target, rendered in the calibrated scene at parameters
+/// the optimisers never see.
+fn render_target(opts: &PipelineOptions, layout: &Layout, report: &mut Report) -> Result<PathBuf> {
+    let params = twin::shipped("scenes/demo_target_params.json");
+    report.step(
+        "3–4. Build the twin from Model 2; render the target in the calibrated scene at hidden parameters",
+        &format!(
+            "tgv-twin render --scene {} --mesh {} --params {} --out {}/target.png",
+            layout.scene2.display(),
+            layout.mesh.display(),
+            params.display(),
+            opts.out.display()
+        ),
+    );
+    let spec = crate::twin::SceneSpec::load(&layout.scene2)?;
+    let job = RenderJob::new(super::read_params(&params, &spec)?, "target.png", 777);
+    let renderer = RendererOptions::new(&layout.blender, &layout.scene2, &layout.mesh, &opts.out);
+    let (rendered, _) = Renderer::render_once(&renderer, job)?;
+    report.add("![target](target.png)");
+    Ok(rendered.path)
+}
+
+/// Steps 5–6: the ideal pitch, then the calibrated pitch with transfer.
+fn train_stages(
+    opts: &PipelineOptions,
+    layout: &Layout,
+    target: &Path,
+    report: &mut Report,
+) -> Result<(TrainSummary, TrainSummary)> {
+    let (stage1, stage2) = (&layout.stage1, &layout.stage2);
+    // A run of the workflow trains afresh: the stages of an earlier one go.
+    for stage in [stage1, stage2] {
+        if stage.exists() {
+            std::fs::remove_dir_all(stage).with_context(|| format!("removing {}", stage.display()))?;
+        }
+    }
+    let ppo = PpoConfig { n_steps: opts.n_steps, seed: opts.seed, ..super::twin_ppo() };
+    report.step(
+        "5. Stage 1: PPO on the idealised scene (default pitch)",
+        &format!(
+            "tgv-twin train --scene {} --mesh {} --target {} --steps {} {} --out {}",
+            layout.scene1.display(),
+            layout.mesh.display(),
+            target.display(),
+            opts.steps_stage1,
+            ppo_flags(&ppo),
+            stage1.display()
+        ),
+    );
+    let base = TrainOptions {
+        blender: Some(layout.blender.clone()),
+        workers: Some(opts.workers),
+        checkpoint_every: 1,
+        timeouts: Timeouts::default(),
+        ..Default::default()
+    };
+    let s1 = train(&TrainOptions {
+        scene: Some(layout.scene1.clone()),
+        mesh: Some(layout.mesh.clone()),
+        target: Some(target.to_owned()),
+        out: Some(stage1.clone()),
+        steps: opts.steps_stage1,
+        ppo,
+        ..base.clone()
+    })?;
+    report.text(&s1);
+    report.add("![stage 1 reward](stage1/reward.png)");
+    report.step(
+        "6. Stage 2: recalibrated pitch, stage-1 weights and Adam state, annealed learning rate",
+        &format!(
+            "tgv-twin train --resume {} --scene {} --lr {} --steps {} --out {}",
+            stage1.display(),
+            layout.scene2.display(),
+            opts.lr_stage2,
+            opts.steps_stage2,
+            stage2.display()
+        ),
+    );
+    copy_dir(stage1, stage2)?;
+    // Stage 2 records its own best, not stage 1's inherited one.
+    for f in ["best.json", "best_params.json", "best.png"] {
+        let _ = std::fs::remove_file(stage2.join(f));
+    }
+    let s2 = train(&TrainOptions {
+        resume: Some(stage2.clone()),
+        scene: Some(layout.scene2.clone()),
+        target: Some(target.to_owned()),
+        learning_rate: Some(opts.lr_stage2),
+        steps: opts.steps_stage2,
+        ..base
+    })?;
+    report.text(&s2);
+    report.add("![both stages](stage2/reward.png)");
+    Ok((s1, s2))
+}
+
+/// Step 7: compare the stages, with the baselines at the same render budget.
+fn compare_step(
+    opts: &PipelineOptions,
+    layout: &Layout,
+    target: &Path,
+    report: &mut Report,
+) -> Result<Comparison> {
+    let budget = opts.baseline_budget.unwrap_or((opts.steps_stage1 + opts.steps_stage2) as usize);
+    let cmp_dir = opts.out.join("compare");
+    report.step(
+        "7. Compare the stages (and random search and CMA-ES at the same render budget)",
+        &format!(
+            "tgv-twin compare --target {} --runs {} {} --baseline-budget {budget} --seed {} --out {}",
+            target.display(),
+            layout.stage1.display(),
+            layout.stage2.display(),
+            opts.seed,
+            cmp_dir.display()
+        ),
+    );
+    let cmp = compare(&CompareOptions {
+        target: target.to_owned(),
+        runs: vec![layout.stage1.clone(), layout.stage2.clone()],
+        out: cmp_dir,
+        baseline_budget: budget,
+        seed: opts.seed,
+        blender: Some(layout.blender.clone()),
+        workers: opts.workers,
+    })?;
+    report.text(&cmp);
+    report.add("![KL per stage](compare/kl.png)\n\n![best KL against renders](compare/convergence.png)\n\ntarget | stage 1 | stage 2:\n\n![strip](compare/strip.png)\n\n![stage 1 histograms](compare/histograms_stage1.png)\n\n![stage 2 histograms](compare/histograms_stage2.png)");
+    Ok(cmp)
+}
+
+/// Step 8: a small synthetic dataset around the aligned parameters.
+fn dataset_step(opts: &PipelineOptions, layout: &Layout, report: &mut Report) -> Result<()> {
+    let dataset = opts.out.join("dataset");
+    report.step(
+        "8. Generate a synthetic dataset with hole masks",
+        &format!(
+            "tgv-twin generate --run {} --count {} --jitter 0.05 --seed {} --out {}",
+            layout.stage2.display(),
+            opts.dataset,
+            opts.seed,
+            dataset.display()
+        ),
+    );
+    let g = generate(&GenerateOptions {
+        run: layout.stage2.clone(),
+        count: opts.dataset,
+        jitter: 0.05,
+        seed: opts.seed,
+        out: dataset,
+        workers: opts.workers,
+        samples: None,
+        blender: Some(layout.blender.clone()),
+        timeouts: Timeouts::default(),
+    })?;
+    report.text(g);
+    report.add("![sample](dataset/images/000000.png) ![its mask](dataset/masks/000000.png)");
+    Ok(())
 }
 
 /// The `train` flags that give `ppo` where it departs from SB3's defaults.

@@ -143,6 +143,19 @@ fn profile_chart(r: &Reconstruction, input: &Path) -> LineChart {
     }
 }
 
+/// A cloud to reconstruct, the folder for the results, and the options.
+#[derive(Debug, Clone)]
+pub struct ReconstructRequest {
+    pub input: PathBuf,
+    pub out: PathBuf,
+    pub options: ReconstructOptions,
+}
+
+/// `tgv-twin reconstruct`: [`reconstruct_file`] on a request.
+pub fn reconstruct(req: &ReconstructRequest) -> Result<ReconstructReport> {
+    reconstruct_file(&req.input, &req.out, &req.options)
+}
+
 /// Reads `input`, reconstructs, writes everything into `out`.
 pub fn reconstruct_file(input: &Path, out: &Path, opts: &ReconstructOptions) -> Result<ReconstructReport> {
     let points = read_cloud(input)?;

@@ -1,7 +1,7 @@
 //! `tgv-twin synth` and `tgv-twin template`: a synthetic cloud or the ideal mesh.
 
 use std::fmt;
-use std::path::Path;
+use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use serde::Serialize;
@@ -78,15 +78,21 @@ impl fmt::Display for SynthSummary {
     }
 }
 
+/// What `synth` samples and where it writes it.
+#[derive(Debug, Clone)]
+pub struct SynthRequest {
+    pub params: TgvParams,
+    pub sampling: SynthOptions,
+    pub out: PathBuf,
+    /// None: the format `out`'s extension implies.
+    pub format: Option<CloudFormat>,
+}
+
 /// Samples the dual-track cloud and writes it atomically to `out`.
-pub fn synth(
-    params: TgvParams,
-    options: SynthOptions,
-    out: &Path,
-    format: Option<CloudFormat>,
-) -> Result<SynthSummary> {
+pub fn synth(req: &SynthRequest) -> Result<SynthSummary> {
+    let (params, options, out) = (req.params, req.sampling.clone(), req.out.as_path());
     let profile = TgvProfile::new(params).context("invalid TGV geometry")?;
-    let format = match format {
+    let format = match req.format {
         Some(f) => f,
         None => CloudFormat::from_path(out)?,
     };
@@ -132,13 +138,21 @@ impl fmt::Display for TemplateSummary {
     }
 }
 
+/// The reference mesh `template` writes.
+#[derive(Debug, Clone)]
+pub struct TemplateRequest {
+    pub params: TgvParams,
+    /// Vertices around each ring.
+    pub around: usize,
+    /// Ring intervals on each of the two parabolas.
+    pub segments_per_half: usize,
+    pub out: PathBuf,
+}
+
 /// Writes the ideal NURBS surface, closed with caps, as a reference mesh.
-pub fn template(
-    params: TgvParams,
-    around: usize,
-    segments_per_half: usize,
-    out: &Path,
-) -> Result<TemplateSummary> {
+pub fn template(req: &TemplateRequest) -> Result<TemplateSummary> {
+    let (params, around, segments_per_half, out) =
+        (req.params, req.around, req.segments_per_half, req.out.as_path());
     anyhow::ensure!(around >= 3, "--around {around}: need at least 3 vertices per ring");
     anyhow::ensure!(segments_per_half >= 1, "--segments-per-half must be at least 1");
     let profile = TgvProfile::new(params).context("invalid TGV geometry")?;

@@ -1,32 +1,34 @@
 //! `tgv-twin train`: PPO against the digital twin, new or resumed from a
-//! checkpoint (transfer learning), with metrics, figures and checkpoints.
+//! checkpoint (transfer learning). This file wires the options to the run
+//! folder (`rl::run::RunDir`, which owns checkpoints, metrics and the best
+//! render), the renderer and the agent.
 
 use std::fmt;
-use std::io::Write as _;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
 use super::twin::read_params;
+use crate::geometry::{template_mesh, TgvParams, TgvProfile};
 use crate::rl::run::{resolve_checkpoint, sha256_file, MetricsLine, RunDir, RunInfo, StageInfo};
-use crate::rl::twin_env::Best;
-use crate::rl::RlError;
-use crate::rl::{Ppo, PpoConfig, TgvTwinEnv, TwinEnvOptions};
-use crate::twin::{self, Histogram, PoolOptions, RenderJob, SceneSpec, Worker, WorkerCommand};
+use crate::rl::{Ppo, PpoConfig, RlError, TgvTwinEnv, TwinEnvOptions};
+use crate::twin::{self, Histogram, RenderJob, Renderer, RendererOptions, SceneSpec, Timeouts, TwinError};
 
 /// Everything `train` takes; `None` means "from the checkpoint" when
-/// resuming and the default otherwise.
+/// resuming and the embedded default for a new run.
 #[derive(Debug, Clone, Default)]
 pub struct TrainOptions {
     pub blender: Option<PathBuf>,
+    /// New run default: the shipped `scenes/tgv_array_8x6.json`.
     pub scene: Option<PathBuf>,
+    /// New run default: the paper's via, written into the run folder.
     pub mesh: Option<PathBuf>,
     pub target: Option<PathBuf>,
+    /// New run default (without `target`): the shipped demo target's parameters.
     pub target_params: Option<PathBuf>,
+    /// New run default: `runs/train-N`, the first free N.
     pub out: Option<PathBuf>,
     pub resume: Option<PathBuf>,
     pub steps: u64,
@@ -36,11 +38,14 @@ pub struct TrainOptions {
     pub ppo: PpoConfig,
     pub episode_length: Option<usize>,
     pub samples: Option<u32>,
-    /// Checkpoint every this many PPO updates (and at the end, and on Ctrl-C).
+    /// Checkpoint every this many PPO updates (and at the end, and on a stop).
     pub checkpoint_every: usize,
     pub stage: Option<String>,
-    pub render_timeout: Duration,
+    pub timeouts: Timeouts,
 }
+
+/// Cycles seed of a target rendered from `--target-params`.
+const TARGET_SEED: u64 = 12_345;
 
 /// PPO settings for aligning the twin, used by `run` and the bench (`train`
 /// keeps Stable-Baselines3's defaults). A step's reward depends on its action
@@ -56,17 +61,6 @@ pub fn twin_ppo() -> PpoConfig {
         log_std_init: -1.0,
         ..PpoConfig::default()
     }
-}
-
-/// `best.json`: the lowest KL of the run so far, where, and its parameters.
-#[derive(Debug, Serialize, serde::Deserialize)]
-pub struct BestRecord {
-    pub kl: f64,
-    /// KL at the scene's default parameters, where every episode starts.
-    pub initial_kl: f64,
-    pub stage: String,
-    pub total_steps: u64,
-    pub params: crate::twin::Physical,
 }
 
 #[derive(Debug, Serialize)]
@@ -115,125 +109,89 @@ impl fmt::Display for TrainSummary {
     }
 }
 
-fn required<'a>(v: &'a Option<PathBuf>, flag: &str) -> Result<&'a PathBuf> {
-    v.as_ref().with_context(|| format!("{flag} is required for a new run (or give --resume)"))
-}
-
-/// Renders the target from physical parameters, into `run/target.png`.
-async fn render_target(
-    command: &WorkerCommand,
-    scene: &SceneSpec,
-    params: &Path,
-    run: &RunDir,
-    timeout: Duration,
-) -> Result<PathBuf> {
-    let physical = read_params(params, scene)?;
-    let (r, _) =
-        Worker::render_once(command, &RenderJob::new(physical, "target.png", 12_345), timeout).await?;
-    let target = run.dir.join("target.png");
-    std::fs::rename(&r.path, &target)?;
-    Ok(target)
-}
-
-/// Writes `best.json`, `best_params.json` and `best.png` when `best` beats the
-/// run's recorded best (over all its stages), each file atomically.
-/// `recorded` is the KL in `best.json` (None: no file yet), kept current.
-fn record_best(
-    run: &RunDir,
-    best: &Best,
-    stage: &str,
-    total_steps: u64,
-    recorded: &mut Option<f64>,
-) -> Result<(), RlError> {
-    if recorded.is_some_and(|kl| kl <= best.kl) {
-        return Ok(());
-    }
-    // The image first: a best.json always describes the best.png beside it.
-    let tmp = run.dir.join(".best.png.part");
-    std::fs::copy(&best.image, &tmp)?;
-    std::fs::rename(&tmp, run.dir.join("best.png"))?;
-    let record = BestRecord {
-        kl: best.kl,
-        initial_kl: best.initial_kl,
-        stage: stage.to_string(),
-        total_steps,
-        params: best.physical.clone(),
+/// The run a resume continues: its agent, what it trained on, its folder.
+fn resume(opts: &TrainOptions, resume: &Path) -> Result<(Ppo, RunInfo, RunDir)> {
+    let ckpt = resolve_checkpoint(resume)?;
+    let text = std::fs::read_to_string(ckpt.join("checkpoint.json"))
+        .with_context(|| format!("{}: reading checkpoint.json", ckpt.display()))?;
+    let mut info: RunInfo =
+        serde_json::from_str(&text).with_context(|| format!("{}: checkpoint.json", ckpt.display()))?;
+    let agent = Ppo::load(&ckpt)?;
+    let run_dir = match &opts.out {
+        Some(o) => o.clone(),
+        None => ckpt
+            .parent()
+            .and_then(Path::parent)
+            .context("the checkpoint is not inside a run folder: give --out")?
+            .to_path_buf(),
     };
-    let to_env = |e: serde_json::Error| RlError::Env(e.to_string());
-    let files = [
-        ("best_params.json", serde_json::to_string_pretty(&best.physical).map_err(to_env)?),
-        ("best.json", serde_json::to_string_pretty(&record).map_err(to_env)?),
-    ];
-    for (name, text) in files {
-        crate::io_util::write_atomically(&run.dir.join(name), |w| writeln!(w, "{text}"))?;
+    for (slot, given) in
+        [(&mut info.scene, &opts.scene), (&mut info.mesh, &opts.mesh), (&mut info.blender, &opts.blender)]
+    {
+        if let Some(g) = given {
+            *slot = g.clone();
+        }
     }
-    *recorded = Some(best.kl);
-    Ok(())
+    tracing::info!(checkpoint = %ckpt.display(), steps = agent.total_steps, "resuming");
+    let run = RunDir::open(&run_dir)?;
+    run.truncate_metrics(agent.total_steps)?;
+    Ok((agent, info, run))
 }
 
-pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
-    let started = Instant::now();
-    let (mut agent, mut info, run) = match &opts.resume {
-        Some(resume) => {
-            let ckpt = resolve_checkpoint(resume)?;
-            let text = std::fs::read_to_string(ckpt.join("checkpoint.json"))
-                .with_context(|| format!("{}: reading checkpoint.json", ckpt.display()))?;
-            let mut info: RunInfo = serde_json::from_str(&text)
-                .with_context(|| format!("{}: checkpoint.json", ckpt.display()))?;
-            let agent = Ppo::load(&ckpt)?;
-            let run_dir = match &opts.out {
-                Some(o) => o.clone(),
-                None => ckpt
-                    .parent()
-                    .and_then(Path::parent)
-                    .context("the checkpoint is not inside a run folder: give --out")?
-                    .to_path_buf(),
-            };
-            for (slot, given) in [
-                (&mut info.scene, &opts.scene),
-                (&mut info.mesh, &opts.mesh),
-                (&mut info.blender, &opts.blender),
-            ] {
-                if let Some(g) = given {
-                    *slot = g.clone();
-                }
-            }
-            tracing::info!(checkpoint = %ckpt.display(), steps = agent.total_steps, "resuming");
-            let run = RunDir::new(&run_dir)?;
-            run.truncate_metrics(agent.total_steps)?;
-            (agent, info, run)
-        }
+/// The first `runs/train-N` that does not exist yet.
+fn fresh_run_folder() -> PathBuf {
+    (1..).map(|n| PathBuf::from(format!("runs/train-{n}"))).find(|p| !p.exists()).expect("a free name")
+}
+
+/// A new run: the agent, what it trains on (each missing piece the embedded
+/// default, said in the log), and its locked folder.
+fn new_run(opts: &TrainOptions) -> Result<(Ppo, RunInfo, RunDir)> {
+    let chosen = |what: &str, path: &Path| tracing::info!("no --{what}: using {}", path.display());
+    let scene = opts.scene.clone().unwrap_or_else(|| {
+        let s = twin::default_scene();
+        chosen("scene", &s);
+        s
+    });
+    let spec = SceneSpec::load(&scene)?;
+    let out = opts.out.clone().unwrap_or_else(|| {
+        let o = fresh_run_folder();
+        chosen("out", &o);
+        o
+    });
+    if resolve_checkpoint(&out).is_ok() {
+        bail!("{}: already holds a trained run: --resume it, or give another --out", out.display());
+    }
+    let run = RunDir::open(&out)?;
+    // A start that crashed before its first checkpoint left nothing to keep.
+    run.truncate_metrics(0)?;
+    let mesh = match &opts.mesh {
+        Some(m) => m.clone(),
         None => {
-            let scene = required(&opts.scene, "--scene")?.clone();
-            let spec = SceneSpec::load(&scene)?;
-            let out = required(&opts.out, "--out")?;
-            if opts.target.is_none() == opts.target_params.is_none() {
-                bail!("give exactly one of --target IMAGE and --target-params PARAMS.json");
-            }
-            let mut agent = Ppo::new(twin::histogram::BINS, spec.action_dim(), opts.ppo.clone());
-            agent.start_policy_at(&spec.action_from_physical(&spec.defaults()).map_err(anyhow::Error::msg)?);
-            let info = RunInfo {
-                scene_sha256: sha256_file(&scene)?,
-                scene,
-                mesh: required(&opts.mesh, "--mesh")?.clone(),
-                target: PathBuf::new(),
-                target_sha256: String::new(),
-                blender: twin::resolve_blender(opts.blender.as_deref()),
-                workers: opts.workers.unwrap_or(1),
-                episode_length: opts.episode_length.unwrap_or(16),
-                samples: opts.samples,
-                stages: Vec::new(),
-            };
-            if resolve_checkpoint(out).is_ok() {
-                bail!("{}: already holds a trained run: --resume it, or give another --out", out.display());
-            }
-            let run = RunDir::new(out)?;
-            // A start that crashed before its first checkpoint left nothing to keep.
-            run.truncate_metrics(0)?;
-            (agent, info, run)
+            let m = run.dir.join("via.obj");
+            template_mesh(&TgvProfile::new(TgvParams::default())?, 64, 8).write(&m)?;
+            chosen("mesh", &m);
+            m
         }
     };
-    let stage = opts.stage.clone().unwrap_or_else(|| format!("stage {}", info.stages.len() + 1));
+    let mut agent = Ppo::new(twin::histogram::BINS, spec.action_dim(), opts.ppo.clone());
+    agent.start_policy_at(&spec.action_from_physical(&spec.defaults())?);
+    let info = RunInfo {
+        scene_sha256: sha256_file(&scene)?,
+        scene,
+        mesh,
+        target: PathBuf::new(),
+        target_sha256: String::new(),
+        blender: twin::resolve_blender(opts.blender.as_deref()),
+        workers: opts.workers.unwrap_or(1),
+        episode_length: opts.episode_length.unwrap_or(16),
+        samples: opts.samples,
+        stages: Vec::new(),
+    };
+    Ok((agent, info, run))
+}
+
+/// Applies this stage's overrides and checks that scene, mesh and agent fit.
+fn prepare_stage(opts: &TrainOptions, info: &mut RunInfo, agent: &mut Ppo) -> Result<SceneSpec> {
     let spec = SceneSpec::load(&info.scene)?;
     if spec.action_dim() != agent.act_dim() {
         bail!("{}: the scene has {} action parameters, the checkpoint's agent {}: a checkpoint from another scene", info.scene.display(), spec.action_dim(), agent.act_dim());
@@ -253,20 +211,52 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     if let Some(lr) = opts.learning_rate {
         agent.set_learning_rate(lr);
     }
-    let renders = run.renders().canonicalize()?;
-    let command =
-        WorkerCommand::blender(&info.blender, &twin::worker_script(), &renders, &info.scene, &info.mesh);
-    let runtime = tokio::runtime::Runtime::new()?;
-    if opts.resume.is_none() || opts.target.is_some() || opts.target_params.is_some() {
-        info.target = match (&opts.target, &opts.target_params) {
-            (Some(t), _) => t.clone(),
-            (None, Some(p)) => {
-                runtime.block_on(render_target(&command, &spec, p, &run, opts.render_timeout))?
-            }
-            (None, None) => info.target.clone(),
-        };
+    Ok(spec)
+}
+
+/// The target of this stage: the given micrograph, one rendered from
+/// parameters (the demo target's for a new run given neither), or the run's own.
+fn resolve_target(
+    opts: &TrainOptions,
+    info: &RunInfo,
+    spec: &SceneSpec,
+    renderer: &Renderer,
+    run: &RunDir,
+) -> Result<PathBuf> {
+    let params = match (&opts.target, &opts.target_params) {
+        (Some(t), _) => return Ok(t.clone()),
+        (None, Some(p)) => p.clone(),
+        (None, None) if opts.resume.is_some() => return Ok(info.target.clone()),
+        (None, None) => {
+            let p = twin::shipped("scenes/demo_target_params.json");
+            tracing::info!("no --target: rendering the demo target from {}", p.display());
+            p
+        }
+    };
+    let job = RenderJob::new(read_params(&params, spec)?, "target.png", TARGET_SEED);
+    let rendered = renderer.render(vec![job])?.remove(0);
+    let target = run.dir.join("target.png");
+    std::fs::rename(&rendered.path, &target)?;
+    Ok(target)
+}
+
+pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
+    let started = Instant::now();
+    if opts.target.is_some() && opts.target_params.is_some() {
+        bail!("give at most one of --target IMAGE and --target-params PARAMS.json");
     }
-    drop(runtime);
+    let (mut agent, mut info, mut run) = match &opts.resume {
+        Some(r) => resume(opts, r)?,
+        None => new_run(opts)?,
+    };
+    let stage = opts.stage.clone().unwrap_or_else(|| format!("stage {}", info.stages.len() + 1));
+    let spec = prepare_stage(opts, &mut info, &mut agent)?;
+    let renderer = Renderer::start(
+        &RendererOptions::new(&info.blender, &info.scene, &info.mesh, &run.renders())
+            .workers(info.workers)
+            .timeouts(opts.timeouts),
+    )?;
+    info.target = resolve_target(opts, &info, &spec, &renderer, &run)?;
     let target = Histogram::of_file(&info.target)?;
     info.target_sha256 = sha256_file(&info.target)?;
     info.scene_sha256 = sha256_file(&info.scene)?;
@@ -279,47 +269,72 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         steps: opts.steps,
     });
     run.write_info(&info)?;
-
-    let pool =
-        PoolOptions { workers: info.workers, render_timeout: opts.render_timeout, ..Default::default() };
     let env_opts = TwinEnvOptions {
         n_envs: info.workers,
         episode_length: info.episode_length,
         samples: info.samples,
         render_seed: 0,
     };
-    let mut env = TgvTwinEnv::new(command, &renders, spec, target, pool, env_opts)?;
-    let interrupted = Arc::new(AtomicBool::new(false));
-    let flag = interrupted.clone();
-    env.block_on(async {
-        tokio::spawn(async move {
-            if tokio::signal::ctrl_c().await.is_ok() {
-                flag.store(true, Ordering::SeqCst);
-            }
-        })
-    });
-
+    let mut env = TgvTwinEnv::new(renderer, target, env_opts);
     let start_steps = agent.total_steps;
-    let bar = indicatif::ProgressBar::new(opts.steps);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps {msg}")
-            .expect("template")
-            .progress_chars("=> "),
-    );
     let mut update_seconds = 0.0;
+    let result = learn(&mut agent, &mut env, &mut run, &info, &stage, opts, started, &mut update_seconds);
+    // Whatever happened, the agent as it stands is saved.
+    let checkpoint = run.save_checkpoint(&agent, &info)?;
+    let best = env.best().lock().expect("best: poisoned").clone();
+    if let Some(b) = &best {
+        run.record_best(b, &stage, agent.total_steps)?;
+    }
+    match result {
+        // A stop cut a render: the checkpoint above holds the last update.
+        Err(RlError::Twin(TwinError::Interrupted)) => {}
+        r => r?,
+    }
+    let best = best.context("no render was made")?;
+    let renderer = env.renderer();
+    let (restarts, repeated, renders) = (renderer.restarts(), renderer.repeats(), env.renders);
+    env.close();
+    Ok(TrainSummary {
+        run: run.dir.clone(),
+        stage,
+        total_steps: agent.total_steps,
+        steps_this_stage: agent.total_steps - start_steps,
+        initial_kl: best.initial_kl,
+        best_kl: best.kl,
+        best_params: best.physical,
+        checkpoint,
+        interrupted: crate::interrupt::requested(),
+        worker_restarts: restarts,
+        renders,
+        renders_repeated: repeated,
+        wall_seconds: started.elapsed().as_secs_f64(),
+        ppo_update_seconds: update_seconds,
+    })
+}
+
+/// PPO's loop: after each update a metrics line, the reward curve, and
+/// every `checkpoint_every` updates a checkpoint and the best render. Stops
+/// after the update in flight when a stop is requested.
+#[allow(clippy::too_many_arguments)]
+fn learn(
+    agent: &mut Ppo,
+    env: &mut TgvTwinEnv,
+    run: &mut RunDir,
+    info: &RunInfo,
+    stage: &str,
+    opts: &TrainOptions,
+    started: Instant,
+    update_seconds: &mut f64,
+) -> Result<(), RlError> {
+    let bar = crate::progress::bar(opts.steps, "steps");
+    let start_steps = agent.total_steps;
     let every = opts.checkpoint_every.max(1);
     let best = env.best();
-    let current_best = || best.lock().expect("best: poisoned").clone();
-    // The run's best over all its stages: replaced only by a lower KL.
-    let mut recorded: Option<f64> = std::fs::read_to_string(run.dir.join("best.json"))
-        .ok()
-        .and_then(|t| serde_json::from_str::<BestRecord>(&t).ok())
-        .map(|r| r.kl);
-    let result = agent.learn(&mut env, opts.steps, &mut |agent, stats, _infos| {
-        update_seconds += stats.update_seconds;
-        let best = current_best();
+    let result = agent.learn(env, opts.steps, &mut |agent, stats, _infos| {
+        *update_seconds += stats.update_seconds;
+        let best = best.lock().expect("best: poisoned").clone();
         let line = MetricsLine {
-            stage: stage.clone(),
+            stage: stage.to_string(),
             stats: stats.clone(),
             mean_kl: stats.info_means.get("kl").copied().unwrap_or(f64::NAN),
             best_kl: best.as_ref().map_or(f64::NAN, |b| b.kl),
@@ -329,9 +344,9 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         run.record(&line)?;
         run.draw_reward_curve()?;
         if agent.updates % every == 0 {
-            run.save_checkpoint(agent, &info)?;
+            run.save_checkpoint(agent, info)?;
             if let Some(b) = &best {
-                record_best(&run, b, &stage, agent.total_steps, &mut recorded)?;
+                run.record_best(b, stage, agent.total_steps)?;
             }
         }
         bar.set_position(agent.total_steps - start_steps);
@@ -343,33 +358,8 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             best_kl = line.best_kl,
             "update"
         );
-        Ok(!interrupted.load(Ordering::SeqCst))
+        Ok(!crate::interrupt::requested())
     });
     bar.finish_and_clear();
-    // Whatever happened, the agent as it stands is saved.
-    let checkpoint = run.save_checkpoint(&agent, &info)?;
-    let best = current_best();
-    if let Some(b) = &best {
-        record_best(&run, b, &stage, agent.total_steps, &mut recorded)?;
-    }
-    result?;
-    let best = best.context("no render was made")?;
-    let (restarts, repeated, renders) = (env.pool().restarts(), env.pool().repeats(), env.renders);
-    env.close();
-    Ok(TrainSummary {
-        run: run.dir.clone(),
-        stage,
-        total_steps: agent.total_steps,
-        steps_this_stage: agent.total_steps - start_steps,
-        initial_kl: best.initial_kl,
-        best_kl: best.kl,
-        best_params: best.physical,
-        checkpoint,
-        interrupted: interrupted.load(Ordering::SeqCst),
-        worker_restarts: restarts,
-        renders,
-        renders_repeated: repeated,
-        wall_seconds: started.elapsed().as_secs_f64(),
-        ppo_update_seconds: update_seconds,
-    })
+    result
 }

@@ -2,13 +2,15 @@
 
 use std::fmt;
 use std::path::{Path, PathBuf};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
 use crate::report::figure::{LineChart, Mark, Series};
-use crate::twin::{self, Histogram, Physical, RenderJob, SceneSpec, Worker, WorkerCommand};
+use crate::twin::{
+    self, Histogram, Physical, RenderJob, Renderer, RendererOptions, SceneSpec, Timeouts, TwinError,
+};
 
 /// Reads a parameter file: physical values `{"name": value, …}` (a subset;
 /// the rest keep the scene's defaults) or an action `{"action": [a₁, …]}` in [-1, 1].
@@ -65,47 +67,48 @@ impl fmt::Display for RenderSummary {
     }
 }
 
-pub struct RenderRequest<'a> {
-    pub blender: &'a Path,
-    pub scene: &'a Path,
-    pub mesh: &'a Path,
-    pub params: Option<&'a Path>,
-    pub out: &'a Path,
+/// What `render` renders; `None`s are the defaults (the shipped scene,
+/// the scene's parameters and samples, `TGV_BLENDER` or `blender`).
+#[derive(Debug, Clone)]
+pub struct RenderRequest {
+    pub blender: Option<PathBuf>,
+    pub scene: Option<PathBuf>,
+    pub mesh: PathBuf,
+    pub params: Option<PathBuf>,
+    pub out: PathBuf,
     pub seed: u64,
     pub samples: Option<u32>,
-    pub timeout: Duration,
+    pub timeouts: Timeouts,
 }
 
-/// Starts one worker, renders once, shuts it down. Ctrl-C stops Blender too.
-pub async fn render(req: RenderRequest<'_>) -> Result<RenderSummary> {
+/// Starts one worker, renders once, shuts it down. A stop request stops
+/// Blender and writes nothing.
+pub fn render(req: &RenderRequest) -> Result<RenderSummary> {
     let started = Instant::now();
-    let scene = SceneSpec::load(req.scene)?;
-    let params = match req.params {
+    let scene_path = req.scene.clone().unwrap_or_else(twin::default_scene);
+    let scene = SceneSpec::load(&scene_path)?;
+    let params = match &req.params {
         Some(p) => read_params(p, &scene)?,
         None => scene.defaults(),
     };
-    if !req.mesh.is_file() {
-        bail!("{}: no such mesh file", req.mesh.display());
-    }
     let name = req.out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     if !name.ends_with(".png") || name.starts_with('.') {
         bail!("{}: the output must be a .png file", req.out.display());
     }
     let dir = req.out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new(".")).to_path_buf();
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let dir = dir.canonicalize().with_context(|| format!("resolving {}", dir.display()))?;
     // Blender writes a temporary name; the rename makes the output appear whole.
     let partial = format!("{}.rendering.png", name.trim_end_matches(".png"));
-    let command = WorkerCommand::blender(req.blender, &twin::worker_script(), &dir, req.scene, req.mesh);
-    let job = RenderJob { samples: req.samples, ..RenderJob::new(params.clone(), &partial, req.seed) };
-    let (rendered, hello) = tokio::select! {
-        r = Worker::render_once(&command, &job, req.timeout) => r?,
-        _ = tokio::signal::ctrl_c() => bail!("interrupted: Blender stopped, nothing written"),
+    let blender = twin::resolve_blender(req.blender.as_deref());
+    let opts = RendererOptions::new(&blender, &scene_path, &req.mesh, &dir).timeouts(req.timeouts);
+    let job = RenderJob { samples: req.samples, ..RenderJob::new(params, &partial, req.seed) };
+    let (rendered, hello) = match Renderer::render_once(&opts, job) {
+        Err(TwinError::Interrupted) => bail!("interrupted: Blender stopped, nothing written"),
+        r => r?,
     };
-    std::fs::rename(&rendered.path, req.out)
+    std::fs::rename(&rendered.path, &req.out)
         .with_context(|| format!("moving the render to {}", req.out.display()))?;
     Ok(RenderSummary {
-        out: req.out.to_owned(),
+        out: req.out.clone(),
         blender: hello.blender,
         render_s: rendered.render_s,
         wall_s: started.elapsed().as_secs_f64(),
@@ -146,8 +149,17 @@ impl fmt::Display for HistogramSummary {
     }
 }
 
+/// What `histogram` reads: an image, optionally a target and a plot to write.
+#[derive(Debug, Clone)]
+pub struct HistogramRequest {
+    pub image: PathBuf,
+    pub target: Option<PathBuf>,
+    pub plot: Option<PathBuf>,
+}
+
 /// The 768-bin histogram of `image`, optionally the KL from a target, and a plot.
-pub fn histogram(image: &Path, target: Option<&Path>, plot: Option<&Path>) -> Result<HistogramSummary> {
+pub fn histogram(req: &HistogramRequest) -> Result<HistogramSummary> {
+    let (image, target, plot) = (req.image.as_path(), req.target.as_deref(), req.plot.as_deref());
     let rgb = twin::load_rgb(image)?;
     let h = Histogram::of_rgb(&rgb);
     let target_h = target.map(Histogram::of_file).transpose()?;

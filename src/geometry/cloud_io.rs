@@ -435,6 +435,45 @@ impl Reader<'_> {
     }
 
     #[allow(clippy::too_many_arguments)]
+    /// The byte offset after the elements before the vertices, skipped row
+    /// by row (lists vary in size).
+    fn skip_elements(
+        &self,
+        bytes: &[u8],
+        mut offset: usize,
+        elements: &[Element],
+        big_endian: bool,
+    ) -> Result<usize, CloudIoError> {
+        for element in elements {
+            for row in 0..element.count {
+                for prop in &element.properties {
+                    let step = match prop {
+                        Property::Scalar(s, _) => s.size(),
+                        Property::List { count, item } => {
+                            let head = bytes
+                                .get(offset..offset + count.size())
+                                .ok_or_else(|| self.truncated(offset, &format!("{} {row}", element.name)))?;
+                            count.size() + count.decode(head, big_endian) as usize * item.size()
+                        }
+                    };
+                    offset += step;
+                }
+                if offset > bytes.len() {
+                    return Err(self.truncated(bytes.len(), &format!("{} {row}", element.name)));
+                }
+            }
+        }
+        Ok(offset)
+    }
+
+    /// The file ended before `what` did.
+    fn truncated(&self, offset: usize, what: &str) -> CloudIoError {
+        self.byte(
+            offset,
+            format!("the file ends inside {what}: truncated, or the header's count is too large"),
+        )
+    }
+
     fn ply_binary(
         &self,
         bytes: &[u8],
@@ -445,33 +484,7 @@ impl Reader<'_> {
         big_endian: bool,
         vertex_is_last: bool,
     ) -> Result<Vec<[f64; 3]>, CloudIoError> {
-        let mut offset = data_start;
-        let truncated = |offset: usize, what: String| {
-            self.byte(
-                offset,
-                format!("the file ends inside {what}: truncated, or the header's count is too large"),
-            )
-        };
-        // Elements before the vertices are skipped row by row (lists vary in size).
-        for element in &elements[..vertex_index] {
-            for row in 0..element.count {
-                for prop in &element.properties {
-                    let step = match prop {
-                        Property::Scalar(s, _) => s.size(),
-                        Property::List { count, item } => {
-                            let head = bytes
-                                .get(offset..offset + count.size())
-                                .ok_or_else(|| truncated(offset, format!("{} {row}", element.name)))?;
-                            count.size() + count.decode(head, big_endian) as usize * item.size()
-                        }
-                    };
-                    offset += step;
-                }
-                if offset > bytes.len() {
-                    return Err(truncated(bytes.len(), format!("{} {row}", element.name)));
-                }
-            }
-        }
+        let offset = self.skip_elements(bytes, data_start, &elements[..vertex_index], big_endian)?;
         let vertex = &elements[vertex_index];
         let mut columns = Vec::with_capacity(3);
         let mut stride = 0;
@@ -491,9 +504,9 @@ impl Reader<'_> {
         let needed = vertex.count.checked_mul(stride).unwrap_or(usize::MAX);
         if bytes.len() - offset < needed {
             let complete = (bytes.len() - offset) / stride.max(1);
-            return Err(truncated(
+            return Err(self.truncated(
                 bytes.len(),
-                format!("vertex {complete} of the {} the header declares", vertex.count),
+                &format!("vertex {complete} of the {} the header declares", vertex.count),
             ));
         }
         let data = &bytes[offset..offset + needed];

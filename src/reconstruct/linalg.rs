@@ -1,5 +1,8 @@
-//! The few dense linear-algebra pieces reconstruction needs: 3-vectors, a
-//! symmetric 3 × 3 eigensolver, small least squares, robust location and scale.
+//! The few dense linear-algebra pieces reconstruction needs: 3-vectors,
+//! small least squares, golden-section search. The eigensolver, median and
+//! MAD are the crate's shared ones (`crate::math`), re-exported here.
+
+pub use crate::math::{mad_sigma, median, symmetric_eigen3 as symmetric_eigen};
 
 pub type V3 = [f64; 3];
 
@@ -29,49 +32,6 @@ pub fn norm(a: V3) -> f64 {
 
 pub fn normalize(a: V3) -> V3 {
     scale(a, 1.0 / norm(a))
-}
-
-/// Eigenvalues (ascending) and unit eigenvectors (columns as rows of the
-/// result) of a symmetric 3 × 3 matrix, by cyclic Jacobi rotations.
-pub fn symmetric_eigen(m: [[f64; 3]; 3]) -> ([f64; 3], [V3; 3]) {
-    let mut a = m;
-    let mut v = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
-    for _ in 0..50 {
-        let off = a[0][1].powi(2) + a[0][2].powi(2) + a[1][2].powi(2);
-        if off <= 1e-30 * (a[0][0].powi(2) + a[1][1].powi(2) + a[2][2].powi(2)).max(1e-300) {
-            break;
-        }
-        for (p, q) in [(0, 1), (0, 2), (1, 2)] {
-            if a[p][q] == 0.0 {
-                continue;
-            }
-            let theta = (a[q][q] - a[p][p]) / (2.0 * a[p][q]);
-            let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
-            let t = if theta == 0.0 { 1.0 } else { t };
-            let c = 1.0 / (t * t + 1.0).sqrt();
-            let s = t * c;
-            for k in 0..3 {
-                let (akp, akq) = (a[k][p], a[k][q]);
-                a[k][p] = c * akp - s * akq;
-                a[k][q] = s * akp + c * akq;
-            }
-            for k in 0..3 {
-                let (apk, aqk) = (a[p][k], a[q][k]);
-                a[p][k] = c * apk - s * aqk;
-                a[q][k] = s * apk + c * aqk;
-            }
-            for row in v.iter_mut() {
-                let (vp, vq) = (row[p], row[q]);
-                row[p] = c * vp - s * vq;
-                row[q] = s * vp + c * vq;
-            }
-        }
-    }
-    let mut order = [0, 1, 2];
-    order.sort_by(|&i, &j| a[i][i].total_cmp(&a[j][j]));
-    let values = order.map(|i| a[i][i]);
-    let vectors = order.map(|i| [v[0][i], v[1][i], v[2][i]]);
-    (values, vectors)
 }
 
 /// Solves the n × n system `a x = b` by Gaussian elimination with partial
@@ -114,22 +74,6 @@ pub fn least_squares<const N: usize>(rows: impl Iterator<Item = ([f64; N], f64, 
         }
     }
     solve(ata, atb)
-}
-
-/// Median of `values` (reordered in place); NaN when empty.
-pub fn median(values: &mut [f64]) -> f64 {
-    if values.is_empty() {
-        return f64::NAN;
-    }
-    let mid = values.len() / 2;
-    let (_, m, _) = values.select_nth_unstable_by(mid, f64::total_cmp);
-    *m
-}
-
-/// Median absolute deviation scaled to σ for Gaussian data.
-pub fn mad_sigma(values: &[f64], centre: f64) -> f64 {
-    let mut dev: Vec<f64> = values.iter().map(|v| (v - centre).abs()).collect();
-    1.482_6 * median(&mut dev)
 }
 
 /// Minimises a unimodal function on [lo, hi] by golden-section search.

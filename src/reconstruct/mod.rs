@@ -108,25 +108,106 @@ fn cds_of_params(p: &TgvParams, volume: f64) -> CriticalDimensions {
     }
 }
 
-/// Reconstructs a via from `points` (world frame, µm).
-pub fn reconstruct(points: &[V3], opts: &ReconstructOptions) -> Result<Reconstruction, ReconstructError> {
-    let start = Instant::now();
-    let mut timings = Timings::default();
-    let mut lap = {
-        let mut last = Instant::now();
-        move || {
-            let now = Instant::now();
-            let dt = (now - last).as_secs_f64();
-            last = now;
-            dt
-        }
-    };
+/// The comparison models beside Model 2: the parametric NURBS fit, the
+/// cylinder and the double cone, each with its CDs.
+struct Baselines {
+    parametric: TgvParams,
+    parametric_cds: CriticalDimensions,
+    parametric_rms: f64,
+    cylinder_cds: CriticalDimensions,
+    cylinder_rms: f64,
+    double_cone_cds: CriticalDimensions,
+}
+
+fn check_points(points: &[V3]) -> Result<(), ReconstructError> {
     if points.len() < MIN_POINTS {
         return Err(ReconstructError::TooFewPoints(points.len()));
     }
     if let Some(index) = points.iter().position(|p| !p.iter().all(|c| c.is_finite())) {
         return Err(ReconstructError::NotFinite { index, point: points[index] });
     }
+    Ok(())
+}
+
+/// Model 2's CDs: its end rings' diameters, the waist from the dense cloud.
+fn model2_cds(model2: &Model2, lock: &ZLock, z_waist: f64, r_waist: f64) -> CriticalDimensions {
+    let rings = model2.radii.len();
+    CriticalDimensions {
+        d_top: model2.ring_diameter(rings - 1),
+        d_waist: 2.0 * r_waist,
+        d_bottom: model2.ring_diameter(0),
+        height: lock.height,
+        z_waist,
+        waist_ratio: z_waist / lock.height,
+        volume: model2.volume(),
+    }
+}
+
+fn fit_baselines(
+    inliers: &[Cylindrical],
+    bins: &[profile_fit::ProfileBin],
+    lock: &ZLock,
+    z_waist: f64,
+) -> Result<Baselines, ReconstructError> {
+    let parametric = profile_fit::fit_template(bins, lock, z_waist)
+        .ok_or_else(|| ReconstructError::NoVia("the template fit is singular".into()))?;
+    let residual_rms = |radius: &dyn Fn(f64) -> f64| {
+        let sum: f64 = inliers
+            .iter()
+            .filter(|c| c.h >= lock.z_min && c.h <= lock.z_max)
+            .map(|c| (c.rho - radius(c.h - lock.z_min)).powi(2))
+            .sum();
+        (sum / inliers.len() as f64).sqrt()
+    };
+    let parametric_volume = crate::geometry::TgvProfile::new(parametric)
+        .map_err(|e| ReconstructError::NoVia(format!("fitted template is invalid: {e}")))?
+        .volume();
+    let r_cyl = inliers.iter().map(|c| c.rho).sum::<f64>() / inliers.len() as f64;
+    let cone = profile_fit::fit_double_cone(bins, lock)
+        .ok_or_else(|| ReconstructError::NoVia("the double-cone fit is singular".into()))?;
+    Ok(Baselines {
+        parametric,
+        parametric_cds: cds_of_params(&parametric, parametric_volume),
+        parametric_rms: residual_rms(&|z| template_radius(&parametric, z)),
+        cylinder_cds: CriticalDimensions {
+            d_top: 2.0 * r_cyl,
+            d_waist: 2.0 * r_cyl,
+            d_bottom: 2.0 * r_cyl,
+            height: lock.height,
+            z_waist: 0.5 * lock.height,
+            waist_ratio: 0.5,
+            volume: std::f64::consts::PI * r_cyl * r_cyl * lock.height,
+        },
+        cylinder_rms: residual_rms(&|_| r_cyl),
+        double_cone_cds: CriticalDimensions {
+            d_top: 2.0 * cone.r_top,
+            d_waist: 2.0 * cone.r_waist,
+            d_bottom: 2.0 * cone.r_bottom,
+            height: lock.height,
+            z_waist: cone.z_waist,
+            waist_ratio: cone.z_waist / lock.height,
+            volume: cone.volume(),
+        },
+    })
+}
+
+/// Seconds since the last call, for the step timings.
+fn stopwatch() -> impl FnMut() -> f64 {
+    let mut last = Instant::now();
+    move || {
+        let now = Instant::now();
+        let dt = (now - last).as_secs_f64();
+        last = now;
+        dt
+    }
+}
+
+/// Reconstructs a via from `points` (world frame, µm).
+pub fn reconstruct(points: &[V3], opts: &ReconstructOptions) -> Result<Reconstruction, ReconstructError> {
+    let start = Instant::now();
+    let mut timings = Timings::default();
+    let mut lap = stopwatch();
+    check_points(points)?;
 
     let fit = axis::fit_axis(points)?;
     let frame = fit.frame;
@@ -147,59 +228,12 @@ pub fn reconstruct(points: &[V3], opts: &ReconstructOptions) -> Result<Reconstru
     let local: Vec<V3> = all_local.iter().zip(&mask).filter(|(_, m)| **m).map(|(q, _)| *q).collect();
     drop(all_local);
     let model2 = model2::fit(&local, &bins, &lock, noise_sigma, &opts.model2)?;
-    let rings = model2.radii.len();
-    let model2_cds = CriticalDimensions {
-        d_top: model2.ring_diameter(rings - 1),
-        d_waist: 2.0 * r_waist,
-        d_bottom: model2.ring_diameter(0),
-        height: lock.height,
-        z_waist,
-        waist_ratio: z_waist / lock.height,
-        volume: model2.volume(),
-    };
+    let model2_cds = model2_cds(&model2, &lock, z_waist, r_waist);
     let model2_narrowest_ring_diameter =
-        (0..rings).map(|k| model2.ring_diameter(k)).fold(f64::INFINITY, f64::min);
+        (0..model2.radii.len()).map(|k| model2.ring_diameter(k)).fold(f64::INFINITY, f64::min);
     timings.model2 = lap();
 
-    let parametric = profile_fit::fit_template(&bins, &lock, z_waist)
-        .ok_or_else(|| ReconstructError::NoVia("the template fit is singular".into()))?;
-    let residual_rms = |radius: &dyn Fn(f64) -> f64| {
-        let sum: f64 = inliers
-            .iter()
-            .filter(|c| c.h >= lock.z_min && c.h <= lock.z_max)
-            .map(|c| (c.rho - radius(c.h - lock.z_min)).powi(2))
-            .sum();
-        (sum / inliers.len() as f64).sqrt()
-    };
-    let parametric_rms = residual_rms(&|z| template_radius(&parametric, z));
-    let parametric_volume = crate::geometry::TgvProfile::new(parametric)
-        .map_err(|e| ReconstructError::NoVia(format!("fitted template is invalid: {e}")))?
-        .volume();
-    let parametric_cds = cds_of_params(&parametric, parametric_volume);
-
-    let r_cyl = inliers.iter().map(|c| c.rho).sum::<f64>() / inliers.len() as f64;
-    let cylinder_rms = residual_rms(&|_| r_cyl);
-    let cylinder_cds = CriticalDimensions {
-        d_top: 2.0 * r_cyl,
-        d_waist: 2.0 * r_cyl,
-        d_bottom: 2.0 * r_cyl,
-        height: lock.height,
-        z_waist: 0.5 * lock.height,
-        waist_ratio: 0.5,
-        volume: std::f64::consts::PI * r_cyl * r_cyl * lock.height,
-    };
-    let (rb, rw, zw, rt) = profile_fit::fit_double_cone(&bins, &lock)
-        .ok_or_else(|| ReconstructError::NoVia("the double-cone fit is singular".into()))?;
-    let frustum = |r1: f64, r2: f64, h: f64| std::f64::consts::PI * h / 3.0 * (r1 * r1 + r1 * r2 + r2 * r2);
-    let double_cone_cds = CriticalDimensions {
-        d_top: 2.0 * rt,
-        d_waist: 2.0 * rw,
-        d_bottom: 2.0 * rb,
-        height: lock.height,
-        z_waist: zw,
-        waist_ratio: zw / lock.height,
-        volume: frustum(rb, rw, zw) + frustum(rw, rt, lock.height - zw),
-    };
+    let b = fit_baselines(&inliers, &bins, &lock, z_waist)?;
     timings.parametric_and_baselines = lap();
 
     let model1 = if opts.skip_model1 {
@@ -222,12 +256,12 @@ pub fn reconstruct(points: &[V3], opts: &ReconstructOptions) -> Result<Reconstru
         model2,
         model2_cds,
         model2_narrowest_ring_diameter,
-        parametric,
-        parametric_cds,
-        parametric_rms,
-        cylinder_cds,
-        cylinder_rms,
-        double_cone_cds,
+        parametric: b.parametric,
+        parametric_cds: b.parametric_cds,
+        parametric_rms: b.parametric_rms,
+        cylinder_cds: b.cylinder_cds,
+        cylinder_rms: b.cylinder_rms,
+        double_cone_cds: b.double_cone_cds,
         model1,
         profile: bins.iter().map(|b| (b.z, b.rho)).collect(),
         timings,

@@ -300,20 +300,14 @@ fn marching_tetrahedra(grid: &Grid, f: &[f64]) -> Mesh {
     mesh
 }
 
-/// Fits Model 1 to the inliers `local` (via frame).
-pub fn fit(local: &[V3], lock: &ZLock, opts: &Model1Options) -> Result<Model1, ReconstructError> {
-    if !(opts.cell.is_finite() && opts.cell > 0.0) {
-        return Err(ReconstructError::Degenerate(format!(
-            "Model 1 cell size {} must be positive",
-            opts.cell
-        )));
-    }
+/// The points and normals with the last MIRROR µm mirrored across each end plane.
+///
+/// An open tube's indicator closes up beyond its ends and drags the surface
+/// inwards near them. Mirroring the points near each end plane (normals
+/// mirrored too) makes the field symmetric there, as a Neumann boundary
+/// would: the trimmed surface then meets the end planes square.
+fn with_mirrored_ends(local: &[V3], mut normals: Vec<V3>, lock: &ZLock) -> (Vec<V3>, Vec<V3>) {
     let mut points = local.to_vec();
-    let mut normals = pca_normals(local, opts.normal_neighbours)?;
-    // An open tube's indicator closes up beyond its ends and drags the surface
-    // inwards near them. Mirroring the last MIRROR µm across each end plane
-    // (normals mirrored too) makes the field symmetric there, as a Neumann
-    // boundary would: the trimmed surface then meets the end planes square.
     let mirrored: Vec<(V3, V3)> = local
         .iter()
         .zip(&normals)
@@ -332,21 +326,15 @@ pub fn fit(local: &[V3], lock: &ZLock, opts: &Model1Options) -> Result<Model1, R
         points.push(p);
         normals.push(n);
     }
-    let r_max = local.iter().map(|p| p[0].hypot(p[1])).fold(0.0, f64::max);
-    let pad = 6.0 * opts.cell;
-    let n_xy = ((2.0 * (r_max + pad)) / opts.cell).ceil() as usize + 1;
-    let n_z = ((lock.height + 2.0 * (pad + MIRROR)) / opts.cell).ceil() as usize + 1;
-    if n_xy * n_xy * n_z > 60_000_000 {
-        return Err(ReconstructError::Degenerate(format!(
-            "Model 1 grid of {n_xy} × {n_xy} × {n_z} nodes is too large: use a larger cell"
-        )));
-    }
-    let half = 0.5 * (n_xy - 1) as f64 * opts.cell;
-    let grid =
-        Grid { origin: [-half, -half, lock.z_min - MIRROR - pad], cell: opts.cell, n: [n_xy, n_xy, n_z] };
+    (points, normals)
+}
 
+/// The normals splatted trilinearly onto the grid as a vector field, and
+/// that field's divergence by central differences: the Poisson equation's
+/// right-hand side.
+fn splat_divergence(grid: &Grid, points: &[V3], normals: &[V3]) -> Vec<f64> {
     let mut field = vec![[0.0f64; 3]; grid.len()];
-    for (p, n) in points.iter().zip(&normals) {
+    for (p, n) in points.iter().zip(normals) {
         if let Some((base, frac)) = grid.trilinear(*p) {
             for (i, w) in grid.corners(base, frac) {
                 for a in 0..3 {
@@ -364,38 +352,75 @@ pub fn fit(local: &[V3], lock: &ZLock, opts: &Model1Options) -> Result<Model1, R
                     - field[grid.index(i, j - 1, k)][1]
                     + field[grid.index(i, j, k + 1)][2]
                     - field[grid.index(i, j, k - 1)][2];
-                divergence[grid.index(i, j, k)] = d / (2.0 * opts.cell);
+                divergence[grid.index(i, j, k)] = d / (2.0 * grid.cell);
             }
         }
     }
-    drop(field);
-    let chi = solve_poisson(&grid, &divergence);
-    drop(divergence);
+    divergence
+}
 
-    let samples: Vec<f64> = local.iter().step_by(7).filter_map(|p| grid.sample(&chi, *p)).collect();
+/// The iso-value of χ at the samples and χ's mean gradient there.
+///
+/// Normals point out of the hole, so χ grows outwards; inside is χ < iso.
+/// The gradient scales χ − iso to µm, so that the CSG min against the slab's
+/// plane distances compares like with like.
+fn iso_and_gradient(
+    grid: &Grid,
+    chi: &[f64],
+    local: &[V3],
+    lock: &ZLock,
+) -> Result<(f64, f64), ReconstructError> {
+    let samples: Vec<f64> = local.iter().step_by(7).filter_map(|p| grid.sample(chi, *p)).collect();
     let iso = samples.iter().sum::<f64>() / samples.len() as f64;
-    // Normals point out of the hole, so χ grows outwards; inside is χ < iso.
-    // Scale χ - iso to µm by its mean gradient at the samples, so that the
-    // CSG min against the slab's plane distances compares like with like.
     let gradient = local
         .iter()
         .step_by(97)
         .filter_map(|p| {
-            let e = 0.5 * opts.cell;
+            let e = 0.5 * grid.cell;
             let ax = |a: usize| {
                 let (mut lo, mut hi) = (*p, *p);
                 lo[a] -= e;
                 hi[a] += e;
-                Some((grid.sample(&chi, hi)? - grid.sample(&chi, lo)?) / (2.0 * e))
+                Some((grid.sample(chi, hi)? - grid.sample(chi, lo)?) / (2.0 * e))
             };
             Some(linalg::norm([ax(0)?, ax(1)?, ax(2)?]))
         })
         .collect::<Vec<f64>>();
     let g = gradient.iter().sum::<f64>() / gradient.len().max(1) as f64;
-    let centre_inside = grid.sample(&chi, [0.0, 0.0, lock.z_center]).map_or(false, |c| c < iso);
+    let centre_inside = grid.sample(chi, [0.0, 0.0, lock.z_center]).map_or(false, |c| c < iso);
     if !(g > 0.0) || !centre_inside {
         return Err(ReconstructError::NoVia("the Poisson indicator has no inside along the axis".into()));
     }
+    Ok((iso, g))
+}
+
+/// Fits Model 1 to the inliers `local` (via frame).
+pub fn fit(local: &[V3], lock: &ZLock, opts: &Model1Options) -> Result<Model1, ReconstructError> {
+    if !(opts.cell.is_finite() && opts.cell > 0.0) {
+        return Err(ReconstructError::Degenerate(format!(
+            "Model 1 cell size {} must be positive",
+            opts.cell
+        )));
+    }
+    let (points, normals) = with_mirrored_ends(local, pca_normals(local, opts.normal_neighbours)?, lock);
+    let r_max = local.iter().map(|p| p[0].hypot(p[1])).fold(0.0, f64::max);
+    let pad = 6.0 * opts.cell;
+    let n_xy = ((2.0 * (r_max + pad)) / opts.cell).ceil() as usize + 1;
+    let n_z = ((lock.height + 2.0 * (pad + MIRROR)) / opts.cell).ceil() as usize + 1;
+    if n_xy * n_xy * n_z > 60_000_000 {
+        return Err(ReconstructError::Degenerate(format!(
+            "Model 1 grid of {n_xy} × {n_xy} × {n_z} nodes is too large: use a larger cell"
+        )));
+    }
+    let half = 0.5 * (n_xy - 1) as f64 * opts.cell;
+    let grid =
+        Grid { origin: [-half, -half, lock.z_min - MIRROR - pad], cell: opts.cell, n: [n_xy, n_xy, n_z] };
+
+    let divergence = splat_divergence(&grid, &points, &normals);
+    let chi = solve_poisson(&grid, &divergence);
+    drop(divergence);
+
+    let (iso, g) = iso_and_gradient(&grid, &chi, local, lock)?;
     let mut f = vec![0.0; grid.len()];
     for i in 0..grid.n[0] {
         for j in 0..grid.n[1] {

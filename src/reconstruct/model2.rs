@@ -3,9 +3,10 @@
 //! radially onto the cloud by a robust fit over its k nearest neighbours.
 //!
 //! Vertices keep their (θ, z) and move only along their radius, so they cannot
-//! collapse onto the same points; each radius is a local linear fit ρ = a + b(h − z)
-//! of the trimmed neighbours, which neither copies one point's noise nor, at the
-//! Z-locked ends where neighbours are one-sided, picks up the flank's slope.
+//! collapse onto the same points; each radius is a trimmed mean of the
+//! neighbours' radii, each first moved to the vertex's height along the dense
+//! profile's slope: it neither copies one point's noise nor, at the Z-locked
+//! ends where neighbours are one-sided, picks up the flank's slope.
 
 use std::f64::consts::TAU;
 use std::num::NonZero;
@@ -122,6 +123,41 @@ fn band_tree(local: &[V3], band: &[u32]) -> Result<ImmutableKdTree<f32, 3>, Reco
 }
 
 /// Fits Model 2 to the inliers `local` (via frame).
+/// The rings' heights: equal steps between the Z-lock's ends.
+fn ring_heights(lock: &ZLock, segments: usize) -> Vec<f64> {
+    (0..=segments)
+        .map(|k| {
+            // The ends are the Z-lock's values exactly, not a sum that rounds.
+            if k == segments {
+                lock.z_max
+            } else {
+                lock.z_min + lock.height * k as f64 / segments as f64
+            }
+        })
+        .collect()
+}
+
+/// Laplacian smoothing of the vertex radii, around and along the via.
+fn smooth(radii: &mut [Vec<f64>], iterations: usize) {
+    for _ in 0..iterations {
+        let old = radii.to_vec();
+        let rings = old.len();
+        for k in 0..rings {
+            let around = old[k].len();
+            for j in 0..around {
+                let beside = 0.5 * (old[k][(j + 1) % around] + old[k][(j + around - 1) % around]);
+                // Along z the ends have one neighbour; the lock keeps their height.
+                let along = match k {
+                    0 => old[1][j],
+                    k if k == rings - 1 => old[k - 1][j],
+                    k => 0.5 * (old[k - 1][j] + old[k + 1][j]),
+                };
+                radii[k][j] = 0.5 * old[k][j] + 0.25 * (beside + along);
+            }
+        }
+    }
+}
+
 pub fn fit(
     local: &[V3],
     bins: &[ProfileBin],
@@ -135,16 +171,7 @@ pub fn fit(
             opts.around, opts.segments, opts.neighbours
         )));
     }
-    let ring_z: Vec<f64> = (0..=opts.segments)
-        .map(|k| {
-            // The ends are the Z-lock's values exactly, not a sum that rounds.
-            if k == opts.segments {
-                lock.z_max
-            } else {
-                lock.z_min + lock.height * k as f64 / opts.segments as f64
-            }
-        })
-        .collect();
+    let ring_z = ring_heights(lock, opts.segments);
     let angles: Vec<f64> = (0..opts.around).map(|j| TAU * j as f64 / opts.around as f64).collect();
     let slopes: Vec<f64> =
         ring_z.iter().map(|&z| profile_fit::profile_slope(bins, lock, sigma, z - lock.z_min)).collect();
@@ -203,23 +230,7 @@ pub fn fit(
         let tree = band_tree(local, &bands[0])?;
         (0..ring_z.len()).map(|ring| fit_ring(ring, &tree, &bands[0])).collect()
     };
-    for _ in 0..opts.smooth_iterations {
-        let old = radii.clone();
-        let rings = old.len();
-        for k in 0..rings {
-            for j in 0..opts.around {
-                let around =
-                    0.5 * (old[k][(j + 1) % opts.around] + old[k][(j + opts.around - 1) % opts.around]);
-                // Along z the ends have one neighbour; the lock keeps their height.
-                let along = match k {
-                    0 => old[1][j],
-                    k if k == rings - 1 => old[k - 1][j],
-                    k => 0.5 * (old[k - 1][j] + old[k + 1][j]),
-                };
-                radii[k][j] = 0.5 * old[k][j] + 0.25 * (around + along);
-            }
-        }
-    }
+    smooth(&mut radii, opts.smooth_iterations);
     let rings: Vec<Vec<V3>> = radii
         .iter()
         .zip(&ring_z)

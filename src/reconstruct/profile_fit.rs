@@ -298,9 +298,30 @@ pub fn fit_template(bins: &[ProfileBin], lock: &ZLock, waist_guess: f64) -> Opti
     })
 }
 
-/// The double-cone model: two straight flanks meeting at the waist. Returns
-/// (bottom radius, waist radius, waist z, top radius).
-pub fn fit_double_cone(bins: &[ProfileBin], lock: &ZLock) -> Option<(f64, f64, f64, f64)> {
+/// Two straight flanks meeting at the waist, µm (z above the bottom end).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DoubleCone {
+    pub r_bottom: f64,
+    pub r_waist: f64,
+    pub z_waist: f64,
+    pub r_top: f64,
+    /// The total height.
+    pub height: f64,
+}
+
+impl DoubleCone {
+    /// The two frusta's volume, µm³.
+    pub fn volume(&self) -> f64 {
+        let frustum =
+            |r1: f64, r2: f64, h: f64| std::f64::consts::PI * h / 3.0 * (r1 * r1 + r1 * r2 + r2 * r2);
+        frustum(self.r_bottom, self.r_waist, self.z_waist)
+            + frustum(self.r_waist, self.r_top, self.height - self.z_waist)
+    }
+}
+
+/// The double-cone baseline, fitted to the binned profile by least squares
+/// with the waist height found by a scan and golden-section search.
+pub fn fit_double_cone(bins: &[ProfileBin], lock: &ZLock) -> Option<DoubleCone> {
     let h = lock.height;
     let fit = |z0: f64| {
         linalg::least_squares(
@@ -319,7 +340,7 @@ pub fn fit_double_cone(bins: &[ProfileBin], lock: &ZLock) -> Option<(f64, f64, f
     };
     let z0 = scan_then_golden(sse, 0.05 * h, 0.95 * h);
     let [a, b1, b2] = fit(z0)?;
-    Some((a - b1 * z0, a, z0, a + b2 * (h - z0)))
+    Some(DoubleCone { r_bottom: a - b1 * z0, r_waist: a, z_waist: z0, r_top: a + b2 * (h - z0), height: h })
 }
 
 #[cfg(test)]

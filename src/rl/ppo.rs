@@ -2,51 +2,79 @@
 //!
 //! Reads top to bottom like CleanRL's single file: the hyperparameters (SB3's
 //! names and defaults), the network (one shared trunk, a Gaussian policy head
-//! with a state-independent log-std, a value head), Adam (our own, so that
-//! its moments go into checkpoints), the rollout, GAE(λ), and the clipped
-//! update. `Ppo::learn` drives them and reports each update to a callback.
+//! with a state-independent log-std, a value head), the rollout, GAE(λ), the
+//! named losses and the clipped update. `Ppo::learn` drives them and reports
+//! each update to a callback. Adam and gradient clipping are in `rl::optim`,
+//! observation normalisation in `rl::normalize`, checkpoints in `ppo/checkpoint.rs`.
+
+mod checkpoint;
+mod policy;
 
 use std::collections::BTreeMap;
-use std::path::Path;
 
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use tch::{nn, nn::Module, Device, Kind, Tensor};
+use tch::{nn, Device, Kind, Tensor};
 
 use super::env::{Info, VecEnv};
+use super::normalize::RunningNorm;
+use super::optim::{clip_grad_norm, Adam};
 use super::RlError;
+use policy::Policy;
 
 // ---------------------------------------------------------------------------
 // Hyperparameters, with Stable-Baselines3's names and defaults.
 
+/// How the learning rate changes over a call of [`Ppo::learn`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LrSchedule {
+    /// The same rate throughout.
+    #[default]
+    Constant,
+    /// Annealed linearly from the rate to 0 over the call's rollouts.
+    Linear,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct PpoConfig {
+    /// Adam's step size.
     pub learning_rate: f64,
-    /// `constant` or `linear` (annealed to 0 over the run's steps).
-    pub lr_schedule: String,
+    pub lr_schedule: LrSchedule,
     /// Steps per environment per rollout.
     pub n_steps: usize,
+    /// Transitions per minibatch of the update.
     pub batch_size: usize,
+    /// Passes over the rollout per update.
     pub n_epochs: usize,
+    /// Discount factor.
     pub gamma: f64,
+    /// GAE's λ: 1 is the Monte-Carlo return, 0 the one-step TD error.
     pub gae_lambda: f64,
+    /// The surrogate's clip ε: the ratio π/π_old is kept within 1 ± ε.
     pub clip_range: f64,
     /// Clip the value function's change too (SB3's `clip_range_vf`); None: no.
     pub clip_range_vf: Option<f64>,
+    /// Normalise the advantages within each minibatch.
     pub normalize_advantage: bool,
+    /// Weight of the entropy bonus in the loss.
     pub ent_coef: f64,
+    /// Weight of the value loss in the loss.
     pub vf_coef: f64,
+    /// Gradients are scaled so that their global L2 norm is at most this.
     pub max_grad_norm: f64,
-    /// Stop an update's epochs early when the approximate KL exceeds this.
+    /// Stop an update's epochs early when the approximate KL exceeds 1.5 × this.
     pub target_kl: Option<f64>,
     /// Normalise observations with running mean and variance (SB3's VecNormalize).
     pub normalize_observations: bool,
     /// Hidden layer sizes of the shared trunk (tanh).
     pub net_arch: Vec<i64>,
+    /// The policy's initial log standard deviation, every action component.
     pub log_std_init: f64,
+    /// Seeds the weights, the action noise and the minibatch order.
     pub seed: u64,
 }
 
@@ -54,7 +82,7 @@ impl Default for PpoConfig {
     fn default() -> Self {
         Self {
             learning_rate: 3e-4,
-            lr_schedule: "constant".into(),
+            lr_schedule: LrSchedule::Constant,
             n_steps: 2048,
             batch_size: 64,
             n_epochs: 10,
@@ -72,166 +100,6 @@ impl Default for PpoConfig {
             log_std_init: 0.0,
             seed: 0,
         }
-    }
-}
-
-// ---------------------------------------------------------------------------
-// The network: shared trunk → policy mean and value; log-std is a parameter.
-
-struct Policy {
-    trunk: nn::Sequential,
-    mean: nn::Linear,
-    value: nn::Linear,
-    log_std: Tensor,
-}
-
-fn orthogonal(gain: f64) -> nn::LinearConfig {
-    nn::LinearConfig {
-        ws_init: nn::Init::Orthogonal { gain },
-        bs_init: Some(nn::Init::Const(0.0)),
-        bias: true,
-    }
-}
-
-impl Policy {
-    fn new(vs: &nn::Path, obs_dim: i64, act_dim: i64, cfg: &PpoConfig) -> Self {
-        // SB3's orthogonal init: √2 on the trunk, 0.01 on the policy head, 1 on the value head.
-        let mut trunk = nn::seq();
-        let mut width = obs_dim;
-        for (i, &h) in cfg.net_arch.iter().enumerate() {
-            trunk = trunk
-                .add(nn::linear(vs / format!("trunk{i}"), width, h, orthogonal(2f64.sqrt())))
-                .add_fn(|x| x.tanh());
-            width = h;
-        }
-        Self {
-            trunk,
-            mean: nn::linear(vs / "mean", width, act_dim, orthogonal(0.01)),
-            value: nn::linear(vs / "value", width, 1, orthogonal(1.0)),
-            log_std: vs.var("log_std", &[act_dim], nn::Init::Const(cfg.log_std_init)),
-        }
-    }
-
-    /// (action mean, value) for a batch of observations.
-    fn forward(&self, obs: &Tensor) -> (Tensor, Tensor) {
-        let h = self.trunk.forward(obs);
-        (self.mean.forward(&h), self.value.forward(&h).squeeze_dim(-1))
-    }
-
-    /// log π(a|s) summed over action components, and the entropy, for `mean`.
-    fn log_prob_entropy(&self, mean: &Tensor, actions: &Tensor) -> (Tensor, Tensor) {
-        let std = self.log_std.exp();
-        let z = (actions - mean) / &std;
-        let log_prob =
-            (z.pow_tensor_scalar(2) * -0.5 - &self.log_std - 0.5 * (2.0 * std::f64::consts::PI).ln())
-                .sum_dim_intlist(-1, false, Kind::Float);
-        let entropy = (&self.log_std + 0.5 + 0.5 * (2.0 * std::f64::consts::PI).ln()).sum(Kind::Float);
-        (log_prob, entropy.expand([mean.size()[0]], false))
-    }
-}
-
-// ---------------------------------------------------------------------------
-// Adam, with its moments kept as tensors so that checkpoints carry them.
-
-struct Adam {
-    lr: f64,
-    betas: (f64, f64),
-    eps: f64,
-    step: i64,
-    m: Vec<Tensor>,
-    v: Vec<Tensor>,
-}
-
-impl Adam {
-    fn new(params: &[Tensor], lr: f64) -> Self {
-        let zeros = |p: &Tensor| p.zeros_like();
-        Self {
-            lr,
-            betas: (0.9, 0.999),
-            eps: 1e-8,
-            step: 0,
-            m: params.iter().map(zeros).collect(),
-            v: params.iter().map(zeros).collect(),
-        }
-    }
-
-    fn step(&mut self, params: &[Tensor]) {
-        self.step += 1;
-        let (b1, b2) = self.betas;
-        let (c1, c2) = (1.0 - b1.powi(self.step as i32), 1.0 - b2.powi(self.step as i32));
-        tch::no_grad(|| {
-            for ((p, m), v) in params.iter().zip(&mut self.m).zip(&mut self.v) {
-                let g = p.grad();
-                if !g.defined() {
-                    continue;
-                }
-                let _ = m.g_mul_scalar_(b1).g_add_(&(&g * (1.0 - b1)));
-                let _ = v.g_mul_scalar_(b2).g_add_(&(&g * &g * (1.0 - b2)));
-                let update = (&*m / c1) / ((&*v / c2).sqrt() + self.eps) * self.lr;
-                let mut p = p.shallow_clone();
-                let _ = p.g_sub_(&update);
-            }
-        });
-    }
-}
-
-/// Scales all gradients so that their global L2 norm is at most `max_norm`.
-fn clip_grad_norm(params: &[Tensor], max_norm: f64) {
-    let total: f64 = params
-        .iter()
-        .map(|p| p.grad())
-        .filter(|g| g.defined())
-        .map(|g| g.pow_tensor_scalar(2).sum(Kind::Double).double_value(&[]))
-        .sum::<f64>()
-        .sqrt();
-    if total > max_norm {
-        tch::no_grad(|| {
-            for p in params {
-                let mut g = p.grad();
-                if g.defined() {
-                    let _ = g.g_mul_scalar_(max_norm / (total + 1e-6));
-                }
-            }
-        });
-    }
-}
-
-// ---------------------------------------------------------------------------
-// Running observation statistics (SB3's VecNormalize, observations only).
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct RunningNorm {
-    pub mean: Vec<f64>,
-    pub var: Vec<f64>,
-    pub count: f64,
-}
-
-impl RunningNorm {
-    fn new(dim: usize) -> Self {
-        Self { mean: vec![0.0; dim], var: vec![1.0; dim], count: 1e-4 }
-    }
-
-    fn update(&mut self, batch: &[Vec<f32>]) {
-        let n = batch.len() as f64;
-        for i in 0..self.mean.len() {
-            let bm = batch.iter().map(|o| o[i] as f64).sum::<f64>() / n;
-            let bv = batch.iter().map(|o| (o[i] as f64 - bm).powi(2)).sum::<f64>() / n;
-            let delta = bm - self.mean[i];
-            let total = self.count + n;
-            self.mean[i] += delta * n / total;
-            self.var[i] =
-                (self.var[i] * self.count + bv * n + delta * delta * self.count * n / total) / total;
-        }
-        self.count += n;
-    }
-
-    fn apply(&self, obs: &[f32]) -> Vec<f32> {
-        obs.iter()
-            .enumerate()
-            .map(|(i, &o)| {
-                (((o as f64 - self.mean[i]) / (self.var[i] + 1e-8).sqrt()).clamp(-10.0, 10.0)) as f32
-            })
-            .collect()
     }
 }
 
@@ -300,6 +168,42 @@ pub struct UpdateStats {
     /// Seconds spent in the PPO update itself (not in the environment).
     pub update_seconds: f64,
     pub rollout_seconds: f64,
+}
+
+/// A rollout's tensors, or a minibatch of them.
+struct Minibatch {
+    obs: Tensor,
+    actions: Tensor,
+    old_log_probs: Tensor,
+    old_values: Tensor,
+    advantages: Tensor,
+    returns: Tensor,
+    len: usize,
+}
+
+impl Minibatch {
+    fn select(&self, rows: &[i64]) -> Self {
+        let idx = Tensor::from_slice(rows);
+        let pick = |t: &Tensor| t.index_select(0, &idx);
+        Self {
+            obs: pick(&self.obs),
+            actions: pick(&self.actions),
+            old_log_probs: pick(&self.old_log_probs),
+            old_values: pick(&self.old_values),
+            advantages: pick(&self.advantages),
+            returns: pick(&self.returns),
+            len: rows.len(),
+        }
+    }
+}
+
+/// One minibatch's losses: the tensors for the gradient, the diagnostics as numbers.
+struct Losses {
+    policy: Tensor,
+    value: Tensor,
+    entropy: Tensor,
+    approx_kl: f64,
+    clip_fraction: f64,
 }
 
 // ---------------------------------------------------------------------------
@@ -391,6 +295,22 @@ impl Ppo {
         flat.chunks(self.act_dim).map(<[f32]>::to_vec).collect()
     }
 
+    /// Actions drawn from the policy at (normalised) observations `obs_t`,
+    /// with their log-probabilities and the value estimates.
+    fn sample_actions(&self, obs_t: &Tensor, noise: &mut ChaCha8Rng) -> (Tensor, Tensor, Tensor) {
+        let n_envs = obs_t.size()[0];
+        let z: Vec<f32> = (0..n_envs as usize * self.act_dim)
+            .map(|_| noise.sample::<f32, _>(rand_distr::StandardNormal))
+            .collect();
+        let z = Tensor::from_slice(&z).view([n_envs, self.act_dim as i64]);
+        tch::no_grad(|| {
+            let (mean, value) = self.policy.forward(obs_t);
+            let actions = &mean + self.policy.log_std.exp() * z;
+            let (log_prob, _) = self.policy.log_prob_entropy(&mean, &actions);
+            (actions, log_prob, value)
+        })
+    }
+
     /// Collects one rollout of `n_steps` per environment, starting from `obs`.
     fn collect_rollout(
         &mut self,
@@ -420,16 +340,7 @@ impl Ppo {
                 norm.update(obs);
             }
             let obs_t = self.normalized(obs);
-            let z: Vec<f32> = (0..n_envs * self.act_dim)
-                .map(|_| noise.sample::<f32, _>(rand_distr::StandardNormal))
-                .collect();
-            let z = Tensor::from_slice(&z).view([n_envs as i64, self.act_dim as i64]);
-            let (actions, log_prob, value) = tch::no_grad(|| {
-                let (mean, value) = self.policy.forward(&obs_t);
-                let actions = &mean + self.policy.log_std.exp() * z;
-                let (log_prob, _) = self.policy.log_prob_entropy(&mean, &actions);
-                (actions, log_prob, value)
-            });
+            let (actions, log_prob, value) = self.sample_actions(&obs_t, &mut noise);
             let flat = Vec::<f32>::try_from(actions.flatten(0, -1)).expect("f32");
             // The env sees actions clipped to its box; the buffer keeps the sample.
             let to_env: Vec<Vec<f32>> = flat
@@ -477,49 +388,61 @@ impl Ppo {
         Ok(r)
     }
 
+    /// PPO's losses on one minibatch (the paper's Eq. 7 and CleanRL's names).
+    fn losses(&self, mb: &Minibatch) -> Losses {
+        let (mean, value) = self.policy.forward(&mb.obs);
+        let (log_prob, entropy) = self.policy.log_prob_entropy(&mean, &mb.actions);
+        let log_ratio = &log_prob - &mb.old_log_probs;
+        let ratio = log_ratio.exp();
+        let mut adv = mb.advantages.shallow_clone();
+        if self.config.normalize_advantage && mb.len > 1 {
+            adv = (&adv - adv.mean(Kind::Float)) / (adv.std(true) + 1e-8);
+        }
+        let clip = self.config.clip_range;
+        // policy loss: the clipped surrogate, as a loss to minimise
+        let policy =
+            (-&adv * &ratio).max_other(&(-&adv * ratio.clamp(1.0 - clip, 1.0 + clip))).mean(Kind::Float);
+        // value loss: squared error to the GAE returns, optionally clipped around the old values
+        let value_pred = match self.config.clip_range_vf {
+            Some(c) => &mb.old_values + (&value - &mb.old_values).clamp(-c, c),
+            None => value,
+        };
+        let value = (&mb.returns - &value_pred).pow_tensor_scalar(2).mean(Kind::Float);
+        // entropy bonus
+        let entropy = entropy.mean(Kind::Float);
+        let (approx_kl, clip_fraction) = tch::no_grad(|| {
+            (
+                ((&ratio - 1.0) - &log_ratio).mean(Kind::Float).double_value(&[]),
+                (&ratio - 1.0).abs().gt(clip).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]),
+            )
+        });
+        Losses { policy, value, entropy, approx_kl, clip_fraction }
+    }
+
     /// The clipped-surrogate update: `n_epochs` passes of shuffled minibatches.
     pub fn update(&mut self, r: &Rollout) -> UpdateStats {
         let n = r.rewards.len();
-        let obs = Tensor::from_slice(&r.obs).view([n as i64, self.obs_dim as i64]);
-        let actions = Tensor::from_slice(&r.actions).view([n as i64, self.act_dim as i64]);
-        let old_log_probs = Tensor::from_slice(&r.log_probs);
-        let old_values = Tensor::from_slice(&r.values);
-        let advantages = Tensor::from_slice(&r.advantages);
-        let returns = Tensor::from_slice(&r.returns);
+        let data = Minibatch {
+            obs: Tensor::from_slice(&r.obs).view([n as i64, self.obs_dim as i64]),
+            actions: Tensor::from_slice(&r.actions).view([n as i64, self.act_dim as i64]),
+            old_log_probs: Tensor::from_slice(&r.log_probs),
+            old_values: Tensor::from_slice(&r.values),
+            advantages: Tensor::from_slice(&r.advantages),
+            returns: Tensor::from_slice(&r.returns),
+            len: n,
+        };
         let params = self.vs.trainable_variables();
-        let clip = self.config.clip_range;
         let mut indices: Vec<i64> = (0..n as i64).collect();
         // Minibatch order depends only on (seed, update number): a resumed
         // agent shuffles exactly as the uninterrupted one would have.
         let mut rng = self.update_rng(MINIBATCH_STREAM);
-        let (mut pg_sum, mut v_sum, mut ent_sum, mut kl_sum, mut clip_sum, mut batches) =
-            (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+        let mut sums = [0.0; 5];
+        let mut batches = 0.0;
         'epochs: for _ in 0..self.config.n_epochs {
             indices.shuffle(&mut rng);
             for chunk in indices.chunks(self.config.batch_size.max(1)) {
-                let idx = Tensor::from_slice(chunk);
-                let (mean, value) = self.policy.forward(&obs.index_select(0, &idx));
-                let (log_prob, entropy) = self.policy.log_prob_entropy(&mean, &actions.index_select(0, &idx));
-                let log_ratio = &log_prob - old_log_probs.index_select(0, &idx);
-                let ratio = log_ratio.exp();
-                let mut adv = advantages.index_select(0, &idx);
-                if self.config.normalize_advantage && chunk.len() > 1 {
-                    adv = (&adv - adv.mean(Kind::Float)) / (adv.std(true) + 1e-8);
-                }
-                let pg_loss = (-&adv * &ratio)
-                    .max_other(&(-&adv * ratio.clamp(1.0 - clip, 1.0 + clip)))
-                    .mean(Kind::Float);
-                let ret = returns.index_select(0, &idx);
-                let value_pred = match self.config.clip_range_vf {
-                    Some(c) => {
-                        let old = old_values.index_select(0, &idx);
-                        &old + (&value - &old).clamp(-c, c)
-                    }
-                    None => value,
-                };
-                let v_loss = (&ret - &value_pred).pow_tensor_scalar(2).mean(Kind::Float);
-                let ent = entropy.mean(Kind::Float);
-                let loss = &pg_loss - self.config.ent_coef * &ent + self.config.vf_coef * &v_loss;
+                let l = self.losses(&data.select(chunk));
+                let loss = &l.policy - self.config.ent_coef * &l.entropy + self.config.vf_coef * &l.value;
                 for p in &params {
                     let mut g = p.grad();
                     if g.defined() {
@@ -529,37 +452,34 @@ impl Ppo {
                 loss.backward();
                 clip_grad_norm(&params, self.config.max_grad_norm);
                 self.adam.step(&params);
-                let approx_kl =
-                    tch::no_grad(|| ((&ratio - 1.0) - &log_ratio).mean(Kind::Float).double_value(&[]));
-                pg_sum += pg_loss.double_value(&[]);
-                v_sum += v_loss.double_value(&[]);
-                ent_sum += ent.double_value(&[]);
-                kl_sum += approx_kl;
-                clip_sum += tch::no_grad(|| {
-                    (&ratio - 1.0).abs().gt(clip).to_kind(Kind::Float).mean(Kind::Float).double_value(&[])
-                });
+                let values = [l.policy, l.value, l.entropy].map(|t| t.double_value(&[]));
+                for (sum, v) in sums.iter_mut().zip(values.into_iter().chain([l.approx_kl, l.clip_fraction]))
+                {
+                    *sum += v;
+                }
                 batches += 1.0;
-                if self.config.target_kl.is_some_and(|t| approx_kl > 1.5 * t) {
+                if self.config.target_kl.is_some_and(|t| l.approx_kl > 1.5 * t) {
                     break 'epochs;
                 }
             }
         }
-        let var_ret = returns.var(true).double_value(&[]);
+        let var_ret = data.returns.var(true).double_value(&[]);
         let explained_variance = if var_ret > 0.0 {
-            1.0 - (&returns - &old_values).var(true).double_value(&[]) / var_ret
+            1.0 - (&data.returns - &data.old_values).var(true).double_value(&[]) / var_ret
         } else {
             f64::NAN
         };
         self.updates += 1;
+        let [policy_loss, value_loss, entropy, approx_kl, clip_fraction] = sums.map(|s| s / batches);
         UpdateStats {
             update: self.updates,
             total_steps: self.total_steps,
             learning_rate: self.adam.lr,
-            policy_loss: pg_sum / batches,
-            value_loss: v_sum / batches,
-            entropy: ent_sum / batches,
-            approx_kl: kl_sum / batches,
-            clip_fraction: clip_sum / batches,
+            policy_loss,
+            value_loss,
+            entropy,
+            approx_kl,
+            clip_fraction,
             explained_variance,
             std: self.policy.log_std.exp().mean(Kind::Float).double_value(&[]),
             ..Default::default()
@@ -588,7 +508,7 @@ impl Ppo {
         let mut obs = env.reset(Some(self.config.seed + self.updates as u64))?;
         let mut episode_returns = vec![0.0; env.num_envs()];
         for k in 0..rollouts {
-            if self.config.lr_schedule == "linear" {
+            if self.config.lr_schedule == LrSchedule::Linear {
                 self.adam.lr = base_lr * (1.0 - k as f64 / rollouts as f64);
             }
             let started = std::time::Instant::now();
@@ -623,111 +543,6 @@ impl Ppo {
         self.config.learning_rate = base_lr;
         Ok(())
     }
-
-    // -----------------------------------------------------------------------
-    // Checkpoints: weights and Adam's moments as safetensors, the rest as JSON.
-
-    fn named_tensors(&self) -> Vec<(String, Tensor)> {
-        let mut named: Vec<(String, Tensor)> =
-            self.vs.variables().into_iter().map(|(k, v)| (format!("param.{k}"), v)).collect();
-        named.sort_by(|a, b| a.0.cmp(&b.0));
-        let order: Vec<String> = self.param_names();
-        for (i, name) in order.iter().enumerate() {
-            named.push((format!("adam.m.{name}"), self.adam.m[i].shallow_clone()));
-            named.push((format!("adam.v.{name}"), self.adam.v[i].shallow_clone()));
-        }
-        named
-    }
-
-    /// Names of the trainable variables in `trainable_variables()` order.
-    fn param_names(&self) -> Vec<String> {
-        let vars = self.vs.variables();
-        let trainable = self.vs.trainable_variables();
-        trainable
-            .iter()
-            .map(|t| {
-                vars.iter()
-                    .find(|(_, v)| v.data_ptr() == t.data_ptr())
-                    .map(|(k, _)| k.clone())
-                    .expect("every trainable variable is named")
-            })
-            .collect()
-    }
-
-    /// Writes `weights.safetensors` and `agent.json` into `dir` (which the
-    /// caller creates and later renames into place).
-    pub fn save(&self, dir: &Path) -> Result<(), RlError> {
-        Tensor::write_safetensors(&self.named_tensors(), dir.join("weights.safetensors"))?;
-        let meta = AgentMeta {
-            config: self.config.clone(),
-            obs_dim: self.obs_dim,
-            act_dim: self.act_dim,
-            total_steps: self.total_steps,
-            updates: self.updates,
-            adam_step: self.adam.step,
-            learning_rate: self.adam.lr,
-            obs_norm: self.obs_norm.clone(),
-        };
-        let json = serde_json::to_string_pretty(&meta).map_err(|e| RlError::Env(e.to_string()))?;
-        std::fs::write(dir.join("agent.json"), json)?;
-        Ok(())
-    }
-
-    /// Restores an agent saved by `save`.
-    pub fn load(dir: &Path) -> Result<Self, RlError> {
-        let bad = |message: String| RlError::Checkpoint { path: dir.to_owned(), message };
-        let text =
-            std::fs::read_to_string(dir.join("agent.json")).map_err(|e| bad(format!("agent.json: {e}")))?;
-        let meta: AgentMeta = serde_json::from_str(&text).map_err(|e| bad(format!("agent.json: {e}")))?;
-        let mut agent = Self::new(meta.obs_dim, meta.act_dim, meta.config.clone());
-        let tensors = Tensor::read_safetensors(dir.join("weights.safetensors"))
-            .map_err(|e| bad(format!("weights.safetensors: {e}")))?;
-        let tensors: BTreeMap<String, Tensor> = tensors.into_iter().collect();
-        let names = agent.param_names();
-        let mut vars = agent.vs.variables();
-        tch::no_grad(|| -> Result<(), RlError> {
-            for (name, var) in vars.iter_mut() {
-                let t = tensors
-                    .get(&format!("param.{name}"))
-                    .ok_or_else(|| bad(format!("missing weight '{name}'")))?;
-                if t.size() != var.size() {
-                    return Err(bad(format!(
-                        "weight '{name}' has shape {:?}, the agent {:?}",
-                        t.size(),
-                        var.size()
-                    )));
-                }
-                var.copy_(t);
-            }
-            for (i, name) in names.iter().enumerate() {
-                for (which, store) in [("m", &mut agent.adam.m), ("v", &mut agent.adam.v)] {
-                    let t = tensors
-                        .get(&format!("adam.{which}.{name}"))
-                        .ok_or_else(|| bad(format!("missing Adam state for '{name}'")))?;
-                    store[i].copy_(t);
-                }
-            }
-            Ok(())
-        })?;
-        agent.adam.step = meta.adam_step;
-        agent.adam.lr = meta.learning_rate;
-        agent.total_steps = meta.total_steps;
-        agent.updates = meta.updates;
-        agent.obs_norm = meta.obs_norm;
-        Ok(agent)
-    }
-}
-
-#[derive(Debug, Serialize, Deserialize)]
-struct AgentMeta {
-    config: PpoConfig,
-    obs_dim: usize,
-    act_dim: usize,
-    total_steps: u64,
-    updates: usize,
-    adam_step: i64,
-    learning_rate: f64,
-    obs_norm: Option<RunningNorm>,
 }
 
 #[cfg(test)]
@@ -744,24 +559,6 @@ mod tests {
         assert!((ret[0] as f64 - g0).abs() < 1e-6 && (adv[0] as f64 - (g0 - 0.5)).abs() < 1e-6);
         let (_, ret) = gae(&rewards, &values, &[0.0, 0.0, 0.0], &[9.0], 0.9, 1.0);
         assert!((ret[2] as f64 - (1.0 + 0.9 * 9.0)).abs() < 1e-6);
-    }
-
-    #[test]
-    fn log_prob_matches_the_gaussian_density() {
-        let cfg = PpoConfig { log_std_init: -0.5, ..Default::default() };
-        let vs = nn::VarStore::new(Device::Cpu);
-        let p = Policy::new(&vs.root(), 3, 2, &cfg);
-        let mean = Tensor::from_slice(&[0.1f32, -0.2]).view([1, 2]);
-        let a = Tensor::from_slice(&[0.3f32, 0.0]).view([1, 2]);
-        let (lp, ent) = p.log_prob_entropy(&mean, &a);
-        let s = (-0.5f64).exp();
-        let expect: f64 = [0.2f64, 0.2]
-            .iter()
-            .map(|d| -0.5 * (d / s).powi(2) - s.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln())
-            .sum();
-        assert!((lp.double_value(&[0]) - expect).abs() < 1e-5);
-        let expect_ent = 2.0 * (0.5 + 0.5 * (2.0 * std::f64::consts::PI).ln() + s.ln());
-        assert!((ent.double_value(&[0]) - expect_ent).abs() < 1e-5);
     }
 
     #[test]

@@ -11,6 +11,7 @@
 //! runs/NAME/best.json           the run's lowest KL, its stage and step, its parameters
 //! runs/NAME/best_params.json    those parameters alone (a `render --params` file); best.png
 //! runs/NAME/renders/            the workers' output folder
+//! runs/NAME/.lock               held (flock) by the one trainer using the folder
 //! ```
 //! A checkpoint is written into a temporary folder, synced, renamed into
 //! place, and only then named in `latest` (itself replaced atomically), so a
@@ -25,8 +26,9 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use super::ppo::{Ppo, UpdateStats};
+use super::twin_env::Best;
 use super::RlError;
-use crate::io_util::write_atomically;
+use crate::io_util::{write_atomically, FolderLock};
 use crate::report::figure::{LineChart, Mark, Series};
 
 /// Checkpoints kept besides the newest.
@@ -74,14 +76,37 @@ pub struct MetricsLine {
     pub wall_seconds: f64,
 }
 
+/// `best.json`: the lowest KL of the run so far, where, and its parameters.
+#[derive(Debug, Serialize, Deserialize)]
+pub struct BestRecord {
+    pub kl: f64,
+    /// KL at the scene's default parameters, where every episode starts.
+    pub initial_kl: f64,
+    pub stage: String,
+    pub total_steps: u64,
+    pub params: crate::twin::Physical,
+}
+
+/// A run folder: read-only ([`RunDir::at`]) or held for training ([`RunDir::open`]).
 pub struct RunDir {
     pub dir: PathBuf,
+    /// Held while training: a second trainer is refused.
+    _lock: Option<FolderLock>,
+    /// The KL in `best.json` (None: no file yet), kept current.
+    recorded_best: Option<f64>,
 }
 
 impl RunDir {
-    /// Opens (or creates) a run folder for training, removing the temporary
-    /// files and folders of a crashed trainer: one trainer per folder.
-    pub fn new(dir: &Path) -> Result<Self, RlError> {
+    /// A run folder to read (`run.json`, metrics, `best.json`), not to train in.
+    pub fn at(dir: &Path) -> Self {
+        Self { dir: dir.to_owned(), _lock: None, recorded_best: None }
+    }
+
+    /// Opens (or creates) a run folder for training: locks it (a second
+    /// trainer is refused with the holder's pid) and removes the temporary
+    /// files and folders a crashed trainer left.
+    pub fn open(dir: &Path) -> Result<Self, RlError> {
+        let lock = FolderLock::acquire(dir).map_err(|e| RlError::Env(e.to_string()))?;
         std::fs::create_dir_all(dir.join("ckpt"))?;
         std::fs::create_dir_all(dir.join("renders"))?;
         for folder in [dir.to_owned(), dir.join("ckpt")] {
@@ -94,7 +119,11 @@ impl RunDir {
                 }
             }
         }
-        Ok(Self { dir: dir.to_owned() })
+        let recorded_best = std::fs::read_to_string(dir.join("best.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<BestRecord>(&t).ok())
+            .map(|r| r.kl);
+        Ok(Self { dir: dir.to_owned(), _lock: Some(lock), recorded_best })
     }
 
     pub fn renders(&self) -> PathBuf {
@@ -102,7 +131,7 @@ impl RunDir {
     }
 
     pub fn write_info(&self, info: &RunInfo) -> Result<(), RlError> {
-        let json = serde_json::to_string_pretty(info).map_err(|e| RlError::Env(e.to_string()))?;
+        let json = serde_json::to_string_pretty(info)?;
         write_atomically(&self.dir.join("run.json"), |w| w.write_all(json.as_bytes()))?;
         Ok(())
     }
@@ -122,7 +151,7 @@ impl RunDir {
         let _ = std::fs::remove_dir_all(&tmp);
         std::fs::create_dir_all(&tmp)?;
         agent.save(&tmp)?;
-        let json = serde_json::to_string_pretty(info).map_err(|e| RlError::Env(e.to_string()))?;
+        let json = serde_json::to_string_pretty(info)?;
         std::fs::write(tmp.join("checkpoint.json"), json)?;
         for f in std::fs::read_dir(&tmp)? {
             std::fs::File::open(f?.path())?.sync_all()?;
@@ -142,6 +171,42 @@ impl RunDir {
         Ok(final_dir)
     }
 
+    /// Writes `best.json`, `best_params.json` and `best.png` when `best` beats
+    /// the run's recorded best (over all its stages), each file atomically.
+    pub fn record_best(&mut self, best: &Best, stage: &str, total_steps: u64) -> Result<(), RlError> {
+        if self.recorded_best.is_some_and(|kl| kl <= best.kl) {
+            return Ok(());
+        }
+        // The image first: a best.json always describes the best.png beside it.
+        let tmp = self.dir.join(".best.png.part");
+        std::fs::copy(&best.image, &tmp)?;
+        std::fs::rename(&tmp, self.dir.join("best.png"))?;
+        let record = BestRecord {
+            kl: best.kl,
+            initial_kl: best.initial_kl,
+            stage: stage.to_string(),
+            total_steps,
+            params: best.physical.clone(),
+        };
+        let files = [
+            ("best_params.json", serde_json::to_string_pretty(&best.physical)?),
+            ("best.json", serde_json::to_string_pretty(&record)?),
+        ];
+        for (name, text) in files {
+            write_atomically(&self.dir.join(name), |w| writeln!(w, "{text}"))?;
+        }
+        self.recorded_best = Some(best.kl);
+        Ok(())
+    }
+
+    /// `best.json`, as the last checkpoint left it.
+    pub fn read_best(&self) -> Result<BestRecord, RlError> {
+        let path = self.dir.join("best.json");
+        let bad = |message: String| RlError::Checkpoint { path: path.clone(), message };
+        let text = std::fs::read_to_string(&path).map_err(|e| bad(format!("{e}: train the run first")))?;
+        serde_json::from_str(&text).map_err(|e| bad(e.to_string()))
+    }
+
     /// Appends one metrics line.
     pub fn record(&self, line: &MetricsLine) -> Result<(), RlError> {
         use std::io::{Read, Seek, SeekFrom};
@@ -153,7 +218,7 @@ impl RunDir {
             f.seek(SeekFrom::End(-1))?;
             f.read_exact(&mut last)?;
         }
-        let json = serde_json::to_string(line).map_err(|e| RlError::Env(e.to_string()))?;
+        let json = serde_json::to_string(line)?;
         let lead = if last[0] == b'\n' { "" } else { "\n" };
         f.write_all(format!("{lead}{json}\n").as_bytes())?;
         Ok(())
@@ -166,7 +231,7 @@ impl RunDir {
             self.read_metrics()?.into_iter().filter(|m| m.stats.total_steps <= total_steps).collect();
         let mut text = String::new();
         for m in &kept {
-            text += &serde_json::to_string(m).map_err(|e| RlError::Env(e.to_string()))?;
+            text += &serde_json::to_string(m)?;
             text.push('\n');
         }
         write_atomically(&self.dir.join("metrics.jsonl"), |w| w.write_all(text.as_bytes()))?;

@@ -3,13 +3,13 @@
 //! step for all sub-environments), the observation is the render's 768-bin
 //! histogram and the reward −KL(Q‖P) against the target micrograph.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
 use super::env::{BoxSpace, Info, VecEnv, VecStep};
 use super::RlError;
 use crate::twin::histogram::BINS;
-use crate::twin::{Histogram, Physical, PoolOptions, RenderJob, SceneSpec, WorkerCommand, WorkerPool};
+use crate::twin::{Histogram, Physical, RenderJob, Renderer, SceneSpec};
 
 #[derive(Debug, Clone)]
 pub struct TwinEnvOptions {
@@ -44,13 +44,20 @@ pub struct Best {
 /// The environment's best so far, readable while PPO holds the environment.
 pub type SharedBest = Arc<Mutex<Option<Best>>>;
 
+/// One sub-environment's render: what the agent observes and its score.
+#[derive(Debug, Clone)]
+pub struct EnvRender {
+    /// The 768-bin histogram, as the observation.
+    pub obs: Vec<f32>,
+    /// KL(target ‖ render).
+    pub kl: f64,
+    pub image: PathBuf,
+}
+
 pub struct TgvTwinEnv {
-    runtime: tokio::runtime::Runtime,
-    pool: WorkerPool,
-    scene: SceneSpec,
+    renderer: Renderer,
     target: Histogram,
     opts: TwinEnvOptions,
-    render_dir: PathBuf,
     t: Vec<usize>,
     initial_obs: Option<Vec<f32>>,
     best: SharedBest,
@@ -59,35 +66,16 @@ pub struct TgvTwinEnv {
 }
 
 impl TgvTwinEnv {
-    /// Starts the pool (one worker per sub-environment unless `pool` says
-    /// otherwise); renders go into `render_dir`, which must be the workers' out dir.
-    pub fn new(
-        command: WorkerCommand,
-        render_dir: &Path,
-        scene: SceneSpec,
-        target: Histogram,
-        pool: PoolOptions,
-        opts: TwinEnvOptions,
-    ) -> Result<Self, RlError> {
-        let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
-        let pool = runtime.block_on(WorkerPool::start(command, pool))?;
+    /// The environment over a started renderer (one worker per
+    /// sub-environment is the natural size); the best render is copied to
+    /// `best.png` in the renderer's folder.
+    pub fn new(renderer: Renderer, target: Histogram, opts: TwinEnvOptions) -> Self {
         let t = vec![0; opts.n_envs];
-        Ok(Self {
-            runtime,
-            pool,
-            scene,
-            target,
-            opts,
-            render_dir: render_dir.to_owned(),
-            t,
-            initial_obs: None,
-            best: SharedBest::default(),
-            renders: 0,
-        })
+        Self { renderer, target, opts, t, initial_obs: None, best: SharedBest::default(), renders: 0 }
     }
 
     pub fn scene(&self) -> &SceneSpec {
-        &self.scene
+        self.renderer.scene()
     }
 
     /// The lowest-KL render so far; it stays current while training runs.
@@ -95,16 +83,12 @@ impl TgvTwinEnv {
         self.best.clone()
     }
 
-    pub fn pool(&self) -> &WorkerPool {
-        &self.pool
+    pub fn renderer(&self) -> &Renderer {
+        &self.renderer
     }
 
-    pub fn block_on<F: std::future::Future>(&self, f: F) -> F::Output {
-        self.runtime.block_on(f)
-    }
-
-    /// Renders each set of physical values; returns (observation, KL, image).
-    pub fn render(&mut self, physical: &[Physical]) -> Result<Vec<(Vec<f32>, f64, PathBuf)>, RlError> {
+    /// Renders each set of physical values and scores it against the target.
+    pub fn render(&mut self, physical: &[Physical]) -> Result<Vec<EnvRender>, RlError> {
         let jobs: Vec<RenderJob> = physical
             .iter()
             .enumerate()
@@ -113,29 +97,41 @@ impl TgvTwinEnv {
                 ..RenderJob::new(p.clone(), format!("env{i}.png"), self.opts.render_seed)
             })
             .collect();
-        let results = self.runtime.block_on(self.pool.render_batch(jobs));
-        let mut out = Vec::with_capacity(results.len());
-        for (p, r) in physical.iter().zip(results) {
-            let r = r?;
+        let observed = self.renderer.observe(jobs)?;
+        let mut out = Vec::with_capacity(observed.len());
+        for (p, o) in physical.iter().zip(observed) {
             self.renders += 1;
-            let h = Histogram::of_file(&r.path)?;
-            let kl = self.target.kl_from(&h);
-            let mut best = self.best.lock().expect("best: poisoned");
-            if best.as_ref().is_none_or(|b| kl < b.kl) {
-                let image = self.render_dir.join("best.png");
-                std::fs::copy(&r.path, &image)?;
-                let initial_kl = best.as_ref().map_or(kl, |b| b.initial_kl);
-                *best = Some(Best { kl, physical: p.clone(), image, at_render: self.renders, initial_kl });
-            }
-            out.push((h.0.iter().map(|&x| x as f32).collect(), kl, r.path));
+            let kl = self.target.kl_from(&o.histogram);
+            self.keep_if_best(kl, p, &o.rendered.path)?;
+            out.push(EnvRender {
+                obs: o.histogram.0.iter().map(|&x| x as f32).collect(),
+                kl,
+                image: o.rendered.path,
+            });
         }
         Ok(out)
     }
 
+    fn keep_if_best(&self, kl: f64, physical: &Physical, image: &std::path::Path) -> Result<(), RlError> {
+        let mut best = self.best.lock().expect("best: poisoned");
+        if best.as_ref().is_none_or(|b| kl < b.kl) {
+            let copy = self.renderer.out_dir().join("best.png");
+            std::fs::copy(image, &copy)?;
+            let initial_kl = best.as_ref().map_or(kl, |b| b.initial_kl);
+            *best = Some(Best {
+                kl,
+                physical: physical.clone(),
+                image: copy,
+                at_render: self.renders,
+                initial_kl,
+            });
+        }
+        Ok(())
+    }
+
     /// Shuts the workers down cleanly.
     pub fn close(self) {
-        let Self { runtime, pool, .. } = self;
-        runtime.block_on(pool.shutdown());
+        self.renderer.shutdown();
     }
 }
 
@@ -149,16 +145,15 @@ impl VecEnv for TgvTwinEnv {
     }
 
     fn action_space(&self) -> BoxSpace {
-        BoxSpace::uniform(self.scene.action_dim(), -1.0, 1.0)
+        BoxSpace::uniform(self.scene().action_dim(), -1.0, 1.0)
     }
 
     /// Every episode starts from the render at the scene's default parameters.
     fn reset(&mut self, _seed: Option<u64>) -> Result<Vec<Vec<f32>>, RlError> {
         self.t.iter_mut().for_each(|t| *t = 0);
         if self.initial_obs.is_none() {
-            let defaults = self.scene.defaults();
-            let (obs, _, _) = self.render(&[defaults])?.remove(0);
-            self.initial_obs = Some(obs);
+            let defaults = self.scene().defaults();
+            self.initial_obs = Some(self.render(&[defaults])?.remove(0).obs);
         }
         Ok(vec![self.initial_obs.clone().expect("rendered above"); self.opts.n_envs])
     }
@@ -167,9 +162,9 @@ impl VecEnv for TgvTwinEnv {
         let physical: Vec<Physical> = actions
             .iter()
             .map(|a| {
-                self.scene
+                self.scene()
                     .physical_from_action(&a.iter().map(|&x| x as f64).collect::<Vec<_>>())
-                    .map_err(RlError::Env)
+                    .map_err(RlError::from)
             })
             .collect::<Result<_, _>>()?;
         let rendered = self.render(&physical)?;
@@ -178,7 +173,7 @@ impl VecEnv for TgvTwinEnv {
             .into_iter()
             .zip(physical)
             .enumerate()
-            .map(|(i, ((obs, kl, _), p))| {
+            .map(|(i, (EnvRender { obs, kl, .. }, p))| {
                 self.t[i] += 1;
                 let mut info: Info = p.into_iter().collect();
                 info.insert("kl".into(), kl);

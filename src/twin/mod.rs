@@ -5,6 +5,7 @@
 
 pub mod histogram;
 pub mod pool;
+mod renderer;
 pub mod scene;
 pub mod sensor;
 pub mod worker;
@@ -13,20 +14,43 @@ use std::path::{Path, PathBuf};
 
 pub use histogram::{load_rgb, Histogram, ImageError};
 pub use pool::{PoolOptions, WorkerPool};
-pub use scene::{Physical, SceneError, SceneSpec};
+pub use renderer::{Observed, Renderer, RendererOptions, Timeouts, TwinError};
+pub use scene::{ParamError, Physical, SceneError, SceneSpec};
 pub use worker::{RenderJob, Rendered, Worker, WorkerCommand, WorkerError};
 
-/// `blender_scripts/worker.py`, found next to the binary's source tree, under
-/// an installed share folder, or where `TGV_BLENDER_SCRIPTS` points.
-pub fn worker_script() -> PathBuf {
-    if let Ok(dir) = std::env::var("TGV_BLENDER_SCRIPTS") {
-        return Path::new(&dir).join("worker.py");
+/// A file shipped with tgv-twin (`scenes/…`, `blender_scripts/…`), found
+/// where `TGV_SHARE` points, else in the source tree the binary was built
+/// from, beside an installed binary (`../share/tgv-twin/`), or under
+/// `/opt/tgv-twin` (the Docker image): never relative to the working directory.
+pub fn shipped(relative: &str) -> PathBuf {
+    if let Some(dir) = std::env::var_os("TGV_SHARE") {
+        return Path::new(&dir).join(relative);
     }
-    let candidates = [
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("blender_scripts/worker.py"),
-        PathBuf::from("/opt/tgv-twin/blender_scripts/worker.py"),
-    ];
-    candidates.iter().find(|p| p.is_file()).cloned().unwrap_or_else(|| candidates[0].clone())
+    let beside_binary =
+        std::env::current_exe().ok().and_then(|exe| Some(exe.parent()?.parent()?.join("share/tgv-twin")));
+    let candidates: Vec<PathBuf> = [
+        Some(PathBuf::from(env!("CARGO_MANIFEST_DIR"))),
+        beside_binary,
+        Some(PathBuf::from("/opt/tgv-twin")),
+    ]
+    .into_iter()
+    .flatten()
+    .map(|root| root.join(relative))
+    .collect();
+    candidates.iter().find(|p| p.exists()).cloned().unwrap_or_else(|| candidates[0].clone())
+}
+
+/// The shipped default scene, `scenes/tgv_array_8x6.json`.
+pub fn default_scene() -> PathBuf {
+    shipped("scenes/tgv_array_8x6.json")
+}
+
+/// `blender_scripts/worker.py` ([`shipped`], or where `TGV_BLENDER_SCRIPTS` points).
+pub fn worker_script() -> PathBuf {
+    match std::env::var_os("TGV_BLENDER_SCRIPTS") {
+        Some(dir) => Path::new(&dir).join("worker.py"),
+        None => shipped("blender_scripts/worker.py"),
+    }
 }
 
 /// The Blender to use: `--blender` if given, else `TGV_BLENDER`, else

@@ -9,7 +9,8 @@ use std::time::Duration;
 use futures::future::join_all;
 use tokio::sync::Mutex;
 
-use super::worker::{RenderJob, Rendered, Worker, WorkerCommand, WorkerError};
+use super::renderer::Timeouts;
+use super::worker::{Hello, RenderJob, Rendered, Worker, WorkerCommand, WorkerError};
 
 #[derive(Debug, Clone, Copy)]
 pub struct PoolOptions {
@@ -22,12 +23,7 @@ pub struct PoolOptions {
 
 impl Default for PoolOptions {
     fn default() -> Self {
-        Self {
-            workers: 1,
-            startup_timeout: Duration::from_secs(300),
-            render_timeout: Duration::from_secs(600),
-            retries: 2,
-        }
+        Self { workers: 1, startup_timeout: Timeouts::STARTUP, render_timeout: Timeouts::RENDER, retries: 2 }
     }
 }
 
@@ -37,6 +33,7 @@ pub struct WorkerPool {
     slots: Vec<Arc<Mutex<Option<Worker>>>>,
     restarts: Arc<std::sync::atomic::AtomicUsize>,
     repeats: Arc<std::sync::atomic::AtomicUsize>,
+    hello: Hello,
 }
 
 impl WorkerPool {
@@ -56,6 +53,7 @@ impl WorkerPool {
         if started.iter().all(Result::is_err) {
             return Err(started.into_iter().find_map(Result::err).expect("n ≥ 1"));
         }
+        let hello = started.iter().find_map(|w| w.as_ref().ok()).expect("one started").hello.clone();
         let slots = started
             .into_iter()
             .map(|w| {
@@ -65,7 +63,12 @@ impl WorkerPool {
                 Arc::new(Mutex::new(w.ok()))
             })
             .collect();
-        Ok(Self { command, options, slots, restarts: Default::default(), repeats: Default::default() })
+        Ok(Self { command, options, slots, restarts: Default::default(), repeats: Default::default(), hello })
+    }
+
+    /// The handshake of the first worker that started.
+    pub fn hello(&self) -> &Hello {
+        &self.hello
     }
 
     pub fn size(&self) -> usize {

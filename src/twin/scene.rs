@@ -7,21 +7,6 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-/// Parameter targets the Blender scene builder knows how to set.
-pub const KNOWN_TARGETS: [&str; 11] = [
-    "world.strength",
-    "sun.energy",
-    "sun.angle_deg",
-    "sun.azimuth_deg",
-    "glass.ior",
-    "glass.roughness",
-    "glass.transmission",
-    "glass.specular",
-    "stage.base_gray",
-    "stage.roughness",
-    "stage.specular",
-];
-
 pub const SCENE_FORMAT: &str = "tgv-twin-scene/1";
 
 #[derive(Debug, thiserror::Error)]
@@ -29,6 +14,19 @@ pub const SCENE_FORMAT: &str = "tgv-twin-scene/1";
 pub struct SceneError {
     pub path: PathBuf,
     pub message: String,
+}
+
+/// Parameter values or an action that do not fit the scene's schema.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ParamError {
+    #[error("action has {got} components, the scene's schema {expected}")]
+    ActionLength { got: usize, expected: usize },
+    #[error("action component for '{name}' is NaN")]
+    NaN { name: String },
+    #[error("unknown parameter '{name}' (the scene has {known})")]
+    Unknown { name: String, known: String },
+    #[error("parameter '{name}' = {value} is outside [{min}, {max}]")]
+    OutOfRange { name: String, value: f64, min: f64, max: f64 },
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -82,7 +80,8 @@ pub struct RenderSpec {
     pub seed: u64,
     pub max_bounces: u32,
     pub transmission_bounces: u32,
-    #[serde(default = "default_clamp")]
+    /// Cycles' indirect light clamp (a firefly guard); absent: [`RenderSpec::CLAMP_INDIRECT`].
+    #[serde(default = "RenderSpec::default_clamp")]
     pub clamp_indirect: f64,
     /// Used only where the Blender build has OpenImageDenoise.
     pub denoise: bool,
@@ -92,8 +91,14 @@ pub struct RenderSpec {
     pub sensor_noise: f64,
 }
 
-fn default_clamp() -> f64 {
-    5.0
+impl RenderSpec {
+    /// The defaults of the optional keys live here, and only here: the worker
+    /// is sent the effective scene ([`SceneSpec::write_effective`]).
+    pub const CLAMP_INDIRECT: f64 = 5.0;
+
+    fn default_clamp() -> f64 {
+        Self::CLAMP_INDIRECT
+    }
 }
 
 /// One action dimension: component a ∈ [-1, 1] sets `target` to
@@ -184,14 +189,6 @@ impl SceneSpec {
             return Err("the action schema (parameters) is empty".into());
         }
         for (i, p) in self.parameters.iter().enumerate() {
-            if !KNOWN_TARGETS.contains(&p.target.as_str()) {
-                return Err(format!(
-                    "parameter '{}': unknown target '{}' (known: {})",
-                    p.name,
-                    p.target,
-                    KNOWN_TARGETS.join(", ")
-                ));
-            }
             if !(p.min.is_finite() && p.max.is_finite() && p.min < p.max) {
                 return Err(format!("parameter '{}': min {} must be below max {}", p.name, p.min, p.max));
             }
@@ -208,6 +205,20 @@ impl SceneSpec {
         Ok(())
     }
 
+    /// Writes the scene with every default filled in, as the worker reads it
+    /// (so that no default is written twice, in Rust and in Python), into
+    /// `dir` under a name that depends on its content; returns the path.
+    pub fn write_effective(&self, dir: &Path) -> std::io::Result<PathBuf> {
+        use sha2::Digest;
+        let json = serde_json::to_string_pretty(self).map_err(std::io::Error::other)?;
+        let digest = format!("{:x}", sha2::Sha256::digest(json.as_bytes()));
+        let path = dir.join(format!(".scene-{}.json", &digest[..16]));
+        if !path.is_file() {
+            crate::io_util::write_atomically(&path, |w| std::io::Write::write_all(w, json.as_bytes()))?;
+        }
+        Ok(path)
+    }
+
     /// Dimension of the action space.
     pub fn action_dim(&self) -> usize {
         self.parameters.len()
@@ -219,20 +230,16 @@ impl SceneSpec {
 
     /// Maps an action to physical values; components are clipped to [-1, 1]
     /// first (a Gaussian policy's samples fall outside), NaN is an error.
-    pub fn physical_from_action(&self, action: &[f64]) -> Result<Physical, String> {
+    pub fn physical_from_action(&self, action: &[f64]) -> Result<Physical, ParamError> {
         if action.len() != self.parameters.len() {
-            return Err(format!(
-                "action has {} components, the scene's schema {}",
-                action.len(),
-                self.parameters.len()
-            ));
+            return Err(ParamError::ActionLength { got: action.len(), expected: self.parameters.len() });
         }
         self.parameters
             .iter()
             .zip(action)
             .map(|(p, &a)| {
                 if a.is_nan() {
-                    return Err(format!("action component for '{}' is NaN", p.name));
+                    return Err(ParamError::NaN { name: p.name.clone() });
                 }
                 let a = a.clamp(-1.0, 1.0);
                 Ok((p.name.clone(), p.min + 0.5 * (a + 1.0) * (p.max - p.min)))
@@ -241,7 +248,7 @@ impl SceneSpec {
     }
 
     /// The action in [-1, 1]^n that maps to `physical` (the inverse map).
-    pub fn action_from_physical(&self, physical: &Physical) -> Result<Vec<f64>, String> {
+    pub fn action_from_physical(&self, physical: &Physical) -> Result<Vec<f64>, ParamError> {
         self.check_physical(physical)?;
         Ok(self
             .parameters
@@ -254,14 +261,14 @@ impl SceneSpec {
     }
 
     /// Checks names and ranges of physical values (a subset may be given).
-    pub fn check_physical(&self, physical: &Physical) -> Result<(), String> {
+    pub fn check_physical(&self, physical: &Physical) -> Result<(), ParamError> {
         for (name, &v) in physical {
             let p = self.parameters.iter().find(|p| &p.name == name).ok_or_else(|| {
                 let names: Vec<&str> = self.parameters.iter().map(|p| p.name.as_str()).collect();
-                format!("unknown parameter '{name}' (the scene has {})", names.join(", "))
+                ParamError::Unknown { name: name.clone(), known: names.join(", ") }
             })?;
             if !(v.is_finite() && (p.min..=p.max).contains(&v)) {
-                return Err(format!("parameter '{name}' = {v} is outside [{}, {}]", p.min, p.max));
+                return Err(ParamError::OutOfRange { name: name.clone(), value: v, min: p.min, max: p.max });
             }
         }
         Ok(())
@@ -306,9 +313,9 @@ mod tests {
         let s = spec();
         let mut p = Physical::new();
         p.insert("glass_ior".into(), 3.0);
-        assert!(s.check_physical(&p).unwrap_err().contains("outside"));
+        assert!(matches!(s.check_physical(&p), Err(ParamError::OutOfRange { .. })));
         p.clear();
         p.insert("glass_iorr".into(), 1.5);
-        assert!(s.check_physical(&p).unwrap_err().contains("unknown parameter"));
+        assert!(s.check_physical(&p).unwrap_err().to_string().contains("unknown parameter"));
     }
 }

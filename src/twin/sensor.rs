@@ -58,8 +58,7 @@ pub fn estimate_noise(image: &image::RgbImage) -> f64 {
             }
         }
     }
-    let middle = responses.len() / 2;
-    let median = *responses.select_nth_unstable_by(middle, f64::total_cmp).1;
+    let median = crate::math::median(&mut responses);
     // For Gaussian noise of σ the response is Gaussian of σ · ‖mask‖₂ = 6σ,
     // and the median of its absolute value 0.6745 of that.
     median / (6.0 * 0.674_489_75)

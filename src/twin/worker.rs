@@ -18,6 +18,8 @@ pub const PROTOCOL_VERSION: u32 = 1;
 /// Prefix of every reply line; other lines on the channel are skipped.
 pub const MARKER: &str = "@tgv-twin@ ";
 const STDERR_LINES: usize = 40;
+/// How long a worker asked to exit may take before it is killed.
+const SHUTDOWN: Duration = Duration::from_secs(5);
 
 #[derive(Debug, thiserror::Error)]
 pub enum WorkerError {
@@ -33,8 +35,10 @@ pub enum WorkerError {
     Protocol(String),
     #[error("worker refused '{cmd}': {message}")]
     Refused { cmd: String, message: String },
-    #[error("the render could not be exposed: {0}")]
-    Image(#[from] super::ImageError),
+    #[error("{}: parameter '{name}': unknown target '{target}' (Blender {blender}'s worker knows {known})", scene.display())]
+    UnknownTarget { scene: PathBuf, name: String, target: String, blender: String, known: String },
+    #[error(transparent)]
+    Scene(#[from] super::SceneError),
 }
 
 impl WorkerError {
@@ -92,6 +96,9 @@ pub struct Hello {
     pub blender: String,
     pub features: Features,
     pub scene_loaded: bool,
+    /// The parameter targets the worker's setter table knows
+    /// (`scene_builder.SETTERS`): the one list of them.
+    pub targets: Vec<String>,
 }
 
 #[derive(Debug, Clone, Deserialize, Serialize)]
@@ -103,10 +110,6 @@ pub struct Rendered {
     /// The hole mask, when the job asked for one.
     #[serde(default)]
     pub mask: Option<PathBuf>,
-    /// The scene's camera read noise (8-bit levels), which this side adds to
-    /// the image (seeded by the job's seed) before handing it on.
-    #[serde(default)]
-    pub sensor_noise: f64,
 }
 
 /// One render: physical parameters, output file names (plain names inside
@@ -126,11 +129,14 @@ impl RenderJob {
     }
 }
 
-/// How to start a worker: an argument vector, never a shell line. Anything
-/// that speaks the protocol on stdin/stdout works, `ssh host blender …` too.
+/// How to start a worker: an argument vector, never a shell line (anything
+/// that speaks the protocol on stdin/stdout works, `ssh host blender …` too),
+/// and the scene it builds once it has said hello.
 #[derive(Debug, Clone)]
 pub struct WorkerCommand {
     pub argv: Vec<String>,
+    /// Scene file and via mesh, sent as `load_scene` after the handshake.
+    pub scene: Option<(PathBuf, PathBuf)>,
 }
 
 impl WorkerCommand {
@@ -155,11 +161,7 @@ impl WorkerCommand {
         };
         argv.extend(["--", "--out-dir"].map(String::from));
         argv.push(out_dir.display().to_string());
-        argv.push("--scene".into());
-        argv.push(scene.display().to_string());
-        argv.push("--mesh".into());
-        argv.push(mesh.display().to_string());
-        Self { argv }
+        Self { argv, scene: Some((scene.to_owned(), mesh.to_owned())) }
     }
 
     /// Fixes the worker's Cycles threads (appended as `--threads N`).
@@ -180,8 +182,9 @@ pub struct Worker {
 }
 
 impl Worker {
-    /// Starts the worker and waits (up to `startup`) for its handshake, which
-    /// comes once the scene given on its command line is built.
+    /// Starts the worker, waits (up to `startup`) for its handshake, checks
+    /// the scene's parameter targets against the worker's setters, and has it
+    /// build the scene (up to `startup` again).
     pub async fn spawn(command: &WorkerCommand, startup: Duration) -> Result<Self, WorkerError> {
         let program = command.argv.first().cloned().unwrap_or_default();
         let mut child = Command::new(&program)
@@ -232,15 +235,38 @@ impl Worker {
             blender: String::new(),
             features: Features { denoiser: false },
             scene_loaded: false,
+            targets: Vec::new(),
         };
         let mut worker = Self { child, pid, stdin, replies, stderr, next_id: 1, hello: placeholder };
         let hello: Hello = worker.call(Request::Hello, startup).await?;
         if hello.protocol != PROTOCOL_VERSION {
             return Err(WorkerError::Version { got: hello.protocol });
         }
-        tracing::info!(pid, blender = %hello.blender, denoiser = hello.features.denoiser, "worker ready");
         worker.hello = hello;
+        if let Some((scene, mesh)) = &command.scene {
+            worker.check_targets(scene)?;
+            let load = Request::LoadScene { scene: scene.clone(), mesh: mesh.clone() };
+            worker.request(load, startup).await?;
+            worker.hello.scene_loaded = true;
+        }
+        tracing::info!(pid, blender = %worker.hello.blender, denoiser = worker.hello.features.denoiser, "worker ready");
         Ok(worker)
+    }
+
+    /// Every target the scene's parameters name must be one the worker can set.
+    fn check_targets(&self, scene: &Path) -> Result<(), WorkerError> {
+        let spec = super::SceneSpec::load(scene)?;
+        let known = &self.hello.targets;
+        match spec.parameters.iter().find(|p| !known.contains(&p.target)) {
+            None => Ok(()),
+            Some(p) => Err(WorkerError::UnknownTarget {
+                scene: scene.to_owned(),
+                name: p.name.clone(),
+                target: p.target.clone(),
+                blender: self.hello.blender.clone(),
+                known: known.join(", "),
+            }),
+        }
     }
 
     pub fn pid(&self) -> u32 {
@@ -337,7 +363,8 @@ impl Worker {
         serde_json::from_value(reply.clone()).map_err(|e| WorkerError::Protocol(format!("{e}: {reply}")))
     }
 
-    /// Applies the job's parameters, renders it, and adds the camera's noise.
+    /// Applies the job's parameters and renders it, as Cycles made it (the
+    /// camera model is `twin::Renderer`'s).
     pub async fn render(&mut self, job: &RenderJob, timeout: Duration) -> Result<Rendered, WorkerError> {
         let request = Request::Render {
             params: job.params.clone(),
@@ -346,31 +373,13 @@ impl Worker {
             samples: job.samples,
             mask: job.mask.clone(),
         };
-        let rendered: Rendered = self.call(request, timeout).await?;
-        if rendered.sensor_noise > 0.0 {
-            super::sensor::expose_file(&rendered.path, rendered.sensor_noise, job.seed)?;
-        }
-        Ok(rendered)
+        self.call(request, timeout).await
     }
 
-    /// Starts a worker, renders one job, shuts it down: one Blender start per
-    /// render. Returns the render and the worker's handshake.
-    pub async fn render_once(
-        command: &WorkerCommand,
-        job: &RenderJob,
-        timeout: Duration,
-    ) -> Result<(Rendered, Hello), WorkerError> {
-        let mut worker = Self::spawn(command, timeout).await?;
-        let rendered = worker.render(job, timeout).await?;
-        let hello = worker.hello.clone();
-        worker.shutdown().await;
-        Ok((rendered, hello))
-    }
-
-    /// Asks the worker to exit, and kills it if it does not within 5 s.
+    /// Asks the worker to exit, and kills it if it does not within [`SHUTDOWN`].
     pub async fn shutdown(mut self) {
-        let _ = self.request(Request::Shutdown, Duration::from_secs(5)).await;
-        if tokio::time::timeout(Duration::from_secs(5), self.child.wait()).await.is_err() {
+        let _ = self.request(Request::Shutdown, SHUTDOWN).await;
+        if tokio::time::timeout(SHUTDOWN, self.child.wait()).await.is_err() {
             let _ = self.child.kill().await;
         }
     }

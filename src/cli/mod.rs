@@ -1,0 +1,321 @@
+//! The command line: clap definitions only. Each subcommand's arguments
+//! convert with `From` into the library's options (`tgv_twin::commands`);
+//! no clap type crosses into the library.
+
+mod ppo;
+mod twin;
+
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use tgv_twin::commands;
+use tgv_twin::geometry::{CloudFormat, SynthOptions, TgvParams};
+use tgv_twin::reconstruct::{Model1Options, Model2Options, ReconstructOptions};
+
+pub use twin::{BenchArgs, CompareArgs, GenerateArgs, RenderArgs, RunArgs, TrainArgs};
+
+/// Metrology of through-glass vias from point clouds, and a Blender digital twin.
+///
+/// All lengths are micrometres (µm). Logs go to stderr; set RUST_LOG (for
+/// example RUST_LOG=debug) to change their level. Ctrl-C or SIGTERM stops a
+/// long command after its step in flight (exit code 130); twice exits at once.
+#[derive(Parser)]
+#[command(name = "tgv-twin", version, propagate_version = true)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+    /// Print the result as JSON instead of text (bench: one JSON line per figure).
+    #[arg(long, global = true)]
+    pub json: bool,
+}
+
+#[derive(Subcommand)]
+pub enum Command {
+    /// Sample a synthetic point cloud from the TGV template, as the paper does.
+    ///
+    /// Dual track: 45 equidistant slices from z = 0 (the top slice is lost to
+    /// inclusive-start / exclusive-end slicing), the top ring at z = H superposed
+    /// back, then random points uniform by area. Caps are not sampled.
+    /// Example: tgv-twin synth --seed 7 --noise 0.5 --out cloud.ply
+    #[command(allow_negative_numbers = true)]
+    Synth(SynthArgs),
+    /// Reconstruct a via from a point cloud: meshes, critical dimensions, figure.
+    ///
+    /// Fits the axis robustly (tilt, offset, noise and outliers allowed), locks
+    /// the ends (Z-lock), then builds Model 2 (64 × 45 template fitted by KNN),
+    /// Model 1 (Poisson, trimmed and capped), the parametric NURBS fit and the
+    /// cylinder and double-cone baselines. Writes model2.obj/.ply/.stl,
+    /// model1.ply, profile.png and report.json into --out, in the via's frame.
+    /// Example: tgv-twin reconstruct cloud.ply --out recon/
+    Reconstruct(ReconstructArgs),
+    /// Render the digital twin once with real Blender Cycles (headless worker).
+    ///
+    /// --params is a JSON file of physical values by name ({"sun_energy": 4.2},
+    /// others keep the scene's defaults) or an action {"action": [10 values in
+    /// [-1, 1]]}. Example: tgv-twin render --mesh recon/model2.obj --params p.json --out img.png
+    Render(RenderArgs),
+    /// The 768-bin RGB histogram of an image; with --target, the KL and reward.
+    ///
+    /// Images may be PNG, JPEG or TIFF of any size and bit depth; they are
+    /// read as 8-bit sRGB RGB. Example: tgv-twin histogram img.png --target
+    /// micrograph.png --plot hist.png
+    Histogram(HistogramArgs),
+    /// Align the digital twin to a micrograph with PPO (real Blender renders).
+    ///
+    /// With nothing else given (tgv-twin train --blender /usr/bin/blender) it
+    /// trains on the embedded default: the shipped scene, the paper's via and
+    /// the demo target, into a new runs/train-N folder.
+    /// New run: tgv-twin train --scene S --mesh M --target micrograph.png
+    /// --steps N --workers K --out runs/NAME (or --target-params p.json: the
+    /// target is rendered from those first).
+    /// Resume / transfer: tgv-twin train --resume runs/NAME --lr 1e-4 --steps 10000
+    /// [--scene calibrated.json]. Writes checkpoints, metrics.jsonl, reward.png,
+    /// best_params.json and best.png into the run folder.
+    #[command(allow_negative_numbers = true)]
+    Train(TrainArgs),
+    /// Write the ideal NURBS surface, closed with caps, as a reference mesh.
+    ///
+    /// Example: tgv-twin template --out template.obj
+    #[command(allow_negative_numbers = true)]
+    Template(TemplateArgs),
+    /// Measure the figures of BENCHMARKS.md and print them with the machine.
+    ///
+    /// Build with --release first (scripts/bench does). Example: tgv-twin bench --repeats 5
+    Bench(BenchArgs),
+    /// Compare runs against the target: KL bar chart (Fig. 5), histogram
+    /// overlays, an image strip, JSON; optionally random search and CMA-ES at a
+    /// render budget, with a best-KL-so-far figure against PPO's.
+    ///
+    /// Example: tgv-twin compare --target micrograph.png --runs runs/stage1 runs/stage2 --out cmp/
+    Compare(CompareArgs),
+    /// Render a synthetic dataset around a run's best parameters, with hole masks.
+    ///
+    /// Image i's parameters are the best ones plus Gaussian jitter (σ = jitter ×
+    /// each range), seeded by --seed and i; existing images are kept, so an
+    /// interrupted run resumes. Example: tgv-twin generate --run runs/stage2
+    /// --count 100 --jitter 0.05 --out dataset/
+    Generate(GenerateArgs),
+    /// Run the paper's whole workflow on the embedded default, and write report.md.
+    ///
+    /// Synthesize → reconstruct → twin from Model 2 → target (rendered from the
+    /// calibrated scene at hidden parameters, or --target) → stage 1 → stage 2
+    /// (calibrated pitch, transferred weights, lr 1e-4) → compare (with random
+    /// search) → dataset. Defaults fit 2 cores in minutes; the paper's sizes:
+    /// --steps-stage2 10000 --resolution 0x0 --samples 0 (the scene's own).
+    /// Example: tgv-twin run --out runs/default
+    Run(RunArgs),
+}
+
+#[derive(Args)]
+pub struct SynthArgs {
+    #[command(flatten)]
+    geometry: GeometryArgs,
+    #[command(flatten)]
+    sampling: SamplingArgs,
+    /// Output file; the extension picks the format (.ply, .xyz, .csv).
+    #[arg(long)]
+    out: PathBuf,
+    /// Override the format the extension implies.
+    #[arg(long, value_enum)]
+    format: Option<FormatArg>,
+}
+
+impl From<SynthArgs> for commands::SynthRequest {
+    fn from(a: SynthArgs) -> Self {
+        Self {
+            params: a.geometry.into(),
+            sampling: a.sampling.into(),
+            out: a.out,
+            format: a.format.map(Into::into),
+        }
+    }
+}
+
+#[derive(Args)]
+pub struct ReconstructArgs {
+    /// Point cloud (.ply, .xyz, .txt, .pts, .csv), µm.
+    input: PathBuf,
+    /// Output folder.
+    #[arg(long)]
+    out: PathBuf,
+    /// Skip Model 1 (Poisson), the slowest step.
+    #[arg(long)]
+    skip_model1: bool,
+    /// Model 1 grid cell, µm.
+    #[arg(long, default_value_t = Model1Options::default().cell)]
+    cell: f64,
+    /// Nearest points per Model 2 vertex.
+    #[arg(long, default_value_t = Model2Options::default().neighbours)]
+    neighbours: usize,
+    /// Laplacian smoothing passes over Model 2's vertex radii.
+    #[arg(long, default_value_t = Model2Options::default().smooth_iterations)]
+    smooth: usize,
+}
+
+impl From<ReconstructArgs> for commands::ReconstructRequest {
+    fn from(a: ReconstructArgs) -> Self {
+        Self {
+            input: a.input,
+            out: a.out,
+            options: ReconstructOptions {
+                model2: Model2Options {
+                    neighbours: a.neighbours,
+                    smooth_iterations: a.smooth,
+                    ..Default::default()
+                },
+                model1: Model1Options { cell: a.cell, ..Default::default() },
+                skip_model1: a.skip_model1,
+            },
+        }
+    }
+}
+
+#[derive(Args)]
+pub struct HistogramArgs {
+    image: PathBuf,
+    /// Target micrograph Q: prints KL(Q ‖ P) and the reward −KL.
+    #[arg(long)]
+    target: Option<PathBuf>,
+    /// Write a PNG plot of the three channels (and the target's).
+    #[arg(long)]
+    plot: Option<PathBuf>,
+}
+
+impl From<HistogramArgs> for commands::HistogramRequest {
+    fn from(a: HistogramArgs) -> Self {
+        Self { image: a.image, target: a.target, plot: a.plot }
+    }
+}
+
+#[derive(Args)]
+pub struct TemplateArgs {
+    #[command(flatten)]
+    geometry: GeometryArgs,
+    /// Vertices around each ring.
+    #[arg(long, default_value_t = 128)]
+    around: usize,
+    /// Ring intervals on each of the two parabolas (the waist is always a ring).
+    #[arg(long, default_value_t = 115)]
+    segments_per_half: usize,
+    /// Output mesh (.obj keeps quads; .ply and .stl are triangulated).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+impl From<TemplateArgs> for commands::TemplateRequest {
+    fn from(a: TemplateArgs) -> Self {
+        Self {
+            params: a.geometry.into(),
+            around: a.around,
+            segments_per_half: a.segments_per_half,
+            out: a.out,
+        }
+    }
+}
+
+/// The seven template parameters; defaults are the paper's.
+#[derive(Args)]
+struct GeometryArgs {
+    /// Top diameter, µm.
+    #[arg(long, default_value_t = TgvParams::default().d_top)]
+    d_top: f64,
+    /// Waist diameter, µm.
+    #[arg(long, default_value_t = TgvParams::default().d_waist)]
+    d_waist: f64,
+    /// Bottom diameter, µm.
+    #[arg(long, default_value_t = TgvParams::default().d_bottom)]
+    d_bottom: f64,
+    /// Total height H, µm.
+    #[arg(long, default_value_t = TgvParams::default().height)]
+    height: f64,
+    /// Waist height as a fraction of H, in (0, 1).
+    #[arg(long, default_value_t = TgvParams::default().waist_ratio)]
+    waist_ratio: f64,
+    /// Lower width: radius of the lower parabola's middle control point, µm.
+    #[arg(long, default_value_t = TgvParams::default().w_lower)]
+    w_lower: f64,
+    /// Upper width: radius of the upper parabola's middle control point, µm.
+    #[arg(long, default_value_t = TgvParams::default().w_upper)]
+    w_upper: f64,
+}
+
+impl From<GeometryArgs> for TgvParams {
+    fn from(g: GeometryArgs) -> Self {
+        Self {
+            d_top: g.d_top,
+            d_waist: g.d_waist,
+            d_bottom: g.d_bottom,
+            height: g.height,
+            waist_ratio: g.waist_ratio,
+            w_lower: g.w_lower,
+            w_upper: g.w_upper,
+        }
+    }
+}
+
+/// Sampling and scanner-defect options; defaults give the paper's cloud.
+#[derive(Args)]
+struct SamplingArgs {
+    /// Points per slice ring and on the top ring, uniform in angle.
+    #[arg(long, default_value_t = SynthOptions::default().points_per_layer)]
+    points_per_layer: usize,
+    /// Layers after the top-ring repair.
+    #[arg(long, default_value_t = SynthOptions::default().layers)]
+    layers: usize,
+    /// Random points, uniform by area on the lateral surface.
+    #[arg(long, default_value_t = SynthOptions::default().random_points)]
+    random_points: usize,
+    /// Seed of the random track, the noise and the outliers.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Gaussian noise σ added to every surface point, µm.
+    #[arg(long, default_value_t = 0.0)]
+    noise: f64,
+    /// Outliers added, as a fraction of the surface points.
+    #[arg(long, default_value_t = 0.0)]
+    outliers: f64,
+    /// Tilt of the via's axis from +z, degrees.
+    #[arg(long, default_value_t = 0.0)]
+    tilt: f64,
+    /// Direction of the tilt in the xy plane, degrees from +x.
+    #[arg(long, default_value_t = 0.0)]
+    tilt_azimuth: f64,
+    /// Offset of the via's bottom centre, µm, as x,y,z.
+    #[arg(long, value_delimiter = ',', num_args = 3, default_values_t = [0.0, 0.0, 0.0])]
+    offset: Vec<f64>,
+}
+
+impl From<SamplingArgs> for SynthOptions {
+    fn from(s: SamplingArgs) -> Self {
+        Self {
+            points_per_layer: s.points_per_layer,
+            layers: s.layers,
+            random_points: s.random_points,
+            seed: s.seed,
+            noise_sigma: s.noise,
+            outlier_fraction: s.outliers,
+            tilt_deg: s.tilt,
+            tilt_azimuth_deg: s.tilt_azimuth,
+            offset: [s.offset[0], s.offset[1], s.offset[2]],
+        }
+    }
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum FormatArg {
+    Ply,
+    PlyAscii,
+    Xyz,
+    Csv,
+}
+
+impl From<FormatArg> for CloudFormat {
+    fn from(f: FormatArg) -> Self {
+        match f {
+            FormatArg::Ply => Self::PlyBinary,
+            FormatArg::PlyAscii => Self::PlyAscii,
+            FormatArg::Xyz => Self::Xyz,
+            FormatArg::Csv => Self::Csv,
+        }
+    }
+}

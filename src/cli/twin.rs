@@ -1,0 +1,306 @@
+//! Flags of the commands that drive the digital twin.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::builder::{PossibleValuesParser, TypedValueParser};
+use clap::Args;
+use tgv_twin::commands::{self, BenchSection};
+use tgv_twin::twin::Timeouts;
+
+use super::ppo::PpoArgs;
+
+/// Seconds, as clap parses them.
+fn seconds(s: &str) -> Result<Duration, String> {
+    s.parse::<u64>().map(Duration::from_secs).map_err(|e| format!("{s}: {e} (whole seconds)"))
+}
+
+#[derive(Args)]
+pub struct RenderArgs {
+    /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
+    #[arg(long)]
+    blender: Option<PathBuf>,
+    /// Scene file (default: the shipped scenes/tgv_array_8x6.json, wherever tgv-twin is installed).
+    #[arg(long)]
+    scene: Option<PathBuf>,
+    /// Via mesh (OBJ, µm, via frame), e.g. Model 2 from `reconstruct`.
+    #[arg(long)]
+    mesh: PathBuf,
+    #[arg(long)]
+    params: Option<PathBuf>,
+    /// Output PNG (8-bit sRGB RGB).
+    #[arg(long)]
+    out: PathBuf,
+    /// Cycles seed (also the camera noise's).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Override the scene's sample count.
+    #[arg(long)]
+    samples: Option<u32>,
+    /// Seconds allowed for start-up (scene build) and for the render, each.
+    #[arg(long, value_parser = seconds, default_value = "600")]
+    timeout: Duration,
+}
+
+impl From<RenderArgs> for commands::RenderRequest {
+    fn from(a: RenderArgs) -> Self {
+        Self {
+            blender: a.blender,
+            scene: a.scene,
+            mesh: a.mesh,
+            params: a.params,
+            out: a.out,
+            seed: a.seed,
+            samples: a.samples,
+            timeouts: Timeouts::both(a.timeout),
+        }
+    }
+}
+
+#[derive(Args)]
+pub struct TrainArgs {
+    #[arg(long)]
+    blender: Option<PathBuf>,
+    /// Scene file (new run default: the shipped scenes/tgv_array_8x6.json).
+    #[arg(long)]
+    scene: Option<PathBuf>,
+    /// Via mesh (new run default: the paper's via, written into the run folder).
+    #[arg(long)]
+    mesh: Option<PathBuf>,
+    /// Target micrograph (PNG, JPEG, TIFF).
+    #[arg(long, conflicts_with = "target_params")]
+    target: Option<PathBuf>,
+    /// Physical parameters (JSON) to render the target from (new run
+    /// default, without --target: the shipped scenes/demo_target_params.json).
+    #[arg(long)]
+    target_params: Option<PathBuf>,
+    /// Run folder (new run default: runs/train-N, the first free N; when
+    /// resuming: the checkpoint's run).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// A run folder, its ckpt/ folder or one checkpoint to continue from.
+    #[arg(long)]
+    resume: Option<PathBuf>,
+    /// Environment steps (renders) to train for.
+    #[arg(long, default_value_t = 10_000)]
+    steps: u64,
+    /// Blender workers = parallel environments.
+    #[arg(long)]
+    workers: Option<usize>,
+    #[command(flatten)]
+    ppo: PpoArgs,
+    /// Steps per episode (truncated there).
+    #[arg(long)]
+    episode_length: Option<usize>,
+    /// Samples per pixel for the training renders (default: the scene's).
+    #[arg(long)]
+    samples: Option<u32>,
+    /// Checkpoint every N PPO updates (also at the end and on Ctrl-C / SIGTERM).
+    #[arg(long, default_value_t = 1)]
+    checkpoint_every: usize,
+    /// Label of this stage in logs and figures (default "stage 1", "stage 2", …).
+    #[arg(long)]
+    stage: Option<String>,
+    /// Seconds a worker may take to start or to render before it is restarted.
+    #[arg(long, value_parser = seconds, default_value = "600")]
+    render_timeout: Duration,
+}
+
+impl From<TrainArgs> for commands::TrainOptions {
+    fn from(a: TrainArgs) -> Self {
+        Self {
+            blender: a.blender,
+            scene: a.scene,
+            mesh: a.mesh,
+            target: a.target,
+            target_params: a.target_params,
+            out: a.out,
+            resume: a.resume,
+            steps: a.steps,
+            workers: a.workers,
+            learning_rate: a.ppo.lr,
+            ppo: a.ppo.into(),
+            episode_length: a.episode_length,
+            samples: a.samples,
+            checkpoint_every: a.checkpoint_every,
+            stage: a.stage,
+            timeouts: Timeouts::both(a.render_timeout),
+        }
+    }
+}
+
+#[derive(Args)]
+pub struct BenchArgs {
+    /// Runs per figure; the median is reported.
+    #[arg(long, default_value_t = 5)]
+    repeats: usize,
+    /// Scratch folder for the files it writes and reads.
+    #[arg(long, default_value = "target/bench")]
+    dir: PathBuf,
+    /// Blender for the digital-twin figures (default: TGV_BLENDER, else `blender`).
+    #[arg(long)]
+    blender: Option<PathBuf>,
+    /// Leave out the figures that need Blender.
+    #[arg(long)]
+    skip_twin: bool,
+    /// Sections to run (default: all but alignment, which takes 15–30 minutes).
+    #[arg(long, value_delimiter = ',', value_parser = bench_section())]
+    only: Vec<BenchSection>,
+}
+
+/// `--only`'s values: the library's section names, the one list of them.
+fn bench_section() -> impl TypedValueParser<Value = BenchSection> {
+    PossibleValuesParser::new(BenchSection::ALL.map(BenchSection::name))
+        .map(|name| BenchSection::from_name(&name).expect("one of the possible values"))
+}
+
+impl From<BenchArgs> for commands::BenchOptions {
+    fn from(a: BenchArgs) -> Self {
+        Self {
+            dir: a.dir,
+            repeats: a.repeats,
+            blender: (!a.skip_twin).then(|| tgv_twin::twin::resolve_blender(a.blender.as_deref())),
+            sections: if a.only.is_empty() { BenchSection::DEFAULT.to_vec() } else { a.only },
+        }
+    }
+}
+
+#[derive(Args)]
+pub struct CompareArgs {
+    #[arg(long)]
+    target: PathBuf,
+    #[arg(long, num_args = 1.., required = true)]
+    runs: Vec<PathBuf>,
+    #[arg(long)]
+    out: PathBuf,
+    /// Renders for each baseline, random search and CMA-ES, in the last
+    /// run's scene (0: none).
+    #[arg(long, alias = "random-budget", default_value_t = 0)]
+    baseline_budget: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long)]
+    blender: Option<PathBuf>,
+    #[arg(long, default_value_t = 1)]
+    workers: usize,
+}
+
+impl From<CompareArgs> for commands::CompareOptions {
+    fn from(a: CompareArgs) -> Self {
+        Self {
+            target: a.target,
+            runs: a.runs,
+            out: a.out,
+            baseline_budget: a.baseline_budget,
+            seed: a.seed,
+            blender: a.blender,
+            workers: a.workers,
+        }
+    }
+}
+
+#[derive(Args)]
+pub struct GenerateArgs {
+    /// The training run whose best parameters the images vary around.
+    #[arg(long)]
+    run: PathBuf,
+    /// Images in the dataset.
+    #[arg(long)]
+    count: usize,
+    /// σ of each parameter's Gaussian jitter, as a fraction of its range.
+    #[arg(long, default_value_t = 0.05)]
+    jitter: f64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 1)]
+    workers: usize,
+    /// Samples per pixel (default: the scene's).
+    #[arg(long)]
+    samples: Option<u32>,
+    #[arg(long)]
+    blender: Option<PathBuf>,
+}
+
+impl From<GenerateArgs> for commands::GenerateOptions {
+    fn from(a: GenerateArgs) -> Self {
+        Self {
+            run: a.run,
+            count: a.count,
+            jitter: a.jitter,
+            seed: a.seed,
+            out: a.out,
+            workers: a.workers,
+            samples: a.samples,
+            blender: a.blender,
+            timeouts: Timeouts::default(),
+        }
+    }
+}
+
+#[derive(Args)]
+pub struct RunArgs {
+    #[arg(long, default_value = "runs/default")]
+    out: PathBuf,
+    #[arg(long)]
+    blender: Option<PathBuf>,
+    /// Your own target micrograph; without it the target is rendered from
+    /// the calibrated scene at scenes/demo_target_params.json.
+    #[arg(long)]
+    target: Option<PathBuf>,
+    #[arg(long, default_value_t = 768)]
+    steps_stage1: u64,
+    #[arg(long, default_value_t = 512)]
+    steps_stage2: u64,
+    /// Adam's learning rate in stage 2 (the paper anneals it to 1e-4).
+    #[arg(long, default_value_t = 1e-4)]
+    lr_stage2: f64,
+    #[arg(long, default_value_t = 1)]
+    workers: usize,
+    /// Training render size WxH (0x0: the scene's own).
+    #[arg(long, default_value = "128x96", value_parser = parse_resolution)]
+    resolution: (u32, u32),
+    /// Samples per pixel (0: the scene's own).
+    #[arg(long, default_value_t = 4)]
+    samples: u32,
+    /// PPO's rollout length per worker (the rest of the twin's PPO settings:
+    /// --batch-size 32 --gamma 0 --lr 3e-3 --log-std-init -1).
+    #[arg(long, default_value_t = commands::twin_ppo().n_steps)]
+    n_steps: usize,
+    /// Images in the generated dataset.
+    #[arg(long, default_value_t = 8)]
+    dataset: usize,
+    /// Renders for each baseline, random search and CMA-ES (default: the PPO budget).
+    #[arg(long, alias = "random-budget")]
+    baseline_budget: Option<usize>,
+    /// Seed of PPO, of the baselines and of the dataset's jitter: another seed, another run.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+fn parse_resolution(text: &str) -> Result<(u32, u32), String> {
+    text.split_once('x')
+        .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
+        .ok_or_else(|| format!("{text}: expected WIDTHxHEIGHT, e.g. 128x96"))
+}
+
+impl From<RunArgs> for commands::PipelineOptions {
+    fn from(a: RunArgs) -> Self {
+        Self {
+            out: a.out,
+            blender: a.blender,
+            target: a.target,
+            steps_stage1: a.steps_stage1,
+            steps_stage2: a.steps_stage2,
+            lr_stage2: a.lr_stage2,
+            workers: a.workers,
+            resolution: a.resolution,
+            samples: a.samples,
+            n_steps: a.n_steps,
+            dataset: a.dataset,
+            baseline_budget: a.baseline_budget,
+            seed: a.seed,
+        }
+    }
+}

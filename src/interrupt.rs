@@ -1,0 +1,57 @@
+//! Ctrl-C and SIGTERM (how Slurm and Kubernetes stop a job) as one request to
+//! stop. The first signal sets a flag that long commands check at their safe
+//! points (a checkpoint, the next image) and cuts a render in flight; a second
+//! one exits at once with 130.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Once;
+
+use tokio::sync::Notify;
+
+static REQUESTED: AtomicBool = AtomicBool::new(false);
+static NOTIFY: Notify = Notify::const_new();
+
+/// The exit code of a command stopped by a signal (128 + SIGINT).
+pub const EXIT_CODE: u8 = 130;
+
+/// Starts listening for SIGINT and SIGTERM (idempotent). Until it is called
+/// the signals keep their default action, which ends the process.
+pub fn install() {
+    static INSTALLED: Once = Once::new();
+    INSTALLED.call_once(|| {
+        let rt = crate::runtime::get();
+        let _guard = rt.enter();
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+            .expect("SIGTERM handler");
+        rt.spawn(async move {
+            loop {
+                tokio::select! {
+                    _ = tokio::signal::ctrl_c() => {}
+                    _ = term.recv() => {}
+                }
+                if REQUESTED.swap(true, Ordering::SeqCst) {
+                    eprintln!("interrupted twice: exiting now");
+                    std::process::exit(EXIT_CODE.into());
+                }
+                tracing::warn!("interrupted: finishing the step in flight (again to exit at once)");
+                NOTIFY.notify_waiters();
+            }
+        });
+    });
+}
+
+/// Whether a stop was requested.
+pub fn requested() -> bool {
+    REQUESTED.load(Ordering::SeqCst)
+}
+
+/// Resolves once a stop is requested (never, if [`install`] was not called).
+pub async fn wait() {
+    let notified = NOTIFY.notified();
+    tokio::pin!(notified);
+    notified.as_mut().enable();
+    if requested() {
+        return;
+    }
+    notified.await;
+}

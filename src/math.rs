@@ -1,0 +1,132 @@
+//! The small shared numerics: one symmetric eigensolver (cyclic Jacobi), the
+//! median and the MAD. Reconstruction (axis and normal fits), CMA-ES and the
+//! bench all use these. Jacobi rather than nalgebra: the matrices are 3 × 3 or
+//! 10 × 10, and one in-place routine over a slice serves both without
+//! allocating in Model 1's per-point normal fits.
+
+use ndarray::{Array1, Array2};
+
+/// Sweeps before giving up (Jacobi converges quadratically: 5–10 suffice).
+const MAX_SWEEPS: usize = 100;
+
+/// Diagonalises the symmetric row-major n × n matrix `a` in place by cyclic
+/// Jacobi rotations, accumulating the rotations into `v` (start it at the
+/// identity): afterwards `a`'s diagonal holds the eigenvalues and `v`'s
+/// columns the matching unit eigenvectors.
+pub fn jacobi(a: &mut [f64], v: &mut [f64], n: usize) {
+    assert!(a.len() == n * n && v.len() == n * n, "n × n matrices");
+    for _ in 0..MAX_SWEEPS {
+        let (mut off, mut diag) = (0.0, 0.0);
+        for i in 0..n {
+            diag += a[i * n + i].powi(2);
+            for j in i + 1..n {
+                off += a[i * n + j].powi(2);
+            }
+        }
+        if off <= 1e-30 * diag.max(1e-300) {
+            break;
+        }
+        for p in 0..n {
+            for q in p + 1..n {
+                rotate(a, v, n, p, q);
+            }
+        }
+    }
+}
+
+/// The Jacobi rotation that zeroes a[p][q].
+fn rotate(a: &mut [f64], v: &mut [f64], n: usize, p: usize, q: usize) {
+    let apq = a[p * n + q];
+    if apq == 0.0 {
+        return;
+    }
+    let theta = (a[q * n + q] - a[p * n + p]) / (2.0 * apq);
+    let t = if theta == 0.0 { 1.0 } else { theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt()) };
+    let c = 1.0 / (t * t + 1.0).sqrt();
+    let s = t * c;
+    for k in 0..n {
+        let (akp, akq) = (a[k * n + p], a[k * n + q]);
+        a[k * n + p] = c * akp - s * akq;
+        a[k * n + q] = s * akp + c * akq;
+    }
+    for k in 0..n {
+        let (apk, aqk) = (a[p * n + k], a[q * n + k]);
+        a[p * n + k] = c * apk - s * aqk;
+        a[q * n + k] = s * apk + c * aqk;
+    }
+    for k in 0..n {
+        let (vkp, vkq) = (v[k * n + p], v[k * n + q]);
+        v[k * n + p] = c * vkp - s * vkq;
+        v[k * n + q] = s * vkp + c * vkq;
+    }
+}
+
+/// Eigenvalues and eigenvectors (columns) of a symmetric matrix, unsorted.
+pub fn symmetric_eigen(m: &Array2<f64>) -> (Array1<f64>, Array2<f64>) {
+    let n = m.nrows();
+    let mut a = m.as_standard_layout().into_owned();
+    let mut v = Array2::eye(n);
+    jacobi(a.as_slice_mut().expect("standard layout"), v.as_slice_mut().expect("standard layout"), n);
+    (a.diag().to_owned(), v)
+}
+
+/// Eigenvalues, ascending, and the unit eigenvectors (as rows) of a
+/// symmetric 3 × 3 matrix.
+pub fn symmetric_eigen3(m: [[f64; 3]; 3]) -> ([f64; 3], [[f64; 3]; 3]) {
+    let mut a: [f64; 9] = std::array::from_fn(|k| m[k / 3][k % 3]);
+    let mut v = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
+    jacobi(&mut a, &mut v, 3);
+    let mut order = [0, 1, 2];
+    order.sort_by(|&i, &j| a[i * 3 + i].total_cmp(&a[j * 3 + j]));
+    (order.map(|i| a[i * 3 + i]), order.map(|i| [v[i], v[3 + i], v[6 + i]]))
+}
+
+/// Median of `values` (reordered in place; the upper middle of an even
+/// count); NaN when empty.
+pub fn median(values: &mut [f64]) -> f64 {
+    if values.is_empty() {
+        return f64::NAN;
+    }
+    let mid = values.len() / 2;
+    *values.select_nth_unstable_by(mid, f64::total_cmp).1
+}
+
+/// Median absolute deviation from `centre`, scaled to σ for Gaussian data.
+pub fn mad_sigma(values: &[f64], centre: f64) -> f64 {
+    let mut dev: Vec<f64> = values.iter().map(|v| (v - centre).abs()).collect();
+    1.482_6 * median(&mut dev)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn jacobi_rebuilds_a_10_by_10_matrix() {
+        let n = 10;
+        let m = Array2::from_shape_fn((n, n), |(i, j)| {
+            1.0 / (1.0 + i as f64 + j as f64) + if i == j { 2.0 } else { 0.0 }
+        });
+        let (values, vectors) = symmetric_eigen(&m);
+        let rebuilt = vectors.dot(&Array2::from_diag(&values)).dot(&vectors.t());
+        assert!((&rebuilt - &m).iter().all(|d| d.abs() < 1e-12), "{rebuilt}");
+    }
+
+    #[test]
+    fn the_3_by_3_eigenvalues_come_sorted_with_unit_vectors() {
+        let (values, vectors) = symmetric_eigen3([[4.0, 1.0, 0.5], [1.0, 3.0, 0.2], [0.5, 0.2, 1.0]]);
+        assert!(values[0] <= values[1] && values[1] <= values[2]);
+        assert!((values.iter().sum::<f64>() - 8.0).abs() < 1e-12);
+        for v in vectors {
+            assert!((v.iter().map(|x| x * x).sum::<f64>() - 1.0).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn median_and_mad() {
+        assert_eq!(median(&mut [3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&mut [4.0, 1.0, 3.0, 2.0]), 3.0);
+        assert!(median(&mut []).is_nan());
+        assert!((mad_sigma(&[1.0, 2.0, 3.0, 4.0, 100.0], 3.0) - 1.482_6).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,241 @@
+//! `Renderer`: the one synchronous way to render the twin. It owns the worker
+//! pool (on the library's single runtime), the timeouts, the camera model (the
+//! read noise is a post-processing step here, not the transport's) and the
+//! histograms of what it renders. `train`, `compare`, `generate`, `run`,
+//! `render` and `bench` all go through it; the async [`Worker`] and
+//! [`WorkerPool`] stay underneath for whoever needs them.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use super::histogram::{Histogram, ImageError};
+use super::pool::{PoolOptions, WorkerPool};
+use super::scene::{SceneError, SceneSpec};
+use super::worker::{Hello, RenderJob, Rendered, WorkerCommand, WorkerError};
+use crate::{interrupt, runtime};
+
+/// How long a worker may take, with named defaults.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Timeouts {
+    /// Start-up, scene build included.
+    pub startup: Duration,
+    /// One render.
+    pub render: Duration,
+}
+
+impl Timeouts {
+    /// A full-size scene's boolean build takes tens of seconds on 2 cores.
+    pub const STARTUP: Duration = Duration::from_secs(300);
+    /// The slowest shipped render (full size, 64 samples) takes a few minutes.
+    pub const RENDER: Duration = Duration::from_secs(600);
+
+    /// The same limit for start-up and render (`--timeout`, `--render-timeout`).
+    pub fn both(limit: Duration) -> Self {
+        Self { startup: limit, render: limit }
+    }
+}
+
+impl Default for Timeouts {
+    fn default() -> Self {
+        Self { startup: Self::STARTUP, render: Self::RENDER }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum TwinError {
+    #[error(transparent)]
+    Worker(#[from] WorkerError),
+    #[error(transparent)]
+    Scene(#[from] SceneError),
+    #[error(transparent)]
+    Image(#[from] ImageError),
+    #[error(transparent)]
+    Param(#[from] super::scene::ParamError),
+    #[error("{}: no such mesh file", .0.display())]
+    NoMesh(PathBuf),
+    #[error("{}: {source}", path.display())]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("interrupted: the render in flight was stopped")]
+    Interrupted,
+}
+
+/// What to render and with what.
+#[derive(Debug, Clone)]
+pub struct RendererOptions {
+    /// A Blender executable or a Python with the `bpy` module.
+    pub blender: PathBuf,
+    pub scene: PathBuf,
+    /// The via mesh (OBJ, µm, via frame).
+    pub mesh: PathBuf,
+    /// Where the workers write (created; made absolute).
+    pub out_dir: PathBuf,
+    /// Parallel Blender workers.
+    pub workers: usize,
+    pub timeouts: Timeouts,
+}
+
+impl RendererOptions {
+    pub fn new(blender: &Path, scene: &Path, mesh: &Path, out_dir: &Path) -> Self {
+        Self {
+            blender: blender.to_owned(),
+            scene: scene.to_owned(),
+            mesh: mesh.to_owned(),
+            out_dir: out_dir.to_owned(),
+            workers: 1,
+            timeouts: Timeouts::default(),
+        }
+    }
+
+    pub fn workers(self, workers: usize) -> Self {
+        Self { workers: workers.max(1), ..self }
+    }
+
+    pub fn timeouts(self, timeouts: Timeouts) -> Self {
+        Self { timeouts, ..self }
+    }
+}
+
+/// A render as the camera saw it, and its 768-bin histogram.
+#[derive(Debug, Clone)]
+pub struct Observed {
+    pub rendered: Rendered,
+    pub histogram: Histogram,
+}
+
+/// Dropping a renderer shuts its workers down cleanly, as [`Renderer::shutdown`] does.
+pub struct Renderer {
+    /// Always Some but in `drop`.
+    pool: Option<WorkerPool>,
+    scene: SceneSpec,
+    out_dir: PathBuf,
+}
+
+impl Renderer {
+    /// Checks the scene and mesh, then starts the workers (each builds the scene).
+    pub fn start(opts: &RendererOptions) -> Result<Self, TwinError> {
+        let scene = SceneSpec::load(&opts.scene)?;
+        if !opts.mesh.is_file() {
+            return Err(TwinError::NoMesh(opts.mesh.clone()));
+        }
+        let io = |source| TwinError::Io { path: opts.out_dir.clone(), source };
+        std::fs::create_dir_all(&opts.out_dir).map_err(io)?;
+        let out_dir = opts.out_dir.canonicalize().map_err(io)?;
+        // The worker reads the scene with its defaults filled in: they live in Rust only.
+        let effective = scene.write_effective(&out_dir).map_err(io)?;
+        let command =
+            WorkerCommand::blender(&opts.blender, &super::worker_script(), &out_dir, &effective, &opts.mesh);
+        let pool_options = PoolOptions {
+            workers: opts.workers,
+            startup_timeout: opts.timeouts.startup,
+            render_timeout: opts.timeouts.render,
+            ..Default::default()
+        };
+        let pool = interruptible(WorkerPool::start(command, pool_options))?.map_err(|e| match e {
+            // Name the user's scene file, not the effective copy the worker read.
+            WorkerError::UnknownTarget { name, target, blender, known, .. } => {
+                WorkerError::UnknownTarget { scene: opts.scene.clone(), name, target, blender, known }
+            }
+            WorkerError::Refused { cmd, message } if cmd == "load_scene" => WorkerError::Refused {
+                cmd,
+                message: format!("{} with {}: {message}", opts.scene.display(), opts.mesh.display()),
+            },
+            e => e,
+        })?;
+        Ok(Self { pool: Some(pool), scene, out_dir })
+    }
+
+    /// Starts one worker, renders `job`, shuts it down.
+    pub fn render_once(opts: &RendererOptions, job: RenderJob) -> Result<(Rendered, Hello), TwinError> {
+        let renderer = Self::start(&RendererOptions { workers: 1, ..opts.clone() })?;
+        let result = renderer.render(vec![job]).map(|mut r| r.remove(0));
+        let hello = renderer.hello().clone();
+        Ok((result?, hello))
+    }
+
+    fn pool(&self) -> &WorkerPool {
+        self.pool.as_ref().expect("taken only in drop")
+    }
+
+    pub fn scene(&self) -> &SceneSpec {
+        &self.scene
+    }
+
+    /// The folder the renders are written to (absolute).
+    pub fn out_dir(&self) -> &Path {
+        &self.out_dir
+    }
+
+    /// The first worker's handshake: the Blender build and its features.
+    pub fn hello(&self) -> &Hello {
+        self.pool().hello()
+    }
+
+    pub fn workers(&self) -> usize {
+        self.pool().size()
+    }
+
+    /// Workers restarted after a fault, and renders sent again because of one.
+    pub fn restarts(&self) -> usize {
+        self.pool().restarts()
+    }
+
+    pub fn repeats(&self) -> usize {
+        self.pool().repeats()
+    }
+
+    /// Pids of the live workers (for fault injection).
+    pub fn pids(&self) -> Vec<u32> {
+        runtime::block_on(self.pool().pids())
+    }
+
+    /// Renders every job in parallel, in order, each through the camera model.
+    /// The first failure is returned; a stop request cuts the batch.
+    pub fn render(&self, jobs: Vec<RenderJob>) -> Result<Vec<Rendered>, TwinError> {
+        let seeds: Vec<u64> = jobs.iter().map(|j| j.seed).collect();
+        let results = interruptible(self.pool().render_batch(jobs))?;
+        let sigma = self.scene.render.sensor_noise;
+        results
+            .into_iter()
+            .zip(seeds)
+            .map(|(r, seed)| {
+                let r = r?;
+                if sigma > 0.0 {
+                    super::sensor::expose_file(&r.path, sigma, seed)?;
+                }
+                Ok(r)
+            })
+            .collect()
+    }
+
+    /// Renders every job and reads each image's histogram.
+    pub fn observe(&self, jobs: Vec<RenderJob>) -> Result<Vec<Observed>, TwinError> {
+        self.render(jobs)?
+            .into_iter()
+            .map(|rendered| Ok(Observed { histogram: Histogram::of_file(&rendered.path)?, rendered }))
+            .collect()
+    }
+
+    /// Shuts every worker down cleanly (what dropping the renderer does).
+    pub fn shutdown(self) {}
+}
+
+impl Drop for Renderer {
+    fn drop(&mut self) {
+        let Some(pool) = self.pool.take() else { return };
+        // Inside an async context a blocking wait would panic: there the
+        // workers are killed as their handles drop.
+        if tokio::runtime::Handle::try_current().is_err() {
+            runtime::block_on(pool.shutdown());
+        }
+    }
+}
+
+/// Runs `future` on the runtime unless a stop is requested first.
+fn interruptible<F: std::future::Future>(future: F) -> Result<F::Output, TwinError> {
+    runtime::block_on(async {
+        tokio::select! {
+            out = future => Ok(out),
+            _ = interrupt::wait() => Err(TwinError::Interrupted),
+        }
+    })
+}
