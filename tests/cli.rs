@@ -217,3 +217,37 @@ fn histogram_reads_an_images_noise() {
     assert!((noise - 5.0).abs() < 0.4, "{noise}");
     assert!(stdout(&tgv(&["histogram", path.to_str().unwrap()])).contains("noise "));
 }
+
+/// `tgv-twin … | head`: a reader that goes away ends the command quietly, exit 0.
+#[test]
+fn a_closed_stdout_ends_quietly() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("c.ply");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_tgv-twin"))
+        .args(["synth", "--out", out.to_str().unwrap()])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take()); // the reader is gone before anything is printed
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", common::stderr(&o));
+    assert!(common::stderr(&o).is_empty(), "{}", common::stderr(&o));
+}
+
+/// The shipped scene is found from the install, not the working directory.
+#[test]
+fn render_finds_the_shipped_scene_from_any_folder() {
+    let cwd = tempfile::tempdir().unwrap();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_tgv-twin"))
+        .current_dir(cwd.path())
+        .args(["render", "--mesh", "missing.obj", "--out", "x.png"])
+        .output()
+        .unwrap();
+    let err = common::stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("missing.obj: no such mesh file"),
+        "the scene loaded, the mesh is what is missing: {err}"
+    );
+}

@@ -136,3 +136,78 @@ fn a_checkpoint_from_another_scene_is_refused() {
     assert_eq!(o.status.code(), Some(1), "{err}");
     assert!(err.contains("another scene") && err.contains("four.json"), "{err}");
 }
+
+/// A second trainer on a folder in use is refused with the holder's pid; a
+/// SIGTERM (how Slurm and Kubernetes stop a job) ends training after a
+/// checkpoint, with exit code 130 and the summary printed.
+#[test]
+fn a_busy_run_folder_is_refused_and_sigterm_stops_after_a_checkpoint() {
+    let Some(blender) = common::blender() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let (scene, mesh) = tiny_setup(dir.path());
+    let run = dir.path().join("run");
+    let mut first = std::process::Command::new(env!("CARGO_BIN_EXE_tgv-twin"))
+        .args(["train", "--blender", blender.to_str().unwrap(), "--scene", scene.to_str().unwrap()])
+        .args(["--mesh", mesh.to_str().unwrap(), "--out", run.to_str().unwrap(), "--json"])
+        .args(["--steps", "100000", "--n-steps", "8", "--batch-size", "8"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let started = std::time::Instant::now();
+    while tgv_twin::rl::run::resolve_checkpoint(&run).is_err() {
+        assert!(started.elapsed().as_secs() < 120, "no checkpoint after 2 minutes");
+        std::thread::sleep(std::time::Duration::from_millis(200));
+    }
+    let second = tgv(&["train", "--resume", run.to_str().unwrap(), "--steps", "8"]);
+    let err = common::stderr(&second);
+    assert_eq!(second.status.code(), Some(1), "{err}");
+    assert!(err.contains(&format!("in use by process {}", first.id())), "{err}");
+
+    let _ = std::process::Command::new("kill").args(["-TERM", &first.id().to_string()]).status();
+    let out = first.wait_with_output().unwrap();
+    assert_eq!(out.status.code(), Some(130), "a stopped run exits 130");
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(summary["interrupted"], true);
+    let ckpt = tgv_twin::rl::run::resolve_checkpoint(&run).unwrap();
+    let agent = tgv_twin::rl::Ppo::load(&ckpt).unwrap();
+    assert_eq!(
+        summary["total_steps"].as_u64(),
+        Some(agent.total_steps),
+        "the summary's steps are the checkpoint's"
+    );
+    // The folder is free again: a resume takes it.
+    let o = tgv(&["train", "--resume", run.to_str().unwrap(), "--steps", "8", "--json"]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+}
+
+/// `tgv-twin train --blender B` and nothing else trains on the embedded
+/// default (shipped scene, the paper's via, the demo target), from any folder.
+#[test]
+fn train_with_nothing_else_uses_the_embedded_default_from_any_folder() {
+    let Some(blender) = common::blender() else { return };
+    let cwd = tempfile::tempdir().unwrap();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_tgv-twin"))
+        .current_dir(cwd.path())
+        .args(["train", "--blender", blender.to_str().unwrap()])
+        .args(["--steps", "8", "--n-steps", "8", "--batch-size", "8", "--samples", "1", "--json"])
+        .output()
+        .unwrap();
+    let err = common::stderr(&o);
+    assert!(o.status.success(), "{err}");
+    for said in [
+        "no --scene: using",
+        "no --mesh: using",
+        "no --target: rendering the demo target",
+        "no --out: using runs/train-1",
+    ] {
+        assert!(err.contains(said), "not said: {said}\n{err}");
+    }
+    let run = cwd.path().join("runs/train-1");
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap();
+    assert!(info["scene"].as_str().unwrap().ends_with("scenes/tgv_array_8x6.json"), "{info}");
+    assert!(
+        run.join("via.obj").is_file() && run.join("target.png").is_file() && run.join("best.png").is_file()
+    );
+}
