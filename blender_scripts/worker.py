@@ -27,7 +27,7 @@ import os
 import sys
 import time
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 MARKER = "@tgv-twin@ "
 
 _channel = None

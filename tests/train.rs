@@ -146,7 +146,7 @@ fn a_busy_run_folder_is_refused_and_sigterm_stops_after_a_checkpoint() {
     let dir = tempfile::tempdir().unwrap();
     let (scene, mesh) = tiny_setup(dir.path());
     let run = dir.path().join("run");
-    let mut first = std::process::Command::new(env!("CARGO_BIN_EXE_tgv-twin"))
+    let first = std::process::Command::new(env!("CARGO_BIN_EXE_tgv-twin"))
         .args(["train", "--blender", blender.to_str().unwrap(), "--scene", scene.to_str().unwrap()])
         .args(["--mesh", mesh.to_str().unwrap(), "--out", run.to_str().unwrap(), "--json"])
         .args(["--steps", "100000", "--n-steps", "8", "--batch-size", "8"])

@@ -41,7 +41,7 @@ async fn protocol_against_the_real_worker_on_both_runtimes() {
         let dir = tempfile::tempdir().unwrap();
         let (scene, mesh) = (ci_scene(dir.path(), 64, 48), small_mesh(dir.path()));
         let mut w = Worker::spawn(&command(&blender, dir.path(), &scene, &mesh), T).await.unwrap();
-        assert_eq!(w.hello.protocol, 1);
+        assert_eq!(w.hello.protocol, tgv_twin::twin::worker::PROTOCOL_VERSION);
         assert!(w.hello.scene_loaded);
         let version = w.hello.blender.clone();
         println!("{}: Blender {version}, denoiser {}", blender.display(), w.hello.features.denoiser);

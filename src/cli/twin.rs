@@ -10,13 +10,9 @@ use tgv_twin::twin::Timeouts;
 
 use super::ppo::PpoArgs;
 
-/// Seconds, as clap parses them.
-fn seconds(s: &str) -> Result<Duration, String> {
-    s.parse::<u64>().map(Duration::from_secs).map_err(|e| format!("{s}: {e} (whole seconds)"))
-}
-
 #[derive(Args)]
 pub struct RenderArgs {
+    /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
     /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
     #[arg(long)]
     blender: Option<PathBuf>,
@@ -38,8 +34,8 @@ pub struct RenderArgs {
     #[arg(long)]
     samples: Option<u32>,
     /// Seconds allowed for start-up (scene build) and for the render, each.
-    #[arg(long, value_parser = seconds, default_value = "600")]
-    timeout: Duration,
+    #[arg(long, default_value_t = Timeouts::RENDER.as_secs())]
+    timeout: u64,
 }
 
 impl From<RenderArgs> for commands::RenderRequest {
@@ -52,13 +48,14 @@ impl From<RenderArgs> for commands::RenderRequest {
             out: a.out,
             seed: a.seed,
             samples: a.samples,
-            timeouts: Timeouts::both(a.timeout),
+            timeouts: Timeouts::both(Duration::from_secs(a.timeout)),
         }
     }
 }
 
 #[derive(Args)]
 pub struct TrainArgs {
+    /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
     #[arg(long)]
     blender: Option<PathBuf>,
     /// Scene file (new run default: the shipped scenes/tgv_array_8x6.json).
@@ -102,8 +99,8 @@ pub struct TrainArgs {
     #[arg(long)]
     stage: Option<String>,
     /// Seconds a worker may take to start or to render before it is restarted.
-    #[arg(long, value_parser = seconds, default_value = "600")]
-    render_timeout: Duration,
+    #[arg(long, default_value_t = Timeouts::RENDER.as_secs())]
+    render_timeout: u64,
 }
 
 impl From<TrainArgs> for commands::TrainOptions {
@@ -124,7 +121,7 @@ impl From<TrainArgs> for commands::TrainOptions {
             samples: a.samples,
             checkpoint_every: a.checkpoint_every,
             stage: a.stage,
-            timeouts: Timeouts::both(a.render_timeout),
+            timeouts: Timeouts::both(Duration::from_secs(a.render_timeout)),
         }
     }
 }
@@ -138,6 +135,7 @@ pub struct BenchArgs {
     #[arg(long, default_value = "target/bench")]
     dir: PathBuf,
     /// Blender for the digital-twin figures (default: TGV_BLENDER, else `blender`).
+    /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
     #[arg(long)]
     blender: Option<PathBuf>,
     /// Leave out the figures that need Blender.
@@ -179,6 +177,7 @@ pub struct CompareArgs {
     baseline_budget: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
     #[arg(long)]
     blender: Option<PathBuf>,
     #[arg(long, default_value_t = 1)]
@@ -210,6 +209,7 @@ pub struct GenerateArgs {
     /// σ of each parameter's Gaussian jitter, as a fraction of its range.
     #[arg(long, default_value_t = 0.05)]
     jitter: f64,
+    /// Seed of the baselines.
     #[arg(long, default_value_t = 0)]
     seed: u64,
     #[arg(long)]
@@ -219,6 +219,7 @@ pub struct GenerateArgs {
     /// Samples per pixel (default: the scene's).
     #[arg(long)]
     samples: Option<u32>,
+    /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
     #[arg(long)]
     blender: Option<PathBuf>,
 }
@@ -243,6 +244,7 @@ impl From<GenerateArgs> for commands::GenerateOptions {
 pub struct RunArgs {
     #[arg(long, default_value = "runs/default")]
     out: PathBuf,
+    /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
     #[arg(long)]
     blender: Option<PathBuf>,
     /// Your own target micrograph; without it the target is rendered from

@@ -1,3 +1,4 @@
-//! What the tool shows a person: figures (PNG) and, later, reports.
+//! What the tool shows a person: the figures (PNG line and bar charts) that
+//! reconstruction, training and comparison draw.
 
 pub mod figure;

@@ -24,7 +24,7 @@ pub struct Timeouts {
 }
 
 impl Timeouts {
-    /// A full-size scene's boolean build takes tens of seconds on 2 cores.
+    /// Blender's start and a full-size scene's build, with room for a slow machine.
     pub const STARTUP: Duration = Duration::from_secs(300);
     /// The slowest shipped render (full size, 64 samples) takes a few minutes.
     pub const RENDER: Duration = Duration::from_secs(600);
@@ -108,6 +108,8 @@ pub struct Renderer {
     pool: Option<WorkerPool>,
     scene: SceneSpec,
     out_dir: PathBuf,
+    /// The effective scene file the workers read; removed with the renderer.
+    effective: PathBuf,
 }
 
 impl Renderer {
@@ -121,7 +123,10 @@ impl Renderer {
         std::fs::create_dir_all(&opts.out_dir).map_err(io)?;
         let out_dir = opts.out_dir.canonicalize().map_err(io)?;
         // The worker reads the scene with its defaults filled in: they live in Rust only.
-        let effective = scene.write_effective(&out_dir).map_err(io)?;
+        static RENDERERS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+        let n = RENDERERS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let effective = out_dir.join(format!(".scene.{}.{n}.json", std::process::id()));
+        scene.write_effective(&effective).map_err(io)?;
         let command =
             WorkerCommand::blender(&opts.blender, &super::worker_script(), &out_dir, &effective, &opts.mesh);
         let pool_options = PoolOptions {
@@ -130,7 +135,11 @@ impl Renderer {
             render_timeout: opts.timeouts.render,
             ..Default::default()
         };
-        let pool = interruptible(WorkerPool::start(command, pool_options))?.map_err(|e| match e {
+        let started = interruptible(WorkerPool::start(command, pool_options));
+        if !matches!(started, Ok(Ok(_))) {
+            let _ = std::fs::remove_file(&effective);
+        }
+        let pool = started?.map_err(|e| match e {
             // Name the user's scene file, not the effective copy the worker read.
             WorkerError::UnknownTarget { name, target, blender, known, .. } => {
                 WorkerError::UnknownTarget { scene: opts.scene.clone(), name, target, blender, known }
@@ -141,7 +150,7 @@ impl Renderer {
             },
             e => e,
         })?;
-        Ok(Self { pool: Some(pool), scene, out_dir })
+        Ok(Self { pool: Some(pool), scene, out_dir, effective })
     }
 
     /// Starts one worker, renders `job`, shuts it down.
@@ -227,6 +236,7 @@ impl Drop for Renderer {
         if tokio::runtime::Handle::try_current().is_err() {
             runtime::block_on(pool.shutdown());
         }
+        let _ = std::fs::remove_file(&self.effective);
     }
 }
 

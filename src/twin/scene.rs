@@ -206,17 +206,10 @@ impl SceneSpec {
     }
 
     /// Writes the scene with every default filled in, as the worker reads it
-    /// (so that no default is written twice, in Rust and in Python), into
-    /// `dir` under a name that depends on its content; returns the path.
-    pub fn write_effective(&self, dir: &Path) -> std::io::Result<PathBuf> {
-        use sha2::Digest;
+    /// (so that no default is written twice, in Rust and in Python).
+    pub fn write_effective(&self, path: &Path) -> std::io::Result<()> {
         let json = serde_json::to_string_pretty(self).map_err(std::io::Error::other)?;
-        let digest = format!("{:x}", sha2::Sha256::digest(json.as_bytes()));
-        let path = dir.join(format!(".scene-{}.json", &digest[..16]));
-        if !path.is_file() {
-            crate::io_util::write_atomically(&path, |w| std::io::Write::write_all(w, json.as_bytes()))?;
-        }
-        Ok(path)
+        crate::io_util::write_atomically(path, |w| std::io::Write::write_all(w, json.as_bytes()))
     }
 
     /// Dimension of the action space.

@@ -14,7 +14,7 @@ use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
 use tokio::process::{Child, ChildStdin, Command};
 use tokio::sync::mpsc;
 
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 /// Prefix of every reply line; other lines on the channel are skipped.
 pub const MARKER: &str = "@tgv-twin@ ";
 const STDERR_LINES: usize = 40;

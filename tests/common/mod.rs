@@ -55,7 +55,7 @@ pub fn bpy() -> Option<PathBuf> {
     None
 }
 
-/// A light via mesh (32 around) so that the boolean build takes a second.
+/// A light via mesh (32 around, 4 rings per half): the scene builds in a moment.
 pub fn small_mesh(dir: &Path) -> PathBuf {
     let path = dir.join("via.obj");
     let profile = tgv_twin::geometry::TgvProfile::new(Default::default()).unwrap();
