@@ -38,6 +38,7 @@ fn malformed_point_clouds() {
         ("truncated.ply", "truncated"),
         ("lying_header.ply", "bytes follow the 3 vertices"),
         ("not_ply.ply", "header is not text"),
+        ("cloud_in_mm.xyz", "is the file in millimetres (--units mm)"),
     ] {
         refused(
             &["reconstruct", corpus(file).to_str().unwrap(), "--out", out.to_str().unwrap()],

@@ -251,3 +251,35 @@ fn render_finds_the_shipped_scene_from_any_folder() {
         "the scene loaded, the mesh is what is missing: {err}"
     );
 }
+
+/// `--units mm` reads a millimetre cloud; a refused cloud leaves no output
+/// folder behind, and a refused re-run leaves the earlier results as they were.
+#[test]
+fn reconstruct_reads_units_and_writes_all_or_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let corpus = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/bad_inputs/cloud_in_mm.xyz");
+    let out = dir.path().join("recon");
+    let o = tgv(&[
+        "reconstruct",
+        corpus.to_str().unwrap(),
+        "--units",
+        "mm",
+        "--skip-model1",
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(report["units"], "mm");
+    assert!((report["z_lock"]["height"].as_f64().unwrap() - 460.0).abs() < 0.1, "{}", report["z_lock"]);
+    let before = std::fs::read(out.join("report.json")).unwrap();
+    let o = tgv(&["reconstruct", corpus.to_str().unwrap(), "--skip-model1", "--out", out.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1), "in µm the cloud is refused");
+    assert_eq!(std::fs::read(out.join("report.json")).unwrap(), before, "the earlier results stay");
+    let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().flatten().map(|e| e.file_name()).collect();
+    assert_eq!(leftovers, vec![std::ffi::OsString::from("recon")], "no staging folder is left");
+    let o =
+        tgv(&["reconstruct", corpus.to_str().unwrap(), "--units", "inch", "--out", out.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2), "an unknown unit is a usage error");
+}

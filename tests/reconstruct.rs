@@ -105,3 +105,81 @@ fn bad_clouds_are_refused_with_a_reason() {
     let Err(err) = reconstruct(&blob, &ReconstructOptions::default()) else { panic!("blob accepted") };
     assert!(matches!(err, ReconstructError::NoVia(_)), "{err}");
 }
+
+fn paper_cloud() -> Vec<[f64; 3]> {
+    cloud(TgvParams::default(), SynthOptions::default()).0
+}
+
+fn refusal(points: &[[f64; 3]]) -> String {
+    match reconstruct(points, &ReconstructOptions { skip_model1: true, ..Default::default() }) {
+        Ok(r) => panic!("accepted: Model 2 {:?}", r.model2_cds),
+        Err(e) => e.to_string(),
+    }
+}
+
+/// The four realistic clouds that were silently wrong: each is refused with
+/// the reason, never reconstructed into a confident wrong via.
+#[test]
+fn clouds_that_are_not_one_covered_via_are_refused_with_the_reason() {
+    let base = paper_cloud();
+    // The top and bottom scans do not meet: no points within ±15 µm of the waist.
+    let gap: Vec<_> = base.iter().copied().filter(|p| !(215.0..245.0).contains(&p[2])).collect();
+    let err = refusal(&gap);
+    assert!(err.contains("coverage gap") && err.contains("a gap of 30.0 µm"), "{err}");
+    // The cloud in millimetres.
+    let mm: Vec<_> = base.iter().map(|p| p.map(|c| c / 1000.0)).collect();
+    assert!(refusal(&mm).contains("is the file in millimetres (--units mm)"), "{}", refusal(&mm));
+    // Two vias 150 µm apart, their points in either order (the axis fit
+    // then finds one via and leaves half the points, or a wide "via" between them).
+    let mut two = base.clone();
+    two.extend(base.iter().map(|p| [p[0] + 150.0, p[1], p[2]]));
+    let interleaved: Vec<_> = base.iter().flat_map(|p| [*p, [p[0] + 150.0, p[1], p[2]]]).collect();
+    for cloud in [two, interleaved] {
+        let err = refusal(&cloud);
+        assert!(err.contains("not one via"), "{err}");
+    }
+    // A sphere of radius 100 µm.
+    let sphere: Vec<[f64; 3]> = (0..100_000)
+        .map(|i| {
+            let (z, t) = (2.0 * ((i as f64 + 0.5) / 100_000.0) - 1.0, i as f64 * 2.399_963);
+            let r = (1.0 - z * z).sqrt();
+            [100.0 * r * t.cos(), 100.0 * r * t.sin(), 100.0 * z]
+        })
+        .collect();
+    let err = refusal(&sphere);
+    assert!(err.contains("no via shape"), "{err}");
+}
+
+/// Gaps the reconstruction can live with are measured and flagged, and the
+/// CDs stay right.
+#[test]
+fn small_gaps_are_flagged_and_the_cds_stay_right() {
+    let (base, truth) = cloud(TgvParams::default(), SynthOptions::default());
+    let opts = ReconstructOptions { skip_model1: true, ..Default::default() };
+    let r = reconstruct(&base, &opts).unwrap();
+    assert!(r.flags.is_empty(), "{:?}", r.flags);
+    assert!(r.coverage.height_share > 0.999 && r.coverage.largest_angle_gap_deg <= 1.0, "{:?}", r.coverage);
+
+    let gap: Vec<_> = base.iter().copied().filter(|p| !(228.0..234.0).contains(&p[2])).collect();
+    let r = reconstruct(&gap, &opts).unwrap();
+    let g = r.coverage.largest_height_gap.unwrap();
+    assert!((g.length() - 6.0).abs() <= 1.0, "{g:?}");
+    assert!(r.flags.iter().any(|f| f.contains("d_waist is interpolated")), "{:?}", r.flags);
+    check("model2 across a 6 µm gap at the waist", &r.model2_cds, &truth, 0.05, 0.02, 1e-3);
+
+    let wedge: Vec<_> =
+        base.iter().copied().filter(|p| !(0.0..120.0).contains(&p[1].atan2(p[0]).to_degrees())).collect();
+    let r = reconstruct(&wedge, &opts).unwrap();
+    assert!((r.coverage.largest_angle_gap_deg - 120.0).abs() <= 3.0, "{:?}", r.coverage);
+    assert!(r.flags.iter().any(|f| f.contains("sector")), "{:?}", r.flags);
+    check("model2 with a 120° blind wedge", &r.model2_cds, &truth, 0.1, 0.02, 2e-3);
+}
+
+/// A barrel (waist wider than the ends) is reconstructed, and flagged.
+#[test]
+fn a_barrel_is_flagged() {
+    let params = TgvParams { d_waist: 50.0, w_lower: 26.0, w_upper: 26.0, ..TgvParams::default() };
+    let (points, _) = cloud(params, SynthOptions::default());
+    let r = reconstruct(&points, &ReconstructOptions { skip_model1: true, ..Default::default() }).unwrap();
+    assert!(r.flags.iter().any(|f| f.starts_with("barrel")), "{:?} {:?}", r.flags, r.model2_cds);
+}

@@ -150,6 +150,16 @@ pub struct ReconstructArgs {
     /// Laplacian smoothing passes over Model 2's vertex radii.
     #[arg(long, default_value_t = Model2Options::default().smooth_iterations)]
     smooth: usize,
+    /// The cloud file's length unit (everything is converted to µm).
+    #[arg(long, default_value = "um", value_parser = units())]
+    units: commands::Units,
+}
+
+/// `--units`' values: the library's names for them.
+fn units() -> impl clap::builder::TypedValueParser<Value = commands::Units> {
+    use clap::builder::TypedValueParser as _;
+    clap::builder::PossibleValuesParser::new(commands::Units::ALL.map(commands::Units::name))
+        .map(|name| commands::Units::from_name(&name).expect("one of the possible values"))
 }
 
 impl From<ReconstructArgs> for commands::ReconstructRequest {
@@ -157,6 +167,7 @@ impl From<ReconstructArgs> for commands::ReconstructRequest {
         Self {
             input: a.input,
             out: a.out,
+            units: a.units,
             options: ReconstructOptions {
                 model2: Model2Options {
                     neighbours: a.neighbours,

@@ -14,7 +14,7 @@ pub use bench::{bench, machine_description, BenchOptions, Figure, Section as Ben
 pub use compare::{compare, CompareOptions, Comparison};
 pub use generate::{generate, GenerateOptions, GenerateSummary};
 pub use pipeline::{run_pipeline, scene_at_size, PipelineOptions, PipelineSummary};
-pub use reconstruct::{reconstruct, reconstruct_file, ReconstructReport, ReconstructRequest};
+pub use reconstruct::{reconstruct, reconstruct_file, ReconstructReport, ReconstructRequest, Units};
 
 pub use synth::{synth, template, AnalyticCds, SynthRequest, SynthSummary, TemplateRequest, TemplateSummary};
 pub use train::{train, twin_ppo, TrainOptions, TrainSummary};

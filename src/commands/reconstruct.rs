@@ -71,12 +71,18 @@ pub struct Models {
 #[derive(Debug, Serialize)]
 pub struct ReconstructReport {
     pub input: String,
+    /// The unit the input was read in (and converted from to µm).
+    pub units: Units,
     pub points: usize,
     pub inliers: usize,
     pub noise_sigma: f64,
     pub axis: AxisReport,
     pub z_lock: ZLock,
     pub models: Models,
+    /// Where the data are along and around the axis.
+    pub coverage: crate::reconstruct::coverage::Coverage,
+    /// Warnings a reader of the CDs must know (a gap interpolated over, a barrel).
+    pub flags: Vec<String>,
     pub files: Vec<String>,
     pub timings: Timings,
     pub options: ReconstructOptions,
@@ -143,42 +149,133 @@ fn profile_chart(r: &Reconstruction, input: &Path) -> LineChart {
     }
 }
 
+/// The length unit of a cloud file; everything inside is µm.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Units {
+    #[default]
+    Um,
+    Mm,
+    Nm,
+    M,
+}
+
+impl Units {
+    pub const ALL: [Units; 4] = [Units::Um, Units::Mm, Units::Nm, Units::M];
+
+    /// The name `--units` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            Units::Um => "um",
+            Units::Mm => "mm",
+            Units::Nm => "nm",
+            Units::M => "m",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|u| u.name() == name)
+    }
+
+    /// Micrometres per unit.
+    pub fn to_um(self) -> f64 {
+        match self {
+            Units::Um => 1.0,
+            Units::Mm => 1e3,
+            Units::Nm => 1e-3,
+            Units::M => 1e6,
+        }
+    }
+}
+
 /// A cloud to reconstruct, the folder for the results, and the options.
 #[derive(Debug, Clone)]
 pub struct ReconstructRequest {
     pub input: PathBuf,
     pub out: PathBuf,
+    pub units: Units,
     pub options: ReconstructOptions,
 }
 
-/// `tgv-twin reconstruct`: [`reconstruct_file`] on a request.
+/// `tgv-twin reconstruct`: the cloud in its unit, reconstructed, and every
+/// output written into `out` at once.
 pub fn reconstruct(req: &ReconstructRequest) -> Result<ReconstructReport> {
-    reconstruct_file(&req.input, &req.out, &req.options)
+    let mut points = read_cloud(&req.input)?;
+    let scale = req.units.to_um();
+    if scale != 1.0 {
+        points.iter_mut().flatten().for_each(|c| *c *= scale);
+    }
+    write_all_or_nothing(&req.out, |staging| {
+        reconstruct_points(&points, &req.input, req.units, staging, &req.out, &req.options)
+    })
 }
 
-/// Reads `input`, reconstructs, writes everything into `out`.
+/// Reads `input` (µm), reconstructs, writes everything into `out`.
 pub fn reconstruct_file(input: &Path, out: &Path, opts: &ReconstructOptions) -> Result<ReconstructReport> {
-    let points = read_cloud(input)?;
-    let r = reconstruct::reconstruct(&points, opts)
+    let request = ReconstructRequest {
+        input: input.to_owned(),
+        out: out.to_owned(),
+        units: Units::Um,
+        options: opts.clone(),
+    };
+    reconstruct(&request)
+}
+
+/// Runs `write` on a fresh staging folder beside `out`, then puts it in
+/// `out`'s place: a failure (a full disk, a refused cloud) leaves `out` as it
+/// was and no half-written set of files.
+fn write_all_or_nothing<T>(out: &Path, write: impl FnOnce(&Path) -> Result<T>) -> Result<T> {
+    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "out".into());
+    let sibling = |tag: &str| out.with_file_name(format!(".{name}.{tag}-{}", std::process::id()));
+    let (staging, old) = (sibling("part"), sibling("old"));
+    let _ = std::fs::remove_dir_all(&staging);
+    std::fs::create_dir_all(&staging).with_context(|| format!("creating {}", staging.display()))?;
+    let result = write(&staging).and_then(|value| {
+        if out.exists() {
+            std::fs::rename(out, &old).with_context(|| format!("moving the old {} aside", out.display()))?;
+        }
+        std::fs::rename(&staging, out).with_context(|| format!("moving the results to {}", out.display()))?;
+        let _ = std::fs::remove_dir_all(&old);
+        Ok(value)
+    });
+    if result.is_err() {
+        let _ = std::fs::remove_dir_all(&staging);
+    }
+    result
+}
+
+/// Reconstructs `points` (µm) and writes the set of outputs into `dir`,
+/// naming them as they will be in `out`.
+fn reconstruct_points(
+    points: &[[f64; 3]],
+    input: &Path,
+    units: Units,
+    dir: &Path,
+    out: &Path,
+    opts: &ReconstructOptions,
+) -> Result<ReconstructReport> {
+    let r = reconstruct::reconstruct(points, opts)
         .with_context(|| format!("{}: reconstruction failed", input.display()))?;
-    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let mut files: Vec<PathBuf> = Vec::new();
     for name in ["model2.obj", "model2.ply", "model2.stl"] {
-        let path = out.join(name);
-        r.model2.mesh.write(&path).with_context(|| format!("writing {}", path.display()))?;
-        files.push(path);
+        r.model2
+            .mesh
+            .write(&dir.join(name))
+            .with_context(|| format!("writing {}", out.join(name).display()))?;
+        files.push(out.join(name));
     }
     if let Some((m1, _)) = &r.model1 {
-        let path = out.join("model1.ply");
-        m1.mesh.write(&path).with_context(|| format!("writing {}", path.display()))?;
-        files.push(path);
+        m1.mesh
+            .write(&dir.join("model1.ply"))
+            .with_context(|| format!("writing {}", out.join("model1.ply").display()))?;
+        files.push(out.join("model1.ply"));
     }
-    let figure = out.join("profile.png");
-    profile_chart(&r, input).write_png(&figure, (1000, 700))?;
-    files.push(figure);
+    profile_chart(&r, input).write_png(&dir.join("profile.png"), (1000, 700))?;
+    files.push(out.join("profile.png"));
 
     let report = ReconstructReport {
         input: input.display().to_string(),
+        units,
         points: r.points,
         inliers: r.inliers,
         noise_sigma: r.noise_sigma,
@@ -207,16 +304,18 @@ pub fn reconstruct_file(input: &Path, out: &Path, opts: &ReconstructOptions) -> 
             cylinder: FitReport { cds: r.cylinder_cds, rms_residual: r.cylinder_rms },
             double_cone: r.double_cone_cds,
         },
+        coverage: r.coverage.clone(),
+        flags: r.flags.clone(),
         files: files.iter().map(|f| f.display().to_string()).collect(),
         timings: r.timings.clone(),
         options: opts.clone(),
     };
-    let json = out.join("report.json");
+    let json = dir.join("report.json");
     crate::io_util::write_atomically(&json, |w| {
         serde_json::to_writer_pretty(&mut *w, &report)?;
         writeln!(w)
     })
-    .with_context(|| format!("writing {}", json.display()))?;
+    .with_context(|| format!("writing {}", out.join("report.json").display()))?;
     Ok(report)
 }
 
@@ -268,6 +367,17 @@ impl fmt::Display for ReconstructReport {
             "Model 2 mesh: {} vertices, {} faces; parametric fit RMS {:.4} µm",
             m.model2.vertices, m.model2.faces, m.parametric.rms_residual
         )?;
+        let c = &self.coverage;
+        writeln!(
+            f,
+            "coverage: {:.1} % of the height; largest gap along the axis {:.1} µm, around it {:.0}°",
+            100.0 * c.height_share,
+            c.largest_height_gap.map_or(0.0, |g| g.length()),
+            c.largest_angle_gap_deg
+        )?;
+        for flag in &self.flags {
+            writeln!(f, "WARNING: {flag}")?;
+        }
         write!(f, "wrote {}", self.files.join(", "))?;
         write!(f, ", report.json ({:.2} s)", self.timings.total)
     }

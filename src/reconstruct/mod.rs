@@ -4,6 +4,7 @@
 //! and their critical dimensions. Everything is in µm, in the via's frame.
 
 mod axis;
+pub mod coverage;
 mod linalg;
 pub mod model1;
 pub mod model2;
@@ -19,7 +20,21 @@ pub use model2::{Model2, Model2Options};
 pub use profile_fit::{template_radius, ZLock};
 
 use crate::geometry::TgvParams;
+use coverage::Coverage;
 use linalg::V3;
+
+/// Of the points, at least this share must lie on the one fitted via.
+const MIN_INLIER_SHARE: f64 = 0.7;
+/// A single via is larger than this in its largest extent, µm.
+const MIN_EXTENT: f64 = 5.0;
+/// The parametric fit's RMS above max(5 σ, this share of the mean radius)
+/// means the surface is not a via's shape.
+const MAX_SHAPE_RMS_SHARE: f64 = 0.05;
+/// A waist wider than this times the wider end is no via, but a bulge.
+const MAX_BARREL: f64 = 1.5;
+/// Points scattered by more than this share of the mean radius around the
+/// fitted surface of revolution are not one via's wall.
+const MAX_SCATTER_SHARE: f64 = 0.1;
 
 /// Fewer points than this cannot fill Model 2's 2,944 vertices' neighbourhoods.
 pub const MIN_POINTS: usize = 1_000;
@@ -34,6 +49,12 @@ pub enum ReconstructError {
     Degenerate(String),
     #[error("no via shape: {0}")]
     NoVia(String),
+    #[error("wrong unit? {0}")]
+    Units(String),
+    #[error("coverage gap: {0}")]
+    CoverageGap(String),
+    #[error("not one via: {0}")]
+    NotOneVia(String),
 }
 
 /// Critical dimensions of one model, µm and µm³. A cylinder has one diameter,
@@ -93,6 +114,11 @@ pub struct Reconstruction {
     pub model1: Option<(Model1, CriticalDimensions)>,
     /// The binned data profile: (z above z_min, mean radius), 0.5 µm bins.
     pub profile: Vec<(f64, f64)>,
+    /// Where the data are: the share of the height, the largest gaps.
+    pub coverage: Coverage,
+    /// What a reader must know before trusting the CDs (a gap interpolated
+    /// over, a barrel): printed as warnings and kept in `report.json`.
+    pub flags: Vec<String>,
     pub timings: Timings,
 }
 
@@ -126,7 +152,97 @@ fn check_points(points: &[V3]) -> Result<(), ReconstructError> {
     if let Some(index) = points.iter().position(|p| !p.iter().all(|c| c.is_finite())) {
         return Err(ReconstructError::NotFinite { index, point: points[index] });
     }
+    let extent: Vec<f64> = (0..3)
+        .map(|a| {
+            let (lo, hi) = points
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), p| (l.min(p[a]), h.max(p[a])));
+            hi - lo
+        })
+        .collect();
+    let largest = extent.iter().copied().fold(0.0, f64::max);
+    if largest < MIN_EXTENT {
+        let hint = if largest > 5e-3 { "millimetres (--units mm)" } else { "metres (--units m)" };
+        return Err(ReconstructError::Units(format!(
+            "the cloud spans only {:.4} × {:.4} × {:.4} µm, where a via is tens of µm wide and hundreds deep: \
+             is the file in {hint}?",
+            extent[0], extent[1], extent[2]
+        )));
+    }
     Ok(())
+}
+
+/// Refuses a cloud most of whose points are not on the fitted via: several
+/// vias, or another surface with one via in it.
+fn check_inlier_share(inliers: usize, points: usize) -> Result<(), ReconstructError> {
+    let share = inliers as f64 / points as f64;
+    if share >= MIN_INLIER_SHARE {
+        return Ok(());
+    }
+    Err(ReconstructError::NotOneVia(format!(
+        "only {:.1} % of the points ({inliers} of {points}) lie on the fitted via: the cloud holds several \
+         vias or other surfaces besides one; reconstruct one via per cloud (arrays are not supported yet)",
+        100.0 * share
+    )))
+}
+
+/// Refuses a surface that is not via-shaped and flags what a reader of the
+/// CDs must know: a barrel, gaps interpolated over.
+fn check_shape(r: &Reconstruction, r_mean: f64) -> Result<Vec<String>, ReconstructError> {
+    if r.noise_sigma > MAX_SCATTER_SHARE * r_mean {
+        return Err(ReconstructError::NotOneVia(format!(
+            "the points scatter by σ = {:.2} µm around the fitted surface of revolution, {:.0} % of its mean \
+             radius {r_mean:.2} µm: not one round via (several vias side by side, or another shape)",
+            r.noise_sigma,
+            100.0 * r.noise_sigma / r_mean
+        )));
+    }
+    let limit = (5.0 * r.noise_sigma).max(MAX_SHAPE_RMS_SHARE * r_mean);
+    if r.parametric_rms > limit {
+        return Err(ReconstructError::NoVia(format!(
+            "the via template fits the profile with an RMS of {:.3} µm, more than {limit:.3} µm \
+             (5 × the noise σ {:.3} µm, or 5 % of the mean radius {r_mean:.2} µm): not a via's surface",
+            r.parametric_rms, r.noise_sigma
+        )));
+    }
+    let c = &r.model2_cds;
+    let wider_end = c.d_top.max(c.d_bottom);
+    if c.d_waist > MAX_BARREL * wider_end {
+        return Err(ReconstructError::NoVia(format!(
+            "the waist ({:.2} µm) is {:.1} × the wider end ({wider_end:.2} µm): a bulge or a closed \
+             surface, not a through-hole",
+            c.d_waist,
+            c.d_waist / wider_end
+        )));
+    }
+    let mut flags = Vec::new();
+    if c.d_waist > wider_end {
+        flags.push(format!(
+            "barrel: the waist ({:.2} µm) is wider than both ends ({:.2}, {:.2} µm)",
+            c.d_waist, c.d_top, c.d_bottom
+        ));
+    }
+    if let Some(gap) = r.coverage.largest_height_gap.filter(|g| g.length() > coverage::HEIGHT_GAP_FLAG) {
+        flags.push(format!(
+            "no points between h = {:.1} and {:.1} µm ({:.1} µm along the axis): Model 2 and the profile are interpolated there",
+            gap.from,
+            gap.to,
+            gap.length()
+        ));
+        if (gap.from - 1.0..=gap.to + 1.0).contains(&c.z_waist) {
+            flags.push(format!(
+                "the waist (h = {:.1} µm) lies in that gap: d_waist is interpolated",
+                c.z_waist
+            ));
+        }
+    }
+    if r.coverage.largest_angle_gap_deg > coverage::ANGLE_GAP_FLAG {
+        flags.push(format!(
+            "no points in a {:.0}° sector from θ = {:.0}°: Model 2's vertices there rest on neighbours from its edges",
+            r.coverage.largest_angle_gap_deg, r.coverage.angle_gap_from_deg
+        ));
+    }
+    Ok(flags)
 }
 
 /// Model 2's CDs: its end rings' diameters, the waist from the dense cloud.
@@ -217,16 +333,20 @@ pub fn reconstruct(points: &[V3], opts: &ReconstructOptions) -> Result<Reconstru
     let (mask, noise_sigma) = profile_fit::select_inliers(&cylindrical)?;
     let inliers: Vec<Cylindrical> =
         cylindrical.iter().zip(&mask).filter(|(_, m)| **m).map(|(c, _)| *c).collect();
+    check_inlier_share(inliers.len(), points.len())?;
     timings.axis_and_inliers = lap();
 
     let mut heights: Vec<f64> = inliers.iter().map(|c| c.h).collect();
     let lock = profile_fit::z_lock(&mut heights, noise_sigma)?;
+    coverage::check_lock(&inliers, &lock, noise_sigma)?;
     let bins = profile_fit::profile_bins(&inliers, &lock, 0.5);
     let (z_waist, r_waist) = profile_fit::waist_from_cloud(&bins, &lock);
     timings.z_lock_and_profile = lap();
 
     let local: Vec<V3> = all_local.iter().zip(&mask).filter(|(_, m)| **m).map(|(q, _)| *q).collect();
     drop(all_local);
+    let angles: Vec<f64> = local.iter().map(|q| q[1].atan2(q[0]).to_degrees()).collect();
+    let coverage = coverage::measure(&inliers, &angles, &lock);
     let model2 = model2::fit(&local, &bins, &lock, noise_sigma, &opts.model2)?;
     let model2_cds = model2_cds(&model2, &lock, z_waist, r_waist);
     let model2_narrowest_ring_diameter =
@@ -246,7 +366,8 @@ pub fn reconstruct(points: &[V3], opts: &ReconstructOptions) -> Result<Reconstru
     timings.model1 = lap();
     timings.total = start.elapsed().as_secs_f64();
 
-    Ok(Reconstruction {
+    let r_mean = inliers.iter().map(|c| c.rho).sum::<f64>() / inliers.len() as f64;
+    let mut r = Reconstruction {
         frame,
         axis_iterations: fit.iterations,
         lock,
@@ -264,6 +385,13 @@ pub fn reconstruct(points: &[V3], opts: &ReconstructOptions) -> Result<Reconstru
         double_cone_cds: b.double_cone_cds,
         model1,
         profile: bins.iter().map(|b| (b.z, b.rho)).collect(),
+        coverage,
+        flags: Vec::new(),
         timings,
-    })
+    };
+    r.flags = check_shape(&r, r_mean)?;
+    for flag in &r.flags {
+        tracing::warn!("{flag}");
+    }
+    Ok(r)
 }

@@ -22,7 +22,7 @@ pub struct ZLock {
 }
 
 impl ZLock {
-    fn new(z_min: f64, z_max: f64) -> Self {
+    pub(crate) fn new(z_min: f64, z_max: f64) -> Self {
         Self { z_min, z_max, z_center: 0.5 * (z_max + z_min), height: z_max - z_min }
     }
 }
@@ -167,7 +167,8 @@ pub fn z_lock(heights: &mut [f64], sigma: f64) -> Result<ZLock, ReconstructError
 /// leaving out bins within `guard` of the ends, and extrapolated to z if z lies
 /// in the guard.
 pub fn profile_line(bins: &[ProfileBin], lock: &ZLock, guard: f64, z: f64) -> (f64, f64) {
-    let (lo, hi) = (guard, lock.height - guard);
+    // A via shorter than two guards keeps its middle (no clamp with lo > hi).
+    let (lo, hi) = (guard.min(0.5 * lock.height), (lock.height - guard).max(0.5 * lock.height));
     let mut half = 5.0;
     loop {
         let (a, b) = ((z - half).clamp(lo, hi), (z + half).clamp(lo, hi));
