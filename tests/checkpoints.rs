@@ -24,9 +24,18 @@ fn setup(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
 }
 
 /// Steps of the checkpoint that `latest` names, loaded as `--resume` loads it.
+/// While a trainer runs, the checkpoint read may be pruned (three newer ones
+/// written) before it is loaded: then `latest` has moved on, and is read
+/// again; a checkpoint that `latest` still names must load.
 fn latest_steps(run: &Path) -> Option<u64> {
-    let ckpt = resolve_checkpoint(run).ok()?;
-    Some(Ppo::load(&ckpt).unwrap_or_else(|e| panic!("{}: does not load: {e}", ckpt.display())).total_steps)
+    loop {
+        let ckpt = resolve_checkpoint(run).ok()?;
+        match Ppo::load(&ckpt) {
+            Ok(agent) => return Some(agent.total_steps),
+            Err(_) if resolve_checkpoint(run).is_ok_and(|now| now != ckpt) => continue,
+            Err(e) => panic!("{}: does not load: {e}", ckpt.display()),
+        }
+    }
 }
 
 /// The temporaries that process `pid` is writing in the run's ckpt/ folder.

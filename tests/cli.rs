@@ -283,3 +283,78 @@ fn reconstruct_reads_units_and_writes_all_or_nothing() {
         tgv(&["reconstruct", corpus.to_str().unwrap(), "--units", "inch", "--out", out.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2), "an unknown unit is a usage error");
 }
+
+/// An array from `synth --array` is split into its vias, each measured, with
+/// the table, the statistics, the pitch and the map; `--single` refuses it.
+#[test]
+fn reconstruct_measures_every_via_of_an_array() {
+    let dir = tempfile::tempdir().unwrap();
+    let cloud = dir.path().join("array.ply");
+    let o = tgv(&[
+        "synth",
+        "--array",
+        "3x2",
+        "--pitch",
+        "150",
+        "--waist-drift",
+        "1.0",
+        "--noise",
+        "0.2",
+        "--outliers",
+        "0.01",
+        "--points-per-layer",
+        "120",
+        "--random-points",
+        "60000",
+        "--out",
+        cloud.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    let synth: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let sites = synth["array"][1].as_array().unwrap().clone();
+    assert_eq!(sites.len(), 6);
+    let out = dir.path().join("recon");
+    let o = tgv(&[
+        "reconstruct",
+        cloud.to_str().unwrap(),
+        "--skip-model1",
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(report["stats"]["measured"], 6, "{}", report["stats"]);
+    for (via, site) in report["vias"].as_array().unwrap().iter().zip(&sites) {
+        let (got, want) = (via["d_waist"].as_f64().unwrap(), site["params"]["d_waist"].as_f64().unwrap());
+        assert!((got - want).abs() < 0.1, "via {}: waist {got} vs {want}", via["id"]);
+        for a in 0..2 {
+            assert!((via["centre"][a].as_f64().unwrap() - site["centre"][a].as_f64().unwrap()).abs() < 0.2);
+        }
+        assert!(out.join(via["folder"].as_str().unwrap()).join("model2.obj").is_file());
+    }
+    for pitch in ["pitch_x", "pitch_y"] {
+        assert!(
+            (report["stats"][pitch]["mean"].as_f64().unwrap() - 150.0).abs() < 0.1,
+            "{}",
+            report["stats"]
+        );
+    }
+    let csv = std::fs::read_to_string(out.join("vias.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 7, "a header and a row per via");
+    assert!(image::open(out.join("array_map.png")).is_ok());
+
+    let single = dir.path().join("single");
+    let o = tgv(&[
+        "reconstruct",
+        cloud.to_str().unwrap(),
+        "--single",
+        "--skip-model1",
+        "--out",
+        single.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(common::stderr(&o).contains("not one via"), "{}", common::stderr(&o));
+    assert!(!single.exists());
+}

@@ -118,6 +118,22 @@ pub struct SynthArgs {
     /// Override the format the extension implies.
     #[arg(long, value_enum)]
     format: Option<FormatArg>,
+    /// A whole array, COLUMNSxROWS vias (each the cloud above, seeded apart), e.g. 8x6.
+    #[arg(long, value_parser = parse_grid)]
+    array: Option<(usize, usize)>,
+    /// The array's centre-to-centre spacing, µm.
+    #[arg(long, default_value_t = 150.0, requires = "array")]
+    pitch: f64,
+    /// Change of the waist diameter from the first column to the last, µm.
+    #[arg(long, default_value_t = 0.0, requires = "array")]
+    waist_drift: f64,
+}
+
+fn parse_grid(text: &str) -> Result<(usize, usize), String> {
+    text.split_once('x')
+        .and_then(|(c, r)| Some((c.parse().ok()?, r.parse().ok()?)))
+        .filter(|&(c, r)| c > 0 && r > 0)
+        .ok_or_else(|| format!("{text}: expected COLUMNSxROWS, e.g. 8x6"))
 }
 
 impl From<SynthArgs> for commands::SynthRequest {
@@ -127,6 +143,12 @@ impl From<SynthArgs> for commands::SynthRequest {
             sampling: a.sampling.into(),
             out: a.out,
             format: a.format.map(Into::into),
+            array: a.array.map(|(columns, rows)| tgv_twin::geometry::ArrayLayout {
+                columns,
+                rows,
+                pitch: a.pitch,
+                waist_drift: a.waist_drift,
+            }),
         }
     }
 }
@@ -153,6 +175,10 @@ pub struct ReconstructArgs {
     /// The cloud file's length unit (everything is converted to µm).
     #[arg(long, default_value = "um", value_parser = units())]
     units: commands::Units,
+    /// Fit the whole cloud as one via (a cloud that holds several is then
+    /// refused); without it every via found is reconstructed.
+    #[arg(long)]
+    single: bool,
 }
 
 /// `--units`' values: the library's names for them.
@@ -168,6 +194,7 @@ impl From<ReconstructArgs> for commands::ReconstructRequest {
             input: a.input,
             out: a.out,
             units: a.units,
+            single: a.single,
             options: ReconstructOptions {
                 model2: Model2Options {
                     neighbours: a.neighbours,

@@ -1,6 +1,7 @@
 //! What each subcommand does, callable from the binary and from tests. This is
 //! the edge of the library: errors are `anyhow`, with the file and value named.
 
+mod array;
 mod bench;
 mod compare;
 mod generate;
@@ -10,11 +11,14 @@ mod synth;
 mod train;
 mod twin;
 
+pub use array::{ArrayReport, ViaRow};
 pub use bench::{bench, machine_description, BenchOptions, Figure, Section as BenchSection, Target};
 pub use compare::{compare, CompareOptions, Comparison};
 pub use generate::{generate, GenerateOptions, GenerateSummary};
 pub use pipeline::{run_pipeline, scene_at_size, PipelineOptions, PipelineSummary};
-pub use reconstruct::{reconstruct, reconstruct_file, ReconstructReport, ReconstructRequest, Units};
+pub use reconstruct::{
+    reconstruct, reconstruct_file, ReconstructReport, ReconstructRequest, Reconstructed, Units,
+};
 
 pub use synth::{synth, template, AnalyticCds, SynthRequest, SynthSummary, TemplateRequest, TemplateSummary};
 pub use train::{train, twin_ppo, TrainOptions, TrainSummary};

@@ -167,6 +167,7 @@ fn geometry_steps(out: &Path, report: &mut Report) -> Result<PathBuf> {
         sampling: SynthOptions::default(),
         out: cloud.clone(),
         format: None,
+        array: None,
     };
     report.text(super::synth(&request)?);
     let recon_dir = out.join("recon");

@@ -194,37 +194,58 @@ pub struct ReconstructRequest {
     pub input: PathBuf,
     pub out: PathBuf,
     pub units: Units,
+    /// Fit the whole cloud as one via, whatever it holds.
+    pub single: bool,
     pub options: ReconstructOptions,
 }
 
-/// `tgv-twin reconstruct`: the cloud in its unit, reconstructed, and every
-/// output written into `out` at once.
-pub fn reconstruct(req: &ReconstructRequest) -> Result<ReconstructReport> {
+/// What `reconstruct` measured: one via, or every via of an array.
+#[derive(Debug, Serialize)]
+#[serde(untagged)]
+pub enum Reconstructed {
+    Via(Box<ReconstructReport>),
+    Array(super::array::ArrayReport),
+}
+
+impl fmt::Display for Reconstructed {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Reconstructed::Via(r) => r.fmt(f),
+            Reconstructed::Array(a) => a.fmt(f),
+        }
+    }
+}
+
+/// `tgv-twin reconstruct`: the cloud in its unit; one via, or each via of
+/// an array when it holds several (unless `single`); every output written
+/// into `out` at once.
+pub fn reconstruct(req: &ReconstructRequest) -> Result<Reconstructed> {
     let mut points = read_cloud(&req.input)?;
     let scale = req.units.to_um();
     if scale != 1.0 {
         points.iter_mut().flatten().for_each(|c| *c *= scale);
     }
+    let vias = if req.single { Vec::new() } else { reconstruct::array::find_vias(&points) };
     write_all_or_nothing(&req.out, |staging| {
-        reconstruct_points(&points, &req.input, req.units, staging, &req.out, &req.options)
+        if vias.len() > 1 {
+            super::array::reconstruct_array(&points, &vias, req, staging).map(Reconstructed::Array)
+        } else {
+            reconstruct_points(&points, &req.input, req.units, staging, &req.out, &req.options)
+                .map(|r| Reconstructed::Via(Box::new(r)))
+        }
     })
 }
 
-/// Reads `input` (µm), reconstructs, writes everything into `out`.
+/// Reads `input` (µm) as one via, reconstructs, writes everything into `out`.
 pub fn reconstruct_file(input: &Path, out: &Path, opts: &ReconstructOptions) -> Result<ReconstructReport> {
-    let request = ReconstructRequest {
-        input: input.to_owned(),
-        out: out.to_owned(),
-        units: Units::Um,
-        options: opts.clone(),
-    };
-    reconstruct(&request)
+    let points = read_cloud(input)?;
+    write_all_or_nothing(out, |staging| reconstruct_points(&points, input, Units::Um, staging, out, opts))
 }
 
 /// Runs `write` on a fresh staging folder beside `out`, then puts it in
 /// `out`'s place: a failure (a full disk, a refused cloud) leaves `out` as it
 /// was and no half-written set of files.
-fn write_all_or_nothing<T>(out: &Path, write: impl FnOnce(&Path) -> Result<T>) -> Result<T> {
+pub(super) fn write_all_or_nothing<T>(out: &Path, write: impl FnOnce(&Path) -> Result<T>) -> Result<T> {
     let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "out".into());
     let sibling = |tag: &str| out.with_file_name(format!(".{name}.{tag}-{}", std::process::id()));
     let (staging, old) = (sibling("part"), sibling("old"));
@@ -256,6 +277,20 @@ fn reconstruct_points(
 ) -> Result<ReconstructReport> {
     let r = reconstruct::reconstruct(points, opts)
         .with_context(|| format!("{}: reconstruction failed", input.display()))?;
+    write_via(&r, input, units, dir, out, opts)
+}
+
+/// Writes one reconstructed via's meshes, figure and `report.json` into
+/// `dir`, naming them as they will be in `out`.
+pub(super) fn write_via(
+    r: &Reconstruction,
+    input: &Path,
+    units: Units,
+    dir: &Path,
+    out: &Path,
+    opts: &ReconstructOptions,
+) -> Result<ReconstructReport> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let mut files: Vec<PathBuf> = Vec::new();
     for name in ["model2.obj", "model2.ply", "model2.stl"] {
         r.model2
@@ -270,7 +305,7 @@ fn reconstruct_points(
             .with_context(|| format!("writing {}", out.join("model1.ply").display()))?;
         files.push(out.join("model1.ply"));
     }
-    profile_chart(&r, input).write_png(&dir.join("profile.png"), (1000, 700))?;
+    profile_chart(r, input).write_png(&dir.join("profile.png"), (1000, 700))?;
     files.push(out.join("profile.png"));
 
     let report = ReconstructReport {

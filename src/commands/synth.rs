@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use serde::Serialize;
 
-use crate::geometry::{self, CloudFormat, SynthOptions, TgvParams, TgvProfile};
+use crate::geometry::{self, ArrayLayout, ArraySite, CloudFormat, SynthOptions, TgvParams, TgvProfile};
 use crate::reconstruct::CriticalDimensions;
 
 /// Critical dimensions and integrals of the template itself, in µm, µm², µm³.
@@ -62,14 +62,29 @@ pub struct SynthSummary {
     pub params: TgvParams,
     pub options: SynthOptions,
     pub analytic: AnalyticCds,
+    /// For an array: its layout and every via's place and true parameters.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub array: Option<(ArrayLayout, Vec<ArraySite>)>,
 }
 
 impl fmt::Display for SynthSummary {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         writeln!(f, "wrote {}", self.out)?;
+        if let Some((layout, _)) = &self.array {
+            writeln!(
+                f,
+                "  array            {:>12} vias ({} × {} at {} µm pitch, waist drift {} µm across the columns)",
+                layout.columns * layout.rows,
+                layout.columns,
+                layout.rows,
+                layout.pitch,
+                layout.waist_drift
+            )?;
+        }
+        let per_via = if self.array.is_some() { "each via: " } else { "" };
         writeln!(
             f,
-            "  points           {:>12} ({} on {} layers, {} random by area, {} outliers)",
+            "  points           {:>12} ({per_via}{} on {} layers, {} random by area, {} outliers)",
             self.points, self.ring_points, self.layers, self.random_points, self.outliers
         )?;
         writeln!(f, "  z range          {:>12.3} .. {:.3} µm", self.z_min, self.z_max)?;
@@ -86,6 +101,8 @@ pub struct SynthRequest {
     pub out: PathBuf,
     /// None: the format `out`'s extension implies.
     pub format: Option<CloudFormat>,
+    /// A whole array of vias instead of one.
+    pub array: Option<ArrayLayout>,
 }
 
 /// Samples the dual-track cloud and writes it atomically to `out`.
@@ -96,7 +113,16 @@ pub fn synth(req: &SynthRequest) -> Result<SynthSummary> {
         Some(f) => f,
         None => CloudFormat::from_path(out)?,
     };
-    let cloud = geometry::synthesize(&profile, &options).context("invalid sampling options")?;
+    let mut cloud = geometry::synthesize(&profile, &options).context("invalid sampling options")?;
+    let array = match &req.array {
+        Some(layout) => {
+            let (points, sites) =
+                geometry::synthesize_array(params, &options, layout).context("invalid array options")?;
+            cloud.points = points;
+            Some((*layout, sites))
+        }
+        None => None,
+    };
     geometry::write_cloud(out, &cloud.points, format)?;
     let (z_min, z_max) = cloud
         .points
@@ -114,6 +140,7 @@ pub fn synth(req: &SynthRequest) -> Result<SynthSummary> {
         params,
         options,
         analytic: AnalyticCds::of(&profile),
+        array,
     })
 }
 

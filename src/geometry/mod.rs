@@ -1,12 +1,14 @@
 //! The parametric TGV: its parameters, degree-2 NURBS profile, surface of
 //! revolution, synthetic point clouds and point-cloud files. Units: µm.
 
+mod array;
 mod cloud_io;
 mod nurbs;
 mod params;
 mod profile;
 mod sampling;
 
+pub use array::{synthesize_array, ArrayLayout, ArraySite};
 pub use cloud_io::{read_cloud, write_cloud, CloudFormat, CloudIoError, MAX_ABS_COORDINATE};
 pub use nurbs::NurbsCurve;
 pub use params::TgvParams;

@@ -3,6 +3,7 @@
 //! (Poisson), the parametric NURBS fit, the cylinder and double-cone baselines,
 //! and their critical dimensions. Everything is in µm, in the via's frame.
 
+pub mod array;
 mod axis;
 pub mod coverage;
 mod linalg;

@@ -207,6 +207,104 @@ impl BarChart {
 type DrawResult = Result<(), Box<dyn std::error::Error>>;
 
 /// Draws on a white bitmap of `size` and saves it as PNG, atomically.
+/// Places seen from above, each a disc coloured by a value on a blue → red
+/// scale with a colour bar (the array map: vias by waist diameter); crosses
+/// mark places without a value.
+#[derive(Debug, Clone)]
+pub struct MapChart {
+    pub title: String,
+    pub value_label: String,
+    /// (x, y, value); a NaN value is drawn as a cross.
+    pub places: Vec<(f64, f64, f64)>,
+    /// Disc radius in data units (half the pitch fills the cells).
+    pub radius: f64,
+}
+
+/// Blue (0) through white (0.5) to red (1).
+fn diverging(t: f64) -> RGBColor {
+    let t = t.clamp(0.0, 1.0);
+    let mix = |a: f64, b: f64, u: f64| (a + (b - a) * u).round() as u8;
+    if t < 0.5 {
+        let u = t / 0.5;
+        RGBColor(mix(33.0, 247.0, u), mix(102.0, 247.0, u), mix(172.0, 247.0, u))
+    } else {
+        let u = (t - 0.5) / 0.5;
+        RGBColor(mix(247.0, 178.0, u), mix(247.0, 24.0, u), mix(247.0, 43.0, u))
+    }
+}
+
+impl MapChart {
+    pub fn write_png(&self, path: &Path, size: (u32, u32)) -> Result<(), FigureError> {
+        let fold = |f: fn(&(f64, f64, f64)) -> f64| {
+            self.places
+                .iter()
+                .map(f)
+                .filter(|v| v.is_finite())
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| (l.min(v), h.max(v)))
+        };
+        let ((x0, x1), (y0, y1), (v0, v1)) = (fold(|p| p.0), fold(|p| p.1), fold(|p| p.2));
+        let r = self.radius;
+        let (v0, v1) = if v0 < v1 {
+            (v0, v1)
+        } else if v0.is_finite() {
+            (v0 - 1e-6, v0 + 1e-6)
+        } else {
+            (0.0, 1.0)
+        };
+        render_png(path, size, |root| {
+            let (plot, bar) = root.split_horizontally(size.0 - 150);
+            let mut chart = ChartBuilder::on(&plot)
+                .caption(&self.title, ("sans-serif", 22))
+                .margin(12)
+                .x_label_area_size(48)
+                .y_label_area_size(64)
+                .build_cartesian_2d((x0 - 2.0 * r)..(x1 + 2.0 * r), (y0 - 2.0 * r)..(y1 + 2.0 * r))?;
+            chart
+                .configure_mesh()
+                .x_desc("x (µm)")
+                .y_desc("y (µm)")
+                .label_style(("sans-serif", 14))
+                .draw()?;
+            let scale = plot.get_pixel_range().0.len() as f64 / (x1 - x0 + 4.0 * r);
+            let px = ((r * scale).round() as i32).max(3);
+            for &(x, y, v) in &self.places {
+                if v.is_finite() {
+                    let c = diverging((v - v0) / (v1 - v0));
+                    chart.draw_series(std::iter::once(Circle::new((x, y), px, c.filled())))?;
+                    chart.draw_series(std::iter::once(Circle::new((x, y), px, BLACK.stroke_width(1))))?;
+                } else {
+                    chart.draw_series(std::iter::once(Cross::new((x, y), px, BLACK.stroke_width(2))))?;
+                }
+            }
+            // The colour bar: the value scale, top = largest.
+            let mut legend = ChartBuilder::on(&bar)
+                .margin_top(60)
+                .margin_bottom(60)
+                .margin_right(70)
+                .y_label_area_size(0)
+                .right_y_label_area_size(60)
+                .caption(&self.value_label, ("sans-serif", 14))
+                .build_cartesian_2d(0.0..1.0, v0..v1)?;
+            legend
+                .configure_mesh()
+                .disable_x_mesh()
+                .disable_y_mesh()
+                .disable_x_axis()
+                .label_style(("sans-serif", 12))
+                .draw()?;
+            let steps = 100;
+            legend.draw_series((0..steps).map(|k| {
+                let (a, b) = (
+                    v0 + (v1 - v0) * k as f64 / steps as f64,
+                    v0 + (v1 - v0) * (k + 1) as f64 / steps as f64,
+                );
+                Rectangle::new([(0.0, a), (1.0, b)], diverging(k as f64 / (steps - 1) as f64).filled())
+            }))?;
+            Ok(())
+        })
+    }
+}
+
 fn render_png(
     path: &Path,
     size: (u32, u32),

@@ -146,7 +146,14 @@ impl RunDir {
     /// Saves the agent as the newest checkpoint and prunes old ones.
     pub fn save_checkpoint(&self, agent: &Ppo, info: &RunInfo) -> Result<PathBuf, RlError> {
         let ckpt = self.dir.join("ckpt");
-        let name = format!("step-{:010}", agent.total_steps);
+        // A step saved twice (the end of a stage right after its last
+        // update's checkpoint) gets a new folder: a folder that `latest` may
+        // name is never rewritten or half-deleted.
+        let base = format!("step-{:010}", agent.total_steps);
+        let name = std::iter::once(base.clone())
+            .chain((1..).map(|n| format!("{base}-r{n}")))
+            .find(|n| !ckpt.join(n).exists())
+            .expect("a free name");
         let tmp = ckpt.join(format!(".tmp-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&tmp);
         std::fs::create_dir_all(&tmp)?;
@@ -157,7 +164,6 @@ impl RunDir {
             std::fs::File::open(f?.path())?.sync_all()?;
         }
         let final_dir = ckpt.join(&name);
-        let _ = std::fs::remove_dir_all(&final_dir);
         std::fs::rename(&tmp, &final_dir)?;
         write_atomically(&ckpt.join("latest"), |w| writeln!(w, "{name}"))?;
         let mut all: Vec<PathBuf> = std::fs::read_dir(&ckpt)?

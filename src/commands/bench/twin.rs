@@ -1,160 +1,14 @@
-//! `tgv-twin bench`: measures the figures BENCHMARKS.md records, and prints
-//! them with a description of the machine, so that anyone can rerun them.
+//! The bench's digital-twin sections: the worker client and pool, faults,
+//! training, the KL landscape and alignment quality (real Blender).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
 
-use crate::geometry::{
-    read_cloud, synthesize, write_cloud, CloudFormat, SynthOptions, TgvParams, TgvProfile,
-};
-
-/// One line of the bench: a measured value, its unit, and its target.
-#[derive(serde::Serialize)]
-pub struct Figure {
-    pub name: &'static str,
-    pub value: f64,
-    pub unit: &'static str,
-    pub target: Target,
-}
-
-#[derive(Clone, Copy, serde::Serialize)]
-pub enum Target {
-    AtMost(f64),
-    AtLeast(f64),
-    None,
-}
-
-impl Figure {
-    /// A time in seconds with an upper bound.
-    fn seconds(name: &'static str, value: f64, at_most: f64) -> Self {
-        Self { name, value, unit: "s", target: Target::AtMost(at_most) }
-    }
-}
-
-impl std::fmt::Display for Figure {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let (target, ok) = match self.target {
-            Target::AtMost(t) => (format!("target ≤ {t}"), self.value <= t),
-            Target::AtLeast(t) => (format!("target ≥ {t}"), self.value >= t),
-            Target::None => (String::new(), true),
-        };
-        let verdict = if ok { "" } else { "OVER TARGET" };
-        write!(f, "{:<58} {:>10.4} {:<5} {target:<14} {verdict}", self.name, self.value, self.unit)
-    }
-}
-
-fn median_of(repeats: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
-    let mut times = Vec::with_capacity(repeats);
-    for _ in 0..repeats {
-        let start = Instant::now();
-        f()?;
-        times.push(start.elapsed().as_secs_f64());
-    }
-    Ok(median(times))
-}
-
-/// The median of a sample (the upper one of an even count).
-fn median(mut values: Vec<f64>) -> f64 {
-    crate::math::median(&mut values)
-}
-
-/// CPU model, cores and memory, from /proc (Linux).
-pub fn machine_description() -> String {
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split(':').nth(1))
-                .map(|m| m.trim().to_owned())
-        })
-        .unwrap_or_else(|| "unknown CPU".into());
-    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
-    let mem_gib = std::fs::read_to_string("/proc/meminfo")
-        .ok()
-        .and_then(|s| {
-            s.lines().next().and_then(|l| l.split_whitespace().nth(1)).and_then(|k| k.parse::<f64>().ok())
-        })
-        .map_or(0.0, |kib| kib / 1024.0 / 1024.0);
-    format!("{cpu}, {cores} cores, {mem_gib:.0} GiB")
-}
-
-/// Synthesis and point-cloud I/O on the paper's default cloud, in `dir`.
-pub fn bench_geometry(dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
-    let ply = dir.join("bench.ply");
-    let xyz = dir.join("bench.xyz");
-    let profile = TgvProfile::new(TgvParams::default())?;
-    let opts = SynthOptions::default();
-    let synth_write = median_of(repeats, || {
-        let cloud = synthesize(&profile, &opts)?;
-        write_cloud(&ply, &cloud.points, CloudFormat::PlyBinary)?;
-        Ok(())
-    })?;
-    let points = read_cloud(&ply)?;
-    anyhow::ensure!(points.len() == 339_892, "bench cloud has {} points", points.len());
-    write_cloud(&xyz, &points, CloudFormat::Xyz)?;
-    let read_ply = median_of(repeats, || read_cloud(&ply).map(drop).context("reading PLY"))?;
-    let read_xyz = median_of(repeats, || read_cloud(&xyz).map(drop).context("reading XYZ"))?;
-    Ok(vec![
-        Figure::seconds("synthesize + write binary PLY (339,892 points)", synth_write, 0.3),
-        Figure::seconds("read binary PLY", read_ply, 0.1),
-        Figure::seconds("read XYZ text", read_xyz, 0.3),
-    ])
-}
-
-/// Peak resident memory of this process so far, GiB (Linux `VmHWM`).
-pub fn peak_memory_gib() -> f64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmHWM"))
-                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
-        })
-        .map_or(f64::NAN, |kib| kib / 1024.0 / 1024.0)
-}
-
-/// Reconstruction of the default cloud: Model 2 with its CDs (file reading
-/// excluded), Model 1 alone, and the whole `reconstruct` command in-process.
-pub fn bench_reconstruction(dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
-    use crate::reconstruct::{reconstruct, ReconstructOptions};
-    let ply = dir.join("bench.ply");
-    if !ply.exists() {
-        let cloud = synthesize(&TgvProfile::new(TgvParams::default())?, &SynthOptions::default())?;
-        write_cloud(&ply, &cloud.points, CloudFormat::PlyBinary)?;
-    }
-    let points = read_cloud(&ply)?;
-    let model2_only = ReconstructOptions { skip_model1: true, ..Default::default() };
-    // Model 2 and its CDs: the axis, inliers, Z-lock, profile and waist, and Model 2 itself
-    // (the parametric fit and the baselines, which also run, are not counted).
-    let mut model2_times = Vec::new();
-    for _ in 0..repeats {
-        let t = reconstruct(&points, &model2_only).context("Model 2")?.timings;
-        model2_times.push(t.axis_and_inliers + t.z_lock_and_profile + t.model2);
-    }
-    let model2 = median(model2_times);
-    let mut model1_times = Vec::new();
-    for _ in 0..repeats {
-        let r = reconstruct(&points, &ReconstructOptions::default())?;
-        model1_times.push(r.timings.model1);
-    }
-    let whole = median_of(repeats, || {
-        super::reconstruct_file(&ply, &dir.join("recon"), &ReconstructOptions::default()).map(drop)
-    })?;
-    Ok(vec![
-        Figure::seconds("Model 2 + CDs (axis, Z-lock, k-d tree, KNN fit)", model2, 0.1),
-        Figure::seconds("Model 1 (normals, Poisson, trim, caps; 0.9 µm cells)", median(model1_times), 3.0),
-        Figure::seconds("whole reconstruct command (read, all models, write)", whole, 4.0),
-        Figure {
-            name: "peak memory (of the bench process so far)",
-            value: peak_memory_gib(),
-            unit: "GiB",
-            target: Target::AtMost(2.0),
-        },
-    ])
-}
+use super::{median, Figure, Target};
+use crate::commands;
+use crate::geometry::{TgvParams, TgvProfile};
 
 /// A scratch folder with a 64-around via mesh, the default scene, and the
 /// default scene at the CI size (128 × 96, 4 samples).
@@ -164,7 +18,7 @@ fn fixture(dir: &Path) -> Result<(PathBuf, PathBuf, PathBuf, PathBuf)> {
     let mesh = dir.join("via.obj");
     crate::geometry::template_mesh(&TgvProfile::new(TgvParams::default())?, 64, 8).write(&mesh)?;
     let scene_default = crate::twin::default_scene();
-    let scene_ci = super::scene_at_size(&scene_default, &dir.join("scenes"), (128, 96), 4)?;
+    let scene_ci = commands::scene_at_size(&scene_default, &dir.join("scenes"), (128, 96), 4)?;
     Ok((dir, mesh, scene_default, scene_ci))
 }
 
@@ -315,7 +169,7 @@ pub fn bench_training(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     let target_params = dir.join("target.json");
     std::fs::write(&target_params, r#"{"sun_energy": 6.0, "stage_base_gray": 0.5}"#)?;
     let run = |scene: &Path, workers: usize, steps: u64, name: &str| {
-        super::train(&super::TrainOptions {
+        commands::train(&commands::TrainOptions {
             blender: Some(blender.to_owned()),
             scene: Some(scene.to_owned()),
             mesh: Some(mesh.clone()),
@@ -333,7 +187,7 @@ pub fn bench_training(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     let default = run(&scene_default, 1, 64, "default")?;
     let one = run(&scene_ci, 1, 128, "ci1")?;
     let two = run(&scene_ci, 2, 128, "ci2")?;
-    let rate = |s: &super::TrainSummary| s.steps_this_stage as f64 / s.wall_seconds;
+    let rate = |s: &commands::TrainSummary| s.steps_this_stage as f64 / s.wall_seconds;
     Ok(vec![
         Figure {
             name: "PPO updates' share of training wall time (default size)",
@@ -358,24 +212,24 @@ pub fn bench_training(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
 
 /// Alignment quality on a target rendered in the same scene at parameters
 /// the agent has not seen (`scenes/demo_target_params.json`), at the CI size:
-/// PPO with the twin's settings ([`super::twin_ppo`]) against random search and
+/// PPO with the twin's settings ([`commands::twin_ppo`]) against random search and
 /// CMA-ES, `budget` renders each.
 pub fn bench_alignment(blender: &Path, dir: &Path, budget: u64) -> Result<Vec<Figure>> {
     let _ = std::fs::remove_dir_all(dir.join("alignment"));
     let (dir, mesh, _, scene_ci) = fixture(&dir.join("alignment"))?;
     let run = dir.join("ppo");
-    let ppo = super::train(&super::TrainOptions {
+    let ppo = commands::train(&commands::TrainOptions {
         blender: Some(blender.to_owned()),
         scene: Some(scene_ci),
         mesh: Some(mesh),
         target_params: Some(crate::twin::shipped("scenes/demo_target_params.json")),
         out: Some(run.clone()),
         steps: budget,
-        ppo: super::twin_ppo(),
+        ppo: commands::twin_ppo(),
         checkpoint_every: 1,
         ..Default::default()
     })?;
-    let cmp = super::compare(&super::CompareOptions {
+    let cmp = commands::compare(&commands::CompareOptions {
         target: run.join("target.png"),
         runs: vec![run],
         out: dir.join("compare"),
@@ -438,7 +292,7 @@ pub fn bench_landscape(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     let mut figures = Vec::new();
     for (scene_path, noisy) in [(scene_quiet, false), (scene_ci, true)] {
         let scene = SceneSpec::load(&scene_path)?;
-        let target = scene.action_from_physical(&super::read_params(&target_params, &scene)?)?;
+        let target = scene.action_from_physical(&commands::read_params(&target_params, &scene)?)?;
         let mut points = vec![(target.clone(), 12_345), (target.clone(), 0)];
         points.push((scene.action_from_physical(&scene.defaults())?, 0));
         for i in 0..target.len() {
@@ -469,106 +323,3 @@ pub fn bench_landscape(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     }
     Ok(figures)
 }
-
-/// The parts of the bench, in the order they run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Section {
-    Geometry,
-    Reconstruction,
-    Twin,
-    Faults,
-    Training,
-    Landscape,
-    /// Not in the default set: ~3 × 2,000 renders (15–30 minutes on 2 cores).
-    Alignment,
-}
-
-impl Section {
-    pub const DEFAULT: [Section; 6] = [
-        Section::Geometry,
-        Section::Reconstruction,
-        Section::Twin,
-        Section::Faults,
-        Section::Training,
-        Section::Landscape,
-    ];
-
-    pub const ALL: [Section; 7] = [
-        Section::Geometry,
-        Section::Reconstruction,
-        Section::Twin,
-        Section::Faults,
-        Section::Training,
-        Section::Landscape,
-        Section::Alignment,
-    ];
-
-    /// The name `--only` takes.
-    pub fn name(self) -> &'static str {
-        match self {
-            Section::Geometry => "geometry",
-            Section::Reconstruction => "reconstruction",
-            Section::Twin => "twin",
-            Section::Faults => "faults",
-            Section::Training => "training",
-            Section::Landscape => "landscape",
-            Section::Alignment => "alignment",
-        }
-    }
-
-    pub fn from_name(name: &str) -> Option<Self> {
-        Self::ALL.into_iter().find(|s| s.name() == name)
-    }
-
-    fn needs_blender(self) -> bool {
-        !matches!(self, Section::Geometry | Section::Reconstruction)
-    }
-}
-
-/// What `bench` measures, where, and with which Blender (None: skip the twin).
-#[derive(Debug, Clone)]
-pub struct BenchOptions {
-    pub dir: PathBuf,
-    /// Runs per figure; the median is reported.
-    pub repeats: usize,
-    pub blender: Option<PathBuf>,
-    pub sections: Vec<Section>,
-}
-
-/// The figures of the chosen sections, printed with the machine as they
-/// come (as text, or as one JSON object per line).
-pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
-    anyhow::ensure!(opts.repeats >= 1, "--repeats must be at least 1");
-    let (dir, repeats) = (opts.dir.as_path(), opts.repeats);
-    let machine = machine_description();
-    if json {
-        crate::output::line(serde_json::json!({ "machine": machine }))?;
-    } else {
-        crate::output::line(format!("machine: {machine}"))?;
-    }
-    for &section in &opts.sections {
-        let Some(b) = opts.blender.as_deref().or((!section.needs_blender()).then_some(Path::new(""))) else {
-            continue;
-        };
-        let figures = match section {
-            Section::Geometry => bench_geometry(dir, repeats)?,
-            Section::Reconstruction => bench_reconstruction(dir, repeats)?,
-            Section::Twin => bench_twin(b, dir, repeats)?,
-            Section::Faults => bench_faults(b, dir, repeats)?,
-            Section::Training => bench_training(b, dir)?,
-            Section::Landscape => bench_landscape(b, dir)?,
-            Section::Alignment => bench_alignment(b, dir, ALIGNMENT_BUDGET)?,
-        };
-        for f in figures {
-            if json {
-                crate::output::line(serde_json::to_string(&f)?)?;
-            } else {
-                crate::output::line(&f)?;
-            }
-        }
-    }
-    Ok(())
-}
-
-/// Renders per method in the alignment section (the issue's 2,000).
-const ALIGNMENT_BUDGET: u64 = 2000;

@@ -1,0 +1,126 @@
+//! The bench's metrology sections: synthesis and cloud I/O, reconstruction
+//! of one via, and a whole 8 × 6 array.
+
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+
+use super::{median, median_of, peak_memory_gib, Figure, Target};
+use crate::commands;
+use crate::geometry::{
+    read_cloud, synthesize, write_cloud, CloudFormat, SynthOptions, TgvParams, TgvProfile,
+};
+
+/// Synthesis and point-cloud I/O on the paper's default cloud, in `dir`.
+pub fn bench_geometry(dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
+    let ply = dir.join("bench.ply");
+    let xyz = dir.join("bench.xyz");
+    let profile = TgvProfile::new(TgvParams::default())?;
+    let opts = SynthOptions::default();
+    let synth_write = median_of(repeats, || {
+        let cloud = synthesize(&profile, &opts)?;
+        write_cloud(&ply, &cloud.points, CloudFormat::PlyBinary)?;
+        Ok(())
+    })?;
+    let points = read_cloud(&ply)?;
+    anyhow::ensure!(points.len() == 339_892, "bench cloud has {} points", points.len());
+    write_cloud(&xyz, &points, CloudFormat::Xyz)?;
+    let read_ply = median_of(repeats, || read_cloud(&ply).map(drop).context("reading PLY"))?;
+    let read_xyz = median_of(repeats, || read_cloud(&xyz).map(drop).context("reading XYZ"))?;
+    Ok(vec![
+        Figure::seconds("synthesize + write binary PLY (339,892 points)", synth_write, 0.3),
+        Figure::seconds("read binary PLY", read_ply, 0.1),
+        Figure::seconds("read XYZ text", read_xyz, 0.3),
+    ])
+}
+
+/// Reconstruction of the default cloud: Model 2 with its CDs (file reading
+/// excluded), Model 1 alone, and the whole `reconstruct` command in-process.
+pub fn bench_reconstruction(dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
+    use crate::reconstruct::{reconstruct, ReconstructOptions};
+    let ply = dir.join("bench.ply");
+    if !ply.exists() {
+        let cloud = synthesize(&TgvProfile::new(TgvParams::default())?, &SynthOptions::default())?;
+        write_cloud(&ply, &cloud.points, CloudFormat::PlyBinary)?;
+    }
+    let points = read_cloud(&ply)?;
+    let model2_only = ReconstructOptions { skip_model1: true, ..Default::default() };
+    // Model 2 and its CDs: the axis, inliers, Z-lock, profile and waist, and Model 2 itself
+    // (the parametric fit and the baselines, which also run, are not counted).
+    let mut model2_times = Vec::new();
+    for _ in 0..repeats {
+        let t = reconstruct(&points, &model2_only).context("Model 2")?.timings;
+        model2_times.push(t.axis_and_inliers + t.z_lock_and_profile + t.model2);
+    }
+    let model2 = median(model2_times);
+    let mut model1_times = Vec::new();
+    for _ in 0..repeats {
+        let r = reconstruct(&points, &ReconstructOptions::default())?;
+        model1_times.push(r.timings.model1);
+    }
+    let whole = median_of(repeats, || {
+        commands::reconstruct_file(&ply, &dir.join("recon"), &ReconstructOptions::default()).map(drop)
+    })?;
+    Ok(vec![
+        Figure::seconds("Model 2 + CDs (axis, Z-lock, k-d tree, KNN fit)", model2, 0.1),
+        Figure::seconds("Model 1 (normals, Poisson, trim, caps; 0.9 µm cells)", median(model1_times), 3.0),
+        Figure::seconds("whole reconstruct command (read, all models, write)", whole, 4.0),
+        Figure {
+            name: "peak memory (of the bench process so far)",
+            value: peak_memory_gib(),
+            unit: "GiB",
+            target: Target::AtMost(2.0),
+        },
+    ])
+}
+
+/// A whole 8 × 6 array at the paper's density (48 × 339,892 points, its waist
+/// drifting 0.5 µm across the columns) through the `reconstruct` command,
+/// Model 1 included, in a child process: wall time, the child's peak memory,
+/// and the worst error of any via's Model 2 diameter against its truth.
+pub fn bench_array(dir: &Path) -> Result<Vec<Figure>> {
+    use crate::geometry::{synthesize_array, ArrayLayout};
+    std::fs::create_dir_all(dir)?;
+    let cloud = dir.join("array_8x6.ply");
+    let layout = ArrayLayout { columns: 8, rows: 6, pitch: 150.0, waist_drift: 0.5 };
+    let (points, sites) = synthesize_array(TgvParams::default(), &SynthOptions::default(), &layout)?;
+    write_cloud(&cloud, &points, CloudFormat::PlyBinary)?;
+    drop(points);
+    let out = dir.join("array_recon");
+    let start = Instant::now();
+    let run = std::process::Command::new(std::env::current_exe()?)
+        .args(["reconstruct", &cloud.display().to_string(), "--out", &out.display().to_string(), "--json"])
+        .output()
+        .context("running tgv-twin reconstruct")?;
+    let seconds = start.elapsed().as_secs_f64();
+    anyhow::ensure!(run.status.success(), "reconstruct failed: {}", String::from_utf8_lossy(&run.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&run.stdout)?;
+    let vias = report["vias"].as_array().context("the report's vias")?;
+    anyhow::ensure!(vias.len() == sites.len(), "{} vias found of {}", vias.len(), sites.len());
+    let mut worst: f64 = 0.0;
+    for (via, site) in vias.iter().zip(&sites) {
+        for (key, truth) in [
+            ("d_top", site.params.d_top),
+            ("d_waist", site.params.d_waist),
+            ("d_bottom", site.params.d_bottom),
+        ] {
+            worst = worst.max((via[key].as_f64().unwrap_or(f64::NAN) - truth).abs());
+        }
+    }
+    Ok(vec![
+        Figure::seconds("8 × 6 array, 16.3 M points: whole reconstruct (Model 1 too)", seconds, 60.0),
+        Figure {
+            name: "8 × 6 array: peak memory of the reconstruct process",
+            value: report["peak_memory_gib"].as_f64().unwrap_or(f64::NAN),
+            unit: "GiB",
+            target: Target::AtMost(8.0),
+        },
+        Figure {
+            name: "8 × 6 array: worst Model 2 diameter error of any via",
+            value: worst,
+            unit: "µm",
+            target: Target::AtMost(0.02),
+        },
+    ])
+}

@@ -1,0 +1,205 @@
+//! `tgv-twin bench`: measures the figures BENCHMARKS.md records, and prints
+//! them with a description of the machine, so that anyone can rerun them.
+//! `metrology.rs` holds the sections without Blender, `twin.rs` those with.
+
+mod metrology;
+mod twin;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Result;
+
+use metrology::{bench_array, bench_geometry, bench_reconstruction};
+use twin::{bench_alignment, bench_faults, bench_landscape, bench_training, bench_twin};
+
+/// One line of the bench: a measured value, its unit, and its target.
+#[derive(serde::Serialize)]
+pub struct Figure {
+    pub name: &'static str,
+    pub value: f64,
+    pub unit: &'static str,
+    pub target: Target,
+}
+
+#[derive(Clone, Copy, serde::Serialize)]
+pub enum Target {
+    AtMost(f64),
+    AtLeast(f64),
+    None,
+}
+
+impl Figure {
+    /// A time in seconds with an upper bound.
+    fn seconds(name: &'static str, value: f64, at_most: f64) -> Self {
+        Self { name, value, unit: "s", target: Target::AtMost(at_most) }
+    }
+}
+
+impl std::fmt::Display for Figure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let (target, ok) = match self.target {
+            Target::AtMost(t) => (format!("target ≤ {t}"), self.value <= t),
+            Target::AtLeast(t) => (format!("target ≥ {t}"), self.value >= t),
+            Target::None => (String::new(), true),
+        };
+        let verdict = if ok { "" } else { "OVER TARGET" };
+        write!(f, "{:<58} {:>10.4} {:<5} {target:<14} {verdict}", self.name, self.value, self.unit)
+    }
+}
+
+fn median_of(repeats: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+    let mut times = Vec::with_capacity(repeats);
+    for _ in 0..repeats {
+        let start = Instant::now();
+        f()?;
+        times.push(start.elapsed().as_secs_f64());
+    }
+    Ok(median(times))
+}
+
+/// The median of a sample (the upper one of an even count).
+fn median(mut values: Vec<f64>) -> f64 {
+    crate::math::median(&mut values)
+}
+
+/// CPU model, cores and memory, from /proc (Linux).
+pub fn machine_description() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|m| m.trim().to_owned())
+        })
+        .unwrap_or_else(|| "unknown CPU".into());
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    let mem_gib = std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|s| {
+            s.lines().next().and_then(|l| l.split_whitespace().nth(1)).and_then(|k| k.parse::<f64>().ok())
+        })
+        .map_or(0.0, |kib| kib / 1024.0 / 1024.0);
+    format!("{cpu}, {cores} cores, {mem_gib:.0} GiB")
+}
+
+/// Peak resident memory of this process so far, GiB (Linux `VmHWM`).
+pub fn peak_memory_gib() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
+        .map_or(f64::NAN, |kib| kib / 1024.0 / 1024.0)
+}
+
+/// The parts of the bench, in the order they run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Section {
+    Geometry,
+    Reconstruction,
+    Twin,
+    Faults,
+    Training,
+    Landscape,
+    /// Not in the default set: ~3 × 2,000 renders (15–30 minutes on 2 cores).
+    Alignment,
+    /// Not in the default set: writes and reads a 390 MB cloud (about a minute).
+    Array,
+}
+
+impl Section {
+    pub const DEFAULT: [Section; 6] = [
+        Section::Geometry,
+        Section::Reconstruction,
+        Section::Twin,
+        Section::Faults,
+        Section::Training,
+        Section::Landscape,
+    ];
+
+    pub const ALL: [Section; 8] = [
+        Section::Geometry,
+        Section::Reconstruction,
+        Section::Twin,
+        Section::Faults,
+        Section::Training,
+        Section::Landscape,
+        Section::Alignment,
+        Section::Array,
+    ];
+
+    /// The name `--only` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            Section::Geometry => "geometry",
+            Section::Reconstruction => "reconstruction",
+            Section::Twin => "twin",
+            Section::Faults => "faults",
+            Section::Training => "training",
+            Section::Landscape => "landscape",
+            Section::Alignment => "alignment",
+            Section::Array => "array",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|s| s.name() == name)
+    }
+
+    fn needs_blender(self) -> bool {
+        !matches!(self, Section::Geometry | Section::Reconstruction | Section::Array)
+    }
+}
+
+/// What `bench` measures, where, and with which Blender (None: skip the twin).
+#[derive(Debug, Clone)]
+pub struct BenchOptions {
+    pub dir: PathBuf,
+    /// Runs per figure; the median is reported.
+    pub repeats: usize,
+    pub blender: Option<PathBuf>,
+    pub sections: Vec<Section>,
+}
+
+/// The figures of the chosen sections, printed with the machine as they
+/// come (as text, or as one JSON object per line).
+pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
+    anyhow::ensure!(opts.repeats >= 1, "--repeats must be at least 1");
+    let (dir, repeats) = (opts.dir.as_path(), opts.repeats);
+    let machine = machine_description();
+    if json {
+        crate::output::line(serde_json::json!({ "machine": machine }))?;
+    } else {
+        crate::output::line(format!("machine: {machine}"))?;
+    }
+    for &section in &opts.sections {
+        let Some(b) = opts.blender.as_deref().or((!section.needs_blender()).then_some(Path::new(""))) else {
+            continue;
+        };
+        let figures = match section {
+            Section::Geometry => bench_geometry(dir, repeats)?,
+            Section::Reconstruction => bench_reconstruction(dir, repeats)?,
+            Section::Twin => bench_twin(b, dir, repeats)?,
+            Section::Faults => bench_faults(b, dir, repeats)?,
+            Section::Training => bench_training(b, dir)?,
+            Section::Landscape => bench_landscape(b, dir)?,
+            Section::Alignment => bench_alignment(b, dir, ALIGNMENT_BUDGET)?,
+            Section::Array => bench_array(dir)?,
+        };
+        for f in figures {
+            if json {
+                crate::output::line(serde_json::to_string(&f)?)?;
+            } else {
+                crate::output::line(&f)?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Renders per method in the alignment section (the 2,000).
+const ALIGNMENT_BUDGET: u64 = 2000;
