@@ -183,3 +183,21 @@ fn a_barrel_is_flagged() {
     let r = reconstruct(&points, &ReconstructOptions { skip_model1: true, ..Default::default() }).unwrap();
     assert!(r.flags.iter().any(|f| f.starts_with("barrel")), "{:?} {:?}", r.flags, r.model2_cds);
 }
+
+/// A single-taper (V-shaped) via, narrowest at its bottom end, is named so,
+/// with that end as its waist: not an inner "waist" wider than the bottom.
+#[test]
+fn a_single_taper_via_is_named_with_its_narrow_end_as_the_waist() {
+    let cone: Vec<[f64; 3]> = (0..200_000)
+        .map(|i| {
+            let (z, t) = (460.0 * (i as f64 + 0.5) / 200_000.0, i as f64 * 2.399_963);
+            let r = 10.0 + 12.0 * z / 460.0;
+            [r * t.cos(), r * t.sin(), z]
+        })
+        .collect();
+    let r = reconstruct(&cone, &ReconstructOptions { skip_model1: true, ..Default::default() }).unwrap();
+    assert!(r.flags.iter().any(|f| f.starts_with("single taper")), "{:?}", r.flags);
+    let c = r.model2_cds;
+    assert!((c.d_waist - 20.0).abs() < 0.05 && c.z_waist == 0.0, "{c:?}");
+    assert!((c.d_top - 44.0).abs() < 0.05 && (c.d_bottom - 20.0).abs() < 0.05, "{c:?}");
+}

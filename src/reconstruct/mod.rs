@@ -189,7 +189,7 @@ fn check_inlier_share(inliers: usize, points: usize) -> Result<(), ReconstructEr
 
 /// Refuses a surface that is not via-shaped and flags what a reader of the
 /// CDs must know: a barrel, gaps interpolated over.
-fn check_shape(r: &Reconstruction, r_mean: f64) -> Result<Vec<String>, ReconstructError> {
+fn check_shape(r: &mut Reconstruction, r_mean: f64) -> Result<Vec<String>, ReconstructError> {
     if r.noise_sigma > MAX_SCATTER_SHARE * r_mean {
         return Err(ReconstructError::NotOneVia(format!(
             "the points scatter by σ = {:.2} µm around the fitted surface of revolution, {:.0} % of its mean \
@@ -206,7 +206,7 @@ fn check_shape(r: &Reconstruction, r_mean: f64) -> Result<Vec<String>, Reconstru
             r.parametric_rms, r.noise_sigma
         )));
     }
-    let c = &r.model2_cds;
+    let c = r.model2_cds;
     let wider_end = c.d_top.max(c.d_bottom);
     if c.d_waist > MAX_BARREL * wider_end {
         return Err(ReconstructError::NoVia(format!(
@@ -223,6 +223,7 @@ fn check_shape(r: &Reconstruction, r_mean: f64) -> Result<Vec<String>, Reconstru
             c.d_waist, c.d_top, c.d_bottom
         ));
     }
+    flags.extend(single_taper(&mut r.model2_cds, r.noise_sigma));
     if let Some(gap) = r.coverage.largest_height_gap.filter(|g| g.length() > coverage::HEIGHT_GAP_FLAG) {
         flags.push(format!(
             "no points between h = {:.1} and {:.1} µm ({:.1} µm along the axis): Model 2 and the profile are interpolated there",
@@ -308,6 +309,28 @@ fn fit_baselines(
     })
 }
 
+/// A via narrowest at one of its ends (drilled from one side: V-shaped)
+/// has no waist inside it: the waist fit around the narrowest bin would
+/// report an inner "waist" wider than that end. Its narrow end is named the
+/// waist, and the flag says so.
+fn single_taper(cds: &mut CriticalDimensions, sigma: f64) -> Option<String> {
+    let narrow_end = cds.d_bottom.min(cds.d_top);
+    let tolerance = (2.0 * sigma).max(0.01);
+    if cds.d_waist <= narrow_end + tolerance || cds.d_waist > cds.d_bottom.max(cds.d_top) {
+        return None;
+    }
+    let at_bottom = cds.d_bottom <= cds.d_top;
+    let inner = cds.d_waist;
+    cds.d_waist = narrow_end;
+    cds.z_waist = if at_bottom { 0.0 } else { cds.height };
+    cds.waist_ratio = cds.z_waist / cds.height;
+    Some(format!(
+        "single taper (V-shaped): narrowest at the {} end ({narrow_end:.3} µm), which is reported as the waist \
+         (the hourglass fit found {inner:.3} µm inside); the parametric template assumes an hourglass",
+        if at_bottom { "bottom" } else { "top" }
+    ))
+}
+
 /// Seconds since the last call, for the step timings.
 fn stopwatch() -> impl FnMut() -> f64 {
     let mut last = Instant::now();
@@ -390,7 +413,7 @@ pub fn reconstruct(points: &[V3], opts: &ReconstructOptions) -> Result<Reconstru
         flags: Vec::new(),
         timings,
     };
-    r.flags = check_shape(&r, r_mean)?;
+    r.flags = check_shape(&mut r, r_mean)?;
     for flag in &r.flags {
         tracing::warn!("{flag}");
     }
