@@ -158,3 +158,30 @@ fn a_missing_file_is_an_io_error_naming_it() {
     let err = read_cloud(Path::new("/nonexistent/cloud.ply")).unwrap_err().to_string();
     assert!(err.contains("/nonexistent/cloud.ply"), "{err}");
 }
+
+/// An STL mesh (a meshed scan) reads as a cloud of its distinct vertices,
+/// binary or ASCII; a file that is neither is refused, named.
+#[test]
+fn stl_meshes_read_as_their_vertices() {
+    let dir = tempfile::tempdir().unwrap();
+    let profile = tgv_twin::geometry::TgvProfile::new(Default::default()).unwrap();
+    let mesh = tgv_twin::geometry::template_mesh(&profile, 64, 8);
+    let stl = dir.path().join("via.stl");
+    mesh.write(&stl).unwrap();
+    let points = tgv_twin::geometry::read_cloud(&stl).unwrap();
+    assert_eq!(points.len(), mesh.vertices.len(), "each shared corner once");
+    let ascii = dir.path().join("tri.stl");
+    std::fs::write(
+        &ascii,
+        "solid t\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1 0 0\nvertex 0 1 0\nendloop\nendfacet\nendsolid t\n",
+    )
+    .unwrap();
+    assert_eq!(
+        tgv_twin::geometry::read_cloud(&ascii).unwrap(),
+        vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]
+    );
+    let junk = dir.path().join("junk.stl");
+    std::fs::write(&junk, "not a mesh").unwrap();
+    let err = tgv_twin::geometry::read_cloud(&junk).unwrap_err().to_string();
+    assert!(err.contains("junk.stl") && err.contains("not an STL mesh"), "{err}");
+}

@@ -321,7 +321,7 @@ async fn fuzzed_and_truncated_lines_never_kill_the_worker_or_break_sync() {
         }
         // Still in sync: the next real request gets its own reply.
         let hello = w.request(tgv_twin::twin::worker::Request::Hello, Duration::from_secs(30)).await.unwrap();
-        assert_eq!(hello["protocol"], 1, "after {line:?}");
+        assert_eq!(hello["protocol"], tgv_twin::twin::worker::PROTOCOL_VERSION, "after {line:?}");
     }
     let r = w.render(&RenderJob::new(params(&[]), "end.png", 1), T).await.unwrap();
     assert!(r.path.is_file());

@@ -277,8 +277,8 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     };
     let mut env = TgvTwinEnv::new(renderer, target, env_opts);
     let start_steps = agent.total_steps;
-    let mut update_seconds = 0.0;
-    let result = learn(&mut agent, &mut env, &mut run, &info, &stage, opts, started, &mut update_seconds);
+    let (result, update_seconds) =
+        learn(&mut agent, &mut env, &mut run, &Stage { name: &stage, info: &info, opts, started });
     // Whatever happened, the agent as it stands is saved.
     let checkpoint = run.save_checkpoint(&agent, &info)?;
     let best = env.best().lock().expect("best: poisoned").clone();
@@ -312,26 +312,32 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     })
 }
 
+/// What a stage of training runs under.
+struct Stage<'a> {
+    name: &'a str,
+    info: &'a RunInfo,
+    opts: &'a TrainOptions,
+    started: Instant,
+}
+
 /// PPO's loop: after each update a metrics line, the reward curve, and
 /// every `checkpoint_every` updates a checkpoint and the best render. Stops
-/// after the update in flight when a stop is requested.
-#[allow(clippy::too_many_arguments)]
+/// after the update in flight when a stop is requested. Returns the outcome
+/// and the seconds spent in PPO's updates.
 fn learn(
     agent: &mut Ppo,
     env: &mut TgvTwinEnv,
     run: &mut RunDir,
-    info: &RunInfo,
-    stage: &str,
-    opts: &TrainOptions,
-    started: Instant,
-    update_seconds: &mut f64,
-) -> Result<(), RlError> {
+    stage: &Stage,
+) -> (Result<(), RlError>, f64) {
+    let Stage { name: stage, info, opts, started } = *stage;
+    let mut update_seconds = 0.0;
     let bar = crate::progress::bar(opts.steps, "steps");
     let start_steps = agent.total_steps;
     let every = opts.checkpoint_every.max(1);
     let best = env.best();
     let result = agent.learn(env, opts.steps, &mut |agent, stats, _infos| {
-        *update_seconds += stats.update_seconds;
+        update_seconds += stats.update_seconds;
         let best = best.lock().expect("best: poisoned").clone();
         let line = MetricsLine {
             stage: stage.to_string(),
@@ -361,5 +367,5 @@ fn learn(
         Ok(!crate::interrupt::requested())
     });
     bar.finish_and_clear();
-    result
+    (result, update_seconds)
 }

@@ -44,7 +44,7 @@ impl CloudFormat {
             Some("ply") => Ok(Self::PlyBinary),
             _ => Err(CloudIoError::File {
                 path: path.to_owned(),
-                message: "unknown point-cloud extension: expected .ply, .xyz, .txt, .pts or .csv".into(),
+                message: "unknown point-cloud extension: expected .ply, .xyz, .txt, .pts, .csv (or .stl to read a mesh's vertices)".into(),
             }),
         }
     }
@@ -52,9 +52,15 @@ impl CloudFormat {
 
 /// Reads a point cloud; the format comes from the extension (and the PLY header).
 pub fn read_cloud(path: &Path) -> Result<Vec<[f64; 3]>, CloudIoError> {
-    let format = CloudFormat::from_path(path)?;
+    let is_stl = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("stl"));
+    let format = if is_stl { CloudFormat::PlyBinary } else { CloudFormat::from_path(path)? };
     let bytes = std::fs::read(path).map_err(|source| CloudIoError::Io { path: path.to_owned(), source })?;
     let reader = Reader { path };
+    if is_stl {
+        // A meshed scan: its vertices are the cloud.
+        let points = super::stl::stl_vertices(path, &bytes)?;
+        return if points.is_empty() { Err(reader.file("the mesh has no vertices")) } else { Ok(points) };
+    }
     let points = match format {
         CloudFormat::Xyz => reader.text(&bytes, Delimiter::Whitespace)?,
         CloudFormat::Csv => reader.text(&bytes, Delimiter::Comma)?,
@@ -105,7 +111,7 @@ enum Delimiter {
 }
 
 /// Parsing state shared by the formats: the path, for error messages.
-struct Reader<'a> {
+pub(super) struct Reader<'a> {
     path: &'a Path,
 }
 
@@ -199,7 +205,7 @@ impl Reader<'_> {
     }
 
     /// Rejects NaN, infinities and absurd magnitudes; `locate` builds the error.
-    fn check_point(
+    pub(super) fn check_point(
         p: [f64; 3],
         locate: impl FnOnce(String) -> CloudIoError,
     ) -> Result<[f64; 3], CloudIoError> {

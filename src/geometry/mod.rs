@@ -7,6 +7,7 @@ mod nurbs;
 mod params;
 mod profile;
 mod sampling;
+mod stl;
 
 pub use array::{synthesize_array, ArrayLayout, ArraySite};
 pub use cloud_io::{read_cloud, write_cloud, CloudFormat, CloudIoError, MAX_ABS_COORDINATE};
