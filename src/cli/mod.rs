@@ -39,13 +39,17 @@ pub enum Command {
     /// Example: tgv-twin synth --seed 7 --noise 0.5 --out cloud.ply
     #[command(allow_negative_numbers = true)]
     Synth(SynthArgs),
-    /// Reconstruct a via from a point cloud: meshes, critical dimensions, figure.
+    /// Reconstruct a via, or every via of an array, from a point cloud: meshes, CDs, figures.
     ///
     /// Fits the axis robustly (tilt, offset, noise and outliers allowed), locks
     /// the ends (Z-lock), then builds Model 2 (64 × 45 template fitted by KNN),
     /// Model 1 (Poisson, trimmed and capped), the parametric NURBS fit and the
     /// cylinder and double-cone baselines. Writes model2.obj/.ply/.stl,
-    /// model1.ply, profile.png and report.json into --out, in the via's frame.
+    /// model1.ply, profile.png and report.json into --out, in the via's frame,
+    /// all or nothing. A cloud with several vias gets a folder per via,
+    /// vias.csv, vias.json and array_map.png. A cloud it cannot measure (a
+    /// coverage gap, another unit, not one via, not a via's shape) is refused
+    /// with the reason; gaps interpolated over are flagged.
     /// Example: tgv-twin reconstruct cloud.ply --out recon/
     Reconstruct(ReconstructArgs),
     /// Render the digital twin once with real Blender Cycles (headless worker).
@@ -155,7 +159,7 @@ impl From<SynthArgs> for commands::SynthRequest {
 
 #[derive(Args)]
 pub struct ReconstructArgs {
-    /// Point cloud (.ply, .xyz, .txt, .pts, .csv), µm.
+    /// Point cloud (.ply, .xyz, .txt, .pts, .csv; .stl: a mesh's vertices), in --units.
     input: PathBuf,
     /// Output folder.
     #[arg(long)]
