@@ -158,7 +158,7 @@ impl From<BenchArgs> for commands::BenchOptions {
             dir: a.dir,
             repeats: a.repeats,
             blender: (!a.skip_twin).then(|| tgv_twin::twin::resolve_blender(a.blender.as_deref())),
-            sections: if a.only.is_empty() { BenchSection::DEFAULT.to_vec() } else { a.only },
+            sections: if a.only.is_empty() { BenchSection::default_set() } else { a.only },
         }
     }
 }

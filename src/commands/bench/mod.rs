@@ -112,15 +112,6 @@ pub enum Section {
 }
 
 impl Section {
-    pub const DEFAULT: [Section; 6] = [
-        Section::Geometry,
-        Section::Reconstruction,
-        Section::Twin,
-        Section::Faults,
-        Section::Training,
-        Section::Landscape,
-    ];
-
     pub const ALL: [Section; 8] = [
         Section::Geometry,
         Section::Reconstruction,
@@ -131,6 +122,11 @@ impl Section {
         Section::Alignment,
         Section::Array,
     ];
+
+    /// What `bench` runs without `--only`: all but the long sections.
+    pub fn default_set() -> Vec<Section> {
+        Self::ALL.into_iter().filter(|s| !matches!(s, Section::Alignment | Section::Array)).collect()
+    }
 
     /// The name `--only` takes.
     pub fn name(self) -> &'static str {
