@@ -126,9 +126,11 @@ fn clouds_that_are_not_one_covered_via_are_refused_with_the_reason() {
     let gap: Vec<_> = base.iter().copied().filter(|p| !(215.0..245.0).contains(&p[2])).collect();
     let err = refusal(&gap);
     assert!(err.contains("coverage gap") && err.contains("a gap of 30.0 µm"), "{err}");
-    // The cloud in millimetres.
+    // The cloud in millimetres, and in nanometres, read as µm.
     let mm: Vec<_> = base.iter().map(|p| p.map(|c| c / 1000.0)).collect();
     assert!(refusal(&mm).contains("is the file in millimetres (--units mm)"), "{}", refusal(&mm));
+    let nm: Vec<_> = base.iter().map(|p| p.map(|c| c * 1000.0)).collect();
+    assert!(refusal(&nm).contains("wrong unit? the via would be"), "{}", refusal(&nm));
     // Two vias 150 µm apart, their points in either order (the axis fit
     // then finds one via and leaves half the points, or a wide "via" between them).
     let mut two = base.clone();

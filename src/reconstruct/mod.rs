@@ -28,6 +28,8 @@ use linalg::V3;
 const MIN_INLIER_SHARE: f64 = 0.7;
 /// A single via is larger than this in its largest extent, µm.
 const MIN_EXTENT: f64 = 5.0;
+/// No via is taller than this, µm: glass substrates are at most a few mm thick.
+const MAX_VIA_HEIGHT: f64 = 20_000.0;
 /// The parametric fit's RMS above max(5 σ, this share of the mean radius)
 /// means the surface is not a via's shape.
 const MAX_SHAPE_RMS_SHARE: f64 = 0.05;
@@ -362,6 +364,13 @@ pub fn reconstruct(points: &[V3], opts: &ReconstructOptions) -> Result<Reconstru
 
     let mut heights: Vec<f64> = inliers.iter().map(|c| c.h).collect();
     let lock = profile_fit::z_lock(&mut heights, noise_sigma)?;
+    if lock.height > MAX_VIA_HEIGHT {
+        return Err(ReconstructError::Units(format!(
+            "the via would be {:.0} µm tall, where glass substrates are at most a few mm thick: is the file \
+             in µm or nm rather than the unit read (--units um, --units nm)?",
+            lock.height
+        )));
+    }
     coverage::check_lock(&inliers, &lock, noise_sigma)?;
     let bins = profile_fit::profile_bins(&inliers, &lock, 0.5);
     let (z_waist, r_waist) = profile_fit::waist_from_cloud(&bins, &lock);
