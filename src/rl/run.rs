@@ -6,6 +6,7 @@
 //! runs/NAME/run.json            scene, mesh, target, Blender, their SHA-256, stages
 //! runs/NAME/ckpt/latest         name of the newest complete checkpoint
 //! runs/NAME/ckpt/step-00001024/ weights.safetensors, agent.json, checkpoint.json
+//!                               (a step saved twice: step-00001024-r1, never rewritten)
 //! runs/NAME/metrics.jsonl       one JSON object per PPO update
 //! runs/NAME/reward.png          mean episode reward against steps, per stage
 //! runs/NAME/best.json           the run's lowest KL, its stage and step, its parameters
