@@ -199,6 +199,8 @@ fn draw_map(path: &Path, rows: &[ViaRow], pitch: f64) -> Result<()> {
         value_label: "waist (µm)".into(),
         places,
         radius: 0.3 * pitch,
+        // Waists within 0.1 µm look alike: below a scanner's noise.
+        min_span: 0.1,
     }
     .write_png(path, (1100, 800))
     .with_context(|| format!("writing {}", path.display()))

@@ -389,16 +389,6 @@ pub fn reconstruct(points: &[V3], opts: &ReconstructOptions) -> Result<Reconstru
     let b = fit_baselines(&inliers, &bins, &lock, z_waist)?;
     timings.parametric_and_baselines = lap();
 
-    let model1 = if opts.skip_model1 {
-        None
-    } else {
-        let m1 = model1::fit(&local, &lock, &opts.model1)?;
-        let cds = m1.critical_dimensions(&lock);
-        Some((m1, cds))
-    };
-    timings.model1 = lap();
-    timings.total = start.elapsed().as_secs_f64();
-
     let r_mean = inliers.iter().map(|c| c.rho).sum::<f64>() / inliers.len() as f64;
     let mut r = Reconstruction {
         frame,
@@ -416,15 +406,23 @@ pub fn reconstruct(points: &[V3], opts: &ReconstructOptions) -> Result<Reconstru
         cylinder_cds: b.cylinder_cds,
         cylinder_rms: b.cylinder_rms,
         double_cone_cds: b.double_cone_cds,
-        model1,
+        model1: None,
         profile: bins.iter().map(|b| (b.z, b.rho)).collect(),
         coverage,
         flags: Vec::new(),
         timings,
     };
+    // Refuse a cloud before the slowest step, not after it.
     r.flags = check_shape(&mut r, r_mean)?;
     for flag in &r.flags {
         tracing::warn!("{flag}");
     }
+    if !opts.skip_model1 {
+        let m1 = model1::fit(&local, &r.lock, &opts.model1)?;
+        let cds = m1.critical_dimensions(&r.lock);
+        r.model1 = Some((m1, cds));
+    }
+    r.timings.model1 = lap();
+    r.timings.total = start.elapsed().as_secs_f64();
     Ok(r)
 }

@@ -218,6 +218,9 @@ pub struct MapChart {
     pub places: Vec<(f64, f64, f64)>,
     /// Disc radius in data units (half the pitch fills the cells).
     pub radius: f64,
+    /// The colour scale spans at least this much around the values' middle,
+    /// so that values within a measurement's noise look alike, not red and blue.
+    pub min_span: f64,
 }
 
 /// Blue (0) through white (0.5) to red (1).
@@ -244,10 +247,9 @@ impl MapChart {
         };
         let ((x0, x1), (y0, y1), (v0, v1)) = (fold(|p| p.0), fold(|p| p.1), fold(|p| p.2));
         let r = self.radius;
-        let (v0, v1) = if v0 < v1 {
-            (v0, v1)
-        } else if v0.is_finite() {
-            (v0 - 1e-6, v0 + 1e-6)
+        let (v0, v1) = if v0.is_finite() {
+            let (mid, half) = (0.5 * (v0 + v1), 0.5 * (v1 - v0).max(self.min_span));
+            (mid - half, mid + half)
         } else {
             (0.0, 1.0)
         };
