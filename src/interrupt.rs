@@ -29,15 +29,22 @@ pub fn install() {
                     _ = tokio::signal::ctrl_c() => {}
                     _ = term.recv() => {}
                 }
-                if REQUESTED.swap(true, Ordering::SeqCst) {
+                if requested() {
                     eprintln!("interrupted twice: exiting now");
                     std::process::exit(EXIT_CODE.into());
                 }
                 tracing::warn!("interrupted: finishing the step in flight (again to exit at once)");
-                NOTIFY.notify_waiters();
+                request();
             }
         });
     });
+}
+
+/// Requests a stop, as a first signal does: for a program that embeds the
+/// library and stops a long command from its own code (a GUI's Stop button).
+pub fn request() {
+    REQUESTED.store(true, Ordering::SeqCst);
+    NOTIFY.notify_waiters();
 }
 
 /// Whether a stop was requested.

@@ -1,7 +1,10 @@
 //! Fault injection during training: Blender workers are SIGKILLed 20 times at
-//! random moments and one is made to hang (SIGSTOP) twice; training finishes,
+//! random moments and one is made to hang (SIGSTOP) twice; training goes on,
 //! every fault is detected and the worker restarted, at most the render in
-//! flight is repeated, no Blender is left behind, and the final checkpoint loads.
+//! flight is repeated; then a stop is requested (as Ctrl-C would), training
+//! ends cleanly, no Blender is left behind, and the final checkpoint loads.
+//! The stop, not a step budget, ends the run, so how fast this machine renders
+//! cannot end training before all faults are injected.
 
 mod common;
 
@@ -46,7 +49,8 @@ fn training_survives_20_kills_and_2_hangs() {
         mesh: Some(mesh),
         target_params: Some(params),
         out: Some(run.clone()),
-        steps: 1000,
+        // More than the faults will take: the stop below ends the run.
+        steps: 1_000_000,
         workers: Some(2),
         ppo: tgv_twin::rl::PpoConfig { n_steps: 50, batch_size: 50, n_epochs: 2, ..Default::default() },
         checkpoint_every: 2,
@@ -84,13 +88,28 @@ fn training_survives_20_kills_and_2_hangs() {
             std::thread::sleep(Duration::from_secs(6));
         }
     }
-    let summary = trainer.join().unwrap().expect("training finished despite the faults");
     assert_eq!((kills, hangs), (20, 2), "training ended before all faults were injected");
-    assert_eq!(summary.total_steps, 1000);
+    // Both workers back and rendering before the stop, so the last fault's
+    // restart is counted.
+    while workers(&tag).len() < 2 && !trainer.is_finished() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    std::thread::sleep(Duration::from_secs(3));
+    tgv_twin::interrupt::request();
+    let summary = trainer.join().unwrap().expect("training survived the faults");
+    assert!(summary.interrupted);
+    assert!(summary.total_steps >= 100, "{} steps trained", summary.total_steps);
     assert!(summary.worker_restarts >= 22, "{} restarts for 22 faults", summary.worker_restarts);
-    // Every step rendered once (plus the first reset), and a fault repeated
-    // at most the one render its worker had in flight.
-    assert_eq!(summary.renders, 1001);
+    // Every step rendered once (plus the first reset; plus, at most, the part
+    // of the rollout the stop cut), and a fault repeated at most the one
+    // render its worker had in flight.
+    let rollout = 50 * 2;
+    assert!(
+        (summary.total_steps + 1..=summary.total_steps + 1 + rollout).contains(&summary.renders),
+        "{} renders for {} steps",
+        summary.renders,
+        summary.total_steps
+    );
     assert!(
         summary.renders_repeated <= summary.worker_restarts,
         "{} renders repeated for {} detected faults",
@@ -101,5 +120,5 @@ fn training_survives_20_kills_and_2_hangs() {
     assert!(workers(&tag).is_empty(), "workers left behind: {:?}", workers(&tag));
     let ckpt = tgv_twin::rl::run::resolve_checkpoint(&run).unwrap();
     let agent = tgv_twin::rl::Ppo::load(&ckpt).unwrap();
-    assert_eq!(agent.total_steps, 1000);
+    assert_eq!(agent.total_steps, summary.total_steps);
 }
