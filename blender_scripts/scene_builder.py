@@ -59,7 +59,7 @@ def read_obj(path):
     return vertices, faces
 
 
-def emission_material(name, strength):
+def emission_material(name, strength, color=(1.0, 1.0, 1.0)):
     mat = bpy.data.materials.get(name)
     if mat is not None:
         return mat
@@ -68,7 +68,7 @@ def emission_material(name, strength):
     nodes = mat.node_tree.nodes
     nodes.clear()
     emission = nodes.new("ShaderNodeEmission")
-    emission.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+    emission.inputs["Color"].default_value = tuple(color) + (1.0,)
     emission.inputs["Strength"].default_value = strength
     output = nodes.new("ShaderNodeOutputMaterial")
     mat.node_tree.links.new(emission.outputs["Emission"], output.inputs["Surface"])
@@ -86,49 +86,83 @@ def tube_rings(vertices, faces, path):
     return [vertices[k * around:(k + 1) * around] for k in range(count)]
 
 
-def substrate_mesh(rings, z_min, height, thickness, centres, pitch, extent):
-    """The glass plate with a via through it at each centre, built directly
-    (no boolean): per via its wall, and top and bottom faces fanning from its
-    end rings out to its cell, the rectangle halfway to its neighbours."""
+def ring_scales(rings, diameter_scale, waist_scale):
+    """Per ring, its scale: `diameter_scale` at the widest ring, `waist_scale`
+    at the narrowest, in proportion to the radius in between."""
+    radii = [sum(math.hypot(x, y) for x, y, _ in ring) / len(ring) for ring in rings]
+    wide, narrow = max(radii), min(radii)
+    span = wide - narrow
+    return [diameter_scale + (waist_scale - diameter_scale) * ((wide - r) / span if span > 0 else 0.0) for r in radii]
+
+
+def substrate_mesh(rings, z_min, height, thickness, sites, pitch, extent):
+    """The glass plate with a via through it at each drilled site, built
+    directly (no boolean): per via its wall, and top and bottom faces fanning
+    from its end rings out to its cell, the rectangle halfway to its nominal
+    neighbours. An undrilled site gets the same fans, closed by a flat face.
+    Returns the mesh and, per site, its top outline (x, y points)."""
     import bmesh
 
     bm = bmesh.new()
     hx, hy = extent[0] / 2.0, extent[1] / 2.0
     scale = thickness / height
-    for cx, cy in centres:
+    outlines = []
+    for site in sites:
+        cx, cy = site["cx"], site["cy"]
         cell = (max(cx - pitch[0] / 2.0, -hx), min(cx + pitch[0] / 2.0, hx),
                 max(cy - pitch[1] / 2.0, -hy), min(cy + pitch[1] / 2.0, hy))
-        loops = [[bm.verts.new((cx + x, cy + y, (z - z_min) * scale)) for x, y, z in ring] for ring in rings]
+        ax, ay = cx + site["dx"], cy + site["dy"]
+        scales = ring_scales(rings, site["diameter_scale"], site["waist_scale"])
+        ends = [0, len(rings) - 1] if not site["drilled"] else range(len(rings))
+        loops = [[bm.verts.new((ax + x * scales[k], ay + y * scales[k], (z - z_min) * scale)) for x, y, z in rings[k]] for k in ends]
         # The ends sit exactly on the plate's faces.
         for v in loops[0]:
             v.co.z = 0.0
         for v in loops[-1]:
             v.co.z = thickness
+        outlines.append([(v.co.x, v.co.y) for v in loops[-1]])
         n = len(loops[0])
-        for a, b in zip(loops, loops[1:]):
-            for j in range(n):
-                bm.faces.new((a[j], a[(j + 1) % n], b[(j + 1) % n], b[j]))
+        if site["drilled"]:
+            for a, b in zip(loops, loops[1:]):
+                for j in range(n):
+                    bm.faces.new((a[j], a[(j + 1) % n], b[(j + 1) % n], b[j]))
+        else:
+            for loop in loops:
+                bm.faces.new(loop)
         for loop, z in ((loops[0], 0.0), (loops[-1], thickness)):
-            angles = [math.atan2(v.co.y - cy, v.co.x - cx) for v in loop]
-            outer = [bm.verts.new(cell_point(cx, cy, t, cell) + (z,)) for t in angles]
+            angles = [math.atan2(v.co.y - ay, v.co.x - ax) for v in loop]
+            outer = [bm.verts.new(cell_point(ax, ay, t, cell) + (z,)) for t in angles]
             for j in range(n):
                 k = (j + 1) % n
-                corners = [bm.verts.new(c + (z,)) for c in cell_corners_between(cx, cy, angles[j], angles[k], cell)]
+                corners = [bm.verts.new(c + (z,)) for c in cell_corners_between(ax, ay, angles[j], angles[k], cell)]
                 bm.faces.new([loop[j], outer[j]] + corners + [outer[k], loop[k]])
     # Cells share their edges' points; weld them, then close the plate's sides.
     # Float32 coordinates of ~1000 µm resolve 1e-4 µm: weld within 1e-3 µm.
     bmesh.ops.remove_doubles(bm, verts=bm.verts, dist=1e-3)
     bm.verts.ensure_lookup_table()
-    bottom = {(round(v.co.x, 2), round(v.co.y, 2)): v for v in bm.verts if v.co.z == 0.0}
+    # Each top rim point meets the bottom one nearest below it (top and bottom
+    # rings differ in the last digits, so exact keys would miss some).
+    from mathutils import kdtree
+
+    bottom = [v for v in bm.verts if v.co.z == 0.0]
+    tree = kdtree.KDTree(len(bottom))
+    for k, v in enumerate(bottom):
+        tree.insert((v.co.x, v.co.y, 0.0), k)
+    tree.balance()
+
+    def below(v):
+        _, k, distance = tree.find((v.co.x, v.co.y, 0.0))
+        if distance > 1e-2:
+            raise ValueError("the plate's rim point (%.3f, %.3f) has no point below it" % (v.co.x, v.co.y))
+        return bottom[k]
     for e in [e for e in bm.edges if e.is_boundary and all(v.co.z == thickness for v in e.verts)]:
         a, b = e.verts
-        a0, b0 = bottom[(round(a.co.x, 2), round(a.co.y, 2))], bottom[(round(b.co.x, 2), round(b.co.y, 2))]
-        bm.faces.new((a, b, b0, a0))
+        bm.faces.new((a, b, below(b), below(a)))
     bmesh.ops.recalc_face_normals(bm, faces=bm.faces)
     mesh = bpy.data.meshes.new("substrate")
     bm.to_mesh(mesh)
     bm.free()
-    return mesh
+    return mesh, outlines
 
 
 def cell_point(cx, cy, angle, cell):
@@ -159,22 +193,75 @@ def principled_material(name):
     return mat, node
 
 
-def build_substrate(scene, spec, mesh_path):
-    """The glass plate with the via array; returns (object, hole centres, extent)."""
-    vertices, faces = read_obj(mesh_path)
-    z_min = min(v[2] for v in vertices)
-    height = max(v[2] for v in vertices) - z_min
-    arr = spec["array"]
-    cols, rows = int(arr["columns"]), int(arr["rows"])
-    px, py, margin = float(arr["pitch_x"]), float(arr["pitch_y"]), float(arr["margin"])
-    centres = [((i - (cols - 1) / 2.0) * px, (j - (rows - 1) / 2.0) * py) for j in range(rows) for i in range(cols)]
-    extent = (cols * px + 2 * margin - px, rows * py + 2 * margin - py)
-    rings = tube_rings(vertices, faces, mesh_path)
-    thickness = float(spec["substrate"]["thickness"])
-    mesh = substrate_mesh(rings, z_min, height, thickness, centres, (px, py), extent)
+class ViaArray:
+    """The via mesh's rings and the array's nominal geometry, read once."""
+
+    def __init__(self, spec, mesh_path):
+        vertices, faces = read_obj(mesh_path)
+        self.z_min = min(v[2] for v in vertices)
+        self.height = max(v[2] for v in vertices) - self.z_min
+        self.rings = tube_rings(vertices, faces, mesh_path)
+        arr = spec["array"]
+        cols, rows = int(arr["columns"]), int(arr["rows"])
+        px, py, margin = float(arr["pitch_x"]), float(arr["pitch_y"]), float(arr["margin"])
+        self.pitch = (px, py)
+        self.centres = [((i - (cols - 1) / 2.0) * px, (j - (rows - 1) / 2.0) * py) for j in range(rows) for i in range(cols)]
+        self.extent = (cols * px + 2 * margin - px, rows * py + 2 * margin - py)
+        self.thickness = float(spec["substrate"]["thickness"])
+
+    def sites(self, layout):
+        """Each site's nominal centre with the layout's changes (none: the ideal array)."""
+        vias = layout["vias"] if layout else [{}] * len(self.centres)
+        if len(vias) != len(self.centres):
+            raise ValueError("the layout has %d vias, the scene's array %d" % (len(vias), len(self.centres)))
+        return [{"cx": cx, "cy": cy, "dx": float(v.get("dx", 0.0)), "dy": float(v.get("dy", 0.0)),
+                 "diameter_scale": float(v.get("diameter_scale", 1.0)), "waist_scale": float(v.get("waist_scale", 1.0)),
+                 "drilled": bool(v.get("drilled", True))} for (cx, cy), v in zip(self.centres, vias)]
+
+
+def build_substrate(scene, array, layout):
+    """The glass plate with the via array of `layout`; returns (object, top outlines)."""
+    mesh, outlines = substrate_mesh(array.rings, array.z_min, array.height, array.thickness,
+                                    array.sites(layout), array.pitch, array.extent)
     substrate = bpy.data.objects.new("substrate", mesh)
     scene.collection.objects.link(substrate)
-    return substrate, centres, extent
+    return substrate, outlines
+
+
+def build_particles(scene, array, layout, material):
+    """Debris: a sphere per particle resting on the top face, sunk a fifth into it."""
+    import bmesh
+
+    particles = []
+    for p in (layout or {}).get("particles", []):
+        bm = bmesh.new()
+        bmesh.ops.create_icosphere(bm, subdivisions=2, radius=float(p["radius"]))
+        mesh = bpy.data.meshes.new("debris")
+        bm.to_mesh(mesh)
+        bm.free()
+        obj = bpy.data.objects.new("debris", mesh)
+        obj.location = (float(p["x"]), float(p["y"]), array.thickness + 0.8 * float(p["radius"]))
+        obj.data.materials.append(material)
+        scene.collection.objects.link(obj)
+        particles.append(obj)
+    return particles
+
+
+def flat_object(scene, name, outline, z, material):
+    """A flat polygon at height z (an instance's region in the ID pass)."""
+    mesh = bpy.data.meshes.new(name)
+    mesh.from_pydata([(x, y, z) for x, y in outline], [], [tuple(range(len(outline)))])
+    obj = bpy.data.objects.new(name, mesh)
+    obj.data.materials.append(material)
+    scene.collection.objects.link(obj)
+    return obj
+
+
+def remove_objects(objects):
+    for obj in objects:
+        mesh = obj.data
+        bpy.data.objects.remove(obj)
+        bpy.data.meshes.remove(mesh)
 
 
 def build_stage(scene, spec, extent):
@@ -190,16 +277,10 @@ def build_stage(scene, spec, extent):
 
 def build_camera(scene, spec, extent):
     """The orthographic camera looking straight down at the substrate."""
-    cam, render = spec["camera"], spec["render"]
+    cam = spec["camera"]
     data = bpy.data.cameras.new("camera")
     data.type = "ORTHO"
-    aspect = float(render["resolution_x"]) / float(render["resolution_y"])
-    # A fixed field of view is a microscope's; without one the view frames the substrate.
-    if cam.get("field_of_view") is not None:
-        data.sensor_fit = "HORIZONTAL"
-        data.ortho_scale = float(cam["field_of_view"])
-    else:
-        data.ortho_scale = float(cam["frame_margin"]) * max(extent[0], extent[1] * aspect)
+    data.sensor_fit = "HORIZONTAL"
     thickness, height_above = float(spec["substrate"]["thickness"]), float(cam["height_above_substrate"])
     data.clip_start = 1.0
     data.clip_end = height_above + thickness + float(spec["stage"]["gap"]) + 1000.0
@@ -207,6 +288,18 @@ def build_camera(scene, spec, extent):
     camera.location = (0.0, 0.0, thickness + height_above)
     scene.collection.objects.link(camera)
     scene.camera = camera
+
+
+def set_resolution(scene, spec, extent, width, height):
+    """The image size, and the view it frames: a fixed field of view is a
+    microscope's; without one the view frames the substrate at any aspect."""
+    scene.render.resolution_x, scene.render.resolution_y = int(width), int(height)
+    cam = spec["camera"]
+    if cam.get("field_of_view") is not None:
+        scene.camera.data.ortho_scale = float(cam["field_of_view"])
+    else:
+        aspect = float(width) / float(height)
+        scene.camera.data.ortho_scale = float(cam["frame_margin"]) * max(extent[0], extent[1] * aspect)
 
 
 def build_lights(scene):
@@ -227,8 +320,6 @@ def configure_cycles(scene, render):
     """Cycles on the CPU, the scene's sampling and bounces, 8-bit sRGB PNG."""
     scene.render.engine = "CYCLES"
     scene.cycles.device = "CPU"
-    scene.render.resolution_x = int(render["resolution_x"])
-    scene.render.resolution_y = int(render["resolution_y"])
     scene.render.resolution_percentage = 100
     scene.cycles.samples = int(render["samples"])
     scene.cycles.max_bounces = int(render["max_bounces"])
@@ -295,6 +386,23 @@ SETTERS = {
 }
 
 
+def id_pass_settings(scene):
+    """Exact colours, one per pixel: one sample at the pixel's centre, no
+    dither, no tone mapping, no denoiser. Returns a function that restores
+    what it changed."""
+    saved = (scene.view_settings.view_transform, scene.render.dither_intensity,
+             scene.cycles.filter_width, scene.cycles.use_denoising)
+    scene.view_settings.view_transform = "Raw"
+    scene.render.dither_intensity = 0.0
+    scene.cycles.filter_width = 0.01
+    scene.cycles.use_denoising = False
+
+    def restore():
+        (scene.view_settings.view_transform, scene.render.dither_intensity,
+         scene.cycles.filter_width, scene.cycles.use_denoising) = saved
+    return restore
+
+
 class Scene:
     """The built scene and the handles that parameters act on."""
 
@@ -306,15 +414,21 @@ class Scene:
             raise ValueError("parameter %r: unknown target %r (known: %s)" % (unknown[0]["name"], unknown[0]["target"], ", ".join(sorted(SETTERS))))
         bpy.ops.wm.read_factory_settings(use_empty=True)
         self.scene = bpy.context.scene
-        self.substrate, self.hole_centres, self.extent = build_substrate(self.scene, spec, mesh_path)
+        self.array = ViaArray(spec, mesh_path)
         self.glass, self.glass_bsdf = principled_material("glass")
+        self.debris, debris_bsdf = principled_material("debris")
+        principled_input(debris_bsdf, "Base Color").default_value = (0.25, 0.22, 0.2, 1.0)
+        principled_input(debris_bsdf, "Roughness").default_value = 0.8
+        self.layout_key, self.layout, self.particles = "ideal", None, []
+        self.substrate, self.outlines = build_substrate(self.scene, self.array, None)
         self.substrate.data.materials.append(self.glass)
-        self.stage_object = build_stage(self.scene, spec, self.extent)
+        self.stage_object = build_stage(self.scene, spec, self.array.extent)
         self.stage, self.stage_bsdf = principled_material("stage")
         self.stage_object.data.materials.append(self.stage)
-        build_camera(self.scene, spec, self.extent)
+        build_camera(self.scene, spec, self.array.extent)
         self.sun, self.background = build_lights(self.scene)
         configure_cycles(self.scene, spec["render"])
+        self.resize(None)
         self.apply({p["name"]: p["default"] for p in spec["parameters"]})
 
     def apply(self, values):
@@ -333,29 +447,76 @@ class Scene:
             applied[name] = float(value)
         return applied
 
+    def resize(self, resolution):
+        """The scene's resolution, or (width, height)."""
+        render = self.spec["render"]
+        width, height = resolution or (render["resolution_x"], render["resolution_y"])
+        set_resolution(self.scene, self.spec, self.array.extent, width, height)
+
+    def lay_out(self, layout):
+        """Rebuilds the substrate and the debris for `layout` (None: the
+        ideal array), unless they already are."""
+        key = json.dumps(layout, sort_keys=True) if layout else "ideal"
+        if key == self.layout_key:
+            return
+        remove_objects([self.substrate] + self.particles)
+        self.substrate, self.outlines = build_substrate(self.scene, self.array, layout)
+        self.substrate.data.materials.append(self.glass)
+        self.particles = build_particles(self.scene, self.array, layout, self.debris)
+        self.layout_key, self.layout = key, layout
+
     def render(self, path, seed, samples=None):
         self.scene.cycles.seed = int(seed)
         self.scene.cycles.samples = int(samples) if samples is not None else int(self.spec["render"]["samples"])
         self.scene.render.filepath = path
         bpy.ops.render.render(write_still=True)
 
-    def render_mask(self, path):
-        """A hole mask: white where the stage is seen through a via, black
-        elsewhere. The glass becomes an opaque black emitter and the stage a
-        white one, with the world dark; everything is restored afterwards."""
-        black, white = emission_material("mask_black", 0.0), emission_material("mask_white", 1.0)
+    def render_flat(self, path, substrate, stage, world_strength):
+        """A render with every surface a flat emitter (a mask or an ID pass);
+        the scene's materials and lighting are restored afterwards."""
         saved = (self.substrate.data.materials[0], self.stage_object.data.materials[0],
-                 self.background.inputs["Strength"].default_value, self.scene.cycles.use_denoising)
-        self.substrate.data.materials[0] = black
-        self.stage_object.data.materials[0] = white
-        self.background.inputs["Strength"].default_value = 0.0
-        self.scene.cycles.use_denoising = False
+                 self.background.inputs["Strength"].default_value)
+        self.substrate.data.materials[0] = substrate
+        self.stage_object.data.materials[0] = stage
+        self.background.inputs["Strength"].default_value = world_strength
+        restore = id_pass_settings(self.scene)
         try:
             self.render(path, 0, 1)
         finally:
             self.substrate.data.materials[0], self.stage_object.data.materials[0] = saved[0], saved[1]
             self.background.inputs["Strength"].default_value = saved[2]
-            self.scene.cycles.use_denoising = saved[3]
+            restore()
+
+    def render_mask(self, path):
+        """A hole mask: white where the stage is seen through a via, black
+        elsewhere (the glass an opaque black emitter, the stage a white one)."""
+        self.render_flat(path, emission_material("mask_black", 0.0), emission_material("mask_white", 1.0), 0.0)
+
+    def render_ids(self, path):
+        """The ID pass: each via's top opening and each particle in its
+        instance colour (the layout's id_color bytes), the rest black."""
+        layout = self.layout
+        if layout is None:
+            raise ValueError("an ID pass needs a layout (the instances and their colours)")
+        black = emission_material("mask_black", 0.0)
+        # Just above the top face, under any particle resting on it.
+        z = self.array.thickness + 0.05
+        flats = [flat_object(self.scene, "id_via", outline, z, id_material(v["id_color"]))
+                 for v, outline in zip(layout["vias"], self.outlines)]
+        for obj, p in zip(self.particles, layout["particles"]):
+            obj.data.materials[0] = id_material(p["id_color"])
+        try:
+            self.render_flat(path, black, black, 0.0)
+        finally:
+            remove_objects(flats)
+            for obj in self.particles:
+                obj.data.materials[0] = self.debris
+
+
+def id_material(rgb):
+    """A flat emitter of exactly these 8-bit values (written raw, untoned)."""
+    r, g, b = (int(c) for c in rgb)
+    return emission_material("id_%d_%d_%d" % (r, g, b), 1.0, (r / 255.0, g / 255.0, b / 255.0))
 
 
 def load(scene_path, mesh_path, threads=None):

@@ -14,7 +14,10 @@ Requests (every one may carry an "id", echoed in the reply):
   {"cmd": "hello"}                    protocol, Blender version, features, the setter targets
   {"cmd": "load_scene", "scene": PATH, "mesh": PATH}   the scene file with every key given
   {"cmd": "render", "params": {NAME: VALUE}, "file": NAME.png, "seed": N, "samples": N?,
-   "mask": NAME.png?}                  also renders the hole mask to that file
+   "mask": NAME.png?, "ids": NAME.png?, "resolution": [W, H]?, "layout": LAYOUT?}
+                                      optionally also the hole mask and the ID pass, at
+                                      another size, with the geometry of LAYOUT
+                                      (tgv-twin's src/twin/layout.rs says what it holds)
   {"cmd": "chatter", "lines": N}      writes N junk lines to fd 1 (tests the channel)
   {"cmd": "shutdown"}
 Replies: {"id": ..., "ok": true, ...} or {"id": ..., "ok": false, "error": MESSAGE}.
@@ -27,7 +30,7 @@ import os
 import sys
 import time
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 MARKER = "@tgv-twin@ "
 
 _channel = None
@@ -88,7 +91,7 @@ class Worker:
                 raise ValueError("load_scene needs %r as a path" % key)
         started = time.perf_counter()
         self.scene = scene_builder.load(request["scene"], request["mesh"], self.threads)
-        return {"build_s": time.perf_counter() - started, "holes": len(self.scene.hole_centres)}
+        return {"build_s": time.perf_counter() - started, "holes": len(self.scene.array.centres)}
 
     def render(self, request):
         if self.scene is None:
@@ -101,11 +104,21 @@ class Worker:
         samples = request.get("samples")
         if not isinstance(seed, int) or (samples is not None and (not isinstance(samples, int) or samples < 1)):
             raise ValueError("'seed' must be an integer and 'samples' a positive integer")
-        mask = request.get("mask")
-        for file in [name] + ([mask] if mask is not None else []):
+        mask, ids = request.get("mask"), request.get("ids")
+        for file in [name] + [f for f in (mask, ids) if f is not None]:
             if not isinstance(file, str) or not file.endswith(".png") or os.path.basename(file) != file or file.startswith("."):
                 raise ValueError("file names must be plain names ending in .png, got %r" % (file,))
+        resolution = request.get("resolution")
+        if resolution is not None and not (isinstance(resolution, list) and len(resolution) == 2
+                                           and all(isinstance(v, int) and 0 < v <= 16384 for v in resolution)):
+            raise ValueError("'resolution' must be [width, height] in pixels, got %r" % (resolution,))
+        layout = request.get("layout")
+        if layout is not None and not (isinstance(layout, dict) and isinstance(layout.get("vias"), list)
+                                       and isinstance(layout.get("particles", []), list)):
+            raise ValueError("'layout' must be an object with a list of vias and of particles")
         applied = self.scene.apply(params)
+        self.scene.resize(resolution)
+        self.scene.lay_out(layout)
         path = os.path.join(self.out_dir, name)
         started = time.perf_counter()
         self.scene.render(path, seed, samples)
@@ -113,6 +126,9 @@ class Worker:
         if mask is not None:
             reply["mask"] = os.path.join(self.out_dir, mask)
             self.scene.render_mask(reply["mask"])
+        if ids is not None:
+            reply["ids"] = os.path.join(self.out_dir, ids)
+            self.scene.render_ids(reply["ids"])
         return reply
 
     def chatter(self, request):

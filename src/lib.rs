@@ -6,6 +6,7 @@
 //! All lengths are micrometres.
 
 pub mod commands;
+pub mod dataset;
 pub mod geometry;
 pub mod interrupt;
 mod io_util;

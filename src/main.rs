@@ -20,6 +20,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Train(a) => output::print(&commands::train(&a.into())?, json),
         Command::Compare(a) => output::print(&commands::compare(&a.into())?, json),
         Command::Generate(a) => output::print(&commands::generate(&a.into())?, json),
+        Command::Dataset(cli::DatasetCommand::Merge(a)) => output::print(&commands::merge(&a.into())?, json),
         Command::Run(a) => output::print(&commands::run_pipeline(&a.into())?, json),
         Command::Bench(a) => commands::bench(&a.into(), json),
     }

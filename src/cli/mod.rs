@@ -12,7 +12,7 @@ use tgv_twin::commands;
 use tgv_twin::geometry::{CloudFormat, SynthOptions, TgvParams};
 use tgv_twin::reconstruct::{Model1Options, Model2Options, ReconstructOptions};
 
-pub use twin::{BenchArgs, CompareArgs, GenerateArgs, RenderArgs, RunArgs, TrainArgs};
+pub use twin::{BenchArgs, CompareArgs, DatasetCommand, GenerateArgs, RenderArgs, RunArgs, TrainArgs};
 
 /// Metrology of through-glass vias from point clouds, and a Blender digital twin.
 ///
@@ -92,13 +92,20 @@ pub enum Command {
     ///
     /// Example: tgv-twin compare --target micrograph.png --runs runs/stage1 runs/stage2 --out cmp/
     Compare(CompareArgs),
-    /// Render a synthetic dataset around a run's best parameters, with hole masks.
+    /// Render an inspection dataset around aligned parameters: images, hole
+    /// masks, ID passes and COCO labels, with defects modelled in 3-D.
     ///
-    /// Image i's parameters are the best ones plus Gaussian jitter (σ = jitter ×
-    /// each range), seeded by --seed and i; existing images are kept, so an
-    /// interrupted run resumes. Example: tgv-twin generate --run runs/stage2
-    /// --count 100 --jitter 0.05 --out dataset/
+    /// Image i's parameters are the aligned ones (a run's best, or --params)
+    /// plus Gaussian jitter (σ = jitter × each range); its vias vary and its
+    /// defects are drawn as the --spec says. Image i depends only on (spec,
+    /// seed, i): --shard K/N renders every N-th image for a Slurm array or a
+    /// Kubernetes Indexed Job; existing images are kept, so an interrupted
+    /// run resumes. Example: tgv-twin generate --run runs/stage2 --count 100
+    /// --spec scenes/inspection_dataset.json --resolution 512x384 --out dataset/
     Generate(GenerateArgs),
+    /// Work on generated datasets: merge the shards of `generate --shard K/N`.
+    #[command(subcommand)]
+    Dataset(DatasetCommand),
     /// Run the paper's whole workflow on the embedded default, and write report.md.
     ///
     /// Synthesize → reconstruct → twin from Model 2 → target (rendered from the

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use clap::builder::{PossibleValuesParser, TypedValueParser};
-use clap::Args;
+use clap::{Args, Subcommand};
 use tgv_twin::commands::{self, BenchSection};
 use tgv_twin::twin::Timeouts;
 
@@ -201,8 +201,18 @@ impl From<CompareArgs> for commands::CompareOptions {
 #[derive(Args)]
 pub struct GenerateArgs {
     /// The training run whose best parameters the images vary around.
+    #[arg(long, required_unless_present = "params", conflicts_with_all = ["params", "scene", "mesh"])]
+    run: Option<PathBuf>,
+    /// Or a parameters file to vary around (a run's best_params.json,
+    /// align's output), with --scene and --mesh.
     #[arg(long)]
-    run: PathBuf,
+    params: Option<PathBuf>,
+    /// With --params: the scene (default: the shipped 8 × 6 array).
+    #[arg(long)]
+    scene: Option<PathBuf>,
+    /// With --params: the via mesh (default: the paper's via, written to OUT/via.obj).
+    #[arg(long)]
+    mesh: Option<PathBuf>,
     /// Images in the dataset.
     #[arg(long)]
     count: usize,
@@ -216,24 +226,79 @@ pub struct GenerateArgs {
     out: PathBuf,
     #[arg(long, default_value_t = 1)]
     workers: usize,
-    /// Samples per pixel (default: the scene's).
+    /// Samples per pixel (default: the scene's; BENCHMARKS.md gives what 32 and 64 cost).
     #[arg(long)]
     samples: Option<u32>,
+    /// Image size, as 512x384 (default: the scene's).
+    #[arg(long, value_parser = parse_resolution)]
+    resolution: Option<[u32; 2]>,
+    /// Dataset spec: the vias' variation and the defects drawn, with their
+    /// probabilities (default: ideal vias, no defects). Example:
+    /// scenes/inspection_dataset.json.
+    #[arg(long)]
+    spec: Option<PathBuf>,
+    /// Render only shard K of N: the images i with i mod N = K - 1 (merge
+    /// the shards' folders with `tgv-twin dataset merge`).
+    #[arg(long, default_value = "1/1")]
+    shard: commands::Shard,
     /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
     #[arg(long)]
     blender: Option<PathBuf>,
+}
+
+#[derive(Subcommand)]
+pub enum DatasetCommand {
+    /// Join the folders of `generate --shard K/N` (all N of them) into one
+    /// dataset, as if rendered unsharded: images, masks, ID passes,
+    /// params.jsonl and one annotations.json. All or nothing.
+    ///
+    /// Example: tgv-twin dataset merge --out dataset/ shard-1/ shard-2/
+    Merge(MergeArgs),
+}
+
+#[derive(Args)]
+pub struct MergeArgs {
+    /// The shards' folders.
+    #[arg(required = true)]
+    shards: Vec<PathBuf>,
+    /// The merged dataset's folder (replaced as a whole).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+impl From<MergeArgs> for commands::MergeOptions {
+    fn from(a: MergeArgs) -> Self {
+        Self { shards: a.shards, out: a.out }
+    }
+}
+
+/// "WxH" (or W×H) in pixels.
+fn parse_resolution(s: &str) -> Result<[u32; 2], String> {
+    let bad = || format!("'{s}': expected WIDTHxHEIGHT in pixels, as 512x384");
+    let (w, h) = s.split_once(['x', '×', 'X']).ok_or_else(bad)?;
+    let (w, h): (u32, u32) = (w.trim().parse().map_err(|_| bad())?, h.trim().parse().map_err(|_| bad())?);
+    if !(1..=16384).contains(&w) || !(1..=16384).contains(&h) {
+        return Err(bad());
+    }
+    Ok([w, h])
 }
 
 impl From<GenerateArgs> for commands::GenerateOptions {
     fn from(a: GenerateArgs) -> Self {
         Self {
             run: a.run,
+            params: a.params,
+            scene: a.scene,
+            mesh: a.mesh,
+            spec: a.spec,
             count: a.count,
             jitter: a.jitter,
             seed: a.seed,
             out: a.out,
             workers: a.workers,
             samples: a.samples,
+            resolution: a.resolution,
+            shard: a.shard,
             blender: a.blender,
             timeouts: Timeouts::default(),
         }
@@ -262,7 +327,7 @@ pub struct RunArgs {
     workers: usize,
     /// Training render size WxH (0x0: the scene's own).
     #[arg(long, default_value = "128x96", value_parser = parse_resolution)]
-    resolution: (u32, u32),
+    resolution: [u32; 2],
     /// Samples per pixel (0: the scene's own).
     #[arg(long, default_value_t = 4)]
     samples: u32,
@@ -281,12 +346,6 @@ pub struct RunArgs {
     seed: u64,
 }
 
-fn parse_resolution(text: &str) -> Result<(u32, u32), String> {
-    text.split_once('x')
-        .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
-        .ok_or_else(|| format!("{text}: expected WIDTHxHEIGHT, e.g. 128x96"))
-}
-
 impl From<RunArgs> for commands::PipelineOptions {
     fn from(a: RunArgs) -> Self {
         Self {
@@ -297,7 +356,7 @@ impl From<RunArgs> for commands::PipelineOptions {
             steps_stage2: a.steps_stage2,
             lr_stage2: a.lr_stage2,
             workers: a.workers,
-            resolution: a.resolution,
+            resolution: (a.resolution[0], a.resolution[1]),
             samples: a.samples,
             n_steps: a.n_steps,
             dataset: a.dataset,

@@ -1,25 +1,72 @@
 //! `tgv-twin generate`: a synthetic inspection dataset rendered around a
-//! run's aligned parameters, with hole masks. Resumable: images already
-//! written are kept, and image i always gets the same parameters.
+//! run's aligned parameters: images, hole masks, ID passes and COCO labels,
+//! with the vias' variation and defects drawn from a dataset spec. Image `i`
+//! depends only on (spec, seed, i): shards (`--shard K/N`) split the work,
+//! and an interrupted run resumes, keeping every image already written.
 
 use std::collections::BTreeMap;
 use std::fmt;
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 
+use crate::dataset::coco::{self, CocoAnnotation, CocoFile, CocoImage};
+use crate::dataset::draw::{draw_layout, image_rng, is_val, Instance};
+use crate::dataset::DatasetSpec;
 use crate::io_util::{write_atomically, FolderLock};
 use crate::rl::run::RunDir;
 use crate::twin::{Physical, RenderJob, Renderer, RendererOptions, SceneSpec, Timeouts};
 
-#[derive(Debug, Clone)]
+pub const DATASET_FORMAT: &str = "tgv-twin-dataset/2";
+
+/// Which part of the dataset a `generate` renders: image `i` is in shard
+/// `index` of `count` when `i % count == index - 1`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Shard {
+    /// 1-based.
+    pub index: usize,
+    pub count: usize,
+}
+
+impl Default for Shard {
+    fn default() -> Self {
+        Self { index: 1, count: 1 }
+    }
+}
+
+impl Shard {
+    pub fn holds(&self, image: usize) -> bool {
+        image % self.count == self.index - 1
+    }
+}
+
+impl std::str::FromStr for Shard {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let bad = || format!("'{s}': expected K/N with 1 ≤ K ≤ N, as in 2/8");
+        let (k, n) = s.split_once('/').ok_or_else(bad)?;
+        let (index, count) = (k.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
+        if index == 0 || index > count {
+            return Err(bad());
+        }
+        Ok(Self { index, count })
+    }
+}
+
+#[derive(Debug, Clone, Default)]
 pub struct GenerateOptions {
-    pub run: PathBuf,
+    /// A training run: its scene, mesh, Blender and best parameters.
+    pub run: Option<PathBuf>,
+    /// Or a parameters file (a run's `best_params.json`, `align`'s output)
+    /// with a scene (default: the shipped one) and a mesh (default: the paper's via).
+    pub params: Option<PathBuf>,
+    pub scene: Option<PathBuf>,
+    pub mesh: Option<PathBuf>,
+    /// The dataset spec (default: ideal vias, no defects).
+    pub spec: Option<PathBuf>,
     pub count: usize,
     /// σ of the Gaussian jitter of each parameter, as a fraction of its range.
     pub jitter: f64,
@@ -27,6 +74,9 @@ pub struct GenerateOptions {
     pub out: PathBuf,
     pub workers: usize,
     pub samples: Option<u32>,
+    /// Width and height (default: the scene's).
+    pub resolution: Option<[u32; 2]>,
+    pub shard: Shard,
     pub blender: Option<PathBuf>,
     pub timeouts: Timeouts,
 }
@@ -37,24 +87,38 @@ pub struct Sample {
     pub index: usize,
     pub image: String,
     pub mask: String,
+    pub ids: String,
     pub seed: u64,
+    /// "train" or "val".
+    pub split: String,
     pub params: Physical,
+    /// Every via and defect drawn, with its id in the ID pass.
+    pub instances: Vec<Instance>,
 }
 
-#[derive(Debug, Serialize)]
-pub struct Manifest {
-    pub format: &'static str,
-    pub count: usize,
+/// What makes two folders the same dataset: a folder holds one, and a
+/// `generate` into a folder holding another is refused.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Identity {
     pub scene: PathBuf,
     pub mesh: PathBuf,
     pub base_params: Physical,
+    pub spec: DatasetSpec,
     pub jitter: f64,
     pub seed: u64,
     pub width: u32,
     pub height: u32,
-    pub images: &'static str,
-    pub masks: &'static str,
-    pub params: &'static str,
+    pub samples: Option<u32>,
+    pub shard: Shard,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+pub struct Manifest {
+    pub format: String,
+    pub count: usize,
+    #[serde(flatten)]
+    pub identity: Identity,
+    pub files: BTreeMap<String, String>,
 }
 
 #[derive(Debug, Serialize)]
@@ -62,25 +126,34 @@ pub struct GenerateSummary {
     pub out: PathBuf,
     pub rendered: usize,
     pub kept: usize,
-    pub count: usize,
+    /// Images in this folder (this shard's).
+    pub images: usize,
+    pub annotations: usize,
+    /// Instances drawn but not seen (hidden under debris): none, normally.
+    pub hidden: usize,
 }
 
 impl fmt::Display for GenerateSummary {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(
             f,
-            "{}: {} images with masks ({} rendered now, {} kept from before)",
+            "{}: {} images with masks, ID passes and {} COCO annotations ({} rendered now, {} kept from before)",
             self.out.display(),
-            self.count,
+            self.images,
+            self.annotations,
             self.rendered,
             self.kept
-        )
+        )?;
+        if self.hidden > 0 {
+            write!(f, "; {} drawn instances are hidden and not annotated", self.hidden)?;
+        }
+        Ok(())
     }
 }
 
 /// Parameters of image `index`: the base values jittered, clipped to range.
 fn jittered(scene: &SceneSpec, base: &Physical, jitter: f64, seed: u64, index: usize) -> Physical {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    let mut rng = image_rng(seed, index, 0);
     scene
         .parameters
         .iter()
@@ -96,12 +169,36 @@ fn jittered(scene: &SceneSpec, base: &Physical, jitter: f64, seed: u64, index: u
         .collect()
 }
 
+/// What image `index` is: its files, parameters and geometry.
+fn sample(opts: &GenerateOptions, id: &Identity, scene: &SceneSpec, index: usize) -> (Sample, RenderJob) {
+    let (layout, instances) = draw_layout(&id.spec, &scene.array, id.seed, index);
+    let s = Sample {
+        index,
+        image: format!("images/{index:06}.png"),
+        mask: format!("masks/{index:06}.png"),
+        ids: format!("ids/{index:06}.png"),
+        seed: id.seed.wrapping_add(index as u64),
+        split: if is_val(id.seed, index, id.spec.val_fraction) { "val" } else { "train" }.into(),
+        params: jittered(scene, &id.base_params, opts.jitter, id.seed, index),
+        instances,
+    };
+    let job = RenderJob {
+        samples: opts.samples,
+        mask: Some(format!("{index:06}_mask.png")),
+        ids: Some(format!("{index:06}_ids.png")),
+        resolution: opts.resolution,
+        layout: Some(layout),
+        ..RenderJob::new(s.params.clone(), format!("{index:06}.png"), s.seed)
+    };
+    (s, job)
+}
+
 /// Renders images `todo` in batches, each moved into place and logged in
 /// `params.jsonl` as soon as it exists: an interrupted run loses at most a batch.
 fn render_images(
     opts: &GenerateOptions,
+    id: &Identity,
     scene: &SceneSpec,
-    base: &Physical,
     todo: &[usize],
     renderer: &Renderer,
     done: &mut BTreeMap<usize, Sample>,
@@ -110,27 +207,13 @@ fn render_images(
     let mut log =
         std::fs::OpenOptions::new().create(true).append(true).open(opts.out.join("params.jsonl"))?;
     for batch in todo.chunks(opts.workers.max(1) * 4) {
-        let samples: Vec<Sample> = batch
-            .iter()
-            .map(|&i| Sample {
-                index: i,
-                image: format!("images/{i:06}.png"),
-                mask: format!("masks/{i:06}.png"),
-                seed: opts.seed.wrapping_add(i as u64),
-                params: jittered(scene, base, opts.jitter, opts.seed, i),
-            })
-            .collect();
-        let jobs = samples
-            .iter()
-            .map(|s| RenderJob {
-                samples: opts.samples,
-                mask: Some(format!("{:06}_mask.png", s.index)),
-                ..RenderJob::new(s.params.clone(), format!("{:06}.png", s.index), s.seed)
-            })
-            .collect();
+        let (samples, jobs): (Vec<Sample>, Vec<RenderJob>) =
+            batch.iter().map(|&i| sample(opts, id, scene, i)).unzip();
         for (s, r) in samples.into_iter().zip(renderer.render(jobs)?) {
+            reencode(r.mask.as_ref().context("the worker rendered no mask")?, &opts.out.join(&s.mask))?;
+            reencode(r.ids.as_ref().context("the worker rendered no ID pass")?, &opts.out.join(&s.ids))?;
+            // The image last: it is what marks the sample done.
             std::fs::rename(&r.path, opts.out.join(&s.image))?;
-            std::fs::rename(r.mask.as_ref().context("the worker rendered no mask")?, opts.out.join(&s.mask))?;
             writeln!(log, "{}", serde_json::to_string(&s)?)?;
             done.insert(s.index, s);
             bar.inc(1);
@@ -140,66 +223,252 @@ fn render_images(
     Ok(())
 }
 
-pub fn generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
-    if !(opts.jitter.is_finite() && opts.jitter >= 0.0) {
-        bail!("--jitter {} must be a finite fraction ≥ 0", opts.jitter);
-    }
-    let run = RunDir::at(&opts.run);
-    let info = run.read_info()?;
-    let base = run.read_best()?.params;
-    let scene = SceneSpec::load(&info.scene)?;
-    // One generator per dataset folder: two would interleave params.jsonl.
-    let _lock = FolderLock::acquire(&opts.out)?;
-    for dir in ["images", "masks", "partial"] {
-        std::fs::create_dir_all(opts.out.join(dir))
-            .with_context(|| format!("creating {}", opts.out.join(dir).display()))?;
-    }
-    let partial = opts.out.join("partial").canonicalize()?;
-    let params_path = opts.out.join("params.jsonl");
-    let mut done: BTreeMap<usize, Sample> = std::fs::read_to_string(&params_path)
+/// Moves a label pass into place as a plain RGB PNG: without the render
+/// times Cycles writes into its PNGs, the same labels are the same bytes.
+fn reencode(from: &Path, to: &Path) -> Result<()> {
+    let img = crate::twin::load_rgb(from)?;
+    img.save(to).with_context(|| format!("writing {}", to.display()))?;
+    std::fs::remove_file(from)?;
+    Ok(())
+}
+
+/// Writes the manifest of a new dataset folder, or checks that the folder
+/// holds this same dataset.
+fn claim_folder(out: &Path, id: &Identity, count: usize) -> Result<usize> {
+    let path = out.join("manifest.json");
+    let count = match std::fs::read_to_string(&path) {
+        Ok(text) => {
+            let old: Manifest = serde_json::from_str(&text)
+                .with_context(|| format!("{}: not a tgv-twin dataset manifest", path.display()))?;
+            if old.format != DATASET_FORMAT || &old.identity != id {
+                bail!(
+                    "{} holds another dataset (another spec, seed, jitter, size, scene, run or shard; see {}): \
+                     give a new --out",
+                    out.display(),
+                    path.display()
+                );
+            }
+            old.count.max(count)
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => count,
+        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    };
+    write_manifest(out, id, count)?;
+    Ok(count)
+}
+
+pub(crate) fn write_manifest(out: &Path, id: &Identity, count: usize) -> Result<()> {
+    let files = [
+        ("images", "images/NNNNNN.png: 8-bit sRGB RGB renders"),
+        ("masks", "masks/NNNNNN.png: white where the stage shows through a via, black elsewhere"),
+        ("ids", "ids/NNNNNN.png: instance ids, red + 256 × green (0: background); see annotations.json"),
+        ("annotations", "annotations.json: COCO instances (RLE masks, bboxes, areas), one image per index"),
+        (
+            "params",
+            "params.jsonl: per image its files, Cycles seed, split, physical parameters and instances",
+        ),
+        ("contact_sheet", "contact_sheet.png: some images with their instances outlined"),
+    ];
+    let manifest = Manifest {
+        format: DATASET_FORMAT.into(),
+        count,
+        identity: id.clone(),
+        files: files.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect(),
+    };
+    let path = out.join("manifest.json");
+    write_atomically(&path, |w| {
+        serde_json::to_writer_pretty(&mut *w, &manifest)?;
+        writeln!(w)
+    })
+    .with_context(|| format!("writing {}", path.display()))
+}
+
+/// Reads `params.jsonl`: the samples whose files are all there.
+pub(crate) fn read_samples(out: &Path) -> BTreeMap<usize, Sample> {
+    std::fs::read_to_string(out.join("params.jsonl"))
         .unwrap_or_default()
         .lines()
         .filter_map(|l| serde_json::from_str::<Sample>(l).ok())
-        .filter(|s| opts.out.join(&s.image).is_file() && opts.out.join(&s.mask).is_file())
+        .filter(|s| [&s.image, &s.mask, &s.ids].iter().all(|f| out.join(f).is_file()))
         .map(|s| (s.index, s))
-        .collect();
-    let kept = done.keys().filter(|&&i| i < opts.count).count();
-    let todo: Vec<usize> = (0..opts.count).filter(|i| !done.contains_key(i)).collect();
+        .collect()
+}
 
-    if !todo.is_empty() {
-        let blender = opts.blender.clone().unwrap_or_else(|| info.blender.clone());
-        let renderer = Renderer::start(
-            &RendererOptions::new(&blender, &info.scene, &info.mesh, &partial)
-                .workers(opts.workers)
-                .timeouts(opts.timeouts),
-        )?;
-        render_images(opts, &scene, &base, &todo, &renderer, &mut done)?;
+/// COCO annotations of `samples`, read from their ID passes; also the number
+/// of drawn instances that no pixel shows.
+pub(crate) fn annotate(out: &Path, samples: &BTreeMap<usize, Sample>) -> Result<(CocoFile, usize)> {
+    let mut coco = CocoFile {
+        info: serde_json::json!({"description": "tgv-twin synthetic TGV inspection images", "version": DATASET_FORMAT}),
+        images: Vec::new(),
+        annotations: Vec::new(),
+        categories: coco::categories(),
+    };
+    let mut hidden = 0;
+    for s in samples.values() {
+        let path = out.join(&s.ids);
+        let (width, height, regions) = coco::regions(&path)?;
+        let by_id: BTreeMap<u32, &Instance> = s.instances.iter().map(|i| (i.id, i)).collect();
+        if let Some(stray) = regions.keys().find(|id| !by_id.contains_key(id)) {
+            bail!(
+                "{}: instance id {stray} is in no record of params.jsonl (a label mismatch)",
+                path.display()
+            );
+        }
+        hidden += by_id.keys().filter(|id| !regions.contains_key(id)).count();
+        coco.images.push(CocoImage {
+            id: coco::image_id(s.index),
+            file_name: s.image.clone(),
+            ids_file: s.ids.clone(),
+            width,
+            height,
+            split: s.split.clone(),
+        });
+        for (id, region) in regions {
+            coco.annotations.push(CocoAnnotation {
+                id: coco::annotation_id(s.index, id),
+                image_id: coco::image_id(s.index),
+                category_id: by_id[&id].category.id(),
+                segmentation: region.rle,
+                area: region.area,
+                bbox: region.bbox,
+                iscrowd: 0,
+            });
+        }
     }
-    // Rewrite the parameter log in index order, without stale lines.
-    write_atomically(&params_path, |w| {
-        for s in done.values().filter(|s| s.index < opts.count) {
+    Ok((coco, hidden))
+}
+
+/// Writes the index-ordered `params.jsonl`, `annotations.json` and the
+/// contact sheet of the samples in `out`.
+pub(crate) fn write_labels(out: &Path, samples: &BTreeMap<usize, Sample>) -> Result<(usize, usize)> {
+    write_atomically(&out.join("params.jsonl"), |w| {
+        for s in samples.values() {
             writeln!(w, "{}", serde_json::to_string(s)?)?;
         }
         Ok(())
     })?;
-    let manifest = Manifest {
-        format: "tgv-twin-dataset/1",
-        count: opts.count,
-        scene: info.scene.clone(),
-        mesh: info.mesh.clone(),
-        base_params: base,
-        jitter: opts.jitter,
-        seed: opts.seed,
-        width: scene.render.resolution_x,
-        height: scene.render.resolution_y,
-        images: "images/NNNNNN.png: 8-bit sRGB RGB renders",
-        masks: "masks/NNNNNN.png: white where the stage shows through a via, black elsewhere",
-        params: "params.jsonl: one line per image: index, image, mask, Cycles seed, physical parameters",
-    };
-    write_atomically(&opts.out.join("manifest.json"), |w| {
-        serde_json::to_writer_pretty(&mut *w, &manifest)?;
+    let (coco, hidden) = annotate(out, samples)?;
+    write_atomically(&out.join("annotations.json"), |w| {
+        serde_json::to_writer(&mut *w, &coco)?;
         writeln!(w)
     })?;
+    crate::report::contact_sheet::draw(out, &coco, &out.join("contact_sheet.png"))?;
+    Ok((coco.annotations.len(), hidden))
+}
+
+/// Checks the spec against the scene: a misplaced via or a particle must
+/// stay in its cell, so that the substrate can be built.
+fn check_spec(spec: &DatasetSpec, scene: &SceneSpec, path: &Path) -> Result<()> {
+    let half_pitch = scene.array.pitch_x.min(scene.array.pitch_y) / 2.0;
+    if let Some(o) = &spec.defects.misplaced_via {
+        if o.offset_um[1] > 0.3 * half_pitch {
+            bail!(
+                "{}: defects.misplaced_via.offset_um up to {} µm would push a via out of its cell \
+                 (the scene's pitch allows {:.1} µm)",
+                path.display(),
+                o.offset_um[1],
+                0.3 * half_pitch
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Where the aligned parameters, the scene and the mesh come from.
+struct Aligned {
+    scene: PathBuf,
+    mesh: PathBuf,
+    params: Physical,
+    blender: PathBuf,
+}
+
+fn aligned(opts: &GenerateOptions) -> Result<Aligned> {
+    match (&opts.run, &opts.params) {
+        (Some(run), None) => {
+            if opts.scene.is_some() || opts.mesh.is_some() {
+                bail!("--scene and --mesh come from the run: give them with --params, not --run");
+            }
+            let run = RunDir::at(run);
+            let info = run.read_info()?;
+            let blender = opts.blender.clone().unwrap_or(info.blender);
+            Ok(Aligned { scene: info.scene, mesh: info.mesh, params: run.read_best()?.params, blender })
+        }
+        (None, Some(params)) => {
+            let scene = opts.scene.clone().unwrap_or_else(crate::twin::default_scene);
+            let params = super::read_params(params, &SceneSpec::load(&scene)?)?;
+            let mesh = match &opts.mesh {
+                Some(m) => m.clone(),
+                None => {
+                    let m = opts.out.join("via.obj");
+                    std::fs::create_dir_all(&opts.out)?;
+                    super::train::write_paper_via(&m)?;
+                    tracing::info!("no --mesh: the paper's via, written to {}", m.display());
+                    m
+                }
+            };
+            let blender = crate::twin::resolve_blender(opts.blender.as_deref());
+            Ok(Aligned { scene, mesh: mesh.canonicalize()?, params, blender })
+        }
+        _ => bail!("give the aligned parameters as one of --run RUN or --params PARAMS.json"),
+    }
+}
+
+pub fn generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
+    if !(opts.jitter.is_finite() && opts.jitter >= 0.0) {
+        bail!("--jitter {} must be a finite fraction ≥ 0", opts.jitter);
+    }
+    let source = aligned(opts)?;
+    let scene = SceneSpec::load(&source.scene)?;
+    let spec = match &opts.spec {
+        Some(p) => {
+            let spec = DatasetSpec::load(p)?;
+            check_spec(&spec, &scene, p)?;
+            spec
+        }
+        None => DatasetSpec::default(),
+    };
+    let [width, height] = opts.resolution.unwrap_or([scene.render.resolution_x, scene.render.resolution_y]);
+    let id = Identity {
+        scene: source.scene.clone(),
+        mesh: source.mesh.clone(),
+        base_params: source.params,
+        spec,
+        jitter: opts.jitter,
+        seed: opts.seed,
+        width,
+        height,
+        samples: opts.samples,
+        shard: opts.shard,
+    };
+    // One generator per dataset folder: two would interleave params.jsonl.
+    let _lock = FolderLock::acquire(&opts.out)?;
+    let count = claim_folder(&opts.out, &id, opts.count)?;
+    for dir in ["images", "masks", "ids", "partial"] {
+        std::fs::create_dir_all(opts.out.join(dir))
+            .with_context(|| format!("creating {}", opts.out.join(dir).display()))?;
+    }
+    let partial = opts.out.join("partial").canonicalize()?;
+    let mut done = read_samples(&opts.out);
+    done.retain(|&i, _| i < count && opts.shard.holds(i));
+    let kept = done.len();
+    let todo: Vec<usize> = (0..count).filter(|&i| opts.shard.holds(i) && !done.contains_key(&i)).collect();
+
+    if !todo.is_empty() {
+        let renderer = Renderer::start(
+            &RendererOptions::new(&source.blender, &source.scene, &source.mesh, &partial)
+                .workers(opts.workers)
+                .timeouts(opts.timeouts),
+        )?;
+        render_images(opts, &id, &scene, &todo, &renderer, &mut done)?;
+    }
+    let (annotations, hidden) = write_labels(&opts.out, &done)?;
     let _ = std::fs::remove_dir(opts.out.join("partial"));
-    Ok(GenerateSummary { out: opts.out.clone(), rendered: todo.len(), kept, count: opts.count })
+    Ok(GenerateSummary {
+        out: opts.out.clone(),
+        rendered: todo.len(),
+        kept,
+        images: done.len(),
+        annotations,
+        hidden,
+    })
 }

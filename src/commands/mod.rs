@@ -4,6 +4,7 @@
 mod array;
 mod bench;
 mod compare;
+mod dataset;
 mod generate;
 mod pipeline;
 mod reconstruct;
@@ -14,7 +15,8 @@ mod twin;
 pub use array::{ArrayReport, ViaRow};
 pub use bench::{bench, machine_description, BenchOptions, Figure, Section as BenchSection, Target};
 pub use compare::{compare, CompareOptions, Comparison};
-pub use generate::{generate, GenerateOptions, GenerateSummary};
+pub use dataset::{merge, MergeOptions, MergeSummary};
+pub use generate::{generate, GenerateOptions, GenerateSummary, Shard};
 pub use pipeline::{run_pipeline, scene_at_size, PipelineOptions, PipelineSummary};
 pub use reconstruct::{
     reconstruct, reconstruct_file, ReconstructReport, ReconstructRequest, Reconstructed, Units,

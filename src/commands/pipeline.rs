@@ -324,15 +324,14 @@ fn dataset_step(opts: &PipelineOptions, layout: &Layout, report: &mut Report) ->
         ),
     );
     let g = generate(&GenerateOptions {
-        run: layout.stage2.clone(),
+        run: Some(layout.stage2.clone()),
         count: opts.dataset,
         jitter: 0.05,
         seed: opts.seed,
         out: dataset,
         workers: opts.workers,
-        samples: None,
         blender: Some(layout.blender.clone()),
-        timeouts: Timeouts::default(),
+        ..Default::default()
     })?;
     report.text(g);
     report.add("![sample](dataset/images/000000.png) ![its mask](dataset/masks/000000.png)");

@@ -168,7 +168,7 @@ fn new_run(opts: &TrainOptions) -> Result<(Ppo, RunInfo, RunDir)> {
         Some(m) => m.clone(),
         None => {
             let m = run.dir.join("via.obj");
-            template_mesh(&TgvProfile::new(TgvParams::default())?, 64, 8).write(&m)?;
+            write_paper_via(&m)?;
             chosen("mesh", &m);
             m
         }
@@ -188,6 +188,12 @@ fn new_run(opts: &TrainOptions) -> Result<(Ppo, RunInfo, RunDir)> {
         stages: Vec::new(),
     };
     Ok((agent, info, run))
+}
+
+/// Writes the paper's via as the twin's mesh (the default where none is given).
+pub(crate) fn write_paper_via(path: &Path) -> Result<()> {
+    template_mesh(&TgvProfile::new(TgvParams::default())?, 64, 8).write(path)?;
+    Ok(())
 }
 
 /// Applies this stage's overrides and checks that scene, mesh and agent fit.

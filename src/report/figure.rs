@@ -204,7 +204,7 @@ impl BarChart {
     }
 }
 
-type DrawResult = Result<(), Box<dyn std::error::Error>>;
+pub(crate) type DrawResult = Result<(), Box<dyn std::error::Error>>;
 
 /// Draws on a white bitmap of `size` and saves it as PNG, atomically.
 /// Places seen from above, each a disc coloured by a value on a blue → red
@@ -307,7 +307,7 @@ impl MapChart {
     }
 }
 
-fn render_png(
+pub(crate) fn render_png(
     path: &Path,
     size: (u32, u32),
     draw: impl FnOnce(&DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>) -> DrawResult,

@@ -4,6 +4,7 @@
 //! but the rendering.
 
 pub mod histogram;
+pub mod layout;
 pub mod pool;
 mod renderer;
 pub mod scene;
@@ -13,6 +14,7 @@ pub mod worker;
 use std::path::{Path, PathBuf};
 
 pub use histogram::{load_rgb, Histogram, ImageError};
+pub use layout::{Layout, Particle, ViaSite};
 pub use pool::{PoolOptions, WorkerPool};
 pub use renderer::{Observed, Renderer, RendererOptions, Timeouts, TwinError};
 pub use scene::{ParamError, Physical, SceneError, SceneSpec};

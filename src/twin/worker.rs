@@ -14,7 +14,9 @@ use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
 use tokio::process::{Child, ChildStdin, Command};
 use tokio::sync::mpsc;
 
-pub const PROTOCOL_VERSION: u32 = 2;
+use super::layout::Layout;
+
+pub const PROTOCOL_VERSION: u32 = 3;
 /// Prefix of every reply line; other lines on the channel are skipped.
 pub const MARKER: &str = "@tgv-twin@ ";
 const STDERR_LINES: usize = 40;
@@ -66,6 +68,15 @@ pub enum Request {
         /// Also render the hole mask to this file name.
         #[serde(skip_serializing_if = "Option::is_none")]
         mask: Option<String>,
+        /// Also render the instance-ID pass to this file name.
+        #[serde(skip_serializing_if = "Option::is_none")]
+        ids: Option<String>,
+        /// Width and height in pixels, instead of the scene's.
+        #[serde(skip_serializing_if = "Option::is_none")]
+        resolution: Option<[u32; 2]>,
+        /// The substrate's geometry, instead of the scene's ideal array.
+        #[serde(skip_serializing_if = "Option::is_none")]
+        layout: Option<Layout>,
     },
     Chatter {
         lines: u32,
@@ -110,10 +121,14 @@ pub struct Rendered {
     /// The hole mask, when the job asked for one.
     #[serde(default)]
     pub mask: Option<PathBuf>,
+    /// The instance-ID pass, when the job asked for one.
+    #[serde(default)]
+    pub ids: Option<PathBuf>,
 }
 
 /// One render: physical parameters, output file names (plain names inside
-/// the worker's out dir), Cycles seed, optional sample count and mask.
+/// the worker's out dir), Cycles seed; optionally the sample count, the hole
+/// mask, the ID pass, another resolution and the geometry of this image.
 #[derive(Debug, Clone)]
 pub struct RenderJob {
     pub params: BTreeMap<String, f64>,
@@ -121,11 +136,23 @@ pub struct RenderJob {
     pub seed: u64,
     pub samples: Option<u32>,
     pub mask: Option<String>,
+    pub ids: Option<String>,
+    pub resolution: Option<[u32; 2]>,
+    pub layout: Option<Layout>,
 }
 
 impl RenderJob {
     pub fn new(params: BTreeMap<String, f64>, file: impl Into<String>, seed: u64) -> Self {
-        Self { params, file: file.into(), seed, samples: None, mask: None }
+        Self {
+            params,
+            file: file.into(),
+            seed,
+            samples: None,
+            mask: None,
+            ids: None,
+            resolution: None,
+            layout: None,
+        }
     }
 }
 
@@ -372,6 +399,9 @@ impl Worker {
             seed: job.seed,
             samples: job.samples,
             mask: job.mask.clone(),
+            ids: job.ids.clone(),
+            resolution: job.resolution,
+            layout: job.layout.clone(),
         };
         self.call(request, timeout).await
     }

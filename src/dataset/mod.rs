@@ -1,0 +1,12 @@
+//! Inspection datasets: the spec of how vias vary and which defects are
+//! drawn, the per-image draw of the geometry, and COCO labels from the
+//! worker's ID pass. `commands::generate` renders them; `commands::dataset`
+//! merges shards.
+
+pub mod coco;
+pub mod draw;
+pub mod spec;
+
+pub use coco::{CocoFile, Region};
+pub use draw::{draw_layout, Category, Instance};
+pub use spec::{DatasetSpec, SpecError};
