@@ -378,6 +378,9 @@ fn check_spec(spec: &DatasetSpec, scene: &SceneSpec, path: &Path) -> Result<()> 
 struct Aligned {
     scene: PathBuf,
     mesh: PathBuf,
+    /// The mesh is the paper's via, to be written to `mesh` (nothing is
+    /// written before the inputs are checked).
+    paper_via: bool,
     params: Physical,
     blender: PathBuf,
 }
@@ -391,23 +394,18 @@ fn aligned(opts: &GenerateOptions) -> Result<Aligned> {
             let run = RunDir::at(run);
             let info = run.read_info()?;
             let blender = opts.blender.clone().unwrap_or(info.blender);
-            Ok(Aligned { scene: info.scene, mesh: info.mesh, params: run.read_best()?.params, blender })
+            let params = run.read_best()?.params;
+            Ok(Aligned { scene: info.scene, mesh: info.mesh, paper_via: false, params, blender })
         }
         (None, Some(params)) => {
             let scene = opts.scene.clone().unwrap_or_else(crate::twin::default_scene);
             let params = super::read_params(params, &SceneSpec::load(&scene)?)?;
-            let mesh = match &opts.mesh {
-                Some(m) => m.clone(),
-                None => {
-                    let m = opts.out.join("via.obj");
-                    std::fs::create_dir_all(&opts.out)?;
-                    super::train::write_paper_via(&m)?;
-                    tracing::info!("no --mesh: the paper's via, written to {}", m.display());
-                    m
-                }
+            let (mesh, paper_via) = match &opts.mesh {
+                Some(m) => (m.canonicalize().with_context(|| format!("{}: no such mesh", m.display()))?, false),
+                None => (std::path::absolute(opts.out.join("via.obj"))?, true),
             };
             let blender = crate::twin::resolve_blender(opts.blender.as_deref());
-            Ok(Aligned { scene, mesh: mesh.canonicalize()?, params, blender })
+            Ok(Aligned { scene, mesh, paper_via, params, blender })
         }
         _ => bail!("give the aligned parameters as one of --run RUN or --params PARAMS.json"),
     }
@@ -446,6 +444,10 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
     for dir in ["images", "masks", "ids", "partial"] {
         std::fs::create_dir_all(opts.out.join(dir))
             .with_context(|| format!("creating {}", opts.out.join(dir).display()))?;
+    }
+    if source.paper_via && !source.mesh.is_file() {
+        super::train::write_paper_via(&source.mesh)?;
+        tracing::info!("no --mesh: the paper's via, written to {}", source.mesh.display());
     }
     let partial = opts.out.join("partial").canonicalize()?;
     let mut done = read_samples(&opts.out);

@@ -68,3 +68,18 @@ pub fn ci_scene(dir: &Path, width: u32, height: u32, samples: u32) -> PathBuf {
     tgv_twin::commands::scene_at_size(&tgv_twin::twin::default_scene(), dir, (width, height), samples)
         .unwrap()
 }
+
+/// `.venv-coco`'s Python with pycocotools (scripts/setup with
+/// TGV_WITH_COCO=1, which scripts/test sets), or None with a message;
+/// required where TGV_REQUIRE_BLENDER=1.
+pub fn coco_python() -> Option<PathBuf> {
+    let python = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv-coco/bin/python");
+    if python.is_file() {
+        return Some(python);
+    }
+    if std::env::var_os("TGV_REQUIRE_BLENDER").is_some_and(|v| v == "1") {
+        panic!("{} is missing: run scripts/setup with TGV_WITH_COCO=1 (scripts/test does)", python.display());
+    }
+    eprintln!("skipped the pycocotools check: {} is missing", python.display());
+    None
+}

@@ -1,0 +1,252 @@
+//! Inspection datasets with real Blender renders and a real COCO client:
+//! every defect class is modelled and labelled, pycocotools reads the labels
+//! and finds them equal to the ID pass, shards merge into the unsharded
+//! dataset byte for byte, a killed run resumes keeping what it wrote, and
+//! bad input is refused before anything is written.
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use common::{stderr, tgv};
+use tgv_twin::commands::{generate, merge, GenerateOptions, MergeOptions, Shard};
+
+const SPEC: &str = r#"{
+  "format": "tgv-twin-dataset-spec/1",
+  "description": "every defect often, large enough to see at 256 x 192",
+  "variation": { "diameter_spread": 0.02, "waist_spread": 0.03, "diameter_drift_per_mm": 0.02 },
+  "defects": {
+    "missing_via":   { "probability": 0.08 },
+    "oversize_via":  { "probability": 0.08, "scale": [1.2, 1.35] },
+    "undersize_via": { "probability": 0.08, "scale": [0.75, 0.85] },
+    "misplaced_via": { "probability": 0.08, "offset_um": [10.0, 20.0] },
+    "debris":        { "probability": 0.08, "radius_um": [8.0, 12.0] }
+  },
+  "val_fraction": 0.5
+}"#;
+
+struct Fixture {
+    _dir: tempfile::TempDir,
+    root: PathBuf,
+    opts: GenerateOptions,
+}
+
+fn fixture(blender: PathBuf, count: usize) -> Fixture {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().to_owned();
+    std::fs::write(root.join("spec.json"), SPEC).unwrap();
+    std::fs::write(root.join("p.json"), r#"{"sun_energy": 6.0}"#).unwrap();
+    let opts = GenerateOptions {
+        params: Some(root.join("p.json")),
+        scene: Some(common::ci_scene(&root, 256, 192, 2)),
+        mesh: Some(common::small_mesh(&root)),
+        spec: Some(root.join("spec.json")),
+        count,
+        jitter: 0.05,
+        seed: 3,
+        out: root.join("whole"),
+        workers: 1,
+        blender: Some(blender),
+        ..Default::default()
+    };
+    Fixture { _dir: dir, root, opts }
+}
+
+/// pycocotools' verdict on a dataset (scripts/check_coco.py).
+fn check_coco(python: &Path, dataset: &Path) -> (bool, serde_json::Value) {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/check_coco.py");
+    let o = std::process::Command::new(python).arg(script).arg(dataset).output().unwrap();
+    let line = String::from_utf8_lossy(&o.stdout).lines().last().unwrap_or("").to_owned();
+    let verdict = serde_json::from_str(&line).unwrap_or_else(|_| panic!("check_coco printed {line:?}: {}", stderr(&o)));
+    (o.status.success(), verdict)
+}
+
+/// Instances drawn per category, from params.jsonl.
+fn draws(dataset: &Path) -> BTreeMap<String, u64> {
+    let mut counts = BTreeMap::new();
+    for line in std::fs::read_to_string(dataset.join("params.jsonl")).unwrap().lines() {
+        let sample: serde_json::Value = serde_json::from_str(line).unwrap();
+        for inst in sample["instances"].as_array().unwrap() {
+            *counts.entry(inst["category"].as_str().unwrap().to_owned()).or_default() += 1;
+        }
+    }
+    counts
+}
+
+fn files(dataset: &Path) -> BTreeMap<String, Vec<u8>> {
+    let mut out = BTreeMap::new();
+    for sub in ["images", "masks", "ids"] {
+        for e in std::fs::read_dir(dataset.join(sub)).unwrap().flatten() {
+            out.insert(format!("{sub}/{}", e.file_name().to_string_lossy()), std::fs::read(e.path()).unwrap());
+        }
+    }
+    for f in ["params.jsonl", "annotations.json"] {
+        out.insert(f.into(), std::fs::read(dataset.join(f)).unwrap());
+    }
+    out
+}
+
+#[test]
+fn every_defect_is_labelled_pycocotools_agrees_and_shards_merge_to_the_whole() {
+    let (Some(blender), Some(python)) = (common::blender(), common::coco_python()) else { return };
+    let f = fixture(blender, 4);
+    let summary = generate(&f.opts).unwrap();
+    assert_eq!((summary.images, summary.hidden), (4, 0), "{summary}");
+    let whole = &f.opts.out;
+
+    // pycocotools: every mask is its ID region, and the counts are the draws.
+    let (ok, verdict) = check_coco(&python, whole);
+    assert!(ok, "{verdict}");
+    assert_eq!(verdict["images"], 4);
+    let counted: BTreeMap<String, u64> = serde_json::from_value(verdict["categories"].clone()).unwrap();
+    assert_eq!(counted, draws(whole));
+    for (category, n) in &counted {
+        assert!(*n > 0, "no {category} in 4 images: {counted:?}");
+    }
+    // The images are renders at the asked size, the masks show holes, a
+    // missing via is glass in the image and no hole in the mask.
+    let img = image::open(whole.join("images/000000.png")).unwrap();
+    assert_eq!((img.width(), img.height()), (256, 192));
+    let splits: Vec<String> = std::fs::read_to_string(whole.join("params.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["split"].as_str().unwrap().to_owned())
+        .collect();
+    assert!(splits.iter().all(|s| s == "train" || s == "val"), "{splits:?}");
+    assert!(whole.join("contact_sheet.png").is_file());
+
+    // The checker is not a rubber stamp: a box moved by one pixel is caught.
+    let tampered = f.root.join("tampered");
+    std::fs::create_dir_all(&tampered).unwrap();
+    for sub in ["images", "ids"] {
+        std::os::unix::fs::symlink(whole.join(sub), tampered.join(sub)).unwrap();
+    }
+    let mut coco: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(whole.join("annotations.json")).unwrap()).unwrap();
+    let x = coco["annotations"][5]["bbox"][0].as_u64().unwrap();
+    coco["annotations"][5]["bbox"][0] = (x + 1).into();
+    std::fs::write(tampered.join("annotations.json"), coco.to_string()).unwrap();
+    let (ok, verdict) = check_coco(&python, &tampered);
+    assert!(!ok && verdict["mismatches"].as_array().unwrap().len() == 1, "{verdict}");
+
+    // Two shards and a merge: the same dataset, byte for byte.
+    let shard = |k: usize| {
+        let out = f.root.join(format!("shard-{k}"));
+        let s = generate(&GenerateOptions { out: out.clone(), shard: Shard { index: k, count: 2 }, ..f.opts.clone() })
+            .unwrap();
+        assert_eq!(s.images, 2);
+        out
+    };
+    let shards = vec![shard(1), shard(2)];
+    let merged = f.root.join("merged");
+    merge(&MergeOptions { shards: shards.clone(), out: merged.clone() }).unwrap();
+    assert_eq!(files(&merged), files(whole));
+    // One shard alone is not the dataset.
+    let err = merge(&MergeOptions { shards: shards[..1].to_vec(), out: f.root.join("half") }).unwrap_err();
+    assert!(format!("{err:#}").contains("shard 2/2"), "{err:#}");
+    assert!(!f.root.join("half").exists());
+}
+
+#[test]
+fn a_killed_generate_resumes_keeping_the_images_it_wrote() {
+    let Some(blender) = common::blender() else { return };
+    let f = fixture(blender, 8);
+    let o = &f.opts;
+    let args: Vec<String> = [
+        "generate",
+        "--params",
+        o.params.as_ref().unwrap().to_str().unwrap(),
+        "--scene",
+        o.scene.as_ref().unwrap().to_str().unwrap(),
+        "--mesh",
+        o.mesh.as_ref().unwrap().to_str().unwrap(),
+        "--spec",
+        o.spec.as_ref().unwrap().to_str().unwrap(),
+        "--count",
+        "8",
+        "--seed",
+        "3",
+        "--samples",
+        "8",
+        "--blender",
+        o.blender.as_ref().unwrap().to_str().unwrap(),
+        "--out",
+        o.out.to_str().unwrap(),
+    ]
+    .map(String::from)
+    .into();
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_tgv-twin"))
+        .args(&args)
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(300);
+    let written = || std::fs::read_dir(o.out.join("images")).map(|d| d.count()).unwrap_or(0);
+    while written() < 2 && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let before = files_if_done(&o.out);
+    assert!((2..8).contains(&before.len()), "{} images when killed", before.len());
+
+    let summary = generate(&GenerateOptions { samples: Some(8), ..o.clone() }).unwrap();
+    assert_eq!(summary.images, 8);
+    assert_eq!(summary.kept, before.len(), "{summary}");
+    let after = files_if_done(&o.out);
+    for (name, bytes) in &before {
+        assert_eq!(&after[name], bytes, "{name} was rewritten");
+    }
+}
+
+/// The images whose sample is recorded (what a resume keeps).
+fn files_if_done(out: &Path) -> BTreeMap<String, Vec<u8>> {
+    let log = std::fs::read_to_string(out.join("params.jsonl")).unwrap_or_default();
+    log.lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .map(|s| s["image"].as_str().unwrap().to_owned())
+        .filter(|f| out.join(f).is_file())
+        .map(|f| (f.clone(), std::fs::read(out.join(&f)).unwrap()))
+        .collect()
+}
+
+#[test]
+fn bad_specs_shards_and_folders_are_refused_before_anything_is_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(d.join("p.json"), r#"{"sun_energy": 6.0}"#).unwrap();
+    let spec_with = |name: &str, defects: &str| {
+        let path = d.join(name);
+        std::fs::write(&path, format!(r#"{{"format": "tgv-twin-dataset-spec/1", "defects": {defects}}}"#)).unwrap();
+        path
+    };
+    let cases = [
+        (spec_with("unknown.json", r#"{"chipped_rim": {"probability": 0.1}}"#), "chipped_rim"),
+        (spec_with("negative.json", r#"{"missing_via": {"probability": -0.1}}"#), "probability = -0.1"),
+        (spec_with("over_one.json", r#"{"missing_via": {"probability": 0.6}, "undersize_via": {"probability": 0.6, "scale": [0.7, 0.8]}}"#), "add up to"),
+        (spec_with("far.json", r#"{"misplaced_via": {"probability": 0.1, "offset_um": [10, 60]}}"#), "out of its cell"),
+    ];
+    for (spec, message) in &cases {
+        let out = d.join("out");
+        let o = tgv(&["generate", "--params", d.join("p.json").to_str().unwrap(), "--spec", spec.to_str().unwrap(),
+            "--count", "1", "--out", out.to_str().unwrap()]);
+        let err = stderr(&o);
+        assert_eq!(o.status.code(), Some(1), "{err}");
+        assert!(err.contains(spec.to_str().unwrap()) && err.contains(message), "{}: {err}", spec.display());
+        assert!(!out.exists(), "{} left {}", spec.display(), out.display());
+    }
+    let o = tgv(&["generate", "--params", "p.json", "--shard", "3/2", "--count", "1", "--out", "x"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("'3/2': expected K/N with 1 ≤ K ≤ N"), "{}", stderr(&o));
+
+    // A folder that holds another dataset (here: another seed) is refused, untouched.
+    let Some(blender) = common::blender() else { return };
+    let f = fixture(blender, 1);
+    generate(&f.opts).unwrap();
+    let before = files(&f.opts.out);
+    let err = generate(&GenerateOptions { seed: 4, ..f.opts.clone() }).unwrap_err();
+    assert!(format!("{err:#}").contains("holds another dataset"), "{err:#}");
+    assert_eq!(files(&f.opts.out), before);
+}
