@@ -116,19 +116,23 @@ class Worker:
         if layout is not None and not (isinstance(layout, dict) and isinstance(layout.get("vias"), list)
                                        and isinstance(layout.get("particles", []), list)):
             raise ValueError("'layout' must be an object with a list of vias and of particles")
+        started = time.perf_counter()
         applied = self.scene.apply(params)
         self.scene.resize(resolution)
         self.scene.lay_out(layout)
+        build_s = time.perf_counter() - started
         path = os.path.join(self.out_dir, name)
         started = time.perf_counter()
         self.scene.render(path, seed, samples)
-        reply = {"path": path, "render_s": time.perf_counter() - started, "applied": applied}
+        reply = {"path": path, "render_s": time.perf_counter() - started, "build_s": build_s, "applied": applied}
+        started = time.perf_counter()
         if mask is not None:
             reply["mask"] = os.path.join(self.out_dir, mask)
             self.scene.render_mask(reply["mask"])
         if ids is not None:
             reply["ids"] = os.path.join(self.out_dir, ids)
             self.scene.render_ids(reply["ids"])
+        reply["labels_s"] = time.perf_counter() - started
         return reply
 
     def chatter(self, request):

@@ -59,7 +59,8 @@ fn check_coco(python: &Path, dataset: &Path) -> (bool, serde_json::Value) {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/check_coco.py");
     let o = std::process::Command::new(python).arg(script).arg(dataset).output().unwrap();
     let line = String::from_utf8_lossy(&o.stdout).lines().last().unwrap_or("").to_owned();
-    let verdict = serde_json::from_str(&line).unwrap_or_else(|_| panic!("check_coco printed {line:?}: {}", stderr(&o)));
+    let verdict =
+        serde_json::from_str(&line).unwrap_or_else(|_| panic!("check_coco printed {line:?}: {}", stderr(&o)));
     (o.status.success(), verdict)
 }
 
@@ -79,7 +80,10 @@ fn files(dataset: &Path) -> BTreeMap<String, Vec<u8>> {
     let mut out = BTreeMap::new();
     for sub in ["images", "masks", "ids"] {
         for e in std::fs::read_dir(dataset.join(sub)).unwrap().flatten() {
-            out.insert(format!("{sub}/{}", e.file_name().to_string_lossy()), std::fs::read(e.path()).unwrap());
+            out.insert(
+                format!("{sub}/{}", e.file_name().to_string_lossy()),
+                std::fs::read(e.path()).unwrap(),
+            );
         }
     }
     for f in ["params.jsonl", "annotations.json"] {
@@ -134,8 +138,12 @@ fn every_defect_is_labelled_pycocotools_agrees_and_shards_merge_to_the_whole() {
     // Two shards and a merge: the same dataset, byte for byte.
     let shard = |k: usize| {
         let out = f.root.join(format!("shard-{k}"));
-        let s = generate(&GenerateOptions { out: out.clone(), shard: Shard { index: k, count: 2 }, ..f.opts.clone() })
-            .unwrap();
+        let s = generate(&GenerateOptions {
+            out: out.clone(),
+            shard: Shard { index: k, count: 2 },
+            ..f.opts.clone()
+        })
+        .unwrap();
         assert_eq!(s.images, 2);
         out
     };
@@ -219,19 +227,38 @@ fn bad_specs_shards_and_folders_are_refused_before_anything_is_written() {
     std::fs::write(d.join("p.json"), r#"{"sun_energy": 6.0}"#).unwrap();
     let spec_with = |name: &str, defects: &str| {
         let path = d.join(name);
-        std::fs::write(&path, format!(r#"{{"format": "tgv-twin-dataset-spec/1", "defects": {defects}}}"#)).unwrap();
+        std::fs::write(&path, format!(r#"{{"format": "tgv-twin-dataset-spec/1", "defects": {defects}}}"#))
+            .unwrap();
         path
     };
     let cases = [
         (spec_with("unknown.json", r#"{"chipped_rim": {"probability": 0.1}}"#), "chipped_rim"),
         (spec_with("negative.json", r#"{"missing_via": {"probability": -0.1}}"#), "probability = -0.1"),
-        (spec_with("over_one.json", r#"{"missing_via": {"probability": 0.6}, "undersize_via": {"probability": 0.6, "scale": [0.7, 0.8]}}"#), "add up to"),
-        (spec_with("far.json", r#"{"misplaced_via": {"probability": 0.1, "offset_um": [10, 60]}}"#), "out of its cell"),
+        (
+            spec_with(
+                "over_one.json",
+                r#"{"missing_via": {"probability": 0.6}, "undersize_via": {"probability": 0.6, "scale": [0.7, 0.8]}}"#,
+            ),
+            "add up to",
+        ),
+        (
+            spec_with("far.json", r#"{"misplaced_via": {"probability": 0.1, "offset_um": [10, 60]}}"#),
+            "out of its cell",
+        ),
     ];
     for (spec, message) in &cases {
         let out = d.join("out");
-        let o = tgv(&["generate", "--params", d.join("p.json").to_str().unwrap(), "--spec", spec.to_str().unwrap(),
-            "--count", "1", "--out", out.to_str().unwrap()]);
+        let o = tgv(&[
+            "generate",
+            "--params",
+            d.join("p.json").to_str().unwrap(),
+            "--spec",
+            spec.to_str().unwrap(),
+            "--count",
+            "1",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
         let err = stderr(&o);
         assert_eq!(o.status.code(), Some(1), "{err}");
         assert!(err.contains(spec.to_str().unwrap()) && err.contains(message), "{}: {err}", spec.display());
@@ -239,7 +266,7 @@ fn bad_specs_shards_and_folders_are_refused_before_anything_is_written() {
     }
     let o = tgv(&["generate", "--params", "p.json", "--shard", "3/2", "--count", "1", "--out", "x"]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(stderr(&o).contains("'3/2': expected K/N with 1 ≤ K ≤ N"), "{}", stderr(&o));
+    assert!(stderr(&o).contains("3/2: expected K/N with 1 ≤ K ≤ N"), "{}", stderr(&o));
 
     // A folder that holds another dataset (here: another seed) is refused, untouched.
     let Some(blender) = common::blender() else { return };

@@ -229,7 +229,7 @@ pub struct GenerateArgs {
     /// Samples per pixel (default: the scene's; BENCHMARKS.md gives what 32 and 64 cost).
     #[arg(long)]
     samples: Option<u32>,
-    /// Image size, as 512x384 (default: the scene's).
+    /// Image size, as 512x384 (default, or 0x0: the scene's).
     #[arg(long, value_parser = parse_resolution)]
     resolution: Option<[u32; 2]>,
     /// Dataset spec: the vias' variation and the defects drawn, with their
@@ -272,12 +272,12 @@ impl From<MergeArgs> for commands::MergeOptions {
     }
 }
 
-/// "WxH" (or W×H) in pixels.
+/// "WxH" (or W×H) in pixels; 0x0 is the scene's own size.
 fn parse_resolution(s: &str) -> Result<[u32; 2], String> {
-    let bad = || format!("'{s}': expected WIDTHxHEIGHT in pixels, as 512x384");
+    let bad = || format!("{s}: expected WIDTHxHEIGHT in pixels, as 512x384 (0x0: the scene's own)");
     let (w, h) = s.split_once(['x', '×', 'X']).ok_or_else(bad)?;
     let (w, h): (u32, u32) = (w.trim().parse().map_err(|_| bad())?, h.trim().parse().map_err(|_| bad())?);
-    if !(1..=16384).contains(&w) || !(1..=16384).contains(&h) {
+    if (w == 0) != (h == 0) || w > 16384 || h > 16384 {
         return Err(bad());
     }
     Ok([w, h])
@@ -297,7 +297,7 @@ impl From<GenerateArgs> for commands::GenerateOptions {
             out: a.out,
             workers: a.workers,
             samples: a.samples,
-            resolution: a.resolution,
+            resolution: a.resolution.filter(|&r| r != [0, 0]),
             shard: a.shard,
             blender: a.blender,
             timeouts: Timeouts::default(),

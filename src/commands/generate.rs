@@ -46,7 +46,7 @@ impl Shard {
 impl std::str::FromStr for Shard {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        let bad = || format!("'{s}': expected K/N with 1 ≤ K ≤ N, as in 2/8");
+        let bad = || format!("{s}: expected K/N with 1 ≤ K ≤ N, as in 2/8");
         let (k, n) = s.split_once('/').ok_or_else(bad)?;
         let (index, count) = (k.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
         if index == 0 || index > count {
@@ -131,6 +131,22 @@ pub struct GenerateSummary {
     pub annotations: usize,
     /// Instances drawn but not seen (hidden under debris): none, normally.
     pub hidden: usize,
+    /// Seconds of this call; of starting the workers; and, measured inside
+    /// Blender, of Cycles' renders, of the label passes (mask and ID) and of
+    /// building each image's geometry.
+    pub wall_seconds: f64,
+    pub startup_seconds: f64,
+    pub cycles_seconds: f64,
+    pub label_seconds: f64,
+    pub build_seconds: f64,
+}
+
+/// Seconds inside Blender: the renders, the label passes, the geometry.
+#[derive(Debug, Clone, Copy, Default)]
+struct BlenderTime {
+    cycles: f64,
+    labels: f64,
+    build: f64,
 }
 
 impl fmt::Display for GenerateSummary {
@@ -202,7 +218,8 @@ fn render_images(
     todo: &[usize],
     renderer: &Renderer,
     done: &mut BTreeMap<usize, Sample>,
-) -> Result<()> {
+) -> Result<BlenderTime> {
+    let mut t = BlenderTime::default();
     let bar = crate::progress::bar(todo.len() as u64, "images");
     let mut log =
         std::fs::OpenOptions::new().create(true).append(true).open(opts.out.join("params.jsonl"))?;
@@ -210,6 +227,8 @@ fn render_images(
         let (samples, jobs): (Vec<Sample>, Vec<RenderJob>) =
             batch.iter().map(|&i| sample(opts, id, scene, i)).unzip();
         for (s, r) in samples.into_iter().zip(renderer.render(jobs)?) {
+            (t.cycles, t.labels, t.build) =
+                (t.cycles + r.render_s, t.labels + r.labels_s, t.build + r.build_s);
             reencode(r.mask.as_ref().context("the worker rendered no mask")?, &opts.out.join(&s.mask))?;
             reencode(r.ids.as_ref().context("the worker rendered no ID pass")?, &opts.out.join(&s.ids))?;
             // The image last: it is what marks the sample done.
@@ -220,7 +239,7 @@ fn render_images(
         }
     }
     bar.finish_and_clear();
-    Ok(())
+    Ok(t)
 }
 
 /// Moves a label pass into place as a plain RGB PNG: without the render
@@ -401,7 +420,9 @@ fn aligned(opts: &GenerateOptions) -> Result<Aligned> {
             let scene = opts.scene.clone().unwrap_or_else(crate::twin::default_scene);
             let params = super::read_params(params, &SceneSpec::load(&scene)?)?;
             let (mesh, paper_via) = match &opts.mesh {
-                Some(m) => (m.canonicalize().with_context(|| format!("{}: no such mesh", m.display()))?, false),
+                Some(m) => {
+                    (m.canonicalize().with_context(|| format!("{}: no such mesh", m.display()))?, false)
+                }
                 None => (std::path::absolute(opts.out.join("via.obj"))?, true),
             };
             let blender = crate::twin::resolve_blender(opts.blender.as_deref());
@@ -412,6 +433,7 @@ fn aligned(opts: &GenerateOptions) -> Result<Aligned> {
 }
 
 pub fn generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
+    let started = std::time::Instant::now();
     if !(opts.jitter.is_finite() && opts.jitter >= 0.0) {
         bail!("--jitter {} must be a finite fraction ≥ 0", opts.jitter);
     }
@@ -455,13 +477,16 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
     let kept = done.len();
     let todo: Vec<usize> = (0..count).filter(|&i| opts.shard.holds(i) && !done.contains_key(&i)).collect();
 
+    let (mut t, mut startup_seconds) = (BlenderTime::default(), 0.0);
     if !todo.is_empty() {
+        let start = std::time::Instant::now();
         let renderer = Renderer::start(
             &RendererOptions::new(&source.blender, &source.scene, &source.mesh, &partial)
                 .workers(opts.workers)
                 .timeouts(opts.timeouts),
         )?;
-        render_images(opts, &id, &scene, &todo, &renderer, &mut done)?;
+        startup_seconds = start.elapsed().as_secs_f64();
+        t = render_images(opts, &id, &scene, &todo, &renderer, &mut done)?;
     }
     let (annotations, hidden) = write_labels(&opts.out, &done)?;
     let _ = std::fs::remove_dir(opts.out.join("partial"));
@@ -472,5 +497,10 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
         images: done.len(),
         annotations,
         hidden,
+        wall_seconds: started.elapsed().as_secs_f64(),
+        startup_seconds,
+        cycles_seconds: t.cycles,
+        label_seconds: t.labels,
+        build_seconds: t.build,
     })
 }

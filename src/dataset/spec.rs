@@ -187,3 +187,16 @@ impl DatasetSpec {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shipped_spec_loads_with_every_defect() {
+        let spec = DatasetSpec::load(&crate::twin::shipped("scenes/inspection_dataset.json")).unwrap();
+        let d = &spec.defects;
+        assert!(d.missing_via.is_some() && d.oversize_via.is_some() && d.undersize_via.is_some());
+        assert!(d.misplaced_via.is_some() && d.debris.is_some());
+    }
+}

@@ -124,6 +124,13 @@ pub struct Rendered {
     /// The instance-ID pass, when the job asked for one.
     #[serde(default)]
     pub ids: Option<PathBuf>,
+    /// Seconds of the mask and ID passes, measured inside Blender.
+    #[serde(default)]
+    pub labels_s: f64,
+    /// Seconds spent setting the parameters and building the job's geometry
+    /// (a new layout rebuilds the substrate), measured inside Blender.
+    #[serde(default)]
+    pub build_s: f64,
 }
 
 /// One render: physical parameters, output file names (plain names inside

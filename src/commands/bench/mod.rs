@@ -2,6 +2,7 @@
 //! them with a description of the machine, so that anyone can rerun them.
 //! `metrology.rs` holds the sections without Blender, `twin.rs` those with.
 
+mod dataset;
 mod metrology;
 mod twin;
 
@@ -10,6 +11,7 @@ use std::time::Instant;
 
 use anyhow::Result;
 
+use dataset::bench_dataset;
 use metrology::{bench_array, bench_geometry, bench_reconstruction};
 use twin::{bench_alignment, bench_faults, bench_landscape, bench_training, bench_twin};
 
@@ -105,6 +107,8 @@ pub enum Section {
     Faults,
     Training,
     Landscape,
+    /// Inspection datasets: throughput, overhead, fireflies, shards, labels (2–3 minutes).
+    Dataset,
     /// Not in the default set: ~3 × 2,000 renders (15–30 minutes on 2 cores).
     Alignment,
     /// Not in the default set: writes and reads a 390 MB cloud (about a minute).
@@ -112,13 +116,14 @@ pub enum Section {
 }
 
 impl Section {
-    pub const ALL: [Section; 8] = [
+    pub const ALL: [Section; 9] = [
         Section::Geometry,
         Section::Reconstruction,
         Section::Twin,
         Section::Faults,
         Section::Training,
         Section::Landscape,
+        Section::Dataset,
         Section::Alignment,
         Section::Array,
     ];
@@ -137,6 +142,7 @@ impl Section {
             Section::Faults => "faults",
             Section::Training => "training",
             Section::Landscape => "landscape",
+            Section::Dataset => "dataset",
             Section::Alignment => "alignment",
             Section::Array => "array",
         }
@@ -183,6 +189,7 @@ pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
             Section::Faults => bench_faults(b, dir, repeats)?,
             Section::Training => bench_training(b, dir)?,
             Section::Landscape => bench_landscape(b, dir)?,
+            Section::Dataset => bench_dataset(b, dir)?,
             Section::Alignment => bench_alignment(b, dir, ALIGNMENT_BUDGET)?,
             Section::Array => bench_array(dir)?,
         };
