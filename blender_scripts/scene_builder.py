@@ -95,7 +95,7 @@ def ring_scales(rings, diameter_scale, waist_scale):
     return [diameter_scale + (waist_scale - diameter_scale) * ((wide - r) / span if span > 0 else 0.0) for r in radii]
 
 
-def substrate_mesh(rings, z_min, height, thickness, sites, pitch, extent):
+def substrate_mesh(array, sites):
     """The glass plate with a via through it at each drilled site, built
     directly (no boolean): per via its wall, and top and bottom faces fanning
     from its end rings out to its cell, the rectangle halfway to its nominal
@@ -104,22 +104,17 @@ def substrate_mesh(rings, z_min, height, thickness, sites, pitch, extent):
     import bmesh
 
     bm = bmesh.new()
-    hx, hy = extent[0] / 2.0, extent[1] / 2.0
-    scale = thickness / height
+    hx, hy = array.extent[0] / 2.0, array.extent[1] / 2.0
+    pitch, thickness = array.pitch, array.thickness
     outlines = []
     for site in sites:
         cx, cy = site["cx"], site["cy"]
         cell = (max(cx - pitch[0] / 2.0, -hx), min(cx + pitch[0] / 2.0, hx),
                 max(cy - pitch[1] / 2.0, -hy), min(cy + pitch[1] / 2.0, hy))
-        ax, ay = cx + site["dx"], cy + site["dy"]
-        scales = ring_scales(rings, site["diameter_scale"], site["waist_scale"])
-        ends = [0, len(rings) - 1] if not site["drilled"] else range(len(rings))
-        loops = [[bm.verts.new((ax + x * scales[k], ay + y * scales[k], (z - z_min) * scale)) for x, y, z in rings[k]] for k in ends]
-        # The ends sit exactly on the plate's faces.
-        for v in loops[0]:
-            v.co.z = 0.0
-        for v in loops[-1]:
-            v.co.z = thickness
+        rings = array.site_rings(site)
+        if not site["drilled"]:
+            rings = [rings[0], rings[-1]]
+        loops = [[bm.verts.new(p) for p in ring] for ring in rings]
         outlines.append([(v.co.x, v.co.y) for v in loops[-1]])
         n = len(loops[0])
         if site["drilled"]:
@@ -129,12 +124,16 @@ def substrate_mesh(rings, z_min, height, thickness, sites, pitch, extent):
         else:
             for loop in loops:
                 bm.faces.new(loop)
-        for loop, z in ((loops[0], 0.0), (loops[-1], thickness)):
-            angles = [math.atan2(v.co.y - ay, v.co.x - ax) for v in loop]
-            outer = [bm.verts.new(cell_point(ax, ay, t, cell) + (z,)) for t in angles]
+        # Spokes run from each ring point out to the cell's edge along the
+        # template's own angles from the nominal centre, so neighbouring
+        # cells meet in the same points (welded below) whatever this via's
+        # offset or scale: no T-junctions, a closed plate.
+        for loop, ring, z in ((loops[0], array.rings[0], 0.0), (loops[-1], array.rings[-1], thickness)):
+            angles = [math.atan2(y, x) for x, y, _ in ring]
+            outer = [bm.verts.new(cell_point(cx, cy, t, cell) + (z,)) for t in angles]
             for j in range(n):
                 k = (j + 1) % n
-                corners = [bm.verts.new(c + (z,)) for c in cell_corners_between(ax, ay, angles[j], angles[k], cell)]
+                corners = [bm.verts.new(c + (z,)) for c in cell_corners_between(cx, cy, angles[j], angles[k], cell)]
                 bm.faces.new([loop[j], outer[j]] + corners + [outer[k], loop[k]])
     # Cells share their edges' points; weld them, then close the plate's sides.
     # Float32 coordinates of ~1000 µm resolve 1e-4 µm: weld within 1e-3 µm.
@@ -155,9 +154,13 @@ def substrate_mesh(rings, z_min, height, thickness, sites, pitch, extent):
         if distance > 1e-2:
             raise ValueError("the plate's rim point (%.3f, %.3f) has no point below it" % (v.co.x, v.co.y))
         return bottom[k]
-    for e in [e for e in bm.edges if e.is_boundary and all(v.co.z == thickness for v in e.verts)]:
+    # Coordinates are float32: the top is where z is the thickness to 1e-3 µm.
+    for e in [e for e in bm.edges if e.is_boundary and all(abs(v.co.z - thickness) < 1e-3 for v in e.verts)]:
         a, b = e.verts
         bm.faces.new((a, b, below(b), below(a)))
+    open_edges = sum(1 for e in bm.edges if e.is_boundary)
+    if open_edges:
+        raise ValueError("the substrate is not closed (%d open edges): a via reaches out of its cell" % open_edges)
     bmesh.ops.recalc_face_normals(bm, faces=bm.faces)
     mesh = bpy.data.meshes.new("substrate")
     bm.to_mesh(mesh)
@@ -209,6 +212,17 @@ class ViaArray:
         self.extent = (cols * px + 2 * margin - px, rows * py + 2 * margin - py)
         self.thickness = float(spec["substrate"]["thickness"])
 
+    def site_rings(self, site):
+        """A site's via rings, scaled and moved as the site says, from z = 0
+        to the plate's thickness (the ends exactly on its faces)."""
+        scales = ring_scales(self.rings, site["diameter_scale"], site["waist_scale"])
+        ax, ay = site["cx"] + site["dx"], site["cy"] + site["dy"]
+        scale = self.thickness / self.height
+        rings = [[(ax + x * s, ay + y * s, (z - self.z_min) * scale) for x, y, z in ring] for ring, s in zip(self.rings, scales)]
+        rings[0] = [(x, y, 0.0) for x, y, _ in rings[0]]
+        rings[-1] = [(x, y, self.thickness) for x, y, _ in rings[-1]]
+        return rings
+
     def sites(self, layout):
         """Each site's nominal centre with the layout's changes (none: the ideal array)."""
         vias = layout["vias"] if layout else [{}] * len(self.centres)
@@ -216,16 +230,118 @@ class ViaArray:
             raise ValueError("the layout has %d vias, the scene's array %d" % (len(vias), len(self.centres)))
         return [{"cx": cx, "cy": cy, "dx": float(v.get("dx", 0.0)), "dy": float(v.get("dy", 0.0)),
                  "diameter_scale": float(v.get("diameter_scale", 1.0)), "waist_scale": float(v.get("waist_scale", 1.0)),
-                 "drilled": bool(v.get("drilled", True))} for (cx, cy), v in zip(self.centres, vias)]
+                 "drilled": bool(v.get("drilled", True)), "fill": float(v.get("fill", 0.0))}
+                for (cx, cy), v in zip(self.centres, vias)]
 
 
 def build_substrate(scene, array, layout):
     """The glass plate with the via array of `layout`; returns (object, top outlines)."""
-    mesh, outlines = substrate_mesh(array.rings, array.z_min, array.height, array.thickness,
-                                    array.sites(layout), array.pitch, array.extent)
+    mesh, outlines = substrate_mesh(array, array.sites(layout))
     substrate = bpy.data.objects.new("substrate", mesh)
     scene.collection.objects.link(substrate)
     return substrate, outlines
+
+
+def ring_at(rings, z):
+    """The via's ring at height z, between the two rings around it."""
+    for lower, upper in zip(rings, rings[1:]):
+        z0, z1 = lower[0][2], upper[0][2]
+        if z0 <= z <= z1:
+            t = (z - z0) / (z1 - z0) if z1 > z0 else 0.0
+            return [(a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]), z) for a, b in zip(lower, upper)]
+    return [(x, y, z) for x, y, _ in rings[-1]]
+
+
+def build_plugs(scene, array, layout, material):
+    """Residue in partly filled vias: a solid following the via's wall,
+    2 % inside it, from the bottom up to `fill` of the depth."""
+    import bmesh
+
+    plugs = []
+    for site in array.sites(layout):
+        if site["fill"] <= 0.0 or not site["drilled"]:
+            continue
+        rings = array.site_rings(site)
+        ax, ay = site["cx"] + site["dx"], site["cy"] + site["dy"]
+        top = site["fill"] * array.thickness
+        heights = [top * k / 8.0 for k in range(9)]
+        bm = bmesh.new()
+        loops = [[bm.verts.new((ax + 0.98 * (x - ax), ay + 0.98 * (y - ay), z)) for x, y, z in ring_at(rings, h)] for h in heights]
+        n = len(loops[0])
+        for a, b in zip(loops, loops[1:]):
+            for j in range(n):
+                bm.faces.new((a[j], a[(j + 1) % n], b[(j + 1) % n], b[j]))
+        for loop in (loops[0], loops[-1]):
+            bm.faces.new(loop)
+        bmesh.ops.recalc_face_normals(bm, faces=bm.faces)
+        mesh = bpy.data.meshes.new("plug")
+        bm.to_mesh(mesh)
+        bm.free()
+        obj = bpy.data.objects.new("plug", mesh)
+        obj.data.materials.append(material)
+        scene.collection.objects.link(obj)
+        plugs.append(obj)
+    return plugs
+
+
+def cut_substrate(scene, array, layout, substrate):
+    """Glass cut away at the top face (chips, cracks, scratches): a cutter
+    per cut, all subtracted from the substrate by one exact boolean, which
+    is then applied (so that swapping materials for the label passes does
+    not evaluate it again) and the cutters removed."""
+    import bmesh
+
+    cutters = []
+    for c in (layout or {}).get("cuts", []):
+        bm = bmesh.new()
+        if c["shape"] == "chip":
+            bmesh.ops.create_icosphere(bm, subdivisions=3, radius=1.0)
+            size = (c["length"] / 2.0, c["width"] / 2.0, c["depth"])
+        elif c["shape"] == "groove":
+            bmesh.ops.create_cube(bm, size=1.0)
+            size = (c["length"], c["width"], 2.0 * c["depth"])
+        else:
+            raise ValueError("unknown cut shape %r (known: chip, groove)" % (c["shape"],))
+        mesh = bpy.data.meshes.new("cutter")
+        bm.to_mesh(mesh)
+        bm.free()
+        obj = bpy.data.objects.new("cutter", mesh)
+        obj.location = (float(c["x"]), float(c["y"]), array.thickness)
+        obj.scale = size
+        obj.rotation_euler = (0.0, 0.0, math.radians(float(c["angle_deg"])))
+        obj.hide_render = True
+        scene.collection.objects.link(obj)
+        cutters.append(obj)
+    if not cutters:
+        return
+    collection = bpy.data.collections.new("cutters")
+    for obj in cutters:
+        collection.objects.link(obj)
+    boolean = substrate.modifiers.new("cuts", "BOOLEAN")
+    boolean.operation = "DIFFERENCE"
+    boolean.operand_type = "COLLECTION"
+    boolean.collection = collection
+    boolean.solver = "EXACT"
+    evaluated = substrate.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    cut = bpy.data.meshes.new_from_object(evaluated)
+    uncut = substrate.data
+    substrate.modifiers.clear()
+    substrate.data = cut
+    bpy.data.meshes.remove(uncut)
+    remove_objects(cutters)
+    bpy.data.collections.remove(collection)
+
+
+def cut_outline(cut, pixel):
+    """A cut's footprint on the top face, at least 1.5 pixels wide (a
+    groove thinner than that is labelled where it shows)."""
+    a = math.radians(float(cut["angle_deg"]))
+    half_l, half_w = cut["length"] / 2.0, max(cut["width"], 1.5 * pixel) / 2.0
+    if cut["shape"] == "chip":
+        points = [(half_l * math.cos(t), half_w * math.sin(t)) for t in (2 * math.pi * k / 32 for k in range(32))]
+    else:
+        points = [(-half_l, -half_w), (half_l, -half_w), (half_l, half_w), (-half_l, half_w)]
+    return [(cut["x"] + u * math.cos(a) - v * math.sin(a), cut["y"] + u * math.sin(a) + v * math.cos(a)) for u, v in points]
 
 
 def build_particles(scene, array, layout, material):
@@ -419,7 +535,10 @@ class Scene:
         self.debris, debris_bsdf = principled_material("debris")
         principled_input(debris_bsdf, "Base Color").default_value = (0.25, 0.22, 0.2, 1.0)
         principled_input(debris_bsdf, "Roughness").default_value = 0.8
-        self.layout_key, self.layout, self.particles = "ideal", None, []
+        self.residue, residue_bsdf = principled_material("residue")
+        principled_input(residue_bsdf, "Base Color").default_value = (0.55, 0.5, 0.42, 1.0)
+        principled_input(residue_bsdf, "Roughness").default_value = 0.6
+        self.layout_key, self.layout, self.particles, self.plugs = "ideal", None, [], []
         self.substrate, self.outlines = build_substrate(self.scene, self.array, None)
         self.substrate.data.materials.append(self.glass)
         self.stage_object = build_stage(self.scene, spec, self.array.extent)
@@ -454,14 +573,16 @@ class Scene:
         set_resolution(self.scene, self.spec, self.array.extent, width, height)
 
     def lay_out(self, layout):
-        """Rebuilds the substrate and the debris for `layout` (None: the
-        ideal array), unless they already are."""
+        """Rebuilds the substrate, its cuts, the plugs and the debris for
+        `layout` (None: the ideal array), unless they already are."""
         key = json.dumps(layout, sort_keys=True) if layout else "ideal"
         if key == self.layout_key:
             return
-        remove_objects([self.substrate] + self.particles)
+        remove_objects([self.substrate] + self.particles + self.plugs)
         self.substrate, self.outlines = build_substrate(self.scene, self.array, layout)
         self.substrate.data.materials.append(self.glass)
+        cut_substrate(self.scene, self.array, layout, self.substrate)
+        self.plugs = build_plugs(self.scene, self.array, layout, self.residue)
         self.particles = build_particles(self.scene, self.array, layout, self.debris)
         self.layout_key, self.layout = key, layout
 
@@ -471,46 +592,57 @@ class Scene:
         self.scene.render.filepath = path
         bpy.ops.render.render(write_still=True)
 
-    def render_flat(self, path, substrate, stage, world_strength):
-        """A render with every surface a flat emitter (a mask or an ID pass);
-        the scene's materials and lighting are restored afterwards."""
-        saved = (self.substrate.data.materials[0], self.stage_object.data.materials[0],
-                 self.background.inputs["Strength"].default_value)
-        self.substrate.data.materials[0] = substrate
-        self.stage_object.data.materials[0] = stage
-        self.background.inputs["Strength"].default_value = world_strength
+    def render_flat(self, path, substrate, stage, extras):
+        """A render with every surface a flat emitter (a mask or an ID pass):
+        the glass, the stage, and each other object (debris, plugs) the
+        material `extras` gives it; no sun, no sky. The scene's materials
+        and lighting are restored afterwards."""
+        flats = [(self.substrate, substrate), (self.stage_object, stage)] + list(extras.items())
+        saved = [(obj, obj.data.materials[0]) for obj, _ in flats]
+        strength = self.background.inputs["Strength"].default_value
+        for obj, material in flats:
+            obj.data.materials[0] = material
+        self.background.inputs["Strength"].default_value = 0.0
+        self.sun.hide_render = True
         restore = id_pass_settings(self.scene)
         try:
             self.render(path, 0, 1)
         finally:
-            self.substrate.data.materials[0], self.stage_object.data.materials[0] = saved[0], saved[1]
-            self.background.inputs["Strength"].default_value = saved[2]
+            for obj, material in saved:
+                obj.data.materials[0] = material
+            self.background.inputs["Strength"].default_value = strength
+            self.sun.hide_render = False
             restore()
 
     def render_mask(self, path):
         """A hole mask: white where the stage is seen through a via, black
-        elsewhere (the glass an opaque black emitter, the stage a white one)."""
-        self.render_flat(path, emission_material("mask_black", 0.0), emission_material("mask_white", 1.0), 0.0)
+        elsewhere (the glass, debris and residue opaque black emitters, the
+        stage a white one)."""
+        black = emission_material("mask_black", 0.0)
+        extras = {obj: black for obj in self.particles + self.plugs}
+        self.render_flat(path, black, emission_material("mask_white", 1.0), extras)
 
     def render_ids(self, path):
-        """The ID pass: each via's top opening and each particle in its
-        instance colour (the layout's id_color bytes), the rest black."""
+        """The ID pass: each via's top opening, each cut's footprint and each
+        particle in its instance colour (the layout's id_color bytes), the
+        rest black."""
         layout = self.layout
         if layout is None:
             raise ValueError("an ID pass needs a layout (the instances and their colours)")
         black = emission_material("mask_black", 0.0)
-        # Just above the top face, under any particle resting on it.
-        z = self.array.thickness + 0.05
-        flats = [flat_object(self.scene, "id_via", outline, z, id_material(v["id_color"]))
+        # Just above the top face, cuts over vias, under any particle resting on it.
+        t = self.array.thickness
+        pixel = self.scene.camera.data.ortho_scale / self.scene.render.resolution_x
+        flats = [flat_object(self.scene, "id_via", outline, t + 0.05, id_material(v["id_color"]))
                  for v, outline in zip(layout["vias"], self.outlines)]
-        for obj, p in zip(self.particles, layout["particles"]):
-            obj.data.materials[0] = id_material(p["id_color"])
+        flats += [flat_object(self.scene, "id_cut", cut_outline(c, pixel), t + 0.06, id_material(c["id_color"]))
+                  for c in layout.get("cuts", [])]
+        extras = {obj: id_material(p["id_color"]) for obj, p in zip(self.particles, layout["particles"])}
+        extras.update({obj: black for obj in self.plugs})
         try:
-            self.render_flat(path, black, black, 0.0)
+            self.render_flat(path, black, black, extras)
         finally:
             remove_objects(flats)
-            for obj in self.particles:
-                obj.data.materials[0] = self.debris
 
 
 def id_material(rgb):

@@ -114,8 +114,9 @@ class Worker:
             raise ValueError("'resolution' must be [width, height] in pixels, got %r" % (resolution,))
         layout = request.get("layout")
         if layout is not None and not (isinstance(layout, dict) and isinstance(layout.get("vias"), list)
-                                       and isinstance(layout.get("particles", []), list)):
-            raise ValueError("'layout' must be an object with a list of vias and of particles")
+                                       and isinstance(layout.get("particles", []), list)
+                                       and isinstance(layout.get("cuts", []), list)):
+            raise ValueError("'layout' must be an object with lists of vias, particles and cuts")
         started = time.perf_counter()
         applied = self.scene.apply(params)
         self.scene.resize(resolution)

@@ -82,6 +82,30 @@ impl Mesh {
             / 6.0
     }
 
+    /// The radius of an OBJ via mesh's top opening: its widest point in the
+    /// top plane (the twin's meshes have the via's axis on z, as written here).
+    pub fn obj_top_radius(path: &Path) -> io::Result<f64> {
+        let text = std::fs::read_to_string(path)?;
+        let vertices: Vec<[f64; 3]> = text
+            .lines()
+            .filter_map(|l| l.strip_prefix("v "))
+            .filter_map(|l| {
+                let v: Vec<f64> = l.split_whitespace().filter_map(|x| x.parse().ok()).collect();
+                (v.len() >= 3).then(|| [v[0], v[1], v[2]])
+            })
+            .collect();
+        let top = vertices.iter().map(|v| v[2]).fold(f64::NEG_INFINITY, f64::max);
+        let radius =
+            vertices.iter().filter(|v| v[2] >= top - 1e-6).map(|v| v[0].hypot(v[1])).fold(0.0, f64::max);
+        if !(radius > 0.0) {
+            return Err(io::Error::new(
+                io::ErrorKind::InvalidData,
+                format!("{}: no via mesh (no top ring)", path.display()),
+            ));
+        }
+        Ok(radius)
+    }
+
     /// Writes the mesh in the format of the path's extension: `.obj`, `.ply`, `.stl`.
     pub fn write(&self, path: &Path) -> io::Result<()> {
         let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);

@@ -18,11 +18,15 @@ const SPEC: &str = r#"{
   "description": "every defect often, large enough to see at 256 x 192",
   "variation": { "diameter_spread": 0.02, "waist_spread": 0.03, "diameter_drift_per_mm": 0.02 },
   "defects": {
-    "missing_via":   { "probability": 0.08 },
-    "oversize_via":  { "probability": 0.08, "scale": [1.2, 1.35] },
-    "undersize_via": { "probability": 0.08, "scale": [0.75, 0.85] },
-    "misplaced_via": { "probability": 0.08, "offset_um": [10.0, 20.0] },
-    "debris":        { "probability": 0.08, "radius_um": [8.0, 12.0] }
+    "missing_via":   { "probability": 0.06 },
+    "oversize_via":  { "probability": 0.06, "scale": [1.2, 1.35] },
+    "undersize_via": { "probability": 0.06, "scale": [0.75, 0.85] },
+    "misplaced_via": { "probability": 0.06, "offset_um": [10.0, 20.0] },
+    "clogged_via":   { "probability": 0.06, "fill": [0.5, 1.0] },
+    "chipped_rim":   { "probability": 0.06, "size_um": [12.0, 18.0] },
+    "radial_crack":  { "probability": 0.06, "length_um": [25.0, 40.0], "width_um": [3.0, 4.0], "depth_um": [10.0, 20.0] },
+    "debris":        { "probability": 0.06, "radius_um": [8.0, 12.0] },
+    "scratch":       { "probability": 0.06, "length_um": [60.0, 120.0], "width_um": [3.0, 4.0], "depth_um": [2.0, 4.0] }
   },
   "val_fraction": 0.5
 }"#;
@@ -113,6 +117,11 @@ fn every_defect_is_labelled_pycocotools_agrees_and_shards_merge_to_the_whole() {
     // missing via is glass in the image and no hole in the mask.
     let img = image::open(whole.join("images/000000.png")).unwrap();
     assert_eq!((img.width(), img.height()), (256, 192));
+    // Masks are black and white only: debris and residue are opaque black in them.
+    for i in 0..4 {
+        let mask = image::open(whole.join(format!("masks/{i:06}.png"))).unwrap().to_luma8();
+        assert!(mask.pixels().all(|p| p[0] == 0 || p[0] == 255), "masks/{i:06}.png is not binary");
+    }
     let splits: Vec<String> = std::fs::read_to_string(whole.join("params.jsonl"))
         .unwrap()
         .lines()

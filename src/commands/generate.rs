@@ -185,9 +185,16 @@ fn jittered(scene: &SceneSpec, base: &Physical, jitter: f64, seed: u64, index: u
         .collect()
 }
 
+/// What every image is drawn from besides the identity: the scene and the
+/// radius of the mesh's top opening.
+struct Plan {
+    scene: SceneSpec,
+    top_radius: f64,
+}
+
 /// What image `index` is: its files, parameters and geometry.
-fn sample(opts: &GenerateOptions, id: &Identity, scene: &SceneSpec, index: usize) -> (Sample, RenderJob) {
-    let (layout, instances) = draw_layout(&id.spec, &scene.array, id.seed, index);
+fn sample(opts: &GenerateOptions, id: &Identity, plan: &Plan, index: usize) -> (Sample, RenderJob) {
+    let (layout, instances) = draw_layout(&id.spec, &plan.scene.array, plan.top_radius, id.seed, index);
     let s = Sample {
         index,
         image: format!("images/{index:06}.png"),
@@ -195,7 +202,7 @@ fn sample(opts: &GenerateOptions, id: &Identity, scene: &SceneSpec, index: usize
         ids: format!("ids/{index:06}.png"),
         seed: id.seed.wrapping_add(index as u64),
         split: if is_val(id.seed, index, id.spec.val_fraction) { "val" } else { "train" }.into(),
-        params: jittered(scene, &id.base_params, opts.jitter, id.seed, index),
+        params: jittered(&plan.scene, &id.base_params, opts.jitter, id.seed, index),
         instances,
     };
     let job = RenderJob {
@@ -214,7 +221,7 @@ fn sample(opts: &GenerateOptions, id: &Identity, scene: &SceneSpec, index: usize
 fn render_images(
     opts: &GenerateOptions,
     id: &Identity,
-    scene: &SceneSpec,
+    plan: &Plan,
     todo: &[usize],
     renderer: &Renderer,
     done: &mut BTreeMap<usize, Sample>,
@@ -225,7 +232,7 @@ fn render_images(
         std::fs::OpenOptions::new().create(true).append(true).open(opts.out.join("params.jsonl"))?;
     for batch in todo.chunks(opts.workers.max(1) * 4) {
         let (samples, jobs): (Vec<Sample>, Vec<RenderJob>) =
-            batch.iter().map(|&i| sample(opts, id, scene, i)).unzip();
+            batch.iter().map(|&i| sample(opts, id, plan, i)).unzip();
         for (s, r) in samples.into_iter().zip(renderer.render(jobs)?) {
             (t.cycles, t.labels, t.build) =
                 (t.cycles + r.render_s, t.labels + r.labels_s, t.build + r.build_s);
@@ -377,16 +384,17 @@ pub(crate) fn write_labels(out: &Path, samples: &BTreeMap<usize, Sample>) -> Res
 
 /// Checks the spec against the scene: a misplaced via or a particle must
 /// stay in its cell, so that the substrate can be built.
-fn check_spec(spec: &DatasetSpec, scene: &SceneSpec, path: &Path) -> Result<()> {
-    let half_pitch = scene.array.pitch_x.min(scene.array.pitch_y) / 2.0;
+fn check_spec(spec: &DatasetSpec, scene: &SceneSpec, top_radius: f64, path: &Path) -> Result<()> {
+    // The substrate's spokes run from each via's ring to its cell's edge as
+    // seen from the nominal centre, which must stay inside the via.
+    let limit = (0.3 * scene.array.pitch_x.min(scene.array.pitch_y) / 2.0).min(0.9 * top_radius);
     if let Some(o) = &spec.defects.misplaced_via {
-        if o.offset_um[1] > 0.3 * half_pitch {
+        if o.offset_um[1] > limit {
             bail!(
-                "{}: defects.misplaced_via.offset_um up to {} µm would push a via out of its cell \
-                 (the scene's pitch allows {:.1} µm)",
+                "{}: defects.misplaced_via.offset_um up to {} µm would push a via out of its cell or off its \
+                 nominal centre (this scene and via allow {limit:.1} µm)",
                 path.display(),
                 o.offset_um[1],
-                0.3 * half_pitch
             );
         }
     }
@@ -439,10 +447,16 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
     }
     let source = aligned(opts)?;
     let scene = SceneSpec::load(&source.scene)?;
+    let top_radius = if source.paper_via {
+        crate::geometry::TgvParams::default().d_top / 2.0
+    } else {
+        crate::mesh::Mesh::obj_top_radius(&source.mesh)
+            .with_context(|| format!("reading {}", source.mesh.display()))?
+    };
     let spec = match &opts.spec {
         Some(p) => {
             let spec = DatasetSpec::load(p)?;
-            check_spec(&spec, &scene, p)?;
+            check_spec(&spec, &scene, top_radius, p)?;
             spec
         }
         None => DatasetSpec::default(),
@@ -486,7 +500,7 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
                 .timeouts(opts.timeouts),
         )?;
         startup_seconds = start.elapsed().as_secs_f64();
-        t = render_images(opts, &id, &scene, &todo, &renderer, &mut done)?;
+        t = render_images(opts, &id, &Plan { scene, top_radius }, &todo, &renderer, &mut done)?;
     }
     let (annotations, hidden) = write_labels(&opts.out, &done)?;
     let _ = std::fs::remove_dir(opts.out.join("partial"));

@@ -67,7 +67,9 @@ pub struct Variation {
 }
 
 /// The defect classes, each absent or with its probability per via site.
-/// At most one via defect is drawn per site; debris is drawn on its own.
+/// At most one via defect (missing, oversize, undersize, misplaced,
+/// clogged) is drawn per site; chips, cracks, scratches and debris are
+/// drawn on their own.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Defects {
@@ -79,8 +81,42 @@ pub struct Defects {
     pub undersize_via: Option<Scaled>,
     /// A via off its place in the pitch grid by a distance in `offset_um`.
     pub misplaced_via: Option<Offset>,
+    /// A via partly filled from the bottom, a share of its depth in `fill`.
+    pub clogged_via: Option<Filled>,
+    /// A chip flaked off a drilled via's top rim, `size_um` along the rim.
+    pub chipped_rim: Option<Chip>,
+    /// A crack running radially out of a drilled via's rim.
+    pub radial_crack: Option<Groove>,
     /// A particle on the surface, anywhere in the site's cell.
     pub debris: Option<Debris>,
+    /// A shallow scratch across the surface, anywhere in the site's cell.
+    pub scratch: Option<Groove>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Filled {
+    pub probability: f64,
+    pub fill: [f64; 2],
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Chip {
+    pub probability: f64,
+    pub size_um: [f64; 2],
+}
+
+/// A crack or a scratch: a groove `length_um` long, `width_um` wide and
+/// `depth_um` deep. In the ID pass a groove is at least 1.5 pixels wide,
+/// so that it is labelled wherever it shows.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Groove {
+    pub probability: f64,
+    pub length_um: [f64; 2],
+    pub width_um: [f64; 2],
+    pub depth_um: [f64; 2],
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -115,7 +151,8 @@ impl DatasetSpec {
         let err = |message: String| SpecError { path: path.to_owned(), message };
         let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
         let spec: DatasetSpec = serde_json::from_str(&text).map_err(|e| {
-            let known = "known defects: missing_via, oversize_via, undersize_via, misplaced_via, debris";
+            let known = "known defects: missing_via, oversize_via, undersize_via, misplaced_via, \
+                         clogged_via, chipped_rim, radial_crack, debris, scratch";
             err(format!("{e} ({known})"))
         })?;
         spec.validate().map_err(err)?;
@@ -148,7 +185,11 @@ impl DatasetSpec {
             ("oversize_via", d.oversize_via.as_ref().map(|c| c.probability)),
             ("undersize_via", d.undersize_via.as_ref().map(|c| c.probability)),
             ("misplaced_via", d.misplaced_via.as_ref().map(|c| c.probability)),
+            ("clogged_via", d.clogged_via.as_ref().map(|c| c.probability)),
+            ("chipped_rim", d.chipped_rim.as_ref().map(|c| c.probability)),
+            ("radial_crack", d.radial_crack.as_ref().map(|c| c.probability)),
             ("debris", d.debris.as_ref().map(|c| c.probability)),
+            ("scratch", d.scratch.as_ref().map(|c| c.probability)),
         ];
         for (name, p) in probabilities {
             if let Some(p) = p {
@@ -159,7 +200,7 @@ impl DatasetSpec {
                 }
             }
         }
-        let via_total: f64 = probabilities[..4].iter().filter_map(|(_, p)| *p).sum();
+        let via_total: f64 = probabilities[..5].iter().filter_map(|(_, p)| *p).sum();
         if via_total > 1.0 + 1e-12 {
             return Err(format!(
                 "the via defects' probabilities add up to {via_total}: at most one is drawn per via, so at most 1"
@@ -184,6 +225,20 @@ impl DatasetSpec {
         if let Some(o) = &d.debris {
             range("debris.radius_um", o.radius_um, &|x| x > 0.0, "0 < low ≤ high µm")?;
         }
+        if let Some(f) = &d.clogged_via {
+            range("clogged_via.fill", f.fill, &|x| x > 0.0 && x <= 1.0, "0 < low ≤ high ≤ 1")?;
+        }
+        if let Some(c) = &d.chipped_rim {
+            range("chipped_rim.size_um", c.size_um, &|x| x > 0.0, "0 < low ≤ high µm")?;
+        }
+        for (name, g) in [("radial_crack", &d.radial_crack), ("scratch", &d.scratch)] {
+            if let Some(g) = g {
+                let positive = |x: f64| x > 0.0;
+                range(&format!("{name}.length_um"), g.length_um, &positive, "0 < low ≤ high µm")?;
+                range(&format!("{name}.width_um"), g.width_um, &positive, "0 < low ≤ high µm")?;
+                range(&format!("{name}.depth_um"), g.depth_um, &positive, "0 < low ≤ high µm")?;
+            }
+        }
         Ok(())
     }
 }
@@ -197,6 +252,7 @@ mod tests {
         let spec = DatasetSpec::load(&crate::twin::shipped("scenes/inspection_dataset.json")).unwrap();
         let d = &spec.defects;
         assert!(d.missing_via.is_some() && d.oversize_via.is_some() && d.undersize_via.is_some());
-        assert!(d.misplaced_via.is_some() && d.debris.is_some());
+        assert!(d.misplaced_via.is_some() && d.debris.is_some() && d.clogged_via.is_some());
+        assert!(d.chipped_rim.is_some() && d.radial_crack.is_some() && d.scratch.is_some());
     }
 }

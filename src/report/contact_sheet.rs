@@ -16,7 +16,7 @@ const TILE: (u32, u32) = (400, 300);
 const COLUMNS: u32 = 3;
 const ROWS: u32 = 2;
 const CAPTION: u32 = 22;
-const LEGEND: u32 = 40;
+const LEGEND: u32 = 64;
 
 fn colour(c: Category) -> [u8; 3] {
     match c {
@@ -25,7 +25,11 @@ fn colour(c: Category) -> [u8; 3] {
         Category::OversizeVia => [255, 160, 0],
         Category::UndersizeVia => [200, 80, 255],
         Category::MisplacedVia => [255, 255, 0],
+        Category::CloggedVia => [255, 120, 200],
+        Category::ChippedRim => [255, 255, 255],
+        Category::RadialCrack => [0, 90, 255],
         Category::Debris => [0, 255, 120],
+        Category::Scratch => [140, 255, 0],
     }
 }
 
@@ -99,14 +103,17 @@ pub fn draw(dataset: &Path, coco: &CocoFile, path: &Path) -> Result<(), FigureEr
                 root.draw_pixel(((x0 + x) as i32, (y0 + CAPTION + y) as i32), &RGBColor(p[0], p[1], p[2]))?;
             }
         }
-        let y = (rows * (TILE.1 + CAPTION) + 12) as i32;
-        let mut x = 8;
+        let (mut x, mut y) = (8, (rows * (TILE.1 + CAPTION) + 8) as i32);
         for c in Category::ALL {
+            let advance = 30 + 9 * c.name().len() as i32;
+            if x + advance > size.0 as i32 {
+                (x, y) = (8, y + 26);
+            }
             let [r, g, b] = colour(c);
             root.draw(&Rectangle::new([(x, y), (x + 16, y + 16)], RGBColor(r, g, b).filled()))?;
             root.draw(&Rectangle::new([(x, y), (x + 16, y + 16)], BLACK.stroke_width(1)))?;
             root.draw(&Text::new(c.name(), (x + 22, y), ("sans-serif", 15)))?;
-            x += 30 + 9 * c.name().len() as i32;
+            x += advance;
         }
         Ok(())
     })

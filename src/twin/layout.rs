@@ -1,6 +1,7 @@
 //! The geometry of one image when it is not the scene's ideal array: each
-//! via's offset from its nominal place and its scale, vias left undrilled,
-//! and debris on the surface. Sent with a render request; the worker builds
+//! via's offset from its nominal place and its scale, vias left undrilled or
+//! partly filled, debris on the surface, and cuts into the glass (chips,
+//! cracks, scratches). Sent with a render request; the worker builds
 //! the substrate from it (`scene_builder.build_substrate`) and, for an ID
 //! pass, draws every instance in its own flat colour (`render_ids`).
 //!
@@ -25,6 +26,9 @@ pub struct ViaSite {
     pub waist_scale: f64,
     /// False: a missing via, glass where the hole should be.
     pub drilled: bool,
+    /// The share of the via's depth filled from the bottom by residue (0:
+    /// open; 1: clogged through).
+    pub fill: f64,
     /// The instance's colour in the ID pass, from [`id_color`].
     pub id_color: [u8; 3],
 }
@@ -40,10 +44,36 @@ pub struct Particle {
     pub id_color: [u8; 3],
 }
 
+/// The shape of glass cut away at the top face.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CutShape {
+    /// An ellipsoid (a chip flaked off a rim): semi-axes length/2, width/2, depth.
+    Chip,
+    /// A box (a crack or a scratch): length × width, depth deep.
+    Groove,
+}
+
+/// Glass removed by a boolean difference: centred at (x, y) on the top
+/// face, its length along `angle_deg` (counter-clockwise from +x).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Cut {
+    pub id: u32,
+    pub shape: CutShape,
+    pub x: f64,
+    pub y: f64,
+    pub length: f64,
+    pub width: f64,
+    pub depth: f64,
+    pub angle_deg: f64,
+    pub id_color: [u8; 3],
+}
+
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct Layout {
     pub vias: Vec<ViaSite>,
     pub particles: Vec<Particle>,
+    pub cuts: Vec<Cut>,
 }
 
 /// The ID pass's colour of instance `id`: its low byte in red, the next in

@@ -14,7 +14,7 @@ pub mod worker;
 use std::path::{Path, PathBuf};
 
 pub use histogram::{load_rgb, Histogram, ImageError};
-pub use layout::{Layout, Particle, ViaSite};
+pub use layout::{Cut, CutShape, Layout, Particle, ViaSite};
 pub use pool::{PoolOptions, WorkerPool};
 pub use renderer::{Observed, Renderer, RendererOptions, Timeouts, TwinError};
 pub use scene::{ParamError, Physical, SceneError, SceneSpec};
