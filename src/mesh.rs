@@ -82,9 +82,10 @@ impl Mesh {
             / 6.0
     }
 
-    /// The radius of an OBJ via mesh's top opening: its widest point in the
-    /// top plane (the twin's meshes have the via's axis on z, as written here).
-    pub fn obj_top_radius(path: &Path) -> io::Result<f64> {
+    /// The radii of an OBJ via mesh's top opening (its widest point in the
+    /// top plane) and of its waist (its narrowest ring): the twin's meshes
+    /// have the via's axis on z, as written here.
+    pub fn obj_via_radii(path: &Path) -> io::Result<crate::dataset::measured::ViaRadii> {
         let text = std::fs::read_to_string(path)?;
         let vertices: Vec<[f64; 3]> = text
             .lines()
@@ -95,15 +96,18 @@ impl Mesh {
             })
             .collect();
         let top = vertices.iter().map(|v| v[2]).fold(f64::NEG_INFINITY, f64::max);
-        let radius =
-            vertices.iter().filter(|v| v[2] >= top - 1e-6).map(|v| v[0].hypot(v[1])).fold(0.0, f64::max);
-        if !(radius > 0.0) {
+        let radius = |v: &[f64; 3]| v[0].hypot(v[1]);
+        let top_radius = vertices.iter().filter(|v| v[2] >= top - 1e-6).map(radius).fold(0.0, f64::max);
+        // The cap centres sit on the axis; every other vertex is on the wall.
+        let waist =
+            vertices.iter().map(radius).filter(|&r| r > 1e-6 * top_radius).fold(f64::INFINITY, f64::min);
+        if !(top_radius > 0.0 && waist.is_finite()) {
             return Err(io::Error::new(
                 io::ErrorKind::InvalidData,
                 format!("{}: no via mesh (no top ring)", path.display()),
             ));
         }
-        Ok(radius)
+        Ok(crate::dataset::measured::ViaRadii { top: top_radius, waist })
     }
 
     /// Writes the mesh in the format of the path's extension: `.obj`, `.ply`, `.stl`.

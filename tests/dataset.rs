@@ -286,3 +286,53 @@ fn bad_specs_shards_and_folders_are_refused_before_anything_is_written() {
     assert!(format!("{err:#}").contains("holds another dataset"), "{err:#}");
     assert_eq!(files(&f.opts.out), before);
 }
+
+/// A `vias.json` as `reconstruct` writes it for an 8 × 6 array at 150 µm,
+/// in the scanner's frame (its origin far from the array), waists drifting.
+fn vias_json(path: &Path, count: usize) {
+    let vias: Vec<serde_json::Value> = (0..count)
+        .map(|k| {
+            let (i, j) = ((k % 8) as f64, (k / 8) as f64);
+            serde_json::json!({
+                "id": k + 1, "folder": format!("via-{:03}", k + 1), "points": 339892,
+                "centre": [5000.0 + 150.0 * i + 0.5 * j, 2000.0 + 150.0 * j, -3.0], "tilt_deg": 0.1,
+                "d_top": 44.0 + 0.2 * i, "d_waist": 24.0 + 0.3 * i, "d_bottom": 45.0, "height": 460.0,
+                "volume": 440000.0, "rms_residual": 0.1, "noise_sigma": 0.1, "flags": [], "refused": null
+            })
+        })
+        .collect();
+    std::fs::write(path, serde_json::json!({ "input": "array.ply", "vias": vias }).to_string()).unwrap();
+}
+
+#[test]
+fn measured_vias_from_an_array_reconstruction_shape_the_image() {
+    let Some(blender) = common::blender() else { return };
+    let f = fixture(blender, 1);
+    let table = f.root.join("vias.json");
+    vias_json(&table, 48);
+    let opts = GenerateOptions {
+        vias: Some(table.clone()),
+        spec: None,
+        resolution: Some([128, 96]),
+        out: f.root.join("measured"),
+        ..f.opts.clone()
+    };
+    generate(&opts).unwrap();
+    let radii = tgv_twin::mesh::Mesh::obj_via_radii(opts.mesh.as_ref().unwrap()).unwrap();
+    let line = std::fs::read_to_string(opts.out.join("params.jsonl")).unwrap();
+    let sample: serde_json::Value = serde_json::from_str(line.lines().next().unwrap()).unwrap();
+    for (k, inst) in sample["instances"].as_array().unwrap().iter().enumerate() {
+        let i = (k % 8) as f64;
+        let scale = |key: &str| inst["drawn"][key].as_f64().unwrap();
+        assert!((scale("diameter_scale") - (44.0 + 0.2 * i) / (2.0 * radii.top)).abs() < 1e-12, "{inst}");
+        assert!((scale("waist_scale") - (24.0 + 0.3 * i) / (2.0 * radii.waist)).abs() < 1e-12, "{inst}");
+    }
+    // A table of another array is refused, naming it.
+    vias_json(&table, 47);
+    let err = generate(&GenerateOptions { out: f.root.join("other"), ..opts }).unwrap_err();
+    let err = format!("{err:#}");
+    assert!(
+        err.contains("vias.json") && err.contains("47 vias in the table, 48 in the scene's 8 × 6 array"),
+        "{err}"
+    );
+}

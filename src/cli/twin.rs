@@ -237,6 +237,11 @@ pub struct GenerateArgs {
     /// scenes/inspection_dataset.json.
     #[arg(long)]
     spec: Option<PathBuf>,
+    /// An array reconstruction's vias.json (reconstruct's output for a cloud
+    /// of the whole array): each site gets its measured via (offset, top and
+    /// waist diameters) instead of the spec's variation; defects still apply.
+    #[arg(long)]
+    vias: Option<PathBuf>,
     /// Render only shard K of N: the images i with i mod N = K - 1 (merge
     /// the shards' folders with `tgv-twin dataset merge`).
     #[arg(long, default_value = "1/1")]
@@ -298,6 +303,7 @@ impl From<GenerateArgs> for commands::GenerateOptions {
             workers: a.workers,
             samples: a.samples,
             resolution: a.resolution.filter(|&r| r != [0, 0]),
+            vias: a.vias,
             shard: a.shard,
             blender: a.blender,
             timeouts: Timeouts::default(),

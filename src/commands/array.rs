@@ -7,14 +7,14 @@ use std::io::Write as _;
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::reconstruct::{write_via, ReconstructRequest};
 use crate::reconstruct::array::{array_stats, reconstruct_vias, ArrayStats, Spread};
 use crate::report::figure::MapChart;
 
-/// One row of the per-via table.
-#[derive(Debug, Clone, Serialize)]
+/// One row of the per-via table (`generate --vias` reads them back).
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ViaRow {
     pub id: usize,
     /// The via's folder under `--out`.

@@ -15,6 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::dataset::coco::{self, CocoAnnotation, CocoFile, CocoImage};
 use crate::dataset::draw::{draw_layout, image_rng, is_val, Instance};
+use crate::dataset::measured::{self, MeasuredSite, ViaRadii};
 use crate::dataset::DatasetSpec;
 use crate::io_util::{write_atomically, FolderLock};
 use crate::rl::run::RunDir;
@@ -76,6 +77,9 @@ pub struct GenerateOptions {
     pub samples: Option<u32>,
     /// Width and height (default: the scene's).
     pub resolution: Option<[u32; 2]>,
+    /// An array reconstruction's `vias.json`: its measured vias replace the
+    /// spec's variation, site by site.
+    pub vias: Option<PathBuf>,
     pub shard: Shard,
     pub blender: Option<PathBuf>,
     pub timeouts: Timeouts,
@@ -104,6 +108,8 @@ pub struct Identity {
     pub mesh: PathBuf,
     pub base_params: Physical,
     pub spec: DatasetSpec,
+    /// The measured vias' table and its SHA-256, when they replace the variation.
+    pub vias: Option<(PathBuf, String)>,
     pub jitter: f64,
     pub seed: u64,
     pub width: u32,
@@ -190,11 +196,13 @@ fn jittered(scene: &SceneSpec, base: &Physical, jitter: f64, seed: u64, index: u
 struct Plan {
     scene: SceneSpec,
     top_radius: f64,
+    measured: Option<Vec<MeasuredSite>>,
 }
 
 /// What image `index` is: its files, parameters and geometry.
 fn sample(opts: &GenerateOptions, id: &Identity, plan: &Plan, index: usize) -> (Sample, RenderJob) {
-    let (layout, instances) = draw_layout(&id.spec, &plan.scene.array, plan.top_radius, id.seed, index);
+    let (layout, instances) =
+        draw_layout(&id.spec, &plan.scene.array, plan.top_radius, plan.measured.as_deref(), id.seed, index);
     let s = Sample {
         index,
         image: format!("images/{index:06}.png"),
@@ -382,12 +390,17 @@ pub(crate) fn write_labels(out: &Path, samples: &BTreeMap<usize, Sample>) -> Res
     Ok((coco.annotations.len(), hidden))
 }
 
-/// Checks the spec against the scene: a misplaced via or a particle must
-/// stay in its cell, so that the substrate can be built.
-fn check_spec(spec: &DatasetSpec, scene: &SceneSpec, top_radius: f64, path: &Path) -> Result<()> {
-    // The substrate's spokes run from each via's ring to its cell's edge as
-    // seen from the nominal centre, which must stay inside the via.
-    let limit = (0.3 * scene.array.pitch_x.min(scene.array.pitch_y) / 2.0).min(0.9 * top_radius);
+/// How far a via may sit from its grid place: the substrate's spokes run
+/// from each via's ring to its cell's edge as seen from the nominal centre,
+/// which must stay inside the via, and the via inside its cell.
+fn max_offset(scene: &SceneSpec, radii: ViaRadii) -> f64 {
+    (0.3 * scene.array.pitch_x.min(scene.array.pitch_y) / 2.0).min(0.9 * radii.top)
+}
+
+/// Checks the spec against the scene and the via: a misplaced via must stay
+/// in its cell and around its nominal centre.
+fn check_spec(spec: &DatasetSpec, scene: &SceneSpec, radii: ViaRadii, path: &Path) -> Result<()> {
+    let limit = max_offset(scene, radii);
     if let Some(o) = &spec.defects.misplaced_via {
         if o.offset_um[1] > limit {
             bail!(
@@ -447,19 +460,28 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
     }
     let source = aligned(opts)?;
     let scene = SceneSpec::load(&source.scene)?;
-    let top_radius = if source.paper_via {
-        crate::geometry::TgvParams::default().d_top / 2.0
+    let radii = if source.paper_via {
+        let paper = crate::geometry::TgvParams::default();
+        ViaRadii { top: paper.d_top / 2.0, waist: paper.d_waist / 2.0 }
     } else {
-        crate::mesh::Mesh::obj_top_radius(&source.mesh)
+        crate::mesh::Mesh::obj_via_radii(&source.mesh)
             .with_context(|| format!("reading {}", source.mesh.display()))?
     };
     let spec = match &opts.spec {
         Some(p) => {
             let spec = DatasetSpec::load(p)?;
-            check_spec(&spec, &scene, top_radius, p)?;
+            check_spec(&spec, &scene, radii, p)?;
             spec
         }
         None => DatasetSpec::default(),
+    };
+    let (measured, vias) = match &opts.vias {
+        Some(p) => {
+            let sites = measured::read(p, &scene.array, radii, max_offset(&scene, radii))
+                .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+            (Some(sites), Some((p.clone(), crate::rl::run::sha256_file(p)?)))
+        }
+        None => (None, None),
     };
     let [width, height] = opts.resolution.unwrap_or([scene.render.resolution_x, scene.render.resolution_y]);
     let id = Identity {
@@ -467,6 +489,7 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
         mesh: source.mesh.clone(),
         base_params: source.params,
         spec,
+        vias,
         jitter: opts.jitter,
         seed: opts.seed,
         width,
@@ -500,7 +523,8 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
                 .timeouts(opts.timeouts),
         )?;
         startup_seconds = start.elapsed().as_secs_f64();
-        t = render_images(opts, &id, &Plan { scene, top_radius }, &todo, &renderer, &mut done)?;
+        let plan = Plan { scene, top_radius: radii.top, measured };
+        t = render_images(opts, &id, &plan, &todo, &renderer, &mut done)?;
     }
     let (annotations, hidden) = write_labels(&opts.out, &done)?;
     let _ = std::fs::remove_dir(opts.out.join("partial"));

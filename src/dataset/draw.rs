@@ -10,6 +10,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 
+use super::measured::MeasuredSite;
 use super::spec::{DatasetSpec, Groove};
 use crate::twin::layout::{id_color, Cut, CutShape, Layout, Particle, ViaSite};
 use crate::twin::scene::ArraySpec;
@@ -115,19 +116,21 @@ pub fn image_rng(seed: u64, index: usize, stream: u64) -> ChaCha8Rng {
 }
 
 /// Draws the layout of image `index` and the instances it holds; vias'
-/// top openings have radius `top_radius` (µm) before their scaling.
+/// top openings have radius `top_radius` (µm) before their scaling. With
+/// `measured` vias (one per site), those replace the spec's variation.
 pub fn draw_layout(
     spec: &DatasetSpec,
     array: &ArraySpec,
     top_radius: f64,
+    measured: Option<&[MeasuredSite]>,
     seed: u64,
     index: usize,
 ) -> (Layout, Vec<Instance>) {
     let mut rng = image_rng(seed, index, 1);
     let mut draw = Draw { layout: Layout::default(), instances: Vec::new() };
     let centres = nominal_centres(array);
-    for &centre in &centres {
-        draw_via(&mut draw, spec, centre, &mut rng);
+    for (k, &centre) in centres.iter().enumerate() {
+        draw_via(&mut draw, spec, centre, measured.map(|m| &m[k]), &mut rng);
     }
     let d = &spec.defects;
     let cell = |rng: &mut ChaCha8Rng, (cx, cy): (f64, f64)| {
@@ -222,9 +225,15 @@ fn groove(rng: &mut ChaCha8Rng, g: &Groove) -> [f64; 3] {
     ]
 }
 
-/// Via `k` of the array: its variation, and at most one via defect (one
-/// uniform draw walks the defects' probabilities).
-fn draw_via(draw: &mut Draw, spec: &DatasetSpec, (cx, cy): (f64, f64), rng: &mut ChaCha8Rng) {
+/// A via of the array: its variation (or its measured self), and at most
+/// one via defect (one uniform draw walks the defects' probabilities).
+fn draw_via(
+    draw: &mut Draw,
+    spec: &DatasetSpec,
+    (cx, cy): (f64, f64),
+    measured: Option<&MeasuredSite>,
+    rng: &mut ChaCha8Rng,
+) {
     let (v, d) = (&spec.variation, &spec.defects);
     let spread = |rng: &mut ChaCha8Rng, sigma: f64| {
         if sigma > 0.0 {
@@ -235,12 +244,15 @@ fn draw_via(draw: &mut Draw, spec: &DatasetSpec, (cx, cy): (f64, f64), rng: &mut
     };
     let id = draw.next_id();
     let x_mm = cx / 1000.0;
+    // Drawn either way, so that a table leaves the defects' draws as they are.
+    let diameter_scale = 1.0 + spread(rng, v.diameter_spread) + v.diameter_drift_per_mm * x_mm;
+    let waist_scale = 1.0 + spread(rng, v.waist_spread) + v.waist_drift_per_mm * x_mm;
     let mut site = ViaSite {
         id,
-        dx: 0.0,
-        dy: 0.0,
-        diameter_scale: 1.0 + spread(rng, v.diameter_spread) + v.diameter_drift_per_mm * x_mm,
-        waist_scale: 1.0 + spread(rng, v.waist_spread) + v.waist_drift_per_mm * x_mm,
+        dx: measured.map_or(0.0, |m| m.dx),
+        dy: measured.map_or(0.0, |m| m.dy),
+        diameter_scale: measured.map_or(diameter_scale, |m| m.diameter_scale),
+        waist_scale: measured.map_or(waist_scale, |m| m.waist_scale),
         drilled: true,
         fill: 0.0,
         id_color: id_color(id),
@@ -262,7 +274,7 @@ fn draw_via(draw: &mut Draw, spec: &DatasetSpec, (cx, cy): (f64, f64), rng: &mut
         Category::UndersizeVia
     } else if let Some(o) = d.misplaced_via.as_ref().filter(|o| hit(o.probability)) {
         let (r, a) = (rng.random_range(o.offset_um[0]..=o.offset_um[1]), rng.random_range(0.0..TAU));
-        (site.dx, site.dy) = (r * a.cos(), r * a.sin());
+        (site.dx, site.dy) = (site.dx + r * a.cos(), site.dy + r * a.sin());
         Category::MisplacedVia
     } else if let Some(f) = d.clogged_via.as_ref().filter(|f| hit(f.probability)) {
         site.fill = rng.random_range(f.fill[0]..=f.fill[1]);
@@ -301,9 +313,9 @@ mod tests {
         let mut spec = DatasetSpec::default();
         spec.defects.debris = Some(Debris { probability: 0.3, radius_um: [3.0, 8.0] });
         spec.variation.diameter_spread = 0.02;
-        let (a, _) = draw_layout(&spec, &array(), 22.5, 7, 3);
-        assert_eq!(a, draw_layout(&spec, &array(), 22.5, 7, 3).0);
-        assert_ne!(a, draw_layout(&spec, &array(), 22.5, 7, 4).0);
+        let (a, _) = draw_layout(&spec, &array(), 22.5, None, 7, 3);
+        assert_eq!(a, draw_layout(&spec, &array(), 22.5, None, 7, 3).0);
+        assert_ne!(a, draw_layout(&spec, &array(), 22.5, None, 7, 4).0);
         assert_eq!(a.vias.len(), 48);
     }
 
@@ -324,7 +336,7 @@ mod tests {
         d.scratch = Some(groove);
         let mut counts = BTreeMap::<Category, usize>::new();
         for i in 0..200 {
-            let (layout, instances) = draw_layout(&spec, &array(), 22.5, 1, i);
+            let (layout, instances) = draw_layout(&spec, &array(), 22.5, None, 1, i);
             for (inst, site) in instances.iter().zip(&layout.vias) {
                 match inst.category {
                     Category::MissingVia => assert!(!site.drilled),
@@ -359,6 +371,28 @@ mod tests {
         for c in &Category::ALL[1..] {
             let expected = if matches!(c, Category::ChippedRim | Category::RadialCrack) { 864 } else { 960 };
             assert!(counts[c].abs_diff(expected) <= 130, "{c:?}: {} (expected {expected})", counts[c]);
+        }
+    }
+
+    #[test]
+    fn measured_vias_replace_the_variation() {
+        let mut spec = DatasetSpec::default();
+        spec.variation.diameter_spread = 0.05;
+        let measured: Vec<MeasuredSite> = (0..48)
+            .map(|k| MeasuredSite {
+                dx: k as f64 * 0.1,
+                dy: -1.0,
+                diameter_scale: 1.0 + k as f64 * 0.001,
+                waist_scale: 0.9,
+            })
+            .collect();
+        let (layout, instances) = draw_layout(&spec, &array(), 22.5, Some(&measured), 2, 0);
+        for ((site, m), inst) in layout.vias.iter().zip(&measured).zip(&instances) {
+            assert_eq!(
+                (site.dx, site.dy, site.diameter_scale, site.waist_scale),
+                (m.dx, m.dy, m.diameter_scale, 0.9)
+            );
+            assert_eq!(inst.drawn["diameter_scale"], m.diameter_scale);
         }
     }
 

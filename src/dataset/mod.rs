@@ -5,6 +5,7 @@
 
 pub mod coco;
 pub mod draw;
+pub mod measured;
 pub mod spec;
 
 pub use coco::{CocoFile, Region};
