@@ -114,8 +114,12 @@ def substrate_mesh(array, sites):
         rings = array.site_rings(site)
         if not site["drilled"]:
             rings = [rings[0], rings[-1]]
+        if site["chips"]:
+            # The chipped rim, then a collar on the top face around it, so
+            # the chip's slope ends a little outside it, not at the cell's edge.
+            rings[-1:] = chip_rim(rings[-1], rings[-2], site)
         loops = [[bm.verts.new(p) for p in ring] for ring in rings]
-        outlines.append([(v.co.x, v.co.y) for v in loops[-1]])
+        outlines.append([(v.co.x, v.co.y) for v in loops[-2 if site["chips"] else -1]])
         n = len(loops[0])
         if site["drilled"]:
             for a, b in zip(loops, loops[1:]):
@@ -166,6 +170,33 @@ def substrate_mesh(array, sites):
     bm.to_mesh(mesh)
     bm.free()
     return mesh, outlines
+
+
+def chip_rim(top, below, site):
+    """The top ring with its chips flaked off, and a collar around it: within
+    a chip's span along the rim, each point pushed out by up to half the
+    chip's width and down by up to its depth (a smooth cos² bump), so the
+    face from it to the collar slopes into the via there. Cheap and exact,
+    where a boolean would cost seconds; the depth stays above the ring
+    below. The collar lies in the top face, just outside the widest chip."""
+    ax, ay = site["cx"] + site["dx"], site["cy"] + site["dy"]
+    drop_limit = 0.8 * (top[0][2] - below[0][2])
+    chipped = []
+    for x, y, z in top:
+        r, theta = math.hypot(x - ax, y - ay), math.atan2(y - ay, x - ax)
+        push = drop = 0.0
+        for c in site["chips"]:
+            at = math.atan2(c["y"] - ay, c["x"] - ax)
+            half_span = c["length"] / 2.0 / max(r, 1e-9)
+            off = abs((theta - at + math.pi) % (2 * math.pi) - math.pi)
+            if off < half_span:
+                bump = math.cos(0.5 * math.pi * off / half_span) ** 2
+                push, drop = max(push, bump * c["width"] / 2.0), max(drop, bump * min(c["depth"], drop_limit))
+        chipped.append((ax + (r + push) * math.cos(theta), ay + (r + push) * math.sin(theta), z - drop))
+    margin = max(c["width"] for c in site["chips"]) / 2.0 + 1.0
+    collar = [(ax + (math.hypot(x - ax, y - ay) + margin) * math.cos(math.atan2(y - ay, x - ax)),
+               ay + (math.hypot(x - ax, y - ay) + margin) * math.sin(math.atan2(y - ay, x - ax)), z) for x, y, z in top]
+    return [chipped, collar]
 
 
 def cell_point(cx, cy, angle, cell):
@@ -228,10 +259,16 @@ class ViaArray:
         vias = layout["vias"] if layout else [{}] * len(self.centres)
         if len(vias) != len(self.centres):
             raise ValueError("the layout has %d vias, the scene's array %d" % (len(vias), len(self.centres)))
-        return [{"cx": cx, "cy": cy, "dx": float(v.get("dx", 0.0)), "dy": float(v.get("dy", 0.0)),
-                 "diameter_scale": float(v.get("diameter_scale", 1.0)), "waist_scale": float(v.get("waist_scale", 1.0)),
-                 "drilled": bool(v.get("drilled", True)), "fill": float(v.get("fill", 0.0))}
-                for (cx, cy), v in zip(self.centres, vias)]
+        sites = [{"cx": cx, "cy": cy, "dx": float(v.get("dx", 0.0)), "dy": float(v.get("dy", 0.0)),
+                  "diameter_scale": float(v.get("diameter_scale", 1.0)), "waist_scale": float(v.get("waist_scale", 1.0)),
+                  "drilled": bool(v.get("drilled", True)), "fill": float(v.get("fill", 0.0)), "chips": []}
+                 for (cx, cy), v in zip(self.centres, vias)]
+        # A chip belongs to the via whose rim it sits on: the nearest one.
+        for c in (layout or {}).get("cuts", []):
+            if c["shape"] == "chip":
+                site = min(sites, key=lambda t: math.hypot(c["x"] - t["cx"] - t["dx"], c["y"] - t["cy"] - t["dy"]))
+                site["chips"].append(c)
+        return sites
 
 
 def build_substrate(scene, array, layout):
@@ -285,29 +322,26 @@ def build_plugs(scene, array, layout, material):
 
 
 def cut_substrate(scene, array, layout, substrate):
-    """Glass cut away at the top face (chips, cracks, scratches): a cutter
-    per cut, all subtracted from the substrate by one exact boolean, which
-    is then applied (so that swapping materials for the label passes does
-    not evaluate it again) and the cutters removed."""
+    """Grooves (cracks, scratches) cut from the top face: a box cutter per
+    groove, all subtracted by one boolean, which is then applied (so that
+    swapping materials for the label passes does not evaluate it again) and
+    the cutters removed. The fast solver takes a tenth of a second where the
+    exact one takes seconds; should its result not be closed, the exact one
+    redoes it. (Chips are shaped in the rim itself: chip_rim.)"""
     import bmesh
 
     cutters = []
-    for c in (layout or {}).get("cuts", []):
-        bm = bmesh.new()
-        if c["shape"] == "chip":
-            bmesh.ops.create_icosphere(bm, subdivisions=3, radius=1.0)
-            size = (c["length"] / 2.0, c["width"] / 2.0, c["depth"])
-        elif c["shape"] == "groove":
-            bmesh.ops.create_cube(bm, size=1.0)
-            size = (c["length"], c["width"], 2.0 * c["depth"])
-        else:
+    for c in [c for c in (layout or {}).get("cuts", []) if c["shape"] != "chip"]:
+        if c["shape"] != "groove":
             raise ValueError("unknown cut shape %r (known: chip, groove)" % (c["shape"],))
+        bm = bmesh.new()
+        bmesh.ops.create_cube(bm, size=1.0)
         mesh = bpy.data.meshes.new("cutter")
         bm.to_mesh(mesh)
         bm.free()
         obj = bpy.data.objects.new("cutter", mesh)
         obj.location = (float(c["x"]), float(c["y"]), array.thickness)
-        obj.scale = size
+        obj.scale = (c["length"], c["width"], 2.0 * c["depth"])
         obj.rotation_euler = (0.0, 0.0, math.radians(float(c["angle_deg"])))
         obj.hide_render = True
         scene.collection.objects.link(obj)
@@ -317,19 +351,36 @@ def cut_substrate(scene, array, layout, substrate):
     collection = bpy.data.collections.new("cutters")
     for obj in cutters:
         collection.objects.link(obj)
-    boolean = substrate.modifiers.new("cuts", "BOOLEAN")
-    boolean.operation = "DIFFERENCE"
-    boolean.operand_type = "COLLECTION"
-    boolean.collection = collection
-    boolean.solver = "EXACT"
-    evaluated = substrate.evaluated_get(bpy.context.evaluated_depsgraph_get())
-    cut = bpy.data.meshes.new_from_object(evaluated)
     uncut = substrate.data
-    substrate.modifiers.clear()
+    for solver in ("FAST", "EXACT"):
+        boolean = substrate.modifiers.new("cuts", "BOOLEAN")
+        boolean.operation = "DIFFERENCE"
+        boolean.operand_type = "COLLECTION"
+        boolean.collection = collection
+        boolean.solver = solver
+        evaluated = substrate.evaluated_get(bpy.context.evaluated_depsgraph_get())
+        cut = bpy.data.meshes.new_from_object(evaluated)
+        substrate.modifiers.clear()
+        if is_closed(cut):
+            break
+        bpy.data.meshes.remove(cut)
+    else:
+        raise ValueError("cutting the grooves left the substrate open")
     substrate.data = cut
     bpy.data.meshes.remove(uncut)
     remove_objects(cutters)
     bpy.data.collections.remove(collection)
+
+
+def is_closed(mesh):
+    """Whether every edge of the mesh has exactly two faces."""
+    import bmesh
+
+    bm = bmesh.new()
+    bm.from_mesh(mesh)
+    closed = all(len(e.link_faces) == 2 for e in bm.edges)
+    bm.free()
+    return closed
 
 
 def cut_outline(cut, pixel):

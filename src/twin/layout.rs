@@ -48,14 +48,16 @@ pub struct Particle {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum CutShape {
-    /// An ellipsoid (a chip flaked off a rim): semi-axes length/2, width/2, depth.
+    /// A chip flaked off the rim of the via it sits on: `length` along the
+    /// rim, the rim pushed out by up to width/2 and down by up to `depth`.
     Chip,
-    /// A box (a crack or a scratch): length × width, depth deep.
+    /// A box cut out by a boolean (a crack or a scratch): length × width,
+    /// depth deep.
     Groove,
 }
 
-/// Glass removed by a boolean difference: centred at (x, y) on the top
-/// face, its length along `angle_deg` (counter-clockwise from +x).
+/// Glass removed at the top face, centred at (x, y), its length along
+/// `angle_deg` (counter-clockwise from +x).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Cut {
     pub id: u32,
