@@ -203,8 +203,8 @@ pub struct GenerateArgs {
     /// The training run whose best parameters the images vary around.
     #[arg(long, required_unless_present = "params", conflicts_with_all = ["params", "scene", "mesh"])]
     run: Option<PathBuf>,
-    /// Or a parameters file to vary around (a run's best_params.json,
-    /// align's output), with --scene and --mesh.
+    /// Or a parameters file to vary around ({"name": value, ...}, as a
+    /// run's best_params.json), with --scene and --mesh.
     #[arg(long)]
     params: Option<PathBuf>,
     /// With --params: the scene (default: the shipped 8 × 6 array).
@@ -219,11 +219,15 @@ pub struct GenerateArgs {
     /// σ of each parameter's Gaussian jitter, as a fraction of its range.
     #[arg(long, default_value_t = 0.05)]
     jitter: f64,
-    /// Seed of the baselines.
+    /// Seed of the dataset: image i's parameters, geometry, Cycles seed and
+    /// split depend only on it, the spec and i.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// The dataset's folder (resumed if it holds this same dataset; refused
+    /// if it holds another).
     #[arg(long)]
     out: PathBuf,
+    /// Blender workers rendering in parallel.
     #[arg(long, default_value_t = 1)]
     workers: usize,
     /// Samples per pixel (default: the scene's; BENCHMARKS.md gives what 32 and 64 cost).
