@@ -453,12 +453,9 @@ fn aligned(opts: &GenerateOptions) -> Result<Aligned> {
     }
 }
 
-pub fn generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
-    let started = std::time::Instant::now();
-    if !(opts.jitter.is_finite() && opts.jitter >= 0.0) {
-        bail!("--jitter {} must be a finite fraction ≥ 0", opts.jitter);
-    }
-    let source = aligned(opts)?;
+/// Checks every input and says what the dataset is and how its images are
+/// drawn; writes nothing.
+fn prepare(opts: &GenerateOptions, source: &Aligned) -> Result<(Identity, Plan)> {
     let scene = SceneSpec::load(&source.scene)?;
     let radii = if source.paper_via {
         let paper = crate::geometry::TgvParams::default();
@@ -487,7 +484,7 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
     let id = Identity {
         scene: source.scene.clone(),
         mesh: source.mesh.clone(),
-        base_params: source.params,
+        base_params: source.params.clone(),
         spec,
         vias,
         jitter: opts.jitter,
@@ -497,6 +494,16 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
         samples: opts.samples,
         shard: opts.shard,
     };
+    Ok((id, Plan { scene, top_radius: radii.top, measured }))
+}
+
+pub fn generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
+    let started = std::time::Instant::now();
+    if !(opts.jitter.is_finite() && opts.jitter >= 0.0) {
+        bail!("--jitter {} must be a finite fraction ≥ 0", opts.jitter);
+    }
+    let source = aligned(opts)?;
+    let (id, plan) = prepare(opts, &source)?;
     // One generator per dataset folder: two would interleave params.jsonl.
     let _lock = FolderLock::acquire(&opts.out)?;
     let count = claim_folder(&opts.out, &id, opts.count)?;
@@ -523,7 +530,6 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
                 .timeouts(opts.timeouts),
         )?;
         startup_seconds = start.elapsed().as_secs_f64();
-        let plan = Plan { scene, top_radius: radii.top, measured };
         t = render_images(opts, &id, &plan, &todo, &renderer, &mut done)?;
     }
     let (annotations, hidden) = write_labels(&opts.out, &done)?;

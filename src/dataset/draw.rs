@@ -137,9 +137,9 @@ pub fn draw_layout(
         (cx + rng.random_range(-0.5..0.5) * array.pitch_x, cy + rng.random_range(-0.5..0.5) * array.pitch_y)
     };
     // Defects of their own, each site drawn in turn.
-    for k in 0..centres.len() {
+    for (k, &nominal) in centres.iter().enumerate() {
         let site = draw.layout.vias[k].clone();
-        let centre = (centres[k].0 + site.dx, centres[k].1 + site.dy);
+        let centre = (nominal.0 + site.dx, nominal.1 + site.dy);
         let rim = top_radius * site.diameter_scale;
         if let Some(c) =
             d.chipped_rim.as_ref().filter(|c| site.drilled && rng.random::<f64>() < c.probability)
@@ -165,14 +165,14 @@ pub fn draw_layout(
             );
         }
         if let Some(debris) = d.debris.as_ref().filter(|p| rng.random::<f64>() < p.probability) {
-            let at = cell(&mut rng, centres[k]);
+            let at = cell(&mut rng, nominal);
             let radius = rng.random_range(debris.radius_um[0]..=debris.radius_um[1]);
             let id = draw.next_id();
             draw.layout.particles.push(Particle { id, x: at.0, y: at.1, radius, id_color: id_color(id) });
             draw.instances.push(Instance::new(id, Category::Debris, at, &[("radius_um", radius)]));
         }
         if let Some(g) = d.scratch.as_ref().filter(|g| rng.random::<f64>() < g.probability) {
-            let (at, shape) = (cell(&mut rng, centres[k]), groove(&mut rng, g));
+            let (at, shape) = (cell(&mut rng, nominal), groove(&mut rng, g));
             draw.cut(Category::Scratch, CutShape::Groove, at, shape, rng.random_range(0.0..180.0));
         }
     }

@@ -179,33 +179,8 @@ impl DatasetSpec {
         if !(self.val_fraction.is_finite() && (0.0..=1.0).contains(&self.val_fraction)) {
             return Err(format!("val_fraction = {}: expected a fraction in [0, 1]", self.val_fraction));
         }
+        self.check_probabilities()?;
         let d = &self.defects;
-        let probabilities = [
-            ("missing_via", d.missing_via.as_ref().map(|c| c.probability)),
-            ("oversize_via", d.oversize_via.as_ref().map(|c| c.probability)),
-            ("undersize_via", d.undersize_via.as_ref().map(|c| c.probability)),
-            ("misplaced_via", d.misplaced_via.as_ref().map(|c| c.probability)),
-            ("clogged_via", d.clogged_via.as_ref().map(|c| c.probability)),
-            ("chipped_rim", d.chipped_rim.as_ref().map(|c| c.probability)),
-            ("radial_crack", d.radial_crack.as_ref().map(|c| c.probability)),
-            ("debris", d.debris.as_ref().map(|c| c.probability)),
-            ("scratch", d.scratch.as_ref().map(|c| c.probability)),
-        ];
-        for (name, p) in probabilities {
-            if let Some(p) = p {
-                if !(p.is_finite() && (0.0..=1.0).contains(&p)) {
-                    return Err(format!(
-                        "defects.{name}.probability = {p}: expected a probability in [0, 1]"
-                    ));
-                }
-            }
-        }
-        let via_total: f64 = probabilities[..5].iter().filter_map(|(_, p)| *p).sum();
-        if via_total > 1.0 + 1e-12 {
-            return Err(format!(
-                "the via defects' probabilities add up to {via_total}: at most one is drawn per via, so at most 1"
-            ));
-        }
         let range = |name: &str, [lo, hi]: [f64; 2], ok: &dyn Fn(f64) -> bool, what: &str| {
             if lo.is_finite() && hi.is_finite() && lo <= hi && ok(lo) && ok(hi) {
                 Ok(())
@@ -238,6 +213,39 @@ impl DatasetSpec {
                 range(&format!("{name}.width_um"), g.width_um, &positive, "0 < low ≤ high µm")?;
                 range(&format!("{name}.depth_um"), g.depth_um, &positive, "0 < low ≤ high µm")?;
             }
+        }
+        Ok(())
+    }
+
+    /// Each defect's probability is in [0, 1], and the via defects (at most one
+    /// per site) add up to at most 1.
+    fn check_probabilities(&self) -> Result<(), String> {
+        let d = &self.defects;
+        let probabilities = [
+            ("missing_via", d.missing_via.as_ref().map(|c| c.probability)),
+            ("oversize_via", d.oversize_via.as_ref().map(|c| c.probability)),
+            ("undersize_via", d.undersize_via.as_ref().map(|c| c.probability)),
+            ("misplaced_via", d.misplaced_via.as_ref().map(|c| c.probability)),
+            ("clogged_via", d.clogged_via.as_ref().map(|c| c.probability)),
+            ("chipped_rim", d.chipped_rim.as_ref().map(|c| c.probability)),
+            ("radial_crack", d.radial_crack.as_ref().map(|c| c.probability)),
+            ("debris", d.debris.as_ref().map(|c| c.probability)),
+            ("scratch", d.scratch.as_ref().map(|c| c.probability)),
+        ];
+        for (name, p) in probabilities {
+            if let Some(p) = p {
+                if !(p.is_finite() && (0.0..=1.0).contains(&p)) {
+                    return Err(format!(
+                        "defects.{name}.probability = {p}: expected a probability in [0, 1]"
+                    ));
+                }
+            }
+        }
+        let via_total: f64 = probabilities[..5].iter().filter_map(|(_, p)| *p).sum();
+        if via_total > 1.0 + 1e-12 {
+            return Err(format!(
+                "the via defects' probabilities add up to {via_total}: at most one is drawn per via, so at most 1"
+            ));
         }
         Ok(())
     }

@@ -101,51 +101,7 @@ pub fn bench_dataset(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
                 samples: Some(samples),
                 ..base.clone()
             })?;
-            // Figure names are &'static (most are literals); these few, built
-            // once per bench run, are leaked.
-            let name =
-                |what: &str| -> &'static str { format!("dataset {label}, {samples} spp: {what}").leak() };
-            figures.push(Figure {
-                name: name("images / s"),
-                value: s.images as f64 / s.wall_seconds,
-                unit: "1/s",
-                target: Target::None,
-            });
-            // Per image: what the tool adds around Blender's work, once the
-            // workers are up (their start is paid once per run, given apart).
-            let outside =
-                s.wall_seconds - s.startup_seconds - s.cycles_seconds - s.label_seconds - s.build_seconds;
-            let share = |seconds: f64| 100.0 * seconds / s.cycles_seconds;
-            figures.push(Figure {
-                name: name("tool overhead per image, % of Cycles"),
-                value: share(outside),
-                unit: "%",
-                target: Target::AtMost(2.0),
-            });
-            figures.push(Figure {
-                name: name("mask + ID passes, % of Cycles"),
-                value: share(s.label_seconds),
-                unit: "%",
-                target: Target::None,
-            });
-            figures.push(Figure {
-                name: name("geometry build, % of Cycles"),
-                value: share(s.build_seconds),
-                unit: "%",
-                target: Target::None,
-            });
-            figures.push(Figure {
-                name: name("worker start (once per run)"),
-                value: s.startup_seconds,
-                unit: "s",
-                target: Target::None,
-            });
-            figures.push(Figure {
-                name: name("fireflies per Mpx"),
-                value: fireflies_per_mpx(&out.join("images/000000.png"))?,
-                unit: "",
-                target: Target::None,
-            });
+            figures.extend(setting_figures(&format!("dataset {label}, {samples} spp"), &s, &out)?);
             first.get_or_insert(out);
         }
     }
@@ -161,6 +117,29 @@ pub fn bench_dataset(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     }
     figures.push(shards_against_whole(&base, &dir)?);
     Ok(figures)
+}
+
+/// The figures of one dataset setting, named `setting: …`.
+fn setting_figures(setting: &str, s: &GenerateSummary, out: &Path) -> Result<Vec<Figure>> {
+    // Figure names are &'static (most are literals); these few, built once
+    // per bench run, are leaked.
+    let name = |what: &str| -> &'static str { format!("{setting}: {what}").leak() };
+    // Per image: what the tool adds around Blender's work, once the workers
+    // are up (their start is paid once per run, given apart).
+    let outside = s.wall_seconds - s.startup_seconds - s.cycles_seconds - s.label_seconds - s.build_seconds;
+    let share = |seconds: f64| 100.0 * seconds / s.cycles_seconds;
+    let figure = |what, value, unit| Figure { name: name(what), value, unit, target: Target::None };
+    Ok(vec![
+        figure("images / s", s.images as f64 / s.wall_seconds, "1/s"),
+        Figure {
+            target: Target::AtMost(2.0),
+            ..figure("tool overhead per image, % of Cycles", share(outside), "%")
+        },
+        figure("mask + ID passes, % of Cycles", share(s.label_seconds), "%"),
+        figure("geometry build, % of Cycles", share(s.build_seconds), "%"),
+        figure("worker start (once per run)", s.startup_seconds, "s"),
+        figure("fireflies per Mpx", fireflies_per_mpx(&out.join("images/000000.png"))?, ""),
+    ])
 }
 
 /// Fireflies per Mpx of a 512 × 384 render at the scene's 16 samples, with
