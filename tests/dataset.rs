@@ -277,14 +277,21 @@ fn bad_specs_shards_and_folders_are_refused_before_anything_is_written() {
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("3/2: expected K/N with 1 ≤ K ≤ N"), "{}", stderr(&o));
 
-    // A folder that holds another dataset (here: another seed) is refused, untouched.
+    // A folder that holds another spec's dataset, or another seed's, is refused, untouched.
     let Some(blender) = common::blender() else { return };
     let f = fixture(blender, 1);
     generate(&f.opts).unwrap();
     let before = files(&f.opts.out);
-    let err = generate(&GenerateOptions { seed: 4, ..f.opts.clone() }).unwrap_err();
-    assert!(format!("{err:#}").contains("holds another dataset"), "{err:#}");
-    assert_eq!(files(&f.opts.out), before);
+    let other_spec = f.root.join("other_spec.json");
+    std::fs::write(&other_spec, SPEC.replace(r#""val_fraction": 0.5"#, r#""val_fraction": 0.4"#)).unwrap();
+    for other in [
+        GenerateOptions { spec: Some(other_spec), ..f.opts.clone() },
+        GenerateOptions { seed: 4, ..f.opts.clone() },
+    ] {
+        let err = generate(&other).unwrap_err();
+        assert!(format!("{err:#}").contains("holds another dataset"), "{err:#}");
+        assert_eq!(files(&f.opts.out), before);
+    }
 }
 
 /// A `vias.json` as `reconstruct` writes it for an 8 × 6 array at 150 µm,
