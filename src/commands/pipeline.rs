@@ -314,7 +314,7 @@ fn compare_step(
 fn dataset_step(opts: &PipelineOptions, layout: &Layout, report: &mut Report) -> Result<()> {
     let dataset = opts.out.join("dataset");
     report.step(
-        "8. Generate a synthetic dataset with hole masks",
+        "8. Generate a synthetic dataset with hole masks, ID passes and COCO labels",
         &format!(
             "tgv-twin generate --run {} --count {} --jitter 0.05 --seed {} --out {}",
             layout.stage2.display(),
