@@ -13,7 +13,7 @@ use anyhow::Result;
 
 use dataset::bench_dataset;
 use metrology::{bench_array, bench_geometry, bench_reconstruction};
-use twin::{bench_alignment, bench_faults, bench_landscape, bench_training, bench_twin};
+use twin::{bench_alignment, bench_faults, bench_landscape, bench_runtimes, bench_training, bench_twin};
 
 /// One line of the bench: a measured value, its unit, and its target.
 #[derive(serde::Serialize)]
@@ -104,6 +104,8 @@ pub enum Section {
     Geometry,
     Reconstruction,
     Twin,
+    /// The given Blender against PyPI's bpy 4.5 on the shipped scene (needs `.venv-bpy`).
+    Runtimes,
     Faults,
     Training,
     Landscape,
@@ -116,10 +118,11 @@ pub enum Section {
 }
 
 impl Section {
-    pub const ALL: [Section; 9] = [
+    pub const ALL: [Section; 10] = [
         Section::Geometry,
         Section::Reconstruction,
         Section::Twin,
+        Section::Runtimes,
         Section::Faults,
         Section::Training,
         Section::Landscape,
@@ -139,6 +142,7 @@ impl Section {
             Section::Geometry => "geometry",
             Section::Reconstruction => "reconstruction",
             Section::Twin => "twin",
+            Section::Runtimes => "runtimes",
             Section::Faults => "faults",
             Section::Training => "training",
             Section::Landscape => "landscape",
@@ -186,6 +190,7 @@ pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
             Section::Geometry => bench_geometry(dir, repeats)?,
             Section::Reconstruction => bench_reconstruction(dir, repeats)?,
             Section::Twin => bench_twin(b, dir, repeats)?,
+            Section::Runtimes => bench_runtimes(b, dir)?,
             Section::Faults => bench_faults(b, dir, repeats)?,
             Section::Training => bench_training(b, dir)?,
             Section::Landscape => bench_landscape(b, dir)?,

@@ -323,3 +323,41 @@ pub fn bench_landscape(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     }
     Ok(figures)
 }
+
+/// One twin, two runtimes: the shipped scene at its defaults rendered by the
+/// given Blender and by PyPI's bpy (`.venv-bpy`), two Cycles seeds each; the
+/// KL between seeds on each and between the runtimes, with the scene's
+/// denoising as shipped (off) and on (denoised where OpenImageDenoise exists:
+/// bpy, not Debian's 3.4). None where the bpy venv is missing.
+pub fn bench_runtimes(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
+    use crate::twin::{Histogram, RenderJob, Renderer, RendererOptions, SceneSpec};
+    let bpy = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv-bpy/bin/python");
+    if !bpy.is_file() {
+        tracing::warn!(
+            "{} is missing (scripts/setup with TGV_WITH_BPY=1): no runtime figures",
+            bpy.display()
+        );
+        return Ok(Vec::new());
+    }
+    let (dir, mesh, scene, _) = fixture(&dir.join("runtimes"))?;
+    let mut denoised: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&scene)?)?;
+    denoised["render"]["denoise"] = true.into();
+    let denoised_scene = dir.join("scenes/denoised.json");
+    std::fs::write(&denoised_scene, denoised.to_string())?;
+    let params = SceneSpec::load(&scene)?.defaults();
+    let histograms = |runtime: &Path, scene: &Path| -> Result<Vec<Histogram>> {
+        let renderer = Renderer::start(&RendererOptions::new(runtime, scene, &mesh, &dir))?;
+        let jobs = (0..2).map(|seed| RenderJob::new(params.clone(), format!("rt{seed}.png"), seed)).collect();
+        Ok(renderer.observe(jobs)?.into_iter().map(|o| o.histogram).collect())
+    };
+    let kl = |a: &Histogram, b: &Histogram| a.kl_from(b);
+    let (debian, pypi) = (histograms(blender, &scene)?, histograms(&bpy, &scene)?);
+    let pypi_denoised = histograms(&bpy, &denoised_scene)?;
+    let figure = |name, value| Figure { name, value, unit: "", target: Target::None };
+    Ok(vec![
+        figure("KL between seeds, the given Blender (shipped scene, defaults)", kl(&debian[0], &debian[1])),
+        figure("KL between seeds, bpy 4.5", kl(&pypi[0], &pypi[1])),
+        figure("KL between the given Blender and bpy 4.5, same seed", kl(&debian[0], &pypi[0])),
+        figure("the same, denoising on (denoised by bpy only; before)", kl(&debian[0], &pypi_denoised[0])),
+    ])
+}
