@@ -129,6 +129,14 @@ fn every_defect_is_labelled_pycocotools_agrees_and_shards_merge_to_the_whole() {
         .collect();
     assert!(splits.iter().all(|s| s == "train" || s == "val"), "{splits:?}");
     assert!(whole.join("contact_sheet.png").is_file());
+    // The manifest names the Blender build that rendered the images.
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(whole.join("manifest.json")).unwrap()).unwrap();
+    let builds = manifest["blender"].as_array().unwrap();
+    assert!(
+        builds.len() == 1 && builds[0].as_str().unwrap().starts_with(|c: char| c.is_ascii_digit()),
+        "{manifest}"
+    );
 
     // The checker is not a rubber stamp: a box moved by one pixel is caught.
     let tampered = f.root.join("tampered");

@@ -127,7 +127,13 @@ pub fn merge(opts: &MergeOptions) -> Result<MergeSummary> {
         })?;
         let mut id = manifests[0].identity.clone();
         id.shard = Shard::default();
-        write_manifest(staging, &id, count)?;
+        let mut builds: Vec<String> = Vec::new();
+        for b in manifests.iter().flat_map(|m| &m.blender) {
+            if !builds.contains(b) {
+                builds.push(b.clone());
+            }
+        }
+        write_manifest(staging, &id, count, &builds)?;
         crate::report::contact_sheet::draw(staging, &coco, &staging.join("contact_sheet.png"))?;
         Ok(())
     })?;

@@ -124,6 +124,10 @@ pub struct Manifest {
     pub count: usize,
     #[serde(flatten)]
     pub identity: Identity,
+    /// The Blender builds that rendered the images, in the order they were
+    /// first used (two builds render the same scene differently: BENCHMARKS.md).
+    #[serde(default)]
+    pub blender: Vec<String>,
     pub files: BTreeMap<String, String>,
 }
 
@@ -268,7 +272,7 @@ fn reencode(from: &Path, to: &Path) -> Result<()> {
 
 /// Writes the manifest of a new dataset folder, or checks that the folder
 /// holds this same dataset.
-fn claim_folder(out: &Path, id: &Identity, count: usize) -> Result<usize> {
+fn claim_folder(out: &Path, id: &Identity, count: usize) -> Result<(usize, Vec<String>)> {
     let path = out.join("manifest.json");
     let count = match std::fs::read_to_string(&path) {
         Ok(text) => {
@@ -282,16 +286,33 @@ fn claim_folder(out: &Path, id: &Identity, count: usize) -> Result<usize> {
                     path.display()
                 );
             }
-            old.count.max(count)
+            (old.count.max(count), old.blender)
         }
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => count,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => (count, Vec::new()),
         Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
     };
-    write_manifest(out, id, count)?;
+    write_manifest(out, id, count.0, &count.1)?;
     Ok(count)
 }
 
-pub(crate) fn write_manifest(out: &Path, id: &Identity, count: usize) -> Result<()> {
+/// Adds the renderer's Blender build to the folder's builds, warning when
+/// another one rendered its images so far.
+fn note_build(out: &Path, builds: &mut Vec<String>, renderer: &Renderer) {
+    let build = &renderer.hello().blender;
+    if !builds.is_empty() && !builds.contains(build) {
+        tracing::warn!(
+            "{}: its images so far were rendered by Blender {}, these by {build}: the two render the same scene \
+             differently (BENCHMARKS.md, runtimes)",
+            out.display(),
+            builds.join(", ")
+        );
+    }
+    if !builds.contains(build) {
+        builds.push(build.clone());
+    }
+}
+
+pub(crate) fn write_manifest(out: &Path, id: &Identity, count: usize, blender: &[String]) -> Result<()> {
     let files = [
         ("images", "images/NNNNNN.png: 8-bit sRGB RGB renders"),
         ("masks", "masks/NNNNNN.png: white where the stage shows through a via, black elsewhere"),
@@ -307,6 +328,7 @@ pub(crate) fn write_manifest(out: &Path, id: &Identity, count: usize) -> Result<
         format: DATASET_FORMAT.into(),
         count,
         identity: id.clone(),
+        blender: blender.to_vec(),
         files: files.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect(),
     };
     let path = out.join("manifest.json");
@@ -433,6 +455,14 @@ fn aligned(opts: &GenerateOptions) -> Result<Aligned> {
             }
             let run = RunDir::at(run);
             let info = run.read_info()?;
+            if let Some(b) = opts.blender.as_ref().filter(|b| **b != info.blender) {
+                tracing::warn!(
+                    "the run was aligned with {}, this renders with {}: another build renders the same parameters \
+                     differently (BENCHMARKS.md, runtimes)",
+                    info.blender.display(),
+                    b.display()
+                );
+            }
             let blender = opts.blender.clone().unwrap_or(info.blender);
             let params = run.read_best()?.params;
             Ok(Aligned { scene: info.scene, mesh: info.mesh, paper_via: false, params, blender })
@@ -506,7 +536,7 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
     let (id, plan) = prepare(opts, &source)?;
     // One generator per dataset folder: two would interleave params.jsonl.
     let _lock = FolderLock::acquire(&opts.out)?;
-    let count = claim_folder(&opts.out, &id, opts.count)?;
+    let (count, mut builds) = claim_folder(&opts.out, &id, opts.count)?;
     for dir in ["images", "masks", "ids", "partial"] {
         std::fs::create_dir_all(opts.out.join(dir))
             .with_context(|| format!("creating {}", opts.out.join(dir).display()))?;
@@ -530,6 +560,8 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
                 .timeouts(opts.timeouts),
         )?;
         startup_seconds = start.elapsed().as_secs_f64();
+        note_build(&opts.out, &mut builds, &renderer);
+        write_manifest(&opts.out, &id, count, &builds)?;
         t = render_images(opts, &id, &plan, &todo, &renderer, &mut done)?;
     }
     let (annotations, hidden) = write_labels(&opts.out, &done)?;
