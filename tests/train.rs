@@ -95,6 +95,13 @@ fn a_short_real_training_run_lowers_the_kl_and_resumes() {
     assert_eq!(info["stages"].as_array().unwrap().len(), 2);
     assert_eq!(info["stages"][1]["learning_rate"], 1e-4);
     assert_eq!(info["stages"][1]["start_step"], 512);
+    // Each stage names the Blender build that rendered it.
+    for stage in info["stages"].as_array().unwrap() {
+        assert!(
+            stage["blender_build"].as_str().unwrap().starts_with(|c: char| c.is_ascii_digit()),
+            "{stage}"
+        );
+    }
     let m = metrics(&run);
     assert_eq!(m.last().unwrap()["stage"], "stage 2");
     assert_eq!(m.last().unwrap()["learning_rate"], 1e-4);

@@ -296,9 +296,15 @@ fn claim_folder(out: &Path, id: &Identity, count: usize) -> Result<(usize, Vec<S
 }
 
 /// Adds the renderer's Blender build to the folder's builds, warning when
-/// another one rendered its images so far.
-fn note_build(out: &Path, builds: &mut Vec<String>, renderer: &Renderer) {
+/// another one rendered its images so far or aligned its parameters.
+fn note_build(out: &Path, builds: &mut Vec<String>, aligned: Option<&str>, renderer: &Renderer) {
     let build = &renderer.hello().blender;
+    if let Some(a) = aligned.filter(|a| a != build) {
+        tracing::warn!(
+            "the parameters were aligned with Blender {a}, these images are rendered by {build}: the two render \
+             the same parameters differently (BENCHMARKS.md, runtimes)"
+        );
+    }
     if !builds.is_empty() && !builds.contains(build) {
         tracing::warn!(
             "{}: its images so far were rendered by Blender {}, these by {build}: the two render the same scene \
@@ -445,6 +451,8 @@ struct Aligned {
     paper_via: bool,
     params: Physical,
     blender: PathBuf,
+    /// The Blender build the parameters were aligned with, where known.
+    aligned_build: Option<String>,
 }
 
 fn aligned(opts: &GenerateOptions) -> Result<Aligned> {
@@ -455,17 +463,17 @@ fn aligned(opts: &GenerateOptions) -> Result<Aligned> {
             }
             let run = RunDir::at(run);
             let info = run.read_info()?;
-            if let Some(b) = opts.blender.as_ref().filter(|b| **b != info.blender) {
-                tracing::warn!(
-                    "the run was aligned with {}, this renders with {}: another build renders the same parameters \
-                     differently (BENCHMARKS.md, runtimes)",
-                    info.blender.display(),
-                    b.display()
-                );
-            }
             let blender = opts.blender.clone().unwrap_or(info.blender);
             let params = run.read_best()?.params;
-            Ok(Aligned { scene: info.scene, mesh: info.mesh, paper_via: false, params, blender })
+            let aligned_build = info.stages.last().map(|s| s.blender_build.clone()).filter(|b| !b.is_empty());
+            Ok(Aligned {
+                scene: info.scene,
+                mesh: info.mesh,
+                paper_via: false,
+                params,
+                blender,
+                aligned_build,
+            })
         }
         (None, Some(params)) => {
             let scene = opts.scene.clone().unwrap_or_else(crate::twin::default_scene);
@@ -477,7 +485,7 @@ fn aligned(opts: &GenerateOptions) -> Result<Aligned> {
                 None => (std::path::absolute(opts.out.join("via.obj"))?, true),
             };
             let blender = crate::twin::resolve_blender(opts.blender.as_deref());
-            Ok(Aligned { scene, mesh, paper_via, params, blender })
+            Ok(Aligned { scene, mesh, paper_via, params, blender, aligned_build: None })
         }
         _ => bail!("give the aligned parameters as one of --run RUN or --params PARAMS.json"),
     }
@@ -560,7 +568,7 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
                 .timeouts(opts.timeouts),
         )?;
         startup_seconds = start.elapsed().as_secs_f64();
-        note_build(&opts.out, &mut builds, &renderer);
+        note_build(&opts.out, &mut builds, source.aligned_build.as_deref(), &renderer);
         write_manifest(&opts.out, &id, count, &builds)?;
         t = render_images(opts, &id, &plan, &todo, &renderer, &mut done)?;
     }

@@ -273,6 +273,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         learning_rate: agent.learning_rate(),
         start_step: agent.total_steps,
         steps: opts.steps,
+        blender_build: renderer.hello().blender.clone(),
     });
     run.write_info(&info)?;
     let env_opts = TwinEnvOptions {

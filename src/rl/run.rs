@@ -63,6 +63,10 @@ pub struct StageInfo {
     pub learning_rate: f64,
     pub start_step: u64,
     pub steps: u64,
+    /// The Blender build that rendered this stage (its worker's `hello`);
+    /// another build renders the same parameters differently.
+    #[serde(default)]
+    pub blender_build: String,
 }
 
 /// One line of `metrics.jsonl`.
