@@ -151,9 +151,20 @@ pub fn annotation_id(index: usize, instance: u32) -> u64 {
     image_id(index) << 16 | u64::from(instance)
 }
 
+/// The instance (its id in the ID pass) an annotation id names.
+pub fn instance_of(annotation_id: u64) -> u32 {
+    (annotation_id & 0xFFFF) as u32
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn annotation_ids_name_their_image_and_instance() {
+        let id = annotation_id(41, 300);
+        assert_eq!((instance_of(id), id >> 16), (300, image_id(41)));
+    }
 
     #[test]
     fn rle_matches_pycocotools() {

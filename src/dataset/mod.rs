@@ -8,6 +8,6 @@ pub mod draw;
 pub mod measured;
 pub mod spec;
 
-pub use coco::{CocoFile, Region};
+pub use coco::CocoFile;
 pub use draw::{draw_layout, Category, Instance};
 pub use spec::{DatasetSpec, SpecError};

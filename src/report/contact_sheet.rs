@@ -8,7 +8,7 @@ use image::{imageops, Rgb, RgbImage};
 use plotters::prelude::*;
 
 use super::figure::{render_png, FigureError};
-use crate::dataset::coco::CocoFile;
+use crate::dataset::coco::{self, CocoFile};
 use crate::dataset::Category;
 use crate::twin::layout::id_of_pixel;
 
@@ -56,7 +56,7 @@ fn tile(dataset: &Path, coco: &CocoFile, image: usize) -> Result<RgbImage, Figur
         .annotations
         .iter()
         .filter(|a| a.image_id == img.id)
-        .filter_map(|a| Some(((a.id & 0xFFFF) as u32, Category::from_id(a.category_id)?)))
+        .filter_map(|a| Some((coco::instance_of(a.id), Category::from_id(a.category_id)?)))
         .collect();
     for y in 0..h {
         for x in 0..w {
