@@ -12,7 +12,9 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use serde::Serialize;
 
-use crate::twin::{Histogram, ParamError, Physical, RenderJob, Renderer, TwinError};
+use std::path::PathBuf;
+
+use crate::twin::{Objective, ParamError, Physical, RenderJob, Renderer, Reward, TwinError};
 
 /// An optimizer that proposes batches of points and learns from their costs.
 pub trait Optimizer {
@@ -195,28 +197,35 @@ impl Optimizer for CmaEs {
 #[derive(Debug, Clone, Serialize)]
 pub struct SearchResult {
     pub method: String,
+    /// The objective searched (`best_kl` is its distance).
+    pub reward: Reward,
     pub renders: usize,
     pub best_kl: f64,
     pub best_params: Physical,
+    /// A copy of the best render, in the renderer's folder.
+    pub best_image: PathBuf,
     /// (renders so far, best KL so far), one point per batch.
     pub best_so_far: Vec<(usize, f64)>,
 }
 
 /// Runs `optimizer` for `budget` renders on `renderer`, scoring each render
-/// by KL(target ‖ render).
+/// by the objective's distance to its target (`best_kl`: the KL for the
+/// paper's histogram).
 pub fn run_search(
     optimizer: &mut dyn Optimizer,
     renderer: &Renderer,
-    target: &Histogram,
+    objective: &Objective,
     budget: usize,
 ) -> Result<SearchResult, TwinError> {
     let scene = renderer.scene();
     let bar = crate::progress::bar(budget as u64, "renders");
     let mut result = SearchResult {
         method: optimizer.name().into(),
+        reward: objective.reward(),
         renders: 0,
         best_kl: f64::INFINITY,
         best_params: Physical::new(),
+        best_image: renderer.out_dir().join(format!("best-{}.png", optimizer.name().replace(' ', "-"))),
         best_so_far: Vec::new(),
     };
     while result.renders < budget {
@@ -233,10 +242,12 @@ pub fn run_search(
             .map(|(i, p)| RenderJob::new(p.clone(), format!("search{i}.png"), 0))
             .collect();
         let mut costs = Vec::with_capacity(asked);
-        for ((a, p), o) in batch.iter().zip(params).zip(renderer.observe(jobs)?) {
-            let kl = target.kl_from(&o.histogram);
+        for ((a, p), s) in batch.iter().zip(params).zip(renderer.score(objective, jobs)?) {
+            let kl = s.distance;
             if kl < result.best_kl {
                 (result.best_kl, result.best_params) = (kl, p);
+                std::fs::copy(&s.rendered.path, &result.best_image)
+                    .map_err(|source| TwinError::Io { path: result.best_image.clone(), source })?;
             }
             costs.push(boxed_cost(a, |_| kl));
         }

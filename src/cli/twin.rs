@@ -6,13 +6,12 @@ use std::time::Duration;
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::{Args, Subcommand};
 use tgv_twin::commands::{self, BenchSection};
-use tgv_twin::twin::Timeouts;
+use tgv_twin::twin::{Reward, Timeouts};
 
 use super::ppo::PpoArgs;
 
 #[derive(Args)]
 pub struct RenderArgs {
-    /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
     /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
     #[arg(long)]
     blender: Option<PathBuf>,
@@ -22,6 +21,7 @@ pub struct RenderArgs {
     /// Via mesh (OBJ, µm, via frame), e.g. Model 2 from `reconstruct`.
     #[arg(long)]
     mesh: PathBuf,
+    /// Physical parameters (JSON, a name → value map; default: the scene's defaults).
     #[arg(long)]
     params: Option<PathBuf>,
     /// Output PNG (8-bit sRGB RGB).
@@ -101,6 +101,26 @@ pub struct TrainArgs {
     /// Seconds a worker may take to start or to render before it is restarted.
     #[arg(long, default_value_t = Timeouts::RENDER.as_secs())]
     render_timeout: u64,
+    #[command(flatten)]
+    objective: ObjectiveArgs,
+}
+
+/// What the alignment minimises, shared by `train` and `align`.
+#[derive(Args)]
+pub struct ObjectiveArgs {
+    /// Distance to the target: histogram (the paper's 768-bin KL), regions
+    /// (glass and holes apart, by the hole mask), blocks (a 16 × 12 grid of
+    /// mean colours) or combined (regions + blocks). A resumed run keeps its own.
+    #[arg(long, value_parser = parse_reward)]
+    reward: Option<Reward>,
+    /// Hole mask (white where the stage shows through a via) at the render
+    /// size (default: rendered from the scene and mesh when the reward needs one).
+    #[arg(long)]
+    mask: Option<PathBuf>,
+}
+
+fn parse_reward(s: &str) -> Result<Reward, String> {
+    s.parse()
 }
 
 impl From<TrainArgs> for commands::TrainOptions {
@@ -122,6 +142,8 @@ impl From<TrainArgs> for commands::TrainOptions {
             checkpoint_every: a.checkpoint_every,
             stage: a.stage,
             timeouts: Timeouts::both(Duration::from_secs(a.render_timeout)),
+            reward: a.objective.reward,
+            mask: a.objective.mask,
         }
     }
 }

@@ -41,6 +41,9 @@ pub struct Comparison {
     pub target: PathBuf,
     pub runs: Vec<RunResult>,
     pub baselines: Vec<SearchResult>,
+    /// The paper's KL of each baseline's best render (its `best_kl` is the
+    /// distance of the reward it minimised).
+    pub baseline_kls: Vec<f64>,
     pub files: Vec<PathBuf>,
 }
 
@@ -50,8 +53,12 @@ impl fmt::Display for Comparison {
         for r in &self.runs {
             writeln!(f, "  {:<30} {:<10} {:.5}", r.run.display(), r.stage, r.kl)?;
         }
-        for b in &self.baselines {
-            writeln!(f, "  {:<30} {:<10} {:.5}  ({} renders)", b.method, "", b.best_kl, b.renders)?;
+        for (b, kl) in self.baselines.iter().zip(&self.baseline_kls) {
+            let minimised = match b.reward {
+                twin::Reward::Histogram => String::new(),
+                r => format!(", minimising {r}: {:.5}", b.best_kl),
+            };
+            writeln!(f, "  {:<30} {:<10} {kl:.5}  ({} renders{minimised})", b.method, "", b.renders)?;
         }
         write!(
             f,
@@ -144,7 +151,7 @@ fn convergence(opts: &CompareOptions, baselines: &[SearchResult], out: &Path) ->
 }
 
 /// Random search and CMA-ES, `baseline_budget` renders each, in the last run's scene.
-fn run_baselines(opts: &CompareOptions, target: &Histogram) -> Result<Vec<SearchResult>> {
+fn run_baselines(opts: &CompareOptions) -> Result<Vec<SearchResult>> {
     let last = opts.runs.last().context("give at least one run")?;
     let info = RunDir::at(last).read_info()?;
     let blender = opts.blender.clone().unwrap_or(info.blender.clone());
@@ -152,6 +159,8 @@ fn run_baselines(opts: &CompareOptions, target: &Histogram) -> Result<Vec<Search
         &RendererOptions::new(&blender, &info.scene, &info.mesh, &opts.out.join("renders"))
             .workers(opts.workers),
     )?;
+    // The baselines minimise what the run's agent did.
+    let objective = renderer.objective(info.reward, &opts.target, info.mask.as_deref())?;
     let scene = renderer.scene();
     // Both start where PPO does: CMA-ES from the scene's defaults, and
     // random search's batches are as large as CMA-ES's population.
@@ -162,7 +171,7 @@ fn run_baselines(opts: &CompareOptions, target: &Histogram) -> Result<Vec<Search
     let mut baselines = Vec::new();
     for mut optimizer in optimizers {
         tracing::info!("{} over {} renders", optimizer.name(), opts.baseline_budget);
-        baselines.push(run_search(optimizer.as_mut(), &renderer, target, opts.baseline_budget)?);
+        baselines.push(run_search(optimizer.as_mut(), &renderer, &objective, opts.baseline_budget)?);
     }
     Ok(baselines)
 }
@@ -188,12 +197,15 @@ pub fn compare(opts: &CompareOptions) -> Result<Comparison> {
             image,
         });
     }
-    let baselines = if opts.baseline_budget > 0 { run_baselines(opts, &target)? } else { Vec::new() };
+    let baselines = if opts.baseline_budget > 0 { run_baselines(opts)? } else { Vec::new() };
+    // Fig. 5 compares the paper's KL, whatever the baselines minimised.
+    let baseline_kls: Vec<f64> =
+        baselines.iter().map(|b| Ok(target.kl_from(&Histogram::of_file(&b.best_image)?))).collect::<Result<_>>()?;
 
     let mut files = Vec::new();
     let label = |r: &RunResult| run_label(&r.run);
     let mut bars: Vec<(String, f64)> = runs.iter().map(|r| (label(r), r.kl)).collect();
-    bars.extend(baselines.iter().map(|b| (b.method.clone(), b.best_kl)));
+    bars.extend(baselines.iter().zip(&baseline_kls).map(|(b, &kl)| (b.method.clone(), kl)));
     let kl_png = opts.out.join("kl.png");
     BarChart {
         title: "KL divergence between the target micrograph and the best render".into(),
@@ -232,7 +244,7 @@ pub fn compare(opts: &CompareOptions) -> Result<Comparison> {
     files.push(strip_png);
     let json = opts.out.join("compare.json");
     files.push(json.clone());
-    let comparison = Comparison { target: opts.target.clone(), runs, baselines, files };
+    let comparison = Comparison { target: opts.target.clone(), runs, baselines, baseline_kls, files };
     write_atomically(&json, |w| {
         serde_json::to_writer_pretty(&mut *w, &comparison)?;
         std::io::Write::write_all(w, b"\n")

@@ -14,7 +14,7 @@ use super::twin::read_params;
 use crate::geometry::{template_mesh, TgvParams, TgvProfile};
 use crate::rl::run::{resolve_checkpoint, sha256_file, MetricsLine, RunDir, RunInfo, StageInfo};
 use crate::rl::{Ppo, PpoConfig, RlError, TgvTwinEnv, TwinEnvOptions};
-use crate::twin::{self, Histogram, RenderJob, Renderer, RendererOptions, SceneSpec, Timeouts, TwinError};
+use crate::twin::{self, RenderJob, Reward, Renderer, RendererOptions, SceneSpec, Timeouts, TwinError};
 
 /// Everything `train` takes; `None` means "from the checkpoint" when
 /// resuming and the embedded default for a new run.
@@ -42,6 +42,10 @@ pub struct TrainOptions {
     pub checkpoint_every: usize,
     pub stage: Option<String>,
     pub timeouts: Timeouts,
+    /// New run default: the paper's histogram; a resume keeps its run's.
+    pub reward: Option<Reward>,
+    /// A hole mask at the render size (default: rendered when the reward needs one).
+    pub mask: Option<PathBuf>,
 }
 
 /// Cycles seed of a target rendered from `--target-params`.
@@ -69,6 +73,8 @@ pub struct TrainSummary {
     pub stage: String,
     pub total_steps: u64,
     pub steps_this_stage: u64,
+    /// What `initial_kl` and `best_kl` measure.
+    pub reward: Reward,
     pub initial_kl: f64,
     pub best_kl: f64,
     pub best_params: crate::twin::Physical,
@@ -96,8 +102,10 @@ impl fmt::Display for TrainSummary {
         )?;
         writeln!(
             f,
-            "  KL at the initial parameters {:.5}, best KL this stage {:.5}",
-            self.initial_kl, self.best_kl
+            "  {d} at the initial parameters {:.5}, best {d} this stage {:.5}",
+            self.initial_kl,
+            self.best_kl,
+            d = self.reward.distance_name()
         )?;
         writeln!(
             f,
@@ -173,7 +181,8 @@ fn new_run(opts: &TrainOptions) -> Result<(Ppo, RunInfo, RunDir)> {
             m
         }
     };
-    let mut agent = Ppo::new(twin::histogram::BINS, spec.action_dim(), opts.ppo.clone());
+    let reward = opts.reward.unwrap_or_default();
+    let mut agent = Ppo::new(reward.observation_dim(), spec.action_dim(), opts.ppo.clone());
     agent.start_policy_at(&spec.action_from_physical(&spec.defaults())?);
     let info = RunInfo {
         scene_sha256: sha256_file(&scene)?,
@@ -185,6 +194,8 @@ fn new_run(opts: &TrainOptions) -> Result<(Ppo, RunInfo, RunDir)> {
         workers: opts.workers.unwrap_or(1),
         episode_length: opts.episode_length.unwrap_or(16),
         samples: opts.samples,
+        reward,
+        mask: opts.mask.clone(),
         stages: Vec::new(),
     };
     Ok((agent, info, run))
@@ -204,6 +215,12 @@ fn prepare_stage(opts: &TrainOptions, info: &mut RunInfo, agent: &mut Ppo) -> Re
     }
     if !info.mesh.is_file() {
         bail!("{}: no such mesh file", info.mesh.display());
+    }
+    if let Some(r) = opts.reward.filter(|&r| r != info.reward) {
+        bail!("the checkpoint's agent observes reward {}'s features, not {r}'s: train a new run for --reward {r}", info.reward);
+    }
+    if opts.mask.is_some() {
+        info.mask = opts.mask.clone();
     }
     if let Some(w) = opts.workers {
         info.workers = w;
@@ -263,7 +280,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             .timeouts(opts.timeouts),
     )?;
     info.target = resolve_target(opts, &info, &spec, &renderer, &run)?;
-    let target = Histogram::of_file(&info.target)?;
+    let objective = renderer.objective(info.reward, &info.target, info.mask.as_deref())?;
     info.target_sha256 = sha256_file(&info.target)?;
     info.scene_sha256 = sha256_file(&info.scene)?;
     info.stages.push(StageInfo {
@@ -274,6 +291,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         start_step: agent.total_steps,
         steps: opts.steps,
         blender_build: renderer.hello().blender.clone(),
+        reward: info.reward,
     });
     run.write_info(&info)?;
     let env_opts = TwinEnvOptions {
@@ -282,7 +300,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         samples: info.samples,
         render_seed: 0,
     };
-    let mut env = TgvTwinEnv::new(renderer, target, env_opts);
+    let mut env = TgvTwinEnv::new(renderer, objective, env_opts);
     let start_steps = agent.total_steps;
     let (result, update_seconds) =
         learn(&mut agent, &mut env, &mut run, &Stage { name: &stage, info: &info, opts, started });
@@ -307,6 +325,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         total_steps: agent.total_steps,
         steps_this_stage: agent.total_steps - start_steps,
         initial_kl: best.initial_kl,
+        reward: info.reward,
         best_kl: best.kl,
         best_params: best.physical,
         checkpoint,

@@ -52,6 +52,12 @@ pub struct RunInfo {
     pub workers: usize,
     pub episode_length: usize,
     pub samples: Option<u32>,
+    /// What the agent observes and minimises (runs before it: the paper's histogram).
+    #[serde(default)]
+    pub reward: crate::twin::Reward,
+    /// The hole mask given with `--mask` (None: rendered when the reward needs one).
+    #[serde(default)]
+    pub mask: Option<PathBuf>,
     pub stages: Vec<StageInfo>,
 }
 
@@ -67,6 +73,8 @@ pub struct StageInfo {
     /// another build renders the same parameters differently.
     #[serde(default)]
     pub blender_build: String,
+    #[serde(default)]
+    pub reward: crate::twin::Reward,
 }
 
 /// One line of `metrics.jsonl`.

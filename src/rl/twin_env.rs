@@ -1,15 +1,15 @@
 //! The digital twin as a vectorised Gymnasium-style environment: the action
 //! is the scene schema's [-1, 1]^n, Blender renders it (one pool batch per
-//! step for all sub-environments), the observation is the render's 768-bin
-//! histogram and the reward −KL(Q‖P) against the target micrograph.
+//! step for all sub-environments), the observation and the reward come from
+//! the [`Objective`]: with the paper's `histogram`, the render's 768-bin
+//! histogram and −KL(Q‖P) against the target micrograph.
 
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
 use super::env::{BoxSpace, Info, VecEnv, VecStep};
 use super::RlError;
-use crate::twin::histogram::BINS;
-use crate::twin::{Histogram, Physical, RenderJob, Renderer, SceneSpec};
+use crate::twin::{Objective, Physical, RenderJob, Renderer, SceneSpec};
 
 #[derive(Debug, Clone)]
 pub struct TwinEnvOptions {
@@ -30,7 +30,8 @@ impl Default for TwinEnvOptions {
     }
 }
 
-/// The lowest KL seen, its parameters and a copy of its render.
+/// The lowest distance seen (`kl`: the KL for the paper's histogram, the
+/// objective's distance for another reward), its parameters and a copy of its render.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct Best {
     pub kl: f64,
@@ -47,16 +48,16 @@ pub type SharedBest = Arc<Mutex<Option<Best>>>;
 /// One sub-environment's render: what the agent observes and its score.
 #[derive(Debug, Clone)]
 pub struct EnvRender {
-    /// The 768-bin histogram, as the observation.
+    /// The objective's observation (the paper's: the 768-bin histogram).
     pub obs: Vec<f32>,
-    /// KL(target ‖ render).
+    /// The objective's distance to the target (the paper's: KL(target ‖ render)).
     pub kl: f64,
     pub image: PathBuf,
 }
 
 pub struct TgvTwinEnv {
     renderer: Renderer,
-    target: Histogram,
+    objective: Objective,
     opts: TwinEnvOptions,
     t: Vec<usize>,
     initial_obs: Option<Vec<f32>>,
@@ -69,9 +70,9 @@ impl TgvTwinEnv {
     /// The environment over a started renderer (one worker per
     /// sub-environment is the natural size); the best render is copied to
     /// `best.png` in the renderer's folder.
-    pub fn new(renderer: Renderer, target: Histogram, opts: TwinEnvOptions) -> Self {
+    pub fn new(renderer: Renderer, objective: Objective, opts: TwinEnvOptions) -> Self {
         let t = vec![0; opts.n_envs];
-        Self { renderer, target, opts, t, initial_obs: None, best: SharedBest::default(), renders: 0 }
+        Self { renderer, objective, opts, t, initial_obs: None, best: SharedBest::default(), renders: 0 }
     }
 
     pub fn scene(&self) -> &SceneSpec {
@@ -81,6 +82,10 @@ impl TgvTwinEnv {
     /// The lowest-KL render so far; it stays current while training runs.
     pub fn best(&self) -> SharedBest {
         self.best.clone()
+    }
+
+    pub fn objective(&self) -> &Objective {
+        &self.objective
     }
 
     pub fn renderer(&self) -> &Renderer {
@@ -97,16 +102,15 @@ impl TgvTwinEnv {
                 ..RenderJob::new(p.clone(), format!("env{i}.png"), self.opts.render_seed)
             })
             .collect();
-        let observed = self.renderer.observe(jobs)?;
-        let mut out = Vec::with_capacity(observed.len());
-        for (p, o) in physical.iter().zip(observed) {
+        let scored = self.renderer.score(&self.objective, jobs)?;
+        let mut out = Vec::with_capacity(scored.len());
+        for (p, s) in physical.iter().zip(scored) {
             self.renders += 1;
-            let kl = self.target.kl_from(&o.histogram);
-            self.keep_if_best(kl, p, &o.rendered.path)?;
+            self.keep_if_best(s.distance, p, &s.rendered.path)?;
             out.push(EnvRender {
-                obs: o.histogram.0.iter().map(|&x| x as f32).collect(),
-                kl,
-                image: o.rendered.path,
+                obs: s.observation.iter().map(|&x| x as f32).collect(),
+                kl: s.distance,
+                image: s.rendered.path,
             });
         }
         Ok(out)
@@ -141,7 +145,7 @@ impl VecEnv for TgvTwinEnv {
     }
 
     fn observation_space(&self) -> BoxSpace {
-        BoxSpace::uniform(BINS, 0.0, 1.0)
+        BoxSpace::uniform(self.objective.observation_dim(), 0.0, 1.0)
     }
 
     fn action_space(&self) -> BoxSpace {

@@ -21,13 +21,20 @@ pub struct Histogram(pub Vec<f64>);
 impl Histogram {
     /// Of an 8-bit RGB image.
     pub fn of_rgb(image: &image::RgbImage) -> Self {
+        Self::of_pixels(image.pixels())
+    }
+
+    /// Of some pixels (a region of an image); all zeros when there are none.
+    pub fn of_pixels<'a>(pixels: impl Iterator<Item = &'a image::Rgb<u8>>) -> Self {
         let mut counts = vec![0u64; BINS];
-        for p in image.pixels() {
+        let mut n = 0u64;
+        for p in pixels {
             counts[p[0] as usize] += 1;
             counts[256 + p[1] as usize] += 1;
             counts[512 + p[2] as usize] += 1;
+            n += 1;
         }
-        let total = 3.0 * (image.width() as f64) * (image.height() as f64);
+        let total = (3 * n).max(1) as f64;
         Self(counts.into_iter().map(|c| c as f64 / total).collect())
     }
 

@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use super::histogram::{Histogram, ImageError};
+use super::objective::{Objective, ObjectiveError, Reward};
 use super::pool::{PoolOptions, WorkerPool};
 use super::scene::{SceneError, SceneSpec};
 use super::worker::{Hello, RenderJob, Rendered, WorkerCommand, WorkerError};
@@ -55,6 +56,8 @@ pub enum TwinError {
     NoMesh(PathBuf),
     #[error("{}: {source}", path.display())]
     Io { path: PathBuf, source: std::io::Error },
+    #[error("{}: {source}", path.display())]
+    Objective { path: PathBuf, source: super::objective::ObjectiveError },
     #[error("interrupted: the render in flight was stopped")]
     Interrupted,
 }
@@ -100,6 +103,16 @@ impl RendererOptions {
 pub struct Observed {
     pub rendered: Rendered,
     pub histogram: Histogram,
+}
+
+/// A render scored by an [`Objective`].
+#[derive(Debug, Clone)]
+pub struct Scored {
+    pub rendered: Rendered,
+    /// The objective's distance to the target (the KL for the paper's histogram).
+    pub distance: f64,
+    /// What an agent observes of it.
+    pub observation: Vec<f64>,
 }
 
 /// Dropping a renderer shuts its workers down cleanly, as [`Renderer::shutdown`] does.
@@ -222,6 +235,60 @@ impl Renderer {
             .into_iter()
             .map(|rendered| Ok(Observed { histogram: Histogram::of_file(&rendered.path)?, rendered }))
             .collect()
+    }
+
+    /// Renders every job and scores each image against the objective's target.
+    pub fn score(&self, objective: &Objective, jobs: Vec<RenderJob>) -> Result<Vec<Scored>, TwinError> {
+        self.render(jobs)?
+            .into_iter()
+            .map(|rendered| {
+                let image = super::histogram::load_rgb(&rendered.path)?;
+                let scoring = |source| TwinError::Objective { path: rendered.path.clone(), source };
+                let distance = objective.distance(&image).map_err(scoring)?;
+                let observation = objective.observation(&image).map_err(scoring)?;
+                Ok(Scored { rendered, distance, observation })
+            })
+            .collect()
+    }
+
+    /// The render size of the scene.
+    pub fn size(&self) -> (u32, u32) {
+        (self.scene.render.resolution_x, self.scene.render.resolution_y)
+    }
+
+    /// The hole mask of this scene and mesh (white where the stage shows
+    /// through a via), rendered once: it depends on the geometry only.
+    pub fn hole_mask(&self) -> Result<image::GrayImage, TwinError> {
+        let job = RenderJob {
+            mask: Some("hole_mask.png".into()),
+            ..RenderJob::new(self.scene.defaults(), "hole_mask_render.png", 0)
+        };
+        let rendered = self.render(vec![job])?.remove(0);
+        let path = rendered.mask.ok_or_else(|| {
+            TwinError::Worker(WorkerError::Protocol("the worker rendered no hole mask".into()))
+        })?;
+        Ok(image::DynamicImage::ImageRgb8(super::histogram::load_rgb(&path)?).to_luma8())
+    }
+
+    /// The objective of `reward` against the target image at `target`, for
+    /// this renderer's size; the hole mask is read from `mask` (which must be
+    /// of the render's size) or, when the reward needs one, rendered.
+    pub fn objective(&self, reward: Reward, target: &Path, mask_file: Option<&Path>) -> Result<Objective, TwinError> {
+        let image = super::histogram::load_rgb(target)?;
+        let mask = match mask_file {
+            Some(path) => Some(image::DynamicImage::ImageRgb8(super::histogram::load_rgb(path)?).to_luma8()),
+            None if reward.needs_mask() => Some(self.hole_mask()?),
+            None => None,
+        };
+        let named = |source: ObjectiveError| {
+            let about_mask = matches!(source, ObjectiveError::MaskSize { .. } | ObjectiveError::EmptyRegion(_));
+            let path = match mask_file {
+                Some(m) if about_mask => m.to_owned(),
+                _ => target.to_owned(),
+            };
+            TwinError::Objective { path, source }
+        };
+        Objective::new(reward, &image, mask, self.size()).map_err(named)
     }
 
     /// Shuts every worker down cleanly (what dropping the renderer does).
