@@ -22,6 +22,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Generate(a) => output::print(&commands::generate(&a.into())?, json),
         Command::Dataset(cli::DatasetCommand::Merge(a)) => output::print(&commands::merge(&a.into())?, json),
         Command::Run(a) => output::print(&commands::run_pipeline(&a.into())?, json),
+        Command::Align(a) => output::print(&commands::align(&a.into())?, json),
+        Command::Sensitivity(a) => output::print(&commands::sensitivity(&a.into())?, json),
         Command::Bench(a) => commands::bench(&a.into(), json),
     }
 }
@@ -36,6 +38,8 @@ fn is_long(command: &Command) -> bool {
             | Command::Compare(_)
             | Command::Generate(_)
             | Command::Run(_)
+            | Command::Sensitivity(_)
+            | Command::Align(_)
             | Command::Bench(_)
     )
 }

@@ -2,6 +2,7 @@
 //! convert with `From` into the library's options (`tgv_twin::commands`);
 //! no clap type crosses into the library.
 
+mod align;
 mod ppo;
 mod twin;
 
@@ -12,6 +13,7 @@ use tgv_twin::commands;
 use tgv_twin::geometry::{CloudFormat, SynthOptions, TgvParams};
 use tgv_twin::reconstruct::{Model1Options, Model2Options, ReconstructOptions};
 
+pub use align::{AlignArgs, SensitivityArgs};
 pub use twin::{BenchArgs, CompareArgs, DatasetCommand, GenerateArgs, RenderArgs, RunArgs, TrainArgs};
 
 /// Metrology of through-glass vias from point clouds, and a Blender digital twin.
@@ -103,6 +105,26 @@ pub enum Command {
     /// run resumes. Example: tgv-twin generate --run runs/stage2 --count 100
     /// --spec scenes/inspection_dataset.json --resolution 512x384 --out dataset/
     Generate(GenerateArgs),
+    /// Align the twin to a micrograph: the best physical parameters, rendered, and what the view cannot identify.
+    ///
+    /// One --method (cma-es, random, ppo) minimises one --reward over
+    /// --budget renders at the search size, starting from the scene's
+    /// defaults; the best is rendered again at the scene's own size. Writes
+    /// best_params.json (for `generate --params`), best.png, aligned.png
+    /// (target | aligned | 4× difference), convergence.png and align.json,
+    /// which names the parameters this view cannot identify at the best point.
+    /// Example: tgv-twin align --target micrograph.png --resolution 128x96 --budget 1000 --out aligned/
+    Align(AlignArgs),
+    /// Which physical parameters a top view can identify, under each reward.
+    ///
+    /// Renders the scene at --params (twice, with two Cycles seeds: the noise
+    /// floor) and at ± --step in each parameter, differentiates each reward's
+    /// features and reports, per parameter, the error no render can resolve
+    /// (identified when ≤ --tolerance), the singular values and condition
+    /// number, the pairs the view cannot tell apart and the combination of
+    /// each such pair that it does determine. Writes sensitivity.json and
+    /// sensitivity.png. Example: tgv-twin sensitivity --resolution 128x96 --out sens/
+    Sensitivity(SensitivityArgs),
     /// Work on generated datasets: merge the shards of `generate --shard K/N`.
     #[command(subcommand)]
     Dataset(DatasetCommand),

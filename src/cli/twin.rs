@@ -119,7 +119,7 @@ pub struct ObjectiveArgs {
     mask: Option<PathBuf>,
 }
 
-fn parse_reward(s: &str) -> Result<Reward, String> {
+pub(super) fn parse_reward(s: &str) -> Result<Reward, String> {
     s.parse()
 }
 
@@ -304,7 +304,7 @@ impl From<MergeArgs> for commands::MergeOptions {
 }
 
 /// "WxH" (or W×H) in pixels; 0x0 is the scene's own size.
-fn parse_resolution(s: &str) -> Result<[u32; 2], String> {
+pub(super) fn parse_resolution(s: &str) -> Result<[u32; 2], String> {
     let bad = || format!("{s}: expected WIDTHxHEIGHT in pixels, as 512x384 (0x0: the scene's own)");
     let (w, h) = s.split_once(['x', '×', 'X']).ok_or_else(bad)?;
     let (w, h): (u32, u32) = (w.trim().parse().map_err(|_| bad())?, h.trim().parse().map_err(|_| bad())?);

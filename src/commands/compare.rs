@@ -12,7 +12,8 @@ use serde::Serialize;
 use crate::io_util::write_atomically;
 use crate::report::figure::{BarChart, LineChart, Mark, Series};
 use crate::rl::run::{sha256_file, RunDir};
-use crate::search::{run_search, CmaEs, Optimizer, RandomSearch, SearchResult};
+use super::align::{search, Method};
+use crate::search::SearchResult;
 use crate::twin::{self, Histogram, Physical, Renderer, RendererOptions};
 
 #[derive(Debug, Clone)]
@@ -68,8 +69,14 @@ impl fmt::Display for Comparison {
     }
 }
 
-fn strip(images: &[PathBuf], out: &Path) -> Result<()> {
+/// The images side by side at the smallest one's height.
+pub(crate) fn strip(images: &[PathBuf], out: &Path) -> Result<()> {
     let loaded: Vec<image::RgbImage> = images.iter().map(|p| twin::load_rgb(p)).collect::<Result<_, _>>()?;
+    strip_images(&loaded, out)
+}
+
+/// [`strip`] of images in memory.
+pub(crate) fn strip_images(loaded: &[image::RgbImage], out: &Path) -> Result<()> {
     let height = loaded.iter().map(|i| i.height()).min().unwrap_or(1);
     let scaled: Vec<image::RgbImage> = loaded
         .iter()
@@ -89,9 +96,6 @@ fn strip(images: &[PathBuf], out: &Path) -> Result<()> {
     write_atomically(out, |w| canvas.write_to(w, image::ImageFormat::Png).map_err(std::io::Error::other))?;
     Ok(())
 }
-
-/// CMA-ES's initial step size in action units (the box is [-1, 1]).
-const CMA_SIGMA: f64 = 0.4;
 
 /// A run's name in figures: its folder's name.
 fn run_label(run: &Path) -> String {
@@ -155,23 +159,18 @@ fn run_baselines(opts: &CompareOptions) -> Result<Vec<SearchResult>> {
     let last = opts.runs.last().context("give at least one run")?;
     let info = RunDir::at(last).read_info()?;
     let blender = opts.blender.clone().unwrap_or(info.blender.clone());
-    let renderer = Renderer::start(
+    let mut renderer = Renderer::start(
         &RendererOptions::new(&blender, &info.scene, &info.mesh, &opts.out.join("renders"))
             .workers(opts.workers),
     )?;
     // The baselines minimise what the run's agent did.
     let objective = renderer.objective(info.reward, &opts.target, info.mask.as_deref())?;
-    let scene = renderer.scene();
-    // Both start where PPO does: CMA-ES from the scene's defaults, and
-    // random search's batches are as large as CMA-ES's population.
-    let start = scene.action_from_physical(&scene.defaults())?;
-    let cma = CmaEs::new(&start, CMA_SIGMA, opts.seed);
-    let optimizers: [Box<dyn Optimizer>; 2] =
-        [Box::new(RandomSearch::new(scene.action_dim(), cma.population(), opts.seed)), Box::new(cma)];
     let mut baselines = Vec::new();
-    for mut optimizer in optimizers {
-        tracing::info!("{} over {} renders", optimizer.name(), opts.baseline_budget);
-        baselines.push(run_search(optimizer.as_mut(), &renderer, &objective, opts.baseline_budget)?);
+    for method in [Method::Random, Method::CmaEs] {
+        tracing::info!("{} over {} renders", method.name(), opts.baseline_budget);
+        let (found, back) = search(method, renderer, &objective, opts.baseline_budget, opts.seed)?;
+        baselines.push(found);
+        renderer = back;
     }
     Ok(baselines)
 }

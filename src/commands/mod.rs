@@ -1,6 +1,7 @@
 //! What each subcommand does, callable from the binary and from tests. This is
 //! the edge of the library: errors are `anyhow`, with the file and value named.
 
+mod align;
 mod array;
 mod bench;
 mod compare;
@@ -8,10 +9,12 @@ mod dataset;
 mod generate;
 mod pipeline;
 mod reconstruct;
+mod sensitivity;
 mod synth;
 mod train;
 mod twin;
 
+pub use align::{align, AlignOptions, AlignReport, Method, DEFAULT_REWARD};
 pub use array::{ArrayReport, ViaRow};
 pub use bench::{bench, machine_description, BenchOptions, Figure, Section as BenchSection, Target};
 pub use compare::{compare, CompareOptions, Comparison};
@@ -21,7 +24,7 @@ pub use pipeline::{run_pipeline, scene_at_size, PipelineOptions, PipelineSummary
 pub use reconstruct::{
     reconstruct, reconstruct_file, ReconstructReport, ReconstructRequest, Reconstructed, Units,
 };
-
+pub use sensitivity::{sensitivity, RewardAnalysis, SensitivityOptions, SensitivityReport};
 pub use synth::{synth, template, AnalyticCds, SynthRequest, SynthSummary, TemplateRequest, TemplateSummary};
 pub use train::{train, twin_ppo, TrainOptions, TrainSummary};
 pub use twin::{

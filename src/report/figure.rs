@@ -204,9 +204,81 @@ impl BarChart {
     }
 }
 
+/// Groups of bars on a log scale, one bar per series in each group, with a
+/// dashed threshold line (the identifiability figure: the unresolvable error
+/// of each parameter under each reward, against the 5 % tolerance).
+#[derive(Debug, Clone)]
+pub struct GroupedBars {
+    pub title: String,
+    pub y_label: String,
+    pub groups: Vec<String>,
+    /// (name, one value per group); values are clamped to the axis.
+    pub series: Vec<(String, Vec<f64>)>,
+    pub threshold: Option<(String, f64)>,
+    /// The axis spans [low, high].
+    pub range: (f64, f64),
+}
+
+impl GroupedBars {
+    pub fn write_png(&self, path: &Path, size: (u32, u32)) -> Result<(), FigureError> {
+        let (low, high) = self.range;
+        let n = self.groups.len().max(1);
+        let k = self.series.len().max(1);
+        render_png(path, size, |root| {
+            let mut chart = ChartBuilder::on(root)
+                .caption(&self.title, ("sans-serif", 22))
+                .margin(12)
+                .x_label_area_size(90)
+                .y_label_area_size(70)
+                .build_cartesian_2d(0.0..n as f64, (low..high).log_scale())?;
+            let names = self.groups.clone();
+            let label = move |x: &f64| {
+                let i = x.floor() as usize;
+                if (x - x.floor() - 0.5).abs() < 1e-6 && i < names.len() { names[i].clone() } else { String::new() }
+            };
+            chart
+                .configure_mesh()
+                .disable_x_mesh()
+                .x_labels(2 * n + 1)
+                .x_label_formatter(&label)
+                .x_label_style(("sans-serif", 13).into_font().transform(FontTransform::Rotate90))
+                .y_desc(&self.y_label)
+                .label_style(("sans-serif", 14))
+                .axis_desc_style(("sans-serif", 16))
+                .draw()?;
+            let width = 0.8 / k as f64;
+            for (s, (name, values)) in self.series.iter().enumerate() {
+                let colour = COLOURS[(s + 1) % COLOURS.len()];
+                chart
+                    .draw_series(values.iter().enumerate().map(|(g, v)| {
+                        let x = g as f64 + 0.1 + s as f64 * width;
+                        let top = if v.is_finite() { v.clamp(low, high) } else { high };
+                        Rectangle::new([(x, low), (x + width * 0.9, top)], colour.filled())
+                    }))?
+                    .label(name)
+                    .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], colour.filled()));
+            }
+            if let Some((name, t)) = &self.threshold {
+                let t = *t;
+                chart
+                    .draw_series(DashedLineSeries::new([(0.0, t), (n as f64, t)], 8, 5, BLACK.stroke_width(2)))?
+                    .label(name)
+                    .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], BLACK.stroke_width(2)));
+            }
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::UpperLeft)
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 14))
+                .draw()?;
+            Ok(())
+        })
+    }
+}
+
 pub(crate) type DrawResult = Result<(), Box<dyn std::error::Error>>;
 
-/// Draws on a white bitmap of `size` and saves it as PNG, atomically.
 /// Places seen from above, each a disc coloured by a value on a blue → red
 /// scale with a colour bar (the array map: vias by waist diameter); crosses
 /// mark places without a value.
@@ -307,6 +379,7 @@ impl MapChart {
     }
 }
 
+/// Draws on a white bitmap of `size` and saves it as PNG, atomically.
 pub(crate) fn render_png(
     path: &Path,
     size: (u32, u32),

@@ -133,6 +133,11 @@ impl TgvTwinEnv {
         Ok(())
     }
 
+    /// The renderer back, its workers still running.
+    pub fn into_renderer(self) -> Renderer {
+        self.renderer
+    }
+
     /// Shuts the workers down cleanly.
     pub fn close(self) {
         self.renderer.shutdown();

@@ -1,0 +1,149 @@
+//! Flags of the commands that fit the twin's parameters to a micrograph and
+//! ask what a view can identify: `align` and `sensitivity`.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::Args;
+use tgv_twin::commands::{self, Method};
+use tgv_twin::twin::{Reward, Timeouts};
+
+use super::twin::parse_resolution;
+
+#[derive(Args)]
+pub struct SensitivityArgs {
+    /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
+    #[arg(long)]
+    blender: Option<PathBuf>,
+    /// Scene file (default: the shipped scenes/tgv_array_8x6.json).
+    #[arg(long)]
+    scene: Option<PathBuf>,
+    /// Via mesh (default: the paper's via, written to OUT/via.obj).
+    #[arg(long)]
+    mesh: Option<PathBuf>,
+    /// Where to differentiate: physical parameters (JSON; default: the scene's defaults).
+    #[arg(long)]
+    params: Option<PathBuf>,
+    /// Folder for sensitivity.json, sensitivity.png and the renders.
+    #[arg(long, default_value = "sensitivity")]
+    out: PathBuf,
+    /// Render size, as 128x96 (default, or 0x0: the scene's).
+    #[arg(long, value_parser = parse_resolution)]
+    resolution: Option<[u32; 2]>,
+    /// Samples per pixel (default: the scene's).
+    #[arg(long)]
+    samples: Option<u32>,
+    /// Finite-difference step, as a fraction of each parameter's range.
+    #[arg(long, default_value_t = 0.05)]
+    step: f64,
+    /// Largest unresolvable error, as a fraction of the range, that counts as identified.
+    #[arg(long, default_value_t = 0.05)]
+    tolerance: f64,
+    /// Analyse only these rewards (default: all four, on the same renders).
+    #[arg(long, value_delimiter = ',', value_parser = super::twin::parse_reward)]
+    reward: Vec<Reward>,
+    /// Blender workers rendering in parallel.
+    #[arg(long, default_value_t = 1)]
+    workers: usize,
+    /// Seconds a worker may take to start or to render.
+    #[arg(long, default_value_t = Timeouts::RENDER.as_secs())]
+    timeout: u64,
+}
+
+impl From<SensitivityArgs> for commands::SensitivityOptions {
+    fn from(a: SensitivityArgs) -> Self {
+        let [w, h] = a.resolution.unwrap_or([0, 0]);
+        Self {
+            blender: a.blender,
+            scene: a.scene,
+            mesh: a.mesh,
+            params: a.params,
+            out: a.out,
+            resolution: (w, h),
+            samples: a.samples.unwrap_or(0),
+            step: a.step,
+            tolerance: a.tolerance,
+            rewards: a.reward,
+            workers: a.workers,
+            timeouts: Timeouts::both(Duration::from_secs(a.timeout)),
+        }
+    }
+}
+
+#[derive(Args)]
+pub struct AlignArgs {
+    /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
+    #[arg(long)]
+    blender: Option<PathBuf>,
+    /// Scene file (default: the shipped scenes/tgv_array_8x6.json).
+    #[arg(long)]
+    scene: Option<PathBuf>,
+    /// Via mesh (default: the paper's via, written to OUT/via.obj), e.g. Model 2 from `reconstruct`.
+    #[arg(long)]
+    mesh: Option<PathBuf>,
+    /// The micrograph to align to (PNG, JPEG, TIFF; cropped to the scene's field of view).
+    #[arg(long)]
+    target: PathBuf,
+    /// Folder for best_params.json, best.png, aligned.png, convergence.png and align.json.
+    #[arg(long)]
+    out: PathBuf,
+    /// Search method: cma-es, random or ppo.
+    #[arg(long, default_value = "cma-es", value_parser = parse_method)]
+    method: Method,
+    /// Distance to the target: histogram (the paper's), regions, blocks or
+    /// combined (see `sensitivity`; default regions, which identifies the most).
+    #[arg(long, value_parser = super::twin::parse_reward)]
+    reward: Option<Reward>,
+    /// Hole mask at the search size (default: rendered from the scene and mesh).
+    #[arg(long)]
+    mask: Option<PathBuf>,
+    /// Renders the search may make.
+    #[arg(long, default_value_t = 1000)]
+    budget: usize,
+    /// Search render size, as 128x96 (default, or 0x0: the scene's); the best
+    /// is rendered again at the scene's own size.
+    #[arg(long, value_parser = parse_resolution)]
+    resolution: Option<[u32; 2]>,
+    /// Search samples per pixel (default: the scene's).
+    #[arg(long)]
+    samples: Option<u32>,
+    /// Seed of the search.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Blender workers rendering in parallel.
+    #[arg(long, default_value_t = 1)]
+    workers: usize,
+    /// Skip the identifiability analysis at the best point (saves 2n + 2 renders).
+    #[arg(long)]
+    no_identify: bool,
+    /// Seconds a worker may take to start or to render.
+    #[arg(long, default_value_t = Timeouts::RENDER.as_secs())]
+    timeout: u64,
+}
+
+fn parse_method(s: &str) -> Result<Method, String> {
+    s.parse()
+}
+
+impl From<AlignArgs> for commands::AlignOptions {
+    fn from(a: AlignArgs) -> Self {
+        let [w, h] = a.resolution.unwrap_or([0, 0]);
+        Self {
+            blender: a.blender,
+            scene: a.scene,
+            mesh: a.mesh,
+            target: a.target,
+            out: a.out,
+            method: a.method,
+            reward: a.reward.unwrap_or(commands::DEFAULT_REWARD),
+            mask: a.mask,
+            budget: a.budget,
+            resolution: (w, h),
+            samples: a.samples.unwrap_or(0),
+            seed: a.seed,
+            workers: a.workers,
+            identify: !a.no_identify,
+            timeouts: Timeouts::both(Duration::from_secs(a.timeout)),
+        }
+    }
+}

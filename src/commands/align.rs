@@ -1,0 +1,335 @@
+//! `tgv-twin align`: fit the twin's physical parameters to a micrograph, the
+//! command a user runs on their own image. One method (CMA-ES, random search
+//! or PPO) minimises one reward over a budget of renders at the search size;
+//! the best parameters are rendered again at the scene's full size, the
+//! parameters the view cannot identify there are named (the sensitivity
+//! analysis at the best point), and every figure and number is written.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use serde::Serialize;
+
+use super::compare::strip_images;
+use super::pipeline::scene_at_size;
+use super::sensitivity::{analyse_at, RewardAnalysis};
+use super::train::twin_ppo;
+use crate::io_util::write_atomically;
+use crate::report::figure::{LineChart, Mark, Series};
+use crate::rl::{Ppo, TgvTwinEnv, TwinEnvOptions};
+use crate::search::{run_search, CmaEs, Optimizer, RandomSearch, SearchResult};
+use crate::twin::{
+    self, load_rgb, Histogram, Objective, Physical, RenderJob, Renderer, RendererOptions, Reward, Timeouts,
+};
+
+/// How the parameters are searched.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    CmaEs,
+    Random,
+    Ppo,
+}
+
+impl Method {
+    pub const ALL: [Method; 3] = [Method::CmaEs, Method::Random, Method::Ppo];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::CmaEs => "cma-es",
+            Method::Random => "random",
+            Method::Ppo => "ppo",
+        }
+    }
+}
+
+impl FromStr for Method {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        Self::ALL.into_iter().find(|m| m.name() == s).ok_or_else(|| {
+            let known: Vec<&str> = Self::ALL.iter().map(|m| m.name()).collect();
+            format!("unknown method {s:?}: one of {}", known.join(", "))
+        })
+    }
+}
+
+/// The reward `align` uses unless told: the one that identifies the most
+/// parameters in `tgv-twin sensitivity` (BENCHMARKS.md, "What a top view identifies").
+pub const DEFAULT_REWARD: Reward = Reward::Regions;
+/// CMA-ES's initial step size in action units (the box is [-1, 1]).
+pub const CMA_SIGMA: f64 = 0.4;
+
+#[derive(Debug, Clone)]
+pub struct AlignOptions {
+    pub blender: Option<PathBuf>,
+    /// Default: the shipped scenes/tgv_array_8x6.json.
+    pub scene: Option<PathBuf>,
+    /// Default: the paper's via, written into `out`.
+    pub mesh: Option<PathBuf>,
+    pub target: PathBuf,
+    pub out: PathBuf,
+    pub method: Method,
+    pub reward: Reward,
+    /// A hole mask at the search size (default: rendered).
+    pub mask: Option<PathBuf>,
+    /// Renders the search may make.
+    pub budget: usize,
+    /// Search render size (0×0: the scene's); the best is re-rendered at the scene's.
+    pub resolution: (u32, u32),
+    /// Search samples per pixel (0: the scene's).
+    pub samples: u32,
+    pub seed: u64,
+    pub workers: usize,
+    /// Run the identifiability analysis at the best point (2n + 2 renders).
+    pub identify: bool,
+    pub timeouts: Timeouts,
+}
+
+#[derive(Debug, Serialize)]
+pub struct AlignReport {
+    pub target: PathBuf,
+    pub scene: PathBuf,
+    pub mesh: PathBuf,
+    pub method: Method,
+    pub reward: Reward,
+    pub budget: usize,
+    pub renders: usize,
+    pub search_resolution: (u32, u32),
+    pub search_samples: u32,
+    /// The reward's distance of the best search render to the target.
+    pub best_distance: f64,
+    /// At the scene's full size: the reward's distance and the paper's KL.
+    pub full_size_distance: f64,
+    pub full_size_kl: f64,
+    pub best_params: Physical,
+    /// (renders so far, best distance so far).
+    pub convergence: Vec<(usize, f64)>,
+    /// The analysis at the best point, when asked for: which of the
+    /// parameters above the view cannot identify.
+    pub identifiability: Option<RewardAnalysis>,
+    pub blender_build: String,
+    pub seconds: f64,
+    pub files: Vec<PathBuf>,
+}
+
+impl fmt::Display for AlignReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let d = self.reward.distance_name();
+        writeln!(
+            f,
+            "{} over {} renders: best {d} {:.5} at {}×{}; at full size {d} {:.5}, KL {:.5}",
+            self.method.name(),
+            self.renders,
+            self.best_distance,
+            self.search_resolution.0,
+            self.search_resolution.1,
+            self.full_size_distance,
+            self.full_size_kl
+        )?;
+        let unidentified: Vec<&str> = match &self.identifiability {
+            Some(a) => {
+                let a = &a.analysis;
+                a.parameters.iter().zip(&a.identifiable).filter(|(_, ok)| !**ok).map(|(p, _)| p.as_str()).collect()
+            }
+            None => Vec::new(),
+        };
+        for (name, value) in &self.best_params {
+            let note = if unidentified.contains(&name.as_str()) { "  (not identified by this view)" } else { "" };
+            writeln!(f, "  {name:<20} {value:>10.4}{note}")?;
+        }
+        if self.identifiability.is_none() {
+            writeln!(f, "  (identifiability not analysed: --no-identify)")?;
+        }
+        write!(f, "wrote {}", self.files.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "))
+    }
+}
+
+fn check(opts: &AlignOptions) -> Result<()> {
+    if opts.budget == 0 {
+        bail!("--budget 0: give the number of renders the search may make (at least 1)");
+    }
+    load_rgb(&opts.target).context("reading the target micrograph")?;
+    if let Some(m) = &opts.mask {
+        load_rgb(m).context("reading the hole mask")?;
+    }
+    Ok(())
+}
+
+pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
+    let started = Instant::now();
+    check(opts)?;
+    std::fs::create_dir_all(opts.out.join("search")).with_context(|| format!("creating {}", opts.out.display()))?;
+    let scene = opts.scene.clone().unwrap_or_else(twin::default_scene);
+    let search_scene = scene_at_size(&scene, &opts.out.join("search"), opts.resolution, opts.samples)?;
+    let mesh = match &opts.mesh {
+        Some(m) => m.clone(),
+        None => {
+            let m = opts.out.join("via.obj");
+            super::train::write_paper_via(&m)?;
+            m
+        }
+    };
+    let blender = twin::resolve_blender(opts.blender.as_deref());
+    let renderer = Renderer::start(
+        &RendererOptions::new(&blender, &search_scene, &mesh, &opts.out.join("search/renders"))
+            .workers(opts.workers)
+            .timeouts(opts.timeouts),
+    )?;
+    let objective = renderer.objective(opts.reward, &opts.target, opts.mask.as_deref())?;
+    let (found, renderer) = search(opts.method, renderer, &objective, opts.budget, opts.seed)?;
+    let identifiability = if opts.identify {
+        let mask = if opts.reward.needs_mask() { Some(renderer.hole_mask()?) } else { None };
+        analyse_at(&renderer, &found.best_params, &[opts.reward], mask.as_ref(), 0.05, 0.05)?.0.pop()
+    } else {
+        None
+    };
+    let (search_size, search_samples) = (renderer.size(), renderer.scene().render.samples);
+    let blender_build = renderer.hello().blender.clone();
+    renderer.shutdown();
+    let full = FullSize::render(opts, &blender, &scene, &mesh, &found.best_params)?;
+    let files = write_outputs(opts, &found, &full)?;
+    let report = AlignReport {
+        target: opts.target.clone(),
+        scene,
+        mesh,
+        method: opts.method,
+        reward: opts.reward,
+        budget: opts.budget,
+        renders: found.renders,
+        search_resolution: search_size,
+        search_samples,
+        best_distance: found.best_kl,
+        full_size_distance: full.distance,
+        full_size_kl: full.kl,
+        best_params: found.best_params.clone(),
+        convergence: found.best_so_far.clone(),
+        identifiability,
+        blender_build,
+        seconds: started.elapsed().as_secs_f64(),
+        files,
+    };
+    let json = opts.out.join("align.json");
+    write_atomically(&json, |w| {
+        serde_json::to_writer_pretty(&mut *w, &report)?;
+        std::io::Write::write_all(w, b"\n")
+    })?;
+    Ok(AlignReport { files: [report.files.clone(), vec![json]].concat(), ..report })
+}
+
+/// Runs `method` for `budget` renders; hands the renderer back.
+pub(crate) fn search(
+    method: Method,
+    renderer: Renderer,
+    objective: &Objective,
+    budget: usize,
+    seed: u64,
+) -> Result<(SearchResult, Renderer)> {
+    let scene = renderer.scene();
+    // Every method starts where PPO does: at the scene's defaults.
+    let start = scene.action_from_physical(&scene.defaults())?;
+    let cma = CmaEs::new(&start, CMA_SIGMA, seed);
+    // Random search's batches are as large as CMA-ES's population.
+    let mut optimizer: Box<dyn Optimizer> = match method {
+        Method::Random => Box::new(RandomSearch::new(scene.action_dim(), cma.population(), seed)),
+        Method::CmaEs => Box::new(cma),
+        Method::Ppo => return ppo_search(renderer, objective, budget, seed),
+    };
+    let found = run_search(optimizer.as_mut(), &renderer, objective, budget)?;
+    Ok((found, renderer))
+}
+
+/// PPO from scratch with `run`'s settings for the twin, for `budget` renders.
+fn ppo_search(renderer: Renderer, objective: &Objective, budget: usize, seed: u64) -> Result<(SearchResult, Renderer)> {
+    let spec = renderer.scene().clone();
+    let n_envs = renderer.workers();
+    let mut agent = Ppo::new(objective.observation_dim(), spec.action_dim(), crate::rl::PpoConfig { seed, ..twin_ppo() });
+    agent.start_policy_at(&spec.action_from_physical(&spec.defaults())?);
+    let opts = TwinEnvOptions { n_envs, episode_length: 16, samples: None, render_seed: 0 };
+    let mut env = TgvTwinEnv::new(renderer, objective.clone(), opts);
+    let best = env.best();
+    let mut curve = Vec::new();
+    let bar = crate::progress::bar(budget as u64, "renders");
+    // The first reset renders once; the rollouts make the rest of the budget.
+    let steps = (budget as u64).saturating_sub(1).max(1);
+    agent.learn(&mut env, steps, &mut |agent, _stats, _infos| {
+        let kl = best.lock().expect("best: poisoned").as_ref().map_or(f64::INFINITY, |b| b.kl);
+        let renders = agent.total_steps as usize + 1;
+        curve.push((renders, kl));
+        bar.set_position(renders as u64);
+        bar.set_message(format!("PPO: best {kl:.4}"));
+        Ok(!crate::interrupt::requested() && renders < budget)
+    })?;
+    bar.finish_and_clear();
+    let best = best.lock().expect("best: poisoned").clone().context("PPO made no render")?;
+    let found = SearchResult {
+        method: "PPO".into(),
+        reward: objective.reward(),
+        renders: env.renders as usize,
+        best_kl: best.kl,
+        best_params: best.physical,
+        best_image: best.image,
+        best_so_far: curve,
+    };
+    Ok((found, env.into_renderer()))
+}
+
+/// The best parameters rendered at the scene's own size and samples.
+struct FullSize {
+    image: PathBuf,
+    distance: f64,
+    kl: f64,
+}
+
+impl FullSize {
+    fn render(opts: &AlignOptions, blender: &Path, scene: &Path, mesh: &Path, params: &Physical) -> Result<Self> {
+        let renderer = Renderer::start(
+            &RendererOptions::new(blender, scene, mesh, &opts.out.join("search/full")).timeouts(opts.timeouts),
+        )?;
+        let rendered = renderer.render(vec![RenderJob::new(params.clone(), "best.png", 0)])?.remove(0);
+        let image = opts.out.join("best.png");
+        std::fs::copy(&rendered.path, &image).with_context(|| format!("writing {}", image.display()))?;
+        let objective = renderer.objective(opts.reward, &opts.target, None)?;
+        let aligned = load_rgb(&image)?;
+        let distance = objective.distance(&aligned)?;
+        let kl = Histogram::of_file(&opts.target)?.kl_from(&Histogram::of_rgb(&aligned));
+        Ok(Self { image, distance, kl })
+    }
+}
+
+/// best_params.json, the target | aligned | difference figure and the convergence figure.
+fn write_outputs(opts: &AlignOptions, found: &SearchResult, full: &FullSize) -> Result<Vec<PathBuf>> {
+    let params = opts.out.join("best_params.json");
+    write_atomically(&params, |w| {
+        serde_json::to_writer_pretty(&mut *w, &found.best_params)?;
+        std::io::Write::write_all(w, b"\n")
+    })?;
+    let aligned = load_rgb(&full.image)?;
+    let (w, h) = (aligned.width(), aligned.height());
+    let target = image::imageops::resize(&load_rgb(&opts.target)?, w, h, image::imageops::FilterType::Triangle);
+    // The difference, four times amplified, so that a few levels show.
+    let difference = image::RgbImage::from_fn(w, h, |x, y| {
+        let (a, b) = (target.get_pixel(x, y), aligned.get_pixel(x, y));
+        image::Rgb(std::array::from_fn(|c| ((a[c] as i32 - b[c] as i32).unsigned_abs() * 4).min(255) as u8))
+    });
+    let difference_png = opts.out.join("difference.png");
+    write_atomically(&difference_png, |o| difference.write_to(o, image::ImageFormat::Png).map_err(std::io::Error::other))?;
+    let figure = opts.out.join("aligned.png");
+    strip_images(&[target, aligned, difference], &figure)?;
+    let convergence = opts.out.join("convergence.png");
+    LineChart {
+        title: format!("{} on the {} reward: best so far against renders", opts.method.name(), opts.reward),
+        x_label: "renders".into(),
+        y_label: format!("best {} so far", opts.reward.distance_name()),
+        series: vec![Series {
+            name: opts.method.name().into(),
+            points: found.best_so_far.iter().map(|&(n, d)| (n as f64, d)).collect(),
+            mark: Mark::LineAndDots,
+        }],
+    }
+    .write_png(&convergence, (900, 550))?;
+    Ok(vec![params, full.image.clone(), figure, difference_png, convergence])
+}

@@ -1,0 +1,266 @@
+//! `tgv-twin sensitivity`: which physical parameters a top view identifies,
+//! under each reward. It renders the scene at the given parameters (twice,
+//! with two Cycles seeds: the noise floor) and at ± a step in each parameter
+//! (common random numbers: one seed for all), differentiates every reward's
+//! whitened features and hands the Jacobians to [`Identifiability`]. One set
+//! of renders serves all rewards, so they are compared on the same images.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use ndarray::Array2;
+use serde::Serialize;
+
+use super::pipeline::scene_at_size;
+use super::twin::read_params;
+use crate::io_util::write_atomically;
+use crate::report::figure::GroupedBars;
+use crate::twin::identify::Identifiability;
+use crate::twin::{self, load_rgb, Objective, Physical, RenderJob, Renderer, RendererOptions, Reward, Timeouts};
+
+#[derive(Debug, Clone)]
+pub struct SensitivityOptions {
+    pub blender: Option<PathBuf>,
+    /// Default: the shipped scenes/tgv_array_8x6.json.
+    pub scene: Option<PathBuf>,
+    /// Default: the paper's via, written into `out`.
+    pub mesh: Option<PathBuf>,
+    /// Where to differentiate (default: the scene's defaults).
+    pub params: Option<PathBuf>,
+    pub out: PathBuf,
+    /// Render size (0×0: the scene's).
+    pub resolution: (u32, u32),
+    /// Samples per pixel (0: the scene's).
+    pub samples: u32,
+    /// Finite-difference step, as a fraction of each range.
+    pub step: f64,
+    /// Largest unresolvable error, as a fraction of the range, that counts as identified.
+    pub tolerance: f64,
+    /// Only these rewards (empty: all).
+    pub rewards: Vec<Reward>,
+    pub workers: usize,
+    pub timeouts: Timeouts,
+}
+
+impl Default for SensitivityOptions {
+    fn default() -> Self {
+        Self {
+            blender: None,
+            scene: None,
+            mesh: None,
+            params: None,
+            out: PathBuf::from("sensitivity"),
+            resolution: (0, 0),
+            samples: 0,
+            step: 0.05,
+            tolerance: 0.05,
+            rewards: Vec::new(),
+            workers: 1,
+            timeouts: Timeouts::default(),
+        }
+    }
+}
+
+#[derive(Debug, Serialize)]
+pub struct RewardAnalysis {
+    pub reward: Reward,
+    #[serde(flatten)]
+    pub analysis: Identifiability,
+}
+
+#[derive(Debug, Serialize)]
+pub struct SensitivityReport {
+    pub scene: PathBuf,
+    pub mesh: PathBuf,
+    pub at: Physical,
+    pub resolution: (u32, u32),
+    pub samples: u32,
+    pub step: f64,
+    pub renders: usize,
+    pub blender_build: String,
+    pub rewards: Vec<RewardAnalysis>,
+    pub figure: PathBuf,
+    pub json: PathBuf,
+}
+
+impl fmt::Display for SensitivityReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(
+            f,
+            "{} renders at {}×{}, {} spp; unresolvable error per parameter (% of its range; ≤ {:.0} % identified):",
+            self.renders,
+            self.resolution.0,
+            self.resolution.1,
+            self.samples,
+            100.0 * self.rewards.first().map_or(0.05, |r| r.analysis.tolerance)
+        )?;
+        write!(f, "  {:<20}", "parameter")?;
+        for r in &self.rewards {
+            write!(f, " {:>10}", r.reward.name())?;
+        }
+        writeln!(f)?;
+        let names = self.rewards.first().map(|r| r.analysis.parameters.clone()).unwrap_or_default();
+        for (i, name) in names.iter().enumerate() {
+            write!(f, "  {name:<20}")?;
+            for r in &self.rewards {
+                let mark = if r.analysis.identifiable[i] { ' ' } else { '*' };
+                write!(f, " {:>9.1}{mark}", 100.0 * r.analysis.resolvable[i])?;
+            }
+            writeln!(f)?;
+        }
+        for r in &self.rewards {
+            let a = &r.analysis;
+            writeln!(
+                f,
+                "{}: {} of {} identified, condition number {:.0}, noise floor {:.2e}",
+                r.reward,
+                a.identified().len(),
+                a.parameters.len(),
+                a.condition_number,
+                a.noise_floor
+            )?;
+            for p in &a.pairs {
+                writeln!(f, "  cannot tell apart: {} and {} (correlation {:+.3})", p.a, p.b, p.correlation)?;
+            }
+            for c in &a.combinations {
+                let state = if c.identifiable { "identified" } else { "not identified either" };
+                writeln!(f, "  combination {} {state} to ±{:.1} %", c.formula(), 100.0 * c.resolvable)?;
+            }
+            if !a.unseen.is_empty() {
+                writeln!(f, "  barely seen: {}", a.unseen.join(", "))?;
+            }
+        }
+        write!(f, "wrote {}, {}", self.json.display(), self.figure.display())
+    }
+}
+
+/// The parameter fractions of each finite-difference render: the base
+/// twice (seeds 0 and 1), then u ∓ step in each parameter, clipped to [0, 1].
+fn design(base: &[f64], step: f64) -> Vec<(Vec<f64>, u64)> {
+    let mut points = vec![(base.to_vec(), 0), (base.to_vec(), 1)];
+    for i in 0..base.len() {
+        for sign in [-1.0, 1.0] {
+            let mut u = base.to_vec();
+            u[i] = (u[i] + sign * step).clamp(0.0, 1.0);
+            points.push((u, 0));
+        }
+    }
+    points
+}
+
+/// The finite-difference renders around `at` and each reward's analysis of
+/// them (with `mask` where a reward needs one); also the renders made.
+pub(crate) fn analyse_at(
+    renderer: &Renderer,
+    at: &Physical,
+    rewards: &[Reward],
+    mask: Option<&image::GrayImage>,
+    step: f64,
+    tolerance: f64,
+) -> Result<(Vec<RewardAnalysis>, usize)> {
+    let spec = renderer.scene();
+    let base: Vec<f64> = spec.action_from_physical(at)?.iter().map(|a| 0.5 * (a + 1.0)).collect();
+    let points = design(&base, step);
+    let jobs = points
+        .iter()
+        .enumerate()
+        .map(|(k, (u, seed))| {
+            let action: Vec<f64> = u.iter().map(|x| 2.0 * x - 1.0).collect();
+            Ok(RenderJob::new(spec.physical_from_action(&action)?, format!("fd{k:03}.png"), *seed))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let bar = crate::progress::bar(jobs.len() as u64, "renders");
+    bar.set_message("finite differences");
+    let rendered = renderer.render(jobs)?;
+    bar.finish_and_clear();
+    let images: Vec<image::RgbImage> = rendered.iter().map(|r| load_rgb(&r.path)).collect::<Result<_, _>>()?;
+    let names: Vec<String> = spec.parameters.iter().map(|p| p.name.clone()).collect();
+    let mut analyses = Vec::new();
+    for &reward in rewards {
+        let objective = Objective::new(reward, &images[0], mask.cloned(), renderer.size())?;
+        let phi: Vec<Vec<f64>> = images.iter().map(|i| objective.whitened(i)).collect::<Result<_, _>>()?;
+        let floor = objective.distance(&images[1])?;
+        let mut jacobian = Array2::zeros((phi[0].len(), names.len()));
+        for i in 0..names.len() {
+            let (minus, plus) = (2 + 2 * i, 3 + 2 * i);
+            let du = points[plus].0[i] - points[minus].0[i];
+            for (r, (p, m)) in phi[plus].iter().zip(&phi[minus]).enumerate() {
+                jacobian[[r, i]] = (p - m) / du;
+            }
+        }
+        let analysis = Identifiability::analyse(&names, &jacobian, floor, tolerance);
+        analyses.push(RewardAnalysis { reward, analysis });
+    }
+    Ok((analyses, points.len()))
+}
+
+pub fn sensitivity(opts: &SensitivityOptions) -> Result<SensitivityReport> {
+    if !(opts.step > 0.0 && opts.step <= 0.25) {
+        bail!("--step {} must be in (0, 0.25]: a fraction of each parameter's range", opts.step);
+    }
+    std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
+    let scene = scene_at_size(
+        &opts.scene.clone().unwrap_or_else(twin::default_scene),
+        &opts.out,
+        opts.resolution,
+        opts.samples,
+    )?;
+    let mesh = match &opts.mesh {
+        Some(m) => m.clone(),
+        None => {
+            let m = opts.out.join("via.obj");
+            super::train::write_paper_via(&m)?;
+            m
+        }
+    };
+    let blender = twin::resolve_blender(opts.blender.as_deref());
+    let renderer = Renderer::start(
+        &RendererOptions::new(&blender, &scene, &mesh, &opts.out.join("renders"))
+            .workers(opts.workers)
+            .timeouts(opts.timeouts),
+    )?;
+    let spec = renderer.scene().clone();
+    let at = match &opts.params {
+        Some(p) => read_params(p, &spec)?,
+        None => spec.defaults(),
+    };
+    let rewards = if opts.rewards.is_empty() { Reward::ALL.to_vec() } else { opts.rewards.clone() };
+    let mask = if rewards.iter().any(|r| r.needs_mask()) { Some(renderer.hole_mask()?) } else { None };
+    let (analyses, renders) = analyse_at(&renderer, &at, &rewards, mask.as_ref(), opts.step, opts.tolerance)?;
+    let figure = opts.out.join("sensitivity.png");
+    draw(&analyses, opts.tolerance, &figure)?;
+    let json = opts.out.join("sensitivity.json");
+    let report = SensitivityReport {
+        scene,
+        mesh,
+        at,
+        resolution: renderer.size(),
+        samples: spec.render.samples,
+        step: opts.step,
+        renders: renders + usize::from(mask.is_some()),
+        blender_build: renderer.hello().blender.clone(),
+        rewards: analyses,
+        figure,
+        json: json.clone(),
+    };
+    write_atomically(&json, |w| {
+        serde_json::to_writer_pretty(&mut *w, &report)?;
+        std::io::Write::write_all(w, b"\n")
+    })?;
+    Ok(report)
+}
+
+fn draw(analyses: &[RewardAnalysis], tolerance: f64, path: &Path) -> Result<()> {
+    let groups = analyses.first().map(|a| a.analysis.parameters.clone()).unwrap_or_default();
+    GroupedBars {
+        title: "What a top view can tell: the error no render resolves, per parameter and reward".into(),
+        y_label: "unresolvable error (fraction of the range, log)".into(),
+        groups,
+        series: analyses.iter().map(|a| (a.reward.name().to_string(), a.analysis.resolvable.clone())).collect(),
+        threshold: Some((format!("identified: ≤ {:.0} %", 100.0 * tolerance), tolerance)),
+        range: (1e-3, 2.0),
+    }
+    .write_png(path, (1300, 700))?;
+    Ok(())
+}
