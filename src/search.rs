@@ -206,6 +206,16 @@ pub struct SearchResult {
     pub best_image: PathBuf,
     /// (renders so far, best KL so far), one point per batch.
     pub best_so_far: Vec<(usize, f64)>,
+    /// (render, distance, parameters) of each new best, in order: the best
+    /// at any smaller budget is the last one at or before it.
+    pub improvements: Vec<(usize, f64, Physical)>,
+}
+
+impl SearchResult {
+    /// The best parameters found within the first `budget` renders.
+    pub fn best_within(&self, budget: usize) -> Option<&Physical> {
+        self.improvements.iter().rev().find(|(n, _, _)| *n <= budget).map(|(_, _, p)| p)
+    }
 }
 
 /// Runs `optimizer` for `budget` renders on `renderer`, scoring each render
@@ -227,6 +237,7 @@ pub fn run_search(
         best_params: Physical::new(),
         best_image: renderer.out_dir().join(format!("best-{}.png", optimizer.name().replace(' ', "-"))),
         best_so_far: Vec::new(),
+        improvements: Vec::new(),
     };
     while result.renders < budget {
         let mut batch = optimizer.ask();
@@ -242,9 +253,10 @@ pub fn run_search(
             .map(|(i, p)| RenderJob::new(p.clone(), format!("search{i}.png"), 0))
             .collect();
         let mut costs = Vec::with_capacity(asked);
-        for ((a, p), s) in batch.iter().zip(params).zip(renderer.score(objective, jobs)?) {
+        for (k, ((a, p), s)) in batch.iter().zip(params).zip(renderer.score(objective, jobs)?).enumerate() {
             let kl = s.distance;
             if kl < result.best_kl {
+                result.improvements.push((result.renders + k + 1, kl, p.clone()));
                 (result.best_kl, result.best_params) = (kl, p);
                 std::fs::copy(&s.rendered.path, &result.best_image)
                     .map_err(|source| TwinError::Io { path: result.best_image.clone(), source })?;

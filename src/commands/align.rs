@@ -251,13 +251,21 @@ fn ppo_search(renderer: Renderer, objective: &Objective, budget: usize, seed: u6
     let opts = TwinEnvOptions { n_envs, episode_length: 16, samples: None, render_seed: 0 };
     let mut env = TgvTwinEnv::new(renderer, objective.clone(), opts);
     let best = env.best();
-    let mut curve = Vec::new();
+    let (mut curve, mut improvements) = (Vec::new(), Vec::<(usize, f64, Physical)>::new());
     let bar = crate::progress::bar(budget as u64, "renders");
     // The first reset renders once; the rollouts make the rest of the budget.
     let steps = (budget as u64).saturating_sub(1).max(1);
     agent.learn(&mut env, steps, &mut |agent, _stats, _infos| {
-        let kl = best.lock().expect("best: poisoned").as_ref().map_or(f64::INFINITY, |b| b.kl);
         let renders = agent.total_steps as usize + 1;
+        let kl = match best.lock().expect("best: poisoned").as_ref() {
+            Some(b) => {
+                if improvements.last().is_none_or(|i| b.kl < i.1) {
+                    improvements.push((b.at_render as usize, b.kl, b.physical.clone()));
+                }
+                b.kl
+            }
+            None => f64::INFINITY,
+        };
         curve.push((renders, kl));
         bar.set_position(renders as u64);
         bar.set_message(format!("PPO: best {kl:.4}"));
@@ -273,6 +281,7 @@ fn ppo_search(renderer: Renderer, objective: &Objective, budget: usize, seed: u6
         best_params: best.physical,
         best_image: best.image,
         best_so_far: curve,
+        improvements,
     };
     Ok((found, env.into_renderer()))
 }

@@ -4,6 +4,7 @@
 
 mod dataset;
 mod metrology;
+mod recovery;
 mod twin;
 
 use std::path::{Path, PathBuf};
@@ -13,6 +14,7 @@ use anyhow::Result;
 
 use dataset::bench_dataset;
 use metrology::{bench_array, bench_geometry, bench_reconstruction};
+use recovery::{bench_identify, bench_recovery};
 use twin::{bench_alignment, bench_faults, bench_landscape, bench_runtimes, bench_training, bench_twin};
 
 /// One line of the bench: a measured value, its unit, and its target.
@@ -111,14 +113,18 @@ pub enum Section {
     Landscape,
     /// Inspection datasets: throughput, overhead, fireflies, shards, labels (2–3 minutes).
     Dataset,
+    /// What the view identifies under each reward at four render settings (~3 minutes).
+    Identify,
     /// Not in the default set: ~3 × 2,000 renders (15–30 minutes on 2 cores).
     Alignment,
+    /// Not in the default set: 5 targets × 2 searches × 1,000 renders (~40 minutes on 2 cores).
+    Recovery,
     /// Not in the default set: writes and reads a 390 MB cloud (about a minute).
     Array,
 }
 
 impl Section {
-    pub const ALL: [Section; 10] = [
+    pub const ALL: [Section; 12] = [
         Section::Geometry,
         Section::Reconstruction,
         Section::Twin,
@@ -127,13 +133,15 @@ impl Section {
         Section::Training,
         Section::Landscape,
         Section::Dataset,
+        Section::Identify,
         Section::Alignment,
+        Section::Recovery,
         Section::Array,
     ];
 
     /// What `bench` runs without `--only`: all but the long sections.
     pub fn default_set() -> Vec<Section> {
-        Self::ALL.into_iter().filter(|s| !matches!(s, Section::Alignment | Section::Array)).collect()
+        Self::ALL.into_iter().filter(|s| !matches!(s, Section::Alignment | Section::Recovery | Section::Array)).collect()
     }
 
     /// The name `--only` takes.
@@ -147,7 +155,9 @@ impl Section {
             Section::Training => "training",
             Section::Landscape => "landscape",
             Section::Dataset => "dataset",
+            Section::Identify => "identify",
             Section::Alignment => "alignment",
+            Section::Recovery => "recovery",
             Section::Array => "array",
         }
     }
@@ -195,7 +205,9 @@ pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
             Section::Training => bench_training(b, dir)?,
             Section::Landscape => bench_landscape(b, dir)?,
             Section::Dataset => bench_dataset(b, dir)?,
+            Section::Identify => bench_identify(b, dir)?,
             Section::Alignment => bench_alignment(b, dir, ALIGNMENT_BUDGET)?,
+            Section::Recovery => bench_recovery(b, dir)?,
             Section::Array => bench_array(dir)?,
         };
         for f in figures {

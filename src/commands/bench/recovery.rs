@@ -1,0 +1,236 @@
+//! The bench's recovery section: does alignment bring the physical
+//! parameters back, not just lower the distance? Targets are drawn with a
+//! fixed seed from the middle 80 % of each range and rendered with another
+//! Cycles seed and 4× the samples the search uses; each method and reward
+//! searches them; the errors are fractions of each range, over all
+//! parameters and over those the sensitivity analysis at the truth says the
+//! view identifies, with each unidentified parameter's combination.
+
+use std::path::Path;
+
+use anyhow::Result;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::{Figure, Target};
+use crate::commands::align::{search, Method};
+use crate::commands::sensitivity::analyse_at;
+use crate::commands::scene_at_size;
+use crate::report::figure::GroupedBars;
+use crate::twin::identify::Identifiability;
+use crate::twin::{load_rgb, Histogram, Objective, Physical, RenderJob, Renderer, RendererOptions, Reward, SceneSpec};
+
+/// Targets, their seed, and the search's size and samples.
+const TARGETS: usize = 5;
+const TARGET_DRAW_SEED: u64 = 2026;
+const SEARCH_SIZE: (u32, u32) = (128, 96);
+const SEARCH_SAMPLES: u32 = 16;
+/// The targets' samples: 4× the search's, so that their noise is not the search's.
+const TARGET_SAMPLES: u32 = 64;
+/// The budgets reported (the last is the search's length).
+const BUDGETS: [usize; 2] = [250, 1000];
+/// The methods and rewards compared.
+const RUNS: [(Method, Reward); 2] = [(Method::CmaEs, Reward::Regions), (Method::CmaEs, Reward::Histogram)];
+
+/// A figure name the bench prints (built once per run of the bench).
+fn leak(name: String) -> &'static str {
+    Box::leak(name.into_boxed_str())
+}
+
+/// Errors of one search at one budget, fractions of the ranges.
+struct Errors {
+    per_parameter: Vec<f64>,
+    identified: Vec<bool>,
+    /// |error| of each unidentified parameter's combination, and whether it is identified.
+    combinations: Vec<(f64, bool)>,
+}
+
+impl Errors {
+    fn of(spec: &SceneSpec, truth: &Physical, found: &Physical, analysis: &Identifiability) -> Result<Self> {
+        let fractions = |p: &Physical| -> Result<Vec<f64>> {
+            Ok(spec.action_from_physical(p)?.iter().map(|a| 0.5 * (a + 1.0)).collect())
+        };
+        let (t, f) = (fractions(truth)?, fractions(found)?);
+        let index = |name: &str| analysis.parameters.iter().position(|p| p == name).expect("a scene parameter");
+        let combinations = analysis
+            .combinations
+            .iter()
+            .map(|c| ((c.value(|n| f[index(n)]) - c.value(|n| t[index(n)])).abs(), c.identifiable))
+            .collect();
+        Ok(Self {
+            per_parameter: t.iter().zip(&f).map(|(a, b)| (a - b).abs()).collect(),
+            identified: analysis.identifiable.clone(),
+            combinations,
+        })
+    }
+
+    fn mean_and_worst(values: impl Iterator<Item = f64>) -> (f64, f64) {
+        let v: Vec<f64> = values.collect();
+        if v.is_empty() {
+            return (f64::NAN, f64::NAN);
+        }
+        (v.iter().sum::<f64>() / v.len() as f64, v.iter().copied().fold(0.0, f64::max))
+    }
+}
+
+/// The targets' parameters: uniform in the middle 80 % of each range.
+fn draw_targets(spec: &SceneSpec) -> Result<Vec<Physical>> {
+    let mut rng = ChaCha8Rng::seed_from_u64(TARGET_DRAW_SEED);
+    (0..TARGETS)
+        .map(|_| {
+            let action: Vec<f64> =
+                (0..spec.action_dim()).map(|_| 2.0 * rng.random_range(0.1..0.9) - 1.0).collect();
+            Ok(spec.physical_from_action(&action)?)
+        })
+        .collect()
+}
+
+pub fn bench_recovery(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
+    let dir = dir.join("recovery");
+    std::fs::create_dir_all(&dir)?;
+    let dir = dir.canonicalize()?;
+    let mesh = dir.join("via.obj");
+    crate::commands::train::write_paper_via(&mesh)?;
+    let full_scene = crate::twin::default_scene();
+    let search_scene = scene_at_size(&full_scene, &dir, SEARCH_SIZE, SEARCH_SAMPLES)?;
+    let mut search_renderer =
+        Renderer::start(&RendererOptions::new(blender, &search_scene, &mesh, &dir.join("search")).workers(2))?;
+    let full = Renderer::start(&RendererOptions::new(blender, &full_scene, &mesh, &dir.join("full")))?;
+    let spec = search_renderer.scene().clone();
+    let mask = search_renderer.hole_mask()?;
+    let names: Vec<String> = spec.parameters.iter().map(|p| p.name.clone()).collect();
+    let mut figures = Vec::new();
+    // Per run: the per-parameter errors at the full budget, over the targets.
+    let mut per_parameter: Vec<Vec<f64>> = vec![vec![0.0; names.len()]; RUNS.len()];
+    let mut summary: Vec<Vec<(f64, f64, f64, f64, f64)>> = vec![Vec::new(); RUNS.len() * BUDGETS.len()];
+    for (k, truth) in draw_targets(&spec)?.iter().enumerate() {
+        let seed = 1000 + k as u64;
+        let target_job = |name: &str| RenderJob { samples: Some(TARGET_SAMPLES), ..RenderJob::new(truth.clone(), name, seed) };
+        let target = load_rgb(&search_renderer.render(vec![target_job(&format!("target{k}.png"))])?.remove(0).path)?;
+        let target_full = load_rgb(&full.render(vec![target_job(&format!("target{k}.png"))])?.remove(0).path)?;
+        let rewards: Vec<Reward> = RUNS.iter().map(|r| r.1).collect();
+        let (analyses, _) = analyse_at(&search_renderer, truth, &rewards, Some(&mask), 0.05, 0.05)?;
+        // The full-size floor: the truth at the search's seed and samples, against the target.
+        let kl_full = |p: &Physical, name: &str| -> Result<f64> {
+            let image = load_rgb(&full.render(vec![RenderJob::new(p.clone(), name, 0)])?.remove(0).path)?;
+            Ok(Histogram::of_rgb(&target_full).kl_from(&Histogram::of_rgb(&image)))
+        };
+        let floor = kl_full(truth, "truth.png")?;
+        for (r, &(method, reward)) in RUNS.iter().enumerate() {
+            let analysis = &analyses.iter().find(|a| a.reward == reward).expect("analysed above").analysis;
+            let objective = Objective::new(reward, &target, Some(mask.clone()), SEARCH_SIZE)?;
+            let (found, back) = search(method, search_renderer, &objective, *BUDGETS.last().unwrap(), k as u64)?;
+            search_renderer = back;
+            let label = format!("{} {}", method.name(), reward);
+            for (b, &budget) in BUDGETS.iter().enumerate() {
+                let best = found.best_within(budget).unwrap_or(&found.best_params);
+                let e = Errors::of(&spec, truth, best, analysis)?;
+                let (mean, worst) = Errors::mean_and_worst(e.per_parameter.iter().copied());
+                let ident = e.per_parameter.iter().zip(&e.identified).filter(|(_, ok)| **ok).map(|(v, _)| *v);
+                let (mean_id, worst_id) = Errors::mean_and_worst(ident);
+                let combo = Errors::mean_and_worst(e.combinations.iter().filter(|c| c.1).map(|c| c.0)).1;
+                summary[r * BUDGETS.len() + b].push((mean, worst, mean_id, worst_id, combo));
+                if budget == *BUDGETS.last().unwrap() {
+                    per_parameter[r].iter_mut().zip(&e.per_parameter).for_each(|(s, v)| *s += v / TARGETS as f64);
+                    let ratio = kl_full(best, "best.png")? / floor;
+                    figures.push(Figure {
+                        name: leak(format!("target {k}, {label}: full-size KL / floor ({:.4})", floor)),
+                        value: ratio,
+                        unit: "×",
+                        target: Target::AtMost(2.0),
+                    });
+                    figures.push(Figure {
+                        name: leak(format!(
+                            "target {k}, {label}: identified by the view ({} of {})",
+                            e.identified.iter().filter(|x| **x).count(),
+                            names.len()
+                        )),
+                        value: mean_id,
+                        unit: "mean",
+                        target: Target::AtMost(0.05),
+                    });
+                }
+            }
+        }
+    }
+    for (r, &(method, reward)) in RUNS.iter().enumerate() {
+        for (b, &budget) in BUDGETS.iter().enumerate() {
+            let rows = &summary[r * BUDGETS.len() + b];
+            let avg = |f: fn(&(f64, f64, f64, f64, f64)) -> f64| {
+                let v: Vec<f64> = rows.iter().map(f).filter(|v| v.is_finite()).collect();
+                v.iter().sum::<f64>() / v.len().max(1) as f64
+            };
+            let max = |f: fn(&(f64, f64, f64, f64, f64)) -> f64| rows.iter().map(f).filter(|v| v.is_finite()).fold(0.0, f64::max);
+            let label = format!("{} {reward}, {budget} renders", method.name());
+            let fig = |what: &str, value: f64, target: Target| Figure {
+                name: leak(format!("{label}: {what}")),
+                value,
+                unit: "range",
+                target,
+            };
+            figures.push(fig("mean error, all parameters", avg(|r| r.0), Target::None));
+            figures.push(fig("worst error, all parameters", max(|r| r.1), Target::None));
+            figures.push(fig("mean error, identified parameters", avg(|r| r.2), Target::AtMost(0.05)));
+            figures.push(fig("worst error, identified parameters", max(|r| r.3), Target::AtMost(0.10)));
+            figures.push(fig("worst error, identified combinations", max(|r| r.4), Target::AtMost(0.05)));
+        }
+    }
+    GroupedBars {
+        title: format!("Parameter error after {} renders, mean over {TARGETS} targets", BUDGETS.last().unwrap()),
+        y_label: "|error| (fraction of the range, log)".into(),
+        groups: names,
+        series: RUNS.iter().zip(&per_parameter).map(|((m, r), e)| (format!("{} {r}", m.name()), e.clone())).collect(),
+        threshold: Some(("5 % of the range".into(), 0.05)),
+        range: (1e-3, 1.0),
+    }
+    .write_png(&dir.join("recovery.png"), (1300, 700))?;
+    Ok(figures)
+}
+
+/// The render settings compared for what they identify per second.
+const SETTINGS: [((u32, u32), u32); 4] = [((128, 96), 16), ((128, 96), 64), ((256, 192), 16), ((256, 192), 64)];
+
+/// What the view identifies at the scene's defaults under each reward, at
+/// each render size and sample count, and what a render costs there: the
+/// identifiability analysis of `tgv-twin sensitivity`.
+pub fn bench_identify(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
+    let dir = dir.join("identify");
+    std::fs::create_dir_all(&dir)?;
+    let dir = dir.canonicalize()?;
+    let mesh = dir.join("via.obj");
+    crate::commands::train::write_paper_via(&mesh)?;
+    let mut figures = Vec::new();
+    for ((w, h), samples) in SETTINGS {
+        let tag = format!("{w}x{h}-{samples}");
+        std::fs::create_dir_all(dir.join(&tag))?;
+        let scene = scene_at_size(&crate::twin::default_scene(), &dir.join(&tag), (w, h), samples)?;
+        let renderer = Renderer::start(&RendererOptions::new(blender, &scene, &mesh, &dir.join(&tag)).workers(2))?;
+        let mask = renderer.hole_mask()?;
+        let started = std::time::Instant::now();
+        let (analyses, renders) = analyse_at(&renderer, &renderer.scene().defaults(), &Reward::ALL, Some(&mask), 0.05, 0.05)?;
+        let per_render = started.elapsed().as_secs_f64() / renders as f64;
+        figures.push(Figure {
+            name: leak(format!("{w}×{h}, {samples} spp: seconds per render (2 workers)")),
+            value: per_render,
+            unit: "s",
+            target: Target::None,
+        });
+        for a in &analyses {
+            let a_ = &a.analysis;
+            let mean = a_.resolvable.iter().map(|r| r.min(1.0)).sum::<f64>() / a_.resolvable.len() as f64;
+            figures.push(Figure {
+                name: leak(format!("{w}×{h}, {samples} spp, {}: parameters identified (≤ 5 %)", a.reward)),
+                value: a_.identified().len() as f64,
+                unit: "of 10",
+                target: Target::None,
+            });
+            figures.push(Figure {
+                name: leak(format!("{w}×{h}, {samples} spp, {}: mean unresolvable error", a.reward)),
+                value: mean,
+                unit: "range",
+                target: Target::None,
+            });
+        }
+    }
+    Ok(figures)
+}
