@@ -133,37 +133,58 @@ impl fmt::Display for AlignReport {
         let unidentified: Vec<&str> = match &self.identifiability {
             Some(a) => {
                 let a = &a.analysis;
-                a.parameters.iter().zip(&a.identifiable).filter(|(_, ok)| !**ok).map(|(p, _)| p.as_str()).collect()
+                a.parameters
+                    .iter()
+                    .zip(&a.identifiable)
+                    .filter(|(_, ok)| !**ok)
+                    .map(|(p, _)| p.as_str())
+                    .collect()
             }
             None => Vec::new(),
         };
         for (name, value) in &self.best_params {
-            let note = if unidentified.contains(&name.as_str()) { "  (not identified by this view)" } else { "" };
+            let note =
+                if unidentified.contains(&name.as_str()) { "  (not identified by this view)" } else { "" };
             writeln!(f, "  {name:<20} {value:>10.4}{note}")?;
         }
         if self.identifiability.is_none() {
             writeln!(f, "  (identifiability not analysed: --no-identify)")?;
         }
-        write!(f, "wrote {}", self.files.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "))
+        write!(
+            f,
+            "wrote {}",
+            self.files.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
+        )
     }
 }
 
-fn check(opts: &AlignOptions) -> Result<()> {
+/// Refuses bad input before Blender starts and before anything is written.
+fn check(opts: &AlignOptions, scene: &Path) -> Result<()> {
     if opts.budget == 0 {
         bail!("--budget 0: give the number of renders the search may make (at least 1)");
     }
     load_rgb(&opts.target).context("reading the target micrograph")?;
     if let Some(m) = &opts.mask {
-        load_rgb(m).context("reading the hole mask")?;
+        let mask = load_rgb(m).context("reading the hole mask")?;
+        let spec = twin::SceneSpec::load(scene)?;
+        let size = match opts.resolution {
+            (0, _) | (_, 0) => (spec.render.resolution_x, spec.render.resolution_y),
+            size => size,
+        };
+        if (mask.width(), mask.height()) != size {
+            let source = twin::ObjectiveError::MaskSize { mask: (mask.width(), mask.height()), render: size };
+            return Err(twin::TwinError::Objective { path: m.clone(), source }.into());
+        }
     }
     Ok(())
 }
 
 pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
     let started = Instant::now();
-    check(opts)?;
-    std::fs::create_dir_all(opts.out.join("search")).with_context(|| format!("creating {}", opts.out.display()))?;
     let scene = opts.scene.clone().unwrap_or_else(twin::default_scene);
+    check(opts, &scene)?;
+    std::fs::create_dir_all(opts.out.join("search"))
+        .with_context(|| format!("creating {}", opts.out.display()))?;
     let search_scene = scene_at_size(&scene, &opts.out.join("search"), opts.resolution, opts.samples)?;
     let mesh = match &opts.mesh {
         Some(m) => m.clone(),
@@ -243,10 +264,16 @@ pub(crate) fn search(
 }
 
 /// PPO from scratch with `run`'s settings for the twin, for `budget` renders.
-fn ppo_search(renderer: Renderer, objective: &Objective, budget: usize, seed: u64) -> Result<(SearchResult, Renderer)> {
+fn ppo_search(
+    renderer: Renderer,
+    objective: &Objective,
+    budget: usize,
+    seed: u64,
+) -> Result<(SearchResult, Renderer)> {
     let spec = renderer.scene().clone();
     let n_envs = renderer.workers();
-    let mut agent = Ppo::new(objective.observation_dim(), spec.action_dim(), crate::rl::PpoConfig { seed, ..twin_ppo() });
+    let mut agent =
+        Ppo::new(objective.observation_dim(), spec.action_dim(), crate::rl::PpoConfig { seed, ..twin_ppo() });
     agent.start_policy_at(&spec.action_from_physical(&spec.defaults())?);
     let opts = TwinEnvOptions { n_envs, episode_length: 16, samples: None, render_seed: 0 };
     let mut env = TgvTwinEnv::new(renderer, objective.clone(), opts);
@@ -294,9 +321,16 @@ struct FullSize {
 }
 
 impl FullSize {
-    fn render(opts: &AlignOptions, blender: &Path, scene: &Path, mesh: &Path, params: &Physical) -> Result<Self> {
+    fn render(
+        opts: &AlignOptions,
+        blender: &Path,
+        scene: &Path,
+        mesh: &Path,
+        params: &Physical,
+    ) -> Result<Self> {
         let renderer = Renderer::start(
-            &RendererOptions::new(blender, scene, mesh, &opts.out.join("search/full")).timeouts(opts.timeouts),
+            &RendererOptions::new(blender, scene, mesh, &opts.out.join("search/full"))
+                .timeouts(opts.timeouts),
         )?;
         let rendered = renderer.render(vec![RenderJob::new(params.clone(), "best.png", 0)])?.remove(0);
         let image = opts.out.join("best.png");
@@ -318,14 +352,17 @@ fn write_outputs(opts: &AlignOptions, found: &SearchResult, full: &FullSize) -> 
     })?;
     let aligned = load_rgb(&full.image)?;
     let (w, h) = (aligned.width(), aligned.height());
-    let target = image::imageops::resize(&load_rgb(&opts.target)?, w, h, image::imageops::FilterType::Triangle);
+    let target =
+        image::imageops::resize(&load_rgb(&opts.target)?, w, h, image::imageops::FilterType::Triangle);
     // The difference, four times amplified, so that a few levels show.
     let difference = image::RgbImage::from_fn(w, h, |x, y| {
         let (a, b) = (target.get_pixel(x, y), aligned.get_pixel(x, y));
         image::Rgb(std::array::from_fn(|c| ((a[c] as i32 - b[c] as i32).unsigned_abs() * 4).min(255) as u8))
     });
     let difference_png = opts.out.join("difference.png");
-    write_atomically(&difference_png, |o| difference.write_to(o, image::ImageFormat::Png).map_err(std::io::Error::other))?;
+    write_atomically(&difference_png, |o| {
+        difference.write_to(o, image::ImageFormat::Png).map_err(std::io::Error::other)
+    })?;
     let figure = opts.out.join("aligned.png");
     strip_images(&[target, aligned, difference], &figure)?;
     let convergence = opts.out.join("convergence.png");

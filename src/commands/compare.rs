@@ -9,10 +9,10 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use serde::Serialize;
 
+use super::align::{search, Method};
 use crate::io_util::write_atomically;
 use crate::report::figure::{BarChart, LineChart, Mark, Series};
 use crate::rl::run::{sha256_file, RunDir};
-use super::align::{search, Method};
 use crate::search::SearchResult;
 use crate::twin::{self, Histogram, Physical, Renderer, RendererOptions};
 
@@ -198,8 +198,10 @@ pub fn compare(opts: &CompareOptions) -> Result<Comparison> {
     }
     let baselines = if opts.baseline_budget > 0 { run_baselines(opts)? } else { Vec::new() };
     // Fig. 5 compares the paper's KL, whatever the baselines minimised.
-    let baseline_kls: Vec<f64> =
-        baselines.iter().map(|b| Ok(target.kl_from(&Histogram::of_file(&b.best_image)?))).collect::<Result<_>>()?;
+    let baseline_kls: Vec<f64> = baselines
+        .iter()
+        .map(|b| Ok(target.kl_from(&Histogram::of_file(&b.best_image)?)))
+        .collect::<Result<_>>()?;
 
     let mut files = Vec::new();
     let label = |r: &RunResult| run_label(&r.run);

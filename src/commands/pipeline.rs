@@ -153,7 +153,12 @@ pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
         report: report_path,
         kl_stage1: cmp.runs[0].kl,
         kl_stage2: cmp.runs[1].kl,
-        kl_baselines: cmp.baselines.iter().zip(&cmp.baseline_kls).map(|(b, &kl)| (b.method.clone(), kl)).collect(),
+        kl_baselines: cmp
+            .baselines
+            .iter()
+            .zip(&cmp.baseline_kls)
+            .map(|(b, &kl)| (b.method.clone(), kl))
+            .collect(),
         seconds: started.elapsed().as_secs_f64(),
     })
 }

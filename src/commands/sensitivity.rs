@@ -17,7 +17,9 @@ use super::twin::read_params;
 use crate::io_util::write_atomically;
 use crate::report::figure::GroupedBars;
 use crate::twin::identify::Identifiability;
-use crate::twin::{self, load_rgb, Objective, Physical, RenderJob, Renderer, RendererOptions, Reward, Timeouts};
+use crate::twin::{
+    self, load_rgb, Objective, Physical, RenderJob, Renderer, RendererOptions, Reward, Timeouts,
+};
 
 #[derive(Debug, Clone)]
 pub struct SensitivityOptions {
@@ -174,7 +176,8 @@ pub(crate) fn analyse_at(
     bar.set_message("finite differences");
     let rendered = renderer.render(jobs)?;
     bar.finish_and_clear();
-    let images: Vec<image::RgbImage> = rendered.iter().map(|r| load_rgb(&r.path)).collect::<Result<_, _>>()?;
+    let images: Vec<image::RgbImage> =
+        rendered.iter().map(|r| load_rgb(&r.path)).collect::<Result<_, _>>()?;
     let names: Vec<String> = spec.parameters.iter().map(|p| p.name.clone()).collect();
     let mut analyses = Vec::new();
     for &reward in rewards {
@@ -257,7 +260,10 @@ fn draw(analyses: &[RewardAnalysis], tolerance: f64, path: &Path) -> Result<()> 
         title: "What a top view can tell: the error no render resolves, per parameter and reward".into(),
         y_label: "unresolvable error (fraction of the range, log)".into(),
         groups,
-        series: analyses.iter().map(|a| (a.reward.name().to_string(), a.analysis.resolvable.clone())).collect(),
+        series: analyses
+            .iter()
+            .map(|a| (a.reward.name().to_string(), a.analysis.resolvable.clone()))
+            .collect(),
         threshold: Some((format!("identified: ≤ {:.0} %", 100.0 * tolerance), tolerance)),
         range: (1e-3, 2.0),
     }

@@ -14,7 +14,7 @@ use super::twin::read_params;
 use crate::geometry::{template_mesh, TgvParams, TgvProfile};
 use crate::rl::run::{resolve_checkpoint, sha256_file, MetricsLine, RunDir, RunInfo, StageInfo};
 use crate::rl::{Ppo, PpoConfig, RlError, TgvTwinEnv, TwinEnvOptions};
-use crate::twin::{self, RenderJob, Reward, Renderer, RendererOptions, SceneSpec, Timeouts, TwinError};
+use crate::twin::{self, RenderJob, Renderer, RendererOptions, Reward, SceneSpec, Timeouts, TwinError};
 
 /// Everything `train` takes; `None` means "from the checkpoint" when
 /// resuming and the embedded default for a new run.

@@ -234,7 +234,11 @@ impl GroupedBars {
             let names = self.groups.clone();
             let label = move |x: &f64| {
                 let i = x.floor() as usize;
-                if (x - x.floor() - 0.5).abs() < 1e-6 && i < names.len() { names[i].clone() } else { String::new() }
+                if (x - x.floor() - 0.5).abs() < 1e-6 && i < names.len() {
+                    names[i].clone()
+                } else {
+                    String::new()
+                }
             };
             chart
                 .configure_mesh()
@@ -261,7 +265,12 @@ impl GroupedBars {
             if let Some((name, t)) = &self.threshold {
                 let t = *t;
                 chart
-                    .draw_series(DashedLineSeries::new([(0.0, t), (n as f64, t)], 8, 5, BLACK.stroke_width(2)))?
+                    .draw_series(DashedLineSeries::new(
+                        [(0.0, t), (n as f64, t)],
+                        8,
+                        5,
+                        BLACK.stroke_width(2),
+                    ))?
                     .label(name)
                     .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], BLACK.stroke_width(2)));
             }

@@ -44,7 +44,8 @@ pub struct Combination {
 impl Combination {
     /// The combination's value at a point (parameters in fractions of the ranges).
     pub fn value(&self, fraction_of: impl Fn(&str) -> f64) -> f64 {
-        self.weights[0] * fraction_of(&self.parameters[0]) + self.weights[1] * fraction_of(&self.parameters[1])
+        self.weights[0] * fraction_of(&self.parameters[0])
+            + self.weights[1] * fraction_of(&self.parameters[1])
     }
 
     /// "0.71·sun_energy + 0.70·sun_angle".
@@ -60,6 +61,7 @@ pub struct Identifiability {
     pub parameters: Vec<String>,
     /// Of J, descending (per unit fraction of range).
     pub singular_values: Vec<f64>,
+    /// σ_max / σ_min, at most 10⁷ (a direction the renders do not see at all).
     pub condition_number: f64,
     /// The distance of the truth rendered with another seed.
     pub noise_floor: f64,
@@ -114,14 +116,16 @@ impl Identifiability {
                 .max_by(|&a, &b| corr(i, a).abs().total_cmp(&corr(i, b).abs()))
                 .filter(|&j| corr(i, j).abs() > PARTNER_CORRELATION)
         };
-        let unseen = (0..n).filter(|&i| !identifiable[i] && partner(i).is_none()).map(|i| names[i].clone()).collect();
+        let unseen =
+            (0..n).filter(|&i| !identifiable[i] && partner(i).is_none()).map(|i| names[i].clone()).collect();
         let combinations = (0..n)
             .filter(|&i| !identifiable[i])
             .filter_map(|i| Some((i, partner(i)?)))
             // A pair whose both members are unidentifiable partners is reported once.
             .filter(|&(i, j)| !(j < i && !identifiable[j] && partner(j) == Some(i)))
             .map(|(i, j)| {
-                let block = ndarray::arr2(&[[inverse[[i, i]], inverse[[i, j]]], [inverse[[j, i]], inverse[[j, j]]]]);
+                let block =
+                    ndarray::arr2(&[[inverse[[i, i]], inverse[[i, j]]], [inverse[[j, i]], inverse[[j, j]]]]);
                 let (l, w) = symmetric_eigen(&block);
                 let k = if l[0] <= l[1] { 0 } else { 1 };
                 // The sign that makes the first weight positive reads best.
@@ -139,7 +143,7 @@ impl Identifiability {
         let mut weakest_direction: Vec<(String, f64)> = names.iter().cloned().zip(weakest).collect();
         weakest_direction.sort_by(|a, b| b.1.abs().total_cmp(&a.1.abs()));
         let singular_values: Vec<f64> = order.iter().map(|&k| values[k].max(0.0).sqrt()).collect();
-        let condition_number = singular_values[0] / singular_values[n - 1];
+        let condition_number = (top / clamped[*order.last().expect("at least one parameter")]).sqrt();
         Self {
             parameters: names.to_vec(),
             singular_values,
@@ -157,7 +161,12 @@ impl Identifiability {
 
     /// The identifiable parameters' names.
     pub fn identified(&self) -> Vec<&str> {
-        self.parameters.iter().zip(&self.identifiable).filter(|(_, &ok)| ok).map(|(p, _)| p.as_str()).collect()
+        self.parameters
+            .iter()
+            .zip(&self.identifiable)
+            .filter(|(_, &ok)| ok)
+            .map(|(p, _)| p.as_str())
+            .collect()
     }
 }
 

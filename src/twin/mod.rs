@@ -16,10 +16,10 @@ pub mod worker;
 use std::path::{Path, PathBuf};
 
 pub use histogram::{load_rgb, Histogram, ImageError};
-pub use objective::{Objective, ObjectiveError, Reward};
 pub use layout::{Cut, CutShape, Layout, Particle, ViaSite};
+pub use objective::{Objective, ObjectiveError, Reward};
 pub use pool::{PoolOptions, WorkerPool};
-pub use renderer::{Observed, Renderer, Scored, RendererOptions, Timeouts, TwinError};
+pub use renderer::{Observed, Renderer, RendererOptions, Scored, Timeouts, TwinError};
 pub use scene::{ParamError, Physical, SceneError, SceneSpec};
 pub use worker::{RenderJob, Rendered, Worker, WorkerCommand, WorkerError};
 

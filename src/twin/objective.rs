@@ -113,7 +113,9 @@ const ASPECT_TOLERANCE: f64 = 0.02;
 
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum ObjectiveError {
-    #[error("the hole mask is {mask:?} pixels but the render is {render:?}: render the mask at the render's size")]
+    #[error(
+        "the hole mask is {mask:?} pixels but the render is {render:?}: render the mask at the render's size"
+    )]
     MaskSize { mask: (u32, u32), render: (u32, u32) },
     #[error("reward {0} needs a hole mask")]
     NoMask(Reward),
@@ -179,8 +181,12 @@ impl Objective {
             if (aspect((tw, th)) / aspect(render_size) - 1.0).abs() > ASPECT_TOLERANCE {
                 return Err(ObjectiveError::Aspect { target: (tw, th), render: render_size, reward });
             }
-            resized =
-                image::imageops::resize(target, render_size.0, render_size.1, image::imageops::FilterType::Triangle);
+            resized = image::imageops::resize(
+                target,
+                render_size.0,
+                render_size.1,
+                image::imageops::FilterType::Triangle,
+            );
             &resized
         } else {
             target
@@ -206,7 +212,10 @@ impl Objective {
             regions: self.mask.as_ref().map(|m| {
                 [false, true].map(|white| {
                     coarse(&Histogram::of_pixels(
-                        image.pixels().zip(m.pixels()).filter_map(|(p, w)| ((w[0] > 127) == white).then_some(p)),
+                        image
+                            .pixels()
+                            .zip(m.pixels())
+                            .filter_map(|(p, w)| ((w[0] > 127) == white).then_some(p)),
                     ))
                 })
             }),
@@ -271,7 +280,8 @@ impl Objective {
     pub fn whitened(&self, render: &RgbImage) -> Result<Vec<f64>, ObjectiveError> {
         self.check(render)?;
         let f = self.features_of(render);
-        let hellinger = |h: &Histogram, weight: f64| h.0.iter().map(|p| weight * 2.0 * p.sqrt()).collect::<Vec<_>>();
+        let hellinger =
+            |h: &Histogram, weight: f64| h.0.iter().map(|p| weight * 2.0 * p.sqrt()).collect::<Vec<_>>();
         let mut out = Vec::new();
         match self.reward {
             Reward::Histogram => out.extend(hellinger(&f.global, 1.0)),
@@ -330,7 +340,8 @@ mod tests {
     /// with camera noise of `sigma` levels, so that histograms are smooth.
     fn scene(glass: u8, hole: u8, shift: u32, sigma: f64) -> (RgbImage, GrayImage) {
         let is_hole = |x: u32, y: u32| (x + shift) % 8 < 4 && y % 8 < 4;
-        let mut image = RgbImage::from_fn(64, 48, |x, y| image::Rgb([if is_hole(x, y) { hole } else { glass }; 3]));
+        let mut image =
+            RgbImage::from_fn(64, 48, |x, y| image::Rgb([if is_hole(x, y) { hole } else { glass }; 3]));
         crate::twin::sensor::add_read_noise(&mut image, sigma, 1);
         let mask = GrayImage::from_fn(64, 48, |x, y| image::Luma([if is_hole(x, y) { 255 } else { 0 }]));
         (image, mask)
@@ -343,8 +354,10 @@ mod tests {
             let o = Objective::new(reward, &target, Some(mask.clone()), (64, 48)).unwrap();
             // The KL's ε leaves −768 · 1e-8 at most.
             assert!(o.distance(&target).unwrap().abs() < 1e-5, "{reward}");
-            let d: Vec<f64> =
-                [2u8, 6, 14].iter().map(|&k| o.distance(&scene(150 + k, 40 + k, 0, 6.0).0).unwrap()).collect();
+            let d: Vec<f64> = [2u8, 6, 14]
+                .iter()
+                .map(|&k| o.distance(&scene(150 + k, 40 + k, 0, 6.0).0).unwrap())
+                .collect();
             assert!(d[0] > 0.0 && d[0] < d[1] && d[1] < d[2], "{reward}: {d:?}");
             assert_eq!(o.observation(&target).unwrap().len(), o.observation_dim(), "{reward}");
         }

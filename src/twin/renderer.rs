@@ -273,7 +273,12 @@ impl Renderer {
     /// The objective of `reward` against the target image at `target`, for
     /// this renderer's size; the hole mask is read from `mask` (which must be
     /// of the render's size) or, when the reward needs one, rendered.
-    pub fn objective(&self, reward: Reward, target: &Path, mask_file: Option<&Path>) -> Result<Objective, TwinError> {
+    pub fn objective(
+        &self,
+        reward: Reward,
+        target: &Path,
+        mask_file: Option<&Path>,
+    ) -> Result<Objective, TwinError> {
         let image = super::histogram::load_rgb(target)?;
         let mask = match mask_file {
             Some(path) => Some(image::DynamicImage::ImageRgb8(super::histogram::load_rgb(path)?).to_luma8()),
@@ -281,7 +286,8 @@ impl Renderer {
             None => None,
         };
         let named = |source: ObjectiveError| {
-            let about_mask = matches!(source, ObjectiveError::MaskSize { .. } | ObjectiveError::EmptyRegion(_));
+            let about_mask =
+                matches!(source, ObjectiveError::MaskSize { .. } | ObjectiveError::EmptyRegion(_));
             let path = match mask_file {
                 Some(m) if about_mask => m.to_owned(),
                 _ => target.to_owned(),

@@ -141,7 +141,10 @@ impl Section {
 
     /// What `bench` runs without `--only`: all but the long sections.
     pub fn default_set() -> Vec<Section> {
-        Self::ALL.into_iter().filter(|s| !matches!(s, Section::Alignment | Section::Recovery | Section::Array)).collect()
+        Self::ALL
+            .into_iter()
+            .filter(|s| !matches!(s, Section::Alignment | Section::Recovery | Section::Array))
+            .collect()
     }
 
     /// The name `--only` takes.

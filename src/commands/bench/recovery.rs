@@ -14,11 +14,13 @@ use rand_chacha::ChaCha8Rng;
 
 use super::{Figure, Target};
 use crate::commands::align::{search, Method};
-use crate::commands::sensitivity::analyse_at;
 use crate::commands::scene_at_size;
+use crate::commands::sensitivity::analyse_at;
 use crate::report::figure::GroupedBars;
 use crate::twin::identify::Identifiability;
-use crate::twin::{load_rgb, Histogram, Objective, Physical, RenderJob, Renderer, RendererOptions, Reward, SceneSpec};
+use crate::twin::{
+    load_rgb, Histogram, Objective, Physical, RenderJob, Renderer, RendererOptions, Reward, SceneSpec,
+};
 
 /// Targets, their seed, and the search's size and samples.
 const TARGETS: usize = 5;
@@ -51,7 +53,8 @@ impl Errors {
             Ok(spec.action_from_physical(p)?.iter().map(|a| 0.5 * (a + 1.0)).collect())
         };
         let (t, f) = (fractions(truth)?, fractions(found)?);
-        let index = |name: &str| analysis.parameters.iter().position(|p| p == name).expect("a scene parameter");
+        let index =
+            |name: &str| analysis.parameters.iter().position(|p| p == name).expect("a scene parameter");
         let combinations = analysis
             .combinations
             .iter()
@@ -93,8 +96,9 @@ pub fn bench_recovery(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     crate::commands::train::write_paper_via(&mesh)?;
     let full_scene = crate::twin::default_scene();
     let search_scene = scene_at_size(&full_scene, &dir, SEARCH_SIZE, SEARCH_SAMPLES)?;
-    let mut search_renderer =
-        Renderer::start(&RendererOptions::new(blender, &search_scene, &mesh, &dir.join("search")).workers(2))?;
+    let mut search_renderer = Renderer::start(
+        &RendererOptions::new(blender, &search_scene, &mesh, &dir.join("search")).workers(2),
+    )?;
     let full = Renderer::start(&RendererOptions::new(blender, &full_scene, &mesh, &dir.join("full")))?;
     let spec = search_renderer.scene().clone();
     let mask = search_renderer.hole_mask()?;
@@ -105,9 +109,14 @@ pub fn bench_recovery(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     let mut summary: Vec<Vec<(f64, f64, f64, f64, f64)>> = vec![Vec::new(); RUNS.len() * BUDGETS.len()];
     for (k, truth) in draw_targets(&spec)?.iter().enumerate() {
         let seed = 1000 + k as u64;
-        let target_job = |name: &str| RenderJob { samples: Some(TARGET_SAMPLES), ..RenderJob::new(truth.clone(), name, seed) };
-        let target = load_rgb(&search_renderer.render(vec![target_job(&format!("target{k}.png"))])?.remove(0).path)?;
-        let target_full = load_rgb(&full.render(vec![target_job(&format!("target{k}.png"))])?.remove(0).path)?;
+        let target_job = |name: &str| RenderJob {
+            samples: Some(TARGET_SAMPLES),
+            ..RenderJob::new(truth.clone(), name, seed)
+        };
+        let target =
+            load_rgb(&search_renderer.render(vec![target_job(&format!("target{k}.png"))])?.remove(0).path)?;
+        let target_full =
+            load_rgb(&full.render(vec![target_job(&format!("target{k}.png"))])?.remove(0).path)?;
         let rewards: Vec<Reward> = RUNS.iter().map(|r| r.1).collect();
         let (analyses, _) = analyse_at(&search_renderer, truth, &rewards, Some(&mask), 0.05, 0.05)?;
         // The full-size floor: the truth at the search's seed and samples, against the target.
@@ -119,7 +128,8 @@ pub fn bench_recovery(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
         for (r, &(method, reward)) in RUNS.iter().enumerate() {
             let analysis = &analyses.iter().find(|a| a.reward == reward).expect("analysed above").analysis;
             let objective = Objective::new(reward, &target, Some(mask.clone()), SEARCH_SIZE)?;
-            let (found, back) = search(method, search_renderer, &objective, *BUDGETS.last().unwrap(), k as u64)?;
+            let (found, back) =
+                search(method, search_renderer, &objective, *BUDGETS.last().unwrap(), k as u64)?;
             search_renderer = back;
             let label = format!("{} {}", method.name(), reward);
             for (b, &budget) in BUDGETS.iter().enumerate() {
@@ -131,7 +141,10 @@ pub fn bench_recovery(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
                 let combo = Errors::mean_and_worst(e.combinations.iter().filter(|c| c.1).map(|c| c.0)).1;
                 summary[r * BUDGETS.len() + b].push((mean, worst, mean_id, worst_id, combo));
                 if budget == *BUDGETS.last().unwrap() {
-                    per_parameter[r].iter_mut().zip(&e.per_parameter).for_each(|(s, v)| *s += v / TARGETS as f64);
+                    per_parameter[r]
+                        .iter_mut()
+                        .zip(&e.per_parameter)
+                        .for_each(|(s, v)| *s += v / TARGETS as f64);
                     let ratio = kl_full(best, "best.png")? / floor;
                     figures.push(Figure {
                         name: leak(format!("target {k}, {label}: full-size KL / floor ({:.4})", floor)),
@@ -160,7 +173,9 @@ pub fn bench_recovery(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
                 let v: Vec<f64> = rows.iter().map(f).filter(|v| v.is_finite()).collect();
                 v.iter().sum::<f64>() / v.len().max(1) as f64
             };
-            let max = |f: fn(&(f64, f64, f64, f64, f64)) -> f64| rows.iter().map(f).filter(|v| v.is_finite()).fold(0.0, f64::max);
+            let max = |f: fn(&(f64, f64, f64, f64, f64)) -> f64| {
+                rows.iter().map(f).filter(|v| v.is_finite()).fold(0.0, f64::max)
+            };
             let label = format!("{} {reward}, {budget} renders", method.name());
             let fig = |what: &str, value: f64, target: Target| Figure {
                 name: leak(format!("{label}: {what}")),
@@ -176,10 +191,17 @@ pub fn bench_recovery(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
         }
     }
     GroupedBars {
-        title: format!("Parameter error after {} renders, mean over {TARGETS} targets", BUDGETS.last().unwrap()),
+        title: format!(
+            "Parameter error after {} renders, mean over {TARGETS} targets",
+            BUDGETS.last().unwrap()
+        ),
         y_label: "|error| (fraction of the range, log)".into(),
         groups: names,
-        series: RUNS.iter().zip(&per_parameter).map(|((m, r), e)| (format!("{} {r}", m.name()), e.clone())).collect(),
+        series: RUNS
+            .iter()
+            .zip(&per_parameter)
+            .map(|((m, r), e)| (format!("{} {r}", m.name()), e.clone()))
+            .collect(),
         threshold: Some(("5 % of the range".into(), 0.05)),
         range: (1e-3, 1.0),
     }
@@ -188,7 +210,8 @@ pub fn bench_recovery(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
 }
 
 /// The render settings compared for what they identify per second.
-const SETTINGS: [((u32, u32), u32); 4] = [((128, 96), 16), ((128, 96), 64), ((256, 192), 16), ((256, 192), 64)];
+const SETTINGS: [((u32, u32), u32); 4] =
+    [((128, 96), 16), ((128, 96), 64), ((256, 192), 16), ((256, 192), 64)];
 
 /// What the view identifies at the scene's defaults under each reward, at
 /// each render size and sample count, and what a render costs there: the
@@ -204,10 +227,12 @@ pub fn bench_identify(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
         let tag = format!("{w}x{h}-{samples}");
         std::fs::create_dir_all(dir.join(&tag))?;
         let scene = scene_at_size(&crate::twin::default_scene(), &dir.join(&tag), (w, h), samples)?;
-        let renderer = Renderer::start(&RendererOptions::new(blender, &scene, &mesh, &dir.join(&tag)).workers(2))?;
+        let renderer =
+            Renderer::start(&RendererOptions::new(blender, &scene, &mesh, &dir.join(&tag)).workers(2))?;
         let mask = renderer.hole_mask()?;
         let started = std::time::Instant::now();
-        let (analyses, renders) = analyse_at(&renderer, &renderer.scene().defaults(), &Reward::ALL, Some(&mask), 0.05, 0.05)?;
+        let (analyses, renders) =
+            analyse_at(&renderer, &renderer.scene().defaults(), &Reward::ALL, Some(&mask), 0.05, 0.05)?;
         let per_render = started.elapsed().as_secs_f64() / renders as f64;
         figures.push(Figure {
             name: leak(format!("{w}×{h}, {samples} spp: seconds per render (2 workers)")),

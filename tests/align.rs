@@ -1,0 +1,225 @@
+//! The rewards, `tgv-twin sensitivity` and `tgv-twin align` with real
+//! Blender renders at a CI size, and their refusals of bad input.
+
+mod common;
+
+use std::path::Path;
+
+use common::{blender, ci_scene, small_mesh, stderr, stdout, tgv};
+use tgv_twin::twin::{load_rgb, Objective, RenderJob, Renderer, RendererOptions, Reward};
+
+#[test]
+fn every_reward_is_zero_at_the_targets_own_render_and_grows_along_a_line() {
+    let Some(blender) = blender() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let scene = ci_scene(dir.path(), 128, 96, 4);
+    let mesh = small_mesh(dir.path());
+    let renderer =
+        Renderer::start(&RendererOptions::new(&blender, &scene, &mesh, &dir.path().join("r")).workers(2))
+            .unwrap();
+    let spec = renderer.scene().clone();
+    let start = spec.action_from_physical(&spec.defaults()).unwrap();
+    // A line from the defaults towards a corner of the box, every parameter moving.
+    let along = |t: f64| -> Vec<f64> {
+        start.iter().enumerate().map(|(i, a)| a + t * (if i % 2 == 0 { 1.0 } else { -1.0 } - a)).collect()
+    };
+    let ts = [0.0, 0.05, 0.15, 0.3];
+    let jobs = ts
+        .iter()
+        .enumerate()
+        .map(|(k, &t)| RenderJob::new(spec.physical_from_action(&along(t)).unwrap(), format!("l{k}.png"), 0))
+        .collect();
+    let images: Vec<_> = renderer.render(jobs).unwrap().iter().map(|r| load_rgb(&r.path).unwrap()).collect();
+    let mask = renderer.hole_mask().unwrap();
+    assert!(
+        mask.pixels().any(|p| p[0] > 127) && mask.pixels().any(|p| p[0] <= 127),
+        "the mask shows holes and glass"
+    );
+    for reward in Reward::ALL {
+        let objective = Objective::new(reward, &images[0], Some(mask.clone()), renderer.size()).unwrap();
+        let d: Vec<f64> = images.iter().map(|i| objective.distance(i).unwrap()).collect();
+        assert!(d[0].abs() < 1e-5, "{reward}: {d:?}");
+        assert!(d.windows(2).all(|w| w[1] > w[0]), "{reward} grows along the line: {d:?}");
+    }
+}
+
+fn files_in(dir: &Path) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(dir)
+        .map(|r| r.map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect())
+        .unwrap_or_default();
+    names.sort();
+    names
+}
+
+#[test]
+fn align_at_a_tiny_budget_writes_every_file_it_promises() {
+    let Some(blender) = blender() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let scene = ci_scene(d, 128, 96, 4);
+    let mesh = small_mesh(d);
+    let target = d.join("target.png");
+    let params = d.join("p.json");
+    std::fs::write(&params, r#"{"sun_energy": 5.5, "stage_base_gray": 0.45}"#).unwrap();
+    let b = blender.to_str().unwrap();
+    let (s, m) = (scene.to_str().unwrap(), mesh.to_str().unwrap());
+    let o = tgv(&[
+        "render",
+        "--blender",
+        b,
+        "--scene",
+        s,
+        "--mesh",
+        m,
+        "--params",
+        params.to_str().unwrap(),
+        "--seed",
+        "7",
+        "--out",
+        target.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for (method, extra) in [("cma-es", None), ("ppo", Some("--no-identify"))] {
+        let out = d.join(method);
+        let mut args = vec![
+            "--json",
+            "align",
+            "--blender",
+            b,
+            "--scene",
+            s,
+            "--mesh",
+            m,
+            "--target",
+            target.to_str().unwrap(),
+        ];
+        args.extend([
+            "--method",
+            method,
+            "--budget",
+            "12",
+            "--workers",
+            "2",
+            "--resolution",
+            "64x48",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        args.extend(extra);
+        let o = tgv(&args);
+        assert!(o.status.success(), "{method}: {}", stderr(&o));
+        for f in
+            ["align.json", "aligned.png", "best.png", "best_params.json", "convergence.png", "difference.png"]
+        {
+            assert!(out.join(f).is_file(), "{method}: {f} missing; have {:?}", files_in(&out));
+        }
+        let report: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+        assert_eq!(report["method"], method);
+        assert_eq!(report["reward"], "regions", "the default reward");
+        assert!(report["renders"].as_u64().unwrap() >= 12, "{report}");
+        assert_eq!(report["search_resolution"], serde_json::json!([64, 48]));
+        // best.png is at the scene's own size.
+        assert_eq!(load_rgb(&out.join("best.png")).unwrap().dimensions(), (128, 96));
+        let best: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("best_params.json")).unwrap()).unwrap();
+        assert_eq!(best.as_object().unwrap().len(), 10);
+        match extra {
+            None => {
+                let ident = &report["identifiability"];
+                assert_eq!(ident["identifiable"].as_array().unwrap().len(), 10, "{ident}");
+                assert!(ident["condition_number"].as_f64().unwrap() >= 1.0);
+            }
+            Some(_) => assert!(report["identifiability"].is_null()),
+        }
+    }
+    // The aligned parameters feed `generate --params`.
+    let o = tgv(&[
+        "generate",
+        "--blender",
+        b,
+        "--params",
+        d.join("cma-es/best_params.json").to_str().unwrap(),
+        "--scene",
+        s,
+        "--mesh",
+        m,
+        "--count",
+        "1",
+        "--resolution",
+        "0x0",
+        "--out",
+        d.join("ds").to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+}
+
+#[test]
+fn sensitivity_reports_each_reward_and_draws_its_figure() {
+    let Some(blender) = blender() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let scene = ci_scene(d, 64, 48, 4);
+    let mesh = small_mesh(d);
+    let out = d.join("sens");
+    let o = tgv(&[
+        "--json",
+        "sensitivity",
+        "--blender",
+        blender.to_str().unwrap(),
+        "--scene",
+        scene.to_str().unwrap(),
+        "--mesh",
+        mesh.to_str().unwrap(),
+        "--workers",
+        "2",
+        "--reward",
+        "histogram,regions",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let rewards = report["rewards"].as_array().unwrap();
+    assert_eq!(rewards.len(), 2);
+    for r in rewards {
+        assert_eq!(r["singular_values"].as_array().unwrap().len(), 10);
+        let resolvable = r["resolvable"].as_array().unwrap();
+        assert!(resolvable.iter().all(|v| v.as_f64().unwrap() > 0.0), "{r}");
+        assert!(r["noise_floor"].as_f64().unwrap() > 0.0, "two seeds differ: {r}");
+    }
+    // 2 base renders + 2 per parameter + the hole mask.
+    assert_eq!(report["renders"], 23);
+    assert!(out.join("sensitivity.png").is_file() && out.join("sensitivity.json").is_file());
+}
+
+#[test]
+fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let target = d.join("target.png");
+    image::RgbImage::from_pixel(64, 48, image::Rgb([90, 90, 90])).save(&target).unwrap();
+    let small = d.join("mask.png");
+    image::GrayImage::new(32, 24).save(&small).unwrap();
+    let t = target.to_str().unwrap();
+    let out = d.join("out");
+    let o = out.to_str().unwrap();
+    let cases: [(Vec<&str>, &str); 4] = [
+        (vec!["--reward", "hist"], "unknown reward \"hist\": one of histogram, regions, blocks, combined"),
+        (vec!["--method", "sgd"], "unknown method \"sgd\""),
+        (vec!["--budget", "0"], "--budget 0"),
+        (
+            vec!["--mask", small.to_str().unwrap(), "--resolution", "64x48"],
+            "mask.png: the hole mask is (32, 24) pixels but the render is (64, 48)",
+        ),
+    ];
+    for (extra, message) in cases {
+        let mut args = vec!["align", "--blender", "/nonexistent/blender", "--target", t, "--out", o];
+        args.extend(extra);
+        let r = tgv(&args);
+        assert!(!r.status.success(), "{args:?}");
+        assert!(stderr(&r).contains(message), "{args:?}: {}", stderr(&r));
+        assert!(!out.exists(), "{args:?}: nothing written");
+    }
+    let r = tgv(&["align", "--target", d.join("missing.png").to_str().unwrap(), "--out", o]);
+    assert!(!r.status.success() && stderr(&r).contains("missing.png"), "{}", stderr(&r));
+}
