@@ -56,6 +56,9 @@ fn the_whole_workflow_at_tiny_sizes() {
         "compare/histograms_stage1.png",
         "compare/histograms_stage2.png",
         "compare/compare.json",
+        "align/align.json",
+        "align/aligned.png",
+        "align/best_params.json",
         "dataset/manifest.json",
         "dataset/params.jsonl",
         "report.md",
@@ -105,4 +108,9 @@ fn the_whole_workflow_at_tiny_sizes() {
     assert_eq!(lines.lines().count(), 4);
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(report.contains("tgv-twin train --resume") && report.contains("![KL per stage](compare/kl.png)"));
+    // The truth is known (the demo target's parameters): every method's errors are tabled.
+    assert!(report.contains("| align cma-es (regions) |"), "{report}");
+    assert!(report.contains("| PPO stage 2 |") && report.contains("| CMA-ES (histogram) |"), "{report}");
+    let aligned = json(&out.join("align/align.json"));
+    assert_eq!((aligned["renders"].as_u64(), aligned["reward"].as_str()), (Some(16), Some("regions")));
 }

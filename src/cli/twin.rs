@@ -345,9 +345,14 @@ pub struct RunArgs {
     #[arg(long)]
     blender: Option<PathBuf>,
     /// Your own target micrograph; without it the target is rendered from
-    /// the calibrated scene at scenes/demo_target_params.json.
+    /// the calibrated scene at --target-params.
     #[arg(long)]
     target: Option<PathBuf>,
+    /// The hidden parameters the target is rendered from (default: the
+    /// shipped scenes/demo_target_params.json); the report then gives every
+    /// method's parameter errors.
+    #[arg(long, conflicts_with = "target")]
+    target_params: Option<PathBuf>,
     #[arg(long, default_value_t = 768)]
     steps_stage1: u64,
     #[arg(long, default_value_t = 512)]
@@ -384,6 +389,7 @@ impl From<RunArgs> for commands::PipelineOptions {
             out: a.out,
             blender: a.blender,
             target: a.target,
+            target_params: a.target_params,
             steps_stage1: a.steps_stage1,
             steps_stage2: a.steps_stage2,
             lr_stage2: a.lr_stage2,

@@ -10,13 +10,14 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use serde::Serialize;
 
+use super::align::{align, AlignOptions, AlignReport, Method};
 use super::compare::{compare, CompareOptions, Comparison};
 use super::generate::{generate, GenerateOptions};
 use super::train::{train, TrainOptions, TrainSummary};
 use crate::geometry::{SynthOptions, TgvParams};
 use crate::reconstruct::ReconstructOptions;
 use crate::rl::PpoConfig;
-use crate::twin::{self, RenderJob, Renderer, RendererOptions, Timeouts};
+use crate::twin::{self, Physical, RenderJob, Renderer, RendererOptions, Timeouts};
 
 /// `tgv-twin run`'s options.
 #[derive(Debug, Clone)]
@@ -24,8 +25,10 @@ pub struct PipelineOptions {
     pub out: PathBuf,
     pub blender: Option<PathBuf>,
     /// Your own target micrograph; without it the target is rendered from
-    /// the calibrated scene at scenes/demo_target_params.json.
+    /// the calibrated scene at `target_params`.
     pub target: Option<PathBuf>,
+    /// The target's hidden parameters (default: scenes/demo_target_params.json).
+    pub target_params: Option<PathBuf>,
     pub steps_stage1: u64,
     pub steps_stage2: u64,
     /// Adam's learning rate in stage 2 (the paper anneals it to 1e-4).
@@ -53,6 +56,8 @@ pub struct PipelineSummary {
     pub kl_stage2: f64,
     /// (method, best KL) of each baseline at the same render budget.
     pub kl_baselines: Vec<(String, f64)>,
+    /// `align`'s method (on its default reward) and the KL of its best render.
+    pub kl_align: (String, f64),
     pub seconds: f64,
 }
 
@@ -64,6 +69,13 @@ impl std::fmt::Display for PipelineSummary {
             self.kl_stage1,
             self.kl_stage2,
             self.kl_baselines.iter().map(|(m, k)| format!(", {m} {k:.5}")).collect::<String>()
+        )?;
+        writeln!(
+            f,
+            "align ({}, {} reward): KL {:.5}",
+            self.kl_align.0,
+            super::DEFAULT_REWARD,
+            self.kl_align.1
         )?;
         write!(f, "report: {} ({:.0} s)", self.report.display(), self.seconds)
     }
@@ -139,12 +151,19 @@ pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
         stage1: out.join("stage1"),
         stage2: out.join("stage2"),
     };
-    let target = match &opts.target {
-        Some(t) => t.clone(),
-        None => render_target(opts, &layout, &mut report)?,
+    let (target, truth) = match &opts.target {
+        Some(t) => (t.clone(), None),
+        None => {
+            let (t, truth) = render_target(opts, &layout, &mut report)?;
+            (t, Some(truth))
+        }
     };
     train_stages(opts, &layout, &target, &mut report)?;
     let cmp = compare_step(opts, &layout, &target, &mut report)?;
+    let aligned = align_step(opts, &layout, &target, &mut report)?;
+    if let Some(truth) = &truth {
+        recovery_table(&layout, truth, &cmp, &aligned, &mut report)?;
+    }
     dataset_step(opts, &layout, &mut report)?;
     let report_path = out.join("report.md");
     crate::io_util::write_atomically(&report_path, |w| std::io::Write::write_all(w, report.0.as_bytes()))?;
@@ -159,6 +178,7 @@ pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
             .zip(&cmp.baseline_kls)
             .map(|(b, &kl)| (b.method.clone(), kl))
             .collect(),
+        kl_align: (aligned.method.name().to_string(), aligned.full_size_kl),
         seconds: started.elapsed().as_secs_f64(),
     })
 }
@@ -187,8 +207,13 @@ fn geometry_steps(out: &Path, report: &mut Report) -> Result<PathBuf> {
 
 /// Steps 3–4: the target, rendered in the calibrated scene at parameters
 /// the optimisers never see.
-fn render_target(opts: &PipelineOptions, layout: &Layout, report: &mut Report) -> Result<PathBuf> {
-    let params = twin::shipped("scenes/demo_target_params.json");
+fn render_target(
+    opts: &PipelineOptions,
+    layout: &Layout,
+    report: &mut Report,
+) -> Result<(PathBuf, Physical)> {
+    let params =
+        opts.target_params.clone().unwrap_or_else(|| twin::shipped("scenes/demo_target_params.json"));
     report.step(
         "3–4. Build the twin from Model 2; render the target in the calibrated scene at hidden parameters",
         &format!(
@@ -200,11 +225,12 @@ fn render_target(opts: &PipelineOptions, layout: &Layout, report: &mut Report) -
         ),
     );
     let spec = crate::twin::SceneSpec::load(&layout.scene2)?;
-    let job = RenderJob::new(super::read_params(&params, &spec)?, "target.png", 777);
+    let truth = super::read_params(&params, &spec)?;
+    let job = RenderJob::new(truth.clone(), "target.png", 777);
     let renderer = RendererOptions::new(&layout.blender, &layout.scene2, &layout.mesh, &opts.out);
     let (rendered, _) = Renderer::render_once(&renderer, job)?;
     report.add("![target](target.png)");
-    Ok(rendered.path)
+    Ok((rendered.path, truth))
 }
 
 /// Steps 5–6: the ideal pitch, then the calibrated pitch with transfer.
@@ -315,11 +341,94 @@ fn compare_step(
     Ok(cmp)
 }
 
-/// Step 8: a small synthetic dataset around the aligned parameters.
+/// Step 8: `align`, the command for a user's micrograph, at the same budget
+/// in the calibrated scene.
+fn align_step(
+    opts: &PipelineOptions,
+    layout: &Layout,
+    target: &Path,
+    report: &mut Report,
+) -> Result<AlignReport> {
+    let budget = opts.baseline_budget.unwrap_or((opts.steps_stage1 + opts.steps_stage2) as usize);
+    let out = opts.out.join("align");
+    let align_opts = AlignOptions {
+        blender: Some(layout.blender.clone()),
+        scene: Some(layout.scene2.clone()),
+        mesh: Some(layout.mesh.clone()),
+        target: target.to_owned(),
+        out: out.clone(),
+        method: Method::CmaEs,
+        reward: super::DEFAULT_REWARD,
+        mask: None,
+        budget,
+        resolution: (0, 0),
+        samples: 0,
+        seed: opts.seed,
+        workers: opts.workers,
+        identify: true,
+        timeouts: Timeouts::default(),
+    };
+    report.step(
+        "8. Align the twin the way a user would on their micrograph: CMA-ES on the regions reward",
+        &format!(
+            "tgv-twin align --scene {} --mesh {} --target {} --method cma-es --reward {} --budget {budget} --seed {} --out {}",
+            layout.scene2.display(),
+            layout.mesh.display(),
+            target.display(),
+            super::DEFAULT_REWARD,
+            opts.seed,
+            out.display()
+        ),
+    );
+    let aligned = align(&align_opts)?;
+    report.text(&aligned);
+    report.add("target | aligned | 4× difference:\n\n![aligned](align/aligned.png)\n\n![convergence](align/convergence.png)");
+    Ok(aligned)
+}
+
+/// Where the truth is known: each method's parameter errors, in % of each range.
+fn recovery_table(
+    layout: &Layout,
+    truth: &Physical,
+    cmp: &Comparison,
+    aligned: &AlignReport,
+    report: &mut Report,
+) -> Result<()> {
+    let spec = crate::twin::SceneSpec::load(&layout.scene2)?;
+    let fractions = |p: &Physical| -> Result<Vec<f64>> {
+        Ok(spec.action_from_physical(p)?.iter().map(|a| 50.0 * (a + 1.0)).collect())
+    };
+    let t = fractions(truth)?;
+    let mut rows: Vec<(String, &Physical)> =
+        cmp.runs.iter().map(|r| (format!("PPO {}", r.stage), &r.params)).collect();
+    rows.extend(cmp.baselines.iter().map(|b| (format!("{} ({})", b.method, b.reward), &b.best_params)));
+    rows.push((format!("align {} ({})", aligned.method.name(), aligned.reward), &aligned.best_params));
+    let names: Vec<&str> = spec.parameters.iter().map(|p| p.name.as_str()).collect();
+    let mut table = format!(
+        "| method | mean | worst | {} |\n|---|---|---|{}\n",
+        names.join(" | "),
+        "---|".repeat(names.len())
+    );
+    for (label, params) in rows {
+        let e: Vec<f64> = fractions(params)?.iter().zip(&t).map(|(a, b)| (a - b).abs()).collect();
+        let mean = e.iter().sum::<f64>() / e.len() as f64;
+        let worst = e.iter().copied().fold(0.0, f64::max);
+        let cells: Vec<String> = e.iter().map(|v| format!("{v:.0}")).collect();
+        let _ = writeln!(table, "| {label} | {mean:.1} | {worst:.1} | {} |", cells.join(" | "));
+    }
+    report.step(
+        "Parameter recovery: error of each method, in % of each parameter's range",
+        "(the target's hidden parameters are known)",
+    );
+    report.add(&table);
+    Ok(())
+}
+
+/// Step 9: a small synthetic dataset around the aligned parameters.
 fn dataset_step(opts: &PipelineOptions, layout: &Layout, report: &mut Report) -> Result<()> {
     let dataset = opts.out.join("dataset");
     report.step(
-        "8. Generate a synthetic dataset with hole masks, ID passes and COCO labels",
+        "9. Generate a synthetic dataset with hole masks, ID passes and COCO labels",
         &format!(
             "tgv-twin generate --run {} --count {} --jitter 0.05 --seed {} --out {}",
             layout.stage2.display(),
