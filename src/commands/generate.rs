@@ -455,6 +455,14 @@ struct Aligned {
     aligned_build: Option<String>,
 }
 
+/// The Blender build `align` recorded beside a `best_params.json` it wrote
+/// (its `align.json`), if any.
+fn align_build_beside(params: &Path) -> Option<String> {
+    let text = std::fs::read_to_string(params.parent()?.join("align.json")).ok()?;
+    let report: serde_json::Value = serde_json::from_str(&text).ok()?;
+    report["blender_build"].as_str().filter(|b| !b.is_empty()).map(str::to_owned)
+}
+
 fn aligned(opts: &GenerateOptions) -> Result<Aligned> {
     match (&opts.run, &opts.params) {
         (Some(run), None) => {
@@ -475,9 +483,9 @@ fn aligned(opts: &GenerateOptions) -> Result<Aligned> {
                 aligned_build,
             })
         }
-        (None, Some(params)) => {
+        (None, Some(params_file)) => {
             let scene = opts.scene.clone().unwrap_or_else(crate::twin::default_scene);
-            let params = super::read_params(params, &SceneSpec::load(&scene)?)?;
+            let params = super::read_params(params_file, &SceneSpec::load(&scene)?)?;
             let (mesh, paper_via) = match &opts.mesh {
                 Some(m) => {
                     (m.canonicalize().with_context(|| format!("{}: no such mesh", m.display()))?, false)
@@ -485,7 +493,7 @@ fn aligned(opts: &GenerateOptions) -> Result<Aligned> {
                 None => (std::path::absolute(opts.out.join("via.obj"))?, true),
             };
             let blender = crate::twin::resolve_blender(opts.blender.as_deref());
-            Ok(Aligned { scene, mesh, paper_via, params, blender, aligned_build: None })
+            Ok(Aligned { scene, mesh, paper_via, params, blender, aligned_build: align_build_beside(params_file) })
         }
         _ => bail!("give the aligned parameters as one of --run RUN or --params PARAMS.json"),
     }

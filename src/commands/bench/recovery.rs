@@ -222,7 +222,7 @@ pub fn bench_identify(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     let dir = dir.canonicalize()?;
     let mesh = dir.join("via.obj");
     crate::commands::train::write_paper_via(&mesh)?;
-    let mut figures = Vec::new();
+    let mut figures = firefly_share(blender, &dir, &mesh)?;
     for ((w, h), samples) in SETTINGS {
         let tag = format!("{w}x{h}-{samples}");
         std::fs::create_dir_all(dir.join(&tag))?;
@@ -256,6 +256,47 @@ pub fn bench_identify(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
                 target: Target::None,
             });
         }
+    }
+    Ok(figures)
+}
+
+/// Samples of the reference the fireflies are measured against: converged
+/// enough that its brightest 0.1 % are the scene's, not the path tracer's.
+const REFERENCE_SAMPLES: u32 = 512;
+
+/// The firefly measure: the share of pixels brighter (mean of R, G,
+/// B) than the 99.9th percentile of a noise-free reference, for 16-spp
+/// renders with indirect light clamped at 5 (the former setting) and as
+/// shipped; the camera noise is off in all three, so that only the path
+/// tracer's outliers count. A render without fireflies scores about 0.1 %.
+fn firefly_share(blender: &Path, dir: &Path, mesh: &Path) -> Result<Vec<Figure>> {
+    let shipped = crate::twin::default_scene();
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&shipped)?)?;
+    v["render"]["sensor_noise"] = 0.0.into();
+    let clean = dir.join("scene_no_camera_noise.json");
+    std::fs::write(&clean, v.to_string())?;
+    v["render"]["clamp_indirect"] = 5.0.into();
+    let clamp5 = dir.join("scene_clamp5_no_camera_noise.json");
+    std::fs::write(&clamp5, v.to_string())?;
+    let luma = |path: &Path| -> Result<Vec<u32>> {
+        Ok(load_rgb(path)?.pixels().map(|p| (u32::from(p[0]) + u32::from(p[1]) + u32::from(p[2])) / 3).collect())
+    };
+    let render = |scene: &Path, samples: u32, name: &str| -> Result<Vec<u32>> {
+        let renderer = Renderer::start(&RendererOptions::new(blender, scene, mesh, &dir.join("fireflies")))?;
+        let job = RenderJob { samples: Some(samples), ..RenderJob::new(renderer.scene().defaults(), name, 3) };
+        luma(&renderer.render(vec![job])?.remove(0).path)
+    };
+    let mut reference = render(&clean, REFERENCE_SAMPLES, "reference.png")?;
+    reference.sort_unstable();
+    let threshold = reference[(reference.len() as f64 * 0.999) as usize];
+    let mut figures = Vec::new();
+    for (scene, name) in [
+        (&clamp5, "fireflies: share above the reference's 99.9th percentile, clamp 5 (before)"),
+        (&clean, "fireflies: share above the reference's 99.9th percentile, as shipped"),
+    ] {
+        let l = render(scene, 16, "sixteen.png")?;
+        let share = l.iter().filter(|&&v| v > threshold).count() as f64 / l.len() as f64;
+        figures.push(Figure { name, value: 100.0 * share, unit: "%", target: Target::None });
     }
     Ok(figures)
 }
