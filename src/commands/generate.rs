@@ -493,7 +493,14 @@ fn aligned(opts: &GenerateOptions) -> Result<Aligned> {
                 None => (std::path::absolute(opts.out.join("via.obj"))?, true),
             };
             let blender = crate::twin::resolve_blender(opts.blender.as_deref());
-            Ok(Aligned { scene, mesh, paper_via, params, blender, aligned_build: align_build_beside(params_file) })
+            Ok(Aligned {
+                scene,
+                mesh,
+                paper_via,
+                params,
+                blender,
+                aligned_build: align_build_beside(params_file),
+            })
         }
         _ => bail!("give the aligned parameters as one of --run RUN or --params PARAMS.json"),
     }

@@ -67,6 +67,16 @@ impl Errors {
         })
     }
 
+    fn recovered(&self) -> Recovered {
+        let (mean, worst) = Self::mean_and_worst(self.per_parameter.iter().copied());
+        let identified =
+            self.per_parameter.iter().zip(&self.identified).filter(|(_, ok)| **ok).map(|(v, _)| *v);
+        let (mean_identified, worst_identified) = Self::mean_and_worst(identified);
+        let combinations = self.combinations.iter().filter(|c| c.1).map(|c| c.0);
+        let worst_combination = Self::mean_and_worst(combinations).1;
+        Recovered { mean, worst, mean_identified, worst_identified, worst_combination }
+    }
+
     fn mean_and_worst(values: impl Iterator<Item = f64>) -> (f64, f64) {
         let v: Vec<f64> = values.collect();
         if v.is_empty() {
@@ -74,6 +84,79 @@ impl Errors {
         }
         (v.iter().sum::<f64>() / v.len() as f64, v.iter().copied().fold(0.0, f64::max))
     }
+}
+
+/// One search's errors at one budget, fractions of the ranges.
+#[derive(Debug, Clone, Copy)]
+struct Recovered {
+    mean: f64,
+    worst: f64,
+    mean_identified: f64,
+    worst_identified: f64,
+    worst_combination: f64,
+}
+
+/// Each run and budget's errors over the targets: means of the means, worsts of the worsts.
+fn summary_figures(summary: &[Vec<Recovered>]) -> Vec<Figure> {
+    let mut figures = Vec::new();
+    for (r, &(method, reward)) in RUNS.iter().enumerate() {
+        for (b, &budget) in BUDGETS.iter().enumerate() {
+            let rows = &summary[r * BUDGETS.len() + b];
+            let finite =
+                |f: fn(&Recovered) -> f64| rows.iter().map(f).filter(|v| v.is_finite()).collect::<Vec<_>>();
+            let avg = |f| {
+                let v = finite(f);
+                v.iter().sum::<f64>() / v.len().max(1) as f64
+            };
+            let max = |f| finite(f).into_iter().fold(0.0, f64::max);
+            let label = format!("{} {reward}, {budget} renders", method.name());
+            let fig = |what: &str, value: f64, target: Target| Figure {
+                name: leak(format!("{label}: {what}")),
+                value,
+                unit: "range",
+                target,
+            };
+            figures.push(fig("mean error, all parameters", avg(|r| r.mean), Target::None));
+            figures.push(fig("worst error, all parameters", max(|r| r.worst), Target::None));
+            figures.push(fig(
+                "mean error, identified parameters",
+                avg(|r| r.mean_identified),
+                Target::AtMost(0.05),
+            ));
+            figures.push(fig(
+                "worst error, identified parameters",
+                max(|r| r.worst_identified),
+                Target::AtMost(0.10),
+            ));
+            figures.push(fig(
+                "worst error, identified combinations",
+                max(|r| r.worst_combination),
+                Target::AtMost(0.05),
+            ));
+        }
+    }
+    figures
+}
+
+/// The mean error per parameter of each run, against 5 %.
+fn draw_recovery(path: &Path, names: Vec<String>, per_parameter: &[Vec<f64>]) -> Result<()> {
+    GroupedBars {
+        title: format!(
+            "Parameter error after {} renders, mean over {TARGETS} targets",
+            BUDGETS.last().unwrap()
+        ),
+        y_label: "|error| (fraction of the range, log)".into(),
+        groups: names,
+        series: RUNS
+            .iter()
+            .zip(per_parameter)
+            .map(|((m, r), e)| (format!("{} {r}", m.name()), e.clone()))
+            .collect(),
+        threshold: Some(("5 % of the range".into(), 0.05)),
+        range: (1e-3, 1.0),
+    }
+    .write_png(path, (1300, 700))?;
+    Ok(())
 }
 
 /// The targets' parameters: uniform in the middle 80 % of each range.
@@ -106,7 +189,7 @@ pub fn bench_recovery(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     let mut figures = Vec::new();
     // Per run: the per-parameter errors at the full budget, over the targets.
     let mut per_parameter: Vec<Vec<f64>> = vec![vec![0.0; names.len()]; RUNS.len()];
-    let mut summary: Vec<Vec<(f64, f64, f64, f64, f64)>> = vec![Vec::new(); RUNS.len() * BUDGETS.len()];
+    let mut summary: Vec<Vec<Recovered>> = vec![Vec::new(); RUNS.len() * BUDGETS.len()];
     for (k, truth) in draw_targets(&spec)?.iter().enumerate() {
         let seed = 1000 + k as u64;
         let target_job = |name: &str| RenderJob {
@@ -135,77 +218,36 @@ pub fn bench_recovery(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
             for (b, &budget) in BUDGETS.iter().enumerate() {
                 let best = found.best_within(budget).unwrap_or(&found.best_params);
                 let e = Errors::of(&spec, truth, best, analysis)?;
-                let (mean, worst) = Errors::mean_and_worst(e.per_parameter.iter().copied());
-                let ident = e.per_parameter.iter().zip(&e.identified).filter(|(_, ok)| **ok).map(|(v, _)| *v);
-                let (mean_id, worst_id) = Errors::mean_and_worst(ident);
-                let combo = Errors::mean_and_worst(e.combinations.iter().filter(|c| c.1).map(|c| c.0)).1;
-                summary[r * BUDGETS.len() + b].push((mean, worst, mean_id, worst_id, combo));
+                let recovered = e.recovered();
+                summary[r * BUDGETS.len() + b].push(recovered);
                 if budget == *BUDGETS.last().unwrap() {
                     per_parameter[r]
                         .iter_mut()
                         .zip(&e.per_parameter)
                         .for_each(|(s, v)| *s += v / TARGETS as f64);
                     let ratio = kl_full(best, "best.png")? / floor;
+                    let name = format!("target {k}, {label}: full-size KL / floor ({floor:.4})");
                     figures.push(Figure {
-                        name: leak(format!("target {k}, {label}: full-size KL / floor ({:.4})", floor)),
+                        name: leak(name),
                         value: ratio,
                         unit: "×",
                         target: Target::AtMost(2.0),
                     });
+                    let seen = e.identified.iter().filter(|x| **x).count();
+                    let name = format!("target {k}, {label}: mean error of the {seen} identified");
+                    let value = recovered.mean_identified;
                     figures.push(Figure {
-                        name: leak(format!(
-                            "target {k}, {label}: identified by the view ({} of {})",
-                            e.identified.iter().filter(|x| **x).count(),
-                            names.len()
-                        )),
-                        value: mean_id,
-                        unit: "mean",
+                        name: leak(name),
+                        value,
+                        unit: "range",
                         target: Target::AtMost(0.05),
                     });
                 }
             }
         }
     }
-    for (r, &(method, reward)) in RUNS.iter().enumerate() {
-        for (b, &budget) in BUDGETS.iter().enumerate() {
-            let rows = &summary[r * BUDGETS.len() + b];
-            let avg = |f: fn(&(f64, f64, f64, f64, f64)) -> f64| {
-                let v: Vec<f64> = rows.iter().map(f).filter(|v| v.is_finite()).collect();
-                v.iter().sum::<f64>() / v.len().max(1) as f64
-            };
-            let max = |f: fn(&(f64, f64, f64, f64, f64)) -> f64| {
-                rows.iter().map(f).filter(|v| v.is_finite()).fold(0.0, f64::max)
-            };
-            let label = format!("{} {reward}, {budget} renders", method.name());
-            let fig = |what: &str, value: f64, target: Target| Figure {
-                name: leak(format!("{label}: {what}")),
-                value,
-                unit: "range",
-                target,
-            };
-            figures.push(fig("mean error, all parameters", avg(|r| r.0), Target::None));
-            figures.push(fig("worst error, all parameters", max(|r| r.1), Target::None));
-            figures.push(fig("mean error, identified parameters", avg(|r| r.2), Target::AtMost(0.05)));
-            figures.push(fig("worst error, identified parameters", max(|r| r.3), Target::AtMost(0.10)));
-            figures.push(fig("worst error, identified combinations", max(|r| r.4), Target::AtMost(0.05)));
-        }
-    }
-    GroupedBars {
-        title: format!(
-            "Parameter error after {} renders, mean over {TARGETS} targets",
-            BUDGETS.last().unwrap()
-        ),
-        y_label: "|error| (fraction of the range, log)".into(),
-        groups: names,
-        series: RUNS
-            .iter()
-            .zip(&per_parameter)
-            .map(|((m, r), e)| (format!("{} {r}", m.name()), e.clone()))
-            .collect(),
-        threshold: Some(("5 % of the range".into(), 0.05)),
-        range: (1e-3, 1.0),
-    }
-    .write_png(&dir.join("recovery.png"), (1300, 700))?;
+    figures.extend(summary_figures(&summary));
+    draw_recovery(&dir.join("recovery.png"), names, &per_parameter)?;
     Ok(figures)
 }
 
@@ -279,11 +321,15 @@ fn firefly_share(blender: &Path, dir: &Path, mesh: &Path) -> Result<Vec<Figure>>
     let clamp5 = dir.join("scene_clamp5_no_camera_noise.json");
     std::fs::write(&clamp5, v.to_string())?;
     let luma = |path: &Path| -> Result<Vec<u32>> {
-        Ok(load_rgb(path)?.pixels().map(|p| (u32::from(p[0]) + u32::from(p[1]) + u32::from(p[2])) / 3).collect())
+        Ok(load_rgb(path)?
+            .pixels()
+            .map(|p| (u32::from(p[0]) + u32::from(p[1]) + u32::from(p[2])) / 3)
+            .collect())
     };
     let render = |scene: &Path, samples: u32, name: &str| -> Result<Vec<u32>> {
         let renderer = Renderer::start(&RendererOptions::new(blender, scene, mesh, &dir.join("fireflies")))?;
-        let job = RenderJob { samples: Some(samples), ..RenderJob::new(renderer.scene().defaults(), name, 3) };
+        let job =
+            RenderJob { samples: Some(samples), ..RenderJob::new(renderer.scene().defaults(), name, 3) };
         luma(&renderer.render(vec![job])?.remove(0).path)
     };
     let mut reference = render(&clean, REFERENCE_SAMPLES, "reference.png")?;
