@@ -186,14 +186,7 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
     std::fs::create_dir_all(opts.out.join("search"))
         .with_context(|| format!("creating {}", opts.out.display()))?;
     let search_scene = scene_at_size(&scene, &opts.out.join("search"), opts.resolution, opts.samples)?;
-    let mesh = match &opts.mesh {
-        Some(m) => m.clone(),
-        None => {
-            let m = opts.out.join("via.obj");
-            super::train::write_paper_via(&m)?;
-            m
-        }
-    };
+    let mesh = super::train::mesh_or_paper_via(opts.mesh.as_deref(), &opts.out)?;
     let blender = twin::resolve_blender(opts.blender.as_deref());
     let renderer = Renderer::start(
         &RendererOptions::new(&blender, &search_scene, &mesh, &opts.out.join("search/renders"))

@@ -209,14 +209,7 @@ pub fn sensitivity(opts: &SensitivityOptions) -> Result<SensitivityReport> {
         opts.resolution,
         opts.samples,
     )?;
-    let mesh = match &opts.mesh {
-        Some(m) => m.clone(),
-        None => {
-            let m = opts.out.join("via.obj");
-            super::train::write_paper_via(&m)?;
-            m
-        }
-    };
+    let mesh = super::train::mesh_or_paper_via(opts.mesh.as_deref(), &opts.out)?;
     let blender = twin::resolve_blender(opts.blender.as_deref());
     let renderer = Renderer::start(
         &RendererOptions::new(&blender, &scene, &mesh, &opts.out.join("renders"))

@@ -201,6 +201,18 @@ fn new_run(opts: &TrainOptions) -> Result<(Ppo, RunInfo, RunDir)> {
     Ok((agent, info, run))
 }
 
+/// The given mesh, or the paper's via written to `dir/via.obj` (the default where none is given).
+pub(crate) fn mesh_or_paper_via(mesh: Option<&Path>, dir: &Path) -> Result<PathBuf> {
+    match mesh {
+        Some(m) => Ok(m.to_owned()),
+        None => {
+            let m = dir.join("via.obj");
+            write_paper_via(&m)?;
+            Ok(m)
+        }
+    }
+}
+
 /// Writes the paper's via as the twin's mesh (the default where none is given).
 pub(crate) fn write_paper_via(path: &Path) -> Result<()> {
     template_mesh(&TgvProfile::new(TgvParams::default())?, 64, 8).write(path)?;

@@ -173,16 +173,7 @@ impl BarChart {
                 .x_label_area_size(40)
                 .y_label_area_size(70)
                 .build_cartesian_2d(0.0..n as f64, 0.0..top)?;
-            let names: Vec<String> = self.bars.iter().map(|b| b.0.clone()).collect();
-            // Names sit under the bars' centres, the half-integers.
-            let label = move |x: &f64| {
-                let i = x.floor() as usize;
-                if (x - x.floor() - 0.5).abs() < 1e-6 && i < names.len() {
-                    names[i].clone()
-                } else {
-                    String::new()
-                }
-            };
+            let label = centred_labels(self.bars.iter().map(|b| b.0.clone()).collect());
             chart
                 .configure_mesh()
                 .disable_x_mesh()
@@ -201,6 +192,19 @@ impl BarChart {
             }))?;
             Ok(())
         })
+    }
+}
+
+/// A tick formatter that writes `names[i]` under the centre of bar i (the
+/// half-integer i + 0.5) and nothing elsewhere.
+fn centred_labels(names: Vec<String>) -> impl Fn(&f64) -> String {
+    move |x: &f64| {
+        let i = x.floor() as usize;
+        if (x - x.floor() - 0.5).abs() < 1e-6 && i < names.len() {
+            names[i].clone()
+        } else {
+            String::new()
+        }
     }
 }
 
@@ -231,15 +235,7 @@ impl GroupedBars {
                 .x_label_area_size(90)
                 .y_label_area_size(70)
                 .build_cartesian_2d(0.0..n as f64, (low..high).log_scale())?;
-            let names = self.groups.clone();
-            let label = move |x: &f64| {
-                let i = x.floor() as usize;
-                if (x - x.floor() - 0.5).abs() < 1e-6 && i < names.len() {
-                    names[i].clone()
-                } else {
-                    String::new()
-                }
-            };
+            let label = centred_labels(self.groups.clone());
             chart
                 .configure_mesh()
                 .disable_x_mesh()
