@@ -8,8 +8,8 @@ use common::tgv;
 
 use std::path::{Path, PathBuf};
 
-use tgv_twin::rl::{check_env, TgvTwinEnv, TwinEnvOptions};
-use tgv_twin::twin::{Histogram, Renderer, RendererOptions};
+use tgv_twin::rl::{check_env, TgvTwinEnv, TwinEnvOptions, VecEnv};
+use tgv_twin::twin::{Renderer, RendererOptions, Reward};
 
 /// The shipped scene at 48 × 36, 2 samples, and a light via.
 fn tiny_setup(dir: &Path) -> (PathBuf, PathBuf) {
@@ -116,12 +116,35 @@ fn env_checker_passes_on_the_twin_env() {
         &RendererOptions::new(&blender, &scene, &mesh, &dir.path().join("renders")).workers(2),
     )
     .unwrap();
-    // Any image will do as a target for the checker.
-    let target = Histogram::of_rgb(&image::RgbImage::from_pixel(4, 4, image::Rgb([90, 90, 90])));
-    let opts = TwinEnvOptions { n_envs: 2, episode_length: 3, ..Default::default() };
-    let mut env = TgvTwinEnv::new(renderer, target, opts);
-    check_env(&mut env, 4, 0).unwrap();
-    env.close();
+    // Any image will do as a target for the checker; each reward has its own observation.
+    let target = dir.path().join("grey.png");
+    image::RgbImage::from_pixel(48, 36, image::Rgb([90, 90, 90])).save(&target).unwrap();
+    let mut renderer = Some(renderer);
+    for reward in [Reward::Histogram, Reward::Combined] {
+        let r = renderer.take().unwrap();
+        let objective = r.objective(reward, &target, None).unwrap();
+        let opts = TwinEnvOptions { n_envs: 2, episode_length: 3, ..Default::default() };
+        let mut env = TgvTwinEnv::new(r, objective, opts);
+        assert_eq!(env.observation_space().shape(), reward.observation_dim());
+        check_env(&mut env, 4, 0).unwrap();
+        renderer = Some(env.into_renderer());
+    }
+}
+
+#[test]
+fn a_resume_keeps_its_reward_and_refuses_another() {
+    let dir = tempfile::tempdir().unwrap();
+    let (scene, mesh) = tiny_setup(dir.path());
+    // A checkpoint of an agent trained on the regions reward, made without Blender.
+    let ckpt = dir.path().join("run/ckpt/step-0000000000");
+    std::fs::create_dir_all(&ckpt).unwrap();
+    tgv_twin::rl::Ppo::new(Reward::Regions.observation_dim(), 10, Default::default()).save(&ckpt).unwrap();
+    let info = serde_json::json!({"scene": scene, "scene_sha256": "", "mesh": mesh, "target": scene, "target_sha256": "", "blender": "blender", "workers": 1, "episode_length": 4, "samples": null, "reward": "regions", "stages": []});
+    std::fs::write(ckpt.join("checkpoint.json"), info.to_string()).unwrap();
+    let o = tgv(&["train", "--resume", ckpt.to_str().unwrap(), "--reward", "histogram", "--steps", "8"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("observes reward regions's features, not histogram's"), "{err}");
 }
 
 #[test]
