@@ -27,7 +27,7 @@ pub struct SensitivityArgs {
     /// Folder for sensitivity.json, sensitivity.png and the renders.
     #[arg(long, default_value = "sensitivity")]
     out: PathBuf,
-    /// Render size, as 128x96 (default, or 0x0: the scene's).
+    /// Render size, as 128x96 (default: the scene's).
     #[arg(long, value_parser = parse_resolution)]
     resolution: Option<[u32; 2]>,
     /// Samples per pixel (default: the scene's).
@@ -100,7 +100,7 @@ pub struct AlignArgs {
     /// Renders the search may make.
     #[arg(long, default_value_t = 1000)]
     budget: usize,
-    /// Search render size, as 128x96 (default, or 0x0: the scene's); the best
+    /// Search render size, as 128x96 (default: the scene's); the best
     /// is rendered again at the scene's own size.
     #[arg(long, value_parser = parse_resolution)]
     resolution: Option<[u32; 2]>,
