@@ -34,10 +34,10 @@ pub struct SensitivityArgs {
     #[arg(long)]
     samples: Option<u32>,
     /// Finite-difference step, as a fraction of each parameter's range.
-    #[arg(long, default_value_t = 0.05)]
+    #[arg(long, default_value_t = commands::SENSITIVITY_STEP)]
     step: f64,
     /// Largest unresolvable error, as a fraction of the range, that counts as identified.
-    #[arg(long, default_value_t = 0.05)]
+    #[arg(long, default_value_t = tgv_twin::twin::identify::TOLERANCE)]
     tolerance: f64,
     /// Analyse only these rewards (default: all four, on the same renders).
     #[arg(long, value_delimiter = ',', value_parser = super::twin::parse_reward)]

@@ -15,12 +15,13 @@ use serde::Serialize;
 
 use super::compare::strip_images;
 use super::pipeline::scene_at_size;
-use super::sensitivity::{analyse_at, RewardAnalysis};
+use super::sensitivity::{analyse_at, RewardAnalysis, STEP};
 use super::train::twin_ppo;
 use crate::io_util::write_atomically;
 use crate::report::figure::{LineChart, Mark, Series};
 use crate::rl::{Ppo, TgvTwinEnv, TwinEnvOptions};
 use crate::search::{run_search, CmaEs, Optimizer, RandomSearch, SearchResult};
+use crate::twin::identify::TOLERANCE;
 use crate::twin::{
     self, load_rgb, Histogram, Objective, Physical, RenderJob, Renderer, RendererOptions, Reward, Timeouts,
 };
@@ -196,8 +197,7 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
     let objective = renderer.objective(opts.reward, &opts.target, opts.mask.as_deref())?;
     let (found, renderer) = search(opts.method, renderer, &objective, opts.budget, opts.seed)?;
     let identifiability = if opts.identify {
-        let mask = if opts.reward.needs_mask() { Some(renderer.hole_mask()?) } else { None };
-        analyse_at(&renderer, &found.best_params, &[opts.reward], mask.as_ref(), 0.05, 0.05)?.0.pop()
+        analyse_at(&renderer, &found.best_params, &[opts.reward], objective.mask(), STEP, TOLERANCE)?.0.pop()
     } else {
         None
     };

@@ -24,7 +24,9 @@ pub use pipeline::{run_pipeline, scene_at_size, PipelineOptions, PipelineSummary
 pub use reconstruct::{
     reconstruct, reconstruct_file, ReconstructReport, ReconstructRequest, Reconstructed, Units,
 };
-pub use sensitivity::{sensitivity, RewardAnalysis, SensitivityOptions, SensitivityReport};
+pub use sensitivity::{
+    sensitivity, RewardAnalysis, SensitivityOptions, SensitivityReport, STEP as SENSITIVITY_STEP,
+};
 pub use synth::{synth, template, AnalyticCds, SynthRequest, SynthSummary, TemplateRequest, TemplateSummary};
 pub use train::{train, twin_ppo, TrainOptions, TrainSummary};
 pub use twin::{

@@ -21,6 +21,9 @@ use crate::twin::{
     self, load_rgb, Objective, Physical, RenderJob, Renderer, RendererOptions, Reward, Timeouts,
 };
 
+/// The finite-difference step, as a fraction of each range (`--step`).
+pub const STEP: f64 = 0.05;
+
 #[derive(Debug, Clone)]
 pub struct SensitivityOptions {
     pub blender: Option<PathBuf>,
@@ -55,8 +58,8 @@ impl Default for SensitivityOptions {
             out: PathBuf::from("sensitivity"),
             resolution: (0, 0),
             samples: 0,
-            step: 0.05,
-            tolerance: 0.05,
+            step: STEP,
+            tolerance: crate::twin::identify::TOLERANCE,
             rewards: Vec::new(),
             workers: 1,
             timeouts: Timeouts::default(),

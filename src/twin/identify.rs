@@ -14,6 +14,9 @@ use serde::Serialize;
 
 use crate::math::symmetric_eigen;
 
+/// The largest unresolvable error, as a fraction of the range, that counts
+/// as identified (the 5 %; `sensitivity --tolerance`).
+pub const TOLERANCE: f64 = 0.05;
 /// |correlation| above which two parameters are reported as a degenerate pair.
 pub const PAIR_CORRELATION: f64 = 0.9;
 /// An unidentifiable parameter's combination with its partner is reported

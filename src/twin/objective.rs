@@ -200,13 +200,17 @@ impl Objective {
         self.reward
     }
 
+    /// The hole mask it compares regions by, when its reward needs one.
+    pub fn mask(&self) -> Option<&GrayImage> {
+        self.mask.as_ref()
+    }
+
     /// The render size it scores.
     pub fn size(&self) -> (u32, u32) {
         self.size
     }
 
     fn features_of(&self, image: &RgbImage) -> Features {
-        let spatial = self.reward.is_spatial();
         Features {
             global: Histogram::of_rgb(image),
             regions: self.mask.as_ref().map(|m| {
@@ -219,8 +223,7 @@ impl Objective {
                     ))
                 })
             }),
-            blocks: (spatial && matches!(self.reward, Reward::Blocks | Reward::Combined))
-                .then(|| block_means(image)),
+            blocks: matches!(self.reward, Reward::Blocks | Reward::Combined).then(|| block_means(image)),
         }
     }
 

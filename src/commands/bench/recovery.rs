@@ -15,9 +15,10 @@ use rand_chacha::ChaCha8Rng;
 use super::{Figure, Target};
 use crate::commands::align::{search, Method};
 use crate::commands::scene_at_size;
-use crate::commands::sensitivity::analyse_at;
+use crate::commands::sensitivity::{analyse_at, STEP};
 use crate::report::figure::GroupedBars;
 use crate::twin::identify::Identifiability;
+use crate::twin::identify::TOLERANCE;
 use crate::twin::{
     load_rgb, Histogram, Objective, Physical, RenderJob, Renderer, RendererOptions, Reward, SceneSpec,
 };
@@ -201,7 +202,7 @@ pub fn bench_recovery(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
         let target_full =
             load_rgb(&full.render(vec![target_job(&format!("target{k}.png"))])?.remove(0).path)?;
         let rewards: Vec<Reward> = RUNS.iter().map(|r| r.1).collect();
-        let (analyses, _) = analyse_at(&search_renderer, truth, &rewards, Some(&mask), 0.05, 0.05)?;
+        let (analyses, _) = analyse_at(&search_renderer, truth, &rewards, Some(&mask), STEP, TOLERANCE)?;
         // The full-size floor: the truth at the search's seed and samples, against the target.
         let kl_full = |p: &Physical, name: &str| -> Result<f64> {
             let image = load_rgb(&full.render(vec![RenderJob::new(p.clone(), name, 0)])?.remove(0).path)?;
@@ -274,7 +275,7 @@ pub fn bench_identify(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
         let mask = renderer.hole_mask()?;
         let started = std::time::Instant::now();
         let (analyses, renders) =
-            analyse_at(&renderer, &renderer.scene().defaults(), &Reward::ALL, Some(&mask), 0.05, 0.05)?;
+            analyse_at(&renderer, &renderer.scene().defaults(), &Reward::ALL, Some(&mask), STEP, TOLERANCE)?;
         let per_render = started.elapsed().as_secs_f64() / renders as f64;
         figures.push(Figure {
             name: leak(format!("{w}×{h}, {samples} spp: seconds per render (2 workers)")),
