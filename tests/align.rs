@@ -222,4 +222,17 @@ fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
     }
     let r = tgv(&["align", "--target", d.join("missing.png").to_str().unwrap(), "--out", o]);
     assert!(!r.status.success() && stderr(&r).contains("missing.png"), "{}", stderr(&r));
+    // sensitivity checks its parameters and step before it writes or starts anything.
+    let bad = d.join("bad.json");
+    std::fs::write(&bad, r#"{"sun_energy": 99}"#).unwrap();
+    for (extra, message) in [
+        (vec!["--params", bad.to_str().unwrap()], "parameter 'sun_energy' = 99 is outside [0.5, 10]"),
+        (vec!["--step", "0"], "--step 0 must be in (0, 0.25]"),
+    ] {
+        let mut args = vec!["sensitivity", "--blender", "/nonexistent/blender", "--out", o];
+        args.extend(extra);
+        let r = tgv(&args);
+        assert!(!r.status.success() && stderr(&r).contains(message), "{args:?}: {}", stderr(&r));
+        assert!(!out.exists(), "{args:?}: nothing written");
+    }
 }

@@ -205,13 +205,14 @@ pub fn sensitivity(opts: &SensitivityOptions) -> Result<SensitivityReport> {
     if !(opts.step > 0.0 && opts.step <= 0.25) {
         bail!("--step {} must be in (0, 0.25]: a fraction of each parameter's range", opts.step);
     }
+    // The scene and the parameters are checked before anything is written.
+    let given_scene = opts.scene.clone().unwrap_or_else(twin::default_scene);
+    let at = match &opts.params {
+        Some(p) => read_params(p, &twin::SceneSpec::load(&given_scene)?)?,
+        None => twin::SceneSpec::load(&given_scene)?.defaults(),
+    };
     std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
-    let scene = scene_at_size(
-        &opts.scene.clone().unwrap_or_else(twin::default_scene),
-        &opts.out,
-        opts.resolution,
-        opts.samples,
-    )?;
+    let scene = scene_at_size(&given_scene, &opts.out, opts.resolution, opts.samples)?;
     let mesh = super::train::mesh_or_paper_via(opts.mesh.as_deref(), &opts.out)?;
     let blender = twin::resolve_blender(opts.blender.as_deref());
     let renderer = Renderer::start(
@@ -220,10 +221,6 @@ pub fn sensitivity(opts: &SensitivityOptions) -> Result<SensitivityReport> {
             .timeouts(opts.timeouts),
     )?;
     let spec = renderer.scene().clone();
-    let at = match &opts.params {
-        Some(p) => read_params(p, &spec)?,
-        None => spec.defaults(),
-    };
     let rewards = if opts.rewards.is_empty() { Reward::ALL.to_vec() } else { opts.rewards.clone() };
     let mask = if rewards.iter().any(|r| r.needs_mask()) { Some(renderer.hole_mask()?) } else { None };
     let (analyses, renders) = analyse_at(&renderer, &at, &rewards, mask.as_ref(), opts.step, opts.tolerance)?;
