@@ -17,10 +17,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Reconstruct(a) => output::print(&commands::reconstruct(&a.into())?, json),
         Command::Histogram(a) => output::print(&commands::histogram(&a.into())?, json),
         Command::Render(a) => output::print(&commands::render(&a.into())?, json),
+        #[cfg(feature = "rl")]
         Command::Train(a) => output::print(&commands::train(&a.into())?, json),
+        #[cfg(feature = "rl")]
         Command::Compare(a) => output::print(&commands::compare(&a.into())?, json),
         Command::Generate(a) => output::print(&commands::generate(&a.into())?, json),
         Command::Dataset(cli::DatasetCommand::Merge(a)) => output::print(&commands::merge(&a.into())?, json),
+        #[cfg(feature = "rl")]
         Command::Run(a) => output::print(&commands::run_pipeline(&a.into())?, json),
         Command::Align(a) => output::print(&commands::align(&a.into())?, json),
         Command::Sensitivity(a) => output::print(&commands::sensitivity(&a.into())?, json),
@@ -34,14 +37,21 @@ fn is_long(command: &Command) -> bool {
     matches!(
         command,
         Command::Render(_)
-            | Command::Train(_)
-            | Command::Compare(_)
             | Command::Generate(_)
-            | Command::Run(_)
             | Command::Sensitivity(_)
             | Command::Align(_)
             | Command::Bench(_)
-    )
+    ) || is_training(command)
+}
+
+#[cfg(feature = "rl")]
+fn is_training(command: &Command) -> bool {
+    matches!(command, Command::Train(_) | Command::Compare(_) | Command::Run(_))
+}
+
+#[cfg(not(feature = "rl"))]
+fn is_training(_: &Command) -> bool {
+    false
 }
 
 fn main() -> ExitCode {

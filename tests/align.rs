@@ -79,7 +79,12 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
         target.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    for (method, extra) in [("cma-es", None), ("ppo", Some("--no-identify"))] {
+    let methods: &[(&str, Option<&str>)] = if cfg!(feature = "rl") {
+        &[("cma-es", None), ("ppo", Some("--no-identify"))]
+    } else {
+        &[("cma-es", None)]
+    };
+    for &(method, extra) in methods {
         let out = d.join(method);
         let mut args = vec![
             "--json",

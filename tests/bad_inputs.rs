@@ -138,6 +138,7 @@ fn malformed_images_and_converted_ones() {
     assert!((h.0.iter().sum::<f64>() - 1.0).abs() < 1e-12);
 }
 
+#[cfg(feature = "rl")]
 #[test]
 fn truncated_checkpoint() {
     let dir = tempfile::tempdir().unwrap();

@@ -3,6 +3,7 @@
 //! otherwise while it writes its second checkpoint. After each kill the latest complete
 //! checkpoint loads and never goes back; `--resume` continues from it; the
 //! metrics stay one clean line per update; no Blender is left behind.
+#![cfg(feature = "rl")] // PPO: the full build only
 
 mod common;
 

@@ -95,8 +95,29 @@ fn bad_values_fail_cleanly_and_write_nothing() {
     let run_out = dir.path().join("run");
     let o = tgv(&["run", "--resolution", "128", "--out", run_out.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("128: expected WIDTHxHEIGHT"));
+    let expected =
+        if cfg!(feature = "rl") { "128: expected WIDTHxHEIGHT" } else { "unrecognized subcommand 'run'" };
+    assert!(String::from_utf8_lossy(&o.stderr).contains(expected));
     assert!(!run_out.exists());
+}
+
+/// The build without the `rl` feature says what it lacks: in `--help`, and
+/// by refusing `align --method ppo` before Blender starts or a file is written.
+#[cfg(not(feature = "rl"))]
+#[test]
+fn the_metrology_build_names_what_it_leaves_out() {
+    assert!(stdout(&tgv(&["--help"])).contains("metrology build"));
+    let dir = tempfile::tempdir().unwrap();
+    let target = dir.path().join("target.png");
+    image::RgbImage::from_pixel(32, 24, image::Rgb([90, 90, 90])).save(&target).unwrap();
+    let out = dir.path().join("aligned");
+    let args = ["align", "--blender", "/nonexistent/blender", "--target", target.to_str().unwrap()];
+    let o = tgv(&[&args[..], &["--method", "ppo", "--out", out.to_str().unwrap()]].concat());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("--method ppo needs PPO") && err.contains("`rl` feature"), "{err}");
+    assert!(!out.exists());
+    assert_eq!(tgv(&["train"]).status.code(), Some(2));
 }
 
 #[test]

@@ -5,6 +5,7 @@
 //! ends cleanly, no Blender is left behind, and the final checkpoint loads.
 //! The stop, not a step budget, ends the run, so how fast this machine renders
 //! cannot end training before all faults are injected.
+#![cfg(feature = "rl")] // PPO: the full build only
 
 mod common;
 

@@ -1,5 +1,6 @@
 //! The build found libtorch with no variable exported by hand (scripts/setup,
 //! .cargo/config.toml and build.rs's rpath), and it computes on the CPU.
+#![cfg(feature = "rl")] // PPO: the full build only
 
 use tch::{Kind, Tensor};
 

@@ -1,5 +1,6 @@
 //! The paper's workflow end to end with real Blender at tiny sizes:
 //! synth → reconstruct → stage 1 → stage 2 → compare → generate, a few steps each.
+#![cfg(feature = "rl")] // PPO: the full build only
 
 mod common;
 

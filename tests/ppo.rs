@@ -1,5 +1,6 @@
 //! PPO is a correct PPO: it learns fast pure-Rust tasks, and checkpoints
 //! restore it exactly.
+#![cfg(feature = "rl")] // PPO: the full build only
 
 use tgv_twin::rl::classic::{Pendulum, TargetMatch};
 use tgv_twin::rl::{check_env, Ppo, PpoConfig, SyncVecEnv, UpdateStats, VecEnv};

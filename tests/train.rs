@@ -1,6 +1,7 @@
 //! A short real training run: real Blender, tiny renders, a target rendered
 //! from known parameters. The mean KL falls; checkpoints resume; the env
 //! checker passes on TgvTwinEnv.
+#![cfg(feature = "rl")] // PPO: the full build only
 
 mod common;
 

@@ -3,7 +3,10 @@
 //! no clap type crosses into the library.
 
 mod align;
+#[cfg(feature = "rl")]
 mod ppo;
+#[cfg(feature = "rl")]
+mod train;
 mod twin;
 
 use std::path::PathBuf;
@@ -14,7 +17,9 @@ use tgv_twin::geometry::{CloudFormat, SynthOptions, TgvParams};
 use tgv_twin::reconstruct::{Model1Options, Model2Options, ReconstructOptions};
 
 pub use align::{AlignArgs, SensitivityArgs};
-pub use twin::{BenchArgs, CompareArgs, DatasetCommand, GenerateArgs, RenderArgs, RunArgs, TrainArgs};
+#[cfg(feature = "rl")]
+pub use train::{CompareArgs, RunArgs, TrainArgs};
+pub use twin::{BenchArgs, DatasetCommand, GenerateArgs, RenderArgs};
 
 /// Metrology of through-glass vias from point clouds, and a Blender digital twin.
 ///
@@ -23,6 +28,11 @@ pub use twin::{BenchArgs, CompareArgs, DatasetCommand, GenerateArgs, RenderArgs,
 /// long command after its step in flight (exit code 130); twice exits at once.
 #[derive(Parser)]
 #[command(name = "tgv-twin", version, propagate_version = true)]
+#[cfg_attr(
+    not(feature = "rl"),
+    command(after_help = "This is the metrology build (without the `rl` feature, so without libtorch): \
+                          train, compare and run, and align --method ppo, need the full build.")
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
@@ -78,6 +88,7 @@ pub enum Command {
     /// [--scene calibrated.json]. Writes checkpoints, metrics.jsonl, reward.png,
     /// best_params.json and best.png into the run folder.
     #[command(allow_negative_numbers = true)]
+    #[cfg(feature = "rl")]
     Train(TrainArgs),
     /// Write the ideal NURBS surface, closed with caps, as a reference mesh.
     ///
@@ -93,6 +104,7 @@ pub enum Command {
     /// render budget, with a best-KL-so-far figure against PPO's.
     ///
     /// Example: tgv-twin compare --target micrograph.png --runs runs/stage1 runs/stage2 --out cmp/
+    #[cfg(feature = "rl")]
     Compare(CompareArgs),
     /// Render an inspection dataset around aligned parameters: images, hole
     /// masks, ID passes and COCO labels, with defects modelled in 3-D.
@@ -136,6 +148,7 @@ pub enum Command {
     /// search) → dataset. Defaults fit 2 cores in minutes; the paper's sizes:
     /// --steps-stage2 10000 --resolution 0x0 --samples 0 (the scene's own).
     /// Example: tgv-twin run --out runs/default
+    #[cfg(feature = "rl")]
     Run(RunArgs),
 }
 

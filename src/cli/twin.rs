@@ -8,8 +8,6 @@ use clap::{Args, Subcommand};
 use tgv_twin::commands::{self, BenchSection};
 use tgv_twin::twin::{Reward, Timeouts};
 
-use super::ppo::PpoArgs;
-
 #[derive(Args)]
 pub struct RenderArgs {
     /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
@@ -53,58 +51,6 @@ impl From<RenderArgs> for commands::RenderRequest {
     }
 }
 
-#[derive(Args)]
-pub struct TrainArgs {
-    /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
-    #[arg(long)]
-    blender: Option<PathBuf>,
-    /// Scene file (new run default: the shipped scenes/tgv_array_8x6.json).
-    #[arg(long)]
-    scene: Option<PathBuf>,
-    /// Via mesh (new run default: the paper's via, written into the run folder).
-    #[arg(long)]
-    mesh: Option<PathBuf>,
-    /// Target micrograph (PNG, JPEG, TIFF).
-    #[arg(long, conflicts_with = "target_params")]
-    target: Option<PathBuf>,
-    /// Physical parameters (JSON) to render the target from (new run
-    /// default, without --target: the shipped scenes/demo_target_params.json).
-    #[arg(long)]
-    target_params: Option<PathBuf>,
-    /// Run folder (new run default: runs/train-N, the first free N; when
-    /// resuming: the checkpoint's run).
-    #[arg(long)]
-    out: Option<PathBuf>,
-    /// A run folder, its ckpt/ folder or one checkpoint to continue from.
-    #[arg(long)]
-    resume: Option<PathBuf>,
-    /// Environment steps (renders) to train for.
-    #[arg(long, default_value_t = 10_000)]
-    steps: u64,
-    /// Blender workers = parallel environments.
-    #[arg(long)]
-    workers: Option<usize>,
-    #[command(flatten)]
-    ppo: PpoArgs,
-    /// Steps per episode (truncated there).
-    #[arg(long)]
-    episode_length: Option<usize>,
-    /// Samples per pixel for the training renders (default: the scene's).
-    #[arg(long)]
-    samples: Option<u32>,
-    /// Checkpoint every N PPO updates (also at the end and on Ctrl-C / SIGTERM).
-    #[arg(long, default_value_t = 1)]
-    checkpoint_every: usize,
-    /// Label of this stage in logs and figures (default "stage 1", "stage 2", …).
-    #[arg(long)]
-    stage: Option<String>,
-    /// Seconds a worker may take to start or to render before it is restarted.
-    #[arg(long, default_value_t = Timeouts::RENDER.as_secs())]
-    render_timeout: u64,
-    #[command(flatten)]
-    objective: ObjectiveArgs,
-}
-
 /// What the alignment minimises, shared by `train` and `align`.
 #[derive(Args)]
 pub struct ObjectiveArgs {
@@ -112,40 +58,15 @@ pub struct ObjectiveArgs {
     /// (glass and holes apart, by the hole mask), blocks (a 16 × 12 grid of
     /// mean colours) or combined (regions + blocks). A resumed run keeps its own.
     #[arg(long, value_parser = parse_reward)]
-    reward: Option<Reward>,
+    pub(super) reward: Option<Reward>,
     /// Hole mask (white where the stage shows through a via) at the render
     /// size (default: rendered from the scene and mesh when the reward needs one).
     #[arg(long)]
-    mask: Option<PathBuf>,
+    pub(super) mask: Option<PathBuf>,
 }
 
 pub(super) fn parse_reward(s: &str) -> Result<Reward, String> {
     s.parse()
-}
-
-impl From<TrainArgs> for commands::TrainOptions {
-    fn from(a: TrainArgs) -> Self {
-        Self {
-            blender: a.blender,
-            scene: a.scene,
-            mesh: a.mesh,
-            target: a.target,
-            target_params: a.target_params,
-            out: a.out,
-            resume: a.resume,
-            steps: a.steps,
-            workers: a.workers,
-            learning_rate: a.ppo.lr,
-            ppo: a.ppo.into(),
-            episode_length: a.episode_length,
-            samples: a.samples,
-            checkpoint_every: a.checkpoint_every,
-            stage: a.stage,
-            timeouts: Timeouts::both(Duration::from_secs(a.render_timeout)),
-            reward: a.objective.reward,
-            mask: a.objective.mask,
-        }
-    }
 }
 
 #[derive(Args)]
@@ -181,41 +102,6 @@ impl From<BenchArgs> for commands::BenchOptions {
             repeats: a.repeats,
             blender: (!a.skip_twin).then(|| tgv_twin::twin::resolve_blender(a.blender.as_deref())),
             sections: if a.only.is_empty() { BenchSection::default_set() } else { a.only },
-        }
-    }
-}
-
-#[derive(Args)]
-pub struct CompareArgs {
-    #[arg(long)]
-    target: PathBuf,
-    #[arg(long, num_args = 1.., required = true)]
-    runs: Vec<PathBuf>,
-    #[arg(long)]
-    out: PathBuf,
-    /// Renders for each baseline, random search and CMA-ES, in the last
-    /// run's scene (0: none).
-    #[arg(long, alias = "random-budget", default_value_t = 0)]
-    baseline_budget: usize,
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
-    #[arg(long)]
-    blender: Option<PathBuf>,
-    #[arg(long, default_value_t = 1)]
-    workers: usize,
-}
-
-impl From<CompareArgs> for commands::CompareOptions {
-    fn from(a: CompareArgs) -> Self {
-        Self {
-            target: a.target,
-            runs: a.runs,
-            out: a.out,
-            baseline_budget: a.baseline_budget,
-            seed: a.seed,
-            blender: a.blender,
-            workers: a.workers,
         }
     }
 }
@@ -333,73 +219,6 @@ impl From<GenerateArgs> for commands::GenerateOptions {
             shard: a.shard,
             blender: a.blender,
             timeouts: Timeouts::default(),
-        }
-    }
-}
-
-#[derive(Args)]
-pub struct RunArgs {
-    #[arg(long, default_value = "runs/default")]
-    out: PathBuf,
-    /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
-    #[arg(long)]
-    blender: Option<PathBuf>,
-    /// Your own target micrograph; without it the target is rendered from
-    /// the calibrated scene at --target-params.
-    #[arg(long)]
-    target: Option<PathBuf>,
-    /// The hidden parameters the target is rendered from (default: the
-    /// shipped scenes/demo_target_params.json); the report then gives every
-    /// method's parameter errors.
-    #[arg(long, conflicts_with = "target")]
-    target_params: Option<PathBuf>,
-    #[arg(long, default_value_t = 768)]
-    steps_stage1: u64,
-    #[arg(long, default_value_t = 512)]
-    steps_stage2: u64,
-    /// Adam's learning rate in stage 2 (the paper anneals it to 1e-4).
-    #[arg(long, default_value_t = 1e-4)]
-    lr_stage2: f64,
-    #[arg(long, default_value_t = 1)]
-    workers: usize,
-    /// Training render size WxH (0x0: the scene's own).
-    #[arg(long, default_value = "128x96", value_parser = parse_resolution)]
-    resolution: [u32; 2],
-    /// Samples per pixel (0: the scene's own).
-    #[arg(long, default_value_t = 4)]
-    samples: u32,
-    /// PPO's rollout length per worker (the rest of the twin's PPO settings:
-    /// --batch-size 32 --gamma 0 --lr 3e-3 --log-std-init -1).
-    #[arg(long, default_value_t = commands::twin_ppo().n_steps)]
-    n_steps: usize,
-    /// Images in the generated dataset.
-    #[arg(long, default_value_t = 8)]
-    dataset: usize,
-    /// Renders for each baseline, random search and CMA-ES (default: the PPO budget).
-    #[arg(long, alias = "random-budget")]
-    baseline_budget: Option<usize>,
-    /// Seed of PPO, of the baselines and of the dataset's jitter: another seed, another run.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-}
-
-impl From<RunArgs> for commands::PipelineOptions {
-    fn from(a: RunArgs) -> Self {
-        Self {
-            out: a.out,
-            blender: a.blender,
-            target: a.target,
-            target_params: a.target_params,
-            steps_stage1: a.steps_stage1,
-            steps_stage2: a.steps_stage2,
-            lr_stage2: a.lr_stage2,
-            workers: a.workers,
-            resolution: (a.resolution[0], a.resolution[1]),
-            samples: a.samples,
-            n_steps: a.n_steps,
-            dataset: a.dataset,
-            baseline_budget: a.baseline_budget,
-            seed: a.seed,
         }
     }
 }

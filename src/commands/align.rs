@@ -13,12 +13,13 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
-use super::compare::strip_images;
-use super::pipeline::scene_at_size;
 use super::sensitivity::{analyse_at, RewardAnalysis, STEP};
+#[cfg(feature = "rl")]
 use super::train::twin_ppo;
+use super::twin::{mesh_or_paper_via, scene_at_size, strip_images};
 use crate::io_util::write_atomically;
 use crate::report::figure::{LineChart, Mark, Series};
+#[cfg(feature = "rl")]
 use crate::rl::{Ppo, TgvTwinEnv, TwinEnvOptions};
 use crate::search::{run_search, CmaEs, Optimizer, RandomSearch, SearchResult};
 use crate::twin::identify::TOLERANCE;
@@ -164,6 +165,9 @@ fn check(opts: &AlignOptions, scene: &Path) -> Result<()> {
     if opts.budget == 0 {
         bail!("--budget 0: give the number of renders the search may make (at least 1)");
     }
+    if opts.method == Method::Ppo && !cfg!(feature = "rl") {
+        bail!("--method ppo {}", super::NEEDS_RL);
+    }
     load_rgb(&opts.target).context("reading the target micrograph")?;
     if let Some(m) = &opts.mask {
         let mask = load_rgb(m).context("reading the hole mask")?;
@@ -187,7 +191,7 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
     std::fs::create_dir_all(opts.out.join("search"))
         .with_context(|| format!("creating {}", opts.out.display()))?;
     let search_scene = scene_at_size(&scene, &opts.out.join("search"), opts.resolution, opts.samples)?;
-    let mesh = super::train::mesh_or_paper_via(opts.mesh.as_deref(), &opts.out)?;
+    let mesh = mesh_or_paper_via(opts.mesh.as_deref(), &opts.out)?;
     let blender = twin::resolve_blender(opts.blender.as_deref());
     let renderer = Renderer::start(
         &RendererOptions::new(&blender, &search_scene, &mesh, &opts.out.join("search/renders"))
@@ -250,13 +254,17 @@ pub(crate) fn search(
     let mut optimizer: Box<dyn Optimizer> = match method {
         Method::Random => Box::new(RandomSearch::new(scene.action_dim(), cma.population(), seed)),
         Method::CmaEs => Box::new(cma),
+        #[cfg(feature = "rl")]
         Method::Ppo => return ppo_search(renderer, objective, budget, seed),
+        #[cfg(not(feature = "rl"))]
+        Method::Ppo => bail!("--method ppo {}", super::NEEDS_RL),
     };
     let found = run_search(optimizer.as_mut(), &renderer, objective, budget)?;
     Ok((found, renderer))
 }
 
 /// PPO from scratch with `run`'s settings for the twin, for `budget` renders.
+#[cfg(feature = "rl")]
 fn ppo_search(
     renderer: Renderer,
     objective: &Objective,

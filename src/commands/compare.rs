@@ -72,29 +72,7 @@ impl fmt::Display for Comparison {
 /// The images side by side at the smallest one's height.
 pub(crate) fn strip(images: &[PathBuf], out: &Path) -> Result<()> {
     let loaded: Vec<image::RgbImage> = images.iter().map(|p| twin::load_rgb(p)).collect::<Result<_, _>>()?;
-    strip_images(&loaded, out)
-}
-
-/// [`strip`] of images in memory.
-pub(crate) fn strip_images(loaded: &[image::RgbImage], out: &Path) -> Result<()> {
-    let height = loaded.iter().map(|i| i.height()).min().unwrap_or(1);
-    let scaled: Vec<image::RgbImage> = loaded
-        .iter()
-        .map(|i| {
-            let w = (i.width() as f64 * height as f64 / i.height() as f64).round().max(1.0) as u32;
-            image::imageops::resize(i, w, height, image::imageops::FilterType::Triangle)
-        })
-        .collect();
-    let gap = 4;
-    let width = scaled.iter().map(|i| i.width() + gap).sum::<u32>() - gap;
-    let mut canvas = image::RgbImage::from_pixel(width, height, image::Rgb([255, 255, 255]));
-    let mut x = 0;
-    for i in &scaled {
-        image::imageops::overlay(&mut canvas, i, x as i64, 0);
-        x += i.width() + gap;
-    }
-    write_atomically(out, |w| canvas.write_to(w, image::ImageFormat::Png).map_err(std::io::Error::other))?;
-    Ok(())
+    super::twin::strip_images(&loaded, out)
 }
 
 /// A run's name in figures: its folder's name.

@@ -565,7 +565,7 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
             .with_context(|| format!("creating {}", opts.out.join(dir).display()))?;
     }
     if source.paper_via && !source.mesh.is_file() {
-        super::train::write_paper_via(&source.mesh)?;
+        super::twin::write_paper_via(&source.mesh)?;
         tracing::info!("no --mesh: the paper's via, written to {}", source.mesh.display());
     }
     let partial = opts.out.join("partial").canonicalize()?;

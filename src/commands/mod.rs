@@ -1,26 +1,35 @@
 //! What each subcommand does, callable from the binary and from tests. This is
 //! the edge of the library: errors are `anyhow`, with the file and value named.
 
+/// Why a command or option that trains PPO is refused by this build.
+pub const NEEDS_RL: &str = "needs PPO, and this tgv-twin was built without it (no `rl` feature, so no \
+                            libtorch): use the full build (cargo build --release, after scripts/setup)";
+
 mod align;
 mod array;
 mod bench;
+#[cfg(feature = "rl")]
 mod compare;
 mod dataset;
 mod generate;
+#[cfg(feature = "rl")]
 mod pipeline;
 mod reconstruct;
 mod sensitivity;
 mod synth;
+#[cfg(feature = "rl")]
 mod train;
 mod twin;
 
 pub use align::{align, AlignOptions, AlignReport, Method, DEFAULT_REWARD};
 pub use array::{ArrayReport, ViaRow};
 pub use bench::{bench, machine_description, BenchOptions, Figure, Section as BenchSection, Target};
+#[cfg(feature = "rl")]
 pub use compare::{compare, CompareOptions, Comparison};
 pub use dataset::{merge, MergeOptions, MergeSummary};
 pub use generate::{generate, GenerateOptions, GenerateSummary, Shard};
-pub use pipeline::{run_pipeline, scene_at_size, PipelineOptions, PipelineSummary};
+#[cfg(feature = "rl")]
+pub use pipeline::{run_pipeline, PipelineOptions, PipelineSummary};
 pub use reconstruct::{
     reconstruct, reconstruct_file, ReconstructReport, ReconstructRequest, Reconstructed, Units,
 };
@@ -28,7 +37,9 @@ pub use sensitivity::{
     sensitivity, RewardAnalysis, SensitivityOptions, SensitivityReport, STEP as SENSITIVITY_STEP,
 };
 pub use synth::{synth, template, AnalyticCds, SynthRequest, SynthSummary, TemplateRequest, TemplateSummary};
+#[cfg(feature = "rl")]
 pub use train::{train, twin_ppo, TrainOptions, TrainSummary};
 pub use twin::{
-    histogram, read_params, render, HistogramRequest, HistogramSummary, RenderRequest, RenderSummary,
+    histogram, read_params, render, scene_at_size, HistogramRequest, HistogramSummary, RenderRequest,
+    RenderSummary,
 };

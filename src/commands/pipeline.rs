@@ -14,6 +14,7 @@ use super::align::{align, AlignOptions, AlignReport, Method};
 use super::compare::{compare, CompareOptions, Comparison};
 use super::generate::{generate, GenerateOptions};
 use super::train::{train, TrainOptions, TrainSummary};
+use super::twin::scene_at_size;
 use crate::geometry::{SynthOptions, TgvParams};
 use crate::reconstruct::ReconstructOptions;
 use crate::rl::PpoConfig;
@@ -79,25 +80,6 @@ impl std::fmt::Display for PipelineSummary {
         )?;
         write!(f, "report: {} ({:.0} s)", self.report.display(), self.seconds)
     }
-}
-
-/// A copy of scene `src` in folder `out` at another render size and sample
-/// count (0 keeps the scene's own).
-pub fn scene_at_size(src: &Path, out: &Path, resolution: (u32, u32), samples: u32) -> Result<PathBuf> {
-    let mut v: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(src).with_context(|| format!("reading {}", src.display()))?,
-    )?;
-    if resolution.0 > 0 {
-        v["render"]["resolution_x"] = resolution.0.into();
-        v["render"]["resolution_y"] = resolution.1.into();
-    }
-    if samples > 0 {
-        v["render"]["samples"] = samples.into();
-    }
-    let path = out.join(src.file_name().context("scene file name")?);
-    std::fs::write(&path, serde_json::to_string_pretty(&v)?)?;
-    crate::twin::SceneSpec::load(&path)?;
-    Ok(path)
 }
 
 /// `report.md` as it grows: a section per step, with its command.

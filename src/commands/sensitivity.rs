@@ -12,8 +12,8 @@ use anyhow::{bail, Context, Result};
 use ndarray::Array2;
 use serde::Serialize;
 
-use super::pipeline::scene_at_size;
 use super::twin::read_params;
+use super::twin::{mesh_or_paper_via, scene_at_size};
 use crate::io_util::write_atomically;
 use crate::report::figure::GroupedBars;
 use crate::twin::identify::Identifiability;
@@ -213,7 +213,7 @@ pub fn sensitivity(opts: &SensitivityOptions) -> Result<SensitivityReport> {
     };
     std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
     let scene = scene_at_size(&given_scene, &opts.out, opts.resolution, opts.samples)?;
-    let mesh = super::train::mesh_or_paper_via(opts.mesh.as_deref(), &opts.out)?;
+    let mesh = mesh_or_paper_via(opts.mesh.as_deref(), &opts.out)?;
     let blender = twin::resolve_blender(opts.blender.as_deref());
     let renderer = Renderer::start(
         &RendererOptions::new(&blender, &scene, &mesh, &opts.out.join("renders"))

@@ -11,7 +11,7 @@ use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
 use super::twin::read_params;
-use crate::geometry::{template_mesh, TgvParams, TgvProfile};
+use super::twin::write_paper_via;
 use crate::rl::run::{resolve_checkpoint, sha256_file, MetricsLine, RunDir, RunInfo, StageInfo};
 use crate::rl::{Ppo, PpoConfig, RlError, TgvTwinEnv, TwinEnvOptions};
 use crate::twin::{self, RenderJob, Renderer, RendererOptions, Reward, SceneSpec, Timeouts, TwinError};
@@ -199,24 +199,6 @@ fn new_run(opts: &TrainOptions) -> Result<(Ppo, RunInfo, RunDir)> {
         stages: Vec::new(),
     };
     Ok((agent, info, run))
-}
-
-/// The given mesh, or the paper's via written to `dir/via.obj` (the default where none is given).
-pub(crate) fn mesh_or_paper_via(mesh: Option<&Path>, dir: &Path) -> Result<PathBuf> {
-    match mesh {
-        Some(m) => Ok(m.to_owned()),
-        None => {
-            let m = dir.join("via.obj");
-            write_paper_via(&m)?;
-            Ok(m)
-        }
-    }
-}
-
-/// Writes the paper's via as the twin's mesh (the default where none is given).
-pub(crate) fn write_paper_via(path: &Path) -> Result<()> {
-    template_mesh(&TgvProfile::new(TgvParams::default())?, 64, 8).write(path)?;
-    Ok(())
 }
 
 /// Applies this stage's overrides and checks that scene, mesh and agent fit.

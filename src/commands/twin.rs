@@ -7,6 +7,8 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
+use crate::geometry::{template_mesh, TgvParams, TgvProfile};
+use crate::io_util::write_atomically;
 use crate::report::figure::{LineChart, Mark, Series};
 use crate::twin::{
     self, Histogram, Physical, RenderJob, Renderer, RendererOptions, SceneSpec, Timeouts, TwinError,
@@ -206,4 +208,63 @@ pub fn histogram(req: &HistogramRequest) -> Result<HistogramSummary> {
         reward: kl.map(|k| -k),
         bins: h.0,
     })
+}
+
+/// A copy of scene `src` in folder `out` at another render size and sample
+/// count (0 keeps the scene's own).
+pub fn scene_at_size(src: &Path, out: &Path, resolution: (u32, u32), samples: u32) -> Result<PathBuf> {
+    let mut v: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(src).with_context(|| format!("reading {}", src.display()))?,
+    )?;
+    if resolution.0 > 0 {
+        v["render"]["resolution_x"] = resolution.0.into();
+        v["render"]["resolution_y"] = resolution.1.into();
+    }
+    if samples > 0 {
+        v["render"]["samples"] = samples.into();
+    }
+    let path = out.join(src.file_name().context("scene file name")?);
+    std::fs::write(&path, serde_json::to_string_pretty(&v)?)?;
+    crate::twin::SceneSpec::load(&path)?;
+    Ok(path)
+}
+
+/// The given mesh, or the paper's via written to `dir/via.obj` (the default where none is given).
+pub(crate) fn mesh_or_paper_via(mesh: Option<&Path>, dir: &Path) -> Result<PathBuf> {
+    match mesh {
+        Some(m) => Ok(m.to_owned()),
+        None => {
+            let m = dir.join("via.obj");
+            write_paper_via(&m)?;
+            Ok(m)
+        }
+    }
+}
+
+/// Writes the paper's via as the twin's mesh (the default where none is given).
+pub(crate) fn write_paper_via(path: &Path) -> Result<()> {
+    template_mesh(&TgvProfile::new(TgvParams::default())?, 64, 8).write(path)?;
+    Ok(())
+}
+
+/// [`strip`] of images in memory.
+pub(crate) fn strip_images(loaded: &[image::RgbImage], out: &Path) -> Result<()> {
+    let height = loaded.iter().map(|i| i.height()).min().unwrap_or(1);
+    let scaled: Vec<image::RgbImage> = loaded
+        .iter()
+        .map(|i| {
+            let w = (i.width() as f64 * height as f64 / i.height() as f64).round().max(1.0) as u32;
+            image::imageops::resize(i, w, height, image::imageops::FilterType::Triangle)
+        })
+        .collect();
+    let gap = 4;
+    let width = scaled.iter().map(|i| i.width() + gap).sum::<u32>() - gap;
+    let mut canvas = image::RgbImage::from_pixel(width, height, image::Rgb([255, 255, 255]));
+    let mut x = 0;
+    for i in &scaled {
+        image::imageops::overlay(&mut canvas, i, x as i64, 0);
+        x += i.width() + gap;
+    }
+    write_atomically(out, |w| canvas.write_to(w, image::ImageFormat::Png).map_err(std::io::Error::other))?;
+    Ok(())
 }

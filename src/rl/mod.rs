@@ -1,17 +1,26 @@
 //! Reinforcement learning: Gymnasium-style environments, the digital twin as
 //! one (`TgvTwinEnv`), PPO on libtorch, and training runs with checkpoints.
+//! PPO and its optimiser need the `rl` feature (libtorch); the environments,
+//! the run folder's files and the metrics do not.
 
 pub mod classic;
 pub mod env;
+#[cfg(feature = "rl")]
 mod normalize;
+#[cfg(feature = "rl")]
 mod optim;
+#[cfg(feature = "rl")]
 pub mod ppo;
 pub mod run;
+mod stats;
 pub mod twin_env;
 
 pub use env::{check_env, BoxSpace, Env, Info, Step, SyncVecEnv, VecEnv, VecStep};
+#[cfg(feature = "rl")]
 pub use normalize::RunningNorm;
-pub use ppo::{LrSchedule, Ppo, PpoConfig, UpdateStats};
+#[cfg(feature = "rl")]
+pub use ppo::{LrSchedule, Ppo, PpoConfig};
+pub use stats::UpdateStats;
 pub use twin_env::{EnvRender, TgvTwinEnv, TwinEnvOptions};
 
 #[derive(Debug, thiserror::Error)]
@@ -20,6 +29,7 @@ pub enum RlError {
     Twin(#[from] crate::twin::TwinError),
     #[error(transparent)]
     Image(#[from] crate::twin::ImageError),
+    #[cfg(feature = "rl")]
     #[error("libtorch: {0}")]
     Torch(#[from] tch::TchError),
     #[error(transparent)]

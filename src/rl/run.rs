@@ -26,13 +26,16 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use super::ppo::{Ppo, UpdateStats};
+#[cfg(feature = "rl")]
+use super::ppo::Ppo;
 use super::twin_env::Best;
 use super::RlError;
+use super::UpdateStats;
 use crate::io_util::{write_atomically, FolderLock};
 use crate::report::figure::{LineChart, Mark, Series};
 
 /// Checkpoints kept besides the newest.
+#[cfg(feature = "rl")]
 const KEEP_OLD: usize = 2;
 
 pub fn sha256_file(path: &Path) -> Result<String, RlError> {
@@ -157,6 +160,7 @@ impl RunDir {
     }
 
     /// Saves the agent as the newest checkpoint and prunes old ones.
+    #[cfg(feature = "rl")]
     pub fn save_checkpoint(&self, agent: &Ppo, info: &RunInfo) -> Result<PathBuf, RlError> {
         let ckpt = self.dir.join("ckpt");
         // A step saved twice (the end of a stage right after its last

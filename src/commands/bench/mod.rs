@@ -1,10 +1,13 @@
 //! `tgv-twin bench`: measures the figures BENCHMARKS.md records, and prints
 //! them with a description of the machine, so that anyone can rerun them.
-//! `metrology.rs` holds the sections without Blender, `twin.rs` those with.
+//! `metrology.rs` holds the sections without Blender, `twin.rs` those with,
+//! `training.rs` those that train PPO (the `rl` feature).
 
 mod dataset;
 mod metrology;
 mod recovery;
+#[cfg(feature = "rl")]
+mod training;
 mod twin;
 
 use std::path::{Path, PathBuf};
@@ -15,7 +18,9 @@ use anyhow::Result;
 use dataset::bench_dataset;
 use metrology::{bench_array, bench_geometry, bench_reconstruction};
 use recovery::{bench_identify, bench_recovery};
-use twin::{bench_alignment, bench_faults, bench_landscape, bench_runtimes, bench_training, bench_twin};
+#[cfg(feature = "rl")]
+use training::{bench_alignment, bench_training};
+use twin::{bench_faults, bench_landscape, bench_runtimes, bench_twin};
 
 /// One line of the bench: a measured value, its unit, and its target.
 #[derive(serde::Serialize)]
@@ -139,11 +144,13 @@ impl Section {
         Section::Array,
     ];
 
-    /// What `bench` runs without `--only`: all but the long sections.
+    /// What `bench` runs without `--only`: all but the long sections (and,
+    /// in a build without the `rl` feature, those that train).
     pub fn default_set() -> Vec<Section> {
         Self::ALL
             .into_iter()
             .filter(|s| !matches!(s, Section::Alignment | Section::Recovery | Section::Array))
+            .filter(|s| cfg!(feature = "rl") || !s.needs_rl())
             .collect()
     }
 
@@ -169,6 +176,11 @@ impl Section {
         Self::ALL.into_iter().find(|s| s.name() == name)
     }
 
+    /// Whether the section trains PPO (so needs the `rl` feature).
+    fn needs_rl(self) -> bool {
+        matches!(self, Section::Training | Section::Alignment)
+    }
+
     fn needs_blender(self) -> bool {
         !matches!(self, Section::Geometry | Section::Reconstruction | Section::Array)
     }
@@ -188,6 +200,9 @@ pub struct BenchOptions {
 /// come (as text, or as one JSON object per line).
 pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
     anyhow::ensure!(opts.repeats >= 1, "--repeats must be at least 1");
+    if let Some(s) = opts.sections.iter().find(|s| s.needs_rl() && !cfg!(feature = "rl")) {
+        anyhow::bail!("bench section {}: {}", s.name(), super::NEEDS_RL);
+    }
     let (dir, repeats) = (opts.dir.as_path(), opts.repeats);
     let machine = machine_description();
     if json {
@@ -205,11 +220,15 @@ pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
             Section::Twin => bench_twin(b, dir, repeats)?,
             Section::Runtimes => bench_runtimes(b, dir)?,
             Section::Faults => bench_faults(b, dir, repeats)?,
+            #[cfg(feature = "rl")]
             Section::Training => bench_training(b, dir)?,
             Section::Landscape => bench_landscape(b, dir)?,
             Section::Dataset => bench_dataset(b, dir)?,
             Section::Identify => bench_identify(b, dir)?,
+            #[cfg(feature = "rl")]
             Section::Alignment => bench_alignment(b, dir, ALIGNMENT_BUDGET)?,
+            #[cfg(not(feature = "rl"))]
+            Section::Training | Section::Alignment => unreachable!("refused above"),
             Section::Recovery => bench_recovery(b, dir)?,
             Section::Array => bench_array(dir)?,
         };
@@ -225,4 +244,5 @@ pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
 }
 
 /// Renders per method in the alignment section (the 2,000).
+#[cfg(feature = "rl")]
 const ALIGNMENT_BUDGET: u64 = 2000;

@@ -177,7 +177,7 @@ pub fn bench_recovery(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     std::fs::create_dir_all(&dir)?;
     let dir = dir.canonicalize()?;
     let mesh = dir.join("via.obj");
-    crate::commands::train::write_paper_via(&mesh)?;
+    crate::commands::twin::write_paper_via(&mesh)?;
     let full_scene = crate::twin::default_scene();
     let search_scene = scene_at_size(&full_scene, &dir, SEARCH_SIZE, SEARCH_SAMPLES)?;
     let mut search_renderer = Renderer::start(
@@ -264,7 +264,7 @@ pub fn bench_identify(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     std::fs::create_dir_all(&dir)?;
     let dir = dir.canonicalize()?;
     let mesh = dir.join("via.obj");
-    crate::commands::train::write_paper_via(&mesh)?;
+    crate::commands::twin::write_paper_via(&mesh)?;
     let mut figures = firefly_share(blender, &dir, &mesh)?;
     for ((w, h), samples) in SETTINGS {
         let tag = format!("{w}x{h}-{samples}");

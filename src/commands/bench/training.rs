@@ -1,0 +1,112 @@
+//! The bench's sections that train PPO (the `rl` feature): training
+//! throughput and alignment quality against the baselines (real Blender).
+
+use std::path::Path;
+
+use anyhow::Result;
+
+use super::twin::fixture;
+use super::{Figure, Target};
+use crate::commands;
+
+/// Training: PPO's share of the wall time at the default scene size, and
+/// training steps per second at the CI size for 1 and 2 workers.
+pub fn bench_training(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
+    use crate::rl::PpoConfig;
+    let _ = std::fs::remove_dir_all(dir.join("train"));
+    let (dir, mesh, scene_default, scene_ci) = fixture(&dir.join("train"))?;
+    let target_params = dir.join("target.json");
+    std::fs::write(&target_params, r#"{"sun_energy": 6.0, "stage_base_gray": 0.5}"#)?;
+    let run = |scene: &Path, workers: usize, steps: u64, name: &str| {
+        commands::train(&commands::TrainOptions {
+            blender: Some(blender.to_owned()),
+            scene: Some(scene.to_owned()),
+            mesh: Some(mesh.clone()),
+            target_params: Some(target_params.clone()),
+            out: Some(dir.join(name)),
+            steps,
+            workers: Some(workers),
+            // SB3's defaults but n_steps: PPO's share is the same for any n_steps
+            // (both the update and the rollout grow with it).
+            ppo: PpoConfig { n_steps: 32, ..PpoConfig::default() },
+            checkpoint_every: 1,
+            ..Default::default()
+        })
+    };
+    let default = run(&scene_default, 1, 64, "default")?;
+    let one = run(&scene_ci, 1, 128, "ci1")?;
+    let two = run(&scene_ci, 2, 128, "ci2")?;
+    let rate = |s: &commands::TrainSummary| s.steps_this_stage as f64 / s.wall_seconds;
+    Ok(vec![
+        Figure {
+            name: "PPO updates' share of training wall time (default size)",
+            value: 100.0 * default.ppo_update_seconds / default.wall_seconds,
+            unit: "%",
+            target: Target::AtMost(3.0),
+        },
+        Figure {
+            name: "training steps/s, 1 worker (CI size, with start-up)",
+            value: rate(&one),
+            unit: "1/s",
+            target: Target::None,
+        },
+        Figure {
+            name: "training steps/s, 2 workers (CI size, with start-up)",
+            value: rate(&two),
+            unit: "1/s",
+            target: Target::None,
+        },
+    ])
+}
+
+/// Alignment quality on a target rendered in the same scene at parameters
+/// the agent has not seen (`scenes/demo_target_params.json`), at the CI size:
+/// PPO with the twin's settings ([`commands::twin_ppo`]) against random search and
+/// CMA-ES, `budget` renders each.
+pub fn bench_alignment(blender: &Path, dir: &Path, budget: u64) -> Result<Vec<Figure>> {
+    let _ = std::fs::remove_dir_all(dir.join("alignment"));
+    let (dir, mesh, _, scene_ci) = fixture(&dir.join("alignment"))?;
+    let run = dir.join("ppo");
+    let ppo = commands::train(&commands::TrainOptions {
+        blender: Some(blender.to_owned()),
+        scene: Some(scene_ci),
+        mesh: Some(mesh),
+        target_params: Some(crate::twin::shipped("scenes/demo_target_params.json")),
+        out: Some(run.clone()),
+        steps: budget,
+        ppo: commands::twin_ppo(),
+        checkpoint_every: 1,
+        ..Default::default()
+    })?;
+    let cmp = commands::compare(&commands::CompareOptions {
+        target: run.join("target.png"),
+        runs: vec![run],
+        out: dir.join("compare"),
+        baseline_budget: budget as usize,
+        seed: 0,
+        blender: Some(blender.to_owned()),
+        workers: 1,
+    })?;
+    let best =
+        |method: &str| cmp.baselines.iter().find(|b| b.method == method).map_or(f64::NAN, |b| b.best_kl);
+    let (random, cma) = (best("random search"), best("CMA-ES"));
+    let share = |kl: f64| 100.0 * kl / ppo.initial_kl;
+    let percent = |name, value, target| Figure { name, value, unit: "%", target };
+    Ok(vec![
+        Figure {
+            name: "KL at the initial (default) parameters",
+            value: ppo.initial_kl,
+            unit: "",
+            target: Target::None,
+        },
+        percent("PPO: best KL / initial KL", share(ppo.best_kl), Target::AtMost(5.0)),
+        percent("random search: best KL / initial KL", share(random), Target::None),
+        percent("CMA-ES: best KL / initial KL", share(cma), Target::None),
+        Figure {
+            name: "PPO best KL / random search best KL",
+            value: ppo.best_kl / random,
+            unit: "×",
+            target: Target::AtMost(1.0),
+        },
+    ])
+}
