@@ -6,7 +6,8 @@ the substrate and everything in or on it in substrate.py), the label passes
 (hole mask, ID pass), and one table of parameter setters (SETTERS). The scene file arrives
 with every key given: defaults live in tgv-twin's Rust scene spec only.
 Every difference between Blender versions is handled in this file, in
-PRINCIPLED_ALIASES and denoiser_available(); nothing else looks at versions.
+PRINCIPLED_ALIASES and denoiser_available() (and the device types a build
+has, in devices.py); nothing else looks at versions.
 Lengths are micrometres: one Blender unit is one micrometre.
 """
 
@@ -14,6 +15,8 @@ import json
 import math
 
 import bpy
+
+import devices
 
 from substrate import (ViaArray, build_particles, build_plugs, build_substrate, cut_outline, cut_substrate,
                        flat_object, remove_objects)
@@ -122,9 +125,8 @@ def build_lights(scene):
 
 
 def configure_cycles(scene, render):
-    """Cycles on the CPU, the scene's sampling and bounces, 8-bit sRGB PNG."""
+    """Cycles (its device: `load`), the scene's sampling and bounces, 8-bit sRGB PNG."""
     scene.render.engine = "CYCLES"
-    scene.cycles.device = "CPU"
     scene.render.resolution_percentage = 100
     scene.cycles.samples = int(render["samples"])
     scene.cycles.max_bounces = int(render["max_bounces"])
@@ -211,7 +213,7 @@ def id_pass_settings(scene):
 class Scene:
     """The built scene and the handles that parameters act on."""
 
-    def __init__(self, spec, mesh_path):
+    def __init__(self, spec, mesh):
         self.spec = spec
         self.parameters = {p["name"]: p for p in spec["parameters"]}
         unknown = [p for p in spec["parameters"] if p["target"] not in SETTERS]
@@ -219,7 +221,7 @@ class Scene:
             raise ValueError("parameter %r: unknown target %r (known: %s)" % (unknown[0]["name"], unknown[0]["target"], ", ".join(sorted(SETTERS))))
         bpy.ops.wm.read_factory_settings(use_empty=True)
         self.scene = bpy.context.scene
-        self.array = ViaArray(spec, mesh_path)
+        self.array = ViaArray(spec, mesh)
         self.glass, self.glass_bsdf = principled_material("glass")
         self.debris, debris_bsdf = principled_material("debris")
         principled_input(debris_bsdf, "Base Color").default_value = (0.25, 0.22, 0.2, 1.0)
@@ -340,12 +342,15 @@ def id_material(rgb):
     return emission_material("id_%d_%d_%d" % (r, g, b), 1.0, (r / 255.0, g / 255.0, b / 255.0))
 
 
-def load(scene_path, mesh_path, threads=None):
-    """Builds the scene; `threads` fixes Cycles' CPU threads (workers sharing
-    a machine split its cores instead of all claiming every core)."""
-    with open(scene_path, encoding="utf-8") as f:
-        spec = json.load(f)
-    scene = Scene(spec, mesh_path)
+def load(spec, mesh, threads=None):
+    """Builds the scene from the scene file's contents and the via mesh
+    ({"name": ..., "text": OBJ}) on the scene's `render.device`; `threads`
+    fixes Cycles' CPU threads (workers sharing a machine split its cores
+    instead of all claiming every core; unset, Cycles takes every core of
+    the machine it runs on)."""
+    scene = Scene(spec, mesh)
+    # After the build: it reads the factory settings, which choose no device.
+    scene.devices = devices.enable(scene.scene, spec["render"]["device"])
     if threads:
         scene.scene.render.threads_mode = "FIXED"
         scene.scene.render.threads = int(threads)

@@ -11,31 +11,31 @@ import math
 import bpy
 
 
-def read_obj(path):
-    """Vertices and faces of an OBJ file (v and f records), 0-based."""
+def read_obj(text, name):
+    """Vertices and faces of an OBJ file's text (v and f records), 0-based;
+    `name` names the file in errors."""
     vertices, faces = [], []
-    with open(path, encoding="utf-8") as f:
-        for number, line in enumerate(f, 1):
-            parts = line.split()
-            if not parts:
-                continue
-            if parts[0] == "v":
-                vertices.append(tuple(float(x) for x in parts[1:4]))
-            elif parts[0] == "f":
-                faces.append(tuple(int(p.split("/")[0]) - 1 for p in parts[1:]))
+    for line in text.splitlines():
+        parts = line.split()
+        if not parts:
+            continue
+        if parts[0] == "v":
+            vertices.append(tuple(float(x) for x in parts[1:4]))
+        elif parts[0] == "f":
+            faces.append(tuple(int(p.split("/")[0]) - 1 for p in parts[1:]))
     if not vertices or not faces:
-        raise ValueError("%s: no vertices or faces in the OBJ file" % path)
+        raise ValueError("%s: no vertices or faces in the OBJ file" % name)
     return vertices, faces
 
 
-def tube_rings(vertices, faces, path):
+def tube_rings(vertices, faces, name):
     """The rings of a capped tube as tgv-twin writes it (Model 2, the
     template): rings of equal size bottom to top, then two cap centres."""
     quads = sum(1 for f in faces if len(f) == 4)
     around = sum(1 for f in faces if len(f) == 3) // 2
     count = quads // around + 1 if around else 0
     if around < 3 or len(vertices) != count * around + 2 or quads != (count - 1) * around:
-        raise ValueError("%s: not a capped tube (rings of equal size plus two cap centres), as tgv-twin's meshes are" % path)
+        raise ValueError("%s: not a capped tube (rings of equal size plus two cap centres), as tgv-twin's meshes are" % name)
     return [vertices[k * around:(k + 1) * around] for k in range(count)]
 
 
@@ -176,11 +176,11 @@ def cell_corners_between(cx, cy, a, b, cell):
 class ViaArray:
     """The via mesh's rings and the array's nominal geometry, read once."""
 
-    def __init__(self, spec, mesh_path):
-        vertices, faces = read_obj(mesh_path)
+    def __init__(self, spec, mesh):
+        vertices, faces = read_obj(mesh["text"], mesh["name"])
         self.z_min = min(v[2] for v in vertices)
         self.height = max(v[2] for v in vertices) - self.z_min
-        self.rings = tube_rings(vertices, faces, mesh_path)
+        self.rings = tube_rings(vertices, faces, mesh["name"])
         arr = spec["array"]
         cols, rows = int(arr["columns"]), int(arr["rows"])
         px, py, margin = float(arr["pitch_x"]), float(arr["pitch_y"]), float(arr["margin"])

@@ -3,7 +3,10 @@ JSON reply per line on the protocol channel. Python stdlib and bpy only.
 
 Run as    blender -b --factory-startup --python-exit-code 1 -P worker.py -- ARGS
 or        python worker.py -- ARGS          (a Python with the bpy module)
-ARGS:     --out-dir DIR [--threads N]
+ARGS:     [--out-dir DIR] [--threads N]
+          --out-dir: where renders are written (default: a private temporary
+          folder, removed at exit); --threads: Cycles' CPU threads (default:
+          every core of the machine the worker runs on).
 
 Blender's C code writes its own chatter ("Fra:1 Mem:...", "Saved: ...") to file
 descriptor 1, so at start the real stdout is duplicated to a private handle and
@@ -11,13 +14,20 @@ fd 1 is pointed at stderr. Replies carry the prefix MARKER, so a reader can skip
 any stray line that still reaches the channel.
 
 Requests (every one may carry an "id", echoed in the reply):
-  {"cmd": "hello"}                    protocol, Blender version, features, the setter targets
-  {"cmd": "load_scene", "scene": PATH, "mesh": PATH}   the scene file with every key given
+  {"cmd": "hello"}                    protocol, Blender version, features, the setter
+                                      targets, the compute devices found, the cores
+  {"cmd": "load_scene", "scene": SCENE, "mesh": {"name": NAME, "text": OBJ}}
+                                      the scene file's contents with every key given
+                                      (its render.device chooses the device) and the via
+                                      mesh's: nothing is read from the client's disk
   {"cmd": "render", "params": {NAME: VALUE}, "file": NAME.png, "seed": N, "samples": N?,
-   "mask": NAME.png?, "ids": NAME.png?, "resolution": [W, H]?, "layout": LAYOUT?}
+   "mask": NAME.png?, "ids": NAME.png?, "resolution": [W, H]?, "layout": LAYOUT?,
+   "inline": BOOL?}
                                       optionally also the hole mask and the ID pass, at
                                       another size, with the geometry of LAYOUT
-                                      (tgv-twin's src/twin/layout.rs says what it holds)
+                                      (tgv-twin's src/twin/layout.rs says what it holds);
+                                      inline: the reply carries the PNGs' bytes
+                                      ("files": {NAME: BASE64}) and the files are removed
   {"cmd": "chatter", "lines": N}      writes N junk lines to fd 1 (tests the channel)
   {"cmd": "shutdown"}
 Replies: {"id": ..., "ok": true, ...} or {"id": ..., "ok": false, "error": MESSAGE}.
@@ -25,12 +35,16 @@ Renders go only to plain file names inside --out-dir; nothing received is
 evaluated as code.
 """
 
+import atexit
+import base64
 import json
 import os
+import shutil
 import sys
+import tempfile
 import time
 
-PROTOCOL_VERSION = 3
+PROTOCOL_VERSION = 4
 MARKER = "@tgv-twin@ "
 
 _channel = None
@@ -58,8 +72,6 @@ def parse_args(argv):
             raise SystemExit("worker.py: unknown or incomplete argument %r" % args[i])
         options[key] = args[i + 1]
         i += 2
-    if not options["out_dir"]:
-        raise SystemExit("worker.py: --out-dir is required")
     return options
 
 
@@ -67,12 +79,13 @@ class Worker:
     def __init__(self, options):
         import bpy  # noqa: F401  (fails early and clearly outside Blender)
 
-        self.out_dir = os.path.realpath(options["out_dir"])
+        self.out_dir = os.path.realpath(options["out_dir"] or private_dir())
         self.threads = int(options["threads"]) if options["threads"] else None
         self.scene = None
 
     def hello(self, _request):
         import bpy
+        import devices
         import scene_builder
 
         return {
@@ -81,17 +94,22 @@ class Worker:
             "features": {"denoiser": scene_builder.denoiser_available()},
             "scene_loaded": self.scene is not None,
             "targets": sorted(scene_builder.SETTERS),
+            "devices": devices.find(),
+            "cores": os.cpu_count() or 1,
         }
 
     def load_scene(self, request):
         import scene_builder
 
-        for key in ("scene", "mesh"):
-            if not isinstance(request.get(key), str):
-                raise ValueError("load_scene needs %r as a path" % key)
+        scene, mesh = request.get("scene"), request.get("mesh")
+        if not isinstance(scene, dict) or not isinstance(scene.get("render"), dict):
+            raise ValueError("load_scene needs 'scene': the scene file's contents (a JSON object)")
+        if not (isinstance(mesh, dict) and isinstance(mesh.get("name"), str) and isinstance(mesh.get("text"), str)):
+            raise ValueError("load_scene needs 'mesh': {\"name\": file name, \"text\": the OBJ file's text}")
         started = time.perf_counter()
-        self.scene = scene_builder.load(request["scene"], request["mesh"], self.threads)
-        return {"build_s": time.perf_counter() - started, "holes": len(self.scene.array.centres)}
+        self.scene = scene_builder.load(scene, mesh, self.threads)
+        return {"build_s": time.perf_counter() - started, "holes": len(self.scene.array.centres),
+                "devices": self.scene.devices}
 
     def render(self, request):
         if self.scene is None:
@@ -134,6 +152,8 @@ class Worker:
             reply["ids"] = os.path.join(self.out_dir, ids)
             self.scene.render_ids(reply["ids"])
         reply["labels_s"] = time.perf_counter() - started
+        if request.get("inline"):
+            reply["files"] = take_files([reply[k] for k in ("path", "mask", "ids") if k in reply])
         return reply
 
     def chatter(self, request):
@@ -142,6 +162,24 @@ class Worker:
             os.write(1, ("Fra:1 Mem:%d.00M chatter line %d\n" % (i, i)).encode())
         print("python-level chatter")
         return {"lines": lines}
+
+
+def private_dir():
+    """A temporary folder of this worker's own, removed when it exits."""
+    path = tempfile.mkdtemp(prefix="tgv-twin-worker-")
+    atexit.register(shutil.rmtree, path, True)
+    return path
+
+
+def take_files(paths):
+    """The files' bytes as base64 by file name; the files are removed (an
+    inline reply leaves nothing behind on the worker's disk)."""
+    files = {}
+    for path in paths:
+        with open(path, "rb") as f:
+            files[os.path.basename(path)] = base64.b64encode(f.read()).decode("ascii")
+        os.remove(path)
+    return files
 
 
 def serve(worker):
@@ -173,7 +211,8 @@ def main():
     open_channel()
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     options = parse_args(sys.argv)
-    os.makedirs(options["out_dir"], exist_ok=True)
+    if options["out_dir"]:
+        os.makedirs(options["out_dir"], exist_ok=True)
     try:
         worker = Worker(options)
     except Exception as e:

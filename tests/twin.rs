@@ -12,8 +12,8 @@ use std::time::Duration;
 
 use common::small_mesh;
 use tgv_twin::twin::{
-    self, Histogram, PoolOptions, RenderJob, Renderer, RendererOptions, SceneSpec, Worker, WorkerCommand,
-    WorkerError, WorkerPool,
+    self, Histogram, PoolOptions, RenderJob, Renderer, RendererOptions, SceneLoad, SceneSpec, Worker,
+    WorkerCommand, WorkerError, WorkerPool,
 };
 
 const T: Duration = Duration::from_secs(300);
@@ -28,7 +28,8 @@ fn runtimes() -> Vec<PathBuf> {
 }
 
 fn command(blender: &Path, dir: &Path, scene: &Path, mesh: &Path) -> WorkerCommand {
-    WorkerCommand::blender(blender, &twin::worker_script(), dir, scene, mesh)
+    let load = SceneLoad::new(SceneSpec::load(scene).unwrap(), scene, mesh).unwrap();
+    WorkerCommand::blender(blender, &twin::worker_script(), dir, Some(load))
 }
 
 fn params(pairs: &[(&str, f64)]) -> BTreeMap<String, f64> {
@@ -45,6 +46,10 @@ async fn protocol_against_the_real_worker_on_both_runtimes() {
         assert!(w.hello.scene_loaded);
         let version = w.hello.blender.clone();
         println!("{}: Blender {version}, denoiser {}", blender.display(), w.hello.features.denoiser);
+        println!("devices found: {:?}; rendering on {:?}", w.hello.devices, w.devices);
+        assert_eq!(w.hello.devices.first().map(|d| d.kind.as_str()), Some("CPU"), "{:?}", w.hello.devices);
+        assert!(w.hello.cores >= 1);
+        assert_eq!(w.devices, w.hello.devices[..1], "the scene's device: the CPU");
 
         let r = w.render(&RenderJob::new(params(&[("sun_energy", 4.0)]), "a.png", 1), T).await.unwrap();
         assert_eq!(r.applied["sun_energy"], 4.0);
@@ -199,8 +204,7 @@ async fn a_killed_worker_gives_a_clear_error_and_the_pool_restarts_it() {
     let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
     assert!(stat.is_empty() || stat.contains(") Z "), "hung worker {pid} still running: {stat}");
 
-    let pool =
-        WorkerPool::start(cmd, PoolOptions { workers: 1, retries: 0, ..Default::default() }).await.unwrap();
+    let pool = WorkerPool::start(vec![cmd], PoolOptions { retries: 0, ..Default::default() }).await.unwrap();
     let victim = pool.pids().await[0];
     let killer = tokio::spawn(async move {
         tokio::time::sleep(Duration::from_millis(300)).await;
@@ -260,7 +264,7 @@ async fn a_pool_of_two_renders_a_batch_in_order() {
     let dir = tempfile::tempdir().unwrap();
     let (scene, mesh) = (ci_scene(dir.path(), 64, 48), small_mesh(dir.path()));
     let cmd = command(&blender, dir.path(), &scene, &mesh);
-    let pool = WorkerPool::start(cmd, PoolOptions { workers: 2, ..Default::default() }).await.unwrap();
+    let pool = WorkerPool::start(vec![cmd.clone(), cmd], PoolOptions::default()).await.unwrap();
     let jobs: Vec<RenderJob> = (0..4)
         .map(|i| RenderJob::new(params(&[("sun_energy", 1.0 + i as f64)]), format!("j{i}.png"), 1))
         .collect();

@@ -8,6 +8,7 @@ use clap::Args;
 use tgv_twin::commands::{self, Method};
 use tgv_twin::twin::{Reward, Timeouts};
 
+use super::backend::BackendArgs;
 use super::twin::parse_resolution;
 
 #[derive(Args)]
@@ -15,6 +16,8 @@ pub struct SensitivityArgs {
     /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
     #[arg(long)]
     blender: Option<PathBuf>,
+    #[command(flatten)]
+    backend: BackendArgs,
     /// Scene file (default: the shipped scenes/tgv_array_8x6.json).
     #[arg(long)]
     scene: Option<PathBuf>,
@@ -55,6 +58,7 @@ impl From<SensitivityArgs> for commands::SensitivityOptions {
         let [w, h] = a.resolution.unwrap_or([0, 0]);
         Self {
             blender: a.blender,
+            backend: a.backend.into(),
             scene: a.scene,
             mesh: a.mesh,
             params: a.params,
@@ -75,6 +79,8 @@ pub struct AlignArgs {
     /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
     #[arg(long)]
     blender: Option<PathBuf>,
+    #[command(flatten)]
+    backend: BackendArgs,
     /// Scene file (default: the shipped scenes/tgv_array_8x6.json).
     #[arg(long)]
     scene: Option<PathBuf>,
@@ -130,6 +136,7 @@ impl From<AlignArgs> for commands::AlignOptions {
         let [w, h] = a.resolution.unwrap_or([0, 0]);
         Self {
             blender: a.blender,
+            backend: a.backend.into(),
             scene: a.scene,
             mesh: a.mesh,
             target: a.target,

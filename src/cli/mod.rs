@@ -3,6 +3,7 @@
 //! no clap type crosses into the library.
 
 mod align;
+mod backend;
 #[cfg(feature = "rl")]
 mod ppo;
 #[cfg(feature = "rl")]

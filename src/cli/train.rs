@@ -8,6 +8,7 @@ use clap::Args;
 use tgv_twin::commands;
 use tgv_twin::twin::Timeouts;
 
+use super::backend::BackendArgs;
 use super::ppo::PpoArgs;
 use super::twin::{parse_resolution, ObjectiveArgs};
 
@@ -16,6 +17,8 @@ pub struct TrainArgs {
     /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
     #[arg(long)]
     blender: Option<PathBuf>,
+    #[command(flatten)]
+    backend: BackendArgs,
     /// Scene file (new run default: the shipped scenes/tgv_array_8x6.json).
     #[arg(long)]
     scene: Option<PathBuf>,
@@ -67,6 +70,7 @@ impl From<TrainArgs> for commands::TrainOptions {
     fn from(a: TrainArgs) -> Self {
         Self {
             blender: a.blender,
+            backend: a.backend.into(),
             scene: a.scene,
             mesh: a.mesh,
             target: a.target,
@@ -105,6 +109,8 @@ pub struct CompareArgs {
     /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
     #[arg(long)]
     blender: Option<PathBuf>,
+    #[command(flatten)]
+    backend: BackendArgs,
     #[arg(long, default_value_t = 1)]
     workers: usize,
 }
@@ -118,6 +124,7 @@ impl From<CompareArgs> for commands::CompareOptions {
             baseline_budget: a.baseline_budget,
             seed: a.seed,
             blender: a.blender,
+            backend: a.backend.into(),
             workers: a.workers,
         }
     }
@@ -130,6 +137,8 @@ pub struct RunArgs {
     /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
     #[arg(long)]
     blender: Option<PathBuf>,
+    #[command(flatten)]
+    backend: BackendArgs,
     /// Your own target micrograph; without it the target is rendered from
     /// the calibrated scene at --target-params.
     #[arg(long)]
@@ -174,6 +183,7 @@ impl From<RunArgs> for commands::PipelineOptions {
         Self {
             out: a.out,
             blender: a.blender,
+            backend: a.backend.into(),
             target: a.target,
             target_params: a.target_params,
             steps_stage1: a.steps_stage1,

@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
+use super::backend::BackendArgs;
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::{Args, Subcommand};
 use tgv_twin::commands::{self, BenchSection};
@@ -13,6 +14,8 @@ pub struct RenderArgs {
     /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
     #[arg(long)]
     blender: Option<PathBuf>,
+    #[command(flatten)]
+    backend: BackendArgs,
     /// Scene file (default: the shipped scenes/tgv_array_8x6.json, wherever tgv-twin is installed).
     #[arg(long)]
     scene: Option<PathBuf>,
@@ -40,6 +43,7 @@ impl From<RenderArgs> for commands::RenderRequest {
     fn from(a: RenderArgs) -> Self {
         Self {
             blender: a.blender,
+            backend: a.backend.into(),
             scene: a.scene,
             mesh: a.mesh,
             params: a.params,
@@ -161,6 +165,8 @@ pub struct GenerateArgs {
     /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
     #[arg(long)]
     blender: Option<PathBuf>,
+    #[command(flatten)]
+    backend: BackendArgs,
 }
 
 #[derive(Subcommand)]
@@ -218,6 +224,7 @@ impl From<GenerateArgs> for commands::GenerateOptions {
             vias: a.vias,
             shard: a.shard,
             blender: a.blender,
+            backend: a.backend.into(),
             timeouts: Timeouts::default(),
         }
     }

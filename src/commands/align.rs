@@ -68,6 +68,8 @@ pub const CMA_SIGMA: f64 = 0.4;
 #[derive(Debug, Clone)]
 pub struct AlignOptions {
     pub blender: Option<PathBuf>,
+    /// Where and on what the workers render (default: local, the scene's device).
+    pub backend: crate::twin::Backend,
     /// Default: the shipped scenes/tgv_array_8x6.json.
     pub scene: Option<PathBuf>,
     /// Default: the paper's via, written into `out`.
@@ -114,6 +116,8 @@ pub struct AlignReport {
     /// parameters above the view cannot identify.
     pub identifiability: Option<RewardAnalysis>,
     pub blender_build: String,
+    /// Cycles' device of the search (CPU and GPU renders differ slightly).
+    pub device: twin::Device,
     pub seconds: f64,
     pub files: Vec<PathBuf>,
 }
@@ -196,7 +200,8 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
     let renderer = Renderer::start(
         &RendererOptions::new(&blender, &search_scene, &mesh, &opts.out.join("search/renders"))
             .workers(opts.workers)
-            .timeouts(opts.timeouts),
+            .timeouts(opts.timeouts)
+            .backend(opts.backend.clone()),
     )?;
     let objective = renderer.objective(opts.reward, &opts.target, opts.mask.as_deref())?;
     let (found, renderer) = search(opts.method, renderer, &objective, opts.budget, opts.seed)?;
@@ -206,7 +211,7 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
         None
     };
     let (search_size, search_samples) = (renderer.size(), renderer.scene().render.samples);
-    let blender_build = renderer.hello().blender.clone();
+    let (blender_build, device) = (renderer.hello().blender.clone(), renderer.scene().render.device);
     renderer.shutdown();
     let full = FullSize::render(opts, &blender, &scene, &mesh, &found.best_params)?;
     let files = write_outputs(opts, &found, &full)?;
@@ -227,6 +232,7 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
         convergence: found.best_so_far.clone(),
         identifiability,
         blender_build,
+        device,
         seconds: started.elapsed().as_secs_f64(),
         files,
     };
@@ -331,7 +337,8 @@ impl FullSize {
     ) -> Result<Self> {
         let renderer = Renderer::start(
             &RendererOptions::new(blender, scene, mesh, &opts.out.join("search/full"))
-                .timeouts(opts.timeouts),
+                .timeouts(opts.timeouts)
+                .backend(opts.backend.clone()),
         )?;
         let rendered = renderer.render(vec![RenderJob::new(params.clone(), "best.png", 0)])?.remove(0);
         let image = opts.out.join("best.png");

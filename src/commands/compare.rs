@@ -25,6 +25,8 @@ pub struct CompareOptions {
     pub baseline_budget: usize,
     pub seed: u64,
     pub blender: Option<PathBuf>,
+    /// Where and on what the workers render (default: local, the scene's device).
+    pub backend: crate::twin::Backend,
     pub workers: usize,
 }
 
@@ -139,7 +141,8 @@ fn run_baselines(opts: &CompareOptions) -> Result<Vec<SearchResult>> {
     let blender = opts.blender.clone().unwrap_or(info.blender.clone());
     let mut renderer = Renderer::start(
         &RendererOptions::new(&blender, &info.scene, &info.mesh, &opts.out.join("renders"))
-            .workers(opts.workers),
+            .workers(opts.workers)
+            .backend(opts.backend.clone()),
     )?;
     // The baselines minimise what the run's agent did.
     let objective = renderer.objective(info.reward, &opts.target, info.mask.as_deref())?;

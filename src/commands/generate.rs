@@ -82,6 +82,8 @@ pub struct GenerateOptions {
     pub vias: Option<PathBuf>,
     pub shard: Shard,
     pub blender: Option<PathBuf>,
+    /// Where and on what the workers render (default: local, the scene's device).
+    pub backend: crate::twin::Backend,
     pub timeouts: Timeouts,
 }
 
@@ -580,7 +582,8 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
         let renderer = Renderer::start(
             &RendererOptions::new(&source.blender, &source.scene, &source.mesh, &partial)
                 .workers(opts.workers)
-                .timeouts(opts.timeouts),
+                .timeouts(opts.timeouts)
+                .backend(opts.backend.clone()),
         )?;
         startup_seconds = start.elapsed().as_secs_f64();
         note_build(&opts.out, &mut builds, source.aligned_build.as_deref(), &renderer);

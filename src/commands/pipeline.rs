@@ -25,6 +25,8 @@ use crate::twin::{self, Physical, RenderJob, Renderer, RendererOptions, Timeouts
 pub struct PipelineOptions {
     pub out: PathBuf,
     pub blender: Option<PathBuf>,
+    /// Where and on what the workers render (default: local, the scene's device).
+    pub backend: crate::twin::Backend,
     /// Your own target micrograph; without it the target is rendered from
     /// the calibrated scene at `target_params`.
     pub target: Option<PathBuf>,
@@ -209,7 +211,8 @@ fn render_target(
     let spec = crate::twin::SceneSpec::load(&layout.scene2)?;
     let truth = super::read_params(&params, &spec)?;
     let job = RenderJob::new(truth.clone(), "target.png", 777);
-    let renderer = RendererOptions::new(&layout.blender, &layout.scene2, &layout.mesh, &opts.out);
+    let renderer = RendererOptions::new(&layout.blender, &layout.scene2, &layout.mesh, &opts.out)
+        .backend(opts.backend.clone());
     let (rendered, _) = Renderer::render_once(&renderer, job)?;
     report.add("![target](target.png)");
     Ok((rendered.path, truth))
@@ -244,6 +247,7 @@ fn train_stages(
     );
     let base = TrainOptions {
         blender: Some(layout.blender.clone()),
+        backend: opts.backend.clone(),
         workers: Some(opts.workers),
         checkpoint_every: 1,
         timeouts: Timeouts::default(),
@@ -316,6 +320,7 @@ fn compare_step(
         baseline_budget: budget,
         seed: opts.seed,
         blender: Some(layout.blender.clone()),
+        backend: opts.backend.clone(),
         workers: opts.workers,
     })?;
     report.text(&cmp);
@@ -335,6 +340,7 @@ fn align_step(
     let out = opts.out.join("align");
     let align_opts = AlignOptions {
         blender: Some(layout.blender.clone()),
+        backend: opts.backend.clone(),
         scene: Some(layout.scene2.clone()),
         mesh: Some(layout.mesh.clone()),
         target: target.to_owned(),
@@ -427,6 +433,7 @@ fn dataset_step(opts: &PipelineOptions, layout: &Layout, report: &mut Report) ->
         out: dataset,
         workers: opts.workers,
         blender: Some(layout.blender.clone()),
+        backend: opts.backend.clone(),
         ..Default::default()
     })?;
     report.text(g);

@@ -27,6 +27,8 @@ pub const STEP: f64 = 0.05;
 #[derive(Debug, Clone)]
 pub struct SensitivityOptions {
     pub blender: Option<PathBuf>,
+    /// Where and on what the workers render (default: local, the scene's device).
+    pub backend: crate::twin::Backend,
     /// Default: the shipped scenes/tgv_array_8x6.json.
     pub scene: Option<PathBuf>,
     /// Default: the paper's via, written into `out`.
@@ -52,6 +54,7 @@ impl Default for SensitivityOptions {
     fn default() -> Self {
         Self {
             blender: None,
+            backend: Default::default(),
             scene: None,
             mesh: None,
             params: None,
@@ -218,7 +221,8 @@ pub fn sensitivity(opts: &SensitivityOptions) -> Result<SensitivityReport> {
     let renderer = Renderer::start(
         &RendererOptions::new(&blender, &scene, &mesh, &opts.out.join("renders"))
             .workers(opts.workers)
-            .timeouts(opts.timeouts),
+            .timeouts(opts.timeouts)
+            .backend(opts.backend.clone()),
     )?;
     let spec = renderer.scene().clone();
     let rewards = if opts.rewards.is_empty() { Reward::ALL.to_vec() } else { opts.rewards.clone() };

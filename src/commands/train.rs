@@ -21,6 +21,8 @@ use crate::twin::{self, RenderJob, Renderer, RendererOptions, Reward, SceneSpec,
 #[derive(Debug, Clone, Default)]
 pub struct TrainOptions {
     pub blender: Option<PathBuf>,
+    /// Where and on what the workers render (default: local, the scene's device).
+    pub backend: crate::twin::Backend,
     /// New run default: the shipped `scenes/tgv_array_8x6.json`.
     pub scene: Option<PathBuf>,
     /// New run default: the paper's via, written into the run folder.
@@ -271,7 +273,8 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let renderer = Renderer::start(
         &RendererOptions::new(&info.blender, &info.scene, &info.mesh, &run.renders())
             .workers(info.workers)
-            .timeouts(opts.timeouts),
+            .timeouts(opts.timeouts)
+            .backend(opts.backend.clone()),
     )?;
     info.target = resolve_target(opts, &info, &spec, &renderer, &run)?;
     let objective = renderer.objective(info.reward, &info.target, info.mask.as_deref())?;
@@ -285,6 +288,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         start_step: agent.total_steps,
         steps: opts.steps,
         blender_build: renderer.hello().blender.clone(),
+        device: renderer.scene().render.device,
         reward: info.reward,
     });
     run.write_info(&info)?;

@@ -74,6 +74,8 @@ impl fmt::Display for RenderSummary {
 #[derive(Debug, Clone)]
 pub struct RenderRequest {
     pub blender: Option<PathBuf>,
+    /// Where and on what the workers render (default: local, the scene's device).
+    pub backend: crate::twin::Backend,
     pub scene: Option<PathBuf>,
     pub mesh: PathBuf,
     pub params: Option<PathBuf>,
@@ -101,7 +103,9 @@ pub fn render(req: &RenderRequest) -> Result<RenderSummary> {
     // Blender writes a temporary name; the rename makes the output appear whole.
     let partial = format!("{}.rendering.png", name.trim_end_matches(".png"));
     let blender = twin::resolve_blender(req.blender.as_deref());
-    let opts = RendererOptions::new(&blender, &scene_path, &req.mesh, &dir).timeouts(req.timeouts);
+    let opts = RendererOptions::new(&blender, &scene_path, &req.mesh, &dir)
+        .timeouts(req.timeouts)
+        .backend(req.backend.clone());
     let job = RenderJob { samples: req.samples, ..RenderJob::new(params, &partial, req.seed) };
     let (rendered, hello) = match Renderer::render_once(&opts, job) {
         Err(TwinError::Interrupted) => bail!("interrupted: Blender stopped, nothing written"),

@@ -76,6 +76,9 @@ pub struct StageInfo {
     /// another build renders the same parameters differently.
     #[serde(default)]
     pub blender_build: String,
+    /// Cycles' device for this stage (CPU and GPU renders differ slightly).
+    #[serde(default)]
+    pub device: crate::twin::Device,
     #[serde(default)]
     pub reward: crate::twin::Reward,
 }

@@ -3,6 +3,7 @@
 //! histograms. Blender runs as separate processes; this side owns everything
 //! but the rendering.
 
+pub mod backend;
 pub mod histogram;
 pub mod identify;
 pub mod layout;
@@ -15,13 +16,14 @@ pub mod worker;
 
 use std::path::{Path, PathBuf};
 
+pub use backend::{Backend, WorkerLine, WorkerLineError};
 pub use histogram::{load_rgb, Histogram, ImageError};
 pub use layout::{Cut, CutShape, Layout, Particle, ViaSite};
 pub use objective::{Objective, ObjectiveError, Reward};
 pub use pool::{PoolOptions, WorkerPool};
 pub use renderer::{Observed, Renderer, RendererOptions, Scored, Timeouts, TwinError};
-pub use scene::{ParamError, Physical, SceneError, SceneSpec};
-pub use worker::{RenderJob, Rendered, Worker, WorkerCommand, WorkerError};
+pub use scene::{Device, ParamError, Physical, SceneError, SceneSpec};
+pub use worker::{ComputeDevice, RenderJob, Rendered, SceneLoad, Worker, WorkerCommand, WorkerError};
 
 /// A file shipped with tgv-twin (`scenes/…`, `blender_scripts/…`), found
 /// where `TGV_SHARE` points, else in the source tree the binary was built

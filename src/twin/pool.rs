@@ -1,5 +1,6 @@
-//! A pool of N workers that renders a batch of jobs in parallel. A worker that
-//! dies or hangs is replaced by a fresh one, and its job in flight is retried
+//! A pool of workers, one per command (local or anywhere), that renders a
+//! batch of jobs in parallel. A worker that dies or hangs is replaced by a
+//! fresh one from the same command, and its job in flight is retried
 //! (`retries` times), so a crash loses at most that one render.
 
 use std::collections::VecDeque;
@@ -10,11 +11,10 @@ use futures::future::join_all;
 use tokio::sync::Mutex;
 
 use super::renderer::Timeouts;
-use super::worker::{Hello, RenderJob, Rendered, Worker, WorkerCommand, WorkerError};
+use super::worker::{ComputeDevice, Hello, RenderJob, Rendered, Worker, WorkerCommand, WorkerError};
 
 #[derive(Debug, Clone, Copy)]
 pub struct PoolOptions {
-    pub workers: usize,
     /// Start-up, scene build included.
     pub startup_timeout: Duration,
     pub render_timeout: Duration,
@@ -23,52 +23,56 @@ pub struct PoolOptions {
 
 impl Default for PoolOptions {
     fn default() -> Self {
-        Self { workers: 1, startup_timeout: Timeouts::STARTUP, render_timeout: Timeouts::RENDER, retries: 2 }
+        Self { startup_timeout: Timeouts::STARTUP, render_timeout: Timeouts::RENDER, retries: 2 }
     }
 }
 
 pub struct WorkerPool {
-    command: WorkerCommand,
     options: PoolOptions,
-    slots: Vec<Arc<Mutex<Option<Worker>>>>,
+    /// Each worker's command and the worker, None while it is to be (re)started.
+    slots: Vec<(WorkerCommand, Arc<Mutex<Option<Worker>>>)>,
     restarts: Arc<std::sync::atomic::AtomicUsize>,
     repeats: Arc<std::sync::atomic::AtomicUsize>,
     hello: Hello,
+    devices: Vec<ComputeDevice>,
 }
 
 impl WorkerPool {
-    /// Starts all workers (in parallel: each builds the scene). With several
-    /// workers each gets an equal share of the machine's cores for Cycles.
-    pub async fn start(command: WorkerCommand, options: PoolOptions) -> Result<Self, WorkerError> {
-        let n = options.workers.max(1);
-        let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
-        let command = if n > 1 { command.with_threads((cores / n).max(1)) } else { command };
-        let started = join_all((0..n).map(|_| {
-            let command = command.clone();
-            async move { Worker::spawn(&command, options.startup_timeout).await }
-        }))
-        .await;
-        // A worker lost while starting is started again at its first job; only
-        // a pool in which no worker starts (a wrong command, say) is an error.
-        if started.iter().all(Result::is_err) {
-            return Err(started.into_iter().find_map(Result::err).expect("n ≥ 1"));
+    /// Starts one worker per command (in parallel: each builds the scene).
+    pub async fn start(commands: Vec<WorkerCommand>, options: PoolOptions) -> Result<Self, WorkerError> {
+        assert!(!commands.is_empty(), "a pool needs a worker");
+        let started = join_all(commands.iter().map(|c| Worker::spawn(c, options.startup_timeout))).await;
+        // A worker lost while starting is started again at its first job; a
+        // command that cannot start (a wrong --worker line), another protocol
+        // or a refused scene is an error, as is a pool in which none starts.
+        let is_setup = |e: &WorkerError| !matches!(e, WorkerError::Died { .. } | WorkerError::Hung { .. });
+        let setup_error = started.iter().position(|w| w.as_ref().is_err_and(is_setup));
+        if let Some(i) = setup_error.or(started.iter().all(Result::is_err).then_some(0)) {
+            return Err(started.into_iter().nth(i).and_then(Result::err).expect("an error at i"));
         }
-        let hello = started.iter().find_map(|w| w.as_ref().ok()).expect("one started").hello.clone();
-        let slots = started
+        let first = started.iter().find_map(|w| w.as_ref().ok()).expect("one started");
+        let (hello, devices) = (first.hello.clone(), first.devices.clone());
+        let slots = commands
             .into_iter()
-            .map(|w| {
+            .zip(started)
+            .map(|(command, w)| {
                 if let Err(e) = &w {
                     tracing::warn!("{e}");
                 }
-                Arc::new(Mutex::new(w.ok()))
+                (command, Arc::new(Mutex::new(w.ok())))
             })
             .collect();
-        Ok(Self { command, options, slots, restarts: Default::default(), repeats: Default::default(), hello })
+        Ok(Self { options, slots, restarts: Default::default(), repeats: Default::default(), hello, devices })
     }
 
     /// The handshake of the first worker that started.
     pub fn hello(&self) -> &Hello {
         &self.hello
+    }
+
+    /// The devices the first worker that started renders on.
+    pub fn devices(&self) -> &[ComputeDevice] {
+        &self.devices
     }
 
     pub fn size(&self) -> usize {
@@ -89,7 +93,7 @@ impl WorkerPool {
     /// Pids of the live workers (for tests and fault injection).
     pub async fn pids(&self) -> Vec<u32> {
         let mut pids = Vec::new();
-        for slot in &self.slots {
+        for (_, slot) in &self.slots {
             if let Some(w) = slot.lock().await.as_ref() {
                 pids.push(w.pid());
             }
@@ -101,13 +105,13 @@ impl WorkerPool {
     pub async fn render_batch(&self, jobs: Vec<RenderJob>) -> Vec<Result<Rendered, WorkerError>> {
         let total = jobs.len();
         let queue = Arc::new(Mutex::new(jobs.into_iter().enumerate().collect::<VecDeque<_>>()));
-        let runs = self.slots.iter().map(|slot| {
+        let runs = self.slots.iter().map(|(command, slot)| {
             let (slot, queue) = (slot.clone(), queue.clone());
             async move {
                 let mut done = Vec::new();
                 loop {
                     let Some((index, job)) = queue.lock().await.pop_front() else { break };
-                    done.push((index, self.render_on(&slot, &job).await));
+                    done.push((index, self.render_on(command, &slot, &job).await));
                 }
                 done
             }
@@ -121,6 +125,7 @@ impl WorkerPool {
 
     async fn render_on(
         &self,
+        command: &WorkerCommand,
         slot: &Mutex<Option<Worker>>,
         job: &RenderJob,
     ) -> Result<Rendered, WorkerError> {
@@ -130,7 +135,7 @@ impl WorkerPool {
             // A worker that dies while starting counts as a failed attempt too.
             let result = match guard.as_mut() {
                 Some(worker) => worker.render(job, self.options.render_timeout).await,
-                None => match Worker::spawn(&self.command, self.options.startup_timeout).await {
+                None => match Worker::spawn(command, self.options.startup_timeout).await {
                     Ok(w) => {
                         self.restarts.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                         *guard = Some(w);
@@ -158,7 +163,7 @@ impl WorkerPool {
 
     /// Shuts every worker down cleanly.
     pub async fn shutdown(self) {
-        for slot in self.slots {
+        for (_, slot) in self.slots {
             if let Some(w) = slot.lock().await.take() {
                 w.shutdown().await;
             }

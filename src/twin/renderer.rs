@@ -8,11 +8,12 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
+use super::backend::Backend;
 use super::histogram::{Histogram, ImageError};
 use super::objective::{Objective, ObjectiveError, Reward};
 use super::pool::{PoolOptions, WorkerPool};
 use super::scene::{SceneError, SceneSpec};
-use super::worker::{Hello, RenderJob, Rendered, WorkerCommand, WorkerError};
+use super::worker::{Hello, RenderJob, Rendered, SceneLoad, WorkerCommand, WorkerError};
 use crate::{interrupt, runtime};
 
 /// How long a worker may take, with named defaults.
@@ -70,11 +71,12 @@ pub struct RendererOptions {
     pub scene: PathBuf,
     /// The via mesh (OBJ, µm, via frame).
     pub mesh: PathBuf,
-    /// Where the workers write (created; made absolute).
+    /// Where the renders arrive (created; made absolute).
     pub out_dir: PathBuf,
-    /// Parallel Blender workers.
+    /// Parallel local Blender workers (ignored where `backend` names workers).
     pub workers: usize,
     pub timeouts: Timeouts,
+    pub backend: Backend,
 }
 
 impl RendererOptions {
@@ -86,6 +88,7 @@ impl RendererOptions {
             out_dir: out_dir.to_owned(),
             workers: 1,
             timeouts: Timeouts::default(),
+            backend: Backend::default(),
         }
     }
 
@@ -95,6 +98,38 @@ impl RendererOptions {
 
     pub fn timeouts(self, timeouts: Timeouts) -> Self {
         Self { timeouts, ..self }
+    }
+
+    pub fn backend(self, backend: Backend) -> Self {
+        Self { backend, ..self }
+    }
+
+    /// One command per worker: local ones split this machine's cores.
+    fn commands(&self, out_dir: &Path, scene: SceneLoad) -> Vec<WorkerCommand> {
+        if !self.backend.workers.is_empty() {
+            return self
+                .backend
+                .workers
+                .iter()
+                .map(|line| {
+                    let command = WorkerCommand::remote(
+                        line.start.clone(),
+                        &line.worker_script(),
+                        out_dir,
+                        Some(scene.clone()),
+                    );
+                    match line.threads {
+                        Some(n) => command.with_threads(n),
+                        None => command,
+                    }
+                })
+                .collect();
+        }
+        let n = self.workers.max(1);
+        let command = WorkerCommand::blender(&self.blender, &super::worker_script(), out_dir, Some(scene));
+        let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
+        let command = if n > 1 { command.with_threads((cores / n).max(1)) } else { command };
+        vec![command; n]
     }
 }
 
@@ -119,56 +154,51 @@ pub struct Scored {
 pub struct Renderer {
     /// Always Some but in `drop`.
     pool: Option<WorkerPool>,
+    /// The scene as rendered (with the backend's device).
     scene: SceneSpec,
     out_dir: PathBuf,
-    /// The effective scene file the workers read; removed with the renderer.
-    effective: PathBuf,
 }
 
 impl Renderer {
     /// Checks the scene and mesh, then starts the workers (each builds the scene).
     pub fn start(opts: &RendererOptions) -> Result<Self, TwinError> {
-        let scene = SceneSpec::load(&opts.scene)?;
+        let mut scene = SceneSpec::load(&opts.scene)?;
+        if let Some(device) = opts.backend.device {
+            scene.render.device = device;
+        }
         if !opts.mesh.is_file() {
             return Err(TwinError::NoMesh(opts.mesh.clone()));
         }
         let io = |source| TwinError::Io { path: opts.out_dir.clone(), source };
         std::fs::create_dir_all(&opts.out_dir).map_err(io)?;
         let out_dir = opts.out_dir.canonicalize().map_err(io)?;
-        // The worker reads the scene with its defaults filled in: they live in Rust only.
-        static RENDERERS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
-        let n = RENDERERS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        let effective = out_dir.join(format!(".scene.{}.{n}.json", std::process::id()));
-        scene.write_effective(&effective).map_err(io)?;
-        let command =
-            WorkerCommand::blender(&opts.blender, &super::worker_script(), &out_dir, &effective, &opts.mesh);
+        // The workers get the scene with its defaults filled in (they live in
+        // Rust only) and the mesh, as contents: they may share no disk with us.
+        let load = SceneLoad::new(scene.clone(), &opts.scene, &opts.mesh)
+            .map_err(|source| TwinError::Io { path: opts.mesh.clone(), source })?;
         let pool_options = PoolOptions {
-            workers: opts.workers,
             startup_timeout: opts.timeouts.startup,
             render_timeout: opts.timeouts.render,
             ..Default::default()
         };
-        let started = interruptible(WorkerPool::start(command, pool_options));
-        if !matches!(started, Ok(Ok(_))) {
-            let _ = std::fs::remove_file(&effective);
-        }
-        let pool = started?.map_err(|e| match e {
-            // Name the user's scene file, not the effective copy the worker read.
-            WorkerError::UnknownTarget { name, target, blender, known, .. } => {
-                WorkerError::UnknownTarget { scene: opts.scene.clone(), name, target, blender, known }
-            }
-            WorkerError::Refused { cmd, message } if cmd == "load_scene" => WorkerError::Refused {
-                cmd,
-                message: format!("{} with {}: {message}", opts.scene.display(), opts.mesh.display()),
-            },
-            e => e,
-        })?;
-        Ok(Self { pool: Some(pool), scene, out_dir, effective })
+        let pool =
+            interruptible(WorkerPool::start(opts.commands(&out_dir, load), pool_options))?.map_err(|e| {
+                match e {
+                    WorkerError::Refused { cmd, message } if cmd == "load_scene" => WorkerError::Refused {
+                        cmd,
+                        message: format!("{} with {}: {message}", opts.scene.display(), opts.mesh.display()),
+                    },
+                    e => e,
+                }
+            })?;
+        Ok(Self { pool: Some(pool), scene, out_dir })
     }
 
     /// Starts one worker, renders `job`, shuts it down.
     pub fn render_once(opts: &RendererOptions, job: RenderJob) -> Result<(Rendered, Hello), TwinError> {
-        let renderer = Self::start(&RendererOptions { workers: 1, ..opts.clone() })?;
+        let mut one = RendererOptions { workers: 1, ..opts.clone() };
+        one.backend.workers.truncate(1);
+        let renderer = Self::start(&one)?;
         let result = renderer.render(vec![job]).map(|mut r| r.remove(0));
         let hello = renderer.hello().clone();
         Ok((result?, hello))
@@ -194,6 +224,11 @@ impl Renderer {
 
     pub fn workers(&self) -> usize {
         self.pool().size()
+    }
+
+    /// The compute devices the (first) worker renders on.
+    pub fn devices(&self) -> &[super::worker::ComputeDevice] {
+        self.pool().devices()
     }
 
     /// Workers restarted after a fault, and renders sent again because of one.
@@ -309,7 +344,6 @@ impl Drop for Renderer {
         if tokio::runtime::Handle::try_current().is_err() {
             runtime::block_on(pool.shutdown());
         }
-        let _ = std::fs::remove_file(&self.effective);
     }
 }
 

@@ -89,6 +89,58 @@ pub struct RenderSpec {
     /// every render (see `twin::sensor`); 0 or absent: none.
     #[serde(default)]
     pub sensor_noise: f64,
+    /// Cycles' compute device; absent: the CPU. CPU and GPU renders differ
+    /// slightly, so runs record it.
+    #[serde(default)]
+    pub device: Device,
+}
+
+/// A Cycles compute device type, as Blender names it (`render.device`, `--device`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "UPPERCASE")]
+pub enum Device {
+    #[default]
+    Cpu,
+    Cuda,
+    Optix,
+    Hip,
+    Oneapi,
+    Metal,
+}
+
+impl Device {
+    pub const ALL: [Device; 6] =
+        [Device::Cpu, Device::Cuda, Device::Optix, Device::Hip, Device::Oneapi, Device::Metal];
+
+    /// Blender's name of it (CPU, CUDA, OPTIX, HIP, ONEAPI, METAL).
+    pub fn name(self) -> &'static str {
+        match self {
+            Device::Cpu => "CPU",
+            Device::Cuda => "CUDA",
+            Device::Optix => "OPTIX",
+            Device::Hip => "HIP",
+            Device::Oneapi => "ONEAPI",
+            Device::Metal => "METAL",
+        }
+    }
+}
+
+impl std::fmt::Display for Device {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Device {
+    type Err = String;
+
+    /// Any case: cuda, CUDA, OptiX.
+    fn from_str(s: &str) -> Result<Self, String> {
+        Self::ALL.into_iter().find(|d| d.name().eq_ignore_ascii_case(s)).ok_or_else(|| {
+            let known: Vec<&str> = Self::ALL.iter().map(|d| d.name()).collect();
+            format!("unknown render device {s:?}: one of {}", known.join(", "))
+        })
+    }
 }
 
 impl RenderSpec {

@@ -2,6 +2,9 @@
 //! protocol of `blender_scripts/worker.py`): spawn from an argument vector (no
 //! shell), version handshake, requests with ids and timeouts, a dead or hung
 //! worker reported with its last stderr lines. Dropping a worker kills it.
+//! The scene and the mesh travel as contents, and a worker on another
+//! machine (`ssh -T host blender`) sends its images inline: it shares
+//! nothing with the client but its stdin and stdout.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
@@ -9,6 +12,7 @@ use std::process::Stdio;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use base64::Engine;
 use serde::{Deserialize, Serialize};
 use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
 use tokio::process::{Child, ChildStdin, Command};
@@ -16,7 +20,7 @@ use tokio::sync::mpsc;
 
 use super::layout::Layout;
 
-pub const PROTOCOL_VERSION: u32 = 3;
+pub const PROTOCOL_VERSION: u32 = 4;
 /// Prefix of every reply line; other lines on the channel are skipped.
 pub const MARKER: &str = "@tgv-twin@ ";
 const STDERR_LINES: usize = 40;
@@ -25,22 +29,22 @@ const SHUTDOWN: Duration = Duration::from_secs(5);
 
 #[derive(Debug, thiserror::Error)]
 pub enum WorkerError {
-    #[error("could not start worker {program}: {source}")]
-    Spawn { program: String, source: std::io::Error },
+    #[error("could not start worker `{command}`: {source}")]
+    Spawn { command: String, source: std::io::Error },
     #[error("worker {pid} died ({status}); its last stderr lines:\n{stderr}")]
     Died { pid: u32, status: String, stderr: String },
     #[error("worker {pid} did not answer '{cmd}' within {seconds:.1} s and was killed; its last stderr lines:\n{stderr}")]
     Hung { pid: u32, cmd: String, seconds: f64, stderr: String },
-    #[error("worker speaks protocol {got}, this tgv-twin speaks {PROTOCOL_VERSION}")]
-    Version { got: u32 },
+    #[error("worker `{command}` speaks protocol {got}, this tgv-twin speaks {PROTOCOL_VERSION}: its blender_scripts/ come from another tgv-twin version (install this version's on that host)")]
+    Version { command: String, got: u64 },
     #[error("worker reply is not understood: {0}")]
     Protocol(String),
     #[error("worker refused '{cmd}': {message}")]
     Refused { cmd: String, message: String },
     #[error("{}: parameter '{name}': unknown target '{target}' (Blender {blender}'s worker knows {known})", scene.display())]
     UnknownTarget { scene: PathBuf, name: String, target: String, blender: String, known: String },
-    #[error(transparent)]
-    Scene(#[from] super::SceneError),
+    #[error("{}: could not write the worker's image: {source}", path.display())]
+    Receive { path: PathBuf, source: std::io::Error },
 }
 
 impl WorkerError {
@@ -56,8 +60,9 @@ impl WorkerError {
 pub enum Request {
     Hello,
     LoadScene {
-        scene: PathBuf,
-        mesh: PathBuf,
+        /// The effective scene file's contents.
+        scene: serde_json::Value,
+        mesh: MeshFile,
     },
     Render {
         params: BTreeMap<String, f64>,
@@ -77,6 +82,9 @@ pub enum Request {
         /// The substrate's geometry, instead of the scene's ideal array.
         #[serde(skip_serializing_if = "Option::is_none")]
         layout: Option<Layout>,
+        /// The images come back in the reply, not as files the client reads.
+        #[serde(skip_serializing_if = "std::ops::Not::not")]
+        inline: bool,
     },
     Chatter {
         lines: u32,
@@ -96,6 +104,23 @@ impl Request {
     }
 }
 
+/// A via mesh as the worker receives it: its file name (for messages) and its OBJ text.
+#[derive(Debug, Clone, Serialize)]
+pub struct MeshFile {
+    pub name: String,
+    pub text: String,
+}
+
+/// A compute device a worker's Blender found.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+pub struct ComputeDevice {
+    /// Cycles' type: CPU, CUDA, OPTIX, HIP, ONEAPI or METAL.
+    #[serde(rename = "type")]
+    pub kind: String,
+    pub name: String,
+    pub id: String,
+}
+
 #[derive(Debug, Clone, Deserialize, Serialize)]
 pub struct Features {
     pub denoiser: bool,
@@ -110,6 +135,10 @@ pub struct Hello {
     /// The parameter targets the worker's setter table knows
     /// (`scene_builder.SETTERS`): the one list of them.
     pub targets: Vec<String>,
+    /// Every compute device its Blender found, the CPU first.
+    pub devices: Vec<ComputeDevice>,
+    /// The cores of the machine it runs on.
+    pub cores: usize,
 }
 
 #[derive(Debug, Clone, Deserialize, Serialize)]
@@ -131,6 +160,31 @@ pub struct Rendered {
     /// (a new layout rebuilds the substrate), measured inside Blender.
     #[serde(default)]
     pub build_s: f64,
+    /// Inline images, base64 by file name (written out by the client, then dropped).
+    #[serde(default, skip_serializing)]
+    files: BTreeMap<String, String>,
+}
+
+impl Rendered {
+    /// Writes the reply's inline images into `dir` and points the paths there.
+    fn receive(&mut self, dir: &Path) -> Result<(), WorkerError> {
+        for (name, data) in std::mem::take(&mut self.files) {
+            if Path::new(&name).file_name().is_none_or(|n| n != name.as_str()) {
+                return Err(WorkerError::Protocol(format!("inline image with a path for a name: {name:?}")));
+            }
+            let bytes = base64::engine::general_purpose::STANDARD
+                .decode(&data)
+                .map_err(|e| WorkerError::Protocol(format!("inline image {name}: {e}")))?;
+            let path = dir.join(&name);
+            crate::io_util::write_atomically(&path, |w| std::io::Write::write_all(w, &bytes))
+                .map_err(|source| WorkerError::Receive { path: path.clone(), source })?;
+        }
+        let local = |p: &Path| p.file_name().map_or_else(|| p.to_owned(), |n| dir.join(n));
+        self.path = local(&self.path);
+        self.mask = self.mask.as_deref().map(local);
+        self.ids = self.ids.as_deref().map(local);
+        Ok(())
+    }
 }
 
 /// One render: physical parameters, output file names (plain names inside
@@ -163,39 +217,63 @@ impl RenderJob {
     }
 }
 
+/// What a worker builds once it has said hello: the effective scene (every
+/// default filled in: they live in Rust only) and the mesh, as contents.
+#[derive(Debug, Clone)]
+pub struct SceneLoad {
+    pub spec: Arc<super::SceneSpec>,
+    /// The user's scene file, named in errors.
+    pub scene_path: PathBuf,
+    pub mesh: Arc<MeshFile>,
+}
+
+impl SceneLoad {
+    pub fn new(spec: super::SceneSpec, scene_path: &Path, mesh_path: &Path) -> std::io::Result<Self> {
+        let text = std::fs::read_to_string(mesh_path)?;
+        let name = mesh_path
+            .file_name()
+            .map_or_else(|| mesh_path.display().to_string(), |n| n.to_string_lossy().into());
+        Ok(Self {
+            spec: Arc::new(spec),
+            scene_path: scene_path.to_owned(),
+            mesh: Arc::new(MeshFile { name, text }),
+        })
+    }
+}
+
 /// How to start a worker: an argument vector, never a shell line (anything
 /// that speaks the protocol on stdin/stdout works, `ssh host blender …` too),
-/// and the scene it builds once it has said hello.
+/// the scene it builds once it has said hello, and where its images arrive.
 #[derive(Debug, Clone)]
 pub struct WorkerCommand {
     pub argv: Vec<String>,
-    /// Scene file and via mesh, sent as `load_scene` after the handshake.
-    pub scene: Option<(PathBuf, PathBuf)>,
+    pub scene: Option<SceneLoad>,
+    /// None: the worker writes into a folder the client reads (a local
+    /// worker's `--out-dir`). Some(dir): it sends its images inline and the
+    /// client writes them here (a worker that shares no disk with the client).
+    pub receive_into: Option<PathBuf>,
 }
 
 impl WorkerCommand {
-    /// `blender` may be a Blender executable or a Python with the `bpy` module
-    /// (a file name starting with "python").
-    pub fn blender(blender: &Path, worker_py: &Path, out_dir: &Path, scene: &Path, mesh: &Path) -> Self {
-        let exe = blender.display().to_string();
-        let script = worker_py.display().to_string();
-        let is_python = blender.file_name().is_some_and(|n| n.to_string_lossy().starts_with("python"));
-        let mut argv = if is_python {
-            vec![exe, script]
-        } else {
-            vec![
-                exe,
-                "-b".into(),
-                "--factory-startup".into(),
-                "--python-exit-code".into(),
-                "1".into(),
-                "-P".into(),
-                script,
-            ]
-        };
-        argv.extend(["--", "--out-dir"].map(String::from));
-        argv.push(out_dir.display().to_string());
-        Self { argv, scene: Some((scene.to_owned(), mesh.to_owned())) }
+    /// A local worker: `blender` may be a Blender executable or a Python with
+    /// the `bpy` module (a file name starting with "python"); it writes into
+    /// `out_dir`, which the client reads.
+    pub fn blender(blender: &Path, worker_py: &Path, out_dir: &Path, scene: Option<SceneLoad>) -> Self {
+        let mut argv = worker_argv(vec![blender.display().to_string()], worker_py);
+        argv.extend(["--out-dir".to_string(), out_dir.display().to_string()]);
+        Self { argv, scene, receive_into: None }
+    }
+
+    /// A worker started by `start` (the words of a `--worker` line: `ssh -T
+    /// host blender`), running `worker_py` as that host sees it, in a folder
+    /// of its own; its images arrive inline into `receive_into`.
+    pub fn remote(
+        start: Vec<String>,
+        worker_py: &Path,
+        receive_into: &Path,
+        scene: Option<SceneLoad>,
+    ) -> Self {
+        Self { argv: worker_argv(start, worker_py), scene, receive_into: Some(receive_into.to_owned()) }
     }
 
     /// Fixes the worker's Cycles threads (appended as `--threads N`).
@@ -203,6 +281,30 @@ impl WorkerCommand {
         self.argv.extend(["--threads".to_string(), threads.to_string()]);
         self
     }
+
+    /// The command as a person would type it, for messages.
+    pub fn display(&self) -> String {
+        self.argv.join(" ")
+    }
+}
+
+/// `start` (a Blender, or a Python with `bpy`: its last word's file name
+/// starts with "python") running the worker script, up to the worker's own
+/// arguments after `--`.
+fn worker_argv(mut start: Vec<String>, worker_py: &Path) -> Vec<String> {
+    let script = worker_py.display().to_string();
+    let is_python = start
+        .last()
+        .and_then(|exe| Path::new(exe).file_name())
+        .is_some_and(|n| n.to_string_lossy().starts_with("python"));
+    if is_python {
+        start.push(script);
+    } else {
+        start.extend(["-b", "--factory-startup", "--python-exit-code", "1", "-P"].map(String::from));
+        start.push(script);
+    }
+    start.push("--".into());
+    start
 }
 
 pub struct Worker {
@@ -212,7 +314,10 @@ pub struct Worker {
     replies: mpsc::UnboundedReceiver<serde_json::Value>,
     stderr: Arc<Mutex<VecDeque<String>>>,
     next_id: u64,
+    receive_into: Option<PathBuf>,
     pub hello: Hello,
+    /// The devices its scene renders on (empty until a scene is loaded).
+    pub devices: Vec<ComputeDevice>,
 }
 
 impl Worker {
@@ -231,7 +336,7 @@ impl Worker {
             // which then shuts the workers down, instead of killing them mid-render.
             .process_group(0)
             .spawn()
-            .map_err(|source| WorkerError::Spawn { program: program.clone(), source })?;
+            .map_err(|source| WorkerError::Spawn { command: command.display(), source })?;
         let pid = child.id().unwrap_or(0);
         let stdin = child.stdin.take().expect("piped stdin");
         let stdout = child.stdout.take().expect("piped stdout");
@@ -270,17 +375,37 @@ impl Worker {
             features: Features { denoiser: false },
             scene_loaded: false,
             targets: Vec::new(),
+            devices: Vec::new(),
+            cores: 0,
         };
-        let mut worker = Self { child, pid, stdin, replies, stderr, next_id: 1, hello: placeholder };
-        let hello: Hello = worker.call(Request::Hello, startup).await?;
-        if hello.protocol != PROTOCOL_VERSION {
-            return Err(WorkerError::Version { got: hello.protocol });
+        let receive_into = command.receive_into.clone();
+        let mut worker = Self {
+            child,
+            pid,
+            stdin,
+            replies,
+            stderr,
+            next_id: 1,
+            receive_into,
+            hello: placeholder,
+            devices: Vec::new(),
+        };
+        // The version first: an older worker's hello lacks fields this one has.
+        let hello = worker.request(Request::Hello, startup).await?;
+        let got = hello.get("protocol").and_then(|v| v.as_u64()).unwrap_or(0);
+        if got != u64::from(PROTOCOL_VERSION) {
+            return Err(WorkerError::Version { command: command.display(), got });
         }
-        worker.hello = hello;
-        if let Some((scene, mesh)) = &command.scene {
-            worker.check_targets(scene)?;
-            let load = Request::LoadScene { scene: scene.clone(), mesh: mesh.clone() };
-            worker.request(load, startup).await?;
+        worker.hello = serde_json::from_value(hello.clone())
+            .map_err(|e| WorkerError::Protocol(format!("{e}: {hello}")))?;
+        if let Some(load) = &command.scene {
+            worker.check_targets(load)?;
+            let json =
+                serde_json::to_value(load.spec.as_ref()).map_err(|e| WorkerError::Protocol(e.to_string()))?;
+            let request = Request::LoadScene { scene: json, mesh: load.mesh.as_ref().clone() };
+            let loaded = worker.request(request, startup).await?;
+            worker.devices = serde_json::from_value(loaded["devices"].clone())
+                .map_err(|e| WorkerError::Protocol(format!("load_scene's devices: {e}: {loaded}")))?;
             worker.hello.scene_loaded = true;
         }
         tracing::info!(pid, blender = %worker.hello.blender, denoiser = worker.hello.features.denoiser, "worker ready");
@@ -288,13 +413,12 @@ impl Worker {
     }
 
     /// Every target the scene's parameters name must be one the worker can set.
-    fn check_targets(&self, scene: &Path) -> Result<(), WorkerError> {
-        let spec = super::SceneSpec::load(scene)?;
+    fn check_targets(&self, load: &SceneLoad) -> Result<(), WorkerError> {
         let known = &self.hello.targets;
-        match spec.parameters.iter().find(|p| !known.contains(&p.target)) {
+        match load.spec.parameters.iter().find(|p| !known.contains(&p.target)) {
             None => Ok(()),
             Some(p) => Err(WorkerError::UnknownTarget {
-                scene: scene.to_owned(),
+                scene: load.scene_path.clone(),
                 name: p.name.clone(),
                 target: p.target.clone(),
                 blender: self.hello.blender.clone(),
@@ -409,8 +533,13 @@ impl Worker {
             ids: job.ids.clone(),
             resolution: job.resolution,
             layout: job.layout.clone(),
+            inline: self.receive_into.is_some(),
         };
-        self.call(request, timeout).await
+        let mut rendered: Rendered = self.call(request, timeout).await?;
+        if let Some(dir) = &self.receive_into {
+            rendered.receive(dir)?;
+        }
+        Ok(rendered)
     }
 
     /// Asks the worker to exit, and kills it if it does not within [`SHUTDOWN`].

@@ -83,3 +83,74 @@ pub fn coco_python() -> Option<PathBuf> {
     eprintln!("skipped the pycocotools check: {} is missing", python.display());
     None
 }
+
+/// A render host for tests of workers anywhere: a folder of its own with
+/// this version's `blender_scripts/` (as a host's install would hold them)
+/// and a start script that runs Blender there, in a mount namespace of its
+/// own where the client's folder is an empty tmpfs (where `unshare` works,
+/// as root or in a user namespace), so the worker cannot read or write
+/// anything of the client's: scene, mesh and images can only travel over
+/// its stdin and stdout. The start script copies nothing in.
+pub struct RemoteHost {
+    pub dir: tempfile::TempDir,
+    /// Whether the client's folder is hidden from the workers.
+    pub isolated: bool,
+}
+
+impl RemoteHost {
+    pub fn new(client: &Path) -> Self {
+        let dir = tempfile::tempdir().unwrap();
+        let scripts = dir.path().join("blender_scripts");
+        std::fs::create_dir_all(&scripts).unwrap();
+        for entry in std::fs::read_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join("blender_scripts")).unwrap()
+        {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "py") {
+                std::fs::copy(&path, scripts.join(path.file_name().unwrap())).unwrap();
+            }
+        }
+        std::fs::create_dir_all(dir.path().join("home")).unwrap();
+        let works = |args: &[&str]| {
+            Command::new("unshare").args(args).arg("true").status().is_ok_and(|s| s.success())
+        };
+        let unshare = if works(&["-m"]) {
+            Some("unshare -m")
+        } else if works(&["-r", "-m"]) {
+            Some("unshare -r -m")
+        } else {
+            eprintln!(
+                "warning: `unshare` does not work here: the test's workers can see the client's folder"
+            );
+            None
+        };
+        let start = match unshare {
+            Some(unshare) => format!(
+                "exec {unshare} sh -c 'mount -t tmpfs hidden \"$0\" && [ -z \"$(ls -A \"$0\")\" ] || \
+                 {{ echo \"the client folder $0 is visible\" >&2; exit 3; }}; exec \"$@\"' '{}' \"$@\"",
+                client.display()
+            ),
+            None => "exec \"$@\"".into(),
+        };
+        let script = dir.path().join("host.sh");
+        std::fs::write(
+            &script,
+            format!(
+                "#!/bin/sh\n# A render host of its own.\ncd \"$(dirname \"$0\")/home\" || exit 3\n{start}\n"
+            ),
+        )
+        .unwrap();
+        std::process::Command::new("chmod").args(["+x", script.to_str().unwrap()]).status().unwrap();
+        Self { dir, isolated: unshare.is_some() }
+    }
+
+    /// The `--worker` line of one worker on this host running `blender`.
+    pub fn line(&self, blender: &Path) -> String {
+        let d = self.dir.path();
+        format!(
+            "scripts={} {} {}",
+            d.join("blender_scripts").display(),
+            d.join("host.sh").display(),
+            blender.display()
+        )
+    }
+}

@@ -85,6 +85,7 @@ pub fn bench_alignment(blender: &Path, dir: &Path, budget: u64) -> Result<Vec<Fi
         baseline_budget: budget as usize,
         seed: 0,
         blender: Some(blender.to_owned()),
+        backend: Default::default(),
         workers: 1,
     })?;
     let best =
