@@ -47,6 +47,12 @@ pub fn request() {
     NOTIFY.notify_waiters();
 }
 
+/// Forgets a stop request, so that the next long command runs (a GUI's Start
+/// after its Stop); a stop cuts only the command it reached.
+pub fn clear() {
+    REQUESTED.store(false, Ordering::SeqCst);
+}
+
 /// Whether a stop was requested.
 pub fn requested() -> bool {
     REQUESTED.load(Ordering::SeqCst)

@@ -35,16 +35,39 @@ fn signal(pid: i32, sig: &str) {
     let _ = std::process::Command::new("kill").args([sig, &pid.to_string()]).status();
 }
 
+/// Once with local workers, once with two started by `--worker` lines on a
+/// host that cannot see the client's folder (scene, mesh and images over
+/// stdio only), one after the other: a stop request is the process's.
 #[test]
-fn training_survives_20_kills_and_2_hangs() {
+fn training_survives_20_kills_and_2_hangs_with_local_and_remote_workers() {
     let Some(blender) = common::blender() else { return };
     let dir = tempfile::tempdir().unwrap();
-    let mesh = common::small_mesh(dir.path());
-    let scene = common::ci_scene(dir.path(), 64, 48, 12);
-    let params = dir.path().join("p.json");
+    // Local workers write into the run's folder: its path is in their command line.
+    let tag = dir.path().join("run").display().to_string();
+    survive_faults(&blender, dir.path(), Default::default(), &tag);
+    tgv_twin::interrupt::clear();
+
+    let dir = tempfile::tempdir().unwrap();
+    let host = common::RemoteHost::new(dir.path());
+    let line: tgv_twin::twin::WorkerLine = host.line(&blender).parse().unwrap();
+    let backend = tgv_twin::twin::Backend { workers: vec![line.clone(), line], device: None };
+    // Remote workers run the host's copy of the scripts: its folder is in their command line.
+    survive_faults(&blender, dir.path(), backend, &host.dir.path().display().to_string());
+}
+
+/// Trains with two workers (found by `tag` in their command line) while
+/// 20 SIGKILLs and 2 SIGSTOPs hit them, then stops and checks nothing was lost.
+fn survive_faults(
+    blender: &std::path::Path,
+    dir: &std::path::Path,
+    backend: tgv_twin::twin::Backend,
+    tag: &str,
+) {
+    let mesh = common::small_mesh(dir);
+    let scene = common::ci_scene(dir, 64, 48, 12);
+    let params = dir.join("p.json");
     std::fs::write(&params, r#"{"sun_energy": 6.0}"#).unwrap();
-    let run = dir.path().join("run");
-    let tag = run.display().to_string();
+    let run = dir.join("run");
     let opts = tgv_twin::commands::TrainOptions {
         scene: Some(scene),
         mesh: Some(mesh),
@@ -55,7 +78,8 @@ fn training_survives_20_kills_and_2_hangs() {
         workers: Some(2),
         ppo: tgv_twin::rl::PpoConfig { n_steps: 50, batch_size: 50, n_epochs: 2, ..Default::default() },
         checkpoint_every: 2,
-        blender: Some(blender),
+        blender: Some(blender.to_owned()),
+        backend,
         timeouts: tgv_twin::twin::Timeouts::both(Duration::from_secs(4)),
         ..Default::default()
     };
@@ -69,7 +93,7 @@ fn training_survives_20_kills_and_2_hangs() {
         std::thread::sleep(Duration::from_millis(rng.random_range(200..800)));
         // Victims are workers that have been up a while: rendering, not starting.
         let now = Instant::now();
-        let live: Vec<i32> = workers(&tag)
+        let live: Vec<i32> = workers(tag)
             .into_iter()
             .filter(|pid| {
                 now.duration_since(*first_seen.entry(*pid).or_insert(now)) > Duration::from_millis(2500)
@@ -92,12 +116,16 @@ fn training_survives_20_kills_and_2_hangs() {
     assert_eq!((kills, hangs), (20, 2), "training ended before all faults were injected");
     // Both workers back and rendering before the stop, so the last fault's
     // restart is counted.
-    while workers(&tag).len() < 2 && !trainer.is_finished() && Instant::now() < deadline {
+    while workers(tag).len() < 2 && !trainer.is_finished() && Instant::now() < deadline {
         std::thread::sleep(Duration::from_millis(200));
     }
     std::thread::sleep(Duration::from_secs(3));
     tgv_twin::interrupt::request();
     let summary = trainer.join().unwrap().expect("training survived the faults");
+    println!(
+        "{} steps, {} renders, {} restarts, {} repeated",
+        summary.total_steps, summary.renders, summary.worker_restarts, summary.renders_repeated
+    );
     assert!(summary.interrupted);
     assert!(summary.total_steps >= 100, "{} steps trained", summary.total_steps);
     assert!(summary.worker_restarts >= 22, "{} restarts for 22 faults", summary.worker_restarts);
@@ -118,7 +146,7 @@ fn training_survives_20_kills_and_2_hangs() {
         summary.worker_restarts
     );
     std::thread::sleep(Duration::from_millis(500));
-    assert!(workers(&tag).is_empty(), "workers left behind: {:?}", workers(&tag));
+    assert!(workers(tag).is_empty(), "workers left behind: {:?}", workers(tag));
     let ckpt = tgv_twin::rl::run::resolve_checkpoint(&run).unwrap();
     let agent = tgv_twin::rl::Ppo::load(&ckpt).unwrap();
     assert_eq!(agent.total_steps, summary.total_steps);
