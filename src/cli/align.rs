@@ -13,9 +13,6 @@ use super::twin::parse_resolution;
 
 #[derive(Args)]
 pub struct SensitivityArgs {
-    /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
-    #[arg(long)]
-    blender: Option<PathBuf>,
     #[command(flatten)]
     backend: BackendArgs,
     /// Scene file (default: the shipped scenes/tgv_array_8x6.json).
@@ -57,7 +54,7 @@ impl From<SensitivityArgs> for commands::SensitivityOptions {
     fn from(a: SensitivityArgs) -> Self {
         let [w, h] = a.resolution.unwrap_or([0, 0]);
         Self {
-            blender: a.blender,
+            blender: a.backend.blender.clone(),
             backend: a.backend.into(),
             scene: a.scene,
             mesh: a.mesh,
@@ -76,9 +73,6 @@ impl From<SensitivityArgs> for commands::SensitivityOptions {
 
 #[derive(Args)]
 pub struct AlignArgs {
-    /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
-    #[arg(long)]
-    blender: Option<PathBuf>,
     #[command(flatten)]
     backend: BackendArgs,
     /// Scene file (default: the shipped scenes/tgv_array_8x6.json).
@@ -135,7 +129,7 @@ impl From<AlignArgs> for commands::AlignOptions {
     fn from(a: AlignArgs) -> Self {
         let [w, h] = a.resolution.unwrap_or([0, 0]);
         Self {
-            blender: a.blender,
+            blender: a.backend.blender.clone(),
             backend: a.backend.into(),
             scene: a.scene,
             mesh: a.mesh,

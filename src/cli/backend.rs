@@ -1,4 +1,4 @@
-//! Where Blender runs and on what: the flags every command that renders has.
+//! Which Blender, where it runs and on what: the flags every command that renders has.
 
 use std::path::PathBuf;
 
@@ -7,11 +7,14 @@ use tgv_twin::twin::{Backend, Device, WorkerLine};
 
 #[derive(Args, Clone)]
 pub struct BackendArgs {
+    /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
+    #[arg(long)]
+    pub(super) blender: Option<PathBuf>,
     /// A worker started by this command instead of a local Blender, anywhere
     /// that can run it: `[threads=N] [scripts=DIR] COMMAND…`, e.g. 'ssh -T
     /// render1 blender' (repeat for more workers; README, "Workers anywhere").
-    #[arg(long = "worker", value_name = "LINE", value_parser = parse_line)]
-    workers: Vec<WorkerLine>,
+    #[arg(long = "worker", id = "worker", value_name = "LINE", value_parser = parse_line)]
+    worker_lines: Vec<WorkerLine>,
     /// A file of worker lines, one per worker (`#` starts a comment).
     #[arg(long, value_name = "FILE", value_parser = parse_file)]
     workers_file: Option<WorkersFile>,
@@ -40,7 +43,7 @@ fn parse_device(s: &str) -> Result<Device, String> {
 
 impl From<BackendArgs> for Backend {
     fn from(a: BackendArgs) -> Self {
-        let mut workers = a.workers;
+        let mut workers = a.worker_lines;
         workers.extend(a.workers_file.map(|f| f.0).unwrap_or_default());
         Backend { workers, device: a.device }
     }

@@ -404,3 +404,14 @@ impl From<FormatArg> for CloudFormat {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    /// clap checks its definitions only when a command is parsed in a debug
+    /// build: this checks every subcommand's (unique ids, valid defaults).
+    #[test]
+    fn every_command_s_flags_are_consistent() {
+        use clap::CommandFactory;
+        super::Cli::command().debug_assert();
+    }
+}

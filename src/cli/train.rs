@@ -14,9 +14,6 @@ use super::twin::{parse_resolution, ObjectiveArgs};
 
 #[derive(Args)]
 pub struct TrainArgs {
-    /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
-    #[arg(long)]
-    blender: Option<PathBuf>,
     #[command(flatten)]
     backend: BackendArgs,
     /// Scene file (new run default: the shipped scenes/tgv_array_8x6.json).
@@ -69,7 +66,7 @@ pub struct TrainArgs {
 impl From<TrainArgs> for commands::TrainOptions {
     fn from(a: TrainArgs) -> Self {
         Self {
-            blender: a.blender,
+            blender: a.backend.blender.clone(),
             backend: a.backend.into(),
             scene: a.scene,
             mesh: a.mesh,
@@ -106,9 +103,6 @@ pub struct CompareArgs {
     baseline_budget: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
-    #[arg(long)]
-    blender: Option<PathBuf>,
     #[command(flatten)]
     backend: BackendArgs,
     #[arg(long, default_value_t = 1)]
@@ -123,7 +117,7 @@ impl From<CompareArgs> for commands::CompareOptions {
             out: a.out,
             baseline_budget: a.baseline_budget,
             seed: a.seed,
-            blender: a.blender,
+            blender: a.backend.blender.clone(),
             backend: a.backend.into(),
             workers: a.workers,
         }
@@ -134,9 +128,6 @@ impl From<CompareArgs> for commands::CompareOptions {
 pub struct RunArgs {
     #[arg(long, default_value = "runs/default")]
     out: PathBuf,
-    /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
-    #[arg(long)]
-    blender: Option<PathBuf>,
     #[command(flatten)]
     backend: BackendArgs,
     /// Your own target micrograph; without it the target is rendered from
@@ -182,7 +173,7 @@ impl From<RunArgs> for commands::PipelineOptions {
     fn from(a: RunArgs) -> Self {
         Self {
             out: a.out,
-            blender: a.blender,
+            blender: a.backend.blender.clone(),
             backend: a.backend.into(),
             target: a.target,
             target_params: a.target_params,

@@ -11,9 +11,6 @@ use tgv_twin::twin::{Reward, Timeouts};
 
 #[derive(Args)]
 pub struct RenderArgs {
-    /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
-    #[arg(long)]
-    blender: Option<PathBuf>,
     #[command(flatten)]
     backend: BackendArgs,
     /// Scene file (default: the shipped scenes/tgv_array_8x6.json, wherever tgv-twin is installed).
@@ -42,7 +39,7 @@ pub struct RenderArgs {
 impl From<RenderArgs> for commands::RenderRequest {
     fn from(a: RenderArgs) -> Self {
         Self {
-            blender: a.blender,
+            blender: a.backend.blender.clone(),
             backend: a.backend.into(),
             scene: a.scene,
             mesh: a.mesh,
@@ -162,9 +159,6 @@ pub struct GenerateArgs {
     /// the shards' folders with `tgv-twin dataset merge`).
     #[arg(long, default_value = "1/1")]
     shard: commands::Shard,
-    /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
-    #[arg(long)]
-    blender: Option<PathBuf>,
     #[command(flatten)]
     backend: BackendArgs,
 }
@@ -223,7 +217,7 @@ impl From<GenerateArgs> for commands::GenerateOptions {
             resolution: a.resolution.filter(|&r| r != [0, 0]),
             vias: a.vias,
             shard: a.shard,
-            blender: a.blender,
+            blender: a.backend.blender.clone(),
             backend: a.backend.into(),
             timeouts: Timeouts::default(),
         }

@@ -9,6 +9,7 @@ mod recovery;
 #[cfg(feature = "rl")]
 mod training;
 mod twin;
+mod workers;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -21,6 +22,7 @@ use recovery::{bench_identify, bench_recovery};
 #[cfg(feature = "rl")]
 use training::{bench_alignment, bench_training};
 use twin::{bench_faults, bench_landscape, bench_runtimes, bench_twin};
+use workers::bench_workers;
 
 /// One line of the bench: a measured value, its unit, and its target.
 #[derive(serde::Serialize)]
@@ -126,10 +128,12 @@ pub enum Section {
     Recovery,
     /// Not in the default set: writes and reads a 390 MB cloud (about a minute).
     Array,
+    /// Two workers anywhere (a folder of their own, everything over stdio) against two local ones.
+    Workers,
 }
 
 impl Section {
-    pub const ALL: [Section; 12] = [
+    pub const ALL: [Section; 13] = [
         Section::Geometry,
         Section::Reconstruction,
         Section::Twin,
@@ -142,6 +146,7 @@ impl Section {
         Section::Alignment,
         Section::Recovery,
         Section::Array,
+        Section::Workers,
     ];
 
     /// What `bench` runs without `--only`: all but the long sections (and,
@@ -169,6 +174,7 @@ impl Section {
             Section::Alignment => "alignment",
             Section::Recovery => "recovery",
             Section::Array => "array",
+            Section::Workers => "workers",
         }
     }
 
@@ -231,6 +237,7 @@ pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
             Section::Training | Section::Alignment => unreachable!("refused above"),
             Section::Recovery => bench_recovery(b, dir)?,
             Section::Array => bench_array(dir)?,
+            Section::Workers => bench_workers(b, dir)?,
         };
         for f in figures {
             if json {
