@@ -61,14 +61,13 @@ def find():
 def enable(scene, requested):
     """Renders `scene` on `requested`: the CPU, or every device of that GPU
     type (and only those). Returns the devices used, for the reply."""
-    if requested == "CPU":
+    found = find()
+    chosen = choose(requested, found)
+    if not chosen:
         scene.cycles.device = "CPU"
-        return [d for d in find() if d["type"] == "CPU"]
+        return [d for d in found if d["type"] == "CPU"]
     prefs = _preferences()
-    listed = _devices_of(prefs, requested) if requested in GPU_TYPES else []
-    chosen = choose(requested, find() if listed is None else listed)
-    prefs.compute_device_type = requested
-    prefs.refresh_devices()
+    _devices_of(prefs, requested)  # selects the type and lists its devices
     ids = {d["id"] for d in chosen}
     for d in prefs.devices:
         d.use = d.id in ids

@@ -408,7 +408,8 @@ impl Worker {
                 .map_err(|e| WorkerError::Protocol(format!("load_scene's devices: {e}: {loaded}")))?;
             worker.hello.scene_loaded = true;
         }
-        tracing::info!(pid, blender = %worker.hello.blender, denoiser = worker.hello.features.denoiser, "worker ready");
+        let on: Vec<&str> = worker.devices.iter().map(|d| d.name.as_str()).collect();
+        tracing::info!(pid, blender = %worker.hello.blender, denoiser = worker.hello.features.denoiser, cores = worker.hello.cores, devices = %on.join(", "), "worker ready");
         Ok(worker)
     }
 
