@@ -146,9 +146,13 @@ fn fifty_trainer_kills_never_lose_the_latest_checkpoint() {
     let steps: Vec<u64> = text
         .lines()
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-        .map(|m| m["total_steps"].as_u64().unwrap())
+        .map(|m| m["time/total_timesteps"].as_u64().unwrap())
         .collect();
     assert_eq!(text.lines().count(), steps.len(), "a cut line survived the resume");
+    // progress.csv: the same updates, one row each under the header.
+    let csv = std::fs::read_to_string(run.join("progress.csv")).unwrap();
+    let rows: Vec<u64> = csv.lines().skip(1).map(|l| l.split(',').nth(1).unwrap().parse().unwrap()).collect();
+    assert_eq!(rows, steps, "progress.csv and metrics.jsonl disagree");
     assert!(steps.windows(2).all(|w| w[0] < w[1]), "metrics steps not increasing: {steps:?}");
     assert_eq!(steps.last(), Some(&(before + 16)));
     assert!(run.join("best.json").is_file() && run.join("best.png").is_file());

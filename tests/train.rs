@@ -105,7 +105,14 @@ fn a_short_real_training_run_lowers_the_kl_and_resumes() {
     }
     let m = metrics(&run);
     assert_eq!(m.last().unwrap()["stage"], "stage 2");
-    assert_eq!(m.last().unwrap()["learning_rate"], 1e-4);
+    assert_eq!(m.last().unwrap()["train/learning_rate"], 1e-4);
+    // SB3's names, and its CSV logger's file with a row per update.
+    for key in ["time/total_timesteps", "rollout/ep_rew_mean", "train/approx_kl", "train/entropy_loss"] {
+        assert!(m.last().unwrap().get(key).is_some(), "{key} missing: {}", m.last().unwrap());
+    }
+    let csv = std::fs::read_to_string(run.join("progress.csv")).unwrap();
+    assert!(csv.starts_with("stage,time/total_timesteps,train/learning_rate,"), "{csv}");
+    assert_eq!(csv.lines().count(), m.len() + 1);
 }
 
 #[test]

@@ -48,6 +48,13 @@ pub struct PpoArgs {
     /// Normalise observations by running mean and variance (SB3's VecNormalize).
     #[arg(long)]
     normalize_observations: bool,
+    /// Hidden layer sizes of the policy's and of the value's networks, as 64,64.
+    #[arg(long, value_delimiter = ',', default_value = "64,64", value_parser = clap::value_parser!(i64).range(1..))]
+    net_arch: Vec<i64>,
+    /// One trunk of --net-arch for the policy and the value (the paper's
+    /// network) instead of SB3's two networks.
+    #[arg(long)]
+    shared_trunk: bool,
     /// The policy's initial log standard deviation.
     #[arg(long, default_value_t = PpoConfig::default().log_std_init)]
     log_std_init: f64,
@@ -90,6 +97,8 @@ impl From<PpoArgs> for PpoConfig {
             max_grad_norm: a.max_grad_norm,
             target_kl: a.target_kl,
             normalize_observations: a.normalize_observations,
+            net_arch: a.net_arch,
+            shared_trunk: a.shared_trunk,
             log_std_init: a.log_std_init,
             seed: a.seed,
             ..PpoConfig::default()

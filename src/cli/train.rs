@@ -155,7 +155,7 @@ pub struct RunArgs {
     #[arg(long, default_value_t = 4)]
     samples: u32,
     /// PPO's rollout length per worker (the rest of the twin's PPO settings:
-    /// --batch-size 32 --gamma 0 --lr 3e-3 --log-std-init -1).
+    /// --batch-size 32 --gamma 0 --lr 3e-3 --log-std-init -1 --shared-trunk).
     #[arg(long, default_value_t = commands::twin_ppo().n_steps)]
     n_steps: usize,
     /// Images in the generated dataset.

@@ -458,6 +458,9 @@ fn ppo_flags(ppo: &PpoConfig) -> String {
             flags.push(format!("{flag} {value}"));
         }
     }
+    if ppo.shared_trunk != sb3.shared_trunk {
+        flags.push("--shared-trunk".into());
+    }
     flags.join(" ")
 }
 

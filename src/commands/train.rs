@@ -65,6 +65,8 @@ pub fn twin_ppo() -> PpoConfig {
         gamma: 0.0,
         learning_rate: 3e-3,
         log_std_init: -1.0,
+        // The paper's network.
+        shared_trunk: true,
         ..PpoConfig::default()
     }
 }

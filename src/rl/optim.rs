@@ -4,7 +4,9 @@
 
 use tch::{Kind, Tensor};
 
-/// Adam (Kingma & Ba 2015) with PyTorch's defaults: β = (0.9, 0.999), ε = 1e-8.
+/// Adam (Kingma & Ba 2015) as SB3's PPO configures PyTorch's: β = (0.9,
+/// 0.999), ε = 1e-5 (SB3 passes `eps=1e-5` to Adam for its actor-critic
+/// policies; PyTorch's own default is 1e-8).
 pub(crate) struct Adam {
     pub(crate) lr: f64,
     betas: (f64, f64),
@@ -22,7 +24,7 @@ impl Adam {
         Self {
             lr,
             betas: (0.9, 0.999),
-            eps: 1e-8,
+            eps: 1e-5,
             step: 0,
             m: params.iter().map(zeros).collect(),
             v: params.iter().map(zeros).collect(),

@@ -71,12 +71,24 @@ pub struct PpoConfig {
     pub target_kl: Option<f64>,
     /// Normalise observations with running mean and variance (SB3's VecNormalize).
     pub normalize_observations: bool,
-    /// Hidden layer sizes of the shared trunk (tanh).
+    /// Hidden layer sizes (tanh) of the policy's and the value's networks
+    /// (SB3's `net_arch=[64, 64]`: two networks of these sizes).
     pub net_arch: Vec<i64>,
+    /// One trunk of `net_arch` for both heads instead (the paper's "shared"
+    /// network; SB3's PPO has two). A checkpoint written before this option
+    /// had a shared trunk, so a missing key reads as true.
+    #[serde(default = "PpoConfig::shared_before_the_option")]
+    pub shared_trunk: bool,
     /// The policy's initial log standard deviation, every action component.
     pub log_std_init: f64,
     /// Seeds the weights, the action noise and the minibatch order.
     pub seed: u64,
+}
+
+impl PpoConfig {
+    fn shared_before_the_option() -> bool {
+        true
+    }
 }
 
 impl Default for PpoConfig {
@@ -98,6 +110,7 @@ impl Default for PpoConfig {
             target_kl: None,
             normalize_observations: false,
             net_arch: vec![64, 64],
+            shared_trunk: false,
             log_std_init: 0.0,
             seed: 0,
         }
@@ -420,6 +433,17 @@ impl Ppo {
             for chunk in indices.chunks(self.config.batch_size.max(1)) {
                 let l = self.losses(&data.select(chunk));
                 let loss = &l.policy - self.config.ent_coef * &l.entropy + self.config.vf_coef * &l.value;
+                let values = [&l.policy, &l.value, &l.entropy].map(|t| t.double_value(&[]));
+                for (sum, v) in sums.iter_mut().zip(values.into_iter().chain([l.approx_kl, l.clip_fraction]))
+                {
+                    *sum += v;
+                }
+                batches += 1.0;
+                // As SB3: a minibatch whose policy has already moved too far
+                // (measured before its step) ends the update without a step.
+                if self.config.target_kl.is_some_and(|t| l.approx_kl > 1.5 * t) {
+                    break 'epochs;
+                }
                 for p in &params {
                     let mut g = p.grad();
                     if g.defined() {
@@ -429,15 +453,6 @@ impl Ppo {
                 loss.backward();
                 clip_grad_norm(&params, self.config.max_grad_norm);
                 self.adam.step(&params);
-                let values = [l.policy, l.value, l.entropy].map(|t| t.double_value(&[]));
-                for (sum, v) in sums.iter_mut().zip(values.into_iter().chain([l.approx_kl, l.clip_fraction]))
-                {
-                    *sum += v;
-                }
-                batches += 1.0;
-                if self.config.target_kl.is_some_and(|t| l.approx_kl > 1.5 * t) {
-                    break 'epochs;
-                }
             }
         }
         let var_ret = data.returns.var(true).double_value(&[]);
@@ -448,13 +463,14 @@ impl Ppo {
         };
         self.updates += 1;
         let [policy_loss, value_loss, entropy, approx_kl, clip_fraction] = sums.map(|s| s / batches);
+        let entropy_loss = -entropy;
         UpdateStats {
             update: self.updates,
             total_steps: self.total_steps,
             learning_rate: self.adam.lr,
             policy_loss,
             value_loss,
-            entropy,
+            entropy_loss,
             approx_kl,
             clip_fraction,
             explained_variance,
@@ -549,5 +565,26 @@ mod tests {
                 assert!((got - want).abs() < 0.02, "{a:?}");
             }
         }
+    }
+
+    #[test]
+    fn sb3_s_two_networks_by_default_and_old_checkpoints_read_as_shared() {
+        let names = |cfg: PpoConfig| {
+            let agent = Ppo::new(3, 2, cfg);
+            let mut v: Vec<String> = agent.vs.variables().into_keys().collect();
+            v.sort();
+            v
+        };
+        let separate = names(PpoConfig::default());
+        assert!(
+            separate.iter().any(|n| n.starts_with("pi0")) && separate.iter().any(|n| n.starts_with("vf1"))
+        );
+        assert!(!separate.iter().any(|n| n.starts_with("trunk")), "{separate:?}");
+        let shared = names(PpoConfig { shared_trunk: true, ..Default::default() });
+        assert!(
+            shared.iter().any(|n| n.starts_with("trunk0")) && !shared.iter().any(|n| n.starts_with("vf"))
+        );
+        let old: PpoConfig = serde_json::from_str(r#"{"net_arch": [64, 64]}"#).unwrap();
+        assert!(old.shared_trunk, "an agent.json from before the option had a shared trunk");
     }
 }

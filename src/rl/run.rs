@@ -7,7 +7,8 @@
 //! runs/NAME/ckpt/latest         name of the newest complete checkpoint
 //! runs/NAME/ckpt/step-00001024/ weights.safetensors, agent.json, checkpoint.json
 //!                               (a step saved twice: step-00001024-r1, never rewritten)
-//! runs/NAME/metrics.jsonl       one JSON object per PPO update
+//! runs/NAME/metrics.jsonl       one JSON object per PPO update (SB3's names where they mean the same)
+//! runs/NAME/progress.csv        the same as a table, as SB3's CSV logger writes it
 //! runs/NAME/reward.png          mean episode reward against steps, per stage
 //! runs/NAME/best.json           the run's lowest KL, its stage and step, its parameters
 //! runs/NAME/best_params.json    those parameters alone (a `render --params` file); best.png
@@ -93,6 +94,40 @@ pub struct MetricsLine {
     pub best_kl: f64,
     pub best_params: std::collections::BTreeMap<String, f64>,
     pub wall_seconds: f64,
+}
+
+impl MetricsLine {
+    fn csv_header() -> String {
+        format!("stage,{},mean_kl,best_kl,wall_seconds", UpdateStats::CSV_HEADER)
+    }
+
+    fn csv_row(&self) -> String {
+        let stage = format!("\"{}\"", self.stage.replace('"', "\"\""));
+        format!("{stage},{},{},{},{}", self.stats.csv_row(), self.mean_kl, self.best_kl, self.wall_seconds)
+    }
+}
+
+/// Appends `line` to the file at `path`, after `header` where the file is
+/// new. A crash mid-line left no newline: that line is ended first, or this
+/// one would join it.
+fn append_line(path: &Path, line: &str, header: Option<&str>) -> Result<(), RlError> {
+    use std::io::{Read, Seek, SeekFrom};
+    let mut f = std::fs::OpenOptions::new().create(true).read(true).append(true).open(path)?;
+    let mut last = [b'\n'];
+    let mut text = String::new();
+    if f.metadata()?.len() > 0 {
+        f.seek(SeekFrom::End(-1))?;
+        f.read_exact(&mut last)?;
+    } else if let Some(h) = header {
+        text = format!("{h}\n");
+    }
+    if last[0] != b'\n' {
+        text.push('\n');
+    }
+    text += line;
+    text.push('\n');
+    f.write_all(text.as_bytes())?;
+    Ok(())
 }
 
 /// `best.json`: the lowest KL of the run so far, where, and its parameters.
@@ -233,20 +268,10 @@ impl RunDir {
         serde_json::from_str(&text).map_err(|e| bad(e.to_string()))
     }
 
-    /// Appends one metrics line.
+    /// Appends one metrics line, and its row of `progress.csv`.
     pub fn record(&self, line: &MetricsLine) -> Result<(), RlError> {
-        use std::io::{Read, Seek, SeekFrom};
-        let path = self.dir.join("metrics.jsonl");
-        let mut f = std::fs::OpenOptions::new().create(true).read(true).append(true).open(&path)?;
-        // A crash mid-line left no newline: end that line, or this one would join it.
-        let mut last = [b'\n'];
-        if f.metadata()?.len() > 0 {
-            f.seek(SeekFrom::End(-1))?;
-            f.read_exact(&mut last)?;
-        }
-        let json = serde_json::to_string(line)?;
-        let lead = if last[0] == b'\n' { "" } else { "\n" };
-        f.write_all(format!("{lead}{json}\n").as_bytes())?;
+        append_line(&self.dir.join("metrics.jsonl"), &serde_json::to_string(line)?, None)?;
+        append_line(&self.dir.join("progress.csv"), &line.csv_row(), Some(&MetricsLine::csv_header()))?;
         Ok(())
     }
 
@@ -255,12 +280,15 @@ impl RunDir {
     pub fn truncate_metrics(&self, total_steps: u64) -> Result<(), RlError> {
         let kept: Vec<MetricsLine> =
             self.read_metrics()?.into_iter().filter(|m| m.stats.total_steps <= total_steps).collect();
-        let mut text = String::new();
+        let (mut json, mut csv) = (String::new(), MetricsLine::csv_header() + "\n");
         for m in &kept {
-            text += &serde_json::to_string(m)?;
-            text.push('\n');
+            json += &serde_json::to_string(m)?;
+            json.push('\n');
+            csv += &m.csv_row();
+            csv.push('\n');
         }
-        write_atomically(&self.dir.join("metrics.jsonl"), |w| w.write_all(text.as_bytes()))?;
+        write_atomically(&self.dir.join("metrics.jsonl"), |w| w.write_all(json.as_bytes()))?;
+        write_atomically(&self.dir.join("progress.csv"), |w| w.write_all(csv.as_bytes()))?;
         Ok(())
     }
 

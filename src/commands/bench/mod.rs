@@ -20,7 +20,7 @@ use dataset::bench_dataset;
 use metrology::{bench_array, bench_geometry, bench_reconstruction};
 use recovery::{bench_identify, bench_recovery};
 #[cfg(feature = "rl")]
-use training::{bench_alignment, bench_training};
+use training::{bench_alignment, bench_pendulum, bench_training};
 use twin::{bench_faults, bench_landscape, bench_runtimes, bench_twin};
 use workers::bench_workers;
 
@@ -130,10 +130,12 @@ pub enum Section {
     Array,
     /// Two workers anywhere (a folder of their own, everything over stdio) against two local ones.
     Workers,
+    /// Our PPO on Pendulum-v1 against SB3's recorded return and time (~1 minute, no Blender).
+    Pendulum,
 }
 
 impl Section {
-    pub const ALL: [Section; 13] = [
+    pub const ALL: [Section; 14] = [
         Section::Geometry,
         Section::Reconstruction,
         Section::Twin,
@@ -147,6 +149,7 @@ impl Section {
         Section::Recovery,
         Section::Array,
         Section::Workers,
+        Section::Pendulum,
     ];
 
     /// What `bench` runs without `--only`: all but the long sections (and,
@@ -175,6 +178,7 @@ impl Section {
             Section::Recovery => "recovery",
             Section::Array => "array",
             Section::Workers => "workers",
+            Section::Pendulum => "pendulum",
         }
     }
 
@@ -184,11 +188,11 @@ impl Section {
 
     /// Whether the section trains PPO (so needs the `rl` feature).
     fn needs_rl(self) -> bool {
-        matches!(self, Section::Training | Section::Alignment)
+        matches!(self, Section::Training | Section::Alignment | Section::Pendulum)
     }
 
     fn needs_blender(self) -> bool {
-        !matches!(self, Section::Geometry | Section::Reconstruction | Section::Array)
+        !matches!(self, Section::Geometry | Section::Reconstruction | Section::Array | Section::Pendulum)
     }
 }
 
@@ -234,10 +238,12 @@ pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
             #[cfg(feature = "rl")]
             Section::Alignment => bench_alignment(b, dir, ALIGNMENT_BUDGET)?,
             #[cfg(not(feature = "rl"))]
-            Section::Training | Section::Alignment => unreachable!("refused above"),
+            Section::Training | Section::Alignment | Section::Pendulum => unreachable!("refused above"),
             Section::Recovery => bench_recovery(b, dir)?,
             Section::Array => bench_array(dir)?,
             Section::Workers => bench_workers(b, dir)?,
+            #[cfg(feature = "rl")]
+            Section::Pendulum => bench_pendulum()?,
         };
         for f in figures {
             if json {

@@ -111,3 +111,51 @@ pub fn bench_alignment(blender: &Path, dir: &Path, budget: u64) -> Result<Vec<Fi
         },
     ])
 }
+
+/// Stable-Baselines3 2.9.2's PPO on Gymnasium's Pendulum-v1 with the same
+/// settings, tried by hand on this machine (issue 14): mean return of 20
+/// deterministic episodes and wall time. Not measured by this bench: SB3 is
+/// not installed here (its torch pulls several GB of CUDA wheels).
+const SB3_PENDULUM: (f64, f64) = (-159.0, 133.0);
+
+/// Pendulum-v1 as a regression check of our PPO against SB3's recorded
+/// figures: 300,000 steps, 4 environments × 1,024 steps, γ 0.9, lr 1e-3, the
+/// rest SB3's defaults; then 20 deterministic episodes (the policy's mean).
+pub fn bench_pendulum() -> Result<Vec<Figure>> {
+    use crate::rl::classic::Pendulum;
+    use crate::rl::{Env, Ppo, PpoConfig, SyncVecEnv};
+    let mut env = SyncVecEnv { envs: (0..4).map(Pendulum::new).collect() };
+    let cfg = PpoConfig { n_steps: 1024, gamma: 0.9, learning_rate: 1e-3, ..PpoConfig::default() };
+    let mut agent = Ppo::new(3, 1, cfg);
+    let started = std::time::Instant::now();
+    agent.learn(&mut env, 300_000, &mut |_, _, _| Ok(true))?;
+    let wall = started.elapsed().as_secs_f64();
+    let mut total = 0.0;
+    for episode in 0..20 {
+        let mut pendulum = Pendulum::new(10_000 + episode);
+        let (mut obs, _) = pendulum.reset(Some(10_000 + episode))?;
+        loop {
+            let step = pendulum.step(&agent.predict(&[obs])[0])?;
+            total += step.reward;
+            obs = step.obs;
+            if step.terminated || step.truncated {
+                break;
+            }
+        }
+    }
+    let (sb3_return, sb3_wall) = SB3_PENDULUM;
+    Ok(vec![
+        Figure {
+            name: "Pendulum-v1: mean return of 20 deterministic episodes",
+            value: total / 20.0,
+            unit: "",
+            target: Target::AtLeast(sb3_return - 10.0),
+        },
+        Figure {
+            name: "Pendulum-v1: wall time of 300,000 steps",
+            value: wall,
+            unit: "s",
+            target: Target::AtMost(0.5 * sb3_wall),
+        },
+    ])
+}

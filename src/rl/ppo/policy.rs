@@ -1,13 +1,17 @@
-//! PPO's network: one shared tanh trunk (the paper says shared), a Gaussian
-//! policy head with a state-independent log-std, and a value head, with
-//! SB3's orthogonal initialisation.
+//! PPO's networks: a tanh network for the policy and one for the value, as
+//! SB3's PPO has (or one shared trunk for both, as the paper says), a
+//! Gaussian policy head with a state-independent log-std, and a value head,
+//! with SB3's orthogonal initialisation.
 
 use tch::{nn, nn::Module, Kind, Tensor};
 
 use super::PpoConfig;
 
 pub(super) struct Policy {
-    trunk: nn::Sequential,
+    /// The policy's hidden layers; the value's too where the trunk is shared.
+    pi: nn::Sequential,
+    /// The value's hidden layers (None: the shared trunk).
+    vf: Option<nn::Sequential>,
     pub(super) mean: nn::Linear,
     value: nn::Linear,
     pub(super) log_std: Tensor,
@@ -23,17 +27,25 @@ fn orthogonal(gain: f64) -> nn::LinearConfig {
 
 impl Policy {
     pub(super) fn new(vs: &nn::Path, obs_dim: i64, act_dim: i64, cfg: &PpoConfig) -> Self {
-        // SB3's orthogonal init: √2 on the trunk, 0.01 on the policy head, 1 on the value head.
-        let mut trunk = nn::seq();
-        let mut width = obs_dim;
-        for (i, &h) in cfg.net_arch.iter().enumerate() {
-            trunk = trunk
-                .add(nn::linear(vs / format!("trunk{i}"), width, h, orthogonal(2f64.sqrt())))
-                .add_fn(|x| x.tanh());
-            width = h;
-        }
+        // SB3's orthogonal init: √2 on the hidden layers, 0.01 on the policy head, 1 on the value head.
+        let hidden = |name: &str| {
+            let mut net = nn::seq();
+            let mut width = obs_dim;
+            for (i, &h) in cfg.net_arch.iter().enumerate() {
+                net = net
+                    .add(nn::linear(vs / format!("{name}{i}"), width, h, orthogonal(2f64.sqrt())))
+                    .add_fn(|x| x.tanh());
+                width = h;
+            }
+            net
+        };
+        // A shared trunk keeps the name checkpoints have always given it.
+        let (pi, vf) =
+            if cfg.shared_trunk { (hidden("trunk"), None) } else { (hidden("pi"), Some(hidden("vf"))) };
+        let width = cfg.net_arch.last().copied().unwrap_or(obs_dim);
         Self {
-            trunk,
+            pi,
+            vf,
             mean: nn::linear(vs / "mean", width, act_dim, orthogonal(0.01)),
             value: nn::linear(vs / "value", width, 1, orthogonal(1.0)),
             log_std: vs.var("log_std", &[act_dim], nn::Init::Const(cfg.log_std_init)),
@@ -42,8 +54,9 @@ impl Policy {
 
     /// (action mean, value) for a batch of observations.
     pub(super) fn forward(&self, obs: &Tensor) -> (Tensor, Tensor) {
-        let h = self.trunk.forward(obs);
-        (self.mean.forward(&h), self.value.forward(&h).squeeze_dim(-1))
+        let h = self.pi.forward(obs);
+        let v = self.vf.as_ref().map_or_else(|| h.shallow_clone(), |vf| vf.forward(obs));
+        (self.mean.forward(&h), self.value.forward(&v).squeeze_dim(-1))
     }
 
     /// log π(a|s) summed over action components, and the entropy, for `mean`.
