@@ -28,6 +28,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Align(a) => output::print(&commands::align(&a.into())?, json),
         Command::Sensitivity(a) => output::print(&commands::sensitivity(&a.into())?, json),
         Command::Bench(a) => commands::bench(&a.into(), json),
+        Command::ServeEnv(a) => commands::serve_env(&a.into()),
     }
 }
 

@@ -20,7 +20,7 @@ use tgv_twin::reconstruct::{Model1Options, Model2Options, ReconstructOptions};
 pub use align::{AlignArgs, SensitivityArgs};
 #[cfg(feature = "rl")]
 pub use train::{CompareArgs, RunArgs, TrainArgs};
-pub use twin::{BenchArgs, DatasetCommand, GenerateArgs, RenderArgs};
+pub use twin::{BenchArgs, DatasetCommand, GenerateArgs, RenderArgs, ServeEnvArgs};
 
 /// Metrology of through-glass vias from point clouds, and a Blender digital twin.
 ///
@@ -138,6 +138,13 @@ pub enum Command {
     /// each such pair that it does determine. Writes sensitivity.json and
     /// sensitivity.png. Example: tgv-twin sensitivity --resolution 128x96 --out sens/
     Sensitivity(SensitivityArgs),
+    /// Serve the twin as one Gymnasium environment over JSON lines on stdin/stdout.
+    ///
+    /// For Python: `pip install ./python` gives `tgv_twin_gym.TgvTwinEnv`, a
+    /// gymnasium.Env that starts this command (README, "The twin from
+    /// Python"). Requests: spaces, reset, step, render, close (see
+    /// docs/rl.md). Example: tgv-twin serve-env --target micrograph.png --reward regions
+    ServeEnv(ServeEnvArgs),
     /// Work on generated datasets: merge the shards of `generate --shard K/N`.
     #[command(subcommand)]
     Dataset(DatasetCommand),

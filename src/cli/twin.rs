@@ -223,3 +223,54 @@ impl From<GenerateArgs> for commands::GenerateOptions {
         }
     }
 }
+
+#[derive(Args)]
+pub struct ServeEnvArgs {
+    #[command(flatten)]
+    backend: BackendArgs,
+    /// Scene file (default: the shipped scenes/tgv_array_8x6.json).
+    #[arg(long)]
+    scene: Option<PathBuf>,
+    /// Via mesh (default: the paper's via, written into --dir).
+    #[arg(long)]
+    mesh: Option<PathBuf>,
+    /// Target micrograph (PNG, JPEG, TIFF).
+    #[arg(long)]
+    target: PathBuf,
+    #[command(flatten)]
+    objective: ObjectiveArgs,
+    /// Steps per episode (truncated there).
+    #[arg(long, default_value_t = 16)]
+    episode_length: usize,
+    /// Render size WxH (default, or 0x0: the scene's).
+    #[arg(long, value_parser = parse_resolution)]
+    resolution: Option<[u32; 2]>,
+    /// Samples per pixel of the renders (default: the scene's).
+    #[arg(long)]
+    samples: Option<u32>,
+    /// The workers' folder: renders, and the paper's via when --mesh is not given.
+    #[arg(long, default_value = "serve-env")]
+    dir: PathBuf,
+    /// Seconds a worker may take to start or to render before it is restarted.
+    #[arg(long, default_value_t = Timeouts::RENDER.as_secs())]
+    render_timeout: u64,
+}
+
+impl From<ServeEnvArgs> for commands::ServeEnvOptions {
+    fn from(a: ServeEnvArgs) -> Self {
+        Self {
+            blender: a.backend.blender.clone(),
+            backend: a.backend.into(),
+            scene: a.scene,
+            mesh: a.mesh,
+            target: a.target,
+            reward: a.objective.reward.unwrap_or_default(),
+            mask: a.objective.mask,
+            episode_length: a.episode_length,
+            resolution: a.resolution.map_or((0, 0), |[w, h]| (w, h)),
+            samples: a.samples,
+            dir: a.dir,
+            timeouts: Timeouts::both(Duration::from_secs(a.render_timeout)),
+        }
+    }
+}

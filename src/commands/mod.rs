@@ -16,6 +16,7 @@ mod generate;
 mod pipeline;
 mod reconstruct;
 mod sensitivity;
+mod serve_env;
 mod synth;
 #[cfg(feature = "rl")]
 mod train;
@@ -36,6 +37,7 @@ pub use reconstruct::{
 pub use sensitivity::{
     sensitivity, RewardAnalysis, SensitivityOptions, SensitivityReport, STEP as SENSITIVITY_STEP,
 };
+pub use serve_env::{serve_env, ServeEnvOptions};
 pub use synth::{synth, template, AnalyticCds, SynthRequest, SynthSummary, TemplateRequest, TemplateSummary};
 #[cfg(feature = "rl")]
 pub use train::{train, twin_ppo, TrainOptions, TrainSummary};
