@@ -88,6 +88,12 @@ fn bad_values_fail_cleanly_and_write_nothing() {
         assert!(err.starts_with("error:") && !err.contains("panicked"), "{err}");
         assert!(!out.exists());
     }
+    // serve-env reads its target before it creates its folder or starts Blender.
+    let serve = dir.path().join("serve");
+    let o = tgv(&["serve-env", "--target", "/nonexistent/micrograph.png", "--dir", serve.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("/nonexistent/micrograph.png"));
+    assert!(!serve.exists());
     let o = tgv(&["synth", "--out", "cloud.las"]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("unknown point-cloud extension"));
     assert!(!Path::new("cloud.las").exists());
