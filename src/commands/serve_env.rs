@@ -143,6 +143,6 @@ fn answer(env: &mut TgvTwinEnv, frames: &mut Frames, request: &Value) -> Result<
             Ok(json!({"ok": true, "width": image.width(), "height": image.height(), "rgb": rgb}))
         }
         Some("close") => Ok(json!({"ok": true})),
-        other => bail!("unknown command {other:?} (known: spaces, reset, step, render, close)"),
+        _ => bail!("unknown command {} (known: spaces, reset, step, render, close)", request["cmd"]),
     }
 }
