@@ -356,6 +356,8 @@ fn reconstruct_measures_every_via_of_an_array() {
     for (via, site) in report["vias"].as_array().unwrap().iter().zip(&sites) {
         let (got, want) = (via["d_waist"].as_f64().unwrap(), site["params"]["d_waist"].as_f64().unwrap());
         assert!((got - want).abs() < 0.1, "via {}: waist {got} vs {want}", via["id"]);
+        let u = via["expanded_uncertainty"]["d_waist"].as_f64().unwrap();
+        assert!(u > 0.0 && u < 0.1, "via {}: U(d_waist) {u}", via["id"]);
         for a in 0..2 {
             assert!((via["centre"][a].as_f64().unwrap() - site["centre"][a].as_f64().unwrap()).abs() < 0.2);
         }

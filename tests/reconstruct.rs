@@ -203,3 +203,45 @@ fn a_single_taper_via_is_named_with_its_narrow_end_as_the_waist() {
     assert!((c.d_waist - 20.0).abs() < 0.05 && c.z_waist == 0.0, "{c:?}");
     assert!((c.d_top - 44.0).abs() < 0.05 && (c.d_bottom - 20.0).abs() < 0.05, "{c:?}");
 }
+
+/// Model 2's CDs and the truth, as (name, measured, true, U).
+fn with_uncertainty(sigma: f64, seed: u64, bootstrap: usize) -> Vec<(&'static str, f64, f64, f64)> {
+    let (points, truth) =
+        cloud(TgvParams::default(), SynthOptions { noise_sigma: sigma, seed, ..Default::default() });
+    let r = reconstruct(&points, &ReconstructOptions { skip_model1: true, bootstrap, ..Default::default() })
+        .unwrap();
+    let (c, p) = (r.model2_cds, truth.params);
+    let u = r.uncertainty.expect("bootstrapped").expanded;
+    vec![
+        ("d_top", c.d_top, p.d_top, u.d_top),
+        ("d_waist", c.d_waist, p.d_waist, u.d_waist),
+        ("d_bottom", c.d_bottom, p.d_bottom, u.d_bottom),
+        ("height", c.height, p.height, u.height),
+        ("z_waist", c.z_waist, p.z_waist(), u.z_waist),
+        ("volume", c.volume, truth.volume, u.volume),
+    ]
+}
+
+#[test]
+fn every_cd_carries_an_uncertainty_that_covers_the_truth_and_grows_with_the_noise() {
+    let quiet = with_uncertainty(0.1, 7, 20);
+    let noisy = with_uncertainty(0.5, 7, 20);
+    for ((name, got, want, u), (_, _, _, u_noisy)) in quiet.iter().zip(&noisy) {
+        // 1.5 U = 3 u: a 0.3 % chance per CD of a false alarm on one seed (the 95 % coverage is the bench's).
+        assert!((got - want).abs() <= 1.5 * u, "{name}: {got} vs {want}, U {u}");
+        assert!(u_noisy > u, "{name}: U {u_noisy} at σ 0.5 µm, {u} at 0.1");
+    }
+    for (name, got, want, u) in &noisy {
+        assert!((got - want).abs() <= 1.5 * u, "{name}: {got} vs {want}, U {u}");
+    }
+    // Without noise U is the method's resolution, which still covers its error.
+    for (name, got, want, u) in with_uncertainty(0.0, 0, 20) {
+        assert!(u >= 2.0 * tgv_twin::reconstruct::uncertainty::RESOLUTION - 1e-12, "{name}: U {u}");
+        assert!((got - want).abs() <= u, "{name}: {got} vs {want}, U {u}");
+    }
+    let (points, _) = cloud(TgvParams::default(), SynthOptions::default());
+    let r =
+        reconstruct(&points, &ReconstructOptions { skip_model1: true, bootstrap: 0, ..Default::default() })
+            .unwrap();
+    assert!(r.uncertainty.is_none());
+}

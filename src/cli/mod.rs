@@ -15,7 +15,7 @@ use std::path::PathBuf;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use tgv_twin::commands;
 use tgv_twin::geometry::{CloudFormat, SynthOptions, TgvParams};
-use tgv_twin::reconstruct::{Model1Options, Model2Options, ReconstructOptions};
+use tgv_twin::reconstruct::{self, Model1Options, Model2Options, ReconstructOptions};
 
 pub use align::{AlignArgs, SensitivityArgs};
 #[cfg(feature = "rl")]
@@ -226,6 +226,10 @@ pub struct ReconstructArgs {
     /// Laplacian smoothing passes over Model 2's vertex radii.
     #[arg(long, default_value_t = Model2Options::default().smooth_iterations)]
     smooth: usize,
+    /// Bootstrap replicates for the uncertainties of Model 2's CDs (u and
+    /// U = 2u in the table and report.json); 0 skips them.
+    #[arg(long, default_value_t = reconstruct::DEFAULT_BOOTSTRAP)]
+    bootstrap: usize,
     /// The cloud file's length unit (everything is converted to µm).
     #[arg(long, default_value = "um", value_parser = units())]
     units: commands::Units,
@@ -257,6 +261,7 @@ impl From<ReconstructArgs> for commands::ReconstructRequest {
                 },
                 model1: Model1Options { cell: a.cell, ..Default::default() },
                 skip_model1: a.skip_model1,
+                bootstrap: a.bootstrap,
             },
         }
     }

@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use super::reconstruct::{write_via, ReconstructRequest};
 use crate::reconstruct::array::{array_stats, reconstruct_vias, ArrayStats, Spread};
+use crate::reconstruct::uncertainty::StandardUncertainty;
 use crate::report::figure::MapChart;
 
 /// One row of the per-via table (`generate --vias` reads them back).
@@ -32,6 +33,8 @@ pub struct ViaRow {
     /// RMS of the parametric fit, and the noise σ, µm.
     pub rms_residual: f64,
     pub noise_sigma: f64,
+    /// Expanded uncertainties U (k = 2) of the CDs (none: not bootstrapped).
+    pub expanded_uncertainty: Option<StandardUncertainty>,
     pub flags: Vec<String>,
     /// Why the via was not measured (None: measured).
     pub refused: Option<String>,
@@ -80,6 +83,7 @@ pub fn reconstruct_array(
             volume: f64::NAN,
             rms_residual: f64::NAN,
             noise_sigma: f64::NAN,
+            expanded_uncertainty: None,
             flags: Vec::new(),
             refused: None,
         };
@@ -96,6 +100,7 @@ pub fn reconstruct_array(
                     volume: c.volume,
                     rms_residual: r.parametric_rms,
                     noise_sigma: r.noise_sigma,
+                    expanded_uncertainty: r.uncertainty.as_ref().map(|u| u.expanded),
                     flags: r.flags.clone(),
                     ..row
                 };
@@ -158,13 +163,22 @@ fn write_csv(path: &Path, rows: &[ViaRow]) -> Result<()> {
     crate::io_util::write_atomically(path, |w| {
         writeln!(
             w,
-            "id,x,y,z,tilt_deg,d_top,d_waist,d_bottom,height,volume,rms_residual,noise_sigma,flags,refused"
+            "id,x,y,z,tilt_deg,d_top,d_waist,d_bottom,height,volume,rms_residual,noise_sigma,\
+             U_d_top,U_d_waist,U_d_bottom,U_height,U_volume,flags,refused"
         )?;
         for r in rows {
             let quote = |s: &str| format!("\"{}\"", s.replace('"', "\"\""));
+            let u = r.expanded_uncertainty.unwrap_or(StandardUncertainty {
+                d_top: f64::NAN,
+                d_waist: f64::NAN,
+                d_bottom: f64::NAN,
+                height: f64::NAN,
+                z_waist: f64::NAN,
+                volume: f64::NAN,
+            });
             writeln!(
                 w,
-                "{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.1},{:.5},{:.5},{},{}",
+                "{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.1},{:.5},{:.5},{:.4},{:.4},{:.4},{:.4},{:.1},{},{}",
                 r.id,
                 r.centre[0],
                 r.centre[1],
@@ -177,6 +191,11 @@ fn write_csv(path: &Path, rows: &[ViaRow]) -> Result<()> {
                 r.volume,
                 r.rms_residual,
                 r.noise_sigma,
+                u.d_top,
+                u.d_waist,
+                u.d_bottom,
+                u.height,
+                u.volume,
                 quote(&r.flags.join("; ")),
                 quote(r.refused.as_deref().unwrap_or(""))
             )?;

@@ -9,7 +9,8 @@ use serde::Serialize;
 
 use crate::geometry::{read_cloud, TgvParams};
 use crate::reconstruct::{
-    self, CriticalDimensions, ReconstructOptions, Reconstruction, Timings, ViaFrame, ZLock,
+    self, uncertainty::Uncertainty, CriticalDimensions, ReconstructOptions, Reconstruction, Timings,
+    ViaFrame, ZLock,
 };
 use crate::report::figure::{LineChart, Mark, Series};
 
@@ -29,6 +30,9 @@ pub struct AxisReport {
 #[derive(Debug, Serialize)]
 pub struct Model2Report {
     pub cds: CriticalDimensions,
+    /// The CDs' standard (u) and expanded (U = 2u) uncertainties, by a
+    /// bootstrap over points; absent with `--bootstrap 0`.
+    pub uncertainty: Option<Uncertainty>,
     pub narrowest_ring_diameter: f64,
     pub volume_mesh: f64,
     pub vertices: usize,
@@ -138,11 +142,17 @@ fn profile_chart(r: &Reconstruction, input: &Path) -> LineChart {
         },
         Series { name: "double cone".into(), points: curve(&cone), mark: Mark::Line },
     ];
-    LineChart {
-        title: format!(
-            "TGV profile r(z): {}",
-            input.file_name().map_or("cloud".into(), |n| n.to_string_lossy())
+    let name = input.file_name().map_or("cloud".into(), |n| n.to_string_lossy());
+    let c = &r.model2_cds;
+    let title = match &r.uncertainty {
+        Some(u) => format!(
+            "TGV profile r(z): {name}; waist {:.3} ± {:.3} µm, H {:.2} ± {:.2} µm (k = 2)",
+            c.d_waist, u.expanded.d_waist, c.height, u.expanded.height
         ),
+        None => format!("TGV profile r(z): {name}"),
+    };
+    LineChart {
+        title,
         x_label: "height above the bottom end z (µm)".into(),
         y_label: "radius r (µm)".into(),
         series,
@@ -319,6 +329,7 @@ pub(super) fn write_via(
         models: Models {
             model2: Model2Report {
                 cds: r.model2_cds,
+                uncertainty: r.uncertainty.clone(),
                 narrowest_ring_diameter: r.model2_narrowest_ring_diameter,
                 volume_mesh: r.model2.mesh.volume(),
                 vertices: r.model2.mesh.vertices.len(),
@@ -396,6 +407,14 @@ impl fmt::Display for ReconstructReport {
                 "{name:<12} {:>10.3} {:>10.3} {:>10.3} {:>10.3} {:>8.4} {:>14.1}",
                 c.d_top, c.d_waist, c.d_bottom, c.height, c.waist_ratio, c.volume
             )?;
+            if let (true, Some(u)) = (name == "Model 2", &m.model2.uncertainty) {
+                let e = &u.expanded;
+                writeln!(
+                    f,
+                    "{:<12} {:>10.3} {:>10.3} {:>10.3} {:>10.3} {:>8} {:>14.1}",
+                    "  ± U (k=2)", e.d_top, e.d_waist, e.d_bottom, e.height, "", e.volume
+                )?;
+            }
         }
         writeln!(
             f,

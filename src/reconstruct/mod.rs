@@ -6,10 +6,12 @@
 pub mod array;
 mod axis;
 pub mod coverage;
+mod ends;
 mod linalg;
 pub mod model1;
 pub mod model2;
 mod profile_fit;
+pub mod uncertainty;
 
 use std::time::Instant;
 
@@ -23,6 +25,7 @@ pub use profile_fit::{template_radius, ZLock};
 use crate::geometry::TgvParams;
 use coverage::Coverage;
 use linalg::V3;
+use uncertainty::Uncertainty;
 
 /// Of the points, at least this share must lie on the one fitted via.
 const MIN_INLIER_SHARE: f64 = 0.7;
@@ -74,12 +77,33 @@ pub struct CriticalDimensions {
     pub volume: f64,
 }
 
-#[derive(Debug, Clone, Default, Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
 pub struct ReconstructOptions {
     pub model2: Model2Options,
     pub model1: Model1Options,
     /// Skip Model 1 (Poisson), the slowest step.
     pub skip_model1: bool,
+    /// Bootstrap replicates for the CDs' uncertainties (0: none).
+    #[serde(default = "default_bootstrap")]
+    pub bootstrap: usize,
+}
+
+/// Enough replicates for u to within about ±11 % (1/√(2·40)).
+pub const DEFAULT_BOOTSTRAP: usize = 40;
+
+fn default_bootstrap() -> usize {
+    DEFAULT_BOOTSTRAP
+}
+
+impl Default for ReconstructOptions {
+    fn default() -> Self {
+        Self {
+            model2: Model2Options::default(),
+            model1: Model1Options::default(),
+            skip_model1: false,
+            bootstrap: DEFAULT_BOOTSTRAP,
+        }
+    }
 }
 
 /// Seconds spent in each step.
@@ -90,6 +114,8 @@ pub struct Timings {
     /// Model 2 with its k-d tree and CDs.
     pub model2: f64,
     pub parametric_and_baselines: f64,
+    /// The bootstrap of Model 2's CDs.
+    pub uncertainty: f64,
     pub model1: f64,
     pub total: f64,
 }
@@ -104,6 +130,8 @@ pub struct Reconstruction {
     pub inliers: usize,
     pub model2: Model2,
     pub model2_cds: CriticalDimensions,
+    /// Model 2's CDs' uncertainties (none with `bootstrap: 0`).
+    pub uncertainty: Option<Uncertainty>,
     /// Waist diameter of the narrowest Model 2 ring, for comparison with the
     /// waist from the dense cloud.
     pub model2_narrowest_ring_diameter: f64,
@@ -249,8 +277,16 @@ fn check_shape(r: &mut Reconstruction, r_mean: f64) -> Result<Vec<String>, Recon
     Ok(flags)
 }
 
-/// Model 2's CDs: its end rings' diameters, the waist from the dense cloud.
-fn model2_cds(model2: &Model2, lock: &ZLock, z_waist: f64, r_waist: f64) -> CriticalDimensions {
+/// Model 2's CDs: its end rings' diameters, the waist from the dense cloud,
+/// the volume through its vertices with the dense profile's curvature between
+/// the rings.
+fn model2_cds(
+    model2: &Model2,
+    bins: &[profile_fit::ProfileBin],
+    lock: &ZLock,
+    z_waist: f64,
+    r_waist: f64,
+) -> CriticalDimensions {
     let rings = model2.radii.len();
     CriticalDimensions {
         d_top: model2.ring_diameter(rings - 1),
@@ -259,7 +295,7 @@ fn model2_cds(model2: &Model2, lock: &ZLock, z_waist: f64, r_waist: f64) -> Crit
         height: lock.height,
         z_waist,
         waist_ratio: z_waist / lock.height,
-        volume: model2.volume(),
+        volume: model2.volume() + model2.between_rings_volume(bins, lock),
     }
 }
 
@@ -372,7 +408,7 @@ pub fn reconstruct(points: &[V3], opts: &ReconstructOptions) -> Result<Reconstru
         )));
     }
     coverage::check_lock(&inliers, &lock, noise_sigma)?;
-    let bins = profile_fit::profile_bins(&inliers, &lock, 0.5);
+    let bins = profile_fit::profile_bins(&inliers, &lock, 0.5, noise_sigma);
     let (z_waist, r_waist) = profile_fit::waist_from_cloud(&bins, &lock);
     timings.z_lock_and_profile = lap();
 
@@ -381,7 +417,7 @@ pub fn reconstruct(points: &[V3], opts: &ReconstructOptions) -> Result<Reconstru
     let angles: Vec<f64> = local.iter().map(|q| q[1].atan2(q[0]).to_degrees()).collect();
     let coverage = coverage::measure(&inliers, &angles, &lock);
     let model2 = model2::fit(&local, &bins, &lock, noise_sigma, &opts.model2)?;
-    let model2_cds = model2_cds(&model2, &lock, z_waist, r_waist);
+    let model2_cds = model2_cds(&model2, &bins, &lock, z_waist, r_waist);
     let model2_narrowest_ring_diameter =
         (0..model2.radii.len()).map(|k| model2.ring_diameter(k)).fold(f64::INFINITY, f64::min);
     timings.model2 = lap();
@@ -399,6 +435,7 @@ pub fn reconstruct(points: &[V3], opts: &ReconstructOptions) -> Result<Reconstru
         inliers: inliers.len(),
         model2,
         model2_cds,
+        uncertainty: None,
         model2_narrowest_ring_diameter,
         parametric: b.parametric,
         parametric_cds: b.parametric_cds,
@@ -417,6 +454,21 @@ pub fn reconstruct(points: &[V3], opts: &ReconstructOptions) -> Result<Reconstru
     for flag in &r.flags {
         tracing::warn!("{flag}");
     }
+    if opts.bootstrap > 1 {
+        let fitted = uncertainty::Fitted {
+            local: &local,
+            inliers: &inliers,
+            sigma: noise_sigma,
+            lock: &r.lock,
+            model2_volume: r.model2_cds.volume,
+            model2: &opts.model2,
+        };
+        let mut replicates = uncertainty::bootstrap(&fitted, opts.bootstrap)?;
+        // Each replicate is read as the via was: a V-shape's waist is its narrow end.
+        replicates.iter_mut().for_each(|c| drop(single_taper(c, noise_sigma)));
+        r.uncertainty = Some(uncertainty::summarise(&replicates, r.model2.lateral_area()));
+    }
+    r.timings.uncertainty = lap();
     if !opts.skip_model1 {
         let m1 = model1::fit(&local, &r.lock, &opts.model1)?;
         let cds = m1.critical_dimensions(&r.lock);

@@ -453,7 +453,7 @@ impl Model1 {
             .filter(|v| v[2] > lock.z_min + self.cell && v[2] < lock.z_max - self.cell)
             .map(|v| frame.cylindrical(*v))
             .collect();
-        let bins = profile_fit::profile_bins(&lateral, lock, self.cell);
+        let bins = profile_fit::profile_bins(&lateral, lock, self.cell, 0.0);
         let (z_waist, r_waist) = profile_fit::waist_from_cloud(&bins, lock);
         let end = |z: f64| 2.0 * profile_fit::profile_line(&bins, lock, self.cell, z).0;
         CriticalDimensions {

@@ -60,6 +60,29 @@ impl Model2 {
     }
 }
 
+impl Model2 {
+    /// The wall's area, µm²: the frustums through the rings' mean radii.
+    pub fn lateral_area(&self) -> f64 {
+        let r: Vec<f64> = (0..self.radii.len()).map(|k| self.ring_diameter(k) / 2.0).collect();
+        (1..r.len())
+            .map(|k| {
+                std::f64::consts::PI
+                    * (r[k] + r[k - 1])
+                    * (self.ring_z[k] - self.ring_z[k - 1]).hypot(r[k] - r[k - 1])
+            })
+            .sum()
+    }
+
+    /// The volume the straight segments between rings miss (or add) where
+    /// the profile curves: the dense profile's volume less that of the same
+    /// profile sampled at the rings' heights (+0.03 % for the paper's via).
+    pub fn between_rings_volume(&self, bins: &[ProfileBin], lock: &ZLock) -> f64 {
+        let at_rings: Vec<(f64, f64)> =
+            self.ring_z.iter().map(|&z| (z - lock.z_min, guess_radius(bins, lock, z))).collect();
+        profile_fit::profile_volume(bins, lock) - profile_fit::frustum_volume(&at_rings)
+    }
+}
+
 /// The radius at height `z` by linear interpolation of the profile bins (z in the frame).
 fn guess_radius(bins: &[ProfileBin], lock: &ZLock, z: f64) -> f64 {
     let z = z - lock.z_min;
@@ -96,9 +119,17 @@ fn vertex_radius(neighbours: &[(f64, f64)], z: f64, slope: f64, scratch: &mut Ve
 /// The points that can be some vertex's neighbours, per ring: those within
 /// 1.5 expected neighbourhood radii of the ring's height. When such bands
 /// would overlap (rings closer than that), one band holds every point.
-fn ring_bands(local: &[V3], ring_z: &[f64], lock: &ZLock, bins: &[ProfileBin], k: usize) -> Vec<Vec<u32>> {
+/// `cloud_points`: the points on the whole wall (`local` may hold only some).
+fn ring_bands(
+    local: &[V3],
+    cloud_points: usize,
+    ring_z: &[f64],
+    lock: &ZLock,
+    bins: &[ProfileBin],
+    k: usize,
+) -> Vec<Vec<u32>> {
     let mean_radius = bins.iter().map(|b| b.rho).sum::<f64>() / bins.len() as f64;
-    let areal_density = local.len() as f64 / (TAU * mean_radius * lock.height);
+    let areal_density = cloud_points as f64 / (TAU * mean_radius * lock.height);
     let reach = 1.5 * (k as f64 / (std::f64::consts::PI * areal_density)).sqrt();
     let spacing = ring_z[1] - ring_z[0];
     if 2.0 * reach >= spacing {
@@ -122,7 +153,6 @@ fn band_tree(local: &[V3], band: &[u32]) -> Result<ImmutableKdTree<f32, 3>, Reco
         .map_err(|e| ReconstructError::Degenerate(format!("k-d tree: {e:?}")))
 }
 
-/// Fits Model 2 to the inliers `local` (via frame).
 /// The rings' heights: equal steps between the Z-lock's ends.
 fn ring_heights(lock: &ZLock, segments: usize) -> Vec<f64> {
     (0..=segments)
@@ -158,6 +188,100 @@ fn smooth(radii: &mut [Vec<f64>], iterations: usize) {
     }
 }
 
+/// What every ring's fit shares: the rings' heights and profile slopes, the
+/// vertices' angles, the neighbour count.
+struct RingFit<'a> {
+    local: &'a [V3],
+    bins: &'a [ProfileBin],
+    lock: &'a ZLock,
+    ring_z: Vec<f64>,
+    slopes: Vec<f64>,
+    angles: Vec<f64>,
+    k: NonZero<usize>,
+}
+
+impl<'a> RingFit<'a> {
+    fn new(
+        local: &'a [V3],
+        bins: &'a [ProfileBin],
+        lock: &'a ZLock,
+        sigma: f64,
+        opts: &Model2Options,
+    ) -> Result<Self, ReconstructError> {
+        if opts.around < 3 || opts.segments < 1 || opts.neighbours < 1 {
+            return Err(ReconstructError::Degenerate(format!(
+                "Model 2 needs ≥ 3 vertices around, ≥ 1 segment and ≥ 1 neighbour (got {}, {}, {})",
+                opts.around, opts.segments, opts.neighbours
+            )));
+        }
+        let ring_z = ring_heights(lock, opts.segments);
+        let slopes =
+            ring_z.iter().map(|&z| profile_fit::profile_slope(bins, lock, sigma, z - lock.z_min)).collect();
+        let angles = (0..opts.around).map(|j| TAU * j as f64 / opts.around as f64).collect();
+        let k = NonZero::new(opts.neighbours).expect("checked ≥ 1");
+        Ok(Self { local, bins, lock, ring_z, slopes, angles, k })
+    }
+
+    /// The points that can be each ring's vertices' neighbours (see `ring_bands`).
+    /// Only the bands of `rings` need hold k points.
+    fn bands(&self, cloud_points: usize, rings: &[usize]) -> Result<Vec<Vec<u32>>, ReconstructError> {
+        let bands = ring_bands(self.local, cloud_points, &self.ring_z, self.lock, self.bins, self.k.get());
+        let checked = |ring: &usize| if bands.len() == 1 { &bands[0] } else { &bands[*ring] };
+        match rings.iter().map(checked).find(|b| b.len() < self.k.get()) {
+            Some(small) => Err(ReconstructError::TooFewPoints(small.len())),
+            None => Ok(bands),
+        }
+    }
+
+    /// Ring `ring`'s vertex radii from the tree over `band`.
+    fn ring(&self, ring: usize, tree: &ImmutableKdTree<f32, 3>, band: &[u32]) -> Vec<f64> {
+        let z = self.ring_z[ring];
+        let r = guess_radius(self.bins, self.lock, z);
+        let (mut neighbours, mut scratch) =
+            (Vec::with_capacity(self.k.get()), Vec::with_capacity(self.k.get()));
+        self.angles
+            .iter()
+            .map(|t| {
+                let query = [(r * t.cos()) as f32, (r * t.sin()) as f32, z as f32];
+                neighbours.clear();
+                neighbours.extend(
+                    tree.query(&query).nearest_n::<SquaredEuclidean<f32>>(self.k).execute().iter().map(
+                        |hit| {
+                            let p = self.local[band[hit.item as usize] as usize];
+                            (p[2], p[0].hypot(p[1]))
+                        },
+                    ),
+                );
+                vertex_radius(&neighbours, z, self.slopes[ring], &mut scratch)
+            })
+            .collect()
+    }
+
+    /// Ring `ring`'s vertex radii, with its own tree when bands are per ring.
+    fn ring_alone(&self, ring: usize, bands: &[Vec<u32>]) -> Result<Vec<f64>, ReconstructError> {
+        let band = if bands.len() == self.ring_z.len() { &bands[ring] } else { &bands[0] };
+        Ok(self.ring(ring, &band_tree(self.local, band)?, band))
+    }
+}
+
+/// The mean diameters of the bottom and the top ring alone, as `fit` would
+/// give them from a wall of `cloud_points` points of which `local` holds
+/// those near the ends: the bootstrap's replicates need only these.
+pub fn end_ring_diameters(
+    local: &[V3],
+    cloud_points: usize,
+    bins: &[ProfileBin],
+    lock: &ZLock,
+    sigma: f64,
+    opts: &Model2Options,
+) -> Result<(f64, f64), ReconstructError> {
+    let fit = RingFit::new(local, bins, lock, sigma, opts)?;
+    let bands = fit.bands(cloud_points, &[0, opts.segments])?;
+    let diameter = |radii: Vec<f64>| 2.0 * radii.iter().sum::<f64>() / radii.len() as f64;
+    Ok((diameter(fit.ring_alone(0, &bands)?), diameter(fit.ring_alone(opts.segments, &bands)?)))
+}
+
+/// Fits Model 2 to the inliers `local` (via frame).
 pub fn fit(
     local: &[V3],
     bins: &[ProfileBin],
@@ -165,56 +289,21 @@ pub fn fit(
     sigma: f64,
     opts: &Model2Options,
 ) -> Result<Model2, ReconstructError> {
-    if opts.around < 3 || opts.segments < 1 || opts.neighbours < 1 {
-        return Err(ReconstructError::Degenerate(format!(
-            "Model 2 needs ≥ 3 vertices around, ≥ 1 segment and ≥ 1 neighbour (got {}, {}, {})",
-            opts.around, opts.segments, opts.neighbours
-        )));
-    }
-    let ring_z = ring_heights(lock, opts.segments);
-    let angles: Vec<f64> = (0..opts.around).map(|j| TAU * j as f64 / opts.around as f64).collect();
-    let slopes: Vec<f64> =
-        ring_z.iter().map(|&z| profile_fit::profile_slope(bins, lock, sigma, z - lock.z_min)).collect();
-    let k = NonZero::new(opts.neighbours).expect("checked ≥ 1");
-    // Ring `ring`'s vertex radii from the tree over `band`.
-    let fit_ring = |ring: usize, tree: &ImmutableKdTree<f32, 3>, band: &[u32]| -> Vec<f64> {
-        let z = ring_z[ring];
-        let r = guess_radius(bins, lock, z);
-        let (mut neighbours, mut scratch) = (Vec::with_capacity(k.get()), Vec::with_capacity(k.get()));
-        angles
-            .iter()
-            .map(|t| {
-                let query = [(r * t.cos()) as f32, (r * t.sin()) as f32, z as f32];
-                neighbours.clear();
-                neighbours.extend(
-                    tree.query(&query).nearest_n::<SquaredEuclidean<f32>>(k).execute().iter().map(|hit| {
-                        let p = local[band[hit.item as usize] as usize];
-                        (p[2], p[0].hypot(p[1]))
-                    }),
-                );
-                vertex_radius(&neighbours, z, slopes[ring], &mut scratch)
-            })
-            .collect()
-    };
-    let bands = ring_bands(local, &ring_z, lock, bins, opts.neighbours);
-    if let Some(small) = bands.iter().find(|b| b.len() < opts.neighbours) {
-        return Err(ReconstructError::TooFewPoints(small.len()));
-    }
-    let mut radii: Vec<Vec<f64>> = if bands.len() == ring_z.len() {
+    let fit = RingFit::new(local, bins, lock, sigma, opts)?;
+    let rings = fit.ring_z.len();
+    let bands = fit.bands(local.len(), &(0..rings).collect::<Vec<_>>())?;
+    let mut radii: Vec<Vec<f64>> = if bands.len() == rings {
         // Small trees, one per ring, built and queried on all cores.
-        let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(ring_z.len());
-        let chunk = ring_z.len().div_ceil(threads);
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(rings);
+        let chunk = rings.div_ceil(threads);
         std::thread::scope(|scope| {
-            let handles: Vec<_> = (0..ring_z.len())
+            let handles: Vec<_> = (0..rings)
                 .collect::<Vec<_>>()
                 .chunks(chunk)
-                .map(|rings| {
-                    let (rings, bands, fit_ring) = (rings.to_vec(), &bands, &fit_ring);
+                .map(|chunk| {
+                    let (chunk, bands, fit) = (chunk.to_vec(), &bands, &fit);
                     scope.spawn(move || -> Result<Vec<Vec<f64>>, ReconstructError> {
-                        rings
-                            .iter()
-                            .map(|&ring| Ok(fit_ring(ring, &band_tree(local, &bands[ring])?, &bands[ring])))
-                            .collect()
+                        chunk.iter().map(|&ring| fit.ring_alone(ring, bands)).collect()
                     })
                 })
                 .collect();
@@ -228,13 +317,13 @@ pub fn fit(
         .collect()
     } else {
         let tree = band_tree(local, &bands[0])?;
-        (0..ring_z.len()).map(|ring| fit_ring(ring, &tree, &bands[0])).collect()
+        (0..rings).map(|ring| fit.ring(ring, &tree, &bands[0])).collect()
     };
     smooth(&mut radii, opts.smooth_iterations);
     let rings: Vec<Vec<V3>> = radii
         .iter()
-        .zip(&ring_z)
-        .map(|(ring, &z)| ring.iter().zip(&angles).map(|(r, t)| [r * t.cos(), r * t.sin(), z]).collect())
+        .zip(&fit.ring_z)
+        .map(|(ring, &z)| ring.iter().zip(&fit.angles).map(|(r, t)| [r * t.cos(), r * t.sin(), z]).collect())
         .collect();
-    Ok(Model2 { mesh: Mesh::capped_tube(&rings), radii, ring_z })
+    Ok(Model2 { mesh: Mesh::capped_tube(&rings), radii, ring_z: fit.ring_z })
 }

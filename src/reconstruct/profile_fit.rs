@@ -5,6 +5,7 @@
 use serde::Serialize;
 
 use super::axis::Cylindrical;
+use super::ends;
 use super::linalg::{self, golden_section};
 use super::ReconstructError;
 use crate::geometry::TgvParams;
@@ -96,8 +97,9 @@ pub fn select_inliers(points: &[Cylindrical]) -> Result<(Vec<bool>, f64), Recons
 /// The dense run of heights (1 µm bins holding ≥ 5 % of the median bin count,
 /// gaps up to 15 µm bridged, so layered scans count as dense) trims strays. At
 /// each end the surface, blurred by noise σ, leaks λσ/√(2π) points past the true
-/// end (λ: points per µm there), so the end is the height with that many points
-/// beyond it; with σ = 0 that is the extreme point itself.
+/// end (λ: points per µm there), so the height with that many points beyond it
+/// is the first guess; with σ = 0 it is the extreme point itself. With noise the
+/// end is then fitted, allowing for a ring of points at it (`ends`).
 pub fn z_lock(heights: &mut [f64], sigma: f64) -> Result<ZLock, ReconstructError> {
     // Far strays would only make the histogram huge: keep 50 % beyond the
     // central 99 % of heights, which no via end lies past.
@@ -143,6 +145,13 @@ pub fn z_lock(heights: &mut [f64], sigma: f64) -> Result<ZLock, ReconstructError
     };
     let low = end(run_lo, (run_lo + reach).min(run_hi));
     let high = end((run_hi - reach).max(run_lo), run_hi);
+    lock_ends(&low, &high, sigma)
+}
+
+/// The ends from the heights near each (`low`, `high`: sorted, each from below
+/// the blurred end to 23 µm or more inside it).
+pub fn lock_ends(low: &[f64], high: &[f64], sigma: f64) -> Result<ZLock, ReconstructError> {
+    let margin = 4.0 * sigma;
     if low.len() < 10 || high.len() < 10 || high[high.len() - 1] - low[0] <= 0.0 {
         return Err(ReconstructError::NoVia("the points do not extend along the axis".into()));
     }
@@ -157,9 +166,13 @@ pub fn z_lock(heights: &mut [f64], sigma: f64) -> Result<ZLock, ReconstructError
     let window = (0.05 * (high[high.len() - 1] - low[0])).clamp(1.0, 20.0);
     let inner_lo = low[0] + 2.0 * margin + 0.5;
     let inner_hi = high[high.len() - 1] - 2.0 * margin - 0.5;
-    let k_lo = leak(density(&low, inner_lo, inner_lo + window), low.len());
-    let k_hi = leak(density(&high, inner_hi - window, inner_hi), high.len());
-    Ok(ZLock::new(low[k_lo], high[high.len() - 1 - k_hi]))
+    let (lambda_lo, lambda_hi) =
+        (density(&low, inner_lo, inner_lo + window), density(&high, inner_hi - window, inner_hi));
+    let z_min = ends::fit_lower_end(low, low[leak(lambda_lo, low.len())], sigma);
+    let mirrored: Vec<f64> = high.iter().rev().map(|h| -h).collect();
+    let guess_hi = high[high.len() - 1 - leak(lambda_hi, high.len())];
+    let z_max = -ends::fit_lower_end(&mirrored, -guess_hi, sigma);
+    Ok(ZLock::new(z_min, z_max))
 }
 
 /// The binned profile's local line at `z` (from the bottom end), as (radius,
@@ -187,8 +200,21 @@ pub fn profile_slope(bins: &[ProfileBin], lock: &ZLock, sigma: f64, z: f64) -> f
     profile_line(bins, lock, 2.0 * sigma + 0.5, z).1
 }
 
-/// Mean height and radius in bins of `width` µm between the locked ends.
-pub fn profile_bins(points: &[Cylindrical], lock: &ZLock, width: f64) -> Vec<ProfileBin> {
+/// The radius of a circle whose points, blurred by isotropic noise σ, have
+/// the mean distance `mean_rho` from the axis: the noise across the radius
+/// adds σ²/2r to every distance on average (0.01 µm at σ = 0.5 µm on the
+/// paper's waist). Noise along the surface normal alone would add nothing:
+/// the correction assumes the isotropic noise `synth` adds.
+pub fn unblurred_radius(mean_rho: f64, sigma: f64) -> f64 {
+    if mean_rho <= 0.0 {
+        return mean_rho;
+    }
+    mean_rho - sigma * sigma / (2.0 * mean_rho)
+}
+
+/// Mean height and radius in bins of `width` µm between the locked ends, the
+/// radius corrected for noise σ (`unblurred_radius`).
+pub fn profile_bins(points: &[Cylindrical], lock: &ZLock, width: f64, sigma: f64) -> Vec<ProfileBin> {
     let bins = ((lock.height / width).ceil() as usize).max(1);
     let mut acc = vec![(0.0, 0.0, 0usize); bins];
     for p in points {
@@ -202,8 +228,27 @@ pub fn profile_bins(points: &[Cylindrical], lock: &ZLock, width: f64) -> Vec<Pro
     }
     acc.into_iter()
         .filter(|a| a.2 > 0)
-        .map(|(z, r, c)| ProfileBin { z: z / c as f64, rho: r / c as f64, count: c })
+        .map(|(z, r, c)| ProfileBin { z: z / c as f64, rho: unblurred_radius(r / c as f64, sigma), count: c })
         .collect()
+}
+
+/// π ∫ r² dz along `nodes` (z, r), sorted by z, as frustums between them.
+pub fn frustum_volume(nodes: &[(f64, f64)]) -> f64 {
+    let third_pi = std::f64::consts::PI / 3.0;
+    nodes
+        .windows(2)
+        .map(|w| third_pi * (w[1].0 - w[0].0) * (w[0].1.powi(2) + w[0].1 * w[1].1 + w[1].1.powi(2)))
+        .sum()
+}
+
+/// The volume inside the binned profile over the locked height, the end bins
+/// held to the ends.
+pub fn profile_volume(bins: &[ProfileBin], lock: &ZLock) -> f64 {
+    let mut nodes = Vec::with_capacity(bins.len() + 2);
+    nodes.push((0.0, bins[0].rho));
+    nodes.extend(bins.iter().map(|b| (b.z, b.rho)));
+    nodes.push((lock.height, bins[bins.len() - 1].rho));
+    frustum_volume(&nodes)
 }
 
 /// Minimises `sse` over [lo, hi]: a coarse scan, then golden section around

@@ -124,3 +124,56 @@ pub fn bench_array(dir: &Path) -> Result<Vec<Figure>> {
         },
     ])
 }
+
+/// Noisy clouds per case in the uncertainty section.
+const UNCERTAINTY_SEEDS: u64 = 50;
+
+/// How often the truth falls within ±U (k = 2) of Model 2's CDs over
+/// `UNCERTAINTY_SEEDS` noisy clouds of the paper's via per case (three noise
+/// levels on the paper's sampling, one on a cloud without its end rings), and
+/// what the bootstrap costs.
+pub fn bench_uncertainty() -> Result<Vec<Figure>> {
+    use crate::reconstruct::{reconstruct, ReconstructOptions};
+    let params = TgvParams::default();
+    let profile = TgvProfile::new(params)?;
+    let truth =
+        [params.d_top, params.d_waist, params.d_bottom, params.height, params.z_waist(), profile.volume()];
+    let names = ["d_top", "d_waist", "d_bottom", "height", "z_waist", "volume"];
+    let opts = ReconstructOptions { skip_model1: true, ..Default::default() };
+    let cases = [
+        (0.1, 360, "paper's sampling"),
+        (0.25, 360, "paper's sampling"),
+        (0.5, 360, "paper's sampling"),
+        (0.5, 8, "no end rings"),
+    ];
+    let (mut figures, mut seconds) = (Vec::new(), Vec::new());
+    for (sigma, points_per_layer, sampling) in cases {
+        let mut inside = [0usize; 6];
+        for seed in 0..UNCERTAINTY_SEEDS {
+            let synth = SynthOptions {
+                noise_sigma: sigma,
+                points_per_layer,
+                seed: 1000 + seed,
+                ..Default::default()
+            };
+            let r = reconstruct(&synthesize(&profile, &synth)?.points, &opts)?;
+            let (c, u) = (r.model2_cds, r.uncertainty.context("no uncertainty")?.expanded);
+            let got = [c.d_top, c.d_waist, c.d_bottom, c.height, c.z_waist, c.volume];
+            let expanded = [u.d_top, u.d_waist, u.d_bottom, u.height, u.z_waist, u.volume];
+            for k in 0..6 {
+                inside[k] += usize::from((got[k] - truth[k]).abs() <= expanded[k]);
+            }
+            seconds.push(r.timings.uncertainty);
+        }
+        for k in 0..6 {
+            figures.push(Figure {
+                name: format!("σ = {sigma} µm, {sampling}: truth within ±U, {}", names[k]).leak(),
+                value: 100.0 * inside[k] as f64 / UNCERTAINTY_SEEDS as f64,
+                unit: "%",
+                target: Target::AtLeast(90.0),
+            });
+        }
+    }
+    figures.push(Figure::seconds("bootstrap of Model 2's CDs (40 replicates), median", median(seconds), 0.2));
+    Ok(figures)
+}

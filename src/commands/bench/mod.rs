@@ -17,7 +17,7 @@ use std::time::Instant;
 use anyhow::Result;
 
 use dataset::bench_dataset;
-use metrology::{bench_array, bench_geometry, bench_reconstruction};
+use metrology::{bench_array, bench_geometry, bench_reconstruction, bench_uncertainty};
 use recovery::{bench_identify, bench_recovery};
 #[cfg(feature = "rl")]
 use training::{bench_alignment, bench_pendulum, bench_training};
@@ -132,10 +132,12 @@ pub enum Section {
     Workers,
     /// Our PPO on Pendulum-v1 against SB3's recorded return and time (~1 minute, no Blender).
     Pendulum,
+    /// The coverage of Model 2's ±U over 4 × 50 noisy clouds (~1 minute, no Blender).
+    Uncertainty,
 }
 
 impl Section {
-    pub const ALL: [Section; 14] = [
+    pub const ALL: [Section; 15] = [
         Section::Geometry,
         Section::Reconstruction,
         Section::Twin,
@@ -150,6 +152,7 @@ impl Section {
         Section::Array,
         Section::Workers,
         Section::Pendulum,
+        Section::Uncertainty,
     ];
 
     /// What `bench` runs without `--only`: all but the long sections (and,
@@ -179,6 +182,7 @@ impl Section {
             Section::Array => "array",
             Section::Workers => "workers",
             Section::Pendulum => "pendulum",
+            Section::Uncertainty => "uncertainty",
         }
     }
 
@@ -192,7 +196,14 @@ impl Section {
     }
 
     fn needs_blender(self) -> bool {
-        !matches!(self, Section::Geometry | Section::Reconstruction | Section::Array | Section::Pendulum)
+        !matches!(
+            self,
+            Section::Geometry
+                | Section::Reconstruction
+                | Section::Array
+                | Section::Pendulum
+                | Section::Uncertainty
+        )
     }
 }
 
@@ -241,6 +252,7 @@ pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
             Section::Training | Section::Alignment | Section::Pendulum => unreachable!("refused above"),
             Section::Recovery => bench_recovery(b, dir)?,
             Section::Array => bench_array(dir)?,
+            Section::Uncertainty => bench_uncertainty()?,
             Section::Workers => bench_workers(b, dir)?,
             #[cfg(feature = "rl")]
             Section::Pendulum => bench_pendulum()?,
