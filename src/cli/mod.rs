@@ -57,9 +57,10 @@ pub enum Command {
     /// Fits the axis robustly (tilt, offset, noise and outliers allowed), locks
     /// the ends (Z-lock), then builds Model 2 (64 × 45 template fitted by KNN),
     /// Model 1 (Poisson, trimmed and capped), the parametric NURBS fit and the
-    /// cylinder and double-cone baselines. Writes model2.obj/.ply/.stl,
-    /// model1.ply, profile.png and report.json into --out, in the via's frame,
-    /// all or nothing. A cloud with several vias gets a folder per via,
+    /// cylinder and double-cone baselines, with the uncertainty U (k = 2) of
+    /// Model 2's CDs (a bootstrap over points). Writes model2.obj/.ply/.stl,
+    /// model1.ply, parametric.step (the fit as a CAD solid), profile.png and
+    /// report.json into --out, in the via's frame, all or nothing. A cloud with several vias gets a folder per via,
     /// vias.csv, vias.json and array_map.png. A cloud it cannot measure (a
     /// coverage gap, another unit, not one via, not a via's shape) is refused
     /// with the reason; gaps interpolated over are flagged.
@@ -91,9 +92,11 @@ pub enum Command {
     #[command(allow_negative_numbers = true)]
     #[cfg(feature = "rl")]
     Train(TrainArgs),
-    /// Write the ideal NURBS surface, closed with caps, as a reference mesh.
+    /// Write the ideal NURBS surface, closed with caps, as a reference mesh
+    /// (.obj, .ply, .stl) or as the exact NURBS solid for CAD (.step, .stp).
     ///
     /// Example: tgv-twin template --out template.obj
+    /// Example: tgv-twin template --waist-ratio 0.4 --out via.step
     #[command(allow_negative_numbers = true)]
     Template(TemplateArgs),
     /// Measure the figures of BENCHMARKS.md and print them with the machine.

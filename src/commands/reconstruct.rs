@@ -315,6 +315,14 @@ pub(super) fn write_via(
             .with_context(|| format!("writing {}", out.join("model1.ply").display()))?;
         files.push(out.join("model1.ply"));
     }
+    match crate::geometry::TgvProfile::new(r.parametric) {
+        Ok(profile) => {
+            crate::geometry::write_step(&profile, &dir.join("parametric.step"), "parametric_fit")
+                .with_context(|| format!("writing {}", out.join("parametric.step").display()))?;
+            files.push(out.join("parametric.step"));
+        }
+        Err(e) => tracing::warn!("parametric.step not written: the fitted template is invalid ({e})"),
+    }
     profile_chart(r, input).write_png(&dir.join("profile.png"), (1000, 700))?;
     files.push(out.join("profile.png"));
 

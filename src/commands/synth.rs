@@ -176,7 +176,15 @@ pub struct TemplateRequest {
     pub out: PathBuf,
 }
 
-/// Writes the ideal NURBS surface, closed with caps, as a reference mesh.
+/// Whether `path` names a STEP file (`.step`, `.stp`).
+pub fn is_step(path: &std::path::Path) -> bool {
+    path.extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| e.eq_ignore_ascii_case("step") || e.eq_ignore_ascii_case("stp"))
+}
+
+/// Writes the ideal NURBS surface, closed with caps: as a reference mesh, or
+/// as the exact NURBS solid in a STEP file (`.step`, `.stp`).
 pub fn template(req: &TemplateRequest) -> Result<TemplateSummary> {
     let (params, around, segments_per_half, out) =
         (req.params, req.around, req.segments_per_half, req.out.as_path());
@@ -184,7 +192,13 @@ pub fn template(req: &TemplateRequest) -> Result<TemplateSummary> {
     anyhow::ensure!(segments_per_half >= 1, "--segments-per-half must be at least 1");
     let profile = TgvProfile::new(params).context("invalid TGV geometry")?;
     let mesh = geometry::template_mesh(&profile, around, segments_per_half);
-    mesh.write(out).with_context(|| format!("writing {}", out.display()))?;
+    if is_step(out) {
+        // The exact surface for CAD; the mesh's figures below still describe the facets.
+        geometry::write_step(&profile, out, "template")
+            .with_context(|| format!("writing {}", out.display()))?;
+    } else {
+        mesh.write(out).with_context(|| format!("writing {}", out.display()))?;
+    }
     Ok(TemplateSummary {
         out: out.display().to_string(),
         vertices: mesh.vertices.len(),

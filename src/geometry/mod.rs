@@ -7,6 +7,7 @@ mod nurbs;
 mod params;
 mod profile;
 mod sampling;
+mod step;
 mod stl;
 
 pub use array::{synthesize_array, ArrayLayout, ArraySite};
@@ -15,6 +16,7 @@ pub use nurbs::NurbsCurve;
 pub use params::TgvParams;
 pub use profile::TgvProfile;
 pub use sampling::{slice_heights, synthesize, SynthOptions, SyntheticCloud};
+pub use step::{step_text, write_step};
 
 use crate::mesh::Mesh;
 

@@ -73,14 +73,27 @@ pub fn ci_scene(dir: &Path, width: u32, height: u32, samples: u32) -> PathBuf {
 /// TGV_WITH_COCO=1, which scripts/test sets), or None with a message;
 /// required where TGV_REQUIRE_BLENDER=1.
 pub fn coco_python() -> Option<PathBuf> {
-    let python = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv-coco/bin/python");
+    venv_python(".venv-coco", "TGV_WITH_COCO", "the pycocotools check")
+}
+
+/// `.venv-cad`'s Python with gmsh and OCP, the CAD kernels that read our STEP
+/// files (scripts/setup with TGV_WITH_CAD=1, which scripts/test sets).
+pub fn cad_python() -> Option<PathBuf> {
+    venv_python(".venv-cad", "TGV_WITH_CAD", "the CAD round trip")
+}
+
+/// The Python of the repository's venv `venv` that scripts/setup installs
+/// with `flag`=1, or None with a message naming `what` is skipped; required
+/// where TGV_REQUIRE_BLENDER=1 (scripts/test), so CI cannot skip it.
+fn venv_python(venv: &str, flag: &str, what: &str) -> Option<PathBuf> {
+    let python = Path::new(env!("CARGO_MANIFEST_DIR")).join(venv).join("bin/python");
     if python.is_file() {
         return Some(python);
     }
     if std::env::var_os("TGV_REQUIRE_BLENDER").is_some_and(|v| v == "1") {
-        panic!("{} is missing: run scripts/setup with TGV_WITH_COCO=1 (scripts/test does)", python.display());
+        panic!("{} is missing: run scripts/setup with {flag}=1 (scripts/test does)", python.display());
     }
-    eprintln!("skipped the pycocotools check: {} is missing", python.display());
+    eprintln!("skipped {what}: {} is missing", python.display());
     None
 }
 
