@@ -185,3 +185,41 @@ fn stl_meshes_read_as_their_vertices() {
     let err = tgv_twin::geometry::read_cloud(&junk).unwrap_err().to_string();
     assert!(err.contains("junk.stl") && err.contains("not an STL mesh"), "{err}");
 }
+
+#[test]
+fn ply_normals_are_read_when_all_three_are_there() {
+    use tgv_twin::geometry::read_cloud_with_normals;
+    let dir = tempfile::tempdir().unwrap();
+    let ascii =
+        b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\n\
+property float nx\nproperty float ny\nproperty float nz\nend_header\n1 2 3 0 0 1\n4 5 6 1 0 0\n";
+    let cloud = read_cloud_with_normals(&write(dir.path(), "n.ply", ascii)).unwrap();
+    assert_eq!(cloud.points, vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]);
+    assert_eq!(cloud.normals, Some(vec![[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]));
+
+    // Binary, big-endian, the normals before the position and an extra property between.
+    let mut binary = b"ply\nformat binary_big_endian 1.0\nelement vertex 1\nproperty double nx\nproperty double ny\n\
+property double nz\nproperty uchar red\nproperty double x\nproperty double y\nproperty double z\nend_header\n"
+        .to_vec();
+    for v in [0.6f64, 0.8, 0.0] {
+        binary.extend(v.to_be_bytes());
+    }
+    binary.push(255);
+    for v in [7.0f64, 8.0, 9.0] {
+        binary.extend(v.to_be_bytes());
+    }
+    let cloud = read_cloud_with_normals(&write(dir.path(), "b.ply", &binary)).unwrap();
+    assert_eq!(cloud.points, vec![[7.0, 8.0, 9.0]]);
+    assert_eq!(cloud.normals, Some(vec![[0.6, 0.8, 0.0]]));
+
+    // Only two of the three: no normals. A NaN normal: an error naming it.
+    let partial =
+        b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\n\
+property float nx\nproperty float ny\nend_header\n1 2 3 0 1\n";
+    assert_eq!(read_cloud_with_normals(&write(dir.path(), "p.ply", partial)).unwrap().normals, None);
+    let nan =
+        b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\n\
+property float nx\nproperty float ny\nproperty float nz\nend_header\n1 2 3 0 nan 0\n";
+    let err = read_cloud_with_normals(&write(dir.path(), "nan.ply", nan)).unwrap_err().to_string();
+    assert!(err.contains("nan.ply") && err.contains("ny is NaN"), "{err}");
+}

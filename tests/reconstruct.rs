@@ -245,3 +245,50 @@ fn every_cd_carries_an_uncertainty_that_covers_the_truth_and_grows_with_the_nois
             .unwrap();
     assert!(r.uncertainty.is_none());
 }
+
+#[test]
+fn model1_uses_the_files_normals_whichever_way_they_point() {
+    use tgv_twin::reconstruct::{reconstruct_with_normals, NormalSource};
+    let params = TgvParams::default();
+    let profile = TgvProfile::new(params).unwrap();
+    let points = synthesize(&profile, &SynthOptions::default()).unwrap().points;
+    // The analytic outward normal, every other one flipped, as a scanner may give it.
+    let normals: Vec<[f64; 3]> = points
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let (_, [dr, dz]) = profile.point_with_derivative(profile.param_at_z(p[2]));
+            let (theta, length) = (p[1].atan2(p[0]), dr.hypot(dz));
+            let sign = if i % 2 == 0 { 1.0 } else { -1.0 };
+            [sign * dz * theta.cos() / length, sign * dz * theta.sin() / length, -sign * dr / length]
+        })
+        .collect();
+    let r = reconstruct_with_normals(
+        &points,
+        Some(&normals),
+        &ReconstructOptions { bootstrap: 0, ..Default::default() },
+    )
+    .unwrap();
+    let (m1, cds) = r.model1.as_ref().unwrap();
+    println!("Model 1 with the file's normals: {:.3} s", r.timings.model1);
+    assert_eq!(m1.normals, NormalSource::File);
+    check(
+        "model1 with the file's normals",
+        cds,
+        &Truth { params, volume: profile.volume() },
+        0.5,
+        0.01,
+        0.01,
+    );
+    // A zero normal: PCA for all, with a warning.
+    let mut broken = normals;
+    broken[5] = [0.0; 3];
+    let r = reconstruct_with_normals(
+        &points,
+        Some(&broken),
+        &ReconstructOptions { bootstrap: 0, ..Default::default() },
+    )
+    .unwrap();
+    println!("Model 1 with PCA normals: {:.3} s", r.timings.model1);
+    assert_eq!(r.model1.unwrap().0.normals, NormalSource::Pca);
+}

@@ -55,12 +55,13 @@ pub struct ArrayReport {
 /// `dir` (to become `req.out`).
 pub fn reconstruct_array(
     points: &[[f64; 3]],
+    normals: Option<&[[f64; 3]]>,
     vias: &[Vec<u32>],
     req: &ReconstructRequest,
     dir: &Path,
 ) -> Result<ArrayReport> {
     tracing::info!(vias = vias.len(), "an array: reconstructing each via");
-    let results = reconstruct_vias(points, vias, &req.options);
+    let results = reconstruct_vias(points, normals, vias, &req.options);
     let mut rows = Vec::with_capacity(results.len());
     for (id, (r, members)) in results.iter().zip(vias).enumerate() {
         let folder = format!("via-{id:03}");

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use serde::Serialize;
 
-use crate::geometry::{read_cloud, TgvParams};
+use crate::geometry::{read_cloud_with_normals, Cloud, TgvParams};
 use crate::reconstruct::{
     self, uncertainty::Uncertainty, CriticalDimensions, ReconstructOptions, Reconstruction, Timings,
     ViaFrame, ZLock,
@@ -42,6 +42,8 @@ pub struct Model2Report {
 #[derive(Debug, Serialize)]
 pub struct Model1Report {
     pub cds: CriticalDimensions,
+    /// Where its normals came from: the file's (`file`) or PCA's (`pca`).
+    pub normals: reconstruct::NormalSource,
     pub vertices: usize,
     pub triangles: usize,
     pub grid: [usize; 3],
@@ -230,7 +232,7 @@ impl fmt::Display for Reconstructed {
 /// an array when it holds several (unless `single`); every output written
 /// into `out` at once.
 pub fn reconstruct(req: &ReconstructRequest) -> Result<Reconstructed> {
-    let mut points = read_cloud(&req.input)?;
+    let Cloud { mut points, normals } = read_cloud_with_normals(&req.input)?;
     let scale = req.units.to_um();
     if scale != 1.0 {
         points.iter_mut().flatten().for_each(|c| *c *= scale);
@@ -238,9 +240,16 @@ pub fn reconstruct(req: &ReconstructRequest) -> Result<Reconstructed> {
     let vias = if req.single { Vec::new() } else { reconstruct::array::find_vias(&points) };
     write_all_or_nothing(&req.out, |staging| {
         if vias.len() > 1 {
-            super::array::reconstruct_array(&points, &vias, req, staging).map(Reconstructed::Array)
+            super::array::reconstruct_array(&points, normals.as_deref(), &vias, req, staging)
+                .map(Reconstructed::Array)
         } else {
-            reconstruct_points(&points, &req.input, req.units, staging, &req.out, &req.options)
+            let cloud = CloudInput {
+                points: &points,
+                normals: normals.as_deref(),
+                path: &req.input,
+                units: req.units,
+            };
+            reconstruct_points(&cloud, staging, &req.out, &req.options)
                 .map(|r| Reconstructed::Via(Box::new(r)))
         }
     })
@@ -248,8 +257,18 @@ pub fn reconstruct(req: &ReconstructRequest) -> Result<Reconstructed> {
 
 /// Reads `input` (µm) as one via, reconstructs, writes everything into `out`.
 pub fn reconstruct_file(input: &Path, out: &Path, opts: &ReconstructOptions) -> Result<ReconstructReport> {
-    let points = read_cloud(input)?;
-    write_all_or_nothing(out, |staging| reconstruct_points(&points, input, Units::Um, staging, out, opts))
+    let Cloud { points, normals } = read_cloud_with_normals(input)?;
+    let cloud = CloudInput { points: &points, normals: normals.as_deref(), path: input, units: Units::Um };
+    write_all_or_nothing(out, |staging| reconstruct_points(&cloud, staging, out, opts))
+}
+
+/// A cloud read for one via: its points (µm), normals where the file had
+/// them, and where it came from.
+struct CloudInput<'a> {
+    points: &'a [[f64; 3]],
+    normals: Option<&'a [[f64; 3]]>,
+    path: &'a Path,
+    units: Units,
 }
 
 /// Runs `write` on a fresh staging folder beside `out`, then puts it in
@@ -278,16 +297,14 @@ pub(super) fn write_all_or_nothing<T>(out: &Path, write: impl FnOnce(&Path) -> R
 /// Reconstructs `points` (µm) and writes the set of outputs into `dir`,
 /// naming them as they will be in `out`.
 fn reconstruct_points(
-    points: &[[f64; 3]],
-    input: &Path,
-    units: Units,
+    cloud: &CloudInput,
     dir: &Path,
     out: &Path,
     opts: &ReconstructOptions,
 ) -> Result<ReconstructReport> {
-    let r = reconstruct::reconstruct(points, opts)
-        .with_context(|| format!("{}: reconstruction failed", input.display()))?;
-    write_via(&r, input, units, dir, out, opts)
+    let r = reconstruct::reconstruct_with_normals(cloud.points, cloud.normals, opts)
+        .with_context(|| format!("{}: reconstruction failed", cloud.path.display()))?;
+    write_via(&r, cloud.path, cloud.units, dir, out, opts)
 }
 
 /// Writes one reconstructed via's meshes, figure and `report.json` into
@@ -345,6 +362,7 @@ pub(super) fn write_via(
             },
             model1: r.model1.as_ref().map(|(m, cds)| Model1Report {
                 cds: *cds,
+                normals: m.normals,
                 vertices: m.mesh.vertices.len(),
                 triangles: m.mesh.faces.len(),
                 grid: m.grid,

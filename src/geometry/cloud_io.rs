@@ -50,8 +50,21 @@ impl CloudFormat {
     }
 }
 
+/// A cloud as read: its points and, where the file gives them (a PLY with
+/// `nx`, `ny`, `nz` vertex properties), one normal per point.
+#[derive(Debug, Clone, Default)]
+pub struct Cloud {
+    pub points: Vec<[f64; 3]>,
+    pub normals: Option<Vec<[f64; 3]>>,
+}
+
 /// Reads a point cloud; the format comes from the extension (and the PLY header).
 pub fn read_cloud(path: &Path) -> Result<Vec<[f64; 3]>, CloudIoError> {
+    read_cloud_with_normals(path).map(|c| c.points)
+}
+
+/// Reads a point cloud with its normals where the file has them.
+pub fn read_cloud_with_normals(path: &Path) -> Result<Cloud, CloudIoError> {
     let is_stl = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("stl"));
     let format = if is_stl { CloudFormat::PlyBinary } else { CloudFormat::from_path(path)? };
     let bytes = std::fs::read(path).map_err(|source| CloudIoError::Io { path: path.to_owned(), source })?;
@@ -59,17 +72,21 @@ pub fn read_cloud(path: &Path) -> Result<Vec<[f64; 3]>, CloudIoError> {
     if is_stl {
         // A meshed scan: its vertices are the cloud.
         let points = super::stl::stl_vertices(path, &bytes)?;
-        return if points.is_empty() { Err(reader.file("the mesh has no vertices")) } else { Ok(points) };
+        return if points.is_empty() {
+            Err(reader.file("the mesh has no vertices"))
+        } else {
+            Ok(Cloud { points, normals: None })
+        };
     }
-    let points = match format {
-        CloudFormat::Xyz => reader.text(&bytes, Delimiter::Whitespace)?,
-        CloudFormat::Csv => reader.text(&bytes, Delimiter::Comma)?,
+    let cloud = match format {
+        CloudFormat::Xyz => Cloud { points: reader.text(&bytes, Delimiter::Whitespace)?, normals: None },
+        CloudFormat::Csv => Cloud { points: reader.text(&bytes, Delimiter::Comma)?, normals: None },
         CloudFormat::PlyAscii | CloudFormat::PlyBinary => reader.ply(&bytes)?,
     };
-    if points.is_empty() {
+    if cloud.points.is_empty() {
         return Err(reader.file("the file holds no points"));
     }
-    Ok(points)
+    Ok(cloud)
 }
 
 /// Writes a point cloud atomically in `format`.
@@ -222,6 +239,16 @@ impl Reader<'_> {
         Ok(p)
     }
 
+    /// A PLY row: the point checked as `check_point` does, the normal (when
+    /// read; zeros otherwise) finite.
+    fn check_row(row: [f64; 6], locate: impl Fn(String) -> CloudIoError) -> Result<[f64; 6], CloudIoError> {
+        Self::check_point([row[0], row[1], row[2]], &locate)?;
+        if let Some((axis, v)) = ["nx", "ny", "nz"].iter().zip(&row[3..]).find(|(_, v)| !v.is_finite()) {
+            return Err(locate(format!("{axis} is {v}: normals must be finite")));
+        }
+        Ok(row)
+    }
+
     fn utf8<'b>(&self, bytes: &'b [u8]) -> Result<&'b str, CloudIoError> {
         std::str::from_utf8(bytes)
             .map_err(|e| self.byte(e.valid_up_to(), "not UTF-8 text: is this a binary file?"))
@@ -347,35 +374,48 @@ impl Reader<'_> {
         elements.last_mut().ok_or_else(|| self.line(line, "a property before any element"))
     }
 
-    fn ply(&self, bytes: &[u8]) -> Result<Vec<[f64; 3]>, CloudIoError> {
+    fn ply(&self, bytes: &[u8]) -> Result<Cloud, CloudIoError> {
         let (encoding, elements, data_start) = self.ply_header(bytes)?;
         let vertex_index = elements
             .iter()
             .position(|e| e.name == "vertex")
             .ok_or_else(|| self.file("the PLY header declares no vertex element"))?;
         let vertex = &elements[vertex_index];
-        let mut xyz = [usize::MAX; 3];
-        for (i, prop) in vertex.properties.iter().enumerate() {
-            if let Property::Scalar(_, name) = prop {
-                if let Some(axis) = ["x", "y", "z"].iter().position(|a| a == name) {
-                    xyz[axis] = i;
-                }
-            }
+        let column = |wanted: &str| {
+            vertex.properties.iter().position(|p| matches!(p, Property::Scalar(_, name) if name == wanted))
+        };
+        let mut columns = Vec::with_capacity(6);
+        for axis in ["x", "y", "z"] {
+            columns.push(
+                column(axis)
+                    .ok_or_else(|| self.file(format!("the vertex element has no '{axis}' property")))?,
+            );
         }
-        if let Some(axis) = xyz.iter().position(|&i| i == usize::MAX) {
-            return Err(self.file(format!("the vertex element has no '{}' property", ["x", "y", "z"][axis])));
+        // Normals count only when all three are there.
+        let normals: Vec<usize> = ["nx", "ny", "nz"].iter().filter_map(|n| column(n)).collect();
+        if normals.len() == 3 {
+            columns.extend(normals);
         }
         // Only a vertex element last in the file lets us tell a lying count
         // from data that simply goes on with faces.
         let vertex_is_last = vertex_index + 1 == elements.len();
-        match encoding {
+        let rows = match encoding {
             PlyEncoding::Ascii => {
-                self.ply_ascii(bytes, data_start, &elements, vertex_index, xyz, vertex_is_last)
+                self.ply_ascii(bytes, data_start, &elements, vertex_index, &columns, vertex_is_last)
             }
-            PlyEncoding::Binary { big_endian } => {
-                self.ply_binary(bytes, data_start, &elements, vertex_index, xyz, big_endian, vertex_is_last)
-            }
-        }
+            PlyEncoding::Binary { big_endian } => self.ply_binary(
+                bytes,
+                data_start,
+                &elements,
+                vertex_index,
+                &columns,
+                big_endian,
+                vertex_is_last,
+            ),
+        }?;
+        let points = rows.iter().map(|r| [r[0], r[1], r[2]]).collect();
+        let normals = (columns.len() == 6).then(|| rows.iter().map(|r| [r[3], r[4], r[5]]).collect());
+        Ok(Cloud { points, normals })
     }
 
     fn ply_ascii(
@@ -384,9 +424,9 @@ impl Reader<'_> {
         data_start: usize,
         elements: &[Element],
         vertex_index: usize,
-        xyz: [usize; 3],
+        columns: &[usize],
         vertex_is_last: bool,
-    ) -> Result<Vec<[f64; 3]>, CloudIoError> {
+    ) -> Result<Vec<[f64; 6]>, CloudIoError> {
         let header_lines = bytes[..data_start].iter().filter(|&&b| b == b'\n').count();
         let text = self.utf8(&bytes[data_start..])?;
         let mut lines = text
@@ -417,13 +457,13 @@ impl Reader<'_> {
                         ),
                     ));
                 }
-                let mut p = [0.0; 3];
-                for (axis, &col) in xyz.iter().enumerate() {
-                    p[axis] = fields[col]
+                let mut row = [0.0; 6];
+                for (value, &col) in row.iter_mut().zip(columns) {
+                    *value = fields[col]
                         .parse()
                         .map_err(|_| self.line(number, format!("'{}' is not a number", fields[col])))?;
                 }
-                points.push(Self::check_point(p, |m| self.line(number, m))?);
+                points.push(Self::check_row(row, |m| self.line(number, m))?);
             }
         }
         if vertex_is_last {
@@ -486,19 +526,19 @@ impl Reader<'_> {
         data_start: usize,
         elements: &[Element],
         vertex_index: usize,
-        xyz: [usize; 3],
+        columns: &[usize],
         big_endian: bool,
         vertex_is_last: bool,
-    ) -> Result<Vec<[f64; 3]>, CloudIoError> {
+    ) -> Result<Vec<[f64; 6]>, CloudIoError> {
         let offset = self.skip_elements(bytes, data_start, &elements[..vertex_index], big_endian)?;
         let vertex = &elements[vertex_index];
-        let mut columns = Vec::with_capacity(3);
+        let mut fields = Vec::with_capacity(columns.len());
         let mut stride = 0;
         for (i, prop) in vertex.properties.iter().enumerate() {
             match prop {
                 Property::Scalar(s, _) => {
-                    if let Some(axis) = xyz.iter().position(|&c| c == i) {
-                        columns.push((axis, stride, *s));
+                    if let Some(slot) = columns.iter().position(|&c| c == i) {
+                        fields.push((slot, stride, *s));
                     }
                     stride += s.size();
                 }
@@ -518,12 +558,12 @@ impl Reader<'_> {
         let data = &bytes[offset..offset + needed];
         let mut points = Vec::with_capacity(vertex.count);
         for (row, chunk) in data.chunks_exact(stride.max(1)).enumerate() {
-            let mut p = [0.0; 3];
-            for &(axis, at, scalar) in &columns {
-                p[axis] = scalar.decode(&chunk[at..at + scalar.size()], big_endian);
+            let mut values = [0.0; 6];
+            for &(slot, at, scalar) in &fields {
+                values[slot] = scalar.decode(&chunk[at..at + scalar.size()], big_endian);
             }
             let row_offset = offset + row * stride;
-            points.push(Self::check_point(p, |m| self.byte(row_offset, format!("vertex {row}: {m}")))?);
+            points.push(Self::check_row(values, |m| self.byte(row_offset, format!("vertex {row}: {m}")))?);
         }
         let end = offset + needed;
         if vertex_is_last && end < bytes.len() {

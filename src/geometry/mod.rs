@@ -11,7 +11,9 @@ mod step;
 mod stl;
 
 pub use array::{synthesize_array, ArrayLayout, ArraySite};
-pub use cloud_io::{read_cloud, write_cloud, CloudFormat, CloudIoError, MAX_ABS_COORDINATE};
+pub use cloud_io::{
+    read_cloud, read_cloud_with_normals, write_cloud, Cloud, CloudFormat, CloudIoError, MAX_ABS_COORDINATE,
+};
 pub use nurbs::NurbsCurve;
 pub use params::TgvParams;
 pub use profile::TgvProfile;

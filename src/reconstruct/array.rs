@@ -7,7 +7,8 @@ use serde::Serialize;
 
 use super::linalg::V3;
 use super::{
-    reconstruct, CriticalDimensions, ReconstructError, ReconstructOptions, Reconstruction, MIN_POINTS,
+    reconstruct_with_normals, CriticalDimensions, ReconstructError, ReconstructOptions, Reconstruction,
+    MIN_POINTS,
 };
 
 /// Cells of the occupancy grid across the panel, µm: finer than the gap
@@ -164,6 +165,7 @@ pub struct ArrayStats {
 /// in the order of [`find_vias`].
 pub fn reconstruct_vias(
     points: &[V3],
+    normals: Option<&[V3]>,
     vias: &[Vec<u32>],
     opts: &ReconstructOptions,
 ) -> Vec<Result<Reconstruction, ReconstructError>> {
@@ -180,7 +182,9 @@ pub fn reconstruct_vias(
                     break;
                 }
                 let cloud: Vec<V3> = vias[k].iter().map(|&i| points[i as usize]).collect();
-                let r = reconstruct(&cloud, opts);
+                let via_normals: Option<Vec<V3>> =
+                    normals.map(|n| vias[k].iter().map(|&i| n[i as usize]).collect());
+                let r = reconstruct_with_normals(&cloud, via_normals.as_deref(), opts);
                 done.lock().expect("results")[k] = Some(r);
             });
         }

@@ -46,6 +46,11 @@ impl ViaFrame {
         [dot(d, self.x_dir), dot(d, self.y_dir), dot(d, self.axis)]
     }
 
+    /// A world direction (a normal) in the via frame: rotated, not moved.
+    pub fn direction_to_local(&self, d: V3) -> V3 {
+        [dot(d, self.x_dir), dot(d, self.y_dir), dot(d, self.axis)]
+    }
+
     /// Via-frame point → world.
     pub fn to_world(&self, q: V3) -> V3 {
         add(self.origin, add(scale(self.x_dir, q[0]), add(scale(self.y_dir, q[1]), scale(self.axis, q[2]))))

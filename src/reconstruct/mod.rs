@@ -18,7 +18,7 @@ use std::time::Instant;
 use serde::Serialize;
 
 pub use axis::{Cylindrical, ViaFrame};
-pub use model1::{Model1, Model1Options};
+pub use model1::{Model1, Model1Options, NormalSource};
 pub use model2::{Model2, Model2Options};
 pub use profile_fit::{template_radius, ZLock};
 
@@ -382,6 +382,16 @@ fn stopwatch() -> impl FnMut() -> f64 {
 
 /// Reconstructs a via from `points` (world frame, µm).
 pub fn reconstruct(points: &[V3], opts: &ReconstructOptions) -> Result<Reconstruction, ReconstructError> {
+    reconstruct_with_normals(points, None, opts)
+}
+
+/// Reconstructs a via from `points` and, where the file gave them, their
+/// `normals` (world frame), which Model 1 then uses instead of PCA's.
+pub fn reconstruct_with_normals(
+    points: &[V3],
+    normals: Option<&[V3]>,
+    opts: &ReconstructOptions,
+) -> Result<Reconstruction, ReconstructError> {
     let start = Instant::now();
     let mut timings = Timings::default();
     let mut lap = stopwatch();
@@ -414,6 +424,9 @@ pub fn reconstruct(points: &[V3], opts: &ReconstructOptions) -> Result<Reconstru
 
     let local: Vec<V3> = all_local.iter().zip(&mask).filter(|(_, m)| **m).map(|(q, _)| *q).collect();
     drop(all_local);
+    let local_normals: Option<Vec<V3>> = normals.map(|n| {
+        n.iter().zip(&mask).filter(|(_, m)| **m).map(|(v, _)| frame.direction_to_local(*v)).collect()
+    });
     let angles: Vec<f64> = local.iter().map(|q| q[1].atan2(q[0]).to_degrees()).collect();
     let coverage = coverage::measure(&inliers, &angles, &lock);
     let model2 = model2::fit(&local, &bins, &lock, noise_sigma, &opts.model2)?;
@@ -470,7 +483,7 @@ pub fn reconstruct(points: &[V3], opts: &ReconstructOptions) -> Result<Reconstru
     }
     r.timings.uncertainty = lap();
     if !opts.skip_model1 {
-        let m1 = model1::fit(&local, &r.lock, &opts.model1)?;
+        let m1 = model1::fit(&local, local_normals.as_deref(), &r.lock, &opts.model1)?;
         let cds = m1.critical_dimensions(&r.lock);
         r.model1 = Some((m1, cds));
     }

@@ -45,6 +45,39 @@ pub struct Model1 {
     pub mesh: Mesh,
     pub grid: [usize; 3],
     pub cell: f64,
+    /// Where the normals came from: the file's, or PCA.
+    pub normals: NormalSource,
+}
+
+/// Where Model 1's normals came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NormalSource {
+    /// The cloud file's (PLY `nx`, `ny`, `nz`), oriented away from the axis.
+    File,
+    /// PCA of each point's nearest neighbours.
+    Pca,
+}
+
+/// The file's normals, unit length and pointing away from the axis (a
+/// scanner's may point either way), or None where one cannot serve (zero
+/// length): then every normal is estimated instead.
+fn given_normals(local: &[V3], normals: &[V3]) -> Option<Vec<V3>> {
+    normals
+        .iter()
+        .zip(local)
+        .map(|(n, p)| {
+            let length = linalg::norm(*n);
+            (length > 1e-12).then(|| {
+                let unit = linalg::scale(*n, 1.0 / length);
+                if unit[0] * p[0] + unit[1] * p[1] < 0.0 {
+                    linalg::scale(unit, -1.0)
+                } else {
+                    unit
+                }
+            })
+        })
+        .collect()
 }
 
 /// A dense node grid: `origin` + (i, j, k)·cell, z fastest in memory.
@@ -394,15 +427,32 @@ fn iso_and_gradient(
     Ok((iso, g))
 }
 
-/// Fits Model 1 to the inliers `local` (via frame).
-pub fn fit(local: &[V3], lock: &ZLock, opts: &Model1Options) -> Result<Model1, ReconstructError> {
+/// Fits Model 1 to the inliers `local` (via frame), with their normals from
+/// the file where given (`given`, via frame), else by PCA.
+pub fn fit(
+    local: &[V3],
+    given: Option<&[V3]>,
+    lock: &ZLock,
+    opts: &Model1Options,
+) -> Result<Model1, ReconstructError> {
     if !(opts.cell.is_finite() && opts.cell > 0.0) {
         return Err(ReconstructError::Degenerate(format!(
             "Model 1 cell size {} must be positive",
             opts.cell
         )));
     }
-    let (points, normals) = with_mirrored_ends(local, pca_normals(local, opts.normal_neighbours)?, lock);
+    let from_file = given.and_then(|n| given_normals(local, n));
+    if given.is_some() && from_file.is_none() {
+        tracing::warn!(
+            "the file's normals include a zero vector: Model 1 estimates every normal by PCA instead"
+        );
+    }
+    let source = if from_file.is_some() { NormalSource::File } else { NormalSource::Pca };
+    let normals = match from_file {
+        Some(n) => n,
+        None => pca_normals(local, opts.normal_neighbours)?,
+    };
+    let (points, normals) = with_mirrored_ends(local, normals, lock);
     let r_max = local.iter().map(|p| p[0].hypot(p[1])).fold(0.0, f64::max);
     let pad = 6.0 * opts.cell;
     let n_xy = ((2.0 * (r_max + pad)) / opts.cell).ceil() as usize + 1;
@@ -432,7 +482,7 @@ pub fn fit(local: &[V3], lock: &ZLock, opts: &Model1Options) -> Result<Model1, R
         }
     }
     let mesh = marching_tetrahedra(&grid, &f);
-    Ok(Model1 { mesh, grid: grid.n, cell: opts.cell })
+    Ok(Model1 { mesh, grid: grid.n, cell: opts.cell, normals: source })
 }
 
 impl Model1 {
