@@ -1,6 +1,7 @@
-//! The fitted NURBS and the template as STEP solids, read back by real CAD
-//! kernels (gmsh and OCP, both OpenCASCADE, from `.venv-cad`): one valid
-//! solid, in µm, whose volume and area match the analytic ones within 0.01 %.
+//! Files for and from other tools, with the real tools from `.venv-cad`: the
+//! fitted NURBS and the template as STEP solids read back by gmsh and OCP
+//! (both OpenCASCADE: one valid solid, in µm, whose volume and area match the
+//! analytic ones within 0.01 %), and an E57 scan written by LibE57Format.
 
 mod common;
 
@@ -66,4 +67,36 @@ fn reconstruct_writes_the_parametric_fit_as_a_step_solid() {
         .any(|f| f.as_str().unwrap().ends_with("parametric.step")));
     let params: TgvParams = serde_json::from_value(report["models"]["parametric"]["params"].clone()).unwrap();
     check_step(&python, &out.join("parametric.step"), params);
+}
+
+#[test]
+fn an_e57_scan_written_by_libe57format_is_measured_in_micrometres() {
+    let Some(python) = common::cad_python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let (xyz, e57) = (dir.path().join("cloud.xyz"), dir.path().join("scan.e57"));
+    let o = tgv(&["synth", "--noise", "0.2", "--random-points", "80000", "--out", xyz.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/write_e57.py");
+    let o = std::process::Command::new(&python).arg(script).arg(&xyz).arg(&e57).output().unwrap();
+    assert!(o.status.success(), "pye57: {}", String::from_utf8_lossy(&o.stderr));
+    let out = dir.path().join("recon");
+    let o = tgv(&["reconstruct", e57.to_str().unwrap(), "--skip-model1", "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let cds = &report["models"]["model2"]["cds"];
+    let p = TgvParams::default();
+    assert!((cds["d_waist"].as_f64().unwrap() - p.d_waist).abs() < 0.1, "{cds}");
+    assert!((cds["height"].as_f64().unwrap() - p.height).abs() < 0.5, "{cds}");
+    // E57 is metres by its standard: another unit is refused.
+    let o = tgv(&[
+        "reconstruct",
+        e57.to_str().unwrap(),
+        "--units",
+        "mm",
+        "--out",
+        dir.path().join("mm").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(common::stderr(&o).contains("E57 stores metres"), "{}", common::stderr(&o));
 }

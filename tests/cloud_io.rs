@@ -223,3 +223,34 @@ property float nx\nproperty float ny\nproperty float nz\nend_header\n1 2 3 0 nan
     let err = read_cloud_with_normals(&write(dir.path(), "nan.ply", nan)).unwrap_err().to_string();
     assert!(err.contains("nan.ply") && err.contains("ny is NaN"), "{err}");
 }
+
+/// Writes `points` (metres) as one E57 scan with the e57 crate's writer.
+fn write_e57(path: &Path, points: &[[f64; 3]]) {
+    use e57::{E57Writer, Record, RecordValue};
+    let mut writer = E57Writer::from_file(path, "tgv-twin-test").unwrap();
+    let prototype = vec![Record::CARTESIAN_X_F64, Record::CARTESIAN_Y_F64, Record::CARTESIAN_Z_F64];
+    let mut scan = writer.add_pointcloud("scan-1", prototype).unwrap();
+    for p in points {
+        scan.add_point(p.iter().map(|&c| RecordValue::Double(c)).collect()).unwrap();
+    }
+    scan.finalize().unwrap();
+    writer.finalize().unwrap();
+}
+
+#[test]
+fn e57_scans_read_in_micrometres() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("scan.e57");
+    let metres: Vec<[f64; 3]> = sample().iter().map(|p| p.map(|c| c * 1e-6)).collect();
+    write_e57(&path, &metres);
+    let got = read_cloud(&path).unwrap();
+    assert_eq!(got.len(), metres.len());
+    for (g, want) in got.iter().zip(sample()) {
+        for a in 0..3 {
+            assert!((g[a] - want[a]).abs() < 1e-9 * want[a].abs().max(1.0), "{g:?} vs {want:?}");
+        }
+    }
+    let junk = write(dir.path(), "junk.e57", b"not an e57 file at all");
+    let err = read_cloud(&junk).unwrap_err().to_string();
+    assert!(err.contains("junk.e57") && err.contains("not a readable E57 file"), "{err}");
+}

@@ -232,6 +232,13 @@ impl fmt::Display for Reconstructed {
 /// an array when it holds several (unless `single`); every output written
 /// into `out` at once.
 pub fn reconstruct(req: &ReconstructRequest) -> Result<Reconstructed> {
+    let is_e57 = req.input.extension().is_some_and(|e| e.eq_ignore_ascii_case("e57"));
+    anyhow::ensure!(
+        !is_e57 || req.units == Units::Um,
+        "{}: E57 stores metres by its standard, and the points are read in µm from them: --units {} does not apply",
+        req.input.display(),
+        req.units.name()
+    );
     let Cloud { mut points, normals } = read_cloud_with_normals(&req.input)?;
     let scale = req.units.to_um();
     if scale != 1.0 {

@@ -44,7 +44,7 @@ impl CloudFormat {
             Some("ply") => Ok(Self::PlyBinary),
             _ => Err(CloudIoError::File {
                 path: path.to_owned(),
-                message: "unknown point-cloud extension: expected .ply, .xyz, .txt, .pts, .csv (or .stl to read a mesh's vertices)".into(),
+                message: "unknown point-cloud extension: expected .ply, .xyz, .txt, .pts, .csv, .e57 (or .stl to read a mesh's vertices)".into(),
             }),
         }
     }
@@ -66,6 +66,14 @@ pub fn read_cloud(path: &Path) -> Result<Vec<[f64; 3]>, CloudIoError> {
 /// Reads a point cloud with its normals where the file has them.
 pub fn read_cloud_with_normals(path: &Path) -> Result<Cloud, CloudIoError> {
     let is_stl = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("stl"));
+    if path.extension().is_some_and(|e| e.eq_ignore_ascii_case("e57")) {
+        let points = super::e57_io::e57_points(path)?;
+        return if points.is_empty() {
+            Err(Reader { path }.file("the E57 file holds no valid points"))
+        } else {
+            Ok(Cloud { points, normals: None })
+        };
+    }
     let format = if is_stl { CloudFormat::PlyBinary } else { CloudFormat::from_path(path)? };
     let bytes = std::fs::read(path).map_err(|source| CloudIoError::Io { path: path.to_owned(), source })?;
     let reader = Reader { path };
@@ -129,7 +137,7 @@ enum Delimiter {
 
 /// Parsing state shared by the formats: the path, for error messages.
 pub(super) struct Reader<'a> {
-    path: &'a Path,
+    pub(super) path: &'a Path,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -217,7 +225,7 @@ impl Reader<'_> {
         CloudIoError::Byte { path: self.path.to_owned(), offset, message: message.into() }
     }
 
-    fn file(&self, message: impl Into<String>) -> CloudIoError {
+    pub(super) fn file(&self, message: impl Into<String>) -> CloudIoError {
         CloudIoError::File { path: self.path.to_owned(), message: message.into() }
     }
 

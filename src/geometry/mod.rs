@@ -3,6 +3,7 @@
 
 mod array;
 mod cloud_io;
+mod e57_io;
 mod nurbs;
 mod params;
 mod profile;
