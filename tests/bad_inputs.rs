@@ -39,6 +39,8 @@ fn malformed_point_clouds() {
         ("lying_header.ply", "bytes follow the 3 vertices"),
         ("not_ply.ply", "header is not text"),
         ("cloud_in_mm.xyz", "is the file in millimetres (--units mm)"),
+        ("not_e57.e57", "not a readable E57 file"),
+        ("normal_inf.ply", "nx is inf: normals must be finite"),
     ] {
         refused(
             &["reconstruct", corpus(file).to_str().unwrap(), "--out", out.to_str().unwrap()],
