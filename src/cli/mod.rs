@@ -212,7 +212,8 @@ impl From<SynthArgs> for commands::SynthRequest {
 
 #[derive(Args)]
 pub struct ReconstructArgs {
-    /// Point cloud (.ply, .xyz, .txt, .pts, .csv; .stl: a mesh's vertices), in --units.
+    /// Point cloud (.ply, with normals if it has nx ny nz; .xyz, .txt, .pts, .csv; .e57, in metres;
+    /// .stl: a mesh's vertices), in --units.
     input: PathBuf,
     /// Output folder.
     #[arg(long)]
