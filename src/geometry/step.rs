@@ -255,7 +255,8 @@ mod tests {
 
     #[test]
     fn reals_carry_a_decimal_point() {
-        assert_eq!(real(1.0), "1.");
+        assert_eq!(real(1.0), "1.0");
+        assert_eq!(real(460.0), "460.0");
         assert_eq!(real(0.25), "0.25");
         assert_eq!(real(1e-20), "1.E-20");
         assert_eq!(real(-2.5e-7), "-2.5E-7");
