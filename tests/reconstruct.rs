@@ -122,10 +122,11 @@ fn refusal(points: &[[f64; 3]]) -> String {
 #[test]
 fn clouds_that_are_not_one_covered_via_are_refused_with_the_reason() {
     let base = paper_cloud();
-    // The top and bottom scans do not meet: no points within ±15 µm of the waist.
-    let gap: Vec<_> = base.iter().copied().filter(|p| !(215.0..245.0).contains(&p[2])).collect();
+    // The top and bottom scans do not meet: no points within ±50 µm of the
+    // waist, more than the 46 µm (10 % of the extent) that are bridged.
+    let gap: Vec<_> = base.iter().copied().filter(|p| !(180.0..280.0).contains(&p[2])).collect();
     let err = refusal(&gap);
-    assert!(err.contains("coverage gap") && err.contains("a gap of 30.0 µm"), "{err}");
+    assert!(err.contains("coverage gap") && err.contains("a gap of 100.0 µm"), "{err}");
     // The cloud in millimetres, and in nanometres, read as µm.
     let mm: Vec<_> = base.iter().map(|p| p.map(|c| c / 1000.0)).collect();
     assert!(refusal(&mm).contains("is the file in millimetres (--units mm)"), "{}", refusal(&mm));
@@ -291,4 +292,22 @@ fn model1_uses_the_files_normals_whichever_way_they_point() {
     .unwrap();
     println!("Model 1 with PCA normals: {:.3} s", r.timings.model1);
     assert_eq!(r.model1.unwrap().0.normals, NormalSource::Pca);
+}
+
+/// The cloud with no points within ±15 µm of the waist: the gap is
+/// bridged along the parametric NURBS fit, the CDs are right, and the flags say so.
+#[test]
+fn a_gap_at_the_waist_is_bridged_along_the_nurbs_fit() {
+    let (points, truth) = cloud(TgvParams::default(), SynthOptions::default());
+    let gap: Vec<_> = points.iter().copied().filter(|p| !(215.0..245.0).contains(&p[2])).collect();
+    let r = reconstruct(&gap, &ReconstructOptions { skip_model1: true, bootstrap: 0, ..Default::default() })
+        .unwrap();
+    check("model2 across a 30 µm gap", &r.model2_cds, &truth, 0.2, 0.01, 5e-3);
+    assert_eq!(r.model2.bridged, vec![22, 23], "{:?}", r.model2.ring_z);
+    assert!(r.flags.iter().any(|f| f.contains("d_waist is interpolated")), "{:?}", r.flags);
+    assert!(
+        r.flags.iter().any(|f| f.contains("rings 22–23") && f.contains("parametric NURBS fit")),
+        "{:?}",
+        r.flags
+    );
 }

@@ -111,8 +111,8 @@ pub fn check_lock(points: &[Cylindrical], lock: &ZLock, sigma: f64) -> Result<()
     let nearest = beyond.iter().map(|h| (h - edge).abs()).fold(f64::INFINITY, f64::min);
     Err(ReconstructError::CoverageGap(format!(
         "the points stop at h = {edge:.1} µm and {:.1} % of them ({} of {}) lie {side} a gap of {nearest:.1} µm \
-         without points: the scans of the two sides do not meet. tgv-twin does not bridge such a gap: \
-         rescan it, or crop the cloud to one side",
+         without points: the scans of the two sides do not meet. tgv-twin bridges gaps up to 10 % of the \
+         cloud's extent (at most 50 µm), not this one: rescan it, or crop the cloud to one side",
         100.0 * share,
         beyond.len(),
         points.len()

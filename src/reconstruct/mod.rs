@@ -268,6 +268,15 @@ fn check_shape(r: &mut Reconstruction, r_mean: f64) -> Result<Vec<String>, Recon
             ));
         }
     }
+    if let (Some(&first), Some(&last)) = (r.model2.bridged.first(), r.model2.bridged.last()) {
+        let h = |k: usize| r.model2.ring_z[k] - r.lock.z_min;
+        flags.push(format!(
+            "Model 2's rings {first}–{last} (h = {:.1}–{:.1} µm) lie in a gap without points: their radii are \
+             the parametric NURBS fit's, extrapolated across the gap",
+            h(first),
+            h(last)
+        ));
+    }
     if r.coverage.largest_angle_gap_deg > coverage::ANGLE_GAP_FLAG {
         flags.push(format!(
             "no points in a {:.0}° sector from θ = {:.0}°: Model 2's vertices there rest on neighbours from its edges",
@@ -409,13 +418,22 @@ pub fn reconstruct_with_normals(
     timings.axis_and_inliers = lap();
 
     let mut heights: Vec<f64> = inliers.iter().map(|c| c.h).collect();
+    let too_tall = |height: f64| {
+        ReconstructError::Units(format!(
+            "the via would be {height:.0} µm tall, where glass substrates are at most a few mm thick: is the file \
+             in µm or nm rather than the unit read (--units um, --units nm)?"
+        ))
+    };
+    // Before the Z-lock, whose windows are sized for µm: a cloud in nm is sparse there.
+    let n = heights.len();
+    let q_lo = *heights.select_nth_unstable_by(n / 200, f64::total_cmp).1;
+    let q_hi = *heights.select_nth_unstable_by(n - 1 - n / 200, f64::total_cmp).1;
+    if q_hi - q_lo > MAX_VIA_HEIGHT {
+        return Err(too_tall(q_hi - q_lo));
+    }
     let lock = profile_fit::z_lock(&mut heights, noise_sigma)?;
     if lock.height > MAX_VIA_HEIGHT {
-        return Err(ReconstructError::Units(format!(
-            "the via would be {:.0} µm tall, where glass substrates are at most a few mm thick: is the file \
-             in µm or nm rather than the unit read (--units um, --units nm)?",
-            lock.height
-        )));
+        return Err(too_tall(lock.height));
     }
     coverage::check_lock(&inliers, &lock, noise_sigma)?;
     let bins = profile_fit::profile_bins(&inliers, &lock, 0.5, noise_sigma);
@@ -429,14 +447,17 @@ pub fn reconstruct_with_normals(
     });
     let angles: Vec<f64> = local.iter().map(|q| q[1].atan2(q[0]).to_degrees()).collect();
     let coverage = coverage::measure(&inliers, &angles, &lock);
-    let model2 = model2::fit(&local, &bins, &lock, noise_sigma, &opts.model2)?;
+    timings.z_lock_and_profile += lap();
+    // The parametric fit first: Model 2 bridges a gap in the cloud along it.
+    let b = fit_baselines(&inliers, &bins, &lock, z_waist)?;
+    timings.parametric_and_baselines = lap();
+
+    let bridge = |h: f64| template_radius(&b.parametric, h);
+    let model2 = model2::fit(&local, &bins, &lock, noise_sigma, &opts.model2, &bridge)?;
     let model2_cds = model2_cds(&model2, &bins, &lock, z_waist, r_waist);
     let model2_narrowest_ring_diameter =
         (0..model2.radii.len()).map(|k| model2.ring_diameter(k)).fold(f64::INFINITY, f64::min);
     timings.model2 = lap();
-
-    let b = fit_baselines(&inliers, &bins, &lock, z_waist)?;
-    timings.parametric_and_baselines = lap();
 
     let r_mean = inliers.iter().map(|c| c.rho).sum::<f64>() / inliers.len() as f64;
     let mut r = Reconstruction {

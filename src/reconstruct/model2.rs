@@ -43,6 +43,8 @@ pub struct Model2 {
     /// radii[k][j]: ring k (bottom to top), vertex j (counter-clockwise from +x).
     pub radii: Vec<Vec<f64>>,
     pub ring_z: Vec<f64>,
+    /// Rings in a gap of the cloud, whose radii are the fitted profile's.
+    pub bridged: Vec<usize>,
 }
 
 impl Model2 {
@@ -281,17 +283,31 @@ pub fn end_ring_diameters(
     Ok((diameter(fit.ring_alone(0, &bands)?), diameter(fit.ring_alone(opts.segments, &bands)?)))
 }
 
-/// Fits Model 2 to the inliers `local` (via frame).
+/// Fits Model 2 to the inliers `local` (via frame). A ring in a gap of the
+/// cloud (fewer points near its height than a vertex needs) is bridged: its
+/// vertices take `bridge(h)`, the fitted profile's radius at its height h
+/// above the bottom end, and its index is listed in `Model2::bridged`.
 pub fn fit(
     local: &[V3],
     bins: &[ProfileBin],
     lock: &ZLock,
     sigma: f64,
     opts: &Model2Options,
+    bridge: &(dyn Fn(f64) -> f64 + Sync),
 ) -> Result<Model2, ReconstructError> {
     let fit = RingFit::new(local, bins, lock, sigma, opts)?;
     let rings = fit.ring_z.len();
-    let bands = fit.bands(local.len(), &(0..rings).collect::<Vec<_>>())?;
+    let all_bands = ring_bands(local, local.len(), &fit.ring_z, lock, bins, opts.neighbours);
+    let bridged: Vec<usize> = if all_bands.len() == rings {
+        (1..rings - 1).filter(|&k| all_bands[k].len() < opts.neighbours).collect()
+    } else {
+        Vec::new()
+    };
+    // The end rings are where the Z-lock found points: never bridged, and
+    // refused below if they lack points all the same.
+    let fitted: Vec<usize> = (0..rings).filter(|k| !bridged.contains(k)).collect();
+    let bands = fit.bands(local.len(), &fitted)?;
+    let bridge_ring = |k: usize| vec![bridge(fit.ring_z[k] - lock.z_min); fit.angles.len()];
     let mut radii: Vec<Vec<f64>> = if bands.len() == rings {
         // Small trees, one per ring, built and queried on all cores.
         let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(rings);
@@ -302,8 +318,18 @@ pub fn fit(
                 .chunks(chunk)
                 .map(|chunk| {
                     let (chunk, bands, fit) = (chunk.to_vec(), &bands, &fit);
+                    let (bridged, bridge_ring) = (&bridged, &bridge_ring);
                     scope.spawn(move || -> Result<Vec<Vec<f64>>, ReconstructError> {
-                        chunk.iter().map(|&ring| fit.ring_alone(ring, bands)).collect()
+                        chunk
+                            .iter()
+                            .map(|&ring| {
+                                if bridged.contains(&ring) {
+                                    Ok(bridge_ring(ring))
+                                } else {
+                                    fit.ring_alone(ring, bands)
+                                }
+                            })
+                            .collect()
                     })
                 })
                 .collect();
@@ -325,5 +351,5 @@ pub fn fit(
         .zip(&fit.ring_z)
         .map(|(ring, &z)| ring.iter().zip(&fit.angles).map(|(r, t)| [r * t.cos(), r * t.sin(), z]).collect())
         .collect();
-    Ok(Model2 { mesh: Mesh::capped_tube(&rings), radii, ring_z: fit.ring_z })
+    Ok(Model2 { mesh: Mesh::capped_tube(&rings), radii, ring_z: fit.ring_z, bridged })
 }

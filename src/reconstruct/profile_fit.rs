@@ -10,6 +10,13 @@ use super::linalg::{self, golden_section};
 use super::ReconstructError;
 use crate::geometry::TgvParams;
 
+/// A gap along the axis up to this share of the cloud's extent is bridged
+/// (`z_lock`); a longer one ends the via there, and `coverage::check_lock`
+/// refuses the cloud when many points lie beyond.
+pub const BRIDGED_GAP_SHARE: f64 = 0.1;
+/// No gap longer than this is bridged, µm (46 µm is the paper's via's share).
+pub const MAX_BRIDGED_GAP: f64 = 50.0;
+
 /// Residuals within max(4 σ, this) of the robust profile are inliers, µm.
 const INLIER_FLOOR: f64 = 0.05;
 
@@ -95,7 +102,7 @@ pub fn select_inliers(points: &[Cylindrical]) -> Result<(Vec<bool>, f64), Recons
 /// The Z-lock from the inliers' heights, robust to stray points beyond the ends.
 ///
 /// The dense run of heights (1 µm bins holding ≥ 5 % of the median bin count,
-/// gaps up to 15 µm bridged, so layered scans count as dense) trims strays. At
+/// gaps up to 10 % of the extent or 15 µm bridged) trims strays. At
 /// each end the surface, blurred by noise σ, leaks λσ/√(2π) points past the true
 /// end (λ: points per µm there), so the height with that many points beyond it
 /// is the first guess; with σ = 0 it is the extreme point itself. With noise the
@@ -120,10 +127,15 @@ pub fn z_lock(heights: &mut [f64], sigma: f64) -> Result<ZLock, ReconstructError
     let occupied_len = occupied.len();
     let typical = *occupied.select_nth_unstable(occupied_len / 2).1;
     let dense: Vec<usize> = (0..bins).filter(|&k| counts[k] as f64 >= 0.05 * typical as f64).collect();
+    // A gap inside the via is not an end: the run bridges gaps up to
+    // BRIDGED_GAP_SHARE of its extent (Model 2 then bridges them along the
+    // parametric fit), at least 15 µm, so that layered scans count as dense,
+    // and at most MAX_BRIDGED_GAP.
+    let max_gap = (BRIDGED_GAP_SHARE * spread).clamp(15.0, MAX_BRIDGED_GAP);
     // The run of dense bins without a gap over 15 µm that holds the most points.
     let (mut best, mut start, mut total, mut best_total) = ((dense[0], dense[0]), dense[0], 0usize, 0usize);
     for (i, &k) in dense.iter().enumerate() {
-        if i > 0 && k - dense[i - 1] > 15 {
+        if i > 0 && (k - dense[i - 1]) as f64 > max_gap {
             start = k;
             total = 0;
         }
