@@ -13,6 +13,7 @@ mod io_util;
 pub mod math;
 pub mod mesh;
 pub mod output;
+mod parallel;
 pub mod progress;
 pub mod reconstruct;
 pub mod report;

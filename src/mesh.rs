@@ -7,12 +7,44 @@ use std::path::Path;
 
 use crate::io_util::write_atomically;
 
-/// A mesh whose faces are polygons (quads and triangles here), counter-clockwise
-/// seen from outside, so normals point out of the enclosed solid.
+/// A mesh whose faces are triangles and quads, counter-clockwise seen from
+/// outside, so normals point out of the enclosed solid.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Mesh {
     pub vertices: Vec<[f64; 3]>,
-    pub faces: Vec<Vec<u32>>,
+    pub faces: Vec<Face>,
+}
+
+/// A triangle or a quad: vertex ids, held inline (Model 1's meshes have
+/// half a million faces, which one allocation each would slow down).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Face {
+    ids: [u32; 4],
+    len: u8,
+}
+
+impl Face {
+    pub fn triangle(ids: [u32; 3]) -> Self {
+        Self { ids: [ids[0], ids[1], ids[2], 0], len: 3 }
+    }
+
+    pub fn quad(ids: [u32; 4]) -> Self {
+        Self { ids, len: 4 }
+    }
+}
+
+impl std::ops::Deref for Face {
+    type Target = [u32];
+
+    fn deref(&self) -> &[u32] {
+        &self.ids[..self.len as usize]
+    }
+}
+
+impl std::ops::DerefMut for Face {
+    fn deref_mut(&mut self) -> &mut [u32] {
+        &mut self.ids[..self.len as usize]
+    }
 }
 
 impl Mesh {
@@ -26,7 +58,7 @@ impl Mesh {
         let mut faces = Vec::with_capacity((rings.len() - 1) * around + 2 * around);
         for k in 0..rings.len() - 1 {
             for j in 0..around {
-                faces.push(vec![index(k, j), index(k, j + 1), index(k + 1, j + 1), index(k + 1, j)]);
+                faces.push(Face::quad([index(k, j), index(k, j + 1), index(k + 1, j + 1), index(k + 1, j)]));
             }
         }
         let centre = |ring: &[[f64; 3]]| {
@@ -44,10 +76,10 @@ impl Mesh {
         vertices.push(centre(&rings[rings.len() - 1]));
         let last = rings.len() - 1;
         for j in 0..around {
-            faces.push(vec![bottom, index(0, j + 1), index(0, j)]);
+            faces.push(Face::triangle([bottom, index(0, j + 1), index(0, j)]));
         }
         for j in 0..around {
-            faces.push(vec![top, index(last, j), index(last, j + 1)]);
+            faces.push(Face::triangle([top, index(last, j), index(last, j + 1)]));
         }
         Self { vertices, faces }
     }
@@ -131,7 +163,7 @@ impl Mesh {
         }
         for f in &self.faces {
             write!(out, "f")?;
-            for i in f {
+            for i in f.iter() {
                 write!(out, " {}", i + 1)?;
             }
             writeln!(out)?;

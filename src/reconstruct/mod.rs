@@ -10,6 +10,8 @@ mod ends;
 mod linalg;
 pub mod model1;
 pub mod model2;
+mod normals;
+mod poisson;
 mod profile_fit;
 pub mod uncertainty;
 
@@ -116,6 +118,7 @@ pub struct Timings {
     pub parametric_and_baselines: f64,
     /// The bootstrap of Model 2's CDs.
     pub uncertainty: f64,
+    /// Model 1, which runs beside the bootstrap: the two overlap in time.
     pub model1: f64,
     pub total: f64,
 }
@@ -488,27 +491,44 @@ pub fn reconstruct_with_normals(
     for flag in &r.flags {
         tracing::warn!("{flag}");
     }
-    if opts.bootstrap > 1 {
-        let fitted = uncertainty::Fitted {
-            local: &local,
-            inliers: &inliers,
-            sigma: noise_sigma,
-            lock: &r.lock,
-            model2_volume: r.model2_cds.volume,
-            model2: &opts.model2,
-        };
-        let mut replicates = uncertainty::bootstrap(&fitted, opts.bootstrap)?;
-        // Each replicate is read as the via was: a V-shape's waist is its narrow end.
-        replicates.iter_mut().for_each(|c| drop(single_taper(c, noise_sigma)));
-        r.uncertainty = Some(uncertainty::summarise(&replicates, r.model2.lateral_area()));
+    // Model 1 needs only the frame and the Z-lock: it runs beside the
+    // bootstrap, each on the cores the other leaves idle.
+    let lock = r.lock;
+    let (uncertainty, model1) = std::thread::scope(|scope| {
+        let model1 = (!opts.skip_model1).then(|| {
+            let (local, local_normals) = (&local, local_normals.as_deref());
+            scope.spawn(move || {
+                let started = Instant::now();
+                let m1 = model1::fit(local, local_normals, &lock, &opts.model1)?;
+                let cds = m1.critical_dimensions(&lock);
+                Ok::<_, ReconstructError>(((m1, cds), started.elapsed().as_secs_f64()))
+            })
+        });
+        let started = Instant::now();
+        let uncertainty = (opts.bootstrap > 1)
+            .then(|| {
+                let fitted = uncertainty::Fitted {
+                    local: &local,
+                    inliers: &inliers,
+                    sigma: noise_sigma,
+                    lock: &lock,
+                    model2_volume: r.model2_cds.volume,
+                    model2: &opts.model2,
+                };
+                let mut replicates = uncertainty::bootstrap(&fitted, opts.bootstrap)?;
+                // Each replicate is read as the via was: a V-shape's waist is its narrow end.
+                replicates.iter_mut().for_each(|c| drop(single_taper(c, noise_sigma)));
+                Ok::<_, ReconstructError>(uncertainty::summarise(&replicates, r.model2.lateral_area()))
+            })
+            .transpose()
+            .map(|u| (u, started.elapsed().as_secs_f64()));
+        (uncertainty, model1.map(|h| h.join().expect("Model 1 panicked")).transpose())
+    });
+    (r.uncertainty, r.timings.uncertainty) = uncertainty?;
+    if let Some((model1, seconds)) = model1? {
+        r.model1 = Some(model1);
+        r.timings.model1 = seconds;
     }
-    r.timings.uncertainty = lap();
-    if !opts.skip_model1 {
-        let m1 = model1::fit(&local, local_normals.as_deref(), &r.lock, &opts.model1)?;
-        let cds = m1.critical_dimensions(&r.lock);
-        r.model1 = Some((m1, cds));
-    }
-    r.timings.model1 = lap();
     r.timings.total = start.elapsed().as_secs_f64();
     Ok(r)
 }

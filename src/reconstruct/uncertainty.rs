@@ -83,7 +83,7 @@ struct BinSpread {
 }
 
 /// The original bins (as `profile_bins` makes them) with their spread, and
-/// the points near each end.
+/// the points near each end, sorted by height.
 struct Sample {
     bins: Vec<BinSpread>,
     low: Vec<usize>,
@@ -117,7 +117,11 @@ fn sample(f: &Fitted) -> Sample {
             count: b.count,
         })
         .collect();
-    let near = |keep: &dyn Fn(f64) -> bool| (0..f.inliers.len()).filter(|&i| keep(f.inliers[i].h)).collect();
+    let near = |keep: &dyn Fn(f64) -> bool| -> Vec<usize> {
+        let mut near: Vec<usize> = (0..f.inliers.len()).filter(|&i| keep(f.inliers[i].h)).collect();
+        near.sort_unstable_by(|&a, &b| f.inliers[a].h.total_cmp(&f.inliers[b].h));
+        near
+    };
     // Beyond the blur past each end lie only strays, which the Z-lock's dense
     // run left out: a replicate's lock must not start from one.
     let blur = 6.0 * f.sigma + 1.0;
@@ -132,15 +136,17 @@ fn sample(f: &Fitted) -> Sample {
 /// One replicate's CDs, drawn by `seed`.
 fn replicate(f: &Fitted, s: &Sample, seed: u64) -> Result<CriticalDimensions, ReconstructError> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    // `from` is sorted by height: counting how often each point is drawn
+    // gives the redrawn points sorted too, with no sort per replicate.
     let mut redraw = |from: &[usize]| -> Vec<usize> {
-        (0..from.len()).map(|_| from[rng.random_range(0..from.len())]).collect()
+        let mut drawn = vec![0u32; from.len()];
+        for _ in 0..from.len() {
+            drawn[rng.random_range(0..from.len())] += 1;
+        }
+        from.iter().zip(&drawn).flat_map(|(&i, &n)| std::iter::repeat_n(i, n as usize)).collect()
     };
     let ends: Vec<usize> = [redraw(&s.low), redraw(&s.high)].concat();
-    let sorted_heights = |idx: &[usize]| {
-        let mut h: Vec<f64> = idx.iter().map(|&i| f.inliers[i].h).collect();
-        h.sort_unstable_by(f64::total_cmp);
-        h
-    };
+    let sorted_heights = |idx: &[usize]| -> Vec<f64> { idx.iter().map(|&i| f.inliers[i].h).collect() };
     let lock = profile_fit::lock_ends(
         &sorted_heights(&ends[..s.low.len()]),
         &sorted_heights(&ends[s.low.len()..]),
