@@ -85,7 +85,8 @@ pub struct BenchArgs {
     /// Leave out the figures that need Blender.
     #[arg(long)]
     skip_twin: bool,
-    /// Sections to run (default: all but alignment, which takes 15–30 minutes).
+    /// Sections to run (default: all but alignment, recovery and array, which take minutes to
+    /// an hour, and open3d, which needs `TGV_WITH_OPEN3D=1 scripts/setup`).
     #[arg(long, value_delimiter = ',', value_parser = bench_section())]
     only: Vec<BenchSection>,
 }

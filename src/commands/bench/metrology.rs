@@ -1,7 +1,7 @@
 //! The bench's metrology sections: synthesis and cloud I/O, reconstruction
 //! of one via, and a whole 8 × 6 array.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
@@ -35,15 +35,22 @@ pub fn bench_geometry(dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
     ])
 }
 
+/// The paper's default cloud as binary PLY in `dir` (written once).
+fn default_cloud(dir: &Path) -> Result<PathBuf> {
+    let ply = dir.join("bench.ply");
+    if !ply.exists() {
+        std::fs::create_dir_all(dir)?;
+        let cloud = synthesize(&TgvProfile::new(TgvParams::default())?, &SynthOptions::default())?;
+        write_cloud(&ply, &cloud.points, CloudFormat::PlyBinary)?;
+    }
+    Ok(ply)
+}
+
 /// Reconstruction of the default cloud: Model 2 with its CDs (file reading
 /// excluded), Model 1 alone, and the whole `reconstruct` command in-process.
 pub fn bench_reconstruction(dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
     use crate::reconstruct::{reconstruct, ReconstructOptions};
-    let ply = dir.join("bench.ply");
-    if !ply.exists() {
-        let cloud = synthesize(&TgvProfile::new(TgvParams::default())?, &SynthOptions::default())?;
-        write_cloud(&ply, &cloud.points, CloudFormat::PlyBinary)?;
-    }
+    let ply = default_cloud(dir)?;
     let points = read_cloud(&ply)?;
     let model2_only = ReconstructOptions { skip_model1: true, ..Default::default() };
     // Model 2 and its CDs: the axis, inliers, Z-lock, profile and waist, and Model 2 itself
@@ -54,9 +61,10 @@ pub fn bench_reconstruction(dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
         model2_times.push(t.axis_and_inliers + t.z_lock_and_profile + t.model2);
     }
     let model2 = median(model2_times);
+    // Model 1 alone: without the bootstrap, which would share the cores.
     let mut model1_times = Vec::new();
     for _ in 0..repeats {
-        let r = reconstruct(&points, &ReconstructOptions::default())?;
+        let r = reconstruct(&points, &ReconstructOptions { bootstrap: 0, ..Default::default() })?;
         model1_times.push(r.timings.model1);
     }
     let whole = median_of(repeats, || {
@@ -176,4 +184,64 @@ pub fn bench_uncertainty() -> Result<Vec<Figure>> {
     }
     figures.push(Figure::seconds("bootstrap of Model 2's CDs (40 replicates), median", median(seconds), 0.2));
     Ok(figures)
+}
+
+/// Open3D's side of the speed comparison, run by its own Python.
+const OPEN3D_BASELINE: &str = include_str!("../../../scripts/open3d_baseline.py");
+
+/// Our whole `reconstruct` (defaults, in-process) and Open3D's normals +
+/// Poisson (depth 9) + 64 × 46 ring fit (`scripts/open3d_baseline.py`) on
+/// the same default cloud, one after the other in this run; medians of
+/// `repeats`. The Python is TGV_OPEN3D_PYTHON, else `.venv-open3d/bin/python`
+/// (`TGV_WITH_OPEN3D=1 scripts/setup` installs it).
+pub fn bench_open3d(dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
+    use crate::reconstruct::ReconstructOptions;
+    let python = std::env::var_os("TGV_OPEN3D_PYTHON")
+        .map_or_else(|| PathBuf::from(".venv-open3d/bin/python"), PathBuf::from);
+    anyhow::ensure!(
+        python.is_file(),
+        "bench open3d: {} is missing: run `TGV_WITH_OPEN3D=1 scripts/setup` (or set TGV_OPEN3D_PYTHON)",
+        python.display()
+    );
+    let ply = default_cloud(dir)?;
+    let script = dir.join("open3d_baseline.py");
+    std::fs::write(&script, OPEN3D_BASELINE).with_context(|| format!("writing {}", script.display()))?;
+    let ours = |opts: ReconstructOptions| {
+        median_of(repeats, || commands::reconstruct_file(&ply, &dir.join("recon"), &opts).map(drop))
+    };
+    let whole = ours(ReconstructOptions::default())?;
+    let no_bootstrap = ours(ReconstructOptions { bootstrap: 0, ..Default::default() })?;
+    let run = std::process::Command::new(&python)
+        .arg(&script)
+        .arg(&ply)
+        .arg(repeats.to_string())
+        .output()
+        .with_context(|| format!("running {}", python.display()))?;
+    anyhow::ensure!(run.status.success(), "Open3D baseline failed: {}", String::from_utf8_lossy(&run.stderr));
+    let open3d: serde_json::Value =
+        serde_json::from_slice(&run.stdout).context("the Open3D baseline's JSON")?;
+    let stage = |key: &str| open3d[key].as_f64().with_context(|| format!("the Open3D baseline's {key}"));
+    let total = stage("total")?;
+    let seconds = |name, value| Figure { name, value, unit: "s", target: Target::None };
+    Ok(vec![
+        seconds("ours: whole reconstruct (defaults: bootstrap, STEP, figure)", whole),
+        seconds("ours: whole reconstruct, --bootstrap 0", no_bootstrap),
+        seconds("Open3D: read", stage("read")?),
+        seconds("Open3D: PCA normals (12 nearest)", stage("normals")?),
+        seconds("Open3D: Poisson, depth 9", stage("poisson")?),
+        seconds("Open3D: 64 × 46 nearest-point ring fit", stage("ring_fit")?),
+        seconds("Open3D: total", total),
+        Figure {
+            name: "Open3D total / ours (defaults)",
+            value: total / whole,
+            unit: "×",
+            target: Target::AtLeast(10.0),
+        },
+        Figure {
+            name: "Open3D total / ours (--bootstrap 0)",
+            value: total / no_bootstrap,
+            unit: "×",
+            target: Target::AtLeast(10.0),
+        },
+    ])
 }

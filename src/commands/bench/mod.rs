@@ -17,7 +17,7 @@ use std::time::Instant;
 use anyhow::Result;
 
 use dataset::bench_dataset;
-use metrology::{bench_array, bench_geometry, bench_reconstruction, bench_uncertainty};
+use metrology::{bench_array, bench_geometry, bench_open3d, bench_reconstruction, bench_uncertainty};
 use recovery::{bench_identify, bench_recovery};
 #[cfg(feature = "rl")]
 use training::{bench_alignment, bench_pendulum, bench_training};
@@ -128,6 +128,9 @@ pub enum Section {
     Recovery,
     /// Not in the default set: writes and reads a 390 MB cloud (about a minute).
     Array,
+    /// Not in the default set: Open3D's normals + Poisson + ring fit beside
+    /// our `reconstruct` on one cloud (needs `.venv-open3d`, 600 MB).
+    Open3d,
     /// Two workers anywhere (a folder of their own, everything over stdio) against two local ones.
     Workers,
     /// Our PPO on Pendulum-v1 against SB3's recorded return and time (~1 minute, no Blender).
@@ -137,7 +140,7 @@ pub enum Section {
 }
 
 impl Section {
-    pub const ALL: [Section; 15] = [
+    pub const ALL: [Section; 16] = [
         Section::Geometry,
         Section::Reconstruction,
         Section::Twin,
@@ -153,6 +156,7 @@ impl Section {
         Section::Workers,
         Section::Pendulum,
         Section::Uncertainty,
+        Section::Open3d,
     ];
 
     /// What `bench` runs without `--only`: all but the long sections (and,
@@ -160,7 +164,9 @@ impl Section {
     pub fn default_set() -> Vec<Section> {
         Self::ALL
             .into_iter()
-            .filter(|s| !matches!(s, Section::Alignment | Section::Recovery | Section::Array))
+            .filter(|s| {
+                !matches!(s, Section::Alignment | Section::Recovery | Section::Array | Section::Open3d)
+            })
             .filter(|s| cfg!(feature = "rl") || !s.needs_rl())
             .collect()
     }
@@ -183,6 +189,7 @@ impl Section {
             Section::Workers => "workers",
             Section::Pendulum => "pendulum",
             Section::Uncertainty => "uncertainty",
+            Section::Open3d => "open3d",
         }
     }
 
@@ -203,6 +210,7 @@ impl Section {
                 | Section::Array
                 | Section::Pendulum
                 | Section::Uncertainty
+                | Section::Open3d
         )
     }
 }
@@ -253,6 +261,7 @@ pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
             Section::Recovery => bench_recovery(b, dir)?,
             Section::Array => bench_array(dir)?,
             Section::Uncertainty => bench_uncertainty()?,
+            Section::Open3d => bench_open3d(dir, repeats)?,
             Section::Workers => bench_workers(b, dir)?,
             #[cfg(feature = "rl")]
             Section::Pendulum => bench_pendulum()?,
