@@ -224,6 +224,40 @@ fn with_uncertainty(sigma: f64, seed: u64, bootstrap: usize) -> Vec<(&'static st
 }
 
 #[test]
+fn an_end_whose_ring_the_points_cannot_show_widens_the_uncertainty_of_what_rests_on_it() {
+    let noisy = |points_per_layer, seed| {
+        let opts = SynthOptions { noise_sigma: 0.5, points_per_layer, seed, ..Default::default() };
+        let (points, _) = cloud(TgvParams::default(), opts);
+        reconstruct(&points, &ReconstructOptions { skip_model1: true, bootstrap: 20, ..Default::default() })
+            .unwrap()
+    };
+    // The paper's 360-point rings at each end are evident: no ambiguity.
+    let ringed = noisy(360, 3);
+    assert_eq!(ringed.lock.end_ambiguity, [0.0, 0.0]);
+    assert_eq!(ringed.uncertainty.unwrap().method, "bootstrap over points");
+    // Without rings the likelihood ratio shows none (2 ln LR ≤ 6 nearly
+    // always); where the fit with a ring still put one there, it lies inside
+    // the end, and what rests on that end carries the distance.
+    let mut ambiguous = 0;
+    for seed in 0..4 {
+        let r = noisy(8, seed);
+        let [bottom, top] = r.lock.end_ambiguity;
+        let u = r.uncertainty.unwrap();
+        if bottom.max(top) > 1e-3 {
+            ambiguous += 1;
+            assert!(u.method.contains("type B"), "{}", u.method);
+            assert!(
+                u.u.height >= bottom.hypot(top) - 1e-12,
+                "u_H {} for ambiguities {bottom}, {top}",
+                u.u.height
+            );
+            assert!(u.u.z_waist >= bottom - 1e-12);
+        }
+    }
+    assert!(ambiguous >= 1, "none of 4 ring-less clouds had an ambiguous end");
+}
+
+#[test]
 fn every_cd_carries_an_uncertainty_that_covers_the_truth_and_grows_with_the_noise() {
     let quiet = with_uncertainty(0.1, 7, 20);
     let noisy = with_uncertainty(0.5, 7, 20);

@@ -18,7 +18,10 @@
 //! with the ring, −0.01 ± 0.07 µm (the quantile: −0.31 ± 0.02); without it,
 //! +0.07 ± 0.09 µm (the quantile: −0.01 ± 0.02). Choosing between the two
 //! models by a likelihood-ratio test gave a bimodal estimate (± 0.14 µm with
-//! the ring). The bootstrap's u carries this spread.
+//! the ring). The bootstrap's u carries this spread, but not the bias: so the
+//! end is also fitted as a flank alone, and where the likelihood ratio does
+//! not show a ring the distance between the two fits is the end's ambiguity,
+//! which the uncertainty adds (`uncertainty::summarise`).
 
 use super::linalg::{golden_section, normal_cdf, normal_pdf};
 
@@ -30,11 +33,25 @@ const MIN_LEAK: f64 = 3.0;
 const FLANK_WINDOW: f64 = 3.0;
 /// Bins per σ of the fitted counts.
 const BINS_PER_SIGMA: f64 = 8.0;
+/// A ring at the end is evident when 2 ln(likelihood ratio) of the fits
+/// with and without it exceeds this. Without a ring that happens with
+/// probability 0.7 % (half a χ² of one degree of freedom); the paper's
+/// 360-point rings give 12–24 at σ = 0.5 µm and ≥ 48 below, clouds without
+/// rings ≤ 2 (4 seeds each, λ = 740 points/µm).
+const RING_EVIDENCE: f64 = 6.0;
+
+/// A fitted end (µm) and how far the fit without a ring lies from it where
+/// the counts do not show whether there is one (0 where they do).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EndFit {
+    pub z: f64,
+    pub ambiguity: f64,
+}
 
 /// The lower end of the heights `sorted` (ascending, the ones near that end),
 /// from the quantile `guess` and the noise `sigma`. For the upper end pass the
 /// negated heights.
-pub fn fit_lower_end(sorted: &[f64], guess: f64, sigma: f64) -> f64 {
+pub fn fit_lower_end(sorted: &[f64], guess: f64, sigma: f64) -> EndFit {
     // The flank's density just past the blur: the area density changes along
     // the via, and 2 % off over the fitted window would pass for a ring.
     let flank_from = guess + 5.0 * sigma;
@@ -42,7 +59,7 @@ pub fn fit_lower_end(sorted: &[f64], guess: f64, sigma: f64) -> f64 {
         - sorted.partition_point(|&h| h < flank_from);
     let lambda = in_flank as f64 / FLANK_WINDOW;
     if sigma < MIN_SIGMA || lambda * sigma < MIN_LEAK {
-        return guess;
+        return EndFit { z: guess, ambiguity: 0.0 };
     }
     let (from, to) = (guess - 6.0 * sigma, guess + 8.0 * sigma);
     let width = sigma / BINS_PER_SIGMA;
@@ -53,12 +70,12 @@ pub fn fit_lower_end(sorted: &[f64], guess: f64, sigma: f64) -> f64 {
         counts[(((h - from) / width) as usize).min(bins - 1)] += 1.0;
     }
     let centres: Vec<f64> = (0..bins).map(|j| from + (j as f64 + 0.5) * width).collect();
-    // −log L at z0, the ring's size fitted.
-    let neg_log_likelihood = |z0: f64| {
+    // −log L at z0, with the ring's size fitted or without a ring.
+    let neg_log_likelihood = |z0: f64, with_ring: bool| {
         let flank: Vec<f64> =
             centres.iter().map(|&t| width * lambda * normal_cdf((t - z0) / sigma)).collect();
         let ring: Vec<f64> = centres.iter().map(|&t| width * normal_pdf((t - z0) / sigma) / sigma).collect();
-        let m = ring_size(&counts, &flank, &ring);
+        let m = if with_ring { ring_size(&counts, &flank, &ring) } else { 0.0 };
         counts
             .iter()
             .zip(flank.iter().zip(&ring))
@@ -68,7 +85,18 @@ pub fn fit_lower_end(sorted: &[f64], guess: f64, sigma: f64) -> f64 {
             })
             .sum::<f64>()
     };
-    golden_section(neg_log_likelihood, guess - 3.0 * sigma, guess + 3.0 * sigma, 1e-3 * sigma)
+    let best = |with_ring: bool| {
+        let z = golden_section(
+            |z0| neg_log_likelihood(z0, with_ring),
+            guess - 3.0 * sigma,
+            guess + 3.0 * sigma,
+            1e-3 * sigma,
+        );
+        (z, neg_log_likelihood(z, with_ring))
+    };
+    let ((z, ring_nll), (flank_z, flank_nll)) = (best(true), best(false));
+    let ring_seen = 2.0 * (flank_nll - ring_nll) > RING_EVIDENCE;
+    EndFit { z, ambiguity: if ring_seen { 0.0 } else { (z - flank_z).abs() } }
 }
 
 /// The ring's size m ≥ 0 that maximises the likelihood for the given flank
@@ -127,7 +155,7 @@ mod tests {
                 .map(|seed| {
                     let hs = end(950.0, ring, sigma, seed);
                     // A guess off by 1.3 σ, as the quantile is beside a ring.
-                    fit_lower_end(&hs, -1.3 * sigma, sigma)
+                    fit_lower_end(&hs, -1.3 * sigma, sigma).z
                 })
                 .sum::<f64>()
                 / 8.0;
@@ -137,6 +165,23 @@ mod tests {
 
     #[test]
     fn without_noise_the_guess_stands() {
-        assert_eq!(fit_lower_end(&[0.0, 0.1, 0.2], 0.0, 0.0), 0.0);
+        assert_eq!(fit_lower_end(&[0.0, 0.1, 0.2], 0.0, 0.0), EndFit { z: 0.0, ambiguity: 0.0 });
+    }
+
+    #[test]
+    fn an_end_without_a_ring_carries_the_distance_to_the_flank_alone() {
+        for sigma in [0.1, 0.25, 0.5] {
+            for seed in 0..4 {
+                let with_ring = fit_lower_end(&end(740.0, 360, sigma, seed), -1.3 * sigma, sigma);
+                assert_eq!(with_ring.ambiguity, 0.0, "σ {sigma}, seed {seed}: the ring is evident");
+                let without = fit_lower_end(&end(740.0, 0, sigma, seed), 0.0, sigma);
+                // The flank alone lands on the true end (0), within its own
+                // noise (0.1 σ): the ambiguity reaches there.
+                assert!(
+                    without.z.abs() <= without.ambiguity + 0.15 * sigma,
+                    "σ {sigma}, seed {seed}: {without:?}"
+                );
+            }
+        }
     }
 }

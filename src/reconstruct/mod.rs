@@ -518,7 +518,13 @@ pub fn reconstruct_with_normals(
                 let mut replicates = uncertainty::bootstrap(&fitted, opts.bootstrap)?;
                 // Each replicate is read as the via was: a V-shape's waist is its narrow end.
                 replicates.iter_mut().for_each(|c| drop(single_taper(c, noise_sigma)));
-                Ok::<_, ReconstructError>(uncertainty::summarise(&replicates, r.model2.lateral_area()))
+                let ends = uncertainty::EndSensitivity::of(&r.model2);
+                Ok::<_, ReconstructError>(uncertainty::summarise(
+                    &replicates,
+                    r.model2.lateral_area(),
+                    &lock,
+                    &ends,
+                ))
             })
             .transpose()
             .map(|u| (u, started.elapsed().as_secs_f64()));

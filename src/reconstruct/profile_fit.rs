@@ -27,11 +27,15 @@ pub struct ZLock {
     pub z_max: f64,
     pub z_center: f64,
     pub height: f64,
+    /// How far the bottom and the top end would lie without a ring of
+    /// points at them, where the points do not show whether there is one
+    /// (`ends::EndFit`), µm; 0 where they do, or where nothing was fitted.
+    pub end_ambiguity: [f64; 2],
 }
 
 impl ZLock {
     pub(crate) fn new(z_min: f64, z_max: f64) -> Self {
-        Self { z_min, z_max, z_center: 0.5 * (z_max + z_min), height: z_max - z_min }
+        Self { z_min, z_max, z_center: 0.5 * (z_max + z_min), height: z_max - z_min, end_ambiguity: [0.0; 2] }
     }
 }
 
@@ -180,11 +184,11 @@ pub fn lock_ends(low: &[f64], high: &[f64], sigma: f64) -> Result<ZLock, Reconst
     let inner_hi = high[high.len() - 1] - 2.0 * margin - 0.5;
     let (lambda_lo, lambda_hi) =
         (density(&low, inner_lo, inner_lo + window), density(&high, inner_hi - window, inner_hi));
-    let z_min = ends::fit_lower_end(low, low[leak(lambda_lo, low.len())], sigma);
+    let bottom = ends::fit_lower_end(low, low[leak(lambda_lo, low.len())], sigma);
     let mirrored: Vec<f64> = high.iter().rev().map(|h| -h).collect();
     let guess_hi = high[high.len() - 1 - leak(lambda_hi, high.len())];
-    let z_max = -ends::fit_lower_end(&mirrored, -guess_hi, sigma);
-    Ok(ZLock::new(z_min, z_max))
+    let top = ends::fit_lower_end(&mirrored, -guess_hi, sigma);
+    Ok(ZLock { end_ambiguity: [bottom.ambiguity, top.ambiguity], ..ZLock::new(bottom.z, -top.z) })
 }
 
 /// The binned profile's local line at `z` (from the bottom end), as (radius,

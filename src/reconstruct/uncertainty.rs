@@ -200,9 +200,37 @@ pub(super) fn bootstrap(f: &Fitted, replicates: usize) -> Result<Vec<CriticalDim
     })
 }
 
+/// How Model 2's CDs move with each end of the Z-lock, per µm it moves
+/// outwards, bottom then top: for the ends' ambiguity (`ZLock::end_ambiguity`).
+pub(super) struct EndSensitivity {
+    /// d_bottom's and d_top's change, from the end rings and their neighbours.
+    pub diameter: [f64; 2],
+    /// The cross-sections at the ends, µm²: the volume's change.
+    pub area: [f64; 2],
+}
+
+impl EndSensitivity {
+    pub fn of(model2: &super::Model2) -> Self {
+        let last = model2.ring_z.len() - 1;
+        let slope = |a: usize, b: usize| {
+            (model2.ring_diameter(b) - model2.ring_diameter(a)) / (model2.ring_z[b] - model2.ring_z[a])
+        };
+        let area = |k: usize| std::f64::consts::PI * (0.5 * model2.ring_diameter(k)).powi(2);
+        // Outwards is down at the bottom, up at the top.
+        Self { diameter: [-slope(0, 1), slope(last - 1, last)], area: [area(0), area(last)] }
+    }
+}
+
 /// The standard deviations of the replicates' CDs, each at least the
-/// method's `RESOLUTION` (for the volume: over the lateral `area`, µm²).
-pub(super) fn summarise(replicates: &[CriticalDimensions], area: f64) -> Uncertainty {
+/// method's `RESOLUTION` (for the volume: over the lateral `area`, µm²),
+/// with the ends' ambiguity added where `lock` has one (a type B term: a
+/// bias the bootstrap cannot see, taken as one standard uncertainty).
+pub(super) fn summarise(
+    replicates: &[CriticalDimensions],
+    area: f64,
+    lock: &ZLock,
+    ends: &EndSensitivity,
+) -> Uncertainty {
     let sd = |get: fn(&CriticalDimensions) -> f64, floor: f64| {
         let n = replicates.len() as f64;
         let mean = replicates.iter().map(get).sum::<f64>() / n;
@@ -210,13 +238,15 @@ pub(super) fn summarise(replicates: &[CriticalDimensions], area: f64) -> Uncerta
             (replicates.iter().map(|c| (get(c) - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0)).sqrt();
         sd.max(floor)
     };
+    let [bottom, top] = lock.end_ambiguity;
+    let with = |u: f64, terms: &[f64]| terms.iter().fold(u, |u, t| u.hypot(*t));
     let u = StandardUncertainty {
-        d_top: sd(|c| c.d_top, RESOLUTION),
+        d_top: with(sd(|c| c.d_top, RESOLUTION), &[ends.diameter[1] * top]),
         d_waist: sd(|c| c.d_waist, RESOLUTION),
-        d_bottom: sd(|c| c.d_bottom, RESOLUTION),
-        height: sd(|c| c.height, RESOLUTION),
-        z_waist: sd(|c| c.z_waist, RESOLUTION),
-        volume: sd(|c| c.volume, RESOLUTION * area),
+        d_bottom: with(sd(|c| c.d_bottom, RESOLUTION), &[ends.diameter[0] * bottom]),
+        height: with(sd(|c| c.height, RESOLUTION), &[bottom, top]),
+        z_waist: with(sd(|c| c.z_waist, RESOLUTION), &[bottom]),
+        volume: with(sd(|c| c.volume, RESOLUTION * area), &[ends.area[0] * bottom, ends.area[1] * top]),
     };
     let k = COVERAGE_FACTOR;
     let expanded = StandardUncertainty {
@@ -232,6 +262,10 @@ pub(super) fn summarise(replicates: &[CriticalDimensions], area: f64) -> Uncerta
         expanded,
         coverage_factor: k,
         replicates: replicates.len(),
-        method: "bootstrap over points",
+        method: if bottom.max(top) >= RESOLUTION {
+            "bootstrap over points, with the ends' ring model (type B)"
+        } else {
+            "bootstrap over points"
+        },
     }
 }
