@@ -1,9 +1,10 @@
 //! Reinforcement learning: Gymnasium-style environments, the digital twin as
-//! one (`TgvTwinEnv`), PPO on libtorch, and training runs with checkpoints.
+//! one (`TgvTwinEnv`, the paper's; `ConditionedTwinEnv`, over a bank of targets), PPO on libtorch, and training runs with checkpoints.
 //! PPO and its optimiser need the `rl` feature (libtorch); the environments,
 //! the run folder's files and the metrics do not.
 
 pub mod classic;
+pub mod conditioned_env;
 pub mod env;
 #[cfg(feature = "rl")]
 mod normalize;
@@ -15,6 +16,7 @@ pub mod run;
 mod stats;
 pub mod twin_env;
 
+pub use conditioned_env::{ConditionedOptions, ConditionedTwinEnv, TargetBank};
 pub use env::{check_env, BoxSpace, Env, Info, Step, SyncVecEnv, VecEnv, VecStep};
 #[cfg(feature = "rl")]
 pub use normalize::RunningNorm;

@@ -1,0 +1,64 @@
+//! The target-conditioned twin environment with real Blender at a tiny size:
+//! our env checker passes, the observation is the feature difference and the
+//! parameters, and the reward is the share of the distance a step removes.
+
+mod common;
+
+use tgv_twin::rl::{check_env, ConditionedOptions, ConditionedTwinEnv, TargetBank, VecEnv};
+use tgv_twin::twin::{Renderer, RendererOptions, Reward};
+
+fn renderer(dir: &std::path::Path, workers: usize) -> Option<Renderer> {
+    let blender = common::blender()?;
+    let (scene, mesh) = (common::ci_scene(dir, 48, 36, 4), common::small_mesh(dir));
+    Some(
+        Renderer::start(
+            &RendererOptions::new(&blender, &scene, &mesh, &dir.join("renders")).workers(workers),
+        )
+        .unwrap(),
+    )
+}
+
+#[test]
+fn the_env_checker_passes_and_the_spaces_hold_the_difference_and_the_parameters() {
+    let dir = tempfile::tempdir().unwrap();
+    let Some(renderer) = renderer(dir.path(), 2) else { return };
+    let bank = TargetBank::render(&renderer, Reward::Combined, 3, 1, None).unwrap();
+    assert_eq!(bank.targets.len(), 3);
+    // Drawn from the middle 80 % of each range.
+    assert!(bank.targets.iter().flat_map(|t| &t.action).all(|a| a.abs() <= 0.8));
+    let n = renderer.scene().action_dim();
+    let opts = ConditionedOptions { n_envs: 2, episode_length: 3, ..Default::default() };
+    let mut env = ConditionedTwinEnv::new(renderer, bank, opts);
+    assert_eq!(env.observation_space().shape(), Reward::Combined.observation_dim() + n);
+    assert_eq!(env.action_space().shape(), n);
+    check_env(&mut env, 4, 0).unwrap();
+    // The episode starts at the defaults: the observation ends with them.
+    let obs = env.reset(Some(3)).unwrap();
+    let defaults = env.scene().action_from_physical(&env.scene().defaults()).unwrap();
+    for (o, d) in obs[0][obs[0].len() - n..].iter().zip(&defaults) {
+        assert!((*o as f64 - d).abs() < 1e-6);
+    }
+    // A wrong-sized action is refused, not padded.
+    assert!(env.step(&[vec![0.0; n - 1], vec![0.0; n]]).is_err());
+}
+
+#[test]
+fn a_step_onto_the_target_removes_most_of_the_distance_and_one_away_adds_to_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let Some(renderer) = renderer(dir.path(), 1) else { return };
+    let bank = TargetBank::render(&renderer, Reward::Histogram, 1, 5, None).unwrap();
+    let target = bank.targets[0].action.clone();
+    // Steps of up to 2 reach any point of the box in one.
+    let opts = ConditionedOptions { n_envs: 1, episode_length: 2, step_size: 2.0, ..Default::default() };
+    let mut env = ConditionedTwinEnv::new(renderer, bank, opts);
+    let start = env.scene().action_from_physical(&env.scene().defaults()).unwrap();
+    let toward: Vec<f32> = target.iter().zip(&start).map(|(t, s)| ((t - s) / 2.0) as f32).collect();
+    let away: Vec<f32> = toward.iter().map(|d| -d.signum() * 0.5).collect();
+    env.reset(Some(0)).unwrap();
+    let onto = env.step(&[toward]).unwrap().remove(0);
+    assert!(onto.info["parameter_error"] < 1e-6, "{:?}", onto.info);
+    assert!(onto.reward > 0.5 && (onto.info["gain"] - onto.reward).abs() < 1e-9, "{:?}", onto);
+    env.reset(Some(0)).unwrap();
+    let off = env.step(&[away]).unwrap().remove(0);
+    assert!(off.reward < onto.reward && off.info["parameter_error"] > 0.1, "{:?}", off);
+}
