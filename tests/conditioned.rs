@@ -62,3 +62,56 @@ fn a_step_onto_the_target_removes_most_of_the_distance_and_one_away_adds_to_it()
     let off = env.step(&[away]).unwrap().remove(0);
     assert!(off.reward < onto.reward && off.info["parameter_error"] > 0.1, "{:?}", off);
 }
+
+#[cfg(feature = "rl")]
+#[test]
+fn train_conditioned_runs_on_a_bank_checkpoints_and_resumes() {
+    let Some(_) = common::blender() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let (scene, mesh) = (common::ci_scene(dir.path(), 48, 36, 4), common::small_mesh(dir.path()));
+    let run = dir.path().join("run");
+    let base = ["--scene", scene.to_str().unwrap(), "--mesh", mesh.to_str().unwrap(), "--workers", "2"];
+    let ppo = ["--n-steps", "16", "--batch-size", "16", "--episode-length", "4"];
+    let first: Vec<&str> =
+        ["train", "--conditioned", "--bank", "3", "--steps", "64", "--out", run.to_str().unwrap()]
+            .into_iter()
+            .chain(base)
+            .chain(ppo)
+            .collect();
+    let o = common::tgv(&first);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    assert!(common::stdout(&o).contains("over a bank of 3 targets"), "{}", common::stdout(&o));
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap();
+    assert_eq!(info["conditioned"]["bank"], 3);
+    let lines = |run: &std::path::Path| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(run.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    };
+    let metrics = lines(&run);
+    assert_eq!(metrics.len(), 2);
+    for key in ["gain", "parameter_error", "distance"] {
+        assert!(metrics[1]["info_means"][key].as_f64().is_some_and(f64::is_finite), "{key}: {}", metrics[1]);
+    }
+    // A resume continues the bank's run; --conditioned again or a target is refused.
+    let o = common::tgv(&["train", "--resume", run.to_str().unwrap(), "--steps", "32", "--n-steps", "16"]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    assert_eq!(lines(&run).len(), 3, "one more update of 2 × 16 steps");
+    let o = common::tgv(&["train", "--resume", run.to_str().unwrap(), "--target", scene.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(common::stderr(&o).contains("trains on its bank of targets"), "{}", common::stderr(&o));
+    let o = common::tgv(&[
+        "train",
+        "--conditioned",
+        "--step-size",
+        "0",
+        "--out",
+        dir.path().join("bad").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(common::stderr(&o).contains("--step-size positive"), "{}", common::stderr(&o));
+    assert!(!dir.path().join("bad").exists(), "refused before the run folder");
+}

@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use clap::Args;
 use tgv_twin::commands;
+use tgv_twin::rl::run::Conditioning;
 use tgv_twin::twin::Timeouts;
 
 use super::backend::BackendArgs;
@@ -61,6 +62,21 @@ pub struct TrainArgs {
     render_timeout: u64,
     #[command(flatten)]
     objective: ObjectiveArgs,
+    /// A new run on a bank of targets instead of one: each episode draws a
+    /// target rendered at known parameters, starts at the defaults, and the
+    /// agent sees how its render differs from the target's and moves the
+    /// parameters by steps (no --target).
+    #[arg(long, conflicts_with_all = ["target", "target_params"])]
+    conditioned: bool,
+    /// Targets in a conditioned run's bank, rendered at each stage's start.
+    #[arg(long, default_value_t = Conditioning::default().bank, requires = "conditioned")]
+    bank: usize,
+    /// Seeds the bank's parameters (drawn from the middle 80 % of each range).
+    #[arg(long, default_value_t = Conditioning::default().bank_seed, requires = "conditioned")]
+    bank_seed: u64,
+    /// How far an action of ±1 moves a parameter, in the normalised box [-1, 1].
+    #[arg(long, default_value_t = Conditioning::default().step_size, requires = "conditioned")]
+    step_size: f64,
 }
 
 impl From<TrainArgs> for commands::TrainOptions {
@@ -85,6 +101,11 @@ impl From<TrainArgs> for commands::TrainOptions {
             timeouts: Timeouts::both(Duration::from_secs(a.render_timeout)),
             reward: a.objective.reward,
             mask: a.objective.mask,
+            conditioned: a.conditioned.then_some(Conditioning {
+                bank: a.bank,
+                bank_seed: a.bank_seed,
+                step_size: a.step_size,
+            }),
         }
     }
 }

@@ -12,8 +12,14 @@ use serde::Serialize;
 
 use super::twin::read_params;
 use super::twin::write_paper_via;
-use crate::rl::run::{resolve_checkpoint, sha256_file, MetricsLine, RunDir, RunInfo, StageInfo};
-use crate::rl::{Ppo, PpoConfig, RlError, TgvTwinEnv, TwinEnvOptions};
+use crate::rl::run::{
+    resolve_checkpoint, sha256_file, Conditioning, MetricsLine, RunDir, RunInfo, StageInfo,
+};
+use crate::rl::twin_env::SharedBest;
+use crate::rl::{
+    ConditionedOptions, ConditionedTwinEnv, Ppo, PpoConfig, RlError, TargetBank, TgvTwinEnv, TwinEnvOptions,
+    VecEnv,
+};
 use crate::twin::{self, RenderJob, Renderer, RendererOptions, Reward, SceneSpec, Timeouts, TwinError};
 
 /// Everything `train` takes; `None` means "from the checkpoint" when
@@ -48,6 +54,8 @@ pub struct TrainOptions {
     pub reward: Option<Reward>,
     /// A hole mask at the render size (default: rendered when the reward needs one).
     pub mask: Option<PathBuf>,
+    /// A new run on a bank of targets (`--conditioned`) instead of one target.
+    pub conditioned: Option<Conditioning>,
 }
 
 /// Cycles seed of a target rendered from `--target-params`.
@@ -91,6 +99,19 @@ pub struct TrainSummary {
     pub renders_repeated: usize,
     pub wall_seconds: f64,
     pub ppo_update_seconds: f64,
+    /// A conditioned run's last rollout, where `initial_kl` and `best_kl`
+    /// (one target's) do not apply.
+    pub conditioned: Option<ConditionedSummary>,
+}
+
+/// How far a conditioned run's last rollout got, over all its steps.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct ConditionedSummary {
+    /// The share of the episodes' first distance removed (1 − d / d₀).
+    pub mean_gain: f64,
+    /// The parameters' mean distance from the target's, as a share of each range.
+    pub mean_parameter_error: f64,
+    pub bank: usize,
 }
 
 impl fmt::Display for TrainSummary {
@@ -104,20 +125,33 @@ impl fmt::Display for TrainSummary {
             self.total_steps,
             if self.interrupted { " (interrupted)" } else { "" }
         )?;
-        writeln!(
-            f,
-            "  {d} at the initial parameters {:.5}, best {d} this stage {:.5}",
-            self.initial_kl,
-            self.best_kl,
-            d = self.reward.distance_name()
-        )?;
+        match &self.conditioned {
+            Some(c) => writeln!(
+                f,
+                "  over a bank of {} targets, last rollout: {:.1} % of the {} removed, parameters {:.1} % of their range off",
+                c.bank,
+                100.0 * c.mean_gain,
+                self.reward.distance_name(),
+                100.0 * c.mean_parameter_error
+            )?,
+            None => writeln!(
+                f,
+                "  {d} at the initial parameters {:.5}, best {d} this stage {:.5}",
+                self.initial_kl,
+                self.best_kl,
+                d = self.reward.distance_name()
+            )?,
+        }
         writeln!(
             f,
             "  wall {:.1} s, of which PPO updates {:.1} s; {} renders, {} worker restarts, {} renders repeated",
             self.wall_seconds, self.ppo_update_seconds, self.renders, self.worker_restarts, self.renders_repeated
         )?;
-        writeln!(f, "  checkpoint {}", self.checkpoint.display())?;
-        write!(f, "  best parameters in {}", self.run.join("best_params.json").display())
+        write!(f, "  checkpoint {}", self.checkpoint.display())?;
+        if self.conditioned.is_none() {
+            write!(f, "\n  best parameters in {}", self.run.join("best_params.json").display())?;
+        }
+        Ok(())
     }
 }
 
@@ -186,8 +220,13 @@ fn new_run(opts: &TrainOptions) -> Result<(Ppo, RunInfo, RunDir)> {
         }
     };
     let reward = opts.reward.unwrap_or_default();
-    let mut agent = Ppo::new(reward.observation_dim(), spec.action_dim(), opts.ppo.clone());
-    agent.start_policy_at(&spec.action_from_physical(&spec.defaults())?);
+    // A conditioned agent sees the parameters too, and moves them: its
+    // policy starts at "no move", the paper's at the defaults.
+    let parameters = if opts.conditioned.is_some() { spec.action_dim() } else { 0 };
+    let mut agent = Ppo::new(reward.observation_dim() + parameters, spec.action_dim(), opts.ppo.clone());
+    if opts.conditioned.is_none() {
+        agent.start_policy_at(&spec.action_from_physical(&spec.defaults())?);
+    }
     let info = RunInfo {
         scene_sha256: sha256_file(&scene)?,
         scene,
@@ -196,10 +235,14 @@ fn new_run(opts: &TrainOptions) -> Result<(Ppo, RunInfo, RunDir)> {
         target_sha256: String::new(),
         blender: twin::resolve_blender(opts.blender.as_deref()),
         workers: opts.workers.unwrap_or(1),
-        episode_length: opts.episode_length.unwrap_or(16),
+        episode_length: opts.episode_length.unwrap_or(match opts.conditioned {
+            Some(_) => ConditionedOptions::default().episode_length,
+            None => 16,
+        }),
         samples: opts.samples,
         reward,
         mask: opts.mask.clone(),
+        conditioned: opts.conditioned,
         stages: Vec::new(),
     };
     Ok((agent, info, run))
@@ -216,6 +259,12 @@ fn prepare_stage(opts: &TrainOptions, info: &mut RunInfo, agent: &mut Ppo) -> Re
     }
     if let Some(r) = opts.reward.filter(|&r| r != info.reward) {
         bail!("the checkpoint's agent observes reward {}'s features, not {r}'s: train a new run for --reward {r}", info.reward);
+    }
+    if opts.resume.is_some() && opts.conditioned.is_some() && opts.conditioned != info.conditioned {
+        bail!("--conditioned starts a new run: a resume keeps its run's bank and step");
+    }
+    if info.conditioned.is_some() && (opts.target.is_some() || opts.target_params.is_some()) {
+        bail!("a conditioned run trains on its bank of targets: no --target or --target-params");
     }
     if opts.mask.is_some() {
         info.mask = opts.mask.clone();
@@ -266,6 +315,11 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     if opts.target.is_some() && opts.target_params.is_some() {
         bail!("give at most one of --target IMAGE and --target-params PARAMS.json");
     }
+    if let Some(c) = opts.conditioned {
+        if c.bank == 0 || !(c.step_size.is_finite() && c.step_size > 0.0) {
+            bail!("--bank must be at least 1 and --step-size positive (got {} and {})", c.bank, c.step_size);
+        }
+    }
     let (mut agent, mut info, mut run) = match &opts.resume {
         Some(r) => resume(opts, r)?,
         None => new_run(opts)?,
@@ -278,21 +332,13 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             .timeouts(opts.timeouts)
             .backend(opts.backend.clone()),
     )?;
+    if let Some(c) = info.conditioned {
+        return train_conditioned(c, (agent, info, run), renderer, (&stage, opts, started));
+    }
     info.target = resolve_target(opts, &info, &spec, &renderer, &run)?;
     let objective = renderer.objective(info.reward, &info.target, info.mask.as_deref())?;
     info.target_sha256 = sha256_file(&info.target)?;
-    info.scene_sha256 = sha256_file(&info.scene)?;
-    info.stages.push(StageInfo {
-        name: stage.clone(),
-        scene: info.scene.clone(),
-        scene_sha256: info.scene_sha256.clone(),
-        learning_rate: agent.learning_rate(),
-        start_step: agent.total_steps,
-        steps: opts.steps,
-        blender_build: renderer.hello().blender.clone(),
-        device: renderer.scene().render.device,
-        reward: info.reward,
-    });
+    push_stage(&mut info, &stage, &agent, &renderer, opts)?;
     run.write_info(&info)?;
     let env_opts = TwinEnvOptions {
         n_envs: info.workers,
@@ -302,11 +348,17 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     };
     let mut env = TgvTwinEnv::new(renderer, objective, env_opts);
     let start_steps = agent.total_steps;
-    let (result, update_seconds) =
-        learn(&mut agent, &mut env, &mut run, &Stage { name: &stage, info: &info, opts, started });
+    let best = env.best();
+    let (result, update_seconds) = learn(
+        &mut agent,
+        &mut env,
+        Some(&best),
+        &mut run,
+        &Stage { name: &stage, info: &info, opts, started },
+    );
     // Whatever happened, the agent as it stands is saved.
     let checkpoint = run.save_checkpoint(&agent, &info)?;
-    let best = env.best().lock().expect("best: poisoned").clone();
+    let best = best.lock().expect("best: poisoned").clone();
     if let Some(b) = &best {
         run.record_best(b, &stage, agent.total_steps)?;
     }
@@ -335,6 +387,86 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         renders_repeated: repeated,
         wall_seconds: started.elapsed().as_secs_f64(),
         ppo_update_seconds: update_seconds,
+        conditioned: None,
+    })
+}
+
+/// Records this stage in the run's info: its scene, rate, start, Blender build.
+fn push_stage(
+    info: &mut RunInfo,
+    stage: &str,
+    agent: &Ppo,
+    renderer: &Renderer,
+    opts: &TrainOptions,
+) -> Result<()> {
+    info.scene_sha256 = sha256_file(&info.scene)?;
+    info.stages.push(StageInfo {
+        name: stage.to_owned(),
+        scene: info.scene.clone(),
+        scene_sha256: info.scene_sha256.clone(),
+        learning_rate: agent.learning_rate(),
+        start_step: agent.total_steps,
+        steps: opts.steps,
+        blender_build: renderer.hello().blender.clone(),
+        device: renderer.scene().render.device,
+        reward: info.reward,
+    });
+    Ok(())
+}
+
+/// A stage of a target-conditioned run: the bank rendered, then PPO on
+/// `ConditionedTwinEnv`; checkpoints and metrics as for one target.
+fn train_conditioned(
+    c: Conditioning,
+    (mut agent, mut info, mut run): (Ppo, RunInfo, RunDir),
+    renderer: Renderer,
+    (stage, opts, started): (&str, &TrainOptions, Instant),
+) -> Result<TrainSummary> {
+    tracing::info!(targets = c.bank, seed = c.bank_seed, "rendering the target bank");
+    let bank = TargetBank::render(&renderer, info.reward, c.bank, c.bank_seed, info.samples)?;
+    push_stage(&mut info, stage, &agent, &renderer, opts)?;
+    run.write_info(&info)?;
+    let env_opts = ConditionedOptions {
+        n_envs: info.workers,
+        episode_length: info.episode_length,
+        step_size: c.step_size,
+        samples: info.samples,
+        render_seed: 0,
+    };
+    let mut env = ConditionedTwinEnv::new(renderer, bank, env_opts);
+    let start_steps = agent.total_steps;
+    let (result, update_seconds) =
+        learn(&mut agent, &mut env, None, &mut run, &Stage { name: stage, info: &info, opts, started });
+    let checkpoint = run.save_checkpoint(&agent, &info)?;
+    match result {
+        Err(RlError::Twin(TwinError::Interrupted)) => {}
+        r => r?,
+    }
+    let metrics = run.read_metrics()?;
+    let last = |k: &str| metrics.last().and_then(|m| m.stats.info_means.get(k).copied()).unwrap_or(f64::NAN);
+    let renders = env.renders;
+    let renderer = env.into_renderer();
+    Ok(TrainSummary {
+        run: run.dir.clone(),
+        stage: stage.to_owned(),
+        total_steps: agent.total_steps,
+        steps_this_stage: agent.total_steps - start_steps,
+        reward: info.reward,
+        initial_kl: f64::NAN,
+        best_kl: f64::NAN,
+        best_params: Default::default(),
+        checkpoint,
+        interrupted: crate::interrupt::requested(),
+        worker_restarts: renderer.restarts(),
+        renders,
+        renders_repeated: renderer.repeats(),
+        wall_seconds: started.elapsed().as_secs_f64(),
+        ppo_update_seconds: update_seconds,
+        conditioned: Some(ConditionedSummary {
+            mean_gain: last("gain"),
+            mean_parameter_error: last("parameter_error"),
+            bank: c.bank,
+        }),
     })
 }
 
@@ -352,7 +484,8 @@ struct Stage<'a> {
 /// and the seconds spent in PPO's updates.
 fn learn(
     agent: &mut Ppo,
-    env: &mut TgvTwinEnv,
+    env: &mut dyn VecEnv,
+    best: Option<&SharedBest>,
     run: &mut RunDir,
     stage: &Stage,
 ) -> (Result<(), RlError>, f64) {
@@ -361,14 +494,15 @@ fn learn(
     let bar = crate::progress::bar(opts.steps, "steps");
     let start_steps = agent.total_steps;
     let every = opts.checkpoint_every.max(1);
-    let best = env.best();
     let result = agent.learn(env, opts.steps, &mut |agent, stats, _infos| {
         update_seconds += stats.update_seconds;
-        let best = best.lock().expect("best: poisoned").clone();
+        let best = best.and_then(|b| b.lock().expect("best: poisoned").clone());
+        // The paper's env reports its KL, the conditioned one its distance.
+        let mean = |key: &str| stats.info_means.get(key).copied();
         let line = MetricsLine {
             stage: stage.to_string(),
             stats: stats.clone(),
-            mean_kl: stats.info_means.get("kl").copied().unwrap_or(f64::NAN),
+            mean_kl: mean("kl").or(mean("distance")).unwrap_or(f64::NAN),
             best_kl: best.as_ref().map_or(f64::NAN, |b| b.kl),
             best_params: best.as_ref().map(|b| b.physical.clone()).unwrap_or_default(),
             wall_seconds: started.elapsed().as_secs_f64(),

@@ -62,7 +62,28 @@ pub struct RunInfo {
     /// The hole mask given with `--mask` (None: rendered when the reward needs one).
     #[serde(default)]
     pub mask: Option<PathBuf>,
+    /// A target-conditioned run's bank and step (`train --conditioned`);
+    /// None: the paper's run on one target.
+    #[serde(default)]
+    pub conditioned: Option<Conditioning>,
     pub stages: Vec<StageInfo>,
+}
+
+/// How a target-conditioned run trains (`rl::ConditionedTwinEnv`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Conditioning {
+    /// Targets in the bank, rendered at the start of each stage.
+    pub bank: usize,
+    /// Seeds the bank's parameter sets: the same seed, the same bank.
+    pub bank_seed: u64,
+    /// How far an action of ±1 moves a parameter in the normalised box.
+    pub step_size: f64,
+}
+
+impl Default for Conditioning {
+    fn default() -> Self {
+        Self { bank: 32, bank_seed: 2026, step_size: crate::rl::ConditionedOptions::default().step_size }
+    }
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -90,7 +111,10 @@ pub struct MetricsLine {
     pub stage: String,
     #[serde(flatten)]
     pub stats: UpdateStats,
+    #[serde(deserialize_with = "super::stats::nan_for_null")]
     pub mean_kl: f64,
+    /// NaN (null in JSON) where the env keeps no best (a conditioned run).
+    #[serde(deserialize_with = "super::stats::nan_for_null")]
     pub best_kl: f64,
     pub best_params: std::collections::BTreeMap<String, f64>,
     pub wall_seconds: f64,

@@ -38,7 +38,11 @@ pub struct UpdateStats {
     #[serde(rename = "train/std", alias = "std")]
     pub std: f64,
     /// Mean return of the episodes that ended in this rollout (NaN if none).
-    #[serde(rename = "rollout/ep_rew_mean", alias = "mean_episode_reward")]
+    #[serde(
+        rename = "rollout/ep_rew_mean",
+        alias = "mean_episode_reward",
+        deserialize_with = "nan_for_null"
+    )]
     pub mean_episode_reward: f64,
     pub episodes: usize,
     /// Mean of each numeric info key over the rollout's steps (e.g. "kl").
@@ -48,6 +52,12 @@ pub struct UpdateStats {
     /// Seconds spent in the PPO update itself (not in the environment).
     pub update_seconds: f64,
     pub rollout_seconds: f64,
+}
+
+/// JSON has no NaN: serde_json writes one as null, and this reads null
+/// back as NaN (a plain f64 field refuses it, which dropped the line).
+pub fn nan_for_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 
 impl UpdateStats {
@@ -75,5 +85,15 @@ rollout/ep_rew_mean,update,episodes,steps_per_second";
         row.extend(floats.into_iter().map(cell));
         row.extend([self.update.to_string(), self.episodes.to_string(), cell(self.steps_per_second)]);
         row.join(",")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn a_nan_written_as_null_reads_back_as_nan() {
+        let stats = super::UpdateStats { mean_episode_reward: f64::NAN, ..Default::default() };
+        let back: super::UpdateStats = serde_json::from_str(&serde_json::to_string(&stats).unwrap()).unwrap();
+        assert!(back.mean_episode_reward.is_nan());
     }
 }
