@@ -494,6 +494,10 @@ fn learn(
     let bar = crate::progress::bar(opts.steps, "steps");
     let start_steps = agent.total_steps;
     let every = opts.checkpoint_every.max(1);
+    let return_is = match info.conditioned {
+        Some(_) => format!("share of the {} removed", info.reward.distance_name()),
+        None => format!("−Σ {}", info.reward.distance_name()),
+    };
     let result = agent.learn(env, opts.steps, &mut |agent, stats, _infos| {
         update_seconds += stats.update_seconds;
         let best = best.and_then(|b| b.lock().expect("best: poisoned").clone());
@@ -508,7 +512,7 @@ fn learn(
             wall_seconds: started.elapsed().as_secs_f64(),
         };
         run.record(&line)?;
-        run.draw_reward_curve()?;
+        run.draw_reward_curve(&return_is)?;
         if agent.updates % every == 0 {
             run.save_checkpoint(agent, info)?;
             if let Some(b) = &best {

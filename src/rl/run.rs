@@ -327,8 +327,9 @@ impl RunDir {
         Ok(text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect())
     }
 
-    /// The reward curve (the paper's Fig. 4), one series per stage.
-    pub fn draw_reward_curve(&self) -> Result<(), RlError> {
+    /// The reward curve (the paper's Fig. 4), one series per stage; `return_is`
+    /// says what an episode's return measures (the paper's: "−Σ KL").
+    pub fn draw_reward_curve(&self, return_is: &str) -> Result<(), RlError> {
         let metrics = self.read_metrics()?;
         let mut stages: Vec<String> = Vec::new();
         for m in &metrics {
@@ -339,7 +340,7 @@ impl RunDir {
         let series = stages
             .iter()
             .map(|stage| Series {
-                name: format!("{stage}: mean episode reward (−Σ KL)"),
+                name: format!("{stage}: mean episode reward ({return_is})"),
                 points: metrics
                     .iter()
                     .filter(|m| &m.stage == stage && m.stats.mean_episode_reward.is_finite())
