@@ -25,7 +25,7 @@ fn the_env_checker_passes_and_the_spaces_hold_the_difference_and_the_parameters(
     let bank = TargetBank::render(&renderer, Reward::Combined, 3, 1, None).unwrap();
     assert_eq!(bank.targets.len(), 3);
     // Drawn from the middle 80 % of each range.
-    assert!(bank.targets.iter().flat_map(|t| &t.action).all(|a| a.abs() <= 0.8));
+    assert!(bank.targets.iter().flat_map(|t| t.action.as_ref().unwrap()).all(|a| a.abs() <= 0.8));
     let n = renderer.scene().action_dim();
     let opts = ConditionedOptions { n_envs: 2, episode_length: 3, ..Default::default() };
     let mut env = ConditionedTwinEnv::new(renderer, bank, opts);
@@ -47,7 +47,7 @@ fn a_step_onto_the_target_removes_most_of_the_distance_and_one_away_adds_to_it()
     let dir = tempfile::tempdir().unwrap();
     let Some(renderer) = renderer(dir.path(), 1) else { return };
     let bank = TargetBank::render(&renderer, Reward::Histogram, 1, 5, None).unwrap();
-    let target = bank.targets[0].action.clone();
+    let target = bank.targets[0].action.clone().unwrap();
     // Steps of up to 2 reach any point of the box in one.
     let opts = ConditionedOptions { n_envs: 1, episode_length: 2, step_size: 2.0, ..Default::default() };
     let mut env = ConditionedTwinEnv::new(renderer, bank, opts);
@@ -65,7 +65,7 @@ fn a_step_onto_the_target_removes_most_of_the_distance_and_one_away_adds_to_it()
 
 #[cfg(feature = "rl")]
 #[test]
-fn train_conditioned_runs_on_a_bank_checkpoints_and_resumes() {
+fn train_conditioned_runs_on_a_bank_checkpoints_resumes_and_its_policy_aligns() {
     let Some(_) = common::blender() else { return };
     let dir = tempfile::tempdir().unwrap();
     let (scene, mesh) = (common::ci_scene(dir.path(), 48, 36, 4), common::small_mesh(dir.path()));
@@ -103,6 +103,53 @@ fn train_conditioned_runs_on_a_bank_checkpoints_and_resumes() {
     let o = common::tgv(&["train", "--resume", run.to_str().unwrap(), "--target", scene.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(1));
     assert!(common::stderr(&o).contains("trains on its bank of targets"), "{}", common::stderr(&o));
+    // The trained policy aligns a micrograph: every file align promises.
+    let target = run.join("renders/bank-1.png");
+    let aligned = dir.path().join("aligned");
+    let align = |extra: &[&str], out: &std::path::Path| {
+        let mut args =
+            vec!["--json", "align", "--scene", scene.to_str().unwrap(), "--mesh", mesh.to_str().unwrap()];
+        args.extend([
+            "--target",
+            target.to_str().unwrap(),
+            "--budget",
+            "4",
+            "--no-identify",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        args.extend(extra);
+        common::tgv(&args)
+    };
+    let o =
+        align(&["--method", "policy", "--policy", run.to_str().unwrap(), "--reward", "histogram"], &aligned);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    for file in
+        ["best_params.json", "best.png", "aligned.png", "difference.png", "convergence.png", "align.json"]
+    {
+        assert!(aligned.join(file).is_file(), "{file} missing");
+    }
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(aligned.join("align.json")).unwrap()).unwrap();
+    assert_eq!((report["method"].as_str(), report["renders"].as_u64()), (Some("policy"), Some(4)));
+    // Refused before anything is written: no --policy, another reward, a run that is not conditioned.
+    let refused = dir.path().join("refused");
+    for (extra, says) in [
+        (vec!["--method", "policy"], "needs --policy RUN"),
+        (
+            vec!["--method", "policy", "--policy", run.to_str().unwrap(), "--reward", "regions"],
+            "align with --reward histogram",
+        ),
+        (
+            vec!["--method", "policy", "--policy", dir.path().to_str().unwrap(), "--reward", "histogram"],
+            "no checkpoint here",
+        ),
+    ] {
+        let o = align(&extra, &refused);
+        assert_eq!(o.status.code(), Some(1), "{extra:?}");
+        assert!(common::stderr(&o).contains(says), "{extra:?}: {}", common::stderr(&o));
+        assert!(!refused.exists(), "{extra:?} wrote {}", refused.display());
+    }
     let o = common::tgv(&[
         "train",
         "--conditioned",

@@ -87,9 +87,14 @@ pub struct AlignArgs {
     /// Folder for best_params.json, best.png, aligned.png, convergence.png and align.json.
     #[arg(long)]
     out: PathBuf,
-    /// Search method: cma-es, random or ppo.
+    /// Search method: cma-es, random, ppo (from scratch) or policy (a
+    /// trained one, --policy).
     #[arg(long, default_value = "cma-es", value_parser = parse_method)]
     method: Method,
+    /// With --method policy: a run of `train --conditioned` (its folder, ckpt/
+    /// or one checkpoint), whose policy is rolled on the target.
+    #[arg(long)]
+    policy: Option<PathBuf>,
     /// Distance to the target: histogram (the paper's), regions, blocks or
     /// combined (see `sensitivity`; default regions, which identifies the most).
     #[arg(long, value_parser = super::twin::parse_reward)]
@@ -145,6 +150,7 @@ impl From<AlignArgs> for commands::AlignOptions {
             workers: a.workers,
             identify: !a.no_identify,
             timeouts: Timeouts::both(Duration::from_secs(a.timeout)),
+            policy: a.policy,
         }
     }
 }

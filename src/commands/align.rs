@@ -34,16 +34,19 @@ pub enum Method {
     CmaEs,
     Random,
     Ppo,
+    /// A policy trained with `train --conditioned`, rolled on the target.
+    Policy,
 }
 
 impl Method {
-    pub const ALL: [Method; 3] = [Method::CmaEs, Method::Random, Method::Ppo];
+    pub const ALL: [Method; 4] = [Method::CmaEs, Method::Random, Method::Ppo, Method::Policy];
 
     pub fn name(self) -> &'static str {
         match self {
             Method::CmaEs => "cma-es",
             Method::Random => "random",
             Method::Ppo => "ppo",
+            Method::Policy => "policy",
         }
     }
 }
@@ -91,6 +94,9 @@ pub struct AlignOptions {
     /// Run the identifiability analysis at the best point (2n + 2 renders).
     pub identify: bool,
     pub timeouts: Timeouts,
+    /// With `Method::Policy`: a run of `train --conditioned`, its ckpt/
+    /// folder or one checkpoint.
+    pub policy: Option<PathBuf>,
 }
 
 #[derive(Debug, Serialize)]
@@ -169,8 +175,26 @@ fn check(opts: &AlignOptions, scene: &Path) -> Result<()> {
     if opts.budget == 0 {
         bail!("--budget 0: give the number of renders the search may make (at least 1)");
     }
-    if opts.method == Method::Ppo && !cfg!(feature = "rl") {
-        bail!("--method ppo {}", super::NEEDS_RL);
+    if matches!(opts.method, Method::Ppo | Method::Policy) && !cfg!(feature = "rl") {
+        bail!("--method {} {}", opts.method.name(), super::NEEDS_RL);
+    }
+    match (opts.method, &opts.policy) {
+        (Method::Policy, None) => {
+            bail!("--method policy needs --policy RUN (a run of `train --conditioned`)")
+        }
+        (Method::Policy, Some(run)) => {
+            let (ckpt, info) = policy_run(run)?;
+            if info.reward != opts.reward {
+                bail!(
+                    "{}: the policy observes reward {}'s features: align with --reward {}",
+                    ckpt.display(),
+                    info.reward,
+                    info.reward
+                );
+            }
+        }
+        (m, Some(_)) => bail!("--policy is for --method policy, not {}", m.name()),
+        _ => {}
     }
     load_rgb(&opts.target).context("reading the target micrograph")?;
     if let Some(m) = &opts.mask {
@@ -204,7 +228,11 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
             .backend(opts.backend.clone()),
     )?;
     let objective = renderer.objective(opts.reward, &opts.target, opts.mask.as_deref())?;
-    let (found, renderer) = search(opts.method, renderer, &objective, opts.budget, opts.seed)?;
+    let (found, renderer) = match (opts.method, &opts.policy) {
+        #[cfg(feature = "rl")]
+        (Method::Policy, Some(run)) => policy_search(renderer, &objective, &opts.target, opts.budget, run)?,
+        (method, _) => search(method, renderer, &objective, opts.budget, opts.seed)?,
+    };
     let identifiability = if opts.identify {
         analyse_at(&renderer, &found.best_params, &[opts.reward], objective.mask(), STEP, TOLERANCE)?.0.pop()
     } else {
@@ -264,6 +292,7 @@ pub(crate) fn search(
         Method::Ppo => return ppo_search(renderer, objective, budget, seed),
         #[cfg(not(feature = "rl"))]
         Method::Ppo => bail!("--method ppo {}", super::NEEDS_RL),
+        Method::Policy => bail!("--method policy rolls a trained policy: `align --policy RUN`"),
     };
     let found = run_search(optimizer.as_mut(), &renderer, objective, budget)?;
     Ok((found, renderer))
@@ -314,6 +343,99 @@ fn ppo_search(
         best_kl: best.kl,
         best_params: best.physical,
         best_image: best.image,
+        best_so_far: curve,
+        improvements,
+    };
+    Ok((found, env.into_renderer()))
+}
+
+/// The newest checkpoint of `run` and its run's info; refused unless the
+/// run is a conditioned one (the paper's policy knows one target).
+fn policy_run(run: &Path) -> Result<(PathBuf, crate::rl::run::RunInfo)> {
+    let ckpt = crate::rl::run::resolve_checkpoint(run)?;
+    let text = std::fs::read_to_string(ckpt.join("checkpoint.json"))
+        .with_context(|| format!("{}: reading checkpoint.json", ckpt.display()))?;
+    let info: crate::rl::run::RunInfo =
+        serde_json::from_str(&text).with_context(|| format!("{}: checkpoint.json", ckpt.display()))?;
+    if info.conditioned.is_none() {
+        bail!(
+            "{}: not a conditioned run (`train --conditioned`): its policy knows one target",
+            ckpt.display()
+        );
+    }
+    Ok((ckpt, info))
+}
+
+/// A conditioned run's policy (`train --conditioned`) rolled on the target
+/// from the scene's defaults for `budget` renders, its mean action each
+/// step; the best render is kept.
+#[cfg(feature = "rl")]
+fn policy_search(
+    renderer: Renderer,
+    objective: &Objective,
+    target: &Path,
+    budget: usize,
+    run: &Path,
+) -> Result<(SearchResult, Renderer)> {
+    use crate::rl::{ConditionedOptions, ConditionedTwinEnv, TargetBank, VecEnv};
+    let (ckpt, info) = policy_run(run)?;
+    let step_size = info.conditioned.expect("policy_run checks it").step_size;
+    let agent = Ppo::load(&ckpt)?;
+    let image = load_rgb(target)?;
+    let bank = TargetBank::of_image(objective.clone(), &image, target)?;
+    let opts = ConditionedOptions {
+        n_envs: 1,
+        // One episode that the budget ends before its truncation would reset it.
+        episode_length: budget,
+        step_size,
+        samples: None,
+        render_seed: 0,
+    };
+    let mut env = ConditionedTwinEnv::new(renderer, bank, opts);
+    if env.observation_space().shape() != agent.obs_dim() || env.action_space().shape() != agent.act_dim() {
+        bail!(
+            "{}: the policy takes {} observations and {} actions, this scene and reward give {} and {}",
+            ckpt.display(),
+            agent.obs_dim(),
+            agent.act_dim(),
+            env.observation_space().shape(),
+            env.action_space().shape()
+        );
+    }
+    let best_image = env.renderer().out_dir().join("policy_best.png");
+    let start = env.scene().defaults();
+    let start_names: Vec<String> = start.keys().cloned().collect();
+    let mut obs = env.reset(Some(0))?;
+    std::fs::copy(env.renderer().out_dir().join("start.png"), &best_image)?;
+    let first = env.first_distance(0);
+    let (mut best, mut best_params) = (first, start);
+    let (mut curve, mut improvements) = (vec![(1, first)], vec![(1, first, best_params.clone())]);
+    let bar = crate::progress::bar(budget as u64, "renders");
+    for renders in 2..=budget {
+        if crate::interrupt::requested() {
+            break;
+        }
+        let step = env.step(&agent.predict(&obs))?.remove(0);
+        let distance = step.info["distance"];
+        if distance < best {
+            let rendered = start_names.iter().map(|n| (n.clone(), step.info[n])).collect();
+            (best, best_params) = (distance, rendered);
+            std::fs::copy(env.renderer().out_dir().join("env0.png"), &best_image)?;
+            improvements.push((renders, best, best_params.clone()));
+        }
+        curve.push((renders, best));
+        obs = vec![step.obs];
+        bar.set_position(renders as u64);
+        bar.set_message(format!("policy: best {best:.4}"));
+    }
+    bar.finish_and_clear();
+    let found = SearchResult {
+        method: "policy".into(),
+        reward: objective.reward(),
+        renders: env.renders as usize,
+        best_kl: best,
+        best_params,
+        best_image,
         best_so_far: curve,
         improvements,
     };

@@ -355,6 +355,7 @@ fn align_step(
         workers: opts.workers,
         identify: true,
         timeouts: Timeouts::default(),
+        policy: None,
     };
     report.step(
         "8. Align the twin the way a user would on their micrograph: CMA-ES on the regions reward",

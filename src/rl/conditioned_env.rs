@@ -53,10 +53,10 @@ const BANK_SEED: u64 = 7_919;
 /// the recovery bench draws them.
 const BANK_SHARE: f64 = 0.8;
 
-/// One target: the normalised parameters it was rendered at, the objective
-/// against its image, and its features.
+/// One target: the normalised parameters it was rendered at (None for a
+/// micrograph), the objective against its image, and its features.
 pub struct BankTarget {
-    pub action: Vec<f64>,
+    pub action: Option<Vec<f64>>,
     pub objective: Objective,
     pub features: Vec<f64>,
 }
@@ -67,6 +67,13 @@ pub struct TargetBank {
 }
 
 impl TargetBank {
+    /// A bank of one micrograph, whose parameters nobody knows: what `align
+    /// --method policy` rolls a trained policy on.
+    pub fn of_image(objective: Objective, image: &RgbImage, path: &std::path::Path) -> Result<Self, RlError> {
+        let features = features(&objective, image, path)?;
+        Ok(Self { targets: vec![BankTarget { action: None, objective, features }] })
+    }
+
     /// `count` targets drawn with `seed` from the middle 80 % of each range,
     /// rendered into the renderer's folder as `bank-N.png`.
     pub fn render(
@@ -107,7 +114,7 @@ impl TargetBank {
                 let image = load_rgb(&r.path)?;
                 let objective = target_objective(reward, &image, mask.clone(), renderer.size(), &r.path)?;
                 let features = features(&objective, &image, &r.path)?;
-                Ok(BankTarget { action, objective, features })
+                Ok(BankTarget { action: Some(action), objective, features })
             })
             .collect::<Result<_, RlError>>()?;
         Ok(Self { targets })
@@ -170,6 +177,15 @@ impl ConditionedTwinEnv {
         &self.bank
     }
 
+    pub fn renderer(&self) -> &Renderer {
+        &self.renderer
+    }
+
+    /// Sub-environment `i`'s episode's first distance.
+    pub fn first_distance(&self, i: usize) -> f64 {
+        self.episodes[i].first_distance
+    }
+
     /// The renderer back, its workers still running.
     pub fn into_renderer(self) -> Renderer {
         self.renderer
@@ -219,10 +235,10 @@ impl ConditionedTwinEnv {
     }
 
     /// The mean distance of the parameters to the target's, as a share of
-    /// each range (the normalised box is 2 wide).
-    fn parameter_error(&self, e: &Episode) -> f64 {
-        let target = &self.bank.targets[e.target].action;
-        e.x.iter().zip(target).map(|(x, t)| 0.5 * (x - t).abs()).sum::<f64>() / e.x.len() as f64
+    /// each range (the normalised box is 2 wide); None for a micrograph.
+    fn parameter_error(&self, e: &Episode) -> Option<f64> {
+        let target = self.bank.targets[e.target].action.as_ref()?;
+        Some(e.x.iter().zip(target).map(|(x, t)| 0.5 * (x - t).abs()).sum::<f64>() / e.x.len() as f64)
     }
 }
 
@@ -299,13 +315,16 @@ impl VecEnv for ConditionedTwinEnv {
                 .distance(&image)
                 .map_err(|source| TwinError::Objective { path: r.path.clone(), source })?;
             let features = features(objective, &image, &r.path)?;
+            // The parameters rendered, under their names (as the paper's env reports them).
+            let mut info: Info = self.scene().physical_from_action(&x)?.into_iter().collect();
             let e = &mut self.episodes[i];
             let reward = (e.distance - distance) / e.first_distance.max(1e-12);
             (e.x, e.features, e.distance, e.t) = (x, features, distance, e.t + 1);
-            let mut info = Info::new();
             info.insert("distance".into(), distance);
             info.insert("gain".into(), 1.0 - distance / e.first_distance.max(1e-12));
-            info.insert("parameter_error".into(), self.parameter_error(&self.episodes[i]));
+            if let Some(error) = self.parameter_error(&self.episodes[i]) {
+                info.insert("parameter_error".into(), error);
+            }
             let last = self.observation(&self.episodes[i]);
             let truncated = self.episodes[i].t >= self.opts.episode_length;
             let (obs, final_obs) = if truncated { (self.begin(i)?, Some(last)) } else { (last, None) };

@@ -234,6 +234,10 @@ impl Ppo {
         Self { config, vs, policy, adam, obs_norm, obs_dim, act_dim, total_steps: 0, updates: 0 }
     }
 
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
     pub fn act_dim(&self) -> usize {
         self.act_dim
     }
