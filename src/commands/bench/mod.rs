@@ -3,6 +3,8 @@
 //! `metrology.rs` holds the sections without Blender, `twin.rs` those with,
 //! `training.rs` those that train PPO (the `rl` feature).
 
+#[cfg(feature = "rl")]
+mod conditioned;
 mod dataset;
 mod metrology;
 mod recovery;
@@ -16,6 +18,8 @@ use std::time::Instant;
 
 use anyhow::Result;
 
+#[cfg(feature = "rl")]
+use conditioned::bench_conditioned;
 use dataset::bench_dataset;
 use metrology::{bench_array, bench_geometry, bench_open3d, bench_reconstruction, bench_uncertainty};
 use recovery::{bench_identify, bench_recovery};
@@ -128,6 +132,9 @@ pub enum Section {
     Recovery,
     /// Not in the default set: writes and reads a 390 MB cloud (about a minute).
     Array,
+    /// Not in the default set: a conditioned policy trained (4,096 steps)
+    /// against CMA-ES on 3 unseen targets (~12 minutes on 2 cores).
+    Conditioned,
     /// Not in the default set: Open3D's normals + Poisson + ring fit beside
     /// our `reconstruct` on one cloud (needs `.venv-open3d`, 600 MB).
     Open3d,
@@ -140,7 +147,7 @@ pub enum Section {
 }
 
 impl Section {
-    pub const ALL: [Section; 16] = [
+    pub const ALL: [Section; 17] = [
         Section::Geometry,
         Section::Reconstruction,
         Section::Twin,
@@ -157,6 +164,7 @@ impl Section {
         Section::Pendulum,
         Section::Uncertainty,
         Section::Open3d,
+        Section::Conditioned,
     ];
 
     /// What `bench` runs without `--only`: all but the long sections (and,
@@ -165,7 +173,14 @@ impl Section {
         Self::ALL
             .into_iter()
             .filter(|s| {
-                !matches!(s, Section::Alignment | Section::Recovery | Section::Array | Section::Open3d)
+                !matches!(
+                    s,
+                    Section::Alignment
+                        | Section::Recovery
+                        | Section::Array
+                        | Section::Open3d
+                        | Section::Conditioned
+                )
             })
             .filter(|s| cfg!(feature = "rl") || !s.needs_rl())
             .collect()
@@ -190,6 +205,7 @@ impl Section {
             Section::Pendulum => "pendulum",
             Section::Uncertainty => "uncertainty",
             Section::Open3d => "open3d",
+            Section::Conditioned => "conditioned",
         }
     }
 
@@ -199,7 +215,7 @@ impl Section {
 
     /// Whether the section trains PPO (so needs the `rl` feature).
     fn needs_rl(self) -> bool {
-        matches!(self, Section::Training | Section::Alignment | Section::Pendulum)
+        matches!(self, Section::Training | Section::Alignment | Section::Pendulum | Section::Conditioned)
     }
 
     fn needs_blender(self) -> bool {
@@ -256,8 +272,12 @@ pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
             Section::Identify => bench_identify(b, dir)?,
             #[cfg(feature = "rl")]
             Section::Alignment => bench_alignment(b, dir, ALIGNMENT_BUDGET)?,
+            #[cfg(feature = "rl")]
+            Section::Conditioned => bench_conditioned(b, dir)?,
             #[cfg(not(feature = "rl"))]
-            Section::Training | Section::Alignment | Section::Pendulum => unreachable!("refused above"),
+            Section::Training | Section::Alignment | Section::Pendulum | Section::Conditioned => {
+                unreachable!("refused above")
+            }
             Section::Recovery => bench_recovery(b, dir)?,
             Section::Array => bench_array(dir)?,
             Section::Uncertainty => bench_uncertainty()?,
