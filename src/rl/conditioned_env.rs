@@ -173,10 +173,6 @@ impl ConditionedTwinEnv {
         self.renderer.scene()
     }
 
-    pub fn bank(&self) -> &TargetBank {
-        &self.bank
-    }
-
     pub fn renderer(&self) -> &Renderer {
         &self.renderer
     }

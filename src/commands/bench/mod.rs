@@ -133,7 +133,7 @@ pub enum Section {
     /// Not in the default set: writes and reads a 390 MB cloud (about a minute).
     Array,
     /// Not in the default set: a conditioned policy trained (4,096 steps)
-    /// against CMA-ES on 3 unseen targets (~12 minutes on 2 cores).
+    /// against CMA-ES on 3 unseen targets (~9 minutes on 2 cores).
     Conditioned,
     /// Not in the default set: Open3D's normals + Poisson + ring fit beside
     /// our `reconstruct` on one cloud (needs `.venv-open3d`, 600 MB).
