@@ -184,6 +184,22 @@ fn check(opts: &AlignOptions, scene: &Path) -> Result<()> {
         }
         (Method::Policy, Some(run)) => {
             let (ckpt, info) = policy_run(run)?;
+            #[cfg(feature = "rl")]
+            {
+                let agent = Ppo::load(&ckpt)?;
+                let n = twin::SceneSpec::load(scene)?.action_dim();
+                let want = info.reward.observation_dim() + n;
+                if (agent.obs_dim(), agent.act_dim()) != (want, n) {
+                    bail!(
+                        "{}: the policy takes {} observations and {} actions; {} on reward {} gives {want} and {n}",
+                        ckpt.display(),
+                        agent.obs_dim(),
+                        agent.act_dim(),
+                        scene.display(),
+                        info.reward
+                    );
+                }
+            }
             if info.reward != opts.reward {
                 bail!(
                     "{}: the policy observes reward {}'s features: align with --reward {}",
@@ -353,10 +369,7 @@ fn ppo_search(
 /// run is a conditioned one (the paper's policy knows one target).
 fn policy_run(run: &Path) -> Result<(PathBuf, crate::rl::run::RunInfo)> {
     let ckpt = crate::rl::run::resolve_checkpoint(run)?;
-    let text = std::fs::read_to_string(ckpt.join("checkpoint.json"))
-        .with_context(|| format!("{}: reading checkpoint.json", ckpt.display()))?;
-    let info: crate::rl::run::RunInfo =
-        serde_json::from_str(&text).with_context(|| format!("{}: checkpoint.json", ckpt.display()))?;
+    let info = crate::rl::run::checkpoint_info(&ckpt)?;
     if info.conditioned.is_none() {
         bail!(
             "{}: not a conditioned run (`train --conditioned`): its policy knows one target",
@@ -391,17 +404,8 @@ fn policy_search(
         samples: None,
         render_seed: 0,
     };
+    // `check` matched the policy's spaces to the scene's and the reward's.
     let mut env = ConditionedTwinEnv::new(renderer, bank, opts);
-    if env.observation_space().shape() != agent.obs_dim() || env.action_space().shape() != agent.act_dim() {
-        bail!(
-            "{}: the policy takes {} observations and {} actions, this scene and reward give {} and {}",
-            ckpt.display(),
-            agent.obs_dim(),
-            agent.act_dim(),
-            env.observation_space().shape(),
-            env.action_space().shape()
-        );
-    }
     let best_image = env.renderer().out_dir().join("policy_best.png");
     let start = env.scene().defaults();
     let start_names: Vec<String> = start.keys().cloned().collect();

@@ -13,7 +13,7 @@ use serde::Serialize;
 use super::twin::read_params;
 use super::twin::write_paper_via;
 use crate::rl::run::{
-    resolve_checkpoint, sha256_file, Conditioning, MetricsLine, RunDir, RunInfo, StageInfo,
+    checkpoint_info, resolve_checkpoint, sha256_file, Conditioning, MetricsLine, RunDir, RunInfo, StageInfo,
 };
 use crate::rl::twin_env::SharedBest;
 use crate::rl::{
@@ -158,10 +158,7 @@ impl fmt::Display for TrainSummary {
 /// The run a resume continues: its agent, what it trained on, its folder.
 fn resume(opts: &TrainOptions, resume: &Path) -> Result<(Ppo, RunInfo, RunDir)> {
     let ckpt = resolve_checkpoint(resume)?;
-    let text = std::fs::read_to_string(ckpt.join("checkpoint.json"))
-        .with_context(|| format!("{}: reading checkpoint.json", ckpt.display()))?;
-    let mut info: RunInfo =
-        serde_json::from_str(&text).with_context(|| format!("{}: checkpoint.json", ckpt.display()))?;
+    let mut info = checkpoint_info(&ckpt)?;
     let agent = Ppo::load(&ckpt)?;
     let run_dir = match &opts.out {
         Some(o) => o.clone(),
