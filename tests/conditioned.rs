@@ -112,8 +112,9 @@ fn train_conditioned_runs_on_a_bank_checkpoints_resumes_and_its_policy_aligns() 
         args.extend([
             "--target",
             target.to_str().unwrap(),
+            // Past one trained episode (4 steps): the policy restarts from its best twice.
             "--budget",
-            "4",
+            "12",
             "--no-identify",
             "--out",
             out.to_str().unwrap(),
@@ -131,7 +132,7 @@ fn train_conditioned_runs_on_a_bank_checkpoints_resumes_and_its_policy_aligns() 
     }
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(aligned.join("align.json")).unwrap()).unwrap();
-    assert_eq!((report["method"].as_str(), report["renders"].as_u64()), (Some("policy"), Some(4)));
+    assert_eq!((report["method"].as_str(), report["renders"].as_u64()), (Some("policy"), Some(12)));
     // Refused before anything is written: no --policy, another reward, a run that is not conditioned.
     let refused = dir.path().join("refused");
     for (extra, says) in [

@@ -78,15 +78,16 @@ pub struct BenchArgs {
     /// Scratch folder for the files it writes and reads.
     #[arg(long, default_value = "target/bench")]
     dir: PathBuf,
-    /// Blender for the digital-twin figures (default: TGV_BLENDER, else `blender`).
-    /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
+    /// Blender for the digital-twin figures: a Blender executable or a Python with the bpy
+    /// module (default: TGV_BLENDER, else `blender`).
     #[arg(long)]
     blender: Option<PathBuf>,
     /// Leave out the figures that need Blender.
     #[arg(long)]
     skip_twin: bool,
-    /// Sections to run (default: all but alignment, recovery and array, which take minutes to
-    /// an hour, and open3d, which needs `TGV_WITH_OPEN3D=1 scripts/setup`).
+    /// Sections to run (default: all but alignment, recovery, array, conditioned and transfer,
+    /// which take minutes to an hour, open3d, which needs `TGV_WITH_OPEN3D=1 scripts/setup`,
+    /// and sb3, which needs `TGV_WITH_SB3=1 scripts/setup`).
     #[arg(long, value_delimiter = ',', value_parser = bench_section())]
     only: Vec<BenchSection>,
 }

@@ -246,7 +246,9 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
     let objective = renderer.objective(opts.reward, &opts.target, opts.mask.as_deref())?;
     let (found, renderer) = match (opts.method, &opts.policy) {
         #[cfg(feature = "rl")]
-        (Method::Policy, Some(run)) => policy_search(renderer, &objective, &opts.target, opts.budget, run)?,
+        (Method::Policy, Some(run)) => {
+            policy_search(renderer, &objective, &opts.target, (opts.budget, opts.seed), run)?
+        }
         (method, _) => search(method, renderer, &objective, opts.budget, opts.seed)?,
     };
     let identifiability = if opts.identify {
@@ -380,17 +382,19 @@ fn policy_run(run: &Path) -> Result<(PathBuf, crate::rl::run::RunInfo)> {
 }
 
 /// A conditioned run's policy (`train --conditioned`) rolled on the target
-/// from the scene's defaults for `budget` renders, its mean action each
-/// step; the best render is kept.
+/// for `budget` renders: its mean action for one trained episode from the
+/// scene's defaults, then restarts from the best point with sampled actions
+/// (seeded by `seed`); the best render is kept.
 #[cfg(feature = "rl")]
 fn policy_search(
     renderer: Renderer,
     objective: &Objective,
     target: &Path,
-    budget: usize,
+    (budget, seed): (usize, u64),
     run: &Path,
 ) -> Result<(SearchResult, Renderer)> {
     use crate::rl::{ConditionedOptions, ConditionedTwinEnv, TargetBank, VecEnv};
+    use rand::SeedableRng;
     let (ckpt, info) = policy_run(run)?;
     let step_size = info.conditioned.expect("policy_run checks it").step_size;
     let agent = Ppo::load(&ckpt)?;
@@ -398,7 +402,7 @@ fn policy_search(
     let bank = TargetBank::of_image(objective.clone(), &image, target)?;
     let opts = ConditionedOptions {
         n_envs: 1,
-        // One episode that the budget ends before its truncation would reset it.
+        // The env never truncates: the restarts below are ours.
         episode_length: budget,
         step_size,
         samples: None,
@@ -414,18 +418,31 @@ fn policy_search(
     let first = env.first_distance(0);
     let (mut best, mut best_params) = (first, start);
     let (mut curve, mut improvements) = (vec![(1, first)], vec![(1, first, best_params.clone())]);
+    // The policy's mean for one episode of the length it was trained on, from
+    // the defaults; then, every such episode, back to the best point so far,
+    // with actions drawn from the policy's Gaussian (its mean from the same
+    // state would retrace the same renders).
+    let episode = info.episode_length.max(1);
+    let (mut best_state, mut t, mut restarted) = (env.snapshot(0), 0, false);
+    let mut noise = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let bar = crate::progress::bar(budget as u64, "renders");
     for renders in 2..=budget {
         if crate::interrupt::requested() {
             break;
         }
-        let step = env.step(&agent.predict(&obs))?.remove(0);
+        if t == episode {
+            (obs, t, restarted) = (vec![env.restore(0, &best_state)], 0, true);
+        }
+        let action = if restarted { agent.sample(&obs, &mut noise) } else { agent.predict(&obs) };
+        let step = env.step(&action)?.remove(0);
+        t += 1;
         let distance = step.info["distance"];
         if distance < best {
             let rendered = start_names.iter().map(|n| (n.clone(), step.info[n])).collect();
             (best, best_params) = (distance, rendered);
             std::fs::copy(env.renderer().out_dir().join("env0.png"), &best_image)?;
             improvements.push((renders, best, best_params.clone()));
+            best_state = env.snapshot(0);
         }
         curve.push((renders, best));
         obs = vec![step.obs];

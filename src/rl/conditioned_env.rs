@@ -151,6 +151,10 @@ struct Episode {
     t: usize,
 }
 
+/// A sub-environment's episode, kept by [`ConditionedTwinEnv::snapshot`].
+#[derive(Debug, Clone)]
+pub struct Snapshot(Episode);
+
 pub struct ConditionedTwinEnv {
     renderer: Renderer,
     bank: TargetBank,
@@ -180,6 +184,18 @@ impl ConditionedTwinEnv {
     /// Sub-environment `i`'s episode's first distance.
     pub fn first_distance(&self, i: usize) -> f64 {
         self.episodes[i].first_distance
+    }
+
+    /// Sub-environment `i`'s episode as it stands, to come back to with [`Self::restore`].
+    pub fn snapshot(&self, i: usize) -> Snapshot {
+        Snapshot(self.episodes[i].clone())
+    }
+
+    /// Puts sub-environment `i` back where `snapshot` was taken, as the first
+    /// step of a new episode (the reward stays a share of the snapshot's first distance).
+    pub fn restore(&mut self, i: usize, snapshot: &Snapshot) -> Vec<f32> {
+        self.episodes[i] = Episode { t: 0, ..snapshot.0.clone() };
+        self.observation(&self.episodes[i])
     }
 
     /// The renderer back, its workers still running.

@@ -16,7 +16,7 @@ pub mod run;
 mod stats;
 pub mod twin_env;
 
-pub use conditioned_env::{ConditionedOptions, ConditionedTwinEnv, TargetBank};
+pub use conditioned_env::{ConditionedOptions, ConditionedTwinEnv, Snapshot, TargetBank};
 pub use env::{check_env, BoxSpace, Env, Info, Step, SyncVecEnv, VecEnv, VecStep};
 #[cfg(feature = "rl")]
 pub use normalize::RunningNorm;

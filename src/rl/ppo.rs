@@ -289,6 +289,14 @@ impl Ppo {
         flat.chunks(self.act_dim).map(<[f32]>::to_vec).collect()
     }
 
+    /// Actions drawn from the policy's Gaussian at observations `obs` (as the
+    /// rollout draws them), from the caller's generator.
+    pub fn sample(&self, obs: &[Vec<f32>], noise: &mut ChaCha8Rng) -> Vec<Vec<f32>> {
+        let (actions, _, _) = self.sample_actions(&self.normalized(obs), noise);
+        let flat = Vec::<f32>::try_from(actions.flatten(0, -1)).expect("f32 tensor");
+        flat.chunks(self.act_dim).map(<[f32]>::to_vec).collect()
+    }
+
     /// Actions drawn from the policy at (normalised) observations `obs_t`,
     /// with their log-probabilities and the value estimates.
     fn sample_actions(&self, obs_t: &Tensor, noise: &mut ChaCha8Rng) -> (Tensor, Tensor, Tensor) {

@@ -30,26 +30,7 @@ pub fn bench_conditioned(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     let _ = std::fs::remove_dir_all(dir.join("conditioned"));
     let (dir, mesh, _, scene) = fixture(&dir.join("conditioned"))?;
     let run = dir.join("policy");
-    let trained = commands::train(&commands::TrainOptions {
-        blender: Some(blender.to_owned()),
-        scene: Some(scene.clone()),
-        mesh: Some(mesh.clone()),
-        out: Some(run.clone()),
-        steps: TRAIN_STEPS,
-        workers: Some(2),
-        episode_length: Some(8),
-        ppo: PpoConfig {
-            n_steps: 64,
-            batch_size: 64,
-            gamma: 0.9,
-            log_std_init: -1.0,
-            ..PpoConfig::default()
-        },
-        checkpoint_every: 8,
-        reward: Some(Reward::Histogram),
-        conditioned: Some(Conditioning::default()),
-        ..Default::default()
-    })?;
+    let trained = commands::train(&conditioned_run(blender, &scene, &mesh, &run, TRAIN_STEPS))?;
     let spec = SceneSpec::load(&scene)?;
     let truths = unseen_targets(&spec, blender, &scene, &mesh, &dir)?;
     let mut rows = vec![(0.0, 0.0); 3];
@@ -57,25 +38,16 @@ pub fn bench_conditioned(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
         let runs =
             [(Method::Policy, POLICY_BUDGET), (Method::CmaEs, POLICY_BUDGET), (Method::CmaEs, CMA_BUDGET)];
         for (row, (method, budget)) in rows.iter_mut().zip(runs) {
-            let report = commands::align(&AlignOptions {
-                blender: Some(blender.to_owned()),
-                backend: Default::default(),
-                scene: Some(scene.clone()),
-                mesh: Some(mesh.clone()),
-                target: dir.join(format!("target-{k}.png")),
-                out: dir.join(format!("align-{k}-{}-{budget}", method.name())),
-                method,
-                reward: Reward::Histogram,
-                mask: None,
-                budget,
-                resolution: (0, 0),
-                samples: 0,
-                seed: k as u64,
-                workers: 2,
-                identify: false,
-                timeouts: Timeouts::default(),
-                policy: (method == Method::Policy).then(|| run.clone()),
-            })?;
+            let out = dir.join(format!("align-{k}-{}-{budget}", method.name()));
+            let policy = (method == Method::Policy).then_some(run.as_path());
+            let report = align_once(
+                blender,
+                (&scene, &mesh),
+                &dir.join(format!("target-{k}.png")),
+                &out,
+                (method, budget, k),
+                policy,
+            )?;
             row.0 += report.best_distance / TARGETS as f64;
             row.1 += 100.0 * parameter_error(&spec, &report.best_params, truth) / TARGETS as f64;
         }
@@ -97,6 +69,153 @@ pub fn bench_conditioned(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
             target: Target::AtMost(1.0),
         },
     ])
+}
+
+/// Stage-2 steps of the transfer section, for the fine-tuned run and the new one alike.
+const STAGE2_STEPS: u64 = 2048;
+/// The paper's stage-2 learning rate.
+const STAGE2_LEARNING_RATE: f64 = 1e-4;
+/// Updates at the end of a stage whose mean gain is its "final" gain.
+const LAST_UPDATES: usize = 4;
+
+/// Transfer (issue 14, item 2): a conditioned policy trained in the shipped
+/// scene for `TRAIN_STEPS`, then fine-tuned in the calibrated scene (pitch
+/// 165 µm) at the paper's 1e-4 for `STAGE2_STEPS`, against a new run trained
+/// there for the same steps. Compared at equal renders: the mean gain over the
+/// stage's updates and over its last ones, and each policy's best KL and
+/// parameter error in 32 renders on 3 unseen targets of the calibrated scene.
+pub fn bench_transfer(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
+    let _ = std::fs::remove_dir_all(dir.join("transfer"));
+    let (dir, mesh, _, scene) = fixture(&dir.join("transfer"))?;
+    let calibrated = commands::scene_at_size(
+        &crate::twin::shipped("scenes/tgv_array_8x6_calibrated.json"),
+        &dir.join("scenes"),
+        (128, 96),
+        4,
+    )?;
+    let (stage1, finetuned, scratch) = (dir.join("stage1"), dir.join("finetuned"), dir.join("scratch"));
+    commands::train(&conditioned_run(blender, &scene, &mesh, &stage1, TRAIN_STEPS))?;
+    let tuned = commands::train(&commands::TrainOptions {
+        resume: Some(stage1),
+        scene: Some(calibrated.clone()),
+        learning_rate: Some(STAGE2_LEARNING_RATE),
+        ..conditioned_run(blender, &calibrated, &mesh, &finetuned, STAGE2_STEPS)
+    })?;
+    let fresh = commands::train(&conditioned_run(blender, &calibrated, &mesh, &scratch, STAGE2_STEPS))?;
+    let [tuned_curve, fresh_curve] = [&tuned.run, &fresh.run].map(|r| gains(r));
+    let (tuned_curve, fresh_curve) = (tuned_curve?, fresh_curve?);
+    let eval_dir = dir.join("calibrated");
+    std::fs::create_dir_all(&eval_dir)?;
+    let spec = SceneSpec::load(&calibrated)?;
+    let truths = unseen_targets(&spec, blender, &calibrated, &mesh, &eval_dir)?;
+    let mut rows = [(0.0, 0.0); 2];
+    for (row, run) in rows.iter_mut().zip([&finetuned, &scratch]) {
+        for (k, truth) in truths.iter().enumerate() {
+            let name = run.file_name().unwrap_or_default().to_string_lossy();
+            let out = eval_dir.join(format!("align-{k}-{name}"));
+            let target = eval_dir.join(format!("target-{k}.png"));
+            let report = align_once(
+                blender,
+                (&calibrated, &mesh),
+                &target,
+                &out,
+                (Method::Policy, POLICY_BUDGET, k),
+                Some(run),
+            )?;
+            row.0 += report.best_distance / TARGETS as f64;
+            row.1 += 100.0 * parameter_error(&spec, &report.best_params, truth) / TARGETS as f64;
+        }
+    }
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let last = |v: &[f64]| mean(&v[v.len().saturating_sub(LAST_UPDATES)..]);
+    let figure = |name, value, unit| Figure { name, value, unit, target: Target::None };
+    Ok(vec![
+        figure("stage 2 renders per run (2,048 steps + the bank's 32)", (tuned.renders) as f64, ""),
+        figure("fine-tuned: mean gain over stage 2's updates", mean(&tuned_curve), ""),
+        figure("from scratch: mean gain over stage 2's updates", mean(&fresh_curve), ""),
+        figure("fine-tuned: mean gain of the last 4 updates", last(&tuned_curve), ""),
+        figure("from scratch: mean gain of the last 4 updates", last(&fresh_curve), ""),
+        figure("fine-tuned, 32 renders: mean best KL over 3 unseen targets", rows[0].0, ""),
+        figure("from scratch, 32 renders: mean best KL", rows[1].0, ""),
+        figure("fine-tuned, 32 renders: mean parameter error", rows[0].1, "%"),
+        figure("from scratch, 32 renders: mean parameter error", rows[1].1, "%"),
+        Figure {
+            name: "fine-tuned KL / from scratch KL at 32 renders (≤ 1)",
+            value: rows[0].0 / rows[1].0,
+            unit: "×",
+            target: Target::AtMost(1.0),
+        },
+    ])
+}
+
+/// The mean gain (1 − d / d₀) of each update's rollout in a run's metrics.
+fn gains(run: &Path) -> Result<Vec<f64>> {
+    Ok(crate::rl::run::RunDir::at(run)
+        .read_metrics()?
+        .iter()
+        .filter_map(|m| m.stats.info_means.get("gain").copied())
+        .collect())
+}
+
+/// A new target-conditioned run as the bench trains it: a bank of 32, 8 steps
+/// per episode, 2 workers, the histogram reward.
+fn conditioned_run(
+    blender: &Path,
+    scene: &Path,
+    mesh: &Path,
+    out: &Path,
+    steps: u64,
+) -> commands::TrainOptions {
+    commands::TrainOptions {
+        blender: Some(blender.to_owned()),
+        scene: Some(scene.to_owned()),
+        mesh: Some(mesh.to_owned()),
+        out: Some(out.to_owned()),
+        steps,
+        workers: Some(2),
+        episode_length: Some(8),
+        ppo: PpoConfig {
+            n_steps: 64,
+            batch_size: 64,
+            gamma: 0.9,
+            log_std_init: -1.0,
+            ..PpoConfig::default()
+        },
+        checkpoint_every: 8,
+        reward: Some(Reward::Histogram),
+        conditioned: Some(Conditioning::default()),
+        ..Default::default()
+    }
+}
+
+/// One `align` on the histogram reward, 2 workers, seeded by the target's index.
+fn align_once(
+    blender: &Path,
+    (scene, mesh): (&Path, &Path),
+    target: &Path,
+    out: &Path,
+    (method, budget, k): (Method, usize, usize),
+    policy: Option<&Path>,
+) -> Result<commands::AlignReport> {
+    commands::align(&AlignOptions {
+        blender: Some(blender.to_owned()),
+        backend: Default::default(),
+        scene: Some(scene.to_owned()),
+        mesh: Some(mesh.to_owned()),
+        target: target.to_owned(),
+        out: out.to_owned(),
+        method,
+        reward: Reward::Histogram,
+        mask: None,
+        budget,
+        resolution: (0, 0),
+        samples: 0,
+        seed: k as u64,
+        workers: 2,
+        identify: false,
+        timeouts: Timeouts::default(),
+        policy: policy.map(Path::to_owned),
+    })
 }
 
 /// `TARGETS` parameter sets from the middle 80 % of each range, rendered as

@@ -9,6 +9,8 @@ mod dataset;
 mod metrology;
 mod recovery;
 #[cfg(feature = "rl")]
+mod sb3;
+#[cfg(feature = "rl")]
 mod training;
 mod twin;
 mod workers;
@@ -19,10 +21,12 @@ use std::time::Instant;
 use anyhow::Result;
 
 #[cfg(feature = "rl")]
-use conditioned::bench_conditioned;
+use conditioned::{bench_conditioned, bench_transfer};
 use dataset::bench_dataset;
 use metrology::{bench_array, bench_geometry, bench_open3d, bench_reconstruction, bench_uncertainty};
 use recovery::{bench_identify, bench_recovery};
+#[cfg(feature = "rl")]
+use sb3::bench_sb3_twin;
 #[cfg(feature = "rl")]
 use training::{bench_alignment, bench_pendulum, bench_training};
 use twin::{bench_faults, bench_landscape, bench_runtimes, bench_twin};
@@ -140,14 +144,21 @@ pub enum Section {
     Open3d,
     /// Two workers anywhere (a folder of their own, everything over stdio) against two local ones.
     Workers,
-    /// Our PPO on Pendulum-v1 against SB3's recorded return and time (~1 minute, no Blender).
+    /// Our PPO on Pendulum-v1, then SB3's with the same settings where `.venv-sb3`
+    /// exists (~3 minutes; else SB3's recorded figures, ~1 minute), no Blender.
     Pendulum,
+    /// Not in the default set: our PPO and SB3's (through `tgv_twin_gym`) on the
+    /// twin, 1,024 renders each (~6 minutes; needs `.venv-sb3`, 5 GB).
+    Sb3,
     /// The coverage of Model 2's ±U over 4 × 50 noisy clouds (~1 minute, no Blender).
     Uncertainty,
+    /// Not in the default set: a conditioned policy fine-tuned in the calibrated
+    /// scene against one trained there from scratch (~20 minutes on 2 cores).
+    Transfer,
 }
 
 impl Section {
-    pub const ALL: [Section; 17] = [
+    pub const ALL: [Section; 19] = [
         Section::Geometry,
         Section::Reconstruction,
         Section::Twin,
@@ -165,6 +176,8 @@ impl Section {
         Section::Uncertainty,
         Section::Open3d,
         Section::Conditioned,
+        Section::Sb3,
+        Section::Transfer,
     ];
 
     /// What `bench` runs without `--only`: all but the long sections (and,
@@ -180,6 +193,8 @@ impl Section {
                         | Section::Array
                         | Section::Open3d
                         | Section::Conditioned
+                        | Section::Sb3
+                        | Section::Transfer
                 )
             })
             .filter(|s| cfg!(feature = "rl") || !s.needs_rl())
@@ -206,6 +221,8 @@ impl Section {
             Section::Uncertainty => "uncertainty",
             Section::Open3d => "open3d",
             Section::Conditioned => "conditioned",
+            Section::Sb3 => "sb3",
+            Section::Transfer => "transfer",
         }
     }
 
@@ -215,7 +232,10 @@ impl Section {
 
     /// Whether the section trains PPO (so needs the `rl` feature).
     fn needs_rl(self) -> bool {
-        matches!(self, Section::Training | Section::Alignment | Section::Pendulum | Section::Conditioned)
+        matches!(
+            self,
+            Section::Training | Section::Alignment | Section::Pendulum | Section::Conditioned | Section::Sb3
+        )
     }
 
     fn needs_blender(self) -> bool {
@@ -274,8 +294,16 @@ pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
             Section::Alignment => bench_alignment(b, dir, ALIGNMENT_BUDGET)?,
             #[cfg(feature = "rl")]
             Section::Conditioned => bench_conditioned(b, dir)?,
+            #[cfg(feature = "rl")]
+            Section::Sb3 => bench_sb3_twin(b, dir)?,
+            #[cfg(feature = "rl")]
+            Section::Transfer => bench_transfer(b, dir)?,
             #[cfg(not(feature = "rl"))]
-            Section::Training | Section::Alignment | Section::Pendulum | Section::Conditioned => {
+            Section::Training
+            | Section::Alignment
+            | Section::Pendulum
+            | Section::Conditioned
+            | Section::Sb3 => {
                 unreachable!("refused above")
             }
             Section::Recovery => bench_recovery(b, dir)?,
@@ -284,7 +312,7 @@ pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
             Section::Open3d => bench_open3d(dir, repeats)?,
             Section::Workers => bench_workers(b, dir)?,
             #[cfg(feature = "rl")]
-            Section::Pendulum => bench_pendulum()?,
+            Section::Pendulum => bench_pendulum(dir)?,
         };
         for f in figures {
             if json {

@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 
 use super::twin::fixture;
 use super::{Figure, Target};
@@ -114,21 +114,24 @@ pub fn bench_alignment(blender: &Path, dir: &Path, budget: u64) -> Result<Vec<Fi
 
 /// Stable-Baselines3 2.9.2's PPO on Gymnasium's Pendulum-v1 with the same
 /// settings, tried by hand on this machine (issue 14): mean return of 20
-/// deterministic episodes and wall time. Not measured by this bench: SB3 is
-/// not installed here (its torch pulls several GB of CUDA wheels).
-const SB3_PENDULUM: (f64, f64) = (-159.0, 133.0);
+/// deterministic episodes and wall time. Used only where `.venv-sb3` is
+/// missing, and the figures' names then say so.
+const SB3_PENDULUM_RECORDED: (f64, f64) = (-159.0, 133.0);
 
-/// Pendulum-v1 as a regression check of our PPO against SB3's recorded
-/// figures: 300,000 steps, 4 environments × 1,024 steps, γ 0.9, lr 1e-3, the
-/// rest SB3's defaults; then 20 deterministic episodes (the policy's mean).
-pub fn bench_pendulum() -> Result<Vec<Figure>> {
+/// Pendulum-v1 as a regression check of our PPO against SB3's: 300,000
+/// steps, 4 environments × 1,024 steps, γ 0.9, lr 1e-3, the rest SB3's
+/// defaults; then 20 deterministic episodes (the policy's mean). SB3 runs
+/// after ours with the same settings where `.venv-sb3` exists.
+pub fn bench_pendulum(dir: &Path) -> Result<Vec<Figure>> {
     use crate::rl::classic::Pendulum;
     use crate::rl::{Env, Ppo, PpoConfig, SyncVecEnv};
-    let mut env = SyncVecEnv { envs: (0..4).map(Pendulum::new).collect() };
+    const STEPS: u64 = 300_000;
+    const N_ENVS: usize = 4;
+    let mut env = SyncVecEnv { envs: (0..N_ENVS as u64).map(Pendulum::new).collect() };
     let cfg = PpoConfig { n_steps: 1024, gamma: 0.9, learning_rate: 1e-3, ..PpoConfig::default() };
-    let mut agent = Ppo::new(3, 1, cfg);
+    let mut agent = Ppo::new(3, 1, cfg.clone());
     let started = std::time::Instant::now();
-    agent.learn(&mut env, 300_000, &mut |_, _, _| Ok(true))?;
+    agent.learn(&mut env, STEPS, &mut |_, _, _| Ok(true))?;
     let wall = started.elapsed().as_secs_f64();
     let mut total = 0.0;
     for episode in 0..20 {
@@ -143,19 +146,57 @@ pub fn bench_pendulum() -> Result<Vec<Figure>> {
             }
         }
     }
-    let (sb3_return, sb3_wall) = SB3_PENDULUM;
-    Ok(vec![
+    let ours = [
         Figure {
-            name: "Pendulum-v1: mean return of 20 deterministic episodes",
+            name: "Pendulum-v1: ours, mean return of 20 deterministic episodes",
             value: total / 20.0,
             unit: "",
-            target: Target::AtLeast(sb3_return - 10.0),
+            target: Target::None,
         },
         Figure {
-            name: "Pendulum-v1: wall time of 300,000 steps",
+            name: "Pendulum-v1: ours, wall time of 300,000 steps",
             value: wall,
             unit: "s",
-            target: Target::AtMost(0.5 * sb3_wall),
+            target: Target::None,
         },
-    ])
+    ];
+    let (sb3_return, sb3_wall, measured) = match super::sb3::sb3_python() {
+        Some(python) => {
+            std::fs::create_dir_all(dir)?;
+            let hyper = super::sb3::sb3_hyperparameters(&cfg, STEPS, N_ENVS)?;
+            let sb3 = super::sb3::run_sb3(&python, dir, "pendulum", &[hyper])?;
+            let get = |key: &str| sb3[key].as_f64().with_context(|| format!("the SB3 baseline's {key}"));
+            (get("mean_return")?, get("wall_s")?, true)
+        }
+        None => (SB3_PENDULUM_RECORDED.0, SB3_PENDULUM_RECORDED.1, false),
+    };
+    let (return_name, wall_name, gap_name, ratio_name) = if measured {
+        (
+            "Pendulum-v1: SB3 2.9.2, mean return (this run)",
+            "Pendulum-v1: SB3 2.9.2, wall time (this run)",
+            "Pendulum-v1: our return − SB3's",
+            "Pendulum-v1: our wall time / SB3's",
+        )
+    } else {
+        (
+            "Pendulum-v1: SB3, RECORDED mean return (no .venv-sb3)",
+            "Pendulum-v1: SB3, RECORDED wall time (no .venv-sb3)",
+            "Pendulum-v1: our return − SB3's recorded",
+            "Pendulum-v1: our wall time / SB3's recorded",
+        )
+    };
+    Ok(ours
+        .into_iter()
+        .chain([
+            Figure { name: return_name, value: sb3_return, unit: "", target: Target::None },
+            Figure { name: wall_name, value: sb3_wall, unit: "s", target: Target::None },
+            Figure {
+                name: gap_name,
+                value: total / 20.0 - sb3_return,
+                unit: "",
+                target: Target::AtLeast(-10.0),
+            },
+            Figure { name: ratio_name, value: wall / sb3_wall, unit: "×", target: Target::AtMost(0.5) },
+        ])
+        .collect())
 }
