@@ -133,8 +133,16 @@ fn train_conditioned_runs_on_a_bank_checkpoints_resumes_and_its_policy_aligns() 
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(aligned.join("align.json")).unwrap()).unwrap();
     assert_eq!((report["method"].as_str(), report["renders"].as_u64()), (Some("policy"), Some(12)));
-    // Refused before anything is written: no --policy, another reward, a run that is not conditioned.
+    // Refused before anything is written: no --policy, another reward, a run that is not
+    // conditioned, a checkpoint whose weights are cut short.
     let refused = dir.path().join("refused");
+    let broken = dir.path().join("broken");
+    copy_dir(&run.join("ckpt"), &broken.join("ckpt"));
+    std::fs::copy(run.join("run.json"), broken.join("run.json")).unwrap();
+    let latest = std::fs::read_to_string(broken.join("ckpt/latest")).unwrap();
+    let weights = broken.join("ckpt").join(latest.trim()).join("weights.safetensors");
+    let bytes = std::fs::read(&weights).unwrap();
+    std::fs::write(&weights, &bytes[..bytes.len() / 2]).unwrap();
     for (extra, says) in [
         (vec!["--method", "policy"], "needs --policy RUN"),
         (
@@ -144,6 +152,10 @@ fn train_conditioned_runs_on_a_bank_checkpoints_resumes_and_its_policy_aligns() 
         (
             vec!["--method", "policy", "--policy", dir.path().to_str().unwrap(), "--reward", "histogram"],
             "no checkpoint here",
+        ),
+        (
+            vec!["--method", "policy", "--policy", broken.to_str().unwrap(), "--reward", "histogram"],
+            "weights.safetensors",
         ),
     ] {
         let o = align(&extra, &refused);
@@ -162,4 +174,17 @@ fn train_conditioned_runs_on_a_bank_checkpoints_resumes_and_its_policy_aligns() 
     assert_eq!(o.status.code(), Some(1));
     assert!(common::stderr(&o).contains("--step-size positive"), "{}", common::stderr(&o));
     assert!(!dir.path().join("bad").exists(), "refused before the run folder");
+}
+
+/// Copies folder `from` (files and folders) to `to`.
+fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap().flatten() {
+        let target = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_dir(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), target).unwrap();
+        }
+    }
 }

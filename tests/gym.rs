@@ -6,21 +6,8 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
-
-/// The venv's Python, or None (skipped) when it is missing and not required.
-fn venv_python(venv: &str, flag: &str) -> Option<PathBuf> {
-    let python = Path::new(env!("CARGO_MANIFEST_DIR")).join(venv).join("bin/python");
-    if python.is_file() {
-        return Some(python);
-    }
-    if std::env::var_os("TGV_REQUIRE_BLENDER").is_some_and(|v| v == "1") {
-        panic!("{} is missing: run scripts/setup with {flag}=1 (scripts/test does)", python.display());
-    }
-    eprintln!("skipped: {} is missing", python.display());
-    None
-}
 
 /// serve-env's flags on a tiny CI scene, with a target rendered from other parameters.
 fn serve_env_flags(blender: &Path, dir: &Path) -> serde_json::Value {
@@ -63,7 +50,7 @@ fn run_script(python: &Path, script: &str, args: &[&str]) -> (bool, String) {
 #[test]
 fn the_python_env_passes_gymnasium_s_checker() {
     let Some(blender) = common::blender() else { return };
-    let Some(python) = venv_python(".venv-gym", "TGV_WITH_GYM") else { return };
+    let Some(python) = common::gym_python() else { return };
     let dir = tempfile::tempdir().unwrap();
     let flags = serve_env_flags(&blender, dir.path());
     let (ok, out) = run_script(&python, "check_gym_env.py", &[&flags.to_string()]);
@@ -74,7 +61,7 @@ fn the_python_env_passes_gymnasium_s_checker() {
 #[test]
 fn stable_baselines3_s_ppo_trains_on_the_twin() {
     let Some(blender) = common::blender() else { return };
-    let Some(python) = venv_python(".venv-sb3", "TGV_WITH_SB3") else { return };
+    let Some(python) = common::sb3_python() else { return };
     let dir = tempfile::tempdir().unwrap();
     let flags = serve_env_flags(&blender, dir.path());
     let (ok, out) =

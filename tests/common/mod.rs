@@ -82,6 +82,16 @@ pub fn cad_python() -> Option<PathBuf> {
     venv_python(".venv-cad", "TGV_WITH_CAD", "the CAD round trip")
 }
 
+/// `.venv-gym`'s Python (Gymnasium and tgv_twin_gym; TGV_WITH_GYM=1).
+pub fn gym_python() -> Option<PathBuf> {
+    venv_python(".venv-gym", "TGV_WITH_GYM", "the Gymnasium env test")
+}
+
+/// `.venv-sb3`'s Python (the same with Stable-Baselines3; TGV_WITH_SB3=1).
+pub fn sb3_python() -> Option<PathBuf> {
+    venv_python(".venv-sb3", "TGV_WITH_SB3", "the Stable-Baselines3 test")
+}
+
 /// The Python of the repository's venv `venv` that scripts/setup installs
 /// with `flag`=1, or None with a message naming `what` is skipped; required
 /// where TGV_REQUIRE_BLENDER=1 (scripts/test), so CI cannot skip it.

@@ -307,11 +307,19 @@ pub fn bench_identify(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
 /// enough that its brightest 0.1 % are the scene's, not the path tracer's.
 const REFERENCE_SAMPLES: u32 = 512;
 
+/// A pixel this many 8-bit levels above the converged reference is a firefly:
+/// 16 spp leave a residual of about 8.5 levels (SD) against 512 spp, so 40 is
+/// past 4.5 SD, which Gaussian noise reaches in 1 pixel per 300,000.
+const FIREFLY_LEVELS: u32 = 40;
+
 /// The firefly measure: the share of pixels brighter (mean of R, G,
 /// B) than the 99.9th percentile of a noise-free reference, for 16-spp
 /// renders with indirect light clamped at 5 (the former setting) and as
-/// shipped; the camera noise is off in all three, so that only the path
-/// tracer's outliers count. A render without fireflies scores about 0.1 %.
+/// shipped, and for 64 spp as shipped; the camera noise is off in all, so
+/// that only the path tracer counts. Noise alone puts this share above
+/// 0.1 % where the brightest part of the view is flat (the stage at the
+/// corners), so each render also counts its fireflies proper: pixels
+/// `FIREFLY_LEVELS` above the reference, per megapixel.
 fn firefly_share(blender: &Path, dir: &Path, mesh: &Path) -> Result<Vec<Figure>> {
     let shipped = crate::twin::default_scene();
     let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&shipped)?)?;
@@ -333,17 +341,37 @@ fn firefly_share(blender: &Path, dir: &Path, mesh: &Path) -> Result<Vec<Figure>>
             RenderJob { samples: Some(samples), ..RenderJob::new(renderer.scene().defaults(), name, 3) };
         luma(&renderer.render(vec![job])?.remove(0).path)
     };
-    let mut reference = render(&clean, REFERENCE_SAMPLES, "reference.png")?;
-    reference.sort_unstable();
-    let threshold = reference[(reference.len() as f64 * 0.999) as usize];
+    let reference = render(&clean, REFERENCE_SAMPLES, "reference.png")?;
+    let mut sorted = reference.clone();
+    sorted.sort_unstable();
+    let threshold = sorted[(sorted.len() as f64 * 0.999) as usize];
     let mut figures = Vec::new();
-    for (scene, name) in [
-        (&clamp5, "fireflies: share above the reference's 99.9th percentile, clamp 5 (before)"),
-        (&clean, "fireflies: share above the reference's 99.9th percentile, as shipped"),
+    for (scene, samples, share_name, count_name) in [
+        (
+            &clamp5,
+            16,
+            "fireflies: share above the reference's 99.9th percentile, clamp 5 (before)",
+            "fireflies: pixels 40 levels above the reference per Mpx, clamp 5",
+        ),
+        (
+            &clean,
+            16,
+            "fireflies: share above the reference's 99.9th percentile, as shipped",
+            "fireflies: pixels 40 levels above the reference per Mpx, as shipped",
+        ),
+        (
+            &clean,
+            64,
+            "fireflies: share above the 99.9th percentile, shipped, 64 spp",
+            "fireflies: pixels 40 levels above the reference per Mpx, 64 spp",
+        ),
     ] {
-        let l = render(scene, 16, "sixteen.png")?;
+        let l = render(scene, samples, "render.png")?;
         let share = l.iter().filter(|&&v| v > threshold).count() as f64 / l.len() as f64;
-        figures.push(Figure { name, value: 100.0 * share, unit: "%", target: Target::None });
+        figures.push(Figure { name: share_name, value: 100.0 * share, unit: "%", target: Target::None });
+        let fireflies = l.iter().zip(&reference).filter(|(&v, &r)| v > r + FIREFLY_LEVELS).count();
+        let per_mpx = 1e6 * fireflies as f64 / l.len() as f64;
+        figures.push(Figure { name: count_name, value: per_mpx, unit: "/Mpx", target: Target::None });
     }
     Ok(figures)
 }
