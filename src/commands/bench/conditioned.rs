@@ -130,7 +130,7 @@ pub fn bench_transfer(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     let last = |v: &[f64]| mean(&v[v.len().saturating_sub(LAST_UPDATES)..]);
     let figure = |name, value, unit| Figure { name, value, unit, target: Target::None };
     Ok(vec![
-        figure("stage 2 renders per run (2,048 steps + the bank's 32)", (tuned.renders) as f64, ""),
+        figure("stage 2: renders per run (steps and the start; bank aside)", tuned.renders as f64, ""),
         figure("fine-tuned: mean gain over stage 2's updates", mean(&tuned_curve), ""),
         figure("from scratch: mean gain over stage 2's updates", mean(&fresh_curve), ""),
         figure("fine-tuned: mean gain of the last 4 updates", last(&tuned_curve), ""),

@@ -120,3 +120,24 @@ pub fn bench_sb3_twin(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
         },
     ])
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn our_settings_go_to_sb3_under_its_names_and_a_shared_trunk_is_refused() {
+        let cfg = PpoConfig { n_steps: 1024, gamma: 0.9, learning_rate: 1e-3, ..PpoConfig::default() };
+        let h = sb3_hyperparameters(&cfg, 300_000, 4).unwrap();
+        assert_eq!(
+            (h["n_steps"].as_u64(), h["gamma"].as_f64(), h["steps"].as_u64()),
+            (Some(1024), Some(0.9), Some(300_000))
+        );
+        assert_eq!(h["policy_kwargs"]["net_arch"]["pi"], json!([64, 64]));
+        assert!(h["target_kl"].is_null() && h["clip_range_vf"].is_null());
+        let shared = PpoConfig { shared_trunk: true, ..cfg.clone() };
+        assert!(sb3_hyperparameters(&shared, 1, 1).unwrap_err().to_string().contains("shared trunk"));
+        let linear = PpoConfig { lr_schedule: LrSchedule::Linear, ..cfg };
+        assert!(sb3_hyperparameters(&linear, 1, 1).is_err());
+    }
+}
