@@ -102,8 +102,11 @@ pub fn bench_transfer(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
         ..conditioned_run(blender, &calibrated, &mesh, &finetuned, STAGE2_STEPS)
     })?;
     let fresh = commands::train(&conditioned_run(blender, &calibrated, &mesh, &scratch, STAGE2_STEPS))?;
-    let [tuned_curve, fresh_curve] = [&tuned.run, &fresh.run].map(|r| gains(r));
-    let (tuned_curve, fresh_curve) = (tuned_curve?, fresh_curve?);
+    let tuned_curve = gains(&tuned.run, tuned.total_steps - tuned.steps_this_stage)?;
+    let fresh_curve = gains(&fresh.run, 0)?;
+    draw_transfer(&dir.join("transfer.png"), &tuned_curve, &fresh_curve)?;
+    let (tuned_curve, fresh_curve): (Vec<f64>, Vec<f64>) =
+        (tuned_curve.iter().map(|p| p.1).collect(), fresh_curve.iter().map(|p| p.1).collect());
     let eval_dir = dir.join("calibrated");
     std::fs::create_dir_all(&eval_dir)?;
     let spec = SceneSpec::load(&calibrated)?;
@@ -148,13 +151,34 @@ pub fn bench_transfer(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     ])
 }
 
-/// The mean gain (1 − d / d₀) of each update's rollout in a run's metrics.
-fn gains(run: &Path) -> Result<Vec<f64>> {
+/// Each update's (steps since `start`, mean gain 1 − d / d₀ of its rollout) in a run's metrics.
+fn gains(run: &Path, start: u64) -> Result<Vec<(f64, f64)>> {
     Ok(crate::rl::run::RunDir::at(run)
         .read_metrics()?
         .iter()
-        .filter_map(|m| m.stats.info_means.get("gain").copied())
+        .filter_map(|m| Some(((m.stats.total_steps - start) as f64, *m.stats.info_means.get("gain")?)))
         .collect())
+}
+
+/// `transfer.png`: both stage-2 learning curves on the renders of the stage.
+fn draw_transfer(path: &Path, tuned: &[(f64, f64)], fresh: &[(f64, f64)]) -> Result<()> {
+    use crate::report::figure::{LineChart, Mark, Series};
+    let series = |name: &str, points: &[(f64, f64)]| Series {
+        name: name.into(),
+        points: points.to_vec(),
+        mark: Mark::LineAndDots,
+    };
+    LineChart {
+        title: "Stage 2 in the calibrated scene: fine-tuned against from scratch".into(),
+        x_label: "stage-2 renders".into(),
+        y_label: "mean gain per step (1 − KL / KL₀)".into(),
+        series: vec![
+            series("fine-tuned from the shipped scene's policy (lr 1e-4)", tuned),
+            series("from scratch (lr 3e-4)", fresh),
+        ],
+    }
+    .write_png(path, (1000, 600))?;
+    Ok(())
 }
 
 /// A new target-conditioned run as the bench trains it: a bank of 32, 8 steps
