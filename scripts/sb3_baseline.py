@@ -15,6 +15,7 @@ HYPERPARAMETERS_JSON holds `steps`, `n_envs` and PPO's keyword arguments under
 SB3's names (`policy_kwargs` included).
 """
 import json
+import os
 import sys
 import time
 
@@ -74,6 +75,8 @@ def twin(hyper, flags):
 
 
 if __name__ == "__main__":
+    # SB3's logger otherwise leaves a folder in the system's temp dir at every learn().
+    os.environ["SB3_LOGDIR"] = os.path.join(os.path.dirname(os.path.abspath(__file__)), "sb3_log")
     which, hyper = sys.argv[1], json.loads(sys.argv[2])
     result = pendulum(hyper) if which == "pendulum" else twin(hyper, json.loads(sys.argv[3]))
     print(json.dumps(result))

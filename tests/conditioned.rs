@@ -177,6 +177,7 @@ fn train_conditioned_runs_on_a_bank_checkpoints_resumes_and_its_policy_aligns() 
 }
 
 /// Copies folder `from` (files and folders) to `to`.
+#[cfg(feature = "rl")]
 fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
     std::fs::create_dir_all(to).unwrap();
     for entry in std::fs::read_dir(from).unwrap().flatten() {

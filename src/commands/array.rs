@@ -139,25 +139,14 @@ fn write_vias(
     req: &ReconstructRequest,
     dir: &Path,
 ) -> Result<()> {
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     let jobs: Vec<(&crate::reconstruct::Reconstruction, &ViaRow)> =
         results.iter().zip(rows).filter_map(|(r, row)| Some((r.as_ref().ok()?, row))).collect();
-    let chunk = jobs.len().div_ceil(threads).max(1);
-    std::thread::scope(|scope| {
-        let handles: Vec<_> = jobs
-            .chunks(chunk)
-            .map(|part| {
-                scope.spawn(move || -> Result<()> {
-                    for (r, row) in part {
-                        let (into, named) = (dir.join(&row.folder), req.out.join(&row.folder));
-                        write_via(r, &req.input, req.units, &into, &named, &req.options)?;
-                    }
-                    Ok(())
-                })
-            })
-            .collect();
-        handles.into_iter().try_for_each(|h| h.join().expect("a writer panicked"))
+    crate::parallel::map(&jobs, |(r, row)| {
+        let (into, named) = (dir.join(&row.folder), req.out.join(&row.folder));
+        write_via(r, &req.input, req.units, &into, &named, &req.options).map(drop)
     })
+    .into_iter()
+    .collect()
 }
 
 fn write_csv(path: &Path, rows: &[ViaRow]) -> Result<()> {

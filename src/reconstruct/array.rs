@@ -169,7 +169,9 @@ pub fn reconstruct_vias(
     vias: &[Vec<u32>],
     opts: &ReconstructOptions,
 ) -> Vec<Result<Reconstruction, ReconstructError>> {
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(vias.len().max(1));
+    // A queue rather than `parallel::map`'s fixed chunks: a via that is refused
+    // early costs far less than one measured, so chunks would leave a core idle.
+    let threads = crate::parallel::threads().min(vias.len().max(1));
     let next = std::sync::atomic::AtomicUsize::new(0);
     let mut results: Vec<Option<Result<Reconstruction, ReconstructError>>> =
         (0..vias.len()).map(|_| None).collect();

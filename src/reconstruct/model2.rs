@@ -310,37 +310,16 @@ pub fn fit(
     let bridge_ring = |k: usize| vec![bridge(fit.ring_z[k] - lock.z_min); fit.angles.len()];
     let mut radii: Vec<Vec<f64>> = if bands.len() == rings {
         // Small trees, one per ring, built and queried on all cores.
-        let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(rings);
-        let chunk = rings.div_ceil(threads);
-        std::thread::scope(|scope| {
-            let handles: Vec<_> = (0..rings)
-                .collect::<Vec<_>>()
-                .chunks(chunk)
-                .map(|chunk| {
-                    let (chunk, bands, fit) = (chunk.to_vec(), &bands, &fit);
-                    let (bridged, bridge_ring) = (&bridged, &bridge_ring);
-                    scope.spawn(move || -> Result<Vec<Vec<f64>>, ReconstructError> {
-                        chunk
-                            .iter()
-                            .map(|&ring| {
-                                if bridged.contains(&ring) {
-                                    Ok(bridge_ring(ring))
-                                } else {
-                                    fit.ring_alone(ring, bands)
-                                }
-                            })
-                            .collect()
-                    })
-                })
-                .collect();
-            handles
-                .into_iter()
-                .map(|h| h.join().expect("ring worker panicked"))
-                .collect::<Result<Vec<_>, _>>()
-        })?
+        let ring_ids: Vec<usize> = (0..rings).collect();
+        crate::parallel::map(&ring_ids, |&ring| {
+            if bridged.contains(&ring) {
+                Ok(bridge_ring(ring))
+            } else {
+                fit.ring_alone(ring, &bands)
+            }
+        })
         .into_iter()
-        .flatten()
-        .collect()
+        .collect::<Result<_, ReconstructError>>()?
     } else {
         let tree = band_tree(local, &bands[0])?;
         (0..rings).map(|ring| fit.ring(ring, &tree, &bands[0])).collect()

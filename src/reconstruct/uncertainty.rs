@@ -180,24 +180,8 @@ fn replicate(f: &Fitted, s: &Sample, seed: u64) -> Result<CriticalDimensions, Re
 /// The replicates' CDs, `replicates` of them, on all cores; deterministic.
 pub(super) fn bootstrap(f: &Fitted, replicates: usize) -> Result<Vec<CriticalDimensions>, ReconstructError> {
     let s = sample(f);
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(replicates.max(1));
     let seeds: Vec<u64> = (0..replicates as u64).collect();
-    std::thread::scope(|scope| {
-        let handles: Vec<_> = seeds
-            .chunks(replicates.div_ceil(threads).max(1))
-            .map(|chunk| {
-                let s = &s;
-                scope.spawn(move || {
-                    chunk.iter().map(|&seed| replicate(f, s, seed)).collect::<Result<Vec<_>, _>>()
-                })
-            })
-            .collect();
-        let mut all = Vec::with_capacity(replicates);
-        for h in handles {
-            all.extend(h.join().expect("bootstrap worker panicked")?);
-        }
-        Ok(all)
-    })
+    crate::parallel::map(&seeds, |&seed| replicate(f, &s, seed)).into_iter().collect()
 }
 
 /// How Model 2's CDs move with each end of the Z-lock, per µm it moves

@@ -15,6 +15,8 @@ from stable_baselines3.common.env_checker import check_env
 from tgv_twin_gym import TgvTwinEnv
 
 flags, steps, out = json.loads(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
+# SB3's logger otherwise leaves a folder in the system's temp dir at every learn().
+os.environ["SB3_LOGDIR"] = os.path.join(out, "sb3_log")
 episode_length = 8
 env = TgvTwinEnv(episode_length=episode_length, **flags)
 check_env(env, warn=True)

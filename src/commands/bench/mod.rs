@@ -234,7 +234,12 @@ impl Section {
     fn needs_rl(self) -> bool {
         matches!(
             self,
-            Section::Training | Section::Alignment | Section::Pendulum | Section::Conditioned | Section::Sb3
+            Section::Training
+                | Section::Alignment
+                | Section::Pendulum
+                | Section::Conditioned
+                | Section::Sb3
+                | Section::Transfer
         )
     }
 
@@ -303,7 +308,8 @@ pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
             | Section::Alignment
             | Section::Pendulum
             | Section::Conditioned
-            | Section::Sb3 => {
+            | Section::Sb3
+            | Section::Transfer => {
                 unreachable!("refused above")
             }
             Section::Recovery => bench_recovery(b, dir)?,
