@@ -1,0 +1,45 @@
+//! PPO's unit tests (GAE, the starting policy, the networks), apart to keep ppo.rs one page.
+
+use super::*;
+
+#[test]
+fn gae_with_lambda_one_is_the_discounted_return_minus_value() {
+    let rewards = [1.0, 1.0, 1.0];
+    let values = [0.5, 0.5, 0.5];
+    let (adv, ret) = gae(&rewards, &values, &[0.0, 0.0, 1.0], &[9.0], 0.9, 1.0);
+    // The episode ends at the last step: the bootstrap value 9 is ignored.
+    let g0 = 1.0 + 0.9 + 0.81;
+    assert!((ret[0] as f64 - g0).abs() < 1e-6 && (adv[0] as f64 - (g0 - 0.5)).abs() < 1e-6);
+    let (_, ret) = gae(&rewards, &values, &[0.0, 0.0, 0.0], &[9.0], 0.9, 1.0);
+    assert!((ret[2] as f64 - (1.0 + 0.9 * 9.0)).abs() < 1e-6);
+}
+
+#[test]
+fn a_policy_started_at_an_action_predicts_it() {
+    let mut agent = Ppo::new(4, 3, PpoConfig::default());
+    agent.start_policy_at(&[-0.5, 0.25, 0.8]);
+    for obs in [[0.0f32; 4], [0.1, 0.2, 0.3, 0.4]] {
+        let a = agent.predict(&[obs.to_vec()]).remove(0);
+        for (got, want) in a.iter().zip([-0.5, 0.25, 0.8]) {
+            // The head's weights start at gain 0.01: the bias dominates.
+            assert!((got - want).abs() < 0.02, "{a:?}");
+        }
+    }
+}
+
+#[test]
+fn sb3_s_two_networks_by_default_and_old_checkpoints_read_as_shared() {
+    let names = |cfg: PpoConfig| {
+        let agent = Ppo::new(3, 2, cfg);
+        let mut v: Vec<String> = agent.vs.variables().into_keys().collect();
+        v.sort();
+        v
+    };
+    let separate = names(PpoConfig::default());
+    assert!(separate.iter().any(|n| n.starts_with("pi0")) && separate.iter().any(|n| n.starts_with("vf1")));
+    assert!(!separate.iter().any(|n| n.starts_with("trunk")), "{separate:?}");
+    let shared = names(PpoConfig { shared_trunk: true, ..Default::default() });
+    assert!(shared.iter().any(|n| n.starts_with("trunk0")) && !shared.iter().any(|n| n.starts_with("vf")));
+    let old: PpoConfig = serde_json::from_str(r#"{"net_arch": [64, 64]}"#).unwrap();
+    assert!(old.shared_trunk, "an agent.json from before the option had a shared trunk");
+}
