@@ -15,12 +15,16 @@ use crate::rl::{LrSchedule, PpoConfig};
 /// SB3's side, run by its own Python.
 const SB3_BASELINE: &str = include_str!("../../../scripts/sb3_baseline.py");
 
-/// TGV_SB3_PYTHON, else `.venv-sb3/bin/python` (`TGV_WITH_SB3=1 scripts/setup`);
-/// None when neither is there.
-pub fn sb3_python() -> Option<PathBuf> {
-    let python = std::env::var_os("TGV_SB3_PYTHON")
-        .map_or_else(|| PathBuf::from(".venv-sb3/bin/python"), PathBuf::from);
-    python.is_file().then_some(python)
+/// TGV_SB3_PYTHON (an error when it names no file), else `.venv-sb3/bin/python`
+/// of the working directory (`TGV_WITH_SB3=1 scripts/setup`), else None.
+pub fn sb3_python() -> Result<Option<PathBuf>> {
+    if let Some(given) = std::env::var_os("TGV_SB3_PYTHON") {
+        let python = PathBuf::from(given);
+        anyhow::ensure!(python.is_file(), "TGV_SB3_PYTHON={}: no such file", python.display());
+        return Ok(Some(python));
+    }
+    let python = PathBuf::from(".venv-sb3/bin/python");
+    Ok(python.is_file().then_some(python))
 }
 
 /// Our configuration under SB3's names, for `PPO(**kwargs)`. Refuses what SB3's
@@ -73,7 +77,7 @@ const TWIN_EPISODE: usize = 16;
 /// the demo target), one environment each, the same hyperparameters (the
 /// twin's, with SB3's two networks), [`TWIN_STEPS`] renders each.
 pub fn bench_sb3_twin(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
-    let python = sb3_python().context(
+    let python = sb3_python()?.context(
         "bench sb3: .venv-sb3 is missing: run `TGV_WITH_SB3=1 scripts/setup` (or set TGV_SB3_PYTHON)",
     )?;
     let _ = std::fs::remove_dir_all(dir.join("sb3"));

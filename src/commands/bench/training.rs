@@ -127,6 +127,8 @@ pub fn bench_pendulum(dir: &Path) -> Result<Vec<Figure>> {
     use crate::rl::{Env, Ppo, PpoConfig, SyncVecEnv};
     const STEPS: u64 = 300_000;
     const N_ENVS: usize = 4;
+    // Before ours trains: a TGV_SB3_PYTHON that names no file is refused at once.
+    let sb3 = super::sb3::sb3_python()?;
     let mut env = SyncVecEnv { envs: (0..N_ENVS as u64).map(Pendulum::new).collect() };
     let cfg = PpoConfig { n_steps: 1024, gamma: 0.9, learning_rate: 1e-3, ..PpoConfig::default() };
     let mut agent = Ppo::new(3, 1, cfg.clone());
@@ -160,7 +162,7 @@ pub fn bench_pendulum(dir: &Path) -> Result<Vec<Figure>> {
             target: Target::None,
         },
     ];
-    let (sb3_return, sb3_wall, measured) = match super::sb3::sb3_python() {
+    let (sb3_return, sb3_wall, measured) = match sb3 {
         Some(python) => {
             std::fs::create_dir_all(dir)?;
             let hyper = super::sb3::sb3_hyperparameters(&cfg, STEPS, N_ENVS)?;
