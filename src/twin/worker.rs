@@ -29,8 +29,9 @@ const SHUTDOWN: Duration = Duration::from_secs(5);
 
 #[derive(Debug, thiserror::Error)]
 pub enum WorkerError {
-    #[error("could not start worker `{command}`: {source}")]
-    Spawn { command: String, source: std::io::Error },
+    // `cause`, not `source`: the message holds it already, and anyhow would print it twice.
+    #[error("could not start worker `{command}`: {cause}")]
+    Spawn { command: String, cause: std::io::Error },
     #[error("worker {pid} died ({status}); its last stderr lines:\n{stderr}")]
     Died { pid: u32, status: String, stderr: String },
     #[error("worker {pid} did not answer '{cmd}' within {seconds:.1} s and was killed; its last stderr lines:\n{stderr}")]
@@ -336,7 +337,7 @@ impl Worker {
             // which then shuts the workers down, instead of killing them mid-render.
             .process_group(0)
             .spawn()
-            .map_err(|source| WorkerError::Spawn { command: command.display(), source })?;
+            .map_err(|cause| WorkerError::Spawn { command: command.display(), cause })?;
         let pid = child.id().unwrap_or(0);
         let stdin = child.stdin.take().expect("piped stdin");
         let stdout = child.stdout.take().expect("piped stdout");
