@@ -225,9 +225,12 @@ impl<'a> RingFit<'a> {
     }
 
     /// The points that can be each ring's vertices' neighbours (see `ring_bands`).
-    /// Only the bands of `rings` need hold k points.
-    fn bands(&self, cloud_points: usize, rings: &[usize]) -> Result<Vec<Vec<u32>>, ReconstructError> {
-        let bands = ring_bands(self.local, cloud_points, &self.ring_z, self.lock, self.bins, self.k.get());
+    fn all_bands(&self, cloud_points: usize) -> Vec<Vec<u32>> {
+        ring_bands(self.local, cloud_points, &self.ring_z, self.lock, self.bins, self.k.get())
+    }
+
+    /// `bands`, once the bands of `rings` hold k points each.
+    fn checked(&self, bands: Vec<Vec<u32>>, rings: &[usize]) -> Result<Vec<Vec<u32>>, ReconstructError> {
         let checked = |ring: &usize| if bands.len() == 1 { &bands[0] } else { &bands[*ring] };
         match rings.iter().map(checked).find(|b| b.len() < self.k.get()) {
             Some(small) => Err(ReconstructError::TooFewPoints(small.len())),
@@ -278,7 +281,7 @@ pub fn end_ring_diameters(
     opts: &Model2Options,
 ) -> Result<(f64, f64), ReconstructError> {
     let fit = RingFit::new(local, bins, lock, sigma, opts)?;
-    let bands = fit.bands(cloud_points, &[0, opts.segments])?;
+    let bands = fit.checked(fit.all_bands(cloud_points), &[0, opts.segments])?;
     let diameter = |radii: Vec<f64>| 2.0 * radii.iter().sum::<f64>() / radii.len() as f64;
     Ok((diameter(fit.ring_alone(0, &bands)?), diameter(fit.ring_alone(opts.segments, &bands)?)))
 }
@@ -297,7 +300,7 @@ pub fn fit(
 ) -> Result<Model2, ReconstructError> {
     let fit = RingFit::new(local, bins, lock, sigma, opts)?;
     let rings = fit.ring_z.len();
-    let all_bands = ring_bands(local, local.len(), &fit.ring_z, lock, bins, opts.neighbours);
+    let all_bands = fit.all_bands(local.len());
     let bridged: Vec<usize> = if all_bands.len() == rings {
         (1..rings - 1).filter(|&k| all_bands[k].len() < opts.neighbours).collect()
     } else {
@@ -306,7 +309,7 @@ pub fn fit(
     // The end rings are where the Z-lock found points: never bridged, and
     // refused below if they lack points all the same.
     let fitted: Vec<usize> = (0..rings).filter(|k| !bridged.contains(k)).collect();
-    let bands = fit.bands(local.len(), &fitted)?;
+    let bands = fit.checked(all_bands, &fitted)?;
     let bridge_ring = |k: usize| vec![bridge(fit.ring_z[k] - lock.z_min); fit.angles.len()];
     let mut radii: Vec<Vec<f64>> = if bands.len() == rings {
         // Small trees, one per ring, built and queried on all cores.
