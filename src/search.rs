@@ -14,7 +14,7 @@ use serde::Serialize;
 
 use std::path::PathBuf;
 
-use crate::twin::{Objective, ParamError, Physical, RenderJob, Renderer, Reward, TwinError};
+use crate::twin::{NoiseMatch, Objective, ParamError, Physical, RenderJob, Renderer, Reward, TwinError};
 
 /// An optimizer that proposes batches of points and learns from their costs.
 pub trait Optimizer {
@@ -79,6 +79,81 @@ pub struct CmaEs {
     rng: ChaCha8Rng,
 }
 
+/// CMA-ES restarted whenever it stagnates, each time from a point drawn
+/// uniformly in the box with twice the population (IPOP-CMA-ES, Auger and
+/// Hansen 2005, with random restart points): one run can settle in a local
+/// minimum within 200 renders and stay there for the rest of a 1,000-render
+/// budget (tried: the noise-matched regions reward on the demo target, stuck
+/// at 11 × the truth's distance). Until it first stagnates it is plain CMA-ES.
+pub struct RestartingCmaEs {
+    run: CmaEs,
+    sigma: f64,
+    seed: u64,
+    restarts: u64,
+    /// The current run's best cost, and its generations since it last improved.
+    run_best: f64,
+    stale: usize,
+    rng: ChaCha8Rng,
+}
+
+/// Generations without a 0.1 % better point that count as stagnation.
+const STALL_GENERATIONS: usize = 10;
+/// A step size (σ times the largest axis) below which a run has converged.
+const CONVERGED_STEP: f64 = 1e-3;
+
+impl RestartingCmaEs {
+    pub fn new(start: &[f64], sigma: f64, seed: u64) -> Self {
+        Self {
+            run: CmaEs::new(start, sigma, seed),
+            sigma,
+            seed,
+            restarts: 0,
+            run_best: f64::INFINITY,
+            stale: 0,
+            rng: ChaCha8Rng::seed_from_u64(seed.wrapping_add(0x5eed_0000)),
+        }
+    }
+
+    /// λ of the first run (what random search is compared at).
+    pub fn population(&self) -> usize {
+        self.run.population()
+    }
+
+    /// How many times it has restarted.
+    pub fn restarts(&self) -> u64 {
+        self.restarts
+    }
+}
+
+impl Optimizer for RestartingCmaEs {
+    fn name(&self) -> &'static str {
+        "CMA-ES"
+    }
+
+    fn ask(&mut self) -> Vec<Vec<f64>> {
+        self.run.ask()
+    }
+
+    fn tell(&mut self, costs: &[f64]) {
+        self.run.tell(costs);
+        let best = costs.iter().copied().fold(f64::INFINITY, f64::min);
+        if best < self.run_best - 1e-3 * self.run_best.abs() {
+            (self.run_best, self.stale) = (best, 0);
+        } else {
+            self.stale += 1;
+        }
+        let step = self.run.sigma * self.run.scales.iter().copied().fold(0.0, f64::max);
+        if self.stale >= STALL_GENERATIONS || step < CONVERGED_STEP {
+            self.restarts += 1;
+            let start: Vec<f64> = (0..self.run.n).map(|_| self.rng.random_range(-1.0..=1.0)).collect();
+            let lambda = 2 * self.run.lambda;
+            tracing::debug!(restarts = self.restarts, lambda, "CMA-ES stagnated: restarting");
+            self.run = CmaEs::with_population(&start, self.sigma, self.seed + self.restarts, lambda);
+            (self.run_best, self.stale) = (f64::INFINITY, 0);
+        }
+    }
+}
+
 /// Penalty per squared unit of distance outside the box (KL is O(1)).
 const BOX_PENALTY: f64 = 10.0;
 
@@ -91,10 +166,15 @@ pub fn boxed_cost(x: &[f64], f: impl FnOnce(&[f64]) -> f64) -> f64 {
 }
 
 impl CmaEs {
+    /// With the tutorial's population, λ = 4 + ⌊3 ln n⌋.
     pub fn new(start: &[f64], sigma: f64, seed: u64) -> Self {
+        let lambda = 4 + (3.0 * (start.len() as f64).ln()).floor() as usize;
+        Self::with_population(start, sigma, seed, lambda)
+    }
+
+    pub fn with_population(start: &[f64], sigma: f64, seed: u64, lambda: usize) -> Self {
         let n = start.len();
         let nf = n as f64;
-        let lambda = 4 + (3.0 * nf.ln()).floor() as usize;
         let mu = lambda / 2;
         let raw: Vec<f64> = (1..=mu).map(|i| ((lambda as f64 + 1.0) / 2.0).ln() - (i as f64).ln()).collect();
         let total: f64 = raw.iter().sum();
@@ -209,6 +289,9 @@ pub struct SearchResult {
     /// (render, distance, parameters) of each new best, in order: the best
     /// at any smaller budget is the last one at or before it.
     pub improvements: Vec<(usize, f64, Physical)>,
+    /// The best point's own noise and the target's, when the objective
+    /// matches the noise.
+    pub noise_match: Option<NoiseMatch>,
 }
 
 impl SearchResult {
@@ -220,7 +303,8 @@ impl SearchResult {
 
 /// Runs `optimizer` for `budget` renders on `renderer`, scoring each render
 /// by the objective's distance to its target (`best_kl`: the KL for the
-/// paper's histogram).
+/// paper's histogram). When the objective matches the noise, each "render" is
+/// a pair with half the samples each ([`Objective::distance_of_pair`]).
 pub fn run_search(
     optimizer: &mut dyn Optimizer,
     renderer: &Renderer,
@@ -238,6 +322,7 @@ pub fn run_search(
         best_image: renderer.out_dir().join(format!("best-{}.png", optimizer.name().replace(' ', "-"))),
         best_so_far: Vec::new(),
         improvements: Vec::new(),
+        noise_match: None,
     };
     while result.renders < budget {
         let mut batch = optimizer.ask();
@@ -247,21 +332,17 @@ pub fn run_search(
         batch.truncate(budget - result.renders);
         let params: Vec<Physical> =
             batch.iter().map(|a| scene.physical_from_action(a)).collect::<Result<_, ParamError>>()?;
-        let jobs = params
-            .iter()
-            .enumerate()
-            .map(|(i, p)| RenderJob::new(p.clone(), format!("search{i}.png"), 0))
-            .collect();
         let mut costs = Vec::with_capacity(asked);
-        for (k, ((a, p), s)) in batch.iter().zip(params).zip(renderer.score(objective, jobs)?).enumerate() {
-            let kl = s.distance;
-            if kl < result.best_kl {
-                result.improvements.push((result.renders + k + 1, kl, p.clone()));
-                (result.best_kl, result.best_params) = (kl, p);
-                std::fs::copy(&s.rendered.path, &result.best_image)
+        for (k, ((a, p), s)) in
+            batch.iter().zip(&params).zip(score(renderer, objective, &params)?).enumerate()
+        {
+            if s.distance < result.best_kl {
+                result.improvements.push((result.renders + k + 1, s.distance, p.clone()));
+                (result.best_kl, result.best_params, result.noise_match) = (s.distance, p.clone(), s.noise);
+                std::fs::copy(&s.image, &result.best_image)
                     .map_err(|source| TwinError::Io { path: result.best_image.clone(), source })?;
             }
-            costs.push(boxed_cost(a, |_| kl));
+            costs.push(boxed_cost(a, |_| s.distance));
         }
         result.renders += batch.len();
         costs.resize(asked, f64::INFINITY);
@@ -273,6 +354,74 @@ pub fn run_search(
     bar.finish_and_clear();
     tracing::info!(method = %result.method, renders = result.renders, best_kl = result.best_kl, "search done");
     Ok(result)
+}
+
+/// One point of a search, scored.
+struct Point {
+    distance: f64,
+    image: PathBuf,
+    noise: Option<NoiseMatch>,
+}
+
+/// Renders and scores a batch: one render per point, or, when the objective
+/// matches the noise, a pair ([`pair_jobs`]) whose mean is the point's image.
+fn score(renderer: &Renderer, objective: &Objective, params: &[Physical]) -> Result<Vec<Point>, TwinError> {
+    if !objective.is_noise_matched() {
+        let jobs = params
+            .iter()
+            .enumerate()
+            .map(|(i, p)| RenderJob::new(p.clone(), format!("search{i}.png"), 0))
+            .collect();
+        let scored = renderer.score(objective, jobs)?;
+        return Ok(scored
+            .into_iter()
+            .map(|s| Point { distance: s.distance, image: s.rendered.path, noise: None })
+            .collect());
+    }
+    let jobs =
+        params.iter().enumerate().flat_map(|(i, p)| pair_jobs(renderer, p, &format!("search{i}"))).collect();
+    let rendered = renderer.render(jobs)?;
+    rendered
+        .chunks(2)
+        .enumerate()
+        .map(|(i, pair)| {
+            let [a, b] = [&pair[0].path, &pair[1].path].map(|p| crate::twin::load_rgb(p));
+            let scoring = |source| TwinError::Objective { path: pair[1].path.clone(), source };
+            let (distance, mean, noise) = objective.distance_of_pair(&a?, &b?).map_err(scoring)?;
+            let image = renderer.out_dir().join(format!("search{i}.png"));
+            mean.save(&image)
+                .map_err(|e| TwinError::Io { path: image.clone(), source: std::io::Error::other(e) })?;
+            Ok(Point { distance, image, noise })
+        })
+        .collect()
+}
+
+/// Two renders of one point with half the scene's samples each and Cycles
+/// (and camera) seeds 0 and 1: `{stem}a.png`, `{stem}b.png`.
+fn pair_jobs(renderer: &Renderer, params: &Physical, stem: &str) -> [RenderJob; 2] {
+    let half = (renderer.scene().render.samples / 2).max(1);
+    [("a", 0), ("b", 1)].map(|(tag, seed)| RenderJob {
+        samples: Some(half),
+        ..RenderJob::new(params.clone(), format!("{stem}{tag}.png"), seed)
+    })
+}
+
+/// Makes `objective` match the noise ([`Objective::match_noise`]): the
+/// target's from `second_exposure`, the renders' from a pair at the scene's
+/// defaults, where every search starts (2 half-sample renders besides the
+/// budget).
+pub fn match_noise(
+    renderer: &Renderer,
+    objective: &mut Objective,
+    second_exposure: &image::RgbImage,
+) -> Result<NoiseMatch, TwinError> {
+    let rendered = renderer.render(pair_jobs(renderer, &renderer.scene().defaults(), "noise-").into())?;
+    let [a, b] = [&rendered[0].path, &rendered[1].path].map(|p| crate::twin::load_rgb(p));
+    let scoring = |source| TwinError::Objective { path: rendered[1].path.clone(), source };
+    let (_, at_start) = objective.pair_noise(&a?, &b?).map_err(scoring)?;
+    let noise = objective.match_noise(second_exposure, &at_start).map_err(scoring)?.clone();
+    tracing::info!(renders = noise.renders.whole.mean, target = noise.target.whole.mean, "noise matched");
+    Ok(noise)
 }
 
 #[cfg(test)]
@@ -313,5 +462,34 @@ mod tests {
         let best = minimise(&mut opt, &centre, 600);
         assert!((best - 0.25).abs() < 1e-3, "best {best}: the face optimum costs 0.25");
         assert!(opt.sigma() < 0.1, "sigma {} did not shrink", opt.sigma());
+    }
+
+    #[test]
+    fn restarts_leave_a_local_minimum_that_holds_plain_cma_es() {
+        // A wide well at the start (floor 0.5) and a narrower, deeper one in a corner.
+        let centre = [0.7, -0.7, 0.6];
+        let wells = |x: &[f64]| {
+            let local = 0.5 + x.iter().map(|v| v * v).sum::<f64>();
+            local.min(4.0 * sphere(x, &centre))
+        };
+        let run = |opt: &mut dyn Optimizer| {
+            let mut best = f64::INFINITY;
+            for _ in 0..150 {
+                let xs = opt.ask();
+                let costs: Vec<f64> = xs.iter().map(|x| boxed_cost(x, wells)).collect();
+                best = costs.iter().copied().fold(best, f64::min);
+                opt.tell(&costs);
+            }
+            best
+        };
+        let plain = run(&mut CmaEs::new(&[0.0; 3], 0.1, 3));
+        assert!(plain > 0.49, "plain CMA-ES left the local well: {plain}");
+        let mut restarting = RestartingCmaEs::new(&[0.0; 3], 0.1, 3);
+        let best = run(&mut restarting);
+        assert!(
+            best < 1e-3 && restarting.restarts() >= 1,
+            "best {best} after {} restarts",
+            restarting.restarts()
+        );
     }
 }

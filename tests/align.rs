@@ -58,65 +58,36 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
     let d = dir.path();
     let scene = ci_scene(d, 128, 96, 4);
     let mesh = small_mesh(d);
-    let target = d.join("target.png");
     let params = d.join("p.json");
     std::fs::write(&params, r#"{"sun_energy": 5.5, "stage_base_gray": 0.45}"#).unwrap();
     let b = blender.to_str().unwrap();
     let (s, m) = (scene.to_str().unwrap(), mesh.to_str().unwrap());
-    let o = tgv(&[
-        "render",
-        "--blender",
-        b,
-        "--scene",
-        s,
-        "--mesh",
-        m,
-        "--params",
-        params.to_str().unwrap(),
-        "--seed",
-        "7",
-        "--out",
-        target.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let methods: &[(&str, Option<&str>)] = if cfg!(feature = "rl") {
-        &[("cma-es", None), ("ppo", Some("--no-identify"))]
-    } else {
-        &[("cma-es", None)]
-    };
-    for &(method, extra) in methods {
-        let out = d.join(method);
-        let mut args = vec![
-            "--json",
-            "align",
-            "--blender",
-            b,
-            "--scene",
-            s,
-            "--mesh",
-            m,
-            "--target",
-            target.to_str().unwrap(),
-        ];
-        args.extend([
-            "--method",
-            method,
-            "--budget",
-            "12",
-            "--workers",
-            "2",
-            "--resolution",
-            "64x48",
-            "--out",
-            out.to_str().unwrap(),
-        ]);
+    // The target, and a second exposure of it for the noise matching.
+    let (target, second) = (d.join("target.png"), d.join("second.png"));
+    for (seed, out) in [("7", &target), ("8", &second)] {
+        let mut args = vec!["render", "--blender", b, "--scene", s, "--mesh", m, "--seed", seed];
+        args.extend(["--params", params.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+        let o = tgv(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+    }
+    let matched = ["--no-identify", "--second-exposure", second.to_str().unwrap()];
+    let mut methods: Vec<(&str, &str, &[&str])> =
+        vec![("cma-es", "cma-es", &[]), ("random", "matched", &matched)];
+    if cfg!(feature = "rl") {
+        methods.push(("ppo", "ppo", &["--no-identify"]));
+    }
+    for &(method, name, extra) in &methods {
+        let out = d.join(name);
+        let mut args = vec!["--json", "align", "--blender", b, "--scene", s, "--mesh", m];
+        args.extend(["--target", target.to_str().unwrap(), "--method", method, "--budget", "12"]);
+        args.extend(["--workers", "2", "--resolution", "64x48", "--out", out.to_str().unwrap()]);
         args.extend(extra);
         let o = tgv(&args);
-        assert!(o.status.success(), "{method}: {}", stderr(&o));
+        assert!(o.status.success(), "{name}: {}", stderr(&o));
         for f in
             ["align.json", "aligned.png", "best.png", "best_params.json", "convergence.png", "difference.png"]
         {
-            assert!(out.join(f).is_file(), "{method}: {f} missing; have {:?}", files_in(&out));
+            assert!(out.join(f).is_file(), "{name}: {f} missing; have {:?}", files_in(&out));
         }
         let report: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
         assert_eq!(report["method"], method);
@@ -128,15 +99,28 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
         let best: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(out.join("best_params.json")).unwrap()).unwrap();
         assert_eq!(best.as_object().unwrap().len(), 10);
-        match extra {
-            None => {
-                let ident = &report["identifiability"];
-                assert_eq!(ident["identifiable"].as_array().unwrap().len(), 10, "{ident}");
-                assert!(ident["condition_number"].as_f64().unwrap() >= 1.0);
+        if extra.is_empty() {
+            let ident = &report["identifiability"];
+            assert_eq!(ident["identifiable"].as_array().unwrap().len(), 10, "{ident}");
+            assert!(ident["condition_number"].as_f64().unwrap() >= 1.0);
+        } else {
+            assert!(report["identifiability"].is_null());
+        }
+        if name == "matched" {
+            // Each point is a pair of half-sample renders; align.json gives
+            // the best point's noise, the target's and the reference.
+            for side in ["renders", "target", "reference"] {
+                let glass = report["noise_match"][side]["glass"]["mean"].as_f64().unwrap_or(f64::NAN);
+                // The CI scene's camera noise is 4 levels; 4 samples add path-tracing noise.
+                assert!(glass > 1.0 && glass < 60.0, "{side}: {}", report["noise_match"]);
             }
-            Some(_) => assert!(report["identifiability"].is_null()),
+            let pair = ["search0a.png", "search0b.png"].map(|f| out.join("search/renders").join(f).is_file());
+            assert_eq!(pair, [true, true]);
+        } else {
+            assert!(report["noise_match"].is_null());
         }
     }
+
     // The aligned parameters feed `generate --params`.
     let o = tgv(&[
         "generate",
@@ -208,7 +192,12 @@ fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
     let t = target.to_str().unwrap();
     let out = d.join("out");
     let o = out.to_str().unwrap();
-    let cases: [(Vec<&str>, &str); 4] = [
+    let cases: [(Vec<&str>, &str); 6] = [
+        (
+            vec!["--second-exposure", small.to_str().unwrap()],
+            "mask.png: the second exposure is (32, 24) pixels, the target (64, 48)",
+        ),
+        (vec!["--second-exposure", t, "--method", "ppo"], "--method ppo does not"),
         (vec!["--reward", "hist"], "unknown reward \"hist\": one of histogram, regions, blocks, combined"),
         (vec!["--method", "sgd"], "unknown method \"sgd\""),
         (vec!["--budget", "0"], "--budget 0"),

@@ -102,6 +102,13 @@ pub struct AlignArgs {
     /// Hole mask at the search size (default: rendered from the scene and mesh).
     #[arg(long)]
     mask: Option<PathBuf>,
+    /// A second micrograph of the target's field (another exposure, nothing
+    /// moved): the search then matches its renders' noise to the target's,
+    /// rendering each point twice at half the samples (about one render's
+    /// cost) and twice more at the defaults; cma-es and random only
+    /// (docs/twin.md, "Noise matching").
+    #[arg(long)]
+    second_exposure: Option<PathBuf>,
     /// Renders the search may make.
     #[arg(long, default_value_t = 1000)]
     budget: usize,
@@ -143,6 +150,7 @@ impl From<AlignArgs> for commands::AlignOptions {
             method: a.method,
             reward: a.reward.unwrap_or(commands::DEFAULT_REWARD),
             mask: a.mask,
+            second_exposure: a.second_exposure,
             budget: a.budget,
             resolution: (w, h),
             samples: a.samples.unwrap_or(0),

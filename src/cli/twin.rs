@@ -6,7 +6,7 @@ use std::time::Duration;
 use super::backend::BackendArgs;
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::{Args, Subcommand};
-use tgv_twin::commands::{self, BenchSection};
+use tgv_twin::commands::{self, BenchSection, RecoveryRun};
 use tgv_twin::twin::{Reward, Timeouts};
 
 #[derive(Args)]
@@ -90,6 +90,16 @@ pub struct BenchArgs {
     /// and sb3, which needs `TGV_WITH_SB3=1 scripts/setup`).
     #[arg(long, value_delimiter = ',', value_parser = bench_section())]
     only: Vec<BenchSection>,
+    /// The recovery section's searches (default: all three; each is about 25 minutes here).
+    #[arg(long, value_delimiter = ',', value_parser = recovery_run())]
+    recovery_runs: Vec<RecoveryRun>,
+}
+
+/// `--recovery-runs`' values: the bench's names for its searches.
+fn recovery_run() -> impl TypedValueParser<Value = RecoveryRun> {
+    PossibleValuesParser::new(RecoveryRun::ALL.map(|(name, _)| name)).map(|name| {
+        RecoveryRun::ALL.into_iter().find(|(n, _)| *n == name).expect("one of the possible values").1
+    })
 }
 
 /// `--only`'s values: the library's section names, the one list of them.
@@ -105,6 +115,11 @@ impl From<BenchArgs> for commands::BenchOptions {
             repeats: a.repeats,
             blender: (!a.skip_twin).then(|| tgv_twin::twin::resolve_blender(a.blender.as_deref())),
             sections: if a.only.is_empty() { BenchSection::default_set() } else { a.only },
+            recovery_runs: if a.recovery_runs.is_empty() {
+                RecoveryRun::ALL.map(|(_, run)| run).into()
+            } else {
+                a.recovery_runs
+            },
         }
     }
 }

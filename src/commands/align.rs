@@ -21,10 +21,11 @@ use crate::io_util::write_atomically;
 use crate::report::figure::{LineChart, Mark, Series};
 #[cfg(feature = "rl")]
 use crate::rl::{Ppo, TgvTwinEnv, TwinEnvOptions};
-use crate::search::{run_search, CmaEs, Optimizer, RandomSearch, SearchResult};
+use crate::search::{run_search, Optimizer, RandomSearch, RestartingCmaEs, SearchResult};
 use crate::twin::identify::TOLERANCE;
 use crate::twin::{
-    self, load_rgb, Histogram, Objective, Physical, RenderJob, Renderer, RendererOptions, Reward, Timeouts,
+    self, load_rgb, Histogram, NoiseMatch, Objective, Physical, RenderJob, Renderer, RendererOptions, Reward,
+    Timeouts,
 };
 
 /// How the parameters are searched.
@@ -83,6 +84,8 @@ pub struct AlignOptions {
     pub reward: Reward,
     /// A hole mask at the search size (default: rendered).
     pub mask: Option<PathBuf>,
+    /// Another exposure of the target's field, to match the noise by.
+    pub second_exposure: Option<PathBuf>,
     /// Renders the search may make.
     pub budget: usize,
     /// Search render size (0×0: the scene's); the best is re-rendered at the scene's.
@@ -118,6 +121,12 @@ pub struct AlignReport {
     pub best_params: Physical,
     /// (renders so far, best distance so far).
     pub convergence: Vec<(usize, f64)>,
+    /// With `--second-exposure`: the best point's own noise (from its pair of
+    /// half-sample renders), the target's, and the reference both were
+    /// compared at (set from the target's and a pair at the defaults, 2
+    /// half-sample renders besides the budget). The full-size distance above
+    /// is not matched.
+    pub noise_match: Option<NoiseMatch>,
     /// The analysis at the best point, when asked for: which of the
     /// parameters above the view cannot identify.
     pub identifiability: Option<RewardAnalysis>,
@@ -159,6 +168,13 @@ impl fmt::Display for AlignReport {
                 if unidentified.contains(&name.as_str()) { "  (not identified by this view)" } else { "" };
             writeln!(f, "  {name:<20} {value:>10.4}{note}")?;
         }
+        if let Some(n) = &self.noise_match {
+            writeln!(
+                f,
+                "  noise matched (levels, glass / holes): renders {:.1} / {:.1}, target {:.1} / {:.1}",
+                n.renders.glass.mean, n.renders.holes.mean, n.target.glass.mean, n.target.holes.mean
+            )?;
+        }
         if self.identifiability.is_none() {
             writeln!(f, "  (identifiability not analysed: --no-identify)")?;
         }
@@ -174,6 +190,13 @@ impl fmt::Display for AlignReport {
 fn check(opts: &AlignOptions, scene: &Path) -> Result<()> {
     if opts.budget == 0 {
         bail!("--budget 0: give the number of renders the search may make (at least 1)");
+    }
+    if opts.second_exposure.is_some() && !matches!(opts.method, Method::CmaEs | Method::Random) {
+        bail!(
+            "--second-exposure matches the noise by rendering every point twice at half the samples: \
+             cma-es and random search do, --method {} does not",
+            opts.method.name()
+        );
     }
     if matches!(opts.method, Method::Ppo | Method::Policy) && !cfg!(feature = "rl") {
         bail!("--method {} {}", opts.method.name(), super::NEEDS_RL);
@@ -212,7 +235,15 @@ fn check(opts: &AlignOptions, scene: &Path) -> Result<()> {
         (m, Some(_)) => bail!("--policy is for --method policy, not {}", m.name()),
         _ => {}
     }
-    load_rgb(&opts.target).context("reading the target micrograph")?;
+    let target = load_rgb(&opts.target).context("reading the target micrograph")?;
+    if let Some(second) = &opts.second_exposure {
+        let image = load_rgb(second).context("reading the second exposure")?;
+        let (got, want) = ((image.width(), image.height()), (target.width(), target.height()));
+        if got != want {
+            let source = twin::ObjectiveError::SecondExposure { got, want };
+            return Err(twin::TwinError::Objective { path: second.clone(), source }.into());
+        }
+    }
     if let Some(m) = &opts.mask {
         let mask = load_rgb(m).context("reading the hole mask")?;
         let spec = twin::SceneSpec::load(scene)?;
@@ -243,7 +274,11 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
             .timeouts(opts.timeouts)
             .backend(opts.backend.clone()),
     )?;
-    let objective = renderer.objective(opts.reward, &opts.target, opts.mask.as_deref())?;
+    let mut objective = renderer.objective(opts.reward, &opts.target, opts.mask.as_deref())?;
+    if let Some(second) = &opts.second_exposure {
+        crate::search::match_noise(&renderer, &mut objective, &load_rgb(second)?)
+            .with_context(|| format!("matching the noise to {}", second.display()))?;
+    }
     let (found, renderer) = match (opts.method, &opts.policy) {
         #[cfg(feature = "rl")]
         (Method::Policy, Some(run)) => {
@@ -276,6 +311,7 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
         full_size_kl: full.kl,
         best_params: found.best_params.clone(),
         convergence: found.best_so_far.clone(),
+        noise_match: found.noise_match.clone(),
         identifiability,
         blender_build,
         device,
@@ -301,7 +337,7 @@ pub(crate) fn search(
     let scene = renderer.scene();
     // Every method starts where PPO does: at the scene's defaults.
     let start = scene.action_from_physical(&scene.defaults())?;
-    let cma = CmaEs::new(&start, CMA_SIGMA, seed);
+    let cma = RestartingCmaEs::new(&start, CMA_SIGMA, seed);
     // Random search's batches are as large as CMA-ES's population.
     let mut optimizer: Box<dyn Optimizer> = match method {
         Method::Random => Box::new(RandomSearch::new(scene.action_dim(), cma.population(), seed)),
@@ -363,6 +399,7 @@ fn ppo_search(
         best_image: best.image,
         best_so_far: curve,
         improvements,
+        noise_match: None,
     };
     Ok((found, env.into_renderer()))
 }
@@ -459,6 +496,7 @@ fn policy_search(
         best_image,
         best_so_far: curve,
         improvements,
+        noise_match: None,
     };
     Ok((found, env.into_renderer()))
 }

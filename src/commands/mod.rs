@@ -24,7 +24,9 @@ mod twin;
 
 pub use align::{align, AlignOptions, AlignReport, Method, DEFAULT_REWARD};
 pub use array::{ArrayReport, ViaRow};
-pub use bench::{bench, machine_description, BenchOptions, Figure, Section as BenchSection, Target};
+pub use bench::{
+    bench, machine_description, BenchOptions, Figure, RecoveryRun, Section as BenchSection, Target,
+};
 #[cfg(feature = "rl")]
 pub use compare::{compare, CompareOptions, Comparison};
 pub use dataset::{merge, MergeOptions, MergeSummary};

@@ -348,6 +348,7 @@ fn align_step(
         method: Method::CmaEs,
         reward: super::DEFAULT_REWARD,
         mask: None,
+        second_exposure: None,
         budget,
         resolution: (0, 0),
         samples: 0,

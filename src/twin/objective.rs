@@ -5,7 +5,9 @@
 //! compares the glass and the holes apart (by the hole mask, which depends on
 //! the geometry only), `blocks` compares a 16 × 12 grid of mean colours, and
 //! `combined` adds the two. `tgv-twin sensitivity` measures what each one
-//! identifies; BENCHMARKS records the choice.
+//! identifies; BENCHMARKS records the choice. Given a second exposure of
+//! the target, an objective also matches the renders' noise to the
+//! target's ([`NoiseMatch`]).
 //!
 //! Every distance D has a "whitened" feature vector φ with
 //! D(render) ≈ ½‖φ(render) − φ(target)‖² near the target, which the
@@ -17,6 +19,7 @@ use std::str::FromStr;
 use image::{GrayImage, RgbImage};
 
 use super::histogram::Histogram;
+use super::noise::{noise_curve, Blur, NoiseLevels, NoiseMatch, NOISE_REFERENCE_MARGIN};
 
 /// The choice of distance (`--reward`; the reward is its negative).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
@@ -128,6 +131,8 @@ pub enum ObjectiveError {
     Aspect { target: (u32, u32), render: (u32, u32), reward: Reward },
     #[error("a render of {got:?} pixels, the objective was made for {want:?}")]
     RenderSize { got: (u32, u32), want: (u32, u32) },
+    #[error("the second exposure is {got:?} pixels, the target {want:?}: it must be another image of the same field")]
+    SecondExposure { got: (u32, u32), want: (u32, u32) },
 }
 
 /// A distance to one target, ready to score renders of one size.
@@ -137,7 +142,14 @@ pub struct Objective {
     size: (u32, u32),
     /// White (> 127) where the stage shows through a via; spatial rewards only.
     mask: Option<GrayImage>,
+    /// The target as compared (resized to the render for a spatial reward),
+    /// and its size as given.
+    target_image: RgbImage,
+    given_size: (u32, u32),
     target: Features,
+    /// Once matched ([`Self::match_noise`]): the noises, and the target's
+    /// features at the reference noise.
+    matched: Option<(NoiseMatch, Features)>,
 }
 
 /// What a distance compares, of one image.
@@ -174,26 +186,113 @@ impl Objective {
             }
         }
         let mask = if reward.needs_mask() { Some(mask.ok_or(ObjectiveError::NoMask(reward))?) } else { None };
-        let resized;
-        let target = if reward.is_spatial() && dims(target) != render_size {
-            let (tw, th) = dims(target);
-            let aspect = |(w, h): (u32, u32)| w as f64 / h as f64;
-            if (aspect((tw, th)) / aspect(render_size) - 1.0).abs() > ASPECT_TOLERANCE {
-                return Err(ObjectiveError::Aspect { target: (tw, th), render: render_size, reward });
-            }
-            resized = image::imageops::resize(
-                target,
-                render_size.0,
-                render_size.1,
-                image::imageops::FilterType::Triangle,
-            );
-            &resized
-        } else {
-            target
+        let mut objective = Self {
+            reward,
+            size: render_size,
+            mask,
+            target_image: RgbImage::new(0, 0),
+            given_size: dims(target),
+            target: Features::empty(),
+            matched: None,
         };
-        let mut objective = Self { reward, size: render_size, mask, target: Features::empty() };
-        objective.target = objective.features_of(target);
+        objective.target_image = objective.as_compared(target)?;
+        objective.target = objective.features_of(&objective.target_image, &Blur::none());
         Ok(objective)
+    }
+
+    /// A target-sized image as the objective compares it: resized to the
+    /// render for a spatial reward (refusing another aspect ratio).
+    fn as_compared(&self, image: &RgbImage) -> Result<RgbImage, ObjectiveError> {
+        if !self.reward.is_spatial() || dims(image) == self.size {
+            return Ok(image.clone());
+        }
+        let aspect = |(w, h): (u32, u32)| w as f64 / h as f64;
+        if (aspect(dims(image)) / aspect(self.size) - 1.0).abs() > ASPECT_TOLERANCE {
+            return Err(ObjectiveError::Aspect {
+                target: dims(image),
+                render: self.size,
+                reward: self.reward,
+            });
+        }
+        let (w, h) = self.size;
+        Ok(image::imageops::resize(image, w, h, image::imageops::FilterType::Triangle))
+    }
+
+    /// The noise of each of two images of one field, of the size the
+    /// objective compares (two renders, or the target and a second exposure
+    /// resized as the target is), per region where there is a mask.
+    pub fn noise_levels(&self, a: &RgbImage, b: &RgbImage) -> Result<NoiseLevels, ObjectiveError> {
+        if dims(a) != dims(b) {
+            return Err(ObjectiveError::SecondExposure { got: dims(b), want: dims(a) });
+        }
+        let whole = noise_curve(a, b, |_, _| true);
+        let Some(mask) = self.mask.as_ref().filter(|m| dims(*m) == dims(a)) else {
+            return Ok(NoiseLevels { glass: whole.clone(), holes: whole.clone(), whole });
+        };
+        let region = |white: bool| noise_curve(a, b, |x, y| (mask.get_pixel(x, y)[0] > 127) == white);
+        Ok(NoiseLevels { whole, glass: region(false), holes: region(true) })
+    }
+
+    /// The mean of two renders of one point made with other seeds and half
+    /// the samples each (as costly as one render, less the start-up), and
+    /// the mean's own noise, per region and level.
+    pub fn pair_noise(&self, a: &RgbImage, b: &RgbImage) -> Result<(RgbImage, NoiseLevels), ObjectiveError> {
+        self.check(a)?;
+        self.check(b)?;
+        let noise = self.noise_levels(a, b)?.scaled(std::f64::consts::FRAC_1_SQRT_2);
+        // Half-level means rounded up and down alternately, so as not to brighten by ¼ level.
+        let mean = RgbImage::from_fn(a.width(), a.height(), |x, y| {
+            let (p, q) = (a.get_pixel(x, y), b.get_pixel(x, y));
+            image::Rgb(std::array::from_fn(|c| ((p[c] as u32 + q[c] as u32 + (x + y) % 2) / 2) as u8))
+        });
+        Ok((mean, noise))
+    }
+
+    /// Matches the noise from now on ([`Self::distance_of_pair`]): measures
+    /// the target's from `second`, another exposure of its field at its
+    /// size, and sets the reference every comparison is made at from it and
+    /// `renders`, the noise of a render where the search starts.
+    pub fn match_noise(
+        &mut self,
+        second: &RgbImage,
+        renders: &NoiseLevels,
+    ) -> Result<&NoiseMatch, ObjectiveError> {
+        if dims(second) != self.given_size {
+            return Err(ObjectiveError::SecondExposure { got: dims(second), want: self.given_size });
+        }
+        let target = self.noise_levels(&self.target_image, &self.as_compared(second)?)?;
+        let reference = target.above(renders, NOISE_REFERENCE_MARGIN);
+        let features = self.features_of(&self.target_image, &Blur::between(&target, &reference));
+        let noise = NoiseMatch { renders: renders.clone(), target, reference };
+        Ok(&self.matched.insert((noise, features)).0)
+    }
+
+    /// Whether [`Self::match_noise`] set the noise to match.
+    pub fn is_noise_matched(&self) -> bool {
+        self.matched.is_some()
+    }
+
+    /// The distance of a pair of renders ([`Self::pair_noise`]) to the
+    /// target: with the noise matched, the target's histograms and the
+    /// mean's are each blurred up to the reference noise, so that neither a
+    /// wrong scene nor its noise can stand in for the other; unmatched, the
+    /// mean's distance. Also gives the mean, and its noise with the target's.
+    pub fn distance_of_pair(
+        &self,
+        a: &RgbImage,
+        b: &RgbImage,
+    ) -> Result<(f64, RgbImage, Option<NoiseMatch>), ObjectiveError> {
+        let (mean, own) = self.pair_noise(a, b)?;
+        let Some((noise, target)) = &self.matched else {
+            return Ok((
+                self.distance_between(&self.target, &self.features_of(&mean, &Blur::none())),
+                mean,
+                None,
+            ));
+        };
+        let r = self.features_of(&mean, &Blur::between(&own, &noise.reference));
+        let noise = NoiseMatch { renders: own, ..noise.clone() };
+        Ok((self.distance_between(target, &r), mean, Some(noise)))
     }
 
     pub fn reward(&self) -> Reward {
@@ -210,17 +309,20 @@ impl Objective {
         self.size
     }
 
-    fn features_of(&self, image: &RgbImage) -> Features {
+    fn features_of(&self, image: &RgbImage, blur: &Blur) -> Features {
         Features {
-            global: Histogram::of_rgb(image),
+            global: Histogram::of_rgb(image).blurred_by(|l| blur.whole[l]),
             regions: self.mask.as_ref().map(|m| {
-                [false, true].map(|white| {
-                    coarse(&Histogram::of_pixels(
-                        image
-                            .pixels()
-                            .zip(m.pixels())
-                            .filter_map(|(p, w)| ((w[0] > 127) == white).then_some(p)),
-                    ))
+                [(false, &blur.glass), (true, &blur.holes)].map(|(white, sigma)| {
+                    coarse(
+                        &Histogram::of_pixels(
+                            image
+                                .pixels()
+                                .zip(m.pixels())
+                                .filter_map(|(p, w)| ((w[0] > 127) == white).then_some(p)),
+                        )
+                        .blurred_by(|l| sigma[l]),
+                    )
                 })
             }),
             blocks: matches!(self.reward, Reward::Blocks | Reward::Combined).then(|| block_means(image)),
@@ -237,8 +339,10 @@ impl Objective {
     /// The distance of a render to the target (≥ 0; the reward is −distance).
     pub fn distance(&self, render: &RgbImage) -> Result<f64, ObjectiveError> {
         self.check(render)?;
-        let r = self.features_of(render);
-        let t = &self.target;
+        Ok(self.distance_between(&self.target, &self.features_of(render, &Blur::none())))
+    }
+
+    fn distance_between(&self, t: &Features, r: &Features) -> f64 {
         let regions = || match (&t.regions, &r.regions) {
             (Some([tg, th]), Some([rg, rh])) => 0.5 * (tg.kl_from(rg) + th.kl_from(rh)),
             _ => unreachable!("regions are computed whenever the reward needs them"),
@@ -250,12 +354,12 @@ impl Objective {
             }
             _ => unreachable!("blocks are computed whenever the reward needs them"),
         };
-        Ok(match self.reward {
+        match self.reward {
             Reward::Histogram => t.global.kl_from(&r.global),
             Reward::Regions => regions(),
             Reward::Blocks => blocks(),
             Reward::Combined => regions() + blocks(),
-        })
+        }
     }
 
     /// The observation an agent sees: the 768-bin histogram (`histogram`),
@@ -263,7 +367,7 @@ impl Objective {
     /// 0..1 (`blocks`), or both of the last (`combined`).
     pub fn observation(&self, render: &RgbImage) -> Result<Vec<f64>, ObjectiveError> {
         self.check(render)?;
-        let f = self.features_of(render);
+        let f = self.features_of(render, &Blur::none());
         let mut out = Vec::with_capacity(self.observation_dim());
         if self.reward == Reward::Histogram {
             out.extend(&f.global.0);
@@ -282,7 +386,7 @@ impl Objective {
     /// √½ of that per region, and the block means in units of the scale.
     pub fn whitened(&self, render: &RgbImage) -> Result<Vec<f64>, ObjectiveError> {
         self.check(render)?;
-        let f = self.features_of(render);
+        let f = self.features_of(render, &Blur::none());
         let hellinger =
             |h: &Histogram, weight: f64| h.0.iter().map(|p| weight * 2.0 * p.sqrt()).collect::<Vec<_>>();
         let mut out = Vec::new();
@@ -388,6 +492,75 @@ mod tests {
         assert!(histogram.distance(&moved).unwrap() < 1e-9);
         let regions = Objective::new(Reward::Regions, &target, Some(mask), (64, 48)).unwrap();
         assert!(regions.distance(&moved).unwrap() > 1.0);
+    }
+
+    #[test]
+    fn matching_the_noise_brings_back_a_texture_that_noise_hides() {
+        // The glass has a texture of ±w levels; the target is nearly clean
+        // (2 levels), the renders noisy (8): unmatched, the noise stands in
+        // for the texture and the best w is too small.
+        let textured = |w: i32, sigma: f64, seed: u64| {
+            let (mut image, mask) = scene(150, 40, 0, 0.0);
+            for (x, y, p) in image.enumerate_pixels_mut() {
+                if mask.get_pixel(x, y)[0] == 0 {
+                    let v = 150 + ((x + 3 * y) as i32 % (2 * w + 1)) - w;
+                    *p = image::Rgb([v as u8; 3]);
+                }
+            }
+            crate::twin::sensor::add_read_noise(&mut image, sigma, seed);
+            (image, mask)
+        };
+        let (target, mask) = textured(12, 2.0, 1);
+        let mut o = Objective::new(Reward::Regions, &target, Some(mask), (64, 48)).unwrap();
+        // A render is the mean of a pair with 8 √2 levels each: 8 in the mean.
+        let pair = |w: i32, seed: u64| {
+            (textured(w, 8.0 * 2f64.sqrt(), seed).0, textured(w, 8.0 * 2f64.sqrt(), seed + 1).0)
+        };
+        let distance = |o: &Objective, w: i32| {
+            let (a, b) = pair(w, 3);
+            o.distance_of_pair(&a, &b).unwrap()
+        };
+        let best_w =
+            |o: &Objective| (0..=20).min_by(|&a, &b| distance(o, a).0.total_cmp(&distance(o, b).0)).unwrap();
+        assert!(best_w(&o) <= 8, "unmatched: w {}", best_w(&o));
+        assert!(distance(&o, 12).2.is_none());
+        // The search starts at w = 4, its pair's noise sets the reference.
+        let (a, b) = pair(4, 7);
+        let start = o.pair_noise(&a, &b).unwrap().1;
+        let matched = o.match_noise(&textured(12, 2.0, 2).0, &start).unwrap().clone();
+        let (t, r) = (matched.target.glass.mean, matched.renders.glass.mean);
+        assert!((t - 2.0).abs() < 0.3 && (r - 8.0).abs() < 0.5, "target {t}, start {r}");
+        assert!((matched.reference.glass.mean - NOISE_REFERENCE_MARGIN * r).abs() < 1e-9);
+        let (d, mean, noise) = distance(&o, 12);
+        assert_eq!(noise.unwrap().target, matched.target);
+        assert!((11..=13).contains(&best_w(&o)), "matched: w {}", best_w(&o));
+        // The target's own scene at the renders' noise is near 0 once matched.
+        assert!(d < 0.02, "{d}");
+        // A far noisier render of a wrong scene does not stand in for it.
+        let loud = |w| textured(w, 30.0, 11).0;
+        assert!(o.distance_of_pair(&loud(0), &loud(0)).unwrap().0 > 2.0 * d, "noise must not pay");
+        let (x, y) = (textured(0, 40.0, 11).0, textured(0, 40.0, 12).0);
+        assert!(o.distance_of_pair(&x, &y).unwrap().0 > 5.0 * d);
+        // The mean is as bright as the pair.
+        let brightness = |i: &RgbImage| i.iter().map(|&v| v as f64).sum::<f64>() / i.len() as f64;
+        let (a, b) = pair(12, 3);
+        assert!((brightness(&mean) - 0.5 * (brightness(&a) + brightness(&b))).abs() < 0.02);
+        let e = o.match_noise(&RgbImage::new(32, 24), &start).unwrap_err();
+        assert!(matches!(e, ObjectiveError::SecondExposure { .. }), "{e}");
+    }
+
+    #[test]
+    fn blurring_a_histogram_is_adding_noise() {
+        // Large enough that the noisy image's own sampling adds little to the KL.
+        let clean = RgbImage::from_fn(320, 240, |x, _| image::Rgb([if x % 8 < 4 { 40 } else { 150 }; 3]));
+        let mut noisy = clean.clone();
+        crate::twin::sensor::add_read_noise(&mut noisy, 6.0, 9);
+        let blurred = Histogram::of_rgb(&clean).blurred(6.0);
+        assert!((blurred.0.iter().sum::<f64>() - 1.0).abs() < 1e-9);
+        let kl = Histogram::of_rgb(&noisy).kl_from(&blurred);
+        assert!(kl < 0.005, "{kl}");
+        assert!(Histogram::of_rgb(&noisy).kl_from(&Histogram::of_rgb(&clean)) > 1.0);
+        assert_eq!(Histogram::of_rgb(&clean).blurred(0.0), Histogram::of_rgb(&clean));
     }
 
     #[test]

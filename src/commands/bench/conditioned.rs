@@ -231,6 +231,7 @@ fn align_once(
         method,
         reward: Reward::Histogram,
         mask: None,
+        second_exposure: None,
         budget,
         resolution: (0, 0),
         samples: 0,

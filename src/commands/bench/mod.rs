@@ -24,6 +24,7 @@ use anyhow::Result;
 use conditioned::{bench_conditioned, bench_transfer};
 use dataset::bench_dataset;
 use metrology::{bench_array, bench_geometry, bench_open3d, bench_reconstruction, bench_uncertainty};
+pub use recovery::RecoveryRun;
 use recovery::{bench_identify, bench_recovery};
 #[cfg(feature = "rl")]
 use sb3::bench_sb3_twin;
@@ -264,6 +265,8 @@ pub struct BenchOptions {
     pub repeats: usize,
     pub blender: Option<PathBuf>,
     pub sections: Vec<Section>,
+    /// The searches of the recovery section.
+    pub recovery_runs: Vec<RecoveryRun>,
 }
 
 /// The figures of the chosen sections, printed with the machine as they
@@ -312,7 +315,7 @@ pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
             | Section::Transfer => {
                 unreachable!("refused above")
             }
-            Section::Recovery => bench_recovery(b, dir)?,
+            Section::Recovery => bench_recovery(b, dir, &opts.recovery_runs)?,
             Section::Array => bench_array(dir)?,
             Section::Uncertainty => bench_uncertainty()?,
             Section::Open3d => bench_open3d(dir, repeats)?,

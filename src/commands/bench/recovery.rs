@@ -32,8 +32,31 @@ const SEARCH_SAMPLES: u32 = 16;
 const TARGET_SAMPLES: u32 = 64;
 /// The budgets reported (the last is the search's length).
 const BUDGETS: [usize; 2] = [250, 1000];
-/// The methods and rewards compared.
-const RUNS: [(Method, Reward); 2] = [(Method::CmaEs, Reward::Regions), (Method::CmaEs, Reward::Histogram)];
+/// One search the bench compares: a method on a reward, with the noise of
+/// the renders matched to the target's or not.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RecoveryRun {
+    method: Method,
+    reward: Reward,
+    noise_matched: bool,
+}
+
+impl RecoveryRun {
+    /// Every run the bench knows, by the names `--recovery-runs` takes.
+    pub const ALL: [(&'static str, RecoveryRun); 3] = [
+        (
+            "regions-matched",
+            RecoveryRun { method: Method::CmaEs, reward: Reward::Regions, noise_matched: true },
+        ),
+        ("regions", RecoveryRun { method: Method::CmaEs, reward: Reward::Regions, noise_matched: false }),
+        ("histogram", RecoveryRun { method: Method::CmaEs, reward: Reward::Histogram, noise_matched: false }),
+    ];
+
+    fn label(&self) -> String {
+        let matched = if self.noise_matched { ", noise matched" } else { "" };
+        format!("{} {}{matched}", self.method.name(), self.reward)
+    }
+}
 
 /// A figure name the bench prints (built once per run of the bench).
 fn leak(name: String) -> &'static str {
@@ -98,9 +121,9 @@ struct Recovered {
 }
 
 /// Each run and budget's errors over the targets: means of the means, worsts of the worsts.
-fn summary_figures(summary: &[Vec<Recovered>]) -> Vec<Figure> {
+fn summary_figures(runs: &[RecoveryRun], summary: &[Vec<Recovered>]) -> Vec<Figure> {
     let mut figures = Vec::new();
-    for (r, &(method, reward)) in RUNS.iter().enumerate() {
+    for (r, run) in runs.iter().enumerate() {
         for (b, &budget) in BUDGETS.iter().enumerate() {
             let rows = &summary[r * BUDGETS.len() + b];
             let finite =
@@ -110,7 +133,7 @@ fn summary_figures(summary: &[Vec<Recovered>]) -> Vec<Figure> {
                 v.iter().sum::<f64>() / v.len().max(1) as f64
             };
             let max = |f| finite(f).into_iter().fold(0.0, f64::max);
-            let label = format!("{} {reward}, {budget} renders", method.name());
+            let label = format!("{}, {budget} renders", run.label());
             let fig = |what: &str, value: f64, target: Target| Figure {
                 name: leak(format!("{label}: {what}")),
                 value,
@@ -140,7 +163,12 @@ fn summary_figures(summary: &[Vec<Recovered>]) -> Vec<Figure> {
 }
 
 /// The mean error per parameter of each run, against 5 %.
-fn draw_recovery(path: &Path, names: Vec<String>, per_parameter: &[Vec<f64>]) -> Result<()> {
+fn draw_recovery(
+    path: &Path,
+    runs: &[RecoveryRun],
+    names: Vec<String>,
+    per_parameter: &[Vec<f64>],
+) -> Result<()> {
     GroupedBars {
         title: format!(
             "Parameter error after {} renders, mean over {TARGETS} targets",
@@ -148,11 +176,7 @@ fn draw_recovery(path: &Path, names: Vec<String>, per_parameter: &[Vec<f64>]) ->
         ),
         y_label: "|error| (fraction of the range, log)".into(),
         groups: names,
-        series: RUNS
-            .iter()
-            .zip(per_parameter)
-            .map(|((m, r), e)| (format!("{} {r}", m.name()), e.clone()))
-            .collect(),
+        series: runs.iter().zip(per_parameter).map(|(run, e)| (run.label(), e.clone())).collect(),
         threshold: Some(("5 % of the range".into(), 0.05)),
         range: (1e-3, 1.0),
     }
@@ -172,7 +196,7 @@ fn draw_targets(spec: &SceneSpec) -> Result<Vec<Physical>> {
         .collect()
 }
 
-pub fn bench_recovery(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
+pub fn bench_recovery(blender: &Path, dir: &Path, runs: &[RecoveryRun]) -> Result<Vec<Figure>> {
     let dir = dir.join("recovery");
     std::fs::create_dir_all(&dir)?;
     let dir = dir.canonicalize()?;
@@ -189,8 +213,8 @@ pub fn bench_recovery(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     let names: Vec<String> = spec.parameters.iter().map(|p| p.name.clone()).collect();
     let mut figures = Vec::new();
     // Per run: the per-parameter errors at the full budget, over the targets.
-    let mut per_parameter: Vec<Vec<f64>> = vec![vec![0.0; names.len()]; RUNS.len()];
-    let mut summary: Vec<Vec<Recovered>> = vec![Vec::new(); RUNS.len() * BUDGETS.len()];
+    let mut per_parameter: Vec<Vec<f64>> = vec![vec![0.0; names.len()]; runs.len()];
+    let mut summary: Vec<Vec<Recovered>> = vec![Vec::new(); runs.len() * BUDGETS.len()];
     for (k, truth) in draw_targets(&spec)?.iter().enumerate() {
         let seed = 1000 + k as u64;
         let target_job = |name: &str| RenderJob {
@@ -199,9 +223,16 @@ pub fn bench_recovery(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
         };
         let target =
             load_rgb(&search_renderer.render(vec![target_job(&format!("target{k}.png"))])?.remove(0).path)?;
+        // The micrograph's second exposure, rendered only for runs that match the noise.
+        let second_exposure = if runs.iter().any(|r| r.noise_matched) {
+            let job = RenderJob { seed: seed + 500, ..target_job(&format!("target{k}-second.png")) };
+            Some(load_rgb(&search_renderer.render(vec![job])?.remove(0).path)?)
+        } else {
+            None
+        };
         let target_full =
             load_rgb(&full.render(vec![target_job(&format!("target{k}.png"))])?.remove(0).path)?;
-        let rewards: Vec<Reward> = RUNS.iter().map(|r| r.1).collect();
+        let rewards: Vec<Reward> = runs.iter().map(|r| r.reward).collect();
         let (analyses, _) = analyse_at(&search_renderer, truth, &rewards, Some(&mask), STEP, TOLERANCE)?;
         // The full-size floor: the truth at the search's seed and samples, against the target.
         let kl_full = |p: &Physical, name: &str| -> Result<f64> {
@@ -209,13 +240,17 @@ pub fn bench_recovery(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
             Ok(Histogram::of_rgb(&target_full).kl_from(&Histogram::of_rgb(&image)))
         };
         let floor = kl_full(truth, "truth.png")?;
-        for (r, &(method, reward)) in RUNS.iter().enumerate() {
-            let analysis = &analyses.iter().find(|a| a.reward == reward).expect("analysed above").analysis;
-            let objective = Objective::new(reward, &target, Some(mask.clone()), SEARCH_SIZE)?;
+        for (r, run) in runs.iter().enumerate() {
+            let analysis =
+                &analyses.iter().find(|a| a.reward == run.reward).expect("analysed above").analysis;
+            let mut objective = Objective::new(run.reward, &target, Some(mask.clone()), SEARCH_SIZE)?;
+            if let (true, Some(second)) = (run.noise_matched, &second_exposure) {
+                crate::search::match_noise(&search_renderer, &mut objective, second)?;
+            }
             let (found, back) =
-                search(method, search_renderer, &objective, *BUDGETS.last().unwrap(), k as u64)?;
+                search(run.method, search_renderer, &objective, *BUDGETS.last().unwrap(), k as u64)?;
             search_renderer = back;
-            let label = format!("{} {}", method.name(), reward);
+            let label = run.label();
             for (b, &budget) in BUDGETS.iter().enumerate() {
                 let best = found.best_within(budget).unwrap_or(&found.best_params);
                 let e = Errors::of(&spec, truth, best, analysis)?;
@@ -247,8 +282,8 @@ pub fn bench_recovery(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
             }
         }
     }
-    figures.extend(summary_figures(&summary));
-    draw_recovery(&dir.join("recovery.png"), names, &per_parameter)?;
+    figures.extend(summary_figures(runs, &summary));
+    draw_recovery(&dir.join("recovery.png"), runs, names, &per_parameter)?;
     Ok(figures)
 }
 
