@@ -2,12 +2,13 @@
 and applies the action parameters. Python stdlib and bpy only.
 
 One function per part of the scene (stage, camera, lights, Cycles settings;
-the substrate and everything in or on it in substrate.py), the label passes
-(hole mask, ID pass), and one table of parameter setters (SETTERS). The scene file arrives
-with every key given: defaults live in tgv-twin's Rust scene spec only.
-Every difference between Blender versions is handled in this file, in
-PRINCIPLED_ALIASES and denoiser_available() (and the device types a build
-has, in devices.py); nothing else looks at versions.
+the substrate and everything in or on it in substrate.py), the materials
+(Surface), the label passes (hole mask, ID pass), and one table of parameter
+setters (SETTERS). The scene file arrives with every key given: defaults live
+in tgv-twin's Rust scene spec only.
+Every difference between Blender versions is handled in this file, as the
+table "Version differences" below says (and the device types a build has, in
+devices.py); nothing else looks at versions.
 Lengths are micrometres: one Blender unit is one micrometre.
 """
 
@@ -21,22 +22,16 @@ import devices
 from substrate import (ViaArray, build_particles, build_plugs, build_substrate, cut_outline, cut_substrate,
                        flat_object, remove_objects)
 
-# Principled BSDF inputs renamed in Blender 4.0; the first name that exists wins.
-PRINCIPLED_ALIASES = {
-    "Specular": ("Specular IOR Level", "Specular"),
-    "Transmission": ("Transmission Weight", "Transmission"),
-    "Emission": ("Emission Color", "Emission"),
-    "Subsurface": ("Subsurface Weight", "Subsurface"),
-    "Clearcoat": ("Coat Weight", "Clearcoat"),
-    "Sheen": ("Sheen Weight", "Sheen"),
-}
-
-
-def principled_input(node, name):
-    for candidate in PRINCIPLED_ALIASES.get(name, (name,)):
-        if candidate in node.inputs:
-            return node.inputs[candidate]
-    raise KeyError("Principled BSDF has no input %r in Blender %s" % (name, bpy.app.version_string))
+# Version differences: what differs between the builds we render on (Debian's
+# 3.4, PyPI's bpy 4.5) and how this file makes them render alike.
+#   * The Principled BSDF changed its diffuse, its layering and its input names
+#     in 4.0: at the same parameters 4.5 rendered the stage 1 % darker and the
+#     holes 13 % brighter than 3.4. No material uses it: Surface builds each
+#     from BSDF nodes that both render alike, every distribution named (GGX;
+#     the defaults differ).
+#   * The default view transform (Filmic in 3.x, AgX in 4.x): Standard on both.
+#   * OpenImageDenoise is built into PyPI's bpy, not into Debian's 3.4:
+#     denoiser_available().
 
 
 def denoiser_available():
@@ -65,11 +60,65 @@ def emission_material(name, strength, color=(1.0, 1.0, 1.0)):
     return mat
 
 
-def principled_material(name):
-    mat = bpy.data.materials.new(name)
-    mat.use_nodes = True
-    node = mat.node_tree.nodes.get("Principled BSDF")
-    return mat, node
+class Surface:
+    """A material that Blender 3.x and 4.x render alike (see Version
+    differences): a dielectric, Lambert diffuse under a GGX glossy coat, mixed
+    by the Fresnel term of the coat's index; for glass, a GGX glass BSDF mixed
+    over it by `Transmission`. Its inputs keep the Principled BSDF's names and
+    3.x meanings: `Specular` 0.5 is a 4 % reflectance at normal incidence
+    (F0 = 0.08 * specular), `IOR` is the glass's, `Roughness` that of the coat
+    and the glass alike; the diffuse has no roughness of its own."""
+
+    def __init__(self, name, glass=False):
+        self.material = bpy.data.materials.new(name)
+        self.material.use_nodes = True
+        tree = self.material.node_tree
+        tree.nodes.clear()
+        diffuse = tree.nodes.new("ShaderNodeBsdfDiffuse")
+        diffuse.inputs["Roughness"].default_value = 0.0
+        coat = tree.nodes.new("ShaderNodeBsdfGlossy")
+        coat.distribution = "GGX"
+        coat.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+        self.fresnel = tree.nodes.new("ShaderNodeFresnel")
+        dielectric = tree.nodes.new("ShaderNodeMixShader")
+        tree.links.new(self.fresnel.outputs["Fac"], dielectric.inputs["Fac"])
+        tree.links.new(diffuse.outputs["BSDF"], dielectric.inputs[1])
+        tree.links.new(coat.outputs["BSDF"], dielectric.inputs[2])
+        self.inputs = {"Base Color": [diffuse.inputs["Color"]], "Roughness": [coat.inputs["Roughness"]]}
+        top = dielectric
+        if glass:
+            bsdf = tree.nodes.new("ShaderNodeBsdfGlass")
+            bsdf.distribution = "GGX"
+            top = tree.nodes.new("ShaderNodeMixShader")
+            tree.links.new(dielectric.outputs["Shader"], top.inputs[1])
+            tree.links.new(bsdf.outputs["BSDF"], top.inputs[2])
+            self.inputs["Base Color"].append(bsdf.inputs["Color"])
+            self.inputs["Roughness"].append(bsdf.inputs["Roughness"])
+            self.inputs["IOR"] = [bsdf.inputs["IOR"]]
+            self.inputs["Transmission"] = [top.inputs["Fac"]]
+        output = tree.nodes.new("ShaderNodeOutputMaterial")
+        tree.links.new(top.outputs["Shader"], output.inputs["Surface"])
+        # The Principled BSDF's defaults (3.x), until the scene's parameters set them.
+        self.set("Base Color", 0.8)
+        self.set("Roughness", 0.5)
+        self.set("Specular", 0.5)
+        if glass:
+            self.set("IOR", 1.45)
+            self.set("Transmission", 0.0)
+
+    def set(self, name, value):
+        """Sets input `name` to `value` (a grey level for `Base Color`, or an RGB triple)."""
+        if name == "Specular":
+            # The coat's index for reflectance F0 = 0.08 * specular (3.x's meaning).
+            root = math.sqrt(0.08 * value)
+            self.fresnel.inputs["IOR"].default_value = (1.0 + root) / (1.0 - root)
+            return
+        if name not in self.inputs:
+            raise KeyError("material %r has no input %r (it has %s)" % (self.material.name, name, ", ".join(sorted(self.inputs) + ["Specular"])))
+        if name == "Base Color":
+            value = tuple(value) + (1.0,) if isinstance(value, tuple) else (value, value, value, 1.0)
+        for socket in self.inputs[name]:
+            socket.default_value = value
 
 
 def build_stage(scene, spec, extent):
@@ -147,17 +196,9 @@ def configure_cycles(scene, render):
 
 
 def set_bsdf(which, name):
-    """A setter of Principled BSDF input `name` on the glass or the stage."""
+    """A setter of the glass's or the stage's Surface input `name`."""
     def setter(scene, v):
-        bsdf = scene.glass_bsdf if which == "glass" else scene.stage_bsdf
-        principled_input(bsdf, name).default_value = v
-    return setter
-
-
-def set_gray(which):
-    def setter(scene, v):
-        bsdf = scene.glass_bsdf if which == "glass" else scene.stage_bsdf
-        principled_input(bsdf, "Base Color").default_value = (v, v, v, 1.0)
+        (scene.glass if which == "glass" else scene.stage).set(name, v)
     return setter
 
 
@@ -186,8 +227,8 @@ SETTERS = {
     "glass.roughness": set_bsdf("glass", "Roughness"),
     "glass.transmission": set_bsdf("glass", "Transmission"),
     "glass.specular": set_bsdf("glass", "Specular"),
-    "glass.base_gray": set_gray("glass"),
-    "stage.base_gray": set_gray("stage"),
+    "glass.base_gray": set_bsdf("glass", "Base Color"),
+    "stage.base_gray": set_bsdf("stage", "Base Color"),
     "stage.roughness": set_bsdf("stage", "Roughness"),
     "stage.specular": set_bsdf("stage", "Specular"),
 }
@@ -222,19 +263,19 @@ class Scene:
         bpy.ops.wm.read_factory_settings(use_empty=True)
         self.scene = bpy.context.scene
         self.array = ViaArray(spec, mesh)
-        self.glass, self.glass_bsdf = principled_material("glass")
-        self.debris, debris_bsdf = principled_material("debris")
-        principled_input(debris_bsdf, "Base Color").default_value = (0.25, 0.22, 0.2, 1.0)
-        principled_input(debris_bsdf, "Roughness").default_value = 0.8
-        self.residue, residue_bsdf = principled_material("residue")
-        principled_input(residue_bsdf, "Base Color").default_value = (0.55, 0.5, 0.42, 1.0)
-        principled_input(residue_bsdf, "Roughness").default_value = 0.6
+        self.glass = Surface("glass", glass=True)
+        self.debris = Surface("debris")
+        self.debris.set("Base Color", (0.25, 0.22, 0.2))
+        self.debris.set("Roughness", 0.8)
+        self.residue = Surface("residue")
+        self.residue.set("Base Color", (0.55, 0.5, 0.42))
+        self.residue.set("Roughness", 0.6)
         self.layout_key, self.layout, self.particles, self.plugs = "ideal", None, [], []
         self.substrate, self.outlines = build_substrate(self.scene, self.array, None)
-        self.substrate.data.materials.append(self.glass)
+        self.substrate.data.materials.append(self.glass.material)
         self.stage_object = build_stage(self.scene, spec, self.array.extent)
-        self.stage, self.stage_bsdf = principled_material("stage")
-        self.stage_object.data.materials.append(self.stage)
+        self.stage = Surface("stage")
+        self.stage_object.data.materials.append(self.stage.material)
         build_camera(self.scene, spec, self.array.extent)
         self.sun, self.background = build_lights(self.scene)
         configure_cycles(self.scene, spec["render"])
@@ -271,10 +312,10 @@ class Scene:
             return
         remove_objects([self.substrate] + self.particles + self.plugs)
         self.substrate, self.outlines = build_substrate(self.scene, self.array, layout)
-        self.substrate.data.materials.append(self.glass)
+        self.substrate.data.materials.append(self.glass.material)
         cut_substrate(self.scene, self.array, layout, self.substrate)
-        self.plugs = build_plugs(self.scene, self.array, layout, self.residue)
-        self.particles = build_particles(self.scene, self.array, layout, self.debris)
+        self.plugs = build_plugs(self.scene, self.array, layout, self.residue.material)
+        self.particles = build_particles(self.scene, self.array, layout, self.debris.material)
         self.layout_key, self.layout = key, layout
 
     def render(self, path, seed, samples=None):

@@ -331,3 +331,45 @@ async fn fuzzed_and_truncated_lines_never_kill_the_worker_or_break_sync() {
     assert!(r.path.is_file());
     w.shutdown().await;
 }
+
+/// Debian's 3.4 and PyPI's 4.5 render the shipped materials alike: the mean
+/// grey of the glass and of the stage (where the hole mask is white), at
+/// enough samples that the means hold still, without the camera's noise. With
+/// the Principled BSDF (4.0 rebuilt it) this test's glass differed by 2.3
+/// levels (90.1 on 3.4, 92.4 on 4.5); with `Surface` by 0.1 (BENCHMARKS,
+/// "One twin, two runtimes").
+#[test]
+fn both_runtimes_render_the_materials_alike() {
+    let (Some(blender), Some(bpy)) = (common::blender(), common::bpy()) else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let mesh = small_mesh(dir.path());
+    let scene = dir.path().join("quiet.json");
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ci_scene(dir.path(), 128, 96)).unwrap()).unwrap();
+    v["render"]["sensor_noise"] = 0.0.into();
+    std::fs::write(&scene, v.to_string()).unwrap();
+    let job = |file: &str| RenderJob {
+        samples: Some(64),
+        mask: Some(format!("mask-{file}")),
+        ..RenderJob::new(params(&[]), file, 0)
+    };
+    let means = |runtime: &Path, file: &str| {
+        let renderer = Renderer::start(&RendererOptions::new(runtime, &scene, &mesh, dir.path())).unwrap();
+        let rendered = renderer.render(vec![job(file)]).unwrap().remove(0);
+        let (img, mask) = (
+            twin::load_rgb(&rendered.path).unwrap(),
+            twin::load_rgb(rendered.mask.as_ref().unwrap()).unwrap(),
+        );
+        let (mut glass, mut stage) = ((0.0, 0.0), (0.0, 0.0));
+        for (p, m) in img.pixels().zip(mask.pixels()) {
+            let grey = (p[0] as f64 + p[1] as f64 + p[2] as f64) / 3.0;
+            let region = if m[0] > 127 { &mut stage } else { &mut glass };
+            *region = (region.0 + grey, region.1 + 1.0);
+        }
+        (glass.0 / glass.1, stage.0 / stage.1)
+    };
+    let (old, new) = (means(&blender, "debian.png"), means(&bpy, "pypi.png"));
+    println!("glass {:.2} / {:.2}, stage {:.2} / {:.2} (3.4 / 4.5)", old.0, new.0, old.1, new.1);
+    assert!((old.0 - new.0).abs() < 1.0, "the glass: {:.2} on 3.4, {:.2} on 4.5", old.0, new.0);
+    assert!((old.1 - new.1).abs() < 1.0, "the stage: {:.2} on 3.4, {:.2} on 4.5", old.1, new.1);
+}

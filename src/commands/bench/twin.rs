@@ -227,7 +227,9 @@ pub fn bench_landscape(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
 /// given Blender and by PyPI's bpy (`.venv-bpy`), two Cycles seeds each; the
 /// KL between seeds on each and between the runtimes, with the scene's
 /// denoising as shipped (off) and on (denoised where OpenImageDenoise exists:
-/// bpy, not Debian's 3.4). None where the bpy venv is missing.
+/// bpy, not Debian's 3.4), and each runtime's noise (the path tracer's with
+/// the camera's), where what is left of the difference lies. None where the
+/// bpy venv is missing.
 pub fn bench_runtimes(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     use crate::twin::{Histogram, RenderJob, Renderer, RendererOptions, SceneSpec};
     let bpy = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv-bpy/bin/python");
@@ -244,16 +246,23 @@ pub fn bench_runtimes(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     let denoised_scene = dir.join("scenes/denoised.json");
     std::fs::write(&denoised_scene, denoised.to_string())?;
     let params = SceneSpec::load(&scene)?.defaults();
-    let histograms = |runtime: &Path, scene: &Path| -> Result<Vec<Histogram>> {
+    // The histograms of seeds 0 and 1, and the noise of seed 0's render.
+    let histograms = |runtime: &Path, scene: &Path| -> Result<(Vec<Histogram>, f64)> {
         let renderer = Renderer::start(&RendererOptions::new(runtime, scene, &mesh, &dir))?;
         let jobs = (0..2).map(|seed| RenderJob::new(params.clone(), format!("rt{seed}.png"), seed)).collect();
-        Ok(renderer.observe(jobs)?.into_iter().map(|o| o.histogram).collect())
+        let observed = renderer.observe(jobs)?;
+        let noise = crate::twin::sensor::estimate_noise(&crate::twin::load_rgb(&observed[0].rendered.path)?);
+        Ok((observed.into_iter().map(|o| o.histogram).collect(), noise))
     };
     let kl = |a: &Histogram, b: &Histogram| a.kl_from(b);
-    let (debian, pypi) = (histograms(blender, &scene)?, histograms(&bpy, &scene)?);
-    let pypi_denoised = histograms(&bpy, &denoised_scene)?;
+    let ((debian, debian_noise), (pypi, pypi_noise)) =
+        (histograms(blender, &scene)?, histograms(&bpy, &scene)?);
+    let (pypi_denoised, _) = histograms(&bpy, &denoised_scene)?;
     let figure = |name, value| Figure { name, value, unit: "", target: Target::None };
+    let noise = |name, value| Figure { name, value, unit: "levels", target: Target::None };
     Ok(vec![
+        noise("noise of a render, the given Blender (Immerkær's estimate)", debian_noise),
+        noise("noise of a render, bpy 4.5", pypi_noise),
         figure("KL between seeds, the given Blender (shipped scene, defaults)", kl(&debian[0], &debian[1])),
         figure("KL between seeds, bpy 4.5", kl(&pypi[0], &pypi[1])),
         figure("KL between the given Blender and bpy 4.5, same seed", kl(&debian[0], &pypi[0])),
