@@ -224,14 +224,17 @@ pub fn bench_landscape(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
 }
 
 /// One twin, two runtimes: the shipped scene at its defaults rendered by the
-/// given Blender and by PyPI's bpy (`.venv-bpy`), two Cycles seeds each; the
-/// KL between seeds on each and between the runtimes, with the scene's
+/// given Blender and by PyPI's bpy (`.venv-bpy`), two Cycles seeds each, at
+/// the scene's samples and at 64; the KL between seeds on each and between
+/// the runtimes, that over the seeds' (issue 13: at most 3), with the scene's
 /// denoising as shipped (off) and on (denoised where OpenImageDenoise exists:
 /// bpy, not Debian's 3.4), and each runtime's noise (the path tracer's with
 /// the camera's), where what is left of the difference lies. None where the
 /// bpy venv is missing.
 pub fn bench_runtimes(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     use crate::twin::{Histogram, RenderJob, Renderer, RendererOptions, SceneSpec};
+    /// Where 16-spp noise no longer tells the runtimes apart (BENCHMARKS).
+    const MORE_SAMPLES: u32 = 64;
     let bpy = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv-bpy/bin/python");
     if !bpy.is_file() {
         tracing::warn!(
@@ -246,26 +249,54 @@ pub fn bench_runtimes(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     let denoised_scene = dir.join("scenes/denoised.json");
     std::fs::write(&denoised_scene, denoised.to_string())?;
     let params = SceneSpec::load(&scene)?.defaults();
-    // The histograms of seeds 0 and 1, and the noise of seed 0's render.
-    let histograms = |runtime: &Path, scene: &Path| -> Result<(Vec<Histogram>, f64)> {
+    /// Seeds 0 and 1 at the scene's samples, then at MORE_SAMPLES; the noise of the first.
+    struct Renders {
+        shipped: [Histogram; 2],
+        more: [Histogram; 2],
+        noise: f64,
+    }
+    let renders = |runtime: &Path, scene: &Path| -> Result<Renders> {
         let renderer = Renderer::start(&RendererOptions::new(runtime, scene, &mesh, &dir))?;
-        let jobs = (0..2).map(|seed| RenderJob::new(params.clone(), format!("rt{seed}.png"), seed)).collect();
+        let job = |samples: Option<u32>, seed| RenderJob {
+            samples,
+            ..RenderJob::new(params.clone(), format!("rt{}-{seed}.png", samples.unwrap_or(0)), seed)
+        };
+        let jobs = vec![job(None, 0), job(None, 1), job(Some(MORE_SAMPLES), 0), job(Some(MORE_SAMPLES), 1)];
         let observed = renderer.observe(jobs)?;
         let noise = crate::twin::sensor::estimate_noise(&crate::twin::load_rgb(&observed[0].rendered.path)?);
-        Ok((observed.into_iter().map(|o| o.histogram).collect(), noise))
+        let mut h = observed.into_iter().map(|o| o.histogram);
+        let mut next = || h.next().expect("four renders");
+        Ok(Renders { shipped: [next(), next()], more: [next(), next()], noise })
     };
-    let kl = |a: &Histogram, b: &Histogram| a.kl_from(b);
-    let ((debian, debian_noise), (pypi, pypi_noise)) =
-        (histograms(blender, &scene)?, histograms(&bpy, &scene)?);
-    let (pypi_denoised, _) = histograms(&bpy, &denoised_scene)?;
+    let (debian, pypi, pypi_denoised) =
+        (renders(blender, &scene)?, renders(&bpy, &scene)?, renders(&bpy, &denoised_scene)?);
     let figure = |name, value| Figure { name, value, unit: "", target: Target::None };
     let noise = |name, value| Figure { name, value, unit: "levels", target: Target::None };
+    // The runtimes' KL at seed 0, and over the mean of the seed-to-seed KLs.
+    let apart = |a: &[Histogram; 2], b: &[Histogram; 2]| {
+        let between = a[0].kl_from(&b[0]);
+        (between, between / ((a[0].kl_from(&a[1]) + b[0].kl_from(&b[1])) / 2.0))
+    };
+    let (shipped, shipped_ratio) = apart(&debian.shipped, &pypi.shipped);
+    let (more, more_ratio) = apart(&debian.more, &pypi.more);
+    let ratio = |name, value| Figure { name, value, unit: "×", target: Target::AtMost(3.0) };
     Ok(vec![
-        noise("noise of a render, the given Blender (Immerkær's estimate)", debian_noise),
-        noise("noise of a render, bpy 4.5", pypi_noise),
-        figure("KL between seeds, the given Blender (shipped scene, defaults)", kl(&debian[0], &debian[1])),
-        figure("KL between seeds, bpy 4.5", kl(&pypi[0], &pypi[1])),
-        figure("KL between the given Blender and bpy 4.5, same seed", kl(&debian[0], &pypi[0])),
-        figure("the same, denoising on (denoised by bpy only; before)", kl(&debian[0], &pypi_denoised[0])),
+        noise("noise of a render, the given Blender (Immerkær's estimate)", debian.noise),
+        noise("noise of a render, bpy 4.5", pypi.noise),
+        figure(
+            "KL between seeds, the given Blender (shipped scene, defaults)",
+            debian.shipped[0].kl_from(&debian.shipped[1]),
+        ),
+        figure("KL between seeds, bpy 4.5", pypi.shipped[0].kl_from(&pypi.shipped[1])),
+        figure("KL between the given Blender and bpy 4.5, same seed", shipped),
+        ratio("  over the seed-to-seed KL", shipped_ratio),
+        figure(
+            "the same, denoising on (denoised by bpy only; before)",
+            debian.shipped[0].kl_from(&pypi_denoised.shipped[0]),
+        ),
+        figure("KL between seeds at 64 samples, the given Blender", debian.more[0].kl_from(&debian.more[1])),
+        figure("KL between seeds at 64 samples, bpy 4.5", pypi.more[0].kl_from(&pypi.more[1])),
+        figure("KL between the runtimes at 64 samples, same seed", more),
+        ratio("  over the seed-to-seed KL", more_ratio),
     ])
 }
