@@ -356,6 +356,14 @@ pub fn run_search(
     Ok(result)
 }
 
+/// The objective's distance at `params` as a search would have scored them
+/// there (the same seeds and samples; a pair when the noise is matched): set
+/// beside a search's best, it tells a search that missed the truth (the
+/// truth scores lower) from an objective that prefers another scene.
+pub fn distance_at(renderer: &Renderer, objective: &Objective, params: &Physical) -> Result<f64, TwinError> {
+    Ok(score(renderer, objective, std::slice::from_ref(params))?[0].distance)
+}
+
 /// One point of a search, scored.
 struct Point {
     distance: f64,

@@ -52,6 +52,8 @@ fn fixture(blender: PathBuf, count: usize) -> Fixture {
         seed: 3,
         out: root.join("whole"),
         workers: 1,
+        // The CI scene's 2, not a dataset's 64: these tests check labels and files.
+        samples: Some(2),
         blender: Some(blender),
         ..Default::default()
     };

@@ -156,7 +156,8 @@ pub struct GenerateArgs {
     /// Blender workers rendering in parallel.
     #[arg(long, default_value_t = 1)]
     workers: usize,
-    /// Samples per pixel (default: the scene's; BENCHMARKS.md gives what 32 and 64 cost).
+    /// Samples per pixel (default: the scene's, at least 64: fewer leave
+    /// fireflies; BENCHMARKS.md gives what 32 and 64 cost).
     #[arg(long)]
     samples: Option<u32>,
     /// Image size, as 512x384 (default, or 0x0: the scene's).

@@ -74,6 +74,7 @@ pub struct GenerateOptions {
     pub seed: u64,
     pub out: PathBuf,
     pub workers: usize,
+    /// Samples per pixel (default: the scene's, at least [`DATASET_SAMPLES`]).
     pub samples: Option<u32>,
     /// Width and height (default: the scene's).
     pub resolution: Option<[u32; 2]>,
@@ -86,6 +87,12 @@ pub struct GenerateOptions {
     pub backend: crate::twin::Backend,
     pub timeouts: Timeouts,
 }
+
+/// The fewest samples per pixel a dataset gets unless `samples` says
+/// otherwise: a dataset is what its users keep, and at the shipped scenes' 16
+/// a 512 × 384 image has 4,527 fireflies per megapixel, at 64 it has 56
+/// (BENCHMARKS, "Inspection datasets"), for 3.5 × the render time.
+pub const DATASET_SAMPLES: u32 = 64;
 
 /// One line of `params.jsonl`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -116,6 +123,8 @@ pub struct Identity {
     pub seed: u64,
     pub width: u32,
     pub height: u32,
+    /// The samples per pixel every image is rendered with (None in datasets
+    /// made before they were always recorded: the scene's).
     pub samples: Option<u32>,
     pub shard: Shard,
 }
@@ -220,7 +229,7 @@ fn sample(opts: &GenerateOptions, id: &Identity, plan: &Plan, index: usize) -> (
         instances,
     };
     let job = RenderJob {
-        samples: opts.samples,
+        samples: id.samples,
         mask: Some(format!("{index:06}_mask.png")),
         ids: Some(format!("{index:06}_ids.png")),
         resolution: opts.resolution,
@@ -546,7 +555,7 @@ fn prepare(opts: &GenerateOptions, source: &Aligned) -> Result<(Identity, Plan)>
         seed: opts.seed,
         width,
         height,
-        samples: opts.samples,
+        samples: Some(opts.samples.unwrap_or(scene.render.samples.max(DATASET_SAMPLES))),
         shard: opts.shard,
     };
     Ok((id, Plan { scene, top_radius: radii.top, measured }))
@@ -605,4 +614,35 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
         label_seconds: t.labels,
         build_seconds: t.build,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The samples a dataset records and renders: `--samples` when given,
+    /// else the scene's but never fewer than DATASET_SAMPLES.
+    #[test]
+    fn a_dataset_renders_at_least_the_dataset_samples_unless_told() {
+        let dir = tempfile::tempdir().unwrap();
+        let params = dir.path().join("p.json");
+        std::fs::write(&params, "{}").unwrap();
+        let scene = |samples| {
+            super::super::scene_at_size(&crate::twin::default_scene(), dir.path(), (64, 48), samples).unwrap()
+        };
+        let samples_of = |scene: PathBuf, samples| {
+            let opts = GenerateOptions {
+                params: Some(params.clone()),
+                scene: Some(scene),
+                count: 1,
+                out: dir.path().join("out"),
+                samples,
+                ..Default::default()
+            };
+            prepare(&opts, &aligned(&opts).unwrap()).unwrap().0.samples
+        };
+        assert_eq!(samples_of(scene(16), None), Some(DATASET_SAMPLES));
+        assert_eq!(samples_of(scene(16), Some(8)), Some(8));
+        assert_eq!(samples_of(scene(128), None), Some(128));
+    }
 }

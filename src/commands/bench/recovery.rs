@@ -251,6 +251,19 @@ pub fn bench_recovery(blender: &Path, dir: &Path, runs: &[RecoveryRun]) -> Resul
                 search(run.method, search_renderer, &objective, *BUDGETS.last().unwrap(), k as u64)?;
             search_renderer = back;
             let label = run.label();
+            // Below 1: the objective ranks the truth first and the search missed it;
+            // above: the objective prefers a scene that is not the truth.
+            let at_truth = crate::search::distance_at(&search_renderer, &objective, truth)?;
+            let name = format!(
+                "target {k}, {label}: the objective at the truth / at the best found ({at_truth:.4} / {:.4})",
+                found.best_kl
+            );
+            figures.push(Figure {
+                name: leak(name),
+                value: at_truth / found.best_kl,
+                unit: "×",
+                target: Target::None,
+            });
             for (b, &budget) in BUDGETS.iter().enumerate() {
                 let best = found.best_within(budget).unwrap_or(&found.best_params);
                 let e = Errors::of(&spec, truth, best, analysis)?;
