@@ -16,59 +16,147 @@ use crate::twin::{Physical, RenderJob, Renderer, RendererOptions, Reward, SceneS
 
 /// Training steps of the conditioned policy.
 const TRAIN_STEPS: u64 = 4096;
-/// Unseen targets, drawn with this seed (not the bank's) from the middle 80 % of each range.
-const TARGETS: usize = 3;
+/// Unseen targets, drawn with this seed (not the bank's) from the middle 80 % of each range:
+/// 10, as 3 could not tell the methods apart (per-target ratios 0.37–12.6 in session 10).
+const TARGETS: usize = 10;
 const TARGET_SEED: u64 = 99;
+/// Rolls of each short run per target, seeds apart (the policy's restarts and
+/// CMA-ES's population draw): one roll's luck is not the method's.
+const ROLLS: usize = 3;
 /// The issue's budgets: the policy's, and the one CMA-ES is measured at too.
 const POLICY_BUDGET: usize = 32;
 const CMA_BUDGET: usize = 500;
 
 /// Trains a conditioned policy (bank of 32, 8 steps per episode) for
-/// `TRAIN_STEPS`, then aligns each unseen target with it in 32 renders and
-/// with CMA-ES in 32 and 500: the mean best KL and mean parameter error of each.
+/// `TRAIN_STEPS`, then aligns each of `TARGETS` unseen targets with it in 32
+/// renders (`ROLLS` rolls) and with CMA-ES in 32 (`ROLLS` rolls) and 500 (one):
+/// the mean and median best KL and the mean parameter error of each, and on how
+/// many targets the policy does at least as well as CMA-ES at 500.
 pub fn bench_conditioned(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     let _ = std::fs::remove_dir_all(dir.join("conditioned"));
     let (dir, mesh, _, scene) = fixture(&dir.join("conditioned"))?;
     let run = dir.join("policy");
     let trained = commands::train(&conditioned_run(blender, &scene, &mesh, &run, TRAIN_STEPS))?;
     let spec = SceneSpec::load(&scene)?;
-    let truths = unseen_targets(&spec, blender, &scene, &mesh, &dir)?;
-    let mut rows = vec![(0.0, 0.0); 3];
-    for (k, truth) in truths.iter().enumerate() {
-        let runs =
-            [(Method::Policy, POLICY_BUDGET), (Method::CmaEs, POLICY_BUDGET), (Method::CmaEs, CMA_BUDGET)];
-        for (row, (method, budget)) in rows.iter_mut().zip(runs) {
-            let out = dir.join(format!("align-{k}-{}-{budget}", method.name()));
-            let policy = (method == Method::Policy).then_some(run.as_path());
-            let report = align_once(
-                blender,
-                (&scene, &mesh),
-                &dir.join(format!("target-{k}.png")),
-                &out,
-                (method, budget, k),
-                policy,
-            )?;
-            row.0 += report.best_distance / TARGETS as f64;
-            row.1 += 100.0 * parameter_error(&spec, &report.best_params, truth) / TARGETS as f64;
-        }
-    }
-    let [policy, cma_same, cma_500] = [rows[0], rows[1], rows[2]];
+    let unseen = Unseen { blender, scene: &scene, mesh: &mesh, dir: &dir, spec: &spec };
+    let truths = unseen.targets()?;
+    let policy = unseen.evaluate(&truths, (Method::Policy, POLICY_BUDGET, ROLLS), Some(&run), "policy")?;
+    let cma_same = unseen.evaluate(&truths, (Method::CmaEs, POLICY_BUDGET, ROLLS), None, "cma-32")?;
+    let cma_500 = unseen.evaluate(&truths, (Method::CmaEs, CMA_BUDGET, 1), None, "cma-500")?;
     let figure = |name, value, unit| Figure { name, value, unit, target: Target::None };
-    Ok(vec![
-        figure("conditioned policy: training wall time (4,096 steps, 2 workers)", trained.wall_seconds, "s"),
-        figure("policy, 32 renders: mean best KL over 3 unseen targets", policy.0, ""),
-        figure("CMA-ES, 32 renders: mean best KL", cma_same.0, ""),
-        figure("CMA-ES, 500 renders: mean best KL", cma_500.0, ""),
-        figure("policy, 32 renders: mean parameter error", policy.1, "%"),
-        figure("CMA-ES, 32 renders: mean parameter error", cma_same.1, "%"),
-        figure("CMA-ES, 500 renders: mean parameter error", cma_500.1, "%"),
-        Figure {
-            name: "policy@32 KL / CMA-ES@500 KL (the issue: ≤ 1)",
-            value: policy.0 / cma_500.0,
-            unit: "×",
-            target: Target::AtMost(1.0),
-        },
-    ])
+    let mut figures = vec![figure(
+        "conditioned policy: training wall time (4,096 steps, 2 workers)",
+        trained.wall_seconds,
+        "s",
+    )];
+    figures.extend(policy.figures("policy, 32 renders (3 rolls)"));
+    figures.extend(cma_same.figures("CMA-ES, 32 renders (3 rolls)"));
+    figures.extend(cma_500.figures("CMA-ES, 500 renders"));
+    figures.push(figure(
+        "targets where the policy@32 KL ≤ CMA-ES@500 KL (of 10)",
+        policy.at_least_as_good_as(&cma_500) as f64,
+        "",
+    ));
+    figures.push(Figure {
+        name: "policy@32 KL / CMA-ES@500 KL, means over the targets (the issue: ≤ 1)",
+        value: policy.mean_kl() / cma_500.mean_kl(),
+        unit: "×",
+        target: Target::AtMost(1.0),
+    });
+    Ok(figures)
+}
+
+/// Each unseen target's best KL and parameter error (%), meaned over its rolls.
+struct Scores {
+    kl: Vec<f64>,
+    error: Vec<f64>,
+}
+
+impl Scores {
+    fn mean_kl(&self) -> f64 {
+        mean(&self.kl)
+    }
+
+    fn figures(&self, what: &'static str) -> Vec<Figure> {
+        let figure =
+            |name: String, value, unit| Figure { name: super::leak(name), value, unit, target: Target::None };
+        vec![
+            figure(format!("{what}: mean best KL over {TARGETS} unseen targets"), self.mean_kl(), ""),
+            figure(format!("{what}: median best KL"), super::median(self.kl.clone()), ""),
+            figure(format!("{what}: mean parameter error"), mean(&self.error), "%"),
+        ]
+    }
+
+    /// The targets on which these scores' KL is at most `other`'s.
+    fn at_least_as_good_as(&self, other: &Scores) -> usize {
+        self.kl.iter().zip(&other.kl).filter(|(a, b)| a <= b).count()
+    }
+}
+
+/// The unseen targets of one scene, and how a method aligns them.
+struct Unseen<'a> {
+    blender: &'a Path,
+    scene: &'a Path,
+    mesh: &'a Path,
+    dir: &'a Path,
+    spec: &'a SceneSpec,
+}
+
+impl Unseen<'_> {
+    /// `TARGETS` parameter sets from the middle 80 % of each range, rendered as
+    /// `target-K.png` with a Cycles seed no search uses.
+    fn targets(&self) -> Result<Vec<Physical>> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(TARGET_SEED);
+        let spec = self.spec;
+        let truths: Vec<Physical> = (0..TARGETS)
+            .map(|_| {
+                let action: Vec<f64> = (0..spec.action_dim()).map(|_| rng.random_range(-0.8..=0.8)).collect();
+                spec.physical_from_action(&action)
+            })
+            .collect::<Result<_, _>>()?;
+        let renderer = Renderer::start(
+            &RendererOptions::new(self.blender, self.scene, self.mesh, &self.dir.join("targets")).workers(2),
+        )?;
+        let jobs = truths
+            .iter()
+            .enumerate()
+            .map(|(k, p)| RenderJob::new(p.clone(), format!("target-{k}.png"), 4242 + k as u64));
+        for (k, r) in renderer.render(jobs.collect())?.into_iter().enumerate() {
+            std::fs::copy(&r.path, self.dir.join(format!("target-{k}.png")))?;
+        }
+        Ok(truths)
+    }
+
+    /// Aligns every target with `method` in `budget` renders, `rolls` times
+    /// (seeds target × rolls + roll), into `align-K-R-{tag}/`.
+    fn evaluate(
+        &self,
+        truths: &[Physical],
+        (method, budget, rolls): (Method, usize, usize),
+        policy: Option<&Path>,
+        tag: &str,
+    ) -> Result<Scores> {
+        let mut scores = Scores { kl: Vec::new(), error: Vec::new() };
+        for (k, truth) in truths.iter().enumerate() {
+            let (mut kl, mut error) = (0.0, 0.0);
+            for roll in 0..rolls {
+                let report = align_once(
+                    self.blender,
+                    (self.scene, self.mesh),
+                    &self.dir.join(format!("target-{k}.png")),
+                    &self.dir.join(format!("align-{k}-{roll}-{tag}")),
+                    (method, budget, k * rolls + roll),
+                    policy,
+                )?;
+                kl += report.best_distance / rolls as f64;
+                error += 100.0 * parameter_error(self.spec, &report.best_params, truth) / rolls as f64;
+            }
+            tracing::info!(target = k, tag, kl, error, "unseen target aligned");
+            scores.kl.push(kl);
+            scores.error.push(error);
+        }
+        Ok(scores)
+    }
 }
 
 /// Stage-2 steps of the transfer section, for the fine-tuned run and the new one alike.
@@ -83,7 +171,8 @@ const LAST_UPDATES: usize = 4;
 /// 165 µm) at the paper's 1e-4 for `STAGE2_STEPS`, against a new run trained
 /// there for the same steps. Compared at equal renders: the mean gain over the
 /// stage's updates and over its last ones, and each policy's best KL and
-/// parameter error in 32 renders on 3 unseen targets of the calibrated scene.
+/// parameter error in 32 renders (`ROLLS` rolls) on `TARGETS` unseen targets
+/// of the calibrated scene.
 pub fn bench_transfer(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     let _ = std::fs::remove_dir_all(dir.join("transfer"));
     let (dir, mesh, _, scene) = fixture(&dir.join("transfer"))?;
@@ -110,26 +199,11 @@ pub fn bench_transfer(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     let eval_dir = dir.join("calibrated");
     std::fs::create_dir_all(&eval_dir)?;
     let spec = SceneSpec::load(&calibrated)?;
-    let truths = unseen_targets(&spec, blender, &calibrated, &mesh, &eval_dir)?;
-    let mut rows = [(0.0, 0.0); 2];
-    for (row, run) in rows.iter_mut().zip([&finetuned, &scratch]) {
-        for (k, truth) in truths.iter().enumerate() {
-            let name = run.file_name().unwrap_or_default().to_string_lossy();
-            let out = eval_dir.join(format!("align-{k}-{name}"));
-            let target = eval_dir.join(format!("target-{k}.png"));
-            let report = align_once(
-                blender,
-                (&calibrated, &mesh),
-                &target,
-                &out,
-                (Method::Policy, POLICY_BUDGET, k),
-                Some(run),
-            )?;
-            row.0 += report.best_distance / TARGETS as f64;
-            row.1 += 100.0 * parameter_error(&spec, &report.best_params, truth) / TARGETS as f64;
-        }
-    }
-    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let unseen = Unseen { blender, scene: &calibrated, mesh: &mesh, dir: &eval_dir, spec: &spec };
+    let truths = unseen.targets()?;
+    let policy = (Method::Policy, POLICY_BUDGET, ROLLS);
+    let tuned_scores = unseen.evaluate(&truths, policy, Some(&finetuned), "finetuned")?;
+    let fresh_scores = unseen.evaluate(&truths, policy, Some(&scratch), "scratch")?;
     let last = |v: &[f64]| mean(&v[v.len().saturating_sub(LAST_UPDATES)..]);
     let figure = |name, value, unit| Figure { name, value, unit, target: Target::None };
     Ok(vec![
@@ -138,17 +212,24 @@ pub fn bench_transfer(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
         figure("from scratch: mean gain over stage 2's updates", mean(&fresh_curve), ""),
         figure("fine-tuned: mean gain of the last 4 updates", last(&tuned_curve), ""),
         figure("from scratch: mean gain of the last 4 updates", last(&fresh_curve), ""),
-        figure("fine-tuned, 32 renders: mean best KL over 3 unseen targets", rows[0].0, ""),
-        figure("from scratch, 32 renders: mean best KL", rows[1].0, ""),
-        figure("fine-tuned, 32 renders: mean parameter error", rows[0].1, "%"),
-        figure("from scratch, 32 renders: mean parameter error", rows[1].1, "%"),
+    ]
+    .into_iter()
+    .chain(tuned_scores.figures("fine-tuned, 32 renders (3 rolls)"))
+    .chain(fresh_scores.figures("from scratch, 32 renders (3 rolls)"))
+    .chain([
+        figure(
+            "targets where fine-tuned KL ≤ from scratch KL (of 10)",
+            tuned_scores.at_least_as_good_as(&fresh_scores) as f64,
+            "",
+        ),
         Figure {
-            name: "fine-tuned KL / from scratch KL at 32 renders (≤ 1)",
-            value: rows[0].0 / rows[1].0,
+            name: "fine-tuned KL / from scratch KL at 32 renders, means (≤ 1)",
+            value: tuned_scores.mean_kl() / fresh_scores.mean_kl(),
             unit: "×",
             target: Target::AtMost(1.0),
         },
     ])
+    .collect())
 }
 
 /// Each update's (steps since `start`, mean gain 1 − d / d₀ of its rollout) in a run's metrics.
@@ -243,32 +324,8 @@ fn align_once(
     })
 }
 
-/// `TARGETS` parameter sets from the middle 80 % of each range, rendered as
-/// `target-K.png` with a Cycles seed no search uses.
-fn unseen_targets(
-    spec: &SceneSpec,
-    blender: &Path,
-    scene: &Path,
-    mesh: &Path,
-    dir: &Path,
-) -> Result<Vec<Physical>> {
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(TARGET_SEED);
-    let truths: Vec<Physical> = (0..TARGETS)
-        .map(|_| {
-            let action: Vec<f64> = (0..spec.action_dim()).map(|_| rng.random_range(-0.8..=0.8)).collect();
-            spec.physical_from_action(&action)
-        })
-        .collect::<Result<_, _>>()?;
-    let renderer =
-        Renderer::start(&RendererOptions::new(blender, scene, mesh, &dir.join("targets")).workers(2))?;
-    let jobs = truths
-        .iter()
-        .enumerate()
-        .map(|(k, p)| RenderJob::new(p.clone(), format!("target-{k}.png"), 4242 + k as u64));
-    for (k, r) in renderer.render(jobs.collect())?.into_iter().enumerate() {
-        std::fs::copy(&r.path, dir.join(format!("target-{k}.png")))?;
-    }
-    Ok(truths)
+fn mean(v: &[f64]) -> f64 {
+    v.iter().sum::<f64>() / v.len().max(1) as f64
 }
 
 /// The mean distance of `found` from `truth`, as a share of each parameter's range.

@@ -78,6 +78,11 @@ fn median_of(repeats: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
     Ok(median(times))
 }
 
+/// A figure name the bench prints (built once per run of the bench).
+fn leak(name: String) -> &'static str {
+    Box::leak(name.into_boxed_str())
+}
+
 /// The median of a sample (the upper one of an even count).
 fn median(mut values: Vec<f64>) -> f64 {
     crate::math::median(&mut values)

@@ -12,7 +12,7 @@ use anyhow::Result;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::{Figure, Target};
+use super::{leak, Figure, Target};
 use crate::commands::align::{search, Method};
 use crate::commands::scene_at_size;
 use crate::commands::sensitivity::{analyse_at, STEP};
@@ -56,11 +56,6 @@ impl RecoveryRun {
         let matched = if self.noise_matched { ", noise matched" } else { "" };
         format!("{} {}{matched}", self.method.name(), self.reward)
     }
-}
-
-/// A figure name the bench prints (built once per run of the bench).
-fn leak(name: String) -> &'static str {
-    Box::leak(name.into_boxed_str())
 }
 
 /// Errors of one search at one budget, fractions of the ranges.
