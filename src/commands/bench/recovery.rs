@@ -278,13 +278,21 @@ pub fn bench_recovery(blender: &Path, dir: &Path, runs: &[RecoveryRun]) -> Resul
                         target: Target::AtMost(2.0),
                     });
                     let seen = e.identified.iter().filter(|x| **x).count();
-                    let name = format!("target {k}, {label}: mean error of the {seen} identified");
-                    let value = recovered.mean_identified;
-                    figures.push(Figure {
-                        name: leak(name),
-                        value,
-                        unit: "range",
-                        target: Target::AtMost(0.05),
+                    // No mean over no parameter: say so rather than print NaN over its target.
+                    figures.push(if seen == 0 {
+                        Figure {
+                            name: leak(format!("target {k}, {label}: parameters the view identifies here")),
+                            value: 0.0,
+                            unit: "",
+                            target: Target::None,
+                        }
+                    } else {
+                        Figure {
+                            name: leak(format!("target {k}, {label}: mean error of the {seen} identified")),
+                            value: recovered.mean_identified,
+                            unit: "range",
+                            target: Target::AtMost(0.05),
+                        }
                     });
                 }
             }
