@@ -33,6 +33,11 @@ from substrate import (ViaArray, build_particles, build_plugs, build_substrate, 
 #   * OpenImageDenoise is built into PyPI's bpy, not into Debian's 3.4:
 #     denoiser_available().
 
+# The materials' version, recorded beside the Blender build wherever parameters
+# are aligned or images rendered: parameters aligned under other materials
+# render differently. Bump it when a material renders differently.
+MATERIALS = "surface/1"
+
 
 def denoiser_available():
     """OpenImageDenoise is optional at build time (Debian's 3.4 has none)."""

@@ -91,6 +91,7 @@ class Worker:
         return {
             "protocol": PROTOCOL_VERSION,
             "blender": bpy.app.version_string,
+            "materials": scene_builder.MATERIALS,
             "features": {"denoiser": scene_builder.denoiser_available()},
             "scene_loaded": self.scene is not None,
             "targets": sorted(scene_builder.SETTERS),

@@ -353,3 +353,26 @@ fn measured_vias_from_an_array_reconstruction_shape_the_image() {
         "{err}"
     );
 }
+
+/// Parameters aligned under another build or other materials than the ones
+/// rendering now (here: an align.json from before the materials were
+/// recorded) get a warning naming both; the dataset is still made.
+#[test]
+fn generate_warns_when_the_parameters_were_aligned_by_another_build() {
+    let Some(blender) = common::blender() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(d.join("best_params.json"), r#"{"sun_energy": 6.0}"#).unwrap();
+    std::fs::write(d.join("align.json"), r#"{"blender_build": "3.4.1"}"#).unwrap();
+    let (scene, mesh) = (common::ci_scene(d, 64, 48, 1), common::small_mesh(d));
+    let s = |p: &Path| p.to_str().unwrap().to_owned();
+    let (params, out) = (d.join("best_params.json"), d.join("ds"));
+    let args = ["generate", "--blender", &s(&blender), "--params", &s(&params), "--scene", &s(&scene)];
+    let more =
+        ["--mesh", &s(&mesh), "--count", "1", "--samples", "1", "--resolution", "0x0", "--out", &s(&out)];
+    let o = tgv(&[&args[..], &more[..]].concat());
+    let err = stderr(&o);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("aligned with Blender 3.4.1, these images are rendered by"), "{err}");
+    assert!(err.contains("(surface/"), "the materials are named: {err}");
+}

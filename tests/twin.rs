@@ -45,6 +45,9 @@ async fn protocol_against_the_real_worker_on_both_runtimes() {
         assert_eq!(w.hello.protocol, tgv_twin::twin::worker::PROTOCOL_VERSION);
         assert!(w.hello.scene_loaded);
         let version = w.hello.blender.clone();
+        // The build recorded beside aligned parameters names the materials too.
+        assert_eq!(w.hello.build(), format!("{version} ({})", w.hello.materials));
+        assert!(w.hello.materials.starts_with("surface/"), "{:?}", w.hello.materials);
         println!("{}: Blender {version}, denoiser {}", blender.display(), w.hello.features.denoiser);
         println!("devices found: {:?}; rendering on {:?}", w.hello.devices, w.devices);
         assert_eq!(w.hello.devices.first().map(|d| d.kind.as_str()), Some("CPU"), "{:?}", w.hello.devices);

@@ -292,7 +292,7 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
         None
     };
     let (search_size, search_samples) = (renderer.size(), renderer.scene().render.samples);
-    let (blender_build, device) = (renderer.hello().blender.clone(), renderer.scene().render.device);
+    let (blender_build, device) = (renderer.hello().build(), renderer.scene().render.device);
     renderer.shutdown();
     let full = FullSize::render(opts, &blender, &scene, &mesh, &found.best_params)?;
     let files = write_outputs(opts, &found, &full)?;

@@ -309,11 +309,12 @@ fn claim_folder(out: &Path, id: &Identity, count: usize) -> Result<(usize, Vec<S
 /// Adds the renderer's Blender build to the folder's builds, warning when
 /// another one rendered its images so far or aligned its parameters.
 fn note_build(out: &Path, builds: &mut Vec<String>, aligned: Option<&str>, renderer: &Renderer) {
-    let build = &renderer.hello().blender;
+    let build = &renderer.hello().build();
     if let Some(a) = aligned.filter(|a| a != build) {
         tracing::warn!(
             "the parameters were aligned with Blender {a}, these images are rendered by {build}: the two render \
-             the same parameters differently (BENCHMARKS.md, runtimes)"
+             the same parameters differently (BENCHMARKS.md, runtimes; a build without \"(surface/…)\" had \
+             the Principled materials)"
         );
     }
     if !builds.is_empty() && !builds.contains(build) {

@@ -239,7 +239,7 @@ pub fn sensitivity(opts: &SensitivityOptions) -> Result<SensitivityReport> {
         samples: spec.render.samples,
         step: opts.step,
         renders: renders + usize::from(mask.is_some()),
-        blender_build: renderer.hello().blender.clone(),
+        blender_build: renderer.hello().build(),
         rewards: analyses,
         figure,
         json: json.clone(),

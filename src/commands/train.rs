@@ -404,7 +404,7 @@ fn push_stage(
         learning_rate: agent.learning_rate(),
         start_step: agent.total_steps,
         steps: opts.steps,
-        blender_build: renderer.hello().blender.clone(),
+        blender_build: renderer.hello().build(),
         device: renderer.scene().render.device,
         reward: info.reward,
     });

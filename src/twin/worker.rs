@@ -131,6 +131,9 @@ pub struct Features {
 pub struct Hello {
     pub protocol: u32,
     pub blender: String,
+    /// `scene_builder.MATERIALS` (empty from workers older than it).
+    #[serde(default)]
+    pub materials: String,
     pub features: Features,
     pub scene_loaded: bool,
     /// The parameter targets the worker's setter table knows
@@ -140,6 +143,17 @@ pub struct Hello {
     pub devices: Vec<ComputeDevice>,
     /// The cores of the machine it runs on.
     pub cores: usize,
+}
+
+impl Hello {
+    /// What renders the twin: the Blender build and the materials' version,
+    /// as recorded beside aligned parameters and in datasets ("3.4.1 (surface/1)").
+    pub fn build(&self) -> String {
+        match self.materials.as_str() {
+            "" => self.blender.clone(),
+            materials => format!("{} ({materials})", self.blender),
+        }
+    }
 }
 
 #[derive(Debug, Clone, Deserialize, Serialize)]
@@ -373,6 +387,7 @@ impl Worker {
         let placeholder = Hello {
             protocol: 0,
             blender: String::new(),
+            materials: String::new(),
             features: Features { denoiser: false },
             scene_loaded: false,
             targets: Vec::new(),
