@@ -286,6 +286,21 @@ fn bad_specs_shards_and_folders_are_refused_before_anything_is_written() {
     let o = tgv(&["generate", "--params", "p.json", "--shard", "3/2", "--count", "1", "--out", "x"]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("3/2: expected K/N with 1 ≤ K ≤ N"), "{}", stderr(&o));
+    let out = d.join("none");
+    let o = tgv(&[
+        "generate",
+        "--params",
+        d.join("p.json").to_str().unwrap(),
+        "--samples",
+        "0",
+        "--count",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--samples 0"), "{}", stderr(&o));
+    assert!(!out.exists(), "--samples 0 left {}", out.display());
 
     // A folder that holds another spec's dataset, or another seed's, is refused, untouched.
     let Some(blender) = common::blender() else { return };

@@ -546,6 +546,9 @@ fn prepare(opts: &GenerateOptions, source: &Aligned) -> Result<(Identity, Plan)>
         None => (None, None),
     };
     let [width, height] = opts.resolution.unwrap_or([scene.render.resolution_x, scene.render.resolution_y]);
+    if opts.samples == Some(0) {
+        bail!("--samples 0: an image needs at least 1 sample per pixel");
+    }
     let id = Identity {
         scene: source.scene.clone(),
         mesh: source.mesh.clone(),
