@@ -16,6 +16,7 @@ pub mod output;
 mod parallel;
 pub mod progress;
 pub mod reconstruct;
+pub mod refine;
 pub mod report;
 pub mod rl;
 mod runtime;

@@ -51,6 +51,10 @@ fn files_in(dir: &Path) -> Vec<String> {
     names
 }
 
+fn best_params_of(out: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(out.join("best_params.json")).unwrap()).unwrap()
+}
+
 #[test]
 fn align_at_a_tiny_budget_writes_every_file_it_promises() {
     let Some(blender) = blender() else { return };
@@ -71,8 +75,10 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
         assert!(o.status.success(), "{}", stderr(&o));
     }
     let matched = ["--no-identify", "--second-exposure", second.to_str().unwrap()];
+    // Refined at the scene's own size (128 × 96) for one iteration at 2 spp.
+    let refined = ["--refine", "1", "--refine-samples", "2"];
     let mut methods: Vec<(&str, &str, &[&str])> =
-        vec![("cma-es", "cma-es", &[]), ("random", "matched", &matched)];
+        vec![("cma-es", "cma-es", &[]), ("random", "matched", &matched), ("cma-es", "refined", &refined)];
     if cfg!(feature = "rl") {
         methods.push(("ppo", "ppo", &["--no-identify"]));
     }
@@ -96,10 +102,8 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
         assert_eq!(report["search_resolution"], serde_json::json!([64, 48]));
         // best.png is at the scene's own size.
         assert_eq!(load_rgb(&out.join("best.png")).unwrap().dimensions(), (128, 96));
-        let best: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(out.join("best_params.json")).unwrap()).unwrap();
-        assert_eq!(best.as_object().unwrap().len(), 10);
-        if extra.is_empty() {
+        assert_eq!(best_params_of(&out).as_object().unwrap().len(), 10);
+        if !extra.contains(&"--no-identify") {
             let ident = &report["identifiability"];
             assert_eq!(ident["identifiable"].as_array().unwrap().len(), 10, "{ident}");
             assert!(ident["condition_number"].as_f64().unwrap() >= 1.0);
@@ -118,6 +122,24 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
             assert_eq!(pair, [true, true]);
         } else {
             assert!(report["noise_match"].is_null());
+        }
+        let refinement = &report["refinement"];
+        if name == "refined" {
+            // One iteration: 2n + 2 finite-difference renders and one per damping.
+            assert_eq!(refinement["renders"], 26, "{refinement}");
+            assert_eq!(refinement["iterations"].as_array().unwrap().len(), 1, "{refinement}");
+            assert_eq!(refinement["resolution"], serde_json::json!([128, 96]));
+            assert_eq!(refinement["samples"], 2);
+            let (start, best) = (
+                refinement["start_distance"].as_f64().unwrap(),
+                refinement["best_distance"].as_f64().unwrap(),
+            );
+            assert!(best <= start && best >= 0.0, "{refinement}");
+            // best_params.json holds the refinement's best, not the search's.
+            assert_eq!(best_params_of(&out), refinement["best_params"]);
+            assert!(out.join("search/refine/renders/best-refined.png").is_file());
+        } else {
+            assert!(refinement.is_null());
         }
     }
 
@@ -192,7 +214,7 @@ fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
     let t = target.to_str().unwrap();
     let out = d.join("out");
     let o = out.to_str().unwrap();
-    let cases: [(Vec<&str>, &str); 6] = [
+    let cases: [(Vec<&str>, &str); 8] = [
         (
             vec!["--second-exposure", small.to_str().unwrap()],
             "mask.png: the second exposure is (32, 24) pixels, the target (64, 48)",
@@ -201,6 +223,8 @@ fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
         (vec!["--reward", "hist"], "unknown reward \"hist\": one of histogram, regions, blocks, combined"),
         (vec!["--method", "sgd"], "unknown method \"sgd\""),
         (vec!["--budget", "0"], "--budget 0"),
+        (vec!["--refine-samples", "64"], "give --refine N iterations too"),
+        (vec!["--refine", "2", "--refine-samples", "0"], "--refine-samples"),
         (
             vec!["--mask", small.to_str().unwrap(), "--resolution", "64x48"],
             "mask.png: the hole mask is (32, 24) pixels but the render is (64, 48)",

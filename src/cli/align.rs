@@ -119,6 +119,16 @@ pub struct AlignArgs {
     /// Search samples per pixel (default: the scene's).
     #[arg(long)]
     samples: Option<u32>,
+    /// Then refine the search's best at the scene's own size for up to N
+    /// Levenberg–Marquardt iterations (2n + 6 renders each; where the view
+    /// identifies more parameters than at a small search size, see
+    /// `sensitivity`). Its renders come on top of --budget.
+    #[arg(long, default_value_t = 0, value_name = "N")]
+    refine: usize,
+    /// Samples per pixel of the refinement (default: the scene's; 64 removes
+    /// the fireflies and identifies the most, BENCHMARKS.md).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
+    refine_samples: Option<u32>,
     /// Seed of the search.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -154,6 +164,8 @@ impl From<AlignArgs> for commands::AlignOptions {
             budget: a.budget,
             resolution: (w, h),
             samples: a.samples.unwrap_or(0),
+            refine: a.refine,
+            refine_samples: a.refine_samples.unwrap_or(0),
             seed: a.seed,
             workers: a.workers,
             identify: !a.no_identify,

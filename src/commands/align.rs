@@ -18,6 +18,7 @@ use super::sensitivity::{analyse_at, RewardAnalysis, STEP};
 use super::train::twin_ppo;
 use super::twin::{mesh_or_paper_via, scene_at_size, strip_images};
 use crate::io_util::write_atomically;
+use crate::refine::Refinement;
 use crate::report::figure::{LineChart, Mark, Series};
 #[cfg(feature = "rl")]
 use crate::rl::{Ppo, TgvTwinEnv, TwinEnvOptions};
@@ -92,6 +93,11 @@ pub struct AlignOptions {
     pub resolution: (u32, u32),
     /// Search samples per pixel (0: the scene's).
     pub samples: u32,
+    /// Levenberg–Marquardt iterations refining the search's best at the
+    /// scene's full size (0: none; [`crate::refine`]).
+    pub refine: usize,
+    /// Samples per pixel of the refinement (0: the scene's).
+    pub refine_samples: u32,
     pub seed: u64,
     pub workers: usize,
     /// Run the identifiability analysis at the best point (2n + 2 renders).
@@ -127,8 +133,12 @@ pub struct AlignReport {
     /// half-sample renders besides the budget). The full-size distance above
     /// is not matched.
     pub noise_match: Option<NoiseMatch>,
+    /// With `--refine`: the search's best refined at the scene's full size;
+    /// `best_params` are then the refinement's.
+    pub refinement: Option<Refinement>,
     /// The analysis at the best point, when asked for: which of the
-    /// parameters above the view cannot identify.
+    /// parameters above the view cannot identify (at the refinement's
+    /// setting when refined, else at the search's).
     pub identifiability: Option<RewardAnalysis>,
     pub blender_build: String,
     /// Cycles' device of the search (CPU and GPU renders differ slightly).
@@ -151,6 +161,20 @@ impl fmt::Display for AlignReport {
             self.full_size_distance,
             self.full_size_kl
         )?;
+        if let Some(r) = &self.refinement {
+            let how = if r.converged { "converged" } else { "iterations used up" };
+            writeln!(
+                f,
+                "refined at {}×{}, {} spp over {} renders ({} iterations, {how}): {d} {:.5} → {:.5}",
+                r.resolution.0,
+                r.resolution.1,
+                r.samples,
+                r.renders,
+                r.iterations.len(),
+                r.start_distance,
+                r.best_distance
+            )?;
+        }
         let unidentified: Vec<&str> = match &self.identifiability {
             Some(a) => {
                 let a = &a.analysis;
@@ -190,6 +214,12 @@ impl fmt::Display for AlignReport {
 fn check(opts: &AlignOptions, scene: &Path) -> Result<()> {
     if opts.budget == 0 {
         bail!("--budget 0: give the number of renders the search may make (at least 1)");
+    }
+    if opts.refine_samples > 0 && opts.refine == 0 {
+        bail!(
+            "--refine-samples {} sets the refinement's samples: give --refine N iterations too",
+            opts.refine_samples
+        );
     }
     if opts.second_exposure.is_some() && !matches!(opts.method, Method::CmaEs | Method::Random) {
         bail!(
@@ -286,7 +316,8 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
         }
         (method, _) => search(method, renderer, &objective, opts.budget, opts.seed)?,
     };
-    let identifiability = if opts.identify {
+    // Refined, the analysis is made where the refinement ends, at its setting.
+    let identifiability = if opts.identify && opts.refine == 0 {
         analyse_at(&renderer, &found.best_params, &[opts.reward], objective.mask(), STEP, TOLERANCE)?.0.pop()
     } else {
         None
@@ -294,8 +325,15 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
     let (search_size, search_samples) = (renderer.size(), renderer.scene().render.samples);
     let (blender_build, device) = (renderer.hello().build(), renderer.scene().render.device);
     renderer.shutdown();
-    let full = FullSize::render(opts, &blender, &scene, &mesh, &found.best_params)?;
-    let files = write_outputs(opts, &found, &full)?;
+    let (refinement, identifiability) = if opts.refine > 0 {
+        let (refined, analysis) = refine_at_full_size(opts, &blender, &scene, &mesh, &found.best_params)?;
+        (Some(refined), analysis)
+    } else {
+        (None, identifiability)
+    };
+    let best_params = refinement.as_ref().map_or(&found.best_params, |r| &r.best_params).clone();
+    let full = FullSize::render(opts, &blender, &scene, &mesh, &best_params)?;
+    let files = write_outputs(opts, (&found, search_size), refinement.as_ref(), &best_params, &full)?;
     let report = AlignReport {
         target: opts.target.clone(),
         scene,
@@ -309,9 +347,10 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
         best_distance: found.best_kl,
         full_size_distance: full.distance,
         full_size_kl: full.kl,
-        best_params: found.best_params.clone(),
+        best_params,
         convergence: found.best_so_far.clone(),
         noise_match: found.noise_match.clone(),
+        refinement,
         identifiability,
         blender_build,
         device,
@@ -501,6 +540,37 @@ fn policy_search(
     Ok((found, env.into_renderer()))
 }
 
+/// The search's best refined at the scene's own size with the refinement's
+/// samples ([`crate::refine`]), and the analysis at the refined point when asked for.
+fn refine_at_full_size(
+    opts: &AlignOptions,
+    blender: &Path,
+    scene: &Path,
+    mesh: &Path,
+    start: &Physical,
+) -> Result<(Refinement, Option<RewardAnalysis>)> {
+    let dir = opts.out.join("search/refine");
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let refine_scene = scene_at_size(scene, &dir, (0, 0), opts.refine_samples)?;
+    let renderer = Renderer::start(
+        &RendererOptions::new(blender, &refine_scene, mesh, &dir.join("renders"))
+            .workers(opts.workers)
+            .timeouts(opts.timeouts)
+            .backend(opts.backend.clone()),
+    )?;
+    // The search's mask is of the search's size: this size's is rendered.
+    let objective = renderer.objective(opts.reward, &opts.target, None)?;
+    let refined = crate::refine::refine(&renderer, &objective, start, opts.refine, STEP)?;
+    let analysis = if opts.identify {
+        analyse_at(&renderer, &refined.best_params, &[opts.reward], objective.mask(), STEP, TOLERANCE)?
+            .0
+            .pop()
+    } else {
+        None
+    };
+    Ok((refined, analysis))
+}
+
 /// The best parameters rendered at the scene's own size and samples.
 struct FullSize {
     image: PathBuf,
@@ -533,10 +603,16 @@ impl FullSize {
 }
 
 /// best_params.json, the target | aligned | difference figure and the convergence figure.
-fn write_outputs(opts: &AlignOptions, found: &SearchResult, full: &FullSize) -> Result<Vec<PathBuf>> {
+fn write_outputs(
+    opts: &AlignOptions,
+    (found, search_size): (&SearchResult, (u32, u32)),
+    refinement: Option<&Refinement>,
+    best_params: &Physical,
+    full: &FullSize,
+) -> Result<Vec<PathBuf>> {
     let params = opts.out.join("best_params.json");
     write_atomically(&params, |w| {
-        serde_json::to_writer_pretty(&mut *w, &found.best_params)?;
+        serde_json::to_writer_pretty(&mut *w, best_params)?;
         std::io::Write::write_all(w, b"\n")
     })?;
     let aligned = load_rgb(&full.image)?;
@@ -555,15 +631,24 @@ fn write_outputs(opts: &AlignOptions, found: &SearchResult, full: &FullSize) -> 
     let figure = opts.out.join("aligned.png");
     strip_images(&[target, aligned, difference], &figure)?;
     let convergence = opts.out.join("convergence.png");
+    let mut series = vec![Series {
+        name: format!("{} at {}×{}", opts.method.name(), search_size.0, search_size.1),
+        points: found.best_so_far.iter().map(|&(n, d)| (n as f64, d)).collect(),
+        mark: Mark::LineAndDots,
+    }];
+    // The refinement's distances are of another render setting: its own series, after the search's renders.
+    if let Some(r) = refinement {
+        let after = |n: usize| (found.renders + n) as f64;
+        let mut points = vec![(after(0), r.start_distance)];
+        points.extend(r.iterations.iter().map(|i| (after(i.renders), i.distance)));
+        let name = format!("refined at {}×{}, {} spp", r.resolution.0, r.resolution.1, r.samples);
+        series.push(Series { name, points, mark: Mark::LineAndDots });
+    }
     LineChart {
         title: format!("{} on the {} reward: best so far against renders", opts.method.name(), opts.reward),
         x_label: "renders".into(),
         y_label: format!("best {} so far", opts.reward.distance_name()),
-        series: vec![Series {
-            name: opts.method.name().into(),
-            points: found.best_so_far.iter().map(|&(n, d)| (n as f64, d)).collect(),
-            mark: Mark::LineAndDots,
-        }],
+        series,
     }
     .write_png(&convergence, (900, 550))?;
     Ok(vec![params, full.image.clone(), figure, difference_png, convergence])

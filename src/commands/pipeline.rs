@@ -352,6 +352,8 @@ fn align_step(
         budget,
         resolution: (0, 0),
         samples: 0,
+        refine: 0,
+        refine_samples: 0,
         seed: opts.seed,
         workers: opts.workers,
         identify: true,
@@ -386,7 +388,7 @@ fn recovery_table(
 ) -> Result<()> {
     let spec = crate::twin::SceneSpec::load(&layout.scene2)?;
     let fractions = |p: &Physical| -> Result<Vec<f64>> {
-        Ok(spec.action_from_physical(p)?.iter().map(|a| 50.0 * (a + 1.0)).collect())
+        Ok(spec.fractions_from_physical(p)?.iter().map(|u| 100.0 * u).collect())
     };
     let t = fractions(truth)?;
     let mut rows: Vec<(String, &Physical)> =

@@ -9,7 +9,6 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use ndarray::Array2;
 use serde::Serialize;
 
 use super::twin::read_params;
@@ -17,9 +16,8 @@ use super::twin::{mesh_or_paper_via, scene_at_size};
 use crate::io_util::write_atomically;
 use crate::report::figure::GroupedBars;
 use crate::twin::identify::Identifiability;
-use crate::twin::{
-    self, load_rgb, Objective, Physical, RenderJob, Renderer, RendererOptions, Reward, Timeouts,
-};
+use crate::twin::jacobian::FiniteDifferences;
+use crate::twin::{self, Objective, Physical, Renderer, RendererOptions, Reward, Timeouts};
 
 /// The finite-difference step, as a fraction of each range (`--step`).
 pub const STEP: f64 = 0.05;
@@ -143,20 +141,6 @@ impl fmt::Display for SensitivityReport {
     }
 }
 
-/// The parameter fractions of each finite-difference render: the base
-/// twice (seeds 0 and 1), then u ∓ step in each parameter, clipped to [0, 1].
-fn design(base: &[f64], step: f64) -> Vec<(Vec<f64>, u64)> {
-    let mut points = vec![(base.to_vec(), 0), (base.to_vec(), 1)];
-    for i in 0..base.len() {
-        for sign in [-1.0, 1.0] {
-            let mut u = base.to_vec();
-            u[i] = (u[i] + sign * step).clamp(0.0, 1.0);
-            points.push((u, 0));
-        }
-    }
-    points
-}
-
 /// The finite-difference renders around `at` and each reward's analysis of
 /// them (with `mask` where a reward needs one); also the renders made.
 pub(crate) fn analyse_at(
@@ -167,41 +151,17 @@ pub(crate) fn analyse_at(
     step: f64,
     tolerance: f64,
 ) -> Result<(Vec<RewardAnalysis>, usize)> {
-    let spec = renderer.scene();
-    let base: Vec<f64> = spec.action_from_physical(at)?.iter().map(|a| 0.5 * (a + 1.0)).collect();
-    let points = design(&base, step);
-    let jobs = points
-        .iter()
-        .enumerate()
-        .map(|(k, (u, seed))| {
-            let action: Vec<f64> = u.iter().map(|x| 2.0 * x - 1.0).collect();
-            Ok(RenderJob::new(spec.physical_from_action(&action)?, format!("fd{k:03}.png"), *seed))
-        })
-        .collect::<Result<Vec<_>>>()?;
-    let bar = crate::progress::bar(jobs.len() as u64, "renders");
-    bar.set_message("finite differences");
-    let rendered = renderer.render(jobs)?;
-    bar.finish_and_clear();
-    let images: Vec<image::RgbImage> =
-        rendered.iter().map(|r| load_rgb(&r.path)).collect::<Result<_, _>>()?;
-    let names: Vec<String> = spec.parameters.iter().map(|p| p.name.clone()).collect();
+    let fd = FiniteDifferences::around(renderer, at, step)?;
+    let names: Vec<String> = renderer.scene().parameters.iter().map(|p| p.name.clone()).collect();
     let mut analyses = Vec::new();
     for &reward in rewards {
-        let objective = Objective::new(reward, &images[0], mask.cloned(), renderer.size())?;
-        let phi: Vec<Vec<f64>> = images.iter().map(|i| objective.whitened(i)).collect::<Result<_, _>>()?;
-        let floor = objective.distance(&images[1])?;
-        let mut jacobian = Array2::zeros((phi[0].len(), names.len()));
-        for i in 0..names.len() {
-            let (minus, plus) = (2 + 2 * i, 3 + 2 * i);
-            let du = points[plus].0[i] - points[minus].0[i];
-            for (r, (p, m)) in phi[plus].iter().zip(&phi[minus]).enumerate() {
-                jacobian[[r, i]] = (p - m) / du;
-            }
-        }
+        let objective = Objective::new(reward, fd.base(), mask.cloned(), renderer.size())?;
+        let floor = objective.distance(fd.base_other_seed())?;
+        let (_, jacobian) = fd.linearise(&objective)?;
         let analysis = Identifiability::analyse(&names, &jacobian, floor, tolerance);
         analyses.push(RewardAnalysis { reward, analysis });
     }
-    Ok((analyses, points.len()))
+    Ok((analyses, fd.renders()))
 }
 
 pub fn sensitivity(opts: &SensitivityOptions) -> Result<SensitivityReport> {

@@ -6,6 +6,7 @@
 pub mod backend;
 pub mod histogram;
 pub mod identify;
+pub mod jacobian;
 pub mod layout;
 pub mod noise;
 pub mod objective;

@@ -381,6 +381,12 @@ impl Objective {
         self.reward.observation_dim()
     }
 
+    /// φ of the target as compared (its noise unmatched): the point the
+    /// refinement's least squares aim at.
+    pub fn whitened_target(&self) -> Result<Vec<f64>, ObjectiveError> {
+        self.whitened(&self.target_image)
+    }
+
     /// φ(render) with distance ≈ ½‖φ(render) − φ(target)‖² near the target:
     /// 2√p per histogram bin (KL ≈ twice the squared Hellinger distance),
     /// √½ of that per region, and the block means in units of the scale.

@@ -305,6 +305,17 @@ impl SceneSpec {
             .collect())
     }
 
+    /// Each parameter as a fraction of its range, in [0, 1] (the unit the
+    /// identifiability analysis, the refinement and the recovery errors use).
+    pub fn fractions_from_physical(&self, physical: &Physical) -> Result<Vec<f64>, ParamError> {
+        Ok(self.action_from_physical(physical)?.iter().map(|a| 0.5 * (a + 1.0)).collect())
+    }
+
+    /// The inverse of [`Self::fractions_from_physical`] (clipped to the ranges).
+    pub fn physical_from_fractions(&self, fractions: &[f64]) -> Result<Physical, ParamError> {
+        self.physical_from_action(&fractions.iter().map(|u| 2.0 * u - 1.0).collect::<Vec<_>>())
+    }
+
     /// Checks names and ranges of physical values (a subset may be given).
     pub fn check_physical(&self, physical: &Physical) -> Result<(), ParamError> {
         for (name, &v) in physical {

@@ -316,6 +316,8 @@ fn align_once(
         budget,
         resolution: (0, 0),
         samples: 0,
+        refine: 0,
+        refine_samples: 0,
         seed: k as u64,
         workers: 2,
         identify: false,

@@ -32,6 +32,13 @@ const SEARCH_SAMPLES: u32 = 16;
 const TARGET_SAMPLES: u32 = 64;
 /// The budgets reported (the last is the search's length).
 const BUDGETS: [usize; 2] = [250, 1000];
+/// A refined run's second stage: the shipped scene's own size (256 × 192)
+/// at the samples where the view identifies the most (BENCHMARKS, "What a
+/// top view identifies"), for at most this many iterations.
+const REFINE_SAMPLES: u32 = 64;
+const REFINE_ITERATIONS: usize = 4;
+/// The refinement's target: 4× its samples, as the search's has.
+const REFINE_TARGET_SAMPLES: u32 = 256;
 /// One search the bench compares: a method on a reward, with the noise of
 /// the renders matched to the target's or not.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -39,22 +46,69 @@ pub struct RecoveryRun {
     method: Method,
     reward: Reward,
     noise_matched: bool,
+    /// Whether the search's best is then refined at the scene's own size
+    /// ([`crate::refine`], as `align --refine`).
+    refined: bool,
 }
 
 impl RecoveryRun {
     /// Every run the bench knows, by the names `--recovery-runs` takes.
-    pub const ALL: [(&'static str, RecoveryRun); 3] = [
+    pub const ALL: [(&'static str, RecoveryRun); 4] = [
+        (
+            "regions-refined",
+            RecoveryRun {
+                method: Method::CmaEs,
+                reward: Reward::Regions,
+                noise_matched: false,
+                refined: true,
+            },
+        ),
         (
             "regions-matched",
-            RecoveryRun { method: Method::CmaEs, reward: Reward::Regions, noise_matched: true },
+            RecoveryRun {
+                method: Method::CmaEs,
+                reward: Reward::Regions,
+                noise_matched: true,
+                refined: false,
+            },
         ),
-        ("regions", RecoveryRun { method: Method::CmaEs, reward: Reward::Regions, noise_matched: false }),
-        ("histogram", RecoveryRun { method: Method::CmaEs, reward: Reward::Histogram, noise_matched: false }),
+        (
+            "regions",
+            RecoveryRun {
+                method: Method::CmaEs,
+                reward: Reward::Regions,
+                noise_matched: false,
+                refined: false,
+            },
+        ),
+        (
+            "histogram",
+            RecoveryRun {
+                method: Method::CmaEs,
+                reward: Reward::Histogram,
+                noise_matched: false,
+                refined: false,
+            },
+        ),
     ];
 
     fn label(&self) -> String {
         let matched = if self.noise_matched { ", noise matched" } else { "" };
-        format!("{} {}{matched}", self.method.name(), self.reward)
+        let refined = if self.refined { ", refined" } else { "" };
+        format!("{} {}{matched}{refined}", self.method.name(), self.reward)
+    }
+
+    /// What each row of its summary reports: the best within each budget,
+    /// then, refined, the refinement's.
+    fn stages(&self) -> Vec<String> {
+        let mut stages: Vec<String> = BUDGETS.iter().map(|b| format!("{b} renders")).collect();
+        if self.refined {
+            stages.push(format!(
+                "{} renders + refinement at 256×192, {REFINE_SAMPLES} spp",
+                BUDGETS.last().unwrap()
+            ));
+        }
+        stages
     }
 }
 
@@ -68,10 +122,7 @@ struct Errors {
 
 impl Errors {
     fn of(spec: &SceneSpec, truth: &Physical, found: &Physical, analysis: &Identifiability) -> Result<Self> {
-        let fractions = |p: &Physical| -> Result<Vec<f64>> {
-            Ok(spec.action_from_physical(p)?.iter().map(|a| 0.5 * (a + 1.0)).collect())
-        };
-        let (t, f) = (fractions(truth)?, fractions(found)?);
+        let (t, f) = (spec.fractions_from_physical(truth)?, spec.fractions_from_physical(found)?);
         let index =
             |name: &str| analysis.parameters.iter().position(|p| p == name).expect("a scene parameter");
         let combinations = analysis
@@ -115,44 +166,40 @@ struct Recovered {
     worst_combination: f64,
 }
 
-/// Each run and budget's errors over the targets: means of the means, worsts of the worsts.
-fn summary_figures(runs: &[RecoveryRun], summary: &[Vec<Recovered>]) -> Vec<Figure> {
+/// Each run and stage's errors over the targets: means of the means, worsts of the worsts.
+fn summary_figures(rows: &[(String, Vec<Recovered>)]) -> Vec<Figure> {
     let mut figures = Vec::new();
-    for (r, run) in runs.iter().enumerate() {
-        for (b, &budget) in BUDGETS.iter().enumerate() {
-            let rows = &summary[r * BUDGETS.len() + b];
-            let finite =
-                |f: fn(&Recovered) -> f64| rows.iter().map(f).filter(|v| v.is_finite()).collect::<Vec<_>>();
-            let avg = |f| {
-                let v = finite(f);
-                v.iter().sum::<f64>() / v.len().max(1) as f64
-            };
-            let max = |f| finite(f).into_iter().fold(0.0, f64::max);
-            let label = format!("{}, {budget} renders", run.label());
-            let fig = |what: &str, value: f64, target: Target| Figure {
-                name: leak(format!("{label}: {what}")),
-                value,
-                unit: "range",
-                target,
-            };
-            figures.push(fig("mean error, all parameters", avg(|r| r.mean), Target::None));
-            figures.push(fig("worst error, all parameters", max(|r| r.worst), Target::None));
-            figures.push(fig(
-                "mean error, identified parameters",
-                avg(|r| r.mean_identified),
-                Target::AtMost(0.05),
-            ));
-            figures.push(fig(
-                "worst error, identified parameters",
-                max(|r| r.worst_identified),
-                Target::AtMost(0.10),
-            ));
-            figures.push(fig(
-                "worst error, identified combinations",
-                max(|r| r.worst_combination),
-                Target::AtMost(0.05),
-            ));
-        }
+    for (label, rows) in rows {
+        let finite =
+            |f: fn(&Recovered) -> f64| rows.iter().map(f).filter(|v| v.is_finite()).collect::<Vec<_>>();
+        let avg = |f| {
+            let v = finite(f);
+            v.iter().sum::<f64>() / v.len().max(1) as f64
+        };
+        let max = |f| finite(f).into_iter().fold(0.0, f64::max);
+        let fig = |what: &str, value: f64, target: Target| Figure {
+            name: leak(format!("{label}: {what}")),
+            value,
+            unit: "range",
+            target,
+        };
+        figures.push(fig("mean error, all parameters", avg(|r| r.mean), Target::None));
+        figures.push(fig("worst error, all parameters", max(|r| r.worst), Target::None));
+        figures.push(fig(
+            "mean error, identified parameters",
+            avg(|r| r.mean_identified),
+            Target::AtMost(0.05),
+        ));
+        figures.push(fig(
+            "worst error, identified parameters",
+            max(|r| r.worst_identified),
+            Target::AtMost(0.10),
+        ));
+        figures.push(fig(
+            "worst error, identified combinations",
+            max(|r| r.worst_combination),
+            Target::AtMost(0.05),
+        ));
     }
     figures
 }
@@ -191,6 +238,21 @@ fn draw_targets(spec: &SceneSpec) -> Result<Vec<Physical>> {
         .collect()
 }
 
+/// The refinement's stage of the bench: a renderer at the scene's own size
+/// and [`REFINE_SAMPLES`], and its hole mask.
+struct RefineStage {
+    renderer: Renderer,
+    mask: image::GrayImage,
+}
+
+/// One target as each stage sees it: rendered at the stage's size with 4× its samples.
+struct Seen<'a> {
+    renderer: &'a Renderer,
+    mask: &'a image::GrayImage,
+    target: image::RgbImage,
+    analyses: Vec<crate::commands::sensitivity::RewardAnalysis>,
+}
+
 pub fn bench_recovery(blender: &Path, dir: &Path, runs: &[RecoveryRun]) -> Result<Vec<Figure>> {
     let dir = dir.join("recovery");
     std::fs::create_dir_all(&dir)?;
@@ -203,39 +265,75 @@ pub fn bench_recovery(blender: &Path, dir: &Path, runs: &[RecoveryRun]) -> Resul
         &RendererOptions::new(blender, &search_scene, &mesh, &dir.join("search")).workers(2),
     )?;
     let full = Renderer::start(&RendererOptions::new(blender, &full_scene, &mesh, &dir.join("full")))?;
+    let refine_stage = if runs.iter().any(|r| r.refined) {
+        std::fs::create_dir_all(dir.join("refine"))?;
+        let scene = scene_at_size(&full_scene, &dir.join("refine"), (0, 0), REFINE_SAMPLES)?;
+        let renderer =
+            Renderer::start(&RendererOptions::new(blender, &scene, &mesh, &dir.join("refine")).workers(2))?;
+        let mask = renderer.hole_mask()?;
+        Some(RefineStage { renderer, mask })
+    } else {
+        None
+    };
     let spec = search_renderer.scene().clone();
     let mask = search_renderer.hole_mask()?;
     let names: Vec<String> = spec.parameters.iter().map(|p| p.name.clone()).collect();
+    let rewards: Vec<Reward> = runs.iter().map(|r| r.reward).collect();
     let mut figures = Vec::new();
-    // Per run: the per-parameter errors at the full budget, over the targets.
+    // Per run: the per-parameter errors of its last stage, over the targets.
     let mut per_parameter: Vec<Vec<f64>> = vec![vec![0.0; names.len()]; runs.len()];
-    let mut summary: Vec<Vec<Recovered>> = vec![Vec::new(); runs.len() * BUDGETS.len()];
+    let mut summary: Vec<(String, Vec<Recovered>)> = runs
+        .iter()
+        .flat_map(|run| {
+            run.stages().into_iter().map(|stage| (format!("{}, {stage}", run.label()), Vec::new()))
+        })
+        .collect();
     for (k, truth) in draw_targets(&spec)?.iter().enumerate() {
         let seed = 1000 + k as u64;
-        let target_job = |name: &str| RenderJob {
-            samples: Some(TARGET_SAMPLES),
+        let target_job = |name: &str, samples: u32| RenderJob {
+            samples: Some(samples),
             ..RenderJob::new(truth.clone(), name, seed)
         };
-        let target =
-            load_rgb(&search_renderer.render(vec![target_job(&format!("target{k}.png"))])?.remove(0).path)?;
+        let render_target = |renderer: &Renderer, samples: u32| -> Result<image::RgbImage> {
+            Ok(load_rgb(
+                &renderer.render(vec![target_job(&format!("target{k}.png"), samples)])?.remove(0).path,
+            )?)
+        };
+        let target = render_target(&search_renderer, TARGET_SAMPLES)?;
         // The micrograph's second exposure, rendered only for runs that match the noise.
         let second_exposure = if runs.iter().any(|r| r.noise_matched) {
-            let job = RenderJob { seed: seed + 500, ..target_job(&format!("target{k}-second.png")) };
+            let job = RenderJob {
+                seed: seed + 500,
+                ..target_job(&format!("target{k}-second.png"), TARGET_SAMPLES)
+            };
             Some(load_rgb(&search_renderer.render(vec![job])?.remove(0).path)?)
         } else {
             None
         };
-        let target_full =
-            load_rgb(&full.render(vec![target_job(&format!("target{k}.png"))])?.remove(0).path)?;
-        let rewards: Vec<Reward> = runs.iter().map(|r| r.reward).collect();
+        let target_full = render_target(&full, TARGET_SAMPLES)?;
         let (analyses, _) = analyse_at(&search_renderer, truth, &rewards, Some(&mask), STEP, TOLERANCE)?;
+        // A refined run's errors are counted over what its refinement's setting identifies.
+        let refine_seen = match &refine_stage {
+            Some(stage) => Some(Seen {
+                renderer: &stage.renderer,
+                mask: &stage.mask,
+                target: render_target(&stage.renderer, REFINE_TARGET_SAMPLES)?,
+                analyses: analyse_at(&stage.renderer, truth, &rewards, Some(&stage.mask), STEP, TOLERANCE)?.0,
+            }),
+            None => None,
+        };
         // The full-size floor: the truth at the search's seed and samples, against the target.
         let kl_full = |p: &Physical, name: &str| -> Result<f64> {
             let image = load_rgb(&full.render(vec![RenderJob::new(p.clone(), name, 0)])?.remove(0).path)?;
             Ok(Histogram::of_rgb(&target_full).kl_from(&Histogram::of_rgb(&image)))
         };
         let floor = kl_full(truth, "truth.png")?;
+        let mut row = 0;
         for (r, run) in runs.iter().enumerate() {
+            let analyses = match (&refine_seen, run.refined) {
+                (Some(seen), true) => &seen.analyses,
+                _ => &analyses,
+            };
             let analysis =
                 &analyses.iter().find(|a| a.reward == run.reward).expect("analysed above").analysis;
             let mut objective = Objective::new(run.reward, &target, Some(mask.clone()), SEARCH_SIZE)?;
@@ -246,59 +344,92 @@ pub fn bench_recovery(blender: &Path, dir: &Path, runs: &[RecoveryRun]) -> Resul
                 search(run.method, search_renderer, &objective, *BUDGETS.last().unwrap(), k as u64)?;
             search_renderer = back;
             let label = run.label();
+            // At each stage, the best within it.
+            let mut bests: Vec<Physical> =
+                BUDGETS.iter().map(|&b| found.best_within(b).unwrap_or(&found.best_params).clone()).collect();
             // Below 1: the objective ranks the truth first and the search missed it;
             // above: the objective prefers a scene that is not the truth.
-            let at_truth = crate::search::distance_at(&search_renderer, &objective, truth)?;
+            let (at_truth, at_best, setting) = match (&refine_seen, run.refined) {
+                (Some(seen), true) => {
+                    let objective = Objective::new(
+                        run.reward,
+                        &seen.target,
+                        Some(seen.mask.clone()),
+                        seen.renderer.size(),
+                    )?;
+                    let refined = crate::refine::refine(
+                        seen.renderer,
+                        &objective,
+                        &found.best_params,
+                        REFINE_ITERATIONS,
+                        STEP,
+                    )?;
+                    figures.push(Figure {
+                        name: leak(format!(
+                            "target {k}, {label}: renders of the refinement ({} iterations)",
+                            refined.iterations.len()
+                        )),
+                        value: refined.renders as f64,
+                        unit: "",
+                        target: Target::None,
+                    });
+                    bests.push(refined.best_params.clone());
+                    let at_truth = crate::search::distance_at(seen.renderer, &objective, truth)?;
+                    (at_truth, refined.best_distance, format!("256×192, {REFINE_SAMPLES} spp"))
+                }
+                _ => (
+                    crate::search::distance_at(&search_renderer, &objective, truth)?,
+                    found.best_kl,
+                    format!("{}×{}, {SEARCH_SAMPLES} spp", SEARCH_SIZE.0, SEARCH_SIZE.1),
+                ),
+            };
             let name = format!(
-                "target {k}, {label}: the objective at the truth / at the best found ({at_truth:.4} / {:.4})",
-                found.best_kl
+                "target {k}, {label}: the objective at the truth / at the best found, {setting} ({at_truth:.4} / {at_best:.4})"
             );
             figures.push(Figure {
                 name: leak(name),
-                value: at_truth / found.best_kl,
+                value: at_truth / at_best,
                 unit: "×",
                 target: Target::None,
             });
-            for (b, &budget) in BUDGETS.iter().enumerate() {
-                let best = found.best_within(budget).unwrap_or(&found.best_params);
+            for (stage, best) in bests.iter().enumerate() {
                 let e = Errors::of(&spec, truth, best, analysis)?;
                 let recovered = e.recovered();
-                summary[r * BUDGETS.len() + b].push(recovered);
-                if budget == *BUDGETS.last().unwrap() {
-                    per_parameter[r]
-                        .iter_mut()
-                        .zip(&e.per_parameter)
-                        .for_each(|(s, v)| *s += v / TARGETS as f64);
-                    let ratio = kl_full(best, "best.png")? / floor;
-                    let name = format!("target {k}, {label}: full-size KL / floor ({floor:.4})");
-                    figures.push(Figure {
-                        name: leak(name),
-                        value: ratio,
-                        unit: "×",
-                        target: Target::AtMost(2.0),
-                    });
-                    let seen = e.identified.iter().filter(|x| **x).count();
-                    // No mean over no parameter: say so rather than print NaN over its target.
-                    figures.push(if seen == 0 {
-                        Figure {
-                            name: leak(format!("target {k}, {label}: parameters the view identifies here")),
-                            value: 0.0,
-                            unit: "",
-                            target: Target::None,
-                        }
-                    } else {
-                        Figure {
-                            name: leak(format!("target {k}, {label}: mean error of the {seen} identified")),
-                            value: recovered.mean_identified,
-                            unit: "range",
-                            target: Target::AtMost(0.05),
-                        }
-                    });
+                summary[row + stage].1.push(recovered);
+                if stage + 1 < bests.len() {
+                    continue;
                 }
+                per_parameter[r].iter_mut().zip(&e.per_parameter).for_each(|(s, v)| *s += v / TARGETS as f64);
+                let ratio = kl_full(best, "best.png")? / floor;
+                let name = format!("target {k}, {label}: full-size KL / floor ({floor:.4})");
+                figures.push(Figure {
+                    name: leak(name),
+                    value: ratio,
+                    unit: "×",
+                    target: Target::AtMost(2.0),
+                });
+                let seen = e.identified.iter().filter(|x| **x).count();
+                // No mean over no parameter: say so rather than print NaN over its target.
+                figures.push(if seen == 0 {
+                    Figure {
+                        name: leak(format!("target {k}, {label}: parameters the view identifies here")),
+                        value: 0.0,
+                        unit: "",
+                        target: Target::None,
+                    }
+                } else {
+                    Figure {
+                        name: leak(format!("target {k}, {label}: mean error of the {seen} identified")),
+                        value: recovered.mean_identified,
+                        unit: "range",
+                        target: Target::AtMost(0.05),
+                    }
+                });
             }
+            row += bests.len();
         }
     }
-    figures.extend(summary_figures(runs, &summary));
+    figures.extend(summary_figures(&summary));
     draw_recovery(&dir.join("recovery.png"), runs, names, &per_parameter)?;
     Ok(figures)
 }

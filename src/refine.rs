@@ -1,0 +1,235 @@
+//! Multi-fidelity alignment's second stage: a search's best, refined at a
+//! costlier render setting where the view identifies more parameters
+//! (BENCHMARKS.md, "What a top view identifies": 6 of 10 at 256 × 192 and
+//! 64 spp under the regions reward, 1 at the search's 128 × 96 and 16 spp).
+//!
+//! Near the target an objective's distance is ½‖φ(u) − φ_t‖² in its whitened
+//! features (see `twin::objective`), so the refinement is Levenberg–Marquardt
+//! on φ: each iteration linearises φ by finite differences around the best
+//! point (2n + 2 renders, [`FiniteDifferences`]), takes the damped
+//! Gauss–Newton step δ = −(JᵀJ + μI)⁻¹Jᵀr for a few dampings μ at once (one
+//! render each, rendered in parallel), and keeps the best candidate if it
+//! lowers the distance; when none does, it has converged at this setting's
+//! noise. The damping is isotropic, in units of JᵀJ's largest eigenvalue:
+//! the directions the view barely sees move little instead of being thrown
+//! to the box's faces by a near-singular solve, and a search cannot tell
+//! those directions either. Every candidate is rendered with the finite
+//! differences' Cycles seed, so that two points differ by their parameters
+//! and not by their noise.
+
+use std::path::PathBuf;
+
+use ndarray::Array1;
+use serde::Serialize;
+
+use crate::math::symmetric_eigen;
+use crate::twin::jacobian::FiniteDifferences;
+use crate::twin::{Objective, Physical, RenderJob, Renderer, TwinError};
+
+/// The dampings tried at once, × JᵀJ's largest eigenvalue: from nearly
+/// Gauss–Newton (directions down to 1 % of the best-seen one's singular
+/// value move freely) to nearly a gradient step.
+pub const DAMPINGS: [f64; 4] = [1e-4, 1e-3, 1e-2, 1e-1];
+/// When no candidate lowers the distance, the same linearisation is tried
+/// again with the dampings × this (shorter steps, 4 renders), this many times.
+pub const MORE_DAMPING: f64 = 1e4;
+pub const RETRIES: usize = 1;
+/// The largest move of one parameter in one iteration, as a fraction of its
+/// range: the linearisation holds over a few finite-difference steps, not
+/// across the box.
+pub const MAX_MOVE: f64 = 0.25;
+
+/// One iteration: where it ended.
+#[derive(Debug, Clone, Serialize)]
+pub struct Iteration {
+    /// Renders of the refinement so far.
+    pub renders: usize,
+    /// The best distance after it.
+    pub distance: f64,
+    /// The damping of the accepted step; none when no candidate was better.
+    pub damping: Option<f64>,
+    /// Every candidate tried: (damping, distance).
+    pub candidates: Vec<(f64, f64)>,
+    /// The accepted step's largest move, as a fraction of a range.
+    pub largest_move: f64,
+}
+
+/// What a refinement found.
+#[derive(Debug, Clone, Serialize)]
+pub struct Refinement {
+    pub resolution: (u32, u32),
+    pub samples: u32,
+    pub renders: usize,
+    /// The distance at the start point, at this setting.
+    pub start_distance: f64,
+    pub best_distance: f64,
+    pub best_params: Physical,
+    /// A copy of the best render, in the renderer's folder.
+    pub best_image: PathBuf,
+    pub iterations: Vec<Iteration>,
+    /// Whether it stopped because no step lowered the distance (rather than
+    /// after the iterations it was given).
+    pub converged: bool,
+}
+
+/// Refines `start` on `renderer` for at most `iterations` Levenberg–Marquardt
+/// iterations of (2n + 2) + [`DAMPINGS`] renders each (and 4 more per retry),
+/// with finite-difference steps of `step` (a fraction of each range).
+pub fn refine(
+    renderer: &Renderer,
+    objective: &Objective,
+    start: &Physical,
+    iterations: usize,
+    step: f64,
+) -> Result<Refinement, TwinError> {
+    let spec = renderer.scene();
+    let scoring = |source| TwinError::Objective { path: renderer.out_dir().join("fd000.png"), source };
+    let target = objective.whitened_target().map_err(scoring)?;
+    let best_image = renderer.out_dir().join("best-refined.png");
+    let mut u = spec.fractions_from_physical(start)?;
+    let mut result = Refinement {
+        resolution: renderer.size(),
+        samples: spec.render.samples,
+        renders: 0,
+        start_distance: f64::NAN,
+        best_distance: f64::INFINITY,
+        best_params: start.clone(),
+        best_image: best_image.clone(),
+        iterations: Vec::new(),
+        converged: false,
+    };
+    let save = |image: &image::RgbImage| {
+        image
+            .save(&best_image)
+            .map_err(|e| TwinError::Io { path: best_image.clone(), source: std::io::Error::other(e) })
+    };
+    for _ in 0..iterations {
+        if crate::interrupt::requested() {
+            break;
+        }
+        let fd = FiniteDifferences::around(renderer, &spec.physical_from_fractions(&u)?, step)?;
+        result.renders += fd.renders();
+        let (phi, jacobian) = fd.linearise(objective).map_err(scoring)?;
+        if result.iterations.is_empty() {
+            // The start, rendered at this setting: the bar every step must clear.
+            result.start_distance = objective.distance(fd.base()).map_err(scoring)?;
+            result.best_distance = result.start_distance;
+            save(fd.base())?;
+        }
+        let residual = Array1::from_iter(phi.iter().zip(&target).map(|(p, t)| p - t));
+        let mut tried = Vec::new();
+        let mut accepted = None;
+        for retry in 0..=RETRIES {
+            let dampings = DAMPINGS.map(|d| d * MORE_DAMPING.powi(retry as i32));
+            let candidates = damped_steps(&jacobian, &residual, &u, &dampings);
+            let jobs = candidates
+                .iter()
+                .enumerate()
+                .map(|(k, c)| {
+                    Ok(RenderJob::new(spec.physical_from_fractions(c)?, format!("refine{k}.png"), 0))
+                })
+                .collect::<Result<Vec<_>, TwinError>>()?;
+            let scored = renderer.score(objective, jobs)?;
+            result.renders += scored.len();
+            tried.extend(dampings.iter().zip(&scored).map(|(d, s)| (*d, s.distance)));
+            let (k, best) = scored
+                .iter()
+                .enumerate()
+                .min_by(|a, b| a.1.distance.total_cmp(&b.1.distance))
+                .expect("one candidate per damping");
+            if best.distance < result.best_distance {
+                std::fs::copy(&best.rendered.path, &best_image)
+                    .map_err(|source| TwinError::Io { path: best_image.clone(), source })?;
+                let largest_move =
+                    candidates[k].iter().zip(&u).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+                u = candidates[k].clone();
+                result.best_distance = best.distance;
+                result.best_params = spec.physical_from_fractions(&u)?;
+                accepted = Some((dampings[k], largest_move));
+                break;
+            }
+        }
+        result.iterations.push(Iteration {
+            renders: result.renders,
+            distance: result.best_distance,
+            damping: accepted.map(|a| a.0),
+            candidates: tried,
+            largest_move: accepted.map_or(0.0, |a| a.1),
+        });
+        let accepted = accepted.is_some();
+        tracing::info!(
+            distance = result.best_distance,
+            renders = result.renders,
+            accepted,
+            "refinement step"
+        );
+        if !accepted {
+            result.converged = true;
+            break;
+        }
+    }
+    Ok(result)
+}
+
+/// The points u + δ(μ) for each damping μ of `dampings`, with
+/// δ = −(JᵀJ + μ λ_max I)⁻¹ Jᵀr scaled down to [`MAX_MOVE`] and the point
+/// clipped to the box.
+fn damped_steps(
+    jacobian: &ndarray::Array2<f64>,
+    residual: &Array1<f64>,
+    u: &[f64],
+    dampings: &[f64],
+) -> Vec<Vec<f64>> {
+    let gradient = jacobian.t().dot(residual);
+    let (values, vectors) = symmetric_eigen(&jacobian.t().dot(jacobian));
+    let top = values.iter().copied().fold(f64::MIN_POSITIVE, f64::max);
+    dampings
+        .iter()
+        .map(|&mu| {
+            let mut delta = Array1::<f64>::zeros(u.len());
+            for (k, &l) in values.iter().enumerate() {
+                let v = vectors.column(k);
+                delta.scaled_add(-v.dot(&gradient) / (l.max(0.0) + mu * top), &v);
+            }
+            let largest = delta.iter().fold(0.0f64, |m, d| m.max(d.abs()));
+            let scale = if largest > MAX_MOVE { MAX_MOVE / largest } else { 1.0 };
+            u.iter().zip(&delta).map(|(x, d)| (x + scale * d).clamp(0.0, 1.0)).collect()
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ndarray::{arr1, arr2};
+
+    /// Gauss–Newton on a linear φ(u) = J u: the least-damped step lands on
+    /// the minimum along the seen directions and leaves the unseen one alone.
+    #[test]
+    fn the_least_damped_step_solves_a_linear_model_and_keeps_unseen_directions() {
+        // φ sees u0 strongly, u1 weakly, u2 not at all.
+        let jacobian = arr2(&[[10.0, 0.0, 0.0], [0.0, 3.0, 0.0], [0.0, 0.0, 0.0]]);
+        let (u, truth) = ([0.5, 0.5, 0.5], [0.6, 0.42, 0.9]);
+        let residual = arr1(&[10.0 * (u[0] - truth[0]), 3.0 * (u[1] - truth[1]), 0.0]);
+        let steps = damped_steps(&jacobian, &residual, &u, &DAMPINGS);
+        let gauss_newton = &steps[0];
+        assert!((gauss_newton[0] - 0.6).abs() < 1e-3, "{gauss_newton:?}");
+        assert!((gauss_newton[1] - 0.42).abs() < 1e-3, "{gauss_newton:?}");
+        assert_eq!(gauss_newton[2], 0.5, "a direction the view does not see must not move");
+        // More damping, shorter steps along the weak direction.
+        let moved = |s: &Vec<f64>| (s[1] - u[1]).abs();
+        assert!(steps.windows(2).all(|w| moved(&w[1]) <= moved(&w[0])), "{steps:?}");
+    }
+
+    #[test]
+    fn a_step_is_cut_to_the_largest_move_and_kept_in_the_box() {
+        let jacobian = arr2(&[[1.0, 0.0], [0.0, 1.0]]);
+        // The minimum is far outside the box along u0.
+        let residual = arr1(&[-2.0, 0.1]);
+        let steps = damped_steps(&jacobian, &residual, &[0.9, 0.5], &DAMPINGS);
+        let s = &steps[0];
+        assert_eq!(s[0], 1.0, "clipped to the box: {s:?}");
+        // Scaled as a whole: u1 moves by MAX_MOVE × 0.1 / 2.
+        assert!((s[1] - (0.5 - MAX_MOVE * 0.05)).abs() < 1e-6, "{s:?}");
+    }
+}

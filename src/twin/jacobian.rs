@@ -1,0 +1,87 @@
+//! Finite differences of an objective's whitened features φ with respect to
+//! the parameters in fractions of their ranges: the Jacobian that both the
+//! identifiability analysis (`tgv-twin sensitivity`) and the refinement of a
+//! search's best ([`crate::refine`]) rest on. One set of renders serves every
+//! reward: the base twice (Cycles seeds 0 and 1: the noise floor), then
+//! u ∓ step in each parameter with seed 0 (common random numbers, so that the
+//! differences carry the parameter and not the noise).
+
+use ndarray::Array2;
+
+use super::{load_rgb, Objective, ObjectiveError, Physical, RenderJob, Renderer, TwinError};
+
+/// The renders around one point, and where each was made.
+pub struct FiniteDifferences {
+    /// Each render's parameters as fractions of the ranges, in [`design`]'s order.
+    pub points: Vec<Vec<f64>>,
+    pub images: Vec<image::RgbImage>,
+}
+
+/// The parameter fractions of each finite-difference render and its seed:
+/// the base twice (seeds 0 and 1), then u ∓ step in each parameter, clipped
+/// to [0, 1].
+fn design(base: &[f64], step: f64) -> Vec<(Vec<f64>, u64)> {
+    let mut points = vec![(base.to_vec(), 0), (base.to_vec(), 1)];
+    for i in 0..base.len() {
+        for sign in [-1.0, 1.0] {
+            let mut u = base.to_vec();
+            u[i] = (u[i] + sign * step).clamp(0.0, 1.0);
+            points.push((u, 0));
+        }
+    }
+    points
+}
+
+impl FiniteDifferences {
+    /// Renders the 2n + 2 points around `at` (`step` a fraction of each range).
+    pub fn around(renderer: &Renderer, at: &Physical, step: f64) -> Result<Self, TwinError> {
+        let spec = renderer.scene();
+        let base = spec.fractions_from_physical(at)?;
+        let design = design(&base, step);
+        let jobs = design
+            .iter()
+            .enumerate()
+            .map(|(k, (u, seed))| {
+                Ok(RenderJob::new(spec.physical_from_fractions(u)?, format!("fd{k:03}.png"), *seed))
+            })
+            .collect::<Result<Vec<_>, TwinError>>()?;
+        let bar = crate::progress::bar(jobs.len() as u64, "renders");
+        bar.set_message("finite differences");
+        let rendered = renderer.render(jobs)?;
+        bar.finish_and_clear();
+        let images = rendered.iter().map(|r| load_rgb(&r.path)).collect::<Result<_, _>>()?;
+        Ok(Self { points: design.into_iter().map(|(u, _)| u).collect(), images })
+    }
+
+    /// The number of renders made.
+    pub fn renders(&self) -> usize {
+        self.images.len()
+    }
+
+    /// The base point's render at seed 0.
+    pub fn base(&self) -> &image::RgbImage {
+        &self.images[0]
+    }
+
+    /// The base's render with the other seed: its distance to the base is the noise floor.
+    pub fn base_other_seed(&self) -> &image::RgbImage {
+        &self.images[1]
+    }
+
+    /// φ at the base (seed 0) and J = ∂φ/∂u (features × parameters), by
+    /// central differences (one-sided where the step met the box).
+    pub fn linearise(&self, objective: &Objective) -> Result<(Vec<f64>, Array2<f64>), ObjectiveError> {
+        let mut phi: Vec<Vec<f64>> =
+            self.images.iter().map(|i| objective.whitened(i)).collect::<Result<_, _>>()?;
+        let n = self.points[0].len();
+        let mut jacobian = Array2::zeros((phi[0].len(), n));
+        for i in 0..n {
+            let (minus, plus) = (2 + 2 * i, 3 + 2 * i);
+            let du = self.points[plus][i] - self.points[minus][i];
+            for (r, (p, m)) in phi[plus].iter().zip(&phi[minus]).enumerate() {
+                jacobian[[r, i]] = (p - m) / du;
+            }
+        }
+        Ok((phi.swap_remove(0), jacobian))
+    }
+}
