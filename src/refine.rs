@@ -24,7 +24,7 @@ use serde::Serialize;
 
 use crate::math::symmetric_eigen;
 use crate::twin::jacobian::FiniteDifferences;
-use crate::twin::{Objective, Physical, RenderJob, Renderer, TwinError};
+use crate::twin::{load_rgb, NoiseMatch, Objective, Physical, RenderJob, Renderer, TwinError};
 
 /// The dampings tried at once, × JᵀJ's largest eigenvalue: from nearly
 /// Gauss–Newton (directions down to 1 % of the best-seen one's singular
@@ -70,21 +70,34 @@ pub struct Refinement {
     /// Whether it stopped because no step lowered the distance (rather than
     /// after the iterations it was given).
     pub converged: bool,
+    /// With a second exposure of the target: the best point's noise (from
+    /// its iteration's two seeds), the target's, and the reference both are
+    /// compared at.
+    pub noise_match: Option<NoiseMatch>,
 }
 
 /// Refines `start` on `renderer` for at most `iterations` Levenberg–Marquardt
 /// iterations of (2n + 2) + [`DAMPINGS`] renders each (and 4 more per retry),
 /// with finite-difference steps of `step` (a fraction of each range).
+///
+/// With `second_exposure` (another image of the target's field, at its size)
+/// the noise is matched as `align --second-exposure` matches it: the
+/// target's histograms and the renders' are blurred up to a reference above
+/// both, each render's noise taken as its iteration's base point's, measured
+/// from the base's two seeds. Unmatched, a target less noisy than the
+/// renders (a micrograph against a path trace) pulls the minimum away from
+/// the truth (BENCHMARKS.md, "Refinement at full size"). Also gives the
+/// objective as it compared (matched or not), for [`distance_at`].
 pub fn refine(
     renderer: &Renderer,
     objective: &Objective,
+    second_exposure: Option<&image::RgbImage>,
     start: &Physical,
-    iterations: usize,
-    step: f64,
-) -> Result<Refinement, TwinError> {
+    (iterations, step): (usize, f64),
+) -> Result<(Refinement, Objective), TwinError> {
     let spec = renderer.scene();
     let scoring = |source| TwinError::Objective { path: renderer.out_dir().join("fd000.png"), source };
-    let target = objective.whitened_target().map_err(scoring)?;
+    let mut objective = objective.clone();
     let best_image = renderer.out_dir().join("best-refined.png");
     let mut u = spec.fractions_from_physical(start)?;
     let mut result = Refinement {
@@ -97,6 +110,7 @@ pub fn refine(
         best_image: best_image.clone(),
         iterations: Vec::new(),
         converged: false,
+        noise_match: None,
     };
     let save = |image: &image::RgbImage| {
         image
@@ -109,13 +123,19 @@ pub fn refine(
         }
         let fd = FiniteDifferences::around(renderer, &spec.physical_from_fractions(&u)?, step)?;
         result.renders += fd.renders();
-        let (phi, jacobian) = fd.linearise(objective).map_err(scoring)?;
+        let own = objective.noise_levels(fd.base(), fd.base_other_seed()).map_err(scoring)?;
+        if let (Some(second), true) = (second_exposure, result.iterations.is_empty()) {
+            result.noise_match = Some(objective.match_noise(second, &own).map_err(scoring)?.clone());
+        }
+        let own = objective.is_noise_matched().then_some(own);
+        let (phi, jacobian) = fd.linearise(&objective, own.as_ref()).map_err(scoring)?;
         if result.iterations.is_empty() {
             // The start, rendered at this setting: the bar every step must clear.
-            result.start_distance = objective.distance(fd.base()).map_err(scoring)?;
+            result.start_distance = objective.distance_at_noise(fd.base(), own.as_ref()).map_err(scoring)?;
             result.best_distance = result.start_distance;
             save(fd.base())?;
         }
+        let target = objective.whitened_target();
         let residual = Array1::from_iter(phi.iter().zip(&target).map(|(p, t)| p - t));
         let mut tried = Vec::new();
         let mut accepted = None;
@@ -129,21 +149,31 @@ pub fn refine(
                     Ok(RenderJob::new(spec.physical_from_fractions(c)?, format!("refine{k}.png"), 0))
                 })
                 .collect::<Result<Vec<_>, TwinError>>()?;
-            let scored = renderer.score(objective, jobs)?;
-            result.renders += scored.len();
-            tried.extend(dampings.iter().zip(&scored).map(|(d, s)| (*d, s.distance)));
-            let (k, best) = scored
+            let rendered = renderer.render(jobs)?;
+            result.renders += rendered.len();
+            let distances = rendered
+                .iter()
+                .map(|r| {
+                    let image = load_rgb(&r.path)?;
+                    objective.distance_at_noise(&image, own.as_ref()).map_err(scoring)
+                })
+                .collect::<Result<Vec<f64>, TwinError>>()?;
+            tried.extend(dampings.iter().copied().zip(distances.iter().copied()));
+            let (k, &best) = distances
                 .iter()
                 .enumerate()
-                .min_by(|a, b| a.1.distance.total_cmp(&b.1.distance))
+                .min_by(|a, b| a.1.total_cmp(b.1))
                 .expect("one candidate per damping");
-            if best.distance < result.best_distance {
-                std::fs::copy(&best.rendered.path, &best_image)
+            if best < result.best_distance {
+                std::fs::copy(&rendered[k].path, &best_image)
                     .map_err(|source| TwinError::Io { path: best_image.clone(), source })?;
                 let largest_move =
                     candidates[k].iter().zip(&u).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
                 u = candidates[k].clone();
-                result.best_distance = best.distance;
+                result.best_distance = best;
+                result.noise_match = objective
+                    .noise_match()
+                    .map(|m| NoiseMatch { renders: own.clone().expect("matched"), ..m.clone() });
                 result.best_params = spec.physical_from_fractions(&u)?;
                 accepted = Some((dampings[k], largest_move));
                 break;
@@ -168,7 +198,21 @@ pub fn refine(
             break;
         }
     }
-    Ok(result)
+    Ok((result, objective))
+}
+
+/// The distance at `params` as the refinement scores a point with
+/// `objective` (the one it gives back): rendered with seed 0, its noise from
+/// seeds 0 and 1.
+pub fn distance_at(renderer: &Renderer, objective: &Objective, params: &Physical) -> Result<f64, TwinError> {
+    let jobs = [0, 1].map(|seed| RenderJob::new(params.clone(), format!("at{seed}.png"), seed)).into();
+    let rendered = renderer.render(jobs)?;
+    let [a, b] = [&rendered[0].path, &rendered[1].path].map(|p| load_rgb(p));
+    let (a, b) = (a?, b?);
+    let scoring = |source| TwinError::Objective { path: rendered[0].path.clone(), source };
+    let own =
+        objective.is_noise_matched().then(|| objective.noise_levels(&a, &b)).transpose().map_err(scoring)?;
+    objective.distance_at_noise(&a, own.as_ref()).map_err(scoring)
 }
 
 /// The points u + δ(μ) for each damping μ of `dampings`, with

@@ -75,8 +75,9 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
         assert!(o.status.success(), "{}", stderr(&o));
     }
     let matched = ["--no-identify", "--second-exposure", second.to_str().unwrap()];
-    // Refined at the scene's own size (128 × 96) for one iteration at 2 spp.
-    let refined = ["--refine", "1", "--refine-samples", "2"];
+    // Refined at the scene's own size (128 × 96) for one iteration at 2 spp,
+    // the noise matched in both stages.
+    let refined = ["--refine", "1", "--refine-samples", "2", "--second-exposure", second.to_str().unwrap()];
     let mut methods: Vec<(&str, &str, &[&str])> =
         vec![("cma-es", "cma-es", &[]), ("random", "matched", &matched), ("cma-es", "refined", &refined)];
     if cfg!(feature = "rl") {
@@ -110,7 +111,7 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
         } else {
             assert!(report["identifiability"].is_null());
         }
-        if name == "matched" {
+        if extra.contains(&"--second-exposure") {
             // Each point is a pair of half-sample renders; align.json gives
             // the best point's noise, the target's and the reference.
             for side in ["renders", "target", "reference"] {
@@ -138,6 +139,9 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
             // best_params.json holds the refinement's best, not the search's.
             assert_eq!(best_params_of(&out), refinement["best_params"]);
             assert!(out.join("search/refine/renders/best-refined.png").is_file());
+            let reference =
+                refinement["noise_match"]["reference"]["glass"]["mean"].as_f64().unwrap_or(f64::NAN);
+            assert!(reference > 1.0 && reference < 80.0, "{}", refinement["noise_match"]);
         } else {
             assert!(refinement.is_null());
         }

@@ -541,7 +541,8 @@ fn policy_search(
 }
 
 /// The search's best refined at the scene's own size with the refinement's
-/// samples ([`crate::refine`]), and the analysis at the refined point when asked for.
+/// samples ([`crate::refine`]; the noise matched with `--second-exposure`),
+/// and the analysis at the refined point when asked for.
 fn refine_at_full_size(
     opts: &AlignOptions,
     blender: &Path,
@@ -560,7 +561,9 @@ fn refine_at_full_size(
     )?;
     // The search's mask is of the search's size: this size's is rendered.
     let objective = renderer.objective(opts.reward, &opts.target, None)?;
-    let refined = crate::refine::refine(&renderer, &objective, start, opts.refine, STEP)?;
+    let second = opts.second_exposure.as_deref().map(load_rgb).transpose()?;
+    let (refined, _) =
+        crate::refine::refine(&renderer, &objective, second.as_ref(), start, (opts.refine, STEP))?;
     let analysis = if opts.identify {
         analyse_at(&renderer, &refined.best_params, &[opts.reward], objective.mask(), STEP, TOLERANCE)?
             .0

@@ -157,7 +157,7 @@ pub(crate) fn analyse_at(
     for &reward in rewards {
         let objective = Objective::new(reward, fd.base(), mask.cloned(), renderer.size())?;
         let floor = objective.distance(fd.base_other_seed())?;
-        let (_, jacobian) = fd.linearise(&objective)?;
+        let (_, jacobian) = fd.linearise(&objective, None)?;
         let analysis = Identifiability::analyse(&names, &jacobian, floor, tolerance);
         analyses.push(RewardAnalysis { reward, analysis });
     }

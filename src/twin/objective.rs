@@ -267,6 +267,11 @@ impl Objective {
         Ok(&self.matched.insert((noise, features)).0)
     }
 
+    /// The noises once matched ([`Self::match_noise`]).
+    pub fn noise_match(&self) -> Option<&NoiseMatch> {
+        self.matched.as_ref().map(|m| &m.0)
+    }
+
     /// Whether [`Self::match_noise`] set the noise to match.
     pub fn is_noise_matched(&self) -> bool {
         self.matched.is_some()
@@ -381,10 +386,45 @@ impl Objective {
         self.reward.observation_dim()
     }
 
-    /// φ of the target as compared (its noise unmatched): the point the
-    /// refinement's least squares aim at.
-    pub fn whitened_target(&self) -> Result<Vec<f64>, ObjectiveError> {
-        self.whitened(&self.target_image)
+    /// φ of the target as compared (at the reference noise once matched):
+    /// the point the refinement's least squares aim at.
+    pub fn whitened_target(&self) -> Vec<f64> {
+        self.whitened_features(self.compared_target())
+    }
+
+    /// The target's features as every render is compared with them.
+    fn compared_target(&self) -> &Features {
+        self.matched.as_ref().map_or(&self.target, |m| &m.1)
+    }
+
+    /// What brings a render of noise `own` to the reference, once matched.
+    fn blur_from(&self, own: Option<&NoiseLevels>) -> Blur {
+        match (&self.matched, own) {
+            (Some((noise, _)), Some(own)) => Blur::between(own, &noise.reference),
+            _ => Blur::none(),
+        }
+    }
+
+    /// The distance of one render whose noise is known from elsewhere (`own`:
+    /// the refinement measures it once per iteration, from two seeds of its
+    /// base point), at the reference noise once matched; else [`Self::distance`].
+    pub fn distance_at_noise(
+        &self,
+        render: &RgbImage,
+        own: Option<&NoiseLevels>,
+    ) -> Result<f64, ObjectiveError> {
+        self.check(render)?;
+        Ok(self.distance_between(self.compared_target(), &self.features_of(render, &self.blur_from(own))))
+    }
+
+    /// [`Self::whitened`] of a render of noise `own`, at the reference noise once matched.
+    pub fn whitened_at_noise(
+        &self,
+        render: &RgbImage,
+        own: Option<&NoiseLevels>,
+    ) -> Result<Vec<f64>, ObjectiveError> {
+        self.check(render)?;
+        Ok(self.whitened_features(&self.features_of(render, &self.blur_from(own))))
     }
 
     /// φ(render) with distance ≈ ½‖φ(render) − φ(target)‖² near the target:
@@ -392,7 +432,10 @@ impl Objective {
     /// √½ of that per region, and the block means in units of the scale.
     pub fn whitened(&self, render: &RgbImage) -> Result<Vec<f64>, ObjectiveError> {
         self.check(render)?;
-        let f = self.features_of(render, &Blur::none());
+        Ok(self.whitened_features(&self.features_of(render, &Blur::none())))
+    }
+
+    fn whitened_features(&self, f: &Features) -> Vec<f64> {
         let hellinger =
             |h: &Histogram, weight: f64| h.0.iter().map(|p| weight * 2.0 * p.sqrt()).collect::<Vec<_>>();
         let mut out = Vec::new();
@@ -409,7 +452,7 @@ impl Objective {
             let scale = 255.0 / BLOCK_LEVELS / (b.len() as f64).sqrt();
             out.extend(b.iter().map(|v| v * scale));
         }
-        Ok(out)
+        out
     }
 }
 
@@ -551,6 +594,17 @@ mod tests {
         let brightness = |i: &RgbImage| i.iter().map(|&v| v as f64).sum::<f64>() / i.len() as f64;
         let (a, b) = pair(12, 3);
         assert!((brightness(&mean) - 0.5 * (brightness(&a) + brightness(&b))).abs() < 0.02);
+        // One render whose noise is known from elsewhere (the refinement's
+        // base pair) is compared as a pair's mean is: the texture comes back,
+        // and the whitened features give that distance to second order.
+        let single = |w: i32, seed: u64| textured(w, 8.0, seed).0;
+        let own = o.noise_levels(&single(4, 21), &single(4, 22)).unwrap();
+        let at = |w: i32| o.distance_at_noise(&single(w, 5), Some(&own)).unwrap();
+        let best_single = (0..=20).min_by(|&a, &b| at(a).total_cmp(&at(b))).unwrap();
+        assert!((11..=13).contains(&best_single), "one render at a known noise: w {best_single}");
+        let (phi, target) = (o.whitened_at_noise(&single(14, 5), Some(&own)).unwrap(), o.whitened_target());
+        let half_sq: f64 = 0.5 * phi.iter().zip(&target).map(|(x, y)| (x - y).powi(2)).sum::<f64>();
+        assert!((half_sq / at(14) - 1.0).abs() < 0.3, "½‖Δφ‖² {half_sq} against D {}", at(14));
         let e = o.match_noise(&RgbImage::new(32, 24), &start).unwrap_err();
         assert!(matches!(e, ObjectiveError::SecondExposure { .. }), "{e}");
     }

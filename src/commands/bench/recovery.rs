@@ -94,7 +94,7 @@ impl RecoveryRun {
 
     fn label(&self) -> String {
         let matched = if self.noise_matched { ", noise matched" } else { "" };
-        let refined = if self.refined { ", refined" } else { "" };
+        let refined = if self.refined { ", refined (noise matched)" } else { "" };
         format!("{} {}{matched}{refined}", self.method.name(), self.reward)
     }
 
@@ -250,6 +250,9 @@ struct Seen<'a> {
     renderer: &'a Renderer,
     mask: &'a image::GrayImage,
     target: image::RgbImage,
+    /// The refinement matches the noise: unmatched, a target less noisy
+    /// than the renders draws the minimum away from the truth.
+    second_exposure: image::RgbImage,
     analyses: Vec<crate::commands::sensitivity::RewardAnalysis>,
 }
 
@@ -318,6 +321,13 @@ pub fn bench_recovery(blender: &Path, dir: &Path, runs: &[RecoveryRun]) -> Resul
                 renderer: &stage.renderer,
                 mask: &stage.mask,
                 target: render_target(&stage.renderer, REFINE_TARGET_SAMPLES)?,
+                second_exposure: {
+                    let job = RenderJob {
+                        seed: seed + 500,
+                        ..target_job(&format!("target{k}-second.png"), REFINE_TARGET_SAMPLES)
+                    };
+                    load_rgb(&stage.renderer.render(vec![job])?.remove(0).path)?
+                },
                 analyses: analyse_at(&stage.renderer, truth, &rewards, Some(&stage.mask), STEP, TOLERANCE)?.0,
             }),
             None => None,
@@ -357,12 +367,12 @@ pub fn bench_recovery(blender: &Path, dir: &Path, runs: &[RecoveryRun]) -> Resul
                         Some(seen.mask.clone()),
                         seen.renderer.size(),
                     )?;
-                    let refined = crate::refine::refine(
+                    let (refined, compared) = crate::refine::refine(
                         seen.renderer,
                         &objective,
+                        Some(&seen.second_exposure),
                         &found.best_params,
-                        REFINE_ITERATIONS,
-                        STEP,
+                        (REFINE_ITERATIONS, STEP),
                     )?;
                     figures.push(Figure {
                         name: leak(format!(
@@ -374,7 +384,7 @@ pub fn bench_recovery(blender: &Path, dir: &Path, runs: &[RecoveryRun]) -> Resul
                         target: Target::None,
                     });
                     bests.push(refined.best_params.clone());
-                    let at_truth = crate::search::distance_at(seen.renderer, &objective, truth)?;
+                    let at_truth = crate::refine::distance_at(seen.renderer, &compared, truth)?;
                     (at_truth, refined.best_distance, format!("256×192, {REFINE_SAMPLES} spp"))
                 }
                 _ => (
