@@ -91,6 +91,9 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
         args.extend(extra);
         let o = tgv(&args);
         assert!(o.status.success(), "{name}: {}", stderr(&o));
+        // The 128 × 96 target is averaged down to the 64 × 48 search: said, unless the noise is matched.
+        let warned = stderr(&o).contains("averaged down to the search's size");
+        assert_eq!(warned, !extra.contains(&"--second-exposure"), "{name}: {}", stderr(&o));
         for f in
             ["align.json", "aligned.png", "best.png", "best_params.json", "convergence.png", "difference.png"]
         {

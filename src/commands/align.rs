@@ -305,6 +305,7 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
             .backend(opts.backend.clone()),
     )?;
     let mut objective = renderer.objective(opts.reward, &opts.target, opts.mask.as_deref())?;
+    warn_if_averaged_down(opts, renderer.size())?;
     if let Some(second) = &opts.second_exposure {
         crate::search::match_noise(&renderer, &mut objective, &load_rgb(second)?)
             .with_context(|| format!("matching the noise to {}", second.display()))?;
@@ -363,6 +364,29 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
         std::io::Write::write_all(w, b"\n")
     })?;
     Ok(AlignReport { files: [report.files.clone(), vec![json]].concat(), ..report })
+}
+
+/// A spatial reward averages a target larger than the search's renders
+/// down to their size, which lowers its noise (by about the ratio of the
+/// sizes) and not the renders': unmatched, the search then prefers a scene
+/// that is too smooth or too dark (by hand: a 256 × 192, 256-sample target
+/// searched at 128 × 96 ended at a regions distance of 0.91 after 300
+/// renders, 41 % of the ranges off on average).
+fn warn_if_averaged_down(opts: &AlignOptions, search: (u32, u32)) -> Result<()> {
+    if opts.second_exposure.is_some() || !opts.reward.is_spatial() {
+        return Ok(());
+    }
+    let target = image::image_dimensions(&opts.target)
+        .with_context(|| format!("reading the size of {}", opts.target.display()))?;
+    if target.0 > search.0 {
+        tracing::warn!(
+            target = %format!("{}×{}", target.0, target.1),
+            search = %format!("{}×{}", search.0, search.1),
+            "the target is averaged down to the search's size, which lowers its noise and not the renders': \
+             give --second-exposure to match the noise, or search at the target's size"
+        );
+    }
+    Ok(())
 }
 
 /// Runs `method` for `budget` renders; hands the renderer back.
