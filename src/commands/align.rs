@@ -152,14 +152,12 @@ impl fmt::Display for AlignReport {
         let d = self.reward.distance_name();
         writeln!(
             f,
-            "{} over {} renders: best {d} {:.5} at {}×{}; at full size {d} {:.5}, KL {:.5}",
+            "{} over {} renders: best {d} {:.5} at {}×{}",
             self.method.name(),
             self.renders,
             self.best_distance,
             self.search_resolution.0,
             self.search_resolution.1,
-            self.full_size_distance,
-            self.full_size_kl
         )?;
         if let Some(r) = &self.refinement {
             let how = if r.converged { "converged" } else { "iterations used up" };
@@ -175,6 +173,11 @@ impl fmt::Display for AlignReport {
                 r.best_distance
             )?;
         }
+        writeln!(
+            f,
+            "best at the scene's own size and samples: {d} {:.5}, KL {:.5}",
+            self.full_size_distance, self.full_size_kl
+        )?;
         let unidentified: Vec<&str> = match &self.identifiability {
             Some(a) => {
                 let a = &a.analysis;
