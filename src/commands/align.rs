@@ -204,6 +204,13 @@ impl fmt::Display for AlignReport {
         }
         if self.identifiability.is_none() {
             writeln!(f, "  (identifiability not analysed: --no-identify)")?;
+        } else {
+            // Measured: from 30 % away, scenes 10–25 % off on "identified" parameters scored as the truth.
+            writeln!(
+                f,
+                "  (the analysis is local: what the view resolves around this point, not that the search reached \
+                 the truth; BENCHMARKS.md, \"Refinement at full size\")"
+            )?;
         }
         write!(
             f,
