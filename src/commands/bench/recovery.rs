@@ -213,7 +213,7 @@ fn draw_recovery(
 ) -> Result<()> {
     GroupedBars {
         title: format!(
-            "Parameter error after {} renders, mean over {TARGETS} targets",
+            "Parameter error after {} renders (then refined, where a run refines), mean over {TARGETS} targets",
             BUDGETS.last().unwrap()
         ),
         y_label: "|error| (fraction of the range, log)".into(),
