@@ -417,7 +417,8 @@ impl Objective {
         Ok(self.distance_between(self.compared_target(), &self.features_of(render, &self.blur_from(own))))
     }
 
-    /// [`Self::whitened`] of a render of noise `own`, at the reference noise once matched.
+    /// [`Self::whitened_features`] of a render of noise `own`, at the reference noise once matched
+    /// (`None`: as it is).
     pub fn whitened_at_noise(
         &self,
         render: &RgbImage,
@@ -430,11 +431,6 @@ impl Objective {
     /// φ(render) with distance ≈ ½‖φ(render) − φ(target)‖² near the target:
     /// 2√p per histogram bin (KL ≈ twice the squared Hellinger distance),
     /// √½ of that per region, and the block means in units of the scale.
-    pub fn whitened(&self, render: &RgbImage) -> Result<Vec<f64>, ObjectiveError> {
-        self.check(render)?;
-        Ok(self.whitened_features(&self.features_of(render, &Blur::none())))
-    }
-
     fn whitened_features(&self, f: &Features) -> Vec<f64> {
         let hellinger =
             |h: &Histogram, weight: f64| h.0.iter().map(|p| weight * 2.0 * p.sqrt()).collect::<Vec<_>>();
@@ -525,7 +521,8 @@ mod tests {
         let near = scene(151, 41, 0, 8.0).0;
         for reward in Reward::ALL {
             let o = Objective::new(reward, &target, Some(mask.clone()), (64, 48)).unwrap();
-            let (a, b) = (o.whitened(&target).unwrap(), o.whitened(&near).unwrap());
+            let (a, b) =
+                (o.whitened_at_noise(&target, None).unwrap(), o.whitened_at_noise(&near, None).unwrap());
             let half_sq: f64 = 0.5 * a.iter().zip(&b).map(|(x, y)| (x - y).powi(2)).sum::<f64>();
             let d = o.distance(&near).unwrap();
             assert!((half_sq / d - 1.0).abs() < 0.3, "{reward}: ½‖Δφ‖² {half_sq} against D {d}");
