@@ -5,12 +5,14 @@
 //!
 //! Near the target an objective's distance is ½‖φ(u) − φ_t‖² in its whitened
 //! features (see `twin::objective`), so the refinement is Levenberg–Marquardt
-//! on φ: each iteration linearises φ by finite differences around the best
-//! point (2n + 2 renders, [`FiniteDifferences`]), takes the damped
-//! Gauss–Newton step δ = −(JᵀJ + μI)⁻¹Jᵀr for a few dampings μ at once (one
-//! render each, rendered in parallel), and keeps the best candidate if it
-//! lowers the distance; when none does, it has converged at this setting's
-//! noise. The damping is isotropic, in units of JᵀJ's largest eigenvalue:
+//! on φ: it linearises φ by finite differences around the best point
+//! (2n + 2 renders, [`FiniteDifferences`]), takes the damped Gauss–Newton
+//! step δ = −(JᵀJ + μI)⁻¹Jᵀr for a few dampings μ at once (one render each,
+//! rendered in parallel), and keeps the best candidate if it lowers the
+//! distance. Every candidate rendered updates J by Broyden's rank-1 secant
+//! update, so the next iteration costs its candidates only; when a step from
+//! an updated J fails, the next linearises afresh, and when one from a fresh J
+//! fails too, the refinement has converged at this setting's noise. The damping is isotropic, in units of JᵀJ's largest eigenvalue:
 //! the directions the view barely sees move little instead of being thrown
 //! to the box's faces by a near-singular solve, and a search cannot tell
 //! those directions either. Every candidate is rendered with the finite
@@ -19,12 +21,12 @@
 
 use std::path::PathBuf;
 
-use ndarray::Array1;
+use ndarray::{Array1, Array2};
 use serde::Serialize;
 
 use crate::math::symmetric_eigen;
 use crate::twin::jacobian::FiniteDifferences;
-use crate::twin::{load_rgb, NoiseMatch, Objective, Physical, RenderJob, Renderer, TwinError};
+use crate::twin::{load_rgb, NoiseLevels, NoiseMatch, Objective, Physical, RenderJob, Renderer, TwinError};
 
 /// The dampings tried at once, × JᵀJ's largest eigenvalue: from nearly
 /// Gauss–Newton (directions down to 1 % of the best-seen one's singular
@@ -38,6 +40,9 @@ pub const RETRIES: usize = 1;
 /// range: the linearisation holds over a few finite-difference steps, not
 /// across the box.
 pub const MAX_MOVE: f64 = 0.25;
+/// A candidate updates the Jacobian when it moved at least this fraction of
+/// the finite-difference step: shorter secants are mostly the renders' noise.
+pub const SECANT_MIN_MOVE: f64 = 0.2;
 
 /// One iteration: where it ended.
 #[derive(Debug, Clone, Serialize)]
@@ -52,6 +57,9 @@ pub struct Iteration {
     pub candidates: Vec<(f64, f64)>,
     /// The accepted step's largest move, as a fraction of a range.
     pub largest_move: f64,
+    /// Whether it linearised afresh by finite differences (2n + 2 renders)
+    /// rather than by Broyden's updates.
+    pub finite_differences: bool,
 }
 
 /// What a refinement found.
@@ -77,16 +85,18 @@ pub struct Refinement {
 }
 
 /// Refines `start` on `renderer` for at most `iterations` Levenberg–Marquardt
-/// iterations of (2n + 2) + [`DAMPINGS`] renders each (and 4 more per retry),
-/// with finite-difference steps of `step` (a fraction of each range).
+/// iterations of [`DAMPINGS`] renders each, with finite-difference steps of
+/// `step` (a fraction of each range): the first iteration, and every one after
+/// a Broyden-updated Jacobian failed, first linearises by finite differences
+/// (2n + 2 renders more; [`Linearisation`]).
 ///
 /// With `second_exposure` (another image of the target's field, at its size)
 /// the noise is matched as `align --second-exposure` matches it: the
 /// target's histograms and the renders' are blurred up to a reference above
-/// both, each render's noise taken as its iteration's base point's, measured
-/// from the base's two seeds. Unmatched, a target less noisy than the
-/// renders (a micrograph against a path trace) pulls the minimum away from
-/// the truth (BENCHMARKS.md, "Refinement at full size"). Also gives the
+/// both, each render's noise taken as its linearisation's base point's,
+/// measured from the base's two seeds. Unmatched, a target less noisy than
+/// the renders (a micrograph against a path trace) pulls the minimum away
+/// from the truth (BENCHMARKS.md, "Refinement at full size"). Also gives the
 /// objective as it compared (matched or not), for [`distance_at`].
 pub fn refine(
     renderer: &Renderer,
@@ -112,36 +122,45 @@ pub fn refine(
         converged: false,
         noise_match: None,
     };
-    let save = |image: &image::RgbImage| {
-        image
-            .save(&best_image)
-            .map_err(|e| TwinError::Io { path: best_image.clone(), source: std::io::Error::other(e) })
-    };
-    for _ in 0..iterations {
-        if crate::interrupt::requested() {
-            break;
-        }
-        let fd = FiniteDifferences::around(renderer, &spec.physical_from_fractions(&u)?, step)?;
-        result.renders += fd.renders();
-        let own = objective.noise_levels(fd.base(), fd.base_other_seed()).map_err(scoring)?;
-        if let (Some(second), true) = (second_exposure, result.iterations.is_empty()) {
-            result.noise_match = Some(objective.match_noise(second, &own).map_err(scoring)?.clone());
-        }
-        let own = objective.is_noise_matched().then_some(own);
-        let (phi, jacobian) = fd.linearise(&objective, own.as_ref()).map_err(scoring)?;
-        if result.iterations.is_empty() {
-            // The start, rendered at this setting: the bar every step must clear.
-            result.start_distance = objective.distance_at_noise(fd.base(), own.as_ref()).map_err(scoring)?;
-            result.best_distance = result.start_distance;
-            save(fd.base())?;
-        }
-        let target = objective.whitened_target();
-        let residual = Array1::from_iter(phi.iter().zip(&target).map(|(p, t)| p - t));
+    let mut linear: Option<Linearisation> = None;
+    while result.iterations.len() < iterations && !crate::interrupt::requested() {
+        let mut lin = match linear.take() {
+            Some(lin) => lin,
+            None => {
+                let fd = FiniteDifferences::around(renderer, &spec.physical_from_fractions(&u)?, step)?;
+                result.renders += fd.renders();
+                let own = objective.noise_levels(fd.base(), fd.base_other_seed()).map_err(scoring)?;
+                if let (Some(second), true) = (second_exposure, result.iterations.is_empty()) {
+                    objective.match_noise(second, &own).map_err(scoring)?;
+                }
+                let own = objective.is_noise_matched().then_some(own);
+                let (phi, jacobian) = fd.linearise(&objective, own.as_ref()).map_err(scoring)?;
+                // The current best, scored at the noise just measured, so
+                // that every comparison within this linearisation is at one noise.
+                result.best_distance =
+                    objective.distance_at_noise(fd.base(), own.as_ref()).map_err(scoring)?;
+                result.noise_match = objective
+                    .noise_match()
+                    .map(|m| NoiseMatch { renders: own.clone().expect("matched"), ..m.clone() });
+                if result.iterations.is_empty() {
+                    // The start, rendered at this setting: the bar every step must clear.
+                    result.start_distance = result.best_distance;
+                    fd.base().save(&best_image).map_err(|e| TwinError::Io {
+                        path: best_image.clone(),
+                        source: std::io::Error::other(e),
+                    })?;
+                }
+                Linearisation { phi: Array1::from(phi), jacobian, own, fresh: true }
+            }
+        };
+        let target = Array1::from(objective.whitened_target());
         let mut tried = Vec::new();
         let mut accepted = None;
-        for retry in 0..=RETRIES {
+        // A fresh linearisation earns a retry with more damping; an updated one is refreshed instead.
+        let tries = if lin.fresh { RETRIES + 1 } else { 1 };
+        for retry in 0..tries {
             let dampings = DAMPINGS.map(|d| d * MORE_DAMPING.powi(retry as i32));
-            let candidates = damped_steps(&jacobian, &residual, &u, &dampings);
+            let candidates = damped_steps(&lin.jacobian, &(&lin.phi - &target), &u, &dampings);
             let jobs = candidates
                 .iter()
                 .enumerate()
@@ -151,18 +170,22 @@ pub fn refine(
                 .collect::<Result<Vec<_>, TwinError>>()?;
             let rendered = renderer.render(jobs)?;
             result.renders += rendered.len();
-            let distances = rendered
-                .iter()
-                .map(|r| {
-                    let image = load_rgb(&r.path)?;
-                    objective.distance_at_noise(&image, own.as_ref()).map_err(scoring)
-                })
-                .collect::<Result<Vec<f64>, TwinError>>()?;
-            tried.extend(dampings.iter().copied().zip(distances.iter().copied()));
-            let (k, &best) = distances
+            let mut scored = Vec::new();
+            for r in &rendered {
+                let image = load_rgb(&r.path)?;
+                let distance = objective.distance_at_noise(&image, lin.own.as_ref()).map_err(scoring)?;
+                let phi = objective.whitened_at_noise(&image, lin.own.as_ref()).map_err(scoring)?;
+                scored.push((distance, Array1::from(phi)));
+            }
+            for (c, (_, phi)) in candidates.iter().zip(&scored) {
+                lin.secant_update(&u, c, phi, step * SECANT_MIN_MOVE);
+            }
+            tried.extend(dampings.iter().copied().zip(scored.iter().map(|s| s.0)));
+            let (k, best) = scored
                 .iter()
                 .enumerate()
-                .min_by(|a, b| a.1.total_cmp(b.1))
+                .min_by(|a, b| a.1 .0.total_cmp(&b.1 .0))
+                .map(|(k, s)| (k, s.0))
                 .expect("one candidate per damping");
             if best < result.best_distance {
                 std::fs::copy(&rendered[k].path, &best_image)
@@ -170,10 +193,8 @@ pub fn refine(
                 let largest_move =
                     candidates[k].iter().zip(&u).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
                 u = candidates[k].clone();
+                lin.phi = scored.swap_remove(k).1;
                 result.best_distance = best;
-                result.noise_match = objective
-                    .noise_match()
-                    .map(|m| NoiseMatch { renders: own.clone().expect("matched"), ..m.clone() });
                 result.best_params = spec.physical_from_fractions(&u)?;
                 accepted = Some((dampings[k], largest_move));
                 break;
@@ -185,20 +206,56 @@ pub fn refine(
             damping: accepted.map(|a| a.0),
             candidates: tried,
             largest_move: accepted.map_or(0.0, |a| a.1),
+            finite_differences: lin.fresh,
         });
-        let accepted = accepted.is_some();
         tracing::info!(
             distance = result.best_distance,
             renders = result.renders,
-            accepted,
+            accepted = accepted.is_some(),
+            finite_differences = lin.fresh,
             "refinement step"
         );
-        if !accepted {
-            result.converged = true;
-            break;
+        match (accepted, lin.fresh) {
+            // Nothing better even on a fresh linearisation: converged at this setting's noise.
+            (None, true) => {
+                result.converged = true;
+                break;
+            }
+            // The updated Jacobian led nowhere: linearise afresh where it stands.
+            (None, false) => linear = None,
+            (Some(_), _) => linear = Some(Linearisation { fresh: false, ..lin }),
         }
     }
     Ok((result, objective))
+}
+
+/// φ and J = ∂φ/∂u at the current best point u, and the noise its renders are
+/// taken to have: by finite differences when `fresh`, else carried on by
+/// Broyden's rank-1 updates from every candidate rendered since, so that the
+/// iterations after the first cost their candidates' renders only.
+struct Linearisation {
+    phi: Array1<f64>,
+    jacobian: Array2<f64>,
+    own: Option<NoiseLevels>,
+    fresh: bool,
+}
+
+impl Linearisation {
+    /// Broyden's update from the point `to`, rendered, whose features are
+    /// `phi_to`: J += (Δφ − J Δu) Δuᵀ / ‖Δu‖², the least change to J that
+    /// makes it agree with the secant. Moves shorter than `min_move` (largest
+    /// coordinate) are skipped: there the secant is mostly noise.
+    fn secant_update(&mut self, from: &[f64], to: &[f64], phi_to: &Array1<f64>, min_move: f64) {
+        let du = Array1::from_iter(to.iter().zip(from).map(|(a, b)| a - b));
+        if du.iter().fold(0.0f64, |m, d| m.max(d.abs())) < min_move {
+            return;
+        }
+        let miss = phi_to - &self.phi - self.jacobian.dot(&du);
+        let scale = 1.0 / du.dot(&du);
+        for (mut row, m) in self.jacobian.rows_mut().into_iter().zip(&miss) {
+            row.scaled_add(m * scale, &du);
+        }
+    }
 }
 
 /// The distance at `params` as the refinement scores a point with
@@ -219,7 +276,7 @@ pub fn distance_at(renderer: &Renderer, objective: &Objective, params: &Physical
 /// δ = −(JᵀJ + μ λ_max I)⁻¹ Jᵀr scaled down to [`MAX_MOVE`] and the point
 /// clipped to the box.
 fn damped_steps(
-    jacobian: &ndarray::Array2<f64>,
+    jacobian: &Array2<f64>,
     residual: &Array1<f64>,
     u: &[f64],
     dampings: &[f64],
@@ -263,6 +320,29 @@ mod tests {
         // More damping, shorter steps along the weak direction.
         let moved = |s: &Vec<f64>| (s[1] - u[1]).abs();
         assert!(steps.windows(2).all(|w| moved(&w[1]) <= moved(&w[0])), "{steps:?}");
+    }
+
+    /// After Broyden's update J agrees with the secant it was given, keeps
+    /// its action across it, and ignores a move too short to trust.
+    #[test]
+    fn a_secant_update_matches_the_secant_and_leaves_other_directions() {
+        let mut lin = Linearisation {
+            phi: arr1(&[0.0, 0.0]),
+            jacobian: arr2(&[[1.0, 0.0], [0.0, 1.0]]),
+            own: None,
+            fresh: true,
+        };
+        // The truth is φ = [[2, 0], [1, 1]] u; the move is along u0.
+        lin.secant_update(&[0.5, 0.5], &[0.6, 0.5], &arr1(&[0.2, 0.1]), 0.01);
+        assert!((lin.jacobian[[0, 0]] - 2.0).abs() < 1e-12 && (lin.jacobian[[1, 0]] - 1.0).abs() < 1e-12);
+        assert_eq!(
+            lin.jacobian.column(1),
+            arr1(&[0.0, 1.0]),
+            "a direction the move did not take keeps its slope"
+        );
+        let before = lin.jacobian.clone();
+        lin.secant_update(&[0.5, 0.5], &[0.5, 0.505], &arr1(&[9.0, 9.0]), 0.01);
+        assert_eq!(lin.jacobian, before, "a move below the minimum must not update");
     }
 
     #[test]

@@ -75,9 +75,9 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
         assert!(o.status.success(), "{}", stderr(&o));
     }
     let matched = ["--no-identify", "--second-exposure", second.to_str().unwrap()];
-    // Refined at the scene's own size (128 × 96) for one iteration at 2 spp,
+    // Refined at the scene's own size (128 × 96) for two iterations at 2 spp,
     // the noise matched in both stages.
-    let refined = ["--refine", "1", "--refine-samples", "2", "--second-exposure", second.to_str().unwrap()];
+    let refined = ["--refine", "2", "--refine-samples", "2", "--second-exposure", second.to_str().unwrap()];
     let mut methods: Vec<(&str, &str, &[&str])> =
         vec![("cma-es", "cma-es", &[]), ("random", "matched", &matched), ("cma-es", "refined", &refined)];
     if cfg!(feature = "rl") {
@@ -129,9 +129,26 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
         }
         let refinement = &report["refinement"];
         if name == "refined" {
-            // One iteration: 2n + 2 finite-difference renders and one per damping.
-            assert_eq!(refinement["renders"], 26, "{refinement}");
-            assert_eq!(refinement["iterations"].as_array().unwrap().len(), 1, "{refinement}");
+            // The first iteration linearises by finite differences (2n + 2
+            // renders); after an accepted step the next uses Broyden's
+            // updated Jacobian; each candidate is one render.
+            let iterations = refinement["iterations"].as_array().unwrap();
+            assert_eq!(iterations[0]["finite_differences"], true, "{refinement}");
+            if iterations[0]["damping"].is_null() {
+                assert_eq!(iterations.len(), 1, "no step was better: converged, {refinement}");
+                assert_eq!(refinement["converged"], true);
+            } else {
+                assert_eq!(iterations.len(), 2, "{refinement}");
+                assert_eq!(iterations[1]["finite_differences"], false, "{refinement}");
+            }
+            let renders: usize = iterations
+                .iter()
+                .map(|i| {
+                    let fd = if i["finite_differences"] == true { 22 } else { 0 };
+                    fd + i["candidates"].as_array().unwrap().len()
+                })
+                .sum();
+            assert_eq!(refinement["renders"], renders, "{refinement}");
             assert_eq!(refinement["resolution"], serde_json::json!([128, 96]));
             assert_eq!(refinement["samples"], 2);
             let (start, best) = (

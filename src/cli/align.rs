@@ -120,10 +120,11 @@ pub struct AlignArgs {
     #[arg(long)]
     samples: Option<u32>,
     /// Then refine the search's best at the scene's own size for up to N
-    /// Levenberg–Marquardt iterations (2n + 6 renders each; where the view
-    /// identifies more parameters than at a small search size, see
-    /// `sensitivity`). Its renders come on top of --budget; with
-    /// --second-exposure it matches the noise too.
+    /// Levenberg–Marquardt iterations (where the view identifies more
+    /// parameters than at a small search size, see `sensitivity`): 4 renders
+    /// each, and 2n + 2 more for finite differences in the first and after a
+    /// step from a Broyden-updated Jacobian fails. Its renders come on top of
+    /// --budget; with --second-exposure it matches the noise too.
     #[arg(long, default_value_t = 0, value_name = "N")]
     refine: usize,
     /// Samples per pixel of the refinement (default: the scene's; 64 removes

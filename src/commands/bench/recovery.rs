@@ -34,9 +34,11 @@ const TARGET_SAMPLES: u32 = 64;
 const BUDGETS: [usize; 2] = [250, 1000];
 /// A refined run's second stage: the shipped scene's own size (256 × 192)
 /// at the samples where the view identifies the most (BENCHMARKS, "What a
-/// top view identifies"), for at most this many iterations.
+/// top view identifies"), for at most this many iterations: about the 104
+/// renders that 4 iterations cost when each linearised by finite differences
+/// (session 13), now that Broyden's updates make most cost 4.
 const REFINE_SAMPLES: u32 = 64;
-const REFINE_ITERATIONS: usize = 4;
+const REFINE_ITERATIONS: usize = 20;
 /// The refinement's target: 4× its samples, as the search's has.
 const REFINE_TARGET_SAMPLES: u32 = 256;
 /// One search the bench compares: a method on a reward, with the noise of
