@@ -26,7 +26,9 @@ use serde::Serialize;
 
 use crate::math::symmetric_eigen;
 use crate::twin::jacobian::FiniteDifferences;
-use crate::twin::{load_rgb, NoiseLevels, NoiseMatch, Objective, Physical, RenderJob, Renderer, TwinError};
+use crate::twin::{
+    load_rgb, NoiseLevels, NoiseMatch, Objective, Physical, RenderJob, Renderer, TargetNoise, TwinError,
+};
 
 /// The dampings tried at once, × JᵀJ's largest eigenvalue: from nearly
 /// Gauss–Newton (directions down to 1 % of the best-seen one's singular
@@ -90,8 +92,8 @@ pub struct Refinement {
 /// a Broyden-updated Jacobian failed, first linearises by finite differences
 /// (2n + 2 renders more; [`Linearisation`]).
 ///
-/// With `second_exposure` (another image of the target's field, at its size)
-/// the noise is matched as `align --second-exposure` matches it: the
+/// With `target_noise` (a second exposure of the target's field, or the
+/// target's own) the noise is matched as `align --second-exposure` matches it: the
 /// target's histograms and the renders' are blurred up to a reference above
 /// both, each render's noise taken as its linearisation's base point's,
 /// measured from the base's two seeds. Unmatched, a target less noisy than
@@ -101,7 +103,7 @@ pub struct Refinement {
 pub fn refine(
     renderer: &Renderer,
     objective: &Objective,
-    second_exposure: Option<&image::RgbImage>,
+    target_noise: Option<&TargetNoise>,
     start: &Physical,
     (iterations, step): (usize, f64),
 ) -> Result<(Refinement, Objective), TwinError> {
@@ -130,8 +132,8 @@ pub fn refine(
                 let fd = FiniteDifferences::around(renderer, &spec.physical_from_fractions(&u)?, step)?;
                 result.renders += fd.renders();
                 let own = objective.noise_levels(fd.base(), fd.base_other_seed()).map_err(scoring)?;
-                if let (Some(second), true) = (second_exposure, result.iterations.is_empty()) {
-                    objective.match_noise(second, &own).map_err(scoring)?;
+                if let (Some(target), true) = (target_noise, result.iterations.is_empty()) {
+                    objective.match_noise(target, &own).map_err(scoring)?;
                 }
                 let own = objective.is_noise_matched().then_some(own);
                 let (phi, jacobian) = fd.linearise(&objective, own.as_ref()).map_err(scoring)?;

@@ -14,7 +14,9 @@ use serde::Serialize;
 
 use std::path::PathBuf;
 
-use crate::twin::{NoiseMatch, Objective, ParamError, Physical, RenderJob, Renderer, Reward, TwinError};
+use crate::twin::{
+    NoiseMatch, Objective, ParamError, Physical, RenderJob, Renderer, Reward, TargetNoise, TwinError,
+};
 
 /// An optimizer that proposes batches of points and learns from their costs.
 pub trait Optimizer {
@@ -415,19 +417,19 @@ fn pair_jobs(renderer: &Renderer, params: &Physical, stem: &str) -> [RenderJob; 
 }
 
 /// Makes `objective` match the noise ([`Objective::match_noise`]): the
-/// target's from `second_exposure`, the renders' from a pair at the scene's
+/// target's as `target` says, the renders' from a pair at the scene's
 /// defaults, where every search starts (2 half-sample renders besides the
 /// budget).
 pub fn match_noise(
     renderer: &Renderer,
     objective: &mut Objective,
-    second_exposure: &image::RgbImage,
+    target: &TargetNoise,
 ) -> Result<NoiseMatch, TwinError> {
     let rendered = renderer.render(pair_jobs(renderer, &renderer.scene().defaults(), "noise-").into())?;
     let [a, b] = [&rendered[0].path, &rendered[1].path].map(|p| crate::twin::load_rgb(p));
     let scoring = |source| TwinError::Objective { path: rendered[1].path.clone(), source };
     let (_, at_start) = objective.pair_noise(&a?, &b?).map_err(scoring)?;
-    let noise = objective.match_noise(second_exposure, &at_start).map_err(scoring)?.clone();
+    let noise = objective.match_noise(target, &at_start).map_err(scoring)?.clone();
     tracing::info!(renders = noise.renders.whole.mean, target = noise.target.whole.mean, "noise matched");
     Ok(noise)
 }

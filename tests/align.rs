@@ -78,8 +78,14 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
     // Refined at the scene's own size (128 × 96) for two iterations at 2 spp,
     // the noise matched in both stages.
     let refined = ["--refine", "2", "--refine-samples", "2", "--second-exposure", second.to_str().unwrap()];
-    let mut methods: Vec<(&str, &str, &[&str])> =
-        vec![("cma-es", "cma-es", &[]), ("random", "matched", &matched), ("cma-es", "refined", &refined)];
+    // Matched without a second exposure: the target's noise read from the target.
+    let own_noise = ["--no-identify", "--noise-from-target"];
+    let mut methods: Vec<(&str, &str, &[&str])> = vec![
+        ("cma-es", "cma-es", &[]),
+        ("random", "matched", &matched),
+        ("cma-es", "own-noise", &own_noise),
+        ("cma-es", "refined", &refined),
+    ];
     if cfg!(feature = "rl") {
         methods.push(("ppo", "ppo", &["--no-identify"]));
     }
@@ -93,7 +99,8 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
         assert!(o.status.success(), "{name}: {}", stderr(&o));
         // The 128 × 96 target is averaged down to the 64 × 48 search: said, unless the noise is matched.
         let warned = stderr(&o).contains("averaged down to the search's size");
-        assert_eq!(warned, !extra.contains(&"--second-exposure"), "{name}: {}", stderr(&o));
+        let matches_noise = extra.contains(&"--second-exposure") || extra.contains(&"--noise-from-target");
+        assert_eq!(warned, !matches_noise, "{name}: {}", stderr(&o));
         for f in
             ["align.json", "aligned.png", "best.png", "best_params.json", "convergence.png", "difference.png"]
         {
@@ -114,7 +121,7 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
         } else {
             assert!(report["identifiability"].is_null());
         }
-        if extra.contains(&"--second-exposure") {
+        if matches_noise {
             // Each point is a pair of half-sample renders; align.json gives
             // the best point's noise, the target's and the reference.
             for side in ["renders", "target", "reference"] {
@@ -238,12 +245,14 @@ fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
     let t = target.to_str().unwrap();
     let out = d.join("out");
     let o = out.to_str().unwrap();
-    let cases: [(Vec<&str>, &str); 8] = [
+    let cases: [(Vec<&str>, &str); 10] = [
         (
             vec!["--second-exposure", small.to_str().unwrap()],
             "mask.png: the second exposure is (32, 24) pixels, the target (64, 48)",
         ),
         (vec!["--second-exposure", t, "--method", "ppo"], "--method ppo does not"),
+        (vec!["--noise-from-target", "--method", "ppo"], "--noise-from-target matches the noise"),
+        (vec!["--noise-from-target", "--second-exposure", t], "cannot be used with"),
         (vec!["--reward", "hist"], "unknown reward \"hist\": one of histogram, regions, blocks, combined"),
         (vec!["--method", "sgd"], "unknown method \"sgd\""),
         (vec!["--budget", "0"], "--budget 0"),

@@ -107,8 +107,13 @@ pub struct AlignArgs {
     /// rendering each point twice at half the samples (about one render's
     /// cost) and twice more at the defaults; cma-es and random only
     /// (docs/twin.md, "Noise matching").
-    #[arg(long)]
+    #[arg(long, conflicts_with = "noise_from_target")]
     second_exposure: Option<PathBuf>,
+    /// Match the noise without a second exposure: the target's is read from
+    /// the target itself, off the holes' rims (Immerkær's mask by level;
+    /// BENCHMARKS.md, "Noise from one image"); cma-es and random only.
+    #[arg(long)]
+    noise_from_target: bool,
     /// Renders the search may make.
     #[arg(long, default_value_t = 1000)]
     budget: usize,
@@ -162,7 +167,11 @@ impl From<AlignArgs> for commands::AlignOptions {
             method: a.method,
             reward: a.reward.unwrap_or(commands::DEFAULT_REWARD),
             mask: a.mask,
-            second_exposure: a.second_exposure,
+            match_noise: match (a.second_exposure, a.noise_from_target) {
+                (Some(path), _) => commands::MatchNoise::SecondExposure(path),
+                (None, true) => commands::MatchNoise::FromTarget,
+                (None, false) => commands::MatchNoise::No,
+            },
             budget: a.budget,
             resolution: (w, h),
             samples: a.samples.unwrap_or(0),

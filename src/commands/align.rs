@@ -85,8 +85,8 @@ pub struct AlignOptions {
     pub reward: Reward,
     /// A hole mask at the search size (default: rendered).
     pub mask: Option<PathBuf>,
-    /// Another exposure of the target's field, to match the noise by.
-    pub second_exposure: Option<PathBuf>,
+    /// Whether the renders' noise is matched to the target's, and where that is measured.
+    pub match_noise: MatchNoise,
     /// Renders the search may make.
     pub budget: usize,
     /// Search render size (0×0: the scene's); the best is re-rendered at the scene's.
@@ -231,10 +231,11 @@ fn check(opts: &AlignOptions, scene: &Path) -> Result<()> {
             opts.refine_samples
         );
     }
-    if opts.second_exposure.is_some() && !matches!(opts.method, Method::CmaEs | Method::Random) {
+    if opts.match_noise != MatchNoise::No && !matches!(opts.method, Method::CmaEs | Method::Random) {
         bail!(
-            "--second-exposure matches the noise by rendering every point twice at half the samples: \
+            "{} matches the noise by rendering every point twice at half the samples: \
              cma-es and random search do, --method {} does not",
+            opts.match_noise.flag(),
             opts.method.name()
         );
     }
@@ -276,7 +277,7 @@ fn check(opts: &AlignOptions, scene: &Path) -> Result<()> {
         _ => {}
     }
     let target = load_rgb(&opts.target).context("reading the target micrograph")?;
-    if let Some(second) = &opts.second_exposure {
+    if let MatchNoise::SecondExposure(second) = &opts.match_noise {
         let image = load_rgb(second).context("reading the second exposure")?;
         let (got, want) = ((image.width(), image.height()), (target.width(), target.height()));
         if got != want {
@@ -299,6 +300,40 @@ fn check(opts: &AlignOptions, scene: &Path) -> Result<()> {
     Ok(())
 }
 
+/// Whether and how `align` matches the renders' noise to the target's
+/// (docs/twin.md, "Noise matching").
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub enum MatchNoise {
+    /// Compared as they are.
+    #[default]
+    No,
+    /// The target's noise from another exposure of its field (`--second-exposure`).
+    SecondExposure(PathBuf),
+    /// The target's noise from the target alone (`--noise-from-target`).
+    FromTarget,
+}
+
+impl MatchNoise {
+    /// The flag that asked for it, for messages.
+    fn flag(&self) -> &'static str {
+        match self {
+            MatchNoise::No => "no noise matching",
+            MatchNoise::SecondExposure(_) => "--second-exposure",
+            MatchNoise::FromTarget => "--noise-from-target",
+        }
+    }
+
+    fn load(&self) -> Result<Option<twin::TargetNoise>> {
+        Ok(match self {
+            MatchNoise::No => None,
+            MatchNoise::SecondExposure(path) => Some(twin::TargetNoise::SecondExposure(
+                load_rgb(path).with_context(|| format!("reading the second exposure {}", path.display()))?,
+            )),
+            MatchNoise::FromTarget => Some(twin::TargetNoise::FromTarget),
+        })
+    }
+}
+
 pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
     let started = Instant::now();
     let scene = opts.scene.clone().unwrap_or_else(twin::default_scene);
@@ -316,9 +351,10 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
     )?;
     let mut objective = renderer.objective(opts.reward, &opts.target, opts.mask.as_deref())?;
     warn_if_averaged_down(opts, renderer.size())?;
-    if let Some(second) = &opts.second_exposure {
-        crate::search::match_noise(&renderer, &mut objective, &load_rgb(second)?)
-            .with_context(|| format!("matching the noise to {}", second.display()))?;
+    let target_noise = opts.match_noise.load()?;
+    if let Some(target) = &target_noise {
+        crate::search::match_noise(&renderer, &mut objective, target)
+            .with_context(|| format!("matching the noise to the target's ({})", opts.match_noise.flag()))?;
     }
     let (found, renderer) = match (opts.method, &opts.policy) {
         #[cfg(feature = "rl")]
@@ -383,7 +419,7 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
 /// searched at 128 × 96 ended at a regions distance of 0.91 after 300
 /// renders, 41 % of the ranges off on average).
 fn warn_if_averaged_down(opts: &AlignOptions, search: (u32, u32)) -> Result<()> {
-    if opts.second_exposure.is_some() || !opts.reward.is_spatial() {
+    if opts.match_noise != MatchNoise::No || !opts.reward.is_spatial() {
         return Ok(());
     }
     let target = image::image_dimensions(&opts.target)
@@ -595,9 +631,9 @@ fn refine_at_full_size(
     )?;
     // The search's mask is of the search's size: this size's is rendered.
     let objective = renderer.objective(opts.reward, &opts.target, None)?;
-    let second = opts.second_exposure.as_deref().map(load_rgb).transpose()?;
+    let target_noise = opts.match_noise.load()?;
     let (refined, _) =
-        crate::refine::refine(&renderer, &objective, second.as_ref(), start, (opts.refine, STEP))?;
+        crate::refine::refine(&renderer, &objective, target_noise.as_ref(), start, (opts.refine, STEP))?;
     let analysis = if opts.identify {
         analyse_at(&renderer, &refined.best_params, &[opts.reward], objective.mask(), STEP, TOLERANCE)?
             .0

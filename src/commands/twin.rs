@@ -128,7 +128,7 @@ pub struct HistogramSummary {
     pub width: u32,
     pub height: u32,
     pub channel_means: [f64; 3],
-    /// The image's noise, standard deviation in 8-bit levels (`twin::sensor::estimate_noise`).
+    /// The image's noise, standard deviation in 8-bit levels (`twin::noise::estimate_noise`).
     pub noise_estimate: f64,
     /// KL(target ‖ image) and the reward −KL, when a target is given.
     pub kl_from_target: Option<f64>,
@@ -207,7 +207,7 @@ pub fn histogram(req: &HistogramRequest) -> Result<HistogramSummary> {
         width: rgb.width(),
         height: rgb.height(),
         channel_means: h.channel_means(),
-        noise_estimate: twin::sensor::estimate_noise(&rgb),
+        noise_estimate: twin::noise::estimate_noise(&rgb),
         kl_from_target: kl,
         reward: kl.map(|k| -k),
         bins: h.0,

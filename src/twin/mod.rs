@@ -22,7 +22,7 @@ pub use backend::{Backend, WorkerLine, WorkerLineError};
 pub use histogram::{load_rgb, Histogram, ImageError};
 pub use layout::{Cut, CutShape, Layout, Particle, ViaSite};
 pub use noise::{NoiseCurve, NoiseLevels, NoiseMatch};
-pub use objective::{Objective, ObjectiveError, Reward};
+pub use objective::{Objective, ObjectiveError, Reward, TargetNoise};
 pub use pool::{PoolOptions, WorkerPool};
 pub use renderer::{Observed, Renderer, RendererOptions, Scored, Timeouts, TwinError};
 pub use scene::{Device, ParamError, Physical, SceneError, SceneSpec};

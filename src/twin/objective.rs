@@ -19,7 +19,9 @@ use std::str::FromStr;
 use image::{GrayImage, RgbImage};
 
 use super::histogram::Histogram;
-use super::noise::{noise_curve, Blur, NoiseLevels, NoiseMatch, NOISE_REFERENCE_MARGIN};
+use super::noise::{
+    noise_curve, noise_curve_of_one, Blur, NoiseCurve, NoiseLevels, NoiseMatch, NOISE_REFERENCE_MARGIN,
+};
 
 /// The choice of distance (`--reward`; the reward is its negative).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
@@ -133,6 +135,11 @@ pub enum ObjectiveError {
     RenderSize { got: (u32, u32), want: (u32, u32) },
     #[error("the second exposure is {got:?} pixels, the target {want:?}: it must be another image of the same field")]
     SecondExposure { got: (u32, u32), want: (u32, u32) },
+    #[error(
+        "the target's noise cannot be measured from the target alone (no pixel off an edge): \
+         give a second exposure instead"
+    )]
+    NoiseFromTarget,
 }
 
 /// A distance to one target, ready to score renders of one size.
@@ -150,6 +157,17 @@ pub struct Objective {
     /// Once matched ([`Self::match_noise`]): the noises, and the target's
     /// features at the reference noise.
     matched: Option<(NoiseMatch, Features)>,
+}
+
+/// Where the target's noise is measured from, to match the renders' to it.
+#[derive(Debug, Clone)]
+pub enum TargetNoise {
+    /// Another exposure of the target's field at its size, nothing moved:
+    /// the two images' differences are the noise.
+    SecondExposure(RgbImage),
+    /// The target alone ([`noise_curve_of_one`]): off the rims only, so the
+    /// levels found only on rims are held from their neighbours'.
+    FromTarget,
 }
 
 /// What a distance compares, of one image.
@@ -225,12 +243,38 @@ impl Objective {
         if dims(a) != dims(b) {
             return Err(ObjectiveError::SecondExposure { got: dims(b), want: dims(a) });
         }
-        let whole = noise_curve(a, b, |_, _| true);
-        let Some(mask) = self.mask.as_ref().filter(|m| dims(*m) == dims(a)) else {
-            return Ok(NoiseLevels { glass: whole.clone(), holes: whole.clone(), whole });
+        Ok(self.levels_by_region(dims(a), |keep| noise_curve(a, b, keep)))
+    }
+
+    /// The noise of one image from itself, of the size the objective
+    /// compares, per region where there is a mask ([`noise_curve_of_one`]);
+    /// a region with no pixel off an edge takes the whole image's.
+    pub fn noise_levels_of_one(&self, image: &RgbImage) -> Result<NoiseLevels, ObjectiveError> {
+        let levels = self.levels_by_region(dims(image), |keep| noise_curve_of_one(image, keep));
+        if levels.whole.mean.is_nan() {
+            return Err(ObjectiveError::NoiseFromTarget);
+        }
+        let or_whole = |c: NoiseCurve| if c.mean.is_nan() { levels.whole.clone() } else { c };
+        Ok(NoiseLevels {
+            glass: or_whole(levels.glass.clone()),
+            holes: or_whole(levels.holes.clone()),
+            ..levels
+        })
+    }
+
+    /// `curve` over all the pixels, the glass and the holes (the whole
+    /// image's again without a mask of `size`).
+    fn levels_by_region(
+        &self,
+        size: (u32, u32),
+        curve: impl Fn(&dyn Fn(u32, u32) -> bool) -> NoiseCurve,
+    ) -> NoiseLevels {
+        let whole = curve(&|_, _| true);
+        let Some(mask) = self.mask.as_ref().filter(|m| dims(*m) == size) else {
+            return NoiseLevels { glass: whole.clone(), holes: whole.clone(), whole };
         };
-        let region = |white: bool| noise_curve(a, b, |x, y| (mask.get_pixel(x, y)[0] > 127) == white);
-        Ok(NoiseLevels { whole, glass: region(false), holes: region(true) })
+        let region = |white: bool| curve(&|x, y| (mask.get_pixel(x, y)[0] > 127) == white);
+        NoiseLevels { whole, glass: region(false), holes: region(true) }
     }
 
     /// The mean of two renders of one point made with other seeds and half
@@ -249,18 +293,23 @@ impl Objective {
     }
 
     /// Matches the noise from now on ([`Self::distance_of_pair`]): measures
-    /// the target's from `second`, another exposure of its field at its
-    /// size, and sets the reference every comparison is made at from it and
-    /// `renders`, the noise of a render where the search starts.
+    /// the target's ([`TargetNoise`]) and sets the reference every comparison
+    /// is made at from it and `renders`, the noise of a render where the
+    /// search starts.
     pub fn match_noise(
         &mut self,
-        second: &RgbImage,
+        target: &TargetNoise,
         renders: &NoiseLevels,
     ) -> Result<&NoiseMatch, ObjectiveError> {
-        if dims(second) != self.given_size {
-            return Err(ObjectiveError::SecondExposure { got: dims(second), want: self.given_size });
-        }
-        let target = self.noise_levels(&self.target_image, &self.as_compared(second)?)?;
+        let target = match target {
+            TargetNoise::SecondExposure(second) => {
+                if dims(second) != self.given_size {
+                    return Err(ObjectiveError::SecondExposure { got: dims(second), want: self.given_size });
+                }
+                self.noise_levels(&self.target_image, &self.as_compared(second)?)?
+            }
+            TargetNoise::FromTarget => self.noise_levels_of_one(&self.target_image)?,
+        };
         let reference = target.above(renders, NOISE_REFERENCE_MARGIN);
         let features = self.features_of(&self.target_image, &Blur::between(&target, &reference));
         let noise = NoiseMatch { renders: renders.clone(), target, reference };
@@ -573,7 +622,8 @@ mod tests {
         // The search starts at w = 4, its pair's noise sets the reference.
         let (a, b) = pair(4, 7);
         let start = o.pair_noise(&a, &b).unwrap().1;
-        let matched = o.match_noise(&textured(12, 2.0, 2).0, &start).unwrap().clone();
+        let matched =
+            o.match_noise(&TargetNoise::SecondExposure(textured(12, 2.0, 2).0), &start).unwrap().clone();
         let (t, r) = (matched.target.glass.mean, matched.renders.glass.mean);
         assert!((t - 2.0).abs() < 0.3 && (r - 8.0).abs() < 0.5, "target {t}, start {r}");
         assert!((matched.reference.glass.mean - NOISE_REFERENCE_MARGIN * r).abs() < 1e-9);
@@ -602,8 +652,50 @@ mod tests {
         let (phi, target) = (o.whitened_at_noise(&single(14, 5), Some(&own)).unwrap(), o.whitened_target());
         let half_sq: f64 = 0.5 * phi.iter().zip(&target).map(|(x, y)| (x - y).powi(2)).sum::<f64>();
         assert!((half_sq / at(14) - 1.0).abs() < 0.3, "½‖Δφ‖² {half_sq} against D {}", at(14));
-        let e = o.match_noise(&RgbImage::new(32, 24), &start).unwrap_err();
+        let e = o.match_noise(&TargetNoise::SecondExposure(RgbImage::new(32, 24)), &start).unwrap_err();
         assert!(matches!(e, ObjectiveError::SecondExposure { .. }), "{e}");
+        // Without a second exposure, from the target alone: the sawtooth's
+        // jumps read as a little more noise than its 2 levels, still below the
+        // renders', which set the reference; the texture comes back as well.
+        let own = o.match_noise(&TargetNoise::FromTarget, &start).unwrap().target.glass.mean;
+        assert!(own > 1.5 && own < 4.0, "{own}");
+        assert!((11..=13).contains(&best_w(&o)), "matched from the target alone: w {}", best_w(&o));
+        // An image too small to read noise from is refused, not guessed.
+        let tiny = RgbImage::new(4, 4);
+        let mut o = Objective::new(Reward::Histogram, &tiny, None, (4, 4)).unwrap();
+        let e = o.match_noise(&TargetNoise::FromTarget, &start).unwrap_err();
+        assert!(matches!(e, ObjectiveError::NoiseFromTarget), "{e}");
+    }
+
+    /// Without a second exposure the target's noise is read from the target
+    /// itself, per region, as a second exposure would give it.
+    #[test]
+    fn the_target_alone_gives_its_noise_per_region() {
+        // Holes large enough to have pixels off their rims (the estimate reads 5 × 5 pixels).
+        let is_hole = |x: u32, y: u32| x % 32 >= 8 && x % 32 < 24 && y % 24 >= 4 && y % 24 < 20;
+        let clean = RgbImage::from_fn(64, 48, |x, y| image::Rgb([if is_hole(x, y) { 40 } else { 150 }; 3]));
+        let mask = GrayImage::from_fn(64, 48, |x, y| image::Luma([if is_hole(x, y) { 255 } else { 0 }]));
+        let exposure = |seed: u64| {
+            let (mut glass, mut holes) = (clean.clone(), clean.clone());
+            crate::twin::sensor::add_read_noise(&mut glass, 3.0, seed);
+            crate::twin::sensor::add_read_noise(&mut holes, 6.0, seed + 9);
+            RgbImage::from_fn(64, 48, |x, y| {
+                *if mask.get_pixel(x, y)[0] > 127 { &holes } else { &glass }.get_pixel(x, y)
+            })
+        };
+        let target = exposure(1);
+        let mut o = Objective::new(Reward::Regions, &target, Some(mask.clone()), (64, 48)).unwrap();
+        let renders = o.noise_levels(&exposure(5), &exposure(6)).unwrap();
+        let two = o.match_noise(&TargetNoise::SecondExposure(exposure(2)), &renders).unwrap().target.clone();
+        let one = o.match_noise(&TargetNoise::FromTarget, &renders).unwrap().target.clone();
+        for (region, a, b) in [("glass", &one.glass, &two.glass), ("holes", &one.holes, &two.holes)] {
+            assert!(
+                (a.mean - b.mean).abs() < 0.15 * b.mean,
+                "{region}: one image {}, two {}",
+                a.mean,
+                b.mean
+            );
+        }
     }
 
     #[test]

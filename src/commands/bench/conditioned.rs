@@ -312,7 +312,7 @@ fn align_once(
         method,
         reward: Reward::Histogram,
         mask: None,
-        second_exposure: None,
+        match_noise: commands::MatchNoise::No,
         budget,
         resolution: (0, 0),
         samples: 0,

@@ -25,7 +25,7 @@ use conditioned::{bench_conditioned, bench_transfer};
 use dataset::bench_dataset;
 use metrology::{bench_array, bench_geometry, bench_open3d, bench_reconstruction, bench_uncertainty};
 pub use recovery::RecoveryRun;
-use recovery::{bench_identify, bench_recovery};
+use recovery::{bench_identify, bench_noise_from_target, bench_recovery};
 #[cfg(feature = "rl")]
 use sb3::bench_sb3_twin;
 #[cfg(feature = "rl")]
@@ -161,10 +161,13 @@ pub enum Section {
     /// Not in the default set: a conditioned policy fine-tuned in the calibrated
     /// scene against one trained there from scratch (~20 minutes on 2 cores).
     Transfer,
+    /// The target's noise from the target alone against two exposures, on the
+    /// recovery bench's targets at 128 × 96 and 256 × 192 (~5 minutes).
+    Noise,
 }
 
 impl Section {
-    pub const ALL: [Section; 19] = [
+    pub const ALL: [Section; 20] = [
         Section::Geometry,
         Section::Reconstruction,
         Section::Twin,
@@ -176,6 +179,7 @@ impl Section {
         Section::Identify,
         Section::Alignment,
         Section::Recovery,
+        Section::Noise,
         Section::Array,
         Section::Workers,
         Section::Pendulum,
@@ -229,6 +233,7 @@ impl Section {
             Section::Conditioned => "conditioned",
             Section::Sb3 => "sb3",
             Section::Transfer => "transfer",
+            Section::Noise => "noise",
         }
     }
 
@@ -321,6 +326,7 @@ pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
                 unreachable!("refused above")
             }
             Section::Recovery => bench_recovery(b, dir, &opts.recovery_runs)?,
+            Section::Noise => bench_noise_from_target(b, dir)?,
             Section::Array => bench_array(dir)?,
             Section::Uncertainty => bench_uncertainty()?,
             Section::Open3d => bench_open3d(dir, repeats)?,

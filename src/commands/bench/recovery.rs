@@ -21,6 +21,7 @@ use crate::twin::identify::Identifiability;
 use crate::twin::identify::TOLERANCE;
 use crate::twin::{
     load_rgb, Histogram, Objective, Physical, RenderJob, Renderer, RendererOptions, Reward, SceneSpec,
+    TargetNoise,
 };
 
 /// Targets, their seed, and the search's size and samples.
@@ -254,16 +255,12 @@ struct Seen<'a> {
     target: image::RgbImage,
     /// The refinement matches the noise: unmatched, a target less noisy
     /// than the renders draws the minimum away from the truth.
-    second_exposure: image::RgbImage,
+    second_exposure: TargetNoise,
     analyses: Vec<crate::commands::sensitivity::RewardAnalysis>,
 }
 
 pub fn bench_recovery(blender: &Path, dir: &Path, runs: &[RecoveryRun]) -> Result<Vec<Figure>> {
-    let dir = dir.join("recovery");
-    std::fs::create_dir_all(&dir)?;
-    let dir = dir.canonicalize()?;
-    let mesh = dir.join("via.obj");
-    crate::commands::twin::write_paper_via(&mesh)?;
+    let (dir, mesh) = section_dir(dir, "recovery")?;
     let full_scene = crate::twin::default_scene();
     let search_scene = scene_at_size(&full_scene, &dir, SEARCH_SIZE, SEARCH_SAMPLES)?;
     let mut search_renderer = Renderer::start(
@@ -311,7 +308,7 @@ pub fn bench_recovery(blender: &Path, dir: &Path, runs: &[RecoveryRun]) -> Resul
                 seed: seed + 500,
                 ..target_job(&format!("target{k}-second.png"), TARGET_SAMPLES)
             };
-            Some(load_rgb(&search_renderer.render(vec![job])?.remove(0).path)?)
+            Some(TargetNoise::SecondExposure(load_rgb(&search_renderer.render(vec![job])?.remove(0).path)?))
         } else {
             None
         };
@@ -328,7 +325,7 @@ pub fn bench_recovery(blender: &Path, dir: &Path, runs: &[RecoveryRun]) -> Resul
                         seed: seed + 500,
                         ..target_job(&format!("target{k}-second.png"), REFINE_TARGET_SAMPLES)
                     };
-                    load_rgb(&stage.renderer.render(vec![job])?.remove(0).path)?
+                    TargetNoise::SecondExposure(load_rgb(&stage.renderer.render(vec![job])?.remove(0).path)?)
                 },
                 analyses: analyse_at(&stage.renderer, truth, &rewards, Some(&stage.mask), STEP, TOLERANCE)?.0,
             }),
@@ -446,6 +443,84 @@ pub fn bench_recovery(blender: &Path, dir: &Path, runs: &[RecoveryRun]) -> Resul
     Ok(figures)
 }
 
+/// The target's noise read from the target alone ([`TargetNoise::FromTarget`],
+/// `align --noise-from-target`) against two exposures, on the recovery
+/// bench's targets as its search and its refinement see them: the mean per
+/// region, one image over two, and the level where they differ most.
+pub fn bench_noise_from_target(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
+    let (dir, mesh) = section_dir(dir, "noise")?;
+    let full_scene = crate::twin::default_scene();
+    let spec = SceneSpec::load(&full_scene)?;
+    let mut figures = Vec::new();
+    for (size, samples, target_samples) in
+        [(SEARCH_SIZE, SEARCH_SAMPLES, TARGET_SAMPLES), ((0, 0), REFINE_SAMPLES, REFINE_TARGET_SAMPLES)]
+    {
+        let stage = dir.join(format!("{samples}spp"));
+        std::fs::create_dir_all(&stage)?;
+        let scene = scene_at_size(&full_scene, &stage, size, samples)?;
+        let renderer = Renderer::start(&RendererOptions::new(blender, &scene, &mesh, &stage).workers(2))?;
+        let mask = renderer.hole_mask()?;
+        let (w, h) = renderer.size();
+        for (k, truth) in draw_targets(&spec)?.iter().enumerate() {
+            // The recovery bench's target and second exposure.
+            let seed = 1000 + k as u64;
+            let jobs = [("", seed), ("-second", seed + 500)]
+                .map(|(tag, seed)| RenderJob {
+                    samples: Some(target_samples),
+                    ..RenderJob::new(truth.clone(), format!("target{k}{tag}.png"), seed)
+                })
+                .into();
+            let rendered = renderer.render(jobs)?;
+            let [target, second] = [&rendered[0].path, &rendered[1].path].map(|p| load_rgb(p));
+            let (target, second) = (target?, second?);
+            let objective = Objective::new(Reward::Regions, &target, Some(mask.clone()), (w, h))?;
+            let two = objective.noise_levels(&target, &second)?;
+            let one = objective.noise_levels_of_one(&target)?;
+            for (region, a, b) in [("glass", &one.glass, &two.glass), ("holes", &one.holes, &two.holes)] {
+                let setting = format!("{w}×{h}, {target_samples} spp");
+                figures.push(Figure {
+                    name: leak(format!(
+                        "target {k}, {setting}, {region}: noise from the target alone / from two exposures ({:.2} / {:.2} levels)",
+                        a.mean, b.mean
+                    )),
+                    value: a.mean / b.mean,
+                    unit: "×",
+                    target: Target::None,
+                });
+                let (level, worst) = a
+                    .by_level
+                    .iter()
+                    .zip(&b.by_level)
+                    .map(|(x, y)| x / y)
+                    .enumerate()
+                    .max_by(|p, q| (p.1.ln().abs()).total_cmp(&q.1.ln().abs()))
+                    .expect("16 levels");
+                figures.push(Figure {
+                    name: leak(format!(
+                        "target {k}, {setting}, {region}: the level where they differ most ({}–{})",
+                        level * crate::twin::noise::NOISE_CURVE_LEVELS,
+                        (level + 1) * crate::twin::noise::NOISE_CURVE_LEVELS - 1
+                    )),
+                    value: worst,
+                    unit: "×",
+                    target: Target::None,
+                });
+            }
+        }
+    }
+    Ok(figures)
+}
+
+/// A section's folder under `dir`, made and absolute, and the paper's via written into it.
+fn section_dir(dir: &Path, name: &str) -> Result<(std::path::PathBuf, std::path::PathBuf)> {
+    let dir = dir.join(name);
+    std::fs::create_dir_all(&dir)?;
+    let dir = dir.canonicalize()?;
+    let mesh = dir.join("via.obj");
+    crate::commands::twin::write_paper_via(&mesh)?;
+    Ok((dir, mesh))
+}
+
 /// The render settings compared for what they identify per second.
 const SETTINGS: [((u32, u32), u32); 4] =
     [((128, 96), 16), ((128, 96), 64), ((256, 192), 16), ((256, 192), 64)];
@@ -454,11 +529,7 @@ const SETTINGS: [((u32, u32), u32); 4] =
 /// each render size and sample count, and what a render costs there: the
 /// identifiability analysis of `tgv-twin sensitivity`.
 pub fn bench_identify(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
-    let dir = dir.join("identify");
-    std::fs::create_dir_all(&dir)?;
-    let dir = dir.canonicalize()?;
-    let mesh = dir.join("via.obj");
-    crate::commands::twin::write_paper_via(&mesh)?;
+    let (dir, mesh) = section_dir(dir, "identify")?;
     let mut figures = firefly_share(blender, &dir, &mesh)?;
     for ((w, h), samples) in SETTINGS {
         let tag = format!("{w}x{h}-{samples}");

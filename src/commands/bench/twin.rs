@@ -263,7 +263,7 @@ pub fn bench_runtimes(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
         };
         let jobs = vec![job(None, 0), job(None, 1), job(Some(MORE_SAMPLES), 0), job(Some(MORE_SAMPLES), 1)];
         let observed = renderer.observe(jobs)?;
-        let noise = crate::twin::sensor::estimate_noise(&crate::twin::load_rgb(&observed[0].rendered.path)?);
+        let noise = crate::twin::noise::estimate_noise(&crate::twin::load_rgb(&observed[0].rendered.path)?);
         let mut h = observed.into_iter().map(|o| o.histogram);
         let mut next = || h.next().expect("four renders");
         Ok(Renders { shipped: [next(), next()], more: [next(), next()], noise })
