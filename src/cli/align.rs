@@ -110,8 +110,9 @@ pub struct AlignArgs {
     #[arg(long, conflicts_with = "noise_from_target")]
     second_exposure: Option<PathBuf>,
     /// Match the noise without a second exposure: the target's is read from
-    /// the target itself, off the holes' rims (Immerkær's mask by level;
-    /// BENCHMARKS.md, "Noise from one image"); cma-es and random only.
+    /// the target itself, off the holes' rims (Immerkær's mask by level):
+    /// within 12 % in the glass, unreliable in holes a few pixels wide
+    /// (BENCHMARKS.md, "Noise from one image"); cma-es and random only.
     #[arg(long)]
     noise_from_target: bool,
     /// Renders the search may make.
