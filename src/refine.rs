@@ -12,7 +12,8 @@
 //! distance. Every candidate rendered updates J by Broyden's rank-1 secant
 //! update, so the next iteration costs its candidates only; when a step from
 //! an updated J fails, the next linearises afresh, and when one from a fresh J
-//! fails too, the refinement has converged at this setting's noise. The damping is isotropic, in units of JᵀJ's largest eigenvalue:
+//! fails too, the refinement has converged at this setting's noise. The
+//! damping is isotropic, in units of JᵀJ's largest eigenvalue:
 //! the directions the view barely sees move little instead of being thrown
 //! to the box's faces by a near-singular solve, and a search cannot tell
 //! those directions either. Every candidate is rendered with the finite

@@ -373,7 +373,8 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
     let (blender_build, device) = (renderer.hello().build(), renderer.scene().render.device);
     renderer.shutdown();
     let (refinement, identifiability) = if opts.refine > 0 {
-        let (refined, analysis) = refine_at_full_size(opts, &blender, &scene, &mesh, &found.best_params)?;
+        let (refined, analysis) =
+            refine_at_full_size(opts, (&blender, &scene, &mesh), target_noise.as_ref(), &found.best_params)?;
         (Some(refined), analysis)
     } else {
         (None, identifiability)
@@ -615,9 +616,8 @@ fn policy_search(
 /// and the analysis at the refined point when asked for.
 fn refine_at_full_size(
     opts: &AlignOptions,
-    blender: &Path,
-    scene: &Path,
-    mesh: &Path,
+    (blender, scene, mesh): (&Path, &Path, &Path),
+    target_noise: Option<&twin::TargetNoise>,
     start: &Physical,
 ) -> Result<(Refinement, Option<RewardAnalysis>)> {
     let dir = opts.out.join("search/refine");
@@ -631,9 +631,8 @@ fn refine_at_full_size(
     )?;
     // The search's mask is of the search's size: this size's is rendered.
     let objective = renderer.objective(opts.reward, &opts.target, None)?;
-    let target_noise = opts.match_noise.load()?;
     let (refined, _) =
-        crate::refine::refine(&renderer, &objective, target_noise.as_ref(), start, (opts.refine, STEP))?;
+        crate::refine::refine(&renderer, &objective, target_noise, start, (opts.refine, STEP))?;
     let analysis = if opts.identify {
         analyse_at(&renderer, &refined.best_params, &[opts.reward], objective.mask(), STEP, TOLERANCE)?
             .0

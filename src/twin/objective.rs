@@ -250,16 +250,13 @@ impl Objective {
     /// compares, per region where there is a mask ([`noise_curve_of_one`]);
     /// a region with no pixel off an edge takes the whole image's.
     pub fn noise_levels_of_one(&self, image: &RgbImage) -> Result<NoiseLevels, ObjectiveError> {
-        let levels = self.levels_by_region(dims(image), |keep| noise_curve_of_one(image, keep));
-        if levels.whole.mean.is_nan() {
+        let NoiseLevels { whole, glass, holes } =
+            self.levels_by_region(dims(image), |keep| noise_curve_of_one(image, keep));
+        if whole.mean.is_nan() {
             return Err(ObjectiveError::NoiseFromTarget);
         }
-        let or_whole = |c: NoiseCurve| if c.mean.is_nan() { levels.whole.clone() } else { c };
-        Ok(NoiseLevels {
-            glass: or_whole(levels.glass.clone()),
-            holes: or_whole(levels.holes.clone()),
-            ..levels
-        })
+        let or_whole = |c: NoiseCurve| if c.mean.is_nan() { whole.clone() } else { c };
+        Ok(NoiseLevels { glass: or_whole(glass), holes: or_whole(holes), whole })
     }
 
     /// `curve` over all the pixels, the glass and the holes (the whole
