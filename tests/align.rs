@@ -273,6 +273,13 @@ fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
     }
     let r = tgv(&["align", "--target", d.join("missing.png").to_str().unwrap(), "--out", o]);
     assert!(!r.status.success() && stderr(&r).contains("missing.png"), "{}", stderr(&r));
+    // A target too small to read its noise from is refused before anything starts.
+    let tiny = d.join("tiny.png");
+    image::RgbImage::from_pixel(4, 3, image::Rgb([90, 90, 90])).save(&tiny).unwrap();
+    let r = tgv(&["align", "--target", tiny.to_str().unwrap(), "--noise-from-target", "--out", o]);
+    let message = "tiny.png: the target's noise cannot be measured from the target alone";
+    assert!(!r.status.success() && stderr(&r).contains(message), "{}", stderr(&r));
+    assert!(!out.exists(), "nothing written");
     // sensitivity checks its parameters and step before it writes or starts anything.
     let bad = d.join("bad.json");
     std::fs::write(&bad, r#"{"sun_energy": 99}"#).unwrap();

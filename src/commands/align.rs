@@ -277,6 +277,12 @@ fn check(opts: &AlignOptions, scene: &Path) -> Result<()> {
         _ => {}
     }
     let target = load_rgb(&opts.target).context("reading the target micrograph")?;
+    if opts.match_noise == MatchNoise::FromTarget
+        && twin::noise::noise_curve_of_one(&target, |_, _| true).mean.is_nan()
+    {
+        let source = twin::ObjectiveError::NoiseFromTarget;
+        return Err(twin::TwinError::Objective { path: opts.target.clone(), source }.into());
+    }
     if let MatchNoise::SecondExposure(second) = &opts.match_noise {
         let image = load_rgb(second).context("reading the second exposure")?;
         let (got, want) = ((image.width(), image.height()), (target.width(), target.height()));
