@@ -90,7 +90,7 @@ pub struct BenchArgs {
     /// and sb3, which needs `TGV_WITH_SB3=1 scripts/setup`).
     #[arg(long, value_delimiter = ',', value_parser = bench_section())]
     only: Vec<BenchSection>,
-    /// The recovery section's searches (default: all four; each is about 25 minutes here, regions-refined about 70).
+    /// The recovery section's searches (default: all four; each is about 25 minutes here, regions-refined about 110).
     #[arg(long, value_delimiter = ',', value_parser = recovery_run())]
     recovery_runs: Vec<RecoveryRun>,
 }
