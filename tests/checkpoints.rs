@@ -77,14 +77,15 @@ fn fifty_trainer_kills_never_lose_the_latest_checkpoint() {
     let log = std::fs::File::create(dir.path().join("trainer.log")).unwrap();
     let train = |extra: &[&str]| {
         let mut cmd = Command::new(env!("CARGO_BIN_EXE_tgv-twin"));
-        cmd.arg("train").args(extra).arg("--blender").arg(&blender);
-        cmd.args(["--n-steps", "8", "--batch-size", "8", "--n-epochs", "2", "--render-timeout", "120"]);
+        cmd.arg("train").args(extra).arg("--blender").arg(&blender).args(["--render-timeout", "120"]);
         cmd.stdout(Stdio::null()).stderr(log.try_clone().unwrap());
         cmd
     };
     let new_run = || {
         let mut c = train(&["--steps", "1000000"]);
         c.arg("--scene").arg(&scene).arg("--mesh").arg(&mesh).arg("--target-params").arg(&params);
+        // PPO's settings are a new run's: a resume keeps them.
+        c.args(["--n-steps", "8", "--batch-size", "8", "--n-epochs", "2"]);
         c.arg("--out").arg(&run);
         c
     };
@@ -156,6 +157,12 @@ fn fifty_trainer_kills_never_lose_the_latest_checkpoint() {
     assert!(steps.windows(2).all(|w| w[0] < w[1]), "metrics steps not increasing: {steps:?}");
     assert_eq!(steps.last(), Some(&(before + 16)));
     assert!(run.join("best.json").is_file() && run.join("best.png").is_file());
+    // A bank's cloning is a conditioned run's: refused here, nothing trained.
+    let o = resume("16").args(["--clone-epochs", "3"]).stderr(Stdio::piped()).output().unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let says = String::from_utf8_lossy(&o.stderr);
+    assert!(says.contains("are for a conditioned run"), "{says}");
+    assert_eq!(std::fs::read_to_string(run.join("metrics.jsonl")).unwrap(), text);
 
     // The killed trainers' workers saw their stdin close and left.
     let deadline = Instant::now() + Duration::from_secs(30);

@@ -81,6 +81,8 @@ fn train_conditioned_runs_on_a_bank_checkpoints_resumes_and_its_policy_aligns() 
     let o = common::tgv(&first);
     assert!(o.status.success(), "{}", common::stderr(&o));
     assert!(common::stdout(&o).contains("over a bank of 3 targets"), "{}", common::stdout(&o));
+    // Cloned first (the default), with no target to hold out of 3; the resume below reads it back.
+    assert!(common::stdout(&o).contains("(no target held out"), "{}", common::stdout(&o));
     let info: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap();
     assert_eq!(info["conditioned"]["bank"], 3);
@@ -97,9 +99,15 @@ fn train_conditioned_runs_on_a_bank_checkpoints_resumes_and_its_policy_aligns() 
         assert!(metrics[1]["info_means"][key].as_f64().is_some_and(f64::is_finite), "{key}: {}", metrics[1]);
     }
     // A resume continues the bank's run; --conditioned again or a target is refused.
-    let o = common::tgv(&["train", "--resume", run.to_str().unwrap(), "--steps", "32", "--n-steps", "16"]);
+    let o = common::tgv(&["train", "--resume", run.to_str().unwrap(), "--steps", "32"]);
     assert!(o.status.success(), "{}", common::stderr(&o));
-    assert_eq!(lines(&run).len(), 3, "one more update of 2 × 16 steps");
+    assert_eq!(lines(&run).len(), 3, "one more update of 2 × 16 steps (the run's own n_steps)");
+    // PPO's settings are the run's: one given with --resume is refused, not ignored.
+    let o =
+        common::tgv(&["train", "--resume", run.to_str().unwrap(), "--steps", "32", "--target-kl", "0.01"]);
+    assert_eq!(o.status.code(), Some(2), "{}", common::stderr(&o));
+    assert!(common::stderr(&o).contains("--target-kl"), "{}", common::stderr(&o));
+    assert_eq!(lines(&run).len(), 3);
     let o = common::tgv(&["train", "--resume", run.to_str().unwrap(), "--target", scene.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(1));
     assert!(common::stderr(&o).contains("trains on its bank of targets"), "{}", common::stderr(&o));
@@ -174,6 +182,140 @@ fn train_conditioned_runs_on_a_bank_checkpoints_resumes_and_its_policy_aligns() 
     assert_eq!(o.status.code(), Some(1));
     assert!(common::stderr(&o).contains("--step-size positive"), "{}", common::stderr(&o));
     assert!(!dir.path().join("bad").exists(), "refused before the run folder");
+}
+
+#[cfg(feature = "rl")]
+#[test]
+fn behaviour_cloning_alone_fits_the_bank_s_moves_and_its_policy_aligns() {
+    let Some(_) = common::blender() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let (scene, mesh) = (common::ci_scene(dir.path(), 48, 36, 4), common::small_mesh(dir.path()));
+    let run = dir.path().join("cloned");
+    let (scene, mesh, out) = (scene.to_str().unwrap(), mesh.to_str().unwrap(), run.to_str().unwrap());
+    let o = common::tgv(&[
+        "train",
+        "--conditioned",
+        "--bank",
+        "16",
+        "--clone-epochs",
+        "40",
+        "--scene",
+        scene,
+        "--mesh",
+        mesh,
+        "--workers",
+        "2",
+        "--out",
+        out,
+    ]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    assert!(common::stdout(&o).contains("behaviour cloned on"), "{}", common::stdout(&o));
+    // No --steps: a cloning run's default is the cloned policy alone.
+    assert!(common::stdout(&o).contains(": 0 steps this stage"), "{}", common::stdout(&o));
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap();
+    let fit = &info["stages"][0]["behaviour_cloning"];
+    // 16 targets: 7 and 15 held out; 14 fitted, each from 13 others and the start.
+    assert_eq!(
+        (fit["demonstrations"].as_u64(), fit["held_out_demonstrations"].as_u64()),
+        (Some(14 * 14), Some(2 * 16))
+    );
+    let (before, after) = (fit["loss_before"].as_f64().unwrap(), fit["loss"].as_f64().unwrap());
+    assert!(after < 0.7 * before, "the fit: {fit}");
+    assert!(fit["held_out_loss"].as_f64().is_some_and(f64::is_finite), "{fit}");
+    assert!(
+        !run.join("metrics.jsonl").exists()
+            || std::fs::read_to_string(run.join("metrics.jsonl")).unwrap().is_empty()
+    );
+    // The cloned policy aligns a target as a trained one does.
+    let aligned = dir.path().join("aligned");
+    let target = run.join("renders/bank-15.png");
+    // The first run's policy aligns `target` in `scene` for `budget` renders into `into`.
+    let align = |scene: &str, budget: &str, into: &std::path::Path| {
+        common::tgv(&[
+            "align",
+            "--scene",
+            scene,
+            "--mesh",
+            mesh,
+            "--target",
+            target.to_str().unwrap(),
+            "--method",
+            "policy",
+            "--policy",
+            out,
+            "--reward",
+            "histogram",
+            "--budget",
+            budget,
+            "--no-identify",
+            "--out",
+            into.to_str().unwrap(),
+        ])
+    };
+    let o = align(scene, "8", &aligned);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    assert!(aligned.join("align.json").is_file());
+    assert!(!common::stderr(&o).contains("the policy was trained in"), "{}", common::stderr(&o));
+    // Transfer: the cloned policy cloned again on a small bank of the calibrated scene (the
+    // run's own step); no --steps, so nothing else. The step is the run's: refused.
+    std::fs::create_dir_all(dir.path().join("calibrated")).unwrap();
+    let other = tgv_twin::commands::scene_at_size(
+        &tgv_twin::twin::shipped("scenes/tgv_array_8x6_calibrated.json"),
+        &dir.path().join("calibrated"),
+        (48, 36),
+        4,
+    )
+    .unwrap();
+    let tuned = dir.path().join("tuned");
+    let restage = |extra: &[&str]| {
+        let mut args = vec!["train", "--resume", out, "--scene", other.to_str().unwrap(), "--out"];
+        args.extend([tuned.to_str().unwrap(), "--bank", "8", "--clone-lr", "1e-4"]);
+        args.extend(extra);
+        common::tgv(&args)
+    };
+    let o = restage(&["--clone-epochs", "5", "--step-size", "0.5"]);
+    assert_eq!(o.status.code(), Some(2), "{}", common::stderr(&o));
+    let o = restage(&["--steps", "16"]);
+    assert_eq!(o.status.code(), Some(1), "{}", common::stderr(&o));
+    assert!(common::stderr(&o).contains("this stage does not clone"), "{}", common::stderr(&o));
+    assert!(!tuned.exists(), "refused before the run folder");
+    let o = restage(&["--clone-epochs", "5"]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    // 8 targets: target 7 held out (from 7 others and the start); 7 fitted, each from 6 and the start.
+    assert!(
+        common::stdout(&o).contains("behaviour cloned on 49 of the bank's moves"),
+        "{}",
+        common::stdout(&o)
+    );
+    assert!(common::stdout(&o).contains("stage 2: 0 steps this stage"), "{}", common::stdout(&o));
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(tuned.join("run.json")).unwrap()).unwrap();
+    let stages = info["stages"].as_array().unwrap();
+    assert_eq!(
+        (stages[0]["conditioned"]["bank"].as_u64(), stages[1]["conditioned"]["bank"].as_u64()),
+        (Some(16), Some(8))
+    );
+    assert_eq!(stages[1]["behaviour_cloning"]["held_out_demonstrations"], 8);
+    assert_eq!(stages[1]["behaviour_cloning"]["learning_rate"], 1e-4);
+    assert_eq!(info["conditioned"]["bank"], 8);
+    // The first stage's policy in the calibrated scene: aligned, with a warning that says so.
+    let o = align(other.to_str().unwrap(), "4", &dir.path().join("as-is"));
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    assert!(common::stderr(&o).contains("the policy was trained in"), "{}", common::stderr(&o));
+    // --steps 0 is only the cloned policy alone: anywhere else it trains nothing and is refused.
+    let bad = dir.path().join("bad");
+    for extra in [&["--clone-epochs", "0"][..], &[]] {
+        let mut args =
+            vec!["train", "--steps", "0", "--scene", scene, "--mesh", mesh, "--out", bad.to_str().unwrap()];
+        if !extra.is_empty() {
+            args.extend(["--conditioned"].iter().chain(extra));
+        }
+        let o = common::tgv(&args);
+        assert_eq!(o.status.code(), Some(1), "{args:?}");
+        assert!(common::stderr(&o).contains("--steps 0 trains nothing"), "{}", common::stderr(&o));
+        assert!(!bad.exists(), "refused before the run folder");
+    }
 }
 
 /// Copies folder `from` (files and folders) to `to`.

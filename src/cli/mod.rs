@@ -89,6 +89,13 @@ pub enum Command {
     /// Resume / transfer: tgv-twin train --resume runs/NAME --lr 1e-4 --steps 10000
     /// [--scene calibrated.json]. Writes checkpoints, metrics.jsonl, reward.png,
     /// best_params.json and best.png into the run folder.
+    /// One policy for many micrographs: tgv-twin train --conditioned --out
+    /// runs/cloned (a bank of 1,024 targets rendered at known parameters and
+    /// the policy cloned from it), then tgv-twin align --method policy --policy
+    /// runs/cloned --reward histogram --budget 32 --target micrograph.png. In
+    /// another scene: tgv-twin train --resume runs/cloned --scene calibrated.json
+    /// --bank 128 --clone-epochs 10 --clone-lr 1e-4 --out runs/cloned-2 (cloned
+    /// again there, warm).
     #[command(allow_negative_numbers = true)]
     #[cfg(feature = "rl")]
     Train(TrainArgs),

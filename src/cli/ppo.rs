@@ -3,63 +3,65 @@
 use clap::{Args, ValueEnum};
 use tgv_twin::rl::{LrSchedule, PpoConfig};
 
-/// PPO hyperparameters (see `PpoConfig` for what each does).
+/// PPO hyperparameters (see `PpoConfig` for what each does). A new run's:
+/// a resumed run keeps its checkpoint's, so with `--resume` each is refused
+/// (rather than ignored), except `--lr`, which transfer learning changes.
 #[derive(Args)]
 pub struct PpoArgs {
     /// Adam's learning rate (a resumed run keeps its own unless given).
     #[arg(long = "lr", alias = "learning-rate")]
     pub lr: Option<f64>,
     /// How the rate changes over the run.
-    #[arg(long, value_enum, default_value_t = LrScheduleArg::Constant)]
+    #[arg(long, conflicts_with = "resume", value_enum, default_value_t = LrScheduleArg::Constant)]
     lr_schedule: LrScheduleArg,
     /// Steps per environment per rollout.
-    #[arg(long, default_value_t = PpoConfig::default().n_steps)]
+    #[arg(long, conflicts_with = "resume", default_value_t = PpoConfig::default().n_steps)]
     n_steps: usize,
     /// Transitions per minibatch.
-    #[arg(long, default_value_t = PpoConfig::default().batch_size)]
+    #[arg(long, conflicts_with = "resume", default_value_t = PpoConfig::default().batch_size)]
     batch_size: usize,
     /// Passes over each rollout.
-    #[arg(long, default_value_t = PpoConfig::default().n_epochs)]
+    #[arg(long, conflicts_with = "resume", default_value_t = PpoConfig::default().n_epochs)]
     n_epochs: usize,
     /// Discount factor.
-    #[arg(long, default_value_t = PpoConfig::default().gamma)]
+    #[arg(long, conflicts_with = "resume", default_value_t = PpoConfig::default().gamma)]
     gamma: f64,
     /// GAE's λ.
-    #[arg(long, default_value_t = PpoConfig::default().gae_lambda)]
+    #[arg(long, conflicts_with = "resume", default_value_t = PpoConfig::default().gae_lambda)]
     gae_lambda: f64,
     /// The surrogate's clip ε.
-    #[arg(long, default_value_t = PpoConfig::default().clip_range)]
+    #[arg(long, conflicts_with = "resume", default_value_t = PpoConfig::default().clip_range)]
     clip_range: f64,
     /// Clip the value function's change too (none by default).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "resume")]
     clip_range_vf: Option<f64>,
     /// Weight of the entropy bonus.
-    #[arg(long, default_value_t = PpoConfig::default().ent_coef)]
+    #[arg(long, conflicts_with = "resume", default_value_t = PpoConfig::default().ent_coef)]
     ent_coef: f64,
     /// Weight of the value loss.
-    #[arg(long, default_value_t = PpoConfig::default().vf_coef)]
+    #[arg(long, conflicts_with = "resume", default_value_t = PpoConfig::default().vf_coef)]
     vf_coef: f64,
     /// Gradients are scaled to at most this global L2 norm.
-    #[arg(long, default_value_t = PpoConfig::default().max_grad_norm)]
+    #[arg(long, conflicts_with = "resume", default_value_t = PpoConfig::default().max_grad_norm)]
     max_grad_norm: f64,
     /// Stop an update's epochs when the approximate KL passes 1.5 × this.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "resume")]
     target_kl: Option<f64>,
     /// Normalise observations by running mean and variance (SB3's VecNormalize).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "resume")]
     normalize_observations: bool,
     /// Hidden layer sizes of the policy's and of the value's networks, as 64,64.
-    #[arg(long, value_delimiter = ',', default_value = "64,64", value_parser = clap::value_parser!(i64).range(1..))]
+    #[arg(long, conflicts_with = "resume", value_delimiter = ',', default_value = "64,64", value_parser = clap::value_parser!(i64).range(1..))]
     net_arch: Vec<i64>,
     /// One trunk of --net-arch for the policy and the value (the paper's
     /// network) instead of SB3's two networks.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "resume")]
     shared_trunk: bool,
     /// The policy's initial log standard deviation.
-    #[arg(long, default_value_t = PpoConfig::default().log_std_init)]
+    #[arg(long, conflicts_with = "resume", default_value_t = PpoConfig::default().log_std_init)]
     log_std_init: f64,
     /// Seeds the weights, the action noise and the minibatch order.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, conflicts_with = "resume", default_value_t = 0)]
     seed: u64,
 }
 

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use clap::Args;
-use tgv_twin::commands;
+use tgv_twin::commands::{self, Restage};
 use tgv_twin::rl::run::Conditioning;
 use tgv_twin::twin::Timeouts;
 
@@ -14,6 +14,8 @@ use super::ppo::PpoArgs;
 use super::twin::{parse_resolution, ObjectiveArgs};
 
 #[derive(Args)]
+// The bank's flags belong to a new conditioned run or to a resume of one.
+#[command(group(clap::ArgGroup::new("bank_owner").args(["conditioned", "resume"]).multiple(true)))]
 pub struct TrainArgs {
     #[command(flatten)]
     backend: BackendArgs,
@@ -35,11 +37,14 @@ pub struct TrainArgs {
     #[arg(long)]
     out: Option<PathBuf>,
     /// A run folder, its ckpt/ folder or one checkpoint to continue from.
+    /// PPO's settings stay the run's: of PPO's flags only --lr may be given.
     #[arg(long)]
     resume: Option<PathBuf>,
-    /// Environment steps (renders) to train for.
-    #[arg(long, default_value_t = 10_000)]
-    steps: u64,
+    /// Environment steps (renders) to train for (default 10,000; for a new
+    /// --conditioned run that clones, 0: the cloned policy alone, as PPO on
+    /// top has not improved it yet, BENCHMARKS "Behaviour cloning from the bank").
+    #[arg(long)]
+    steps: Option<u64>,
     /// Blender workers = parallel environments.
     #[arg(long)]
     workers: Option<usize>,
@@ -66,22 +71,48 @@ pub struct TrainArgs {
     /// target rendered at known parameters, starts at the defaults, and the
     /// agent sees how its render differs from the target's and moves the
     /// parameters by steps (no --target).
-    #[arg(long, conflicts_with_all = ["target", "target_params"])]
+    #[arg(long, conflicts_with_all = ["target", "target_params", "resume"])]
     conditioned: bool,
-    /// Targets in a conditioned run's bank, rendered at each stage's start.
-    #[arg(long, default_value_t = Conditioning::default().bank, requires = "conditioned")]
-    bank: usize,
-    /// Seeds the bank's parameters (drawn from the middle 80 % of each range).
-    #[arg(long, default_value_t = Conditioning::default().bank_seed, requires = "conditioned")]
-    bank_seed: u64,
+    /// Targets in a conditioned run's bank, rendered at each stage's start
+    /// (one render each; default 1,024, on a resume the run's). Behaviour
+    /// cloning learns from them: cloned from 1,024, a policy's best KL in 32
+    /// renders is half what 256 give (BENCHMARKS, "Behaviour cloning from the bank").
+    #[arg(long, requires = "bank_owner")]
+    bank: Option<usize>,
+    /// Seeds the bank's parameters, drawn from the middle 80 % of each range
+    /// (default 2026, on a resume the run's).
+    #[arg(long, requires = "bank_owner")]
+    bank_seed: Option<u64>,
     /// How far an action of ±1 moves a parameter, in the normalised box [-1, 1].
-    #[arg(long, default_value_t = Conditioning::default().step_size, requires = "conditioned")]
+    /// (A run's policy acts in its steps: a resume keeps it.)
+    #[arg(long, default_value_t = Conditioning::default().step_size, requires = "conditioned", conflicts_with = "resume")]
     step_size: f64,
+    /// Epochs of behaviour cloning before the stage's first rollout: the
+    /// policy's mean is fitted to the moves between the bank's renders (known
+    /// parameters, no render more) and PPO goes on from there. A new
+    /// conditioned run's default is 10; 0: PPO from a fresh policy. On a
+    /// resume, given, it clones the run's policy again on this stage's bank
+    /// (transfer: the calibrated scene's bank can then be small, BENCHMARKS
+    /// "Transfer by cloning"); not given, PPO goes on. With --steps 0 (the
+    /// default when a stage clones) the cloned policy alone; PPO on top has
+    /// not improved it yet: with --steps N give it --lr 3e-5 --target-kl 0.01,
+    /// as the default rate undoes the cloning.
+    #[arg(long, requires = "bank_owner")]
+    clone_epochs: Option<usize>,
+    /// Adam's rate for the behaviour cloning (default 1e-3).
+    #[arg(long, requires = "bank_owner")]
+    clone_lr: Option<f64>,
 }
 
 impl From<TrainArgs> for commands::TrainOptions {
     fn from(a: TrainArgs) -> Self {
-        Self {
+        let defaults = Conditioning::default();
+        let restage = match a.resume {
+            None => Restage::default(),
+            Some(_) => Restage { bank: a.bank, bank_seed: a.bank_seed, clone_epochs: a.clone_epochs },
+        };
+        let steps = a.steps;
+        let mut opts = Self {
             blender: a.backend.blender.clone(),
             backend: a.backend.into(),
             scene: a.scene,
@@ -90,7 +121,8 @@ impl From<TrainArgs> for commands::TrainOptions {
             target_params: a.target_params,
             out: a.out,
             resume: a.resume,
-            steps: a.steps,
+            // Set below, once the stage's cloning is known.
+            steps: 0,
             workers: a.workers,
             learning_rate: a.ppo.lr,
             ppo: a.ppo.into(),
@@ -102,11 +134,16 @@ impl From<TrainArgs> for commands::TrainOptions {
             reward: a.objective.reward,
             mask: a.objective.mask,
             conditioned: a.conditioned.then_some(Conditioning {
-                bank: a.bank,
-                bank_seed: a.bank_seed,
+                bank: a.bank.unwrap_or(defaults.bank),
+                bank_seed: a.bank_seed.unwrap_or(defaults.bank_seed),
                 step_size: a.step_size,
+                clone_epochs: a.clone_epochs.unwrap_or(defaults.clone_epochs),
             }),
-        }
+            restage,
+            clone_learning_rate: a.clone_lr,
+        };
+        opts.steps = steps.unwrap_or(if opts.stage_clones() { 0 } else { 10_000 });
+        opts
     }
 }
 

@@ -264,6 +264,17 @@ fn check(opts: &AlignOptions, scene: &Path) -> Result<()> {
                     );
                 }
             }
+            if scenes_differ(&info.scene, scene) == Some(true) {
+                tracing::warn!(
+                    "{}: the policy was trained in {}, not in this scene: it transfers at a cost \
+                     (BENCHMARKS.md, \"Transfer by cloning\"); `train --resume {} --scene {} --bank 128 \
+                     --clone-epochs 10 --clone-lr 1e-4` adapts it here in 128 renders",
+                    run.display(),
+                    info.scene.display(),
+                    run.display(),
+                    scene.display()
+                );
+            }
             if info.reward != opts.reward {
                 bail!(
                     "{}: the policy observes reward {}'s features: align with --reward {}",
@@ -518,6 +529,21 @@ fn ppo_search(
         noise_match: None,
     };
     Ok((found, env.into_renderer()))
+}
+
+/// Whether two scene files describe different scenes, their render settings
+/// (size, samples, device) and labels aside; None where one cannot be read (a training
+/// scene since deleted, say).
+fn scenes_differ(a: &Path, b: &Path) -> Option<bool> {
+    let content = |p: &Path| -> Option<serde_json::Value> {
+        let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(p).ok()?).ok()?;
+        let v_mut = v.as_object_mut()?;
+        for label in ["render", "name", "description"] {
+            v_mut.remove(label);
+        }
+        Some(v)
+    };
+    Some(content(a)? != content(b)?)
 }
 
 /// The newest checkpoint of `run` and its run's info; refused unless the

@@ -42,7 +42,7 @@ pub use sensitivity::{
 pub use serve_env::{serve_env, ServeEnvOptions};
 pub use synth::{synth, template, AnalyticCds, SynthRequest, SynthSummary, TemplateRequest, TemplateSummary};
 #[cfg(feature = "rl")]
-pub use train::{train, twin_ppo, TrainOptions, TrainSummary};
+pub use train::{train, twin_ppo, Restage, TrainOptions, TrainSummary};
 pub use twin::{
     histogram, read_params, render, scene_at_size, HistogramRequest, HistogramSummary, RenderRequest,
     RenderSummary,

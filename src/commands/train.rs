@@ -17,8 +17,8 @@ use crate::rl::run::{
 };
 use crate::rl::twin_env::SharedBest;
 use crate::rl::{
-    ConditionedOptions, ConditionedTwinEnv, Ppo, PpoConfig, RlError, TargetBank, TgvTwinEnv, TwinEnvOptions,
-    VecEnv,
+    CloneOptions, ConditionedOptions, ConditionedTwinEnv, Ppo, PpoConfig, RlError, TargetBank, TgvTwinEnv,
+    TwinEnvOptions, VecEnv,
 };
 use crate::twin::{self, RenderJob, Renderer, RendererOptions, Reward, SceneSpec, Timeouts, TwinError};
 
@@ -56,6 +56,37 @@ pub struct TrainOptions {
     pub mask: Option<PathBuf>,
     /// A new run on a bank of targets (`--conditioned`) instead of one target.
     pub conditioned: Option<Conditioning>,
+    /// A resumed conditioned run's bank and cloning for this stage.
+    pub restage: Restage,
+    /// Adam's rate for this stage's behaviour cloning (default `CloneOptions`'s).
+    pub clone_learning_rate: Option<f64>,
+}
+
+/// What a resumed conditioned run changes for its new stage: each `None` the
+/// run's own bank; `clone_epochs` `None` (or 0): no cloning, PPO goes on from
+/// the checkpoint; given, the run's policy is cloned again on this stage's bank.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Restage {
+    pub bank: Option<usize>,
+    pub bank_seed: Option<u64>,
+    pub clone_epochs: Option<usize>,
+}
+
+impl Restage {
+    fn is_empty(&self) -> bool {
+        *self == Self::default()
+    }
+}
+
+impl TrainOptions {
+    /// Whether this stage starts with behaviour cloning: a new conditioned
+    /// run unless told not to, a resume when told to.
+    pub fn stage_clones(&self) -> bool {
+        match self.resume {
+            None => self.conditioned.is_some_and(|c| c.clone_epochs > 0),
+            Some(_) => self.restage.clone_epochs.is_some_and(|e| e > 0),
+        }
+    }
 }
 
 /// Cycles seed of a target rendered from `--target-params`.
@@ -112,6 +143,8 @@ pub struct ConditionedSummary {
     /// The parameters' mean distance from the target's, as a share of each range.
     pub mean_parameter_error: f64,
     pub bank: usize,
+    /// The run's behaviour cloning, where it had one.
+    pub behaviour_cloning: Option<crate::rl::CloneStats>,
 }
 
 impl fmt::Display for TrainSummary {
@@ -126,14 +159,33 @@ impl fmt::Display for TrainSummary {
             if self.interrupted { " (interrupted)" } else { "" }
         )?;
         match &self.conditioned {
-            Some(c) => writeln!(
-                f,
-                "  over a bank of {} targets, last rollout: {:.1} % of the {} removed, parameters {:.1} % of their range off",
-                c.bank,
-                100.0 * c.mean_gain,
-                self.reward.distance_name(),
-                100.0 * c.mean_parameter_error
-            )?,
+            Some(c) => {
+                if let Some(b) = &c.behaviour_cloning {
+                    write!(
+                        f,
+                        "  behaviour cloned on {} of the bank's moves ({} epochs at rate {:e}): squared error {:.3} → {:.3}",
+                        b.demonstrations, b.epochs, b.learning_rate, b.loss_before, b.loss,
+                    )?;
+                    match (b.held_out_loss_before, b.held_out_loss) {
+                        (Some(before), Some(after)) => writeln!(
+                            f,
+                            ", on {} moves to held-out targets {before:.3} → {after:.3}",
+                            b.held_out_demonstrations
+                        )?,
+                        _ => writeln!(f, " (no target held out: a bank of fewer than 8)")?,
+                    }
+                }
+                if self.steps_this_stage > 0 {
+                    writeln!(
+                        f,
+                        "  over a bank of {} targets, last rollout: {:.1} % of the {} removed, parameters {:.1} % of their range off",
+                        c.bank,
+                        100.0 * c.mean_gain,
+                        self.reward.distance_name(),
+                        100.0 * c.mean_parameter_error
+                    )?;
+                }
+            }
             None => writeln!(
                 f,
                 "  {d} at the initial parameters {:.5}, best {d} this stage {:.5}",
@@ -257,8 +309,21 @@ fn prepare_stage(opts: &TrainOptions, info: &mut RunInfo, agent: &mut Ppo) -> Re
     if let Some(r) = opts.reward.filter(|&r| r != info.reward) {
         bail!("the checkpoint's agent observes reward {}'s features, not {r}'s: train a new run for --reward {r}", info.reward);
     }
-    if opts.resume.is_some() && opts.conditioned.is_some() && opts.conditioned != info.conditioned {
-        bail!("--conditioned starts a new run: a resume keeps its run's bank and step");
+    if opts.resume.is_some() && opts.conditioned.is_some() {
+        bail!("--conditioned starts a new run: a resume keeps its run's step (--bank, --bank-seed and --clone-epochs may change)");
+    }
+    match &mut info.conditioned {
+        None if !opts.restage.is_empty() => {
+            bail!("--bank, --bank-seed and --clone-epochs are for a conditioned run: this one trains on one target")
+        }
+        None => {}
+        Some(c) => {
+            let r = opts.restage;
+            c.bank = r.bank.unwrap_or(c.bank);
+            c.bank_seed = r.bank_seed.unwrap_or(c.bank_seed);
+            // The run's setting is this stage's: no cloning on a resume not told to.
+            c.clone_epochs = if opts.resume.is_some() { r.clone_epochs.unwrap_or(0) } else { c.clone_epochs };
+        }
     }
     if info.conditioned.is_some() && (opts.target.is_some() || opts.target_params.is_some()) {
         bail!("a conditioned run trains on its bank of targets: no --target or --target-params");
@@ -312,10 +377,24 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     if opts.target.is_some() && opts.target_params.is_some() {
         bail!("give at most one of --target IMAGE and --target-params PARAMS.json");
     }
+    let clones = opts.stage_clones();
+    if opts.steps == 0 && !clones {
+        bail!("--steps 0 trains nothing: it is for a conditioned stage that clones (--clone-epochs), the cloned policy alone");
+    }
     if let Some(c) = opts.conditioned {
         if c.bank == 0 || !(c.step_size.is_finite() && c.step_size > 0.0) {
             bail!("--bank must be at least 1 and --step-size positive (got {} and {})", c.bank, c.step_size);
         }
+    }
+    if opts.restage.bank == Some(0) {
+        bail!("--bank must be at least 1");
+    }
+    match opts.clone_learning_rate {
+        Some(lr) if !(lr.is_finite() && lr > 0.0) => bail!("--clone-lr must be positive (got {lr})"),
+        Some(_) if !clones => {
+            bail!("--clone-lr sets the cloning's rate: this stage does not clone (--clone-epochs)")
+        }
+        _ => {}
     }
     let (mut agent, mut info, mut run) = match &opts.resume {
         Some(r) => resume(opts, r)?,
@@ -407,6 +486,8 @@ fn push_stage(
         blender_build: renderer.hello().build(),
         device: renderer.scene().render.device,
         reward: info.reward,
+        conditioned: info.conditioned,
+        behaviour_cloning: None,
     });
     Ok(())
 }
@@ -432,8 +513,32 @@ fn train_conditioned(
     };
     let mut env = ConditionedTwinEnv::new(renderer, bank, env_opts);
     let start_steps = agent.total_steps;
-    let (result, update_seconds) =
-        learn(&mut agent, &mut env, None, &mut run, &Stage { name: stage, info: &info, opts, started });
+    let mut cloning = None;
+    if c.clone_epochs > 0 {
+        let demos = env.demonstrations()?;
+        tracing::info!(demonstrations = demos.train.obs.len(), epochs = c.clone_epochs, "behaviour cloning");
+        let fit = CloneOptions {
+            epochs: c.clone_epochs,
+            learning_rate: opts.clone_learning_rate.unwrap_or(CloneOptions::default().learning_rate),
+            ..Default::default()
+        };
+        let stats = agent.clone_behaviour(&demos, fit);
+        tracing::info!(
+            loss = stats.loss,
+            held_out = ?stats.held_out_loss,
+            held_out_before = ?stats.held_out_loss_before,
+            "behaviour cloned"
+        );
+        cloning = Some(stats);
+        info.stages.last_mut().expect("the stage just pushed").behaviour_cloning = cloning;
+        run.write_info(&info)?;
+    }
+    // No steps: the cloned policy alone (PPO's contribution is measured against it).
+    let (result, update_seconds) = if opts.steps == 0 {
+        (Ok(()), 0.0)
+    } else {
+        learn(&mut agent, &mut env, None, &mut run, &Stage { name: stage, info: &info, opts, started })
+    };
     let checkpoint = run.save_checkpoint(&agent, &info)?;
     match result {
         Err(RlError::Twin(TwinError::Interrupted)) => {}
@@ -463,6 +568,7 @@ fn train_conditioned(
             mean_gain: last("gain"),
             mean_parameter_error: last("parameter_error"),
             bank: c.bank,
+            behaviour_cloning: cloning,
         }),
     })
 }

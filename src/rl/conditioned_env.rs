@@ -119,6 +119,38 @@ impl TargetBank {
             .collect::<Result<_, RlError>>()?;
         Ok(Self { targets })
     }
+
+    /// For every target whose parameters are known, the observation at the
+    /// start (`start`: its features and normalised parameters) and at every
+    /// other such target's render, each with the action that moves one step
+    /// of `step_size` towards it. An agent fitted to them has learnt an
+    /// inverse model of the renders (features → parameters) before PPO's
+    /// first rollout. Every `HELD_OUT_EVERY`-th target is held out (as
+    /// target and as start) to judge the fit on targets it never saw.
+    pub fn demonstrations(&self, start: (&[f64], &[f64]), step_size: f64) -> DemonstrationSplit {
+        let is_held_out = |j: usize| j % HELD_OUT_EVERY == HELD_OUT_EVERY - 1;
+        let mut split = DemonstrationSplit::default();
+        for (j, target) in self.targets.iter().enumerate() {
+            let Some(to) = &target.action else { continue };
+            let into = if is_held_out(j) { &mut split.held_out } else { &mut split.train };
+            let others: Vec<(&[f64], &[f64])> = self
+                .targets
+                .iter()
+                .enumerate()
+                .filter(|&(i, _)| i != j && (is_held_out(j) || !is_held_out(i)))
+                .filter_map(|(_, t)| Some((t.features.as_slice(), t.action.as_deref()?)))
+                .collect();
+            // A bank past √MAX_DEMONSTRATIONS gives each target an even spread of fewer starts.
+            let per_target = (MAX_DEMONSTRATIONS / self.targets.len()).max(1);
+            let stride = others.len().div_ceil(per_target).max(1);
+            let starts = others.into_iter().skip(j % stride).step_by(stride).chain([start]);
+            for (from_features, from) in starts {
+                into.obs.push(observation_of(from_features, &target.features, from));
+                into.actions.push(action_towards(from, to, step_size));
+            }
+        }
+        split
+    }
 }
 
 fn target_objective(
@@ -136,6 +168,43 @@ fn features(objective: &Objective, image: &RgbImage, path: &std::path::Path) -> 
     objective
         .observation(image)
         .map_err(|source| TwinError::Objective { path: path.to_owned(), source }.into())
+}
+
+/// Observations and the actions that answer them: pairs (where the agent
+/// is, where the target is) taken from the bank, whose parameters are known,
+/// so an inverse model can be fitted without rendering anything more.
+#[derive(Debug, Clone, Default)]
+pub struct Demonstrations {
+    pub obs: Vec<Vec<f32>>,
+    pub actions: Vec<Vec<f32>>,
+}
+
+/// Demonstrations for fitting, and held-out ones for judging the fit.
+#[derive(Debug, Clone, Default)]
+pub struct DemonstrationSplit {
+    pub train: Demonstrations,
+    pub held_out: Demonstrations,
+}
+
+/// Every `HELD_OUT_EVERY`-th bank target is held out of the fit: no pair
+/// the fit sees has it as a target or a start.
+const HELD_OUT_EVERY: usize = 8;
+
+/// At most about this many demonstrations (2²⁰: 3.4 GB at the histogram's
+/// 768 features), whatever the bank: a bank of N gives N² of them, all of
+/// them up to a bank of 1,024.
+const MAX_DEMONSTRATIONS: usize = 1 << 20;
+
+/// The agent's observation: the features of its render minus the target's,
+/// then its normalised parameters.
+fn observation_of(features: &[f64], target: &[f64], x: &[f64]) -> Vec<f32> {
+    features.iter().zip(target).map(|(r, t)| (r - t) as f32).chain(x.iter().map(|&x| x as f32)).collect()
+}
+
+/// The action that moves `from` towards `to` by at most one step of
+/// `step_size` per parameter (an action component is clipped to ±1).
+fn action_towards(from: &[f64], to: &[f64], step_size: f64) -> Vec<f32> {
+    from.iter().zip(to).map(|(f, t)| ((t - f) / step_size).clamp(-1.0, 1.0) as f32).collect()
 }
 
 /// One sub-environment's episode.
@@ -208,17 +277,12 @@ impl ConditionedTwinEnv {
     }
 
     fn observation(&self, e: &Episode) -> Vec<f32> {
-        let target = &self.bank.targets[e.target].features;
-        e.features
-            .iter()
-            .zip(target)
-            .map(|(r, t)| (r - t) as f32)
-            .chain(e.x.iter().map(|&x| x as f32))
-            .collect()
+        observation_of(&e.features, &self.bank.targets[e.target].features, &e.x)
     }
 
-    /// A new episode on a target drawn from the bank, at the defaults.
-    fn begin(&mut self, i: usize) -> Result<Vec<f32>, RlError> {
+    /// The render at the scene's defaults, where every episode starts
+    /// (rendered once, on first use).
+    fn start_image(&mut self) -> Result<&RgbImage, RlError> {
         if self.start.is_none() {
             let defaults = self.scene().defaults();
             let job = RenderJob {
@@ -229,6 +293,12 @@ impl ConditionedTwinEnv {
             self.renders += 1;
             self.start = Some(load_rgb(&rendered.path)?);
         }
+        Ok(self.start.as_ref().expect("rendered above"))
+    }
+
+    /// A new episode on a target drawn from the bank, at the defaults.
+    fn begin(&mut self, i: usize) -> Result<Vec<f32>, RlError> {
+        self.start_image()?;
         let image = self.start.as_ref().expect("rendered above");
         let target = self.rng.random_range(0..self.bank.targets.len());
         let objective = &self.bank.targets[target].objective;
@@ -244,6 +314,16 @@ impl ConditionedTwinEnv {
             t: 0,
         };
         Ok(self.observation(&self.episodes[i]))
+    }
+
+    /// What the bank teaches without another render
+    /// ([`TargetBank::demonstrations`], from the defaults' render).
+    pub fn demonstrations(&mut self) -> Result<DemonstrationSplit, RlError> {
+        let start_x = self.scene().action_from_physical(&self.scene().defaults())?;
+        let start_image = self.start_image()?.clone();
+        let objective = &self.bank.targets[0].objective;
+        let start_features = features(objective, &start_image, std::path::Path::new("start.png"))?;
+        Ok(self.bank.demonstrations((&start_features, &start_x), self.opts.step_size))
     }
 
     /// The mean distance of the parameters to the target's, as a share of
@@ -343,5 +423,53 @@ impl VecEnv for ConditionedTwinEnv {
             out.push(VecStep { obs, reward, terminated: false, truncated, final_obs, info });
         }
         Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A bank of `n` targets: flat grey images, parameters (k/n − ½) in each of 2 dimensions.
+    fn bank(n: usize) -> TargetBank {
+        let targets = (0..n)
+            .map(|k| {
+                let grey = (20 + 20 * k) as u8;
+                let image = RgbImage::from_pixel(8, 6, image::Rgb([grey; 3]));
+                let objective = Objective::new(Reward::Histogram, &image, None, (8, 6)).unwrap();
+                let features = objective.observation(&image).unwrap();
+                let x = k as f64 / n as f64 - 0.5;
+                BankTarget { action: Some(vec![x, -x]), objective, features }
+            })
+            .collect();
+        TargetBank { targets }
+    }
+
+    #[test]
+    fn the_bank_demonstrates_a_step_towards_each_target_and_holds_every_eighth_out() {
+        let bank = bank(9);
+        let dim = bank.targets[0].features.len();
+        let start_features = vec![0.0; dim];
+        let split = bank.demonstrations((&start_features, &[0.0, 0.0]), 0.25);
+        // 8 targets fitted, each from the 7 other fitted ones and the start;
+        // target 7 held out, from all 8 others and the start.
+        assert_eq!((split.train.obs.len(), split.held_out.obs.len()), (8 * 8, 9));
+        // The first demonstration: from target 1 towards target 0 (one step of 0.25
+        // covers 1/9 of the box: the action is the move over the step, unclipped).
+        let (from, to) = (&bank.targets[1], &bank.targets[0]);
+        let obs = &split.train.obs[0];
+        assert_eq!(obs.len(), dim + 2);
+        for (o, (f, t)) in obs.iter().zip(from.features.iter().zip(&to.features)) {
+            assert!((*o as f64 - (f - t)).abs() < 1e-6);
+        }
+        let (fx, tx) = (from.action.as_ref().unwrap(), to.action.as_ref().unwrap());
+        assert_eq!(&obs[dim..], &[fx[0] as f32, fx[1] as f32]);
+        let expected = ((tx[0] - fx[0]) / 0.25) as f32;
+        assert!((split.train.actions[0][0] - expected).abs() < 1e-6 && expected < 0.0);
+        // A move further than a step is clipped to ±1; no held-out target appears in the fit.
+        assert!(split.train.actions.iter().flatten().all(|a| a.abs() <= 1.0));
+        assert!(split.train.actions.iter().flatten().any(|a| a.abs() == 1.0));
+        let held_out_x = bank.targets[7].action.as_ref().unwrap()[0] as f32;
+        assert!(split.train.obs.iter().all(|o| o[dim] != held_out_x));
     }
 }

@@ -16,13 +16,15 @@ pub mod run;
 mod stats;
 pub mod twin_env;
 
-pub use conditioned_env::{ConditionedOptions, ConditionedTwinEnv, Snapshot, TargetBank};
+pub use conditioned_env::{
+    ConditionedOptions, ConditionedTwinEnv, DemonstrationSplit, Demonstrations, Snapshot, TargetBank,
+};
 pub use env::{check_env, BoxSpace, Env, Info, Step, SyncVecEnv, VecEnv, VecStep};
 #[cfg(feature = "rl")]
 pub use normalize::RunningNorm;
 #[cfg(feature = "rl")]
-pub use ppo::{LrSchedule, Ppo, PpoConfig};
-pub use stats::UpdateStats;
+pub use ppo::{CloneOptions, LrSchedule, Ppo, PpoConfig};
+pub use stats::{CloneStats, UpdateStats};
 pub use twin_env::{EnvRender, TgvTwinEnv, TwinEnvOptions};
 
 #[derive(Debug, thiserror::Error)]

@@ -5,8 +5,10 @@
 //! with a state-independent log-std, a value head), the rollout, GAE(λ), the
 //! named losses and the clipped update. `Ppo::learn` drives them and reports
 //! each update to a callback. Adam and gradient clipping are in `rl::optim`,
-//! observation normalisation in `rl::normalize`, checkpoints in `ppo/checkpoint.rs`.
+//! observation normalisation in `rl::normalize`, checkpoints in `ppo/checkpoint.rs`,
+//! behaviour cloning before the first rollout in `ppo/behaviour.rs`.
 
+mod behaviour;
 mod checkpoint;
 mod policy;
 
@@ -23,6 +25,7 @@ use super::normalize::RunningNorm;
 use super::optim::{clip_grad_norm, Adam};
 pub use super::stats::UpdateStats;
 use super::RlError;
+pub use behaviour::CloneOptions;
 use policy::Policy;
 
 // ---------------------------------------------------------------------------

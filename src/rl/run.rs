@@ -62,8 +62,8 @@ pub struct RunInfo {
     /// The hole mask given with `--mask` (None: rendered when the reward needs one).
     #[serde(default)]
     pub mask: Option<PathBuf>,
-    /// A target-conditioned run's bank and step (`train --conditioned`);
-    /// None: the paper's run on one target.
+    /// A target-conditioned run's bank and step (`train --conditioned`), as
+    /// its last stage had them; None: the paper's run on one target.
     #[serde(default)]
     pub conditioned: Option<Conditioning>,
     pub stages: Vec<StageInfo>,
@@ -78,11 +78,23 @@ pub struct Conditioning {
     pub bank_seed: u64,
     /// How far an action of ±1 moves a parameter in the normalised box.
     pub step_size: f64,
+    /// Epochs of behaviour cloning on the bank's demonstrations before the
+    /// stage's first rollout (0: none, as runs before the option had).
+    #[serde(default)]
+    pub clone_epochs: usize,
 }
 
 impl Default for Conditioning {
     fn default() -> Self {
-        Self { bank: 32, bank_seed: 2026, step_size: crate::rl::ConditionedOptions::default().step_size }
+        // A bank of 1,024 cloned for 10 epochs: in 32 renders 2 × the KL of
+        // CMA-ES's 500 with 256 targets, 1.05 × with 1,024 (BENCHMARKS,
+        // "Behaviour cloning from the bank").
+        Self {
+            bank: 1024,
+            bank_seed: 2026,
+            step_size: crate::rl::ConditionedOptions::default().step_size,
+            clone_epochs: 10,
+        }
     }
 }
 
@@ -103,6 +115,13 @@ pub struct StageInfo {
     pub device: crate::twin::Device,
     #[serde(default)]
     pub reward: crate::twin::Reward,
+    /// A conditioned run's bank, step and cloning in this stage.
+    #[serde(default)]
+    pub conditioned: Option<Conditioning>,
+    /// How the policy was fitted to this stage's bank before its first
+    /// rollout (None: no cloning, PPO from where it stood).
+    #[serde(default)]
+    pub behaviour_cloning: Option<crate::rl::CloneStats>,
 }
 
 /// One line of `metrics.jsonl`.

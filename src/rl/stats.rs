@@ -88,6 +88,26 @@ rollout/ep_rew_mean,update,episodes,steps_per_second";
     }
 }
 
+/// What behaviour cloning (`Ppo::clone_behaviour`, the `rl` feature) measured:
+/// plain data, as it goes into `run.json`: the fit's mean squared error per
+/// action component, before and after.
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize)]
+pub struct CloneStats {
+    pub demonstrations: usize,
+    pub held_out_demonstrations: usize,
+    pub epochs: usize,
+    /// The fit's Adam rate (runs before it was recorded: 0).
+    #[serde(default)]
+    pub learning_rate: f64,
+    pub loss_before: f64,
+    pub loss: f64,
+    /// On demonstrations whose targets the fit never saw: what a new
+    /// micrograph will meet. None without held-out demonstrations (a bank
+    /// of fewer than 8).
+    pub held_out_loss_before: Option<f64>,
+    pub held_out_loss: Option<f64>,
+}
+
 #[cfg(test)]
 mod tests {
     #[test]

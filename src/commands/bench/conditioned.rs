@@ -10,12 +10,22 @@ use rand::{Rng, SeedableRng};
 use super::twin::fixture;
 use super::{Figure, Target};
 use crate::commands::{self, AlignOptions, Method};
+use crate::report::figure::BarChart;
 use crate::rl::run::Conditioning;
 use crate::rl::PpoConfig;
 use crate::twin::{Physical, RenderJob, Renderer, RendererOptions, Reward, SceneSpec, Timeouts};
 
 /// Training steps of the conditioned policy.
 const TRAIN_STEPS: u64 = 4096;
+/// The bank the policies are cloned from and trained on (`train
+/// --conditioned`'s default, fixed here so that the bench's figures stay
+/// comparable if the default moves); the cloning's epochs are the default's.
+const BANK: usize = 1024;
+/// PPO's rate after behaviour cloning: SB3's 3e-4 undoes the cloned policy
+/// in a few updates (session 15, by hand: mean best KL 0.096 → 0.208).
+const FINE_TUNE_LEARNING_RATE: f64 = 3e-5;
+/// Stop an update when the policy has moved this far from the cloned one.
+const FINE_TUNE_TARGET_KL: f64 = 0.01;
 /// Unseen targets, drawn with this seed (not the bank's) from the middle 80 % of each range:
 /// 10, as 3 could not tell the methods apart (per-target ratios 0.37–12.6 in session 10).
 const TARGETS: usize = 10;
@@ -27,42 +37,78 @@ const ROLLS: usize = 3;
 const POLICY_BUDGET: usize = 32;
 const CMA_BUDGET: usize = 500;
 
-/// Trains a conditioned policy (bank of 32, 8 steps per episode) for
-/// `TRAIN_STEPS`, then aligns each of `TARGETS` unseen targets with it in 32
-/// renders (`ROLLS` rolls) and with CMA-ES in 32 (`ROLLS` rolls) and 500 (one):
-/// the mean and median best KL and the mean parameter error of each, and on how
-/// many targets the policy does at least as well as CMA-ES at 500.
+/// Two conditioned policies on a bank of `BANK` (8 steps per episode): one
+/// behaviour-cloned from the bank alone (no PPO step), one cloned and then
+/// trained by PPO for `TRAIN_STEPS`. Then aligns each of `TARGETS` unseen
+/// targets with each in 32 renders (`ROLLS` rolls) and with CMA-ES in 32
+/// (`ROLLS` rolls) and 500 (one): the mean and median best KL and the mean
+/// parameter error of each, and on how many targets each policy does at
+/// least as well as CMA-ES at 500.
 pub fn bench_conditioned(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     let _ = std::fs::remove_dir_all(dir.join("conditioned"));
     let (dir, mesh, _, scene) = fixture(&dir.join("conditioned"))?;
-    let run = dir.join("policy");
-    let trained = commands::train(&conditioned_run(blender, &scene, &mesh, &run, TRAIN_STEPS))?;
+    let bank = Conditioning { bank: BANK, ..Conditioning::default() };
+    let (cloned_run, run) = (dir.join("cloned"), dir.join("policy"));
+    let cloned = commands::train(&conditioned_run(blender, (&scene, &mesh), &cloned_run, 0, bank))?;
+    let trained = commands::train(&commands::TrainOptions {
+        ppo: PpoConfig {
+            learning_rate: FINE_TUNE_LEARNING_RATE,
+            target_kl: Some(FINE_TUNE_TARGET_KL),
+            ..conditioned_ppo()
+        },
+        ..conditioned_run(blender, (&scene, &mesh), &run, TRAIN_STEPS, bank)
+    })?;
     let spec = SceneSpec::load(&scene)?;
     let unseen = Unseen { blender, scene: &scene, mesh: &mesh, dir: &dir, spec: &spec };
     let truths = unseen.targets()?;
+    let clone_only =
+        unseen.evaluate(&truths, (Method::Policy, POLICY_BUDGET, ROLLS), Some(&cloned_run), "cloned")?;
     let policy = unseen.evaluate(&truths, (Method::Policy, POLICY_BUDGET, ROLLS), Some(&run), "policy")?;
     let cma_same = unseen.evaluate(&truths, (Method::CmaEs, POLICY_BUDGET, ROLLS), None, "cma-32")?;
     let cma_500 = unseen.evaluate(&truths, (Method::CmaEs, CMA_BUDGET, 1), None, "cma-500")?;
     let figure = |name, value, unit| Figure { name, value, unit, target: Target::None };
-    let mut figures = vec![figure(
-        "conditioned policy: training wall time (4,096 steps, 2 workers)",
-        trained.wall_seconds,
-        "s",
-    )];
-    figures.extend(policy.figures("policy, 32 renders (3 rolls)"));
+    let fit = cloned.conditioned.and_then(|c| c.behaviour_cloning).unwrap_or_default();
+    let mut figures = vec![
+        figure(
+            "cloned policy: training wall time (the bank of 1,024 and 10 epochs, 2 workers)",
+            cloned.wall_seconds,
+            "s",
+        ),
+        figure(
+            "cloned policy: squared action error on held-out targets before the fit",
+            fit.held_out_loss_before.unwrap_or(f64::NAN),
+            "",
+        ),
+        figure(
+            "cloned policy: squared action error on held-out targets after the fit",
+            fit.held_out_loss.unwrap_or(f64::NAN),
+            "",
+        ),
+        figure(
+            "cloned + PPO: training wall time (the bank, then 4,096 steps, 2 workers)",
+            trained.wall_seconds,
+            "s",
+        ),
+    ];
+    figures.extend(clone_only.figures("cloned policy, 32 renders (3 rolls)"));
+    figures.extend(policy.figures("cloned + PPO policy, 32 renders (3 rolls)"));
     figures.extend(cma_same.figures("CMA-ES, 32 renders (3 rolls)"));
     figures.extend(cma_500.figures("CMA-ES, 500 renders"));
-    figures.push(figure(
-        "targets where the policy@32 KL ≤ CMA-ES@500 KL (of 10)",
-        policy.at_least_as_good_as(&cma_500) as f64,
-        "",
-    ));
-    figures.push(Figure {
-        name: "policy@32 KL / CMA-ES@500 KL, means over the targets (the issue: ≤ 1)",
-        value: policy.mean_kl() / cma_500.mean_kl(),
-        unit: "×",
-        target: Target::AtMost(1.0),
-    });
+    for (what, scores) in [("cloned", &clone_only), ("cloned + PPO", &policy)] {
+        figures.push(figure(
+            super::leak(format!("targets where the {what} policy@32 KL ≤ CMA-ES@500 KL (of 10)")),
+            scores.at_least_as_good_as(&cma_500) as f64,
+            "",
+        ));
+        figures.push(Figure {
+            name: super::leak(format!(
+                "{what} policy@32 KL / CMA-ES@500 KL, means over the targets (the issue: ≤ 1)"
+            )),
+            value: scores.mean_kl() / cma_500.mean_kl(),
+            unit: "×",
+            target: Target::AtMost(1.0),
+        });
+    }
     Ok(figures)
 }
 
@@ -159,20 +205,20 @@ impl Unseen<'_> {
     }
 }
 
-/// Stage-2 steps of the transfer section, for the fine-tuned run and the new one alike.
-const STAGE2_STEPS: u64 = 2048;
-/// The paper's stage-2 learning rate.
+/// The calibrated scene's bank in stage 2, for the fine-tuned run and the
+/// new one alike: an eighth of stage 1's.
+const STAGE2_BANK: usize = 128;
+/// The paper's stage-2 learning rate, here the rate of the second cloning.
 const STAGE2_LEARNING_RATE: f64 = 1e-4;
-/// Updates at the end of a stage whose mean gain is its "final" gain.
-const LAST_UPDATES: usize = 4;
 
-/// Transfer (issue 14, item 2): a conditioned policy trained in the shipped
-/// scene for `TRAIN_STEPS`, then fine-tuned in the calibrated scene (pitch
-/// 165 µm) at the paper's 1e-4 for `STAGE2_STEPS`, against a new run trained
-/// there for the same steps. Compared at equal renders: the mean gain over the
-/// stage's updates and over its last ones, and each policy's best KL and
-/// parameter error in 32 renders (`ROLLS` rolls) on `TARGETS` unseen targets
-/// of the calibrated scene.
+/// Transfer (issue 14, item 2): a policy cloned in the shipped scene from a
+/// bank of `BANK`, then cloned again in the calibrated scene (pitch 165 µm)
+/// from a bank of `STAGE2_BANK` at the paper's 1e-4 (`train --resume
+/// --clone-epochs`), against a new run cloned there from the same bank
+/// (equal renders) and one cloned from `BANK` (8 × the renders), and the
+/// shipped scene's policy as it is (no render in the calibrated scene). Each
+/// aligns `TARGETS` unseen targets of the calibrated scene in 32 renders
+/// (`ROLLS` rolls): the mean and median best KL and the parameter error.
 pub fn bench_transfer(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     let _ = std::fs::remove_dir_all(dir.join("transfer"));
     let (dir, mesh, _, scene) = fixture(&dir.join("transfer"))?;
@@ -182,94 +228,92 @@ pub fn bench_transfer(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
         (128, 96),
         4,
     )?;
-    let (stage1, finetuned, scratch) = (dir.join("stage1"), dir.join("finetuned"), dir.join("scratch"));
-    commands::train(&conditioned_run(blender, &scene, &mesh, &stage1, TRAIN_STEPS))?;
+    let runs = ["stage1", "finetuned", "scratch", "scratch-large"].map(|r| dir.join(r));
+    let [stage1, finetuned, scratch, large] = &runs;
+    let bank = Conditioning { bank: BANK, ..Conditioning::default() };
+    let small = Conditioning { bank: STAGE2_BANK, ..bank };
+    commands::train(&conditioned_run(blender, (&scene, &mesh), stage1, 0, bank))?;
     let tuned = commands::train(&commands::TrainOptions {
-        resume: Some(stage1),
-        scene: Some(calibrated.clone()),
-        learning_rate: Some(STAGE2_LEARNING_RATE),
-        ..conditioned_run(blender, &calibrated, &mesh, &finetuned, STAGE2_STEPS)
+        resume: Some(stage1.clone()),
+        conditioned: None,
+        restage: commands::Restage {
+            bank: Some(STAGE2_BANK),
+            bank_seed: None,
+            clone_epochs: Some(bank.clone_epochs),
+        },
+        clone_learning_rate: Some(STAGE2_LEARNING_RATE),
+        ..conditioned_run(blender, (&calibrated, &mesh), finetuned, 0, bank)
     })?;
-    let fresh = commands::train(&conditioned_run(blender, &calibrated, &mesh, &scratch, STAGE2_STEPS))?;
-    let tuned_curve = gains(&tuned.run, tuned.total_steps - tuned.steps_this_stage)?;
-    let fresh_curve = gains(&fresh.run, 0)?;
-    draw_transfer(&dir.join("transfer.png"), &tuned_curve, &fresh_curve)?;
-    let (tuned_curve, fresh_curve): (Vec<f64>, Vec<f64>) =
-        (tuned_curve.iter().map(|p| p.1).collect(), fresh_curve.iter().map(|p| p.1).collect());
+    let fresh = commands::train(&conditioned_run(blender, (&calibrated, &mesh), scratch, 0, small))?;
+    let fresh_large = commands::train(&conditioned_run(blender, (&calibrated, &mesh), large, 0, bank))?;
     let eval_dir = dir.join("calibrated");
     std::fs::create_dir_all(&eval_dir)?;
     let spec = SceneSpec::load(&calibrated)?;
     let unseen = Unseen { blender, scene: &calibrated, mesh: &mesh, dir: &eval_dir, spec: &spec };
     let truths = unseen.targets()?;
     let policy = (Method::Policy, POLICY_BUDGET, ROLLS);
-    let tuned_scores = unseen.evaluate(&truths, policy, Some(&finetuned), "finetuned")?;
-    let fresh_scores = unseen.evaluate(&truths, policy, Some(&scratch), "scratch")?;
-    let last = |v: &[f64]| mean(&v[v.len().saturating_sub(LAST_UPDATES)..]);
+    let as_is = unseen.evaluate(&truths, policy, Some(stage1), "as-is")?;
+    let tuned_scores = unseen.evaluate(&truths, policy, Some(finetuned), "finetuned")?;
+    let fresh_scores = unseen.evaluate(&truths, policy, Some(scratch), "scratch")?;
+    let large_scores = unseen.evaluate(&truths, policy, Some(large), "scratch-large")?;
+    BarChart {
+        title: "Unseen targets of the calibrated scene: mean best KL in 32 renders".into(),
+        y_label: "mean best KL (3 rolls, 10 targets)".into(),
+        bars: vec![
+            ("shipped scene's policy, 0 renders".into(), as_is.mean_kl()),
+            ("fine-tuned, 128 renders".into(), tuned_scores.mean_kl()),
+            ("from scratch, 128 renders".into(), fresh_scores.mean_kl()),
+            ("from scratch, 1,024 renders".into(), large_scores.mean_kl()),
+        ],
+    }
+    .write_png(&dir.join("transfer.png"), (1000, 600))?;
     let figure = |name, value, unit| Figure { name, value, unit, target: Target::None };
+    let held_out = |s: &commands::TrainSummary| {
+        s.conditioned.and_then(|c| c.behaviour_cloning).and_then(|b| b.held_out_loss).unwrap_or(f64::NAN)
+    };
     Ok(vec![
-        figure("stage 2: renders per run (steps and the start; bank aside)", tuned.renders as f64, ""),
-        figure("fine-tuned: mean gain over stage 2's updates", mean(&tuned_curve), ""),
-        figure("from scratch: mean gain over stage 2's updates", mean(&fresh_curve), ""),
-        figure("fine-tuned: mean gain of the last 4 updates", last(&tuned_curve), ""),
-        figure("from scratch: mean gain of the last 4 updates", last(&fresh_curve), ""),
+        figure("stage 2: bank renders of the fine-tuned and the small new run", STAGE2_BANK as f64, ""),
+        figure("fine-tuned: stage-2 wall time (bank and cloning, 2 workers)", tuned.wall_seconds, "s"),
+        figure("from scratch, 128: wall time", fresh.wall_seconds, "s"),
+        figure("from scratch, 1,024: wall time", fresh_large.wall_seconds, "s"),
+        figure("fine-tuned: squared action error on held-out calibrated targets", held_out(&tuned), ""),
+        figure("from scratch, 128: squared action error on held-out targets", held_out(&fresh), ""),
+        figure("from scratch, 1,024: squared action error on held-out targets", held_out(&fresh_large), ""),
     ]
     .into_iter()
-    .chain(tuned_scores.figures("fine-tuned, 32 renders (3 rolls)"))
-    .chain(fresh_scores.figures("from scratch, 32 renders (3 rolls)"))
+    .chain(as_is.figures("shipped scene's policy as is, 32 renders (3 rolls)"))
+    .chain(tuned_scores.figures("fine-tuned on 128, 32 renders (3 rolls)"))
+    .chain(fresh_scores.figures("from scratch on 128, 32 renders (3 rolls)"))
+    .chain(large_scores.figures("from scratch on 1,024, 32 renders (3 rolls)"))
     .chain([
         figure(
-            "targets where fine-tuned KL ≤ from scratch KL (of 10)",
+            "targets where fine-tuned KL ≤ from scratch KL, both on 128 (of 10)",
             tuned_scores.at_least_as_good_as(&fresh_scores) as f64,
             "",
         ),
         Figure {
-            name: "fine-tuned KL / from scratch KL at 32 renders, means (≤ 1)",
+            name: "fine-tuned KL / from scratch KL, equal renders (128), means (≤ 1)",
             value: tuned_scores.mean_kl() / fresh_scores.mean_kl(),
             unit: "×",
             target: Target::AtMost(1.0),
         },
+        figure(
+            "fine-tuned on 128 KL / from scratch on 1,024 KL, means",
+            tuned_scores.mean_kl() / large_scores.mean_kl(),
+            "×",
+        ),
     ])
     .collect())
 }
 
-/// Each update's (steps since `start`, mean gain 1 − d / d₀ of its rollout) in a run's metrics.
-fn gains(run: &Path, start: u64) -> Result<Vec<(f64, f64)>> {
-    Ok(crate::rl::run::RunDir::at(run)
-        .read_metrics()?
-        .iter()
-        .filter_map(|m| Some(((m.stats.total_steps - start) as f64, *m.stats.info_means.get("gain")?)))
-        .collect())
-}
-
-/// `transfer.png`: both stage-2 learning curves on the renders of the stage.
-fn draw_transfer(path: &Path, tuned: &[(f64, f64)], fresh: &[(f64, f64)]) -> Result<()> {
-    use crate::report::figure::{LineChart, Mark, Series};
-    let series = |name: &str, points: &[(f64, f64)]| Series {
-        name: name.into(),
-        points: points.to_vec(),
-        mark: Mark::LineAndDots,
-    };
-    LineChart {
-        title: "Stage 2 in the calibrated scene: fine-tuned against from scratch".into(),
-        x_label: "stage-2 renders".into(),
-        y_label: "mean gain per step (1 − KL / KL₀)".into(),
-        series: vec![
-            series("fine-tuned from the shipped scene's policy (lr 1e-4)", tuned),
-            series("from scratch (lr 3e-4)", fresh),
-        ],
-    }
-    .write_png(path, (1000, 600))?;
-    Ok(())
-}
-
-/// A new target-conditioned run as the bench trains it: a bank of 32, 8 steps
-/// per episode, 2 workers, the histogram reward.
+/// A new target-conditioned run as the bench trains it: 8 steps per episode,
+/// 2 workers, the histogram reward, `conditioning`'s bank and cloning.
 fn conditioned_run(
     blender: &Path,
-    scene: &Path,
-    mesh: &Path,
+    (scene, mesh): (&Path, &Path),
     out: &Path,
     steps: u64,
+    conditioning: Conditioning,
 ) -> commands::TrainOptions {
     commands::TrainOptions {
         blender: Some(blender.to_owned()),
@@ -279,18 +323,17 @@ fn conditioned_run(
         steps,
         workers: Some(2),
         episode_length: Some(8),
-        ppo: PpoConfig {
-            n_steps: 64,
-            batch_size: 64,
-            gamma: 0.9,
-            log_std_init: -1.0,
-            ..PpoConfig::default()
-        },
+        ppo: conditioned_ppo(),
         checkpoint_every: 8,
         reward: Some(Reward::Histogram),
-        conditioned: Some(Conditioning::default()),
+        conditioned: Some(conditioning),
         ..Default::default()
     }
+}
+
+/// PPO as the bench's conditioned runs have it (session 10's settings).
+fn conditioned_ppo() -> PpoConfig {
+    PpoConfig { n_steps: 64, batch_size: 64, gamma: 0.9, log_std_init: -1.0, ..PpoConfig::default() }
 }
 
 /// One `align` on the histogram reward, 2 workers, seeded by the target's index.

@@ -158,8 +158,8 @@ pub enum Section {
     Sb3,
     /// The coverage of Model 2's ±U over 4 × 50 noisy clouds (~1 minute, no Blender).
     Uncertainty,
-    /// Not in the default set: a conditioned policy fine-tuned in the calibrated
-    /// scene against one trained there from scratch (~20 minutes on 2 cores).
+    /// Not in the default set: a cloned policy cloned again in the calibrated
+    /// scene from a small bank against new ones cloned there (~30 minutes on 2 cores).
     Transfer,
     /// The target's noise from the target alone against two exposures, on the
     /// recovery bench's targets at 128 × 96 and 256 × 192 (~5 minutes).

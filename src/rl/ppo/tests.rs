@@ -43,3 +43,30 @@ fn sb3_s_two_networks_by_default_and_old_checkpoints_read_as_shared() {
     let old: PpoConfig = serde_json::from_str(r#"{"net_arch": [64, 64]}"#).unwrap();
     assert!(old.shared_trunk, "an agent.json from before the option had a shared trunk");
 }
+
+#[test]
+fn behaviour_cloning_fits_the_policy_s_mean_and_leaves_the_value_alone() {
+    use crate::rl::{DemonstrationSplit, Demonstrations};
+    // Demonstrations of a smooth map from 4 observations to 2 actions in (-1, 1).
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let demos = |n: usize, rng: &mut ChaCha8Rng| {
+        let obs: Vec<Vec<f32>> =
+            (0..n).map(|_| (0..4).map(|_| rng.random_range(-1.0..1.0)).collect()).collect();
+        let actions =
+            obs.iter().map(|o| vec![(o[0] - 0.5 * o[1]).tanh(), (0.8 * o[2] * o[3]).tanh()]).collect();
+        Demonstrations { obs, actions }
+    };
+    let split = DemonstrationSplit { train: demos(2000, &mut rng), held_out: demos(200, &mut rng) };
+    let mut agent = Ppo::new(4, 2, PpoConfig::default());
+    let value = |agent: &Ppo| tch::no_grad(|| agent.policy.forward(&agent.normalized(&split.held_out.obs)).1);
+    let value_before = value(&agent);
+    let stats = agent.clone_behaviour(&split, CloneOptions { epochs: 60, ..Default::default() });
+    assert_eq!((stats.demonstrations, stats.held_out_demonstrations), (2000, 200));
+    assert!(stats.loss < 0.1 * stats.loss_before, "{stats:?}");
+    assert!(stats.held_out_loss.unwrap() < 0.1 * stats.held_out_loss_before.unwrap(), "{stats:?}");
+    // predict() gives the fitted map.
+    let a = agent.predict(&[vec![0.6, -0.4, 0.0, 0.0]]).remove(0);
+    assert!((a[0] - 0.8f32.tanh()).abs() < 0.1 && a[1].abs() < 0.1, "{a:?}");
+    // The value network is PPO's to learn: unchanged by the fit.
+    assert!(f64::try_from((value(&agent) - value_before).abs().max()).unwrap() < 1e-9);
+}
