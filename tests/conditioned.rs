@@ -223,6 +223,13 @@ fn behaviour_cloning_alone_fits_the_bank_s_moves_and_its_policy_aligns() {
     let (before, after) = (fit["loss_before"].as_f64().unwrap(), fit["loss"].as_f64().unwrap());
     assert!(after < 0.7 * before, "the fit: {fit}");
     assert!(fit["held_out_loss"].as_f64().is_some_and(f64::is_finite), "{fit}");
+    // The std comes from the fit's residuals: below 1, the start's.
+    assert!(fit["std"].as_f64().is_some_and(|s| s > 0.0 && s < 1.0), "{fit}");
+    assert!(
+        common::stdout(&o).contains("the policy's std set to the fit's spread"),
+        "{}",
+        common::stdout(&o)
+    );
     assert!(
         !run.join("metrics.jsonl").exists()
             || std::fs::read_to_string(run.join("metrics.jsonl")).unwrap().is_empty()

@@ -57,7 +57,8 @@ pub struct PpoArgs {
     /// network) instead of SB3's two networks.
     #[arg(long, conflicts_with = "resume")]
     shared_trunk: bool,
-    /// The policy's initial log standard deviation.
+    /// The policy's initial log standard deviation (behaviour cloning
+    /// replaces it with the fit's spread).
     #[arg(long, conflicts_with = "resume", default_value_t = PpoConfig::default().log_std_init)]
     log_std_init: f64,
     /// Seeds the weights, the action noise and the minibatch order.

@@ -89,7 +89,9 @@ pub struct TrainArgs {
     step_size: f64,
     /// Epochs of behaviour cloning before the stage's first rollout: the
     /// policy's mean is fitted to the moves between the bank's renders (known
-    /// parameters, no render more) and PPO goes on from there. A new
+    /// parameters, no render more), its std set to the fit's spread on
+    /// held-out targets (--log-std-init then only starts the fit), and PPO
+    /// goes on from there. A new
     /// conditioned run's default is 10; 0: PPO from a fresh policy. On a
     /// resume, given, it clones the run's policy again on this stage's bank
     /// (transfer: the calibrated scene's bank can then be small, BENCHMARKS

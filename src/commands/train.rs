@@ -174,6 +174,9 @@ impl fmt::Display for TrainSummary {
                         )?,
                         _ => writeln!(f, " (no target held out: a bank of fewer than 8)")?,
                     }
+                    if let Some(std) = b.std {
+                        writeln!(f, "  the policy's std set to the fit's spread: {std:.3} on average")?;
+                    }
                 }
                 if self.steps_this_stage > 0 {
                     writeln!(
@@ -527,6 +530,7 @@ fn train_conditioned(
             loss = stats.loss,
             held_out = ?stats.held_out_loss,
             held_out_before = ?stats.held_out_loss_before,
+            std = ?stats.std,
             "behaviour cloned"
         );
         cloning = Some(stats);

@@ -106,6 +106,10 @@ pub struct CloneStats {
     /// of fewer than 8).
     pub held_out_loss_before: Option<f64>,
     pub held_out_loss: Option<f64>,
+    /// The policy's mean std after the fit, set from its residuals (None:
+    /// runs before it was, which kept the initial std).
+    #[serde(default)]
+    pub std: Option<f64>,
 }
 
 #[cfg(test)]

@@ -1,7 +1,8 @@
 //! Behaviour cloning: the policy's mean fitted by least squares to
 //! demonstrated actions before PPO's first rollout (the target-conditioned
 //! twin's bank gives them for free, `ConditionedTwinEnv::demonstrations`).
-//! The value network and the log-std are left to PPO.
+//! The log-std is then set to the fit's residual spread; the value network
+//! is left to PPO.
 
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -22,6 +23,10 @@ pub struct CloneOptions {
     /// Adam's step size for the fit (its own Adam: PPO's moments stay fresh).
     pub learning_rate: f64,
 }
+
+/// The least std the fit gives a component (in action units, a step being
+/// 1): a component the bank predicts almost exactly still gets explored.
+const MIN_STD: f64 = 0.05;
 
 impl Default for CloneOptions {
     fn default() -> Self {
@@ -77,7 +82,26 @@ impl Ppo {
         }
         stats.loss = loss_of(self, &obs, &actions).unwrap_or_default();
         stats.held_out_loss = loss_of(self, &held_obs, &held_actions);
+        let judged =
+            if stats.held_out_loss.is_some() { (&held_obs, &held_actions) } else { (&obs, &actions) };
+        stats.std = Some(self.fit_log_std(judged.0, judged.1));
         stats
+    }
+
+    /// Sets the log-std to the spread of the fitted mean's residuals, per
+    /// action component (the Gaussian's maximum-likelihood fit given its
+    /// mean), on held-out demonstrations where there are any: the fitted ones
+    /// understate it. Rolls that sample then explore along what the view
+    /// leaves uncertain, not all ten parameters alike (at most 1, a step). Returns
+    /// the mean std.
+    fn fit_log_std(&mut self, obs: &Tensor, actions: &Tensor) -> f64 {
+        tch::no_grad(|| {
+            let residual = self.policy.forward(obs).0 - actions;
+            let variance = residual.pow_tensor_scalar(2).mean_dim(0, false, Kind::Float);
+            let log_std = (variance.clamp_min(MIN_STD * MIN_STD).log() * 0.5).clamp_max(0.0);
+            let _ = self.policy.log_std.copy_(&log_std);
+            self.policy.log_std.exp().mean(Kind::Float).double_value(&[])
+        })
     }
 
     fn tensors(&self, d: &Demonstrations) -> (Tensor, Tensor) {

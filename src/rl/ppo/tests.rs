@@ -70,3 +70,29 @@ fn behaviour_cloning_fits_the_policy_s_mean_and_leaves_the_value_alone() {
     // The value network is PPO's to learn: unchanged by the fit.
     assert!(f64::try_from((value(&agent) - value_before).abs().max()).unwrap() < 1e-9);
 }
+
+#[test]
+fn behaviour_cloning_sets_the_std_to_the_residual_spread_of_each_action() {
+    use crate::rl::{DemonstrationSplit, Demonstrations};
+    // Action 0 follows the observation exactly, action 1 with noise of std
+    // 0.3 that no fit can predict.
+    let mut rng = ChaCha8Rng::seed_from_u64(6);
+    let demos = |n: usize, rng: &mut ChaCha8Rng| {
+        let obs: Vec<Vec<f32>> = (0..n).map(|_| vec![rng.random_range(-1.0..1.0)]).collect();
+        let actions = obs
+            .iter()
+            .map(|o| {
+                let noise: f32 = rng.sample(rand_distr::StandardNormal);
+                vec![0.5 * o[0], 0.3 * noise]
+            })
+            .collect();
+        Demonstrations { obs, actions }
+    };
+    let split = DemonstrationSplit { train: demos(4000, &mut rng), held_out: demos(1000, &mut rng) };
+    let mut agent = Ppo::new(1, 2, PpoConfig::default());
+    let stats = agent.clone_behaviour(&split, CloneOptions { epochs: 40, ..Default::default() });
+    let std = Vec::<f32>::try_from(agent.policy.log_std.exp()).unwrap();
+    assert!(std[0] < 0.1, "a predictable action keeps little spread: {std:?}");
+    assert!((std[1] - 0.3).abs() < 0.05, "the unpredictable one gets its noise's: {std:?}");
+    assert!((stats.std.unwrap() - f64::from(std[0] + std[1]) / 2.0).abs() < 1e-6, "{stats:?}");
+}
