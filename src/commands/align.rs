@@ -266,9 +266,10 @@ fn check(opts: &AlignOptions, scene: &Path) -> Result<()> {
             }
             if scenes_differ(&info.scene, scene) == Some(true) {
                 tracing::warn!(
-                    "{}: the policy was trained in {}, not in this scene: it transfers at a cost \
-                     (BENCHMARKS.md, \"Transfer by cloning\"); `train --resume {} --scene {} --bank 128 \
-                     --clone-epochs 10 --clone-lr 1e-4` adapts it here in 128 renders",
+                    "{}: the policy was trained in {}, not in this scene: from the shipped to the \
+                     calibrated pitch it aligned as well as a clone made there (BENCHMARKS.md, \"Transfer \
+                     by cloning\"); where the scenes differ more, `train --resume {} --scene {} --bank 128 \
+                     --clone-epochs 10 --clone-lr 1e-4` clones it again on this scene's bank",
                     run.display(),
                     info.scene.display(),
                     run.display(),
