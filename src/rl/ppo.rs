@@ -6,10 +6,12 @@
 //! named losses and the clipped update. `Ppo::learn` drives them and reports
 //! each update to a callback. Adam and gradient clipping are in `rl::optim`,
 //! observation normalisation in `rl::normalize`, checkpoints in `ppo/checkpoint.rs`,
-//! behaviour cloning before the first rollout in `ppo/behaviour.rs`.
+//! behaviour cloning before the first rollout in `ppo/behaviour.rs`, DAgger's
+//! rounds after it in `ppo/dagger.rs`.
 
 mod behaviour;
 mod checkpoint;
+mod dagger;
 mod policy;
 
 use std::collections::BTreeMap;
@@ -26,6 +28,7 @@ use super::optim::{clip_grad_norm, Adam};
 pub use super::stats::UpdateStats;
 use super::RlError;
 pub use behaviour::CloneOptions;
+pub use dagger::DaggerOptions;
 use policy::Policy;
 
 // ---------------------------------------------------------------------------
