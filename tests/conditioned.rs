@@ -199,12 +199,6 @@ fn behaviour_cloning_alone_fits_the_bank_s_moves_and_its_policy_aligns() {
         "16",
         "--clone-epochs",
         "40",
-        "--dagger-rounds",
-        "1",
-        "--dagger-episodes",
-        "4",
-        "--episode-length",
-        "4",
         "--scene",
         scene,
         "--mesh",
@@ -233,15 +227,6 @@ fn behaviour_cloning_alone_fits_the_bank_s_moves_and_its_policy_aligns() {
     assert!(fit["std"].as_f64().is_some_and(|s| s > 0.0 && s < 1.0), "{fit}");
     assert!(
         common::stdout(&o).contains("the policy's std set to the fit's spread"),
-        "{}",
-        common::stdout(&o)
-    );
-    // DAgger's round: 4 episodes of 4 renders, every state the policy acted in labelled.
-    let round = &info["stages"][0]["dagger"]["rounds"][0];
-    assert_eq!((round["renders"].as_u64(), round["states"].as_u64()), (Some(16), Some(16)), "{round}");
-    assert!(round["std"].as_f64().is_some_and(|s| s > 0.0 && s <= 1.0), "{round}");
-    assert!(
-        common::stdout(&o).contains("DAgger round 1: 16 renders, 16 states labelled"),
         "{}",
         common::stdout(&o)
     );

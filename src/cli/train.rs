@@ -104,17 +104,6 @@ pub struct TrainArgs {
     /// Adam's rate for the behaviour cloning (default 1e-3).
     #[arg(long, requires = "bank_owner")]
     clone_lr: Option<f64>,
-    /// Rounds of DAgger after a new conditioned run's cloning: each rolls the
-    /// cloned policy on --dagger-episodes bank targets (their renders), labels
-    /// every state it visits with the step towards the target's known
-    /// parameters, and refits on those states with as many of the bank's
-    /// moves (0: none). The bank's moves are between far-apart points; the
-    /// policy's path ends near its target, which they hardly show.
-    #[arg(long, default_value_t = Conditioning::default().dagger_rounds, requires = "conditioned", conflicts_with = "resume")]
-    dagger_rounds: usize,
-    /// Episodes rolled per DAgger round (each --episode-length renders).
-    #[arg(long, default_value_t = Conditioning::default().dagger_episodes, requires = "conditioned", conflicts_with = "resume")]
-    dagger_episodes: usize,
 }
 
 impl From<TrainArgs> for commands::TrainOptions {
@@ -151,8 +140,6 @@ impl From<TrainArgs> for commands::TrainOptions {
                 bank_seed: a.bank_seed.unwrap_or(defaults.bank_seed),
                 step_size: a.step_size,
                 clone_epochs: a.clone_epochs.unwrap_or(defaults.clone_epochs),
-                dagger_rounds: a.dagger_rounds,
-                dagger_episodes: a.dagger_episodes,
             }),
             restage,
             clone_learning_rate: a.clone_lr,

@@ -17,8 +17,8 @@ use crate::rl::run::{
 };
 use crate::rl::twin_env::SharedBest;
 use crate::rl::{
-    CloneOptions, ConditionedOptions, ConditionedTwinEnv, DaggerOptions, Ppo, PpoConfig, RlError, TargetBank,
-    TgvTwinEnv, TwinEnvOptions, VecEnv,
+    CloneOptions, ConditionedOptions, ConditionedTwinEnv, Ppo, PpoConfig, RlError, TargetBank, TgvTwinEnv,
+    TwinEnvOptions, VecEnv,
 };
 use crate::twin::{self, RenderJob, Renderer, RendererOptions, Reward, SceneSpec, Timeouts, TwinError};
 
@@ -136,7 +136,7 @@ pub struct TrainSummary {
 }
 
 /// How far a conditioned run's last rollout got, over all its steps.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Copy, Serialize)]
 pub struct ConditionedSummary {
     /// The share of the episodes' first distance removed (1 − d / d₀).
     pub mean_gain: f64,
@@ -145,8 +145,6 @@ pub struct ConditionedSummary {
     pub bank: usize,
     /// The run's behaviour cloning, where it had one.
     pub behaviour_cloning: Option<crate::rl::CloneStats>,
-    /// DAgger's rounds after it, where it had them.
-    pub dagger: Option<crate::rl::DaggerStats>,
 }
 
 impl fmt::Display for TrainSummary {
@@ -178,21 +176,6 @@ impl fmt::Display for TrainSummary {
                     }
                     if let Some(std) = b.std {
                         writeln!(f, "  the policy's std set to the fit's spread: {std:.3} on average")?;
-                    }
-                }
-                if let Some(d) = &c.dagger {
-                    let loss = |l: Option<f64>| l.map_or("-".into(), |l| format!("{l:.3}"));
-                    for (k, r) in d.rounds.iter().enumerate() {
-                        writeln!(
-                            f,
-                            "  DAgger round {}: {} renders, {} states labelled; squared error on its own path to held-out targets {} (after the refit {}), std {}",
-                            k + 1,
-                            r.renders,
-                            r.states,
-                            loss(r.on_policy_held_out_loss),
-                            loss(r.held_out_loss),
-                            loss(r.std)
-                        )?;
                     }
                 }
                 if self.steps_this_stage > 0 {
@@ -343,10 +326,6 @@ fn prepare_stage(opts: &TrainOptions, info: &mut RunInfo, agent: &mut Ppo) -> Re
             c.bank_seed = r.bank_seed.unwrap_or(c.bank_seed);
             // The run's setting is this stage's: no cloning on a resume not told to.
             c.clone_epochs = if opts.resume.is_some() { r.clone_epochs.unwrap_or(0) } else { c.clone_epochs };
-            // DAgger belongs to a new run's cloning (a resume's bank is small: its rounds would cost more).
-            if opts.resume.is_some() {
-                c.dagger_rounds = 0;
-            }
         }
     }
     if info.conditioned.is_some() && (opts.target.is_some() || opts.target_params.is_some()) {
@@ -512,7 +491,6 @@ fn push_stage(
         reward: info.reward,
         conditioned: info.conditioned,
         behaviour_cloning: None,
-        dagger: None,
     });
     Ok(())
 }
@@ -538,7 +516,7 @@ fn train_conditioned(
     };
     let mut env = ConditionedTwinEnv::new(renderer, bank, env_opts);
     let start_steps = agent.total_steps;
-    let (mut cloning, mut dagger) = (None, None);
+    let mut cloning = None;
     if c.clone_epochs > 0 {
         let demos = env.demonstrations()?;
         tracing::info!(demonstrations = demos.train.obs.len(), epochs = c.clone_epochs, "behaviour cloning");
@@ -558,13 +536,6 @@ fn train_conditioned(
         cloning = Some(stats);
         info.stages.last_mut().expect("the stage just pushed").behaviour_cloning = cloning;
         run.write_info(&info)?;
-        if c.dagger_rounds > 0 {
-            tracing::info!(rounds = c.dagger_rounds, episodes = c.dagger_episodes, "DAgger");
-            let rounds = DaggerOptions { rounds: c.dagger_rounds, episodes: c.dagger_episodes, fit };
-            dagger = Some(agent.dagger(&mut env, &demos, rounds)?);
-            info.stages.last_mut().expect("the stage just pushed").dagger = dagger.clone();
-            run.write_info(&info)?;
-        }
     }
     // No steps: the cloned policy alone (PPO's contribution is measured against it).
     let (result, update_seconds) = if opts.steps == 0 {
@@ -602,7 +573,6 @@ fn train_conditioned(
             mean_parameter_error: last("parameter_error"),
             bank: c.bank,
             behaviour_cloning: cloning,
-            dagger,
         }),
     })
 }

@@ -128,6 +128,7 @@ impl TargetBank {
     /// first rollout. Every `HELD_OUT_EVERY`-th target is held out (as
     /// target and as start) to judge the fit on targets it never saw.
     pub fn demonstrations(&self, start: (&[f64], &[f64]), step_size: f64) -> DemonstrationSplit {
+        let is_held_out = |j: usize| j % HELD_OUT_EVERY == HELD_OUT_EVERY - 1;
         let mut split = DemonstrationSplit::default();
         for (j, target) in self.targets.iter().enumerate() {
             let Some(to) = &target.action else { continue };
@@ -189,11 +190,6 @@ pub struct DemonstrationSplit {
 /// the fit sees has it as a target or a start.
 const HELD_OUT_EVERY: usize = 8;
 
-/// Whether bank target `j` is held out of the fit.
-fn is_held_out(j: usize) -> bool {
-    j % HELD_OUT_EVERY == HELD_OUT_EVERY - 1
-}
-
 /// At most about this many demonstrations (2²⁰: 3.4 GB at the histogram's
 /// 768 features), whatever the bank: a bank of N gives N² of them, all of
 /// them up to a bank of 1,024.
@@ -252,10 +248,6 @@ impl ConditionedTwinEnv {
 
     pub fn renderer(&self) -> &Renderer {
         &self.renderer
-    }
-
-    pub fn episode_length(&self) -> usize {
-        self.opts.episode_length
     }
 
     /// Sub-environment `i`'s episode's first distance.
@@ -332,17 +324,6 @@ impl ConditionedTwinEnv {
         let objective = &self.bank.targets[0].objective;
         let start_features = features(objective, &start_image, std::path::Path::new("start.png"))?;
         Ok(self.bank.demonstrations((&start_features, &start_x), self.opts.step_size))
-    }
-
-    /// What the bank's known parameters teach at sub-environment `i`'s
-    /// state, wherever the policy took it: the action that moves one step
-    /// towards its target, and whether that target is held out of the fit
-    /// (None for a micrograph). DAgger labels the states a policy visits
-    /// with it (`Ppo::dagger`).
-    pub fn expert_action(&self, i: usize) -> Option<(Vec<f32>, bool)> {
-        let e = &self.episodes[i];
-        let target = self.bank.targets[e.target].action.as_ref()?;
-        Some((action_towards(&e.x, target, self.opts.step_size), is_held_out(e.target)))
     }
 
     /// The mean distance of the parameters to the target's, as a share of

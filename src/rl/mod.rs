@@ -23,8 +23,8 @@ pub use env::{check_env, BoxSpace, Env, Info, Step, SyncVecEnv, VecEnv, VecStep}
 #[cfg(feature = "rl")]
 pub use normalize::RunningNorm;
 #[cfg(feature = "rl")]
-pub use ppo::{CloneOptions, DaggerOptions, LrSchedule, Ppo, PpoConfig};
-pub use stats::{CloneStats, DaggerRound, DaggerStats, UpdateStats};
+pub use ppo::{CloneOptions, LrSchedule, Ppo, PpoConfig};
+pub use stats::{CloneStats, UpdateStats};
 pub use twin_env::{EnvRender, TgvTwinEnv, TwinEnvOptions};
 
 #[derive(Debug, thiserror::Error)]

@@ -6,12 +6,10 @@
 //! named losses and the clipped update. `Ppo::learn` drives them and reports
 //! each update to a callback. Adam and gradient clipping are in `rl::optim`,
 //! observation normalisation in `rl::normalize`, checkpoints in `ppo/checkpoint.rs`,
-//! behaviour cloning before the first rollout in `ppo/behaviour.rs`, DAgger's
-//! rounds after it in `ppo/dagger.rs`.
+//! behaviour cloning before the first rollout in `ppo/behaviour.rs`.
 
 mod behaviour;
 mod checkpoint;
-mod dagger;
 mod policy;
 
 use std::collections::BTreeMap;
@@ -28,7 +26,6 @@ use super::optim::{clip_grad_norm, Adam};
 pub use super::stats::UpdateStats;
 use super::RlError;
 pub use behaviour::CloneOptions;
-pub use dagger::DaggerOptions;
 use policy::Policy;
 
 // ---------------------------------------------------------------------------

@@ -82,13 +82,6 @@ pub struct Conditioning {
     /// stage's first rollout (0: none, as runs before the option had).
     #[serde(default)]
     pub clone_epochs: usize,
-    /// DAgger's rounds after the cloning (`Ppo::dagger`): the policy rolled
-    /// on `dagger_episodes` bank targets, the states it visits labelled, a
-    /// refit (0: none, as runs before the option had).
-    #[serde(default)]
-    pub dagger_rounds: usize,
-    #[serde(default)]
-    pub dagger_episodes: usize,
 }
 
 impl Default for Conditioning {
@@ -101,8 +94,6 @@ impl Default for Conditioning {
             bank_seed: 2026,
             step_size: crate::rl::ConditionedOptions::default().step_size,
             clone_epochs: 10,
-            dagger_rounds: 0,
-            dagger_episodes: 256,
         }
     }
 }
@@ -131,9 +122,6 @@ pub struct StageInfo {
     /// rollout (None: no cloning, PPO from where it stood).
     #[serde(default)]
     pub behaviour_cloning: Option<crate::rl::CloneStats>,
-    /// DAgger's rounds after the cloning, where the stage had them.
-    #[serde(default)]
-    pub dagger: Option<crate::rl::DaggerStats>,
 }
 
 /// One line of `metrics.jsonl`.

@@ -112,29 +112,6 @@ pub struct CloneStats {
     pub std: Option<f64>,
 }
 
-/// What DAgger's rounds after behaviour cloning (`Ppo::dagger`) measured.
-#[derive(Debug, Clone, Default, Serialize, Deserialize)]
-pub struct DaggerStats {
-    pub episodes_per_round: usize,
-    pub rounds: Vec<DaggerRound>,
-}
-
-/// One round: the policy rolled on bank targets, its states labelled, the refit.
-#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize)]
-pub struct DaggerRound {
-    pub renders: u64,
-    /// States labelled this round (on held-out targets as well).
-    pub states: usize,
-    /// The policy's squared action error on the states it visited on
-    /// held-out targets, before this round's refit: what the fit before
-    /// leaves on its own path (round 1: cloning's).
-    pub on_policy_held_out_loss: Option<f64>,
-    /// On all the held-out states visited so far, after the refit.
-    pub held_out_loss: Option<f64>,
-    /// The policy's mean std after the refit.
-    pub std: Option<f64>,
-}
-
 #[cfg(test)]
 mod tests {
     #[test]

@@ -269,11 +269,7 @@ pub fn bench_transfer(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     .write_png(&dir.join("transfer.png"), (1000, 600))?;
     let figure = |name, value, unit| Figure { name, value, unit, target: Target::None };
     let held_out = |s: &commands::TrainSummary| {
-        s.conditioned
-            .as_ref()
-            .and_then(|c| c.behaviour_cloning)
-            .and_then(|b| b.held_out_loss)
-            .unwrap_or(f64::NAN)
+        s.conditioned.and_then(|c| c.behaviour_cloning).and_then(|b| b.held_out_loss).unwrap_or(f64::NAN)
     };
     Ok(vec![
         figure("stage 2: bank renders of the fine-tuned and the small new run", STAGE2_BANK as f64, ""),

@@ -45,22 +45,19 @@ impl Ppo {
         if let Some(norm) = &mut self.obs_norm {
             norm.update(&demos.train.obs);
         }
-        self.fit_behaviour(demos, opts)
-    }
-
-    /// The fit itself, under the observation norm as it stands (DAgger's
-    /// refits keep the one the first fit set: the network learnt under it).
-    pub(super) fn fit_behaviour(&mut self, demos: &DemonstrationSplit, opts: CloneOptions) -> CloneStats {
         let (obs, actions) = self.tensors(&demos.train);
         let (held_obs, held_actions) = self.tensors(&demos.held_out);
+        let loss_of = |agent: &Ppo, o: &Tensor, a: &Tensor| -> Option<f64> {
+            (o.size()[0] > 0).then(|| tch::no_grad(|| agent.mean_loss(o, a).double_value(&[])))
+        };
         let mut stats = CloneStats {
             demonstrations: demos.train.obs.len(),
             held_out_demonstrations: demos.held_out.obs.len(),
             epochs: opts.epochs,
             learning_rate: opts.learning_rate,
             // (Target 0 is always fitted: a bank of one gives one demonstration.)
-            loss_before: self.demonstration_loss(&demos.train).unwrap_or_default(),
-            held_out_loss_before: self.demonstration_loss(&demos.held_out),
+            loss_before: loss_of(self, &obs, &actions).unwrap_or_default(),
+            held_out_loss_before: loss_of(self, &held_obs, &held_actions),
             ..Default::default()
         };
         let params = self.vs.trainable_variables();
@@ -83,8 +80,8 @@ impl Ppo {
                 adam.step(&params);
             }
         }
-        stats.loss = self.demonstration_loss(&demos.train).unwrap_or_default();
-        stats.held_out_loss = self.demonstration_loss(&demos.held_out);
+        stats.loss = loss_of(self, &obs, &actions).unwrap_or_default();
+        stats.held_out_loss = loss_of(self, &held_obs, &held_actions);
         let judged =
             if stats.held_out_loss.is_some() { (&held_obs, &held_actions) } else { (&obs, &actions) };
         stats.std = Some(self.fit_log_std(judged.0, judged.1));
@@ -105,12 +102,6 @@ impl Ppo {
             let _ = self.policy.log_std.copy_(&log_std);
             self.policy.log_std.exp().mean(Kind::Float).double_value(&[])
         })
-    }
-
-    /// The mean's squared error on `d` (None: no demonstrations).
-    pub(super) fn demonstration_loss(&self, d: &Demonstrations) -> Option<f64> {
-        let (obs, actions) = self.tensors(d);
-        (!d.obs.is_empty()).then(|| tch::no_grad(|| self.mean_loss(&obs, &actions).double_value(&[])))
     }
 
     fn tensors(&self, d: &Demonstrations) -> (Tensor, Tensor) {
