@@ -238,8 +238,8 @@ fn behaviour_cloning_alone_fits_the_bank_s_moves_and_its_policy_aligns() {
     let aligned = dir.path().join("aligned");
     let target = run.join("renders/bank-15.png");
     // The first run's policy aligns `target` in `scene` for `budget` renders into `into`.
-    let align = |scene: &str, budget: &str, into: &std::path::Path| {
-        common::tgv(&[
+    let align_with = |scene: &str, budget: &str, into: &std::path::Path, extra: &[&str]| {
+        let mut args = vec![
             "align",
             "--scene",
             scene,
@@ -258,12 +258,42 @@ fn behaviour_cloning_alone_fits_the_bank_s_moves_and_its_policy_aligns() {
             "--no-identify",
             "--out",
             into.to_str().unwrap(),
-        ])
+        ];
+        args.extend(extra);
+        common::tgv(&args)
+    };
+    let align = |scene: &str, budget: &str, into: &std::path::Path| align_with(scene, budget, into, &[]);
+    let started = |into: &std::path::Path| -> serde_json::Value {
+        let report: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(into.join("align.json")).unwrap()).unwrap();
+        report["policy_start"].clone()
     };
     let o = align(scene, "8", &aligned);
     assert!(o.status.success(), "{}", common::stderr(&o));
-    assert!(aligned.join("align.json").is_file());
     assert!(!common::stderr(&o).contains("the policy was trained in"), "{}", common::stderr(&o));
+    // The target is the bank's render 15: the nearest bank target, at distance 0 (to rounding), is where
+    // the policy starts (the default); its parameters are the bank's.
+    let start = started(&aligned);
+    assert_eq!(start["bank_target"].as_u64(), Some(15), "{start}");
+    assert!(start["bank_distance"].as_f64().is_some_and(|d| d.abs() < 1e-4), "{start}");
+    let spec = tgv_twin::twin::SceneSpec::load(std::path::Path::new(scene)).unwrap();
+    let bank = tgv_twin::rl::conditioned_env::bank_actions(spec.action_dim(), 16, 2026);
+    let want = spec.physical_from_action(&bank[15]).unwrap();
+    for (name, value) in &want {
+        assert!((start["params"][name].as_f64().unwrap() - value).abs() < 1e-9, "{name}: {start}");
+    }
+    assert!(
+        common::stdout(&o).contains("the policy started at its bank's target 15"),
+        "{}",
+        common::stdout(&o)
+    );
+    // Asked to, it starts at the defaults, as training did.
+    let from_defaults = dir.path().join("from-defaults");
+    let o = align_with(scene, "2", &from_defaults, &["--policy-start", "defaults"]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    let start = started(&from_defaults);
+    assert!(start["bank_target"].is_null() && start["note"].is_null(), "{start}");
+    assert_eq!(start["params"], serde_json::to_value(spec.defaults()).unwrap());
     // Transfer: the cloned policy cloned again on a small bank of the calibrated scene (the
     // run's own step); no --steps, so nothing else. The step is the run's: refused.
     std::fs::create_dir_all(dir.path().join("calibrated")).unwrap();
@@ -310,6 +340,9 @@ fn behaviour_cloning_alone_fits_the_bank_s_moves_and_its_policy_aligns() {
     let o = align(other.to_str().unwrap(), "4", &dir.path().join("as-is"));
     assert!(o.status.success(), "{}", common::stderr(&o));
     assert!(common::stderr(&o).contains("the policy was trained in"), "{}", common::stderr(&o));
+    // Its bank is of the other scene: the defaults, and why.
+    let note = started(&dir.path().join("as-is"))["note"].as_str().unwrap_or_default().to_owned();
+    assert!(note.contains("not of this scene"), "{note}");
     // --steps 0 is only the cloned policy alone: anywhere else it trains nothing and is refused.
     let bad = dir.path().join("bad");
     for extra in [&["--clone-epochs", "0"][..], &[]] {

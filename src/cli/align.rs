@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use clap::Args;
-use tgv_twin::commands::{self, Method};
+use tgv_twin::commands::{self, Method, PolicyStart};
 use tgv_twin::twin::{Reward, Timeouts};
 
 use super::backend::BackendArgs;
@@ -95,6 +95,13 @@ pub struct AlignArgs {
     /// or one checkpoint), whose policy is rolled on the target.
     #[arg(long)]
     policy: Option<PathBuf>,
+    /// With --method policy: where its first episode starts. nearest-bank:
+    /// at the target of the run's bank whose render (in the run folder,
+    /// no render more) is nearest the micrograph, where the bank is of this
+    /// scene and size, else at the defaults; defaults: at the scene's
+    /// defaults, as training started.
+    #[arg(long, value_enum, default_value = "nearest-bank", requires = "policy")]
+    policy_start: PolicyStartArg,
     /// Distance to the target: histogram (the paper's), regions, blocks or
     /// combined (see `sensitivity`; default regions, which identifies the most).
     #[arg(long, value_parser = super::twin::parse_reward)]
@@ -183,6 +190,16 @@ impl From<AlignArgs> for commands::AlignOptions {
             identify: !a.no_identify,
             timeouts: Timeouts::both(Duration::from_secs(a.timeout)),
             policy: a.policy,
+            policy_start: match a.policy_start {
+                PolicyStartArg::NearestBank => PolicyStart::NearestBank,
+                PolicyStartArg::Defaults => PolicyStart::Defaults,
+            },
         }
     }
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum PolicyStartArg {
+    NearestBank,
+    Defaults,
 }

@@ -106,6 +106,21 @@ pub struct AlignOptions {
     /// With `Method::Policy`: a run of `train --conditioned`, its ckpt/
     /// folder or one checkpoint.
     pub policy: Option<PathBuf>,
+    /// With `Method::Policy`: where the policy's first episode starts.
+    pub policy_start: PolicyStart,
+}
+
+/// Where `align --method policy` starts the policy's first episode.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PolicyStart {
+    /// At the bank target of the policy's run whose render is nearest the
+    /// micrograph (no render: the bank's are in the run folder), where the
+    /// run's bank is of this scene and size; otherwise at the defaults.
+    #[default]
+    NearestBank,
+    /// At the scene's defaults, where every training episode started.
+    Defaults,
 }
 
 #[derive(Debug, Serialize)]
@@ -140,11 +155,33 @@ pub struct AlignReport {
     /// parameters above the view cannot identify (at the refinement's
     /// setting when refined, else at the search's).
     pub identifiability: Option<RewardAnalysis>,
+    /// With `--method policy`: where its first episode started.
+    pub policy_start: Option<PolicyStarted>,
     pub blender_build: String,
     /// Cycles' device of the search (CPU and GPU renders differ slightly).
     pub device: twin::Device,
     pub seconds: f64,
     pub files: Vec<PathBuf>,
+}
+
+/// Where `--method policy`'s first episode started.
+#[derive(Debug, Clone, Serialize)]
+pub struct PolicyStarted {
+    /// The bank target of the policy's run it started at (None: the defaults).
+    pub bank_target: Option<usize>,
+    /// That target's render's distance to the micrograph (a render of the
+    /// run's, not of this search).
+    pub bank_distance: Option<f64>,
+    /// Why the defaults where the nearest bank target was asked for.
+    pub note: Option<String>,
+    pub params: Physical,
+}
+
+impl PolicyStarted {
+    /// At the defaults (their values set once the scene is known).
+    fn at_defaults(note: Option<String>) -> Self {
+        Self { bank_target: None, bank_distance: None, note, params: Physical::default() }
+    }
 }
 
 impl fmt::Display for AlignReport {
@@ -159,6 +196,17 @@ impl fmt::Display for AlignReport {
             self.search_resolution.0,
             self.search_resolution.1,
         )?;
+        if let Some(s) = &self.policy_start {
+            match (s.bank_target, s.bank_distance, &s.note) {
+                (Some(i), Some(distance), _) => writeln!(
+                    f,
+                    "the policy started at its bank's target {i}, the nearest to the micrograph ({d} \
+                     {distance:.5} for the bank's render of it)"
+                )?,
+                (_, _, Some(note)) => writeln!(f, "the policy started at the scene's defaults: {note}")?,
+                _ => writeln!(f, "the policy started at the scene's defaults")?,
+            }
+        }
         if let Some(r) = &self.refinement {
             let how = if r.converged { "converged" } else { "iterations used up" };
             writeln!(
@@ -374,12 +422,16 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
         crate::search::match_noise(&renderer, &mut objective, target)
             .with_context(|| format!("matching the noise to the target's ({})", opts.match_noise.flag()))?;
     }
-    let (found, renderer) = match (opts.method, &opts.policy) {
+    let (found, renderer, policy_start) = match (opts.method, &opts.policy) {
         #[cfg(feature = "rl")]
         (Method::Policy, Some(run)) => {
-            policy_search(renderer, &objective, &opts.target, (opts.budget, opts.seed), run)?
+            let (found, renderer, started) = policy_search(renderer, &objective, opts, &scene, run)?;
+            (found, renderer, Some(started))
         }
-        (method, _) => search(method, renderer, &objective, opts.budget, opts.seed)?,
+        (method, _) => {
+            let (found, renderer) = search(method, renderer, &objective, opts.budget, opts.seed)?;
+            (found, renderer, None)
+        }
     };
     // Refined, the analysis is made where the refinement ends, at its setting.
     let identifiability = if opts.identify && opts.refine == 0 {
@@ -418,6 +470,7 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
         noise_match: found.noise_match.clone(),
         refinement,
         identifiability,
+        policy_start,
         blender_build,
         device,
         seconds: started.elapsed().as_secs_f64(),
@@ -561,37 +614,113 @@ fn policy_run(run: &Path) -> Result<(PathBuf, crate::rl::run::RunInfo)> {
     Ok((ckpt, info))
 }
 
+/// The bank target of a conditioned run (its last stage's bank, found again
+/// by its count and seed) whose render in the run folder is nearest the
+/// target: its normalised parameters, index and distance. Where the bank
+/// does not fit (trained in another scene or at other samples, its renders
+/// gone or of another size), why not.
+#[cfg(feature = "rl")]
+fn nearest_bank_target(
+    ckpt: &Path,
+    info: &crate::rl::run::RunInfo,
+    renderer: &Renderer,
+    objective: &Objective,
+    scene: &Path,
+) -> Result<std::result::Result<(Vec<f64>, usize, f64), String>> {
+    let c = info.conditioned.expect("policy_run checks it");
+    let renders = ckpt.parent().and_then(Path::parent).map(|run| run.join("renders"));
+    let (size, samples) = (renderer.size(), renderer.scene().render.samples);
+    let why = if scenes_differ(&info.scene, scene) != Some(false) {
+        format!("its bank is of {}, not of this scene", info.scene.display())
+    } else if info.samples.map_or_else(|| twin::SceneSpec::load(&info.scene).map(|s| s.render.samples), Ok)?
+        != samples
+    {
+        format!("its bank was rendered at other samples per pixel than this search's {samples}")
+    } else {
+        let mut nearest: Option<(usize, f64)> = None;
+        for i in 0..c.bank {
+            let path = renders.as_ref().map(|r| r.join(format!("bank-{i}.png")));
+            let Some(image) = path.as_ref().and_then(|p| load_rgb(p).ok()) else {
+                nearest = None;
+                break;
+            };
+            if (image.width(), image.height()) != size {
+                nearest = None;
+                break;
+            }
+            let d = objective.distance(&image).map_err(|source| twin::TwinError::Objective {
+                path: path.clone().unwrap_or_default(),
+                source,
+            })?;
+            if nearest.is_none_or(|(_, best)| d < best) {
+                nearest = Some((i, d));
+            }
+        }
+        if let Some((i, d)) = nearest {
+            let dim = renderer.scene().action_dim();
+            let x = crate::rl::conditioned_env::bank_actions(dim, c.bank, c.bank_seed).swap_remove(i);
+            return Ok(Ok((x, i, d)));
+        }
+        format!("its bank's {} renders are not all in the run folder at {} × {}", c.bank, size.0, size.1)
+    };
+    Ok(Err(format!("the run's bank does not fit: {why}")))
+}
+
 /// A conditioned run's policy (`train --conditioned`) rolled on the target
-/// for `budget` renders: its mean action for one trained episode from the
-/// scene's defaults, then restarts from the best point with sampled actions
-/// (seeded by `seed`); the best render is kept.
+/// for the budget's renders: its mean action for one trained episode from
+/// the start (the nearest bank target or the defaults, `opts.policy_start`),
+/// then restarts from the best point with sampled actions (seeded by
+/// `opts.seed`); the best render is kept.
 #[cfg(feature = "rl")]
 fn policy_search(
     renderer: Renderer,
     objective: &Objective,
-    target: &Path,
-    (budget, seed): (usize, u64),
+    opts: &AlignOptions,
+    scene: &Path,
     run: &Path,
-) -> Result<(SearchResult, Renderer)> {
+) -> Result<(SearchResult, Renderer, PolicyStarted)> {
     use crate::rl::{ConditionedOptions, ConditionedTwinEnv, TargetBank, VecEnv};
     use rand::SeedableRng;
     let (ckpt, info) = policy_run(run)?;
     let step_size = info.conditioned.expect("policy_run checks it").step_size;
     let agent = Ppo::load(&ckpt)?;
+    let (target, budget, seed) = (&opts.target, opts.budget, opts.seed);
     let image = load_rgb(target)?;
+    let (start_x, mut started) = match opts.policy_start {
+        PolicyStart::Defaults => (None, PolicyStarted::at_defaults(None)),
+        PolicyStart::NearestBank => match nearest_bank_target(&ckpt, &info, &renderer, objective, scene)? {
+            Ok((x, i, d)) => {
+                let s = PolicyStarted {
+                    bank_target: Some(i),
+                    bank_distance: Some(d),
+                    ..PolicyStarted::at_defaults(None)
+                };
+                (Some(x), s)
+            }
+            Err(why) => {
+                tracing::warn!("the policy starts at the scene's defaults: {why}");
+                (None, PolicyStarted::at_defaults(Some(why)))
+            }
+        },
+    };
     let bank = TargetBank::of_image(objective.clone(), &image, target)?;
-    let opts = ConditionedOptions {
+    let env_opts = ConditionedOptions {
         n_envs: 1,
         // The env never truncates: the restarts below are ours.
         episode_length: budget,
         step_size,
         samples: None,
         render_seed: 0,
+        start: start_x.clone(),
     };
     // `check` matched the policy's spaces to the scene's and the reward's.
-    let mut env = ConditionedTwinEnv::new(renderer, bank, opts);
+    let mut env = ConditionedTwinEnv::new(renderer, bank, env_opts);
     let best_image = env.renderer().out_dir().join("policy_best.png");
-    let start = env.scene().defaults();
+    let start = match &start_x {
+        Some(x) => env.scene().physical_from_action(x)?,
+        None => env.scene().defaults(),
+    };
+    started.params = start.clone();
     let start_names: Vec<String> = start.keys().cloned().collect();
     let mut obs = env.reset(Some(0))?;
     std::fs::copy(env.renderer().out_dir().join("start.png"), &best_image)?;
@@ -641,7 +770,7 @@ fn policy_search(
         improvements,
         noise_match: None,
     };
-    Ok((found, env.into_renderer()))
+    Ok((found, env.into_renderer(), started))
 }
 
 /// The search's best refined at the scene's own size with the refinement's

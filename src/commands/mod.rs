@@ -22,7 +22,7 @@ mod synth;
 mod train;
 mod twin;
 
-pub use align::{align, AlignOptions, AlignReport, MatchNoise, Method, DEFAULT_REWARD};
+pub use align::{align, AlignOptions, AlignReport, MatchNoise, Method, PolicyStart, DEFAULT_REWARD};
 pub use array::{ArrayReport, ViaRow};
 pub use bench::{
     bench, machine_description, BenchOptions, Figure, RecoveryRun, Section as BenchSection, Target,

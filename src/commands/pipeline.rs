@@ -359,6 +359,7 @@ fn align_step(
         identify: true,
         timeouts: Timeouts::default(),
         policy: None,
+        policy_start: Default::default(),
     };
     report.step(
         "8. Align the twin the way a user would on their micrograph: CMA-ES on the regions reward",

@@ -513,6 +513,7 @@ fn train_conditioned(
         step_size: c.step_size,
         samples: info.samples,
         render_seed: 0,
+        start: None,
     };
     let mut env = ConditionedTwinEnv::new(renderer, bank, env_opts);
     let start_steps = agent.total_steps;

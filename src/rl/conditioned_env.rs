@@ -39,12 +39,23 @@ pub struct ConditionedOptions {
     /// Cycles seed of every render of the agent's; the bank renders with
     /// another, so that no target is matched pixel for pixel.
     pub render_seed: u64,
+    /// Where every episode starts, in the normalised box (None: at the
+    /// scene's defaults, as training does).
+    pub start: Option<Vec<f64>>,
 }
 
 impl Default for ConditionedOptions {
     fn default() -> Self {
-        Self { n_envs: 1, episode_length: 8, step_size: 0.25, samples: None, render_seed: 0 }
+        Self { n_envs: 1, episode_length: 8, step_size: 0.25, samples: None, render_seed: 0, start: None }
     }
+}
+
+/// The normalised parameters of a bank of `count` targets drawn with
+/// `seed` in `dim` dimensions, from the middle 80 % of each range: the same
+/// seed, the same bank (`align` finds a trained run's bank again by them).
+pub fn bank_actions(dim: usize, count: usize, seed: u64) -> Vec<Vec<f64>> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..count).map(|_| (0..dim).map(|_| rng.random_range(-BANK_SHARE..=BANK_SHARE)).collect()).collect()
 }
 
 /// Cycles seed of the bank's renders.
@@ -87,10 +98,7 @@ impl TargetBank {
             return Err(RlError::Env("the target bank needs at least one target".into()));
         }
         let scene = renderer.scene();
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let actions: Vec<Vec<f64>> = (0..count)
-            .map(|_| (0..scene.action_dim()).map(|_| rng.random_range(-BANK_SHARE..=BANK_SHARE)).collect())
-            .collect();
+        let actions = bank_actions(scene.action_dim(), count, seed);
         let jobs = actions
             .iter()
             .enumerate()
@@ -280,14 +288,21 @@ impl ConditionedTwinEnv {
         observation_of(&e.features, &self.bank.targets[e.target].features, &e.x)
     }
 
-    /// The render at the scene's defaults, where every episode starts
-    /// (rendered once, on first use).
+    /// Where every episode starts, normalised.
+    fn start_x(&self) -> Result<Vec<f64>, RlError> {
+        match &self.opts.start {
+            Some(x) => Ok(x.clone()),
+            None => Ok(self.scene().action_from_physical(&self.scene().defaults())?),
+        }
+    }
+
+    /// The render where every episode starts (rendered once, on first use).
     fn start_image(&mut self) -> Result<&RgbImage, RlError> {
         if self.start.is_none() {
-            let defaults = self.scene().defaults();
+            let start = self.scene().physical_from_action(&self.start_x()?)?;
             let job = RenderJob {
                 samples: self.opts.samples,
-                ..RenderJob::new(defaults, "start.png", self.opts.render_seed)
+                ..RenderJob::new(start, "start.png", self.opts.render_seed)
             };
             let rendered = self.renderer.render(vec![job])?.remove(0);
             self.renders += 1;
@@ -296,7 +311,7 @@ impl ConditionedTwinEnv {
         Ok(self.start.as_ref().expect("rendered above"))
     }
 
-    /// A new episode on a target drawn from the bank, at the defaults.
+    /// A new episode on a target drawn from the bank, at the start.
     fn begin(&mut self, i: usize) -> Result<Vec<f32>, RlError> {
         self.start_image()?;
         let image = self.start.as_ref().expect("rendered above");
@@ -307,7 +322,7 @@ impl ConditionedTwinEnv {
             objective.distance(image).map_err(|source| TwinError::Objective { path: path.into(), source })?;
         self.episodes[i] = Episode {
             target,
-            x: self.scene().action_from_physical(&self.scene().defaults())?,
+            x: self.start_x()?,
             features: features(objective, image, path)?,
             distance,
             first_distance: distance,
@@ -317,9 +332,9 @@ impl ConditionedTwinEnv {
     }
 
     /// What the bank teaches without another render
-    /// ([`TargetBank::demonstrations`], from the defaults' render).
+    /// ([`TargetBank::demonstrations`], from the start's render).
     pub fn demonstrations(&mut self) -> Result<DemonstrationSplit, RlError> {
-        let start_x = self.scene().action_from_physical(&self.scene().defaults())?;
+        let start_x = self.start_x()?;
         let start_image = self.start_image()?.clone();
         let objective = &self.bank.targets[0].objective;
         let start_features = features(objective, &start_image, std::path::Path::new("start.png"))?;
@@ -443,6 +458,17 @@ mod tests {
             })
             .collect();
         TargetBank { targets }
+    }
+
+    #[test]
+    fn a_bank_s_parameters_come_back_from_its_seed_and_lie_in_the_middle_of_each_range() {
+        let a = bank_actions(10, 64, 2026);
+        assert_eq!(a, bank_actions(10, 64, 2026), "the same seed, the same bank");
+        assert_ne!(a, bank_actions(10, 64, 2027));
+        // A larger bank of the same seed starts with the smaller one (align looks targets up by index).
+        assert_eq!(&bank_actions(10, 128, 2026)[..64], &a[..]);
+        assert!(a.iter().flatten().all(|x| x.abs() <= BANK_SHARE));
+        assert!(a.iter().flatten().any(|x| x.abs() > 0.7), "spread over the middle 80 %");
     }
 
     #[test]

@@ -9,7 +9,7 @@ use rand::{Rng, SeedableRng};
 
 use super::twin::fixture;
 use super::{Figure, Target};
-use crate::commands::{self, AlignOptions, Method};
+use crate::commands::{self, AlignOptions, Method, PolicyStart};
 use crate::report::figure::BarChart;
 use crate::rl::run::Conditioning;
 use crate::rl::PpoConfig;
@@ -40,7 +40,9 @@ const CMA_BUDGET: usize = 500;
 /// Two conditioned policies on a bank of `BANK` (8 steps per episode): one
 /// behaviour-cloned from the bank alone (no PPO step), one cloned and then
 /// trained by PPO for `TRAIN_STEPS`. Then aligns each of `TARGETS` unseen
-/// targets with each in 32 renders (`ROLLS` rolls) and with CMA-ES in 32
+/// targets with each in 32 renders (`ROLLS` rolls; the cloned one from the
+/// nearest bank target, `align`'s default, and from the defaults), with the
+/// nearest bank target alone (its one render), and with CMA-ES in 32
 /// (`ROLLS` rolls) and 500 (one): the mean and median best KL and the mean
 /// parameter error of each, and on how many targets each policy does at
 /// least as well as CMA-ES at 500.
@@ -61,9 +63,14 @@ pub fn bench_conditioned(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     let spec = SceneSpec::load(&scene)?;
     let unseen = Unseen { blender, scene: &scene, mesh: &mesh, dir: &dir, spec: &spec };
     let truths = unseen.targets()?;
-    let clone_only =
-        unseen.evaluate(&truths, (Method::Policy, POLICY_BUDGET, ROLLS), Some(&cloned_run), "cloned")?;
-    let policy = unseen.evaluate(&truths, (Method::Policy, POLICY_BUDGET, ROLLS), Some(&run), "policy")?;
+    let (nearest, defaults) = (PolicyStart::NearestBank, PolicyStart::Defaults);
+    let roll = (Method::Policy, POLICY_BUDGET, ROLLS);
+    let clone_only = unseen.evaluate(&truths, roll, Some((&cloned_run, nearest)), "cloned")?;
+    let from_defaults = unseen.evaluate(&truths, roll, Some((&cloned_run, defaults)), "cloned-defaults")?;
+    // The nearest bank target alone: the policy's start, rendered once, no step.
+    let lookup =
+        unseen.evaluate(&truths, (Method::Policy, 1, 1), Some((&cloned_run, nearest)), "nearest-bank")?;
+    let policy = unseen.evaluate(&truths, roll, Some((&run, nearest)), "policy")?;
     let cma_same = unseen.evaluate(&truths, (Method::CmaEs, POLICY_BUDGET, ROLLS), None, "cma-32")?;
     let cma_500 = unseen.evaluate(&truths, (Method::CmaEs, CMA_BUDGET, 1), None, "cma-500")?;
     let figure = |name, value, unit| Figure { name, value, unit, target: Target::None };
@@ -90,11 +97,15 @@ pub fn bench_conditioned(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
             "s",
         ),
     ];
-    figures.extend(clone_only.figures("cloned policy, 32 renders (3 rolls)"));
+    figures.extend(lookup.figures("the bank's target nearest each micrograph, rendered once"));
+    figures.extend(clone_only.figures("cloned policy from the nearest bank target, 32 renders (3 rolls)"));
+    figures.extend(from_defaults.figures("cloned policy from the defaults, 32 renders (3 rolls)"));
     figures.extend(policy.figures("cloned + PPO policy, 32 renders (3 rolls)"));
     figures.extend(cma_same.figures("CMA-ES, 32 renders (3 rolls)"));
     figures.extend(cma_500.figures("CMA-ES, 500 renders"));
-    for (what, scores) in [("cloned", &clone_only), ("cloned + PPO", &policy)] {
+    for (what, scores) in
+        [("cloned", &clone_only), ("cloned, from the defaults,", &from_defaults), ("cloned + PPO", &policy)]
+    {
         figures.push(figure(
             super::leak(format!("targets where the {what} policy@32 KL ≤ CMA-ES@500 KL (of 10)")),
             scores.at_least_as_good_as(&cma_500) as f64,
@@ -179,7 +190,7 @@ impl Unseen<'_> {
         &self,
         truths: &[Physical],
         (method, budget, rolls): (Method, usize, usize),
-        policy: Option<&Path>,
+        policy: Option<(&Path, PolicyStart)>,
         tag: &str,
     ) -> Result<Scores> {
         let mut scores = Scores { kl: Vec::new(), error: Vec::new() };
@@ -252,10 +263,15 @@ pub fn bench_transfer(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     let unseen = Unseen { blender, scene: &calibrated, mesh: &mesh, dir: &eval_dir, spec: &spec };
     let truths = unseen.targets()?;
     let policy = (Method::Policy, POLICY_BUDGET, ROLLS);
-    let as_is = unseen.evaluate(&truths, policy, Some(stage1), "as-is")?;
-    let tuned_scores = unseen.evaluate(&truths, policy, Some(finetuned), "finetuned")?;
-    let fresh_scores = unseen.evaluate(&truths, policy, Some(scratch), "scratch")?;
-    let large_scores = unseen.evaluate(&truths, policy, Some(large), "scratch-large")?;
+    // From the defaults: what each policy learnt, not what its bank holds
+    // (the as-is policy's bank is of the other scene).
+    fn from(run: &Path) -> Option<(&Path, PolicyStart)> {
+        Some((run, PolicyStart::Defaults))
+    }
+    let as_is = unseen.evaluate(&truths, policy, from(stage1), "as-is")?;
+    let tuned_scores = unseen.evaluate(&truths, policy, from(finetuned), "finetuned")?;
+    let fresh_scores = unseen.evaluate(&truths, policy, from(scratch), "scratch")?;
+    let large_scores = unseen.evaluate(&truths, policy, from(large), "scratch-large")?;
     BarChart {
         title: "Unseen targets of the calibrated scene: mean best KL in 32 renders".into(),
         y_label: "mean best KL (3 rolls, 10 targets)".into(),
@@ -343,7 +359,7 @@ fn align_once(
     target: &Path,
     out: &Path,
     (method, budget, k): (Method, usize, usize),
-    policy: Option<&Path>,
+    policy: Option<(&Path, PolicyStart)>,
 ) -> Result<commands::AlignReport> {
     commands::align(&AlignOptions {
         blender: Some(blender.to_owned()),
@@ -365,7 +381,8 @@ fn align_once(
         workers: 2,
         identify: false,
         timeouts: Timeouts::default(),
-        policy: policy.map(Path::to_owned),
+        policy: policy.map(|(run, _)| run.to_owned()),
+        policy_start: policy.map_or_else(Default::default, |(_, start)| start),
     })
 }
 
