@@ -111,8 +111,7 @@ pub struct AlignOptions {
 }
 
 /// Where `align --method policy` starts the policy's first episode.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "kebab-case")]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub enum PolicyStart {
     /// At the bank target of the policy's run whose render is nearest the
     /// micrograph (no render: the bank's are in the run folder), where the
@@ -177,6 +176,7 @@ pub struct PolicyStarted {
     pub params: Physical,
 }
 
+#[cfg(feature = "rl")]
 impl PolicyStarted {
     /// At the defaults (their values set once the scene is known).
     fn at_defaults(note: Option<String>) -> Self {
