@@ -93,6 +93,11 @@ pub struct BenchArgs {
     /// The recovery section's searches (default: all four; each is about 25 minutes here, regions-refined about 110).
     #[arg(long, value_delimiter = ',', value_parser = recovery_run())]
     recovery_runs: Vec<RecoveryRun>,
+    /// The recovery section's search samples per pixel; its targets get 4× as many (at 64,
+    /// a search costs about 4× the 16's, and the objective ranks the truth first where at 16 it
+    /// prefers other scenes: BENCHMARKS.md, "Recovery at 64 samples").
+    #[arg(long, default_value_t = commands::RECOVERY_SEARCH_SAMPLES)]
+    recovery_samples: u32,
 }
 
 /// `--recovery-runs`' values: the bench's names for its searches.
@@ -120,6 +125,7 @@ impl From<BenchArgs> for commands::BenchOptions {
             } else {
                 a.recovery_runs
             },
+            recovery_samples: a.recovery_samples,
         }
     }
 }

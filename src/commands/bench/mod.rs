@@ -24,8 +24,8 @@ use anyhow::Result;
 use conditioned::{bench_conditioned, bench_transfer};
 use dataset::bench_dataset;
 use metrology::{bench_array, bench_geometry, bench_open3d, bench_reconstruction, bench_uncertainty};
-pub use recovery::RecoveryRun;
 use recovery::{bench_identify, bench_noise_from_target, bench_recovery};
+pub use recovery::{RecoveryRun, SEARCH_SAMPLES as RECOVERY_SEARCH_SAMPLES};
 #[cfg(feature = "rl")]
 use sb3::bench_sb3_twin;
 #[cfg(feature = "rl")]
@@ -277,6 +277,8 @@ pub struct BenchOptions {
     pub sections: Vec<Section>,
     /// The searches of the recovery section.
     pub recovery_runs: Vec<RecoveryRun>,
+    /// Their search's samples per pixel (the targets get 4× as many).
+    pub recovery_samples: u32,
 }
 
 /// The figures of the chosen sections, printed with the machine as they
@@ -325,7 +327,7 @@ pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
             | Section::Transfer => {
                 unreachable!("refused above")
             }
-            Section::Recovery => bench_recovery(b, dir, &opts.recovery_runs)?,
+            Section::Recovery => bench_recovery(b, dir, &opts.recovery_runs, opts.recovery_samples)?,
             Section::Noise => bench_noise_from_target(b, dir)?,
             Section::Array => bench_array(dir)?,
             Section::Uncertainty => bench_uncertainty()?,

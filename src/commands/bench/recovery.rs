@@ -24,13 +24,13 @@ use crate::twin::{
     TargetNoise,
 };
 
-/// Targets, their seed, and the search's size and samples.
+/// Targets, their seed, and the search's size and (by default) samples.
 const TARGETS: usize = 5;
 const TARGET_DRAW_SEED: u64 = 2026;
 const SEARCH_SIZE: (u32, u32) = (128, 96);
-const SEARCH_SAMPLES: u32 = 16;
-/// The targets' samples: 4× the search's, so that their noise is not the search's.
-const TARGET_SAMPLES: u32 = 64;
+pub const SEARCH_SAMPLES: u32 = 16;
+/// The targets' samples over the search's: 4×, so that their noise is not the search's.
+const TARGET_SAMPLES_OVER_SEARCH: u32 = 4;
 /// The budgets reported (the last is the search's length).
 const BUDGETS: [usize; 2] = [250, 1000];
 /// A refined run's second stage: the shipped scene's own size (256 × 192)
@@ -95,10 +95,11 @@ impl RecoveryRun {
         ),
     ];
 
-    fn label(&self) -> String {
+    /// "CMA-ES regions, 16 spp, noise matched" (the search's samples per pixel).
+    fn label(&self, search_samples: u32) -> String {
         let matched = if self.noise_matched { ", noise matched" } else { "" };
         let refined = if self.refined { ", refined (noise matched)" } else { "" };
-        format!("{} {}{matched}{refined}", self.method.name(), self.reward)
+        format!("{} {}, {search_samples} spp{matched}{refined}", self.method.name(), self.reward)
     }
 
     /// What each row of its summary reports: the best within each budget,
@@ -211,6 +212,7 @@ fn summary_figures(rows: &[(String, Vec<Recovered>)]) -> Vec<Figure> {
 fn draw_recovery(
     path: &Path,
     runs: &[RecoveryRun],
+    search_samples: u32,
     names: Vec<String>,
     per_parameter: &[Vec<f64>],
 ) -> Result<()> {
@@ -221,7 +223,7 @@ fn draw_recovery(
         ),
         y_label: "|error| (fraction of the range, log)".into(),
         groups: names,
-        series: runs.iter().zip(per_parameter).map(|(run, e)| (run.label(), e.clone())).collect(),
+        series: runs.iter().zip(per_parameter).map(|(run, e)| (run.label(search_samples), e.clone())).collect(),
         threshold: Some(("5 % of the range".into(), 0.05)),
         range: (1e-3, 1.0),
     }
@@ -259,10 +261,19 @@ struct Seen<'a> {
     analyses: Vec<crate::commands::sensitivity::RewardAnalysis>,
 }
 
-pub fn bench_recovery(blender: &Path, dir: &Path, runs: &[RecoveryRun]) -> Result<Vec<Figure>> {
+/// The recovery section: each of `runs` on each target, searching at
+/// [`SEARCH_SIZE`] and `search_samples` (the targets at 4× as many).
+pub fn bench_recovery(
+    blender: &Path,
+    dir: &Path,
+    runs: &[RecoveryRun],
+    search_samples: u32,
+) -> Result<Vec<Figure>> {
+    anyhow::ensure!(search_samples >= 1, "--recovery-samples must be at least 1");
+    let target_samples = TARGET_SAMPLES_OVER_SEARCH * search_samples;
     let (dir, mesh) = section_dir(dir, "recovery")?;
     let full_scene = crate::twin::default_scene();
-    let search_scene = scene_at_size(&full_scene, &dir, SEARCH_SIZE, SEARCH_SAMPLES)?;
+    let search_scene = scene_at_size(&full_scene, &dir, SEARCH_SIZE, search_samples)?;
     let mut search_renderer = Renderer::start(
         &RendererOptions::new(blender, &search_scene, &mesh, &dir.join("search")).workers(2),
     )?;
@@ -287,7 +298,9 @@ pub fn bench_recovery(blender: &Path, dir: &Path, runs: &[RecoveryRun]) -> Resul
     let mut summary: Vec<(String, Vec<Recovered>)> = runs
         .iter()
         .flat_map(|run| {
-            run.stages().into_iter().map(|stage| (format!("{}, {stage}", run.label()), Vec::new()))
+            run.stages()
+                .into_iter()
+                .map(|stage| (format!("{}, {stage}", run.label(search_samples)), Vec::new()))
         })
         .collect();
     for (k, truth) in draw_targets(&spec)?.iter().enumerate() {
@@ -301,18 +314,18 @@ pub fn bench_recovery(blender: &Path, dir: &Path, runs: &[RecoveryRun]) -> Resul
                 &renderer.render(vec![target_job(&format!("target{k}.png"), samples)])?.remove(0).path,
             )?)
         };
-        let target = render_target(&search_renderer, TARGET_SAMPLES)?;
+        let target = render_target(&search_renderer, target_samples)?;
         // The micrograph's second exposure, rendered only for runs that match the noise.
         let second_exposure = if runs.iter().any(|r| r.noise_matched) {
             let job = RenderJob {
                 seed: seed + 500,
-                ..target_job(&format!("target{k}-second.png"), TARGET_SAMPLES)
+                ..target_job(&format!("target{k}-second.png"), target_samples)
             };
             Some(TargetNoise::SecondExposure(load_rgb(&search_renderer.render(vec![job])?.remove(0).path)?))
         } else {
             None
         };
-        let target_full = render_target(&full, TARGET_SAMPLES)?;
+        let target_full = render_target(&full, target_samples)?;
         let (analyses, _) = analyse_at(&search_renderer, truth, &rewards, Some(&mask), STEP, TOLERANCE)?;
         // A refined run's errors are counted over what its refinement's setting identifies.
         let refine_seen = match &refine_stage {
@@ -352,7 +365,7 @@ pub fn bench_recovery(blender: &Path, dir: &Path, runs: &[RecoveryRun]) -> Resul
             let (found, back) =
                 search(run.method, search_renderer, &objective, *BUDGETS.last().unwrap(), k as u64)?;
             search_renderer = back;
-            let label = run.label();
+            let label = run.label(search_samples);
             // At each stage, the best within it.
             let mut bests: Vec<Physical> =
                 BUDGETS.iter().map(|&b| found.best_within(b).unwrap_or(&found.best_params).clone()).collect();
@@ -389,7 +402,7 @@ pub fn bench_recovery(blender: &Path, dir: &Path, runs: &[RecoveryRun]) -> Resul
                 _ => (
                     crate::search::distance_at(&search_renderer, &objective, truth)?,
                     found.best_kl,
-                    format!("{}×{}, {SEARCH_SAMPLES} spp", SEARCH_SIZE.0, SEARCH_SIZE.1),
+                    format!("{}×{}, {search_samples} spp", SEARCH_SIZE.0, SEARCH_SIZE.1),
                 ),
             };
             let name = format!(
@@ -439,7 +452,7 @@ pub fn bench_recovery(blender: &Path, dir: &Path, runs: &[RecoveryRun]) -> Resul
         }
     }
     figures.extend(summary_figures(&summary));
-    draw_recovery(&dir.join("recovery.png"), runs, names, &per_parameter)?;
+    draw_recovery(&dir.join("recovery.png"), runs, search_samples, names, &per_parameter)?;
     Ok(figures)
 }
 
@@ -452,9 +465,10 @@ pub fn bench_noise_from_target(blender: &Path, dir: &Path) -> Result<Vec<Figure>
     let full_scene = crate::twin::default_scene();
     let spec = SceneSpec::load(&full_scene)?;
     let mut figures = Vec::new();
-    for (size, samples, target_samples) in
-        [(SEARCH_SIZE, SEARCH_SAMPLES, TARGET_SAMPLES), ((0, 0), REFINE_SAMPLES, REFINE_TARGET_SAMPLES)]
-    {
+    for (size, samples, target_samples) in [
+        (SEARCH_SIZE, SEARCH_SAMPLES, TARGET_SAMPLES_OVER_SEARCH * SEARCH_SAMPLES),
+        ((0, 0), REFINE_SAMPLES, REFINE_TARGET_SAMPLES),
+    ] {
         let stage = dir.join(format!("{samples}spp"));
         std::fs::create_dir_all(&stage)?;
         let scene = scene_at_size(&full_scene, &stage, size, samples)?;
