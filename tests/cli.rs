@@ -202,6 +202,9 @@ fn bench_runs_only_the_sections_asked_for() {
     let o = tgv(&["bench", "--only", "nonsense"]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("alignment"));
+    let o = tgv(&["bench", "--only", "recovery", "--recovery-samples", "0"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--recovery-samples"));
 }
 
 /// Real Blender, 46 renders: the camera's noise is what turns the KL's needle

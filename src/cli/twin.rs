@@ -96,7 +96,8 @@ pub struct BenchArgs {
     /// The recovery section's search samples per pixel; its targets get 4× as many (at 64,
     /// a search costs about 4× the 16's, and the objective ranks the truth first where at 16 it
     /// prefers other scenes: BENCHMARKS.md, "Recovery at 64 samples").
-    #[arg(long, default_value_t = commands::RECOVERY_SEARCH_SAMPLES)]
+    #[arg(long, default_value_t = commands::RECOVERY_SEARCH_SAMPLES,
+          value_parser = clap::value_parser!(u32).range(1..))]
     recovery_samples: u32,
 }
 
