@@ -202,9 +202,11 @@ fn bench_runs_only_the_sections_asked_for() {
     let o = tgv(&["bench", "--only", "nonsense"]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("alignment"));
-    let o = tgv(&["bench", "--only", "recovery", "--recovery-samples", "0"]);
-    assert_eq!(o.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("--recovery-samples"));
+    for flag in ["--recovery-samples", "--recovery-targets"] {
+        let o = tgv(&["bench", "--only", "recovery", flag, "0"]);
+        assert_eq!(o.status.code(), Some(2), "{flag}");
+        assert!(String::from_utf8_lossy(&o.stderr).contains(flag), "{flag}");
+    }
 }
 
 /// Real Blender, 46 renders: the camera's noise is what turns the KL's needle

@@ -99,6 +99,11 @@ pub struct BenchArgs {
     #[arg(long, default_value_t = commands::RECOVERY_SEARCH_SAMPLES,
           value_parser = clap::value_parser!(u32).range(1..))]
     recovery_samples: u32,
+    /// How many of the recovery section's targets (the first of its draw; the issue asks 5, each
+    /// about 15 minutes here at 16 samples, over 30 at 64). Each target's errors are logged as it ends.
+    #[arg(long, default_value_t = commands::RECOVERY_TARGETS,
+          value_parser = clap::value_parser!(u64).range(1..).map(|n| n as usize))]
+    recovery_targets: usize,
 }
 
 /// `--recovery-runs`' values: the bench's names for its searches.
@@ -127,6 +132,7 @@ impl From<BenchArgs> for commands::BenchOptions {
                 a.recovery_runs
             },
             recovery_samples: a.recovery_samples,
+            recovery_targets: a.recovery_targets,
         }
     }
 }

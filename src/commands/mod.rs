@@ -26,7 +26,7 @@ pub use align::{align, AlignOptions, AlignReport, MatchNoise, Method, PolicyStar
 pub use array::{ArrayReport, ViaRow};
 pub use bench::{
     bench, machine_description, BenchOptions, Figure, RecoveryRun, Section as BenchSection, Target,
-    RECOVERY_SEARCH_SAMPLES,
+    RECOVERY_SEARCH_SAMPLES, RECOVERY_TARGETS,
 };
 #[cfg(feature = "rl")]
 pub use compare::{compare, CompareOptions, Comparison};

@@ -25,7 +25,7 @@ use conditioned::{bench_conditioned, bench_transfer};
 use dataset::bench_dataset;
 use metrology::{bench_array, bench_geometry, bench_open3d, bench_reconstruction, bench_uncertainty};
 use recovery::{bench_identify, bench_noise_from_target, bench_recovery};
-pub use recovery::{RecoveryRun, SEARCH_SAMPLES as RECOVERY_SEARCH_SAMPLES};
+pub use recovery::{RecoveryRun, SEARCH_SAMPLES as RECOVERY_SEARCH_SAMPLES, TARGETS as RECOVERY_TARGETS};
 #[cfg(feature = "rl")]
 use sb3::bench_sb3_twin;
 #[cfg(feature = "rl")]
@@ -279,6 +279,8 @@ pub struct BenchOptions {
     pub recovery_runs: Vec<RecoveryRun>,
     /// Their search's samples per pixel (the targets get 4× as many).
     pub recovery_samples: u32,
+    /// How many of its targets (the first of the same draw).
+    pub recovery_targets: usize,
 }
 
 /// The figures of the chosen sections, printed with the machine as they
@@ -327,7 +329,9 @@ pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
             | Section::Transfer => {
                 unreachable!("refused above")
             }
-            Section::Recovery => bench_recovery(b, dir, &opts.recovery_runs, opts.recovery_samples)?,
+            Section::Recovery => {
+                bench_recovery(b, dir, &opts.recovery_runs, opts.recovery_samples, opts.recovery_targets)?
+            }
             Section::Noise => bench_noise_from_target(b, dir)?,
             Section::Array => bench_array(dir)?,
             Section::Uncertainty => bench_uncertainty()?,

@@ -24,8 +24,8 @@ use crate::twin::{
     TargetNoise,
 };
 
-/// Targets, their seed, and the search's size and (by default) samples.
-const TARGETS: usize = 5;
+/// Targets (by default), their seed, and the search's size and (by default) samples.
+pub const TARGETS: usize = 5;
 const TARGET_DRAW_SEED: u64 = 2026;
 const SEARCH_SIZE: (u32, u32) = (128, 96);
 pub const SEARCH_SAMPLES: u32 = 16;
@@ -213,12 +213,13 @@ fn draw_recovery(
     path: &Path,
     runs: &[RecoveryRun],
     search_samples: u32,
+    targets: usize,
     names: Vec<String>,
     per_parameter: &[Vec<f64>],
 ) -> Result<()> {
     GroupedBars {
         title: format!(
-            "Parameter error after {} renders (then refined, where a run refines), mean over {TARGETS} targets",
+            "Parameter error after {} renders (then refined, where a run refines), mean over {targets} targets",
             BUDGETS.last().unwrap()
         ),
         y_label: "|error| (fraction of the range, log)".into(),
@@ -231,10 +232,11 @@ fn draw_recovery(
     Ok(())
 }
 
-/// The targets' parameters: uniform in the middle 80 % of each range.
-fn draw_targets(spec: &SceneSpec) -> Result<Vec<Physical>> {
+/// The first `count` targets' parameters: uniform in the middle 80 % of each
+/// range (a smaller count draws the same first targets).
+fn draw_targets(spec: &SceneSpec, count: usize) -> Result<Vec<Physical>> {
     let mut rng = ChaCha8Rng::seed_from_u64(TARGET_DRAW_SEED);
-    (0..TARGETS)
+    (0..count)
         .map(|_| {
             let action: Vec<f64> =
                 (0..spec.action_dim()).map(|_| 2.0 * rng.random_range(0.1..0.9) - 1.0).collect();
@@ -261,15 +263,19 @@ struct Seen<'a> {
     analyses: Vec<crate::commands::sensitivity::RewardAnalysis>,
 }
 
-/// The recovery section: each of `runs` on each target, searching at
-/// [`SEARCH_SIZE`] and `search_samples` (the targets at 4× as many).
+/// The recovery section: each of `runs` on each of the first `targets`
+/// targets, searching at [`SEARCH_SIZE`] and `search_samples` (the targets
+/// at 4× as many). Each target's errors are logged as it ends, so that a
+/// run stopped early keeps what it measured.
 pub fn bench_recovery(
     blender: &Path,
     dir: &Path,
     runs: &[RecoveryRun],
     search_samples: u32,
+    targets: usize,
 ) -> Result<Vec<Figure>> {
     anyhow::ensure!(search_samples >= 1, "--recovery-samples must be at least 1");
+    anyhow::ensure!(targets >= 1, "--recovery-targets must be at least 1");
     let target_samples = TARGET_SAMPLES_OVER_SEARCH * search_samples;
     let (dir, mesh) = section_dir(dir, "recovery")?;
     let full_scene = crate::twin::default_scene();
@@ -298,12 +304,12 @@ pub fn bench_recovery(
     let mut summary: Vec<(String, Vec<Recovered>)> = runs
         .iter()
         .flat_map(|run| {
-            run.stages()
-                .into_iter()
-                .map(|stage| (format!("{}, {stage}", run.label(search_samples)), Vec::new()))
+            run.stages().into_iter().map(|stage| {
+                (format!("{}, {stage}, {targets} targets", run.label(search_samples)), Vec::new())
+            })
         })
         .collect();
-    for (k, truth) in draw_targets(&spec)?.iter().enumerate() {
+    for (k, truth) in draw_targets(&spec, targets)?.iter().enumerate() {
         let seed = 1000 + k as u64;
         let target_job = |name: &str, samples: u32| RenderJob {
             samples: Some(samples),
@@ -421,7 +427,22 @@ pub fn bench_recovery(
                 if stage + 1 < bests.len() {
                     continue;
                 }
-                per_parameter[r].iter_mut().zip(&e.per_parameter).for_each(|(s, v)| *s += v / TARGETS as f64);
+                per_parameter[r].iter_mut().zip(&e.per_parameter).for_each(|(s, v)| *s += v / targets as f64);
+                let errors: Vec<String> = names
+                    .iter()
+                    .zip(&e.per_parameter)
+                    .map(|(n, v)| format!("{n} {:.1} %", 100.0 * v))
+                    .collect();
+                tracing::info!(
+                    target_index = k,
+                    run = %label,
+                    at_truth_over_best = at_truth / at_best,
+                    mean_error = recovered.mean,
+                    mean_error_identified = recovered.mean_identified,
+                    errors = %errors.join(", "),
+                    best = %serde_json::to_string(best)?,
+                    "recovery: a target done"
+                );
                 let ratio = kl_full(best, "best.png")? / floor;
                 let name = format!("target {k}, {label}: full-size KL / floor ({floor:.4})");
                 figures.push(Figure {
@@ -452,7 +473,7 @@ pub fn bench_recovery(
         }
     }
     figures.extend(summary_figures(&summary));
-    draw_recovery(&dir.join("recovery.png"), runs, search_samples, names, &per_parameter)?;
+    draw_recovery(&dir.join("recovery.png"), runs, search_samples, targets, names, &per_parameter)?;
     Ok(figures)
 }
 
@@ -475,7 +496,7 @@ pub fn bench_noise_from_target(blender: &Path, dir: &Path) -> Result<Vec<Figure>
         let renderer = Renderer::start(&RendererOptions::new(blender, &scene, &mesh, &stage).workers(2))?;
         let mask = renderer.hole_mask()?;
         let (w, h) = renderer.size();
-        for (k, truth) in draw_targets(&spec)?.iter().enumerate() {
+        for (k, truth) in draw_targets(&spec, TARGETS)?.iter().enumerate() {
             // The recovery bench's target and second exposure.
             let seed = 1000 + k as u64;
             let jobs = [("", seed), ("-second", seed + 500)]
