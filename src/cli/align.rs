@@ -129,7 +129,9 @@ pub struct AlignArgs {
     /// is rendered again at the scene's own size.
     #[arg(long, value_parser = parse_resolution)]
     resolution: Option<[u32; 2]>,
-    /// Search samples per pixel (default: the scene's).
+    /// Search samples per pixel (default: the scene's). At 64 the objective
+    /// ranks the truth first on the recovery targets where at 16 it prefers
+    /// other scenes, for 4× the time (BENCHMARKS.md, "Recovery at 64 samples").
     #[arg(long)]
     samples: Option<u32>,
     /// Then refine the search's best at the scene's own size for up to N
