@@ -132,7 +132,7 @@ pub struct AlignArgs {
     /// Search samples per pixel (default: the scene's). At 64 the objective
     /// ranks the truth first on the recovery targets where at 16 it prefers
     /// other scenes, for 4× the time (BENCHMARKS.md, "Recovery at 64 samples").
-    #[arg(long)]
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
     samples: Option<u32>,
     /// Then refine the search's best at the scene's own size for up to N
     /// Levenberg–Marquardt iterations (where the view identifies more
