@@ -7,6 +7,7 @@
 use ndarray::{Array1, Array2};
 
 use crate::math::symmetric_eigen;
+use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -116,6 +117,20 @@ impl RestartingCmaEs {
         }
     }
 
+    /// Goes on with `run`, whose best cost so far is `run_best`; restarts
+    /// as [`Self::new`]'s do, at step size `sigma`.
+    pub fn continuing(run: CmaEs, run_best: f64, sigma: f64, seed: u64) -> Self {
+        Self {
+            run,
+            sigma,
+            seed,
+            restarts: 0,
+            run_best,
+            stale: 0,
+            rng: ChaCha8Rng::seed_from_u64(seed.wrapping_add(0x5eed_0000)),
+        }
+    }
+
     /// λ of the first run (what random search is compared at).
     pub fn population(&self) -> usize {
         self.run.population()
@@ -152,6 +167,138 @@ impl Optimizer for RestartingCmaEs {
             tracing::debug!(restarts = self.restarts, lambda, "CMA-ES stagnated: restarting");
             self.run = CmaEs::with_population(&start, self.sigma, self.seed + self.restarts, lambda);
             (self.run_best, self.stale) = (f64::INFINITY, 0);
+        }
+    }
+}
+
+/// A global stage before CMA-ES: a Latin hypercube of
+/// [`DESIGN_POINTS`] points and the start, scored in one batch; short
+/// CMA-ES runs from the [`STARTS`] best of them that lie apart, one
+/// generation each in turn for [`RACE_GENERATIONS`]; then the run that
+/// reached the lowest cost goes on (restarting as [`RestartingCmaEs`] does
+/// when it stagnates). Why: at 64 samples the recovery bench's objective
+/// scores the truth 0.31–0.60 × the best that CMA-ES from the defaults
+/// found (BENCHMARKS, "Recovery at 64 samples"): the defaults' basin is not
+/// the truth's, and restarts from uniform points do not get there within
+/// 1,000 renders.
+pub struct MultiStartCmaEs {
+    seed: u64,
+    stage: Stage,
+}
+
+/// Points of the design (at 1,000 renders: 10 % of the budget).
+const DESIGN_POINTS: usize = 100;
+/// Runs raced from the design's best points, and the generations each gets
+/// (at λ 10 in ten dimensions: 320 renders, a third of a 1,000 budget).
+const STARTS: usize = 4;
+const RACE_GENERATIONS: usize = 8;
+/// The design's points kept as starts are at least this far apart (action
+/// units; two uniform points in [-1, 1]^10 are 2.6 apart on average), so
+/// that the race is not four runs in one basin.
+const START_SEPARATION: f64 = 1.0;
+/// The local runs' step size: a quarter of the box, against the 0.4 of a
+/// run from the defaults, since a design point is already near a basin.
+const LOCAL_SIGMA: f64 = 0.25;
+
+enum Stage {
+    Design { points: Vec<Vec<f64>> },
+    Race { runs: Vec<(CmaEs, f64)>, turn: usize, generation: usize },
+    Exploit(RestartingCmaEs),
+}
+
+impl MultiStartCmaEs {
+    pub fn new(start: &[f64], seed: u64) -> Self {
+        let dim = start.len();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_add(0xde51_9000));
+        // Latin hypercube: each axis cut into DESIGN_POINTS slices, each slice used once.
+        let axes: Vec<Vec<usize>> = (0..dim)
+            .map(|_| {
+                let mut slices: Vec<usize> = (0..DESIGN_POINTS).collect();
+                slices.shuffle(&mut rng);
+                slices
+            })
+            .collect();
+        let mut points: Vec<Vec<f64>> = (0..DESIGN_POINTS)
+            .map(|i| {
+                axes.iter()
+                    .map(|slices| {
+                        let u: f64 = rng.random_range(0.0..1.0);
+                        -1.0 + 2.0 * (slices[i] as f64 + u) / DESIGN_POINTS as f64
+                    })
+                    .collect()
+            })
+            .collect();
+        points.insert(0, start.to_vec());
+        Self { seed, stage: Stage::Design { points } }
+    }
+
+    /// The design's lowest-cost points, each at least [`START_SEPARATION`] from those kept before it.
+    fn starts(points: &[Vec<f64>], costs: &[f64]) -> Vec<Vec<f64>> {
+        let mut order: Vec<usize> = (0..points.len()).collect();
+        order.sort_by(|&a, &b| costs[a].total_cmp(&costs[b]));
+        let mut kept: Vec<Vec<f64>> = Vec::new();
+        for i in order {
+            let apart = |k: &Vec<f64>| {
+                k.iter().zip(&points[i]).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt() >= START_SEPARATION
+            };
+            if costs[i].is_finite() && kept.iter().all(apart) {
+                kept.push(points[i].clone());
+            }
+            if kept.len() == STARTS {
+                break;
+            }
+        }
+        kept
+    }
+}
+
+impl Optimizer for MultiStartCmaEs {
+    fn name(&self) -> &'static str {
+        "multistart CMA-ES"
+    }
+
+    fn ask(&mut self) -> Vec<Vec<f64>> {
+        match &mut self.stage {
+            Stage::Design { points } => points.clone(),
+            Stage::Race { runs, turn, .. } => runs[*turn].0.ask(),
+            Stage::Exploit(run) => run.ask(),
+        }
+    }
+
+    fn tell(&mut self, costs: &[f64]) {
+        let best = costs.iter().copied().fold(f64::INFINITY, f64::min);
+        match &mut self.stage {
+            Stage::Design { points } => {
+                let runs = Self::starts(points, costs)
+                    .iter()
+                    .enumerate()
+                    .map(|(k, s)| (CmaEs::new(s, LOCAL_SIGMA, self.seed + k as u64), f64::INFINITY))
+                    .collect::<Vec<_>>();
+                tracing::debug!(starts = runs.len(), "multistart: the design is scored");
+                self.stage = if runs.is_empty() {
+                    // Nothing scored (a budget cut inside the design): go on from the start.
+                    Stage::Exploit(RestartingCmaEs::new(&points[0], LOCAL_SIGMA, self.seed))
+                } else {
+                    Stage::Race { runs, turn: 0, generation: 0 }
+                };
+            }
+            Stage::Race { runs, turn, generation } => {
+                runs[*turn].0.tell(costs);
+                runs[*turn].1 = runs[*turn].1.min(best);
+                *turn += 1;
+                if *turn == runs.len() {
+                    (*turn, *generation) = (0, *generation + 1);
+                }
+                if *generation == RACE_GENERATIONS {
+                    let winner =
+                        (0..runs.len()).min_by(|&a, &b| runs[a].1.total_cmp(&runs[b].1)).expect("a run");
+                    let (run, run_best) = runs.swap_remove(winner);
+                    tracing::debug!(winner, best = run_best, "multistart: the race is run");
+                    self.stage =
+                        Stage::Exploit(RestartingCmaEs::continuing(run, run_best, LOCAL_SIGMA, self.seed));
+                }
+            }
+            Stage::Exploit(run) => run.tell(costs),
         }
     }
 }
@@ -442,17 +589,21 @@ mod tests {
         x.iter().zip(centre).map(|(a, c)| (a - c).powi(2)).sum()
     }
 
-    fn minimise(opt: &mut dyn Optimizer, centre: &[f64], evaluations: usize) -> f64 {
-        let mut best = f64::INFINITY;
-        let mut done = 0;
+    /// The best of `f` that `opt` finds in `evaluations` (points outside the box boxed).
+    fn minimise_by(opt: &mut dyn Optimizer, f: impl Fn(&[f64]) -> f64, evaluations: usize) -> f64 {
+        let (mut best, mut done) = (f64::INFINITY, 0);
         while done < evaluations {
             let xs = opt.ask();
-            let costs: Vec<f64> = xs.iter().map(|x| boxed_cost(x, |c| sphere(c, centre))).collect();
+            let costs: Vec<f64> = xs.iter().map(|x| boxed_cost(x, &f)).collect();
             best = costs.iter().copied().fold(best, f64::min);
             done += xs.len();
             opt.tell(&costs);
         }
         best
+    }
+
+    fn minimise(opt: &mut dyn Optimizer, centre: &[f64], evaluations: usize) -> f64 {
+        minimise_by(opt, |c| sphere(c, centre), evaluations)
     }
 
     #[test]
@@ -474,32 +625,61 @@ mod tests {
         assert!(opt.sigma() < 0.1, "sigma {} did not shrink", opt.sigma());
     }
 
+    /// A wide well at the origin (floor 0.5) and a narrower, deeper one in a corner.
+    fn wells(x: &[f64]) -> f64 {
+        let local = 0.5 + x.iter().map(|v| v * v).sum::<f64>();
+        local.min(4.0 * sphere(x, &[0.7, -0.7, 0.6]))
+    }
+
     #[test]
     fn restarts_leave_a_local_minimum_that_holds_plain_cma_es() {
-        // A wide well at the start (floor 0.5) and a narrower, deeper one in a corner.
-        let centre = [0.7, -0.7, 0.6];
-        let wells = |x: &[f64]| {
-            let local = 0.5 + x.iter().map(|v| v * v).sum::<f64>();
-            local.min(4.0 * sphere(x, &centre))
-        };
-        let run = |opt: &mut dyn Optimizer| {
-            let mut best = f64::INFINITY;
-            for _ in 0..150 {
-                let xs = opt.ask();
-                let costs: Vec<f64> = xs.iter().map(|x| boxed_cost(x, wells)).collect();
-                best = costs.iter().copied().fold(best, f64::min);
-                opt.tell(&costs);
-            }
-            best
-        };
-        let plain = run(&mut CmaEs::new(&[0.0; 3], 0.1, 3));
+        let plain = minimise_by(&mut CmaEs::new(&[0.0; 3], 0.1, 3), wells, 1000);
         assert!(plain > 0.49, "plain CMA-ES left the local well: {plain}");
         let mut restarting = RestartingCmaEs::new(&[0.0; 3], 0.1, 3);
-        let best = run(&mut restarting);
+        let best = minimise_by(&mut restarting, wells, 20_000);
         assert!(
             best < 1e-3 && restarting.restarts() >= 1,
             "best {best} after {} restarts",
             restarting.restarts()
         );
+    }
+
+    #[test]
+    fn multistart_scores_a_latin_hypercube_and_the_start_first() {
+        let start = [0.2, -0.1, 0.0, 0.5];
+        let mut opt = MultiStartCmaEs::new(&start, 4);
+        let design = opt.ask();
+        assert_eq!(design.len(), DESIGN_POINTS + 1);
+        assert_eq!(design[0], start.to_vec());
+        // Each axis cut into DESIGN_POINTS slices, each slice holding one point.
+        for axis in 0..start.len() {
+            let mut slices: Vec<usize> = design[1..]
+                .iter()
+                .map(|p| ((p[axis] + 1.0) / 2.0 * DESIGN_POINTS as f64).floor() as usize)
+                .collect();
+            slices.sort_unstable();
+            assert_eq!(slices, (0..DESIGN_POINTS).collect::<Vec<_>>(), "axis {axis}");
+        }
+    }
+
+    #[test]
+    fn multistart_races_starts_that_lie_apart() {
+        // The cost is the distance to one point: the design's best are all near it,
+        // and only one of them may start a run.
+        let centre = [0.5, 0.5];
+        let points: Vec<Vec<f64>> =
+            vec![vec![0.5, 0.5], vec![0.55, 0.5], vec![0.6, 0.45], vec![-0.6, -0.6], vec![-0.9, 0.9]];
+        let costs: Vec<f64> = points.iter().map(|p| sphere(p, &centre)).collect();
+        let starts = MultiStartCmaEs::starts(&points, &costs);
+        assert_eq!(starts, vec![vec![0.5, 0.5], vec![-0.9, 0.9], vec![-0.6, -0.6]]);
+    }
+
+    #[test]
+    fn multistart_finds_the_deep_well_that_holds_cma_es_from_the_start() {
+        // The budget a recovery search has. Plain CMA-ES from the start stays in the wide
+        // well; restarting from uniform points, it had not left it after 3,000 (tried), hence
+        // the 20,000 above.
+        let best = minimise_by(&mut MultiStartCmaEs::new(&[0.0; 3], 3), wells, 1000);
+        assert!(best < 1e-4, "multistart ended at {best}");
     }
 }

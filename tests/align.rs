@@ -82,6 +82,8 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
     let own_noise = ["--no-identify", "--noise-from-target"];
     let mut methods: Vec<(&str, &str, &[&str])> = vec![
         ("cma-es", "cma-es", &[]),
+        // The budget ends inside its design: what it scored is what it found.
+        ("multistart", "multistart", &["--no-identify"]),
         ("random", "matched", &matched),
         ("cma-es", "own-noise", &own_noise),
         ("cma-es", "refined", &refined),
@@ -245,7 +247,7 @@ fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
     let t = target.to_str().unwrap();
     let out = d.join("out");
     let o = out.to_str().unwrap();
-    let cases: [(Vec<&str>, &str); 10] = [
+    let cases: [(Vec<&str>, &str); 11] = [
         (
             vec!["--second-exposure", small.to_str().unwrap()],
             "mask.png: the second exposure is (32, 24) pixels, the target (64, 48)",
@@ -256,6 +258,7 @@ fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
         (vec!["--reward", "hist"], "unknown reward \"hist\": one of histogram, regions, blocks, combined"),
         (vec!["--method", "sgd"], "unknown method \"sgd\""),
         (vec!["--budget", "0"], "--budget 0"),
+        (vec!["--samples", "0"], "invalid value '0' for '--samples <SAMPLES>'"),
         (vec!["--refine-samples", "64"], "give --refine N iterations too"),
         (vec!["--refine", "2", "--refine-samples", "0"], "--refine-samples"),
         (

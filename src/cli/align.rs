@@ -87,8 +87,9 @@ pub struct AlignArgs {
     /// Folder for best_params.json, best.png, aligned.png, convergence.png and align.json.
     #[arg(long)]
     out: PathBuf,
-    /// Search method: cma-es, random, ppo (from scratch) or policy (a
-    /// trained one, --policy).
+    /// Search method: cma-es (from the scene's defaults), multistart (CMA-ES
+    /// from the best of 100 spread renders, docs/twin.md "A global stage"),
+    /// random, ppo (from scratch) or policy (a trained one, --policy).
     #[arg(long, default_value = "cma-es", value_parser = parse_method)]
     method: Method,
     /// With --method policy: a run of `train --conditioned` (its folder, ckpt/

@@ -22,7 +22,7 @@ use crate::refine::Refinement;
 use crate::report::figure::{LineChart, Mark, Series};
 #[cfg(feature = "rl")]
 use crate::rl::{Ppo, TgvTwinEnv, TwinEnvOptions};
-use crate::search::{run_search, Optimizer, RandomSearch, RestartingCmaEs, SearchResult};
+use crate::search::{run_search, MultiStartCmaEs, Optimizer, RandomSearch, RestartingCmaEs, SearchResult};
 use crate::twin::identify::TOLERANCE;
 use crate::twin::{
     self, load_rgb, Histogram, NoiseMatch, Objective, Physical, RenderJob, Renderer, RendererOptions, Reward,
@@ -34,6 +34,9 @@ use crate::twin::{
 #[serde(rename_all = "kebab-case")]
 pub enum Method {
     CmaEs,
+    /// CMA-ES after a global stage: a space-filling design, then short runs
+    /// raced from its best points ([`crate::search::MultiStartCmaEs`]).
+    Multistart,
     Random,
     Ppo,
     /// A policy trained with `train --conditioned`, rolled on the target.
@@ -41,11 +44,13 @@ pub enum Method {
 }
 
 impl Method {
-    pub const ALL: [Method; 4] = [Method::CmaEs, Method::Random, Method::Ppo, Method::Policy];
+    pub const ALL: [Method; 5] =
+        [Method::CmaEs, Method::Multistart, Method::Random, Method::Ppo, Method::Policy];
 
     pub fn name(self) -> &'static str {
         match self {
             Method::CmaEs => "cma-es",
+            Method::Multistart => "multistart",
             Method::Random => "random",
             Method::Ppo => "ppo",
             Method::Policy => "policy",
@@ -279,10 +284,12 @@ fn check(opts: &AlignOptions, scene: &Path) -> Result<()> {
             opts.refine_samples
         );
     }
-    if opts.match_noise != MatchNoise::No && !matches!(opts.method, Method::CmaEs | Method::Random) {
+    if opts.match_noise != MatchNoise::No
+        && !matches!(opts.method, Method::CmaEs | Method::Multistart | Method::Random)
+    {
         bail!(
             "{} matches the noise by rendering every point twice at half the samples: \
-             cma-es and random search do, --method {} does not",
+             cma-es, multistart and random search do, --method {} does not",
             opts.match_noise.flag(),
             opts.method.name()
         );
@@ -523,6 +530,7 @@ pub(crate) fn search(
     let mut optimizer: Box<dyn Optimizer> = match method {
         Method::Random => Box::new(RandomSearch::new(scene.action_dim(), cma.population(), seed)),
         Method::CmaEs => Box::new(cma),
+        Method::Multistart => Box::new(MultiStartCmaEs::new(&start, seed)),
         #[cfg(feature = "rl")]
         Method::Ppo => return ppo_search(renderer, objective, budget, seed),
         #[cfg(not(feature = "rl"))]

@@ -56,7 +56,16 @@ pub struct RecoveryRun {
 
 impl RecoveryRun {
     /// Every run the bench knows, by the names `--recovery-runs` takes.
-    pub const ALL: [(&'static str, RecoveryRun); 4] = [
+    pub const ALL: [(&'static str, RecoveryRun); 5] = [
+        (
+            "regions-multistart",
+            RecoveryRun {
+                method: Method::Multistart,
+                reward: Reward::Regions,
+                noise_matched: false,
+                refined: false,
+            },
+        ),
         (
             "regions-refined",
             RecoveryRun {
