@@ -237,6 +237,33 @@ fn sensitivity_reports_each_reward_and_draws_its_figure() {
 }
 
 #[test]
+fn align_searches_at_the_scenes_search_samples_and_shows_the_best_at_its_samples() {
+    let Some(blender) = blender() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let scene = ci_scene(d, 64, 48, 4);
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&scene).unwrap()).unwrap();
+    v["render"]["search_samples"] = 2.into();
+    std::fs::write(&scene, v.to_string()).unwrap();
+    let target = d.join("target.png");
+    image::RgbImage::from_pixel(64, 48, image::Rgb([90, 90, 90])).save(&target).unwrap();
+    let out = d.join("out");
+    let mesh = small_mesh(d);
+    let mut args = vec!["--json", "align", "--blender", blender.to_str().unwrap(), "--no-identify"];
+    args.extend(["--scene", scene.to_str().unwrap(), "--mesh", mesh.to_str().unwrap(), "--budget", "4"]);
+    args.extend(["--target", target.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let o = tgv(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(report["search_samples"], 2, "{report}");
+    // The search renders from a copy of the scene at 2 samples; the best is shown from the scene (4).
+    let copy = out.join("search").join(scene.file_name().unwrap());
+    let copy: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&copy).unwrap()).unwrap();
+    assert_eq!(copy["render"]["samples"], 2, "{copy}");
+    assert!(copy["render"].get("search_samples").is_none(), "{copy}");
+}
+
+#[test]
 fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();

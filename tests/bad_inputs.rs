@@ -65,6 +65,7 @@ fn malformed_scene_and_parameter_files() {
         ("scene_min_above_max.json", "must be below max"),
         ("scene_negative_field_of_view.json", "camera.field_of_view = -1260"),
         ("scene_negative_sensor_noise.json", "render.sensor_noise = -2"),
+        ("scene_zero_search_samples.json", "samples and search_samples must be positive"),
         ("scene_unknown_key.json", "unknown field `lens`"),
         ("scene_not_json.json", "EOF"),
     ] {

@@ -30,7 +30,7 @@ pub struct SensitivityArgs {
     /// Render size, as 128x96 (default: the scene's).
     #[arg(long, value_parser = parse_resolution)]
     resolution: Option<[u32; 2]>,
-    /// Samples per pixel (default: the scene's).
+    /// Samples per pixel (default: the scene's search_samples, else its samples).
     #[arg(long)]
     samples: Option<u32>,
     /// Finite-difference step, as a fraction of each parameter's range.
@@ -130,7 +130,8 @@ pub struct AlignArgs {
     /// is rendered again at the scene's own size.
     #[arg(long, value_parser = parse_resolution)]
     resolution: Option<[u32; 2]>,
-    /// Search samples per pixel (default: the scene's). At 64 the objective
+    /// Search samples per pixel (default: the scene's search_samples, else its
+    /// samples; the shipped scenes search at 16 and show the best at 64). At 64 the objective
     /// ranks the truth first on the recovery targets where at 16 it prefers
     /// other scenes, for 4× the time (BENCHMARKS.md, "Recovery at 64 samples").
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]

@@ -164,7 +164,7 @@ pub enum Command {
     /// calibrated scene at hidden parameters, or --target) → stage 1 → stage 2
     /// (calibrated pitch, transferred weights, lr 1e-4) → compare (with random
     /// search) → dataset. Defaults fit 2 cores in minutes; the paper's sizes:
-    /// --steps-stage2 10000 --resolution 0x0 --samples 0 (the scene's own).
+    /// --steps-stage2 10000 --resolution 0x0 --samples 0 (the scene's own search samples).
     /// Example: tgv-twin run --out runs/default
     #[cfg(feature = "rl")]
     Run(RunArgs),

@@ -53,7 +53,8 @@ pub struct TrainArgs {
     /// Steps per episode (truncated there).
     #[arg(long)]
     episode_length: Option<usize>,
-    /// Samples per pixel for the training renders (default: the scene's).
+    /// Samples per pixel for the training renders (default: the scene's
+    /// search_samples, else its samples; the shipped scenes' 16).
     #[arg(long)]
     samples: Option<u32>,
     /// Checkpoint every N PPO updates (also at the end and on Ctrl-C / SIGTERM).

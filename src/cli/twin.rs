@@ -276,7 +276,7 @@ pub struct ServeEnvArgs {
     /// Render size WxH (default, or 0x0: the scene's).
     #[arg(long, value_parser = parse_resolution)]
     resolution: Option<[u32; 2]>,
-    /// Samples per pixel of the renders (default: the scene's).
+    /// Samples per pixel of the renders (default: the scene's search_samples, else its samples).
     #[arg(long)]
     samples: Option<u32>,
     /// The workers' folder: renders, and the paper's via when --mesh is not given.

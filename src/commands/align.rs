@@ -16,7 +16,7 @@ use serde::Serialize;
 use super::sensitivity::{analyse_at, RewardAnalysis, STEP};
 #[cfg(feature = "rl")]
 use super::train::twin_ppo;
-use super::twin::{mesh_or_paper_via, scene_at_size, strip_images};
+use super::twin::{mesh_or_paper_via, scene_at_size, search_scene, strip_images};
 use crate::io_util::write_atomically;
 use crate::refine::Refinement;
 use crate::report::figure::{LineChart, Mark, Series};
@@ -413,7 +413,7 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
     check(opts, &scene)?;
     std::fs::create_dir_all(opts.out.join("search"))
         .with_context(|| format!("creating {}", opts.out.display()))?;
-    let search_scene = scene_at_size(&scene, &opts.out.join("search"), opts.resolution, opts.samples)?;
+    let search_scene = search_scene(&scene, &opts.out.join("search"), opts.resolution, opts.samples)?;
     let mesh = mesh_or_paper_via(opts.mesh.as_deref(), &opts.out)?;
     let blender = twin::resolve_blender(opts.blender.as_deref());
     let renderer = Renderer::start(
@@ -640,7 +640,9 @@ fn nearest_bank_target(
     let (size, samples) = (renderer.size(), renderer.scene().render.samples);
     let why = if scenes_differ(&info.scene, scene) != Some(false) {
         format!("its bank is of {}, not of this scene", info.scene.display())
-    } else if info.samples.map_or_else(|| twin::SceneSpec::load(&info.scene).map(|s| s.render.samples), Ok)?
+    } else if info
+        .samples
+        .map_or_else(|| twin::SceneSpec::load(&info.scene).map(|s| s.render.search_samples()), Ok)?
         != samples
     {
         format!("its bank was rendered at other samples per pixel than this search's {samples}")

@@ -45,6 +45,6 @@ pub use synth::{synth, template, AnalyticCds, SynthRequest, SynthSummary, Templa
 #[cfg(feature = "rl")]
 pub use train::{train, twin_ppo, Restage, TrainOptions, TrainSummary};
 pub use twin::{
-    histogram, read_params, render, scene_at_size, HistogramRequest, HistogramSummary, RenderRequest,
-    RenderSummary,
+    histogram, read_params, render, scene_at_size, search_scene, HistogramRequest, HistogramSummary,
+    RenderRequest, RenderSummary,
 };

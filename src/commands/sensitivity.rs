@@ -12,7 +12,7 @@ use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
 use super::twin::read_params;
-use super::twin::{mesh_or_paper_via, scene_at_size};
+use super::twin::{mesh_or_paper_via, search_scene};
 use crate::io_util::write_atomically;
 use crate::report::figure::GroupedBars;
 use crate::twin::identify::Identifiability;
@@ -175,7 +175,7 @@ pub fn sensitivity(opts: &SensitivityOptions) -> Result<SensitivityReport> {
         None => twin::SceneSpec::load(&given_scene)?.defaults(),
     };
     std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
-    let scene = scene_at_size(&given_scene, &opts.out, opts.resolution, opts.samples)?;
+    let scene = search_scene(&given_scene, &opts.out, opts.resolution, opts.samples)?;
     let mesh = mesh_or_paper_via(opts.mesh.as_deref(), &opts.out)?;
     let blender = twin::resolve_blender(opts.blender.as_deref());
     let renderer = Renderer::start(

@@ -58,7 +58,7 @@ pub fn serve_env(opts: &ServeEnvOptions) -> Result<()> {
     std::fs::create_dir_all(&opts.dir).with_context(|| format!("creating {}", opts.dir.display()))?;
     let mesh = super::twin::mesh_or_paper_via(opts.mesh.as_deref(), &opts.dir)?;
     let scene = opts.scene.clone().unwrap_or_else(twin::default_scene);
-    let scene = super::twin::scene_at_size(&scene, &opts.dir, opts.resolution, 0)?;
+    let scene = super::twin::search_scene(&scene, &opts.dir, opts.resolution, opts.samples.unwrap_or(0))?;
     let blender = twin::resolve_blender(opts.blender.as_deref());
     let renderer = Renderer::start(
         &RendererOptions::new(&blender, &scene, &mesh, &opts.dir.join("renders"))

@@ -343,6 +343,11 @@ fn prepare_stage(opts: &TrainOptions, info: &mut RunInfo, agent: &mut Ppo) -> Re
     if opts.samples.is_some() {
         info.samples = opts.samples;
     }
+    // Without --samples a run renders at the scene's search samples (recorded
+    // in run.json), or at its samples where it names none.
+    if info.samples.is_none() {
+        info.samples = spec.render.search_samples;
+    }
     if let Some(lr) = opts.learning_rate {
         agent.set_learning_rate(lr);
     }
@@ -368,7 +373,12 @@ fn resolve_target(
             p
         }
     };
-    let job = RenderJob::new(read_params(&params, spec)?, "target.png", TARGET_SEED);
+    // At the scene's search samples, where it names them (as before they
+    // were named: the shipped scenes' 16), else at its samples.
+    let job = RenderJob {
+        samples: spec.render.search_samples,
+        ..RenderJob::new(read_params(&params, spec)?, "target.png", TARGET_SEED)
+    };
     let rendered = renderer.render(vec![job])?.remove(0);
     let target = run.dir.join("target.png");
     std::fs::rename(&rendered.path, &target)?;

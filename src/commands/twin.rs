@@ -215,7 +215,8 @@ pub fn histogram(req: &HistogramRequest) -> Result<HistogramSummary> {
 }
 
 /// A copy of scene `src` in folder `out` at another render size and sample
-/// count (0 keeps the scene's own).
+/// count (0 keeps the scene's own). A copy at another count renders
+/// everything at it: its `search_samples` is dropped.
 pub fn scene_at_size(src: &Path, out: &Path, resolution: (u32, u32), samples: u32) -> Result<PathBuf> {
     let mut v: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(src).with_context(|| format!("reading {}", src.display()))?,
@@ -226,11 +227,24 @@ pub fn scene_at_size(src: &Path, out: &Path, resolution: (u32, u32), samples: u3
     }
     if samples > 0 {
         v["render"]["samples"] = samples.into();
+        if let Some(render) = v["render"].as_object_mut() {
+            render.remove("search_samples");
+        }
     }
     let path = out.join(src.file_name().context("scene file name")?);
     std::fs::write(&path, serde_json::to_string_pretty(&v)?)?;
     crate::twin::SceneSpec::load(&path)?;
     Ok(path)
+}
+
+/// The scene a search or a training renders: [`scene_at_size`] at
+/// `samples`, or at the scene's `search_samples` where that is 0.
+pub fn search_scene(src: &Path, out: &Path, resolution: (u32, u32), samples: u32) -> Result<PathBuf> {
+    let samples = match samples {
+        0 => crate::twin::SceneSpec::load(src)?.render.search_samples(),
+        n => n,
+    };
+    scene_at_size(src, out, resolution, samples)
 }
 
 /// The given mesh, or the paper's via written to `dir/via.obj` (the default where none is given).

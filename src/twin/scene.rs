@@ -76,7 +76,17 @@ pub struct CameraSpec {
 pub struct RenderSpec {
     pub resolution_x: u32,
     pub resolution_y: u32,
+    /// Samples per pixel of a render that is a result: `render`, `align`'s
+    /// best at full size and its refinement, a dataset's images.
     pub samples: u32,
+    /// Samples per pixel of the many renders a search or training makes
+    /// (`align`, `train`, `sensitivity`, `serve-env`) where no `--samples`
+    /// is given; absent: `samples`. Read in Rust only: those commands
+    /// render from a copy of the scene at these samples, or name them in
+    /// each job. The shipped scenes search at 16 and show at 64, where their
+    /// fireflies are gone (BENCHMARKS.md, "What a top view identifies").
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub search_samples: Option<u32>,
     pub seed: u64,
     pub max_bounces: u32,
     pub transmission_bounces: u32,
@@ -150,6 +160,11 @@ impl RenderSpec {
 
     fn default_clamp() -> f64 {
         Self::CLAMP_INDIRECT
+    }
+
+    /// The samples of a search's or a training's renders: `search_samples`, else `samples`.
+    pub fn search_samples(&self) -> u32 {
+        self.search_samples.unwrap_or(self.samples)
     }
 }
 
@@ -228,8 +243,8 @@ impl SceneSpec {
             return Err("the array needs at least one column and one row".into());
         }
         let r = &self.render;
-        if r.resolution_x == 0 || r.resolution_y == 0 || r.samples == 0 {
-            return Err("render resolution and samples must be positive".into());
+        if r.resolution_x == 0 || r.resolution_y == 0 || r.samples == 0 || r.search_samples == Some(0) {
+            return Err("render resolution, samples and search_samples must be positive".into());
         }
         if !(r.sensor_noise.is_finite() && (0.0..=64.0).contains(&r.sensor_noise)) {
             return Err(format!(
@@ -345,6 +360,21 @@ mod tests {
         assert_eq!(s.action_dim(), 10);
         assert_eq!((s.array.columns, s.array.rows), (8, 6));
         assert_eq!(s.camera.height_above_substrate, 16_500.0);
+        // Shown at 64 samples (no fireflies), searched at 16.
+        assert_eq!((s.render.samples, s.render.search_samples()), (64, 16));
+    }
+
+    #[test]
+    fn search_samples_default_to_the_samples_and_a_copy_at_other_samples_drops_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let copy =
+            crate::commands::scene_at_size(&crate::twin::default_scene(), dir.path(), (0, 0), 8).unwrap();
+        let render = SceneSpec::load(&copy).unwrap().render;
+        assert_eq!((render.samples, render.search_samples, render.search_samples()), (8, None, 8));
+        let search =
+            crate::commands::search_scene(&crate::twin::default_scene(), dir.path(), (64, 48), 0).unwrap();
+        let render = SceneSpec::load(&search).unwrap().render;
+        assert_eq!((render.resolution_x, render.samples, render.search_samples()), (64, 16, 16));
     }
 
     #[test]

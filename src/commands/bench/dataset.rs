@@ -142,9 +142,9 @@ fn setting_figures(setting: &str, s: &GenerateSummary, out: &Path) -> Result<Vec
     ])
 }
 
-/// Fireflies per Mpx of a 512 × 384 render at the scene's 16 samples, with
-/// indirect light clamped at 5 (the shipped scenes' former setting) and as
-/// shipped now.
+/// Fireflies per Mpx of a 512 × 384 render at the scene's search samples
+/// (16), with indirect light clamped at 5 (the shipped scenes' former
+/// setting) and as shipped now.
 fn firefly_before_after(blender: &Path, dir: &Path, mesh: &Path) -> Result<Vec<Figure>> {
     let scene = crate::twin::default_scene();
     let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&scene)?)?;
@@ -160,6 +160,7 @@ fn firefly_before_after(blender: &Path, dir: &Path, mesh: &Path) -> Result<Vec<F
         let renderer = Renderer::start(&RendererOptions::new(blender, scene, mesh, &dir.join("renders")))?;
         let job = RenderJob {
             resolution: Some([512, 384]),
+            samples: Some(renderer.scene().render.search_samples()),
             ..RenderJob::new([("sun_energy".to_string(), 6.0)].into(), "fireflies.png", 0)
         };
         let r = renderer.render(vec![job])?.remove(0);

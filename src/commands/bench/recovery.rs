@@ -361,7 +361,8 @@ pub fn bench_recovery(
         };
         // The full-size floor: the truth at the search's seed and samples, against the target.
         let kl_full = |p: &Physical, name: &str| -> Result<f64> {
-            let image = load_rgb(&full.render(vec![RenderJob::new(p.clone(), name, 0)])?.remove(0).path)?;
+            let job = RenderJob { samples: Some(search_samples), ..RenderJob::new(p.clone(), name, 0) };
+            let image = load_rgb(&full.render(vec![job])?.remove(0).path)?;
             Ok(Histogram::of_rgb(&target_full).kl_from(&Histogram::of_rgb(&image)))
         };
         let floor = kl_full(truth, "truth.png")?;
@@ -622,9 +623,9 @@ const REFERENCE_SAMPLES: u32 = 512;
 const FIREFLY_LEVELS: u32 = 40;
 
 /// The firefly measure: the share of pixels brighter (mean of R, G,
-/// B) than the 99.9th percentile of a noise-free reference, for 16-spp
-/// renders with indirect light clamped at 5 (the former setting) and as
-/// shipped, and for 64 spp as shipped; the camera noise is off in all, so
+/// B) than the 99.9th percentile of a noise-free reference, for renders at
+/// the scene's search samples (16) with indirect light clamped at 5 (the
+/// former setting) and as shipped, and at its samples (64) as shipped; the camera noise is off in all, so
 /// that only the path tracer counts. Noise alone puts this share above
 /// 0.1 % where the brightest part of the view is flat (the stage at the
 /// corners), so each render also counts its fireflies proper: pixels
@@ -654,33 +655,30 @@ fn firefly_share(blender: &Path, dir: &Path, mesh: &Path) -> Result<Vec<Figure>>
     let mut sorted = reference.clone();
     sorted.sort_unstable();
     let threshold = sorted[(sorted.len() as f64 * 0.999) as usize];
+    let render_spec = SceneSpec::load(&shipped)?.render;
+    let (search, shown) = (render_spec.search_samples(), render_spec.samples);
     let mut figures = Vec::new();
-    for (scene, samples, share_name, count_name) in [
-        (
-            &clamp5,
-            16,
-            "fireflies: share above the reference's 99.9th percentile, clamp 5 (before)",
-            "fireflies: pixels 40 levels above the reference per Mpx, clamp 5",
-        ),
-        (
-            &clean,
-            16,
-            "fireflies: share above the reference's 99.9th percentile, as shipped",
-            "fireflies: pixels 40 levels above the reference per Mpx, as shipped",
-        ),
-        (
-            &clean,
-            64,
-            "fireflies: share above the 99.9th percentile, shipped, 64 spp",
-            "fireflies: pixels 40 levels above the reference per Mpx, 64 spp",
-        ),
+    for (scene, samples, setting) in [
+        (&clamp5, search, format!("{search} spp (the search's), clamp 5 (before)")),
+        (&clean, search, format!("{search} spp (the search's), clamp as shipped")),
+        (&clean, shown, format!("{shown} spp, as shipped")),
     ] {
         let l = render(scene, samples, "render.png")?;
         let share = l.iter().filter(|&&v| v > threshold).count() as f64 / l.len() as f64;
-        figures.push(Figure { name: share_name, value: 100.0 * share, unit: "%", target: Target::None });
+        figures.push(Figure {
+            name: leak(format!("fireflies: share above the reference's 99.9th percentile, {setting}")),
+            value: 100.0 * share,
+            unit: "%",
+            target: Target::None,
+        });
         let fireflies = l.iter().zip(&reference).filter(|(&v, &r)| v > r + FIREFLY_LEVELS).count();
         let per_mpx = 1e6 * fireflies as f64 / l.len() as f64;
-        figures.push(Figure { name: count_name, value: per_mpx, unit: "/Mpx", target: Target::None });
+        figures.push(Figure {
+            name: leak(format!("fireflies: pixels 40 levels above the reference per Mpx, {setting}")),
+            value: per_mpx,
+            unit: "/Mpx",
+            target: if samples == shown { Target::AtMost(0.0) } else { Target::None },
+        });
     }
     Ok(figures)
 }

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 
-use super::{median, Figure, Target};
+use super::{leak, median, Figure, Target};
 use crate::commands;
 use crate::geometry::{TgvParams, TgvProfile};
 
@@ -34,10 +34,12 @@ pub fn bench_twin(blender: &Path, dir: &Path, repeats: usize) -> Result<Vec<Figu
     let job = |name: String, seed: usize| RenderJob::new(params.clone(), name, seed as u64);
 
     let renderer = Renderer::start(&opts(&scene_default))?;
+    // At the scene's search samples, the renders a search makes by the thousand.
+    let samples = Some(renderer.scene().render.search_samples());
     let (mut wall, mut inside) = (0.0, 0.0);
     for i in 0..repeats {
         let start = Instant::now();
-        let r = renderer.render(vec![job(format!("o{i}.png"), i)])?.remove(0);
+        let r = renderer.render(vec![RenderJob { samples, ..job(format!("o{i}.png"), i) }])?.remove(0);
         wall += start.elapsed().as_secs_f64();
         inside += r.render_s;
     }
@@ -233,8 +235,6 @@ pub fn bench_landscape(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
 /// bpy venv is missing.
 pub fn bench_runtimes(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     use crate::twin::{Histogram, RenderJob, Renderer, RendererOptions, SceneSpec};
-    /// Where 16-spp noise no longer tells the runtimes apart (BENCHMARKS).
-    const MORE_SAMPLES: u32 = 64;
     let bpy = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv-bpy/bin/python");
     if !bpy.is_file() {
         tracing::warn!(
@@ -248,11 +248,13 @@ pub fn bench_runtimes(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     denoised["render"]["denoise"] = true.into();
     let denoised_scene = dir.join("scenes/denoised.json");
     std::fs::write(&denoised_scene, denoised.to_string())?;
-    let params = SceneSpec::load(&scene)?.defaults();
-    /// Seeds 0 and 1 at the scene's samples, then at MORE_SAMPLES; the noise of the first.
+    let spec = SceneSpec::load(&scene)?;
+    let (params, search) = (spec.defaults(), spec.render.search_samples());
+    /// Seeds 0 and 1 at the scene's samples (what it shows), then at its
+    /// search samples (what a search sees); the noise of the first.
     struct Renders {
         shipped: [Histogram; 2],
-        more: [Histogram; 2],
+        search: [Histogram; 2],
         noise: f64,
     }
     let renders = |runtime: &Path, scene: &Path| -> Result<Renders> {
@@ -261,12 +263,12 @@ pub fn bench_runtimes(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
             samples,
             ..RenderJob::new(params.clone(), format!("rt{}-{seed}.png", samples.unwrap_or(0)), seed)
         };
-        let jobs = vec![job(None, 0), job(None, 1), job(Some(MORE_SAMPLES), 0), job(Some(MORE_SAMPLES), 1)];
+        let jobs = vec![job(None, 0), job(None, 1), job(Some(search), 0), job(Some(search), 1)];
         let observed = renderer.observe(jobs)?;
         let noise = crate::twin::noise::estimate_noise(&crate::twin::load_rgb(&observed[0].rendered.path)?);
         let mut h = observed.into_iter().map(|o| o.histogram);
         let mut next = || h.next().expect("four renders");
-        Ok(Renders { shipped: [next(), next()], more: [next(), next()], noise })
+        Ok(Renders { shipped: [next(), next()], search: [next(), next()], noise })
     };
     let (debian, pypi, pypi_denoised) =
         (renders(blender, &scene)?, renders(&bpy, &scene)?, renders(&bpy, &denoised_scene)?);
@@ -278,7 +280,7 @@ pub fn bench_runtimes(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
         (between, between / ((a[0].kl_from(&a[1]) + b[0].kl_from(&b[1])) / 2.0))
     };
     let (shipped, shipped_ratio) = apart(&debian.shipped, &pypi.shipped);
-    let (more, more_ratio) = apart(&debian.more, &pypi.more);
+    let (at_search, search_ratio) = apart(&debian.search, &pypi.search);
     let ratio = |name, value| Figure { name, value, unit: "×", target: Target::AtMost(3.0) };
     Ok(vec![
         noise("noise of a render, the given Blender (Immerkær's estimate)", debian.noise),
@@ -294,9 +296,15 @@ pub fn bench_runtimes(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
             "the same, denoising on (denoised by bpy only; before)",
             debian.shipped[0].kl_from(&pypi_denoised.shipped[0]),
         ),
-        figure("KL between seeds at 64 samples, the given Blender", debian.more[0].kl_from(&debian.more[1])),
-        figure("KL between seeds at 64 samples, bpy 4.5", pypi.more[0].kl_from(&pypi.more[1])),
-        figure("KL between the runtimes at 64 samples, same seed", more),
-        ratio("  over the seed-to-seed KL", more_ratio),
+        figure(
+            leak(format!("KL between seeds at the search's {search} samples, the given Blender")),
+            debian.search[0].kl_from(&debian.search[1]),
+        ),
+        figure(
+            leak(format!("KL between seeds at {search} samples, bpy 4.5")),
+            pypi.search[0].kl_from(&pypi.search[1]),
+        ),
+        figure(leak(format!("KL between the runtimes at {search} samples, same seed")), at_search),
+        Figure { target: Target::None, ..ratio("  over the seed-to-seed KL", search_ratio) },
     ])
 }

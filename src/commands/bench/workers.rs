@@ -110,8 +110,8 @@ pub fn bench_workers(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     let spec = crate::twin::shipped("scenes/inspection_dataset.json");
     let defaults = dir.join("params.json");
     std::fs::write(&defaults, "{}")?;
-    // The scene's own samples, not a dataset's default: the figures are of the workers.
-    let samples = Some(crate::twin::SceneSpec::load(&scene_default)?.render.samples);
+    // The scene's search samples, not a dataset's default: the figures are of the workers.
+    let samples = Some(crate::twin::SceneSpec::load(&scene_default)?.render.search_samples());
     let images = rates(
         |backend, round| {
             let s = commands::generate(&commands::GenerateOptions {
