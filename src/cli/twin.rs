@@ -90,7 +90,8 @@ pub struct BenchArgs {
     /// and sb3, which needs `TGV_WITH_SB3=1 scripts/setup`).
     #[arg(long, value_delimiter = ',', value_parser = bench_section())]
     only: Vec<BenchSection>,
-    /// The recovery section's searches (default: all four; each is about 25 minutes here, regions-refined about 110).
+    /// The recovery section's searches (default: all five; each is about 25 minutes here at 16 samples,
+    /// regions-refined about 110).
     #[arg(long, value_delimiter = ',', value_parser = recovery_run())]
     recovery_runs: Vec<RecoveryRun>,
     /// The recovery section's search samples per pixel; its targets get 4× as many (at 64,
