@@ -89,8 +89,8 @@ pub struct GenerateOptions {
 }
 
 /// The fewest samples per pixel a dataset gets unless `samples` says
-/// otherwise: a dataset is what its users keep, and at the shipped scenes' 16
-/// a 512 × 384 image has 4,527 fireflies per megapixel, at 64 it has 56
+/// otherwise: a dataset is what its users keep, and at 16 (the shipped
+/// scenes' search samples) a 512 × 384 image has 4,527 fireflies per megapixel, at 64 it has 56
 /// (BENCHMARKS, "Inspection datasets"), for 3.5 × the render time.
 pub const DATASET_SAMPLES: u32 = 64;
 
