@@ -227,7 +227,7 @@ pub fn bench_landscape(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
 
 /// One twin, two runtimes: the shipped scene at its defaults rendered by the
 /// given Blender and by PyPI's bpy (`.venv-bpy`), two Cycles seeds each, at
-/// the scene's samples and at 64; the KL between seeds on each and between
+/// the scene's samples and at its search samples; the KL between seeds on each and between
 /// the runtimes, that over the seeds' (issue 13: at most 3), with the scene's
 /// denoising as shipped (off) and on (denoised where OpenImageDenoise exists:
 /// bpy, not Debian's 3.4), and each runtime's noise (the path tracer's with
