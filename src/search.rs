@@ -106,15 +106,7 @@ const CONVERGED_STEP: f64 = 1e-3;
 
 impl RestartingCmaEs {
     pub fn new(start: &[f64], sigma: f64, seed: u64) -> Self {
-        Self {
-            run: CmaEs::new(start, sigma, seed),
-            sigma,
-            seed,
-            restarts: 0,
-            run_best: f64::INFINITY,
-            stale: 0,
-            rng: ChaCha8Rng::seed_from_u64(seed.wrapping_add(0x5eed_0000)),
-        }
+        Self::continuing(CmaEs::new(start, sigma, seed), f64::INFINITY, sigma, seed)
     }
 
     /// Goes on with `run`, whose best cost so far is `run_best`; restarts
@@ -180,7 +172,9 @@ impl Optimizer for RestartingCmaEs {
 /// scores the truth 0.31–0.60 × the best that CMA-ES from the defaults
 /// found (BENCHMARKS, "Recovery at 64 samples"): the defaults' basin is not
 /// the truth's, and restarts from uniform points do not get there within
-/// 1,000 renders.
+/// 1,000 renders. Measured there it does not help either: it finds scenes
+/// that score lower and lie further from the truth (BENCHMARKS, "A global
+/// stage before CMA-ES"), so it is a method and not the default.
 pub struct MultiStartCmaEs {
     seed: u64,
     stage: Stage,

@@ -275,6 +275,8 @@ impl fmt::Display for AlignReport {
 
 /// Refuses bad input before Blender starts and before anything is written.
 fn check(opts: &AlignOptions, scene: &Path) -> Result<()> {
+    // A bad scene is refused here, before `align` makes its folders.
+    twin::SceneSpec::load(scene)?;
     if opts.budget == 0 {
         bail!("--budget 0: give the number of renders the search may make (at least 1)");
     }
