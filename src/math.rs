@@ -1,5 +1,5 @@
 //! The small shared numerics: one symmetric eigensolver (cyclic Jacobi), the
-//! median and the MAD. Reconstruction (axis and normal fits), CMA-ES and the
+//! median and the MAD, connected components of a grid. Reconstruction (axis and normal fits), CMA-ES and the
 //! bench all use these. Jacobi rather than nalgebra: the matrices are 3 × 3 or
 //! 10 × 10, and one in-place routine over a slice serves both without
 //! allocating in Model 1's per-point normal fits.
@@ -122,6 +122,39 @@ pub fn erf(x: f64) -> f64 {
     } else {
         erfc - 1.0
     }
+}
+
+/// Connected components (8-neighbour) of the cells of a `size[0]` × `size[1]`
+/// grid (row by row) holding ≥ `threshold` counts; labels from 1, 0 for the
+/// cells below it. Model 2's vias in a panel's occupancy grid, and the vias
+/// of a hole mask.
+pub fn components(counts: &[u32], size: [usize; 2], threshold: u32) -> Vec<u32> {
+    let mut label = vec![0u32; counts.len()];
+    let mut next = 0;
+    let mut stack = Vec::new();
+    for start in 0..counts.len() {
+        if counts[start] < threshold || label[start] != 0 {
+            continue;
+        }
+        next += 1;
+        label[start] = next;
+        stack.push(start);
+        while let Some(c) = stack.pop() {
+            let (x, y) = ((c % size[0]) as i64, (c / size[0]) as i64);
+            for (dx, dy) in [(-1, -1), (0, -1), (1, -1), (-1, 0), (1, 0), (-1, 1), (0, 1), (1, 1)] {
+                let (nx, ny) = (x + dx, y + dy);
+                if nx < 0 || ny < 0 || nx >= size[0] as i64 || ny >= size[1] as i64 {
+                    continue;
+                }
+                let n = ny as usize * size[0] + nx as usize;
+                if counts[n] >= threshold && label[n] == 0 {
+                    label[n] = next;
+                    stack.push(n);
+                }
+            }
+        }
+    }
+    label
 }
 
 #[cfg(test)]

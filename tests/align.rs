@@ -271,10 +271,17 @@ fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
     image::RgbImage::from_pixel(64, 48, image::Rgb([90, 90, 90])).save(&target).unwrap();
     let small = d.join("mask.png");
     image::GrayImage::new(32, 24).save(&small).unwrap();
+    // One hole: the mean via cannot measure a pitch from it.
+    let one_via = d.join("one_via.png");
+    image::GrayImage::from_fn(64, 48, |x, y| {
+        image::Luma([if (30..34).contains(&x) && (20..24).contains(&y) { 255 } else { 0 }])
+    })
+    .save(&one_via)
+    .unwrap();
     let t = target.to_str().unwrap();
     let out = d.join("out");
     let o = out.to_str().unwrap();
-    let cases: [(Vec<&str>, &str); 11] = [
+    let cases: [(Vec<&str>, &str); 12] = [
         (
             vec!["--second-exposure", small.to_str().unwrap()],
             "mask.png: the second exposure is (32, 24) pixels, the target (64, 48)",
@@ -282,7 +289,10 @@ fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
         (vec!["--second-exposure", t, "--method", "ppo"], "--method ppo does not"),
         (vec!["--noise-from-target", "--method", "ppo"], "--noise-from-target matches the noise"),
         (vec!["--noise-from-target", "--second-exposure", t], "cannot be used with"),
-        (vec!["--reward", "hist"], "unknown reward \"hist\": one of histogram, regions, blocks, combined"),
+        (
+            vec!["--reward", "hist"],
+            "unknown reward \"hist\": one of histogram, regions, blocks, combined, vias",
+        ),
         (vec!["--method", "sgd"], "unknown method \"sgd\""),
         (vec!["--budget", "0"], "--budget 0"),
         (vec!["--samples", "0"], "invalid value '0' for '--samples <SAMPLES>'"),
@@ -291,6 +301,10 @@ fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
         (
             vec!["--mask", small.to_str().unwrap(), "--resolution", "64x48"],
             "mask.png: the hole mask is (32, 24) pixels but the render is (64, 48)",
+        ),
+        (
+            vec!["--reward", "vias", "--mask", one_via.to_str().unwrap(), "--resolution", "64x48"],
+            "one_via.png: reward vias: the hole mask shows 1 via(s): the mean via needs at least 2",
         ),
     ];
     for (extra, message) in cases {

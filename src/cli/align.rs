@@ -103,8 +103,9 @@ pub struct AlignArgs {
     /// defaults, as training started.
     #[arg(long, value_enum, default_value = "nearest-bank", requires = "policy")]
     policy_start: PolicyStartArg,
-    /// Distance to the target: histogram (the paper's), regions, blocks or
-    /// combined (see `sensitivity`; default regions, which identifies the most).
+    /// Distance to the target: histogram (the paper's), regions, blocks,
+    /// combined or vias (the mean via; with --refine, see docs/twin.md) (see
+    /// `sensitivity`; default regions).
     #[arg(long, value_parser = super::twin::parse_reward)]
     reward: Option<Reward>,
     /// Hole mask at the search size (default: rendered from the scene and mesh).

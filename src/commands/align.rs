@@ -371,6 +371,13 @@ fn check(opts: &AlignOptions, scene: &Path) -> Result<()> {
             let source = twin::ObjectiveError::MaskSize { mask: (mask.width(), mask.height()), render: size };
             return Err(twin::TwinError::Objective { path: m.clone(), source }.into());
         }
+        if opts.reward == twin::Reward::Vias {
+            let luma = image::DynamicImage::ImageRgb8(mask).to_luma8();
+            if let Err(e) = twin::mean_via::MeanVia::from_mask(&luma) {
+                let source = twin::ObjectiveError::MeanVia(e);
+                return Err(twin::TwinError::Objective { path: m.clone(), source }.into());
+            }
+        }
     }
     Ok(())
 }

@@ -45,7 +45,7 @@ pub fn find_vias(points: &[V3]) -> Vec<Vec<u32>> {
     let k = ((occupied.len() * 9) / 10).min(occupied.len() - 1);
     let p90 = *occupied.select_nth_unstable(k).1;
     let threshold = (DENSE_SHARE * p90 as f64).max(1.0) as u32;
-    let label = components(&counts, size, threshold);
+    let label = crate::math::components(&counts, size, threshold);
     let clusters = label.iter().copied().max().map_or(0, |m| m as usize);
     let mut members: Vec<Vec<u32>> = vec![Vec::new(); clusters];
     for (i, p) in points.iter().enumerate() {
@@ -75,37 +75,6 @@ pub fn find_vias(points: &[V3]) -> Vec<Vec<u32>> {
         keyed.into_iter().zip(rows).map(|((c, m), r)| (r, c, m)).collect();
     ordered.sort_by(|a, b| a.0.cmp(&b.0).then(a.1[0].total_cmp(&b.1[0])));
     ordered.into_iter().map(|(_, _, m)| m).collect()
-}
-
-/// Connected components (8-neighbour) of the cells holding ≥ `threshold`
-/// points; labels from 1, 0 for sparse cells.
-fn components(counts: &[u32], size: [usize; 2], threshold: u32) -> Vec<u32> {
-    let mut label = vec![0u32; counts.len()];
-    let mut next = 0;
-    let mut stack = Vec::new();
-    for start in 0..counts.len() {
-        if counts[start] < threshold || label[start] != 0 {
-            continue;
-        }
-        next += 1;
-        label[start] = next;
-        stack.push(start);
-        while let Some(c) = stack.pop() {
-            let (x, y) = ((c % size[0]) as i64, (c / size[0]) as i64);
-            for (dx, dy) in [(-1, -1), (0, -1), (1, -1), (-1, 0), (1, 0), (-1, 1), (0, 1), (1, 1)] {
-                let (nx, ny) = (x + dx, y + dy);
-                if nx < 0 || ny < 0 || nx >= size[0] as i64 || ny >= size[1] as i64 {
-                    continue;
-                }
-                let n = ny as usize * size[0] + nx as usize;
-                if counts[n] >= threshold && label[n] == 0 {
-                    label[n] = next;
-                    stack.push(n);
-                }
-            }
-        }
-    }
-    label
 }
 
 /// The label of a cell or, for a sparse cell beside a via (noise), of its

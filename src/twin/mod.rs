@@ -8,6 +8,7 @@ pub mod histogram;
 pub mod identify;
 pub mod jacobian;
 pub mod layout;
+pub mod mean_via;
 pub mod noise;
 pub mod objective;
 pub mod pool;

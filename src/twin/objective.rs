@@ -3,8 +3,9 @@
 //! histograms (`histogram`); it throws every spatial cue away, so the twin's
 //! parameters can be wrong at a low KL. The others keep some: `regions`
 //! compares the glass and the holes apart (by the hole mask, which depends on
-//! the geometry only), `blocks` compares a 16 × 12 grid of mean colours, and
-//! `combined` adds the two. `tgv-twin sensitivity` measures what each one
+//! the geometry only), `blocks` compares a 16 × 12 grid of mean colours,
+//! `combined` adds the two, and `vias` compares the mean via (the 48 vias'
+//! cells stacked, [`super::mean_via`]) pixel by pixel. `tgv-twin sensitivity` measures what each one
 //! identifies; BENCHMARKS records the choice. Given a second exposure of
 //! the target, an objective also matches the renders' noise to the
 //! target's ([`NoiseMatch`]).
@@ -19,6 +20,7 @@ use std::str::FromStr;
 use image::{GrayImage, RgbImage};
 
 use super::histogram::Histogram;
+use super::mean_via::{MeanVia, MeanViaError, GRID};
 use super::noise::{
     noise_curve, noise_curve_of_one, Blur, NoiseCurve, NoiseLevels, NoiseMatch, NOISE_REFERENCE_MARGIN,
 };
@@ -37,10 +39,16 @@ pub enum Reward {
     Blocks,
     /// `regions` + `blocks`.
     Combined,
+    /// Squared differences of the mean via ([`MeanVia`]: the vias' cells of
+    /// the array stacked at their centres from the hole mask, in linear
+    /// light), in units of [`BLOCK_LEVELS`] / √vias 8-bit levels (the read
+    /// noise of a mean of that many pixels), halved and averaged.
+    Vias,
 }
 
 impl Reward {
-    pub const ALL: [Reward; 4] = [Reward::Histogram, Reward::Regions, Reward::Blocks, Reward::Combined];
+    pub const ALL: [Reward; 5] =
+        [Reward::Histogram, Reward::Regions, Reward::Blocks, Reward::Combined, Reward::Vias];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -48,6 +56,7 @@ impl Reward {
             Reward::Regions => "regions",
             Reward::Blocks => "blocks",
             Reward::Combined => "combined",
+            Reward::Vias => "vias",
         }
     }
 
@@ -61,7 +70,13 @@ impl Reward {
 
     /// Whether it needs the hole mask.
     pub fn needs_mask(self) -> bool {
-        matches!(self, Reward::Regions | Reward::Combined)
+        matches!(self, Reward::Regions | Reward::Combined | Reward::Vias)
+    }
+
+    /// Whether it compares histograms, whose width the renders' noise sets,
+    /// so that matching the noise changes it (means do not carry the noise).
+    pub fn compares_histograms(self) -> bool {
+        matches!(self, Reward::Histogram | Reward::Regions | Reward::Combined)
     }
 
     /// Whether it compares pixels by position (the target is resized to the render).
@@ -81,6 +96,7 @@ impl Reward {
             Reward::Regions => 2 * region_bins,
             Reward::Blocks => blocks,
             Reward::Combined => 2 * region_bins + blocks,
+            Reward::Vias => 3 * GRID * GRID,
         }
     }
 }
@@ -140,6 +156,8 @@ pub enum ObjectiveError {
          give a second exposure instead"
     )]
     NoiseFromTarget,
+    #[error("reward vias: {0}")]
+    MeanVia(#[from] MeanViaError),
 }
 
 /// A distance to one target, ready to score renders of one size.
@@ -149,6 +167,8 @@ pub struct Objective {
     size: (u32, u32),
     /// White (> 127) where the stage shows through a via; spatial rewards only.
     mask: Option<GrayImage>,
+    /// The vias' cells, from the mask (`vias` only).
+    mean_via: Option<MeanVia>,
     /// The target as compared (resized to the render for a spatial reward),
     /// and its size as given.
     target_image: RgbImage,
@@ -177,6 +197,8 @@ struct Features {
     /// Glass, then holes.
     regions: Option<[Histogram; 2]>,
     blocks: Option<Vec<f64>>,
+    /// The mean via, sRGB / 255.
+    vias: Option<Vec<f64>>,
 }
 
 fn dims<I: image::GenericImageView>(image: &I) -> (u32, u32) {
@@ -204,10 +226,15 @@ impl Objective {
             }
         }
         let mask = if reward.needs_mask() { Some(mask.ok_or(ObjectiveError::NoMask(reward))?) } else { None };
+        let mean_via = match (&mask, reward) {
+            (Some(m), Reward::Vias) => Some(MeanVia::from_mask(m)?),
+            _ => None,
+        };
         let mut objective = Self {
             reward,
             size: render_size,
             mask,
+            mean_via,
             target_image: RgbImage::new(0, 0),
             given_size: dims(target),
             target: Features::empty(),
@@ -363,20 +390,25 @@ impl Objective {
     fn features_of(&self, image: &RgbImage, blur: &Blur) -> Features {
         Features {
             global: Histogram::of_rgb(image).blurred_by(|l| blur.whole[l]),
-            regions: self.mask.as_ref().map(|m| {
-                [(false, &blur.glass), (true, &blur.holes)].map(|(white, sigma)| {
-                    coarse(
-                        &Histogram::of_pixels(
-                            image
-                                .pixels()
-                                .zip(m.pixels())
-                                .filter_map(|(p, w)| ((w[0] > 127) == white).then_some(p)),
+            regions: self
+                .mask
+                .as_ref()
+                .filter(|_| matches!(self.reward, Reward::Regions | Reward::Combined))
+                .map(|m| {
+                    [(false, &blur.glass), (true, &blur.holes)].map(|(white, sigma)| {
+                        coarse(
+                            &Histogram::of_pixels(
+                                image
+                                    .pixels()
+                                    .zip(m.pixels())
+                                    .filter_map(|(p, w)| ((w[0] > 127) == white).then_some(p)),
+                            )
+                            .blurred_by(|l| sigma[l]),
                         )
-                        .blurred_by(|l| sigma[l]),
-                    )
-                })
-            }),
+                    })
+                }),
             blocks: matches!(self.reward, Reward::Blocks | Reward::Combined).then(|| block_means(image)),
+            vias: self.mean_via.as_ref().map(|m| m.of(image)),
         }
     }
 
@@ -405,17 +437,26 @@ impl Objective {
             }
             _ => unreachable!("blocks are computed whenever the reward needs them"),
         };
+        let vias = || match (&t.vias, &r.vias, &self.mean_via) {
+            (Some(tv), Some(rv), Some(m)) => {
+                let scale = 255.0 / BLOCK_LEVELS;
+                0.5 * tv.iter().zip(rv).map(|(a, b)| ((a - b) * scale).powi(2)).sum::<f64>() * m.vias() as f64
+                    / tv.len() as f64
+            }
+            _ => unreachable!("the mean via is computed whenever the reward needs it"),
+        };
         match self.reward {
             Reward::Histogram => t.global.kl_from(&r.global),
             Reward::Regions => regions(),
             Reward::Blocks => blocks(),
             Reward::Combined => regions() + blocks(),
+            Reward::Vias => vias(),
         }
     }
 
     /// The observation an agent sees: the 768-bin histogram (`histogram`),
     /// the glass's and the holes' (`regions`), the grid's mean colours in
-    /// 0..1 (`blocks`), or both of the last (`combined`).
+    /// 0..1 (`blocks`), both of the last (`combined`), or the mean via in 0..1 (`vias`).
     pub fn observation(&self, render: &RgbImage) -> Result<Vec<f64>, ObjectiveError> {
         self.check(render)?;
         let f = self.features_of(render, &Blur::none());
@@ -425,6 +466,7 @@ impl Objective {
         }
         f.regions.iter().flatten().for_each(|h| out.extend(&h.0));
         out.extend(f.blocks.iter().flatten());
+        out.extend(f.vias.iter().flatten());
         Ok(out)
     }
 
@@ -476,7 +518,7 @@ impl Objective {
 
     /// φ(render) with distance ≈ ½‖φ(render) − φ(target)‖² near the target:
     /// 2√p per histogram bin (KL ≈ twice the squared Hellinger distance),
-    /// √½ of that per region, and the block means in units of the scale.
+    /// √½ of that per region, and the block means and the mean via in units of their scales.
     fn whitened_features(&self, f: &Features) -> Vec<f64> {
         let hellinger =
             |h: &Histogram, weight: f64| h.0.iter().map(|p| weight * 2.0 * p.sqrt()).collect::<Vec<_>>();
@@ -488,11 +530,15 @@ impl Objective {
                     out.extend(hellinger(h, 0.5f64.sqrt()));
                 }
             }
-            Reward::Blocks => {}
+            Reward::Blocks | Reward::Vias => {}
         }
         if let Some(b) = &f.blocks {
             let scale = 255.0 / BLOCK_LEVELS / (b.len() as f64).sqrt();
             out.extend(b.iter().map(|v| v * scale));
+        }
+        if let (Some(v), Some(m)) = (&f.vias, &self.mean_via) {
+            let scale = 255.0 / BLOCK_LEVELS * (m.vias() as f64 / v.len() as f64).sqrt();
+            out.extend(v.iter().map(|x| x * scale));
         }
         out
     }
@@ -500,7 +546,7 @@ impl Objective {
 
 impl Features {
     fn empty() -> Self {
-        Self { global: Histogram(Vec::new()), regions: None, blocks: None }
+        Self { global: Histogram(Vec::new()), regions: None, blocks: None, vias: None }
     }
 }
 
@@ -736,6 +782,6 @@ mod tests {
         let o = Objective::new(Reward::Regions, &big, Some(mask), (64, 48)).unwrap();
         assert!(o.distance(&target).unwrap() < o.distance(&scene(160, 50, 0, 6.0).0).unwrap());
         assert!(matches!(o.distance(&big), Err(ObjectiveError::RenderSize { .. })));
-        assert!("hist".parse::<Reward>().unwrap_err().contains("histogram, regions, blocks, combined"));
+        assert!("hist".parse::<Reward>().unwrap_err().contains("histogram, regions, blocks, combined, vias"));
     }
 }

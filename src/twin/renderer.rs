@@ -321,8 +321,10 @@ impl Renderer {
             None => None,
         };
         let named = |source: ObjectiveError| {
-            let about_mask =
-                matches!(source, ObjectiveError::MaskSize { .. } | ObjectiveError::EmptyRegion(_));
+            let about_mask = matches!(
+                source,
+                ObjectiveError::MaskSize { .. } | ObjectiveError::EmptyRegion(_) | ObjectiveError::MeanVia(_)
+            );
             let path = match mask_file {
                 Some(m) if about_mask => m.to_owned(),
                 _ => target.to_owned(),

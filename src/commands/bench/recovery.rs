@@ -56,7 +56,15 @@ pub struct RecoveryRun {
 
 impl RecoveryRun {
     /// Every run the bench knows, by the names `--recovery-runs` takes.
-    pub const ALL: [(&'static str, RecoveryRun); 5] = [
+    pub const ALL: [(&'static str, RecoveryRun); 7] = [
+        (
+            "vias",
+            RecoveryRun { method: Method::CmaEs, reward: Reward::Vias, noise_matched: false, refined: false },
+        ),
+        (
+            "vias-refined",
+            RecoveryRun { method: Method::CmaEs, reward: Reward::Vias, noise_matched: false, refined: true },
+        ),
         (
             "regions-multistart",
             RecoveryRun {
@@ -107,7 +115,11 @@ impl RecoveryRun {
     /// "CMA-ES regions, 16 spp, noise matched" (the search's samples per pixel).
     fn label(&self, search_samples: u32) -> String {
         let matched = if self.noise_matched { ", noise matched" } else { "" };
-        let refined = if self.refined { ", refined (noise matched)" } else { "" };
+        let refined = match (self.refined, self.reward.compares_histograms()) {
+            (true, true) => ", refined (noise matched)",
+            (true, false) => ", refined",
+            (false, _) => "",
+        };
         format!("{} {}, {search_samples} spp{matched}{refined}", self.method.name(), self.reward)
     }
 
