@@ -431,18 +431,11 @@ impl Objective {
             _ => unreachable!("regions are computed whenever the reward needs them"),
         };
         let blocks = || match (&t.blocks, &r.blocks) {
-            (Some(tb), Some(rb)) => {
-                let scale = 255.0 / BLOCK_LEVELS;
-                0.5 * tb.iter().zip(rb).map(|(a, b)| ((a - b) * scale).powi(2)).sum::<f64>() / tb.len() as f64
-            }
+            (Some(tb), Some(rb)) => half_mean_square(tb, rb, BLOCK_LEVELS),
             _ => unreachable!("blocks are computed whenever the reward needs them"),
         };
-        let vias = || match (&t.vias, &r.vias, &self.mean_via) {
-            (Some(tv), Some(rv), Some(m)) => {
-                let scale = 255.0 / BLOCK_LEVELS;
-                0.5 * tv.iter().zip(rv).map(|(a, b)| ((a - b) * scale).powi(2)).sum::<f64>() * m.vias() as f64
-                    / tv.len() as f64
-            }
+        let vias = || match (&t.vias, &r.vias) {
+            (Some(tv), Some(rv)) => half_mean_square(tv, rv, self.via_levels()),
             _ => unreachable!("the mean via is computed whenever the reward needs it"),
         };
         match self.reward {
@@ -533,15 +526,32 @@ impl Objective {
             Reward::Blocks | Reward::Vias => {}
         }
         if let Some(b) = &f.blocks {
-            let scale = 255.0 / BLOCK_LEVELS / (b.len() as f64).sqrt();
-            out.extend(b.iter().map(|v| v * scale));
+            out.extend(whitened_means(b, BLOCK_LEVELS));
         }
-        if let (Some(v), Some(m)) = (&f.vias, &self.mean_via) {
-            let scale = 255.0 / BLOCK_LEVELS * (m.vias() as f64 / v.len() as f64).sqrt();
-            out.extend(v.iter().map(|x| x * scale));
+        if let Some(v) = &f.vias {
+            out.extend(whitened_means(v, self.via_levels()));
         }
         out
     }
+
+    /// The mean via's unit, in 8-bit levels: the camera's read noise of a
+    /// mean of as many pixels as vias are averaged.
+    fn via_levels(&self) -> f64 {
+        let vias = self.mean_via.as_ref().expect("the mean via is made whenever the reward needs it").vias();
+        BLOCK_LEVELS / (vias as f64).sqrt()
+    }
+}
+
+/// ½ the mean squared difference of two vectors of means (0..1), in units of `levels` 8-bit levels.
+fn half_mean_square(t: &[f64], r: &[f64], levels: f64) -> f64 {
+    let scale = 255.0 / levels;
+    0.5 * t.iter().zip(r).map(|(a, b)| ((a - b) * scale).powi(2)).sum::<f64>() / t.len() as f64
+}
+
+/// Means (0..1) whitened for [`half_mean_square`]: in units of `levels`, over √length.
+fn whitened_means(v: &[f64], levels: f64) -> impl Iterator<Item = f64> + '_ {
+    let scale = 255.0 / levels / (v.len() as f64).sqrt();
+    v.iter().map(move |x| x * scale)
 }
 
 impl Features {
