@@ -72,13 +72,13 @@ fn main() -> ExitCode {
         Err(e) if output::is_broken_pipe(&e) => ExitCode::SUCCESS,
         _ if interrupt::requested() => {
             if let Err(e) = &result {
-                eprintln!("error: {e:#}");
+                eprintln!("error: {}", output::error_message(e));
             }
             ExitCode::from(interrupt::EXIT_CODE)
         }
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", output::error_message(&e));
             ExitCode::FAILURE
         }
     }

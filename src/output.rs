@@ -30,3 +30,46 @@ pub fn is_broken_pipe(error: &anyhow::Error) -> bool {
         e.downcast_ref::<std::io::Error>().is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
     })
 }
+
+/// `error` and its causes, joined by ": " as anyhow's `{:#}` joins them, but
+/// without a cause that the message before it already ends with: the
+/// library's errors name a file and say their cause in one message
+/// (`"mask.png: the hole mask is …"`) and keep the cause as their source too.
+pub fn error_message(error: &anyhow::Error) -> String {
+    let mut message = String::new();
+    let mut last = String::new();
+    for cause in error.chain() {
+        let text = cause.to_string();
+        if !last.ends_with(&text) {
+            if !message.is_empty() {
+                message.push_str(": ");
+            }
+            message.push_str(&text);
+        }
+        last = text;
+    }
+    message
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("inner")]
+    struct Inner;
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("file.png: {source}")]
+    struct Named {
+        source: Inner,
+    }
+
+    #[test]
+    fn a_cause_said_in_its_error_is_printed_once() {
+        let e = anyhow::Error::new(Named { source: Inner }).context("reading the mask");
+        assert_eq!(error_message(&e), "reading the mask: file.png: inner");
+        let plain = anyhow::anyhow!("inner").context("outer");
+        assert_eq!(error_message(&plain), "outer: inner");
+    }
+}

@@ -85,8 +85,7 @@ impl MeanVia {
     /// The mean via of `image` (the mask's size), row by row of the grid,
     /// R, G, B per sample, in sRGB levels / 255.
     pub fn of(&self, image: &RgbImage) -> Vec<f64> {
-        let linear = srgb_to_linear_table();
-        let at = |x: u32, y: u32, c: usize| linear[image.get_pixel(x, y)[c] as usize];
+        let at = |x: u32, y: u32, c: usize| SRGB_TO_LINEAR[image.get_pixel(x, y)[c] as usize];
         let step = self.pitch / GRID as f64;
         let mut sums = vec![0.0f64; 3 * GRID * GRID];
         for &(cx, cy) in &self.centres {
@@ -112,8 +111,8 @@ impl MeanVia {
     }
 }
 
-/// 8-bit sRGB level → linear light (IEC 61966-2-1).
-fn srgb_to_linear_table() -> [f64; 256] {
+/// 8-bit sRGB level → linear light (IEC 61966-2-1), made once.
+static SRGB_TO_LINEAR: std::sync::LazyLock<[f64; 256]> = std::sync::LazyLock::new(|| {
     std::array::from_fn(|v| {
         let c = v as f64 / 255.0;
         if c <= 0.04045 {
@@ -122,7 +121,7 @@ fn srgb_to_linear_table() -> [f64; 256] {
             ((c + 0.055) / 1.055).powf(2.4)
         }
     })
-}
+});
 
 /// Linear light → sRGB in 0..1.
 fn linear_to_srgb(l: f64) -> f64 {
