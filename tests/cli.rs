@@ -202,10 +202,15 @@ fn bench_runs_only_the_sections_asked_for() {
     let o = tgv(&["bench", "--only", "nonsense"]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("alignment"));
-    for flag in ["--recovery-samples", "--recovery-targets"] {
-        let o = tgv(&["bench", "--only", "recovery", flag, "0"]);
-        assert_eq!(o.status.code(), Some(2), "{flag}");
-        assert!(String::from_utf8_lossy(&o.stderr).contains(flag), "{flag}");
+    for (flag, value) in [
+        ("--recovery-samples", "0"),
+        ("--recovery-targets", "0"),
+        ("--recovery-size", "0x0"),
+        ("--recovery-size", "256"),
+    ] {
+        let o = tgv(&["bench", "--only", "recovery", flag, value]);
+        assert_eq!(o.status.code(), Some(2), "{flag} {value}");
+        assert!(String::from_utf8_lossy(&o.stderr).contains(flag), "{flag} {value}");
     }
 }
 

@@ -91,8 +91,8 @@ pub struct BenchArgs {
     /// and sb3, which needs `TGV_WITH_SB3=1 scripts/setup`).
     #[arg(long, value_delimiter = ',', value_parser = bench_section())]
     only: Vec<BenchSection>,
-    /// The recovery section's searches (default: all five; each is about 25 minutes here at 16 samples,
-    /// regions-refined about 110).
+    /// The recovery section's searches (default: all; each is about 25 minutes here at 16 samples and
+    /// 128 × 96, a refined one about 110).
     #[arg(long, value_delimiter = ',', value_parser = recovery_run())]
     recovery_runs: Vec<RecoveryRun>,
     /// The recovery section's search samples per pixel; its targets get 4× as many (at 64,
@@ -101,6 +101,12 @@ pub struct BenchArgs {
     #[arg(long, default_value_t = commands::RECOVERY_SEARCH_SAMPLES,
           value_parser = clap::value_parser!(u32).range(1..))]
     recovery_samples: u32,
+    /// The recovery section's search size, as 256x192 (default 128x96; its targets are rendered
+    /// at this size too, the full-size check at the scene's own 256 × 192). At 256 × 192 and 16
+    /// samples a render costs about what one at 128 × 96 and 64 does, and the view resolves more
+    /// (BENCHMARKS.md, "What a top view identifies").
+    #[arg(long, value_parser = parse_search_size)]
+    recovery_size: Option<[u32; 2]>,
     /// How many of the recovery section's targets (the first of its draw; the issue asks 5, each
     /// about 15 minutes here at 16 samples, over 30 at 64). Each target's errors are logged as it ends.
     #[arg(long, default_value_t = commands::RECOVERY_TARGETS,
@@ -133,7 +139,10 @@ impl From<BenchArgs> for commands::BenchOptions {
             } else {
                 a.recovery_runs
             },
-            recovery_samples: a.recovery_samples,
+            recovery_search: commands::RecoverySearch {
+                size: a.recovery_size.map_or(commands::RECOVERY_SEARCH_SIZE, |[w, h]| (w, h)),
+                samples: a.recovery_samples,
+            },
             recovery_targets: a.recovery_targets,
         }
     }
@@ -231,6 +240,14 @@ pub(super) fn parse_resolution(s: &str) -> Result<[u32; 2], String> {
         return Err(bad());
     }
     Ok([w, h])
+}
+
+/// A search's render size: [`parse_resolution`]'s, but never the scene's own (0x0).
+fn parse_search_size(s: &str) -> Result<[u32; 2], String> {
+    match parse_resolution(s)? {
+        [0, _] => Err(format!("{s}: a search size needs pixels, as 256x192")),
+        size => Ok(size),
+    }
 }
 
 impl From<GenerateArgs> for commands::GenerateOptions {

@@ -25,8 +25,8 @@ mod twin;
 pub use align::{align, AlignOptions, AlignReport, MatchNoise, Method, PolicyStart, DEFAULT_REWARD};
 pub use array::{ArrayReport, ViaRow};
 pub use bench::{
-    bench, machine_description, BenchOptions, Figure, RecoveryRun, Section as BenchSection, Target,
-    RECOVERY_SEARCH_SAMPLES, RECOVERY_TARGETS,
+    bench, machine_description, BenchOptions, Figure, RecoveryRun, RecoverySearch, Section as BenchSection,
+    Target, RECOVERY_SEARCH_SAMPLES, RECOVERY_SEARCH_SIZE, RECOVERY_TARGETS,
 };
 #[cfg(feature = "rl")]
 pub use compare::{compare, CompareOptions, Comparison};

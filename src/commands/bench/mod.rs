@@ -25,7 +25,10 @@ use conditioned::{bench_conditioned, bench_transfer};
 use dataset::bench_dataset;
 use metrology::{bench_array, bench_geometry, bench_open3d, bench_reconstruction, bench_uncertainty};
 use recovery::{bench_identify, bench_noise_from_target, bench_recovery};
-pub use recovery::{RecoveryRun, SEARCH_SAMPLES as RECOVERY_SEARCH_SAMPLES, TARGETS as RECOVERY_TARGETS};
+pub use recovery::{
+    RecoveryRun, SearchSetting as RecoverySearch, SEARCH_SAMPLES as RECOVERY_SEARCH_SAMPLES,
+    SEARCH_SIZE as RECOVERY_SEARCH_SIZE, TARGETS as RECOVERY_TARGETS,
+};
 #[cfg(feature = "rl")]
 use sb3::bench_sb3_twin;
 #[cfg(feature = "rl")]
@@ -277,8 +280,8 @@ pub struct BenchOptions {
     pub sections: Vec<Section>,
     /// The searches of the recovery section.
     pub recovery_runs: Vec<RecoveryRun>,
-    /// Their search's samples per pixel (the targets get 4× as many).
-    pub recovery_samples: u32,
+    /// Where their searches render (the targets get 4× the samples).
+    pub recovery_search: RecoverySearch,
     /// How many of its targets (the first of the same draw).
     pub recovery_targets: usize,
 }
@@ -330,7 +333,7 @@ pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
                 unreachable!("refused above")
             }
             Section::Recovery => {
-                bench_recovery(b, dir, &opts.recovery_runs, opts.recovery_samples, opts.recovery_targets)?
+                bench_recovery(b, dir, &opts.recovery_runs, opts.recovery_search, opts.recovery_targets)?
             }
             Section::Noise => bench_noise_from_target(b, dir)?,
             Section::Array => bench_array(dir)?,

@@ -27,7 +27,7 @@ use crate::twin::{
 /// Targets (by default), their seed, and the search's size and (by default) samples.
 pub const TARGETS: usize = 5;
 const TARGET_DRAW_SEED: u64 = 2026;
-const SEARCH_SIZE: (u32, u32) = (128, 96);
+pub const SEARCH_SIZE: (u32, u32) = (128, 96);
 pub const SEARCH_SAMPLES: u32 = 16;
 /// The targets' samples over the search's: 4×, so that their noise is not the search's.
 const TARGET_SAMPLES_OVER_SEARCH: u32 = 4;
@@ -42,6 +42,27 @@ const REFINE_SAMPLES: u32 = 64;
 const REFINE_ITERATIONS: usize = 20;
 /// The refinement's target: 4× its samples, as the search's has.
 const REFINE_TARGET_SAMPLES: u32 = 256;
+/// Where the recovery searches render: their size and samples per pixel
+/// (`bench --recovery-size`, `--recovery-samples`); the targets get
+/// [`TARGET_SAMPLES_OVER_SEARCH`] × the samples.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SearchSetting {
+    pub size: (u32, u32),
+    pub samples: u32,
+}
+
+impl Default for SearchSetting {
+    fn default() -> Self {
+        Self { size: SEARCH_SIZE, samples: SEARCH_SAMPLES }
+    }
+}
+
+impl std::fmt::Display for SearchSetting {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}×{}, {} spp", self.size.0, self.size.1, self.samples)
+    }
+}
+
 /// One search the bench compares: a method on a reward, with the noise of
 /// the renders matched to the target's or not.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -56,7 +77,25 @@ pub struct RecoveryRun {
 
 impl RecoveryRun {
     /// Every run the bench knows, by the names `--recovery-runs` takes.
-    pub const ALL: [(&'static str, RecoveryRun); 7] = [
+    pub const ALL: [(&'static str, RecoveryRun); 9] = [
+        (
+            "vias-multistart",
+            RecoveryRun {
+                method: Method::Multistart,
+                reward: Reward::Vias,
+                noise_matched: false,
+                refined: false,
+            },
+        ),
+        (
+            "vias-multistart-refined",
+            RecoveryRun {
+                method: Method::Multistart,
+                reward: Reward::Vias,
+                noise_matched: false,
+                refined: true,
+            },
+        ),
         (
             "vias",
             RecoveryRun { method: Method::CmaEs, reward: Reward::Vias, noise_matched: false, refined: false },
@@ -112,15 +151,15 @@ impl RecoveryRun {
         ),
     ];
 
-    /// "CMA-ES regions, 16 spp, noise matched" (the search's samples per pixel).
-    fn label(&self, search_samples: u32) -> String {
+    /// "CMA-ES regions, 128×96, 16 spp, noise matched" (the search's size and samples per pixel).
+    fn label(&self, setting: SearchSetting) -> String {
         let matched = if self.noise_matched { ", noise matched" } else { "" };
         let refined = match (self.refined, self.reward.compares_histograms()) {
             (true, true) => ", refined (noise matched)",
             (true, false) => ", refined",
             (false, _) => "",
         };
-        format!("{} {}, {search_samples} spp{matched}{refined}", self.method.name(), self.reward)
+        format!("{} {}, {setting}{matched}{refined}", self.method.name(), self.reward)
     }
 
     /// What each row of its summary reports: the best within each budget,
@@ -233,7 +272,7 @@ fn summary_figures(rows: &[(String, Vec<Recovered>)]) -> Vec<Figure> {
 fn draw_recovery(
     path: &Path,
     runs: &[RecoveryRun],
-    search_samples: u32,
+    setting: SearchSetting,
     targets: usize,
     names: Vec<String>,
     per_parameter: &[Vec<f64>],
@@ -245,7 +284,7 @@ fn draw_recovery(
         ),
         y_label: "|error| (fraction of the range, log)".into(),
         groups: names,
-        series: runs.iter().zip(per_parameter).map(|(run, e)| (run.label(search_samples), e.clone())).collect(),
+        series: runs.iter().zip(per_parameter).map(|(run, e)| (run.label(setting), e.clone())).collect(),
         threshold: Some(("5 % of the range".into(), 0.05)),
         range: (1e-3, 1.0),
     }
@@ -285,22 +324,23 @@ struct Seen<'a> {
 }
 
 /// The recovery section: each of `runs` on each of the first `targets`
-/// targets, searching at [`SEARCH_SIZE`] and `search_samples` (the targets
-/// at 4× as many). Each target's errors are logged as it ends, so that a
+/// targets, searching at `setting` (the targets at 4× its samples). Each target's errors are logged as it ends, so that a
 /// run stopped early keeps what it measured.
 pub fn bench_recovery(
     blender: &Path,
     dir: &Path,
     runs: &[RecoveryRun],
-    search_samples: u32,
+    setting: SearchSetting,
     targets: usize,
 ) -> Result<Vec<Figure>> {
-    anyhow::ensure!(search_samples >= 1, "--recovery-samples must be at least 1");
+    anyhow::ensure!(setting.samples >= 1, "--recovery-samples must be at least 1");
+    anyhow::ensure!(setting.size.0 >= 1 && setting.size.1 >= 1, "--recovery-size must be at least 1x1");
     anyhow::ensure!(targets >= 1, "--recovery-targets must be at least 1");
+    let SearchSetting { size: search_size, samples: search_samples } = setting;
     let target_samples = TARGET_SAMPLES_OVER_SEARCH * search_samples;
     let (dir, mesh) = section_dir(dir, "recovery")?;
     let full_scene = crate::twin::default_scene();
-    let search_scene = scene_at_size(&full_scene, &dir, SEARCH_SIZE, search_samples)?;
+    let search_scene = scene_at_size(&full_scene, &dir, search_size, search_samples)?;
     let mut search_renderer = Renderer::start(
         &RendererOptions::new(blender, &search_scene, &mesh, &dir.join("search")).workers(2),
     )?;
@@ -325,9 +365,9 @@ pub fn bench_recovery(
     let mut summary: Vec<(String, Vec<Recovered>)> = runs
         .iter()
         .flat_map(|run| {
-            run.stages().into_iter().map(|stage| {
-                (format!("{}, {stage}, {targets} targets", run.label(search_samples)), Vec::new())
-            })
+            run.stages()
+                .into_iter()
+                .map(|stage| (format!("{}, {stage}, {targets} targets", run.label(setting)), Vec::new()))
         })
         .collect();
     for (k, truth) in draw_targets(&spec, targets)?.iter().enumerate() {
@@ -386,14 +426,14 @@ pub fn bench_recovery(
             };
             let analysis =
                 &analyses.iter().find(|a| a.reward == run.reward).expect("analysed above").analysis;
-            let mut objective = Objective::new(run.reward, &target, Some(mask.clone()), SEARCH_SIZE)?;
+            let mut objective = Objective::new(run.reward, &target, Some(mask.clone()), search_size)?;
             if let (true, Some(second)) = (run.noise_matched, &second_exposure) {
                 crate::search::match_noise(&search_renderer, &mut objective, second)?;
             }
             let (found, back) =
                 search(run.method, search_renderer, &objective, *BUDGETS.last().unwrap(), k as u64)?;
             search_renderer = back;
-            let label = run.label(search_samples);
+            let label = run.label(setting);
             // At each stage, the best within it.
             let mut bests: Vec<Physical> =
                 BUDGETS.iter().map(|&b| found.best_within(b).unwrap_or(&found.best_params).clone()).collect();
@@ -430,7 +470,7 @@ pub fn bench_recovery(
                 _ => (
                     crate::search::distance_at(&search_renderer, &objective, truth)?,
                     found.best_kl,
-                    format!("{}×{}, {search_samples} spp", SEARCH_SIZE.0, SEARCH_SIZE.1),
+                    setting.to_string(),
                 ),
             };
             let name = format!(
@@ -442,29 +482,32 @@ pub fn bench_recovery(
                 unit: "×",
                 target: Target::None,
             });
-            for (stage, best) in bests.iter().enumerate() {
+            for ((stage, best), stage_name) in bests.iter().enumerate().zip(run.stages()) {
                 let e = Errors::of(&spec, truth, best, analysis)?;
                 let recovered = e.recovered();
                 summary[row + stage].1.push(recovered);
-                if stage + 1 < bests.len() {
-                    continue;
-                }
-                per_parameter[r].iter_mut().zip(&e.per_parameter).for_each(|(s, v)| *s += v / targets as f64);
                 let errors: Vec<String> = names
                     .iter()
                     .zip(&e.per_parameter)
                     .map(|(n, v)| format!("{n} {:.1} %", 100.0 * v))
                     .collect();
+                // Every stage's line, so that a run stopped early keeps each.
                 tracing::info!(
                     target_index = k,
                     run = %label,
-                    at_truth_over_best = at_truth / at_best,
+                    stage = %stage_name,
+                    // Measured at the last stage's setting only.
+                    at_truth_over_best = ?(stage + 1 == bests.len()).then_some(at_truth / at_best),
                     mean_error = recovered.mean,
                     mean_error_identified = recovered.mean_identified,
                     errors = %errors.join(", "),
                     best = %serde_json::to_string(best)?,
                     "recovery: a target done"
                 );
+                if stage + 1 < bests.len() {
+                    continue;
+                }
+                per_parameter[r].iter_mut().zip(&e.per_parameter).for_each(|(s, v)| *s += v / targets as f64);
                 let ratio = kl_full(best, "best.png")? / floor;
                 let name = format!("target {k}, {label}: full-size KL / floor ({floor:.4})");
                 figures.push(Figure {
@@ -495,7 +538,7 @@ pub fn bench_recovery(
         }
     }
     figures.extend(summary_figures(&summary));
-    draw_recovery(&dir.join("recovery.png"), runs, search_samples, targets, names, &per_parameter)?;
+    draw_recovery(&dir.join("recovery.png"), runs, setting, targets, names, &per_parameter)?;
     Ok(figures)
 }
 
