@@ -244,10 +244,10 @@ pub(super) fn parse_resolution(s: &str) -> Result<[u32; 2], String> {
 
 /// A search's render size: [`parse_resolution`]'s, but never the scene's own (0x0).
 fn parse_search_size(s: &str) -> Result<[u32; 2], String> {
-    match parse_resolution(s)? {
-        [0, _] => Err(format!("{s}: a search size needs pixels, as 256x192")),
-        size => Ok(size),
-    }
+    parse_resolution(s)
+        .ok()
+        .filter(|[w, _]| *w > 0)
+        .ok_or_else(|| format!("{s}: expected WIDTHxHEIGHT in pixels, as 256x192"))
 }
 
 impl From<GenerateArgs> for commands::GenerateOptions {

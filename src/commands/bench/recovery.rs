@@ -51,12 +51,6 @@ pub struct SearchSetting {
     pub samples: u32,
 }
 
-impl Default for SearchSetting {
-    fn default() -> Self {
-        Self { size: SEARCH_SIZE, samples: SEARCH_SAMPLES }
-    }
-}
-
 impl std::fmt::Display for SearchSetting {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "{}×{}, {} spp", self.size.0, self.size.1, self.samples)
@@ -324,8 +318,9 @@ struct Seen<'a> {
 }
 
 /// The recovery section: each of `runs` on each of the first `targets`
-/// targets, searching at `setting` (the targets at 4× its samples). Each target's errors are logged as it ends, so that a
-/// run stopped early keeps what it measured.
+/// targets, searching at `setting` (the targets at 4× its samples). Each
+/// target's errors are logged as it ends, so that a run stopped early keeps
+/// what it measured.
 pub fn bench_recovery(
     blender: &Path,
     dir: &Path,
