@@ -425,7 +425,8 @@ pub struct SearchResult {
     pub renders: usize,
     pub best_kl: f64,
     pub best_params: Physical,
-    /// A copy of the best render, in the renderer's folder.
+    /// A copy of the best render, in the renderer's folder (for a reward
+    /// that leaves the exposure free, before `best_params` took it up).
     pub best_image: PathBuf,
     /// (renders so far, best KL so far), one point per batch.
     pub best_so_far: Vec<(usize, f64)>,
@@ -479,6 +480,9 @@ pub fn run_search(
         for (k, ((a, p), s)) in
             batch.iter().zip(&params).zip(score(renderer, objective, &params)?).enumerate()
         {
+            // A reward that leaves the exposure free: the light takes it up,
+            // so the point kept is the scene that renders at the fitted exposure.
+            let p = &s.exposure.map_or_else(|| p.clone(), |gain| scene.exposed(p, gain));
             if s.distance < result.best_kl {
                 result.improvements.push((result.renders + k + 1, s.distance, p.clone()));
                 (result.best_kl, result.best_params, result.noise_match) = (s.distance, p.clone(), s.noise);
@@ -512,6 +516,8 @@ struct Point {
     distance: f64,
     image: PathBuf,
     noise: Option<NoiseMatch>,
+    /// [`Objective::exposure`] of its image.
+    exposure: Option<f64>,
 }
 
 /// Renders and scores a batch: one render per point, or, when the objective
@@ -526,7 +532,12 @@ fn score(renderer: &Renderer, objective: &Objective, params: &[Physical]) -> Res
         let scored = renderer.score(objective, jobs)?;
         return Ok(scored
             .into_iter()
-            .map(|s| Point { distance: s.distance, image: s.rendered.path, noise: None })
+            .map(|s| Point {
+                distance: s.distance,
+                image: s.rendered.path,
+                noise: None,
+                exposure: s.exposure,
+            })
             .collect());
     }
     let jobs =
@@ -539,10 +550,11 @@ fn score(renderer: &Renderer, objective: &Objective, params: &[Physical]) -> Res
             let [a, b] = [&pair[0].path, &pair[1].path].map(|p| crate::twin::load_rgb(p));
             let scoring = |source| TwinError::Objective { path: pair[1].path.clone(), source };
             let (distance, mean, noise) = objective.distance_of_pair(&a?, &b?).map_err(scoring)?;
+            let exposure = objective.exposure(&mean).map_err(scoring)?;
             let image = renderer.out_dir().join(format!("search{i}.png"));
             mean.save(&image)
                 .map_err(|e| TwinError::Io { path: image.clone(), source: std::io::Error::other(e) })?;
-            Ok(Point { distance, image, noise })
+            Ok(Point { distance, image, noise, exposure })
         })
         .collect()
 }

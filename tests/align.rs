@@ -43,6 +43,60 @@ fn every_reward_is_zero_at_the_targets_own_render_and_grows_along_a_line() {
     }
 }
 
+#[test]
+fn vias_exposure_takes_a_brighter_micrographs_exposure_up_into_the_lights() {
+    let Some(blender) = blender() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let scene = ci_scene(d, 128, 96, 8);
+    let mesh = small_mesh(d);
+    let spec = tgv_twin::twin::SceneSpec::load(&scene).unwrap();
+    // The micrograph: the scene's defaults with 1.5 × the light, another seed.
+    let defaults = spec.defaults();
+    let brighter = spec.exposed(&defaults, 1.5);
+    let params = d.join("brighter.json");
+    std::fs::write(&params, serde_json::to_string(&brighter).unwrap()).unwrap();
+    let b = blender.to_str().unwrap();
+    let (s, m) = (scene.to_str().unwrap(), mesh.to_str().unwrap());
+    let target = d.join("target.png");
+    let mut args = vec!["render", "--blender", b, "--scene", s, "--mesh", m, "--seed", "7"];
+    args.extend(["--params", params.to_str().unwrap(), "--out", target.to_str().unwrap()]);
+    let o = tgv(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // Multistart's first render is at the defaults: with a budget of 1 it
+    // scores exactly them, at 1 × the light.
+    let out = d.join("out");
+    let mut args = vec!["--json", "align", "--blender", b, "--scene", s, "--mesh", m, "--no-identify"];
+    args.extend([
+        "--target",
+        target.to_str().unwrap(),
+        "--reward",
+        "vias-exposure",
+        "--method",
+        "multistart",
+    ]);
+    args.extend(["--budget", "1", "--out", out.to_str().unwrap()]);
+    let o = tgv(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let best = best_params_of(&out);
+    for (name, v) in &defaults {
+        let found = best[name].as_f64().unwrap();
+        let want = brighter[name];
+        if ["world_strength", "sun_energy"].contains(&name.as_str()) {
+            // The indirect clamp makes light not quite linear: within 10 %.
+            assert!((found / want - 1.0).abs() < 0.1, "{name}: {found} against {want} ({v} at the defaults)");
+        } else {
+            // Through the search's action map and back: to rounding.
+            assert!(
+                (found - v).abs() < 1e-9,
+                "{name}: {found} against {v}: only the lights take the exposure up"
+            );
+        }
+    }
+    let report: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(report["reward"], "vias-exposure");
+}
+
 fn files_in(dir: &Path) -> Vec<String> {
     let mut names: Vec<String> = std::fs::read_dir(dir)
         .map(|r| r.map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect())
@@ -281,7 +335,7 @@ fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
     let t = target.to_str().unwrap();
     let out = d.join("out");
     let o = out.to_str().unwrap();
-    let cases: [(Vec<&str>, &str); 12] = [
+    let cases: [(Vec<&str>, &str); 13] = [
         (
             vec!["--second-exposure", small.to_str().unwrap()],
             "mask.png: the second exposure is (32, 24) pixels, the target (64, 48)",
@@ -294,6 +348,7 @@ fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
             "unknown reward \"hist\": one of histogram, regions, blocks, combined, vias",
         ),
         (vec!["--method", "sgd"], "unknown method \"sgd\""),
+        (vec!["--reward", "vias-exposure", "--method", "ppo"], "leaves the exposure free"),
         (vec!["--budget", "0"], "--budget 0"),
         (vec!["--samples", "0"], "invalid value '0' for '--samples <SAMPLES>'"),
         (vec!["--refine-samples", "64"], "give --refine N iterations too"),

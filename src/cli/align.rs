@@ -39,7 +39,7 @@ pub struct SensitivityArgs {
     /// Largest unresolvable error, as a fraction of the range, that counts as identified.
     #[arg(long, default_value_t = tgv_twin::twin::identify::TOLERANCE)]
     tolerance: f64,
-    /// Analyse only these rewards (default: all four, on the same renders).
+    /// Analyse only these rewards (default: all of them, on the same renders).
     #[arg(long, value_delimiter = ',', value_parser = super::twin::parse_reward)]
     reward: Vec<Reward>,
     /// Blender workers rendering in parallel.
@@ -104,8 +104,10 @@ pub struct AlignArgs {
     #[arg(long, value_enum, default_value = "nearest-bank", requires = "policy")]
     policy_start: PolicyStartArg,
     /// Distance to the target: histogram (the paper's), regions, blocks,
-    /// combined or vias (the mean via; with --refine, see docs/twin.md) (see
-    /// `sensitivity`; default regions).
+    /// combined, vias (the mean via; with --refine, see docs/twin.md) or
+    /// vias-exposure (the mean via at the exposure that fits it best, taken
+    /// up into the light's strengths; refined on vias; cma-es, multistart and
+    /// random only) (see `sensitivity`; default regions).
     #[arg(long, value_parser = super::twin::parse_reward)]
     reward: Option<Reward>,
     /// Hole mask at the search size (default: rendered from the scene and mesh).

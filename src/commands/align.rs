@@ -296,6 +296,14 @@ fn check(opts: &AlignOptions, scene: &Path) -> Result<()> {
             opts.method.name()
         );
     }
+    if opts.reward.fits_exposure() && matches!(opts.method, Method::Ppo | Method::Policy) {
+        bail!(
+            "--reward {} leaves the exposure free, and only a search that takes it up into the light's \
+             strengths can use it: cma-es, multistart or random, not --method {}",
+            opts.reward,
+            opts.method.name()
+        );
+    }
     if matches!(opts.method, Method::Ppo | Method::Policy) && !cfg!(feature = "rl") {
         bail!("--method {} {}", opts.method.name(), super::NEEDS_RL);
     }
@@ -371,7 +379,7 @@ fn check(opts: &AlignOptions, scene: &Path) -> Result<()> {
             let source = twin::ObjectiveError::MaskSize { mask: (mask.width(), mask.height()), render: size };
             return Err(twin::TwinError::Objective { path: m.clone(), source }.into());
         }
-        if opts.reward == twin::Reward::Vias {
+        if matches!(opts.reward, twin::Reward::Vias | twin::Reward::ViasExposure) {
             let luma = image::DynamicImage::ImageRgb8(mask).to_luma8();
             if let Err(e) = twin::mean_via::MeanVia::from_mask(&luma) {
                 let source = twin::ObjectiveError::MeanVia(e);
@@ -811,13 +819,12 @@ fn refine_at_full_size(
             .backend(opts.backend.clone()),
     )?;
     // The search's mask is of the search's size: this size's is rendered.
-    let objective = renderer.objective(opts.reward, &opts.target, None)?;
+    let reward = opts.reward.refined_on();
+    let objective = renderer.objective(reward, &opts.target, None)?;
     let (refined, _) =
         crate::refine::refine(&renderer, &objective, target_noise, start, (opts.refine, STEP))?;
     let analysis = if opts.identify {
-        analyse_at(&renderer, &refined.best_params, &[opts.reward], objective.mask(), STEP, TOLERANCE)?
-            .0
-            .pop()
+        analyse_at(&renderer, &refined.best_params, &[reward], objective.mask(), STEP, TOLERANCE)?.0.pop()
     } else {
         None
     };

@@ -20,7 +20,7 @@ use std::str::FromStr;
 use image::{GrayImage, RgbImage};
 
 use super::histogram::Histogram;
-use super::mean_via::{MeanVia, MeanViaError, GRID};
+use super::mean_via::{exposed, fit_exposure, ExposureFit, MeanVia, MeanViaError, GRID};
 use super::noise::{
     noise_curve, noise_curve_of_one, Blur, NoiseCurve, NoiseLevels, NoiseMatch, NOISE_REFERENCE_MARGIN,
 };
@@ -44,11 +44,24 @@ pub enum Reward {
     /// light), in units of [`BLOCK_LEVELS`] / √vias 8-bit levels (the read
     /// noise of a mean of that many pixels), halved and averaged.
     Vias,
+    /// `vias` at the exposure that fits best ([`super::mean_via::fit_exposure`]):
+    /// the shading of the mean via, not its brightness. A search on it takes
+    /// the exposure up into the light's strengths ([`SceneSpec::exposed`]);
+    /// it is refined on `vias`.
+    ///
+    /// [`SceneSpec::exposed`]: super::SceneSpec::exposed
+    ViasExposure,
 }
 
 impl Reward {
-    pub const ALL: [Reward; 5] =
-        [Reward::Histogram, Reward::Regions, Reward::Blocks, Reward::Combined, Reward::Vias];
+    pub const ALL: [Reward; 6] = [
+        Reward::Histogram,
+        Reward::Regions,
+        Reward::Blocks,
+        Reward::Combined,
+        Reward::Vias,
+        Reward::ViasExposure,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -57,6 +70,7 @@ impl Reward {
             Reward::Blocks => "blocks",
             Reward::Combined => "combined",
             Reward::Vias => "vias",
+            Reward::ViasExposure => "vias-exposure",
         }
     }
 
@@ -70,7 +84,22 @@ impl Reward {
 
     /// Whether it needs the hole mask.
     pub fn needs_mask(self) -> bool {
-        matches!(self, Reward::Regions | Reward::Combined | Reward::Vias)
+        matches!(self, Reward::Regions | Reward::Combined | Reward::Vias | Reward::ViasExposure)
+    }
+
+    /// Whether it leaves the exposure free, so that a search on it must
+    /// take the fitted exposure up into the light's strengths.
+    pub fn fits_exposure(self) -> bool {
+        self == Reward::ViasExposure
+    }
+
+    /// The reward a refinement of its search minimises: the absolute one,
+    /// once the search has set the exposure.
+    pub fn refined_on(self) -> Reward {
+        match self {
+            Reward::ViasExposure => Reward::Vias,
+            r => r,
+        }
     }
 
     /// Whether it compares histograms, whose width the renders' noise sets,
@@ -96,7 +125,7 @@ impl Reward {
             Reward::Regions => 2 * region_bins,
             Reward::Blocks => blocks,
             Reward::Combined => 2 * region_bins + blocks,
-            Reward::Vias => 3 * GRID * GRID,
+            Reward::Vias | Reward::ViasExposure => 3 * GRID * GRID,
         }
     }
 }
@@ -227,7 +256,7 @@ impl Objective {
         }
         let mask = if reward.needs_mask() { Some(mask.ok_or(ObjectiveError::NoMask(reward))?) } else { None };
         let mean_via = match (&mask, reward) {
-            (Some(m), Reward::Vias) => Some(MeanVia::from_mask(m)?),
+            (Some(m), Reward::Vias | Reward::ViasExposure) => Some(MeanVia::from_mask(m)?),
             _ => None,
         };
         let mut objective = Self {
@@ -434,9 +463,13 @@ impl Objective {
             (Some(tb), Some(rb)) => half_mean_square(tb, rb, BLOCK_LEVELS),
             _ => unreachable!("blocks are computed whenever the reward needs them"),
         };
-        let vias = || match (&t.vias, &r.vias) {
-            (Some(tv), Some(rv)) => half_mean_square(tv, rv, self.via_levels()),
+        let via_pair = || match (&t.vias, &r.vias) {
+            (Some(tv), Some(rv)) => (tv, rv),
             _ => unreachable!("the mean via is computed whenever the reward needs it"),
+        };
+        let vias = || {
+            let (tv, rv) = via_pair();
+            half_mean_square(tv, rv, self.via_levels())
         };
         match self.reward {
             Reward::Histogram => t.global.kl_from(&r.global),
@@ -444,7 +477,28 @@ impl Objective {
             Reward::Blocks => blocks(),
             Reward::Combined => regions() + blocks(),
             Reward::Vias => vias(),
+            Reward::ViasExposure => self.exposure_fit(via_pair().0, via_pair().1).distance,
         }
+    }
+
+    /// The mean via `render` fitted to `target` by its exposure.
+    fn exposure_fit(&self, target: &[f64], render: &[f64]) -> ExposureFit {
+        let levels = self.via_levels();
+        fit_exposure(target, render, |t, r| half_mean_square(t, r, levels))
+    }
+
+    /// The exposure (a factor on the render's light) that fits the render
+    /// to the target best, for a reward that leaves it free; else `None`.
+    pub fn exposure(&self, render: &RgbImage) -> Result<Option<f64>, ObjectiveError> {
+        self.check(render)?;
+        if !self.reward.fits_exposure() {
+            return Ok(None);
+        }
+        let r = self.features_of(render, &Blur::none());
+        let (Some(tv), Some(rv)) = (&self.compared_target().vias, &r.vias) else {
+            unreachable!("the mean via is computed whenever the reward needs it")
+        };
+        Ok(Some(self.exposure_fit(tv, rv).gain))
     }
 
     /// The observation an agent sees: the 768-bin histogram (`histogram`),
@@ -523,13 +577,18 @@ impl Objective {
                     out.extend(hellinger(h, 0.5f64.sqrt()));
                 }
             }
-            Reward::Blocks | Reward::Vias => {}
+            Reward::Blocks | Reward::Vias | Reward::ViasExposure => {}
         }
         if let Some(b) = &f.blocks {
             out.extend(whitened_means(b, BLOCK_LEVELS));
         }
-        if let Some(v) = &f.vias {
-            out.extend(whitened_means(v, self.via_levels()));
+        match (&f.vias, &self.compared_target().vias) {
+            // The render at its fitted exposure (the target's own is 1).
+            (Some(v), Some(t)) if self.reward.fits_exposure() => {
+                out.extend(whitened_means(&exposed(v, self.exposure_fit(t, v).gain), self.via_levels()))
+            }
+            (Some(v), _) => out.extend(whitened_means(v, self.via_levels())),
+            (None, _) => {}
         }
         out
     }
@@ -640,6 +699,29 @@ mod tests {
         assert!(histogram.distance(&moved).unwrap() < 1e-9);
         let regions = Objective::new(Reward::Regions, &target, Some(mask), (64, 48)).unwrap();
         assert!(regions.distance(&moved).unwrap() > 1.0);
+    }
+
+    #[test]
+    fn vias_exposure_forgives_a_darker_exposure_and_says_how_much() {
+        let (target, mask) = scene(150, 40, 0, 0.0);
+        // The same scene at half the light, in linear light, as 8-bit sRGB.
+        let half = |v: u8| {
+            let l = super::super::mean_via::exposed(&[v as f64 / 255.0], 0.5)[0];
+            (l * 255.0).round() as u8
+        };
+        let darker = RgbImage::from_fn(64, 48, |x, y| image::Rgb(target.get_pixel(x, y).0.map(half)));
+        let exposure = Objective::new(Reward::ViasExposure, &target, Some(mask.clone()), (64, 48)).unwrap();
+        let vias = Objective::new(Reward::Vias, &target, Some(mask.clone()), (64, 48)).unwrap();
+        let (d, d_vias) = (exposure.distance(&darker).unwrap(), vias.distance(&darker).unwrap());
+        // What is left is the 8-bit rounding of the darker image.
+        assert!(d < 0.2 && d_vias > 100.0, "vias-exposure {d}, vias {d_vias}");
+        let gain = exposure.exposure(&darker).unwrap().unwrap();
+        assert!((gain - 2.0).abs() < 0.05, "gain {gain}");
+        assert_eq!(vias.exposure(&darker).unwrap(), None);
+        // Another shading is no exposure: darker holes alone cost as much as under vias.
+        let holes = scene(150, 20, 0, 0.0).0;
+        let (d, d_vias) = (exposure.distance(&holes).unwrap(), vias.distance(&holes).unwrap());
+        assert!(d > 0.3 * d_vias && d_vias > 1.0, "vias-exposure {d}, vias {d_vias}");
     }
 
     #[test]

@@ -148,6 +148,9 @@ pub struct Scored {
     pub distance: f64,
     /// What an agent observes of it.
     pub observation: Vec<f64>,
+    /// The exposure fitted to the target, for a reward that leaves it free
+    /// ([`Objective::exposure`]).
+    pub exposure: Option<f64>,
 }
 
 /// Dropping a renderer shuts its workers down cleanly, as [`Renderer::shutdown`] does.
@@ -281,7 +284,8 @@ impl Renderer {
                 let scoring = |source| TwinError::Objective { path: rendered.path.clone(), source };
                 let distance = objective.distance(&image).map_err(scoring)?;
                 let observation = objective.observation(&image).map_err(scoring)?;
-                Ok(Scored { rendered, distance, observation })
+                let exposure = objective.exposure(&image).map_err(scoring)?;
+                Ok(Scored { rendered, distance, observation, exposure })
             })
             .collect()
     }

@@ -71,7 +71,25 @@ pub struct RecoveryRun {
 
 impl RecoveryRun {
     /// Every run the bench knows, by the names `--recovery-runs` takes.
-    pub const ALL: [(&'static str, RecoveryRun); 9] = [
+    pub const ALL: [(&'static str, RecoveryRun); 11] = [
+        (
+            "vias-exposure",
+            RecoveryRun {
+                method: Method::CmaEs,
+                reward: Reward::ViasExposure,
+                noise_matched: false,
+                refined: false,
+            },
+        ),
+        (
+            "vias-exposure-refined",
+            RecoveryRun {
+                method: Method::CmaEs,
+                reward: Reward::ViasExposure,
+                noise_matched: false,
+                refined: true,
+            },
+        ),
         (
             "vias-multistart",
             RecoveryRun {
@@ -149,9 +167,12 @@ impl RecoveryRun {
     fn label(&self, setting: SearchSetting) -> String {
         let matched = if self.noise_matched { ", noise matched" } else { "" };
         let refined = match (self.refined, self.reward.compares_histograms()) {
-            (true, true) => ", refined (noise matched)",
-            (true, false) => ", refined",
-            (false, _) => "",
+            (true, true) => ", refined (noise matched)".to_string(),
+            (true, false) if self.reward.refined_on() != self.reward => {
+                format!(", refined on {}", self.reward.refined_on())
+            }
+            (true, false) => ", refined".to_string(),
+            (false, _) => String::new(),
         };
         format!("{} {}, {setting}{matched}{refined}", self.method.name(), self.reward)
     }
@@ -354,6 +375,8 @@ pub fn bench_recovery(
     let mask = search_renderer.hole_mask()?;
     let names: Vec<String> = spec.parameters.iter().map(|p| p.name.clone()).collect();
     let rewards: Vec<Reward> = runs.iter().map(|r| r.reward).collect();
+    let refined_rewards: Vec<Reward> =
+        runs.iter().filter(|r| r.refined).map(|r| r.reward.refined_on()).collect();
     let mut figures = Vec::new();
     // Per run: the per-parameter errors of its last stage, over the targets.
     let mut per_parameter: Vec<Vec<f64>> = vec![vec![0.0; names.len()]; runs.len()];
@@ -402,7 +425,15 @@ pub fn bench_recovery(
                     };
                     TargetNoise::SecondExposure(load_rgb(&stage.renderer.render(vec![job])?.remove(0).path)?)
                 },
-                analyses: analyse_at(&stage.renderer, truth, &rewards, Some(&stage.mask), STEP, TOLERANCE)?.0,
+                analyses: analyse_at(
+                    &stage.renderer,
+                    truth,
+                    &refined_rewards,
+                    Some(&stage.mask),
+                    STEP,
+                    TOLERANCE,
+                )?
+                .0,
             }),
             None => None,
         };
@@ -415,12 +446,12 @@ pub fn bench_recovery(
         let floor = kl_full(truth, "truth.png")?;
         let mut row = 0;
         for (r, run) in runs.iter().enumerate() {
-            let analyses = match (&refine_seen, run.refined) {
-                (Some(seen), true) => &seen.analyses,
-                _ => &analyses,
+            let (analyses, last_reward) = match (&refine_seen, run.refined) {
+                (Some(seen), true) => (&seen.analyses, run.reward.refined_on()),
+                _ => (&analyses, run.reward),
             };
             let analysis =
-                &analyses.iter().find(|a| a.reward == run.reward).expect("analysed above").analysis;
+                &analyses.iter().find(|a| a.reward == last_reward).expect("analysed above").analysis;
             let mut objective = Objective::new(run.reward, &target, Some(mask.clone()), search_size)?;
             if let (true, Some(second)) = (run.noise_matched, &second_exposure) {
                 crate::search::match_noise(&search_renderer, &mut objective, second)?;
@@ -437,7 +468,7 @@ pub fn bench_recovery(
             let (at_truth, at_best, setting) = match (&refine_seen, run.refined) {
                 (Some(seen), true) => {
                     let objective = Objective::new(
-                        run.reward,
+                        run.reward.refined_on(),
                         &seen.target,
                         Some(seen.mask.clone()),
                         seen.renderer.size(),
