@@ -140,7 +140,9 @@ pub struct AlignReport {
     pub search_samples: u32,
     /// The reward's distance of the best search render to the target.
     pub best_distance: f64,
-    /// At the scene's full size: the reward's distance and the paper's KL.
+    /// At the scene's full size: the distance of the reward a refinement
+    /// minimises (`vias` for `vias-exposure`, so that the brightness counts
+    /// where the lights could not take the exposure up) and the paper's KL.
     pub full_size_distance: f64,
     pub full_size_kl: f64,
     pub best_params: Physical,
@@ -228,8 +230,10 @@ impl fmt::Display for AlignReport {
         }
         writeln!(
             f,
-            "best at the scene's own size and samples: {d} {:.5}, KL {:.5}",
-            self.full_size_distance, self.full_size_kl
+            "best at the scene's own size and samples: {} {:.5}, KL {:.5}",
+            self.reward.refined_on().distance_name(),
+            self.full_size_distance,
+            self.full_size_kl
         )?;
         let unidentified: Vec<&str> = match &self.identifiability {
             Some(a) => {
@@ -854,7 +858,7 @@ impl FullSize {
         let rendered = renderer.render(vec![RenderJob::new(params.clone(), "best.png", 0)])?.remove(0);
         let image = opts.out.join("best.png");
         std::fs::copy(&rendered.path, &image).with_context(|| format!("writing {}", image.display()))?;
-        let objective = renderer.objective(opts.reward, &opts.target, None)?;
+        let objective = renderer.objective(opts.reward.refined_on(), &opts.target, None)?;
         let aligned = load_rgb(&image)?;
         let distance = objective.distance(&aligned)?;
         let kl = Histogram::of_file(&opts.target)?.kl_from(&Histogram::of_rgb(&aligned));
