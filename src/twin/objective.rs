@@ -477,7 +477,10 @@ impl Objective {
             Reward::Blocks => blocks(),
             Reward::Combined => regions() + blocks(),
             Reward::Vias => vias(),
-            Reward::ViasExposure => self.exposure_fit(via_pair().0, via_pair().1).distance,
+            Reward::ViasExposure => {
+                let (tv, rv) = via_pair();
+                self.exposure_fit(tv, rv).distance
+            }
         }
     }
 
