@@ -253,28 +253,37 @@ fn summary_figures(rows: &[(String, Vec<Recovered>)]) -> Vec<Figure> {
             |f: fn(&Recovered) -> f64| rows.iter().map(f).filter(|v| v.is_finite()).collect::<Vec<_>>();
         let avg = |f| {
             let v = finite(f);
-            v.iter().sum::<f64>() / v.len().max(1) as f64
+            v.iter().sum::<f64>() / v.len() as f64
         };
-        let max = |f| finite(f).into_iter().fold(0.0, f64::max);
+        let max = |f| finite(f).into_iter().fold(f64::NAN, f64::max);
         let fig = |what: &str, value: f64, target: Target| Figure {
             name: leak(format!("{label}: {what}")),
             value,
             unit: "range",
             target,
         };
+        // Over the identified ones, a target needs at least one: with none, the
+        // figure says so instead of an empty mean or maximum that reads as met.
+        let identified = |what: &str, value: f64, target: Target| {
+            if value.is_nan() {
+                fig(&format!("{what}: none identified"), value, Target::None)
+            } else {
+                fig(what, value, target)
+            }
+        };
         figures.push(fig("mean error, all parameters", avg(|r| r.mean), Target::None));
         figures.push(fig("worst error, all parameters", max(|r| r.worst), Target::None));
-        figures.push(fig(
+        figures.push(identified(
             "mean error, identified parameters",
             avg(|r| r.mean_identified),
             Target::AtMost(0.05),
         ));
-        figures.push(fig(
+        figures.push(identified(
             "worst error, identified parameters",
             max(|r| r.worst_identified),
             Target::AtMost(0.10),
         ));
-        figures.push(fig(
+        figures.push(identified(
             "worst error, identified combinations",
             max(|r| r.worst_combination),
             Target::AtMost(0.05),
@@ -762,4 +771,32 @@ fn firefly_share(blender: &Path, dir: &Path, mesh: &Path) -> Result<Vec<Figure>>
         });
     }
     Ok(figures)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn errors(identified: [bool; 2]) -> Errors {
+        Errors { per_parameter: vec![0.02, 0.3], identified: identified.to_vec(), combinations: vec![(0.01, false)] }
+    }
+
+    #[test]
+    fn a_summary_over_nothing_identified_says_so_instead_of_meeting_its_target() {
+        let rows = vec![("cma-es".to_owned(), vec![errors([false, false]).recovered()])];
+        let figures = summary_figures(&rows);
+        let over_identified: Vec<_> = figures.iter().filter(|f| f.name.contains("identified")).collect();
+        assert_eq!(over_identified.len(), 3);
+        for f in over_identified {
+            assert!(f.name.ends_with("none identified"), "{}", f.name);
+            assert!(matches!(f.target, Target::None) && f.value.is_nan(), "{}", f.name);
+        }
+        let rows = vec![("cma-es".to_owned(), vec![errors([true, false]).recovered()])];
+        let figures = summary_figures(&rows);
+        let mean = figures.iter().find(|f| f.name == "cma-es: mean error, identified parameters").unwrap();
+        assert!((mean.value - 0.02).abs() < 1e-12 && matches!(mean.target, Target::AtMost(_)));
+        let worst = figures.iter().find(|f| f.name == "cma-es: worst error, all parameters").unwrap();
+        assert_eq!(worst.value, 0.3);
+        assert!(figures.iter().any(|f| f.name.ends_with("identified combinations: none identified")));
+    }
 }
