@@ -778,7 +778,11 @@ mod tests {
     use super::*;
 
     fn errors(identified: [bool; 2]) -> Errors {
-        Errors { per_parameter: vec![0.02, 0.3], identified: identified.to_vec(), combinations: vec![(0.01, false)] }
+        Errors {
+            per_parameter: vec![0.02, 0.3],
+            identified: identified.to_vec(),
+            combinations: vec![(0.01, false)],
+        }
     }
 
     #[test]
