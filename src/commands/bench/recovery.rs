@@ -70,97 +70,32 @@ pub struct RecoveryRun {
 }
 
 impl RecoveryRun {
+    /// `method` on `reward`, the noise not matched, not refined.
+    const fn search(method: Method, reward: Reward) -> Self {
+        Self { method, reward, noise_matched: false, refined: false }
+    }
+
+    const fn noise_matched(self) -> Self {
+        Self { noise_matched: true, ..self }
+    }
+
+    const fn refined(self) -> Self {
+        Self { refined: true, ..self }
+    }
+
     /// Every run the bench knows, by the names `--recovery-runs` takes.
     pub const ALL: [(&'static str, RecoveryRun); 11] = [
-        (
-            "vias-exposure",
-            RecoveryRun {
-                method: Method::CmaEs,
-                reward: Reward::ViasExposure,
-                noise_matched: false,
-                refined: false,
-            },
-        ),
-        (
-            "vias-exposure-refined",
-            RecoveryRun {
-                method: Method::CmaEs,
-                reward: Reward::ViasExposure,
-                noise_matched: false,
-                refined: true,
-            },
-        ),
-        (
-            "vias-multistart",
-            RecoveryRun {
-                method: Method::Multistart,
-                reward: Reward::Vias,
-                noise_matched: false,
-                refined: false,
-            },
-        ),
-        (
-            "vias-multistart-refined",
-            RecoveryRun {
-                method: Method::Multistart,
-                reward: Reward::Vias,
-                noise_matched: false,
-                refined: true,
-            },
-        ),
-        (
-            "vias",
-            RecoveryRun { method: Method::CmaEs, reward: Reward::Vias, noise_matched: false, refined: false },
-        ),
-        (
-            "vias-refined",
-            RecoveryRun { method: Method::CmaEs, reward: Reward::Vias, noise_matched: false, refined: true },
-        ),
-        (
-            "regions-multistart",
-            RecoveryRun {
-                method: Method::Multistart,
-                reward: Reward::Regions,
-                noise_matched: false,
-                refined: false,
-            },
-        ),
-        (
-            "regions-refined",
-            RecoveryRun {
-                method: Method::CmaEs,
-                reward: Reward::Regions,
-                noise_matched: false,
-                refined: true,
-            },
-        ),
-        (
-            "regions-matched",
-            RecoveryRun {
-                method: Method::CmaEs,
-                reward: Reward::Regions,
-                noise_matched: true,
-                refined: false,
-            },
-        ),
-        (
-            "regions",
-            RecoveryRun {
-                method: Method::CmaEs,
-                reward: Reward::Regions,
-                noise_matched: false,
-                refined: false,
-            },
-        ),
-        (
-            "histogram",
-            RecoveryRun {
-                method: Method::CmaEs,
-                reward: Reward::Histogram,
-                noise_matched: false,
-                refined: false,
-            },
-        ),
+        ("vias-exposure", Self::search(Method::CmaEs, Reward::ViasExposure)),
+        ("vias-exposure-refined", Self::search(Method::CmaEs, Reward::ViasExposure).refined()),
+        ("vias-multistart", Self::search(Method::Multistart, Reward::Vias)),
+        ("vias-multistart-refined", Self::search(Method::Multistart, Reward::Vias).refined()),
+        ("vias", Self::search(Method::CmaEs, Reward::Vias)),
+        ("vias-refined", Self::search(Method::CmaEs, Reward::Vias).refined()),
+        ("regions-multistart", Self::search(Method::Multistart, Reward::Regions)),
+        ("regions-refined", Self::search(Method::CmaEs, Reward::Regions).refined()),
+        ("regions-matched", Self::search(Method::CmaEs, Reward::Regions).noise_matched()),
+        ("regions", Self::search(Method::CmaEs, Reward::Regions)),
+        ("histogram", Self::search(Method::CmaEs, Reward::Histogram)),
     ];
 
     /// "CMA-ES regions, 128×96, 16 spp, noise matched" (the search's size and samples per pixel).
