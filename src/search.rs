@@ -82,12 +82,20 @@ pub struct CmaEs {
     rng: ChaCha8Rng,
 }
 
-/// CMA-ES restarted whenever it stagnates, each time from a point drawn
-/// uniformly in the box with twice the population (IPOP-CMA-ES, Auger and
-/// Hansen 2005, with random restart points): one run can settle in a local
-/// minimum within 200 renders and stay there for the rest of a 1,000-render
-/// budget (tried: the noise-matched regions reward on the demo target, stuck
-/// at 11 × the truth's distance). Until it first stagnates it is plain CMA-ES.
+/// CMA-ES restarted whenever it stagnates, alternately from the best point
+/// any run has found (a local restart: step [`LOCAL_SIGMA`], the tutorial's
+/// population) and from a point drawn uniformly in the box with twice the
+/// last such restart's population (IPOP-CMA-ES, Auger and Hansen 2005, with
+/// random restart points). Why both: one run can settle in a local minimum
+/// within 200 renders and stay there for the rest of a 1,000-render budget
+/// (tried: the noise-matched regions reward on the demo target, stuck at
+/// 11 × the truth's distance), and on a noisy objective a run's best can be
+/// a sample its own distribution then leaves: on the recovery bench's
+/// target 0 (`vias-exposure` at 256 × 192, 16 spp) the best of 1,000 renders
+/// was one of the first generation's, 17 % off, where the truth scores
+/// 0.80 × it: the runs after it, from uniform points, never came back to its
+/// basin (BENCHMARKS, "Local restarts"). Until it first stagnates it is plain
+/// CMA-ES.
 pub struct RestartingCmaEs {
     run: CmaEs,
     sigma: f64,
@@ -96,6 +104,12 @@ pub struct RestartingCmaEs {
     /// The current run's best cost, and its generations since it last improved.
     run_best: f64,
     stale: usize,
+    /// The lowest cost told and its point, over every run (where a local restart starts).
+    best: (f64, Vec<f64>),
+    /// The batch in flight, to know the point of each cost told.
+    asked: Vec<Vec<f64>>,
+    /// The population of the last restart from a uniform point (the first run's before any).
+    global_lambda: usize,
     rng: ChaCha8Rng,
 }
 
@@ -113,12 +127,15 @@ impl RestartingCmaEs {
     /// as [`Self::new`]'s do, at step size `sigma`.
     pub fn continuing(run: CmaEs, run_best: f64, sigma: f64, seed: u64) -> Self {
         Self {
-            run,
             sigma,
             seed,
             restarts: 0,
             run_best,
             stale: 0,
+            best: (f64::INFINITY, run.mean.to_vec()),
+            asked: Vec::new(),
+            global_lambda: run.lambda,
+            run,
             rng: ChaCha8Rng::seed_from_u64(seed.wrapping_add(0x5eed_0000)),
         }
     }
@@ -140,13 +157,28 @@ impl Optimizer for RestartingCmaEs {
     }
 
     fn ask(&mut self) -> Vec<Vec<f64>> {
-        self.run.ask()
+        self.asked = self.run.ask();
+        self.asked.clone()
     }
 
     fn tell(&mut self, costs: &[f64]) {
         self.run.tell(costs);
-        let best = costs.iter().copied().fold(f64::INFINITY, f64::min);
-        if best < self.run_best - 1e-3 * self.run_best.abs() {
+        let (i, best) = costs
+            .iter()
+            .copied()
+            .enumerate()
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .unwrap_or((0, f64::INFINITY));
+        if best < self.best.0 {
+            self.best = (best, self.asked[i].clone());
+        }
+        // Before a run's first finite cost, any finite one is an improvement (∞ − ∞ is NaN).
+        let improvement = if self.run_best.is_finite() {
+            self.run_best - 1e-3 * self.run_best.abs()
+        } else {
+            f64::INFINITY
+        };
+        if best < improvement {
             (self.run_best, self.stale) = (best, 0);
         } else {
             self.stale += 1;
@@ -154,10 +186,23 @@ impl Optimizer for RestartingCmaEs {
         let step = self.run.sigma * self.run.scales.iter().copied().fold(0.0, f64::max);
         if self.stale >= STALL_GENERATIONS || step < CONVERGED_STEP {
             self.restarts += 1;
-            let start: Vec<f64> = (0..self.run.n).map(|_| self.rng.random_range(-1.0..=1.0)).collect();
-            let lambda = 2 * self.run.lambda;
-            tracing::debug!(restarts = self.restarts, lambda, "CMA-ES stagnated: restarting");
-            self.run = CmaEs::with_population(&start, self.sigma, self.seed + self.restarts, lambda);
+            let seed = self.seed + self.restarts;
+            let local = self.restarts % 2 == 1;
+            self.run = if local {
+                let start: Vec<f64> = self.best.1.iter().map(|v| v.clamp(-1.0, 1.0)).collect();
+                CmaEs::new(&start, LOCAL_SIGMA, seed)
+            } else {
+                let start: Vec<f64> = (0..self.run.n).map(|_| self.rng.random_range(-1.0..=1.0)).collect();
+                self.global_lambda *= 2;
+                CmaEs::with_population(&start, self.sigma, seed, self.global_lambda)
+            };
+            tracing::debug!(
+                restarts = self.restarts,
+                local,
+                lambda = self.run.lambda,
+                best = self.best.0,
+                "CMA-ES stagnated: restarting"
+            );
             (self.run_best, self.stale) = (f64::INFINITY, 0);
         }
     }
@@ -648,6 +693,45 @@ mod tests {
             "best {best} after {} restarts",
             restarting.restarts()
         );
+    }
+
+    #[test]
+    fn a_run_that_keeps_improving_does_not_restart() {
+        // Each generation beats the last on a sphere; a run stops only when it stagnates.
+        let centre = [0.3, -0.5, 0.7, 0.1, -0.2, 0.4, -0.8, 0.6, 0.0, -0.3];
+        let mut opt = RestartingCmaEs::new(&[0.0; 10], 0.4, 1);
+        let evaluations = 60 * opt.population();
+        let best = minimise(&mut opt, &centre, evaluations);
+        assert_eq!(opt.restarts(), 0, "restarted while improving (best {best})");
+        assert!(best < 1e-3, "best {best}");
+    }
+
+    #[test]
+    fn restarts_alternate_between_the_best_point_so_far_and_a_uniform_one() {
+        // One lucky point in the first generation, then nothing better: the run stagnates.
+        let mut opt = RestartingCmaEs::new(&[0.0; 4], 0.4, 5);
+        let first = opt.ask();
+        let mut costs = vec![1.0; first.len()];
+        costs[3] = 0.2;
+        opt.tell(&costs);
+        let flat = |opt: &mut RestartingCmaEs| {
+            let n = opt.ask().len();
+            opt.tell(&vec![1.0; n]);
+        };
+        for _ in 0..STALL_GENERATIONS {
+            flat(&mut opt);
+        }
+        assert_eq!(opt.restarts(), 1);
+        let lucky: Vec<f64> = first[3].iter().map(|v| v.clamp(-1.0, 1.0)).collect();
+        assert_eq!(opt.run.mean.to_vec(), lucky, "a local restart starts at the best point");
+        // The tutorial's population in 4 dimensions: 4 + ⌊3 ln 4⌋.
+        assert_eq!((opt.run.sigma, opt.run.lambda), (LOCAL_SIGMA, 8));
+        let lambda = opt.run.lambda;
+        while opt.restarts() == 1 {
+            flat(&mut opt);
+        }
+        assert_ne!(opt.run.mean.to_vec(), lucky, "the next restart is from a uniform point");
+        assert_eq!((opt.run.sigma, opt.run.lambda), (0.4, 2 * lambda));
     }
 
     #[test]
