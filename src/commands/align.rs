@@ -218,12 +218,14 @@ impl fmt::Display for AlignReport {
             let how = if r.converged { "converged" } else { "iterations used up" };
             writeln!(
                 f,
-                "refined at {}×{}, {} spp over {} renders ({} iterations, {how}): {d} {:.5} → {:.5}",
+                "refined at {}×{}, {} spp over {} renders ({} iterations, {how}): {} {:.5} → {:.5}",
                 r.resolution.0,
                 r.resolution.1,
                 r.samples,
                 r.renders,
                 r.iterations.len(),
+                // Its own reward's (`vias` for `vias-exposure`), not the search's.
+                self.reward.refined_on().distance_name(),
                 r.start_distance,
                 r.best_distance
             )?;
