@@ -71,7 +71,9 @@ pub struct Refinement {
     pub resolution: (u32, u32),
     pub samples: u32,
     pub renders: usize,
-    /// The distance at the start point, at this setting.
+    /// Where it started (a search's best) and that point's distance at this
+    /// setting: beside `best_params`, what the refinement changed.
+    pub start_params: Physical,
     pub start_distance: f64,
     pub best_distance: f64,
     pub best_params: Physical,
@@ -117,6 +119,7 @@ pub fn refine(
         resolution: renderer.size(),
         samples: spec.render.samples,
         renders: 0,
+        start_params: start.clone(),
         start_distance: f64::NAN,
         best_distance: f64::INFINITY,
         best_params: start.clone(),

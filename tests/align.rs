@@ -219,6 +219,8 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
                 refinement["best_distance"].as_f64().unwrap(),
             );
             assert!(best <= start && best >= 0.0, "{refinement}");
+            // It starts from the search's best, which align.json keeps beside the refinement's.
+            assert_eq!(refinement["start_params"].as_object().map(|o| o.len()), Some(10), "{refinement}");
             // best_params.json holds the refinement's best, not the search's.
             assert_eq!(best_params_of(&out), refinement["best_params"]);
             assert!(out.join("search/refine/renders/best-refined.png").is_file());
