@@ -481,7 +481,39 @@ pub struct SearchResult {
     /// The best point's own noise and the target's, when the objective
     /// matches the noise.
     pub noise_match: Option<NoiseMatch>,
+    /// The last new bests re-scored at [`VERIFY_SEEDS`] (`best_kl` is then
+    /// the chosen one's mean there); none at budgets under
+    /// [`VERIFY_SHARE`] × [`VERIFY_SEEDS`]'s length.
+    pub verification: Vec<Verified>,
 }
+
+/// A search's new best re-scored at [`VERIFY_SEEDS`].
+#[derive(Debug, Clone, Serialize)]
+pub struct Verified {
+    /// Its one render's distance in the search.
+    pub search_distance: f64,
+    /// At each of the seeds.
+    pub distances: Vec<f64>,
+    pub mean: f64,
+    pub params: Physical,
+}
+
+/// The seeds of the search's renders start here, one of its own each: with
+/// one seed for every render, a search minimises the distance plus that
+/// seed's frozen noise field, whose minimum is not the distance's (measured:
+/// BENCHMARKS.md, "Fresh seeds"). Far from the bench's target seeds
+/// (1000 + k, 1500 + k) and from [`VERIFY_SEEDS`].
+const SEARCH_SEEDS: u64 = 100_000;
+/// The seeds at which a search's last new bests, and [`distance_at`]'s
+/// points, are re-scored: the same for each, so that they are compared
+/// paired, and apart from the search's, so that none gains by its noise
+/// having been picked.
+pub const VERIFY_SEEDS: [u64; 4] = [900_000, 900_001, 900_002, 900_003];
+/// How many of the last new bests are re-scored.
+const CANDIDATES: usize = 4;
+/// The re-scoring takes at most 1 / this of the budget (`CANDIDATES` × 4
+/// seeds = 16 renders from a budget of 320; one candidate from 80).
+const VERIFY_SHARE: usize = 20;
 
 impl SearchResult {
     /// The best parameters found within the first `budget` renders.
@@ -493,7 +525,10 @@ impl SearchResult {
 /// Runs `optimizer` for `budget` renders on `renderer`, scoring each render
 /// by the objective's distance to its target (`best_kl`: the KL for the
 /// paper's histogram). When the objective matches the noise, each "render" is
-/// a pair with half the samples each ([`Objective::distance_of_pair`]).
+/// a pair with half the samples each ([`Objective::distance_of_pair`]). Each
+/// render has a seed of its own; the last renders of the budget re-score the
+/// last new bests at [`VERIFY_SEEDS`] and keep the lowest mean, since a best
+/// of many noisy renders is partly its noise's.
 pub fn run_search(
     optimizer: &mut dyn Optimizer,
     renderer: &Renderer,
@@ -512,18 +547,22 @@ pub fn run_search(
         best_so_far: Vec::new(),
         improvements: Vec::new(),
         noise_match: None,
+        verification: Vec::new(),
     };
-    while result.renders < budget {
+    let candidates = (budget / VERIFY_SHARE / VERIFY_SEEDS.len()).min(CANDIDATES);
+    let searched = budget - candidates * VERIFY_SEEDS.len();
+    while result.renders < searched {
         let mut batch = optimizer.ask();
         // The last batch is cut to the budget; an optimizer that needs the
         // whole batch told gets the cut points at infinite cost.
         let asked = batch.len();
-        batch.truncate(budget - result.renders);
+        batch.truncate(searched - result.renders);
         let params: Vec<Physical> =
             batch.iter().map(|a| scene.physical_from_action(a)).collect::<Result<_, ParamError>>()?;
+        let seeds: Vec<u64> = (0..batch.len()).map(|k| SEARCH_SEEDS + (result.renders + k) as u64).collect();
         let mut costs = Vec::with_capacity(asked);
         for (k, ((a, p), s)) in
-            batch.iter().zip(&params).zip(score(renderer, objective, &params)?).enumerate()
+            batch.iter().zip(&params).zip(score(renderer, objective, &params, &seeds)?).enumerate()
         {
             // A reward that leaves the exposure free: the light takes it up,
             // so the point kept is the scene that renders at the fitted exposure.
@@ -544,16 +583,68 @@ pub fn run_search(
         bar.set_message(format!("{}: best KL {:.4}", optimizer.name(), result.best_kl));
     }
     bar.finish_and_clear();
+    if candidates > 0 {
+        verify(renderer, objective, &mut result, candidates)?;
+    }
     tracing::info!(method = %result.method, renders = result.renders, best_kl = result.best_kl, "search done");
     Ok(result)
 }
 
-/// The objective's distance at `params` as a search would have scored them
-/// there (the same seeds and samples; a pair when the noise is matched): set
-/// beside a search's best, it tells a search that missed the truth (the
-/// truth scores lower) from an objective that prefers another scene.
+/// Re-scores the last `candidates` new bests of `result` at [`VERIFY_SEEDS`]
+/// and makes the lowest mean its best: the best render's distance, one draw
+/// of its noise picked as the lowest of many, is optimistic, and the more so
+/// the noisier the point.
+fn verify(
+    renderer: &Renderer,
+    objective: &Objective,
+    result: &mut SearchResult,
+    candidates: usize,
+) -> Result<(), TwinError> {
+    let picked: Vec<(f64, Physical)> =
+        result.improvements.iter().rev().take(candidates).map(|(_, d, p)| (*d, p.clone())).collect();
+    let mut best: Option<(f64, PathBuf, Option<NoiseMatch>)> = None;
+    for (search_distance, params) in picked {
+        let points = score_at_verify_seeds(renderer, objective, &params)?;
+        let distances: Vec<f64> = points.iter().map(|p| p.distance).collect();
+        let mean = distances.iter().sum::<f64>() / distances.len() as f64;
+        result.renders += distances.len();
+        if best.as_ref().is_none_or(|(b, _, _)| mean < *b) {
+            let first = points.into_iter().next().expect("a point per seed");
+            std::fs::copy(&first.image, &result.best_image)
+                .map_err(|source| TwinError::Io { path: result.best_image.clone(), source })?;
+            best = Some((mean, result.best_image.clone(), first.noise));
+            result.best_params = params.clone();
+        }
+        result.verification.push(Verified { search_distance, distances, mean, params });
+    }
+    let (mean, _, noise) = best.expect("at least one candidate");
+    (result.best_kl, result.noise_match) = (mean, noise);
+    result.best_so_far.push((result.renders, result.best_kl));
+    tracing::info!(
+        candidates,
+        best = result.best_kl,
+        "the last new bests re-scored at the verification seeds"
+    );
+    Ok(())
+}
+
+/// One point rendered and scored at each of [`VERIFY_SEEDS`].
+fn score_at_verify_seeds(
+    renderer: &Renderer,
+    objective: &Objective,
+    params: &Physical,
+) -> Result<Vec<Point>, TwinError> {
+    score(renderer, objective, &vec![params.clone(); VERIFY_SEEDS.len()], &VERIFY_SEEDS)
+}
+
+/// The objective's distance at `params` as a search's verification scores
+/// its candidates (the mean at [`VERIFY_SEEDS`], the search's samples; pairs
+/// when the noise is matched): set beside a search's verified best, it tells
+/// a search that missed the truth (the truth scores lower) from an objective
+/// that prefers another scene.
 pub fn distance_at(renderer: &Renderer, objective: &Objective, params: &Physical) -> Result<f64, TwinError> {
-    Ok(score(renderer, objective, std::slice::from_ref(params))?[0].distance)
+    let points = score_at_verify_seeds(renderer, objective, params)?;
+    Ok(points.iter().map(|p| p.distance).sum::<f64>() / points.len() as f64)
 }
 
 /// One point of a search, scored.
@@ -565,14 +656,21 @@ struct Point {
     exposure: Option<f64>,
 }
 
-/// Renders and scores a batch: one render per point, or, when the objective
-/// matches the noise, a pair ([`pair_jobs`]) whose mean is the point's image.
-fn score(renderer: &Renderer, objective: &Objective, params: &[Physical]) -> Result<Vec<Point>, TwinError> {
+/// Renders and scores a batch, each point at its seed: one render per
+/// point, or, when the objective matches the noise, a pair ([`pair_jobs`])
+/// whose mean is the point's image.
+fn score(
+    renderer: &Renderer,
+    objective: &Objective,
+    params: &[Physical],
+    seeds: &[u64],
+) -> Result<Vec<Point>, TwinError> {
     if !objective.is_noise_matched() {
         let jobs = params
             .iter()
+            .zip(seeds)
             .enumerate()
-            .map(|(i, p)| RenderJob::new(p.clone(), format!("search{i}.png"), 0))
+            .map(|(i, (p, &seed))| RenderJob::new(p.clone(), format!("search{i}.png"), seed))
             .collect();
         let scored = renderer.score(objective, jobs)?;
         return Ok(scored
@@ -585,8 +683,12 @@ fn score(renderer: &Renderer, objective: &Objective, params: &[Physical]) -> Res
             })
             .collect());
     }
-    let jobs =
-        params.iter().enumerate().flat_map(|(i, p)| pair_jobs(renderer, p, &format!("search{i}"))).collect();
+    let jobs = params
+        .iter()
+        .zip(seeds)
+        .enumerate()
+        .flat_map(|(i, (p, &seed))| pair_jobs(renderer, p, &format!("search{i}"), [2 * seed, 2 * seed + 1]))
+        .collect();
     let rendered = renderer.render(jobs)?;
     rendered
         .chunks(2)
@@ -605,10 +707,10 @@ fn score(renderer: &Renderer, objective: &Objective, params: &[Physical]) -> Res
 }
 
 /// Two renders of one point with half the scene's samples each and Cycles
-/// (and camera) seeds 0 and 1: `{stem}a.png`, `{stem}b.png`.
-fn pair_jobs(renderer: &Renderer, params: &Physical, stem: &str) -> [RenderJob; 2] {
+/// (and camera) `seeds`: `{stem}a.png`, `{stem}b.png`.
+fn pair_jobs(renderer: &Renderer, params: &Physical, stem: &str, seeds: [u64; 2]) -> [RenderJob; 2] {
     let half = (renderer.scene().render.samples / 2).max(1);
-    [("a", 0), ("b", 1)].map(|(tag, seed)| RenderJob {
+    [("a", seeds[0]), ("b", seeds[1])].map(|(tag, seed)| RenderJob {
         samples: Some(half),
         ..RenderJob::new(params.clone(), format!("{stem}{tag}.png"), seed)
     })
@@ -623,7 +725,8 @@ pub fn match_noise(
     objective: &mut Objective,
     target: &TargetNoise,
 ) -> Result<NoiseMatch, TwinError> {
-    let rendered = renderer.render(pair_jobs(renderer, &renderer.scene().defaults(), "noise-").into())?;
+    let rendered =
+        renderer.render(pair_jobs(renderer, &renderer.scene().defaults(), "noise-", [0, 1]).into())?;
     let [a, b] = [&rendered[0].path, &rendered[1].path].map(|p| crate::twin::load_rgb(p));
     let scoring = |source| TwinError::Objective { path: rendered[1].path.clone(), source };
     let (_, at_start) = objective.pair_noise(&a?, &b?).map_err(scoring)?;

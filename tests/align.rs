@@ -320,6 +320,38 @@ fn align_searches_at_the_scenes_search_samples_and_shows_the_best_at_its_samples
 }
 
 #[test]
+fn a_search_re_scores_its_best_at_other_seeds_and_keeps_that_mean() {
+    let Some(blender) = blender() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let scene = ci_scene(d, 64, 48, 4);
+    let target = d.join("target.png");
+    image::RgbImage::from_pixel(64, 48, image::Rgb([90, 90, 90])).save(&target).unwrap();
+    let (out, mesh) = (d.join("out"), small_mesh(d));
+    let mut args = vec!["--json", "align", "--blender", blender.to_str().unwrap(), "--no-identify"];
+    args.extend(["--scene", scene.to_str().unwrap(), "--mesh", mesh.to_str().unwrap(), "--budget", "80"]);
+    args.extend(["--method", "random", "--workers", "2"]);
+    args.extend(["--target", target.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let o = tgv(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    // 80 renders: 76 searched, then its last new best at 4 other seeds.
+    assert_eq!(report["renders"], 80, "{report}");
+    let verified = report["verification"].as_array().unwrap();
+    assert_eq!(verified.len(), 1, "{report}");
+    let distances: Vec<f64> =
+        verified[0]["distances"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    assert_eq!(distances.len(), 4);
+    // Other seeds, other noise: the four renders of one point score apart.
+    assert!(distances.iter().any(|&x| x != distances[0]), "{distances:?}");
+    let mean = distances.iter().sum::<f64>() / 4.0;
+    let best = report["best_distance"].as_f64().unwrap();
+    assert!((best - mean).abs() < 1e-9, "best {best}, mean {mean}");
+    assert_eq!(report["convergence"].as_array().unwrap().last().unwrap(), &serde_json::json!([80, best]));
+    assert_eq!(best_params_of(&out), verified[0]["params"]);
+}
+
+#[test]
 fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();

@@ -138,8 +138,13 @@ pub struct AlignReport {
     pub renders: usize,
     pub search_resolution: (u32, u32),
     pub search_samples: u32,
-    /// The reward's distance of the best search render to the target.
+    /// The reward's distance of the search's best to the target: the mean
+    /// at the verification seeds when `verification` is not empty, else its
+    /// one render's.
     pub best_distance: f64,
+    /// The search's last new bests re-scored at [`crate::search::VERIFY_SEEDS`]
+    /// (from a budget of 80), the chosen one the lowest mean.
+    pub verification: Vec<crate::search::Verified>,
     /// At the scene's full size: the distance of the reward a refinement
     /// minimises (`vias` for `vias-exposure`, so that the brightness counts
     /// where the lights could not take the exposure up) and the paper's KL.
@@ -203,6 +208,16 @@ impl fmt::Display for AlignReport {
             self.search_resolution.0,
             self.search_resolution.1,
         )?;
+        if let Some(chosen) = self.verification.iter().find(|v| v.mean == self.best_distance) {
+            writeln!(
+                f,
+                "  (the mean of {} renders at other seeds: its search render scored {:.5}; \
+                 {} new bests re-scored)",
+                chosen.distances.len(),
+                chosen.search_distance,
+                self.verification.len()
+            )?;
+        }
         if let Some(s) = &self.policy_start {
             match (s.bank_target, s.bank_distance, &s.note) {
                 (Some(i), Some(distance), _) => writeln!(
@@ -493,6 +508,7 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
         search_resolution: search_size,
         search_samples,
         best_distance: found.best_kl,
+        verification: found.verification.clone(),
         full_size_distance: full.distance,
         full_size_kl: full.kl,
         best_params,
@@ -612,6 +628,7 @@ fn ppo_search(
         best_so_far: curve,
         improvements,
         noise_match: None,
+        verification: Vec::new(),
     };
     Ok((found, env.into_renderer()))
 }
@@ -802,6 +819,7 @@ fn policy_search(
         best_so_far: curve,
         improvements,
         noise_match: None,
+        verification: Vec::new(),
     };
     Ok((found, env.into_renderer(), started))
 }
