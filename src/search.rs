@@ -602,22 +602,22 @@ fn verify(
 ) -> Result<(), TwinError> {
     let picked: Vec<(f64, Physical)> =
         result.improvements.iter().rev().take(candidates).map(|(_, d, p)| (*d, p.clone())).collect();
-    let mut best: Option<(f64, PathBuf, Option<NoiseMatch>)> = None;
+    let mut best: Option<(f64, Option<NoiseMatch>)> = None;
     for (search_distance, params) in picked {
         let points = score_at_verify_seeds(renderer, objective, &params)?;
-        let distances: Vec<f64> = points.iter().map(|p| p.distance).collect();
-        let mean = distances.iter().sum::<f64>() / distances.len() as f64;
-        result.renders += distances.len();
-        if best.as_ref().is_none_or(|(b, _, _)| mean < *b) {
-            let first = points.into_iter().next().expect("a point per seed");
+        let mean = mean_distance(&points);
+        result.renders += points.len();
+        if best.as_ref().is_none_or(|(b, _)| mean < *b) {
+            let first = &points[0];
             std::fs::copy(&first.image, &result.best_image)
                 .map_err(|source| TwinError::Io { path: result.best_image.clone(), source })?;
-            best = Some((mean, result.best_image.clone(), first.noise));
-            result.best_params = params.clone();
+            (best, result.best_params) = (Some((mean, first.noise.clone())), params.clone());
         }
+        let distances = points.iter().map(|p| p.distance).collect();
         result.verification.push(Verified { search_distance, distances, mean, params });
     }
-    let (mean, _, noise) = best.expect("at least one candidate");
+    // No finite distance, no new best: nothing was re-scored.
+    let Some((mean, noise)) = best else { return Ok(()) };
     (result.best_kl, result.noise_match) = (mean, noise);
     result.best_so_far.push((result.renders, result.best_kl));
     tracing::info!(
@@ -637,14 +637,17 @@ fn score_at_verify_seeds(
     score(renderer, objective, &vec![params.clone(); VERIFY_SEEDS.len()], &VERIFY_SEEDS)
 }
 
+fn mean_distance(points: &[Point]) -> f64 {
+    points.iter().map(|p| p.distance).sum::<f64>() / points.len() as f64
+}
+
 /// The objective's distance at `params` as a search's verification scores
 /// its candidates (the mean at [`VERIFY_SEEDS`], the search's samples; pairs
 /// when the noise is matched): set beside a search's verified best, it tells
 /// a search that missed the truth (the truth scores lower) from an objective
 /// that prefers another scene.
 pub fn distance_at(renderer: &Renderer, objective: &Objective, params: &Physical) -> Result<f64, TwinError> {
-    let points = score_at_verify_seeds(renderer, objective, params)?;
-    Ok(points.iter().map(|p| p.distance).sum::<f64>() / points.len() as f64)
+    Ok(mean_distance(&score_at_verify_seeds(renderer, objective, params)?))
 }
 
 /// One point of a search, scored.
