@@ -21,4 +21,5 @@ pub mod report;
 pub mod rl;
 mod runtime;
 pub mod search;
+pub mod surrogate;
 pub mod twin;

@@ -332,7 +332,16 @@ pub fn bench_recovery(
                 .map(|stage| (format!("{}, {stage}, {targets} targets", run.label(setting)), Vec::new()))
         })
         .collect();
-    for (k, truth) in draw_targets(&spec, targets)?.iter().enumerate() {
+    let truths = draw_targets(&spec, targets)?;
+    // Each truth beside its target (search/target{k}.png), all first, for
+    // `align --target-params` by hand.
+    for (k, truth) in truths.iter().enumerate() {
+        crate::io_util::write_atomically(&dir.join("search").join(format!("target{k}_params.json")), |w| {
+            serde_json::to_writer_pretty(&mut *w, truth)?;
+            std::io::Write::write_all(w, b"\n")
+        })?;
+    }
+    for (k, truth) in truths.iter().enumerate() {
         let seed = 1000 + k as u64;
         let target_job = |name: &str, samples: u32| RenderJob {
             samples: Some(samples),
