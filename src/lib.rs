@@ -21,5 +21,4 @@ pub mod report;
 pub mod rl;
 mod runtime;
 pub mod search;
-pub mod surrogate;
 pub mod twin;

@@ -481,30 +481,17 @@ pub struct SearchResult {
     /// The best point's own noise and the target's, when the objective
     /// matches the noise.
     pub noise_match: Option<NoiseMatch>,
-    /// The last new bests re-scored at [`VERIFY_SEEDS`], then the minimum of
-    /// the quadratic fitted to a design about the best of them (`best_kl` is
-    /// the chosen one's mean there); none at budgets under [`VERIFY_SHARE`]
-    /// × [`VERIFY_SEEDS`]'s length.
+    /// The last new bests re-scored at [`VERIFY_SEEDS`] (`best_kl` is then
+    /// the chosen one's mean there); none at budgets under
+    /// [`VERIFY_SHARE`] × [`VERIFY_SEEDS`]'s length.
     pub verification: Vec<Verified>,
 }
 
-/// What a re-scored candidate is.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Candidate {
-    /// One of the search's last new bests.
-    NewBest,
-    /// The minimum of the quadratic fitted to the costs of a design about the
-    /// best new best ([`crate::surrogate`]), which no search render scored.
-    Surface,
-}
-
-/// A search's candidate re-scored at [`VERIFY_SEEDS`].
+/// A search's new best re-scored at [`VERIFY_SEEDS`].
 #[derive(Debug, Clone, Serialize)]
 pub struct Verified {
-    pub candidate: Candidate,
-    /// Its one render's distance in the search (none for the surface's minimum).
-    pub search_distance: Option<f64>,
+    /// Its one render's distance in the search.
+    pub search_distance: f64,
     /// At each of the seeds.
     pub distances: Vec<f64>,
     pub mean: f64,
@@ -522,8 +509,7 @@ const SEARCH_SEEDS: u64 = 100_000;
 /// paired, and apart from the search's, so that none gains by its noise
 /// having been picked.
 pub const VERIFY_SEEDS: [u64; 4] = [900_000, 900_001, 900_002, 900_003];
-/// How many candidates are re-scored: the last new bests, and the surface's
-/// minimum when there is a design.
+/// How many of the last new bests are re-scored.
 const CANDIDATES: usize = 4;
 /// The re-scoring takes at most 1 / this of the budget (`CANDIDATES` × 4
 /// seeds = 16 renders from a budget of 320; one candidate from 80).
@@ -565,194 +551,80 @@ pub fn run_search(
     };
     let candidates = (budget / VERIFY_SHARE / VERIFY_SEEDS.len()).min(CANDIDATES);
     let searched = budget - candidates * VERIFY_SEEDS.len();
-    // A design needs a candidate of its own beside the new bests.
-    let design = if candidates >= 2 { surface_design_size(searched, scene.action_dim()) } else { 0 };
-    let progress = |result: &SearchResult, stage: &str| {
-        bar.set_position(result.renders as u64);
-        bar.set_message(format!("{stage}: best KL {:.4}", result.best_kl));
-    };
-    while result.renders < searched - design {
+    while result.renders < searched {
         let mut batch = optimizer.ask();
         // The last batch is cut to the budget; an optimizer that needs the
         // whole batch told gets the cut points at infinite cost.
         let asked = batch.len();
-        batch.truncate(searched - design - result.renders);
-        let scored = score_batch(renderer, objective, result.renders, &batch)?;
-        let distances = keep_new_bests(&mut result, scored)?;
-        let mut costs: Vec<f64> = batch.iter().zip(&distances).map(|(a, &d)| boxed_cost(a, |_| d)).collect();
+        batch.truncate(searched - result.renders);
+        let params: Vec<Physical> =
+            batch.iter().map(|a| scene.physical_from_action(a)).collect::<Result<_, ParamError>>()?;
+        let seeds: Vec<u64> = (0..batch.len()).map(|k| SEARCH_SEEDS + (result.renders + k) as u64).collect();
+        let mut costs = Vec::with_capacity(asked);
+        for (k, ((a, p), s)) in
+            batch.iter().zip(&params).zip(score(renderer, objective, &params, &seeds)?).enumerate()
+        {
+            // A reward that leaves the exposure free: the light takes it up,
+            // so the point kept is the scene that renders at the fitted exposure.
+            let p = &s.exposure.map_or_else(|| p.clone(), |gain| scene.exposed(p, gain));
+            if s.distance < result.best_kl {
+                result.improvements.push((result.renders + k + 1, s.distance, p.clone()));
+                (result.best_kl, result.best_params, result.noise_match) = (s.distance, p.clone(), s.noise);
+                std::fs::copy(&s.image, &result.best_image)
+                    .map_err(|source| TwinError::Io { path: result.best_image.clone(), source })?;
+            }
+            costs.push(boxed_cost(a, |_| s.distance));
+        }
+        result.renders += batch.len();
         costs.resize(asked, f64::INFINITY);
         optimizer.tell(&costs);
         result.best_so_far.push((result.renders, result.best_kl));
-        progress(&result, optimizer.name());
-    }
-    let new_bests: Vec<_> = result
-        .improvements
-        .iter()
-        .rev()
-        .take(candidates - usize::from(design > 0))
-        .map(|(_, d, p)| (Candidate::NewBest, Some(*d), p.clone()))
-        .collect();
-    verify(renderer, objective, &mut result, new_bests)?;
-    // The design about the best so far, and its quadratic's minimum.
-    if design > 0 && result.best_kl.is_finite() {
-        let centre = scene.action_from_physical(&result.best_params)?;
-        let points = design_around(&centre, design, DESIGN_SEED);
-        let mut distances = Vec::with_capacity(points.len());
-        // Its renders inform the fit only: a lucky one would stand unverified.
-        for chunk in points.chunks(DESIGN_BATCH) {
-            let scored = score_batch(renderer, objective, result.renders, chunk)?;
-            result.renders += scored.len();
-            distances.extend(scored.iter().map(|(_, s)| s.distance));
-            result.best_so_far.push((result.renders, result.best_kl));
-            progress(&result, "design");
-        }
-        // Points that did not score (∞) say nothing of the expected cost's shape.
-        let (kept, costs): (Vec<Vec<f64>>, Vec<f64>) =
-            points.into_iter().zip(distances).filter(|(_, d)| d.is_finite()).unzip();
-        let surface = crate::surrogate::quadratic_minimum(&kept, &costs);
-        tracing::info!(points = kept.len(), fitted = surface.is_some(), "the design is scored");
-        if let Some(x) = surface {
-            verify(
-                renderer,
-                objective,
-                &mut result,
-                vec![(Candidate::Surface, None, scene.physical_from_action(&x)?)],
-            )?;
-        }
+        bar.set_position(result.renders as u64);
+        bar.set_message(format!("{}: best KL {:.4}", optimizer.name(), result.best_kl));
     }
     bar.finish_and_clear();
+    if candidates > 0 {
+        verify(renderer, objective, &mut result, candidates)?;
+    }
     tracing::info!(method = %result.method, renders = result.renders, best_kl = result.best_kl, "search done");
     Ok(result)
 }
 
-/// The share of a search's renders that a design about its best point
-/// takes at its end, for a quadratic fit ([`crate::surrogate`]): on a noisy
-/// sphere the fit's minimum lies 6 × nearer the centre than the lowest-cost
-/// point (the unit test below).
-const SURFACE_SHARE: f64 = 0.3;
-/// The design's standard deviation along each action axis (a tenth of each
-/// parameter's range): wide enough that the curvature shows above the
-/// noise. On the noisy sphere the minimum's distance from the centre was
-/// 0.057, 0.017 and 0.008 at 0.1, 0.2 and 0.4 (0.11 for the lowest-cost
-/// point); a real cost is quadratic over a narrower region than a sphere.
-const SURFACE_SPREAD: f64 = 0.2;
-/// The design is rendered in batches this large (progress, and what an
-/// interruption loses).
-const DESIGN_BATCH: usize = 20;
-/// The design's draws are their own: apart from every optimizer's seed.
-const DESIGN_SEED: u64 = 0xde5_1a9e;
-
-/// How many of `searched` renders the design takes in `dim` dimensions: its
-/// share, where that holds at least twice the quadratic's coefficients
-/// (132 in the shipped scenes' 10: from a budget of about 460), else none.
-fn surface_design_size(searched: usize, dim: usize) -> usize {
-    let share = (SURFACE_SHARE * searched as f64) as usize;
-    if share >= 2 * crate::surrogate::coefficients(dim) {
-        share
-    } else {
-        0
-    }
-}
-
-/// `count` actions drawn about `centre`, [`SURFACE_SPREAD`] along each axis,
-/// clipped to the box (where they are rendered).
-fn design_around(centre: &[f64], count: usize, seed: u64) -> Vec<Vec<f64>> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    (0..count)
-        .map(|_| {
-            centre
-                .iter()
-                .map(|c| {
-                    (c.clamp(-1.0, 1.0) + SURFACE_SPREAD * rng.sample::<f64, _>(StandardNormal))
-                        .clamp(-1.0, 1.0)
-                })
-                .collect()
-        })
-        .collect()
-}
-
-/// Renders and scores `batch` (actions) at the search seeds after `done`
-/// renders: each point's parameters (for a reward that leaves the exposure
-/// free, taken up into the light: the scene that renders at the fitted
-/// exposure) and its score.
-fn score_batch(
-    renderer: &Renderer,
-    objective: &Objective,
-    done: usize,
-    batch: &[Vec<f64>],
-) -> Result<Vec<(Physical, Point)>, TwinError> {
-    let scene = renderer.scene();
-    let params: Vec<Physical> =
-        batch.iter().map(|a| scene.physical_from_action(a)).collect::<Result<_, ParamError>>()?;
-    let seeds: Vec<u64> = (0..batch.len()).map(|k| SEARCH_SEEDS + (done + k) as u64).collect();
-    let points = score(renderer, objective, &params, &seeds)?;
-    Ok(params
-        .into_iter()
-        .zip(points)
-        .map(|(p, s)| (s.exposure.map_or_else(|| p.clone(), |gain| scene.exposed(&p, gain)), s))
-        .collect())
-}
-
-/// Counts `scored` (the batch after `result.renders`) into `result`, keeping
-/// each new best; their distances, in order.
-fn keep_new_bests(result: &mut SearchResult, scored: Vec<(Physical, Point)>) -> Result<Vec<f64>, TwinError> {
-    let mut distances = Vec::with_capacity(scored.len());
-    for (k, (p, s)) in scored.into_iter().enumerate() {
-        if s.distance < result.best_kl {
-            result.improvements.push((result.renders + k + 1, s.distance, p.clone()));
-            (result.best_kl, result.best_params, result.noise_match) = (s.distance, p, s.noise);
-            std::fs::copy(&s.image, &result.best_image)
-                .map_err(|source| TwinError::Io { path: result.best_image.clone(), source })?;
-        }
-        distances.push(s.distance);
-    }
-    result.renders += distances.len();
-    Ok(distances)
-}
-
-/// Re-scores `picked` (what each is, its search render's distance, its
-/// parameters) at [`VERIFY_SEEDS`] into `result.verification`, and makes
-/// the lowest mean there so far its best: the best render's distance, one
-/// draw of its noise picked as the lowest of many, is optimistic, and the
-/// more so the noisier the point.
+/// Re-scores the last `candidates` new bests of `result` at [`VERIFY_SEEDS`]
+/// and makes the lowest mean its best: the best render's distance, one draw
+/// of its noise picked as the lowest of many, is optimistic, and the more so
+/// the noisier the point.
 fn verify(
     renderer: &Renderer,
     objective: &Objective,
     result: &mut SearchResult,
-    picked: Vec<(Candidate, Option<f64>, Physical)>,
+    candidates: usize,
 ) -> Result<(), TwinError> {
-    let count = picked.len();
-    let mut best = result.verification.iter().map(|v| v.mean).fold(f64::INFINITY, f64::min);
-    for (candidate, search_distance, params) in picked {
+    let picked: Vec<(f64, Physical)> =
+        result.improvements.iter().rev().take(candidates).map(|(_, d, p)| (*d, p.clone())).collect();
+    let mut best: Option<(f64, Option<NoiseMatch>)> = None;
+    for (search_distance, params) in picked {
         let points = score_at_verify_seeds(renderer, objective, &params)?;
         let mean = mean_distance(&points);
         result.renders += points.len();
-        // A reward that leaves the exposure free: the surface's light takes
-        // up the exposure fitted at its seeds (a new best's has already).
-        let gains: Vec<f64> = points.iter().filter_map(|p| p.exposure).collect();
-        let params = match (candidate, gains.is_empty()) {
-            (Candidate::Surface, false) => {
-                let gain = (gains.iter().map(|g| g.ln()).sum::<f64>() / gains.len() as f64).exp();
-                renderer.scene().exposed(&params, gain)
-            }
-            _ => params,
-        };
-        if mean < best {
+        if best.as_ref().is_none_or(|(b, _)| mean < *b) {
             let first = &points[0];
             std::fs::copy(&first.image, &result.best_image)
                 .map_err(|source| TwinError::Io { path: result.best_image.clone(), source })?;
-            (best, result.best_kl, result.best_params, result.noise_match) =
-                (mean, mean, params.clone(), first.noise.clone());
+            (best, result.best_params) = (Some((mean, first.noise.clone())), params.clone());
         }
         let distances = points.iter().map(|p| p.distance).collect();
-        result.verification.push(Verified { candidate, search_distance, distances, mean, params });
+        result.verification.push(Verified { search_distance, distances, mean, params });
     }
-    // Nothing re-scored (a budget under 80, no finite distance): the search's best stands.
-    if count == 0 {
-        return Ok(());
-    }
+    // No finite distance, no new best: nothing was re-scored.
+    let Some((mean, noise)) = best else { return Ok(()) };
+    (result.best_kl, result.noise_match) = (mean, noise);
     result.best_so_far.push((result.renders, result.best_kl));
-    tracing::info!(count, best = result.best_kl, "candidates re-scored at the verification seeds");
+    tracing::info!(
+        candidates,
+        best = result.best_kl,
+        "the last new bests re-scored at the verification seeds"
+    );
     Ok(())
 }
 
@@ -968,35 +840,6 @@ mod tests {
         assert_eq!((opt.run.sigma, opt.run.lambda), (0.4, 2 * lambda));
     }
 
-    #[test]
-    fn on_a_noisy_sphere_the_surface_of_a_design_about_the_lowest_cost_point_lies_nearer_the_centre() {
-        // The noise is as large as the sphere 0.2 from its centre: the lowest
-        // of many costs is the luckiest draw, not the nearest point.
-        let centre = [0.3, -0.2, 0.5, 0.1];
-        let mut noise = ChaCha8Rng::seed_from_u64(7);
-        let mut cost = |x: &[f64]| sphere(x, &centre) + 0.04 * noise.sample::<f64, _>(StandardNormal);
-        let (mut surface, mut lowest) = (0.0, 0.0);
-        for seed in 0..10 {
-            let mut opt = CmaEs::new(&[0.0; 4], 0.4, seed);
-            let mut best = (f64::INFINITY, Vec::new());
-            for _ in 0..40 {
-                let xs = opt.ask();
-                let costs: Vec<f64> = xs.iter().map(|x| cost(x)).collect();
-                for (x, &c) in xs.iter().zip(&costs) {
-                    if c < best.0 {
-                        best = (c, x.clone());
-                    }
-                }
-                opt.tell(&costs);
-            }
-            let design = design_around(&best.1, 200, seed);
-            let costs: Vec<f64> = design.iter().map(|x| cost(x)).collect();
-            let fitted = crate::surrogate::quadratic_minimum(&design, &costs).unwrap();
-            surface += sphere(&fitted, &centre).sqrt();
-            lowest += sphere(&best.1, &centre).sqrt();
-        }
-        assert!(surface < 0.5 * lowest, "from the centre: surface {surface}, lowest {lowest}");
-    }
     #[test]
     fn multistart_scores_a_latin_hypercube_and_the_start_first() {
         let start = [0.2, -0.1, 0.0, 0.5];

@@ -320,63 +320,35 @@ fn align_searches_at_the_scenes_search_samples_and_shows_the_best_at_its_samples
 }
 
 #[test]
-fn a_search_re_scores_its_candidates_at_other_seeds_and_keeps_the_lowest_mean() {
+fn a_search_re_scores_its_best_at_other_seeds_and_keeps_that_mean() {
     let Some(blender) = blender() else { return };
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let scene = ci_scene(d, 64, 48, 4);
     let target = d.join("target.png");
     image::RgbImage::from_pixel(64, 48, image::Rgb([90, 90, 90])).save(&target).unwrap();
-    let mesh = small_mesh(d);
-    // Random search at 80 renders: 76 searched, its last new best re-scored
-    // at 4 seeds. CMA-ES at 480: 325 searched, its last 3 new bests
-    // re-scored (12), a design of 139 about the best of them, and the minimum
-    // of the design's quadratic re-scored (4).
-    let cases = [
-        ("random", 80, vec!["new-best"]),
-        ("cma-es", 480, vec!["new-best", "new-best", "new-best", "surface"]),
-    ];
-    for (method, budget, kinds) in cases {
-        let out = d.join(method);
-        let budget_arg = budget.to_string();
-        let mut args = vec!["--json", "align", "--blender", blender.to_str().unwrap(), "--no-identify"];
-        args.extend(["--scene", scene.to_str().unwrap(), "--mesh", mesh.to_str().unwrap()]);
-        args.extend(["--budget", &budget_arg, "--method", method, "--workers", "2"]);
-        args.extend(["--target", target.to_str().unwrap(), "--out", out.to_str().unwrap()]);
-        let o = tgv(&args);
-        assert!(o.status.success(), "{method}: {}", stderr(&o));
-        let report: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
-        assert_eq!(report["renders"], budget, "{report}");
-        let verified = report["verification"].as_array().unwrap();
-        let found: Vec<&str> = verified.iter().map(|v| v["candidate"].as_str().unwrap()).collect();
-        assert_eq!(found, kinds, "{report}");
-        let mut means = Vec::new();
-        for v in verified {
-            let distances: Vec<f64> =
-                v["distances"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
-            assert_eq!(distances.len(), 4);
-            // Other seeds, other noise: the four renders of one point score apart.
-            assert!(distances.iter().any(|&x| x != distances[0]), "{distances:?}");
-            let mean = distances.iter().sum::<f64>() / 4.0;
-            assert!((v["mean"].as_f64().unwrap() - mean).abs() < 1e-9, "{v}");
-            // A new best was scored by a search render, the surface's minimum by none.
-            assert_eq!(v["search_distance"].is_f64(), v["candidate"] == "new-best", "{v}");
-            means.push(v["mean"].as_f64().unwrap());
-        }
-        if method == "cma-es" {
-            // The design's first batch of 20 comes after the 3 new bests' re-scoring.
-            let curve = report["convergence"].as_array().unwrap();
-            assert!(curve.iter().any(|p| p[0] == 325 + 12 + 20), "{report}");
-        }
-        let chosen = (0..means.len()).min_by(|&a, &b| means[a].total_cmp(&means[b])).unwrap();
-        let best = report["best_distance"].as_f64().unwrap();
-        assert_eq!(best, means[chosen], "{report}");
-        assert_eq!(
-            report["convergence"].as_array().unwrap().last().unwrap(),
-            &serde_json::json!([budget, best])
-        );
-        assert_eq!(best_params_of(&out), verified[chosen]["params"]);
-    }
+    let (out, mesh) = (d.join("out"), small_mesh(d));
+    let mut args = vec!["--json", "align", "--blender", blender.to_str().unwrap(), "--no-identify"];
+    args.extend(["--scene", scene.to_str().unwrap(), "--mesh", mesh.to_str().unwrap(), "--budget", "80"]);
+    args.extend(["--method", "random", "--workers", "2"]);
+    args.extend(["--target", target.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let o = tgv(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    // 80 renders: 76 searched, then its last new best at 4 other seeds.
+    assert_eq!(report["renders"], 80, "{report}");
+    let verified = report["verification"].as_array().unwrap();
+    assert_eq!(verified.len(), 1, "{report}");
+    let distances: Vec<f64> =
+        verified[0]["distances"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    assert_eq!(distances.len(), 4);
+    // Other seeds, other noise: the four renders of one point score apart.
+    assert!(distances.iter().any(|&x| x != distances[0]), "{distances:?}");
+    let mean = distances.iter().sum::<f64>() / 4.0;
+    let best = report["best_distance"].as_f64().unwrap();
+    assert!((best - mean).abs() < 1e-9, "best {best}, mean {mean}");
+    assert_eq!(report["convergence"].as_array().unwrap().last().unwrap(), &serde_json::json!([80, best]));
+    assert_eq!(best_params_of(&out), verified[0]["params"]);
 }
 
 #[test]

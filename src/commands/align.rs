@@ -142,10 +142,8 @@ pub struct AlignReport {
     /// at the verification seeds when `verification` is not empty, else its
     /// one render's.
     pub best_distance: f64,
-    /// The search's last new bests and, from a budget of about 460, the
-    /// minimum of a design's quadratic, re-scored at
-    /// [`crate::search::VERIFY_SEEDS`] (from a budget of 80), the chosen one
-    /// the lowest mean.
+    /// The search's last new bests re-scored at [`crate::search::VERIFY_SEEDS`]
+    /// (from a budget of 80), the chosen one the lowest mean.
     pub verification: Vec<crate::search::Verified>,
     /// At the scene's full size: the distance of the reward a refinement
     /// minimises (`vias` for `vias-exposure`, so that the brightness counts
@@ -211,16 +209,12 @@ impl fmt::Display for AlignReport {
             self.search_resolution.1,
         )?;
         if let Some(chosen) = self.verification.iter().find(|v| v.mean == self.best_distance) {
-            let what = match chosen.search_distance {
-                Some(d) => format!("a new best of the search, whose search render scored {d:.5}"),
-                None => {
-                    "the quadratic fitted to the design about the best, which no search render scored".into()
-                }
-            };
             writeln!(
                 f,
-                "  (the mean of {} renders at other seeds of {what}; {} candidates re-scored)",
+                "  (the mean of {} renders at other seeds: its search render scored {:.5}; \
+                 {} new bests re-scored)",
                 chosen.distances.len(),
+                chosen.search_distance,
                 self.verification.len()
             )?;
         }

@@ -414,7 +414,7 @@ pub fn bench_recovery(
             search_renderer = back;
             let label = run.label(setting);
             // At each stage, the best within it; at the whole budget the search's
-            // chosen one (re-scored, or the design's), which need not be its last new best.
+            // chosen one (re-scored at other seeds), which need not be its last new best.
             let mut bests: Vec<Physical> = BUDGETS
                 .iter()
                 .map(|&b| {
