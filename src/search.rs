@@ -516,8 +516,13 @@ const CANDIDATES: usize = 4;
 const VERIFY_SHARE: usize = 20;
 
 impl SearchResult {
-    /// The best parameters found within the first `budget` renders.
+    /// The best parameters found within the first `budget` renders: the last
+    /// new best at or before it, or from the whole budget on the search's
+    /// chosen best (re-scored at other seeds), which need not be its last new best.
     pub fn best_within(&self, budget: usize) -> Option<&Physical> {
+        if budget >= self.renders && self.best_kl.is_finite() {
+            return Some(&self.best_params);
+        }
         self.improvements.iter().rev().find(|(n, _, _)| *n <= budget).map(|(_, _, p)| p)
     }
 }
@@ -838,6 +843,28 @@ mod tests {
         }
         assert_ne!(opt.run.mean.to_vec(), lucky, "the next restart is from a uniform point");
         assert_eq!((opt.run.sigma, opt.run.lambda), (0.4, 2 * lambda));
+    }
+
+    #[test]
+    fn the_best_within_the_whole_budget_is_the_chosen_one_not_the_last_new_best() {
+        let point = |v: f64| Physical::from([("sun_angle".to_string(), v)]);
+        let result = SearchResult {
+            method: "CMA-ES".into(),
+            reward: Reward::Regions,
+            renders: 100,
+            // The re-scoring chose the first new best: its mean at other seeds was the lowest.
+            best_kl: 0.9,
+            best_params: point(1.0),
+            best_image: PathBuf::new(),
+            best_so_far: Vec::new(),
+            improvements: vec![(10, 1.2, point(1.0)), (60, 0.8, point(2.0))],
+            noise_match: None,
+            verification: Vec::new(),
+        };
+        assert_eq!(result.best_within(5), None);
+        assert_eq!(result.best_within(59), Some(&point(1.0)));
+        assert_eq!(result.best_within(84), Some(&point(2.0)));
+        assert_eq!(result.best_within(100), Some(&point(1.0)));
     }
 
     #[test]

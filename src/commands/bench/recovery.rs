@@ -413,19 +413,9 @@ pub fn bench_recovery(
                 search(run.method, search_renderer, &objective, *BUDGETS.last().unwrap(), k as u64)?;
             search_renderer = back;
             let label = run.label(setting);
-            // At each stage, the best within it; at the whole budget the search's
-            // chosen one (re-scored at other seeds), which need not be its last new best.
-            let mut bests: Vec<Physical> = BUDGETS
-                .iter()
-                .map(|&b| {
-                    if b == found.renders {
-                        &found.best_params
-                    } else {
-                        found.best_within(b).unwrap_or(&found.best_params)
-                    }
-                })
-                .cloned()
-                .collect();
+            // At each stage, the best within it.
+            let mut bests: Vec<Physical> =
+                BUDGETS.iter().map(|&b| found.best_within(b).unwrap_or(&found.best_params).clone()).collect();
             // Below 1: the objective ranks the truth first and the search missed it;
             // above: the objective prefers a scene that is not the truth.
             let (at_truth, at_best, setting) = match (&refine_seen, run.refined) {
