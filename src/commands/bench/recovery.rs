@@ -333,8 +333,8 @@ pub fn bench_recovery(
         })
         .collect();
     let truths = draw_targets(&spec, targets)?;
-    // Each truth beside its target (search/target{k}.png), all first, for
-    // `align --target-params` by hand.
+    // Each truth beside its target (search/target{k}.png), all first, so that
+    // `align --target` by hand can be compared with it.
     for (k, truth) in truths.iter().enumerate() {
         crate::io_util::write_atomically(&dir.join("search").join(format!("target{k}_params.json")), |w| {
             serde_json::to_writer_pretty(&mut *w, truth)?;
