@@ -134,13 +134,16 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
     let refined = ["--refine", "2", "--refine-samples", "2", "--second-exposure", second.to_str().unwrap()];
     // Matched without a second exposure: the target's noise read from the target.
     let own_noise = ["--no-identify", "--noise-from-target"];
+    // The target's parameters known: each parameter's error in align.json.
+    let truth = ["--target-params", params.to_str().unwrap()];
+    let refined_truth = [&refined[..], &truth[..]].concat();
     let mut methods: Vec<(&str, &str, &[&str])> = vec![
-        ("cma-es", "cma-es", &[]),
+        ("cma-es", "cma-es", &truth),
         // The budget ends inside its design: what it scored is what it found.
         ("multistart", "multistart", &["--no-identify"]),
         ("random", "matched", &matched),
         ("cma-es", "own-noise", &own_noise),
-        ("cma-es", "refined", &refined),
+        ("cma-es", "refined", &refined_truth),
     ];
     if cfg!(feature = "rl") {
         methods.push(("ppo", "ppo", &["--no-identify"]));
@@ -189,6 +192,32 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
             assert_eq!(pair, [true, true]);
         } else {
             assert!(report["noise_match"].is_null());
+        }
+        let recovery = &report["recovery"];
+        if extra.contains(&"--target-params") {
+            assert_eq!(recovery["truth"]["sun_energy"], 5.5, "{recovery}");
+            let best = if name == "refined" { &recovery["refined"] } else { &recovery["search"] };
+            let errors = best["parameters"].as_array().unwrap();
+            assert_eq!(errors.len(), 10, "{recovery}");
+            let mut sum = 0.0;
+            for e in errors {
+                let (found, error) = (e["found"].as_f64().unwrap(), e["error"].as_f64().unwrap());
+                assert_eq!(found, best_params_of(&out)[e["name"].as_str().unwrap()], "{e}");
+                assert!((0.0..=1.0).contains(&error), "{e}");
+                sum += error;
+                // Counted over what the analysis at that point identifies.
+                assert!(e["identified"].is_boolean(), "{e}");
+            }
+            assert!((best["mean"].as_f64().unwrap() - sum / 10.0).abs() < 1e-12, "{best}");
+            if name == "refined" {
+                // The search's best is not where the refinement's analysis was made.
+                let search = recovery["search"]["parameters"].as_array().unwrap();
+                assert!(search.iter().all(|e| e.get("identified").is_none()), "{recovery}");
+            } else {
+                assert!(recovery["refined"].is_null());
+            }
+        } else {
+            assert!(recovery.is_null());
         }
         let refinement = &report["refinement"];
         if name == "refined" {
@@ -366,10 +395,18 @@ fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
     })
     .save(&one_via)
     .unwrap();
+    let bad = d.join("bad.json");
+    std::fs::write(&bad, r#"{"sun_energy": 99}"#).unwrap();
+    let missing = d.join("missing.json");
     let t = target.to_str().unwrap();
     let out = d.join("out");
     let o = out.to_str().unwrap();
-    let cases: [(Vec<&str>, &str); 13] = [
+    let cases: [(Vec<&str>, &str); 15] = [
+        (
+            vec!["--target-params", bad.to_str().unwrap()],
+            "bad.json: parameter 'sun_energy' = 99 is outside [0.5, 10]",
+        ),
+        (vec!["--target-params", missing.to_str().unwrap()], "missing.json"),
         (
             vec!["--second-exposure", small.to_str().unwrap()],
             "mask.png: the second exposure is (32, 24) pixels, the target (64, 48)",
@@ -414,8 +451,6 @@ fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
     assert!(!r.status.success() && stderr(&r).contains(message), "{}", stderr(&r));
     assert!(!out.exists(), "nothing written");
     // sensitivity checks its parameters and step before it writes or starts anything.
-    let bad = d.join("bad.json");
-    std::fs::write(&bad, r#"{"sun_energy": 99}"#).unwrap();
     for (extra, message) in [
         (vec!["--params", bad.to_str().unwrap()], "parameter 'sun_energy' = 99 is outside [0.5, 10]"),
         (vec!["--step", "0"], "--step 0 must be in (0, 0.25]"),

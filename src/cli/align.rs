@@ -84,6 +84,13 @@ pub struct AlignArgs {
     /// The micrograph to align to (PNG, JPEG, TIFF; cropped to the scene's field of view).
     #[arg(long)]
     target: PathBuf,
+    /// Where the target is synthetic: the parameters it was rendered from (a
+    /// name → value JSON map, as `render --params` reads; `bench --only
+    /// recovery` writes them as search/target{k}_params.json). The summary
+    /// and align.json's `recovery` then give each parameter's error as a
+    /// fraction of its range, over what the view identifies too.
+    #[arg(long, value_name = "PARAMS.json")]
+    target_params: Option<PathBuf>,
     /// Folder for best_params.json, best.png, aligned.png, convergence.png and align.json.
     #[arg(long)]
     out: PathBuf,
@@ -178,6 +185,7 @@ impl From<AlignArgs> for commands::AlignOptions {
             scene: a.scene,
             mesh: a.mesh,
             target: a.target,
+            target_params: a.target_params,
             out: a.out,
             method: a.method,
             reward: a.reward.unwrap_or(commands::DEFAULT_REWARD),

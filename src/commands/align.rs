@@ -16,7 +16,7 @@ use serde::Serialize;
 use super::sensitivity::{analyse_at, RewardAnalysis, STEP};
 #[cfg(feature = "rl")]
 use super::train::twin_ppo;
-use super::twin::{mesh_or_paper_via, scene_at_size, search_scene, strip_images};
+use super::twin::{mesh_or_paper_via, read_params, scene_at_size, search_scene, strip_images};
 use crate::io_util::write_atomically;
 use crate::refine::Refinement;
 use crate::report::figure::{LineChart, Mark, Series};
@@ -25,8 +25,8 @@ use crate::rl::{Ppo, TgvTwinEnv, TwinEnvOptions};
 use crate::search::{run_search, MultiStartCmaEs, Optimizer, RandomSearch, RestartingCmaEs, SearchResult};
 use crate::twin::identify::TOLERANCE;
 use crate::twin::{
-    self, load_rgb, Histogram, NoiseMatch, Objective, Physical, RenderJob, Renderer, RendererOptions, Reward,
-    Timeouts,
+    self, load_rgb, Histogram, NoiseMatch, Objective, Physical, Recovery, RenderJob, Renderer,
+    RendererOptions, Reward, Timeouts,
 };
 
 /// How the parameters are searched.
@@ -85,6 +85,9 @@ pub struct AlignOptions {
     /// Default: the paper's via, written into `out`.
     pub mesh: Option<PathBuf>,
     pub target: PathBuf,
+    /// The parameters the target was rendered from, where known (a synthetic
+    /// target): the report then gives each parameter's error.
+    pub target_params: Option<PathBuf>,
     pub out: PathBuf,
     pub method: Method,
     pub reward: Reward,
@@ -151,6 +154,8 @@ pub struct AlignReport {
     pub full_size_distance: f64,
     pub full_size_kl: f64,
     pub best_params: Physical,
+    /// With `--target-params`: the errors against the parameters the target was made from.
+    pub recovery: Option<AgainstTruth>,
     /// (renders so far, best distance so far).
     pub convergence: Vec<(usize, f64)>,
     /// With `--second-exposure`: the best point's own noise (from its pair of
@@ -173,6 +178,25 @@ pub struct AlignReport {
     pub device: twin::Device,
     pub seconds: f64,
     pub files: Vec<PathBuf>,
+}
+
+/// `align --target-params`: how far the parameters found are from the ones
+/// the target was rendered from, each as a fraction of its range.
+#[derive(Debug, Serialize)]
+pub struct AgainstTruth {
+    pub target_params: PathBuf,
+    pub truth: Physical,
+    /// The search's best; over what the analysis identifies when it was made there (not refined).
+    pub search: Recovery,
+    /// With `--refine`: the refined best, over what the refinement's analysis identifies.
+    pub refined: Option<Recovery>,
+}
+
+impl AgainstTruth {
+    /// The errors of `best_params` (the refined best where refined).
+    pub fn best(&self) -> &Recovery {
+        self.refined.as_ref().unwrap_or(&self.search)
+    }
 }
 
 /// Where `--method policy`'s first episode started.
@@ -264,10 +288,21 @@ impl fmt::Display for AlignReport {
             }
             None => Vec::new(),
         };
+        let best_errors = self.recovery.as_ref().map(AgainstTruth::best);
         for (name, value) in &self.best_params {
+            let truth = best_errors.and_then(|r| r.parameters.iter().find(|p| &p.name == name));
+            let truth = truth.map_or(String::new(), |p| {
+                format!("  truth {:>9.4}, {:>5.1} % of its range off", p.truth, 100.0 * p.error)
+            });
             let note =
                 if unidentified.contains(&name.as_str()) { "  (not identified by this view)" } else { "" };
-            writeln!(f, "  {name:<20} {value:>10.4}{note}")?;
+            writeln!(f, "  {name:<20} {value:>10.4}{truth}{note}")?;
+        }
+        if let Some(r) = &self.recovery {
+            let refined = r.refined.as_ref().map(|x| ("refined best", x));
+            for (what, e) in std::iter::once(("search's best", &r.search)).chain(refined) {
+                writeln!(f, "  against the truth ({}), the {what}: {e}", r.target_params.display())?;
+            }
         }
         if let Some(n) = &self.noise_match {
             writeln!(
@@ -449,6 +484,11 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
     let started = Instant::now();
     let scene = opts.scene.clone().unwrap_or_else(twin::default_scene);
     check(opts, &scene)?;
+    // Read before anything is written, so that a bad file leaves no folder behind.
+    let truth = match &opts.target_params {
+        Some(path) => Some((path, read_params(path, &twin::SceneSpec::load(&scene)?)?)),
+        None => None,
+    };
     std::fs::create_dir_all(opts.out.join("search"))
         .with_context(|| format!("creating {}", opts.out.display()))?;
     let search_scene = search_scene(&scene, &opts.out.join("search"), opts.resolution, opts.samples)?;
@@ -497,6 +537,21 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
     let best_params = refinement.as_ref().map_or(&found.best_params, |r| &r.best_params).clone();
     let full = FullSize::render(opts, &blender, &scene, &mesh, &best_params)?;
     let files = write_outputs(opts, (&found, search_size), refinement.as_ref(), &best_params, &full)?;
+    let recovery = match truth {
+        Some((path, truth)) => {
+            let spec = twin::SceneSpec::load(&scene)?;
+            let analysis = identifiability.as_ref().map(|a| &a.analysis);
+            // Refined, the analysis is the refinement's: it says nothing of the search's setting.
+            let at_search = if refinement.is_none() { analysis } else { None };
+            let search = Recovery::of(&spec, &truth, &found.best_params, at_search)?;
+            let refined = refinement
+                .as_ref()
+                .map(|r| Recovery::of(&spec, &truth, &r.best_params, analysis))
+                .transpose()?;
+            Some(AgainstTruth { target_params: path.clone(), truth, search, refined })
+        }
+        None => None,
+    };
     let report = AlignReport {
         target: opts.target.clone(),
         scene,
@@ -512,6 +567,7 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
         full_size_distance: full.distance,
         full_size_kl: full.kl,
         best_params,
+        recovery,
         convergence: found.best_so_far.clone(),
         noise_match: found.noise_match.clone(),
         refinement,

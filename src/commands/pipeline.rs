@@ -138,14 +138,15 @@ pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
     let (target, truth) = match &opts.target {
         Some(t) => (t.clone(), None),
         None => {
-            let (t, truth) = render_target(opts, &layout, &mut report)?;
-            (t, Some(truth))
+            let (t, params, truth) = render_target(opts, &layout, &mut report)?;
+            (t, Some((params, truth)))
         }
     };
     train_stages(opts, &layout, &target, &mut report)?;
     let cmp = compare_step(opts, &layout, &target, &mut report)?;
-    let aligned = align_step(opts, &layout, &target, &mut report)?;
-    if let Some(truth) = &truth {
+    let truth_params = truth.as_ref().map(|t| t.0.as_path());
+    let aligned = align_step(opts, &layout, (&target, truth_params), &mut report)?;
+    if let Some((_, truth)) = &truth {
         recovery_table(&layout, truth, &cmp, &aligned, &mut report)?;
     }
     dataset_step(opts, &layout, &mut report)?;
@@ -190,12 +191,12 @@ fn geometry_steps(out: &Path, report: &mut Report) -> Result<PathBuf> {
 }
 
 /// Steps 3–4: the target, rendered in the calibrated scene at parameters
-/// the optimisers never see.
+/// the optimisers never see: (the target, the parameters' file, them).
 fn render_target(
     opts: &PipelineOptions,
     layout: &Layout,
     report: &mut Report,
-) -> Result<(PathBuf, Physical)> {
+) -> Result<(PathBuf, PathBuf, Physical)> {
     let params =
         opts.target_params.clone().unwrap_or_else(|| twin::shipped("scenes/demo_target_params.json"));
     report.step(
@@ -215,7 +216,7 @@ fn render_target(
         .backend(opts.backend.clone());
     let (rendered, _) = Renderer::render_once(&renderer, job)?;
     report.add("![target](target.png)");
-    Ok((rendered.path, truth))
+    Ok((rendered.path, params, truth))
 }
 
 /// Steps 5–6: the ideal pitch, then the calibrated pitch with transfer.
@@ -329,11 +330,11 @@ fn compare_step(
 }
 
 /// Step 8: `align`, the command for a user's micrograph, at the same budget
-/// in the calibrated scene.
+/// in the calibrated scene (against the target's parameters where known).
 fn align_step(
     opts: &PipelineOptions,
     layout: &Layout,
-    target: &Path,
+    (target, target_params): (&Path, Option<&Path>),
     report: &mut Report,
 ) -> Result<AlignReport> {
     let budget = opts.baseline_budget.unwrap_or((opts.steps_stage1 + opts.steps_stage2) as usize);
@@ -344,6 +345,7 @@ fn align_step(
         scene: Some(layout.scene2.clone()),
         mesh: Some(layout.mesh.clone()),
         target: target.to_owned(),
+        target_params: target_params.map(Path::to_owned),
         out: out.clone(),
         method: Method::CmaEs,
         reward: super::DEFAULT_REWARD,
@@ -364,10 +366,11 @@ fn align_step(
     report.step(
         "8. Align the twin the way a user would on their micrograph: CMA-ES on the regions reward",
         &format!(
-            "tgv-twin align --scene {} --mesh {} --target {} --method cma-es --reward {} --budget {budget} --seed {} --out {}",
+            "tgv-twin align --scene {} --mesh {} --target {}{} --method cma-es --reward {} --budget {budget} --seed {} --out {}",
             layout.scene2.display(),
             layout.mesh.display(),
             target.display(),
+            target_params.map_or(String::new(), |p| format!(" --target-params {}", p.display())),
             super::DEFAULT_REWARD,
             opts.seed,
             out.display()
@@ -388,10 +391,6 @@ fn recovery_table(
     report: &mut Report,
 ) -> Result<()> {
     let spec = crate::twin::SceneSpec::load(&layout.scene2)?;
-    let fractions = |p: &Physical| -> Result<Vec<f64>> {
-        Ok(spec.fractions_from_physical(p)?.iter().map(|u| 100.0 * u).collect())
-    };
-    let t = fractions(truth)?;
     let mut rows: Vec<(String, &Physical)> =
         cmp.runs.iter().map(|r| (format!("PPO {}", r.stage), &r.params)).collect();
     rows.extend(cmp.baselines.iter().map(|b| (format!("{} ({})", b.method, b.reward), &b.best_params)));
@@ -403,11 +402,15 @@ fn recovery_table(
         "---|".repeat(names.len())
     );
     for (label, params) in rows {
-        let e: Vec<f64> = fractions(params)?.iter().zip(&t).map(|(a, b)| (a - b).abs()).collect();
-        let mean = e.iter().sum::<f64>() / e.len() as f64;
-        let worst = e.iter().copied().fold(0.0, f64::max);
-        let cells: Vec<String> = e.iter().map(|v| format!("{v:.0}")).collect();
-        let _ = writeln!(table, "| {label} | {mean:.1} | {worst:.1} | {} |", cells.join(" | "));
+        let r = crate::twin::Recovery::of(&spec, truth, params, None)?;
+        let cells: Vec<String> = r.parameters.iter().map(|p| format!("{:.0}", 100.0 * p.error)).collect();
+        let _ = writeln!(
+            table,
+            "| {label} | {:.1} | {:.1} | {} |",
+            100.0 * r.mean,
+            100.0 * r.worst,
+            cells.join(" | ")
+        );
     }
     report.step(
         "Parameter recovery: error of each method, in % of each parameter's range",

@@ -13,7 +13,7 @@ use crate::commands::{self, AlignOptions, Method, PolicyStart};
 use crate::report::figure::BarChart;
 use crate::rl::run::Conditioning;
 use crate::rl::PpoConfig;
-use crate::twin::{Physical, RenderJob, Renderer, RendererOptions, Reward, SceneSpec, Timeouts};
+use crate::twin::{Physical, Recovery, RenderJob, Renderer, RendererOptions, Reward, SceneSpec, Timeouts};
 
 /// Training steps of the conditioned policy.
 const TRAIN_STEPS: u64 = 4096;
@@ -206,7 +206,8 @@ impl Unseen<'_> {
                     policy,
                 )?;
                 kl += report.best_distance / rolls as f64;
-                error += 100.0 * parameter_error(self.spec, &report.best_params, truth) / rolls as f64;
+                error +=
+                    100.0 * Recovery::of(self.spec, truth, &report.best_params, None)?.mean / rolls as f64;
             }
             tracing::info!(target = k, tag, kl, error, "unseen target aligned");
             scores.kl.push(kl);
@@ -367,6 +368,7 @@ fn align_once(
         scene: Some(scene.to_owned()),
         mesh: Some(mesh.to_owned()),
         target: target.to_owned(),
+        target_params: None,
         out: out.to_owned(),
         method,
         reward: Reward::Histogram,
@@ -388,10 +390,4 @@ fn align_once(
 
 fn mean(v: &[f64]) -> f64 {
     v.iter().sum::<f64>() / v.len().max(1) as f64
-}
-
-/// The mean distance of `found` from `truth`, as a share of each parameter's range.
-fn parameter_error(spec: &SceneSpec, found: &Physical, truth: &Physical) -> f64 {
-    let n = spec.parameters.len() as f64;
-    spec.parameters.iter().map(|p| (found[&p.name] - truth[&p.name]).abs() / (p.max - p.min)).sum::<f64>() / n
 }

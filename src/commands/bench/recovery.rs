@@ -17,11 +17,10 @@ use crate::commands::align::{search, Method};
 use crate::commands::scene_at_size;
 use crate::commands::sensitivity::{analyse_at, STEP};
 use crate::report::figure::GroupedBars;
-use crate::twin::identify::Identifiability;
 use crate::twin::identify::TOLERANCE;
 use crate::twin::{
-    load_rgb, Histogram, Objective, Physical, RenderJob, Renderer, RendererOptions, Reward, SceneSpec,
-    TargetNoise,
+    load_rgb, Histogram, Objective, Physical, Recovery, RenderJob, Renderer, RendererOptions, Reward,
+    SceneSpec, TargetNoise,
 };
 
 /// Targets (by default), their seed, and the search's size and (by default) samples.
@@ -126,66 +125,12 @@ impl RecoveryRun {
     }
 }
 
-/// Errors of one search at one budget, fractions of the ranges.
-struct Errors {
-    per_parameter: Vec<f64>,
-    identified: Vec<bool>,
-    /// |error| of each unidentified parameter's combination, and whether it is identified.
-    combinations: Vec<(f64, bool)>,
-}
-
-impl Errors {
-    fn of(spec: &SceneSpec, truth: &Physical, found: &Physical, analysis: &Identifiability) -> Result<Self> {
-        let (t, f) = (spec.fractions_from_physical(truth)?, spec.fractions_from_physical(found)?);
-        let index =
-            |name: &str| analysis.parameters.iter().position(|p| p == name).expect("a scene parameter");
-        let combinations = analysis
-            .combinations
-            .iter()
-            .map(|c| ((c.value(|n| f[index(n)]) - c.value(|n| t[index(n)])).abs(), c.identifiable))
-            .collect();
-        Ok(Self {
-            per_parameter: t.iter().zip(&f).map(|(a, b)| (a - b).abs()).collect(),
-            identified: analysis.identifiable.clone(),
-            combinations,
-        })
-    }
-
-    fn recovered(&self) -> Recovered {
-        let (mean, worst) = Self::mean_and_worst(self.per_parameter.iter().copied());
-        let identified =
-            self.per_parameter.iter().zip(&self.identified).filter(|(_, ok)| **ok).map(|(v, _)| *v);
-        let (mean_identified, worst_identified) = Self::mean_and_worst(identified);
-        let combinations = self.combinations.iter().filter(|c| c.1).map(|c| c.0);
-        let worst_combination = Self::mean_and_worst(combinations).1;
-        Recovered { mean, worst, mean_identified, worst_identified, worst_combination }
-    }
-
-    fn mean_and_worst(values: impl Iterator<Item = f64>) -> (f64, f64) {
-        let v: Vec<f64> = values.collect();
-        if v.is_empty() {
-            return (f64::NAN, f64::NAN);
-        }
-        (v.iter().sum::<f64>() / v.len() as f64, v.iter().copied().fold(0.0, f64::max))
-    }
-}
-
-/// One search's errors at one budget, fractions of the ranges.
-#[derive(Debug, Clone, Copy)]
-struct Recovered {
-    mean: f64,
-    worst: f64,
-    mean_identified: f64,
-    worst_identified: f64,
-    worst_combination: f64,
-}
-
 /// Each run and stage's errors over the targets: means of the means, worsts of the worsts.
-fn summary_figures(rows: &[(String, Vec<Recovered>)]) -> Vec<Figure> {
+fn summary_figures(rows: &[(String, Vec<Recovery>)]) -> Vec<Figure> {
     let mut figures = Vec::new();
     for (label, rows) in rows {
         let finite =
-            |f: fn(&Recovered) -> f64| rows.iter().map(f).filter(|v| v.is_finite()).collect::<Vec<_>>();
+            |f: fn(&Recovery) -> f64| rows.iter().map(f).filter(|v| v.is_finite()).collect::<Vec<_>>();
         let avg = |f| {
             let v = finite(f);
             v.iter().sum::<f64>() / v.len() as f64
@@ -210,17 +155,17 @@ fn summary_figures(rows: &[(String, Vec<Recovered>)]) -> Vec<Figure> {
         figures.push(fig("worst error, all parameters", max(|r| r.worst), Target::None));
         figures.push(identified(
             "mean error, identified parameters",
-            avg(|r| r.mean_identified),
+            avg(|r| r.mean_identified.unwrap_or(f64::NAN)),
             Target::AtMost(0.05),
         ));
         figures.push(identified(
             "worst error, identified parameters",
-            max(|r| r.worst_identified),
+            max(|r| r.worst_identified.unwrap_or(f64::NAN)),
             Target::AtMost(0.10),
         ));
         figures.push(identified(
             "worst error, identified combinations",
-            max(|r| r.worst_combination),
+            max(|r| r.worst_combination.unwrap_or(f64::NAN)),
             Target::AtMost(0.05),
         ));
     }
@@ -324,7 +269,7 @@ pub fn bench_recovery(
     let mut figures = Vec::new();
     // Per run: the per-parameter errors of its last stage, over the targets.
     let mut per_parameter: Vec<Vec<f64>> = vec![vec![0.0; names.len()]; runs.len()];
-    let mut summary: Vec<(String, Vec<Recovered>)> = runs
+    let mut summary: Vec<(String, Vec<Recovery>)> = runs
         .iter()
         .flat_map(|run| {
             run.stages()
@@ -462,13 +407,11 @@ pub fn bench_recovery(
                 target: Target::None,
             });
             for ((stage, best), stage_name) in bests.iter().enumerate().zip(run.stages()) {
-                let e = Errors::of(&spec, truth, best, analysis)?;
-                let recovered = e.recovered();
-                summary[row + stage].1.push(recovered);
-                let errors: Vec<String> = names
+                let recovered = Recovery::of(&spec, truth, best, Some(analysis))?;
+                let errors: Vec<String> = recovered
+                    .parameters
                     .iter()
-                    .zip(&e.per_parameter)
-                    .map(|(n, v)| format!("{n} {:.1} %", 100.0 * v))
+                    .map(|p| format!("{} {:.1} %", p.name, 100.0 * p.error))
                     .collect();
                 // Every stage's line, so that a run stopped early keeps each.
                 tracing::info!(
@@ -478,15 +421,21 @@ pub fn bench_recovery(
                     // Measured at the last stage's setting only.
                     at_truth_over_best = ?(stage + 1 == bests.len()).then_some(at_truth / at_best),
                     mean_error = recovered.mean,
-                    mean_error_identified = recovered.mean_identified,
+                    mean_error_identified = ?recovered.mean_identified,
                     errors = %errors.join(", "),
                     best = %serde_json::to_string(best)?,
                     "recovery: a target done"
                 );
-                if stage + 1 < bests.len() {
+                let last = stage + 1 == bests.len();
+                if last {
+                    let errors = recovered.parameters.iter().map(|p| p.error);
+                    per_parameter[r].iter_mut().zip(errors).for_each(|(s, v)| *s += v / targets as f64);
+                }
+                let mean_identified = recovered.mean_identified;
+                summary[row + stage].1.push(recovered);
+                if !last {
                     continue;
                 }
-                per_parameter[r].iter_mut().zip(&e.per_parameter).for_each(|(s, v)| *s += v / targets as f64);
                 let ratio = kl_full(best, "best.png")? / floor;
                 let name = format!("target {k}, {label}: full-size KL / floor ({floor:.4})");
                 figures.push(Figure {
@@ -495,21 +444,21 @@ pub fn bench_recovery(
                     unit: "×",
                     target: Target::AtMost(2.0),
                 });
-                let seen = e.identified.iter().filter(|x| **x).count();
+                let seen = analysis.identified().len();
                 // No mean over no parameter: say so rather than print NaN over its target.
-                figures.push(if seen == 0 {
+                figures.push(if let Some(mean) = mean_identified {
+                    Figure {
+                        name: leak(format!("target {k}, {label}: mean error of the {seen} identified")),
+                        value: mean,
+                        unit: "range",
+                        target: Target::AtMost(0.05),
+                    }
+                } else {
                     Figure {
                         name: leak(format!("target {k}, {label}: parameters the view identifies here")),
                         value: 0.0,
                         unit: "",
                         target: Target::None,
-                    }
-                } else {
-                    Figure {
-                        name: leak(format!("target {k}, {label}: mean error of the {seen} identified")),
-                        value: recovered.mean_identified,
-                        unit: "range",
-                        target: Target::AtMost(0.05),
                     }
                 });
             }
@@ -721,17 +670,22 @@ fn firefly_share(blender: &Path, dir: &Path, mesh: &Path) -> Result<Vec<Figure>>
 mod tests {
     use super::*;
 
-    fn errors(identified: [bool; 2]) -> Errors {
-        Errors {
-            per_parameter: vec![0.02, 0.3],
-            identified: identified.to_vec(),
-            combinations: vec![(0.01, false)],
+    /// Errors 0.02 and 0.3, the first identified or not, no combination resolved.
+    fn errors(first_identified: bool) -> Recovery {
+        Recovery {
+            mean: 0.16,
+            worst: 0.3,
+            mean_identified: first_identified.then_some(0.02),
+            worst_identified: first_identified.then_some(0.02),
+            worst_combination: None,
+            parameters: Vec::new(),
+            combinations: Vec::new(),
         }
     }
 
     #[test]
     fn a_summary_over_nothing_identified_says_so_instead_of_meeting_its_target() {
-        let rows = vec![("cma-es".to_owned(), vec![errors([false, false]).recovered()])];
+        let rows = vec![("cma-es".to_owned(), vec![errors(false)])];
         let figures = summary_figures(&rows);
         let over_identified: Vec<_> = figures.iter().filter(|f| f.name.contains("identified")).collect();
         assert_eq!(over_identified.len(), 3);
@@ -739,7 +693,7 @@ mod tests {
             assert!(f.name.ends_with("none identified"), "{}", f.name);
             assert!(matches!(f.target, Target::None) && f.value.is_nan(), "{}", f.name);
         }
-        let rows = vec![("cma-es".to_owned(), vec![errors([true, false]).recovered()])];
+        let rows = vec![("cma-es".to_owned(), vec![errors(true)])];
         let figures = summary_figures(&rows);
         let mean = figures.iter().find(|f| f.name == "cma-es: mean error, identified parameters").unwrap();
         assert!((mean.value - 0.02).abs() < 1e-12 && matches!(mean.target, Target::AtMost(_)));
