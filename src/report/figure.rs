@@ -5,6 +5,8 @@
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
+use plotters::coord::ranged1d::ValueFormatter;
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use plotters::style::FontStyle;
 
@@ -79,15 +81,18 @@ const COLOURS: [RGBColor; 6] = [
     RGBColor(148, 103, 189),
 ];
 
+/// A chart whose values are all positive and span more than this ratio has a
+/// log y axis: a convergence from a distance of 500 to 0.05 is a flat line
+/// at zero on a linear one.
+const LOG_AXIS_SPAN: f64 = 100.0;
+
 impl LineChart {
     /// Draws the chart to a PNG of `size` pixels, atomically.
     pub fn write_png(&self, path: &Path, size: (u32, u32)) -> Result<(), FigureError> {
         let (mut x0, mut x1, mut y0, mut y1) =
             (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
-        for (x, y) in
-            self.series.iter().flat_map(|s| s.points.iter()).filter(|(x, y)| x.is_finite() && y.is_finite())
-        {
-            (x0, x1, y0, y1) = (x0.min(*x), x1.max(*x), y0.min(*y), y1.max(*y));
+        for (x, y) in self.finite_points() {
+            (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
         }
         // No finite point yet (a first update that ended no episode): an empty frame.
         if !x0.is_finite() {
@@ -99,57 +104,82 @@ impl LineChart {
         if !(y0 < y1) {
             (y0, y1) = (y0 - 1.0, y0 + 1.0);
         }
+        let log = y0 > 0.0 && y1 / y0 > LOG_AXIS_SPAN;
         let pad = 0.05 * (y1 - y0);
         render_png(path, size, |root| {
-            let mut chart = ChartBuilder::on(root)
+            let mut builder = ChartBuilder::on(root);
+            builder
                 .caption(&self.title, ("sans-serif", 22))
                 .margin(12)
                 .x_label_area_size(48)
-                .y_label_area_size(64)
-                .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))?;
-            // Steps, renders and 8-bit values are whole numbers: no ".0" on their ticks.
-            let whole = |x: &f64| {
-                if x1 - x0 >= 20.0 {
-                    format!("{x:.0}")
-                } else {
-                    format!("{x:.3}").trim_end_matches('0').trim_end_matches('.').to_string()
-                }
-            };
-            chart
-                .configure_mesh()
-                .x_label_formatter(&whole)
-                .x_desc(&self.x_label)
-                .y_desc(&self.y_label)
-                .label_style(("sans-serif", 14))
-                .axis_desc_style(("sans-serif", 16))
-                .draw()?;
-            for (i, s) in self.series.iter().enumerate() {
-                let colour = COLOURS[i % COLOURS.len()];
-                let pts = s.points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite());
-                let anchor = match s.mark {
-                    Mark::Line | Mark::LineAndDots => {
-                        chart.draw_series(LineSeries::new(pts.clone(), colour.stroke_width(2)))?
-                    }
-                    Mark::Dots => {
-                        chart.draw_series(pts.clone().map(|p| Circle::new(p, 2, colour.filled())))?
-                    }
-                };
-                anchor.label(&s.name).legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 18, y)], colour.stroke_width(3))
-                });
-                if let Mark::LineAndDots = s.mark {
-                    chart.draw_series(pts.map(|p| Circle::new(p, 3, colour.filled())))?;
-                }
+                .y_label_area_size(64);
+            if log {
+                let chart = builder.build_cartesian_2d(x0..x1, (y0 / 1.3..y1 * 1.3).log_scale())?;
+                self.draw(chart, x1 - x0, &format!("{} (log)", self.y_label))
+            } else {
+                let chart = builder.build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))?;
+                self.draw(chart, x1 - x0, &self.y_label)
             }
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::UpperMiddle)
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .label_font(("sans-serif", 14))
-                .draw()?;
-            Ok(())
         })
+    }
+
+    fn finite_points(&self) -> impl Iterator<Item = (f64, f64)> + '_ {
+        self.series
+            .iter()
+            .flat_map(|s| s.points.iter().copied())
+            .filter(|(x, y)| x.is_finite() && y.is_finite())
+    }
+
+    /// The mesh, the series and the legend, on a linear or a log y axis.
+    fn draw<'a, 'b: 'a, Y>(
+        &self,
+        mut chart: ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, Y>>,
+        x_span: f64,
+        y_label: &str,
+    ) -> DrawResult
+    where
+        Y: Ranged<ValueType = f64> + ValueFormatter<f64>,
+    {
+        // Steps, renders and 8-bit values are whole numbers: no ".0" on their ticks.
+        let whole = |x: &f64| {
+            if x_span >= 20.0 {
+                format!("{x:.0}")
+            } else {
+                format!("{x:.3}").trim_end_matches('0').trim_end_matches('.').to_string()
+            }
+        };
+        chart
+            .configure_mesh()
+            .x_label_formatter(&whole)
+            .x_desc(&self.x_label)
+            .y_desc(y_label)
+            .label_style(("sans-serif", 14))
+            .axis_desc_style(("sans-serif", 16))
+            .draw()?;
+        for (i, s) in self.series.iter().enumerate() {
+            let colour = COLOURS[i % COLOURS.len()];
+            let pts = s.points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite());
+            let anchor = match s.mark {
+                Mark::Line | Mark::LineAndDots => {
+                    chart.draw_series(LineSeries::new(pts.clone(), colour.stroke_width(2)))?
+                }
+                Mark::Dots => chart.draw_series(pts.clone().map(|p| Circle::new(p, 2, colour.filled())))?,
+            };
+            anchor
+                .label(&s.name)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], colour.stroke_width(3)));
+            if let Mark::LineAndDots = s.mark {
+                chart.draw_series(pts.map(|p| Circle::new(p, 3, colour.filled())))?;
+            }
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperMiddle)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 14))
+            .draw()?;
+        Ok(())
     }
 }
 
@@ -431,5 +461,37 @@ mod tests {
             .unwrap();
             assert_eq!(image::open(&path).unwrap().width(), 200);
         }
+    }
+
+    #[test]
+    fn positive_values_spanning_decades_get_a_log_axis() {
+        let dir = tempfile::tempdir().unwrap();
+        // 1.58, the geometric mean of 50 and 0.05: the middle of a log axis,
+        // 3 % above the bottom of a linear one.
+        let row_of_the_middle_dot = |top: f64| {
+            let path = dir.path().join("c.png");
+            let series = vec![
+                Series { name: "ends".into(), points: vec![(0.0, top), (1.0, 0.05)], mark: Mark::Dots },
+                Series { name: "middle".into(), points: vec![(0.1, 1.58)], mark: Mark::Dots },
+            ];
+            LineChart { title: "t".into(), x_label: "x".into(), y_label: "y".into(), series }
+                .write_png(&path, (800, 600))
+                .unwrap();
+            let image = image::open(&path).unwrap().to_rgb8();
+            // The second series is red; the legend is in the middle at the top, away from x = 0.1.
+            let rows: Vec<u32> = image
+                .enumerate_pixels()
+                .filter(|(x, _, p)| *x < 300 && p.0 == [214, 39, 40])
+                .map(|(_, y, _)| y)
+                .collect();
+            assert!(!rows.is_empty());
+            rows.iter().sum::<u32>() as f64 / rows.len() as f64 / 600.0
+        };
+        let log = row_of_the_middle_dot(50.0);
+        assert!((0.35..0.65).contains(&log), "{log}");
+        // Within two decades (0.05 to 5) the axis stays linear: 1.58 is 31 % up
+        // it, where a log axis would put it 75 % up.
+        let linear = row_of_the_middle_dot(5.0);
+        assert!(linear > 0.5, "{linear}");
     }
 }
