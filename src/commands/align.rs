@@ -486,7 +486,10 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
     check(opts, &scene)?;
     // Read before anything is written, so that a bad file leaves no folder behind.
     let truth = match &opts.target_params {
-        Some(path) => Some((path, read_params(path, &twin::SceneSpec::load(&scene)?)?)),
+        Some(path) => {
+            let spec = twin::SceneSpec::load(&scene)?;
+            Some((path, read_params(path, &spec)?, spec))
+        }
         None => None,
     };
     std::fs::create_dir_all(opts.out.join("search"))
@@ -538,8 +541,7 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
     let full = FullSize::render(opts, &blender, &scene, &mesh, &best_params)?;
     let files = write_outputs(opts, (&found, search_size), refinement.as_ref(), &best_params, &full)?;
     let recovery = match truth {
-        Some((path, truth)) => {
-            let spec = twin::SceneSpec::load(&scene)?;
+        Some((path, truth, spec)) => {
             let analysis = identifiability.as_ref().map(|a| &a.analysis);
             // Refined, the analysis is the refinement's: it says nothing of the search's setting.
             let at_search = if refinement.is_none() { analysis } else { None };
