@@ -18,7 +18,11 @@
 //! to the box's faces by a near-singular solve, and a search cannot tell
 //! those directions either. Every candidate is rendered with the finite
 //! differences' Cycles seed, so that two points differ by their parameters
-//! and not by their noise.
+//! and not by their noise; each fresh linearisation takes the next pair of
+//! seeds and re-scores the best point there, so that the steps answer to
+//! the expected distance rather than to one seed's noise, which a single
+//! seed lets the refinement settle on (BENCHMARKS.md, "The objective around
+//! the truth": 0.0509 on its seed, 0.0598 at others).
 
 use std::path::PathBuf;
 
@@ -63,6 +67,9 @@ pub struct Iteration {
     /// Whether it linearised afresh by finite differences (2n + 2 renders)
     /// rather than by Broyden's updates.
     pub finite_differences: bool,
+    /// The Cycles seed of its candidates and linearisation (the best point is
+    /// re-scored at each fresh linearisation's seed, so `distance` can rise).
+    pub seed: u64,
 }
 
 /// What a refinement found.
@@ -129,11 +136,14 @@ pub fn refine(
         noise_match: None,
     };
     let mut linear: Option<Linearisation> = None;
+    let mut next_seed = 0;
     while result.iterations.len() < iterations && !crate::interrupt::requested() {
         let mut lin = match linear.take() {
             Some(lin) => lin,
             None => {
-                let fd = FiniteDifferences::around(renderer, &spec.physical_from_fractions(&u)?, step)?;
+                let fd =
+                    FiniteDifferences::around(renderer, &spec.physical_from_fractions(&u)?, step, next_seed)?;
+                next_seed += 2;
                 result.renders += fd.renders();
                 let own = objective.noise_levels(fd.base(), fd.base_other_seed()).map_err(scoring)?;
                 if let (Some(target), true) = (target_noise, result.iterations.is_empty()) {
@@ -156,7 +166,7 @@ pub fn refine(
                         source: std::io::Error::other(e),
                     })?;
                 }
-                Linearisation { phi: Array1::from(phi), jacobian, own, fresh: true }
+                Linearisation { phi: Array1::from(phi), jacobian, own, fresh: true, seed: fd.seed }
             }
         };
         let target = Array1::from(objective.whitened_target());
@@ -171,7 +181,7 @@ pub fn refine(
                 .iter()
                 .enumerate()
                 .map(|(k, c)| {
-                    Ok(RenderJob::new(spec.physical_from_fractions(c)?, format!("refine{k}.png"), 0))
+                    Ok(RenderJob::new(spec.physical_from_fractions(c)?, format!("refine{k}.png"), lin.seed))
                 })
                 .collect::<Result<Vec<_>, TwinError>>()?;
             let rendered = renderer.render(jobs)?;
@@ -213,6 +223,7 @@ pub fn refine(
             candidates: tried,
             largest_move: accepted.map_or(0.0, |a| a.1),
             finite_differences: lin.fresh,
+            seed: lin.seed,
         });
         tracing::info!(
             distance = result.best_distance,
@@ -238,12 +249,14 @@ pub fn refine(
 /// φ and J = ∂φ/∂u at the current best point u, and the noise its renders are
 /// taken to have: by finite differences when `fresh`, else carried on by
 /// Broyden's rank-1 updates from every candidate rendered since, so that the
-/// iterations after the first cost their candidates' renders only.
+/// iterations after the first cost their candidates' renders only. Every
+/// render it rests on has Cycles seed `seed`.
 struct Linearisation {
     phi: Array1<f64>,
     jacobian: Array2<f64>,
     own: Option<NoiseLevels>,
     fresh: bool,
+    seed: u64,
 }
 
 impl Linearisation {
@@ -337,6 +350,7 @@ mod tests {
             jacobian: arr2(&[[1.0, 0.0], [0.0, 1.0]]),
             own: None,
             fresh: true,
+            seed: 0,
         };
         // The truth is φ = [[2, 0], [1, 1]] u; the move is along u0.
         lin.secant_update(&[0.5, 0.5], &[0.6, 0.5], &arr1(&[0.2, 0.1]), 0.01);

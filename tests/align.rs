@@ -129,9 +129,9 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
         assert!(o.status.success(), "{}", stderr(&o));
     }
     let matched = ["--no-identify", "--second-exposure", second.to_str().unwrap()];
-    // Refined at the scene's own size (128 × 96) for two iterations at 2 spp,
-    // the noise matched in both stages.
-    let refined = ["--refine", "2", "--refine-samples", "2", "--second-exposure", second.to_str().unwrap()];
+    // Refined at the scene's own size (128 × 96) for three iterations at 2
+    // spp, the noise matched in both stages.
+    let refined = ["--refine", "3", "--refine-samples", "2", "--second-exposure", second.to_str().unwrap()];
     // Matched without a second exposure: the target's noise read from the target.
     let own_noise = ["--no-identify", "--noise-from-target"];
     // The target's parameters known: each parameter's error in align.json.
@@ -223,16 +223,28 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
         if name == "refined" {
             // The first iteration linearises by finite differences (2n + 2
             // renders); after an accepted step the next uses Broyden's
-            // updated Jacobian; each candidate is one render.
+            // updated Jacobian at the same Cycles seed; after a failed one it
+            // linearises afresh at the next pair of seeds; a fresh failure
+            // has converged. Each candidate is one render.
             let iterations = refinement["iterations"].as_array().unwrap();
             assert_eq!(iterations[0]["finite_differences"], true, "{refinement}");
-            if iterations[0]["damping"].is_null() {
-                assert_eq!(iterations.len(), 1, "no step was better: converged, {refinement}");
-                assert_eq!(refinement["converged"], true);
-            } else {
-                assert_eq!(iterations.len(), 2, "{refinement}");
-                assert_eq!(iterations[1]["finite_differences"], false, "{refinement}");
+            let (mut fresh_seen, mut seed) = (0, 0);
+            for (k, it) in iterations.iter().enumerate() {
+                let fresh = it["finite_differences"] == true;
+                if k > 0 {
+                    let accepted = !iterations[k - 1]["damping"].is_null();
+                    assert_eq!(fresh, !accepted, "iteration {k}: {refinement}");
+                }
+                if fresh {
+                    seed = 2 * fresh_seen;
+                    fresh_seen += 1;
+                }
+                assert_eq!(it["seed"], seed, "iteration {k}: {refinement}");
             }
+            let last = iterations.last().unwrap();
+            let converged = last["finite_differences"] == true && last["damping"].is_null();
+            assert_eq!(refinement["converged"], converged, "{refinement}");
+            assert!(converged || iterations.len() == 3, "{refinement}");
             let renders: usize = iterations
                 .iter()
                 .map(|i| {
@@ -247,7 +259,13 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
                 refinement["start_distance"].as_f64().unwrap(),
                 refinement["best_distance"].as_f64().unwrap(),
             );
-            assert!(best <= start && best >= 0.0, "{refinement}");
+            // Within one seed no iteration ends worse than it began; a fresh
+            // seed re-scores the best, which may then read higher.
+            assert!(best >= 0.0 && iterations[0]["distance"].as_f64().unwrap() <= start, "{refinement}");
+            for w in iterations.windows(2).filter(|w| w[1]["finite_differences"] == false) {
+                assert!(w[1]["distance"].as_f64() <= w[0]["distance"].as_f64(), "{refinement}");
+            }
+            assert_eq!(best, last["distance"].as_f64().unwrap(), "{refinement}");
             // It starts from the search's best, which align.json keeps beside the refinement's.
             assert_eq!(refinement["start_params"].as_object().map(|o| o.len()), Some(10), "{refinement}");
             // best_params.json holds the refinement's best, not the search's.

@@ -151,7 +151,7 @@ pub(crate) fn analyse_at(
     step: f64,
     tolerance: f64,
 ) -> Result<(Vec<RewardAnalysis>, usize)> {
-    let fd = FiniteDifferences::around(renderer, at, step)?;
+    let fd = FiniteDifferences::around(renderer, at, step, 0)?;
     let names: Vec<String> = renderer.scene().parameters.iter().map(|p| p.name.clone()).collect();
     let mut analyses = Vec::new();
     for &reward in rewards {

@@ -2,8 +2,8 @@
 //! the parameters in fractions of their ranges: the Jacobian that both the
 //! identifiability analysis (`tgv-twin sensitivity`) and the refinement of a
 //! search's best ([`crate::refine`]) rest on. One set of renders serves every
-//! reward: the base twice (Cycles seeds 0 and 1: the noise floor), then
-//! u ∓ step in each parameter with seed 0 (common random numbers, so that the
+//! reward: the base twice (Cycles seeds s and s + 1: the noise floor), then
+//! u ∓ step in each parameter with seed s (common random numbers, so that the
 //! differences carry the parameter and not the noise).
 
 use ndarray::Array2;
@@ -14,30 +14,33 @@ use super::{load_rgb, NoiseLevels, Objective, ObjectiveError, Physical, RenderJo
 pub struct FiniteDifferences {
     /// Each render's parameters as fractions of the ranges, in [`design`]'s order.
     pub points: Vec<Vec<f64>>,
+    /// The base's and every difference's Cycles seed (the base's second render has the next).
+    pub seed: u64,
     pub images: Vec<image::RgbImage>,
 }
 
 /// The parameter fractions of each finite-difference render and its seed:
-/// the base twice (seeds 0 and 1), then u ∓ step in each parameter, clipped
-/// to [0, 1].
-fn design(base: &[f64], step: f64) -> Vec<(Vec<f64>, u64)> {
-    let mut points = vec![(base.to_vec(), 0), (base.to_vec(), 1)];
+/// the base twice (seeds `seed` and `seed` + 1), then u ∓ step in each
+/// parameter with `seed`, clipped to [0, 1].
+fn design(base: &[f64], step: f64, seed: u64) -> Vec<(Vec<f64>, u64)> {
+    let mut points = vec![(base.to_vec(), seed), (base.to_vec(), seed + 1)];
     for i in 0..base.len() {
         for sign in [-1.0, 1.0] {
             let mut u = base.to_vec();
             u[i] = (u[i] + sign * step).clamp(0.0, 1.0);
-            points.push((u, 0));
+            points.push((u, seed));
         }
     }
     points
 }
 
 impl FiniteDifferences {
-    /// Renders the 2n + 2 points around `at` (`step` a fraction of each range).
-    pub fn around(renderer: &Renderer, at: &Physical, step: f64) -> Result<Self, TwinError> {
+    /// Renders the 2n + 2 points around `at` (`step` a fraction of each
+    /// range), with Cycles seeds `seed` and `seed` + 1 ([`design`]).
+    pub fn around(renderer: &Renderer, at: &Physical, step: f64, seed: u64) -> Result<Self, TwinError> {
         let spec = renderer.scene();
         let base = spec.fractions_from_physical(at)?;
-        let design = design(&base, step);
+        let design = design(&base, step, seed);
         let jobs = design
             .iter()
             .enumerate()
@@ -50,7 +53,7 @@ impl FiniteDifferences {
         let rendered = renderer.render(jobs)?;
         bar.finish_and_clear();
         let images = rendered.iter().map(|r| load_rgb(&r.path)).collect::<Result<_, _>>()?;
-        Ok(Self { points: design.into_iter().map(|(u, _)| u).collect(), images })
+        Ok(Self { points: design.into_iter().map(|(u, _)| u).collect(), seed, images })
     }
 
     /// The number of renders made.
@@ -58,7 +61,7 @@ impl FiniteDifferences {
         self.images.len()
     }
 
-    /// The base point's render at seed 0.
+    /// The base point's render at [`Self::seed`].
     pub fn base(&self) -> &image::RgbImage {
         &self.images[0]
     }
@@ -68,7 +71,7 @@ impl FiniteDifferences {
         &self.images[1]
     }
 
-    /// φ at the base (seed 0) and J = ∂φ/∂u (features × parameters), by
+    /// φ at the base and J = ∂φ/∂u (features × parameters), by
     /// central differences (one-sided where the step met the box); every
     /// render taken to have the noise `own` where the objective matches it.
     pub fn linearise(
@@ -88,5 +91,22 @@ impl FiniteDifferences {
             }
         }
         Ok((phi.swap_remove(0), jacobian))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The base twice at two seeds (the noise floor), every difference at the
+    /// base's seed (common random numbers), clipped to the box.
+    #[test]
+    fn the_design_pairs_the_base_seeds_and_shares_one_with_the_differences() {
+        let points = design(&[0.5, 0.98], 0.05, 6);
+        let seeds: Vec<u64> = points.iter().map(|p| p.1).collect();
+        assert_eq!(seeds, [6, 7, 6, 6, 6, 6]);
+        assert_eq!(points[0].0, points[1].0);
+        assert_eq!(points[2].0, [0.45, 0.98]);
+        assert_eq!(points[5].0, [0.5, 1.0], "clipped to the box");
     }
 }
