@@ -58,6 +58,8 @@ pub struct Iteration {
     pub renders: usize,
     /// The best distance after it.
     pub distance: f64,
+    /// The best point after it.
+    pub params: Physical,
     /// The damping of the accepted step; none when no candidate was better.
     pub damping: Option<f64>,
     /// Every candidate tried: (damping, distance).
@@ -70,6 +72,28 @@ pub struct Iteration {
     /// The Cycles seed of its candidates and linearisation (the best point is
     /// re-scored at each fresh linearisation's seed, so `distance` can rise).
     pub seed: u64,
+}
+
+/// How far a refinement may go: `iterations` of Levenberg–Marquardt with
+/// finite-difference steps of `step` (a fraction of each range), and no
+/// iteration that would take it past `renders` renders.
+#[derive(Debug, Clone, Copy)]
+pub struct Limits {
+    pub iterations: usize,
+    pub renders: usize,
+    pub step: f64,
+}
+
+impl Limits {
+    /// `iterations` of `step`, however many renders they take (`align --refine`).
+    pub fn iterations(iterations: usize, step: f64) -> Self {
+        Self { iterations, renders: usize::MAX, step }
+    }
+
+    /// As many iterations of `step` as `renders` renders allow (`align --method lm`).
+    pub fn renders(renders: usize, step: f64) -> Self {
+        Self { iterations: usize::MAX, renders, step }
+    }
 }
 
 /// What a refinement found.
@@ -88,7 +112,7 @@ pub struct Refinement {
     pub best_image: PathBuf,
     pub iterations: Vec<Iteration>,
     /// Whether it stopped because no step lowered the distance (rather than
-    /// after the iterations it was given).
+    /// after the iterations or renders it was given).
     pub converged: bool,
     /// With a second exposure of the target: the best point's noise (from
     /// its iteration's two seeds), the target's, and the reference both are
@@ -96,11 +120,10 @@ pub struct Refinement {
     pub noise_match: Option<NoiseMatch>,
 }
 
-/// Refines `start` on `renderer` for at most `iterations` Levenberg–Marquardt
-/// iterations of [`DAMPINGS`] renders each, with finite-difference steps of
-/// `step` (a fraction of each range): the first iteration, and every one after
-/// a Broyden-updated Jacobian failed, first linearises by finite differences
-/// (2n + 2 renders more; [`Linearisation`]).
+/// Refines `start` on `renderer` within `limits`, Levenberg–Marquardt
+/// iterations of [`DAMPINGS`] renders each: the first iteration, and every
+/// one after a Broyden-updated Jacobian failed, first linearises by finite
+/// differences (2n + 2 renders more; [`Linearisation`]).
 ///
 /// With `target_noise` (a second exposure of the target's field, or the
 /// target's own) the noise is matched as `align --second-exposure` matches it: the
@@ -115,8 +138,9 @@ pub fn refine(
     objective: &Objective,
     target_noise: Option<&TargetNoise>,
     start: &Physical,
-    (iterations, step): (usize, f64),
+    limits: Limits,
 ) -> Result<(Refinement, Objective), TwinError> {
+    let step = limits.step;
     let spec = renderer.scene();
     let scoring = |source| TwinError::Objective { path: renderer.out_dir().join("fd000.png"), source };
     let mut objective = objective.clone();
@@ -137,7 +161,12 @@ pub fn refine(
     };
     let mut linear: Option<Linearisation> = None;
     let mut next_seed = 0;
-    while result.iterations.len() < iterations && !crate::interrupt::requested() {
+    let (updated_cost, fresh_cost) = (DAMPINGS.len(), fresh_iteration_renders(u.len()));
+    while result.iterations.len() < limits.iterations && !crate::interrupt::requested() {
+        let cost = if linear.is_some() { updated_cost } else { fresh_cost };
+        if result.renders + cost > limits.renders {
+            break;
+        }
         let mut lin = match linear.take() {
             Some(lin) => lin,
             None => {
@@ -219,6 +248,7 @@ pub fn refine(
         result.iterations.push(Iteration {
             renders: result.renders,
             distance: result.best_distance,
+            params: result.best_params.clone(),
             damping: accepted.map(|a| a.0),
             candidates: tried,
             largest_move: accepted.map_or(0.0, |a| a.1),
@@ -244,6 +274,13 @@ pub fn refine(
         }
     }
     Ok((result, objective))
+}
+
+/// The most renders an iteration that linearises afresh takes with `n`
+/// parameters: 2n + 2 finite differences, then its candidates and their
+/// retries. No refinement iterates with fewer renders left.
+pub fn fresh_iteration_renders(n: usize) -> usize {
+    2 * n + 2 + (RETRIES + 1) * DAMPINGS.len()
 }
 
 /// φ and J = ∂φ/∂u at the current best point u, and the noise its renders are

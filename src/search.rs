@@ -554,8 +554,7 @@ pub fn run_search(
         noise_match: None,
         verification: Vec::new(),
     };
-    let candidates = (budget / VERIFY_SHARE / VERIFY_SEEDS.len()).min(CANDIDATES);
-    let searched = budget - candidates * VERIFY_SEEDS.len();
+    let (searched, candidates) = split_for_verification(budget);
     while result.renders < searched {
         let mut batch = optimizer.ask();
         // The last batch is cut to the budget; an optimizer that needs the
@@ -595,11 +594,19 @@ pub fn run_search(
     Ok(result)
 }
 
+/// A budget of renders split into the search's and the verification's: how
+/// many renders search, and how many of the last new bests are re-scored
+/// (each at the [`VERIFY_SEEDS`]).
+pub fn split_for_verification(budget: usize) -> (usize, usize) {
+    let candidates = (budget / VERIFY_SHARE / VERIFY_SEEDS.len()).min(CANDIDATES);
+    (budget - candidates * VERIFY_SEEDS.len(), candidates)
+}
+
 /// Re-scores the last `candidates` new bests of `result` at [`VERIFY_SEEDS`]
 /// and makes the lowest mean its best: the best render's distance, one draw
 /// of its noise picked as the lowest of many, is optimistic, and the more so
 /// the noisier the point.
-fn verify(
+pub fn verify(
     renderer: &Renderer,
     objective: &Objective,
     result: &mut SearchResult,

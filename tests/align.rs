@@ -137,21 +137,24 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
     // The target's parameters known: each parameter's error in align.json.
     let truth = ["--target-params", params.to_str().unwrap()];
     let refined_truth = [&refined[..], &truth[..]].concat();
-    let mut methods: Vec<(&str, &str, &[&str])> = vec![
-        ("cma-es", "cma-es", &truth),
+    let mut methods: Vec<(&str, &str, &str, &[&str])> = vec![
+        ("cma-es", "cma-es", "12", &truth),
         // The budget ends inside its design: what it scored is what it found.
-        ("multistart", "multistart", &["--no-identify"]),
-        ("random", "matched", &matched),
-        ("cma-es", "own-noise", &own_noise),
-        ("cma-es", "refined", &refined_truth),
+        ("multistart", "multistart", "12", &["--no-identify"]),
+        ("random", "matched", "12", &matched),
+        ("cma-es", "own-noise", "12", &own_noise),
+        ("cma-es", "refined", "12", &refined_truth),
+        // One linearisation (22 renders) and its candidates, then Broyden's
+        // steps, the last 4 renders re-scoring its last new best.
+        ("lm", "lm", "80", &truth),
     ];
     if cfg!(feature = "rl") {
-        methods.push(("ppo", "ppo", &["--no-identify"]));
+        methods.push(("ppo", "ppo", "12", &["--no-identify"]));
     }
-    for &(method, name, extra) in &methods {
+    for &(method, name, budget, extra) in &methods {
         let out = d.join(name);
         let mut args = vec!["--json", "align", "--blender", b, "--scene", s, "--mesh", m];
-        args.extend(["--target", target.to_str().unwrap(), "--method", method, "--budget", "12"]);
+        args.extend(["--target", target.to_str().unwrap(), "--method", method, "--budget", budget]);
         args.extend(["--workers", "2", "--resolution", "64x48", "--out", out.to_str().unwrap()]);
         args.extend(extra);
         let o = tgv(&args);
@@ -168,7 +171,16 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
         let report: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
         assert_eq!(report["method"], method);
         assert_eq!(report["reward"], "regions", "the default reward");
-        assert!(report["renders"].as_u64().unwrap() >= 12, "{report}");
+        let renders = report["renders"].as_u64().unwrap();
+        assert!(renders >= 12, "{report}");
+        if name == "lm" {
+            // Never past its budget; each verified candidate is 4 renders at other seeds.
+            assert!((26..=80).contains(&renders), "{report}");
+            let verified = report["verification"].as_array().unwrap();
+            assert!(verified.len() <= 1, "{report}");
+            assert!(verified.iter().all(|v| v["distances"].as_array().unwrap().len() == 4), "{report}");
+            assert!(report["convergence"].as_array().unwrap().len() >= 1, "{report}");
+        }
         assert_eq!(report["search_resolution"], serde_json::json!([64, 48]));
         // best.png is at the scene's own size.
         assert_eq!(load_rgb(&out.join("best.png")).unwrap().dimensions(), (128, 96));
@@ -419,7 +431,7 @@ fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
     let t = target.to_str().unwrap();
     let out = d.join("out");
     let o = out.to_str().unwrap();
-    let cases: [(Vec<&str>, &str); 15] = [
+    let cases: [(Vec<&str>, &str); 17] = [
         (
             vec!["--target-params", bad.to_str().unwrap()],
             "bad.json: parameter 'sun_energy' = 99 is outside [0.5, 10]",
@@ -439,6 +451,11 @@ fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
         (vec!["--method", "sgd"], "unknown method \"sgd\""),
         (vec!["--reward", "vias-exposure", "--method", "ppo"], "leaves the exposure free"),
         (vec!["--budget", "0"], "--budget 0"),
+        (
+            vec!["--method", "lm", "--budget", "20"],
+            "--method lm --budget 20: its first iteration takes up to 30",
+        ),
+        (vec!["--method", "lm", "--reward", "vias-exposure"], "leaves the exposure free"),
         (vec!["--samples", "0"], "invalid value '0' for '--samples <SAMPLES>'"),
         (vec!["--refine-samples", "64"], "give --refine N iterations too"),
         (vec!["--refine", "2", "--refine-samples", "0"], "--refine-samples"),

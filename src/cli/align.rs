@@ -96,7 +96,10 @@ pub struct AlignArgs {
     out: PathBuf,
     /// Search method: cma-es (from the scene's defaults), multistart (CMA-ES
     /// from the best of 100 spread renders, docs/twin.md "A global stage"),
-    /// random, ppo (from scratch) or policy (a trained one, --policy).
+    /// random, lm (Levenberg–Marquardt from the scene's defaults on the
+    /// reward's features, the closest to the truth on `combined`, BENCHMARKS
+    /// "Levenberg–Marquardt from the defaults"), ppo (from scratch) or policy
+    /// (a trained one, --policy).
     #[arg(long, default_value = "cma-es", value_parser = parse_method)]
     method: Method,
     /// With --method policy: a run of `train --conditioned` (its folder, ckpt/

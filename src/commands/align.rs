@@ -18,7 +18,7 @@ use super::sensitivity::{analyse_at, RewardAnalysis, STEP};
 use super::train::twin_ppo;
 use super::twin::{mesh_or_paper_via, read_params, scene_at_size, search_scene, strip_images};
 use crate::io_util::write_atomically;
-use crate::refine::Refinement;
+use crate::refine::{Limits, Refinement};
 use crate::report::figure::{LineChart, Mark, Series};
 #[cfg(feature = "rl")]
 use crate::rl::{Ppo, TgvTwinEnv, TwinEnvOptions};
@@ -38,20 +38,24 @@ pub enum Method {
     /// raced from its best points ([`crate::search::MultiStartCmaEs`]).
     Multistart,
     Random,
+    /// Levenberg–Marquardt from the scene's defaults on the reward's
+    /// whitened features, at the search's setting ([`crate::refine`]).
+    Lm,
     Ppo,
     /// A policy trained with `train --conditioned`, rolled on the target.
     Policy,
 }
 
 impl Method {
-    pub const ALL: [Method; 5] =
-        [Method::CmaEs, Method::Multistart, Method::Random, Method::Ppo, Method::Policy];
+    pub const ALL: [Method; 6] =
+        [Method::CmaEs, Method::Multistart, Method::Random, Method::Lm, Method::Ppo, Method::Policy];
 
     pub fn name(self) -> &'static str {
         match self {
             Method::CmaEs => "cma-es",
             Method::Multistart => "multistart",
             Method::Random => "random",
+            Method::Lm => "lm",
             Method::Ppo => "ppo",
             Method::Policy => "policy",
         }
@@ -332,9 +336,18 @@ impl fmt::Display for AlignReport {
 /// Refuses bad input before Blender starts and before anything is written.
 fn check(opts: &AlignOptions, scene: &Path) -> Result<()> {
     // A bad scene is refused here, before `align` makes its folders.
-    twin::SceneSpec::load(scene)?;
+    let spec = twin::SceneSpec::load(scene)?;
     if opts.budget == 0 {
         bail!("--budget 0: give the number of renders the search may make (at least 1)");
+    }
+    let first = crate::refine::fresh_iteration_renders(spec.parameters.len());
+    if opts.method == Method::Lm && opts.budget < first {
+        bail!(
+            "--method lm --budget {}: its first iteration takes up to {first} renders with {} parameters \
+             (2n + 2 finite differences and its candidates); give at least {first}",
+            opts.budget,
+            spec.parameters.len()
+        );
     }
     if opts.refine_samples > 0 && opts.refine == 0 {
         bail!(
@@ -352,7 +365,7 @@ fn check(opts: &AlignOptions, scene: &Path) -> Result<()> {
             opts.method.name()
         );
     }
-    if opts.reward.fits_exposure() && matches!(opts.method, Method::Ppo | Method::Policy) {
+    if opts.reward.fits_exposure() && matches!(opts.method, Method::Lm | Method::Ppo | Method::Policy) {
         bail!(
             "--reward {} leaves the exposure free, and only a search that takes it up into the light's \
              strengths can use it: cma-es, multistart or random, not --method {}",
@@ -628,6 +641,7 @@ pub(crate) fn search(
         Method::Random => Box::new(RandomSearch::new(scene.action_dim(), cma.population(), seed)),
         Method::CmaEs => Box::new(cma),
         Method::Multistart => Box::new(MultiStartCmaEs::new(&start, seed)),
+        Method::Lm => return lm_search(renderer, objective, budget),
         #[cfg(feature = "rl")]
         Method::Ppo => return ppo_search(renderer, objective, budget, seed),
         #[cfg(not(feature = "rl"))]
@@ -635,6 +649,41 @@ pub(crate) fn search(
         Method::Policy => bail!("--method policy rolls a trained policy: `align --policy RUN`"),
     };
     let found = run_search(optimizer.as_mut(), &renderer, objective, budget)?;
+    Ok((found, renderer))
+}
+
+/// Levenberg–Marquardt from the scene's defaults for `budget` renders, its
+/// last accepted points then re-scored at the verification seeds as a
+/// search's last new bests are ([`crate::search::verify`]). Where CMA-ES ends
+/// in a valley beside the truth's, LM's descent from the defaults reaches
+/// lower (BENCHMARKS.md, "Levenberg–Marquardt from the defaults").
+fn lm_search(renderer: Renderer, objective: &Objective, budget: usize) -> Result<(SearchResult, Renderer)> {
+    let start = renderer.scene().defaults();
+    let (renders, candidates) = crate::search::split_for_verification(budget);
+    let (refined, _) =
+        crate::refine::refine(&renderer, objective, None, &start, Limits::renders(renders, STEP))?;
+    // Every iteration that lowered the distance at its seed is a new best.
+    let improvements = refined
+        .iterations
+        .iter()
+        .filter(|i| i.damping.is_some())
+        .map(|i| (i.renders, i.distance, i.params.clone()))
+        .collect();
+    let mut found = SearchResult {
+        method: "Levenberg–Marquardt".into(),
+        reward: objective.reward(),
+        renders: refined.renders,
+        best_kl: refined.best_distance,
+        best_params: refined.best_params,
+        best_image: refined.best_image,
+        best_so_far: refined.iterations.iter().map(|i| (i.renders, i.distance)).collect(),
+        improvements,
+        noise_match: refined.noise_match,
+        verification: Vec::new(),
+    };
+    if candidates > 0 {
+        crate::search::verify(&renderer, objective, &mut found, candidates)?;
+    }
     Ok((found, renderer))
 }
 
@@ -903,8 +952,13 @@ fn refine_at_full_size(
     // The search's mask is of the search's size: this size's is rendered.
     let reward = opts.reward.refined_on();
     let objective = renderer.objective(reward, &opts.target, None)?;
-    let (refined, _) =
-        crate::refine::refine(&renderer, &objective, target_noise, start, (opts.refine, STEP))?;
+    let (refined, _) = crate::refine::refine(
+        &renderer,
+        &objective,
+        target_noise,
+        start,
+        Limits::iterations(opts.refine, STEP),
+    )?;
     let analysis = if opts.identify {
         analyse_at(&renderer, &refined.best_params, &[reward], objective.mask(), STEP, TOLERANCE)?.0.pop()
     } else {

@@ -83,7 +83,9 @@ impl RecoveryRun {
     }
 
     /// Every run the bench knows, by the names `--recovery-runs` takes.
-    pub const ALL: [(&'static str, RecoveryRun); 11] = [
+    pub const ALL: [(&'static str, RecoveryRun); 13] = [
+        ("combined-lm", Self::search(Method::Lm, Reward::Combined)),
+        ("combined", Self::search(Method::CmaEs, Reward::Combined)),
         ("vias-exposure", Self::search(Method::CmaEs, Reward::ViasExposure)),
         ("vias-exposure-refined", Self::search(Method::CmaEs, Reward::ViasExposure).refined()),
         ("vias-multistart", Self::search(Method::Multistart, Reward::Vias)),
@@ -376,7 +378,7 @@ pub fn bench_recovery(
                         &objective,
                         Some(&seen.second_exposure),
                         &found.best_params,
-                        (REFINE_ITERATIONS, STEP),
+                        crate::refine::Limits::iterations(REFINE_ITERATIONS, STEP),
                     )?;
                     figures.push(Figure {
                         name: leak(format!(
