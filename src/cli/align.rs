@@ -97,7 +97,7 @@ pub struct AlignArgs {
     /// Search method: cma-es (from the scene's defaults), multistart (CMA-ES
     /// from the best of 100 spread renders, docs/twin.md "A global stage"),
     /// random, lm (Levenberg–Marquardt from the scene's defaults on the
-    /// reward's features, the closest to the truth on `combined`, BENCHMARKS
+    /// reward's features; on `combined` it gets lower than CMA-ES, BENCHMARKS
     /// "Levenberg–Marquardt from the defaults"), ppo (from scratch) or policy
     /// (a trained one, --policy).
     #[arg(long, default_value = "cma-es", value_parser = parse_method)]

@@ -654,9 +654,9 @@ pub(crate) fn search(
 
 /// Levenberg–Marquardt from the scene's defaults for `budget` renders, its
 /// last accepted points then re-scored at the verification seeds as a
-/// search's last new bests are ([`crate::search::verify`]). Where CMA-ES ends
-/// in a valley beside the truth's, LM's descent from the defaults reaches
-/// lower (BENCHMARKS.md, "Levenberg–Marquardt from the defaults").
+/// search's last new bests are ([`crate::search::verify`]). On `combined`,
+/// where CMA-ES ends in a valley beside the truth's, LM's descent from the
+/// defaults reaches lower (BENCHMARKS.md, "Levenberg–Marquardt from the defaults").
 fn lm_search(renderer: Renderer, objective: &Objective, budget: usize) -> Result<(SearchResult, Renderer)> {
     let start = renderer.scene().defaults();
     let (renders, candidates) = crate::search::split_for_verification(budget);
