@@ -179,7 +179,9 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
             let verified = report["verification"].as_array().unwrap();
             assert!(verified.len() <= 1, "{report}");
             assert!(verified.iter().all(|v| v["distances"].as_array().unwrap().len() == 4), "{report}");
-            assert!(report["convergence"].as_array().unwrap().len() >= 1, "{report}");
+            // From the start's render on: the first point is render 1.
+            let convergence = report["convergence"].as_array().unwrap();
+            assert!(convergence.len() >= 2 && convergence[0][0] == 1, "{report}");
         }
         assert_eq!(report["search_resolution"], serde_json::json!([64, 48]));
         // best.png is at the scene's own size.

@@ -676,7 +676,10 @@ fn lm_search(renderer: Renderer, objective: &Objective, budget: usize) -> Result
         best_kl: refined.best_distance,
         best_params: refined.best_params,
         best_image: refined.best_image,
-        best_so_far: refined.iterations.iter().map(|i| (i.renders, i.distance)).collect(),
+        // From the start's own render (the first of its finite differences).
+        best_so_far: std::iter::once((1, refined.start_distance))
+            .chain(refined.iterations.iter().map(|i| (i.renders, i.distance)))
+            .collect(),
         improvements,
         noise_match: refined.noise_match,
         verification: Vec::new(),
