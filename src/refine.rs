@@ -32,7 +32,8 @@ use serde::Serialize;
 use crate::math::symmetric_eigen;
 use crate::twin::jacobian::FiniteDifferences;
 use crate::twin::{
-    load_rgb, NoiseLevels, NoiseMatch, Objective, Physical, RenderJob, Renderer, TargetNoise, TwinError,
+    load_rgb, unless_stopped, NoiseLevels, NoiseMatch, Objective, Physical, RenderJob, Renderer, TargetNoise,
+    TwinError,
 };
 
 /// The dampings tried at once, × JᵀJ's largest eigenvalue: from nearly
@@ -114,6 +115,9 @@ pub struct Refinement {
     /// Whether it stopped because no step lowered the distance (rather than
     /// after the iterations or renders it was given).
     pub converged: bool,
+    /// Whether a stop request ended it: the iteration in flight is lost, the
+    /// best point so far kept.
+    pub interrupted: bool,
     /// With a second exposure of the target: the best point's noise (from
     /// its iteration's two seeds), the target's, and the reference both are
     /// compared at.
@@ -123,7 +127,8 @@ pub struct Refinement {
 /// Refines `start` on `renderer` within `limits`, Levenberg–Marquardt
 /// iterations of [`DAMPINGS`] renders each: the first iteration, and every
 /// one after a Broyden-updated Jacobian failed, first linearises by finite
-/// differences (2n + 2 renders more; [`Linearisation`]).
+/// differences (2n + 2 renders more; [`Linearisation`]). A stop request
+/// ends it in the iteration in flight, with the best point so far (`interrupted`).
 ///
 /// With `target_noise` (a second exposure of the target's field, or the
 /// target's own) the noise is matched as `align --second-exposure` matches it: the
@@ -157,12 +162,13 @@ pub fn refine(
         best_image: best_image.clone(),
         iterations: Vec::new(),
         converged: false,
+        interrupted: false,
         noise_match: None,
     };
     let mut linear: Option<Linearisation> = None;
     let mut next_seed = 0;
     let (updated_cost, fresh_cost) = (DAMPINGS.len(), fresh_iteration_renders(u.len()));
-    while result.iterations.len() < limits.iterations && !crate::interrupt::requested() {
+    'iterations: while result.iterations.len() < limits.iterations && !crate::interrupt::requested() {
         let cost = if linear.is_some() { updated_cost } else { fresh_cost };
         if result.renders + cost > limits.renders {
             break;
@@ -170,8 +176,12 @@ pub fn refine(
         let mut lin = match linear.take() {
             Some(lin) => lin,
             None => {
-                let fd =
-                    FiniteDifferences::around(renderer, &spec.physical_from_fractions(&u)?, step, next_seed)?;
+                let at = spec.physical_from_fractions(&u)?;
+                let Some(fd) = unless_stopped(FiniteDifferences::around(renderer, &at, step, next_seed))?
+                else {
+                    result.interrupted = true;
+                    break 'iterations;
+                };
                 next_seed += 2;
                 result.renders += fd.renders();
                 let own = objective.noise_levels(fd.base(), fd.base_other_seed()).map_err(scoring)?;
@@ -213,7 +223,10 @@ pub fn refine(
                     Ok(RenderJob::new(spec.physical_from_fractions(c)?, format!("refine{k}.png"), lin.seed))
                 })
                 .collect::<Result<Vec<_>, TwinError>>()?;
-            let rendered = renderer.render(jobs)?;
+            let Some(rendered) = unless_stopped(renderer.render(jobs))? else {
+                result.interrupted = true;
+                break 'iterations;
+            };
             result.renders += rendered.len();
             let mut scored = Vec::new();
             for r in &rendered {

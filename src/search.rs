@@ -16,7 +16,8 @@ use serde::Serialize;
 use std::path::PathBuf;
 
 use crate::twin::{
-    NoiseMatch, Objective, ParamError, Physical, RenderJob, Renderer, Reward, TargetNoise, TwinError,
+    unless_stopped, NoiseMatch, Objective, ParamError, Physical, RenderJob, Renderer, Reward, TargetNoise,
+    TwinError,
 };
 
 /// An optimizer that proposes batches of points and learns from their costs.
@@ -485,6 +486,10 @@ pub struct SearchResult {
     /// the chosen one's mean there); none at budgets under
     /// [`VERIFY_SHARE`] × [`VERIFY_SEEDS`]'s length.
     pub verification: Vec<Verified>,
+    /// Whether a stop request ended it before its budget: the best is the
+    /// best of the renders made (unverified if the stop came before the
+    /// re-scoring).
+    pub interrupted: bool,
 }
 
 /// A search's new best re-scored at [`VERIFY_SEEDS`].
@@ -533,7 +538,8 @@ impl SearchResult {
 /// a pair with half the samples each ([`Objective::distance_of_pair`]). Each
 /// render has a seed of its own; the last renders of the budget re-score the
 /// last new bests at [`VERIFY_SEEDS`] and keep the lowest mean, since a best
-/// of many noisy renders is partly its noise's.
+/// of many noisy renders is partly its noise's. A stop request ends it with
+/// the renders made (`interrupted`).
 pub fn run_search(
     optimizer: &mut dyn Optimizer,
     renderer: &Renderer,
@@ -553,6 +559,7 @@ pub fn run_search(
         improvements: Vec::new(),
         noise_match: None,
         verification: Vec::new(),
+        interrupted: false,
     };
     let (searched, candidates) = split_for_verification(budget);
     while result.renders < searched {
@@ -564,10 +571,13 @@ pub fn run_search(
         let params: Vec<Physical> =
             batch.iter().map(|a| scene.physical_from_action(a)).collect::<Result<_, ParamError>>()?;
         let seeds: Vec<u64> = (0..batch.len()).map(|k| SEARCH_SEEDS + (result.renders + k) as u64).collect();
+        // A stop loses the batch in flight; the best so far stays.
+        let Some(scored) = unless_stopped(score(renderer, objective, &params, &seeds))? else {
+            result.interrupted = true;
+            break;
+        };
         let mut costs = Vec::with_capacity(asked);
-        for (k, ((a, p), s)) in
-            batch.iter().zip(&params).zip(score(renderer, objective, &params, &seeds)?).enumerate()
-        {
+        for (k, ((a, p), s)) in batch.iter().zip(&params).zip(scored).enumerate() {
             // A reward that leaves the exposure free: the light takes it up,
             // so the point kept is the scene that renders at the fitted exposure.
             let p = &s.exposure.map_or_else(|| p.clone(), |gain| scene.exposed(p, gain));
@@ -587,10 +597,16 @@ pub fn run_search(
         bar.set_message(format!("{}: best KL {:.4}", optimizer.name(), result.best_kl));
     }
     bar.finish_and_clear();
-    if candidates > 0 {
+    if candidates > 0 && !result.interrupted {
         verify(renderer, objective, &mut result, candidates)?;
     }
-    tracing::info!(method = %result.method, renders = result.renders, best_kl = result.best_kl, "search done");
+    tracing::info!(
+        method = %result.method,
+        renders = result.renders,
+        best_kl = result.best_kl,
+        interrupted = result.interrupted,
+        "search done"
+    );
     Ok(result)
 }
 
@@ -605,7 +621,8 @@ pub fn split_for_verification(budget: usize) -> (usize, usize) {
 /// Re-scores the last `candidates` new bests of `result` at [`VERIFY_SEEDS`]
 /// and makes the lowest mean its best: the best render's distance, one draw
 /// of its noise picked as the lowest of many, is optimistic, and the more so
-/// the noisier the point.
+/// the noisier the point. A stop request makes the choice among those
+/// re-scored so far (`interrupted`).
 pub fn verify(
     renderer: &Renderer,
     objective: &Objective,
@@ -616,7 +633,11 @@ pub fn verify(
         result.improvements.iter().rev().take(candidates).map(|(_, d, p)| (*d, p.clone())).collect();
     let mut best: Option<(f64, Option<NoiseMatch>)> = None;
     for (search_distance, params) in picked {
-        let points = score_at_verify_seeds(renderer, objective, &params)?;
+        // Stopped, the choice is among the candidates re-scored so far.
+        let Some(points) = unless_stopped(score_at_verify_seeds(renderer, objective, &params))? else {
+            result.interrupted = true;
+            break;
+        };
         let mean = mean_distance(&points);
         result.renders += points.len();
         if best.as_ref().is_none_or(|(b, _)| mean < *b) {
@@ -867,6 +888,7 @@ mod tests {
             improvements: vec![(10, 1.2, point(1.0)), (60, 0.8, point(2.0))],
             noise_match: None,
             verification: Vec::new(),
+            interrupted: false,
         };
         assert_eq!(result.best_within(5), None);
         assert_eq!(result.best_within(59), Some(&point(1.0)));

@@ -3,7 +3,7 @@
 
 mod common;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use common::{blender, ci_scene, small_mesh, stderr, stdout, tgv};
 use tgv_twin::twin::{load_rgb, Objective, RenderJob, Renderer, RendererOptions, Reward};
@@ -103,6 +103,14 @@ fn files_in(dir: &Path) -> Vec<String> {
         .unwrap_or_default();
     names.sort();
     names
+}
+
+/// A CI scene at 64 × 48 and 4 spp, a flat grey target of its size, and the small mesh.
+fn flat_target_setup(d: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    let scene = ci_scene(d, 64, 48, 4);
+    let target = d.join("target.png");
+    image::RgbImage::from_pixel(64, 48, image::Rgb([90, 90, 90])).save(&target).unwrap();
+    (scene, target, small_mesh(d))
 }
 
 fn best_params_of(out: &Path) -> serde_json::Value {
@@ -358,14 +366,11 @@ fn align_searches_at_the_scenes_search_samples_and_shows_the_best_at_its_samples
     let Some(blender) = blender() else { return };
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let scene = ci_scene(d, 64, 48, 4);
+    let (scene, target, mesh) = flat_target_setup(d);
     let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&scene).unwrap()).unwrap();
     v["render"]["search_samples"] = 2.into();
     std::fs::write(&scene, v.to_string()).unwrap();
-    let target = d.join("target.png");
-    image::RgbImage::from_pixel(64, 48, image::Rgb([90, 90, 90])).save(&target).unwrap();
     let out = d.join("out");
-    let mesh = small_mesh(d);
     let mut args = vec!["--json", "align", "--blender", blender.to_str().unwrap(), "--no-identify"];
     args.extend(["--scene", scene.to_str().unwrap(), "--mesh", mesh.to_str().unwrap(), "--budget", "4"]);
     args.extend(["--target", target.to_str().unwrap(), "--out", out.to_str().unwrap()]);
@@ -385,10 +390,8 @@ fn a_search_re_scores_its_best_at_other_seeds_and_keeps_that_mean() {
     let Some(blender) = blender() else { return };
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let scene = ci_scene(d, 64, 48, 4);
-    let target = d.join("target.png");
-    image::RgbImage::from_pixel(64, 48, image::Rgb([90, 90, 90])).save(&target).unwrap();
-    let (out, mesh) = (d.join("out"), small_mesh(d));
+    let (scene, target, mesh) = flat_target_setup(d);
+    let out = d.join("out");
     let mut args = vec!["--json", "align", "--blender", blender.to_str().unwrap(), "--no-identify"];
     args.extend(["--scene", scene.to_str().unwrap(), "--mesh", mesh.to_str().unwrap(), "--budget", "80"]);
     args.extend(["--method", "random", "--workers", "2"]);
@@ -410,6 +413,61 @@ fn a_search_re_scores_its_best_at_other_seeds_and_keeps_that_mean() {
     assert!((best - mean).abs() < 1e-9, "best {best}, mean {mean}");
     assert_eq!(report["convergence"].as_array().unwrap().last().unwrap(), &serde_json::json!([80, best]));
     assert_eq!(best_params_of(&out), verified[0]["params"]);
+}
+
+/// A SIGTERM (how Slurm and Kubernetes stop a job) in the search loses the
+/// renders in flight only: align exits 130 with the best so far in
+/// best_params.json, align.json and the convergence figure, and says that
+/// the steps after the stop (the full-size render and its figures) were not made.
+#[test]
+fn a_sigterm_in_align_keeps_the_best_so_far() {
+    let Some(blender) = blender() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (scene, target, mesh) = flat_target_setup(d);
+    // Random search stops in the search loop; LM in a refinement's iteration.
+    for (method, best_copy) in [("random", "best-random-search.png"), ("lm", "best-refined.png")] {
+        let out = d.join(method);
+        let child = std::process::Command::new(env!("CARGO_BIN_EXE_tgv-twin"))
+            .args(["--json", "align", "--blender", blender.to_str().unwrap(), "--no-identify"])
+            .args(["--scene", scene.to_str().unwrap(), "--mesh", mesh.to_str().unwrap(), "--budget", "2000"])
+            .args(["--method", method, "--workers", "2", "--target", target.to_str().unwrap()])
+            .arg("--out")
+            .arg(&out)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        // Stopped once the search has a best.
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(300);
+        while !out.join("search/renders").join(best_copy).exists() && std::time::Instant::now() < deadline {
+            std::thread::sleep(std::time::Duration::from_millis(100));
+        }
+        let _ = std::process::Command::new("kill").args(["-TERM", &child.id().to_string()]).status();
+        let o = child.wait_with_output().unwrap();
+        assert_eq!(o.status.code(), Some(130), "{method}: {}", stderr(&o));
+        let report: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+        assert_eq!(report["interrupted"], true, "{report}");
+        let renders = report["renders"].as_u64().unwrap();
+        assert!((1..2000).contains(&renders), "{report}");
+        assert!(report["best_distance"].as_f64().unwrap().is_finite(), "{report}");
+        assert!(report["full_size_distance"].is_null(), "{report}");
+        assert_eq!(best_params_of(&out).as_object().unwrap().len(), 10);
+        assert_eq!(best_params_of(&out), report["best_params"]);
+        let written = files_in(&out);
+        for f in ["align.json", "best_params.json", "convergence.png"] {
+            assert!(written.contains(&f.to_string()), "{method}: {f} missing; have {written:?}");
+        }
+        for f in ["best.png", "aligned.png", "difference.png"] {
+            assert!(!written.contains(&f.to_string()), "{method}: {f} written after the stop");
+        }
+        let on_disk: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("align.json")).unwrap()).unwrap();
+        assert_eq!(
+            (&on_disk["interrupted"], &on_disk["best_params"]),
+            (&report["interrupted"], &report["best_params"])
+        );
+    }
 }
 
 #[test]

@@ -21,9 +21,11 @@ use crate::io_util::write_atomically;
 use crate::refine::{Limits, Refinement};
 use crate::report::figure::{LineChart, Mark, Series};
 #[cfg(feature = "rl")]
-use crate::rl::{Ppo, TgvTwinEnv, TwinEnvOptions};
+use crate::rl::{Ppo, RlError, TgvTwinEnv, TwinEnvOptions};
 use crate::search::{run_search, MultiStartCmaEs, Optimizer, RandomSearch, RestartingCmaEs, SearchResult};
 use crate::twin::identify::TOLERANCE;
+#[cfg(feature = "rl")]
+use crate::twin::TwinError;
 use crate::twin::{
     self, load_rgb, Histogram, NoiseMatch, Objective, Physical, Recovery, RenderJob, Renderer,
     RendererOptions, Reward, Timeouts,
@@ -155,8 +157,9 @@ pub struct AlignReport {
     /// At the scene's full size: the distance of the reward a refinement
     /// minimises (`vias` for `vias-exposure`, so that the brightness counts
     /// where the lights could not take the exposure up) and the paper's KL.
-    pub full_size_distance: f64,
-    pub full_size_kl: f64,
+    /// None when a stop request came first.
+    pub full_size_distance: Option<f64>,
+    pub full_size_kl: Option<f64>,
     pub best_params: Physical,
     /// With `--target-params`: the errors against the parameters the target was made from.
     pub recovery: Option<AgainstTruth>,
@@ -181,6 +184,11 @@ pub struct AlignReport {
     /// Cycles' device of the search (CPU and GPU renders differ slightly).
     pub device: twin::Device,
     pub seconds: f64,
+    /// Whether a stop request (Ctrl-C, SIGTERM) ended it early: the best
+    /// parameters are the best of the renders made, and the steps after
+    /// the stop (refinement, analysis, the full-size render and its
+    /// figures) were not made.
+    pub interrupted: bool,
     pub files: Vec<PathBuf>,
 }
 
@@ -257,8 +265,18 @@ impl fmt::Display for AlignReport {
                 _ => writeln!(f, "the policy started at the scene's defaults")?,
             }
         }
+        if self.interrupted {
+            writeln!(
+                f,
+                "interrupted: the best of the renders made is kept; the steps after the stop were not made"
+            )?;
+        }
         if let Some(r) = &self.refinement {
-            let how = if r.converged { "converged" } else { "iterations used up" };
+            let how = match (r.converged, r.interrupted) {
+                (true, _) => "converged",
+                (_, true) => "interrupted",
+                _ => "iterations used up",
+            };
             writeln!(
                 f,
                 "refined at {}×{}, {} spp over {} renders ({} iterations, {how}): {} {:.5} → {:.5}",
@@ -273,13 +291,13 @@ impl fmt::Display for AlignReport {
                 r.best_distance
             )?;
         }
-        writeln!(
-            f,
-            "best at the scene's own size and samples: {} {:.5}, KL {:.5}",
-            self.reward.refined_on().distance_name(),
-            self.full_size_distance,
-            self.full_size_kl
-        )?;
+        if let (Some(distance), Some(kl)) = (self.full_size_distance, self.full_size_kl) {
+            writeln!(
+                f,
+                "best at the scene's own size and samples: {} {distance:.5}, KL {kl:.5}",
+                self.reward.refined_on().distance_name(),
+            )?;
+        }
         let unidentified: Vec<&str> = match &self.identifiability {
             Some(a) => {
                 let a = &a.analysis;
@@ -316,7 +334,8 @@ impl fmt::Display for AlignReport {
             )?;
         }
         if self.identifiability.is_none() {
-            writeln!(f, "  (identifiability not analysed: --no-identify)")?;
+            let why = if self.interrupted { "interrupted" } else { "--no-identify" };
+            writeln!(f, "  (identifiability not analysed: {why})")?;
         } else {
             // Measured: from 30 % away, scenes 10–25 % off on "identified" parameters scored as the truth.
             writeln!(
@@ -534,8 +553,11 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
             (found, renderer, None)
         }
     };
+    if found.best_kl.is_infinite() {
+        bail!("interrupted before the first render was scored: nothing to keep");
+    }
     // Refined, the analysis is made where the refinement ends, at its setting.
-    let identifiability = if opts.identify && opts.refine == 0 {
+    let identifiability = if opts.identify && opts.refine == 0 && !found.interrupted {
         analyse_at(&renderer, &found.best_params, &[opts.reward], objective.mask(), STEP, TOLERANCE)?.0.pop()
     } else {
         None
@@ -543,16 +565,29 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
     let (search_size, search_samples) = (renderer.size(), renderer.scene().render.samples);
     let (blender_build, device) = (renderer.hello().build(), renderer.scene().render.device);
     renderer.shutdown();
-    let (refinement, identifiability) = if opts.refine > 0 {
-        let (refined, analysis) =
-            refine_at_full_size(opts, (&blender, &scene, &mesh), target_noise.as_ref(), &found.best_params)?;
-        (Some(refined), analysis)
-    } else {
-        (None, identifiability)
+    let refined = match opts.refine > 0 && !found.interrupted {
+        true => unless_interrupted(refine_at_full_size(
+            opts,
+            (&blender, &scene, &mesh),
+            target_noise.as_ref(),
+            &found.best_params,
+        ))?,
+        false => None,
+    };
+    let (refinement, identifiability) = match refined {
+        Some((refined, analysis)) => (Some(refined), analysis),
+        None => (None, identifiability),
     };
     let best_params = refinement.as_ref().map_or(&found.best_params, |r| &r.best_params).clone();
-    let full = FullSize::render(opts, &blender, &scene, &mesh, &best_params)?;
-    let files = write_outputs(opts, (&found, search_size), refinement.as_ref(), &best_params, &full)?;
+    // Written first, so that a stop in the full-size render keeps it.
+    let params_file = write_best_params(opts, &best_params)?;
+    let full = match crate::interrupt::requested() {
+        false => unless_interrupted(FullSize::render(opts, &blender, &scene, &mesh, &best_params))?,
+        true => None,
+    };
+    let files =
+        [vec![params_file], write_figures(opts, (&found, search_size), refinement.as_ref(), full.as_ref())?]
+            .concat();
     let recovery = match truth {
         Some((path, truth, spec)) => {
             let analysis = identifiability.as_ref().map(|a| &a.analysis);
@@ -579,8 +614,8 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
         search_samples,
         best_distance: found.best_kl,
         verification: found.verification.clone(),
-        full_size_distance: full.distance,
-        full_size_kl: full.kl,
+        full_size_distance: full.as_ref().map(|f| f.distance),
+        full_size_kl: full.as_ref().map(|f| f.kl),
         best_params,
         recovery,
         convergence: found.best_so_far.clone(),
@@ -591,6 +626,7 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
         blender_build,
         device,
         seconds: started.elapsed().as_secs_f64(),
+        interrupted: crate::interrupt::requested(),
         files,
     };
     let json = opts.out.join("align.json");
@@ -683,8 +719,9 @@ fn lm_search(renderer: Renderer, objective: &Objective, budget: usize) -> Result
         improvements,
         noise_match: refined.noise_match,
         verification: Vec::new(),
+        interrupted: refined.interrupted,
     };
-    if candidates > 0 {
+    if candidates > 0 && !found.interrupted {
         crate::search::verify(&renderer, objective, &mut found, candidates)?;
     }
     Ok((found, renderer))
@@ -710,7 +747,7 @@ fn ppo_search(
     let bar = crate::progress::bar(budget as u64, "renders");
     // The first reset renders once; the rollouts make the rest of the budget.
     let steps = (budget as u64).saturating_sub(1).max(1);
-    agent.learn(&mut env, steps, &mut |agent, _stats, _infos| {
+    let learned = agent.learn(&mut env, steps, &mut |agent, _stats, _infos| {
         let renders = agent.total_steps as usize + 1;
         let kl = match best.lock().expect("best: poisoned").as_ref() {
             Some(b) => {
@@ -725,7 +762,12 @@ fn ppo_search(
         bar.set_position(renders as u64);
         bar.set_message(format!("PPO: best {kl:.4}"));
         Ok(!crate::interrupt::requested() && renders < budget)
-    })?;
+    });
+    match learned {
+        // A stop cut a rollout's render: the best so far stays.
+        Err(RlError::Twin(TwinError::Interrupted)) => {}
+        r => r?,
+    }
     bar.finish_and_clear();
     let best = best.lock().expect("best: poisoned").clone().context("PPO made no render")?;
     let found = SearchResult {
@@ -739,6 +781,7 @@ fn ppo_search(
         improvements,
         noise_match: None,
         verification: Vec::new(),
+        interrupted: crate::interrupt::requested(),
     };
     Ok((found, env.into_renderer()))
 }
@@ -903,7 +946,10 @@ fn policy_search(
             (obs, t, restarted) = (vec![env.restore(0, &best_state)], 0, true);
         }
         let action = if restarted { agent.sample(&obs, &mut noise) } else { agent.predict(&obs) };
-        let step = env.step(&action)?.remove(0);
+        let step = match env.step(&action) {
+            Err(RlError::Twin(TwinError::Interrupted)) => break,
+            r => r?.remove(0),
+        };
         t += 1;
         let distance = step.info["distance"];
         if distance < best {
@@ -930,6 +976,7 @@ fn policy_search(
         improvements,
         noise_match: None,
         verification: Vec::new(),
+        interrupted: crate::interrupt::requested(),
     };
     Ok((found, env.into_renderer(), started))
 }
@@ -1001,34 +1048,57 @@ impl FullSize {
     }
 }
 
-/// best_params.json, the target | aligned | difference figure and the convergence figure.
-fn write_outputs(
-    opts: &AlignOptions,
-    (found, search_size): (&SearchResult, (u32, u32)),
-    refinement: Option<&Refinement>,
-    best_params: &Physical,
-    full: &FullSize,
-) -> Result<Vec<PathBuf>> {
+/// A step of several renders that a stop request cut (every render fails
+/// once one is requested) as None, so that what came before it is written:
+/// [`twin::unless_stopped`] for the steps that start renderers of their own.
+fn unless_interrupted<T>(step: Result<T>) -> Result<Option<T>> {
+    match step {
+        Err(e) if crate::interrupt::requested() => {
+            tracing::warn!("stopped: {e:#}");
+            Ok(None)
+        }
+        r => r.map(Some),
+    }
+}
+
+fn write_best_params(opts: &AlignOptions, best_params: &Physical) -> Result<PathBuf> {
     let params = opts.out.join("best_params.json");
     write_atomically(&params, |w| {
         serde_json::to_writer_pretty(&mut *w, best_params)?;
         std::io::Write::write_all(w, b"\n")
     })?;
-    let aligned = load_rgb(&full.image)?;
-    let (w, h) = (aligned.width(), aligned.height());
-    let target =
-        image::imageops::resize(&load_rgb(&opts.target)?, w, h, image::imageops::FilterType::Triangle);
-    // The difference, four times amplified, so that a few levels show.
-    let difference = image::RgbImage::from_fn(w, h, |x, y| {
-        let (a, b) = (target.get_pixel(x, y), aligned.get_pixel(x, y));
-        image::Rgb(std::array::from_fn(|c| ((a[c] as i32 - b[c] as i32).unsigned_abs() * 4).min(255) as u8))
-    });
-    let difference_png = opts.out.join("difference.png");
-    write_atomically(&difference_png, |o| {
-        difference.write_to(o, image::ImageFormat::Png).map_err(std::io::Error::other)
-    })?;
-    let figure = opts.out.join("aligned.png");
-    strip_images(&[target, aligned, difference], &figure)?;
+    Ok(params)
+}
+
+/// The target | aligned | difference figure (when the full-size render was
+/// made) and the convergence figure.
+fn write_figures(
+    opts: &AlignOptions,
+    (found, search_size): (&SearchResult, (u32, u32)),
+    refinement: Option<&Refinement>,
+    full: Option<&FullSize>,
+) -> Result<Vec<PathBuf>> {
+    let mut files = Vec::new();
+    if let Some(full) = full {
+        let aligned = load_rgb(&full.image)?;
+        let (w, h) = (aligned.width(), aligned.height());
+        let target =
+            image::imageops::resize(&load_rgb(&opts.target)?, w, h, image::imageops::FilterType::Triangle);
+        // The difference, four times amplified, so that a few levels show.
+        let difference = image::RgbImage::from_fn(w, h, |x, y| {
+            let (a, b) = (target.get_pixel(x, y), aligned.get_pixel(x, y));
+            image::Rgb(std::array::from_fn(|c| {
+                ((a[c] as i32 - b[c] as i32).unsigned_abs() * 4).min(255) as u8
+            }))
+        });
+        let difference_png = opts.out.join("difference.png");
+        write_atomically(&difference_png, |o| {
+            difference.write_to(o, image::ImageFormat::Png).map_err(std::io::Error::other)
+        })?;
+        let figure = opts.out.join("aligned.png");
+        strip_images(&[target, aligned, difference], &figure)?;
+        files.extend([full.image.clone(), figure, difference_png]);
+    }
     let convergence = opts.out.join("convergence.png");
     let mut series = vec![Series {
         name: format!("{} at {}×{}", opts.method.name(), search_size.0, search_size.1),
@@ -1044,11 +1114,18 @@ fn write_outputs(
         series.push(Series { name, points, mark: Mark::LineAndDots });
     }
     LineChart {
-        title: format!("{} on the {} reward: best so far against renders", opts.method.name(), opts.reward),
+        title: format!(
+            "{} on the {} reward: the best point against renders{}",
+            opts.method.name(),
+            opts.reward,
+            if crate::interrupt::requested() { " (interrupted)" } else { "" }
+        ),
         x_label: "renders".into(),
-        y_label: format!("best {} so far", opts.reward.distance_name()),
+        // Not monotone where the best point is re-scored at a new seed (lm, the refinement).
+        y_label: format!("{} of the best point", opts.reward.distance_name()),
         series,
     }
     .write_png(&convergence, (900, 550))?;
-    Ok(vec![params, full.image.clone(), figure, difference_png, convergence])
+    files.push(convergence);
+    Ok(files)
 }

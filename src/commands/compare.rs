@@ -6,7 +6,7 @@
 use std::fmt;
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
 use super::align::{search, Method};
@@ -150,6 +150,15 @@ fn run_baselines(opts: &CompareOptions) -> Result<Vec<SearchResult>> {
     for method in [Method::Random, Method::CmaEs] {
         tracing::info!("{} over {} renders", method.name(), opts.baseline_budget);
         let (found, back) = search(method, renderer, &objective, opts.baseline_budget, opts.seed)?;
+        // A baseline cut short would compare fewer renders than it says.
+        if found.interrupted {
+            bail!(
+                "interrupted: {} stopped after {} of {} renders",
+                found.method,
+                found.renders,
+                opts.baseline_budget
+            );
+        }
         baselines.push(found);
         renderer = back;
     }

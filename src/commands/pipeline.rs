@@ -7,7 +7,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
 use super::align::{align, AlignOptions, AlignReport, MatchNoise, Method};
@@ -163,7 +163,10 @@ pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
             .zip(&cmp.baseline_kls)
             .map(|(b, &kl)| (b.method.clone(), kl))
             .collect(),
-        kl_align: (aligned.method.name().to_string(), aligned.full_size_kl),
+        kl_align: (
+            aligned.method.name().to_string(),
+            aligned.full_size_kl.context("align made no full-size render")?,
+        ),
         seconds: started.elapsed().as_secs_f64(),
     })
 }
@@ -377,6 +380,12 @@ fn align_step(
         ),
     );
     let aligned = align(&align_opts)?;
+    if aligned.interrupted {
+        bail!(
+            "interrupted in step 8: {} holds the best parameters so far",
+            out.join("best_params.json").display()
+        );
+    }
     report.text(&aligned);
     report.add("target | aligned | 4× difference:\n\n![aligned](align/aligned.png)\n\n![convergence](align/convergence.png)");
     Ok(aligned)

@@ -27,7 +27,7 @@ pub use noise::{NoiseCurve, NoiseLevels, NoiseMatch};
 pub use objective::{Objective, ObjectiveError, Reward, TargetNoise};
 pub use pool::{PoolOptions, WorkerPool};
 pub use recovery::Recovery;
-pub use renderer::{Observed, Renderer, RendererOptions, Scored, Timeouts, TwinError};
+pub use renderer::{unless_stopped, Observed, Renderer, RendererOptions, Scored, Timeouts, TwinError};
 pub use scene::{Device, ParamError, Physical, SceneError, SceneSpec};
 pub use worker::{ComputeDevice, RenderJob, Rendered, SceneLoad, Worker, WorkerCommand, WorkerError};
 

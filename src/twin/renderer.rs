@@ -63,6 +63,16 @@ pub enum TwinError {
     Interrupted,
 }
 
+/// A result that a stop request cut ([`TwinError::Interrupted`]) as `None`,
+/// so that a long loop ends with what it has rather than losing it: a stop
+/// loses the step in flight only.
+pub fn unless_stopped<T>(result: Result<T, TwinError>) -> Result<Option<T>, TwinError> {
+    match result {
+        Err(TwinError::Interrupted) => Ok(None),
+        r => r.map(Some),
+    }
+}
+
 /// What to render and with what.
 #[derive(Debug, Clone)]
 pub struct RendererOptions {

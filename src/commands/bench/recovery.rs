@@ -8,7 +8,7 @@
 
 use std::path::Path;
 
-use anyhow::Result;
+use anyhow::{bail, Result};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -358,6 +358,14 @@ pub fn bench_recovery(
             }
             let (found, back) =
                 search(run.method, search_renderer, &objective, *BUDGETS.last().unwrap(), k as u64)?;
+            // Figures at fewer renders than their budgets say are not kept.
+            if found.interrupted {
+                bail!(
+                    "interrupted: target {k}, {} stopped after {} renders",
+                    run.label(setting),
+                    found.renders
+                );
+            }
             search_renderer = back;
             let label = run.label(setting);
             // At each stage, the best within it.
@@ -380,6 +388,9 @@ pub fn bench_recovery(
                         &found.best_params,
                         crate::refine::Limits::iterations(REFINE_ITERATIONS, STEP),
                     )?;
+                    if refined.interrupted {
+                        bail!("interrupted: target {k}, {label}: the refinement stopped");
+                    }
                     figures.push(Figure {
                         name: leak(format!(
                             "target {k}, {label}: renders of the refinement ({} iterations)",
