@@ -77,23 +77,47 @@ pub struct Iteration {
 
 /// How far a refinement may go: `iterations` of Levenberg–Marquardt with
 /// finite-difference steps of `step` (a fraction of each range), and no
-/// iteration that would take it past `renders` renders.
+/// iteration that would take it past `renders` renders; `pinned`, a
+/// parameter (by its index in the scene) that it holds where it starts.
 #[derive(Debug, Clone, Copy)]
 pub struct Limits {
     pub iterations: usize,
     pub renders: usize,
     pub step: f64,
+    pub pinned: Option<usize>,
 }
 
 impl Limits {
     /// `iterations` of `step`, however many renders they take (`align --refine`).
     pub fn iterations(iterations: usize, step: f64) -> Self {
-        Self { iterations, renders: usize::MAX, step }
+        Self { iterations, renders: usize::MAX, step, pinned: None }
     }
 
     /// As many iterations of `step` as `renders` renders allow (`align --method lm`).
     pub fn renders(renders: usize, step: f64) -> Self {
-        Self { iterations: usize::MAX, renders, step }
+        Self { iterations: usize::MAX, renders, step, pinned: None }
+    }
+
+    /// These limits with parameter `index` held at its start (a profile,
+    /// `sensitivity --profile`): its column of J is zero, so no step moves it.
+    pub fn pinning(self, index: usize) -> Self {
+        Self { pinned: Some(index), ..self }
+    }
+
+    /// A progress bar over what bounds the refinement: its renders, else its iterations.
+    fn bar(&self) -> indicatif::ProgressBar {
+        match self.renders {
+            usize::MAX => crate::progress::bar(self.iterations as u64, "iterations"),
+            renders => crate::progress::bar(renders as u64, "renders"),
+        }
+    }
+
+    /// Where `result` stands on [`Limits::bar`].
+    fn progress(&self, result: &Refinement) -> u64 {
+        match self.renders {
+            usize::MAX => result.iterations.len() as u64,
+            _ => result.renders as u64,
+        }
     }
 }
 
@@ -168,6 +192,7 @@ pub fn refine(
     let mut linear: Option<Linearisation> = None;
     let mut next_seed = 0;
     let (updated_cost, fresh_cost) = (DAMPINGS.len(), fresh_iteration_renders(u.len()));
+    let bar = limits.bar();
     'iterations: while result.iterations.len() < limits.iterations && !crate::interrupt::requested() {
         let cost = if linear.is_some() { updated_cost } else { fresh_cost };
         if result.renders + cost > limits.renders {
@@ -189,7 +214,10 @@ pub fn refine(
                     objective.match_noise(target, &own).map_err(scoring)?;
                 }
                 let own = objective.is_noise_matched().then_some(own);
-                let (phi, jacobian) = fd.linearise(&objective, own.as_ref()).map_err(scoring)?;
+                let (phi, mut jacobian) = fd.linearise(&objective, own.as_ref()).map_err(scoring)?;
+                if let Some(i) = limits.pinned {
+                    jacobian.column_mut(i).fill(0.0);
+                }
                 // The current best, scored at the noise just measured, so
                 // that every comparison within this linearisation is at one noise.
                 result.best_distance =
@@ -215,7 +243,11 @@ pub fn refine(
         let tries = if lin.fresh { RETRIES + 1 } else { 1 };
         for retry in 0..tries {
             let dampings = DAMPINGS.map(|d| d * MORE_DAMPING.powi(retry as i32));
-            let candidates = damped_steps(&lin.jacobian, &(&lin.phi - &target), &u, &dampings);
+            let mut candidates = damped_steps(&lin.jacobian, &(&lin.phi - &target), &u, &dampings);
+            // Exactly where it started, whatever the eigensolver's rounding.
+            if let Some(i) = limits.pinned {
+                candidates.iter_mut().for_each(|c| c[i] = u[i]);
+            }
             let jobs = candidates
                 .iter()
                 .enumerate()
@@ -275,6 +307,8 @@ pub fn refine(
             finite_differences = lin.fresh,
             "refinement step"
         );
+        bar.set_position(limits.progress(&result));
+        bar.set_message(format!("Levenberg–Marquardt: distance {:.4}", result.best_distance));
         match (accepted, lin.fresh) {
             // Nothing better even on a fresh linearisation: converged at this setting's noise.
             (None, true) => {
@@ -286,6 +320,7 @@ pub fn refine(
             (Some(_), _) => linear = Some(Linearisation { fresh: false, ..lin }),
         }
     }
+    bar.finish_and_clear();
     Ok((result, objective))
 }
 

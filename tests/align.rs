@@ -361,6 +361,64 @@ fn sensitivity_reports_each_reward_and_draws_its_figure() {
     assert!(out.join("sensitivity.png").is_file() && out.join("sensitivity.json").is_file());
 }
 
+/// Profiles: each parameter the linear analysis identifies, held a
+/// tolerance off on each side while Levenberg–Marquardt moves the others.
+#[test]
+fn sensitivity_profiles_hold_each_identified_parameter_and_move_the_others() {
+    let Some(blender) = blender() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (scene, _, mesh) = flat_target_setup(d);
+    let out = d.join("sens");
+    let mut args = vec!["--json", "sensitivity", "--blender", blender.to_str().unwrap(), "--workers", "2"];
+    args.extend([
+        "--scene",
+        scene.to_str().unwrap(),
+        "--mesh",
+        mesh.to_str().unwrap(),
+        "--reward",
+        "regions",
+    ]);
+    // At 64 × 48 and 4 spp a tenth of the range identifies a few parameters.
+    args.extend(["--tolerance", "0.1", "--profile-budget", "30", "--out", out.to_str().unwrap()]);
+    let o = tgv(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let r = &report["rewards"][0];
+    let names: Vec<&str> = r["parameters"].as_array().unwrap().iter().map(|n| n.as_str().unwrap()).collect();
+    let identified: Vec<&str> = names
+        .iter()
+        .zip(r["identifiable"].as_array().unwrap())
+        .filter(|(_, i)| i == &&true)
+        .map(|(n, _)| *n)
+        .collect();
+    let profiles = r["profiles"].as_array().unwrap();
+    assert!(!profiles.is_empty(), "{r}");
+    let spec = tgv_twin::twin::SceneSpec::load(&scene).unwrap();
+    for p in profiles {
+        let name = p["parameter"].as_str().unwrap();
+        assert!(identified.contains(&name), "{name} is profiled but not identified: {r}");
+        let offset = p["offset"].as_f64().unwrap();
+        assert!((offset.abs() - 0.1).abs() < 1e-12, "{p}");
+        assert!(p["renders"].as_u64().unwrap() <= 30, "{p}");
+        let excess = p["excess"].as_f64().unwrap();
+        assert!(excess.is_finite());
+        assert_eq!(p["told_apart"], excess > 1.0, "{p}");
+        // Held exactly where it was put; the others moved.
+        let range =
+            spec.parameters.iter().find(|q| q.name == name).map(|q| (q.min, q.max, q.default)).unwrap();
+        let held = range.2 + offset * (range.1 - range.0);
+        assert!((p["params"][name].as_f64().unwrap() - held).abs() < 1e-9, "{p}");
+        let moved = p["moves"].as_array().unwrap();
+        assert_eq!(moved.len(), 9, "{p}");
+        assert!(moved.iter().all(|m| m[0] != name), "{p}");
+    }
+    // Every side profiled once; the refinement made up for some of the move.
+    assert!(profiles.len() <= 2 * identified.len());
+    let moved = |p: &serde_json::Value| p["moves"][0][1].as_f64().unwrap().abs() > 0.0;
+    assert!(profiles.iter().any(moved), "{r}");
+}
+
 #[test]
 fn align_searches_at_the_scenes_search_samples_and_shows_the_best_at_its_samples() {
     let Some(blender) = blender() else { return };

@@ -42,6 +42,12 @@ pub struct SensitivityArgs {
     /// Analyse only these rewards (default: all of them, on the same renders).
     #[arg(long, value_delimiter = ',', value_parser = super::twin::parse_reward)]
     reward: Vec<Reward>,
+    /// Check each parameter the analysis identifies on its profile: held
+    /// --tolerance off on each side while Levenberg–Marquardt moves the others,
+    /// this many renders a side (0: no profiles; at least 30 with 10
+    /// parameters). A curved valley the linearisation misses shows here.
+    #[arg(long, default_value_t = 0)]
+    profile_budget: usize,
     /// Blender workers rendering in parallel.
     #[arg(long, default_value_t = 1)]
     workers: usize,
@@ -65,6 +71,7 @@ impl From<SensitivityArgs> for commands::SensitivityOptions {
             step: a.step,
             tolerance: a.tolerance,
             rewards: a.reward,
+            profile_budget: a.profile_budget,
             workers: a.workers,
             timeouts: Timeouts::both(Duration::from_secs(a.timeout)),
         }

@@ -14,10 +14,13 @@ use serde::Serialize;
 use super::twin::read_params;
 use super::twin::{mesh_or_paper_via, search_scene};
 use crate::io_util::write_atomically;
+use crate::refine::Limits;
 use crate::report::figure::GroupedBars;
 use crate::twin::identify::Identifiability;
 use crate::twin::jacobian::FiniteDifferences;
-use crate::twin::{self, Objective, Physical, Renderer, RendererOptions, Reward, Timeouts};
+use crate::twin::{
+    self, load_rgb, Objective, Physical, RenderJob, Renderer, RendererOptions, Reward, Timeouts, TwinError,
+};
 
 /// The finite-difference step, as a fraction of each range (`--step`).
 pub const STEP: f64 = 0.05;
@@ -44,6 +47,8 @@ pub struct SensitivityOptions {
     pub tolerance: f64,
     /// Only these rewards (empty: all).
     pub rewards: Vec<Reward>,
+    /// Renders of each side of each profile (0: no profiles; [`profile`]).
+    pub profile_budget: usize,
     pub workers: usize,
     pub timeouts: Timeouts,
 }
@@ -62,6 +67,7 @@ impl Default for SensitivityOptions {
             step: STEP,
             tolerance: crate::twin::identify::TOLERANCE,
             rewards: Vec::new(),
+            profile_budget: 0,
             workers: 1,
             timeouts: Timeouts::default(),
         }
@@ -73,6 +79,44 @@ pub struct RewardAnalysis {
     pub reward: Reward,
     #[serde(flatten)]
     pub analysis: Identifiability,
+    /// With `--profile-budget`: each parameter the linear analysis
+    /// identifies, held `tolerance` off on either side ([`profile`]).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub profiles: Vec<Profile>,
+}
+
+impl RewardAnalysis {
+    /// The parameters the linear analysis identifies and no profile made up
+    /// for (all it identifies when there are no profiles).
+    pub fn identified_on_profiles(&self) -> Vec<&str> {
+        let compensated = |name: &str| self.profiles.iter().any(|p| p.parameter == name && !p.told_apart);
+        self.analysis.identified().into_iter().filter(|n| !compensated(n)).collect()
+    }
+}
+
+/// One side of a parameter's profile: the parameter held `offset` (a
+/// fraction of its range) off the point while Levenberg–Marquardt moves the
+/// others to make up for it, against the point's own render. The linear
+/// analysis is local: along a curved valley the others can make up for a
+/// move it calls resolvable (BENCHMARKS.md, "Profiles").
+#[derive(Debug, Clone, Serialize)]
+pub struct Profile {
+    pub parameter: String,
+    pub offset: f64,
+    pub renders: usize,
+    /// The mean distance at the verification seeds to the point's render:
+    /// of the point itself (other seeds: the floor), and of the held point
+    /// after the others moved.
+    pub at_point: f64,
+    pub compensated: f64,
+    /// (compensated − at_point) / the analysis's noise floor: the linear
+    /// analysis counts a move resolvable where this exceeds 1.
+    pub excess: f64,
+    pub told_apart: bool,
+    /// The other parameters' moves (fractions of their ranges), largest first.
+    pub moves: Vec<(String, f64)>,
+    /// The held point after the others moved.
+    pub params: Physical,
 }
 
 #[derive(Debug, Serialize)]
@@ -136,6 +180,24 @@ impl fmt::Display for SensitivityReport {
             if !a.unseen.is_empty() {
                 writeln!(f, "  barely seen: {}", a.unseen.join(", "))?;
             }
+            for p in &r.profiles {
+                let moves: Vec<String> =
+                    p.moves.iter().take(3).map(|(n, m)| format!("{n} {:+.1} %", 100.0 * m)).collect();
+                writeln!(
+                    f,
+                    "  profile: {} held {:+.0} %, the others moved ({}): {:.2} × the floor above the point, {}",
+                    p.parameter,
+                    100.0 * p.offset,
+                    moves.join(", "),
+                    p.excess,
+                    if p.told_apart { "told apart" } else { "made up for: not identified" }
+                )?;
+            }
+            if !r.profiles.is_empty() {
+                let kept = r.identified_on_profiles();
+                let kept = if kept.is_empty() { "none".to_string() } else { kept.join(", ") };
+                writeln!(f, "  identified on the profiles too: {kept}")?;
+            }
         }
         write!(f, "wrote {}, {}", self.json.display(), self.figure.display())
     }
@@ -159,9 +221,76 @@ pub(crate) fn analyse_at(
         let floor = objective.distance(fd.base_other_seed())?;
         let (_, jacobian) = fd.linearise(&objective, None)?;
         let analysis = Identifiability::analyse(&names, &jacobian, floor, tolerance);
-        analyses.push(RewardAnalysis { reward, analysis });
+        analyses.push(RewardAnalysis { reward, analysis, profiles: Vec::new() });
     }
     Ok((analyses, fd.renders()))
+}
+
+/// Profiles each parameter that `analysis` identifies at `at`: held
+/// ±`tolerance` off (a side outside the range is skipped), the others
+/// refined by Levenberg–Marquardt within `budget` renders against `at`'s
+/// render at seed 0, the result re-scored at the verification seeds. The
+/// parameter is told apart on a side when the distance stays more than the
+/// noise floor above the point's own, as the linear analysis's ellipsoid
+/// says; `told_apart` false there means a curved valley the linearisation
+/// did not see. Returns the profiles and the renders made.
+pub(crate) fn profile(
+    renderer: &Renderer,
+    at: &Physical,
+    analysis: &RewardAnalysis,
+    mask: Option<&image::GrayImage>,
+    budget: usize,
+    step: f64,
+) -> Result<(Vec<Profile>, usize)> {
+    let spec = renderer.scene();
+    let a = &analysis.analysis;
+    let point = renderer.render(vec![RenderJob::new(at.clone(), "profile-target.png", 0)])?.remove(0);
+    let objective = Objective::new(analysis.reward, &load_rgb(&point.path)?, mask.cloned(), renderer.size())?;
+    let at_point = crate::search::distance_at(renderer, &objective, at)?;
+    let mut renders = 1 + crate::search::VERIFY_SEEDS.len();
+    let u = spec.fractions_from_physical(at)?;
+    let mut profiles = Vec::new();
+    for name in a.identified() {
+        let i = a.parameters.iter().position(|p| p == name).expect("an analysed parameter");
+        for offset in [-a.tolerance, a.tolerance] {
+            if !(0.0..=1.0).contains(&(u[i] + offset)) {
+                continue;
+            }
+            let mut held = u.clone();
+            held[i] += offset;
+            let start = spec.physical_from_fractions(&held)?;
+            let limits = Limits::renders(budget, step).pinning(i);
+            let (refined, _) = crate::refine::refine(renderer, &objective, None, &start, limits)?;
+            if refined.interrupted {
+                return Err(TwinError::Interrupted.into());
+            }
+            let compensated = crate::search::distance_at(renderer, &objective, &refined.best_params)?;
+            renders += refined.renders + crate::search::VERIFY_SEEDS.len();
+            let found = spec.fractions_from_physical(&refined.best_params)?;
+            let mut moves: Vec<(String, f64)> = a
+                .parameters
+                .iter()
+                .zip(found.iter().zip(&u))
+                .filter(|(p, _)| *p != name)
+                .map(|(p, (f, u))| (p.clone(), f - u))
+                .collect();
+            moves.sort_by(|x, y| y.1.abs().total_cmp(&x.1.abs()));
+            let excess = (compensated - at_point) / a.noise_floor;
+            tracing::info!(parameter = name, offset, excess, renders = refined.renders, "profile side");
+            profiles.push(Profile {
+                parameter: name.to_string(),
+                offset,
+                renders: refined.renders,
+                at_point,
+                compensated,
+                excess,
+                told_apart: excess > 1.0,
+                moves,
+                params: refined.best_params,
+            });
+        }
+    }
+    Ok((profiles, renders))
 }
 
 pub fn sensitivity(opts: &SensitivityOptions) -> Result<SensitivityReport> {
@@ -170,10 +299,19 @@ pub fn sensitivity(opts: &SensitivityOptions) -> Result<SensitivityReport> {
     }
     // The scene and the parameters are checked before anything is written.
     let given_scene = opts.scene.clone().unwrap_or_else(twin::default_scene);
+    let given = twin::SceneSpec::load(&given_scene)?;
     let at = match &opts.params {
-        Some(p) => read_params(p, &twin::SceneSpec::load(&given_scene)?)?,
-        None => twin::SceneSpec::load(&given_scene)?.defaults(),
+        Some(p) => read_params(p, &given)?,
+        None => given.defaults(),
     };
+    let first_iteration = crate::refine::fresh_iteration_renders(given.action_dim());
+    if opts.profile_budget > 0 && opts.profile_budget < first_iteration {
+        bail!(
+            "--profile-budget {} is below one Levenberg–Marquardt iteration ({first_iteration} renders with {} parameters)",
+            opts.profile_budget,
+            given.action_dim()
+        );
+    }
     std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
     let scene = search_scene(&given_scene, &opts.out, opts.resolution, opts.samples)?;
     let mesh = mesh_or_paper_via(opts.mesh.as_deref(), &opts.out)?;
@@ -187,7 +325,15 @@ pub fn sensitivity(opts: &SensitivityOptions) -> Result<SensitivityReport> {
     let spec = renderer.scene().clone();
     let rewards = if opts.rewards.is_empty() { Reward::ALL.to_vec() } else { opts.rewards.clone() };
     let mask = if rewards.iter().any(|r| r.needs_mask()) { Some(renderer.hole_mask()?) } else { None };
-    let (analyses, renders) = analyse_at(&renderer, &at, &rewards, mask.as_ref(), opts.step, opts.tolerance)?;
+    let (mut analyses, mut renders) =
+        analyse_at(&renderer, &at, &rewards, mask.as_ref(), opts.step, opts.tolerance)?;
+    if opts.profile_budget > 0 {
+        for analysis in &mut analyses {
+            let (profiles, made) =
+                profile(&renderer, &at, analysis, mask.as_ref(), opts.profile_budget, opts.step)?;
+            (analysis.profiles, renders) = (profiles, renders + made);
+        }
+    }
     let figure = opts.out.join("sensitivity.png");
     draw(&analyses, opts.tolerance, &figure)?;
     let json = opts.out.join("sensitivity.json");
