@@ -417,6 +417,8 @@ fn sensitivity_profiles_hold_each_identified_parameter_and_move_the_others() {
     assert!(profiles.len() <= 2 * identified.len());
     let moved = |p: &serde_json::Value| p["moves"][0][1].as_f64().unwrap().abs() > 0.0;
     assert!(profiles.iter().any(moved), "{r}");
+    assert!(out.join("profiles.png").is_file());
+    assert_eq!(report["profiles_figure"], out.join("profiles.png").to_str().unwrap());
 }
 
 #[test]

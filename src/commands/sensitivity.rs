@@ -131,6 +131,8 @@ pub struct SensitivityReport {
     pub blender_build: String,
     pub rewards: Vec<RewardAnalysis>,
     pub figure: PathBuf,
+    /// With `--profile-budget` and a parameter identified: the profiles' figure.
+    pub profiles_figure: Option<PathBuf>,
     pub json: PathBuf,
 }
 
@@ -199,7 +201,11 @@ impl fmt::Display for SensitivityReport {
                 writeln!(f, "  identified on the profiles too: {kept}")?;
             }
         }
-        write!(f, "wrote {}, {}", self.json.display(), self.figure.display())
+        write!(f, "wrote {}, {}", self.json.display(), self.figure.display())?;
+        match &self.profiles_figure {
+            Some(p) => write!(f, ", {}", p.display()),
+            None => Ok(()),
+        }
     }
 }
 
@@ -336,6 +342,11 @@ pub fn sensitivity(opts: &SensitivityOptions) -> Result<SensitivityReport> {
     }
     let figure = opts.out.join("sensitivity.png");
     draw(&analyses, opts.tolerance, &figure)?;
+    let profiles_figure =
+        analyses.iter().any(|a| !a.profiles.is_empty()).then(|| opts.out.join("profiles.png"));
+    if let Some(path) = &profiles_figure {
+        draw_profiles(&analyses, opts.tolerance, path)?;
+    }
     let json = opts.out.join("sensitivity.json");
     let report = SensitivityReport {
         scene,
@@ -348,6 +359,7 @@ pub fn sensitivity(opts: &SensitivityOptions) -> Result<SensitivityReport> {
         blender_build: renderer.hello().build(),
         rewards: analyses,
         figure,
+        profiles_figure,
         json: json.clone(),
     };
     write_atomically(&json, |w| {
@@ -355,6 +367,38 @@ pub fn sensitivity(opts: &SensitivityOptions) -> Result<SensitivityReport> {
         std::io::Write::write_all(w, b"\n")
     })?;
     Ok(report)
+}
+
+/// Each profiled parameter's excess on either side, in noise floors, on a
+/// log axis against 1 (a side made up for, or skipped at the range's edge,
+/// sits at the axis's foot).
+fn draw_profiles(analyses: &[RewardAnalysis], tolerance: f64, path: &Path) -> Result<()> {
+    let mut groups = Vec::new();
+    let mut sides = [Vec::new(), Vec::new()];
+    for a in analyses {
+        let mut names: Vec<&str> = a.profiles.iter().map(|p| p.parameter.as_str()).collect();
+        names.dedup();
+        for name in names {
+            groups.push(format!("{}: {name}", a.reward));
+            for (side, values) in sides.iter_mut().enumerate() {
+                let held = a.profiles.iter().find(|p| p.parameter == name && (p.offset > 0.0) == (side == 1));
+                values.push(held.map_or(0.0, |p| p.excess));
+            }
+        }
+    }
+    let [below, above] = sides;
+    let pct = 100.0 * tolerance;
+    GroupedBars {
+        title: "Profiles: each identified parameter held off while the others move, the rise that is left"
+            .into(),
+        y_label: "rise above the point (noise floors, log)".into(),
+        groups,
+        series: vec![(format!("held −{pct:.0} %"), below), (format!("held +{pct:.0} %"), above)],
+        threshold: Some(("told apart: above 1".into(), 1.0)),
+        range: (1e-2, 1e2),
+    }
+    .write_png(path, (1000, 600))?;
+    Ok(())
 }
 
 fn draw(analyses: &[RewardAnalysis], tolerance: f64, path: &Path) -> Result<()> {
