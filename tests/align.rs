@@ -485,13 +485,28 @@ fn a_sigterm_in_align_keeps_the_best_so_far() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let (scene, target, mesh) = flat_target_setup(d);
-    // Random search stops in the search loop; LM in a refinement's iteration.
-    for (method, best_copy) in [("random", "best-random-search.png"), ("lm", "best-refined.png")] {
-        let out = d.join(method);
+    // Random search stops in the search loop, LM in an iteration, and the
+    // refinement after a finished search in its own (then not analysed).
+    let cases: [(&str, &[&str], &str); 3] = [
+        (
+            "random",
+            &["--method", "random", "--budget", "2000", "--no-identify"],
+            "search/renders/best-random-search.png",
+        ),
+        ("lm", &["--method", "lm", "--budget", "2000", "--no-identify"], "search/renders/best-refined.png"),
+        (
+            "refined",
+            &["--method", "random", "--budget", "12", "--refine", "200"],
+            "search/refine/renders/best-refined.png",
+        ),
+    ];
+    for (name, extra, best_copy) in cases {
+        let out = d.join(name);
         let child = std::process::Command::new(env!("CARGO_BIN_EXE_tgv-twin"))
-            .args(["--json", "align", "--blender", blender.to_str().unwrap(), "--no-identify"])
-            .args(["--scene", scene.to_str().unwrap(), "--mesh", mesh.to_str().unwrap(), "--budget", "2000"])
-            .args(["--method", method, "--workers", "2", "--target", target.to_str().unwrap()])
+            .args(["--json", "align", "--blender", blender.to_str().unwrap()])
+            .args(["--scene", scene.to_str().unwrap(), "--mesh", mesh.to_str().unwrap()])
+            .args(["--workers", "2", "--target", target.to_str().unwrap()])
+            .args(extra)
             .arg("--out")
             .arg(&out)
             .stdout(std::process::Stdio::piped())
@@ -500,12 +515,12 @@ fn a_sigterm_in_align_keeps_the_best_so_far() {
             .unwrap();
         // Stopped once the search has a best.
         let deadline = std::time::Instant::now() + std::time::Duration::from_secs(300);
-        while !out.join("search/renders").join(best_copy).exists() && std::time::Instant::now() < deadline {
+        while !out.join(best_copy).exists() && std::time::Instant::now() < deadline {
             std::thread::sleep(std::time::Duration::from_millis(100));
         }
         let _ = std::process::Command::new("kill").args(["-TERM", &child.id().to_string()]).status();
         let o = child.wait_with_output().unwrap();
-        assert_eq!(o.status.code(), Some(130), "{method}: {}", stderr(&o));
+        assert_eq!(o.status.code(), Some(130), "{name}: {}", stderr(&o));
         let report: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
         assert_eq!(report["interrupted"], true, "{report}");
         let renders = report["renders"].as_u64().unwrap();
@@ -516,10 +531,10 @@ fn a_sigterm_in_align_keeps_the_best_so_far() {
         assert_eq!(best_params_of(&out), report["best_params"]);
         let written = files_in(&out);
         for f in ["align.json", "best_params.json", "convergence.png"] {
-            assert!(written.contains(&f.to_string()), "{method}: {f} missing; have {written:?}");
+            assert!(written.contains(&f.to_string()), "{name}: {f} missing; have {written:?}");
         }
         for f in ["best.png", "aligned.png", "difference.png"] {
-            assert!(!written.contains(&f.to_string()), "{method}: {f} written after the stop");
+            assert!(!written.contains(&f.to_string()), "{name}: {f} written after the stop");
         }
         let on_disk: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(out.join("align.json")).unwrap()).unwrap();
@@ -527,6 +542,12 @@ fn a_sigterm_in_align_keeps_the_best_so_far() {
             (&on_disk["interrupted"], &on_disk["best_params"]),
             (&report["interrupted"], &report["best_params"])
         );
+        if name == "refined" {
+            let refinement = &report["refinement"];
+            assert_eq!(refinement["interrupted"], true, "{report}");
+            assert_eq!(refinement["best_params"], report["best_params"], "{report}");
+            assert!(report["identifiability"].is_null(), "{report}");
+        }
     }
 }
 

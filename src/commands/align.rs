@@ -1009,7 +1009,8 @@ fn refine_at_full_size(
         start,
         Limits::iterations(opts.refine, STEP),
     )?;
-    let analysis = if opts.identify {
+    // Stopped, the refinement's best so far is kept and not analysed.
+    let analysis = if opts.identify && !refined.interrupted {
         analyse_at(&renderer, &refined.best_params, &[reward], objective.mask(), STEP, TOLERANCE)?.0.pop()
     } else {
         None
