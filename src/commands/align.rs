@@ -337,11 +337,13 @@ impl fmt::Display for AlignReport {
             let why = if self.interrupted { "interrupted" } else { "--no-identify" };
             writeln!(f, "  (identifiability not analysed: {why})")?;
         } else {
-            // Measured: from 30 % away, scenes 10–25 % off on "identified" parameters scored as the truth.
+            // Measured: from 30 % away, scenes 10–25 % off on "identified" parameters scored as the truth;
+            // and at a truth, the others made up for 5 % moves of three of its four "identified" sides.
             writeln!(
                 f,
-                "  (the analysis is local: what the view resolves around this point, not that the search reached \
-                 the truth; BENCHMARKS.md, \"Refinement at full size\")"
+                "  (the analysis is local and linear: what the view resolves around this point, not that the \
+                 search reached the truth, and a curved valley can make up for a move it calls resolvable: \
+                 `sensitivity --params best_params.json --profile-budget N` checks; BENCHMARKS.md, \"Profiles\")"
             )?;
         }
         write!(

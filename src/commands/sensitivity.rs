@@ -112,6 +112,8 @@ pub struct Profile {
     /// (compensated − at_point) / the analysis's noise floor: the linear
     /// analysis counts a move resolvable where this exceeds 1.
     pub excess: f64,
+    /// excess > 1: LM found no scene that makes up for the move within its
+    /// budget (not a proof that none exists; false is one found).
     pub told_apart: bool,
     /// The other parameters' moves (fractions of their ranges), largest first.
     pub moves: Vec<(String, f64)>,
