@@ -630,6 +630,10 @@ fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
     for (extra, message) in [
         (vec!["--params", bad.to_str().unwrap()], "parameter 'sun_energy' = 99 is outside [0.5, 10]"),
         (vec!["--step", "0"], "--step 0 must be in (0, 0.25]"),
+        (
+            vec!["--profile-budget", "10"],
+            "--profile-budget 10 is below one Levenberg–Marquardt iteration (30 renders",
+        ),
     ] {
         let mut args = vec!["sensitivity", "--blender", "/nonexistent/blender", "--out", o];
         args.extend(extra);
