@@ -99,7 +99,7 @@ impl Limits {
     }
 
     /// These limits with parameter `index` held at its start (a profile,
-    /// `sensitivity --profile`): its column of J is zero, so no step moves it.
+    /// `sensitivity --profile-budget`): its column of J is zero, so no step moves it.
     pub fn pinning(self, index: usize) -> Self {
         Self { pinned: Some(index), ..self }
     }
@@ -204,7 +204,6 @@ pub fn refine(
                 let at = spec.physical_from_fractions(&u)?;
                 let Some(fd) = unless_stopped(FiniteDifferences::around(renderer, &at, step, next_seed))?
                 else {
-                    result.interrupted = true;
                     break 'iterations;
                 };
                 next_seed += 2;
@@ -256,7 +255,6 @@ pub fn refine(
                 })
                 .collect::<Result<Vec<_>, TwinError>>()?;
             let Some(rendered) = unless_stopped(renderer.render(jobs))? else {
-                result.interrupted = true;
                 break 'iterations;
             };
             result.renders += rendered.len();
@@ -321,6 +319,8 @@ pub fn refine(
         }
     }
     bar.finish_and_clear();
+    // Between iterations as well as within one (the loop's own check).
+    result.interrupted = crate::interrupt::requested();
     Ok((result, objective))
 }
 
