@@ -261,8 +261,9 @@ class Scene:
 
     def __init__(self, spec, mesh):
         self.spec = spec
-        self.parameters = {p["name"]: p for p in spec["parameters"]}
-        unknown = [p for p in spec["parameters"] if p["target"] not in SETTERS]
+        # Pinned parameters: out of the search, at their "default" (Rust checks each job's value).
+        self.parameters = {p["name"]: p for p in spec["parameters"] + spec["pinned"]}
+        unknown = [p for p in self.parameters.values() if p["target"] not in SETTERS]
         if unknown:
             raise ValueError("parameter %r: unknown target %r (known: %s)" % (unknown[0]["name"], unknown[0]["target"], ", ".join(sorted(SETTERS))))
         bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -285,7 +286,7 @@ class Scene:
         self.sun, self.background = build_lights(self.scene)
         configure_cycles(self.scene, spec["render"])
         self.resize(None)
-        self.apply({p["name"]: p["default"] for p in spec["parameters"]})
+        self.apply({name: p["default"] for name, p in self.parameters.items()})
 
     def apply(self, values):
         """Sets physical parameter values by name; returns what was applied.

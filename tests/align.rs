@@ -323,6 +323,77 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
 }
 
 #[test]
+fn a_pinned_parameter_stays_out_of_the_search_and_in_every_render() {
+    let Some(blender) = blender() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let (scene, target, mesh) = flat_target_setup(dir.path());
+    let d = dir.path();
+    let truth = d.join("truth.json");
+    std::fs::write(&truth, r#"{"glass_ior": 1.5, "stage_base_gray": 0.45}"#).unwrap();
+    let (b, s, m) = (blender.to_str().unwrap(), scene.to_str().unwrap(), mesh.to_str().unwrap());
+    let out = d.join("out");
+    let mut args = vec!["--json", "align", "--blender", b, "--scene", s, "--mesh", m, "--budget", "12"];
+    args.extend(["--target", target.to_str().unwrap(), "--target-params", truth.to_str().unwrap()]);
+    // Far from the scene's defaults and from Blender's own (IOR 1.45), so that a pin not applied shows.
+    args.extend(["--pin", "glass_ior=1.58", "--pin", "stage_base_gray=0.85", "--out", out.to_str().unwrap()]);
+    let o = tgv(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(report["pinned"], serde_json::json!({"glass_ior": 1.58, "stage_base_gray": 0.85}));
+    // best_params.json is complete, the pins at their values.
+    let best = best_params_of(&out);
+    assert_eq!(best.as_object().unwrap().len(), 10);
+    assert_eq!((best["glass_ior"].as_f64(), best["stage_base_gray"].as_f64()), (Some(1.58), Some(0.85)));
+    // The analysis and the errors are over the 8 free parameters; the pins apart.
+    assert_eq!(report["identifiability"]["identifiable"].as_array().unwrap().len(), 8, "{report}");
+    let recovery = &report["recovery"]["search"];
+    assert_eq!(recovery["parameters"].as_array().unwrap().len(), 8, "{recovery}");
+    let pinned = recovery["pinned"].as_array().unwrap();
+    let ior = pinned.iter().find(|p| p["name"] == "glass_ior").unwrap();
+    assert!((ior["error"].as_f64().unwrap() - 0.4).abs() < 1e-9, "0.08 of a 0.2 range: {ior}");
+    // The scene searched (OUT's copy) renders best_params.json as the scene given does.
+    let searched = report["scene"].as_str().unwrap();
+    assert_ne!(searched, s);
+    let params = out.join("best_params.json");
+    let renders: Vec<_> = [searched, s]
+        .iter()
+        .enumerate()
+        .map(|(k, scene)| {
+            let png = d.join(format!("again{k}.png"));
+            let mut args = vec!["render", "--blender", b, "--scene", scene, "--mesh", m, "--seed", "3"];
+            args.extend(["--params", params.to_str().unwrap(), "--out", png.to_str().unwrap()]);
+            let o = tgv(&args);
+            assert!(o.status.success(), "{}", stderr(&o));
+            load_rgb(&png).unwrap()
+        })
+        .collect();
+    assert!(renders[0] == renders[1], "the pinned scene renders its pins");
+    // A parameter file that contradicts a pin is refused by the scene searched.
+    let contradicts = d.join("contradicts.json");
+    std::fs::write(&contradicts, r#"{"glass_ior": 1.5}"#).unwrap();
+    let png = d.join("refused.png");
+    let o = tgv(&[
+        "render",
+        "--blender",
+        b,
+        "--scene",
+        searched,
+        "--mesh",
+        m,
+        "--params",
+        contradicts.to_str().unwrap(),
+        "--out",
+        png.to_str().unwrap(),
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("'glass_ior' = 1.5, but it is pinned at 1.58"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!png.exists());
+}
+
+#[test]
 fn sensitivity_reports_each_reward_and_draws_its_figure() {
     let Some(blender) = blender() else { return };
     let dir = tempfile::tempdir().unwrap();
@@ -572,7 +643,16 @@ fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
     let t = target.to_str().unwrap();
     let out = d.join("out");
     let o = out.to_str().unwrap();
-    let cases: [(Vec<&str>, &str); 17] = [
+    let cases: [(Vec<&str>, &str); 22] = [
+        (vec!["--pin", "glass_iorr=1.5"], "--pin: unknown parameter 'glass_iorr'"),
+        (vec!["--pin", "glass_ior=3"], "parameter 'glass_ior' = 3 is outside [1.4, 1.6]"),
+        (vec!["--pin", "glass_ior=1.5", "--pin", "glass_ior=1.45"], "parameter 'glass_ior' is pinned twice"),
+        (vec!["--pin", "glass_ior"], "\"glass_ior\": expected NAME=VALUE"),
+        // One parameter pinned, 9 searched: its first iteration is 2 renders shorter.
+        (
+            vec!["--method", "lm", "--budget", "20", "--pin", "glass_ior=1.5"],
+            "--method lm --budget 20: its first iteration takes up to 28 renders with 9 parameters",
+        ),
         (
             vec!["--target-params", bad.to_str().unwrap()],
             "bad.json: parameter 'sun_energy' = 99 is outside [0.5, 10]",
@@ -630,6 +710,7 @@ fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
     for (extra, message) in [
         (vec!["--params", bad.to_str().unwrap()], "parameter 'sun_energy' = 99 is outside [0.5, 10]"),
         (vec!["--step", "0"], "--step 0 must be in (0, 0.25]"),
+        (vec!["--pin", "sun_energy=99"], "--pin: parameter 'sun_energy' = 99 is outside [0.5, 10]"),
         (
             vec!["--profile-budget", "10"],
             "--profile-budget 10 is below one Levenberg–Marquardt iteration (30 renders",

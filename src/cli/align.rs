@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use clap::Args;
 use tgv_twin::commands::{self, Method, PolicyStart};
-use tgv_twin::twin::{Reward, Timeouts};
+use tgv_twin::twin::{Pin, Reward, Timeouts};
 
 use super::backend::BackendArgs;
 use super::twin::parse_resolution;
@@ -48,6 +48,10 @@ pub struct SensitivityArgs {
     /// parameters). A curved valley the linearisation misses shows here.
     #[arg(long, default_value_t = 0)]
     profile_budget: usize,
+    /// Hold a parameter at a known value (repeatable, as `align --pin`): the
+    /// analysis is then of the others, with the pinned ones known.
+    #[arg(long, value_name = "NAME=VALUE")]
+    pin: Vec<Pin>,
     /// Blender workers rendering in parallel.
     #[arg(long, default_value_t = 1)]
     workers: usize,
@@ -72,6 +76,7 @@ impl From<SensitivityArgs> for commands::SensitivityOptions {
             tolerance: a.tolerance,
             rewards: a.reward,
             profile_budget: a.profile_budget,
+            pins: a.pin,
             workers: a.workers,
             timeouts: Timeouts::both(Duration::from_secs(a.timeout)),
         }
@@ -177,6 +182,13 @@ pub struct AlignArgs {
     /// Skip the identifiability analysis at the best point (saves 2n + 2 renders).
     #[arg(long)]
     no_identify: bool,
+    /// Hold a parameter at a known value, out of the search (repeatable):
+    /// the glass's datasheet values, say `--pin glass_ior=1.47`. The search,
+    /// the refinement and the analysis then see the others only;
+    /// best_params.json keeps the pinned values, and OUT holds the scene
+    /// searched (the given one with the pins) (BENCHMARKS.md, "Pinned").
+    #[arg(long, value_name = "NAME=VALUE")]
+    pin: Vec<Pin>,
     /// Seconds a worker may take to start or to render.
     #[arg(long, default_value_t = Timeouts::RENDER.as_secs())]
     timeout: u64,
@@ -213,6 +225,7 @@ impl From<AlignArgs> for commands::AlignOptions {
             seed: a.seed,
             workers: a.workers,
             identify: !a.no_identify,
+            pins: a.pin,
             timeouts: Timeouts::both(Duration::from_secs(a.timeout)),
             policy: a.policy,
             policy_start: match a.policy_start {

@@ -16,7 +16,9 @@ use serde::Serialize;
 use super::sensitivity::{analyse_at, RewardAnalysis, STEP};
 #[cfg(feature = "rl")]
 use super::train::twin_ppo;
-use super::twin::{mesh_or_paper_via, read_params, scene_at_size, search_scene, strip_images};
+use super::twin::{
+    mesh_or_paper_via, pinned_spec, read_params, scene_at_size, search_scene, strip_images, write_pinned,
+};
 use crate::io_util::write_atomically;
 use crate::refine::{Limits, Refinement};
 use crate::report::figure::{LineChart, Mark, Series};
@@ -116,6 +118,8 @@ pub struct AlignOptions {
     pub workers: usize,
     /// Run the identifiability analysis at the best point (2n + 2 renders).
     pub identify: bool,
+    /// Parameters held at known values (a datasheet's), out of the search.
+    pub pins: Vec<twin::Pin>,
     pub timeouts: Timeouts,
     /// With `Method::Policy`: a run of `train --conditioned`, its ckpt/
     /// folder or one checkpoint.
@@ -139,7 +143,10 @@ pub enum PolicyStart {
 #[derive(Debug, Serialize)]
 pub struct AlignReport {
     pub target: PathBuf,
+    /// The scene searched: the one given, or its copy in the output folder with the pins held.
     pub scene: PathBuf,
+    /// The parameters held at known values (`--pin`), by name.
+    pub pinned: Physical,
     pub mesh: PathBuf,
     pub method: Method,
     pub reward: Reward,
@@ -355,9 +362,8 @@ impl fmt::Display for AlignReport {
 }
 
 /// Refuses bad input before Blender starts and before anything is written.
-fn check(opts: &AlignOptions, scene: &Path) -> Result<()> {
-    // A bad scene is refused here, before `align` makes its folders.
-    let spec = twin::SceneSpec::load(scene)?;
+/// `spec` is the scene with the pins held: the parameters searched.
+fn check(opts: &AlignOptions, scene: &Path, spec: &twin::SceneSpec) -> Result<()> {
     if opts.budget == 0 {
         bail!("--budget 0: give the number of renders the search may make (at least 1)");
     }
@@ -406,7 +412,7 @@ fn check(opts: &AlignOptions, scene: &Path) -> Result<()> {
             #[cfg(feature = "rl")]
             {
                 let agent = Ppo::load(&ckpt)?;
-                let n = twin::SceneSpec::load(scene)?.action_dim();
+                let n = spec.action_dim();
                 let want = info.reward.observation_dim() + n;
                 if (agent.obs_dim(), agent.act_dim()) != (want, n) {
                     bail!(
@@ -460,7 +466,6 @@ fn check(opts: &AlignOptions, scene: &Path) -> Result<()> {
     }
     if let Some(m) = &opts.mask {
         let mask = load_rgb(m).context("reading the hole mask")?;
-        let spec = twin::SceneSpec::load(scene)?;
         let size = match opts.resolution {
             (0, _) | (_, 0) => (spec.render.resolution_x, spec.render.resolution_y),
             size => size,
@@ -516,18 +521,19 @@ impl MatchNoise {
 
 pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
     let started = Instant::now();
-    let scene = opts.scene.clone().unwrap_or_else(twin::default_scene);
-    check(opts, &scene)?;
-    // Read before anything is written, so that a bad file leaves no folder behind.
+    let given_scene = opts.scene.clone().unwrap_or_else(twin::default_scene);
+    // A bad scene or pin is refused here, before `align` makes its folders.
+    let spec = pinned_spec(&given_scene, &opts.pins)?;
+    check(opts, &given_scene, &spec)?;
+    // Read before anything is written, so that a bad file leaves no folder
+    // behind; in the scene as given, since a pin need not be the truth.
     let truth = match &opts.target_params {
-        Some(path) => {
-            let spec = twin::SceneSpec::load(&scene)?;
-            Some((path, read_params(path, &spec)?, spec))
-        }
+        Some(path) => Some((path, read_params(path, &twin::SceneSpec::load(&given_scene)?)?, spec.clone())),
         None => None,
     };
     std::fs::create_dir_all(opts.out.join("search"))
         .with_context(|| format!("creating {}", opts.out.display()))?;
+    let scene = write_pinned(&spec, &given_scene, &opts.out)?;
     let search_scene = search_scene(&scene, &opts.out.join("search"), opts.resolution, opts.samples)?;
     let mesh = mesh_or_paper_via(opts.mesh.as_deref(), &opts.out)?;
     let blender = twin::resolve_blender(opts.blender.as_deref());
@@ -606,6 +612,7 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
     };
     let report = AlignReport {
         target: opts.target.clone(),
+        pinned: spec.pinned_values(),
         scene,
         mesh,
         method: opts.method,

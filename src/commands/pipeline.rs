@@ -362,6 +362,7 @@ fn align_step(
         seed: opts.seed,
         workers: opts.workers,
         identify: true,
+        pins: Vec::new(),
         timeouts: Timeouts::default(),
         policy: None,
         policy_start: Default::default(),

@@ -12,7 +12,7 @@ use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
 use super::twin::read_params;
-use super::twin::{mesh_or_paper_via, search_scene};
+use super::twin::{mesh_or_paper_via, pinned_spec, search_scene, write_pinned};
 use crate::io_util::write_atomically;
 use crate::refine::Limits;
 use crate::report::figure::GroupedBars;
@@ -49,6 +49,8 @@ pub struct SensitivityOptions {
     pub rewards: Vec<Reward>,
     /// Renders of each side of each profile (0: no profiles; [`profile`]).
     pub profile_budget: usize,
+    /// Parameters held at known values: the analysis is of the others.
+    pub pins: Vec<twin::Pin>,
     pub workers: usize,
     pub timeouts: Timeouts,
 }
@@ -68,6 +70,7 @@ impl Default for SensitivityOptions {
             tolerance: crate::twin::identify::TOLERANCE,
             rewards: Vec::new(),
             profile_budget: 0,
+            pins: Vec::new(),
             workers: 1,
             timeouts: Timeouts::default(),
         }
@@ -307,11 +310,17 @@ pub fn sensitivity(opts: &SensitivityOptions) -> Result<SensitivityReport> {
     }
     // The scene and the parameters are checked before anything is written.
     let given_scene = opts.scene.clone().unwrap_or_else(twin::default_scene);
-    let given = twin::SceneSpec::load(&given_scene)?;
-    let at = match &opts.params {
-        Some(p) => read_params(p, &given)?,
+    let given = pinned_spec(&given_scene, &opts.pins)?;
+    let mut at = match &opts.params {
+        Some(p) => read_params(p, &twin::SceneSpec::load(&given_scene)?)?,
         None => given.defaults(),
     };
+    for (name, pinned) in given.pinned_values() {
+        match at.insert(name.clone(), pinned) {
+            Some(v) if v != pinned => tracing::warn!("--pin {name}={pinned} replaces {v} of --params"),
+            _ => {}
+        }
+    }
     let first_iteration = crate::refine::fresh_iteration_renders(given.action_dim());
     if opts.profile_budget > 0 && opts.profile_budget < first_iteration {
         bail!(
@@ -321,6 +330,7 @@ pub fn sensitivity(opts: &SensitivityOptions) -> Result<SensitivityReport> {
         );
     }
     std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
+    let given_scene = write_pinned(&given, &given_scene, &opts.out.join("pinned"))?;
     let scene = search_scene(&given_scene, &opts.out, opts.resolution, opts.samples)?;
     let mesh = mesh_or_paper_via(opts.mesh.as_deref(), &opts.out)?;
     let blender = twin::resolve_blender(opts.blender.as_deref());

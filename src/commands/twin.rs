@@ -237,6 +237,23 @@ pub fn scene_at_size(src: &Path, out: &Path, resolution: (u32, u32), samples: u3
     Ok(path)
 }
 
+/// Scene `src` with `pins` held ([`SceneSpec::pin`]), checked before anything is written.
+pub fn pinned_spec(src: &Path, pins: &[twin::Pin]) -> Result<SceneSpec> {
+    SceneSpec::load(src)?.pinning(pins).with_context(|| format!("{}: --pin", src.display()))
+}
+
+/// `spec` written into folder `out` under `src`'s name, where it pins
+/// anything; `src` itself where it does not.
+pub fn write_pinned(spec: &SceneSpec, src: &Path, out: &Path) -> Result<PathBuf> {
+    if spec.pinned.is_empty() {
+        return Ok(src.to_owned());
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let path = out.join(src.file_name().context("scene file name")?);
+    spec.write_effective(&path).with_context(|| format!("writing {}", path.display()))?;
+    Ok(path)
+}
+
 /// The scene a search or a training renders: [`scene_at_size`] at
 /// `samples`, or at the scene's `search_samples` where that is 0.
 pub fn search_scene(src: &Path, out: &Path, resolution: (u32, u32), samples: u32) -> Result<PathBuf> {

@@ -28,7 +28,7 @@ pub use objective::{Objective, ObjectiveError, Reward, TargetNoise};
 pub use pool::{PoolOptions, WorkerPool};
 pub use recovery::Recovery;
 pub use renderer::{unless_stopped, Observed, Renderer, RendererOptions, Scored, Timeouts, TwinError};
-pub use scene::{Device, ParamError, Physical, SceneError, SceneSpec};
+pub use scene::{Device, ParamError, Physical, Pin, SceneError, SceneSpec};
 pub use worker::{ComputeDevice, RenderJob, Rendered, SceneLoad, Worker, WorkerCommand, WorkerError};
 
 /// A file shipped with tgv-twin (`scenes/…`, `blender_scripts/…`), found

@@ -47,8 +47,11 @@ pub struct Recovery {
     pub worst_identified: Option<f64>,
     /// The worst error of the combinations the analysis resolves.
     pub worst_combination: Option<f64>,
-    /// In the scene's order.
+    /// In the scene's order: the free parameters, which the means are over.
     pub parameters: Vec<ParameterError>,
+    /// The parameters held at known values (`--pin`): their pin against the truth.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub pinned: Vec<ParameterError>,
     pub combinations: Vec<CombinationError>,
 }
 
@@ -61,7 +64,24 @@ impl Recovery {
         found: &Physical,
         analysis: Option<&Identifiability>,
     ) -> Result<Self, ParamError> {
-        let (t, f) = (spec.fractions_from_physical(truth)?, spec.fractions_from_physical(found)?);
+        // A pin need not be the truth: that error is the user's, reported apart.
+        let free = |p: &Physical| -> Physical {
+            p.iter()
+                .filter(|(n, _)| !spec.pinned.iter().any(|q| &q.name == *n))
+                .map(|(n, v)| (n.clone(), *v))
+                .collect()
+        };
+        let (t, f) =
+            (spec.fractions_from_physical(&free(truth))?, spec.fractions_from_physical(&free(found))?);
+        let pinned = spec
+            .pinned
+            .iter()
+            .map(|p| {
+                let truth = truth.get(&p.name).copied().unwrap_or(p.default);
+                let error = (p.default - truth).abs() / (p.max - p.min);
+                ParameterError { name: p.name.clone(), truth, found: p.default, error, identified: None }
+            })
+            .collect();
         let identified = |name: &str| {
             analysis.map(|a| a.parameters.iter().position(|p| p == name).is_some_and(|i| a.identifiable[i]))
         };
@@ -101,6 +121,7 @@ impl Recovery {
             worst_identified: seen.map(|m| m.1),
             worst_combination,
             parameters,
+            pinned,
             combinations,
         })
     }
@@ -130,6 +151,10 @@ impl std::fmt::Display for Recovery {
         }
         if let Some(worst) = self.worst_combination {
             write!(f, "; identified combinations: worst {:.1} %", pc(worst))?;
+        }
+        if let Some((_, worst)) = mean_and_worst(self.pinned.iter().map(|p| p.error)) {
+            let n = self.pinned.len();
+            write!(f, "; {n} pinned, not counted (up to {:.1} % off the truth)", pc(worst))?;
         }
         Ok(())
     }
@@ -162,6 +187,23 @@ mod tests {
         assert_eq!((r.mean_identified, r.worst_combination), (None, None));
         assert!(r.parameters.iter().all(|p| p.identified.is_none()));
         assert_eq!(r.to_string(), "mean error 2.0 % of the ranges, worst 20.0 % (sun_angle)");
+    }
+
+    #[test]
+    fn pinned_parameters_are_reported_apart_from_the_free_ones() {
+        let mut spec = spec();
+        let mut truth = spec.defaults();
+        *truth.get_mut("glass_ior").unwrap() = 1.45;
+        // Pinned 0.02 off a truth of range 0.2: 10 % off, not in the means.
+        spec.pin("glass_ior", 1.47).unwrap();
+        let mut found = spec.defaults();
+        *found.get_mut("sun_angle").unwrap() += 9.0;
+        let r = Recovery::of(&spec, &truth, &found, None).unwrap();
+        assert_eq!(r.parameters.len(), 9);
+        assert!((r.worst - 0.2).abs() < 1e-12 && (r.mean - 0.2 / 9.0).abs() < 1e-12);
+        assert_eq!(r.pinned.len(), 1);
+        assert!((r.pinned[0].error - 0.1).abs() < 1e-9 && r.pinned[0].found == 1.47);
+        assert!(r.to_string().ends_with("; 1 pinned, not counted (up to 10.0 % off the truth)"), "{r}");
     }
 
     #[test]

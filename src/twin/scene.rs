@@ -27,6 +27,12 @@ pub enum ParamError {
     Unknown { name: String, known: String },
     #[error("parameter '{name}' = {value} is outside [{min}, {max}]")]
     OutOfRange { name: String, value: f64, min: f64, max: f64 },
+    #[error("parameter '{name}' = {value}, but it is pinned at {pinned}")]
+    Pinned { name: String, value: f64, pinned: f64 },
+    #[error("parameter '{name}' is pinned twice")]
+    PinnedTwice { name: String },
+    #[error("pinning '{name}' leaves no parameter free")]
+    NoneFree { name: String },
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -195,6 +201,30 @@ pub struct SceneSpec {
     pub camera: CameraSpec,
     pub render: RenderSpec,
     pub parameters: Vec<ParamSpec>,
+    /// Parameters held at a known value (`--pin NAME=VALUE`: a datasheet's
+    /// glass IOR), each at its `default`: outside the action schema, and
+    /// part of every [`Physical`] the scene maps an action to (so every job
+    /// sets them, and a best_params.json is complete).
+    #[serde(default)]
+    pub pinned: Vec<ParamSpec>,
+}
+
+/// A parameter held at a known value, as `NAME=VALUE` (`--pin glass_ior=1.47`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Pin {
+    pub name: String,
+    pub value: f64,
+}
+
+impl std::str::FromStr for Pin {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        let (name, value) = s.split_once('=').ok_or_else(|| format!("{s:?}: expected NAME=VALUE"))?;
+        let value: f64 =
+            value.trim().parse().map_err(|_| format!("{s:?}: the value {value:?} is not a number"))?;
+        Ok(Pin { name: name.trim().to_owned(), value })
+    }
 }
 
 /// The parameter targets (blender_scripts/scene_builder.py's `SETTERS`)
@@ -259,7 +289,8 @@ impl SceneSpec {
         if self.parameters.is_empty() {
             return Err("the action schema (parameters) is empty".into());
         }
-        for (i, p) in self.parameters.iter().enumerate() {
+        let all: Vec<&ParamSpec> = self.parameters.iter().chain(&self.pinned).collect();
+        for (i, p) in all.iter().enumerate() {
             if !(p.min.is_finite() && p.max.is_finite() && p.min < p.max) {
                 return Err(format!("parameter '{}': min {} must be below max {}", p.name, p.min, p.max));
             }
@@ -269,7 +300,7 @@ impl SceneSpec {
                     p.name, p.default, p.min, p.max
                 ));
             }
-            if self.parameters[..i].iter().any(|q| q.name == p.name) {
+            if all[..i].iter().any(|q| q.name == p.name) {
                 return Err(format!("parameter '{}' is declared twice", p.name));
             }
         }
@@ -288,8 +319,42 @@ impl SceneSpec {
         self.parameters.len()
     }
 
+    /// Every parameter at its default, the pinned ones at their value.
     pub fn defaults(&self) -> Physical {
-        self.parameters.iter().map(|p| (p.name.clone(), p.default)).collect()
+        self.parameters.iter().chain(&self.pinned).map(|p| (p.name.clone(), p.default)).collect()
+    }
+
+    /// Takes parameter `name` out of the action schema and holds it at
+    /// `value` (within its range; one parameter at least stays free).
+    pub fn pin(&mut self, name: &str, value: f64) -> Result<(), ParamError> {
+        if self.pinned.iter().any(|p| p.name == name) {
+            return Err(ParamError::PinnedTwice { name: name.into() });
+        }
+        let mut one = Physical::new();
+        one.insert(name.into(), value);
+        self.check_physical(&one)?;
+        if self.parameters.len() == 1 {
+            return Err(ParamError::NoneFree { name: name.into() });
+        }
+        let i = self.parameters.iter().position(|p| p.name == name).expect("checked above");
+        let mut p = self.parameters.remove(i);
+        p.default = value;
+        self.pinned.push(p);
+        Ok(())
+    }
+
+    /// A copy with every pin held ([`Self::pin`]).
+    pub fn pinning(&self, pins: &[Pin]) -> Result<SceneSpec, ParamError> {
+        let mut spec = self.clone();
+        for pin in pins {
+            spec.pin(&pin.name, pin.value)?;
+        }
+        Ok(spec)
+    }
+
+    /// The pinned parameters' values by name.
+    pub fn pinned_values(&self) -> Physical {
+        self.pinned.iter().map(|p| (p.name.clone(), p.default)).collect()
     }
 
     /// Maps an action to physical values; components are clipped to [-1, 1]
@@ -308,6 +373,7 @@ impl SceneSpec {
                 let a = a.clamp(-1.0, 1.0);
                 Ok((p.name.clone(), p.min + 0.5 * (a + 1.0) * (p.max - p.min)))
             })
+            .chain(self.pinned.iter().map(|p| Ok((p.name.clone(), p.default))))
             .collect()
     }
 
@@ -349,9 +415,17 @@ impl SceneSpec {
         out
     }
 
-    /// Checks names and ranges of physical values (a subset may be given).
+    /// Checks names and ranges of physical values (a subset may be given;
+    /// a pinned parameter only at its value).
     pub fn check_physical(&self, physical: &Physical) -> Result<(), ParamError> {
         for (name, &v) in physical {
+            if let Some(p) = self.pinned.iter().find(|p| &p.name == name) {
+                // Within rounding: a value read back from a JSON file.
+                if (v - p.default).abs() > 1e-9 * (p.max - p.min) {
+                    return Err(ParamError::Pinned { name: name.clone(), value: v, pinned: p.default });
+                }
+                continue;
+            }
             let p = self.parameters.iter().find(|p| &p.name == name).ok_or_else(|| {
                 let names: Vec<&str> = self.parameters.iter().map(|p| p.name.as_str()).collect();
                 ParamError::Unknown { name: name.clone(), known: names.join(", ") }
@@ -423,6 +497,35 @@ mod tests {
         assert_eq!(brighter["stage_base_gray"], p["stage_base_gray"]);
         let far = s.exposed(&p, 100.0);
         assert_eq!(far["sun_energy"], s.parameters[1].max);
+    }
+
+    #[test]
+    fn a_pin_leaves_the_schema_but_stays_in_every_physical() {
+        let mut s = spec();
+        s.pin("glass_ior", 1.47).unwrap();
+        assert_eq!((s.action_dim(), s.pinned_values()["glass_ior"]), (9, 1.47));
+        let phys = s.physical_from_action(&[0.0; 9]).unwrap();
+        assert_eq!((phys.len(), phys["glass_ior"]), (10, 1.47));
+        assert_eq!(s.defaults()["glass_ior"], 1.47);
+        // The inverse map ignores the pin; a value other than the pin is refused.
+        let back = s.action_from_physical(&phys).unwrap();
+        assert!(back.len() == 9 && back.iter().all(|a| a.abs() < 1e-12), "{back:?}");
+        let mut other = phys.clone();
+        other.insert("glass_ior".into(), 1.5);
+        assert!(matches!(s.check_physical(&other), Err(ParamError::Pinned { .. })));
+        assert!(matches!(s.pin("glass_ior", 1.47), Err(ParamError::PinnedTwice { .. })));
+        assert!(matches!(s.pin("sun_angle", 90.0), Err(ParamError::OutOfRange { .. })));
+        // Written and read back, the scene keeps its pin; all pinned is refused.
+        let dir = tempfile::tempdir().unwrap();
+        s.write_effective(&dir.path().join("p.json")).unwrap();
+        assert_eq!(SceneSpec::load(&dir.path().join("p.json")).unwrap().pinned_values(), s.pinned_values());
+        let names: Vec<String> = s.parameters.iter().map(|p| p.name.clone()).collect();
+        for name in &names[..8] {
+            s.pin(name, s.defaults()[name]).unwrap();
+        }
+        assert!(matches!(s.pin(&names[8], s.defaults()[&names[8]]), Err(ParamError::NoneFree { .. })));
+        assert!("glass_ior".parse::<Pin>().is_err() && "glass_ior=x".parse::<Pin>().is_err());
+        assert_eq!("glass_ior = 1.47".parse::<Pin>().unwrap(), Pin { name: "glass_ior".into(), value: 1.47 });
     }
 
     #[test]

@@ -382,6 +382,7 @@ fn align_once(
         seed: k as u64,
         workers: 2,
         identify: false,
+        pins: Vec::new(),
         timeouts: Timeouts::default(),
         policy: policy.map(|(run, _)| run.to_owned()),
         policy_start: policy.map_or_else(Default::default, |(_, start)| start),

@@ -692,6 +692,7 @@ mod tests {
             worst_identified: first_identified.then_some(0.02),
             worst_combination: None,
             parameters: Vec::new(),
+            pinned: Vec::new(),
             combinations: Vec::new(),
         }
     }
