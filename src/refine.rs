@@ -77,31 +77,31 @@ pub struct Iteration {
 
 /// How far a refinement may go: `iterations` of Levenberg–Marquardt with
 /// finite-difference steps of `step` (a fraction of each range), and no
-/// iteration that would take it past `renders` renders; `pinned`, a
+/// iteration that would take it past `renders` renders; `held`, a
 /// parameter (by its index in the scene) that it holds where it starts.
 #[derive(Debug, Clone, Copy)]
 pub struct Limits {
     pub iterations: usize,
     pub renders: usize,
     pub step: f64,
-    pub pinned: Option<usize>,
+    pub held: Option<usize>,
 }
 
 impl Limits {
     /// `iterations` of `step`, however many renders they take (`align --refine`).
     pub fn iterations(iterations: usize, step: f64) -> Self {
-        Self { iterations, renders: usize::MAX, step, pinned: None }
+        Self { iterations, renders: usize::MAX, step, held: None }
     }
 
     /// As many iterations of `step` as `renders` renders allow (`align --method lm`).
     pub fn renders(renders: usize, step: f64) -> Self {
-        Self { iterations: usize::MAX, renders, step, pinned: None }
+        Self { iterations: usize::MAX, renders, step, held: None }
     }
 
     /// These limits with parameter `index` held at its start (a profile,
     /// `sensitivity --profile-budget`): its column of J is zero, so no step moves it.
-    pub fn pinning(self, index: usize) -> Self {
-        Self { pinned: Some(index), ..self }
+    pub fn holding(self, index: usize) -> Self {
+        Self { held: Some(index), ..self }
     }
 
     /// A progress bar over what bounds the refinement: its renders, else its iterations.
@@ -214,7 +214,7 @@ pub fn refine(
                 }
                 let own = objective.is_noise_matched().then_some(own);
                 let (phi, mut jacobian) = fd.linearise(&objective, own.as_ref()).map_err(scoring)?;
-                if let Some(i) = limits.pinned {
+                if let Some(i) = limits.held {
                     jacobian.column_mut(i).fill(0.0);
                 }
                 // The current best, scored at the noise just measured, so
@@ -244,7 +244,7 @@ pub fn refine(
             let dampings = DAMPINGS.map(|d| d * MORE_DAMPING.powi(retry as i32));
             let mut candidates = damped_steps(&lin.jacobian, &(&lin.phi - &target), &u, &dampings);
             // Exactly where it started, whatever the eigensolver's rounding.
-            if let Some(i) = limits.pinned {
+            if let Some(i) = limits.held {
                 candidates.iter_mut().for_each(|c| c[i] = u[i]);
             }
             let jobs = candidates

@@ -270,7 +270,7 @@ pub(crate) fn profile(
             let mut held = u.clone();
             held[i] += offset;
             let start = spec.physical_from_fractions(&held)?;
-            let limits = Limits::renders(budget, step).pinning(i);
+            let limits = Limits::renders(budget, step).holding(i);
             let (refined, _) = crate::refine::refine(renderer, &objective, None, &start, limits)?;
             if refined.interrupted {
                 return Err(TwinError::Interrupted.into());
