@@ -394,7 +394,8 @@ fn draw_profiles(analyses: &[RewardAnalysis], tolerance: f64, path: &Path) -> Re
             groups.push(format!("{}: {name}", a.reward));
             for (side, values) in sides.iter_mut().enumerate() {
                 let held = a.profiles.iter().find(|p| p.parameter == name && (p.offset > 0.0) == (side == 1));
-                values.push(held.map_or(0.0, |p| p.excess));
+                // A side outside the range was not profiled: no bar.
+                values.push(held.map_or(f64::NAN, |p| p.excess));
             }
         }
     }

@@ -246,7 +246,9 @@ pub struct GroupedBars {
     pub title: String,
     pub y_label: String,
     pub groups: Vec<String>,
-    /// (name, one value per group); values are clamped to the axis.
+    /// (name, one value per group); values are clamped to the axis: one at
+    /// or below its floor (a profile's rise of zero or less) is an outlined
+    /// stub marked "≤ floor", an infinite one reaches the top, NaN draws nothing.
     pub series: Vec<(String, Vec<f64>)>,
     pub threshold: Option<(String, f64)>,
     /// The axis spans [low, high].
@@ -279,14 +281,28 @@ impl GroupedBars {
             let width = 0.8 / k as f64;
             for (s, (name, values)) in self.series.iter().enumerate() {
                 let colour = COLOURS[(s + 1) % COLOURS.len()];
+                let x = |g: usize| g as f64 + 0.1 + s as f64 * width;
+                let shown = values.iter().enumerate().filter(|(_, v)| !v.is_nan() && **v > low);
                 chart
-                    .draw_series(values.iter().enumerate().map(|(g, v)| {
-                        let x = g as f64 + 0.1 + s as f64 * width;
-                        let top = if v.is_finite() { v.clamp(low, high) } else { high };
-                        Rectangle::new([(x, low), (x + width * 0.9, top)], colour.filled())
+                    .draw_series(shown.map(|(g, v)| {
+                        let top = if v.is_finite() { v.min(high) } else { high };
+                        Rectangle::new([(x(g), low), (x(g) + width * 0.9, top)], colour.filled())
                     }))?
                     .label(name)
                     .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], colour.filled()));
+                // At or below the floor: a stub, so that it does not read as missing.
+                let stub = low * (high / low).powf(0.03);
+                let floored: Vec<usize> = (0..values.len()).filter(|&g| values[g] <= low).collect();
+                chart.draw_series(floored.iter().map(|&g| {
+                    Rectangle::new([(x(g), low), (x(g) + width * 0.9, stub)], colour.stroke_width(2))
+                }))?;
+                chart.draw_series(floored.iter().map(|&g| {
+                    Text::new(
+                        format!("≤ {low}"),
+                        (x(g) + 0.2 * width, stub * (high / low).powf(0.07)),
+                        ("sans-serif", 13),
+                    )
+                }))?;
             }
             if let Some((name, t)) = &self.threshold {
                 let t = *t;
@@ -445,6 +461,33 @@ fn save_png(path: &Path, size: (u32, u32), buffer: Vec<u8>) -> Result<(), Figure
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A value at or below the axis's floor leaves a stub in its series'
+    /// colour (it is not missing); NaN leaves nothing.
+    #[test]
+    fn grouped_bars_show_a_floored_value_and_skip_nan() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("b.png");
+        GroupedBars {
+            title: "t".into(),
+            y_label: "y".into(),
+            groups: vec!["floored".into(), "missing".into()],
+            series: vec![("s".into(), vec![-0.08, f64::NAN])],
+            threshold: None,
+            range: (1e-2, 1e2),
+        }
+        .write_png(&path, (600, 400))
+        .unwrap();
+        let img = image::open(&path).unwrap().to_rgb8();
+        let RGBColor(r, g, b) = COLOURS[1];
+        // The rows with the colour in them, over columns `xs`.
+        let rows = |xs: std::ops::Range<u32>| {
+            (0..img.height()).filter(|&y| xs.clone().any(|x| img.get_pixel(x, y).0 == [r, g, b])).count()
+        };
+        let half = img.width() / 2;
+        assert!(rows(0..half) >= 5, "the floored value's stub, some pixels tall");
+        assert_eq!(rows(half..img.width()), 0, "nothing for NaN");
+    }
 
     #[test]
     fn charts_without_finite_points_draw_an_empty_frame() {
