@@ -353,7 +353,7 @@ fn a_pinned_parameter_stays_out_of_the_search_and_in_every_render() {
     assert!((ior["error"].as_f64().unwrap() - 0.4).abs() < 1e-9, "0.08 of a 0.2 range: {ior}");
     // The scene searched (OUT's copy) renders best_params.json as the scene given does.
     let searched = report["scene"].as_str().unwrap();
-    assert_ne!(searched, s);
+    assert!(searched.ends_with("out/tgv_array_8x6_pinned.json"), "{searched}");
     let params = out.join("best_params.json");
     let renders: Vec<_> = [searched, s]
         .iter()

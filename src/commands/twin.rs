@@ -242,14 +242,15 @@ pub fn pinned_spec(src: &Path, pins: &[twin::Pin]) -> Result<SceneSpec> {
     SceneSpec::load(src)?.pinning(pins).with_context(|| format!("{}: --pin", src.display()))
 }
 
-/// `spec` written into folder `out` under `src`'s name, where it pins
-/// anything; `src` itself where it does not.
+/// `spec` written into folder `out` as `<src's stem>_pinned.json` (so never
+/// over `src`), where it pins anything; `src` itself where it does not.
 pub fn write_pinned(spec: &SceneSpec, src: &Path, out: &Path) -> Result<PathBuf> {
     if spec.pinned.is_empty() {
         return Ok(src.to_owned());
     }
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let path = out.join(src.file_name().context("scene file name")?);
+    let stem = src.file_stem().context("scene file name")?.to_string_lossy();
+    let path = out.join(format!("{stem}_pinned.json"));
     spec.write_effective(&path).with_context(|| format!("writing {}", path.display()))?;
     Ok(path)
 }
