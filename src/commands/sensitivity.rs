@@ -382,8 +382,8 @@ pub fn sensitivity(opts: &SensitivityOptions) -> Result<SensitivityReport> {
 }
 
 /// Each profiled parameter's excess on either side, in noise floors, on a
-/// log axis against 1 (a side with no rise left, or skipped at the range's
-/// edge, sits at the axis's foot).
+/// log axis against 1 (a side with no rise left is a stub at the axis's
+/// foot; one skipped at the range's edge has no bar).
 fn draw_profiles(analyses: &[RewardAnalysis], tolerance: f64, path: &Path) -> Result<()> {
     let mut groups = Vec::new();
     let mut sides = [Vec::new(), Vec::new()];
