@@ -302,6 +302,7 @@ pub fn refine(
             distance = result.best_distance,
             renders = result.renders,
             accepted = accepted.is_some(),
+            damping = accepted.map_or(f64::NAN, |a| a.0),
             finite_differences = lin.fresh,
             "refinement step"
         );
