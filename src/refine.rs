@@ -31,10 +31,7 @@ use serde::Serialize;
 
 use crate::math::symmetric_eigen;
 use crate::twin::jacobian::FiniteDifferences;
-use crate::twin::{
-    load_rgb, unless_stopped, NoiseLevels, NoiseMatch, Objective, Physical, RenderJob, Renderer, TargetNoise,
-    TwinError,
-};
+use crate::twin::{load_rgb, unless_stopped, Objective, Physical, RenderJob, Renderer, TwinError};
 
 /// The dampings tried at once, × JᵀJ's largest eigenvalue: from nearly
 /// Gauss–Newton (directions down to 1 % of the best-seen one's singular
@@ -142,10 +139,6 @@ pub struct Refinement {
     /// Whether a stop request ended it: the iteration in flight is lost, the
     /// best point so far kept.
     pub interrupted: bool,
-    /// With a second exposure of the target: the best point's noise (from
-    /// its iteration's two seeds), the target's, and the reference both are
-    /// compared at.
-    pub noise_match: Option<NoiseMatch>,
 }
 
 /// Refines `start` on `renderer` within `limits`, Levenberg–Marquardt
@@ -153,26 +146,15 @@ pub struct Refinement {
 /// one after a Broyden-updated Jacobian failed, first linearises by finite
 /// differences (2n + 2 renders more; [`Linearisation`]). A stop request
 /// ends it in the iteration in flight, with the best point so far (`interrupted`).
-///
-/// With `target_noise` (a second exposure of the target's field, or the
-/// target's own) the noise is matched as `align --second-exposure` matches it: the
-/// target's histograms and the renders' are blurred up to a reference above
-/// both, each render's noise taken as its linearisation's base point's,
-/// measured from the base's two seeds. Unmatched, a target less noisy than
-/// the renders (a micrograph against a path trace) pulls the minimum away
-/// from the truth (BENCHMARKS.md, "Refinement at full size"). Also gives the
-/// objective as it compared (matched or not), for [`distance_at`].
 pub fn refine(
     renderer: &Renderer,
     objective: &Objective,
-    target_noise: Option<&TargetNoise>,
     start: &Physical,
     limits: Limits,
-) -> Result<(Refinement, Objective), TwinError> {
+) -> Result<Refinement, TwinError> {
     let step = limits.step;
     let spec = renderer.scene();
     let scoring = |source| TwinError::Objective { path: renderer.out_dir().join("fd000.png"), source };
-    let mut objective = objective.clone();
     let best_image = renderer.out_dir().join("best-refined.png");
     let mut u = spec.fractions_from_physical(start)?;
     let mut result = Refinement {
@@ -187,7 +169,6 @@ pub fn refine(
         iterations: Vec::new(),
         converged: false,
         interrupted: false,
-        noise_match: None,
     };
     let mut linear: Option<Linearisation> = None;
     let mut next_seed = 0;
@@ -208,22 +189,13 @@ pub fn refine(
                 };
                 next_seed += 2;
                 result.renders += fd.renders();
-                let own = objective.noise_levels(fd.base(), fd.base_other_seed()).map_err(scoring)?;
-                if let (Some(target), true) = (target_noise, result.iterations.is_empty()) {
-                    objective.match_noise(target, &own).map_err(scoring)?;
-                }
-                let own = objective.is_noise_matched().then_some(own);
-                let (phi, mut jacobian) = fd.linearise(&objective, own.as_ref()).map_err(scoring)?;
+                let (phi, mut jacobian) = fd.linearise(objective).map_err(scoring)?;
                 if let Some(i) = limits.held {
                     jacobian.column_mut(i).fill(0.0);
                 }
-                // The current best, scored at the noise just measured, so
-                // that every comparison within this linearisation is at one noise.
-                result.best_distance =
-                    objective.distance_at_noise(fd.base(), own.as_ref()).map_err(scoring)?;
-                result.noise_match = objective
-                    .noise_match()
-                    .map(|m| NoiseMatch { renders: own.clone().expect("matched"), ..m.clone() });
+                // The current best, scored at this linearisation's seed, so
+                // that every comparison within it is at one seed.
+                result.best_distance = objective.distance(fd.base()).map_err(scoring)?;
                 if result.iterations.is_empty() {
                     // The start, rendered at this setting: the bar every step must clear.
                     result.start_distance = result.best_distance;
@@ -232,7 +204,7 @@ pub fn refine(
                         source: std::io::Error::other(e),
                     })?;
                 }
-                Linearisation { phi: Array1::from(phi), jacobian, own, fresh: true, seed: fd.seed }
+                Linearisation { phi: Array1::from(phi), jacobian, fresh: true, seed: fd.seed }
             }
         };
         let target = Array1::from(objective.whitened_target());
@@ -261,8 +233,8 @@ pub fn refine(
             let mut scored = Vec::new();
             for r in &rendered {
                 let image = load_rgb(&r.path)?;
-                let distance = objective.distance_at_noise(&image, lin.own.as_ref()).map_err(scoring)?;
-                let phi = objective.whitened_at_noise(&image, lin.own.as_ref()).map_err(scoring)?;
+                let distance = objective.distance(&image).map_err(scoring)?;
+                let phi = objective.whitened(&image).map_err(scoring)?;
                 scored.push((distance, Array1::from(phi)));
             }
             for (c, (_, phi)) in candidates.iter().zip(&scored) {
@@ -322,7 +294,7 @@ pub fn refine(
     bar.finish_and_clear();
     // Between iterations as well as within one (the loop's own check).
     result.interrupted = crate::interrupt::requested();
-    Ok((result, objective))
+    Ok(result)
 }
 
 /// The most renders an iteration that linearises afresh takes with `n`
@@ -332,15 +304,13 @@ pub fn fresh_iteration_renders(n: usize) -> usize {
     2 * n + 2 + (RETRIES + 1) * DAMPINGS.len()
 }
 
-/// φ and J = ∂φ/∂u at the current best point u, and the noise its renders are
-/// taken to have: by finite differences when `fresh`, else carried on by
+/// φ and J = ∂φ/∂u at the current best point u: by finite differences when `fresh`, else carried on by
 /// Broyden's rank-1 updates from every candidate rendered since, so that the
 /// iterations after the first cost their candidates' renders only. Every
 /// render it rests on has Cycles seed `seed`.
 struct Linearisation {
     phi: Array1<f64>,
     jacobian: Array2<f64>,
-    own: Option<NoiseLevels>,
     fresh: bool,
     seed: u64,
 }
@@ -363,18 +333,12 @@ impl Linearisation {
     }
 }
 
-/// The distance at `params` as the refinement scores a point with
-/// `objective` (the one it gives back): rendered with seed 0, its noise from
-/// seeds 0 and 1.
+/// The distance at `params` as the refinement scores a point: rendered with
+/// seed 0, the first linearisation's.
 pub fn distance_at(renderer: &Renderer, objective: &Objective, params: &Physical) -> Result<f64, TwinError> {
-    let jobs = [0, 1].map(|seed| RenderJob::new(params.clone(), format!("at{seed}.png"), seed)).into();
-    let rendered = renderer.render(jobs)?;
-    let [a, b] = [&rendered[0].path, &rendered[1].path].map(|p| load_rgb(p));
-    let (a, b) = (a?, b?);
-    let scoring = |source| TwinError::Objective { path: rendered[0].path.clone(), source };
-    let own =
-        objective.is_noise_matched().then(|| objective.noise_levels(&a, &b)).transpose().map_err(scoring)?;
-    objective.distance_at_noise(&a, own.as_ref()).map_err(scoring)
+    let rendered = renderer.render(vec![RenderJob::new(params.clone(), "at0.png", 0)])?.remove(0);
+    let scoring = |source| TwinError::Objective { path: rendered.path.clone(), source };
+    objective.distance(&load_rgb(&rendered.path)?).map_err(scoring)
 }
 
 /// The points u + δ(μ) for each damping μ of `dampings`, with
@@ -434,7 +398,6 @@ mod tests {
         let mut lin = Linearisation {
             phi: arr1(&[0.0, 0.0]),
             jacobian: arr2(&[[1.0, 0.0], [0.0, 1.0]]),
-            own: None,
             fresh: true,
             seed: 0,
         };

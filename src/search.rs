@@ -7,7 +7,6 @@
 use ndarray::{Array1, Array2};
 
 use crate::math::symmetric_eigen;
-use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -15,10 +14,7 @@ use serde::Serialize;
 
 use std::path::PathBuf;
 
-use crate::twin::{
-    unless_stopped, NoiseMatch, Objective, ParamError, Physical, RenderJob, Renderer, Reward, TargetNoise,
-    TwinError,
-};
+use crate::twin::{unless_stopped, Objective, ParamError, Physical, RenderJob, Renderer, Reward, TwinError};
 
 /// An optimizer that proposes batches of points and learns from their costs.
 pub trait Optimizer {
@@ -118,20 +114,18 @@ pub struct RestartingCmaEs {
 const STALL_GENERATIONS: usize = 10;
 /// A step size (σ times the largest axis) below which a run has converged.
 const CONVERGED_STEP: f64 = 1e-3;
+/// A local restart's step size: a quarter of the box, against the 0.4 of a
+/// run from the defaults, since it starts at the best point seen.
+const LOCAL_SIGMA: f64 = 0.25;
 
 impl RestartingCmaEs {
     pub fn new(start: &[f64], sigma: f64, seed: u64) -> Self {
-        Self::continuing(CmaEs::new(start, sigma, seed), f64::INFINITY, sigma, seed)
-    }
-
-    /// Goes on with `run`, whose best cost so far is `run_best`; restarts
-    /// as [`Self::new`]'s do, at step size `sigma`.
-    pub fn continuing(run: CmaEs, run_best: f64, sigma: f64, seed: u64) -> Self {
+        let run = CmaEs::new(start, sigma, seed);
         Self {
             sigma,
             seed,
             restarts: 0,
-            run_best,
+            run_best: f64::INFINITY,
             stale: 0,
             best: (f64::INFINITY, run.mean.to_vec()),
             asked: Vec::new(),
@@ -205,140 +199,6 @@ impl Optimizer for RestartingCmaEs {
                 "CMA-ES stagnated: restarting"
             );
             (self.run_best, self.stale) = (f64::INFINITY, 0);
-        }
-    }
-}
-
-/// A global stage before CMA-ES: a Latin hypercube of
-/// [`DESIGN_POINTS`] points and the start, scored in one batch; short
-/// CMA-ES runs from the [`STARTS`] best of them that lie apart, one
-/// generation each in turn for [`RACE_GENERATIONS`]; then the run that
-/// reached the lowest cost goes on (restarting as [`RestartingCmaEs`] does
-/// when it stagnates). Why: at 64 samples the recovery bench's objective
-/// scores the truth 0.31–0.60 × the best that CMA-ES from the defaults
-/// found (BENCHMARKS, "Recovery at 64 samples"): the defaults' basin is not
-/// the truth's, and restarts from uniform points do not get there within
-/// 1,000 renders. Measured there it does not help either: it finds scenes
-/// that score lower and lie further from the truth (BENCHMARKS, "A global
-/// stage before CMA-ES"), so it is a method and not the default.
-pub struct MultiStartCmaEs {
-    seed: u64,
-    stage: Stage,
-}
-
-/// Points of the design (at 1,000 renders: 10 % of the budget).
-const DESIGN_POINTS: usize = 100;
-/// Runs raced from the design's best points, and the generations each gets
-/// (at λ 10 in ten dimensions: 320 renders, a third of a 1,000 budget).
-const STARTS: usize = 4;
-const RACE_GENERATIONS: usize = 8;
-/// The design's points kept as starts are at least this far apart (action
-/// units; two uniform points in [-1, 1]^10 are 2.6 apart on average), so
-/// that the race is not four runs in one basin.
-const START_SEPARATION: f64 = 1.0;
-/// The local runs' step size: a quarter of the box, against the 0.4 of a
-/// run from the defaults, since a design point is already near a basin.
-const LOCAL_SIGMA: f64 = 0.25;
-
-enum Stage {
-    Design { points: Vec<Vec<f64>> },
-    Race { runs: Vec<(CmaEs, f64)>, turn: usize, generation: usize },
-    Exploit(RestartingCmaEs),
-}
-
-impl MultiStartCmaEs {
-    pub fn new(start: &[f64], seed: u64) -> Self {
-        let dim = start.len();
-        let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_add(0xde51_9000));
-        // Latin hypercube: each axis cut into DESIGN_POINTS slices, each slice used once.
-        let axes: Vec<Vec<usize>> = (0..dim)
-            .map(|_| {
-                let mut slices: Vec<usize> = (0..DESIGN_POINTS).collect();
-                slices.shuffle(&mut rng);
-                slices
-            })
-            .collect();
-        let mut points: Vec<Vec<f64>> = (0..DESIGN_POINTS)
-            .map(|i| {
-                axes.iter()
-                    .map(|slices| {
-                        let u: f64 = rng.random_range(0.0..1.0);
-                        -1.0 + 2.0 * (slices[i] as f64 + u) / DESIGN_POINTS as f64
-                    })
-                    .collect()
-            })
-            .collect();
-        points.insert(0, start.to_vec());
-        Self { seed, stage: Stage::Design { points } }
-    }
-
-    /// The design's lowest-cost points, each at least [`START_SEPARATION`] from those kept before it.
-    fn starts(points: &[Vec<f64>], costs: &[f64]) -> Vec<Vec<f64>> {
-        let mut order: Vec<usize> = (0..points.len()).collect();
-        order.sort_by(|&a, &b| costs[a].total_cmp(&costs[b]));
-        let mut kept: Vec<Vec<f64>> = Vec::new();
-        for i in order {
-            let apart = |k: &Vec<f64>| {
-                k.iter().zip(&points[i]).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt() >= START_SEPARATION
-            };
-            if costs[i].is_finite() && kept.iter().all(apart) {
-                kept.push(points[i].clone());
-            }
-            if kept.len() == STARTS {
-                break;
-            }
-        }
-        kept
-    }
-}
-
-impl Optimizer for MultiStartCmaEs {
-    fn name(&self) -> &'static str {
-        "multistart CMA-ES"
-    }
-
-    fn ask(&mut self) -> Vec<Vec<f64>> {
-        match &mut self.stage {
-            Stage::Design { points } => points.clone(),
-            Stage::Race { runs, turn, .. } => runs[*turn].0.ask(),
-            Stage::Exploit(run) => run.ask(),
-        }
-    }
-
-    fn tell(&mut self, costs: &[f64]) {
-        let best = costs.iter().copied().fold(f64::INFINITY, f64::min);
-        match &mut self.stage {
-            Stage::Design { points } => {
-                let runs = Self::starts(points, costs)
-                    .iter()
-                    .enumerate()
-                    .map(|(k, s)| (CmaEs::new(s, LOCAL_SIGMA, self.seed + k as u64), f64::INFINITY))
-                    .collect::<Vec<_>>();
-                tracing::debug!(starts = runs.len(), "multistart: the design is scored");
-                self.stage = if runs.is_empty() {
-                    // Nothing scored (a budget cut inside the design): go on from the start.
-                    Stage::Exploit(RestartingCmaEs::new(&points[0], LOCAL_SIGMA, self.seed))
-                } else {
-                    Stage::Race { runs, turn: 0, generation: 0 }
-                };
-            }
-            Stage::Race { runs, turn, generation } => {
-                runs[*turn].0.tell(costs);
-                runs[*turn].1 = runs[*turn].1.min(best);
-                *turn += 1;
-                if *turn == runs.len() {
-                    (*turn, *generation) = (0, *generation + 1);
-                }
-                if *generation == RACE_GENERATIONS {
-                    let winner =
-                        (0..runs.len()).min_by(|&a, &b| runs[a].1.total_cmp(&runs[b].1)).expect("a run");
-                    let (run, run_best) = runs.swap_remove(winner);
-                    tracing::debug!(winner, best = run_best, "multistart: the race is run");
-                    self.stage =
-                        Stage::Exploit(RestartingCmaEs::continuing(run, run_best, LOCAL_SIGMA, self.seed));
-                }
-            }
-            Stage::Exploit(run) => run.tell(costs),
         }
     }
 }
@@ -471,17 +331,13 @@ pub struct SearchResult {
     pub renders: usize,
     pub best_kl: f64,
     pub best_params: Physical,
-    /// A copy of the best render, in the renderer's folder (for a reward
-    /// that leaves the exposure free, before `best_params` took it up).
+    /// A copy of the best render, in the renderer's folder.
     pub best_image: PathBuf,
     /// (renders so far, best KL so far), one point per batch.
     pub best_so_far: Vec<(usize, f64)>,
     /// (render, distance, parameters) of each new best, in order: the best
     /// at any smaller budget is the last one at or before it.
     pub improvements: Vec<(usize, f64, Physical)>,
-    /// The best point's own noise and the target's, when the objective
-    /// matches the noise.
-    pub noise_match: Option<NoiseMatch>,
     /// The last new bests re-scored at [`VERIFY_SEEDS`] (`best_kl` is then
     /// the chosen one's mean there); none at budgets under
     /// [`VERIFY_SHARE`] × [`VERIFY_SEEDS`]'s length.
@@ -534,9 +390,7 @@ impl SearchResult {
 
 /// Runs `optimizer` for `budget` renders on `renderer`, scoring each render
 /// by the objective's distance to its target (`best_kl`: the KL for the
-/// paper's histogram). When the objective matches the noise, each "render" is
-/// a pair with half the samples each ([`Objective::distance_of_pair`]). Each
-/// render has a seed of its own; the last renders of the budget re-score the
+/// paper's histogram). Each render has a seed of its own; the last renders of the budget re-score the
 /// last new bests at [`VERIFY_SEEDS`] and keep the lowest mean, since a best
 /// of many noisy renders is partly its noise's. A stop request ends it with
 /// the renders made (`interrupted`).
@@ -557,7 +411,6 @@ pub fn run_search(
         best_image: renderer.out_dir().join(format!("best-{}.png", optimizer.name().replace(' ', "-"))),
         best_so_far: Vec::new(),
         improvements: Vec::new(),
-        noise_match: None,
         verification: Vec::new(),
         interrupted: false,
     };
@@ -578,12 +431,9 @@ pub fn run_search(
         };
         let mut costs = Vec::with_capacity(asked);
         for (k, ((a, p), s)) in batch.iter().zip(&params).zip(scored).enumerate() {
-            // A reward that leaves the exposure free: the light takes it up,
-            // so the point kept is the scene that renders at the fitted exposure.
-            let p = &s.exposure.map_or_else(|| p.clone(), |gain| scene.exposed(p, gain));
             if s.distance < result.best_kl {
                 result.improvements.push((result.renders + k + 1, s.distance, p.clone()));
-                (result.best_kl, result.best_params, result.noise_match) = (s.distance, p.clone(), s.noise);
+                (result.best_kl, result.best_params) = (s.distance, p.clone());
                 std::fs::copy(&s.image, &result.best_image)
                     .map_err(|source| TwinError::Io { path: result.best_image.clone(), source })?;
             }
@@ -631,7 +481,7 @@ pub fn verify(
 ) -> Result<(), TwinError> {
     let picked: Vec<(f64, Physical)> =
         result.improvements.iter().rev().take(candidates).map(|(_, d, p)| (*d, p.clone())).collect();
-    let mut best: Option<(f64, Option<NoiseMatch>)> = None;
+    let mut best: Option<f64> = None;
     for (search_distance, params) in picked {
         // Stopped, the choice is among the candidates re-scored so far.
         let Some(points) = unless_stopped(score_at_verify_seeds(renderer, objective, &params))? else {
@@ -640,18 +490,17 @@ pub fn verify(
         };
         let mean = mean_distance(&points);
         result.renders += points.len();
-        if best.as_ref().is_none_or(|(b, _)| mean < *b) {
-            let first = &points[0];
-            std::fs::copy(&first.image, &result.best_image)
+        if best.is_none_or(|b| mean < b) {
+            std::fs::copy(&points[0].image, &result.best_image)
                 .map_err(|source| TwinError::Io { path: result.best_image.clone(), source })?;
-            (best, result.best_params) = (Some((mean, first.noise.clone())), params.clone());
+            (best, result.best_params) = (Some(mean), params.clone());
         }
         let distances = points.iter().map(|p| p.distance).collect();
         result.verification.push(Verified { search_distance, distances, mean, params });
     }
     // No finite distance, no new best: nothing was re-scored.
-    let Some((mean, noise)) = best else { return Ok(()) };
-    (result.best_kl, result.noise_match) = (mean, noise);
+    let Some(mean) = best else { return Ok(()) };
+    result.best_kl = mean;
     result.best_so_far.push((result.renders, result.best_kl));
     tracing::info!(
         candidates,
@@ -675,8 +524,7 @@ fn mean_distance(points: &[Point]) -> f64 {
 }
 
 /// The objective's distance at `params` as a search's verification scores
-/// its candidates (the mean at [`VERIFY_SEEDS`], the search's samples; pairs
-/// when the noise is matched): set beside a search's verified best, it tells
+/// its candidates (the mean at [`VERIFY_SEEDS`], the search's samples): set beside a search's verified best, it tells
 /// a search that missed the truth (the truth scores lower) from an objective
 /// that prefers another scene.
 pub fn distance_at(renderer: &Renderer, objective: &Objective, params: &Physical) -> Result<f64, TwinError> {
@@ -687,88 +535,26 @@ pub fn distance_at(renderer: &Renderer, objective: &Objective, params: &Physical
 struct Point {
     distance: f64,
     image: PathBuf,
-    noise: Option<NoiseMatch>,
-    /// [`Objective::exposure`] of its image.
-    exposure: Option<f64>,
 }
 
-/// Renders and scores a batch, each point at its seed: one render per
-/// point, or, when the objective matches the noise, a pair ([`pair_jobs`])
-/// whose mean is the point's image.
+/// Renders and scores a batch, each point at its seed.
 fn score(
     renderer: &Renderer,
     objective: &Objective,
     params: &[Physical],
     seeds: &[u64],
 ) -> Result<Vec<Point>, TwinError> {
-    if !objective.is_noise_matched() {
-        let jobs = params
-            .iter()
-            .zip(seeds)
-            .enumerate()
-            .map(|(i, (p, &seed))| RenderJob::new(p.clone(), format!("search{i}.png"), seed))
-            .collect();
-        let scored = renderer.score(objective, jobs)?;
-        return Ok(scored
-            .into_iter()
-            .map(|s| Point {
-                distance: s.distance,
-                image: s.rendered.path,
-                noise: None,
-                exposure: s.exposure,
-            })
-            .collect());
-    }
     let jobs = params
         .iter()
         .zip(seeds)
         .enumerate()
-        .flat_map(|(i, (p, &seed))| pair_jobs(renderer, p, &format!("search{i}"), [2 * seed, 2 * seed + 1]))
+        .map(|(i, (p, &seed))| RenderJob::new(p.clone(), format!("search{i}.png"), seed))
         .collect();
-    let rendered = renderer.render(jobs)?;
-    rendered
-        .chunks(2)
-        .enumerate()
-        .map(|(i, pair)| {
-            let [a, b] = [&pair[0].path, &pair[1].path].map(|p| crate::twin::load_rgb(p));
-            let scoring = |source| TwinError::Objective { path: pair[1].path.clone(), source };
-            let (distance, mean, noise) = objective.distance_of_pair(&a?, &b?).map_err(scoring)?;
-            let exposure = objective.exposure(&mean).map_err(scoring)?;
-            let image = renderer.out_dir().join(format!("search{i}.png"));
-            mean.save(&image)
-                .map_err(|e| TwinError::Io { path: image.clone(), source: std::io::Error::other(e) })?;
-            Ok(Point { distance, image, noise, exposure })
-        })
-        .collect()
-}
-
-/// Two renders of one point with half the scene's samples each and Cycles
-/// (and camera) `seeds`: `{stem}a.png`, `{stem}b.png`.
-fn pair_jobs(renderer: &Renderer, params: &Physical, stem: &str, seeds: [u64; 2]) -> [RenderJob; 2] {
-    let half = (renderer.scene().render.samples / 2).max(1);
-    [("a", seeds[0]), ("b", seeds[1])].map(|(tag, seed)| RenderJob {
-        samples: Some(half),
-        ..RenderJob::new(params.clone(), format!("{stem}{tag}.png"), seed)
-    })
-}
-
-/// Makes `objective` match the noise ([`Objective::match_noise`]): the
-/// target's as `target` says, the renders' from a pair at the scene's
-/// defaults, where every search starts (2 half-sample renders besides the
-/// budget).
-pub fn match_noise(
-    renderer: &Renderer,
-    objective: &mut Objective,
-    target: &TargetNoise,
-) -> Result<NoiseMatch, TwinError> {
-    let rendered =
-        renderer.render(pair_jobs(renderer, &renderer.scene().defaults(), "noise-", [0, 1]).into())?;
-    let [a, b] = [&rendered[0].path, &rendered[1].path].map(|p| crate::twin::load_rgb(p));
-    let scoring = |source| TwinError::Objective { path: rendered[1].path.clone(), source };
-    let (_, at_start) = objective.pair_noise(&a?, &b?).map_err(scoring)?;
-    let noise = objective.match_noise(target, &at_start).map_err(scoring)?.clone();
-    tracing::info!(renders = noise.renders.whole.mean, target = noise.target.whole.mean, "noise matched");
-    Ok(noise)
+    Ok(renderer
+        .score(objective, jobs)?
+        .into_iter()
+        .map(|s| Point { distance: s.distance, image: s.rendered.path })
+        .collect())
 }
 
 #[cfg(test)]
@@ -886,7 +672,6 @@ mod tests {
             best_image: PathBuf::new(),
             best_so_far: Vec::new(),
             improvements: vec![(10, 1.2, point(1.0)), (60, 0.8, point(2.0))],
-            noise_match: None,
             verification: Vec::new(),
             interrupted: false,
         };
@@ -894,44 +679,5 @@ mod tests {
         assert_eq!(result.best_within(59), Some(&point(1.0)));
         assert_eq!(result.best_within(84), Some(&point(2.0)));
         assert_eq!(result.best_within(100), Some(&point(1.0)));
-    }
-
-    #[test]
-    fn multistart_scores_a_latin_hypercube_and_the_start_first() {
-        let start = [0.2, -0.1, 0.0, 0.5];
-        let mut opt = MultiStartCmaEs::new(&start, 4);
-        let design = opt.ask();
-        assert_eq!(design.len(), DESIGN_POINTS + 1);
-        assert_eq!(design[0], start.to_vec());
-        // Each axis cut into DESIGN_POINTS slices, each slice holding one point.
-        for axis in 0..start.len() {
-            let mut slices: Vec<usize> = design[1..]
-                .iter()
-                .map(|p| ((p[axis] + 1.0) / 2.0 * DESIGN_POINTS as f64).floor() as usize)
-                .collect();
-            slices.sort_unstable();
-            assert_eq!(slices, (0..DESIGN_POINTS).collect::<Vec<_>>(), "axis {axis}");
-        }
-    }
-
-    #[test]
-    fn multistart_races_starts_that_lie_apart() {
-        // The cost is the distance to one point: the design's best are all near it,
-        // and only one of them may start a run.
-        let centre = [0.5, 0.5];
-        let points: Vec<Vec<f64>> =
-            vec![vec![0.5, 0.5], vec![0.55, 0.5], vec![0.6, 0.45], vec![-0.6, -0.6], vec![-0.9, 0.9]];
-        let costs: Vec<f64> = points.iter().map(|p| sphere(p, &centre)).collect();
-        let starts = MultiStartCmaEs::starts(&points, &costs);
-        assert_eq!(starts, vec![vec![0.5, 0.5], vec![-0.9, 0.9], vec![-0.6, -0.6]]);
-    }
-
-    #[test]
-    fn multistart_finds_the_deep_well_that_holds_cma_es_from_the_start() {
-        // The budget a recovery search has. Plain CMA-ES from the start stays in the wide
-        // well; restarting from uniform points, it had not left it after 3,000 (tried), hence
-        // the 20,000 above.
-        let best = minimise_by(&mut MultiStartCmaEs::new(&[0.0; 3], 3), wells, 1000);
-        assert!(best < 1e-4, "multistart ended at {best}");
     }
 }

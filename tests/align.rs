@@ -43,60 +43,6 @@ fn every_reward_is_zero_at_the_targets_own_render_and_grows_along_a_line() {
     }
 }
 
-#[test]
-fn vias_exposure_takes_a_brighter_micrographs_exposure_up_into_the_lights() {
-    let Some(blender) = blender() else { return };
-    let dir = tempfile::tempdir().unwrap();
-    let d = dir.path();
-    let scene = ci_scene(d, 128, 96, 8);
-    let mesh = small_mesh(d);
-    let spec = tgv_twin::twin::SceneSpec::load(&scene).unwrap();
-    // The micrograph: the scene's defaults with 1.5 × the light, another seed.
-    let defaults = spec.defaults();
-    let brighter = spec.exposed(&defaults, 1.5);
-    let params = d.join("brighter.json");
-    std::fs::write(&params, serde_json::to_string(&brighter).unwrap()).unwrap();
-    let b = blender.to_str().unwrap();
-    let (s, m) = (scene.to_str().unwrap(), mesh.to_str().unwrap());
-    let target = d.join("target.png");
-    let mut args = vec!["render", "--blender", b, "--scene", s, "--mesh", m, "--seed", "7"];
-    args.extend(["--params", params.to_str().unwrap(), "--out", target.to_str().unwrap()]);
-    let o = tgv(&args);
-    assert!(o.status.success(), "{}", stderr(&o));
-    // Multistart's first render is at the defaults: with a budget of 1 it
-    // scores exactly them, at 1 × the light.
-    let out = d.join("out");
-    let mut args = vec!["--json", "align", "--blender", b, "--scene", s, "--mesh", m, "--no-identify"];
-    args.extend([
-        "--target",
-        target.to_str().unwrap(),
-        "--reward",
-        "vias-exposure",
-        "--method",
-        "multistart",
-    ]);
-    args.extend(["--budget", "1", "--out", out.to_str().unwrap()]);
-    let o = tgv(&args);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let best = best_params_of(&out);
-    for (name, v) in &defaults {
-        let found = best[name].as_f64().unwrap();
-        let want = brighter[name];
-        if ["world_strength", "sun_energy"].contains(&name.as_str()) {
-            // The indirect clamp makes light not quite linear: within 10 %.
-            assert!((found / want - 1.0).abs() < 0.1, "{name}: {found} against {want} ({v} at the defaults)");
-        } else {
-            // Through the search's action map and back: to rounding.
-            assert!(
-                (found - v).abs() < 1e-9,
-                "{name}: {found} against {v}: only the lights take the exposure up"
-            );
-        }
-    }
-    let report: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
-    assert_eq!(report["reward"], "vias-exposure");
-}
-
 fn files_in(dir: &Path) -> Vec<String> {
     let mut names: Vec<String> = std::fs::read_dir(dir)
         .map(|r| r.map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect())
@@ -128,29 +74,19 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
     std::fs::write(&params, r#"{"sun_energy": 5.5, "stage_base_gray": 0.45}"#).unwrap();
     let b = blender.to_str().unwrap();
     let (s, m) = (scene.to_str().unwrap(), mesh.to_str().unwrap());
-    // The target, and a second exposure of it for the noise matching.
-    let (target, second) = (d.join("target.png"), d.join("second.png"));
-    for (seed, out) in [("7", &target), ("8", &second)] {
-        let mut args = vec!["render", "--blender", b, "--scene", s, "--mesh", m, "--seed", seed];
-        args.extend(["--params", params.to_str().unwrap(), "--out", out.to_str().unwrap()]);
-        let o = tgv(&args);
-        assert!(o.status.success(), "{}", stderr(&o));
-    }
-    let matched = ["--no-identify", "--second-exposure", second.to_str().unwrap()];
-    // Refined at the scene's own size (128 × 96) for three iterations at 2
-    // spp, the noise matched in both stages.
-    let refined = ["--refine", "3", "--refine-samples", "2", "--second-exposure", second.to_str().unwrap()];
-    // Matched without a second exposure: the target's noise read from the target.
-    let own_noise = ["--no-identify", "--noise-from-target"];
+    let target = d.join("target.png");
+    let mut args = vec!["render", "--blender", b, "--scene", s, "--mesh", m, "--seed", "7"];
+    args.extend(["--params", params.to_str().unwrap(), "--out", target.to_str().unwrap()]);
+    let o = tgv(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // Refined at the scene's own size (128 × 96) for three iterations at 2 spp.
+    let refined = ["--refine", "3", "--refine-samples", "2"];
     // The target's parameters known: each parameter's error in align.json.
     let truth = ["--target-params", params.to_str().unwrap()];
     let refined_truth = [&refined[..], &truth[..]].concat();
     let mut methods: Vec<(&str, &str, &str, &[&str])> = vec![
         ("cma-es", "cma-es", "12", &truth),
-        // The budget ends inside its design: what it scored is what it found.
-        ("multistart", "multistart", "12", &["--no-identify"]),
-        ("random", "matched", "12", &matched),
-        ("cma-es", "own-noise", "12", &own_noise),
+        ("random", "random", "12", &["--no-identify"]),
         ("cma-es", "refined", "12", &refined_truth),
         // One linearisation (22 renders) and its candidates, then Broyden's
         // steps, the last 4 renders re-scoring its last new best.
@@ -167,10 +103,8 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
         args.extend(extra);
         let o = tgv(&args);
         assert!(o.status.success(), "{name}: {}", stderr(&o));
-        // The 128 × 96 target is averaged down to the 64 × 48 search: said, unless the noise is matched.
-        let warned = stderr(&o).contains("averaged down to the search's size");
-        let matches_noise = extra.contains(&"--second-exposure") || extra.contains(&"--noise-from-target");
-        assert_eq!(warned, !matches_noise, "{name}: {}", stderr(&o));
+        // The 128 × 96 target is averaged down to the 64 × 48 search: said.
+        assert!(stderr(&o).contains("averaged down to the search's size"), "{name}: {}", stderr(&o));
         for f in
             ["align.json", "aligned.png", "best.png", "best_params.json", "convergence.png", "difference.png"]
         {
@@ -201,19 +135,6 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
             assert!(ident["condition_number"].as_f64().unwrap() >= 1.0);
         } else {
             assert!(report["identifiability"].is_null());
-        }
-        if matches_noise {
-            // Each point is a pair of half-sample renders; align.json gives
-            // the best point's noise, the target's and the reference.
-            for side in ["renders", "target", "reference"] {
-                let glass = report["noise_match"][side]["glass"]["mean"].as_f64().unwrap_or(f64::NAN);
-                // The CI scene's camera noise is 4 levels; 4 samples add path-tracing noise.
-                assert!(glass > 1.0 && glass < 60.0, "{side}: {}", report["noise_match"]);
-            }
-            let pair = ["search0a.png", "search0b.png"].map(|f| out.join("search/renders").join(f).is_file());
-            assert_eq!(pair, [true, true]);
-        } else {
-            assert!(report["noise_match"].is_null());
         }
         let recovery = &report["recovery"];
         if extra.contains(&"--target-params") {
@@ -293,9 +214,6 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
             // best_params.json holds the refinement's best, not the search's.
             assert_eq!(best_params_of(&out), refinement["best_params"]);
             assert!(out.join("search/refine/renders/best-refined.png").is_file());
-            let reference =
-                refinement["noise_match"]["reference"]["glass"]["mean"].as_f64().unwrap_or(f64::NAN);
-            assert!(reference > 1.0 && reference < 80.0, "{}", refinement["noise_match"]);
         } else {
             assert!(refinement.is_null());
         }
@@ -643,7 +561,7 @@ fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
     let t = target.to_str().unwrap();
     let out = d.join("out");
     let o = out.to_str().unwrap();
-    let cases: [(Vec<&str>, &str); 22] = [
+    let cases: [(Vec<&str>, &str); 17] = [
         (vec!["--pin", "glass_iorr=1.5"], "--pin: unknown parameter 'glass_iorr'"),
         (vec!["--pin", "glass_ior=3"], "parameter 'glass_ior' = 3 is outside [1.4, 1.6]"),
         (vec!["--pin", "glass_ior=1.5", "--pin", "glass_ior=1.45"], "parameter 'glass_ior' is pinned twice"),
@@ -659,24 +577,19 @@ fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
         ),
         (vec!["--target-params", missing.to_str().unwrap()], "missing.json"),
         (
-            vec!["--second-exposure", small.to_str().unwrap()],
-            "mask.png: the second exposure is (32, 24) pixels, the target (64, 48)",
-        ),
-        (vec!["--second-exposure", t, "--method", "ppo"], "--method ppo does not"),
-        (vec!["--noise-from-target", "--method", "ppo"], "--noise-from-target matches the noise"),
-        (vec!["--noise-from-target", "--second-exposure", t], "cannot be used with"),
-        (
             vec!["--reward", "hist"],
             "unknown reward \"hist\": one of histogram, regions, blocks, combined, vias",
         ),
         (vec!["--method", "sgd"], "unknown method \"sgd\""),
-        (vec!["--reward", "vias-exposure", "--method", "ppo"], "leaves the exposure free"),
+        (
+            vec!["--method", "multistart"],
+            "unknown method \"multistart\": one of cma-es, random, lm, ppo, policy",
+        ),
         (vec!["--budget", "0"], "--budget 0"),
         (
             vec!["--method", "lm", "--budget", "20"],
             "--method lm --budget 20: its first iteration takes up to 30",
         ),
-        (vec!["--method", "lm", "--reward", "vias-exposure"], "leaves the exposure free"),
         (vec!["--samples", "0"], "invalid value '0' for '--samples <SAMPLES>'"),
         (vec!["--refine-samples", "64"], "give --refine N iterations too"),
         (vec!["--refine", "2", "--refine-samples", "0"], "--refine-samples"),
@@ -699,13 +612,6 @@ fn align_refuses_bad_input_with_a_clear_error_and_writes_nothing() {
     }
     let r = tgv(&["align", "--target", d.join("missing.png").to_str().unwrap(), "--out", o]);
     assert!(!r.status.success() && stderr(&r).contains("missing.png"), "{}", stderr(&r));
-    // A target too small to read its noise from is refused before anything starts.
-    let tiny = d.join("tiny.png");
-    image::RgbImage::from_pixel(4, 3, image::Rgb([90, 90, 90])).save(&tiny).unwrap();
-    let r = tgv(&["align", "--target", tiny.to_str().unwrap(), "--noise-from-target", "--out", o]);
-    let message = "tiny.png: the target's noise cannot be measured from the target alone";
-    assert!(!r.status.success() && stderr(&r).contains(message), "{}", stderr(&r));
-    assert!(!out.exists(), "nothing written");
     // sensitivity checks its parameters and step before it writes or starts anything.
     for (extra, message) in [
         (vec!["--params", bad.to_str().unwrap()], "parameter 'sun_energy' = 99 is outside [0.5, 10]"),

@@ -56,6 +56,7 @@ fn the_python_env_passes_gymnasium_s_checker() {
     let (ok, out) = run_script(&python, "check_gym_env.py", &[&flags.to_string()]);
     assert!(ok && out.contains("check_env: passed"), "{out}");
     assert!(!out.contains("WARN: "), "Gymnasium warned: {out}");
+    assert!(!out.contains("ResourceWarning"), "the env left a file open: {out}");
 }
 
 #[test]

@@ -156,17 +156,6 @@ fn a_resume_keeps_its_reward_and_refuses_another() {
 }
 
 #[test]
-fn a_reward_that_leaves_the_exposure_free_is_refused_before_anything_is_written() {
-    let dir = tempfile::tempdir().unwrap();
-    let out = dir.path().join("run");
-    let o = tgv(&["train", "--reward", "vias-exposure", "--steps", "8", "--out", out.to_str().unwrap()]);
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(1), "{err}");
-    assert!(err.contains("--reward vias-exposure leaves the exposure free"), "{err}");
-    assert!(!out.exists(), "nothing written");
-}
-
-#[test]
 fn a_checkpoint_from_another_scene_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let (scene, mesh) = tiny_setup(dir.path());

@@ -94,4 +94,12 @@ class TgvTwinEnv(gymnasium.Env):
                 self._process.wait(timeout=60)
             except subprocess.TimeoutExpired:
                 self._process.kill()
+                self._process.wait()
+        if self._process is not None:
+            # Popen leaves its pipes open until garbage collection: a ResourceWarning each.
+            for pipe in (self._process.stdin, self._process.stdout):
+                try:
+                    pipe.close()
+                except OSError:
+                    pass
         self._process = None

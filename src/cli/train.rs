@@ -2,12 +2,10 @@
 //! with the `rl` feature only.
 
 use std::path::PathBuf;
-use std::time::Duration;
 
 use clap::Args;
 use tgv_twin::commands::{self, Restage};
 use tgv_twin::rl::run::Conditioning;
-use tgv_twin::twin::Timeouts;
 
 use super::backend::BackendArgs;
 use super::ppo::PpoArgs;
@@ -63,9 +61,6 @@ pub struct TrainArgs {
     /// Label of this stage in logs and figures (default "stage 1", "stage 2", …).
     #[arg(long)]
     stage: Option<String>,
-    /// Seconds a worker may take to start or to render before it is restarted.
-    #[arg(long, default_value_t = Timeouts::RENDER.as_secs())]
-    render_timeout: u64,
     #[command(flatten)]
     objective: ObjectiveArgs,
     /// A new run on a bank of targets instead of one: each episode draws a
@@ -117,7 +112,7 @@ impl From<TrainArgs> for commands::TrainOptions {
         let steps = a.steps;
         let mut opts = Self {
             blender: a.backend.blender.clone(),
-            backend: a.backend.into(),
+            backend: (&a.backend).into(),
             scene: a.scene,
             mesh: a.mesh,
             target: a.target,
@@ -133,7 +128,7 @@ impl From<TrainArgs> for commands::TrainOptions {
             samples: a.samples,
             checkpoint_every: a.checkpoint_every,
             stage: a.stage,
-            timeouts: Timeouts::both(Duration::from_secs(a.render_timeout)),
+            timeouts: a.backend.timeouts(),
             reward: a.objective.reward,
             mask: a.objective.mask,
             conditioned: a.conditioned.then_some(Conditioning {
@@ -179,7 +174,7 @@ impl From<CompareArgs> for commands::CompareOptions {
             baseline_budget: a.baseline_budget,
             seed: a.seed,
             blender: a.backend.blender.clone(),
-            backend: a.backend.into(),
+            backend: (&a.backend).into(),
             workers: a.workers,
         }
     }
@@ -235,7 +230,7 @@ impl From<RunArgs> for commands::PipelineOptions {
         Self {
             out: a.out,
             blender: a.backend.blender.clone(),
-            backend: a.backend.into(),
+            backend: (&a.backend).into(),
             target: a.target,
             target_params: a.target_params,
             steps_stage1: a.steps_stage1,

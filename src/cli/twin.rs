@@ -1,13 +1,12 @@
 //! Flags of the commands that drive the digital twin.
 
 use std::path::PathBuf;
-use std::time::Duration;
 
-use super::backend::BackendArgs;
+use super::backend::{BackendArgs, SceneArgs};
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::{Args, Subcommand};
 use tgv_twin::commands::{self, BenchSection, RecoveryRun};
-use tgv_twin::twin::{Reward, Timeouts};
+use tgv_twin::twin::Reward;
 
 #[derive(Args)]
 pub struct RenderArgs {
@@ -31,23 +30,20 @@ pub struct RenderArgs {
     /// Override the scene's sample count.
     #[arg(long)]
     samples: Option<u32>,
-    /// Seconds allowed for start-up (scene build) and for the render, each.
-    #[arg(long, default_value_t = Timeouts::RENDER.as_secs())]
-    timeout: u64,
 }
 
 impl From<RenderArgs> for commands::RenderRequest {
     fn from(a: RenderArgs) -> Self {
         Self {
             blender: a.backend.blender.clone(),
-            backend: a.backend.into(),
+            backend: (&a.backend).into(),
             scene: a.scene,
             mesh: a.mesh,
             params: a.params,
             out: a.out,
             seed: a.seed,
             samples: a.samples,
-            timeouts: Timeouts::both(Duration::from_secs(a.timeout)),
+            timeouts: a.backend.timeouts(),
         }
     }
 }
@@ -153,7 +149,7 @@ impl From<BenchArgs> for commands::BenchOptions {
 #[derive(Args)]
 pub struct GenerateArgs {
     /// The training run whose best parameters the images vary around.
-    #[arg(long, required_unless_present = "params", conflicts_with_all = ["params", "scene", "mesh"])]
+    #[arg(long, conflicts_with_all = ["params", "scene", "mesh"])]
     run: Option<PathBuf>,
     /// Or a parameters file to vary around ({"name": value, ...}, as a
     /// run's best_params.json), with --scene and --mesh.
@@ -270,8 +266,8 @@ impl From<GenerateArgs> for commands::GenerateOptions {
             vias: a.vias,
             shard: a.shard,
             blender: a.backend.blender.clone(),
-            backend: a.backend.into(),
-            timeouts: Timeouts::default(),
+            backend: (&a.backend).into(),
+            timeouts: a.backend.timeouts(),
         }
     }
 }
@@ -280,12 +276,8 @@ impl From<GenerateArgs> for commands::GenerateOptions {
 pub struct ServeEnvArgs {
     #[command(flatten)]
     backend: BackendArgs,
-    /// Scene file (default: the shipped scenes/tgv_array_8x6.json).
-    #[arg(long)]
-    scene: Option<PathBuf>,
-    /// Via mesh (default: the paper's via, written into --dir).
-    #[arg(long)]
-    mesh: Option<PathBuf>,
+    #[command(flatten)]
+    scene: SceneArgs,
     /// Target micrograph (PNG, JPEG, TIFF).
     #[arg(long)]
     target: PathBuf,
@@ -303,18 +295,15 @@ pub struct ServeEnvArgs {
     /// The workers' folder: renders, and the paper's via when --mesh is not given.
     #[arg(long, default_value = "serve-env")]
     dir: PathBuf,
-    /// Seconds a worker may take to start or to render before it is restarted.
-    #[arg(long, default_value_t = Timeouts::RENDER.as_secs())]
-    render_timeout: u64,
 }
 
 impl From<ServeEnvArgs> for commands::ServeEnvOptions {
     fn from(a: ServeEnvArgs) -> Self {
         Self {
             blender: a.backend.blender.clone(),
-            backend: a.backend.into(),
-            scene: a.scene,
-            mesh: a.mesh,
+            backend: (&a.backend).into(),
+            scene: a.scene.scene,
+            mesh: a.scene.mesh,
             target: a.target,
             reward: a.objective.reward.unwrap_or_default(),
             mask: a.objective.mask,
@@ -322,7 +311,7 @@ impl From<ServeEnvArgs> for commands::ServeEnvOptions {
             resolution: a.resolution.map_or((0, 0), |[w, h]| (w, h)),
             samples: a.samples,
             dir: a.dir,
-            timeouts: Timeouts::both(Duration::from_secs(a.render_timeout)),
+            timeouts: a.backend.timeouts(),
         }
     }
 }

@@ -24,13 +24,13 @@ use crate::refine::{Limits, Refinement};
 use crate::report::figure::{LineChart, Mark, Series};
 #[cfg(feature = "rl")]
 use crate::rl::{Ppo, RlError, TgvTwinEnv, TwinEnvOptions};
-use crate::search::{run_search, MultiStartCmaEs, Optimizer, RandomSearch, RestartingCmaEs, SearchResult};
+use crate::search::{run_search, Optimizer, RandomSearch, RestartingCmaEs, SearchResult};
 use crate::twin::identify::TOLERANCE;
 #[cfg(feature = "rl")]
 use crate::twin::TwinError;
 use crate::twin::{
-    self, load_rgb, Histogram, NoiseMatch, Objective, Physical, Recovery, RenderJob, Renderer,
-    RendererOptions, Reward, Timeouts,
+    self, load_rgb, Histogram, Objective, Physical, Recovery, RenderJob, Renderer, RendererOptions, Reward,
+    Timeouts,
 };
 
 /// How the parameters are searched.
@@ -38,9 +38,6 @@ use crate::twin::{
 #[serde(rename_all = "kebab-case")]
 pub enum Method {
     CmaEs,
-    /// CMA-ES after a global stage: a space-filling design, then short runs
-    /// raced from its best points ([`crate::search::MultiStartCmaEs`]).
-    Multistart,
     Random,
     /// Levenberg–Marquardt from the scene's defaults on the reward's
     /// whitened features, at the search's setting ([`crate::refine`]).
@@ -51,13 +48,11 @@ pub enum Method {
 }
 
 impl Method {
-    pub const ALL: [Method; 6] =
-        [Method::CmaEs, Method::Multistart, Method::Random, Method::Lm, Method::Ppo, Method::Policy];
+    pub const ALL: [Method; 5] = [Method::CmaEs, Method::Random, Method::Lm, Method::Ppo, Method::Policy];
 
     pub fn name(self) -> &'static str {
         match self {
             Method::CmaEs => "cma-es",
-            Method::Multistart => "multistart",
             Method::Random => "random",
             Method::Lm => "lm",
             Method::Ppo => "ppo",
@@ -101,8 +96,6 @@ pub struct AlignOptions {
     pub reward: Reward,
     /// A hole mask at the search size (default: rendered).
     pub mask: Option<PathBuf>,
-    /// Whether the renders' noise is matched to the target's, and where that is measured.
-    pub match_noise: MatchNoise,
     /// Renders the search may make.
     pub budget: usize,
     /// Search render size (0×0: the scene's); the best is re-rendered at the scene's.
@@ -161,9 +154,7 @@ pub struct AlignReport {
     /// The search's last new bests re-scored at [`crate::search::VERIFY_SEEDS`]
     /// (from a budget of 80), the chosen one the lowest mean.
     pub verification: Vec<crate::search::Verified>,
-    /// At the scene's full size: the distance of the reward a refinement
-    /// minimises (`vias` for `vias-exposure`, so that the brightness counts
-    /// where the lights could not take the exposure up) and the paper's KL.
+    /// At the scene's full size: the reward's distance and the paper's KL.
     /// None when a stop request came first.
     pub full_size_distance: Option<f64>,
     pub full_size_kl: Option<f64>,
@@ -172,12 +163,6 @@ pub struct AlignReport {
     pub recovery: Option<AgainstTruth>,
     /// (renders so far, best distance so far).
     pub convergence: Vec<(usize, f64)>,
-    /// With `--second-exposure`: the best point's own noise (from its pair of
-    /// half-sample renders), the target's, and the reference both were
-    /// compared at (set from the target's and a pair at the defaults, 2
-    /// half-sample renders besides the budget). The full-size distance above
-    /// is not matched.
-    pub noise_match: Option<NoiseMatch>,
     /// With `--refine`: the search's best refined at the scene's full size;
     /// `best_params` are then the refinement's.
     pub refinement: Option<Refinement>,
@@ -292,8 +277,7 @@ impl fmt::Display for AlignReport {
                 r.samples,
                 r.renders,
                 r.iterations.len(),
-                // Its own reward's (`vias` for `vias-exposure`), not the search's.
-                self.reward.refined_on().distance_name(),
+                self.reward.distance_name(),
                 r.start_distance,
                 r.best_distance
             )?;
@@ -302,7 +286,7 @@ impl fmt::Display for AlignReport {
             writeln!(
                 f,
                 "best at the scene's own size and samples: {} {distance:.5}, KL {kl:.5}",
-                self.reward.refined_on().distance_name(),
+                self.reward.distance_name(),
             )?;
         }
         let unidentified: Vec<&str> = match &self.identifiability {
@@ -332,13 +316,6 @@ impl fmt::Display for AlignReport {
             for (what, e) in std::iter::once(("search's best", &r.search)).chain(refined) {
                 writeln!(f, "  against the truth ({}), the {what}: {e}", r.target_params.display())?;
             }
-        }
-        if let Some(n) = &self.noise_match {
-            writeln!(
-                f,
-                "  noise matched (levels, glass / holes): renders {:.1} / {:.1}, target {:.1} / {:.1}",
-                n.renders.glass.mean, n.renders.holes.mean, n.target.glass.mean, n.target.holes.mean
-            )?;
         }
         if self.identifiability.is_none() {
             let why = if self.interrupted { "interrupted" } else { "--no-identify" };
@@ -380,24 +357,6 @@ fn check(opts: &AlignOptions, scene: &Path, spec: &twin::SceneSpec) -> Result<()
         bail!(
             "--refine-samples {} sets the refinement's samples: give --refine N iterations too",
             opts.refine_samples
-        );
-    }
-    if opts.match_noise != MatchNoise::No
-        && !matches!(opts.method, Method::CmaEs | Method::Multistart | Method::Random)
-    {
-        bail!(
-            "{} matches the noise by rendering every point twice at half the samples: \
-             cma-es, multistart and random search do, --method {} does not",
-            opts.match_noise.flag(),
-            opts.method.name()
-        );
-    }
-    if opts.reward.fits_exposure() && matches!(opts.method, Method::Lm | Method::Ppo | Method::Policy) {
-        bail!(
-            "--reward {} leaves the exposure free, and only a search that takes it up into the light's \
-             strengths can use it: cma-es, multistart or random, not --method {}",
-            opts.reward,
-            opts.method.name()
         );
     }
     if matches!(opts.method, Method::Ppo | Method::Policy) && !cfg!(feature = "rl") {
@@ -449,21 +408,7 @@ fn check(opts: &AlignOptions, scene: &Path, spec: &twin::SceneSpec) -> Result<()
         (m, Some(_)) => bail!("--policy is for --method policy, not {}", m.name()),
         _ => {}
     }
-    let target = load_rgb(&opts.target).context("reading the target micrograph")?;
-    if opts.match_noise == MatchNoise::FromTarget
-        && twin::noise::noise_curve_of_one(&target, |_, _| true).mean.is_nan()
-    {
-        let source = twin::ObjectiveError::NoiseFromTarget;
-        return Err(twin::TwinError::Objective { path: opts.target.clone(), source }.into());
-    }
-    if let MatchNoise::SecondExposure(second) = &opts.match_noise {
-        let image = load_rgb(second).context("reading the second exposure")?;
-        let (got, want) = ((image.width(), image.height()), (target.width(), target.height()));
-        if got != want {
-            let source = twin::ObjectiveError::SecondExposure { got, want };
-            return Err(twin::TwinError::Objective { path: second.clone(), source }.into());
-        }
-    }
+    load_rgb(&opts.target).context("reading the target micrograph")?;
     if let Some(m) = &opts.mask {
         let mask = load_rgb(m).context("reading the hole mask")?;
         let size = match opts.resolution {
@@ -474,7 +419,7 @@ fn check(opts: &AlignOptions, scene: &Path, spec: &twin::SceneSpec) -> Result<()
             let source = twin::ObjectiveError::MaskSize { mask: (mask.width(), mask.height()), render: size };
             return Err(twin::TwinError::Objective { path: m.clone(), source }.into());
         }
-        if matches!(opts.reward, twin::Reward::Vias | twin::Reward::ViasExposure) {
+        if opts.reward == twin::Reward::Vias {
             let luma = image::DynamicImage::ImageRgb8(mask).to_luma8();
             if let Err(e) = twin::mean_via::MeanVia::from_mask(&luma) {
                 let source = twin::ObjectiveError::MeanVia(e);
@@ -483,40 +428,6 @@ fn check(opts: &AlignOptions, scene: &Path, spec: &twin::SceneSpec) -> Result<()
         }
     }
     Ok(())
-}
-
-/// Whether and how `align` matches the renders' noise to the target's
-/// (docs/twin.md, "Noise matching").
-#[derive(Debug, Clone, Default, PartialEq, Eq)]
-pub enum MatchNoise {
-    /// Compared as they are.
-    #[default]
-    No,
-    /// The target's noise from another exposure of its field (`--second-exposure`).
-    SecondExposure(PathBuf),
-    /// The target's noise from the target alone (`--noise-from-target`).
-    FromTarget,
-}
-
-impl MatchNoise {
-    /// The flag that asked for it, for messages.
-    fn flag(&self) -> &'static str {
-        match self {
-            MatchNoise::No => "no noise matching",
-            MatchNoise::SecondExposure(_) => "--second-exposure",
-            MatchNoise::FromTarget => "--noise-from-target",
-        }
-    }
-
-    fn load(&self) -> Result<Option<twin::TargetNoise>> {
-        Ok(match self {
-            MatchNoise::No => None,
-            MatchNoise::SecondExposure(path) => Some(twin::TargetNoise::SecondExposure(
-                load_rgb(path).with_context(|| format!("reading the second exposure {}", path.display()))?,
-            )),
-            MatchNoise::FromTarget => Some(twin::TargetNoise::FromTarget),
-        })
-    }
 }
 
 pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
@@ -543,13 +454,8 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
             .timeouts(opts.timeouts)
             .backend(opts.backend.clone()),
     )?;
-    let mut objective = renderer.objective(opts.reward, &opts.target, opts.mask.as_deref())?;
+    let objective = renderer.objective(opts.reward, &opts.target, opts.mask.as_deref())?;
     warn_if_averaged_down(opts, renderer.size())?;
-    let target_noise = opts.match_noise.load()?;
-    if let Some(target) = &target_noise {
-        crate::search::match_noise(&renderer, &mut objective, target)
-            .with_context(|| format!("matching the noise to the target's ({})", opts.match_noise.flag()))?;
-    }
     let (found, renderer, policy_start) = match (opts.method, &opts.policy) {
         #[cfg(feature = "rl")]
         (Method::Policy, Some(run)) => {
@@ -574,12 +480,7 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
     let (blender_build, device) = (renderer.hello().build(), renderer.scene().render.device);
     renderer.shutdown();
     let refined = match opts.refine > 0 && !found.interrupted {
-        true => unless_interrupted(refine_at_full_size(
-            opts,
-            (&blender, &scene, &mesh),
-            target_noise.as_ref(),
-            &found.best_params,
-        ))?,
+        true => unless_interrupted(refine_at_full_size(opts, (&blender, &scene, &mesh), &found.best_params))?,
         false => None,
     };
     let (refinement, identifiability) = match refined {
@@ -628,7 +529,6 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
         best_params,
         recovery,
         convergence: found.best_so_far.clone(),
-        noise_match: found.noise_match.clone(),
         refinement,
         identifiability,
         policy_start,
@@ -648,12 +548,12 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
 
 /// A spatial reward averages a target larger than the search's renders
 /// down to their size, which lowers its noise (by about the ratio of the
-/// sizes) and not the renders': unmatched, the search then prefers a scene
+/// sizes) and not the renders': the search then prefers a scene
 /// that is too smooth or too dark (by hand: a 256 × 192, 256-sample target
 /// searched at 128 × 96 ended at a regions distance of 0.91 after 300
 /// renders, 41 % of the ranges off on average).
 fn warn_if_averaged_down(opts: &AlignOptions, search: (u32, u32)) -> Result<()> {
-    if opts.match_noise != MatchNoise::No || !opts.reward.is_spatial() {
+    if !opts.reward.is_spatial() {
         return Ok(());
     }
     let target = image::image_dimensions(&opts.target)
@@ -663,7 +563,7 @@ fn warn_if_averaged_down(opts: &AlignOptions, search: (u32, u32)) -> Result<()> 
             target = %format!("{}×{}", target.0, target.1),
             search = %format!("{}×{}", search.0, search.1),
             "the target is averaged down to the search's size, which lowers its noise and not the renders': \
-             give --second-exposure to match the noise, or search at the target's size"
+             search at the target's size (--resolution) where the time allows"
         );
     }
     Ok(())
@@ -685,7 +585,6 @@ pub(crate) fn search(
     let mut optimizer: Box<dyn Optimizer> = match method {
         Method::Random => Box::new(RandomSearch::new(scene.action_dim(), cma.population(), seed)),
         Method::CmaEs => Box::new(cma),
-        Method::Multistart => Box::new(MultiStartCmaEs::new(&start, seed)),
         Method::Lm => return lm_search(renderer, objective, budget),
         #[cfg(feature = "rl")]
         Method::Ppo => return ppo_search(renderer, objective, budget, seed),
@@ -705,8 +604,7 @@ pub(crate) fn search(
 fn lm_search(renderer: Renderer, objective: &Objective, budget: usize) -> Result<(SearchResult, Renderer)> {
     let start = renderer.scene().defaults();
     let (renders, candidates) = crate::search::split_for_verification(budget);
-    let (refined, _) =
-        crate::refine::refine(&renderer, objective, None, &start, Limits::renders(renders, STEP))?;
+    let refined = crate::refine::refine(&renderer, objective, &start, Limits::renders(renders, STEP))?;
     // Every iteration that lowered the distance at its seed is a new best.
     let improvements = refined
         .iterations
@@ -726,7 +624,6 @@ fn lm_search(renderer: Renderer, objective: &Objective, budget: usize) -> Result
             .chain(refined.iterations.iter().map(|i| (i.renders, i.distance)))
             .collect(),
         improvements,
-        noise_match: refined.noise_match,
         verification: Vec::new(),
         interrupted: refined.interrupted,
     };
@@ -788,7 +685,6 @@ fn ppo_search(
         best_image: best.image,
         best_so_far: curve,
         improvements,
-        noise_match: None,
         verification: Vec::new(),
         interrupted: crate::interrupt::requested(),
     };
@@ -983,7 +879,6 @@ fn policy_search(
         best_image,
         best_so_far: curve,
         improvements,
-        noise_match: None,
         verification: Vec::new(),
         interrupted: crate::interrupt::requested(),
     };
@@ -991,12 +886,10 @@ fn policy_search(
 }
 
 /// The search's best refined at the scene's own size with the refinement's
-/// samples ([`crate::refine`]; the noise matched with `--second-exposure`),
-/// and the analysis at the refined point when asked for.
+/// samples ([`crate::refine`]), and the analysis at the refined point when asked for.
 fn refine_at_full_size(
     opts: &AlignOptions,
     (blender, scene, mesh): (&Path, &Path, &Path),
-    target_noise: Option<&twin::TargetNoise>,
     start: &Physical,
 ) -> Result<(Refinement, Option<RewardAnalysis>)> {
     let dir = opts.out.join("search/refine");
@@ -1009,15 +902,9 @@ fn refine_at_full_size(
             .backend(opts.backend.clone()),
     )?;
     // The search's mask is of the search's size: this size's is rendered.
-    let reward = opts.reward.refined_on();
+    let reward = opts.reward;
     let objective = renderer.objective(reward, &opts.target, None)?;
-    let (refined, _) = crate::refine::refine(
-        &renderer,
-        &objective,
-        target_noise,
-        start,
-        Limits::iterations(opts.refine, STEP),
-    )?;
+    let refined = crate::refine::refine(&renderer, &objective, start, Limits::iterations(opts.refine, STEP))?;
     // Stopped, the refinement's best so far is kept and not analysed.
     let analysis = if opts.identify && !refined.interrupted {
         analyse_at(&renderer, &refined.best_params, &[reward], objective.mask(), STEP, TOLERANCE)?.0.pop()
@@ -1050,7 +937,7 @@ impl FullSize {
         let rendered = renderer.render(vec![RenderJob::new(params.clone(), "best.png", 0)])?.remove(0);
         let image = opts.out.join("best.png");
         std::fs::copy(&rendered.path, &image).with_context(|| format!("writing {}", image.display()))?;
-        let objective = renderer.objective(opts.reward.refined_on(), &opts.target, None)?;
+        let objective = renderer.objective(opts.reward, &opts.target, None)?;
         let aligned = load_rgb(&image)?;
         let distance = objective.distance(&aligned)?;
         let kl = Histogram::of_file(&opts.target)?.kl_from(&Histogram::of_rgb(&aligned));

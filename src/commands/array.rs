@@ -7,38 +7,13 @@ use std::io::Write as _;
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
-use super::reconstruct::{write_via, ReconstructRequest};
+use super::via::{write_via, ReconstructRequest};
+pub use crate::reconstruct::array::ViaRow;
 use crate::reconstruct::array::{array_stats, reconstruct_vias, ArrayStats, Spread};
 use crate::reconstruct::uncertainty::StandardUncertainty;
 use crate::report::figure::MapChart;
-
-/// One row of the per-via table (`generate --vias` reads them back).
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct ViaRow {
-    pub id: usize,
-    /// The via's folder under `--out`.
-    pub folder: String,
-    pub points: usize,
-    /// The bottom end's centre (world µm; a refused via's: its points' centroid)
-    /// and the axis's tilt from +z, degrees.
-    pub centre: [f64; 3],
-    pub tilt_deg: f64,
-    pub d_top: f64,
-    pub d_waist: f64,
-    pub d_bottom: f64,
-    pub height: f64,
-    pub volume: f64,
-    /// RMS of the parametric fit, and the noise σ, µm.
-    pub rms_residual: f64,
-    pub noise_sigma: f64,
-    /// Expanded uncertainties U (k = 2) of the CDs (none: not bootstrapped).
-    pub expanded_uncertainty: Option<StandardUncertainty>,
-    pub flags: Vec<String>,
-    /// Why the via was not measured (None: measured).
-    pub refused: Option<String>,
-}
 
 /// `vias.json`: the array's statistics and every via's row.
 #[derive(Debug, Serialize)]

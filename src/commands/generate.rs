@@ -514,7 +514,7 @@ fn aligned(opts: &GenerateOptions) -> Result<Aligned> {
                 aligned_build: align_build_beside(params_file),
             })
         }
-        _ => bail!("give the aligned parameters as one of --run RUN or --params PARAMS.json"),
+        _ => bail!("give --run RUN (a training run's folder) or --params PARAMS.json (the parameters to vary around)"),
     }
 }
 

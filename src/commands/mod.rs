@@ -21,8 +21,9 @@ mod synth;
 #[cfg(feature = "rl")]
 mod train;
 mod twin;
+mod via;
 
-pub use align::{align, AlignOptions, AlignReport, MatchNoise, Method, PolicyStart, DEFAULT_REWARD};
+pub use align::{align, AlignOptions, AlignReport, Method, PolicyStart, DEFAULT_REWARD};
 pub use array::{ArrayReport, ViaRow};
 pub use bench::{
     bench, machine_description, BenchOptions, Figure, RecoveryRun, RecoverySearch, Section as BenchSection,
@@ -34,9 +35,7 @@ pub use dataset::{merge, MergeOptions, MergeSummary};
 pub use generate::{generate, GenerateOptions, GenerateSummary, Shard};
 #[cfg(feature = "rl")]
 pub use pipeline::{run_pipeline, PipelineOptions, PipelineSummary};
-pub use reconstruct::{
-    reconstruct, reconstruct_file, ReconstructReport, ReconstructRequest, Reconstructed, Units,
-};
+pub use reconstruct::{reconstruct, reconstruct_file, Reconstructed};
 pub use sensitivity::{
     sensitivity, RewardAnalysis, SensitivityOptions, SensitivityReport, STEP as SENSITIVITY_STEP,
 };
@@ -48,3 +47,4 @@ pub use twin::{
     histogram, read_params, render, scene_at_size, search_scene, HistogramRequest, HistogramSummary,
     RenderRequest, RenderSummary,
 };
+pub use via::{ReconstructReport, ReconstructRequest, Units};

@@ -10,7 +10,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
-use super::align::{align, AlignOptions, AlignReport, MatchNoise, Method};
+use super::align::{align, AlignOptions, AlignReport, Method};
 use super::compare::{compare, CompareOptions, Comparison};
 use super::generate::{generate, GenerateOptions};
 use super::train::{train, TrainOptions, TrainSummary};
@@ -353,7 +353,6 @@ fn align_step(
         method: Method::CmaEs,
         reward: super::DEFAULT_REWARD,
         mask: None,
-        match_noise: MatchNoise::No,
         budget,
         resolution: (0, 0),
         samples: 0,

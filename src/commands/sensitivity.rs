@@ -230,7 +230,7 @@ pub(crate) fn analyse_at(
     for &reward in rewards {
         let objective = Objective::new(reward, fd.base(), mask.cloned(), renderer.size())?;
         let floor = objective.distance(fd.base_other_seed())?;
-        let (_, jacobian) = fd.linearise(&objective, None)?;
+        let (_, jacobian) = fd.linearise(&objective)?;
         let analysis = Identifiability::analyse(&names, &jacobian, floor, tolerance);
         analyses.push(RewardAnalysis { reward, analysis, profiles: Vec::new() });
     }
@@ -271,7 +271,7 @@ pub(crate) fn profile(
             held[i] += offset;
             let start = spec.physical_from_fractions(&held)?;
             let limits = Limits::renders(budget, step).holding(i);
-            let (refined, _) = crate::refine::refine(renderer, &objective, None, &start, limits)?;
+            let refined = crate::refine::refine(renderer, &objective, &start, limits)?;
             if refined.interrupted {
                 return Err(TwinError::Interrupted.into());
             }

@@ -245,12 +245,6 @@ fn fresh_run_folder() -> PathBuf {
 /// default, said in the log), and its locked folder.
 fn new_run(opts: &TrainOptions) -> Result<(Ppo, RunInfo, RunDir)> {
     let chosen = |what: &str, path: &Path| tracing::info!("no --{what}: using {}", path.display());
-    if let Some(r) = opts.reward.filter(|r| r.fits_exposure()) {
-        bail!(
-            "--reward {r} leaves the exposure free, and PPO's episodes do not take it up into the light's \
-             strengths: train on vias, and use {r} in `align --method cma-es`"
-        );
-    }
     let scene = opts.scene.clone().unwrap_or_else(|| {
         let s = twin::default_scene();
         chosen("scene", &s);

@@ -10,7 +10,6 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 
-use super::measured::MeasuredSite;
 use super::spec::{DatasetSpec, Groove};
 use crate::twin::layout::{id_color, Cut, CutShape, Layout, Particle, ViaSite};
 use crate::twin::scene::ArraySpec;
@@ -223,6 +222,15 @@ fn groove(rng: &mut ChaCha8Rng, g: &Groove) -> [f64; 3] {
         rng.random_range(g.width_um[0]..=g.width_um[1]),
         rng.random_range(g.depth_um[0]..=g.depth_um[1]),
     ]
+}
+
+/// One site's measured via (`generate --vias`, read by [`super::measured`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct MeasuredSite {
+    pub dx: f64,
+    pub dy: f64,
+    pub diameter_scale: f64,
+    pub waist_scale: f64,
 }
 
 /// A via of the array: its variation (or its measured self), and at most

@@ -8,24 +8,11 @@ use std::path::Path;
 use serde::Deserialize;
 
 use super::draw::nominal_centres;
-use crate::commands::ViaRow;
+pub use super::draw::MeasuredSite;
+use crate::reconstruct::array::ViaRow;
 use crate::twin::scene::ArraySpec;
 
-/// One site's measured via.
-#[derive(Debug, Clone, PartialEq)]
-pub struct MeasuredSite {
-    pub dx: f64,
-    pub dy: f64,
-    pub diameter_scale: f64,
-    pub waist_scale: f64,
-}
-
-/// The twin mesh's radii the measured diameters are scaled against, µm.
-#[derive(Debug, Clone, Copy)]
-pub struct ViaRadii {
-    pub top: f64,
-    pub waist: f64,
-}
+pub use crate::mesh::ViaRadii;
 
 #[derive(Deserialize)]
 struct Vias {

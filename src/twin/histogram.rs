@@ -1,5 +1,5 @@
 //! 768-bin RGB histograms of images and the KL divergence between them, as
-//! DESIGN.md fixes them: 8-bit sRGB RGB, 256 bins per channel, P = counts /
+//! docs/interpretations.md fixes them: 8-bit sRGB RGB, 256 bins per channel, P = counts /
 //! (3 · pixels); KL(Q‖P) = Σ Q ln(Q / (P + 1e-8)) over bins with Q > 0.
 
 use std::path::{Path, PathBuf};
@@ -47,46 +47,6 @@ impl Histogram {
     /// KL(self ‖ p) with self the target Q and `p` the render P.
     pub fn kl_from(&self, p: &Histogram) -> f64 {
         self.0.iter().zip(&p.0).filter(|(q, _)| **q > 0.0).map(|(q, p)| q * (q / (p + EPSILON)).ln()).sum()
-    }
-
-    /// The histogram of the same pixels with independent Gaussian noise of
-    /// `sigma` levels added to each value, rounded and clipped to 0..=255 as
-    /// a camera does. `sigma` ≤ 0 leaves it as it is.
-    pub fn blurred(&self, sigma: f64) -> Histogram {
-        self.blurred_by(|_| sigma)
-    }
-
-    /// [`Self::blurred`] with noise whose σ depends on the value's level
-    /// (per channel's level 0..256): each level's mass spread by the
-    /// Gaussian's mass on [k − ½, k + ½] around it.
-    pub fn blurred_by(&self, sigma_at: impl Fn(usize) -> f64) -> Histogram {
-        let sigmas: Vec<f64> = (0..256).map(&sigma_at).collect();
-        if sigmas.iter().all(|s| !(*s > 0.0)) {
-            return self.clone();
-        }
-        let kernel = |sigma: f64| -> (i64, Vec<f64>) {
-            if !(sigma > 0.0) {
-                return (0, vec![1.0]);
-            }
-            let reach = (4.0 * sigma).ceil() as i64;
-            let cdf = |x: f64| 0.5 * (1.0 + crate::math::erf(x / (sigma * std::f64::consts::SQRT_2)));
-            (reach, (-reach..=reach).map(|k| cdf(k as f64 + 0.5) - cdf(k as f64 - 0.5)).collect())
-        };
-        let mut out = vec![0.0; self.0.len()];
-        for (channel, into) in self.0.chunks(256).zip(out.chunks_mut(256)) {
-            for (level, &p) in channel.iter().enumerate().filter(|(_, p)| **p > 0.0) {
-                let (reach, weights) = kernel(sigmas[level]);
-                for (k, w) in weights.iter().enumerate() {
-                    into[(level as i64 + k as i64 - reach).clamp(0, 255) as usize] += p * w;
-                }
-            }
-        }
-        // The kernels' mass past ±4σ (6e-5) is put back so that it sums as before.
-        let (before, after): (f64, f64) = (self.0.iter().sum(), out.iter().sum());
-        if after > 0.0 {
-            out.iter_mut().for_each(|v| *v *= before / after);
-        }
-        Histogram(out)
     }
 
     /// Mean 8-bit value of each channel.

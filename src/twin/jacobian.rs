@@ -8,7 +8,7 @@
 
 use ndarray::Array2;
 
-use super::{load_rgb, NoiseLevels, Objective, ObjectiveError, Physical, RenderJob, Renderer, TwinError};
+use super::{load_rgb, Objective, ObjectiveError, Physical, RenderJob, Renderer, TwinError};
 
 /// The renders around one point, and where each was made.
 pub struct FiniteDifferences {
@@ -72,15 +72,10 @@ impl FiniteDifferences {
     }
 
     /// φ at the base and J = ∂φ/∂u (features × parameters), by
-    /// central differences (one-sided where the step met the box); every
-    /// render taken to have the noise `own` where the objective matches it.
-    pub fn linearise(
-        &self,
-        objective: &Objective,
-        own: Option<&NoiseLevels>,
-    ) -> Result<(Vec<f64>, Array2<f64>), ObjectiveError> {
+    /// central differences (one-sided where the step met the box).
+    pub fn linearise(&self, objective: &Objective) -> Result<(Vec<f64>, Array2<f64>), ObjectiveError> {
         let mut phi: Vec<Vec<f64>> =
-            self.images.iter().map(|i| objective.whitened_at_noise(i, own)).collect::<Result<_, _>>()?;
+            self.images.iter().map(|i| objective.whitened(i)).collect::<Result<_, _>>()?;
         let n = self.points[0].len();
         let mut jacobian = Array2::zeros((phi[0].len(), n));
         for i in 0..n {

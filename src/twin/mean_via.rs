@@ -111,60 +111,6 @@ impl MeanVia {
     }
 }
 
-/// The exposure at which a mean via fits a target's best, and the fit.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ExposureFit {
-    /// The factor on the render's light (linear), within [`EXPOSURES`].
-    pub gain: f64,
-    /// The fitted mean via's half mean squared difference to the target's.
-    pub distance: f64,
-}
-
-/// The exposures a fit considers: a micrograph up to 8 × darker or brighter
-/// than the render, past which a render is a wrong scene, not an exposure.
-pub const EXPOSURES: (f64, f64) = (0.125, 8.0);
-
-/// The mean via `render` (sRGB / 255, as [`MeanVia::of`] gives it) with its
-/// light scaled by `gain`, as a camera would record it: saturating at white.
-pub fn exposed(render: &[f64], gain: f64) -> Vec<f64> {
-    render.iter().map(|&c| linear_to_srgb((gain * srgb_to_linear(c)).min(1.0))).collect()
-}
-
-/// The exposure of `render` that fits `target` best under `distance` (of
-/// the two mean vias, sRGB / 255): a grid over ln gain, then golden-section
-/// search about its best point (the fit is smooth in the gain, and one
-/// minimum is the rule; the grid keeps a second one from trapping it).
-pub fn fit_exposure(target: &[f64], render: &[f64], distance: impl Fn(&[f64], &[f64]) -> f64) -> ExposureFit {
-    const GRID_POINTS: usize = 25;
-    const GOLDEN_STEPS: usize = 30;
-    let (lo, hi) = (EXPOSURES.0.ln(), EXPOSURES.1.ln());
-    let at = |ln_gain: f64| distance(target, &exposed(render, ln_gain.exp()));
-    let step = (hi - lo) / (GRID_POINTS - 1) as f64;
-    let best = (0..GRID_POINTS)
-        .map(|i| lo + i as f64 * step)
-        .map(|x| (x, at(x)))
-        .min_by(|a, b| a.1.total_cmp(&b.1))
-        .expect("a grid of points");
-    let (mut a, mut b) = ((best.0 - step).max(lo), (best.0 + step).min(hi));
-    let ratio = 0.5 * (5f64.sqrt() - 1.0);
-    let (mut c, mut d) = (b - ratio * (b - a), a + ratio * (b - a));
-    let (mut fc, mut fd) = (at(c), at(d));
-    for _ in 0..GOLDEN_STEPS {
-        if fc < fd {
-            (b, d, fd) = (d, c, fc);
-            c = b - ratio * (b - a);
-            fc = at(c);
-        } else {
-            (a, c, fc) = (c, d, fd);
-            d = a + ratio * (b - a);
-            fd = at(d);
-        }
-    }
-    let (x, f) =
-        [(c, fc), (d, fd), best].into_iter().min_by(|p, q| p.1.total_cmp(&q.1)).expect("three points");
-    ExposureFit { gain: x.exp(), distance: f }
-}
-
 /// sRGB in 0..1 → linear light (IEC 61966-2-1).
 fn srgb_to_linear(c: f64) -> f64 {
     if c <= 0.04045 {
@@ -250,26 +196,6 @@ mod tests {
         let srgb_mean = noisy.pixels().map(|p| p[0] as f64).sum::<f64>() / (96.0 * 64.0);
         assert!((mean_via - want).abs() < 0.15, "mean via {mean_via} against {want}");
         assert!(want - srgb_mean > 0.6, "the sRGB mean darkens: {srgb_mean} against {want}");
-    }
-
-    #[test]
-    fn the_exposure_fit_finds_the_gain_that_made_a_render_darker() {
-        let m = MeanVia::from_mask(&mask()).unwrap();
-        let mask = mask();
-        let holes = RgbImage::from_fn(96, 64, |x, y| {
-            image::Rgb([if mask.get_pixel(x, y)[0] > 127 { 30 } else { 200 }, 120, 60])
-        });
-        let target = m.of(&holes);
-        // The same scene with 0.6 × the light.
-        let darker = exposed(&target, 0.6);
-        let sq = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>();
-        let fit = fit_exposure(&target, &darker, sq);
-        assert!((fit.gain - 1.0 / 0.6).abs() < 1e-3, "gain {}", fit.gain);
-        assert!(fit.distance < 1e-8, "distance {}", fit.distance);
-        // Another shading is not an exposure: the fit leaves a distance.
-        let flat = m.of(&RgbImage::from_pixel(96, 64, image::Rgb([150, 120, 60])));
-        let fit = fit_exposure(&target, &flat, sq);
-        assert!(fit.distance > 1e-3 && (EXPOSURES.0..=EXPOSURES.1).contains(&fit.gain), "{fit:?}");
     }
 
     #[test]

@@ -6,9 +6,7 @@
 //! the geometry only), `blocks` compares a 16 × 12 grid of mean colours,
 //! `combined` adds the two, and `vias` compares the mean via (the 48 vias'
 //! cells stacked, [`super::mean_via`]) pixel by pixel. `tgv-twin sensitivity` measures what each one
-//! identifies; BENCHMARKS records the choice. Given a second exposure of
-//! the target, an objective also matches the renders' noise to the
-//! target's ([`NoiseMatch`]).
+//! identifies; BENCHMARKS records the choice.
 //!
 //! Every distance D has a "whitened" feature vector φ with
 //! D(render) ≈ ½‖φ(render) − φ(target)‖² near the target, which the
@@ -20,10 +18,7 @@ use std::str::FromStr;
 use image::{GrayImage, RgbImage};
 
 use super::histogram::Histogram;
-use super::mean_via::{exposed, fit_exposure, ExposureFit, MeanVia, MeanViaError, GRID};
-use super::noise::{
-    noise_curve, noise_curve_of_one, Blur, NoiseCurve, NoiseLevels, NoiseMatch, NOISE_REFERENCE_MARGIN,
-};
+use super::mean_via::{MeanVia, MeanViaError, GRID};
 
 /// The choice of distance (`--reward`; the reward is its negative).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
@@ -44,24 +39,11 @@ pub enum Reward {
     /// light), in units of [`BLOCK_LEVELS`] / √vias 8-bit levels (the read
     /// noise of a mean of that many pixels), halved and averaged.
     Vias,
-    /// `vias` at the exposure that fits best ([`super::mean_via::fit_exposure`]):
-    /// the shading of the mean via, not its brightness. A search on it takes
-    /// the exposure up into the light's strengths ([`SceneSpec::exposed`]);
-    /// it is refined on `vias`.
-    ///
-    /// [`SceneSpec::exposed`]: super::SceneSpec::exposed
-    ViasExposure,
 }
 
 impl Reward {
-    pub const ALL: [Reward; 6] = [
-        Reward::Histogram,
-        Reward::Regions,
-        Reward::Blocks,
-        Reward::Combined,
-        Reward::Vias,
-        Reward::ViasExposure,
-    ];
+    pub const ALL: [Reward; 5] =
+        [Reward::Histogram, Reward::Regions, Reward::Blocks, Reward::Combined, Reward::Vias];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -70,7 +52,6 @@ impl Reward {
             Reward::Blocks => "blocks",
             Reward::Combined => "combined",
             Reward::Vias => "vias",
-            Reward::ViasExposure => "vias-exposure",
         }
     }
 
@@ -84,28 +65,7 @@ impl Reward {
 
     /// Whether it needs the hole mask.
     pub fn needs_mask(self) -> bool {
-        matches!(self, Reward::Regions | Reward::Combined | Reward::Vias | Reward::ViasExposure)
-    }
-
-    /// Whether it leaves the exposure free, so that a search on it must
-    /// take the fitted exposure up into the light's strengths.
-    pub fn fits_exposure(self) -> bool {
-        self == Reward::ViasExposure
-    }
-
-    /// The reward a refinement of its search minimises: the absolute one,
-    /// once the search has set the exposure.
-    pub fn refined_on(self) -> Reward {
-        match self {
-            Reward::ViasExposure => Reward::Vias,
-            r => r,
-        }
-    }
-
-    /// Whether it compares histograms, whose width the renders' noise sets,
-    /// so that matching the noise changes it (means do not carry the noise).
-    pub fn compares_histograms(self) -> bool {
-        matches!(self, Reward::Histogram | Reward::Regions | Reward::Combined)
+        matches!(self, Reward::Regions | Reward::Combined | Reward::Vias)
     }
 
     /// Whether it compares pixels by position (the target is resized to the render).
@@ -125,7 +85,7 @@ impl Reward {
             Reward::Regions => 2 * region_bins,
             Reward::Blocks => blocks,
             Reward::Combined => 2 * region_bins + blocks,
-            Reward::Vias | Reward::ViasExposure => 3 * GRID * GRID,
+            Reward::Vias => 3 * GRID * GRID,
         }
     }
 }
@@ -178,13 +138,6 @@ pub enum ObjectiveError {
     Aspect { target: (u32, u32), render: (u32, u32), reward: Reward },
     #[error("a render of {got:?} pixels, the objective was made for {want:?}")]
     RenderSize { got: (u32, u32), want: (u32, u32) },
-    #[error("the second exposure is {got:?} pixels, the target {want:?}: it must be another image of the same field")]
-    SecondExposure { got: (u32, u32), want: (u32, u32) },
-    #[error(
-        "the target's noise cannot be measured from the target alone (no pixel off an edge): \
-         give a second exposure instead"
-    )]
-    NoiseFromTarget,
     #[error("reward vias: {0}")]
     MeanVia(#[from] MeanViaError),
 }
@@ -198,25 +151,9 @@ pub struct Objective {
     mask: Option<GrayImage>,
     /// The vias' cells, from the mask (`vias` only).
     mean_via: Option<MeanVia>,
-    /// The target as compared (resized to the render for a spatial reward),
-    /// and its size as given.
+    /// The target as compared (resized to the render for a spatial reward).
     target_image: RgbImage,
-    given_size: (u32, u32),
     target: Features,
-    /// Once matched ([`Self::match_noise`]): the noises, and the target's
-    /// features at the reference noise.
-    matched: Option<(NoiseMatch, Features)>,
-}
-
-/// Where the target's noise is measured from, to match the renders' to it.
-#[derive(Debug, Clone)]
-pub enum TargetNoise {
-    /// Another exposure of the target's field at its size, nothing moved:
-    /// the two images' differences are the noise.
-    SecondExposure(RgbImage),
-    /// The target alone ([`noise_curve_of_one`]): off the rims only, so the
-    /// levels found only on rims are held from their neighbours'.
-    FromTarget,
 }
 
 /// What a distance compares, of one image.
@@ -256,7 +193,7 @@ impl Objective {
         }
         let mask = if reward.needs_mask() { Some(mask.ok_or(ObjectiveError::NoMask(reward))?) } else { None };
         let mean_via = match (&mask, reward) {
-            (Some(m), Reward::Vias | Reward::ViasExposure) => Some(MeanVia::from_mask(m)?),
+            (Some(m), Reward::Vias) => Some(MeanVia::from_mask(m)?),
             _ => None,
         };
         let mut objective = Self {
@@ -265,12 +202,10 @@ impl Objective {
             mask,
             mean_via,
             target_image: RgbImage::new(0, 0),
-            given_size: dims(target),
             target: Features::empty(),
-            matched: None,
         };
         objective.target_image = objective.as_compared(target)?;
-        objective.target = objective.features_of(&objective.target_image, &Blur::none());
+        objective.target = objective.features_of(&objective.target_image);
         Ok(objective)
     }
 
@@ -292,116 +227,6 @@ impl Objective {
         Ok(image::imageops::resize(image, w, h, image::imageops::FilterType::Triangle))
     }
 
-    /// The noise of each of two images of one field, of the size the
-    /// objective compares (two renders, or the target and a second exposure
-    /// resized as the target is), per region where there is a mask.
-    pub fn noise_levels(&self, a: &RgbImage, b: &RgbImage) -> Result<NoiseLevels, ObjectiveError> {
-        if dims(a) != dims(b) {
-            return Err(ObjectiveError::SecondExposure { got: dims(b), want: dims(a) });
-        }
-        Ok(self.levels_by_region(dims(a), |keep| noise_curve(a, b, keep)))
-    }
-
-    /// The noise of one image from itself, of the size the objective
-    /// compares, per region where there is a mask ([`noise_curve_of_one`]);
-    /// a region with no pixel off an edge takes the whole image's.
-    pub fn noise_levels_of_one(&self, image: &RgbImage) -> Result<NoiseLevels, ObjectiveError> {
-        let NoiseLevels { whole, glass, holes } =
-            self.levels_by_region(dims(image), |keep| noise_curve_of_one(image, keep));
-        if whole.mean.is_nan() {
-            return Err(ObjectiveError::NoiseFromTarget);
-        }
-        let or_whole = |c: NoiseCurve| if c.mean.is_nan() { whole.clone() } else { c };
-        Ok(NoiseLevels { glass: or_whole(glass), holes: or_whole(holes), whole })
-    }
-
-    /// `curve` over all the pixels, the glass and the holes (the whole
-    /// image's again without a mask of `size`).
-    fn levels_by_region(
-        &self,
-        size: (u32, u32),
-        curve: impl Fn(&dyn Fn(u32, u32) -> bool) -> NoiseCurve,
-    ) -> NoiseLevels {
-        let whole = curve(&|_, _| true);
-        let Some(mask) = self.mask.as_ref().filter(|m| dims(*m) == size) else {
-            return NoiseLevels { glass: whole.clone(), holes: whole.clone(), whole };
-        };
-        let region = |white: bool| curve(&|x, y| (mask.get_pixel(x, y)[0] > 127) == white);
-        NoiseLevels { whole, glass: region(false), holes: region(true) }
-    }
-
-    /// The mean of two renders of one point made with other seeds and half
-    /// the samples each (as costly as one render, less the start-up), and
-    /// the mean's own noise, per region and level.
-    pub fn pair_noise(&self, a: &RgbImage, b: &RgbImage) -> Result<(RgbImage, NoiseLevels), ObjectiveError> {
-        self.check(a)?;
-        self.check(b)?;
-        let noise = self.noise_levels(a, b)?.scaled(std::f64::consts::FRAC_1_SQRT_2);
-        // Half-level means rounded up and down alternately, so as not to brighten by ¼ level.
-        let mean = RgbImage::from_fn(a.width(), a.height(), |x, y| {
-            let (p, q) = (a.get_pixel(x, y), b.get_pixel(x, y));
-            image::Rgb(std::array::from_fn(|c| ((p[c] as u32 + q[c] as u32 + (x + y) % 2) / 2) as u8))
-        });
-        Ok((mean, noise))
-    }
-
-    /// Matches the noise from now on ([`Self::distance_of_pair`]): measures
-    /// the target's ([`TargetNoise`]) and sets the reference every comparison
-    /// is made at from it and `renders`, the noise of a render where the
-    /// search starts.
-    pub fn match_noise(
-        &mut self,
-        target: &TargetNoise,
-        renders: &NoiseLevels,
-    ) -> Result<&NoiseMatch, ObjectiveError> {
-        let target = match target {
-            TargetNoise::SecondExposure(second) => {
-                if dims(second) != self.given_size {
-                    return Err(ObjectiveError::SecondExposure { got: dims(second), want: self.given_size });
-                }
-                self.noise_levels(&self.target_image, &self.as_compared(second)?)?
-            }
-            TargetNoise::FromTarget => self.noise_levels_of_one(&self.target_image)?,
-        };
-        let reference = target.above(renders, NOISE_REFERENCE_MARGIN);
-        let features = self.features_of(&self.target_image, &Blur::between(&target, &reference));
-        let noise = NoiseMatch { renders: renders.clone(), target, reference };
-        Ok(&self.matched.insert((noise, features)).0)
-    }
-
-    /// The noises once matched ([`Self::match_noise`]).
-    pub fn noise_match(&self) -> Option<&NoiseMatch> {
-        self.matched.as_ref().map(|m| &m.0)
-    }
-
-    /// Whether [`Self::match_noise`] set the noise to match.
-    pub fn is_noise_matched(&self) -> bool {
-        self.matched.is_some()
-    }
-
-    /// The distance of a pair of renders ([`Self::pair_noise`]) to the
-    /// target: with the noise matched, the target's histograms and the
-    /// mean's are each blurred up to the reference noise, so that neither a
-    /// wrong scene nor its noise can stand in for the other; unmatched, the
-    /// mean's distance. Also gives the mean, and its noise with the target's.
-    pub fn distance_of_pair(
-        &self,
-        a: &RgbImage,
-        b: &RgbImage,
-    ) -> Result<(f64, RgbImage, Option<NoiseMatch>), ObjectiveError> {
-        let (mean, own) = self.pair_noise(a, b)?;
-        let Some((noise, target)) = &self.matched else {
-            return Ok((
-                self.distance_between(&self.target, &self.features_of(&mean, &Blur::none())),
-                mean,
-                None,
-            ));
-        };
-        let r = self.features_of(&mean, &Blur::between(&own, &noise.reference));
-        let noise = NoiseMatch { renders: own, ..noise.clone() };
-        Ok((self.distance_between(target, &r), mean, Some(noise)))
-    }
-
     pub fn reward(&self) -> Reward {
         self.reward
     }
@@ -416,24 +241,21 @@ impl Objective {
         self.size
     }
 
-    fn features_of(&self, image: &RgbImage, blur: &Blur) -> Features {
+    fn features_of(&self, image: &RgbImage) -> Features {
         Features {
-            global: Histogram::of_rgb(image).blurred_by(|l| blur.whole[l]),
+            global: Histogram::of_rgb(image),
             regions: self
                 .mask
                 .as_ref()
                 .filter(|_| matches!(self.reward, Reward::Regions | Reward::Combined))
                 .map(|m| {
-                    [(false, &blur.glass), (true, &blur.holes)].map(|(white, sigma)| {
-                        coarse(
-                            &Histogram::of_pixels(
-                                image
-                                    .pixels()
-                                    .zip(m.pixels())
-                                    .filter_map(|(p, w)| ((w[0] > 127) == white).then_some(p)),
-                            )
-                            .blurred_by(|l| sigma[l]),
-                        )
+                    [false, true].map(|white| {
+                        coarse(&Histogram::of_pixels(
+                            image
+                                .pixels()
+                                .zip(m.pixels())
+                                .filter_map(|(p, w)| ((w[0] > 127) == white).then_some(p)),
+                        ))
                     })
                 }),
             blocks: matches!(self.reward, Reward::Blocks | Reward::Combined).then(|| block_means(image)),
@@ -451,7 +273,7 @@ impl Objective {
     /// The distance of a render to the target (≥ 0; the reward is −distance).
     pub fn distance(&self, render: &RgbImage) -> Result<f64, ObjectiveError> {
         self.check(render)?;
-        Ok(self.distance_between(&self.target, &self.features_of(render, &Blur::none())))
+        Ok(self.distance_between(&self.target, &self.features_of(render)))
     }
 
     fn distance_between(&self, t: &Features, r: &Features) -> f64 {
@@ -463,13 +285,9 @@ impl Objective {
             (Some(tb), Some(rb)) => half_mean_square(tb, rb, BLOCK_LEVELS),
             _ => unreachable!("blocks are computed whenever the reward needs them"),
         };
-        let via_pair = || match (&t.vias, &r.vias) {
-            (Some(tv), Some(rv)) => (tv, rv),
+        let vias = || match (&t.vias, &r.vias) {
+            (Some(tv), Some(rv)) => half_mean_square(tv, rv, self.via_levels()),
             _ => unreachable!("the mean via is computed whenever the reward needs it"),
-        };
-        let vias = || {
-            let (tv, rv) = via_pair();
-            half_mean_square(tv, rv, self.via_levels())
         };
         match self.reward {
             Reward::Histogram => t.global.kl_from(&r.global),
@@ -477,31 +295,7 @@ impl Objective {
             Reward::Blocks => blocks(),
             Reward::Combined => regions() + blocks(),
             Reward::Vias => vias(),
-            Reward::ViasExposure => {
-                let (tv, rv) = via_pair();
-                self.exposure_fit(tv, rv).distance
-            }
         }
-    }
-
-    /// The mean via `render` fitted to `target` by its exposure.
-    fn exposure_fit(&self, target: &[f64], render: &[f64]) -> ExposureFit {
-        let levels = self.via_levels();
-        fit_exposure(target, render, |t, r| half_mean_square(t, r, levels))
-    }
-
-    /// The exposure (a factor on the render's light) that fits the render
-    /// to the target best, for a reward that leaves it free; else `None`.
-    pub fn exposure(&self, render: &RgbImage) -> Result<Option<f64>, ObjectiveError> {
-        self.check(render)?;
-        if !self.reward.fits_exposure() {
-            return Ok(None);
-        }
-        let r = self.features_of(render, &Blur::none());
-        let (Some(tv), Some(rv)) = (&self.compared_target().vias, &r.vias) else {
-            unreachable!("the mean via is computed whenever the reward needs it")
-        };
-        Ok(Some(self.exposure_fit(tv, rv).gain))
     }
 
     /// The observation an agent sees: the 768-bin histogram (`histogram`),
@@ -509,7 +303,7 @@ impl Objective {
     /// 0..1 (`blocks`), both of the last (`combined`), or the mean via in 0..1 (`vias`).
     pub fn observation(&self, render: &RgbImage) -> Result<Vec<f64>, ObjectiveError> {
         self.check(render)?;
-        let f = self.features_of(render, &Blur::none());
+        let f = self.features_of(render);
         let mut out = Vec::with_capacity(self.observation_dim());
         if self.reward == Reward::Histogram {
             out.extend(&f.global.0);
@@ -524,46 +318,15 @@ impl Objective {
         self.reward.observation_dim()
     }
 
-    /// φ of the target as compared (at the reference noise once matched):
-    /// the point the refinement's least squares aim at.
+    /// φ of the target: the point the refinement's least squares aim at.
     pub fn whitened_target(&self) -> Vec<f64> {
-        self.whitened_features(self.compared_target())
+        self.whitened_features(&self.target)
     }
 
-    /// The target's features as every render is compared with them.
-    fn compared_target(&self) -> &Features {
-        self.matched.as_ref().map_or(&self.target, |m| &m.1)
-    }
-
-    /// What brings a render of noise `own` to the reference, once matched.
-    fn blur_from(&self, own: Option<&NoiseLevels>) -> Blur {
-        match (&self.matched, own) {
-            (Some((noise, _)), Some(own)) => Blur::between(own, &noise.reference),
-            _ => Blur::none(),
-        }
-    }
-
-    /// The distance of one render whose noise is known from elsewhere (`own`:
-    /// the refinement measures it once per iteration, from two seeds of its
-    /// base point), at the reference noise once matched; else [`Self::distance`].
-    pub fn distance_at_noise(
-        &self,
-        render: &RgbImage,
-        own: Option<&NoiseLevels>,
-    ) -> Result<f64, ObjectiveError> {
+    /// φ of a render ([`Self::whitened_features`]).
+    pub fn whitened(&self, render: &RgbImage) -> Result<Vec<f64>, ObjectiveError> {
         self.check(render)?;
-        Ok(self.distance_between(self.compared_target(), &self.features_of(render, &self.blur_from(own))))
-    }
-
-    /// [`Self::whitened_features`] of a render of noise `own`, at the reference noise once matched
-    /// (`None`: as it is).
-    pub fn whitened_at_noise(
-        &self,
-        render: &RgbImage,
-        own: Option<&NoiseLevels>,
-    ) -> Result<Vec<f64>, ObjectiveError> {
-        self.check(render)?;
-        Ok(self.whitened_features(&self.features_of(render, &self.blur_from(own))))
+        Ok(self.whitened_features(&self.features_of(render)))
     }
 
     /// φ(render) with distance ≈ ½‖φ(render) − φ(target)‖² near the target:
@@ -580,18 +343,13 @@ impl Objective {
                     out.extend(hellinger(h, 0.5f64.sqrt()));
                 }
             }
-            Reward::Blocks | Reward::Vias | Reward::ViasExposure => {}
+            Reward::Blocks | Reward::Vias => {}
         }
         if let Some(b) = &f.blocks {
             out.extend(whitened_means(b, BLOCK_LEVELS));
         }
-        match (&f.vias, &self.compared_target().vias) {
-            // The render at its fitted exposure (the target's own is 1).
-            (Some(v), Some(t)) if self.reward.fits_exposure() => {
-                out.extend(whitened_means(&exposed(v, self.exposure_fit(t, v).gain), self.via_levels()))
-            }
-            (Some(v), _) => out.extend(whitened_means(v, self.via_levels())),
-            (None, _) => {}
+        if let Some(v) = &f.vias {
+            out.extend(whitened_means(v, self.via_levels()));
         }
         out
     }
@@ -685,8 +443,7 @@ mod tests {
         let near = scene(151, 41, 0, 8.0).0;
         for reward in Reward::ALL {
             let o = Objective::new(reward, &target, Some(mask.clone()), (64, 48)).unwrap();
-            let (a, b) =
-                (o.whitened_at_noise(&target, None).unwrap(), o.whitened_at_noise(&near, None).unwrap());
+            let (a, b) = (o.whitened(&target).unwrap(), o.whitened(&near).unwrap());
             let half_sq: f64 = 0.5 * a.iter().zip(&b).map(|(x, y)| (x - y).powi(2)).sum::<f64>();
             let d = o.distance(&near).unwrap();
             assert!((half_sq / d - 1.0).abs() < 0.3, "{reward}: ½‖Δφ‖² {half_sq} against D {d}");
@@ -702,152 +459,6 @@ mod tests {
         assert!(histogram.distance(&moved).unwrap() < 1e-9);
         let regions = Objective::new(Reward::Regions, &target, Some(mask), (64, 48)).unwrap();
         assert!(regions.distance(&moved).unwrap() > 1.0);
-    }
-
-    #[test]
-    fn vias_exposure_forgives_a_darker_exposure_and_says_how_much() {
-        let (target, mask) = scene(150, 40, 0, 0.0);
-        // The same scene at half the light, in linear light, as 8-bit sRGB.
-        let half = |v: u8| {
-            let l = super::super::mean_via::exposed(&[v as f64 / 255.0], 0.5)[0];
-            (l * 255.0).round() as u8
-        };
-        let darker = RgbImage::from_fn(64, 48, |x, y| image::Rgb(target.get_pixel(x, y).0.map(half)));
-        let exposure = Objective::new(Reward::ViasExposure, &target, Some(mask.clone()), (64, 48)).unwrap();
-        let vias = Objective::new(Reward::Vias, &target, Some(mask.clone()), (64, 48)).unwrap();
-        let (d, d_vias) = (exposure.distance(&darker).unwrap(), vias.distance(&darker).unwrap());
-        // What is left is the 8-bit rounding of the darker image.
-        assert!(d < 0.2 && d_vias > 100.0, "vias-exposure {d}, vias {d_vias}");
-        let gain = exposure.exposure(&darker).unwrap().unwrap();
-        assert!((gain - 2.0).abs() < 0.05, "gain {gain}");
-        assert_eq!(vias.exposure(&darker).unwrap(), None);
-        // Another shading is no exposure: darker holes alone cost as much as under vias.
-        let holes = scene(150, 20, 0, 0.0).0;
-        let (d, d_vias) = (exposure.distance(&holes).unwrap(), vias.distance(&holes).unwrap());
-        assert!(d > 0.3 * d_vias && d_vias > 1.0, "vias-exposure {d}, vias {d_vias}");
-    }
-
-    #[test]
-    fn matching_the_noise_brings_back_a_texture_that_noise_hides() {
-        // The glass has a texture of ±w levels; the target is nearly clean
-        // (2 levels), the renders noisy (8): unmatched, the noise stands in
-        // for the texture and the best w is too small.
-        let textured = |w: i32, sigma: f64, seed: u64| {
-            let (mut image, mask) = scene(150, 40, 0, 0.0);
-            for (x, y, p) in image.enumerate_pixels_mut() {
-                if mask.get_pixel(x, y)[0] == 0 {
-                    let v = 150 + ((x + 3 * y) as i32 % (2 * w + 1)) - w;
-                    *p = image::Rgb([v as u8; 3]);
-                }
-            }
-            crate::twin::sensor::add_read_noise(&mut image, sigma, seed);
-            (image, mask)
-        };
-        let (target, mask) = textured(12, 2.0, 1);
-        let mut o = Objective::new(Reward::Regions, &target, Some(mask), (64, 48)).unwrap();
-        // A render is the mean of a pair with 8 √2 levels each: 8 in the mean.
-        let pair = |w: i32, seed: u64| {
-            (textured(w, 8.0 * 2f64.sqrt(), seed).0, textured(w, 8.0 * 2f64.sqrt(), seed + 1).0)
-        };
-        let distance = |o: &Objective, w: i32| {
-            let (a, b) = pair(w, 3);
-            o.distance_of_pair(&a, &b).unwrap()
-        };
-        let best_w =
-            |o: &Objective| (0..=20).min_by(|&a, &b| distance(o, a).0.total_cmp(&distance(o, b).0)).unwrap();
-        assert!(best_w(&o) <= 8, "unmatched: w {}", best_w(&o));
-        assert!(distance(&o, 12).2.is_none());
-        // The search starts at w = 4, its pair's noise sets the reference.
-        let (a, b) = pair(4, 7);
-        let start = o.pair_noise(&a, &b).unwrap().1;
-        let matched =
-            o.match_noise(&TargetNoise::SecondExposure(textured(12, 2.0, 2).0), &start).unwrap().clone();
-        let (t, r) = (matched.target.glass.mean, matched.renders.glass.mean);
-        assert!((t - 2.0).abs() < 0.3 && (r - 8.0).abs() < 0.5, "target {t}, start {r}");
-        assert!((matched.reference.glass.mean - NOISE_REFERENCE_MARGIN * r).abs() < 1e-9);
-        let (d, mean, noise) = distance(&o, 12);
-        assert_eq!(noise.unwrap().target, matched.target);
-        assert!((11..=13).contains(&best_w(&o)), "matched: w {}", best_w(&o));
-        // The target's own scene at the renders' noise is near 0 once matched.
-        assert!(d < 0.02, "{d}");
-        // A far noisier render of a wrong scene does not stand in for it.
-        let loud = |w| textured(w, 30.0, 11).0;
-        assert!(o.distance_of_pair(&loud(0), &loud(0)).unwrap().0 > 2.0 * d, "noise must not pay");
-        let (x, y) = (textured(0, 40.0, 11).0, textured(0, 40.0, 12).0);
-        assert!(o.distance_of_pair(&x, &y).unwrap().0 > 5.0 * d);
-        // The mean is as bright as the pair.
-        let brightness = |i: &RgbImage| i.iter().map(|&v| v as f64).sum::<f64>() / i.len() as f64;
-        let (a, b) = pair(12, 3);
-        assert!((brightness(&mean) - 0.5 * (brightness(&a) + brightness(&b))).abs() < 0.02);
-        // One render whose noise is known from elsewhere (the refinement's
-        // base pair) is compared as a pair's mean is: the texture comes back,
-        // and the whitened features give that distance to second order.
-        let single = |w: i32, seed: u64| textured(w, 8.0, seed).0;
-        let own = o.noise_levels(&single(4, 21), &single(4, 22)).unwrap();
-        let at = |w: i32| o.distance_at_noise(&single(w, 5), Some(&own)).unwrap();
-        let best_single = (0..=20).min_by(|&a, &b| at(a).total_cmp(&at(b))).unwrap();
-        assert!((11..=13).contains(&best_single), "one render at a known noise: w {best_single}");
-        let (phi, target) = (o.whitened_at_noise(&single(14, 5), Some(&own)).unwrap(), o.whitened_target());
-        let half_sq: f64 = 0.5 * phi.iter().zip(&target).map(|(x, y)| (x - y).powi(2)).sum::<f64>();
-        assert!((half_sq / at(14) - 1.0).abs() < 0.3, "½‖Δφ‖² {half_sq} against D {}", at(14));
-        let e = o.match_noise(&TargetNoise::SecondExposure(RgbImage::new(32, 24)), &start).unwrap_err();
-        assert!(matches!(e, ObjectiveError::SecondExposure { .. }), "{e}");
-        // Without a second exposure, from the target alone: the sawtooth's
-        // jumps read as a little more noise than its 2 levels, still below the
-        // renders', which set the reference; the texture comes back as well.
-        let own = o.match_noise(&TargetNoise::FromTarget, &start).unwrap().target.glass.mean;
-        assert!(own > 1.5 && own < 4.0, "{own}");
-        assert!((11..=13).contains(&best_w(&o)), "matched from the target alone: w {}", best_w(&o));
-        // An image too small to read noise from is refused, not guessed.
-        let tiny = RgbImage::new(4, 4);
-        let mut o = Objective::new(Reward::Histogram, &tiny, None, (4, 4)).unwrap();
-        let e = o.match_noise(&TargetNoise::FromTarget, &start).unwrap_err();
-        assert!(matches!(e, ObjectiveError::NoiseFromTarget), "{e}");
-    }
-
-    /// Without a second exposure the target's noise is read from the target
-    /// itself, per region, as a second exposure would give it.
-    #[test]
-    fn the_target_alone_gives_its_noise_per_region() {
-        // Holes large enough to have pixels off their rims (the estimate reads 5 × 5 pixels).
-        let is_hole = |x: u32, y: u32| x % 32 >= 8 && x % 32 < 24 && y % 24 >= 4 && y % 24 < 20;
-        let clean = RgbImage::from_fn(64, 48, |x, y| image::Rgb([if is_hole(x, y) { 40 } else { 150 }; 3]));
-        let mask = GrayImage::from_fn(64, 48, |x, y| image::Luma([if is_hole(x, y) { 255 } else { 0 }]));
-        let exposure = |seed: u64| {
-            let (mut glass, mut holes) = (clean.clone(), clean.clone());
-            crate::twin::sensor::add_read_noise(&mut glass, 3.0, seed);
-            crate::twin::sensor::add_read_noise(&mut holes, 6.0, seed + 9);
-            RgbImage::from_fn(64, 48, |x, y| {
-                *if mask.get_pixel(x, y)[0] > 127 { &holes } else { &glass }.get_pixel(x, y)
-            })
-        };
-        let target = exposure(1);
-        let mut o = Objective::new(Reward::Regions, &target, Some(mask.clone()), (64, 48)).unwrap();
-        let renders = o.noise_levels(&exposure(5), &exposure(6)).unwrap();
-        let two = o.match_noise(&TargetNoise::SecondExposure(exposure(2)), &renders).unwrap().target.clone();
-        let one = o.match_noise(&TargetNoise::FromTarget, &renders).unwrap().target.clone();
-        for (region, a, b) in [("glass", &one.glass, &two.glass), ("holes", &one.holes, &two.holes)] {
-            assert!(
-                (a.mean - b.mean).abs() < 0.15 * b.mean,
-                "{region}: one image {}, two {}",
-                a.mean,
-                b.mean
-            );
-        }
-    }
-
-    #[test]
-    fn blurring_a_histogram_is_adding_noise() {
-        // Large enough that the noisy image's own sampling adds little to the KL.
-        let clean = RgbImage::from_fn(320, 240, |x, _| image::Rgb([if x % 8 < 4 { 40 } else { 150 }; 3]));
-        let mut noisy = clean.clone();
-        crate::twin::sensor::add_read_noise(&mut noisy, 6.0, 9);
-        let blurred = Histogram::of_rgb(&clean).blurred(6.0);
-        assert!((blurred.0.iter().sum::<f64>() - 1.0).abs() < 1e-9);
-        let kl = Histogram::of_rgb(&noisy).kl_from(&blurred);
-        assert!(kl < 0.005, "{kl}");
-        assert!(Histogram::of_rgb(&noisy).kl_from(&Histogram::of_rgb(&clean)) > 1.0);
-        assert_eq!(Histogram::of_rgb(&clean).blurred(0.0), Histogram::of_rgb(&clean));
     }
 
     #[test]

@@ -10,8 +10,34 @@ use std::time::Duration;
 use futures::future::join_all;
 use tokio::sync::Mutex;
 
-use super::renderer::Timeouts;
 use super::worker::{ComputeDevice, Hello, RenderJob, Rendered, Worker, WorkerCommand, WorkerError};
+
+/// How long a worker may take, with named defaults.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Timeouts {
+    /// Start-up, scene build included.
+    pub startup: Duration,
+    /// One render.
+    pub render: Duration,
+}
+
+impl Timeouts {
+    /// Blender's start and a full-size scene's build, with room for a slow machine.
+    pub const STARTUP: Duration = Duration::from_secs(300);
+    /// The slowest shipped render (full size, 64 samples) takes a few minutes.
+    pub const RENDER: Duration = Duration::from_secs(600);
+
+    /// The same limit for start-up and render (`--render-timeout`).
+    pub fn both(limit: Duration) -> Self {
+        Self { startup: limit, render: limit }
+    }
+}
+
+impl Default for Timeouts {
+    fn default() -> Self {
+        Self { startup: Self::STARTUP, render: Self::RENDER }
+    }
+}
 
 #[derive(Debug, Clone, Copy)]
 pub struct PoolOptions {

@@ -6,42 +6,15 @@
 //! [`WorkerPool`] stay underneath for whoever needs them.
 
 use std::path::{Path, PathBuf};
-use std::time::Duration;
 
 use super::backend::Backend;
 use super::histogram::{Histogram, ImageError};
 use super::objective::{Objective, ObjectiveError, Reward};
+pub use super::pool::Timeouts;
 use super::pool::{PoolOptions, WorkerPool};
 use super::scene::{SceneError, SceneSpec};
 use super::worker::{Hello, RenderJob, Rendered, SceneLoad, WorkerCommand, WorkerError};
 use crate::{interrupt, runtime};
-
-/// How long a worker may take, with named defaults.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Timeouts {
-    /// Start-up, scene build included.
-    pub startup: Duration,
-    /// One render.
-    pub render: Duration,
-}
-
-impl Timeouts {
-    /// Blender's start and a full-size scene's build, with room for a slow machine.
-    pub const STARTUP: Duration = Duration::from_secs(300);
-    /// The slowest shipped render (full size, 64 samples) takes a few minutes.
-    pub const RENDER: Duration = Duration::from_secs(600);
-
-    /// The same limit for start-up and render (`--timeout`, `--render-timeout`).
-    pub fn both(limit: Duration) -> Self {
-        Self { startup: limit, render: limit }
-    }
-}
-
-impl Default for Timeouts {
-    fn default() -> Self {
-        Self { startup: Self::STARTUP, render: Self::RENDER }
-    }
-}
 
 #[derive(Debug, thiserror::Error)]
 pub enum TwinError {
@@ -158,9 +131,6 @@ pub struct Scored {
     pub distance: f64,
     /// What an agent observes of it.
     pub observation: Vec<f64>,
-    /// The exposure fitted to the target, for a reward that leaves it free
-    /// ([`Objective::exposure`]).
-    pub exposure: Option<f64>,
 }
 
 /// Dropping a renderer shuts its workers down cleanly, as [`Renderer::shutdown`] does.
@@ -294,8 +264,7 @@ impl Renderer {
                 let scoring = |source| TwinError::Objective { path: rendered.path.clone(), source };
                 let distance = objective.distance(&image).map_err(scoring)?;
                 let observation = objective.observation(&image).map_err(scoring)?;
-                let exposure = objective.exposure(&image).map_err(scoring)?;
-                Ok(Scored { rendered, distance, observation, exposure })
+                Ok(Scored { rendered, distance, observation })
             })
             .collect()
     }

@@ -227,10 +227,6 @@ impl std::str::FromStr for Pin {
     }
 }
 
-/// The parameter targets (blender_scripts/scene_builder.py's `SETTERS`)
-/// that set how much light a source emits.
-pub const LIGHT_TARGETS: [&str; 2] = ["world.strength", "sun.energy"];
-
 /// Physical parameter values by name.
 pub type Physical = BTreeMap<String, f64>;
 
@@ -401,20 +397,6 @@ impl SceneSpec {
         self.physical_from_action(&fractions.iter().map(|u| 2.0 * u - 1.0).collect::<Vec<_>>())
     }
 
-    /// `physical` with `gain` × the light (every parameter that sets a
-    /// light's strength, [`LIGHT_TARGETS`], clipped to its range): light
-    /// transport is linear in what the lights emit, so this renders the scene
-    /// `gain` × brighter in linear light, as a longer exposure would (up to
-    /// Cycles' indirect clamp, and white).
-    pub fn exposed(&self, physical: &Physical, gain: f64) -> Physical {
-        let mut out = physical.clone();
-        for p in self.parameters.iter().filter(|p| LIGHT_TARGETS.contains(&p.target.as_str())) {
-            let v = physical.get(&p.name).copied().unwrap_or(p.default);
-            out.insert(p.name.clone(), (v * gain).clamp(p.min, p.max));
-        }
-        out
-    }
-
     /// Checks names and ranges of physical values (a subset may be given;
     /// a pinned parameter only at its value).
     pub fn check_physical(&self, physical: &Physical) -> Result<(), ParamError> {
@@ -484,19 +466,6 @@ mod tests {
         assert!((back[3] - 0.25).abs() < 1e-12 && back[0] == -1.0 && back[1] == 1.0);
         assert!(s.physical_from_action(&[0.0; 9]).is_err());
         assert!(s.physical_from_action(&[f64::NAN; 10]).is_err());
-    }
-
-    #[test]
-    fn an_exposure_scales_the_lights_only_within_their_ranges() {
-        let s = spec();
-        let p = s.defaults();
-        let brighter = s.exposed(&p, 2.0);
-        assert_eq!(brighter["world_strength"], 2.0 * p["world_strength"]);
-        assert_eq!(brighter["sun_energy"], 2.0 * p["sun_energy"]);
-        assert_eq!(brighter["sun_angle"], p["sun_angle"]);
-        assert_eq!(brighter["stage_base_gray"], p["stage_base_gray"]);
-        let far = s.exposed(&p, 100.0);
-        assert_eq!(far["sun_energy"], s.parameters[1].max);
     }
 
     #[test]

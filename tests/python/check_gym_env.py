@@ -2,8 +2,10 @@
 tgv_twin_gym.TgvTwinEnv through one episode, then Gymnasium's own checker.
 Argument: a JSON object of serve-env flags (scene, mesh, target, dir, …)."""
 
+import gc
 import json
 import sys
+import warnings
 
 import gymnasium
 import numpy as np
@@ -11,6 +13,8 @@ from gymnasium.utils.env_checker import check_env
 
 from tgv_twin_gym import TgvTwinEnv  # also registers "TgvTwin-v0"
 
+# Python hides ResourceWarning by default: show it, so that an unclosed pipe fails the test.
+warnings.simplefilter("always", ResourceWarning)
 flags = json.loads(sys.argv[1])
 env = TgvTwinEnv(render_mode="rgb_array", episode_length=3, **flags)
 assert env.observation_space.dtype == np.float32 and env.action_space.shape == (10,), env.action_space
@@ -39,5 +43,9 @@ env.close()
 env.close()  # closing twice is allowed
 
 # Made as a user would, so that the checker also tries the other render mode.
-check_env(gymnasium.make("TgvTwin-v0", render_mode="rgb_array", episode_length=3, **flags).unwrapped)
+checked = gymnasium.make("TgvTwin-v0", render_mode="rgb_array", episode_length=3, **flags).unwrapped
+check_env(checked)
+checked.close()
+del env, checked
+gc.collect()
 print("gymnasium check_env: passed")

@@ -373,7 +373,6 @@ fn align_once(
         method,
         reward: Reward::Histogram,
         mask: None,
-        match_noise: commands::MatchNoise::No,
         budget,
         resolution: (0, 0),
         samples: 0,

@@ -24,7 +24,7 @@ use anyhow::Result;
 use conditioned::{bench_conditioned, bench_transfer};
 use dataset::bench_dataset;
 use metrology::{bench_array, bench_geometry, bench_open3d, bench_reconstruction, bench_uncertainty};
-use recovery::{bench_identify, bench_noise_from_target, bench_recovery};
+use recovery::{bench_identify, bench_recovery};
 pub use recovery::{
     RecoveryRun, SearchSetting as RecoverySearch, SEARCH_SAMPLES as RECOVERY_SEARCH_SAMPLES,
     SEARCH_SIZE as RECOVERY_SEARCH_SIZE, TARGETS as RECOVERY_TARGETS,
@@ -164,13 +164,10 @@ pub enum Section {
     /// Not in the default set: a cloned policy cloned again in the calibrated
     /// scene from a small bank against new ones cloned there (~30 minutes on 2 cores).
     Transfer,
-    /// The target's noise from the target alone against two exposures, on the
-    /// recovery bench's targets at 128 × 96 and 256 × 192 (~5 minutes).
-    Noise,
 }
 
 impl Section {
-    pub const ALL: [Section; 20] = [
+    pub const ALL: [Section; 19] = [
         Section::Geometry,
         Section::Reconstruction,
         Section::Twin,
@@ -182,7 +179,6 @@ impl Section {
         Section::Identify,
         Section::Alignment,
         Section::Recovery,
-        Section::Noise,
         Section::Array,
         Section::Workers,
         Section::Pendulum,
@@ -236,7 +232,6 @@ impl Section {
             Section::Conditioned => "conditioned",
             Section::Sb3 => "sb3",
             Section::Transfer => "transfer",
-            Section::Noise => "noise",
         }
     }
 
@@ -335,7 +330,6 @@ pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
             Section::Recovery => {
                 bench_recovery(b, dir, &opts.recovery_runs, opts.recovery_search, opts.recovery_targets)?
             }
-            Section::Noise => bench_noise_from_target(b, dir)?,
             Section::Array => bench_array(dir)?,
             Section::Uncertainty => bench_uncertainty()?,
             Section::Open3d => bench_open3d(dir, repeats)?,

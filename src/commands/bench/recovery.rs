@@ -20,7 +20,7 @@ use crate::report::figure::GroupedBars;
 use crate::twin::identify::TOLERANCE;
 use crate::twin::{
     load_rgb, Histogram, Objective, Physical, Recovery, RenderJob, Renderer, RendererOptions, Reward,
-    SceneSpec, TargetNoise,
+    SceneSpec,
 };
 
 /// Targets (by default), their seed, and the search's size and (by default) samples.
@@ -56,26 +56,20 @@ impl std::fmt::Display for SearchSetting {
     }
 }
 
-/// One search the bench compares: a method on a reward, with the noise of
-/// the renders matched to the target's or not.
+/// One search the bench compares: a method on a reward, refined or not.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RecoveryRun {
     method: Method,
     reward: Reward,
-    noise_matched: bool,
     /// Whether the search's best is then refined at the scene's own size
     /// ([`crate::refine`], as `align --refine`).
     refined: bool,
 }
 
 impl RecoveryRun {
-    /// `method` on `reward`, the noise not matched, not refined.
+    /// `method` on `reward`, not refined.
     const fn search(method: Method, reward: Reward) -> Self {
-        Self { method, reward, noise_matched: false, refined: false }
-    }
-
-    const fn noise_matched(self) -> Self {
-        Self { noise_matched: true, ..self }
+        Self { method, reward, refined: false }
     }
 
     const fn refined(self) -> Self {
@@ -83,34 +77,20 @@ impl RecoveryRun {
     }
 
     /// Every run the bench knows, by the names `--recovery-runs` takes.
-    pub const ALL: [(&'static str, RecoveryRun); 13] = [
+    pub const ALL: [(&'static str, RecoveryRun); 7] = [
         ("combined-lm", Self::search(Method::Lm, Reward::Combined)),
         ("combined", Self::search(Method::CmaEs, Reward::Combined)),
-        ("vias-exposure", Self::search(Method::CmaEs, Reward::ViasExposure)),
-        ("vias-exposure-refined", Self::search(Method::CmaEs, Reward::ViasExposure).refined()),
-        ("vias-multistart", Self::search(Method::Multistart, Reward::Vias)),
-        ("vias-multistart-refined", Self::search(Method::Multistart, Reward::Vias).refined()),
         ("vias", Self::search(Method::CmaEs, Reward::Vias)),
         ("vias-refined", Self::search(Method::CmaEs, Reward::Vias).refined()),
-        ("regions-multistart", Self::search(Method::Multistart, Reward::Regions)),
         ("regions-refined", Self::search(Method::CmaEs, Reward::Regions).refined()),
-        ("regions-matched", Self::search(Method::CmaEs, Reward::Regions).noise_matched()),
         ("regions", Self::search(Method::CmaEs, Reward::Regions)),
         ("histogram", Self::search(Method::CmaEs, Reward::Histogram)),
     ];
 
-    /// "CMA-ES regions, 128×96, 16 spp, noise matched" (the search's size and samples per pixel).
+    /// "cma-es regions, 128×96, 16 spp, refined" (the search's size and samples per pixel).
     fn label(&self, setting: SearchSetting) -> String {
-        let matched = if self.noise_matched { ", noise matched" } else { "" };
-        let refined = match (self.refined, self.reward.compares_histograms()) {
-            (true, true) => ", refined (noise matched)".to_string(),
-            (true, false) if self.reward.refined_on() != self.reward => {
-                format!(", refined on {}", self.reward.refined_on())
-            }
-            (true, false) => ", refined".to_string(),
-            (false, _) => String::new(),
-        };
-        format!("{} {}, {setting}{matched}{refined}", self.method.name(), self.reward)
+        let refined = if self.refined { ", refined" } else { "" };
+        format!("{} {}, {setting}{refined}", self.method.name(), self.reward)
     }
 
     /// What each row of its summary reports: the best within each budget,
@@ -223,9 +203,6 @@ struct Seen<'a> {
     renderer: &'a Renderer,
     mask: &'a image::GrayImage,
     target: image::RgbImage,
-    /// The refinement matches the noise: unmatched, a target less noisy
-    /// than the renders draws the minimum away from the truth.
-    second_exposure: TargetNoise,
     analyses: Vec<crate::commands::sensitivity::RewardAnalysis>,
 }
 
@@ -266,8 +243,7 @@ pub fn bench_recovery(
     let mask = search_renderer.hole_mask()?;
     let names: Vec<String> = spec.parameters.iter().map(|p| p.name.clone()).collect();
     let rewards: Vec<Reward> = runs.iter().map(|r| r.reward).collect();
-    let refined_rewards: Vec<Reward> =
-        runs.iter().filter(|r| r.refined).map(|r| r.reward.refined_on()).collect();
+    let refined_rewards: Vec<Reward> = runs.iter().filter(|r| r.refined).map(|r| r.reward).collect();
     let mut figures = Vec::new();
     // Per run: the per-parameter errors of its last stage, over the targets.
     let mut per_parameter: Vec<Vec<f64>> = vec![vec![0.0; names.len()]; runs.len()];
@@ -300,16 +276,6 @@ pub fn bench_recovery(
             )?)
         };
         let target = render_target(&search_renderer, target_samples)?;
-        // The micrograph's second exposure, rendered only for runs that match the noise.
-        let second_exposure = if runs.iter().any(|r| r.noise_matched) {
-            let job = RenderJob {
-                seed: seed + 500,
-                ..target_job(&format!("target{k}-second.png"), target_samples)
-            };
-            Some(TargetNoise::SecondExposure(load_rgb(&search_renderer.render(vec![job])?.remove(0).path)?))
-        } else {
-            None
-        };
         let target_full = render_target(&full, target_samples)?;
         let (analyses, _) = analyse_at(&search_renderer, truth, &rewards, Some(&mask), STEP, TOLERANCE)?;
         // A refined run's errors are counted over what its refinement's setting identifies.
@@ -318,13 +284,6 @@ pub fn bench_recovery(
                 renderer: &stage.renderer,
                 mask: &stage.mask,
                 target: render_target(&stage.renderer, REFINE_TARGET_SAMPLES)?,
-                second_exposure: {
-                    let job = RenderJob {
-                        seed: seed + 500,
-                        ..target_job(&format!("target{k}-second.png"), REFINE_TARGET_SAMPLES)
-                    };
-                    TargetNoise::SecondExposure(load_rgb(&stage.renderer.render(vec![job])?.remove(0).path)?)
-                },
                 analyses: analyse_at(
                     &stage.renderer,
                     truth,
@@ -347,15 +306,12 @@ pub fn bench_recovery(
         let mut row = 0;
         for (r, run) in runs.iter().enumerate() {
             let (analyses, last_reward) = match (&refine_seen, run.refined) {
-                (Some(seen), true) => (&seen.analyses, run.reward.refined_on()),
+                (Some(seen), true) => (&seen.analyses, run.reward),
                 _ => (&analyses, run.reward),
             };
             let analysis =
                 &analyses.iter().find(|a| a.reward == last_reward).expect("analysed above").analysis;
-            let mut objective = Objective::new(run.reward, &target, Some(mask.clone()), search_size)?;
-            if let (true, Some(second)) = (run.noise_matched, &second_exposure) {
-                crate::search::match_noise(&search_renderer, &mut objective, second)?;
-            }
+            let objective = Objective::new(run.reward, &target, Some(mask.clone()), search_size)?;
             let (found, back) =
                 search(run.method, search_renderer, &objective, *BUDGETS.last().unwrap(), k as u64)?;
             // Figures at fewer renders than their budgets say are not kept.
@@ -376,15 +332,14 @@ pub fn bench_recovery(
             let (at_truth, at_best, setting) = match (&refine_seen, run.refined) {
                 (Some(seen), true) => {
                     let objective = Objective::new(
-                        run.reward.refined_on(),
+                        run.reward,
                         &seen.target,
                         Some(seen.mask.clone()),
                         seen.renderer.size(),
                     )?;
-                    let (refined, compared) = crate::refine::refine(
+                    let refined = crate::refine::refine(
                         seen.renderer,
                         &objective,
-                        Some(&seen.second_exposure),
                         &found.best_params,
                         crate::refine::Limits::iterations(REFINE_ITERATIONS, STEP),
                     )?;
@@ -401,7 +356,7 @@ pub fn bench_recovery(
                         target: Target::None,
                     });
                     bests.push(refined.best_params.clone());
-                    let at_truth = crate::refine::distance_at(seen.renderer, &compared, truth)?;
+                    let at_truth = crate::refine::distance_at(seen.renderer, &objective, truth)?;
                     (at_truth, refined.best_distance, format!("256×192, {REFINE_SAMPLES} spp"))
                 }
                 _ => (
@@ -480,75 +435,6 @@ pub fn bench_recovery(
     }
     figures.extend(summary_figures(&summary));
     draw_recovery(&dir.join("recovery.png"), runs, setting, targets, names, &per_parameter)?;
-    Ok(figures)
-}
-
-/// The target's noise read from the target alone ([`TargetNoise::FromTarget`],
-/// `align --noise-from-target`) against two exposures, on the recovery
-/// bench's targets as its search and its refinement see them: the mean per
-/// region, one image over two, and the level where they differ most.
-pub fn bench_noise_from_target(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
-    let (dir, mesh) = section_dir(dir, "noise")?;
-    let full_scene = crate::twin::default_scene();
-    let spec = SceneSpec::load(&full_scene)?;
-    let mut figures = Vec::new();
-    for (size, samples, target_samples) in [
-        (SEARCH_SIZE, SEARCH_SAMPLES, TARGET_SAMPLES_OVER_SEARCH * SEARCH_SAMPLES),
-        ((0, 0), REFINE_SAMPLES, REFINE_TARGET_SAMPLES),
-    ] {
-        let stage = dir.join(format!("{samples}spp"));
-        std::fs::create_dir_all(&stage)?;
-        let scene = scene_at_size(&full_scene, &stage, size, samples)?;
-        let renderer = Renderer::start(&RendererOptions::new(blender, &scene, &mesh, &stage).workers(2))?;
-        let mask = renderer.hole_mask()?;
-        let (w, h) = renderer.size();
-        for (k, truth) in draw_targets(&spec, TARGETS)?.iter().enumerate() {
-            // The recovery bench's target and second exposure.
-            let seed = 1000 + k as u64;
-            let jobs = [("", seed), ("-second", seed + 500)]
-                .map(|(tag, seed)| RenderJob {
-                    samples: Some(target_samples),
-                    ..RenderJob::new(truth.clone(), format!("target{k}{tag}.png"), seed)
-                })
-                .into();
-            let rendered = renderer.render(jobs)?;
-            let [target, second] = [&rendered[0].path, &rendered[1].path].map(|p| load_rgb(p));
-            let (target, second) = (target?, second?);
-            let objective = Objective::new(Reward::Regions, &target, Some(mask.clone()), (w, h))?;
-            let two = objective.noise_levels(&target, &second)?;
-            let one = objective.noise_levels_of_one(&target)?;
-            for (region, a, b) in [("glass", &one.glass, &two.glass), ("holes", &one.holes, &two.holes)] {
-                let setting = format!("{w}×{h}, {target_samples} spp");
-                figures.push(Figure {
-                    name: leak(format!(
-                        "target {k}, {setting}, {region}: noise from the target alone / from two exposures ({:.2} / {:.2} levels)",
-                        a.mean, b.mean
-                    )),
-                    value: a.mean / b.mean,
-                    unit: "×",
-                    target: Target::None,
-                });
-                let (level, worst) = a
-                    .by_level
-                    .iter()
-                    .zip(&b.by_level)
-                    .map(|(x, y)| x / y)
-                    .enumerate()
-                    .max_by(|p, q| (p.1.ln().abs()).total_cmp(&q.1.ln().abs()))
-                    .expect("16 levels");
-                figures.push(Figure {
-                    name: leak(format!(
-                        "target {k}, {setting}, {region}: the level where they differ most ({}–{})",
-                        level * crate::twin::noise::NOISE_CURVE_LEVELS,
-                        (level + 1) * crate::twin::noise::NOISE_CURVE_LEVELS - 1
-                    )),
-                    value: worst,
-                    unit: "×",
-                    target: Target::None,
-                });
-            }
-        }
-    }
     Ok(figures)
 }
 

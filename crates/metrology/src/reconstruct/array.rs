@@ -3,13 +3,40 @@
 //! connected), each cluster is reconstructed as one via on all cores, and the
 //! array's statistics and pitch are measured from the vias' axes.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::linalg::V3;
+use super::uncertainty::StandardUncertainty;
 use super::{
     reconstruct_with_normals, CriticalDimensions, ReconstructError, ReconstructOptions, Reconstruction,
     MIN_POINTS,
 };
+
+/// One row of the per-via table of `vias.csv` and `vias.json` (`generate --vias` reads them back).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ViaRow {
+    pub id: usize,
+    /// The via's folder under `--out`.
+    pub folder: String,
+    pub points: usize,
+    /// The bottom end's centre (world µm; a refused via's: its points' centroid)
+    /// and the axis's tilt from +z, degrees.
+    pub centre: [f64; 3],
+    pub tilt_deg: f64,
+    pub d_top: f64,
+    pub d_waist: f64,
+    pub d_bottom: f64,
+    pub height: f64,
+    pub volume: f64,
+    /// RMS of the parametric fit, and the noise σ, µm.
+    pub rms_residual: f64,
+    pub noise_sigma: f64,
+    /// Expanded uncertainties U (k = 2) of the CDs (none: not bootstrapped).
+    pub expanded_uncertainty: Option<StandardUncertainty>,
+    pub flags: Vec<String>,
+    /// Why the via was not measured (None: measured).
+    pub refused: Option<String>,
+}
 
 /// Cells of the occupancy grid across the panel, µm: finer than the gap
 /// between two vias' walls, coarser than the spacing of their points.

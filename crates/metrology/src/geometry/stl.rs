@@ -4,7 +4,7 @@
 use std::collections::HashSet;
 use std::path::Path;
 
-use super::cloud_io::{CloudIoError, Reader};
+use super::cloud_error::{check_point, CloudIoError};
 
 /// The distinct vertices of the STL mesh in `bytes`, in first-seen order.
 pub fn stl_vertices(path: &Path, bytes: &[u8]) -> Result<Vec<[f64; 3]>, CloudIoError> {
@@ -35,7 +35,7 @@ fn binary(path: &Path, bytes: &[u8], triangles: usize) -> Result<Vec<[f64; 3]>, 
                 f32::from_le_bytes(record[k..k + 4].try_into().expect("4 bytes")) as f64
             });
             let offset = 84 + 50 * t + at;
-            out.push(Reader::check_point(p, |m| CloudIoError::Byte {
+            out.push(check_point(p, |m| CloudIoError::Byte {
                 path: path.to_owned(),
                 offset,
                 message: format!("triangle {t}: {m}"),
@@ -63,7 +63,7 @@ fn ascii(path: &Path, bytes: &[u8]) -> Result<Vec<[f64; 3]>, CloudIoError> {
         let [x, y, z] = values[..] else {
             return Err(bad(format!("a vertex needs 3 coordinates, got {}", values.len())));
         };
-        out.push(Reader::check_point([x, y, z], bad)?);
+        out.push(check_point([x, y, z], bad)?);
     }
     Ok(out)
 }

@@ -4,15 +4,14 @@
 
 use std::path::Path;
 
-use super::cloud_io::{CloudIoError, Reader};
+use super::cloud_error::{check_point, CloudIoError};
 
 /// µm per metre, E57's unit.
 const UM_PER_M: f64 = 1e6;
 
 /// The points of every scan in the E57 file at `path`, in µm.
 pub fn e57_points(path: &Path) -> Result<Vec<[f64; 3]>, CloudIoError> {
-    let reader = Reader { path };
-    let fail = |e: e57::Error| reader.file(format!("not a readable E57 file: {e}"));
+    let fail = |e: e57::Error| CloudIoError::file(path, format!("not a readable E57 file: {e}"));
     let mut file = e57::E57Reader::from_file(path).map_err(fail)?;
     let mut points = Vec::new();
     let mut skipped = 0usize;
@@ -22,7 +21,7 @@ pub fn e57_points(path: &Path) -> Result<Vec<[f64; 3]>, CloudIoError> {
                 e57::CartesianCoordinate::Valid { x, y, z } => {
                     let p = [x * UM_PER_M, y * UM_PER_M, z * UM_PER_M];
                     let index = points.len();
-                    points.push(Reader::check_point(p, |m| reader.file(format!("point {index}: {m}")))?);
+                    points.push(check_point(p, |m| CloudIoError::file(path, format!("point {index}: {m}")))?);
                 }
                 // Directions without a range, and invalid returns, are no surface points.
                 _ => skipped += 1,

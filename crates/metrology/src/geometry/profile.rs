@@ -8,7 +8,7 @@ use super::{GeometryError, TgvParams};
 
 /// The outline (r, z) of a via and its surface of revolution about the z axis.
 ///
-/// Control points P0..P4 as DESIGN.md fixes them; the knot vector
+/// Control points P0..P4 as docs/interpretations.md fixes them; the knot vector
 /// `[0,0,0,1,1,2,2,2]` makes two clamped parabolic segments, (P0,P1,P2) on
 /// u ∈ [0,1] and (P2,P3,P4) on u ∈ [1,2], joined with C0 continuity at the waist.
 #[derive(Debug, Clone)]

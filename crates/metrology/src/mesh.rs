@@ -47,6 +47,14 @@ impl std::ops::DerefMut for Face {
     }
 }
 
+/// A via mesh's radii at its top opening and at its waist, µm: the measured
+/// diameters of an array are scaled against these.
+#[derive(Debug, Clone, Copy)]
+pub struct ViaRadii {
+    pub top: f64,
+    pub waist: f64,
+}
+
 impl Mesh {
     /// A closed tube through `rings` (bottom to top, each counter-clockwise seen
     /// from +z, all of the same length): quads between neighbouring rings, and a
@@ -117,7 +125,7 @@ impl Mesh {
     /// The radii of an OBJ via mesh's top opening (its widest point in the
     /// top plane) and of its waist (its narrowest ring): the twin's meshes
     /// have the via's axis on z, as written here.
-    pub fn obj_via_radii(path: &Path) -> io::Result<crate::dataset::measured::ViaRadii> {
+    pub fn obj_via_radii(path: &Path) -> io::Result<ViaRadii> {
         let text = std::fs::read_to_string(path)?;
         let vertices: Vec<[f64; 3]> = text
             .lines()
@@ -139,7 +147,7 @@ impl Mesh {
                 format!("{}: no via mesh (no top ring)", path.display()),
             ));
         }
-        Ok(crate::dataset::measured::ViaRadii { top: top_radius, waist })
+        Ok(ViaRadii { top: top_radius, waist })
     }
 
     /// Writes the mesh in the format of the path's extension: `.obj`, `.ply`, `.stl`.

@@ -2,25 +2,12 @@
 //! little- and big-endian). Coordinates are µm. Every error names the file, the
 //! line or byte offset, and the problem.
 
-use std::io::{self, Write};
-use std::path::{Path, PathBuf};
+use std::io::Write;
+use std::path::Path;
 
+use super::cloud_error::check_point;
+pub use super::cloud_error::{CloudIoError, MAX_ABS_COORDINATE};
 use crate::io_util::write_atomically;
-
-/// Coordinates beyond this (10 m in µm) are taken as a unit or parse mistake.
-pub const MAX_ABS_COORDINATE: f64 = 1e7;
-
-#[derive(Debug, thiserror::Error)]
-pub enum CloudIoError {
-    #[error("{}: {source}", path.display())]
-    Io { path: PathBuf, source: io::Error },
-    #[error("{}: line {line}: {message}", path.display())]
-    Line { path: PathBuf, line: usize, message: String },
-    #[error("{}: byte {offset}: {message}", path.display())]
-    Byte { path: PathBuf, offset: usize, message: String },
-    #[error("{}: {message}", path.display())]
-    File { path: PathBuf, message: String },
-}
 
 /// The file formats, chosen from the extension when reading or writing.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -136,8 +123,8 @@ enum Delimiter {
 }
 
 /// Parsing state shared by the formats: the path, for error messages.
-pub(super) struct Reader<'a> {
-    pub(super) path: &'a Path,
+struct Reader<'a> {
+    path: &'a Path,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -225,32 +212,14 @@ impl Reader<'_> {
         CloudIoError::Byte { path: self.path.to_owned(), offset, message: message.into() }
     }
 
-    pub(super) fn file(&self, message: impl Into<String>) -> CloudIoError {
-        CloudIoError::File { path: self.path.to_owned(), message: message.into() }
-    }
-
-    /// Rejects NaN, infinities and absurd magnitudes; `locate` builds the error.
-    pub(super) fn check_point(
-        p: [f64; 3],
-        locate: impl FnOnce(String) -> CloudIoError,
-    ) -> Result<[f64; 3], CloudIoError> {
-        for (axis, v) in ["x", "y", "z"].iter().zip(p) {
-            if !v.is_finite() {
-                return Err(locate(format!("{axis} is {v}: coordinates must be finite")));
-            }
-            if v.abs() > MAX_ABS_COORDINATE {
-                return Err(locate(format!(
-                    "{axis} = {v:e} is beyond ±{MAX_ABS_COORDINATE:e} µm: is the file in µm?"
-                )));
-            }
-        }
-        Ok(p)
+    fn file(&self, message: impl Into<String>) -> CloudIoError {
+        CloudIoError::file(self.path, message)
     }
 
     /// A PLY row: the point checked as `check_point` does, the normal (when
     /// read; zeros otherwise) finite.
     fn check_row(row: [f64; 6], locate: impl Fn(String) -> CloudIoError) -> Result<[f64; 6], CloudIoError> {
-        Self::check_point([row[0], row[1], row[2]], &locate)?;
+        check_point([row[0], row[1], row[2]], &locate)?;
         if let Some((axis, v)) = ["nx", "ny", "nz"].iter().zip(&row[3..]).find(|(_, v)| !v.is_finite()) {
             return Err(locate(format!("{axis} is {v}: normals must be finite")));
         }
@@ -306,7 +275,7 @@ impl Reader<'_> {
                     self.line(number, format!("column {}: '{field}' is not a number", col + 1))
                 })?;
             }
-            points.push(Self::check_point(p, |m| self.line(number, m))?);
+            points.push(check_point(p, |m| self.line(number, m))?);
         }
         Ok(points)
     }

@@ -2,6 +2,7 @@
 //! revolution, synthetic point clouds and point-cloud files. Units: µm.
 
 mod array;
+mod cloud_error;
 mod cloud_io;
 mod e57_io;
 mod nurbs;
