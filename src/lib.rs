@@ -8,14 +8,13 @@
 pub use tgv_metrology::{geometry, math, mesh, reconstruct};
 use tgv_metrology::{io_util, parallel};
 
+pub mod align;
 pub mod commands;
 pub mod dataset;
 pub mod interrupt;
 pub mod output;
 pub mod progress;
-pub mod refine;
 pub mod report;
 pub mod rl;
 mod runtime;
-pub mod search;
 pub mod twin;

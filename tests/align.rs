@@ -6,7 +6,8 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use common::{blender, ci_scene, small_mesh, stderr, stdout, tgv};
-use tgv_twin::twin::{load_rgb, Objective, RenderJob, Renderer, RendererOptions, Reward};
+use tgv_twin::align::{Objective, Reward};
+use tgv_twin::twin::{load_rgb, RenderJob, Renderer, RendererOptions};
 
 #[test]
 fn every_reward_is_zero_at_the_targets_own_render_and_grows_along_a_line() {

@@ -4,8 +4,9 @@
 
 mod common;
 
+use tgv_twin::align::Reward;
 use tgv_twin::rl::{check_env, ConditionedOptions, ConditionedTwinEnv, TargetBank, VecEnv};
-use tgv_twin::twin::{Renderer, RendererOptions, Reward};
+use tgv_twin::twin::{Renderer, RendererOptions};
 
 fn renderer(dir: &std::path::Path, workers: usize) -> Option<Renderer> {
     let blender = common::blender()?;

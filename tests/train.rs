@@ -9,8 +9,9 @@ use common::tgv;
 
 use std::path::{Path, PathBuf};
 
+use tgv_twin::align::{Objective, Reward};
 use tgv_twin::rl::{check_env, TgvTwinEnv, TwinEnvOptions, VecEnv};
-use tgv_twin::twin::{Renderer, RendererOptions, Reward};
+use tgv_twin::twin::{Renderer, RendererOptions};
 
 /// The shipped scene at 48 × 36, 2 samples, and a light via.
 fn tiny_setup(dir: &Path) -> (PathBuf, PathBuf) {
@@ -130,7 +131,7 @@ fn env_checker_passes_on_the_twin_env() {
     let mut renderer = Some(renderer);
     for reward in [Reward::Histogram, Reward::Combined] {
         let r = renderer.take().unwrap();
-        let objective = r.objective(reward, &target, None).unwrap();
+        let objective = Objective::for_renderer(&r, reward, &target, None).unwrap();
         let opts = TwinEnvOptions { n_envs: 2, episode_length: 3, ..Default::default() };
         let mut env = TgvTwinEnv::new(r, objective, opts);
         assert_eq!(env.observation_space().shape(), reward.observation_dim());

@@ -4,8 +4,9 @@
 use std::path::PathBuf;
 
 use clap::Args;
+use tgv_twin::align::Reward;
 use tgv_twin::commands::{self, Method, PolicyStart};
-use tgv_twin::twin::{Pin, Reward};
+use tgv_twin::twin::Pin;
 
 use super::backend::{BackendArgs, SceneArgs};
 use super::twin::parse_resolution;
@@ -32,7 +33,7 @@ pub struct SensitivityArgs {
     #[arg(long, default_value_t = commands::SENSITIVITY_STEP)]
     step: f64,
     /// Largest unresolvable error, as a fraction of the range, that counts as identified.
-    #[arg(long, default_value_t = tgv_twin::twin::identify::TOLERANCE)]
+    #[arg(long, default_value_t = tgv_twin::align::identify::TOLERANCE)]
     tolerance: f64,
     /// Analyse only these rewards, comma-separated (default: all, on the same renders).
     #[arg(long, value_delimiter = ',', value_parser = super::twin::parse_reward)]

@@ -5,8 +5,8 @@ use std::path::PathBuf;
 use super::backend::{BackendArgs, SceneArgs};
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::{Args, Subcommand};
+use tgv_twin::align::Reward;
 use tgv_twin::commands::{self, BenchSection, RecoveryRun};
-use tgv_twin::twin::Reward;
 
 #[derive(Args)]
 pub struct RenderArgs {

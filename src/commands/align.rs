@@ -19,19 +19,18 @@ use super::train::twin_ppo;
 use super::twin::{
     mesh_or_paper_via, pinned_spec, read_params, scene_at_size, search_scene, strip_images, write_pinned,
 };
+use crate::align::identify::TOLERANCE;
+use crate::align::optimizer::{Optimizer, RandomSearch, RestartingCmaEs};
+use crate::align::refine::{Limits, Refinement};
+use crate::align::search::{run_search, SearchResult};
+use crate::align::{Objective, Recovery, Reward};
 use crate::io_util::write_atomically;
-use crate::refine::{Limits, Refinement};
 use crate::report::figure::{LineChart, Mark, Series};
 #[cfg(feature = "rl")]
 use crate::rl::{Ppo, RlError, TgvTwinEnv, TwinEnvOptions};
-use crate::search::{run_search, Optimizer, RandomSearch, RestartingCmaEs, SearchResult};
-use crate::twin::identify::TOLERANCE;
 #[cfg(feature = "rl")]
 use crate::twin::TwinError;
-use crate::twin::{
-    self, load_rgb, Histogram, Objective, Physical, Recovery, RenderJob, Renderer, RendererOptions, Reward,
-    Timeouts,
-};
+use crate::twin::{self, load_rgb, Histogram, Physical, RenderJob, Renderer, RendererOptions, Timeouts};
 
 /// How the parameters are searched.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -40,7 +39,7 @@ pub enum Method {
     CmaEs,
     Random,
     /// Levenberg–Marquardt from the scene's defaults on the reward's
-    /// whitened features, at the search's setting ([`crate::refine`]).
+    /// whitened features, at the search's setting ([`crate::align::refine`]).
     Lm,
     Ppo,
     /// A policy trained with `train --conditioned`, rolled on the target.
@@ -103,7 +102,7 @@ pub struct AlignOptions {
     /// Search samples per pixel (0: the scene's).
     pub samples: u32,
     /// Levenberg–Marquardt iterations refining the search's best at the
-    /// scene's full size (0: none; [`crate::refine`]).
+    /// scene's full size (0: none; [`crate::align::refine`]).
     pub refine: usize,
     /// Samples per pixel of the refinement (0: the scene's).
     pub refine_samples: u32,
@@ -151,9 +150,9 @@ pub struct AlignReport {
     /// at the verification seeds when `verification` is not empty, else its
     /// one render's.
     pub best_distance: f64,
-    /// The search's last new bests re-scored at [`crate::search::VERIFY_SEEDS`]
+    /// The search's last new bests re-scored at [`crate::align::search::VERIFY_SEEDS`]
     /// (from a budget of 80), the chosen one the lowest mean.
-    pub verification: Vec<crate::search::Verified>,
+    pub verification: Vec<crate::align::search::Verified>,
     /// At the scene's full size: the reward's distance and the paper's KL.
     /// None when a stop request came first.
     pub full_size_distance: Option<f64>,
@@ -344,7 +343,7 @@ fn check(opts: &AlignOptions, scene: &Path, spec: &twin::SceneSpec) -> Result<()
     if opts.budget == 0 {
         bail!("--budget 0: give the number of renders the search may make (at least 1)");
     }
-    let first = crate::refine::fresh_iteration_renders(spec.parameters.len());
+    let first = crate::align::refine::fresh_iteration_renders(spec.parameters.len());
     if opts.method == Method::Lm && opts.budget < first {
         bail!(
             "--method lm --budget {}: its first iteration takes up to {first} renders with {} parameters \
@@ -416,14 +415,15 @@ fn check(opts: &AlignOptions, scene: &Path, spec: &twin::SceneSpec) -> Result<()
             size => size,
         };
         if (mask.width(), mask.height()) != size {
-            let source = twin::ObjectiveError::MaskSize { mask: (mask.width(), mask.height()), render: size };
-            return Err(twin::TwinError::Objective { path: m.clone(), source }.into());
+            let source =
+                crate::align::ObjectiveError::MaskSize { mask: (mask.width(), mask.height()), render: size };
+            return Err(source.at(m.clone()).into());
         }
-        if opts.reward == twin::Reward::Vias {
+        if opts.reward == crate::align::Reward::Vias {
             let luma = image::DynamicImage::ImageRgb8(mask).to_luma8();
-            if let Err(e) = twin::mean_via::MeanVia::from_mask(&luma) {
-                let source = twin::ObjectiveError::MeanVia(e);
-                return Err(twin::TwinError::Objective { path: m.clone(), source }.into());
+            if let Err(e) = crate::align::mean_via::MeanVia::from_mask(&luma) {
+                let source = crate::align::ObjectiveError::MeanVia(e);
+                return Err(source.at(m.clone()).into());
             }
         }
     }
@@ -454,7 +454,8 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
             .timeouts(opts.timeouts)
             .backend(opts.backend.clone()),
     )?;
-    let objective = renderer.objective(opts.reward, &opts.target, opts.mask.as_deref())?;
+    let objective =
+        crate::align::Objective::for_renderer(&renderer, opts.reward, &opts.target, opts.mask.as_deref())?;
     warn_if_averaged_down(opts, renderer.size())?;
     let (found, renderer, policy_start) = match (opts.method, &opts.policy) {
         #[cfg(feature = "rl")]
@@ -598,13 +599,13 @@ pub(crate) fn search(
 
 /// Levenberg–Marquardt from the scene's defaults for `budget` renders, its
 /// last accepted points then re-scored at the verification seeds as a
-/// search's last new bests are ([`crate::search::verify`]). On `combined`,
+/// search's last new bests are ([`crate::align::search::verify`]). On `combined`,
 /// where CMA-ES ends in a valley beside the truth's, LM's descent from the
 /// defaults reaches lower (BENCHMARKS.md, "Levenberg–Marquardt from the defaults").
 fn lm_search(renderer: Renderer, objective: &Objective, budget: usize) -> Result<(SearchResult, Renderer)> {
     let start = renderer.scene().defaults();
-    let (renders, candidates) = crate::search::split_for_verification(budget);
-    let refined = crate::refine::refine(&renderer, objective, &start, Limits::renders(renders, STEP))?;
+    let (renders, candidates) = crate::align::search::split_for_verification(budget);
+    let refined = crate::align::refine::refine(&renderer, objective, &start, Limits::renders(renders, STEP))?;
     // Every iteration that lowered the distance at its seed is a new best.
     let improvements = refined
         .iterations
@@ -628,7 +629,7 @@ fn lm_search(renderer: Renderer, objective: &Objective, budget: usize) -> Result
         interrupted: refined.interrupted,
     };
     if candidates > 0 && !found.interrupted {
-        crate::search::verify(&renderer, objective, &mut found, candidates)?;
+        crate::align::search::verify(&renderer, objective, &mut found, candidates)?;
     }
     Ok((found, renderer))
 }
@@ -756,10 +757,7 @@ fn nearest_bank_target(
                 nearest = None;
                 break;
             }
-            let d = objective.distance(&image).map_err(|source| twin::TwinError::Objective {
-                path: path.clone().unwrap_or_default(),
-                source,
-            })?;
+            let d = objective.distance(&image).map_err(|e| e.at(path.clone().unwrap_or_default()))?;
             if nearest.is_none_or(|(_, best)| d < best) {
                 nearest = Some((i, d));
             }
@@ -886,7 +884,7 @@ fn policy_search(
 }
 
 /// The search's best refined at the scene's own size with the refinement's
-/// samples ([`crate::refine`]), and the analysis at the refined point when asked for.
+/// samples ([`crate::align::refine`]), and the analysis at the refined point when asked for.
 fn refine_at_full_size(
     opts: &AlignOptions,
     (blender, scene, mesh): (&Path, &Path, &Path),
@@ -903,8 +901,9 @@ fn refine_at_full_size(
     )?;
     // The search's mask is of the search's size: this size's is rendered.
     let reward = opts.reward;
-    let objective = renderer.objective(reward, &opts.target, None)?;
-    let refined = crate::refine::refine(&renderer, &objective, start, Limits::iterations(opts.refine, STEP))?;
+    let objective = crate::align::Objective::for_renderer(&renderer, reward, &opts.target, None)?;
+    let refined =
+        crate::align::refine::refine(&renderer, &objective, start, Limits::iterations(opts.refine, STEP))?;
     // Stopped, the refinement's best so far is kept and not analysed.
     let analysis = if opts.identify && !refined.interrupted {
         analyse_at(&renderer, &refined.best_params, &[reward], objective.mask(), STEP, TOLERANCE)?.0.pop()
@@ -937,7 +936,7 @@ impl FullSize {
         let rendered = renderer.render(vec![RenderJob::new(params.clone(), "best.png", 0)])?.remove(0);
         let image = opts.out.join("best.png");
         std::fs::copy(&rendered.path, &image).with_context(|| format!("writing {}", image.display()))?;
-        let objective = renderer.objective(opts.reward, &opts.target, None)?;
+        let objective = crate::align::Objective::for_renderer(&renderer, opts.reward, &opts.target, None)?;
         let aligned = load_rgb(&image)?;
         let distance = objective.distance(&aligned)?;
         let kl = Histogram::of_file(&opts.target)?.kl_from(&Histogram::of_rgb(&aligned));

@@ -10,10 +10,10 @@ use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
 use super::align::{search, Method};
+use crate::align::search::SearchResult;
 use crate::io_util::write_atomically;
 use crate::report::figure::{BarChart, LineChart, Mark, Series};
 use crate::rl::run::{sha256_file, RunDir};
-use crate::search::SearchResult;
 use crate::twin::{self, Histogram, Physical, Renderer, RendererOptions};
 
 #[derive(Debug, Clone)]
@@ -58,7 +58,7 @@ impl fmt::Display for Comparison {
         }
         for (b, kl) in self.baselines.iter().zip(&self.baseline_kls) {
             let minimised = match b.reward {
-                twin::Reward::Histogram => String::new(),
+                crate::align::Reward::Histogram => String::new(),
                 r => format!(", minimising {r}: {:.5}", b.best_kl),
             };
             writeln!(f, "  {:<30} {:<10} {kl:.5}  ({} renders{minimised})", b.method, "", b.renders)?;
@@ -145,7 +145,8 @@ fn run_baselines(opts: &CompareOptions) -> Result<Vec<SearchResult>> {
             .backend(opts.backend.clone()),
     )?;
     // The baselines minimise what the run's agent did.
-    let objective = renderer.objective(info.reward, &opts.target, info.mask.as_deref())?;
+    let objective =
+        crate::align::Objective::for_renderer(&renderer, info.reward, &opts.target, info.mask.as_deref())?;
     let mut baselines = Vec::new();
     for method in [Method::Random, Method::CmaEs] {
         tracing::info!("{} over {} renders", method.name(), opts.baseline_budget);

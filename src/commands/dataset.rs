@@ -134,7 +134,7 @@ pub fn merge(opts: &MergeOptions) -> Result<MergeSummary> {
             }
         }
         write_manifest(staging, &id, count, &builds)?;
-        crate::report::contact_sheet::draw(staging, &coco, &staging.join("contact_sheet.png"))?;
+        crate::dataset::contact_sheet::draw(staging, &coco, &staging.join("contact_sheet.png"))?;
         Ok(())
     })?;
     Ok(MergeSummary { out: opts.out.clone(), shards: opts.shards.len(), images: count, annotations })

@@ -426,7 +426,7 @@ pub(crate) fn write_labels(out: &Path, samples: &BTreeMap<usize, Sample>) -> Res
         serde_json::to_writer(&mut *w, &coco)?;
         writeln!(w)
     })?;
-    crate::report::contact_sheet::draw(out, &coco, &out.join("contact_sheet.png"))?;
+    crate::dataset::contact_sheet::draw(out, &coco, &out.join("contact_sheet.png"))?;
     Ok((coco.annotations.len(), hidden))
 }
 

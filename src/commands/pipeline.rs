@@ -411,7 +411,7 @@ fn recovery_table(
         "---|".repeat(names.len())
     );
     for (label, params) in rows {
-        let r = crate::twin::Recovery::of(&spec, truth, params, None)?;
+        let r = crate::align::Recovery::of(&spec, truth, params, None)?;
         let cells: Vec<String> = r.parameters.iter().map(|p| format!("{:.0}", 100.0 * p.error)).collect();
         let _ = writeln!(
             table,

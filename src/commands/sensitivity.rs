@@ -13,14 +13,13 @@ use serde::Serialize;
 
 use super::twin::read_params;
 use super::twin::{mesh_or_paper_via, pinned_spec, search_scene, write_pinned};
+use crate::align::identify::Identifiability;
+use crate::align::jacobian::FiniteDifferences;
+use crate::align::refine::Limits;
+use crate::align::{Objective, Reward};
 use crate::io_util::write_atomically;
-use crate::refine::Limits;
 use crate::report::figure::GroupedBars;
-use crate::twin::identify::Identifiability;
-use crate::twin::jacobian::FiniteDifferences;
-use crate::twin::{
-    self, load_rgb, Objective, Physical, RenderJob, Renderer, RendererOptions, Reward, Timeouts, TwinError,
-};
+use crate::twin::{self, load_rgb, Physical, RenderJob, Renderer, RendererOptions, Timeouts, TwinError};
 
 /// The finite-difference step, as a fraction of each range (`--step`).
 pub const STEP: f64 = 0.05;
@@ -67,7 +66,7 @@ impl Default for SensitivityOptions {
             resolution: (0, 0),
             samples: 0,
             step: STEP,
-            tolerance: crate::twin::identify::TOLERANCE,
+            tolerance: crate::align::identify::TOLERANCE,
             rewards: Vec::new(),
             profile_budget: 0,
             pins: Vec::new(),
@@ -257,8 +256,8 @@ pub(crate) fn profile(
     let a = &analysis.analysis;
     let point = renderer.render(vec![RenderJob::new(at.clone(), "profile-target.png", 0)])?.remove(0);
     let objective = Objective::new(analysis.reward, &load_rgb(&point.path)?, mask.cloned(), renderer.size())?;
-    let at_point = crate::search::distance_at(renderer, &objective, at)?;
-    let mut renders = 1 + crate::search::VERIFY_SEEDS.len();
+    let at_point = crate::align::search::distance_at(renderer, &objective, at)?;
+    let mut renders = 1 + crate::align::search::VERIFY_SEEDS.len();
     let u = spec.fractions_from_physical(at)?;
     let mut profiles = Vec::new();
     for name in a.identified() {
@@ -271,12 +270,12 @@ pub(crate) fn profile(
             held[i] += offset;
             let start = spec.physical_from_fractions(&held)?;
             let limits = Limits::renders(budget, step).holding(i);
-            let refined = crate::refine::refine(renderer, &objective, &start, limits)?;
+            let refined = crate::align::refine::refine(renderer, &objective, &start, limits)?;
             if refined.interrupted {
                 return Err(TwinError::Interrupted.into());
             }
-            let compensated = crate::search::distance_at(renderer, &objective, &refined.best_params)?;
-            renders += refined.renders + crate::search::VERIFY_SEEDS.len();
+            let compensated = crate::align::search::distance_at(renderer, &objective, &refined.best_params)?;
+            renders += refined.renders + crate::align::search::VERIFY_SEEDS.len();
             let found = spec.fractions_from_physical(&refined.best_params)?;
             let mut moves: Vec<(String, f64)> = a
                 .parameters
@@ -321,7 +320,7 @@ pub fn sensitivity(opts: &SensitivityOptions) -> Result<SensitivityReport> {
             _ => {}
         }
     }
-    let first_iteration = crate::refine::fresh_iteration_renders(given.action_dim());
+    let first_iteration = crate::align::refine::fresh_iteration_renders(given.action_dim());
     if opts.profile_budget > 0 && opts.profile_budget < first_iteration {
         bail!(
             "--profile-budget {} is below one Levenberg–Marquardt iteration ({first_iteration} renders with {} parameters)",

@@ -21,8 +21,9 @@ use anyhow::{bail, Context, Result};
 use base64::Engine;
 use serde_json::{json, Value};
 
+use crate::align::Reward;
 use crate::rl::{TgvTwinEnv, TwinEnvOptions, VecEnv};
-use crate::twin::{self, Backend, Renderer, RendererOptions, Reward, Timeouts};
+use crate::twin::{self, Backend, Renderer, RendererOptions, Timeouts};
 
 #[derive(Debug, Clone)]
 pub struct ServeEnvOptions {
@@ -65,7 +66,8 @@ pub fn serve_env(opts: &ServeEnvOptions) -> Result<()> {
             .timeouts(opts.timeouts)
             .backend(opts.backend.clone()),
     )?;
-    let objective = renderer.objective(opts.reward, &opts.target, opts.mask.as_deref())?;
+    let objective =
+        crate::align::Objective::for_renderer(&renderer, opts.reward, &opts.target, opts.mask.as_deref())?;
     let env_opts = TwinEnvOptions {
         n_envs: 1,
         episode_length: opts.episode_length,

@@ -12,6 +12,7 @@ use serde::Serialize;
 
 use super::twin::read_params;
 use super::twin::write_paper_via;
+use crate::align::Reward;
 use crate::rl::run::{
     checkpoint_info, resolve_checkpoint, sha256_file, Conditioning, MetricsLine, RunDir, RunInfo, StageInfo,
 };
@@ -20,7 +21,7 @@ use crate::rl::{
     CloneOptions, ConditionedOptions, ConditionedTwinEnv, Ppo, PpoConfig, RlError, TargetBank, TgvTwinEnv,
     TwinEnvOptions, VecEnv,
 };
-use crate::twin::{self, RenderJob, Renderer, RendererOptions, Reward, SceneSpec, Timeouts, TwinError};
+use crate::twin::{self, RenderJob, Renderer, RendererOptions, SceneSpec, Timeouts, TwinError};
 
 /// Everything `train` takes; `None` means "from the checkpoint" when
 /// resuming and the embedded default for a new run.
@@ -425,7 +426,8 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         return train_conditioned(c, (agent, info, run), renderer, (&stage, opts, started));
     }
     info.target = resolve_target(opts, &info, &spec, &renderer, &run)?;
-    let objective = renderer.objective(info.reward, &info.target, info.mask.as_deref())?;
+    let objective =
+        crate::align::Objective::for_renderer(&renderer, info.reward, &info.target, info.mask.as_deref())?;
     info.target_sha256 = sha256_file(&info.target)?;
     push_stage(&mut info, &stage, &agent, &renderer, opts)?;
     run.write_info(&info)?;

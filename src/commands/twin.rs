@@ -304,3 +304,19 @@ pub(crate) fn strip_images(loaded: &[image::RgbImage], out: &Path) -> Result<()>
     write_atomically(out, |w| canvas.write_to(w, image::ImageFormat::Png).map_err(std::io::Error::other))?;
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn search_samples_default_to_the_samples_and_a_copy_at_other_samples_drops_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let copy = scene_at_size(&crate::twin::default_scene(), dir.path(), (0, 0), 8).unwrap();
+        let render = SceneSpec::load(&copy).unwrap().render;
+        assert_eq!((render.samples, render.search_samples, render.search_samples()), (8, None, 8));
+        let search = search_scene(&crate::twin::default_scene(), dir.path(), (64, 48), 0).unwrap();
+        let render = SceneSpec::load(&search).unwrap().render;
+        assert_eq!((render.resolution_x, render.samples, render.search_samples()), (64, 16, 16));
+    }
+}

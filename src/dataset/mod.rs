@@ -4,6 +4,7 @@
 //! merges shards.
 
 pub mod coco;
+pub mod contact_sheet;
 pub mod draw;
 pub mod measured;
 pub mod spec;

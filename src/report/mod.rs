@@ -1,5 +1,4 @@
 //! What the tool shows a person: the figures (PNG line and bar charts) that
-//! reconstruction, training and comparison draw.
+//! reconstruction, alignment, training and datasets draw.
 
-pub mod contact_sheet;
 pub mod figure;

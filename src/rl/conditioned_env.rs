@@ -24,7 +24,8 @@ use rand_chacha::ChaCha8Rng;
 
 use super::env::{BoxSpace, Info, VecEnv, VecStep};
 use super::RlError;
-use crate::twin::{load_rgb, Objective, RenderJob, Renderer, Reward, SceneSpec, TwinError};
+use crate::align::{Objective, Reward};
+use crate::twin::{load_rgb, RenderJob, Renderer, SceneSpec};
 
 #[derive(Debug, Clone)]
 pub struct ConditionedOptions {
@@ -168,14 +169,11 @@ fn target_objective(
     size: (u32, u32),
     path: &std::path::Path,
 ) -> Result<Objective, RlError> {
-    Objective::new(reward, image, mask, size)
-        .map_err(|source| TwinError::Objective { path: path.to_owned(), source }.into())
+    Objective::new(reward, image, mask, size).map_err(|source| source.at(path.to_owned()).into())
 }
 
 fn features(objective: &Objective, image: &RgbImage, path: &std::path::Path) -> Result<Vec<f64>, RlError> {
-    objective
-        .observation(image)
-        .map_err(|source| TwinError::Objective { path: path.to_owned(), source }.into())
+    objective.observation(image).map_err(|source| source.at(path.to_owned()).into())
 }
 
 /// Observations and the actions that answer them: pairs (where the agent
@@ -318,8 +316,7 @@ impl ConditionedTwinEnv {
         let target = self.rng.random_range(0..self.bank.targets.len());
         let objective = &self.bank.targets[target].objective;
         let path = std::path::Path::new("start.png");
-        let distance =
-            objective.distance(image).map_err(|source| TwinError::Objective { path: path.into(), source })?;
+        let distance = objective.distance(image).map_err(|source| source.at(path))?;
         self.episodes[i] = Episode {
             target,
             x: self.start_x()?,
@@ -418,9 +415,7 @@ impl VecEnv for ConditionedTwinEnv {
         for (i, (x, r)) in moved.into_iter().zip(rendered).enumerate() {
             let image = load_rgb(&r.path)?;
             let objective = &self.bank.targets[self.episodes[i].target].objective;
-            let distance = objective
-                .distance(&image)
-                .map_err(|source| TwinError::Objective { path: r.path.clone(), source })?;
+            let distance = objective.distance(&image).map_err(|source| source.at(r.path.clone()))?;
             let features = features(objective, &image, &r.path)?;
             // The parameters rendered, under their names (as the paper's env reports them).
             let mut info: Info = self.scene().physical_from_action(&x)?.into_iter().collect();

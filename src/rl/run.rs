@@ -58,7 +58,7 @@ pub struct RunInfo {
     pub samples: Option<u32>,
     /// What the agent observes and minimises (runs before it: the paper's histogram).
     #[serde(default)]
-    pub reward: crate::twin::Reward,
+    pub reward: crate::align::Reward,
     /// The hole mask given with `--mask` (None: rendered when the reward needs one).
     #[serde(default)]
     pub mask: Option<PathBuf>,
@@ -114,7 +114,7 @@ pub struct StageInfo {
     #[serde(default)]
     pub device: crate::twin::Device,
     #[serde(default)]
-    pub reward: crate::twin::Reward,
+    pub reward: crate::align::Reward,
     /// A conditioned run's bank, step and cloning in this stage.
     #[serde(default)]
     pub conditioned: Option<Conditioning>,

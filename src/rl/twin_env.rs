@@ -9,7 +9,8 @@ use std::sync::{Arc, Mutex};
 
 use super::env::{BoxSpace, Info, VecEnv, VecStep};
 use super::RlError;
-use crate::twin::{Objective, Physical, RenderJob, Renderer, SceneSpec};
+use crate::align::Objective;
+use crate::twin::{Physical, RenderJob, Renderer, SceneSpec};
 
 #[derive(Debug, Clone)]
 pub struct TwinEnvOptions {
@@ -102,7 +103,7 @@ impl TgvTwinEnv {
                 ..RenderJob::new(p.clone(), format!("env{i}.png"), self.opts.render_seed)
             })
             .collect();
-        let scored = self.renderer.score(&self.objective, jobs)?;
+        let scored = crate::align::score(&self.renderer, &self.objective, jobs)?;
         let mut out = Vec::with_capacity(scored.len());
         for (p, s) in physical.iter().zip(scored) {
             self.renders += 1;

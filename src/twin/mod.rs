@@ -1,18 +1,13 @@
 //! The digital twin: scene files and the action schema, the Blender worker
 //! protocol and client, a pool of workers, the camera's noise, and image
 //! histograms. Blender runs as separate processes; this side owns everything
-//! but the rendering.
+//! but the rendering. What a render is compared by is alignment's.
 
 pub mod backend;
 pub mod histogram;
-pub mod identify;
-pub mod jacobian;
 pub mod layout;
-pub mod mean_via;
 pub mod noise;
-pub mod objective;
 pub mod pool;
-pub mod recovery;
 mod renderer;
 pub mod scene;
 pub mod sensor;
@@ -23,10 +18,8 @@ use std::path::{Path, PathBuf};
 pub use backend::{Backend, WorkerLine, WorkerLineError};
 pub use histogram::{load_rgb, Histogram, ImageError};
 pub use layout::{Cut, CutShape, Layout, Particle, ViaSite};
-pub use objective::{Objective, ObjectiveError, Reward};
 pub use pool::{PoolOptions, WorkerPool};
-pub use recovery::Recovery;
-pub use renderer::{unless_stopped, Observed, Renderer, RendererOptions, Scored, Timeouts, TwinError};
+pub use renderer::{unless_stopped, Observed, Renderer, RendererOptions, Timeouts, TwinError};
 pub use scene::{Device, ParamError, Physical, Pin, SceneError, SceneSpec};
 pub use worker::{ComputeDevice, RenderJob, Rendered, SceneLoad, Worker, WorkerCommand, WorkerError};
 

@@ -9,7 +9,6 @@ use std::path::{Path, PathBuf};
 
 use super::backend::Backend;
 use super::histogram::{Histogram, ImageError};
-use super::objective::{Objective, ObjectiveError, Reward};
 pub use super::pool::Timeouts;
 use super::pool::{PoolOptions, WorkerPool};
 use super::scene::{SceneError, SceneSpec};
@@ -30,8 +29,9 @@ pub enum TwinError {
     NoMesh(PathBuf),
     #[error("{}: {source}", path.display())]
     Io { path: PathBuf, source: std::io::Error },
+    /// A render or target that the objective could not score (its error is alignment's).
     #[error("{}: {source}", path.display())]
-    Objective { path: PathBuf, source: super::objective::ObjectiveError },
+    Objective { path: PathBuf, source: Box<dyn std::error::Error + Send + Sync> },
     #[error("interrupted: the render in flight was stopped")]
     Interrupted,
 }
@@ -121,16 +121,6 @@ impl RendererOptions {
 pub struct Observed {
     pub rendered: Rendered,
     pub histogram: Histogram,
-}
-
-/// A render scored by an [`Objective`].
-#[derive(Debug, Clone)]
-pub struct Scored {
-    pub rendered: Rendered,
-    /// The objective's distance to the target (the KL for the paper's histogram).
-    pub distance: f64,
-    /// What an agent observes of it.
-    pub observation: Vec<f64>,
 }
 
 /// Dropping a renderer shuts its workers down cleanly, as [`Renderer::shutdown`] does.
@@ -255,20 +245,6 @@ impl Renderer {
             .collect()
     }
 
-    /// Renders every job and scores each image against the objective's target.
-    pub fn score(&self, objective: &Objective, jobs: Vec<RenderJob>) -> Result<Vec<Scored>, TwinError> {
-        self.render(jobs)?
-            .into_iter()
-            .map(|rendered| {
-                let image = super::histogram::load_rgb(&rendered.path)?;
-                let scoring = |source| TwinError::Objective { path: rendered.path.clone(), source };
-                let distance = objective.distance(&image).map_err(scoring)?;
-                let observation = objective.observation(&image).map_err(scoring)?;
-                Ok(Scored { rendered, distance, observation })
-            })
-            .collect()
-    }
-
     /// The render size of the scene.
     pub fn size(&self) -> (u32, u32) {
         (self.scene.render.resolution_x, self.scene.render.resolution_y)
@@ -286,35 +262,6 @@ impl Renderer {
             TwinError::Worker(WorkerError::Protocol("the worker rendered no hole mask".into()))
         })?;
         Ok(image::DynamicImage::ImageRgb8(super::histogram::load_rgb(&path)?).to_luma8())
-    }
-
-    /// The objective of `reward` against the target image at `target`, for
-    /// this renderer's size; the hole mask is read from `mask` (which must be
-    /// of the render's size) or, when the reward needs one, rendered.
-    pub fn objective(
-        &self,
-        reward: Reward,
-        target: &Path,
-        mask_file: Option<&Path>,
-    ) -> Result<Objective, TwinError> {
-        let image = super::histogram::load_rgb(target)?;
-        let mask = match mask_file {
-            Some(path) => Some(image::DynamicImage::ImageRgb8(super::histogram::load_rgb(path)?).to_luma8()),
-            None if reward.needs_mask() => Some(self.hole_mask()?),
-            None => None,
-        };
-        let named = |source: ObjectiveError| {
-            let about_mask = matches!(
-                source,
-                ObjectiveError::MaskSize { .. } | ObjectiveError::EmptyRegion(_) | ObjectiveError::MeanVia(_)
-            );
-            let path = match mask_file {
-                Some(m) if about_mask => m.to_owned(),
-                _ => target.to_owned(),
-            };
-            TwinError::Objective { path, source }
-        };
-        Objective::new(reward, &image, mask, self.size()).map_err(named)
     }
 
     /// Shuts every worker down cleanly (what dropping the renderer does).

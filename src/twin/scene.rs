@@ -439,19 +439,6 @@ mod tests {
     }
 
     #[test]
-    fn search_samples_default_to_the_samples_and_a_copy_at_other_samples_drops_them() {
-        let dir = tempfile::tempdir().unwrap();
-        let copy =
-            crate::commands::scene_at_size(&crate::twin::default_scene(), dir.path(), (0, 0), 8).unwrap();
-        let render = SceneSpec::load(&copy).unwrap().render;
-        assert_eq!((render.samples, render.search_samples, render.search_samples()), (8, None, 8));
-        let search =
-            crate::commands::search_scene(&crate::twin::default_scene(), dir.path(), (64, 48), 0).unwrap();
-        let render = SceneSpec::load(&search).unwrap().render;
-        assert_eq!((render.resolution_x, render.samples, render.search_samples()), (64, 16, 16));
-    }
-
-    #[test]
     fn action_map_is_linear_clipped_and_invertible() {
         let s = spec();
         let mut a = vec![0.25; 10];

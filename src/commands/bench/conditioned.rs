@@ -9,11 +9,12 @@ use rand::{Rng, SeedableRng};
 
 use super::twin::fixture;
 use super::{Figure, Target};
+use crate::align::{Recovery, Reward};
 use crate::commands::{self, AlignOptions, Method, PolicyStart};
 use crate::report::figure::BarChart;
 use crate::rl::run::Conditioning;
 use crate::rl::PpoConfig;
-use crate::twin::{Physical, Recovery, RenderJob, Renderer, RendererOptions, Reward, SceneSpec, Timeouts};
+use crate::twin::{Physical, RenderJob, Renderer, RendererOptions, SceneSpec, Timeouts};
 
 /// Training steps of the conditioned policy.
 const TRAIN_STEPS: u64 = 4096;

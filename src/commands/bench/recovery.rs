@@ -13,15 +13,13 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::{leak, Figure, Target};
+use crate::align::identify::TOLERANCE;
+use crate::align::{Objective, Recovery, Reward};
 use crate::commands::align::{search, Method};
 use crate::commands::scene_at_size;
 use crate::commands::sensitivity::{analyse_at, STEP};
 use crate::report::figure::GroupedBars;
-use crate::twin::identify::TOLERANCE;
-use crate::twin::{
-    load_rgb, Histogram, Objective, Physical, Recovery, RenderJob, Renderer, RendererOptions, Reward,
-    SceneSpec,
-};
+use crate::twin::{load_rgb, Histogram, Physical, RenderJob, Renderer, RendererOptions, SceneSpec};
 
 /// Targets (by default), their seed, and the search's size and (by default) samples.
 pub const TARGETS: usize = 5;
@@ -62,7 +60,7 @@ pub struct RecoveryRun {
     method: Method,
     reward: Reward,
     /// Whether the search's best is then refined at the scene's own size
-    /// ([`crate::refine`], as `align --refine`).
+    /// ([`crate::align::refine`], as `align --refine`).
     refined: bool,
 }
 
@@ -337,11 +335,11 @@ pub fn bench_recovery(
                         Some(seen.mask.clone()),
                         seen.renderer.size(),
                     )?;
-                    let refined = crate::refine::refine(
+                    let refined = crate::align::refine::refine(
                         seen.renderer,
                         &objective,
                         &found.best_params,
-                        crate::refine::Limits::iterations(REFINE_ITERATIONS, STEP),
+                        crate::align::refine::Limits::iterations(REFINE_ITERATIONS, STEP),
                     )?;
                     if refined.interrupted {
                         bail!("interrupted: target {k}, {label}: the refinement stopped");
@@ -356,11 +354,11 @@ pub fn bench_recovery(
                         target: Target::None,
                     });
                     bests.push(refined.best_params.clone());
-                    let at_truth = crate::refine::distance_at(seen.renderer, &objective, truth)?;
+                    let at_truth = crate::align::refine::distance_at(seen.renderer, &objective, truth)?;
                     (at_truth, refined.best_distance, format!("256×192, {REFINE_SAMPLES} spp"))
                 }
                 _ => (
-                    crate::search::distance_at(&search_renderer, &objective, truth)?,
+                    crate::align::search::distance_at(&search_renderer, &objective, truth)?,
                     found.best_kl,
                     setting.to_string(),
                 ),

@@ -15,10 +15,12 @@
 use std::fmt;
 use std::str::FromStr;
 
+use std::path::{Path, PathBuf};
+
 use image::{GrayImage, RgbImage};
 
-use super::histogram::Histogram;
 use super::mean_via::{MeanVia, MeanViaError, GRID};
+use crate::twin::{load_rgb, Histogram, RenderJob, Rendered, Renderer, TwinError};
 
 /// The choice of distance (`--reward`; the reward is its negative).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
@@ -77,7 +79,7 @@ impl Reward {
 impl Reward {
     /// The length of the observation [`Objective::observation`] gives.
     pub fn observation_dim(self) -> usize {
-        let bins = super::histogram::BINS;
+        let bins = crate::twin::histogram::BINS;
         let blocks = 3 * (BLOCKS_X * BLOCKS_Y) as usize;
         let region_bins = bins / REGION_BIN_LEVELS;
         match self {
@@ -359,6 +361,70 @@ impl Objective {
     fn via_levels(&self) -> f64 {
         let vias = self.mean_via.as_ref().expect("the mean via is made whenever the reward needs it").vias();
         BLOCK_LEVELS / (vias as f64).sqrt()
+    }
+}
+
+impl ObjectiveError {
+    /// This error as a renderer's, about the image file at `path`.
+    pub fn at(self, path: impl Into<PathBuf>) -> TwinError {
+        TwinError::Objective { path: path.into(), source: Box::new(self) }
+    }
+}
+
+/// A render scored by an [`Objective`].
+#[derive(Debug, Clone)]
+pub struct Scored {
+    pub rendered: Rendered,
+    /// The objective's distance to the target (the KL for the paper's histogram).
+    pub distance: f64,
+    /// What an agent observes of it.
+    pub observation: Vec<f64>,
+}
+
+/// Renders every job on `renderer` and scores each image against the objective's target.
+pub fn score(
+    renderer: &Renderer,
+    objective: &Objective,
+    jobs: Vec<RenderJob>,
+) -> Result<Vec<Scored>, TwinError> {
+    renderer
+        .render(jobs)?
+        .into_iter()
+        .map(|rendered| {
+            let image = load_rgb(&rendered.path)?;
+            let distance = objective.distance(&image).map_err(|e| e.at(&rendered.path))?;
+            let observation = objective.observation(&image).map_err(|e| e.at(&rendered.path))?;
+            Ok(Scored { rendered, distance, observation })
+        })
+        .collect()
+}
+
+impl Objective {
+    /// The objective of `reward` against the target image at `target`, for
+    /// `renderer`'s size; the hole mask is read from `mask_file` (which must
+    /// be of the render's size) or, when the reward needs one, rendered.
+    pub fn for_renderer(
+        renderer: &Renderer,
+        reward: Reward,
+        target: &Path,
+        mask_file: Option<&Path>,
+    ) -> Result<Self, TwinError> {
+        let image = load_rgb(target)?;
+        let mask = match mask_file {
+            Some(path) => Some(image::DynamicImage::ImageRgb8(load_rgb(path)?).to_luma8()),
+            None if reward.needs_mask() => Some(renderer.hole_mask()?),
+            None => None,
+        };
+        Objective::new(reward, &image, mask, renderer.size()).map_err(|source| {
+            let about_mask = matches!(
+                source,
+                ObjectiveError::MaskSize { .. } | ObjectiveError::EmptyRegion(_) | ObjectiveError::MeanVia(_)
+            );
+            match mask_file {
+                Some(m) if about_mask => source.at(m),
+                _ => source.at(target),
+            }
+        })
     }
 }
 

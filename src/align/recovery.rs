@@ -8,7 +8,7 @@
 use serde::Serialize;
 
 use super::identify::Identifiability;
-use super::scene::{ParamError, Physical, SceneSpec};
+use crate::twin::{ParamError, Physical, SceneSpec};
 
 /// One parameter's error.
 #[derive(Debug, Clone, Serialize)]

@@ -1,14 +1,15 @@
 //! Finite differences of an objective's whitened features φ with respect to
 //! the parameters in fractions of their ranges: the Jacobian that both the
 //! identifiability analysis (`tgv-twin sensitivity`) and the refinement of a
-//! search's best ([`crate::refine`]) rest on. One set of renders serves every
+//! search's best ([`crate::align::refine`]) rest on. One set of renders serves every
 //! reward: the base twice (Cycles seeds s and s + 1: the noise floor), then
 //! u ∓ step in each parameter with seed s (common random numbers, so that the
 //! differences carry the parameter and not the noise).
 
 use ndarray::Array2;
 
-use super::{load_rgb, Objective, ObjectiveError, Physical, RenderJob, Renderer, TwinError};
+use super::objective::{Objective, ObjectiveError};
+use crate::twin::{load_rgb, Physical, RenderJob, Renderer, TwinError};
 
 /// The renders around one point, and where each was made.
 pub struct FiniteDifferences {

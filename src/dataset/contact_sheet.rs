@@ -7,7 +7,7 @@ use std::path::Path;
 use image::{imageops, Rgb, RgbImage};
 use plotters::prelude::*;
 
-use super::figure::{render_png, FigureError};
+use crate::report::figure::{render_png, FigureError};
 use crate::dataset::coco::{self, CocoFile};
 use crate::dataset::Category;
 use crate::twin::layout::id_of_pixel;

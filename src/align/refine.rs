@@ -29,9 +29,10 @@ use std::path::PathBuf;
 use ndarray::{Array1, Array2};
 use serde::Serialize;
 
+use crate::align::jacobian::FiniteDifferences;
+use crate::align::{Objective, ObjectiveError};
 use crate::math::symmetric_eigen;
-use crate::twin::jacobian::FiniteDifferences;
-use crate::twin::{load_rgb, unless_stopped, Objective, Physical, RenderJob, Renderer, TwinError};
+use crate::twin::{load_rgb, unless_stopped, Physical, RenderJob, Renderer, TwinError};
 
 /// The dampings tried at once, × JᵀJ's largest eigenvalue: from nearly
 /// Gauss–Newton (directions down to 1 % of the best-seen one's singular
@@ -154,7 +155,7 @@ pub fn refine(
 ) -> Result<Refinement, TwinError> {
     let step = limits.step;
     let spec = renderer.scene();
-    let scoring = |source| TwinError::Objective { path: renderer.out_dir().join("fd000.png"), source };
+    let scoring = |source: ObjectiveError| source.at(renderer.out_dir().join("fd000.png"));
     let best_image = renderer.out_dir().join("best-refined.png");
     let mut u = spec.fractions_from_physical(start)?;
     let mut result = Refinement {
@@ -337,7 +338,7 @@ impl Linearisation {
 /// seed 0, the first linearisation's.
 pub fn distance_at(renderer: &Renderer, objective: &Objective, params: &Physical) -> Result<f64, TwinError> {
     let rendered = renderer.render(vec![RenderJob::new(params.clone(), "at0.png", 0)])?.remove(0);
-    let scoring = |source| TwinError::Objective { path: rendered.path.clone(), source };
+    let scoring = |source: ObjectiveError| source.at(&rendered.path);
     objective.distance(&load_rgb(&rendered.path)?).map_err(scoring)
 }
 
