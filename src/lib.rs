@@ -12,6 +12,7 @@ pub mod align;
 pub mod commands;
 pub mod dataset;
 pub mod interrupt;
+pub mod machine;
 pub mod output;
 pub mod progress;
 pub mod report;

@@ -27,7 +27,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Run(a) => output::print(&commands::run_pipeline(&a.into())?, json),
         Command::Align(a) => output::print(&commands::align(&a.into())?, json),
         Command::Sensitivity(a) => output::print(&commands::sensitivity(&a.into())?, json),
-        Command::Bench(a) => commands::bench(&a.into(), json),
         Command::ServeEnv(a) => commands::serve_env(&a.into()),
     }
 }
@@ -35,14 +34,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
 /// Whether the command renders or trains: those stop cleanly on Ctrl-C and
 /// SIGTERM; the others keep the signals' default action.
 fn is_long(command: &Command) -> bool {
-    matches!(
-        command,
-        Command::Render(_)
-            | Command::Generate(_)
-            | Command::Sensitivity(_)
-            | Command::Align(_)
-            | Command::Bench(_)
-    ) || is_training(command)
+    matches!(command, Command::Render(_) | Command::Generate(_) | Command::Sensitivity(_) | Command::Align(_))
+        || is_training(command)
 }
 
 #[cfg(feature = "rl")]

@@ -11,7 +11,7 @@
 //! The mean is taken in linear light and given back in 8-bit sRGB levels:
 //! Monte-Carlo noise is unbiased in linear light, so a 16-sample render and
 //! a converged micrograph of one scene have the same mean via, where their
-//! mean sRGB levels differ (the sRGB curve is concave: BENCHMARKS, "Fireflies
+//! mean sRGB levels differ (the sRGB curve is concave: the benchmarks diary (docs/notebook), "Fireflies
 //! at 16 samples").
 
 use image::{GrayImage, RgbImage};

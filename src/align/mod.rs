@@ -6,12 +6,16 @@
 //! - [`search`]: the one loop that renders for an optimiser, and the
 //!   re-scoring of its last bests at other seeds;
 //! - [`refine`]: Levenberg–Marquardt on the features (`--method lm`, `--refine`);
-//! - [`jacobian`], [`identify`], [`recovery`]: finite differences, what a view
-//!   identifies, and the errors against a known truth.
+//! - [`jacobian`], [`identify`], [`analysis`], [`recovery`]: finite
+//!   differences, what a view identifies (and its profiles), and the errors
+//!   against a known truth;
+//! - [`driver`]: the black-box methods (CMA-ES, random search, LM) run for a budget.
 //!
 //! It renders through [`crate::twin::Renderer`] and knows nothing of PPO: the
 //! learned methods (`rl`) score renders with these objectives.
 
+pub mod analysis;
+pub mod driver;
 pub mod identify;
 pub mod jacobian;
 pub mod mean_via;
@@ -21,5 +25,21 @@ pub mod recovery;
 pub mod refine;
 pub mod search;
 
+pub use driver::{BlackBox, Method};
 pub use objective::{score, Objective, ObjectiveError, Reward, Scored};
 pub use recovery::Recovery;
+
+use crate::twin::{ImageError, ParamError, TwinError};
+
+/// Why an alignment step failed: a render, an objective, or a parameter.
+#[derive(Debug, thiserror::Error)]
+pub enum AlignError {
+    #[error(transparent)]
+    Twin(#[from] TwinError),
+    #[error(transparent)]
+    Objective(#[from] ObjectiveError),
+    #[error(transparent)]
+    Param(#[from] ParamError),
+    #[error(transparent)]
+    Image(#[from] ImageError),
+}

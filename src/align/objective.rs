@@ -6,7 +6,7 @@
 //! the geometry only), `blocks` compares a 16 × 12 grid of mean colours,
 //! `combined` adds the two, and `vias` compares the mean via (the 48 vias'
 //! cells stacked, [`super::mean_via`]) pixel by pixel. `tgv-twin sensitivity` measures what each one
-//! identifies; BENCHMARKS records the choice.
+//! identifies.
 //!
 //! Every distance D has a "whitened" feature vector φ with
 //! D(render) ≈ ½‖φ(render) − φ(target)‖² near the target, which the

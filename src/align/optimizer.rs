@@ -85,7 +85,7 @@ pub struct CmaEs {
 /// target 0 (`vias-exposure` at 256 × 192, 16 spp) the best of 1,000 renders
 /// was one of the first generation's, 17 % off, where the truth scores
 /// 0.80 × it: the runs after it, from uniform points, never came back to its
-/// basin (BENCHMARKS, "Local restarts"). Until it first stagnates it is plain
+/// basin (the benchmarks diary (docs/notebook), "Local restarts"). Until it first stagnates it is plain
 /// CMA-ES.
 pub struct RestartingCmaEs {
     run: CmaEs,

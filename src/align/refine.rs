@@ -1,6 +1,6 @@
 //! Multi-fidelity alignment's second stage: a search's best, refined at a
 //! costlier render setting where the view identifies more parameters
-//! (BENCHMARKS.md, "What a top view identifies": 6 of 10 at 256 × 192 and
+//! (the benchmarks diary (docs/notebook), "What a top view identifies": 6 of 10 at 256 × 192 and
 //! 64 spp under the regions reward, 1 at the search's 128 × 96 and 16 spp).
 //!
 //! Near the target an objective's distance is ½‖φ(u) − φ_t‖² in its whitened
@@ -21,7 +21,7 @@
 //! and not by their noise; each fresh linearisation takes the next pair of
 //! seeds and re-scores the best point there, so that the steps answer to
 //! the expected distance rather than to one seed's noise, which a single
-//! seed lets the refinement settle on (BENCHMARKS.md, "The objective around
+//! seed lets the refinement settle on (the benchmarks diary (docs/notebook), "The objective around
 //! the truth": 0.0509 on its seed, 0.0598 at others).
 
 use std::path::PathBuf;

@@ -51,7 +51,7 @@ pub struct Verified {
 /// The seeds of the search's renders start here, one of its own each: with
 /// one seed for every render, a search minimises the distance plus that
 /// seed's frozen noise field, whose minimum is not the distance's (measured:
-/// BENCHMARKS.md, "Fresh seeds"). Far from the bench's target seeds
+/// the benchmarks diary (docs/notebook), "Fresh seeds"). Far from the bench's target seeds
 /// (1000 + k, 1500 + k) and from [`VERIFY_SEEDS`].
 const SEARCH_SEEDS: u64 = 100_000;
 /// The seeds at which a search's last new bests, and [`distance_at`]'s

@@ -4,8 +4,9 @@
 use std::path::PathBuf;
 
 use clap::Args;
+use tgv_twin::align::Method;
 use tgv_twin::align::Reward;
-use tgv_twin::commands::{self, Method, PolicyStart};
+use tgv_twin::commands::{self, PolicyStart};
 use tgv_twin::twin::Pin;
 
 use super::backend::{BackendArgs, SceneArgs};

@@ -20,7 +20,7 @@ use tgv_twin::reconstruct::{self, Model1Options, Model2Options, ReconstructOptio
 pub use align::{AlignArgs, SensitivityArgs};
 #[cfg(feature = "rl")]
 pub use train::{CompareArgs, RunArgs, TrainArgs};
-pub use twin::{BenchArgs, DatasetCommand, GenerateArgs, RenderArgs, ServeEnvArgs};
+pub use twin::{DatasetCommand, GenerateArgs, RenderArgs, ServeEnvArgs};
 
 /// Metrology of through-glass vias from point clouds, and a Blender digital twin.
 ///
@@ -106,10 +106,6 @@ pub enum Command {
     /// Example: tgv-twin template --waist-ratio 0.4 --out via.step
     #[command(allow_negative_numbers = true)]
     Template(TemplateArgs),
-    /// Measure the figures of BENCHMARKS.md and print them with the machine.
-    ///
-    /// Build with --release first (scripts/bench does). Example: tgv-twin bench --repeats 5
-    Bench(BenchArgs),
     /// Compare runs against the target: KL bar chart (Fig. 5), histogram
     /// overlays, an image strip, JSON; optionally random search and CMA-ES at a
     /// render budget, with a best-KL-so-far figure against PPO's.

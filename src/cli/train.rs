@@ -38,9 +38,7 @@ pub struct TrainArgs {
     /// PPO's settings stay the run's: of PPO's flags only --lr may be given.
     #[arg(long)]
     resume: Option<PathBuf>,
-    /// Environment steps (renders) to train for (default 10,000; for a new
-    /// --conditioned run that clones, 0: the cloned policy alone, as PPO on
-    /// top has not improved it yet, BENCHMARKS "Behaviour cloning from the bank").
+    /// Environment steps (renders) to train for (default 10,000; a new --conditioned run that clones: 0).
     #[arg(long)]
     steps: Option<u64>,
     /// Blender workers = parallel environments.
@@ -69,10 +67,7 @@ pub struct TrainArgs {
     /// parameters by steps (no --target).
     #[arg(long, conflicts_with_all = ["target", "target_params", "resume"])]
     conditioned: bool,
-    /// Targets in a conditioned run's bank, rendered at each stage's start
-    /// (one render each; default 1,024, on a resume the run's). Behaviour
-    /// cloning learns from them: cloned from 1,024, a policy's best KL in 32
-    /// renders is half what 256 give (BENCHMARKS, "Behaviour cloning from the bank").
+    /// Targets in a conditioned run's bank, rendered at each stage's start (default 1,024; a resume: the run's).
     #[arg(long, requires = "bank_owner")]
     bank: Option<usize>,
     /// Seeds the bank's parameters, drawn from the middle 80 % of each range
@@ -83,18 +78,10 @@ pub struct TrainArgs {
     /// (A run's policy acts in its steps: a resume keeps it.)
     #[arg(long, default_value_t = Conditioning::default().step_size, requires = "conditioned", conflicts_with = "resume")]
     step_size: f64,
-    /// Epochs of behaviour cloning before the stage's first rollout: the
-    /// policy's mean is fitted to the moves between the bank's renders (known
-    /// parameters, no render more), its std set to the fit's spread on
-    /// held-out targets (--log-std-init then only starts the fit), and PPO
-    /// goes on from there. A new
-    /// conditioned run's default is 10; 0: PPO from a fresh policy. On a
-    /// resume, given, it clones the run's policy again on this stage's bank
-    /// (transfer: the calibrated scene's bank can then be small, BENCHMARKS
-    /// "Transfer by cloning"); not given, PPO goes on. With --steps 0 (the
-    /// default when a stage clones) the cloned policy alone; PPO on top has
-    /// not improved it yet: with --steps N give it --lr 3e-5 --target-kl 0.01,
-    /// as the default rate undoes the cloning.
+    /// Epochs of behaviour cloning on the bank before the first rollout (new conditioned run: 10; 0: none).
+    ///
+    /// On a resume it clones the run's policy again on this stage's bank
+    /// (docs/commands.md, "Transfer"); not given, PPO goes on.
     #[arg(long, requires = "bank_owner")]
     clone_epochs: Option<usize>,
     /// Adam's rate for the behaviour cloning (default 1e-3).

@@ -3,10 +3,9 @@
 use std::path::PathBuf;
 
 use super::backend::{BackendArgs, SceneArgs};
-use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::{Args, Subcommand};
 use tgv_twin::align::Reward;
-use tgv_twin::commands::{self, BenchSection, RecoveryRun};
+use tgv_twin::commands;
 
 #[derive(Args)]
 pub struct RenderArgs {
@@ -70,83 +69,6 @@ pub(super) fn parse_reward(s: &str) -> Result<Reward, String> {
 }
 
 #[derive(Args)]
-pub struct BenchArgs {
-    /// Runs per figure; the median is reported.
-    #[arg(long, default_value_t = 5)]
-    repeats: usize,
-    /// Scratch folder for the files it writes and reads.
-    #[arg(long, default_value = "target/bench")]
-    dir: PathBuf,
-    /// Blender for the digital-twin figures: a Blender executable or a Python with the bpy
-    /// module (default: TGV_BLENDER, else `blender`).
-    #[arg(long)]
-    blender: Option<PathBuf>,
-    /// Leave out the figures that need Blender.
-    #[arg(long)]
-    skip_twin: bool,
-    /// Sections to run (default: all but alignment, recovery, array, conditioned and transfer,
-    /// which take minutes to an hour, open3d, which needs `TGV_WITH_OPEN3D=1 scripts/setup`,
-    /// and sb3, which needs `TGV_WITH_SB3=1 scripts/setup`).
-    #[arg(long, value_delimiter = ',', value_parser = bench_section())]
-    only: Vec<BenchSection>,
-    /// The recovery section's searches (default: all; each is about 25 minutes here at 16 samples and
-    /// 128 × 96, a refined one about 110).
-    #[arg(long, value_delimiter = ',', value_parser = recovery_run())]
-    recovery_runs: Vec<RecoveryRun>,
-    /// The recovery section's search samples per pixel; its targets get 4× as many (at 64,
-    /// a search costs about 4× the 16's, and the objective ranks the truth first where at 16 it
-    /// prefers other scenes: BENCHMARKS.md, "Recovery at 64 samples").
-    #[arg(long, default_value_t = commands::RECOVERY_SEARCH_SAMPLES,
-          value_parser = clap::value_parser!(u32).range(1..))]
-    recovery_samples: u32,
-    /// The recovery section's search size, as 256x192 (default 128x96; its targets are rendered
-    /// at this size too, the full-size check at the scene's own 256 × 192). At 256 × 192 and 16
-    /// samples a render costs about what one at 128 × 96 and 64 does, and the view resolves more
-    /// (BENCHMARKS.md, "What a top view identifies").
-    #[arg(long, value_parser = parse_search_size)]
-    recovery_size: Option<[u32; 2]>,
-    /// How many of the recovery section's targets (the first of its draw; the issue asks 5, each
-    /// about 15 minutes here at 16 samples, over 30 at 64). Each target's errors are logged as it ends.
-    #[arg(long, default_value_t = commands::RECOVERY_TARGETS,
-          value_parser = clap::value_parser!(u64).range(1..).map(|n| n as usize))]
-    recovery_targets: usize,
-}
-
-/// `--recovery-runs`' values: the bench's names for its searches.
-fn recovery_run() -> impl TypedValueParser<Value = RecoveryRun> {
-    PossibleValuesParser::new(RecoveryRun::ALL.map(|(name, _)| name)).map(|name| {
-        RecoveryRun::ALL.into_iter().find(|(n, _)| *n == name).expect("one of the possible values").1
-    })
-}
-
-/// `--only`'s values: the library's section names, the one list of them.
-fn bench_section() -> impl TypedValueParser<Value = BenchSection> {
-    PossibleValuesParser::new(BenchSection::ALL.map(BenchSection::name))
-        .map(|name| BenchSection::from_name(&name).expect("one of the possible values"))
-}
-
-impl From<BenchArgs> for commands::BenchOptions {
-    fn from(a: BenchArgs) -> Self {
-        Self {
-            dir: a.dir,
-            repeats: a.repeats,
-            blender: (!a.skip_twin).then(|| tgv_twin::twin::resolve_blender(a.blender.as_deref())),
-            sections: if a.only.is_empty() { BenchSection::default_set() } else { a.only },
-            recovery_runs: if a.recovery_runs.is_empty() {
-                RecoveryRun::ALL.map(|(_, run)| run).into()
-            } else {
-                a.recovery_runs
-            },
-            recovery_search: commands::RecoverySearch {
-                size: a.recovery_size.map_or(commands::RECOVERY_SEARCH_SIZE, |[w, h]| (w, h)),
-                samples: a.recovery_samples,
-            },
-            recovery_targets: a.recovery_targets,
-        }
-    }
-}
-
-#[derive(Args)]
 pub struct GenerateArgs {
     /// The training run whose best parameters the images vary around.
     #[arg(long, conflicts_with_all = ["params", "scene", "mesh"])]
@@ -179,7 +101,7 @@ pub struct GenerateArgs {
     #[arg(long, default_value_t = 1)]
     workers: usize,
     /// Samples per pixel (default: the scene's, at least 64: fewer leave
-    /// fireflies; BENCHMARKS.md gives what 32 and 64 cost).
+    /// fireflies).
     #[arg(long)]
     samples: Option<u32>,
     /// Image size, as 512x384 (default, or 0x0: the scene's).
@@ -238,14 +160,6 @@ pub(super) fn parse_resolution(s: &str) -> Result<[u32; 2], String> {
         return Err(bad());
     }
     Ok([w, h])
-}
-
-/// A search's render size: [`parse_resolution`]'s, but never the scene's own (0x0).
-fn parse_search_size(s: &str) -> Result<[u32; 2], String> {
-    parse_resolution(s)
-        .ok()
-        .filter(|[w, _]| *w > 0)
-        .ok_or_else(|| format!("{s}: expected WIDTHxHEIGHT in pixels, as 256x192"))
 }
 
 impl From<GenerateArgs> for commands::GenerateOptions {

@@ -7,7 +7,6 @@
 
 use std::fmt;
 use std::path::{Path, PathBuf};
-use std::str::FromStr;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
@@ -20,9 +19,9 @@ use super::twin::{
     mesh_or_paper_via, pinned_spec, read_params, scene_at_size, search_scene, strip_images, write_pinned,
 };
 use crate::align::identify::TOLERANCE;
-use crate::align::optimizer::{Optimizer, RandomSearch, RestartingCmaEs};
 use crate::align::refine::{Limits, Refinement};
-use crate::align::search::{run_search, SearchResult};
+use crate::align::search::SearchResult;
+use crate::align::Method;
 use crate::align::{Objective, Recovery, Reward};
 use crate::io_util::write_atomically;
 use crate::report::figure::{LineChart, Mark, Series};
@@ -32,50 +31,9 @@ use crate::rl::{Ppo, RlError, TgvTwinEnv, TwinEnvOptions};
 use crate::twin::TwinError;
 use crate::twin::{self, load_rgb, Histogram, Physical, RenderJob, Renderer, RendererOptions, Timeouts};
 
-/// How the parameters are searched.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Method {
-    CmaEs,
-    Random,
-    /// Levenberg–Marquardt from the scene's defaults on the reward's
-    /// whitened features, at the search's setting ([`crate::align::refine`]).
-    Lm,
-    Ppo,
-    /// A policy trained with `train --conditioned`, rolled on the target.
-    Policy,
-}
-
-impl Method {
-    pub const ALL: [Method; 5] = [Method::CmaEs, Method::Random, Method::Lm, Method::Ppo, Method::Policy];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Method::CmaEs => "cma-es",
-            Method::Random => "random",
-            Method::Lm => "lm",
-            Method::Ppo => "ppo",
-            Method::Policy => "policy",
-        }
-    }
-}
-
-impl FromStr for Method {
-    type Err = String;
-
-    fn from_str(s: &str) -> Result<Self, String> {
-        Self::ALL.into_iter().find(|m| m.name() == s).ok_or_else(|| {
-            let known: Vec<&str> = Self::ALL.iter().map(|m| m.name()).collect();
-            format!("unknown method {s:?}: one of {}", known.join(", "))
-        })
-    }
-}
-
 /// The reward `align` uses unless told: the one that identifies the most
-/// parameters in `tgv-twin sensitivity` (BENCHMARKS.md, "What a top view identifies").
+/// parameters in `tgv-twin sensitivity` (the benchmarks diary (docs/notebook), "What a top view identifies").
 pub const DEFAULT_REWARD: Reward = Reward::Regions;
-/// CMA-ES's initial step size in action units (the box is [-1, 1]).
-pub const CMA_SIGMA: f64 = 0.4;
 
 #[derive(Debug, Clone)]
 pub struct AlignOptions {
@@ -326,7 +284,7 @@ impl fmt::Display for AlignReport {
                 f,
                 "  (the analysis is local and linear: what the view resolves around this point, not that the \
                  search reached the truth, and a curved valley can make up for a move it calls resolvable: \
-                 `sensitivity --params best_params.json --profile-budget N` checks; BENCHMARKS.md, \"Profiles\")"
+                 `sensitivity --params best_params.json --profile-budget N` checks; docs/notebook, \"Profiles\")"
             )?;
         }
         write!(
@@ -343,11 +301,12 @@ fn check(opts: &AlignOptions, scene: &Path, spec: &twin::SceneSpec) -> Result<()
     if opts.budget == 0 {
         bail!("--budget 0: give the number of renders the search may make (at least 1)");
     }
-    let first = crate::align::refine::fresh_iteration_renders(spec.parameters.len());
-    if opts.method == Method::Lm && opts.budget < first {
+    let first = opts.method.min_budget(spec.parameters.len());
+    if opts.budget < first {
         bail!(
-            "--method lm --budget {}: its first iteration takes up to {first} renders with {} parameters \
+            "--method {} --budget {}: its first iteration takes up to {first} renders with {} parameters \
              (2n + 2 finite differences and its candidates); give at least {first}",
+            opts.method.name(),
             opts.budget,
             spec.parameters.len()
         );
@@ -358,7 +317,7 @@ fn check(opts: &AlignOptions, scene: &Path, spec: &twin::SceneSpec) -> Result<()
             opts.refine_samples
         );
     }
-    if matches!(opts.method, Method::Ppo | Method::Policy) && !cfg!(feature = "rl") {
+    if opts.method.needs_rl() && !cfg!(feature = "rl") {
         bail!("--method {} {}", opts.method.name(), super::NEEDS_RL);
     }
     match (opts.method, &opts.policy) {
@@ -386,7 +345,7 @@ fn check(opts: &AlignOptions, scene: &Path, spec: &twin::SceneSpec) -> Result<()
             if scenes_differ(&info.scene, scene) == Some(true) {
                 tracing::warn!(
                     "{}: the policy was trained in {}, not in this scene: from the shipped to the \
-                     calibrated pitch it aligned as well as a clone made there (BENCHMARKS.md, \"Transfer \
+                     calibrated pitch it aligned as well as a clone made there (docs/notebook, \"Transfer \
                      by cloning\"); where the scenes differ more, `train --resume {} --scene {} --bank 128 \
                      --clone-epochs 10 --clone-lr 1e-4` clones it again on this scene's bank",
                     run.display(),
@@ -570,7 +529,8 @@ fn warn_if_averaged_down(opts: &AlignOptions, search: (u32, u32)) -> Result<()> 
     Ok(())
 }
 
-/// Runs `method` for `budget` renders; hands the renderer back.
+/// Runs `method` for `budget` renders; hands the renderer back. The
+/// black-box methods are alignment's; the learned ones PPO's.
 pub(crate) fn search(
     method: Method,
     renderer: Renderer,
@@ -578,60 +538,14 @@ pub(crate) fn search(
     budget: usize,
     seed: u64,
 ) -> Result<(SearchResult, Renderer)> {
-    let scene = renderer.scene();
-    // Every method starts where PPO does: at the scene's defaults.
-    let start = scene.action_from_physical(&scene.defaults())?;
-    let cma = RestartingCmaEs::new(&start, CMA_SIGMA, seed);
-    // Random search's batches are as large as CMA-ES's population.
-    let mut optimizer: Box<dyn Optimizer> = match method {
-        Method::Random => Box::new(RandomSearch::new(scene.action_dim(), cma.population(), seed)),
-        Method::CmaEs => Box::new(cma),
-        Method::Lm => return lm_search(renderer, objective, budget),
+    match method.black_box() {
+        Some(b) => Ok(crate::align::driver::search(b, renderer, objective, budget, seed)?),
         #[cfg(feature = "rl")]
-        Method::Ppo => return ppo_search(renderer, objective, budget, seed),
+        None if method == Method::Ppo => ppo_search(renderer, objective, budget, seed),
         #[cfg(not(feature = "rl"))]
-        Method::Ppo => bail!("--method ppo {}", super::NEEDS_RL),
-        Method::Policy => bail!("--method policy rolls a trained policy: `align --policy RUN`"),
-    };
-    let found = run_search(optimizer.as_mut(), &renderer, objective, budget)?;
-    Ok((found, renderer))
-}
-
-/// Levenberg–Marquardt from the scene's defaults for `budget` renders, its
-/// last accepted points then re-scored at the verification seeds as a
-/// search's last new bests are ([`crate::align::search::verify`]). On `combined`,
-/// where CMA-ES ends in a valley beside the truth's, LM's descent from the
-/// defaults reaches lower (BENCHMARKS.md, "Levenberg–Marquardt from the defaults").
-fn lm_search(renderer: Renderer, objective: &Objective, budget: usize) -> Result<(SearchResult, Renderer)> {
-    let start = renderer.scene().defaults();
-    let (renders, candidates) = crate::align::search::split_for_verification(budget);
-    let refined = crate::align::refine::refine(&renderer, objective, &start, Limits::renders(renders, STEP))?;
-    // Every iteration that lowered the distance at its seed is a new best.
-    let improvements = refined
-        .iterations
-        .iter()
-        .filter(|i| i.damping.is_some())
-        .map(|i| (i.renders, i.distance, i.params.clone()))
-        .collect();
-    let mut found = SearchResult {
-        method: "Levenberg–Marquardt".into(),
-        reward: objective.reward(),
-        renders: refined.renders,
-        best_kl: refined.best_distance,
-        best_params: refined.best_params,
-        best_image: refined.best_image,
-        // From the start's own render (the first of its finite differences).
-        best_so_far: std::iter::once((1, refined.start_distance))
-            .chain(refined.iterations.iter().map(|i| (i.renders, i.distance)))
-            .collect(),
-        improvements,
-        verification: Vec::new(),
-        interrupted: refined.interrupted,
-    };
-    if candidates > 0 && !found.interrupted {
-        crate::align::search::verify(&renderer, objective, &mut found, candidates)?;
+        None if method == Method::Ppo => bail!("--method ppo {}", super::NEEDS_RL),
+        None => bail!("--method policy rolls a trained policy: `align --policy RUN`"),
     }
-    Ok((found, renderer))
 }
 
 /// PPO from scratch with `run`'s settings for the twin, for `budget` renders.

@@ -96,7 +96,7 @@ pub fn reconstruct_array(
         stats,
         vias: rows,
         files: names.iter().map(|n| req.out.join(n).display().to_string()).collect(),
-        peak_memory_gib: super::bench::peak_memory_gib(),
+        peak_memory_gib: crate::machine::peak_memory_gib(),
     };
     crate::io_util::write_atomically(&dir.join(names[1]), |w| {
         serde_json::to_writer_pretty(&mut *w, &report)?;

@@ -9,8 +9,9 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
-use super::align::{search, Method};
+use super::align::search;
 use crate::align::search::SearchResult;
+use crate::align::Method;
 use crate::io_util::write_atomically;
 use crate::report::figure::{BarChart, LineChart, Mark, Series};
 use crate::rl::run::{sha256_file, RunDir};

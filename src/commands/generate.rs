@@ -91,7 +91,7 @@ pub struct GenerateOptions {
 /// The fewest samples per pixel a dataset gets unless `samples` says
 /// otherwise: a dataset is what its users keep, and at 16 (the shipped
 /// scenes' search samples) a 512 × 384 image has 4,527 fireflies per megapixel, at 64 it has 56
-/// (BENCHMARKS, "Inspection datasets"), for 3.5 × the render time.
+/// (the benchmarks diary (docs/notebook), "Inspection datasets"), for 3.5 × the render time.
 pub const DATASET_SAMPLES: u32 = 64;
 
 /// One line of `params.jsonl`.
@@ -313,14 +313,14 @@ fn note_build(out: &Path, builds: &mut Vec<String>, aligned: Option<&str>, rende
     if let Some(a) = aligned.filter(|a| a != build) {
         tracing::warn!(
             "the parameters were aligned with Blender {a}, these images are rendered by {build}: the two render \
-             the same parameters differently (BENCHMARKS.md, runtimes; a build without \"(surface/…)\" had \
+             the same parameters differently (BENCHMARKS.md, \"One twin, two runtimes\"; a build without \"(surface/…)\" had \
              the Principled materials)"
         );
     }
     if !builds.is_empty() && !builds.contains(build) {
         tracing::warn!(
             "{}: its images so far were rendered by Blender {}, these by {build}: the two render the same scene \
-             differently (BENCHMARKS.md, runtimes)",
+             differently (BENCHMARKS.md, \"One twin, two runtimes\")",
             out.display(),
             builds.join(", ")
         );

@@ -7,7 +7,6 @@ pub const NEEDS_RL: &str = "needs PPO, and this tgv-twin was built without it (n
 
 mod align;
 mod array;
-mod bench;
 #[cfg(feature = "rl")]
 mod compare;
 mod dataset;
@@ -23,12 +22,8 @@ mod train;
 mod twin;
 mod via;
 
-pub use align::{align, AlignOptions, AlignReport, Method, PolicyStart, DEFAULT_REWARD};
+pub use align::{align, AlignOptions, AlignReport, PolicyStart, DEFAULT_REWARD};
 pub use array::{ArrayReport, ViaRow};
-pub use bench::{
-    bench, machine_description, BenchOptions, Figure, RecoveryRun, RecoverySearch, Section as BenchSection,
-    Target, RECOVERY_SEARCH_SAMPLES, RECOVERY_SEARCH_SIZE, RECOVERY_TARGETS,
-};
 #[cfg(feature = "rl")]
 pub use compare::{compare, CompareOptions, Comparison};
 pub use dataset::{merge, MergeOptions, MergeSummary};
@@ -43,6 +38,7 @@ pub use serve_env::{serve_env, ServeEnvOptions};
 pub use synth::{synth, template, AnalyticCds, SynthRequest, SynthSummary, TemplateRequest, TemplateSummary};
 #[cfg(feature = "rl")]
 pub use train::{train, twin_ppo, Restage, TrainOptions, TrainSummary};
+pub use twin::write_paper_via;
 pub use twin::{
     histogram, read_params, render, scene_at_size, search_scene, HistogramRequest, HistogramSummary,
     RenderRequest, RenderSummary,

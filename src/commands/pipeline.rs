@@ -10,11 +10,12 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
-use super::align::{align, AlignOptions, AlignReport, Method};
+use super::align::{align, AlignOptions, AlignReport};
 use super::compare::{compare, CompareOptions, Comparison};
 use super::generate::{generate, GenerateOptions};
 use super::train::{train, TrainOptions, TrainSummary};
 use super::twin::scene_at_size;
+use crate::align::Method;
 use crate::geometry::{SynthOptions, TgvParams};
 use crate::reconstruct::ReconstructOptions;
 use crate::rl::PpoConfig;

@@ -278,7 +278,7 @@ pub(crate) fn mesh_or_paper_via(mesh: Option<&Path>, dir: &Path) -> Result<PathB
 }
 
 /// Writes the paper's via as the twin's mesh (the default where none is given).
-pub(crate) fn write_paper_via(path: &Path) -> Result<()> {
+pub fn write_paper_via(path: &Path) -> Result<()> {
     template_mesh(&TgvProfile::new(TgvParams::default())?, 64, 8).write(path)?;
     Ok(())
 }

@@ -7,9 +7,9 @@ use std::path::Path;
 use image::{imageops, Rgb, RgbImage};
 use plotters::prelude::*;
 
-use crate::report::figure::{render_png, FigureError};
 use crate::dataset::coco::{self, CocoFile};
 use crate::dataset::Category;
+use crate::report::figure::{render_png, FigureError};
 use crate::twin::layout::id_of_pixel;
 
 const TILE: (u32, u32) = (400, 300);

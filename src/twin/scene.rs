@@ -90,7 +90,7 @@ pub struct RenderSpec {
     /// is given; absent: `samples`. Read in Rust only: those commands
     /// render from a copy of the scene at these samples, or name them in
     /// each job. The shipped scenes search at 16 and show at 64, where their
-    /// fireflies are gone (BENCHMARKS.md, "What a top view identifies").
+    /// fireflies are gone (the benchmarks diary (docs/notebook), "What a top view identifies").
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub search_samples: Option<u32>,
     pub seed: u64,

@@ -6,7 +6,7 @@
 //! points' second moments are summed per voxel in one pass, and each voxel's
 //! normal is that of its 3 × 3 × 3 block. At the paper's density a block holds
 //! some 60 points where a k-d tree's 12 nearest neighbours cost ten times as
-//! much to find (BENCHMARKS, "Model 1"). Where a block holds fewer than the
+//! much to find (the benchmarks diary (docs/notebook), "Model 1"). Where a block holds fewer than the
 //! asked-for neighbours (a sparse cloud, or a cell much finer than the
 //! spacing), those points fall back to the k nearest neighbours.
 

@@ -7,8 +7,8 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 
 use super::{median, median_of, peak_memory_gib, Figure, Target};
-use crate::commands;
-use crate::geometry::{
+use tgv_twin::commands;
+use tgv_twin::geometry::{
     read_cloud, synthesize, write_cloud, CloudFormat, SynthOptions, TgvParams, TgvProfile,
 };
 
@@ -49,7 +49,7 @@ fn default_cloud(dir: &Path) -> Result<PathBuf> {
 /// Reconstruction of the default cloud: Model 2 with its CDs (file reading
 /// excluded), Model 1 alone, and the whole `reconstruct` command in-process.
 pub fn bench_reconstruction(dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
-    use crate::reconstruct::{reconstruct, ReconstructOptions};
+    use tgv_twin::reconstruct::{reconstruct, ReconstructOptions};
     let ply = default_cloud(dir)?;
     let points = read_cloud(&ply)?;
     let model2_only = ReconstructOptions { skip_model1: true, ..Default::default() };
@@ -88,7 +88,7 @@ pub fn bench_reconstruction(dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
 /// Model 1 included, in a child process: wall time, the child's peak memory,
 /// and the worst error of any via's Model 2 diameter against its truth.
 pub fn bench_array(dir: &Path) -> Result<Vec<Figure>> {
-    use crate::geometry::{synthesize_array, ArrayLayout};
+    use tgv_twin::geometry::{synthesize_array, ArrayLayout};
     std::fs::create_dir_all(dir)?;
     let cloud = dir.join("array_8x6.ply");
     let layout = ArrayLayout { columns: 8, rows: 6, pitch: 150.0, waist_drift: 0.5 };
@@ -97,7 +97,7 @@ pub fn bench_array(dir: &Path) -> Result<Vec<Figure>> {
     drop(points);
     let out = dir.join("array_recon");
     let start = Instant::now();
-    let run = std::process::Command::new(std::env::current_exe()?)
+    let run = std::process::Command::new(super::tgv_twin_binary()?)
         .args(["reconstruct", &cloud.display().to_string(), "--out", &out.display().to_string(), "--json"])
         .output()
         .context("running tgv-twin reconstruct")?;
@@ -141,7 +141,7 @@ const UNCERTAINTY_SEEDS: u64 = 50;
 /// levels on the paper's sampling, one on a cloud without its end rings), and
 /// what the bootstrap costs.
 pub fn bench_uncertainty() -> Result<Vec<Figure>> {
-    use crate::reconstruct::{reconstruct, ReconstructOptions};
+    use tgv_twin::reconstruct::{reconstruct, ReconstructOptions};
     let params = TgvParams::default();
     let profile = TgvProfile::new(params)?;
     let truth =
@@ -195,7 +195,7 @@ const OPEN3D_BASELINE: &str = include_str!("../../../scripts/open3d_baseline.py"
 /// `repeats`. The Python is TGV_OPEN3D_PYTHON, else `.venv-open3d/bin/python`
 /// (`TGV_WITH_OPEN3D=1 scripts/setup` installs it).
 pub fn bench_open3d(dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
-    use crate::reconstruct::ReconstructOptions;
+    use tgv_twin::reconstruct::ReconstructOptions;
     let python = std::env::var_os("TGV_OPEN3D_PYTHON")
         .map_or_else(|| PathBuf::from(".venv-open3d/bin/python"), PathBuf::from);
     anyhow::ensure!(

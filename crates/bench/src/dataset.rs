@@ -8,9 +8,9 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 
 use super::{Figure, Target};
-use crate::commands::{self, GenerateOptions, GenerateSummary, MergeOptions, Shard};
-use crate::geometry::{TgvParams, TgvProfile};
-use crate::twin::{load_rgb, RenderJob, Renderer, RendererOptions};
+use tgv_twin::commands::{self, GenerateOptions, GenerateSummary, MergeOptions, Shard};
+use tgv_twin::geometry::{TgvParams, TgvProfile};
+use tgv_twin::twin::{load_rgb, RenderJob, Renderer, RendererOptions};
 
 /// Images per measured dataset.
 const IMAGES: usize = 3;
@@ -76,13 +76,13 @@ pub fn bench_dataset(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     std::fs::create_dir_all(&dir)?;
     let dir = dir.canonicalize()?;
     let mesh = dir.join("via.obj");
-    crate::geometry::template_mesh(&TgvProfile::new(TgvParams::default())?, 64, 8).write(&mesh)?;
+    tgv_twin::geometry::template_mesh(&TgvProfile::new(TgvParams::default())?, 64, 8).write(&mesh)?;
     let params = dir.join("params.json");
     std::fs::write(&params, r#"{"sun_energy": 6.0}"#)?;
     let base = GenerateOptions {
         params: Some(params),
         mesh: Some(mesh.clone()),
-        spec: Some(crate::twin::shipped("scenes/inspection_dataset.json")),
+        spec: Some(tgv_twin::twin::shipped("scenes/inspection_dataset.json")),
         count: IMAGES,
         jitter: 0.05,
         workers: 1,
@@ -146,7 +146,7 @@ fn setting_figures(setting: &str, s: &GenerateSummary, out: &Path) -> Result<Vec
 /// (16), with indirect light clamped at 5 (the shipped scenes' former
 /// setting) and as shipped now.
 fn firefly_before_after(blender: &Path, dir: &Path, mesh: &Path) -> Result<Vec<Figure>> {
-    let scene = crate::twin::default_scene();
+    let scene = tgv_twin::twin::default_scene();
     let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&scene)?)?;
     let now = v["render"]["clamp_indirect"].as_f64().unwrap_or(f64::NAN);
     v["render"]["clamp_indirect"] = 5.0.into();

@@ -9,12 +9,13 @@ use rand::{Rng, SeedableRng};
 
 use super::twin::fixture;
 use super::{Figure, Target};
-use crate::align::{Recovery, Reward};
-use crate::commands::{self, AlignOptions, Method, PolicyStart};
-use crate::report::figure::BarChart;
-use crate::rl::run::Conditioning;
-use crate::rl::PpoConfig;
-use crate::twin::{Physical, RenderJob, Renderer, RendererOptions, SceneSpec, Timeouts};
+use tgv_twin::align::Method;
+use tgv_twin::align::{Recovery, Reward};
+use tgv_twin::commands::{self, AlignOptions, PolicyStart};
+use tgv_twin::report::figure::BarChart;
+use tgv_twin::rl::run::Conditioning;
+use tgv_twin::rl::PpoConfig;
+use tgv_twin::twin::{Physical, RenderJob, Renderer, RendererOptions, SceneSpec, Timeouts};
 
 /// Training steps of the conditioned policy.
 const TRAIN_STEPS: u64 = 4096;
@@ -236,7 +237,7 @@ pub fn bench_transfer(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     let _ = std::fs::remove_dir_all(dir.join("transfer"));
     let (dir, mesh, _, scene) = fixture(&dir.join("transfer"))?;
     let calibrated = commands::scene_at_size(
-        &crate::twin::shipped("scenes/tgv_array_8x6_calibrated.json"),
+        &tgv_twin::twin::shipped("scenes/tgv_array_8x6_calibrated.json"),
         &dir.join("scenes"),
         (128, 96),
         4,

@@ -13,8 +13,8 @@ use base64::Engine;
 
 use super::twin::fixture;
 use super::{Figure, Target};
-use crate::commands;
-use crate::twin::{Backend, RenderJob, Renderer, RendererOptions, SceneSpec, WorkerLine};
+use tgv_twin::commands;
+use tgv_twin::twin::{Backend, RenderJob, Renderer, RendererOptions, SceneSpec, WorkerLine};
 
 /// Two worker lines that start `blender` in `dir/host/home`, with a copy of
 /// this install's worker scripts, one Cycles thread each.
@@ -23,7 +23,7 @@ fn private_host(blender: &Path, dir: &Path) -> Result<Backend> {
     let scripts = host.join("blender_scripts");
     std::fs::create_dir_all(&scripts)?;
     std::fs::create_dir_all(host.join("home"))?;
-    let shipped = crate::twin::worker_script().parent().map(Path::to_path_buf).unwrap_or_default();
+    let shipped = tgv_twin::twin::worker_script().parent().map(Path::to_path_buf).unwrap_or_default();
     for entry in std::fs::read_dir(&shipped)? {
         let path = entry?.path();
         if path.extension().is_some_and(|e| e == "py") {
@@ -107,11 +107,11 @@ pub fn bench_workers(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     ));
 
     // `generate` at the shipped scene's size, with masks and ID passes.
-    let spec = crate::twin::shipped("scenes/inspection_dataset.json");
+    let spec = tgv_twin::twin::shipped("scenes/inspection_dataset.json");
     let defaults = dir.join("params.json");
     std::fs::write(&defaults, "{}")?;
     // The scene's search samples, not a dataset's default: the figures are of the workers.
-    let samples = Some(crate::twin::SceneSpec::load(&scene_default)?.render.search_samples());
+    let samples = Some(tgv_twin::twin::SceneSpec::load(&scene_default)?.render.search_samples());
     let images = rates(
         |backend, round| {
             let s = commands::generate(&commands::GenerateOptions {
@@ -162,7 +162,7 @@ fn training(blender: &Path, dir: &Path, mesh: &Path, scene: &Path, remote: &Back
                 out: Some(dir.join(format!("train-{}-{round}", backend.workers.len()))),
                 steps: 128,
                 workers: Some(2),
-                ppo: crate::rl::PpoConfig { n_steps: 32, ..Default::default() },
+                ppo: tgv_twin::rl::PpoConfig { n_steps: 32, ..Default::default() },
                 ..Default::default()
             })?;
             Ok((s.steps_this_stage as f64, s.wall_seconds))
@@ -190,7 +190,7 @@ fn inline_cost(sizes: &[u64], dir: &Path) -> Result<Vec<Figure>> {
     let start = Instant::now();
     for _ in 0..n {
         let decoded = base64::engine::general_purpose::STANDARD.decode(&text)?;
-        crate::io_util::write_atomically(&path, |w| std::io::Write::write_all(w, &decoded))?;
+        tgv_metrology::io_util::write_atomically(&path, |w| std::io::Write::write_all(w, &decoded))?;
     }
     Ok(vec![
         Figure {

@@ -13,13 +13,14 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::{leak, Figure, Target};
-use crate::align::identify::TOLERANCE;
-use crate::align::{Objective, Recovery, Reward};
-use crate::commands::align::{search, Method};
-use crate::commands::scene_at_size;
-use crate::commands::sensitivity::{analyse_at, STEP};
-use crate::report::figure::GroupedBars;
-use crate::twin::{load_rgb, Histogram, Physical, RenderJob, Renderer, RendererOptions, SceneSpec};
+use tgv_twin::align::analysis::{analyse_at, RewardAnalysis, STEP};
+use tgv_twin::align::driver::search;
+use tgv_twin::align::identify::TOLERANCE;
+use tgv_twin::align::Method;
+use tgv_twin::align::{Objective, Recovery, Reward};
+use tgv_twin::commands::scene_at_size;
+use tgv_twin::report::figure::GroupedBars;
+use tgv_twin::twin::{load_rgb, Histogram, Physical, RenderJob, Renderer, RendererOptions, SceneSpec};
 
 /// Targets (by default), their seed, and the search's size and (by default) samples.
 pub const TARGETS: usize = 5;
@@ -31,7 +32,7 @@ const TARGET_SAMPLES_OVER_SEARCH: u32 = 4;
 /// The budgets reported (the last is the search's length).
 const BUDGETS: [usize; 2] = [250, 1000];
 /// A refined run's second stage: the shipped scene's own size (256 × 192)
-/// at the samples where the view identifies the most (BENCHMARKS, "What a
+/// at the samples where the view identifies the most (the benchmarks diary (docs/notebook), "What a
 /// top view identifies"), for at most this many iterations: about the 104
 /// renders that 4 iterations cost when each linearised by finite differences
 /// (session 13), now that Broyden's updates make most cost 4.
@@ -60,7 +61,7 @@ pub struct RecoveryRun {
     method: Method,
     reward: Reward,
     /// Whether the search's best is then refined at the scene's own size
-    /// ([`crate::align::refine`], as `align --refine`).
+    /// ([`tgv_twin::align::refine`], as `align --refine`).
     refined: bool,
 }
 
@@ -201,7 +202,7 @@ struct Seen<'a> {
     renderer: &'a Renderer,
     mask: &'a image::GrayImage,
     target: image::RgbImage,
-    analyses: Vec<crate::commands::sensitivity::RewardAnalysis>,
+    analyses: Vec<RewardAnalysis>,
 }
 
 /// The recovery section: each of `runs` on each of the first `targets`
@@ -221,7 +222,7 @@ pub fn bench_recovery(
     let SearchSetting { size: search_size, samples: search_samples } = setting;
     let target_samples = TARGET_SAMPLES_OVER_SEARCH * search_samples;
     let (dir, mesh) = section_dir(dir, "recovery")?;
-    let full_scene = crate::twin::default_scene();
+    let full_scene = tgv_twin::twin::default_scene();
     let search_scene = scene_at_size(&full_scene, &dir, search_size, search_samples)?;
     let mut search_renderer = Renderer::start(
         &RendererOptions::new(blender, &search_scene, &mesh, &dir.join("search")).workers(2),
@@ -257,10 +258,13 @@ pub fn bench_recovery(
     // Each truth beside its target (search/target{k}.png), all first, so that
     // `align --target` by hand can be compared with it.
     for (k, truth) in truths.iter().enumerate() {
-        crate::io_util::write_atomically(&dir.join("search").join(format!("target{k}_params.json")), |w| {
-            serde_json::to_writer_pretty(&mut *w, truth)?;
-            std::io::Write::write_all(w, b"\n")
-        })?;
+        tgv_metrology::io_util::write_atomically(
+            &dir.join("search").join(format!("target{k}_params.json")),
+            |w| {
+                serde_json::to_writer_pretty(&mut *w, truth)?;
+                std::io::Write::write_all(w, b"\n")
+            },
+        )?;
     }
     for (k, truth) in truths.iter().enumerate() {
         let seed = 1000 + k as u64;
@@ -310,8 +314,13 @@ pub fn bench_recovery(
             let analysis =
                 &analyses.iter().find(|a| a.reward == last_reward).expect("analysed above").analysis;
             let objective = Objective::new(run.reward, &target, Some(mask.clone()), search_size)?;
-            let (found, back) =
-                search(run.method, search_renderer, &objective, *BUDGETS.last().unwrap(), k as u64)?;
+            let (found, back) = search(
+                run.method.black_box().expect("the bench searches with alignment's own methods"),
+                search_renderer,
+                &objective,
+                *BUDGETS.last().unwrap(),
+                k as u64,
+            )?;
             // Figures at fewer renders than their budgets say are not kept.
             if found.interrupted {
                 bail!(
@@ -335,11 +344,11 @@ pub fn bench_recovery(
                         Some(seen.mask.clone()),
                         seen.renderer.size(),
                     )?;
-                    let refined = crate::align::refine::refine(
+                    let refined = tgv_twin::align::refine::refine(
                         seen.renderer,
                         &objective,
                         &found.best_params,
-                        crate::align::refine::Limits::iterations(REFINE_ITERATIONS, STEP),
+                        tgv_twin::align::refine::Limits::iterations(REFINE_ITERATIONS, STEP),
                     )?;
                     if refined.interrupted {
                         bail!("interrupted: target {k}, {label}: the refinement stopped");
@@ -354,11 +363,11 @@ pub fn bench_recovery(
                         target: Target::None,
                     });
                     bests.push(refined.best_params.clone());
-                    let at_truth = crate::align::refine::distance_at(seen.renderer, &objective, truth)?;
+                    let at_truth = tgv_twin::align::refine::distance_at(seen.renderer, &objective, truth)?;
                     (at_truth, refined.best_distance, format!("256×192, {REFINE_SAMPLES} spp"))
                 }
                 _ => (
-                    crate::align::search::distance_at(&search_renderer, &objective, truth)?,
+                    tgv_twin::align::search::distance_at(&search_renderer, &objective, truth)?,
                     found.best_kl,
                     setting.to_string(),
                 ),
@@ -442,7 +451,7 @@ fn section_dir(dir: &Path, name: &str) -> Result<(std::path::PathBuf, std::path:
     std::fs::create_dir_all(&dir)?;
     let dir = dir.canonicalize()?;
     let mesh = dir.join("via.obj");
-    crate::commands::twin::write_paper_via(&mesh)?;
+    tgv_twin::commands::write_paper_via(&mesh)?;
     Ok((dir, mesh))
 }
 
@@ -459,7 +468,7 @@ pub fn bench_identify(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     for ((w, h), samples) in SETTINGS {
         let tag = format!("{w}x{h}-{samples}");
         std::fs::create_dir_all(dir.join(&tag))?;
-        let scene = scene_at_size(&crate::twin::default_scene(), &dir.join(&tag), (w, h), samples)?;
+        let scene = scene_at_size(&tgv_twin::twin::default_scene(), &dir.join(&tag), (w, h), samples)?;
         let renderer =
             Renderer::start(&RendererOptions::new(blender, &scene, &mesh, &dir.join(&tag)).workers(2))?;
         let mask = renderer.hole_mask()?;
@@ -511,7 +520,7 @@ const FIREFLY_LEVELS: u32 = 40;
 /// corners), so each render also counts its fireflies proper: pixels
 /// `FIREFLY_LEVELS` above the reference, per megapixel.
 fn firefly_share(blender: &Path, dir: &Path, mesh: &Path) -> Result<Vec<Figure>> {
-    let shipped = crate::twin::default_scene();
+    let shipped = tgv_twin::twin::default_scene();
     let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&shipped)?)?;
     v["render"]["sensor_noise"] = 0.0.into();
     let clean = dir.join("scene_no_camera_noise.json");

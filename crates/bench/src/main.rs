@@ -1,7 +1,8 @@
-//! `tgv-twin bench`: measures the figures BENCHMARKS.md records, and prints
-//! them with a description of the machine, so that anyone can rerun them.
-//! `metrology.rs` holds the sections without Blender, `twin.rs` those with,
-//! `training.rs` those that train PPO (the `rl` feature).
+//! `tgv-bench`: measures the figures BENCHMARKS.md records, and prints them
+//! with a description of the machine, so that anyone can rerun them. It is a
+//! crate of its own: the product (`tgv-twin`) holds the user's commands, this
+//! one the studies. `metrology.rs` holds the sections without Blender,
+//! `twin.rs` those with, `training.rs` those that train PPO (the `rl` feature).
 
 #[cfg(feature = "rl")]
 mod conditioned;
@@ -16,25 +17,146 @@ mod twin;
 mod workers;
 
 use std::path::{Path, PathBuf};
+use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::Result;
+use clap::builder::{PossibleValuesParser, TypedValueParser};
+use clap::Parser;
+use tgv_twin::machine::{machine_description, peak_memory_gib};
 
 #[cfg(feature = "rl")]
 use conditioned::{bench_conditioned, bench_transfer};
 use dataset::bench_dataset;
 use metrology::{bench_array, bench_geometry, bench_open3d, bench_reconstruction, bench_uncertainty};
-use recovery::{bench_identify, bench_recovery};
-pub use recovery::{
-    RecoveryRun, SearchSetting as RecoverySearch, SEARCH_SAMPLES as RECOVERY_SEARCH_SAMPLES,
-    SEARCH_SIZE as RECOVERY_SEARCH_SIZE, TARGETS as RECOVERY_TARGETS,
-};
+use recovery::{bench_identify, bench_recovery, RecoveryRun, SearchSetting};
 #[cfg(feature = "rl")]
 use sb3::bench_sb3_twin;
 #[cfg(feature = "rl")]
 use training::{bench_alignment, bench_pendulum, bench_training};
 use twin::{bench_faults, bench_landscape, bench_runtimes, bench_twin};
 use workers::bench_workers;
+
+/// Measures the figures of BENCHMARKS.md and prints them with the machine.
+///
+/// Build with --release first (scripts/bench does). Example: tgv-bench --only geometry --repeats 5
+#[derive(Parser)]
+#[command(name = "tgv-bench", version)]
+struct Args {
+    /// Runs per figure; the median is reported.
+    #[arg(long, default_value_t = 5)]
+    repeats: usize,
+    /// Scratch folder for the files it writes and reads.
+    #[arg(long, default_value = "target/bench")]
+    dir: PathBuf,
+    /// A Blender executable or a Python with the bpy module (default: TGV_BLENDER, else `blender`).
+    #[arg(long)]
+    blender: Option<PathBuf>,
+    /// Leave out the figures that need Blender.
+    #[arg(long)]
+    skip_twin: bool,
+    /// Sections to run, comma-separated (default: all but the long ones and those needing a venv).
+    #[arg(long, value_delimiter = ',', value_parser = section_parser())]
+    only: Vec<Section>,
+    /// The recovery section's searches, comma-separated (default: all).
+    #[arg(long, value_delimiter = ',', value_parser = recovery_run_parser())]
+    recovery_runs: Vec<RecoveryRun>,
+    /// The recovery section's search samples per pixel; its targets get 4× as many.
+    #[arg(long, default_value_t = recovery::SEARCH_SAMPLES, value_parser = clap::value_parser!(u32).range(1..))]
+    recovery_samples: u32,
+    /// The recovery section's search size, as 256x192 (default 128x96).
+    #[arg(long, value_parser = parse_search_size)]
+    recovery_size: Option<[u32; 2]>,
+    /// How many of the recovery section's targets (the first of its draw).
+    #[arg(long, default_value_t = recovery::TARGETS,
+          value_parser = clap::value_parser!(u64).range(1..).map(|n| n as usize))]
+    recovery_targets: usize,
+    /// Print each figure as one JSON line instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+/// `--recovery-runs`' values: the bench's names for its searches.
+fn recovery_run_parser() -> impl TypedValueParser<Value = RecoveryRun> {
+    PossibleValuesParser::new(RecoveryRun::ALL.map(|(name, _)| name)).map(|name| {
+        RecoveryRun::ALL.into_iter().find(|(n, _)| *n == name).expect("one of the possible values").1
+    })
+}
+
+/// `--only`'s values: the sections' names, the one list of them.
+fn section_parser() -> impl TypedValueParser<Value = Section> {
+    PossibleValuesParser::new(Section::ALL.map(Section::name))
+        .map(|name| Section::from_name(&name).expect("one of the possible values"))
+}
+
+/// A search's render size, "WxH" in pixels.
+fn parse_search_size(s: &str) -> Result<[u32; 2], String> {
+    let bad = || format!("{s}: expected WIDTHxHEIGHT in pixels, as 256x192");
+    let (w, h) = s.split_once(['x', '×', 'X']).ok_or_else(bad)?;
+    let (w, h): (u32, u32) = (w.trim().parse().map_err(|_| bad())?, h.trim().parse().map_err(|_| bad())?);
+    if w == 0 || h == 0 || w > 16384 || h > 16384 {
+        return Err(bad());
+    }
+    Ok([w, h])
+}
+
+impl From<Args> for BenchOptions {
+    fn from(a: Args) -> Self {
+        Self {
+            dir: a.dir,
+            repeats: a.repeats,
+            blender: (!a.skip_twin).then(|| tgv_twin::twin::resolve_blender(a.blender.as_deref())),
+            sections: if a.only.is_empty() { Section::default_set() } else { a.only },
+            recovery_runs: if a.recovery_runs.is_empty() {
+                RecoveryRun::ALL.map(|(_, run)| run).into()
+            } else {
+                a.recovery_runs
+            },
+            recovery_search: SearchSetting {
+                size: a.recovery_size.map_or(recovery::SEARCH_SIZE, |[w, h]| (w, h)),
+                samples: a.recovery_samples,
+            },
+            recovery_targets: a.recovery_targets,
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(tgv_twin::progress::log_writer)
+        .init();
+    let args = Args::parse();
+    tgv_twin::interrupt::install();
+    let json = args.json;
+    match bench(&args.into(), json) {
+        Err(e) if tgv_twin::output::is_broken_pipe(&e) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {}", tgv_twin::output::error_message(&e));
+            if tgv_twin::interrupt::requested() {
+                ExitCode::from(tgv_twin::interrupt::EXIT_CODE)
+            } else {
+                ExitCode::FAILURE
+            }
+        }
+        Ok(()) => ExitCode::SUCCESS,
+    }
+}
+
+/// The `tgv-twin` binary built beside this one (the sections that run the
+/// user's commands as a user would, in a child process).
+fn tgv_twin_binary() -> Result<PathBuf> {
+    let exe = std::env::current_exe()?;
+    let twin = exe.with_file_name("tgv-twin");
+    anyhow::ensure!(
+        twin.is_file(),
+        "{}: no tgv-twin beside tgv-bench: build both (cargo build --release -p tgv-twin -p tgv-bench)",
+        twin.display()
+    );
+    Ok(twin)
+}
 
 /// One line of the bench: a measured value, its unit, and its target.
 #[derive(serde::Serialize)]
@@ -88,40 +210,7 @@ fn leak(name: String) -> &'static str {
 
 /// The median of a sample (the upper one of an even count).
 fn median(mut values: Vec<f64>) -> f64 {
-    crate::math::median(&mut values)
-}
-
-/// CPU model, cores and memory, from /proc (Linux).
-pub fn machine_description() -> String {
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split(':').nth(1))
-                .map(|m| m.trim().to_owned())
-        })
-        .unwrap_or_else(|| "unknown CPU".into());
-    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
-    let mem_gib = std::fs::read_to_string("/proc/meminfo")
-        .ok()
-        .and_then(|s| {
-            s.lines().next().and_then(|l| l.split_whitespace().nth(1)).and_then(|k| k.parse::<f64>().ok())
-        })
-        .map_or(0.0, |kib| kib / 1024.0 / 1024.0);
-    format!("{cpu}, {cores} cores, {mem_gib:.0} GiB")
-}
-
-/// Peak resident memory of this process so far, GiB (Linux `VmHWM`).
-pub fn peak_memory_gib() -> f64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmHWM"))
-                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
-        })
-        .map_or(f64::NAN, |kib| kib / 1024.0 / 1024.0)
+    tgv_twin::math::median(&mut values)
 }
 
 /// The parts of the bench, in the order they run.
@@ -276,24 +365,24 @@ pub struct BenchOptions {
     /// The searches of the recovery section.
     pub recovery_runs: Vec<RecoveryRun>,
     /// Where their searches render (the targets get 4× the samples).
-    pub recovery_search: RecoverySearch,
+    pub recovery_search: SearchSetting,
     /// How many of its targets (the first of the same draw).
     pub recovery_targets: usize,
 }
 
 /// The figures of the chosen sections, printed with the machine as they
 /// come (as text, or as one JSON object per line).
-pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
+fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
     anyhow::ensure!(opts.repeats >= 1, "--repeats must be at least 1");
     if let Some(s) = opts.sections.iter().find(|s| s.needs_rl() && !cfg!(feature = "rl")) {
-        anyhow::bail!("bench section {}: {}", s.name(), super::NEEDS_RL);
+        anyhow::bail!("bench section {}: {}", s.name(), tgv_twin::commands::NEEDS_RL);
     }
     let (dir, repeats) = (opts.dir.as_path(), opts.repeats);
     let machine = machine_description();
     if json {
-        crate::output::line(serde_json::json!({ "machine": machine }))?;
+        tgv_twin::output::line(serde_json::json!({ "machine": machine }))?;
     } else {
-        crate::output::line(format!("machine: {machine}"))?;
+        tgv_twin::output::line(format!("machine: {machine}"))?;
     }
     for &section in &opts.sections {
         let Some(b) = opts.blender.as_deref().or((!section.needs_blender()).then_some(Path::new(""))) else {
@@ -339,9 +428,9 @@ pub fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
         };
         for f in figures {
             if json {
-                crate::output::line(serde_json::to_string(&f)?)?;
+                tgv_twin::output::line(serde_json::to_string(&f)?)?;
             } else {
-                crate::output::line(&f)?;
+                tgv_twin::output::line(&f)?;
             }
         }
     }

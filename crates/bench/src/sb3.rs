@@ -9,8 +9,8 @@ use serde_json::{json, Value};
 
 use super::twin::fixture;
 use super::{Figure, Target};
-use crate::commands;
-use crate::rl::{LrSchedule, PpoConfig};
+use tgv_twin::commands;
+use tgv_twin::rl::{LrSchedule, PpoConfig};
 
 /// SB3's side, run by its own Python.
 const SB3_BASELINE: &str = include_str!("../../../scripts/sb3_baseline.py");
@@ -54,8 +54,8 @@ pub fn sb3_hyperparameters(cfg: &PpoConfig, steps: u64, n_envs: usize) -> Result
 pub fn run_sb3(python: &Path, dir: &Path, which: &str, args: &[Value]) -> Result<Value> {
     let script = dir.join("sb3_baseline.py");
     std::fs::write(&script, SB3_BASELINE).with_context(|| format!("writing {}", script.display()))?;
-    // tgv_twin_gym starts this very binary's serve-env.
-    let this = std::env::current_exe().context("the path of this tgv-twin")?;
+    // tgv_twin_gym starts tgv-twin's serve-env.
+    let this = super::tgv_twin_binary()?;
     let run = std::process::Command::new(python)
         .env("TGV_TWIN", this)
         .arg(&script)
@@ -88,7 +88,7 @@ pub fn bench_sb3_twin(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
         blender: Some(blender.to_owned()),
         scene: Some(scene_ci.clone()),
         mesh: Some(mesh.clone()),
-        target_params: Some(crate::twin::shipped("scenes/demo_target_params.json")),
+        target_params: Some(tgv_twin::twin::shipped("scenes/demo_target_params.json")),
         out: Some(dir.join("ours")),
         steps: TWIN_STEPS,
         workers: Some(1),

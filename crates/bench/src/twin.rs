@@ -8,8 +8,8 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 
 use super::{leak, median, Figure, Target};
-use crate::commands;
-use crate::geometry::{TgvParams, TgvProfile};
+use tgv_twin::commands;
+use tgv_twin::geometry::{TgvParams, TgvProfile};
 
 /// A scratch folder with a 64-around via mesh, the default scene, and the
 /// default scene at the CI size (128 × 96, 4 samples).
@@ -17,8 +17,8 @@ pub(super) fn fixture(dir: &Path) -> Result<(PathBuf, PathBuf, PathBuf, PathBuf)
     std::fs::create_dir_all(dir.join("scenes"))?;
     let dir = dir.canonicalize()?;
     let mesh = dir.join("via.obj");
-    crate::geometry::template_mesh(&TgvProfile::new(TgvParams::default())?, 64, 8).write(&mesh)?;
-    let scene_default = crate::twin::default_scene();
+    tgv_twin::geometry::template_mesh(&TgvProfile::new(TgvParams::default())?, 64, 8).write(&mesh)?;
+    let scene_default = tgv_twin::twin::default_scene();
     let scene_ci = commands::scene_at_size(&scene_default, &dir.join("scenes"), (128, 96), 4)?;
     Ok((dir, mesh, scene_default, scene_ci))
 }
@@ -27,7 +27,7 @@ pub(super) fn fixture(dir: &Path) -> Result<(PathBuf, PathBuf, PathBuf, PathBuf)
 /// scene size, a persistent worker against one Blender start per render at
 /// the CI size, and renders per second for pools of 1 and 2 workers.
 pub fn bench_twin(blender: &Path, dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
-    use crate::twin::{RenderJob, Renderer, RendererOptions, SceneSpec};
+    use tgv_twin::twin::{RenderJob, Renderer, RendererOptions, SceneSpec};
     let (dir, mesh, scene_default, scene_ci) = fixture(&dir.join("twin"))?;
     let opts = |scene: &Path| RendererOptions::new(blender, scene, &mesh, &dir);
     let params = SceneSpec::load(&scene_default)?.defaults();
@@ -114,7 +114,7 @@ pub fn bench_twin(blender: &Path, dir: &Path, repeats: usize) -> Result<Vec<Figu
 /// a 2 s render timeout); the figures are the extra seconds each fault adds
 /// and the renders it repeats, medians over `repeats`.
 pub fn bench_faults(blender: &Path, dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
-    use crate::twin::{RenderJob, Renderer, RendererOptions, SceneSpec, Timeouts};
+    use tgv_twin::twin::{RenderJob, Renderer, RendererOptions, SceneSpec, Timeouts};
     let (dir, mesh, _, scene_ci) = fixture(&dir.join("faults"))?;
     let timeouts = Timeouts { render: std::time::Duration::from_secs(2), ..Timeouts::default() };
     let renderer =
@@ -183,13 +183,13 @@ const LANDSCAPE_FIGURES: [[&str; 3]; 2] = [
 /// parameter off by 2.5 % of its range (±0.05 of its action component), both
 /// as shares of the KL at the scene's defaults.
 pub fn bench_landscape(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
-    use crate::twin::{RenderJob, Renderer, RendererOptions, SceneSpec};
+    use tgv_twin::twin::{RenderJob, Renderer, RendererOptions, SceneSpec};
     let (dir, mesh, _, scene_ci) = fixture(&dir.join("landscape"))?;
     let mut quiet: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&scene_ci)?)?;
     quiet["render"]["sensor_noise"] = 0.0.into();
     let scene_quiet = dir.join("scenes/quiet.json");
     std::fs::write(&scene_quiet, quiet.to_string())?;
-    let target_params = crate::twin::shipped("scenes/demo_target_params.json");
+    let target_params = tgv_twin::twin::shipped("scenes/demo_target_params.json");
     let mut figures = Vec::new();
     for (scene_path, noisy) in [(scene_quiet, false), (scene_ci, true)] {
         let scene = SceneSpec::load(&scene_path)?;
@@ -234,7 +234,7 @@ pub fn bench_landscape(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
 /// the camera's), where what is left of the difference lies. None where the
 /// bpy venv is missing.
 pub fn bench_runtimes(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
-    use crate::twin::{Histogram, RenderJob, Renderer, RendererOptions, SceneSpec};
+    use tgv_twin::twin::{Histogram, RenderJob, Renderer, RendererOptions, SceneSpec};
     let bpy = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv-bpy/bin/python");
     if !bpy.is_file() {
         tracing::warn!(
@@ -265,7 +265,8 @@ pub fn bench_runtimes(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
         };
         let jobs = vec![job(None, 0), job(None, 1), job(Some(search), 0), job(Some(search), 1)];
         let observed = renderer.observe(jobs)?;
-        let noise = crate::twin::noise::estimate_noise(&crate::twin::load_rgb(&observed[0].rendered.path)?);
+        let noise =
+            tgv_twin::twin::noise::estimate_noise(&tgv_twin::twin::load_rgb(&observed[0].rendered.path)?);
         let mut h = observed.into_iter().map(|o| o.histogram);
         let mut next = || h.next().expect("four renders");
         Ok(Renders { shipped: [next(), next()], search: [next(), next()], noise })

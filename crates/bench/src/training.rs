@@ -7,12 +7,12 @@ use anyhow::{Context, Result};
 
 use super::twin::fixture;
 use super::{Figure, Target};
-use crate::commands;
+use tgv_twin::commands;
 
 /// Training: PPO's share of the wall time at the default scene size, and
 /// training steps per second at the CI size for 1 and 2 workers.
 pub fn bench_training(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
-    use crate::rl::PpoConfig;
+    use tgv_twin::rl::PpoConfig;
     let _ = std::fs::remove_dir_all(dir.join("train"));
     let (dir, mesh, scene_default, scene_ci) = fixture(&dir.join("train"))?;
     let target_params = dir.join("target.json");
@@ -71,7 +71,7 @@ pub fn bench_alignment(blender: &Path, dir: &Path, budget: u64) -> Result<Vec<Fi
         blender: Some(blender.to_owned()),
         scene: Some(scene_ci),
         mesh: Some(mesh),
-        target_params: Some(crate::twin::shipped("scenes/demo_target_params.json")),
+        target_params: Some(tgv_twin::twin::shipped("scenes/demo_target_params.json")),
         out: Some(run.clone()),
         steps: budget,
         ppo: commands::twin_ppo(),
@@ -123,8 +123,8 @@ const SB3_PENDULUM_RECORDED: (f64, f64) = (-159.0, 133.0);
 /// defaults; then 20 deterministic episodes (the policy's mean). SB3 runs
 /// after ours with the same settings where `.venv-sb3` exists.
 pub fn bench_pendulum(dir: &Path) -> Result<Vec<Figure>> {
-    use crate::rl::classic::Pendulum;
-    use crate::rl::{Env, Ppo, PpoConfig, SyncVecEnv};
+    use tgv_twin::rl::classic::Pendulum;
+    use tgv_twin::rl::{Env, Ppo, PpoConfig, SyncVecEnv};
     const STEPS: u64 = 300_000;
     const N_ENVS: usize = 4;
     // Before ours trains: a TGV_SB3_PYTHON that names no file is refused at once.
