@@ -57,13 +57,12 @@ fn place(from: &Path, to: &Path) -> Result<()> {
     Ok(())
 }
 
-pub fn merge(opts: &MergeOptions) -> Result<MergeSummary> {
-    let Some(first) = opts.shards.first() else { bail!("give the shards' folders to merge") };
-    let manifests: Vec<Manifest> =
-        opts.shards.iter().map(|d| read_json(&d.join("manifest.json"))).collect::<Result<_>>()?;
+/// The shards by index, each of the same dataset and all N of them there.
+fn check_shards<'a>(shards: &'a [PathBuf], manifests: &[Manifest]) -> Result<BTreeMap<usize, &'a PathBuf>> {
+    let first = &shards[0];
     let n = manifests[0].identity.shard.count;
     let mut seen = BTreeMap::new();
-    for (dir, m) in opts.shards.iter().zip(&manifests) {
+    for (dir, m) in shards.iter().zip(manifests) {
         let mut id = m.identity.clone();
         id.shard = manifests[0].identity.shard;
         if m.format != DATASET_FORMAT || id != manifests[0].identity || m.count != manifests[0].count {
@@ -76,6 +75,17 @@ pub fn merge(opts: &MergeOptions) -> Result<MergeSummary> {
     if let Some(k) = (1..=n).find(|k| !seen.contains_key(k)) {
         bail!("shard {k}/{n} is not among the folders given: render it (generate --shard {k}/{n}) and merge again");
     }
+    Ok(seen)
+}
+
+pub fn merge(opts: &MergeOptions) -> Result<MergeSummary> {
+    if opts.shards.is_empty() {
+        bail!("give the shards' folders to merge");
+    }
+    let manifests: Vec<Manifest> =
+        opts.shards.iter().map(|d| read_json(&d.join("manifest.json"))).collect::<Result<_>>()?;
+    let n = manifests[0].identity.shard.count;
+    let seen = check_shards(&opts.shards, &manifests)?;
     let count = manifests[0].count;
     let mut samples: BTreeMap<usize, (Sample, &PathBuf)> = BTreeMap::new();
     let mut coco: Option<CocoFile> = None;

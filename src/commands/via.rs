@@ -211,16 +211,9 @@ pub struct ReconstructRequest {
     pub options: ReconstructOptions,
 }
 
-/// Writes one reconstructed via's meshes, figure and `report.json` into
-/// `dir`, naming them as they will be in `out`.
-pub fn write_via(
-    r: &Reconstruction,
-    input: &Path,
-    units: Units,
-    dir: &Path,
-    out: &Path,
-    opts: &ReconstructOptions,
-) -> Result<ReconstructReport> {
+/// One via's meshes, STEP solid and profile figure, written into `dir` and
+/// named as they will be in `out`.
+fn write_files(r: &Reconstruction, input: &Path, dir: &Path, out: &Path) -> Result<Vec<PathBuf>> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let mut files: Vec<PathBuf> = Vec::new();
     for name in ["model2.obj", "model2.ply", "model2.stl"] {
@@ -246,7 +239,20 @@ pub fn write_via(
     }
     profile_chart(r, input).write_png(&dir.join("profile.png"), (1000, 700))?;
     files.push(out.join("profile.png"));
+    Ok(files)
+}
 
+/// Writes one reconstructed via's meshes, figure and `report.json` into
+/// `dir`, naming them as they will be in `out`.
+pub fn write_via(
+    r: &Reconstruction,
+    input: &Path,
+    units: Units,
+    dir: &Path,
+    out: &Path,
+    opts: &ReconstructOptions,
+) -> Result<ReconstructReport> {
+    let files = write_files(r, input, dir, out)?;
     let report = ReconstructReport {
         input: input.display().to_string(),
         units,
