@@ -386,8 +386,8 @@ fn resolve_target(
     Ok(target)
 }
 
-pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
-    let started = Instant::now();
+/// Refuses contradicting or empty options before anything is read or written.
+fn check_options(opts: &TrainOptions) -> Result<()> {
     if opts.target.is_some() && opts.target_params.is_some() {
         bail!("give at most one of --target IMAGE and --target-params PARAMS.json");
     }
@@ -410,6 +410,12 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         }
         _ => {}
     }
+    Ok(())
+}
+
+pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
+    let started = Instant::now();
+    check_options(opts)?;
     let (mut agent, mut info, mut run) = match &opts.resume {
         Some(r) => resume(opts, r)?,
         None => new_run(opts)?,

@@ -212,6 +212,36 @@ pub(super) fn nearest_bank_target(
     Ok(Err(format!("the run's bank does not fit: {why}")))
 }
 
+/// Where the policy's first episode starts: the bank's target nearest the
+/// micrograph (its action), or the defaults (None), and what to report of it.
+#[cfg(feature = "rl")]
+fn policy_start(
+    start: PolicyStart,
+    ckpt: &Path,
+    info: &crate::rl::run::RunInfo,
+    renderer: &Renderer,
+    objective: &Objective,
+    scene: &Path,
+) -> Result<(Option<Vec<f64>>, PolicyStarted)> {
+    Ok(match start {
+        PolicyStart::Defaults => (None, PolicyStarted::at_defaults(None)),
+        PolicyStart::NearestBank => match nearest_bank_target(ckpt, info, renderer, objective, scene)? {
+            Ok((x, i, d)) => {
+                let s = PolicyStarted {
+                    bank_target: Some(i),
+                    bank_distance: Some(d),
+                    ..PolicyStarted::at_defaults(None)
+                };
+                (Some(x), s)
+            }
+            Err(why) => {
+                tracing::warn!("the policy starts at the scene's defaults: {why}");
+                (None, PolicyStarted::at_defaults(Some(why)))
+            }
+        },
+    })
+}
+
 /// A conditioned run's policy (`train --conditioned`) rolled on the target
 /// for the budget's renders: its mean action for one trained episode from
 /// the start (the nearest bank target or the defaults, `opts.policy_start`),
@@ -232,23 +262,7 @@ pub(super) fn policy_search(
     let agent = Ppo::load(&ckpt)?;
     let (target, budget, seed) = (&opts.target, opts.budget, opts.seed);
     let image = load_rgb(target)?;
-    let (start_x, mut started) = match opts.policy_start {
-        PolicyStart::Defaults => (None, PolicyStarted::at_defaults(None)),
-        PolicyStart::NearestBank => match nearest_bank_target(&ckpt, &info, &renderer, objective, scene)? {
-            Ok((x, i, d)) => {
-                let s = PolicyStarted {
-                    bank_target: Some(i),
-                    bank_distance: Some(d),
-                    ..PolicyStarted::at_defaults(None)
-                };
-                (Some(x), s)
-            }
-            Err(why) => {
-                tracing::warn!("the policy starts at the scene's defaults: {why}");
-                (None, PolicyStarted::at_defaults(Some(why)))
-            }
-        },
-    };
+    let (start_x, mut started) = policy_start(opts.policy_start, &ckpt, &info, &renderer, objective, scene)?;
     let bank = TargetBank::of_image(objective.clone(), &image, target)?;
     let env_opts = ConditionedOptions {
         n_envs: 1,
