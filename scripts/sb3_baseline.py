@@ -1,4 +1,4 @@
-"""Stable-Baselines3's side of `tgv-twin bench --only pendulum` and `--only sb3`.
+"""Stable-Baselines3's side of `tgv-bench --only pendulum` and `--only sb3`.
 
 Run with .venv-sb3's Python (`TGV_WITH_SB3=1 scripts/setup`). Prints one JSON
 object; the interpreter's start and the imports are not timed (nor is ours).

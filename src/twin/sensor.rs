@@ -4,7 +4,7 @@
 //! micrograph's peaks are as wide as its camera's noise. Without the noise a
 //! 2.5 % change of one light moves a spike into bins the target leaves empty
 //! and, at 4 samples, the KL jumps from its floor to 35–72 % of its value at
-//! the defaults (`tgv-twin bench --only landscape`), a needle no optimiser finds.
+//! the defaults (`tgv-bench --only landscape`), a needle no optimiser finds.
 
 use std::path::Path;
 
