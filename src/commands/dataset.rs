@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
-use super::generate::{read_samples, write_manifest, Manifest, Sample, Shard, DATASET_FORMAT};
+use super::dataset_folder::{read_samples, write_manifest, Manifest, Sample, Shard, DATASET_FORMAT};
 use crate::dataset::CocoFile;
 use crate::io_util::write_atomically;
 

@@ -10,6 +10,7 @@ mod array;
 #[cfg(feature = "rl")]
 mod compare;
 mod dataset;
+mod dataset_folder;
 mod generate;
 #[cfg(feature = "rl")]
 mod pipeline;

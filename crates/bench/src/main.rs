@@ -7,6 +7,7 @@
 #[cfg(feature = "rl")]
 mod conditioned;
 mod dataset;
+mod identify;
 mod metrology;
 mod recovery;
 #[cfg(feature = "rl")]
@@ -28,8 +29,9 @@ use tgv_twin::machine::{machine_description, peak_memory_gib};
 #[cfg(feature = "rl")]
 use conditioned::{bench_conditioned, bench_transfer};
 use dataset::bench_dataset;
+use identify::bench_identify;
 use metrology::{bench_array, bench_geometry, bench_open3d, bench_reconstruction, bench_uncertainty};
-use recovery::{bench_identify, bench_recovery, RecoveryRun, SearchSetting};
+use recovery::{bench_recovery, RecoveryRun, SearchSetting};
 #[cfg(feature = "rl")]
 use sb3::bench_sb3_twin;
 #[cfg(feature = "rl")]
@@ -143,6 +145,16 @@ fn main() -> ExitCode {
         }
         Ok(()) => ExitCode::SUCCESS,
     }
+}
+
+/// A section's folder under `dir`, made and absolute, and the paper's via written into it.
+fn section_dir(dir: &Path, name: &str) -> Result<(PathBuf, PathBuf)> {
+    let dir = dir.join(name);
+    std::fs::create_dir_all(&dir)?;
+    let dir = dir.canonicalize()?;
+    let mesh = dir.join("via.obj");
+    tgv_twin::commands::write_paper_via(&mesh)?;
+    Ok((dir, mesh))
 }
 
 /// The `tgv-twin` binary built beside this one (the sections that run the
