@@ -82,7 +82,7 @@ pub struct CmaEs {
 /// (tried: the noise-matched regions reward on the demo target, stuck at
 /// 11 × the truth's distance), and on a noisy objective a run's best can be
 /// a sample its own distribution then leaves: on the recovery bench's
-/// target 0 (`vias-exposure` at 256 × 192, 16 spp) the best of 1,000 renders
+/// target 0 (the mean via at a free exposure, 256 × 192, 16 spp) the best of 1,000 renders
 /// was one of the first generation's, 17 % off, where the truth scores
 /// 0.80 × it: the runs after it, from uniform points, never came back to its
 /// basin (the benchmarks diary (docs/notebook), "Local restarts"). Until it first stagnates it is plain

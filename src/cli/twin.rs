@@ -50,12 +50,9 @@ impl From<RenderArgs> for commands::RenderRequest {
 /// What the alignment minimises, shared by `train` and `align`.
 #[derive(Args)]
 pub struct ObjectiveArgs {
-    /// Distance to the target: histogram (the paper's 768-bin KL), regions
-    /// (glass and holes apart, by the hole mask), blocks (a 16 × 12 grid of
-    /// mean colours), combined (regions + blocks), vias (the array's vias
-    /// stacked into one mean via, compared pixel by pixel) or vias-exposure
-    /// (the mean via at the exposure that fits best; `align`'s searches only).
-    /// A resumed run keeps its own.
+    /// Distance to the target: histogram (the paper's), regions, blocks, combined or vias.
+    ///
+    /// A resumed run keeps its own (docs/commands.md, `align`, "The rewards").
     #[arg(long, value_parser = parse_reward)]
     pub(super) reward: Option<Reward>,
     /// Hole mask (white where the stage shows through a via) at the render
