@@ -150,13 +150,7 @@ impl From<MergeArgs> for commands::MergeOptions {
 
 /// "WxH" (or W×H) in pixels; 0x0 is the scene's own size.
 pub(super) fn parse_resolution(s: &str) -> Result<[u32; 2], String> {
-    let bad = || format!("{s}: expected WIDTHxHEIGHT in pixels, as 512x384 (0x0: the scene's own)");
-    let (w, h) = s.split_once(['x', '×', 'X']).ok_or_else(bad)?;
-    let (w, h): (u32, u32) = (w.trim().parse().map_err(|_| bad())?, h.trim().parse().map_err(|_| bad())?);
-    if (w == 0) != (h == 0) || w > 16384 || h > 16384 {
-        return Err(bad());
-    }
-    Ok([w, h])
+    tgv_twin::twin::parse_render_size(s, true)
 }
 
 impl From<GenerateArgs> for commands::GenerateOptions {

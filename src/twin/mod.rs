@@ -58,6 +58,23 @@ pub fn worker_script() -> PathBuf {
     }
 }
 
+/// A render size "WxH" (or W×H) in pixels, at most 16384 a side; with
+/// `scene_own`, 0x0 too (the scene's own size). The one parser of sizes
+/// for the command line and the bench.
+pub fn parse_render_size(s: &str, scene_own: bool) -> Result<[u32; 2], String> {
+    let bad = || match scene_own {
+        true => format!("{s}: expected WIDTHxHEIGHT in pixels, as 512x384 (0x0: the scene's own)"),
+        false => format!("{s}: expected WIDTHxHEIGHT in pixels, as 256x192"),
+    };
+    let (w, h) = s.split_once(['x', '×', 'X']).ok_or_else(bad)?;
+    let (w, h): (u32, u32) = (w.trim().parse().map_err(|_| bad())?, h.trim().parse().map_err(|_| bad())?);
+    let zero_ok = scene_own && w == 0 && h == 0;
+    if (!zero_ok && (w == 0 || h == 0)) || w > 16384 || h > 16384 {
+        return Err(bad());
+    }
+    Ok([w, h])
+}
+
 /// The Blender to use: `--blender` if given, else `TGV_BLENDER`, else
 /// `blender` on PATH.
 pub fn resolve_blender(flag: Option<&Path>) -> PathBuf {

@@ -67,7 +67,7 @@ struct Args {
     #[arg(long, default_value_t = recovery::SEARCH_SAMPLES, value_parser = clap::value_parser!(u32).range(1..))]
     recovery_samples: u32,
     /// The recovery section's search size, as 256x192 (default 128x96).
-    #[arg(long, value_parser = parse_search_size)]
+    #[arg(long, value_parser = |s: &str| tgv_twin::twin::parse_render_size(s, false))]
     recovery_size: Option<[u32; 2]>,
     /// How many of the recovery section's targets (the first of its draw).
     #[arg(long, default_value_t = recovery::TARGETS,
@@ -89,17 +89,6 @@ fn recovery_run_parser() -> impl TypedValueParser<Value = RecoveryRun> {
 fn section_parser() -> impl TypedValueParser<Value = Section> {
     PossibleValuesParser::new(Section::ALL.map(Section::name))
         .map(|name| Section::from_name(&name).expect("one of the possible values"))
-}
-
-/// A search's render size, "WxH" in pixels.
-fn parse_search_size(s: &str) -> Result<[u32; 2], String> {
-    let bad = || format!("{s}: expected WIDTHxHEIGHT in pixels, as 256x192");
-    let (w, h) = s.split_once(['x', '×', 'X']).ok_or_else(bad)?;
-    let (w, h): (u32, u32) = (w.trim().parse().map_err(|_| bad())?, h.trim().parse().map_err(|_| bad())?);
-    if w == 0 || h == 0 || w > 16384 || h > 16384 {
-        return Err(bad());
-    }
-    Ok([w, h])
 }
 
 impl From<Args> for BenchOptions {
