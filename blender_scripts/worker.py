@@ -25,7 +25,7 @@ Requests (every one may carry an "id", echoed in the reply):
    "inline": BOOL?}
                                       optionally also the hole mask and the ID pass, at
                                       another size, with the geometry of LAYOUT
-                                      (tgv-twin's src/twin/layout.rs says what it holds);
+                                      (tgv-twin's crates/render/src/layout.rs says what it holds);
                                       inline: the reply carries the PNGs' bytes
                                       ("files": {NAME: BASE64}) and the files are removed
   {"cmd": "chatter", "lines": N}      writes N junk lines to fd 1 (tests the channel)

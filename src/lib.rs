@@ -1,21 +1,22 @@
 //! tgv-twin: metrology of through-glass vias (TGVs) from point clouds, and a
 //! Blender Cycles digital twin of the substrate aligned to micrographs by PPO.
 //!
-//! Data flows one way: the metrology crate (`tgv-metrology`: [`geometry`],
-//! [`reconstruct`], [`mesh`]) → the twin (Blender) → alignment to micrographs
-//! → datasets. All lengths are micrometres.
+//! This crate is the command line; each layer below is a crate of the
+//! workspace (docs/architecture.md), re-exported here under its module name.
+//! Data flows one way: the metrology (`tgv-metrology`: [`geometry`],
+//! [`reconstruct`], [`mesh`]) → the twin ([`twin`], Blender) → alignment to
+//! micrographs ([`align`], [`rl`]) → datasets ([`dataset`]). All lengths are
+//! micrometres.
 
+pub use tgv_align as align;
+pub use tgv_dataset as dataset;
 pub use tgv_metrology::{geometry, math, mesh, reconstruct};
+pub use tgv_render as twin;
+pub use tgv_report as report;
+pub use tgv_rl as rl;
+pub use tgv_runtime::{interrupt, progress};
 use tgv_metrology::{io_util, parallel};
 
-pub mod align;
 pub mod commands;
-pub mod dataset;
-pub mod interrupt;
 pub mod machine;
 pub mod output;
-pub mod progress;
-pub mod report;
-pub mod rl;
-mod runtime;
-pub mod twin;

@@ -1,0 +1,151 @@
+//! The methods alignment runs by itself, and what each supports: CMA-ES and
+//! random search through the ask/tell loop, Levenberg–Marquardt on the
+//! features. PPO and trained policies are `rl`'s; [`Method`] names them all.
+
+use std::str::FromStr;
+
+use serde::Serialize;
+
+use super::analysis::STEP;
+use super::optimizer::{Optimizer, RandomSearch, RestartingCmaEs};
+use super::refine::{refine, Limits};
+use super::search::{run_search, SearchResult};
+use super::{AlignError, Objective};
+use tgv_render::Renderer;
+
+/// CMA-ES's initial step size in action units (the box is [-1, 1]).
+pub const CMA_SIGMA: f64 = 0.4;
+
+/// How the parameters are searched.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    CmaEs,
+    Random,
+    /// Levenberg–Marquardt from the scene's defaults on the reward's
+    /// whitened features, at the search's setting ([`crate::refine`]).
+    Lm,
+    Ppo,
+    /// A policy trained with `train --conditioned`, rolled on the target.
+    Policy,
+}
+
+/// The methods alignment runs by itself, without a trained policy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BlackBox {
+    CmaEs,
+    Random,
+    Lm,
+}
+
+impl Method {
+    /// Alignment's own method, or None for the learned ones (PPO, a policy).
+    pub fn black_box(self) -> Option<BlackBox> {
+        match self {
+            Method::CmaEs => Some(BlackBox::CmaEs),
+            Method::Random => Some(BlackBox::Random),
+            Method::Lm => Some(BlackBox::Lm),
+            Method::Ppo | Method::Policy => None,
+        }
+    }
+
+    /// Whether it needs PPO on libtorch (the `rl` feature).
+    pub fn needs_rl(self) -> bool {
+        self.black_box().is_none()
+    }
+
+    /// The fewest renders it can use with `n` free parameters: LM's first
+    /// iteration linearises by finite differences first.
+    pub fn min_budget(self, n: usize) -> usize {
+        match self {
+            Method::Lm => super::refine::fresh_iteration_renders(n),
+            _ => 1,
+        }
+    }
+
+    pub const ALL: [Method; 5] = [Method::CmaEs, Method::Random, Method::Lm, Method::Ppo, Method::Policy];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::CmaEs => "cma-es",
+            Method::Random => "random",
+            Method::Lm => "lm",
+            Method::Ppo => "ppo",
+            Method::Policy => "policy",
+        }
+    }
+}
+
+impl FromStr for Method {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        Self::ALL.into_iter().find(|m| m.name() == s).ok_or_else(|| {
+            let known: Vec<&str> = Self::ALL.iter().map(|m| m.name()).collect();
+            format!("unknown method {s:?}: one of {}", known.join(", "))
+        })
+    }
+}
+
+/// Runs `method` for `budget` renders from the scene's defaults; hands the renderer back.
+pub fn search(
+    method: BlackBox,
+    renderer: Renderer,
+    objective: &Objective,
+    budget: usize,
+    seed: u64,
+) -> Result<(SearchResult, Renderer), AlignError> {
+    let scene = renderer.scene();
+    // Every method starts where PPO does: at the scene's defaults.
+    let start = scene.action_from_physical(&scene.defaults())?;
+    let cma = RestartingCmaEs::new(&start, CMA_SIGMA, seed);
+    // Random search's batches are as large as CMA-ES's population.
+    let mut optimizer: Box<dyn Optimizer> = match method {
+        BlackBox::Random => Box::new(RandomSearch::new(scene.action_dim(), cma.population(), seed)),
+        BlackBox::CmaEs => Box::new(cma),
+        BlackBox::Lm => return lm_search(renderer, objective, budget),
+    };
+    let found = run_search(optimizer.as_mut(), &renderer, objective, budget)?;
+    Ok((found, renderer))
+}
+
+/// Levenberg–Marquardt from the scene's defaults for `budget` renders, its
+/// last accepted points then re-scored at the verification seeds as a
+/// search's last new bests are ([`super::search::verify`]). On `combined`,
+/// where CMA-ES ends in a valley beside the truth's, LM's descent from the
+/// defaults reaches lower (the diary, "Levenberg–Marquardt from the defaults").
+fn lm_search(
+    renderer: Renderer,
+    objective: &Objective,
+    budget: usize,
+) -> Result<(SearchResult, Renderer), AlignError> {
+    let start = renderer.scene().defaults();
+    let (renders, candidates) = super::search::split_for_verification(budget);
+    let refined = refine(&renderer, objective, &start, Limits::renders(renders, STEP))?;
+    // Every iteration that lowered the distance at its seed is a new best.
+    let improvements = refined
+        .iterations
+        .iter()
+        .filter(|i| i.damping.is_some())
+        .map(|i| (i.renders, i.distance, i.params.clone()))
+        .collect();
+    let mut found = SearchResult {
+        method: "Levenberg–Marquardt".into(),
+        reward: objective.reward(),
+        renders: refined.renders,
+        best_kl: refined.best_distance,
+        best_params: refined.best_params,
+        best_image: refined.best_image,
+        // From the start's own render (the first of its finite differences).
+        best_so_far: std::iter::once((1, refined.start_distance))
+            .chain(refined.iterations.iter().map(|i| (i.renders, i.distance)))
+            .collect(),
+        improvements,
+        verification: Vec::new(),
+        interrupted: refined.interrupted,
+    };
+    if candidates > 0 && !found.interrupted {
+        super::search::verify(&renderer, objective, &mut found, candidates)?;
+    }
+    Ok((found, renderer))
+}

@@ -1,0 +1,45 @@
+//! Alignment: fitting the twin's physical parameters to a micrograph.
+//!
+//! - [`objective`]: what is minimised, a distance between a render and the
+//!   target (the rewards and their whitened features), and scoring renders by it;
+//! - [`optimizer`]: the pure ask/tell optimisers (random search, CMA-ES);
+//! - [`search`]: the one loop that renders for an optimiser, and the
+//!   re-scoring of its last bests at other seeds;
+//! - [`refine`]: Levenberg–Marquardt on the features (`--method lm`, `--refine`);
+//! - [`jacobian`], [`identify`], [`analysis`], [`recovery`]: finite
+//!   differences, what a view identifies (and its profiles), and the errors
+//!   against a known truth;
+//! - [`driver`]: the black-box methods (CMA-ES, random search, LM) run for a budget.
+//!
+//! It renders through [`tgv_render::Renderer`] and knows nothing of PPO: the
+//! learned methods (`rl`) score renders with these objectives.
+
+pub mod analysis;
+pub mod driver;
+pub mod identify;
+pub mod jacobian;
+pub mod mean_via;
+pub mod objective;
+pub mod optimizer;
+pub mod recovery;
+pub mod refine;
+pub mod search;
+
+pub use driver::{BlackBox, Method};
+pub use objective::{score, Objective, ObjectiveError, Reward, Scored};
+pub use recovery::Recovery;
+
+use tgv_render::{ImageError, ParamError, TwinError};
+
+/// Why an alignment step failed: a render, an objective, or a parameter.
+#[derive(Debug, thiserror::Error)]
+pub enum AlignError {
+    #[error(transparent)]
+    Twin(#[from] TwinError),
+    #[error(transparent)]
+    Objective(#[from] ObjectiveError),
+    #[error(transparent)]
+    Param(#[from] ParamError),
+    #[error(transparent)]
+    Image(#[from] ImageError),
+}

@@ -1,0 +1,98 @@
+//! PPO's unit tests (GAE, the starting policy, the networks), apart to keep ppo.rs one page.
+
+use super::*;
+
+#[test]
+fn gae_with_lambda_one_is_the_discounted_return_minus_value() {
+    let rewards = [1.0, 1.0, 1.0];
+    let values = [0.5, 0.5, 0.5];
+    let (adv, ret) = gae(&rewards, &values, &[0.0, 0.0, 1.0], &[9.0], 0.9, 1.0);
+    // The episode ends at the last step: the bootstrap value 9 is ignored.
+    let g0 = 1.0 + 0.9 + 0.81;
+    assert!((ret[0] as f64 - g0).abs() < 1e-6 && (adv[0] as f64 - (g0 - 0.5)).abs() < 1e-6);
+    let (_, ret) = gae(&rewards, &values, &[0.0, 0.0, 0.0], &[9.0], 0.9, 1.0);
+    assert!((ret[2] as f64 - (1.0 + 0.9 * 9.0)).abs() < 1e-6);
+}
+
+#[test]
+fn a_policy_started_at_an_action_predicts_it() {
+    let mut agent = Ppo::new(4, 3, PpoConfig::default());
+    agent.start_policy_at(&[-0.5, 0.25, 0.8]);
+    for obs in [[0.0f32; 4], [0.1, 0.2, 0.3, 0.4]] {
+        let a = agent.predict(&[obs.to_vec()]).remove(0);
+        for (got, want) in a.iter().zip([-0.5, 0.25, 0.8]) {
+            // The head's weights start at gain 0.01: the bias dominates.
+            assert!((got - want).abs() < 0.02, "{a:?}");
+        }
+    }
+}
+
+#[test]
+fn sb3_s_two_networks_by_default_and_old_checkpoints_read_as_shared() {
+    let names = |cfg: PpoConfig| {
+        let agent = Ppo::new(3, 2, cfg);
+        let mut v: Vec<String> = agent.vs.variables().into_keys().collect();
+        v.sort();
+        v
+    };
+    let separate = names(PpoConfig::default());
+    assert!(separate.iter().any(|n| n.starts_with("pi0")) && separate.iter().any(|n| n.starts_with("vf1")));
+    assert!(!separate.iter().any(|n| n.starts_with("trunk")), "{separate:?}");
+    let shared = names(PpoConfig { shared_trunk: true, ..Default::default() });
+    assert!(shared.iter().any(|n| n.starts_with("trunk0")) && !shared.iter().any(|n| n.starts_with("vf")));
+    let old: PpoConfig = serde_json::from_str(r#"{"net_arch": [64, 64]}"#).unwrap();
+    assert!(old.shared_trunk, "an agent.json from before the option had a shared trunk");
+}
+
+#[test]
+fn behaviour_cloning_fits_the_policy_s_mean_and_leaves_the_value_alone() {
+    use crate::{DemonstrationSplit, Demonstrations};
+    // Demonstrations of a smooth map from 4 observations to 2 actions in (-1, 1).
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let demos = |n: usize, rng: &mut ChaCha8Rng| {
+        let obs: Vec<Vec<f32>> =
+            (0..n).map(|_| (0..4).map(|_| rng.random_range(-1.0..1.0)).collect()).collect();
+        let actions =
+            obs.iter().map(|o| vec![(o[0] - 0.5 * o[1]).tanh(), (0.8 * o[2] * o[3]).tanh()]).collect();
+        Demonstrations { obs, actions }
+    };
+    let split = DemonstrationSplit { train: demos(2000, &mut rng), held_out: demos(200, &mut rng) };
+    let mut agent = Ppo::new(4, 2, PpoConfig::default());
+    let value = |agent: &Ppo| tch::no_grad(|| agent.policy.forward(&agent.normalized(&split.held_out.obs)).1);
+    let value_before = value(&agent);
+    let stats = agent.clone_behaviour(&split, CloneOptions { epochs: 60, ..Default::default() });
+    assert_eq!((stats.demonstrations, stats.held_out_demonstrations), (2000, 200));
+    assert!(stats.loss < 0.1 * stats.loss_before, "{stats:?}");
+    assert!(stats.held_out_loss.unwrap() < 0.1 * stats.held_out_loss_before.unwrap(), "{stats:?}");
+    // predict() gives the fitted map.
+    let a = agent.predict(&[vec![0.6, -0.4, 0.0, 0.0]]).remove(0);
+    assert!((a[0] - 0.8f32.tanh()).abs() < 0.1 && a[1].abs() < 0.1, "{a:?}");
+    // The value network is PPO's to learn: unchanged by the fit.
+    assert!(f64::try_from((value(&agent) - value_before).abs().max()).unwrap() < 1e-9);
+}
+
+#[test]
+fn behaviour_cloning_sets_the_std_to_the_residual_spread_of_each_action() {
+    use crate::{DemonstrationSplit, Demonstrations};
+    // Action 0 follows the observation exactly, action 1 with noise of std
+    // 0.3 that no fit can predict.
+    let mut rng = ChaCha8Rng::seed_from_u64(6);
+    let demos = |n: usize, rng: &mut ChaCha8Rng| {
+        let obs: Vec<Vec<f32>> = (0..n).map(|_| vec![rng.random_range(-1.0..1.0)]).collect();
+        let actions = obs
+            .iter()
+            .map(|o| {
+                let noise: f32 = rng.sample(rand_distr::StandardNormal);
+                vec![0.5 * o[0], 0.3 * noise]
+            })
+            .collect();
+        Demonstrations { obs, actions }
+    };
+    let split = DemonstrationSplit { train: demos(4000, &mut rng), held_out: demos(1000, &mut rng) };
+    let mut agent = Ppo::new(1, 2, PpoConfig::default());
+    let stats = agent.clone_behaviour(&split, CloneOptions { epochs: 40, ..Default::default() });
+    let std = Vec::<f32>::try_from(agent.policy.log_std.exp()).unwrap();
+    assert!(std[0] < 0.1, "a predictable action keeps little spread: {std:?}");
+    assert!((std[1] - 0.3).abs() < 0.05, "the unpredictable one gets its noise's: {std:?}");
+    assert!((stats.std.unwrap() - f64::from(std[0] + std[1]) / 2.0).abs() < 1e-6, "{stats:?}");
+}
