@@ -147,6 +147,10 @@ pub struct Refinement {
 /// one after a Broyden-updated Jacobian failed, first linearises by finite
 /// differences (2n + 2 renders more; [`Linearisation`]). A stop request
 /// ends it in the iteration in flight, with the best point so far (`interrupted`).
+///
+/// Long on purpose: one Levenberg–Marquardt iteration (linearise, try the
+/// dampings, accept or update Broyden's Jacobian) reads best as one loop,
+/// where split it would hand the same six pieces of state back and forth.
 pub fn refine(
     renderer: &Renderer,
     objective: &Objective,

@@ -244,22 +244,7 @@ pub fn bench_transfer(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     )?;
     let runs = ["stage1", "finetuned", "scratch", "scratch-large"].map(|r| dir.join(r));
     let [stage1, finetuned, scratch, large] = &runs;
-    let bank = Conditioning { bank: BANK, ..Conditioning::default() };
-    let small = Conditioning { bank: STAGE2_BANK, ..bank };
-    commands::train(&conditioned_run(blender, (&scene, &mesh), stage1, 0, bank))?;
-    let tuned = commands::train(&commands::TrainOptions {
-        resume: Some(stage1.clone()),
-        conditioned: None,
-        restage: commands::Restage {
-            bank: Some(STAGE2_BANK),
-            bank_seed: None,
-            clone_epochs: Some(bank.clone_epochs),
-        },
-        clone_learning_rate: Some(STAGE2_LEARNING_RATE),
-        ..conditioned_run(blender, (&calibrated, &mesh), finetuned, 0, bank)
-    })?;
-    let fresh = commands::train(&conditioned_run(blender, (&calibrated, &mesh), scratch, 0, small))?;
-    let fresh_large = commands::train(&conditioned_run(blender, (&calibrated, &mesh), large, 0, bank))?;
+    let [tuned, fresh, fresh_large] = train_transfer(blender, &mesh, (&scene, &calibrated), &runs)?;
     let eval_dir = dir.join("calibrated");
     std::fs::create_dir_all(&eval_dir)?;
     let spec = SceneSpec::load(&calibrated)?;
@@ -275,17 +260,7 @@ pub fn bench_transfer(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
     let tuned_scores = unseen.evaluate(&truths, policy, from(finetuned), "finetuned")?;
     let fresh_scores = unseen.evaluate(&truths, policy, from(scratch), "scratch")?;
     let large_scores = unseen.evaluate(&truths, policy, from(large), "scratch-large")?;
-    BarChart {
-        title: "Unseen targets of the calibrated scene: mean best KL in 32 renders".into(),
-        y_label: "mean best KL (3 rolls, 10 targets)".into(),
-        bars: vec![
-            ("shipped scene's policy, 0 renders".into(), as_is.mean_kl()),
-            ("fine-tuned, 128 renders".into(), tuned_scores.mean_kl()),
-            ("from scratch, 128 renders".into(), fresh_scores.mean_kl()),
-            ("from scratch, 1,024 renders".into(), large_scores.mean_kl()),
-        ],
-    }
-    .write_png(&dir.join("transfer.png"), (1000, 600))?;
+    draw_transfer(&dir.join("transfer.png"), [&as_is, &tuned_scores, &fresh_scores, &large_scores])?;
     let figure = |name, value, unit| Figure { name, value, unit, target: Target::None };
     let held_out = |s: &commands::TrainSummary| {
         s.conditioned.and_then(|c| c.behaviour_cloning).and_then(|b| b.held_out_loss).unwrap_or(f64::NAN)
@@ -310,12 +285,12 @@ pub fn bench_transfer(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
             tuned_scores.at_least_as_good_as(&fresh_scores) as f64,
             "",
         ),
-        Figure {
-            name: "fine-tuned KL / from scratch KL, equal renders (128), means (≤ 1)",
-            value: tuned_scores.mean_kl() / fresh_scores.mean_kl(),
-            unit: "×",
-            target: Target::AtMost(1.0),
-        },
+        Figure::new(
+            "fine-tuned KL / from scratch KL, equal renders (128), means (≤ 1)",
+            tuned_scores.mean_kl() / fresh_scores.mean_kl(),
+            "×",
+            Target::AtMost(1.0),
+        ),
         figure(
             "fine-tuned on 128 KL / from scratch on 1,024 KL, means",
             tuned_scores.mean_kl() / large_scores.mean_kl(),
@@ -323,6 +298,49 @@ pub fn bench_transfer(blender: &Path, dir: &Path) -> Result<Vec<Figure>> {
         ),
     ])
     .collect())
+}
+
+/// The transfer's four runs: stage 1 in the shipped scene, then in the
+/// calibrated one the fine-tuned run and the two new ones; their summaries.
+fn train_transfer(
+    blender: &Path,
+    mesh: &Path,
+    (shipped, calibrated): (&Path, &Path),
+    [stage1, finetuned, scratch, large]: &[std::path::PathBuf; 4],
+) -> Result<[commands::TrainSummary; 3]> {
+    let bank = Conditioning { bank: BANK, ..Conditioning::default() };
+    let small = Conditioning { bank: STAGE2_BANK, ..bank };
+    commands::train(&conditioned_run(blender, (shipped, mesh), stage1, 0, bank))?;
+    let tuned = commands::train(&commands::TrainOptions {
+        resume: Some(stage1.clone()),
+        conditioned: None,
+        restage: commands::Restage {
+            bank: Some(STAGE2_BANK),
+            bank_seed: None,
+            clone_epochs: Some(bank.clone_epochs),
+        },
+        clone_learning_rate: Some(STAGE2_LEARNING_RATE),
+        ..conditioned_run(blender, (calibrated, mesh), finetuned, 0, bank)
+    })?;
+    let fresh = commands::train(&conditioned_run(blender, (calibrated, mesh), scratch, 0, small))?;
+    let fresh_large = commands::train(&conditioned_run(blender, (calibrated, mesh), large, 0, bank))?;
+    Ok([tuned, fresh, fresh_large])
+}
+
+/// The transfer's bar chart: the mean best KL of each policy on the unseen targets.
+fn draw_transfer(path: &Path, [as_is, tuned, fresh, large]: [&Scores; 4]) -> Result<()> {
+    BarChart {
+        title: "Unseen targets of the calibrated scene: mean best KL in 32 renders".into(),
+        y_label: "mean best KL (3 rolls, 10 targets)".into(),
+        bars: vec![
+            ("shipped scene's policy, 0 renders".into(), as_is.mean_kl()),
+            ("fine-tuned, 128 renders".into(), tuned.mean_kl()),
+            ("from scratch, 128 renders".into(), fresh.mean_kl()),
+            ("from scratch, 1,024 renders".into(), large.mean_kl()),
+        ],
+    }
+    .write_png(path, (1000, 600))?;
+    Ok(())
 }
 
 /// A new target-conditioned run as the bench trains it: 8 steps per episode,

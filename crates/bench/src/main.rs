@@ -168,6 +168,12 @@ pub struct Figure {
     pub target: Target,
 }
 
+impl Figure {
+    pub fn new(name: &'static str, value: f64, unit: &'static str, target: Target) -> Self {
+        Self { name, value, unit, target }
+    }
+}
+
 #[derive(Clone, Copy, serde::Serialize)]
 pub enum Target {
     AtMost(f64),

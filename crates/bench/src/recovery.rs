@@ -219,30 +219,9 @@ pub fn bench_recovery(
     anyhow::ensure!(setting.samples >= 1, "--recovery-samples must be at least 1");
     anyhow::ensure!(setting.size.0 >= 1 && setting.size.1 >= 1, "--recovery-size must be at least 1x1");
     anyhow::ensure!(targets >= 1, "--recovery-targets must be at least 1");
-    let SearchSetting { size: search_size, samples: search_samples } = setting;
-    let target_samples = TARGET_SAMPLES_OVER_SEARCH * search_samples;
     let (dir, mesh) = section_dir(dir, "recovery")?;
-    let full_scene = tgv_twin::twin::default_scene();
-    let search_scene = scene_at_size(&full_scene, &dir, search_size, search_samples)?;
-    let mut search_renderer = Renderer::start(
-        &RendererOptions::new(blender, &search_scene, &mesh, &dir.join("search")).workers(2),
-    )?;
-    let full = Renderer::start(&RendererOptions::new(blender, &full_scene, &mesh, &dir.join("full")))?;
-    let refine_stage = if runs.iter().any(|r| r.refined) {
-        std::fs::create_dir_all(dir.join("refine"))?;
-        let scene = scene_at_size(&full_scene, &dir.join("refine"), (0, 0), REFINE_SAMPLES)?;
-        let renderer =
-            Renderer::start(&RendererOptions::new(blender, &scene, &mesh, &dir.join("refine")).workers(2))?;
-        let mask = renderer.hole_mask()?;
-        Some(RefineStage { renderer, mask })
-    } else {
-        None
-    };
-    let spec = search_renderer.scene().clone();
-    let mask = search_renderer.hole_mask()?;
-    let names: Vec<String> = spec.parameters.iter().map(|p| p.name.clone()).collect();
-    let rewards: Vec<Reward> = runs.iter().map(|r| r.reward).collect();
-    let refined_rewards: Vec<Reward> = runs.iter().filter(|r| r.refined).map(|r| r.reward).collect();
+    let (section, mut search_renderer) = Section::start(blender, &dir, &mesh, runs, setting)?;
+    let names: Vec<String> = section.spec.parameters.iter().map(|p| p.name.clone()).collect();
     let mut figures = Vec::new();
     // Per run: the per-parameter errors of its last stage, over the targets.
     let mut per_parameter: Vec<Vec<f64>> = vec![vec![0.0; names.len()]; runs.len()];
@@ -254,7 +233,7 @@ pub fn bench_recovery(
                 .map(|stage| (format!("{}, {stage}, {targets} targets", run.label(setting)), Vec::new()))
         })
         .collect();
-    let truths = draw_targets(&spec, targets)?;
+    let truths = draw_targets(&section.spec, targets)?;
     // Each truth beside its target (search/target{k}.png), all first, so that
     // `align --target` by hand can be compared with it.
     for (k, truth) in truths.iter().enumerate() {
@@ -267,21 +246,109 @@ pub fn bench_recovery(
         )?;
     }
     for (k, truth) in truths.iter().enumerate() {
-        let seed = 1000 + k as u64;
-        let target_job = |name: &str, samples: u32| RenderJob {
-            samples: Some(samples),
-            ..RenderJob::new(truth.clone(), name, seed)
+        let seen = section.see(&search_renderer, k, truth, runs)?;
+        let mut row = 0;
+        for (r, run) in runs.iter().enumerate() {
+            let outcome;
+            (outcome, search_renderer) = section.recover(&seen, run, search_renderer)?;
+            figures.extend(outcome.figures);
+            let errors =
+                outcome.stages.last().expect("every run has a stage").parameters.iter().map(|p| p.error);
+            per_parameter[r].iter_mut().zip(errors).for_each(|(s, v)| *s += v / targets as f64);
+            for (stage, recovered) in outcome.stages.into_iter().enumerate() {
+                summary[row + stage].1.push(recovered);
+            }
+            row += run.stages().len();
+        }
+    }
+    figures.extend(summary_figures(&summary));
+    draw_recovery(&dir.join("recovery.png"), runs, setting, targets, names, &per_parameter)?;
+    Ok(figures)
+}
+
+/// What the section renders with, beside the search's own renderer: the
+/// full-size one (the targets' floor), the refinement's, and the search's mask.
+struct Section {
+    spec: SceneSpec,
+    setting: SearchSetting,
+    mask: image::GrayImage,
+    full: Renderer,
+    refine: Option<RefineStage>,
+}
+
+/// One target as every stage sees it.
+struct SeenTarget<'a> {
+    k: usize,
+    truth: &'a Physical,
+    /// At the search's setting, with its analyses at the truth.
+    search: image::RgbImage,
+    analyses: Vec<RewardAnalysis>,
+    /// At full size: the floor is the truth rendered as the search renders, against it.
+    full: image::RgbImage,
+    floor: f64,
+    refine: Option<Seen<'a>>,
+}
+
+/// One run on one target: its figures, and the recovery at each of its stages.
+struct RunOutcome {
+    figures: Vec<Figure>,
+    stages: Vec<Recovery>,
+}
+
+impl Section {
+    /// The renderers (the search's handed back beside), started once for every target.
+    fn start(
+        blender: &Path,
+        dir: &Path,
+        mesh: &Path,
+        runs: &[RecoveryRun],
+        setting: SearchSetting,
+    ) -> Result<(Self, Renderer)> {
+        let full_scene = tgv_twin::twin::default_scene();
+        let search_scene = scene_at_size(&full_scene, dir, setting.size, setting.samples)?;
+        let search = Renderer::start(
+            &RendererOptions::new(blender, &search_scene, mesh, &dir.join("search")).workers(2),
+        )?;
+        let full = Renderer::start(&RendererOptions::new(blender, &full_scene, mesh, &dir.join("full")))?;
+        let refine = if runs.iter().any(|r| r.refined) {
+            std::fs::create_dir_all(dir.join("refine"))?;
+            let scene = scene_at_size(&full_scene, &dir.join("refine"), (0, 0), REFINE_SAMPLES)?;
+            let renderer = Renderer::start(
+                &RendererOptions::new(blender, &scene, mesh, &dir.join("refine")).workers(2),
+            )?;
+            let mask = renderer.hole_mask()?;
+            Some(RefineStage { renderer, mask })
+        } else {
+            None
         };
+        let (spec, mask) = (search.scene().clone(), search.hole_mask()?);
+        Ok((Self { spec, setting, mask, full, refine }, search))
+    }
+
+    /// Target `k` rendered at each stage's setting (another Cycles seed, 4× the
+    /// samples), the analyses at the truth, and the full-size floor.
+    fn see<'a>(
+        &'a self,
+        search: &Renderer,
+        k: usize,
+        truth: &'a Physical,
+        runs: &[RecoveryRun],
+    ) -> Result<SeenTarget<'a>> {
         let render_target = |renderer: &Renderer, samples: u32| -> Result<image::RgbImage> {
-            Ok(load_rgb(
-                &renderer.render(vec![target_job(&format!("target{k}.png"), samples)])?.remove(0).path,
-            )?)
+            let job = RenderJob {
+                samples: Some(samples),
+                ..RenderJob::new(truth.clone(), format!("target{k}.png"), 1000 + k as u64)
+            };
+            Ok(load_rgb(&renderer.render(vec![job])?.remove(0).path)?)
         };
-        let target = render_target(&search_renderer, target_samples)?;
-        let target_full = render_target(&full, target_samples)?;
-        let (analyses, _) = analyse_at(&search_renderer, truth, &rewards, Some(&mask), STEP, TOLERANCE)?;
+        let target_samples = TARGET_SAMPLES_OVER_SEARCH * self.setting.samples;
+        let (target, full) =
+            (render_target(search, target_samples)?, render_target(&self.full, target_samples)?);
+        let rewards: Vec<Reward> = runs.iter().map(|r| r.reward).collect();
+        let refined_rewards: Vec<Reward> = runs.iter().filter(|r| r.refined).map(|r| r.reward).collect();
+        let (analyses, _) = analyse_at(search, truth, &rewards, Some(&self.mask), STEP, TOLERANCE)?;
         // A refined run's errors are counted over what its refinement's setting identifies.
-        let refine_seen = match &refine_stage {
+        let refine = match &self.refine {
             Some(stage) => Some(Seen {
                 renderer: &stage.renderer,
                 mask: &stage.mask,
@@ -298,151 +365,176 @@ pub fn bench_recovery(
             }),
             None => None,
         };
-        // The full-size floor: the truth at the search's seed and samples, against the target.
-        let kl_full = |p: &Physical, name: &str| -> Result<f64> {
-            let job = RenderJob { samples: Some(search_samples), ..RenderJob::new(p.clone(), name, 0) };
-            let image = load_rgb(&full.render(vec![job])?.remove(0).path)?;
-            Ok(Histogram::of_rgb(&target_full).kl_from(&Histogram::of_rgb(&image)))
-        };
-        let floor = kl_full(truth, "truth.png")?;
-        let mut row = 0;
-        for (r, run) in runs.iter().enumerate() {
-            let (analyses, last_reward) = match (&refine_seen, run.refined) {
-                (Some(seen), true) => (&seen.analyses, run.reward),
-                _ => (&analyses, run.reward),
-            };
-            let analysis =
-                &analyses.iter().find(|a| a.reward == last_reward).expect("analysed above").analysis;
-            let objective = Objective::new(run.reward, &target, Some(mask.clone()), search_size)?;
-            let (found, back) = search(
-                run.method.black_box().expect("the bench searches with alignment's own methods"),
-                search_renderer,
-                &objective,
-                *BUDGETS.last().unwrap(),
-                k as u64,
-            )?;
-            // Figures at fewer renders than their budgets say are not kept.
-            if found.interrupted {
-                bail!(
-                    "interrupted: target {k}, {} stopped after {} renders",
-                    run.label(setting),
-                    found.renders
-                );
-            }
-            search_renderer = back;
-            let label = run.label(setting);
-            // At each stage, the best within it.
-            let mut bests: Vec<Physical> =
-                BUDGETS.iter().map(|&b| found.best_within(b).unwrap_or(&found.best_params).clone()).collect();
-            // Below 1: the objective ranks the truth first and the search missed it;
-            // above: the objective prefers a scene that is not the truth.
-            let (at_truth, at_best, setting) = match (&refine_seen, run.refined) {
-                (Some(seen), true) => {
-                    let objective = Objective::new(
-                        run.reward,
-                        &seen.target,
-                        Some(seen.mask.clone()),
-                        seen.renderer.size(),
-                    )?;
-                    let refined = tgv_twin::align::refine::refine(
-                        seen.renderer,
-                        &objective,
-                        &found.best_params,
-                        tgv_twin::align::refine::Limits::iterations(REFINE_ITERATIONS, STEP),
-                    )?;
-                    if refined.interrupted {
-                        bail!("interrupted: target {k}, {label}: the refinement stopped");
-                    }
-                    figures.push(Figure {
-                        name: leak(format!(
-                            "target {k}, {label}: renders of the refinement ({} iterations)",
-                            refined.iterations.len()
-                        )),
-                        value: refined.renders as f64,
-                        unit: "",
-                        target: Target::None,
-                    });
-                    bests.push(refined.best_params.clone());
-                    let at_truth = tgv_twin::align::refine::distance_at(seen.renderer, &objective, truth)?;
-                    (at_truth, refined.best_distance, format!("256×192, {REFINE_SAMPLES} spp"))
-                }
-                _ => (
-                    tgv_twin::align::search::distance_at(&search_renderer, &objective, truth)?,
-                    found.best_kl,
-                    setting.to_string(),
-                ),
-            };
-            let name = format!(
-                "target {k}, {label}: the objective at the truth / at the best found, {setting} ({at_truth:.4} / {at_best:.4})"
-            );
-            figures.push(Figure {
-                name: leak(name),
-                value: at_truth / at_best,
-                unit: "×",
-                target: Target::None,
-            });
-            for ((stage, best), stage_name) in bests.iter().enumerate().zip(run.stages()) {
-                let recovered = Recovery::of(&spec, truth, best, Some(analysis))?;
-                let errors: Vec<String> = recovered
-                    .parameters
-                    .iter()
-                    .map(|p| format!("{} {:.1} %", p.name, 100.0 * p.error))
-                    .collect();
-                // Every stage's line, so that a run stopped early keeps each.
-                tracing::info!(
-                    target_index = k,
-                    run = %label,
-                    stage = %stage_name,
-                    // Measured at the last stage's setting only.
-                    at_truth_over_best = ?(stage + 1 == bests.len()).then_some(at_truth / at_best),
-                    mean_error = recovered.mean,
-                    mean_error_identified = ?recovered.mean_identified,
-                    errors = %errors.join(", "),
-                    best = %serde_json::to_string(best)?,
-                    "recovery: a target done"
-                );
-                let last = stage + 1 == bests.len();
-                if last {
-                    let errors = recovered.parameters.iter().map(|p| p.error);
-                    per_parameter[r].iter_mut().zip(errors).for_each(|(s, v)| *s += v / targets as f64);
-                }
-                let mean_identified = recovered.mean_identified;
-                summary[row + stage].1.push(recovered);
-                if !last {
-                    continue;
-                }
-                let ratio = kl_full(best, "best.png")? / floor;
-                let name = format!("target {k}, {label}: full-size KL / floor ({floor:.4})");
-                figures.push(Figure {
-                    name: leak(name),
-                    value: ratio,
-                    unit: "×",
-                    target: Target::AtMost(2.0),
-                });
-                let seen = analysis.identified().len();
-                // No mean over no parameter: say so rather than print NaN over its target.
-                figures.push(if let Some(mean) = mean_identified {
-                    Figure {
-                        name: leak(format!("target {k}, {label}: mean error of the {seen} identified")),
-                        value: mean,
-                        unit: "range",
-                        target: Target::AtMost(0.05),
-                    }
-                } else {
-                    Figure {
-                        name: leak(format!("target {k}, {label}: parameters the view identifies here")),
-                        value: 0.0,
-                        unit: "",
-                        target: Target::None,
-                    }
-                });
-            }
-            row += bests.len();
-        }
+        let mut seen = SeenTarget { k, truth, search: target, analyses, full, floor: 0.0, refine };
+        seen.floor = self.kl_full(&seen, truth, "truth.png")?;
+        Ok(seen)
     }
-    figures.extend(summary_figures(&summary));
-    draw_recovery(&dir.join("recovery.png"), runs, setting, targets, names, &per_parameter)?;
-    Ok(figures)
+
+    /// The full-size KL of `p`, rendered at the search's seed and samples, from the target.
+    fn kl_full(&self, seen: &SeenTarget, p: &Physical, name: &str) -> Result<f64> {
+        let job = RenderJob { samples: Some(self.setting.samples), ..RenderJob::new(p.clone(), name, 0) };
+        let image = load_rgb(&self.full.render(vec![job])?.remove(0).path)?;
+        Ok(Histogram::of_rgb(&seen.full).kl_from(&Histogram::of_rgb(&image)))
+    }
+
+    /// `run` on one target: the search, then (refined) the refinement; hands the renderer back.
+    fn recover(
+        &self,
+        seen: &SeenTarget,
+        run: &RecoveryRun,
+        renderer: Renderer,
+    ) -> Result<(RunOutcome, Renderer)> {
+        let (k, truth, label) = (seen.k, seen.truth, run.label(self.setting));
+        let refined_seen = seen.refine.as_ref().filter(|_| run.refined);
+        let analyses = refined_seen.map_or(&seen.analyses, |s| &s.analyses);
+        let analysis = &analyses.iter().find(|a| a.reward == run.reward).expect("analysed above").analysis;
+        let objective = Objective::new(run.reward, &seen.search, Some(self.mask.clone()), self.setting.size)?;
+        let (found, renderer) = search(
+            run.method.black_box().expect("the bench searches with alignment's own methods"),
+            renderer,
+            &objective,
+            *BUDGETS.last().unwrap(),
+            k as u64,
+        )?;
+        // Figures at fewer renders than their budgets say are not kept.
+        if found.interrupted {
+            bail!("interrupted: target {k}, {label} stopped after {} renders", found.renders);
+        }
+        let mut figures = Vec::new();
+        // At each stage, the best within it.
+        let mut bests: Vec<Physical> =
+            BUDGETS.iter().map(|&b| found.best_within(b).unwrap_or(&found.best_params).clone()).collect();
+        // Below 1: the objective ranks the truth first and the search missed it;
+        // above: the objective prefers a scene that is not the truth.
+        let (at_truth, at_best, setting) = match refined_seen {
+            Some(seen) => {
+                let (figure, best, at_truth, at_best) =
+                    refine_run(seen, run.reward, (k, &label), truth, &found.best_params)?;
+                figures.push(figure);
+                bests.push(best);
+                (at_truth, at_best, format!("256×192, {REFINE_SAMPLES} spp"))
+            }
+            None => (
+                tgv_twin::align::search::distance_at(&renderer, &objective, truth)?,
+                found.best_kl,
+                self.setting.to_string(),
+            ),
+        };
+        figures.push(Figure::new(
+            leak(format!("target {k}, {label}: the objective at the truth / at the best found, {setting} ({at_truth:.4} / {at_best:.4})")),
+            at_truth / at_best,
+            "×",
+            Target::None,
+        ));
+        let mut stages = Vec::new();
+        for ((stage, best), stage_name) in bests.iter().enumerate().zip(run.stages()) {
+            let recovered = Recovery::of(&self.spec, truth, best, Some(analysis))?;
+            let last = stage + 1 == bests.len();
+            log_stage(k, &label, &stage_name, last.then_some(at_truth / at_best), &recovered, best)?;
+            if last {
+                figures.extend(self.last_stage_figures(
+                    seen,
+                    &label,
+                    analysis.identified().len(),
+                    &recovered,
+                    best,
+                )?);
+            }
+            stages.push(recovered);
+        }
+        Ok((RunOutcome { figures, stages }, renderer))
+    }
+
+    /// A run's figures at its last stage: the full-size KL over the floor, and
+    /// the mean error of what the view identifies (or that it identifies none).
+    fn last_stage_figures(
+        &self,
+        seen: &SeenTarget,
+        label: &str,
+        identified: usize,
+        recovered: &Recovery,
+        best: &Physical,
+    ) -> Result<Vec<Figure>> {
+        let (k, floor) = (seen.k, seen.floor);
+        let ratio = self.kl_full(seen, best, "best.png")? / floor;
+        let kl = Figure::new(
+            leak(format!("target {k}, {label}: full-size KL / floor ({floor:.4})")),
+            ratio,
+            "×",
+            Target::AtMost(2.0),
+        );
+        // No mean over no parameter: say so rather than print NaN over its target.
+        let error = match recovered.mean_identified {
+            Some(mean) => Figure::new(
+                leak(format!("target {k}, {label}: mean error of the {identified} identified")),
+                mean,
+                "range",
+                Target::AtMost(0.05),
+            ),
+            None => Figure::new(
+                leak(format!("target {k}, {label}: parameters the view identifies here")),
+                0.0,
+                "",
+                Target::None,
+            ),
+        };
+        Ok(vec![kl, error])
+    }
+}
+
+/// A refined run's second stage: the refinement from the search's best at the
+/// refinement's setting. Its figure (the renders it took), its best, and the
+/// objective at the truth and at that best.
+fn refine_run(
+    seen: &Seen,
+    reward: Reward,
+    (k, label): (usize, &str),
+    truth: &Physical,
+    from: &Physical,
+) -> Result<(Figure, Physical, f64, f64)> {
+    let objective = Objective::new(reward, &seen.target, Some(seen.mask.clone()), seen.renderer.size())?;
+    let limits = tgv_twin::align::refine::Limits::iterations(REFINE_ITERATIONS, STEP);
+    let refined = tgv_twin::align::refine::refine(seen.renderer, &objective, from, limits)?;
+    if refined.interrupted {
+        bail!("interrupted: target {k}, {label}: the refinement stopped");
+    }
+    let figure = Figure::new(
+        leak(format!(
+            "target {k}, {label}: renders of the refinement ({} iterations)",
+            refined.iterations.len()
+        )),
+        refined.renders as f64,
+        "",
+        Target::None,
+    );
+    let at_truth = tgv_twin::align::refine::distance_at(seen.renderer, &objective, truth)?;
+    Ok((figure, refined.best_params, at_truth, refined.best_distance))
+}
+
+/// Every stage's line, so that a run stopped early keeps each.
+fn log_stage(
+    k: usize,
+    label: &str,
+    stage: &str,
+    at_truth_over_best: Option<f64>,
+    recovered: &Recovery,
+    best: &Physical,
+) -> Result<()> {
+    let errors: Vec<String> =
+        recovered.parameters.iter().map(|p| format!("{} {:.1} %", p.name, 100.0 * p.error)).collect();
+    tracing::info!(
+        target_index = k,
+        run = %label,
+        stage = %stage,
+        // Measured at the last stage's setting only.
+        at_truth_over_best = ?at_truth_over_best,
+        mean_error = recovered.mean,
+        mean_error_identified = ?recovered.mean_identified,
+        errors = %errors.join(", "),
+        best = %serde_json::to_string(best)?,
+        "recovery: a target done"
+    );
+    Ok(())
 }
 
 #[cfg(test)]

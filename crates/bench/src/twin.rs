@@ -70,42 +70,17 @@ pub fn bench_twin(blender: &Path, dir: &Path, repeats: usize) -> Result<Vec<Figu
         pool_rate.push(n as f64 / start.elapsed().as_secs_f64());
     }
     Ok(vec![
-        Figure {
-            name: "client overhead per render over Blender's own time",
-            value: overhead,
-            unit: "%",
-            target: Target::AtMost(2.0),
-        },
-        Figure {
-            name: "persistent worker, renders/s (CI size 128 × 96, 4 spp)",
-            value: persistent,
-            unit: "1/s",
-            target: Target::None,
-        },
-        Figure {
-            name: "one Blender start per render, renders/s (CI size)",
-            value: spawned,
-            unit: "1/s",
-            target: Target::None,
-        },
-        Figure {
-            name: "persistent / spawn-per-render",
-            value: persistent / spawned,
-            unit: "×",
-            target: Target::AtLeast(5.0),
-        },
-        Figure {
-            name: "pool of 1 worker, renders/s (CI size)",
-            value: pool_rate[0],
-            unit: "1/s",
-            target: Target::None,
-        },
-        Figure {
-            name: "pool of 2 workers, renders/s (CI size)",
-            value: pool_rate[1],
-            unit: "1/s",
-            target: Target::None,
-        },
+        Figure::new("client overhead per render over Blender's own time", overhead, "%", Target::AtMost(2.0)),
+        Figure::new(
+            "persistent worker, renders/s (CI size 128 × 96, 4 spp)",
+            persistent,
+            "1/s",
+            Target::None,
+        ),
+        Figure::new("one Blender start per render, renders/s (CI size)", spawned, "1/s", Target::None),
+        Figure::new("persistent / spawn-per-render", persistent / spawned, "×", Target::AtLeast(5.0)),
+        Figure::new("pool of 1 worker, renders/s (CI size)", pool_rate[0], "1/s", Target::None),
+        Figure::new("pool of 2 workers, renders/s (CI size)", pool_rate[1], "1/s", Target::None),
     ])
 }
 

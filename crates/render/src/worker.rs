@@ -339,6 +339,10 @@ impl Worker {
     /// Starts the worker, waits (up to `startup`) for its handshake, checks
     /// the scene's parameter targets against the worker's setters, and has it
     /// build the scene (up to `startup` again).
+    ///
+    /// Long on purpose: the process, its three pipes, the reader tasks and the
+    /// handshake are set up together, and each failure says which step of the
+    /// start it was.
     pub async fn spawn(command: &WorkerCommand, startup: Duration) -> Result<Self, WorkerError> {
         let program = command.argv.first().cloned().unwrap_or_default();
         let mut child = Command::new(&program)

@@ -242,6 +242,40 @@ fn policy_start(
     })
 }
 
+/// The one-target environment the policy rolls in, from its start (the
+/// nearest bank target or the defaults): the env, the start's parameters,
+/// and where it started for the report.
+#[cfg(feature = "rl")]
+fn policy_env(
+    renderer: Renderer,
+    objective: &Objective,
+    opts: &AlignOptions,
+    scene: &Path,
+    (ckpt, info): (&Path, &crate::rl::run::RunInfo),
+) -> Result<(crate::rl::ConditionedTwinEnv, Physical, PolicyStarted)> {
+    use crate::rl::{ConditionedOptions, ConditionedTwinEnv, TargetBank};
+    let image = load_rgb(&opts.target)?;
+    let (start_x, mut started) = policy_start(opts.policy_start, ckpt, info, &renderer, objective, scene)?;
+    let bank = TargetBank::of_image(objective.clone(), &image, &opts.target)?;
+    let env_opts = ConditionedOptions {
+        n_envs: 1,
+        // The env never truncates: the restarts of `policy_search` are its own.
+        episode_length: opts.budget,
+        step_size: info.conditioned.expect("policy_run checks it").step_size,
+        samples: None,
+        render_seed: 0,
+        start: start_x.clone(),
+    };
+    // `check` matched the policy's spaces to the scene's and the reward's.
+    let env = ConditionedTwinEnv::new(renderer, bank, env_opts);
+    let start = match &start_x {
+        Some(x) => env.scene().physical_from_action(x)?,
+        None => env.scene().defaults(),
+    };
+    started.params = start.clone();
+    Ok((env, start, started))
+}
+
 /// A conditioned run's policy (`train --conditioned`) rolled on the target
 /// for the budget's renders: its mean action for one trained episode from
 /// the start (the nearest bank target or the defaults, `opts.policy_start`),
@@ -255,32 +289,13 @@ pub(super) fn policy_search(
     scene: &Path,
     run: &Path,
 ) -> Result<(SearchResult, Renderer, PolicyStarted)> {
-    use crate::rl::{ConditionedOptions, ConditionedTwinEnv, TargetBank, VecEnv};
+    use crate::rl::VecEnv;
     use rand::SeedableRng;
     let (ckpt, info) = policy_run(run)?;
-    let step_size = info.conditioned.expect("policy_run checks it").step_size;
     let agent = Ppo::load(&ckpt)?;
-    let (target, budget, seed) = (&opts.target, opts.budget, opts.seed);
-    let image = load_rgb(target)?;
-    let (start_x, mut started) = policy_start(opts.policy_start, &ckpt, &info, &renderer, objective, scene)?;
-    let bank = TargetBank::of_image(objective.clone(), &image, target)?;
-    let env_opts = ConditionedOptions {
-        n_envs: 1,
-        // The env never truncates: the restarts below are ours.
-        episode_length: budget,
-        step_size,
-        samples: None,
-        render_seed: 0,
-        start: start_x.clone(),
-    };
-    // `check` matched the policy's spaces to the scene's and the reward's.
-    let mut env = ConditionedTwinEnv::new(renderer, bank, env_opts);
+    let (budget, seed) = (opts.budget, opts.seed);
+    let (mut env, start, started) = policy_env(renderer, objective, opts, scene, (&ckpt, &info))?;
     let best_image = env.renderer().out_dir().join("policy_best.png");
-    let start = match &start_x {
-        Some(x) => env.scene().physical_from_action(x)?,
-        None => env.scene().defaults(),
-    };
-    started.params = start.clone();
     let start_names: Vec<String> = start.keys().cloned().collect();
     let mut obs = env.reset(Some(0))?;
     std::fs::copy(env.renderer().out_dir().join("start.png"), &best_image)?;

@@ -102,18 +102,7 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
         Some(path) => Some((path, read_params(path, &twin::SceneSpec::load(&given_scene)?)?, spec.clone())),
         None => None,
     };
-    std::fs::create_dir_all(opts.out.join("search"))
-        .with_context(|| format!("creating {}", opts.out.display()))?;
-    let scene = write_pinned(&spec, &given_scene, &opts.out)?;
-    let search_scene = search_scene(&scene, &opts.out.join("search"), opts.resolution, opts.samples)?;
-    let mesh = mesh_or_paper_via(opts.mesh.as_deref(), &opts.out)?;
-    let blender = twin::resolve_blender(opts.blender.as_deref());
-    let renderer = Renderer::start(
-        &RendererOptions::new(&blender, &search_scene, &mesh, &opts.out.join("search/renders"))
-            .workers(opts.workers)
-            .timeouts(opts.timeouts)
-            .backend(opts.backend.clone()),
-    )?;
+    let Searching { scene, mesh, blender, renderer } = start_search(opts, &spec, &given_scene)?;
     let objective =
         crate::align::Objective::for_renderer(&renderer, opts.reward, &opts.target, opts.mask.as_deref())?;
     warn_if_averaged_down(opts, renderer.size())?;
@@ -134,10 +123,7 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
         true => unless_interrupted(refine_at_full_size(opts, (&blender, &scene, &mesh), &found.best_params))?,
         false => None,
     };
-    let (refinement, identifiability) = match refined {
-        Some((refined, analysis)) => (Some(refined), analysis),
-        None => (None, identifiability),
-    };
+    let (refinement, identifiability) = refined.map_or((None, identifiability), |(r, a)| (Some(r), a));
     let best_params = refinement.as_ref().map_or(&found.best_params, |r| &r.best_params).clone();
     // Written first, so that a stop in the full-size render keeps it.
     let params_file = write_best_params(opts, &best_params)?;
@@ -180,12 +166,42 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
         interrupted: crate::interrupt::requested(),
         files,
     };
-    let json = opts.out.join("align.json");
+    write_report(&opts.out, report)
+}
+
+/// `align.json` in `out`, listed among the report's files.
+fn write_report(out: &Path, report: AlignReport) -> Result<AlignReport> {
+    let json = out.join("align.json");
     write_atomically(&json, |w| {
         serde_json::to_writer_pretty(&mut *w, &report)?;
         std::io::Write::write_all(w, b"\n")
     })?;
     Ok(AlignReport { files: [report.files.clone(), vec![json]].concat(), ..report })
+}
+
+/// What the search runs in: the scene as pinned (written into the output
+/// folder), the via mesh, Blender, and the renderer at the search's size.
+struct Searching {
+    scene: PathBuf,
+    mesh: PathBuf,
+    blender: PathBuf,
+    renderer: Renderer,
+}
+
+fn start_search(opts: &AlignOptions, spec: &twin::SceneSpec, given_scene: &Path) -> Result<Searching> {
+    std::fs::create_dir_all(opts.out.join("search"))
+        .with_context(|| format!("creating {}", opts.out.display()))?;
+    let scene = write_pinned(spec, given_scene, &opts.out)?;
+    let search_scene = search_scene(&scene, &opts.out.join("search"), opts.resolution, opts.samples)?;
+    let mesh = mesh_or_paper_via(opts.mesh.as_deref(), &opts.out)?;
+    let blender = twin::resolve_blender(opts.blender.as_deref());
+    let renderer = Renderer::start(
+        &RendererOptions::new(&blender, &search_scene, &mesh, &opts.out.join("search/renders"))
+            .workers(opts.workers)
+            .timeouts(opts.timeouts)
+            .backend(opts.backend.clone()),
+    )?;
+    Ok(Searching { scene, mesh, blender, renderer })
 }
 
 /// The search of `opts.method` on `renderer`; hands the renderer back, and

@@ -399,6 +399,10 @@ pub fn reconstruct(points: &[V3], opts: &ReconstructOptions) -> Result<Reconstru
 
 /// Reconstructs a via from `points` and, where the file gave them, their
 /// `normals` (world frame), which Model 1 then uses instead of PCA's.
+///
+/// Long on purpose: it is the paper's pipeline in order (axis, Z-lock,
+/// Model 2, Model 1, CDs and U), each stage timed and warned about in
+/// place, so that the steps read top to bottom as the paper lists them.
 pub fn reconstruct_with_normals(
     points: &[V3],
     normals: Option<&[V3]>,
