@@ -159,3 +159,31 @@ fn truncated_checkpoint() {
     let err = tgv_twin::rl::Ppo::load(&ckpt).err().expect("a truncated checkpoint must not load").to_string();
     assert!(err.contains("weights.safetensors"), "{err}");
 }
+
+/// `train --ppo FILE`: a key PPO does not have, a value of the wrong type and
+/// a file that is not JSON are each refused before anything is written,
+/// naming the file and the problem; a good file's keys reach the run.
+#[cfg(feature = "rl")]
+#[test]
+fn bad_ppo_settings_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    for (text, says) in [
+        (r#"{"n_step": 8}"#, "no setting `n_step`"),
+        (r#"{"n_steps": "eight"}"#, "PPO's settings"),
+        ("n_steps = 8", "not JSON"),
+        ("[8]", "must be a JSON object"),
+    ] {
+        let file = dir.path().join("ppo.json");
+        std::fs::write(&file, text).unwrap();
+        let o = tgv(&["train", "--ppo", file.to_str().unwrap(), "--out", run.to_str().unwrap()]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{text}: {err}");
+        assert!(err.contains("ppo.json") && err.contains(says) && !err.contains("panicked"), "{text}: {err}");
+        assert!(!run.exists(), "{text}: nothing may be written");
+    }
+    let file = dir.path().join("good.json");
+    std::fs::write(&file, r#"{"n_steps": 8, "gamma": 0}"#).unwrap();
+    let config = tgv_twin::commands::read_ppo_config(&file).unwrap();
+    assert_eq!((config.n_steps, config.gamma, config.batch_size), (8, 0.0, 64), "left out: SB3's default");
+}

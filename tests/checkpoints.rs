@@ -74,6 +74,7 @@ fn fifty_trainer_kills_never_lose_the_latest_checkpoint() {
     let dir = tempfile::tempdir().unwrap();
     let (scene, mesh, params) = setup(dir.path());
     let run = dir.path().join("run");
+    let ppo = common::ppo_file(dir.path(), r#"{"n_steps": 8, "batch_size": 8, "n_epochs": 2}"#);
     let log = std::fs::File::create(dir.path().join("trainer.log")).unwrap();
     let train = |extra: &[&str]| {
         let mut cmd = Command::new(env!("CARGO_BIN_EXE_tgv-twin"));
@@ -85,7 +86,7 @@ fn fifty_trainer_kills_never_lose_the_latest_checkpoint() {
         let mut c = train(&["--steps", "1000000"]);
         c.arg("--scene").arg(&scene).arg("--mesh").arg(&mesh).arg("--target-params").arg(&params);
         // PPO's settings are a new run's: a resume keeps them.
-        c.args(["--n-steps", "8", "--batch-size", "8", "--n-epochs", "2"]);
+        c.arg("--ppo").arg(&ppo);
         c.arg("--out").arg(&run);
         c
     };

@@ -72,7 +72,8 @@ fn train_conditioned_runs_on_a_bank_checkpoints_resumes_and_its_policy_aligns() 
     let (scene, mesh) = (common::ci_scene(dir.path(), 48, 36, 4), common::small_mesh(dir.path()));
     let run = dir.path().join("run");
     let base = ["--scene", scene.to_str().unwrap(), "--mesh", mesh.to_str().unwrap(), "--workers", "2"];
-    let ppo = ["--n-steps", "16", "--batch-size", "16", "--episode-length", "4"];
+    let ppo_file = common::ppo_file(dir.path(), r#"{"n_steps": 16, "batch_size": 16}"#);
+    let ppo = ["--ppo", ppo_file.to_str().unwrap(), "--episode-length", "4"];
     let first: Vec<&str> =
         ["train", "--conditioned", "--bank", "3", "--steps", "64", "--out", run.to_str().unwrap()]
             .into_iter()
@@ -104,10 +105,9 @@ fn train_conditioned_runs_on_a_bank_checkpoints_resumes_and_its_policy_aligns() 
     assert!(o.status.success(), "{}", common::stderr(&o));
     assert_eq!(lines(&run).len(), 3, "one more update of 2 × 16 steps (the run's own n_steps)");
     // PPO's settings are the run's: one given with --resume is refused, not ignored.
-    let o =
-        common::tgv(&["train", "--resume", run.to_str().unwrap(), "--steps", "32", "--target-kl", "0.01"]);
+    let o = common::tgv(&["train", "--resume", run.to_str().unwrap(), "--steps", "32", "--ppo", "twin"]);
     assert_eq!(o.status.code(), Some(2), "{}", common::stderr(&o));
-    assert!(common::stderr(&o).contains("--target-kl"), "{}", common::stderr(&o));
+    assert!(common::stderr(&o).contains("--ppo"), "{}", common::stderr(&o));
     assert_eq!(lines(&run).len(), 3);
     let o = common::tgv(&["train", "--resume", run.to_str().unwrap(), "--target", scene.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(1));

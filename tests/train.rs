@@ -36,6 +36,10 @@ fn a_short_real_training_run_lowers_the_kl_and_resumes() {
     let run = dir.path().join("run");
     let p = |x: &Path| x.to_str().unwrap().to_string();
     let (scene_s, mesh_s, params_s, run_s) = (p(&scene), p(&mesh), p(&params), p(&run));
+    let ppo_s = p(&common::ppo_file(
+        dir.path(),
+        r#"{"n_steps": 32, "batch_size": 32, "gamma": 0, "log_std_init": -1}"#,
+    ));
     let o = tgv(&[
         "train",
         "--blender",
@@ -48,16 +52,10 @@ fn a_short_real_training_run_lowers_the_kl_and_resumes() {
         &params_s,
         "--steps",
         "512",
-        "--n-steps",
-        "32",
-        "--batch-size",
-        "32",
+        "--ppo",
+        &ppo_s,
         "--lr",
         "3e-3",
-        "--gamma",
-        "0",
-        "--log-std-init",
-        "-1.0",
         "--episode-length",
         "8",
         "--seed",
@@ -188,7 +186,8 @@ fn a_busy_run_folder_is_refused_and_sigterm_stops_after_a_checkpoint() {
     let first = std::process::Command::new(env!("CARGO_BIN_EXE_tgv-twin"))
         .args(["train", "--blender", blender.to_str().unwrap(), "--scene", scene.to_str().unwrap()])
         .args(["--mesh", mesh.to_str().unwrap(), "--out", run.to_str().unwrap(), "--json"])
-        .args(["--steps", "100000", "--n-steps", "8", "--batch-size", "8"])
+        .args(["--steps", "100000", "--ppo"])
+        .arg(common::ppo_file(dir.path(), r#"{"n_steps": 8, "batch_size": 8}"#))
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::null())
         .spawn()
@@ -229,7 +228,8 @@ fn train_with_nothing_else_uses_the_embedded_default_from_any_folder() {
     let o = std::process::Command::new(env!("CARGO_BIN_EXE_tgv-twin"))
         .current_dir(cwd.path())
         .args(["train", "--blender", blender.to_str().unwrap()])
-        .args(["--steps", "8", "--n-steps", "8", "--batch-size", "8", "--samples", "1", "--json"])
+        .args(["--steps", "8", "--samples", "1", "--json", "--ppo"])
+        .arg(common::ppo_file(cwd.path(), r#"{"n_steps": 8, "batch_size": 8}"#))
         .output()
         .unwrap();
     let err = common::stderr(&o);

@@ -38,7 +38,7 @@ pub use sensitivity::{
 pub use serve_env::{serve_env, ServeEnvOptions};
 pub use synth::{synth, template, AnalyticCds, SynthRequest, SynthSummary, TemplateRequest, TemplateSummary};
 #[cfg(feature = "rl")]
-pub use train::{train, twin_ppo, Restage, TrainOptions, TrainSummary};
+pub use train::{read_ppo_config, train, twin_ppo, Restage, TrainOptions, TrainSummary};
 pub use twin::write_paper_via;
 pub use twin::{
     histogram, read_params, render, scene_at_size, search_scene, HistogramRequest, HistogramSummary,

@@ -56,6 +56,13 @@ pub fn bpy() -> Option<PathBuf> {
 }
 
 /// A light via mesh (32 around, 4 rings per half): the scene builds in a moment.
+/// `train --ppo FILE`: PPO's settings as JSON (SB3's names), written as `dir/ppo.json`.
+pub fn ppo_file(dir: &Path, json: &str) -> PathBuf {
+    let path = dir.join("ppo.json");
+    std::fs::write(&path, json).unwrap();
+    path
+}
+
 pub fn small_mesh(dir: &Path) -> PathBuf {
     let path = dir.join("via.obj");
     let profile = tgv_twin::geometry::TgvProfile::new(Default::default()).unwrap();

@@ -9,8 +9,8 @@ use plotters::prelude::*;
 
 use crate::coco::{self, CocoFile};
 use crate::Category;
-use tgv_report::figure::{render_png, FigureError};
 use tgv_render::layout::id_of_pixel;
+use tgv_report::figure::{render_png, FigureError};
 
 const TILE: (u32, u32) = (400, 300);
 const COLUMNS: u32 = 3;

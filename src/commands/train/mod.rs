@@ -113,6 +113,24 @@ pub fn twin_ppo() -> PpoConfig {
     }
 }
 
+/// A new run's PPO settings from a JSON file (`train --ppo FILE`): an object
+/// of [`PpoConfig`]'s keys, SB3's names; a key left out keeps SB3's default,
+/// and a key PPO does not have is refused, naming the file and the key.
+pub fn read_ppo_config(path: &Path) -> Result<PpoConfig> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let value: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
+    let known = serde_json::to_value(PpoConfig::default())?;
+    let (Some(given), Some(known)) = (value.as_object(), known.as_object()) else {
+        bail!("{}: PPO's settings must be a JSON object, as {{\"n_steps\": 64}}", path.display());
+    };
+    if let Some(key) = given.keys().find(|k| !known.contains_key(*k)) {
+        let names: Vec<&str> = known.keys().map(String::as_str).collect();
+        bail!("{}: PPO has no setting `{key}` (it has: {})", path.display(), names.join(", "));
+    }
+    serde_json::from_value(value).with_context(|| format!("{}: PPO's settings", path.display()))
+}
+
 /// The run a resume continues: its agent, what it trained on, its folder.
 fn resume(opts: &TrainOptions, resume: &Path) -> Result<(Ppo, RunInfo, RunDir)> {
     let ckpt = resolve_checkpoint(resume)?;
