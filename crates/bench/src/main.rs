@@ -4,8 +4,10 @@
 //! one the studies. `metrology.rs` holds the sections without Blender,
 //! `twin.rs` those with, `training.rs` those that train PPO (the `rl` feature).
 
+mod clouds;
 #[cfg(feature = "rl")]
 mod conditioned;
+mod coverage;
 mod dataset;
 mod identify;
 mod metrology;
@@ -28,6 +30,7 @@ use tgv_twin::machine::{machine_description, peak_memory_gib};
 
 #[cfg(feature = "rl")]
 use conditioned::{bench_conditioned, bench_transfer};
+use coverage::bench_coverage;
 use dataset::bench_dataset;
 use identify::bench_identify;
 use metrology::{bench_array, bench_geometry, bench_open3d, bench_reconstruction, bench_uncertainty};
@@ -73,6 +76,10 @@ struct Args {
     #[arg(long, default_value_t = recovery::TARGETS,
           value_parser = clap::value_parser!(u64).range(1..).map(|n| n as usize))]
     recovery_targets: usize,
+    /// Clouds per condition of the coverage section.
+    #[arg(long, default_value_t = coverage::CLOUDS,
+          value_parser = clap::value_parser!(u64).range(1..).map(|n| n as usize))]
+    coverage_clouds: usize,
     /// Print each figure as one JSON line instead of text.
     #[arg(long)]
     json: bool,
@@ -108,6 +115,7 @@ impl From<Args> for BenchOptions {
                 samples: a.recovery_samples,
             },
             recovery_targets: a.recovery_targets,
+            coverage_clouds: a.coverage_clouds,
         }
     }
 }
@@ -257,13 +265,15 @@ pub enum Section {
     Sb3,
     /// The coverage of Model 2's ±U over 4 × 50 noisy clouds (~1 minute, no Blender).
     Uncertainty,
+    /// The coverage of ±U on clouds of an independent generator, 15 conditions (~5 minutes, no Blender).
+    Coverage,
     /// Not in the default set: a cloned policy cloned again in the calibrated
     /// scene from a small bank against new ones cloned there (~30 minutes on 2 cores).
     Transfer,
 }
 
 impl Section {
-    pub const ALL: [Section; 19] = [
+    pub const ALL: [Section; 20] = [
         Section::Geometry,
         Section::Reconstruction,
         Section::Twin,
@@ -279,6 +289,7 @@ impl Section {
         Section::Workers,
         Section::Pendulum,
         Section::Uncertainty,
+        Section::Coverage,
         Section::Open3d,
         Section::Conditioned,
         Section::Sb3,
@@ -324,6 +335,7 @@ impl Section {
             Section::Workers => "workers",
             Section::Pendulum => "pendulum",
             Section::Uncertainty => "uncertainty",
+            Section::Coverage => "coverage",
             Section::Open3d => "open3d",
             Section::Conditioned => "conditioned",
             Section::Sb3 => "sb3",
@@ -356,6 +368,7 @@ impl Section {
                 | Section::Array
                 | Section::Pendulum
                 | Section::Uncertainty
+                | Section::Coverage
                 | Section::Open3d
         )
     }
@@ -375,6 +388,8 @@ pub struct BenchOptions {
     pub recovery_search: SearchSetting,
     /// How many of its targets (the first of the same draw).
     pub recovery_targets: usize,
+    /// Clouds per condition of the coverage section.
+    pub coverage_clouds: usize,
 }
 
 /// The figures of the chosen sections, printed with the machine as they
@@ -428,6 +443,7 @@ fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
             }
             Section::Array => bench_array(dir)?,
             Section::Uncertainty => bench_uncertainty()?,
+            Section::Coverage => bench_coverage(dir, opts.coverage_clouds)?,
             Section::Open3d => bench_open3d(dir, repeats)?,
             Section::Workers => bench_workers(b, dir)?,
             #[cfg(feature = "rl")]
