@@ -6,7 +6,7 @@
 use serde::Serialize;
 
 use super::axis::Cylindrical;
-use super::profile_fit::ZLock;
+use super::profile_fit::{ZLock, BRIDGED_GAP_SHARE, MAX_BRIDGED_GAP};
 use super::ReconstructError;
 
 /// Bins of the height histogram, µm.
@@ -111,11 +111,12 @@ pub fn check_lock(points: &[Cylindrical], lock: &ZLock, sigma: f64) -> Result<()
     let nearest = beyond.iter().map(|h| (h - edge).abs()).fold(f64::INFINITY, f64::min);
     Err(ReconstructError::CoverageGap(format!(
         "the points stop at h = {edge:.1} µm and {:.1} % of them ({} of {}) lie {side} a gap of {nearest:.1} µm \
-         without points: the scans of the two sides do not meet. tgv-twin bridges gaps up to 10 % of the \
-         cloud's extent (at most 50 µm), not this one: rescan it, or crop the cloud to one side",
+         without points: the scans of the two sides do not meet. tgv-twin bridges gaps up to {:.0} % of the \
+         cloud's extent (at most {MAX_BRIDGED_GAP:.0} µm), not this one: rescan it, or crop the cloud to one side",
         100.0 * share,
         beyond.len(),
-        points.len()
+        points.len(),
+        100.0 * BRIDGED_GAP_SHARE,
     )))
 }
 

@@ -27,12 +27,24 @@ use super::linalg::{golden_section, normal_cdf, normal_pdf};
 
 /// Below this noise σ (µm) the end is its extreme point: nothing to fit.
 const MIN_SIGMA: f64 = 1e-3;
-/// Fewer points than this leaking past the end carry too little to fit.
-const MIN_LEAK: f64 = 3.0;
-/// The flank's density is counted over this length past the blur, µm.
-const FLANK_WINDOW: f64 = 3.0;
-/// Bins per σ of the fitted counts.
-const BINS_PER_SIGMA: f64 = 8.0;
+/// Fewer points than this per µm of flank carry too little to fit.
+const MIN_DENSITY: f64 = 3.0;
+/// The end's own spread along the axis is fitted from this, µm (a cut end,
+/// whose points stop at it) ...
+const MIN_SPREAD: f64 = 0.01;
+/// ... up to `SPREAD_OVER_WALL` × the wall's noise σ, or `MIN_MAX_SPREAD` µm:
+/// noise along the axis can blur the ends while the wall stays sharp.
+const SPREAD_OVER_WALL: f64 = 3.0;
+const MIN_MAX_SPREAD: f64 = 2.0;
+/// The spreads tried on the first pass, before the best is refined.
+const SPREAD_STEPS: usize = 14;
+/// The fit's window reaches `REACH` × the largest spread past the guess, and
+/// as far inside, where the flank's level and slope are fitted with the end
+/// (the area density changes along the via).
+const REACH: f64 = 6.0;
+/// Bins per largest spread of the fitted counts; each bin's expectation is
+/// integrated exactly, so a spread below a bin is still resolved.
+const BINS_PER_SPREAD: f64 = 100.0;
 /// A ring at the end is evident when 2 ln(likelihood ratio) of the fits
 /// with and without it exceeds this. Without a ring that happens with
 /// probability 0.7 % (half a χ² of one degree of freedom); the paper's
@@ -40,63 +52,221 @@ const BINS_PER_SIGMA: f64 = 8.0;
 /// rings ≤ 2 (4 seeds each, λ = 740 points/µm).
 const RING_EVIDENCE: f64 = 6.0;
 
-/// A fitted end (µm) and how far the fit without a ring lies from it where
-/// the counts do not show whether there is one (0 where they do).
+/// How far past an end (µm) the points must reach for its fit, at wall noise σ.
+pub fn reach_beyond(sigma: f64) -> f64 {
+    REACH * max_spread(sigma) + 1.0
+}
+
+fn max_spread(sigma: f64) -> f64 {
+    (SPREAD_OVER_WALL * sigma).max(MIN_MAX_SPREAD)
+}
+
+/// A fitted end (µm); how far the fit without a ring lies from it where
+/// the counts do not show whether there is one (0 where they do); and the
+/// end's own spread along the axis that the fit found.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EndFit {
     pub z: f64,
     pub ambiguity: f64,
+    pub spread: f64,
 }
 
-/// The lower end of the heights `sorted` (ascending, the ones near that end),
-/// from the quantile `guess` and the noise `sigma`. For the upper end pass the
+/// The heights near an end, binned, and the strays' density there (per µm),
+/// which the fit holds fixed.
+struct EndCounts {
+    edges: Vec<f64>,
+    counts: Vec<f64>,
+    background: f64,
+    /// The quantile guess and the wall's noise, which bound where the end is sought.
+    guess: f64,
+    sigma: f64,
+}
+
+/// ∫Φ and ∫∫Φ in the blur's units: the blurred flank's level and slope terms.
+fn flank_integrals(u: f64) -> (f64, f64) {
+    let (cdf, pdf) = (normal_cdf(u), normal_pdf(u));
+    (u * cdf + pdf, 0.5 * ((u * u + 1.0) * cdf + u * pdf))
+}
+
+/// Newton steps on the linear intensities (flank level, flank slope, ring).
+const NEWTON_STEPS: usize = 12;
+
+impl EndCounts {
+    /// −log L for an end at `z0` of spread `s`: the flank λ(t) = L + K (t − z0)
+    /// beyond it, blurred by `s`, plus (`with_ring`) m points at it, plus the
+    /// strays. L, K and m ≥ 0 enter the expected counts linearly, so for each
+    /// (z0, s) their maximum likelihood is found by Newton's method (the
+    /// Poisson likelihood is concave in them).
+    fn neg_log_likelihood(&self, z0: f64, s: f64, with_ring: bool) -> f64 {
+        let at = |t: f64| {
+            let u = (t - z0) / s;
+            let (g1, g2) = flank_integrals(u);
+            [s * g1, s * s * g2, normal_cdf(u), t]
+        };
+        let ends: Vec<[f64; 4]> = self.edges.iter().map(|&t| at(t)).collect();
+        // Per bin: the counts per unit level, slope and ring, and the strays'.
+        // Each is an increasing function's rise over the bin: ≥ 0, which rounding
+        // deep in the tail would not keep.
+        let terms: Vec<[f64; 4]> =
+            ends.windows(2).map(|w| [0, 1, 2, 3].map(|k| (w[1][k] - w[0][k]).max(0.0))).collect();
+        let total: f64 = self.counts.iter().sum();
+        let span = self.edges[self.edges.len() - 1] - self.edges[0];
+        let mut theta = [total / span, 0.0, 0.0];
+        let expected = |theta: &[f64; 3]| -> Vec<f64> {
+            terms
+                .iter()
+                .map(|x| theta[0] * x[0] + theta[1] * x[1] + theta[2] * x[2] + self.background * x[3])
+                .collect()
+        };
+        let nll = |e: &[f64]| -> f64 {
+            // An intensity is nowhere negative, and nowhere zero where a point lies.
+            if e.iter().zip(&self.counts).any(|(&e, &c)| e < 0.0 || (e == 0.0 && c > 0.0)) {
+                return f64::INFINITY;
+            }
+            e.iter().zip(&self.counts).map(|(&e, &c)| e - if c > 0.0 { c * e.ln() } else { 0.0 }).sum()
+        };
+        let mut e = expected(&theta);
+        let mut value = nll(&e);
+        // The flank alone first; with a ring, from there.
+        for dims in if with_ring { &[2, 3][..] } else { &[2][..] } {
+            let dims = *dims;
+            for _ in 0..NEWTON_STEPS {
+                let (mut grad, mut hess) = ([0.0; 3], [[0.0; 3]; 3]);
+                for ((x, &ei), &c) in terms.iter().zip(&e).zip(&self.counts) {
+                    // An empty bin adds its expectation's gradient and nothing to the curvature.
+                    let (ratio, curvature) = if c > 0.0 { (c / ei, c / (ei * ei)) } else { (0.0, 0.0) };
+                    for j in 0..dims {
+                        grad[j] += x[j] * (1.0 - ratio);
+                        for k in 0..dims {
+                            hess[j][k] += curvature * x[j] * x[k];
+                        }
+                    }
+                }
+                let Some(step) = solve(&hess, &grad, dims) else { break };
+                // Halve the step until the likelihood rises; the ring stays ≥ 0.
+                let mut scale = 1.0;
+                let mut moved = false;
+                for _ in 0..20 {
+                    let mut next = theta;
+                    for j in 0..dims {
+                        next[j] -= scale * step[j];
+                    }
+                    next[2] = next[2].max(0.0);
+                    let e_next = expected(&next);
+                    let v = nll(&e_next);
+                    if v < value {
+                        (theta, e, moved) = (next, e_next, value - v > 1e-9);
+                        value = v;
+                        break;
+                    }
+                    scale *= 0.5;
+                }
+                if !moved {
+                    break;
+                }
+            }
+        }
+        value
+    }
+
+    /// The end at spread `s`: its z and −log L. It is sought within 4 s and
+    /// 2 σ of the guess (which lies within about 1.3 σ of a ringed end, and
+    /// 3 s of an end blurred along the axis), where −log L has one minimum.
+    fn best_z(&self, s: f64, with_ring: bool) -> (f64, f64) {
+        let reach = 4.0 * s + 2.0 * self.sigma + 0.05;
+        let (lo, hi) = ((self.guess - reach).max(self.edges[0]), self.guess + reach);
+        let z = golden_section(|z0| self.neg_log_likelihood(z0, s, with_ring), lo, hi, 2e-4);
+        (z, self.neg_log_likelihood(z, s, with_ring))
+    }
+
+    /// The spread (and its end and −log L) that fits best, searched on a log
+    /// grid from `MIN_SPREAD` to `top`, then refined between its neighbours.
+    fn best_spread(&self, with_ring: bool, top: f64) -> (f64, f64, f64) {
+        let ratio = (top / MIN_SPREAD).powf(1.0 / (SPREAD_STEPS - 1) as f64);
+        let grid: Vec<f64> = (0..SPREAD_STEPS).map(|k| MIN_SPREAD * ratio.powi(k as i32)).collect();
+        let fits: Vec<(f64, f64)> = grid.iter().map(|&s| self.best_z(s, with_ring)).collect();
+        let k = (0..grid.len()).min_by(|&a, &b| fits[a].1.total_cmp(&fits[b].1)).expect("a grid");
+        let (lo, hi) = (grid[k.saturating_sub(1)].ln(), grid[(k + 1).min(grid.len() - 1)].ln());
+        let ln_s = golden_section(|ln_s| self.best_z(ln_s.exp(), with_ring).1, lo, hi, 0.02);
+        let s = ln_s.exp();
+        let (z, nll) = self.best_z(s, with_ring);
+        if nll <= fits[k].1 {
+            (s, z, nll)
+        } else {
+            (grid[k], fits[k].0, fits[k].1)
+        }
+    }
+}
+
+/// Solves the leading `dims` × `dims` block of `a` x = `b` (Gaussian
+/// elimination with partial pivoting); None if singular.
+fn solve(a: &[[f64; 3]; 3], b: &[f64; 3], dims: usize) -> Option<[f64; 3]> {
+    let (mut m, mut v) = (*a, *b);
+    for col in 0..dims {
+        let pivot = (col..dims).max_by(|&i, &j| m[i][col].abs().total_cmp(&m[j][col].abs()))?;
+        if m[pivot][col].abs() < 1e-300 {
+            return None;
+        }
+        m.swap(col, pivot);
+        v.swap(col, pivot);
+        for row in col + 1..dims {
+            let f = m[row][col] / m[col][col];
+            for k in col..dims {
+                m[row][k] -= f * m[col][k];
+            }
+            v[row] -= f * v[col];
+        }
+    }
+    let mut x = [0.0; 3];
+    for row in (0..dims).rev() {
+        let rest: f64 = (row + 1..dims).map(|k| m[row][k] * x[k]).sum();
+        x[row] = (v[row] - rest) / m[row][row];
+    }
+    Some(x)
+}
+
+/// The lower end of the heights `sorted` (ascending, none below `from`, the
+/// ones near that end), from the quantile `guess` and the wall's noise
+/// `sigma`. The end's own spread along the axis is fitted, not taken from the
+/// wall: a cut end has none, however noisy the wall, and noise along the axis
+/// blurs the end more than the wall. `spread` given, it is held (the
+/// bootstrap's replicates hold the original's). For the upper end pass the
 /// negated heights.
-pub fn fit_lower_end(sorted: &[f64], guess: f64, sigma: f64) -> EndFit {
-    // The flank's density just past the blur: the area density changes along
-    // the via, and 2 % off over the fitted window would pass for a ring.
-    let flank_from = guess + 5.0 * sigma;
-    let in_flank = sorted.partition_point(|&h| h < flank_from + FLANK_WINDOW)
-        - sorted.partition_point(|&h| h < flank_from);
-    let lambda = in_flank as f64 / FLANK_WINDOW;
-    if sigma < MIN_SIGMA || lambda * sigma < MIN_LEAK {
-        return EndFit { z: guess, ambiguity: 0.0 };
+pub fn fit_lower_end(sorted: &[f64], from: f64, guess: f64, sigma: f64, spread: Option<f64>) -> EndFit {
+    let at_guess = EndFit { z: guess, ambiguity: 0.0, spread: 0.0 };
+    if sigma < MIN_SIGMA {
+        return at_guess;
     }
-    let (from, to) = (guess - 6.0 * sigma, guess + 8.0 * sigma);
-    let width = sigma / BINS_PER_SIGMA;
-    let bins = ((to - from) / width).ceil() as usize;
+    let top = max_spread(sigma);
+    let count =
+        |a: f64, b: f64| (sorted.partition_point(|&h| h < b) - sorted.partition_point(|&h| h < a)) as f64;
+    let lo = (guess - REACH * top).max(from);
+    let hi = guess + REACH * top;
+    // Strays beyond the end: what lies past the blur of the widest spread.
+    let stray_to = guess - 4.0 * top;
+    let background = if stray_to > lo + 0.5 { count(lo, stray_to) / (stray_to - lo) } else { 0.0 };
+    if count(guess, hi) / (hi - guess) < MIN_DENSITY {
+        return at_guess;
+    }
+    let bins = ((hi - lo) / (top / BINS_PER_SPREAD)).ceil() as usize;
+    let width = (hi - lo) / bins as f64;
+    let edges: Vec<f64> = (0..=bins).map(|j| lo + j as f64 * width).collect();
     let mut counts = vec![0.0; bins];
-    let first = sorted.partition_point(|&h| h < from);
-    for &h in sorted[first..].iter().take_while(|&&h| h < to) {
-        counts[(((h - from) / width) as usize).min(bins - 1)] += 1.0;
+    let first = sorted.partition_point(|&h| h < lo);
+    for &h in sorted[first..].iter().take_while(|&&h| h < hi) {
+        counts[(((h - lo) / width) as usize).min(bins - 1)] += 1.0;
     }
-    let centres: Vec<f64> = (0..bins).map(|j| from + (j as f64 + 0.5) * width).collect();
-    // −log L at z0, with the ring's size fitted or without a ring.
-    let neg_log_likelihood = |z0: f64, with_ring: bool| {
-        let flank: Vec<f64> =
-            centres.iter().map(|&t| width * lambda * normal_cdf((t - z0) / sigma)).collect();
-        let ring: Vec<f64> = centres.iter().map(|&t| width * normal_pdf((t - z0) / sigma) / sigma).collect();
-        let m = if with_ring { ring_size(&counts, &flank, &ring) } else { 0.0 };
-        counts
-            .iter()
-            .zip(flank.iter().zip(&ring))
-            .map(|(&c, (&f, &g))| {
-                let e = (f + m * g).max(1e-300);
-                e - c * e.ln()
-            })
-            .sum::<f64>()
+    let end = EndCounts { edges, counts, background, guess, sigma };
+    let fit = |with_ring: bool| match spread {
+        Some(s) => {
+            let (z, nll) = end.best_z(s.max(MIN_SPREAD), with_ring);
+            (s, z, nll)
+        }
+        None => end.best_spread(with_ring, top),
     };
-    let best = |with_ring: bool| {
-        let z = golden_section(
-            |z0| neg_log_likelihood(z0, with_ring),
-            guess - 3.0 * sigma,
-            guess + 3.0 * sigma,
-            1e-3 * sigma,
-        );
-        (z, neg_log_likelihood(z, with_ring))
-    };
-    let ((z, ring_nll), (flank_z, flank_nll)) = (best(true), best(false));
+    let ((s, z, ring_nll), (_, flank_z, flank_nll)) = (fit(true), fit(false));
     let ring_seen = 2.0 * (flank_nll - ring_nll) > RING_EVIDENCE;
-    EndFit { z, ambiguity: if ring_seen { 0.0 } else { (z - flank_z).abs() } }
+    EndFit { z, ambiguity: if ring_seen { 0.0 } else { (z - flank_z).abs() }, spread: s }
 }
 
 /// The ring's size m ≥ 0 that maximises the likelihood for the given flank
@@ -146,42 +316,89 @@ mod tests {
 
     #[test]
     fn the_end_is_found_with_a_ring_at_it_and_near_it_without() {
-        // Without a ring the fit takes part of the flank's blur for one and
-        // lands inside the end (the module's note): by at most 0.3 σ.
-        for (ring, sigma, tolerance) in
-            [(0, 0.1, 0.3), (0, 0.5, 0.3), (360, 0.1, 0.1), (360, 0.5, 0.1), (2000, 0.3, 0.1)]
-        {
-            let mean: f64 = (0..8)
-                .map(|seed| {
-                    let hs = end(950.0, ring, sigma, seed);
-                    // A guess off by 1.3 σ, as the quantile is beside a ring.
-                    fit_lower_end(&hs, -1.3 * sigma, sigma).z
-                })
-                .sum::<f64>()
-                / 8.0;
-            assert!(mean.abs() < tolerance * sigma, "ring {ring}, σ {sigma}: end at {mean}");
+        // With its spread free, a ring within a spread of the end looks like
+        // the flank starting lower: where the counts cannot tell, the fit's
+        // ambiguity reaches the true end (0), which is what U adds.
+        for (ring, sigma) in [(0, 0.1), (0, 0.5), (360, 0.1), (360, 0.5), (2000, 0.3)] {
+            for seed in 0..8 {
+                let hs = end(950.0, ring, sigma, seed);
+                // A guess off by 1.3 σ, as the quantile is beside a ring.
+                let fit = fit_lower_end(&hs, f64::NEG_INFINITY, -1.3 * sigma, sigma, None);
+                assert!(
+                    fit.z.abs() <= fit.ambiguity + 0.4 * sigma,
+                    "ring {ring}, σ {sigma}, seed {seed}: {fit:?}"
+                );
+                assert!(
+                    (fit.spread / sigma - 1.0).abs() < 0.4,
+                    "ring {ring}, σ {sigma}, seed {seed}: {fit:?}"
+                );
+            }
         }
     }
 
     #[test]
     fn without_noise_the_guess_stands() {
-        assert_eq!(fit_lower_end(&[0.0, 0.1, 0.2], 0.0, 0.0), EndFit { z: 0.0, ambiguity: 0.0 });
+        assert_eq!(
+            fit_lower_end(&[0.0, 0.1, 0.2], 0.0, 0.0, 0.0, None),
+            EndFit { z: 0.0, ambiguity: 0.0, spread: 0.0 }
+        );
     }
 
     #[test]
-    fn an_end_without_a_ring_carries_the_distance_to_the_flank_alone() {
-        for sigma in [0.1, 0.25, 0.5] {
+    fn a_large_ring_is_evident() {
+        // 2,000 points at the end: the counts show it, and no ambiguity is added.
+        for seed in 0..4 {
+            let fit = fit_lower_end(&end(740.0, 2000, 0.3, seed), f64::NEG_INFINITY, -0.4, 0.3, None);
+            assert_eq!(fit.ambiguity, 0.0, "seed {seed}: {fit:?}");
+            assert!(fit.z.abs() < 0.2 * 0.3, "seed {seed}: {fit:?}");
+        }
+    }
+
+    /// Heights of a flank from 0 (λ points per µm) blurred along the axis by
+    /// `spread` alone, with `strays` per µm scattered over [-20, 0].
+    fn cut_end(lambda: f64, spread: f64, strays: f64, seed: u64) -> Vec<f64> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let noise = Normal::new(0.0, spread.max(1e-12)).unwrap();
+        let flank = (0..(lambda * 40.0) as usize).map(|i| i as f64 / lambda + noise.sample(&mut rng));
+        let stray = (0..(strays * 20.0) as usize).map(|i| -20.0 + i as f64 / strays);
+        let mut hs: Vec<f64> = flank.chain(stray).collect();
+        hs.sort_unstable_by(f64::total_cmp);
+        hs
+    }
+
+    #[test]
+    fn a_cut_end_under_a_noisy_wall_is_found_where_its_points_stop() {
+        // Noise across the wall only (σ 0.5 µm): the end has no spread of its
+        // own, and borrowing the wall's put it 0.6 µm inside (issue 47).
+        for seed in 0..4 {
+            let hs = cut_end(540.0, 0.0, 0.0, seed);
+            let fit = fit_lower_end(&hs, f64::NEG_INFINITY, 0.2, 0.5, None);
+            // Within a bin of the fit (0.02 µm).
+            assert!(fit.z.abs() < 0.02, "seed {seed}: {fit:?}");
+            assert!(fit.spread < 0.05, "seed {seed}: {fit:?}");
+        }
+    }
+
+    #[test]
+    fn an_end_blurred_along_the_axis_more_than_the_wall_is_found_at_its_middle() {
+        for (spread, strays) in [(0.5, 0.0), (1.0, 0.0), (1.0, 5.0)] {
             for seed in 0..4 {
-                let with_ring = fit_lower_end(&end(740.0, 360, sigma, seed), -1.3 * sigma, sigma);
-                assert_eq!(with_ring.ambiguity, 0.0, "σ {sigma}, seed {seed}: the ring is evident");
-                let without = fit_lower_end(&end(740.0, 0, sigma, seed), 0.0, sigma);
-                // The flank alone lands on the true end (0), within its own
-                // noise (0.1 σ): the ambiguity reaches there.
-                assert!(
-                    without.z.abs() <= without.ambiguity + 0.15 * sigma,
-                    "σ {sigma}, seed {seed}: {without:?}"
-                );
+                // The wall's σ (0.05) knows nothing of the axial blur; the guess
+                // is the extreme quantile, 2–3 spreads out.
+                let hs = cut_end(540.0, spread, strays, seed);
+                let fit = fit_lower_end(&hs, -20.0, -2.5 * spread, 0.05, None);
+                let close = fit.z.abs() <= fit.ambiguity + 0.1 * spread;
+                assert!(close, "spread {spread}, strays {strays}, seed {seed}: {fit:?}");
+                assert!((fit.spread / spread - 1.0).abs() < 0.25, "spread {spread}, seed {seed}: {fit:?}");
             }
         }
+    }
+
+    #[test]
+    fn a_held_spread_gives_the_same_end() {
+        let hs = end(740.0, 0, 0.3, 1);
+        let free = fit_lower_end(&hs, f64::NEG_INFINITY, 0.0, 0.3, None);
+        let held = fit_lower_end(&hs, f64::NEG_INFINITY, 0.0, 0.3, Some(free.spread));
+        assert!((free.z - held.z).abs() < 1e-3, "{free:?} {held:?}");
     }
 }

@@ -154,17 +154,24 @@ pub fn normal_pdf(x: f64) -> f64 {
     (-0.5 * x * x).exp() / (2.0 * std::f64::consts::PI).sqrt()
 }
 
-/// The standard normal CDF, Φ(x), to 1.5e-7 (Abramowitz & Stegun 7.1.26 on erf).
+/// The standard normal CDF, Φ(x), to a relative 1.2e-7 in both tails (the
+/// Chebyshev fit of erfc in Numerical Recipes' `erfcc`): an end's fit divides
+/// by Φ far in its tail, where an absolute 1e-7 would be all of it.
 pub fn normal_cdf(x: f64) -> f64 {
     let z = x.abs() / std::f64::consts::SQRT_2;
-    let t = 1.0 / (1.0 + 0.327_591_1 * z);
-    let poly = t
-        * (0.254_829_592
-            + t * (-0.284_496_736 + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
-    let erf = 1.0 - poly * (-z * z).exp();
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let poly = -z * z - 1.265_512_23
+        + t * (1.000_023_68
+            + t * (0.374_091_96
+                + t * (0.096_784_18
+                    + t * (-0.186_288_06
+                        + t * (0.278_868_07
+                            + t * (-1.135_203_98
+                                + t * (1.488_515_87 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
+    let erfc = t * poly.exp();
     if x >= 0.0 {
-        0.5 * (1.0 + erf)
+        1.0 - 0.5 * erfc
     } else {
-        0.5 * (1.0 - erf)
+        0.5 * erfc
     }
 }

@@ -13,9 +13,10 @@ use crate::geometry::TgvParams;
 /// A gap along the axis up to this share of the cloud's extent is bridged
 /// (`z_lock`); a longer one ends the via there, and `coverage::check_lock`
 /// refuses the cloud when many points lie beyond.
-pub const BRIDGED_GAP_SHARE: f64 = 0.1;
-/// No gap longer than this is bridged, µm (46 µm is the paper's via's share).
-pub const MAX_BRIDGED_GAP: f64 = 50.0;
+pub const BRIDGED_GAP_SHARE: f64 = 0.12;
+/// No gap longer than this is bridged, µm: 12 % of the paper's via, so that a
+/// band of 10 % of its height unseen is bridged.
+pub const MAX_BRIDGED_GAP: f64 = 60.0;
 
 /// Residuals within max(4 σ, this) of the robust profile are inliers, µm.
 const INLIER_FLOOR: f64 = 0.05;
@@ -31,11 +32,21 @@ pub struct ZLock {
     /// points at them, where the points do not show whether there is one
     /// (`ends::EndFit`), µm; 0 where they do, or where nothing was fitted.
     pub end_ambiguity: [f64; 2],
+    /// The bottom's and the top's own spread along the axis, as fitted
+    /// (`ends::EndFit`), µm: 0 for a cut end, the noise along the axis else.
+    pub end_spread: [f64; 2],
 }
 
 impl ZLock {
     pub(crate) fn new(z_min: f64, z_max: f64) -> Self {
-        Self { z_min, z_max, z_center: 0.5 * (z_max + z_min), height: z_max - z_min, end_ambiguity: [0.0; 2] }
+        Self {
+            z_min,
+            z_max,
+            z_center: 0.5 * (z_max + z_min),
+            height: z_max - z_min,
+            end_ambiguity: [0.0; 2],
+            end_spread: [0.0; 2],
+        }
     }
 }
 
@@ -149,7 +160,9 @@ pub fn z_lock(heights: &mut [f64], sigma: f64) -> Result<ZLock, ReconstructError
             best = (start, k);
         }
     }
-    let margin = 4.0 * sigma;
+    // Each end's fit reads the points well past it: its blur, and the strays'
+    // density there.
+    let margin = ends::reach_beyond(sigma);
     let run_lo = first + best.0 as f64 - margin;
     let run_hi = first + best.1 as f64 + 1.0 + margin;
     // Only the ends are needed in order: sort the points within reach of them.
@@ -161,12 +174,20 @@ pub fn z_lock(heights: &mut [f64], sigma: f64) -> Result<ZLock, ReconstructError
     };
     let low = end(run_lo, (run_lo + reach).min(run_hi));
     let high = end((run_hi - reach).max(run_lo), run_hi);
-    lock_ends(&low, &high, sigma)
+    lock_ends(&low, &high, (run_lo, run_hi), sigma, None)
 }
 
-/// The ends from the heights near each (`low`, `high`: sorted, each from below
-/// the blurred end to 23 µm or more inside it).
-pub fn lock_ends(low: &[f64], high: &[f64], sigma: f64) -> Result<ZLock, ReconstructError> {
+/// The ends from the heights near each (`low`, `high`: sorted, each from
+/// `bounds`' end of it, past the blurred end, to 23 µm or more inside it), at
+/// wall noise `sigma`; with `spreads`, each end's spread along the axis is
+/// held at it rather than fitted.
+pub fn lock_ends(
+    low: &[f64],
+    high: &[f64],
+    (from, to): (f64, f64),
+    sigma: f64,
+    spreads: Option<[f64; 2]>,
+) -> Result<ZLock, ReconstructError> {
     let margin = 4.0 * sigma;
     if low.len() < 10 || high.len() < 10 || high[high.len() - 1] - low[0] <= 0.0 {
         return Err(ReconstructError::NoVia("the points do not extend along the axis".into()));
@@ -184,11 +205,16 @@ pub fn lock_ends(low: &[f64], high: &[f64], sigma: f64) -> Result<ZLock, Reconst
     let inner_hi = high[high.len() - 1] - 2.0 * margin - 0.5;
     let (lambda_lo, lambda_hi) =
         (density(&low, inner_lo, inner_lo + window), density(&high, inner_hi - window, inner_hi));
-    let bottom = ends::fit_lower_end(low, low[leak(lambda_lo, low.len())], sigma);
+    let [spread_lo, spread_hi] = spreads.map_or([None; 2], |s| s.map(Some));
+    let bottom = ends::fit_lower_end(low, from, low[leak(lambda_lo, low.len())], sigma, spread_lo);
     let mirrored: Vec<f64> = high.iter().rev().map(|h| -h).collect();
     let guess_hi = high[high.len() - 1 - leak(lambda_hi, high.len())];
-    let top = ends::fit_lower_end(&mirrored, -guess_hi, sigma);
-    Ok(ZLock { end_ambiguity: [bottom.ambiguity, top.ambiguity], ..ZLock::new(bottom.z, -top.z) })
+    let top = ends::fit_lower_end(&mirrored, -to, -guess_hi, sigma, spread_hi);
+    Ok(ZLock {
+        end_ambiguity: [bottom.ambiguity, top.ambiguity],
+        end_spread: [bottom.spread, top.spread],
+        ..ZLock::new(bottom.z, -top.z)
+    })
 }
 
 /// The binned profile's local line at `z` (from the bottom end), as (radius,

@@ -88,6 +88,8 @@ struct Sample {
     bins: Vec<BinSpread>,
     low: Vec<usize>,
     high: Vec<usize>,
+    /// Where `low` starts and `high` stops.
+    bounds: (f64, f64),
     volume: f64,
 }
 
@@ -122,13 +124,14 @@ fn sample(f: &Fitted) -> Sample {
         near.sort_unstable_by(|&a, &b| f.inliers[a].h.total_cmp(&f.inliers[b].h));
         near
     };
-    // Beyond the blur past each end lie only strays, which the Z-lock's dense
-    // run left out: a replicate's lock must not start from one.
-    let blur = 6.0 * f.sigma + 1.0;
+    // As far past each end as the Z-lock's own fit reads.
+    let beyond = super::ends::reach_beyond(f.sigma);
+    let bounds = (lock.z_min - beyond, lock.z_max + beyond);
     Sample {
         bins,
-        low: near(&|h| h > lock.z_min - blur && h < lock.z_min + END_REACH),
-        high: near(&|h| h < lock.z_max + blur && h > lock.z_max - END_REACH),
+        low: near(&|h| h > bounds.0 && h < lock.z_min + END_REACH),
+        high: near(&|h| h < bounds.1 && h > lock.z_max - END_REACH),
+        bounds,
         volume: profile_fit::profile_volume(&original, lock),
     }
 }
@@ -147,10 +150,14 @@ fn replicate(f: &Fitted, s: &Sample, seed: u64) -> Result<CriticalDimensions, Re
     };
     let ends: Vec<usize> = [redraw(&s.low), redraw(&s.high)].concat();
     let sorted_heights = |idx: &[usize]| -> Vec<f64> { idx.iter().map(|&i| f.inliers[i].h).collect() };
+    // Each end's spread is held at the original's: refitted per replicate it
+    // would cost 20 × the replicate, and the end moves little with it.
     let lock = profile_fit::lock_ends(
         &sorted_heights(&ends[..s.low.len()]),
         &sorted_heights(&ends[s.low.len()..]),
+        s.bounds,
         f.sigma,
+        Some(f.lock.end_spread),
     )?;
     let normal = rand_distr::StandardNormal;
     let bins: Vec<ProfileBin> = s
