@@ -77,9 +77,9 @@ struct EndCounts {
     edges: Vec<f64>,
     counts: Vec<f64>,
     background: f64,
-    /// The quantile guess and the wall's noise, which bound where the end is sought.
+    /// The end is sought within `search` + 4 spreads of `guess`.
     guess: f64,
-    sigma: f64,
+    search: f64,
 }
 
 /// ∫Φ and ∫∫Φ in the blur's units: the blurred flank's level and slope terms.
@@ -170,10 +170,11 @@ impl EndCounts {
     }
 
     /// The end at spread `s`: its z and −log L. It is sought within 4 s and
-    /// 2 σ of the guess (which lies within about 1.3 σ of a ringed end, and
-    /// 3 s of an end blurred along the axis), where −log L has one minimum.
+    /// `search` of the guess (the quantile guess lies within about 1.3 σ of a
+    /// ringed end, and 3 s of an end blurred along the axis), where −log L
+    /// has one minimum.
     fn best_z(&self, s: f64, with_ring: bool) -> (f64, f64) {
-        let reach = 4.0 * s + 2.0 * self.sigma + 0.05;
+        let reach = 4.0 * s + self.search;
         let (lo, hi) = ((self.guess - reach).max(self.edges[0]), self.guess + reach);
         let z = golden_section(|z0| self.neg_log_likelihood(z0, s, with_ring), lo, hi, 2e-4);
         (z, self.neg_log_likelihood(z, s, with_ring))
@@ -225,77 +226,123 @@ fn solve(a: &[[f64; 3]; 3], b: &[f64; 3], dims: usize) -> Option<[f64; 3]> {
     Some(x)
 }
 
+/// The two models' fits, each as (spread, z, −log L): with a ring at the end
+/// and without.
+#[derive(Debug, Clone, Copy)]
+struct Fits {
+    ring: (f64, f64, f64),
+    flank: (f64, f64, f64),
+}
+
+impl Fits {
+    fn best_nll(&self) -> f64 {
+        self.ring.2.min(self.flank.2)
+    }
+}
+
+impl EndCounts {
+    /// The heights of `sorted` (none below `from`) within `reach` of `guess`,
+    /// in bins of `width`, with the strays' density; None where the flank holds
+    /// too few points to fit.
+    fn gather(sorted: &[f64], from: f64, guess: f64, reach: f64, width: f64, search: f64) -> Option<Self> {
+        let count =
+            |a: f64, b: f64| (sorted.partition_point(|&h| h < b) - sorted.partition_point(|&h| h < a)) as f64;
+        let (lo, hi) = ((guess - reach).max(from), guess + reach);
+        // Strays beyond the end: what lies in the outer third of the window below.
+        let stray_to = guess - 2.0 * reach / 3.0;
+        let background = if stray_to > lo + 0.5 { count(lo, stray_to) / (stray_to - lo) } else { 0.0 };
+        if count(guess, hi) / (hi - guess) < MIN_DENSITY {
+            return None;
+        }
+        let bins = ((hi - lo) / width).ceil() as usize;
+        let width = (hi - lo) / bins as f64;
+        let edges: Vec<f64> = (0..=bins).map(|j| lo + j as f64 * width).collect();
+        let mut counts = vec![0.0; bins];
+        let first = sorted.partition_point(|&h| h < lo);
+        for &h in sorted[first..].iter().take_while(|&&h| h < hi) {
+            counts[(((h - lo) / width) as usize).min(bins - 1)] += 1.0;
+        }
+        Some(Self { edges, counts, background, guess, search })
+    }
+
+    /// Both models at spread `s`.
+    fn fit_at(&self, s: f64) -> Fits {
+        let at = |with_ring| {
+            let (z, nll) = self.best_z(s, with_ring);
+            (s, z, nll)
+        };
+        Fits { ring: at(true), flank: at(false) }
+    }
+
+    /// Both models, each at the spread up to `top` that fits it best.
+    fn fit_free(&self, top: f64) -> Fits {
+        Fits { ring: self.best_spread(true, top), flank: self.best_spread(false, top) }
+    }
+}
+
+/// The end's own spread is taken as the wall's noise σ (isotropic noise, the
+/// paper's clouds) unless a free spread fits better by this much in 2 ln L:
+/// a cut end, or noise along the axis.
+const SPREAD_EVIDENCE: f64 = 6.0;
+/// A spread below this many bins is refitted in bins this much finer.
+const SHARP_BINS: f64 = 3.0;
+const FINE: f64 = 10.0;
+
 /// The lower end of the heights `sorted` (ascending, none below `from`, the
 /// ones near that end), from the quantile `guess` and the wall's noise
-/// `sigma`. The end's own spread along the axis is fitted, not taken from the
-/// wall: a cut end has none, however noisy the wall, and noise along the axis
-/// blurs the end more than the wall. `spread` given, it is held (the
-/// bootstrap's replicates hold the original's). For the upper end pass the
-/// negated heights.
+/// `sigma`. The end's own spread along the axis is the wall's σ where the
+/// points agree (isotropic noise), else fitted: a cut end has none, however
+/// noisy the wall, and noise along the axis blurs the end more than the
+/// wall. A spread sharper than the bins is refitted in finer ones. `spread`
+/// given, it is held (the bootstrap's replicates hold the original's). For
+/// the upper end pass the negated heights.
 pub fn fit_lower_end(sorted: &[f64], from: f64, guess: f64, sigma: f64, spread: Option<f64>) -> EndFit {
     let at_guess = EndFit { z: guess, ambiguity: 0.0, spread: 0.0 };
     if sigma < MIN_SIGMA {
         return at_guess;
     }
     let top = max_spread(sigma);
-    let count =
-        |a: f64, b: f64| (sorted.partition_point(|&h| h < b) - sorted.partition_point(|&h| h < a)) as f64;
-    let lo = (guess - REACH * top).max(from);
-    let hi = guess + REACH * top;
-    // Strays beyond the end: what lies past the blur of the widest spread.
-    let stray_to = guess - 4.0 * top;
-    let background = if stray_to > lo + 0.5 { count(lo, stray_to) / (stray_to - lo) } else { 0.0 };
-    if count(guess, hi) / (hi - guess) < MIN_DENSITY {
-        return at_guess;
-    }
-    let bins = ((hi - lo) / (top / BINS_PER_SPREAD)).ceil() as usize;
-    let width = (hi - lo) / bins as f64;
-    let edges: Vec<f64> = (0..=bins).map(|j| lo + j as f64 * width).collect();
-    let mut counts = vec![0.0; bins];
-    let first = sorted.partition_point(|&h| h < lo);
-    for &h in sorted[first..].iter().take_while(|&&h| h < hi) {
-        counts[(((h - lo) / width) as usize).min(bins - 1)] += 1.0;
-    }
-    let end = EndCounts { edges, counts, background, guess, sigma };
-    let fit = |with_ring: bool| match spread {
+    let width = top / BINS_PER_SPREAD;
+    let search = 2.0 * sigma + 0.05;
+    let fits = match spread {
+        // A replicate's window reaches as far as its held spread needs.
         Some(s) => {
-            let (z, nll) = end.best_z(s.max(MIN_SPREAD), with_ring);
-            (s, z, nll)
+            let reach = REACH * s.max(sigma).max(10.0 * width);
+            let Some(end) = EndCounts::gather(sorted, from, guess, reach, width, search) else { return at_guess };
+            end.fit_at(s.max(MIN_SPREAD))
         }
-        None => end.best_spread(with_ring, top),
+        None => {
+            let Some(end) = EndCounts::gather(sorted, from, guess, REACH * top, width, search) else {
+                return at_guess;
+            };
+            let (at_wall, free) = (end.fit_at(sigma), end.fit_free(top));
+            if 2.0 * (at_wall.best_nll() - free.best_nll()) > SPREAD_EVIDENCE {
+                free
+            } else {
+                at_wall
+            }
+        }
     };
-    let ((s, z, ring_nll), (_, flank_z, flank_nll)) = (fit(true), fit(false));
-    let ring_seen = 2.0 * (flank_nll - ring_nll) > RING_EVIDENCE;
-    EndFit { z, ambiguity: if ring_seen { 0.0 } else { (z - flank_z).abs() }, spread: s }
+    let s = fits.ring.0;
+    let fits = if s < SHARP_BINS * width {
+        // A cut end: its z again within a few coarse bins, in bins FINE × finer.
+        let fine = width / FINE;
+        let reach = 20.0 * width;
+        match EndCounts::gather(sorted, from, fits.ring.1, reach, fine, 2.0 * width) {
+            Some(end) => end.fit_at(s.min(fine).max(MIN_SPREAD / FINE)),
+            None => fits,
+        }
+    } else {
+        fits
+    };
+    let ((s, ring_z, ring_nll), (_, flank_z, flank_nll)) = (fits.ring, fits.flank);
+    if 2.0 * (flank_nll - ring_nll) > RING_EVIDENCE {
+        return EndFit { z: ring_z, ambiguity: 0.0, spread: s };
+    }
+    // The counts cannot tell: the middle of the two, half their distance apart.
+    EndFit { z: 0.5 * (ring_z + flank_z), ambiguity: 0.5 * (ring_z - flank_z).abs(), spread: s }
 }
 
-/// The ring's size m ≥ 0 that maximises the likelihood for the given flank
-/// and ring shapes per bin: the root of the score Σ c·g/(f + m g) − Σ g,
-/// which falls with m, by bisection.
-fn ring_size(counts: &[f64], flank: &[f64], ring: &[f64]) -> f64 {
-    let total: f64 = ring.iter().sum();
-    let score = |m: f64| {
-        counts
-            .iter()
-            .zip(flank.iter().zip(ring))
-            .map(|(&c, (&f, &g))| c * g / (f + m * g).max(1e-300))
-            .sum::<f64>()
-            - total
-    };
-    if score(0.0) <= 0.0 {
-        return 0.0;
-    }
-    let (mut lo, mut hi) = (0.0, counts.iter().sum::<f64>().max(1.0));
-    for _ in 0..60 {
-        let mid = 0.5 * (lo + hi);
-        if score(mid) > 0.0 {
-            lo = mid;
-        } else {
-            hi = mid;
-        }
-    }
-    0.5 * (lo + hi)
-}
 
 #[cfg(test)]
 mod tests {
@@ -399,6 +446,7 @@ mod tests {
         let hs = end(740.0, 0, 0.3, 1);
         let free = fit_lower_end(&hs, f64::NEG_INFINITY, 0.0, 0.3, None);
         let held = fit_lower_end(&hs, f64::NEG_INFINITY, 0.0, 0.3, Some(free.spread));
-        assert!((free.z - held.z).abs() < 1e-3, "{free:?} {held:?}");
+        // The replicate's window is narrower: the same end within its ambiguity.
+        assert!((free.z - held.z).abs() < free.ambiguity.max(held.ambiguity) + 0.02, "{free:?} {held:?}");
     }
 }

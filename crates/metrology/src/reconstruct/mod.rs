@@ -445,6 +445,7 @@ pub fn reconstruct_with_normals(
     coverage::check_lock(&inliers, &lock, noise_sigma)?;
     let bins = profile_fit::profile_bins(&inliers, &lock, 0.5, noise_sigma);
     let (z_waist, r_waist) = profile_fit::waist_from_cloud(&bins, &lock);
+    let narrow_waist = profile_fit::waist_within(&bins, &lock, 0.5 * profile_fit::WAIST_WINDOW);
     timings.z_lock_and_profile = lap();
 
     let local: Vec<V3> = all_local.iter().zip(&mask).filter(|(_, m)| **m).map(|(q, _)| *q).collect();
@@ -523,12 +524,15 @@ pub fn reconstruct_with_normals(
                 // Each replicate is read as the via was: a V-shape's waist is its narrow end.
                 replicates.iter_mut().for_each(|c| drop(single_taper(c, noise_sigma)));
                 let ends = uncertainty::EndSensitivity::of(&r.model2);
-                Ok::<_, ReconstructError>(uncertainty::summarise(
-                    &replicates,
-                    r.model2.lateral_area(),
-                    &lock,
-                    &ends,
-                ))
+                let inputs = uncertainty::BudgetInputs {
+                    area: r.model2.lateral_area(),
+                    lock: &lock,
+                    ends: &ends,
+                    sigma: noise_sigma,
+                    cds: &r.model2_cds,
+                    narrow_waist,
+                };
+                Ok::<_, ReconstructError>(uncertainty::summarise(&replicates, &inputs))
             })
             .transpose()
             .map(|u| (u, started.elapsed().as_secs_f64()));

@@ -242,16 +242,23 @@ pub fn profile_slope(bins: &[ProfileBin], lock: &ZLock, sigma: f64, z: f64) -> f
     profile_line(bins, lock, 2.0 * sigma + 0.5, z).1
 }
 
-/// The radius of a circle whose points, blurred by isotropic noise σ, have
-/// the mean distance `mean_rho` from the axis: the noise across the radius
-/// adds σ²/2r to every distance on average (0.01 µm at σ = 0.5 µm on the
-/// paper's waist). Noise along the surface normal alone would add nothing:
-/// the correction assumes the isotropic noise `synth` adds.
+/// The radius of a circle whose points, blurred by noise σ, have the mean
+/// distance `mean_rho` from the axis. Noise across the radius (around the
+/// axis) adds σ²/2r to every distance on average (0.01 µm at σ = 0.5 µm on
+/// the paper's waist); noise along the radius adds nothing. Which a scan has,
+/// its points cannot show: so half of σ²/2r is taken off, the middle of the
+/// two, and the uncertainty carries the other half as a rectangular term
+/// (`uncertainty`, "noise around the axis").
 pub fn unblurred_radius(mean_rho: f64, sigma: f64) -> f64 {
     if mean_rho <= 0.0 {
         return mean_rho;
     }
-    mean_rho - sigma * sigma / (2.0 * mean_rho)
+    mean_rho - noise_around_axis_half_width(mean_rho, sigma)
+}
+
+/// Half the mean distance that noise σ around the axis would add at radius r, µm.
+pub fn noise_around_axis_half_width(r: f64, sigma: f64) -> f64 {
+    sigma * sigma / (4.0 * r)
 }
 
 /// Mean height and radius in bins of `width` µm between the locked ends, the
@@ -303,13 +310,23 @@ fn scan_then_golden(sse: impl Fn(f64) -> f64, lo: f64, hi: f64) -> f64 {
     golden_section(&sse, (best - step).max(lo), (best + step).min(hi), 1e-9 * (hi - lo).max(1.0))
 }
 
+/// The waist's fit reaches this share of H to each side of the narrowest bin.
+pub const WAIST_WINDOW: f64 = 0.15;
+
 /// Waist (z, r) from the dense cloud: the minimum of a piecewise-quadratic fit
 /// r = a + b₁m + c₁m² + b₂p + c₂p², m = min(z−z₀, 0), p = max(z−z₀, 0), over
 /// ±15 % of H around the narrowest bin. The hinge lets the two flanks meet at an
 /// angle, as the template's parabolas do; a smooth waist fits with b₁ = b₂.
 pub fn waist_from_cloud(bins: &[ProfileBin], lock: &ZLock) -> (f64, f64) {
+    waist_within(bins, lock, WAIST_WINDOW)
+}
+
+/// The waist as [`waist_from_cloud`] finds it, over ±`share` of H: a flank
+/// that is no parabola moves it with the window, which the uncertainty's
+/// waist-model term reads.
+pub fn waist_within(bins: &[ProfileBin], lock: &ZLock, share: f64) -> (f64, f64) {
     let narrowest = bins.iter().min_by(|a, b| a.rho.total_cmp(&b.rho)).expect("bins not empty");
-    let half = 0.15 * lock.height;
+    let half = share * lock.height;
     let (lo, hi) = ((narrowest.z - half).max(0.0), (narrowest.z + half).min(lock.height));
     let window: Vec<ProfileBin> = bins.iter().copied().filter(|b| b.z >= lo && b.z <= hi).collect();
     let fit = |z0: f64| {
@@ -452,8 +469,9 @@ mod tests {
         let mut hs: Vec<f64> =
             (0..300_000).map(|i| i as f64 * 460.0 / 299_999.0 + noise.sample(&mut rng)).collect();
         let lock = z_lock(&mut hs, 0.5).unwrap();
-        // The k-th extreme of ~130 leaked points fluctuates by √130 points: ±0.035 µm.
-        assert!(lock.z_min.abs() < 0.1 && (lock.z_max - 460.0).abs() < 0.1, "{lock:?}");
+        // Each end within its ring-or-not ambiguity and its noise.
+        let [bottom, top] = lock.end_ambiguity;
+        assert!(lock.z_min.abs() < bottom + 0.1 && (lock.z_max - 460.0).abs() < top + 0.1, "{lock:?}");
     }
 
     #[test]

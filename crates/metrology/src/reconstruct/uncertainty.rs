@@ -42,16 +42,40 @@ pub struct StandardUncertainty {
     pub volume: f64,
 }
 
+/// How a term of the budget is known (GUM's types).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TermKind {
+    /// From the spread of the data themselves (type A).
+    A,
+    /// From a model of the method and what the data show (type B).
+    B,
+    /// What the data cannot estimate: the value taken, stated (type B by assumption).
+    Assumption,
+}
+
+/// One named term of the uncertainty budget: its standard uncertainty per CD.
+#[derive(Debug, Clone, Serialize)]
+pub struct BudgetTerm {
+    pub name: &'static str,
+    pub kind: TermKind,
+    pub u: StandardUncertainty,
+    /// How it is found, in one line.
+    pub how: String,
+}
+
 /// The uncertainty of Model 2's CDs and how it was found.
 #[derive(Debug, Clone, Serialize)]
 pub struct Uncertainty {
-    /// Standard uncertainties u.
+    /// Standard uncertainties u: the root sum of squares of the budget's terms.
     pub u: StandardUncertainty,
     /// Expanded uncertainties U = k u.
     pub expanded: StandardUncertainty,
     pub coverage_factor: f64,
     pub replicates: usize,
     pub method: &'static str,
+    /// The terms u is made of (docs/uncertainty.md).
+    pub budget: Vec<BudgetTerm>,
 }
 
 /// The points within this height of an end are redrawn for its Z-lock and
@@ -212,51 +236,132 @@ impl EndSensitivity {
     }
 }
 
-/// The standard deviations of the replicates' CDs, each at least the
-/// method's `RESOLUTION` (for the volume: over the lateral `area`, µm²),
-/// with the ends' ambiguity added where `lock` has one (a type B term: a
-/// bias the bootstrap cannot see, taken as one standard uncertainty).
-pub(super) fn summarise(
-    replicates: &[CriticalDimensions],
-    area: f64,
-    lock: &ZLock,
-    ends: &EndSensitivity,
-) -> Uncertainty {
-    let sd = |get: fn(&CriticalDimensions) -> f64, floor: f64| {
+/// What the budget's type B terms read, beside the replicates.
+pub(super) struct BudgetInputs<'a> {
+    /// The lateral area, µm² (the volume's share of the resolution).
+    pub area: f64,
+    pub lock: &'a ZLock,
+    pub ends: &'a EndSensitivity,
+    /// The wall's noise σ, µm.
+    pub sigma: f64,
+    /// Model 2's CDs.
+    pub cds: &'a CriticalDimensions,
+    /// The waist (z, r) found with the hinge's window halved.
+    pub narrow_waist: (f64, f64),
+}
+
+impl StandardUncertainty {
+    fn map2(self, other: Self, f: impl Fn(f64, f64) -> f64) -> Self {
+        Self {
+            d_top: f(self.d_top, other.d_top),
+            d_waist: f(self.d_waist, other.d_waist),
+            d_bottom: f(self.d_bottom, other.d_bottom),
+            height: f(self.height, other.height),
+            z_waist: f(self.z_waist, other.z_waist),
+            volume: f(self.volume, other.volume),
+        }
+    }
+
+    fn scaled(self, k: f64) -> Self {
+        self.map2(self, |a, _| k * a)
+    }
+}
+
+/// The budget of Model 2's CDs (docs/uncertainty.md) and their combined and
+/// expanded uncertainties.
+pub(super) fn summarise(replicates: &[CriticalDimensions], inputs: &BudgetInputs) -> Uncertainty {
+    let sd = |get: fn(&CriticalDimensions) -> f64| {
         let n = replicates.len() as f64;
         let mean = replicates.iter().map(get).sum::<f64>() / n;
-        let sd =
-            (replicates.iter().map(|c| (get(c) - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0)).sqrt();
-        sd.max(floor)
+        (replicates.iter().map(|c| (get(c) - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0)).sqrt()
     };
+    let (lock, ends, sigma, cds) = (inputs.lock, inputs.ends, inputs.sigma, inputs.cds);
     let [bottom, top] = lock.end_ambiguity;
-    let with = |u: f64, terms: &[f64]| terms.iter().fold(u, |u, t| u.hypot(*t));
-    let u = StandardUncertainty {
-        d_top: with(sd(|c| c.d_top, RESOLUTION), &[ends.diameter[1] * top]),
-        d_waist: sd(|c| c.d_waist, RESOLUTION),
-        d_bottom: with(sd(|c| c.d_bottom, RESOLUTION), &[ends.diameter[0] * bottom]),
-        height: with(sd(|c| c.height, RESOLUTION), &[bottom, top]),
-        z_waist: with(sd(|c| c.z_waist, RESOLUTION), &[bottom]),
-        volume: with(sd(|c| c.volume, RESOLUTION * area), &[ends.area[0] * bottom, ends.area[1] * top]),
-    };
+    let zero = StandardUncertainty::default();
+    let rectangular = 1.0 / 3f64.sqrt();
+    // Noise around the axis adds between 0 and 2a to each mean distance
+    // (a = σ²/4r): a has been taken off, ±a remains (`unblurred_radius`).
+    let around = |d: f64| 2.0 * super::profile_fit::noise_around_axis_half_width(0.5 * d, sigma) * rectangular;
+    let budget = vec![
+        BudgetTerm {
+            name: "point noise",
+            kind: TermKind::A,
+            u: StandardUncertainty {
+                d_top: sd(|c| c.d_top),
+                d_waist: sd(|c| c.d_waist),
+                d_bottom: sd(|c| c.d_bottom),
+                height: sd(|c| c.height),
+                z_waist: sd(|c| c.z_waist),
+                volume: sd(|c| c.volume),
+            },
+            how: format!("bootstrap over the points, {} replicates", replicates.len()),
+        },
+        BudgetTerm {
+            name: "method resolution",
+            kind: TermKind::B,
+            u: StandardUncertainty { volume: RESOLUTION * inputs.area, ..zero.map2(zero, |_, _| RESOLUTION) },
+            how: format!("the largest error on noise-free clouds, {RESOLUTION} µm (over the lateral area for the volume)"),
+        },
+        BudgetTerm {
+            name: "end model",
+            kind: TermKind::B,
+            u: StandardUncertainty {
+                d_top: (ends.diameter[1] * top).abs(),
+                d_bottom: (ends.diameter[0] * bottom).abs(),
+                height: bottom.hypot(top),
+                z_waist: bottom,
+                volume: (ends.area[0] * bottom).hypot(ends.area[1] * top),
+                ..zero
+            },
+            how: format!(
+                "a ring of points at each end or none: the two fits {bottom:.4} and {top:.4} µm apart where the points do not tell"
+            ),
+        },
+        BudgetTerm {
+            name: "noise around the axis",
+            kind: TermKind::Assumption,
+            u: StandardUncertainty {
+                d_top: around(cds.d_top),
+                d_waist: around(cds.d_waist),
+                d_bottom: around(cds.d_bottom),
+                // π σ²/2 per µm of height: ∫ 2π r · σ²/4r dz.
+                volume: std::f64::consts::PI * sigma * sigma / 2.0 * lock.height * rectangular,
+                ..zero
+            },
+            how: format!(
+                "noise σ = {sigma:.3} µm from along the radius to isotropic: half of σ²/2r taken off, the rest rectangular"
+            ),
+        },
+        BudgetTerm {
+            name: "waist model",
+            kind: TermKind::B,
+            u: StandardUncertainty {
+                d_waist: 2.0 * (0.5 * cds.d_waist - inputs.narrow_waist.1).abs(),
+                z_waist: (cds.z_waist - inputs.narrow_waist.0).abs(),
+                ..zero
+            },
+            how: format!(
+                "the hinge fit's waist over ±{:.1} % of H against ±{:.1} %",
+                100.0 * super::profile_fit::WAIST_WINDOW,
+                50.0 * super::profile_fit::WAIST_WINDOW
+            ),
+        },
+        BudgetTerm {
+            name: "axis and tilt",
+            kind: TermKind::Assumption,
+            u: zero,
+            how: "held as fitted: at these point counts the axis is known to thousandths of a degree, which moves no CD"
+                .into(),
+        },
+    ];
+    let u = budget.iter().fold(zero, |u, term| u.map2(term.u, f64::hypot));
     let k = COVERAGE_FACTOR;
-    let expanded = StandardUncertainty {
-        d_top: k * u.d_top,
-        d_waist: k * u.d_waist,
-        d_bottom: k * u.d_bottom,
-        height: k * u.height,
-        z_waist: k * u.z_waist,
-        volume: k * u.volume,
-    };
     Uncertainty {
         u,
-        expanded,
+        expanded: u.scaled(k),
         coverage_factor: k,
         replicates: replicates.len(),
-        method: if bottom.max(top) >= RESOLUTION {
-            "bootstrap over points, with the ends' ring model (type B)"
-        } else {
-            "bootstrap over points"
-        },
+        method: "GUM budget: bootstrap over points (type A) and named type B terms",
+        budget,
     }
 }
