@@ -352,6 +352,22 @@ impl fmt::Display for ReconstructReport {
                 )?;
             }
         }
+        if let Some(u) = &m.model2.uncertainty {
+            writeln!(f, "uncertainty budget of Model 2 (standard u; U = {} u):", u.coverage_factor)?;
+            writeln!(
+                f,
+                "  {:<22} {:>10} {:>10} {:>10} {:>10} {:>14}  {}",
+                "term", "top µm", "waist µm", "bottom µm", "H µm", "volume µm³", "kind"
+            )?;
+            for term in &u.budget {
+                let v = &term.u;
+                writeln!(
+                    f,
+                    "  {:<22} {:>10.4} {:>10.4} {:>10.4} {:>10.4} {:>14.1}  {:?}",
+                    term.name, v.d_top, v.d_waist, v.d_bottom, v.height, v.volume, term.kind
+                )?;
+            }
+        }
         writeln!(
             f,
             "Model 2 mesh: {} vertices, {} faces; parametric fit RMS {:.4} µm",

@@ -80,15 +80,6 @@ fn score(via: &Hourglass, scan: &Scan, seed: u64) -> Result<Scored> {
     let found = [c.d_top, c.d_waist, c.d_bottom, c.height, c.volume];
     let expanded = [u.d_top, u.d_waist, u.d_bottom, u.height, u.volume];
     let truth = via.truth();
-    if std::env::var("TGV_COVERAGE_DEBUG").is_ok() {
-        eprintln!(
-            "DBG model2 {:+.1} parametric {:+.1} gap {:.0}° U {:.1}",
-            c.volume - truth[4],
-            r.parametric_cds.volume - truth[4],
-            r.coverage.largest_angle_gap_deg,
-            u.volume
-        );
-    }
     Ok(Some([0, 1, 2, 3, 4].map(|k| (found[k] - truth[k], expanded[k]))))
 }
 

@@ -308,7 +308,9 @@ pub fn fit_lower_end(sorted: &[f64], from: f64, guess: f64, sigma: f64, spread: 
         // A replicate's window reaches as far as its held spread needs.
         Some(s) => {
             let reach = REACH * s.max(sigma).max(10.0 * width);
-            let Some(end) = EndCounts::gather(sorted, from, guess, reach, width, search) else { return at_guess };
+            let Some(end) = EndCounts::gather(sorted, from, guess, reach, width, search) else {
+                return at_guess;
+            };
             end.fit_at(s.max(MIN_SPREAD))
         }
         None => {
@@ -342,7 +344,6 @@ pub fn fit_lower_end(sorted: &[f64], from: f64, guess: f64, sigma: f64, spread: 
     // The counts cannot tell: the middle of the two, half their distance apart.
     EndFit { z: 0.5 * (ring_z + flank_z), ambiguity: 0.5 * (ring_z - flank_z).abs(), spread: s }
 }
-
 
 #[cfg(test)]
 mod tests {

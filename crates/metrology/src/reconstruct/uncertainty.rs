@@ -44,13 +44,13 @@ pub struct StandardUncertainty {
 
 /// How a term of the budget is known (GUM's types).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
 pub enum TermKind {
     /// From the spread of the data themselves (type A).
     A,
     /// From a model of the method and what the data show (type B).
     B,
     /// What the data cannot estimate: the value taken, stated (type B by assumption).
+    #[serde(rename = "assumption")]
     Assumption,
 }
 
@@ -281,7 +281,8 @@ pub(super) fn summarise(replicates: &[CriticalDimensions], inputs: &BudgetInputs
     let rectangular = 1.0 / 3f64.sqrt();
     // Noise around the axis adds between 0 and 2a to each mean distance
     // (a = σ²/4r): a has been taken off, ±a remains (`unblurred_radius`).
-    let around = |d: f64| 2.0 * super::profile_fit::noise_around_axis_half_width(0.5 * d, sigma) * rectangular;
+    let around =
+        |d: f64| 2.0 * super::profile_fit::noise_around_axis_half_width(0.5 * d, sigma) * rectangular;
     let budget = vec![
         BudgetTerm {
             name: "point noise",
