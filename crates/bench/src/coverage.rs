@@ -27,6 +27,8 @@ const CDS: [&str; 5] = ["d_top", "d_waist", "d_bottom", "height", "volume"];
 /// whether its vias are asymmetric.
 struct Condition {
     name: &'static str,
+    /// Its label in the figure.
+    short: &'static str,
     scan: Scan,
     asymmetric: bool,
 }
@@ -34,28 +36,32 @@ struct Condition {
 fn conditions() -> Vec<Condition> {
     use NoiseDirection::{Axial, Isotropic, Radial};
     let noisy = |noise, direction| Scan { noise, direction, ..Scan::default() };
-    let c = |name, scan, asymmetric| Condition { name, scan, asymmetric };
+    let c = |(name, short), scan, asymmetric| Condition { name, short, scan, asymmetric };
     vec![
-        c("clean", Scan::default(), false),
-        c("radial 0.2 µm", noisy(0.2, Radial), false),
-        c("radial 0.5 µm", noisy(0.5, Radial), false),
-        c("radial 1 µm", noisy(1.0, Radial), false),
-        c("axial 0.5 µm", noisy(0.5, Axial), false),
-        c("axial 1 µm", noisy(1.0, Axial), false),
-        c("isotropic 0.5 µm", noisy(0.5, Isotropic), false),
-        c("isotropic 1 µm", noisy(1.0, Isotropic), false),
+        c(("clean", "clean"), Scan::default(), false),
+        c(("radial 0.2 µm", "rad 0.2"), noisy(0.2, Radial), false),
+        c(("radial 0.5 µm", "rad 0.5"), noisy(0.5, Radial), false),
+        c(("radial 1 µm", "rad 1"), noisy(1.0, Radial), false),
+        c(("axial 0.5 µm", "ax 0.5"), noisy(0.5, Axial), false),
+        c(("axial 1 µm", "ax 1"), noisy(1.0, Axial), false),
+        c(("isotropic 0.5 µm", "iso 0.5"), noisy(0.5, Isotropic), false),
+        c(("isotropic 1 µm", "iso 1"), noisy(1.0, Isotropic), false),
         c(
-            "tilt 3°, offset, radial 0.3 µm",
+            ("tilt 3°, offset, radial 0.3 µm", "tilt 3°"),
             Scan { tilt_deg: 3.0, offset: 50.0, ..noisy(0.3, Radial) },
             false,
         ),
-        c("outliers 2 %, radial 0.3 µm", Scan { outliers: 0.02, ..noisy(0.3, Radial) }, false),
-        c("wedge 90°, radial 0.3 µm", Scan { wedge_deg: 90.0, ..noisy(0.3, Radial) }, false),
-        c("wedge 120°, radial 0.3 µm", Scan { wedge_deg: 120.0, ..noisy(0.3, Radial) }, false),
-        c("band 10 % unseen, radial 0.3 µm", Scan { band: 0.10, ..noisy(0.3, Radial) }, false),
-        c("asymmetric, radial 0.5 µm", noisy(0.5, Radial), true),
+        c(("outliers 2 %, radial 0.3 µm", "outliers"), Scan { outliers: 0.02, ..noisy(0.3, Radial) }, false),
+        c(("wedge 90°, radial 0.3 µm", "wedge 90°"), Scan { wedge_deg: 90.0, ..noisy(0.3, Radial) }, false),
         c(
-            "hard: tilt 2°, 1 % outliers, wedge 60°, radial 0.5 µm",
+            ("wedge 120°, radial 0.3 µm", "wedge 120°"),
+            Scan { wedge_deg: 120.0, ..noisy(0.3, Radial) },
+            false,
+        ),
+        c(("band 10 % unseen, radial 0.3 µm", "band 10 %"), Scan { band: 0.10, ..noisy(0.3, Radial) }, false),
+        c(("asymmetric, radial 0.5 µm", "asymmetric"), noisy(0.5, Radial), true),
+        c(
+            ("hard: tilt 2°, 1 % outliers, wedge 60°, radial 0.5 µm", "hard"),
             Scan { tilt_deg: 2.0, offset: 20.0, outliers: 0.01, wedge_deg: 60.0, ..noisy(0.5, Radial) },
             true,
         ),
@@ -160,7 +166,7 @@ pub fn bench_coverage(dir: &Path, clouds: usize) -> Result<Vec<Figure>> {
     GroupedBars {
         title: format!("|error| / U at the 95th percentile of {clouds} clouds (≤ 1: U holds)"),
         y_label: "|error| / U, 95th percentile (log)".into(),
-        groups: conditions.iter().map(|c| c.name.to_string()).collect(),
+        groups: conditions.iter().map(|c| c.short.to_string()).collect(),
         series: CDS.iter().zip(&worst_ratio).map(|(cd, r)| (cd.to_string(), r.clone())).collect(),
         threshold: Some(("U".into(), 1.0)),
         range: (0.01, 100.0),
