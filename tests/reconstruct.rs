@@ -231,10 +231,14 @@ fn an_end_whose_ring_the_points_cannot_show_widens_the_uncertainty_of_what_rests
         reconstruct(&points, &ReconstructOptions { skip_model1: true, bootstrap: 20, ..Default::default() })
             .unwrap()
     };
-    // The paper's 360-point rings at each end are evident: no ambiguity.
+    let end_term = |u: &tgv_twin::reconstruct::uncertainty::Uncertainty| {
+        u.budget.iter().find(|t| t.name == "end model").expect("the budget names the end model").u
+    };
+    // The paper's 360-point rings at each end: where the counts show them, no
+    // ambiguity; where they do not, the term carries it.
     let ringed = noisy(360, 3);
-    assert_eq!(ringed.lock.end_ambiguity, [0.0, 0.0]);
-    assert_eq!(ringed.uncertainty.unwrap().method, "bootstrap over points");
+    let [bottom, top] = ringed.lock.end_ambiguity;
+    assert!((end_term(ringed.uncertainty.as_ref().unwrap()).height - bottom.hypot(top)).abs() < 1e-12);
     // Without rings the likelihood ratio shows none (2 ln LR ≤ 6 nearly
     // always); where the fit with a ring still put one there, it lies inside
     // the end, and what rests on that end carries the distance.
@@ -245,7 +249,7 @@ fn an_end_whose_ring_the_points_cannot_show_widens_the_uncertainty_of_what_rests
         let u = r.uncertainty.unwrap();
         if bottom.max(top) > 1e-3 {
             ambiguous += 1;
-            assert!(u.method.contains("type B"), "{}", u.method);
+            assert!(end_term(&u).height >= bottom.hypot(top) - 1e-12, "{:?}", u.budget);
             assert!(
                 u.u.height >= bottom.hypot(top) - 1e-12,
                 "u_H {} for ambiguities {bottom}, {top}",

@@ -299,7 +299,11 @@ const FINE: f64 = 10.0;
 pub fn fit_lower_end(sorted: &[f64], from: f64, guess: f64, sigma: f64, spread: Option<f64>) -> EndFit {
     let at_guess = EndFit { z: guess, ambiguity: 0.0, spread: 0.0 };
     if sigma < MIN_SIGMA {
-        return at_guess;
+        // No noise: the end is at the extreme point if a ring sits there, and
+        // one mean spacing 1/λ beyond it if the wall is sampled at random.
+        let near = sorted.partition_point(|&h| h < guess + 5.0) - sorted.partition_point(|&h| h < guess);
+        let spacing = if near > 0 { 5.0 / near as f64 } else { 0.0 };
+        return EndFit { z: guess - 0.5 * spacing, ambiguity: 0.5 * spacing, spread: 0.0 };
     }
     let top = max_spread(sigma);
     let width = top / BINS_PER_SPREAD;
@@ -385,11 +389,10 @@ mod tests {
     }
 
     #[test]
-    fn without_noise_the_guess_stands() {
-        assert_eq!(
-            fit_lower_end(&[0.0, 0.1, 0.2], 0.0, 0.0, 0.0, None),
-            EndFit { z: 0.0, ambiguity: 0.0, spread: 0.0 }
-        );
+    fn without_noise_the_end_lies_within_half_a_spacing_of_the_extreme_point() {
+        // 3 points in 5 µm: a ring at 0, or the first of a random wall 1.67 µm past its end.
+        let fit = fit_lower_end(&[0.0, 0.1, 0.2], 0.0, 0.0, 0.0, None);
+        assert_eq!(fit, EndFit { z: -2.5 / 3.0, ambiguity: 2.5 / 3.0, spread: 0.0 });
     }
 
     #[test]

@@ -453,11 +453,13 @@ mod tests {
     use super::*;
 
     #[test]
-    fn z_lock_is_exact_without_noise_and_ignores_far_strays() {
+    fn z_lock_without_noise_is_within_half_a_spacing_and_ignores_far_strays() {
         let mut hs: Vec<f64> = (0..=46_000).map(|i| i as f64 * 0.01).collect();
         hs.extend([-40.0, 500.0, 530.0]);
         let lock = z_lock(&mut hs, 0.0).unwrap();
-        assert_eq!((lock.z_min, lock.z_max), (0.0, 460.0));
+        // Within half a spacing (0.01 µm) of the extreme points, which carry it as their ambiguity.
+        assert!((lock.z_min + 0.005).abs() < 1e-6 && (lock.z_max - 460.005).abs() < 1e-6, "{lock:?}");
+        assert!(lock.end_ambiguity.iter().all(|a| (a - 0.005).abs() < 1e-6), "{lock:?}");
     }
 
     #[test]

@@ -277,6 +277,8 @@ pub(super) fn summarise(replicates: &[CriticalDimensions], inputs: &BudgetInputs
     };
     let (lock, ends, sigma, cds) = (inputs.lock, inputs.ends, inputs.sigma, inputs.cds);
     let [bottom, top] = lock.end_ambiguity;
+    // How much more each end is blurred along the axis than the wall.
+    let blur = lock.end_spread.map(|s| (s - sigma).max(0.0));
     let zero = StandardUncertainty::default();
     let rectangular = 1.0 / 3f64.sqrt();
     // Noise around the axis adds between 0 and 2a to each mean distance
@@ -316,6 +318,19 @@ pub(super) fn summarise(replicates: &[CriticalDimensions], inputs: &BudgetInputs
             },
             how: format!(
                 "a ring of points at each end or none: the two fits {bottom:.4} and {top:.4} µm apart where the points do not tell"
+            ),
+        },
+        BudgetTerm {
+            name: "end blur along the axis",
+            kind: TermKind::B,
+            u: StandardUncertainty {
+                d_top: 0.5 * (ends.diameter[1] * blur[1]).abs(),
+                d_bottom: 0.5 * (ends.diameter[0] * blur[0]).abs(),
+                ..zero
+            },
+            how: format!(
+                "an end blurred along the axis beyond the wall's noise ({:.3} and {:.3} µm) draws its ring from inside: half the slope times the excess",
+                blur[0], blur[1]
             ),
         },
         BudgetTerm {
