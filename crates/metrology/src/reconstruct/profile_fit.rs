@@ -188,33 +188,35 @@ pub fn lock_ends(
     sigma: f64,
     spreads: Option<[f64; 2]>,
 ) -> Result<ZLock, ReconstructError> {
-    let margin = 4.0 * sigma;
     if low.len() < 10 || high.len() < 10 || high[high.len() - 1] - low[0] <= 0.0 {
         return Err(ReconstructError::NoVia("the points do not extend along the axis".into()));
     }
-    let density = |sorted: &[f64], from: f64, to: f64| {
-        let (lo, hi) = (from.min(to), from.max(to));
-        let count = sorted.partition_point(|&h| h <= hi) - sorted.partition_point(|&h| h < lo);
-        count as f64 / (hi - lo)
-    };
-    let leak = |lambda: f64, len: usize| {
-        ((lambda * sigma / (2.0 * std::f64::consts::PI).sqrt()).round() as usize).min(len / 4)
-    };
-    let window = (0.05 * (high[high.len() - 1] - low[0])).clamp(1.0, 20.0);
-    let inner_lo = low[0] + 2.0 * margin + 0.5;
-    let inner_hi = high[high.len() - 1] - 2.0 * margin - 0.5;
-    let (lambda_lo, lambda_hi) =
-        (density(&low, inner_lo, inner_lo + window), density(&high, inner_hi - window, inner_hi));
     let [spread_lo, spread_hi] = spreads.map_or([None; 2], |s| s.map(Some));
-    let bottom = ends::fit_lower_end(low, from, low[leak(lambda_lo, low.len())], sigma, spread_lo);
+    let bottom = ends::fit_lower_end(low, from, half_density(low, sigma), sigma, spread_lo);
     let mirrored: Vec<f64> = high.iter().rev().map(|h| -h).collect();
-    let guess_hi = high[high.len() - 1 - leak(lambda_hi, high.len())];
-    let top = ends::fit_lower_end(&mirrored, -to, -guess_hi, sigma, spread_hi);
+    let top = ends::fit_lower_end(&mirrored, -to, half_density(&mirrored, sigma), sigma, spread_hi);
     Ok(ZLock {
         end_ambiguity: [bottom.ambiguity, top.ambiguity],
         end_spread: [bottom.spread, top.spread],
         ..ZLock::new(bottom.z, -top.z)
     })
+}
+
+/// The first guess of the lower end of `sorted` (ascending, reaching well
+/// inside the via): where the density first reaches half the flank's (the
+/// middle of a blurred end, the start of a sharp one). Strays beyond the end
+/// are too sparse to reach it, and a ring at the end reaches it there.
+fn half_density(sorted: &[f64], sigma: f64) -> f64 {
+    let n = sorted.len();
+    // The flank's density, from the inner half of the points.
+    let (a, b) = (sorted[n / 2], sorted[n - 1 - n / 8]);
+    let flank = if b > a { (n - 1 - n / 8 - n / 2) as f64 / (b - a) } else { return sorted[0] };
+    let width = sigma.max(4.0 / flank);
+    let first = (0..n).find(|&i| {
+        let inside = sorted[i..].partition_point(|&h| h < sorted[i] + width);
+        inside as f64 / width >= 0.5 * flank
+    });
+    first.map_or(sorted[0], |i| sorted[i] + 0.5 * width.min(sigma))
 }
 
 /// The binned profile's local line at `z` (from the bottom end), as (radius,

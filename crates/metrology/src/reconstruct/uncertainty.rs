@@ -208,11 +208,21 @@ fn replicate(f: &Fitted, s: &Sample, seed: u64) -> Result<CriticalDimensions, Re
     })
 }
 
-/// The replicates' CDs, `replicates` of them, on all cores; deterministic.
+/// The replicates' CDs, `replicates` of them, on all cores; deterministic. A
+/// replicate the method cannot measure (its redrawn end too sparse for a ring)
+/// is left out, with a warning; if half of them fail, the first error stands.
 pub(super) fn bootstrap(f: &Fitted, replicates: usize) -> Result<Vec<CriticalDimensions>, ReconstructError> {
     let s = sample(f);
     let seeds: Vec<u64> = (0..replicates as u64).collect();
-    crate::parallel::map(&seeds, |&seed| replicate(f, &s, seed)).into_iter().collect()
+    let (done, failed): (Vec<_>, Vec<_>) =
+        crate::parallel::map(&seeds, |&seed| replicate(f, &s, seed)).into_iter().partition(Result::is_ok);
+    if 2 * failed.len() >= replicates.max(1) {
+        return Err(failed.into_iter().next().and_then(Result::err).expect("a failed replicate"));
+    }
+    if let Some(Err(e)) = failed.first() {
+        tracing::warn!("{} of {replicates} bootstrap replicates left out: {e}", failed.len());
+    }
+    Ok(done.into_iter().map(Result::unwrap).collect())
 }
 
 /// How Model 2's CDs move with each end of the Z-lock, per µm it moves
