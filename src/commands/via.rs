@@ -353,20 +353,7 @@ impl fmt::Display for ReconstructReport {
             }
         }
         if let Some(u) = &m.model2.uncertainty {
-            writeln!(f, "uncertainty budget of Model 2 (standard u; U = {} u):", u.coverage_factor)?;
-            writeln!(
-                f,
-                "  {:<22} {:>10} {:>10} {:>10} {:>10} {:>14}  {}",
-                "term", "top µm", "waist µm", "bottom µm", "H µm", "volume µm³", "kind"
-            )?;
-            for term in &u.budget {
-                let v = &term.u;
-                writeln!(
-                    f,
-                    "  {:<22} {:>10.4} {:>10.4} {:>10.4} {:>10.4} {:>14.1}  {:?}",
-                    term.name, v.d_top, v.d_waist, v.d_bottom, v.height, v.volume, term.kind
-                )?;
-            }
+            write_budget(f, u)?;
         }
         writeln!(
             f,
@@ -387,4 +374,23 @@ impl fmt::Display for ReconstructReport {
         write!(f, "wrote {}", self.files.join(", "))?;
         write!(f, ", report.json ({:.2} s)", self.timings.total)
     }
+}
+
+/// The uncertainty's budget as a table: one row per term, standard u per CD.
+fn write_budget(f: &mut std::fmt::Formatter<'_>, u: &Uncertainty) -> std::fmt::Result {
+    writeln!(f, "uncertainty budget of Model 2 (standard u; U = {} u):", u.coverage_factor)?;
+    writeln!(
+        f,
+        "  {:<24} {:>10} {:>10} {:>10} {:>10} {:>14}  {}",
+        "term", "top µm", "waist µm", "bottom µm", "H µm", "volume µm³", "kind"
+    )?;
+    for term in &u.budget {
+        let v = &term.u;
+        writeln!(
+            f,
+            "  {:<24} {:>10.4} {:>10.4} {:>10.4} {:>10.4} {:>14.1}  {:?}",
+            term.name, v.d_top, v.d_waist, v.d_bottom, v.height, v.volume, term.kind
+        )?;
+    }
+    Ok(())
 }

@@ -89,7 +89,14 @@ fn score(via: &Hourglass, scan: &Scan, seed: u64) -> Result<Scored> {
     Ok(Some([0, 1, 2, 3, 4].map(|k| (found[k] - truth[k], expanded[k]))))
 }
 
-/// The section: `clouds` clouds per condition, in parallel over the conditions' clouds.
+/// The `clouds` clouds of the `i`-th condition, each via drawn anew.
+fn score_condition(condition: &Condition, i: u64, clouds: usize) -> Result<Vec<Scored>> {
+    let mut rng = ChaCha8Rng::seed_from_u64(4700 + i);
+    let vias: Vec<Hourglass> = (0..clouds).map(|_| Hourglass::draw(&mut rng, condition.asymmetric)).collect();
+    vias.iter().enumerate().map(|(k, via)| score(via, &condition.scan, 47_000 + 100 * i + k as u64)).collect()
+}
+
+/// The section: `clouds` clouds per condition (each reconstruction on all cores).
 pub fn bench_coverage(dir: &Path, clouds: usize) -> Result<Vec<Figure>> {
     anyhow::ensure!(clouds >= 1, "--coverage-clouds must be at least 1");
     let conditions = conditions();
@@ -99,14 +106,7 @@ pub fn bench_coverage(dir: &Path, clouds: usize) -> Result<Vec<Figure>> {
     // The height's (error, U) per noise direction, over the noisy conditions.
     let mut heights: Vec<(&str, Vec<(f64, f64)>)> = Vec::new();
     for (i, condition) in conditions.iter().enumerate() {
-        let mut rng = ChaCha8Rng::seed_from_u64(4700 + i as u64);
-        let vias: Vec<Hourglass> =
-            (0..clouds).map(|_| Hourglass::draw(&mut rng, condition.asymmetric)).collect();
-        let scored: Vec<Scored> = vias
-            .iter()
-            .enumerate()
-            .map(|(k, via)| score(via, &condition.scan, 47_000 + 100 * i as u64 + k as u64))
-            .collect::<Result<_>>()?;
+        let scored = score_condition(condition, i as u64, clouds)?;
         let done: Vec<&[(f64, f64); 5]> = scored.iter().flatten().collect();
         let refused = clouds - done.len();
         if condition.scan.noise > 0.0 {

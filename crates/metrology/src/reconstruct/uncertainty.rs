@@ -280,107 +280,22 @@ impl StandardUncertainty {
 /// The budget of Model 2's CDs (docs/uncertainty.md) and their combined and
 /// expanded uncertainties.
 pub(super) fn summarise(replicates: &[CriticalDimensions], inputs: &BudgetInputs) -> Uncertainty {
-    let sd = |get: fn(&CriticalDimensions) -> f64| {
-        let n = replicates.len() as f64;
-        let mean = replicates.iter().map(get).sum::<f64>() / n;
-        (replicates.iter().map(|c| (get(c) - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0)).sqrt()
-    };
-    let (lock, ends, sigma, cds) = (inputs.lock, inputs.ends, inputs.sigma, inputs.cds);
-    let [bottom, top] = lock.end_ambiguity;
-    // How much more each end is blurred along the axis than the wall.
-    let blur = lock.end_spread.map(|s| (s - sigma).max(0.0));
-    let zero = StandardUncertainty::default();
-    let rectangular = 1.0 / 3f64.sqrt();
-    // Noise around the axis adds between 0 and 2a to each mean distance
-    // (a = σ²/4r): a has been taken off, ±a remains (`unblurred_radius`).
-    let around =
-        |d: f64| 2.0 * super::profile_fit::noise_around_axis_half_width(0.5 * d, sigma) * rectangular;
     let budget = vec![
-        BudgetTerm {
-            name: "point noise",
-            kind: TermKind::A,
-            u: StandardUncertainty {
-                d_top: sd(|c| c.d_top),
-                d_waist: sd(|c| c.d_waist),
-                d_bottom: sd(|c| c.d_bottom),
-                height: sd(|c| c.height),
-                z_waist: sd(|c| c.z_waist),
-                volume: sd(|c| c.volume),
-            },
-            how: format!("bootstrap over the points, {} replicates", replicates.len()),
-        },
-        BudgetTerm {
-            name: "method resolution",
-            kind: TermKind::B,
-            u: StandardUncertainty { volume: RESOLUTION * inputs.area, ..zero.map2(zero, |_, _| RESOLUTION) },
-            how: format!("the largest error on noise-free clouds, {RESOLUTION} µm (over the lateral area for the volume)"),
-        },
-        BudgetTerm {
-            name: "end model",
-            kind: TermKind::B,
-            u: StandardUncertainty {
-                d_top: (ends.diameter[1] * top).abs(),
-                d_bottom: (ends.diameter[0] * bottom).abs(),
-                height: bottom.hypot(top),
-                z_waist: bottom,
-                volume: (ends.area[0] * bottom).hypot(ends.area[1] * top),
-                ..zero
-            },
-            how: format!(
-                "a ring of points at each end or none: the two fits {bottom:.4} and {top:.4} µm apart where the points do not tell"
-            ),
-        },
-        BudgetTerm {
-            name: "end blur along the axis",
-            kind: TermKind::B,
-            u: StandardUncertainty {
-                d_top: 0.5 * (ends.diameter[1] * blur[1]).abs(),
-                d_bottom: 0.5 * (ends.diameter[0] * blur[0]).abs(),
-                ..zero
-            },
-            how: format!(
-                "an end blurred along the axis beyond the wall's noise ({:.3} and {:.3} µm) draws its ring from inside: half the slope times the excess",
-                blur[0], blur[1]
-            ),
-        },
-        BudgetTerm {
-            name: "noise around the axis",
-            kind: TermKind::Assumption,
-            u: StandardUncertainty {
-                d_top: around(cds.d_top),
-                d_waist: around(cds.d_waist),
-                d_bottom: around(cds.d_bottom),
-                // π σ²/2 per µm of height: ∫ 2π r · σ²/4r dz.
-                volume: std::f64::consts::PI * sigma * sigma / 2.0 * lock.height * rectangular,
-                ..zero
-            },
-            how: format!(
-                "noise σ = {sigma:.3} µm from along the radius to isotropic: half of σ²/2r taken off, the rest rectangular"
-            ),
-        },
-        BudgetTerm {
-            name: "waist model",
-            kind: TermKind::B,
-            u: StandardUncertainty {
-                d_waist: 2.0 * (0.5 * cds.d_waist - inputs.narrow_waist.1).abs(),
-                z_waist: (cds.z_waist - inputs.narrow_waist.0).abs(),
-                ..zero
-            },
-            how: format!(
-                "the hinge fit's waist over ±{:.1} % of H against ±{:.1} %",
-                100.0 * super::profile_fit::WAIST_WINDOW,
-                50.0 * super::profile_fit::WAIST_WINDOW
-            ),
-        },
+        point_noise(replicates),
+        method_resolution(inputs.area),
+        end_model(inputs.lock, inputs.ends),
+        end_blur(inputs.lock, inputs.ends, inputs.sigma),
+        noise_around_axis(inputs.cds, inputs.sigma, inputs.lock.height),
+        waist_model(inputs.cds, inputs.narrow_waist),
         BudgetTerm {
             name: "axis and tilt",
             kind: TermKind::Assumption,
-            u: zero,
+            u: StandardUncertainty::default(),
             how: "held as fitted: at these point counts the axis is known to thousandths of a degree, which moves no CD"
                 .into(),
         },
     ];
-    let u = budget.iter().fold(zero, |u, term| u.map2(term.u, f64::hypot));
+    let u = budget.iter().fold(StandardUncertainty::default(), |u, term| u.map2(term.u, f64::hypot));
     let k = COVERAGE_FACTOR;
     Uncertainty {
         u,
@@ -389,5 +304,113 @@ pub(super) fn summarise(replicates: &[CriticalDimensions], inputs: &BudgetInputs
         replicates: replicates.len(),
         method: "GUM budget: bootstrap over points (type A) and named type B terms",
         budget,
+    }
+}
+
+/// The replicates' standard deviations (type A).
+fn point_noise(replicates: &[CriticalDimensions]) -> BudgetTerm {
+    let sd = |get: fn(&CriticalDimensions) -> f64| {
+        let n = replicates.len() as f64;
+        let mean = replicates.iter().map(get).sum::<f64>() / n;
+        (replicates.iter().map(|c| (get(c) - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0)).sqrt()
+    };
+    BudgetTerm {
+        name: "point noise",
+        kind: TermKind::A,
+        u: StandardUncertainty {
+            d_top: sd(|c| c.d_top),
+            d_waist: sd(|c| c.d_waist),
+            d_bottom: sd(|c| c.d_bottom),
+            height: sd(|c| c.height),
+            z_waist: sd(|c| c.z_waist),
+            volume: sd(|c| c.volume),
+        },
+        how: format!("bootstrap over the points, {} replicates", replicates.len()),
+    }
+}
+
+/// What noise-free clouds leave, where the bootstrap sees no spread.
+fn method_resolution(area: f64) -> BudgetTerm {
+    let r = RESOLUTION;
+    BudgetTerm {
+        name: "method resolution",
+        kind: TermKind::B,
+        u: StandardUncertainty { d_top: r, d_waist: r, d_bottom: r, height: r, z_waist: r, volume: r * area },
+        how: format!("the largest error on noise-free clouds, {r} µm (over the lateral area for the volume)"),
+    }
+}
+
+/// A ring of points at each end or none, where the counts do not tell.
+fn end_model(lock: &ZLock, ends: &EndSensitivity) -> BudgetTerm {
+    let [bottom, top] = lock.end_ambiguity;
+    BudgetTerm {
+        name: "end model",
+        kind: TermKind::B,
+        u: StandardUncertainty {
+            d_top: (ends.diameter[1] * top).abs(),
+            d_bottom: (ends.diameter[0] * bottom).abs(),
+            height: bottom.hypot(top),
+            z_waist: bottom,
+            volume: (ends.area[0] * bottom).hypot(ends.area[1] * top),
+            ..Default::default()
+        },
+        how: format!("a ring of points at each end or none: ±{bottom:.4} and ±{top:.4} µm where the points do not tell"),
+    }
+}
+
+/// An end blurred along the axis more than the wall draws its ring partly from inside.
+fn end_blur(lock: &ZLock, ends: &EndSensitivity, sigma: f64) -> BudgetTerm {
+    let blur = lock.end_spread.map(|s| (s - sigma).max(0.0));
+    BudgetTerm {
+        name: "end blur along the axis",
+        kind: TermKind::B,
+        u: StandardUncertainty {
+            d_top: 0.5 * (ends.diameter[1] * blur[1]).abs(),
+            d_bottom: 0.5 * (ends.diameter[0] * blur[0]).abs(),
+            ..Default::default()
+        },
+        how: format!(
+            "ends blurred along the axis {:.3} and {:.3} µm beyond the wall's noise: half the end's slope times that",
+            blur[0], blur[1]
+        ),
+    }
+}
+
+/// Noise around the axis adds between 0 and 2a to each mean distance (a =
+/// σ²/4r): a has been taken off (`unblurred_radius`), ±a remains, rectangular.
+fn noise_around_axis(cds: &CriticalDimensions, sigma: f64, height: f64) -> BudgetTerm {
+    let rectangular = 1.0 / 3f64.sqrt();
+    let around =
+        |d: f64| 2.0 * super::profile_fit::noise_around_axis_half_width(0.5 * d, sigma) * rectangular;
+    BudgetTerm {
+        name: "noise around the axis",
+        kind: TermKind::Assumption,
+        u: StandardUncertainty {
+            d_top: around(cds.d_top),
+            d_waist: around(cds.d_waist),
+            d_bottom: around(cds.d_bottom),
+            // ∫ 2π r · σ²/4r dz = π σ² H / 2.
+            volume: std::f64::consts::PI * sigma * sigma / 2.0 * height * rectangular,
+            ..Default::default()
+        },
+        how: format!("noise σ = {sigma:.3} µm from along the radius to isotropic: half of σ²/2r taken off, the rest rectangular"),
+    }
+}
+
+/// The hinge fit's waist against the same fit over half the window.
+fn waist_model(cds: &CriticalDimensions, (z_narrow, r_narrow): (f64, f64)) -> BudgetTerm {
+    BudgetTerm {
+        name: "waist model",
+        kind: TermKind::B,
+        u: StandardUncertainty {
+            d_waist: 2.0 * (0.5 * cds.d_waist - r_narrow).abs(),
+            z_waist: (cds.z_waist - z_narrow).abs(),
+            ..Default::default()
+        },
+        how: format!(
+            "the hinge fit's waist over ±{:.1} % of H against ±{:.1} %",
+            100.0 * super::profile_fit::WAIST_WINDOW,
+            50.0 * super::profile_fit::WAIST_WINDOW
+        ),
     }
 }
