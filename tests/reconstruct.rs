@@ -349,3 +349,21 @@ fn a_gap_at_the_waist_is_bridged_along_the_nurbs_fit() {
         r.flags
     );
 }
+
+/// A cloud whose waist band is unseen (no point within ±15 µm of the waist)
+/// has no Poisson inside along the axis there: Model 1 is left out with the
+/// reason, and Model 2 still measures the via (issue 45: one model's failure
+/// took the other down).
+#[test]
+fn model_1_failing_leaves_model_2_standing() {
+    let params = TgvParams::default();
+    let (points, truth) = cloud(params, SynthOptions { noise_sigma: 0.2, seed: 5, ..Default::default() });
+    let z_waist = params.z_waist();
+    let points: Vec<[f64; 3]> = points.into_iter().filter(|p| (p[2] - z_waist).abs() > 15.0).collect();
+    let r = reconstruct(&points, &ReconstructOptions { bootstrap: 10, ..Default::default() }).unwrap();
+    assert!(r.model1.is_none(), "Model 1 was built across the unseen waist: the test needs another cloud");
+    let flag =
+        r.flags.iter().find(|f| f.contains("Model 1")).expect("the report says why Model 1 is missing");
+    assert!(flag.contains("no inside") && flag.contains("--skip-model1"), "{flag}");
+    check("model2 with the waist unseen", &r.model2_cds, &truth, 0.1, 0.1, 2e-3);
+}

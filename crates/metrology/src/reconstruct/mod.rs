@@ -539,9 +539,21 @@ pub fn reconstruct_with_normals(
         (uncertainty, model1.map(|h| h.join().expect("Model 1 panicked")).transpose())
     });
     (r.uncertainty, r.timings.uncertainty) = uncertainty?;
-    if let Some((model1, seconds)) = model1? {
-        r.model1 = Some(model1);
-        r.timings.model1 = seconds;
+    // Model 1 is the paper's comparison, not what the CDs rest on: where it
+    // cannot be built, Model 2 stands and the report says why Model 1 is missing.
+    match model1 {
+        Ok(Some((model1, seconds))) => {
+            r.model1 = Some(model1);
+            r.timings.model1 = seconds;
+        }
+        Ok(None) => {}
+        Err(e) => {
+            let flag = format!(
+                "Model 1 (Poisson) is left out: {e}. Model 2 and its CDs do not rest on it (--skip-model1 skips it)"
+            );
+            tracing::warn!("{flag}");
+            r.flags.push(flag);
+        }
     }
     r.timings.total = start.elapsed().as_secs_f64();
     Ok(r)
