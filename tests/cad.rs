@@ -11,7 +11,8 @@ use common::tgv;
 use tgv_twin::geometry::{TgvParams, TgvProfile};
 
 /// Runs `tests/python/check_step.py` on `step` against `params`' analytic solid.
-fn check_step(python: &Path, step: &Path, params: TgvParams) {
+/// `default_rule`: also check OpenCASCADE's default mass properties to this fraction.
+fn check_step(python: &Path, step: &Path, params: TgvParams, default_rule: Option<f64>) {
     let profile = TgvProfile::new(params).unwrap();
     let caps =
         std::f64::consts::PI * (profile.radius_at(0.0).powi(2) + profile.radius_at(params.height).powi(2));
@@ -20,6 +21,7 @@ fn check_step(python: &Path, step: &Path, params: TgvParams) {
         .arg(script)
         .arg(step)
         .args([profile.volume(), profile.lateral_area() + caps, params.height].map(|x| x.to_string()))
+        .args(default_rule.map(|t| t.to_string()))
         .output()
         .unwrap();
     println!("{}", String::from_utf8_lossy(&o.stdout));
@@ -45,7 +47,9 @@ fn the_template_as_step_is_one_exact_solid_for_gmsh_and_opencascade() {
     ]);
     assert!(o.status.success(), "{}", common::stderr(&o));
     assert!(std::fs::read_to_string(&step).unwrap().starts_with("ISO-10303-21;"));
-    check_step(&python, &step, params);
+    // OpenCASCADE's default rule is printed, not checked, on this asymmetric
+    // template: +0.26 % (was +0.68 %), which more knot spans do not change.
+    check_step(&python, &step, params, None);
 }
 
 #[test]
@@ -66,7 +70,8 @@ fn reconstruct_writes_the_parametric_fit_as_a_step_solid() {
         .iter()
         .any(|f| f.as_str().unwrap().ends_with("parametric.step")));
     let params: TgvParams = serde_json::from_value(report["models"]["parametric"]["params"].clone()).unwrap();
-    check_step(&python, &out.join("parametric.step"), params);
+    // The paper's via: OpenCASCADE's default rule within 0.05 % (was +0.68 %, issue 45).
+    check_step(&python, &out.join("parametric.step"), params, Some(5e-4));
 }
 
 #[test]

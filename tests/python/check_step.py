@@ -1,13 +1,16 @@
 """Opens a STEP file of tgv-twin's with two CAD kernels and checks the solid.
 
-Usage: check_step.py FILE VOLUME AREA HEIGHT   (µm³, µm², µm: the analytic values)
+Usage: check_step.py FILE VOLUME AREA HEIGHT [DEFAULT_RULE_TOLERANCE]
+       (µm³, µm², µm: the analytic values; the last, a fraction, also checks
+       OpenCASCADE's default mass properties, which FreeCAD shows)
 
 gmsh (OpenCASCADE inside) must import it as one volume bounded by three
 surfaces, in µm, 0 ≤ z ≤ HEIGHT. OCP (OpenCASCADE's own bindings) must find a
 valid closed solid whose volume and area match VOLUME and AREA within 0.01 %:
 its adaptive integration (BRepGProp with a tolerance) is exact to 1e-9 here,
-where gmsh's getMass integrates the rational wall with a fixed rule (0.7 %
-off). Prints one JSON line of the figures; exits 1 on any mismatch.
+where gmsh's getMass and OCP's default mass properties integrate the rational
+wall with a fixed rule per knot span (0.7 % off on the template's two spans;
+within 0.05 % on the file's 24, which is checked too). Prints one JSON line of the figures; exits 1 on any mismatch.
 """
 
 import json
@@ -45,22 +48,31 @@ def with_ocp(path):
         raise SystemExit(f"{path}: OCP could not read it")
     reader.TransferRoots()
     shape = reader.OneShape()
-    mm3, mm2 = GProp_GProps(), GProp_GProps()
+    mm3, mm2, default = GProp_GProps(), GProp_GProps(), GProp_GProps()
     BRepGProp.VolumeProperties_s(shape, mm3, 1e-10)
     BRepGProp.SurfaceProperties_s(shape, mm2, 1e-10)
+    BRepGProp.VolumeProperties_s(shape, default)
     # OCP works in mm: the file's µm arrive converted.
     return {
         "valid": BRepCheck_Analyzer(shape).IsValid(),
         "solid": str(shape.ShapeType()).endswith("SOLID"),
         "volume": mm3.Mass() * 1e9,
         "area": mm2.Mass() * 1e6,
+        "default_rule_volume": default.Mass() * 1e9,
     }
 
 
 def main():
     path, volume, area, height = sys.argv[1], *map(float, sys.argv[2:5])
+    default_rule_tolerance = float(sys.argv[5]) if len(sys.argv) > 5 else None
     g, o = with_gmsh(path), with_ocp(path)
-    report = {"gmsh": g, "ocp": o, "volume_error": o["volume"] / volume - 1, "area_error": o["area"] / area - 1}
+    report = {
+        "gmsh": g,
+        "ocp": o,
+        "volume_error": o["volume"] / volume - 1,
+        "area_error": o["area"] / area - 1,
+        "default_rule_volume_error": o["default_rule_volume"] / volume - 1,
+    }
     print(json.dumps(report))
     failures = []
     if (g["volumes"], g["surfaces"]) != (1, 3):
@@ -73,6 +85,11 @@ def main():
     for what, expected in (("volume", volume), ("area", area)):
         if abs(report[f"{what}_error"]) > TOLERANCE:
             failures.append(f"OCP: {what} {o[what]} against {expected} ({100 * report[f'{what}_error']:+.4f} %)")
+    if default_rule_tolerance is not None and abs(report["default_rule_volume_error"]) > default_rule_tolerance:
+        failures.append(
+            f"OCP's default rule: volume {o['default_rule_volume']} against {volume} "
+            f"({100 * report['default_rule_volume_error']:+.4f} %)"
+        )
     if failures:
         raise SystemExit("; ".join(failures))
 

@@ -136,6 +136,51 @@ impl NurbsCurve {
     pub fn eval(&self, u: f64) -> [f64; 2] {
         self.eval_with_derivative(u).0
     }
+
+    /// The same curve with the knot `u` inserted once (Boehm's algorithm on
+    /// the homogeneous control points): one more control point, no change
+    /// of shape.
+    pub fn with_knot(&self, u: f64) -> Self {
+        let (p, k) = (self.degree, self.span(u));
+        let homogeneous = |i: usize| {
+            let w = self.weights[i];
+            [self.control[i][0] * w, self.control[i][1] * w, w]
+        };
+        let mut points: Vec<[f64; 3]> = Vec::with_capacity(self.control.len() + 1);
+        for i in 0..=self.control.len() {
+            points.push(if i + p <= k {
+                homogeneous(i)
+            } else if i > k {
+                homogeneous(i - 1)
+            } else {
+                let alpha = (u - self.knots[i]) / (self.knots[i + p] - self.knots[i]);
+                let (a, b) = (homogeneous(i), homogeneous(i - 1));
+                [0, 1, 2].map(|j| alpha * a[j] + (1.0 - alpha) * b[j])
+            });
+        }
+        let mut knots = self.knots.clone();
+        knots.insert(k + 1, u);
+        Self {
+            degree: p,
+            control: points.iter().map(|q| [q[0] / q[2], q[1] / q[2]]).collect(),
+            weights: points.iter().map(|q| q[2]).collect(),
+            knots,
+        }
+    }
+
+    /// The same curve with each non-empty knot span cut into `pieces` equal
+    /// ones: CAD kernels that integrate a rational surface with a fixed
+    /// Gauss rule per span are accurate only on short spans.
+    pub fn subdivided(&self, pieces: usize) -> Self {
+        let (lo, hi) = self.domain();
+        let mut spans: Vec<f64> = self.knots.iter().copied().filter(|k| (lo..=hi).contains(k)).collect();
+        spans.dedup();
+        let inner: Vec<f64> = spans
+            .windows(2)
+            .flat_map(|w| (1..pieces).map(move |j| w[0] + (w[1] - w[0]) * j as f64 / pieces as f64))
+            .collect();
+        inner.into_iter().fold(self.clone(), |curve, u| curve.with_knot(u))
+    }
 }
 
 #[cfg(test)]
@@ -189,6 +234,26 @@ mod tests {
             for c in 0..2 {
                 assert!((d[c] - (b[c] - a[c]) / (2.0 * h)).abs() < 1e-6, "u={u} c={c}");
             }
+        }
+    }
+
+    #[test]
+    fn subdividing_keeps_the_curve() {
+        let c = std::f64::consts::FRAC_1_SQRT_2;
+        // A quarter circle and a second arc: two rational quadratic spans.
+        let curve = NurbsCurve::new(
+            2,
+            vec![[1.0, 0.0], [1.0, 1.0], [0.0, 1.0], [-1.0, 1.0], [-1.0, 0.0]],
+            vec![1.0, c, 1.0, c, 1.0],
+            vec![0.0, 0.0, 0.0, 0.5, 0.5, 1.0, 1.0, 1.0],
+        )
+        .unwrap();
+        let fine = curve.subdivided(4);
+        assert_eq!(fine.control_points().len(), 5 + 6);
+        for i in 0..=100 {
+            let u = i as f64 / 100.0;
+            let (a, b) = (curve.eval(u), fine.eval(u));
+            assert!((a[0] - b[0]).abs() < 1e-12 && (a[1] - b[1]).abs() < 1e-12, "{u}: {a:?} {b:?}");
         }
     }
 }

@@ -87,9 +87,21 @@ fn knot_runs(knots: &[f64]) -> (Vec<String>, Vec<String>) {
     (runs.iter().map(|r| r.1.to_string()).collect(), runs.iter().map(|r| real(r.0)).collect())
 }
 
+/// The profile's knot spans are each cut into this many: OpenCASCADE's default
+/// mass properties (what FreeCAD shows) integrate each span of a rational
+/// surface with a fixed Gauss rule, and the template's two spans of 230 µm
+/// put the volume 0.68 % off (issue 45); cut into 12, −0.034 % on the paper's
+/// via (more does not change it). The shape does not change.
+const PIECES_PER_SPAN: usize = 12;
+
+/// The profile as the file writes it: the same curve on shorter spans.
+fn written_curve(profile: &TgvProfile) -> super::NurbsCurve {
+    profile.curve().subdivided(PIECES_PER_SPAN)
+}
+
 /// The wall: the rational B-spline surface of revolution of `profile`.
 fn wall(e: &mut Entities, profile: &TgvProfile) -> String {
-    let curve = profile.curve();
+    let curve = &written_curve(profile);
     let circle = circle();
     let mut rows = Vec::new();
     let mut weight_rows = Vec::new();
@@ -117,7 +129,7 @@ fn wall(e: &mut Entities, profile: &TgvProfile) -> String {
 
 /// The seam: the profile in the xz plane, as a rational B-spline curve.
 fn seam(e: &mut Entities, profile: &TgvProfile) -> String {
-    let curve = profile.curve();
+    let curve = &written_curve(profile);
     let points: Vec<String> = curve.control_points().iter().map(|&[r, z]| e.point([r, 0.0, z])).collect();
     let (mult, knots) = knot_runs(curve.knots());
     let weights: Vec<String> = curve.weights().iter().map(|&w| real(w)).collect();
