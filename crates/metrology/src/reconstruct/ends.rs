@@ -23,7 +23,7 @@
 //! not show a ring the distance between the two fits is the end's ambiguity,
 //! which the uncertainty adds (`uncertainty::summarise`).
 
-use super::linalg::{golden_section, normal_cdf, normal_pdf};
+use super::linalg::{self, golden_section, normal_cdf, normal_pdf};
 
 /// Below this noise σ (µm) the end is its extreme point: nothing to fit.
 const MIN_SIGMA: f64 = 1e-3;
@@ -142,7 +142,15 @@ impl EndCounts {
                         }
                     }
                 }
-                let Some(step) = solve(&hess, &grad, dims) else { break };
+                let step = match dims {
+                    2 => linalg::solve(
+                        [[hess[0][0], hess[0][1]], [hess[1][0], hess[1][1]]],
+                        [grad[0], grad[1]],
+                    )
+                    .map(|s| [s[0], s[1], 0.0]),
+                    _ => linalg::solve(hess, grad),
+                };
+                let Some(step) = step else { break };
                 // Halve the step until the likelihood rises; the ring stays ≥ 0.
                 let mut scale = 1.0;
                 let mut moved = false;
@@ -197,33 +205,6 @@ impl EndCounts {
             (grid[k], fits[k].0, fits[k].1)
         }
     }
-}
-
-/// Solves the leading `dims` × `dims` block of `a` x = `b` (Gaussian
-/// elimination with partial pivoting); None if singular.
-fn solve(a: &[[f64; 3]; 3], b: &[f64; 3], dims: usize) -> Option<[f64; 3]> {
-    let (mut m, mut v) = (*a, *b);
-    for col in 0..dims {
-        let pivot = (col..dims).max_by(|&i, &j| m[i][col].abs().total_cmp(&m[j][col].abs()))?;
-        if m[pivot][col].abs() < 1e-300 {
-            return None;
-        }
-        m.swap(col, pivot);
-        v.swap(col, pivot);
-        for row in col + 1..dims {
-            let f = m[row][col] / m[col][col];
-            for k in col..dims {
-                m[row][k] -= f * m[col][k];
-            }
-            v[row] -= f * v[col];
-        }
-    }
-    let mut x = [0.0; 3];
-    for row in (0..dims).rev() {
-        let rest: f64 = (row + 1..dims).map(|k| m[row][k] * x[k]).sum();
-        x[row] = (v[row] - rest) / m[row][row];
-    }
-    Some(x)
 }
 
 /// The two models' fits, each as (spread, z, −log L): with a ring at the end
