@@ -173,6 +173,8 @@ fn bad_ppo_settings_file() {
         (r#"{"n_steps": "eight"}"#, "PPO's settings"),
         ("n_steps = 8", "not JSON"),
         ("[8]", "must be a JSON object"),
+        (r#"{"batch_size": 0}"#, "`batch_size` must be at least 1"),
+        (r#"{"net_arch": [0]}"#, "`net_arch` must list"),
     ] {
         let file = dir.path().join("ppo.json");
         std::fs::write(&file, text).unwrap();

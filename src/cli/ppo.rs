@@ -18,9 +18,9 @@ pub struct PpoArgs {
     /// Adam's learning rate, over --ppo's (a resumed run keeps its own unless given).
     #[arg(long = "lr", alias = "learning-rate")]
     pub lr: Option<f64>,
-    /// Seeds the weights, the action noise and the minibatch order.
-    #[arg(long, conflicts_with = "resume", default_value_t = 0)]
-    seed: u64,
+    /// Seeds the weights, the action noise and the minibatch order, over --ppo's (default 0).
+    #[arg(long, conflicts_with = "resume")]
+    seed: Option<u64>,
 }
 
 /// `sb3`, `twin`, or a file: a JSON object of [`PpoConfig`]'s keys (SB3's
@@ -35,6 +35,10 @@ fn parse_ppo(s: &str) -> Result<PpoConfig, String> {
 
 impl From<PpoArgs> for PpoConfig {
     fn from(a: PpoArgs) -> Self {
-        Self { learning_rate: a.lr.unwrap_or(a.ppo.learning_rate), seed: a.seed, ..a.ppo }
+        Self {
+            learning_rate: a.lr.unwrap_or(a.ppo.learning_rate),
+            seed: a.seed.unwrap_or(a.ppo.seed),
+            ..a.ppo
+        }
     }
 }

@@ -128,7 +128,20 @@ pub fn read_ppo_config(path: &Path) -> Result<PpoConfig> {
         let names: Vec<&str> = known.keys().map(String::as_str).collect();
         bail!("{}: PPO has no setting `{key}` (it has: {})", path.display(), names.join(", "));
     }
-    serde_json::from_value(value).with_context(|| format!("{}: PPO's settings", path.display()))
+    let config: PpoConfig =
+        serde_json::from_value(value).with_context(|| format!("{}: PPO's settings", path.display()))?;
+    let counts =
+        [("n_steps", config.n_steps), ("batch_size", config.batch_size), ("n_epochs", config.n_epochs)];
+    if let Some((key, _)) = counts.iter().find(|(_, n)| *n == 0) {
+        bail!("{}: PPO's settings: `{key}` must be at least 1", path.display());
+    }
+    if config.net_arch.is_empty() || config.net_arch.iter().any(|&w| w < 1) {
+        bail!(
+            "{}: PPO's settings: `net_arch` must list layer sizes of at least 1, as [64, 64]",
+            path.display()
+        );
+    }
+    Ok(config)
 }
 
 /// The run a resume continues: its agent, what it trained on, its folder.
