@@ -1,27 +1,24 @@
-//! Where a noisy surface ends along the axis: the Z-lock's end heights.
+//! Where a surface ends along the axis: the Z-lock's end heights.
 //!
-//! Noise σ blurs the end: a surface sampled at λ points per µm of height
-//! leaks λσ/√(2π) points past it, and the quantile with that many points
-//! beyond is unbiased for such a uniform sampling. Scans are not always
-//! uniform: the paper's synthetic clouds put a ring of 360 points exactly at
-//! each end (the slicing track and the top-ring repair), and a real scan adds
-//! the substrate's face around the rim. Half of such a ring leaks past the
-//! end, and the quantile then lands 0.6–1.3 σ outside it (0.28 µm at σ =
-//! 0.5 µm, 0.13 µm at σ = 0.1). So the end is fitted instead: heights near it
-//! are a Poisson process of intensity λ·Φ((h − z₀)/σ) (the uniform flank)
-//! plus m·φ((h − z₀)/σ)/σ (a ring of m points at the end, m ≥ 0), and z₀ is
-//! its maximum-likelihood value on counts in bins of σ/8.
+//! The heights near an end are a Poisson process: a flank (its level and
+//! slope fitted, since the area per µm changes along a via) blurred by the
+//! end's own spread s along the axis, plus m ≥ 0 points at the end (a ring:
+//! the paper's clouds put 360 there; a real scan may add the substrate's face
+//! around the rim), plus the strays' density beyond it. z₀ is the
+//! maximum-likelihood end on counts binned finely, each bin's expectation
+//! integrated exactly.
+//!
+//! s is the wall's noise σ where the points agree (isotropic noise), else it
+//! is fitted: a cut end under a noisy wall has none, and noise along the axis
+//! blurs the end more than the wall. Borrowing the wall's σ put cut ends
+//! about 1.2 σ inside (issue 47).
 //!
 //! To first order a ring of m points at z₀ looks like a flank starting m/λ
-//! lower: where m/λ is below σ the two cannot be told apart, and the fit
-//! takes the middle. Measured over 20 clouds at σ = 0.5 µm (`BENCHMARKS.md`):
-//! with the ring, −0.01 ± 0.07 µm (the quantile: −0.31 ± 0.02); without it,
-//! +0.07 ± 0.09 µm (the quantile: −0.01 ± 0.02). Choosing between the two
-//! models by a likelihood-ratio test gave a bimodal estimate (± 0.14 µm with
-//! the ring). The bootstrap's u carries this spread, but not the bias: so the
-//! end is also fitted as a flank alone, and where the likelihood ratio does
-//! not show a ring the distance between the two fits is the end's ambiguity,
-//! which the uncertainty adds (`uncertainty::summarise`).
+//! lower: where m/λ is below s the two cannot be told apart. The end is
+//! therefore also fitted as a flank alone, and where the likelihood ratio
+//! does not show a ring the end is the middle of the two fits and half their
+//! distance is its ambiguity, which the uncertainty carries
+//! (`uncertainty`, "end model").
 
 use super::linalg::{self, golden_section, normal_cdf, normal_pdf};
 
