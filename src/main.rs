@@ -25,8 +25,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Dataset(cli::DatasetCommand::Merge(a)) => output::print(&commands::merge(&a.into())?, json),
         #[cfg(feature = "rl")]
         Command::Run(a) => output::print(&commands::run_pipeline(&a.into())?, json),
-        Command::Align(a) => output::print(&commands::align(&a.into())?, json),
+        Command::Align(a) => match a.into() {
+            cli::AlignRequest::One(opts) => output::print(&commands::align(&opts)?, json),
+            cli::AlignRequest::Captures(opts) => output::print(&commands::align_captures(&opts)?, json),
+        },
         Command::Sensitivity(a) => output::print(&commands::sensitivity(&a.into())?, json),
+        Command::Validate(a) => output::print(&commands::validate(&a.into())?, json),
         Command::ServeEnv(a) => commands::serve_env(&a.into()),
     }
 }
@@ -34,8 +38,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
 /// Whether the command renders or trains: those stop cleanly on Ctrl-C and
 /// SIGTERM; the others keep the signals' default action.
 fn is_long(command: &Command) -> bool {
-    matches!(command, Command::Render(_) | Command::Generate(_) | Command::Sensitivity(_) | Command::Align(_))
-        || is_training(command)
+    matches!(
+        command,
+        Command::Render(_)
+            | Command::Generate(_)
+            | Command::Sensitivity(_)
+            | Command::Align(_)
+            | Command::Validate(_)
+    ) || is_training(command)
 }
 
 #[cfg(feature = "rl")]

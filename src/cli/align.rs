@@ -74,6 +74,7 @@ impl From<SensitivityArgs> for commands::SensitivityOptions {
 }
 
 #[derive(Args)]
+#[command(group(clap::ArgGroup::new("source").required(true).args(["target", "captures"])))]
 pub struct AlignArgs {
     #[command(flatten)]
     backend: BackendArgs,
@@ -81,7 +82,10 @@ pub struct AlignArgs {
     scene: SceneArgs,
     /// The micrograph to align to (PNG, JPEG, TIFF), cropped to the scene's field of view.
     #[arg(long)]
-    target: PathBuf,
+    target: Option<PathBuf>,
+    /// A capture set (JSON: micrographs, each with its scene, mesh and known settings), aligned together.
+    #[arg(long, value_name = "CAPTURES.json", conflicts_with_all = ["scene", "mesh", "mask", "refine", "policy"])]
+    captures: Option<PathBuf>,
     /// A synthetic target's true parameters (JSON): the report then gives each parameter's error.
     #[arg(long, value_name = "PARAMS.json")]
     target_params: Option<PathBuf>,
@@ -136,6 +140,43 @@ fn parse_method(s: &str) -> Result<Method, String> {
     s.parse()
 }
 
+/// What `align` was asked: one micrograph, or a capture set.
+pub enum AlignRequest {
+    One(commands::AlignOptions),
+    Captures(commands::JointOptions),
+}
+
+impl From<AlignArgs> for AlignRequest {
+    fn from(a: AlignArgs) -> Self {
+        match a.captures.clone() {
+            Some(captures) => AlignRequest::Captures(a.joint(captures)),
+            None => AlignRequest::One(a.into()),
+        }
+    }
+}
+
+impl AlignArgs {
+    fn joint(self, captures: PathBuf) -> commands::JointOptions {
+        let [w, h] = self.resolution.unwrap_or([0, 0]);
+        commands::JointOptions {
+            blender: self.backend.blender.clone(),
+            backend: (&self.backend).into(),
+            captures,
+            target_params: self.target_params,
+            out: self.out,
+            method: self.method,
+            reward: self.reward.unwrap_or(commands::DEFAULT_REWARD),
+            budget: self.budget,
+            resolution: (w, h),
+            samples: self.samples.unwrap_or(0),
+            seed: self.seed,
+            workers: self.workers,
+            pins: self.pin,
+            timeouts: self.backend.timeouts(),
+        }
+    }
+}
+
 impl From<AlignArgs> for commands::AlignOptions {
     fn from(a: AlignArgs) -> Self {
         let [w, h] = a.resolution.unwrap_or([0, 0]);
@@ -144,7 +185,8 @@ impl From<AlignArgs> for commands::AlignOptions {
             backend: (&a.backend).into(),
             scene: a.scene.scene,
             mesh: a.scene.mesh,
-            target: a.target,
+            // The group requires --target where --captures is not given.
+            target: a.target.unwrap_or_default(),
             target_params: a.target_params,
             out: a.out,
             method: a.method,
@@ -173,4 +215,49 @@ impl From<AlignArgs> for commands::AlignOptions {
 enum PolicyStartArg {
     NearestBank,
     Defaults,
+}
+
+#[derive(Args)]
+pub struct ValidateArgs {
+    #[command(flatten)]
+    backend: BackendArgs,
+    /// The parameters to judge, e.g. align's best_params.json.
+    #[arg(long, value_name = "PARAMS.json")]
+    params: PathBuf,
+    /// The held-out captures (a capture set: each micrograph with its scene, and its truth or second exposure).
+    #[arg(long, value_name = "CAPTURES.json")]
+    captures: PathBuf,
+    /// Folder for validate.json, each capture's predicted render and its figure.
+    #[arg(long, default_value = "validate")]
+    out: PathBuf,
+    /// The distance reported beside the paper's KL.
+    #[arg(long, default_value = "regions", value_parser = super::twin::parse_reward)]
+    reward: Reward,
+    /// Render size, as 256x192 (default: each scene's).
+    #[arg(long, value_parser = parse_resolution)]
+    resolution: Option<[u32; 2]>,
+    /// Samples per pixel (default: each scene's).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
+    samples: Option<u32>,
+    /// Blender workers rendering in parallel.
+    #[arg(long, default_value_t = 1)]
+    workers: usize,
+}
+
+impl From<ValidateArgs> for commands::ValidateOptions {
+    fn from(a: ValidateArgs) -> Self {
+        let [w, h] = a.resolution.unwrap_or([0, 0]);
+        Self {
+            blender: a.backend.blender.clone(),
+            backend: (&a.backend).into(),
+            params: a.params,
+            captures: a.captures,
+            out: a.out,
+            reward: a.reward,
+            resolution: (w, h),
+            samples: a.samples.unwrap_or(0),
+            workers: a.workers,
+            timeouts: a.backend.timeouts(),
+        }
+    }
 }

@@ -17,7 +17,7 @@ use tgv_twin::commands;
 use tgv_twin::geometry::{CloudFormat, SynthOptions, TgvParams};
 use tgv_twin::reconstruct::{self, Model1Options, Model2Options, ReconstructOptions};
 
-pub use align::{AlignArgs, SensitivityArgs};
+pub use align::{AlignArgs, AlignRequest, SensitivityArgs, ValidateArgs};
 #[cfg(feature = "rl")]
 pub use train::{CompareArgs, RunArgs, TrainArgs};
 pub use twin::{DatasetCommand, GenerateArgs, RenderArgs, ServeEnvArgs};
@@ -132,6 +132,9 @@ pub enum Command {
     /// best_params.json (for `generate --params`), best.png, aligned.png
     /// (target | aligned | 4× difference), convergence.png and align.json,
     /// which names the parameters this view cannot identify at the best point.
+    /// With --captures, several micrographs of the same optics (another pitch,
+    /// another field, a light set otherwise) are aligned together: each point
+    /// is rendered once per capture and the distances add (docs/captures.md).
     /// Example: tgv-twin align --target micrograph.png --resolution 128x96 --budget 1000 --out aligned/
     Align(AlignArgs),
     /// Which physical parameters a top view can identify, under each reward.
@@ -144,6 +147,12 @@ pub enum Command {
     /// each such pair that it does determine. Writes sensitivity.json and
     /// sensitivity.png. Example: tgv-twin sensitivity --resolution 128x96 --out sens/
     Sensitivity(SensitivityArgs),
+    /// Score aligned parameters in captures they were not aligned in, against each capture's noise floor.
+    ///
+    /// Each capture is rendered at the parameters and compared with its micrograph; the floor is the
+    /// truth at another seed (a synthetic micrograph's `truth`) or a second exposure of a real one.
+    /// Example: tgv-twin validate --params aligned/best_params.json --captures heldout.json
+    Validate(ValidateArgs),
     /// Serve the twin as one Gymnasium environment over JSON lines on stdin/stdout.
     ///
     /// For Python: `pip install ./python` gives `tgv_twin_gym.TgvTwinEnv`, a

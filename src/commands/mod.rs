@@ -21,9 +21,12 @@ mod synth;
 #[cfg(feature = "rl")]
 mod train;
 mod twin;
+mod validate;
 mod via;
 
-pub use align::{align, AlignOptions, AlignReport, PolicyStart, DEFAULT_REWARD};
+pub use align::{
+    align, align_captures, AlignOptions, AlignReport, JointOptions, JointReport, PolicyStart, DEFAULT_REWARD,
+};
 pub use array::{ArrayReport, ViaRow};
 #[cfg(feature = "rl")]
 pub use compare::{compare, CompareOptions, Comparison};
@@ -44,4 +47,5 @@ pub use twin::{
     histogram, read_params, render, scene_at_size, search_scene, HistogramRequest, HistogramSummary,
     RenderRequest, RenderSummary,
 };
+pub use validate::{validate, ValidateOptions, Validation};
 pub use via::{ReconstructReport, ReconstructRequest, Units};

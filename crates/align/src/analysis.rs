@@ -8,6 +8,7 @@ use serde::Serialize;
 use super::identify::Identifiability;
 use super::jacobian::FiniteDifferences;
 use super::refine::{refine, Limits};
+use super::search::View;
 use super::{AlignError, Objective, Reward};
 use tgv_render::{load_rgb, Physical, RenderJob, Renderer, TwinError};
 
@@ -104,7 +105,7 @@ pub fn profile(
     let a = &analysis.analysis;
     let point = renderer.render(vec![RenderJob::new(at.clone(), "profile-target.png", 0)])?.remove(0);
     let objective = Objective::new(analysis.reward, &load_rgb(&point.path)?, mask.cloned(), renderer.size())?;
-    let at_point = super::search::distance_at(renderer, &objective, at)?;
+    let at_point = super::search::distance_at(&[View::only(renderer, &objective)], at)?;
     let mut renders = 1 + super::search::VERIFY_SEEDS.len();
     let u = spec.fractions_from_physical(at)?;
     let mut profiles = Vec::new();
@@ -122,7 +123,8 @@ pub fn profile(
             if refined.interrupted {
                 return Err(TwinError::Interrupted.into());
             }
-            let compensated = super::search::distance_at(renderer, &objective, &refined.best_params)?;
+            let compensated =
+                super::search::distance_at(&[View::only(renderer, &objective)], &refined.best_params)?;
             renders += refined.renders + super::search::VERIFY_SEEDS.len();
             let found = spec.fractions_from_physical(&refined.best_params)?;
             let mut moves: Vec<(String, f64)> = a

@@ -9,7 +9,7 @@ use serde::Serialize;
 use super::analysis::STEP;
 use super::optimizer::{Optimizer, RandomSearch, RestartingCmaEs};
 use super::refine::{refine, Limits};
-use super::search::{run_search, SearchResult};
+use super::search::{run_search, SearchResult, View};
 use super::{AlignError, Objective};
 use tgv_render::Renderer;
 
@@ -38,6 +38,15 @@ pub enum BlackBox {
     Lm,
 }
 
+/// The methods that search a capture set: the ask/tell optimisers, which
+/// need only a distance per point (LM's features and PPO's observation are
+/// of one image).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum JointSearch {
+    CmaEs,
+    Random,
+}
+
 impl Method {
     /// Alignment's own method, or None for the learned ones (PPO, a policy).
     pub fn black_box(self) -> Option<BlackBox> {
@@ -46,6 +55,15 @@ impl Method {
             Method::Random => Some(BlackBox::Random),
             Method::Lm => Some(BlackBox::Lm),
             Method::Ppo | Method::Policy => None,
+        }
+    }
+
+    /// Its search of a capture set, or None where it aligns one micrograph only.
+    pub fn joint(self) -> Option<JointSearch> {
+        match self {
+            Method::CmaEs => Some(JointSearch::CmaEs),
+            Method::Random => Some(JointSearch::Random),
+            Method::Lm | Method::Ppo | Method::Policy => None,
         }
     }
 
@@ -95,18 +113,33 @@ pub fn search(
     budget: usize,
     seed: u64,
 ) -> Result<(SearchResult, Renderer), AlignError> {
-    let scene = renderer.scene();
+    let joint = match method {
+        BlackBox::Random => JointSearch::Random,
+        BlackBox::CmaEs => JointSearch::CmaEs,
+        BlackBox::Lm => return lm_search(renderer, objective, budget),
+    };
+    let found = search_views(joint, &[View::only(&renderer, objective)], budget, seed)?;
+    Ok((found, renderer))
+}
+
+/// Runs `method` over a capture set's `views` for `budget` renders in all
+/// (each point costs one per view), from the first view's scene's defaults.
+pub fn search_views(
+    method: JointSearch,
+    views: &[View],
+    budget: usize,
+    seed: u64,
+) -> Result<SearchResult, AlignError> {
+    let scene = views.first().expect("a search needs a view").renderer.scene();
     // Every method starts where PPO does: at the scene's defaults.
     let start = scene.action_from_physical(&scene.defaults())?;
     let cma = RestartingCmaEs::new(&start, CMA_SIGMA, seed);
     // Random search's batches are as large as CMA-ES's population.
     let mut optimizer: Box<dyn Optimizer> = match method {
-        BlackBox::Random => Box::new(RandomSearch::new(scene.action_dim(), cma.population(), seed)),
-        BlackBox::CmaEs => Box::new(cma),
-        BlackBox::Lm => return lm_search(renderer, objective, budget),
+        JointSearch::Random => Box::new(RandomSearch::new(scene.action_dim(), cma.population(), seed)),
+        JointSearch::CmaEs => Box::new(cma),
     };
-    let found = run_search(optimizer.as_mut(), &renderer, objective, budget)?;
-    Ok((found, renderer))
+    Ok(run_search(optimizer.as_mut(), views, budget)?)
 }
 
 /// Levenberg–Marquardt from the scene's defaults for `budget` renders, its
@@ -120,7 +153,7 @@ fn lm_search(
     budget: usize,
 ) -> Result<(SearchResult, Renderer), AlignError> {
     let start = renderer.scene().defaults();
-    let (renders, candidates) = super::search::split_for_verification(budget);
+    let (renders, candidates) = super::search::split_for_verification(budget, 1);
     let refined = refine(&renderer, objective, &start, Limits::renders(renders, STEP))?;
     // Every iteration that lowered the distance at its seed is a new best.
     let improvements = refined
@@ -142,10 +175,11 @@ fn lm_search(
             .collect(),
         improvements,
         verification: Vec::new(),
+        per_capture: Vec::new(),
         interrupted: refined.interrupted,
     };
     if candidates > 0 && !found.interrupted {
-        super::search::verify(&renderer, objective, &mut found, candidates)?;
+        super::search::verify(&[View::only(&renderer, objective)], &mut found, candidates)?;
     }
     Ok((found, renderer))
 }

@@ -9,12 +9,15 @@
 //! - [`jacobian`], [`identify`], [`analysis`], [`recovery`]: finite
 //!   differences, what a view identifies (and its profiles), and the errors
 //!   against a known truth;
-//! - [`driver`]: the black-box methods (CMA-ES, random search, LM) run for a budget.
+//! - [`driver`]: the black-box methods (CMA-ES, random search, LM) run for a budget;
+//! - [`captures`]: capture sets, several micrographs of the same optics
+//!   searched together (each point rendered once per capture, [`search::View`]).
 //!
 //! It renders through [`tgv_render::Renderer`] and knows nothing of PPO: the
 //! learned methods (`rl`) score renders with these objectives.
 
 pub mod analysis;
+pub mod captures;
 pub mod driver;
 pub mod identify;
 pub mod jacobian;
@@ -25,7 +28,8 @@ pub mod recovery;
 pub mod refine;
 pub mod search;
 
-pub use driver::{BlackBox, Method};
+pub use captures::{Capture, CaptureError, CaptureSet};
+pub use driver::{BlackBox, JointSearch, Method};
 pub use objective::{score, Objective, ObjectiveError, Reward, Scored};
 pub use recovery::Recovery;
 

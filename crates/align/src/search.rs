@@ -1,13 +1,15 @@
 //! The one loop that renders for an optimiser: each asked batch is rendered
 //! on the worker pool and scored by the objective's distance to the target,
 //! each render at a seed of its own; the last renders of the budget re-score
-//! the last new bests at other seeds ([`verify`]).
+//! the last new bests at other seeds ([`verify`]). A capture set is searched
+//! the same way: each point is rendered once per capture ([`View`]), the
+//! captures in parallel, and its distance is the sum of theirs.
 
 use std::path::PathBuf;
 
 use serde::Serialize;
 
-use super::objective::{score, Objective, Reward};
+use super::objective::{score, Objective, Reward, Scored};
 use super::optimizer::{boxed_cost, Optimizer};
 use tgv_render::{unless_stopped, ParamError, Physical, RenderJob, Renderer, TwinError};
 
@@ -31,6 +33,8 @@ pub struct SearchResult {
     /// the chosen one's mean there); none at budgets under
     /// [`VERIFY_SHARE`] × [`VERIFY_SEEDS`]'s length.
     pub verification: Vec<Verified>,
+    /// The best point's distance in each capture (they sum to `best_kl`).
+    pub per_capture: Vec<CaptureDistance>,
     /// Whether a stop request ended it before its budget: the best is the
     /// best of the renders made (unverified if the stop came before the
     /// re-scoring).
@@ -45,7 +49,50 @@ pub struct Verified {
     /// At each of the seeds.
     pub distances: Vec<f64>,
     pub mean: f64,
+    /// Each capture's mean at the seeds.
+    pub per_capture: Vec<f64>,
     pub params: Physical,
+}
+
+/// One capture's share of a point's distance.
+#[derive(Debug, Clone, Serialize)]
+pub struct CaptureDistance {
+    pub capture: String,
+    pub distance: f64,
+}
+
+/// One capture as a search renders it: its renderer (at the search's size
+/// and samples), its objective against the capture's micrograph, and the
+/// parameters its microscope set, which override the searched point's. A
+/// single micrograph is the one view [`View::only`].
+#[derive(Clone, Copy)]
+pub struct View<'a> {
+    pub name: &'a str,
+    pub renderer: &'a Renderer,
+    pub objective: &'a Objective,
+    pub set: &'a Physical,
+}
+
+/// Nothing set: a single micrograph's view.
+static NOTHING_SET: Physical = Physical::new();
+
+impl<'a> View<'a> {
+    /// The view of a single micrograph.
+    pub fn only(renderer: &'a Renderer, objective: &'a Objective) -> Self {
+        Self { name: "target", renderer, objective, set: &NOTHING_SET }
+    }
+
+    /// The parameters this capture is rendered at for the searched `point`.
+    pub fn params_at(&self, point: &Physical) -> Physical {
+        Self::params_of(self.set, point)
+    }
+
+    /// `point` with what a capture `set` overriding it.
+    pub fn params_of(set: &Physical, point: &Physical) -> Physical {
+        let mut p = point.clone();
+        p.extend(set.iter().map(|(k, v)| (k.clone(), *v)));
+        p
+    }
 }
 
 /// The seeds of the search's renders start here, one of its own each: with
@@ -77,23 +124,26 @@ impl SearchResult {
     }
 }
 
-/// Runs `optimizer` for `budget` renders on `renderer`, scoring each render
-/// by the objective's distance to its target (`best_kl`: the KL for the
-/// paper's histogram). Each render has a seed of its own; the last renders of the budget re-score the
+/// Runs `optimizer` for `budget` renders over `views` (a point costs one
+/// render per view), scoring each point by the sum of the views' distances
+/// to their targets (`best_kl`: the KL for the paper's histogram). Each
+/// point has a seed of its own; the last renders of the budget re-score the
 /// last new bests at [`VERIFY_SEEDS`] and keep the lowest mean, since a best
 /// of many noisy renders is partly its noise's. A stop request ends it with
-/// the renders made (`interrupted`).
+/// the renders made (`interrupted`). The first view's scene declares the
+/// parameters searched.
 pub fn run_search(
     optimizer: &mut dyn Optimizer,
-    renderer: &Renderer,
-    objective: &Objective,
+    views: &[View],
     budget: usize,
 ) -> Result<SearchResult, TwinError> {
+    assert!(!views.is_empty(), "a search needs a view");
+    let (renderer, per_point) = (views[0].renderer, views.len());
     let scene = renderer.scene();
     let bar = tgv_runtime::progress::bar(budget as u64, "renders");
     let mut result = SearchResult {
         method: optimizer.name().into(),
-        reward: objective.reward(),
+        reward: views[0].objective.reward(),
         renders: 0,
         best_kl: f64::INFINITY,
         best_params: Physical::new(),
@@ -101,34 +151,38 @@ pub fn run_search(
         best_so_far: Vec::new(),
         improvements: Vec::new(),
         verification: Vec::new(),
+        per_capture: Vec::new(),
         interrupted: false,
     };
-    let (searched, candidates) = split_for_verification(budget);
-    while result.renders < searched {
+    let (searched, candidates) = split_for_verification(budget, per_point);
+    // Whole points only: each costs one render per view.
+    while result.renders + per_point <= searched {
         let mut batch = optimizer.ask();
         // The last batch is cut to the budget; an optimizer that needs the
         // whole batch told gets the cut points at infinite cost.
         let asked = batch.len();
-        batch.truncate(searched - result.renders);
+        batch.truncate((searched - result.renders) / per_point);
         let params: Vec<Physical> =
             batch.iter().map(|a| scene.physical_from_action(a)).collect::<Result<_, ParamError>>()?;
-        let seeds: Vec<u64> = (0..batch.len()).map(|k| SEARCH_SEEDS + (result.renders + k) as u64).collect();
+        let first = result.renders / per_point;
+        let seeds: Vec<u64> = (0..batch.len()).map(|k| SEARCH_SEEDS + (first + k) as u64).collect();
         // A stop loses the batch in flight; the best so far stays.
-        let Some(scored) = unless_stopped(score_points(renderer, objective, &params, &seeds))? else {
+        let Some(scored) = unless_stopped(score_points(views, &params, &seeds))? else {
             result.interrupted = true;
             break;
         };
         let mut costs = Vec::with_capacity(asked);
         for (k, ((a, p), s)) in batch.iter().zip(&params).zip(scored).enumerate() {
             if s.distance < result.best_kl {
-                result.improvements.push((result.renders + k + 1, s.distance, p.clone()));
+                result.improvements.push((result.renders + (k + 1) * per_point, s.distance, p.clone()));
                 (result.best_kl, result.best_params) = (s.distance, p.clone());
+                result.per_capture = capture_distances(views, &s.per_capture);
                 std::fs::copy(&s.image, &result.best_image)
                     .map_err(|source| TwinError::Io { path: result.best_image.clone(), source })?;
             }
             costs.push(boxed_cost(a, |_| s.distance));
         }
-        result.renders += batch.len();
+        result.renders += batch.len() * per_point;
         costs.resize(asked, f64::INFINITY);
         optimizer.tell(&costs);
         result.best_so_far.push((result.renders, result.best_kl));
@@ -137,7 +191,7 @@ pub fn run_search(
     }
     bar.finish_and_clear();
     if candidates > 0 && !result.interrupted {
-        verify(renderer, objective, &mut result, candidates)?;
+        verify(views, &mut result, candidates)?;
     }
     tracing::info!(
         method = %result.method,
@@ -151,10 +205,19 @@ pub fn run_search(
 
 /// A budget of renders split into the search's and the verification's: how
 /// many renders search, and how many of the last new bests are re-scored
-/// (each at the [`VERIFY_SEEDS`]).
-pub fn split_for_verification(budget: usize) -> (usize, usize) {
-    let candidates = (budget / VERIFY_SHARE / VERIFY_SEEDS.len()).min(CANDIDATES);
-    (budget - candidates * VERIFY_SEEDS.len(), candidates)
+/// (each at the [`VERIFY_SEEDS`], in each of `views` captures).
+pub fn split_for_verification(budget: usize, views: usize) -> (usize, usize) {
+    let per_candidate = VERIFY_SEEDS.len() * views;
+    let candidates = (budget / VERIFY_SHARE / per_candidate).min(CANDIDATES);
+    (budget - candidates * per_candidate, candidates)
+}
+
+fn capture_distances(views: &[View], distances: &[f64]) -> Vec<CaptureDistance> {
+    views
+        .iter()
+        .zip(distances)
+        .map(|(v, &d)| CaptureDistance { capture: v.name.into(), distance: d })
+        .collect()
 }
 
 /// Re-scores the last `candidates` new bests of `result` at [`VERIFY_SEEDS`]
@@ -162,30 +225,29 @@ pub fn split_for_verification(budget: usize) -> (usize, usize) {
 /// of its noise picked as the lowest of many, is optimistic, and the more so
 /// the noisier the point. A stop request makes the choice among those
 /// re-scored so far (`interrupted`).
-pub fn verify(
-    renderer: &Renderer,
-    objective: &Objective,
-    result: &mut SearchResult,
-    candidates: usize,
-) -> Result<(), TwinError> {
+pub fn verify(views: &[View], result: &mut SearchResult, candidates: usize) -> Result<(), TwinError> {
     let picked: Vec<(f64, Physical)> =
         result.improvements.iter().rev().take(candidates).map(|(_, d, p)| (*d, p.clone())).collect();
     let mut best: Option<f64> = None;
     for (search_distance, params) in picked {
         // Stopped, the choice is among the candidates re-scored so far.
-        let Some(points) = unless_stopped(score_at_verify_seeds(renderer, objective, &params))? else {
+        let Some(points) = unless_stopped(score_at_verify_seeds(views, &params))? else {
             result.interrupted = true;
             break;
         };
         let mean = mean_distance(&points);
-        result.renders += points.len();
+        result.renders += points.len() * views.len();
+        let per_capture: Vec<f64> = (0..views.len())
+            .map(|c| points.iter().map(|p| p.per_capture[c]).sum::<f64>() / points.len() as f64)
+            .collect();
         if best.is_none_or(|b| mean < b) {
             std::fs::copy(&points[0].image, &result.best_image)
                 .map_err(|source| TwinError::Io { path: result.best_image.clone(), source })?;
             (best, result.best_params) = (Some(mean), params.clone());
+            result.per_capture = capture_distances(views, &per_capture);
         }
         let distances = points.iter().map(|p| p.distance).collect();
-        result.verification.push(Verified { search_distance, distances, mean, params });
+        result.verification.push(Verified { search_distance, distances, mean, per_capture, params });
     }
     // No finite distance, no new best: nothing was re-scored.
     let Some(mean) = best else { return Ok(()) };
@@ -200,12 +262,8 @@ pub fn verify(
 }
 
 /// One point rendered and scored at each of [`VERIFY_SEEDS`].
-fn score_at_verify_seeds(
-    renderer: &Renderer,
-    objective: &Objective,
-    params: &Physical,
-) -> Result<Vec<Point>, TwinError> {
-    score_points(renderer, objective, &vec![params.clone(); VERIFY_SEEDS.len()], &VERIFY_SEEDS)
+fn score_at_verify_seeds(views: &[View], params: &Physical) -> Result<Vec<Point>, TwinError> {
+    score_points(views, &vec![params.clone(); VERIFY_SEEDS.len()], &VERIFY_SEEDS)
 }
 
 fn mean_distance(points: &[Point]) -> f64 {
@@ -216,32 +274,52 @@ fn mean_distance(points: &[Point]) -> f64 {
 /// its candidates (the mean at [`VERIFY_SEEDS`], the search's samples): set beside a search's verified best, it tells
 /// a search that missed the truth (the truth scores lower) from an objective
 /// that prefers another scene.
-pub fn distance_at(renderer: &Renderer, objective: &Objective, params: &Physical) -> Result<f64, TwinError> {
-    Ok(mean_distance(&score_at_verify_seeds(renderer, objective, params)?))
+pub fn distance_at(views: &[View], params: &Physical) -> Result<f64, TwinError> {
+    Ok(mean_distance(&score_at_verify_seeds(views, params)?))
 }
 
-/// One point of a search, scored.
+/// One point of a search, scored in every capture.
 struct Point {
+    /// The sum of `per_capture`.
     distance: f64,
+    per_capture: Vec<f64>,
+    /// The first capture's render.
     image: PathBuf,
 }
 
-/// Renders and scores a batch, each point at its seed.
-fn score_points(
-    renderer: &Renderer,
-    objective: &Objective,
-    params: &[Physical],
-    seeds: &[u64],
-) -> Result<Vec<Point>, TwinError> {
-    let jobs = params
-        .iter()
-        .zip(seeds)
-        .enumerate()
-        .map(|(i, (p, &seed))| RenderJob::new(p.clone(), format!("search{i}.png"), seed))
-        .collect();
-    Ok(score(renderer, objective, jobs)?
+/// Renders and scores a batch in every view, each point at its seed (the
+/// same in each view), the views' batches in parallel.
+fn score_points(views: &[View], params: &[Physical], seeds: &[u64]) -> Result<Vec<Point>, TwinError> {
+    let in_view = |v: &View| {
+        let jobs = params
+            .iter()
+            .zip(seeds)
+            .enumerate()
+            .map(|(i, (p, &seed))| RenderJob::new(v.params_at(p), format!("search{i}.png"), seed))
+            .collect();
+        score(v.renderer, v.objective, jobs)
+    };
+    let scored: Vec<Vec<Scored>> = match views {
+        [one] => vec![in_view(one)?],
+        _ => std::thread::scope(|s| {
+            let handles: Vec<_> = views.iter().map(|v| s.spawn(move || in_view(v))).collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().expect("a view's scoring does not panic"))
+                .collect::<Vec<_>>()
+        })
         .into_iter()
-        .map(|s| Point { distance: s.distance, image: s.rendered.path })
+        .collect::<Result<_, _>>()?,
+    };
+    Ok((0..params.len())
+        .map(|i| {
+            let per_capture: Vec<f64> = scored.iter().map(|v| v[i].distance).collect();
+            Point {
+                distance: per_capture.iter().sum(),
+                per_capture,
+                image: scored[0][i].rendered.path.clone(),
+            }
+        })
         .collect())
 }
 
@@ -263,6 +341,7 @@ mod tests {
             best_so_far: Vec::new(),
             improvements: vec![(10, 1.2, point(1.0)), (60, 0.8, point(2.0))],
             verification: Vec::new(),
+            per_capture: Vec::new(),
             interrupted: false,
         };
         assert_eq!(result.best_within(5), None);

@@ -16,6 +16,7 @@ use super::{leak, section_dir, Figure, Target};
 use tgv_twin::align::analysis::{analyse_at, RewardAnalysis, STEP};
 use tgv_twin::align::driver::search;
 use tgv_twin::align::identify::TOLERANCE;
+use tgv_twin::align::search::View;
 use tgv_twin::align::Method;
 use tgv_twin::align::{Objective, Recovery, Reward};
 use tgv_twin::commands::scene_at_size;
@@ -415,7 +416,7 @@ impl Section {
                 (at_truth, at_best, format!("256×192, {REFINE_SAMPLES} spp"))
             }
             None => (
-                tgv_twin::align::search::distance_at(&renderer, &objective, truth)?,
+                tgv_twin::align::search::distance_at(&[View::only(&renderer, &objective)], truth)?,
                 found.best_kl,
                 self.setting.to_string(),
             ),

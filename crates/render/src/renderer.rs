@@ -60,6 +60,9 @@ pub struct RendererOptions {
     pub workers: usize,
     pub timeouts: Timeouts,
     pub backend: Backend,
+    /// How many renderers render side by side on this machine (a capture
+    /// set's), so that their local workers split its cores.
+    pub sharing: usize,
 }
 
 impl RendererOptions {
@@ -72,6 +75,7 @@ impl RendererOptions {
             workers: 1,
             timeouts: Timeouts::default(),
             backend: Backend::default(),
+            sharing: 1,
         }
     }
 
@@ -85,6 +89,10 @@ impl RendererOptions {
 
     pub fn backend(self, backend: Backend) -> Self {
         Self { backend, ..self }
+    }
+
+    pub fn sharing(self, renderers: usize) -> Self {
+        Self { sharing: renderers.max(1), ..self }
     }
 
     /// One command per worker: local ones split this machine's cores.
@@ -111,7 +119,8 @@ impl RendererOptions {
         let n = self.workers.max(1);
         let command = WorkerCommand::blender(&self.blender, &super::worker_script(), out_dir, Some(scene));
         let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
-        let command = if n > 1 { command.with_threads((cores / n).max(1)) } else { command };
+        let share = n * self.sharing.max(1);
+        let command = if share > 1 { command.with_threads((cores / share).max(1)) } else { command };
         vec![command; n]
     }
 }

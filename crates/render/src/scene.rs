@@ -311,6 +311,19 @@ impl SceneSpec {
     }
 
     /// Dimension of the action space.
+    /// The width of the view in µm: the camera's fixed field, or the
+    /// substrate's extent times the frame margin (as the scene builder frames it).
+    pub fn field_of_view(&self) -> f64 {
+        if let Some(fov) = self.camera.field_of_view {
+            return fov;
+        }
+        let a = &self.array;
+        let extent_x = (a.columns as f64 - 1.0) * a.pitch_x + 2.0 * a.margin;
+        let extent_y = (a.rows as f64 - 1.0) * a.pitch_y + 2.0 * a.margin;
+        let aspect = self.render.resolution_x as f64 / self.render.resolution_y as f64;
+        self.camera.frame_margin * extent_x.max(extent_y * aspect)
+    }
+
     pub fn action_dim(&self) -> usize {
         self.parameters.len()
     }

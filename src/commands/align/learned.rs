@@ -77,6 +77,7 @@ pub(super) fn ppo_search(
         best_so_far: curve,
         improvements,
         verification: Vec::new(),
+        per_capture: Vec::new(),
         interrupted: crate::interrupt::requested(),
     };
     Ok((found, env.into_renderer()))
@@ -347,6 +348,7 @@ pub(super) fn policy_search(
         best_so_far: curve,
         improvements,
         verification: Vec::new(),
+        per_capture: Vec::new(),
         interrupted: crate::interrupt::requested(),
     };
     Ok((found, env.into_renderer(), started))

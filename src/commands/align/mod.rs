@@ -5,6 +5,7 @@
 //! parameters the view cannot identify there are named (the sensitivity
 //! analysis at the best point), and every figure and number is written.
 
+mod joint;
 mod learned;
 mod options;
 mod report;
@@ -14,6 +15,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 
+pub use joint::{align_captures, JointOptions, JointReport};
 use learned::check_policy;
 #[cfg(feature = "rl")]
 use learned::{policy_search, ppo_search};
@@ -126,9 +128,17 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
     let (refinement, identifiability) = refined.map_or((None, identifiability), |(r, a)| (Some(r), a));
     let best_params = refinement.as_ref().map_or(&found.best_params, |r| &r.best_params).clone();
     // Written first, so that a stop in the full-size render keeps it.
-    let params_file = write_best_params(opts, &best_params)?;
+    let params_file = write_best_params(&opts.out, &best_params)?;
+    let setting = FullSizeSetting {
+        blender: &blender,
+        backend: &opts.backend,
+        timeouts: opts.timeouts,
+        reward: opts.reward,
+        target: &opts.target,
+        out: &opts.out,
+    };
     let full = match crate::interrupt::requested() {
-        false => unless_interrupted(FullSize::render(opts, &blender, &scene, &mesh, &best_params))?,
+        false => unless_interrupted(FullSize::render(&setting, &scene, &mesh, &best_params))?,
         true => None,
     };
     let files =
@@ -307,26 +317,32 @@ struct FullSize {
     kl: f64,
 }
 
+/// How a best is rendered at full size and compared with its micrograph.
+struct FullSizeSetting<'a> {
+    blender: &'a Path,
+    backend: &'a twin::Backend,
+    timeouts: twin::Timeouts,
+    reward: crate::align::Reward,
+    target: &'a Path,
+    /// Where `best.png` is written (the renders go into its `search/full`).
+    out: &'a Path,
+}
+
 impl FullSize {
-    fn render(
-        opts: &AlignOptions,
-        blender: &Path,
-        scene: &Path,
-        mesh: &Path,
-        params: &Physical,
-    ) -> Result<Self> {
+    fn render(setting: &FullSizeSetting, scene: &Path, mesh: &Path, params: &Physical) -> Result<Self> {
         let renderer = Renderer::start(
-            &RendererOptions::new(blender, scene, mesh, &opts.out.join("search/full"))
-                .timeouts(opts.timeouts)
-                .backend(opts.backend.clone()),
+            &RendererOptions::new(setting.blender, scene, mesh, &setting.out.join("search/full"))
+                .timeouts(setting.timeouts)
+                .backend(setting.backend.clone()),
         )?;
         let rendered = renderer.render(vec![RenderJob::new(params.clone(), "best.png", 0)])?.remove(0);
-        let image = opts.out.join("best.png");
+        let image = setting.out.join("best.png");
         std::fs::copy(&rendered.path, &image).with_context(|| format!("writing {}", image.display()))?;
-        let objective = crate::align::Objective::for_renderer(&renderer, opts.reward, &opts.target, None)?;
+        let objective =
+            crate::align::Objective::for_renderer(&renderer, setting.reward, setting.target, None)?;
         let aligned = load_rgb(&image)?;
         let distance = objective.distance(&aligned)?;
-        let kl = Histogram::of_file(&opts.target)?.kl_from(&Histogram::of_rgb(&aligned));
+        let kl = Histogram::of_file(setting.target)?.kl_from(&Histogram::of_rgb(&aligned));
         Ok(Self { image, distance, kl })
     }
 }
@@ -344,13 +360,33 @@ fn unless_interrupted<T>(step: Result<T>) -> Result<Option<T>> {
     }
 }
 
-fn write_best_params(opts: &AlignOptions, best_params: &Physical) -> Result<PathBuf> {
-    let params = opts.out.join("best_params.json");
+fn write_best_params(out: &Path, best_params: &Physical) -> Result<PathBuf> {
+    let params = out.join("best_params.json");
     write_atomically(&params, |w| {
         serde_json::to_writer_pretty(&mut *w, best_params)?;
         std::io::Write::write_all(w, b"\n")
     })?;
     Ok(params)
+}
+
+/// `aligned.png` (micrograph | aligned | 4× difference) and `difference.png`
+/// in `out`, of the micrograph `target` and the full-size render `aligned`.
+fn write_comparison(target: &Path, aligned: &Path, out: &Path) -> Result<(PathBuf, PathBuf)> {
+    let aligned = load_rgb(aligned)?;
+    let (w, h) = (aligned.width(), aligned.height());
+    let target = image::imageops::resize(&load_rgb(target)?, w, h, image::imageops::FilterType::Triangle);
+    // The difference, four times amplified, so that a few levels show.
+    let difference = image::RgbImage::from_fn(w, h, |x, y| {
+        let (a, b) = (target.get_pixel(x, y), aligned.get_pixel(x, y));
+        image::Rgb(std::array::from_fn(|c| ((a[c] as i32 - b[c] as i32).unsigned_abs() * 4).min(255) as u8))
+    });
+    let difference_png = out.join("difference.png");
+    write_atomically(&difference_png, |o| {
+        difference.write_to(o, image::ImageFormat::Png).map_err(std::io::Error::other)
+    })?;
+    let figure = out.join("aligned.png");
+    strip_images(&[target, aligned, difference], &figure)?;
+    Ok((figure, difference_png))
 }
 
 /// The target | aligned | difference figure (when the full-size render was
@@ -363,24 +399,8 @@ fn write_figures(
 ) -> Result<Vec<PathBuf>> {
     let mut files = Vec::new();
     if let Some(full) = full {
-        let aligned = load_rgb(&full.image)?;
-        let (w, h) = (aligned.width(), aligned.height());
-        let target =
-            image::imageops::resize(&load_rgb(&opts.target)?, w, h, image::imageops::FilterType::Triangle);
-        // The difference, four times amplified, so that a few levels show.
-        let difference = image::RgbImage::from_fn(w, h, |x, y| {
-            let (a, b) = (target.get_pixel(x, y), aligned.get_pixel(x, y));
-            image::Rgb(std::array::from_fn(|c| {
-                ((a[c] as i32 - b[c] as i32).unsigned_abs() * 4).min(255) as u8
-            }))
-        });
-        let difference_png = opts.out.join("difference.png");
-        write_atomically(&difference_png, |o| {
-            difference.write_to(o, image::ImageFormat::Png).map_err(std::io::Error::other)
-        })?;
-        let figure = opts.out.join("aligned.png");
-        strip_images(&[target, aligned, difference], &figure)?;
-        files.extend([full.image.clone(), figure, difference_png]);
+        let (figure, difference) = write_comparison(&opts.target, &full.image, &opts.out)?;
+        files.extend([full.image.clone(), figure, difference]);
     }
     let convergence = opts.out.join("convergence.png");
     let mut series = vec![Series {
