@@ -11,6 +11,7 @@ mod coverage;
 mod dataset;
 mod identify;
 mod metrology;
+mod predict;
 mod recovery;
 #[cfg(feature = "rl")]
 mod sb3;
@@ -34,6 +35,7 @@ use coverage::bench_coverage;
 use dataset::bench_dataset;
 use identify::bench_identify;
 use metrology::{bench_array, bench_geometry, bench_open3d, bench_reconstruction, bench_uncertainty};
+use predict::bench_predict;
 use recovery::{bench_recovery, RecoveryRun, SearchSetting};
 #[cfg(feature = "rl")]
 use sb3::bench_sb3_twin;
@@ -76,6 +78,14 @@ struct Args {
     #[arg(long, default_value_t = recovery::TARGETS,
           value_parser = clap::value_parser!(u64).range(1..).map(|n| n as usize))]
     recovery_targets: usize,
+    /// How many of the predict section's targets (the recovery section's draw).
+    #[arg(long, default_value_t = predict::TARGETS,
+          value_parser = clap::value_parser!(u64).range(1..).map(|n| n as usize))]
+    predict_targets: usize,
+    /// Renders per alignment of the predict section (for a quick look; its figures are at 1,000).
+    #[arg(long, default_value_t = predict::BUDGET,
+          value_parser = clap::value_parser!(u64).range(2..).map(|n| n as usize))]
+    predict_budget: usize,
     /// Clouds per condition of the coverage section.
     #[arg(long, default_value_t = coverage::CLOUDS,
           value_parser = clap::value_parser!(u64).range(1..).map(|n| n as usize))]
@@ -115,6 +125,8 @@ impl From<Args> for BenchOptions {
                 samples: a.recovery_samples,
             },
             recovery_targets: a.recovery_targets,
+            predict_targets: a.predict_targets,
+            predict_budget: a.predict_budget,
             coverage_clouds: a.coverage_clouds,
         }
     }
@@ -247,6 +259,10 @@ pub enum Section {
     Alignment,
     /// Not in the default set: 5 targets × 2 searches × 1,000 renders (~40 minutes on 2 cores).
     Recovery,
+    /// Not in the default set: 5 targets, each aligned to one view and to two
+    /// (1,000 renders each), then judged in 5 worlds at full size (~90 minutes on 2 cores;
+    /// resumes from its log).
+    Predict,
     /// Not in the default set: writes and reads a 390 MB cloud (about a minute).
     Array,
     /// Not in the default set: a conditioned policy trained (4,096 steps)
@@ -273,7 +289,7 @@ pub enum Section {
 }
 
 impl Section {
-    pub const ALL: [Section; 20] = [
+    pub const ALL: [Section; 21] = [
         Section::Geometry,
         Section::Reconstruction,
         Section::Twin,
@@ -285,6 +301,7 @@ impl Section {
         Section::Identify,
         Section::Alignment,
         Section::Recovery,
+        Section::Predict,
         Section::Array,
         Section::Workers,
         Section::Pendulum,
@@ -306,6 +323,7 @@ impl Section {
                     s,
                     Section::Alignment
                         | Section::Recovery
+                        | Section::Predict
                         | Section::Array
                         | Section::Open3d
                         | Section::Conditioned
@@ -331,6 +349,7 @@ impl Section {
             Section::Identify => "identify",
             Section::Alignment => "alignment",
             Section::Recovery => "recovery",
+            Section::Predict => "predict",
             Section::Array => "array",
             Section::Workers => "workers",
             Section::Pendulum => "pendulum",
@@ -388,6 +407,10 @@ pub struct BenchOptions {
     pub recovery_search: SearchSetting,
     /// How many of its targets (the first of the same draw).
     pub recovery_targets: usize,
+    /// How many of the predict section's targets.
+    pub predict_targets: usize,
+    /// Renders per alignment there.
+    pub predict_budget: usize,
     /// Clouds per condition of the coverage section.
     pub coverage_clouds: usize,
 }
@@ -441,6 +464,7 @@ fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
             Section::Recovery => {
                 bench_recovery(b, dir, &opts.recovery_runs, opts.recovery_search, opts.recovery_targets)?
             }
+            Section::Predict => bench_predict(b, dir, opts.predict_targets, opts.predict_budget)?,
             Section::Array => bench_array(dir)?,
             Section::Uncertainty => bench_uncertainty()?,
             Section::Coverage => bench_coverage(dir, opts.coverage_clouds)?,

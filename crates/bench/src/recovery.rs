@@ -180,7 +180,7 @@ fn draw_recovery(
 
 /// The first `count` targets' parameters: uniform in the middle 80 % of each
 /// range (a smaller count draws the same first targets).
-fn draw_targets(spec: &SceneSpec, count: usize) -> Result<Vec<Physical>> {
+pub(crate) fn draw_targets(spec: &SceneSpec, count: usize) -> Result<Vec<Physical>> {
     let mut rng = ChaCha8Rng::seed_from_u64(TARGET_DRAW_SEED);
     (0..count)
         .map(|_| {
