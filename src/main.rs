@@ -29,7 +29,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             cli::AlignRequest::One(opts) => output::print(&commands::align(&opts)?, json),
             cli::AlignRequest::Captures(opts) => output::print(&commands::align_captures(&opts)?, json),
         },
-        Command::Sensitivity(a) => output::print(&commands::sensitivity(&a.into())?, json),
+        Command::Sensitivity(a) => match a.into() {
+            cli::SensitivityRequest::One(opts) => output::print(&commands::sensitivity(&opts)?, json),
+            cli::SensitivityRequest::Captures { opts, captures, candidates } => {
+                output::print(&commands::capture_sensitivity(&opts, &captures, candidates.as_deref())?, json)
+            }
+        },
         Command::Validate(a) => output::print(&commands::validate(&a.into())?, json),
         Command::ServeEnv(a) => commands::serve_env(&a.into()),
     }

@@ -221,6 +221,51 @@ fn a_joint_align_writes_every_file_and_validate_scores_the_truth_within_its_floo
         assert!(capture["distance"]["ratio"].as_f64().unwrap() < 2.0, "{capture}");
     }
     assert!(checked.join("validate.json").is_file() && checked.join("edge_view.png").is_file());
+    // Together the captures resolve every parameter at least as well as either alone
+    // (information adds), and a candidate is ranked by what it adds.
+    let candidates = write(
+        &d.join("candidates.json"),
+        &format!(
+            r#"{{"format": "tgv-twin-captures/1", "captures": [
+                {{"name": "low sun", "micrograph": "array.png", "scene": "{}", "mesh": "via.obj", "set": {{"sun_angle": 40}}}}]}}"#,
+            shipped.display()
+        ),
+    );
+    let sens = d.join("sens");
+    let o = tgv(&[
+        "--json",
+        "sensitivity",
+        "--blender",
+        b,
+        "--captures",
+        c,
+        "--candidates",
+        candidates.to_str().unwrap(),
+        "--params",
+        truth.to_str().unwrap(),
+        "--out",
+        sens.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let together: Vec<f64> =
+        s["set"]["resolvable"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    assert_eq!(together.len(), 10);
+    for (name, alone) in s["alone"].as_array().unwrap().iter().map(|a| (&a[0], &a[1])) {
+        let params = alone["parameters"].as_array().unwrap();
+        for (i, p) in s["set"]["parameters"].as_array().unwrap().iter().enumerate() {
+            let Some(j) = params.iter().position(|q| q == p) else { continue };
+            let own = alone["resolvable"][j].as_f64().unwrap();
+            assert!(together[i] <= own * (1.0 + 1e-9), "{name}: {p} together {} > alone {own}", together[i]);
+        }
+    }
+    // The edge view sets the sun's angle: its own analysis is of the 9 others.
+    assert_eq!(s["alone"][1][1]["parameters"].as_array().unwrap().len(), 9);
+    let ranked = s["candidates"].as_array().unwrap();
+    assert_eq!(ranked.len(), 1);
+    assert!(ranked[0]["gain"].as_f64().unwrap() >= 0.0, "{s}");
+    assert!(sens.join("captures.png").is_file() && sens.join("sensitivity.json").is_file());
+
     // Far from the truth, the prediction is worse than the floor.
     let far =
         write(&d.join("far.json"), r#"{"sun_energy": 0.6, "stage_base_gray": 0.85, "world_strength": 1.9}"#);

@@ -48,6 +48,30 @@ pub struct SensitivityArgs {
     /// Blender workers rendering in parallel.
     #[arg(long, default_value_t = 1)]
     workers: usize,
+    /// A capture set (as `align --captures`): what its captures identify together.
+    #[arg(long, value_name = "CAPTURES.json", conflicts_with_all = ["scene", "mesh", "profile_budget"])]
+    captures: Option<PathBuf>,
+    /// Candidate captures (a capture set) ranked by the information each adds to --captures.
+    #[arg(long, value_name = "CANDIDATES.json", requires = "captures")]
+    candidates: Option<PathBuf>,
+}
+
+/// What `sensitivity` was asked: one view, or a capture set (and candidates).
+pub enum SensitivityRequest {
+    One(commands::SensitivityOptions),
+    Captures { opts: commands::SensitivityOptions, captures: PathBuf, candidates: Option<PathBuf> },
+}
+
+impl From<SensitivityArgs> for SensitivityRequest {
+    fn from(mut a: SensitivityArgs) -> Self {
+        match a.captures.take() {
+            Some(captures) => {
+                let candidates = a.candidates.take();
+                SensitivityRequest::Captures { opts: a.into(), captures, candidates }
+            }
+            None => SensitivityRequest::One(a.into()),
+        }
+    }
 }
 
 impl From<SensitivityArgs> for commands::SensitivityOptions {

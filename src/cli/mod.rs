@@ -17,7 +17,7 @@ use tgv_twin::commands;
 use tgv_twin::geometry::{CloudFormat, SynthOptions, TgvParams};
 use tgv_twin::reconstruct::{self, Model1Options, Model2Options, ReconstructOptions};
 
-pub use align::{AlignArgs, AlignRequest, SensitivityArgs, ValidateArgs};
+pub use align::{AlignArgs, AlignRequest, SensitivityArgs, SensitivityRequest, ValidateArgs};
 #[cfg(feature = "rl")]
 pub use train::{CompareArgs, RunArgs, TrainArgs};
 pub use twin::{DatasetCommand, GenerateArgs, RenderArgs, ServeEnvArgs};
@@ -145,7 +145,10 @@ pub enum Command {
     /// (identified when ≤ --tolerance), the singular values and condition
     /// number, the pairs the view cannot tell apart and the combination of
     /// each such pair that it does determine. Writes sensitivity.json and
-    /// sensitivity.png. Example: tgv-twin sensitivity --resolution 128x96 --out sens/
+    /// sensitivity.png. With --captures, the same for a capture set together,
+    /// and with --candidates, which extra capture adds the most information
+    /// (D-optimal), drawn in captures.png: the micrograph to take next.
+    /// Example: tgv-twin sensitivity --resolution 128x96 --out sens/
     Sensitivity(SensitivityArgs),
     /// Score aligned parameters in captures they were not aligned in, against each capture's noise floor.
     ///

@@ -7,6 +7,7 @@ pub const NEEDS_RL: &str = "needs PPO, and this tgv-twin was built without it (n
 
 mod align;
 mod array;
+mod capture_sensitivity;
 #[cfg(feature = "rl")]
 mod compare;
 mod dataset;
@@ -28,6 +29,7 @@ pub use align::{
     align, align_captures, AlignOptions, AlignReport, JointOptions, JointReport, PolicyStart, DEFAULT_REWARD,
 };
 pub use array::{ArrayReport, ViaRow};
+pub use capture_sensitivity::{capture_sensitivity, CaptureSensitivity};
 #[cfg(feature = "rl")]
 pub use compare::{compare, CompareOptions, Comparison};
 pub use dataset::{merge, MergeOptions, MergeSummary};

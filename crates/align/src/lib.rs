@@ -11,13 +11,16 @@
 //!   against a known truth;
 //! - [`driver`]: the black-box methods (CMA-ES, random search, LM) run for a budget;
 //! - [`captures`]: capture sets, several micrographs of the same optics
-//!   searched together (each point rendered once per capture, [`search::View`]).
+//!   searched together (each point rendered once per capture, [`search::View`]);
+//! - [`design`]: what a capture set identifies, and which capture to add
+//!   (Fisher information, D-optimal).
 //!
 //! It renders through [`tgv_render::Renderer`] and knows nothing of PPO: the
 //! learned methods (`rl`) score renders with these objectives.
 
 pub mod analysis;
 pub mod captures;
+pub mod design;
 pub mod driver;
 pub mod identify;
 pub mod jacobian;
