@@ -151,7 +151,7 @@ fn run_baselines(opts: &CompareOptions) -> Result<Vec<SearchResult>> {
     let mut baselines = Vec::new();
     for method in [Method::Random, Method::CmaEs] {
         tracing::info!("{} over {} renders", method.name(), opts.baseline_budget);
-        let (found, back) = search(method, renderer, &objective, opts.baseline_budget, opts.seed)?;
+        let (found, back) = search(method, renderer, &objective, opts.baseline_budget, opts.seed, None)?;
         // A baseline cut short would compare fewer renders than it says.
         if found.interrupted {
             bail!(

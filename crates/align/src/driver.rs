@@ -7,6 +7,7 @@ use std::str::FromStr;
 use serde::Serialize;
 
 use super::analysis::STEP;
+use super::journal::Journal;
 use super::optimizer::{Optimizer, RandomSearch, RestartingCmaEs};
 use super::refine::{refine, Limits};
 use super::search::{run_search, SearchResult, View};
@@ -112,23 +113,26 @@ pub fn search(
     objective: &Objective,
     budget: usize,
     seed: u64,
+    journal: Option<&mut Journal>,
 ) -> Result<(SearchResult, Renderer), AlignError> {
     let joint = match method {
         BlackBox::Random => JointSearch::Random,
         BlackBox::CmaEs => JointSearch::CmaEs,
         BlackBox::Lm => return lm_search(renderer, objective, budget),
     };
-    let found = search_views(joint, &[View::only(&renderer, objective)], budget, seed)?;
+    let found = search_views(joint, &[View::only(&renderer, objective)], budget, seed, journal)?;
     Ok((found, renderer))
 }
 
 /// Runs `method` over a capture set's `views` for `budget` renders in all
 /// (each point costs one per view), from the first view's scene's defaults.
+/// With a `journal`, a stopped search resumes ([`run_search`]).
 pub fn search_views(
     method: JointSearch,
     views: &[View],
     budget: usize,
     seed: u64,
+    journal: Option<&mut Journal>,
 ) -> Result<SearchResult, AlignError> {
     let scene = views.first().expect("a search needs a view").renderer.scene();
     // Every method starts where PPO does: at the scene's defaults.
@@ -139,7 +143,7 @@ pub fn search_views(
         JointSearch::Random => Box::new(RandomSearch::new(scene.action_dim(), cma.population(), seed)),
         JointSearch::CmaEs => Box::new(cma),
     };
-    Ok(run_search(optimizer.as_mut(), views, budget)?)
+    Ok(run_search(optimizer.as_mut(), views, budget, journal)?)
 }
 
 /// Levenberg–Marquardt from the scene's defaults for `budget` renders, its
@@ -176,6 +180,7 @@ fn lm_search(
         improvements,
         verification: Vec::new(),
         per_capture: Vec::new(),
+        replayed: 0,
         interrupted: refined.interrupted,
     };
     if candidates > 0 && !found.interrupted {

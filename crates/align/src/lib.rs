@@ -5,6 +5,7 @@
 //! - [`optimizer`]: the pure ask/tell optimisers (random search, CMA-ES);
 //! - [`search`]: the one loop that renders for an optimiser, and the
 //!   re-scoring of its last bests at other seeds;
+//! - [`journal`]: a search's scored batches, so that a stopped search resumes;
 //! - [`refine`]: Levenberg–Marquardt on the features (`--method lm`, `--refine`);
 //! - [`jacobian`], [`identify`], [`analysis`], [`recovery`]: finite
 //!   differences, what a view identifies (and its profiles), and the errors
@@ -24,6 +25,7 @@ pub mod design;
 pub mod driver;
 pub mod identify;
 pub mod jacobian;
+pub mod journal;
 pub mod mean_via;
 pub mod objective;
 pub mod optimizer;

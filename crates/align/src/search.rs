@@ -9,6 +9,7 @@ use std::path::PathBuf;
 
 use serde::Serialize;
 
+use super::journal::{Batch, Journal};
 use super::objective::{score, Objective, Reward, Scored};
 use super::optimizer::{boxed_cost, Optimizer};
 use tgv_render::{unless_stopped, ParamError, Physical, RenderJob, Renderer, TwinError};
@@ -35,6 +36,8 @@ pub struct SearchResult {
     pub verification: Vec<Verified>,
     /// The best point's distance in each capture (they sum to `best_kl`).
     pub per_capture: Vec<CaptureDistance>,
+    /// Renders a journal replayed: the stopped search's, not made again.
+    pub replayed: usize,
     /// Whether a stop request ended it before its budget: the best is the
     /// best of the renders made (unverified if the stop came before the
     /// re-scoring).
@@ -132,10 +135,15 @@ impl SearchResult {
 /// of many noisy renders is partly its noise's. A stop request ends it with
 /// the renders made (`interrupted`). The first view's scene declares the
 /// parameters searched.
+///
+/// With a `journal`, each scored batch is appended to it, and the batches it
+/// already holds are replayed into the optimiser without rendering (a
+/// stopped search resumes; [`Journal`]).
 pub fn run_search(
     optimizer: &mut dyn Optimizer,
     views: &[View],
     budget: usize,
+    mut journal: Option<&mut Journal>,
 ) -> Result<SearchResult, TwinError> {
     assert!(!views.is_empty(), "a search needs a view");
     let (renderer, per_point) = (views[0].renderer, views.len());
@@ -152,6 +160,7 @@ pub fn run_search(
         improvements: Vec::new(),
         verification: Vec::new(),
         per_capture: Vec::new(),
+        replayed: 0,
         interrupted: false,
     };
     let (searched, candidates) = split_for_verification(budget, per_point);
@@ -166,10 +175,23 @@ pub fn run_search(
             batch.iter().map(|a| scene.physical_from_action(a)).collect::<Result<_, ParamError>>()?;
         let first = result.renders / per_point;
         let seeds: Vec<u64> = (0..batch.len()).map(|k| SEARCH_SEEDS + (first + k) as u64).collect();
-        // A stop loses the batch in flight; the best so far stays.
-        let Some(scored) = unless_stopped(score_points(views, &params, &seeds))? else {
-            result.interrupted = true;
-            break;
+        let scored = match journal.as_deref_mut().and_then(|j| j.replay(&batch)) {
+            Some(recorded) => recorded.per_capture.into_iter().map(Point::replayed).collect(),
+            None => {
+                // A stop loses the batch in flight; the best so far stays.
+                let Some(scored) = unless_stopped(score_points(views, &params, &seeds))? else {
+                    result.interrupted = true;
+                    break;
+                };
+                if let Some(j) = journal.as_deref_mut() {
+                    let per_capture = scored.iter().map(|p: &Point| p.per_capture.clone()).collect();
+                    j.record(&Batch { points: batch.clone(), per_capture }).map_err(|e| TwinError::Io {
+                        path: e.path.clone(),
+                        source: std::io::Error::other(e.problem),
+                    })?;
+                }
+                scored
+            }
         };
         let mut costs = Vec::with_capacity(asked);
         for (k, ((a, p), s)) in batch.iter().zip(&params).zip(scored).enumerate() {
@@ -177,8 +199,11 @@ pub fn run_search(
                 result.improvements.push((result.renders + (k + 1) * per_point, s.distance, p.clone()));
                 (result.best_kl, result.best_params) = (s.distance, p.clone());
                 result.per_capture = capture_distances(views, &s.per_capture);
-                std::fs::copy(&s.image, &result.best_image)
-                    .map_err(|source| TwinError::Io { path: result.best_image.clone(), source })?;
+                // A replayed best's render is the one the stopped search copied.
+                if let Some(image) = &s.image {
+                    std::fs::copy(image, &result.best_image)
+                        .map_err(|source| TwinError::Io { path: result.best_image.clone(), source })?;
+                }
             }
             costs.push(boxed_cost(a, |_| s.distance));
         }
@@ -190,6 +215,7 @@ pub fn run_search(
         bar.set_message(format!("{}: best KL {:.4}", optimizer.name(), result.best_kl));
     }
     bar.finish_and_clear();
+    result.replayed = journal.map_or(0, |j| j.replayed());
     if candidates > 0 && !result.interrupted {
         verify(views, &mut result, candidates)?;
     }
@@ -241,8 +267,10 @@ pub fn verify(views: &[View], result: &mut SearchResult, candidates: usize) -> R
             .map(|c| points.iter().map(|p| p.per_capture[c]).sum::<f64>() / points.len() as f64)
             .collect();
         if best.is_none_or(|b| mean < b) {
-            std::fs::copy(&points[0].image, &result.best_image)
-                .map_err(|source| TwinError::Io { path: result.best_image.clone(), source })?;
+            if let Some(image) = &points[0].image {
+                std::fs::copy(image, &result.best_image)
+                    .map_err(|source| TwinError::Io { path: result.best_image.clone(), source })?;
+            }
             (best, result.best_params) = (Some(mean), params.clone());
             result.per_capture = capture_distances(views, &per_capture);
         }
@@ -283,8 +311,14 @@ struct Point {
     /// The sum of `per_capture`.
     distance: f64,
     per_capture: Vec<f64>,
-    /// The first capture's render.
-    image: PathBuf,
+    /// The first capture's render (None where replayed from a journal).
+    image: Option<PathBuf>,
+}
+
+impl Point {
+    fn replayed(per_capture: Vec<f64>) -> Self {
+        Self { distance: per_capture.iter().sum(), per_capture, image: None }
+    }
 }
 
 /// Renders and scores a batch in every view, each point at its seed (the
@@ -317,7 +351,7 @@ fn score_points(views: &[View], params: &[Physical], seeds: &[u64]) -> Result<Ve
             Point {
                 distance: per_capture.iter().sum(),
                 per_capture,
-                image: scored[0][i].rendered.path.clone(),
+                image: Some(scored[0][i].rendered.path.clone()),
             }
         })
         .collect())
@@ -342,6 +376,7 @@ mod tests {
             improvements: vec![(10, 1.2, point(1.0)), (60, 0.8, point(2.0))],
             verification: Vec::new(),
             per_capture: Vec::new(),
+            replayed: 0,
             interrupted: false,
         };
         assert_eq!(result.best_within(5), None);

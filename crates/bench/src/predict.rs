@@ -224,7 +224,7 @@ pub fn bench_predict(blender: &Path, dir: &Path, targets: usize, budget: usize) 
                     set: &NOTHING,
                 })
                 .collect();
-            let found = search_views(JointSearch::CmaEs, &views, budget, k as u64)?;
+            let found = search_views(JointSearch::CmaEs, &views, budget, k as u64, None)?;
             if found.interrupted {
                 bail!("interrupted: target {k}, {name} stopped after {} renders", found.renders);
             }

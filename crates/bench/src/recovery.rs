@@ -396,6 +396,7 @@ impl Section {
             &objective,
             *BUDGETS.last().unwrap(),
             k as u64,
+            None,
         )?;
         // Figures at fewer renders than their budgets say are not kept.
         if found.interrupted {

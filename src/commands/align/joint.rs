@@ -53,6 +53,8 @@ pub struct JointReport {
     pub reward: Reward,
     pub budget: usize,
     pub renders: usize,
+    /// Of them, renders of a stopped run replayed from `journal.jsonl` (not made again).
+    pub resumed_renders: usize,
     pub search_resolution: (u32, u32),
     pub search_samples: u32,
     /// The sum over the captures of the reward's distance at the best point.
@@ -132,6 +134,8 @@ struct Rig {
     capture: Capture,
     /// The capture's scene with the pins held (its full size).
     scene: PathBuf,
+    /// That scene at the search's size and samples.
+    searched: PathBuf,
     mesh: PathBuf,
     renderer: Renderer,
     objective: Objective,
@@ -159,7 +163,23 @@ pub fn align_captures(opts: &JointOptions) -> Result<JointReport> {
         })
         .collect();
     let method = opts.method.joint().expect("checked");
-    let found = crate::align::driver::search_views(method, &views, opts.budget, opts.seed)?;
+    // Each capture's micrograph, scene as searched and mesh make the search.
+    let names: Vec<[String; 3]> =
+        (0..rigs.len()).map(|k| ["micrograph", "scene", "mesh"].map(|f| format!("{f} {k}"))).collect();
+    let mut files: Vec<(&str, &Path)> = vec![("captures", opts.captures.as_path())];
+    files.extend(rigs.iter().zip(&names).flat_map(|(r, [m, s, v])| {
+        [
+            (m.as_str(), r.capture.micrograph.as_path()),
+            (s.as_str(), r.searched.as_path()),
+            (v.as_str(), r.mesh.as_path()),
+        ]
+    }));
+    let mut journal = super::open_journal(&opts.out.join("journal.jsonl"), opts, &files)?;
+    let found =
+        crate::align::driver::search_views(method, &views, opts.budget, opts.seed, Some(&mut journal))?;
+    if found.interrupted {
+        tracing::warn!("the search was stopped: the same command resumes it from journal.jsonl");
+    }
     if found.best_kl.is_infinite() {
         bail!("interrupted before the first point was scored: nothing to keep");
     }
@@ -202,6 +222,7 @@ pub fn align_captures(opts: &JointOptions) -> Result<JointReport> {
         reward: opts.reward,
         budget: opts.budget,
         renders: found.renders,
+        resumed_renders: found.replayed,
         search_resolution,
         search_samples,
         best_distance: found.best_kl,
@@ -240,7 +261,7 @@ fn start_rig(opts: &JointOptions, blender: &Path, capture: &Capture, captures: u
             .backend(opts.backend.clone()),
     )?;
     let objective = Objective::for_renderer(&renderer, opts.reward, &capture.micrograph, None)?;
-    Ok(Rig { capture: capture.clone(), scene, mesh, renderer, objective })
+    Ok(Rig { capture: capture.clone(), scene, searched, mesh, renderer, objective })
 }
 
 /// The best at the capture scene's own size and samples, in the capture's
@@ -304,10 +325,18 @@ impl std::fmt::Display for JointReport {
             self.search_resolution.1,
             self.search_samples
         )?;
+        if self.resumed_renders > 0 {
+            writeln!(
+                f,
+                "resumed: {} renders of the stopped search replayed from its journal",
+                self.resumed_renders
+            )?;
+        }
         if self.interrupted {
             writeln!(
                 f,
-                "interrupted: the best of the renders made is kept; the full-size renders were not made"
+                "interrupted: the best of the renders made is kept; the full-size renders were not made \
+                 (the same command resumes the search)"
             )?;
         }
         writeln!(f, "  {:<16} {:>12} {:>14} {:>10}", "capture", "search", "full size", "KL")?;
@@ -342,5 +371,17 @@ impl std::fmt::Display for JointReport {
             "wrote {}",
             self.files.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
         )
+    }
+}
+
+impl super::JournalKey for JointOptions {
+    fn method(&self) -> Method {
+        self.method
+    }
+    fn reward(&self) -> Reward {
+        self.reward
+    }
+    fn seed(&self) -> u64 {
+        self.seed
     }
 }

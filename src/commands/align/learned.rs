@@ -78,6 +78,7 @@ pub(super) fn ppo_search(
         improvements,
         verification: Vec::new(),
         per_capture: Vec::new(),
+        replayed: 0,
         interrupted: crate::interrupt::requested(),
     };
     Ok((found, env.into_renderer()))
@@ -349,6 +350,7 @@ pub(super) fn policy_search(
         improvements,
         verification: Vec::new(),
         per_capture: Vec::new(),
+        replayed: 0,
         interrupted: crate::interrupt::requested(),
     };
     Ok((found, env.into_renderer(), started))

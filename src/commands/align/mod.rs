@@ -28,6 +28,7 @@ use super::twin::{
     mesh_or_paper_via, pinned_spec, read_params, scene_at_size, search_scene, strip_images, write_pinned,
 };
 use crate::align::identify::TOLERANCE;
+use crate::align::journal::{fingerprint, Journal};
 use crate::align::refine::{Limits, Refinement};
 use crate::align::search::SearchResult;
 use crate::align::Method;
@@ -104,11 +105,15 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
         Some(path) => Some((path, read_params(path, &twin::SceneSpec::load(&given_scene)?)?, spec.clone())),
         None => None,
     };
-    let Searching { scene, mesh, blender, renderer } = start_search(opts, &spec, &given_scene)?;
+    let Searching { scene, search_scene, mesh, blender, renderer } = start_search(opts, &spec, &given_scene)?;
     let objective =
         crate::align::Objective::for_renderer(&renderer, opts.reward, &opts.target, opts.mask.as_deref())?;
     warn_if_averaged_down(opts, renderer.size())?;
-    let (found, renderer, policy_start) = run_method(opts, renderer, &objective, &scene)?;
+    let (found, renderer, policy_start) =
+        run_method(opts, renderer, &objective, (&scene, &search_scene, &mesh))?;
+    if found.interrupted && opts.method.joint().is_some() {
+        tracing::warn!("the search was stopped: the same command resumes it from search/journal.jsonl");
+    }
     if found.best_kl.is_infinite() {
         bail!("interrupted before the first render was scored: nothing to keep");
     }
@@ -158,6 +163,7 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
         reward: opts.reward,
         budget: opts.budget,
         renders: found.renders,
+        resumed_renders: found.replayed,
         search_resolution: search_size,
         search_samples,
         best_distance: found.best_kl,
@@ -193,6 +199,8 @@ fn write_report(out: &Path, report: AlignReport) -> Result<AlignReport> {
 /// folder), the via mesh, Blender, and the renderer at the search's size.
 struct Searching {
     scene: PathBuf,
+    /// The scene at the search's size and samples.
+    search_scene: PathBuf,
     mesh: PathBuf,
     blender: PathBuf,
     renderer: Renderer,
@@ -211,18 +219,19 @@ fn start_search(opts: &AlignOptions, spec: &twin::SceneSpec, given_scene: &Path)
             .timeouts(opts.timeouts)
             .backend(opts.backend.clone()),
     )?;
-    Ok(Searching { scene, mesh, blender, renderer })
+    Ok(Searching { scene, search_scene, mesh, blender, renderer })
 }
 
 /// The search of `opts.method` on `renderer`; hands the renderer back, and
 /// where a policy's first episode started. (`scene` is the policy's, which
-/// a build without PPO does not roll.)
+/// a build without PPO does not roll.) CMA-ES and random search keep a
+/// journal in `search/`, so that a stopped search resumes when run again.
 #[cfg_attr(not(feature = "rl"), allow(unused_variables))]
 fn run_method(
     opts: &AlignOptions,
     renderer: Renderer,
     objective: &Objective,
-    scene: &Path,
+    (scene, search_scene, mesh): (&Path, &Path, &Path),
 ) -> Result<(SearchResult, Renderer, Option<report::PolicyStarted>)> {
     match (opts.method, &opts.policy) {
         #[cfg(feature = "rl")]
@@ -231,9 +240,54 @@ fn run_method(
             Ok((found, renderer, Some(started)))
         }
         (method, _) => {
-            let (found, renderer) = search(method, renderer, objective, opts.budget, opts.seed)?;
+            let mut journal = match method.joint() {
+                Some(_) => {
+                    let mut files =
+                        vec![("target", opts.target.as_path()), ("scene", search_scene), ("mesh", mesh)];
+                    files.extend(opts.mask.as_deref().map(|m| ("mask", m)));
+                    Some(open_journal(&opts.out.join("search/journal.jsonl"), opts, &files)?)
+                }
+                None => None,
+            };
+            let (found, renderer) =
+                search(method, renderer, objective, opts.budget, opts.seed, journal.as_mut())?;
             Ok((found, renderer, None))
         }
+    }
+}
+
+/// A search's journal at `path`, resumed where it is of this very search:
+/// the same method, reward and seed, and the same contents of `files` (the
+/// budget may grow: a resumed search then goes on).
+fn open_journal(path: &Path, opts: &impl JournalKey, files: &[(&str, &Path)]) -> Result<Journal> {
+    let mut header = serde_json::json!({
+        "format": "tgv-twin-journal/1",
+        "method": opts.method(),
+        "reward": opts.reward(),
+        "seed": opts.seed(),
+    });
+    for (name, file) in files {
+        header[*name] = fingerprint(file).with_context(|| format!("reading {}", file.display()))?.into();
+    }
+    Ok(Journal::open(path, &header)?)
+}
+
+/// What makes two searches the same, beside their files.
+trait JournalKey {
+    fn method(&self) -> Method;
+    fn reward(&self) -> crate::align::Reward;
+    fn seed(&self) -> u64;
+}
+
+impl JournalKey for AlignOptions {
+    fn method(&self) -> Method {
+        self.method
+    }
+    fn reward(&self) -> crate::align::Reward {
+        self.reward
+    }
+    fn seed(&self) -> u64 {
+        self.seed
     }
 }
 
@@ -268,9 +322,10 @@ pub(crate) fn search(
     objective: &Objective,
     budget: usize,
     seed: u64,
+    journal: Option<&mut Journal>,
 ) -> Result<(SearchResult, Renderer)> {
     match method.black_box() {
-        Some(b) => Ok(crate::align::driver::search(b, renderer, objective, budget, seed)?),
+        Some(b) => Ok(crate::align::driver::search(b, renderer, objective, budget, seed, journal)?),
         #[cfg(feature = "rl")]
         None if method == Method::Ppo => ppo_search(renderer, objective, budget, seed),
         #[cfg(not(feature = "rl"))]

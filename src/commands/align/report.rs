@@ -22,6 +22,8 @@ pub struct AlignReport {
     pub reward: Reward,
     pub budget: usize,
     pub renders: usize,
+    /// Of them, renders of a stopped run replayed from `search/journal.jsonl` (not made again).
+    pub resumed_renders: usize,
     pub search_resolution: (u32, u32),
     pub search_samples: u32,
     /// The reward's distance of the search's best to the target: the mean
@@ -154,10 +156,18 @@ impl AlignReport {
                 _ => writeln!(f, "the policy started at the scene's defaults")?,
             }
         }
+        if self.resumed_renders > 0 {
+            writeln!(
+                f,
+                "resumed: {} renders of the stopped search replayed from its journal",
+                self.resumed_renders
+            )?;
+        }
         if self.interrupted {
             writeln!(
                 f,
-                "interrupted: the best of the renders made is kept; the steps after the stop were not made"
+                "interrupted: the best of the renders made is kept; the steps after the stop were not made \
+                 (the same command resumes a CMA-ES or random search)"
             )?;
         }
         if let Some(r) = &self.refinement {
