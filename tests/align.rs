@@ -547,24 +547,25 @@ fn a_search_stopped_by_sigterm_resumes_when_run_again_and_ends_where_an_unstoppe
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let (scene, target, mesh) = flat_target_setup(d);
-    let command = |out: &Path| {
+    let command = |out: &Path, budget: &str, seed: &str| {
         let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_tgv-twin"));
         c.args(["--json", "align", "--blender", blender.to_str().unwrap()])
             .args(["--scene", scene.to_str().unwrap(), "--mesh", mesh.to_str().unwrap()])
-            .args(["--workers", "2", "--target", target.to_str().unwrap(), "--budget", "60", "--no-identify"])
+            .args(["--workers", "2", "--target", target.to_str().unwrap(), "--no-identify"])
+            .args(["--budget", budget, "--seed", seed])
             .arg("--out")
             .arg(out)
             .stdout(std::process::Stdio::piped())
             .stderr(std::process::Stdio::piped());
         c
     };
-    let whole = command(&d.join("whole")).output().unwrap();
+    let whole = command(&d.join("whole"), "60", "0").output().unwrap();
     assert!(whole.status.success(), "{}", stderr(&whole));
     let whole: serde_json::Value = serde_json::from_str(&stdout(&whole)).unwrap();
     assert_eq!(whole["resumed_renders"], 0);
     // Stopped once two batches are in the journal (its header and two lines).
     let out = d.join("stopped");
-    let child = command(&out).spawn().unwrap();
+    let child = command(&out, "60", "0").spawn().unwrap();
     let journal = out.join("search/journal.jsonl");
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(300);
     let lines = || std::fs::read_to_string(&journal).map_or(0, |t| t.lines().count());
@@ -576,7 +577,7 @@ fn a_search_stopped_by_sigterm_resumes_when_run_again_and_ends_where_an_unstoppe
     assert_eq!(stopped.status.code(), Some(130), "{}", stderr(&stopped));
     assert!(stderr(&stopped).contains("resumes"), "the stop says how to go on: {}", stderr(&stopped));
     // The same command again replays the journal and goes on.
-    let resumed = command(&out).output().unwrap();
+    let resumed = command(&out, "60", "0").output().unwrap();
     assert!(resumed.status.success(), "{}", stderr(&resumed));
     let resumed: serde_json::Value = serde_json::from_str(&stdout(&resumed)).unwrap();
     assert!(resumed["resumed_renders"].as_u64().unwrap() >= 20, "{resumed}");
@@ -585,25 +586,7 @@ fn a_search_stopped_by_sigterm_resumes_when_run_again_and_ends_where_an_unstoppe
     assert_eq!(resumed["best_distance"], whole["best_distance"]);
     assert_eq!(resumed["convergence"], whole["convergence"]);
     // Another seed is another search: the journal is started afresh.
-    let o = tgv(&[
-        "--json",
-        "align",
-        "--blender",
-        blender.to_str().unwrap(),
-        "--scene",
-        scene.to_str().unwrap(),
-        "--mesh",
-        mesh.to_str().unwrap(),
-        "--target",
-        target.to_str().unwrap(),
-        "--budget",
-        "10",
-        "--seed",
-        "1",
-        "--no-identify",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let o = command(&out, "10", "1").output().unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
     let other: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
     assert_eq!(other["resumed_renders"], 0, "{other}");

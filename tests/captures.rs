@@ -172,7 +172,7 @@ fn a_joint_align_writes_every_file_and_validate_scores_the_truth_within_its_floo
     let report: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
     // Each point is rendered once per capture: an even count, within the budget.
     let renders = report["renders"].as_u64().unwrap();
-    assert!(renders <= 24 && renders >= 12 && renders % 2 == 0, "{report}");
+    assert!((12..=24).contains(&renders) && renders.is_multiple_of(2), "{report}");
     let per_capture = report["captures"].as_array().unwrap();
     assert_eq!(per_capture.len(), 2);
     let sum: f64 = per_capture.iter().map(|c| c["search_distance"].as_f64().unwrap()).sum();

@@ -121,9 +121,7 @@ fn differentiate(
     names: &[String],
     at: &Physical,
 ) -> Result<(CaptureInformation, Identifiability, usize)> {
-    let folder: String =
-        capture.name.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' }).collect();
-    let dir = opts.out.join(group).join(folder);
+    let dir = opts.out.join(group).join(capture.folder());
     let held: Vec<Pin> = opts
         .pins
         .iter()

@@ -118,8 +118,7 @@ fn predict(
     capture: &Capture,
     params: &Physical,
 ) -> Result<CapturePrediction> {
-    let stem: String =
-        capture.name.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' }).collect();
+    let stem = capture.folder();
     let dir = opts.out.join("renders").join(&stem);
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let scene = scene_at_size(&capture.scene, &dir, opts.resolution, opts.samples)?;

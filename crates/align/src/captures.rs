@@ -80,6 +80,14 @@ pub struct Capture {
     pub second_exposure: Option<PathBuf>,
 }
 
+impl Capture {
+    /// Its name as a folder's: anything but letters, digits, `-` and `_` as `_`.
+    pub fn folder(&self) -> String {
+        let keep = |c: char| c.is_ascii_alphanumeric() || c == '-' || c == '_';
+        self.name.chars().map(|c| if keep(c) { c } else { '_' }).collect()
+    }
+}
+
 /// A checked capture set.
 #[derive(Debug, Clone)]
 pub struct CaptureSet {

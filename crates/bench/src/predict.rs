@@ -198,13 +198,13 @@ pub fn bench_predict(blender: &Path, dir: &Path, targets: usize, budget: usize) 
                 continue;
             }
             for &w in *set {
-                if !micrographs.contains_key(&w) {
+                if let std::collections::btree_map::Entry::Vacant(slot) = micrographs.entry(w) {
                     let renderer = &search[&(s, w)].0;
                     let job = RenderJob {
                         samples: Some(TARGET_SAMPLES),
                         ..RenderJob::new(truth.clone(), format!("target{k}.png"), 1000 + k as u64)
                     };
-                    micrographs.insert(w, load_rgb(&renderer.render(vec![job])?.remove(0).path)?);
+                    slot.insert(load_rgb(&renderer.render(vec![job])?.remove(0).path)?);
                 }
             }
             let objectives: Vec<Objective> = set

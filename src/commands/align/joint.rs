@@ -86,11 +86,6 @@ pub struct CaptureOutcome {
     pub full_size_kl: Option<f64>,
 }
 
-/// A capture's folder name: its name with anything but letters, digits, `-` and `_` as `_`.
-fn folder_name(name: &str) -> String {
-    name.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect()
-}
-
 /// Refuses what cannot be searched, before anything is written.
 fn check(opts: &JointOptions, set: &CaptureSet) -> Result<twin::SceneSpec> {
     let Some(_) = opts.method.joint() else {
@@ -247,7 +242,7 @@ pub fn align_captures(opts: &JointOptions) -> Result<JointReport> {
 /// A capture's folder, its pinned scene at the search's setting, its
 /// renderer (sharing the machine with the others') and its objective.
 fn start_rig(opts: &JointOptions, blender: &Path, capture: &Capture, captures: usize) -> Result<Rig> {
-    let dir = opts.out.join("captures").join(folder_name(&capture.name));
+    let dir = opts.out.join("captures").join(capture.folder());
     std::fs::create_dir_all(dir.join("search")).with_context(|| format!("creating {}", dir.display()))?;
     let spec = twin::SceneSpec::load(&capture.scene)?.pinning(&opts.pins)?;
     let scene = write_pinned(&spec, &capture.scene, &dir)?;
@@ -273,7 +268,7 @@ fn render_full(
     (scene, mesh): (&Path, &Path),
     found: &SearchResult,
 ) -> Result<(FullSize, PathBuf)> {
-    let dir = opts.out.join("captures").join(folder_name(&capture.name));
+    let dir = opts.out.join("captures").join(capture.folder());
     let setting = FullSizeSetting {
         blender,
         backend: &opts.backend,
