@@ -175,23 +175,11 @@ pub fn run_search(
             batch.iter().map(|a| scene.physical_from_action(a)).collect::<Result<_, ParamError>>()?;
         let first = result.renders / per_point;
         let seeds: Vec<u64> = (0..batch.len()).map(|k| SEARCH_SEEDS + (first + k) as u64).collect();
-        let scored = match journal.as_deref_mut().and_then(|j| j.replay(&batch)) {
-            Some(recorded) => recorded.per_capture.into_iter().map(Point::replayed).collect(),
-            None => {
-                // A stop loses the batch in flight; the best so far stays.
-                let Some(scored) = unless_stopped(score_points(views, &params, &seeds))? else {
-                    result.interrupted = true;
-                    break;
-                };
-                if let Some(j) = journal.as_deref_mut() {
-                    let per_capture = scored.iter().map(|p: &Point| p.per_capture.clone()).collect();
-                    j.record(&Batch { points: batch.clone(), per_capture }).map_err(|e| TwinError::Io {
-                        path: e.path.clone(),
-                        source: std::io::Error::other(e.problem),
-                    })?;
-                }
-                scored
-            }
+        // A stop loses the batch in flight; the best so far stays.
+        let Some(scored) = replayed_or_scored(views, journal.as_deref_mut(), (&batch, &params), &seeds)?
+        else {
+            result.interrupted = true;
+            break;
         };
         let mut costs = Vec::with_capacity(asked);
         for (k, ((a, p), s)) in batch.iter().zip(&params).zip(scored).enumerate() {
@@ -227,6 +215,26 @@ pub fn run_search(
         "search done"
     );
     Ok(result)
+}
+
+/// A batch's points from the journal where it holds them, else rendered,
+/// scored and recorded there; None when a stop request cut the renders.
+fn replayed_or_scored(
+    views: &[View],
+    journal: Option<&mut Journal>,
+    (batch, params): (&[Vec<f64>], &[Physical]),
+    seeds: &[u64],
+) -> Result<Option<Vec<Point>>, TwinError> {
+    let Some(journal) = journal else { return unless_stopped(score_points(views, params, seeds)) };
+    if let Some(recorded) = journal.replay(batch) {
+        return Ok(Some(recorded.per_capture.into_iter().map(Point::replayed).collect()));
+    }
+    let Some(scored) = unless_stopped(score_points(views, params, seeds))? else { return Ok(None) };
+    let per_capture = scored.iter().map(|p| p.per_capture.clone()).collect();
+    journal
+        .record(&Batch { points: batch.to_vec(), per_capture })
+        .map_err(|e| TwinError::Io { path: e.path.clone(), source: std::io::Error::other(e.problem) })?;
+    Ok(Some(scored))
 }
 
 /// A budget of renders split into the search's and the verification's: how

@@ -172,24 +172,7 @@ pub fn bench_predict(blender: &Path, dir: &Path, targets: usize, budget: usize) 
     let log = dir.join("predict.jsonl");
     // A log of another budget is another study's: only this budget's searches are reused.
     let mut done: Vec<Aligned> = read_log(&log)?.into_iter().filter(|a| a.budget == budget).collect();
-    // The searches' renderers: the one view's with both workers, the two views' sharing the cores.
-    let mut search: BTreeMap<(usize, World), (Renderer, image::GrayImage)> = BTreeMap::new();
-    for (s, (_, set)) in SETS.iter().enumerate() {
-        for &w in *set {
-            let (renderer, mask) = if set.len() == 1 {
-                worlds.start(blender, w, SEARCH_SIZE, SEARCH_SAMPLES, 2)?
-            } else {
-                let scene = worlds.scene(w, SEARCH_SIZE, SEARCH_SAMPLES)?;
-                let out = scene.parent().expect("in its folder").join(format!("renders-set{s}"));
-                let r = Renderer::start(
-                    &RendererOptions::new(blender, &scene, worlds.mesh(w), &out).sharing(set.len()),
-                )?;
-                let m = r.hole_mask()?;
-                (r, m)
-            };
-            search.insert((s, w), (renderer, mask));
-        }
-    }
+    let search = start_searches(blender, &worlds)?;
     for (k, truth) in truths.iter().enumerate() {
         // Each world photographed, at the search's size with 4× its samples (seed 1000 + k).
         let mut micrographs: BTreeMap<World, image::RgbImage> = BTreeMap::new();
@@ -207,51 +190,7 @@ pub fn bench_predict(blender: &Path, dir: &Path, targets: usize, budget: usize) 
                     slot.insert(load_rgb(&renderer.render(vec![job])?.remove(0).path)?);
                 }
             }
-            let objectives: Vec<Objective> = set
-                .iter()
-                .map(|w| {
-                    let (renderer, mask) = &search[&(s, *w)];
-                    Objective::new(REWARD, &micrographs[w], Some(mask.clone()), renderer.size())
-                })
-                .collect::<Result<_, _>>()?;
-            let views: Vec<View> = set
-                .iter()
-                .zip(&objectives)
-                .map(|(w, o)| View {
-                    name: w.name(),
-                    renderer: &search[&(s, *w)].0,
-                    objective: o,
-                    set: &NOTHING,
-                })
-                .collect();
-            let found = search_views(JointSearch::CmaEs, &views, budget, k as u64, None)?;
-            if found.interrupted {
-                bail!("interrupted: target {k}, {name} stopped after {} renders", found.renders);
-            }
-            let recovery = Recovery::of(&spec, truth, &found.best_params, None)?;
-            let worst = recovery
-                .parameters
-                .iter()
-                .max_by(|a, b| a.error.total_cmp(&b.error))
-                .map(|p| p.name.clone())
-                .unwrap_or_default();
-            let aligned = Aligned {
-                target: k,
-                set: (*name).into(),
-                budget,
-                renders: found.renders,
-                best: found.best_params.clone(),
-                mean_error: recovery.mean,
-                worst_error: recovery.worst,
-                worst_parameter: worst,
-            };
-            tracing::info!(
-                target = k,
-                set = name,
-                mean_error = aligned.mean_error,
-                worst = aligned.worst_error,
-                "aligned"
-            );
+            let aligned = align_target(&search, s, &micrographs, (k, truth), (&spec, budget))?;
             append_log(&log, &aligned)?;
             done.push(aligned);
         }
@@ -264,6 +203,78 @@ pub fn bench_predict(blender: &Path, dir: &Path, targets: usize, budget: usize) 
 }
 
 static NOTHING: Physical = Physical::new();
+
+/// The searches' renderers by (set, world) with their hole masks: the one
+/// view's with both workers, the two views' sharing the cores.
+type Searches = BTreeMap<(usize, World), (Renderer, image::GrayImage)>;
+
+fn start_searches(blender: &Path, worlds: &Worlds) -> Result<Searches> {
+    let mut search = Searches::new();
+    for (s, (_, set)) in SETS.iter().enumerate() {
+        for &w in *set {
+            let (renderer, mask) = if set.len() == 1 {
+                worlds.start(blender, w, SEARCH_SIZE, SEARCH_SAMPLES, 2)?
+            } else {
+                let scene = worlds.scene(w, SEARCH_SIZE, SEARCH_SAMPLES)?;
+                let out = scene.parent().expect("in its folder").join(format!("renders-set{s}"));
+                let r = Renderer::start(
+                    &RendererOptions::new(blender, &scene, worlds.mesh(w), &out).sharing(set.len()),
+                )?;
+                let m = r.hole_mask()?;
+                (r, m)
+            };
+            search.insert((s, w), (renderer, mask));
+        }
+    }
+    Ok(search)
+}
+
+/// Target `k` aligned by CMA-ES to set `s`'s micrographs for `budget` renders, and its errors.
+fn align_target(
+    search: &Searches,
+    s: usize,
+    micrographs: &BTreeMap<World, image::RgbImage>,
+    (k, truth): (usize, &Physical),
+    (spec, budget): (&SceneSpec, usize),
+) -> Result<Aligned> {
+    let (name, set) = SETS[s];
+    let objectives: Vec<Objective> = set
+        .iter()
+        .map(|w| {
+            let (renderer, mask) = &search[&(s, *w)];
+            Objective::new(REWARD, &micrographs[w], Some(mask.clone()), renderer.size())
+        })
+        .collect::<Result<_, _>>()?;
+    let views: Vec<View> = set
+        .iter()
+        .zip(&objectives)
+        .map(|(w, o)| View { name: w.name(), renderer: &search[&(s, *w)].0, objective: o, set: &NOTHING })
+        .collect();
+    let found = search_views(JointSearch::CmaEs, &views, budget, k as u64, None)?;
+    if found.interrupted {
+        bail!("interrupted: target {k}, {name} stopped after {} renders", found.renders);
+    }
+    let recovery = Recovery::of(spec, truth, &found.best_params, None)?;
+    let worst = recovery.parameters.iter().max_by(|a, b| a.error.total_cmp(&b.error));
+    let aligned = Aligned {
+        target: k,
+        set: name.into(),
+        budget,
+        renders: found.renders,
+        best: found.best_params.clone(),
+        mean_error: recovery.mean,
+        worst_error: recovery.worst,
+        worst_parameter: worst.map(|p| p.name.clone()).unwrap_or_default(),
+    };
+    tracing::info!(
+        target = k,
+        set = name,
+        mean_error = aligned.mean_error,
+        worst = aligned.worst_error,
+        "aligned"
+    );
+    Ok(aligned)
+}
 
 /// Every target's aligned parameters (each set's) and its truth rendered in
 /// every world at full size: (set, world) → each target's KL ratio to the floor.

@@ -16,6 +16,7 @@ use super::{
     FullSizeSetting,
 };
 use crate::align::captures::{Capture, CaptureSet};
+use crate::align::journal::Journal;
 use crate::align::search::{SearchResult, Verified, View};
 use crate::align::{Method, Objective, Reward};
 use crate::io_util::write_atomically;
@@ -158,18 +159,7 @@ pub fn align_captures(opts: &JointOptions) -> Result<JointReport> {
         })
         .collect();
     let method = opts.method.joint().expect("checked");
-    // Each capture's micrograph, scene as searched and mesh make the search.
-    let names: Vec<[String; 3]> =
-        (0..rigs.len()).map(|k| ["micrograph", "scene", "mesh"].map(|f| format!("{f} {k}"))).collect();
-    let mut files: Vec<(&str, &Path)> = vec![("captures", opts.captures.as_path())];
-    files.extend(rigs.iter().zip(&names).flat_map(|(r, [m, s, v])| {
-        [
-            (m.as_str(), r.capture.micrograph.as_path()),
-            (s.as_str(), r.searched.as_path()),
-            (v.as_str(), r.mesh.as_path()),
-        ]
-    }));
-    let mut journal = super::open_journal(&opts.out.join("journal.jsonl"), opts, &files)?;
+    let mut journal = open_joint_journal(opts, &rigs)?;
     let found =
         crate::align::driver::search_views(method, &views, opts.budget, opts.seed, Some(&mut journal))?;
     if found.interrupted {
@@ -181,32 +171,12 @@ pub fn align_captures(opts: &JointOptions) -> Result<JointReport> {
     let (search_resolution, search_samples) =
         (rigs[0].renderer.size(), rigs[0].renderer.scene().render.samples);
     drop(views);
-    let params_file = write_best_params(&opts.out, &found.best_params)?;
-    let mut files = vec![params_file];
+    let mut files = vec![write_best_params(&opts.out, &found.best_params)?];
     let mut captures = Vec::new();
     for rig in rigs {
-        let Rig { capture, scene, mesh, renderer, .. } = rig;
-        renderer.shutdown();
-        let search_distance =
-            found.per_capture.iter().find(|d| d.capture == capture.name).map(|d| d.distance);
-        let full = match crate::interrupt::requested() {
-            false => {
-                super::unless_interrupted(render_full(opts, &blender, &capture, (&scene, &mesh), &found))?
-            }
-            true => None,
-        };
-        if let Some((f, figure)) = &full {
-            files.extend([f.image.clone(), figure.clone()]);
-        }
-        captures.push(CaptureOutcome {
-            name: capture.name.clone(),
-            micrograph: capture.micrograph.clone(),
-            scene: capture.scene.clone(),
-            set: capture.set.clone(),
-            search_distance,
-            full_size_distance: full.as_ref().map(|(f, _)| f.distance),
-            full_size_kl: full.as_ref().map(|(f, _)| f.kl),
-        });
+        let (outcome, written) = finish_capture(opts, &blender, rig, &found)?;
+        captures.push(outcome);
+        files.extend(written);
     }
     files.push(write_convergence(opts, &found, search_resolution)?);
     let recovery =
@@ -237,6 +207,50 @@ pub fn align_captures(opts: &JointOptions) -> Result<JointReport> {
         std::io::Write::write_all(w, b"\n")
     })?;
     Ok(JointReport { files: [report.files.clone(), vec![json]].concat(), ..report })
+}
+
+/// The journal of a capture set's search: each capture's micrograph, scene
+/// as searched and mesh, and the set's file, make the search.
+fn open_joint_journal(opts: &JointOptions, rigs: &[Rig]) -> Result<Journal> {
+    let names: Vec<[String; 3]> =
+        (0..rigs.len()).map(|k| ["micrograph", "scene", "mesh"].map(|f| format!("{f} {k}"))).collect();
+    let mut files: Vec<(&str, &Path)> = vec![("captures", opts.captures.as_path())];
+    files.extend(rigs.iter().zip(&names).flat_map(|(r, [m, s, v])| {
+        [
+            (m.as_str(), r.capture.micrograph.as_path()),
+            (s.as_str(), r.searched.as_path()),
+            (v.as_str(), r.mesh.as_path()),
+        ]
+    }));
+    super::open_journal(&opts.out.join("journal.jsonl"), opts, &files)
+}
+
+/// A capture after the search: its renderer shut down, the best rendered
+/// at its scene's own size (unless a stop came first), and its outcome.
+fn finish_capture(
+    opts: &JointOptions,
+    blender: &Path,
+    rig: Rig,
+    found: &SearchResult,
+) -> Result<(CaptureOutcome, Vec<PathBuf>)> {
+    let Rig { capture, scene, mesh, renderer, .. } = rig;
+    renderer.shutdown();
+    let search_distance = found.per_capture.iter().find(|d| d.capture == capture.name).map(|d| d.distance);
+    let full = match crate::interrupt::requested() {
+        false => super::unless_interrupted(render_full(opts, blender, &capture, (&scene, &mesh), found))?,
+        true => None,
+    };
+    let files = full.as_ref().map_or(Vec::new(), |(f, figure)| vec![f.image.clone(), figure.clone()]);
+    let outcome = CaptureOutcome {
+        full_size_distance: full.as_ref().map(|(f, _)| f.distance),
+        full_size_kl: full.as_ref().map(|(f, _)| f.kl),
+        name: capture.name,
+        micrograph: capture.micrograph,
+        scene: capture.scene,
+        set: capture.set,
+        search_distance,
+    };
+    Ok((outcome, files))
 }
 
 /// A capture's folder, its pinned scene at the search's setting, its

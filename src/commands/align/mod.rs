@@ -101,19 +101,14 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
     check(opts, &given_scene, &spec)?;
     // Read before anything is written, so that a bad file leaves no folder
     // behind; in the scene as given, since a pin need not be the truth.
-    let truth = match &opts.target_params {
-        Some(path) => Some((path, read_params(path, &twin::SceneSpec::load(&given_scene)?)?, spec.clone())),
-        None => None,
-    };
+    let as_given = twin::SceneSpec::load(&given_scene)?;
+    let truth = opts.target_params.as_ref().map(|p| read_params(p, &as_given).map(|t| (p, t))).transpose()?;
     let Searching { scene, search_scene, mesh, blender, renderer } = start_search(opts, &spec, &given_scene)?;
     let objective =
         crate::align::Objective::for_renderer(&renderer, opts.reward, &opts.target, opts.mask.as_deref())?;
     warn_if_averaged_down(opts, renderer.size())?;
     let (found, renderer, policy_start) =
         run_method(opts, renderer, &objective, (&scene, &search_scene, &mesh))?;
-    if found.interrupted && opts.method.joint().is_some() {
-        tracing::warn!("the search was stopped: the same command resumes it from search/journal.jsonl");
-    }
     if found.best_kl.is_infinite() {
         bail!("interrupted before the first render was scored: nothing to keep");
     }
@@ -134,14 +129,7 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
     let best_params = refinement.as_ref().map_or(&found.best_params, |r| &r.best_params).clone();
     // Written first, so that a stop in the full-size render keeps it.
     let params_file = write_best_params(&opts.out, &best_params)?;
-    let setting = FullSizeSetting {
-        blender: &blender,
-        backend: &opts.backend,
-        timeouts: opts.timeouts,
-        reward: opts.reward,
-        target: &opts.target,
-        out: &opts.out,
-    };
+    let setting = FullSizeSetting::of(opts, &blender);
     let full = match crate::interrupt::requested() {
         false => unless_interrupted(FullSize::render(&setting, &scene, &mesh, &best_params))?,
         true => None,
@@ -150,7 +138,7 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
         [vec![params_file], write_figures(opts, (&found, search_size), refinement.as_ref(), full.as_ref())?]
             .concat();
     let recovery = truth
-        .map(|(path, truth, spec)| {
+        .map(|(path, truth)| {
             AgainstTruth::of(path, truth, &spec, &found, refinement.as_ref(), identifiability.as_ref())
         })
         .transpose()?;
@@ -251,6 +239,11 @@ fn run_method(
             };
             let (found, renderer) =
                 search(method, renderer, objective, opts.budget, opts.seed, journal.as_mut())?;
+            if found.interrupted && journal.is_some() {
+                tracing::warn!(
+                    "the search was stopped: the same command resumes it from search/journal.jsonl"
+                );
+            }
             Ok((found, renderer, None))
         }
     }
@@ -381,6 +374,20 @@ struct FullSizeSetting<'a> {
     target: &'a Path,
     /// Where `best.png` is written (the renders go into its `search/full`).
     out: &'a Path,
+}
+
+impl<'a> FullSizeSetting<'a> {
+    /// `align`'s: its target, reward and output folder.
+    fn of(opts: &'a AlignOptions, blender: &'a Path) -> Self {
+        Self {
+            blender,
+            backend: &opts.backend,
+            timeouts: opts.timeouts,
+            reward: opts.reward,
+            target: &opts.target,
+            out: &opts.out,
+        }
+    }
 }
 
 impl FullSize {
