@@ -62,11 +62,11 @@ fn json_of(value: &impl serde::Serialize) -> serde_json::Value {
     serde_json::to_value(value).expect("the metrology's results serialise")
 }
 
+/// A mesh for Python: vertices (V, 3) and triangles (F, 3).
+type MeshArrays<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<u32>>);
+
 /// Vertices (V, 3) and triangles (F, 3) of a mesh.
-fn mesh_arrays<'py>(
-    py: Python<'py>,
-    mesh: &Mesh,
-) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<u32>>)> {
+fn mesh_arrays<'py>(py: Python<'py>, mesh: &Mesh) -> PyResult<MeshArrays<'py>> {
     let vertices: Vec<Vec<f64>> = mesh.vertices.iter().map(|v| v.to_vec()).collect();
     let faces: Vec<Vec<u32>> = mesh.triangles().map(|t| t.to_vec()).collect();
     let empty = |n: usize| if n == 0 { Some(numpy::ndarray::Array2::<u32>::zeros((0, 3))) } else { None };
@@ -150,19 +150,13 @@ impl Reconstruction {
 
     /// Model 2 (64 × 45 by default): vertices (V, 3) float64 and triangles (F, 3) uint32.
     #[getter]
-    fn model2<'py>(
-        &self,
-        py: Python<'py>,
-    ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<u32>>)> {
+    fn model2<'py>(&self, py: Python<'py>) -> PyResult<MeshArrays<'py>> {
         mesh_arrays(py, &self.inner.model2.mesh)
     }
 
     /// Model 1 (Poisson) as Model 2, or None where it was skipped or left out.
     #[getter]
-    fn model1<'py>(
-        &self,
-        py: Python<'py>,
-    ) -> PyResult<Option<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<u32>>)>> {
+    fn model1<'py>(&self, py: Python<'py>) -> PyResult<Option<MeshArrays<'py>>> {
         self.inner.model1.as_ref().map(|(m, _)| mesh_arrays(py, &m.mesh)).transpose()
     }
 
