@@ -70,16 +70,53 @@ pub fn bench_reconstruction(dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
     let whole = median_of(repeats, || {
         commands::reconstruct_file(&ply, &dir.join("recon"), &ReconstructOptions::default()).map(drop)
     })?;
-    Ok(vec![
+    let mut figures = vec![
         Figure::seconds("Model 2 + CDs (axis, Z-lock, k-d tree, KNN fit)", model2, 0.1),
         Figure::seconds("Model 1 (normals, Poisson, trim, caps; 0.9 µm cells)", median(model1_times), 3.0),
         Figure::seconds("whole reconstruct command (read, all models, write)", whole, 4.0),
-        Figure {
-            name: "peak memory (of the bench process so far)",
-            value: peak_memory_gib(),
-            unit: "GiB",
-            target: Target::AtMost(2.0),
-        },
+    ];
+    figures.extend(python_against_rust(&ply, &points, repeats)?);
+    figures.push(Figure {
+        name: "peak memory (of the bench process so far)",
+        value: peak_memory_gib(),
+        unit: "GiB",
+        target: Target::AtMost(2.0),
+    });
+    Ok(figures)
+}
+
+/// `tgv_twin.reconstruct(points)` from Python (`.venv-py`, `TGV_WITH_PY=1
+/// scripts/setup`) against the same call in this process, medians of
+/// `repeats` each, one after the other; nothing where the module is not built.
+fn python_against_rust(ply: &Path, points: &[[f64; 3]], repeats: usize) -> Result<Vec<Figure>> {
+    use tgv_twin::reconstruct::{reconstruct, ReconstructOptions};
+    let python = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.venv-py/bin/python");
+    if !python.is_file() {
+        tracing::warn!(
+            "{}: no tgv_twin for Python (TGV_WITH_PY=1 scripts/setup): its figure left out",
+            python.display()
+        );
+        return Ok(Vec::new());
+    }
+    let rust = median_of(repeats, || {
+        reconstruct(points, &ReconstructOptions::default()).map(drop).map_err(Into::into)
+    })?;
+    let script = "import statistics, sys, time, tgv_twin\n\
+                  pts = tgv_twin.read_cloud(sys.argv[1])\n\
+                  ts = []\n\
+                  for _ in range(int(sys.argv[2])):\n    \
+                  t = time.perf_counter(); tgv_twin.reconstruct(pts); ts.append(time.perf_counter() - t)\n\
+                  print(statistics.median(ts))";
+    let run = std::process::Command::new(&python)
+        .args(["-c", script, &ply.display().to_string(), &repeats.to_string()])
+        .output()
+        .context("running tgv_twin from Python")?;
+    anyhow::ensure!(run.status.success(), "tgv_twin from Python: {}", String::from_utf8_lossy(&run.stderr));
+    let from_python: f64 = String::from_utf8_lossy(&run.stdout).trim().parse().context("Python's median")?;
+    Ok(vec![
+        Figure::seconds("reconstruct(points) in-process (all models, bootstrap)", rust, 4.0),
+        Figure::seconds("the same from Python (tgv_twin.reconstruct on numpy)", from_python, 4.0),
+        Figure::new("Python over in-process", from_python / rust, "×", Target::AtMost(1.10)),
     ])
 }
 
