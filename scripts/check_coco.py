@@ -4,7 +4,9 @@ equal its instance's region in the ID pass (red + 256 × green = the
 instance id, the annotation id's low 16 bits), its bbox and area must be the
 mask's, and every instance the ID pass shows must have an annotation.
 
-Usage: .venv-coco/bin/python scripts/check_coco.py DATASET
+Usage: .venv-coco/bin/python scripts/check_coco.py DATASET [ANNOTATIONS]
+ANNOTATIONS is the COCO file in DATASET (default annotations.json; a split's
+is annotations_train.json or annotations_val.json).
 Prints one JSON object: images, annotations, mismatches (a list of what
 disagrees, empty when all is right) and the annotations per category.
 Exit code 1 when anything disagrees."""
@@ -24,8 +26,8 @@ def id_map(path):
     return rgb[..., 0] + 256 * rgb[..., 1]
 
 
-def check(root):
-    coco = COCO(os.path.join(root, "annotations.json"))
+def check(root, annotations="annotations.json"):
+    coco = COCO(os.path.join(root, annotations))
     names = {c["id"]: c["name"] for c in coco.loadCats(coco.getCatIds())}
     counts = {name: 0 for name in names.values()}
     mismatches = []
@@ -50,12 +52,16 @@ def check(root):
         shown = set(int(v) for v in np.unique(ids)) - {0}
         for instance in sorted(shown - annotated):
             mismatches.append("%s: instance %d is in the ID pass but has no annotation" % (image["file_name"], instance))
+    licenses = [l["id"] for l in coco.dataset.get("licenses", [])]
+    for image in coco.loadImgs(coco.getImgIds()):
+        if image.get("license") not in licenses:
+            mismatches.append("%s: license %s is not in the file's licenses %s" % (image["file_name"], image.get("license"), licenses))
     return {"images": len(coco.getImgIds()), "annotations": len(coco.getAnnIds()), "mismatches": mismatches, "categories": counts}
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 2:
+    if len(sys.argv) not in (2, 3):
         sys.exit(__doc__)
-    result = check(sys.argv[1])
+    result = check(*sys.argv[1:])
     print(json.dumps(result))
     sys.exit(1 if result["mismatches"] else 0)

@@ -62,8 +62,13 @@ fn fixture(blender: PathBuf, count: usize) -> Fixture {
 
 /// pycocotools' verdict on a dataset (scripts/check_coco.py).
 fn check_coco(python: &Path, dataset: &Path) -> (bool, serde_json::Value) {
+    check_coco_file(python, dataset, "annotations.json")
+}
+
+/// pycocotools' verdict on one of a dataset's COCO files.
+fn check_coco_file(python: &Path, dataset: &Path, annotations: &str) -> (bool, serde_json::Value) {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/check_coco.py");
-    let o = std::process::Command::new(python).arg(script).arg(dataset).output().unwrap();
+    let o = std::process::Command::new(python).arg(script).arg(dataset).arg(annotations).output().unwrap();
     let line = String::from_utf8_lossy(&o.stdout).lines().last().unwrap_or("").to_owned();
     let verdict =
         serde_json::from_str(&line).unwrap_or_else(|_| panic!("check_coco printed {line:?}: {}", stderr(&o)));
@@ -131,6 +136,7 @@ fn every_defect_is_labelled_pycocotools_agrees_and_shards_merge_to_the_whole() {
         .collect();
     assert!(splits.iter().all(|s| s == "train" || s == "val"), "{splits:?}");
     assert!(whole.join("contact_sheet.png").is_file());
+    detector_layouts_agree_with_coco(&python, whole, &splits);
     // The manifest names the Blender build that rendered the images.
     let manifest: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(whole.join("manifest.json")).unwrap()).unwrap();
@@ -174,6 +180,59 @@ fn every_defect_is_labelled_pycocotools_agrees_and_shards_merge_to_the_whole() {
     let err = merge(&MergeOptions { shards: shards[..1].to_vec(), out: f.root.join("half") }).unwrap_err();
     assert!(format!("{err:#}").contains("shard 2/2"), "{err:#}");
     assert!(!f.root.join("half").exists());
+}
+
+/// The per-split COCO files pass pycocotools and hold each split's images;
+/// each YOLO label is its COCO box as fractions of the image, with the
+/// category's place as its class; metadata.jsonl holds every image's objects.
+fn detector_layouts_agree_with_coco(python: &Path, dataset: &Path, splits: &[String]) {
+    let read = |f: &str| std::fs::read_to_string(dataset.join(f)).unwrap();
+    let coco: serde_json::Value = serde_json::from_str(&read("annotations.json")).unwrap();
+    let mut in_splits = 0;
+    for split in ["train", "val"] {
+        let (ok, verdict) = check_coco_file(python, dataset, &format!("annotations_{split}.json"));
+        assert!(ok, "{split}: {verdict}");
+        let count = splits.iter().filter(|s| *s == split).count();
+        assert_eq!(verdict["images"], count as u64, "{split}: {verdict}");
+        assert_eq!(read(&format!("{split}.txt")).lines().count(), count);
+        in_splits += verdict["annotations"].as_u64().unwrap();
+    }
+    let annotations = coco["annotations"].as_array().unwrap();
+    assert_eq!(in_splits, annotations.len() as u64, "every annotation in one split's file");
+    let categories: Vec<u64> =
+        coco["categories"].as_array().unwrap().iter().map(|c| c["id"].as_u64().unwrap()).collect();
+    let yaml = read("data.yaml");
+    for image in coco["images"].as_array().unwrap() {
+        let name = image["file_name"].as_str().unwrap();
+        let stem = name.trim_start_matches("images/").trim_end_matches(".png");
+        let (w, h) = (image["width"].as_f64().unwrap(), image["height"].as_f64().unwrap());
+        let mut expected: Vec<String> = annotations
+            .iter()
+            .filter(|a| a["image_id"] == image["id"])
+            .map(|a| {
+                let b: Vec<f64> = a["bbox"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+                let class = categories.iter().position(|&c| c == a["category_id"].as_u64().unwrap()).unwrap();
+                format!(
+                    "{class} {:.6} {:.6} {:.6} {:.6}",
+                    (b[0] + b[2] / 2.0) / w,
+                    (b[1] + b[3] / 2.0) / h,
+                    b[2] / w,
+                    b[3] / h
+                )
+            })
+            .collect();
+        let mut labels: Vec<String> = read(&format!("labels/{stem}.txt")).lines().map(String::from).collect();
+        expected.sort();
+        labels.sort();
+        assert_eq!(labels, expected, "labels/{stem}.txt");
+    }
+    assert!(yaml.contains("train: train.txt") && yaml.contains("0: via"), "{yaml}");
+    let metadata: Vec<serde_json::Value> =
+        read("metadata.jsonl").lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(metadata.len(), coco["images"].as_array().unwrap().len());
+    let objects: usize = metadata.iter().map(|m| m["objects"]["bbox"].as_array().unwrap().len()).sum();
+    assert_eq!(objects, annotations.len());
+    assert!(metadata.iter().all(|m| dataset.join(m["file_name"].as_str().unwrap()).is_file()));
 }
 
 #[test]

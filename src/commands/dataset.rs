@@ -144,6 +144,7 @@ pub fn merge(opts: &MergeOptions) -> Result<MergeSummary> {
             }
         }
         write_manifest(staging, &id, count, &builds)?;
+        crate::dataset::formats::write(staging, &coco).context("writing the merged labels")?;
         crate::dataset::contact_sheet::draw(staging, &coco, &staging.join("contact_sheet.png"))?;
         Ok(())
     })?;

@@ -136,12 +136,13 @@ pub(super) fn write_manifest(out: &Path, id: &Identity, count: usize, blender: &
         ),
         ("contact_sheet", "contact_sheet.png: some images with their instances outlined"),
     ];
+    let files = files.iter().chain(&crate::dataset::formats::FILES);
     let manifest = Manifest {
         format: DATASET_FORMAT.into(),
         count,
         identity: id.clone(),
         blender: blender.to_vec(),
-        files: files.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect(),
+        files: files.map(|(k, v)| (k.to_string(), v.to_string())).collect(),
     };
     let path = out.join("manifest.json");
     write_atomically(&path, |w| {
@@ -167,6 +168,7 @@ pub(super) fn read_samples(out: &Path) -> BTreeMap<usize, Sample> {
 fn annotate(out: &Path, samples: &BTreeMap<usize, Sample>) -> Result<(CocoFile, usize)> {
     let mut coco = CocoFile {
         info: serde_json::json!({"description": "tgv-twin synthetic TGV inspection images", "version": DATASET_FORMAT}),
+        licenses: coco::licenses(),
         images: Vec::new(),
         annotations: Vec::new(),
         categories: coco::categories(),
@@ -190,6 +192,7 @@ fn annotate(out: &Path, samples: &BTreeMap<usize, Sample>) -> Result<(CocoFile, 
             width,
             height,
             split: s.split.clone(),
+            license: coco::licenses()[0].id,
         });
         for (id, region) in regions {
             coco.annotations.push(CocoAnnotation {
@@ -220,6 +223,8 @@ pub(super) fn write_labels(out: &Path, samples: &BTreeMap<usize, Sample>) -> Res
         serde_json::to_writer(&mut *w, &coco)?;
         writeln!(w)
     })?;
+    crate::dataset::formats::write(out, &coco)
+        .with_context(|| format!("writing the labels into {}", out.display()))?;
     crate::dataset::contact_sheet::draw(out, &coco, &out.join("contact_sheet.png"))?;
     Ok((coco.annotations.len(), hidden))
 }

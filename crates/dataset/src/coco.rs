@@ -101,6 +101,9 @@ pub struct CocoImage {
     pub height: u32,
     /// "train" or "val".
     pub split: String,
+    /// Its entry in the file's `licenses`.
+    #[serde(default = "the_license")]
+    pub license: u32,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -121,9 +124,32 @@ pub struct CocoCategory {
     pub supercategory: String,
 }
 
+/// A COCO `licenses` entry.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct License {
+    pub id: u32,
+    pub name: String,
+    pub url: String,
+}
+
+/// The one license entry: a synthetic dataset's terms are its publisher's to set.
+pub fn licenses() -> Vec<License> {
+    vec![License {
+        id: the_license(),
+        name: "unspecified: set by whoever publishes the dataset".into(),
+        url: String::new(),
+    }]
+}
+
+fn the_license() -> u32 {
+    1
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CocoFile {
     pub info: serde_json::Value,
+    #[serde(default = "licenses")]
+    pub licenses: Vec<License>,
     pub images: Vec<CocoImage>,
     pub annotations: Vec<CocoAnnotation>,
     pub categories: Vec<CocoCategory>,
