@@ -155,6 +155,24 @@ fn reconstruct_writes_meshes_in_the_papers_counts_report_and_figure() {
 }
 
 #[test]
+fn reconstruct_without_a_font_measures_and_leaves_only_the_figure_out() {
+    let dir = tempfile::tempdir().unwrap();
+    let cloud = dir.path().join("cloud.xyz");
+    assert!(tgv(&["synth", "--out", cloud.to_str().unwrap(), "--random-points", "40000"]).status.success());
+    let out = dir.path().join("recon");
+    // A file that is no TrueType font: figures cannot be drawn.
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_tgv-twin"))
+        .args(["reconstruct", cloud.to_str().unwrap(), "--skip-model1", "--out", out.to_str().unwrap()])
+        .env("TGV_FONT", &cloud)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("profile.png not written"));
+    assert!(out.join("report.json").is_file() && out.join("model2.obj").is_file());
+    assert!(!out.join("profile.png").exists());
+}
+
+#[test]
 fn reconstruct_refuses_bad_clouds_and_writes_nothing() {
     let dir = tempfile::tempdir().unwrap();
     let cases: [(&str, String, &str); 4] = [

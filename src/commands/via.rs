@@ -237,8 +237,12 @@ fn write_files(r: &Reconstruction, input: &Path, dir: &Path, out: &Path) -> Resu
         }
         Err(e) => tracing::warn!("parametric.step not written: the fitted template is invalid ({e})"),
     }
-    profile_chart(r, input).write_png(&dir.join("profile.png"), (1000, 700))?;
-    files.push(out.join("profile.png"));
+    // The figure is for reading, the numbers are the measurement: without a
+    // font (or a figure) the CDs and meshes still stand.
+    match profile_chart(r, input).write_png(&dir.join("profile.png"), (1000, 700)) {
+        Ok(()) => files.push(out.join("profile.png")),
+        Err(e) => tracing::warn!("profile.png not written: {e}"),
+    }
     Ok(files)
 }
 
