@@ -2,7 +2,8 @@
 # scripts/setup as on a workstation, the release binary as the entrypoint.
 #   docker build -t tgv-twin .                                  the full tool (default target)
 #   docker build --target metrology -t tgv-twin-metrology .     without libtorch (no train/compare/run)
-FROM rust:1-bookworm AS build
+# The toolchain pinned to the one the project is built and tested with (rust-version 1.89 at least).
+FROM rust:1.95-bookworm AS build
 RUN apt-get update && apt-get install -y --no-install-recommends python3 python3-pip python3-venv \
     && rm -rf /var/lib/apt/lists/*
 WORKDIR /opt/tgv-twin
@@ -10,7 +11,7 @@ COPY . .
 # TGV_BLENDER skips Blender in the build stage: only the runtime image needs it.
 RUN TGV_BLENDER=none PYTHON=python3 scripts/setup && cargo build --locked --release
 
-FROM rust:1-bookworm AS build-metrology
+FROM rust:1.95-bookworm AS build-metrology
 WORKDIR /opt/tgv-twin
 COPY . .
 RUN TGV_BLENDER=none scripts/setup --no-rl && cargo build --locked --release --no-default-features
@@ -22,6 +23,9 @@ RUN apt-get update && apt-get install -y --no-install-recommends blender fonts-d
     && rm -rf /var/lib/apt/lists/*
 COPY scenes /opt/tgv-twin/scenes
 COPY blender_scripts /opt/tgv-twin/blender_scripts
+# Not root: a user of its own, uid 1000, owning /work (mount your files there).
+RUN useradd --create-home --uid 1000 tgv && mkdir -p /work && chown tgv:tgv /work
+USER tgv
 WORKDIR /work
 ENV TGV_BLENDER=/usr/bin/blender
 ENTRYPOINT ["tgv-twin"]
