@@ -34,6 +34,35 @@ pub const FORMAT: &str = "tgv-twin-captures/1";
 /// its scene's, or between the micrograph's and the render's aspect ratios.
 const FIELD_TOLERANCE: f64 = 0.02;
 
+/// What an alignment is measured to predict in worlds it was not aligned in
+/// (another pitch, another via), so that a report can say what to expect:
+/// KL(truth ‖ aligned) over the noise floor, the range of the medians over
+/// the held-out worlds and the worst, by `tgv-bench --only predict`
+/// (BENCHMARKS, "Prediction in worlds not aligned in": 3 targets, 1,000
+/// renders at 128 × 96 and 16 spp, 2026-12-23).
+#[derive(Debug, Clone, Copy)]
+pub struct MeasuredPrediction {
+    pub median_low: f64,
+    pub median_high: f64,
+    pub worst: f64,
+}
+
+impl MeasuredPrediction {
+    /// Aligned to one micrograph.
+    pub const ONE_VIEW: Self = Self { median_low: 19.2, median_high: 26.6, worst: 34.0 };
+    /// Aligned to two (the array, and a view where the stage shows).
+    pub const TWO_VIEWS: Self = Self { median_low: 18.8, median_high: 20.8, worst: 48.9 };
+
+    /// The line a report prints.
+    pub fn line(&self) -> String {
+        format!(
+            "in worlds it was not aligned in (another pitch or via), such an alignment renders {:.0}–{:.0} × the \
+             noise floor's KL (medians; worst {:.0} ×; tgv-bench --only predict): `tgv-twin validate` measures yours",
+            self.median_low, self.median_high, self.worst
+        )
+    }
+}
+
 /// A capture set that cannot be used, with the file and what is wrong.
 #[derive(Debug, thiserror::Error)]
 #[error("{}: {problem}", file.display())]

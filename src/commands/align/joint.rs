@@ -371,10 +371,11 @@ impl std::fmt::Display for JointReport {
         if let Some(r) = &self.recovery {
             writeln!(f, "  against the truth ({}): {}", r.target_params.display(), r.search)?;
         }
-        writeln!(
-            f,
-            "  (`tgv-twin validate --params best_params.json --captures HELD_OUT.json` scores it elsewhere)"
-        )?;
+        let expected = match self.captures.len() {
+            1 => crate::align::captures::MeasuredPrediction::ONE_VIEW,
+            _ => crate::align::captures::MeasuredPrediction::TWO_VIEWS,
+        };
+        writeln!(f, "  ({})", expected.line())?;
         write!(
             f,
             "wrote {}",

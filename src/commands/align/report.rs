@@ -251,6 +251,7 @@ impl fmt::Display for AlignReport {
                  `sensitivity --params best_params.json --profile-budget N` checks; docs/notebook, \"Profiles\")"
             )?;
         }
+        writeln!(f, "  ({})", crate::align::captures::MeasuredPrediction::ONE_VIEW.line())?;
         write!(
             f,
             "wrote {}",
