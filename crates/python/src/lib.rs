@@ -77,9 +77,15 @@ fn mesh_arrays<'py>(py: Python<'py>, mesh: &Mesh) -> PyResult<MeshArrays<'py>> {
     Ok((PyArray2::from_vec2(py, &vertices)?, faces))
 }
 
-/// (N, 3) float64 points, checked.
-fn points_of(points: PyReadonlyArray2<'_, f64>) -> PyResult<Vec<[f64; 3]>> {
-    let view = points.as_array();
+/// (N, 3) points in µm from any array-like (converted to float64 as
+/// `numpy.asarray` does), checked.
+fn points_of(points: &Bound<'_, PyAny>) -> PyResult<Vec<[f64; 3]>> {
+    let numpy = points.py().import("numpy")?;
+    let array = numpy.call_method1("asarray", (points, "float64"))?;
+    let array: PyReadonlyArray2<'_, f64> = array.extract().map_err(|_| {
+        PyValueError::new_err("points must be an (N, 3) array of x, y, z in µm; got another shape")
+    })?;
+    let view = array.as_array();
     if view.ncols() != 3 {
         return Err(PyValueError::new_err(format!(
             "points must be an (N, 3) array of x, y, z in µm; got shape {:?}",
@@ -230,7 +236,7 @@ fn options(
 #[pyo3(signature = (points, *, skip_model1 = false, bootstrap = metrology::DEFAULT_BOOTSTRAP, around = 64, segments = 45, neighbours = 48))]
 fn reconstruct(
     py: Python<'_>,
-    points: PyReadonlyArray2<'_, f64>,
+    points: &Bound<'_, PyAny>,
     skip_model1: bool,
     bootstrap: usize,
     around: usize,
@@ -253,7 +259,7 @@ fn reconstruct(
 #[pyo3(signature = (points, *, skip_model1 = true, bootstrap = 0))]
 fn reconstruct_array(
     py: Python<'_>,
-    points: PyReadonlyArray2<'_, f64>,
+    points: &Bound<'_, PyAny>,
     skip_model1: bool,
     bootstrap: usize,
 ) -> PyResult<Vec<Reconstruction>> {

@@ -60,6 +60,11 @@ def test_a_refused_cloud_raises_with_the_clis_message():
         tgv_twin.reconstruct(np.zeros((10, 3)))
     with pytest.raises(ValueError, match=r"\(N, 3\)"):
         tgv_twin.reconstruct(np.zeros((10, 2)))
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        tgv_twin.reconstruct(np.zeros(30))
+    # Any array-like of numbers is taken as float64, as numpy.asarray does.
+    with pytest.raises(tgv_twin.RefusedError, match="too few points"):
+        tgv_twin.reconstruct([[0, 0, 0]] * 10)
     with pytest.raises(tgv_twin.RefusedError, match="not finite"):
         bad = tgv_twin.synth()
         bad[5, 1] = np.nan
