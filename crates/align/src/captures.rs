@@ -171,27 +171,6 @@ impl CaptureSet {
         }
         Ok(Self { file: file.to_owned(), captures, spec: first.expect("one capture at least") })
     }
-
-    /// The set of one micrograph in one scene (what `align --target` aligns to).
-    pub fn single(micrograph: &Path, scene: &Path, mesh: Option<&Path>) -> Result<Self, CaptureError> {
-        let spec = SceneSpec::load(scene)
-            .map_err(|e| CaptureError { file: scene.to_owned(), problem: e.to_string() })?;
-        let capture = Capture {
-            name: "target".into(),
-            micrograph: micrograph.to_owned(),
-            scene: scene.to_owned(),
-            mesh: mesh.map(Path::to_owned),
-            set: Physical::new(),
-            truth: None,
-            second_exposure: None,
-        };
-        Ok(Self { file: micrograph.to_owned(), captures: vec![capture], spec })
-    }
-
-    /// The names of the captures, in order.
-    pub fn names(&self) -> Vec<&str> {
-        self.captures.iter().map(|c| c.name.as_str()).collect()
-    }
 }
 
 /// One entry's files resolved against `base` and checked; its scene.
