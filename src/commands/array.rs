@@ -98,11 +98,8 @@ pub fn reconstruct_array(
         files: names.iter().map(|n| req.out.join(n).display().to_string()).collect(),
         peak_memory_gib: crate::machine::peak_memory_gib(),
     };
-    crate::io_util::write_atomically(&dir.join(names[1]), |w| {
-        serde_json::to_writer_pretty(&mut *w, &report)?;
-        writeln!(w)
-    })
-    .with_context(|| format!("writing {}", req.out.join(names[1]).display()))?;
+    crate::io_util::write_json(&dir.join(names[1]), &report)
+        .with_context(|| format!("writing {}", req.out.join(names[1]).display()))?;
     Ok(report)
 }
 

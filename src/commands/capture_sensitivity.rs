@@ -18,7 +18,6 @@ use crate::align::identify::Identifiability;
 use crate::align::jacobian::FiniteDifferences;
 use crate::align::search::View;
 use crate::align::{Objective, Reward};
-use crate::io_util::write_atomically;
 use crate::report::figure::GroupedBars;
 use crate::twin::{self, Physical, Pin, Renderer, RendererOptions};
 
@@ -103,10 +102,7 @@ pub fn capture_sensitivity(
         figure,
         json: json.clone(),
     };
-    write_atomically(&json, |w| {
-        serde_json::to_writer_pretty(&mut *w, &report)?;
-        std::io::Write::write_all(w, b"\n")
-    })?;
+    crate::io_util::write_json(&json, &report)?;
     Ok(report)
 }
 

@@ -12,7 +12,6 @@ use serde::Serialize;
 use super::align::search;
 use crate::align::search::SearchResult;
 use crate::align::Method;
-use crate::io_util::write_atomically;
 use crate::report::figure::{BarChart, LineChart, Mark, Series};
 use crate::rl::run::{sha256_file, RunDir};
 use crate::twin::{self, Histogram, Physical, Renderer, RendererOptions};
@@ -238,9 +237,6 @@ pub fn compare(opts: &CompareOptions) -> Result<Comparison> {
     let json = opts.out.join("compare.json");
     files.push(json.clone());
     let comparison = Comparison { target: opts.target.clone(), runs, baselines, baseline_kls, files };
-    write_atomically(&json, |w| {
-        serde_json::to_writer_pretty(&mut *w, &comparison)?;
-        std::io::Write::write_all(w, b"\n")
-    })?;
+    crate::io_util::write_json(&json, &comparison)?;
     Ok(comparison)
 }

@@ -145,11 +145,7 @@ pub(super) fn write_manifest(out: &Path, id: &Identity, count: usize, blender: &
         files: files.map(|(k, v)| (k.to_string(), v.to_string())).collect(),
     };
     let path = out.join("manifest.json");
-    write_atomically(&path, |w| {
-        serde_json::to_writer_pretty(&mut *w, &manifest)?;
-        writeln!(w)
-    })
-    .with_context(|| format!("writing {}", path.display()))
+    crate::io_util::write_json(&path, &manifest).with_context(|| format!("writing {}", path.display()))
 }
 
 /// Reads `params.jsonl`: the samples whose files are all there.

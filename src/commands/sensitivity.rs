@@ -14,7 +14,6 @@ use serde::Serialize;
 use super::twin::read_params;
 use super::twin::{mesh_or_paper_via, pinned_spec, search_scene, write_pinned};
 use crate::align::Reward;
-use crate::io_util::write_atomically;
 use crate::report::figure::GroupedBars;
 use crate::twin::{self, Physical, Renderer, RendererOptions, Timeouts};
 
@@ -232,10 +231,7 @@ pub fn sensitivity(opts: &SensitivityOptions) -> Result<SensitivityReport> {
         profiles_figure,
         json: json.clone(),
     };
-    write_atomically(&json, |w| {
-        serde_json::to_writer_pretty(&mut *w, &report)?;
-        std::io::Write::write_all(w, b"\n")
-    })?;
+    crate::io_util::write_json(&json, &report)?;
     Ok(report)
 }
 

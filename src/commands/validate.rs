@@ -15,7 +15,6 @@ use super::twin::{mesh_or_paper_via, read_params, scene_at_size, strip_images};
 use crate::align::captures::{Capture, CaptureSet};
 use crate::align::search::View;
 use crate::align::{Objective, Reward};
-use crate::io_util::write_atomically;
 use crate::twin::{self, load_rgb, Histogram, Physical, RenderJob, Renderer, RendererOptions, Timeouts};
 
 /// The seeds of the prediction's render and of the truth's floor render:
@@ -104,10 +103,7 @@ pub fn validate(opts: &ValidateOptions) -> Result<Validation> {
         worst_kl_ratio,
         files,
     };
-    write_atomically(&json, |w| {
-        serde_json::to_writer_pretty(&mut *w, &report)?;
-        std::io::Write::write_all(w, b"\n")
-    })?;
+    crate::io_util::write_json(&json, &report)?;
     Ok(report)
 }
 

@@ -297,15 +297,10 @@ pub fn write_via(
         options: opts.clone(),
     };
     let json = dir.join("report.json");
-    crate::io_util::write_atomically(&json, |w| {
-        serde_json::to_writer_pretty(&mut *w, &report)?;
-        writeln!(w)
-    })
-    .with_context(|| format!("writing {}", out.join("report.json").display()))?;
+    crate::io_util::write_json(&json, &report)
+        .with_context(|| format!("writing {}", out.join("report.json").display()))?;
     Ok(report)
 }
-
-use std::io::Write as _;
 
 impl fmt::Display for ReconstructReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {

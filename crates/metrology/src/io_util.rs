@@ -35,6 +35,15 @@ pub fn write_atomically(
     result
 }
 
+/// Writes `value` to `path` as pretty JSON with a final newline, atomically
+/// ([`write_atomically`]): the one way the commands write their reports.
+pub fn write_json(path: &Path, value: &impl serde::Serialize) -> io::Result<()> {
+    write_atomically(path, |w| {
+        serde_json::to_writer_pretty(&mut *w, value)?;
+        writeln!(w)
+    })
+}
+
 /// A folder held by one process: `DIR/.lock`, locked with `flock` for as
 /// long as this value lives (the kernel releases it when the process dies,
 /// so a crash leaves no stale lock), holding the holder's pid for the message.

@@ -19,7 +19,6 @@ use crate::align::captures::{Capture, CaptureSet};
 use crate::align::journal::Journal;
 use crate::align::search::{SearchResult, Verified, View};
 use crate::align::{Method, Objective, Reward};
-use crate::io_util::write_atomically;
 use crate::report::figure::{LineChart, Mark, Series};
 use crate::twin::{self, Physical, Renderer, RendererOptions, Timeouts};
 
@@ -202,10 +201,7 @@ pub fn align_captures(opts: &JointOptions) -> Result<JointReport> {
         files,
     };
     let json = opts.out.join("align.json");
-    write_atomically(&json, |w| {
-        serde_json::to_writer_pretty(&mut *w, &report)?;
-        std::io::Write::write_all(w, b"\n")
-    })?;
+    crate::io_util::write_json(&json, &report)?;
     Ok(JointReport { files: [report.files.clone(), vec![json]].concat(), ..report })
 }
 

@@ -176,10 +176,7 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
 /// `align.json` in `out`, listed among the report's files.
 fn write_report(out: &Path, report: AlignReport) -> Result<AlignReport> {
     let json = out.join("align.json");
-    write_atomically(&json, |w| {
-        serde_json::to_writer_pretty(&mut *w, &report)?;
-        std::io::Write::write_all(w, b"\n")
-    })?;
+    crate::io_util::write_json(&json, &report)?;
     Ok(AlignReport { files: [report.files.clone(), vec![json]].concat(), ..report })
 }
 
@@ -424,10 +421,7 @@ fn unless_interrupted<T>(step: Result<T>) -> Result<Option<T>> {
 
 fn write_best_params(out: &Path, best_params: &Physical) -> Result<PathBuf> {
     let params = out.join("best_params.json");
-    write_atomically(&params, |w| {
-        serde_json::to_writer_pretty(&mut *w, best_params)?;
-        std::io::Write::write_all(w, b"\n")
-    })?;
+    crate::io_util::write_json(&params, best_params)?;
     Ok(params)
 }
 
