@@ -87,6 +87,36 @@ fn fit_circle(points: &[[f64; 2]]) -> Option<([f64; 2], f64)> {
     (r2 > 0.0).then(|| ([cx + mx, cy + my], r2.sqrt()))
 }
 
+/// The circle nearest `points` in their distances, by Gauss–Newton from
+/// `start` (Kåsa's). Kåsa's algebraic fit weighs each point by its distance
+/// and, on a partial arc (a blind wedge) with noise, pulls the centre towards
+/// the points by about σ²/r: every distance from the axis then comes out
+/// short (0.005 µm at σ = 0.3 µm with 120° unseen, −300 µm³ of volume). The
+/// geometric fit is free of that to first order for noise along the radius.
+fn geometric_circle(points: &[[f64; 2]], start: ([f64; 2], f64)) -> ([f64; 2], f64) {
+    let (mut c, mut r) = start;
+    for _ in 0..20 {
+        let rows = points.iter().map(|p| {
+            let (dx, dy) = (p[0] - c[0], p[1] - c[1]);
+            let d = dx.hypot(dy).max(1e-12);
+            ([dx / d, dy / d, 1.0], d - r, 1.0)
+        });
+        let Some([a, b, dr]) = linalg::least_squares(rows) else { break };
+        c = [c[0] + a, c[1] + b];
+        r += dr;
+        if a.hypot(b) + dr.abs() < 1e-10 {
+            break;
+        }
+    }
+    // A short arc can leave Gauss–Newton adrift: keep Kåsa's circle then.
+    let drifted = !(r > 0.0 && (c[0] - start.0[0]).hypot(c[1] - start.0[1]) < 0.1 * start.1);
+    if drifted {
+        start
+    } else {
+        (c, r)
+    }
+}
+
 /// Circle fit with outlier trimming: points whose radial residual exceeds
 /// 3.5 robust σ (and a floor) are dropped, twice.
 fn fit_circle_robust(points: &mut Vec<[f64; 2]>) -> Option<([f64; 2], f64)> {
@@ -110,7 +140,7 @@ fn fit_circle_robust(points: &mut Vec<[f64; 2]>) -> Option<([f64; 2], f64)> {
             break;
         }
     }
-    Some(fit)
+    Some(geometric_circle(points, fit))
 }
 
 /// What the axis fit found.
@@ -118,6 +148,47 @@ fn fit_circle_robust(points: &mut Vec<[f64; 2]>) -> Option<([f64; 2], f64)> {
 pub struct AxisFit {
     pub frame: ViaFrame,
     pub iterations: usize,
+    pub spread: AxisSpread,
+}
+
+/// How well the slabs' centres fix the axis: their scatter about the fitted
+/// line, per coordinate (µm), and the slabs' heights, which give the
+/// standard uncertainties of the line's offset at `mean_height` and of its
+/// slope (`offset_u`, `slope_u`).
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct AxisSpread {
+    pub centre_scatter: f64,
+    pub slabs: usize,
+    pub mean_height: f64,
+    /// √Σ(hᵢ − h̄)² over the slabs, µm.
+    pub height_spread: f64,
+}
+
+impl AxisSpread {
+    fn of(centres: &[(f64, [f64; 2])], line: &[[f64; 2]; 2]) -> Self {
+        let n = centres.len();
+        let mean_height = centres.iter().map(|c| c.0).sum::<f64>() / n as f64;
+        let squares: f64 = centres
+            .iter()
+            .map(|(h, c)| {
+                (c[0] - line[0][0] - line[0][1] * h).powi(2) + (c[1] - line[1][0] - line[1][1] * h).powi(2)
+            })
+            .sum();
+        // Two coordinates, each with two parameters fitted.
+        let centre_scatter = (squares / (2.0 * (n as f64 - 2.0).max(1.0))).sqrt();
+        let height_spread = centres.iter().map(|c| (c.0 - mean_height).powi(2)).sum::<f64>().sqrt();
+        Self { centre_scatter, slabs: n, mean_height, height_spread }
+    }
+
+    /// The standard uncertainty of the axis's offset at `mean_height`, per coordinate, µm.
+    pub fn offset_u(&self) -> f64 {
+        self.centre_scatter / (self.slabs.max(1) as f64).sqrt()
+    }
+
+    /// The standard uncertainty of the axis's slope, per coordinate.
+    pub fn slope_u(&self) -> f64 {
+        self.centre_scatter / self.height_spread.max(1e-9)
+    }
 }
 
 /// The principal direction and centroid; rejects clouds that cannot be a via.
@@ -150,6 +221,7 @@ pub fn fit_axis(all: &[V3]) -> Result<AxisFit, ReconstructError> {
     let points = &sample[..];
     let (centroid, direction) = principal_axis(points)?;
     let mut frame = ViaFrame::new(centroid, direction);
+    let mut last = AxisFit { frame, iterations: 0, spread: AxisSpread::default() };
     for iteration in 1..=8 {
         let mut heights: Vec<f64> = points.iter().map(|p| frame.to_local(*p)[2]).collect();
         let n = heights.len();
@@ -198,20 +270,21 @@ pub fn fit_axis(all: &[V3]) -> Result<AxisFit, ReconstructError> {
         let dists: Vec<f64> = centres.iter().map(|c| off(&line, c)).collect();
         let limit = (3.5 * linalg::mad_sigma(&dists, 0.0)).max(1e-9);
         let kept: Vec<(f64, [f64; 2])> = centres.iter().copied().filter(|c| off(&line, c) <= limit).collect();
-        if kept.len() >= 3 {
-            line = fit_line(&kept).unwrap_or(line);
-        }
+        let kept = if kept.len() >= 3 { kept } else { centres };
+        line = fit_line(&kept).unwrap_or(line);
+        let spread = AxisSpread::of(&kept, &line);
         // The centre line, in the current frame: (a_x + b_x h, a_y + b_y h, h).
         let p0 = frame.to_world([line[0][0], line[1][0], 0.0]);
         let dir_local = [line[0][1], line[1][1], 1.0];
         let dir = sub(frame.to_world(dir_local), frame.to_world([0.0; 3]));
         let change = line[0][1].hypot(line[1][1]) + line[0][0].hypot(line[1][0]);
         frame = ViaFrame::new(p0, dir);
+        last = AxisFit { frame, iterations: iteration, spread };
         if change < 1e-7 {
-            return Ok(AxisFit { frame, iterations: iteration });
+            return Ok(last);
         }
     }
-    Ok(AxisFit { frame, iterations: 8 })
+    Ok(last)
 }
 
 #[cfg(test)]
@@ -229,6 +302,35 @@ mod tests {
         pts.extend([[40.0, 40.0], [3.0, -2.0], [-30.0, 5.0]]);
         let (c, r) = fit_circle_robust(&mut pts).unwrap();
         assert!((c[0] - 3.0).abs() < 1e-9 && (c[1] + 2.0).abs() < 1e-9 && (r - 12.5).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_noisy_partial_arc_keeps_its_centre() {
+        // 240° of a circle, noise 0.3 µm along the radius: Kåsa's fit pulls the
+        // centre towards the points (issue 47); the geometric fit does not.
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(47);
+        let (mut kasa, mut geometric) = (0.0, 0.0);
+        let seeds = 20;
+        for _ in 0..seeds {
+            let mut pts: Vec<[f64; 2]> = (0..10_000)
+                .map(|_| {
+                    let t: f64 = rng.random_range(0.0..4.0 * std::f64::consts::PI / 3.0);
+                    // A sum of uniforms: near-normal noise of σ 0.3 µm.
+                    let e = 0.3 * ((0..12).map(|_| rng.random::<f64>()).sum::<f64>() - 6.0);
+                    [(17.0 + e) * t.cos(), (17.0 + e) * t.sin()]
+                })
+                .collect();
+            // Towards the arc's middle (at 120°) is where Kåsa's centre moves.
+            let towards = |c: [f64; 2]| {
+                c[0] * (2.0f64 * std::f64::consts::PI / 3.0).cos()
+                    + c[1] * (2.0f64 * std::f64::consts::PI / 3.0).sin()
+            };
+            kasa += towards(fit_circle(&pts).unwrap().0) / seeds as f64;
+            geometric += towards(fit_circle_robust(&mut pts).unwrap().0) / seeds as f64;
+        }
+        assert!(kasa > 0.006, "Kåsa's centre moved {kasa} µm towards the arc");
+        assert!(geometric.abs() < 0.003, "the geometric centre moved {geometric} µm (Kåsa {kasa})");
     }
 
     #[test]

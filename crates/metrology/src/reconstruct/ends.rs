@@ -258,6 +258,16 @@ impl EndCounts {
     }
 }
 
+/// The mean spacing 1/λ of `sorted`'s heights over the 5 µm above `from` (0 if none).
+fn mean_spacing(sorted: &[f64], from: f64) -> f64 {
+    let near = sorted.partition_point(|&h| h < from + 5.0) - sorted.partition_point(|&h| h < from);
+    if near > 0 {
+        5.0 / near as f64
+    } else {
+        0.0
+    }
+}
+
 /// The end's own spread is taken as the wall's noise σ (isotropic noise, the
 /// paper's clouds) unless a free spread fits better by this much in 2 ln L:
 /// a cut end, or noise along the axis.
@@ -279,8 +289,7 @@ pub fn fit_lower_end(sorted: &[f64], from: f64, guess: f64, sigma: f64, spread: 
     if sigma < MIN_SIGMA {
         // No noise: the end is at the extreme point if a ring sits there, and
         // one mean spacing 1/λ beyond it if the wall is sampled at random.
-        let near = sorted.partition_point(|&h| h < guess + 5.0) - sorted.partition_point(|&h| h < guess);
-        let spacing = if near > 0 { 5.0 / near as f64 } else { 0.0 };
+        let spacing = mean_spacing(sorted, guess);
         return EndFit { z: guess - 0.5 * spacing, ambiguity: 0.5 * spacing, spread: 0.0 };
     }
     let top = max_spread(sigma);
@@ -308,9 +317,13 @@ pub fn fit_lower_end(sorted: &[f64], from: f64, guess: f64, sigma: f64, spread: 
         }
     };
     let s = fits.ring.0;
-    let fits = if s < SHARP_BINS * width {
-        // A cut end: its z again within a few coarse bins, in bins FINE × finer.
-        let fine = width / FINE;
+    let spacing = mean_spacing(sorted, fits.ring.1);
+    let sharp = s < SHARP_BINS * width;
+    let fits = if sharp {
+        // A cut end: its z again within a few coarse bins, in bins FINE × finer,
+        // and finer than the points' spacing, lest a few neighbours in one bin
+        // read as a ring.
+        let fine = (width / FINE).min(0.1 * spacing);
         let reach = 20.0 * width;
         match EndCounts::gather(sorted, from, fits.ring.1, reach, fine, 2.0 * width) {
             Some(end) => end.fit_at(s.min(fine).max(MIN_SPREAD / FINE)),
@@ -322,6 +335,18 @@ pub fn fit_lower_end(sorted: &[f64], from: f64, guess: f64, sigma: f64, spread: 
     let ((s, ring_z, ring_nll), (_, flank_z, flank_nll)) = (fits.ring, fits.flank);
     if 2.0 * (flank_nll - ring_nll) > RING_EVIDENCE {
         return EndFit { z: ring_z, ambiguity: 0.0, spread: s };
+    }
+    if sharp && s < spacing {
+        // A cut end and no ring: the likelihood puts the end at its first
+        // point. A wall sampled at random stops on average one spacing 1/λ
+        // short of its end (the gaps are exponential; 0.003 µm of height at
+        // 250,000 points), a grid of rows from the end stops at it: as
+        // without noise, the middle, and half a spacing is the ambiguity.
+        let first = sorted[sorted.partition_point(|&h| h < flank_z - 3.0 * (s + spacing))..]
+            .first()
+            .copied()
+            .unwrap_or(flank_z);
+        return EndFit { z: first - 0.5 * spacing, ambiguity: 0.5 * spacing, spread: s };
     }
     // The counts cannot tell: the middle of the two, half their distance apart.
     EndFit { z: 0.5 * (ring_z + flank_z), ambiguity: 0.5 * (ring_z - flank_z).abs(), spread: s }
@@ -421,6 +446,32 @@ mod tests {
                 assert!((fit.spread / spread - 1.0).abs() < 0.25, "spread {spread}, seed {seed}: {fit:?}");
             }
         }
+    }
+
+    #[test]
+    fn a_cut_end_sampled_at_random_lies_within_its_ambiguity() {
+        // A wall sampled at random stops on average 1/λ short of its end; the
+        // fit's first point alone put clean clouds' heights 0.005 µm short,
+        // twice their U (issue 47).
+        use rand::Rng;
+        let lambda = 700.0;
+        let seeds = 24;
+        let mut mean = 0.0;
+        for seed in 0..seeds {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let mut hs: Vec<f64> =
+                (0..(lambda * 40.0) as usize).map(|_| rng.random_range(0.0..40.0)).collect();
+            hs.sort_unstable_by(f64::total_cmp);
+            let fit = fit_lower_end(&hs, f64::NEG_INFINITY, hs[0], 0.3, None);
+            assert!((fit.ambiguity * lambda - 0.5).abs() < 0.1, "seed {seed}: {fit:?}");
+            mean += fit.z / seeds as f64;
+        }
+        // Half a spacing off on average, as much as its ambiguity.
+        assert!(
+            (mean * lambda - 0.5).abs() < 0.3,
+            "the end is {mean} µm off on average (1/λ = {})",
+            1.0 / lambda
+        );
     }
 
     #[test]

@@ -7,6 +7,12 @@
 //! neighbours' radii, each first moved to the vertex's height along the dense
 //! profile's slope: it neither copies one point's noise nor, at the Z-locked
 //! ends where neighbours are one-sided, picks up the flank's slope.
+//!
+//! The neighbours are the nearest in angle and height, not in space: the
+//! search runs on the points projected onto the ring's cylinder. A ball in
+//! space would prefer points inside the radius (per unit area, points at
+//! radius ρ thin out as 1/ρ) and those near the guessed radius, and so move
+//! every vertex inward by a share of σ²/2r under noise along the radius.
 
 use std::f64::consts::TAU;
 use std::num::NonZero;
@@ -45,6 +51,14 @@ pub struct Model2 {
     pub ring_z: Vec<f64>,
     /// Rings in a gap of the cloud, whose radii are the fitted profile's.
     pub bridged: Vec<usize>,
+    /// The standard error of each ring's mean radius from its neighbours'
+    /// spread, µm (0 for a bridged ring).
+    pub ring_se: Vec<f64>,
+    /// The mean direction from the axis (x, y) of the points each ring took:
+    /// about 0 for a ring seen all round; towards the seen side where a
+    /// wedge is blind, so that a shift d of the axis moves its mean radius by
+    /// −direction · d (0 for a bridged ring).
+    pub ring_direction: Vec<[f64; 2]>,
 }
 
 impl Model2 {
@@ -75,15 +89,56 @@ impl Model2 {
             .sum()
     }
 
+    /// ∂V/∂r̄_k, µm²: how ring k's mean radius moves [`Model2::volume`], 2π r_k
+    /// times the ring's share of the height (half a spacing at an end).
+    pub fn volume_per_radius(&self, k: usize) -> f64 {
+        let z = &self.ring_z;
+        let below = if k > 0 { z[k] - z[k - 1] } else { 0.0 };
+        let above = if k + 1 < z.len() { z[k + 1] - z[k] } else { 0.0 };
+        std::f64::consts::PI * self.ring_diameter(k) * 0.5 * (below + above)
+    }
+
+    /// The standard uncertainty of [`Model2::volume`] from the rings' own
+    /// spread, µm³: the rings are independent of each other.
+    pub fn vertex_volume_uncertainty(&self) -> f64 {
+        (0..self.ring_z.len())
+            .map(|k| (self.volume_per_radius(k) * self.ring_se[k]).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    }
+
+    /// How an error of the axis moves the volume: (∂V/∂a, ∂V/∂b) per
+    /// coordinate for an axis off by a + b (z − `mean_height`), µm² and µm³.
+    pub fn volume_axis_sensitivity(&self, mean_height: f64) -> [[f64; 2]; 2] {
+        let mut g = [[0.0; 2]; 2];
+        for k in 0..self.ring_z.len() {
+            let weight = self.volume_per_radius(k);
+            for (c, direction) in self.ring_direction[k].iter().enumerate() {
+                g[0][c] -= weight * direction;
+                g[1][c] -= weight * direction * (self.ring_z[k] - mean_height);
+            }
+        }
+        g
+    }
+
     /// The volume the straight segments between rings miss (or add) where
     /// the profile curves: the dense profile's volume less that of the same
     /// profile sampled at the rings' heights (+0.03 % for the paper's via).
+    ///
+    /// The profile is smoothed first (`profile_fit::smoothed`): sampled at
+    /// the rings, each 0.5 µm bin's noise would enter the volume unaveraged,
+    /// ±100 µm³ at σ = 0.3 µm, more than the curvature it corrects.
     pub fn between_rings_volume(&self, bins: &[ProfileBin], lock: &ZLock) -> f64 {
+        let smooth = profile_fit::smoothed(bins, SMOOTHING_REACH);
         let at_rings: Vec<(f64, f64)> =
-            self.ring_z.iter().map(|&z| (z - lock.z_min, guess_radius(bins, lock, z))).collect();
-        profile_fit::profile_volume(bins, lock) - profile_fit::frustum_volume(&at_rings)
+            self.ring_z.iter().map(|&z| (z - lock.z_min, guess_radius(&smooth, lock, z))).collect();
+        profile_fit::profile_volume(&smooth, lock) - profile_fit::frustum_volume(&at_rings)
     }
 }
+
+/// The curvature between rings is read from the profile smoothed over this
+/// reach, µm: a tenth of the paper's ring spacing to each side.
+const SMOOTHING_REACH: f64 = 5.0;
 
 /// The radius at height `z` by linear interpolation of the profile bins (z in the frame).
 fn guess_radius(bins: &[ProfileBin], lock: &ZLock, z: f64) -> f64 {
@@ -103,19 +158,43 @@ fn guess_radius(bins: &[ProfileBin], lock: &ZLock, z: f64) -> f64 {
 /// height z along the profile's local `slope`, then a trimmed mean. The slope
 /// comes from the dense profile, not from the few neighbours, whose heights
 /// carry the noise (a local regression would flatten it, and bias the Z-locked
-/// end rings, whose neighbours all lie on one side).
-fn vertex_radius(neighbours: &[(f64, f64)], z: f64, slope: f64, scratch: &mut Vec<f64>) -> f64 {
+/// end rings, whose neighbours all lie on one side). Also returns the kept
+/// radii's variance about that mean (0 with fewer than two kept).
+fn vertex_radius(neighbours: &[(f64, f64)], z: f64, slope: f64, scratch: &mut Vec<f64>) -> (f64, f64) {
     scratch.clear();
     scratch.extend(neighbours.iter().map(|&(h, rho)| rho - slope * (h - z)));
     let med = linalg::median(scratch);
     let limit = (3.5 * linalg::mad_sigma(scratch, med)).max(1e-9);
-    let (sum, count) =
-        scratch.iter().filter(|r| (*r - med).abs() <= limit).fold((0.0, 0usize), |(s, c), r| (s + r, c + 1));
+    let kept = || scratch.iter().filter(|r| (*r - med).abs() <= limit);
+    let (sum, count) = kept().fold((0.0, 0usize), |(s, c), r| (s + r, c + 1));
     if count == 0 {
-        med
-    } else {
-        sum / count as f64
+        return (med, 0.0);
     }
+    let mean = sum / count as f64;
+    let variance =
+        if count > 1 { kept().map(|r| (r - mean).powi(2)).sum::<f64>() / (count - 1) as f64 } else { 0.0 };
+    (mean, variance)
+}
+
+/// One ring's vertex radii, the standard error of their mean radius, and
+/// the mean direction from the axis of the points they took.
+struct Ring {
+    radii: Vec<f64>,
+    se: f64,
+    direction: [f64; 2],
+}
+
+/// The standard error of a ring's mean radius: the ring's mean is a weighted
+/// mean of its neighbours' radii, a point counted once per vertex that takes
+/// it (neighbourhoods overlap around the ring), so its variance is the
+/// points' variance `variance` times Σ wᵢ², wᵢ = (uses of i) / (all uses).
+/// Rings lie further apart than a neighbourhood reaches, so rings are
+/// independent of each other.
+fn ring_standard_error(uses: &mut [u32], variance: f64) -> f64 {
+    uses.sort_unstable();
+    let total = uses.len() as f64;
+    let sum_w2: f64 = uses.chunk_by(|a, b| a == b).map(|run| (run.len() as f64 / total).powi(2)).sum();
+    (variance * sum_w2).sqrt()
 }
 
 /// The points that can be some vertex's neighbours, per ring: those within
@@ -147,10 +226,18 @@ fn ring_bands(
     bands
 }
 
-/// A k-d tree over `band` (f32: the tree only selects neighbours, whose radii
-/// are then taken from `local` in f64).
-fn band_tree(local: &[V3], band: &[u32]) -> Result<ImmutableKdTree<f32, 3>, ReconstructError> {
-    let points: Vec<[f32; 3]> = band.iter().map(|&i| local[i as usize].map(|c| c as f32)).collect();
+/// A k-d tree over `band` projected onto the cylinder of radius `radius`, so
+/// that distances are in angle and height only (f32: the tree only selects
+/// neighbours, whose radii are then taken from `local` in f64).
+fn band_tree(local: &[V3], band: &[u32], radius: f64) -> Result<ImmutableKdTree<f32, 3>, ReconstructError> {
+    let points: Vec<[f32; 3]> = band
+        .iter()
+        .map(|&i| {
+            let p = local[i as usize];
+            let scale = radius / p[0].hypot(p[1]).max(1e-12);
+            [(p[0] * scale) as f32, (p[1] * scale) as f32, p[2] as f32]
+        })
+        .collect();
     ImmutableKdTree::new_from_slice(&points)
         .map_err(|e| ReconstructError::Degenerate(format!("k-d tree: {e:?}")))
 }
@@ -200,6 +287,8 @@ struct RingFit<'a> {
     slopes: Vec<f64>,
     angles: Vec<f64>,
     k: NonZero<usize>,
+    /// The wall's noise σ, µm.
+    sigma: f64,
 }
 
 impl<'a> RingFit<'a> {
@@ -221,7 +310,7 @@ impl<'a> RingFit<'a> {
             ring_z.iter().map(|&z| profile_fit::profile_slope(bins, lock, sigma, z - lock.z_min)).collect();
         let angles = (0..opts.around).map(|j| TAU * j as f64 / opts.around as f64).collect();
         let k = NonZero::new(opts.neighbours).expect("checked ≥ 1");
-        Ok(Self { local, bins, lock, ring_z, slopes, angles, k })
+        Ok(Self { local, bins, lock, ring_z, slopes, angles, k, sigma })
     }
 
     /// The points that can be each ring's vertices' neighbours (see `ring_bands`).
@@ -238,34 +327,48 @@ impl<'a> RingFit<'a> {
         }
     }
 
-    /// Ring `ring`'s vertex radii from the tree over `band`.
-    fn ring(&self, ring: usize, tree: &ImmutableKdTree<f32, 3>, band: &[u32]) -> Vec<f64> {
+    /// The radius of the cylinder that ring `ring`'s neighbours are sought
+    /// on: the dense profile's there.
+    fn search_radius(&self, ring: usize) -> f64 {
+        guess_radius(self.bins, self.lock, self.ring_z[ring])
+    }
+
+    /// Ring `ring`'s vertex radii from the tree over `band`, projected onto
+    /// the cylinder of radius `r`.
+    fn ring(&self, ring: usize, tree: &ImmutableKdTree<f32, 3>, band: &[u32], r: f64) -> Ring {
         let z = self.ring_z[ring];
-        let r = guess_radius(self.bins, self.lock, z);
         let (mut neighbours, mut scratch) =
             (Vec::with_capacity(self.k.get()), Vec::with_capacity(self.k.get()));
-        self.angles
+        let mut uses = Vec::with_capacity(self.k.get() * self.angles.len());
+        let (mut variance, mut direction) = (0.0, [0.0; 2]);
+        let radii = self
+            .angles
             .iter()
             .map(|t| {
                 let query = [(r * t.cos()) as f32, (r * t.sin()) as f32, z as f32];
                 neighbours.clear();
-                neighbours.extend(
-                    tree.query(&query).nearest_n::<SquaredEuclidean<f32>>(self.k).execute().iter().map(
-                        |hit| {
-                            let p = self.local[band[hit.item as usize] as usize];
-                            (p[2], p[0].hypot(p[1]))
-                        },
-                    ),
-                );
-                vertex_radius(&neighbours, z, self.slopes[ring], &mut scratch)
+                for hit in tree.query(&query).nearest_n::<SquaredEuclidean<f32>>(self.k).execute() {
+                    let p = self.local[band[hit.item as usize] as usize];
+                    let rho = p[0].hypot(p[1]);
+                    neighbours.push((p[2], rho));
+                    uses.push(hit.item);
+                    direction = [direction[0] + p[0] / rho.max(1e-12), direction[1] + p[1] / rho.max(1e-12)];
+                }
+                let (radius, spread) = vertex_radius(&neighbours, z, self.slopes[ring], &mut scratch);
+                variance += spread / self.angles.len() as f64;
+                // As the profile's bins are: half of what noise around the axis adds, off.
+                profile_fit::unblurred_radius(radius, self.sigma)
             })
-            .collect()
+            .collect();
+        let count = uses.len().max(1) as f64;
+        Ring { radii, se: ring_standard_error(&mut uses, variance), direction: direction.map(|d| d / count) }
     }
 
     /// Ring `ring`'s vertex radii, with its own tree when bands are per ring.
-    fn ring_alone(&self, ring: usize, bands: &[Vec<u32>]) -> Result<Vec<f64>, ReconstructError> {
+    fn ring_alone(&self, ring: usize, bands: &[Vec<u32>]) -> Result<Ring, ReconstructError> {
         let band = if bands.len() == self.ring_z.len() { &bands[ring] } else { &bands[0] };
-        Ok(self.ring(ring, &band_tree(self.local, band)?, band))
+        let r = self.search_radius(ring);
+        Ok(self.ring(ring, &band_tree(self.local, band, r)?, band, r))
     }
 }
 
@@ -282,7 +385,7 @@ pub fn end_ring_diameters(
 ) -> Result<(f64, f64), ReconstructError> {
     let fit = RingFit::new(local, bins, lock, sigma, opts)?;
     let bands = fit.checked(fit.all_bands(cloud_points), &[0, opts.segments])?;
-    let diameter = |radii: Vec<f64>| 2.0 * radii.iter().sum::<f64>() / radii.len() as f64;
+    let diameter = |ring: Ring| 2.0 * ring.radii.iter().sum::<f64>() / ring.radii.len() as f64;
     Ok((diameter(fit.ring_alone(0, &bands)?), diameter(fit.ring_alone(opts.segments, &bands)?)))
 }
 
@@ -310,8 +413,13 @@ pub fn fit(
     // refused below if they lack points all the same.
     let fitted: Vec<usize> = (0..rings).filter(|k| !bridged.contains(k)).collect();
     let bands = fit.checked(all_bands, &fitted)?;
-    let bridge_ring = |k: usize| vec![bridge(fit.ring_z[k] - lock.z_min); fit.angles.len()];
-    let mut radii: Vec<Vec<f64>> = if bands.len() == rings {
+    // A bridged ring's radii are the template's: its spread is the template fit's, not counted here.
+    let bridge_ring = |k: usize| Ring {
+        radii: vec![bridge(fit.ring_z[k] - lock.z_min); fit.angles.len()],
+        se: 0.0,
+        direction: [0.0; 2],
+    };
+    let fitted_rings: Vec<Ring> = if bands.len() == rings {
         // Small trees, one per ring, built and queried on all cores.
         let ring_ids: Vec<usize> = (0..rings).collect();
         crate::parallel::map(&ring_ids, |&ring| {
@@ -324,14 +432,38 @@ pub fn fit(
         .into_iter()
         .collect::<Result<_, ReconstructError>>()?
     } else {
-        let tree = band_tree(local, &bands[0])?;
-        (0..rings).map(|ring| fit.ring(ring, &tree, &bands[0])).collect()
+        // One tree for all rings, on the mean radius's cylinder.
+        let r = bins.iter().map(|b| b.rho).sum::<f64>() / bins.len() as f64;
+        let tree = band_tree(local, &bands[0], r)?;
+        (0..rings).map(|ring| fit.ring(ring, &tree, &bands[0], r)).collect()
     };
+    let ring_se = fitted_rings.iter().map(|r| r.se).collect();
+    let ring_direction = fitted_rings.iter().map(|r| r.direction).collect();
+    let mut radii: Vec<Vec<f64>> = fitted_rings.into_iter().map(|r| r.radii).collect();
     smooth(&mut radii, opts.smooth_iterations);
     let rings: Vec<Vec<V3>> = radii
         .iter()
         .zip(&fit.ring_z)
         .map(|(ring, &z)| ring.iter().zip(&fit.angles).map(|(r, t)| [r * t.cos(), r * t.sin(), z]).collect())
         .collect();
-    Ok(Model2 { mesh: Mesh::capped_tube(&rings), radii, ring_z: fit.ring_z, bridged })
+    Ok(Model2 {
+        mesh: Mesh::capped_tube(&rings),
+        radii,
+        ring_z: fit.ring_z,
+        bridged,
+        ring_se,
+        ring_direction,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_point_two_vertices_share_weighs_twice() {
+        // Points 1 and 2 each once, point 7 twice: weights ¼, ¼, ½.
+        let se = ring_standard_error(&mut [7, 1, 7, 2], 4.0);
+        assert!((se - (4.0f64 * (1.0 / 16.0 + 1.0 / 16.0 + 0.25)).sqrt()).abs() < 1e-12, "{se}");
+    }
 }

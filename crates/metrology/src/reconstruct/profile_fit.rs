@@ -283,6 +283,25 @@ pub fn profile_bins(points: &[Cylindrical], lock: &ZLock, width: f64, sigma: f64
         .collect()
 }
 
+/// `bins` with each radius replaced by a straight line's through the bins
+/// within `reach` of it (weighted by their counts), at its height: the noise
+/// averages out, a slope stays unbiased at the ends, and a curvature r'' moves
+/// a radius by only r''·reach²/6.
+pub fn smoothed(bins: &[ProfileBin], reach: f64) -> Vec<ProfileBin> {
+    let mut from = 0;
+    bins.iter()
+        .map(|bin| {
+            while bins[from].z < bin.z - reach {
+                from += 1;
+            }
+            let window = bins[from..].iter().take_while(|b| b.z <= bin.z + reach);
+            let rows = window.map(|b| ([1.0, b.z - bin.z], b.rho, b.count as f64));
+            let rho = linalg::least_squares(rows).map_or(bin.rho, |[at, _]| at);
+            ProfileBin { rho, ..*bin }
+        })
+        .collect()
+}
+
 /// π ∫ r² dz along `nodes` (z, r), sorted by z, as frustums between them.
 pub fn frustum_volume(nodes: &[(f64, f64)]) -> f64 {
     let third_pi = std::f64::consts::PI / 3.0;

@@ -22,7 +22,7 @@
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 
-use super::axis::Cylindrical;
+use super::axis::{AxisSpread, Cylindrical};
 use super::linalg::V3;
 use super::model2::{self, Model2Options};
 use super::profile_fit::{self, ProfileBin, ZLock};
@@ -258,6 +258,66 @@ pub(super) struct BudgetInputs<'a> {
     pub cds: &'a CriticalDimensions,
     /// The waist (z, r) found with the hinge's window halved.
     pub narrow_waist: (f64, f64),
+    /// Model 2's volume's standard uncertainty from its rings' own spread, µm³.
+    pub vertex_volume: f64,
+    /// What bridging a gap with the template may miss (`bridged_gap`).
+    pub bridge: BridgedGap,
+    /// How well the slabs fixed the axis, and Model 2 that an axis error moves.
+    pub axis: AxisSpread,
+    pub model2: &'a model2::Model2,
+}
+
+/// The rings bridged across a gap take the template's radius; how far off it
+/// may be there is read where it can be checked: the template's mean misfit
+/// to the profile over windows as long as the gap, beside it.
+#[derive(Debug, Clone, Copy, Default)]
+pub(super) struct BridgedGap {
+    pub rings: usize,
+    /// The largest mean misfit of those windows, µm.
+    pub misfit: f64,
+    /// The volume's standard uncertainty, µm³: the misfit over the bridged
+    /// rings' share of the wall, all moved together.
+    pub volume: f64,
+}
+
+/// Windows checked on each side of a gap.
+const BRIDGE_WINDOWS: usize = 3;
+
+impl BridgedGap {
+    /// The gap of `model2`'s bridged rings, checked against `bins` (heights
+    /// above the bottom end) and the `template`'s radius at such a height.
+    pub fn of(
+        model2: &model2::Model2,
+        bins: &[ProfileBin],
+        lock: &ZLock,
+        template: &dyn Fn(f64) -> f64,
+    ) -> Self {
+        let (Some(&first), Some(&last)) = (model2.bridged.first(), model2.bridged.last()) else {
+            return Self::default();
+        };
+        let z = |k: usize| model2.ring_z[k] - lock.z_min;
+        let spacing = lock.height / (model2.ring_z.len() - 1) as f64;
+        let (from, to) = (z(first) - 0.5 * spacing, z(last) + 0.5 * spacing);
+        let length = to - from;
+        let misfit_over = |a: f64, b: f64| {
+            let inside: Vec<f64> = bins
+                .iter()
+                .filter(|bin| (a..b).contains(&bin.z))
+                .map(|bin| bin.rho - template(bin.z))
+                .collect();
+            (inside.len() >= 4).then(|| (inside.iter().sum::<f64>() / inside.len() as f64).abs())
+        };
+        let windows = (1..=BRIDGE_WINDOWS).flat_map(|j| {
+            let j = j as f64;
+            [(from - j * length, from - (j - 1.0) * length), (to + (j - 1.0) * length, to + j * length)]
+        });
+        let misfit = windows
+            .filter(|(a, b)| *a >= 0.0 && *b <= lock.height)
+            .filter_map(|(a, b)| misfit_over(a, b))
+            .fold(0.0, f64::max);
+        let volume = model2.bridged.iter().map(|&k| model2.volume_per_radius(k) * misfit).sum();
+        Self { rings: model2.bridged.len(), misfit, volume }
+    }
 }
 
 impl StandardUncertainty {
@@ -282,18 +342,28 @@ impl StandardUncertainty {
 pub(super) fn summarise(replicates: &[CriticalDimensions], inputs: &BudgetInputs) -> Uncertainty {
     let budget = vec![
         point_noise(replicates),
+        BudgetTerm {
+            name: "Model 2's vertices",
+            kind: TermKind::A,
+            u: StandardUncertainty { volume: inputs.vertex_volume, ..Default::default() },
+            how: "each ring's mean radius from its neighbours' spread (the bootstrap moves the volume with the profile only)"
+                .into(),
+        },
+        BudgetTerm {
+            name: "bridged gap",
+            kind: TermKind::B,
+            u: StandardUncertainty { volume: inputs.bridge.volume, ..Default::default() },
+            how: format!(
+                "{} rings across a gap take the template's radius: its largest mean misfit, {:.4} µm, over windows as long beside it",
+                inputs.bridge.rings, inputs.bridge.misfit
+            ),
+        },
         method_resolution(inputs.area),
         end_model(inputs.lock, inputs.ends),
         end_blur(inputs.lock, inputs.ends, inputs.sigma),
         noise_around_axis(inputs.cds, inputs.sigma, inputs.lock.height),
         waist_model(inputs.cds, inputs.narrow_waist),
-        BudgetTerm {
-            name: "axis and tilt",
-            kind: TermKind::Assumption,
-            u: StandardUncertainty::default(),
-            how: "held as fitted: at these point counts the axis is known to thousandths of a degree, which moves no CD"
-                .into(),
-        },
+        axis_and_tilt(inputs.model2, &inputs.axis),
     ];
     let u = budget.iter().fold(StandardUncertainty::default(), |u, term| u.map2(term.u, f64::hypot));
     let k = COVERAGE_FACTOR;
@@ -394,6 +464,29 @@ fn noise_around_axis(cds: &CriticalDimensions, sigma: f64, height: f64) -> Budge
             ..Default::default()
         },
         how: format!("noise σ = {sigma:.3} µm from along the radius to isotropic: half of σ²/2r taken off, the rest rectangular"),
+    }
+}
+
+/// An axis off by d moves a mean distance by −direction · d, where direction
+/// is the mean direction of the points it rests on: nothing for a ring seen
+/// all round, to first order where a wedge is blind. The axis's offset and
+/// slope are known from the slabs' centres (`AxisSpread`).
+fn axis_and_tilt(model2: &model2::Model2, axis: &AxisSpread) -> BudgetTerm {
+    let (ua, ub) = (axis.offset_u(), axis.slope_u());
+    let g = model2.volume_axis_sensitivity(axis.mean_height);
+    let volume = (0..2).map(|c| (g[0][c] * ua).powi(2) + (g[1][c] * ub).powi(2)).sum::<f64>().sqrt();
+    let end = |k: usize| {
+        let [x, y] = model2.ring_direction[k];
+        2.0 * x.hypot(y) * ua.hypot((model2.ring_z[k] - axis.mean_height) * ub)
+    };
+    BudgetTerm {
+        name: "axis and tilt",
+        kind: TermKind::A,
+        u: StandardUncertainty { d_bottom: end(0), d_top: end(model2.ring_z.len() - 1), volume, ..Default::default() },
+        how: format!(
+            "the axis from {} slabs' centres (scatter {:.4} µm): offset ±{:.5} µm, slope ±{:.2e}, through each ring's mean direction",
+            axis.slabs, axis.centre_scatter, ua, ub
+        ),
     }
 }
 
