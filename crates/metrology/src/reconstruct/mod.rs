@@ -531,7 +531,6 @@ pub fn reconstruct_with_normals(
                     sigma: noise_sigma,
                     cds: &r.model2_cds,
                     narrow_waist,
-                    vertex_volume: r.model2.vertex_volume_uncertainty(),
                     bridge: uncertainty::BridgedGap::of(&r.model2, &bins, &lock, &bridge),
                     axis: fit.spread,
                     model2: &r.model2,

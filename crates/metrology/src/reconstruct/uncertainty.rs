@@ -9,9 +9,9 @@
 //! bin's mean height and radius are drawn from their own standard errors (the
 //! bootstrap's distribution of a mean of hundreds of points). The replicate's
 //! volume is Model 2's volume moved by the change in the binned profile's
-//! volume, so that the 44 inner rings need no refit. The axis and the inlier
-//! mask stay as fitted: at these point counts the tilt is known to thousandths
-//! of a degree, which moves no CD.
+//! volume, so that the 44 inner rings need no refit (their own noise is the
+//! "Model 2's vertices" term). The axis and the inlier mask stay as fitted;
+//! the axis's own uncertainty is the "axis and tilt" term.
 //!
 //! Without noise the bootstrap sees almost no spread, yet the method is not
 //! exact: each u is at least `RESOLUTION` (a surface known to it everywhere,
@@ -258,8 +258,6 @@ pub(super) struct BudgetInputs<'a> {
     pub cds: &'a CriticalDimensions,
     /// The waist (z, r) found with the hinge's window halved.
     pub narrow_waist: (f64, f64),
-    /// Model 2's volume's standard uncertainty from its rings' own spread, µm³.
-    pub vertex_volume: f64,
     /// What bridging a gap with the template may miss (`bridged_gap`).
     pub bridge: BridgedGap,
     /// How well the slabs fixed the axis, and Model 2 that an axis error moves.
@@ -345,7 +343,7 @@ pub(super) fn summarise(replicates: &[CriticalDimensions], inputs: &BudgetInputs
         BudgetTerm {
             name: "Model 2's vertices",
             kind: TermKind::A,
-            u: StandardUncertainty { volume: inputs.vertex_volume, ..Default::default() },
+            u: StandardUncertainty { volume: inputs.model2.vertex_volume_uncertainty(), ..Default::default() },
             how: "each ring's mean radius from its neighbours' spread (the bootstrap moves the volume with the profile only)"
                 .into(),
         },
