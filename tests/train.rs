@@ -112,6 +112,42 @@ fn a_short_real_training_run_lowers_the_kl_and_resumes() {
     let csv = std::fs::read_to_string(run.join("progress.csv")).unwrap();
     assert!(csv.starts_with("stage,time/total_timesteps,train/learning_rate,"), "{csv}");
     assert_eq!(csv.lines().count(), m.len() + 1);
+
+    // A stage that refines the best so far: its episodes start there (its
+    // first render is the best's own, the same scene and seed), its policy
+    // narrower, its rate annealed over the stage.
+    let best: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("best.json")).unwrap()).unwrap();
+    let best_kl = best["kl"].as_f64().unwrap();
+    let start = p(&run.join("best_params.json"));
+    let o = tgv(&[
+        "train",
+        "--resume",
+        &run_s,
+        "--start-params",
+        &start,
+        "--std",
+        "0.05",
+        "--lr",
+        "3e-3",
+        "--lr-schedule",
+        "linear",
+        "--steps",
+        "64",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let summary: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!((summary["initial_kl"].as_f64().unwrap() - best_kl).abs() < 1e-12, "{summary} against {best_kl}");
+    assert!(summary["best_kl"].as_f64().unwrap() <= best_kl);
+    let m = metrics(&run);
+    let (first, last) = (&m[m.len() - 2], &m[m.len() - 1]);
+    assert_eq!(last["stage"], "stage 3");
+    assert!(first["train/std"].as_f64().unwrap() < 0.06, "{first}");
+    assert_eq!(first["train/learning_rate"], 3e-3);
+    assert_eq!(last["train/learning_rate"], 1.5e-3);
+    let o = tgv(&["train", "--resume", &run_s, "--std", "0", "--steps", "8"]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--std must be positive"));
 }
 
 #[test]

@@ -5,7 +5,7 @@ use std::path::Path;
 
 use clap::Args;
 use tgv_twin::commands;
-use tgv_twin::rl::PpoConfig;
+use tgv_twin::rl::{LrSchedule, PpoConfig};
 
 /// PPO hyperparameters of a new run: a resumed run keeps its checkpoint's,
 /// so with `--resume` `--ppo` and `--seed` are refused (rather than ignored);
@@ -18,9 +18,20 @@ pub struct PpoArgs {
     /// Adam's learning rate, over --ppo's (a resumed run keeps its own unless given).
     #[arg(long = "lr", alias = "learning-rate")]
     pub lr: Option<f64>,
+    /// How the rate changes over this stage: constant, or linear to 0 (a resumed run keeps its own unless given).
+    #[arg(long, value_parser = parse_schedule)]
+    pub lr_schedule: Option<LrSchedule>,
     /// Seeds the weights, the action noise and the minibatch order, over --ppo's (default 0).
     #[arg(long, conflicts_with = "resume")]
     seed: Option<u64>,
+}
+
+fn parse_schedule(s: &str) -> Result<LrSchedule, String> {
+    match s {
+        "constant" => Ok(LrSchedule::Constant),
+        "linear" => Ok(LrSchedule::Linear),
+        other => Err(format!("'{other}': give constant or linear")),
+    }
 }
 
 /// `sb3`, `twin`, or a file: a JSON object of [`PpoConfig`]'s keys (SB3's
@@ -37,6 +48,7 @@ impl From<PpoArgs> for PpoConfig {
     fn from(a: PpoArgs) -> Self {
         Self {
             learning_rate: a.lr.unwrap_or(a.ppo.learning_rate),
+            lr_schedule: a.lr_schedule.unwrap_or(a.ppo.lr_schedule),
             seed: a.seed.unwrap_or(a.ppo.seed),
             ..a.ppo
         }

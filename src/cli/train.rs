@@ -4,8 +4,17 @@
 use std::path::PathBuf;
 
 use clap::Args;
-use tgv_twin::commands::{self, Restage};
+use tgv_twin::commands::{self, PipelineOptions, Restage};
 use tgv_twin::rl::run::Conditioning;
+use tgv_twin::rl::RewardScale;
+
+fn parse_reward_scale(s: &str) -> Result<RewardScale, String> {
+    match s {
+        "linear" => Ok(RewardScale::Linear),
+        "log" => Ok(RewardScale::Log),
+        other => Err(format!("'{other}': give linear or log")),
+    }
+}
 
 use super::backend::BackendArgs;
 use super::ppo::PpoArgs;
@@ -38,6 +47,16 @@ pub struct TrainArgs {
     /// PPO's settings stay the run's: of PPO's flags only --lr may be given.
     #[arg(long)]
     resume: Option<PathBuf>,
+    /// Parameters (JSON) where this stage's episodes start, the policy's mean
+    /// centred there (default: the scene's defaults); stage 2 of `run` starts at stage 1's best.
+    #[arg(long, conflicts_with = "conditioned")]
+    start_params: Option<PathBuf>,
+    /// A new run's reward: linear (−KL, the paper's) or log (−ln KL: every halving counts the same).
+    #[arg(long, value_parser = parse_reward_scale, conflicts_with_all = ["resume", "conditioned"])]
+    reward_scale: Option<RewardScale>,
+    /// The policy's standard deviation from this stage's start, every parameter (default: as the run left it).
+    #[arg(long)]
+    std: Option<f64>,
     /// Environment steps (renders) to train for (default 10,000; a new --conditioned run that clones: 0).
     #[arg(long)]
     steps: Option<u64>,
@@ -106,10 +125,13 @@ impl From<TrainArgs> for commands::TrainOptions {
             target_params: a.target_params,
             out: a.out,
             resume: a.resume,
+            start_params: a.start_params,
             // Set below, once the stage's cloning is known.
             steps: 0,
             workers: a.workers,
             learning_rate: a.ppo.lr,
+            lr_schedule: a.ppo.lr_schedule,
+            std: a.std,
             ppo: a.ppo.into(),
             episode_length: a.episode_length,
             samples: a.samples,
@@ -117,6 +139,7 @@ impl From<TrainArgs> for commands::TrainOptions {
             stage: a.stage,
             timeouts: a.backend.timeouts(),
             reward: a.objective.reward,
+            reward_scale: a.reward_scale,
             mask: a.objective.mask,
             conditioned: a.conditioned.then_some(Conditioning {
                 bank: a.bank.unwrap_or(defaults.bank),
@@ -182,27 +205,27 @@ pub struct RunArgs {
     /// method's parameter errors.
     #[arg(long, conflicts_with = "target")]
     target_params: Option<PathBuf>,
-    #[arg(long, default_value_t = 768)]
+    #[arg(long, default_value_t = PipelineOptions::default().steps_stage1)]
     steps_stage1: u64,
-    #[arg(long, default_value_t = 512)]
+    #[arg(long, default_value_t = PipelineOptions::default().steps_stage2)]
     steps_stage2: u64,
     /// Adam's learning rate in stage 2 (the paper anneals it to 1e-4).
-    #[arg(long, default_value_t = 1e-4)]
+    #[arg(long, default_value_t = PipelineOptions::default().lr_stage2)]
     lr_stage2: f64,
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = PipelineOptions::default().workers)]
     workers: usize,
     /// Training render size WxH (0x0: the scene's own).
     #[arg(long, default_value = "128x96", value_parser = parse_resolution)]
     resolution: [u32; 2],
     /// Samples per pixel (0: the scene's own).
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = PipelineOptions::default().samples)]
     samples: u32,
     /// PPO's rollout length per worker (the rest of the twin's PPO settings:
     /// --batch-size 32 --gamma 0 --lr 3e-3 --log-std-init -1 --shared-trunk).
     #[arg(long, default_value_t = commands::twin_ppo().n_steps)]
     n_steps: usize,
     /// Images in the generated dataset.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = PipelineOptions::default().dataset)]
     dataset: usize,
     /// Renders for each baseline, random search and CMA-ES (default: the PPO budget).
     #[arg(long, alias = "random-budget")]
@@ -223,6 +246,10 @@ impl From<RunArgs> for commands::PipelineOptions {
             steps_stage1: a.steps_stage1,
             steps_stage2: a.steps_stage2,
             lr_stage2: a.lr_stage2,
+            stage2_from_best: false,
+            lr_schedule_stage2: Default::default(),
+            reward_scale: Default::default(),
+            std_stage2: None,
             workers: a.workers,
             resolution: (a.resolution[0], a.resolution[1]),
             samples: a.samples,

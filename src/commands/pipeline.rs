@@ -13,12 +13,12 @@ use serde::Serialize;
 use super::align::{align, AlignOptions, AlignReport};
 use super::compare::{compare, CompareOptions, Comparison};
 use super::generate::{generate, GenerateOptions};
-use super::train::{train, TrainOptions, TrainSummary};
+use super::train::{train, TrainOptions};
 use super::twin::scene_at_size;
 use crate::align::Method;
 use crate::geometry::{SynthOptions, TgvParams};
 use crate::reconstruct::ReconstructOptions;
-use crate::rl::PpoConfig;
+use crate::rl::{LrSchedule, PpoConfig, RewardScale};
 use crate::twin::{self, Physical, RenderJob, Renderer, RendererOptions, Timeouts};
 
 /// `tgv-twin run`'s options.
@@ -37,6 +37,15 @@ pub struct PipelineOptions {
     pub steps_stage2: u64,
     /// Adam's learning rate in stage 2 (the paper anneals it to 1e-4).
     pub lr_stage2: f64,
+    /// Both stages' reward: −KL (the paper's) or −ln KL.
+    pub reward_scale: RewardScale,
+    /// How stage 2's rate changes over the stage (the paper's: constant).
+    pub lr_schedule_stage2: LrSchedule,
+    /// The policy's standard deviation at stage 2's start (None: stage 1's, the paper's).
+    pub std_stage2: Option<f64>,
+    /// Stage 2's episodes start at stage 1's best parameters, the policy's
+    /// mean centred there (false: at the scene's defaults, the paper's).
+    pub stage2_from_best: bool,
     pub workers: usize,
     /// Training render size (0×0: the scene's own).
     pub resolution: (u32, u32),
@@ -50,6 +59,34 @@ pub struct PipelineOptions {
     pub baseline_budget: Option<usize>,
     /// Seed of PPO, of the baselines and of the dataset's jitter.
     pub seed: u64,
+}
+
+impl Default for PipelineOptions {
+    /// `run`'s defaults: minutes on two cores (BENCHMARKS, "The paper's two stages").
+    fn default() -> Self {
+        Self {
+            out: PathBuf::from("runs/default"),
+            blender: None,
+            backend: Default::default(),
+            target: None,
+            target_params: None,
+            steps_stage1: 768,
+            steps_stage2: 512,
+            // The paper anneals to 1e-4.
+            lr_stage2: 1e-4,
+            reward_scale: RewardScale::Linear,
+            lr_schedule_stage2: LrSchedule::Constant,
+            std_stage2: None,
+            stage2_from_best: false,
+            workers: 1,
+            resolution: (128, 96),
+            samples: 4,
+            n_steps: super::twin_ppo().n_steps,
+            dataset: 8,
+            baseline_budget: None,
+            seed: 0,
+        }
+    }
 }
 
 #[derive(Debug, Serialize)]
@@ -114,28 +151,64 @@ struct Layout {
     stage2: PathBuf,
 }
 
+impl Layout {
+    /// The stages' scenes at the run's size and samples, written under `opts.out`.
+    fn new(opts: &PipelineOptions, mesh: PathBuf) -> Result<Self> {
+        let out = &opts.out;
+        std::fs::create_dir_all(out.join("scenes"))?;
+        let at_size = |name: &str| {
+            scene_at_size(
+                &twin::shipped(&format!("scenes/{name}")),
+                &out.join("scenes"),
+                opts.resolution,
+                opts.samples,
+            )
+        };
+        Ok(Layout {
+            blender: twin::resolve_blender(opts.blender.as_deref()),
+            mesh,
+            scene1: at_size("tgv_array_8x6.json")?,
+            scene2: at_size("tgv_array_8x6_calibrated.json")?,
+            stage1: out.join("stage1"),
+            stage2: out.join("stage2"),
+        })
+    }
+}
+
+/// Steps 5–7 alone, on `mesh` and the micrograph `target`: both stages, then
+/// their comparison with random search and CMA-ES at the same render budget
+/// (none with `baselines` false), under `opts.out`; `stage1_from`: a stage 1
+/// trained before on this target, copied instead of trained again. The
+/// bench's paper-workflow section runs these on targets of its own.
+pub fn paper_stages(
+    opts: &PipelineOptions,
+    (mesh, target): (&Path, &Path),
+    baselines: bool,
+    stage1_from: Option<&Path>,
+) -> Result<Comparison> {
+    let layout = Layout::new(opts, mesh.to_owned())?;
+    let mut report = Report(String::new());
+    train_stages(opts, &layout, target, &mut report, stage1_from)?;
+    let opts = PipelineOptions {
+        baseline_budget: if baselines { opts.baseline_budget } else { Some(0) },
+        ..opts.clone()
+    };
+    compare_step(&opts, &layout, target, &mut report)
+}
+
+/// The calibrated scene (stage 2's and the target's) at `opts`' size and
+/// samples, written under `opts.out`.
+pub fn calibrated_scene(opts: &PipelineOptions) -> Result<PathBuf> {
+    Ok(Layout::new(opts, PathBuf::new())?.scene2)
+}
+
 pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
     let started = Instant::now();
     let out = &opts.out;
     std::fs::create_dir_all(out.join("scenes"))?;
     let mut report = Report(String::from("# tgv-twin run: the paper's workflow on the embedded default\n\n"));
     let mesh = geometry_steps(out, &mut report)?;
-    let at_size = |name: &str| {
-        scene_at_size(
-            &twin::shipped(&format!("scenes/{name}")),
-            &out.join("scenes"),
-            opts.resolution,
-            opts.samples,
-        )
-    };
-    let layout = Layout {
-        blender: twin::resolve_blender(opts.blender.as_deref()),
-        mesh,
-        scene1: at_size("tgv_array_8x6.json")?,
-        scene2: at_size("tgv_array_8x6_calibrated.json")?,
-        stage1: out.join("stage1"),
-        stage2: out.join("stage2"),
-    };
+    let layout = Layout::new(opts, mesh)?;
     let (target, truth) = match &opts.target {
         Some(t) => (t.clone(), None),
         None => {
@@ -143,7 +216,7 @@ pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
             (t, Some((params, truth)))
         }
     };
-    train_stages(opts, &layout, &target, &mut report)?;
+    train_stages(opts, &layout, &target, &mut report, None)?;
     let cmp = compare_step(opts, &layout, &target, &mut report)?;
     let truth_params = truth.as_ref().map(|t| t.0.as_path());
     let aligned = align_step(opts, &layout, (&target, truth_params), &mut report)?;
@@ -223,13 +296,16 @@ fn render_target(
     Ok((rendered.path, params, truth))
 }
 
-/// Steps 5–6: the ideal pitch, then the calibrated pitch with transfer.
+/// Steps 5–6: the ideal pitch, then the calibrated pitch with transfer;
+/// `stage1_from`: a stage 1 trained before on the same target, copied
+/// rather than trained again.
 fn train_stages(
     opts: &PipelineOptions,
     layout: &Layout,
     target: &Path,
     report: &mut Report,
-) -> Result<(TrainSummary, TrainSummary)> {
+    stage1_from: Option<&Path>,
+) -> Result<()> {
     let (stage1, stage2) = (&layout.stage1, &layout.stage2);
     // A run of the workflow trains afresh: the stages of an earlier one go.
     for stage in [stage1, stage2] {
@@ -241,12 +317,13 @@ fn train_stages(
     report.step(
         "5. Stage 1: PPO on the idealised scene (default pitch)",
         &format!(
-            "tgv-twin train --scene {} --mesh {} --target {} --steps {} {} --out {}",
+            "tgv-twin train --scene {} --mesh {} --target {} --steps {} {}{} --out {}",
             layout.scene1.display(),
             layout.mesh.display(),
             target.display(),
             opts.steps_stage1,
             ppo_flags(&ppo),
+            if opts.reward_scale == RewardScale::Log { " --reward-scale log" } else { "" },
             stage1.display()
         ),
     );
@@ -258,24 +335,34 @@ fn train_stages(
         timeouts: Timeouts::default(),
         ..Default::default()
     };
-    let s1 = train(&TrainOptions {
-        scene: Some(layout.scene1.clone()),
-        mesh: Some(layout.mesh.clone()),
-        target: Some(target.to_owned()),
-        out: Some(stage1.clone()),
-        steps: opts.steps_stage1,
-        ppo,
-        ..base.clone()
-    })?;
-    report.text(&s1);
+    match stage1_from {
+        Some(from) => copy_dir(from, stage1)?,
+        None => {
+            let s1 = train(&TrainOptions {
+                scene: Some(layout.scene1.clone()),
+                mesh: Some(layout.mesh.clone()),
+                target: Some(target.to_owned()),
+                out: Some(stage1.clone()),
+                steps: opts.steps_stage1,
+                reward_scale: Some(opts.reward_scale),
+                ppo,
+                ..base.clone()
+            })?;
+            report.text(&s1);
+        }
+    }
     report.add("![stage 1 reward](stage1/reward.png)");
+    let start_params = opts.stage2_from_best.then(|| stage1.join("best_params.json"));
     report.step(
         "6. Stage 2: recalibrated pitch, stage-1 weights and Adam state, annealed learning rate",
         &format!(
-            "tgv-twin train --resume {} --scene {} --lr {} --steps {} --out {}",
+            "tgv-twin train --resume {} --scene {} --lr {}{}{}{} --steps {} --out {}",
             stage1.display(),
             layout.scene2.display(),
             opts.lr_stage2,
+            if opts.lr_schedule_stage2 == LrSchedule::Linear { " --lr-schedule linear" } else { "" },
+            opts.std_stage2.map_or(String::new(), |s| format!(" --std {s}")),
+            start_params.as_ref().map_or(String::new(), |p| format!(" --start-params {}", p.display())),
             opts.steps_stage2,
             stage2.display()
         ),
@@ -290,12 +377,15 @@ fn train_stages(
         scene: Some(layout.scene2.clone()),
         target: Some(target.to_owned()),
         learning_rate: Some(opts.lr_stage2),
+        lr_schedule: Some(opts.lr_schedule_stage2),
+        std: opts.std_stage2,
+        start_params,
         steps: opts.steps_stage2,
         ..base
     })?;
     report.text(&s2);
     report.add("![both stages](stage2/reward.png)");
-    Ok((s1, s2))
+    Ok(())
 }
 
 /// Step 7: compare the stages, with the baselines at the same render budget.

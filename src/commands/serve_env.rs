@@ -72,7 +72,7 @@ pub fn serve_env(opts: &ServeEnvOptions) -> Result<()> {
         n_envs: 1,
         episode_length: opts.episode_length,
         samples: opts.samples,
-        render_seed: 0,
+        ..TwinEnvOptions::default()
     };
     let mut env = TgvTwinEnv::new(renderer, objective, env_opts);
     let out_dir = env.renderer().out_dir().to_owned();

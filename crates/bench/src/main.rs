@@ -10,7 +10,10 @@ mod conditioned;
 mod coverage;
 mod dataset;
 mod identify;
+mod jsonl;
 mod metrology;
+#[cfg(feature = "rl")]
+mod paper_workflow;
 mod predict;
 mod recovery;
 #[cfg(feature = "rl")]
@@ -35,6 +38,8 @@ use coverage::bench_coverage;
 use dataset::bench_dataset;
 use identify::bench_identify;
 use metrology::{bench_array, bench_geometry, bench_open3d, bench_reconstruction, bench_uncertainty};
+#[cfg(feature = "rl")]
+use paper_workflow::bench_paper_workflow;
 use predict::bench_predict;
 use recovery::{bench_recovery, RecoveryRun, SearchSetting};
 #[cfg(feature = "rl")]
@@ -86,6 +91,11 @@ struct Args {
     #[arg(long, default_value_t = predict::BUDGET,
           value_parser = clap::value_parser!(u64).range(2..).map(|n| n as usize))]
     predict_budget: usize,
+    /// How many drawn targets the paper-workflow section takes besides the demo target.
+    #[cfg(feature = "rl")]
+    #[arg(long, default_value_t = paper_workflow::TARGETS,
+          value_parser = clap::value_parser!(u64).range(1..).map(|n| n as usize))]
+    paper_targets: usize,
     /// Clouds per condition of the coverage section.
     #[arg(long, default_value_t = coverage::CLOUDS,
           value_parser = clap::value_parser!(u64).range(1..).map(|n| n as usize))]
@@ -127,6 +137,8 @@ impl From<Args> for BenchOptions {
             recovery_targets: a.recovery_targets,
             predict_targets: a.predict_targets,
             predict_budget: a.predict_budget,
+            #[cfg(feature = "rl")]
+            paper_targets: a.paper_targets,
             coverage_clouds: a.coverage_clouds,
         }
     }
@@ -263,6 +275,10 @@ pub enum Section {
     /// (1,000 renders each), then judged in 5 worlds at full size (~90 minutes on 2 cores;
     /// resumes from its log).
     Predict,
+    /// Not in the default set: the paper's two stages on 5 drawn targets and
+    /// the demo target, each beside random search and CMA-ES at the same
+    /// budget (~10 minutes a target on 2 cores; resumes from its log).
+    PaperWorkflow,
     /// Not in the default set: writes and reads a 390 MB cloud (about a minute).
     Array,
     /// Not in the default set: a conditioned policy trained (4,096 steps)
@@ -289,7 +305,7 @@ pub enum Section {
 }
 
 impl Section {
-    pub const ALL: [Section; 21] = [
+    pub const ALL: [Section; 22] = [
         Section::Geometry,
         Section::Reconstruction,
         Section::Twin,
@@ -302,6 +318,7 @@ impl Section {
         Section::Alignment,
         Section::Recovery,
         Section::Predict,
+        Section::PaperWorkflow,
         Section::Array,
         Section::Workers,
         Section::Pendulum,
@@ -324,6 +341,7 @@ impl Section {
                     Section::Alignment
                         | Section::Recovery
                         | Section::Predict
+                        | Section::PaperWorkflow
                         | Section::Array
                         | Section::Open3d
                         | Section::Conditioned
@@ -350,6 +368,7 @@ impl Section {
             Section::Alignment => "alignment",
             Section::Recovery => "recovery",
             Section::Predict => "predict",
+            Section::PaperWorkflow => "paper-workflow",
             Section::Array => "array",
             Section::Workers => "workers",
             Section::Pendulum => "pendulum",
@@ -376,6 +395,7 @@ impl Section {
                 | Section::Conditioned
                 | Section::Sb3
                 | Section::Transfer
+                | Section::PaperWorkflow
         )
     }
 
@@ -411,6 +431,9 @@ pub struct BenchOptions {
     pub predict_targets: usize,
     /// Renders per alignment there.
     pub predict_budget: usize,
+    /// Drawn targets of the paper-workflow section.
+    #[cfg(feature = "rl")]
+    pub paper_targets: usize,
     /// Clouds per condition of the coverage section.
     pub coverage_clouds: usize,
 }
@@ -452,13 +475,16 @@ fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
             Section::Sb3 => bench_sb3_twin(b, dir)?,
             #[cfg(feature = "rl")]
             Section::Transfer => bench_transfer(b, dir)?,
+            #[cfg(feature = "rl")]
+            Section::PaperWorkflow => bench_paper_workflow(b, dir, opts.paper_targets)?,
             #[cfg(not(feature = "rl"))]
             Section::Training
             | Section::Alignment
             | Section::Pendulum
             | Section::Conditioned
             | Section::Sb3
-            | Section::Transfer => {
+            | Section::Transfer
+            | Section::PaperWorkflow => {
                 unreachable!("refused above")
             }
             Section::Recovery => {

@@ -8,14 +8,13 @@
 //! each world; a world's ratio is KL(truth ‖ aligned) over the floor
 //! KL(truth ‖ truth at another seed).
 //!
-//! Each search's best is appended to `predict.jsonl` as it ends, so that a
-//! stopped bench resumes where it stopped (the searches are the long part).
+//! Each search's best is appended to `predict.jsonl` as it ends (`jsonl`), so
+//! that a stopped bench resumes where it stopped (the searches are the long part).
 
 use std::collections::BTreeMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use serde::{Deserialize, Serialize};
 
 use super::recovery::draw_targets;
@@ -171,7 +170,8 @@ pub fn bench_predict(blender: &Path, dir: &Path, targets: usize, budget: usize) 
     let truths = draw_targets(&spec, targets)?;
     let log = dir.join("predict.jsonl");
     // A log of another budget is another study's: only this budget's searches are reused.
-    let mut done: Vec<Aligned> = read_log(&log)?.into_iter().filter(|a| a.budget == budget).collect();
+    let mut done: Vec<Aligned> =
+        super::jsonl::read::<Aligned>(&log)?.into_iter().filter(|a| a.budget == budget).collect();
     let search = start_searches(blender, &worlds)?;
     for (k, truth) in truths.iter().enumerate() {
         // Each world photographed, at the search's size with 4× its samples (seed 1000 + k).
@@ -191,7 +191,7 @@ pub fn bench_predict(blender: &Path, dir: &Path, targets: usize, budget: usize) 
                 }
             }
             let aligned = align_target(&search, s, &micrographs, (k, truth), (&spec, budget))?;
-            append_log(&log, &aligned)?;
+            super::jsonl::append(&log, &aligned)?;
             done.push(aligned);
         }
     }
@@ -375,32 +375,5 @@ fn draw_predict(
         range: (0.5, 5000.0),
     }
     .write_png(path, (1300, 700))?;
-    Ok(())
-}
-
-fn read_log(path: &Path) -> Result<Vec<Aligned>> {
-    match std::fs::read_to_string(path) {
-        Ok(text) => text
-            .lines()
-            .filter(|l| !l.trim().is_empty())
-            .map(|l| {
-                serde_json::from_str(l)
-                    .with_context(|| format!("{}: a line that is not a search's outcome", path.display()))
-            })
-            .collect(),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Vec::new()),
-        Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
-    }
-}
-
-/// One line, appended whole and synced, so that a crash loses at most the search in flight.
-fn append_log(path: &Path, aligned: &Aligned) -> Result<()> {
-    let mut f = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(path)
-        .with_context(|| format!("opening {}", path.display()))?;
-    writeln!(f, "{}", serde_json::to_string(aligned)?)?;
-    f.sync_all()?;
     Ok(())
 }

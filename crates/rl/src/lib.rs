@@ -25,7 +25,7 @@ pub use normalize::RunningNorm;
 #[cfg(feature = "torch")]
 pub use ppo::{CloneOptions, LrSchedule, Ppo, PpoConfig};
 pub use stats::{CloneStats, UpdateStats};
-pub use twin_env::{EnvRender, TgvTwinEnv, TwinEnvOptions};
+pub use twin_env::{EnvRender, RewardScale, TgvTwinEnv, TwinEnvOptions};
 
 #[derive(Debug, thiserror::Error)]
 pub enum RlError {

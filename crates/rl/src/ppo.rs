@@ -261,6 +261,20 @@ impl Ppo {
         });
     }
 
+    /// Moves the policy's mean at observation `obs` onto `action` (the mean
+    /// head's bias shifts; the learned dependence on the observation stays):
+    /// a stage resumed in another scene sees other observations, and would
+    /// otherwise start wherever they move the mean.
+    pub fn centre_policy_at(&mut self, obs: &[f32], action: &[f64]) {
+        assert_eq!(action.len(), self.act_dim, "one value per action component");
+        let mean = self.predict(std::slice::from_ref(&obs.to_vec())).remove(0);
+        let shift: Vec<f32> = action.iter().zip(&mean).map(|(&a, &m)| a as f32 - m).collect();
+        tch::no_grad(|| {
+            let mut b = self.policy.mean.bs.as_ref().expect("the mean head has a bias").shallow_clone();
+            let _ = b.g_add_(&Tensor::from_slice(&shift));
+        });
+    }
+
     /// The generator of this update's `stream`: it depends only on (seed,
     /// update number), so a resumed agent draws what an uninterrupted one would.
     fn update_rng(&self, stream: u64) -> ChaCha8Rng {
@@ -275,6 +289,19 @@ impl Ppo {
     pub fn set_learning_rate(&mut self, lr: f64) {
         self.adam.lr = lr;
         self.config.learning_rate = lr;
+    }
+
+    /// Sets the policy's standard deviation, every action component: a
+    /// stage that refines what an earlier one found explores closer to it.
+    pub fn set_std(&mut self, std: f64) {
+        tch::no_grad(|| {
+            let _ = self.policy.log_std.shallow_clone().fill_(std.ln());
+        });
+    }
+
+    /// Sets how the rate changes over each call of [`Ppo::learn`] (a stage).
+    pub fn set_lr_schedule(&mut self, schedule: LrSchedule) {
+        self.config.lr_schedule = schedule;
     }
 
     fn normalized(&self, obs: &[Vec<f32>]) -> Tensor {

@@ -59,6 +59,9 @@ pub struct RunInfo {
     /// What the agent observes and minimises (runs before it: the paper's histogram).
     #[serde(default)]
     pub reward: tgv_align::Reward,
+    /// How the reward follows from that distance (runs before it: the paper's −d).
+    #[serde(default)]
+    pub reward_scale: crate::twin_env::RewardScale,
     /// The hole mask given with `--mask` (None: rendered when the reward needs one).
     #[serde(default)]
     pub mask: Option<PathBuf>,

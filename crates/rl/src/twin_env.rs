@@ -12,6 +12,28 @@ use super::RlError;
 use tgv_align::Objective;
 use tgv_render::{Physical, RenderJob, Renderer, SceneSpec};
 
+/// How the reward follows from the distance d to the target.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RewardScale {
+    /// −d, the paper's.
+    #[default]
+    Linear,
+    /// −ln d: each halving of the distance is worth the same, so that the
+    /// few renders far off (d 10–20 beside a best of 0.1) do not set every
+    /// advantage's scale.
+    Log,
+}
+
+impl RewardScale {
+    pub fn reward(self, distance: f64) -> f64 {
+        match self {
+            RewardScale::Linear => -distance,
+            RewardScale::Log => -distance.max(1e-9).ln(),
+        }
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct TwinEnvOptions {
     /// Sub-environments stepped together (one render each per step).
@@ -23,11 +45,21 @@ pub struct TwinEnvOptions {
     /// Cycles seed of every render: the same parameters give the same image,
     /// so the reward carries no render noise from one step to the next.
     pub render_seed: u64,
+    /// Where every episode starts (None: the scene's defaults, the paper's start).
+    pub start: Option<Physical>,
+    pub reward_scale: RewardScale,
 }
 
 impl Default for TwinEnvOptions {
     fn default() -> Self {
-        Self { n_envs: 1, episode_length: 16, samples: None, render_seed: 0 }
+        Self {
+            n_envs: 1,
+            episode_length: 16,
+            samples: None,
+            render_seed: 0,
+            start: None,
+            reward_scale: RewardScale::Linear,
+        }
     }
 }
 
@@ -158,12 +190,13 @@ impl VecEnv for TgvTwinEnv {
         BoxSpace::uniform(self.scene().action_dim(), -1.0, 1.0)
     }
 
-    /// Every episode starts from the render at the scene's default parameters.
+    /// Every episode starts from the render at the start (the scene's
+    /// default parameters unless given).
     fn reset(&mut self, _seed: Option<u64>) -> Result<Vec<Vec<f32>>, RlError> {
         self.t.iter_mut().for_each(|t| *t = 0);
         if self.initial_obs.is_none() {
-            let defaults = self.scene().defaults();
-            self.initial_obs = Some(self.render(&[defaults])?.remove(0).obs);
+            let start = self.opts.start.clone().unwrap_or_else(|| self.scene().defaults());
+            self.initial_obs = Some(self.render(&[start])?.remove(0).obs);
         }
         Ok(vec![self.initial_obs.clone().expect("rendered above"); self.opts.n_envs])
     }
@@ -179,6 +212,7 @@ impl VecEnv for TgvTwinEnv {
             .collect::<Result<_, _>>()?;
         let rendered = self.render(&physical)?;
         let initial = self.initial_obs.clone();
+        let scale = self.opts.reward_scale;
         Ok(rendered
             .into_iter()
             .zip(physical)
@@ -195,8 +229,22 @@ impl VecEnv for TgvTwinEnv {
                     (true, Some(first)) => (first.clone(), Some(obs)),
                     _ => (obs, None),
                 };
-                VecStep { obs, reward: -kl, terminated: false, truncated, final_obs, info }
+                VecStep { obs, reward: scale.reward(kl), terminated: false, truncated, final_obs, info }
             })
             .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::RewardScale;
+
+    #[test]
+    fn the_log_scale_counts_each_halving_the_same() {
+        assert_eq!(RewardScale::Linear.reward(0.25), -0.25);
+        let step = |d: f64| RewardScale::Log.reward(d / 2.0) - RewardScale::Log.reward(d);
+        assert!((step(10.0) - step(0.1)).abs() < 1e-12 && (step(0.1) - 2f64.ln()).abs() < 1e-12);
+        // A distance of zero (a render equal to its target) stays finite.
+        assert!(RewardScale::Log.reward(0.0).is_finite());
     }
 }

@@ -37,7 +37,7 @@ pub(super) fn ppo_search(
     let mut agent =
         Ppo::new(objective.observation_dim(), spec.action_dim(), crate::rl::PpoConfig { seed, ..twin_ppo() });
     agent.start_policy_at(&spec.action_from_physical(&spec.defaults())?);
-    let opts = TwinEnvOptions { n_envs, episode_length: 16, samples: None, render_seed: 0 };
+    let opts = TwinEnvOptions { n_envs, ..TwinEnvOptions::default() };
     let mut env = TgvTwinEnv::new(renderer, objective.clone(), opts);
     let best = env.best();
     let (mut curve, mut improvements) = (Vec::new(), Vec::<(usize, f64, Physical)>::new());

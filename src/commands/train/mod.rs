@@ -20,8 +20,8 @@ use crate::rl::run::{
 };
 use crate::rl::twin_env::SharedBest;
 use crate::rl::{
-    CloneOptions, ConditionedOptions, ConditionedTwinEnv, Ppo, PpoConfig, RlError, TargetBank, TgvTwinEnv,
-    TwinEnvOptions, VecEnv,
+    CloneOptions, ConditionedOptions, ConditionedTwinEnv, LrSchedule, Ppo, PpoConfig, RewardScale, RlError,
+    TargetBank, TgvTwinEnv, TwinEnvOptions, VecEnv,
 };
 use crate::twin::{self, RenderJob, Renderer, RendererOptions, SceneSpec, Timeouts, TwinError};
 
@@ -42,9 +42,16 @@ pub struct TrainOptions {
     /// New run default: `runs/train-N`, the first free N.
     pub out: Option<PathBuf>,
     pub resume: Option<PathBuf>,
+    /// Where the stage's episodes start, the policy's mean centred there
+    /// (None: the scene's defaults).
+    pub start_params: Option<PathBuf>,
     pub steps: u64,
     pub workers: Option<usize>,
     pub learning_rate: Option<f64>,
+    /// How the rate changes over this stage (None: the run's).
+    pub lr_schedule: Option<LrSchedule>,
+    /// The policy's standard deviation from this stage's start (None: as it stands).
+    pub std: Option<f64>,
     /// PPO hyperparameters for a new run (ignored on resume, but for the rate).
     pub ppo: PpoConfig,
     pub episode_length: Option<usize>,
@@ -55,6 +62,8 @@ pub struct TrainOptions {
     pub timeouts: Timeouts,
     /// New run default: the paper's histogram; a resume keeps its run's.
     pub reward: Option<Reward>,
+    /// New run default: the paper's −d; a resume keeps its run's.
+    pub reward_scale: Option<RewardScale>,
     /// A hole mask at the render size (default: rendered when the reward needs one).
     pub mask: Option<PathBuf>,
     /// A new run on a bank of targets (`--conditioned`) instead of one target.
@@ -227,6 +236,7 @@ fn new_run(opts: &TrainOptions) -> Result<(Ppo, RunInfo, RunDir)> {
         }),
         samples: opts.samples,
         reward,
+        reward_scale: opts.reward_scale.unwrap_or_default(),
         mask: opts.mask.clone(),
         conditioned: opts.conditioned,
         stages: Vec::new(),
@@ -242,6 +252,9 @@ fn prepare_stage(opts: &TrainOptions, info: &mut RunInfo, agent: &mut Ppo) -> Re
     }
     if !info.mesh.is_file() {
         bail!("{}: no such mesh file", info.mesh.display());
+    }
+    if let Some(s) = opts.reward_scale.filter(|&s| s != info.reward_scale) {
+        bail!("the checkpoint's agent learned values on the {:?} reward scale, not {s:?}: train a new run for it", info.reward_scale);
     }
     if let Some(r) = opts.reward.filter(|&r| r != info.reward) {
         bail!("the checkpoint's agent observes reward {}'s features, not {r}'s: train a new run for --reward {r}", info.reward);
@@ -261,6 +274,11 @@ fn prepare_stage(opts: &TrainOptions, info: &mut RunInfo, agent: &mut Ppo) -> Re
             // The run's setting is this stage's: no cloning on a resume not told to.
             c.clone_epochs = if opts.resume.is_some() { r.clone_epochs.unwrap_or(0) } else { c.clone_epochs };
         }
+    }
+    if info.conditioned.is_some() && opts.start_params.is_some() {
+        bail!(
+            "a conditioned run's episodes start at the scene's defaults and move by steps: no --start-params"
+        );
     }
     if info.conditioned.is_some() && (opts.target.is_some() || opts.target_params.is_some()) {
         bail!("a conditioned run trains on its bank of targets: no --target or --target-params");
@@ -284,6 +302,12 @@ fn prepare_stage(opts: &TrainOptions, info: &mut RunInfo, agent: &mut Ppo) -> Re
     }
     if let Some(lr) = opts.learning_rate {
         agent.set_learning_rate(lr);
+    }
+    if let Some(schedule) = opts.lr_schedule {
+        agent.set_lr_schedule(schedule);
+    }
+    if let Some(std) = opts.std {
+        agent.set_std(std);
     }
     Ok(spec)
 }
@@ -328,6 +352,9 @@ fn check_options(opts: &TrainOptions) -> Result<()> {
     if opts.steps == 0 && !clones {
         bail!("--steps 0 trains nothing: it is for a conditioned stage that clones (--clone-epochs), the cloned policy alone");
     }
+    if let Some(std) = opts.std.filter(|s| !(s.is_finite() && *s > 0.0)) {
+        bail!("--std must be positive (got {std})");
+    }
     if let Some(c) = opts.conditioned {
         if c.bank == 0 || !(c.step_size.is_finite() && c.step_size > 0.0) {
             bail!("--bank must be at least 1 and --step-size positive (got {} and {})", c.bank, c.step_size);
@@ -370,13 +397,22 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     info.target_sha256 = sha256_file(&info.target)?;
     push_stage(&mut info, &stage, &agent, &renderer, opts)?;
     run.write_info(&info)?;
+    let start = opts.start_params.as_deref().map(|p| read_params(p, &spec)).transpose()?;
     let env_opts = TwinEnvOptions {
         n_envs: info.workers,
         episode_length: info.episode_length,
         samples: info.samples,
         render_seed: 0,
+        start: start.clone(),
+        reward_scale: info.reward_scale,
     };
     let mut env = TgvTwinEnv::new(renderer, objective, env_opts);
+    if let Some(p) = &start {
+        // The start's render is the episodes' first observation (the env
+        // keeps it); the policy's mean there is moved onto the start.
+        let first = env.reset(None)?.remove(0);
+        agent.centre_policy_at(&first, &spec.action_from_physical(p)?);
+    }
     let start_steps = agent.total_steps;
     let best = env.best();
     let (result, update_seconds) = learn(
@@ -555,6 +591,7 @@ fn learn(
     let every = opts.checkpoint_every.max(1);
     let return_is = match info.conditioned {
         Some(_) => format!("share of the {} removed", info.reward.distance_name()),
+        None if info.reward_scale == RewardScale::Log => format!("−Σ ln {}", info.reward.distance_name()),
         None => format!("−Σ {}", info.reward.distance_name()),
     };
     let result = agent.learn(env, opts.steps, &mut |agent, stats, _infos| {

@@ -28,6 +28,31 @@ fn a_policy_started_at_an_action_predicts_it() {
 }
 
 #[test]
+fn a_policy_centred_at_an_observation_predicts_the_action_there_and_keeps_its_slope() {
+    let mut agent = Ppo::new(4, 2, PpoConfig { log_std_init: -1.0, ..PpoConfig::default() });
+    // Weights that make the mean depend on the observation, as training leaves them.
+    tch::no_grad(|| {
+        let _ = agent.policy.mean.ws.shallow_clone().fill_(0.5);
+    });
+    let (here, there) = (vec![0.9f32, 0.1, 0.4, 0.7], vec![0.2f32, 0.3, 0.1, 0.0]);
+    let before: Vec<f32> = agent.predict(&[there.clone()])[0]
+        .iter()
+        .zip(&agent.predict(&[here.clone()])[0])
+        .map(|(t, h)| t - h)
+        .collect();
+    agent.centre_policy_at(&here, &[0.3, -0.6]);
+    let at = agent.predict(&[here.clone()]).remove(0);
+    assert!((at[0] - 0.3).abs() < 1e-5 && (at[1] + 0.6).abs() < 1e-5, "{at:?}");
+    let after: Vec<f32> = agent.predict(&[there])[0].iter().zip(&at).map(|(t, h)| t - h).collect();
+    for (b, a) in before.iter().zip(&after) {
+        assert!((b - a).abs() < 1e-5, "the dependence on the observation changed: {before:?} → {after:?}");
+    }
+    agent.set_std(0.1);
+    let std = agent.policy.log_std.exp();
+    assert!((std.double_value(&[1]) - 0.1).abs() < 1e-6);
+}
+
+#[test]
 fn sb3_s_two_networks_by_default_and_old_checkpoints_read_as_shared() {
     let names = |cfg: PpoConfig| {
         let agent = Ppo::new(3, 2, cfg);

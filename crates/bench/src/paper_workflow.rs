@@ -1,0 +1,335 @@
+//! The bench's paper-workflow section: `run`'s two stages on micrographs
+//! they were not tuned on. Stage 1 trains PPO in the idealised scene (pitch
+//! 150), stage 2 resumes it in the calibrated scene (pitch 165, the target's),
+//! each at `run`'s defaults; random search and CMA-ES get the same render
+//! budget in the calibrated scene. Targets: the recovery section's draw (the
+//! middle 80 % of each range) and the shipped demo target, each rendered in
+//! the calibrated scene at `run`'s size and [`TARGET_SAMPLES`].
+//!
+//! Each (target, setting) is appended to `paper_workflow.jsonl` as it ends,
+//! so that a stopped bench resumes at the target in flight.
+
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::Result;
+use serde::{Deserialize, Serialize};
+
+use super::recovery::draw_targets;
+use super::{jsonl, leak, section_dir, Figure, Target};
+use tgv_twin::align::Recovery;
+use tgv_twin::commands::{calibrated_scene, paper_stages, read_params, PipelineOptions};
+use tgv_twin::report::figure::GroupedBars;
+use tgv_twin::rl::run::RunDir;
+use tgv_twin::rl::{LrSchedule, RewardScale};
+use tgv_twin::twin::{self, Histogram, Physical, RenderJob, Renderer, RendererOptions, SceneSpec};
+
+/// Drawn targets; the demo target comes on top.
+pub const TARGETS: usize = 5;
+/// The micrographs' samples (the issue's user micrograph had 32).
+const TARGET_SAMPLES: u32 = 32;
+/// How many of the targets each target of issue 46 asks for (of 6).
+const OF_SIX: usize = 5;
+
+/// The settings compared: the name the log keeps, and how it departs from `run`'s defaults.
+/// (Measured and dropped, their lines kept in the log: stage 2 from stage
+/// 1's best alone; from there with std 0.1 at lr 1e-4.)
+const SETTINGS: [(&str, fn(&mut PipelineOptions)); 3] = [
+    ("the paper's", |o| set(o, RewardScale::Linear, (1e-4, LrSchedule::Constant), None, false)),
+    ("from stage 1's best, std 0.1, lr 3e-3 annealed", |o| {
+        set(o, RewardScale::Linear, (3e-3, LrSchedule::Linear), Some(0.1), true)
+    }),
+    ("log reward; from stage 1's best, std 0.1, lr 3e-3 annealed", |o| {
+        set(o, RewardScale::Log, (3e-3, LrSchedule::Linear), Some(0.1), true)
+    }),
+];
+
+/// A setting: the reward's scale (both stages), stage 2's rate and
+/// schedule, its starting std, and whether it starts at stage 1's best.
+fn set(
+    o: &mut PipelineOptions,
+    scale: RewardScale,
+    (lr, schedule): (f64, LrSchedule),
+    std: Option<f64>,
+    from_best: bool,
+) {
+    o.reward_scale = scale;
+    o.lr_stage2 = lr;
+    o.lr_schedule_stage2 = schedule;
+    o.std_stage2 = std;
+    o.stage2_from_best = from_best;
+}
+
+/// One method's best: its KL to the target and its parameters' errors.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct Found {
+    kl: f64,
+    /// Mean and worst error over the parameters, in fractions of each range.
+    mean_error: f64,
+    worst_error: f64,
+}
+
+/// One target under one setting, as the log keeps it.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct Outcome {
+    target: String,
+    setting: String,
+    stage1: Found,
+    stage2: Found,
+    /// Stage 1's best parameters rendered in stage 2's scene: what the
+    /// transfer starts from.
+    transfer_kl: f64,
+    /// Stage 1's mean KL over its last update's rollout (where stage 2's
+    /// policy leaves off), None in a log written before it was kept.
+    #[serde(default)]
+    stage1_last_mean_kl: Option<f64>,
+    /// Stage 2's mean KL over its first and its last update's rollout.
+    stage2_first_mean_kl: f64,
+    stage2_last_mean_kl: f64,
+    /// Random search and CMA-ES (the first setting's outcome only: the
+    /// baselines do not depend on PPO's settings).
+    baselines: Vec<(String, Found)>,
+    seconds: f64,
+}
+
+/// The section over the first `targets` drawn targets and the demo target.
+pub fn bench_paper_workflow(blender: &Path, dir: &Path, targets: usize) -> Result<Vec<Figure>> {
+    let (dir, mesh) = section_dir(dir, "paper-workflow")?;
+    let base = PipelineOptions { blender: Some(blender.to_owned()), out: dir.clone(), ..Default::default() };
+    let scene = calibrated_scene(&base)?;
+    let spec = SceneSpec::load(&scene)?;
+    let mut truths: Vec<(String, Physical)> = draw_targets(&spec, targets)?
+        .into_iter()
+        .enumerate()
+        .map(|(k, t)| (format!("drawn {k}"), t))
+        .collect();
+    truths.push(("demo".into(), read_params(&twin::shipped("scenes/demo_target_params.json"), &spec)?));
+    let micrographs = render_targets(&base, &scene, &mesh, &truths)?;
+
+    let log = dir.join("paper_workflow.jsonl");
+    let mut done: Vec<Outcome> = jsonl::read(&log)?;
+    for ((name, truth), micrograph) in truths.iter().zip(&micrographs) {
+        for (s, (setting, apply)) in SETTINGS.iter().enumerate() {
+            if done.iter().any(|o| &o.target == name && o.setting == *setting) {
+                continue;
+            }
+            let mut opts = PipelineOptions { out: dir.join(slug(name)).join(slug(setting)), ..base.clone() };
+            apply(&mut opts);
+            // An earlier setting's stage 1 serves every setting that trains stage 1 as it did.
+            let stage1_from = SETTINGS[..s].iter().find_map(|(earlier, apply_earlier)| {
+                let mut e = base.clone();
+                apply_earlier(&mut e);
+                let stage1 = dir.join(slug(name)).join(slug(earlier)).join("stage1");
+                (e.reward_scale == opts.reward_scale && stage1.join("best.json").is_file()).then_some(stage1)
+            });
+            let outcome = one_target(
+                &opts,
+                (&mesh, micrograph),
+                (name, truth, &spec),
+                (setting, s == 0),
+                stage1_from.as_deref(),
+            )?;
+            jsonl::append(&log, &outcome)?;
+            done.push(outcome);
+        }
+    }
+    draw(&dir.join("paper_workflow.png"), &done, &truths)?;
+    Ok(summarize(&done, &truths))
+}
+
+fn slug(name: &str) -> String {
+    name.chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '_' }).collect()
+}
+
+/// Each target rendered in the calibrated scene at `run`'s size, [`TARGET_SAMPLES`], its own seed.
+fn render_targets(
+    base: &PipelineOptions,
+    scene: &Path,
+    mesh: &Path,
+    truths: &[(String, Physical)],
+) -> Result<Vec<std::path::PathBuf>> {
+    let folder = base.out.join("targets");
+    let blender = base.blender.as_deref().expect("given");
+    let renderer = Renderer::start(&RendererOptions::new(blender, scene, mesh, &folder).workers(2))?;
+    let jobs = truths
+        .iter()
+        .enumerate()
+        .map(|(k, (name, truth))| RenderJob {
+            samples: Some(TARGET_SAMPLES),
+            ..RenderJob::new(truth.clone(), format!("{}.png", slug(name)), 777 + k as u64)
+        })
+        .collect();
+    Ok(renderer.render(jobs)?.into_iter().map(|r| r.path).collect())
+}
+
+/// Both stages and (for the first setting) the baselines on one target.
+fn one_target(
+    opts: &PipelineOptions,
+    (mesh, micrograph): (&Path, &Path),
+    (name, truth, spec): (&str, &Physical, &SceneSpec),
+    (setting, baselines): (&str, bool),
+    stage1_from: Option<&Path>,
+) -> Result<Outcome> {
+    let started = Instant::now();
+    tracing::info!(target = name, setting, "paper workflow");
+    let cmp = paper_stages(opts, (mesh, micrograph), baselines, stage1_from)?;
+    let found = |kl: f64, params: &Physical| -> Result<Found> {
+        let r = Recovery::of(spec, truth, params, None)?;
+        Ok(Found { kl, mean_error: r.mean, worst_error: r.worst })
+    };
+    let stage1 = found(cmp.runs[0].kl, &cmp.runs[0].params)?;
+    let stage2 = found(cmp.runs[1].kl, &cmp.runs[1].params)?;
+    let transfer_kl = transfer_kl(opts, mesh, micrograph, &cmp.runs[0].params)?;
+    let metrics = RunDir::at(&cmp.runs[1].run).read_metrics()?;
+    let last_stage = metrics.last().map(|m| m.stage.clone()).unwrap_or_default();
+    let (stage1_kls, stage2_kls): (Vec<_>, Vec<_>) = metrics.iter().partition(|m| m.stage != last_stage);
+    let stage2_kls: Vec<f64> = stage2_kls.iter().map(|m| m.mean_kl).collect();
+    let baselines = cmp
+        .baselines
+        .iter()
+        .zip(&cmp.baseline_kls)
+        .map(|(b, &kl)| Ok((b.method.clone(), found(kl, &b.best_params)?)))
+        .collect::<Result<_>>()?;
+    let outcome = Outcome {
+        target: name.into(),
+        setting: setting.into(),
+        stage1,
+        stage2,
+        transfer_kl,
+        stage1_last_mean_kl: stage1_kls.last().map(|m| m.mean_kl),
+        stage2_first_mean_kl: stage2_kls.first().copied().unwrap_or(f64::NAN),
+        stage2_last_mean_kl: stage2_kls.last().copied().unwrap_or(f64::NAN),
+        baselines,
+        seconds: started.elapsed().as_secs_f64(),
+    };
+    tracing::info!(
+        target = name,
+        setting,
+        stage1 = outcome.stage1.kl,
+        stage2 = outcome.stage2.kl,
+        transfer = outcome.transfer_kl,
+        "paper workflow"
+    );
+    Ok(outcome)
+}
+
+/// KL(target ‖ stage 1's best rendered in the calibrated scene), as stage 2 renders.
+fn transfer_kl(opts: &PipelineOptions, mesh: &Path, micrograph: &Path, params: &Physical) -> Result<f64> {
+    let scene = calibrated_scene(opts)?;
+    let blender = opts.blender.as_deref().expect("given");
+    let renderer = RendererOptions::new(blender, &scene, mesh, &opts.out.join("transfer"));
+    let job =
+        RenderJob { samples: Some(opts.samples), ..RenderJob::new(params.clone(), "stage1_best.png", 0) };
+    let (rendered, _) = Renderer::render_once(&renderer, job)?;
+    Ok(Histogram::of_file(micrograph)?.kl_from(&Histogram::of_file(&rendered.path)?))
+}
+
+/// The baselines of `target` (logged with the first setting's outcome).
+fn baseline<'a>(done: &'a [Outcome], target: &str, method: &str) -> Option<&'a Found> {
+    done.iter()
+        .filter(|o| o.target == target)
+        .flat_map(|o| &o.baselines)
+        .find(|(m, _)| m == method)
+        .map(|(_, f)| f)
+}
+
+fn summarize(done: &[Outcome], truths: &[(String, Physical)]) -> Vec<Figure> {
+    let mut figures = Vec::new();
+    let in_draw = |o: &&Outcome| truths.iter().any(|(n, _)| *n == o.target);
+    for (setting, _) in SETTINGS {
+        let of: Vec<&Outcome> = done.iter().filter(|o| o.setting == setting).filter(in_draw).collect();
+        for o in &of {
+            let t = &o.target;
+            let ppo = o.stage1.kl.min(o.stage2.kl);
+            let rs = baseline(done, t, "random search").map_or(f64::NAN, |f| f.kl);
+            let cma = baseline(done, t, "CMA-ES").map_or(f64::NAN, |f| f.kl);
+            for (what, value) in [
+                ("stage 1 best KL", o.stage1.kl),
+                ("stage 1 last update's mean KL", o.stage1_last_mean_kl.unwrap_or(f64::NAN)),
+                ("stage 1's best in stage 2's scene, KL", o.transfer_kl),
+                ("stage 2 first update's mean KL", o.stage2_first_mean_kl),
+                ("stage 2 best KL", o.stage2.kl),
+                ("random search best KL", rs),
+                ("CMA-ES best KL", cma),
+                ("PPO (both stages) over random search", ppo / rs),
+                ("stage 2 mean parameter error", o.stage2.mean_error),
+            ] {
+                figures.push(Figure::new(
+                    leak(format!("paper-workflow, {setting}, {t}: {what}")),
+                    value,
+                    "",
+                    Target::None,
+                ));
+            }
+        }
+        let count = |f: &dyn Fn(&&Outcome) -> bool| of.iter().filter(|o| f(o)).count() as f64;
+        let n = of.len();
+        figures.push(Figure::new(
+            leak(format!("paper-workflow, {setting}: targets where stage 2 < stage 1, of {n}")),
+            count(&|o| o.stage2.kl < o.stage1.kl),
+            "",
+            Target::AtLeast(OF_SIX as f64 * n as f64 / 6.0),
+        ));
+        figures.push(Figure::new(
+            leak(format!("paper-workflow, {setting}: targets where PPO ≤ random search, of {n}")),
+            count(&|o| {
+                baseline(done, &o.target, "random search")
+                    .is_some_and(|rs| o.stage1.kl.min(o.stage2.kl) <= rs.kl)
+            }),
+            "",
+            Target::AtLeast(OF_SIX as f64 * n as f64 / 6.0),
+        ));
+        let mean = |f: &dyn Fn(&Outcome) -> Option<f64>| {
+            let v: Vec<f64> = of.iter().filter_map(|o| f(o)).collect();
+            v.iter().sum::<f64>() / v.len().max(1) as f64
+        };
+        let cma = mean(&|o| baseline(done, &o.target, "CMA-ES").map(|f| f.mean_error));
+        figures.push(Figure::new(
+            leak(format!("paper-workflow, {setting}: mean parameter error after stage 2")),
+            mean(&|o| Some(o.stage2.mean_error)),
+            "",
+            Target::AtMost(cma),
+        ));
+        figures.push(Figure::new(
+            leak(format!("paper-workflow, {setting}: CMA-ES's mean parameter error")),
+            cma,
+            "",
+            Target::None,
+        ));
+    }
+    figures
+}
+
+/// Best KL per target: each setting's two stages beside random search and CMA-ES.
+fn draw(path: &Path, done: &[Outcome], truths: &[(String, Physical)]) -> Result<()> {
+    let names: Vec<String> = truths.iter().map(|(n, _)| n.clone()).collect();
+    let of = |setting: &str, t: &str| done.iter().find(|o| o.setting == setting && o.target == t);
+    let mut series = Vec::new();
+    for (setting, _) in SETTINGS {
+        for (stage, pick) in [("stage 1", 1), ("stage 2", 2)] {
+            let values = names
+                .iter()
+                .map(|t| {
+                    of(setting, t).map_or(f64::NAN, |o| if pick == 1 { o.stage1.kl } else { o.stage2.kl })
+                })
+                .collect();
+            series.push((format!("{stage} ({setting})"), values));
+        }
+    }
+    for method in ["random search", "CMA-ES"] {
+        series.push((
+            method.to_string(),
+            names.iter().map(|t| baseline(done, t, method).map_or(f64::NAN, |f| f.kl)).collect(),
+        ));
+    }
+    GroupedBars {
+        title: "The paper's two stages against random search and CMA-ES at the same render budget: best KL per target".into(),
+        y_label: "best KL(target ‖ render), log".into(),
+        groups: names,
+        series,
+        threshold: None,
+        range: (0.005, 5.0),
+    }
+    .write_png(path, (1300, 700))?;
+    Ok(())
+}
