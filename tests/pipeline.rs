@@ -72,7 +72,11 @@ fn the_whole_workflow_at_tiny_sizes() {
     let stages = json(&out.join("stage2/run.json"))["stages"].clone();
     assert_eq!(stages.as_array().unwrap().len(), 2);
     assert_eq!(stages[1]["start_step"], 128);
-    assert_eq!(stages[1]["learning_rate"], 1e-4);
+    // Stage 2 refines stage 1's best at a rate annealed from 3e-3; the reward is −ln KL.
+    assert_eq!(stages[1]["learning_rate"], 3e-3);
+    assert_eq!(json(&out.join("stage2/run.json"))["reward_scale"], "log");
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(report.contains("--start-params") && report.contains("Here stage 2 "), "{report}");
     let cmp = json(&out.join("compare/compare.json"));
     assert_eq!(cmp["runs"].as_array().unwrap().len(), 2);
     let methods: Vec<&str> =

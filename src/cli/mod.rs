@@ -170,9 +170,10 @@ pub enum Command {
     ///
     /// Synthesize → reconstruct → twin from Model 2 → target (rendered from the
     /// calibrated scene at hidden parameters, or --target) → stage 1 → stage 2
-    /// (calibrated pitch, transferred weights, lr 1e-4) → compare (with random
-    /// search) → dataset. Defaults fit 2 cores in minutes; the paper's sizes:
-    /// --steps-stage2 10000 --resolution 0x0 --samples 0 (the scene's own search samples).
+    /// (calibrated pitch, transferred weights, refining stage 1's best) → compare
+    /// (with random search and CMA-ES) → align → dataset. Defaults fit 2 cores in
+    /// minutes; the paper's stages: --paper-stages; its sizes: --steps-stage2 10000
+    /// --resolution 0x0 --samples 0 (the scene's own search samples).
     /// Example: tgv-twin run --out runs/default
     #[cfg(feature = "rl")]
     Run(RunArgs),

@@ -209,9 +209,15 @@ pub struct RunArgs {
     steps_stage1: u64,
     #[arg(long, default_value_t = PipelineOptions::default().steps_stage2)]
     steps_stage2: u64,
-    /// Adam's learning rate in stage 2 (the paper anneals it to 1e-4).
-    #[arg(long, default_value_t = PipelineOptions::default().lr_stage2)]
-    lr_stage2: f64,
+    /// Adam's rate at stage 2's start, annealed to 0 over it (default 3e-3; with --paper-stages 1e-4 throughout).
+    #[arg(long)]
+    lr_stage2: Option<f64>,
+    /// The policy's std at stage 2's start, which starts at stage 1's best (default 0.1).
+    #[arg(long, conflicts_with = "paper_stages")]
+    std_stage2: Option<f64>,
+    /// Both stages as the paper: reward −KL, stage 2 from the scene's defaults with stage 1's std, rate 1e-4.
+    #[arg(long)]
+    paper_stages: bool,
     #[arg(long, default_value_t = PipelineOptions::default().workers)]
     workers: usize,
     /// Training render size WxH (0x0: the scene's own).
@@ -237,6 +243,7 @@ pub struct RunArgs {
 
 impl From<RunArgs> for commands::PipelineOptions {
     fn from(a: RunArgs) -> Self {
+        let defaults = if a.paper_stages { Self::default().paper_stages() } else { Self::default() };
         Self {
             out: a.out,
             blender: a.backend.blender.clone(),
@@ -245,11 +252,8 @@ impl From<RunArgs> for commands::PipelineOptions {
             target_params: a.target_params,
             steps_stage1: a.steps_stage1,
             steps_stage2: a.steps_stage2,
-            lr_stage2: a.lr_stage2,
-            stage2_from_best: false,
-            lr_schedule_stage2: Default::default(),
-            reward_scale: Default::default(),
-            std_stage2: None,
+            lr_stage2: a.lr_stage2.unwrap_or(defaults.lr_stage2),
+            std_stage2: a.std_stage2.or(defaults.std_stage2),
             workers: a.workers,
             resolution: (a.resolution[0], a.resolution[1]),
             samples: a.samples,
@@ -257,6 +261,7 @@ impl From<RunArgs> for commands::PipelineOptions {
             dataset: a.dataset,
             baseline_budget: a.baseline_budget,
             seed: a.seed,
+            ..defaults
         }
     }
 }

@@ -35,7 +35,7 @@ pub struct PipelineOptions {
     pub target_params: Option<PathBuf>,
     pub steps_stage1: u64,
     pub steps_stage2: u64,
-    /// Adam's learning rate in stage 2 (the paper anneals it to 1e-4).
+    /// Adam's learning rate at stage 2's start (the paper's: 1e-4).
     pub lr_stage2: f64,
     /// Both stages' reward: −KL (the paper's) or −ln KL.
     pub reward_scale: RewardScale,
@@ -61,8 +61,26 @@ pub struct PipelineOptions {
     pub seed: u64,
 }
 
+impl PipelineOptions {
+    /// Both stages as the paper has them: the reward −KL; stage 2 from the
+    /// scene's defaults with stage 1's std, Adam's rate 1e-4 throughout.
+    pub fn paper_stages(self) -> Self {
+        Self {
+            reward_scale: RewardScale::Linear,
+            stage2_from_best: false,
+            std_stage2: None,
+            lr_stage2: 1e-4,
+            lr_schedule_stage2: LrSchedule::Constant,
+            ..self
+        }
+    }
+}
+
 impl Default for PipelineOptions {
-    /// `run`'s defaults: minutes on two cores (BENCHMARKS, "The paper's two stages").
+    /// `run`'s defaults: minutes on two cores. The reward −ln KL; stage 2
+    /// refines stage 1's best (narrower, at a rate annealed over the stage)
+    /// rather than resuming from the defaults at a rate that barely moves
+    /// the policy (BENCHMARKS, "The paper's two stages").
     fn default() -> Self {
         Self {
             out: PathBuf::from("runs/default"),
@@ -72,12 +90,11 @@ impl Default for PipelineOptions {
             target_params: None,
             steps_stage1: 768,
             steps_stage2: 512,
-            // The paper anneals to 1e-4.
-            lr_stage2: 1e-4,
-            reward_scale: RewardScale::Linear,
-            lr_schedule_stage2: LrSchedule::Constant,
-            std_stage2: None,
-            stage2_from_best: false,
+            lr_stage2: 3e-3,
+            reward_scale: RewardScale::Log,
+            lr_schedule_stage2: LrSchedule::Linear,
+            std_stage2: Some(0.1),
+            stage2_from_best: true,
             workers: 1,
             resolution: (128, 96),
             samples: 4,
@@ -419,8 +436,25 @@ fn compare_step(
         workers: opts.workers,
     })?;
     report.text(&cmp);
+    report.add(&verdict(&cmp));
     report.add("![KL per stage](compare/kl.png)\n\n![best KL against renders](compare/convergence.png)\n\ntarget | stage 1 | stage 2:\n\n![strip](compare/strip.png)\n\n![stage 1 histograms](compare/histograms_stage1.png)\n\n![stage 2 histograms](compare/histograms_stage2.png)");
     Ok(cmp)
+}
+
+/// One line: which stage won here and whether PPO reached random search,
+/// beside where the bench measures the same over six targets.
+fn verdict(cmp: &Comparison) -> String {
+    let (s1, s2) = (cmp.runs[0].kl, cmp.runs[1].kl);
+    let random = cmp.baselines.iter().zip(&cmp.baseline_kls).find(|(b, _)| b.method == "random search");
+    let against_random = random.map_or(String::new(), |(_, &rs)| {
+        let word = if s1.min(s2) <= rs { "at or below" } else { "above" };
+        format!("; PPO's best over both stages is {word} random search's ({:.4} against {rs:.4})", s1.min(s2))
+    });
+    format!(
+        "Here stage 2 {} stage 1 ({s2:.4} against {s1:.4}){against_random}. One target and seed say little: \
+         BENCHMARKS.md, \"The paper's two stages\", gives the same over six targets (`tgv-bench --only paper-workflow`).",
+        if s2 < s1 { "beat" } else { "did not beat" }
+    )
 }
 
 /// Step 8: `align`, the command for a user's micrograph, at the same budget

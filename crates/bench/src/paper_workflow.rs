@@ -21,7 +21,6 @@ use tgv_twin::align::Recovery;
 use tgv_twin::commands::{calibrated_scene, paper_stages, read_params, PipelineOptions};
 use tgv_twin::report::figure::GroupedBars;
 use tgv_twin::rl::run::RunDir;
-use tgv_twin::rl::{LrSchedule, RewardScale};
 use tgv_twin::twin::{self, Histogram, Physical, RenderJob, Renderer, RendererOptions, SceneSpec};
 
 /// Drawn targets; the demo target comes on top.
@@ -31,34 +30,17 @@ const TARGET_SAMPLES: u32 = 32;
 /// How many of the targets each target of issue 46 asks for (of 6).
 const OF_SIX: usize = 5;
 
-/// The settings compared: the name the log keeps, and how it departs from `run`'s defaults.
-/// (Measured and dropped, their lines kept in the log: stage 2 from stage
-/// 1's best alone; from there with std 0.1 at lr 1e-4.)
-const SETTINGS: [(&str, fn(&mut PipelineOptions)); 3] = [
-    ("the paper's", |o| set(o, RewardScale::Linear, (1e-4, LrSchedule::Constant), None, false)),
-    ("from stage 1's best, std 0.1, lr 3e-3 annealed", |o| {
-        set(o, RewardScale::Linear, (3e-3, LrSchedule::Linear), Some(0.1), true)
-    }),
+/// The settings compared: the name the log keeps, and how it departs from
+/// `run`'s defaults. (Measured on the first two targets and dropped, their
+/// lines kept in the log: stage 2 from stage 1's best at stage 1's std and
+/// lr 1e-4, with and without the log reward; from there with std 0.1 at lr
+/// 1e-4; the same at lr 3e-3 annealed with the paper's reward.)
+const SETTINGS: [(&str, fn(&mut PipelineOptions)); 2] = [
+    ("the paper's", |o| *o = o.clone().paper_stages()),
     ("log reward; from stage 1's best, std 0.1, lr 3e-3 annealed", |o| {
-        set(o, RewardScale::Log, (3e-3, LrSchedule::Linear), Some(0.1), true)
+        *o = PipelineOptions { out: o.out.clone(), blender: o.blender.clone(), ..Default::default() }
     }),
 ];
-
-/// A setting: the reward's scale (both stages), stage 2's rate and
-/// schedule, its starting std, and whether it starts at stage 1's best.
-fn set(
-    o: &mut PipelineOptions,
-    scale: RewardScale,
-    (lr, schedule): (f64, LrSchedule),
-    std: Option<f64>,
-    from_best: bool,
-) {
-    o.reward_scale = scale;
-    o.lr_stage2 = lr;
-    o.lr_schedule_stage2 = schedule;
-    o.std_stage2 = std;
-    o.stage2_from_best = from_best;
-}
 
 /// One method's best: its KL to the target and its parameters' errors.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -115,13 +97,7 @@ pub fn bench_paper_workflow(blender: &Path, dir: &Path, targets: usize) -> Resul
             }
             let mut opts = PipelineOptions { out: dir.join(slug(name)).join(slug(setting)), ..base.clone() };
             apply(&mut opts);
-            // An earlier setting's stage 1 serves every setting that trains stage 1 as it did.
-            let stage1_from = SETTINGS[..s].iter().find_map(|(earlier, apply_earlier)| {
-                let mut e = base.clone();
-                apply_earlier(&mut e);
-                let stage1 = dir.join(slug(name)).join(slug(earlier)).join("stage1");
-                (e.reward_scale == opts.reward_scale && stage1.join("best.json").is_file()).then_some(stage1)
-            });
+            let stage1_from = trained_stage1(&dir.join(slug(name)), &opts)?;
             let outcome = one_target(
                 &opts,
                 (&mesh, micrograph),
@@ -135,6 +111,22 @@ pub fn bench_paper_workflow(blender: &Path, dir: &Path, targets: usize) -> Resul
     }
     draw(&dir.join("paper_workflow.png"), &done, &truths)?;
     Ok(summarize(&done, &truths))
+}
+
+/// A stage 1 that another setting trained on this target as `opts` would
+/// (the settings differ in the reward's scale and in stage 2), to copy rather than train again.
+fn trained_stage1(target_dir: &Path, opts: &PipelineOptions) -> Result<Option<std::path::PathBuf>> {
+    let Ok(entries) = std::fs::read_dir(target_dir) else { return Ok(None) };
+    for entry in entries {
+        let stage1 = entry?.path().join("stage1");
+        if stage1.parent() == Some(opts.out.as_path()) || !stage1.join("best.json").is_file() {
+            continue;
+        }
+        if RunDir::at(&stage1).read_info().is_ok_and(|i| i.reward_scale == opts.reward_scale) {
+            return Ok(Some(stage1));
+        }
+    }
+    Ok(None)
 }
 
 fn slug(name: &str) -> String {
