@@ -122,7 +122,11 @@ fn trained_stage1(target_dir: &Path, opts: &PipelineOptions) -> Result<Option<st
         if stage1.parent() == Some(opts.out.as_path()) || !stage1.join("best.json").is_file() {
             continue;
         }
-        if RunDir::at(&stage1).read_info().is_ok_and(|i| i.reward_scale == opts.reward_scale) {
+        // Only a finished stage 1: a stopped one has a best.json too.
+        let run = RunDir::at(&stage1);
+        let finished =
+            run.read_metrics()?.last().is_some_and(|m| m.stats.total_steps >= opts.steps_stage1);
+        if finished && run.read_info().is_ok_and(|i| i.reward_scale == opts.reward_scale) {
             return Ok(Some(stage1));
         }
     }
