@@ -90,6 +90,9 @@ pub fn bench_paper_workflow(blender: &Path, dir: &Path, targets: usize) -> Resul
 
     let log = dir.join("paper_workflow.jsonl");
     let mut done: Vec<Outcome> = jsonl::read(&log)?;
+    // Drawn from the log at the start and after each target, so that a long run shows what it has.
+    let figure = dir.join("paper_workflow.png");
+    draw(&figure, &done, &truths)?;
     for ((name, truth), micrograph) in truths.iter().zip(&micrographs) {
         for (s, (setting, apply)) in SETTINGS.iter().enumerate() {
             if done.iter().any(|o| &o.target == name && o.setting == *setting) {
@@ -107,9 +110,9 @@ pub fn bench_paper_workflow(blender: &Path, dir: &Path, targets: usize) -> Resul
             )?;
             jsonl::append(&log, &outcome)?;
             done.push(outcome);
+            draw(&figure, &done, &truths)?;
         }
     }
-    draw(&dir.join("paper_workflow.png"), &done, &truths)?;
     Ok(summarize(&done, &truths))
 }
 
@@ -124,8 +127,7 @@ fn trained_stage1(target_dir: &Path, opts: &PipelineOptions) -> Result<Option<st
         }
         // Only a finished stage 1: a stopped one has a best.json too.
         let run = RunDir::at(&stage1);
-        let finished =
-            run.read_metrics()?.last().is_some_and(|m| m.stats.total_steps >= opts.steps_stage1);
+        let finished = run.read_metrics()?.last().is_some_and(|m| m.stats.total_steps >= opts.steps_stage1);
         if finished && run.read_info().is_ok_and(|i| i.reward_scale == opts.reward_scale) {
             return Ok(Some(stage1));
         }
@@ -324,7 +326,7 @@ fn draw(path: &Path, done: &[Outcome], truths: &[(String, Physical)]) -> Result<
         groups: names,
         series,
         threshold: None,
-        range: (0.005, 5.0),
+        range: (0.01, 2.0),
     }
     .write_png(path, (1300, 700))?;
     Ok(())
