@@ -146,6 +146,14 @@ fn a_short_real_training_run_lowers_the_kl_and_resumes() {
     assert!(first["train/std"].as_f64().unwrap() < 0.06, "{first}");
     assert_eq!(first["train/learning_rate"], 3e-3);
     assert_eq!(last["train/learning_rate"], 1.5e-3);
+    // A bad start is refused before anything starts: the run keeps its three stages.
+    let bad = dir.path().join("bad_start.json");
+    std::fs::write(&bad, r#"{"sun_energy": "x"}"#).unwrap();
+    let o = tgv(&["train", "--resume", &run_s, "--start-params", bad.to_str().unwrap(), "--steps", "8"]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("bad_start.json"));
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap();
+    assert_eq!(info["stages"].as_array().unwrap().len(), 3);
     let o = tgv(&["train", "--resume", &run_s, "--std", "0", "--steps", "8"]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--std must be positive"));
 }

@@ -382,6 +382,8 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     };
     let stage = opts.stage.clone().unwrap_or_else(|| format!("stage {}", info.stages.len() + 1));
     let spec = prepare_stage(opts, &mut info, &mut agent)?;
+    // Read before anything starts or is written: a bad file leaves the run as it was.
+    let start = opts.start_params.as_deref().map(|p| read_params(p, &spec)).transpose()?;
     let renderer = Renderer::start(
         &RendererOptions::new(&info.blender, &info.scene, &info.mesh, &run.renders())
             .workers(info.workers)
@@ -397,7 +399,6 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     info.target_sha256 = sha256_file(&info.target)?;
     push_stage(&mut info, &stage, &agent, &renderer, opts)?;
     run.write_info(&info)?;
-    let start = opts.start_params.as_deref().map(|p| read_params(p, &spec)).transpose()?;
     let env_opts = TwinEnvOptions {
         n_envs: info.workers,
         episode_length: info.episode_length,
