@@ -203,6 +203,7 @@ pub fn paper_stages(
     baselines: bool,
     stage1_from: Option<&Path>,
 ) -> Result<Comparison> {
+    check_stage2(opts)?;
     let layout = Layout::new(opts, mesh.to_owned())?;
     let mut report = Report(String::new());
     train_stages(opts, &layout, target, &mut report, stage1_from)?;
@@ -219,7 +220,19 @@ pub fn calibrated_scene(opts: &PipelineOptions) -> Result<PathBuf> {
     Ok(Layout::new(opts, PathBuf::new())?.scene2)
 }
 
+/// Refuses stage 2's settings before stage 1 spends its minutes.
+fn check_stage2(opts: &PipelineOptions) -> Result<()> {
+    if let Some(std) = opts.std_stage2.filter(|s| !(s.is_finite() && *s > 0.0)) {
+        bail!("--std-stage2 must be positive (got {std})");
+    }
+    if !(opts.lr_stage2.is_finite() && opts.lr_stage2 > 0.0) {
+        bail!("--lr-stage2 must be positive (got {})", opts.lr_stage2);
+    }
+    Ok(())
+}
+
 pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
+    check_stage2(opts)?;
     let started = Instant::now();
     let out = &opts.out;
     std::fs::create_dir_all(out.join("scenes"))?;
