@@ -13,32 +13,25 @@ fn json(path: &Path) -> serde_json::Value {
         .unwrap()
 }
 
+/// `run` at 48 × 36, 2 samples, rollouts of 32, with `flags` on top.
+fn tiny_run(blender: &Path, out: &Path, flags: &[&str]) -> std::process::Output {
+    let (blender, out) = (blender.to_str().unwrap(), out.to_str().unwrap());
+    let mut args = vec!["run", "--blender", blender, "--out", out];
+    args.extend(["--resolution", "48x36", "--samples", "2", "--n-steps", "32"]);
+    args.extend(flags);
+    tgv(&args)
+}
+
 #[test]
 fn the_whole_workflow_at_tiny_sizes() {
     let Some(blender) = common::blender() else { return };
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("run");
-    let o = tgv(&[
-        "run",
-        "--blender",
-        blender.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--steps-stage1",
-        "128",
-        "--steps-stage2",
-        "64",
-        "--resolution",
-        "48x36",
-        "--samples",
-        "2",
-        "--n-steps",
-        "32",
-        "--dataset",
-        "3",
-        "--baseline-budget",
-        "16",
-    ]);
+    let o = tiny_run(
+        &blender,
+        &out,
+        &["--steps-stage1", "128", "--steps-stage2", "64", "--dataset", "3", "--baseline-budget", "16"],
+    );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     for f in [
         "cloud.ply",
@@ -118,4 +111,60 @@ fn the_whole_workflow_at_tiny_sizes() {
     assert!(report.contains("| PPO stage 2 |") && report.contains("| CMA-ES (histogram) |"), "{report}");
     let aligned = json(&out.join("align/align.json"));
     assert_eq!((aligned["renders"].as_u64(), aligned["reward"].as_str()), (Some(16), Some("regions")));
+
+    // A warm start: a tiny conditioned policy in stage 1's scene, then `run --policy`.
+    let policy = dir.path().join("policy");
+    let scene1 = out.join("scenes/tgv_array_8x6.json");
+    let o = tgv(&[
+        "train",
+        "--blender",
+        blender.to_str().unwrap(),
+        "--conditioned",
+        "--bank",
+        "8",
+        "--clone-epochs",
+        "1",
+        "--scene",
+        scene1.to_str().unwrap(),
+        "--mesh",
+        out.join("recon/model2.obj").to_str().unwrap(),
+        "--out",
+        policy.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let warm = dir.path().join("warm");
+    let tiny = |out: &Path, steps_stage1: &str, policy: &Path| {
+        let policy = policy.to_str().unwrap();
+        let flags = [
+            "--policy",
+            policy,
+            "--steps-stage1",
+            steps_stage1,
+            "--steps-stage2",
+            "32",
+            "--dataset",
+            "1",
+            "--baseline-budget",
+            "4",
+        ];
+        tiny_run(&blender, out, &flags)
+    };
+    // Refused before anything is written: a policy of one target, or no renders left for stage 1.
+    for (steps, p, says) in
+        [("96", out.join("stage1"), "not a conditioned one"), ("32", policy.clone(), "must be more")]
+    {
+        let o = tiny(&dir.path().join("refused"), steps, &p);
+        assert!(!o.status.success() && common::stderr(&o).contains(says), "{}", common::stderr(&o));
+        assert!(!dir.path().join("refused").exists());
+    }
+    let o = tiny(&warm, "96", &policy);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Stage 1 started at the policy's best and spent the warm start's 32 renders fewer.
+    let start: serde_json::Value = json(&warm.join("warm_start/best_params.json"));
+    assert_eq!(json(&warm.join("stage1/run.json"))["stages"][0]["steps"], 64);
+    let align = json(&warm.join("warm_start/align.json"));
+    assert_eq!((align["method"].as_str(), align["renders"].as_u64()), (Some("policy"), Some(32)));
+    assert!(start.as_object().is_some_and(|p| p.len() == 10), "{start}");
+    let report = std::fs::read_to_string(warm.join("report.md")).unwrap();
+    assert!(report.contains("5b. Warm start") && report.contains("--method policy"), "{report}");
 }

@@ -218,6 +218,9 @@ pub struct RunArgs {
     /// Both stages as the paper: reward −KL, stage 2 from the scene's defaults with stage 1's std, rate 1e-4.
     #[arg(long)]
     paper_stages: bool,
+    /// Warm start: a folder of `train --conditioned` in stage 1's scene (made there if empty, ~8 min; reused); stage 1 starts at its best of 32 renders.
+    #[arg(long, conflicts_with = "paper_stages")]
+    policy: Option<PathBuf>,
     #[arg(long, default_value_t = PipelineOptions::default().workers)]
     workers: usize,
     /// Training render size WxH (0x0: the scene's own).
@@ -254,6 +257,7 @@ impl From<RunArgs> for commands::PipelineOptions {
             steps_stage2: a.steps_stage2,
             lr_stage2: a.lr_stage2.unwrap_or(defaults.lr_stage2),
             std_stage2: a.std_stage2.or(defaults.std_stage2),
+            policy: a.policy,
             workers: a.workers,
             resolution: (a.resolution[0], a.resolution[1]),
             samples: a.samples,

@@ -35,7 +35,9 @@ pub use compare::{compare, CompareOptions, Comparison};
 pub use dataset::{merge, MergeOptions, MergeSummary};
 pub use generate::{generate, GenerateOptions, GenerateSummary, Shard};
 #[cfg(feature = "rl")]
-pub use pipeline::{calibrated_scene, paper_stages, run_pipeline, PipelineOptions, PipelineSummary};
+pub use pipeline::{
+    calibrated_scene, paper_stages, run_pipeline, stage1_scene, PipelineOptions, PipelineSummary,
+};
 pub use reconstruct::{reconstruct, reconstruct_file, Reconstructed};
 pub use sensitivity::{
     sensitivity, RewardAnalysis, SensitivityOptions, SensitivityReport, STEP as SENSITIVITY_STEP,

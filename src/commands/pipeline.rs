@@ -18,8 +18,13 @@ use super::twin::scene_at_size;
 use crate::align::Method;
 use crate::geometry::{SynthOptions, TgvParams};
 use crate::reconstruct::ReconstructOptions;
+use crate::rl::run::RunDir;
 use crate::rl::{LrSchedule, PpoConfig, RewardScale};
 use crate::twin::{self, Physical, RenderJob, Renderer, RendererOptions, Timeouts};
+
+/// Renders the warm start's policy rolls on the target in stage 1's scene
+/// (the conditioned bench's budget, where it matched CMA-ES at 500).
+pub const WARM_START_RENDERS: u64 = 32;
 
 /// `tgv-twin run`'s options.
 #[derive(Debug, Clone)]
@@ -46,6 +51,12 @@ pub struct PipelineOptions {
     /// Stage 2's episodes start at stage 1's best parameters, the policy's
     /// mean centred there (false: at the scene's defaults, the paper's).
     pub stage2_from_best: bool,
+    /// A target-conditioned policy (`train --conditioned`) in stage 1's
+    /// scene, made there first if the folder has none: stage 1 starts at its
+    /// best of [`WARM_START_RENDERS`] renders on the target, with
+    /// `std_stage2`'s width, and trains that many renders fewer. None: stage
+    /// 1 starts at the scene's defaults (the paper's).
+    pub policy: Option<PathBuf>,
     pub workers: usize,
     /// Training render size (0×0: the scene's own).
     pub resolution: (u32, u32),
@@ -71,6 +82,7 @@ impl PipelineOptions {
             std_stage2: None,
             lr_stage2: 1e-4,
             lr_schedule_stage2: LrSchedule::Constant,
+            policy: None,
             ..self
         }
     }
@@ -95,6 +107,7 @@ impl Default for PipelineOptions {
             lr_schedule_stage2: LrSchedule::Linear,
             std_stage2: Some(0.1),
             stage2_from_best: true,
+            policy: None,
             workers: 1,
             resolution: (128, 96),
             samples: 4,
@@ -220,6 +233,12 @@ pub fn calibrated_scene(opts: &PipelineOptions) -> Result<PathBuf> {
     Ok(Layout::new(opts, PathBuf::new())?.scene2)
 }
 
+/// Stage 1's scene (the idealised one, the shipped pitch) at `opts`' size
+/// and samples, written under `opts.out`: where a warm start's policy is made.
+pub fn stage1_scene(opts: &PipelineOptions) -> Result<PathBuf> {
+    Ok(Layout::new(opts, PathBuf::new())?.scene1)
+}
+
 /// Refuses stage 2's settings before stage 1 spends its minutes.
 fn check_stage2(opts: &PipelineOptions) -> Result<()> {
     if let Some(std) = opts.std_stage2.filter(|s| !(s.is_finite() && *s > 0.0)) {
@@ -227,6 +246,27 @@ fn check_stage2(opts: &PipelineOptions) -> Result<()> {
     }
     if !(opts.lr_stage2.is_finite() && opts.lr_stage2 > 0.0) {
         bail!("--lr-stage2 must be positive (got {})", opts.lr_stage2);
+    }
+    if opts.policy.is_some() && opts.steps_stage1 <= WARM_START_RENDERS {
+        bail!(
+            "--policy spends {WARM_START_RENDERS} of stage 1's renders on its warm start: --steps-stage1 must be more (got {})",
+            opts.steps_stage1
+        );
+    }
+    if let Some(policy) = opts.policy.as_deref().filter(|p| p.join("run.json").exists()) {
+        let info = RunDir::at(policy).read_info()?;
+        if info.conditioned.is_none() {
+            bail!(
+                "--policy {}: a run on one target, not a conditioned one (`tgv-twin train --conditioned`); give a new folder and run makes one there",
+                policy.display()
+            );
+        }
+        if !policy_made(policy) {
+            bail!(
+                "--policy {}: its making stopped before its first checkpoint; remove the folder and run again to make it anew",
+                policy.display()
+            );
+        }
     }
     Ok(())
 }
@@ -344,16 +384,27 @@ fn train_stages(
         }
     }
     let ppo = PpoConfig { n_steps: opts.n_steps, seed: opts.seed, ..super::twin_ppo() };
+    let warm = match (&opts.policy, stage1_from) {
+        (Some(policy), None) => Some(warm_start(opts, layout, target, policy, report)?),
+        _ => None,
+    };
+    let steps_stage1 = opts.steps_stage1 - if opts.policy.is_some() { WARM_START_RENDERS } else { 0 };
+    let std_stage1 = warm.as_ref().and(opts.std_stage2);
     report.step(
-        "5. Stage 1: PPO on the idealised scene (default pitch)",
+        if warm.is_some() {
+            "5c. Stage 1: PPO on the idealised scene (default pitch), from the warm start"
+        } else {
+            "5. Stage 1: PPO on the idealised scene (default pitch)"
+        },
         &format!(
-            "tgv-twin train --scene {} --mesh {} --target {} --steps {} {}{} --out {}",
+            "tgv-twin train --scene {} --mesh {} --target {} --steps {steps_stage1} {}{}{}{} --out {}",
             layout.scene1.display(),
             layout.mesh.display(),
             target.display(),
-            opts.steps_stage1,
             ppo_flags(&ppo),
             if opts.reward_scale == RewardScale::Log { " --reward-scale log" } else { "" },
+            warm.as_ref().map_or(String::new(), |p| format!(" --start-params {}", p.display())),
+            std_stage1.map_or(String::new(), |s| format!(" --std {s}")),
             stage1.display()
         ),
     );
@@ -373,8 +424,10 @@ fn train_stages(
                 mesh: Some(layout.mesh.clone()),
                 target: Some(target.to_owned()),
                 out: Some(stage1.clone()),
-                steps: opts.steps_stage1,
+                steps: steps_stage1,
                 reward_scale: Some(opts.reward_scale),
+                start_params: warm.clone(),
+                std: std_stage1,
                 ppo,
                 ..base.clone()
             })?;
@@ -416,6 +469,97 @@ fn train_stages(
     report.text(&s2);
     report.add("![both stages](stage2/reward.png)");
     Ok(())
+}
+
+/// Step 5's warm start: the target-conditioned policy at `policy` (made
+/// there first, in stage 1's scene, if the folder has no run) rolled for
+/// [`WARM_START_RENDERS`] renders on the target in stage 1's scene. Returns
+/// the best parameters' file, where stage 1 starts.
+fn warm_start(
+    opts: &PipelineOptions,
+    layout: &Layout,
+    target: &Path,
+    policy: &Path,
+    report: &mut Report,
+) -> Result<PathBuf> {
+    if !policy_made(policy) {
+        report.step(
+            "5a. The target-conditioned policy, made once for stage 1's scene (a bank of renders at known parameters, cloned)",
+            &format!(
+                "tgv-twin train --conditioned --scene {} --mesh {} --out {}",
+                layout.scene1.display(),
+                layout.mesh.display(),
+                policy.display()
+            ),
+        );
+        tracing::info!(policy = %policy.display(), "making the conditioned policy once (later runs reuse it)");
+        let made = train(&TrainOptions {
+            blender: Some(layout.blender.clone()),
+            backend: opts.backend.clone(),
+            scene: Some(layout.scene1.clone()),
+            mesh: Some(layout.mesh.clone()),
+            out: Some(policy.to_owned()),
+            workers: Some(opts.workers),
+            reward: Some(crate::align::Reward::Histogram),
+            conditioned: Some(crate::rl::run::Conditioning::default()),
+            ..Default::default()
+        })?;
+        report.text(&made);
+    } else if RunDir::at(policy).read_info()?.stages.first().map(|s| &s.scene_sha256)
+        != Some(&crate::rl::run::sha256_file(&layout.scene1)?)
+    {
+        tracing::warn!(
+            policy = %policy.display(),
+            "the policy was made in another scene than stage 1's: its warm start may be far off"
+        );
+    }
+    let out = opts.out.join("warm_start");
+    report.step(
+        "5b. Warm start: the conditioned policy's best on the target in stage 1's scene",
+        &format!(
+            "tgv-twin align --method policy --policy {} --reward histogram --budget {WARM_START_RENDERS} --scene {} --mesh {} --target {} --seed {} --out {}",
+            policy.display(),
+            layout.scene1.display(),
+            layout.mesh.display(),
+            target.display(),
+            opts.seed,
+            out.display()
+        ),
+    );
+    let aligned = align(&AlignOptions {
+        method: Method::Policy,
+        reward: crate::align::Reward::Histogram,
+        policy: Some(policy.to_owned()),
+        ..align_options(opts, layout, (&layout.scene1, target), &out, WARM_START_RENDERS as usize)
+    })?;
+    report.text(format!("warm start: best KL {:.5} in {} renders", aligned.best_distance, aligned.renders));
+    Ok(out.join("best_params.json"))
+}
+
+/// `align` as the workflow runs it: CMA-ES on the default reward over
+/// `budget` renders of `scene` at its own size, with the run's workers and seed.
+fn align_options(
+    opts: &PipelineOptions,
+    layout: &Layout,
+    (scene, target): (&Path, &Path),
+    out: &Path,
+    budget: usize,
+) -> AlignOptions {
+    AlignOptions {
+        blender: Some(layout.blender.clone()),
+        backend: opts.backend.clone(),
+        scene: Some(scene.to_owned()),
+        mesh: Some(layout.mesh.clone()),
+        budget,
+        seed: opts.seed,
+        workers: opts.workers,
+        ..AlignOptions::new(target.to_owned(), out.to_owned())
+    }
+}
+
+/// Whether `policy` holds a conditioned policy made to its end (cloned and saved).
+fn policy_made(policy: &Path) -> bool {
+    policy.join("ckpt").join("latest").exists()
 }
 
 /// Step 7: compare the stages, with the baselines at the same render budget.
@@ -481,28 +625,9 @@ fn align_step(
     let budget = opts.baseline_budget.unwrap_or((opts.steps_stage1 + opts.steps_stage2) as usize);
     let out = opts.out.join("align");
     let align_opts = AlignOptions {
-        blender: Some(layout.blender.clone()),
-        backend: opts.backend.clone(),
-        scene: Some(layout.scene2.clone()),
-        mesh: Some(layout.mesh.clone()),
-        target: target.to_owned(),
         target_params: target_params.map(Path::to_owned),
-        out: out.clone(),
-        method: Method::CmaEs,
-        reward: super::DEFAULT_REWARD,
-        mask: None,
-        budget,
-        resolution: (0, 0),
-        samples: 0,
-        refine: 0,
-        refine_samples: 0,
-        seed: opts.seed,
-        workers: opts.workers,
         identify: true,
-        pins: Vec::new(),
-        timeouts: Timeouts::default(),
-        policy: None,
-        policy_start: Default::default(),
+        ..align_options(opts, layout, (&layout.scene2, target), &out, budget)
     };
     report.step(
         "8. Align the twin the way a user would on their micrograph: CMA-ES on the regions reward",

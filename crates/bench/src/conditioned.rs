@@ -15,7 +15,7 @@ use tgv_twin::commands::{self, AlignOptions, PolicyStart};
 use tgv_twin::report::figure::BarChart;
 use tgv_twin::rl::run::Conditioning;
 use tgv_twin::rl::PpoConfig;
-use tgv_twin::twin::{Physical, RenderJob, Renderer, RendererOptions, SceneSpec, Timeouts};
+use tgv_twin::twin::{Physical, RenderJob, Renderer, RendererOptions, SceneSpec};
 
 /// Training steps of the conditioned policy.
 const TRAIN_STEPS: u64 = 4096;
@@ -384,27 +384,16 @@ fn align_once(
 ) -> Result<commands::AlignReport> {
     commands::align(&AlignOptions {
         blender: Some(blender.to_owned()),
-        backend: Default::default(),
         scene: Some(scene.to_owned()),
         mesh: Some(mesh.to_owned()),
-        target: target.to_owned(),
-        target_params: None,
-        out: out.to_owned(),
         method,
         reward: Reward::Histogram,
-        mask: None,
         budget,
-        resolution: (0, 0),
-        samples: 0,
-        refine: 0,
-        refine_samples: 0,
         seed: k as u64,
         workers: 2,
-        identify: false,
-        pins: Vec::new(),
-        timeouts: Timeouts::default(),
         policy: policy.map(|(run, _)| run.to_owned()),
         policy_start: policy.map_or_else(Default::default, |(_, start)| start),
+        ..AlignOptions::new(target.to_owned(), out.to_owned())
     })
 }
 

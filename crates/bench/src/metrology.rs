@@ -86,9 +86,12 @@ pub fn bench_reconstruction(dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
 }
 
 /// `tgv_twin.reconstruct(points)` from Python (`.venv-py`, `TGV_WITH_PY=1
-/// scripts/setup`) against the same call in this process, medians of
-/// `repeats` each, one after the other; nothing where the module is not built.
+/// scripts/setup`) against the same call in this process, one after the
+/// other in each of `repeats` rounds (after one warm-up round each), so that
+/// a machine that slows down or speeds up during the bench weighs on both
+/// sides alike; medians of each. Nothing where the module is not built.
 fn python_against_rust(ply: &Path, points: &[[f64; 3]], repeats: usize) -> Result<Vec<Figure>> {
+    use std::io::{BufRead, Write};
     use tgv_twin::reconstruct::{reconstruct, ReconstructOptions};
     let python = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.venv-py/bin/python");
     if !python.is_file() {
@@ -98,21 +101,44 @@ fn python_against_rust(ply: &Path, points: &[[f64; 3]], repeats: usize) -> Resul
         );
         return Ok(Vec::new());
     }
-    let rust = median_of(repeats, || {
-        reconstruct(points, &ReconstructOptions::default()).map(drop).map_err(Into::into)
-    })?;
-    let script = "import statistics, sys, time, tgv_twin\n\
+    // One call per line read; each call's seconds printed back.
+    let script = "import sys, time, tgv_twin\n\
                   pts = tgv_twin.read_cloud(sys.argv[1])\n\
-                  ts = []\n\
-                  for _ in range(int(sys.argv[2])):\n    \
-                  t = time.perf_counter(); tgv_twin.reconstruct(pts); ts.append(time.perf_counter() - t)\n\
-                  print(statistics.median(ts))";
-    let run = std::process::Command::new(&python)
-        .args(["-c", script, &ply.display().to_string(), &repeats.to_string()])
-        .output()
+                  for _ in sys.stdin:\n    \
+                  t = time.perf_counter(); tgv_twin.reconstruct(pts)\n    \
+                  print(time.perf_counter() - t, flush=True)";
+    let mut child = std::process::Command::new(&python)
+        .args(["-c", script, &ply.display().to_string()])
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .spawn()
         .context("running tgv_twin from Python")?;
-    anyhow::ensure!(run.status.success(), "tgv_twin from Python: {}", String::from_utf8_lossy(&run.stderr));
-    let from_python: f64 = String::from_utf8_lossy(&run.stdout).trim().parse().context("Python's median")?;
+    let mut to_python = child.stdin.take().context("Python's stdin")?;
+    let mut from_python = std::io::BufReader::new(child.stdout.take().context("Python's stdout")?);
+    let mut python_call = move || -> Result<f64> {
+        writeln!(to_python).context("tgv_twin from Python: it stopped")?;
+        let mut line = String::new();
+        from_python.read_line(&mut line)?;
+        line.trim().parse().with_context(|| format!("tgv_twin from Python printed {line:?}, not seconds"))
+    };
+    let rust_call = || -> Result<f64> {
+        let start = Instant::now();
+        reconstruct(points, &ReconstructOptions::default())?;
+        Ok(start.elapsed().as_secs_f64())
+    };
+    let (mut rust, mut from_py) = (Vec::new(), Vec::new());
+    for round in 0..=repeats {
+        let (r, p) = (rust_call()?, python_call()?);
+        // Round 0 warms both up: thread pools, page faults, the module's import.
+        if round > 0 {
+            rust.push(r);
+            from_py.push(p);
+        }
+    }
+    drop(python_call); // closes its stdin: the loop ends
+    let status = child.wait().context("waiting for Python")?;
+    anyhow::ensure!(status.success(), "tgv_twin from Python exited with {status}");
+    let (rust, from_python) = (median(rust), median(from_py));
     Ok(vec![
         Figure::seconds("reconstruct(points) in-process (all models, bootstrap)", rust, 4.0),
         Figure::seconds("the same from Python (tgv_twin.reconstruct on numpy)", from_python, 4.0),

@@ -18,8 +18,9 @@ use serde::{Deserialize, Serialize};
 use super::recovery::draw_targets;
 use super::{jsonl, leak, section_dir, Figure, Target};
 use tgv_twin::align::Recovery;
-use tgv_twin::commands::{calibrated_scene, paper_stages, read_params, PipelineOptions};
+use tgv_twin::commands::{self, calibrated_scene, paper_stages, read_params, stage1_scene, PipelineOptions};
 use tgv_twin::report::figure::GroupedBars;
+use tgv_twin::rl::run::Conditioning;
 use tgv_twin::rl::run::RunDir;
 use tgv_twin::twin::{self, Histogram, Physical, RenderJob, Renderer, RendererOptions, SceneSpec};
 
@@ -30,17 +31,35 @@ const TARGET_SAMPLES: u32 = 32;
 /// How many of the targets each target of issue 46 asks for (of 6).
 const OF_SIX: usize = 5;
 
-/// The settings compared: the name the log keeps, and how it departs from
-/// `run`'s defaults. (Measured on the first two targets and dropped, their
+/// A setting: the name the log keeps, and how it departs from `run`'s defaults.
+type Setting = (&'static str, fn(&mut PipelineOptions));
+
+/// The settings compared. (Measured on the first two targets and dropped, their
 /// lines kept in the log: stage 2 from stage 1's best at stage 1's std and
 /// lr 1e-4, with and without the log reward; from there with std 0.1 at lr
 /// 1e-4; the same at lr 3e-3 annealed with the paper's reward.)
-const SETTINGS: [(&str, fn(&mut PipelineOptions)); 2] = [
+const SETTINGS: [Setting; 3] = [
     ("the paper's", |o| *o = o.clone().paper_stages()),
     ("log reward; from stage 1's best, std 0.1, lr 3e-3 annealed", |o| {
         *o = PipelineOptions { out: o.out.clone(), blender: o.blender.clone(), ..Default::default() }
     }),
+    // `run --policy`: the section's one policy, made before the first target.
+    ("the same, stage 1 warm-started from a cloned policy", |o| {
+        let section = o.out.parent().and_then(Path::parent).expect("out is section/target/setting");
+        *o = PipelineOptions {
+            out: o.out.clone(),
+            blender: o.blender.clone(),
+            policy: Some(section.join(POLICY)),
+            ..Default::default()
+        }
+    }),
 ];
+
+/// The warm start's policy folder in the section, made once for every target.
+const POLICY: &str = "policy";
+/// Its bank's seed. Not the default (2026), which is the targets' own draw
+/// seed: the bank's first targets would be the bench's targets.
+const POLICY_BANK_SEED: u64 = 1;
 
 /// One method's best: its KL to the target and its parameters' errors.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -90,6 +109,7 @@ pub fn bench_paper_workflow(blender: &Path, dir: &Path, targets: usize) -> Resul
 
     let log = dir.join("paper_workflow.jsonl");
     let mut done: Vec<Outcome> = jsonl::read(&log)?;
+    make_policy(&base, &mesh)?;
     // Drawn from the log at the start and after each target, so that a long run shows what it has.
     let figure = dir.join("paper_workflow.png");
     draw(&figure, &done, &truths)?;
@@ -116,9 +136,36 @@ pub fn bench_paper_workflow(blender: &Path, dir: &Path, targets: usize) -> Resul
     Ok(summarize(&done, &truths))
 }
 
+/// The warm start's conditioned policy in stage 1's scene, as `run --policy`
+/// makes it but from a bank of [`POLICY_BANK_SEED`]; kept once made.
+fn make_policy(base: &PipelineOptions, mesh: &Path) -> Result<()> {
+    let policy = base.out.join(POLICY);
+    if policy.join("ckpt").join("latest").exists() {
+        return Ok(());
+    }
+    // A making that stopped before its checkpoint starts again.
+    let _ = std::fs::remove_dir_all(&policy);
+    let made = commands::train(&commands::TrainOptions {
+        blender: base.blender.clone(),
+        scene: Some(stage1_scene(base)?),
+        mesh: Some(mesh.to_owned()),
+        out: Some(policy),
+        workers: Some(2),
+        reward: Some(tgv_twin::align::Reward::Histogram),
+        conditioned: Some(Conditioning { bank_seed: POLICY_BANK_SEED, ..Default::default() }),
+        ..Default::default()
+    })?;
+    tracing::info!(seconds = made.wall_seconds, "the warm start's policy made");
+    Ok(())
+}
+
 /// A stage 1 that another setting trained on this target as `opts` would
 /// (the settings differ in the reward's scale and in stage 2), to copy rather than train again.
 fn trained_stage1(target_dir: &Path, opts: &PipelineOptions) -> Result<Option<std::path::PathBuf>> {
+    // A warm-started stage 1 is its own.
+    if opts.policy.is_some() {
+        return Ok(None);
+    }
     let Ok(entries) = std::fs::read_dir(target_dir) else { return Ok(None) };
     for entry in entries {
         let stage1 = entry?.path().join("stage1");

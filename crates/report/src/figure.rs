@@ -72,13 +72,18 @@ pub struct LineChart {
     pub series: Vec<Series>,
 }
 
-const COLOURS: [RGBColor; 6] = [
+/// Matplotlib's tab10, grey first: ten series before a colour repeats.
+const COLOURS: [RGBColor; 10] = [
     RGBColor(120, 120, 120),
     RGBColor(214, 39, 40),
     RGBColor(31, 119, 180),
     RGBColor(44, 160, 44),
     RGBColor(255, 127, 14),
     RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
 ];
 
 /// A chart whose values are all positive and span more than this ratio has a

@@ -52,6 +52,38 @@ pub struct AlignOptions {
     pub policy_start: PolicyStart,
 }
 
+impl AlignOptions {
+    /// CMA-ES on the default reward over 1,000 renders at the scene's own
+    /// size and samples, one worker, seed 0, nothing pinned: `align`'s
+    /// defaults, with the shipped scene and the paper's via unless set.
+    pub fn new(target: PathBuf, out: PathBuf) -> Self {
+        Self {
+            blender: None,
+            backend: Default::default(),
+            scene: None,
+            mesh: None,
+            target,
+            target_params: None,
+            out,
+            method: Method::CmaEs,
+            reward: DEFAULT_REWARD,
+            mask: None,
+            budget: 1000,
+            resolution: (0, 0),
+            samples: 0,
+            refine: 0,
+            refine_samples: 0,
+            seed: 0,
+            workers: 1,
+            identify: false,
+            pins: Vec::new(),
+            timeouts: Timeouts::default(),
+            policy: None,
+            policy_start: PolicyStart::default(),
+        }
+    }
+}
+
 /// Where `align --method policy` starts the policy's first episode.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub enum PolicyStart {
