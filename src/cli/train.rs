@@ -218,7 +218,7 @@ pub struct RunArgs {
     /// Both stages as the paper: reward −KL, stage 2 from the scene's defaults with stage 1's std, rate 1e-4.
     #[arg(long)]
     paper_stages: bool,
-    /// Warm start: a folder of `train --conditioned` in stage 1's scene (made there if empty, ~8 min; reused); stage 1 starts at its best of 32 renders.
+    /// Warm start: a folder of `train --conditioned` in stage 1's scene (made there if empty, ~4 min; reused); stage 1 starts at its best of 32 renders.
     #[arg(long, conflicts_with = "paper_stages")]
     policy: Option<PathBuf>,
     #[arg(long, default_value_t = PipelineOptions::default().workers)]
