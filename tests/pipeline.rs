@@ -149,10 +149,13 @@ fn the_whole_workflow_at_tiny_sizes() {
         ];
         tiny_run(&blender, out, &flags)
     };
-    // Refused before anything is written: a policy of one target, or no renders left for stage 1.
-    for (steps, p, says) in
-        [("96", out.join("stage1"), "not a conditioned one"), ("32", policy.clone(), "must be more")]
-    {
+    // Refused before anything is written: a policy of one target, a file, no renders left for stage 1.
+    let refusals = [
+        ("96", out.join("stage1"), "not a conditioned one"),
+        ("96", out.join("target.png"), "not a folder"),
+        ("32", policy.clone(), "must be more"),
+    ];
+    for (steps, p, says) in refusals {
         let o = tiny(&dir.path().join("refused"), steps, &p);
         assert!(!o.status.success() && common::stderr(&o).contains(says), "{}", common::stderr(&o));
         assert!(!dir.path().join("refused").exists());

@@ -216,7 +216,7 @@ pub fn paper_stages(
     baselines: bool,
     stage1_from: Option<&Path>,
 ) -> Result<Comparison> {
-    check_stage2(opts)?;
+    check_stages(opts)?;
     let layout = Layout::new(opts, mesh.to_owned())?;
     let mut report = Report(String::new());
     train_stages(opts, &layout, target, &mut report, stage1_from)?;
@@ -239,8 +239,8 @@ pub fn stage1_scene(opts: &PipelineOptions) -> Result<PathBuf> {
     Ok(Layout::new(opts, PathBuf::new())?.scene1)
 }
 
-/// Refuses stage 2's settings before stage 1 spends its minutes.
-fn check_stage2(opts: &PipelineOptions) -> Result<()> {
+/// Refuses the stages' settings (stage 2's, the warm start's) before stage 1 spends its minutes.
+fn check_stages(opts: &PipelineOptions) -> Result<()> {
     if let Some(std) = opts.std_stage2.filter(|s| !(s.is_finite() && *s > 0.0)) {
         bail!("--std-stage2 must be positive (got {std})");
     }
@@ -251,6 +251,12 @@ fn check_stage2(opts: &PipelineOptions) -> Result<()> {
         bail!(
             "--policy spends {WARM_START_RENDERS} of stage 1's renders on its warm start: --steps-stage1 must be more (got {})",
             opts.steps_stage1
+        );
+    }
+    if let Some(policy) = opts.policy.as_deref().filter(|p| p.exists() && !p.is_dir()) {
+        bail!(
+            "--policy {}: not a folder (a `train --conditioned` run, or a new folder to make one in)",
+            policy.display()
         );
     }
     if let Some(policy) = opts.policy.as_deref().filter(|p| p.join("run.json").exists()) {
@@ -272,7 +278,7 @@ fn check_stage2(opts: &PipelineOptions) -> Result<()> {
 }
 
 pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
-    check_stage2(opts)?;
+    check_stages(opts)?;
     let started = Instant::now();
     let out = &opts.out;
     std::fs::create_dir_all(out.join("scenes"))?;
