@@ -36,7 +36,7 @@ pub use dataset::{merge, MergeOptions, MergeSummary};
 pub use generate::{generate, GenerateOptions, GenerateSummary, Shard};
 #[cfg(feature = "rl")]
 pub use pipeline::{
-    calibrated_scene, paper_stages, run_pipeline, stage1_scene, PipelineOptions, PipelineSummary,
+    calibrated_scene, make_policy, paper_stages, policy_made, run_pipeline, PipelineOptions, PipelineSummary,
 };
 pub use reconstruct::{reconstruct, reconstruct_file, Reconstructed};
 pub use sensitivity::{

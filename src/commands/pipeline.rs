@@ -13,12 +13,12 @@ use serde::Serialize;
 use super::align::{align, AlignOptions, AlignReport};
 use super::compare::{compare, CompareOptions, Comparison};
 use super::generate::{generate, GenerateOptions};
-use super::train::{train, TrainOptions};
+use super::train::{train, TrainOptions, TrainSummary};
 use super::twin::scene_at_size;
 use crate::align::Method;
 use crate::geometry::{SynthOptions, TgvParams};
 use crate::reconstruct::ReconstructOptions;
-use crate::rl::run::RunDir;
+use crate::rl::run::{Conditioning, RunDir};
 use crate::rl::{LrSchedule, PpoConfig, RewardScale};
 use crate::twin::{self, Physical, RenderJob, Renderer, RendererOptions, Timeouts};
 
@@ -231,12 +231,6 @@ pub fn paper_stages(
 /// samples, written under `opts.out`.
 pub fn calibrated_scene(opts: &PipelineOptions) -> Result<PathBuf> {
     Ok(Layout::new(opts, PathBuf::new())?.scene2)
-}
-
-/// Stage 1's scene (the idealised one, the shipped pitch) at `opts`' size
-/// and samples, written under `opts.out`: where a warm start's policy is made.
-pub fn stage1_scene(opts: &PipelineOptions) -> Result<PathBuf> {
-    Ok(Layout::new(opts, PathBuf::new())?.scene1)
 }
 
 /// Refuses the stages' settings (stage 2's, the warm start's) before stage 1 spends its minutes.
@@ -499,17 +493,7 @@ fn warm_start(
             ),
         );
         tracing::info!(policy = %policy.display(), "making the conditioned policy once (later runs reuse it)");
-        let made = train(&TrainOptions {
-            blender: Some(layout.blender.clone()),
-            backend: opts.backend.clone(),
-            scene: Some(layout.scene1.clone()),
-            mesh: Some(layout.mesh.clone()),
-            out: Some(policy.to_owned()),
-            workers: Some(opts.workers),
-            reward: Some(crate::align::Reward::Histogram),
-            conditioned: Some(crate::rl::run::Conditioning::default()),
-            ..Default::default()
-        })?;
+        let made = train_policy(opts, layout, policy, Conditioning::default())?;
         report.text(&made);
     } else if RunDir::at(policy).read_info()?.stages.first().map(|s| &s.scene_sha256)
         != Some(&crate::rl::run::sha256_file(&layout.scene1)?)
@@ -563,8 +547,39 @@ fn align_options(
     }
 }
 
+/// A target-conditioned policy made in `policy` on `conditioning`'s bank, in
+/// stage 1's scene at `opts`' size and samples: what `run --policy` makes on
+/// first use (the bench makes its own from another bank seed).
+pub fn make_policy(
+    opts: &PipelineOptions,
+    mesh: &Path,
+    policy: &Path,
+    conditioning: Conditioning,
+) -> Result<TrainSummary> {
+    train_policy(opts, &Layout::new(opts, mesh.to_owned())?, policy, conditioning)
+}
+
+fn train_policy(
+    opts: &PipelineOptions,
+    layout: &Layout,
+    policy: &Path,
+    conditioning: Conditioning,
+) -> Result<TrainSummary> {
+    train(&TrainOptions {
+        blender: Some(layout.blender.clone()),
+        backend: opts.backend.clone(),
+        scene: Some(layout.scene1.clone()),
+        mesh: Some(layout.mesh.clone()),
+        out: Some(policy.to_owned()),
+        workers: Some(opts.workers),
+        reward: Some(crate::align::Reward::Histogram),
+        conditioned: Some(conditioning),
+        ..Default::default()
+    })
+}
+
 /// Whether `policy` holds a conditioned policy made to its end (cloned and saved).
-fn policy_made(policy: &Path) -> bool {
+pub fn policy_made(policy: &Path) -> bool {
     policy.join("ckpt").join("latest").exists()
 }
 

@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use super::recovery::draw_targets;
 use super::{jsonl, leak, section_dir, Figure, Target};
 use tgv_twin::align::Recovery;
-use tgv_twin::commands::{self, calibrated_scene, paper_stages, read_params, stage1_scene, PipelineOptions};
+use tgv_twin::commands::{self, calibrated_scene, paper_stages, policy_made, read_params, PipelineOptions};
 use tgv_twin::report::figure::GroupedBars;
 use tgv_twin::rl::run::Conditioning;
 use tgv_twin::rl::run::RunDir;
@@ -140,21 +140,13 @@ pub fn bench_paper_workflow(blender: &Path, dir: &Path, targets: usize) -> Resul
 /// makes it but from a bank of [`POLICY_BANK_SEED`]; kept once made.
 fn make_policy(base: &PipelineOptions, mesh: &Path) -> Result<()> {
     let policy = base.out.join(POLICY);
-    if policy.join("ckpt").join("latest").exists() {
+    if policy_made(&policy) {
         return Ok(());
     }
     // A making that stopped before its checkpoint starts again.
     let _ = std::fs::remove_dir_all(&policy);
-    let made = commands::train(&commands::TrainOptions {
-        blender: base.blender.clone(),
-        scene: Some(stage1_scene(base)?),
-        mesh: Some(mesh.to_owned()),
-        out: Some(policy),
-        workers: Some(2),
-        reward: Some(tgv_twin::align::Reward::Histogram),
-        conditioned: Some(Conditioning { bank_seed: POLICY_BANK_SEED, ..Default::default() }),
-        ..Default::default()
-    })?;
+    let conditioning = Conditioning { bank_seed: POLICY_BANK_SEED, ..Default::default() };
+    let made = commands::make_policy(base, mesh, &policy, conditioning)?;
     tracing::info!(seconds = made.wall_seconds, "the warm start's policy made");
     Ok(())
 }
