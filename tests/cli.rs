@@ -98,32 +98,100 @@ fn bad_values_fail_cleanly_and_write_nothing() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("unknown point-cloud extension"));
     assert!(!Path::new("cloud.las").exists());
     assert!(stdout(&tgv(&["synth", "--help"])).contains("inclusive-start"));
+    // `run` parses its flags in the PPO build (beside `tgv-twin` in every test run of scripts/test).
     let run_out = dir.path().join("run");
     let o = tgv(&["run", "--resolution", "128", "--out", run_out.to_str().unwrap()]);
-    assert_eq!(o.status.code(), Some(2));
-    let expected =
-        if cfg!(feature = "rl") { "128: expected WIDTHxHEIGHT" } else { "unrecognized subcommand 'run'" };
-    assert!(String::from_utf8_lossy(&o.stderr).contains(expected));
+    let err = String::from_utf8_lossy(&o.stderr);
+    if cfg!(feature = "rl") || ppo_beside_tgv_twin() {
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(err.contains("128: expected WIDTHxHEIGHT"), "{err}");
+    } else {
+        assert_eq!(o.status.code(), Some(1), "{err}");
+        assert!(err.contains("tgv-twin-ppo"), "{err}");
+    }
     assert!(!run_out.exists());
 }
 
-/// The build without the `rl` feature says what it lacks: in `--help`, and
-/// by refusing `align --method ppo` before Blender starts or a file is written.
+/// The PPO build's binary beside the tested `tgv-twin`, where cargo put it:
+/// scripts/test builds it first and sets TGV_REQUIRE_PPO=1, so it must be there.
+fn ppo_beside_tgv_twin() -> bool {
+    let found = Path::new(env!("CARGO_BIN_EXE_tgv-twin")).with_file_name("tgv-twin-ppo").is_file();
+    if !found && std::env::var_os("TGV_REQUIRE_PPO").is_some_and(|v| v == "1") {
+        panic!("no tgv-twin-ppo beside {}, and TGV_REQUIRE_PPO=1", env!("CARGO_BIN_EXE_tgv-twin"));
+    }
+    found
+}
+
+/// `tgv-twin` (without the `rl` feature) does not link libtorch, and hands
+/// the PPO commands to `tgv-twin-ppo` beside it, with the same arguments and
+/// exit status; without one it says how to build it, before anything is written.
 #[cfg(not(feature = "rl"))]
 #[test]
-fn the_metrology_build_names_what_it_leaves_out() {
-    assert!(stdout(&tgv(&["--help"])).contains("metrology build"));
+fn the_ppo_commands_run_in_tgv_twin_ppo() {
+    let ldd = std::process::Command::new("ldd").arg(env!("CARGO_BIN_EXE_tgv-twin")).output().unwrap();
+    assert!(ldd.status.success());
+    assert!(!stdout(&ldd).contains("libtorch"), "{}", stdout(&ldd));
+
     let dir = tempfile::tempdir().unwrap();
+    let twin = dir.path().join("tgv-twin");
+    std::fs::copy(env!("CARGO_BIN_EXE_tgv-twin"), &twin).unwrap();
     let target = dir.path().join("target.png");
     image::RgbImage::from_pixel(32, 24, image::Rgb([90, 90, 90])).save(&target).unwrap();
     let out = dir.path().join("aligned");
-    let args = ["align", "--blender", "/nonexistent/blender", "--target", target.to_str().unwrap()];
-    let o = tgv(&[&args[..], &["--method", "ppo", "--out", out.to_str().unwrap()]].concat());
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(1), "{err}");
-    assert!(err.contains("--method ppo needs PPO") && err.contains("`rl` feature"), "{err}");
+    let align = |method: &str| {
+        let args = ["align", "--blender", "/nonexistent/blender", "--target", target.to_str().unwrap()];
+        let method = if method == "policy" {
+            vec!["--method", "policy", "--policy", "runs/x"]
+        } else {
+            vec!["--method", method]
+        };
+        std::process::Command::new(&twin)
+            .args(args)
+            .args(method)
+            .args(["--out", out.to_str().unwrap()])
+            .output()
+            .unwrap()
+    };
+    // None beside it: the command is refused, saying where it looked and how to build one.
+    for o in
+        [std::process::Command::new(&twin).args(["train", "--steps", "8"]).output().unwrap(), align("ppo")]
+    {
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{err}");
+        assert!(err.contains("tgv-twin-ppo") && err.contains("scripts/build"), "{err}");
+        assert!(!err.contains("panicked"), "{err}");
+    }
     assert!(!out.exists());
-    assert_eq!(tgv(&["train"]).status.code(), Some(2));
+
+    // One beside it (a stand-in that records its arguments) gets them all, and its exit status is the command's.
+    let record = dir.path().join("args.txt");
+    let fake = dir.path().join("tgv-twin-ppo");
+    std::fs::write(&fake, format!("#!/bin/sh\nprintf '%s\\n' \"$@\" > '{}'\nexit 7\n", record.display()))
+        .unwrap();
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&fake, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let o = std::process::Command::new(&twin)
+        .args(["--json", "train", "--steps", "3", "--help"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(7));
+    let argv = std::fs::read_to_string(&record).unwrap();
+    assert_eq!(argv, "--json\ntrain\n--steps\n3\n--help\n");
+    for method in ["ppo", "policy"] {
+        std::fs::remove_file(&record).unwrap();
+        assert_eq!(align(method).status.code(), Some(7));
+        assert!(std::fs::read_to_string(&record).unwrap().contains(&format!("--method\n{method}\n")));
+    }
+    // A black-box method stays here (and fails on the missing Blender).
+    std::fs::remove_file(&record).unwrap();
+    assert_eq!(align("cma-es").status.code(), Some(1));
+    assert!(!record.exists());
+
+    // The real one, where cargo built it: it parses and prints the PPO flags, in tgv-twin's name.
+    if ppo_beside_tgv_twin() {
+        let help = stdout(&tgv(&["train", "--help"]));
+        assert!(help.contains("Usage: tgv-twin train [OPTIONS]") && help.contains("--steps"), "{help}");
+    }
 }
 
 #[test]

@@ -3,11 +3,11 @@
 
 use std::path::PathBuf;
 
+use crate::align::Method;
+use crate::align::Reward;
+use crate::commands::{self, PolicyStart};
+use crate::twin::Pin;
 use clap::Args;
-use tgv_twin::align::Method;
-use tgv_twin::align::Reward;
-use tgv_twin::commands::{self, PolicyStart};
-use tgv_twin::twin::Pin;
 
 use super::backend::{BackendArgs, SceneArgs};
 use super::twin::parse_resolution;
@@ -34,7 +34,7 @@ pub struct SensitivityArgs {
     #[arg(long, default_value_t = commands::SENSITIVITY_STEP)]
     step: f64,
     /// Largest unresolvable error, as a fraction of the range, that counts as identified.
-    #[arg(long, default_value_t = tgv_twin::align::identify::TOLERANCE)]
+    #[arg(long, default_value_t = crate::align::identify::TOLERANCE)]
     tolerance: f64,
     /// Analyse only these rewards, comma-separated (default: all, on the same renders).
     #[arg(long, value_delimiter = ',', value_parser = super::twin::parse_reward)]
@@ -180,6 +180,12 @@ impl From<AlignArgs> for AlignRequest {
 }
 
 impl AlignArgs {
+    /// Whether its method trains or rolls a PPO policy (libtorch).
+    #[cfg(not(feature = "rl"))]
+    pub fn needs_ppo(&self) -> bool {
+        self.method.needs_rl()
+    }
+
     fn joint(self, captures: PathBuf) -> commands::JointOptions {
         let [w, h] = self.resolution.unwrap_or([0, 0]);
         commands::JointOptions {

@@ -4,8 +4,8 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
+use crate::twin::{Backend, Device, Timeouts, WorkerLine};
 use clap::Args;
-use tgv_twin::twin::{Backend, Device, Timeouts, WorkerLine};
 
 #[derive(Args, Clone)]
 pub struct BackendArgs {
@@ -48,7 +48,7 @@ pub struct SceneArgs {
 struct WorkersFile(Vec<WorkerLine>);
 
 fn parse_line(s: &str) -> Result<WorkerLine, String> {
-    s.parse().map_err(|e: tgv_twin::twin::WorkerLineError| e.to_string())
+    s.parse().map_err(|e: crate::twin::WorkerLineError| e.to_string())
 }
 
 fn parse_file(s: &str) -> Result<WorkersFile, String> {

@@ -1,9 +1,17 @@
-//! The command line: clap definitions only. Each subcommand's arguments
-//! convert with `From` into the library's options (`tgv_twin::commands`);
-//! no clap type crosses into the library.
+//! The command line of both binaries, `tgv-twin` and `tgv-twin-ppo`: the
+//! clap definitions, and [`main`], which dispatches. Each subcommand's
+//! arguments convert with `From` into the commands' options
+//! (`crate::commands`); no clap type crosses into them.
+//!
+//! `tgv-twin` is built without the `rl` feature, so it starts without loading
+//! libtorch; it hands the commands that train PPO to `tgv-twin-ppo`, the same
+//! command line built with `rl` (`forward`).
 
 mod align;
 mod backend;
+mod entry;
+#[cfg(not(feature = "rl"))]
+mod forward;
 #[cfg(feature = "rl")]
 mod ppo;
 #[cfg(feature = "rl")]
@@ -12,12 +20,19 @@ mod twin;
 
 use std::path::PathBuf;
 
+use crate::commands;
+use crate::geometry::{CloudFormat, SynthOptions, TgvParams};
+use crate::reconstruct::{self, Model1Options, Model2Options, ReconstructOptions};
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use tgv_twin::commands;
-use tgv_twin::geometry::{CloudFormat, SynthOptions, TgvParams};
-use tgv_twin::reconstruct::{self, Model1Options, Model2Options, ReconstructOptions};
 
 pub use align::{AlignArgs, AlignRequest, SensitivityArgs, SensitivityRequest, ValidateArgs};
+pub use entry::main;
+#[cfg(not(feature = "rl"))]
+use forward::Forwarded as TrainArgs;
+#[cfg(not(feature = "rl"))]
+use forward::Forwarded as CompareArgs;
+#[cfg(not(feature = "rl"))]
+use forward::Forwarded as RunArgs;
 #[cfg(feature = "rl")]
 pub use train::{CompareArgs, RunArgs, TrainArgs};
 pub use twin::{DatasetCommand, GenerateArgs, RenderArgs, ServeEnvArgs};
@@ -29,11 +44,6 @@ pub use twin::{DatasetCommand, GenerateArgs, RenderArgs, ServeEnvArgs};
 /// long command after its step in flight (exit code 130); twice exits at once.
 #[derive(Parser)]
 #[command(name = "tgv-twin", version, propagate_version = true)]
-#[cfg_attr(
-    not(feature = "rl"),
-    command(after_help = "This is the metrology build (without the `rl` feature, so without libtorch): \
-                          train, compare and run, and align --method ppo, need the full build.")
-)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
@@ -97,7 +107,6 @@ pub enum Command {
     /// --bank 128 --clone-epochs 10 --clone-lr 1e-4 --out runs/cloned-2 (cloned
     /// again there, warm).
     #[command(allow_negative_numbers = true)]
-    #[cfg(feature = "rl")]
     Train(TrainArgs),
     /// Write the ideal NURBS surface, closed with caps, as a reference mesh
     /// (.obj, .ply, .stl) or as the exact NURBS solid for CAD (.step, .stp).
@@ -111,7 +120,6 @@ pub enum Command {
     /// render budget, with a best-KL-so-far figure against PPO's.
     ///
     /// Example: tgv-twin compare --target micrograph.png --runs runs/stage1 runs/stage2 --out cmp/
-    #[cfg(feature = "rl")]
     Compare(CompareArgs),
     /// Render an inspection dataset around aligned parameters: images, hole
     /// masks, ID passes and COCO labels, with defects modelled in 3-D.
@@ -175,7 +183,6 @@ pub enum Command {
     /// minutes; the paper's stages: --paper-stages; its sizes: --steps-stage2 10000
     /// --resolution 0x0 --samples 0 (the scene's own search samples).
     /// Example: tgv-twin run --out runs/default
-    #[cfg(feature = "rl")]
     Run(RunArgs),
 }
 
@@ -216,7 +223,7 @@ impl From<SynthArgs> for commands::SynthRequest {
             sampling: a.sampling.into(),
             out: a.out,
             format: a.format.map(Into::into),
-            array: a.array.map(|(columns, rows)| tgv_twin::geometry::ArrayLayout {
+            array: a.array.map(|(columns, rows)| crate::geometry::ArrayLayout {
                 columns,
                 rows,
                 pitch: a.pitch,

@@ -3,9 +3,9 @@
 
 use std::path::Path;
 
+use crate::commands;
+use crate::rl::{LrSchedule, PpoConfig};
 use clap::Args;
-use tgv_twin::commands;
-use tgv_twin::rl::{LrSchedule, PpoConfig};
 
 /// PPO hyperparameters of a new run: a resumed run keeps its checkpoint's,
 /// so with `--resume` `--ppo` and `--seed` are refused (rather than ignored);

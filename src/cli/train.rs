@@ -3,10 +3,10 @@
 
 use std::path::PathBuf;
 
+use crate::commands::{self, PipelineOptions, Restage};
+use crate::rl::run::Conditioning;
+use crate::rl::RewardScale;
 use clap::Args;
-use tgv_twin::commands::{self, PipelineOptions, Restage};
-use tgv_twin::rl::run::Conditioning;
-use tgv_twin::rl::RewardScale;
 
 fn parse_reward_scale(s: &str) -> Result<RewardScale, String> {
     match s {

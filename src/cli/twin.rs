@@ -3,9 +3,9 @@
 use std::path::PathBuf;
 
 use super::backend::{BackendArgs, SceneArgs};
+use crate::align::Reward;
+use crate::commands;
 use clap::{Args, Subcommand};
-use tgv_twin::align::Reward;
-use tgv_twin::commands;
 
 #[derive(Args)]
 pub struct RenderArgs {
@@ -150,7 +150,7 @@ impl From<MergeArgs> for commands::MergeOptions {
 
 /// "WxH" (or W×H) in pixels; 0x0 is the scene's own size.
 pub(super) fn parse_resolution(s: &str) -> Result<[u32; 2], String> {
-    tgv_twin::twin::parse_render_size(s, true)
+    crate::twin::parse_render_size(s, true)
 }
 
 impl From<GenerateArgs> for commands::GenerateOptions {

@@ -2,8 +2,8 @@
 //! the edge of the library: errors are `anyhow`, with the file and value named.
 
 /// Why a command or option that trains PPO is refused by this build.
-pub const NEEDS_RL: &str = "needs PPO, and this tgv-twin was built without it (no `rl` feature, so no \
-                            libtorch): use the full build (cargo build --release, after scripts/setup)";
+pub const NEEDS_RL: &str = "needs PPO, and this build has none (no `rl` feature, so no libtorch): \
+                            run it with tgv-twin-ppo (scripts/build builds it)";
 
 mod align;
 mod array;

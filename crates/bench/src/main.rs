@@ -185,7 +185,7 @@ fn tgv_twin_binary() -> Result<PathBuf> {
     let twin = exe.with_file_name("tgv-twin");
     anyhow::ensure!(
         twin.is_file(),
-        "{}: no tgv-twin beside tgv-bench: build both (cargo build --release -p tgv-twin -p tgv-bench)",
+        "{}: no tgv-twin beside tgv-bench: build them (scripts/build, then cargo build --release -p tgv-bench)",
         twin.display()
     );
     Ok(twin)

@@ -285,6 +285,7 @@ pub fn bench_open3d(dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
         serde_json::from_slice(&run.stdout).context("the Open3D baseline's JSON")?;
     let stage = |key: &str| open3d[key].as_f64().with_context(|| format!("the Open3D baseline's {key}"));
     let total = stage("total")?;
+    let (process, open3d_process) = whole_processes(&python, &script, &ply, dir, repeats)?;
     let seconds = |name, value| Figure { name, value, unit: "s", target: Target::None };
     Ok(vec![
         seconds("ours: whole reconstruct (defaults: bootstrap, STEP, figure)", whole),
@@ -306,5 +307,38 @@ pub fn bench_open3d(dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
             unit: "×",
             target: Target::AtLeast(10.0),
         },
+        seconds("whole process: `tgv-twin reconstruct cloud.ply` as a user times it", process),
+        seconds("whole process: `python open3d_baseline.py cloud.ply` (start, import, work)", open3d_process),
+        Figure {
+            name: "whole process: Open3D's script / tgv-twin reconstruct",
+            value: open3d_process / process,
+            unit: "×",
+            target: Target::AtLeast(10.0),
+        },
     ])
+}
+
+/// Wall time of the two whole processes as a user starts them, our binary
+/// (beside tgv-bench) and Open3D's script, in turns so that a machine that
+/// changes speed weighs on both alike; medians of `repeats` rounds after one
+/// that warms the file cache.
+fn whole_processes(python: &Path, script: &Path, ply: &Path, dir: &Path, repeats: usize) -> Result<(f64, f64)> {
+    let twin = super::tgv_twin_binary()?;
+    let out = dir.join("recon_process");
+    let time = |command: &mut std::process::Command| -> Result<f64> {
+        let start = Instant::now();
+        let run = command.stdout(std::process::Stdio::null()).output()?;
+        anyhow::ensure!(run.status.success(), "{command:?} failed: {}", String::from_utf8_lossy(&run.stderr));
+        Ok(start.elapsed().as_secs_f64())
+    };
+    let (mut ours, mut theirs) = (Vec::new(), Vec::new());
+    for round in 0..=repeats {
+        let a = time(std::process::Command::new(&twin).arg("reconstruct").arg(ply).arg("--out").arg(&out))?;
+        let b = time(std::process::Command::new(python).arg(script).arg(ply).arg("1"))?;
+        if round > 0 {
+            ours.push(a);
+            theirs.push(b);
+        }
+    }
+    Ok((median(ours), median(theirs)))
 }
