@@ -215,6 +215,28 @@ pub struct ReconstructRequest {
 /// named as they will be in `out`.
 fn write_files(r: &Reconstruction, input: &Path, dir: &Path, out: &Path) -> Result<Vec<PathBuf>> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    // Model 1's mesh, the largest file by far, is written on a core of its own.
+    let model1 = std::thread::scope(|scope| {
+        let model1 = r.model1.as_ref().map(|(m1, _)| {
+            scope.spawn(move || {
+                m1.mesh
+                    .write(&dir.join("model1.ply"))
+                    .with_context(|| format!("writing {}", out.join("model1.ply").display()))
+            })
+        });
+        let rest = write_the_rest(r, input, dir, out);
+        let model1 = model1.map(|h| h.join().expect("writing model1.ply panicked")).transpose();
+        rest.and_then(|files| model1.map(|m1| (files, m1)))
+    });
+    let (mut files, model1) = model1?;
+    if model1.is_some() {
+        files.insert(3, out.join("model1.ply"));
+    }
+    Ok(files)
+}
+
+/// Everything `write_files` writes but Model 1's mesh.
+fn write_the_rest(r: &Reconstruction, input: &Path, dir: &Path, out: &Path) -> Result<Vec<PathBuf>> {
     let mut files: Vec<PathBuf> = Vec::new();
     for name in ["model2.obj", "model2.ply", "model2.stl"] {
         r.model2
@@ -222,12 +244,6 @@ fn write_files(r: &Reconstruction, input: &Path, dir: &Path, out: &Path) -> Resu
             .write(&dir.join(name))
             .with_context(|| format!("writing {}", out.join(name).display()))?;
         files.push(out.join(name));
-    }
-    if let Some((m1, _)) = &r.model1 {
-        m1.mesh
-            .write(&dir.join("model1.ply"))
-            .with_context(|| format!("writing {}", out.join("model1.ply").display()))?;
-        files.push(out.join("model1.ply"));
     }
     match crate::geometry::TgvProfile::new(r.parametric) {
         Ok(profile) => {

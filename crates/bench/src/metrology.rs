@@ -322,7 +322,13 @@ pub fn bench_open3d(dir: &Path, repeats: usize) -> Result<Vec<Figure>> {
 /// (beside tgv-bench) and Open3D's script, in turns so that a machine that
 /// changes speed weighs on both alike; medians of `repeats` rounds after one
 /// that warms the file cache.
-fn whole_processes(python: &Path, script: &Path, ply: &Path, dir: &Path, repeats: usize) -> Result<(f64, f64)> {
+fn whole_processes(
+    python: &Path,
+    script: &Path,
+    ply: &Path,
+    dir: &Path,
+    repeats: usize,
+) -> Result<(f64, f64)> {
     let twin = super::tgv_twin_binary()?;
     let out = dir.join("recon_process");
     let time = |command: &mut std::process::Command| -> Result<f64> {

@@ -58,7 +58,7 @@ impl ViaFrame {
 
     pub fn cylindrical(&self, p: V3) -> Cylindrical {
         let [x, y, h] = self.to_local(p);
-        Cylindrical { h, rho: x.hypot(y) }
+        Cylindrical { h, rho: linalg::radius(x, y) }
     }
 
     /// Angle between the axis and world +z, degrees.
@@ -123,7 +123,8 @@ fn fit_circle_robust(points: &mut Vec<[f64; 2]>) -> Option<([f64; 2], f64)> {
     let mut fit = fit_circle(points)?;
     for _ in 0..3 {
         let (c, r) = fit;
-        let residuals: Vec<f64> = points.iter().map(|p| (p[0] - c[0]).hypot(p[1] - c[1]) - r).collect();
+        let residuals: Vec<f64> =
+            points.iter().map(|p| linalg::radius(p[0] - c[0], p[1] - c[1]) - r).collect();
         let sigma = linalg::mad_sigma(&residuals, 0.0);
         let limit = (3.5 * sigma).max(1e-3 * r);
         let before = points.len();

@@ -6,6 +6,13 @@ pub use crate::math::{mad_sigma, median, symmetric_eigen3 as symmetric_eigen};
 
 pub type V3 = [f64; 3];
 
+/// The distance of (x, y) from the origin. Not `f64::hypot`: these are µm,
+/// far from overflow, and hypot's care costs ten times as much in the loops
+/// over every point.
+pub fn radius(x: f64, y: f64) -> f64 {
+    (x * x + y * y).sqrt()
+}
+
 pub fn sub(a: V3, b: V3) -> V3 {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
 }

@@ -417,7 +417,7 @@ pub fn reconstruct_with_normals(
     let frame = fit.frame;
     let all_local: Vec<V3> = points.iter().map(|p| frame.to_local(*p)).collect();
     let cylindrical: Vec<Cylindrical> =
-        all_local.iter().map(|q| Cylindrical { h: q[2], rho: q[0].hypot(q[1]) }).collect();
+        all_local.iter().map(|q| Cylindrical { h: q[2], rho: linalg::radius(q[0], q[1]) }).collect();
     let (mask, noise_sigma) = profile_fit::select_inliers(&cylindrical)?;
     let inliers: Vec<Cylindrical> =
         cylindrical.iter().zip(&mask).filter(|(_, m)| **m).map(|(c, _)| *c).collect();

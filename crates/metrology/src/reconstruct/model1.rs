@@ -145,7 +145,7 @@ pub fn fit(
         None => pca_normals(local, opts.normal_neighbours, opts.cell)?,
     };
     let (points, normals) = with_mirrored_ends(local, normals, lock);
-    let r_max = local.iter().map(|p| p[0].hypot(p[1])).fold(0.0, f64::max);
+    let r_max = local.iter().map(|p| linalg::radius(p[0], p[1])).fold(0.0, f64::max);
     let pad = 6.0 * opts.cell;
     let n_xy = poisson::fft_friendly(((2.0 * (r_max + pad)) / opts.cell).ceil() as usize + 1);
     let n_z = poisson::fft_friendly(((lock.height + 2.0 * (pad + MIRROR)) / opts.cell).ceil() as usize + 1);

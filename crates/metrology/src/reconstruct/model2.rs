@@ -234,7 +234,7 @@ fn band_tree(local: &[V3], band: &[u32], radius: f64) -> Result<ImmutableKdTree<
         .iter()
         .map(|&i| {
             let p = local[i as usize];
-            let scale = radius / p[0].hypot(p[1]).max(1e-12);
+            let scale = radius / linalg::radius(p[0], p[1]).max(1e-12);
             [(p[0] * scale) as f32, (p[1] * scale) as f32, p[2] as f32]
         })
         .collect();
@@ -349,7 +349,7 @@ impl<'a> RingFit<'a> {
                 neighbours.clear();
                 for hit in tree.query(&query).nearest_n::<SquaredEuclidean<f32>>(self.k).execute() {
                     let p = self.local[band[hit.item as usize] as usize];
-                    let rho = p[0].hypot(p[1]);
+                    let rho = linalg::radius(p[0], p[1]);
                     neighbours.push((p[2], rho));
                     uses.push(hit.item);
                     direction = [direction[0] + p[0] / rho.max(1e-12), direction[1] + p[1] / rho.max(1e-12)];
