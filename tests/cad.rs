@@ -47,9 +47,9 @@ fn the_template_as_step_is_one_exact_solid_for_gmsh_and_opencascade() {
     ]);
     assert!(o.status.success(), "{}", common::stderr(&o));
     assert!(std::fs::read_to_string(&step).unwrap().starts_with("ISO-10303-21;"));
-    // OpenCASCADE's default rule is printed, not checked, on this asymmetric
-    // template: +0.26 % (was +0.68 %), which more knot spans do not change.
-    check_step(&python, &step, params, None);
+    // OpenCASCADE's default rule within 0.05 % here too (was +0.26 % with the
+    // wall as one face across the waist, issue 45).
+    check_step(&python, &step, params, Some(5e-4));
 }
 
 #[test]

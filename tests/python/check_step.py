@@ -4,13 +4,14 @@ Usage: check_step.py FILE VOLUME AREA HEIGHT [DEFAULT_RULE_TOLERANCE]
        (µm³, µm², µm: the analytic values; the last, a fraction, also checks
        OpenCASCADE's default mass properties, which FreeCAD shows)
 
-gmsh (OpenCASCADE inside) must import it as one volume bounded by three
-surfaces, in µm, 0 ≤ z ≤ HEIGHT. OCP (OpenCASCADE's own bindings) must find a
+gmsh (OpenCASCADE inside) must import it as one volume bounded by four
+surfaces (the wall below and above the waist, two caps), in µm, 0 ≤ z ≤ HEIGHT. OCP (OpenCASCADE's own bindings) must find a
 valid closed solid whose volume and area match VOLUME and AREA within 0.01 %:
 its adaptive integration (BRepGProp with a tolerance) is exact to 1e-9 here,
 where gmsh's getMass and OCP's default mass properties integrate the rational
-wall with a fixed rule per knot span (0.7 % off on the template's two spans;
-within 0.05 % on the file's 24, which is checked too). Prints one JSON line of the figures; exits 1 on any mismatch.
+wall with a fixed rule (0.7 % off on the template's two spans as one face;
+within 0.05 % on the file's two faces of 12 spans each, volume and area, which
+the last argument checks). Prints one JSON line of the figures; exits 1 on any mismatch.
 """
 
 import json
@@ -48,10 +49,11 @@ def with_ocp(path):
         raise SystemExit(f"{path}: OCP could not read it")
     reader.TransferRoots()
     shape = reader.OneShape()
-    mm3, mm2, default = GProp_GProps(), GProp_GProps(), GProp_GProps()
+    mm3, mm2, default, default_area = GProp_GProps(), GProp_GProps(), GProp_GProps(), GProp_GProps()
     BRepGProp.VolumeProperties_s(shape, mm3, 1e-10)
     BRepGProp.SurfaceProperties_s(shape, mm2, 1e-10)
     BRepGProp.VolumeProperties_s(shape, default)
+    BRepGProp.SurfaceProperties_s(shape, default_area)
     # OCP works in mm: the file's µm arrive converted.
     return {
         "valid": BRepCheck_Analyzer(shape).IsValid(),
@@ -59,6 +61,7 @@ def with_ocp(path):
         "volume": mm3.Mass() * 1e9,
         "area": mm2.Mass() * 1e6,
         "default_rule_volume": default.Mass() * 1e9,
+        "default_rule_area": default_area.Mass() * 1e6,
     }
 
 
@@ -72,11 +75,12 @@ def main():
         "volume_error": o["volume"] / volume - 1,
         "area_error": o["area"] / area - 1,
         "default_rule_volume_error": o["default_rule_volume"] / volume - 1,
+        "default_rule_area_error": o["default_rule_area"] / area - 1,
     }
     print(json.dumps(report))
     failures = []
-    if (g["volumes"], g["surfaces"]) != (1, 3):
-        failures.append(f"gmsh: {g['volumes']} volumes and {g['surfaces']} surfaces, expected 1 and 3")
+    if (g["volumes"], g["surfaces"]) != (1, 4):
+        failures.append(f"gmsh: {g['volumes']} volumes and {g['surfaces']} surfaces, expected 1 and 4")
     z_min, z_max = g["bbox"][2], g["bbox"][5]
     if abs(z_min) > 1e-3 or abs(z_max - height) > 1e-3:
         failures.append(f"gmsh: z from {z_min} to {z_max} µm, expected 0 to {height}")
@@ -85,11 +89,12 @@ def main():
     for what, expected in (("volume", volume), ("area", area)):
         if abs(report[f"{what}_error"]) > TOLERANCE:
             failures.append(f"OCP: {what} {o[what]} against {expected} ({100 * report[f'{what}_error']:+.4f} %)")
-    if default_rule_tolerance is not None and abs(report["default_rule_volume_error"]) > default_rule_tolerance:
-        failures.append(
-            f"OCP's default rule: volume {o['default_rule_volume']} against {volume} "
-            f"({100 * report['default_rule_volume_error']:+.4f} %)"
-        )
+    for what, expected in (("volume", volume), ("area", area)):
+        error = report[f"default_rule_{what}_error"]
+        if default_rule_tolerance is not None and abs(error) > default_rule_tolerance:
+            failures.append(
+                f"OCP's default rule: {what} {o[f'default_rule_{what}']} against {expected} ({100 * error:+.4f} %)"
+            )
     if failures:
         raise SystemExit("; ".join(failures))
 

@@ -168,6 +168,33 @@ impl NurbsCurve {
         }
     }
 
+    /// The curve cut in two at the knot `u` inside its domain: `u` is
+    /// inserted until its multiplicity is the degree, where the curve passes
+    /// through a control point that both halves share. No change of shape.
+    pub fn split(&self, u: f64) -> (Self, Self) {
+        let p = self.degree;
+        let multiplicity = |c: &Self| c.knots.iter().filter(|&&k| k == u).count();
+        let mut curve = self.clone();
+        while multiplicity(&curve) < p {
+            curve = curve.with_knot(u);
+        }
+        // The first of u's p copies; the left half has that many control points.
+        let s = curve.knots.iter().position(|&k| k == u).expect("u is a knot now");
+        let left = Self {
+            degree: p,
+            control: curve.control[..s].to_vec(),
+            weights: curve.weights[..s].to_vec(),
+            knots: [&curve.knots[..s + p], &[u]].concat(),
+        };
+        let right = Self {
+            degree: p,
+            control: curve.control[s - 1..].to_vec(),
+            weights: curve.weights[s - 1..].to_vec(),
+            knots: [&[u], &curve.knots[s..]].concat(),
+        };
+        (left, right)
+    }
+
     /// The same curve with each non-empty knot span cut into `pieces` equal
     /// ones: CAD kernels that integrate a rational surface with a fixed
     /// Gauss rule per span are accurate only on short spans.
@@ -192,6 +219,24 @@ mod tests {
         let den: f64 = (0..3).map(|i| b[i] * w[i]).sum();
         let num = |c: usize| (0..3).map(|i| b[i] * w[i] * p[i][c]).sum::<f64>() / den;
         [num(0), num(1)]
+    }
+
+    #[test]
+    fn split_halves_trace_the_curve_and_meet() {
+        let cp = vec![[3.0, 0.0], [1.5, 1.0], [1.0, 2.0], [1.2, 3.0], [2.5, 4.0]];
+        let w = vec![1.0, 0.7, 1.3, 2.0, 0.9];
+        let curve = NurbsCurve::new(2, cp, w, vec![0., 0., 0., 1., 1., 2., 2., 2.]).unwrap();
+        for at in [1.0, 0.4] {
+            let (left, right) = curve.split(at);
+            assert_eq!((left.domain(), right.domain()), ((0.0, at), (at, 2.0)));
+            assert_eq!(left.control_points().last(), right.control_points().first());
+            for i in 0..=20 {
+                let u = 2.0 * i as f64 / 20.0;
+                let half = if u <= at { &left } else { &right };
+                let (a, b) = (curve.eval(u), half.eval(u));
+                assert!((a[0] - b[0]).abs() < 1e-12 && (a[1] - b[1]).abs() < 1e-12, "{u}: {a:?} {b:?}");
+            }
+        }
     }
 
     #[test]

@@ -3,17 +3,18 @@
 //!
 //! The wall is the tensor product of the profile (degree 2, v along it) with
 //! the rational quadratic circle of nine control points (degree 2, u around),
-//! as Piegl & Tiller build surfaces of revolution: no approximation. Two
-//! planes close it at z = 0 and z = H. Edges: the bottom and the top circle,
-//! and the seam, the profile in the xz plane, which the wall's loop runs up
-//! and down. The solid is the via's void, in µm, in the via frame (z along the
-//! axis, the bottom end at z = 0); faces are oriented outwards.
+//! as Piegl & Tiller build surfaces of revolution: no approximation. It is two
+//! faces, below and above the waist, where the profile's two segments meet.
+//! Two planes close it at z = 0 and z = H. Edges: the bottom, waist and top
+//! circles, and the seam, the profile in the xz plane, which each wall face's
+//! loop runs up and down. The solid is the via's void, in µm, in the via frame
+//! (z along the axis, the bottom end at z = 0); faces are oriented outwards.
 
 use std::fmt::Write as _;
 use std::io;
 use std::path::Path;
 
-use super::TgvProfile;
+use super::{NurbsCurve, TgvProfile};
 
 /// The circle's control points on the unit square and its weights (√2/2 at
 /// the corners), counter-clockwise from +x.
@@ -88,20 +89,27 @@ fn knot_runs(knots: &[f64]) -> (Vec<String>, Vec<String>) {
 }
 
 /// The profile's knot spans are each cut into this many: OpenCASCADE's default
-/// mass properties (what FreeCAD shows) integrate each span of a rational
-/// surface with a fixed Gauss rule, and the template's two spans of 230 µm
-/// put the volume 0.68 % off (issue 45); cut into 12, −0.034 % on the paper's
-/// via (more does not change it). The shape does not change.
+/// mass properties (what FreeCAD shows) integrate a rational surface with a
+/// fixed Gauss rule, accurate only on short spans (two wall faces: +0.91 %
+/// uncut, +0.25 % cut in 3, −0.025 % cut in 12, on the paper's via and an
+/// asymmetric one alike). The shape does not change.
 const PIECES_PER_SPAN: usize = 12;
 
-/// The profile as the file writes it: the same curve on shorter spans.
-fn written_curve(profile: &TgvProfile) -> super::NurbsCurve {
-    profile.curve().subdivided(PIECES_PER_SPAN)
+/// The profile as the file writes it, below and above the waist: one face
+/// each, because the same default rule integrates a face across the waist's
+/// double knot badly (+0.26 % on an asymmetric via as one face, whatever the
+/// spans; −0.02 % as two). Each half on shorter spans.
+fn written_halves(profile: &TgvProfile) -> [NurbsCurve; 2] {
+    let curve = profile.curve();
+    let (lo, hi) = curve.domain();
+    // The template's one interior knot, where its two segments meet at the waist.
+    let waist = curve.knots().iter().copied().find(|&k| k > lo && k < hi).expect("the template's waist knot");
+    let (below, above) = curve.split(waist);
+    [below.subdivided(PIECES_PER_SPAN), above.subdivided(PIECES_PER_SPAN)]
 }
 
-/// The wall: the rational B-spline surface of revolution of `profile`.
-fn wall(e: &mut Entities, profile: &TgvProfile) -> String {
-    let curve = &written_curve(profile);
+/// A wall face's surface: the rational B-spline surface of revolution of `curve`.
+fn wall(e: &mut Entities, curve: &NurbsCurve) -> String {
     let circle = circle();
     let mut rows = Vec::new();
     let mut weight_rows = Vec::new();
@@ -127,9 +135,8 @@ fn wall(e: &mut Entities, profile: &TgvProfile) -> String {
     ))
 }
 
-/// The seam: the profile in the xz plane, as a rational B-spline curve.
-fn seam(e: &mut Entities, profile: &TgvProfile) -> String {
-    let curve = &written_curve(profile);
+/// A seam: `curve` in the xz plane, as a rational B-spline curve.
+fn seam(e: &mut Entities, curve: &NurbsCurve) -> String {
     let points: Vec<String> = curve.control_points().iter().map(|&[r, z]| e.point([r, 0.0, z])).collect();
     let (mult, knots) = knot_runs(curve.knots());
     let weights: Vec<String> = curve.weights().iter().map(|&w| real(w)).collect();
@@ -144,24 +151,26 @@ fn seam(e: &mut Entities, profile: &TgvProfile) -> String {
     ))
 }
 
-/// The B-rep's entities: vertices, edges, the three faces, the shell.
+/// The B-rep's entities: vertices, edges, the four faces, the shell.
 fn solid(e: &mut Entities, profile: &TgvProfile) -> String {
     let h = profile.params().height;
-    let (r_bottom, r_top) = (profile.radius_at(0.0), profile.radius_at(h));
-    let vertex = |e: &mut Entities, p| {
-        let point = e.point(p);
+    let halves = written_halves(profile);
+    // The circles' (r, z): the profile's ends and the waist, where the halves meet.
+    let [bottom, waist] =
+        [halves[0].control_points()[0], *halves[1].control_points().first().expect("a half")];
+    let top = *halves[1].control_points().last().expect("a half");
+    let vertex = |e: &mut Entities, [r, z]: [f64; 2]| {
+        let point = e.point([r, 0.0, z]);
         e.add(format!("VERTEX_POINT('',{point})"))
     };
-    let (v_bottom, v_top) = (vertex(e, [r_bottom, 0.0, 0.0]), vertex(e, [r_top, 0.0, h]));
-    let circle_edge = |e: &mut Entities, z: f64, r: f64, v: &str| {
+    let circle_edge = |e: &mut Entities, [r, z]: [f64; 2], v: &str| {
         let frame = e.placement([0.0, 0.0, z], [0.0, 0.0, 1.0]);
         let circle = e.add(format!("CIRCLE('',{frame},{})", real(r)));
         e.add(format!("EDGE_CURVE('',{v},{v},{circle},.T.)"))
     };
-    let bottom_edge = circle_edge(e, 0.0, r_bottom, &v_bottom);
-    let top_edge = circle_edge(e, h, r_top, &v_top);
-    let seam_curve = seam(e, profile);
-    let seam_edge = e.add(format!("EDGE_CURVE('',{v_bottom},{v_top},{seam_curve},.T.)"));
+    let vertices = [bottom, waist, top].map(|p| vertex(e, p));
+    let circles: Vec<String> =
+        [bottom, waist, top].iter().zip(&vertices).map(|(&p, v)| circle_edge(e, p, v)).collect();
     let oriented = |e: &mut Entities, edge: &str, forward: bool| {
         e.add(format!("ORIENTED_EDGE('',*,*,{edge},{})", if forward { ".T." } else { ".F." }))
     };
@@ -170,25 +179,31 @@ fn solid(e: &mut Entities, profile: &TgvProfile) -> String {
         let bound = e.add(format!("FACE_OUTER_BOUND('',{lp},.T.)"));
         e.add(format!("ADVANCED_FACE('',({bound}),{surface},.T.)"))
     };
-    // The wall's loop runs counter-clockwise in (u, v): along the bottom circle,
-    // up the seam, back along the top circle, down the seam.
-    let wall_edges = vec![
-        oriented(e, &bottom_edge, true),
-        oriented(e, &seam_edge, true),
-        oriented(e, &top_edge, false),
-        oriented(e, &seam_edge, false),
-    ];
-    let wall_surface = wall(e, profile);
-    let wall_face = face(e, wall_edges, wall_surface);
+    // Each wall face's loop runs counter-clockwise in (u, v): along its lower
+    // circle, up its seam, back along its upper circle, down the seam.
+    let mut walls = Vec::new();
+    for (k, half) in halves.iter().enumerate() {
+        let seam_curve = seam(e, half);
+        let seam_edge = e.add(format!("EDGE_CURVE('',{},{},{seam_curve},.T.)", vertices[k], vertices[k + 1]));
+        let edges = vec![
+            oriented(e, &circles[k], true),
+            oriented(e, &seam_edge, true),
+            oriented(e, &circles[k + 1], false),
+            oriented(e, &seam_edge, false),
+        ];
+        let surface = wall(e, half);
+        walls.push(face(e, edges, surface));
+    }
+    let (bottom_edge, top_edge) = (&circles[0], &circles[2]);
     let bottom_plane = e.placement([0.0, 0.0, 0.0], [0.0, 0.0, -1.0]);
     let bottom_plane = e.add(format!("PLANE('',{bottom_plane})"));
-    let bottom_edges = vec![oriented(e, &bottom_edge, false)];
+    let bottom_edges = vec![oriented(e, bottom_edge, false)];
     let bottom_face = face(e, bottom_edges, bottom_plane);
     let top_plane = e.placement([0.0, 0.0, h], [0.0, 0.0, 1.0]);
     let top_plane = e.add(format!("PLANE('',{top_plane})"));
-    let top_edges = vec![oriented(e, &top_edge, true)];
+    let top_edges = vec![oriented(e, top_edge, true)];
     let top_face = face(e, top_edges, top_plane);
-    let shell = e.add(format!("CLOSED_SHELL('',({wall_face},{bottom_face},{top_face}))"));
+    let shell = e.add(format!("CLOSED_SHELL('',({},{},{bottom_face},{top_face}))", walls[0], walls[1]));
     e.add(format!("MANIFOLD_SOLID_BREP('via',{shell})"))
 }
 
