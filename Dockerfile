@@ -9,7 +9,7 @@ RUN apt-get update && apt-get install -y --no-install-recommends python3 python3
 WORKDIR /opt/tgv-twin
 COPY . .
 # TGV_BLENDER skips Blender in the build stage: only the runtime image needs it.
-RUN TGV_BLENDER=none PYTHON=python3 scripts/setup && scripts/build
+RUN TGV_BLENDER=none PYTHON=python3 scripts/build
 
 FROM rust:1.95-bookworm AS build-metrology
 WORKDIR /opt/tgv-twin
