@@ -131,6 +131,7 @@ fn the_ppo_commands_run_in_tgv_twin_ppo() {
     let ldd = std::process::Command::new("ldd").arg(env!("CARGO_BIN_EXE_tgv-twin")).output().unwrap();
     assert!(ldd.status.success());
     assert!(!stdout(&ldd).contains("libtorch"), "{}", stdout(&ldd));
+    assert!(stdout(&tgv(&["--help"])).contains("they run in tgv-twin-ppo"));
 
     let dir = tempfile::tempdir().unwrap();
     let twin = dir.path().join("tgv-twin");

@@ -44,6 +44,13 @@ pub use twin::{DatasetCommand, GenerateArgs, RenderArgs, ServeEnvArgs};
 /// long command after its step in flight (exit code 130); twice exits at once.
 #[derive(Parser)]
 #[command(name = "tgv-twin", version, propagate_version = true)]
+#[cfg_attr(
+    not(feature = "rl"),
+    command(
+        after_help = "train, compare, run and align --method ppo|policy train PPO on libtorch: they run in \
+                          tgv-twin-ppo, which must be beside this binary (scripts/build builds both)."
+    )
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
