@@ -62,7 +62,6 @@ pub enum NormalSource {
 /// mirrored too) makes the field symmetric there, as a Neumann boundary
 /// would: the trimmed surface then meets the end planes square.
 fn with_mirrored_ends(local: &[V3], mut normals: Vec<V3>, lock: &ZLock) -> (Vec<V3>, Vec<V3>) {
-    let mut points = local.to_vec();
     let mirrored: Vec<(V3, V3)> = local
         .iter()
         .zip(&normals)
@@ -77,6 +76,10 @@ fn with_mirrored_ends(local: &[V3], mut normals: Vec<V3>, lock: &ZLock) -> (Vec<
             }
         })
         .collect();
+    // Sized once: grown by pushes, these vectors of MB would be copied.
+    let mut points = Vec::with_capacity(local.len() + mirrored.len());
+    points.extend_from_slice(local);
+    normals.reserve_exact(mirrored.len());
     for (p, n) in mirrored {
         points.push(p);
         normals.push(n);
@@ -91,7 +94,7 @@ fn with_mirrored_ends(local: &[V3], mut normals: Vec<V3>, lock: &ZLock) -> (Vec<
 /// plane distances compares like with like.
 fn iso_and_gradient(
     grid: &Grid,
-    chi: &[f64],
+    chi: &[poisson::Field],
     local: &[V3],
     lock: &ZLock,
 ) -> Result<(f64, f64), ReconstructError> {
@@ -171,7 +174,7 @@ pub fn fit(
     let slabs: Vec<f64> = (0..grid.n[2]).map(slab).collect();
     for column in chi.chunks_mut(grid.n[2]) {
         for (v, s) in column.iter_mut().zip(&slabs) {
-            *v = ((iso - *v) / g).min(*s);
+            *v = ((iso - f64::from(*v)) / g).min(*s) as poisson::Field;
         }
     }
     let f = chi;

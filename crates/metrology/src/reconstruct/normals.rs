@@ -113,9 +113,11 @@ fn voxel_normals(local: &[V3], k: usize, voxel: f64) -> Option<Vec<Option<V3>>> 
         std::array::from_fn(|a| (((p[a] - lo[a]) / voxel) as usize).min(dims[a] - 1))
     };
     let index = |c: [usize; 3]| (c[0] * dims[1] + c[1]) * dims[2] + c[2];
-    // Occupied voxels get a slot; coordinates relative to `lo` keep the
-    // moments' cancellation small.
-    const EMPTY: u32 = u32::MAX;
+    // Occupied voxels get a slot, numbered from 1; coordinates relative to
+    // `lo` keep the moments' cancellation small. The table is mostly empty
+    // (the wall is a thin shell in its box): zeroed memory is only touched,
+    // and faulted in, where the wall is.
+    const EMPTY: u32 = 0;
     let mut slot = vec![EMPTY; dims[0] * dims[1] * dims[2]];
     let mut cells: Vec<[usize; 3]> = Vec::new();
     let mut moments: Vec<Moments> = Vec::new();
@@ -125,12 +127,12 @@ fn voxel_normals(local: &[V3], k: usize, voxel: f64) -> Option<Vec<Option<V3>>> 
             let c = cell_of(p);
             let s = &mut slot[index(c)];
             if *s == EMPTY {
-                *s = cells.len() as u32;
                 cells.push(c);
                 moments.push(Moments::default());
+                *s = cells.len() as u32;
             }
-            moments[*s as usize].add(linalg::sub(*p, lo));
-            *s
+            moments[*s as usize - 1].add(linalg::sub(*p, lo));
+            *s - 1
         })
         .collect();
     let block_normal = |c: &[usize; 3]| -> Option<V3> {
@@ -141,7 +143,7 @@ fn voxel_normals(local: &[V3], k: usize, voxel: f64) -> Option<Vec<Option<V3>>> 
                 for l in range(2) {
                     let s = slot[index([i, j, l])];
                     if s != EMPTY {
-                        block.merge(&moments[s as usize]);
+                        block.merge(&moments[s as usize - 1]);
                     }
                 }
             }

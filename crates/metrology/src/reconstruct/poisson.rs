@@ -9,6 +9,12 @@ use super::linalg::{self, V3};
 use crate::mesh::{Face, Mesh};
 use crate::parallel::threads;
 
+/// The grid's scalar fields (the divergence, χ, the trimmed field the surface
+/// is cut from). Single precision: χ's level set moves by ~1e-7 of a cell,
+/// and the fields are tens of MB, whose memory traffic and first-touch page
+/// faults are most of Model 1's time.
+pub(super) type Field = f32;
+
 /// A dense node grid: `origin` + (i, j, k)·cell, z fastest in memory.
 pub(super) struct Grid {
     pub origin: V3,
@@ -61,9 +67,9 @@ impl Grid {
         })
     }
 
-    pub fn sample(&self, field: &[f64], p: V3) -> Option<f64> {
+    pub fn sample(&self, field: &[Field], p: V3) -> Option<f64> {
         let (base, frac) = self.trilinear(p)?;
-        Some(self.corners(base, frac).map(|(i, _, w)| w * field[i]).sum())
+        Some(self.corners(base, frac).map(|(i, _, w)| w * f64::from(field[i])).sum())
     }
 }
 
@@ -71,7 +77,7 @@ impl Grid {
 /// vector field V, by central differences: the Poisson equation's
 /// right-hand side. Each point's share of V at a node goes straight to the
 /// divergence at that node's neighbours, so V itself is never stored.
-pub(super) fn splat_divergence(grid: &Grid, points: &[V3], normals: &[V3]) -> Vec<f64> {
+pub(super) fn splat_divergence(grid: &Grid, points: &[V3], normals: &[V3]) -> Vec<Field> {
     let strides = [grid.n[1] * grid.n[2], grid.n[2], 1];
     let mut divergence = vec![0.0; grid.len()];
     let h2 = 2.0 * grid.cell;
@@ -81,7 +87,7 @@ pub(super) fn splat_divergence(grid: &Grid, points: &[V3], normals: &[V3]) -> Ve
             for a in 0..3 {
                 // (V_a(m + 1) − V_a(m − 1))/2h at the interior nodes m =
                 // node ∓ 1 along a.
-                let v = w * n[a] / h2;
+                let v = (w * n[a] / h2) as Field;
                 if at[a] >= 2 {
                     divergence[node - strides[a]] += v;
                 }
@@ -116,9 +122,9 @@ pub(super) fn fft_friendly(n: usize) -> usize {
 /// of length 2(n+1) carries two lines, one as the real part and one as the
 /// imaginary part: the first comes back in the imaginary part, the second in
 /// the real part.
-fn dst_lines(data: &mut [f64], n: usize) {
+fn dst_lines(data: &mut [Field], n: usize) {
     let m = 2 * (n + 1);
-    let fft = FftPlanner::new().plan_fft_forward(m);
+    let fft = FftPlanner::<Field>::new().plan_fft_forward(m);
     let lines = data.len() / n;
     let per_thread = lines.div_ceil(threads()).next_multiple_of(2).max(2);
     std::thread::scope(|scope| {
@@ -151,7 +157,7 @@ fn dst_lines(data: &mut [f64], n: usize) {
 
 /// `to` = the transpose of `from`, a `rows` × `cols` matrix, in tiles that
 /// stay in cache, on all cores.
-fn transpose(from: &[f64], to: &mut [f64], rows: usize, cols: usize) {
+fn transpose(from: &[Field], to: &mut [Field], rows: usize, cols: usize) {
     const TILE: usize = 32;
     let per_thread = cols.div_ceil(threads()).next_multiple_of(TILE);
     std::thread::scope(|scope| {
@@ -176,7 +182,7 @@ fn transpose(from: &[f64], to: &mut [f64], rows: usize, cols: usize) {
 /// (c, a, b) (`forward`: the middle axis becomes the fastest) or (a, b, c) →
 /// (b, c, a) (back: the slowest becomes the fastest), by way of `spare`, a
 /// buffer of the same size that the two swap. Returns the new shape.
-fn rotate(data: &mut Vec<f64>, spare: &mut Vec<f64>, [a, b, c]: [usize; 3], forward: bool) -> [usize; 3] {
+fn rotate(data: &mut Vec<Field>, spare: &mut Vec<Field>, [a, b, c]: [usize; 3], forward: bool) -> [usize; 3] {
     let shape = if forward {
         transpose(data, spare, a * b, c);
         [c, a, b]
@@ -196,7 +202,7 @@ fn rotate(data: &mut Vec<f64>, spare: &mut Vec<f64>, [a, b, c]: [usize; 3], forw
 /// back, x → y → z, after it, so the result comes out in the grid's layout.
 /// χ is returned in `rhs`'s memory (the grid's arrays are tens of MB, and
 /// fresh ones cost their page faults).
-pub(super) fn solve_poisson(grid: &Grid, mut rhs: Vec<f64>) -> Vec<f64> {
+pub(super) fn solve_poisson(grid: &Grid, mut rhs: Vec<Field>) -> Vec<Field> {
     let dims = [grid.n[0] - 2, grid.n[1] - 2, grid.n[2] - 2];
     let at = |i: usize, j: usize, k: usize| (i * dims[1] + j) * dims[2] + k;
     let mut inner = vec![0.0; dims[0] * dims[1] * dims[2]];
@@ -229,7 +235,7 @@ pub(super) fn solve_poisson(grid: &Grid, mut rhs: Vec<f64>) -> Vec<f64> {
     for (j, plane) in inner.chunks_mut(dims[2] * dims[0]).enumerate() {
         for (k, line) in plane.chunks_mut(dims[0]).enumerate() {
             for (i, v) in line.iter_mut().enumerate() {
-                *v *= norm / (ex[i] + ey[j] + ez[k]);
+                *v = (f64::from(*v) * norm / (ex[i] + ey[j] + ez[k])) as Field;
             }
         }
     }
@@ -268,12 +274,12 @@ const NONE: u32 = u32::MAX;
 /// it is kept in a table of the two x-layers of nodes the current cubes
 /// touch, which rolls on with x: no hashing. Slabs of x run on all cores and
 /// are stitched where they meet (`stitch`).
-pub(super) fn marching_tetrahedra(grid: &Grid, f: &[f64]) -> Mesh {
+pub(super) fn marching_tetrahedra(grid: &Grid, f: &[Field]) -> Mesh {
     in_slabs(grid, f, threads())
 }
 
 /// Marching tetrahedra in `slabs` slabs at once.
-fn in_slabs(grid: &Grid, f: &[f64], slabs: usize) -> Mesh {
+fn in_slabs(grid: &Grid, f: &[Field], slabs: usize) -> Mesh {
     let cubes = grid.n[0] - 1;
     let per_thread = cubes.div_ceil(slabs).max(1);
     let slabs: Vec<Slab> = std::thread::scope(|scope| {
@@ -295,7 +301,7 @@ struct Slab {
 }
 
 /// The surface within the cubes of x-layers `xs`.
-fn march_slab(grid: &Grid, f: &[f64], xs: std::ops::Range<usize>) -> Slab {
+fn march_slab(grid: &Grid, f: &[Field], xs: std::ops::Range<usize>) -> Slab {
     let [_, ny, nz] = grid.n;
     let layer = ny * nz * 8;
     let mut edges = [vec![NONE; layer], vec![NONE; layer]];
@@ -314,7 +320,7 @@ fn march_slab(grid: &Grid, f: &[f64], xs: std::ops::Range<usize>) -> Slab {
                 if inside == 0 || inside == 8 {
                     continue;
                 }
-                let corner_f = |c: usize| f[ids[c]];
+                let corner_f = |c: usize| f64::from(f[ids[c]]);
                 // Where f = 0 on the edge a–b, in cell units from the cube's corner 0.
                 let crossing = |a: usize, b: usize| -> V3 {
                     let t = corner_f(a) / (corner_f(a) - corner_f(b));
@@ -446,12 +452,12 @@ mod tests {
     }
 
     /// χ on the interior, zero on the boundary, deterministic and rough.
-    fn field(g: &Grid) -> Vec<f64> {
+    fn field(g: &Grid) -> Vec<Field> {
         let mut chi = vec![0.0; g.len()];
         for i in 1..g.n[0] - 1 {
             for j in 1..g.n[1] - 1 {
                 for k in 1..g.n[2] - 1 {
-                    chi[g.index(i, j, k)] = ((i * 7 + j * 13 + k * 29) % 17) as f64 - 8.0;
+                    chi[g.index(i, j, k)] = ((i * 7 + j * 13 + k * 29) % 17) as Field - 8.0;
                 }
             }
         }
@@ -468,20 +474,21 @@ mod tests {
             for i in 1..n[0] - 1 {
                 for j in 1..n[1] - 1 {
                     for k in 1..n[2] - 1 {
-                        let c = chi[g.index(i, j, k)];
-                        let sum = chi[g.index(i + 1, j, k)]
-                            + chi[g.index(i - 1, j, k)]
-                            + chi[g.index(i, j + 1, k)]
-                            + chi[g.index(i, j - 1, k)]
-                            + chi[g.index(i, j, k + 1)]
-                            + chi[g.index(i, j, k - 1)];
-                        rhs[g.index(i, j, k)] = (sum - 6.0 * c) / (g.cell * g.cell);
+                        let at = |i: usize, j: usize, k: usize| f64::from(chi[g.index(i, j, k)]);
+                        let sum = at(i + 1, j, k)
+                            + at(i - 1, j, k)
+                            + at(i, j + 1, k)
+                            + at(i, j - 1, k)
+                            + at(i, j, k + 1)
+                            + at(i, j, k - 1);
+                        rhs[g.index(i, j, k)] = ((sum - 6.0 * at(i, j, k)) / (g.cell * g.cell)) as Field;
                     }
                 }
             }
             let solved = solve_poisson(&g, rhs);
-            let worst = solved.iter().zip(&chi).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
-            assert!(worst < 1e-9, "{n:?}: worst {worst}");
+            let worst = solved.iter().zip(&chi).map(|(a, b)| (a - b).abs()).fold(0.0, Field::max);
+            // Single precision, on values up to 8.
+            assert!(worst < 1e-4, "{n:?}: worst {worst}");
         }
     }
 
@@ -498,9 +505,9 @@ mod tests {
         let g = grid([6, 6, 6]);
         // One point at a node: V = n there, so ∂V_x/∂x is ±1/2h at its x-neighbours.
         let divergence = splat_divergence(&g, &[g.node(2, 3, 3)], &[[1.0, 0.0, 0.0]]);
-        assert!((divergence[g.index(1, 3, 3)] - 1.0).abs() < 1e-12);
-        assert!((divergence[g.index(3, 3, 3)] + 1.0).abs() < 1e-12);
-        assert_eq!(divergence.iter().filter(|d| d.abs() > 1e-12).count(), 2);
+        assert!((divergence[g.index(1, 3, 3)] - 1.0).abs() < 1e-6);
+        assert!((divergence[g.index(3, 3, 3)] + 1.0).abs() < 1e-6);
+        assert_eq!(divergence.iter().filter(|d| d.abs() > 1e-6).count(), 2);
     }
 
     #[test]
@@ -510,7 +517,7 @@ mod tests {
         for i in 0..25 {
             for j in 0..25 {
                 for k in 0..25 {
-                    f[g.index(i, j, k)] = 2.0 - linalg::norm(g.node(i, j, k));
+                    f[g.index(i, j, k)] = (2.0 - linalg::norm(g.node(i, j, k))) as Field;
                 }
             }
         }
