@@ -230,15 +230,18 @@ fn write_files(r: &Reconstruction, input: &Path, dir: &Path, out: &Path) -> Resu
     });
     let (mut files, model1) = model1?;
     if model1.is_some() {
-        files.insert(3, out.join("model1.ply"));
+        files.insert(MODEL2_MESHES.len(), out.join("model1.ply"));
     }
     Ok(files)
 }
 
+/// Model 2's mesh files, listed first in the report.
+const MODEL2_MESHES: [&str; 3] = ["model2.obj", "model2.ply", "model2.stl"];
+
 /// Everything `write_files` writes but Model 1's mesh.
 fn write_the_rest(r: &Reconstruction, input: &Path, dir: &Path, out: &Path) -> Result<Vec<PathBuf>> {
     let mut files: Vec<PathBuf> = Vec::new();
-    for name in ["model2.obj", "model2.ply", "model2.stl"] {
+    for name in MODEL2_MESHES {
         r.model2
             .mesh
             .write(&dir.join(name))
