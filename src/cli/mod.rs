@@ -28,11 +28,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 pub use align::{AlignArgs, AlignRequest, SensitivityArgs, SensitivityRequest, ValidateArgs};
 pub use entry::main;
 #[cfg(not(feature = "rl"))]
-use forward::Forwarded as TrainArgs;
-#[cfg(not(feature = "rl"))]
-use forward::Forwarded as CompareArgs;
-#[cfg(not(feature = "rl"))]
-use forward::Forwarded as RunArgs;
+use forward::{Forwarded as CompareArgs, Forwarded as RunArgs, Forwarded as TrainArgs};
 #[cfg(feature = "rl")]
 pub use train::{CompareArgs, RunArgs, TrainArgs};
 pub use twin::{DatasetCommand, GenerateArgs, RenderArgs, ServeEnvArgs};

@@ -12,7 +12,7 @@ use crate::parallel::threads;
 /// The grid's scalar fields (the divergence, χ, the trimmed field the surface
 /// is cut from). Single precision: χ's level set moves by ~1e-7 of a cell,
 /// and the fields are tens of MB, whose memory traffic and first-touch page
-/// faults are most of Model 1's time.
+/// faults are a large part of Model 1's time.
 pub(super) type Field = f32;
 
 /// A dense node grid: `origin` + (i, j, k)·cell, z fastest in memory.
