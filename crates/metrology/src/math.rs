@@ -81,6 +81,49 @@ pub fn symmetric_eigen3(m: [[f64; 3]; 3]) -> ([f64; 3], [[f64; 3]; 3]) {
     (order.map(|i| a[i * 3 + i]), order.map(|i| [v[i], v[3 + i], v[6 + i]]))
 }
 
+/// The unit eigenvector of a symmetric 3 × 3 matrix's smallest eigenvalue:
+/// a PCA normal. In closed form (the eigenvalues by the trigonometric
+/// solution of the characteristic cubic, the vector as the longest cross
+/// product of two rows of m − λI), a tenth of Jacobi's cost per patch; Jacobi
+/// where the two smallest eigenvalues nearly coincide (no plane to speak of),
+/// where the cross products lose their digits.
+pub fn least_variance_direction(m: [[f64; 3]; 3]) -> [f64; 3] {
+    let off = m[0][1].powi(2) + m[0][2].powi(2) + m[1][2].powi(2);
+    let q = (m[0][0] + m[1][1] + m[2][2]) / 3.0;
+    let spread =
+        (((m[0][0] - q).powi(2) + (m[1][1] - q).powi(2) + (m[2][2] - q).powi(2) + 2.0 * off) / 6.0).sqrt();
+    if spread > 0.0 && off > 0.0 {
+        // B = (m − qI) / spread has eigenvalues 2 cos(φ + 2πk/3), det B = 2 cos 3φ.
+        let b = |i: usize, j: usize| (m[i][j] - if i == j { q } else { 0.0 }) / spread;
+        let det = b(0, 0) * (b(1, 1) * b(2, 2) - b(1, 2) * b(2, 1))
+            - b(0, 1) * (b(1, 0) * b(2, 2) - b(1, 2) * b(2, 0))
+            + b(0, 2) * (b(1, 0) * b(2, 1) - b(1, 1) * b(2, 0));
+        let phi = (0.5 * det).clamp(-1.0, 1.0).acos() / 3.0;
+        let largest = q + 2.0 * spread * phi.cos();
+        let smallest = q + 2.0 * spread * (phi + 2.0 * std::f64::consts::FRAC_PI_3).cos();
+        let middle = 3.0 * q - largest - smallest;
+        if middle - smallest > 1e-3 * (largest - smallest) {
+            let row = |i: usize| -> [f64; 3] {
+                std::array::from_fn(|j| m[i][j] - if i == j { smallest } else { 0.0 })
+            };
+            let cross = |a: [f64; 3], b: [f64; 3]| {
+                [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+            };
+            let (r0, r1, r2) = (row(0), row(1), row(2));
+            let length = |v: &[f64; 3]| v[0] * v[0] + v[1] * v[1] + v[2] * v[2];
+            let best = [cross(r0, r1), cross(r0, r2), cross(r1, r2)]
+                .into_iter()
+                .max_by(|a, b| length(a).total_cmp(&length(b)))
+                .expect("three candidates");
+            let n = length(&best).sqrt();
+            if n > 0.0 {
+                return best.map(|c| c / n);
+            }
+        }
+    }
+    symmetric_eigen3(m).1[0]
+}
+
 /// Median of `values` (reordered in place; the upper middle of an even
 /// count); NaN when empty.
 pub fn median(values: &mut [f64]) -> f64 {
@@ -179,6 +222,54 @@ mod tests {
         let (values, vectors) = symmetric_eigen(&m);
         let rebuilt = vectors.dot(&Array2::from_diag(&values)).dot(&vectors.t());
         assert!((&rebuilt - &m).iter().all(|d| d.abs() < 1e-12), "{rebuilt}");
+    }
+
+    #[test]
+    fn least_variance_direction_matches_jacobi() {
+        let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+        let normalize = |a: [f64; 3]| a.map(|c| c / dot(a, a).sqrt());
+        let mut rng = 0x2545_f491_4f6c_dd1du64;
+        let mut uniform = || {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            (rng >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        for case in 0..3000 {
+            // A thin patch (the normals' case), general matrices, and a
+            // near-equal smallest pair (no unique direction: Jacobi's case).
+            let d = match case % 3 {
+                0 => [1.0, 0.6 + uniform(), 1e-4 * (1.0 + uniform())],
+                1 => [uniform() + 2.0, uniform(), uniform() - 2.0],
+                _ => [1.0, 1e-5, 1e-5 * (1.0 + 1e-9 * uniform())],
+            };
+            let axis = normalize([uniform(), uniform(), uniform()]);
+            let angle = 3.0 * uniform();
+            let k = [[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]];
+            let r: [[f64; 3]; 3] = std::array::from_fn(|i| {
+                std::array::from_fn(|j| {
+                    let kk: f64 = (0..3).map(|t| k[i][t] * k[t][j]).sum();
+                    f64::from(u8::from(i == j)) + angle.sin() * k[i][j] + (1.0 - angle.cos()) * kk
+                })
+            });
+            let m: [[f64; 3]; 3] = std::array::from_fn(|i| {
+                std::array::from_fn(|j| (0..3).map(|t| r[i][t] * d[t] * r[j][t]).sum())
+            });
+            let (_, vectors) = symmetric_eigen3(m);
+            let got = least_variance_direction(m);
+            assert!((dot(got, got) - 1.0).abs() < 1e-12, "case {case}: not unit");
+            if case % 3 == 2 {
+                assert!(dot(got, vectors[2]).abs() < 1e-6, "case {case}: not across the largest");
+            } else {
+                assert!(
+                    1.0 - dot(got, vectors[0]).abs() < 1e-12,
+                    "case {case}: {got:?} against {:?}",
+                    vectors[0]
+                );
+            }
+        }
+        let diagonal = [[2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 3.0]];
+        assert_eq!(least_variance_direction(diagonal).map(f64::abs), [0.0, 1.0, 0.0]);
     }
 
     #[test]

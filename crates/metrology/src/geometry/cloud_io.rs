@@ -203,6 +203,33 @@ enum PlyEncoding {
     Binary { big_endian: bool },
 }
 
+/// A PLY file's vertices as they are read: the points, and the normals
+/// when the header declares all three of `nx`, `ny`, `nz`. Filled row by
+/// row, with no intermediate table of rows.
+struct Vertices {
+    points: Vec<[f64; 3]>,
+    normals: Option<Vec<[f64; 3]>>,
+}
+
+impl Vertices {
+    fn with_capacity(count: usize, with_normals: bool) -> Self {
+        Self { points: Vec::with_capacity(count), normals: with_normals.then(|| Vec::with_capacity(count)) }
+    }
+
+    /// Adds a row (x, y, z, then the normal when read), the point checked as
+    /// `check_point` does and the normal finite.
+    fn push(&mut self, row: &[f64; 6], locate: impl Fn(String) -> CloudIoError) -> Result<(), CloudIoError> {
+        self.points.push(check_point([row[0], row[1], row[2]], &locate)?);
+        if let Some(normals) = &mut self.normals {
+            if let Some((axis, v)) = ["nx", "ny", "nz"].iter().zip(&row[3..]).find(|(_, v)| !v.is_finite()) {
+                return Err(locate(format!("{axis} is {v}: normals must be finite")));
+            }
+            normals.push([row[3], row[4], row[5]]);
+        }
+        Ok(())
+    }
+}
+
 impl Reader<'_> {
     fn line(&self, line: usize, message: impl Into<String>) -> CloudIoError {
         CloudIoError::Line { path: self.path.to_owned(), line, message: message.into() }
@@ -214,16 +241,6 @@ impl Reader<'_> {
 
     fn file(&self, message: impl Into<String>) -> CloudIoError {
         CloudIoError::file(self.path, message)
-    }
-
-    /// A PLY row: the point checked as `check_point` does, the normal (when
-    /// read; zeros otherwise) finite.
-    fn check_row(row: [f64; 6], locate: impl Fn(String) -> CloudIoError) -> Result<[f64; 6], CloudIoError> {
-        check_point([row[0], row[1], row[2]], &locate)?;
-        if let Some((axis, v)) = ["nx", "ny", "nz"].iter().zip(&row[3..]).find(|(_, v)| !v.is_finite()) {
-            return Err(locate(format!("{axis} is {v}: normals must be finite")));
-        }
-        Ok(row)
     }
 
     fn utf8<'b>(&self, bytes: &'b [u8]) -> Result<&'b str, CloudIoError> {
@@ -376,10 +393,17 @@ impl Reader<'_> {
         // Only a vertex element last in the file lets us tell a lying count
         // from data that simply goes on with faces.
         let vertex_is_last = vertex_index + 1 == elements.len();
-        let rows = match encoding {
-            PlyEncoding::Ascii => {
-                self.ply_ascii(bytes, data_start, &elements, vertex_index, &columns, vertex_is_last)
-            }
+        let mut vertices = Vertices::with_capacity(vertex.count.min(bytes.len()), columns.len() == 6);
+        match encoding {
+            PlyEncoding::Ascii => self.ply_ascii(
+                bytes,
+                data_start,
+                &elements,
+                vertex_index,
+                &columns,
+                vertex_is_last,
+                &mut vertices,
+            ),
             PlyEncoding::Binary { big_endian } => self.ply_binary(
                 bytes,
                 data_start,
@@ -388,11 +412,10 @@ impl Reader<'_> {
                 &columns,
                 big_endian,
                 vertex_is_last,
+                &mut vertices,
             ),
         }?;
-        let points = rows.iter().map(|r| [r[0], r[1], r[2]]).collect();
-        let normals = (columns.len() == 6).then(|| rows.iter().map(|r| [r[3], r[4], r[5]]).collect());
-        Ok(Cloud { points, normals })
+        Ok(Cloud { points: vertices.points, normals: vertices.normals })
     }
 
     fn ply_ascii(
@@ -403,7 +426,8 @@ impl Reader<'_> {
         vertex_index: usize,
         columns: &[usize],
         vertex_is_last: bool,
-    ) -> Result<Vec<[f64; 6]>, CloudIoError> {
+        vertices: &mut Vertices,
+    ) -> Result<(), CloudIoError> {
         let header_lines = bytes[..data_start].iter().filter(|&&b| b == b'\n').count();
         let text = self.utf8(&bytes[data_start..])?;
         let mut lines = text
@@ -411,7 +435,6 @@ impl Reader<'_> {
             .enumerate()
             .map(|(i, l)| (header_lines + i + 1, l.trim()))
             .filter(|(_, l)| !l.is_empty());
-        let mut points = Vec::new();
         for (index, element) in elements.iter().enumerate().take(vertex_index + 1) {
             for row in 0..element.count {
                 let (number, line) = lines.next().ok_or_else(|| {
@@ -440,7 +463,7 @@ impl Reader<'_> {
                         .parse()
                         .map_err(|_| self.line(number, format!("'{}' is not a number", fields[col])))?;
                 }
-                points.push(Self::check_row(row, |m| self.line(number, m))?);
+                vertices.push(&row, |m| self.line(number, m))?;
             }
         }
         if vertex_is_last {
@@ -454,7 +477,7 @@ impl Reader<'_> {
                 ));
             }
         }
-        Ok(points)
+        Ok(())
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -506,7 +529,8 @@ impl Reader<'_> {
         columns: &[usize],
         big_endian: bool,
         vertex_is_last: bool,
-    ) -> Result<Vec<[f64; 6]>, CloudIoError> {
+        vertices: &mut Vertices,
+    ) -> Result<(), CloudIoError> {
         let offset = self.skip_elements(bytes, data_start, &elements[..vertex_index], big_endian)?;
         let vertex = &elements[vertex_index];
         let mut fields = Vec::with_capacity(columns.len());
@@ -533,14 +557,13 @@ impl Reader<'_> {
             ));
         }
         let data = &bytes[offset..offset + needed];
-        let mut points = Vec::with_capacity(vertex.count);
         for (row, chunk) in data.chunks_exact(stride.max(1)).enumerate() {
             let mut values = [0.0; 6];
             for &(slot, at, scalar) in &fields {
                 values[slot] = scalar.decode(&chunk[at..at + scalar.size()], big_endian);
             }
             let row_offset = offset + row * stride;
-            points.push(Self::check_row(values, |m| self.byte(row_offset, format!("vertex {row}: {m}")))?);
+            vertices.push(&values, |m| self.byte(row_offset, format!("vertex {row}: {m}")))?;
         }
         let end = offset + needed;
         if vertex_is_last && end < bytes.len() {
@@ -553,7 +576,7 @@ impl Reader<'_> {
                 ),
             ));
         }
-        Ok(points)
+        Ok(())
     }
 }
 

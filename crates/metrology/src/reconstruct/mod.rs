@@ -381,6 +381,14 @@ fn single_taper(cds: &mut CriticalDimensions, sigma: f64) -> Option<String> {
     ))
 }
 
+/// `f` of the `items` whose `mask` is set, in a vector sized once (one
+/// collected through a filter grows by copies, which here are MB).
+fn kept<T, R>(items: &[T], mask: &[bool], f: impl Fn(&T) -> R) -> Vec<R> {
+    let mut out = Vec::with_capacity(mask.iter().filter(|m| **m).count());
+    out.extend(items.iter().zip(mask).filter(|(_, m)| **m).map(|(item, _)| f(item)));
+    out
+}
+
 /// Seconds since the last call, for the step timings.
 fn stopwatch() -> impl FnMut() -> f64 {
     let mut last = Instant::now();
@@ -415,12 +423,10 @@ pub fn reconstruct_with_normals(
 
     let fit = axis::fit_axis(points)?;
     let frame = fit.frame;
-    let all_local: Vec<V3> = points.iter().map(|p| frame.to_local(*p)).collect();
-    let cylindrical: Vec<Cylindrical> =
-        all_local.iter().map(|q| Cylindrical { h: q[2], rho: linalg::radius(q[0], q[1]) }).collect();
+    let cylindrical: Vec<Cylindrical> = crate::parallel::map(points, |p| frame.cylindrical(*p));
     let (mask, noise_sigma) = profile_fit::select_inliers(&cylindrical)?;
-    let inliers: Vec<Cylindrical> =
-        cylindrical.iter().zip(&mask).filter(|(_, m)| **m).map(|(c, _)| *c).collect();
+    let inliers = kept(&cylindrical, &mask, |c| *c);
+    drop(cylindrical);
     check_inlier_share(inliers.len(), points.len())?;
     timings.axis_and_inliers = lap();
 
@@ -448,11 +454,10 @@ pub fn reconstruct_with_normals(
     let narrow_waist = profile_fit::waist_within(&bins, &lock, 0.5 * profile_fit::WAIST_WINDOW);
     timings.z_lock_and_profile = lap();
 
-    let local: Vec<V3> = all_local.iter().zip(&mask).filter(|(_, m)| **m).map(|(q, _)| *q).collect();
-    drop(all_local);
-    let local_normals: Option<Vec<V3>> = normals.map(|n| {
-        n.iter().zip(&mask).filter(|(_, m)| **m).map(|(v, _)| frame.direction_to_local(*v)).collect()
-    });
+    // The inliers in the via frame, transformed again rather than kept for
+    // every point: a pass over the cloud costs less than its copy's memory.
+    let local = kept(points, &mask, |p| frame.to_local(*p));
+    let local_normals = normals.map(|n| kept(n, &mask, |v| frame.direction_to_local(*v)));
     let angles: Vec<f64> = local.iter().map(|q| q[1].atan2(q[0]).to_degrees()).collect();
     let coverage = coverage::measure(&inliers, &angles, &lock);
     timings.z_lock_and_profile += lap();

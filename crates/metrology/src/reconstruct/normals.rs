@@ -79,7 +79,7 @@ impl Moments {
             [o[1] - c[0] * c[1], o[3] - c[1] * c[1], o[4] - c[1] * c[2]],
             [o[2] - c[0] * c[2], o[4] - c[1] * c[2], o[5] - c[2] * c[2]],
         ];
-        linalg::symmetric_eigen(cov).1[0]
+        crate::math::least_variance_direction(cov)
     }
 }
 
@@ -120,7 +120,6 @@ fn voxel_normals(local: &[V3], k: usize, voxel: f64) -> Option<Vec<Option<V3>>> 
     const EMPTY: u32 = 0;
     let mut slot = vec![EMPTY; dims[0] * dims[1] * dims[2]];
     let mut cells: Vec<[usize; 3]> = Vec::new();
-    let mut moments: Vec<Moments> = Vec::new();
     let point_slot: Vec<u32> = local
         .iter()
         .map(|p| {
@@ -128,13 +127,16 @@ fn voxel_normals(local: &[V3], k: usize, voxel: f64) -> Option<Vec<Option<V3>>> 
             let s = &mut slot[index(c)];
             if *s == EMPTY {
                 cells.push(c);
-                moments.push(Moments::default());
                 *s = cells.len() as u32;
             }
-            moments[*s as usize - 1].add(linalg::sub(*p, lo));
             *s - 1
         })
         .collect();
+    // Summed in a second pass, into a table sized once by the first.
+    let mut moments = vec![Moments::default(); cells.len()];
+    for (p, &s) in local.iter().zip(&point_slot) {
+        moments[s as usize].add(linalg::sub(*p, lo));
+    }
     let block_normal = |c: &[usize; 3]| -> Option<V3> {
         let mut block = Moments::default();
         let range = |a: usize| c[a].saturating_sub(1)..=(c[a] + 1).min(dims[a] - 1);

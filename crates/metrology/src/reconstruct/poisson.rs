@@ -354,25 +354,31 @@ fn march_slab(grid: &Grid, f: &[Field], xs: std::ops::Range<usize>) -> Slab {
 /// meet got a vertex from each: the later slab's is dropped for the
 /// earlier's.
 fn stitch(slabs: Vec<Slab>) -> Mesh {
-    let mut slabs = slabs.into_iter();
-    let Some(Slab { mut mesh, mut last, .. }) = slabs.next() else { return Mesh::default() };
-    for slab in slabs {
+    // Sized once: grown slab by slab, these vectors of MB would be copied.
+    let mut mesh = Mesh {
+        vertices: Vec::with_capacity(slabs.iter().map(|s| s.mesh.vertices.len()).sum()),
+        faces: Vec::with_capacity(slabs.iter().map(|s| s.mesh.faces.len()).sum()),
+    };
+    let mut last = Vec::new();
+    for (index, slab) in slabs.into_iter().enumerate() {
         let mut ids = vec![NONE; slab.mesh.vertices.len()];
-        for (&earlier, &later) in last.iter().zip(&slab.first) {
-            if earlier != NONE && later != NONE {
-                ids[later as usize] = earlier;
+        if index > 0 {
+            for (&earlier, &later) in last.iter().zip(&slab.first) {
+                if earlier != NONE && later != NONE {
+                    ids[later as usize] = earlier;
+                }
             }
         }
-        mesh.vertices.reserve(slab.mesh.vertices.len());
         for (id, vertex) in ids.iter_mut().zip(slab.mesh.vertices) {
             if *id == NONE {
                 *id = mesh.vertices.len() as u32;
                 mesh.vertices.push(vertex);
             }
         }
-        let mut faces = slab.mesh.faces;
-        faces.iter_mut().for_each(|face| face.iter_mut().for_each(|v| *v = ids[*v as usize]));
-        mesh.faces.append(&mut faces);
+        mesh.faces.extend(slab.mesh.faces.into_iter().map(|mut face| {
+            face.iter_mut().for_each(|v| *v = ids[*v as usize]);
+            face
+        }));
         last = slab.last.iter().map(|&v| if v == NONE { NONE } else { ids[v as usize] }).collect();
     }
     mesh

@@ -106,12 +106,20 @@ struct BinSpread {
     count: usize,
 }
 
+/// The points near one end, sorted by height: their heights and via-frame
+/// positions side by side, so that a replicate reads them in order rather
+/// than gathering them from the whole cloud (a cache miss each).
+struct EndPoints {
+    h: Vec<f64>,
+    local: Vec<V3>,
+}
+
 /// The original bins (as `profile_bins` makes them) with their spread, and
-/// the points near each end, sorted by height.
+/// the points near each end.
 struct Sample {
     bins: Vec<BinSpread>,
-    low: Vec<usize>,
-    high: Vec<usize>,
+    low: EndPoints,
+    high: EndPoints,
     /// Where `low` starts and `high` stops.
     bounds: (f64, f64),
     volume: f64,
@@ -143,10 +151,13 @@ fn sample(f: &Fitted) -> Sample {
             count: b.count,
         })
         .collect();
-    let near = |keep: &dyn Fn(f64) -> bool| -> Vec<usize> {
+    let near = |keep: &dyn Fn(f64) -> bool| -> EndPoints {
         let mut near: Vec<usize> = (0..f.inliers.len()).filter(|&i| keep(f.inliers[i].h)).collect();
         near.sort_unstable_by(|&a, &b| f.inliers[a].h.total_cmp(&f.inliers[b].h));
-        near
+        EndPoints {
+            h: near.iter().map(|&i| f.inliers[i].h).collect(),
+            local: near.iter().map(|&i| f.local[i]).collect(),
+        }
     };
     // As far past each end as the Z-lock's own fit reads.
     let beyond = super::ends::reach_beyond(f.sigma);
@@ -163,22 +174,28 @@ fn sample(f: &Fitted) -> Sample {
 /// One replicate's CDs, drawn by `seed`.
 fn replicate(f: &Fitted, s: &Sample, seed: u64) -> Result<CriticalDimensions, ReconstructError> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    // `from` is sorted by height: counting how often each point is drawn
-    // gives the redrawn points sorted too, with no sort per replicate.
-    let mut redraw = |from: &[usize]| -> Vec<usize> {
-        let mut drawn = vec![0u32; from.len()];
-        for _ in 0..from.len() {
-            drawn[rng.random_range(0..from.len())] += 1;
+    // Each end's points are sorted by height: counting how often each is
+    // drawn gives the redrawn points sorted too, with no sort per replicate.
+    let mut redraw = |from: &EndPoints| -> Vec<usize> {
+        let n = from.h.len();
+        let mut drawn = vec![0u32; n];
+        for _ in 0..n {
+            drawn[rng.random_range(0..n)] += 1;
         }
-        from.iter().zip(&drawn).flat_map(|(&i, &n)| std::iter::repeat_n(i, n as usize)).collect()
+        let mut redrawn = Vec::with_capacity(n);
+        for (i, &times) in drawn.iter().enumerate() {
+            redrawn.extend(std::iter::repeat_n(i, times as usize));
+        }
+        redrawn
     };
-    let ends: Vec<usize> = [redraw(&s.low), redraw(&s.high)].concat();
-    let sorted_heights = |idx: &[usize]| -> Vec<f64> { idx.iter().map(|&i| f.inliers[i].h).collect() };
+    let (low, high) = (redraw(&s.low), redraw(&s.high));
+    let heights =
+        |end: &EndPoints, drawn: &[usize]| -> Vec<f64> { drawn.iter().map(|&i| end.h[i]).collect() };
     // Each end's spread is held at the original's: refitted per replicate it
     // would cost 20 × the replicate, and the end moves little with it.
     let lock = profile_fit::lock_ends(
-        &sorted_heights(&ends[..s.low.len()]),
-        &sorted_heights(&ends[s.low.len()..]),
+        &heights(&s.low, &low),
+        &heights(&s.high, &high),
         s.bounds,
         f.sigma,
         Some(f.lock.end_spread),
@@ -194,7 +211,8 @@ fn replicate(f: &Fitted, s: &Sample, seed: u64) -> Result<CriticalDimensions, Re
         .filter(|b| (0.0..=lock.height).contains(&b.z))
         .collect();
     let (z_waist, r_waist) = profile_fit::waist_from_cloud(&bins, &lock);
-    let local: Vec<V3> = ends.iter().map(|&i| f.local[i]).collect();
+    let local: Vec<V3> =
+        low.iter().map(|&i| s.low.local[i]).chain(high.iter().map(|&i| s.high.local[i])).collect();
     let (d_bottom, d_top) =
         model2::end_ring_diameters(&local, f.local.len(), &bins, &lock, f.sigma, f.model2)?;
     Ok(CriticalDimensions {
