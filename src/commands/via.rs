@@ -215,8 +215,9 @@ pub struct ReconstructRequest {
 /// named as they will be in `out`.
 fn write_files(r: &Reconstruction, input: &Path, dir: &Path, out: &Path) -> Result<Vec<PathBuf>> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    // Model 1's mesh, the largest file by far, is written on a core of its own.
-    let model1 = std::thread::scope(|scope| {
+    // Model 1's mesh (the largest file by far) and the figure are each
+    // written on a thread of their own, beside Model 2's files.
+    let (rest, model1, figure) = std::thread::scope(|scope| {
         let model1 = r.model1.as_ref().map(|(m1, _)| {
             scope.spawn(move || {
                 m1.mesh
@@ -224,13 +225,20 @@ fn write_files(r: &Reconstruction, input: &Path, dir: &Path, out: &Path) -> Resu
                     .with_context(|| format!("writing {}", out.join("model1.ply").display()))
             })
         });
-        let rest = write_the_rest(r, input, dir, out);
+        let figure = scope.spawn(|| profile_chart(r, input).write_png(&dir.join("profile.png"), (1000, 700)));
+        let rest = write_model2_and_step(r, dir, out);
         let model1 = model1.map(|h| h.join().expect("writing model1.ply panicked")).transpose();
-        rest.and_then(|files| model1.map(|m1| (files, m1)))
+        (rest, model1, figure.join().expect("drawing profile.png panicked"))
     });
-    let (mut files, model1) = model1?;
-    if model1.is_some() {
+    let mut files = rest?;
+    if model1?.is_some() {
         files.insert(MODEL2_MESHES.len(), out.join("model1.ply"));
+    }
+    // The figure is for reading, the numbers are the measurement: without a
+    // font (or a figure) the CDs and meshes still stand.
+    match figure {
+        Ok(()) => files.push(out.join("profile.png")),
+        Err(e) => tracing::warn!("profile.png not written: {e}"),
     }
     Ok(files)
 }
@@ -238,8 +246,8 @@ fn write_files(r: &Reconstruction, input: &Path, dir: &Path, out: &Path) -> Resu
 /// Model 2's mesh files, listed first in the report.
 const MODEL2_MESHES: [&str; 3] = ["model2.obj", "model2.ply", "model2.stl"];
 
-/// Everything `write_files` writes but Model 1's mesh.
-fn write_the_rest(r: &Reconstruction, input: &Path, dir: &Path, out: &Path) -> Result<Vec<PathBuf>> {
+/// Model 2's meshes and the parametric fit's STEP solid.
+fn write_model2_and_step(r: &Reconstruction, dir: &Path, out: &Path) -> Result<Vec<PathBuf>> {
     let mut files: Vec<PathBuf> = Vec::new();
     for name in MODEL2_MESHES {
         r.model2
@@ -255,12 +263,6 @@ fn write_the_rest(r: &Reconstruction, input: &Path, dir: &Path, out: &Path) -> R
             files.push(out.join("parametric.step"));
         }
         Err(e) => tracing::warn!("parametric.step not written: the fitted template is invalid ({e})"),
-    }
-    // The figure is for reading, the numbers are the measurement: without a
-    // font (or a figure) the CDs and meshes still stand.
-    match profile_chart(r, input).write_png(&dir.join("profile.png"), (1000, 700)) {
-        Ok(()) => files.push(out.join("profile.png")),
-        Err(e) => tracing::warn!("profile.png not written: {e}"),
     }
     Ok(files)
 }

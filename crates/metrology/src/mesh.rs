@@ -189,18 +189,17 @@ impl Mesh {
             self.vertices.len(),
             triangles.len()
         )?;
+        // Encoded into one buffer and written at once: a write call per
+        // value (millions for Model 1) costs more than the encoding.
+        let mut body = Vec::with_capacity(24 * self.vertices.len() + 13 * triangles.len());
         for v in &self.vertices {
-            for c in v {
-                out.write_all(&c.to_le_bytes())?;
-            }
+            v.iter().for_each(|c| body.extend_from_slice(&c.to_le_bytes()));
         }
         for t in &triangles {
-            out.write_all(&[3])?;
-            for i in t {
-                out.write_all(&i.to_le_bytes())?;
-            }
+            body.push(3);
+            t.iter().for_each(|i| body.extend_from_slice(&i.to_le_bytes()));
         }
-        Ok(())
+        out.write_all(&body)
     }
 
     fn write_stl(&self, out: &mut impl Write) -> io::Result<()> {

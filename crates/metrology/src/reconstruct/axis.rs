@@ -242,16 +242,19 @@ pub fn fit_axis(all: &[V3]) -> Result<AxisFit, ReconstructError> {
                 slab_h[k as usize] += h;
             }
         }
-        let mut centres: Vec<(f64, [f64; 2])> = Vec::new();
-        for (k, bucket) in buckets.iter_mut().enumerate() {
-            let count = bucket.len();
-            if count < 20 {
-                continue;
-            }
-            if let Some((c, _)) = fit_circle_robust(bucket) {
-                centres.push((slab_h[k] / count as f64, c));
-            }
-        }
+        // The slabs' circles are independent: fitted on all cores.
+        let filled: Vec<(f64, Vec<[f64; 2]>)> = buckets
+            .into_iter()
+            .zip(slab_h)
+            .filter(|(b, _)| b.len() >= 20)
+            .map(|(b, h)| (h / b.len() as f64, b))
+            .collect();
+        let centres: Vec<(f64, [f64; 2])> = crate::parallel::map(&filled, |(h, bucket)| {
+            fit_circle_robust(&mut bucket.clone()).map(|(c, _)| (*h, c))
+        })
+        .into_iter()
+        .flatten()
+        .collect();
         if centres.len() < 3 {
             return Err(ReconstructError::NoVia(
                 "no circular cross-sections found along the principal axis".into(),

@@ -381,12 +381,27 @@ fn single_taper(cds: &mut CriticalDimensions, sigma: f64) -> Option<String> {
     ))
 }
 
-/// `f` of the `items` whose `mask` is set, in a vector sized once (one
-/// collected through a filter grows by copies, which here are MB).
-fn kept<T, R>(items: &[T], mask: &[bool], f: impl Fn(&T) -> R) -> Vec<R> {
-    let mut out = Vec::with_capacity(mask.iter().filter(|m| **m).count());
-    out.extend(items.iter().zip(mask).filter(|(_, m)| **m).map(|(item, _)| f(item)));
-    out
+/// The indices of the points whose `mask` is set, in order of height by
+/// 1-µm slabs (a counting sort). Every later step walks the wall along its
+/// axis, so its grids and tables are then read in order rather than at
+/// random, as a scanner's file order may have it.
+fn by_height(points: &[Cylindrical], mask: &[bool]) -> Vec<u32> {
+    let kept = || points.iter().zip(mask).enumerate().filter(|(_, (_, m))| **m).map(|(i, (c, _))| (i, c.h));
+    let (lo, hi) = kept().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), (_, h)| (lo.min(h), hi.max(h)));
+    let slabs = ((hi - lo).max(0.0) as usize + 1).min(1 << 20);
+    let slab = |h: f64| ((h - lo) as usize).min(slabs - 1);
+    let mut start = vec![0usize; slabs + 1];
+    kept().for_each(|(_, h)| start[slab(h) + 1] += 1);
+    for k in 0..slabs {
+        start[k + 1] += start[k];
+    }
+    let mut order = vec![0u32; start[slabs]];
+    for (i, h) in kept() {
+        let at = &mut start[slab(h)];
+        order[*at] = i as u32;
+        *at += 1;
+    }
+    order
 }
 
 /// Seconds since the last call, for the step timings.
@@ -425,7 +440,8 @@ pub fn reconstruct_with_normals(
     let frame = fit.frame;
     let cylindrical: Vec<Cylindrical> = crate::parallel::map(points, |p| frame.cylindrical(*p));
     let (mask, noise_sigma) = profile_fit::select_inliers(&cylindrical)?;
-    let inliers = kept(&cylindrical, &mask, |c| *c);
+    let order = by_height(&cylindrical, &mask);
+    let inliers: Vec<Cylindrical> = order.iter().map(|&i| cylindrical[i as usize]).collect();
     drop(cylindrical);
     check_inlier_share(inliers.len(), points.len())?;
     timings.axis_and_inliers = lap();
@@ -456,55 +472,12 @@ pub fn reconstruct_with_normals(
 
     // The inliers in the via frame, transformed again rather than kept for
     // every point: a pass over the cloud costs less than its copy's memory.
-    let local = kept(points, &mask, |p| frame.to_local(*p));
-    let local_normals = normals.map(|n| kept(n, &mask, |v| frame.direction_to_local(*v)));
-    let angles: Vec<f64> = local.iter().map(|q| q[1].atan2(q[0]).to_degrees()).collect();
-    let coverage = coverage::measure(&inliers, &angles, &lock);
-    timings.z_lock_and_profile += lap();
-    // The parametric fit first: Model 2 bridges a gap in the cloud along it.
-    let b = fit_baselines(&inliers, &bins, &lock, z_waist)?;
-    timings.parametric_and_baselines = lap();
-
-    let bridge = |h: f64| template_radius(&b.parametric, h);
-    let model2 = model2::fit(&local, &bins, &lock, noise_sigma, &opts.model2, &bridge)?;
-    let model2_cds = model2_cds(&model2, &bins, &lock, z_waist, r_waist);
-    let model2_narrowest_ring_diameter =
-        (0..model2.radii.len()).map(|k| model2.ring_diameter(k)).fold(f64::INFINITY, f64::min);
-    timings.model2 = lap();
-
-    let r_mean = inliers.iter().map(|c| c.rho).sum::<f64>() / inliers.len() as f64;
-    let mut r = Reconstruction {
-        frame,
-        axis_iterations: fit.iterations,
-        lock,
-        noise_sigma,
-        points: points.len(),
-        inliers: inliers.len(),
-        model2,
-        model2_cds,
-        uncertainty: None,
-        model2_narrowest_ring_diameter,
-        parametric: b.parametric,
-        parametric_cds: b.parametric_cds,
-        parametric_rms: b.parametric_rms,
-        cylinder_cds: b.cylinder_cds,
-        cylinder_rms: b.cylinder_rms,
-        double_cone_cds: b.double_cone_cds,
-        model1: None,
-        profile: bins.iter().map(|b| (b.z, b.rho)).collect(),
-        coverage,
-        flags: Vec::new(),
-        timings,
-    };
-    // Refuse a cloud before the slowest step, not after it.
-    r.flags = check_shape(&mut r, r_mean)?;
-    for flag in &r.flags {
-        tracing::warn!("{flag}");
-    }
-    // Model 1 needs only the frame and the Z-lock: it runs beside the
-    // bootstrap, each on the cores the other leaves idle.
-    let lock = r.lock;
-    let (uncertainty, model1) = std::thread::scope(|scope| {
+    let local: Vec<V3> = crate::parallel::map(&order, |&i| frame.to_local(points[i as usize]));
+    let local_normals: Option<Vec<V3>> =
+        normals.map(|n| order.iter().map(|&i| frame.direction_to_local(n[i as usize])).collect());
+    // Model 1 needs only the frame and the Z-lock: it starts now and runs
+    // beside Model 2 and the bootstrap, each on the cores the others leave idle.
+    std::thread::scope(|scope| {
         let model1 = (!opts.skip_model1).then(|| {
             let (local, local_normals) = (&local, local_normals.as_deref());
             scope.spawn(move || {
@@ -514,6 +487,49 @@ pub fn reconstruct_with_normals(
                 Ok::<_, ReconstructError>(((m1, cds), started.elapsed().as_secs_f64()))
             })
         });
+        let angles: Vec<f64> = crate::parallel::map(&local, |q| q[1].atan2(q[0]).to_degrees());
+        let coverage = coverage::measure(&inliers, &angles, &lock);
+        timings.z_lock_and_profile += lap();
+        // The parametric fit first: Model 2 bridges a gap in the cloud along it.
+        let b = fit_baselines(&inliers, &bins, &lock, z_waist)?;
+        timings.parametric_and_baselines = lap();
+
+        let bridge = |h: f64| template_radius(&b.parametric, h);
+        let model2 = model2::fit(&local, &bins, &lock, noise_sigma, &opts.model2, &bridge)?;
+        let model2_cds = model2_cds(&model2, &bins, &lock, z_waist, r_waist);
+        let model2_narrowest_ring_diameter =
+            (0..model2.radii.len()).map(|k| model2.ring_diameter(k)).fold(f64::INFINITY, f64::min);
+        timings.model2 = lap();
+
+        let r_mean = inliers.iter().map(|c| c.rho).sum::<f64>() / inliers.len() as f64;
+        let mut r = Reconstruction {
+            frame,
+            axis_iterations: fit.iterations,
+            lock,
+            noise_sigma,
+            points: points.len(),
+            inliers: inliers.len(),
+            model2,
+            model2_cds,
+            uncertainty: None,
+            model2_narrowest_ring_diameter,
+            parametric: b.parametric,
+            parametric_cds: b.parametric_cds,
+            parametric_rms: b.parametric_rms,
+            cylinder_cds: b.cylinder_cds,
+            cylinder_rms: b.cylinder_rms,
+            double_cone_cds: b.double_cone_cds,
+            model1: None,
+            profile: bins.iter().map(|b| (b.z, b.rho)).collect(),
+            coverage,
+            flags: Vec::new(),
+            timings,
+        };
+        // Refuse a cloud before the bootstrap (Model 1's thread is joined as the scope ends).
+        r.flags = check_shape(&mut r, r_mean)?;
+        for flag in &r.flags {
+            tracing::warn!("{flag}");
+        }
         let started = Instant::now();
         let uncertainty = (opts.bootstrap > 1)
             .then(|| {
@@ -544,25 +560,25 @@ pub fn reconstruct_with_normals(
             })
             .transpose()
             .map(|u| (u, started.elapsed().as_secs_f64()));
-        (uncertainty, model1.map(|h| h.join().expect("Model 1 panicked")).transpose())
-    });
-    (r.uncertainty, r.timings.uncertainty) = uncertainty?;
-    // Model 1 is the paper's comparison, not what the CDs rest on: where it
-    // cannot be built, Model 2 stands and the report says why Model 1 is missing.
-    match model1 {
-        Ok(Some((model1, seconds))) => {
-            r.model1 = Some(model1);
-            r.timings.model1 = seconds;
+        (r.uncertainty, r.timings.uncertainty) = uncertainty?;
+        let model1 = model1.map(|h| h.join().expect("Model 1 panicked")).transpose();
+        // Model 1 is the paper's comparison, not what the CDs rest on: where it
+        // cannot be built, Model 2 stands and the report says why Model 1 is missing.
+        match model1 {
+            Ok(Some((model1, seconds))) => {
+                r.model1 = Some(model1);
+                r.timings.model1 = seconds;
+            }
+            Ok(None) => {}
+            Err(e) => {
+                let flag = format!(
+                    "Model 1 (Poisson) is left out: {e}. Model 2 and its CDs do not rest on it (--skip-model1 skips it)"
+                );
+                tracing::warn!("{flag}");
+                r.flags.push(flag);
+            }
         }
-        Ok(None) => {}
-        Err(e) => {
-            let flag = format!(
-                "Model 1 (Poisson) is left out: {e}. Model 2 and its CDs do not rest on it (--skip-model1 skips it)"
-            );
-            tracing::warn!("{flag}");
-            r.flags.push(flag);
-        }
-    }
-    r.timings.total = start.elapsed().as_secs_f64();
-    Ok(r)
+        r.timings.total = start.elapsed().as_secs_f64();
+        Ok(r)
+    })
 }

@@ -101,7 +101,7 @@ pub fn select_inliers(points: &[Cylindrical]) -> Result<(Vec<bool>, f64), Recons
         sample.iter().filter(|p| p.h >= lo && p.h <= hi).map(|p| p.rho - interpolate(&nodes, p.h)).collect();
     let sigma = linalg::mad_sigma(&within, 0.0);
     let limit = (4.0 * sigma).max(INLIER_FLOOR);
-    let mask: Vec<bool> = points.iter().map(|p| (p.rho - interpolate(&nodes, p.h)).abs() <= limit).collect();
+    let mask: Vec<bool> = crate::parallel::map(points, |p| (p.rho - interpolate(&nodes, p.h)).abs() <= limit);
     let n = points.len();
     let inliers = mask.iter().filter(|&&m| m).count();
     let mean_radius = nodes.iter().map(|n| n.1).sum::<f64>() / nodes.len() as f64;
