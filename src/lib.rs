@@ -18,6 +18,7 @@ pub use tgv_report as report;
 pub use tgv_rl as rl;
 pub use tgv_runtime::{interrupt, progress};
 
+pub mod alloc;
 pub mod cli;
 pub mod commands;
 pub mod machine;

@@ -2,6 +2,9 @@
 //! feature (PPO on libtorch). `tgv-twin` runs it for `train`, `compare`,
 //! `run` and `align --method ppo|policy`; every other command works here too.
 
+#[global_allocator]
+static ALLOCATOR: tgv_twin::alloc::HugePages = tgv_twin::alloc::HugePages;
+
 fn main() -> std::process::ExitCode {
     tgv_twin::cli::main()
 }

@@ -144,6 +144,10 @@ impl From<Args> for BenchOptions {
     }
 }
 
+// The binaries' allocator, so that in-process figures are those of `tgv-twin`.
+#[global_allocator]
+static ALLOCATOR: tgv_twin::alloc::HugePages = tgv_twin::alloc::HugePages;
+
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
