@@ -203,6 +203,25 @@ enum PlyEncoding {
     Binary { big_endian: bool },
 }
 
+/// Where a PLY file's vertices are, as its header says: the data's start,
+/// the elements, which of them holds the vertices, and the vertex
+/// properties read (x, y, z, then nx, ny, nz where all three are there).
+#[derive(Clone, Copy)]
+struct VertexLayout<'h> {
+    data_start: usize,
+    elements: &'h [Element],
+    vertex_index: usize,
+    columns: &'h [usize],
+}
+
+impl VertexLayout<'_> {
+    /// Only a vertex element last in the file lets us tell a lying count
+    /// from data that simply goes on with faces.
+    fn vertex_is_last(&self) -> bool {
+        self.vertex_index + 1 == self.elements.len()
+    }
+}
+
 /// A PLY file's vertices as they are read: the points, and the normals
 /// when the header declares all three of `nx`, `ny`, `nz`. Filled row by
 /// row, with no intermediate table of rows.
@@ -390,30 +409,11 @@ impl Reader<'_> {
         if normals.len() == 3 {
             columns.extend(normals);
         }
-        // Only a vertex element last in the file lets us tell a lying count
-        // from data that simply goes on with faces.
-        let vertex_is_last = vertex_index + 1 == elements.len();
+        let layout = VertexLayout { data_start, elements: &elements, vertex_index, columns: &columns };
         let mut vertices = Vertices::with_capacity(vertex.count.min(bytes.len()), columns.len() == 6);
         match encoding {
-            PlyEncoding::Ascii => self.ply_ascii(
-                bytes,
-                data_start,
-                &elements,
-                vertex_index,
-                &columns,
-                vertex_is_last,
-                &mut vertices,
-            ),
-            PlyEncoding::Binary { big_endian } => self.ply_binary(
-                bytes,
-                data_start,
-                &elements,
-                vertex_index,
-                &columns,
-                big_endian,
-                vertex_is_last,
-                &mut vertices,
-            ),
+            PlyEncoding::Ascii => self.ply_ascii(bytes, &layout, &mut vertices),
+            PlyEncoding::Binary { big_endian } => self.ply_binary(bytes, &layout, big_endian, &mut vertices),
         }?;
         Ok(Cloud { points: vertices.points, normals: vertices.normals })
     }
@@ -421,13 +421,11 @@ impl Reader<'_> {
     fn ply_ascii(
         &self,
         bytes: &[u8],
-        data_start: usize,
-        elements: &[Element],
-        vertex_index: usize,
-        columns: &[usize],
-        vertex_is_last: bool,
+        layout: &VertexLayout,
         vertices: &mut Vertices,
     ) -> Result<(), CloudIoError> {
+        let VertexLayout { data_start, elements, vertex_index, columns } = *layout;
+        let vertex_is_last = layout.vertex_is_last();
         let header_lines = bytes[..data_start].iter().filter(|&&b| b == b'\n').count();
         let text = self.utf8(&bytes[data_start..])?;
         let mut lines = text
@@ -480,7 +478,6 @@ impl Reader<'_> {
         Ok(())
     }
 
-    #[allow(clippy::too_many_arguments)]
     /// The byte offset after the elements before the vertices, skipped row
     /// by row (lists vary in size).
     fn skip_elements(
@@ -523,14 +520,12 @@ impl Reader<'_> {
     fn ply_binary(
         &self,
         bytes: &[u8],
-        data_start: usize,
-        elements: &[Element],
-        vertex_index: usize,
-        columns: &[usize],
+        layout: &VertexLayout,
         big_endian: bool,
-        vertex_is_last: bool,
         vertices: &mut Vertices,
     ) -> Result<(), CloudIoError> {
+        let VertexLayout { data_start, elements, vertex_index, columns } = *layout;
+        let vertex_is_last = layout.vertex_is_last();
         let offset = self.skip_elements(bytes, data_start, &elements[..vertex_index], big_endian)?;
         let vertex = &elements[vertex_index];
         let mut fields = Vec::with_capacity(columns.len());
@@ -548,7 +543,7 @@ impl Reader<'_> {
                 }
             }
         }
-        let needed = vertex.count.checked_mul(stride).unwrap_or(usize::MAX);
+        let needed = vertex.count.saturating_mul(stride);
         if bytes.len() - offset < needed {
             let complete = (bytes.len() - offset) / stride.max(1);
             return Err(self.truncated(
