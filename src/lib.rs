@@ -11,14 +11,13 @@
 
 pub use tgv_align as align;
 pub use tgv_dataset as dataset;
-pub use tgv_metrology::{geometry, math, mesh, reconstruct};
+pub use tgv_metrology::{alloc, geometry, math, mesh, reconstruct};
 use tgv_metrology::{io_util, parallel};
 pub use tgv_render as twin;
 pub use tgv_report as report;
 pub use tgv_rl as rl;
 pub use tgv_runtime::{interrupt, progress};
 
-pub mod alloc;
 pub mod cli;
 pub mod commands;
 pub mod machine;

@@ -4,9 +4,11 @@
 //! clouds and the cloud file formats; [`reconstruct`] fits the axis, locks the
 //! ends (Z-lock) and builds Model 2 (64 × 45 template by KNN), Model 1
 //! (Poisson) and the critical dimensions with their uncertainty; [`mesh`]
-//! writes the meshes. No libtorch and no Blender: the Python module and the
+//! writes the meshes; [`alloc`] is the allocator its hosts (the binaries,
+//! the Python module) declare. No libtorch and no Blender: the Python module and the
 //! CLI's metrology commands build on this crate alone. All lengths are µm.
 
+pub mod alloc;
 pub mod geometry;
 #[doc(hidden)]
 pub mod io_util;

@@ -331,6 +331,10 @@ fn points_array<'py>(py: Python<'py>, points: &[[f64; 3]]) -> PyResult<Bound<'py
         .to_pyarray(py))
 }
 
+// The metrology's allocator, as in the binaries: the module's own blocks in huge pages.
+#[global_allocator]
+static ALLOCATOR: tgv_metrology::alloc::HugePages = tgv_metrology::alloc::HugePages;
+
 #[pymodule]
 fn tgv_twin(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(reconstruct, m)?)?;

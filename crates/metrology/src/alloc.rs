@@ -1,9 +1,9 @@
-//! The binaries' allocator: the system's, asking Linux for transparent huge
-//! pages on every large block.
+//! The allocator of the binaries and the Python module: the system's,
+//! asking Linux for transparent huge pages on every large block.
 //!
 //! Most of a `reconstruct`'s memory is a few blocks of MB (the cloud, its
 //! via-frame copy, Model 1's grids and mesh), each touched once. Faulted in
-//! 4 KiB at a time they cost a fifth of the run; in 2 MiB pages, where the
+//! 4 KiB at a time they cost a sixth of the run; in 2 MiB pages, where the
 //! kernel's THP setting is `madvise` (Debian's default), the whole process
 //! runs about a tenth faster (BENCHMARKS, "Reconstruction"). Elsewhere, and
 //! off Linux, this is the system allocator unchanged.
