@@ -184,7 +184,8 @@ fn every_defect_is_labelled_pycocotools_agrees_and_shards_merge_to_the_whole() {
 
 /// The per-split COCO files pass pycocotools and hold each split's images;
 /// each YOLO label is its COCO box as fractions of the image, with the
-/// category's place as its class; metadata.jsonl holds every image's objects.
+/// category's place as its class; metadata.jsonl holds every image's objects,
+/// and Hugging Face's `datasets` loads each split with its images and boxes.
 fn detector_layouts_agree_with_coco(python: &Path, dataset: &Path, splits: &[String]) {
     let read = |f: &str| std::fs::read_to_string(dataset.join(f)).unwrap();
     let coco: serde_json::Value = serde_json::from_str(&read("annotations.json")).unwrap();
@@ -233,6 +234,18 @@ fn detector_layouts_agree_with_coco(python: &Path, dataset: &Path, splits: &[Str
     let objects: usize = metadata.iter().map(|m| m["objects"]["bbox"].as_array().unwrap().len()).sum();
     assert_eq!(objects, annotations.len());
     assert!(metadata.iter().all(|m| dataset.join(m["file_name"].as_str().unwrap()).is_file()));
+    // Hugging Face's own client reads the splits by the dataset card.
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/check_hf.py");
+    let o = std::process::Command::new(python).arg(script).arg(dataset).output().unwrap();
+    let line = String::from_utf8_lossy(&o.stdout).lines().last().unwrap_or("").to_owned();
+    let verdict: serde_json::Value =
+        serde_json::from_str(&line).unwrap_or_else(|_| panic!("check_hf printed {line:?}: {}", stderr(&o)));
+    assert!(o.status.success(), "{verdict}");
+    for (split, hub) in [("train", "train"), ("val", "validation")] {
+        let count = splits.iter().filter(|s| *s == split).count() as u64;
+        assert_eq!(verdict["rows"][hub].as_u64().unwrap_or(0), count, "{verdict}");
+    }
+    assert_eq!(verdict["objects"], annotations.len() as u64, "{verdict}");
 }
 
 #[test]

@@ -8,8 +8,11 @@
 //!   per instance: class, box centre and size as fractions of the image),
 //!   `train.txt` and `val.txt` listing the images, and `data.yaml` naming the
 //!   classes (Ultralytics' layout);
-//! - `metadata.jsonl` for Hugging Face `datasets`' imagefolder: per image its
-//!   file, split and objects (COCO boxes and class indices).
+//! - for Hugging Face `datasets`: `metadata.jsonl` (per image its file, split
+//!   and objects: COCO boxes and class indices), the same per split
+//!   (`metadata_train.jsonl`, `metadata_val.jsonl`), and a dataset card
+//!   (`README.md`) that makes `datasets.load_dataset(FOLDER)` read them as the
+//!   splits `train` and `validation`.
 
 use std::io::Write;
 use std::path::Path;
@@ -24,7 +27,7 @@ pub const SPLITS: [&str; 2] = ["train", "val"];
 pub const FILES: [(&str, &str); 4] = [
     ("coco_splits", "annotations_train.json, annotations_val.json: the COCO file of each split"),
     ("yolo", "labels/NNNNNN.txt, train.txt, val.txt, data.yaml: YOLO labels (class cx cy w h, fractions)"),
-    ("metadata", "metadata.jsonl: per image its file, split and objects, for Hugging Face imagefolder"),
+    ("metadata", "metadata.jsonl, metadata_train.jsonl, metadata_val.jsonl, README.md: per image its file, split and objects, and the card by which Hugging Face's load_dataset(FOLDER) reads the splits"),
     ("licenses", "licenses in every COCO file: the dataset's, to be set by whoever publishes it"),
 ];
 
@@ -81,21 +84,68 @@ pub fn write(out: &Path, coco: &CocoFile) -> std::io::Result<()> {
         writeln!(f, "train: train.txt\nval: val.txt\nnames:")?;
         coco.categories.iter().enumerate().try_for_each(|(k, c)| writeln!(f, "  {k}: {}", c.name))
     })?;
-    write_atomically(&out.join("metadata.jsonl"), |f| {
-        for image in &coco.images {
-            let (boxes, classes): (Vec<[u32; 4]>, Vec<usize>) = coco
-                .annotations
-                .iter()
-                .filter(|a| a.image_id == image.id)
-                .map(|a| (a.bbox, class_of(coco, a.category_id)))
-                .unzip();
-            let line = serde_json::json!({
-                "file_name": image.file_name,
-                "split": image.split,
-                "objects": {"bbox": boxes, "category": classes},
-            });
-            writeln!(f, "{line}")?;
+    // Hugging Face: every image in metadata.jsonl, each split's in its own
+    // file, and a dataset card naming those as the splits.
+    let row = |image: &CocoImage| {
+        let (boxes, classes): (Vec<[u32; 4]>, Vec<usize>) = coco
+            .annotations
+            .iter()
+            .filter(|a| a.image_id == image.id)
+            .map(|a| (a.bbox, class_of(coco, a.category_id)))
+            .unzip();
+        serde_json::json!({
+            "file_name": image.file_name,
+            "split": image.split,
+            "objects": {"bbox": boxes, "category": classes},
+        })
+    };
+    let write_rows = |name: &str, split: Option<&str>| {
+        write_atomically(&out.join(name), |f| {
+            let chosen = coco.images.iter().filter(|i| split.is_none_or(|s| i.split == s));
+            chosen.map(row).try_for_each(|line| writeln!(f, "{line}"))
+        })
+    };
+    write_rows("metadata.jsonl", None)?;
+    let mut splits = Vec::new();
+    for split in SPLITS {
+        if coco.images.iter().any(|i| i.split == split) {
+            write_rows(&format!("metadata_{split}.jsonl"), Some(split))?;
+            splits.push(split);
         }
-        Ok(())
-    })
+    }
+    write_atomically(&out.join("README.md"), |f| write!(f, "{}", dataset_card(&splits)))
+}
+
+/// Hugging Face's name of a split.
+fn hub_split(split: &str) -> &str {
+    if split == "val" {
+        "validation"
+    } else {
+        split
+    }
+}
+
+/// The dataset card: its YAML makes `datasets.load_dataset(FOLDER)` read each
+/// split's images with its own metadata file. Without it, `datasets` takes
+/// the splits from file names, and `train.txt` or `annotations_train.json`
+/// would be read as the train split's files (no images).
+fn dataset_card(splits: &[&str]) -> String {
+    let mut card = String::from("---\nconfigs:\n- config_name: default\n  data_files:\n");
+    for split in splits {
+        card += &format!(
+            "  - split: {}\n    path:\n    - metadata_{split}.jsonl\n    - images/*.png\n",
+            hub_split(split)
+        );
+    }
+    card += "  metadata_filenames:\n";
+    for split in splits {
+        card += &format!("  - metadata_{split}.jsonl\n");
+    }
+    card += "---\n\n# Synthetic TGV inspection images (tgv-twin)\n\n\
+        Rendered by tgv-twin's digital twin (Blender Cycles). Each image's `objects` are COCO boxes\n\
+        `[x, y, width, height]` in pixels and category indices (the names are in `data.yaml`).\n\
+        Load with Hugging Face `datasets`: `datasets.load_dataset(\"path/to/this/folder\")`.\n\
+        The same labels are in `annotations.json` (COCO), `annotations_train.json` and\n\
+        `annotations_val.json`, and `labels/` (YOLO).\n";
+    card
 }
