@@ -185,7 +185,8 @@ fn every_defect_is_labelled_pycocotools_agrees_and_shards_merge_to_the_whole() {
 /// The per-split COCO files pass pycocotools and hold each split's images;
 /// each YOLO label is its COCO box as fractions of the image, with the
 /// category's place as its class; metadata.jsonl holds every image's objects,
-/// and Hugging Face's `datasets` loads each split with its images and boxes.
+/// Hugging Face's `datasets` loads each split with its images and boxes, and
+/// Ultralytics reads the YOLO labels as the COCO boxes.
 fn detector_layouts_agree_with_coco(python: &Path, dataset: &Path, splits: &[String]) {
     let read = |f: &str| std::fs::read_to_string(dataset.join(f)).unwrap();
     let coco: serde_json::Value = serde_json::from_str(&read("annotations.json")).unwrap();
@@ -246,6 +247,20 @@ fn detector_layouts_agree_with_coco(python: &Path, dataset: &Path, splits: &[Str
         assert_eq!(verdict["rows"][hub].as_u64().unwrap_or(0), count, "{verdict}");
     }
     assert_eq!(verdict["objects"], annotations.len() as u64, "{verdict}");
+    // Ultralytics (in the venv with torch) reads the YOLO labels as its trainer would.
+    let Some(yolo) = common::sb3_python() else { return };
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/check_yolo.py");
+    let o = std::process::Command::new(yolo).arg(script).arg(dataset).output().unwrap();
+    let line = String::from_utf8_lossy(&o.stdout).lines().last().unwrap_or("").to_owned();
+    let verdict: serde_json::Value =
+        serde_json::from_str(&line).unwrap_or_else(|_| panic!("check_yolo printed {line:?}: {}", stderr(&o)));
+    assert!(o.status.success(), "{verdict}");
+    for split in ["train", "val"] {
+        let count = splits.iter().filter(|s| *s == split).count() as u64;
+        assert_eq!(verdict["images"][split], count, "{verdict}");
+    }
+    assert_eq!(verdict["boxes"], annotations.len() as u64, "{verdict}");
+    assert!(!dataset.join("labels.cache").exists(), "check_yolo leaves the dataset as it was");
 }
 
 #[test]

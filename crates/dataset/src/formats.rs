@@ -56,8 +56,10 @@ pub fn write(out: &Path, coco: &CocoFile) -> std::io::Result<()> {
             serde_json::to_writer(&mut *w, &part)?;
             writeln!(w)
         })?;
+        // "./" makes Ultralytics read a list's paths from the list's folder
+        // (without it, from wherever the trainer runs).
         write_atomically(&out.join(format!("{split}.txt")), |w| {
-            part.images.iter().try_for_each(|i| writeln!(w, "{}", i.file_name))
+            part.images.iter().try_for_each(|i| writeln!(w, "./{}", i.file_name))
         })?;
     }
     std::fs::create_dir_all(out.join("labels"))?;
