@@ -67,11 +67,17 @@ fn check_coco(python: &Path, dataset: &Path) -> (bool, serde_json::Value) {
 
 /// pycocotools' verdict on one of a dataset's COCO files.
 fn check_coco_file(python: &Path, dataset: &Path, annotations: &str) -> (bool, serde_json::Value) {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/check_coco.py");
-    let o = std::process::Command::new(python).arg(script).arg(dataset).arg(annotations).output().unwrap();
+    client_verdict(python, "check_coco.py", &[dataset.as_os_str(), annotations.as_ref()])
+}
+
+/// A client's check (`scripts/SCRIPT` run by `python` on `args`): whether it
+/// passed, and the JSON object it printed last.
+fn client_verdict(python: &Path, script: &str, args: &[&std::ffi::OsStr]) -> (bool, serde_json::Value) {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts").join(script);
+    let o = std::process::Command::new(python).arg(&script).args(args).output().unwrap();
     let line = String::from_utf8_lossy(&o.stdout).lines().last().unwrap_or("").to_owned();
-    let verdict =
-        serde_json::from_str(&line).unwrap_or_else(|_| panic!("check_coco printed {line:?}: {}", stderr(&o)));
+    let verdict = serde_json::from_str(&line)
+        .unwrap_or_else(|_| panic!("{} printed {line:?}: {}", script.display(), stderr(&o)));
     (o.status.success(), verdict)
 }
 
@@ -236,12 +242,8 @@ fn detector_layouts_agree_with_coco(python: &Path, dataset: &Path, splits: &[Str
     assert_eq!(objects, annotations.len());
     assert!(metadata.iter().all(|m| dataset.join(m["file_name"].as_str().unwrap()).is_file()));
     // Hugging Face's own client reads the splits by the dataset card.
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/check_hf.py");
-    let o = std::process::Command::new(python).arg(script).arg(dataset).output().unwrap();
-    let line = String::from_utf8_lossy(&o.stdout).lines().last().unwrap_or("").to_owned();
-    let verdict: serde_json::Value =
-        serde_json::from_str(&line).unwrap_or_else(|_| panic!("check_hf printed {line:?}: {}", stderr(&o)));
-    assert!(o.status.success(), "{verdict}");
+    let (ok, verdict) = client_verdict(python, "check_hf.py", &[dataset.as_os_str()]);
+    assert!(ok, "{verdict}");
     for (split, hub) in [("train", "train"), ("val", "validation")] {
         let count = splits.iter().filter(|s| *s == split).count() as u64;
         assert_eq!(verdict["rows"][hub].as_u64().unwrap_or(0), count, "{verdict}");
@@ -249,12 +251,8 @@ fn detector_layouts_agree_with_coco(python: &Path, dataset: &Path, splits: &[Str
     assert_eq!(verdict["objects"], annotations.len() as u64, "{verdict}");
     // Ultralytics (in the venv with torch) reads the YOLO labels as its trainer would.
     let Some(yolo) = common::sb3_python() else { return };
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/check_yolo.py");
-    let o = std::process::Command::new(yolo).arg(script).arg(dataset).output().unwrap();
-    let line = String::from_utf8_lossy(&o.stdout).lines().last().unwrap_or("").to_owned();
-    let verdict: serde_json::Value =
-        serde_json::from_str(&line).unwrap_or_else(|_| panic!("check_yolo printed {line:?}: {}", stderr(&o)));
-    assert!(o.status.success(), "{verdict}");
+    let (ok, verdict) = client_verdict(&yolo, "check_yolo.py", &[dataset.as_os_str()]);
+    assert!(ok, "{verdict}");
     for split in ["train", "val"] {
         let count = splits.iter().filter(|s| *s == split).count() as u64;
         assert_eq!(verdict["images"][split], count, "{verdict}");
