@@ -75,6 +75,12 @@ fn the_whole_workflow_at_tiny_sizes() {
     let methods: Vec<&str> =
         cmp["baselines"].as_array().unwrap().iter().map(|b| b["method"].as_str().unwrap()).collect();
     assert_eq!(methods, ["random search", "CMA-ES"]);
+    // The target's noise and the best renders': the bias is named where the renders are noisier.
+    let noise = &cmp["noise"];
+    let (t, r) = (noise["target"].as_f64().unwrap(), noise["renders"].as_f64().unwrap());
+    assert!(t > 0.0 && r > 0.0, "{noise}");
+    assert!(report.contains("noise: target"), "{report}");
+    assert_eq!(report.contains("the parameters found are biased"), r > 1.25 * t, "{report}");
     for b in cmp["baselines"].as_array().unwrap() {
         assert_eq!(b["renders"], 16);
         assert!(b["best_kl"].as_f64().unwrap().is_finite(), "{b}");

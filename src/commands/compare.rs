@@ -47,7 +47,50 @@ pub struct Comparison {
     /// The paper's KL of each baseline's best render (its `best_kl` is the
     /// distance of the reward it minimised).
     pub baseline_kls: Vec<f64>,
+    pub noise: NoiseCheck,
     pub files: Vec<PathBuf>,
+}
+
+/// Renders this much noisier than the target are flagged.
+const NOISIER: f64 = 1.25;
+
+/// The target's noise and the runs' best renders' (mean), standard deviation
+/// in 8-bit levels (`twin::noise::estimate_noise`). A histogram's width is
+/// mostly noise where the glass is flat, so against a less noisy target the KL
+/// is lowest at scenes that render less noisy, not at the truth: at `run`'s 4
+/// samples the truth scores 2.4–12 × the best KL found (BENCHMARKS.md, "The
+/// paper's two stages").
+#[derive(Debug, Serialize)]
+pub struct NoiseCheck {
+    pub target: f64,
+    pub renders: f64,
+}
+
+impl NoiseCheck {
+    fn of(target: &Path, renders: &[PathBuf]) -> Result<Self> {
+        let noise = |p: &Path| -> Result<f64> { Ok(twin::noise::estimate_noise(&twin::load_rgb(p)?)) };
+        let levels: Vec<f64> = renders.iter().map(|p| noise(p)).collect::<Result<_>>()?;
+        Ok(Self { target: noise(target)?, renders: levels.iter().sum::<f64>() / levels.len().max(1) as f64 })
+    }
+
+    pub fn renders_noisier(&self) -> bool {
+        self.renders > NOISIER * self.target
+    }
+}
+
+impl fmt::Display for NoiseCheck {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "noise: target {:.1} levels, the best renders {:.1}", self.target, self.renders)?;
+        if self.renders_noisier() {
+            write!(
+                f,
+                ". The renders are noisier than the target, so the KL is lowest where a scene renders \
+                 less noisy, not at the target's parameters: the parameters found are biased \
+                 (more --samples lessen it, at their cost; BENCHMARKS.md, \"The paper's two stages\")"
+            )?;
+        }
+        Ok(())
+    }
 }
 
 impl fmt::Display for Comparison {
@@ -63,6 +106,7 @@ impl fmt::Display for Comparison {
             };
             writeln!(f, "  {:<30} {:<10} {kl:.5}  ({} renders{minimised})", b.method, "", b.renders)?;
         }
+        writeln!(f, "{}", self.noise)?;
         write!(
             f,
             "wrote {}",
@@ -236,7 +280,26 @@ pub fn compare(opts: &CompareOptions) -> Result<Comparison> {
     files.push(strip_png);
     let json = opts.out.join("compare.json");
     files.push(json.clone());
-    let comparison = Comparison { target: opts.target.clone(), runs, baselines, baseline_kls, files };
+    let noise = NoiseCheck::of(&opts.target, &runs.iter().map(|r| r.image.clone()).collect::<Vec<_>>())?;
+    if noise.renders_noisier() {
+        tracing::warn!(target = noise.target, renders = noise.renders, "the renders are noisier than the target: the KL's minimum is biased");
+    }
+    let comparison = Comparison { target: opts.target.clone(), runs, baselines, baseline_kls, noise, files };
     crate::io_util::write_json(&json, &comparison)?;
     Ok(comparison)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::NoiseCheck;
+
+    #[test]
+    fn renders_noisier_than_the_target_are_named_as_a_bias() {
+        let noisier = NoiseCheck { target: 7.4, renders: 12.0 };
+        assert!(noisier.renders_noisier());
+        assert!(noisier.to_string().contains("the parameters found are biased"), "{noisier}");
+        let alike = NoiseCheck { target: 7.4, renders: 8.0 };
+        assert!(!alike.renders_noisier());
+        assert_eq!(alike.to_string(), "noise: target 7.4 levels, the best renders 8.0");
+    }
 }

@@ -106,13 +106,14 @@ pub fn bench_paper_workflow(blender: &Path, dir: &Path, targets: usize) -> Resul
         .collect();
     truths.push(("demo".into(), read_params(&twin::shipped("scenes/demo_target_params.json"), &spec)?));
     let micrographs = render_targets(&base, &scene, &mesh, &truths)?;
+    let truth_kls = truths_own_kls(&base, (&scene, &mesh), &truths, &micrographs)?;
 
     let log = dir.join("paper_workflow.jsonl");
     let mut done: Vec<Outcome> = jsonl::read(&log)?;
     make_policy(&base, &mesh)?;
     // Drawn from the log at the start and after each target, so that a long run shows what it has.
     let figure = dir.join("paper_workflow.png");
-    draw(&figure, &done, &truths)?;
+    draw(&figure, &done, &truths, &truth_kls)?;
     for ((name, truth), micrograph) in truths.iter().zip(&micrographs) {
         for (s, (setting, apply)) in SETTINGS.iter().enumerate() {
             if done.iter().any(|o| &o.target == name && o.setting == *setting) {
@@ -130,10 +131,10 @@ pub fn bench_paper_workflow(blender: &Path, dir: &Path, targets: usize) -> Resul
             )?;
             jsonl::append(&log, &outcome)?;
             done.push(outcome);
-            draw(&figure, &done, &truths)?;
+            draw(&figure, &done, &truths, &truth_kls)?;
         }
     }
-    Ok(summarize(&done, &truths))
+    Ok(summarize(&done, &truths, &truth_kls))
 }
 
 /// The warm start's conditioned policy in stage 1's scene, as `run --policy`
@@ -186,6 +187,11 @@ fn render_targets(
     truths: &[(String, Physical)],
 ) -> Result<Vec<std::path::PathBuf>> {
     let folder = base.out.join("targets");
+    std::fs::create_dir_all(&folder)?;
+    // Each target's parameters beside it, for `align --target-params` and `validate`.
+    for (name, truth) in truths {
+        tgv_metrology::io_util::write_json(&folder.join(format!("{}.json", slug(name))), truth)?;
+    }
     let blender = base.blender.as_deref().expect("given");
     let renderer = Renderer::start(&RendererOptions::new(blender, scene, mesh, &folder).workers(2))?;
     let jobs = truths
@@ -197,6 +203,69 @@ fn render_targets(
         })
         .collect();
     Ok(renderer.render(jobs)?.into_iter().map(|r| r.path).collect())
+}
+
+/// Seeds of the truth's own renders at the search's samples.
+const TRUTH_SEEDS: [u64; 3] = [1, 2, 3];
+
+/// What the truth itself scores against its micrograph: at the searches'
+/// samples (where every search renders, so the lowest KL a search can find
+/// at the truth) and at the micrograph's own (another seed: the floor).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct TruthKl {
+    target: String,
+    /// KL at the searches' samples, one per [`TRUTH_SEEDS`].
+    at_search_samples: Vec<f64>,
+    /// KL at [`TARGET_SAMPLES`], another seed than the micrograph's.
+    floor: f64,
+}
+
+impl TruthKl {
+    fn at_search(&self) -> f64 {
+        self.at_search_samples.iter().sum::<f64>() / self.at_search_samples.len().max(1) as f64
+    }
+}
+
+/// The truth rendered again, at the searches' samples and at the
+/// micrograph's, kept in `truth_kl.jsonl` once measured.
+fn truths_own_kls(
+    base: &PipelineOptions,
+    (scene, mesh): (&Path, &Path),
+    truths: &[(String, Physical)],
+    micrographs: &[std::path::PathBuf],
+) -> Result<Vec<TruthKl>> {
+    let log = base.out.join("truth_kl.jsonl");
+    let mut done: Vec<TruthKl> = jsonl::read(&log)?;
+    let todo: Vec<usize> = (0..truths.len()).filter(|&k| !done.iter().any(|t| t.target == truths[k].0)).collect();
+    if todo.is_empty() {
+        return Ok(done);
+    }
+    let blender = base.blender.as_deref().expect("given");
+    let folder = base.out.join("truths");
+    let renderer = Renderer::start(&RendererOptions::new(blender, scene, mesh, &folder).workers(2))?;
+    for k in todo {
+        let (name, truth) = &truths[k];
+        let mut jobs: Vec<RenderJob> = TRUTH_SEEDS
+            .iter()
+            .map(|&seed| RenderJob::new(truth.clone(), format!("{}_{seed}.png", slug(name)), seed))
+            .collect();
+        jobs.push(RenderJob {
+            samples: Some(TARGET_SAMPLES),
+            ..RenderJob::new(truth.clone(), format!("{}_floor.png", slug(name)), 5_000 + k as u64)
+        });
+        let target = Histogram::of_file(&micrographs[k])?;
+        let kls: Vec<f64> = renderer
+            .render(jobs)?
+            .iter()
+            .map(|r| Ok(target.kl_from(&Histogram::of_file(&r.path)?)))
+            .collect::<Result<_>>()?;
+        let (search, floor) = kls.split_at(TRUTH_SEEDS.len());
+        let record = TruthKl { target: name.clone(), at_search_samples: search.to_vec(), floor: floor[0] };
+        tracing::info!(target = name.as_str(), at_search = record.at_search(), floor = record.floor, "the truth's own KL");
+        jsonl::append(&log, &record)?;
+        done.push(record);
+    }
+    Ok(done)
 }
 
 /// Both stages and (for the first setting) the baselines on one target.
@@ -270,8 +339,19 @@ fn baseline<'a>(done: &'a [Outcome], target: &str, method: &str) -> Option<&'a F
         .map(|(_, f)| f)
 }
 
-fn summarize(done: &[Outcome], truths: &[(String, Physical)]) -> Vec<Figure> {
+fn summarize(done: &[Outcome], truths: &[(String, Physical)], truth_kls: &[TruthKl]) -> Vec<Figure> {
     let mut figures = Vec::new();
+    for t in truth_kls.iter().filter(|t| truths.iter().any(|(n, _)| *n == t.target)) {
+        let name = &t.target;
+        let cma = baseline(done, name, "CMA-ES").map_or(f64::NAN, |f| f.kl);
+        for (what, value) in [
+            ("the truth's KL at the searches' samples", t.at_search()),
+            ("the truth's KL at the micrograph's samples (the floor)", t.floor),
+            ("the truth at the searches' samples over CMA-ES's best", t.at_search() / cma),
+        ] {
+            figures.push(Figure::new(leak(format!("paper-workflow, {name}: {what}")), value, "", Target::None));
+        }
+    }
     let in_draw = |o: &&Outcome| truths.iter().any(|(n, _)| *n == o.target);
     for (setting, _) in SETTINGS {
         let of: Vec<&Outcome> = done.iter().filter(|o| o.setting == setting).filter(in_draw).collect();
@@ -337,8 +417,9 @@ fn summarize(done: &[Outcome], truths: &[(String, Physical)]) -> Vec<Figure> {
     figures
 }
 
-/// Best KL per target: each setting's two stages beside random search and CMA-ES.
-fn draw(path: &Path, done: &[Outcome], truths: &[(String, Physical)]) -> Result<()> {
+/// Best KL per target: each setting's two stages beside random search and CMA-ES,
+/// and what the truth itself scores at the searches' samples.
+fn draw(path: &Path, done: &[Outcome], truths: &[(String, Physical)], truth_kls: &[TruthKl]) -> Result<()> {
     let names: Vec<String> = truths.iter().map(|(n, _)| n.clone()).collect();
     let of = |setting: &str, t: &str| done.iter().find(|o| o.setting == setting && o.target == t);
     let mut series = Vec::new();
@@ -359,13 +440,18 @@ fn draw(path: &Path, done: &[Outcome], truths: &[(String, Physical)]) -> Result<
             names.iter().map(|t| baseline(done, t, method).map_or(f64::NAN, |f| f.kl)).collect(),
         ));
     }
+    let truth = |t: &String| truth_kls.iter().find(|k| k.target == *t);
+    series.push((
+        "the truth, at the searches' samples".into(),
+        names.iter().map(|t| truth(t).map_or(f64::NAN, TruthKl::at_search)).collect(),
+    ));
     GroupedBars {
-        title: "The paper's two stages against random search and CMA-ES at the same render budget: best KL per target".into(),
+        title: "The two stages, random search and CMA-ES at one render budget, and the truth itself: best KL per target".into(),
         y_label: "best KL(target ‖ render), log".into(),
         groups: names,
         series,
         threshold: None,
-        range: (0.01, 2.0),
+        range: (0.01, 20.0),
     }
     .write_png(path, (1300, 700))?;
     Ok(())
