@@ -379,7 +379,7 @@ fn sensitivity_profiles_hold_each_identified_parameter_and_move_the_others() {
     let identified: Vec<&str> = names
         .iter()
         .zip(r["identifiable"].as_array().unwrap())
-        .filter(|(_, i)| i == &&true)
+        .filter(|(_, i)| i == &true)
         .map(|(n, _)| *n)
         .collect();
     let profiles = r["profiles"].as_array().unwrap();

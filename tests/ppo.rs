@@ -113,7 +113,7 @@ fn env_checker_catches_a_nondeterministic_env() {
 #[test]
 #[ignore]
 fn pendulum_reaches_minus_250() {
-    let mut env = SyncVecEnv { envs: (0..4).map(|i| Pendulum::new(i)).collect() };
+    let mut env = SyncVecEnv { envs: (0..4).map(Pendulum::new).collect() };
     let cfg = PpoConfig {
         n_steps: 1024,
         batch_size: 64,

@@ -55,6 +55,8 @@ pub struct Cli {
     pub json: bool,
 }
 
+// Parsed once per process: the size of its largest variant costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand)]
 pub enum Command {
     /// Sample a synthetic point cloud from the TGV template, as the paper does.

@@ -13,6 +13,8 @@ use crate::geometry::{read_cloud_with_normals, Cloud};
 use crate::reconstruct::{self, ReconstructOptions};
 
 /// What `reconstruct` measured: one via, or every via of an array.
+// One per command: an array's report unboxed costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Serialize)]
 #[serde(untagged)]
 pub enum Reconstructed {

@@ -401,8 +401,8 @@ fn write_budget(f: &mut std::fmt::Formatter<'_>, u: &Uncertainty) -> std::fmt::R
     writeln!(f, "uncertainty budget of Model 2 (standard u; U = {} u):", u.coverage_factor)?;
     writeln!(
         f,
-        "  {:<24} {:>10} {:>10} {:>10} {:>10} {:>14}  {}",
-        "term", "top µm", "waist µm", "bottom µm", "H µm", "volume µm³", "kind"
+        "  {:<24} {:>10} {:>10} {:>10} {:>10} {:>14}  kind",
+        "term", "top µm", "waist µm", "bottom µm", "H µm", "volume µm³"
     )?;
     for term in &u.budget {
         let v = &term.u;

@@ -8,6 +8,9 @@
 //! the Python module) declare. No libtorch and no Blender: the Python module and the
 //! CLI's metrology commands build on this crate alone. All lengths are µm.
 
+// `!(x > 0.0)` refuses NaN with the values out of range, on purpose.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod alloc;
 pub mod geometry;
 #[doc(hidden)]

@@ -194,12 +194,16 @@ impl Rendered {
             tgv_metrology::io_util::write_atomically(&path, |w| std::io::Write::write_all(w, &bytes))
                 .map_err(|source| WorkerError::Receive { path: path.clone(), source })?;
         }
-        let local = |p: &Path| p.file_name().map_or_else(|| p.to_owned(), |n| dir.join(n));
-        self.path = local(&self.path);
-        self.mask = self.mask.as_deref().map(local);
-        self.ids = self.ids.as_deref().map(local);
+        self.path = in_dir(dir, &self.path);
+        self.mask = self.mask.as_deref().map(|p| in_dir(dir, p));
+        self.ids = self.ids.as_deref().map(|p| in_dir(dir, p));
         Ok(())
     }
+}
+
+/// `p`'s file name in `dir` (`p` itself where it has none).
+fn in_dir(dir: &Path, p: &Path) -> PathBuf {
+    p.file_name().map_or_else(|| p.to_owned(), |n| dir.join(n))
 }
 
 /// One render: physical parameters, output file names (plain names inside

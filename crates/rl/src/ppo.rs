@@ -148,11 +148,11 @@ pub fn gae(
     let n_envs = last_values.len();
     let steps = rewards.len() / n_envs;
     let mut adv = vec![0f32; rewards.len()];
-    for e in 0..n_envs {
+    for (e, &last_value) in last_values.iter().enumerate() {
         let mut running = 0f64;
         for t in (0..steps).rev() {
             let i = t * n_envs + e;
-            let next_value = if t + 1 < steps { values[i + n_envs] } else { last_values[e] } as f64;
+            let next_value = if t + 1 < steps { values[i + n_envs] } else { last_value } as f64;
             let live = 1.0 - dones[i] as f64;
             let delta = rewards[i] as f64 + gamma * next_value * live - values[i] as f64;
             running = delta + gamma * lambda * live * running;

@@ -163,6 +163,10 @@ fn policy_run(run: &Path) -> Result<(PathBuf, crate::rl::run::RunInfo)> {
     Ok((ckpt, info))
 }
 
+/// A bank target (normalised parameters, index, distance), or why the bank does not fit.
+#[cfg(feature = "rl")]
+type BankMatch = std::result::Result<(Vec<f64>, usize, f64), String>;
+
 /// The bank target of a conditioned run (its last stage's bank, found again
 /// by its count and seed) whose render in the run folder is nearest the
 /// target: its normalised parameters, index and distance. Where the bank
@@ -175,7 +179,7 @@ pub(super) fn nearest_bank_target(
     renderer: &Renderer,
     objective: &Objective,
     scene: &Path,
-) -> Result<std::result::Result<(Vec<f64>, usize, f64), String>> {
+) -> Result<BankMatch> {
     let c = info.conditioned.expect("policy_run checks it");
     let renders = ckpt.parent().and_then(Path::parent).map(|run| run.join("renders"));
     let (size, samples) = (renderer.size(), renderer.scene().render.samples);

@@ -120,8 +120,9 @@ impl NurbsCurve {
                 let i = j + k - p;
                 let denom = self.knots[i + p - r + 1] - self.knots[i];
                 let alpha = if denom > 0.0 { (u - self.knots[i]) / denom } else { 0.0 };
-                for c in 0..3 {
-                    d[j][c] = (1.0 - alpha) * d[j - 1][c] + alpha * d[j][c];
+                let previous = d[j - 1];
+                for (c, v) in d[j].iter_mut().enumerate() {
+                    *v = (1.0 - alpha) * previous[c] + alpha * *v;
                 }
             }
         }

@@ -115,7 +115,7 @@ fn iso_and_gradient(
         })
         .collect::<Vec<f64>>();
     let g = gradient.iter().sum::<f64>() / gradient.len().max(1) as f64;
-    let centre_inside = grid.sample(chi, [0.0, 0.0, lock.z_center]).map_or(false, |c| c < iso);
+    let centre_inside = grid.sample(chi, [0.0, 0.0, lock.z_center]).is_some_and(|c| c < iso);
     if !(g > 0.0) || !centre_inside {
         return Err(ReconstructError::NoVia("the Poisson indicator has no inside along the axis".into()));
     }

@@ -106,7 +106,7 @@ pub(super) fn splat_divergence(grid: &Grid, points: &[V3], normals: &[V3]) -> Ve
 pub(super) fn fft_friendly(n: usize) -> usize {
     let smooth = |mut m: usize| {
         for p in [2, 3, 5] {
-            while m > 1 && m % p == 0 {
+            while m > 1 && m.is_multiple_of(p) {
                 m /= p;
             }
         }

@@ -99,7 +99,7 @@ impl Ppo {
             let residual = self.policy.forward(obs).0 - actions;
             let variance = residual.pow_tensor_scalar(2).mean_dim(0, false, Kind::Float);
             let log_std = (variance.clamp_min(MIN_STD * MIN_STD).log() * 0.5).clamp_max(0.0);
-            let _ = self.policy.log_std.copy_(&log_std);
+            self.policy.log_std.copy_(&log_std);
             self.policy.log_std.exp().mean(Kind::Float).double_value(&[])
         })
     }

@@ -35,13 +35,13 @@ fn a_policy_centred_at_an_observation_predicts_the_action_there_and_keeps_its_sl
         let _ = agent.policy.mean.ws.shallow_clone().fill_(0.5);
     });
     let (here, there) = (vec![0.9f32, 0.1, 0.4, 0.7], vec![0.2f32, 0.3, 0.1, 0.0]);
-    let before: Vec<f32> = agent.predict(&[there.clone()])[0]
+    let before: Vec<f32> = agent.predict(std::slice::from_ref(&there))[0]
         .iter()
-        .zip(&agent.predict(&[here.clone()])[0])
+        .zip(&agent.predict(std::slice::from_ref(&here))[0])
         .map(|(t, h)| t - h)
         .collect();
     agent.centre_policy_at(&here, &[0.3, -0.6]);
-    let at = agent.predict(&[here.clone()]).remove(0);
+    let at = agent.predict(std::slice::from_ref(&here)).remove(0);
     assert!((at[0] - 0.3).abs() < 1e-5 && (at[1] + 0.6).abs() < 1e-5, "{at:?}");
     let after: Vec<f32> = agent.predict(&[there])[0].iter().zip(&at).map(|(t, h)| t - h).collect();
     for (b, a) in before.iter().zip(&after) {
