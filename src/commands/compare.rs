@@ -282,7 +282,11 @@ pub fn compare(opts: &CompareOptions) -> Result<Comparison> {
     files.push(json.clone());
     let noise = NoiseCheck::of(&opts.target, &runs.iter().map(|r| r.image.clone()).collect::<Vec<_>>())?;
     if noise.renders_noisier() {
-        tracing::warn!(target = noise.target, renders = noise.renders, "the renders are noisier than the target: the KL's minimum is biased");
+        tracing::warn!(
+            target = noise.target,
+            renders = noise.renders,
+            "the renders are noisier than the target: the KL's minimum is biased"
+        );
     }
     let comparison = Comparison { target: opts.target.clone(), runs, baselines, baseline_kls, noise, files };
     crate::io_util::write_json(&json, &comparison)?;

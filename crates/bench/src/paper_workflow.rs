@@ -134,7 +134,10 @@ pub fn bench_paper_workflow(blender: &Path, dir: &Path, targets: usize) -> Resul
             draw(&figure, &done, &truths, &truth_kls)?;
         }
     }
-    Ok(summarize(&done, &truths, &truth_kls))
+    let rescored = rescore(&base, (&scene, &mesh), &truths, &micrographs)?;
+    let mut figures = summarize(&done, &truths, &truth_kls);
+    figures.extend(summarize_rescored(&rescored));
+    Ok(figures)
 }
 
 /// The warm start's conditioned policy in stage 1's scene, as `run --policy`
@@ -236,7 +239,8 @@ fn truths_own_kls(
 ) -> Result<Vec<TruthKl>> {
     let log = base.out.join("truth_kl.jsonl");
     let mut done: Vec<TruthKl> = jsonl::read(&log)?;
-    let todo: Vec<usize> = (0..truths.len()).filter(|&k| !done.iter().any(|t| t.target == truths[k].0)).collect();
+    let todo: Vec<usize> =
+        (0..truths.len()).filter(|&k| !done.iter().any(|t| t.target == truths[k].0)).collect();
     if todo.is_empty() {
         return Ok(done);
     }
@@ -261,11 +265,135 @@ fn truths_own_kls(
             .collect::<Result<_>>()?;
         let (search, floor) = kls.split_at(TRUTH_SEEDS.len());
         let record = TruthKl { target: name.clone(), at_search_samples: search.to_vec(), floor: floor[0] };
-        tracing::info!(target = name.as_str(), at_search = record.at_search(), floor = record.floor, "the truth's own KL");
+        tracing::info!(
+            target = name.as_str(),
+            at_search = record.at_search(),
+            floor = record.floor,
+            "the truth's own KL"
+        );
         jsonl::append(&log, &record)?;
         done.push(record);
     }
     Ok(done)
+}
+
+/// One target's bests (each setting's stages, random search, CMA-ES) rendered
+/// again at the micrograph's own samples: which scene is nearest once the
+/// searches' noise no longer pays for a wrong one.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct Rescored {
+    target: String,
+    /// (method, KL at [`TARGET_SAMPLES`], its best KL where it was searched).
+    methods: Vec<(String, f64, f64)>,
+}
+
+/// The label of a setting's stage in the rescored log.
+fn stage_label(stage: &str, setting: &str) -> String {
+    format!("{stage}, {setting}")
+}
+
+/// Every target's bests, from the settings' `compare.json`, rendered at
+/// [`TARGET_SAMPLES`] (one seed per target), kept in `rescored.jsonl`.
+fn rescore(
+    base: &PipelineOptions,
+    (scene, mesh): (&Path, &Path),
+    truths: &[(String, Physical)],
+    micrographs: &[std::path::PathBuf],
+) -> Result<Vec<Rescored>> {
+    let log = base.out.join("rescored.jsonl");
+    let mut done: Vec<Rescored> = jsonl::read(&log)?;
+    let mut renderer: Option<Renderer> = None;
+    for (k, (name, _)) in truths.iter().enumerate() {
+        if done.iter().any(|r| &r.target == name) {
+            continue;
+        }
+        let mut bests: Vec<(String, Physical, f64)> = Vec::new();
+        for (setting, _) in SETTINGS {
+            let file = base.out.join(slug(name)).join(slug(setting)).join("compare/compare.json");
+            let Ok(text) = std::fs::read_to_string(&file) else { continue };
+            let cmp: serde_json::Value = serde_json::from_str(&text)?;
+            for run in cmp["runs"].as_array().into_iter().flatten() {
+                let stage = run["stage"].as_str().unwrap_or("").to_string();
+                let params: Physical = serde_json::from_value(run["params"].clone())?;
+                bests.push((stage_label(&stage, setting), params, run["kl"].as_f64().unwrap_or(f64::NAN)));
+            }
+            for (b, kl) in cmp["baselines"]
+                .as_array()
+                .into_iter()
+                .flatten()
+                .zip(cmp["baseline_kls"].as_array().into_iter().flatten())
+            {
+                let params: Physical = serde_json::from_value(b["best_params"].clone())?;
+                bests.push((
+                    b["method"].as_str().unwrap_or("").to_string(),
+                    params,
+                    kl.as_f64().unwrap_or(f64::NAN),
+                ));
+            }
+        }
+        if bests.is_empty() {
+            continue;
+        }
+        let renderer = match &mut renderer {
+            Some(r) => r,
+            None => {
+                let blender = base.blender.as_deref().expect("given");
+                let options =
+                    RendererOptions::new(blender, scene, mesh, &base.out.join("rescored")).workers(2);
+                renderer.insert(Renderer::start(&options)?)
+            }
+        };
+        let jobs = bests
+            .iter()
+            .enumerate()
+            .map(|(j, (_, params, _))| RenderJob {
+                samples: Some(TARGET_SAMPLES),
+                ..RenderJob::new(params.clone(), format!("{}_{j}.png", slug(name)), 9_000 + k as u64)
+            })
+            .collect();
+        let target = Histogram::of_file(&micrographs[k])?;
+        let rendered = renderer.render(jobs)?;
+        let methods = bests
+            .iter()
+            .zip(&rendered)
+            .map(|((method, _, searched), r)| {
+                Ok((method.clone(), target.kl_from(&Histogram::of_file(&r.path)?), *searched))
+            })
+            .collect::<Result<_>>()?;
+        let record = Rescored { target: name.clone(), methods };
+        jsonl::append(&log, &record)?;
+        done.push(record);
+    }
+    Ok(done)
+}
+
+/// The rescored KLs, and on how many targets the warm start's stage 2 is
+/// at or below CMA-ES there.
+fn summarize_rescored(rescored: &[Rescored]) -> Vec<Figure> {
+    let mut figures = Vec::new();
+    let warm = stage_label("stage 2", SETTINGS[2].0);
+    let mut wins = 0;
+    for r in rescored {
+        for (method, kl, _) in &r.methods {
+            figures.push(Figure::new(
+                leak(format!("paper-workflow, {}: {method}, KL at the micrograph's samples", r.target)),
+                *kl,
+                "",
+                Target::None,
+            ));
+        }
+        let of = |m: &str| r.methods.iter().find(|(n, _, _)| n == m).map(|(_, kl, _)| *kl);
+        if let (Some(w), Some(c)) = (of(&warm), of("CMA-ES")) {
+            wins += usize::from(w <= c);
+        }
+    }
+    figures.push(Figure::new(
+        leak(format!("paper-workflow, at the micrograph's samples: targets where `run --policy`'s stage 2 ≤ CMA-ES, of {}", rescored.len())),
+        wins as f64,
+        "",
+        Target::None,
+    ));
+    figures
 }
 
 /// Both stages and (for the first setting) the baselines on one target.
@@ -349,7 +477,12 @@ fn summarize(done: &[Outcome], truths: &[(String, Physical)], truth_kls: &[Truth
             ("the truth's KL at the micrograph's samples (the floor)", t.floor),
             ("the truth at the searches' samples over CMA-ES's best", t.at_search() / cma),
         ] {
-            figures.push(Figure::new(leak(format!("paper-workflow, {name}: {what}")), value, "", Target::None));
+            figures.push(Figure::new(
+                leak(format!("paper-workflow, {name}: {what}")),
+                value,
+                "",
+                Target::None,
+            ));
         }
     }
     let in_draw = |o: &&Outcome| truths.iter().any(|(n, _)| *n == o.target);
