@@ -12,7 +12,7 @@
 use std::path::Path;
 use std::time::Instant;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
 use super::recovery::draw_targets;
@@ -311,7 +311,8 @@ fn rescore(
         for (setting, _) in SETTINGS {
             let file = base.out.join(slug(name)).join(slug(setting)).join("compare/compare.json");
             let Ok(text) = std::fs::read_to_string(&file) else { continue };
-            let cmp: serde_json::Value = serde_json::from_str(&text)?;
+            let cmp: serde_json::Value =
+                serde_json::from_str(&text).with_context(|| format!("{}: not JSON", file.display()))?;
             for run in cmp["runs"].as_array().into_iter().flatten() {
                 let stage = run["stage"].as_str().unwrap_or("").to_string();
                 let params: Physical = serde_json::from_value(run["params"].clone())?;
