@@ -106,7 +106,8 @@ pub fn bench_paper_workflow(blender: &Path, dir: &Path, targets: usize) -> Resul
         .collect();
     truths.push(("demo".into(), read_params(&twin::shipped("scenes/demo_target_params.json"), &spec)?));
     let micrographs = render_targets(&base, &scene, &mesh, &truths)?;
-    let truth_kls = truths_own_kls(&base, (&scene, &mesh), &truths, &micrographs)?;
+    let targets = Targets { scene: &scene, mesh: &mesh, truths: &truths, micrographs: &micrographs };
+    let truth_kls = truths_own_kls(&base, &targets)?;
 
     let log = dir.join("paper_workflow.jsonl");
     let mut done: Vec<Outcome> = jsonl::read(&log)?;
@@ -134,7 +135,7 @@ pub fn bench_paper_workflow(blender: &Path, dir: &Path, targets: usize) -> Resul
             draw(&figure, &done, &truths, &truth_kls)?;
         }
     }
-    let rescored = rescore(&base, (&scene, &mesh), &truths, &micrographs)?;
+    let rescored = rescore(&base, &targets)?;
     let mut figures = summarize(&done, &truths, &truth_kls);
     figures.extend(summarize_rescored(&rescored));
     Ok(figures)
@@ -195,8 +196,7 @@ fn render_targets(
     for (name, truth) in truths {
         tgv_metrology::io_util::write_json(&folder.join(format!("{}.json", slug(name))), truth)?;
     }
-    let blender = base.blender.as_deref().expect("given");
-    let renderer = Renderer::start(&RendererOptions::new(blender, scene, mesh, &folder).workers(2))?;
+    let renderer = calibrated_renderer(base, (scene, mesh), &folder)?;
     let jobs = truths
         .iter()
         .enumerate()
@@ -206,6 +206,31 @@ fn render_targets(
         })
         .collect();
     Ok(renderer.render(jobs)?.into_iter().map(|r| r.path).collect())
+}
+
+/// The section's targets in the calibrated scene: their truths and micrographs.
+struct Targets<'a> {
+    scene: &'a Path,
+    mesh: &'a Path,
+    truths: &'a [(String, Physical)],
+    micrographs: &'a [std::path::PathBuf],
+}
+
+impl Targets<'_> {
+    /// Two workers rendering the calibrated scene into `folder`.
+    fn renderer(&self, base: &PipelineOptions, folder: &Path) -> Result<Renderer> {
+        calibrated_renderer(base, (self.scene, self.mesh), folder)
+    }
+}
+
+/// Two workers rendering `scene` with `mesh` into `folder`.
+fn calibrated_renderer(
+    base: &PipelineOptions,
+    (scene, mesh): (&Path, &Path),
+    folder: &Path,
+) -> Result<Renderer> {
+    let blender = base.blender.as_deref().expect("given");
+    Ok(Renderer::start(&RendererOptions::new(blender, scene, mesh, folder).workers(2))?)
 }
 
 /// Seeds of the truth's own renders at the search's samples.
@@ -231,12 +256,8 @@ impl TruthKl {
 
 /// The truth rendered again, at the searches' samples and at the
 /// micrograph's, kept in `truth_kl.jsonl` once measured.
-fn truths_own_kls(
-    base: &PipelineOptions,
-    (scene, mesh): (&Path, &Path),
-    truths: &[(String, Physical)],
-    micrographs: &[std::path::PathBuf],
-) -> Result<Vec<TruthKl>> {
+fn truths_own_kls(base: &PipelineOptions, targets: &Targets) -> Result<Vec<TruthKl>> {
+    let Targets { truths, micrographs, .. } = targets;
     let log = base.out.join("truth_kl.jsonl");
     let mut done: Vec<TruthKl> = jsonl::read(&log)?;
     let todo: Vec<usize> =
@@ -244,9 +265,7 @@ fn truths_own_kls(
     if todo.is_empty() {
         return Ok(done);
     }
-    let blender = base.blender.as_deref().expect("given");
-    let folder = base.out.join("truths");
-    let renderer = Renderer::start(&RendererOptions::new(blender, scene, mesh, &folder).workers(2))?;
+    let renderer = targets.renderer(base, &base.out.join("truths"))?;
     for k in todo {
         let (name, truth) = &truths[k];
         let mut jobs: Vec<RenderJob> = TRUTH_SEEDS
@@ -294,12 +313,8 @@ fn stage_label(stage: &str, setting: &str) -> String {
 
 /// Every target's bests, from the settings' `compare.json`, rendered at
 /// [`TARGET_SAMPLES`] (one seed per target), kept in `rescored.jsonl`.
-fn rescore(
-    base: &PipelineOptions,
-    (scene, mesh): (&Path, &Path),
-    truths: &[(String, Physical)],
-    micrographs: &[std::path::PathBuf],
-) -> Result<Vec<Rescored>> {
+fn rescore(base: &PipelineOptions, targets: &Targets) -> Result<Vec<Rescored>> {
+    let Targets { truths, micrographs, .. } = targets;
     let log = base.out.join("rescored.jsonl");
     let mut done: Vec<Rescored> = jsonl::read(&log)?;
     let mut renderer: Option<Renderer> = None;
@@ -337,12 +352,7 @@ fn rescore(
         }
         let renderer = match &mut renderer {
             Some(r) => r,
-            None => {
-                let blender = base.blender.as_deref().expect("given");
-                let options =
-                    RendererOptions::new(blender, scene, mesh, &base.out.join("rescored")).workers(2);
-                renderer.insert(Renderer::start(&options)?)
-            }
+            None => renderer.insert(targets.renderer(base, &base.out.join("rescored"))?),
         };
         let jobs = bests
             .iter()
