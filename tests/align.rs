@@ -153,6 +153,11 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
                 assert!(e["identified"].is_boolean(), "{e}");
             }
             assert!((best["mean"].as_f64().unwrap() - sum / 10.0).abs() < 1e-12, "{best}");
+            // Beside it, the middle of every range (no search): sun_energy's range is 0.5–10.
+            let middle = recovery["middle"]["parameters"].as_array().unwrap();
+            let sun = middle.iter().find(|e| e["name"] == "sun_energy").unwrap();
+            assert_eq!(sun["found"], 5.25, "{sun}");
+            assert!((sun["error"].as_f64().unwrap() - 0.25 / 9.5).abs() < 1e-12, "{sun}");
             if name == "refined" {
                 // The search's best is not where the refinement's analysis was made.
                 let search = recovery["search"]["parameters"].as_array().unwrap();

@@ -684,10 +684,13 @@ fn recovery_table(
     report: &mut Report,
 ) -> Result<()> {
     let spec = crate::twin::SceneSpec::load(&layout.scene2)?;
+    // What learning nothing from the image scores: the row the others are worth against.
+    let middle = spec.physical_from_action(&vec![0.0; spec.action_dim()])?;
     let mut rows: Vec<(String, &Physical)> =
         cmp.runs.iter().map(|r| (format!("PPO {}", r.stage), &r.params)).collect();
     rows.extend(cmp.baselines.iter().map(|b| (format!("{} ({})", b.method, b.reward), &b.best_params)));
     rows.push((format!("align {} ({})", aligned.method.name(), aligned.reward), &aligned.best_params));
+    rows.push(("the middle of every range (no search)".into(), &middle));
     let names: Vec<&str> = spec.parameters.iter().map(|p| p.name.as_str()).collect();
     let mut table = format!(
         "| method | mean | worst | {} |\n|---|---|---|{}\n",

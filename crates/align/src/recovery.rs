@@ -126,6 +126,15 @@ impl Recovery {
         })
     }
 
+    /// The errors of the middle of every free range: what an alignment that
+    /// learned nothing from its images scores (a fifth of the ranges, on
+    /// average, for a truth drawn from the middle 80 %). A search's errors
+    /// mean something only below it.
+    pub fn of_middle(spec: &SceneSpec, truth: &Physical) -> Result<Self, ParamError> {
+        let middle = spec.physical_from_action(&vec![0.0; spec.action_dim()])?;
+        Self::of(spec, truth, &middle, None)
+    }
+
     /// The parameter with the largest error.
     pub fn worst_parameter(&self) -> Option<&ParameterError> {
         self.parameters.iter().max_by(|a, b| a.error.total_cmp(&b.error))

@@ -15,7 +15,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
-use super::recovery::draw_targets;
+use super::recovery::{draw_targets, uninformed_figure};
 use super::{jsonl, leak, section_dir, Figure, Target};
 use tgv_twin::align::Recovery;
 use tgv_twin::commands::{self, calibrated_scene, paper_stages, policy_made, read_params, PipelineOptions};
@@ -138,6 +138,8 @@ pub fn bench_paper_workflow(blender: &Path, dir: &Path, targets: usize) -> Resul
     let rescored = rescore(&base, &targets)?;
     let mut figures = summarize(&done, &truths, &truth_kls);
     figures.extend(summarize_rescored(&rescored));
+    let truth_values: Vec<Physical> = truths.iter().map(|(_, t)| t.clone()).collect();
+    figures.push(uninformed_figure("paper-workflow", &spec, &truth_values)?);
     Ok(figures)
 }
 

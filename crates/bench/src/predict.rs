@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Result};
 use serde::{Deserialize, Serialize};
 
-use super::recovery::draw_targets;
+use super::recovery::{draw_targets, uninformed_figure};
 use super::{leak, section_dir, Figure, Target};
 use tgv_twin::align::driver::{search_views, JointSearch};
 use tgv_twin::align::search::View;
@@ -197,7 +197,8 @@ pub fn bench_predict(blender: &Path, dir: &Path, targets: usize, budget: usize) 
     }
     drop(search);
     let ratios = judge_worlds(blender, &worlds, &truths, &done)?;
-    let figures = summarize(&done, &ratios, targets);
+    let mut figures = summarize(&done, &ratios, targets);
+    figures.push(uninformed_figure("predict", &spec, &truths)?);
     draw_predict(&dir.join("predict.png"), &ratios, (targets, budget))?;
     Ok(figures)
 }

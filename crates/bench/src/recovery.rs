@@ -191,6 +191,31 @@ pub(crate) fn draw_targets(spec: &SceneSpec, count: usize) -> Result<Vec<Physica
         .collect()
 }
 
+/// The mean parameter error of guessing the middle of every range, over
+/// `truths`: what an alignment scores that learned nothing from the image
+/// (20 % expected for truths drawn uniformly from the middle 80 %). A search
+/// is worth its renders only below it.
+pub(crate) fn uninformed_error(spec: &SceneSpec, truths: &[Physical]) -> Result<f64> {
+    let mut sum = 0.0;
+    for truth in truths {
+        sum += Recovery::of_middle(spec, truth)?.mean;
+    }
+    Ok(sum / truths.len().max(1) as f64)
+}
+
+/// The figure of [`uninformed_error`] for a section's targets.
+pub(crate) fn uninformed_figure(section: &str, spec: &SceneSpec, truths: &[Physical]) -> Result<Figure> {
+    Ok(Figure::new(
+        leak(format!(
+            "{section}: mean parameter error of the middle of every range (no search), {} targets",
+            truths.len()
+        )),
+        uninformed_error(spec, truths)?,
+        "",
+        Target::None,
+    ))
+}
+
 /// The refinement's stage of the bench: a renderer at the scene's own size
 /// and [`REFINE_SAMPLES`], and its hole mask.
 struct RefineStage {
@@ -263,6 +288,7 @@ pub fn bench_recovery(
         }
     }
     figures.extend(summary_figures(&summary));
+    figures.push(uninformed_figure("recovery", &section.spec, &truths)?);
     draw_recovery(&dir.join("recovery.png"), runs, setting, targets, names, &per_parameter)?;
     Ok(figures)
 }
@@ -574,5 +600,16 @@ mod tests {
         let worst = figures.iter().find(|f| f.name == "cma-es: worst error, all parameters").unwrap();
         assert_eq!(worst.value, 0.3);
         assert!(figures.iter().any(|f| f.name.ends_with("identified combinations: none identified")));
+    }
+
+    #[test]
+    fn the_middle_of_every_range_scores_a_fifth_of_the_ranges_on_the_drawn_targets() {
+        let scene = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scenes/tgv_array_8x6_calibrated.json");
+        let spec = SceneSpec::load(&scene).unwrap();
+        let middle = spec.physical_from_action(&vec![0.0; spec.action_dim()]).unwrap();
+        assert!(uninformed_error(&spec, &[middle]).unwrap() < 1e-12);
+        // E|u − ½| for u uniform on [0.1, 0.9] is 0.2; 200 targets' mean is within 0.01 of it.
+        let error = uninformed_error(&spec, &draw_targets(&spec, 200).unwrap()).unwrap();
+        assert!((error - 0.2).abs() < 0.01, "{error}");
     }
 }

@@ -73,6 +73,8 @@ pub struct AgainstTruth {
     pub search: Recovery,
     /// With `--refine`: the refined best, over what the refinement's analysis identifies.
     pub refined: Option<Recovery>,
+    /// The middle of every range, no search: what the errors are to be set beside.
+    pub middle: Recovery,
 }
 
 impl AgainstTruth {
@@ -91,7 +93,8 @@ impl AgainstTruth {
         let at_search = if refinement.is_none() { analysis } else { None };
         let search = Recovery::of(spec, &truth, &found.best_params, at_search)?;
         let refined = refinement.map(|r| Recovery::of(spec, &truth, &r.best_params, analysis)).transpose()?;
-        Ok(Self { target_params: target_params.to_owned(), truth, search, refined })
+        let middle = Recovery::of_middle(spec, &truth)?;
+        Ok(Self { target_params: target_params.to_owned(), truth, search, refined, middle })
     }
 
     /// The errors of `best_params` (the refined best where refined).
@@ -229,6 +232,12 @@ impl AlignReport {
             for (what, e) in std::iter::once(("search's best", &r.search)).chain(refined) {
                 writeln!(f, "  against the truth ({}), the {what}: {e}", r.target_params.display())?;
             }
+            writeln!(
+                f,
+                "  the middle of every range, with no search, would be: mean error {:.1} %, worst {:.1} %",
+                100.0 * r.middle.mean,
+                100.0 * r.middle.worst
+            )?;
         }
         Ok(())
     }
