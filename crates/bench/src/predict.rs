@@ -6,7 +6,9 @@
 //! and the shipped pitch-150 view, where the stage shows around the array).
 //! The aligned parameters and the truth are then rendered at full size in
 //! each world; a world's ratio is KL(truth ‖ aligned) over the floor
-//! KL(truth ‖ truth at another seed).
+//! KL(truth ‖ truth at another seed). The middle of every range, which no
+//! search found, is judged beside them: the yardstick of both the parameter
+//! errors and the worlds' ratios.
 //!
 //! Each search's best is appended to `predict.jsonl` as it ends (`jsonl`), so
 //! that a stopped bench resumes where it stopped (the searches are the long part).
@@ -17,7 +19,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Result};
 use serde::{Deserialize, Serialize};
 
-use super::recovery::{draw_targets, uninformed_figure};
+use super::recovery::draw_targets;
 use super::{leak, section_dir, Figure, Target};
 use tgv_twin::align::driver::{search_views, JointSearch};
 use tgv_twin::align::search::View;
@@ -82,9 +84,14 @@ impl World {
     }
 }
 
-/// The capture sets compared, by the worlds photographed.
-const SETS: [(&str, &[World]); 2] =
-    [("one view", &[World::Calibrated]), ("two views", &[World::Calibrated, World::Shipped])];
+/// The capture sets compared, by the worlds photographed. The empty set is
+/// the yardstick: no search, the middle of every range.
+const SETS: [(&str, &[World]); 3] = [
+    ("one view", &[World::Calibrated]),
+    ("two views", &[World::Calibrated, World::Shipped]),
+    (NO_SEARCH, &[]),
+];
+const NO_SEARCH: &str = "no search (the middle of every range)";
 
 /// One search's outcome, as `predict.jsonl` keeps it.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -180,6 +187,10 @@ pub fn bench_predict(blender: &Path, dir: &Path, targets: usize, budget: usize) 
             if done.iter().any(|a| a.target == k && a.set == *name) {
                 continue;
             }
+            if set.is_empty() {
+                done.push(middle_of_ranges(k, truth, (&spec, budget))?);
+                continue;
+            }
             for &w in *set {
                 if let std::collections::btree_map::Entry::Vacant(slot) = micrographs.entry(w) {
                     let renderer = &search[&(s, w)].0;
@@ -197,8 +208,7 @@ pub fn bench_predict(blender: &Path, dir: &Path, targets: usize, budget: usize) 
     }
     drop(search);
     let ratios = judge_worlds(blender, &worlds, &truths, &done)?;
-    let mut figures = summarize(&done, &ratios, targets);
-    figures.push(uninformed_figure("predict", &spec, &truths)?);
+    let figures = summarize(&done, &ratios, targets);
     draw_predict(&dir.join("predict.png"), &ratios, (targets, budget))?;
     Ok(figures)
 }
@@ -277,6 +287,22 @@ fn align_target(
     Ok(aligned)
 }
 
+/// [`NO_SEARCH`]'s entry for target `k`: not logged, as it renders nothing.
+fn middle_of_ranges(k: usize, truth: &Physical, (spec, budget): (&SceneSpec, usize)) -> Result<Aligned> {
+    let recovery = Recovery::of_middle(spec, truth)?;
+    let worst = recovery.worst_parameter().map(|p| p.name.clone()).unwrap_or_default();
+    Ok(Aligned {
+        target: k,
+        set: NO_SEARCH.into(),
+        budget,
+        renders: 0,
+        best: recovery.parameters.iter().map(|p| (p.name.clone(), p.found)).collect(),
+        mean_error: recovery.mean,
+        worst_error: recovery.worst,
+        worst_parameter: worst,
+    })
+}
+
 /// Every target's aligned parameters (each set's) and its truth rendered in
 /// every world at full size: (set, world) → each target's KL ratio to the floor.
 fn judge_worlds(
@@ -321,17 +347,19 @@ fn summarize(done: &[Aligned], ratios: &BTreeMap<(String, World), Vec<f64>>, tar
     for (name, set) in SETS {
         let of: Vec<&Aligned> = done.iter().filter(|a| a.set == name && a.target < targets).collect();
         let n = of.len().max(1) as f64;
+        // The yardstick is measured against nothing.
+        let target = |t: Target| if set.is_empty() { Target::None } else { t };
         figures.push(Figure::new(
             leak(format!("predict, {name}: mean parameter error, {} targets", of.len())),
             of.iter().map(|a| a.mean_error).sum::<f64>() / n,
             "",
-            Target::AtMost(0.05),
+            target(Target::AtMost(0.05)),
         ));
         figures.push(Figure::new(
             leak(format!("predict, {name}: worst parameter error")),
             of.iter().map(|a| a.worst_error).fold(0.0, f64::max),
             "",
-            Target::AtMost(0.10),
+            target(Target::AtMost(0.10)),
         ));
         for world in World::ALL {
             let Some(r) = ratios.get(&(name.to_string(), world)) else { continue };
@@ -348,7 +376,7 @@ fn summarize(done: &[Aligned], ratios: &BTreeMap<(String, World), Vec<f64>>, tar
                 leak(format!("predict, {name}: {} ({seen}), worst KL / floor", world.name())),
                 *sorted.last().expect("a target"),
                 "×",
-                Target::AtMost(RATIO_TARGET),
+                target(Target::AtMost(RATIO_TARGET)),
             ));
         }
     }
@@ -369,11 +397,14 @@ fn draw_predict(
         y_label: "KL(truth ‖ aligned) / KL(truth ‖ truth at another seed), log".into(),
         groups: World::ALL.iter().map(|w| w.name().to_string()).collect(),
         series: SETS.iter().map(|(name, set)| {
-            let label = format!("{name}: {}", set.iter().map(|w| w.name()).collect::<Vec<_>>().join(" + "));
+            let label = match set {
+                [] => name.to_string(),
+                _ => format!("{name}: {}", set.iter().map(|w| w.name()).collect::<Vec<_>>().join(" + ")),
+            };
             (label, World::ALL.iter().map(|w| worst(name, *w)).collect())
         }).collect(),
         threshold: Some(("2 × the floor".into(), RATIO_TARGET)),
-        range: (0.5, 5000.0),
+        range: (0.5, 50000.0),
     }
     .write_png(path, (1300, 700))?;
     Ok(())
