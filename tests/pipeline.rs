@@ -115,6 +115,8 @@ fn the_whole_workflow_at_tiny_sizes() {
     // The truth is known (the demo target's parameters): every method's errors are tabled.
     assert!(report.contains("| align cma-es (regions) |"), "{report}");
     assert!(report.contains("| PPO stage 2 |") && report.contains("| CMA-ES (histogram) |"), "{report}");
+    // Beside them, no search: the middle of every range against the demo target's truth.
+    assert!(report.contains("| the middle of every range (no search) | 15.3 | 34.6 |"), "{report}");
     let aligned = json(&out.join("align/align.json"));
     assert_eq!((aligned["renders"].as_u64(), aligned["reward"].as_str()), (Some(16), Some("regions")));
 
