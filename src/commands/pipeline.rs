@@ -685,7 +685,7 @@ fn recovery_table(
 ) -> Result<()> {
     let spec = crate::twin::SceneSpec::load(&layout.scene2)?;
     // What learning nothing from the image scores: the row the others are worth against.
-    let middle = spec.physical_from_action(&vec![0.0; spec.action_dim()])?;
+    let middle = spec.middle();
     let mut rows: Vec<(String, &Physical)> =
         cmp.runs.iter().map(|r| (format!("PPO {}", r.stage), &r.params)).collect();
     rows.extend(cmp.baselines.iter().map(|b| (format!("{} ({})", b.method, b.reward), &b.best_params)));

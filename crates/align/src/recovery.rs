@@ -131,8 +131,7 @@ impl Recovery {
     /// average, for a truth drawn from the middle 80 %). A search's errors
     /// mean something only below it.
     pub fn of_middle(spec: &SceneSpec, truth: &Physical) -> Result<Self, ParamError> {
-        let middle = spec.physical_from_action(&vec![0.0; spec.action_dim()])?;
-        Self::of(spec, truth, &middle, None)
+        Self::of(spec, truth, &spec.middle(), None)
     }
 
     /// The parameter with the largest error.

@@ -606,8 +606,7 @@ mod tests {
     fn the_middle_of_every_range_scores_a_fifth_of_the_ranges_on_the_drawn_targets() {
         let scene = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scenes/tgv_array_8x6_calibrated.json");
         let spec = SceneSpec::load(&scene).unwrap();
-        let middle = spec.physical_from_action(&vec![0.0; spec.action_dim()]).unwrap();
-        assert!(uninformed_error(&spec, &[middle]).unwrap() < 1e-12);
+        assert_eq!(uninformed_error(&spec, &[spec.middle()]).unwrap(), 0.0);
         // E|u − ½| for u uniform on [0.1, 0.9] is 0.2; 200 targets' mean is within 0.01 of it.
         let error = uninformed_error(&spec, &draw_targets(&spec, 200).unwrap()).unwrap();
         assert!((error - 0.2).abs() < 0.01, "{error}");

@@ -333,6 +333,13 @@ impl SceneSpec {
         self.parameters.iter().chain(&self.pinned).map(|p| (p.name.clone(), p.default)).collect()
     }
 
+    /// Every free parameter at the middle of its range, the pinned ones at
+    /// their value: the guess of one who has seen no image.
+    pub fn middle(&self) -> Physical {
+        let free = self.parameters.iter().map(|p| (p.name.clone(), 0.5 * (p.min + p.max)));
+        free.chain(self.pinned.iter().map(|p| (p.name.clone(), p.default))).collect()
+    }
+
     /// Takes parameter `name` out of the action schema and holds it at
     /// `value` (within its range; one parameter at least stays free).
     pub fn pin(&mut self, name: &str, value: f64) -> Result<(), ParamError> {
