@@ -296,7 +296,7 @@ fn middle_of_ranges(k: usize, truth: &Physical, (spec, budget): (&SceneSpec, usi
         set: NO_SEARCH.into(),
         budget,
         renders: 0,
-        best: recovery.parameters.iter().map(|p| (p.name.clone(), p.found)).collect(),
+        best: spec.middle(),
         mean_error: recovery.mean,
         worst_error: recovery.worst,
         worst_parameter: worst,
