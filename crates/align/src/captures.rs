@@ -38,8 +38,9 @@ const FIELD_TOLERANCE: f64 = 0.02;
 /// (another pitch, another via), so that a report can say what to expect:
 /// KL(truth ‖ aligned) over the noise floor, the range of the medians over
 /// the held-out worlds and the worst, by `tgv-bench --only predict`
-/// (BENCHMARKS, "Prediction in worlds not aligned in": 3 targets, 1,000
-/// renders at 128 × 96 and 16 spp, 2026-12-23).
+/// (BENCHMARKS, "Prediction in worlds not aligned in": 5 targets, 1,000
+/// renders at 128 × 96 and 16 spp, the worlds each search was not aligned in,
+/// 2026-12-24).
 #[derive(Debug, Clone, Copy)]
 pub struct MeasuredPrediction {
     pub median_low: f64,
@@ -49,9 +50,9 @@ pub struct MeasuredPrediction {
 
 impl MeasuredPrediction {
     /// Aligned to one micrograph.
-    pub const ONE_VIEW: Self = Self { median_low: 19.2, median_high: 26.6, worst: 34.0 };
+    pub const ONE_VIEW: Self = Self { median_low: 5.5, median_high: 22.2, worst: 53.9 };
     /// Aligned to two (the array, and a view where the stage shows).
-    pub const TWO_VIEWS: Self = Self { median_low: 18.8, median_high: 20.8, worst: 48.9 };
+    pub const TWO_VIEWS: Self = Self { median_low: 10.7, median_high: 20.8, worst: 50.6 };
 
     /// The line a report prints.
     pub fn line(&self) -> String {
