@@ -30,7 +30,17 @@ fn the_whole_workflow_at_tiny_sizes() {
     let o = tiny_run(
         &blender,
         &out,
-        &["--steps-stage1", "128", "--steps-stage2", "64", "--dataset", "3", "--baseline-budget", "16"],
+        &[
+            "--no-policy",
+            "--steps-stage1",
+            "128",
+            "--steps-stage2",
+            "64",
+            "--dataset",
+            "3",
+            "--baseline-budget",
+            "16",
+        ],
     );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     for f in [

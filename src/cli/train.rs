@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use crate::commands::{self, PipelineOptions, Restage};
+use crate::commands::{self, PipelineOptions, Restage, WarmStart};
 use crate::rl::run::Conditioning;
 use crate::rl::RewardScale;
 use clap::Args;
@@ -218,9 +218,12 @@ pub struct RunArgs {
     /// Both stages as the paper: reward −KL, stage 2 from the scene's defaults with stage 1's std, rate 1e-4.
     #[arg(long)]
     paper_stages: bool,
-    /// Warm start: a folder of `train --conditioned` in stage 1's scene (made there if empty, ~4 min; reused); stage 1 starts at its best of 32 renders.
-    #[arg(long, conflicts_with = "paper_stages")]
+    /// The warm start's policy: a folder of `train --conditioned` in stage 1's scene, made there if empty (default: one kept in the cache, TGV_TWIN_CACHE or ~/.cache/tgv-twin).
+    #[arg(long, conflicts_with_all = ["paper_stages", "no_policy"])]
     policy: Option<PathBuf>,
+    /// Start stage 1 cold, at the scene's defaults, without the warm start (as --paper-stages does).
+    #[arg(long)]
+    no_policy: bool,
     #[arg(long, default_value_t = PipelineOptions::default().workers)]
     workers: usize,
     /// Training render size WxH (0x0: the scene's own).
@@ -236,7 +239,7 @@ pub struct RunArgs {
     /// Images in the generated dataset.
     #[arg(long, default_value_t = PipelineOptions::default().dataset)]
     dataset: usize,
-    /// Renders for each baseline, random search and CMA-ES (default: the PPO budget).
+    /// Renders for each baseline, random search and CMA-ES (default: the PPO budget), and for step 8's align (default: 1,000).
     #[arg(long, alias = "random-budget")]
     baseline_budget: Option<usize>,
     /// Seed of PPO, of the baselines and of the dataset's jitter: another seed, another run.
@@ -257,7 +260,11 @@ impl From<RunArgs> for commands::PipelineOptions {
             steps_stage2: a.steps_stage2,
             lr_stage2: a.lr_stage2.unwrap_or(defaults.lr_stage2),
             std_stage2: a.std_stage2.or(defaults.std_stage2),
-            policy: a.policy,
+            warm_start: match a.policy {
+                Some(folder) => WarmStart::Policy(folder),
+                None if a.no_policy => WarmStart::Cold,
+                None => defaults.warm_start.clone(),
+            },
             workers: a.workers,
             resolution: (a.resolution[0], a.resolution[1]),
             samples: a.samples,

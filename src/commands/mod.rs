@@ -37,6 +37,7 @@ pub use generate::{generate, GenerateOptions, GenerateSummary, Shard};
 #[cfg(feature = "rl")]
 pub use pipeline::{
     calibrated_scene, make_policy, paper_stages, policy_made, run_pipeline, PipelineOptions, PipelineSummary,
+    WarmStart,
 };
 pub use reconstruct::{reconstruct, reconstruct_file, Reconstructed};
 pub use sensitivity::{

@@ -26,6 +26,19 @@ use crate::twin::{self, Physical, RenderJob, Renderer, RendererOptions, Timeouts
 /// (the conditioned bench's budget, where it matched CMA-ES at 500).
 pub const WARM_START_RENDERS: u64 = 32;
 
+/// Where stage 1 starts.
+#[derive(Debug, Clone, PartialEq)]
+pub enum WarmStart {
+    /// At the scene's defaults (the paper's; `run --no-policy`).
+    Cold,
+    /// At the best of [`WARM_START_RENDERS`] rolls of the target-conditioned
+    /// policy in this folder, made there first if it has none (`run --policy DIR`).
+    Policy(PathBuf),
+    /// The same, from the policy kept in the cache for stage 1's scene and
+    /// mesh, made there on first use (`run`'s default).
+    Cached,
+}
+
 /// `tgv-twin run`'s options.
 #[derive(Debug, Clone)]
 pub struct PipelineOptions {
@@ -51,12 +64,10 @@ pub struct PipelineOptions {
     /// Stage 2's episodes start at stage 1's best parameters, the policy's
     /// mean centred there (false: at the scene's defaults, the paper's).
     pub stage2_from_best: bool,
-    /// A target-conditioned policy (`train --conditioned`) in stage 1's
-    /// scene, made there first if the folder has none: stage 1 starts at its
-    /// best of [`WARM_START_RENDERS`] renders on the target, with
-    /// `std_stage2`'s width, and trains that many renders fewer. None: stage
-    /// 1 starts at the scene's defaults (the paper's).
-    pub policy: Option<PathBuf>,
+    /// Where stage 1 starts. Warm, it starts at a target-conditioned
+    /// policy's best of [`WARM_START_RENDERS`] renders on the target, with
+    /// `std_stage2`'s width, and trains that many renders fewer.
+    pub warm_start: WarmStart,
     pub workers: usize,
     /// Training render size (0×0: the scene's own).
     pub resolution: (u32, u32),
@@ -66,7 +77,7 @@ pub struct PipelineOptions {
     pub n_steps: usize,
     /// Images in the generated dataset.
     pub dataset: usize,
-    /// Renders for each baseline (None: the PPO budget).
+    /// Renders for each baseline (None: the PPO budget) and for step 8's align (None: `align`'s 1,000).
     pub baseline_budget: Option<usize>,
     /// Seed of PPO, of the baselines and of the dataset's jitter.
     pub seed: u64,
@@ -82,17 +93,18 @@ impl PipelineOptions {
             std_stage2: None,
             lr_stage2: 1e-4,
             lr_schedule_stage2: LrSchedule::Constant,
-            policy: None,
+            warm_start: WarmStart::Cold,
             ..self
         }
     }
 }
 
 impl Default for PipelineOptions {
-    /// `run`'s defaults: minutes on two cores. The reward −ln KL; stage 2
-    /// refines stage 1's best (narrower, at a rate annealed over the stage)
-    /// rather than resuming from the defaults at a rate that barely moves
-    /// the policy (BENCHMARKS, "The paper's two stages").
+    /// `run`'s defaults: minutes on two cores. Stage 1 starts warm, from the
+    /// cached conditioned policy; the reward −ln KL; stage 2 refines stage
+    /// 1's best (narrower, at a rate annealed over the stage) rather than
+    /// resuming from the defaults at a rate that barely moves the policy
+    /// (BENCHMARKS, "The paper's two stages").
     fn default() -> Self {
         Self {
             out: PathBuf::from("runs/default"),
@@ -107,7 +119,7 @@ impl Default for PipelineOptions {
             lr_schedule_stage2: LrSchedule::Linear,
             std_stage2: Some(0.1),
             stage2_from_best: true,
-            policy: None,
+            warm_start: WarmStart::Cached,
             workers: 1,
             resolution: (128, 96),
             samples: 4,
@@ -241,19 +253,21 @@ fn check_stages(opts: &PipelineOptions) -> Result<()> {
     if !(opts.lr_stage2.is_finite() && opts.lr_stage2 > 0.0) {
         bail!("--lr-stage2 must be positive (got {})", opts.lr_stage2);
     }
-    if opts.policy.is_some() && opts.steps_stage1 <= WARM_START_RENDERS {
+    if opts.warm_start != WarmStart::Cold && opts.steps_stage1 <= WARM_START_RENDERS {
         bail!(
-            "--policy spends {WARM_START_RENDERS} of stage 1's renders on its warm start: --steps-stage1 must be more (got {})",
+            "the warm start spends {WARM_START_RENDERS} of stage 1's renders: --steps-stage1 must be more (got {}), or start cold with --no-policy",
             opts.steps_stage1
         );
     }
-    if let Some(policy) = opts.policy.as_deref().filter(|p| p.exists() && !p.is_dir()) {
+    let WarmStart::Policy(policy) = &opts.warm_start else { return Ok(()) };
+    let policy = policy.as_path();
+    if policy.exists() && !policy.is_dir() {
         bail!(
             "--policy {}: not a folder (a `train --conditioned` run, or a new folder to make one in)",
             policy.display()
         );
     }
-    if let Some(policy) = opts.policy.as_deref().filter(|p| p.join("run.json").exists()) {
+    if policy.join("run.json").exists() {
         let info = RunDir::at(policy).read_info()?;
         if info.conditioned.is_none() {
             bail!(
@@ -273,6 +287,10 @@ fn check_stages(opts: &PipelineOptions) -> Result<()> {
 
 pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
     check_stages(opts)?;
+    // Read before minutes of work (the warm start's policy may be made first).
+    if let Some(target) = &opts.target {
+        twin::load_rgb(target)?;
+    }
     let started = Instant::now();
     let out = &opts.out;
     std::fs::create_dir_all(out.join("scenes"))?;
@@ -384,11 +402,16 @@ fn train_stages(
         }
     }
     let ppo = PpoConfig { n_steps: opts.n_steps, seed: opts.seed, ..super::twin_ppo() };
-    let warm = match (&opts.policy, stage1_from) {
-        (Some(policy), None) => Some(warm_start(opts, layout, target, policy, report)?),
-        _ => None,
+    let warm = match (&opts.warm_start, stage1_from) {
+        (WarmStart::Cold, _) | (_, Some(_)) => None,
+        (WarmStart::Policy(policy), None) => Some(warm_start(opts, layout, target, policy, report)?),
+        (WarmStart::Cached, None) => {
+            let policy = cached_policy(opts, layout, report)?;
+            Some(warm_start(opts, layout, target, &policy, report)?)
+        }
     };
-    let steps_stage1 = opts.steps_stage1 - if opts.policy.is_some() { WARM_START_RENDERS } else { 0 };
+    let steps_stage1 =
+        opts.steps_stage1 - if opts.warm_start != WarmStart::Cold { WARM_START_RENDERS } else { 0 };
     let std_stage1 = warm.as_ref().and(opts.std_stage2);
     report.step(
         if warm.is_some() {
@@ -471,6 +494,82 @@ fn train_stages(
     Ok(())
 }
 
+/// The cache's folder: `$TGV_TWIN_CACHE`, else `$XDG_CACHE_HOME/tgv-twin`,
+/// else `~/.cache/tgv-twin`.
+fn cache_dir() -> Result<PathBuf> {
+    let var = |name: &str| std::env::var_os(name).filter(|v| !v.is_empty()).map(PathBuf::from);
+    var("TGV_TWIN_CACHE")
+        .or_else(|| var("XDG_CACHE_HOME").map(|c| c.join("tgv-twin")))
+        .or_else(|| var("HOME").map(|h| h.join(".cache").join("tgv-twin")))
+        .context("no cache folder for the warm start's policy: set TGV_TWIN_CACHE, or give --policy DIR or --no-policy")
+}
+
+/// The name of the cached policy for a stage-1 scene and mesh (their
+/// SHA-256s) and a bank: another scene, size, samples, mesh or bank, another policy.
+fn cached_policy_name(scene_sha: &str, mesh_sha: &str, c: &Conditioning) -> String {
+    format!(
+        "policy-{}-{}-bank{}-seed{}-epochs{}",
+        &scene_sha[..12],
+        &mesh_sha[..12],
+        c.bank,
+        c.bank_seed,
+        c.clone_epochs
+    )
+}
+
+/// `run`'s warm-start policy for stage 1's scene and mesh, from the cache,
+/// made there first if it has none. It is made beside its name and moved
+/// there when whole, so a stopped making leaves nothing that looks made and
+/// two runs making it at once both end with one.
+fn cached_policy(opts: &PipelineOptions, layout: &Layout, report: &mut Report) -> Result<PathBuf> {
+    let sha = |p: &Path| crate::rl::run::sha256_file(p).with_context(|| format!("reading {}", p.display()));
+    let name = cached_policy_name(&sha(&layout.scene1)?, &sha(&layout.mesh)?, &Conditioning::default());
+    let cache = cache_dir()?;
+    let policy = cache.join(&name);
+    if policy_made(&policy) {
+        return Ok(policy);
+    }
+    std::fs::create_dir_all(&cache).with_context(|| format!("creating the cache {}", cache.display()))?;
+    let making = cache.join(format!("{name}.making-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&making);
+    make_policy_step(opts, layout, (&making, &policy), report)?;
+    if let Err(e) = std::fs::rename(&making, &policy) {
+        if !policy_made(&policy) {
+            return Err(e).with_context(|| format!("moving {} to {}", making.display(), policy.display()));
+        }
+        // Another run made it first.
+        let _ = std::fs::remove_dir_all(&making);
+    }
+    Ok(policy)
+}
+
+/// Step 5a: the target-conditioned policy made in `policy`, in stage 1's
+/// scene, reported under the folder it will be moved to.
+fn make_policy_step(
+    opts: &PipelineOptions,
+    layout: &Layout,
+    (policy, moved_to): (&Path, &Path),
+    report: &mut Report,
+) -> Result<()> {
+    let c = Conditioning::default();
+    report.step(
+        "5a. The target-conditioned policy, made once for stage 1's scene (a bank of renders at known parameters, cloned)",
+        &format!(
+            "tgv-twin train --conditioned --bank {} --bank-seed {} --clone-epochs {} --scene {} --mesh {} --out {}",
+            c.bank,
+            c.bank_seed,
+            c.clone_epochs,
+            layout.scene1.display(),
+            layout.mesh.display(),
+            moved_to.display()
+        ),
+    );
+    tracing::info!(policy = %moved_to.display(), "making the conditioned policy once (later runs reuse it)");
+    let made = train_policy(opts, layout, policy, c)?;
+    report.text(made.to_string().replace(&policy.display().to_string(), &moved_to.display().to_string()));
+    Ok(())
+}
+
 /// Step 5's warm start: the target-conditioned policy at `policy` (made
 /// there first, in stage 1's scene, if the folder has no run) rolled for
 /// [`WARM_START_RENDERS`] renders on the target in stage 1's scene. Returns
@@ -483,18 +582,7 @@ fn warm_start(
     report: &mut Report,
 ) -> Result<PathBuf> {
     if !policy_made(policy) {
-        report.step(
-            "5a. The target-conditioned policy, made once for stage 1's scene (a bank of renders at known parameters, cloned)",
-            &format!(
-                "tgv-twin train --conditioned --scene {} --mesh {} --out {}",
-                layout.scene1.display(),
-                layout.mesh.display(),
-                policy.display()
-            ),
-        );
-        tracing::info!(policy = %policy.display(), "making the conditioned policy once (later runs reuse it)");
-        let made = train_policy(opts, layout, policy, Conditioning::default())?;
-        report.text(&made);
+        make_policy_step(opts, layout, (policy, policy), report)?;
     } else if RunDir::at(policy).read_info()?.stages.first().map(|s| &s.scene_sha256)
         != Some(&crate::rl::run::sha256_file(&layout.scene1)?)
     {
@@ -643,8 +731,9 @@ fn align_step(
     (target, target_params): (&Path, Option<&Path>),
     report: &mut Report,
 ) -> Result<AlignReport> {
-    let budget = opts.baseline_budget.unwrap_or((opts.steps_stage1 + opts.steps_stage2) as usize);
     let out = opts.out.join("align");
+    // `align`'s own default budget, as a user's first alignment has it.
+    let budget = opts.baseline_budget.unwrap_or(AlignOptions::new(target.to_owned(), out.clone()).budget);
     let align_opts = AlignOptions {
         target_params: target_params.map(Path::to_owned),
         identify: true,
@@ -781,4 +870,28 @@ fn copy_dir(from: &Path, to: &Path) -> Result<()> {
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_cached_policy_is_named_by_its_scene_mesh_and_bank() {
+        let (scene, mesh) = ("a".repeat(64), "b".repeat(64));
+        let c = Conditioning::default();
+        let name = cached_policy_name(&scene, &mesh, &c);
+        assert_eq!(name, "policy-aaaaaaaaaaaa-bbbbbbbbbbbb-bank1024-seed2026-epochs10");
+        let other = |n: String| assert_ne!(n, name);
+        other(cached_policy_name(&"c".repeat(64), &mesh, &c));
+        other(cached_policy_name(&scene, &"c".repeat(64), &c));
+        other(cached_policy_name(&scene, &mesh, &Conditioning { bank: 512, ..c }));
+        other(cached_policy_name(&scene, &mesh, &Conditioning { clone_epochs: 5, ..c }));
+    }
+
+    #[test]
+    fn run_starts_warm_and_the_papers_stages_cold() {
+        assert_eq!(PipelineOptions::default().warm_start, WarmStart::Cached);
+        assert_eq!(PipelineOptions::default().paper_stages().warm_start, WarmStart::Cold);
+    }
 }

@@ -18,7 +18,9 @@ use serde::{Deserialize, Serialize};
 use super::recovery::{draw_targets, uninformed_figure};
 use super::{jsonl, leak, section_dir, Figure, Target};
 use tgv_twin::align::Recovery;
-use tgv_twin::commands::{self, calibrated_scene, paper_stages, policy_made, read_params, PipelineOptions};
+use tgv_twin::commands::{
+    self, calibrated_scene, paper_stages, policy_made, read_params, PipelineOptions, WarmStart,
+};
 use tgv_twin::report::figure::GroupedBars;
 use tgv_twin::rl::run::Conditioning;
 use tgv_twin::rl::run::RunDir;
@@ -40,16 +42,22 @@ type Setting = (&'static str, fn(&mut PipelineOptions));
 /// 1e-4; the same at lr 3e-3 annealed with the paper's reward.)
 const SETTINGS: [Setting; 3] = [
     ("the paper's", |o| *o = o.clone().paper_stages()),
+    // `run --no-policy`.
     ("log reward; from stage 1's best, std 0.1, lr 3e-3 annealed", |o| {
-        *o = PipelineOptions { out: o.out.clone(), blender: o.blender.clone(), ..Default::default() }
+        *o = PipelineOptions {
+            out: o.out.clone(),
+            blender: o.blender.clone(),
+            warm_start: WarmStart::Cold,
+            ..Default::default()
+        }
     }),
-    // `run --policy`: the section's one policy, made before the first target.
+    // `run`: warm, from the section's one policy, made before the first target.
     ("the same, stage 1 warm-started from a cloned policy", |o| {
         let section = o.out.parent().and_then(Path::parent).expect("out is section/target/setting");
         *o = PipelineOptions {
             out: o.out.clone(),
             blender: o.blender.clone(),
-            policy: Some(section.join(POLICY)),
+            warm_start: WarmStart::Policy(section.join(POLICY)),
             ..Default::default()
         }
     }),
@@ -162,7 +170,7 @@ fn make_policy(base: &PipelineOptions, mesh: &Path) -> Result<()> {
 /// (the settings differ in the reward's scale and in stage 2), to copy rather than train again.
 fn trained_stage1(target_dir: &Path, opts: &PipelineOptions) -> Result<Option<std::path::PathBuf>> {
     // A warm-started stage 1 is its own.
-    if opts.policy.is_some() {
+    if opts.warm_start != WarmStart::Cold {
         return Ok(None);
     }
     let Ok(entries) = std::fs::read_dir(target_dir) else { return Ok(None) };
