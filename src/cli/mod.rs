@@ -182,7 +182,8 @@ pub enum Command {
     /// Run the paper's whole workflow on the embedded default, and write report.md.
     ///
     /// Synthesize → reconstruct → twin from Model 2 → target (rendered from the
-    /// calibrated scene at hidden parameters, or --target) → stage 1 → stage 2
+    /// calibrated scene at hidden parameters, or --target) → stage 1 (warm-started
+    /// from a conditioned policy, made on the first run and cached; --no-policy: cold) → stage 2
     /// (calibrated pitch, transferred weights, refining stage 1's best) → compare
     /// (with random search and CMA-ES) → align → dataset. Defaults fit 2 cores in
     /// minutes; the paper's stages: --paper-stages; its sizes: --steps-stage2 10000
