@@ -6,5 +6,6 @@
 static ALLOCATOR: tgv_twin::alloc::HugePages = tgv_twin::alloc::HugePages;
 
 fn main() -> std::process::ExitCode {
+    tgv_twin::alloc::keep_freed_memory();
     tgv_twin::cli::main()
 }

@@ -161,6 +161,8 @@ fn make_policy(base: &PipelineOptions, mesh: &Path) -> Result<()> {
     // A making that stopped before its checkpoint starts again.
     let _ = std::fs::remove_dir_all(&policy);
     let conditioning = Conditioning { bank_seed: POLICY_BANK_SEED, ..Default::default() };
+    // As in tgv-twin-ppo, where `run` makes it (from here on this process keeps freed memory).
+    tgv_twin::alloc::keep_freed_memory();
     let made = commands::make_policy(base, mesh, &policy, conditioning)?;
     tracing::info!(seconds = made.wall_seconds, "the warm start's policy made");
     Ok(())

@@ -7,6 +7,9 @@
 //! kernel's THP setting is `madvise` (Debian's default), the whole process
 //! runs about a tenth faster (BENCHMARKS, "Reconstruction"). Elsewhere, and
 //! off Linux, this is the system allocator unchanged.
+//!
+//! libtorch allocates through C's `malloc`, not through this allocator:
+//! [`keep_freed_memory`] is its part.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 
@@ -60,5 +63,23 @@ unsafe impl GlobalAlloc for HugePages {
             advise(moved, size);
         }
         moved
+    }
+}
+
+/// Tells glibc's `malloc` to keep freed memory for the next allocation
+/// instead of handing it back to the kernel. libtorch's temporaries of a few
+/// MB are otherwise mapped and unmapped op after op, each of their pages a
+/// fault when touched again (dear in a VM): a scratch fit ran 2.2 × faster
+/// with it, `run`'s own fit 1.16 × (1 min 46 s → 1 min 31 s; the notebook,
+/// 2026-12-24, "the policy in pairs"). The
+/// process then holds up to about 0.5 GB it has freed. Other C libraries: nothing.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets the allocator's thresholds; a value it
+    // refuses leaves them as they were.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 128 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
+        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
     }
 }

@@ -51,6 +51,24 @@ impl Default for ConditionedOptions {
     }
 }
 
+/// Renders of a bank in chunks of [`BANK_CHUNK`], with a bar and a log line
+/// every [`BANK_LOG_EVERY`]: a bank of 1,024 is two minutes or more on 2 cores.
+fn render_in_chunks(renderer: &Renderer, jobs: &[RenderJob]) -> Result<Vec<tgv_render::Rendered>, RlError> {
+    let count = jobs.len();
+    let bar = tgv_runtime::progress::bar(count as u64, "renders");
+    bar.set_message("the target bank");
+    let mut rendered = Vec::with_capacity(count);
+    for chunk in jobs.chunks(BANK_CHUNK) {
+        rendered.extend(renderer.render(chunk.to_vec())?);
+        bar.set_position(rendered.len() as u64);
+        if rendered.len() % BANK_LOG_EVERY == 0 || rendered.len() == count {
+            tracing::info!(rendered = rendered.len(), of = count, "the target bank");
+        }
+    }
+    bar.finish_and_clear();
+    Ok(rendered)
+}
+
 /// The normalised parameters of a bank of `count` targets drawn with
 /// `seed` in `dim` dimensions, from the middle 80 % of each range: the same
 /// seed, the same bank (`align` finds a trained run's bank again by them).
@@ -61,6 +79,10 @@ pub fn bank_actions(dim: usize, count: usize, seed: u64) -> Vec<Vec<f64>> {
 
 /// Cycles seed of the bank's renders.
 const BANK_SEED: u64 = 7_919;
+/// The bank's renders per call to the pool, between two moves of the bar.
+const BANK_CHUNK: usize = 64;
+/// A log line after this many of the bank's renders (for logs, where no bar is drawn).
+const BANK_LOG_EVERY: usize = 256;
 /// Targets are drawn from this middle share of each parameter's range, as
 /// the recovery bench draws them.
 const BANK_SHARE: f64 = 0.8;
@@ -115,7 +137,7 @@ impl TargetBank {
             })
             .collect::<Result<Vec<_>, RlError>>()?;
         let mask = if reward.needs_mask() { Some(renderer.hole_mask()?) } else { None };
-        let rendered = renderer.render(jobs)?;
+        let rendered = render_in_chunks(renderer, &jobs)?;
         let targets = actions
             .into_iter()
             .zip(rendered)
@@ -138,25 +160,33 @@ impl TargetBank {
     /// target and as start) to judge the fit on targets it never saw.
     pub fn demonstrations(&self, start: (&[f64], &[f64]), step_size: f64) -> DemonstrationSplit {
         let is_held_out = |j: usize| j % HELD_OUT_EVERY == HELD_OUT_EVERY - 1;
-        let mut split = DemonstrationSplit::default();
-        for (j, target) in self.targets.iter().enumerate() {
-            let Some(to) = &target.action else { continue };
+        let mut split = DemonstrationSplit { step_size, ..Default::default() };
+        // The bank's points whose parameters are known, then the start (the last point).
+        let known: Vec<(usize, &[f64], &[f64])> = self
+            .targets
+            .iter()
+            .enumerate()
+            .filter_map(|(j, t)| Some((j, t.features.as_slice(), t.action.as_deref()?)))
+            .collect();
+        split.points = known
+            .iter()
+            .map(|&(_, features, x)| DemonstrationPoint::new(features, x))
+            .chain([DemonstrationPoint::new(start.0, start.1)])
+            .collect();
+        let start_point = known.len() as u32;
+        for (to, &(j, _, _)) in known.iter().enumerate() {
             let into = if is_held_out(j) { &mut split.held_out } else { &mut split.train };
-            let others: Vec<(&[f64], &[f64])> = self
-                .targets
+            let others: Vec<u32> = known
                 .iter()
                 .enumerate()
-                .filter(|&(i, _)| i != j && (is_held_out(j) || !is_held_out(i)))
-                .filter_map(|(_, t)| Some((t.features.as_slice(), t.action.as_deref()?)))
+                .filter(|&(_, &(i, _, _))| i != j && (is_held_out(j) || !is_held_out(i)))
+                .map(|(from, _)| from as u32)
                 .collect();
             // A bank past √MAX_DEMONSTRATIONS gives each target an even spread of fewer starts.
             let per_target = (MAX_DEMONSTRATIONS / self.targets.len()).max(1);
             let stride = others.len().div_ceil(per_target).max(1);
-            let starts = others.into_iter().skip(j % stride).step_by(stride).chain([start]);
-            for (from_features, from) in starts {
-                into.obs.push(observation_of(from_features, &target.features, from));
-                into.actions.push(action_towards(from, to, step_size));
-            }
+            let starts = others.into_iter().skip(j % stride).step_by(stride).chain([start_point]);
+            into.extend(starts.map(|from| Pair { from, to: to as u32 }));
         }
         split
     }
@@ -176,41 +206,77 @@ fn features(objective: &Objective, image: &RgbImage, path: &std::path::Path) -> 
     objective.observation(image).map_err(|source| source.at(path.to_owned()).into())
 }
 
-/// Observations and the actions that answer them: pairs (where the agent
-/// is, where the target is) taken from the bank, whose parameters are known,
-/// so an inverse model can be fitted without rendering anything more.
+/// A point a demonstration starts or ends at: a render's features and the
+/// normalised parameters it was rendered at.
 #[derive(Debug, Clone, Default)]
-pub struct Demonstrations {
-    pub obs: Vec<Vec<f32>>,
-    pub actions: Vec<Vec<f32>>,
+pub struct DemonstrationPoint {
+    pub features: Vec<f32>,
+    pub x: Vec<f32>,
 }
 
-/// Demonstrations for fitting, and held-out ones for judging the fit.
+impl DemonstrationPoint {
+    fn new(features: &[f64], x: &[f64]) -> Self {
+        let f32s = |v: &[f64]| v.iter().map(|&v| v as f32).collect();
+        Self { features: f32s(features), x: f32s(x) }
+    }
+}
+
+/// A demonstration: the agent at point `from`, the target at point `to`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Pair {
+    pub from: u32,
+    pub to: u32,
+}
+
+/// Observations and the actions that answer them: pairs (where the agent
+/// is, where the target is) taken from the bank, whose parameters are known,
+/// so an inverse model can be fitted without rendering anything more. Kept
+/// as pairs of points, not as rows: a bank of 1,024 gives 800,000
+/// demonstrations of 778 numbers (2.5 GB as rows) from 1,025 points (3 MB);
+/// the fit builds its rows a minibatch at a time.
 #[derive(Debug, Clone, Default)]
 pub struct DemonstrationSplit {
-    pub train: Demonstrations,
-    pub held_out: Demonstrations,
+    /// The bank's points whose parameters are known, then the start.
+    pub points: Vec<DemonstrationPoint>,
+    /// How far an action of ±1 moves a parameter (the environment's).
+    pub step_size: f64,
+    /// Demonstrations for fitting.
+    pub train: Vec<Pair>,
+    /// Held-out ones for judging the fit: no pair in `train` has their
+    /// targets as a target or a start.
+    pub held_out: Vec<Pair>,
+}
+
+// What a pair means, row by row, for the tests; the fit builds its rows as tensors (`ppo::behaviour`).
+#[cfg(test)]
+impl DemonstrationSplit {
+    /// The agent's observation in demonstration `pair` (as the environment gives it).
+    pub(crate) fn observation(&self, pair: Pair) -> Vec<f32> {
+        let (from, to) = (&self.points[pair.from as usize], &self.points[pair.to as usize]);
+        from.features.iter().zip(&to.features).map(|(r, t)| r - t).chain(from.x.iter().copied()).collect()
+    }
+
+    /// The action that answers it: one step of `step_size` towards the target, each component clipped to ±1.
+    pub(crate) fn action(&self, pair: Pair) -> Vec<f32> {
+        let (from, to) = (&self.points[pair.from as usize], &self.points[pair.to as usize]);
+        let step = self.step_size as f32;
+        from.x.iter().zip(&to.x).map(|(f, t)| ((t - f) / step).clamp(-1.0, 1.0)).collect()
+    }
 }
 
 /// Every `HELD_OUT_EVERY`-th bank target is held out of the fit: no pair
 /// the fit sees has it as a target or a start.
 const HELD_OUT_EVERY: usize = 8;
 
-/// At most about this many demonstrations (2²⁰: 3.4 GB at the histogram's
-/// 768 features), whatever the bank: a bank of N gives N² of them, all of
-/// them up to a bank of 1,024.
+/// At most about this many demonstrations (2²⁰), whatever the bank, which
+/// bounds an epoch of the fit: a bank of N gives N² of them, all of them up
+/// to a bank of 1,024.
 const MAX_DEMONSTRATIONS: usize = 1 << 20;
 
 /// The agent's observation: the features of its render minus the target's,
 /// then its normalised parameters.
 fn observation_of(features: &[f64], target: &[f64], x: &[f64]) -> Vec<f32> {
     features.iter().zip(target).map(|(r, t)| (r - t) as f32).chain(x.iter().map(|&x| x as f32)).collect()
-}
-
-/// The action that moves `from` towards `to` by at most one step of
-/// `step_size` per parameter (an action component is clipped to ±1).
-fn action_towards(from: &[f64], to: &[f64], step_size: f64) -> Vec<f32> {
-    from.iter().zip(to).map(|(f, t)| ((t - f) / step_size).clamp(-1.0, 1.0) as f32).collect()
 }
 
 /// One sub-environment's episode.
@@ -473,12 +539,14 @@ mod tests {
         let start_features = vec![0.0; dim];
         let split = bank.demonstrations((&start_features, &[0.0, 0.0]), 0.25);
         // 8 targets fitted, each from the 7 other fitted ones and the start;
-        // target 7 held out, from all 8 others and the start.
-        assert_eq!((split.train.obs.len(), split.held_out.obs.len()), (8 * 8, 9));
+        // target 7 held out, from all 8 others and the start (the last point).
+        assert_eq!((split.train.len(), split.held_out.len(), split.points.len()), (8 * 8, 9, 10));
+        assert_eq!(split.train[0], Pair { from: 1, to: 0 });
+        assert_eq!(split.train[7], Pair { from: 9, to: 0 }, "each target from the start too");
         // The first demonstration: from target 1 towards target 0 (one step of 0.25
         // covers 1/9 of the box: the action is the move over the step, unclipped).
         let (from, to) = (&bank.targets[1], &bank.targets[0]);
-        let obs = &split.train.obs[0];
+        let obs = split.observation(split.train[0]);
         assert_eq!(obs.len(), dim + 2);
         for (o, (f, t)) in obs.iter().zip(from.features.iter().zip(&to.features)) {
             assert!((*o as f64 - (f - t)).abs() < 1e-6);
@@ -486,11 +554,12 @@ mod tests {
         let (fx, tx) = (from.action.as_ref().unwrap(), to.action.as_ref().unwrap());
         assert_eq!(&obs[dim..], &[fx[0] as f32, fx[1] as f32]);
         let expected = ((tx[0] - fx[0]) / 0.25) as f32;
-        assert!((split.train.actions[0][0] - expected).abs() < 1e-6 && expected < 0.0);
+        assert!((split.action(split.train[0])[0] - expected).abs() < 1e-6 && expected < 0.0);
         // A move further than a step is clipped to ±1; no held-out target appears in the fit.
-        assert!(split.train.actions.iter().flatten().all(|a| a.abs() <= 1.0));
-        assert!(split.train.actions.iter().flatten().any(|a| a.abs() == 1.0));
-        let held_out_x = bank.targets[7].action.as_ref().unwrap()[0] as f32;
-        assert!(split.train.obs.iter().all(|o| o[dim] != held_out_x));
+        let actions: Vec<f32> = split.train.iter().flat_map(|&p| split.action(p)).collect();
+        assert!(actions.iter().all(|a| a.abs() <= 1.0));
+        assert!(actions.iter().any(|a| a.abs() == 1.0));
+        assert!(split.train.iter().all(|p| p.from != 7 && p.to != 7));
+        assert!(split.held_out.iter().all(|p| p.to == 7));
     }
 }

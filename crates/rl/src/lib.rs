@@ -17,7 +17,8 @@ mod stats;
 pub mod twin_env;
 
 pub use conditioned_env::{
-    ConditionedOptions, ConditionedTwinEnv, DemonstrationSplit, Demonstrations, Snapshot, TargetBank,
+    ConditionedOptions, ConditionedTwinEnv, DemonstrationPoint, DemonstrationSplit, Pair, Snapshot,
+    TargetBank,
 };
 pub use env::{check_env, BoxSpace, Env, Info, Step, SyncVecEnv, VecEnv, VecStep};
 #[cfg(feature = "torch")]

@@ -19,9 +19,20 @@ impl RunningNorm {
 
     pub(crate) fn update(&mut self, batch: &[Vec<f32>]) {
         let n = batch.len() as f64;
-        for i in 0..self.mean.len() {
-            let bm = batch.iter().map(|o| o[i] as f64).sum::<f64>() / n;
-            let bv = batch.iter().map(|o| (o[i] as f64 - bm).powi(2)).sum::<f64>() / n;
+        let column = |i: usize| batch.iter().map(move |o| o[i] as f64);
+        let mean: Vec<f64> = (0..self.mean.len()).map(|i| column(i).sum::<f64>() / n).collect();
+        let var: Vec<f64> = mean
+            .iter()
+            .enumerate()
+            .map(|(i, m)| column(i).map(|o| (o - m).powi(2)).sum::<f64>() / n)
+            .collect();
+        self.update_moments(&mean, &var, n);
+    }
+
+    /// Takes in a batch of `n` observations given by its per-dimension mean
+    /// and (population) variance.
+    pub(crate) fn update_moments(&mut self, batch_mean: &[f64], batch_var: &[f64], n: f64) {
+        for (i, (&bm, &bv)) in batch_mean.iter().zip(batch_var).enumerate() {
             let delta = bm - self.mean[i];
             let total = self.count + n;
             self.mean[i] += delta * n / total;
@@ -38,5 +49,26 @@ impl RunningNorm {
                 (((o as f64 - self.mean[i]) / (self.var[i] + 1e-8).sqrt()).clamp(-10.0, 10.0)) as f32
             })
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::RunningNorm;
+
+    #[test]
+    fn a_batch_taken_in_two_halves_gives_the_same_statistics_as_at_once() {
+        let batch: Vec<Vec<f32>> = (0..10).map(|i| vec![i as f32, (i * i) as f32 * 0.1]).collect();
+        let mut once = RunningNorm::new(2);
+        once.update(&batch);
+        let mut halves = RunningNorm::new(2);
+        halves.update(&batch[..4]);
+        halves.update(&batch[4..]);
+        for i in 0..2 {
+            assert!(
+                (once.mean[i] - halves.mean[i]).abs() < 1e-9 && (once.var[i] - halves.var[i]).abs() < 1e-9
+            );
+        }
+        assert!((once.mean[0] - 4.5).abs() < 1e-3 && (once.var[0] - 8.25).abs() < 1e-2, "{once:?}");
     }
 }

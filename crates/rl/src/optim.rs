@@ -4,6 +4,9 @@
 
 use tch::{Kind, Tensor};
 
+/// Adam's ε, SB3's for PPO.
+pub(crate) const EPS: f64 = 1e-5;
+
 /// Adam (Kingma & Ba 2015) as SB3's PPO configures PyTorch's: β = (0.9,
 /// 0.999), ε = 1e-5 (SB3 passes `eps=1e-5` to Adam for its actor-critic
 /// policies; PyTorch's own default is 1e-8).
@@ -24,7 +27,7 @@ impl Adam {
         Self {
             lr,
             betas: (0.9, 0.999),
-            eps: 1e-5,
+            eps: EPS,
             step: 0,
             m: params.iter().map(zeros).collect(),
             v: params.iter().map(zeros).collect(),

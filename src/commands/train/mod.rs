@@ -508,13 +508,13 @@ fn train_conditioned(
     let mut cloning = None;
     if c.clone_epochs > 0 {
         let demos = env.demonstrations()?;
-        tracing::info!(demonstrations = demos.train.obs.len(), epochs = c.clone_epochs, "behaviour cloning");
+        tracing::info!(demonstrations = demos.train.len(), epochs = c.clone_epochs, "behaviour cloning");
         let fit = CloneOptions {
             epochs: c.clone_epochs,
             learning_rate: opts.clone_learning_rate.unwrap_or(CloneOptions::default().learning_rate),
             ..Default::default()
         };
-        let stats = agent.clone_behaviour(&demos, fit);
+        let stats = agent.clone_behaviour(&demos, fit)?;
         tracing::info!(
             loss = stats.loss,
             held_out = ?stats.held_out_loss,

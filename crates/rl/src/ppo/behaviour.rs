@@ -2,16 +2,17 @@
 //! demonstrated actions before PPO's first rollout (the target-conditioned
 //! twin's bank gives them for free, `ConditionedTwinEnv::demonstrations`).
 //! The log-std is then set to the fit's residual spread; the value network
-//! is left to PPO.
+//! is left to PPO. The demonstrations are pairs of the bank's points; their
+//! rows (observation, action) are built a minibatch at a time.
 
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use tch::nn::{self, OptimizerConfig};
 use tch::{Kind, Tensor};
 
 use super::Ppo;
-use crate::optim::Adam;
-use crate::{CloneStats, DemonstrationSplit, Demonstrations};
+use crate::{CloneStats, DemonstrationSplit, Pair, RlError};
 
 /// How a fit goes.
 #[derive(Debug, Clone, Copy)]
@@ -28,6 +29,11 @@ pub struct CloneOptions {
 /// 1): a component the bank predicts almost exactly still gets explored.
 const MIN_STD: f64 = 0.05;
 
+/// Demonstrations per chunk where all of them are gone over without a
+/// gradient (statistics, losses): 16,384 rows of the histogram's 778 numbers
+/// are 100 MB in f64.
+const CHUNK: usize = 1 << 14;
+
 impl Default for CloneOptions {
     fn default() -> Self {
         Self {
@@ -38,54 +44,105 @@ impl Default for CloneOptions {
     }
 }
 
+/// The demonstrations' points as tensors, and how to build rows from them.
+struct Rows {
+    /// One row of features per point.
+    features: Tensor,
+    /// One row of normalised parameters per point.
+    x: Tensor,
+    step_size: f64,
+    /// The running norm's mean and std, once it has taken the demonstrations in.
+    norm: Option<(Tensor, Tensor)>,
+}
+
+impl Rows {
+    fn new(demos: &DemonstrationSplit) -> Self {
+        let table = |row: fn(&crate::DemonstrationPoint) -> &Vec<f32>| {
+            let width = demos.points.first().map_or(0, |p| row(p).len());
+            let flat: Vec<f32> = demos.points.iter().flat_map(|p| row(p).iter().copied()).collect();
+            Tensor::from_slice(&flat).view([demos.points.len() as i64, width as i64])
+        };
+        Self { features: table(|p| &p.features), x: table(|p| &p.x), step_size: demos.step_size, norm: None }
+    }
+
+    /// The rows of `pairs`, their observations normalised as the rollouts'
+    /// are (`RunningNorm::apply`).
+    fn normalized(&self, pairs: &[Pair]) -> (Tensor, Tensor) {
+        let (obs, actions) = self.of(pairs);
+        match &self.norm {
+            Some((mean, std)) => (((obs - mean) / std).clamp(-10.0, 10.0), actions),
+            None => (obs, actions),
+        }
+    }
+
+    /// The observations and the actions of `pairs`, unnormalised.
+    fn of(&self, pairs: &[Pair]) -> (Tensor, Tensor) {
+        let from = Tensor::from_slice(&pairs.iter().map(|p| i64::from(p.from)).collect::<Vec<_>>());
+        let to = Tensor::from_slice(&pairs.iter().map(|p| i64::from(p.to)).collect::<Vec<_>>());
+        let (x_from, x_to) = (self.x.index_select(0, &from), self.x.index_select(0, &to));
+        let difference = self.features.index_select(0, &from) - self.features.index_select(0, &to);
+        let obs = Tensor::cat(&[difference, x_from.shallow_clone()], 1);
+        let actions = ((x_to - x_from) / self.step_size).clamp(-1.0, 1.0);
+        (obs, actions)
+    }
+}
+
 impl Ppo {
     /// Fits the policy's mean to `demos.train` (observations normalised as
     /// the rollouts will be: the running norm first takes them in).
-    pub fn clone_behaviour(&mut self, demos: &DemonstrationSplit, opts: CloneOptions) -> CloneStats {
+    pub fn clone_behaviour(
+        &mut self,
+        demos: &DemonstrationSplit,
+        opts: CloneOptions,
+    ) -> Result<CloneStats, RlError> {
+        let mut rows = Rows::new(demos);
         if let Some(norm) = &mut self.obs_norm {
-            norm.update(&demos.train.obs);
+            for chunk in demos.train.chunks(CHUNK) {
+                let obs = rows.of(chunk).0.to_kind(Kind::Double);
+                let mean = Vec::<f64>::try_from(obs.mean_dim(0, false, Kind::Double)).expect("f64 tensor");
+                let var = Vec::<f64>::try_from(obs.var_dim(0, false, false)).expect("f64 tensor");
+                norm.update_moments(&mean, &var, chunk.len() as f64);
+            }
+            let std: Vec<f32> = norm.var.iter().map(|v| (v + 1e-8).sqrt() as f32).collect();
+            let mean: Vec<f32> = norm.mean.iter().map(|&m| m as f32).collect();
+            rows.norm = Some((Tensor::from_slice(&mean), Tensor::from_slice(&std)));
         }
-        let (obs, actions) = self.tensors(&demos.train);
-        let (held_obs, held_actions) = self.tensors(&demos.held_out);
-        let loss_of = |agent: &Ppo, o: &Tensor, a: &Tensor| -> Option<f64> {
-            (o.size()[0] > 0).then(|| tch::no_grad(|| agent.mean_loss(o, a).double_value(&[])))
-        };
         let mut stats = CloneStats {
-            demonstrations: demos.train.obs.len(),
-            held_out_demonstrations: demos.held_out.obs.len(),
+            demonstrations: demos.train.len(),
+            held_out_demonstrations: demos.held_out.len(),
             epochs: opts.epochs,
             learning_rate: opts.learning_rate,
             // (Target 0 is always fitted: a bank of one gives one demonstration.)
-            loss_before: loss_of(self, &obs, &actions).unwrap_or_default(),
-            held_out_loss_before: loss_of(self, &held_obs, &held_actions),
+            loss_before: self.loss_over(&rows, &demos.train).unwrap_or_default(),
+            held_out_loss_before: self.loss_over(&rows, &demos.held_out),
             ..Default::default()
         };
-        let params = self.vs.trainable_variables();
-        let mut adam = Adam::new(&params, opts.learning_rate);
+        // libtorch's Adam, one call a step where ours is some fifty ops (its
+        // moments need no checkpoint: the fit ends before PPO's first update).
+        let mut adam =
+            nn::Adam { eps: crate::optim::EPS, ..Default::default() }.build(&self.vs, opts.learning_rate)?;
         let mut rng = ChaCha8Rng::seed_from_u64(self.config.seed);
-        let mut rows: Vec<i64> = (0..stats.demonstrations as i64).collect();
-        for _ in 0..opts.epochs {
-            rows.shuffle(&mut rng);
-            for chunk in rows.chunks(opts.batch_size.max(1)) {
-                let idx = Tensor::from_slice(chunk);
+        let mut order: Vec<usize> = (0..stats.demonstrations).collect();
+        let bar = tgv_runtime::progress::bar(opts.epochs as u64, "epochs");
+        bar.set_message("behaviour cloning");
+        for epoch in 1..=opts.epochs {
+            order.shuffle(&mut rng);
+            for chunk in order.chunks(opts.batch_size.max(1)) {
+                let pairs: Vec<Pair> = chunk.iter().map(|&i| demos.train[i]).collect();
+                let (obs, actions) = rows.normalized(&pairs);
                 // the mean's squared error to the demonstrated actions
-                let loss = self.mean_loss(&obs.index_select(0, &idx), &actions.index_select(0, &idx));
-                for p in &params {
-                    let mut g = p.grad();
-                    if g.defined() {
-                        let _ = g.zero_();
-                    }
-                }
-                loss.backward();
-                adam.step(&params);
+                let loss = self.mean_loss(&obs, &actions);
+                adam.backward_step(&loss);
             }
+            bar.set_position(epoch as u64);
+            tracing::info!(epoch, of = opts.epochs, "behaviour cloning");
         }
-        stats.loss = loss_of(self, &obs, &actions).unwrap_or_default();
-        stats.held_out_loss = loss_of(self, &held_obs, &held_actions);
-        let judged =
-            if stats.held_out_loss.is_some() { (&held_obs, &held_actions) } else { (&obs, &actions) };
-        stats.std = Some(self.fit_log_std(judged.0, judged.1));
-        stats
+        bar.finish_and_clear();
+        stats.loss = self.loss_over(&rows, &demos.train).unwrap_or_default();
+        stats.held_out_loss = self.loss_over(&rows, &demos.held_out);
+        let judged = if demos.held_out.is_empty() { &demos.train } else { &demos.held_out };
+        stats.std = Some(self.fit_log_std(&rows, judged));
+        Ok(stats)
     }
 
     /// Sets the log-std to the spread of the fitted mean's residuals, per
@@ -94,22 +151,33 @@ impl Ppo {
     /// understate it. Rolls that sample then explore along what the view
     /// leaves uncertain, not all ten parameters alike (at most 1, a step). Returns
     /// the mean std.
-    fn fit_log_std(&mut self, obs: &Tensor, actions: &Tensor) -> f64 {
+    fn fit_log_std(&mut self, rows: &Rows, pairs: &[Pair]) -> f64 {
         tch::no_grad(|| {
-            let residual = self.policy.forward(obs).0 - actions;
-            let variance = residual.pow_tensor_scalar(2).mean_dim(0, false, Kind::Float);
+            let mut squares = Tensor::zeros([self.act_dim as i64], (Kind::Double, tch::Device::Cpu));
+            for chunk in pairs.chunks(CHUNK) {
+                let (obs, actions) = rows.normalized(chunk);
+                let residual = (self.policy.forward(&obs).0 - actions).to_kind(Kind::Double);
+                squares += residual.pow_tensor_scalar(2).sum_dim_intlist(0, false, Kind::Double);
+            }
+            let variance = (squares / pairs.len().max(1) as f64).to_kind(Kind::Float);
             let log_std = (variance.clamp_min(MIN_STD * MIN_STD).log() * 0.5).clamp_max(0.0);
             self.policy.log_std.copy_(&log_std);
             self.policy.log_std.exp().mean(Kind::Float).double_value(&[])
         })
     }
 
-    fn tensors(&self, d: &Demonstrations) -> (Tensor, Tensor) {
-        let actions: Vec<f32> = d.actions.iter().flatten().copied().collect();
-        (
-            self.normalized(&d.obs),
-            Tensor::from_slice(&actions).view([d.actions.len() as i64, self.act_dim as i64]),
-        )
+    /// The mean's squared error over all of `pairs`, a chunk at a time; None for none.
+    fn loss_over(&self, rows: &Rows, pairs: &[Pair]) -> Option<f64> {
+        (!pairs.is_empty()).then(|| {
+            let sum: f64 = pairs
+                .chunks(CHUNK)
+                .map(|chunk| {
+                    let (obs, actions) = rows.normalized(chunk);
+                    tch::no_grad(|| self.mean_loss(&obs, &actions).double_value(&[])) * chunk.len() as f64
+                })
+                .sum();
+            sum / pairs.len() as f64
+        })
     }
 
     fn mean_loss(&self, obs: &Tensor, actions: &Tensor) -> Tensor {

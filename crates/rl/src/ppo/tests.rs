@@ -69,53 +69,76 @@ fn sb3_s_two_networks_by_default_and_old_checkpoints_read_as_shared() {
     assert!(old.shared_trunk, "an agent.json from before the option had a shared trunk");
 }
 
+/// Demonstrations over points whose features are `render(x)`: every train
+/// point towards every other, and every train point towards each held-out one.
+fn demonstrations(
+    train: Vec<Vec<f32>>,
+    held_out: Vec<Vec<f32>>,
+    render: impl Fn(&[f32]) -> Vec<f32>,
+) -> crate::DemonstrationSplit {
+    use crate::{DemonstrationPoint, DemonstrationSplit, Pair};
+    let n = train.len() as u32;
+    let pairs = |to: std::ops::Range<u32>, same: bool| -> Vec<Pair> {
+        to.flat_map(|to| (0..n).filter(move |&from| !same || from != to).map(move |from| Pair { from, to }))
+            .collect()
+    };
+    let total = n + held_out.len() as u32;
+    DemonstrationSplit {
+        points: train
+            .into_iter()
+            .chain(held_out)
+            .map(|x| DemonstrationPoint { features: render(&x), x })
+            .collect(),
+        step_size: 1.0,
+        train: pairs(0..n, true),
+        held_out: pairs(n..total, false),
+    }
+}
+
 #[test]
 fn behaviour_cloning_fits_the_policy_s_mean_and_leaves_the_value_alone() {
-    use crate::{DemonstrationSplit, Demonstrations};
-    // Demonstrations of a smooth map from 4 observations to 2 actions in (-1, 1).
+    // A smooth "render" of 2 parameters into 4 features; the action is the
+    // move to the target's parameters (one step is 1, so never clipped here).
+    let render = |x: &[f32]| vec![x[0].tanh(), x[1], x[0] * x[1], (x[0] - x[1]).sin()];
     let mut rng = ChaCha8Rng::seed_from_u64(5);
-    let demos = |n: usize, rng: &mut ChaCha8Rng| {
-        let obs: Vec<Vec<f32>> =
-            (0..n).map(|_| (0..4).map(|_| rng.random_range(-1.0..1.0)).collect()).collect();
-        let actions =
-            obs.iter().map(|o| vec![(o[0] - 0.5 * o[1]).tanh(), (0.8 * o[2] * o[3]).tanh()]).collect();
-        Demonstrations { obs, actions }
+    let mut points = |n: usize| -> Vec<Vec<f32>> {
+        (0..n).map(|_| (0..2).map(|_| rng.random_range(-0.45..0.45)).collect()).collect()
     };
-    let split = DemonstrationSplit { train: demos(2000, &mut rng), held_out: demos(200, &mut rng) };
-    let mut agent = Ppo::new(4, 2, PpoConfig::default());
-    let value = |agent: &Ppo| tch::no_grad(|| agent.policy.forward(&agent.normalized(&split.held_out.obs)).1);
+    let split = demonstrations(points(48), points(8), render);
+    let mut agent = Ppo::new(6, 2, PpoConfig::default());
+    let held_out_obs: Vec<Vec<f32>> = split.held_out.iter().map(|&p| split.observation(p)).collect();
+    let value = |agent: &Ppo| tch::no_grad(|| agent.policy.forward(&agent.normalized(&held_out_obs)).1);
     let value_before = value(&agent);
-    let stats = agent.clone_behaviour(&split, CloneOptions { epochs: 60, ..Default::default() });
-    assert_eq!((stats.demonstrations, stats.held_out_demonstrations), (2000, 200));
+    let stats = agent.clone_behaviour(&split, CloneOptions { epochs: 60, ..Default::default() }).unwrap();
+    assert_eq!((stats.demonstrations, stats.held_out_demonstrations), (48 * 47, 8 * 48));
     assert!(stats.loss < 0.1 * stats.loss_before, "{stats:?}");
     assert!(stats.held_out_loss.unwrap() < 0.1 * stats.held_out_loss_before.unwrap(), "{stats:?}");
-    // predict() gives the fitted map.
-    let a = agent.predict(&[vec![0.6, -0.4, 0.0, 0.0]]).remove(0);
-    assert!((a[0] - 0.8f32.tanh()).abs() < 0.1 && a[1].abs() < 0.1, "{a:?}");
+    // predict() gives the fitted map: from (0.3, -0.2) towards (-0.1, 0.1).
+    let (from, to) = ([0.3f32, -0.2], [-0.1f32, 0.1]);
+    let (f, t) = (render(&from), render(&to));
+    let obs: Vec<f32> = f.iter().zip(&t).map(|(f, t)| f - t).chain(from).collect();
+    let a = agent.predict(&[obs]).remove(0);
+    assert!((a[0] + 0.4).abs() < 0.1 && (a[1] - 0.3).abs() < 0.1, "{a:?}");
     // The value network is PPO's to learn: unchanged by the fit.
     assert!(f64::try_from((value(&agent) - value_before).abs().max()).unwrap() < 1e-9);
 }
 
 #[test]
 fn behaviour_cloning_sets_the_std_to_the_residual_spread_of_each_action() {
-    use crate::{DemonstrationSplit, Demonstrations};
-    // Action 0 follows the observation exactly, action 1 with noise of std
-    // 0.3 that no fit can predict.
+    // Parameter 0 shows in the render, parameter 1 not at all: the move in
+    // it is the target's value, which nothing observed predicts (uniform in
+    // ±0.3·√3, std 0.3), while the move in parameter 0 is read off exactly.
+    let spread = 0.3 * 3f32.sqrt();
     let mut rng = ChaCha8Rng::seed_from_u64(6);
-    let demos = |n: usize, rng: &mut ChaCha8Rng| {
-        let obs: Vec<Vec<f32>> = (0..n).map(|_| vec![rng.random_range(-1.0..1.0)]).collect();
-        let actions = obs
-            .iter()
-            .map(|o| {
-                let noise: f32 = rng.sample(rand_distr::StandardNormal);
-                vec![0.5 * o[0], 0.3 * noise]
-            })
-            .collect();
-        Demonstrations { obs, actions }
-    };
-    let split = DemonstrationSplit { train: demos(4000, &mut rng), held_out: demos(1000, &mut rng) };
-    let mut agent = Ppo::new(1, 2, PpoConfig::default());
-    let stats = agent.clone_behaviour(&split, CloneOptions { epochs: 40, ..Default::default() });
+    let train: Vec<Vec<f32>> =
+        (0..96).map(|_| vec![rng.random_range(-0.5..0.5), rng.random_range(-spread..spread)]).collect();
+    // Held-out targets spread evenly over parameter 1, so that their spread is the range's.
+    let held_out: Vec<Vec<f32>> = (0..64)
+        .map(|k| vec![rng.random_range(-0.5..0.5), spread * ((k as f32 + 0.5) / 32.0 - 1.0)])
+        .collect();
+    let split = demonstrations(train, held_out, |x| vec![x[0]]);
+    let mut agent = Ppo::new(3, 2, PpoConfig::default());
+    let stats = agent.clone_behaviour(&split, CloneOptions { epochs: 10, ..Default::default() }).unwrap();
     let std = Vec::<f32>::try_from(agent.policy.log_std.exp()).unwrap();
     assert!(std[0] < 0.1, "a predictable action keeps little spread: {std:?}");
     assert!((std[1] - 0.3).abs() < 0.05, "the unpredictable one gets its noise's: {std:?}");
