@@ -405,10 +405,10 @@ fn train_stages(
     let warm = match (&opts.warm_start, stage1_from) {
         (WarmStart::Cold, _) | (_, Some(_)) => None,
         (WarmStart::Policy(policy), None) => Some(warm_start(opts, layout, target, policy, report)?),
-        (WarmStart::Cached, None) => match cached_policy(opts, layout, report)? {
-            Some(policy) => Some(warm_start(opts, layout, target, &policy, report)?),
-            None => None,
-        },
+        (WarmStart::Cached, None) => {
+            let policy = cached_policy(opts, layout, report)?;
+            Some(warm_start(opts, layout, target, &policy, report)?)
+        }
     };
     let steps_stage1 = opts.steps_stage1 - if warm.is_some() { WARM_START_RENDERS } else { 0 };
     let std_stage1 = warm.as_ref().and(opts.std_stage2);
@@ -516,42 +516,20 @@ fn cached_policy_name(scene_sha: &str, mesh_sha: &str, c: &Conditioning) -> Stri
     )
 }
 
-/// Memory the making of the warm start's policy needs free: its cloning
-/// peaked at 8.1 GB (BENCHMARKS, "On the demo target, `run`").
-const POLICY_MEMORY_BYTES: u64 = 8_500_000_000;
-
-/// `MemAvailable` of a `/proc/meminfo`, in bytes.
-fn memory_available(meminfo: &str) -> Option<u64> {
-    let line = meminfo.lines().find_map(|l| l.strip_prefix("MemAvailable:"))?;
-    Some(line.trim().strip_suffix("kB")?.trim().parse::<u64>().ok()? * 1024)
-}
-
 /// `run`'s warm-start policy for stage 1's scene and mesh, from the cache,
 /// made there first if it has none. It is made beside its name and moved
 /// there when whole, so a stopped making leaves nothing that looks made and
-/// two runs making it at once both end with one. None, and stage 1 starts
-/// cold, where it is not made and the machine has too little memory free to make it.
-fn cached_policy(opts: &PipelineOptions, layout: &Layout, report: &mut Report) -> Result<Option<PathBuf>> {
+/// two runs making it at once both end with one.
+fn cached_policy(opts: &PipelineOptions, layout: &Layout, report: &mut Report) -> Result<PathBuf> {
     let sha = |p: &Path| crate::rl::run::sha256_file(p).with_context(|| format!("reading {}", p.display()));
     let name = cached_policy_name(&sha(&layout.scene1)?, &sha(&layout.mesh)?, &Conditioning::default());
     let cache = cache_dir()?;
     let policy = cache.join(&name);
     if policy_made(&policy) {
-        return Ok(Some(policy));
-    }
-    let available = std::fs::read_to_string("/proc/meminfo").ok().as_deref().and_then(memory_available);
-    if let Some(available) = available.filter(|&a| a < POLICY_MEMORY_BYTES) {
-        let why = format!(
-            "making the warm start's policy takes about 8 GB of memory and {:.1} GB are free: stage 1 starts cold, \
-             as with --no-policy (a run on a machine with more memory makes it once, in {}, for every later run)",
-            available as f64 / 1e9,
-            cache.display()
-        );
-        tracing::warn!("{why}");
-        report.add(&format!("## 5a. The warm start's policy: not made\n\n{why}.\n"));
-        return Ok(None);
+        return Ok(policy);
     }
     std::fs::create_dir_all(&cache).with_context(|| format!("creating the cache {}", cache.display()))?;
+    remove_stopped_makings(&cache, &name);
     let making = cache.join(format!("{name}.making-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&making);
     make_policy_step(opts, layout, (&making, &policy), report)?;
@@ -562,7 +540,24 @@ fn cached_policy(opts: &PipelineOptions, layout: &Layout, report: &mut Report) -
         // Another run made it first.
         let _ = std::fs::remove_dir_all(&making);
     }
-    Ok(Some(policy))
+    Ok(policy)
+}
+
+/// Removes the `<name>.making-<pid>` folders in `cache` whose process is
+/// gone: makings that were stopped (a making still running is left to end).
+fn remove_stopped_makings(cache: &Path, name: &str) {
+    let prefix = format!("{name}.making-");
+    // Without /proc, every process may still be alive.
+    let gone = |pid: u32| Path::new("/proc/self").exists() && !Path::new(&format!("/proc/{pid}")).exists();
+    for entry in std::fs::read_dir(cache).into_iter().flatten().flatten() {
+        let file_name = entry.file_name();
+        let pid =
+            file_name.to_str().and_then(|n| n.strip_prefix(&prefix)).and_then(|p| p.parse::<u32>().ok());
+        if pid.is_some_and(gone) {
+            tracing::info!(folder = %entry.path().display(), "removing a stopped making of the policy");
+            let _ = std::fs::remove_dir_all(entry.path());
+        }
+    }
 }
 
 /// Step 5a: the target-conditioned policy made in `policy`, in stage 1's
@@ -912,12 +907,19 @@ mod tests {
     }
 
     #[test]
-    fn free_memory_is_read_from_meminfo() {
-        let meminfo =
-            "MemTotal:       24000000 kB\nMemFree:         1000000 kB\nMemAvailable:   12000000 kB\n";
-        assert_eq!(memory_available(meminfo), Some(12_000_000 * 1024));
-        assert_eq!(memory_available("MemTotal: 1 kB\n"), None);
-        assert!(memory_available(meminfo).unwrap() > POLICY_MEMORY_BYTES);
+    fn a_stopped_making_of_the_policy_is_removed_and_a_running_one_kept() {
+        let cache = tempfile::tempdir().unwrap();
+        let name = "policy-a-b-bank4-seed1-epochs1";
+        // pid_max is at most 2²² on Linux: no process has this pid.
+        let stopped = cache.path().join(format!("{name}.making-4294967"));
+        let running = cache.path().join(format!("{name}.making-{}", std::process::id()));
+        let other = cache.path().join("policy-c-d-bank4-seed1-epochs1.making-4294967");
+        for dir in [&stopped, &running, &other] {
+            std::fs::create_dir_all(dir).unwrap();
+        }
+        remove_stopped_makings(cache.path(), name);
+        assert!(!stopped.exists() && running.exists(), "the stopped one goes, the running one stays");
+        assert!(other.exists(), "another policy's makings are its own run's to clear");
     }
 
     #[test]
