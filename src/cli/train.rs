@@ -157,20 +157,25 @@ impl From<TrainArgs> for commands::TrainOptions {
 
 #[derive(Args)]
 pub struct CompareArgs {
+    /// The micrograph the runs were trained on.
     #[arg(long)]
     target: PathBuf,
+    /// Run folders of `train`, in order (stage 1, stage 2, …).
     #[arg(long, num_args = 1.., required = true)]
     runs: Vec<PathBuf>,
+    /// Folder for the figures, the baselines' renders and compare.json.
     #[arg(long)]
     out: PathBuf,
     /// Renders for each baseline, random search and CMA-ES, in the last
     /// run's scene (0: none).
     #[arg(long, alias = "random-budget", default_value_t = 0)]
     baseline_budget: usize,
+    /// Seed of the baselines.
     #[arg(long, default_value_t = 0)]
     seed: u64,
     #[command(flatten)]
     backend: BackendArgs,
+    /// Blender workers rendering the baselines in parallel.
     #[arg(long, default_value_t = 1)]
     workers: usize,
 }
@@ -192,6 +197,7 @@ impl From<CompareArgs> for commands::CompareOptions {
 
 #[derive(Args)]
 pub struct RunArgs {
+    /// Folder for every step's files and report.md.
     #[arg(long, default_value = "runs/default")]
     out: PathBuf,
     #[command(flatten)]
@@ -205,8 +211,10 @@ pub struct RunArgs {
     /// method's parameter errors.
     #[arg(long, conflicts_with = "target")]
     target_params: Option<PathBuf>,
+    /// Stage 1's renders, in the idealised scene (the warm start's 32 among them).
     #[arg(long, default_value_t = PipelineOptions::default().steps_stage1)]
     steps_stage1: u64,
+    /// Stage 2's renders, in the calibrated scene.
     #[arg(long, default_value_t = PipelineOptions::default().steps_stage2)]
     steps_stage2: u64,
     /// Adam's rate at stage 2's start, annealed to 0 over it (default 3e-3; with --paper-stages 1e-4 throughout).
@@ -224,6 +232,7 @@ pub struct RunArgs {
     /// Start stage 1 cold, at the scene's defaults, without the warm start (as --paper-stages does).
     #[arg(long)]
     no_policy: bool,
+    /// Blender workers = parallel environments (and the baselines' renderers).
     #[arg(long, default_value_t = PipelineOptions::default().workers)]
     workers: usize,
     /// Training render size WxH (0x0: the scene's own).
