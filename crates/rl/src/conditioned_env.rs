@@ -253,7 +253,7 @@ impl DemonstrationSplit {
     /// The agent's observation in demonstration `pair` (as the environment gives it).
     pub(crate) fn observation(&self, pair: Pair) -> Vec<f32> {
         let (from, to) = (&self.points[pair.from as usize], &self.points[pair.to as usize]);
-        from.features.iter().zip(&to.features).map(|(r, t)| r - t).chain(from.x.iter().copied()).collect()
+        observation_of(&from.features, &to.features, &from.x)
     }
 
     /// The action that answers it: one step of `step_size` towards the target, each component clipped to ±1.
@@ -275,8 +275,10 @@ const MAX_DEMONSTRATIONS: usize = 1 << 20;
 
 /// The agent's observation: the features of its render minus the target's,
 /// then its normalised parameters.
-fn observation_of(features: &[f64], target: &[f64], x: &[f64]) -> Vec<f32> {
-    features.iter().zip(target).map(|(r, t)| (r - t) as f32).chain(x.iter().map(|&x| x as f32)).collect()
+/// (In f64 or, for the bank's demonstration points, f32.)
+fn observation_of<T: Copy + Into<f64>>(features: &[T], target: &[T], x: &[T]) -> Vec<f32> {
+    let difference = features.iter().zip(target).map(|(&r, &t)| (r.into() - t.into()) as f32);
+    difference.chain(x.iter().map(|&x| x.into() as f32)).collect()
 }
 
 /// One sub-environment's episode.

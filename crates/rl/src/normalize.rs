@@ -2,6 +2,12 @@
 //! Chan et al.'s parallel update of mean and variance, clipped at ±10 σ.
 
 use serde::{Deserialize, Serialize};
+use tch::Tensor;
+
+/// Added to a variance before its root, so a constant dimension divides by 1e-4, not 0.
+const VAR_EPS: f64 = 1e-8;
+/// Normalised observations are clipped to ±this many standard deviations.
+const CLIP: f64 = 10.0;
 
 /// Per-dimension mean and variance of the observations seen so far.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -46,9 +52,31 @@ impl RunningNorm {
         obs.iter()
             .enumerate()
             .map(|(i, &o)| {
-                (((o as f64 - self.mean[i]) / (self.var[i] + 1e-8).sqrt()).clamp(-10.0, 10.0)) as f32
+                (((o as f64 - self.mean[i]) / (self.var[i] + VAR_EPS).sqrt()).clamp(-CLIP, CLIP)) as f32
             })
             .collect()
+    }
+
+    /// The same normalisation for rows of observations already in a tensor
+    /// (behaviour cloning builds its minibatches there).
+    pub(crate) fn on_rows(&self) -> RowNorm {
+        let f32s = |v: Vec<f64>| Tensor::from_slice(&v.into_iter().map(|v| v as f32).collect::<Vec<f32>>());
+        RowNorm {
+            mean: f32s(self.mean.clone()),
+            std: f32s(self.var.iter().map(|v| (v + VAR_EPS).sqrt()).collect()),
+        }
+    }
+}
+
+/// [`RunningNorm::apply`] on a tensor of rows, its statistics frozen.
+pub(crate) struct RowNorm {
+    mean: Tensor,
+    std: Tensor,
+}
+
+impl RowNorm {
+    pub(crate) fn apply(&self, rows: &Tensor) -> Tensor {
+        ((rows - &self.mean) / &self.std).clamp(-CLIP, CLIP)
     }
 }
 

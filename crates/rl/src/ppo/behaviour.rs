@@ -12,6 +12,7 @@ use tch::nn::{self, OptimizerConfig};
 use tch::{Kind, Tensor};
 
 use super::Ppo;
+use crate::normalize::RowNorm;
 use crate::{CloneStats, DemonstrationSplit, Pair, RlError};
 
 /// How a fit goes.
@@ -51,8 +52,8 @@ struct Rows {
     /// One row of normalised parameters per point.
     x: Tensor,
     step_size: f64,
-    /// The running norm's mean and std, once it has taken the demonstrations in.
-    norm: Option<(Tensor, Tensor)>,
+    /// The running norm, once it has taken the demonstrations in.
+    norm: Option<RowNorm>,
 }
 
 impl Rows {
@@ -70,12 +71,14 @@ impl Rows {
     fn normalized(&self, pairs: &[Pair]) -> (Tensor, Tensor) {
         let (obs, actions) = self.of(pairs);
         match &self.norm {
-            Some((mean, std)) => (((obs - mean) / std).clamp(-10.0, 10.0), actions),
+            Some(norm) => (norm.apply(&obs), actions),
             None => (obs, actions),
         }
     }
 
-    /// The observations and the actions of `pairs`, unnormalised.
+    /// The observations and the actions of `pairs`, unnormalised: the
+    /// environment's observation (`conditioned_env::observation_of`) and
+    /// `DemonstrationSplit::action`, a minibatch at once.
     fn of(&self, pairs: &[Pair]) -> (Tensor, Tensor) {
         let from = Tensor::from_slice(&pairs.iter().map(|p| i64::from(p.from)).collect::<Vec<_>>());
         let to = Tensor::from_slice(&pairs.iter().map(|p| i64::from(p.to)).collect::<Vec<_>>());
@@ -103,9 +106,7 @@ impl Ppo {
                 let var = Vec::<f64>::try_from(obs.var_dim(0, false, false)).expect("f64 tensor");
                 norm.update_moments(&mean, &var, chunk.len() as f64);
             }
-            let std: Vec<f32> = norm.var.iter().map(|v| (v + 1e-8).sqrt() as f32).collect();
-            let mean: Vec<f32> = norm.mean.iter().map(|&m| m as f32).collect();
-            rows.norm = Some((Tensor::from_slice(&mean), Tensor::from_slice(&std)));
+            rows.norm = Some(norm.on_rows());
         }
         let mut stats = CloneStats {
             demonstrations: demos.train.len(),
