@@ -8,161 +8,24 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use serde::Serialize;
 
 use super::align::{align, AlignOptions, AlignReport};
 use super::compare::{compare, CompareOptions, Comparison};
 use super::generate::{generate, GenerateOptions};
-use super::train::{train, TrainOptions, TrainSummary};
+use super::train::{train, TrainOptions};
 use super::twin::scene_at_size;
-use crate::align::Method;
 use crate::geometry::{SynthOptions, TgvParams};
 use crate::reconstruct::ReconstructOptions;
-use crate::rl::run::{Conditioning, RunDir};
 use crate::rl::{LrSchedule, PpoConfig, RewardScale};
 use crate::twin::{self, Physical, RenderJob, Renderer, RendererOptions, Timeouts};
 
-/// Renders the warm start's policy rolls on the target in stage 1's scene
-/// (the conditioned bench's budget, where it matched CMA-ES at 500).
-pub const WARM_START_RENDERS: u64 = 32;
-
-/// Where stage 1 starts.
-#[derive(Debug, Clone, PartialEq)]
-pub enum WarmStart {
-    /// At the scene's defaults (the paper's; `run --no-policy`).
-    Cold,
-    /// At the best of [`WARM_START_RENDERS`] rolls of the target-conditioned
-    /// policy in this folder, made there first if it has none (`run --policy DIR`).
-    Policy(PathBuf),
-    /// The same, from the policy kept in the cache for stage 1's scene and
-    /// mesh, made there on first use (`run`'s default).
-    Cached,
-}
-
-/// `tgv-twin run`'s options.
-#[derive(Debug, Clone)]
-pub struct PipelineOptions {
-    pub out: PathBuf,
-    pub blender: Option<PathBuf>,
-    /// Where and on what the workers render (default: local, the scene's device).
-    pub backend: crate::twin::Backend,
-    /// Your own target micrograph; without it the target is rendered from
-    /// the calibrated scene at `target_params`.
-    pub target: Option<PathBuf>,
-    /// The target's hidden parameters (default: scenes/demo_target_params.json).
-    pub target_params: Option<PathBuf>,
-    pub steps_stage1: u64,
-    pub steps_stage2: u64,
-    /// Adam's learning rate at stage 2's start (the paper's: 1e-4).
-    pub lr_stage2: f64,
-    /// Both stages' reward: −KL (the paper's) or −ln KL.
-    pub reward_scale: RewardScale,
-    /// How stage 2's rate changes over the stage (the paper's: constant).
-    pub lr_schedule_stage2: LrSchedule,
-    /// The policy's standard deviation at stage 2's start (None: stage 1's, the paper's).
-    pub std_stage2: Option<f64>,
-    /// Stage 2's episodes start at stage 1's best parameters, the policy's
-    /// mean centred there (false: at the scene's defaults, the paper's).
-    pub stage2_from_best: bool,
-    /// Where stage 1 starts. Warm, it starts at a target-conditioned
-    /// policy's best of [`WARM_START_RENDERS`] renders on the target, with
-    /// `std_stage2`'s width, and trains that many renders fewer.
-    pub warm_start: WarmStart,
-    pub workers: usize,
-    /// Training render size (0×0: the scene's own).
-    pub resolution: (u32, u32),
-    /// Samples per pixel (0: the scene's own).
-    pub samples: u32,
-    /// PPO's rollout length per worker.
-    pub n_steps: usize,
-    /// Images in the generated dataset.
-    pub dataset: usize,
-    /// Renders for each baseline (None: the PPO budget) and for step 8's align (None: `align`'s 1,000).
-    pub baseline_budget: Option<usize>,
-    /// Seed of PPO, of the baselines and of the dataset's jitter.
-    pub seed: u64,
-}
-
-impl PipelineOptions {
-    /// Both stages as the paper has them: the reward −KL; stage 2 from the
-    /// scene's defaults with stage 1's std, Adam's rate 1e-4 throughout.
-    pub fn paper_stages(self) -> Self {
-        Self {
-            reward_scale: RewardScale::Linear,
-            stage2_from_best: false,
-            std_stage2: None,
-            lr_stage2: 1e-4,
-            lr_schedule_stage2: LrSchedule::Constant,
-            warm_start: WarmStart::Cold,
-            ..self
-        }
-    }
-}
-
-impl Default for PipelineOptions {
-    /// `run`'s defaults: minutes on two cores. Stage 1 starts warm, from the
-    /// cached conditioned policy; the reward −ln KL; stage 2 refines stage
-    /// 1's best (narrower, at a rate annealed over the stage) rather than
-    /// resuming from the defaults at a rate that barely moves the policy
-    /// (BENCHMARKS, "The paper's two stages").
-    fn default() -> Self {
-        Self {
-            out: PathBuf::from("runs/default"),
-            blender: None,
-            backend: Default::default(),
-            target: None,
-            target_params: None,
-            steps_stage1: 768,
-            steps_stage2: 512,
-            lr_stage2: 3e-3,
-            reward_scale: RewardScale::Log,
-            lr_schedule_stage2: LrSchedule::Linear,
-            std_stage2: Some(0.1),
-            stage2_from_best: true,
-            warm_start: WarmStart::Cached,
-            workers: 1,
-            resolution: (128, 96),
-            samples: 4,
-            n_steps: super::twin_ppo().n_steps,
-            dataset: 8,
-            baseline_budget: None,
-            seed: 0,
-        }
-    }
-}
-
-#[derive(Debug, Serialize)]
-pub struct PipelineSummary {
-    pub out: PathBuf,
-    pub report: PathBuf,
-    pub kl_stage1: f64,
-    pub kl_stage2: f64,
-    /// (method, best KL) of each baseline at the same render budget.
-    pub kl_baselines: Vec<(String, f64)>,
-    /// `align`'s method (on its default reward) and the KL of its best render.
-    pub kl_align: (String, f64),
-    pub seconds: f64,
-}
-
-impl std::fmt::Display for PipelineSummary {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        writeln!(
-            f,
-            "best KL: stage 1 {:.5}, stage 2 {:.5}{}",
-            self.kl_stage1,
-            self.kl_stage2,
-            self.kl_baselines.iter().map(|(m, k)| format!(", {m} {k:.5}")).collect::<String>()
-        )?;
-        writeln!(
-            f,
-            "align ({}, {} reward): KL {:.5}",
-            self.kl_align.0,
-            super::DEFAULT_REWARD,
-            self.kl_align.1
-        )?;
-        write!(f, "report: {} ({:.0} s)", self.report.display(), self.seconds)
-    }
-}
+mod options;
+mod warm_start;
+use options::check_stages;
+use options::WARM_START_RENDERS;
+pub use options::{PipelineOptions, PipelineSummary, WarmStart};
+use warm_start::{cached_policy, warm_start};
+pub use warm_start::{make_policy, policy_made};
 
 /// `report.md` as it grows: a section per step, with its command.
 struct Report(String);
@@ -243,46 +106,6 @@ pub fn paper_stages(
 /// samples, written under `opts.out`.
 pub fn calibrated_scene(opts: &PipelineOptions) -> Result<PathBuf> {
     Ok(Layout::new(opts, PathBuf::new())?.scene2)
-}
-
-/// Refuses the stages' settings (stage 2's, the warm start's) before stage 1 spends its minutes.
-fn check_stages(opts: &PipelineOptions) -> Result<()> {
-    if let Some(std) = opts.std_stage2.filter(|s| !(s.is_finite() && *s > 0.0)) {
-        bail!("--std-stage2 must be positive (got {std})");
-    }
-    if !(opts.lr_stage2.is_finite() && opts.lr_stage2 > 0.0) {
-        bail!("--lr-stage2 must be positive (got {})", opts.lr_stage2);
-    }
-    if opts.warm_start != WarmStart::Cold && opts.steps_stage1 <= WARM_START_RENDERS {
-        bail!(
-            "the warm start spends {WARM_START_RENDERS} of stage 1's renders: --steps-stage1 must be more (got {}), or start cold with --no-policy",
-            opts.steps_stage1
-        );
-    }
-    let WarmStart::Policy(policy) = &opts.warm_start else { return Ok(()) };
-    let policy = policy.as_path();
-    if policy.exists() && !policy.is_dir() {
-        bail!(
-            "--policy {}: not a folder (a `train --conditioned` run, or a new folder to make one in)",
-            policy.display()
-        );
-    }
-    if policy.join("run.json").exists() {
-        let info = RunDir::at(policy).read_info()?;
-        if info.conditioned.is_none() {
-            bail!(
-                "--policy {}: a run on one target, not a conditioned one (`tgv-twin train --conditioned`); give a new folder and run makes one there",
-                policy.display()
-            );
-        }
-        if !policy_made(policy) {
-            bail!(
-                "--policy {}: its making stopped before its first checkpoint; remove the folder and run again to make it anew",
-                policy.display()
-            );
-        }
-    }
-    Ok(())
 }
 
 pub fn run_pipeline(opts: &PipelineOptions) -> Result<PipelineSummary> {
@@ -384,7 +207,8 @@ fn render_target(
     Ok((rendered.path, params, truth))
 }
 
-/// Steps 5–6: the ideal pitch, then the calibrated pitch with transfer;
+/// Steps 5–6: the ideal pitch, then the calibrated pitch with transfer
+/// ([`train_stage2`]);
 /// `stage1_from`: a stage 1 trained before on the same target, copied
 /// rather than trained again.
 fn train_stages(
@@ -457,6 +281,19 @@ fn train_stages(
         }
     }
     report.add("![stage 1 reward](stage1/reward.png)");
+    train_stage2(opts, layout, target, report, base)
+}
+
+/// Step 6: stage 1's run resumed in the calibrated scene (its weights and
+/// Adam's state), from a copy, so that both stages' folders stay.
+fn train_stage2(
+    opts: &PipelineOptions,
+    layout: &Layout,
+    target: &Path,
+    report: &mut Report,
+    base: TrainOptions,
+) -> Result<()> {
+    let (stage1, stage2) = (&layout.stage1, &layout.stage2);
     let start_params = opts.stage2_from_best.then(|| stage1.join("best_params.json"));
     report.step(
         "6. Stage 2: recalibrated pitch, stage-1 weights and Adam state, annealed learning rate",
@@ -493,144 +330,6 @@ fn train_stages(
     Ok(())
 }
 
-/// The cache's folder: `$TGV_TWIN_CACHE`, else `$XDG_CACHE_HOME/tgv-twin`,
-/// else `~/.cache/tgv-twin`.
-fn cache_dir() -> Result<PathBuf> {
-    let var = |name: &str| std::env::var_os(name).filter(|v| !v.is_empty()).map(PathBuf::from);
-    var("TGV_TWIN_CACHE")
-        .or_else(|| var("XDG_CACHE_HOME").map(|c| c.join("tgv-twin")))
-        .or_else(|| var("HOME").map(|h| h.join(".cache").join("tgv-twin")))
-        .context("no cache folder for the warm start's policy: set TGV_TWIN_CACHE, or give --policy DIR or --no-policy")
-}
-
-/// The name of the cached policy for a stage-1 scene and mesh (their
-/// SHA-256s) and a bank: another scene, size, samples, mesh or bank, another policy.
-fn cached_policy_name(scene_sha: &str, mesh_sha: &str, c: &Conditioning) -> String {
-    format!(
-        "policy-{}-{}-bank{}-seed{}-epochs{}",
-        &scene_sha[..12],
-        &mesh_sha[..12],
-        c.bank,
-        c.bank_seed,
-        c.clone_epochs
-    )
-}
-
-/// `run`'s warm-start policy for stage 1's scene and mesh, from the cache,
-/// made there first if it has none. It is made beside its name and moved
-/// there when whole, so a stopped making leaves nothing that looks made and
-/// two runs making it at once both end with one.
-fn cached_policy(opts: &PipelineOptions, layout: &Layout, report: &mut Report) -> Result<PathBuf> {
-    let sha = |p: &Path| crate::rl::run::sha256_file(p).with_context(|| format!("reading {}", p.display()));
-    let name = cached_policy_name(&sha(&layout.scene1)?, &sha(&layout.mesh)?, &Conditioning::default());
-    let cache = cache_dir()?;
-    let policy = cache.join(&name);
-    if policy_made(&policy) {
-        return Ok(policy);
-    }
-    std::fs::create_dir_all(&cache).with_context(|| format!("creating the cache {}", cache.display()))?;
-    remove_stopped_makings(&cache, &name);
-    let making = cache.join(format!("{name}.making-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&making);
-    make_policy_step(opts, layout, (&making, &policy), report)?;
-    if let Err(e) = std::fs::rename(&making, &policy) {
-        if !policy_made(&policy) {
-            return Err(e).with_context(|| format!("moving {} to {}", making.display(), policy.display()));
-        }
-        // Another run made it first.
-        let _ = std::fs::remove_dir_all(&making);
-    }
-    Ok(policy)
-}
-
-/// Removes the `<name>.making-<pid>` folders in `cache` whose process is
-/// gone: makings that were stopped (a making still running is left to end).
-fn remove_stopped_makings(cache: &Path, name: &str) {
-    let prefix = format!("{name}.making-");
-    // Without /proc, every process may still be alive.
-    let gone = |pid: u32| Path::new("/proc/self").exists() && !Path::new(&format!("/proc/{pid}")).exists();
-    for entry in std::fs::read_dir(cache).into_iter().flatten().flatten() {
-        let file_name = entry.file_name();
-        let pid =
-            file_name.to_str().and_then(|n| n.strip_prefix(&prefix)).and_then(|p| p.parse::<u32>().ok());
-        if pid.is_some_and(gone) {
-            tracing::info!(folder = %entry.path().display(), "removing a stopped making of the policy");
-            let _ = std::fs::remove_dir_all(entry.path());
-        }
-    }
-}
-
-/// Step 5a: the target-conditioned policy made in `policy`, in stage 1's
-/// scene, reported under the folder it will be moved to.
-fn make_policy_step(
-    opts: &PipelineOptions,
-    layout: &Layout,
-    (policy, moved_to): (&Path, &Path),
-    report: &mut Report,
-) -> Result<()> {
-    let c = Conditioning::default();
-    report.step(
-        "5a. The target-conditioned policy, made once for stage 1's scene (a bank of renders at known parameters, cloned)",
-        &format!(
-            "tgv-twin train --conditioned --bank {} --bank-seed {} --clone-epochs {} --scene {} --mesh {} --out {}",
-            c.bank,
-            c.bank_seed,
-            c.clone_epochs,
-            layout.scene1.display(),
-            layout.mesh.display(),
-            moved_to.display()
-        ),
-    );
-    tracing::info!(policy = %moved_to.display(), "making the conditioned policy once (later runs reuse it)");
-    let made = train_policy(opts, layout, policy, c)?;
-    report.text(made.to_string().replace(&policy.display().to_string(), &moved_to.display().to_string()));
-    Ok(())
-}
-
-/// Step 5's warm start: the target-conditioned policy at `policy` (made
-/// there first, in stage 1's scene, if the folder has no run) rolled for
-/// [`WARM_START_RENDERS`] renders on the target in stage 1's scene. Returns
-/// the best parameters' file, where stage 1 starts.
-fn warm_start(
-    opts: &PipelineOptions,
-    layout: &Layout,
-    target: &Path,
-    policy: &Path,
-    report: &mut Report,
-) -> Result<PathBuf> {
-    if !policy_made(policy) {
-        make_policy_step(opts, layout, (policy, policy), report)?;
-    } else if RunDir::at(policy).read_info()?.stages.first().map(|s| &s.scene_sha256)
-        != Some(&crate::rl::run::sha256_file(&layout.scene1)?)
-    {
-        tracing::warn!(
-            policy = %policy.display(),
-            "the policy was made in another scene than stage 1's: its warm start may be far off"
-        );
-    }
-    let out = opts.out.join("warm_start");
-    report.step(
-        "5b. Warm start: the conditioned policy's best on the target in stage 1's scene",
-        &format!(
-            "tgv-twin align --method policy --policy {} --reward histogram --budget {WARM_START_RENDERS} --scene {} --mesh {} --target {} --seed {} --out {}",
-            policy.display(),
-            layout.scene1.display(),
-            layout.mesh.display(),
-            target.display(),
-            opts.seed,
-            out.display()
-        ),
-    );
-    let aligned = align(&AlignOptions {
-        method: Method::Policy,
-        reward: crate::align::Reward::Histogram,
-        policy: Some(policy.to_owned()),
-        ..align_options(opts, layout, (&layout.scene1, target), &out, WARM_START_RENDERS as usize)
-    })?;
-    report.text(format!("warm start: best KL {:.5} in {} renders", aligned.best_distance, aligned.renders));
-    Ok(out.join("best_params.json"))
-}
-
 /// `align` as the workflow runs it: CMA-ES on the default reward over
 /// `budget` renders of `scene` at its own size, with the run's workers and seed.
 fn align_options(
@@ -650,42 +349,6 @@ fn align_options(
         workers: opts.workers,
         ..AlignOptions::new(target.to_owned(), out.to_owned())
     }
-}
-
-/// A target-conditioned policy made in `policy` on `conditioning`'s bank, in
-/// stage 1's scene at `opts`' size and samples: what `run --policy` makes on
-/// first use (the bench makes its own from another bank seed).
-pub fn make_policy(
-    opts: &PipelineOptions,
-    mesh: &Path,
-    policy: &Path,
-    conditioning: Conditioning,
-) -> Result<TrainSummary> {
-    train_policy(opts, &Layout::new(opts, mesh.to_owned())?, policy, conditioning)
-}
-
-fn train_policy(
-    opts: &PipelineOptions,
-    layout: &Layout,
-    policy: &Path,
-    conditioning: Conditioning,
-) -> Result<TrainSummary> {
-    train(&TrainOptions {
-        blender: Some(layout.blender.clone()),
-        backend: opts.backend.clone(),
-        scene: Some(layout.scene1.clone()),
-        mesh: Some(layout.mesh.clone()),
-        out: Some(policy.to_owned()),
-        workers: Some(opts.workers),
-        reward: Some(crate::align::Reward::Histogram),
-        conditioned: Some(conditioning),
-        ..Default::default()
-    })
-}
-
-/// Whether `policy` holds a conditioned policy made to its end (cloned and saved).
-pub fn policy_made(policy: &Path) -> bool {
-    policy.join("ckpt").join("latest").exists()
 }
 
 /// Step 7: compare the stages, with the baselines at the same render budget.
@@ -892,35 +555,6 @@ fn copy_dir(from: &Path, to: &Path) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn a_cached_policy_is_named_by_its_scene_mesh_and_bank() {
-        let (scene, mesh) = ("a".repeat(64), "b".repeat(64));
-        let c = Conditioning::default();
-        let name = cached_policy_name(&scene, &mesh, &c);
-        assert_eq!(name, "policy-aaaaaaaaaaaa-bbbbbbbbbbbb-bank1024-seed2026-epochs10");
-        let other = |n: String| assert_ne!(n, name);
-        other(cached_policy_name(&"c".repeat(64), &mesh, &c));
-        other(cached_policy_name(&scene, &"c".repeat(64), &c));
-        other(cached_policy_name(&scene, &mesh, &Conditioning { bank: 512, ..c }));
-        other(cached_policy_name(&scene, &mesh, &Conditioning { clone_epochs: 5, ..c }));
-    }
-
-    #[test]
-    fn a_stopped_making_of_the_policy_is_removed_and_a_running_one_kept() {
-        let cache = tempfile::tempdir().unwrap();
-        let name = "policy-a-b-bank4-seed1-epochs1";
-        // pid_max is at most 2²² on Linux: no process has this pid.
-        let stopped = cache.path().join(format!("{name}.making-4294967"));
-        let running = cache.path().join(format!("{name}.making-{}", std::process::id()));
-        let other = cache.path().join("policy-c-d-bank4-seed1-epochs1.making-4294967");
-        for dir in [&stopped, &running, &other] {
-            std::fs::create_dir_all(dir).unwrap();
-        }
-        remove_stopped_makings(cache.path(), name);
-        assert!(!stopped.exists() && running.exists(), "the stopped one goes, the running one stays");
-        assert!(other.exists(), "another policy's makings are its own run's to clear");
-    }
 
     #[test]
     fn run_starts_warm_and_the_papers_stages_cold() {
