@@ -1,5 +1,6 @@
 """tgv_twin for Python: the metrology on numpy arrays (run by scripts/test in .venv-py)."""
 
+import sys
 import threading
 import time
 import warnings
@@ -97,19 +98,24 @@ def test_every_via_of_an_array_is_measured():
 
 def test_the_gil_is_released_while_a_cloud_is_measured(cloud):
     done = threading.Event()
+    calls = []
 
     def measure():
-        tgv_twin.reconstruct(cloud, skip_model1=True, bootstrap=0)
+        for _ in range(3):
+            t0 = time.perf_counter()
+            tgv_twin.reconstruct(cloud, skip_model1=True, bootstrap=0)
+            calls.append(time.perf_counter() - t0)
         done.set()
 
     worker = threading.Thread(target=measure)
-    start = time.perf_counter()
     worker.start()
     last, longest, spins = time.perf_counter(), 0.0, 0
     while not done.is_set():
         now = time.perf_counter()
         longest, last, spins = max(longest, now - last), now, spins + 1
     worker.join()
-    took = time.perf_counter() - start
-    # Held, the GIL would stop this loop for the whole measurement.
-    assert took > 0.1 and longest < took / 2, (took, longest, spins)
+    shortest = min(calls)
+    # Held, the GIL would stop this loop for a whole measurement. Each one
+    # must outlast Python's switch interval for that to show, on any machine.
+    assert shortest > 4 * sys.getswitchinterval(), calls
+    assert longest < shortest / 2, (calls, longest, spins)
