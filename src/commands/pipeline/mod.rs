@@ -21,8 +21,7 @@ use crate::twin::{self, Physical, RenderJob, Renderer, RendererOptions, Timeouts
 
 mod options;
 mod warm_start;
-use options::check_stages;
-use options::WARM_START_RENDERS;
+use options::{check_stages, WARM_START_RENDERS};
 pub use options::{PipelineOptions, PipelineSummary, WarmStart};
 use warm_start::{cached_policy, warm_start};
 pub use warm_start::{make_policy, policy_made};
