@@ -51,7 +51,9 @@ use workers::bench_workers;
 
 /// Measures the figures of BENCHMARKS.md and prints them with the machine.
 ///
-/// Build with --release first (scripts/bench does). Example: tgv-bench --only geometry --repeats 5
+/// Build with --release first (scripts/bench does).
+///
+/// Example: tgv-bench --only geometry --repeats 5
 #[derive(Parser)]
 #[command(name = "tgv-bench", version)]
 struct Args {
@@ -96,6 +98,10 @@ struct Args {
     #[arg(long, default_value_t = paper_workflow::TARGETS,
           value_parser = clap::value_parser!(u64).range(1..).map(|n| n as usize))]
     paper_targets: usize,
+    /// The paper-workflow section's settings, comma-separated: paper, cold, run (default: all).
+    #[cfg(feature = "rl")]
+    #[arg(long, value_delimiter = ',', value_parser = PossibleValuesParser::new(paper_workflow::SETTING_NAMES))]
+    paper_settings: Vec<String>,
     /// Clouds per condition of the coverage section.
     #[arg(long, default_value_t = coverage::CLOUDS,
           value_parser = clap::value_parser!(u64).range(1..).map(|n| n as usize))]
@@ -139,6 +145,8 @@ impl From<Args> for BenchOptions {
             predict_budget: a.predict_budget,
             #[cfg(feature = "rl")]
             paper_targets: a.paper_targets,
+            #[cfg(feature = "rl")]
+            paper_settings: a.paper_settings,
             coverage_clouds: a.coverage_clouds,
         }
     }
@@ -438,6 +446,9 @@ pub struct BenchOptions {
     /// Drawn targets of the paper-workflow section.
     #[cfg(feature = "rl")]
     pub paper_targets: usize,
+    /// Its settings (all when empty).
+    #[cfg(feature = "rl")]
+    pub paper_settings: Vec<String>,
     /// Clouds per condition of the coverage section.
     pub coverage_clouds: usize,
 }
@@ -480,7 +491,7 @@ fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
             #[cfg(feature = "rl")]
             Section::Transfer => bench_transfer(b, dir)?,
             #[cfg(feature = "rl")]
-            Section::PaperWorkflow => bench_paper_workflow(b, dir, opts.paper_targets)?,
+            Section::PaperWorkflow => bench_paper_workflow(b, dir, opts.paper_targets, &opts.paper_settings)?,
             #[cfg(not(feature = "rl"))]
             Section::Training
             | Section::Alignment

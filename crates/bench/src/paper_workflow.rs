@@ -36,6 +36,9 @@ const OF_SIX: usize = 5;
 /// A setting: the name the log keeps, and how it departs from `run`'s defaults.
 type Setting = (&'static str, fn(&mut PipelineOptions));
 
+/// `--paper-settings`' names of [`SETTINGS`], in their order.
+pub const SETTING_NAMES: [&str; 3] = ["paper", "cold", "run"];
+
 /// The settings compared. (Measured on the first two targets and dropped, their
 /// lines kept in the log: stage 2 from stage 1's best at stage 1's std and
 /// lr 1e-4, with and without the log reward; from there with std 0.1 at lr
@@ -101,8 +104,14 @@ struct Outcome {
     seconds: f64,
 }
 
-/// The section over the first `targets` drawn targets and the demo target.
-pub fn bench_paper_workflow(blender: &Path, dir: &Path, targets: usize) -> Result<Vec<Figure>> {
+/// The section over the first `targets` drawn targets and the demo target,
+/// for the settings named (of [`SETTING_NAMES`]; all when empty).
+pub fn bench_paper_workflow(
+    blender: &Path,
+    dir: &Path,
+    targets: usize,
+    settings: &[String],
+) -> Result<Vec<Figure>> {
     let (dir, mesh) = section_dir(dir, "paper-workflow")?;
     let base = PipelineOptions { blender: Some(blender.to_owned()), out: dir.clone(), ..Default::default() };
     let scene = calibrated_scene(&base)?;
@@ -124,10 +133,16 @@ pub fn bench_paper_workflow(blender: &Path, dir: &Path, targets: usize) -> Resul
     let figure = dir.join("paper_workflow.png");
     draw(&figure, &done, &truths, &truth_kls)?;
     for ((name, truth), micrograph) in truths.iter().zip(&micrographs) {
-        for (s, (setting, apply)) in SETTINGS.iter().enumerate() {
+        let chosen = SETTINGS
+            .iter()
+            .zip(SETTING_NAMES)
+            .filter(|(_, n)| settings.is_empty() || settings.iter().any(|s| s == n));
+        for ((setting, apply), _) in chosen {
             if done.iter().any(|o| &o.target == name && o.setting == *setting) {
                 continue;
             }
+            // The baselines once per target, with whichever setting runs first.
+            let baselines = !done.iter().any(|o| &o.target == name && !o.baselines.is_empty());
             let mut opts = PipelineOptions { out: dir.join(slug(name)).join(slug(setting)), ..base.clone() };
             apply(&mut opts);
             let stage1_from = trained_stage1(&dir.join(slug(name)), &opts)?;
@@ -135,7 +150,7 @@ pub fn bench_paper_workflow(blender: &Path, dir: &Path, targets: usize) -> Resul
                 &opts,
                 (&mesh, micrograph),
                 (name, truth, &spec),
-                (setting, s == 0),
+                (setting, baselines),
                 stage1_from.as_deref(),
             )?;
             jsonl::append(&log, &outcome)?;
@@ -537,6 +552,9 @@ fn summarize(done: &[Outcome], truths: &[(String, Physical)], truth_kls: &[Truth
         }
         let count = |f: &dyn Fn(&&Outcome) -> bool| of.iter().filter(|o| f(o)).count() as f64;
         let n = of.len();
+        if n == 0 {
+            continue;
+        }
         figures.push(Figure::new(
             leak(format!("paper-workflow, {setting}: targets where stage 2 < stage 1, of {n}")),
             count(&|o| o.stage2.kl < o.stage1.kl),
