@@ -167,10 +167,12 @@ fn the_whole_workflow_at_tiny_sizes() {
         ];
         tiny_run(&blender, out, &flags)
     };
-    // Refused before anything is written: a policy of one target, a file, no renders left for stage 1.
+    // Refused before anything is written: a policy of one target, a file, a folder of other
+    // files, no renders left for stage 1.
     let refusals = [
         ("96", out.join("stage1"), "not a conditioned one"),
         ("96", out.join("target.png"), "not a folder"),
+        ("96", out.join("recon"), "holds files but no run"),
         ("32", policy.clone(), "must be more"),
     ];
     for (steps, p, says) in refusals {

@@ -173,7 +173,15 @@ pub(super) fn check_stages(opts: &PipelineOptions) -> Result<()> {
             policy.display()
         );
     }
-    if policy.join("run.json").exists() {
+    if !policy.join("run.json").exists() {
+        // A folder of other files: making a policy there would mix it among them.
+        if std::fs::read_dir(policy).is_ok_and(|mut entries| entries.next().is_some()) {
+            bail!(
+                "--policy {}: holds files but no run (where a making of the policy stopped, remove the folder); give a `train --conditioned` run, or a new or empty folder to make one in",
+                policy.display()
+            );
+        }
+    } else {
         let info = RunDir::at(policy).read_info()?;
         if info.conditioned.is_none() {
             bail!(
