@@ -64,6 +64,7 @@ pub enum Command {
     /// Dual track: 45 equidistant slices from z = 0 (the top slice is lost to
     /// inclusive-start / exclusive-end slicing), the top ring at z = H superposed
     /// back, then random points uniform by area. Caps are not sampled.
+    ///
     /// Example: tgv-twin synth --seed 7 --noise 0.5 --out cloud.ply
     #[command(allow_negative_numbers = true)]
     Synth(SynthArgs),
@@ -79,45 +80,52 @@ pub enum Command {
     /// vias.csv, vias.json and array_map.png. A cloud it cannot measure (a
     /// coverage gap, another unit, not one via, not a via's shape) is refused
     /// with the reason; gaps interpolated over are flagged.
+    ///
     /// Example: tgv-twin reconstruct cloud.ply --out recon/
     Reconstruct(ReconstructArgs),
     /// Render the digital twin once with real Blender Cycles (headless worker).
     ///
     /// --params is a JSON file of physical values by name ({"sun_energy": 4.2},
     /// others keep the scene's defaults) or an action {"action": [10 values in
-    /// [-1, 1]]}. Example: tgv-twin render --mesh recon/model2.obj --params p.json --out img.png
+    /// [-1, 1]]}.
+    ///
+    /// Example: tgv-twin render --mesh recon/model2.obj --params p.json --out img.png
     Render(RenderArgs),
     /// The 768-bin RGB histogram of an image; with --target, the KL and reward.
     ///
     /// Images may be PNG, JPEG or TIFF of any size and bit depth; they are
-    /// read as 8-bit sRGB RGB. Example: tgv-twin histogram img.png --target
-    /// micrograph.png --plot hist.png
+    /// read as 8-bit sRGB RGB.
+    ///
+    /// Example: tgv-twin histogram img.png --target micrograph.png --plot hist.png
     Histogram(HistogramArgs),
     /// Align the digital twin to a micrograph with PPO (real Blender renders).
     ///
-    /// With nothing else given (tgv-twin train --blender /usr/bin/blender) it
-    /// trains on the embedded default: the shipped scene, the paper's via and
-    /// the demo target, into a new runs/train-N folder.
-    /// New run: tgv-twin train --scene S --mesh M --target micrograph.png
-    /// --steps N --workers K --out runs/NAME (or --target-params p.json: the
-    /// target is rendered from those first).
-    /// Resume / transfer: tgv-twin train --resume runs/NAME --lr 1e-4 --steps 10000
-    /// [--scene calibrated.json]. Writes checkpoints, metrics.jsonl, reward.png,
-    /// best_params.json and best.png into the run folder.
-    /// One policy for many micrographs: tgv-twin train --conditioned --out
-    /// runs/cloned (a bank of 1,024 targets rendered at known parameters and
-    /// the policy cloned from it), then tgv-twin align --method policy --policy
-    /// runs/cloned --reward histogram --budget 32 --target micrograph.png. In
-    /// another scene: tgv-twin train --resume runs/cloned --scene calibrated.json
-    /// --bank 128 --clone-epochs 10 --clone-lr 1e-4 --out runs/cloned-2 (cloned
-    /// again there, warm).
+    /// With nothing else given it trains on the embedded default: the shipped
+    /// scene, the paper's via and the demo target, into a new runs/train-N
+    /// folder. Writes checkpoints, metrics.jsonl, reward.png, best_params.json
+    /// and best.png into the run folder.
+    ///
+    /// The default: tgv-twin train --blender /usr/bin/blender
+    ///
+    /// A new run: tgv-twin train --scene S --mesh M --target micrograph.png --steps N --workers K --out runs/NAME
+    /// (or --target-params p.json: the target is rendered from those first)
+    ///
+    /// Resume or transfer: tgv-twin train --resume runs/NAME --lr 1e-4 --steps 10000 [--scene calibrated.json]
+    ///
+    /// One policy for many micrographs (a bank of 1,024 targets rendered at
+    /// known parameters, the policy cloned from it): tgv-twin train --conditioned --out runs/cloned,
+    /// then tgv-twin align --method policy --policy runs/cloned --reward histogram --budget 32 --target micrograph.png
+    ///
+    /// The same policy cloned again in another scene: tgv-twin train --resume runs/cloned --scene calibrated.json
+    /// --bank 128 --clone-epochs 10 --clone-lr 1e-4 --out runs/cloned-2
     #[command(allow_negative_numbers = true)]
     Train(TrainArgs),
     /// Write the ideal NURBS surface, closed with caps, as a reference mesh
     /// (.obj, .ply, .stl) or as the exact NURBS solid for CAD (.step, .stp).
     ///
     /// Example: tgv-twin template --out template.obj
-    /// Example: tgv-twin template --waist-ratio 0.4 --out via.step
+    ///
+    /// For CAD: tgv-twin template --waist-ratio 0.4 --out via.step
     #[command(allow_negative_numbers = true)]
     Template(TemplateArgs),
     /// Compare runs against the target: KL bar chart (Fig. 5), histogram
@@ -134,8 +142,9 @@ pub enum Command {
     /// defects are drawn as the --spec says. Image i depends only on (spec,
     /// seed, i): --shard K/N renders every N-th image for a Slurm array or a
     /// Kubernetes Indexed Job; existing images are kept, so an interrupted
-    /// run resumes. Example: tgv-twin generate --run runs/stage2 --count 100
-    /// --spec scenes/inspection_dataset.json --resolution 512x384 --out dataset/
+    /// run resumes.
+    ///
+    /// Example: tgv-twin generate --run runs/stage2 --count 100 --spec scenes/inspection_dataset.json --resolution 512x384 --out dataset/
     Generate(GenerateArgs),
     /// Align the twin to a micrograph: the best physical parameters, rendered, and what the view cannot identify.
     ///
@@ -148,6 +157,7 @@ pub enum Command {
     /// With --captures, several micrographs of the same optics (another pitch,
     /// another field, a light set otherwise) are aligned together: each point
     /// is rendered once per capture and the distances add (docs/captures.md).
+    ///
     /// Example: tgv-twin align --target micrograph.png --resolution 128x96 --budget 1000 --out aligned/
     Align(AlignArgs),
     /// Which physical parameters a top view can identify, under each reward.
@@ -161,12 +171,14 @@ pub enum Command {
     /// sensitivity.png. With --captures, the same for a capture set together,
     /// and with --candidates, which extra capture adds the most information
     /// (D-optimal), drawn in captures.png: the micrograph to take next.
+    ///
     /// Example: tgv-twin sensitivity --resolution 128x96 --out sens/
     Sensitivity(SensitivityArgs),
     /// Score aligned parameters in captures they were not aligned in, against each capture's noise floor.
     ///
     /// Each capture is rendered at the parameters and compared with its micrograph; the floor is the
     /// truth at another seed (a synthetic micrograph's `truth`) or a second exposure of a real one.
+    ///
     /// Example: tgv-twin validate --params aligned/best_params.json --captures heldout.json
     Validate(ValidateArgs),
     /// Serve the twin as one Gymnasium environment over JSON lines on stdin/stdout.
@@ -174,7 +186,9 @@ pub enum Command {
     /// For Python: `pip install ./python` gives `tgv_twin_gym.TgvTwinEnv`, a
     /// gymnasium.Env that starts this command (README, "The twin from
     /// Python"). Requests: spaces, reset, step, render, close (see
-    /// docs/rl.md). Example: tgv-twin serve-env --target micrograph.png --reward regions
+    /// docs/rl.md).
+    ///
+    /// Example: tgv-twin serve-env --target micrograph.png --reward regions
     ServeEnv(ServeEnvArgs),
     /// Work on generated datasets: merge the shards of `generate --shard K/N`.
     #[command(subcommand)]
@@ -188,6 +202,7 @@ pub enum Command {
     /// (with random search and CMA-ES) → align → dataset. Defaults fit 2 cores in
     /// minutes; the paper's stages: --paper-stages; its sizes: --steps-stage2 10000
     /// --resolution 0x0 --samples 0 (the scene's own search samples).
+    ///
     /// Example: tgv-twin run --out runs/default
     Run(RunArgs),
 }
