@@ -16,7 +16,7 @@ use tgv_metrology::{io_util, parallel};
 pub use tgv_render as twin;
 pub use tgv_report as report;
 pub use tgv_rl as rl;
-pub use tgv_runtime::{interrupt, progress};
+pub use tgv_runtime::{interrupt, progress, scratch};
 
 pub mod cli;
 pub mod commands;

@@ -202,10 +202,20 @@ async fn a_killed_worker_gives_a_clear_error_and_the_pool_restarts_it() {
     let err = w.render(&slow, Duration::from_secs(2)).await.unwrap_err();
     assert!(matches!(err, WorkerError::Hung { .. }), "{err}");
     assert!(err.to_string().contains("did not answer 'render' within 2.0 s"), "{err}");
+    // Blender's temp folder is in the worker's own, which goes with the killed worker.
+    let temp = w.temp_dir().to_owned();
+    let in_temp = |prefix: &str| {
+        std::fs::read_dir(&temp)
+            .unwrap()
+            .flatten()
+            .any(|e| e.file_name().to_string_lossy().starts_with(prefix))
+    };
+    assert!(in_temp("blender_"), "{}", temp.display());
     drop(w);
     tokio::time::sleep(Duration::from_millis(500)).await;
     let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
     assert!(stat.is_empty() || stat.contains(") Z "), "hung worker {pid} still running: {stat}");
+    assert!(!temp.exists(), "{} left behind by the killed worker", temp.display());
 
     let pool = WorkerPool::start(vec![cmd], PoolOptions { retries: 0, ..Default::default() }).await.unwrap();
     let victim = pool.pids().await[0];

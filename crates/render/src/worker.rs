@@ -14,6 +14,7 @@ use std::time::Duration;
 
 use base64::Engine;
 use serde::{Deserialize, Serialize};
+use tgv_runtime::scratch::Scratch;
 use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
 use tokio::process::{Child, ChildStdin, Command};
 use tokio::sync::mpsc;
@@ -328,6 +329,8 @@ fn worker_argv(mut start: Vec<String>, worker_py: &Path) -> Vec<String> {
 
 pub struct Worker {
     child: Child,
+    /// Its TMPDIR: after `child`, so that the process is killed before its folder goes.
+    scratch: Scratch,
     pid: u32,
     stdin: ChildStdin,
     replies: mpsc::UnboundedReceiver<serde_json::Value>,
@@ -349,8 +352,12 @@ impl Worker {
     /// start it was.
     pub async fn spawn(command: &WorkerCommand, startup: Duration) -> Result<Self, WorkerError> {
         let program = command.argv.first().cloned().unwrap_or_default();
+        let scratch = Scratch::new("tgv-twin-worker")
+            .map_err(|cause| WorkerError::Spawn { command: command.display(), cause })?;
         let mut child = Command::new(&program)
             .args(&command.argv[1..])
+            // Blender's and Python's temp folders in one that goes with the worker, killed or not.
+            .env("TMPDIR", scratch.path())
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
@@ -405,6 +412,7 @@ impl Worker {
         let receive_into = command.receive_into.clone();
         let mut worker = Self {
             child,
+            scratch,
             pid,
             stdin,
             replies,
@@ -454,6 +462,11 @@ impl Worker {
 
     pub fn pid(&self) -> u32 {
         self.pid
+    }
+
+    /// Its TMPDIR, where Blender and its Python keep their temp files; removed with the worker.
+    pub fn temp_dir(&self) -> &Path {
+        self.scratch.path()
     }
 
     fn stderr_tail(&self) -> String {

@@ -66,8 +66,7 @@ pub(super) fn cached_policy(opts: &PipelineOptions, layout: &Layout, report: &mu
 /// gone: makings that were stopped (a making still running is left to end).
 fn remove_stopped_makings(cache: &Path, name: &str) {
     let prefix = format!("{name}.making-");
-    // Without /proc, every process may still be alive.
-    let gone = |pid: u32| Path::new("/proc/self").exists() && !Path::new(&format!("/proc/{pid}")).exists();
+    let gone = crate::scratch::process_gone;
     for entry in std::fs::read_dir(cache).into_iter().flatten().flatten() {
         let file_name = entry.file_name();
         let pid =
