@@ -447,19 +447,7 @@ pub fn reconstruct_with_normals(
     timings.axis_and_inliers = lap();
 
     let mut heights: Vec<f64> = inliers.iter().map(|c| c.h).collect();
-    let too_tall = |height: f64| {
-        ReconstructError::Units(format!(
-            "the via would be {height:.0} µm tall, where glass substrates are at most a few mm thick: is the file \
-             in µm or nm rather than the unit read (--units um, --units nm)?"
-        ))
-    };
-    // Before the Z-lock, whose windows are sized for µm: a cloud in nm is sparse there.
-    let n = heights.len();
-    let q_lo = *heights.select_nth_unstable_by(n / 200, f64::total_cmp).1;
-    let q_hi = *heights.select_nth_unstable_by(n - 1 - n / 200, f64::total_cmp).1;
-    if q_hi - q_lo > MAX_VIA_HEIGHT {
-        return Err(too_tall(q_hi - q_lo));
-    }
+    check_height(&mut heights)?;
     let lock = profile_fit::z_lock(&mut heights, noise_sigma)?;
     if lock.height > MAX_VIA_HEIGHT {
         return Err(too_tall(lock.height));
@@ -530,55 +518,92 @@ pub fn reconstruct_with_normals(
         for flag in &r.flags {
             tracing::warn!("{flag}");
         }
-        let started = Instant::now();
-        let uncertainty = (opts.bootstrap > 1)
-            .then(|| {
-                let fitted = uncertainty::Fitted {
-                    local: &local,
-                    inliers: &inliers,
-                    sigma: noise_sigma,
-                    lock: &lock,
-                    model2_volume: r.model2_cds.volume,
-                    model2: &opts.model2,
-                };
-                let mut replicates = uncertainty::bootstrap(&fitted, opts.bootstrap)?;
-                // Each replicate is read as the via was: a V-shape's waist is its narrow end.
-                replicates.iter_mut().for_each(|c| drop(single_taper(c, noise_sigma)));
-                let ends = uncertainty::EndSensitivity::of(&r.model2);
-                let inputs = uncertainty::BudgetInputs {
-                    area: r.model2.lateral_area(),
-                    lock: &lock,
-                    ends: &ends,
-                    sigma: noise_sigma,
-                    cds: &r.model2_cds,
-                    narrow_waist,
-                    bridge: uncertainty::BridgedGap::of(&r.model2, &bins, &lock, &bridge),
-                    axis: fit.spread,
-                    model2: &r.model2,
-                };
-                Ok::<_, ReconstructError>(uncertainty::summarise(&replicates, &inputs))
-            })
-            .transpose()
-            .map(|u| (u, started.elapsed().as_secs_f64()));
-        (r.uncertainty, r.timings.uncertainty) = uncertainty?;
-        let model1 = model1.map(|h| h.join().expect("Model 1 panicked")).transpose();
-        // Model 1 is the paper's comparison, not what the CDs rest on: where it
-        // cannot be built, Model 2 stands and the report says why Model 1 is missing.
-        match model1 {
-            Ok(Some((model1, seconds))) => {
-                r.model1 = Some(model1);
-                r.timings.model1 = seconds;
-            }
-            Ok(None) => {}
-            Err(e) => {
-                let flag = format!(
-                    "Model 1 (Poisson) is left out: {e}. Model 2 and its CDs do not rest on it (--skip-model1 skips it)"
-                );
-                tracing::warn!("{flag}");
-                r.flags.push(flag);
-            }
+        if opts.bootstrap > 1 {
+            let started = Instant::now();
+            let fitted = uncertainty::Fitted {
+                local: &local,
+                inliers: &inliers,
+                sigma: noise_sigma,
+                lock: &lock,
+                model2_volume: r.model2_cds.volume,
+                model2: &opts.model2,
+            };
+            let bridged = uncertainty::BridgedGap::of(&r.model2, &bins, &lock, &bridge);
+            r.uncertainty =
+                Some(model2_uncertainty(&r, &fitted, opts.bootstrap, (narrow_waist, bridged, fit.spread))?);
+            r.timings.uncertainty = started.elapsed().as_secs_f64();
         }
+        attach_model1(&mut r, model1.map(|h| h.join().expect("Model 1 panicked")).transpose());
         r.timings.total = start.elapsed().as_secs_f64();
         Ok(r)
     })
+}
+
+/// Refuses inliers that span more than a substrate is thick: a cloud in
+/// another unit than the one read. Before the Z-lock, whose windows are sized
+/// for µm (a cloud in nm is sparse there); the lock's height is checked again.
+fn check_height(heights: &mut [f64]) -> Result<(), ReconstructError> {
+    let n = heights.len();
+    let q_lo = *heights.select_nth_unstable_by(n / 200, f64::total_cmp).1;
+    let q_hi = *heights.select_nth_unstable_by(n - 1 - n / 200, f64::total_cmp).1;
+    match q_hi - q_lo {
+        h if h > MAX_VIA_HEIGHT => Err(too_tall(h)),
+        _ => Ok(()),
+    }
+}
+
+fn too_tall(height: f64) -> ReconstructError {
+    ReconstructError::Units(format!(
+        "the via would be {height:.0} µm tall, where glass substrates are at most a few mm thick: is the file \
+         in µm or nm rather than the unit read (--units um, --units nm)?"
+    ))
+}
+
+/// Model 2's uncertainty: a bootstrap of `replicates` over the points, beside
+/// the budget's type-B terms (the waist with a narrower window, the bridged
+/// gap, the axis).
+fn model2_uncertainty(
+    r: &Reconstruction,
+    fitted: &uncertainty::Fitted,
+    replicates: usize,
+    (narrow_waist, bridge, axis): ((f64, f64), uncertainty::BridgedGap, axis::AxisSpread),
+) -> Result<Uncertainty, ReconstructError> {
+    let mut replicates = uncertainty::bootstrap(fitted, replicates)?;
+    // Each replicate is read as the via was: a V-shape's waist is its narrow end.
+    replicates.iter_mut().for_each(|c| drop(single_taper(c, fitted.sigma)));
+    let ends = uncertainty::EndSensitivity::of(&r.model2);
+    let inputs = uncertainty::BudgetInputs {
+        area: r.model2.lateral_area(),
+        lock: fitted.lock,
+        ends: &ends,
+        sigma: fitted.sigma,
+        cds: &r.model2_cds,
+        narrow_waist,
+        bridge,
+        axis,
+        model2: &r.model2,
+    };
+    Ok(uncertainty::summarise(&replicates, &inputs))
+}
+
+/// Model 1 (with its seconds) into `r`. It is the paper's comparison, not what
+/// the CDs rest on: where it cannot be built, Model 2 stands and a flag says why.
+fn attach_model1(
+    r: &mut Reconstruction,
+    model1: Result<Option<((Model1, CriticalDimensions), f64)>, ReconstructError>,
+) {
+    match model1 {
+        Ok(Some((model1, seconds))) => {
+            r.model1 = Some(model1);
+            r.timings.model1 = seconds;
+        }
+        Ok(None) => {}
+        Err(e) => {
+            let flag = format!(
+                "Model 1 (Poisson) is left out: {e}. Model 2 and its CDs do not rest on it (--skip-model1 skips it)"
+            );
+            tracing::warn!("{flag}");
+            r.flags.push(flag);
+        }
+    }
 }
