@@ -586,12 +586,12 @@ fn model2_uncertainty(
     Ok(uncertainty::summarise(&replicates, &inputs))
 }
 
+/// Model 1 and its CDs, with the seconds its fit took.
+type Model1Fit = ((Model1, CriticalDimensions), f64);
+
 /// Model 1 (with its seconds) into `r`. It is the paper's comparison, not what
 /// the CDs rest on: where it cannot be built, Model 2 stands and a flag says why.
-fn attach_model1(
-    r: &mut Reconstruction,
-    model1: Result<Option<((Model1, CriticalDimensions), f64)>, ReconstructError>,
-) {
+fn attach_model1(r: &mut Reconstruction, model1: Result<Option<Model1Fit>, ReconstructError>) {
     match model1 {
         Ok(Some((model1, seconds))) => {
             r.model1 = Some(model1);
