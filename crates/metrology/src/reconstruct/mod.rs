@@ -529,8 +529,12 @@ pub fn reconstruct_with_normals(
                 model2: &opts.model2,
             };
             let bridged = uncertainty::BridgedGap::of(&r.model2, &bins, &lock, &bridge);
-            r.uncertainty =
-                Some(model2_uncertainty(&r, &fitted, opts.bootstrap, (narrow_waist, bridged, fit.spread))?);
+            r.uncertainty = Some(uncertainty::of_model2(
+                &r,
+                &fitted,
+                opts.bootstrap,
+                (narrow_waist, bridged, fit.spread),
+            )?);
             r.timings.uncertainty = started.elapsed().as_secs_f64();
         }
         attach_model1(&mut r, model1.map(|h| h.join().expect("Model 1 panicked")).transpose());
@@ -557,33 +561,6 @@ fn too_tall(height: f64) -> ReconstructError {
         "the via would be {height:.0} µm tall, where glass substrates are at most a few mm thick: is the file \
          in µm or nm rather than the unit read (--units um, --units nm)?"
     ))
-}
-
-/// Model 2's uncertainty: a bootstrap of `replicates` over the points, beside
-/// the budget's type-B terms (the waist with a narrower window, the bridged
-/// gap, the axis).
-fn model2_uncertainty(
-    r: &Reconstruction,
-    fitted: &uncertainty::Fitted,
-    replicates: usize,
-    (narrow_waist, bridge, axis): ((f64, f64), uncertainty::BridgedGap, axis::AxisSpread),
-) -> Result<Uncertainty, ReconstructError> {
-    let mut replicates = uncertainty::bootstrap(fitted, replicates)?;
-    // Each replicate is read as the via was: a V-shape's waist is its narrow end.
-    replicates.iter_mut().for_each(|c| drop(single_taper(c, fitted.sigma)));
-    let ends = uncertainty::EndSensitivity::of(&r.model2);
-    let inputs = uncertainty::BudgetInputs {
-        area: r.model2.lateral_area(),
-        lock: fitted.lock,
-        ends: &ends,
-        sigma: fitted.sigma,
-        cds: &r.model2_cds,
-        narrow_waist,
-        bridge,
-        axis,
-        model2: &r.model2,
-    };
-    Ok(uncertainty::summarise(&replicates, &inputs))
 }
 
 /// Model 1 and its CDs, with the seconds its fit took.

@@ -523,3 +523,30 @@ fn waist_model(cds: &CriticalDimensions, (z_narrow, r_narrow): (f64, f64)) -> Bu
         ),
     }
 }
+
+/// Model 2's uncertainty: a bootstrap of `replicates` over the points, beside
+/// the budget's type-B terms (the waist with a narrower window, the bridged
+/// gap, the axis).
+pub(super) fn of_model2(
+    r: &super::Reconstruction,
+    fitted: &Fitted,
+    replicates: usize,
+    (narrow_waist, bridge, axis): ((f64, f64), BridgedGap, AxisSpread),
+) -> Result<Uncertainty, ReconstructError> {
+    let mut replicates = bootstrap(fitted, replicates)?;
+    // Each replicate is read as the via was: a V-shape's waist is its narrow end.
+    replicates.iter_mut().for_each(|c| drop(super::single_taper(c, fitted.sigma)));
+    let ends = EndSensitivity::of(&r.model2);
+    let inputs = BudgetInputs {
+        area: r.model2.lateral_area(),
+        lock: fitted.lock,
+        ends: &ends,
+        sigma: fitted.sigma,
+        cds: &r.model2_cds,
+        narrow_waist,
+        bridge,
+        axis,
+        model2: &r.model2,
+    };
+    Ok(summarise(&replicates, &inputs))
+}
