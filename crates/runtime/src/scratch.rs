@@ -1,19 +1,73 @@
-//! Scratch folders of a process's own under the system's temp folder.
+//! Folders owned by a process, and scratch folders that outlive none.
 //!
-//! A child given one as its TMPDIR (Blender and its Python put their temp
-//! folders there) leaves nothing behind even when it is killed: the folder
-//! goes when its [`Scratch`] drops, and one whose process was killed before
-//! it could drop is removed by the next process that makes one.
+//! A child given a [`Scratch`] as its TMPDIR (Blender and its Python put their
+//! temp folders there) leaves nothing behind even when it is killed: the
+//! folder goes when its [`Scratch`] drops, and one whose process was killed
+//! before it could drop is removed by the next process that makes one.
+//!
+//! An owned folder's name ends in its [`Owner`], the host and the process id,
+//! so that on a temp folder or a cache shared between hosts (a cluster's home)
+//! a folder is judged by its own host only: a process on another host is
+//! never taken for gone.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
-/// Whether process `pid` has ended. Without /proc every process may still be alive.
-pub fn process_gone(pid: u32) -> bool {
-    Path::new("/proc/self").exists() && !Path::new(&format!("/proc/{pid}")).exists()
+/// The process a folder belongs to: `<host>-<pid>` at the end of its name.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Owner {
+    pub host: String,
+    pub pid: u32,
 }
 
-/// `<temp>/<prefix>-<pid>-<n>`, removed (with everything in it) when dropped.
+impl Owner {
+    /// This process.
+    pub fn this() -> Self {
+        Self { host: host_name(), pid: std::process::id() }
+    }
+
+    /// The owner at the end of `name` after `prefix` (`<prefix><host>-<pid>`).
+    pub fn parse(name: &str, prefix: &str) -> Option<Self> {
+        let (host, pid) = name.strip_prefix(prefix)?.rsplit_once('-')?;
+        Some(Self { host: host.to_owned(), pid: pid.parse().ok()? })
+    }
+
+    /// Whether the owner has ended: on this host and no longer running
+    /// (without /proc, every process may still be alive).
+    pub fn is_gone(&self) -> bool {
+        self.host == host_name()
+            && Path::new("/proc/self").exists()
+            && !Path::new(&format!("/proc/{}", self.pid)).exists()
+    }
+}
+
+impl std::fmt::Display for Owner {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}-{}", self.host, self.pid)
+    }
+}
+
+/// The kernel's host name, else "localhost".
+fn host_name() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .ok()
+        .map(|h| h.trim().to_owned())
+        .filter(|h| !h.is_empty())
+        .unwrap_or_else(|| "localhost".into())
+}
+
+/// Removes the folders in `dir` whose owner, read from the name by `owner_of`, is gone.
+pub fn remove_left_behind(dir: &Path, owner_of: impl Fn(&str) -> Option<Owner>) {
+    for entry in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+        let name = entry.file_name();
+        if name.to_str().and_then(&owner_of).is_some_and(|o| o.is_gone()) {
+            tracing::info!(folder = %entry.path().display(), "removing a folder its process left behind");
+            let _ = std::fs::remove_dir_all(entry.path());
+        }
+    }
+}
+
+/// `<temp>/<prefix>-<n>-<host>-<pid>`, removed (with everything in it) when dropped.
 #[derive(Debug)]
 pub struct Scratch {
     path: PathBuf,
@@ -24,9 +78,14 @@ impl Scratch {
     pub fn new(prefix: &str) -> std::io::Result<Self> {
         static NEXT: AtomicU64 = AtomicU64::new(0);
         let temp = std::env::temp_dir();
-        remove_left_behind(&temp, prefix);
+        let lead = format!("{prefix}-");
+        // `<n>-<owner>`: the counter first, so that the owner ends the name.
+        remove_left_behind(&temp, |name| {
+            let (n, owner) = name.strip_prefix(&lead)?.split_once('-')?;
+            n.parse::<u64>().ok().and(Owner::parse(owner, ""))
+        });
         let n = NEXT.fetch_add(1, Ordering::Relaxed);
-        let path = temp.join(format!("{prefix}-{}-{n}", std::process::id()));
+        let path = temp.join(format!("{prefix}-{n}-{}", Owner::this()));
         std::fs::create_dir_all(&path)?;
         Ok(Self { path })
     }
@@ -42,28 +101,25 @@ impl Drop for Scratch {
     }
 }
 
-/// Removes `<prefix>-<pid>-<n>` folders in `temp` whose process `pid` is gone.
-fn remove_left_behind(temp: &Path, prefix: &str) {
-    let lead = format!("{prefix}-");
-    for entry in std::fs::read_dir(temp).into_iter().flatten().flatten() {
-        let name = entry.file_name();
-        let pid = name
-            .to_str()
-            .and_then(|n| n.strip_prefix(&lead))
-            .and_then(|rest| rest.split_once('-'))
-            .and_then(|(pid, n)| n.parse::<u64>().ok().and(pid.parse::<u32>().ok()));
-        if pid.is_some_and(process_gone) {
-            let _ = std::fs::remove_dir_all(entry.path());
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
-    fn a_scratch_goes_when_dropped_and_a_gone_process_s_at_the_next_start() {
+    fn an_owner_is_read_back_from_a_name_with_dashes_in_its_host() {
+        let o = Owner { host: "node-7.cluster".into(), pid: 4242 };
+        assert_eq!(Owner::parse(&format!("policy.making-{o}"), "policy.making-"), Some(o));
+        assert_eq!(Owner::parse("policy.making-4242", "policy.making-"), None);
+        assert_eq!(Owner::parse("other-node-1", "policy.making-"), None);
+        assert!(!Owner::this().is_gone());
+        // Another host's process is never taken for gone, whatever its pid.
+        assert!(!Owner { host: "not-this-host".into(), pid: 4_194_305 }.is_gone());
+        // Above Linux's largest pid (2^22): gone.
+        assert!(Owner { pid: 4_194_305, ..Owner::this() }.is_gone());
+    }
+
+    #[test]
+    fn a_scratch_goes_when_dropped_and_one_left_by_a_gone_process_at_the_next_start() {
         let prefix = format!("tgv-scratch-test-{}", std::process::id());
         let a = Scratch::new(&prefix).unwrap();
         std::fs::write(a.path().join("f"), b"x").unwrap();
@@ -71,14 +127,16 @@ mod tests {
         drop(a);
         assert!(!kept.exists());
 
-        // A folder left by a process that has ended (pid 2^22 + 1 is above Linux's pid_max)
-        // and one of a live process (this one).
         let temp = std::env::temp_dir();
-        let dead = temp.join(format!("{prefix}-4194305-0"));
+        let gone = Owner { pid: 4_194_305, ..Owner::this() };
+        let dead = temp.join(format!("{prefix}-0-{gone}"));
+        let elsewhere = temp.join(format!("{prefix}-0-{}", Owner { host: "not-this-host".into(), ..gone }));
         std::fs::create_dir_all(dead.join("blender_x")).unwrap();
+        std::fs::create_dir_all(&elsewhere).unwrap();
         let b = Scratch::new(&prefix).unwrap();
         let c = Scratch::new(&prefix).unwrap();
-        assert!(!dead.exists() && b.path().is_dir() && c.path().is_dir());
+        assert!(!dead.exists() && elsewhere.is_dir() && b.path().is_dir() && c.path().is_dir());
         assert_ne!(b.path(), c.path());
+        std::fs::remove_dir_all(elsewhere).unwrap();
     }
 }

@@ -11,6 +11,7 @@ use crate::align::Method;
 use crate::commands::align::{align, AlignOptions};
 use crate::commands::train::{train, TrainOptions, TrainSummary};
 use crate::rl::run::{Conditioning, RunDir};
+use crate::scratch::Owner;
 
 /// The cache's folder: `$TGV_TWIN_CACHE`, else `$XDG_CACHE_HOME/tgv-twin`,
 /// else `~/.cache/tgv-twin`.
@@ -49,7 +50,7 @@ pub(super) fn cached_policy(opts: &PipelineOptions, layout: &Layout, report: &mu
     }
     std::fs::create_dir_all(&cache).with_context(|| format!("creating the cache {}", cache.display()))?;
     remove_stopped_makings(&cache, &name);
-    let making = cache.join(format!("{name}.making-{}", std::process::id()));
+    let making = cache.join(format!("{}{}", making_prefix(&name), Owner::this()));
     let _ = std::fs::remove_dir_all(&making);
     make_policy_step(opts, layout, (&making, &policy), report)?;
     if let Err(e) = std::fs::rename(&making, &policy) {
@@ -62,20 +63,16 @@ pub(super) fn cached_policy(opts: &PipelineOptions, layout: &Layout, report: &mu
     Ok(policy)
 }
 
-/// Removes the `<name>.making-<pid>` folders in `cache` whose process is
-/// gone: makings that were stopped (a making still running is left to end).
+/// A making of the policy `name`: `<name>.making-<host>-<pid>`.
+fn making_prefix(name: &str) -> String {
+    format!("{name}.making-")
+}
+
+/// Removes the makings of `name` in `cache` whose process is gone: makings
+/// that were stopped (one still running, or on another host, is left to end).
 fn remove_stopped_makings(cache: &Path, name: &str) {
-    let prefix = format!("{name}.making-");
-    let gone = crate::scratch::process_gone;
-    for entry in std::fs::read_dir(cache).into_iter().flatten().flatten() {
-        let file_name = entry.file_name();
-        let pid =
-            file_name.to_str().and_then(|n| n.strip_prefix(&prefix)).and_then(|p| p.parse::<u32>().ok());
-        if pid.is_some_and(gone) {
-            tracing::info!(folder = %entry.path().display(), "removing a stopped making of the policy");
-            let _ = std::fs::remove_dir_all(entry.path());
-        }
-    }
+    let prefix = making_prefix(name);
+    crate::scratch::remove_left_behind(cache, |n| Owner::parse(n, &prefix));
 }
 
 /// Step 5a: the target-conditioned policy made in `policy`, in stage 1's
@@ -207,14 +204,18 @@ mod tests {
         let cache = tempfile::tempdir().unwrap();
         let name = "policy-a-b-bank4-seed1-epochs1";
         // pid_max is at most 2²² on Linux: no process has this pid.
-        let stopped = cache.path().join(format!("{name}.making-4294967"));
-        let running = cache.path().join(format!("{name}.making-{}", std::process::id()));
-        let other = cache.path().join("policy-c-d-bank4-seed1-epochs1.making-4294967");
-        for dir in [&stopped, &running, &other] {
+        let gone = Owner { pid: 4_294_967, ..Owner::this() };
+        let stopped = cache.path().join(format!("{name}.making-{gone}"));
+        let running = cache.path().join(format!("{name}.making-{}", Owner::this()));
+        let elsewhere =
+            cache.path().join(format!("{name}.making-{}", Owner { host: "node-2".into(), ..gone }));
+        let other = cache.path().join(format!("policy-c-d-bank4-seed1-epochs1.making-{gone}"));
+        for dir in [&stopped, &running, &elsewhere, &other] {
             std::fs::create_dir_all(dir).unwrap();
         }
         remove_stopped_makings(cache.path(), name);
         assert!(!stopped.exists() && running.exists(), "the stopped one goes, the running one stays");
+        assert!(elsewhere.exists(), "a making on another host is not judged from this one");
         assert!(other.exists(), "another policy's makings are its own run's to clear");
     }
 }
