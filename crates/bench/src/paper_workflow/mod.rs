@@ -426,7 +426,8 @@ fn draw(path: &Path, done: &[Outcome], truths: &[(String, Physical)], truth_kls:
     let names: Vec<String> = truths.iter().map(|(n, _)| n.clone()).collect();
     let of = |setting: &str, t: &str| done.iter().find(|o| o.setting == setting && o.target == t);
     let mut series = Vec::new();
-    for (setting, _) in SETTINGS {
+    // The settings measured so far (`--paper-settings` may leave some out).
+    for (setting, _) in SETTINGS.iter().filter(|(s, _)| done.iter().any(|o| o.setting == *s)) {
         for (stage, pick) in [("stage 1", 1), ("stage 2", 2)] {
             let values = names
                 .iter()
