@@ -26,10 +26,15 @@ impl Owner {
         Self { host: host_name(), pid: std::process::id() }
     }
 
-    /// The owner at the end of `name` after `prefix` (`<prefix><host>-<pid>`).
+    /// The owner at the end of `name` after `prefix` (`<prefix><host>-<pid>`;
+    /// `<prefix><pid>`, as makings were named before they named their host, is this host's).
     pub fn parse(name: &str, prefix: &str) -> Option<Self> {
-        let (host, pid) = name.strip_prefix(prefix)?.rsplit_once('-')?;
-        Some(Self { host: host.to_owned(), pid: pid.parse().ok()? })
+        let owner = name.strip_prefix(prefix)?;
+        let (host, pid) = match owner.rsplit_once('-') {
+            Some((host, pid)) => (host.to_owned(), pid),
+            None => (host_name(), owner),
+        };
+        Some(Self { host, pid: pid.parse().ok()? })
     }
 
     /// Whether the owner has ended: on this host and no longer running
@@ -109,7 +114,13 @@ mod tests {
     fn an_owner_is_read_back_from_a_name_with_dashes_in_its_host() {
         let o = Owner { host: "node-7.cluster".into(), pid: 4242 };
         assert_eq!(Owner::parse(&format!("policy.making-{o}"), "policy.making-"), Some(o));
-        assert_eq!(Owner::parse("policy.making-4242", "policy.making-"), None);
+        let unnamed = Owner::parse("policy.making-4242", "policy.making-");
+        assert_eq!(
+            unnamed,
+            Some(Owner { pid: 4242, ..Owner::this() }),
+            "a name without its host is this host's"
+        );
+        assert_eq!(Owner::parse("policy.making-node-x", "policy.making-"), None);
         assert_eq!(Owner::parse("other-node-1", "policy.making-"), None);
         assert!(!Owner::this().is_gone());
         // Another host's process is never taken for gone, whatever its pid.
