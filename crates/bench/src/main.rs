@@ -18,6 +18,7 @@ mod predict;
 mod recovery;
 #[cfg(feature = "rl")]
 mod sb3;
+mod targets;
 #[cfg(feature = "rl")]
 mod training;
 mod twin;

@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Result};
 use serde::{Deserialize, Serialize};
 
-use super::recovery::draw_targets;
+use super::targets::draw_targets;
 use super::{leak, section_dir, Figure, Target};
 use tgv_twin::align::driver::{search_views, JointSearch};
 use tgv_twin::align::search::View;

@@ -9,9 +9,8 @@
 use std::path::Path;
 
 use anyhow::{bail, Result};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 
+use super::targets::{draw_targets, uninformed_figure};
 use super::{leak, section_dir, Figure, Target};
 use tgv_twin::align::analysis::{analyse_at, RewardAnalysis, STEP};
 use tgv_twin::align::driver::search;
@@ -25,7 +24,6 @@ use tgv_twin::twin::{load_rgb, Histogram, Physical, RenderJob, Renderer, Rendere
 
 /// Targets (by default), their seed, and the search's size and (by default) samples.
 pub const TARGETS: usize = 5;
-const TARGET_DRAW_SEED: u64 = 2026;
 pub const SEARCH_SIZE: (u32, u32) = (128, 96);
 pub const SEARCH_SAMPLES: u32 = 16;
 /// The targets' samples over the search's: 4×, so that their noise is not the search's.
@@ -176,44 +174,6 @@ fn draw_recovery(
     }
     .write_png(path, (1300, 700))?;
     Ok(())
-}
-
-/// The first `count` targets' parameters: uniform in the middle 80 % of each
-/// range (a smaller count draws the same first targets).
-pub(crate) fn draw_targets(spec: &SceneSpec, count: usize) -> Result<Vec<Physical>> {
-    let mut rng = ChaCha8Rng::seed_from_u64(TARGET_DRAW_SEED);
-    (0..count)
-        .map(|_| {
-            let action: Vec<f64> =
-                (0..spec.action_dim()).map(|_| 2.0 * rng.random_range(0.1..0.9) - 1.0).collect();
-            Ok(spec.physical_from_action(&action)?)
-        })
-        .collect()
-}
-
-/// The mean parameter error of guessing the middle of every range, over
-/// `truths`: what an alignment scores that learned nothing from the image
-/// (20 % expected for truths drawn uniformly from the middle 80 %). A search
-/// is worth its renders only below it.
-pub(crate) fn uninformed_error(spec: &SceneSpec, truths: &[Physical]) -> Result<f64> {
-    let mut sum = 0.0;
-    for truth in truths {
-        sum += Recovery::of_middle(spec, truth)?.mean;
-    }
-    Ok(sum / truths.len().max(1) as f64)
-}
-
-/// The figure of [`uninformed_error`] for a section's targets.
-pub(crate) fn uninformed_figure(section: &str, spec: &SceneSpec, truths: &[Physical]) -> Result<Figure> {
-    Ok(Figure::new(
-        leak(format!(
-            "{section}: mean parameter error of the middle of every range (no search), {} targets",
-            truths.len()
-        )),
-        uninformed_error(spec, truths)?,
-        "",
-        Target::None,
-    ))
 }
 
 /// The refinement's stage of the bench: a renderer at the scene's own size
@@ -600,15 +560,5 @@ mod tests {
         let worst = figures.iter().find(|f| f.name == "cma-es: worst error, all parameters").unwrap();
         assert_eq!(worst.value, 0.3);
         assert!(figures.iter().any(|f| f.name.ends_with("identified combinations: none identified")));
-    }
-
-    #[test]
-    fn the_middle_of_every_range_scores_a_fifth_of_the_ranges_on_the_drawn_targets() {
-        let scene = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scenes/tgv_array_8x6_calibrated.json");
-        let spec = SceneSpec::load(&scene).unwrap();
-        assert_eq!(uninformed_error(&spec, &[spec.middle()]).unwrap(), 0.0);
-        // E|u − ½| for u uniform on [0.1, 0.9] is 0.2; 200 targets' mean is within 0.01 of it.
-        let error = uninformed_error(&spec, &draw_targets(&spec, 200).unwrap()).unwrap();
-        assert!((error - 0.2).abs() < 0.01, "{error}");
     }
 }

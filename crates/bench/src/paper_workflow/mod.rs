@@ -15,7 +15,7 @@ use std::time::Instant;
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
 
-use super::recovery::{draw_targets, uninformed_figure};
+use super::targets::{draw_targets, uninformed_figure};
 use super::{jsonl, leak, section_dir, Figure, Target};
 use tgv_twin::align::Recovery;
 use tgv_twin::commands::{
