@@ -381,8 +381,6 @@ impl RunDir {
     }
 }
 
-/// The checkpoint folder that `path` names: a run folder (its latest), a
-/// `ckpt` folder (its latest), or a checkpoint folder itself.
 /// What the run of checkpoint `ckpt` trained on (its `checkpoint.json`).
 pub fn checkpoint_info(ckpt: &Path) -> Result<RunInfo, RlError> {
     let bad = |message: String| RlError::Checkpoint { path: ckpt.to_owned(), message };
@@ -391,6 +389,8 @@ pub fn checkpoint_info(ckpt: &Path) -> Result<RunInfo, RlError> {
     serde_json::from_str(&text).map_err(|e| bad(format!("checkpoint.json: {e}")))
 }
 
+/// The checkpoint folder that `path` names: a run folder (its latest), a
+/// `ckpt` folder (its latest), or a checkpoint folder itself.
 pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf, RlError> {
     let bad = |message: &str| RlError::Checkpoint { path: path.to_owned(), message: message.into() };
     for latest in [path.join("ckpt/latest"), path.join("latest")] {
