@@ -344,6 +344,16 @@ fn behaviour_cloning_alone_fits_the_bank_s_moves_and_its_policy_aligns() {
     // Its bank is of the other scene: the defaults, and why.
     let note = started(&dir.path().join("as-is"))["note"].as_str().unwrap_or_default().to_owned();
     assert!(note.contains("not of this scene"), "{note}");
+    // The run's scene file gone (the folder of the `run` that made a cached policy removed): the
+    // same scene elsewhere is known by its SHA-256, and the policy still starts at its bank.
+    let moved = dir.path().join("moved.json");
+    std::fs::rename(scene, &moved).unwrap();
+    let o = align(moved.to_str().unwrap(), "2", &dir.path().join("moved"));
+    std::fs::rename(&moved, scene).unwrap();
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    assert!(!common::stderr(&o).contains("the policy was trained in"), "{}", common::stderr(&o));
+    let start = started(&dir.path().join("moved"));
+    assert_eq!(start["bank_target"].as_u64(), Some(15), "{start}");
     // --steps 0 is only the cloned policy alone: anywhere else it trains nothing and is refused.
     let bad = dir.path().join("bad");
     for extra in [&["--clone-epochs", "0"][..], &[]] {

@@ -190,4 +190,6 @@ fn the_whole_workflow_at_tiny_sizes() {
     assert!(start.as_object().is_some_and(|p| p.len() == 10), "{start}");
     let report = std::fs::read_to_string(warm.join("report.md")).unwrap();
     assert!(report.contains("5b. Warm start") && report.contains("--method policy"), "{report}");
+    // The report says where the policy started: its bank fits the run's stage-1 scene.
+    assert!(report.contains("; the policy started at its bank's target"), "{report}");
 }

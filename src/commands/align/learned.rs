@@ -111,7 +111,7 @@ pub(super) fn check_policy(
             );
         }
     }
-    if scenes_differ(&info.scene, scene) == Some(true) {
+    if trained_in_another_scene(&info, scene) == Some(true) {
         tracing::warn!(
             "{}: the policy was trained in {}, not in this scene: from the shipped to the \
                  calibrated pitch it aligned as well as a clone made there (docs/notebook, \"Transfer \
@@ -149,6 +149,18 @@ fn scenes_differ(a: &Path, b: &Path) -> Option<bool> {
     Some(content(a)? != content(b)?)
 }
 
+/// Whether `scene` is another scene than the one the run `info` trained in,
+/// render settings and labels aside. Once the run's scene file is gone (the
+/// folder of the `run` that made a cached policy since removed), by the
+/// SHA-256 recorded of it: the same file is the same scene, another unknown.
+fn trained_in_another_scene(info: &crate::rl::run::RunInfo, scene: &Path) -> Option<bool> {
+    if !info.scene.is_file() {
+        let same = crate::rl::run::sha256_file(scene).ok()? == info.scene_sha256;
+        return same.then_some(false);
+    }
+    scenes_differ(&info.scene, scene)
+}
+
 /// The newest checkpoint of `run` and its run's info; refused unless the
 /// run is a conditioned one (the paper's policy knows one target).
 fn policy_run(run: &Path) -> Result<(PathBuf, crate::rl::run::RunInfo)> {
@@ -183,11 +195,14 @@ pub(super) fn nearest_bank_target(
     let c = info.conditioned.expect("policy_run checks it");
     let renders = ckpt.parent().and_then(Path::parent).map(|run| run.join("renders"));
     let (size, samples) = (renderer.size(), renderer.scene().render.samples);
-    let why = if scenes_differ(&info.scene, scene) != Some(false) {
+    // Without samples of its own the bank took its scene's; once that file is
+    // gone, `scene` is the same file (its SHA-256 matched).
+    let trained_in = if info.scene.is_file() { info.scene.as_path() } else { scene };
+    let why = if trained_in_another_scene(info, scene) != Some(false) {
         format!("its bank is of {}, not of this scene", info.scene.display())
     } else if info
         .samples
-        .map_or_else(|| twin::SceneSpec::load(&info.scene).map(|s| s.render.search_samples()), Ok)?
+        .map_or_else(|| twin::SceneSpec::load(trained_in).map(|s| s.render.search_samples()), Ok)?
         != samples
     {
         format!("its bank was rendered at other samples per pixel than this search's {samples}")

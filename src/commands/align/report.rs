@@ -116,11 +116,23 @@ pub struct PolicyStarted {
     pub params: Physical,
 }
 
-#[cfg(feature = "rl")]
 impl PolicyStarted {
     /// At the defaults (their values set once the scene is known).
+    #[cfg(feature = "rl")]
     pub(super) fn at_defaults(note: Option<String>) -> Self {
         Self { bank_target: None, bank_distance: None, note, params: Physical::default() }
+    }
+
+    /// Where the policy started, in one line; `d` names the distance.
+    pub fn describe(&self, d: &str) -> String {
+        match (self.bank_target, self.bank_distance, &self.note) {
+            (Some(i), Some(distance), _) => format!(
+                "the policy started at its bank's target {i}, the nearest to the micrograph ({d} \
+                 {distance:.5} for the bank's render of it)"
+            ),
+            (_, _, Some(note)) => format!("the policy started at the scene's defaults: {note}"),
+            _ => "the policy started at the scene's defaults".to_owned(),
+        }
     }
 }
 
@@ -149,15 +161,7 @@ impl AlignReport {
             )?;
         }
         if let Some(s) = &self.policy_start {
-            match (s.bank_target, s.bank_distance, &s.note) {
-                (Some(i), Some(distance), _) => writeln!(
-                    f,
-                    "the policy started at its bank's target {i}, the nearest to the micrograph ({d} \
-                     {distance:.5} for the bank's render of it)"
-                )?,
-                (_, _, Some(note)) => writeln!(f, "the policy started at the scene's defaults: {note}")?,
-                _ => writeln!(f, "the policy started at the scene's defaults")?,
-            }
+            writeln!(f, "{}", s.describe(&d))?;
         }
         if self.resumed_renders > 0 {
             writeln!(

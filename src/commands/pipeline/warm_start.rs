@@ -142,7 +142,12 @@ pub(super) fn warm_start(
         policy: Some(policy.to_owned()),
         ..align_options(opts, layout, (&layout.scene1, target), &out, WARM_START_RENDERS as usize)
     })?;
-    report.text(format!("warm start: best KL {:.5} in {} renders", aligned.best_distance, aligned.renders));
+    let started =
+        aligned.policy_start.as_ref().map(|s| format!("; {}", s.describe("KL"))).unwrap_or_default();
+    report.text(format!(
+        "warm start: best KL {:.5} in {} renders{started}",
+        aligned.best_distance, aligned.renders
+    ));
     Ok(out.join("best_params.json"))
 }
 
