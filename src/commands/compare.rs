@@ -210,27 +210,52 @@ fn run_baselines(opts: &CompareOptions) -> Result<Vec<SearchResult>> {
     Ok(baselines)
 }
 
+/// A trained run's best (its `best.json` and `best.png`) and its KL to `target`.
+fn run_result(run: &Path, target: &Histogram) -> Result<RunResult> {
+    let best_path = run.join("best.json");
+    let best: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(&best_path)
+            .with_context(|| format!("{}: no best.json: train it first", run.display()))?,
+    )
+    .with_context(|| format!("{}", best_path.display()))?;
+    let image = run.join("best.png");
+    let kl = target.kl_from(&Histogram::of_file(&image)?);
+    Ok(RunResult {
+        run: run.to_owned(),
+        stage: best["stage"].as_str().unwrap_or("").to_string(),
+        kl,
+        params: serde_json::from_value(best["params"].clone()).unwrap_or_default(),
+        image,
+    })
+}
+
+/// `histograms_<run>.png` in `out`: the target's histogram and a run's best's, per channel.
+fn histograms_figure(target: &Histogram, r: &RunResult, out: &Path) -> Result<PathBuf> {
+    let label = run_label(&r.run);
+    let h = Histogram::of_file(&r.image)?;
+    let mut series: Vec<Series> = Vec::new();
+    for (c, name) in ["red", "green", "blue"].iter().enumerate() {
+        let pts = |hist: &Histogram| (0..256).map(|i| (i as f64, hist.0[256 * c + i])).collect();
+        series.push(Series { name: format!("{name}: target"), points: pts(target), mark: Mark::Dots });
+        series.push(Series { name: format!("{name}: {label}"), points: pts(&h), mark: Mark::Line });
+    }
+    let path = out.join(format!("histograms_{label}.png"));
+    LineChart {
+        title: format!("Per-channel histograms, target against {label} (KL {:.4})", r.kl),
+        x_label: "8-bit value".into(),
+        y_label: "fraction of the 3·pixels values".into(),
+        series,
+    }
+    .write_png(&path, (1000, 600))?;
+    Ok(path)
+}
+
+/// `tgv-twin compare`: each run's best against the target beside random
+/// search and CMA-ES at the same budget, with the figures and `compare.json`.
 pub fn compare(opts: &CompareOptions) -> Result<Comparison> {
     let target = Histogram::of_file(&opts.target)?;
     std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
-    let mut runs = Vec::new();
-    for run in &opts.runs {
-        let best_path = run.join("best.json");
-        let best: serde_json::Value = serde_json::from_str(
-            &std::fs::read_to_string(&best_path)
-                .with_context(|| format!("{}: no best.json: train it first", run.display()))?,
-        )
-        .with_context(|| format!("{}", best_path.display()))?;
-        let image = run.join("best.png");
-        let kl = target.kl_from(&Histogram::of_file(&image)?);
-        runs.push(RunResult {
-            run: run.clone(),
-            stage: best["stage"].as_str().unwrap_or("").to_string(),
-            kl,
-            params: serde_json::from_value(best["params"].clone()).unwrap_or_default(),
-            image,
-        });
-    }
+    let runs: Vec<RunResult> = opts.runs.iter().map(|run| run_result(run, &target)).collect::<Result<_>>()?;
     let baselines = if opts.baseline_budget > 0 { run_baselines(opts)? } else { Vec::new() };
     // Fig. 5 compares the paper's KL, whatever the baselines minimised.
     let baseline_kls: Vec<f64> = baselines
@@ -251,23 +276,7 @@ pub fn compare(opts: &CompareOptions) -> Result<Comparison> {
     .write_png(&kl_png, (900, 600))?;
     files.push(kl_png);
     for r in &runs {
-        let h = Histogram::of_file(&r.image)?;
-        let channels = ["red", "green", "blue"];
-        let mut series: Vec<Series> = Vec::new();
-        for (c, name) in channels.iter().enumerate() {
-            let pts = |hist: &Histogram| (0..256).map(|i| (i as f64, hist.0[256 * c + i])).collect();
-            series.push(Series { name: format!("{name}: target"), points: pts(&target), mark: Mark::Dots });
-            series.push(Series { name: format!("{name}: {}", label(r)), points: pts(&h), mark: Mark::Line });
-        }
-        let path = opts.out.join(format!("histograms_{}.png", label(r)));
-        LineChart {
-            title: format!("Per-channel histograms, target against {} (KL {:.4})", label(r), r.kl),
-            x_label: "8-bit value".into(),
-            y_label: "fraction of the 3·pixels values".into(),
-            series,
-        }
-        .write_png(&path, (1000, 600))?;
-        files.push(path);
+        files.push(histograms_figure(&target, r, &opts.out)?);
     }
     let convergence_png = opts.out.join("convergence.png");
     if convergence(opts, &baselines, &convergence_png)? {

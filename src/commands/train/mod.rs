@@ -24,7 +24,7 @@ use crate::rl::twin_env::SharedBest;
 use crate::rl::{
     ConditionedOptions, LrSchedule, Ppo, PpoConfig, RewardScale, RlError, TgvTwinEnv, TwinEnvOptions, VecEnv,
 };
-use crate::twin::{self, RenderJob, Renderer, RendererOptions, SceneSpec, Timeouts, TwinError};
+use crate::twin::{self, Physical, RenderJob, Renderer, RendererOptions, SceneSpec, Timeouts, TwinError};
 
 /// Everything `train` takes; `None` means "from the checkpoint" when
 /// resuming and the embedded default for a new run.
@@ -374,6 +374,34 @@ fn check_options(opts: &TrainOptions) -> Result<()> {
     Ok(())
 }
 
+/// The env of a one-target stage; with a start, the policy's mean there is
+/// moved onto it (the start's render is the episodes' first observation,
+/// which the env keeps).
+fn one_target_env(
+    (renderer, objective): (Renderer, crate::align::Objective),
+    info: &RunInfo,
+    start: Option<&Physical>,
+    spec: &SceneSpec,
+    agent: &mut Ppo,
+) -> Result<TgvTwinEnv> {
+    let env_opts = TwinEnvOptions {
+        n_envs: info.workers,
+        episode_length: info.episode_length,
+        samples: info.samples,
+        render_seed: 0,
+        start: start.cloned(),
+        reward_scale: info.reward_scale,
+    };
+    let mut env = TgvTwinEnv::new(renderer, objective, env_opts);
+    if let Some(p) = start {
+        let first = env.reset(None)?.remove(0);
+        agent.centre_policy_at(&first, &spec.action_from_physical(p)?);
+    }
+    Ok(env)
+}
+
+/// `tgv-twin train`: a stage of PPO, new or resumed from a checkpoint, on
+/// one target or (`--conditioned`) a bank; checkpointed as it goes.
 pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let started = Instant::now();
     check_options(opts)?;
@@ -400,21 +428,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     info.target_sha256 = sha256_file(&info.target)?;
     push_stage(&mut info, &stage, &agent, &renderer, opts)?;
     run.write_info(&info)?;
-    let env_opts = TwinEnvOptions {
-        n_envs: info.workers,
-        episode_length: info.episode_length,
-        samples: info.samples,
-        render_seed: 0,
-        start: start.clone(),
-        reward_scale: info.reward_scale,
-    };
-    let mut env = TgvTwinEnv::new(renderer, objective, env_opts);
-    if let Some(p) = &start {
-        // The start's render is the episodes' first observation (the env
-        // keeps it); the policy's mean there is moved onto the start.
-        let first = env.reset(None)?.remove(0);
-        agent.centre_policy_at(&first, &spec.action_from_physical(p)?);
-    }
+    let mut env = one_target_env((renderer, objective), &info, start.as_ref(), &spec, &mut agent)?;
     let start_steps = agent.total_steps;
     let best = env.best();
     let (result, update_seconds) = learn(

@@ -334,7 +334,9 @@ fn baseline<'a>(done: &'a [Outcome], target: &str, method: &str) -> Option<&'a F
         .map(|(_, f)| f)
 }
 
-fn summarize(done: &[Outcome], truths: &[(String, Physical)], truth_kls: &[TruthKl]) -> Vec<Figure> {
+/// Each drawn target's truth rendered as the searches render and at the
+/// micrograph's samples, beside CMA-ES's best.
+fn truth_figures(done: &[Outcome], truths: &[(String, Physical)], truth_kls: &[TruthKl]) -> Vec<Figure> {
     let mut figures = Vec::new();
     for t in truth_kls.iter().filter(|t| truths.iter().any(|(n, _)| *n == t.target)) {
         let name = &t.target;
@@ -352,6 +354,13 @@ fn summarize(done: &[Outcome], truths: &[(String, Physical)], truth_kls: &[Truth
             ));
         }
     }
+    figures
+}
+
+/// The section's figures: per target and setting, then the counts
+/// and the mean parameter errors against their targets.
+fn summarize(done: &[Outcome], truths: &[(String, Physical)], truth_kls: &[TruthKl]) -> Vec<Figure> {
+    let mut figures = truth_figures(done, truths, truth_kls);
     let in_draw = |o: &&Outcome| truths.iter().any(|(n, _)| *n == o.target);
     for (setting, _) in SETTINGS {
         let of: Vec<&Outcome> = done.iter().filter(|o| o.setting == setting).filter(in_draw).collect();
