@@ -127,6 +127,14 @@ fn align_at_a_tiny_budget_writes_every_file_it_promises() {
             assert!(convergence.len() >= 2 && convergence[0][0] == 1, "{report}");
         }
         assert_eq!(report["search_resolution"], serde_json::json!([64, 48]));
+        // The best rendered at two seeds: their block means differ by the noise, and the
+        // target (a render of the array) has structure of its own.
+        let fit = &report["fit"];
+        assert!(fit["floor_levels"].as_f64().unwrap() > 0.0, "{name}: {fit}");
+        assert!(
+            fit["structure_levels"].as_f64().unwrap() > fit["floor_levels"].as_f64().unwrap(),
+            "{name}: {fit}"
+        );
         // best.png is at the scene's own size.
         assert_eq!(load_rgb(&out.join("best.png")).unwrap().dimensions(), (128, 96));
         assert_eq!(best_params_of(&out).as_object().unwrap().len(), 10);
@@ -438,6 +446,18 @@ fn align_searches_at_the_scenes_search_samples_and_shows_the_best_at_its_samples
     let copy: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&copy).unwrap()).unwrap();
     assert_eq!(copy["render"]["samples"], 2, "{copy}");
     assert!(copy["render"].get("search_samples").is_none(), "{copy}");
+    // A grey image has none of the array's structure: said, not passed off as a fit.
+    let fit = &report["fit"];
+    assert_eq!(fit["explains"], false, "{report}");
+    assert!(fit["structure_levels"].as_f64().unwrap() < 1e-9, "{fit}");
+    let summary = tgv(&args[1..]);
+    assert!(
+        stdout(&summary).contains(
+            "WARNING: the twin does not explain this micrograph (the micrograph shows no structure"
+        ),
+        "{}",
+        stdout(&summary)
+    );
 }
 
 #[test]

@@ -11,6 +11,7 @@
 //!   differences, what a view identifies (and its profiles), and the errors
 //!   against a known truth;
 //! - [`driver`]: the black-box methods (CMA-ES, random search, LM) run for a budget;
+//! - [`fit`]: whether the best render explains the micrograph at all;
 //! - [`captures`]: capture sets, several micrographs of the same optics
 //!   searched together (each point rendered once per capture, [`search::View`]);
 //! - [`design`]: what a capture set identifies, and which capture to add
@@ -23,6 +24,7 @@ pub mod analysis;
 pub mod captures;
 pub mod design;
 pub mod driver;
+pub mod fit;
 pub mod identify;
 pub mod jacobian;
 pub mod journal;
@@ -35,6 +37,7 @@ pub mod search;
 
 pub use captures::{Capture, CaptureError, CaptureSet};
 pub use driver::{BlackBox, JointSearch, Method};
+pub use fit::Fit;
 pub use objective::{score, Objective, ObjectiveError, Reward, Scored};
 pub use recovery::Recovery;
 

@@ -454,7 +454,8 @@ fn coarse(h: &Histogram) -> Histogram {
 }
 
 /// Mean R, G, B (0..1) of each block of the 16 × 12 grid, row by row.
-fn block_means(image: &RgbImage) -> Vec<f64> {
+/// The 16 × 12 grid's mean colours (0..1), block by block, R, G, B.
+pub fn block_means(image: &RgbImage) -> Vec<f64> {
     let (w, h) = dims(image);
     let n = (BLOCKS_X * BLOCKS_Y) as usize;
     let mut sums = vec![[0.0f64; 3]; n];

@@ -84,6 +84,8 @@ pub struct CaptureOutcome {
     /// reward's distance and the paper's KL (None when a stop came first).
     pub full_size_distance: Option<f64>,
     pub full_size_kl: Option<f64>,
+    /// Whether the best render explains the micrograph (None: another aspect ratio).
+    pub fit: Option<crate::align::Fit>,
 }
 
 /// Refuses what cannot be searched, before anything is written.
@@ -240,6 +242,7 @@ fn finish_capture(
     let outcome = CaptureOutcome {
         full_size_distance: full.as_ref().map(|(f, _)| f.distance),
         full_size_kl: full.as_ref().map(|(f, _)| f.kl),
+        fit: full.as_ref().and_then(|(f, _)| f.fit),
         name: capture.name,
         micrograph: capture.micrograph,
         scene: capture.scene,
@@ -344,16 +347,30 @@ impl std::fmt::Display for JointReport {
                  (the same command resumes the search)"
             )?;
         }
-        writeln!(f, "  {:<16} {:>12} {:>14} {:>10}", "capture", "search", "full size", "KL")?;
+        writeln!(
+            f,
+            "  {:<16} {:>12} {:>14} {:>10} {:>9}",
+            "capture", "search", "full size", "KL", "explained"
+        )?;
         let or_dash = |v: Option<f64>| v.map_or("—".to_string(), |v| format!("{v:.5}"));
         for c in &self.captures {
             writeln!(
                 f,
-                "  {:<16} {:>12} {:>14} {:>10}",
+                "  {:<16} {:>12} {:>14} {:>10} {:>9}",
                 c.name,
                 or_dash(c.search_distance),
                 or_dash(c.full_size_distance),
-                or_dash(c.full_size_kl)
+                or_dash(c.full_size_kl),
+                c.fit.map_or("—".to_string(), |fit| format!("{:.2}", fit.explained))
+            )?;
+        }
+        for c in self.captures.iter().filter(|c| c.fit.is_some_and(|fit| !fit.explains)) {
+            writeln!(
+                f,
+                "WARNING: capture {:?}: the twin does not explain its micrograph (under {:.0} % of its structure): \
+                 check that it shows the capture scene's field of view at its exposure",
+                c.name,
+                100.0 * crate::align::Fit::EXPLAINS
             )?;
         }
         let errors = self.recovery.as_ref().map(AgainstTruth::best);

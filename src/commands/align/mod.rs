@@ -158,6 +158,7 @@ pub fn align(opts: &AlignOptions) -> Result<AlignReport> {
         verification: found.verification.clone(),
         full_size_distance: full.as_ref().map(|f| f.distance),
         full_size_kl: full.as_ref().map(|f| f.kl),
+        fit: full.as_ref().and_then(|f| f.fit),
         best_params,
         recovery,
         convergence: found.best_so_far.clone(),
@@ -355,11 +356,13 @@ fn refine_at_full_size(
     Ok((refined, analysis))
 }
 
-/// The best parameters rendered at the scene's own size and samples.
+/// The best parameters rendered at the scene's own size and samples, and
+/// again at another seed: how far apart two renders of one scene are.
 struct FullSize {
     image: PathBuf,
     distance: f64,
     kl: f64,
+    fit: Option<crate::align::Fit>,
 }
 
 /// How a best is rendered at full size and compared with its micrograph.
@@ -394,15 +397,21 @@ impl FullSize {
                 .timeouts(setting.timeouts)
                 .backend(setting.backend.clone()),
         )?;
-        let rendered = renderer.render(vec![RenderJob::new(params.clone(), "best.png", 0)])?.remove(0);
+        let jobs = vec![
+            RenderJob::new(params.clone(), "best.png", 0),
+            RenderJob::new(params.clone(), "best-other-seed.png", 1),
+        ];
+        let mut rendered = renderer.render(jobs)?;
         let image = setting.out.join("best.png");
-        std::fs::copy(&rendered.path, &image).with_context(|| format!("writing {}", image.display()))?;
+        std::fs::copy(&rendered[0].path, &image).with_context(|| format!("writing {}", image.display()))?;
         let objective =
             crate::align::Objective::for_renderer(&renderer, setting.reward, setting.target, None)?;
         let aligned = load_rgb(&image)?;
         let distance = objective.distance(&aligned)?;
-        let kl = Histogram::of_file(setting.target)?.kl_from(&Histogram::of_rgb(&aligned));
-        Ok(Self { image, distance, kl })
+        let micrograph = load_rgb(setting.target)?;
+        let kl = Histogram::of_rgb(&micrograph).kl_from(&Histogram::of_rgb(&aligned));
+        let fit = crate::align::Fit::of(&micrograph, &aligned, &load_rgb(&rendered.remove(1).path)?);
+        Ok(Self { image, distance, kl, fit })
     }
 }
 

@@ -37,6 +37,8 @@ pub struct AlignReport {
     /// None when a stop request came first.
     pub full_size_distance: Option<f64>,
     pub full_size_kl: Option<f64>,
+    /// Whether the best render explains the micrograph (None: another aspect ratio).
+    pub fit: Option<crate::align::Fit>,
     pub best_params: Physical,
     /// With `--target-params`: the errors against the parameters the target was made from.
     pub recovery: Option<AgainstTruth>,
@@ -202,6 +204,9 @@ impl AlignReport {
                 "best at the scene's own size and samples: {} {distance:.5}, KL {kl:.5}",
                 self.reward.distance_name(),
             )?;
+        }
+        if let Some(fit) = &self.fit {
+            writeln!(f, "{}", fit.describe())?;
         }
         Ok(())
     }
