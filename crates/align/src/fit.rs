@@ -17,9 +17,14 @@ use crate::objective::block_means;
 /// How much of the micrograph's structure the best render explains.
 #[derive(Debug, Clone, Copy, Serialize)]
 pub struct Fit {
-    /// 1 − Σ(micrograph − best)² / Σ(micrograph − its mean)² over the block
-    /// means: 1 where the best render reproduces every block, 0 where it does
-    /// no better than one grey, below 0 where its blocks lie elsewhere.
+    /// The share of the micrograph's structure the best reproduces, over
+    /// the block means and beyond the noise: 1 − (misfit² − floor²) /
+    /// (structure² − floor² / 2), the floor being what two renders of one
+    /// scene differ by (2σ² of a block's mean: a perfect fit's misfit where
+    /// the micrograph is as noisy as the renders). 1 where the best reproduces
+    /// every block, 0 where it does no better than one grey, below 0 where its
+    /// blocks lie elsewhere; −∞ (null in JSON) where the micrograph has no
+    /// structure above the noise.
     pub explained: f64,
     /// RMS of the block means' differences, micrograph against best, in 8-bit levels.
     pub misfit_levels: f64,
@@ -34,7 +39,7 @@ pub struct Fit {
 
 impl Fit {
     /// Below this share of its structure explained, the twin does not explain
-    /// the micrograph (measured in docs/commands.md, `align`: 0.89–0.99 where
+    /// the micrograph (measured in docs/commands.md, `align`: 0.82–0.98 where
     /// the micrograph is a render of the scene, below 0 for a scene of the
     /// wrong pitch or an image without the array).
     pub const EXPLAINS: f64 = 0.5;
@@ -57,10 +62,13 @@ impl Fit {
         let mean = t.iter().sum::<f64>() / t.len() as f64;
         let (misfit, floor) = (rms(&t, &b), rms(&b, &o));
         let structure = rms(&t, &vec![mean; t.len()]);
-        let explained = 1.0 - (misfit / structure).powi(2);
+        let beyond_noise = (misfit.powi(2) - floor.powi(2)).max(0.0);
+        let signal = structure.powi(2) - floor.powi(2) / 2.0;
+        // No structure above the noise: nothing to explain (null in JSON).
+        let explained = if signal > 0.0 { 1.0 - beyond_noise / signal } else { f64::NEG_INFINITY };
         let explains = explained >= Self::EXPLAINS && structure >= Self::STRUCTURE_FLOORS * floor;
         Some(Self {
-            explained: if explained.is_finite() { explained } else { f64::NEG_INFINITY },
+            explained,
             misfit_levels: misfit,
             floor_levels: floor,
             structure_levels: structure,
