@@ -13,13 +13,23 @@ fn json(path: &Path) -> serde_json::Value {
         .unwrap()
 }
 
-/// `run` at 48 × 36, 2 samples, rollouts of 32, with `flags` on top.
+/// `run` at 48 × 36, 2 samples, rollouts of 32, with `flags` on top; its
+/// cache `cache/` beside `out`.
 fn tiny_run(blender: &Path, out: &Path, flags: &[&str]) -> std::process::Output {
     let (blender, out) = (blender.to_str().unwrap(), out.to_str().unwrap());
     let mut args = vec!["run", "--blender", blender, "--out", out];
     args.extend(["--resolution", "48x36", "--samples", "2", "--n-steps", "32"]);
     args.extend(flags);
-    tgv(&args)
+    with_cache(&Path::new(out).with_file_name("cache"), &args)
+}
+
+/// tgv-twin with `args`, its cache in `cache`.
+fn with_cache(cache: &Path, args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_tgv-twin"))
+        .env("TGV_TWIN_CACHE", cache)
+        .args(args)
+        .output()
+        .unwrap()
 }
 
 #[test]
@@ -96,6 +106,34 @@ fn the_whole_workflow_at_tiny_sizes() {
         assert!(b["best_kl"].as_f64().unwrap().is_finite(), "{b}");
         assert_eq!(b["best_so_far"].as_array().unwrap().last().unwrap()[0], 16);
     }
+    // Random search's renders were kept: compared again, it takes all 16 from the cache and
+    // ends where it ended; CMA-ES renders afresh.
+    assert_eq!(cmp["cached"]["renders"], 0, "{}", cmp["cached"]);
+    let again = dir.path().join("compare-again");
+    let (stage1, stage2) = (out.join("stage1"), out.join("stage2"));
+    let o = with_cache(
+        &dir.path().join("cache"),
+        &[
+            "compare",
+            "--blender",
+            blender.to_str().unwrap(),
+            "--target",
+            out.join("target.png").to_str().unwrap(),
+            "--runs",
+            stage1.to_str().unwrap(),
+            stage2.to_str().unwrap(),
+            "--baseline-budget",
+            "16",
+            "--out",
+            again.to_str().unwrap(),
+        ],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("random search took 16 of its renders from"));
+    let cmp_again = json(&again.join("compare.json"));
+    assert_eq!(cmp_again["cached"]["renders"], 16);
+    assert_eq!(cmp_again["baselines"][0]["best_params"], cmp["baselines"][0]["best_params"]);
+    assert_eq!(cmp_again["baseline_kls"][0], cmp["baseline_kls"][0]);
 
     // Masks have their images' sizes; the dataset resumes.
     let dataset = out.join("dataset");

@@ -271,6 +271,45 @@ fn the_camera_noise_is_added_to_renders_seeded_by_the_job() {
     assert!(mean.abs() < 0.3 && (sd - 4.0).abs() < 0.4, "noise mean {mean}, sd {sd}");
 }
 
+/// A render cache gives back the image a fresh render gives (the read
+/// noise added on the way out by the job's seed), to every renderer of the
+/// same scene and mesh, and nothing to another mesh.
+#[test]
+fn a_render_cache_gives_the_image_a_fresh_render_gives_and_only_for_its_scene_and_mesh() {
+    let Some(blender) = common::blender() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (scene, mesh) = (ci_scene(d, 64, 48), small_mesh(d));
+    let other_mesh = d.join("other.obj");
+    let profile = tgv_twin::geometry::TgvProfile::new(Default::default()).unwrap();
+    tgv_twin::geometry::template_mesh(&profile, 24, 4).write(&other_mesh).unwrap();
+    let (root, out) = (d.join("cache"), d.join("out"));
+    let job = |seed: u64, file: &str| RenderJob::new(params(&[("sun_energy", 3.5)]), file, seed);
+    let start = |mesh: &Path| Renderer::start(&RendererOptions::new(&blender, &scene, mesh, &out)).unwrap();
+    let read = |r: &[twin::Rendered]| r.iter().map(|r| twin::load_rgb(&r.path).unwrap()).collect::<Vec<_>>();
+
+    let mut renderer = start(&mesh);
+    let fresh = read(&renderer.render(vec![job(3, "fresh3.png"), job(4, "fresh4.png")]).unwrap());
+    renderer.cache_in(&root).unwrap();
+    let kept = read(&renderer.render(vec![job(3, "kept3.png")]).unwrap());
+    assert_eq!(renderer.stop_caching(), 0, "nothing was kept before");
+    assert_eq!(kept[0], fresh[0], "a kept render is the fresh one");
+
+    let mut again = start(&mesh);
+    let dir_of = again.cache_in(&root).unwrap().dir().to_owned();
+    let taken = again.render(vec![job(4, "taken4.png"), job(3, "taken3.png")]).unwrap();
+    assert_eq!(again.stop_caching(), 1, "seed 3 from the cache, seed 4 rendered");
+    assert_eq!(taken[1].render_s, 0.0, "no time in Blender");
+    assert!(taken[0].render_s > 0.0);
+    assert_eq!(read(&taken), vec![fresh[1].clone(), fresh[0].clone()], "the same images, in the jobs' order");
+    assert_eq!(std::fs::read_dir(&dir_of).unwrap().count(), 2);
+
+    let mut other = start(&other_mesh);
+    assert_ne!(other.cache_in(&root).unwrap().dir(), dir_of.as_path(), "another mesh, another folder");
+    other.render(vec![job(3, "other3.png")]).unwrap();
+    assert_eq!(other.stop_caching(), 0);
+}
+
 #[tokio::test(flavor = "multi_thread")]
 async fn a_pool_of_two_renders_a_batch_in_order() {
     let Some(blender) = common::blender() else { return };

@@ -168,6 +168,10 @@ pub struct CompareArgs {
     out: PathBuf,
     /// Renders for each baseline, random search and CMA-ES, in the last
     /// run's scene (0: none).
+    ///
+    /// Random search's renders do not depend on the target: they are kept in
+    /// the cache ($TGV_TWIN_CACHE, else ~/.cache/tgv-twin) and the next
+    /// compare in that scene and mesh takes them from there.
     #[arg(long, alias = "random-budget", default_value_t = 0)]
     baseline_budget: usize,
     /// Seed of the baselines.

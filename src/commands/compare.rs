@@ -48,7 +48,18 @@ pub struct Comparison {
     /// distance of the reward it minimised).
     pub baseline_kls: Vec<f64>,
     pub noise: NoiseCheck,
+    /// Random search's renders taken from the render cache, and where it is.
+    pub cached: Option<CachedRenders>,
     pub files: Vec<PathBuf>,
+}
+
+/// Random search's points and seeds do not depend on the target, so its
+/// renders in one scene and mesh are kept (`twin::RenderCache`) and the next
+/// micrograph's random search takes them from there.
+#[derive(Debug, Serialize)]
+pub struct CachedRenders {
+    pub dir: PathBuf,
+    pub renders: usize,
 }
 
 /// Renders this much noisier than the target are flagged.
@@ -105,6 +116,14 @@ impl fmt::Display for Comparison {
                 r => format!(", minimising {r}: {:.5}", b.best_kl),
             };
             writeln!(f, "  {:<30} {:<10} {kl:.5}  ({} renders{minimised})", b.method, "", b.renders)?;
+        }
+        if let Some(c) = self.cached.as_ref().filter(|c| c.renders > 0) {
+            writeln!(
+                f,
+                "  (random search took {} of its renders from {}: its points do not depend on the target)",
+                c.renders,
+                c.dir.display()
+            )?;
         }
         writeln!(f, "{}", self.noise)?;
         write!(
@@ -178,8 +197,9 @@ fn convergence(opts: &CompareOptions, baselines: &[SearchResult], out: &Path) ->
     Ok(true)
 }
 
-/// Random search and CMA-ES, `baseline_budget` renders each, in the last run's scene.
-fn run_baselines(opts: &CompareOptions) -> Result<Vec<SearchResult>> {
+/// Random search and CMA-ES, `baseline_budget` renders each, in the last
+/// run's scene; random search's renders kept in and taken from the cache.
+fn run_baselines(opts: &CompareOptions) -> Result<(Vec<SearchResult>, Option<CachedRenders>)> {
     let last = opts.runs.last().context("give at least one run")?;
     let info = RunDir::at(last).read_info()?;
     let blender = opts.blender.clone().unwrap_or(info.blender.clone());
@@ -191,10 +211,19 @@ fn run_baselines(opts: &CompareOptions) -> Result<Vec<SearchResult>> {
     // The baselines minimise what the run's agent did.
     let objective =
         crate::align::Objective::for_renderer(&renderer, info.reward, &opts.target, info.mask.as_deref())?;
-    let mut baselines = Vec::new();
+    let (mut baselines, mut cached) = (Vec::new(), None);
     for method in [Method::Random, Method::CmaEs] {
         tracing::info!("{} over {} renders", method.name(), opts.baseline_budget);
-        let (found, back) = search(method, renderer, &objective, opts.baseline_budget, opts.seed, None)?;
+        let cache = crate::commands::cache_dir().filter(|_| method == Method::Random);
+        if let Some(root) = &cache {
+            let dir = renderer.cache_in(root)?.dir().to_owned();
+            cached = Some(CachedRenders { dir, renders: 0 });
+        }
+        let (found, mut back) = search(method, renderer, &objective, opts.baseline_budget, opts.seed, None)?;
+        if let Some(c) = cached.as_mut().filter(|_| cache.is_some()) {
+            c.renders = back.stop_caching();
+            tracing::info!(cache = %c.dir.display(), "random search took {} of its renders from the cache", c.renders);
+        }
         // A baseline cut short would compare fewer renders than it says.
         if found.interrupted {
             bail!(
@@ -207,7 +236,7 @@ fn run_baselines(opts: &CompareOptions) -> Result<Vec<SearchResult>> {
         baselines.push(found);
         renderer = back;
     }
-    Ok(baselines)
+    Ok((baselines, cached))
 }
 
 /// A trained run's best (its `best.json` and `best.png`) and its KL to `target`.
@@ -256,7 +285,8 @@ pub fn compare(opts: &CompareOptions) -> Result<Comparison> {
     let target = Histogram::of_file(&opts.target)?;
     std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
     let runs: Vec<RunResult> = opts.runs.iter().map(|run| run_result(run, &target)).collect::<Result<_>>()?;
-    let baselines = if opts.baseline_budget > 0 { run_baselines(opts)? } else { Vec::new() };
+    let (baselines, cached) =
+        if opts.baseline_budget > 0 { run_baselines(opts)? } else { (Vec::new(), None) };
     // Fig. 5 compares the paper's KL, whatever the baselines minimised.
     let baseline_kls: Vec<f64> = baselines
         .iter()
@@ -297,7 +327,8 @@ pub fn compare(opts: &CompareOptions) -> Result<Comparison> {
             "the renders are noisier than the target: the KL's minimum is biased"
         );
     }
-    let comparison = Comparison { target: opts.target.clone(), runs, baselines, baseline_kls, noise, files };
+    let comparison =
+        Comparison { target: opts.target.clone(), runs, baselines, baseline_kls, noise, cached, files };
     crate::io_util::write_json(&json, &comparison)?;
     Ok(comparison)
 }

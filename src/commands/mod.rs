@@ -5,6 +5,15 @@
 pub const NEEDS_RL: &str = "needs PPO, and this build has none (no `rl` feature, so no libtorch): \
                             run it with tgv-twin-ppo (scripts/build builds it)";
 
+/// tgv-twin's cache (the warm start's policies, the renders that repeat):
+/// `$TGV_TWIN_CACHE`, else `$XDG_CACHE_HOME/tgv-twin`, else `~/.cache/tgv-twin`.
+pub fn cache_dir() -> Option<std::path::PathBuf> {
+    let var = |name: &str| std::env::var_os(name).filter(|v| !v.is_empty()).map(std::path::PathBuf::from);
+    var("TGV_TWIN_CACHE")
+        .or_else(|| var("XDG_CACHE_HOME").map(|c| c.join("tgv-twin")))
+        .or_else(|| var("HOME").map(|h| h.join(".cache").join("tgv-twin")))
+}
+
 mod align;
 mod array;
 mod capture_sensitivity;

@@ -4,6 +4,7 @@
 //! but the rendering. What a render is compared by is alignment's.
 
 pub mod backend;
+pub mod cache;
 pub mod histogram;
 pub mod layout;
 pub mod noise;
@@ -16,6 +17,7 @@ pub mod worker;
 use std::path::{Path, PathBuf};
 
 pub use backend::{Backend, WorkerLine, WorkerLineError};
+pub use cache::RenderCache;
 pub use histogram::{load_rgb, Histogram, ImageError};
 pub use layout::{Cut, CutShape, Layout, Particle, ViaSite};
 pub use pool::{PoolOptions, WorkerPool};

@@ -8,6 +8,7 @@
 use std::path::{Path, PathBuf};
 
 use super::backend::Backend;
+use super::cache::RenderCache;
 use super::histogram::{Histogram, ImageError};
 pub use super::pool::Timeouts;
 use super::pool::{PoolOptions, WorkerPool};
@@ -138,7 +139,11 @@ pub struct Renderer {
     pool: Option<WorkerPool>,
     /// The scene as rendered (with the backend's device).
     scene: SceneSpec,
+    /// What the workers build: what a render cache is named by.
+    load: SceneLoad,
     out_dir: PathBuf,
+    /// Where renders are kept and taken from, while one is set.
+    cache: Option<RenderCache>,
 }
 
 impl Renderer {
@@ -163,17 +168,15 @@ impl Renderer {
             render_timeout: opts.timeouts.render,
             ..Default::default()
         };
-        let pool =
-            interruptible(WorkerPool::start(opts.commands(&out_dir, load), pool_options))?.map_err(|e| {
-                match e {
-                    WorkerError::Refused { cmd, message } if cmd == "load_scene" => WorkerError::Refused {
-                        cmd,
-                        message: format!("{} with {}: {message}", opts.scene.display(), opts.mesh.display()),
-                    },
-                    e => e,
-                }
+        let pool = interruptible(WorkerPool::start(opts.commands(&out_dir, load.clone()), pool_options))?
+            .map_err(|e| match e {
+                WorkerError::Refused { cmd, message } if cmd == "load_scene" => WorkerError::Refused {
+                    cmd,
+                    message: format!("{} with {}: {message}", opts.scene.display(), opts.mesh.display()),
+                },
+                e => e,
             })?;
-        Ok(Self { pool: Some(pool), scene, out_dir })
+        Ok(Self { pool: Some(pool), scene, load, out_dir, cache: None })
     }
 
     /// Starts one worker, renders `job`, shuts it down.
@@ -227,14 +230,44 @@ impl Renderer {
         runtime::block_on(self.pool().pids())
     }
 
-    /// Renders every job in parallel, in order, each through the camera model.
-    /// The first failure is returned; a stop request cuts the batch.
+    /// Keeps this renderer's renders in `root` (a [`RenderCache`]) and takes
+    /// those it holds from there, until [`Renderer::stop_caching`]. For renders
+    /// that repeat across runs only: every image kept is some 16 kB at 128 × 96.
+    pub fn cache_in(&mut self, root: &Path) -> Result<&RenderCache, TwinError> {
+        let scripts = super::worker_script().parent().map(Path::to_path_buf).unwrap_or_default();
+        let cache = RenderCache::open(root, &self.load, self.hello(), &scripts)
+            .map_err(|source| TwinError::Io { path: root.to_owned(), source })?;
+        Ok(self.cache.insert(cache))
+    }
+
+    /// Stops keeping renders; the renders taken from the cache meanwhile.
+    pub fn stop_caching(&mut self) -> usize {
+        self.cache.take().map_or(0, |c| c.hits())
+    }
+
+    /// Renders every job in parallel, in order, each through the camera model
+    /// (those a cache holds taken from it). The first failure is returned; a
+    /// stop request cuts the batch.
     pub fn render(&self, jobs: Vec<RenderJob>) -> Result<Vec<Rendered>, TwinError> {
         let seeds: Vec<u64> = jobs.iter().map(|j| j.seed).collect();
-        let results = interruptible(self.pool().render_batch(jobs))?;
+        let cached: Vec<Option<Rendered>> =
+            jobs.iter().map(|j| self.cache.as_ref().and_then(|c| c.take(j, &self.out_dir))).collect();
+        let misses: Vec<RenderJob> =
+            jobs.into_iter().zip(&cached).filter(|(_, c)| c.is_none()).map(|(j, _)| j).collect();
+        let fresh = interruptible(self.pool().render_batch(misses.clone()))?;
+        if let Some(c) = &self.cache {
+            // Kept as the worker wrote them, before the read noise.
+            for (job, r) in misses.iter().zip(&fresh) {
+                if let Ok(r) = r {
+                    c.keep(job, r);
+                }
+            }
+        }
+        let mut fresh = fresh.into_iter();
         let sigma = self.scene.render.sensor_noise;
-        results
+        cached
             .into_iter()
+            .map(|c| c.map_or_else(|| fresh.next().expect("one result per job"), Ok))
             .zip(seeds)
             .map(|(r, seed)| {
                 let r = r?;

@@ -157,7 +157,7 @@ impl Hello {
     }
 }
 
-#[derive(Debug, Clone, Deserialize, Serialize)]
+#[derive(Debug, Clone, Default, Deserialize, Serialize)]
 pub struct Rendered {
     pub path: PathBuf,
     /// Seconds of the render itself, measured inside Blender.
@@ -182,6 +182,11 @@ pub struct Rendered {
 }
 
 impl Rendered {
+    /// A render taken from a [`super::RenderCache`]: no time in Blender.
+    pub(crate) fn from_cache(path: PathBuf, applied: BTreeMap<String, f64>) -> Self {
+        Self { path, applied, ..Self::default() }
+    }
+
     /// Writes the reply's inline images into `dir` and points the paths there.
     fn receive(&mut self, dir: &Path) -> Result<(), WorkerError> {
         for (name, data) in std::mem::take(&mut self.files) {

@@ -13,16 +13,6 @@ use crate::commands::train::{train, TrainOptions, TrainSummary};
 use crate::rl::run::{Conditioning, RunDir};
 use crate::scratch::Owner;
 
-/// The cache's folder: `$TGV_TWIN_CACHE`, else `$XDG_CACHE_HOME/tgv-twin`,
-/// else `~/.cache/tgv-twin`.
-fn cache_dir() -> Result<PathBuf> {
-    let var = |name: &str| std::env::var_os(name).filter(|v| !v.is_empty()).map(PathBuf::from);
-    var("TGV_TWIN_CACHE")
-        .or_else(|| var("XDG_CACHE_HOME").map(|c| c.join("tgv-twin")))
-        .or_else(|| var("HOME").map(|h| h.join(".cache").join("tgv-twin")))
-        .context("no cache folder for the warm start's policy: set TGV_TWIN_CACHE, or give --policy DIR or --no-policy")
-}
-
 /// The name of the cached policy for a stage-1 scene and mesh (their
 /// SHA-256s) and a bank: another scene, size, samples, mesh or bank, another policy.
 fn cached_policy_name(scene_sha: &str, mesh_sha: &str, c: &Conditioning) -> String {
@@ -43,7 +33,9 @@ fn cached_policy_name(scene_sha: &str, mesh_sha: &str, c: &Conditioning) -> Stri
 pub(super) fn cached_policy(opts: &PipelineOptions, layout: &Layout, report: &mut Report) -> Result<PathBuf> {
     let sha = |p: &Path| crate::rl::run::sha256_file(p).with_context(|| format!("reading {}", p.display()));
     let name = cached_policy_name(&sha(&layout.scene1)?, &sha(&layout.mesh)?, &Conditioning::default());
-    let cache = cache_dir()?;
+    let cache = crate::commands::cache_dir().context(
+        "no cache folder for the warm start's policy: set TGV_TWIN_CACHE, or give --policy DIR or --no-policy",
+    )?;
     let policy = cache.join(&name);
     if policy_made(&policy) {
         return Ok(policy);
