@@ -214,10 +214,19 @@ fn run_baselines(opts: &CompareOptions) -> Result<(Vec<SearchResult>, Option<Cac
     let (mut baselines, mut cached) = (Vec::new(), None);
     for method in [Method::Random, Method::CmaEs] {
         tracing::info!("{} over {} renders", method.name(), opts.baseline_budget);
-        let cache = crate::commands::cache_dir().filter(|_| method == Method::Random);
+        let mut cache = crate::commands::cache_dir().filter(|_| method == Method::Random);
         if let Some(root) = &cache {
-            let dir = renderer.cache_in(root)?.dir().to_owned();
-            cached = Some(CachedRenders { dir, renders: 0 });
+            // The cache saves time only: where it cannot be used, random search renders.
+            match renderer.cache_in(root) {
+                Ok(c) => cached = Some(CachedRenders { dir: c.dir().to_owned(), renders: 0 }),
+                Err(e) => {
+                    tracing::warn!(
+                        "the render cache in {} cannot be used ({e}): rendering without it",
+                        root.display()
+                    );
+                    cache = None;
+                }
+            }
         }
         let (found, mut back) = search(method, renderer, &objective, opts.baseline_budget, opts.seed, None)?;
         if let Some(c) = cached.as_mut().filter(|_| cache.is_some()) {
