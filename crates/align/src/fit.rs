@@ -76,12 +76,17 @@ impl Fit {
         })
     }
 
-    /// One line, and a warning where the twin does not explain the micrograph.
-    pub fn describe(&self) -> String {
-        let share = match self.explained > 0.0 {
+    /// The share explained as a percentage, "none" at or below 0.
+    pub fn share(&self) -> String {
+        match self.explained > 0.0 {
             true => format!("{:.0} %", 100.0 * self.explained),
             false => "none".to_owned(),
-        };
+        }
+    }
+
+    /// One line, and a warning where the twin does not explain the micrograph.
+    pub fn describe(&self) -> String {
+        let share = self.share();
         let line = format!(
             "fit: the best render explains {share} of the micrograph's structure (its 16 × 12 block means: \
              {:.1} levels RMS off, {:.1} between two renders of the best, the micrograph's own spread {:.1})",

@@ -9,6 +9,10 @@
 //! get it, the mesh, the Blender build and CPU, the worker's scripts) and a
 //! file named by the job (parameters to the last bit, seed, samples, size).
 //! Jobs with a mask, an ID pass or a layout of their own are not kept.
+//!
+//! Every scene calibrated to another micrograph gets a folder of its own, so
+//! the folders are swept as a folder is opened: the least recently used go
+//! first once all of them hold more than [`RenderCache::LIMIT_BYTES`].
 
 use std::path::{Path, PathBuf};
 
@@ -41,10 +45,18 @@ impl RenderCache {
         for f in files {
             h.update(std::fs::read(&f)?);
         }
-        let dir = root.join("renders").join(&hex(&h.finalize())[..16]);
+        let renders = root.join("renders");
+        let dir = renders.join(&hex(&h.finalize())[..16]);
         std::fs::create_dir_all(&dir)?;
+        // Marked as used now: the sweep goes by a folder's time.
+        std::fs::File::open(&dir)?.set_modified(std::time::SystemTime::now())?;
+        sweep(&renders, &dir, Self::LIMIT_BYTES);
         Ok(Self { dir, hits: 0.into() })
     }
+
+    /// What the renderers' folders may hold together before the least
+    /// recently used go: some 130 scenes of `compare`'s 1,280 renders.
+    pub const LIMIT_BYTES: u64 = 2 << 30;
 
     /// The folder its images are kept in.
     pub fn dir(&self) -> &Path {
@@ -93,6 +105,37 @@ impl RenderCache {
     }
 }
 
+/// Removes the folders of `renders` used least recently (by their time: a
+/// folder's changes when it is opened or an image is kept in it), but never
+/// `keep`, until the rest hold at most `limit` bytes. A folder that cannot
+/// be read or removed is left as it is: a sweep costs nothing but space.
+fn sweep(renders: &Path, keep: &Path, limit: u64) {
+    let Ok(entries) = std::fs::read_dir(renders) else { return };
+    let mut folders: Vec<(std::time::SystemTime, u64, PathBuf)> = entries
+        .flatten()
+        .filter_map(|e| {
+            let used = e.metadata().ok().filter(|m| m.is_dir())?.modified().ok()?;
+            Some((used, folder_bytes(&e.path()), e.path()))
+        })
+        .collect();
+    folders.sort_by_key(|f| std::cmp::Reverse(f.0));
+    let mut held = 0u64;
+    for (_, bytes, path) in folders {
+        held += bytes;
+        if held > limit && path != keep {
+            tracing::info!(folder = %path.display(), bytes, "removing the least recently used renders of the cache");
+            let _ = std::fs::remove_dir_all(&path);
+            held -= bytes;
+        }
+    }
+}
+
+/// The bytes of the files in `dir` (not below it: the folders hold images only).
+fn folder_bytes(dir: &Path) -> u64 {
+    let Ok(entries) = std::fs::read_dir(dir) else { return 0 };
+    entries.flatten().filter_map(|e| e.metadata().ok()).filter(|m| m.is_file()).map(|m| m.len()).sum()
+}
+
 fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
@@ -123,5 +166,28 @@ mod tests {
         assert_ne!(a, c.entry(&RenderJob { resolution: Some([64, 48]), ..job(4.2, 0) }).unwrap());
         assert!(c.entry(&RenderJob { mask: Some("m.png".into()), ..job(4.2, 0) }).is_none());
         assert!(c.entry(&RenderJob { ids: Some("i.png".into()), ..job(4.2, 0) }).is_none());
+    }
+
+    #[test]
+    fn the_sweep_removes_the_least_recently_used_folders_but_never_the_one_opened() {
+        let root = tempfile::tempdir().unwrap();
+        let now = std::time::SystemTime::now();
+        // Folders a..d of 100 bytes each, a used longest ago; d the one opened.
+        for (k, name) in ["a", "b", "c", "d"].iter().enumerate() {
+            let dir = root.path().join(name);
+            std::fs::create_dir(&dir).unwrap();
+            std::fs::write(dir.join("x.png"), [0u8; 100]).unwrap();
+            let used = now - std::time::Duration::from_secs(3600 * (4 - k as u64));
+            std::fs::File::open(&dir).unwrap().set_modified(used).unwrap();
+        }
+        sweep(root.path(), &root.path().join("a"), 250);
+        let left: Vec<bool> = ["a", "b", "c", "d"].iter().map(|n| root.path().join(n).exists()).collect();
+        // d and c are the most recent (200 bytes); b would pass 250; a is the one opened.
+        assert_eq!(left, [true, false, true, true]);
+        sweep(root.path(), &root.path().join("d"), 1000);
+        assert!(
+            root.path().join("a").exists() && root.path().join("c").exists(),
+            "under the limit nothing goes"
+        );
     }
 }

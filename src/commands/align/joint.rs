@@ -361,7 +361,7 @@ impl std::fmt::Display for JointReport {
                 or_dash(c.search_distance),
                 or_dash(c.full_size_distance),
                 or_dash(c.full_size_kl),
-                c.fit.map_or("—".to_string(), |fit| format!("{:.2}", fit.explained))
+                c.fit.map_or("—".to_string(), |fit| fit.share())
             )?;
         }
         for c in self.captures.iter().filter(|c| c.fit.is_some_and(|fit| !fit.explains)) {
