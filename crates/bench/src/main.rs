@@ -103,6 +103,10 @@ struct Args {
     #[cfg(feature = "rl")]
     #[arg(long, value_delimiter = ',', value_parser = PossibleValuesParser::new(paper_workflow::SETTING_NAMES))]
     paper_settings: Vec<String>,
+    /// The paper-workflow section's seed of PPO and the baselines (the targets' draw keeps its own).
+    #[cfg(feature = "rl")]
+    #[arg(long, default_value_t = 0)]
+    paper_seed: u64,
     /// Clouds per condition of the coverage section.
     #[arg(long, default_value_t = coverage::CLOUDS,
           value_parser = clap::value_parser!(u64).range(1..).map(|n| n as usize))]
@@ -145,9 +149,11 @@ impl From<Args> for BenchOptions {
             predict_targets: a.predict_targets,
             predict_budget: a.predict_budget,
             #[cfg(feature = "rl")]
-            paper_targets: a.paper_targets,
-            #[cfg(feature = "rl")]
-            paper_settings: a.paper_settings,
+            paper: paper_workflow::Section {
+                targets: a.paper_targets,
+                settings: a.paper_settings,
+                seed: a.paper_seed,
+            },
             coverage_clouds: a.coverage_clouds,
         }
     }
@@ -444,12 +450,9 @@ pub struct BenchOptions {
     pub predict_targets: usize,
     /// Renders per alignment there.
     pub predict_budget: usize,
-    /// Drawn targets of the paper-workflow section.
+    /// The paper-workflow section's targets, settings and seed.
     #[cfg(feature = "rl")]
-    pub paper_targets: usize,
-    /// Its settings (all when empty).
-    #[cfg(feature = "rl")]
-    pub paper_settings: Vec<String>,
+    pub paper: paper_workflow::Section,
     /// Clouds per condition of the coverage section.
     pub coverage_clouds: usize,
 }
@@ -492,7 +495,7 @@ fn bench(opts: &BenchOptions, json: bool) -> Result<()> {
             #[cfg(feature = "rl")]
             Section::Transfer => bench_transfer(b, dir)?,
             #[cfg(feature = "rl")]
-            Section::PaperWorkflow => bench_paper_workflow(b, dir, opts.paper_targets, &opts.paper_settings)?,
+            Section::PaperWorkflow => bench_paper_workflow(b, dir, &opts.paper)?,
             #[cfg(not(feature = "rl"))]
             Section::Training
             | Section::Alignment

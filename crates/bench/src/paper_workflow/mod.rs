@@ -107,16 +107,24 @@ struct Outcome {
     seconds: f64,
 }
 
+/// What the section runs.
+#[derive(Debug, Clone)]
+pub struct Section {
+    /// Drawn targets besides the demo target.
+    pub targets: usize,
+    /// The settings run, of [`SETTING_NAMES`] (all when empty).
+    pub settings: Vec<String>,
+    /// The seed of PPO and the baselines (`run --seed`); the targets are drawn from their own.
+    pub seed: u64,
+}
+
 /// The section over the first `targets` drawn targets and the demo target,
-/// for the settings named (of [`SETTING_NAMES`]; all when empty).
-pub fn bench_paper_workflow(
-    blender: &Path,
-    dir: &Path,
-    targets: usize,
-    settings: &[String],
-) -> Result<Vec<Figure>> {
+/// for the settings named.
+pub fn bench_paper_workflow(blender: &Path, dir: &Path, section: &Section) -> Result<Vec<Figure>> {
+    let Section { targets, ref settings, seed } = *section;
     let (dir, mesh) = section_dir(dir, "paper-workflow")?;
-    let base = PipelineOptions { blender: Some(blender.to_owned()), out: dir.clone(), ..Default::default() };
+    let base =
+        PipelineOptions { blender: Some(blender.to_owned()), out: dir.clone(), seed, ..Default::default() };
     let scene = calibrated_scene(&base)?;
     let spec = SceneSpec::load(&scene)?;
     let mut truths: Vec<(String, Physical)> = draw_targets(&spec, targets)?
