@@ -53,6 +53,7 @@ const SETTINGS: [Setting; 3] = [
         *o = PipelineOptions {
             out: o.out.clone(),
             blender: o.blender.clone(),
+            seed: o.seed,
             warm_start: WarmStart::Cold,
             ..Default::default()
         }
@@ -63,6 +64,7 @@ const SETTINGS: [Setting; 3] = [
         *o = PipelineOptions {
             out: o.out.clone(),
             blender: o.blender.clone(),
+            seed: o.seed,
             warm_start: WarmStart::Policy(section.join(POLICY)),
             ..Default::default()
         }
@@ -476,4 +478,24 @@ fn draw(path: &Path, done: &[Outcome], truths: &[(String, Physical)], truth_kls:
     }
     .write_png(path, (1300, 700))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_setting_keeps_the_sections_folder_blender_and_seed() {
+        let base = PipelineOptions {
+            out: "section/target/setting".into(),
+            blender: Some("/usr/bin/blender".into()),
+            seed: 7,
+            ..Default::default()
+        };
+        for (name, apply) in SETTINGS {
+            let mut o = base.clone();
+            apply(&mut o);
+            assert_eq!((&o.out, &o.blender, o.seed), (&base.out, &base.blender, 7), "{name}");
+        }
+    }
 }
