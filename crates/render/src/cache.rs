@@ -48,8 +48,9 @@ impl RenderCache {
         let renders = root.join("renders");
         let dir = renders.join(&hex(&h.finalize())[..16]);
         std::fs::create_dir_all(&dir)?;
-        // Marked as used now: the sweep goes by a folder's time.
-        std::fs::File::open(&dir)?.set_modified(std::time::SystemTime::now())?;
+        // Marked as used now: the sweep goes by a folder's time. Best effort:
+        // a folder shared with others' renders may not be ours to re-date.
+        let _ = std::fs::File::open(&dir).and_then(|f| f.set_modified(std::time::SystemTime::now()));
         sweep(&renders, &dir, Self::LIMIT_BYTES);
         Ok(Self { dir, hits: 0.into() })
     }
